@@ -1,0 +1,39 @@
+"""taskmp_drake: task-dependent probabilistic movement primitives (TaskMPs) on Drake.
+
+Data flows one way: task sample x -> optimal trajectory q(t) -> ProMP weights w -> model p(w|x)
+-> predicted w -> q(t) -> forward kinematics -> achieved task -> error.
+
+BLAS is pinned to one thread per process on import (on 2-core machines two OpenBLAS threads ran
+10-34x slower, see ``../shared/DESIGN.md``); set ``TASKMP_BLAS_THREADS=N`` to choose another count.
+Public names are imported lazily, so ``import taskmp_drake`` stays cheap and does not load Drake.
+"""
+
+from importlib import import_module
+
+from taskmp_drake._threads import pin_blas_threads
+
+__version__ = "0.1.0"
+
+pin_blas_threads()
+
+# public name -> module that defines it
+_EXPORTS = {
+    "ProMP": "taskmp_drake.promp",
+    "Basis": "taskmp_drake.promp",
+    "PlanarArm": "taskmp_drake.arms",
+    "TaskMP": "taskmp_drake.taskmp",
+    "ProductTaskMP": "taskmp_drake.product",
+    "ProductOfMixtures": "taskmp_drake.expert_learning",
+}
+
+__all__ = sorted(_EXPORTS) + ["__version__"]
+
+
+def __getattr__(name):
+    if name in _EXPORTS:
+        return getattr(import_module(_EXPORTS[name]), name)
+    raise AttributeError(f"module 'taskmp_drake' has no attribute {name!r}")
+
+
+def __dir__():
+    return __all__

@@ -1,0 +1,89 @@
+"""Input validation shared by every module: one clear ValueError/TypeError per bad argument."""
+
+import numbers
+
+import numpy as np
+from sklearn.utils import check_random_state  # noqa: F401  (re-exported for the package)
+
+
+def as_float_array(name, value, ndim=None, shape=None, allow_nonfinite=False):
+    """Return ``value`` as a float ndarray after checking dimensionality, shape and finiteness.
+
+    Parameters
+    ----------
+    name : str
+        Argument name used in error messages.
+    value : array_like
+    ndim : int or tuple of int, optional
+        Allowed numbers of dimensions.
+    shape : tuple, optional
+        Expected shape; ``None`` entries match any size.
+    allow_nonfinite : bool
+        If False (default) NaN or inf raise ``ValueError``.
+    """
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise TypeError(f"{name} must be a numeric array, got {type(value).__name__}: {exc}") from None
+    if ndim is not None:
+        allowed = (ndim,) if isinstance(ndim, int) else tuple(ndim)
+        if arr.ndim not in allowed:
+            raise ValueError(
+                f"{name} must have {' or '.join(map(str, allowed))} dimension(s), "
+                f"got shape {arr.shape}"
+            )
+    if shape is not None:
+        if arr.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, arr.shape)):
+            expected = "(" + ", ".join("any" if s is None else str(s) for s in shape) + ")"
+            raise ValueError(f"{name} must have shape {expected}, got {arr.shape}")
+    if not allow_nonfinite and not np.all(np.isfinite(arr)):
+        bad = int(np.size(arr) - np.count_nonzero(np.isfinite(arr)))
+        raise ValueError(f"{name} contains {bad} NaN or inf value(s); all entries must be finite")
+    return arr
+
+
+def check_int(name, value, minimum=None, maximum=None):
+    """Return ``value`` as int, raising TypeError for non-integers and ValueError out of range."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise TypeError(f"{name} must be an integer, got {type(value).__name__} {value!r}")
+    value = int(value)
+    if minimum is not None and value < minimum:
+        raise ValueError(f"{name} must be >= {minimum}, got {value}")
+    if maximum is not None and value > maximum:
+        raise ValueError(f"{name} must be <= {maximum}, got {value}")
+    return value
+
+
+def check_positive(name, value, allow_zero=False):
+    """Return ``value`` as float, raising ValueError unless it is finite and > 0 (or >= 0)."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise TypeError(f"{name} must be a real number, got {type(value).__name__} {value!r}")
+    value = float(value)
+    ok = value >= 0 if allow_zero else value > 0
+    if not np.isfinite(value) or not ok:
+        raise ValueError(f"{name} must be {'>= 0' if allow_zero else '> 0'} and finite, got {value}")
+    return value
+
+
+def check_same_length(**arrays):
+    """Raise ValueError unless all given arrays have the same first dimension."""
+    lengths = {k: len(v) for k, v in arrays.items()}
+    if len(set(lengths.values())) > 1:
+        desc = ", ".join(f"{k} has {n}" for k, n in lengths.items())
+        raise ValueError(f"inputs must have the same number of rows: {desc}")
+
+
+def cholesky(name, matrix):
+    """Cholesky factor (lower) of a symmetric positive-definite matrix or stack of them.
+
+    Raises ``ValueError`` naming ``name`` and the smallest eigenvalue when a matrix is not
+    positive definite, instead of numpy's bare LinAlgError.
+    """
+    try:
+        return np.linalg.cholesky(matrix)
+    except np.linalg.LinAlgError:
+        eig = np.linalg.eigvalsh(matrix)
+        raise ValueError(
+            f"{name} is not positive definite (smallest eigenvalue {np.min(eig):.3e}); "
+            "increase the regulariser or check the data for duplicates/collinearity"
+        ) from None
