@@ -1,0 +1,37 @@
+"""Batch forward kinematics: the vectorised numpy path against the Drake plant's own calls.
+
+Run: ``python benchmarks/bench_fk.py [--n 10000]``. Prints per-configuration times and the ratio,
+with BLAS pinned to one thread for both sides, and checks that both paths agree.
+"""
+
+import argparse
+import time
+
+import numpy as np
+
+from taskmp_drake import PlanarArm
+from taskmp_drake._threads import blas_info
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--n", type=int, default=10_000, help="configurations per arm")
+    args = parser.parse_args()
+    print(blas_info())
+    rng = np.random.default_rng(0)
+    print(f"{'links':>5} {'numpy batch [s]':>16} {'plant loop [s]':>15} {'ratio':>8} {'max |diff|':>11}")
+    for n_links in (7, 20):
+        arm = PlanarArm(n_links)
+        Q = rng.uniform(-np.pi, np.pi, size=(args.n, n_links))
+        t0 = time.perf_counter()
+        fast = arm.link_tips(Q)
+        t_fast = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        slow = np.array([arm.plant_link_tips(q) for q in Q])
+        t_plant = time.perf_counter() - t0
+        diff = np.abs(fast - slow).max()
+        print(f"{n_links:>5} {t_fast:>16.4f} {t_plant:>15.3f} {t_plant / t_fast:>7.0f}x {diff:>11.1e}")
+
+
+if __name__ == "__main__":
+    main()
