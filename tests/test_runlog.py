@@ -1,0 +1,291 @@
+"""Run logs: write a small run, read both files back, and recover an MCAP file from a killed writer."""
+
+import io
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import numpy as np
+import pytest
+
+from taskmp_drake.runlog import (
+    PALETTE,
+    RunLog,
+    infer_json_schema,
+    labels_to_rgb,
+    mcap_topic_counts,
+    read_mcap_messages,
+    rrd_entity_row_counts,
+    to_jsonable,
+    verify_rrd,
+)
+
+
+def _rrd_columns(path, entity, component):
+    """All values of one component of one entity, in row order, read independently of runlog."""
+    from rerun.chunk import RrdReader
+
+    values = []
+    for chunk in RrdReader(str(path)).stream():
+        if chunk.entity_path != entity or chunk.is_static:
+            continue
+        batch = chunk.to_record_batch()
+        names = batch.schema.names
+        if component in names:
+            values.extend(batch.column(names.index(component)).to_pylist())
+    return values
+
+
+@pytest.fixture(scope="module")
+def small_run(tmp_path_factory):
+    rng = np.random.default_rng(0)
+    d = tmp_path_factory.mktemp("run")
+    T, n_links = 9, 7
+    curves = rng.normal(size=(25, 2))
+    desired = rng.normal(size=(T, n_links + 1, 2))
+    achieved = desired + 0.01
+    Xd, Xa = rng.normal(size=(6, 3)), rng.normal(size=(6, 3))
+    labels = rng.integers(0, 4, size=(12, 17))
+    Q = rng.normal(size=(3, T, n_links))
+    with RunLog(d, "test-run") as log:
+        log.log_scalars("curves/loglik", np.arange(25), curves, names=["train", "test"])
+        log.log_arm_motion("arm/test_0", np.linspace(0.0, 1.0, T), desired, achieved,
+                           target=[0.3, 0.4])
+        log.log_arm_motion("arm/test_1", np.linspace(0.0, 1.0, T), desired, achieved)
+        err = log.log_task_errors("errors/task2", Xd, Xa)
+        rgb = log.log_image("gates/surface", labels, class_names=["a", "b", "c", "d"])
+        for i in range(4):
+            log.log_json("/results", {"trial": i, "mse": float(i) / 7, "arr": np.arange(i)},
+                         log_time_ns=1000 + i)
+        log.log_joint_trajectories("/trajectories", np.linspace(0, 1, T), Q,
+                                   extra=[{"x": [float(i), 2.0]} for i in range(3)])
+    return dict(dir=d, T=T, curves=curves, desired=desired, achieved=achieved, Xd=Xd, Xa=Xa,
+                err=err, labels=labels, rgb=rgb, Q=Q)
+
+
+def test_rrd_entities_and_row_counts(small_run):
+    path = small_run["dir"] / "run.rrd"
+    T = small_run["T"]
+    temporal = rrd_entity_row_counts(path, kind="temporal")
+    expected = {"/curves/loglik": 25, "/errors/task2/squared_error": 6}
+    for arm in ("/arm/test_0", "/arm/test_1"):
+        for part in ("desired", "achieved", "desired/ee", "achieved/ee"):
+            expected[f"{arm}/{part}"] = T
+    assert temporal == expected
+    static = rrd_entity_row_counts(path, kind="static")
+    for entity in ("/gates/surface", "/gates/surface/rgb", "/gates/surface/labels",
+                   "/arm/test_0/target", "/errors/task2/desired", "/errors/task2/achieved"):
+        assert static[entity] == 1, entity
+    assert "/arm/test_1/target" not in static
+    total = rrd_entity_row_counts(path)
+    assert all(total[e] == temporal.get(e, 0) + static.get(e, 0) for e in total)
+    assert not any(e.startswith("/__") for e in total)
+    assert "/__properties" in rrd_entity_row_counts(path, include_internal=True)
+
+
+def test_rrd_values_round_trip(small_run):
+    path = small_run["dir"] / "run.rrd"
+    scalars = np.array(_rrd_columns(path, "/curves/loglik", "Scalars:scalars"))
+    np.testing.assert_array_equal(scalars, small_run["curves"])
+    strips = _rrd_columns(path, "/arm/test_0/achieved", "LineStrips2D:strips")
+    np.testing.assert_allclose(np.array(strips)[:, 0], small_run["achieved"], rtol=0, atol=1e-6)
+    ee = np.array(_rrd_columns(path, "/arm/test_0/desired/ee", "Points2D:positions"))
+    np.testing.assert_allclose(ee[:, 0], small_run["desired"][:, -1], atol=1e-6)
+    err = np.array(_rrd_columns(path, "/errors/task2/squared_error", "Scalars:scalars"))[:, 0]
+    np.testing.assert_allclose(err, np.sum((small_run["Xa"] - small_run["Xd"]) ** 2, axis=1))
+    np.testing.assert_allclose(small_run["err"], err)
+
+
+def test_rrd_verifies_with_cli_without_analytics(small_run, tmp_path, monkeypatch):
+    monkeypatch.setenv("HOME", str(tmp_path))
+    monkeypatch.delenv("XDG_CONFIG_HOME", raising=False)
+    monkeypatch.delenv("XDG_DATA_HOME", raising=False)
+    monkeypatch.delenv("CI", raising=False)
+    ok, text = verify_rrd(small_run["dir"] / "run.rrd")
+    assert ok, text
+    assert list(tmp_path.iterdir()) == []  # no analytics config or data written under HOME
+
+
+def test_mcap_counts_and_content(small_run):
+    path = small_run["dir"] / "run.mcap"
+    assert mcap_topic_counts(path) == {"/curves/loglik": 1, "/errors/task2": 1, "/results": 4,
+                                       "/trajectories": 3}
+    results = read_mcap_messages(path, topics="/results")
+    assert [m["data"]["trial"] for m in results] == [0, 1, 2, 3]
+    assert [m["sequence"] for m in results] == [0, 1, 2, 3]
+    assert [m["log_time"] for m in results] == [1000, 1001, 1002, 1003]
+    assert [m["data"]["mse"] for m in results] == [i / 7 for i in range(4)]  # exact round trip
+    assert results[3]["data"]["arr"] == [0, 1, 2]
+    traj = read_mcap_messages(path, topics=["/trajectories"])
+    for i, m in enumerate(traj):
+        np.testing.assert_array_equal(np.array(m["data"]["positions"]), small_run["Q"][i])
+        assert m["data"]["x"] == [float(i), 2.0] and m["data"]["n_joints"] == 7
+    curve = read_mcap_messages(path, topics="/curves/loglik")[0]["data"]
+    np.testing.assert_array_equal(np.array(curve["values"]), small_run["curves"])
+    assert curve["names"] == ["train", "test"]
+    err = read_mcap_messages(path, topics="/errors/task2")[0]["data"]
+    assert err["mse"] == pytest.approx(np.mean(small_run["err"]))
+
+
+def test_mcap_file_is_complete_and_indexed(small_run):
+    # A finished file also has its summary: the seeking reader sees the same messages.
+    from mcap.reader import make_reader
+
+    with open(small_run["dir"] / "run.mcap", "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary.statistics.message_count == 9
+        schemas = {s.name: json.loads(s.data) for s in summary.schemas.values()}
+        assert schemas["/results"]["properties"]["trial"]["type"] == ["number", "null"]
+        assert {c.message_encoding for c in summary.channels.values()} == {"json"}
+
+
+def test_truncated_mcap_yields_a_prefix(small_run):
+    data = (small_run["dir"] / "run.mcap").read_bytes()
+    full = [(m["topic"], m["data"]) for m in read_mcap_messages(small_run["dir"] / "run.mcap")]
+    tmp = small_run["dir"] / "cut.mcap"
+    previous = 0
+    for cut in list(range(0, 200, 7)) + list(range(200, len(data), max(1, len(data) // 150))):
+        tmp.write_bytes(data[:cut])
+        got = [(m["topic"], m["data"]) for m in read_mcap_messages(tmp)]
+        assert got == full[: len(got)]
+        assert len(got) >= previous  # more bytes never lose messages
+        previous = len(got)
+    assert previous == len(full)
+
+
+WRITER = textwrap.dedent(
+    """
+    import sys, time
+    from taskmp_drake.runlog import RunLog
+    log = RunLog(sys.argv[1], "killed", rerun=True, mcap=True)
+    i = 0
+    while True:
+        log.log_json("/ticks", {"i": i, "payload": [i] * (i % 5)}, log_time_ns=i)
+        log.log_scalars("curves/c", [i], [float(i)], mcap_topic=False)
+        print(i, flush=True)
+        i += 1
+        time.sleep(0.002)
+    """
+)
+
+
+def test_killed_writer_leaves_every_flushed_message(tmp_path):
+    proc = subprocess.Popen([sys.executable, "-c", WRITER, str(tmp_path)],
+                            stdout=subprocess.PIPE, text=True, start_new_session=True)
+    reported = -1
+    try:
+        deadline = time.time() + 60
+        while reported < 60 and time.time() < deadline:
+            line = proc.stdout.readline()
+            if not line:
+                break
+            reported = int(line)
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        rest = proc.stdout.read()
+        proc.wait()
+    assert proc.returncode == -signal.SIGKILL
+    for line in rest.split():
+        reported = int(line)
+    assert reported >= 60
+    msgs = read_mcap_messages(tmp_path / "run.mcap")
+    # Every message whose log_json returned (printed) is there, in order, intact; at most the
+    # one being written when the kill arrived may also be there.
+    assert reported + 1 <= len(msgs) <= reported + 2
+    assert [m["data"]["i"] for m in msgs] == list(range(len(msgs)))
+    assert all(m["data"]["payload"] == [m["data"]["i"]] * (m["data"]["i"] % 5) for m in msgs)
+
+
+def test_labels_to_rgb_matches_lookup():
+    labels = np.array([[0, 1, 12], [3, 9, 10]])
+    rgb = labels_to_rgb(labels)
+    assert rgb.shape == (2, 3, 3) and rgb.dtype == np.uint8
+    for i in range(2):
+        for j in range(3):
+            np.testing.assert_array_equal(rgb[i, j], PALETTE[labels[i, j] % 10])
+    assert len({tuple(c) for c in PALETTE}) == len(PALETTE)
+    np.testing.assert_array_equal(labels_to_rgb(labels.astype(float)), rgb)
+    with pytest.raises(ValueError, match="2-D"):
+        labels_to_rgb(np.zeros(3, int))
+    with pytest.raises(ValueError, match=">= 0"):
+        labels_to_rgb(-np.ones((2, 2), int))
+    with pytest.raises(TypeError, match="integers"):
+        labels_to_rgb(np.full((2, 2), 0.5))
+
+
+def test_to_jsonable_and_schema():
+    value = {"a": np.float32(0.5), "b": np.arange(3), "c": (np.int64(2), np.nan), "d": None,
+             "e": np.inf, "f": True}
+    out = to_jsonable(value)
+    assert out == {"a": 0.5, "b": [0, 1, 2], "c": [2, None], "d": None, "e": None, "f": True}
+    json.dumps(out, allow_nan=False)
+    with pytest.raises(TypeError, match="not JSON-serialisable"):
+        to_jsonable({"x": object()})
+    with pytest.raises(TypeError, match="keys must be str"):
+        to_jsonable({1: 2})
+    schema = infer_json_schema(out, "t")
+    assert schema["properties"]["b"]["type"] == ["array", "null"]
+    assert schema["properties"]["d"]["type"] == "null"
+
+
+def test_bad_inputs(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    with pytest.raises(ValueError, match="cannot create run-log folder"):
+        RunLog(blocker / "sub", "r")
+    with pytest.raises(ValueError, match="run_name"):
+        RunLog(tmp_path / "a", "")
+    with pytest.raises(TypeError, match="directory"):
+        RunLog(3, "r")
+    log = RunLog(tmp_path / "b", "r", rerun=False)
+    assert log.rrd_path is None and log.recording is None
+    with pytest.raises(ValueError, match="one per time"):
+        log.log_scalars("c", np.arange(3), np.zeros(4))
+    with pytest.raises(ValueError, match="integers"):
+        log.log_scalars("c", np.array([0.5, 1.0]), np.zeros(2))
+    with pytest.raises(ValueError, match="names"):
+        log.log_scalars("c", np.arange(3), np.zeros((3, 2)), names=["one"])
+    with pytest.raises(ValueError, match="entity"):
+        log.log_scalars("", np.arange(3), np.zeros(3))
+    with pytest.raises(ValueError, match="shape"):
+        log.log_arm_motion("arm", np.arange(3.0), np.zeros((3, 4, 2)), np.zeros((3, 5, 2)))
+    with pytest.raises(ValueError, match="shape"):
+        log.log_arm_motion("arm", np.arange(2.0), np.zeros((3, 4, 2)), np.zeros((3, 4, 2)))
+    with pytest.raises(ValueError, match="shape of X_desired"):
+        log.log_task_errors("e", np.zeros((3, 2)), np.zeros((3, 3)))
+    with pytest.raises(ValueError, match="T = len"):
+        log.log_joint_trajectories("/q", np.arange(4.0), np.zeros((2, 5, 3)))
+    with pytest.raises(ValueError, match="extra"):
+        log.log_joint_trajectories("/q", np.arange(4.0), np.zeros((2, 4, 3)), extra=[{}])
+    with pytest.raises(TypeError, match="dict"):
+        log.log_json("/t", [1, 2])
+    with pytest.raises(ValueError, match="topic"):
+        log.log_json("", {})
+    with pytest.raises(ValueError, match="log_time_ns"):
+        log.log_json("/t", {}, log_time_ns=-1)
+    log.close()
+    log.close()  # idempotent
+    with pytest.raises(RuntimeError, match="closed"):
+        log.log_json("/t", {})
+    with pytest.raises(ValueError, match="kind"):
+        rrd_entity_row_counts(tmp_path / "b" / "run.rrd", kind="other")
+    with pytest.raises(ValueError, match="no such"):
+        rrd_entity_row_counts(tmp_path / "missing.rrd")
+
+
+def test_sections_do_not_inherit_sticky_time(tmp_path):
+    # log_arm_motion ends with reset_time: a later plain log() has no "time" index.
+    import rerun as rr
+
+    with RunLog(tmp_path, "r", mcap=False) as log:
+        log.log_arm_motion("arm", np.arange(3.0), np.zeros((3, 3, 2)), np.zeros((3, 3, 2)))
+        log.recording.log("later", rr.Points2D([[0.0, 0.0]]))
+    from rerun.chunk import RrdReader
+
+    later = [c for c in RrdReader(str(tmp_path / "run.rrd")).stream() if c.entity_path == "/later"]
+    assert later and all("time" not in c.timeline_names for c in later)
