@@ -299,3 +299,462 @@ class Basis:
             f"Basis(n_basis={self.n_basis}, kind={self.kind!r}, width={self.width:.4g}, "
             f"phase={self.phase!r})"
         )
+
+
+# ====================================================================== primitive
+def _check_derivatives(derivative):
+    """Normalise ``derivative`` (0, 1, or a sequence of them) to a tuple such as (0,) or (0, 1)."""
+    if isinstance(derivative, numbers.Integral) and not isinstance(derivative, bool):
+        derivs = (int(derivative),)
+    elif isinstance(derivative, (tuple, list)) and len(derivative) > 0:
+        derivs = tuple(derivative)
+    else:
+        raise ValueError(
+            f"derivative must be 0, 1 or a non-empty sequence of them such as (0, 1), got {derivative!r}"
+        )
+    if any(isinstance(d, bool) or d not in (0, 1) for d in derivs) or len(set(derivs)) != len(derivs):
+        raise ValueError(
+            f"derivative entries must be distinct values from {{0 (positions), 1 (velocities)}}, "
+            f"got {derivative!r}"
+        )
+    return tuple(int(d) for d in derivs)
+
+
+def _check_psd(name, matrix, shape):
+    """Validate a symmetric positive semi-definite matrix; return its symmetrised copy."""
+    M = as_float_array(name, matrix, ndim=2, shape=shape)
+    scale = max(1.0, float(np.max(np.abs(M)))) if M.size else 1.0
+    if not np.allclose(M, M.T, rtol=0.0, atol=1e-10 * scale):
+        raise ValueError(f"{name} must be symmetric; max |M - M^T| = {np.max(np.abs(M - M.T)):.3e}")
+    M = 0.5 * (M + M.T)
+    if M.size:
+        lo = float(np.linalg.eigvalsh(M)[0])
+        if lo < -1e-9 * scale:
+            raise ValueError(
+                f"{name} must be positive semi-definite; its smallest eigenvalue is {lo:.3e}"
+            )
+    return M
+
+
+class Marginal(NamedTuple):
+    """Per-time Gaussians ``N(y_t | mean[t], cov[t])``; unpacks as ``mean, cov = result``.
+
+    Attributes
+    ----------
+    mean : ndarray, shape (T, m)
+    cov : ndarray, shape (T, m, m)
+        ``m = D * len(derivative)``; ``y_t`` stacks the requested derivatives in the order asked,
+        each over the DoFs, e.g. ``[q_t (D); qdot_t (D)]`` for ``derivative=(0, 1)``.
+    """
+
+    mean: np.ndarray
+    cov: np.ndarray
+
+    @property
+    def std(self):
+        """Marginal standard deviations, shape (T, m)."""
+        return np.sqrt(np.clip(np.diagonal(self.cov, axis1=1, axis2=2), 0.0, None))
+
+
+class ProMP:
+    """Probabilistic Movement Primitive ``p(w) = N(w | mean, cov)`` over weights stacked per joint.
+
+    Objects are treated as immutable: ``mean``, ``cov`` and ``obs_cov`` are read-only copies and
+    every operator returns a new ProMP or a :class:`Marginal`.
+
+    Parameters
+    ----------
+    basis : Basis
+    n_dofs : int
+        Number of DoFs D; the weight dimension is ``D * basis.n_basis``.
+    mean : array_like, shape (D*B,)
+        ``mu_w``.
+    cov : array_like, shape (D*B, D*B)
+        ``Sigma_w``, symmetric positive semi-definite.
+    obs_cov : float or array_like, default 0.0
+        Observation noise ``Sigma_y`` of Eq. 5/17, stored as the (2D, 2D) covariance of
+        ``[q_t; qdot_t]``. A float ``s`` means ``s * I_D`` on the positions and no velocity noise;
+        a (D, D) array is the position noise (no velocity noise); a (2D, 2D) array is used as is.
+    """
+
+    def __init__(self, basis, n_dofs, mean, cov, obs_cov=0.0):
+        if not isinstance(basis, Basis):
+            raise TypeError(f"basis must be a Basis, got {type(basis).__name__}")
+        self.basis = basis
+        self.n_dofs = check_int("n_dofs", n_dofs, minimum=1)
+        n = self.n_dofs * basis.n_basis
+        mean = np.array(as_float_array("mean", mean, ndim=1, shape=(n,)))
+        cov = _check_psd("cov", cov, (n, n))
+        obs = self._expand_obs_cov(obs_cov)
+        for arr in (mean, cov, obs):
+            arr.setflags(write=False)
+        self.mean, self.cov, self.obs_cov = mean, cov, obs
+
+    def _expand_obs_cov(self, obs_cov):
+        D = self.n_dofs
+        if isinstance(obs_cov, numbers.Real) and not isinstance(obs_cov, bool):
+            s = check_positive("obs_cov", obs_cov, allow_zero=True)
+            full = np.zeros((2 * D, 2 * D))
+            full[:D, :D] = s * np.eye(D)
+            return full
+        arr = as_float_array("obs_cov", obs_cov, ndim=2)
+        if arr.shape == (D, D):
+            full = np.zeros((2 * D, 2 * D))
+            full[:D, :D] = _check_psd("obs_cov", arr, (D, D))
+            return full
+        if arr.shape == (2 * D, 2 * D):
+            return _check_psd("obs_cov", arr, (2 * D, 2 * D))
+        raise ValueError(
+            f"obs_cov must be a float, a ({D}, {D}) position covariance or a ({2 * D}, {2 * D}) "
+            f"covariance of [q; qdot]; got shape {arr.shape}"
+        )
+
+    @property
+    def n_weights(self):
+        """Weight dimension ``D * B``."""
+        return self.n_dofs * self.basis.n_basis
+
+    def __repr__(self):
+        return f"ProMP(n_dofs={self.n_dofs}, basis={self.basis!r})"
+
+    # ------------------------------------------------------------------ learning
+    @classmethod
+    def fit(cls, basis, t, Y, ridge=1e-10, reg_covar=1e-6, obs_cov=None):
+        """Fit ``mu_w, Sigma_w`` by maximum likelihood to the ridge weights of demonstrations.
+
+        ``W_n`` = ridge weights of demo n (Eq. 6); ``mu_w = mean_n W_n``;
+        ``Sigma_w = (1/N) sum_n (W_n - mu_w)(W_n - mu_w)^T + reg_covar * I`` (the ML covariance,
+        divided by N, plus a ridge that keeps it positive definite when N <= D*B).
+
+        Parameters
+        ----------
+        basis : Basis
+        t : array_like, shape (T,)
+        Y : array_like, shape (N, T, D) or (T, D)
+            Demonstrated positions (a single demonstration gives ``Sigma_w = reg_covar * I``).
+        ridge : float, default 1e-10
+            Ridge of the per-demonstration regression.
+        reg_covar : float, default 1e-6
+            Added to the diagonal of ``Sigma_w`` (>= 0).
+        obs_cov : float or array_like, optional
+            Observation noise (see :class:`ProMP`). Default: the ML estimate from the fit residuals,
+            ``diag_d(mean_{n,t} (Y - Phi W)_{ntd}^2)`` on the positions, zero on the velocities.
+
+        Returns
+        -------
+        ProMP
+        """
+        if not isinstance(basis, Basis):
+            raise TypeError(f"basis must be a Basis, got {type(basis).__name__}")
+        Y = as_float_array("Y", Y, ndim=(2, 3))
+        Y3 = Y[None] if Y.ndim == 2 else Y
+        reg_covar = check_positive("reg_covar", reg_covar, allow_zero=True)
+        W = basis.weights(t, Y3, ridge=ridge)  # (N, D*B)
+        N, _, D = Y3.shape
+        mu = W.mean(axis=0)
+        centred = W - mu
+        cov = centred.T @ centred / N + reg_covar * np.eye(W.shape[1])
+        if obs_cov is None:
+            resid = Y3 - basis.trajectories(t, W, D)  # (N, T, D)
+            obs_cov = np.diag(np.mean(resid**2, axis=(0, 1)))
+        return cls(basis, D, mu, cov, obs_cov=obs_cov)
+
+    # ------------------------------------------------------------------ distributions
+    def _check_dofs(self, dofs):
+        if dofs is None:
+            return np.arange(self.n_dofs)
+        if isinstance(dofs, numbers.Integral) and not isinstance(dofs, bool):
+            dofs = [dofs]
+        try:
+            seq = list(dofs)
+        except TypeError:
+            raise TypeError(f"dofs must be None, an int or a sequence of ints, got {dofs!r}") from None
+        if not seq:
+            raise ValueError("dofs must name at least one DoF")
+        for d in seq:
+            if isinstance(d, bool) or not isinstance(d, numbers.Integral):
+                raise TypeError(f"dofs must contain integers, got {d!r}")
+            if not 0 <= d < self.n_dofs:
+                raise ValueError(f"unknown DoF index {d}: this ProMP has DoFs 0..{self.n_dofs - 1}")
+        if len(set(seq)) != len(seq):
+            raise ValueError(f"dofs must be distinct, got {seq}")
+        return np.asarray(seq, dtype=int)
+
+    def _rows(self, derivs, dofs):
+        """Indices into the (2D,) vector [q; qdot] for the requested derivatives and DoFs."""
+        return np.concatenate([k * self.n_dofs + dofs for k in derivs])
+
+    def _observation_matrix(self, t, derivs, dofs):
+        """Rows of ``Psi_t`` for the requested derivatives/DoFs: shape (T, m, D*B)."""
+        blocks = [self.basis.block_features(t, self.n_dofs, k)[:, dofs, :] for k in derivs]
+        return np.concatenate(blocks, axis=1)
+
+    def marginal(self, t, derivative=0, dofs=None):
+        """Marginal distribution of ``y_t`` at each time (Eq. 17), including ``obs_cov``.
+
+        ``y_t = Psi_t^T w + e_y``: mean ``Psi_t mu_w``, covariance ``Psi_t Sigma_w Psi_t^T + Sigma_y``
+        with the full cross-DoF (and position-velocity) covariance.
+
+        Parameters
+        ----------
+        t : array_like, shape (T,)
+        derivative : 0, 1 or sequence, default 0
+            ``(0, 1)`` gives ``y_t = [q_t; qdot_t]``.
+        dofs : sequence of int, optional
+            Subset of DoFs (default all).
+
+        Returns
+        -------
+        Marginal
+            ``mean`` (T, m), ``cov`` (T, m, m) with ``m = len(dofs) * len(derivative)``.
+        """
+        derivs = _check_derivatives(derivative)
+        dofs = self._check_dofs(dofs)
+        psi = self._observation_matrix(t, derivs, dofs)  # (T, m, K)
+        # (T, m, K) x (K,) -> (T, m)
+        mean = np.einsum("tmk,k->tm", psi, self.mean)
+        # (T, m, K) x (K, L) x (T, n, L) -> (T, m, n)
+        cov = np.einsum("tmk,kl,tnl->tmn", psi, self.cov, psi, optimize=True)
+        rows = self._rows(derivs, dofs)
+        cov = cov + self.obs_cov[np.ix_(rows, rows)][None]
+        return Marginal(mean, 0.5 * (cov + cov.transpose(0, 2, 1)))
+
+    def sample_weights(self, n_samples, random_state=None):
+        """Draw weight vectors ``w ~ N(mean, cov)``: shape (n_samples, D*B).
+
+        Uses an eigen-decomposition square root, so a singular (e.g. conditioned) ``cov`` is fine.
+        """
+        n_samples = check_int("n_samples", n_samples, minimum=1)
+        rng = check_random_state(random_state)
+        vals, vecs = np.linalg.eigh(self.cov)
+        root = vecs * np.sqrt(np.clip(vals, 0.0, None))  # (K, K), root @ root.T = cov
+        z = rng.standard_normal((n_samples, self.n_weights))
+        return self.mean + z @ root.T
+
+    def sample(self, t, n_samples, random_state=None, derivative=0):
+        """Sample trajectories ``Psi_t w`` with ``w ~ N(mean, cov)`` (no observation noise).
+
+        Parameters
+        ----------
+        t : array_like, shape (T,)
+        n_samples : int
+        random_state : None, int or numpy.random.RandomState
+        derivative : {0, 1}
+
+        Returns
+        -------
+        Y : ndarray, shape (n_samples, T, D)
+        """
+        W = self.sample_weights(n_samples, random_state)
+        return self.basis.trajectories(t, W, self.n_dofs, derivative)
+
+    # ------------------------------------------------------------------ operators
+    def condition(self, t, y, dofs=None, derivative=0, cov=0.0):
+        """Condition on one or several via-points (modulation); returns a new ProMP.
+
+        Via-point k says ``Psi_{t_k} w = y_k + e_k`` with ``e_k ~ N(0, cov_k)`` for the given
+        derivatives and DoFs; all K via-points are stacked into one observation ``H w = y`` and
+        ``K = Sigma H^T (S)^{-1}``, ``S = cov + H Sigma H^T``, ``mu' = mu + K (y - H mu)``,
+        ``Sigma' = Sigma - K H Sigma`` (solves, no inverse). ``obs_cov`` of the primitive is not
+        added: ``cov`` is the whole via-point noise.
+
+        Parameters
+        ----------
+        t : float or array_like, shape (K,)
+            Via-point times.
+        y : array_like, shape (K, m), or (m,) when K = 1, or (K,) when m = 1
+            Targets; ``m = len(dofs) * len(derivative)``, ordered like :meth:`marginal`
+            (derivative-major: ``[q_dofs; qdot_dofs]``).
+        dofs : int or sequence of int, optional
+            Observed DoFs (default all), the same for every via-point.
+        derivative : 0, 1 or sequence, default 0
+            Observed derivatives (0 position, 1 velocity, ``(0, 1)`` both).
+        cov : float or array_like, default 0.0
+            Via-point covariance: a float ``s >= 0`` (``s * I``), an (m, m) matrix shared by all
+            via-points, a (K, m, m) stack, or the full (K*m, K*m) matrix. Zero is allowed as long
+            as ``S`` is non-singular.
+
+        Returns
+        -------
+        ProMP
+
+        Raises
+        ------
+        ValueError
+            Bad shapes or values, unknown DoFs, times outside the phase range, or a singular
+            update (e.g. the same exact via-point twice, or a degenerate ``Sigma_w`` with
+            ``cov = 0``).
+        """
+        derivs = _check_derivatives(derivative)
+        dofs = self._check_dofs(dofs)
+        times = self.basis.phase.check_times(t)
+        K, m = len(times), len(dofs) * len(derivs)
+        y = self._check_targets(y, K, m)
+        noise = self._check_via_cov(cov, K, m)
+        H = self._observation_matrix(times, derivs, dofs).reshape(K * m, self.n_weights)
+        HS = H @ self.cov  # (Km, DB)
+        S = HS @ H.T + noise
+        S = 0.5 * (S + S.T)
+        eig = np.linalg.eigvalsh(S)
+        # scale S would have if Sigma_w were not degenerate along H: judges "numerically zero"
+        scale = max(eig[-1], np.max(np.sum(H**2, axis=1)) * np.max(np.abs(self.cov)))
+        if scale <= 0 or eig[0] <= 1e-11 * scale:
+            raise ValueError(
+                "singular conditioning update: S = cov + H Sigma_w H^T is singular "
+                f"(eigenvalues in [{eig[0]:.3e}, {eig[-1]:.3e}]); the via-points are redundant or "
+                "not determined by the primitive at those times. Use a positive via-point cov, "
+                "drop duplicate via-points, or fit with reg_covar > 0"
+            )
+        factor = cho_factor(S, lower=True)
+        mean = self.mean + HS.T @ cho_solve(factor, y.reshape(K * m) - H @ self.mean)
+        cov_new = self.cov - HS.T @ cho_solve(factor, HS)
+        cov_new = 0.5 * (cov_new + cov_new.T)
+        return ProMP(self.basis, self.n_dofs, mean, cov_new, obs_cov=self.obs_cov)
+
+    @staticmethod
+    def _check_targets(y, K, m):
+        y = as_float_array("y", y, ndim=(0, 1, 2))
+        if y.ndim == 2 and y.shape == (K, m):
+            return y
+        if y.ndim == 1 and K == 1 and y.shape[0] == m:
+            return y.reshape(1, m)
+        if y.ndim == 1 and m == 1 and y.shape[0] == K:
+            return y.reshape(K, 1)
+        if y.ndim == 0 and K == 1 and m == 1:
+            return y.reshape(1, 1)
+        raise ValueError(
+            f"y must have shape (K, m) = ({K}, {m}) for K via-point times and m = len(dofs) * "
+            f"len(derivative) observed values, got {y.shape}"
+        )
+
+    @staticmethod
+    def _check_via_cov(cov, K, m):
+        if isinstance(cov, numbers.Real) and not isinstance(cov, bool):
+            return check_positive("cov", cov, allow_zero=True) * np.eye(K * m)
+        arr = as_float_array("cov", cov, ndim=(2, 3))
+        if arr.shape == (m, m):
+            block = _check_psd("cov", arr, (m, m))
+            return np.kron(np.eye(K), block)
+        if arr.shape == (K * m, K * m):
+            return _check_psd("cov", arr, (K * m, K * m))
+        if arr.shape == (K, m, m):
+            full = np.zeros((K * m, K * m))
+            for k in range(K):  # K via-points: a handful, not a hot loop
+                full[k * m:(k + 1) * m, k * m:(k + 1) * m] = _check_psd(f"cov[{k}]", arr[k], (m, m))
+            return full
+        raise ValueError(
+            f"cov must be a float >= 0, an ({m}, {m}) matrix, a ({K}, {m}, {m}) stack or a "
+            f"({K * m}, {K * m}) matrix; got shape {arr.shape}"
+        )
+
+
+# ====================================================================== combination
+def _marginals_of(promps, t, derivs):
+    """Stack the marginals of ProMPs (or ready Marginals): means (I, T, m), covs (I, T, m, m)."""
+    if isinstance(promps, (ProMP, Marginal)) or not isinstance(promps, (list, tuple)):
+        raise TypeError("promps must be a list or tuple of ProMP or Marginal objects")
+    if len(promps) == 0:
+        raise ValueError("promps must contain at least one primitive")
+    means, covs = [], []
+    for i, p in enumerate(promps):
+        if isinstance(p, ProMP):
+            mean, cov = p.marginal(t, derivative=derivs)
+        elif isinstance(p, Marginal):
+            mean = as_float_array(f"promps[{i}].mean", p.mean, ndim=2)
+            cov = as_float_array(f"promps[{i}].cov", p.cov, ndim=3)
+            if cov.shape != mean.shape + mean.shape[-1:]:
+                raise ValueError(
+                    f"promps[{i}] has mean {mean.shape} and cov {cov.shape}; expected (T, m) and (T, m, m)"
+                )
+        else:
+            raise TypeError(f"promps[{i}] must be a ProMP or a Marginal, got {type(p).__name__}")
+        if means and mean.shape != means[0].shape:
+            raise ValueError(
+                f"all primitives must give marginals of the same shape (same T and DoFs); "
+                f"promps[0] gives {means[0].shape}, promps[{i}] gives {mean.shape}"
+            )
+        means.append(mean)
+        covs.append(cov)
+    return np.stack(means), np.stack(covs)
+
+
+def blend(promps, t, activations, derivative=0):
+    """Blend primitives with time-varying activations (Eq. 19-21), per time step.
+
+    ``p_new(y_t) ∝ prod_i p_i(y_t)^{alpha_t^i}`` is the Gaussian with precision
+    ``Lambda_t = sum_i alpha_t^i Sigma_t^i^{-1}`` and mean
+    ``mu_t = Lambda_t^{-1} sum_i alpha_t^i Sigma_t^i^{-1} mu_t^i`` (Eq. 21 with its slip fixed,
+    ``(Sigma/alpha)^{-1}`` written as ``alpha Sigma^{-1}``). A primitive with ``alpha_t^i = 0`` is
+    absent at t (its covariance there is not even factorised).
+
+    Parameters
+    ----------
+    promps : list of ProMP or Marginal
+        Primitives with the same number of DoFs; a :class:`Marginal` must have T = len(t).
+    t : array_like, shape (T,)
+    activations : array_like, shape (I,) or (T, I)
+        ``alpha_t^i >= 0``; a 1-D array is used at every time. Every time needs at least one
+        positive activation.
+    derivative : 0, 1 or sequence, default 0
+        Which derivatives form ``y_t`` (``(0, 1)`` for positions and velocities).
+
+    Returns
+    -------
+    Marginal
+        ``mean`` (T, m) and ``cov`` (T, m, m).
+    """
+    derivs = _check_derivatives(derivative)
+    means, covs = _marginals_of(promps, t, derivs)  # (I, T, m), (I, T, m, m)
+    I, T, m = means.shape
+    times = np.array(t, dtype=float, ndmin=1)
+    if times.shape != (T,):
+        raise ValueError(f"t must have shape ({T},) to match the primitives' marginals, got {times.shape}")
+    alpha = as_float_array("activations", activations, ndim=(1, 2))
+    if alpha.ndim == 1:
+        if alpha.shape != (I,):
+            raise ValueError(f"activations must have shape ({I},) or ({T}, {I}), got {alpha.shape}")
+        alpha = np.broadcast_to(alpha, (T, I))
+    elif alpha.shape != (T, I):
+        raise ValueError(f"activations must have shape ({I},) or ({T}, {I}), got {alpha.shape}")
+    if np.any(alpha < 0):
+        raise ValueError("activations must be >= 0")
+    dead = ~np.any(alpha > 0, axis=1)
+    if np.any(dead):
+        raise ValueError(
+            f"at {int(dead.sum())} time(s) (first t={times[np.argmax(dead)]:g}) every activation is "
+            "zero; at least one primitive must be active at each time"
+        )
+    a = alpha.T  # (I, T)
+    active = a > 0
+    # absent primitives get a harmless identity covariance so their factorisation cannot fail
+    covs = np.where(active[:, :, None, None], covs, np.eye(m))
+    try:
+        np.linalg.cholesky(covs)
+    except np.linalg.LinAlgError:
+        lowest = np.linalg.eigvalsh(covs)[..., 0]  # (I, T)
+        i, k = np.unravel_index(np.argmin(lowest), lowest.shape)
+        raise ValueError(
+            f"the marginal covariance of primitive {i} at t={times[k]:g} is not positive definite; "
+            "its precision is undefined (give the ProMP obs_cov > 0 or fit with reg_covar > 0)"
+        ) from None
+    # per primitive and time: (I, T, m, m) \ [I_m | mu] -> precisions and information vectors
+    rhs = np.concatenate([np.broadcast_to(np.eye(m), (I, T, m, m)), means[..., None]], axis=-1)
+    sol = np.linalg.solve(covs, rhs)  # (I, T, m, m+1)
+    # (I, T) x (I, T, m, m+1) -> (T, m, m+1): sum_i alpha_i [Sigma_i^{-1} | Sigma_i^{-1} mu_i]
+    info = np.einsum("it,itmn->tmn", a * active, sol)
+    precision = 0.5 * (info[..., :m] + info[..., :m].transpose(0, 2, 1))
+    out = np.linalg.solve(precision, np.concatenate([np.broadcast_to(np.eye(m), (T, m, m)),
+                                                     info[..., m:]], axis=-1))  # (T, m, m+1)
+    cov = 0.5 * (out[..., :m] + out[..., :m].transpose(0, 2, 1))
+    return Marginal(out[..., m], cov)
+
+
+def coactivate(promps, t, derivative=0):
+    """Co-activate primitives: the normalised product ``prod_i p_i(y_t)`` per time (Eq. 18, 20-21).
+
+    Same as :func:`blend` with every ``alpha = 1``. Returns a :class:`Marginal` with ``mean``
+    (T, m) and ``cov`` (T, m, m).
+    """
+    if isinstance(promps, (list, tuple)):
+        return blend(promps, t, np.ones(len(promps)), derivative)
+    return blend(promps, t, [], derivative)  # raises the TypeError of _marginals_of
