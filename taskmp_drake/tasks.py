@@ -1,0 +1,558 @@
+"""Task definitions (Sec. 3.3, 6): task variables, their ranges, the via constraint and its Jacobian.
+
+A task says what the arm must do at the via time ``t_v``; the arm starts and ends at q = 0 at rest.
+
+* :class:`Task2` (7-link arm, Sec. 3.3): the end-effector reaches the pose ``(x, y, phi)`` at
+  ``t_v``; ``phi`` is the *unwrapped* planar orientation, the sum of the joint angles.
+* :class:`Task1` (20-link arm, Sec. 6): the tip of link 11 (array index 10) and the end-effector both
+  lie on the vertical line ``x = x_c`` at heights ``(y_11, y_ee)``.
+* :class:`Task1Y11`, :class:`Task1Yee`: its sub-tasks. Each keeps *both* points on the line
+  ``x = x_c`` and prescribes one height only (the other height is free).
+
+Every task offers the same small interface, used by the demonstration solver (``demos.py``), the
+reference trajectory optimiser (``trajopt.py``) and the test cycle (``evaluation.py``):
+
+``sample(n, random_state)`` -> X (n, dim); ``residual(q_v, X)`` -> (..., m), zero when the via
+constraint holds; ``residual_jacobian(q_v, X)`` -> (..., m, n_links); ``achieved(q_v)`` -> (..., dim);
+``constraint_error(q_v, X)`` -> (..., m) squared violation; ``reachable(X)`` -> (...,) bool.
+
+Default ranges (metres, radians), all inside reach (checked exactly when a task is built, see
+``_check_ranges``):
+
+* Task1 and its sub-tasks, ``x_c = 8``: ``y_11`` in [-4, 4], ``y_ee`` in [-4, 4], sampled
+  independently and uniformly, so the two heights are uncorrelated with a large spread (Fig. 12).
+  ``x_c = 8`` because there mirror-image targets (y_11, y_ee) and (-y_11, -y_ee) get the same best
+  norm from the solver (DESIGN.md); exact mirror symmetry q -> -q makes their true optima equal.
+  Reach: tip 11 within 11 m of the base (max sqrt(8^2 + 4^2) = 8.94), end-effector within 20 m
+  (8.94) and at most 9 m from tip 11 (max |y_ee - y_11| = 8).
+* Task2: ``x`` in [2, 5], ``y`` in [-2, 2], ``phi`` in [-pi/3, pi/3]. Reach: the wrist (tip of link
+  6) ``(x, y) - (cos phi, sin phi)`` is within 6 m of the base everywhere in the box (max 5.63 m).
+
+Residual Jacobians are built from the joint positions of the numpy FK path; they are the rows of
+:meth:`PlanarArm.tip_jacobians` for the constrained tips (tested against it), computed for those
+tips only instead of all N.
+"""
+
+import numbers
+
+import numpy as np
+
+from taskmp_drake._checks import as_float_array, check_int, check_positive, check_random_state
+from taskmp_drake.arms import PlanarArm, planar_fk
+
+LINK_11 = 10  # array index of the tip of link 11 (links are 1-based in names, 0-based in arrays)
+
+
+def _reach_interval(n_links, link_length):
+    """Distances (lo, hi) a chain of ``n_links`` equal links can put its tip from its base."""
+    if n_links == 0:
+        return 0.0, 0.0
+    if n_links == 1:
+        return link_length, link_length
+    return 0.0, n_links * link_length
+
+
+def _tip_positions_and_jacobians(Q, link_length, tips):
+    """Positions and Jacobians of selected link tips (vectorised planar FK).
+
+    Parameters
+    ----------
+    Q : ndarray, shape (..., n)
+    link_length : float
+    tips : sequence of int
+        0-based tip indices (tip i is the end of link i + 1).
+
+    Returns
+    -------
+    P : ndarray, shape (..., k, 2)
+        Tip positions.
+    J : ndarray, shape (..., k, 2, n)
+        ``J[..., a, :, j] = d P[..., a, :] / d q_j = z x (P_a - base_j)`` for ``j <= tips[a]``, else 0.
+    angles : ndarray, shape (..., n)
+        Cumulative joint angles (``angles[..., -1]`` is the end-effector orientation).
+    """
+    points, angles = planar_fk(Q, link_length)  # (..., n+1, 2)
+    n = Q.shape[-1]
+    tips = np.asarray(tips)
+    P = points[..., tips + 1, :]  # (..., k, 2)
+    bases = points[..., :-1, :]  # (..., n, 2): position of joint j
+    # rel[..., a, j, :] = P_a - base_j    (..., k, n, 2)
+    rel = P[..., :, None, :] - bases[..., None, :, :]
+    mask = (np.arange(n)[None, :] <= tips[:, None]).astype(float)  # (k, n)
+    J = np.stack([-rel[..., 1], rel[..., 0]], axis=-2) * mask[:, None, :]  # (..., k, 2, n)
+    return P, J, angles
+
+
+class Task:
+    """Base class of a via-point task at time ``via_time`` on a planar arm.
+
+    Subclasses set ``name``, ``variable_names``, ``units``, ``default_n_links``, ``min_links``,
+    ``default_ranges``, ``constraint_names`` and implement ``_evaluate``, ``_reachable``,
+    ``_check_ranges`` and ``_achieved``.
+
+    Parameters
+    ----------
+    arm : PlanarArm, optional
+        The arm. Default: a ``PlanarArm(n_links, link_length)`` built lazily on first access of
+        :attr:`arm` (the numeric methods do not need the Drake plant).
+    n_links : int, optional
+        Number of links when ``arm`` is not given (default ``default_n_links``).
+    link_length : float, default 1.0
+        Link length when ``arm`` is not given.
+    via_time : float, default 0.5
+        Via time t_v in the open interval (0, 1).
+    ranges : dict, optional
+        ``{variable name: (lo, hi)}`` for every task variable, lo <= hi; every point of the box must
+        be reachable (``ValueError`` otherwise). Default ``default_ranges``.
+
+    Attributes
+    ----------
+    dim : int
+        Number of task variables.
+    n_constraints : int
+        Number m of scalar via constraints (rows of :meth:`residual`).
+    """
+
+    name = "task"
+    variable_names = ()
+    units = ()
+    constraint_names = ()
+    default_n_links = 1
+    min_links = 1
+    default_ranges = {}
+
+    def __init__(self, arm=None, n_links=None, link_length=1.0, via_time=0.5, ranges=None):
+        if arm is not None:
+            if not isinstance(arm, PlanarArm):
+                raise TypeError(f"arm must be a PlanarArm, got {type(arm).__name__}")
+            if n_links is not None and n_links != arm.n_links:
+                raise ValueError(f"n_links={n_links} disagrees with the arm's {arm.n_links} links")
+            self._arm = arm
+            self.n_links = arm.n_links
+            self.link_length = float(arm.link_length)
+        else:
+            self._arm = None
+            n = self.default_n_links if n_links is None else n_links
+            self.n_links = check_int("n_links", n, minimum=1)
+            self.link_length = check_positive("link_length", link_length)
+        if self.n_links < self.min_links:
+            raise ValueError(
+                f"{self.name} needs an arm with at least {self.min_links} links, "
+                f"got {self.n_links} links"
+            )
+        if isinstance(via_time, bool) or not isinstance(via_time, numbers.Real):
+            raise TypeError(f"via_time must be a real number, got {type(via_time).__name__}")
+        via_time = float(via_time)
+        if not (0.0 < via_time < 1.0):
+            raise ValueError(f"via_time must lie in the open interval (0, 1), got {via_time}")
+        self.via_time = via_time
+        self.ranges = self._parse_ranges(self.default_ranges if ranges is None else ranges)
+        self._check_ranges()
+
+    # ------------------------------------------------------------------ bookkeeping
+    @property
+    def dim(self):
+        return len(self.variable_names)
+
+    @property
+    def n_constraints(self):
+        return len(self.constraint_names)
+
+    @property
+    def arm(self):
+        """The :class:`PlanarArm` (built on first access when none was passed)."""
+        if self._arm is None:
+            self._arm = PlanarArm(self.n_links, self.link_length)
+        return self._arm
+
+    def __getstate__(self):
+        # The Drake plant does not pickle; a worker rebuilds the arm lazily if it needs it.
+        state = self.__dict__.copy()
+        state["_arm"] = None
+        return state
+
+    def _parse_ranges(self, ranges):
+        if not isinstance(ranges, dict):
+            raise TypeError(f"ranges must be a dict name -> (lo, hi), got {type(ranges).__name__}")
+        if set(ranges) != set(self.variable_names):
+            raise ValueError(
+                f"ranges must give exactly the variables {list(self.variable_names)}, "
+                f"got {sorted(ranges)}"
+            )
+        parsed = {}
+        for name in self.variable_names:
+            pair = as_float_array(f"ranges[{name!r}]", ranges[name], shape=(2,))
+            lo, hi = float(pair[0]), float(pair[1])
+            if lo > hi:
+                raise ValueError(f"ranges[{name!r}] must have lo <= hi, got ({lo}, {hi})")
+            parsed[name] = (lo, hi)
+        return parsed
+
+    def _bounds(self):
+        """Lower and upper corners of the range box, two arrays of shape (dim,)."""
+        lo = np.array([self.ranges[k][0] for k in self.variable_names])
+        hi = np.array([self.ranges[k][1] for k in self.variable_names])
+        return lo, hi
+
+    def _corners(self):
+        """All 2^dim corners of the range box, shape (2^dim, dim)."""
+        lo, hi = self._bounds()
+        grids = np.meshgrid(*[[a, b] for a, b in zip(lo, hi)], indexing="ij")
+        return np.stack([g.ravel() for g in grids], axis=-1)
+
+    def _raise_unreachable(self, corners, ok, why):
+        bad = corners[~ok]
+        raise ValueError(
+            f"{self.name} ranges {self.ranges} are not all reachable by a {self.n_links}-link arm "
+            f"(link length {self.link_length:g}): {why}; e.g. {bad[0].tolist()} is out of reach"
+        )
+
+    def config(self):
+        """JSON-able description (name, arm, via time, ranges and task parameters)."""
+        return {
+            "name": self.name,
+            "n_links": self.n_links,
+            "link_length": self.link_length,
+            "via_time": self.via_time,
+            "ranges": {k: list(v) for k, v in self.ranges.items()},
+            **self._extra_config(),
+        }
+
+    def _extra_config(self):
+        return {}
+
+    def __repr__(self):
+        extra = "".join(f", {k}={v!r}" for k, v in self._extra_config().items())
+        return (
+            f"{type(self).__name__}(n_links={self.n_links}, via_time={self.via_time:g}{extra}, "
+            f"ranges={self.ranges})"
+        )
+
+    # ------------------------------------------------------------------ input checks
+    def _check_q(self, q_v):
+        q_v = as_float_array("q_v", q_v)
+        if q_v.ndim < 1 or q_v.shape[-1] != self.n_links:
+            raise ValueError(
+                f"q_v must have shape (..., {self.n_links}) for the {self.n_links}-link arm, "
+                f"got {q_v.shape}"
+            )
+        return q_v
+
+    def _check_x(self, X):
+        X = as_float_array("X", X)
+        if X.ndim < 1 or X.shape[-1] != self.dim:
+            raise ValueError(
+                f"X must have shape (..., {self.dim}) with columns {list(self.variable_names)}, "
+                f"got {X.shape}"
+            )
+        return X
+
+    # ------------------------------------------------------------------ public interface
+    def sample(self, n, random_state=None):
+        """Draw task variables uniformly from the range box (every point of it is reachable).
+
+        Parameters
+        ----------
+        n : int
+            Number of samples (>= 1).
+        random_state : None, int or numpy.random.RandomState
+
+        Returns
+        -------
+        X : ndarray, shape (n, dim)
+            Columns ordered as ``variable_names``.
+        """
+        n = check_int("n", n, minimum=1)
+        rng = check_random_state(random_state)
+        lo, hi = self._bounds()
+        return lo + (hi - lo) * rng.uniform(size=(n, self.dim))
+
+    def residual(self, q_v, X):
+        """Via constraint at t_v, zero when met.
+
+        Parameters
+        ----------
+        q_v : array_like, shape (..., n_links)
+            Posture(s) at the via time.
+        X : array_like, shape (..., dim)
+            Task variables (broadcast against ``q_v``'s leading dimensions).
+
+        Returns
+        -------
+        r : ndarray, shape (..., m)
+            Rows named by ``constraint_names``.
+        """
+        return self._evaluate(self._check_q(q_v), self._check_x(X), jacobian=False)[0]
+
+    def residual_jacobian(self, q_v, X):
+        """Jacobian of :meth:`residual` with respect to q_v.
+
+        Parameters
+        ----------
+        q_v : array_like, shape (..., n_links)
+        X : array_like, shape (..., dim)
+            Only its shape matters (the residual is affine in X).
+
+        Returns
+        -------
+        J : ndarray, shape (..., m, n_links)
+        """
+        return self.residual_and_jacobian(q_v, X)[1]
+
+    def residual_and_jacobian(self, q_v, X):
+        """:meth:`residual` and :meth:`residual_jacobian` from one FK pass: (..., m), (..., m, n)."""
+        q_v, X = self._check_q(q_v), self._check_x(X)
+        r, J = self._evaluate(q_v, X, jacobian=True)
+        shape = np.broadcast_shapes(q_v.shape[:-1], X.shape[:-1])
+        return r, np.broadcast_to(J, shape + J.shape[-2:])
+
+    def constraint_error(self, q_v, X):
+        """Squared violation of every scalar via constraint, shape (..., m)."""
+        return self.residual(q_v, X) ** 2
+
+    def achieved(self, q_v):
+        """Task variable achieved by posture(s) at t_v (forward kinematics), shape (..., dim)."""
+        return self._achieved(self._check_q(q_v))
+
+    def reachable(self, X):
+        """Whether each task variable can be met by some posture, shape (...,) bool.
+
+        Parameters
+        ----------
+        X : array_like, shape (..., dim)
+        """
+        return self._reachable(self._check_x(X))
+
+
+class Task2(Task):
+    """End-effector pose ``(x, y, phi)`` at t_v (Sec. 3.3); default arm: 7 links.
+
+    ``phi`` is the unwrapped orientation, the sum of the joint angles, so the constraint
+    ``sum(q) = phi`` is smooth; the range box keeps |phi| <= pi/3. Constraint rows:
+    ``[x_ee - x, y_ee - y, phi_ee - phi]``. Needs >= 3 links.
+    """
+
+    name = "task2"
+    variable_names = ("x", "y", "phi")
+    units = ("m", "m", "rad")
+    constraint_names = ("x_ee - x", "y_ee - y", "phi_ee - phi")
+    default_n_links = 7
+    min_links = 3
+    default_ranges = {"x": (2.0, 5.0), "y": (-2.0, 2.0), "phi": (-np.pi / 3, np.pi / 3)}
+
+    def _wrist(self, X):
+        """Tip of link n-1 implied by the pose: (x, y) - L (cos phi, sin phi), shape (..., 2)."""
+        phi = X[..., 2]
+        return X[..., :2] - self.link_length * np.stack([np.cos(phi), np.sin(phi)], axis=-1)
+
+    def _reachable(self, X):
+        lo, hi = _reach_interval(self.n_links - 1, self.link_length)
+        d = np.linalg.norm(self._wrist(X), axis=-1)
+        return (d >= lo - 1e-12) & (d <= hi + 1e-12)
+
+    def _check_ranges(self):
+        # For a fixed phi the wrist distance |p - L u(phi)| is convex in p = (x, y), so its maximum
+        # over the box sits at a corner of (x, y); over phi it grows with the angle between u(phi)
+        # and -p, so it is |p| + L when -p's direction lies in the phi range, else at an end of it.
+        lo, hi = self._bounds()
+        L = self.link_length
+        _, reach = _reach_interval(self.n_links - 1, L)
+        corners = self._corners()  # (8, 3)
+        p = corners[:, :2]
+        away = np.arctan2(-p[:, 1], -p[:, 0])  # direction of -p
+        # is some angle away + 2 pi k inside [lo_phi, hi_phi]?
+        k = np.ceil((lo[2] - away) / (2 * np.pi))
+        inside = away + 2 * np.pi * k <= hi[2]
+        d_end = np.maximum(
+            np.linalg.norm(p - L * np.array([np.cos(lo[2]), np.sin(lo[2])]), axis=-1),
+            np.linalg.norm(p - L * np.array([np.cos(hi[2]), np.sin(hi[2])]), axis=-1),
+        )
+        d_max = np.where(inside, np.linalg.norm(p, axis=-1) + L, d_end)
+        ok = d_max <= reach
+        if not np.all(ok):
+            self._raise_unreachable(
+                corners, ok, f"the wrist must stay within {reach:g} m of the base"
+            )
+
+    def _evaluate(self, q, X, jacobian):
+        P, J, angles = _tip_positions_and_jacobians(q, self.link_length, [self.n_links - 1])
+        pose = np.concatenate([P[..., 0, :], angles[..., -1:]], axis=-1)  # (..., 3)
+        r = pose - X
+        if not jacobian:
+            return r, None
+        ones = np.ones(q.shape[:-1] + (1, self.n_links))
+        return r, np.concatenate([J[..., 0, :, :], ones], axis=-2)  # (..., 3, n)
+
+    def _achieved(self, q):
+        points, angles = planar_fk(q, self.link_length)
+        return np.concatenate([points[..., -1, :], angles[..., -1:]], axis=-1)
+
+
+class _Task1Base(Task):
+    """Shared geometry of Task1 and its sub-tasks: tip 11 and end-effector on the line x = x_c."""
+
+    default_n_links = 20
+    min_links = LINK_11 + 3  # link 11 plus at least two more links, so the end-effector can move
+    default_ranges = {"y_11": (-4.0, 4.0), "y_ee": (-4.0, 4.0)}
+
+    def __init__(self, arm=None, n_links=None, link_length=1.0, via_time=0.5, ranges=None, x_c=8.0):
+        if isinstance(x_c, bool) or not isinstance(x_c, numbers.Real) or not np.isfinite(x_c):
+            raise TypeError(f"x_c must be a finite real number, got {x_c!r}")
+        self.x_c = float(x_c)
+        if ranges is None:
+            ranges = {k: v for k, v in self.default_ranges.items() if k in self.variable_names}
+        super().__init__(arm, n_links, link_length, via_time, ranges)
+
+    def _extra_config(self):
+        return {"x_c": self.x_c}
+
+    @property
+    def _reach11(self):
+        return (LINK_11 + 1) * self.link_length
+
+    @property
+    def _reach_rest(self):
+        return (self.n_links - LINK_11 - 1) * self.link_length
+
+    def _points(self, q):
+        """Tip 11 and end-effector positions (..., 2, 2) and their Jacobians (..., 2, 2, n)."""
+        P, J, _ = _tip_positions_and_jacobians(q, self.link_length, [LINK_11, self.n_links - 1])
+        return P, J
+
+    def _achieved(self, q):
+        P, _ = self._points(q)
+        heights = P[..., :, 1]  # (..., 2): heights of tip 11 and end-effector
+        return heights[..., [("y_11", "y_ee").index(v) for v in self.variable_names]]
+
+
+class Task1(_Task1Base):
+    """Tip of link 11 and end-effector on the line x = x_c at heights ``(y_11, y_ee)`` (Sec. 6).
+
+    Constraint rows: ``[x_11 - x_c, y_11 - y_11*, x_ee - x_c, y_ee - y_ee*]``. Default arm: 20 links
+    (needs >= 13: link 11 plus two).
+    """
+
+    name = "task1"
+    variable_names = ("y_11", "y_ee")
+    units = ("m", "m")
+    constraint_names = ("x_11 - x_c", "y_11 - y_11*", "x_ee - x_c", "y_ee - y_ee*")
+
+    def _evaluate(self, q, X, jacobian):
+        P, J = self._points(q)
+        target = np.stack(
+            np.broadcast_arrays(self.x_c, X[..., 0], self.x_c, X[..., 1]), axis=-1
+        )  # (..., 4)
+        r = P.reshape(P.shape[:-2] + (4,)) - target
+        return r, (J.reshape(J.shape[:-3] + (4, self.n_links)) if jacobian else None)
+
+    def _conditions(self, X):
+        """Three reach margins (>= 0 when reachable), shape (..., 3)."""
+        y11, yee = X[..., 0], X[..., 1]
+        return np.stack(
+            [
+                self._reach11 - np.hypot(self.x_c, y11),
+                self.n_links * self.link_length - np.hypot(self.x_c, yee),
+                self._reach_rest - np.abs(yee - y11),
+            ],
+            axis=-1,
+        )
+
+    def _reachable(self, X):
+        return np.all(self._conditions(X) >= -1e-12, axis=-1)
+
+    def _check_ranges(self):
+        corners = self._corners()  # every condition is convex in X: corners suffice
+        ok = self._reachable(corners)
+        if not np.all(ok):
+            self._raise_unreachable(
+                corners,
+                ok,
+                f"need |(x_c, y_11)| <= {self._reach11:g}, |(x_c, y_ee)| <= "
+                f"{self.n_links * self.link_length:g} and |y_ee - y_11| <= {self._reach_rest:g}",
+            )
+
+
+class Task1Y11(_Task1Base):
+    """Sub-task of Task1: tip 11 at ``(x_c, y_11)``, end-effector anywhere on the line x = x_c.
+
+    Constraint rows: ``[x_11 - x_c, y_11 - y_11*, x_ee - x_c]``.
+    """
+
+    name = "task1-y11"
+    variable_names = ("y_11",)
+    units = ("m",)
+    constraint_names = ("x_11 - x_c", "y_11 - y_11*", "x_ee - x_c")
+
+    def _evaluate(self, q, X, jacobian):
+        P, J = self._points(q)
+        r = np.stack(
+            [P[..., 0, 0] - self.x_c, P[..., 0, 1] - X[..., 0], P[..., 1, 0] - self.x_c], axis=-1
+        )
+        return r, (J.reshape(J.shape[:-3] + (4, self.n_links))[..., :3, :] if jacobian else None)
+
+    def _reachable(self, X):
+        # the end-effector can always stay at tip 11's height (>= 2 links after link 11)
+        return np.hypot(self.x_c, X[..., 0]) <= self._reach11 + 1e-12
+
+    def _check_ranges(self):
+        corners = self._corners()
+        ok = self._reachable(corners)
+        if not np.all(ok):
+            self._raise_unreachable(corners, ok, f"need |(x_c, y_11)| <= {self._reach11:g}")
+
+
+class Task1Yee(_Task1Base):
+    """Sub-task of Task1: end-effector at ``(x_c, y_ee)``, tip 11 anywhere on the line x = x_c.
+
+    Constraint rows: ``[x_11 - x_c, x_ee - x_c, y_ee - y_ee*]``.
+    """
+
+    name = "task1-yee"
+    variable_names = ("y_ee",)
+    units = ("m",)
+    constraint_names = ("x_11 - x_c", "x_ee - x_c", "y_ee - y_ee*")
+
+    def _evaluate(self, q, X, jacobian):
+        P, J = self._points(q)
+        r = np.stack(
+            [P[..., 0, 0] - self.x_c, P[..., 1, 0] - self.x_c, P[..., 1, 1] - X[..., 0]], axis=-1
+        )
+        return r, (J.reshape(J.shape[:-3] + (4, self.n_links))[..., [0, 2, 3], :] if jacobian else None)
+
+    def _reachable(self, X):
+        # tip 11 at (x_c, y) with |y| <= h = sqrt(reach11^2 - x_c^2) and |y_ee - y| <= reach_rest
+        if abs(self.x_c) > self._reach11:
+            return np.zeros(X.shape[:-1], dtype=bool)
+        h = np.sqrt(self._reach11**2 - self.x_c**2)
+        return np.abs(X[..., 0]) <= h + self._reach_rest + 1e-12
+
+    def _check_ranges(self):
+        corners = self._corners()
+        ok = self._reachable(corners)
+        if not np.all(ok):
+            self._raise_unreachable(
+                corners, ok, f"tip 11 must reach the line x = {self.x_c:g} within {self._reach11:g} m"
+            )
+
+
+TASKS = {cls.name: cls for cls in (Task1, Task2, Task1Y11, Task1Yee)}
+
+
+def make_task(name, **kwargs):
+    """Build a task by name: ``"task1"``, ``"task2"``, ``"task1-y11"`` or ``"task1-yee"``.
+
+    Keyword arguments go to the task's constructor (``arm``, ``n_links``, ``via_time``, ``ranges``,
+    and ``x_c`` for the Task1 family).
+    """
+    if not isinstance(name, str) or name not in TASKS:
+        raise ValueError(f"unknown task {name!r}; expected one of {sorted(TASKS)}")
+    return TASKS[name](**kwargs)
+
+
+def task_from_config(config):
+    """Rebuild a task from :meth:`Task.config` output."""
+    if not isinstance(config, dict) or "name" not in config:
+        raise ValueError(f"config must be a dict from Task.config(), got {config!r}")
+    kwargs = {k: v for k, v in config.items() if k != "name"}
+    kwargs["ranges"] = {k: tuple(v) for k, v in kwargs["ranges"].items()}
+    return make_task(config["name"], **kwargs)
