@@ -1,0 +1,122 @@
+"""Quick demo: fit a ProMP to sampled 7-joint arm trajectories and print what it learned.
+
+The demonstrations need no Drake: each is the rest-to-rest via-point optimum of the
+``int |q''|^2`` cost, ``q(t) = s(t) * q_v`` with the two-cubic profile ``s`` (``s(0) = s(1) = 0``,
+``s(0.5) = 1``, zero velocity at 0, 0.5 and 1; see DESIGN.md) and a random via posture ``q_v``
+per demonstration. A ProMP is fitted, its mean and spread are compared with the sampling
+distribution of ``q_v``, and it is conditioned on a new via posture at ``t = 0.5``; the
+conditioned mean is then compared with the true optimum ``s(t) * q_v_new``.
+"""
+
+import argparse
+import sys
+
+import numpy as np
+
+from taskmp_drake._checks import check_int, check_random_state
+from taskmp_drake.promp import Basis, ProMP
+
+N_JOINTS = 7
+T_VIA = 0.5
+# sampling distribution of the via posture q_v (radians), one entry per joint
+QV_MEAN = np.array([0.8, -0.5, 0.4, -0.3, 0.2, -0.1, 0.1])
+QV_STD = np.array([0.30, 0.25, 0.20, 0.15, 0.10, 0.10, 0.05])
+
+
+def profile(t):
+    """Two-cubic rest-to-rest profile ``s(t)``, 0 at t = 0 and 1, peak 1 at t = 0.5; shape (T,)."""
+    u = np.minimum(t, 1.0 - t) / T_VIA  # symmetric about T_VIA, u in [0, 1]
+    return 3.0 * u**2 - 2.0 * u**3
+
+
+def demonstrations(n_demos, random_state=None, n_times=101):
+    """Sample demonstrations ``q(t) = s(t) q_v``.
+
+    Returns
+    -------
+    t : ndarray, shape (T,)
+    Y : ndarray, shape (n_demos, T, 7)
+    q_v : ndarray, shape (n_demos, 7)
+    """
+    n_demos = check_int("n_demos", n_demos, minimum=2)
+    rng = check_random_state(random_state)
+    t = np.linspace(0.0, 1.0, n_times)
+    q_v = QV_MEAN + QV_STD * rng.standard_normal((n_demos, N_JOINTS))
+    # (T,) x (N, D) -> (N, T, D)
+    Y = np.einsum("t,nd->ntd", profile(t), q_v)
+    return t, Y, q_v
+
+
+def summarise(n_demos=50, seed=0, n_basis=12):
+    """Fit, condition and measure; returns a dict of the numbers :func:`run` prints."""
+    t, Y, q_v = demonstrations(n_demos, seed)
+    basis = Basis(n_basis)
+    promp = ProMP.fit(basis, t, Y, reg_covar=1e-8)
+    W = basis.weights(t, Y)
+    resid = Y - basis.trajectories(t, W, N_JOINTS)
+    probe = np.array([0.1, 0.25, 0.5, 0.75, 0.9])
+    marg = promp.marginal(probe)
+    q_new = QV_MEAN + 1.5 * QV_STD  # a via posture at the edge of the demonstrated range
+    post = promp.condition(T_VIA, q_new)
+    post_marg = post.marginal(probe)
+    truth = np.outer(profile(probe), q_new)  # the exact optimum through q_new, (P, 7)
+    return {
+        "basis": basis,
+        "t_probe": probe,
+        "mean": marg.mean,
+        "std": marg.std,
+        "qv_sample_mean": q_v.mean(0),
+        "qv_sample_std": q_v.std(0),
+        "fit_rms": float(np.sqrt(np.mean(resid**2))),
+        "fit_max": float(np.max(np.abs(resid))),
+        "q_new": q_new,
+        "cond_mean": post_marg.mean,
+        "cond_std": post_marg.std,
+        "cond_err_max": float(np.max(np.abs(post_marg.mean - truth))),
+    }
+
+
+def _row(label, values):
+    return f"  {label:<22}" + " ".join(f"{v:+7.3f}" for v in values)
+
+
+def add_arguments(parser):
+    """Options of ``taskmp demo``."""
+    parser.add_argument("--n-demos", type=int, default=50, help="number of demonstrations (>= 2)")
+    parser.add_argument("--seed", type=int, default=0, help="random seed of the demonstrations")
+    parser.add_argument("--n-basis", type=int, default=12, help="Gaussian basis functions per joint")
+
+
+def run(args):
+    """Run the demo and print its report; returns 0."""
+    r = summarise(args.n_demos, args.seed, args.n_basis)
+    k_via = int(np.argmin(np.abs(r["t_probe"] - T_VIA)))
+    print(f"ProMP on {args.n_demos} demonstrations of a {N_JOINTS}-joint arm, q(t) = s(t) q_v")
+    print(f"  {r['basis']}, {N_JOINTS * r['basis'].n_basis} weights")
+    print(f"  fit residual: rms {r['fit_rms']:.2e} rad, max {r['fit_max']:.2e} rad")
+    print("learned marginal, mean +- std of q per joint (rad):")
+    for k, tk in enumerate(r["t_probe"]):
+        print(f"  t={tk:4.2f} " + " ".join(f"{m:+.3f}+-{s:.3f}" for m, s in zip(r["mean"][k], r["std"][k])))
+    print(f"at t={T_VIA} against the sampled via postures:")
+    print(_row("ProMP mean", r["mean"][k_via]))
+    print(_row("sample mean of q_v", r["qv_sample_mean"]))
+    print(_row("ProMP std", r["std"][k_via]))
+    print(_row("sample std of q_v", r["qv_sample_std"]))
+    print(f"conditioned on q({T_VIA}) = mean + 1.5 std (exact via-point):")
+    print(_row("target", r["q_new"]))
+    print(_row("conditioned mean", r["cond_mean"][k_via]))
+    for k, tk in enumerate(r["t_probe"]):
+        if k != k_via:
+            print(_row(f"t={tk:4.2f} std after", r["cond_std"][k]))
+    print(f"  max |conditioned mean - s(t) q_new| over t in {', '.join(f'{x:g}' for x in r['t_probe'])}: {r['cond_err_max']:.2e} rad")
+    return 0
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__)
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
