@@ -26,7 +26,6 @@ from taskmp_drake._checks import (
     check_int,
     check_positive,
     check_random_state,
-    cholesky,
 )
 
 __all__ = ["Phase", "Basis", "ProMP", "Marginal", "coactivate", "blend"]
