@@ -1,0 +1,609 @@
+"""Products of TaskMPs (Sec. 4.1): every tuple of experts becomes one Gaussian in precision form.
+
+For M fitted TaskMPs (factors), factor m sees its own columns x_m of the main task x and has K_m
+linear Gaussian experts N(w | beta_mk [x_m, 1], Sigma_mk). A *pair* (for M > 2 a tuple)
+t = (i_1, ..., i_M) combines one expert of every factor. Its normalised product (Eq. 38-41, 44)
+
+    prod_m N(w | mu_m(x), Sigma_m) / Z_t(x) = N(w | mu_t(x), Sigma_t)
+
+is a plain Gaussian with precision P_t = sum_m Sigma_m^-1 (independent of x), information mean
+h_t(x) = sum_m Sigma_m^-1 mu_m(x) and mean mu_t(x) = P_t^-1 h_t(x). For M = 2 this is exactly the
+thesis's Sigma_ij = (Sigma_1i^-1 + Sigma_2j^-1)^-1, mu_ij = Sigma_ij (Sigma_1i^-1 beta_1i x1_b +
+Sigma_2j^-1 beta_2j x2_b) and Z_ij = N(mu_1i | mu_2j, Sigma_1i + Sigma_2j). The general M costs the
+same as M = 2 (precisions just add), so tuples are supported; the number of tuples prod_m K_m is
+what grows.
+
+The normaliser of M Gaussians is
+
+    log Z_t(x) = -(M-1) dw/2 log 2 pi - 1/2 sum_m log det Sigma_m + 1/2 log det Sigma_t
+                 - 1/2 sum_m (mu_m - mu_t)^T Sigma_m^-1 (mu_m - mu_t),
+
+a sum of non-negative quadratic terms (no cancellation); for M = 2 it equals
+log N(mu_1 | mu_2, Sigma_1 + Sigma_2). Since mu_m and mu_t are linear in the stacked design vector
+z = [x_1, 1, x_2, 1, ...] (dz = sum_m (dx_m + 1)), every x-independent part is precomputed once:
+mu_t(x) = B_t z and L_m^-1 (mu_m - mu_t) = R_tm z.
+
+Pair (tuple) index: tuples are flattened in C order, k = np.ravel_multi_index((i_1, ..., i_M),
+(K_1, ..., K_M)); for two factors k = i * K2 + j. ``pair_tuples_[k]`` gives the tuple back.
+
+Training the factors (both named, both class methods):
+
+- ``ProductTaskMP.fit_split(X, W, n_components, split)`` -- every factor is fitted on the *same*
+  main-task demonstrations (X, W), each on its own column(s) of X (Task1: y_11 and y_ee).
+- ``ProductTaskMP.fit_independent((X1, W1), (X2, W2), n_components=...)`` -- each factor is fitted
+  on demonstrations of its own sub-task (Task1 sub-task datasets "task1-y11", "task1-yee").
+
+Gates (which pair to use for an x) live in ``taskmp_drake.gates``; ``ProductTaskMP`` is an
+"expert source" for them (``n_experts``, ``expert_means``, ``expert_log_prob``,
+``log_gating_proba``).
+"""
+
+from typing import NamedTuple
+
+import numpy as np
+from scipy.linalg import solve_triangular
+from scipy.special import logsumexp
+
+from taskmp_drake._checks import as_float_array, check_int, check_random_state, check_same_length
+from taskmp_drake._checks import cholesky as _cholesky
+
+__all__ = ["ProductTaskMP", "ExpertProducts", "factor_arrays"]
+
+_LOG_2PI = np.log(2.0 * np.pi)
+# points per chunk when an (n, P, rows) temporary would otherwise get large
+_CHUNK_ELEMENTS = 4_000_000
+
+
+class ExpertProducts(NamedTuple):
+    """Product Gaussians of every pair (tuple) at every point.
+
+    Attributes
+    ----------
+    means : ndarray, shape (n, P, dw)
+        mu_t(x_n) for every point n and flattened pair index t.
+    covariances : ndarray, shape (P, dw, dw)
+        Sigma_t, independent of x.
+    log_normalizers : ndarray, shape (n, P)
+        log Z_t(x_n); for two factors log N(mu_1i | mu_2j, Sigma_1i + Sigma_2j).
+    """
+
+    means: np.ndarray
+    covariances: np.ndarray
+    log_normalizers: np.ndarray
+
+
+def factor_arrays(factor, name="factor"):
+    """Fitted parameters of a TaskMP-like object, checked.
+
+    Parameters
+    ----------
+    factor : object
+        Needs ``betas_`` (K, dw, dx + 1), bias last, and ``expert_covariances_`` (K, dw, dw).
+    name : str
+        Used in error messages.
+
+    Returns
+    -------
+    betas : ndarray, shape (K, dw, dx + 1)
+    covariances : ndarray, shape (K, dw, dw)
+    """
+    missing = [a for a in ("betas_", "expert_covariances_") if not hasattr(factor, a)]
+    if missing:
+        raise ValueError(
+            f"{name} ({type(factor).__name__}) is not fitted: it has no {', '.join(missing)}; "
+            "call fit(X, W) first"
+        )
+    betas = as_float_array(f"{name}.betas_", factor.betas_, ndim=3)
+    K, dw, dx1 = betas.shape
+    if dx1 < 2:
+        raise ValueError(f"{name}.betas_ must have shape (K, dw, dx + 1) with dx >= 1, got {betas.shape}")
+    covs = as_float_array(f"{name}.expert_covariances_", factor.expert_covariances_, shape=(K, dw, dw))
+    return betas, covs
+
+
+def _factor_basis(factor):
+    for attr in ("basis_", "basis"):
+        if hasattr(factor, attr):
+            return getattr(factor, attr)
+    return None
+
+
+def _same_basis(a, b):
+    if a is b:
+        return True
+    try:
+        if bool(a == b):
+            return True
+    except Exception:  # noqa: BLE001  (an __eq__ that cannot compare counts as different)
+        pass
+    return repr(a) == repr(b)
+
+
+def _as_columns(name, sel, n_features=None):
+    """A column selector (int, slice, sequence of int) as an int array."""
+    if isinstance(sel, slice):
+        if n_features is None:
+            if sel.stop is None or (sel.start is not None and sel.start < 0) or sel.stop < 0:
+                raise ValueError(f"{name}: a slice needs explicit non-negative start/stop, got {sel}")
+            cols = np.arange(sel.stop)[sel]
+        else:
+            cols = np.arange(n_features)[sel]
+    else:
+        arr = np.atleast_1d(np.asarray(sel))
+        if arr.ndim != 1 or arr.size == 0 or not np.issubdtype(arr.dtype, np.integer):
+            raise TypeError(f"{name} must be an int, a slice or a non-empty sequence of ints, got {sel!r}")
+        cols = arr.astype(np.intp)
+    if cols.size == 0:
+        raise ValueError(f"{name} selects no columns: {sel!r}")
+    if np.any(cols < 0):
+        raise ValueError(f"{name} must use non-negative column indices, got {cols.tolist()}")
+    if len(np.unique(cols)) != cols.size:
+        raise ValueError(f"{name} repeats a column: {cols.tolist()}")
+    return cols
+
+
+class ProductTaskMP:
+    """Product of M >= 2 fitted TaskMPs as a mixture over prod_m K_m expert tuples.
+
+    Parameters
+    ----------
+    factors : sequence of fitted TaskMP
+        Each needs ``betas_`` (K_m, dw, dx_m + 1) with the bias last, ``expert_covariances_``
+        (K_m, dw, dw) and, for the product-of-gatings gate, ``log_gating_proba(X_m)``. All must
+        share dw (and the basis, when they carry one as ``basis_``/``basis``).
+    split : sequence of column selectors, optional
+        Which columns of the main task x factor m reads (int, slice or sequence of ints, one per
+        factor). Default: consecutive blocks whose widths are the factors' dx_m.
+    n_features : int, optional
+        Width dx of the main task x. Default: the largest selected column + 1.
+
+    Attributes
+    ----------
+    factors : tuple of TaskMP
+    columns_ : tuple of ndarray of int
+        The main-task columns of every factor.
+    n_components_ : tuple of int
+        (K_1, ..., K_M).
+    n_experts : int
+        Number of tuples P = prod_m K_m.
+    pair_tuples_ : ndarray of int, shape (P, M)
+        The tuple of every flattened index (C order: for M = 2, k = i * K2 + j).
+    precisions_ : ndarray, shape (P, dw, dw)
+        P_t = sum_m Sigma_m,i_m^-1.
+    covariances_ : ndarray, shape (P, dw, dw)
+        Sigma_t = P_t^-1 (computed on first access by Cholesky solves).
+    mean_maps_ : ndarray, shape (P, dw, dz)
+        B_t with mu_t(x) = B_t z, z = [x_1, 1, ..., x_M, 1].
+    """
+
+    def __init__(self, factors, split=None, n_features=None):
+        try:
+            factors = tuple(factors)
+        except TypeError:
+            raise TypeError(f"factors must be a sequence of fitted TaskMPs, got {type(factors).__name__}") from None
+        if len(factors) < 1:
+            raise ValueError("factors must hold at least one fitted TaskMP (a product needs M >= 2)")
+        arrays = [factor_arrays(f, f"factors[{m}]") for m, f in enumerate(factors)]
+        dws = [b.shape[1] for b, _ in arrays]
+        if len(set(dws)) != 1:
+            raise ValueError(f"all factors must have the same weight dimension dw, got {dws}")
+        bases = [_factor_basis(f) for f in factors]
+        known = [(m, b) for m, b in enumerate(bases) if b is not None]
+        for m, b in known[1:]:
+            if not _same_basis(known[0][1], b):
+                raise ValueError(
+                    f"factors[{known[0][0]}] and factors[{m}] use different bases "
+                    f"({known[0][1]!r} vs {b!r}); a product needs the same weight space"
+                )
+        widths = [b.shape[2] - 1 for b, _ in arrays]
+        if split is None:
+            starts = np.concatenate([[0], np.cumsum(widths)])
+            columns = [np.arange(starts[m], starts[m + 1]) for m in range(len(factors))]
+        else:
+            if isinstance(split, (slice, int, np.integer)):
+                raise TypeError("split must be a sequence with one column selector per factor")
+            split = list(split)
+            if len(split) != len(factors):
+                raise ValueError(f"split must have one column selector per factor ({len(factors)}), got {len(split)}")
+            columns = [_as_columns(f"split[{m}]", s, n_features) for m, s in enumerate(split)]
+        for m, (cols, w) in enumerate(zip(columns, widths)):
+            if cols.size != w:
+                raise ValueError(
+                    f"split[{m}] selects {cols.size} column(s) {cols.tolist()} but factors[{m}] was "
+                    f"fitted on dx = {w}"
+                )
+        max_col = max(int(c.max()) for c in columns) + 1
+        if n_features is None:
+            n_features = max_col
+        n_features = check_int("n_features", n_features, minimum=1)
+        if max_col > n_features:
+            raise ValueError(f"split selects column {max_col - 1} but n_features = {n_features}")
+        self.factors = factors
+        self.columns_ = tuple(columns)
+        self.n_features = n_features
+        self.n_weights = dws[0]
+        self.n_components_ = tuple(b.shape[0] for b, _ in arrays)
+        self.n_factors = len(factors)
+        self.n_experts = int(np.prod(self.n_components_))
+        self.pair_tuples_ = np.stack(
+            np.unravel_index(np.arange(self.n_experts), self.n_components_), axis=1
+        ).astype(np.intp)
+        self._precompute(arrays)
+
+    # ------------------------------------------------------------------ precomputation
+    def _precompute(self, arrays):
+        M, dw, T = self.n_factors, self.n_weights, self.pair_tuples_
+        P = self.n_experts
+        dz_parts = [b.shape[2] for b, _ in arrays]
+        self._z_offsets = np.concatenate([[0], np.cumsum(dz_parts)]).astype(int)
+        dz = int(self._z_offsets[-1])
+        eye = np.eye(dw)
+        prec = np.zeros((P, dw, dw))
+        info_map = np.zeros((P, dw, dz))  # H_t: h_t(x) = H_t z
+        beta_full = []  # per factor, (P, dw, dz): beta of the chosen expert placed in its z block
+        chol_inv = []  # per factor, (P, dw, dw): L_m,i_m^-1 of the chosen expert
+        logdet_sum = np.zeros(P)
+        for m, (betas, covs) in enumerate(arrays):
+            L = _cholesky(f"factors[{m}].expert_covariances_", covs)  # (K, dw, dw) lower
+            L_inv = solve_triangular(L, np.broadcast_to(eye, L.shape), lower=True)  # (K, dw, dw)
+            # precision P_mk = L^-T L^-1: (K, dw, dw)
+            # einsum: (K, e, d) x (K, e, f) -> (K, d, f)
+            P_m = np.einsum("ked,kef->kdf", L_inv, L_inv)
+            P_m = 0.5 * (P_m + np.swapaxes(P_m, 1, 2))
+            # G_mk = P_mk beta_mk: (K, dw, dx_m + 1)
+            G_m = P_m @ betas
+            idx = T[:, m]
+            sl = slice(self._z_offsets[m], self._z_offsets[m + 1])
+            prec += P_m[idx]
+            info_map[:, :, sl] += G_m[idx]
+            bf = np.zeros((P, dw, dz))
+            bf[:, :, sl] = betas[idx]
+            beta_full.append(bf)
+            chol_inv.append(L_inv[idx])
+            logdet_sum += 2.0 * np.sum(np.log(np.diagonal(L, axis1=1, axis2=2)), axis=1)[idx]
+        self.precisions_ = prec
+        Lp = _cholesky("pair precision (sum of factor precisions)", prec)  # (P, dw, dw)
+        self._prec_chol = Lp
+        # mean map B_t = P_t^-1 H_t by two triangular solves: (P, dw, dz)
+        y = solve_triangular(Lp, info_map, lower=True)
+        self.mean_maps_ = solve_triangular(Lp, y, lower=True, trans="T")
+        self._logdet_prec = 2.0 * np.sum(np.log(np.diagonal(Lp, axis1=1, axis2=2)), axis=1)  # (P,)
+        # residual maps R_tm = L_m^-1 (beta_m - B_t), stacked over m: (P, M*dw, dz)
+        # einsum per factor: (P, d, e) x (P, e, z) -> (P, d, z)
+        self._resid_maps = np.concatenate(
+            [np.einsum("pde,pez->pdz", chol_inv[m], beta_full[m] - self.mean_maps_) for m in range(M)],
+            axis=1,
+        )
+        # x-independent part of log Z_t: (P,)
+        self._logz_const = (
+            -0.5 * (M - 1) * dw * _LOG_2PI - 0.5 * logdet_sum - 0.5 * self._logdet_prec
+        )
+        self._covariances = None
+
+    @property
+    def covariances_(self):
+        if self._covariances is None:
+            eye = np.broadcast_to(np.eye(self.n_weights), self._prec_chol.shape)
+            y = solve_triangular(self._prec_chol, eye, lower=True)
+            cov = solve_triangular(self._prec_chol, y, lower=True, trans="T")
+            self._covariances = 0.5 * (cov + np.swapaxes(cov, 1, 2))
+        return self._covariances
+
+    # ------------------------------------------------------------------ helpers
+    def _check_X(self, X, name="X"):
+        X = as_float_array(name, X, ndim=2)
+        if X.shape[1] != self.n_features:
+            raise ValueError(
+                f"{name} must have shape (n, {self.n_features}) (the main task x), got {X.shape}"
+            )
+        return X
+
+    def _check_W(self, W, n, name="W"):
+        W = as_float_array(name, W, ndim=2)
+        if W.shape[1] != self.n_weights:
+            raise ValueError(f"{name} must have shape (n, {self.n_weights}), got {W.shape}")
+        if W.shape[0] != n:
+            raise ValueError(f"X has {n} rows but {name} has {W.shape[0]}")
+        return W
+
+    def design(self, X):
+        """Stacked design vectors z = [x_1, 1, ..., x_M, 1].
+
+        Parameters
+        ----------
+        X : array_like, shape (n, dx)
+
+        Returns
+        -------
+        Z : ndarray, shape (n, dz)
+        """
+        X = self._check_X(X)
+        ones = np.ones((X.shape[0], 1))
+        return np.concatenate([np.hstack([X[:, c], ones]) for c in self.columns_], axis=1)
+
+    def sub_tasks(self, X):
+        """Columns of X that each factor reads: list of M arrays (n, dx_m)."""
+        X = self._check_X(X)
+        return [X[:, c] for c in self.columns_]
+
+    def _chunks(self, n, rows):
+        step = max(1, _CHUNK_ELEMENTS // max(1, self.n_experts * rows))
+        return [slice(s, min(n, s + step)) for s in range(0, n, step)]
+
+    # ------------------------------------------------------------------ expert products
+    def expert_means(self, X):
+        """Mean mu_t(x) of every pair at every point.
+
+        Parameters
+        ----------
+        X : array_like, shape (n, dx)
+
+        Returns
+        -------
+        means : ndarray, shape (n, P, dw)
+        """
+        Z = self.design(X)
+        # einsum: (P, dw, dz) x (n, dz) -> (n, P, dw)
+        return np.einsum("pdz,nz->npd", self.mean_maps_, Z)
+
+    def pair_means(self, X, pairs):
+        """Mean of one chosen pair per point.
+
+        Parameters
+        ----------
+        X : array_like, shape (n, dx)
+        pairs : array_like of int, shape (n,)
+            Flattened pair index per point.
+
+        Returns
+        -------
+        means : ndarray, shape (n, dw)
+        """
+        Z = self.design(X)
+        pairs = self._check_pairs(pairs, Z.shape[0])
+        # einsum: (n, dw, dz) x (n, dz) -> (n, dw)
+        return np.einsum("ndz,nz->nd", self.mean_maps_[pairs], Z)
+
+    def _check_pairs(self, pairs, n):
+        pairs = np.asarray(pairs)
+        if pairs.shape != (n,) or not np.issubdtype(pairs.dtype, np.integer):
+            raise ValueError(f"pairs must be an integer array of shape ({n},), got {pairs.dtype} {pairs.shape}")
+        if pairs.size and (pairs.min() < 0 or pairs.max() >= self.n_experts):
+            raise ValueError(f"pairs must lie in [0, {self.n_experts}), got range [{pairs.min()}, {pairs.max()}]")
+        return pairs.astype(np.intp)
+
+    def log_normalizers(self, X):
+        """log Z_t(x) of every pair at every point (Eq. 41; for M > 2 the M-Gaussian integral).
+
+        Parameters
+        ----------
+        X : array_like, shape (n, dx)
+
+        Returns
+        -------
+        log_z : ndarray, shape (n, P)
+        """
+        Z = self.design(X)
+        n = Z.shape[0]
+        q = np.empty((n, self.n_experts))
+        for sl in self._chunks(n, self._resid_maps.shape[1]):
+            # einsum: (P, M*dw, dz) x (c, dz) -> (c, P, M*dw)
+            r = np.einsum("prz,nz->npr", self._resid_maps, Z[sl])
+            q[sl] = np.einsum("npr,npr->np", r, r)
+        return self._logz_const[None, :] - 0.5 * q
+
+    def expert_products(self, X):
+        """Product Gaussian of every pair at every point (Eq. 38-41, 44).
+
+        Parameters
+        ----------
+        X : array_like, shape (n, dx)
+
+        Returns
+        -------
+        ExpertProducts
+            ``means`` (n, P, dw), ``covariances`` (P, dw, dw), ``log_normalizers`` (n, P).
+        """
+        return ExpertProducts(self.expert_means(X), self.covariances_, self.log_normalizers(X))
+
+    def expert_log_prob(self, X, W):
+        """log N(w_n | mu_t(x_n), Sigma_t) for every point and pair (the normalised Eq. 44).
+
+        Parameters
+        ----------
+        X : array_like, shape (n, dx)
+        W : array_like, shape (n, dw)
+
+        Returns
+        -------
+        log_prob : ndarray, shape (n, P)
+        """
+        Z = self.design(X)
+        W = self._check_W(W, Z.shape[0])
+        n, dw = W.shape
+        out = np.empty((n, self.n_experts))
+        for sl in self._chunks(n, dw):
+            # einsum: (P, dw, dz) x (c, dz) -> (c, P, dw)
+            diff = W[sl, None, :] - np.einsum("pdz,nz->npd", self.mean_maps_, Z[sl])
+            # u = L_P^T (w - mu): (P, d, e) x (c, P, d) -> (c, P, e)
+            u = np.einsum("pde,npd->npe", self._prec_chol, diff)
+            out[sl] = -0.5 * np.einsum("npe,npe->np", u, u)
+        return out + 0.5 * (self._logdet_prec - dw * _LOG_2PI)[None, :]
+
+    def log_gating_proba(self, X):
+        """Product of the factors' gatings (Eq. 42), normalised over tuples.
+
+        Parameters
+        ----------
+        X : array_like, shape (n, dx)
+
+        Returns
+        -------
+        log_g : ndarray, shape (n, P)
+        """
+        parts = self.sub_tasks(X)
+        n = parts[0].shape[0]
+        log_g = np.zeros((n, self.n_experts))
+        for m, (f, Xm) in enumerate(zip(self.factors, parts)):
+            if not hasattr(f, "log_gating_proba"):
+                raise TypeError(f"factors[{m}] ({type(f).__name__}) has no log_gating_proba(X)")
+            lg = as_float_array(f"factors[{m}].log_gating_proba(X)", f.log_gating_proba(Xm),
+                                shape=(n, self.n_components_[m]), allow_nonfinite=True)
+            log_g += lg[:, self.pair_tuples_[:, m]]
+        return log_g - logsumexp(log_g, axis=1, keepdims=True)
+
+    # ------------------------------------------------------------------ gated mixture
+    def log_likelihood(self, X, W, gate):
+        """Per-point log p(w|x) of the gated product mixture sum_t g_t(x) N(w | mu_t(x), Sigma_t).
+
+        Parameters
+        ----------
+        X : array_like, shape (n, dx)
+        W : array_like, shape (n, dw)
+        gate : fitted gate
+            With ``log_pair_proba(X)`` or ``pair_proba(X)`` returning (n, P).
+
+        Returns
+        -------
+        ll : ndarray, shape (n,)
+        """
+        X = self._check_X(X)
+        log_g = _gate_log_proba(gate, X, self.n_experts)
+        return logsumexp(log_g + self.expert_log_prob(X, W), axis=1)
+
+    def score(self, X, W, gate):
+        """Mean per-point log-likelihood of the gated product mixture (float)."""
+        return float(np.mean(self.log_likelihood(X, W, gate)))
+
+    def predict(self, X, gate):
+        """Mean of the pair chosen by ``gate`` at every point (the test cycle, Eq. 30-32).
+
+        Parameters
+        ----------
+        X : array_like, shape (n, dx)
+        gate : fitted gate with ``choose(X)`` -> (n,) pair indices
+
+        Returns
+        -------
+        W : ndarray, shape (n, dw)
+        """
+        X = self._check_X(X)
+        return self.pair_means(X, np.asarray(gate.choose(X)))
+
+    # ------------------------------------------------------------------ training
+    @classmethod
+    def fit_split(cls, X, W, n_components, split=None, random_state=None, **taskmp_kwargs):
+        """*Split* training: every factor fitted on the same main-task demos, on its own columns.
+
+        Parameters
+        ----------
+        X : array_like, shape (n, dx)
+            Main-task variables (Task1: (y_11, y_ee)).
+        W : array_like, shape (n, dw)
+        n_components : sequence of int, or int
+            K_m per factor; an int means the same K for every factor (then ``split`` or
+            one factor per column).
+        split : sequence of column selectors, optional
+            Default: one factor per column of X.
+        random_state : int, RandomState or None
+            Seeds the factors (one derived seed each; deterministic under an int).
+        **taskmp_kwargs
+            Passed to ``TaskMP`` (ridge, reg_covar, tol, max_iter, n_init).
+
+        Returns
+        -------
+        ProductTaskMP
+        """
+        from taskmp_drake.taskmp import TaskMP
+
+        X = as_float_array("X", X, ndim=2)
+        W = as_float_array("W", W, ndim=2)
+        check_same_length(X=X, W=W)
+        if split is None:
+            split = [[c] for c in range(X.shape[1])]
+        split = list(split)
+        ks = _components(n_components, len(split))
+        cols = [_as_columns(f"split[{m}]", s, X.shape[1]) for m, s in enumerate(split)]
+        if max(int(c.max()) for c in cols) >= X.shape[1]:
+            raise ValueError(f"split selects a column beyond X's width {X.shape[1]}")
+        seeds = check_random_state(random_state).randint(np.iinfo(np.int32).max, size=len(cols))
+        factors = [
+            TaskMP(n_components=k, random_state=int(s), **taskmp_kwargs).fit(X[:, c], W)
+            for k, c, s in zip(ks, cols, seeds)
+        ]
+        return cls(factors, split=cols, n_features=X.shape[1])
+
+    @classmethod
+    def fit_independent(cls, *datasets, n_components, split=None, random_state=None, **taskmp_kwargs):
+        """*Independent* training: factor m fitted on demos (X_m, W_m) of its own sub-task.
+
+        Parameters
+        ----------
+        *datasets : (X_m, W_m) pairs
+            X_m (n_m, dx_m) holds only the sub-task's variables, W_m (n_m, dw); all dw equal.
+        n_components : sequence of int, or int
+        split : sequence of column selectors, optional
+            Where each sub-task sits in the main task x. Default: consecutive blocks.
+        random_state : int, RandomState or None
+        **taskmp_kwargs
+            Passed to ``TaskMP``.
+
+        Returns
+        -------
+        ProductTaskMP
+        """
+        from taskmp_drake.taskmp import TaskMP
+
+        if len(datasets) < 1:
+            raise ValueError("fit_independent needs one (X_m, W_m) dataset per factor")
+        data = []
+        for m, d in enumerate(datasets):
+            if not isinstance(d, (tuple, list)) or len(d) != 2:
+                raise TypeError(f"datasets[{m}] must be a pair (X_m, W_m), got {type(d).__name__}")
+            Xm = as_float_array(f"X_{m}", d[0], ndim=(1, 2))
+            Xm = Xm[:, None] if Xm.ndim == 1 else Xm
+            Wm = as_float_array(f"W_{m}", d[1], ndim=2)
+            check_same_length(**{f"X_{m}": Xm, f"W_{m}": Wm})
+            data.append((Xm, Wm))
+        dws = [w.shape[1] for _, w in data]
+        if len(set(dws)) != 1:
+            raise ValueError(f"all sub-task datasets must have the same weight dimension, got {dws}")
+        ks = _components(n_components, len(data))
+        seeds = check_random_state(random_state).randint(np.iinfo(np.int32).max, size=len(data))
+        factors = [
+            TaskMP(n_components=k, random_state=int(s), **taskmp_kwargs).fit(Xm, Wm)
+            for k, (Xm, Wm), s in zip(ks, data, seeds)
+        ]
+        return cls(factors, split=split)
+
+    def __repr__(self):
+        return (
+            f"ProductTaskMP(n_components={self.n_components_}, columns="
+            f"{[c.tolist() for c in self.columns_]}, n_weights={self.n_weights})"
+        )
+
+
+def _components(n_components, M):
+    if isinstance(n_components, (int, np.integer)) and not isinstance(n_components, bool):
+        ks = [int(n_components)] * M
+    else:
+        try:
+            ks = list(n_components)
+        except TypeError:
+            raise TypeError(f"n_components must be an int or a sequence of ints, got {n_components!r}") from None
+    if len(ks) != M:
+        raise ValueError(f"n_components must give one K per factor ({M}), got {len(ks)}")
+    return [check_int(f"n_components[{m}]", k, minimum=1) for m, k in enumerate(ks)]
+
+
+def _gate_log_proba(gate, X, P):
+    if hasattr(gate, "log_pair_proba"):
+        log_g = np.asarray(gate.log_pair_proba(X), dtype=float)
+    elif hasattr(gate, "pair_proba"):
+        with np.errstate(divide="ignore"):
+            log_g = np.log(np.asarray(gate.pair_proba(X), dtype=float))
+    else:
+        raise TypeError(f"gate {type(gate).__name__} has neither log_pair_proba(X) nor pair_proba(X)")
+    if log_g.shape != (X.shape[0], P):
+        raise ValueError(f"gate probabilities must have shape ({X.shape[0]}, {P}), got {log_g.shape}")
+    return log_g
