@@ -314,6 +314,39 @@ class Task:
         """Task variable achieved by posture(s) at t_v (forward kinematics), shape (..., dim)."""
         return self._achieved(self._check_q(q_v))
 
+    def lagrangian_hessian(self, q_v, lam):
+        """Multiplier-weighted sum of the residual Hessians, ``sum_i lam_i d^2 r_i / dq dq``.
+
+        Each residual row is one coordinate c of one link tip P_a (or the orientation, whose
+        Hessian is zero). For planar arms ``d^2 P_a / dq_j dq_k = -(P_a - base_{max(j,k)})`` for
+        j, k <= a and zero otherwise (rotating twice by z about joint max(j, k)).
+
+        Parameters
+        ----------
+        q_v : array_like, shape (..., n_links)
+        lam : array_like, shape (..., m)
+
+        Returns
+        -------
+        H : ndarray, shape (..., n_links, n_links)
+            Symmetric.
+        """
+        q_v = self._check_q(q_v)
+        lam = as_float_array("lam", lam)
+        if lam.ndim < 1 or lam.shape[-1] != self.n_constraints:
+            raise ValueError(f"lam must have shape (..., {self.n_constraints}), got {lam.shape}")
+        n = self.n_links
+        points, _ = planar_fk(q_v, self.link_length)  # (..., n+1, 2)
+        shape = np.broadcast_shapes(q_v.shape[:-1], lam.shape[:-1])
+        S = np.zeros(shape + (n,))  # S[..., j] = sum_i lam_i (P_a(i) - base_j)_c(i), j <= a(i)
+        joint = np.arange(n)
+        for i, (tip, coord) in enumerate(self._rows()):
+            if tip < 0:
+                continue
+            rel = points[..., tip + 1, None, coord] - points[..., :-1, coord]  # (..., n)
+            S = S + lam[..., i, None] * np.where(joint <= tip, rel, 0.0)
+        return -S[..., np.maximum.outer(joint, joint)]
+
     def reachable(self, X):
         """Whether each task variable can be met by some posture, shape (...,) bool.
 
@@ -337,6 +370,9 @@ class Task2(Task):
     units = ("m", "m", "rad")
     constraint_names = ("x_ee - x", "y_ee - y", "phi_ee - phi")
     default_n_links = 7
+
+    def _rows(self):
+        return ((self.n_links - 1, 0), (self.n_links - 1, 1), (-1, None))
     min_links = 3
     default_ranges = {"x": (2.0, 5.0), "y": (-2.0, 2.0), "phi": (-np.pi / 3, np.pi / 3)}
 
@@ -437,6 +473,9 @@ class Task1(_Task1Base):
     units = ("m", "m")
     constraint_names = ("x_11 - x_c", "y_11 - y_11*", "x_ee - x_c", "y_ee - y_ee*")
 
+    def _rows(self):
+        return ((LINK_11, 0), (LINK_11, 1), (self.n_links - 1, 0), (self.n_links - 1, 1))
+
     def _evaluate(self, q, X, jacobian):
         P, J = self._points(q)
         target = np.stack(
@@ -483,6 +522,9 @@ class Task1Y11(_Task1Base):
     units = ("m",)
     constraint_names = ("x_11 - x_c", "y_11 - y_11*", "x_ee - x_c")
 
+    def _rows(self):
+        return ((LINK_11, 0), (LINK_11, 1), (self.n_links - 1, 0))
+
     def _evaluate(self, q, X, jacobian):
         P, J = self._points(q)
         r = np.stack(
@@ -511,6 +553,9 @@ class Task1Yee(_Task1Base):
     variable_names = ("y_ee",)
     units = ("m",)
     constraint_names = ("x_11 - x_c", "x_ee - x_c", "y_ee - y_ee*")
+
+    def _rows(self):
+        return ((LINK_11, 0), (self.n_links - 1, 0), (self.n_links - 1, 1))
 
     def _evaluate(self, q, X, jacobian):
         P, J = self._points(q)

@@ -239,3 +239,24 @@ def test_arm_passed_in_config_roundtrip_and_pickle():
     np.testing.assert_array_equal(clone.achieved(q), task.achieved(q))
     with pytest.raises(ValueError, match="disagrees"):
         Task2(arm=PlanarArm(7), n_links=8)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_lagrangian_hessian_matches_finite_differences(tasks, name):
+    task = tasks[name]
+    rng = np.random.default_rng(8)
+    q = rng.normal(size=(2, task.n_links))
+    lam = rng.normal(size=(2, task.n_constraints))
+    x = task.sample(2, 0)
+    H = task.lagrangian_hessian(q, lam)
+    assert H.shape == (2, task.n_links, task.n_links)
+    np.testing.assert_allclose(H, np.swapaxes(H, -1, -2))
+    eps = 1e-6
+    E = np.eye(task.n_links)
+    # d/dq_k of J^T lam, central differences
+    grad = lambda qq: np.einsum("...mn,...m->...n", task.residual_jacobian(qq, x), lam)  # noqa: E731
+    fd = np.stack([(grad(q + eps * E[k]) - grad(q - eps * E[k])) / (2 * eps)
+                   for k in range(task.n_links)], axis=-1)
+    np.testing.assert_allclose(H, fd, atol=1e-7)
+    with pytest.raises(ValueError, match="lam must have shape"):
+        task.lagrangian_hessian(q, lam[:, :1])
