@@ -1,0 +1,1028 @@
+"""Expert M-step of the jointly learned product of mixtures (thesis Sec. 5, Eq. 54-56).
+
+With the responsibilities ``gamma`` of the I*J expert pairs fixed, the expert part of the
+Q-function is (Eq. 54, simplified by the product identity of DESIGN.md)
+
+    l2 = sum_n sum_ij gamma_nij log N(w_n | mu_ij(x_n), Sigma_ij),
+
+    P_ij = Sigma_1i^-1 + Sigma_2j^-1,  Sigma_ij = P_ij^-1,
+    mu_ij(x) = Sigma_ij (Sigma_1i^-1 beta_1i + Sigma_2j^-1 beta_2j) x_b,   x_b = [x, 1] (bias LAST).
+
+It depends on the data only through the per-pair weighted sums (:class:`ExpertStats`)
+
+    N_ij = sum_n g,  S_ww = sum_n g w w^T,  S_wx = sum_n g w x_b^T,  S_xx = sum_n g x_b x_b^T,
+
+so every solver works on arrays whose size does not depend on the number of points.
+
+Regulariser
+-----------
+Deterministic demonstrations make the weights rank-deficient and the likelihood unbounded
+(a pair precision can grow without limit along a direction with zero residual). We add
+``reg * I`` to every data point's scatter, i.e. ``S_ww -> S_ww + reg * N_ij * I``, which is the
+term ``-1/2 * reg * N_ij * tr(P_ij)`` per pair: a Wishart-type prior on the pair precision whose
+strength grows with the pair's share of the data. For a single Gaussian it gives exactly
+``Sigma = residual covariance + reg * I`` (scikit-learn's ``reg_covar``), so ``reg`` is a variance in
+the units of ``w``. The regularised objective ``l2 - 1/2 reg sum_ij N_ij tr(P_ij)`` is what every solver
+maximises and what the step acceptance compares, so solvers are comparable.
+
+Solvers
+-------
+``"convex"`` (beyond the thesis)
+    In natural parameters P = Sigma^-1, H = P beta the pair has precision P_1i + P_2j and
+    information matrix H_1i + H_2j, and per pair (S_xx = L L^T)
+
+        1/2 N log det P - 1/2 tr(P S_ww) + tr(H S_wx^T) - 1/2 tr((HL)^T P^-1 (HL)) + const,
+
+    which is jointly concave (log det concave, matrix-fractional term convex, rest linear). It is
+    stated as a Drake ``MathematicalProgram``: ``AddMaximizeLogDeterminantCost`` per pair, an epigraph
+    matrix T_ij with the Schur-complement LMI [[T, (HL)^T], [HL, P]] >= 0 for the matrix-fractional
+    term, and P_1i >= eps I, P_2j >= eps I so that every factor covariance exists. Solved by Clarabel
+    (fallback SCS). Global optimum (up to eps and solver tolerance).
+``"cholesky"`` (the thesis's)
+    Sigma = A^T A + exp(a) I with A upper-triangular (Eq. 56); only the upper-triangle entries are
+    decision variables (no equality constraints), the cost is a custom Drake cost that returns our
+    analytic gradient; SNOPT (fallback IPOPT). Local optimum.
+``"lbfgs"`` / ``"lbfgs-fd"``
+    ``scipy.optimize.minimize(method="L-BFGS-B")`` on the same Cholesky objective with the analytic
+    gradient / with finite differences (peers for benchmarks).
+
+Non-identifiability
+-------------------
+The pair densities are unchanged by (P_1i + C, P_2j - C, H_1i + D, H_2j - D) for all i, j at once
+(any symmetric C keeping every factor positive definite, any D). The optimum *value* is unique
+(convex form), the factor split is not. The convex solver returns, among the optimal splits, the one
+whose natural parameters are closest (least squares) to the start, shrunk towards the raw solver
+split as much as needed to keep every factor precision >= eps I. Only within-set differences
+(P_1i - P_1i', H_1i - H_1i') are identified -- keep that in mind when reading "which expert
+depends on which task dimension" off the betas.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import numpy as np
+
+from ._checks import as_float_array, check_positive
+
+__all__ = [
+    "ExpertParams",
+    "ExpertStats",
+    "sufficient_statistics",
+    "expert_objective",
+    "natural_objective_and_grad",
+    "cholesky_objective_and_grad",
+    "params_to_cholesky",
+    "cholesky_to_params",
+    "solve_expert_mstep",
+    "convex_mstep_cvxpy",
+    "SOLVERS",
+]
+
+SOLVERS = ("convex", "cholesky", "lbfgs", "lbfgs-fd")
+_LOG2PI = np.log(2.0 * np.pi)
+_MAX_LOG_DIAG = 600.0  # exp(a) beyond this overflows the objective; such points count as infeasible
+
+
+def _sym(m):
+    """Symmetric part of a (stack of) square matrices, shape (..., p, p)."""
+    return 0.5 * (m + np.swapaxes(m, -1, -2))
+
+
+def _spd_solve(name, a, b):
+    """Solve a X = b for a stack of SPD matrices a (..., p, p), b (..., p, k), via Cholesky.
+
+    Returns X (..., p, k) and log det a (...,). Raises ValueError naming ``name`` if not PD.
+    """
+    try:
+        low = np.linalg.cholesky(a)
+    except np.linalg.LinAlgError:
+        eig = np.linalg.eigvalsh(_sym(a))
+        raise ValueError(
+            f"{name} is not positive definite (smallest eigenvalue {np.min(eig):.3e})"
+        ) from None
+    logdet = 2.0 * np.sum(np.log(np.diagonal(low, axis1=-2, axis2=-1)), axis=-1)
+    # forward/back substitution through the batched Cholesky factor (np.linalg.solve on the
+    # triangular factors is exact for triangular systems and keeps the batching)
+    y = np.linalg.solve(low, b)
+    x = np.linalg.solve(np.swapaxes(low, -1, -2), y)
+    return x, logdet
+
+
+# --------------------------------------------------------------------------------------------
+# parameters and statistics
+# --------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class ExpertParams:
+    """Parameters of the two expert sets (means use the main task x_b = [x, 1], bias last).
+
+    Parameters
+    ----------
+    betas1 : ndarray, shape (I, p, dx + 1)
+        Regression matrices of factor-1 experts, mu_1i(x) = betas1[i] @ x_b.
+    covs1 : ndarray, shape (I, p, p)
+        Covariances of factor-1 experts (symmetric positive definite).
+    betas2 : ndarray, shape (J, p, dx + 1)
+    covs2 : ndarray, shape (J, p, p)
+
+    Raises
+    ------
+    ValueError
+        On inconsistent shapes, non-finite entries, asymmetric or non-PD covariances.
+    """
+
+    betas1: np.ndarray
+    covs1: np.ndarray
+    betas2: np.ndarray
+    covs2: np.ndarray
+
+    def __post_init__(self):
+        b1 = as_float_array("betas1", self.betas1, ndim=3).copy()
+        b2 = as_float_array("betas2", self.betas2, ndim=3).copy()
+        n_i, p, d = b1.shape
+        n_j = b2.shape[0]
+        if b2.shape[1:] != (p, d):
+            raise ValueError(f"betas2 must have shape (J, {p}, {d}) like betas1, got {b2.shape}")
+        if d < 1 or p < 1 or n_i < 1 or n_j < 1:
+            raise ValueError(f"empty parameter arrays: betas1 {b1.shape}, betas2 {b2.shape}")
+        c1 = as_float_array("covs1", self.covs1, shape=(n_i, p, p)).copy()
+        c2 = as_float_array("covs2", self.covs2, shape=(n_j, p, p)).copy()
+        for name, c in (("covs1", c1), ("covs2", c2)):
+            scale = max(1.0, float(np.max(np.abs(c))))
+            if np.max(np.abs(c - np.swapaxes(c, -1, -2))) > 1e-8 * scale:
+                raise ValueError(f"{name} must be symmetric")
+            try:
+                np.linalg.cholesky(c)
+            except np.linalg.LinAlgError:
+                eig = np.linalg.eigvalsh(_sym(c))
+                raise ValueError(
+                    f"{name} must be positive definite; smallest eigenvalue {np.min(eig):.3e}"
+                ) from None
+        for name, arr in (("betas1", b1), ("covs1", _sym(c1)), ("betas2", b2), ("covs2", _sym(c2))):
+            arr.setflags(write=False)
+            object.__setattr__(self, name, arr)
+
+    @property
+    def n_experts1(self):
+        return self.betas1.shape[0]
+
+    @property
+    def n_experts2(self):
+        return self.betas2.shape[0]
+
+    @property
+    def n_weights(self):
+        """p, the weight dimension."""
+        return self.betas1.shape[1]
+
+    @property
+    def n_task_b(self):
+        """dx + 1, the task dimension with bias."""
+        return self.betas1.shape[2]
+
+    def to_natural(self):
+        """Natural parameters (P1, H1, P2, H2), P = Sigma^-1 (I|J, p, p), H = P beta (I|J, p, dx+1)."""
+        p = self.n_weights
+        eye = np.eye(p)
+        out = []
+        for name, beta, cov in (("covs1", self.betas1, self.covs1), ("covs2", self.betas2, self.covs2)):
+            # (K, p, p + d) <- solve(cov (K, p, p), [I | beta] (K, p, p + d))
+            rhs = np.concatenate([np.broadcast_to(eye, cov.shape), beta], axis=-1)
+            sol, _ = _spd_solve(name, cov, rhs)
+            out += [_sym(sol[..., :p]), sol[..., p:]]
+        return tuple(out)
+
+    @classmethod
+    def from_natural(cls, prec1, info1, prec2, info2):
+        """Inverse of :meth:`to_natural`; precisions must be positive definite."""
+        prec1 = as_float_array("prec1", prec1, ndim=3)
+        prec2 = as_float_array("prec2", prec2, ndim=3)
+        info1 = as_float_array("info1", info1, ndim=3)
+        info2 = as_float_array("info2", info2, ndim=3)
+        p = prec1.shape[1]
+        eye = np.eye(p)
+        out = []
+        for name, prec, info in (("prec1", prec1, info1), ("prec2", prec2, info2)):
+            prec = _sym(prec)
+            rhs = np.concatenate([np.broadcast_to(eye, prec.shape), info], axis=-1)
+            sol, _ = _spd_solve(name, prec, rhs)
+            out += [sol[..., p:], _sym(sol[..., :p])]
+        return cls(betas1=out[0], covs1=out[1], betas2=out[2], covs2=out[3])
+
+    def pair_gaussians(self):
+        """Pair regression matrices (I, J, p, dx+1) and covariances (I, J, p, p) of Eq. 48."""
+        p1, h1, p2, h2 = self.to_natural()
+        prec = p1[:, None] + p2[None, :]
+        info = h1[:, None] + h2[None, :]
+        p = self.n_weights
+        rhs = np.concatenate([np.broadcast_to(np.eye(p), prec.shape), info], axis=-1)
+        sol, _ = _spd_solve("pair precision", prec, rhs)
+        return sol[..., p:], _sym(sol[..., :p])
+
+    def copy(self):
+        return ExpertParams(self.betas1, self.covs1, self.betas2, self.covs2)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class ExpertStats:
+    """Per-pair weighted sufficient statistics of one M-step.
+
+    Attributes
+    ----------
+    n : ndarray, shape (I, J)
+        N_ij = sum_n gamma_nij.
+    s_ww : ndarray, shape (I, J, p, p)
+    s_wx : ndarray, shape (I, J, p, dx + 1)
+    s_xx : ndarray, shape (I, J, dx + 1, dx + 1)
+    """
+
+    n: np.ndarray
+    s_ww: np.ndarray
+    s_wx: np.ndarray
+    s_xx: np.ndarray
+
+    @property
+    def shape(self):
+        """(I, J, p, dx + 1)."""
+        return self.s_wx.shape
+
+
+def _check_data(X, W, gamma):
+    X = as_float_array("X", X, ndim=2)
+    W = as_float_array("W", W, ndim=2)
+    gamma = as_float_array("gamma", gamma, ndim=3)
+    if not (len(X) == len(W) == len(gamma)):
+        raise ValueError(
+            f"X, W and gamma must have the same number of rows, got {len(X)}, {len(W)}, {len(gamma)}"
+        )
+    if len(X) == 0:
+        raise ValueError("need at least one data point, got 0")
+    if np.any(gamma < 0):
+        raise ValueError("gamma (responsibilities) must be >= 0")
+    return X, W, gamma
+
+
+def sufficient_statistics(X, W, gamma):
+    """Per-pair weighted sums of the data, computed once for a whole M-step.
+
+    Parameters
+    ----------
+    X : array_like, shape (n, dx)
+        Main task (without bias; the bias column is appended LAST).
+    W : array_like, shape (n, p)
+        Weights.
+    gamma : array_like, shape (n, I, J)
+        Responsibilities of the pairs (non-negative).
+
+    Returns
+    -------
+    ExpertStats
+    """
+    X, W, gamma = _check_data(X, W, gamma)
+    n = len(X)
+    xb = np.concatenate([X, np.ones((n, 1))], axis=1)
+    # (I, J) <- (n, I, J)
+    n_ij = gamma.sum(axis=0)
+    # (n, I, J, p) <- (n, I, J), (n, p): responsibility-weighted weights
+    gw = gamma[..., None] * W[:, None, None, :]
+    # (I, J, p, p) <- (n, I, J, p), (n, p)
+    s_ww = np.einsum("nija,nb->ijab", gw, W, optimize=True)
+    # (I, J, p, dx+1) <- (n, I, J, p), (n, dx+1)
+    s_wx = np.einsum("nija,nd->ijad", gw, xb, optimize=True)
+    # (I, J, dx+1, dx+1) <- (n, I, J), (n, dx+1), (n, dx+1)
+    s_xx = np.einsum("nij,nd,ne->ijde", gamma, xb, xb, optimize=True)
+    return ExpertStats(n=n_ij, s_ww=_sym(s_ww), s_wx=s_wx, s_xx=_sym(s_xx))
+
+
+def _check_stats_params(params, stats):
+    if not isinstance(params, ExpertParams):
+        raise TypeError(f"params must be an ExpertParams, got {type(params).__name__}")
+    if not isinstance(stats, ExpertStats):
+        raise TypeError(f"stats must be an ExpertStats, got {type(stats).__name__}")
+    want = (params.n_experts1, params.n_experts2, params.n_weights, params.n_task_b)
+    if stats.shape != want:
+        raise ValueError(f"stats have shape (I, J, p, dx+1) = {stats.shape}, params {want}")
+
+
+# --------------------------------------------------------------------------------------------
+# objective and gradients
+# --------------------------------------------------------------------------------------------
+
+
+def natural_objective_and_grad(prec1, info1, prec2, info2, stats, reg=0.0, grad=True):
+    """Regularised l2 and its gradient in natural parameters.
+
+    Parameters
+    ----------
+    prec1 : ndarray, shape (I, p, p)
+    info1 : ndarray, shape (I, p, dx+1)
+    prec2 : ndarray, shape (J, p, p)
+    info2 : ndarray, shape (J, p, dx+1)
+    stats : ExpertStats
+    reg : float or ndarray, shape (p, p)
+        Regulariser (variance added to each point's scatter, see module docstring); a matrix R
+        adds N_ij R to S_ww (used in whitened coordinates).
+    grad : bool
+
+    Returns
+    -------
+    value : float
+    grads : tuple (dP1 (I,p,p), dH1 (I,p,dx+1), dP2 (J,p,p), dH2 (J,p,dx+1)) or None
+        dP is the symmetric matrix gradient (d value = tr(dP^T dP_var) for symmetric variations).
+
+    Raises
+    ------
+    ValueError
+        If a pair precision is not positive definite.
+    """
+    p = prec1.shape[-1]
+    # (I, J, p, p), (I, J, p, dx+1): pair precision and information matrix
+    prec = prec1[:, None] + prec2[None, :]
+    info = info1[:, None] + info2[None, :]
+    eye = np.eye(p)
+    rhs = np.concatenate([info, np.broadcast_to(eye, prec.shape)], axis=-1) if grad else info
+    sol, logdet = _spd_solve("pair precision", prec, rhs)
+    beta = sol[..., : info.shape[-1]]  # (I, J, p, dx+1): pair regression matrix P^-1 H
+    n_ij = stats.n
+    # (I, J) <- (I, J, p, p) x2 : tr(P S_ww)
+    tr_ps = np.einsum("ijab,ijab->ij", prec, stats.s_ww)
+    reg_mat = _reg_matrix(reg, p)
+    # (I, J) <- (I, J, p, p), (p, p) : tr(P R)
+    tr_pr = np.einsum("ijab,ab->ij", prec, reg_mat)
+    # (I, J) <- (I, J, p, d) x2 : tr(H S_wx^T)
+    lin = np.einsum("ijad,ijad->ij", info, stats.s_wx)
+    # (I, J, p, dx+1) <- (I, J, p, d), (I, J, d, d): beta S_xx
+    bs = np.einsum("ijad,ijde->ijae", beta, stats.s_xx)
+    # (I, J) <- (I, J, p, d) x2 : tr(H^T P^-1 H S_xx)
+    quad = np.einsum("ijae,ijae->ij", info, bs)
+    per_pair = 0.5 * n_ij * (logdet - p * _LOG2PI) - 0.5 * tr_ps - 0.5 * n_ij * tr_pr + lin - 0.5 * quad
+    value = float(np.sum(per_pair))
+    if not grad:
+        return value, None
+    cov = _sym(sol[..., info.shape[-1]:])
+    # (I, J, p, p) <- (I, J, p, d), (I, J, p, d): beta S_xx beta^T
+    bsb = np.einsum("ijae,ijbe->ijab", bs, beta)
+    g_prec = 0.5 * n_ij[..., None, None] * (cov - reg_mat) - 0.5 * stats.s_ww + 0.5 * _sym(bsb)
+    g_info = stats.s_wx - bs
+    return value, (g_prec.sum(1), g_info.sum(1), g_prec.sum(0), g_info.sum(0))
+
+
+def expert_objective(params, stats, reg=0.0):
+    """Regularised expert cost l2 (Eq. 54) of ``params`` on ``stats``.
+
+    ``reg = 0`` gives the plain l2 = sum_n sum_ij gamma_nij log N(w_n | mu_ij(x_n), Sigma_ij).
+
+    Parameters
+    ----------
+    params : ExpertParams
+    stats : ExpertStats
+    reg : float, >= 0
+
+    Returns
+    -------
+    float
+    """
+    _check_stats_params(params, stats)
+    reg = check_positive("reg", reg, allow_zero=True)
+    value, _ = natural_objective_and_grad(*params.to_natural(), stats, reg=reg, grad=False)
+    return value
+
+
+# --------------------------------------------------------------------------------------------
+# Cholesky parametrisation (Eq. 56)
+# --------------------------------------------------------------------------------------------
+
+
+class _CholLayout:
+    """Index bookkeeping of the flat vector theta = [factor-1 blocks, factor-2 blocks].
+
+    Each factor's block is [beta (p*d), A (p(p+1)/2 upper entries, row-major, or p*p full), a (1)].
+    """
+
+    def __init__(self, n_i, n_j, p, d, full=False):
+        self.n_i, self.n_j, self.p, self.d, self.full = n_i, n_j, p, d, full
+        self.iu = np.triu_indices(p)
+        self.n_a = p * p if full else len(self.iu[0])
+        self.block = p * d + self.n_a + 1
+        self.size = (n_i + n_j) * self.block
+
+    def split(self, theta):
+        """theta (size,) -> betas (K, p, d), A (K, p, p) upper, a (K,) for K = I + J factors."""
+        blocks = theta.reshape(self.n_i + self.n_j, self.block)
+        p, d = self.p, self.d
+        betas = blocks[:, : p * d].reshape(-1, p, d)
+        a_ent = blocks[:, p * d : p * d + self.n_a]
+        if self.full:
+            amat = a_ent.reshape(-1, p, p)
+        else:
+            amat = np.zeros((len(blocks), p, p))
+            amat[:, self.iu[0], self.iu[1]] = a_ent
+        return betas, amat, blocks[:, -1]
+
+    def join(self, g_beta, g_amat, g_a):
+        p, d = self.p, self.d
+        g_ent = g_amat.reshape(len(g_a), p * p) if self.full else g_amat[:, self.iu[0], self.iu[1]]
+        return np.concatenate([g_beta.reshape(len(g_a), p * d), g_ent, g_a[:, None]], axis=1).ravel()
+
+    def lower_indices(self):
+        """Flat theta indices of the strictly-lower A entries (only for ``full=True``)."""
+        if not self.full:
+            return np.zeros(0, dtype=int)
+        p = self.p
+        il = np.tril_indices(p, -1)
+        local = self.p * self.d + il[0] * p + il[1]
+        starts = np.arange(self.n_i + self.n_j) * self.block
+        return (starts[:, None] + local[None, :]).ravel()
+
+
+def params_to_cholesky(params, full=False, diag_fraction=0.5):
+    """Flat Cholesky vector theta (Eq. 56) of ``params``.
+
+    Sigma = A^T A + exp(a) I with exp(a) = ``diag_fraction`` * smallest eigenvalue of Sigma and
+    A the upper Cholesky factor of Sigma - exp(a) I.
+
+    Returns
+    -------
+    theta : ndarray, shape ((I + J) * (p*(dx+1) + n_A + 1),)
+    layout : _CholLayout
+    """
+    layout = _CholLayout(params.n_experts1, params.n_experts2, params.n_weights, params.n_task_b, full)
+    covs = np.concatenate([params.covs1, params.covs2])
+    betas = np.concatenate([params.betas1, params.betas2])
+    diag = diag_fraction * np.linalg.eigvalsh(covs)[:, 0]
+    low = np.linalg.cholesky(covs - diag[:, None, None] * np.eye(layout.p))
+    return layout.join(betas, np.swapaxes(low, -1, -2), np.log(diag)), layout
+
+
+def cholesky_to_params(theta, layout):
+    """ExpertParams of a flat Cholesky vector (inverse of :func:`params_to_cholesky`)."""
+    betas, amat, a = layout.split(np.asarray(theta, dtype=float))
+    # (K, p, p) <- (K, p, p) x2 : A^T A
+    covs = np.einsum("kba,kbc->kac", amat, amat) + np.exp(a)[:, None, None] * np.eye(layout.p)
+    n_i = layout.n_i
+    return ExpertParams(betas[:n_i], covs[:n_i], betas[n_i:], covs[n_i:])
+
+
+def cholesky_objective_and_grad(theta, layout, stats, reg=0.0):
+    """Regularised l2 and its analytic gradient in the Cholesky parametrisation (Eq. 56).
+
+    Derived via natural parameters: with G_P, G_H the natural gradients of a factor,
+    P = Sigma^-1 and H = P beta,
+
+        dl/dbeta  = P G_H,
+        dl/dSigma = -P (G_P + sym(G_H beta^T)) P,
+        dl/dA     = 2 A dl/dSigma   (upper entries),
+        dl/da     = exp(a) tr(dl/dSigma).
+
+    Parameters
+    ----------
+    theta : ndarray, shape (layout.size,)
+    layout : _CholLayout
+    stats : ExpertStats
+    reg : float
+
+    Returns
+    -------
+    value : float
+    grad : ndarray, shape (layout.size,)
+    """
+    betas, amat, a = layout.split(np.asarray(theta, dtype=float))
+    if not (np.all(np.isfinite(theta)) and np.all(a < _MAX_LOG_DIAG)):
+        raise ValueError("Cholesky parameters are not finite (or exp(a) overflows): not positive definite")
+    p = layout.p
+    eye = np.eye(p)
+    # (K, p, p) <- (K, p, p) x2 : A^T A
+    covs = np.einsum("kba,kbc->kac", amat, amat) + np.exp(a)[:, None, None] * eye
+    rhs = np.concatenate([np.broadcast_to(eye, covs.shape), betas], axis=-1)
+    sol, _ = _spd_solve("factor covariance", covs, rhs)
+    precs, infos = _sym(sol[..., :p]), sol[..., p:]
+    n_i = layout.n_i
+    value, (gp1, gh1, gp2, gh2) = natural_objective_and_grad(
+        precs[:n_i], infos[:n_i], precs[n_i:], infos[n_i:], stats, reg=reg
+    )
+    g_prec = np.concatenate([gp1, gp2])
+    g_info = np.concatenate([gh1, gh2])
+    # (K, p, d) <- (K, p, p), (K, p, d)
+    g_beta = np.einsum("kab,kbd->kad", precs, g_info)
+    # (K, p, p) <- (K, p, d), (K, p, d): G_H beta^T
+    ghb = np.einsum("kad,kbd->kab", g_info, betas)
+    g_cov = -precs @ (g_prec + _sym(ghb)) @ precs
+    g_amat = 2.0 * amat @ g_cov
+    g_a = np.exp(a) * np.trace(g_cov, axis1=-2, axis2=-1)
+    return value, layout.join(g_beta, g_amat, g_a)
+
+
+# --------------------------------------------------------------------------------------------
+# convex solver (Drake) and its cvxpy reference
+# --------------------------------------------------------------------------------------------
+
+
+def _matrix_sqrt_factor(s_xx, rtol=1e-12):
+    """L (d, r) with L L^T = s_xx (symmetric PSD), dropping numerically zero directions."""
+    eig, vec = np.linalg.eigh(s_xx)
+    keep = eig > rtol * max(float(eig[-1]), 1e-300)
+    return vec[:, keep] * np.sqrt(eig[keep])
+
+
+def _default_eps(stats, reg, min_precision):
+    """Lower bound eps on every factor precision: min_precision / (average data variance + reg)."""
+    n_tot = float(stats.n.sum())
+    s_ww = stats.s_ww.sum(axis=(0, 1))
+    s_w = stats.s_wx[..., -1].sum(axis=(0, 1))
+    mean = s_w / n_tot
+    var = (np.trace(s_ww) / n_tot - mean @ mean) / stats.shape[2]
+    return min_precision / (max(var, 0.0) + reg + 1e-300)
+
+
+def _reg_matrix(reg, p):
+    """Regulariser as a (p, p) matrix (scalar reg -> reg * I)."""
+    reg = np.asarray(reg, dtype=float)
+    return reg * np.eye(p) if reg.ndim == 0 else reg
+
+
+class _Whitening:
+    """Affine change of coordinates that preconditions the convex M-step.
+
+    w' = M (w - B x_b) and x_b = T x_b', with B the global weighted least-squares fit,
+    M = L^-1 for L L^T = (global residual covariance + reg I) and T centring/scaling x. The
+    objective changes by the constant N log|det M| only; factor natural parameters map as
+    P' = M^-T P M^-1, H' = M^-T (H - P B) T, and back as P = M^T P' M, H = M^T H' T^-1 + P B.
+    The regulariser reg I becomes reg M M^T. Interior-point solvers then see residual
+    variances of order one instead of a spread of many decades (needed on near-deterministic data).
+    """
+
+    def __init__(self, stats, reg):
+        n_i, n_j, p, d = stats.shape
+        n_tot = float(stats.n.sum())
+        s_xx = stats.s_xx.sum(axis=(0, 1))
+        s_wx = stats.s_wx.sum(axis=(0, 1))
+        s_ww = stats.s_ww.sum(axis=(0, 1))
+        mean_x = s_xx[:-1, -1] / n_tot
+        var_x = np.diag(s_xx)[:-1] / n_tot - mean_x**2
+        scale_x = np.sqrt(np.where(var_x > 1e-12 * max(1.0, float(np.max(var_x, initial=0.0))), var_x, 1.0))
+        self.t = np.eye(d)
+        self.t[:-1, :-1] = np.diag(scale_x)
+        self.t[:-1, -1] = mean_x
+        t_inv = np.linalg.solve(self.t, np.eye(d))
+        # global fit in the scaled x coordinates (well conditioned), mapped back: B = B' T^-1
+        sxx_s = t_inv @ s_xx @ t_inv.T
+        swx_s = s_wx @ t_inv.T
+        ridge = 1e-10 * np.trace(sxx_s) / d
+        b_s = np.linalg.solve(sxx_s + ridge * np.eye(d), swx_s.T).T
+        self.b = b_s @ t_inv
+        resid = s_ww - self.b @ s_wx.T - s_wx @ self.b.T + self.b @ s_xx @ self.b.T
+        cov = _sym(resid) / n_tot + _reg_matrix(reg, p)
+        jitter = 1e-12 * max(float(np.trace(s_ww)) / (n_tot * p), 1e-300)
+        low = np.linalg.cholesky(cov + jitter * np.eye(p))
+        self.m = np.linalg.solve(low, np.eye(p))  # M = L^-1 (p x p, lower triangular)
+        self.m_inv = low
+        self.t_inv = t_inv
+        self.reg = reg * self.m @ self.m.T
+
+    def stats(self, stats):
+        """Statistics of the whitened data, computed from the raw ones (exact algebra)."""
+        m, b, t_inv = self.m, self.b, self.t_inv
+        # (I, J, p, p): [I, -B] S_zz [I, -B]^T with z = [w; x_b]
+        sw_b = np.einsum("ijad,bd->ijab", stats.s_wx, b)
+        bsb = np.einsum("ad,ijde,be->ijab", b, stats.s_xx, b)
+        r_ww = stats.s_ww - sw_b - np.swapaxes(sw_b, -1, -2) + bsb
+        # (I, J, p, d) <- S_wx - B S_xx
+        r_wx = stats.s_wx - np.einsum("ad,ijde->ijae", b, stats.s_xx)
+        return ExpertStats(
+            n=stats.n,
+            s_ww=_sym(m @ r_ww @ m.T),
+            s_wx=m @ r_wx @ t_inv.T,
+            s_xx=_sym(t_inv @ stats.s_xx @ t_inv.T),
+        )
+
+    def forward(self, nat):
+        """Raw factor natural parameters -> whitened."""
+        out = []
+        for k in (0, 2):
+            prec, info = nat[k], nat[k + 1]
+            # P' = M^-T P M^-1 = L^T P L ; H' = L^T (H - P B) T
+            out += [_sym(self.m_inv.T @ prec @ self.m_inv), self.m_inv.T @ (info - prec @ self.b) @ self.t]
+        return tuple(out)
+
+    def backward(self, nat):
+        """Whitened factor natural parameters -> raw."""
+        out = []
+        for k in (0, 2):
+            prec_w, info_w = nat[k], nat[k + 1]
+            prec = _sym(self.m.T @ prec_w @ self.m)
+            out += [prec, self.m.T @ info_w @ self.t_inv + prec @ self.b]
+        return tuple(out)
+
+
+def _active_pairs(stats, tol=1e-12):
+    return [(i, j) for i, j in zip(*np.nonzero(stats.n > tol * max(1.0, float(stats.n.max()))))]
+
+
+def _build_convex_program(stats, reg, eps):
+    """MathematicalProgram of the convex M-step (minimises -l2 up to a constant)."""
+    from pydrake.solvers import MathematicalProgram
+
+    n_i, n_j, p, d = stats.shape
+    prog = MathematicalProgram()
+    iu = np.triu_indices(p)
+    # symmetric weight matrix mapping upper-triangle entries to tr(S P)
+    tri_w = np.where(iu[0] == iu[1], 1.0, 2.0)
+    prec_vars = [[prog.NewSymmetricContinuousVariables(p, f"P{k}_{m}") for m in range(n)]
+                 for k, n in ((1, n_i), (2, n_j))]
+    info_vars = [[prog.NewContinuousVariables(p, d, f"H{k}_{m}") for m in range(n)]
+                 for k, n in ((1, n_i), (2, n_j))]
+    eye = np.eye(p)
+    for pv in prec_vars[0] + prec_vars[1]:
+        prog.AddLinearMatrixInequalityConstraint(pv - eps * eye)
+    # linear part of the objective, accumulated per factor: minimise
+    #   1/2 tr(P_k * sum (S_ww + N R)) - tr(H_k * sum S_wx^T) + 1/2 sum tr(T)
+    s_reg = stats.s_ww + stats.n[..., None, None] * _reg_matrix(reg, p)
+    coef_p = (s_reg.sum(1), s_reg.sum(0))
+    coef_h = (stats.s_wx.sum(1), stats.s_wx.sum(0))
+    for k in range(2):
+        for m, (pv, hv) in enumerate(zip(prec_vars[k], info_vars[k])):
+            prog.AddLinearCost(0.5 * coef_p[k][m][iu] * tri_w, 0.0, pv[iu])
+            prog.AddLinearCost(-coef_h[k][m].ravel(), 0.0, hv.ravel())
+    for i, j in _active_pairs(stats):
+        prec = prec_vars[0][i] + prec_vars[1][j]
+        cost, _, _ = prog.AddMaximizeLogDeterminantCost(prec)
+        ev = cost.evaluator()
+        ev.UpdateCoefficients(0.5 * stats.n[i, j] * ev.a(), 0.5 * stats.n[i, j] * ev.b())
+        low = _matrix_sqrt_factor(stats.s_xx[i, j])
+        r = low.shape[1]
+        if r == 0:
+            continue
+        tvar = prog.NewSymmetricContinuousVariables(r, f"T_{i}_{j}")
+        prog.AddLinearCost(0.5 * np.ones(r), 0.0, np.diagonal(tvar).copy())
+        hl = (info_vars[0][i] + info_vars[1][j]) @ low  # (p, r) expressions
+        lmi = np.block([[tvar, hl.T], [hl, prec]])
+        prog.AddLinearMatrixInequalityConstraint(lmi)
+    return prog, prec_vars, info_vars
+
+
+def _solve_convex_drake(stats, reg, eps, backend="clarabel", verbose=False, tol=1e-10):
+    """Solve the convex M-step with Drake.
+
+    ``reg`` is a scalar or a (p, p) matrix R (scatter term S_ww + N_ij R). Returns
+    ((prec1, info1, prec2, info2) or None, status string, details dict).
+    """
+    from pydrake.solvers import ClarabelSolver, ScsSolver, SolverOptions
+
+    # numpy checks the FPU flags after object-dtype loops over Drake symbolic values and then
+    # warns spuriously ("invalid value"); the expressions themselves are exact
+    with np.errstate(invalid="ignore", over="ignore"):
+        prog, prec_vars, info_vars = _build_convex_program(stats, reg, eps)
+    solvers = {"clarabel": ClarabelSolver, "scs": ScsSolver}
+    if backend not in solvers:
+        raise ValueError(f"backend must be one of {sorted(solvers)}, got {backend!r}")
+    order = [backend] + [b for b in ("clarabel", "scs") if b != backend]
+    result = None
+    tried = []
+    for name in order:
+        solver = solvers[name]()
+        if not solver.available() or not solver.enabled():
+            tried.append(f"{name}: unavailable")
+            continue
+        opts = SolverOptions()
+        if verbose:
+            from pydrake.solvers import CommonSolverOption
+
+            opts.SetOption(CommonSolverOption.kPrintToConsole, 1)
+        if name == "clarabel":
+            for key in ("tol_gap_abs", "tol_gap_rel", "tol_feas"):
+                opts.SetOption(ClarabelSolver.id(), key, float(tol))
+        if name == "scs":
+            opts.SetOption(ScsSolver.id(), "eps_abs", 1e-7)
+            opts.SetOption(ScsSolver.id(), "eps_rel", 1e-7)
+            opts.SetOption(ScsSolver.id(), "max_iters", 200000)
+        result = solver.Solve(prog, None, opts)
+        tried.append(f"{name}: {result.get_solution_result().name}")
+        if result.is_success():
+            break
+    if result is None:
+        raise RuntimeError("no SDP solver available in pydrake (tried Clarabel, SCS)")
+    details = {"backend": tried[-1].split(":")[0], "attempts": tried}
+    if not result.is_success():
+        return None, "; ".join(tried), details
+    try:
+        det = result.get_solver_details()
+        details["iterations"] = int(getattr(det, "iterations", getattr(det, "iter", -1)))
+    except Exception:  # solver details are informational only
+        pass
+    sol = [
+        [np.array([_sym(result.GetSolution(pv)) for pv in prec_vars[k]]) for k in range(2)],
+        [np.array([result.GetSolution(hv) for hv in info_vars[k]]) for k in range(2)],
+    ]
+    return (sol[0][0], sol[1][0], sol[0][1], sol[1][1]), "; ".join(tried), details
+
+
+def convex_mstep_cvxpy(stats, reg=1e-6, eps=None, min_precision=1e-6, solver="CLARABEL"):
+    """Independent cvxpy formulation of the convex M-step (``cp.log_det``, ``cp.matrix_frac``).
+
+    Parameters
+    ----------
+    stats : ExpertStats
+    reg : float
+    eps : float, optional
+        Lower bound on factor precisions; default from ``min_precision`` as in the Drake solver.
+    solver : str
+        cvxpy solver name.
+
+    Returns
+    -------
+    params : ExpertParams
+    value : float
+        The regularised l2 of ``params`` (evaluated with :func:`expert_objective`).
+    """
+    import cvxpy as cp
+
+    n_i, n_j, p, d = stats.shape
+    if eps is None:
+        eps = _default_eps(stats, reg, min_precision)
+    p1 = [cp.Variable((p, p), PSD=True) for _ in range(n_i)]
+    p2 = [cp.Variable((p, p), PSD=True) for _ in range(n_j)]
+    h1 = [cp.Variable((p, d)) for _ in range(n_i)]
+    h2 = [cp.Variable((p, d)) for _ in range(n_j)]
+    eye = np.eye(p)
+    cons = [m >> eps * eye for m in p1 + p2]
+    terms = []
+    for i, j in _active_pairs(stats):
+        prec = p1[i] + p2[j]
+        info = h1[i] + h2[j]
+        s_reg = stats.s_ww[i, j] + reg * stats.n[i, j] * eye
+        term = 0.5 * stats.n[i, j] * cp.log_det(prec) - 0.5 * cp.trace(prec @ s_reg)
+        term += cp.trace(info @ stats.s_wx[i, j].T)
+        low = _matrix_sqrt_factor(stats.s_xx[i, j])
+        if low.shape[1]:
+            term -= 0.5 * cp.matrix_frac(info @ low, prec)
+        terms.append(term)
+    problem = cp.Problem(cp.Maximize(cp.sum(terms)), cons)
+    problem.solve(solver=solver)
+    if problem.status not in ("optimal", "optimal_inaccurate"):
+        raise RuntimeError(f"cvxpy could not solve the convex M-step: status {problem.status}")
+    params = ExpertParams.from_natural(
+        np.array([_sym(m.value) for m in p1]), np.array([m.value for m in h1]),
+        np.array([_sym(m.value) for m in p2]), np.array([m.value for m in h2]),
+    )
+    return params, expert_objective(params, stats, reg)
+
+
+def _regauge(nat_new, nat_ref, eps):
+    """Pick the factor split of ``nat_new`` closest to ``nat_ref`` (pairs unchanged).
+
+    Shift C (symmetric), D: P_1i + tC, P_2j - tC, H_1i + D, H_2j - D, with the least-squares C, D
+    towards the reference and the largest t in [0, 1] that keeps every precision >= eps I.
+    """
+    p1, h1, p2, h2 = nat_new
+    r1, g1, r2, g2 = nat_ref
+    n_i, n_j = len(p1), len(p2)
+    c = ((r1 - p1).sum(0) - (r2 - p2).sum(0)) / (n_i + n_j)
+    dm = ((g1 - h1).sum(0) - (g2 - h2).sum(0)) / (n_i + n_j)
+
+    def ok(t):
+        mins = np.concatenate([np.linalg.eigvalsh(p1 + t * c)[:, 0], np.linalg.eigvalsh(p2 - t * c)[:, 0]])
+        return np.all(mins >= 0.999 * eps)
+
+    t = 1.0
+    if not ok(1.0):
+        lo, hi = 0.0, 1.0
+        for _ in range(30):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if ok(mid) else (lo, mid)
+        t = lo
+    return p1 + t * c, h1 + dm, p2 - t * c, h2 - dm
+
+
+# --------------------------------------------------------------------------------------------
+# Cholesky-form solvers
+# --------------------------------------------------------------------------------------------
+
+
+def _solve_cholesky_drake(theta0, layout, stats, reg, max_iter, tol, nlp, trace):
+    """Maximise the Cholesky-form l2 with a Drake MathematicalProgram (SNOPT, fallback IPOPT)."""
+    from pydrake.autodiffutils import AutoDiffXd, ExtractGradient, ExtractValue
+    from pydrake.solvers import IpoptSolver, MathematicalProgram, SnoptSolver, SolverOptions
+
+    prog = MathematicalProgram()
+    z = prog.NewContinuousVariables(layout.size, "theta")
+
+    def cost(x):
+        if x.dtype == float:
+            try:
+                val, _ = cholesky_objective_and_grad(x, layout, stats, reg)
+            except ValueError:
+                return np.inf
+            return -val
+        xv = ExtractValue(x).ravel()
+        dx = ExtractGradient(x)  # (size, n_derivatives)
+        try:
+            val, g = cholesky_objective_and_grad(xv, layout, stats, reg)
+        except ValueError:  # not PD at a trial point: report a huge cost, zero slope
+            return AutoDiffXd(np.inf, np.zeros(dx.shape[1]))
+        trace.append(val)
+        return AutoDiffXd(-val, -(g @ dx))
+
+    prog.AddCost(cost, z)
+    lower = layout.lower_indices()
+    if len(lower):  # the thesis's formulation: full A, strictly lower entries held at zero
+        prog.AddBoundingBoxConstraint(np.zeros(len(lower)), np.zeros(len(lower)), z[lower])
+    prog.SetInitialGuess(z, theta0)
+    order = [nlp] + [s for s in ("snopt", "ipopt") if s != nlp]
+    solvers = {"snopt": SnoptSolver, "ipopt": IpoptSolver}
+    tried = []
+    result = None
+    for name in order:
+        if name not in solvers:
+            raise ValueError(f"nlp must be 'snopt' or 'ipopt', got {name!r}")
+        solver = solvers[name]()
+        if not solver.available() or not solver.enabled():
+            tried.append(f"{name}: unavailable")
+            continue
+        opts = SolverOptions()
+        if name == "snopt":
+            opts.SetOption(SnoptSolver.id(), "Major iterations limit", int(max_iter))
+            opts.SetOption(SnoptSolver.id(), "Major optimality tolerance", float(tol))
+        else:
+            opts.SetOption(IpoptSolver.id(), "max_iter", int(max_iter))
+            opts.SetOption(IpoptSolver.id(), "tol", float(tol))
+            opts.SetOption(IpoptSolver.id(), "print_level", 0)
+        result = solver.Solve(prog, theta0, opts)
+        tried.append(f"{name}: {result.get_solution_result().name}")
+        # an iteration limit still yields a usable (feasible) point: the acceptance test decides
+        if np.all(np.isfinite(result.GetSolution(z))):
+            break
+    if result is None:
+        raise RuntimeError("neither SNOPT nor IPOPT is available in pydrake")
+    return result.GetSolution(z), "; ".join(tried), {"backend": tried[-1].split(":")[0]}
+
+
+def _solve_cholesky_scipy(theta0, layout, stats, reg, max_iter, tol, fd, maxfun, trace):
+    from scipy.optimize import minimize
+
+    def fun(th):
+        try:
+            val, g = cholesky_objective_and_grad(th, layout, stats, reg)
+        except ValueError:
+            return (np.inf, np.zeros_like(th)) if not fd else np.inf
+        return (-val, -g) if not fd else -val
+
+    iters = []
+
+    def callback(xk):
+        try:
+            iters.append(cholesky_objective_and_grad(xk, layout, stats, reg)[0])
+        except ValueError:
+            pass
+
+    options = {"maxiter": int(max_iter), "gtol": float(tol), "ftol": 1e-15}
+    if maxfun is not None:
+        options["maxfun"] = int(maxfun)
+    res = minimize(fun, theta0, jac=not fd, method="L-BFGS-B", callback=callback, options=options)
+    trace.extend(iters)
+    return res.x, f"lbfgs: {res.message}", {"iterations": int(res.nit), "evaluations": int(res.nfev)}
+
+
+# --------------------------------------------------------------------------------------------
+# driver
+# --------------------------------------------------------------------------------------------
+
+
+def solve_expert_mstep(X, W, gamma, init_params, solver="convex", reg=1e-6, stats=None, **opts):
+    """One expert M-step: maximise the regularised l2 over both expert sets, gamma fixed.
+
+    Parameters
+    ----------
+    X : array_like, shape (n, dx)
+        Main task (bias appended last internally).
+    W : array_like, shape (n, p)
+    gamma : array_like, shape (n, I, J)
+        Pair responsibilities (>= 0).
+    init_params : ExpertParams
+        Current parameters: start of local solvers, reference for acceptance and gauge.
+    solver : {"convex", "cholesky", "lbfgs", "lbfgs-fd"}
+    reg : float, >= 0
+        Regulariser (variance added to each point's weight scatter; see module docstring).
+    stats : ExpertStats, optional
+        Precomputed :func:`sufficient_statistics` of (X, W, gamma) (then X, W, gamma are only
+        checked for shape).
+    **opts
+        convex: ``backend`` ("clarabel" | "scs"), ``whiten`` (True: solve in the whitened
+        coordinates of :class:`_Whitening`), ``eps`` (lower bound on factor precisions in the
+        solver's coordinates; default ``min_precision``, i.e. with whitening no factor variance
+        exceeds 1/min_precision times the global residual variance, without it
+        ``min_precision`` / average data variance), ``min_precision`` (1e-6), ``tol`` (Clarabel
+        gap/feasibility tolerances, 1e-10), ``regauge`` (True: split closest to the start).
+        cholesky: ``nlp`` ("snopt" | "ipopt"), ``max_iter`` (200), ``tol`` (1e-8),
+        ``full_triangle`` (False: only upper-triangle variables; True: the thesis's full A with
+        the lower half held at zero).
+        lbfgs / lbfgs-fd: ``max_iter`` (15000), ``tol`` (1e-8), ``maxfun`` (None).
+
+    Returns
+    -------
+    params : ExpertParams
+        The new parameters if the regularised l2 improved, else ``init_params`` unchanged.
+    info : dict
+        ``l2_before``, ``l2_after`` (regularised objective, the one maximised and compared),
+        ``loglik_before``, ``loglik_after`` (plain l2, reg = 0), ``accepted`` (bool), ``reason``,
+        ``status`` (solver message), ``solver``, ``time`` (s, the solve), ``l2_trace``
+        (regularised l2 per iteration for lbfgs, per cost evaluation for cholesky, empty for
+        convex -- interior-point iterates are not feasible parameters), ``details``.
+
+    Raises
+    ------
+    ValueError, TypeError
+        Bad data (non-finite, wrong shapes, negative gamma), init_params not an ExpertParams or
+        inconsistent with the data, unknown solver or option.
+    """
+    if solver not in SOLVERS:
+        raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
+    if not isinstance(init_params, ExpertParams):
+        raise TypeError(f"init_params must be an ExpertParams, got {type(init_params).__name__}")
+    reg = check_positive("reg", reg, allow_zero=True)
+    if stats is None:
+        stats = sufficient_statistics(X, W, gamma)
+    elif not isinstance(stats, ExpertStats):
+        raise TypeError(f"stats must be an ExpertStats, got {type(stats).__name__}")
+    _check_stats_params(init_params, stats)
+    allowed = {
+        "convex": {"backend", "eps", "min_precision", "regauge", "verbose", "whiten", "tol"},
+        "cholesky": {"nlp", "max_iter", "tol", "full_triangle"},
+        "lbfgs": {"max_iter", "tol", "maxfun", "full_triangle"},
+        "lbfgs-fd": {"max_iter", "tol", "maxfun", "full_triangle"},
+    }[solver]
+    unknown = set(opts) - allowed
+    if unknown:
+        raise ValueError(f"unknown option(s) {sorted(unknown)} for solver {solver!r}; allowed {sorted(allowed)}")
+
+    l2_before = expert_objective(init_params, stats, reg)
+    info = {
+        "solver": solver,
+        "l2_before": l2_before,
+        "loglik_before": expert_objective(init_params, stats, 0.0),
+        "l2_trace": [],
+        "details": {},
+    }
+    t0 = time.perf_counter()
+    candidate = None
+    try:
+        if solver == "convex":
+            whiten = bool(opts.get("whiten", True))
+            white = _Whitening(stats, reg) if whiten else None
+            s_solve = white.stats(stats) if whiten else stats
+            reg_solve = white.reg if whiten else reg
+            eps = opts.get("eps")
+            if eps is None:
+                min_precision = check_positive("min_precision", opts.get("min_precision", 1e-6))
+                eps = min_precision if whiten else _default_eps(stats, reg, min_precision)
+            eps = check_positive("eps", eps)
+            nat, status, details = _solve_convex_drake(
+                s_solve, reg_solve, eps, backend=opts.get("backend", "clarabel"),
+                verbose=opts.get("verbose", False), tol=opts.get("tol", 1e-10),
+            )
+            info["details"] = details | {"eps": eps, "whiten": whiten}
+            if nat is not None:
+                if opts.get("regauge", True):
+                    ref = init_params.to_natural()
+                    nat = _regauge(nat, white.forward(ref) if whiten else ref, eps)
+                candidate = ExpertParams.from_natural(*(white.backward(nat) if whiten else nat))
+        else:
+            full = bool(opts.get("full_triangle", False))
+            theta0, layout = params_to_cholesky(init_params, full=full)
+            max_iter = opts.get("max_iter", 200 if solver == "cholesky" else 15000)
+            tol = opts.get("tol", 1e-8)
+            if solver == "cholesky":
+                theta, status, details = _solve_cholesky_drake(
+                    theta0, layout, stats, reg, max_iter, tol, opts.get("nlp", "snopt"), info["l2_trace"]
+                )
+            else:
+                theta, status, details = _solve_cholesky_scipy(
+                    theta0, layout, stats, reg, max_iter, tol, solver == "lbfgs-fd",
+                    opts.get("maxfun"), info["l2_trace"],
+                )
+            info["details"] = details
+            if np.all(np.isfinite(theta)):
+                candidate = cholesky_to_params(theta, layout)
+    except ValueError as exc:  # candidate parameters not PD / non-finite: keep the old ones
+        if "not positive definite" not in str(exc) and "NaN or inf" not in str(exc) and "must be" not in str(exc):
+            raise
+        status = f"solver returned invalid parameters: {exc}"
+        candidate = None
+    info["time"] = time.perf_counter() - t0
+    info["status"] = status
+    l2_after = -np.inf
+    if candidate is not None:
+        try:
+            l2_after = expert_objective(candidate, stats, reg)
+        except ValueError:
+            l2_after = -np.inf
+    if candidate is not None and np.isfinite(l2_after) and l2_after > l2_before:
+        info.update(accepted=True, reason="l2 improved", l2_after=l2_after,
+                    loglik_after=expert_objective(candidate, stats, 0.0))
+        return candidate, info
+    reason = "solver failed or returned invalid parameters" if candidate is None else "l2 did not improve"
+    info.update(accepted=False, reason=reason, l2_after=l2_before, loglik_after=info["loglik_before"],
+                l2_candidate=l2_after)
+    return init_params, info

@@ -1,0 +1,369 @@
+"""Tests of the expert M-step (Sec. 5): objective, gradients, convex vs cvxpy, solvers, acceptance."""
+
+import numpy as np
+import pytest
+from scipy.stats import multivariate_normal
+
+from taskmp_drake import expert_mstep as em
+from taskmp_drake.expert_mstep import (
+    ExpertParams,
+    cholesky_objective_and_grad,
+    cholesky_to_params,
+    convex_mstep_cvxpy,
+    expert_objective,
+    natural_objective_and_grad,
+    params_to_cholesky,
+    solve_expert_mstep,
+    sufficient_statistics,
+)
+
+N_POINTS, DX, P, I, J = 200, 2, 4, 2, 2
+REG = 1e-3
+
+
+def make_data(seed=0, n=N_POINTS, p=P, n_i=I, n_j=J, noise=0.05):
+    rng = np.random.default_rng(seed)
+    X = rng.uniform(-1.0, 1.0, (n, DX))
+    W = np.tanh(2.0 * X @ rng.normal(size=(DX, p))) + noise * rng.normal(size=(n, p))
+    logits = rng.normal(size=(n, n_i, n_j)) + 3.0 * (X[:, :1, None] > 0)
+    gamma = np.exp(logits)
+    gamma /= gamma.sum(axis=(1, 2), keepdims=True)
+    return X, W, gamma
+
+
+def random_params(seed=1, p=P, n_i=I, n_j=J):
+    rng = np.random.default_rng(seed)
+    a = rng.normal(size=(n_i + n_j, p, p))
+    covs = a @ np.swapaxes(a, -1, -2) / p + 0.5 * np.eye(p)
+    return ExpertParams(
+        rng.normal(size=(n_i, p, DX + 1)), covs[:n_i], rng.normal(size=(n_j, p, DX + 1)), covs[n_i:]
+    )
+
+
+@pytest.fixture(scope="module")
+def data():
+    X, W, gamma = make_data()
+    return X, W, gamma, sufficient_statistics(X, W, gamma)
+
+
+@pytest.fixture(scope="module")
+def convex_solution(data):
+    X, W, gamma, stats = data
+    params, info = solve_expert_mstep(X, W, gamma, random_params(), solver="convex", reg=REG)
+    assert info["accepted"]
+    return params, info
+
+
+def direct_l2(params, X, W, gamma, reg=0.0):
+    """Per-point sum of gamma * log N with scipy, plus the regulariser -1/2 reg N_ij tr(P_ij)."""
+    betas, covs = params.pair_gaussians()
+    xb = np.column_stack([X, np.ones(len(X))])
+    total = 0.0
+    for i in range(params.n_experts1):
+        for j in range(params.n_experts2):
+            mean = xb @ betas[i, j].T
+            logp = multivariate_normal(mean=np.zeros(W.shape[1]), cov=covs[i, j]).logpdf(W - mean)
+            total += np.sum(gamma[:, i, j] * logp)
+            prec = np.linalg.inv(covs[i, j])
+            total -= 0.5 * reg * gamma[:, i, j].sum() * np.trace(prec)
+    return total
+
+
+# ---------------------------------------------------------------- objective and parametrisations
+
+
+@pytest.mark.parametrize("reg", [0.0, 0.3])
+def test_objective_from_stats_equals_direct_sum(data, reg):
+    X, W, gamma, stats = data
+    params = random_params()
+    assert expert_objective(params, stats, reg) == pytest.approx(direct_l2(params, X, W, gamma, reg), rel=1e-11)
+
+
+def test_pair_gaussian_is_normalised_product(data):
+    """N(w|mu1,S1) N(w|mu2,S2) / N(mu1|mu2,S1+S2) == N(w|mu_ij,S_ij) at random points."""
+    params = random_params()
+    betas, covs = params.pair_gaussians()
+    rng = np.random.default_rng(5)
+    xb = np.append(rng.normal(size=DX), 1.0)
+    w = rng.normal(size=P)
+    m1, m2 = params.betas1[1] @ xb, params.betas2[0] @ xb
+    s1, s2 = params.covs1[1], params.covs2[0]
+    lhs = (multivariate_normal(m1, s1).logpdf(w) + multivariate_normal(m2, s2).logpdf(w)
+           - multivariate_normal(m2, s1 + s2).logpdf(m1))
+    rhs = multivariate_normal(betas[1, 0] @ xb, covs[1, 0]).logpdf(w)
+    assert lhs == pytest.approx(rhs, rel=1e-10)
+
+
+def test_natural_and_cholesky_round_trips():
+    params = random_params()
+    back = ExpertParams.from_natural(*params.to_natural())
+    for full in (False, True):
+        theta, layout = params_to_cholesky(params, full=full)
+        chol = cholesky_to_params(theta, layout)
+        for a, b, c in zip(
+            (params.betas1, params.covs1, params.betas2, params.covs2),
+            (back.betas1, back.covs1, back.betas2, back.covs2),
+            (chol.betas1, chol.covs1, chol.betas2, chol.covs2),
+        ):
+            np.testing.assert_allclose(b, a, rtol=1e-10, atol=1e-12)
+            np.testing.assert_allclose(c, a, rtol=1e-10, atol=1e-12)
+        if full:
+            assert np.all(theta[layout.lower_indices()] == 0.0)
+
+
+def test_gauge_shift_leaves_objective_unchanged(data):
+    """Documented non-identifiability: (P1 + C, P2 - C, H1 + D, H2 - D) gives the same pairs."""
+    stats = data[3]
+    params = random_params()
+    p1, h1, p2, h2 = params.to_natural()
+    rng = np.random.default_rng(3)
+    c = 0.05 * np.eye(P)
+    d = rng.normal(size=(P, DX + 1))
+    shifted = ExpertParams.from_natural(p1 + c, h1 + d, p2 - c, h2 - d)
+    assert expert_objective(shifted, stats, REG) == pytest.approx(expert_objective(params, stats, REG), rel=1e-10)
+    assert not np.allclose(shifted.betas1, params.betas1)
+
+
+# ---------------------------------------------------------------- gradients vs finite differences
+
+
+def _central_fd(f, x, h):
+    grad = np.empty_like(x)
+    for k in range(len(x)):
+        e = np.zeros_like(x)
+        e[k] = h
+        grad[k] = (f(x + e) - f(x - e)) / (2 * h)
+    return grad
+
+
+@pytest.mark.parametrize("full", [False, True])
+@pytest.mark.parametrize("seed", [1, 2])
+def test_cholesky_gradient_matches_finite_differences(data, full, seed):
+    stats = data[3]
+    theta, layout = params_to_cholesky(random_params(seed), full=full)
+    theta = theta + 0.05 * np.random.default_rng(seed).normal(size=theta.shape)
+    _, grad = cholesky_objective_and_grad(theta, layout, stats, REG)
+    fd = _central_fd(lambda t: cholesky_objective_and_grad(t, layout, stats, REG)[0], theta, 1e-6)
+    assert np.linalg.norm(grad - fd) / np.linalg.norm(fd) < 1e-6
+
+
+def test_natural_gradient_matches_finite_differences(data):
+    stats = data[3]
+    nat = random_params(4).to_natural()
+    _, grads = natural_objective_and_grad(*nat, stats, reg=REG)
+    rng = np.random.default_rng(0)
+    for k in range(4):
+        direction = rng.normal(size=nat[k].shape)
+        if k in (0, 2):
+            direction = em._sym(direction)
+        h = 1e-6
+
+        def f(t):
+            moved = list(nat)
+            moved[k] = nat[k] + t * direction
+            return natural_objective_and_grad(*moved, stats, reg=REG, grad=False)[0]
+
+        fd = (f(h) - f(-h)) / (2 * h)
+        assert np.sum(grads[k] * direction) == pytest.approx(fd, rel=1e-6)
+
+
+# ---------------------------------------------------------------- convex solver
+
+
+def test_drake_convex_matches_cvxpy(data, convex_solution):
+    stats = data[3]
+    params, info = convex_solution
+    ref_params, ref_value = convex_mstep_cvxpy(stats, reg=REG)
+    assert info["l2_after"] == pytest.approx(ref_value, rel=1e-5)
+    # same pair densities (the factor split is not identified, the pairs are)
+    b_d, s_d = params.pair_gaussians()
+    b_c, s_c = ref_params.pair_gaussians()
+    np.testing.assert_allclose(b_d, b_c, atol=2e-3 * np.abs(b_c).max())
+    np.testing.assert_allclose(s_d, s_c, atol=2e-3 * np.abs(s_c).max())
+
+
+def test_convex_scs_backend_agrees(data, convex_solution):
+    X, W, gamma, stats = data
+    _, info = solve_expert_mstep(X, W, gamma, random_params(), solver="convex", reg=REG, backend="scs")
+    assert info["accepted"]
+    assert info["l2_after"] == pytest.approx(convex_solution[1]["l2_after"], rel=1e-4)
+
+
+def test_whitening_is_an_exact_change_of_coordinates(data):
+    """Whitened objective = raw objective + one constant; forward/backward are inverse maps."""
+    stats = data[3]
+    white = em._Whitening(stats, REG)
+    stats_w = white.stats(stats)
+    offsets = []
+    for seed in (1, 2, 3):
+        nat = random_params(seed).to_natural()
+        nat_w = white.forward(nat)
+        for a, b in zip(white.backward(nat_w), nat):
+            np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9)
+        raw = natural_objective_and_grad(*nat, stats, reg=REG, grad=False)[0]
+        whitened = natural_objective_and_grad(*nat_w, stats_w, reg=white.reg, grad=False)[0]
+        offsets.append(raw - whitened)
+    # the constant is N log|det M| (Jacobian of w -> M (w - B x_b))
+    n_tot = stats.n.sum()
+    assert offsets[0] == pytest.approx(n_tot * np.log(abs(np.linalg.det(white.m))), rel=1e-9)
+    np.testing.assert_allclose(offsets, offsets[0], rtol=1e-9)
+
+
+def test_convex_with_and_without_whitening_agree(data, convex_solution):
+    X, W, gamma, stats = data
+    _, info = solve_expert_mstep(X, W, gamma, random_params(), reg=REG, whiten=False, stats=stats)
+    assert info["l2_after"] == pytest.approx(convex_solution[1]["l2_after"], rel=1e-7)
+
+
+def test_convex_single_pair_equals_closed_form():
+    """I = J = 1: the pair is a weighted linear-Gaussian fit, Sigma = residual cov + reg I."""
+    X, W, gamma = make_data(seed=7, n_i=1, n_j=1)
+    reg = 0.01
+    params, info = solve_expert_mstep(X, W, gamma, random_params(2, n_i=1, n_j=1), reg=reg)
+    g = gamma[:, 0, 0]
+    xb = np.column_stack([X, np.ones(len(X))])
+    beta = np.linalg.solve((xb * g[:, None]).T @ xb, (xb * g[:, None]).T @ W).T
+    resid = W - xb @ beta.T
+    cov = (resid * g[:, None]).T @ resid / g.sum() + reg * np.eye(P)
+    b_pair, s_pair = params.pair_gaussians()
+    np.testing.assert_allclose(b_pair[0, 0], beta, atol=1e-5)
+    np.testing.assert_allclose(s_pair[0, 0], cov, rtol=1e-4, atol=1e-7)
+
+
+def test_regulariser_bounds_rank_deficient_data():
+    """W exactly affine in x (zero residual): the regularised optimum is finite, Sigma_ij >= reg I."""
+    rng = np.random.default_rng(11)
+    X = rng.uniform(-1, 1, (150, DX))
+    W = np.column_stack([X, X @ rng.normal(size=(DX, P - DX))]) + 0.3  # rank-deficient, deterministic
+    gamma = np.full((150, I, J), 1.0 / (I * J))
+    reg = 1e-4
+    params, info = solve_expert_mstep(X, W, gamma, random_params(), reg=reg)
+    assert info["accepted"] and np.isfinite(info["l2_after"])
+    _, covs = params.pair_gaussians()
+    # the optimum with zero residual is Sigma_ij = reg I for every pair (each pair fits exactly),
+    # with l2 = N (-p/2 log(2 pi reg) - p/2) in closed form
+    np.testing.assert_allclose(covs, np.broadcast_to(reg * np.eye(P), covs.shape), rtol=1e-3, atol=1e-3 * reg)
+    exact = 150 * (-0.5 * P * np.log(2 * np.pi * reg) - 0.5 * P)
+    assert info["l2_after"] == pytest.approx(exact, rel=1e-9)
+    assert all(np.all(np.isfinite(a)) for a in (params.betas1, params.covs1, params.betas2, params.covs2))
+
+
+# ---------------------------------------------------------------- cholesky-form solvers
+
+
+def test_cholesky_never_above_convex_and_reaches_it_from_good_start(data, convex_solution):
+    X, W, gamma, stats = data
+    best = convex_solution[1]["l2_after"]
+    opt = convex_solution[0]
+    rng = np.random.default_rng(9)
+    start = ExpertParams(
+        opt.betas1 + 0.01 * rng.normal(size=opt.betas1.shape), opt.covs1 * 1.05,
+        opt.betas2 + 0.01 * rng.normal(size=opt.betas2.shape), opt.covs2 * 0.95,
+    )
+    for solver in ("cholesky", "lbfgs"):
+        _, info = solve_expert_mstep(X, W, gamma, start, solver=solver, reg=REG, stats=stats)
+        assert info["accepted"]
+        assert info["l2_after"] <= best + 1e-6 * abs(best)
+        assert info["l2_after"] == pytest.approx(best, rel=1e-4), solver
+        assert len(info["l2_trace"]) > 0
+
+
+def test_cholesky_from_random_start_stays_below_convex(data, convex_solution):
+    X, W, gamma, stats = data
+    best = convex_solution[1]["l2_after"]
+    for solver, opts in (("cholesky", {"max_iter": 300}), ("lbfgs", {"max_iter": 500}),
+                         ("lbfgs-fd", {"maxfun": 2000})):
+        _, info = solve_expert_mstep(X, W, gamma, random_params(3), solver=solver, reg=REG, stats=stats, **opts)
+        assert info["l2_after"] <= best + 1e-6 * abs(best)
+        assert info["l2_after"] >= info["l2_before"]
+
+
+def test_ipopt_fallback_solver_improves(data):
+    X, W, gamma, stats = data
+    start = random_params(2)
+    _, info = solve_expert_mstep(X, W, gamma, start, solver="cholesky", nlp="ipopt", max_iter=50, reg=REG)
+    assert info["accepted"] and info["l2_after"] > info["l2_before"]
+
+
+# ---------------------------------------------------------------- step acceptance and bad input
+
+
+def test_no_step_from_the_optimum_keeps_old_params(data, convex_solution):
+    X, W, gamma, stats = data
+    opt = convex_solution[0]
+    new, info = solve_expert_mstep(X, W, gamma, opt, solver="lbfgs", reg=REG, max_iter=3)
+    if not info["accepted"]:
+        assert new is opt
+    assert info["l2_after"] >= info["l2_before"]
+
+
+def test_bad_solver_result_keeps_old_params(data, monkeypatch):
+    X, W, gamma, stats = data
+    start = random_params()
+    worse = random_params(8).to_natural()
+
+    def worse_solution(*args, **kwargs):
+        return worse, "fake: solved", {"backend": "fake"}
+
+    monkeypatch.setattr(em, "_solve_convex_drake", worse_solution)
+    new, info = solve_expert_mstep(X, W, gamma, start, reg=REG, regauge=False, whiten=False)
+    assert expert_objective(ExpertParams.from_natural(*worse), stats, REG) < info["l2_before"]
+    assert new is start and not info["accepted"] and info["reason"] == "l2 did not improve"
+
+    def failed(*args, **kwargs):
+        return None, "fake: kSolverSpecificError", {"backend": "fake"}
+
+    monkeypatch.setattr(em, "_solve_convex_drake", failed)
+    new, info = solve_expert_mstep(X, W, gamma, start, reg=REG)
+    assert new is start and not info["accepted"] and "failed" in info["reason"]
+
+    def nan_solution(*args, **kwargs):
+        nat = [np.array(a) for a in start.to_natural()]
+        nat[1][0, 0, 0] = np.nan
+        return tuple(nat), "fake: solved", {"backend": "fake"}
+
+    monkeypatch.setattr(em, "_solve_convex_drake", nan_solution)
+    new, info = solve_expert_mstep(X, W, gamma, start, reg=REG, regauge=False, whiten=False)
+    assert new is start and not info["accepted"]
+    assert info["l2_after"] == info["l2_before"]
+
+
+def test_bad_inputs(data):
+    X, W, gamma, stats = data
+    params = random_params()
+    bad_x = X.copy()
+    bad_x[3, 1] = np.nan
+    with pytest.raises(ValueError, match="NaN or inf"):
+        solve_expert_mstep(bad_x, W, gamma, params)
+    with pytest.raises(ValueError, match=">= 0"):
+        solve_expert_mstep(X, W, -gamma, params)
+    with pytest.raises(ValueError, match="same number of rows"):
+        solve_expert_mstep(X[:-1], W, gamma, params)
+    with pytest.raises(ValueError, match="solver must be one of"):
+        solve_expert_mstep(X, W, gamma, params, solver="newton")
+    with pytest.raises(ValueError, match="unknown option"):
+        solve_expert_mstep(X, W, gamma, params, solver="convex", max_iter=3)
+    with pytest.raises(ValueError, match="reg"):
+        solve_expert_mstep(X, W, gamma, params, reg=-1.0)
+    with pytest.raises(TypeError, match="ExpertParams"):
+        solve_expert_mstep(X, W, gamma, params.to_natural())
+    with pytest.raises(ValueError, match="stats have shape"):
+        solve_expert_mstep(X, W, gamma, random_params(p=P + 1))
+    not_pd = np.array(params.covs1)
+    not_pd[0] = -np.eye(P)
+    with pytest.raises(ValueError, match="positive definite"):
+        ExpertParams(params.betas1, not_pd, params.betas2, params.covs2)
+    asym = np.array(params.covs2)
+    asym[1, 0, 1] += 0.5
+    with pytest.raises(ValueError, match="symmetric"):
+        ExpertParams(params.betas1, params.covs1, params.betas2, asym)
+    with pytest.raises(ValueError, match="betas2"):
+        ExpertParams(params.betas1, params.covs1, params.betas2[:, :-1], params.covs2)
+
+
+def test_results_deterministic(data):
+    X, W, gamma, stats = data
+    a = solve_expert_mstep(X, W, gamma, random_params(), solver="lbfgs", reg=REG, max_iter=50)[0]
+    b = solve_expert_mstep(X, W, gamma, random_params(), solver="lbfgs", reg=REG, max_iter=50)[0]
+    np.testing.assert_array_equal(a.covs1, b.covs1)
+    np.testing.assert_array_equal(a.betas2, b.betas2)
