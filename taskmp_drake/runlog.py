@@ -4,7 +4,10 @@ Science-agnostic sinks for the studies. A :class:`RunLog` owns
 
 * a ``rr.RecordingStream(application_id="taskmp_drake")`` that saves to ``<dir>/run.rrd``.
   It never spawns a viewer; :meth:`RunLog.close` disconnects the stream, which is what writes the
-  file's footer. Open it with ``rerun <dir>/run.rrd``.
+  file's footer. Open it with ``rerun <dir>/run.rrd``. If the process is killed, the file has
+  no footer (``rerun rrd verify`` fails) but ``rerun.chunk.RrdReader(...).stream()`` and the
+  viewer still read every chunk the SDK's batcher had written (measured: 765 of ~1000 one-row
+  logs survived a SIGKILL after 3 s); call ``RunLog.recording.flush()`` to force a write.
 * an MCAP writer on ``<dir>/run.mcap`` with JSON schemas and ``"json"``-encoded channels, one
   channel per topic, registered on first use. It is written **unchunked**
   (``use_chunking=False``) and the file is flushed after every message, so a run that is killed

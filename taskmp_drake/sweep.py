@@ -1,0 +1,681 @@
+"""Sweeps: run a grid of independent, deterministic cells, resumably, on local processes or Dask.
+
+A *cell* is one point of a study grid (e.g. task x method x n_components x trial), given as a
+JSON-serialisable dict of parameters and identified by a stable key (sha256 of its canonical
+JSON). A cell function ``fn(params) -> list of dict`` computes the result rows of one cell; it
+must be deterministic under the cell's parameters (derive every seed from them), so that a
+resumed sweep gives exactly the table of an uninterrupted one.
+
+Where cells run (:func:`run_sweep`):
+
+* ``n_jobs=1``: in this process, in cell order (deterministic, easy to debug, ``fn`` may be any
+  callable);
+* default: local worker processes on all cores (``ProcessPoolExecutor`` with a ``forkserver``
+  context, ``spawn`` where that is missing); every worker pins BLAS to one thread
+  (:func:`taskmp_drake._threads.pin_blas_threads`) before its first cell. ``fn`` must be
+  importable by the workers: a module-level function of an importable module (not a lambda, a
+  closure or a function defined in a notebook), and a script that starts a sweep must guard it
+  with ``if __name__ == "__main__":``;
+* ``scheduler="tcp://host:8786"`` (a running Dask scheduler), ``scheduler="local"`` (a
+  ``distributed.LocalCluster`` with ``n_jobs`` single-threaded worker processes, started and
+  closed here) or a ``distributed.Client``: the same cells as Dask tasks. The scheduler is
+  contacted (``connect_timeout`` seconds) before any cell runs; an unreachable one raises
+  :class:`SchedulerUnreachableError`. Workers need ``taskmp_drake`` and ``fn``'s module.
+
+Resumable store (JSON lines): each finished cell is appended as it completes, as one line
+``{"v": 1, "key": ..., "params": {...}, "rows": [...]}``, flushed and ``fsync``-ed, by the
+parent process only. A line torn by a kill (no final newline) never counts as finished: it is
+ignored on read and cut off before the next append. Re-running the same sweep on the same store
+skips finished cells. Results are always returned in *cell order*, whatever the completion
+order. An advisory lock (``<store>.lock``) stops two sweeps from appending to one store at once.
+
+Example
+-------
+>>> cells = grid(task=["task1", "task2"], n_components=[2, 4], trial=range(5))   # doctest: +SKIP
+>>> rows = run_sweep(my_module.run_cell, cells, "logs/single/cells.jsonl")       # doctest: +SKIP
+>>> write_csv(rows, "logs/single/results.csv")                                    # doctest: +SKIP
+"""
+
+import csv
+import hashlib
+import itertools
+import json
+import math
+import numbers
+import os
+import pickle
+from collections.abc import Mapping
+from pathlib import Path
+
+from taskmp_drake._threads import pin_blas_threads
+
+# This module avoids importing numpy/scikit-learn at import time: worker processes import it
+# before their first cell, and scikit-learn alone takes ~2 s to import here.
+
+STORE_VERSION = 1
+
+
+class SweepError(RuntimeError):
+    """A cell function raised; the message names the cell. Finished cells stay in the store."""
+
+
+class SchedulerUnreachableError(ConnectionError):
+    """The Dask scheduler could not be reached (or had no workers) within the connect timeout."""
+
+
+# --------------------------------------------------------------------------------------------
+# Cells
+
+
+def _normalise(value, where):
+    """Plain JSON value (tuples -> lists, numpy scalars -> Python) or TypeError/ValueError."""
+    if isinstance(value, Mapping):
+        out = {}
+        for k, v in value.items():
+            if not isinstance(k, str):
+                raise TypeError(f"{where}: parameter names must be str, got {k!r}")
+            out[k] = _normalise(v, f"{where}.{k}")
+        return out
+    if isinstance(value, (list, tuple)):
+        return [_normalise(v, f"{where}[{i}]") for i, v in enumerate(value)]
+    if hasattr(value, "dtype") and hasattr(value, "item") and getattr(value, "ndim", 1) == 0:
+        value = value.item()  # numpy scalar
+    if value is None or isinstance(value, (bool, str)):
+        return value
+    if isinstance(value, numbers.Integral):
+        return int(value)
+    if isinstance(value, numbers.Real):
+        value = float(value)
+        if not math.isfinite(value):
+            raise ValueError(f"{where}: cell parameters must be finite, got {value}")
+        return value
+    raise TypeError(
+        f"{where}: cell parameters must be JSON values (None, bool, int, float, str, lists, "
+        f"dicts), got {type(value).__name__} {value!r}"
+    )
+
+
+def canonical_json(params):
+    """Canonical JSON text of a parameter dict: sorted keys, no spaces, ASCII."""
+    return json.dumps(params, sort_keys=True, separators=(",", ":"), ensure_ascii=True,
+                      allow_nan=False)
+
+
+def _sort_value(v):
+    if isinstance(v, bool):
+        return (0, int(v), "")
+    if isinstance(v, (int, float)):
+        return (0, v, "")
+    if isinstance(v, str):
+        return (1, 0, v)
+    if v is None:
+        return (2, 0, "")
+    return (3, 0, json.dumps(v, sort_keys=True))
+
+
+class Cell(Mapping):
+    """One sweep cell: an immutable, hashable mapping of JSON parameters with a stable key.
+
+    Parameters
+    ----------
+    params : mapping, optional
+        Parameter names (str) -> JSON values (None, bool, int, float, str, lists, dicts; tuples
+        and numpy scalars are converted). Keyword arguments are merged in.
+
+    Attributes
+    ----------
+    key : str
+        sha256 hex digest of the canonical JSON (:func:`canonical_json`); equal parameters give
+        equal keys in every process and session. Note ``3`` and ``3.0`` are different values.
+    """
+
+    __slots__ = ("_params", "_json", "key")
+
+    def __init__(self, params=None, **kwargs):
+        if params is None:
+            params = {}
+        if not isinstance(params, Mapping):
+            raise TypeError(f"a cell must be a mapping of parameters, got {type(params).__name__}")
+        merged = dict(params)
+        merged.update(kwargs)
+        if not merged:
+            raise ValueError("a cell needs at least one parameter")
+        self._params = _normalise(merged, "cell")
+        self._json = canonical_json(self._params)
+        self.key = hashlib.sha256(self._json.encode("ascii")).hexdigest()
+
+    @property
+    def params(self):
+        """A fresh plain-dict copy of the parameters (safe to mutate)."""
+        return json.loads(self._json)
+
+    def to_json(self):
+        return self._json
+
+    def sort_key(self):
+        """Deterministic order for cells (numbers compare as numbers)."""
+        return tuple((k, _sort_value(self._params[k])) for k in sorted(self._params))
+
+    def __getitem__(self, name):
+        return self._params[name]
+
+    def __iter__(self):
+        return iter(self._params)
+
+    def __len__(self):
+        return len(self._params)
+
+    def __hash__(self):
+        return hash(self.key)
+
+    def __eq__(self, other):
+        if isinstance(other, Cell):
+            return self.key == other.key
+        return Mapping.__eq__(self, other)
+
+    def __repr__(self):
+        return f"Cell({self._json})"
+
+    def __reduce__(self):
+        return (Cell, (self._params,))
+
+
+def grid(**axes):
+    """All combinations of the given axes as cells, in ``itertools.product`` order.
+
+    Each axis is a list, tuple, range or 1-D array of values; any other value (e.g. a string)
+    is a single fixed value. ``grid(task="task1", n_components=[2, 3], trial=range(2))`` gives
+    4 cells, the last axis varying fastest.
+    """
+    if not axes:
+        raise ValueError("grid needs at least one axis, e.g. grid(trial=range(5))")
+    names, values = [], []
+    for name, axis in axes.items():
+        if isinstance(axis, (list, tuple, range)) or (hasattr(axis, "ndim") and axis.ndim == 1):
+            axis = list(axis)
+            if not axis:
+                raise ValueError(f"grid axis {name!r} is empty")
+        else:
+            axis = [axis]
+        names.append(name)
+        values.append(axis)
+    return [Cell(dict(zip(names, combo))) for combo in itertools.product(*values)]
+
+
+def _as_cells(cells):
+    if isinstance(cells, (Mapping, str, bytes)) or not hasattr(cells, "__iter__"):
+        raise TypeError(f"cells must be a list of Cell or dict, got {type(cells).__name__}")
+    out = [c if isinstance(c, Cell) else Cell(c) for c in cells]
+    if not out:
+        raise ValueError("cells is empty: a sweep needs at least one cell")
+    seen = {}
+    for i, c in enumerate(out):
+        if c.key in seen:
+            raise ValueError(f"duplicate cells: #{seen[c.key]} and #{i} are both {c!r}")
+        seen[c.key] = i
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# Store
+
+
+def _parse_store(data):
+    """(records by key in file order, byte length of the complete part, number of torn bytes)."""
+    records = {}
+    end = data.rfind(b"\n") + 1  # everything after the last newline is a torn line
+    for lineno, line in enumerate(data[:end].split(b"\n")[:-1], start=1):
+        if not line.strip():
+            continue
+        try:
+            rec = json.loads(line)
+            key, params, rows = rec["key"], rec["params"], rec["rows"]
+        except (ValueError, KeyError, TypeError) as exc:
+            raise ValueError(f"sweep store line {lineno} is corrupt ({exc}); it is not a torn "
+                             "last line, so the file was changed by something else") from None
+        if rec.get("v") != STORE_VERSION:
+            raise ValueError(f"sweep store line {lineno} has format version {rec.get('v')!r}, "
+                             f"expected {STORE_VERSION}")
+        if Cell(params).key != key:
+            raise ValueError(f"sweep store line {lineno}: key does not match its params")
+        records.setdefault(key, {"key": key, "params": params, "rows": rows})
+    return records, end, len(data) - end
+
+
+def read_store(store_path):
+    """Finished cells of a store: ``{key: {"key", "params", "rows"}}`` in file order.
+
+    A missing file is an empty store; a torn last line is ignored.
+    """
+    path = Path(store_path)
+    if not path.exists():
+        return {}
+    return _parse_store(path.read_bytes())[0]
+
+
+def _merge_rows(params, rows):
+    out = []
+    for row in rows:
+        merged = dict(params)
+        merged.update(row)
+        out.append(merged)
+    return out
+
+
+def load_results(store_path, cells=None, missing="error"):
+    """Result rows of a store, each merged with its cell's parameters, in cell order.
+
+    Parameters
+    ----------
+    store_path : str or Path
+    cells : list of Cell or dict, optional
+        Order (and selection) of cells; default every finished cell, ordered by
+        :meth:`Cell.sort_key` (so the order never depends on completion order).
+    missing : {"error", "skip"}
+        What to do with cells of ``cells`` that are not finished.
+
+    Returns
+    -------
+    rows : list of dict
+        For each cell, its rows as ``{**params, **row}`` (a row's own fields win).
+    """
+    if missing not in ("error", "skip"):
+        raise ValueError(f"missing must be 'error' or 'skip', got {missing!r}")
+    records = read_store(store_path)
+    if cells is None:
+        order = sorted((Cell(r["params"]) for r in records.values()), key=Cell.sort_key)
+    else:
+        order = _as_cells(cells)
+        absent = [c for c in order if c.key not in records]
+        if absent and missing == "error":
+            raise ValueError(f"{len(absent)} of {len(order)} cells are not finished in "
+                             f"{str(store_path)!r}, e.g. {absent[0]!r}")
+        order = [c for c in order if c.key in records]
+    rows = []
+    for c in order:
+        rows.extend(_merge_rows(records[c.key]["params"], records[c.key]["rows"]))
+    return rows
+
+
+def write_csv(rows, path):
+    """Write rows (dicts) as CSV; columns are all keys in first-seen order.
+
+    Lists and dicts are written as JSON text, ``None`` as an empty field.
+    """
+    if not isinstance(rows, (list, tuple)) or not all(isinstance(r, Mapping) for r in rows):
+        raise TypeError("rows must be a list of dicts")
+    columns = list(dict.fromkeys(k for r in rows for k in r))
+    with open(path, "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(columns)
+        for r in rows:
+            out = []
+            for c in columns:
+                v = r.get(c)
+                if v is None:
+                    out.append("")
+                elif isinstance(v, (list, tuple, dict)):
+                    out.append(json.dumps(v))
+                else:
+                    out.append(v)
+            writer.writerow(out)
+    return Path(path)
+
+
+class _Store:
+    """Appends finished cells to the JSON-lines file under an exclusive advisory lock."""
+
+    def __init__(self, path):
+        import fcntl
+
+        self.path = Path(path)
+        parent = self.path.parent
+        try:
+            parent.mkdir(parents=True, exist_ok=True)
+            self._lock = open(str(self.path) + ".lock", "a")
+        except OSError as exc:
+            raise ValueError(f"cannot write the sweep store {str(self.path)!r}: {exc}") from None
+        try:
+            fcntl.flock(self._lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            self._lock.close()
+            raise ValueError(f"another sweep is writing {str(self.path)!r} (its lock file is "
+                             "held); wait for it or use another store") from None
+        try:
+            data = self.path.read_bytes() if self.path.exists() else b""
+            self.records, end, torn = _parse_store(data)
+            self._file = open(self.path, "ab")
+            if torn:  # cut the torn line off so the next record starts on a fresh line
+                self._file.truncate(end)
+                self._file.seek(end)
+        except BaseException:
+            self.close()
+            raise
+
+    def append(self, cell, rows):
+        rec = {"v": STORE_VERSION, "key": cell.key, "params": cell.params, "rows": rows}
+        line = (json.dumps(rec, separators=(",", ":"), allow_nan=False) + "\n").encode()
+        self._file.write(line)
+        self._file.flush()
+        os.fsync(self._file.fileno())
+        self.records[cell.key] = rec
+
+    def close(self):
+        f = getattr(self, "_file", None)
+        if f is not None:
+            f.close()
+        self._lock.close()
+
+
+def _row_value(value, where):
+    """JSON value of a result field: arrays -> lists, numpy scalars -> Python, NaN/inf -> None."""
+    if isinstance(value, Mapping):
+        return {str(k): _row_value(v, where) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_row_value(v, where) for v in value]
+    if hasattr(value, "tolist") and hasattr(value, "dtype"):  # numpy array or scalar
+        return _row_value(value.tolist(), where)
+    if value is None or isinstance(value, (bool, str)):
+        return value
+    if isinstance(value, numbers.Integral):
+        return int(value)
+    if isinstance(value, numbers.Real):
+        value = float(value)
+        return value if math.isfinite(value) else None
+    raise TypeError(f"{where}: result values must be JSON values, got {type(value).__name__} "
+                    f"{value!r:.60}")
+
+
+def _check_rows(rows, cell):
+    if not isinstance(rows, (list, tuple)) or not all(isinstance(r, Mapping) for r in rows):
+        raise TypeError(f"cell function must return a list of dicts, got "
+                        f"{type(rows).__name__} for {cell!r}")
+    return [_row_value(dict(r), f"rows of {cell!r}") for r in rows]
+
+
+# --------------------------------------------------------------------------------------------
+# Running
+
+
+_PINNED = False
+
+
+def _run_cell(fn, params):
+    """Worker entry point: pin BLAS threads once per process, then run the cell."""
+    global _PINNED
+    if not _PINNED:
+        pin_blas_threads()
+        _PINNED = True
+    return fn(params)
+
+
+def _worker_init():
+    global _PINNED
+    pin_blas_threads()
+    _PINNED = True
+
+
+def _connect(scheduler, n_jobs, connect_timeout):
+    """(client, cleanup callables) for a scheduler spec; errors before any work starts."""
+    try:
+        from distributed import Client, LocalCluster
+    except ImportError:  # pragma: no cover - distributed is installed here
+        raise ImportError("running on Dask needs the 'distributed' package: "
+                          "pip install 'taskmp_drake[distributed]'") from None
+    if isinstance(scheduler, Client):
+        return scheduler, []
+    if not isinstance(scheduler, str):
+        raise TypeError("scheduler must be None, 'local', an address like 'tcp://host:8786' or a "
+                        f"distributed.Client, got {type(scheduler).__name__}")
+    if scheduler == "local":
+        cluster = LocalCluster(n_workers=n_jobs, threads_per_worker=1, processes=True,
+                               dashboard_address=None)
+        client = Client(cluster)
+        return client, [client.close, cluster.close]
+    if "://" not in scheduler:
+        raise ValueError(f"scheduler address must look like 'tcp://host:8786' (or be 'local'), "
+                         f"got {scheduler!r}")
+    try:
+        client = Client(scheduler, timeout=connect_timeout)
+    except Exception as exc:  # OSError/TimeoutError, or garbage from a non-Dask server
+        raise SchedulerUnreachableError(
+            f"cannot reach the Dask scheduler at {scheduler!r} within {connect_timeout:g} s "
+            f"({type(exc).__name__}: {exc}); start one with `dask scheduler` and `dask worker "
+            f"{scheduler}`, or run without --scheduler for local processes"
+        ) from None
+    try:
+        client.wait_for_workers(1, timeout=connect_timeout)
+    except Exception:
+        client.close()
+        raise SchedulerUnreachableError(
+            f"the Dask scheduler at {scheduler!r} has no workers (waited {connect_timeout:g} s)"
+        ) from None
+    return client, [client.close]
+
+
+def _fail(cell, exc):
+    return SweepError(f"cell {cell.to_json()} failed: {type(exc).__name__}: {exc}")
+
+
+def run_sweep(fn, cells, store_path, n_jobs=None, scheduler=None, progress=True,
+              connect_timeout=5.0):
+    """Run every unfinished cell of a sweep and return all result rows in cell order.
+
+    Parameters
+    ----------
+    fn : callable
+        ``fn(params: dict) -> list of dict``; deterministic under ``params``. For processes and
+        Dask it must be picklable by reference (module-level in an importable module).
+    cells : list of Cell or dict
+        Non-empty, without duplicates (see :func:`grid`).
+    store_path : str or Path
+        JSON-lines store of finished cells (created if missing; reused to resume).
+    n_jobs : int, optional
+        Local worker processes (default: all cores, ``os.cpu_count()``; ``-1`` means the same);
+        ``1`` runs in this process. With ``scheduler="local"`` the number of Dask workers; with
+        a scheduler address or Client it is ignored.
+    scheduler : None, "local", str address or distributed.Client
+        Run on Dask instead of local processes (see module docstring).
+    progress : bool
+        Show a tqdm progress bar (stderr) over all cells, starting at the finished count.
+    connect_timeout : float
+        Seconds to wait for a Dask scheduler (and its first worker) before failing.
+
+    Returns
+    -------
+    rows : list of dict
+        ``load_results(store_path, cells)``: per cell in the given order, its rows merged with
+        its parameters.
+
+    Raises
+    ------
+    SweepError
+        A cell function raised (message names the cell); cells finished before stay stored.
+    SchedulerUnreachableError
+        The scheduler did not answer within ``connect_timeout``; nothing has run.
+    """
+    if not callable(fn):
+        raise TypeError(f"fn must be callable (params -> list of dicts), got {type(fn).__name__}")
+    cells = _as_cells(cells)
+    if n_jobs is None or (isinstance(n_jobs, int) and n_jobs == -1):
+        n_jobs = os.cpu_count() or 1
+    if isinstance(n_jobs, bool) or not isinstance(n_jobs, numbers.Integral):
+        raise TypeError(f"n_jobs must be an integer or None, got {type(n_jobs).__name__} {n_jobs!r}")
+    if n_jobs < 1:
+        raise ValueError(f"n_jobs must be >= 1 (or -1/None for all cores), got {n_jobs}")
+    n_jobs = int(n_jobs)
+    if not isinstance(progress, bool):
+        raise TypeError(f"progress must be a bool, got {type(progress).__name__}")
+    if scheduler is not None and not isinstance(scheduler, str):
+        from distributed import Client
+
+        if not isinstance(scheduler, Client):
+            raise TypeError("scheduler must be None, 'local', an address like 'tcp://host:8786' "
+                            f"or a distributed.Client, got {type(scheduler).__name__}")
+    if isinstance(scheduler, str) and scheduler != "local" and "://" not in scheduler:
+        raise ValueError(f"scheduler address must look like 'tcp://host:8786' (or be 'local'), "
+                         f"got {scheduler!r}")
+    if isinstance(store_path, (str, os.PathLike)):
+        store_path = Path(store_path)
+    else:
+        raise TypeError(f"store_path must be a str or path, got {type(store_path).__name__}")
+    if store_path.is_dir():
+        raise ValueError(f"store_path {str(store_path)!r} is a directory; give a file name")
+    remote = scheduler is not None or n_jobs > 1
+    if remote:
+        try:
+            pickle.dumps(fn)
+        except Exception as exc:
+            raise TypeError(
+                f"fn {fn!r} cannot be sent to worker processes ({exc}); use a module-level "
+                "function of an importable module, or n_jobs=1"
+            ) from None
+
+    from tqdm.auto import tqdm
+
+    store = _Store(store_path)
+    cleanup = []
+    try:
+        pending = [c for c in cells if c.key not in store.records]
+        client = None
+        if pending and scheduler is not None:  # fail fast, before any cell runs
+            client, cleanup = _connect(scheduler, n_jobs, connect_timeout)
+        bar = tqdm(total=len(cells), initial=len(cells) - len(pending), desc="sweep",
+                   unit="cell", disable=not progress, dynamic_ncols=True)
+        try:
+            if not pending:
+                pass
+            elif client is not None:
+                _run_dask(fn, pending, store, bar, client)
+            elif n_jobs == 1 or len(pending) == 1:
+                for cell in pending:
+                    try:
+                        rows = fn(cell.params)
+                    except Exception as exc:
+                        raise _fail(cell, exc) from exc
+                    store.append(cell, _check_rows(rows, cell))
+                    bar.update(1)
+            else:
+                _run_processes(fn, pending, store, bar, n_jobs)
+        finally:
+            bar.close()
+    finally:
+        for close in cleanup:
+            close()
+        store.close()
+    return load_results(store_path, cells)
+
+
+def _mp_context(fn):
+    """forkserver context preloading this module and fn's module (imported once, then forked)."""
+    import importlib.util
+    import multiprocessing as mp
+
+    if "forkserver" not in mp.get_all_start_methods():
+        return mp.get_context("spawn")
+    ctx = mp.get_context("forkserver")
+    preload = ["__main__", __name__]
+    module = getattr(fn, "__module__", None)
+    if module and module != "__main__":
+        try:
+            if importlib.util.find_spec(module) is not None:
+                preload.append(module)
+        except (ImportError, ValueError):
+            pass
+    # Takes effect when the fork server starts (first pool of this process); a failed preload
+    # is skipped by multiprocessing, so workers then import on demand.
+    ctx.set_forkserver_preload(preload)
+    return ctx
+
+
+def _run_processes(fn, pending, store, bar, n_jobs):
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+    workers = min(n_jobs, len(pending))
+    with ProcessPoolExecutor(max_workers=workers, mp_context=_mp_context(fn),
+                             initializer=_worker_init) as pool:
+        futures = {pool.submit(_run_cell, fn, cell.params): cell for cell in pending}
+        try:
+            remaining = set(futures)
+            while remaining:
+                done, remaining = wait(remaining, return_when=FIRST_COMPLETED)
+                for fut in done:
+                    cell = futures[fut]
+                    exc = fut.exception()
+                    if exc is not None:
+                        raise _fail(cell, exc) from exc
+                    store.append(cell, _check_rows(fut.result(), cell))
+                    bar.update(1)
+        except BaseException:
+            for fut in futures:
+                fut.cancel()
+            raise
+
+
+def _run_dask(fn, pending, store, bar, client):
+    from distributed import as_completed
+
+    futures = {}
+    try:
+        for cell in pending:
+            futures[client.submit(_run_cell, fn, cell.params, pure=False)] = cell
+        for fut in as_completed(list(futures)):
+            cell = futures[fut]
+            try:
+                rows = fut.result()
+            except Exception as exc:
+                raise _fail(cell, exc) from exc
+            store.append(cell, _check_rows(rows, cell))
+            bar.update(1)
+            fut.release()
+    finally:
+        for fut in futures:
+            if fut.status == "pending":
+                fut.cancel()
+
+
+# --------------------------------------------------------------------------------------------
+# Command-line glue and a demo cell
+
+
+def add_sweep_arguments(parser):
+    """Add ``--jobs``, ``--scheduler``, ``--connect-timeout`` and ``--no-progress`` to a parser."""
+    parser.add_argument("--jobs", "-j", type=int, default=None,
+                        help="local worker processes (default: all cores; 1 = in-process)")
+    parser.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                        help="run cells on a Dask scheduler, e.g. tcp://host:8786, or 'local' "
+                             "for a LocalCluster")
+    parser.add_argument("--connect-timeout", type=float, default=5.0, metavar="SECONDS",
+                        help="how long to wait for the Dask scheduler (default 5)")
+    parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    return parser
+
+
+def sweep_options(args):
+    """Keyword arguments for :func:`run_sweep` from parsed :func:`add_sweep_arguments` options."""
+    return {"n_jobs": args.jobs, "scheduler": args.scheduler, "progress": not args.no_progress,
+            "connect_timeout": args.connect_timeout}
+
+
+def demo_cell(params):
+    """A small deterministic cell function (for tests and examples).
+
+    Draws ``params.get("n", 200)`` normal samples with ``numpy.random.default_rng(params["seed"])``
+    (seed default 0), splits them in half and returns two rows ``{"split", "mean", "var"}``.
+    ``params["sleep"]`` (seconds) makes it slow; ``params["fail"]`` makes it raise ValueError.
+    """
+    import time
+
+    import numpy as np
+
+    if params.get("fail"):
+        raise ValueError(f"demo_cell asked to fail for {params}")
+    if params.get("sleep"):
+        time.sleep(float(params["sleep"]))
+    rng = np.random.default_rng(params.get("seed", 0))
+    x = rng.normal(loc=params.get("loc", 0.0), size=params.get("n", 200))
+    half = len(x) // 2
+    return [
+        {"split": "train", "mean": float(x[:half].mean()), "var": float(x[:half].var())},
+        {"split": "test", "mean": float(x[half:].mean()), "var": float(x[half:].var())},
+    ]
