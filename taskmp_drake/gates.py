@@ -1,0 +1,776 @@
+"""Gates: which expert (of a TaskMP) or which pair/tuple (of a ProductTaskMP) to use for a task x.
+
+Every gate has the same interface, so a study can loop over gates::
+
+    gate.fit(source, X, W=None, errors=None)   -> gate   (uses what it needs, says what is missing)
+    gate.log_pair_proba(X)                      -> (n, P) log probabilities (where available)
+    gate.pair_proba(X)                          -> (n, P)
+    gate.choose(X)                              -> (n,) int, the chosen expert/pair per point
+
+``source`` is an *expert source*: anything with ``n_experts`` (P), ``n_features`` (dx),
+``expert_means(X)`` (n, P, dw), ``expert_log_prob(X, W)`` (n, P) and ``log_gating_proba(X)``
+(n, P, its own gating). A :class:`~taskmp_drake.product.ProductTaskMP` is one (P = prod K_m pairs);
+a single fitted ``TaskMP`` becomes one through :func:`as_expert_source` (P = K experts), so every
+gate, the oracle and the error functions work on either. Gates call :func:`as_expert_source`
+themselves, so a TaskMP can be passed directly.
+
+``errors`` is the (n, P) matrix of per-point, per-expert test-cycle errors from
+:func:`pair_errors` (the best-pair oracle's raw material); gates that learn from best-pair labels
+(KNN, discriminative) need it on their training points.
+
+Gates
+-----
+* :class:`ProductOfGatingsGate` -- Eq. 42, the normalised product of the factors' own gatings (for
+  a single TaskMP: its own Gaussian gating). The thesis's failing baseline.
+* :class:`GaussianGate` -- a Gaussian gating re-learned over the P pairs by EM with the experts
+  fixed (Eq. 43-46).
+* :class:`KNNGate` -- scikit-learn ``KNeighborsClassifier`` over the best pair of every training
+  point (Sec. 6.2).
+* :class:`OracleGate` / :func:`best_pairs` -- evaluates every pair through the test cycle at the
+  query points and keeps the lowest error: an upper bound (Sec. 4.2).
+* :class:`DiscriminativeGate` -- beyond the thesis: a classifier on features of x trained on the
+  best-pair labels, optionally cost-sensitive, or a regressor of every pair's log error that picks
+  the predicted minimum (see its docstring for what was tried and what measured best).
+
+:func:`decision_surface` gives the chosen pair over a grid of (y_11, y_ee) as an integer image
+(Fig. 16).
+"""
+
+import numbers
+
+import numpy as np
+from scipy.linalg import solve_triangular
+from scipy.optimize import linear_sum_assignment
+from scipy.special import logsumexp
+
+from taskmp_drake._checks import as_float_array, check_int, check_positive, check_random_state
+from taskmp_drake._checks import cholesky as _cholesky
+
+__all__ = [
+    "TaskMPExperts",
+    "as_expert_source",
+    "pair_errors",
+    "best_pairs",
+    "chosen_errors",
+    "ProductOfGatingsGate",
+    "GaussianGate",
+    "KNNGate",
+    "OracleGate",
+    "DiscriminativeGate",
+    "decision_surface",
+]
+
+_LOG_2PI = np.log(2.0 * np.pi)
+_CHUNK_ELEMENTS = 4_000_000
+CRITERIA = ("constraint", "task")
+
+
+# ============================================================================ expert sources
+class TaskMPExperts:
+    """A single fitted TaskMP seen as an expert source (its K experts are the "pairs").
+
+    Parameters
+    ----------
+    taskmp : fitted TaskMP
+        Needs ``betas_`` (K, dw, dx + 1), ``expert_covariances_`` (K, dw, dw),
+        ``expert_means(X)`` and ``log_gating_proba(X)``.
+
+    Attributes
+    ----------
+    n_experts : int
+        K.
+    n_features : int
+        dx.
+    n_weights : int
+        dw.
+    """
+
+    def __init__(self, taskmp):
+        from taskmp_drake.product import factor_arrays
+
+        betas, covs = factor_arrays(taskmp, "taskmp")
+        self.taskmp = taskmp
+        self.n_experts, self.n_weights, dxb = betas.shape
+        self.n_features = dxb - 1
+        self._betas = betas
+        L = _cholesky("taskmp.expert_covariances_", covs)  # (K, dw, dw)
+        self._chol = L
+        self._half_logdet = np.sum(np.log(np.diagonal(L, axis1=1, axis2=2)), axis=1)  # (K,)
+
+    def _check_X(self, X):
+        X = as_float_array("X", X, ndim=2)
+        if X.shape[1] != self.n_features:
+            raise ValueError(f"X must have shape (n, {self.n_features}), got {X.shape}")
+        return X
+
+    def expert_means(self, X):
+        """Every expert's mean, (n, K, dw) for X (n, dx)."""
+        X = self._check_X(X)
+        Xb = np.hstack([X, np.ones((X.shape[0], 1))])
+        # einsum: (K, dw, dx+1) x (n, dx+1) -> (n, K, dw)
+        return np.einsum("kdi,ni->nkd", self._betas, Xb)
+
+    def pair_means(self, X, pairs):
+        """Mean of one chosen expert per point, (n, dw)."""
+        X = self._check_X(X)
+        pairs = np.asarray(pairs)
+        if pairs.shape != (X.shape[0],) or not np.issubdtype(pairs.dtype, np.integer):
+            raise ValueError(f"pairs must be an integer array of shape ({X.shape[0]},), got {pairs.shape}")
+        Xb = np.hstack([X, np.ones((X.shape[0], 1))])
+        # einsum: (n, dw, dx+1) x (n, dx+1) -> (n, dw)
+        return np.einsum("ndi,ni->nd", self._betas[pairs], Xb)
+
+    def expert_log_prob(self, X, W):
+        """log N(w_n | beta_k x_bn, Sigma_k), (n, K) for X (n, dx), W (n, dw)."""
+        X = self._check_X(X)
+        W = as_float_array("W", W, ndim=2)
+        if W.shape != (X.shape[0], self.n_weights):
+            raise ValueError(f"W must have shape ({X.shape[0]}, {self.n_weights}), got {W.shape}")
+        means = self.expert_means(X)  # (n, K, dw)
+        diff = np.transpose(W[:, None, :] - means, (1, 2, 0))  # (K, dw, n)
+        z = solve_triangular(self._chol, diff, lower=True)  # (K, dw, n)
+        maha = np.einsum("kdn,kdn->nk", z, z)
+        return -0.5 * (maha + self.n_weights * _LOG_2PI) - self._half_logdet[None, :]
+
+    def log_gating_proba(self, X):
+        """The TaskMP's own gating log p(k|x), (n, K)."""
+        return np.asarray(self.taskmp.log_gating_proba(self._check_X(X)), dtype=float)
+
+    def __repr__(self):
+        return f"TaskMPExperts(K={self.n_experts}, dx={self.n_features}, dw={self.n_weights})"
+
+
+_SOURCE_API = ("n_experts", "n_features", "expert_means", "expert_log_prob", "log_gating_proba")
+
+
+def as_expert_source(obj):
+    """Return ``obj`` if it is an expert source, wrap a fitted TaskMP, else raise TypeError."""
+    if all(hasattr(obj, a) for a in _SOURCE_API):
+        return obj
+    if hasattr(obj, "betas_") or hasattr(obj, "n_components"):
+        return TaskMPExperts(obj)
+    raise TypeError(
+        f"expected an expert source (ProductTaskMP, TaskMPExperts) or a fitted TaskMP, got "
+        f"{type(obj).__name__}; an expert source needs {', '.join(_SOURCE_API)}"
+    )
+
+
+def _check_source_X(source, X, name="X"):
+    X = as_float_array(name, X, ndim=2)
+    if X.shape[1] != source.n_features:
+        raise ValueError(f"{name} must have shape (n, {source.n_features}), got {X.shape}")
+    return X
+
+
+# ============================================================================ test-cycle errors
+def pair_errors(source, X, task=None, basis=None, criterion="constraint", error_fn=None):
+    """Test-cycle error of every expert/pair at every point (the best-pair oracle's table).
+
+    The mean w of every pair at every point goes through the test cycle in one batched call
+    (``evaluation.task_errors`` / ``evaluation.constraint_errors`` with W of shape (n, P, dw)):
+    w -> q(t_v) -> forward kinematics -> squared errors, averaged over the error dimensions.
+
+    Parameters
+    ----------
+    source : expert source or fitted TaskMP
+    X : array_like, shape (n, dx)
+    task, basis : task and ProMP basis of the demonstrations
+        Needed unless ``error_fn`` is given.
+    criterion : {"constraint", "task"}
+        "constraint": the whole via constraint (Task1: both heights *and* the distances of both
+        points from the line x = x_c); "task": the task variable only, as in the thesis.
+    error_fn : callable, optional
+        ``error_fn(W_pred (n, P, dw), X (n, dx))`` -> (n, P) or (n, P, dim) squared errors;
+        replaces the task/basis evaluation (synthetic problems, tests).
+
+    Returns
+    -------
+    errors : ndarray, shape (n, P)
+        Mean squared error of each pair at each point.
+    """
+    source = as_expert_source(source)
+    X = _check_source_X(source, X)
+    if error_fn is None:
+        if criterion not in CRITERIA:
+            raise ValueError(f"criterion must be one of {CRITERIA}, got {criterion!r}")
+        if task is None or basis is None:
+            raise ValueError("pair_errors needs task and basis (or an error_fn)")
+        from taskmp_drake import evaluation
+
+        fn = evaluation.constraint_errors if criterion == "constraint" else evaluation.task_errors
+
+        def error_fn(Wp, Xc):
+            return fn(task, basis, Wp, Xc)
+
+    elif not callable(error_fn):
+        raise TypeError(f"error_fn must be callable, got {type(error_fn).__name__}")
+    n, P = X.shape[0], source.n_experts
+    out = np.empty((n, P))
+    step = max(1, _CHUNK_ELEMENTS // max(1, P * getattr(source, "n_weights", 64)))
+    for s in range(0, n, step):
+        sl = slice(s, min(n, s + step))
+        Wp = source.expert_means(X[sl])  # (c, P, dw)
+        E = np.asarray(error_fn(Wp, X[sl]), dtype=float)
+        if E.ndim == 3:
+            E = E.mean(axis=2)
+        if E.shape != (sl.stop - sl.start, P):
+            raise ValueError(f"error_fn must return shape (n, P) or (n, P, dim), got {E.shape}")
+        out[sl] = E
+    return out
+
+
+def best_pairs(source, task=None, basis=None, X=None, criterion="constraint", error_fn=None,
+               return_errors=False):
+    """Lowest-error pair of every point (Sec. 4.2): the oracle labels.
+
+    Parameters
+    ----------
+    source, task, basis, X, criterion, error_fn
+        As in :func:`pair_errors`.
+    return_errors : bool
+        Also return the (n, P) error table.
+
+    Returns
+    -------
+    labels : ndarray of int, shape (n,)
+        argmin over pairs (ties: the lowest index).
+    errors : ndarray, shape (n, P)
+        Only with ``return_errors``.
+    """
+    if X is None:
+        raise ValueError("best_pairs needs X, shape (n, dx)")
+    E = pair_errors(source, X, task=task, basis=basis, criterion=criterion, error_fn=error_fn)
+    labels = np.argmin(E, axis=1)
+    return (labels, E) if return_errors else labels
+
+
+def chosen_errors(errors, choice):
+    """Errors of a choice: ``errors[n, choice[n]]``.
+
+    Parameters
+    ----------
+    errors : array_like, shape (n, P)
+    choice : array_like of int, shape (n,)
+
+    Returns
+    -------
+    e : ndarray, shape (n,)
+    """
+    errors = as_float_array("errors", errors, ndim=2, allow_nonfinite=True)
+    choice = np.asarray(choice)
+    if choice.shape != (errors.shape[0],) or not np.issubdtype(choice.dtype, np.integer):
+        raise ValueError(f"choice must be an integer array of shape ({errors.shape[0]},), got {choice.shape}")
+    return errors[np.arange(errors.shape[0]), choice]
+
+
+# ============================================================================ gates
+class _Gate:
+    """Shared interface: subclasses implement ``_fit`` and ``log_pair_proba``."""
+
+    def fit(self, source, X=None, W=None, errors=None):
+        """Fit the gate for ``source`` (see the module docstring); returns self."""
+        self.source_ = as_expert_source(source)
+        self.n_experts_ = int(self.source_.n_experts)
+        self.n_features_in_ = int(self.source_.n_features)
+        if X is not None:
+            X = _check_source_X(self.source_, X)
+        if W is not None:
+            W = as_float_array("W", W, ndim=2)
+            if X is None or W.shape[0] != X.shape[0]:
+                raise ValueError("W needs X with the same number of rows")
+        if errors is not None:
+            errors = as_float_array("errors", errors, ndim=2, allow_nonfinite=True)
+            if X is None or errors.shape != (X.shape[0], self.n_experts_):
+                raise ValueError(
+                    f"errors must have shape (n, {self.n_experts_}) matching X, got {errors.shape}"
+                )
+        self._fit(X, W, errors)
+        self.fitted_ = True
+        return self
+
+    def _check_fitted(self):
+        if not getattr(self, "fitted_", False):
+            raise ValueError(f"this {type(self).__name__} is not fitted; call fit(source, X, ...) first")
+
+    def _check_X(self, X):
+        self._check_fitted()
+        X = as_float_array("X", X, ndim=2)
+        if X.shape[1] != self.n_features_in_:
+            raise ValueError(f"X must have shape (n, {self.n_features_in_}), got {X.shape}")
+        return X
+
+    def pair_proba(self, X):
+        """Probability of every pair, (n, P) for X (n, dx); rows sum to one."""
+        return np.exp(self.log_pair_proba(X))
+
+    def choose(self, X):
+        """Chosen pair per point, (n,) int (argmax of the pair probabilities; ties: lowest index)."""
+        return np.argmax(self.log_pair_proba(X), axis=1)
+
+    @staticmethod
+    def _need(what, value, name):
+        if value is None:
+            raise ValueError(f"{name}.fit needs {what}")
+
+
+class ProductOfGatingsGate(_Gate):
+    """Eq. 42: the normalised product of the factors' own gatings p_1(i|x_1) p_2(j|x_2) ...
+
+    For a single TaskMP this is the TaskMP's own Gaussian gating (Eq. 24). Needs nothing but the
+    source: ``fit(source)``.
+    """
+
+    def _fit(self, X, W, errors):
+        pass
+
+    def log_pair_proba(self, X):
+        X = self._check_X(X)
+        lg = np.asarray(self.source_.log_gating_proba(X), dtype=float)
+        return lg - logsumexp(lg, axis=1, keepdims=True)
+
+
+def _gauss_logpdf(X, means, chol):
+    """log N(x_n | mu_t, G_t), (n, P) for X (n, d), means (P, d), chol (P, d, d) lower."""
+    diff = np.transpose(X[None, :, :] - means[:, None, :], (0, 2, 1))  # (P, d, n)
+    z = solve_triangular(chol, diff, lower=True)  # (P, d, n)
+    maha = np.einsum("pdn,pdn->np", z, z)
+    half_logdet = np.sum(np.log(np.diagonal(chol, axis1=1, axis2=2)), axis=1)  # (P,)
+    return -0.5 * (maha + X.shape[1] * _LOG_2PI) - half_logdet[None, :]
+
+
+class GaussianGate(_Gate):
+    """Gaussian gating re-learned over the P pairs by EM with the experts fixed (Eq. 43-46).
+
+    p(t|x) ∝ pi_t N(x | mu_t, G_t). EM on the joint model
+    p(x, w) = sum_t pi_t N(x | mu_t, G_t) N(w | mu_t(x), Sigma_t), where the pair density is the
+    normalised product Gaussian (Eq. 44 in precision form, ``source.expert_log_prob``) and stays
+    fixed. E-step in log space (Eq. 43); M-step in closed form (Eq. 45-46) with a covariance
+    prior, exactly as ``TaskMP`` regularises its gate:
+
+        G_t = (S_t + c I) / N_t,   c = reg_covar * N / P,
+
+    the exact maximiser under a Wishart prior on the precision (d + 1 degrees of freedom, scale
+    c^-1 I), so a pair holding its fair share N/P of the points gets ``reg_covar`` on the diagonal.
+    The tracked objective (per sample),
+
+        L = (1/N) [ sum_n log sum_t pi_t N(x_n|t) N(w_n|t, x_n) - c/2 sum_t tr(G_t^-1) ],
+
+    therefore never decreases (``log_likelihood_history_``). A pair whose responsibility N_t drops
+    below 1e-6 points is switched off (pi_t = 0) and stays off.
+
+    Parameters
+    ----------
+    reg_covar : float >= 0, default 1e-6
+    tol : float >= 0, default 1e-6
+        Stop when L changes by less than ``tol``.
+    max_iter : int >= 0, default 200
+    init : {"uniform", "gating", "kmeans"}, default "uniform"
+        Initial responsibilities. "uniform": gamma_nt ∝ N(w_n | t, x_n), i.e. a uniform gate (the
+        pairs that explain each demo); "gating": ∝ the source's own gating (Eq. 42) times the pair
+        density; "kmeans": hard k-means clusters of the standardised x (P clusters), each matched to
+        one pair by a linear assignment maximising the summed pair log-density of its points.
+    random_state : None, int or RandomState
+        Seeds k-means only.
+
+    Attributes
+    ----------
+    weights_ : ndarray, shape (P,)
+    means_ : ndarray, shape (P, dx)
+    covariances_ : ndarray, shape (P, dx, dx)
+    log_likelihood_history_ : ndarray, shape (n_iter_ + 1,)
+        L after the initial M-step and after every EM iteration.
+    lower_bound_ : float
+    converged_ : bool
+    n_iter_ : int
+    covariance_prior_ : float
+        c.
+    """
+
+    def __init__(self, reg_covar=1e-6, tol=1e-6, max_iter=200, init="uniform", random_state=None):
+        self.reg_covar = reg_covar
+        self.tol = tol
+        self.max_iter = max_iter
+        self.init = init
+        self.random_state = random_state
+
+    def _fit(self, X, W, errors):
+        self._need("X (n, dx) and W (n, dw)", X if W is not None else None, "GaussianGate")
+        reg = check_positive("reg_covar", self.reg_covar, allow_zero=True)
+        tol = check_positive("tol", self.tol, allow_zero=True)
+        max_iter = check_int("max_iter", self.max_iter, minimum=0)
+        if self.init not in ("uniform", "gating", "kmeans"):
+            raise ValueError(f"init must be 'uniform', 'gating' or 'kmeans', got {self.init!r}")
+        N, d = X.shape
+        P = self.n_experts_
+        L_exp = np.asarray(self.source_.expert_log_prob(X, W), dtype=float)  # (N, P), fixed
+        if L_exp.shape != (N, P):
+            raise ValueError(f"source.expert_log_prob returned {L_exp.shape}, expected {(N, P)}")
+        c = reg * N / P
+        self.covariance_prior_ = c
+        resp = self._initial_resp(X, L_exp)
+        alive = np.ones(P, dtype=bool)
+        history = []
+        params = None
+        converged = False
+        n_iter = 0
+        for it in range(max_iter + 1):
+            params, alive = self._m_step(X, resp, c, alive, params)
+            obj, resp = self._e_step(X, L_exp, params, c, alive)
+            history.append(obj)
+            if it > 0:
+                n_iter = it
+                if abs(history[-1] - history[-2]) < tol:
+                    converged = True
+                    break
+        self.weights_, self.means_, self.covariances_, self._chol = params
+        self.alive_ = alive
+        self.log_likelihood_history_ = np.asarray(history)
+        self.lower_bound_ = float(history[-1])
+        self.converged_ = converged or max_iter == 0
+        self.n_iter_ = n_iter
+
+    def _initial_resp(self, X, L_exp):
+        N, P = L_exp.shape
+        if self.init == "uniform":
+            lj = L_exp
+        elif self.init == "gating":
+            lj = np.asarray(self.source_.log_gating_proba(X), dtype=float) + L_exp
+        else:
+            from sklearn.cluster import KMeans
+
+            if P > N:
+                raise ValueError(f"init='kmeans' needs at least P = {P} points, got {N}")
+            scale = X.std(axis=0)
+            Xs = (X - X.mean(axis=0)) / np.where(scale > 0, scale, 1.0)
+            seed = check_random_state(self.random_state).randint(np.iinfo(np.int32).max)
+            lab = KMeans(n_clusters=P, n_init=1, random_state=int(seed)).fit_predict(Xs)
+            onehot = np.zeros((N, P))
+            onehot[np.arange(N), lab] = 1.0
+            # score[c, t] = sum_{n in cluster c} log N(w_n | t, x_n); assign clusters to pairs
+            score = onehot.T @ L_exp
+            rows, cols = linear_sum_assignment(-score)
+            perm = np.empty(P, dtype=int)
+            perm[rows] = cols
+            resp = np.zeros((N, P))
+            resp[np.arange(N), perm[lab]] = 1.0
+            return resp
+        return np.exp(lj - logsumexp(lj, axis=1, keepdims=True))
+
+    @staticmethod
+    def _m_step(X, resp, c, alive, prev):
+        N, d = X.shape
+        Nt = resp.sum(axis=0)  # (P,)
+        alive = alive & (Nt >= 1e-6)
+        if not np.any(alive):
+            raise ValueError("every pair lost its responsibility; check the expert densities")
+        P = resp.shape[1]
+        weights = np.where(alive, Nt / N, 0.0)
+        safe = np.where(alive, Nt, 1.0)
+        means = (resp.T @ X) / safe[:, None]  # (P, d)
+        diff = X[None, :, :] - means[:, None, :]  # (P, N, d)
+        # einsum: (N, P) x (P, N, d) x (P, N, d) -> (P, d, d)
+        S = np.einsum("np,pni,pnj->pij", resp, diff, diff)
+        covs = (S + c * np.eye(d)[None]) / safe[:, None, None]
+        if prev is not None:  # dead pairs keep finite placeholder parameters
+            means[~alive] = prev[1][~alive]
+            covs[~alive] = prev[2][~alive]
+        else:
+            covs[~alive] = np.eye(d)
+        covs = 0.5 * (covs + np.swapaxes(covs, 1, 2))
+        chol = _cholesky("Gaussian gate covariance (raise reg_covar)", covs)
+        return (weights, means, covs, chol), alive
+
+    @staticmethod
+    def _e_step(X, L_exp, params, c, alive):
+        weights, means, covs, chol = params
+        with np.errstate(divide="ignore"):
+            log_w = np.log(weights)
+        lj = log_w[None, :] + _gauss_logpdf(X, means, chol) + L_exp  # (N, P)
+        ll = logsumexp(lj, axis=1)  # (N,)
+        resp = np.exp(lj - ll[:, None])
+        # tr(G_t^-1) = ||L_t^-1||_F^2
+        eye = np.broadcast_to(np.eye(X.shape[1]), chol.shape)
+        Linv = solve_triangular(chol, eye, lower=True)
+        tr = np.einsum("pij,pij->p", Linv, Linv)
+        obj = (ll.sum() - 0.5 * c * tr[alive].sum()) / X.shape[0]
+        return float(obj), resp
+
+    def log_pair_proba(self, X):
+        X = self._check_X(X)
+        with np.errstate(divide="ignore"):
+            lj = np.log(self.weights_)[None, :] + _gauss_logpdf(X, self.means_, self._chol)
+        return lj - logsumexp(lj, axis=1, keepdims=True)
+
+
+def _labels_from(errors, labels, P, name):
+    if labels is not None:
+        labels = np.asarray(labels)
+        if not np.issubdtype(labels.dtype, np.integer) or labels.ndim != 1:
+            raise ValueError(f"{name}: labels must be a 1-D integer array")
+        if labels.size and (labels.min() < 0 or labels.max() >= P):
+            raise ValueError(f"{name}: labels must lie in [0, {P})")
+        return labels
+    if errors is None:
+        raise ValueError(f"{name}.fit needs errors (n, P) from pair_errors (or labels)")
+    return np.argmin(errors, axis=1)
+
+
+def _full_log_proba(proba, classes, P):
+    out = np.zeros((proba.shape[0], P))
+    out[:, classes] = proba
+    with np.errstate(divide="ignore"):
+        return np.log(out)
+
+
+class KNNGate(_Gate):
+    """Nearest-neighbour gate over the best pair of every training point (Sec. 6.2).
+
+    ``fit(source, X, errors=E)`` with E from :func:`pair_errors` on the training points (labels =
+    argmin), or ``fit(source, X, labels=...)`` via :meth:`fit_labels`.
+
+    Parameters
+    ----------
+    n_neighbors : int, default 1
+    weights : {"uniform", "distance"}, default "uniform"
+    standardize : bool, default False
+        Scale the columns of x to unit variance first (Task1's two heights share units).
+    """
+
+    def __init__(self, n_neighbors=1, weights="uniform", standardize=False):
+        self.n_neighbors = n_neighbors
+        self.weights = weights
+        self.standardize = standardize
+
+    def fit_labels(self, source, X, labels):
+        """Fit on given pair labels (n,) instead of an error table; returns self."""
+        self._labels = labels
+        try:
+            return self.fit(source, X)
+        finally:
+            self._labels = None
+
+    def _fit(self, X, W, errors):
+        from sklearn.neighbors import KNeighborsClassifier
+        from sklearn.pipeline import make_pipeline
+        from sklearn.preprocessing import StandardScaler
+
+        self._need("X (n, dx)", X, "KNNGate")
+        labels = _labels_from(errors, getattr(self, "_labels", None), self.n_experts_, "KNNGate")
+        if labels.shape[0] != X.shape[0]:
+            raise ValueError(f"labels has {labels.shape[0]} rows but X has {X.shape[0]}")
+        k = check_int("n_neighbors", self.n_neighbors, minimum=1, maximum=X.shape[0])
+        knn = KNeighborsClassifier(n_neighbors=k, weights=self.weights)
+        self.model_ = make_pipeline(StandardScaler(), knn) if self.standardize else knn
+        self.model_.fit(X, labels)
+        self.labels_ = labels
+        self.classes_ = knn.classes_
+
+    def log_pair_proba(self, X):
+        X = self._check_X(X)
+        return _full_log_proba(self.model_.predict_proba(X), self.classes_, self.n_experts_)
+
+
+class OracleGate(_Gate):
+    """Best-pair oracle (Sec. 4.2): evaluates every pair at the query points, keeps the lowest error.
+
+    An upper bound on what any gate can reach with these experts. ``fit(source)`` only stores the
+    source; ``choose(X)`` runs the test cycle for all pairs of all points (batched).
+
+    Parameters
+    ----------
+    task, basis : the task and ProMP basis (unless ``error_fn``)
+    criterion : {"constraint", "task"}, default "constraint"
+    error_fn : callable, optional
+        As in :func:`pair_errors`.
+    """
+
+    def __init__(self, task=None, basis=None, criterion="constraint", error_fn=None):
+        self.task = task
+        self.basis = basis
+        self.criterion = criterion
+        self.error_fn = error_fn
+
+    def _fit(self, X, W, errors):
+        if self.error_fn is None:
+            if self.criterion not in CRITERIA:
+                raise ValueError(f"criterion must be one of {CRITERIA}, got {self.criterion!r}")
+            if self.task is None or self.basis is None:
+                raise ValueError("OracleGate needs task and basis (or an error_fn)")
+
+    def errors(self, X):
+        """(n, P) test-cycle errors at X (see :func:`pair_errors`)."""
+        X = self._check_X(X)
+        return pair_errors(self.source_, X, self.task, self.basis, self.criterion, self.error_fn)
+
+    def choose(self, X):
+        return np.argmin(self.errors(X), axis=1)
+
+    def log_pair_proba(self, X):
+        idx = self.choose(X)
+        out = np.full((idx.shape[0], self.n_experts_), -np.inf)
+        out[np.arange(idx.shape[0]), idx] = 0.0
+        return out
+
+
+class DiscriminativeGate(_Gate):
+    """Discriminative gate on features of x, trained from the training points' error table.
+
+    Methods (``method``):
+
+    * ``"classifier"`` -- multinomial logistic regression (scikit-learn ``LogisticRegression``)
+      on standardised polynomial features of x, trained on the best-pair labels. With
+      ``temperature`` set it is *cost-sensitive*: every point enters once per pair with sample
+      weight (e_min / e_t)^(1 / temperature) (normalised per point, weights < 1e-3 dropped),
+      i.e. soft labels exp(-(log e_t - log e_min) / temperature) on the log-error scale.
+    * ``"regression"`` -- regress every pair's log error on x (``KNeighborsRegressor`` with
+      distance weights, or kernel ridge on RBF features) and choose the predicted minimum;
+      probabilities are softmax(-predicted log error). Trains to minimise task error directly.
+
+    Parameters
+    ----------
+    method : {"classifier", "regression"}, default "regression"
+    degree : int, default 3
+        Polynomial degree of the classifier's features.
+    C : float, default 10.0
+        Inverse regularisation of the logistic regression.
+    temperature : float or None
+        Cost-sensitive soft labels for the classifier (None: hard best-pair labels).
+    regressor : {"knn", "rbf"}, default "knn"
+    n_neighbors : int, default 5
+        Neighbours of the KNN error regressor.
+    alpha : float, default 1e-3
+        Ridge of the RBF error regressor.
+    gamma : float or None
+        RBF width 1 / (2 l^2) on standardised x (None: 1 / dx).
+    random_state : None, int or RandomState
+    """
+
+    def __init__(self, method="regression", degree=3, C=10.0, temperature=None, regressor="knn",
+                 n_neighbors=5, alpha=1e-3, gamma=None, random_state=None):
+        self.method = method
+        self.degree = degree
+        self.C = C
+        self.temperature = temperature
+        self.regressor = regressor
+        self.n_neighbors = n_neighbors
+        self.alpha = alpha
+        self.gamma = gamma
+        self.random_state = random_state
+
+    def _fit(self, X, W, errors):
+        self._need("X (n, dx)", X, "DiscriminativeGate")
+        self._need("errors (n, P) from pair_errors on the training points", errors, "DiscriminativeGate")
+        if self.method == "classifier":
+            self._fit_classifier(X, errors)
+        elif self.method == "regression":
+            self._fit_regression(X, errors)
+        else:
+            raise ValueError(f"method must be 'classifier' or 'regression', got {self.method!r}")
+
+    def _fit_classifier(self, X, errors):
+        from sklearn.linear_model import LogisticRegression
+        from sklearn.pipeline import make_pipeline
+        from sklearn.preprocessing import PolynomialFeatures, StandardScaler
+
+        degree = check_int("degree", self.degree, minimum=1)
+        C = check_positive("C", self.C)
+        n, P = errors.shape
+        labels = np.argmin(errors, axis=1)
+        self.model_ = make_pipeline(
+            StandardScaler(), PolynomialFeatures(degree), StandardScaler(),
+            LogisticRegression(C=C, max_iter=2000),
+        )
+        if self.temperature is None:
+            if np.unique(labels).size == 1:
+                self._constant = int(labels[0])
+                return
+            self.model_.fit(X, labels)
+        else:
+            tau = check_positive("temperature", self.temperature)
+            logE = np.log(np.maximum(errors, 1e-300))
+            s = np.exp(-(logE - logE.min(axis=1, keepdims=True)) / tau)  # (n, P)
+            s /= s.sum(axis=1, keepdims=True)
+            rows, cols = np.nonzero(s >= 1e-3)
+            if np.unique(cols).size == 1:
+                self._constant = int(cols[0])
+                return
+            self.model_.fit(X[rows], cols, logisticregression__sample_weight=s[rows, cols])
+        self._constant = None
+
+    def _rbf_features(self, Xs):
+        # (n, m): exp(-gamma |x - c_m|^2) for centres c_m (the standardised training points)
+        d2 = np.sum((Xs[:, None, :] - self._centres[None, :, :]) ** 2, axis=2)
+        return np.exp(-self._gamma * d2)
+
+    def _fit_regression(self, X, errors):
+        self._mu, sd = X.mean(axis=0), X.std(axis=0)
+        self._sd = np.where(sd > 0, sd, 1.0)
+        Xs = (X - self._mu) / self._sd
+        Y = np.log(np.maximum(errors, 1e-300))  # (n, P)
+        if self.regressor == "knn":
+            from sklearn.neighbors import KNeighborsRegressor
+
+            k = check_int("n_neighbors", self.n_neighbors, minimum=1, maximum=X.shape[0])
+            self.model_ = KNeighborsRegressor(n_neighbors=k, weights="distance").fit(Xs, Y)
+        elif self.regressor == "rbf":
+            alpha = check_positive("alpha", self.alpha)
+            self._gamma = 1.0 / X.shape[1] if self.gamma is None else check_positive("gamma", self.gamma)
+            self._centres = Xs
+            Phi = self._rbf_features(Xs)  # (n, n)
+            self._ymean = Y.mean(axis=0)
+            L = _cholesky("RBF kernel matrix + alpha I", Phi + alpha * np.eye(Phi.shape[0]))
+            self._coef = solve_triangular(L.T, solve_triangular(L, Y - self._ymean, lower=True), lower=False)
+            self.model_ = None
+        else:
+            raise ValueError(f"regressor must be 'knn' or 'rbf', got {self.regressor!r}")
+
+    def predicted_log_errors(self, X):
+        """Predicted log error of every pair (method="regression"), (n, P)."""
+        X = self._check_X(X)
+        if self.method != "regression":
+            raise ValueError("predicted_log_errors needs method='regression'")
+        Xs = (X - self._mu) / self._sd
+        if self.regressor == "knn":
+            return self.model_.predict(Xs)
+        return self._rbf_features(Xs) @ self._coef + self._ymean
+
+    def log_pair_proba(self, X):
+        X = self._check_X(X)
+        if self.method == "regression":
+            s = -self.predicted_log_errors(X)
+            return s - logsumexp(s, axis=1, keepdims=True)
+        if self._constant is not None:
+            out = np.full((X.shape[0], self.n_experts_), -np.inf)
+            out[:, self._constant] = 0.0
+            return out
+        clf = self.model_[-1]
+        return _full_log_proba(self.model_.predict_proba(X), clf.classes_, self.n_experts_)
+
+
+# ============================================================================ decision surfaces
+def decision_surface(gate, grid_x, grid_y):
+    """Chosen pair of ``gate`` over a grid of the (2-D) task variable (Fig. 16).
+
+    Parameters
+    ----------
+    gate : fitted gate with ``choose(X)``
+    grid_x : array_like, shape (nx,)
+        Values of x[:, 0] (Task1: y_11).
+    grid_y : array_like, shape (ny,)
+        Values of x[:, 1] (Task1: y_ee).
+
+    Returns
+    -------
+    image : ndarray of int, shape (ny, nx)
+        ``image[r, c]`` is the pair chosen at x = (grid_x[c], grid_y[r]); row 0 is grid_y[0].
+    """
+    gx = as_float_array("grid_x", grid_x, ndim=1)
+    gy = as_float_array("grid_y", grid_y, ndim=1)
+    if gx.size == 0 or gy.size == 0:
+        raise ValueError("grid_x and grid_y must be non-empty")
+    nf = getattr(gate, "n_features_in_", 2)
+    if nf != 2:
+        raise ValueError(f"decision_surface needs a gate over a 2-D task variable, this one has dx = {nf}")
+    GX, GY = np.meshgrid(gx, gy)  # (ny, nx)
+    X = np.column_stack([GX.ravel(), GY.ravel()])
+    return np.asarray(gate.choose(X)).reshape(gy.size, gx.size).astype(np.intp)

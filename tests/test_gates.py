@@ -1,0 +1,260 @@
+"""Gates over products and single TaskMPs, on synthetic problems with known answers."""
+
+import numpy as np
+import pytest
+from scipy.special import logsumexp
+from scipy.stats import multivariate_normal
+
+from taskmp_drake.gates import (
+    DiscriminativeGate,
+    GaussianGate,
+    KNNGate,
+    OracleGate,
+    ProductOfGatingsGate,
+    TaskMPExperts,
+    as_expert_source,
+    best_pairs,
+    chosen_errors,
+    decision_surface,
+    pair_errors,
+)
+from taskmp_drake.product import ProductTaskMP
+
+
+class FakeTaskMP:
+    """A hand-built fitted TaskMP-like factor with a Gaussian gate."""
+
+    def __init__(self, betas, covs, gate_means, gate_var=1.0):
+        self.betas_ = np.asarray(betas, float)
+        self.expert_covariances_ = np.asarray(covs, float)
+        self.gate_means_ = np.asarray(gate_means, float)
+        K, _, dxb = self.betas_.shape
+        self.gate_covariances_ = np.tile(gate_var * np.eye(dxb - 1), (K, 1, 1))
+        self.weights_ = np.full(K, 1.0 / K)
+
+    def log_gating_proba(self, X):
+        X = np.asarray(X, float)
+        lj = np.stack([multivariate_normal(m, c).logpdf(X).reshape(len(X))
+                       for m, c in zip(self.gate_means_, self.gate_covariances_)], axis=1)
+        lj += np.log(self.weights_)
+        return lj - logsumexp(lj, axis=1, keepdims=True)
+
+
+def constructed_product():
+    """Two 1-D factors with constant experts 0 and 2 (unit variance) and gates at -1 / +1.
+
+    Pair means (mu_1i + mu_2j) / 2 are 0, 1, 1, 2 for pairs (0,0), (0,1), (1,0), (1,1). The task
+    asks w = 2 where x1 > x2 and w = 0 elsewhere: the best pair is (1,1) = 3 or (0,0) = 0 along
+    a *diagonal* boundary, which no product of two 1-D gatings (a rectangular tiling) can draw.
+    """
+    betas = np.array([[[0.0, 0.0]], [[0.0, 2.0]]])  # (K=2, dw=1, dx+1=2)
+    covs = np.ones((2, 1, 1))
+    f = FakeTaskMP(betas, covs, gate_means=[[-1.0], [1.0]])
+    return ProductTaskMP([f, FakeTaskMP(betas, covs, gate_means=[[-1.0], [1.0]])])
+
+
+def diagonal_errors(Wp, X):
+    target = np.where(X[:, 0] > X[:, 1], 2.0, 0.0)  # (n,)
+    return (Wp[..., 0] - target[:, None]) ** 2  # (n, P)
+
+
+def test_product_of_gatings_picks_wrong_pairs_where_it_must():
+    prod = constructed_product()
+    gate = ProductOfGatingsGate().fit(prod)
+    X = np.array([[0.5, -0.5], [-0.5, -1.5], [1.5, 0.5], [-1.0, 1.0], [2.0, 3.0]])
+    choice = gate.choose(X)
+    # separable rule: pair = 2 [x1 > 0] + [x2 > 0]
+    np.testing.assert_array_equal(choice, 2 * (X[:, 0] > 0) + (X[:, 1] > 0))
+    E = pair_errors(prod, X, error_fn=diagonal_errors)
+    oracle = OracleGate(error_fn=diagonal_errors).fit(prod).choose(X)
+    np.testing.assert_array_equal(oracle, [3, 3, 3, 0, 0])
+    np.testing.assert_allclose(chosen_errors(E, oracle), 0.0, atol=1e-12)
+    # wrong on the first three (the off-diagonal quadrants), right on the last two
+    np.testing.assert_allclose(chosen_errors(E, choice), [1.0, 4.0, 1.0, 0.0, 0.0], atol=1e-12)
+    # on a grid: in the quadrant x1 > 0 > x2 every pair it takes misses by 1 (pair (1,0))
+    g = np.linspace(-3, 3, 31)
+    img = decision_surface(gate, g, g)
+    GX, GY = np.meshgrid(g, g)
+    np.testing.assert_array_equal(img, 2 * (GX > 0) + (GY > 0))
+    assert np.all(img[(GX > 0) & (GY < 0)] == 2)
+
+
+def test_learned_gates_fix_the_constructed_case():
+    prod = constructed_product()
+    rng = np.random.default_rng(0)
+    Xtr = rng.uniform(-3, 3, size=(400, 2))
+    Xte = rng.uniform(-3, 3, size=(200, 2))
+    Etr = pair_errors(prod, Xtr, error_fn=diagonal_errors)
+    Ete = pair_errors(prod, Xte, error_fn=diagonal_errors)
+    base = chosen_errors(Ete, ProductOfGatingsGate().fit(prod).choose(Xte)).mean()
+    for gate in [KNNGate(1), KNNGate(5), DiscriminativeGate("classifier", degree=1),
+                 DiscriminativeGate("classifier", degree=2, temperature=0.5),
+                 DiscriminativeGate("regression", regressor="knn"),
+                 DiscriminativeGate("regression", regressor="rbf", gamma=2.0)]:
+        gate.fit(prod, Xtr, errors=Etr)
+        err = chosen_errors(Ete, gate.choose(Xte)).mean()
+        assert err < 0.2 * base, (gate, err, base)
+    # oracle surface is the diagonal
+    g = np.linspace(-3, 3, 13) + 0.01
+    img = decision_surface(OracleGate(error_fn=diagonal_errors).fit(prod), g, g - 0.02)
+    GX, GY = np.meshgrid(g, g - 0.02)
+    np.testing.assert_array_equal(img, np.where(GX > GY, 3, 0))
+
+
+def smooth_product(seed=1, K=(3, 3), dw=3):
+    rng = np.random.default_rng(seed)
+    factors = []
+    for k in K:
+        betas = rng.normal(size=(k, dw, 2))
+        A = rng.normal(size=(k, dw, dw))
+        covs = 0.05 * (A @ np.swapaxes(A, 1, 2) / dw + 0.5 * np.eye(dw))
+        factors.append(FakeTaskMP(betas, covs, gate_means=rng.uniform(-1, 1, size=(k, 1)), gate_var=0.3))
+    return ProductTaskMP(factors), rng
+
+
+def nonlinear_errors(Wp, X):
+    target = np.stack([np.sin(2 * X[:, 0]), np.cos(X[:, 1]), X[:, 0] * X[:, 1]], axis=1)  # (n, 3)
+    return (Wp - target[:, None, :]) ** 2  # (n, P, 3)
+
+
+def sample_from_pairs(prod, X, pairs, rng):
+    means = prod.pair_means(X, pairs)
+    covs = prod.covariances_[pairs]
+    z = rng.normal(size=means.shape)
+    return means + np.einsum("nij,nj->ni", np.linalg.cholesky(covs), z)
+
+
+@pytest.mark.parametrize("init", ["uniform", "gating", "kmeans"])
+@pytest.mark.parametrize("reg_covar", [1e-6, 1e-1])
+def test_gaussian_gate_em_never_decreases(init, reg_covar):
+    prod, rng = smooth_product()
+    X = rng.uniform(-1, 1, size=(300, 2))
+    true = 3 * (X[:, 0] > 0) + (X[:, 1] > 0.3) + (X[:, 1] > -0.3)  # pairs 0..5
+    W = sample_from_pairs(prod, X, true, rng)
+    gate = GaussianGate(init=init, reg_covar=reg_covar, tol=0.0, max_iter=60, random_state=0)
+    gate.fit(prod, X, W)
+    h = gate.log_likelihood_history_
+    assert h.shape == (61,)
+    assert np.all(np.diff(h) >= -1e-10 * np.abs(h[:-1]).max()), np.diff(h).min()
+    assert h[-1] > h[0]
+    np.testing.assert_allclose(gate.pair_proba(X).sum(1), 1.0)
+    assert np.isclose(gate.weights_.sum(), 1.0)
+
+
+def test_gaussian_gate_recovers_a_gate_that_generated_the_data():
+    # data drawn from a Gaussian gating over the pairs: the re-learned gate should choose the true pair
+    prod, rng = smooth_product(seed=2, K=(2, 2))
+    centres = np.array([[-1.0, -1.0], [-1.0, 1.0], [1.0, -1.0], [1.0, 1.0]])
+    true = rng.integers(0, 4, size=400)
+    X = centres[true] + 0.25 * rng.normal(size=(400, 2))
+    W = sample_from_pairs(prod, X, true, rng)
+    gate = GaussianGate(max_iter=100).fit(prod, X, W)
+    assert gate.converged_
+    assert np.mean(gate.choose(X) == true) > 0.97
+    np.testing.assert_allclose(gate.means_, centres, atol=0.1)
+    np.testing.assert_allclose(gate.weights_, np.bincount(true) / 400, atol=0.02)
+    # the M-step by hand from the final responsibilities reproduces the parameters
+    lj = (np.log(gate.weights_) + np.stack([multivariate_normal(m, c).logpdf(X) for m, c in
+                                            zip(gate.means_, gate.covariances_)], 1)
+          + prod.expert_log_prob(X, W))
+    r = np.exp(lj - logsumexp(lj, 1, keepdims=True))
+    Nt = r.sum(0)
+    np.testing.assert_allclose(gate.means_, r.T @ X / Nt[:, None], atol=1e-4)
+
+
+def test_knn_k1_reproduces_oracle_labels_and_oracle_is_best_per_point():
+    prod, rng = smooth_product()
+    Xtr = rng.uniform(-1, 1, size=(250, 2))
+    Xte = rng.uniform(-1, 1, size=(120, 2))
+    labels, Etr = best_pairs(prod, X=Xtr, error_fn=nonlinear_errors, return_errors=True)
+    np.testing.assert_array_equal(labels, np.argmin(Etr, axis=1))
+    knn = KNNGate(1).fit(prod, Xtr, errors=Etr)
+    np.testing.assert_array_equal(knn.choose(Xtr), labels)
+    np.testing.assert_array_equal(KNNGate(1).fit_labels(prod, Xtr, labels).choose(Xtr), labels)
+    # brute-force table: pair_errors equals the error of the means computed one pair at a time
+    means = prod.expert_means(Xte)
+    ref = np.stack([nonlinear_errors(means[:, [k]], Xte)[:, 0].mean(-1) for k in range(9)], 1)
+    Ete = pair_errors(prod, Xte, error_fn=nonlinear_errors)
+    np.testing.assert_allclose(Ete, ref, rtol=1e-12)
+    W = sample_from_pairs(prod, Xtr, labels, rng)
+    oracle = chosen_errors(Ete, OracleGate(error_fn=nonlinear_errors).fit(prod).choose(Xte))
+    np.testing.assert_allclose(oracle, Ete.min(1))
+    for gate in [ProductOfGatingsGate().fit(prod), GaussianGate().fit(prod, Xtr, W), knn,
+                 KNNGate(5).fit(prod, Xtr, errors=Etr),
+                 DiscriminativeGate("classifier").fit(prod, Xtr, errors=Etr),
+                 DiscriminativeGate("regression").fit(prod, Xtr, errors=Etr)]:
+        e = chosen_errors(Ete, gate.choose(Xte))
+        assert np.all(oracle <= e + 1e-15), type(gate).__name__
+
+
+def test_gates_on_a_single_taskmp():
+    from taskmp_drake.taskmp import TaskMP
+
+    rng = np.random.default_rng(3)
+    X = rng.uniform(-2, 2, size=(200, 1))
+    W = np.column_stack([np.abs(X[:, 0]), np.sin(X[:, 0]), np.where(X[:, 0] > 0.5, 1.0, -1.0)])
+    W += 0.01 * rng.normal(size=W.shape)
+    tmp = TaskMP(n_components=5, random_state=0, max_iter=50).fit(X, W)
+    src = as_expert_source(tmp)
+    assert isinstance(src, TaskMPExperts) and src.n_experts == tmp.n_components_
+    np.testing.assert_allclose(src.expert_means(X[:5]), tmp.expert_means(X[:5]))
+    # expert log densities against scipy
+    lp = src.expert_log_prob(X[:4], W[:4])
+    for k in range(src.n_experts):
+        ref = [multivariate_normal(tmp.betas_[k] @ np.r_[x, 1], tmp.expert_covariances_[k]).logpdf(w)
+               for x, w in zip(X[:4], W[:4])]
+        np.testing.assert_allclose(lp[:, k], ref, rtol=1e-9)
+
+    def err(Wp, Xq):
+        target = np.column_stack([np.abs(Xq[:, 0]), np.sin(Xq[:, 0]), np.where(Xq[:, 0] > 0.5, 1.0, -1.0)])
+        return (Wp - target[:, None, :]) ** 2
+
+    E = pair_errors(tmp, X, error_fn=err)
+    own = ProductOfGatingsGate().fit(tmp)
+    np.testing.assert_array_equal(own.choose(X), tmp.predict_expert(X))
+    oracle = E.min(1)
+    for gate in [own, GaussianGate(init="gating").fit(tmp, X, W), KNNGate(1).fit(tmp, X, errors=E),
+                 DiscriminativeGate().fit(tmp, X, errors=E)]:
+        assert gate.pair_proba(X).shape == (200, src.n_experts)
+        assert np.all(oracle <= chosen_errors(E, gate.choose(X)) + 1e-15)
+    np.testing.assert_array_equal(KNNGate(1).fit(tmp, X, errors=E).choose(X), np.argmin(E, 1))
+
+
+def test_bad_input():
+    prod, rng = smooth_product()
+    X = rng.uniform(-1, 1, size=(20, 2))
+    with pytest.raises(ValueError, match="not fitted"):
+        KNNGate().choose(X)
+    with pytest.raises(ValueError, match="needs errors"):
+        KNNGate().fit(prod, X)
+    with pytest.raises(ValueError, match="needs X"):
+        GaussianGate().fit(prod, X)
+    with pytest.raises(ValueError, match=r"errors must have shape \(n, 9\)"):
+        KNNGate().fit(prod, X, errors=np.zeros((20, 4)))
+    gate = ProductOfGatingsGate().fit(prod)
+    with pytest.raises(ValueError, match=r"shape \(n, 2\)"):
+        gate.choose(np.zeros((3, 3)))
+    with pytest.raises(ValueError, match="task and basis"):
+        OracleGate().fit(prod)
+    with pytest.raises(ValueError, match="criterion"):
+        OracleGate(task=object(), basis=object(), criterion="y").fit(prod)
+    with pytest.raises(ValueError, match="criterion"):
+        pair_errors(prod, X, task=object(), basis=object(), criterion="bogus")
+    with pytest.raises(TypeError, match="expert source"):
+        ProductOfGatingsGate().fit(object())
+    with pytest.raises(ValueError, match="init"):
+        GaussianGate(init="random").fit(prod, X, np.zeros((20, 3)))
+    with pytest.raises(ValueError, match="method"):
+        DiscriminativeGate(method="svm").fit(prod, X, errors=np.ones((20, 9)))
+    with pytest.raises(ValueError, match="error_fn must return"):
+        pair_errors(prod, X, error_fn=lambda Wp, Xq: np.zeros((len(Xq), 2)))
+    with pytest.raises(ValueError, match="2-D task"):
+        decision_surface(KNNGate(1).fit(*_one_d()), [0.0], [0.0])
+
+
+def _one_d():
+    betas = np.array([[[1.0, 0.0]], [[-1.0, 0.0]]])
+    f = FakeTaskMP(betas, np.ones((2, 1, 1)), gate_means=[[-1.0], [1.0]])
+    src = ProductTaskMP([f])
+    X = np.array([[-1.0], [1.0]])
+    return src, X, None, np.array([[0.0, 1.0], [1.0, 0.0]])
