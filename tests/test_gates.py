@@ -69,8 +69,8 @@ def test_product_of_gatings_picks_wrong_pairs_where_it_must():
     oracle = OracleGate(error_fn=diagonal_errors).fit(prod).choose(X)
     np.testing.assert_array_equal(oracle, [3, 3, 3, 0, 0])
     np.testing.assert_allclose(chosen_errors(E, oracle), 0.0, atol=1e-12)
-    # wrong on the first three (the off-diagonal quadrants), right on the last two
-    np.testing.assert_allclose(chosen_errors(E, choice), [1.0, 4.0, 1.0, 0.0, 0.0], atol=1e-12)
+    # right only at (1.5, 0.5), where the rectangle it picks happens to contain the best pair
+    np.testing.assert_allclose(chosen_errors(E, choice), [1.0, 4.0, 0.0, 1.0, 4.0], atol=1e-12)
     # on a grid: in the quadrant x1 > 0 > x2 every pair it takes misses by 1 (pair (1,0))
     g = np.linspace(-3, 3, 31)
     img = decision_surface(gate, g, g)
