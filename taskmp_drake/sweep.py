@@ -458,7 +458,7 @@ def _fail(cell, exc):
 
 
 def run_sweep(fn, cells, store_path, n_jobs=None, scheduler=None, progress=True,
-              connect_timeout=5.0):
+              connect_timeout=5.0, on_result=None):
     """Run every unfinished cell of a sweep and return all result rows in cell order.
 
     Parameters
@@ -480,6 +480,11 @@ def run_sweep(fn, cells, store_path, n_jobs=None, scheduler=None, progress=True,
         Show a tqdm progress bar (stderr) over all cells, starting at the finished count.
     connect_timeout : float
         Seconds to wait for a Dask scheduler (and its first worker) before failing.
+    on_result : callable, optional
+        ``on_result(cell, rows)`` is called in this process right after each newly computed
+        cell is stored (completion order), with the :class:`Cell` and its rows merged with the
+        parameters; e.g. to stream result rows and curves to a :class:`~taskmp_drake.runlog.RunLog`
+        as the sweep goes. Not called for cells finished in an earlier run.
 
     Returns
     -------
@@ -504,6 +509,8 @@ def run_sweep(fn, cells, store_path, n_jobs=None, scheduler=None, progress=True,
     if n_jobs < 1:
         raise ValueError(f"n_jobs must be >= 1 (or -1/None for all cores), got {n_jobs}")
     n_jobs = int(n_jobs)
+    if on_result is not None and not callable(on_result):
+        raise TypeError(f"on_result must be callable or None, got {type(on_result).__name__}")
     if not isinstance(progress, bool):
         raise TypeError(f"progress must be a bool, got {type(progress).__name__}")
     if scheduler is not None and not isinstance(scheduler, str):
@@ -542,21 +549,28 @@ def run_sweep(fn, cells, store_path, n_jobs=None, scheduler=None, progress=True,
             client, cleanup = _connect(scheduler, n_jobs, connect_timeout)
         bar = tqdm(total=len(cells), initial=len(cells) - len(pending), desc="sweep",
                    unit="cell", disable=not progress, dynamic_ncols=True)
+
+        def record(cell, rows):  # in this process only: one writer, one line per cell
+            rows = _check_rows(rows, cell)
+            store.append(cell, rows)
+            bar.update(1)
+            if on_result is not None:
+                on_result(cell, _merge_rows(cell.params, rows))
+
         try:
             if not pending:
                 pass
             elif client is not None:
-                _run_dask(fn, pending, store, bar, client)
+                _run_dask(fn, pending, record, client)
             elif n_jobs == 1 or len(pending) == 1:
                 for cell in pending:
                     try:
                         rows = fn(cell.params)
                     except Exception as exc:
                         raise _fail(cell, exc) from exc
-                    store.append(cell, _check_rows(rows, cell))
-                    bar.update(1)
+                    record(cell, rows)
             else:
-                _run_processes(fn, pending, store, bar, n_jobs)
+                _run_processes(fn, pending, record, n_jobs)
         finally:
             bar.close()
     finally:
@@ -588,7 +602,7 @@ def _mp_context(fn):
     return ctx
 
 
-def _run_processes(fn, pending, store, bar, n_jobs):
+def _run_processes(fn, pending, record, n_jobs):
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
     workers = min(n_jobs, len(pending))
@@ -604,15 +618,14 @@ def _run_processes(fn, pending, store, bar, n_jobs):
                     exc = fut.exception()
                     if exc is not None:
                         raise _fail(cell, exc) from exc
-                    store.append(cell, _check_rows(fut.result(), cell))
-                    bar.update(1)
+                    record(cell, fut.result())
         except BaseException:
             for fut in futures:
                 fut.cancel()
             raise
 
 
-def _run_dask(fn, pending, store, bar, client):
+def _run_dask(fn, pending, record, client):
     from distributed import as_completed
 
     futures = {}
@@ -625,8 +638,7 @@ def _run_dask(fn, pending, store, bar, client):
                 rows = fut.result()
             except Exception as exc:
                 raise _fail(cell, exc) from exc
-            store.append(cell, _check_rows(rows, cell))
-            bar.update(1)
+            record(cell, rows)
             fut.release()
     finally:
         for fut in futures:

@@ -332,3 +332,31 @@ def test_nan_results_are_stored_as_null(tmp_path):
     rows = run_sweep(lambda p: [{"mse": np.float64("nan"), "w": np.arange(2)}], grid(seed=[0]),
                      tmp_path / "s.jsonl", n_jobs=1, progress=False)
     assert rows == [{"seed": 0, "mse": None, "w": [0, 1]}]
+
+
+def test_on_result_streams_new_cells_to_a_run_log(tmp_path):
+    from taskmp_drake.runlog import RunLog, read_mcap_messages
+
+    store = tmp_path / "s.jsonl"
+    cells = grid(seed=range(5))
+
+    def sweep(part, run):
+        seen = []
+        with RunLog(tmp_path / run, run, rerun=False) as log:
+            def on_result(cell, rows):
+                seen.append(cell.key)
+                for row in rows:
+                    log.log_json("/results", row)
+            rows = run_sweep(demo_cell, part, store, n_jobs=2, progress=False,
+                             on_result=on_result)
+        return rows, seen, read_mcap_messages(tmp_path / run / "run.mcap")
+
+    rows, seen, msgs = sweep(cells[:3], "first")
+    assert sorted(seen) == sorted(c.key for c in cells[:3])
+    assert sorted(map(json.dumps, (m["data"] for m in msgs))) == sorted(map(json.dumps, rows))
+    rows, seen, msgs = sweep(cells, "second")  # resume: only the two new cells are reported
+    assert sorted(seen) == sorted(c.key for c in cells[3:])
+    assert [m["data"] for m in msgs] and all(m["data"]["seed"] in (3, 4) for m in msgs)
+    assert len(msgs) == 4 and rows == expected_rows(cells)
+    with pytest.raises(TypeError, match="on_result"):
+        run_sweep(demo_cell, cells, store, on_result=3)
