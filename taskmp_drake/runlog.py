@@ -227,7 +227,9 @@ class RunLog:
         try:
             self.directory.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
-            raise ValueError(f"cannot create run-log folder {str(self.directory)!r}: {exc}") from None
+            raise ValueError(
+                f"cannot create run-log folder {str(self.directory)!r}: {exc}"
+            ) from None
         if not self.directory.is_dir() or not os.access(self.directory, os.W_OK | os.X_OK):
             raise ValueError(f"run-log folder {str(self.directory)!r} is not a writable directory")
         self.run_name = run_name
@@ -295,7 +297,9 @@ class RunLog:
     @staticmethod
     def _entity(entity):
         if not isinstance(entity, str) or not entity.strip("/"):
-            raise ValueError(f"entity must be a non-empty path string like 'curves/loglik', got {entity!r}")
+            raise ValueError(
+                f"entity must be a non-empty path string like 'curves/loglik', got {entity!r}"
+            )
         return entity
 
     # -- MCAP ----------------------------------------------------------------------------------
@@ -334,7 +338,9 @@ class RunLog:
             if schema is None:
                 schema = infer_json_schema(payload, topic)
             elif not isinstance(schema, dict):
-                raise TypeError(f"schema must be a dict (a JSON schema), got {type(schema).__name__}")
+                raise TypeError(
+                    f"schema must be a dict (a JSON schema), got {type(schema).__name__}"
+                )
             schema_id = self._writer.register_schema(
                 name=topic, encoding="jsonschema", data=json.dumps(schema).encode()
             )
@@ -415,11 +421,15 @@ class RunLog:
         t = np.asarray(times)
         if t.ndim != 1 or not (np.issubdtype(t.dtype, np.integer) or
                                (np.issubdtype(t.dtype, np.floating) and np.all(t == np.round(t)))):
-            raise ValueError(f"times must be a 1-D array of integers (a sequence timeline), got {t!r:.80}")
+            raise ValueError(
+                f"times must be a 1-D array of integers (a sequence timeline), got {t!r:.80}"
+            )
         t = t.astype(np.int64)
         v = as_float_array("values", values, ndim=(1, 2), allow_nonfinite=True)
         if v.shape[0] != t.shape[0]:
-            raise ValueError(f"values must have {t.shape[0]} rows (one per time), got shape {v.shape}")
+            raise ValueError(
+                f"values must have {t.shape[0]} rows (one per time), got shape {v.shape}"
+            )
         k = 1 if v.ndim == 1 else v.shape[1]
         if names is not None:
             names = list(names)
@@ -472,7 +482,9 @@ class RunLog:
         achieved = as_float_array("link_points_achieved", link_points_achieved, ndim=3,
                                   shape=desired.shape)
         if desired.shape[1] < 2:
-            raise ValueError(f"an arm needs at least 2 points per configuration, got {desired.shape}")
+            raise ValueError(
+                f"an arm needs at least 2 points per configuration, got {desired.shape}"
+            )
         if target is not None:
             target = as_float_array("target", target, ndim=(1, 2)).reshape(-1, 2)
         if self._rec is None:
@@ -519,7 +531,9 @@ class RunLog:
         Xa = as_float_array("X_achieved", X_achieved, ndim=(1, 2))
         Xa = Xa[:, None] if Xa.ndim == 1 else Xa
         if Xa.shape != Xd.shape:
-            raise ValueError(f"X_achieved must have the shape of X_desired {Xd.shape}, got {Xa.shape}")
+            raise ValueError(
+                f"X_achieved must have the shape of X_desired {Xd.shape}, got {Xa.shape}"
+            )
         err = np.sum((Xa - Xd) ** 2, axis=1)
         if self._rec is not None:
             rr = self._rr
@@ -566,7 +580,9 @@ class RunLog:
         rgb = labels_to_rgb(int_image)
         labels = np.asarray(int_image).astype(np.int64)
         if labels.size and labels.max() > np.iinfo(np.uint16).max:
-            raise ValueError(f"labels must be <= 65535 for a segmentation image, got {labels.max()}")
+            raise ValueError(
+                f"labels must be <= 65535 for a segmentation image, got {labels.max()}"
+            )
         if class_names is None:
             names = {}
         elif isinstance(class_names, dict):
@@ -639,7 +655,7 @@ def read_mcap_messages(path, topics=None):
 
 
 def mcap_topic_counts(path):
-    """Number of readable messages per topic, ``{topic: count}`` (see :func:`read_mcap_messages`)."""
+    """Readable messages per topic, ``{topic: count}`` (see :func:`read_mcap_messages`)."""
     counts = {}
     for msg in read_mcap_messages(path):
         counts[msg["topic"]] = counts.get(msg["topic"], 0) + 1

@@ -505,7 +505,9 @@ def run_sweep(fn, cells, store_path, n_jobs=None, scheduler=None, progress=True,
     if n_jobs is None or (isinstance(n_jobs, int) and n_jobs == -1):
         n_jobs = os.cpu_count() or 1
     if isinstance(n_jobs, bool) or not isinstance(n_jobs, numbers.Integral):
-        raise TypeError(f"n_jobs must be an integer or None, got {type(n_jobs).__name__} {n_jobs!r}")
+        raise TypeError(
+            f"n_jobs must be an integer or None, got {type(n_jobs).__name__} {n_jobs!r}"
+        )
     if n_jobs < 1:
         raise ValueError(f"n_jobs must be >= 1 (or -1/None for all cores), got {n_jobs}")
     n_jobs = int(n_jobs)

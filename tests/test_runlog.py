@@ -1,6 +1,5 @@
-"""Run logs: write a small run, read both files back, and recover an MCAP file from a killed writer."""
+"""Run logs: write a small run, read both files back, recover the MCAP file of a killed writer."""
 
-import io
 import json
 import os
 import signal
