@@ -1,0 +1,632 @@
+"""Reference solver: the full via-point trajectory optimisation as one Drake ``MathematicalProgram``.
+
+Problem (the cost stated for every demonstration in the package)::
+
+    minimise    J[q] = integral_0^1 |q''(t)|^2 dt
+    subject to  q(0) = q(1) = 0,  q'(0) = q'(1) = 0            (rest to rest, duration 1)
+                task.residual(q(t_v), x) = 0                    (the via constraint)
+
+Discretisation: q(t) is a clamped cubic B-spline (order 4) with ``K = n_control_points`` control
+points P (K, n_links) on the knot vector of :func:`make_knots`. The program's decision variables are
+only the K - 4 *interior* control points: for a clamped cubic spline q(0) = P_0 and
+q'(0) = 3 (P_1 - P_0) / t_4, so fixing P_0 = P_1 = P_{K-2} = P_{K-1} = 0 is exactly rest-to-rest at
+both ends (no bound constraints needed).
+
+Cost: exact. q'' is piecewise linear, so J = sum_j P[:, j]^T G P[:, j] with the Gram matrix
+G_kl = integral B_k''(t) B_l''(t) dt of the basis second derivatives, computed once per knot vector by
+Gauss-Legendre quadrature that is exact for the piecewise-quadratic integrand
+(:func:`acceleration_gram`). The program gets it as convex ``QuadraticCost``s (one per joint).
+
+Formulation details that matter for speed (measured, 7-link / 20-link, per solve): the cost is one
+C++ ``QuadraticCost`` per joint (a single dense one over all variables is evaluated on AutoDiffXd in
+O(N^3) and made the solve 3-10x slower), and by default (``precondition=True``) the variables are the
+*whitened* control points Y = L^T P[free] with G_ff = L L^T (Cholesky of the free block of the Gram
+matrix), so the cost is |Y|^2 and SNOPT's quasi-Newton Hessian starts out right for the cost part:
+about 0.03-0.07 s and 0.5-0.7 s per solve against 0.2-0.6 s and 11-14 s on the plain control points.
+It is the same program in other coordinates (same feasible set, same local minima).
+
+Via constraint: q(t_v) = b_v^T P with b_v the basis values at t_v; at most 4 are non-zero, so on
+the plain control points the custom constraint is bound only to those (on the whitened ones it is
+q(t_v) = (L^{-1} b_v)^T Y, dense). Its Jacobian is the task's analytic Jacobian
+times the basis weights (chain rule), and AutoDiffXd input is handled in :class:`_ViaConstraint` (no AutoDiff
+through Python objects; DESIGN.md measured that 10-20x slower).
+
+Knot at t_v: by default (``knot_at_via=True``) t_v is a knot: the interior knots are uniform on
+[0, t_v] and on [t_v, 1]. The exact optimum of the continuous problem is one cubic on each side of t_v
+with q, q', q'' continuous (q''' jumps at t_v) -- a cubic spline with knots {0, t_v, 1} -- so it lies in
+this spline space *exactly*, and the reference can reach the true optimum cost (192 |q_v|^2 at
+t_v = 0.5). With ``knot_at_via=False`` the knots are uniform (as in Drake's
+``KinematicTrajectoryOptimization``); for an even K-3 at t_v = 0.5 that also puts a knot at t_v, for
+other K it does not, and then the reference's cost is strictly above the continuous optimum for the
+same posture (a slightly *pessimistic* reference).
+
+Seed (``q_seed``): ``None``/``"ik"`` (default) solves a small posture program -- minimise |q_v|^2
+subject to the via constraint, SNOPT, from ``n_ik_starts`` deterministic starts, keeping the
+lowest-norm feasible posture -- and multiplies that posture with a *non-optimal* rest-to-rest bump
+profile (sin^2 on each side of t_v) fitted into the spline. The trajectory program therefore still has
+to shape the whole time profile itself, but starts in the basin of a good posture. ``"random"`` draws
+the interior control points from N(0, random_scale^2) with ``random_state`` (stress tests); an array of
+shape (n_links,) is used as the seed posture with the same bump profile, and an array of shape
+(K, n_links) as the control points.
+
+Solver: SNOPT (``pydrake.solvers.SnoptSolver``) with the options of :data:`SNOPT_OPTIONS`; if SNOPT
+does not report success (or is unavailable) and ``fallback=True``, IPOPT is run from SNOPT's last
+point with :data:`IPOPT_OPTIONS` (``max_iter`` caps its heavy tail, DESIGN.md). ``solver="ipopt"``
+uses IPOPT alone.
+"""
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.interpolate import BSpline
+from scipy.linalg import solve_triangular
+
+from taskmp_drake._checks import as_float_array, check_int, check_positive, check_random_state
+
+ORDER = 4  # cubic B-spline
+DEGREE = ORDER - 1
+
+#: SNOPT options used by the reference solver (tight, so the reference is a trustworthy yardstick).
+SNOPT_OPTIONS = {
+    # full-memory BFGS: 3x fewer iterations than SNOPT's default limited-memory Hessian here
+    "Hessian": "full memory",
+    "Major optimality tolerance": 1e-8,
+    "Major feasibility tolerance": 1e-10,
+    "Minor feasibility tolerance": 1e-10,
+    "Major iterations limit": 20000,
+    "Iterations limit": 1000000,
+    "Superbasics limit": 2000,
+}
+
+#: IPOPT options of the fallback (``max_iter`` bounds its heavy-tailed solve times).
+IPOPT_OPTIONS = {
+    "max_iter": 3000,
+    "tol": 1e-10,
+    "constr_viol_tol": 1e-10,
+    "print_level": 0,
+}
+
+_FEASIBLE = 1e-8  # residual norm below which an IK posture counts as feasible
+
+
+# ----------------------------------------------------------------------------- spline basis
+def make_knots(n_control_points, via_time=0.5, knot_at_via=True):
+    """Clamped cubic knot vector on [0, 1].
+
+    Parameters
+    ----------
+    n_control_points : int
+        K >= 5 (the first two and last two control points are fixed by rest-to-rest, so K - 4 >= 1
+        are free).
+    via_time : float
+        t_v in (0, 1).
+    knot_at_via : bool
+        If True, the K - 3 intervals are split between [0, t_v] and [t_v, 1] in proportion to their
+        lengths (at least one each) and spaced uniformly on each side, so t_v is a knot. If False,
+        the interior knots are uniform on [0, 1].
+
+    Returns
+    -------
+    knots : ndarray, shape (K + 4,)
+    """
+    K = check_int("n_control_points", n_control_points, minimum=5)
+    t_v = _check_via_time(via_time)
+    n_intervals = K - DEGREE
+    if knot_at_via:
+        n_a = int(np.clip(round(n_intervals * t_v), 1, n_intervals - 1))
+        n_b = n_intervals - n_a
+        interior = np.concatenate(
+            [np.linspace(0.0, t_v, n_a + 1)[1:], np.linspace(t_v, 1.0, n_b + 1)[1:-1]]
+        )
+    else:
+        interior = np.linspace(0.0, 1.0, n_intervals + 1)[1:-1]
+    return np.concatenate([np.zeros(ORDER), interior, np.ones(ORDER)])
+
+
+def basis_matrix(knots, t, derivative=0):
+    """B-spline basis functions (or a derivative of them) at times ``t``.
+
+    Parameters
+    ----------
+    knots : ndarray, shape (K + 4,)
+    t : array_like, shape (T,)
+        Times in [0, 1].
+    derivative : int
+        0, 1 or 2 (order of the time derivative).
+
+    Returns
+    -------
+    B : ndarray, shape (T, K)
+        ``B[i, k]`` = d^derivative B_k / dt^derivative at t[i]; q(t) = B @ P for P (K, n).
+    """
+    knots = as_float_array("knots", knots, ndim=1)
+    t = as_float_array("t", t, ndim=1)
+    derivative = check_int("derivative", derivative, minimum=0, maximum=DEGREE)
+    K = knots.size - ORDER
+    spline = BSpline(knots, np.eye(K), DEGREE, extrapolate=False)
+    if derivative:
+        spline = spline.derivative(derivative)
+    return np.nan_to_num(spline(np.clip(t, 0.0, 1.0)))
+
+
+def acceleration_gram(knots):
+    """Gram matrix of the basis second derivatives, exact.
+
+    Parameters
+    ----------
+    knots : ndarray, shape (K + 4,)
+
+    Returns
+    -------
+    G : ndarray, shape (K, K)
+        ``G[k, l]`` = integral_0^1 B_k''(t) B_l''(t) dt, so that integral |q''|^2 dt =
+        sum_j P[:, j]^T G P[:, j]. B'' is linear on each knot interval; 3-point Gauss-Legendre per
+        interval integrates the quadratic products exactly.
+    """
+    knots = as_float_array("knots", knots, ndim=1)
+    breaks = np.unique(knots)
+    nodes, weights = np.polynomial.legendre.leggauss(3)
+    half = 0.5 * np.diff(breaks)  # (I,)
+    mid = 0.5 * (breaks[1:] + breaks[:-1])  # (I,)
+    t = (mid[:, None] + half[:, None] * nodes[None, :]).ravel()  # (I*3,)
+    w = (half[:, None] * weights[None, :]).ravel()  # (I*3,)
+    B2 = basis_matrix(knots, t, derivative=2)  # (I*3, K)
+    # G[k, l] = sum_i w_i B2[i, k] B2[i, l]   (K, K)
+    G = np.einsum("i,ik,il->kl", w, B2, B2)
+    return 0.5 * (G + G.T)
+
+
+def bump_profile(t, via_time=0.5):
+    """A rest-to-rest seed profile (NOT the optimal one): sin^2 rising to 1 at t_v and back.
+
+    Parameters
+    ----------
+    t : array_like, shape (T,)
+    via_time : float
+
+    Returns
+    -------
+    s : ndarray, shape (T,)
+        s(0) = s(1) = 0, s'(0) = s'(1) = 0, s(t_v) = 1.
+    """
+    t = as_float_array("t", t, ndim=1)
+    t_v = _check_via_time(via_time)
+    left = np.sin(0.5 * np.pi * np.clip(t / t_v, 0.0, 1.0)) ** 2
+    right = np.sin(0.5 * np.pi * np.clip((1.0 - t) / (1.0 - t_v), 0.0, 1.0)) ** 2
+    return np.where(t <= t_v, left, right)
+
+
+# ----------------------------------------------------------------------------- task adapters
+class EndEffectorPoseTask:
+    """Minimal via task used when an arm is passed instead of a task: end-effector pose at t_v.
+
+    Parameters
+    ----------
+    arm : PlanarArm
+    via_time : float
+
+    Notes
+    -----
+    residual(q_v, X) = end_effector_pose(q_v) - X, shape (..., 3); X = (x, y, phi) with phi not
+    wrapped (the same convention as ``PlanarArm.end_effector_pose``).
+    """
+
+    dim = 3
+
+    def __init__(self, arm, via_time=0.5):
+        self.arm = arm
+        self.via_time = _check_via_time(via_time)
+
+    def residual(self, q_v, X):
+        """Pose error, shape (..., 3), for q_v (..., n_links) and X (..., 3)."""
+        return self.arm.end_effector_pose(q_v) - np.asarray(X, dtype=float)
+
+    def residual_jacobian(self, q_v, X):
+        """d residual / d q_v, shape (..., 3, n_links)."""
+        q_v = np.asarray(q_v, dtype=float)
+        J_pos = self.arm.tip_jacobians(q_v)[..., -1, :, :]  # (..., 2, n)
+        ones = np.ones(q_v.shape[:-1] + (1, self.arm.n_links))
+        return np.concatenate([J_pos, ones], axis=-2)
+
+
+def _as_task(task_or_arm, via_time):
+    from taskmp_drake.arms import PlanarArm
+
+    if isinstance(task_or_arm, PlanarArm):
+        return EndEffectorPoseTask(task_or_arm, 0.5 if via_time is None else via_time)
+    required = ("arm", "via_time", "residual", "residual_jacobian")
+    missing = [name for name in required if not hasattr(task_or_arm, name)]
+    if missing:
+        raise TypeError(
+            "task_or_arm must be a PlanarArm or a task with attributes "
+            f"{', '.join(required)}; {type(task_or_arm).__name__} lacks {', '.join(missing)}"
+        )
+    if via_time is not None and float(via_time) != float(task_or_arm.via_time):
+        raise ValueError(
+            f"via_time={via_time} given with a task whose via_time is {task_or_arm.via_time}; "
+            "pass via_time only with an arm"
+        )
+    _check_via_time(task_or_arm.via_time)
+    return task_or_arm
+
+
+def _check_via_time(via_time):
+    t_v = check_positive("via_time", via_time)
+    if not t_v < 1.0:
+        raise ValueError(f"via_time must lie in (0, 1), got {t_v}")
+    return t_v
+
+
+# ----------------------------------------------------------------------------- constraints
+class _ViaConstraint:
+    """Callable for ``prog.AddConstraint``: task residual at t_v as a function of the bound
+    control points, with the analytic Jacobian; handles float and AutoDiffXd input.
+
+    The bound variables are ``P[support, :]`` flattened row-major, shape (|support| * n,).
+    """
+
+    def __init__(self, task, x, b_support, n):
+        self.task, self.x, self.b, self.n = task, x, b_support, n
+
+    def _eval(self, z):
+        P = z.reshape(self.b.size, self.n)  # (S, n)
+        q_v = self.b @ P  # (n,)
+        r = np.asarray(self.task.residual(q_v, self.x), dtype=float).reshape(-1)  # (m,)
+        J = np.asarray(self.task.residual_jacobian(q_v, self.x), dtype=float)  # (m, n)
+        # dr/dP[s, j] = J[:, j] * b[s]   (m, S, n)
+        Jz = np.einsum("mj,s->msj", J, self.b).reshape(r.size, -1)
+        return r, Jz
+
+    def __call__(self, z):
+        if z.dtype != object:
+            return self._eval(np.asarray(z, dtype=float))[0]
+        from pydrake.autodiffutils import ExtractGradient, ExtractValue, InitializeAutoDiff
+
+        value = ExtractValue(z).reshape(-1)
+        dz = ExtractGradient(z)  # (len(z), n_derivatives)
+        r, Jz = self._eval(value)
+        return InitializeAutoDiff(r, Jz @ dz).reshape(-1)
+
+
+# ----------------------------------------------------------------------------- result
+@dataclass
+class TrajectoryResult:
+    """Outcome of :func:`solve_full_trajectory`.
+
+    Attributes
+    ----------
+    times : ndarray, shape (T,)
+    q : ndarray, shape (T, n_links)
+        Joint trajectory at ``times``.
+    control_points : ndarray, shape (K, n_links)
+        All control points (the four fixed zero rows included).
+    knots : ndarray, shape (K + 4,)
+    cost : float
+        integral_0^1 |q''|^2 dt, exact from the spline (:func:`acceleration_gram`).
+    q_via : ndarray, shape (n_links,)
+        q(t_v).
+    residual : ndarray, shape (m,)
+        task.residual(q(t_v), x).
+    residual_norm : float
+        max |residual|.
+    success : bool
+        The final solver reported success.
+    solver : str
+        Name of the solver that produced the result (``"snopt"``, ``"ipopt"``, or
+        ``"snopt+ipopt"`` when the fallback ran).
+    status : str
+        Drake's ``SolutionResult`` name of the final solve.
+    solve_time : float
+        Seconds inside ``Solve`` (all solver calls).
+    total_time : float
+        Seconds for the whole call (seed, program construction, solves, evaluation).
+    seed_kind : str
+        ``"ik"``, ``"random"``, ``"posture"`` or ``"control_points"``.
+    via_time : float
+    """
+
+    times: np.ndarray
+    q: np.ndarray
+    control_points: np.ndarray
+    knots: np.ndarray
+    cost: float
+    q_via: np.ndarray
+    residual: np.ndarray
+    residual_norm: float
+    success: bool
+    solver: str
+    status: str
+    solve_time: float
+    total_time: float
+    seed_kind: str
+    via_time: float
+    info: dict = field(default_factory=dict)
+
+    def evaluate(self, t, derivative=0):
+        """q(t) or a time derivative, shape (T, n_links), for t (T,)."""
+        return basis_matrix(self.knots, t, derivative) @ self.control_points
+
+    def trajectory(self):
+        """The solution as a ``pydrake.trajectories.BsplineTrajectory``, values (n_links, 1)."""
+        from pydrake.math import BsplineBasis
+        from pydrake.trajectories import BsplineTrajectory
+
+        basis = BsplineBasis(ORDER, list(self.knots))
+        return BsplineTrajectory(basis, [p.reshape(-1, 1) for p in self.control_points])
+
+
+# ----------------------------------------------------------------------------- solver
+def _solve(prog, solver_name, guess, options_override):
+    from pydrake.solvers import IpoptSolver, SnoptSolver, SolverOptions
+
+    solver = SnoptSolver() if solver_name == "snopt" else IpoptSolver()
+    defaults = SNOPT_OPTIONS if solver_name == "snopt" else IPOPT_OPTIONS
+    options = SolverOptions()
+    for key, value in {**defaults, **(options_override or {})}.items():
+        options.SetOption(solver.solver_id(), key, value)
+    start = time.perf_counter()
+    result = solver.Solve(prog, guess, options)
+    return result, time.perf_counter() - start
+
+
+def solve_posture(task, x, q_starts, solver_options=None):
+    """Minimum-norm posture from given starts (the IK seed of the reference solver).
+
+    Parameters
+    ----------
+    task : task object
+    x : ndarray, shape (dim,)
+    q_starts : ndarray, shape (S, n_links)
+    solver_options : dict, optional
+        Extra SNOPT options.
+
+    Returns
+    -------
+    q_v : ndarray, shape (n_links,)
+        The lowest-norm posture whose residual is below 1e-8, or, when none is feasible, the start
+        result with the smallest residual.
+    feasible : bool
+    """
+    from pydrake.solvers import MathematicalProgram
+
+    n = task.arm.n_links
+    prog = MathematicalProgram()
+    q = prog.NewContinuousVariables(n, "q")
+    prog.AddQuadraticCost(2.0 * np.eye(n), np.zeros(n), q, is_convex=True)
+    m = np.asarray(task.residual(np.zeros(n), x)).size
+    prog.AddConstraint(_ViaConstraint(task, x, np.ones(1), n), np.zeros(m), np.zeros(m), q)
+    best, best_key = None, None
+    for q0 in q_starts:
+        result, _ = _solve(prog, "snopt", q0, solver_options)
+        q_v = result.GetSolution(q)
+        res = float(np.max(np.abs(task.residual(q_v, x))))
+        key = (res >= _FEASIBLE, float(q_v @ q_v) if res < _FEASIBLE else res)
+        if best_key is None or key < best_key:
+            best, best_key = q_v, key
+    return best, not best_key[0]
+
+
+def _ik_starts(n, n_starts):
+    rng = np.random.RandomState(0)
+    fixed = [np.full(n, 0.2), np.full(n, -0.2)]
+    extra = [rng.normal(0.0, 0.5, n) for _ in range(max(0, n_starts - 2))]
+    return np.array((fixed + extra)[:n_starts])
+
+
+def solve_full_trajectory(
+    task_or_arm,
+    x,
+    q_seed=None,
+    n_control_points=21,
+    solver="snopt",
+    *,
+    via_time=None,
+    knot_at_via=True,
+    times=None,
+    n_ik_starts=4,
+    random_state=None,
+    random_scale=1.0,
+    fallback=True,
+    solver_options=None,
+    precondition=True,
+    via_variable=False,
+):
+    """Solve the rest-to-rest via-point trajectory optimisation (min integral |q''|^2) for one task.
+
+    Parameters
+    ----------
+    task_or_arm : task object or PlanarArm
+        A task (attributes ``arm``, ``via_time``, ``residual(q_v, X)`` (..., m) and
+        ``residual_jacobian(q_v, X)`` (..., m, n_links)), or a ``PlanarArm``, in which case the via
+        constraint is the end-effector pose (x, y, phi) at ``via_time`` (default 0.5).
+    x : array_like, shape (dim,)
+        The task variable.
+    q_seed : None, "ik", "random", or ndarray of shape (n_links,) or (K, n_links)
+        Initial guess; see the module docstring. None means "ik".
+    n_control_points : int
+        K >= 5 control points of the cubic B-spline (K - 4 free per joint).
+    solver : {"snopt", "ipopt"}
+    via_time : float, optional
+        Only with an arm.
+    knot_at_via : bool
+        Put a knot at t_v (see :func:`make_knots` and the module docstring).
+    times : array_like, shape (T,), optional
+        Output times in [0, 1]; default 101 uniform times.
+    n_ik_starts : int
+        Starts of the IK seed's posture program.
+    random_state : int, RandomState or None
+        For ``q_seed="random"``.
+    random_scale : float
+        Standard deviation of random control points (rad).
+    fallback : bool
+        Run IPOPT from SNOPT's last point when SNOPT does not succeed.
+    solver_options : dict, optional
+        Options that override :data:`SNOPT_OPTIONS` / :data:`IPOPT_OPTIONS` for the main solver.
+    precondition : bool
+        Optimise whitened control points (see the module docstring); False optimises the plain
+        control points (same program, same minima, 10-20x slower with SNOPT).
+    via_variable : bool
+        Add q_v as n extra variables tied to the spline by a linear equality and put the task
+        constraint on them, instead of the chain rule through the basis inside the callback.
+
+    Returns
+    -------
+    result : TrajectoryResult
+    """
+    from pydrake.solvers import MathematicalProgram, SnoptSolver
+
+    t_start = time.perf_counter()
+    task = _as_task(task_or_arm, via_time)
+    t_v = float(task.via_time)
+    n = task.arm.n_links
+    dim = getattr(task, "dim", None)
+    x = as_float_array("x", x, ndim=1, shape=None if dim is None else (dim,))
+    K = check_int("n_control_points", n_control_points, minimum=5)
+    if solver not in ("snopt", "ipopt"):
+        raise ValueError(f"solver must be 'snopt' or 'ipopt', got {solver!r}")
+    if solver == "snopt" and not SnoptSolver().available():
+        solver = "ipopt"
+    n_ik_starts = check_int("n_ik_starts", n_ik_starts, minimum=1)
+    times = np.linspace(0.0, 1.0, 101) if times is None else as_float_array("times", times, ndim=1)
+    if times.size and (times.min() < 0.0 or times.max() > 1.0):
+        raise ValueError("times must lie in [0, 1]")
+
+    knots = make_knots(K, t_v, knot_at_via)
+    G = acceleration_gram(knots)  # (K, K)
+    free = np.arange(2, K - 2)  # interior control points
+    G_ff = G[np.ix_(free, free)]  # (F, F)
+    b_v = basis_matrix(knots, np.array([t_v]))[0]  # (K,)
+    support = free[np.abs(b_v[free]) > 1e-14]  # control points that move q(t_v)
+
+    # ---- seed
+    if q_seed is None or (isinstance(q_seed, str) and q_seed == "ik"):
+        q_post, _ = solve_posture(task, x, _ik_starts(n, n_ik_starts))
+        seed_kind, P0 = "ik", None
+    elif isinstance(q_seed, str) and q_seed == "random":
+        rng = check_random_state(random_state)
+        scale = check_positive("random_scale", random_scale)
+        P0 = np.zeros((K, n))
+        P0[free] = rng.normal(0.0, scale, (free.size, n))
+        seed_kind, q_post = "random", None
+    elif isinstance(q_seed, str):
+        raise ValueError(f"q_seed must be None, 'ik', 'random' or an array, got {q_seed!r}")
+    else:
+        arr = as_float_array("q_seed", q_seed, ndim=(1, 2))
+        if arr.shape == (n,):
+            seed_kind, q_post, P0 = "posture", arr, None
+        elif arr.shape == (K, n):
+            seed_kind, q_post, P0 = "control_points", None, arr
+        else:
+            raise ValueError(
+                f"q_seed array must have shape ({n},) (a posture) or ({K}, {n}) (control points), "
+                f"got {arr.shape}"
+            )
+    if P0 is None:
+        t_fit = np.linspace(0.0, 1.0, 4 * K + 1)
+        B_fit = basis_matrix(knots, t_fit)[:, free]  # (T_fit, F)
+        c = np.linalg.lstsq(B_fit, bump_profile(t_fit, t_v), rcond=None)[0]  # (F,)
+        P0 = np.zeros((K, n))
+        P0[free] = c[:, None] * q_post[None, :]
+
+    # ---- program
+    prog = MathematicalProgram()
+    m = np.asarray(task.residual(np.zeros(n), x)).reshape(-1).size
+    if precondition:
+        # Whitened control points: P[free] = L^{-T} Y with G_ff = L L^T, so the cost is |Y|^2 and
+        # q(t_v) = w^T Y with w = L^{-1} b_v[free] (dense: every row of Y moves q(t_v)).
+        L = np.linalg.cholesky(G_ff)  # (F, F) lower
+        to_P = solve_triangular(L.T, np.eye(free.size), lower=False)  # L^{-T}  (F, F)
+        Y = prog.NewContinuousVariables(free.size, n, "Y")
+        weights, Y_via = solve_triangular(L, b_v[free], lower=True), Y  # (F,), (F, n)
+        cost_matrix = np.eye(free.size)
+        guess_Y = L.T @ P0[free]
+    else:
+        # Plain interior control points Y = P[free] (F, n); only P[support] moves q(t_v).
+        to_P = np.eye(free.size)
+        Y = prog.NewContinuousVariables(free.size, n, "P")
+        weights, Y_via = b_v[support], Y[support - 2]
+        cost_matrix = G_ff
+        guess_Y = P0[free]
+    # cost = sum_j Y[:, j]^T cost_matrix Y[:, j]: one C++ QuadraticCost per joint (Drake's form is
+    # 0.5 y^T Q y), so no Python runs for the cost and its AutoDiff work is O(F^3) per joint.
+    for j in range(n):
+        prog.AddQuadraticCost(2.0 * cost_matrix, np.zeros(free.size), Y[:, j], is_convex=True)
+    if via_variable:
+        # q_v as n extra variables tied to the spline by a linear equality, and the nonlinear task
+        # constraint on q_v alone (the Python callback then sees n AutoDiff inputs, not S*n).
+        q_v_var = prog.NewContinuousVariables(n, "q_v")
+        # q_v - sum_s weights[s] Y_via[s, :] = 0:  A = [I_n, -weights^T kron I_n]   (n, n + S*n)
+        A = np.hstack([np.eye(n), -np.kron(weights[None, :], np.eye(n))])
+        prog.AddLinearEqualityConstraint(
+            A, np.zeros(n), np.concatenate([q_v_var, Y_via.reshape(-1)])
+        )
+        prog.AddConstraint(
+            _ViaConstraint(task, x, np.ones(1), n), np.zeros(m), np.zeros(m), q_v_var,
+            description="via",
+        )
+        prog.SetInitialGuess(q_v_var, b_v @ P0)
+    else:
+        # chain rule inside the callback: d r / d Y_via[s, j] = J[:, j] * weights[s]
+        prog.AddConstraint(
+            _ViaConstraint(task, x, weights, n), np.zeros(m), np.zeros(m), Y_via.reshape(-1),
+            description="via",
+        )
+    prog.SetInitialGuess(Y, guess_Y)
+
+    result, solve_time = _solve(prog, solver, None, solver_options)
+    used = solver
+    if fallback and solver == "snopt" and not result.is_success():
+        result, extra = _solve(prog, "ipopt", result.get_x_val(), None)
+        solve_time += extra
+        used = "snopt+ipopt"
+
+    P = np.zeros((K, n))
+    P[free] = to_P @ result.GetSolution(Y)
+    q_via = b_v @ P
+    residual = np.asarray(task.residual(q_via, x), dtype=float).reshape(-1)
+    # cost = sum_j P[:, j]^T G P[:, j]   scalar
+    cost = float(np.einsum("kj,kl,lj->", P, G, P))
+    return TrajectoryResult(
+        times=times,
+        q=basis_matrix(knots, times) @ P,
+        control_points=P,
+        knots=knots,
+        cost=cost,
+        q_via=q_via,
+        residual=residual,
+        residual_norm=float(np.max(np.abs(residual))),
+        success=bool(result.is_success()),
+        solver=used,
+        status=result.get_solution_result().name,
+        solve_time=solve_time,
+        total_time=time.perf_counter() - t_start,
+        seed_kind=seed_kind,
+        via_time=t_v,
+        info={
+            "n_free_variables": int(prog.num_vars()),
+            "n_control_points": K,
+            "precondition": precondition,
+            "via_variable": via_variable,
+        },
+    )
+
+
+def solve_full_trajectories(task, X, **kwargs):
+    """:func:`solve_full_trajectory` for every row of X (a plain loop; the reference is slow).
+
+    Parameters
+    ----------
+    task : task object or PlanarArm
+    X : array_like, shape (N, dim)
+    **kwargs
+        Passed on.
+
+    Returns
+    -------
+    results : list of TrajectoryResult, length N
+    """
+    X = as_float_array("X", X, ndim=2)
+    if X.shape[0] == 0:
+        raise ValueError("X must have at least one row")
+    return [solve_full_trajectory(task, x, **kwargs) for x in X]
