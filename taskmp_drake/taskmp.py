@@ -1,0 +1,992 @@
+"""TaskMP: a mixture of linear Gaussian experts with a Gaussian gating network, trained by EM.
+
+Thesis Sec. 3.1-3.2 (Eq. 23-29) and the prediction rule of Sec. 3.5 (Eq. 30-32)::
+
+    p(w | x) = sum_k p(k | x) N(w | beta_k x_b, Sigma_k)            (Eq. 23)
+    p(k | x) = pi_k N(x | mu_k, G_k) / sum_j pi_j N(x | mu_j, G_j)    (Eq. 24)
+
+with ``x_b = [x, 1]`` (bias LAST), so ``beta_k`` has shape (dim_w, dim_x + 1).
+
+The model behind the EM of Eq. 25-29 is the *joint* generative model
+``p(x, w) = sum_k pi_k N(x | mu_k, G_k) N(w | beta_k x_b, Sigma_k)``; p(w|x) of Eq. 23 is its
+conditional. Eq. 25's responsibilities are exactly this joint model's posteriors, and the M-step of
+Eq. 27-29 maximises its expected complete-data log-likelihood, so EM never decreases the joint
+log-likelihood -- see :class:`TaskMP` for the precise (MAP) objective that is tracked.
+"""
+
+import json
+import warnings
+
+import numpy as np
+from scipy.linalg import lapack, solve_triangular
+from scipy.special import logsumexp
+from sklearn.base import BaseEstimator
+from sklearn.cluster import KMeans
+from sklearn.exceptions import ConvergenceWarning
+from sklearn.utils.validation import check_is_fitted
+
+from taskmp_drake._checks import (
+    as_float_array,
+    check_int,
+    check_positive,
+    check_random_state,
+    check_same_length,
+    cholesky,
+)
+
+__all__ = ["TaskMP", "FORMAT_NAME", "FORMAT_VERSION"]
+
+FORMAT_NAME = "taskmp_drake.TaskMP"
+FORMAT_VERSION = 1
+
+# A component whose total responsibility N_k falls below this many (effective) data points is
+# dropped. Removing it changes the objective by O(N_k * dim), far below ``tol`` at this size.
+_MIN_COUNT = 1e-6
+
+_LOG_2PI = np.log(2.0 * np.pi)
+
+_ARRAY_KEYS = (
+    "weights_",
+    "gate_means_",
+    "gate_covariances_",
+    "betas_",
+    "expert_covariances_",
+    "log_likelihood_history_",
+    "q_history_",
+)
+
+
+# --------------------------------------------------------------------------------------------
+# small numerical helpers (module level so the product-of-TaskMPs code can reuse them)
+# --------------------------------------------------------------------------------------------
+def add_bias(X):
+    """Return ``x_b = [x, 1]`` for every row.
+
+    Parameters
+    ----------
+    X : ndarray, shape (n, dx)
+
+    Returns
+    -------
+    Xb : ndarray, shape (n, dx + 1)
+        Bias column last.
+    """
+    return np.hstack([X, np.ones((X.shape[0], 1))])
+
+
+def factorize(name, covs):
+    """Cholesky factors and their inverses (the precision Cholesky factors) of a stack.
+
+    Mahalanobis distances are computed as ||L^-1 r||^2 with the triangular inverse (LAPACK
+    dtrtri, d^3/3 flops) applied by GEMM. This is a deliberate exception to "solve, never
+    invert": measured here at d = 70, n = 500, one triangular solve took 0.29 ms against
+    0.03 ms (dtrtri) + 0.12 ms (GEMM), and the inverse is also what the log-prior's
+    tr(Sigma^-1) needs. The inverse of a Cholesky factor is as accurate as a triangular solve
+    with it (both are backward stable; scikit-learn's GaussianMixture does the same).
+
+    Parameters
+    ----------
+    name : str
+        Used in the error message if a covariance is not positive definite.
+    covs : ndarray, shape (K, d, d)
+
+    Returns
+    -------
+    chol : ndarray, shape (K, d, d)
+        Lower L_k with Sigma_k = L_k L_k^T.
+    prec_chol : ndarray, shape (K, d, d)
+        Lower L_k^-1, so Sigma_k^-1 = L_k^-T L_k^-1.
+    """
+    chol = cholesky(name, covs)
+    prec = np.empty_like(chol)
+    for k in range(chol.shape[0]):
+        # dtrtri overwrites the lower triangle of a copy; the upper one stays zero as in chol[k]
+        prec[k], info = lapack.dtrtri(chol[k], lower=1)
+        if info != 0:
+            raise ValueError(f"{name} {k} is singular (LAPACK dtrtri info={info})")
+    return chol, prec
+
+
+def gaussian_log_density(X, means, prec_chol):
+    """log N(x_n | mu_k, Sigma_k) for all n and k, given the precision Cholesky factors.
+
+    Parameters
+    ----------
+    X : ndarray, shape (n, d)
+    means : ndarray, shape (K, d)
+    prec_chol : ndarray, shape (K, d, d)
+        L_k^-1 as returned by :func:`factorize`.
+
+    Returns
+    -------
+    log_dens : ndarray, shape (n, K)
+    """
+    d = X.shape[1]
+    # (K, n, d) = (x_n - mu_k) L_k^-T   (batched GEMM)
+    z = (X[None, :, :] - means[:, None, :]) @ prec_chol.transpose(0, 2, 1)
+    maha = np.einsum("knd,knd->nk", z, z)
+    # (K,): log |Sigma_k| = -2 sum log diag L_k^-1
+    logdet = -2.0 * np.log(np.diagonal(prec_chol, axis1=1, axis2=2)).sum(axis=1)
+    return -0.5 * (maha + logdet[None, :] + d * _LOG_2PI)
+
+
+def _expert_log_density(Xb, W, betas, prec_chol):
+    """log N(w_n | beta_k x_bn, Sigma_k) for all n and k.
+
+    One residual and one GEMM per component: a fully batched version would hold the (K, n, dw)
+    residual array at once (88 MB at K = 110, n = 500, dw = 200) for no speed gain.
+
+    Parameters
+    ----------
+    Xb : ndarray, shape (n, dx + 1)
+    W : ndarray, shape (n, dw)
+    betas : ndarray, shape (K, dw, dx + 1)
+    prec_chol : ndarray, shape (K, dw, dw)
+        L_k^-1 as returned by :func:`factorize`.
+
+    Returns
+    -------
+    log_dens : ndarray, shape (n, K)
+    """
+    n, dw = W.shape
+    K = betas.shape[0]
+    maha = np.empty((K, n))
+    resid = np.empty((n, dw))
+    z = np.empty((n, dw))
+    for k in range(K):  # reused buffers: no (n, dw) allocation per component
+        np.matmul(Xb, betas[k].T, out=resid)
+        np.subtract(W, resid, out=resid)  # r_nk = w_n - beta_k x_bn
+        np.matmul(resid, prec_chol[k].T, out=z)  # (n, dw) = r_nk^T L_k^-T
+        np.multiply(z, z, out=z)
+        z.sum(axis=1, out=maha[k])
+    logdet = -2.0 * np.log(np.diagonal(prec_chol, axis1=1, axis2=2)).sum(axis=1)
+    return -0.5 * (maha.T + logdet[None, :] + dw * _LOG_2PI)
+
+
+def _ridge_mask(dx):
+    """D = diag(1, ..., 1, 0): the ridge acts on the slopes only, never on the bias (last)."""
+    mask = np.ones(dx + 1)
+    mask[-1] = 0.0
+    return np.diag(mask)
+
+
+def _kmeans_responsibilities(X, n_components, seed):
+    """Hard responsibilities (n, K) from k-means on the column-standardised task variables X.
+
+    Parameters
+    ----------
+    X : ndarray, shape (n, dx)
+    n_components : int
+    seed : int
+
+    Returns
+    -------
+    resp : ndarray, shape (n, K)
+        One-hot rows; a column may be all zero if k-means leaves a cluster empty (duplicates).
+    """
+    scale = X.std(axis=0)
+    scale[scale == 0] = 1.0
+    Z = (X - X.mean(axis=0)) / scale
+    with warnings.catch_warnings():
+        # "Number of distinct clusters found smaller than n_clusters": the empty clusters are
+        # dropped by the EM loop, which reports it in its own warning.
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        labels = KMeans(n_clusters=n_components, n_init=1, random_state=seed).fit_predict(Z)
+    resp = np.zeros((X.shape[0], n_components))
+    resp[np.arange(X.shape[0]), labels] = 1.0
+    return resp
+
+
+class TaskMP(BaseEstimator):
+    r"""Task-dependent ProMP p(w|x): mixture of linear Gaussian experts with Gaussian gating.
+
+    ``p(w|x) = sum_k p(k|x) N(w | beta_k x_b, Sigma_k)`` (Eq. 23) with ``x_b = [x, 1]`` and
+    ``p(k|x) ∝ pi_k N(x | mu_k, G_k)`` (Eq. 24), trained by EM (Eq. 25-29).
+
+    Parameters
+    ----------
+    n_components : int, default 5
+        Number of experts K (1 <= K <= n_samples).
+    ridge : float >= 0, default 1e-6
+        Ridge A of Eq. 28 on the expert slopes. The bias (last column of ``betas_``) is *not*
+        penalised, so the fit is equivariant under translations of x and of w (a penalised bias
+        would pull every expert's offset towards w = 0). The bias-free normal matrix stays
+        positive definite whenever N_k > 0.
+    reg_covar : float >= 0, default 1e-6
+        Added to the diagonal of every gate and expert covariance in the M-step, as
+        scikit-learn's ``reg_covar``; see Notes for the objective that makes this exact. 0 is
+        allowed, but then singular data raise a ValueError.
+    tol : float >= 0, default 1e-5
+        EM stops when the per-sample objective changes by less than ``tol``.
+    max_iter : int >= 0, default 200
+        EM iterations per initialisation (0: keep the k-means initialisation's M-step).
+    n_init : int >= 1, default 1
+        Restarts (each its own k-means seed); the one with the highest final objective is kept.
+    random_state : None, int or RandomState
+        Seeds k-means of every restart (and nothing else: E- and M-steps are deterministic).
+    verbose : int, default 0
+        1 prints one line per initialisation, 2 one per iteration.
+
+    Attributes
+    ----------
+    weights_ : ndarray, shape (K,)
+        Gate priors pi_k = N_k / N (Eq. 27).
+    gate_means_ : ndarray, shape (K, dx)
+    gate_covariances_ : ndarray, shape (K, dx, dx)
+    betas_ : ndarray, shape (K, dw, dx + 1)
+        Expert means are ``betas_[k] @ x_b``, bias last.
+    expert_covariances_ : ndarray, shape (K, dw, dw)
+    n_components_ : int
+        Components left after dropping dead ones (= K unless some lost all responsibility).
+    n_features_in_ : int
+        dx.
+    n_outputs_ : int
+        dw.
+    converged_ : bool
+    n_iter_ : int
+        EM iterations (M-step + E-step) of the kept initialisation.
+    lower_bound_ : float
+        Final per-sample objective of the kept initialisation (that of the returned parameters).
+    log_likelihood_history_ : ndarray, shape (n_iter_ + 1,)
+        Per-sample objective after the k-means M-step and after every EM iteration; never
+        decreases (up to round-off and the O(1e-6) effect of dropping a dead component).
+    q_history_ : ndarray, shape (n_iter_ + 1,)
+        The thesis's Eq. 26 (per sample) at the same points, for comparison only: it is *not*
+        guaranteed to be monotone.
+
+    Notes
+    -----
+    **Objective (what EM increases).** The E-step (Eq. 25) uses
+    ``p(k|x_n) N(w_n|k, x_n) ∝ pi_k N(x_n|k) N(w_n|k, x_n)``, the posterior of the joint model
+    ``p(x, w) = sum_k pi_k N(x|mu_k, G_k) N(w|beta_k x_b, Sigma_k)``, and Eq. 27-29 maximise that
+    joint model's expected complete-data log-likelihood. With the two regularisers the tracked
+    objective is the *regularised joint log-likelihood* per sample::
+
+        L = (1/N) [ sum_n log sum_k pi_k Ñ(x_n | mu_k, G_k) Ñ(w_n | beta_k x_bn, Sigma_k)
+                    - (A/2) sum_k tr(Sigma_k^-1 beta_k D beta_k^T) ]
+
+        log Ñ(v | m, S) = log N(v | m, S) - (r/2) tr(S^-1),   r = reg_covar,
+
+    with D = diag(1, ..., 1, 0). ``log Ñ`` is the expected log-density of a point jittered by
+    N(0, r I) noise, E_eps[log N(v + eps | m, S)]. The closed-form M-step is then the *exact*
+    maximiser of the expected complete-data objective:
+
+    - pi_k = N_k / N, mu_k = weighted mean, G_k = S_x,k / N_k + r I (Eq. 27 + reg_covar);
+    - beta_k = W^T R_k X_b (X_b^T R_k X_b + A D)^-1 (Eq. 28). It maximises for *every* Sigma_k
+      because the ridge penalty is Sigma_k-scaled (a matrix-normal prior); an isotropic
+      A ||beta||^2 penalty would make Eq. 28 only approximate and break monotonicity;
+    - Sigma_k = (sum_n gamma_nk r_nk r_nk^T + A beta_k D beta_k^T) / N_k + r I (Eq. 29 +
+      reg_covar; the A-term is below A |beta|^2 / N_k, negligible at the default A).
+
+    So ``reg_covar`` means what it means in scikit-learn (added to the diagonal), yet L provably
+    never decreases (EM's Jensen argument needs only non-negative component factors, not
+    normalised ones) and is bounded above (every covariance ⪰ r I). The E-step's
+    responsibilities carry the matching factor exp(-(r/2)(tr G_k^-1 + tr Sigma_k^-1)); it is
+    the same for components with equal spectra and vanishes as r -> 0, where L becomes the
+    plain joint log-likelihood. Predictions, gates and densities use the plain Gaussians.
+
+    Why not a fixed Wishart prior (Sigma_k = (S_k + c I) / N_k)? Its floor c / N_k shrinks as
+    a component grows; on rank-deficient data (W spanning 5 of 30 dimensions) that favours big
+    components by (null dims / 2) log(N_j / N_k) nats per point, and measured here 2 of 3 and 4
+    of 6 components collapsed. Adding r I after an unregularised M-step (scikit-learn) is not an
+    exact maximiser of anything and carries no monotonicity guarantee.
+
+    **Eq. 26 is not that objective.** The thesis's Q = sum_nk gamma_nk (ln p(k|x_n) +
+    ln p(w_n|k, x_n)) uses the *conditional* gate p(k|x), while Eq. 27 maximises
+    sum gamma ln pi_k N(x|k); so Q can decrease under Eq. 27-29 (it does, by ~1e-5 per sample,
+    on smooth deterministic data). It is kept as :meth:`complete_data_q` and ``q_history_`` for
+    comparison, with gamma of Eq. 25.
+
+    **Initialisation.** Hard responsibilities from scikit-learn's ``KMeans`` (one k-means run
+    per restart) on the column-standardised task variables X, not on [x, w]: the gate only sees
+    x, so clusters compact in x give gates that can select them; with dim w = 70-200 against
+    dim x = 2-3, k-means on [x, w] is dominated by w and returns clusters that overlap in x.
+    Standardising puts positions (m) and angles (rad) on one scale.
+
+    **Degenerate cases.**
+
+    - A component whose responsibility N_k drops below 1e-6 points (or an empty k-means cluster,
+      e.g. with duplicate points and K near N) is *dropped*, not re-seeded (re-seeding would
+      break the monotone objective); the responsibilities are renormalised, ``n_components_``
+      reports the final count and a UserWarning says so.
+    - Collapsing or singular covariances (rank-deficient, deterministic or duplicate data, one
+      point per component): every covariance is ⪰ reg_covar I, so Cholesky succeeds for
+      reg_covar > 0. With reg_covar = 0 a singular covariance raises a ValueError that names it.
+    - K close to N: allowed (K <= N); a component may hold one point, its gate covariance is
+      then reg_covar I and its expert fits that point (covariance ≈ reg_covar I).
+    """
+
+    def __init__(
+        self,
+        n_components=5,
+        ridge=1e-6,
+        reg_covar=1e-6,
+        tol=1e-5,
+        max_iter=200,
+        n_init=1,
+        random_state=None,
+        verbose=0,
+    ):
+        self.n_components = n_components
+        self.ridge = ridge
+        self.reg_covar = reg_covar
+        self.tol = tol
+        self.max_iter = max_iter
+        self.n_init = n_init
+        self.random_state = random_state
+        self.verbose = verbose
+
+    # ---------------------------------------------------------------------------------------
+    # fitting
+    # ---------------------------------------------------------------------------------------
+    def _check_params(self, n_samples):
+        K = check_int("n_components", self.n_components, minimum=1)
+        if K > n_samples:
+            raise ValueError(
+                f"n_components must be <= n_samples, got n_components={K} and {n_samples} samples"
+            )
+        check_positive("ridge", self.ridge, allow_zero=True)
+        check_positive("reg_covar", self.reg_covar, allow_zero=True)
+        check_positive("tol", self.tol, allow_zero=True)
+        check_int("max_iter", self.max_iter, minimum=0)
+        check_int("n_init", self.n_init, minimum=1)
+        check_int("verbose", self.verbose, minimum=0)
+        return K
+
+    def fit(self, X, W):
+        """Fit by EM with k-means initialisation; keep the best of ``n_init`` restarts.
+
+        Parameters
+        ----------
+        X : array_like, shape (n, dx)
+            Task variables.
+        W : array_like, shape (n, dw)
+            ProMP weight vectors.
+
+        Returns
+        -------
+        self : TaskMP
+        """
+        X = as_float_array("X", X, ndim=2)
+        W = as_float_array("W", W, ndim=2)
+        check_same_length(X=X, W=W)
+        n = X.shape[0]
+        if n < 1:
+            raise ValueError("X and W must contain at least one sample")
+        K = self._check_params(n)
+        Xb = add_bias(X)
+        reg = float(self.reg_covar)
+        rng = check_random_state(self.random_state)
+        seeds = rng.randint(np.iinfo(np.int32).max, size=self.n_init)
+
+        best = None
+        for init, seed in enumerate(seeds):
+            resp = _kmeans_responsibilities(X, K, int(seed))
+            result = self._run_em(Xb, W, resp, reg, init)
+            if best is None or result["history"][-1] > best["history"][-1]:
+                best = result
+
+        if best["n_dropped"]:
+            warnings.warn(
+                f"{best['n_dropped']} of {K} components lost all responsibility and were "
+                f"dropped; n_components_ = {K - best['n_dropped']}",
+                UserWarning,
+                stacklevel=2,
+            )
+        if not best["converged"] and self.max_iter > 0:
+            warnings.warn(
+                f"EM did not converge in max_iter={self.max_iter} iterations (last change "
+                f"{best['last_change']:.3e} >= tol={self.tol}); increase max_iter or tol",
+                ConvergenceWarning,
+                stacklevel=2,
+            )
+        self._set_parameters(best["params"])
+        self.n_features_in_ = X.shape[1]
+        self.n_outputs_ = W.shape[1]
+        self.converged_ = bool(best["converged"])
+        self.n_iter_ = int(best["n_iter"])
+        self.log_likelihood_history_ = np.asarray(best["history"])
+        self.q_history_ = np.asarray(best["q_history"])
+        self.lower_bound_ = float(self.log_likelihood_history_[-1])
+        return self
+
+    def _run_em(self, Xb, W, resp, reg, init):
+        """One EM run from hard responsibilities; returns a dict with params and histories."""
+        n = W.shape[0]
+        n_dropped = 0
+        resp, dropped = _drop_dead(resp)
+        n_dropped += dropped
+        params = _m_step(Xb, W, resp, reg, self.ridge)
+        obj, q, resp = _e_step(Xb, W, params, reg, self.ridge)
+        history, q_history = [obj], [q]
+        converged = False
+        n_iter = 0
+        change = np.inf
+        for n_iter in range(1, self.max_iter + 1):
+            resp, dropped = _drop_dead(resp)
+            n_dropped += dropped
+            params = _m_step(Xb, W, resp, reg, self.ridge)
+            obj, q, resp = _e_step(Xb, W, params, reg, self.ridge)
+            change = obj - history[-1]
+            history.append(obj)
+            q_history.append(q)
+            if self.verbose >= 2:
+                print(f"  init {init} iter {n_iter:4d}  objective {obj:.8g}  change {change:.3e}")
+            if abs(change) < self.tol:
+                converged = True
+                break
+        if self.verbose >= 1:
+            print(
+                f"init {init}: objective {history[-1]:.8g} after {n_iter} iterations, "
+                f"converged={converged}, n_components={params['weights'].size}"
+            )
+        if not np.isfinite(history[-1]):
+            raise ValueError(f"EM produced a non-finite objective ({history[-1]}); check the data")
+        return dict(
+            params=params,
+            history=history,
+            q_history=q_history,
+            converged=converged,
+            n_iter=n_iter,
+            n_dropped=n_dropped,
+            last_change=abs(change),
+        )
+
+    def _set_parameters(self, params):
+        self.weights_ = params["weights"]
+        self.gate_means_ = params["gate_means"]
+        self.gate_covariances_ = params["gate_covs"]
+        self.betas_ = params["betas"]
+        self.expert_covariances_ = params["expert_covs"]
+        self.n_components_ = int(self.weights_.size)
+        self._gate_chol = params["gate_chol"]
+        self._gate_prec = params["gate_prec"]
+        self._expert_chol = params["expert_chol"]
+        self._expert_prec = params["expert_prec"]
+
+    # ---------------------------------------------------------------------------------------
+    # validation helpers
+    # ---------------------------------------------------------------------------------------
+    def _check_X(self, X):
+        check_is_fitted(self, "betas_")
+        X = as_float_array("X", X, ndim=2)
+        if X.shape[1] != self.n_features_in_:
+            raise ValueError(
+                f"X has {X.shape[1]} features, but this TaskMP was fitted with "
+                f"{self.n_features_in_} (shape (n, {self.n_features_in_}) expected)"
+            )
+        return X
+
+    def _check_XW(self, X, W):
+        X = self._check_X(X)
+        W = as_float_array("W", W, ndim=2)
+        if W.shape[1] != self.n_outputs_:
+            raise ValueError(
+                f"W has {W.shape[1]} columns, but this TaskMP was fitted with "
+                f"{self.n_outputs_} (shape (n, {self.n_outputs_}) expected)"
+            )
+        check_same_length(X=X, W=W)
+        return X, W
+
+    # ---------------------------------------------------------------------------------------
+    # gating
+    # ---------------------------------------------------------------------------------------
+    def _log_gate_joint(self, X):
+        # (n, K): log pi_k + log N(x_n | mu_k, G_k)
+        return np.log(self.weights_)[None, :] + gaussian_log_density(
+            X, self.gate_means_, self._gate_prec
+        )
+
+    def log_gating_proba(self, X):
+        """log p(k|x) (Eq. 24), normalised in log space.
+
+        Parameters
+        ----------
+        X : array_like, shape (n, dx)
+
+        Returns
+        -------
+        log_gate : ndarray, shape (n, K)
+        """
+        X = self._check_X(X)
+        lj = self._log_gate_joint(X)
+        return lj - logsumexp(lj, axis=1, keepdims=True)
+
+    def gating_proba(self, X):
+        """p(k|x) (Eq. 24); rows sum to one.
+
+        Parameters
+        ----------
+        X : array_like, shape (n, dx)
+
+        Returns
+        -------
+        gate : ndarray, shape (n, K)
+        """
+        return np.exp(self.log_gating_proba(X))
+
+    def predict_expert(self, X):
+        """Index of the expert with the highest gate, k_best (Eq. 30).
+
+        Parameters
+        ----------
+        X : array_like, shape (n, dx)
+
+        Returns
+        -------
+        k_best : ndarray of int, shape (n,)
+        """
+        return np.argmax(self.log_gating_proba(X), axis=1)
+
+    # ---------------------------------------------------------------------------------------
+    # prediction
+    # ---------------------------------------------------------------------------------------
+    def expert_means(self, X):
+        """Every expert's mean beta_k x_b.
+
+        Parameters
+        ----------
+        X : array_like, shape (n, dx)
+
+        Returns
+        -------
+        means : ndarray, shape (n, K, dw)
+        """
+        X = self._check_X(X)
+        K, dw, dxb = self.betas_.shape
+        # (n, K*dw) = x_b (n, dx+1) @ betas reshaped (dx+1, K*dw)
+        return (add_bias(X) @ self.betas_.reshape(K * dw, dxb).T).reshape(X.shape[0], K, dw)
+
+    def predict(self, X):
+        """Best-expert mean w_new = beta_kbest x_b (Eq. 30-32).
+
+        Parameters
+        ----------
+        X : array_like, shape (n, dx)
+
+        Returns
+        -------
+        W_pred : ndarray, shape (n, dw)
+        """
+        X = self._check_X(X)
+        k = np.argmax(self._log_gate_joint(X), axis=1)
+        # (n, dw) = betas[k_n] (n, dw, dx+1) . x_bn (n, dx+1)
+        return np.einsum("ndi,ni->nd", self.betas_[k], add_bias(X))
+
+    def predict_mixture_mean(self, X):
+        """Mean of the full mixture, E[w|x] = sum_k p(k|x) beta_k x_b.
+
+        Parameters
+        ----------
+        X : array_like, shape (n, dx)
+
+        Returns
+        -------
+        W_mean : ndarray, shape (n, dw)
+        """
+        gate = self.gating_proba(X)
+        X = np.asarray(X, dtype=float)
+        K, dw, dxb = self.betas_.shape
+        # (n, K*(dx+1)): gate_nk * x_bn,i -- then one matmul with betas as (K*(dx+1), dw)
+        gx = (gate[:, :, None] * add_bias(X)[:, None, :]).reshape(X.shape[0], K * dxb)
+        return gx @ self.betas_.transpose(0, 2, 1).reshape(K * dxb, dw)
+
+    def sample(self, X, random_state=None):
+        """Draw one w ~ p(w|x) per row of X (component from the gate, then the expert).
+
+        Parameters
+        ----------
+        X : array_like, shape (n, dx)
+        random_state : None, int or RandomState
+
+        Returns
+        -------
+        W_sample : ndarray, shape (n, dw)
+        """
+        X = self._check_X(X)
+        rng = check_random_state(random_state)
+        n = X.shape[0]
+        gate = np.exp(self.log_gating_proba(X))
+        cdf = np.cumsum(gate, axis=1)
+        u = rng.uniform(size=(n, 1))
+        k = np.minimum((u > cdf).sum(axis=1), self.n_components_ - 1)
+        z = rng.standard_normal((n, self.n_outputs_))
+        Xb = add_bias(X)
+        out = np.empty((n, self.n_outputs_))
+        for comp in np.unique(k):  # one BLAS call per component that was drawn
+            idx = np.flatnonzero(k == comp)
+            out[idx] = Xb[idx] @ self.betas_[comp].T + z[idx] @ self._expert_chol[comp].T
+        return out
+
+    # ---------------------------------------------------------------------------------------
+    # likelihoods
+    # ---------------------------------------------------------------------------------------
+    def log_likelihood(self, X, W):
+        """Per-sample conditional log-density log p(w_n | x_n) (Eq. 23).
+
+        Parameters
+        ----------
+        X : array_like, shape (n, dx)
+        W : array_like, shape (n, dw)
+
+        Returns
+        -------
+        log_p : ndarray, shape (n,)
+        """
+        X, W = self._check_XW(X, W)
+        lj = self._log_gate_joint(X)
+        log_gate = lj - logsumexp(lj, axis=1, keepdims=True)
+        log_exp = _expert_log_density(add_bias(X), W, self.betas_, self._expert_prec)
+        return logsumexp(log_gate + log_exp, axis=1)
+
+    def score(self, X, W):
+        """Mean per-sample log p(w|x) (as ``GaussianMixture.score`` is for its density).
+
+        Parameters
+        ----------
+        X : array_like, shape (n, dx)
+        W : array_like, shape (n, dw)
+
+        Returns
+        -------
+        score : float
+        """
+        return float(np.mean(self.log_likelihood(X, W)))
+
+    def joint_log_likelihood(self, X, W):
+        """Per-sample log p(x_n, w_n) of the joint generative model EM maximises.
+
+        Parameters
+        ----------
+        X : array_like, shape (n, dx)
+        W : array_like, shape (n, dw)
+
+        Returns
+        -------
+        log_p : ndarray, shape (n,)
+        """
+        X, W = self._check_XW(X, W)
+        lj = self._log_gate_joint(X)
+        log_exp = _expert_log_density(add_bias(X), W, self.betas_, self._expert_prec)
+        return logsumexp(lj + log_exp, axis=1)
+
+    def objective(self, X, W):
+        """The per-sample MAP objective tracked by ``fit`` (see Notes), at the fitted parameters.
+
+        Parameters
+        ----------
+        X : array_like, shape (n, dx)
+        W : array_like, shape (n, dw)
+
+        Returns
+        -------
+        objective : float
+            Equals ``lower_bound_`` on the training data.
+        """
+        X, W = self._check_XW(X, W)
+        obj, _, _ = _e_step(add_bias(X), W, self._params(), self.reg_covar, self.ridge)
+        return obj
+
+    def complete_data_q(self, X, W):
+        """The thesis's Eq. 26 per sample, with gamma from the current parameters (Eq. 25).
+
+        ``(1/N) sum_nk gamma_nk (ln p(k|x_n) + ln N(w_n | beta_k x_bn, Sigma_k))`` with the
+        *conditional* gate p(k|x). Not what the M-step of Eq. 27 maximises, hence not monotone in
+        EM; kept for comparison with the thesis.
+
+        Parameters
+        ----------
+        X : array_like, shape (n, dx)
+        W : array_like, shape (n, dw)
+
+        Returns
+        -------
+        q : float
+        """
+        X, W = self._check_XW(X, W)
+        _, q, _ = _e_step(add_bias(X), W, self._params(), self.reg_covar, self.ridge)
+        return q
+
+    def _params(self):
+        return dict(
+            weights=self.weights_,
+            gate_means=self.gate_means_,
+            gate_covs=self.gate_covariances_,
+            gate_chol=self._gate_chol,
+            gate_prec=self._gate_prec,
+            betas=self.betas_,
+            expert_covs=self.expert_covariances_,
+            expert_chol=self._expert_chol,
+            expert_prec=self._expert_prec,
+        )
+
+    # ---------------------------------------------------------------------------------------
+    # persistence
+    # ---------------------------------------------------------------------------------------
+    def save(self, path):
+        """Save a fitted model as a versioned ``.npz`` file (no pickle).
+
+        Format ``taskmp_drake.TaskMP`` version 1: an uncompressed npz holding
+
+        - ``header``: a 0-d unicode array with a JSON object ``{"format":
+          "taskmp_drake.TaskMP", "version": 1, "params": get_params() (random_state only if it
+          is an int or None, else null), "n_features_in": dx, "n_outputs": dw,
+          "n_components": K, "converged": bool, "n_iter": int, "lower_bound": float}``;
+        - float64 arrays ``weights_`` (K,), ``gate_means_`` (K, dx), ``gate_covariances_``
+          (K, dx, dx), ``betas_`` (K, dw, dx+1), ``expert_covariances_`` (K, dw, dw),
+          ``log_likelihood_history_`` (T,), ``q_history_`` (T,).
+
+        Parameters
+        ----------
+        path : str or path-like
+            Written exactly as given (no ``.npz`` suffix is added).
+        """
+        check_is_fitted(self, "betas_")
+        params = self.get_params()
+        rs = params["random_state"]
+        if not (rs is None or isinstance(rs, (int, np.integer))):
+            params["random_state"] = None
+        elif rs is not None:
+            params["random_state"] = int(rs)
+        header = dict(
+            format=FORMAT_NAME,
+            version=FORMAT_VERSION,
+            params=params,
+            n_features_in=int(self.n_features_in_),
+            n_outputs=int(self.n_outputs_),
+            n_components=int(self.n_components_),
+            converged=bool(self.converged_),
+            n_iter=int(self.n_iter_),
+            lower_bound=float(self.lower_bound_),
+        )
+        arrays = {key: np.asarray(getattr(self, key), dtype=float) for key in _ARRAY_KEYS}
+        with open(path, "wb") as fh:
+            np.savez(fh, header=np.array(json.dumps(header)), **arrays)
+
+    @classmethod
+    def load(cls, path):
+        """Load a model written by :meth:`save`.
+
+        Parameters
+        ----------
+        path : str or path-like
+
+        Returns
+        -------
+        model : TaskMP
+
+        Raises
+        ------
+        ValueError
+            If the file is not an npz, is not a ``taskmp_drake.TaskMP`` file, has another
+            version, or has inconsistent arrays.
+        """
+        try:
+            data = np.load(path, allow_pickle=False)
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"{path!s} is not a readable {FORMAT_NAME} .npz file: {exc}") from None
+        if not hasattr(data, "files"):
+            raise ValueError(f"{path!s} holds a single array, not a {FORMAT_NAME} .npz archive")
+        with data:
+            if "header" not in data.files:
+                raise ValueError(f"{path!s} has no 'header' entry: not a {FORMAT_NAME} file")
+            try:
+                header = json.loads(str(data["header"][()]))
+            except (ValueError, TypeError) as exc:
+                raise ValueError(f"{path!s}: header is not valid JSON ({exc})") from None
+            if not isinstance(header, dict) or header.get("format") != FORMAT_NAME:
+                fmt = header.get("format") if isinstance(header, dict) else None
+                raise ValueError(f"{path!s} is a {fmt!r} file, expected format {FORMAT_NAME!r}")
+            if header.get("version") != FORMAT_VERSION:
+                raise ValueError(
+                    f"{path!s} is {FORMAT_NAME} version {header.get('version')!r}; this code "
+                    f"reads version {FORMAT_VERSION} only"
+                )
+            missing = [k for k in _ARRAY_KEYS if k not in data.files]
+            if missing:
+                raise ValueError(f"{path!s} lacks arrays {missing}")
+            arrays = {k: np.array(data[k], dtype=float) for k in _ARRAY_KEYS}
+        model = cls(**header["params"])
+        K, dx, dw = header["n_components"], header["n_features_in"], header["n_outputs"]
+        expected = {
+            "weights_": (K,),
+            "gate_means_": (K, dx),
+            "gate_covariances_": (K, dx, dx),
+            "betas_": (K, dw, dx + 1),
+            "expert_covariances_": (K, dw, dw),
+        }
+        for key, shape in expected.items():
+            if arrays[key].shape != shape:
+                raise ValueError(f"{path!s}: {key} has shape {arrays[key].shape}, expected {shape}")
+        gate_chol, gate_prec = factorize("gate_covariances_", arrays["gate_covariances_"])
+        expert_chol, expert_prec = factorize("expert_covariances_", arrays["expert_covariances_"])
+        model._set_parameters(
+            dict(
+                weights=arrays["weights_"],
+                gate_means=arrays["gate_means_"],
+                gate_covs=arrays["gate_covariances_"],
+                gate_chol=gate_chol,
+                gate_prec=gate_prec,
+                betas=arrays["betas_"],
+                expert_covs=arrays["expert_covariances_"],
+                expert_chol=expert_chol,
+                expert_prec=expert_prec,
+            )
+        )
+        model.n_features_in_ = dx
+        model.n_outputs_ = dw
+        model.converged_ = bool(header["converged"])
+        model.n_iter_ = int(header["n_iter"])
+        model.lower_bound_ = float(header["lower_bound"])
+        model.log_likelihood_history_ = arrays["log_likelihood_history_"]
+        model.q_history_ = arrays["q_history_"]
+        return model
+
+
+# --------------------------------------------------------------------------------------------
+# EM steps (module level: pure functions of arrays)
+# --------------------------------------------------------------------------------------------
+def _drop_dead(resp):
+    """Remove components with N_k < _MIN_COUNT and renormalise the rows.
+
+    Parameters
+    ----------
+    resp : ndarray, shape (n, K)
+
+    Returns
+    -------
+    resp : ndarray, shape (n, K')
+    n_dropped : int
+    """
+    alive = resp.sum(axis=0) >= _MIN_COUNT
+    if alive.all():
+        return resp, 0
+    resp = resp[:, alive]
+    resp = resp / resp.sum(axis=1, keepdims=True)
+    return resp, int((~alive).sum())
+
+
+def _m_step(Xb, W, resp, reg, ridge):
+    """Closed-form penalised M-step (Eq. 27-29 with the priors of :class:`TaskMP`).
+
+    Parameters
+    ----------
+    Xb : ndarray, shape (n, dx + 1)
+    W : ndarray, shape (n, dw)
+    resp : ndarray, shape (n, K)
+    reg : float
+        reg_covar, added to every covariance's diagonal.
+    ridge : float
+        A of Eq. 28.
+
+    Returns
+    -------
+    params : dict of ndarray
+        weights (K,), gate_means (K, dx), gate_covs/gate_chol (K, dx, dx),
+        betas (K, dw, dx+1), expert_covs/expert_chol (K, dw, dw).
+    """
+    n, dxb = Xb.shape
+    dx = dxb - 1
+    dw = W.shape[1]
+    K = resp.shape[1]
+    X = Xb[:, :dx]
+    Nk = resp.sum(axis=0)  # (K,)
+    weights = Nk / Nk.sum()
+
+    # gate (Eq. 27): (K, dx) weighted means, (K, dx, dx) weighted scatter
+    gate_means = (resp.T @ X) / Nk[:, None]
+    diff = X[None, :, :] - gate_means[:, None, :]  # (K, n, dx)
+    # (K, dx, dx) = sum_n gamma_nk d_kn d_kn^T  (batched GEMM; einsum is 5-10x slower here)
+    Sx = (diff * resp.T[:, :, None]).transpose(0, 2, 1) @ diff
+    gate_covs = Sx / Nk[:, None, None] + reg * np.eye(dx)
+
+    # experts (Eq. 28): normal matrices (K, dx+1, dx+1) and right-hand sides (K, dx+1, dw)
+    D = _ridge_mask(dx)
+    # (n, K*(dx+1)) = gamma_nk x_bn,i ; one GEMM each gives X_b^T R_k X_b and X_b^T R_k W
+    rx = (resp[:, :, None] * Xb[:, None, :]).reshape(n, K * dxb)
+    G = (rx.T @ Xb).reshape(K, dxb, dxb) + ridge * D  # (K, dx+1, dx+1)
+    H = (rx.T @ W).reshape(K, dxb, dw)  # (K, dx+1, dw)
+    try:
+        betas_t = np.linalg.solve(G, H)  # (K, dx+1, dw) = beta_k^T
+    except np.linalg.LinAlgError:
+        raise ValueError(
+            "a weighted ridge system of Eq. 28 is singular; use ridge > 0 "
+            "(the task variables of some component are collinear)"
+        ) from None
+    betas = betas_t.transpose(0, 2, 1).copy()  # (K, dw, dx+1)
+
+    # experts (Eq. 29): one residual scatter per component (SYRK into a reused buffer);
+    # batching would hold the (K, n, dw) residuals at once
+    # The last dx rows of the buffer hold sqrt(A) (beta_k D^(1/2))^T, so that one SYRK gives
+    # sum_n gamma_nk r_nk r_nk^T + A beta_k D beta_k^T.
+    expert_covs = np.empty((K, dw, dw))
+    sqrt_resp = np.sqrt(resp)
+    buf = np.empty((n + dx, dw))
+    top = buf[:n]
+    sqrt_ridge = np.sqrt(ridge)
+    for k in range(K):
+        np.matmul(Xb, betas_t[k], out=top)
+        np.subtract(W, top, out=top)
+        np.multiply(top, sqrt_resp[:, k : k + 1], out=top)  # sqrt(gamma_nk) r_nk
+        np.multiply(betas_t[k, :dx], sqrt_ridge, out=buf[n:])
+        np.matmul(buf.T, buf, out=expert_covs[k])
+    expert_covs /= Nk[:, None, None]
+    expert_covs[:, np.arange(dw), np.arange(dw)] += reg
+    gate_chol, gate_prec = factorize("gate covariance", gate_covs)
+    expert_chol, expert_prec = factorize("expert covariance", expert_covs)
+    return dict(
+        weights=weights,
+        gate_means=gate_means,
+        gate_covs=gate_covs,
+        gate_chol=gate_chol,
+        gate_prec=gate_prec,
+        betas=betas,
+        expert_covs=expert_covs,
+        expert_chol=expert_chol,
+        expert_prec=expert_prec,
+    )
+
+
+def _e_step(Xb, W, params, reg, ridge):
+    """E-step (Eq. 25) in log space, plus the tracked objective and the thesis's Eq. 26.
+
+    Parameters
+    ----------
+    Xb : ndarray, shape (n, dx + 1)
+    W : ndarray, shape (n, dw)
+    params : dict
+        As returned by :func:`_m_step`.
+    reg, ridge : float
+        reg_covar and A.
+
+    Returns
+    -------
+    objective : float
+        Per-sample regularised joint log-likelihood (see :class:`TaskMP` Notes).
+    q : float
+        Eq. 26 per sample.
+    resp : ndarray, shape (n, K)
+    """
+    n, dxb = Xb.shape
+    dx = dxb - 1
+    # (n, K): log pi_k + log N(x_n | k)
+    log_gate_joint = np.log(params["weights"])[None, :] + gaussian_log_density(
+        Xb[:, :dx], params["gate_means"], params["gate_prec"]
+    )
+    log_exp = _expert_log_density(Xb, W, params["betas"], params["expert_prec"])  # (n, K)
+    # (K,): tr(G_k^-1) + tr(Sigma_k^-1) = ||L^-1||_F^2 of both factors
+    tr = np.sum(params["gate_prec"] ** 2, axis=(1, 2)) + np.sum(params["expert_prec"] ** 2, axis=(1, 2))
+    # regularised factors pi_k Ñ(x|k) Ñ(w|k): the jitter term -(r/2) tr(S^-1) per component
+    log_joint = log_gate_joint + log_exp - 0.5 * reg * tr[None, :]
+    log_norm = logsumexp(log_joint, axis=1)  # (n,)
+    resp = np.exp(log_joint - log_norm[:, None])
+    # ridge prior: -(A/2) sum_k ||L_k^-1 beta_k D^(1/2)||_F^2 ; (K, dw, dx) = L_k^-1 beta_k D^(1/2)
+    lb = params["expert_prec"] @ params["betas"][:, :, :dx]
+    objective = (log_norm.sum() - 0.5 * ridge * np.sum(lb**2)) / n
+
+    # thesis Eq. 26 with the plain Eq. 25 responsibilities, for comparison only
+    log_cond_gate = log_gate_joint - logsumexp(log_gate_joint, axis=1, keepdims=True)
+    log_plain = log_cond_gate + log_exp
+    gamma = np.exp(log_plain - logsumexp(log_plain, axis=1, keepdims=True))
+    q = float(np.sum(gamma * log_plain)) / n
+    return float(objective), q, resp

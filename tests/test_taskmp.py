@@ -1,0 +1,453 @@
+"""Tests of taskmp_drake.taskmp.TaskMP against independent computations (scipy.stats, closed forms)."""
+
+import json
+import warnings
+
+import numpy as np
+import pytest
+from scipy.special import logsumexp
+from scipy.stats import multivariate_normal as mvn
+from sklearn.base import clone
+from sklearn.exceptions import ConvergenceWarning, NotFittedError
+
+from taskmp_drake.taskmp import FORMAT_NAME, TaskMP
+
+# ----------------------------------------------------------------------------------------------
+# data
+# ----------------------------------------------------------------------------------------------
+TRUE_K = 3
+
+
+def true_model():
+    """A known mixture of linear experts in dx = 2, dw = 3 with well-separated Gaussian gates."""
+    rng = np.random.RandomState(123)
+    means = np.array([[-4.0, 0.0], [4.0, 0.0], [0.0, 5.0]])
+    gate_covs = np.array([np.eye(2) * 0.5, np.diag([0.7, 0.3]), np.eye(2) * 0.4])
+    weights = np.array([0.3, 0.3, 0.4])
+    betas = rng.normal(0.0, 1.5, size=(TRUE_K, 3, 3))  # (K, dw, dx+1), bias last
+    covs = []
+    for _ in range(TRUE_K):
+        A = rng.normal(size=(3, 3)) * 0.15
+        covs.append(A @ A.T + 0.02 * np.eye(3))
+    return weights, means, gate_covs, betas, np.array(covs)
+
+
+def sample_true(n, seed):
+    weights, means, gate_covs, betas, covs = true_model()
+    rng = np.random.RandomState(seed)
+    k = rng.choice(TRUE_K, size=n, p=weights)
+    X = np.array([rng.multivariate_normal(means[j], gate_covs[j]) for j in k])
+    Xb = np.hstack([X, np.ones((n, 1))])
+    W = np.array([rng.multivariate_normal(betas[j] @ xb, covs[j]) for j, xb in zip(k, Xb)])
+    return X, W, k
+
+
+def true_log_p(X, W):
+    """log p(w|x) of the true model, brute force with scipy.stats."""
+    weights, means, gate_covs, betas, covs = true_model()
+    Xb = np.hstack([X, np.ones((len(X), 1))])
+    lg = np.column_stack(
+        [np.log(weights[j]) + mvn(means[j], gate_covs[j]).logpdf(X) for j in range(TRUE_K)]
+    )
+    lg -= logsumexp(lg, axis=1, keepdims=True)
+    le = np.column_stack(
+        [
+            [mvn(betas[j] @ xb, covs[j]).logpdf(w) for xb, w in zip(Xb, W)]
+            for j in range(TRUE_K)
+        ]
+    )
+    return logsumexp(lg + le, axis=1), np.argmax(lg, axis=1)
+
+
+def deterministic_data(n=300, dw=30, seed=0):
+    """W a smooth nonlinear function of X spanning only 5 of dw dimensions (like min-norm demos)."""
+    rng = np.random.RandomState(seed)
+    X = rng.uniform(-1.0, 1.0, size=(n, 3))
+    F = np.column_stack(
+        [np.sin(2 * X[:, 0]), np.cos(3 * X[:, 1]) * X[:, 2], X[:, 0] * X[:, 1], np.tanh(4 * X[:, 2]), X[:, 0] ** 2]
+    )
+    return X, F @ rng.normal(size=(5, dw))
+
+
+def brute_objective(model, X, W):
+    """The documented per-sample regularised objective, computed independently (scipy, inv)."""
+    n = len(X)
+    K = model.n_components_
+    dx = X.shape[1]
+    r, A = model.reg_covar, model.ridge
+    Xb = np.hstack([X, np.ones((n, 1))])
+    D = np.diag(np.r_[np.ones(dx), 0.0])
+    lj = np.empty((n, K))
+    ridge_prior = 0.0
+    for k in range(K):
+        G, S, b = model.gate_covariances_[k], model.expert_covariances_[k], model.betas_[k]
+        Pg, Pe = np.linalg.inv(G), np.linalg.inv(S)
+        lj[:, k] = (
+            np.log(model.weights_[k])
+            + mvn(model.gate_means_[k], G).logpdf(X)
+            - 0.5 * r * np.trace(Pg)
+            + np.array([mvn(b @ xb, S).logpdf(w) for xb, w in zip(Xb, W)])
+            - 0.5 * r * np.trace(Pe)
+        )
+        ridge_prior -= 0.5 * A * np.trace(Pe @ b @ D @ b.T)
+    return (logsumexp(lj, axis=1).sum() + ridge_prior) / n
+
+
+@pytest.fixture(scope="module")
+def synthetic():
+    X, W, k = sample_true(1500, seed=1)
+    Xt, Wt, kt = sample_true(500, seed=2)
+    return X, W, Xt, Wt
+
+
+@pytest.fixture(scope="module")
+def fitted(synthetic):
+    X, W, _, _ = synthetic
+    return TaskMP(n_components=TRUE_K, n_init=3, random_state=0).fit(X, W)
+
+
+# ----------------------------------------------------------------------------------------------
+# EM objective
+# ----------------------------------------------------------------------------------------------
+def _assert_monotone(history):
+    history = np.asarray(history)
+    scale = max(1.0, np.max(np.abs(history)))
+    steps = np.diff(history)
+    assert steps.min() >= -1e-11 * scale, f"objective decreased by {-steps.min():.3e}"
+
+
+@pytest.mark.parametrize("K", [4, 8])
+def test_objective_monotone_synthetic(synthetic, K):
+    X, W, _, _ = synthetic
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        m = TaskMP(n_components=K, tol=0.0, max_iter=60, random_state=3).fit(X[:600], W[:600])
+    h = m.log_likelihood_history_
+    assert len(h) == m.n_iter_ + 1 == 61
+    assert h[-1] > h[0] + 1e-3  # EM actually moved, so monotonicity is not vacuous
+    _assert_monotone(h)
+
+
+@pytest.mark.parametrize("K", [3, 6])
+def test_objective_monotone_rank_deficient(K):
+    X, W = deterministic_data()
+    assert np.linalg.matrix_rank(W - W.mean(0)) == 5  # W spans 5 of 30 dimensions
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        m = TaskMP(n_components=K, tol=0.0, max_iter=60, random_state=1).fit(X, W)
+    h = m.log_likelihood_history_
+    assert np.all(np.isfinite(h))
+    assert h[-1] > h[0]
+    _assert_monotone(h)
+
+
+def test_tracked_objective_is_the_documented_map_objective():
+    X, W = deterministic_data(n=120, dw=8, seed=4)
+    m = TaskMP(n_components=3, max_iter=15, tol=0.0, random_state=0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        m.fit(X, W)
+    expected = brute_objective(m, X, W)
+    assert m.lower_bound_ == pytest.approx(expected, rel=1e-10, abs=1e-9)
+    assert m.objective(X, W) == pytest.approx(expected, rel=1e-10, abs=1e-9)
+
+
+def test_complete_data_q_matches_eq26_brute_force(fitted, synthetic):
+    X, W, _, _ = synthetic
+    X, W = X[:200], W[:200]
+    Xb = np.hstack([X, np.ones((len(X), 1))])
+    K = fitted.n_components_
+    lg = np.column_stack(
+        [np.log(fitted.weights_[k]) + mvn(fitted.gate_means_[k], fitted.gate_covariances_[k]).logpdf(X) for k in range(K)]
+    )
+    log_cond_gate = lg - logsumexp(lg, axis=1, keepdims=True)
+    le = np.column_stack(
+        [[mvn(fitted.betas_[k] @ xb, fitted.expert_covariances_[k]).logpdf(w) for xb, w in zip(Xb, W)] for k in range(K)]
+    )
+    gamma = np.exp(log_cond_gate + le - logsumexp(log_cond_gate + le, axis=1, keepdims=True))
+    q = np.sum(gamma * (log_cond_gate + le)) / len(X)
+    assert fitted.complete_data_q(X, W) == pytest.approx(q, rel=1e-10)
+    assert fitted.q_history_[-1] == pytest.approx(fitted.complete_data_q(*synthetic[:2]), rel=1e-10)
+
+
+# ----------------------------------------------------------------------------------------------
+# recovery of a known mixture
+# ----------------------------------------------------------------------------------------------
+def test_recovers_known_mixture(fitted, synthetic):
+    _, _, Xt, Wt = synthetic
+    true_lp, true_k = true_log_p(Xt, Wt)
+    assert fitted.n_components_ == TRUE_K
+    assert abs(fitted.score(Xt, Wt) - true_lp.mean()) < 0.05
+    _, _, _, betas, covs = true_model()
+    Xtb = np.hstack([Xt, np.ones((len(Xt), 1))])
+    true_mean = np.einsum("ndi,ni->nd", betas[true_k], Xtb)
+    err = fitted.predict(Xt) - true_mean
+    noise_sd = np.sqrt(np.mean([np.trace(c) / 3 for c in covs]))
+    assert np.sqrt(np.mean(err**2)) < 0.1 * noise_sd
+    # with well separated gates the mixture mean is the best expert's mean almost everywhere
+    assert np.median(np.abs(fitted.predict_mixture_mean(Xt) - true_mean)) < 0.1 * noise_sd
+
+
+def test_sample_matches_model_moments(fitted):
+    x = np.array([[4.0, 0.0]])  # deep inside one gate
+    S = fitted.sample(np.repeat(x, 4000, axis=0), random_state=0)
+    k = fitted.predict_expert(x)[0]
+    np.testing.assert_allclose(S.mean(0), fitted.predict(x)[0], atol=0.02)
+    np.testing.assert_allclose(np.cov(S.T), fitted.expert_covariances_[k], atol=0.01)
+    # deterministic under random_state
+    np.testing.assert_array_equal(fitted.sample(x, random_state=5), fitted.sample(x, random_state=5))
+
+
+# ----------------------------------------------------------------------------------------------
+# closed forms
+# ----------------------------------------------------------------------------------------------
+def test_single_component_is_ridge_regression_and_one_gaussian():
+    rng = np.random.RandomState(7)
+    n, dx, dw = 80, 3, 4
+    X = rng.normal(size=(n, dx)) * [1.0, 3.0, 0.2] + [2.0, -1.0, 0.5]
+    W = np.sin(X) @ rng.normal(size=(dx, dw)) + 0.1 * rng.normal(size=(n, dw))
+    ridge, reg = 0.7, 1e-3
+    m = TaskMP(n_components=1, ridge=ridge, reg_covar=reg, random_state=0).fit(X, W)
+    Xb = np.hstack([X, np.ones((n, 1))])
+    D = np.diag([1.0, 1.0, 1.0, 0.0])  # bias not penalised
+    beta = np.linalg.solve(Xb.T @ Xb + ridge * D, Xb.T @ W).T
+    np.testing.assert_allclose(m.betas_[0], beta, rtol=1e-10, atol=1e-12)
+    # also against lstsq of the augmented system [Xb; sqrt(A) D] beta^T = [W; 0]
+    aug = np.vstack([Xb, np.sqrt(ridge) * D[:dx]])
+    beta_ls = np.linalg.lstsq(aug, np.vstack([W, np.zeros((dx, dw))]), rcond=None)[0].T
+    np.testing.assert_allclose(m.betas_[0], beta_ls, rtol=1e-9, atol=1e-11)
+    np.testing.assert_allclose(m.gate_means_[0], X.mean(0), rtol=1e-12)
+    np.testing.assert_allclose(m.gate_covariances_[0], np.cov(X.T, bias=True) + reg * np.eye(dx), rtol=1e-10)
+    R = W - Xb @ beta.T
+    bd = beta[:, :dx]
+    expected = (R.T @ R + ridge * bd @ bd.T) / n + reg * np.eye(dw)
+    np.testing.assert_allclose(m.expert_covariances_[0], expected, rtol=1e-9, atol=1e-14)
+    np.testing.assert_allclose(m.weights_, [1.0])
+    assert m.converged_ and m.n_iter_ == 1  # the second E-step finds the same objective
+    np.testing.assert_allclose(m.gating_proba(X), 1.0)
+
+
+def test_bias_is_not_penalised_translation_equivariance():
+    X, W = deterministic_data(n=150, dw=6, seed=2)
+    W = W + 0.05 * np.random.RandomState(0).normal(size=W.shape)
+    shift = np.linspace(-3, 3, W.shape[1])
+    kw = dict(n_components=3, ridge=0.5, random_state=0, max_iter=30)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        a = TaskMP(**kw).fit(X, W)
+        b = TaskMP(**kw).fit(X, W + shift)
+    np.testing.assert_allclose(b.predict(X), a.predict(X) + shift, atol=1e-7)
+    np.testing.assert_allclose(b.betas_[:, :, :-1], a.betas_[:, :, :-1], atol=1e-7)
+    np.testing.assert_allclose(b.expert_covariances_, a.expert_covariances_, atol=1e-9)
+
+
+# ----------------------------------------------------------------------------------------------
+# densities and gates against brute force
+# ----------------------------------------------------------------------------------------------
+def test_log_likelihood_and_gating_brute_force(fitted, synthetic):
+    _, _, Xt, Wt = synthetic
+    Xt, Wt = Xt[:100], Wt[:100]
+    K = fitted.n_components_
+    Xb = np.hstack([Xt, np.ones((len(Xt), 1))])
+    expected = np.empty(len(Xt))
+    gates = np.empty((len(Xt), K))
+    for i, (x, xb, w) in enumerate(zip(Xt, Xb, Wt)):
+        g = np.array(
+            [fitted.weights_[k] * mvn(fitted.gate_means_[k], fitted.gate_covariances_[k]).pdf(x) for k in range(K)]
+        )
+        gates[i] = g / g.sum()
+        dens = [mvn(fitted.betas_[k] @ xb, fitted.expert_covariances_[k]).pdf(w) for k in range(K)]
+        expected[i] = np.log(np.dot(gates[i], dens))
+    np.testing.assert_allclose(fitted.log_likelihood(Xt, Wt), expected, rtol=1e-9)
+    assert fitted.score(Xt, Wt) == pytest.approx(expected.mean(), rel=1e-9)
+    np.testing.assert_allclose(fitted.gating_proba(Xt), gates, rtol=1e-8, atol=1e-300)
+    np.testing.assert_allclose(fitted.gating_proba(Xt).sum(1), 1.0, rtol=1e-12)
+    np.testing.assert_array_equal(fitted.predict_expert(Xt), np.argmax(gates, axis=1))
+    means = fitted.expert_means(Xt)
+    assert means.shape == (len(Xt), K, 3)
+    np.testing.assert_allclose(means[5, 2], fitted.betas_[2] @ Xb[5], rtol=1e-12)
+    np.testing.assert_allclose(
+        fitted.predict_mixture_mean(Xt), np.einsum("nk,nkd->nd", gates, means), rtol=1e-7, atol=1e-10
+    )
+
+
+def test_gating_stays_normalised_far_away(fitted):
+    # exp of the unnormalised gate underflows here; log-space normalisation must not
+    X = np.array([[1e3, -1e3], [0.0, 400.0]])
+    g = fitted.gating_proba(X)
+    assert np.all(np.isfinite(g))
+    np.testing.assert_allclose(g.sum(1), 1.0)
+    assert np.all(np.isfinite(fitted.log_gating_proba(X)))
+
+
+# ----------------------------------------------------------------------------------------------
+# degenerate data
+# ----------------------------------------------------------------------------------------------
+def test_duplicates_and_k_near_n_drop_empty_components():
+    rng = np.random.RandomState(0)
+    base_x = rng.normal(size=(6, 2))
+    X = np.repeat(base_x, 4, axis=0)  # 24 points, 6 distinct
+    W = np.repeat(rng.normal(size=(6, 5)), 4, axis=0)
+    with pytest.warns(UserWarning, match="dropped"):
+        m = TaskMP(n_components=10, random_state=0).fit(X, W)
+    assert m.n_components_ <= 6
+    assert m.weights_.shape == (m.n_components_,)
+    assert m.betas_.shape == (m.n_components_, 5, 3)
+    assert np.isfinite(m.score(X, W))
+    _assert_monotone(m.log_likelihood_history_)
+
+
+def test_k_equal_n_and_constant_outputs():
+    rng = np.random.RandomState(1)
+    X = rng.normal(size=(12, 2))
+    W = np.column_stack([np.zeros(12), X[:, 0], np.ones(12)])  # constant + collinear columns
+    m = TaskMP(n_components=12, random_state=0).fit(X, W)
+    assert np.isfinite(m.score(X, W))
+    np.testing.assert_allclose(m.predict(X), W, atol=1e-4)
+    assert np.all(np.linalg.eigvalsh(m.expert_covariances_) > 0)
+
+
+def test_zero_reg_covar_on_singular_data_raises_clearly():
+    X, W = deterministic_data(n=40, dw=10)
+    with pytest.raises(ValueError, match="not positive definite"):
+        TaskMP(n_components=2, reg_covar=0.0, random_state=0).fit(X, W)
+
+
+# ----------------------------------------------------------------------------------------------
+# estimator conventions
+# ----------------------------------------------------------------------------------------------
+def test_determinism_and_restarts(synthetic):
+    X, W, _, _ = synthetic
+    X, W = X[:400], W[:400]
+    kw = dict(n_components=5, max_iter=40, random_state=11)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        a = TaskMP(**kw).fit(X, W)
+        b = TaskMP(**kw).fit(X, W)
+        c = TaskMP(n_init=4, **kw).fit(X, W)
+    for key in ("weights_", "gate_means_", "betas_", "expert_covariances_", "log_likelihood_history_"):
+        np.testing.assert_array_equal(getattr(a, key), getattr(b, key))
+    # n_init=4 draws the same first seed, so its best run is at least as good
+    assert c.lower_bound_ >= a.lower_bound_ - 1e-12
+
+
+def test_convergence_flags_and_warning(synthetic):
+    X, W, _, _ = synthetic
+    with pytest.warns(ConvergenceWarning):
+        m = TaskMP(n_components=4, max_iter=2, tol=0.0, random_state=0).fit(X[:300], W[:300])
+    assert not m.converged_ and m.n_iter_ == 2
+    m = TaskMP(n_components=3, random_state=0, tol=1e-3).fit(X[:300], W[:300])
+    assert m.converged_ and m.n_iter_ < 200
+    assert abs(m.log_likelihood_history_[-1] - m.log_likelihood_history_[-2]) < 1e-3
+
+
+def test_sklearn_params_and_attributes(fitted):
+    params = fitted.get_params()
+    assert params["n_components"] == TRUE_K and params["n_init"] == 3
+    c = clone(fitted).set_params(n_components=2)
+    assert c.n_components == 2 and not hasattr(c, "betas_")
+    assert fitted.n_features_in_ == 2 and fitted.n_outputs_ == 3
+    assert fitted.gate_covariances_.shape == (3, 2, 2)
+    assert fitted.expert_covariances_.shape == (3, 3, 3)
+    np.testing.assert_allclose(fitted.weights_.sum(), 1.0)
+
+
+# ----------------------------------------------------------------------------------------------
+# save / load
+# ----------------------------------------------------------------------------------------------
+def test_save_load_round_trip(fitted, synthetic, tmp_path):
+    _, _, Xt, Wt = synthetic
+    path = tmp_path / "model.taskmp"
+    fitted.save(path)
+    assert path.exists()  # written exactly where asked
+    m = TaskMP.load(path)
+    np.testing.assert_array_equal(m.predict(Xt), fitted.predict(Xt))
+    np.testing.assert_array_equal(m.log_likelihood(Xt, Wt), fitted.log_likelihood(Xt, Wt))
+    np.testing.assert_array_equal(m.gating_proba(Xt), fitted.gating_proba(Xt))
+    assert m.get_params() == fitted.get_params()
+    assert m.converged_ == fitted.converged_ and m.n_iter_ == fitted.n_iter_
+    np.testing.assert_array_equal(m.log_likelihood_history_, fitted.log_likelihood_history_)
+
+
+def _rewrite_header(src, dst, **changes):
+    with np.load(src, allow_pickle=False) as data:
+        arrays = {k: data[k] for k in data.files}
+    header = json.loads(str(arrays["header"][()]))
+    header.update(changes)
+    arrays["header"] = np.array(json.dumps(header))
+    with open(dst, "wb") as fh:
+        np.savez(fh, **arrays)
+
+
+def test_load_rejects_other_files(fitted, tmp_path):
+    good = tmp_path / "good.npz"
+    fitted.save(good)
+    bad_version = tmp_path / "v2.npz"
+    _rewrite_header(good, bad_version, version=2)
+    with pytest.raises(ValueError, match="version 2"):
+        TaskMP.load(bad_version)
+    other = tmp_path / "other.npz"
+    _rewrite_header(good, other, format="taskmp_drake.ProMP")
+    with pytest.raises(ValueError, match="expected format"):
+        TaskMP.load(other)
+    plain = tmp_path / "plain.npz"
+    np.savez(plain, a=np.zeros(3))
+    with pytest.raises(ValueError, match="no 'header'"):
+        TaskMP.load(plain)
+    text = tmp_path / "text.npz"
+    text.write_text("hello")
+    with pytest.raises(ValueError, match="not a readable"):
+        TaskMP.load(text)
+    single = tmp_path / "single.npy"
+    np.save(single, np.zeros(2))
+    with pytest.raises(ValueError, match="single array"):
+        TaskMP.load(single)
+    assert FORMAT_NAME == "taskmp_drake.TaskMP"
+
+
+# ----------------------------------------------------------------------------------------------
+# bad input
+# ----------------------------------------------------------------------------------------------
+def test_bad_input(fitted):
+    X = np.random.RandomState(0).normal(size=(20, 2))
+    W = np.random.RandomState(1).normal(size=(20, 3))
+    Xn = X.copy()
+    Xn[3, 1] = np.nan
+    Wi = W.copy()
+    Wi[0, 0] = np.inf
+    with pytest.raises(ValueError, match="NaN or inf"):
+        TaskMP(2).fit(Xn, W)
+    with pytest.raises(ValueError, match="NaN or inf"):
+        TaskMP(2).fit(X, Wi)
+    with pytest.raises(ValueError, match="same number of rows"):
+        TaskMP(2).fit(X, W[:-1])
+    with pytest.raises(ValueError, match="n_components must be >= 1"):
+        TaskMP(0).fit(X, W)
+    with pytest.raises(ValueError, match="n_components must be <= n_samples"):
+        TaskMP(21).fit(X, W)
+    with pytest.raises(TypeError, match="n_components must be an integer"):
+        TaskMP(2.5).fit(X, W)
+    with pytest.raises(ValueError, match="ridge"):
+        TaskMP(2, ridge=-1.0).fit(X, W)
+    with pytest.raises(ValueError, match="reg_covar"):
+        TaskMP(2, reg_covar=np.nan).fit(X, W)
+    with pytest.raises(ValueError, match="max_iter"):
+        TaskMP(2, max_iter=-1).fit(X, W)
+    with pytest.raises(ValueError, match="n_init"):
+        TaskMP(2, n_init=0).fit(X, W)
+    with pytest.raises(ValueError, match="dimension"):
+        TaskMP(2).fit(X[:, 0], W)
+    with pytest.raises(NotFittedError):
+        TaskMP(2).predict(X)
+    with pytest.raises(NotFittedError):
+        TaskMP(2).save("never_written.npz")
+    with pytest.raises(ValueError, match="X has 3 features"):
+        fitted.predict(np.zeros((4, 3)))
+    with pytest.raises(ValueError, match="W has 2 columns"):
+        fitted.score(X, W[:, :2])
+    with pytest.raises(ValueError, match="same number of rows"):
+        fitted.log_likelihood(X, W[:5])
+    with pytest.raises(ValueError, match="NaN or inf"):
+        fitted.gating_proba(Xn)
+    with pytest.raises(ValueError, match="dimension"):
+        fitted.predict(X[0])
