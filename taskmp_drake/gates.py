@@ -168,7 +168,8 @@ def pair_errors(source, X, task=None, basis=None, criterion="constraint", error_
 
     The mean w of every pair at every point goes through the test cycle in one batched call
     (``evaluation.task_errors`` / ``evaluation.constraint_errors`` with W of shape (n, P, dw)):
-    w -> q(t_v) -> forward kinematics -> squared errors, averaged over the error dimensions.
+    w -> q(t_v) -> forward kinematics -> squared errors, summed over the error dimensions (the
+    per-point error of ``evaluation.mse``, so the mean of a column is that pair's MSE).
 
     Parameters
     ----------
@@ -186,7 +187,8 @@ def pair_errors(source, X, task=None, basis=None, criterion="constraint", error_
     Returns
     -------
     errors : ndarray, shape (n, P)
-        Mean squared error of each pair at each point.
+        Squared error of each pair at each point, summed over the task dimensions (criterion
+        "task") or over the constraint rows (criterion "constraint").
     """
     source = as_expert_source(source)
     X = _check_source_X(source, X)
@@ -212,7 +214,7 @@ def pair_errors(source, X, task=None, basis=None, criterion="constraint", error_
         Wp = source.expert_means(X[sl])  # (c, P, dw)
         E = np.asarray(error_fn(Wp, X[sl]), dtype=float)
         if E.ndim == 3:
-            E = E.mean(axis=2)
+            E = E.sum(axis=2)
         if E.shape != (sl.stop - sl.start, P):
             raise ValueError(f"error_fn must return shape (n, P) or (n, P, dim), got {E.shape}")
         out[sl] = E

@@ -423,11 +423,11 @@ class ProductTaskMP:
         n, dw = W.shape
         out = np.empty((n, self.n_experts))
         for sl in self._chunks(n, dw):
-            # einsum: (P, dw, dz) x (c, dz) -> (c, P, dw)
-            diff = W[sl, None, :] - np.einsum("pdz,nz->npd", self.mean_maps_, Z[sl])
-            # u = L_P^T (w - mu): (P, d, e) x (c, P, d) -> (c, P, e)
-            u = np.einsum("pde,npd->npe", self._prec_chol, diff)
-            out[sl] = -0.5 * np.einsum("npe,npe->np", u, u)
+            # mu_t(x_n) as (P, c, dw) = (c, dz) @ (P, dz, dw)
+            diff = W[None, sl, :] - Z[sl] @ np.swapaxes(self.mean_maps_, 1, 2)
+            # u = L_P^T (w - mu), rows as (P, c, dw) = (P, c, dw) @ (P, dw, dw): batched GEMM
+            u = diff @ self._prec_chol
+            out[sl] = -0.5 * np.einsum("pne,pne->np", u, u)
         return out + 0.5 * (self._logdet_prec - dw * _LOG_2PI)[None, :]
 
     def log_gating_proba(self, X):

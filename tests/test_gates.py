@@ -173,7 +173,7 @@ def test_knn_k1_reproduces_oracle_labels_and_oracle_is_best_per_point():
     np.testing.assert_array_equal(KNNGate(1).fit_labels(prod, Xtr, labels).choose(Xtr), labels)
     # brute-force table: pair_errors equals the error of the means computed one pair at a time
     means = prod.expert_means(Xte)
-    ref = np.stack([nonlinear_errors(means[:, [k]], Xte)[:, 0].mean(-1) for k in range(9)], 1)
+    ref = np.stack([nonlinear_errors(means[:, [k]], Xte)[:, 0].sum(-1) for k in range(9)], 1)
     Ete = pair_errors(prod, Xte, error_fn=nonlinear_errors)
     np.testing.assert_allclose(Ete, ref, rtol=1e-12)
     W = sample_from_pairs(prod, Xtr, labels, rng)
