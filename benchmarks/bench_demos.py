@@ -3,9 +3,10 @@
 In one process, BLAS pinned to one thread for both sides, on the same sampled tasks of both arms
 (Task2, 7 links; Task1, 20 links):
 
-* reference: :func:`taskmp_drake.trajopt.solve_full_trajectory` per task (IK seed included), its
-  default formulation (whitened B-spline control points, SNOPT); ``--plain`` also times the plain
-  control-point formulation (same program, slower with SNOPT);
+* reference: :func:`taskmp_drake.trajopt.solve_full_trajectory` per task (IK seed included), in the
+  formulations given by ``--reference`` (default ``whitened,kto``: whitened B-spline control points,
+  and Drake's ``KinematicTrajectoryOptimization`` with the same cost and constraint; ``plain`` is
+  the plain control-point program), all with SNOPT;
 * fast: the whole fast path on the same X -- :func:`taskmp_drake.demos.generate_demos` without cache
   (every random start, every warm-start pass, the Drake polish, trajectories and ProMP weights), and
   :func:`taskmp_drake.demos.solve_postures` alone. The fast path is batched, so its per-demo time is
@@ -13,7 +14,7 @@ In one process, BLAS pinned to one thread for both sides, on the same sampled ta
 
 Both sides get one untimed warm-up on other tasks. Wall and CPU (``time.process_time``) times are
 printed because the machine may be shared. Prints per-demo median times, the speed ratio reference/fast, and the per-demo cost ratio fast/ref
-(<= 1 + 1e-6 means the fast demo is at least as good).
+against the lowest reference cost per demo (<= 1 + 1e-6 means the fast demo is at least as good).
 
 Run:  .venv/bin/python benchmarks/bench_demos.py [--n-task2 20] [--n-task1 5] [--seed 0]
 """
@@ -58,7 +59,7 @@ def _fast(task, X, seed, repeats):
     return ds, sol, *(np.array(a) for a in (gen, gen_cpu, post, post_cpu))
 
 
-def _bench(name, n, seed, repeats, plain):
+def _bench(name, n, seed, repeats, formulations):
     from taskmp_drake.demos import profile_cost
     from taskmp_drake.tasks import make_task
 
@@ -70,21 +71,20 @@ def _bench(name, n, seed, repeats, plain):
     _reference(task, X_warm[:1])
     _fast(task, X_warm, seed, 1)
 
-    t_ref, cpu_ref, c_ref, r_ref, ok_ref = _reference(task, X)
-    print(
-        f"reference (whitened, SNOPT): per demo median {np.median(t_ref) * 1e3:9.1f} ms wall, "
-        f"{np.median(cpu_ref) * 1e3:9.1f} ms CPU [wall min {t_ref.min() * 1e3:.1f}, "
-        f"max {t_ref.max() * 1e3:.1f}]; success {ok_ref.sum()}/{n}, max residual {r_ref.max():.1e}",
-        flush=True,
-    )
-    if plain:
-        t_pl, cpu_pl, c_pl, r_pl, ok_pl = _reference(task, X, precondition=False)
+    refs = {}
+    for form in formulations:
+        t_r, cpu_r, c_r, r_r, ok_r = _reference(task, X, formulation=form)
+        refs[form] = (t_r, cpu_r, c_r)
         print(
-            f"reference (plain cps, SNOPT): per demo median {np.median(t_pl) * 1e3:9.1f} ms wall, "
-            f"{np.median(cpu_pl) * 1e3:9.1f} ms CPU; success {ok_pl.sum()}/{n}; cost vs whitened: "
-            f"max rel diff {np.max(np.abs(c_pl / c_ref - 1)):.1e}",
+            f"reference ({form:8s}, SNOPT): per demo median {np.median(t_r) * 1e3:9.1f} ms wall, "
+            f"{np.median(cpu_r) * 1e3:9.1f} ms CPU [wall min {t_r.min() * 1e3:.1f}, "
+            f"max {t_r.max() * 1e3:.1f}]; success {ok_r.sum()}/{n}, max residual {r_r.max():.1e}",
             flush=True,
         )
+    t_ref, cpu_ref, c_ref = refs[formulations[0]]
+    for form in formulations[1:]:
+        print(f"  cost {form} vs {formulations[0]}: max rel diff "
+              f"{np.max(np.abs(refs[form][2] / c_ref - 1)):.1e}")
     ds, sol, t_gen, cpu_gen, t_post, cpu_post = _fast(task, X, seed, repeats)
     same_x = ds.X.shape == X.shape and np.array_equal(ds.X, X)
     fast_gen, fast_gen_cpu = np.median(t_gen) / n, np.median(cpu_gen) / n
@@ -102,16 +102,14 @@ def _bench(name, n, seed, repeats, plain):
     c_fast = profile_cost(task.via_time) * np.sum(sol["q_v"] ** 2, axis=1)
     if same_x:
         np.testing.assert_allclose(ds.costs, c_fast, rtol=1e-12)
-    ratio_cost = c_fast / c_ref
-    print(
-        f"speed ratio reference/fast (whole path): {np.median(t_ref) / fast_gen:8.1f}x wall, "
-        f"{np.median(cpu_ref) / fast_gen_cpu:8.1f}x CPU; (solve_postures only): "
-        f"{np.median(t_ref) / fast_post:8.1f}x wall, {np.median(cpu_ref) / fast_post_cpu:8.1f}x CPU"
-    )
-    if plain:
+    # every reference formulation is compared; the best reference cost per demo is the yardstick
+    c_best = np.min([c for _, _, c in refs.values()], axis=0)
+    ratio_cost = c_fast / c_best
+    for form, (t_r, cpu_r, _) in refs.items():
         print(
-            f"speed ratio plain reference/fast (whole path): {np.median(t_pl) / fast_gen:8.1f}x "
-            f"wall, {np.median(cpu_pl) / fast_gen_cpu:8.1f}x CPU"
+            f"speed ratio reference ({form})/fast: whole path {np.median(t_r) / fast_gen:8.1f}x "
+            f"wall, {np.median(cpu_r) / fast_gen_cpu:8.1f}x CPU; solve_postures only "
+            f"{np.median(t_r) / fast_post:8.1f}x wall, {np.median(cpu_r) / fast_post_cpu:8.1f}x CPU"
         )
     print(
         f"cost ratio fast/ref: min {ratio_cost.min():.9f}, median {np.median(ratio_cost):.9f}, "
@@ -135,8 +133,16 @@ def main(argv=None):
     parser.add_argument("--n-task1", type=int, default=5, help="Task1 (20-link) tasks")
     parser.add_argument("--seed", type=int, default=0, help="seed of the task samples and starts")
     parser.add_argument("--repeats", type=int, default=3, help="repeats of the fast path")
-    parser.add_argument("--plain", action="store_true", help="also time plain control points")
+    parser.add_argument(
+        "--reference",
+        default="whitened,kto",
+        help="comma-separated reference formulations: whitened, kto, plain (first = main)",
+    )
     args = parser.parse_args(argv)
+    formulations = [f.strip() for f in args.reference.split(",") if f.strip()]
+    bad = [f for f in formulations if f not in ("whitened", "kto", "plain")]
+    if bad or not formulations:
+        parser.error(f"--reference takes whitened, kto, plain; got {args.reference!r}")
     pin_blas_threads(1)
     print(blas_info())
     from importlib.metadata import version
@@ -144,7 +150,7 @@ def main(argv=None):
     print(f"drake {version('drake')}, one process, wall and CPU (process_time) per demo")
     for name, n in (("task2", args.n_task2), ("task1", args.n_task1)):
         if n > 0:
-            _bench(name, n, args.seed, args.repeats, args.plain)
+            _bench(name, n, args.seed, args.repeats, formulations)
     return 0
 
 

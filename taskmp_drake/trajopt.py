@@ -429,7 +429,7 @@ def solve_full_trajectory(
     random_scale=1.0,
     fallback=True,
     solver_options=None,
-    precondition=True,
+    formulation="whitened",
     via_variable=False,
 ):
     """Solve the rest-to-rest via-point trajectory optimisation (min integral |q''|^2) for one task.
@@ -463,12 +463,18 @@ def solve_full_trajectory(
         Run IPOPT from SNOPT's last point when SNOPT does not succeed.
     solver_options : dict, optional
         Options that override :data:`SNOPT_OPTIONS` / :data:`IPOPT_OPTIONS` for the main solver.
-    precondition : bool
-        Optimise whitened control points (see the module docstring); False optimises the plain
-        control points (same program, same minima, 10-20x slower with SNOPT).
+    formulation : {"whitened", "plain", "kto"}
+        ``"whitened"``: whitened interior control points (module docstring); ``"plain"``: the
+        interior control points themselves (same program and minima, 10-20x slower with SNOPT);
+        ``"kto"``: Drake's ``KinematicTrajectoryOptimization`` (all K control points plus its
+        duration variable, fixed to 1; rest-to-rest as path position/velocity constraints at
+        s = 0, 1; its own uniform knots, so ``knot_at_via`` is ignored and t_v is a knot only
+        when t_v (K - 3) is an integer, e.g. K = 21 at t_v = 0.5), with the same exact cost and
+        via constraint added to its program.
     via_variable : bool
         Add q_v as n extra variables tied to the spline by a linear equality and put the task
-        constraint on them, instead of the chain rule through the basis inside the callback.
+        constraint on them, instead of the chain rule through the basis inside the callback
+        (not with ``"kto"``).
 
     Returns
     -------
@@ -492,7 +498,13 @@ def solve_full_trajectory(
     if times.size and (times.min() < 0.0 or times.max() > 1.0):
         raise ValueError("times must lie in [0, 1]")
 
-    knots = make_knots(K, t_v, knot_at_via)
+    if formulation not in ("whitened", "plain", "kto"):
+        raise ValueError(
+            f"formulation must be 'whitened', 'plain' or 'kto', got {formulation!r}"
+        )
+    if formulation == "kto" and via_variable:
+        raise ValueError("via_variable=True is not available with formulation='kto'")
+    knots = make_knots(K, t_v, knot_at_via and formulation != "kto")
     G = acceleration_gram(knots)  # (K, K)
     free = np.arange(2, K - 2)  # interior control points
     G_ff = G[np.ix_(free, free)]  # (F, F)
@@ -530,9 +542,12 @@ def solve_full_trajectory(
         P0[free] = c[:, None] * q_post[None, :]
 
     # ---- program
-    prog = MathematicalProgram()
     m = np.asarray(task.residual(np.zeros(n), x)).reshape(-1).size
-    if precondition:
+    if formulation == "kto":
+        return _solve_kto(task, x, K, knots, G, b_v, P0, m, solver, solver_options, fallback,
+                          times, t_start, seed_kind)
+    prog = MathematicalProgram()
+    if formulation == "whitened":
         # Whitened control points: P[free] = L^{-T} Y with G_ff = L L^T, so the cost is |Y|^2 and
         # q(t_v) = w^T Y with w = L^{-1} b_v[free] (dense: every row of Y moves q(t_v)).
         L = np.linalg.cholesky(G_ff)  # (F, F) lower
@@ -583,6 +598,19 @@ def solve_full_trajectory(
 
     P = np.zeros((K, n))
     P[free] = to_P @ result.GetSolution(Y)
+    info = {
+        "n_free_variables": int(prog.num_vars()),
+        "n_control_points": K,
+        "formulation": formulation,
+        "via_variable": via_variable,
+        "knot_at_via": bool(np.min(np.abs(knots - t_v)) < 1e-12),
+    }
+    return _make_result(task, x, P, knots, G, times, result, used, solve_time, t_start, seed_kind,
+                        info)
+
+
+def _make_result(task, x, P, knots, G, times, result, used, solve_time, t_start, seed_kind, info):
+    b_v = basis_matrix(knots, np.array([task.via_time]))[0]  # (K,)
     q_via = b_v @ P
     residual = np.asarray(task.residual(q_via, x), dtype=float).reshape(-1)
     # cost = sum_j P[:, j]^T G P[:, j]   scalar
@@ -602,14 +630,49 @@ def solve_full_trajectory(
         solve_time=solve_time,
         total_time=time.perf_counter() - t_start,
         seed_kind=seed_kind,
-        via_time=t_v,
-        info={
-            "n_free_variables": int(prog.num_vars()),
-            "n_control_points": K,
-            "precondition": precondition,
-            "via_variable": via_variable,
-        },
+        via_time=float(task.via_time),
+        info=info,
     )
+
+
+def _solve_kto(task, x, K, knots, G, b_v, P0, m, solver, solver_options, fallback, times,
+               t_start, seed_kind):
+    """The same problem stated with ``pydrake.planning.KinematicTrajectoryOptimization``."""
+    from pydrake.planning import KinematicTrajectoryOptimization
+
+    n = task.arm.n_links
+    kto = KinematicTrajectoryOptimization(n, K, ORDER, 1.0)
+    if not np.allclose(np.asarray(kto.basis().knots()), knots, atol=1e-14):
+        raise RuntimeError("KinematicTrajectoryOptimization's knots differ from make_knots")
+    prog = kto.get_mutable_prog()
+    zero = np.zeros(n)
+    kto.AddDurationConstraint(1.0, 1.0)
+    for s in (0.0, 1.0):
+        kto.AddPathPositionConstraint(zero, zero, s)
+        kto.AddPathVelocityConstraint(zero, zero, s)
+    CP = kto.control_points()  # (n, K) decision variables
+    # cost = sum_j CP[j]^T G CP[j], one QuadraticCost per joint (Drake: 0.5 y^T Q y)
+    for j in range(n):
+        prog.AddQuadraticCost(2.0 * G, np.zeros(K), CP[j], is_convex=True)
+    support = np.flatnonzero(np.abs(b_v) > 1e-14)
+    prog.AddConstraint(
+        _ViaConstraint(task, x, b_v[support], n), np.zeros(m), np.zeros(m),
+        CP[:, support].T.reshape(-1), description="via",
+    )
+    prog.SetInitialGuess(CP, P0.T)
+    prog.SetInitialGuess(kto.duration(), 1.0)
+    result, solve_time = _solve(prog, solver, None, solver_options)
+    used = solver
+    if fallback and solver == "snopt" and not result.is_success():
+        result, extra = _solve(prog, "ipopt", result.get_x_val(), None)
+        solve_time += extra
+        used = "snopt+ipopt"
+    P = result.GetSolution(CP).T  # (K, n)
+    info = {"n_free_variables": int(prog.num_vars()), "n_control_points": K,
+            "formulation": "kto", "via_variable": False,
+            "knot_at_via": bool(np.min(np.abs(knots - task.via_time)) < 1e-12)}
+    return _make_result(task, x, P, knots, G, times, result, used, solve_time, t_start, seed_kind,
+                        info)
 
 
 def solve_full_trajectories(task, X, **kwargs):

@@ -193,14 +193,20 @@ def test_reference_solutions_are_feasible_exact_and_structured(solved):
         assert res.solve_time > 0 and res.total_time >= res.solve_time
 
 
-def test_plain_control_points_and_ipopt_agree_with_default(task2, solved):
+def test_other_formulations_and_ipopt_agree_with_default(task2, solved):
     task, x, ref = next(s for s in solved if s[0] is task2)
-    plain = trajopt.solve_full_trajectory(task, x, precondition=False, via_variable=True)
+    plain = trajopt.solve_full_trajectory(task, x, formulation="plain", via_variable=True)
+    kto = trajopt.solve_full_trajectory(task, x, formulation="kto")
     ipopt = trajopt.solve_full_trajectory(task, x, solver="ipopt")
-    for other in (plain, ipopt):
+    for other in (plain, kto, ipopt):
         _independent_checks(task, x, other)
         assert other.cost == pytest.approx(ref.cost, rel=1e-7)
     assert ipopt.solver == "ipopt"
+    assert kto.info["formulation"] == "kto" and kto.info["knot_at_via"]
+    # Drake's KTO basis is uniform: the same knots as make_knots(21, knot_at_via=False) ...
+    np.testing.assert_allclose(kto.knots, trajopt.make_knots(21, 0.5, knot_at_via=False))
+    # ... which for K = 21 at t_v = 0.5 coincide with the via-knot vector
+    np.testing.assert_allclose(kto.knots, ref.knots, atol=1e-15)
 
 
 def test_arm_input_is_end_effector_pose_task(task2, solved):
@@ -324,6 +330,10 @@ def test_bad_inputs(task2):
         trajopt.solve_full_trajectory(task2, x, n_control_points=20.0)
     with pytest.raises(ValueError, match="solver"):
         trajopt.solve_full_trajectory(task2, x, solver="gurobi")
+    with pytest.raises(ValueError, match="formulation"):
+        trajopt.solve_full_trajectory(task2, x, formulation="dense")
+    with pytest.raises(ValueError, match="via_variable"):
+        trajopt.solve_full_trajectory(task2, x, formulation="kto", via_variable=True)
     with pytest.raises(ValueError, match="q_seed"):
         trajopt.solve_full_trajectory(task2, x, q_seed="zeros")
     with pytest.raises(ValueError, match="q_seed"):
