@@ -19,7 +19,6 @@ import warnings
 
 import numpy as np
 from scipy.linalg import lapack, solve_triangular
-from scipy.special import logsumexp
 from sklearn.base import BaseEstimator
 from sklearn.cluster import KMeans
 from sklearn.exceptions import ConvergenceWarning
@@ -59,6 +58,29 @@ _ARRAY_KEYS = (
 # --------------------------------------------------------------------------------------------
 # small numerical helpers (module level so the product-of-TaskMPs code can reuse them)
 # --------------------------------------------------------------------------------------------
+def logsumexp(a, axis=1, keepdims=False):
+    """log sum exp along ``axis``, stable (max shift); rows of all -inf give -inf.
+
+    A lean numpy version: scipy.special.logsumexp's array-API dispatch cost ~0.4 ms per call
+    here, comparable to a whole small EM iteration.
+
+    Parameters
+    ----------
+    a : ndarray
+    axis : int
+    keepdims : bool
+
+    Returns
+    -------
+    out : ndarray
+    """
+    m = np.max(a, axis=axis, keepdims=True)
+    m = np.where(np.isfinite(m), m, 0.0)
+    with np.errstate(divide="ignore"):
+        out = np.log(np.sum(np.exp(a - m), axis=axis, keepdims=True)) + m
+    return out if keepdims else np.squeeze(out, axis=axis)
+
+
 def add_bias(X):
     """Return ``x_b = [x, 1]`` for every row.
 
@@ -301,7 +323,11 @@ class TaskMP(BaseEstimator):
     per restart) on the column-standardised task variables X, not on [x, w]: the gate only sees
     x, so clusters compact in x give gates that can select them; with dim w = 70-200 against
     dim x = 2-3, k-means on [x, w] is dominated by w and returns clusters that overlap in x.
-    Standardising puts positions (m) and angles (rad) on one scale.
+    Standardising puts positions (m) and angles (rad) on one scale. Measured on Task2 demos
+    (500 train / 100 test, mean of 3 seeds, w-space MSE of the best-expert prediction): X
+    2.95e-2 / 3.51e-2 at K = 20 / 50, against 3.28e-2 / 4.17e-2 for standardised [x, w] with
+    equal block weights and 4.17e-2 / 4.69e-2 for per-column standardised [x, w] ([x, w] reached
+    a slightly higher training objective, +1.4 nats per sample, but predicted worse).
 
     **Degenerate cases.**
 
