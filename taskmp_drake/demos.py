@@ -1,0 +1,985 @@
+"""Optimal via-point demonstrations and their datasets (Sec. 3.4, 6).
+
+Cost and structure
+------------------
+A demonstration minimises ``J[q] = int_0^1 |q''(t)|^2 dt`` subject to ``q(0) = q(1) = 0``,
+``q'(0) = q'(1) = 0`` (rest at both ends) and the task's via constraint on ``q(t_v)`` only. The
+problem separates per joint: with the via posture ``q_v`` fixed, every joint follows the same scalar
+profile, ``q(t) = s(t) q_v``, where ``s`` minimises ``int s''^2`` subject to
+``s(0) = s'(0) = s(1) = s'(1) = 0`` and ``s(t_v) = 1`` (:func:`time_profile`). So
+``J = c(t_v) |q_v|^2`` with ``c(t_v) = 3 / (t_v (1 - t_v))^3`` (:func:`profile_cost`, 192 at 0.5),
+and the optimal demonstration is the *minimum-norm posture* meeting the via constraint.
+
+Derivation of s: each side of t_v is a cubic (Euler-Lagrange ``s'''' = 0``) with the end values
+and slopes fixed, i.e. a Hermite cubic with the unknown via slope v. The energy of a Hermite cubic
+on an interval of length h rising by D with end slopes m0, m1 is
+``12 D^2/h^3 - 12 D (m0 + m1)/h^2 + 4 (m0^2 + m0 m1 + m1^2)/h``. With a = t_v, b = 1 - t_v and
+p = 1/a, q = 1/b the total is ``12 (p^3 + q^3) - 12 v (p^2 - q^2) + 4 v^2 (p + q)``; its minimiser is
+``v = 3/2 (p - q)`` and its minimum ``3 (p + q)^3 = 3 / (a b)^3`` (since a + b = 1).
+
+Fast solver (all demos x starts at once in numpy, then Drake)
+-------------------------------------------------------------
+1. :func:`solve_min_norm`: a batched Newton-KKT iteration for ``min |q|^2 s.t. r(q) = 0`` over
+   every (demo, start) pair: a range-space step ``-J^+ r`` plus a null-space Newton step on the
+   exact Lagrangian Hessian ``I + sum_i lam_i d^2 r_i`` (analytic, :meth:`Task.lagrangian_hessian`)
+   with its reduced eigenvalues floored (modified Newton), and a backtracking line search on the
+   l1 merit ``|q|^2/2 + mu |r|_1``. Converged points are KKT points (``r = 0``, q in the row space
+   of J); second-order sufficiency (reduced Hessian positive) is checked.
+2. Starts: ``n_starts`` random postures shared by all demos (drawn from the seed, in mirrored pairs
+   ``(s, -s)`` so mirror-image targets see mirror-image starts), so a demo depends on its x and the
+   seed only. The best candidate is the smallest norm; ties within 1e-9 relative go to the lowest
+   start index.
+3. Warm-start passes: every demo is re-solved from the postures of its ``n_neighbours`` nearest
+   solved demos (task space scaled by the range widths) and keeps the result when its norm drops by
+   more than 1e-9 relative; repeated until no demo changes or ``max_passes``.
+4. Drake polish/verify of each demo's posture: a small ``MathematicalProgram``
+   (``min |q|^2 s.t. r(q) = 0``, the analytic Jacobian in a custom constraint) solved by SNOPT from
+   the Newton point (``polish="snopt"``, the result kept only when it is feasible to 1e-10 and not
+   worse), or only checked with ``CheckSatisfied`` (``polish="verify"``).
+
+Failures are never dropped silently: an unreachable target raises ``ValueError`` naming it; an
+unsolved one is reported by :func:`solve_postures` (``solved`` mask); :func:`generate_demos`
+replaces unsolved samples by fresh draws from a separate seeded stream (``RandomState([seed, k])``
+in round k = 1, 2, 3), records them in ``metadata["failures"]``, and raises ``RuntimeError`` if any
+remain unsolved.
+
+Datasets are cached as ``.npz`` (``allow_pickle=False``) with the metadata as an embedded JSON
+string that carries the full configuration and a SHA-256 of every array; a file whose hash or
+configuration does not match is rebuilt, never used.
+"""
+
+import hashlib
+import json
+import os
+import time
+import warnings
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from taskmp_drake._checks import as_float_array, check_int
+from taskmp_drake.tasks import Task, make_task, task_from_config
+
+FORMAT_VERSION = 1
+REPO_ROOT = Path(__file__).resolve().parent.parent
+COST_TEXT = (
+    "int_0^1 |q''(t)|^2 dt, q(0)=q(1)=0, q'(0)=q'(1)=0, via constraint at t_v; "
+    "optimum q(t) = s(t) q_v, cost = 3/(t_v(1-t_v))^3 |q_v|^2"
+)
+START_SCALES = (0.3, 0.6, 1.0)  # standard deviations (rad) of the random starts, cycled per pair
+
+
+# ---------------------------------------------------------------------- time profile
+def _check_via_time(via_time):
+    via_time = float(via_time)
+    if not (0.0 < via_time < 1.0):
+        raise ValueError(f"via_time must lie in the open interval (0, 1), got {via_time}")
+    return via_time
+
+
+def profile_cost(via_time):
+    """Minimum of ``int_0^1 s''^2`` with rest at both ends and ``s(t_v) = 1``: ``3/(t_v(1-t_v))^3``."""
+    a = _check_via_time(via_time)
+    return 3.0 / (a * (1.0 - a)) ** 3
+
+
+def time_profile(t, via_time, derivative=0):
+    """Optimal scalar profile s(t) (or its first/second derivative) of the via-point demos.
+
+    Parameters
+    ----------
+    t : array_like, shape (T,)
+        Times in [0, 1].
+    via_time : float
+        t_v in (0, 1).
+    derivative : {0, 1, 2}
+
+    Returns
+    -------
+    s : ndarray, shape (T,)
+        Piecewise cubic, C^2, with ``s(0) = s(1) = 0``, zero slope at both ends and
+        ``s(t_v) = 1``; slope at t_v ``v = 3/2 (1/t_v - 1/(1 - t_v))``.
+    """
+    a = _check_via_time(via_time)
+    t = as_float_array("t", t, ndim=1)
+    if np.any(t < 0) or np.any(t > 1):
+        raise ValueError("t must lie in [0, 1]")
+    if isinstance(derivative, bool) or derivative not in (0, 1, 2):
+        raise ValueError(f"derivative must be 0, 1 or 2, got {derivative!r}")
+    b = 1.0 - a
+    v = 1.5 * (1.0 / a - 1.0 / b)
+    left = t <= a
+    # left piece: Hermite from (0, 0, slope 0) to (a, 1, slope v), tau = t / a
+    # right piece: Hermite from (a, 1, slope v) to (1, 0, slope 0), tau = (t - a) / b
+    tau = np.where(left, t / a, (t - a) / b)
+    h = np.where(left, a, b)
+    if derivative == 0:
+        sl = (3 * tau**2 - 2 * tau**3) + (tau**3 - tau**2) * a * v
+        sr = (2 * tau**3 - 3 * tau**2 + 1) + (tau**3 - 2 * tau**2 + tau) * b * v
+        return np.where(left, sl, sr)
+    if derivative == 1:
+        sl = (6 * tau - 6 * tau**2) + (3 * tau**2 - 2 * tau) * a * v
+        sr = (6 * tau**2 - 6 * tau) + (3 * tau**2 - 4 * tau + 1) * b * v
+        return np.where(left, sl, sr) / h
+    sl = (6 - 12 * tau) + (6 * tau - 2) * a * v
+    sr = (12 * tau - 6) + (6 * tau - 4) * b * v
+    return np.where(left, sl, sr) / h**2
+
+
+# ---------------------------------------------------------------------- batched Newton-KKT
+def solve_min_norm(task, X, Q0, max_iter=100, tol=1e-11, stat_tol=1e-9, eig_floor=1e-2,
+                   correction=True):
+    """Batched Newton-KKT solve of ``min |q|^2 s.t. task.residual(q, x) = 0`` per row.
+
+    Parameters
+    ----------
+    task : Task
+    X : array_like, shape (N, dim)
+        Task variable of every problem.
+    Q0 : array_like, shape (N, n_links)
+        Start posture of every problem.
+    max_iter : int
+        Newton iterations per problem.
+    tol : float
+        Converged when ``max |r| <= tol`` and ``max |Z^T q| <= stat_tol`` (Z: null space of J).
+    stat_tol : float
+    eig_floor : float
+        Reduced-Hessian eigenvalues are replaced by ``max(|e|, eig_floor)`` (modified Newton).
+    correction : bool
+        Apply a second-order correction ``-J^+ r(trial)`` to every line-search trial point (keeps
+        full steps along the curved constraint manifold; cuts the slow tail of iterations).
+
+    Returns
+    -------
+    result : dict
+        ``q`` (N, n) final postures; ``residual`` (N,) max |r|; ``stationarity`` (N,) max |Z^T q|;
+        ``converged`` (N,) bool; ``local_min`` (N,) bool (converged and reduced Hessian positive
+        semi-definite to -1e-8); ``iterations`` (N,) int.
+
+    Notes
+    -----
+    Every problem's iterates depend on that problem alone (converged rows are frozen), so the
+    result of a row does not depend on the other rows of the batch.
+    """
+    X = as_float_array("X", X, ndim=2, shape=(None, task.dim))
+    q = as_float_array("Q0", Q0, ndim=2, shape=(len(X), task.n_links)).copy()
+    N, n = q.shape
+    m = task.n_constraints
+    mu = np.ones(N)
+    active = np.ones(N, dtype=bool)
+    iterations = np.zeros(N, dtype=int)
+    alphas = 0.5 ** np.arange(12)
+    for _ in range(max_iter + 1):
+        idx = np.flatnonzero(active)
+        if idx.size == 0:
+            break
+        qa, Xa = q[idx], X[idx]
+        r, J, Y, Z, R, lam = _kkt_pieces(task, qa, Xa)
+        # (k, n - m, n) x (k, n) -> (k, n - m): null-space component of q
+        zq = np.einsum("kjn,kn->kj", np.swapaxes(Z, 1, 2), qa)
+        done = (np.abs(r).max(-1) <= tol) & (np.abs(zq).max(-1, initial=0.0) <= stat_tol)
+        active[idx[done]] = False
+        if np.all(done) or iterations[idx[0]] >= max_iter:
+            break
+        keep = ~done
+        idx, qa, Xa, r, Y, Z, R, lam = (a[keep] for a in (idx, qa, Xa, r, Y, Z, R, lam))
+        H = np.eye(n) + task.lagrangian_hessian(qa, lam)  # (k, n, n)
+        # range step: J dy = -r with dy in range(J^T) = span(Y): dy = -Y R^-T r
+        dy = -np.einsum("knm,km->kn", Y, _solve(np.swapaxes(R, 1, 2), r))
+        Zt = np.swapaxes(Z, 1, 2)
+        Hr = Zt @ H @ Z  # (k, n-m, n-m) reduced Hessian
+        w, V = np.linalg.eigh(Hr)
+        w = np.maximum(np.abs(w), eig_floor)
+        # (k, n-m, n) x (k, n) -> (k, n-m): reduced gradient Z^T (q + H dy)
+        g = np.einsum("kjn,kn->kj", Zt, qa + np.einsum("kab,kb->ka", H, dy))
+        # dz = -V diag(1/w) V^T g
+        dz = -np.einsum("kij,kj->ki", V, np.einsum("kji,kj->ki", V, g) / w)
+        d = dy + np.einsum("knj,kj->kn", Z, dz)
+        mu[idx] = np.maximum(mu[idx], 2.0 * np.abs(lam).max(-1) + 1e-3)
+        mk = mu[idx]
+        r1 = np.abs(r).sum(-1)
+        merit0 = 0.5 * np.sum(qa**2, -1) + mk * r1
+        slope = np.minimum(np.sum(qa * d, -1) - mk * r1, 0.0)
+        # backtracking: try alpha = 1, 1/2, ... on the rows not yet accepted; near a solution
+        # (|r| and |d| small) the full Newton step is taken, which avoids the Maratos effect of the
+        # l1 merit (full steps rejected, linear convergence); the final test still checks KKT.
+        new_q = qa + d
+        near = (np.abs(r).max(-1) < 1e-6) & (np.abs(d).max(-1) < 1e-3)
+        todo = np.flatnonzero(~near)
+        for j, alpha in enumerate(alphas):
+            trial = qa[todo] + alpha * d[todo]
+            finite = np.all(np.isfinite(trial), -1)
+            # second-order correction back towards the constraint manifold: -J^+ r(trial),
+            # with J from the current point (range basis Y, factor R)
+            rt = np.zeros((todo.size, m))
+            if correction:
+                rt[finite] = task.residual(trial[finite], Xa[todo[finite]])
+                trial = trial - np.einsum(
+                    "knm,km->kn", Y[todo], _solve(np.swapaxes(R[todo], 1, 2), rt)
+                )
+            finite &= np.all(np.isfinite(trial), -1)
+            accept = np.zeros(todo.size, dtype=bool)
+            if finite.any():
+                accept[finite] = _merit_ok(task, trial[finite], Xa[todo[finite]], mk[todo[finite]],
+                                           merit0[todo[finite]], slope[todo[finite]], alpha)
+            if j == len(alphas) - 1:
+                accept = finite  # no sufficient decrease: take the shortest finite step
+            new_q[todo[accept]] = trial[accept]
+            todo = todo[~accept]
+            if todo.size == 0:
+                break
+        new_q[todo] = qa[todo]  # no finite step at all: stay (the row will not converge)
+        q[idx] = new_q
+        iterations[idx] += 1
+    r, J, Y, Z, R, lam = _kkt_pieces(task, q, X)
+    zq = np.einsum("kjn,kn->kj", np.swapaxes(Z, 1, 2), q)
+    res = np.abs(r).max(-1)
+    stat = np.abs(zq).max(-1, initial=0.0)
+    converged = (res <= tol) & (stat <= stat_tol) & np.all(np.isfinite(q), -1)
+    H = np.eye(n) + task.lagrangian_hessian(q, lam)
+    Zt = np.swapaxes(Z, 1, 2)
+    min_eig = np.linalg.eigvalsh(Zt @ H @ Z)[:, 0] if n > m else np.zeros(N)
+    return {
+        "q": q,
+        "residual": res,
+        "stationarity": stat,
+        "converged": converged,
+        "local_min": converged & (min_eig >= -1e-8),
+        "iterations": iterations,
+    }
+
+
+def _merit_ok(task, trial, X, mu, merit0, slope, alpha):
+    """Armijo test on the l1 merit for finite trial points (k, n)."""
+    merit = 0.5 * np.sum(trial**2, -1) + mu * np.abs(task.residual(trial, X)).sum(-1)
+    return merit <= merit0 + 1e-4 * alpha * slope
+
+
+def _solve(A, b):
+    """Batched solve ``A x = b`` for A (k, m, m) and b (k, m) -> (k, m)."""
+    return np.linalg.solve(A, b[..., None])[..., 0]
+
+
+def _kkt_pieces(task, q, X):
+    """Residual, Jacobian, range/null bases of J^T, R factor and least-squares multipliers.
+
+    Returns r (k, m), J (k, m, n), Y (k, n, m), Z (k, n, n - m), R (k, m, m) with J^T = Y R, and
+    lam (k, m) minimising |q + J^T lam|. Near-singular R diagonals are floored at 1e-10 so a
+    singular posture gives a large but finite step (the line search and the convergence test
+    handle it).
+    """
+    r, J = task.residual_and_jacobian(q, X)
+    m = J.shape[-2]
+    Qf, R = np.linalg.qr(np.swapaxes(J, 1, 2), mode="complete")  # (k, n, n), (k, n, m)
+    R = R[:, :m, :].copy()
+    diag = np.einsum("kii->ki", R)
+    small = np.abs(diag) < 1e-10
+    if np.any(small):
+        R[:, np.arange(m), np.arange(m)] = np.where(small, np.where(diag < 0, -1e-10, 1e-10), diag)
+    Y, Z = Qf[..., :m], Qf[..., m:]
+    # lam = -R^-1 Y^T q
+    lam = -_solve(R, np.einsum("knm,kn->km", Y, q))
+    return r, J, Y, Z, R, lam
+
+
+def start_postures(n_links, n_starts, seed):
+    """Random start postures shared by every demo, in mirrored pairs.
+
+    Parameters
+    ----------
+    n_links, n_starts : int
+    seed : int
+
+    Returns
+    -------
+    S : ndarray, shape (n_starts, n_links)
+        Rows ``2k`` and ``2k + 1`` are ``s_k`` and ``-s_k`` with ``s_k ~ N(0, sigma_k^2 I)`` and
+        ``sigma_k`` cycling through ``START_SCALES``.
+    """
+    n_links = check_int("n_links", n_links, minimum=1)
+    n_starts = check_int("n_starts", n_starts, minimum=1)
+    half = (n_starts + 1) // 2
+    rng = np.random.default_rng([check_int("seed", seed, minimum=0), 7])
+    scales = np.array([START_SCALES[k % len(START_SCALES)] for k in range(half)])
+    S = rng.standard_normal((half, n_links)) * scales[:, None]
+    return np.stack([S, -S], axis=1).reshape(2 * half, n_links)[:n_starts]
+
+
+def _best_candidate(norms, ok):
+    """Per row the smallest norm among ``ok`` candidates, ties (1e-9 rel.) to the lowest index.
+
+    Parameters
+    ----------
+    norms : ndarray, shape (N, K)
+    ok : ndarray, shape (N, K) bool
+
+    Returns
+    -------
+    best : ndarray, shape (N,) int
+        Column index; meaningless where ``found`` is False.
+    found : ndarray, shape (N,) bool
+    """
+    big = np.where(ok, norms, np.inf)
+    low = big.min(axis=1, keepdims=True)
+    near = ok & (big <= low * (1 + 1e-9) + 1e-12)
+    return near.argmax(axis=1), ok.any(axis=1)
+
+
+# ---------------------------------------------------------------------- parallel chunks
+def _newton_chunk(args):
+    task, X, Q0, opts = args
+    out = solve_min_norm(task, X, Q0, **opts)
+    return {k: out[k] for k in ("q", "residual", "local_min", "converged", "iterations")}
+
+
+def _polish_chunk(args):
+    task, X, Q, mode = args
+    return _polish(task, X, Q, mode)
+
+
+def _worker_init():
+    from taskmp_drake._threads import pin_blas_threads
+
+    pin_blas_threads(1)
+
+
+def _make_pool(n_jobs):
+    """A spawn-context process pool with BLAS pinned to one thread per worker (None for 1 job)."""
+    if n_jobs == 1:
+        return None
+    import multiprocessing as mp
+
+    return ProcessPoolExecutor(n_jobs, mp_context=mp.get_context("spawn"), initializer=_worker_init)
+
+
+def _map_chunks(fn, jobs, pool, progress, desc):
+    """Run ``fn`` over ``jobs`` in order, in-process (pool None) or on the pool."""
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=len(jobs), desc=desc, leave=False)
+    results = []
+    try:
+        mapped = map(fn, jobs) if pool is None or len(jobs) == 1 else pool.map(fn, jobs)
+        for res in mapped:
+            results.append(res)
+            if bar is not None:
+                bar.update()
+    finally:
+        if bar is not None:
+            bar.close()
+    return results
+
+
+def _newton_batch(task, X, Q0, opts, pool, progress, desc, chunk_rows):
+    """solve_min_norm over fixed-size row chunks (the same chunks whatever n_jobs)."""
+    jobs = [
+        (task, X[i : i + chunk_rows], Q0[i : i + chunk_rows], opts)
+        for i in range(0, len(X), chunk_rows)
+    ]
+    parts = _map_chunks(_newton_chunk, jobs, pool, progress, desc)
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+
+# ---------------------------------------------------------------------- Drake polish / verify
+def _polish(task, X, Q, mode):
+    """Drake ``MathematicalProgram`` polish (SNOPT) or check of every posture.
+
+    Parameters
+    ----------
+    X : ndarray, shape (k, dim)
+    Q : ndarray, shape (k, n)
+    mode : {"snopt", "verify"}
+
+    Returns
+    -------
+    out : dict
+        ``q`` (k, n) polished postures (unchanged where SNOPT failed or got worse); ``feasible``
+        (k,) bool, the program's constraint satisfied to 1e-9 by ``q``; ``changed`` (k,) bool.
+    """
+    from pydrake.autodiffutils import ExtractGradient, ExtractValue, InitializeAutoDiff
+    from pydrake.solvers import MathematicalProgram, SnoptSolver
+
+    solver = SnoptSolver() if mode == "snopt" else None
+    if solver is not None and not solver.available():
+        raise RuntimeError("SNOPT is not available in this Drake build; use polish='verify'")
+    n, m = task.n_links, task.n_constraints
+    Q_out = Q.copy()
+    feasible = np.zeros(len(X), dtype=bool)
+    changed = np.zeros(len(X), dtype=bool)
+    for i, (x, q0) in enumerate(zip(X, Q)):
+
+        def constraint(z, x=x):
+            if z.dtype == object:  # AutoDiffXd: chain our analytic Jacobian
+                value = ExtractValue(z).reshape(-1)
+                r, J = task.residual_and_jacobian(value, x)
+                return InitializeAutoDiff(r, J @ ExtractGradient(z))
+            return task.residual(z, x)
+
+        prog = MathematicalProgram()
+        qv = prog.NewContinuousVariables(n, "q")
+        prog.AddQuadraticCost(2.0 * np.eye(n), np.zeros(n), qv, is_convex=True)
+        binding = prog.AddConstraint(constraint, np.zeros(m), np.zeros(m), qv)
+        if solver is not None:
+            result = solver.Solve(prog, q0, None)
+            q1 = result.GetSolution(qv)
+            if (
+                result.is_success()
+                and np.abs(task.residual(q1, x)).max() <= 1e-10
+                and q1 @ q1 <= q0 @ q0 * (1 + 1e-12)
+            ):
+                changed[i] = not np.array_equal(q1, q0)
+                Q_out[i] = q1
+        feasible[i] = prog.CheckSatisfied(binding, Q_out[i], tol=1e-9)
+    return {"q": Q_out, "feasible": feasible, "changed": changed}
+
+
+# ---------------------------------------------------------------------- the full fast path
+def _scaled(task, X):
+    lo, hi = task._bounds()
+    width = np.where(hi > lo, hi - lo, 1.0)
+    return (X - lo) / width
+
+
+def _neighbour_indices(task, X_query, X_ref, k):
+    """Indices (Nq, k) of the k nearest reference points in range-scaled task space.
+
+    A KD-tree query is deterministic for given data; equal distances keep the tree's fixed order.
+    """
+    from sklearn.neighbors import NearestNeighbors
+
+    nn = NearestNeighbors(n_neighbors=min(k, len(X_ref)), algorithm="kd_tree")
+    nn.fit(_scaled(task, X_ref))
+    return nn.kneighbors(_scaled(task, X_query), return_distance=False)
+
+
+def solve_postures(
+    task,
+    X,
+    seed=0,
+    n_starts=8,
+    n_neighbours=5,
+    max_passes=3,
+    polish="snopt",
+    max_iter=100,
+    n_jobs=1,
+    progress=False,
+    chunk_rows=2048,
+    reference=None,
+):
+    """Minimum-norm via postures for task variables X (the fast path; see the module docstring).
+
+    Parameters
+    ----------
+    task : Task
+    X : array_like, shape (N, dim)
+        Task variables; every row must be reachable (``ValueError`` naming the rows otherwise).
+    seed : int
+        Seed of the shared random starts.
+    n_starts : int
+        Random starts per demo (>= 1).
+    n_neighbours : int
+        Neighbours per demo in each warm-start pass (0 disables the passes).
+    max_passes : int
+        Maximum number of warm-start passes.
+    polish : {"snopt", "verify", "none"}
+    max_iter : int
+        Newton iterations per start.
+    n_jobs : int
+        Processes (1 = in-process). Results do not depend on it.
+    progress : bool
+        tqdm bars per stage.
+    chunk_rows : int
+        Rows (demo x start pairs) per chunk.
+    reference : tuple (X_ref (R, dim), Q_ref (R, n)), optional
+        Extra solved demos whose postures also serve as warm starts (used for replacements).
+
+    Returns
+    -------
+    result : dict
+        ``q_v`` (N, n); ``solved`` (N,) bool; ``norms`` (N,) |q_v|; ``residual`` (N,) max |r|;
+        ``passes`` list of per-pass improvement counts; ``improved`` (N,) bool (any pass lowered
+        the norm); ``polish_changed`` (N,) bool; ``timings`` dict (seconds per stage).
+    """
+    if not isinstance(task, Task):
+        raise TypeError(f"task must be a Task, got {type(task).__name__}")
+    X = as_float_array("X", X, ndim=2, shape=(None, task.dim))
+    N = len(X)
+    if N == 0:
+        raise ValueError("X must hold at least one task variable")
+    n_starts = check_int("n_starts", n_starts, minimum=1)
+    n_neighbours = check_int("n_neighbours", n_neighbours, minimum=0)
+    max_passes = check_int("max_passes", max_passes, minimum=0)
+    n_jobs = check_int("n_jobs", n_jobs, minimum=1)
+    chunk_rows = check_int("chunk_rows", chunk_rows, minimum=1)
+    if polish not in ("snopt", "verify", "none"):
+        raise ValueError(f"polish must be 'snopt', 'verify' or 'none', got {polish!r}")
+    reach = task.reachable(X)
+    if not np.all(reach):
+        bad = np.flatnonzero(~reach)
+        shown = "; ".join(f"#{i}: {X[i].tolist()}" for i in bad[:5])
+        raise ValueError(
+            f"{bad.size} of {N} task variables are out of reach for {task.name} "
+            f"({task.n_links} links): {shown}{' ...' if bad.size > 5 else ''}"
+        )
+    opts = {"max_iter": check_int("max_iter", max_iter, minimum=1)}
+    pool = _make_pool(n_jobs)
+    try:
+        return _solve_postures(task, X, seed, n_starts, n_neighbours, max_passes, polish, opts,
+                               pool, progress, chunk_rows, reference)
+    finally:
+        if pool is not None:
+            pool.shutdown()
+
+
+def _solve_postures(task, X, seed, n_starts, n_neighbours, max_passes, polish, opts, pool,
+                    progress, chunk_rows, reference):
+    N = len(X)
+    n = task.n_links
+    timings = {}
+
+    # 1. random starts, all demos x starts in one batch
+    t0 = time.perf_counter()
+    S = start_postures(n, n_starts, seed)  # (K, n)
+    XX = np.repeat(X, n_starts, axis=0)
+    QQ = np.tile(S, (N, 1))
+    out = _newton_batch(task, XX, QQ, opts, pool, progress, "random starts", chunk_rows)
+    norms = np.linalg.norm(out["q"], axis=1).reshape(N, n_starts)
+    ok = out["local_min"].reshape(N, n_starts)
+    best, solved = _best_candidate(norms, ok)
+    q_v = out["q"].reshape(N, n_starts, n)[np.arange(N), best]
+    norm = np.where(solved, norms[np.arange(N), best], np.inf)
+    timings["random_starts"] = time.perf_counter() - t0
+    start_stats = {
+        "local_min_fraction": float(ok.mean()),
+        "median_iterations": float(np.median(out["iterations"])),
+    }
+
+    # 2. warm-start passes from the nearest solved neighbours
+    t0 = time.perf_counter()
+    passes, improved = [], np.zeros(N, dtype=bool)
+    for _ in range(max_passes if n_neighbours > 0 else 0):
+        X_ref, Q_ref, ref_ids = X[solved], q_v[solved], np.flatnonzero(solved)
+        if reference is not None:  # extra solved demos (never the query itself)
+            X_ref = np.concatenate([X_ref, reference[0]])
+            Q_ref = np.concatenate([Q_ref, reference[1]])
+            ref_ids = np.concatenate([ref_ids, np.full(len(reference[0]), -1)])
+        k = min(n_neighbours, len(X_ref) - 1)
+        if k < 1:
+            break
+        ind = _neighbour_indices(task, X, X_ref, k + 1)  # (N, k + 1)
+        own = ref_ids[ind] == np.arange(N)[:, None]
+        # drop the demo itself (at most once per row), keep the k nearest others in order
+        order = np.argsort(own, axis=1, kind="stable")
+        ind = np.take_along_axis(ind, order, axis=1)[:, :k]  # (N, k)
+        XX = np.repeat(X, k, axis=0)
+        QQ = Q_ref[ind].reshape(N * k, n)
+        out = _newton_batch(task, XX, QQ, opts, pool, progress, "warm starts", chunk_rows)
+        cand_norms = np.linalg.norm(out["q"], axis=1).reshape(N, k)
+        cand_ok = out["local_min"].reshape(N, k)
+        cbest, cfound = _best_candidate(cand_norms, cand_ok)
+        cnorm = np.where(cfound, cand_norms[np.arange(N), cbest], np.inf)
+        better = cfound & (~solved | (cnorm < norm * (1 - 1e-9)))
+        q_v[better] = out["q"].reshape(N, k, n)[np.flatnonzero(better), cbest[better]]
+        norm[better] = cnorm[better]
+        solved |= better
+        improved |= better
+        passes.append(int(better.sum()))
+        if not better.any():
+            break
+    timings["warm_start_passes"] = time.perf_counter() - t0
+
+    # 3. Drake polish / verification
+    t0 = time.perf_counter()
+    polish_changed = np.zeros(N, dtype=bool)
+    if polish != "none" and solved.any():
+        ids = np.flatnonzero(solved)
+        size = 64
+        jobs = [(task, X[ids[i : i + size]], q_v[ids[i : i + size]], polish) for i in range(0, ids.size, size)]
+        parts = _map_chunks(_polish_chunk, jobs, pool, progress, f"drake {polish}")
+        q_pol = np.concatenate([p["q"] for p in parts])
+        feas = np.concatenate([p["feasible"] for p in parts])
+        polish_changed[ids] = np.concatenate([p["changed"] for p in parts])
+        q_v[ids] = q_pol
+        solved[ids[~feas]] = False
+    timings["drake_" + polish] = time.perf_counter() - t0
+
+    residual = np.abs(task.residual(q_v, X)).max(axis=1)
+    solved &= residual <= 1e-9
+    return {
+        "q_v": q_v,
+        "solved": solved,
+        "norms": np.linalg.norm(q_v, axis=1),
+        "residual": residual,
+        "passes": passes,
+        "improved": improved,
+        "polish_changed": polish_changed,
+        "start_stats": start_stats,
+        "timings": timings,
+    }
+
+
+# ---------------------------------------------------------------------- datasets
+@dataclass
+class DemoSet:
+    """A set of optimal demonstrations of one task.
+
+    Attributes
+    ----------
+    X : ndarray, shape (n, dim)
+        Task variables.
+    q_v : ndarray, shape (n, n_links)
+        Minimum-norm via postures.
+    times : ndarray, shape (T,)
+    Q : ndarray, shape (n, T, n_links)
+        Joint trajectories ``s(t) q_v``.
+    W : ndarray, shape (n, n_links * n_basis)
+        ProMP weights (``Basis.weights``, stacked per joint).
+    costs : ndarray, shape (n,)
+        ``int |q''|^2 = profile_cost(t_v) |q_v|^2``.
+    metadata : dict
+        JSON-able: ``config`` (the full configuration, whose SHA-256 is the cache key), ``task``,
+        ``ranges``, ``arm``, ``basis``, ``solver``, ``cost``, ``seed``, ``failures``,
+        ``warm_start``, ``timings``, ``version``.
+    """
+
+    X: np.ndarray
+    q_v: np.ndarray
+    times: np.ndarray
+    Q: np.ndarray
+    W: np.ndarray
+    costs: np.ndarray
+    metadata: dict = field(default_factory=dict)
+
+    ARRAYS = ("X", "q_v", "times", "Q", "W", "costs")
+
+    def __len__(self):
+        return len(self.X)
+
+    @property
+    def task(self):
+        """The :class:`Task` rebuilt from the metadata."""
+        return task_from_config(self.metadata["task"])
+
+    @property
+    def basis(self):
+        """The :class:`~taskmp_drake.promp.Basis` the weights were fitted with."""
+        from taskmp_drake.promp import Basis
+
+        b = self.metadata["basis"]
+        return Basis(b["n_basis"], kind=b["kind"], width=b["width"])
+
+    def arrays_sha256(self):
+        """SHA-256 over every array's name, dtype, shape and bytes."""
+        h = hashlib.sha256()
+        for name in self.ARRAYS:
+            a = np.ascontiguousarray(getattr(self, name))
+            h.update(f"{name}|{a.dtype.str}|{a.shape}|".encode())
+            h.update(a.tobytes())
+        return h.hexdigest()
+
+    def save(self, path):
+        """Write an ``.npz`` (no pickles) with the metadata and the arrays' hash as a JSON string.
+
+        The file is written to a temporary name and renamed, so a crash never leaves a partial
+        file under ``path``.
+        """
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        meta = dict(self.metadata, arrays_sha256=self.arrays_sha256())
+        tmp = path.with_name(path.name + f".tmp{os.getpid()}")
+        with open(tmp, "wb") as fh:
+            np.savez(
+                fh, metadata_json=np.array(json.dumps(meta, sort_keys=True)),
+                **{k: getattr(self, k) for k in self.ARRAYS},
+            )
+        os.replace(tmp, path)
+        return path
+
+    @classmethod
+    def load(cls, path, expected_config=None):
+        """Read a file written by :meth:`save`; ``ValueError`` if it is corrupt or mismatched.
+
+        Parameters
+        ----------
+        path : str or Path
+        expected_config : dict, optional
+            When given, the stored ``metadata["config"]`` must equal it.
+        """
+        path = Path(path)
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                meta = json.loads(str(data["metadata_json"][()]))
+                arrays = {k: data[k] for k in cls.ARRAYS}
+        except Exception as exc:  # truncated zip, missing member, bad JSON, ...
+            raise ValueError(f"{path} is not a readable demo set: {type(exc).__name__}: {exc}") from None
+        stored_hash = meta.pop("arrays_sha256", None)
+        demo = cls(metadata=meta, **arrays)
+        if stored_hash != demo.arrays_sha256():
+            raise ValueError(f"{path}: array hash does not match its metadata (corrupt file)")
+        if expected_config is not None and meta.get("config") != expected_config:
+            raise ValueError(f"{path}: stored configuration differs from the requested one")
+        return demo
+
+
+def default_cache_dir():
+    """``$TASKMP_CACHE_DIR`` if set, else ``logs/cache`` under the repository root."""
+    env = os.environ.get("TASKMP_CACHE_DIR")
+    return Path(env) if env else REPO_ROOT / "logs" / "cache"
+
+
+def _version():
+    import taskmp_drake
+
+    return taskmp_drake.__version__
+
+
+def _git_commit():
+    try:
+        import subprocess
+
+        out = subprocess.run(
+            ["git", "-C", str(REPO_ROOT), "rev-parse", "HEAD"], capture_output=True, text=True,
+            timeout=5,
+        )
+        return out.stdout.strip() or None
+    except Exception:
+        return None
+
+
+def demo_config(task, n, seed, n_basis=10, n_times=100, n_starts=8, basis_kind="gaussian",
+                ridge=1e-10, n_neighbours=5, max_passes=3, polish="snopt", max_iter=100):
+    """The full configuration of a dataset (a JSON-able dict); its SHA-256 is the cache key."""
+    return {
+        "format_version": FORMAT_VERSION,
+        "package_version": _version(),
+        "task": task.config(),
+        "n": n,
+        "seed": seed,
+        "basis": {"n_basis": n_basis, "kind": basis_kind, "ridge": ridge},
+        "n_times": n_times,
+        "solver": {
+            "method": "batched Newton-KKT min-norm posture + neighbour warm starts + Drake",
+            "n_starts": n_starts,
+            "start_scales": list(START_SCALES),
+            "n_neighbours": n_neighbours,
+            "max_passes": max_passes,
+            "polish": polish,
+            "max_iter": max_iter,
+        },
+    }
+
+
+def config_key(config):
+    """SHA-256 hex digest of a configuration dict (sorted-key JSON)."""
+    return hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()
+
+
+def generate_demos(
+    task,
+    n,
+    seed,
+    n_basis=10,
+    n_times=100,
+    n_starts=8,
+    n_jobs=1,
+    cache_dir=None,
+    progress=True,
+    basis_kind="gaussian",
+    ridge=1e-10,
+    n_neighbours=5,
+    max_passes=3,
+    polish="snopt",
+    max_iter=100,
+    use_cache=True,
+):
+    """Sample n task variables and compute their optimal demonstrations (cached).
+
+    Parameters
+    ----------
+    task : Task or str
+        A task or a name for :func:`~taskmp_drake.tasks.make_task`.
+    n : int
+        Number of demonstrations (>= 1); exactly n solved ones are returned.
+    seed : int
+        Seed of the task samples (``task.sample(n, seed)``) and of the solver's random starts.
+    n_basis : int
+        Basis functions per joint.
+    n_times : int
+        Sample times ``linspace(0, 1, n_times)`` of the trajectories (>= 2).
+    n_starts : int
+        Random starts per demo.
+    n_jobs : int
+        Worker processes (results identical for every value).
+    cache_dir : str or Path, optional
+        Default :func:`default_cache_dir`. The file is ``demos_<task>_<sha256[:20]>.npz``.
+    progress : bool
+        tqdm progress bars.
+    basis_kind : {"gaussian", "vonmises"}
+    ridge : float
+        Ridge of the weight regression.
+    n_neighbours, max_passes, polish, max_iter
+        See :func:`solve_postures`.
+    use_cache : bool
+        False: always compute (and do not write).
+
+    Returns
+    -------
+    demos : DemoSet
+
+    Raises
+    ------
+    RuntimeError
+        If some samples stay unsolved after three replacement rounds; the message names them.
+    """
+    from taskmp_drake.promp import Basis
+
+    if isinstance(task, str):
+        task = make_task(task)
+    if not isinstance(task, Task):
+        raise TypeError(f"task must be a Task or a task name, got {type(task).__name__}")
+    n = check_int("n", n, minimum=1)
+    seed = check_int("seed", seed, minimum=0)
+    n_times = check_int("n_times", n_times, minimum=2)
+    n_basis = check_int("n_basis", n_basis, minimum=1)
+    basis = Basis(n_basis, kind=basis_kind)
+    config = demo_config(task, n, seed, n_basis, n_times, n_starts, basis_kind, ridge, n_neighbours,
+                         max_passes, polish, max_iter)
+    key = config_key(config)
+    path = Path(cache_dir if cache_dir is not None else default_cache_dir())
+    path = path / f"demos_{task.name}_{key[:20]}.npz"
+    if use_cache and path.exists():
+        try:
+            return DemoSet.load(path, expected_config=config)
+        except ValueError as exc:
+            warnings.warn(f"rebuilding the demo cache: {exc}", RuntimeWarning, stacklevel=2)
+
+    t_start = time.perf_counter()
+    solver_kw = dict(seed=seed, n_starts=n_starts, n_neighbours=n_neighbours, max_passes=max_passes,
+                     polish=polish, max_iter=max_iter, n_jobs=n_jobs, progress=progress)
+    X = task.sample(n, random_state=seed)
+    sol = solve_postures(task, X, **solver_kw)
+    q_v, solved = sol["q_v"], sol["solved"].copy()
+    replacements = []
+    for round_ in range(1, 4):
+        bad = np.flatnonzero(~solved)
+        if bad.size == 0:
+            break
+        new_X = task.sample(bad.size, random_state=np.random.RandomState([seed, round_]))
+        for i, x in zip(bad, new_X):
+            replacements.append(
+                {"index": int(i), "round": round_, "old_x": X[i].tolist(), "new_x": x.tolist()}
+            )
+        X[bad] = new_X
+        sub = solve_postures(task, new_X, reference=(X[solved], q_v[solved]), **solver_kw)
+        q_v[bad] = sub["q_v"]
+        solved[bad] = sub["solved"]
+    if not np.all(solved):
+        bad = np.flatnonzero(~solved)
+        raise RuntimeError(
+            f"{bad.size} of {n} {task.name} demonstrations stayed unsolved after 3 replacement "
+            "rounds: " + "; ".join(f"#{i}: {X[i].tolist()}" for i in bad[:5])
+        )
+
+    times = np.linspace(0.0, 1.0, n_times)
+    s = time_profile(times, task.via_time)
+    # (T,) x (n, n_links) -> (n, T, n_links)
+    Q = np.einsum("t,nd->ntd", s, q_v)
+    W = basis.weights(times, Q, ridge=ridge)
+    costs = profile_cost(task.via_time) * np.sum(q_v**2, axis=1)
+    elapsed = time.perf_counter() - t_start
+    meta = {
+        "config": config,
+        "cache_key": key,
+        "task": task.config(),
+        "ranges": {k: list(v) for k, v in task.ranges.items()},
+        "arm": {"n_links": task.n_links, "link_length": task.link_length},
+        "basis": {"n_basis": n_basis, "kind": basis_kind, "width": basis.width, "ridge": ridge},
+        "solver": config["solver"],
+        "cost": {
+            "definition": COST_TEXT,
+            "profile_cost": profile_cost(task.via_time),
+            "min": float(costs.min()), "median": float(np.median(costs)),
+            "max": float(costs.max()), "mean": float(costs.mean()),
+        },
+        "seed": seed,
+        "failures": {"n_replaced": len(replacements), "replacements": replacements},
+        "warm_start": {
+            "passes": sol["passes"],
+            "improved_fraction": float(sol["improved"].mean()),
+            "polish_changed_fraction": float(sol["polish_changed"].mean()),
+            **sol["start_stats"],
+        },
+        "timings": {**sol["timings"], "total": elapsed, "per_demo": elapsed / n},
+        "version": {"package": _version(), "git_commit": _git_commit(), "drake": _drake_version()},
+    }
+    demos = DemoSet(X=X, q_v=q_v, times=times, Q=Q, W=W, costs=costs, metadata=meta)
+    if use_cache:
+        demos.save(path)
+    return demos
+
+
+def _drake_version():
+    try:
+        from importlib.metadata import version
+
+        return version("drake")
+    except Exception:
+        return None
+
+
+# ---------------------------------------------------------------------- CLI
+def add_arguments(parser):
+    """Arguments of ``taskmp demos``."""
+    parser.add_argument("--task", required=True, choices=["task1", "task2", "task1-y11", "task1-yee"])
+    parser.add_argument("--n", type=int, required=True, help="number of demonstrations")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", default=None, help="directory to write the .npz into")
+    parser.add_argument("--n-starts", type=int, default=8)
+    parser.add_argument("--n-basis", type=int, default=10)
+    parser.add_argument("--n-jobs", type=int, default=os.cpu_count() or 1)
+    parser.add_argument("--polish", choices=["snopt", "verify", "none"], default="snopt")
+    parser.add_argument("--cache-dir", default=None)
+    parser.add_argument("--no-cache", action="store_true", help="always recompute")
+    parser.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def run(args):
+    """Generate (or load) a demo set, print a summary, optionally write it to ``--out``."""
+    t0 = time.perf_counter()
+    demos = generate_demos(
+        args.task, args.n, args.seed, n_basis=args.n_basis, n_starts=args.n_starts,
+        n_jobs=args.n_jobs, cache_dir=args.cache_dir, progress=not args.quiet, polish=args.polish,
+        use_cache=not args.no_cache,
+    )
+    wall = time.perf_counter() - t0
+    print(summary(demos))
+    print(f"wall time {wall:.2f} s (includes cache load/save)")
+    if args.out:
+        out = Path(args.out) / f"demos_{args.task}_n{args.n}_seed{args.seed}.npz"
+        demos.save(out)
+        print(f"wrote {out}")
+    return 0
+
+
+def summary(demos):
+    """A few lines describing a :class:`DemoSet`."""
+    meta = demos.metadata
+    c = demos.costs
+    lines = [
+        f"task {meta['task']['name']} ({meta['arm']['n_links']} links), n = {len(demos)}, "
+        f"seed {meta['seed']}",
+        f"failures replaced: {meta['failures']['n_replaced']}",
+        f"cost int|q''|^2: min {c.min():.4g}  median {np.median(c):.4g}  max {c.max():.4g}",
+        f"warm-start passes improved {100 * meta['warm_start']['improved_fraction']:.1f} % of demos "
+        f"(per pass: {meta['warm_start']['passes']})",
+        f"generation time {meta['timings']['total']:.2f} s "
+        f"({1e3 * meta['timings']['per_demo']:.2f} ms per demo)",
+    ]
+    if meta["task"]["name"] == "task1":
+        rho = np.corrcoef(demos.X.T)[0, 1]
+        lines.append(f"correlation of y_11 and y_ee: {rho:+.3f}; std {demos.X.std(axis=0).round(3).tolist()}")
+    return "\n".join(lines)

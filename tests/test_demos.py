@@ -1,0 +1,382 @@
+"""Tests of taskmp_drake.demos: the closed-form time profile, the fast min-norm solver (feasibility,
+KKT, global optimality against many extra starts), determinism, mirror symmetry, the cache and
+failure reporting."""
+
+import json
+
+import numpy as np
+import pytest
+from scipy.integrate import quad
+
+import taskmp_drake.demos as demos_mod
+from taskmp_drake.demos import (
+    DemoSet,
+    generate_demos,
+    profile_cost,
+    solve_min_norm,
+    solve_postures,
+    start_postures,
+    time_profile,
+)
+from taskmp_drake.promp import Basis
+from taskmp_drake.tasks import Task1, Task2, make_task
+
+VIA_TIMES = [0.5, 0.3, 0.77, 0.1]
+
+
+# ---------------------------------------------------------------------- time profile
+@pytest.mark.parametrize("tv", VIA_TIMES)
+def test_profile_boundary_conditions_and_continuity(tv):
+    t = np.array([0.0, tv, 1.0])
+    np.testing.assert_allclose(time_profile(t, tv), [0, 1, 0], atol=1e-14)
+    np.testing.assert_allclose(time_profile(np.array([0.0, 1.0]), tv, 1), [0, 0], atol=1e-12)
+    e = 1e-9
+    around = np.array([tv - e, tv + e])
+    for k in (0, 1, 2):  # C^2 at the via time
+        left, right = time_profile(around, tv, k)
+        assert abs(left - right) < 1e-5 * max(1, abs(left))
+    # the slope at t_v from the closed form
+    assert np.isclose(time_profile(np.array([tv]), tv, 1)[0], 1.5 * (1 / tv - 1 / (1 - tv)))
+
+
+@pytest.mark.parametrize("tv", VIA_TIMES)
+def test_profile_derivatives_match_finite_differences(tv):
+    t = np.linspace(0.01, 0.99, 37)
+    t = t[np.abs(t - tv) > 1e-3]
+    h = 1e-6
+    for k in (1, 2):
+        fd = (time_profile(t + h, tv, k - 1) - time_profile(t - h, tv, k - 1)) / (2 * h)
+        np.testing.assert_allclose(time_profile(t, tv, k), fd, rtol=1e-5, atol=1e-4)
+
+
+@pytest.mark.parametrize("tv", VIA_TIMES)
+def test_profile_cost_matches_numeric_integral(tv):
+    f = lambda t: time_profile(np.array([t]), tv, 2)[0] ** 2  # noqa: E731
+    value = quad(f, 0, tv)[0] + quad(f, tv, 1)[0]
+    assert np.isclose(value, profile_cost(tv), rtol=1e-10)
+    assert np.isclose(profile_cost(tv), 3 / (tv * (1 - tv)) ** 3)
+
+
+def test_profile_cost_192_at_half():
+    assert profile_cost(0.5) == pytest.approx(192.0)
+
+
+@pytest.mark.parametrize("tv", [0.5, 0.3])
+def test_profile_matches_direct_discretised_qp(tv):
+    """min sum (second differences)^2 / h^3 with the end and via constraints, as one KKT solve."""
+    K = 1000
+    h = 1.0 / K
+    grid = np.linspace(0, 1, K + 1)
+    iv = int(round(tv * K))
+    D = (np.eye(K + 1, k=0)[:-2] - 2 * np.eye(K + 1, k=1)[:-2] + np.eye(K + 1, k=2)[:-2]) / h**2
+    Hq = 2 * h * D.T @ D
+    A = np.zeros((5, K + 1))
+    A[0, 0] = A[1, K] = 1.0
+    A[2, [0, 1]] = [-1 / h, 1 / h]  # s'(0) = 0
+    A[3, [K - 1, K]] = [-1 / h, 1 / h]  # s'(1) = 0
+    A[4, iv] = 1.0
+    b = np.array([0, 0, 0, 0, 1.0])
+    kkt = np.block([[Hq, A.T], [A, np.zeros((5, 5))]])
+    s = np.linalg.solve(kkt, np.concatenate([np.zeros(K + 1), b]))[: K + 1]
+    cost = 0.5 * s @ Hq @ s
+    assert np.isclose(cost, profile_cost(grid[iv]), rtol=2e-2)
+    np.testing.assert_allclose(s, time_profile(grid, grid[iv]), atol=5e-3)
+
+
+def test_profile_bad_input():
+    for tv in (0.0, 1.0, 1.3, -0.1):
+        with pytest.raises(ValueError, match="open interval"):
+            profile_cost(tv)
+    with pytest.raises(ValueError, match=r"\[0, 1\]"):
+        time_profile(np.array([1.2]), 0.5)
+    with pytest.raises(ValueError, match="derivative"):
+        time_profile(np.array([0.2]), 0.5, 3)
+
+
+# ---------------------------------------------------------------------- fast solver
+@pytest.fixture(scope="module")
+def solved():
+    out = {}
+    for name, n in (("task2", 24), ("task1", 24)):
+        task = make_task(name)
+        X = task.sample(n, random_state=11)
+        out[name] = (task, X, solve_postures(task, X, seed=0, polish="snopt"))
+    return out
+
+
+def _null_component(task, q, X):
+    """|q - projection of q onto the row space of J| by an independent least-squares solve."""
+    J = task.residual_jacobian(q, X)
+    res = []
+    for Ji, qi in zip(J, q):
+        lam = np.linalg.lstsq(Ji.T, qi, rcond=None)[0]
+        res.append(np.abs(qi - Ji.T @ lam).max())
+    return np.array(res)
+
+
+@pytest.mark.parametrize("name", ["task2", "task1"])
+def test_solutions_feasible_and_kkt(solved, name):
+    task, X, out = solved[name]
+    assert out["solved"].all()
+    assert np.abs(task.residual(out["q_v"], X)).max() < 1e-9
+    assert _null_component(task, out["q_v"], X).max() < 1e-8  # q in the row space of J
+    np.testing.assert_allclose(out["norms"], np.linalg.norm(out["q_v"], axis=1))
+
+
+@pytest.mark.parametrize("name", ["task2", "task1"])
+def test_many_extra_random_starts_never_lower(solved, name):
+    """64 extra starts (other seed, wider scales) per demo never beat the stored norm."""
+    task, X, out = solved[name]
+    idx = np.arange(0, len(X), 3)  # a sample of 8 demos
+    rng = np.random.default_rng(12345)
+    S = rng.standard_normal((64, task.n_links)) * np.repeat([0.2, 0.5, 1.0, 2.0], 16)[:, None]
+    res = solve_min_norm(task, np.repeat(X[idx], 64, 0), np.tile(S, (idx.size, 1)))
+    norms = np.where(res["local_min"], np.linalg.norm(res["q"], axis=1), np.inf).reshape(-1, 64)
+    assert np.all(norms.min(axis=1) >= out["norms"][idx] * (1 - 1e-6))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["task2", "task1"])
+def test_many_extra_random_starts_never_lower_big(name):
+    task = make_task(name)
+    X = task.sample(150, random_state=21)
+    out = solve_postures(task, X, seed=3, polish="verify")
+    rng = np.random.default_rng(999)
+    S = rng.standard_normal((128, task.n_links)) * np.repeat([0.2, 0.5, 1.0, 2.0], 32)[:, None]
+    best = np.full(len(X), np.inf)
+    for i in range(0, len(X), 25):
+        sub = X[i : i + 25]
+        res = solve_min_norm(task, np.repeat(sub, 128, 0), np.tile(S, (len(sub), 1)))
+        n = np.where(res["local_min"], np.linalg.norm(res["q"], axis=1), np.inf)
+        best[i : i + 25] = n.reshape(-1, 128).min(axis=1)
+    assert np.all(best >= out["norms"] * (1 - 1e-6)), np.flatnonzero(best < out["norms"] * (1 - 1e-6))
+
+
+def test_newton_agrees_with_snopt(solved):
+    """The Drake polish (SNOPT from the Newton point) never found a lower norm."""
+    for name in ("task2", "task1"):
+        task, X, out = solved[name]
+        pol = demos_mod._polish(task, X[:6], out["q_v"][:6], "snopt")
+        assert pol["feasible"].all()
+        np.testing.assert_allclose(np.linalg.norm(pol["q"], axis=1), out["norms"][:6], rtol=1e-9)
+
+
+def test_second_order_flags_match_independent_check():
+    """Every converged row flagged a local minimum has a positive reduced Hessian, computed here
+    independently (SVD null space, Hessian of the Lagrangian by finite differences)."""
+    task = make_task("task1-yee")
+    X = task.sample(3, random_state=0)
+    S = np.random.default_rng(0).normal(size=(8, task.n_links)) * 2.0
+    res = solve_min_norm(task, np.repeat(X, 8, 0), np.tile(S, (3, 1)))
+    assert res["converged"].sum() >= 12
+    eps = 1e-6
+    E = np.eye(task.n_links)
+    for q, x, flag, conv in zip(res["q"], np.repeat(X, 8, 0), res["local_min"], res["converged"]):
+        if not conv:
+            continue
+        J = task.residual_jacobian(q, x)
+        lam = np.linalg.lstsq(J.T, -q, rcond=None)[0]
+        grad = lambda qq: qq + task.residual_jacobian(qq, x).T @ lam  # noqa: E731
+        H = np.stack([(grad(q + eps * e) - grad(q - eps * e)) / (2 * eps) for e in E], axis=1)
+        Z = np.linalg.svd(J)[2][task.n_constraints :].T
+        assert (np.linalg.eigvalsh(Z.T @ (H + H.T) / 2 @ Z).min() > -1e-6) == flag
+    # a feasible but non-stationary posture is not converged
+    q0 = res["q"][res["converged"]][0]
+    x0 = np.repeat(X, 8, 0)[res["converged"]][0]
+    one = solve_min_norm(task, x0[None], q0[None], max_iter=1)
+    assert one["converged"][0]
+    assert not solve_min_norm(task, x0[None], (q0 + 0.3)[None], max_iter=1)["converged"][0]
+
+
+def test_start_postures_mirrored_and_seeded():
+    S = start_postures(7, 8, 4)
+    assert S.shape == (8, 7)
+    np.testing.assert_array_equal(S[1::2], -S[0::2])
+    np.testing.assert_array_equal(S, start_postures(7, 8, 4))
+    assert not np.array_equal(S, start_postures(7, 8, 5))
+    assert start_postures(7, 5, 4).shape == (5, 7)
+
+
+def test_mirror_targets_equal_cost_at_xc8():
+    task = Task1()
+    X = np.array([[4.0, 0.0], [-4.0, 0.0], [1.5, -3.0], [-1.5, 3.0], [3.0, 3.5], [-3.0, -3.5]])
+    out = solve_postures(task, X, seed=0, polish="verify")
+    assert out["solved"].all()
+    np.testing.assert_allclose(out["norms"][0::2], out["norms"][1::2], rtol=1e-9)
+
+
+def test_deterministic_and_independent_of_order():
+    task = Task1()
+    X = task.sample(16, random_state=5)
+    a = solve_postures(task, X, seed=2, polish="none")
+    b = solve_postures(task, X, seed=2, polish="none")
+    np.testing.assert_array_equal(a["q_v"], b["q_v"])
+    perm = np.random.default_rng(0).permutation(16)
+    c = solve_postures(task, X[perm], seed=2, polish="none")
+    np.testing.assert_allclose(c["q_v"], a["q_v"][perm], atol=1e-9)
+    # the same x in a different set gets the same demo
+    d = solve_postures(task, X[:5], seed=2, polish="none")
+    np.testing.assert_allclose(d["q_v"], a["q_v"][:5], atol=1e-9)
+
+
+def test_n_jobs_two_equals_one():
+    task = Task2()
+    X = task.sample(12, random_state=3)
+    kw = dict(seed=1, polish="snopt", chunk_rows=32)  # several chunks
+    a = solve_postures(task, X, n_jobs=1, **kw)
+    b = solve_postures(task, X, n_jobs=2, **kw)
+    np.testing.assert_array_equal(a["q_v"], b["q_v"])
+    np.testing.assert_array_equal(a["solved"], b["solved"])
+
+
+def test_unreachable_target_named():
+    task = Task1()
+    X = np.array([[0.0, 0.0], [7.9, 0.0], [1.0, 1.0]])
+    with pytest.raises(ValueError, match=r"1 of 3 .*#1: \[7\.9, 0\.0\]"):
+        solve_postures(task, X)
+
+
+# ---------------------------------------------------------------------- datasets and cache
+def _small(task="task2", **kw):
+    kw.setdefault("progress", False)
+    kw.setdefault("polish", "verify")
+    return generate_demos(task, 6, 4, n_basis=6, n_times=40, **kw)
+
+
+def test_demoset_contents(tmp_path):
+    ds = _small(cache_dir=tmp_path)
+    task = ds.task
+    assert isinstance(task, Task2) and len(ds) == 6
+    assert ds.X.shape == (6, 3) and ds.q_v.shape == (6, 7) and ds.Q.shape == (6, 40, 7)
+    assert ds.W.shape == (6, 42) and ds.times.shape == (40,)
+    np.testing.assert_array_equal(ds.X, task.sample(6, 4))  # no replacements needed
+    np.testing.assert_allclose(task.achieved(ds.q_v), ds.X, atol=1e-9)
+    np.testing.assert_allclose(ds.Q, time_profile(ds.times, 0.5)[None, :, None] * ds.q_v[:, None])
+    np.testing.assert_allclose(ds.W, Basis(6).weights(ds.times, ds.Q, ridge=1e-10))
+    np.testing.assert_allclose(ds.costs, 192 * np.sum(ds.q_v**2, 1))
+    # cost = the numeric integral of |q''|^2 along the stored trajectory profile
+    f = lambda t: time_profile(np.array([t]), 0.5, 2)[0] ** 2  # noqa: E731
+    np.testing.assert_allclose(ds.costs, (quad(f, 0, 0.5)[0] + quad(f, 0.5, 1)[0]) * np.sum(ds.q_v**2, 1))
+    m = ds.metadata
+    assert m["seed"] == 4 and m["failures"]["n_replaced"] == 0 and m["arm"]["n_links"] == 7
+    assert m["basis"]["n_basis"] == 6 and m["version"]["package"]
+    assert m["ranges"]["x"] == [2.0, 5.0] and "int_0^1" in m["cost"]["definition"]
+    json.dumps(m)  # JSON-able
+
+
+def test_cache_hit_corrupt_and_mismatch(tmp_path, monkeypatch):
+    ds = _small(cache_dir=tmp_path)
+    files = list(tmp_path.glob("demos_task2_*.npz"))
+    assert len(files) == 1
+    path = files[0]
+
+    calls = []
+    real = demos_mod.solve_postures
+
+    def counting(*a, **k):
+        calls.append(1)
+        return real(*a, **k)
+
+    monkeypatch.setattr(demos_mod, "solve_postures", counting)
+    hit = _small(cache_dir=tmp_path)
+    assert calls == [] and np.array_equal(hit.W, ds.W) and hit.metadata == ds.metadata
+
+    # truncated file -> detected, rebuilt, same content
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    with pytest.warns(RuntimeWarning, match="rebuilding"):
+        again = _small(cache_dir=tmp_path)
+    assert calls == [1] and np.array_equal(again.W, ds.W)
+    DemoSet.load(path)  # the rebuilt file is valid
+
+    # altered array (hash mismatch)
+    with np.load(path, allow_pickle=False) as f:
+        content = {k: f[k] for k in f.files}
+    bad = dict(content, W=content["W"] + 1e-3)
+    np.savez(path, **bad)
+    with pytest.raises(ValueError, match="hash"):
+        DemoSet.load(path)
+    with pytest.warns(RuntimeWarning, match="hash"):
+        _small(cache_dir=tmp_path)
+    assert calls == [1, 1]
+
+    # altered metadata (configuration mismatch, arrays untouched)
+    with np.load(path, allow_pickle=False) as f:
+        content = {k: f[k] for k in f.files}
+    meta = json.loads(str(content["metadata_json"]))
+    meta["config"]["seed"] = 99
+    np.savez(path, **dict(content, metadata_json=np.array(json.dumps(meta))))
+    with pytest.warns(RuntimeWarning, match="configuration"):
+        fixed = _small(cache_dir=tmp_path)
+    assert calls == [1, 1, 1] and fixed.metadata["config"]["seed"] == 4
+
+    # a different configuration is a different key (no reuse)
+    _small(cache_dir=tmp_path, n_starts=4)
+    assert calls == [1, 1, 1, 1] and len(list(tmp_path.glob("demos_task2_*.npz"))) == 2
+
+
+def test_cache_dir_from_environment(tmp_path, monkeypatch):
+    monkeypatch.setenv("TASKMP_CACHE_DIR", str(tmp_path / "env_cache"))
+    _small()
+    assert len(list((tmp_path / "env_cache").glob("demos_task2_*.npz"))) == 1
+
+
+def test_generate_same_result_twice_without_cache():
+    a = _small(use_cache=False)
+    b = _small(use_cache=False)
+    np.testing.assert_array_equal(a.q_v, b.q_v)
+    np.testing.assert_array_equal(a.W, b.W)
+
+
+def test_failures_replaced_and_reported(tmp_path, monkeypatch):
+    real = demos_mod.solve_postures
+    state = {"first": True}
+
+    def flaky(task, X, **k):
+        out = real(task, X, **k)
+        if state["first"]:
+            state["first"] = False
+            out["solved"][[1, 4]] = False  # pretend two demos failed
+        return out
+
+    monkeypatch.setattr(demos_mod, "solve_postures", flaky)
+    ds = _small(cache_dir=tmp_path)
+    task = ds.task
+    fails = ds.metadata["failures"]
+    assert fails["n_replaced"] == 2
+    assert [r["index"] for r in fails["replacements"]] == [1, 4]
+    expected_new = task.sample(2, np.random.RandomState([4, 1]))
+    np.testing.assert_array_equal(ds.X[[1, 4]], expected_new)
+    np.testing.assert_array_equal([r["new_x"] for r in fails["replacements"]], expected_new)
+    np.testing.assert_array_equal([r["old_x"] for r in fails["replacements"]], task.sample(6, 4)[[1, 4]])
+    assert np.abs(task.residual(ds.q_v, ds.X)).max() < 1e-9
+
+
+def test_unsolvable_raises_clear_error(tmp_path):
+    with pytest.raises(RuntimeError, match=r"6 of 6 task2 demonstrations stayed unsolved.*#0"):
+        _small(cache_dir=tmp_path, max_iter=1)
+
+
+def test_generate_bad_input(tmp_path):
+    for n in (0, -2):
+        with pytest.raises(ValueError, match="n must be >= 1"):
+            generate_demos("task2", n, 0, cache_dir=tmp_path)
+    with pytest.raises(ValueError, match="unknown task"):
+        generate_demos("task9", 3, 0, cache_dir=tmp_path)
+    with pytest.raises(ValueError, match="polish"):
+        solve_postures(Task2(), Task2().sample(2, 0), polish="ipopt")
+    with pytest.raises(ValueError, match="X must have shape"):
+        solve_postures(Task2(), np.zeros((3, 2)))
+
+
+def test_cli_writes_and_summarises(tmp_path, capsys):
+    from taskmp_drake.cli import main
+
+    rc = main(["demos", "--task", "task1", "--n", "5", "--seed", "2", "--out", str(tmp_path / "out"),
+               "--cache-dir", str(tmp_path / "cache"), "--quiet", "--n-jobs", "1", "--polish",
+               "verify"])
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "n = 5" in text and "correlation of y_11 and y_ee" in text and "failures replaced: 0" in text
+    ds = DemoSet.load(tmp_path / "out" / "demos_task1_n5_seed2.npz")
+    assert isinstance(ds.task, Task1) and ds.W.shape == (5, 200)
