@@ -8,8 +8,8 @@ Every gate has the same interface, so a study can loop over gates::
     gate.choose(X)                              -> (n,) int, the chosen expert/pair per point
 
 ``source`` is an *expert source*: anything with ``n_experts`` (P), ``n_features`` (dx),
-``expert_means(X)`` (n, P, dw), ``expert_log_prob(X, W)`` (n, P) and ``log_gating_proba(X)``
-(n, P, its own gating). A :class:`~taskmp_drake.product.ProductTaskMP` is one (P = prod K_m pairs);
+``expert_means(X)`` (n, P, dw), ``pair_means(X, pairs)`` ((n,) -> (n, dw), (n, m) -> (n, m, dw)),
+``expert_log_prob(X, W)`` (n, P) and ``log_gating_proba(X)`` (n, P, its own gating). A :class:`~taskmp_drake.product.ProductTaskMP` is one (P = prod K_m pairs);
 a single fitted ``TaskMP`` becomes one through :func:`as_expert_source` (P = K experts), so every
 gate, the oracle and the error functions work on either. Gates call :func:`as_expert_source`
 themselves, so a TaskMP can be passed directly.
@@ -31,6 +31,8 @@ Gates
 * :class:`DiscriminativeGate` -- beyond the thesis: a classifier on features of x trained on the
   best-pair labels, optionally cost-sensitive, or a regressor of every pair's log error that picks
   the predicted minimum (see its docstring for what was tried and what measured best).
+* :class:`VerifiedGate` -- any learned gate's top-m pairs checked by the test cycle at the query x
+  (m of the oracle's P evaluations; m = P is the oracle).
 
 :func:`decision_surface` gives the chosen pair over a grid of (y_11, y_ee) as an integer image
 (Fig. 16).
@@ -57,6 +59,7 @@ __all__ = [
     "KNNGate",
     "OracleGate",
     "DiscriminativeGate",
+    "VerifiedGate",
     "decision_surface",
 ]
 
@@ -111,14 +114,19 @@ class TaskMPExperts:
         return np.einsum("kdi,ni->nkd", self._betas, Xb)
 
     def pair_means(self, X, pairs):
-        """Mean of one chosen expert per point, (n, dw)."""
+        """Means of chosen experts, (n, dw) for pairs (n,) or (n, m, dw) for pairs (n, m)."""
         X = self._check_X(X)
         pairs = np.asarray(pairs)
-        if pairs.shape != (X.shape[0],) or not np.issubdtype(pairs.dtype, np.integer):
-            raise ValueError(f"pairs must be an integer array of shape ({X.shape[0]},), got {pairs.shape}")
+        if pairs.ndim not in (1, 2) or pairs.shape[0] != X.shape[0] or not np.issubdtype(pairs.dtype, np.integer):
+            raise ValueError(f"pairs must be an integer array of shape ({X.shape[0]},) or ({X.shape[0]}, m), got {pairs.shape}")
+        if pairs.size and (pairs.min() < 0 or pairs.max() >= self.n_experts):
+            raise ValueError(f"pairs must lie in [0, {self.n_experts})")
         Xb = np.hstack([X, np.ones((X.shape[0], 1))])
-        # einsum: (n, dw, dx+1) x (n, dx+1) -> (n, dw)
-        return np.einsum("ndi,ni->nd", self._betas[pairs], Xb)
+        if pairs.ndim == 1:
+            # einsum: (n, dw, dx+1) x (n, dx+1) -> (n, dw)
+            return np.einsum("ndi,ni->nd", self._betas[pairs], Xb)
+        # einsum: (n, m, dw, dx+1) x (n, dx+1) -> (n, m, dw)
+        return np.einsum("nmdi,ni->nmd", self._betas[pairs], Xb)
 
     def expert_log_prob(self, X, W):
         """log N(w_n | beta_k x_bn, Sigma_k), (n, K) for X (n, dx), W (n, dw)."""
@@ -140,7 +148,7 @@ class TaskMPExperts:
         return f"TaskMPExperts(K={self.n_experts}, dx={self.n_features}, dw={self.n_weights})"
 
 
-_SOURCE_API = ("n_experts", "n_features", "expert_means", "expert_log_prob", "log_gating_proba")
+_SOURCE_API = ("n_experts", "n_features", "expert_means", "pair_means", "expert_log_prob", "log_gating_proba")
 
 
 def as_expert_source(obj):
@@ -192,11 +200,23 @@ def pair_errors(source, X, task=None, basis=None, criterion="constraint", error_
     """
     source = as_expert_source(source)
     X = _check_source_X(source, X)
+    fn = _error_function(task, basis, criterion, error_fn)
+    n, P = X.shape[0], source.n_experts
+    out = np.empty((n, P))
+    step = max(1, _CHUNK_ELEMENTS // max(1, P * getattr(source, "n_weights", 64)))
+    for s in range(0, n, step):
+        sl = slice(s, min(n, s + step))
+        out[sl] = fn(source.expert_means(X[sl]), X[sl])  # means (c, P, dw) -> (c, P)
+    return out
+
+
+def _error_function(task, basis, criterion, error_fn):
+    """The (W (n, m, dw), X (n, dx)) -> (n, m) per-point error used by the oracle and verifiers."""
     if error_fn is None:
         if criterion not in CRITERIA:
             raise ValueError(f"criterion must be one of {CRITERIA}, got {criterion!r}")
         if task is None or basis is None:
-            raise ValueError("pair_errors needs task and basis (or an error_fn)")
+            raise ValueError("the test-cycle errors need task and basis (or an error_fn)")
         from taskmp_drake import evaluation
 
         fn = evaluation.constraint_errors if criterion == "constraint" else evaluation.task_errors
@@ -206,19 +226,16 @@ def pair_errors(source, X, task=None, basis=None, criterion="constraint", error_
 
     elif not callable(error_fn):
         raise TypeError(f"error_fn must be callable, got {type(error_fn).__name__}")
-    n, P = X.shape[0], source.n_experts
-    out = np.empty((n, P))
-    step = max(1, _CHUNK_ELEMENTS // max(1, P * getattr(source, "n_weights", 64)))
-    for s in range(0, n, step):
-        sl = slice(s, min(n, s + step))
-        Wp = source.expert_means(X[sl])  # (c, P, dw)
-        E = np.asarray(error_fn(Wp, X[sl]), dtype=float)
+
+    def summed(Wp, Xc):
+        E = np.asarray(error_fn(Wp, Xc), dtype=float)
         if E.ndim == 3:
             E = E.sum(axis=2)
-        if E.shape != (sl.stop - sl.start, P):
+        if E.shape != Wp.shape[:2]:
             raise ValueError(f"error_fn must return shape (n, P) or (n, P, dim), got {E.shape}")
-        out[sl] = E
-    return out
+        return E
+
+    return summed
 
 
 def best_pairs(source, task=None, basis=None, X=None, criterion="constraint", error_fn=None,
@@ -593,11 +610,7 @@ class OracleGate(_Gate):
         self.error_fn = error_fn
 
     def _fit(self, X, W, errors):
-        if self.error_fn is None:
-            if self.criterion not in CRITERIA:
-                raise ValueError(f"criterion must be one of {CRITERIA}, got {self.criterion!r}")
-            if self.task is None or self.basis is None:
-                raise ValueError("OracleGate needs task and basis (or an error_fn)")
+        _error_function(self.task, self.basis, self.criterion, self.error_fn)  # checks the arguments
 
     def errors(self, X):
         """(n, P) test-cycle errors at X (see :func:`pair_errors`)."""
@@ -606,6 +619,60 @@ class OracleGate(_Gate):
 
     def choose(self, X):
         return np.argmin(self.errors(X), axis=1)
+
+    def log_pair_proba(self, X):
+        idx = self.choose(X)
+        out = np.full((idx.shape[0], self.n_experts_), -np.inf)
+        out[np.arange(idx.shape[0]), idx] = 0.0
+        return out
+
+
+class VerifiedGate(_Gate):
+    """A learned gate's top ``n_candidates`` pairs, verified by the test cycle at the query x.
+
+    Wraps any gate: ``choose(X)`` takes the m most probable pairs of ``gate`` at every point,
+    evaluates only those m means through the test cycle (FK at the asked x: no demonstration, no
+    optimisation) and keeps the lowest error. With m = P it is the oracle, with m = 1 the gate
+    itself; it costs m / P of the oracle's evaluations.
+
+    Parameters
+    ----------
+    gate : gate
+        Fitted together with this one (``fit`` fits it).
+    n_candidates : int, default 3
+    task, basis, criterion, error_fn
+        As in :class:`OracleGate`.
+    """
+
+    def __init__(self, gate, n_candidates=3, task=None, basis=None, criterion="constraint", error_fn=None):
+        self.gate = gate
+        self.n_candidates = n_candidates
+        self.task = task
+        self.basis = basis
+        self.criterion = criterion
+        self.error_fn = error_fn
+
+    def _fit(self, X, W, errors):
+        self._fn = _error_function(self.task, self.basis, self.criterion, self.error_fn)
+        check_int("n_candidates", self.n_candidates, minimum=1)
+        if not hasattr(self.gate, "log_pair_proba"):
+            raise TypeError(f"gate must have log_pair_proba(X), got {type(self.gate).__name__}")
+        self.gate.fit(self.source_, X, W, errors)
+
+    def candidates(self, X):
+        """The inner gate's m most probable pairs, (n, m), most probable first."""
+        X = self._check_X(X)
+        lp = self.gate.log_pair_proba(X)
+        m = min(self.n_candidates, self.n_experts_)
+        top = np.argpartition(-lp, m - 1, axis=1)[:, :m]
+        order = np.argsort(-np.take_along_axis(lp, top, axis=1), axis=1, kind="stable")
+        return np.take_along_axis(top, order, axis=1)
+
+    def choose(self, X):
+        X = self._check_X(X)
+        cand = self.candidates(X)  # (n, m)
+        E = self._fn(self.source_.pair_means(X, cand), X)  # (n, m)
+        return cand[np.arange(X.shape[0]), np.argmin(E, axis=1)]
 
     def log_pair_proba(self, X):
         idx = self.choose(X)

@@ -347,27 +347,32 @@ class ProductTaskMP:
         return np.einsum("pdz,nz->npd", self.mean_maps_, Z)
 
     def pair_means(self, X, pairs):
-        """Mean of one chosen pair per point.
+        """Means of chosen pairs only (one or m per point), without forming all P.
 
         Parameters
         ----------
         X : array_like, shape (n, dx)
-        pairs : array_like of int, shape (n,)
-            Flattened pair index per point.
+        pairs : array_like of int, shape (n,) or (n, m)
+            Flattened pair indices per point.
 
         Returns
         -------
-        means : ndarray, shape (n, dw)
+        means : ndarray, shape (n, dw) or (n, m, dw)
         """
         Z = self.design(X)
         pairs = self._check_pairs(pairs, Z.shape[0])
-        # einsum: (n, dw, dz) x (n, dz) -> (n, dw)
-        return np.einsum("ndz,nz->nd", self.mean_maps_[pairs], Z)
+        if pairs.ndim == 1:
+            # einsum: (n, dw, dz) x (n, dz) -> (n, dw)
+            return np.einsum("ndz,nz->nd", self.mean_maps_[pairs], Z)
+        # einsum: (n, m, dw, dz) x (n, dz) -> (n, m, dw)
+        return np.einsum("nmdz,nz->nmd", self.mean_maps_[pairs], Z)
 
     def _check_pairs(self, pairs, n):
         pairs = np.asarray(pairs)
-        if pairs.shape != (n,) or not np.issubdtype(pairs.dtype, np.integer):
-            raise ValueError(f"pairs must be an integer array of shape ({n},), got {pairs.dtype} {pairs.shape}")
+        if pairs.ndim not in (1, 2) or pairs.shape[0] != n or not np.issubdtype(pairs.dtype, np.integer):
+            raise ValueError(
+                f"pairs must be an integer array of shape ({n},) or ({n}, m), got {pairs.dtype} {pairs.shape}"
+            )
         if pairs.size and (pairs.min() < 0 or pairs.max() >= self.n_experts):
             raise ValueError(f"pairs must lie in [0, {self.n_experts}), got range [{pairs.min()}, {pairs.max()}]")
         return pairs.astype(np.intp)

@@ -12,6 +12,7 @@ from taskmp_drake.gates import (
     OracleGate,
     ProductOfGatingsGate,
     TaskMPExperts,
+    VerifiedGate,
     as_expert_source,
     best_pairs,
     chosen_errors,
@@ -258,3 +259,71 @@ def _one_d():
     src = ProductTaskMP([f])
     X = np.array([[-1.0], [1.0]])
     return src, X, None, np.array([[0.0, 1.0], [1.0, 0.0]])
+
+
+def test_verified_gate_between_its_gate_and_the_oracle():
+    prod, rng = smooth_product()
+    Xtr = rng.uniform(-1, 1, size=(200, 2))
+    Xte = rng.uniform(-1, 1, size=(100, 2))
+    Etr = pair_errors(prod, Xtr, error_fn=nonlinear_errors)
+    Ete = pair_errors(prod, Xte, error_fn=nonlinear_errors)
+    inner = DiscriminativeGate("regression").fit(prod, Xtr, errors=Etr)
+    e_inner = chosen_errors(Ete, inner.choose(Xte))
+    prev = None
+    for m in (1, 3, 9):
+        v = VerifiedGate(DiscriminativeGate("regression"), m, error_fn=nonlinear_errors).fit(prod, Xtr, errors=Etr)
+        cand = v.candidates(Xte)
+        assert cand.shape == (100, m)
+        e = chosen_errors(Ete, v.choose(Xte))
+        # exactly the best of its candidates
+        np.testing.assert_allclose(e, np.take_along_axis(Ete, cand, 1).min(1))
+        assert np.all(e <= e_inner + 1e-15) and np.all(e >= Ete.min(1) - 1e-15)
+        if prev is not None:
+            assert np.all(e <= prev + 1e-15)
+        prev = e
+    np.testing.assert_allclose(prev, Ete.min(1))  # m = P: the oracle
+    v1 = VerifiedGate(DiscriminativeGate("regression"), 1, error_fn=nonlinear_errors).fit(prod, Xtr, errors=Etr)
+    np.testing.assert_array_equal(v1.choose(Xte), inner.choose(Xte))
+    # candidate means equal the full table's rows
+    cand = v.candidates(Xte[:5])
+    np.testing.assert_allclose(prod.pair_means(Xte[:5], cand),
+                               np.take_along_axis(prod.expert_means(Xte[:5]), cand[:, :, None], 1), rtol=1e-12)
+
+
+def _task1_split(n_train, n_test, K, seed=0):
+    from taskmp_drake.demos import generate_demos
+
+    ds = generate_demos("task1", n_train + n_test, seed=seed, progress=False)
+    task, basis = ds.task, ds.basis
+    Xtr, Wtr, Xte = ds.X[:n_train], ds.W[:n_train], ds.X[n_train:]
+    prod = ProductTaskMP.fit_split(Xtr, Wtr, [K, K], random_state=seed)
+    Etr = pair_errors(prod, Xtr, task, basis, "constraint")
+    Ete = pair_errors(prod, Xte, task, basis, "constraint")
+    gates = {
+        "oracle": OracleGate(task, basis).fit(prod),
+        "knn": KNNGate(1).fit(prod, Xtr, errors=Etr),
+        "gaussian": GaussianGate().fit(prod, Xtr, Wtr),
+        "product": ProductOfGatingsGate().fit(prod),
+    }
+    mse = {k: chosen_errors(Ete, g.choose(Xte)).mean() for k, g in gates.items()}
+    return mse, Ete, prod, task, basis, Xte
+
+
+def test_task1_split_oracle_knn_gaussian_order():
+    mse, Ete, prod, task, basis, Xte = _task1_split(200, 50, 3)
+    assert mse["oracle"] <= mse["knn"] <= mse["gaussian"], mse
+    assert mse["oracle"] < mse["product"], mse
+    # the oracle's table is the test cycle: a chosen pair's error equals evaluation.mse of its mean
+    from taskmp_drake import evaluation
+
+    ch = OracleGate(task, basis, criterion="task").fit(prod).choose(Xte)
+    Et = pair_errors(prod, Xte, task, basis, "task")
+    ref = evaluation.mse(task, basis, prod.pair_means(Xte, ch), Xte)
+    np.testing.assert_allclose(chosen_errors(Et, ch).mean(), ref, rtol=1e-10)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("K", range(2, 10))
+def test_task1_split_order_full_size(K):
+    mse, *_ = _task1_split(500, 100, K)
+    assert mse["oracle"] <= mse["knn"] <= mse["gaussian"], mse
