@@ -13,8 +13,9 @@ In one process, BLAS pinned to one thread for both sides, on the same sampled ta
   the batch's wall time / N (median over ``--repeats`` runs).
 
 Both sides get one untimed warm-up on other tasks. Wall and CPU (``time.process_time``) times are
-printed because the machine may be shared. Prints per-demo median times, the speed ratio reference/fast, and the per-demo cost ratio fast/ref
-against the lowest reference cost per demo (<= 1 + 1e-6 means the fast demo is at least as good).
+printed because the machine may be shared. Prints per-demo median times, the speed ratio
+reference/fast, and the per-demo cost ratio fast/ref against the lowest reference cost per demo
+(<= 1 + 1e-6 means the fast demo is at least as good).
 
 Run:  .venv/bin/python benchmarks/bench_demos.py [--n-task2 20] [--n-task1 5] [--seed 0]
 """

@@ -1,58 +1,65 @@
-"""Reference solver: the full via-point trajectory optimisation as one Drake ``MathematicalProgram``.
+"""Reference solver: the full via-point trajectory optimisation as one Drake MathematicalProgram.
 
-Problem (the cost stated for every demonstration in the package)::
+Problem (the cost used for every demonstration in the package)::
 
     minimise    J[q] = integral_0^1 |q''(t)|^2 dt
     subject to  q(0) = q(1) = 0,  q'(0) = q'(1) = 0            (rest to rest, duration 1)
                 task.residual(q(t_v), x) = 0                    (the via constraint)
 
 Discretisation: q(t) is a clamped cubic B-spline (order 4) with ``K = n_control_points`` control
-points P (K, n_links) on the knot vector of :func:`make_knots`. The program's decision variables are
-only the K - 4 *interior* control points: for a clamped cubic spline q(0) = P_0 and
-q'(0) = 3 (P_1 - P_0) / t_4, so fixing P_0 = P_1 = P_{K-2} = P_{K-1} = 0 is exactly rest-to-rest at
-both ends (no bound constraints needed).
+points P (K, n_links) on the knot vector of :func:`make_knots`. The decision variables are the
+K - 4 *interior* control points: for a clamped cubic spline q(0) = P_0 and
+q'(0) = 3 (P_1 - P_0) / t_4, so fixing P_0 = P_1 = P_{K-2} = P_{K-1} = 0 is exactly rest-to-rest
+(``formulation="kto"`` instead keeps all K and states rest as path constraints).
 
 Cost: exact. q'' is piecewise linear, so J = sum_j P[:, j]^T G P[:, j] with the Gram matrix
-G_kl = integral B_k''(t) B_l''(t) dt of the basis second derivatives, computed once per knot vector by
-Gauss-Legendre quadrature that is exact for the piecewise-quadratic integrand
-(:func:`acceleration_gram`). The program gets it as convex ``QuadraticCost``s (one per joint).
+G_kl = integral B_k''(t) B_l''(t) dt, computed once per knot vector by Gauss-Legendre quadrature
+that is exact for the piecewise-quadratic integrand (:func:`acceleration_gram`), and given to the
+program as one convex C++ ``QuadraticCost`` per joint. (One dense cost over all variables is
+evaluated on AutoDiffXd in O(N^3) per call and made the solves 3-10x slower.)
 
-Formulation details that matter for speed (measured, 7-link / 20-link, per solve): the cost is one
-C++ ``QuadraticCost`` per joint (a single dense one over all variables is evaluated on AutoDiffXd in
-O(N^3) and made the solve 3-10x slower), and by default (``precondition=True``) the variables are the
-*whitened* control points Y = L^T P[free] with G_ff = L L^T (Cholesky of the free block of the Gram
-matrix), so the cost is |Y|^2 and SNOPT's quasi-Newton Hessian starts out right for the cost part:
-about 0.03-0.07 s and 0.5-0.7 s per solve against 0.2-0.6 s and 11-14 s on the plain control points.
-It is the same program in other coordinates (same feasible set, same local minima).
+Formulations (``formulation``), all the same program with the same local minima:
 
-Via constraint: q(t_v) = b_v^T P with b_v the basis values at t_v; at most 4 are non-zero, so on
-the plain control points the custom constraint is bound only to those (on the whitened ones it is
-q(t_v) = (L^{-1} b_v)^T Y, dense). Its Jacobian is the task's analytic Jacobian
-times the basis weights (chain rule), and AutoDiffXd input is handled in :class:`_ViaConstraint` (no AutoDiff
-through Python objects; DESIGN.md measured that 10-20x slower).
+* ``"whitened"`` (default): variables Y = L^T P[free] with G_ff = L L^T (Cholesky of the interior
+  block of G), so the cost is |Y|^2 and SNOPT's quasi-Newton Hessian is right for the cost part
+  from the start. Measured here (CPU per solve, IK seed included): 0.05-0.08 s (7-link) and
+  0.25-0.3 s (20-link).
+* ``"plain"``: the interior control points themselves: about 0.3 s and 4-14 s.
+* ``"kto"``: ``pydrake.planning.KinematicTrajectoryOptimization`` (duration fixed to 1, its uniform
+  knots) with the same cost and via constraint added to its program; the slowest of the three.
+
+Via constraint: q(t_v) = b_v^T P with b_v the basis values at t_v; at most 4 are non-zero, so on the
+plain control points the custom constraint is bound only to those (whitened: q(t_v) =
+(L^{-1} b_v[free])^T Y, dense). Its Jacobian is the task's analytic Jacobian times the basis weights
+(chain rule); AutoDiffXd input is handled in :class:`_ViaConstraint` (DESIGN.md: AutoDiff through
+Python objects is 10-20x slower). ``via_variable=True`` instead adds q_v as n variables tied to
+the spline by a linear equality.
 
 Knot at t_v: by default (``knot_at_via=True``) t_v is a knot: the interior knots are uniform on
-[0, t_v] and on [t_v, 1]. The exact optimum of the continuous problem is one cubic on each side of t_v
-with q, q', q'' continuous (q''' jumps at t_v) -- a cubic spline with knots {0, t_v, 1} -- so it lies in
-this spline space *exactly*, and the reference can reach the true optimum cost (192 |q_v|^2 at
-t_v = 0.5). With ``knot_at_via=False`` the knots are uniform (as in Drake's
-``KinematicTrajectoryOptimization``); for an even K-3 at t_v = 0.5 that also puts a knot at t_v, for
-other K it does not, and then the reference's cost is strictly above the continuous optimum for the
-same posture (a slightly *pessimistic* reference).
+[0, t_v] and on [t_v, 1]. The exact optimum of the continuous problem is one cubic on each side of
+t_v with q, q' and q'' continuous (the third derivative jumps at t_v) -- a cubic spline with knots
+{0, t_v, 1} -- so it lies in this spline space *exactly* and the reference can reach the true
+optimum, cost 192 |q_v|^2 at t_v = 0.5: the fast-vs-reference comparison is then exact (equal
+costs up to solver tolerance when both find the same posture). Without a knot at t_v
+(``knot_at_via=False`` with K - 3 odd at t_v = 0.5, e.g. K = 20, as Drake's KTO would give) the
+spline cannot represent the optimum, and the reference's cost lies strictly above 192 |q_v|^2 (by
+about 4e-4 relative at K = 20): a slightly pessimistic reference, which makes "fast <= reference"
+easier to pass. The default K = 21 has a knot at 0.5 in every formulation, KTO included.
 
 Seed (``q_seed``): ``None``/``"ik"`` (default) solves a small posture program -- minimise |q_v|^2
 subject to the via constraint, SNOPT, from ``n_ik_starts`` deterministic starts, keeping the
 lowest-norm feasible posture -- and multiplies that posture with a *non-optimal* rest-to-rest bump
-profile (sin^2 on each side of t_v) fitted into the spline. The trajectory program therefore still has
-to shape the whole time profile itself, but starts in the basin of a good posture. ``"random"`` draws
-the interior control points from N(0, random_scale^2) with ``random_state`` (stress tests); an array of
-shape (n_links,) is used as the seed posture with the same bump profile, and an array of shape
-(K, n_links) as the control points.
+profile (sin^2 on each side of t_v) fitted into the spline, so the trajectory program still has to
+shape the whole time profile itself. This seed is independent of the fast solver in ``demos.py``
+(its own few starts, no warm-start passes), so it can land in a worse posture minimum than the fast
+solver. ``"random"`` draws the interior control points from N(0, random_scale^2) with
+``random_state`` (stress tests); an array of shape (n_links,) is a seed posture (with the bump
+profile), an array of shape (K, n_links) the control points.
 
-Solver: SNOPT (``pydrake.solvers.SnoptSolver``) with the options of :data:`SNOPT_OPTIONS`; if SNOPT
-does not report success (or is unavailable) and ``fallback=True``, IPOPT is run from SNOPT's last
-point with :data:`IPOPT_OPTIONS` (``max_iter`` caps its heavy tail, DESIGN.md). ``solver="ipopt"``
-uses IPOPT alone.
+Solver: SNOPT (``pydrake.solvers.SnoptSolver``) with :data:`SNOPT_OPTIONS` (tight tolerances) and
+the Hessian approximation of :data:`SNOPT_HESSIAN` for the formulation; if SNOPT does not report success (or is unavailable) and ``fallback=True``,
+IPOPT is run from SNOPT's last point with :data:`IPOPT_OPTIONS` (``max_iter`` caps its heavy tail,
+DESIGN.md). ``solver="ipopt"`` uses IPOPT alone.
 """
 
 import time
@@ -69,8 +76,6 @@ DEGREE = ORDER - 1
 
 #: SNOPT options used by the reference solver (tight, so the reference is a trustworthy yardstick).
 SNOPT_OPTIONS = {
-    # full-memory BFGS: 3x fewer iterations than SNOPT's default limited-memory Hessian here
-    "Hessian": "full memory",
     "Major optimality tolerance": 1e-8,
     "Major feasibility tolerance": 1e-10,
     "Minor feasibility tolerance": 1e-10,
@@ -78,6 +83,12 @@ SNOPT_OPTIONS = {
     "Iterations limit": 1000000,
     "Superbasics limit": 2000,
 }
+
+#: SNOPT Hessian approximation per formulation (measured): on the whitened variables the cost's
+#: Hessian is the identity SNOPT starts from, and limited-memory BFGS was 2-3x faster than full
+#: memory (20-link: 0.25-0.27 s vs 0.6-0.96 s CPU); on plain control points and KTO full memory
+#: needed about 3x fewer iterations than limited memory.
+SNOPT_HESSIAN = {"whitened": "limited memory", "plain": "full memory", "kto": "full memory"}
 
 #: IPOPT options of the fallback (``max_iter`` bounds its heavy-tailed solve times).
 IPOPT_OPTIONS = {
@@ -357,11 +368,14 @@ class TrajectoryResult:
 
 
 # ----------------------------------------------------------------------------- solver
-def _solve(prog, solver_name, guess, options_override):
+def _solve(prog, solver_name, guess, options_override, formulation="whitened"):
     from pydrake.solvers import IpoptSolver, SnoptSolver, SolverOptions
 
     solver = SnoptSolver() if solver_name == "snopt" else IpoptSolver()
-    defaults = SNOPT_OPTIONS if solver_name == "snopt" else IPOPT_OPTIONS
+    if solver_name == "snopt":
+        defaults = {**SNOPT_OPTIONS, "Hessian": SNOPT_HESSIAN[formulation]}
+    else:
+        defaults = IPOPT_OPTIONS
     options = SolverOptions()
     for key, value in {**defaults, **(options_override or {})}.items():
         options.SetOption(solver.solver_id(), key, value)
@@ -589,7 +603,7 @@ def solve_full_trajectory(
         )
     prog.SetInitialGuess(Y, guess_Y)
 
-    result, solve_time = _solve(prog, solver, None, solver_options)
+    result, solve_time = _solve(prog, solver, None, solver_options, formulation)
     used = solver
     if fallback and solver == "snopt" and not result.is_success():
         result, extra = _solve(prog, "ipopt", result.get_x_val(), None)
@@ -661,7 +675,7 @@ def _solve_kto(task, x, K, knots, G, b_v, P0, m, solver, solver_options, fallbac
     )
     prog.SetInitialGuess(CP, P0.T)
     prog.SetInitialGuess(kto.duration(), 1.0)
-    result, solve_time = _solve(prog, solver, None, solver_options)
+    result, solve_time = _solve(prog, solver, None, solver_options, "kto")
     used = solver
     if fallback and solver == "snopt" and not result.is_success():
         result, extra = _solve(prog, "ipopt", result.get_x_val(), None)
