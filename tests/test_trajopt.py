@@ -266,6 +266,20 @@ def test_fast_solver_not_worse_than_reference(solved):
             assert profile_cost * q_v @ q_v <= ref.cost * (1 + 1e-6)
 
 
+def test_reference_started_at_fast_posture_cannot_improve_it(solved):
+    """The fast demo is a local optimum of the *full* trajectory problem: the reference, seeded with
+    the fast posture (and the non-optimal bump profile), ends at the same cost, never lower."""
+    profile_cost = optimal_profile(0.5)[1]
+    for task in {id(t): t for t, _, _ in solved}.values():
+        X = np.array([x for t, x, _ in solved if t is task])
+        Q = _fast_postures(task, X)
+        for q_v, x in zip(Q, X):
+            res = trajopt.solve_full_trajectory(task, x, q_seed=q_v)
+            assert res.success and res.residual_norm < TOL_CONSTRAINT
+            assert res.cost == pytest.approx(profile_cost * q_v @ q_v, rel=1e-7)
+            np.testing.assert_allclose(res.q_via, q_v, atol=1e-5)
+
+
 def test_fast_solver_profile_matches_reference_shape(solved):
     demos = pytest.importorskip("taskmp_drake.demos")
     if not hasattr(demos, "time_profile"):
