@@ -1,0 +1,26 @@
+"""Combination of two TaskMPs on Task1 (thesis Fig. 15, 16) and the "fewer components, less data" check.
+
+Product of a y_11 and a y_ee TaskMP vs components per factor for every gate (product of gatings,
+re-learned Gaussian, KNN, discriminative, best-pair oracle), with a single TaskMP of the same number
+of trained components and gmr as baselines; decision surfaces; error vs training-set size in two
+range settings. Writes logs/combination/<run-id>/. Same options as `taskmp study combination`.
+"""
+
+import argparse
+import sys
+
+from taskmp_drake import study_cli
+
+STUDY = "combination"
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    study_cli.add_arguments(parser, study=STUDY)
+    args = parser.parse_args(argv)
+    return study_cli.run(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

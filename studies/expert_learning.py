@@ -1,0 +1,25 @@
+"""Expert learning of the product of mixtures on Task1 (thesis Fig. 17, 18).
+
+The learned product (cholesky and convex M-steps) against its naive initialisation, evaluated with
+the best-pair oracle and with its Gaussian gating, and the log-likelihood per EM iteration. Writes
+logs/expert-learning/<run-id>/. Same options as `taskmp study expert-learning`.
+"""
+
+import argparse
+import sys
+
+from taskmp_drake import study_cli
+
+STUDY = "expert-learning"
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    study_cli.add_arguments(parser, study=STUDY)
+    args = parser.parse_args(argv)
+    return study_cli.run(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,26 @@
+"""Single TaskMP: train and test error vs number of components on Task1 and Task2 (thesis Fig. 13, 14).
+
+Fits one TaskMP per (task, number of components, trial) and evaluates it with the thesis's own
+Gaussian gating, a KNN gate over best-expert labels and the best-expert oracle; writes
+logs/single/<run-id>/ (results.csv, figures, run.rrd, run.mcap, summary.md). Same options as
+`taskmp study single`; e.g. `python studies/single.py --quick`.
+"""
+
+import argparse
+import sys
+
+from taskmp_drake import study_cli
+
+STUDY = "single"
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    study_cli.add_arguments(parser, study=STUDY)
+    args = parser.parse_args(argv)
+    return study_cli.run(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
