@@ -7,7 +7,8 @@ W is built like a min-norm demonstration: a smooth nonlinear posture q_v(x) with
 times a fixed basis profile per joint (so W spans only d_q of dw dimensions), plus 1e-3 noise.
 
 Time per iteration is (min t(m2 iterations) - min t(m1 iterations)) / (m2 - m1) over ``--repeats``
-interleaved runs, for each estimator; the difference cancels the k-means initialisation and set-up.
+interleaved runs, for each estimator, where t is the process CPU time of a fit (robust on a shared
+machine, since BLAS runs on one thread); the difference cancels k-means initialisation and set-up.
 Both use tol = 0 so they run exactly that many iterations.
 
 It also reports held-out prediction MSE in w-space (100 test points) beside ours, for models fitted
@@ -51,22 +52,38 @@ def make_data(n, dx, n_joints, n_basis=10, noise=1e-3, seed=0):
     return X, W + noise * rng.normal(size=W.shape)
 
 
-def per_iteration(make, fit_args, m1, m2, repeats):
-    """Seconds per iteration, (min t(m2) - min t(m1)) / (m2 - m1), and the m2-iteration model.
+def per_iteration(makers, fit_args, m1, m2, repeats):
+    """CPU seconds per iteration for several estimators, and their m2-iteration models.
 
-    The minimum over interleaved repeats of each fit separately is the estimate least affected
-    by other processes on a shared machine.
+    Per estimator: (min t(m2) - min t(m1)) / (m2 - m1), with t the *process CPU time* of one fit
+    (``time.process_time``; with BLAS on one thread it is unaffected by other processes waiting
+    for the same cores, unlike wall-clock time). The estimators are interleaved in every repeat
+    so that they share the machine's state.
+
+    Parameters
+    ----------
+    makers : list of callable
+        ``make(max_iter) -> unfitted estimator``.
+    fit_args : list of tuple
+        Positional fit arguments of each estimator.
+
+    Returns
+    -------
+    seconds : list of float
+    models : list
     """
-    t_m1, t_m2 = np.inf, np.inf
-    model = None
+    t_m1 = [np.inf] * len(makers)
+    t_m2 = [np.inf] * len(makers)
+    models = [None] * len(makers)
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        make(m1).fit(*fit_args)
-        t1 = time.perf_counter()
-        model = make(m2).fit(*fit_args)
-        t2 = time.perf_counter()
-        t_m1, t_m2 = min(t_m1, t1 - t0), min(t_m2, t2 - t1)
-    return (t_m2 - t_m1) / (m2 - m1), model
+        for i, (make, args) in enumerate(zip(makers, fit_args)):
+            t0 = time.process_time()
+            make(m1).fit(*args)
+            t1 = time.process_time()
+            models[i] = make(m2).fit(*args)
+            t2 = time.process_time()
+            t_m1[i], t_m2[i] = min(t_m1[i], t1 - t0), min(t_m2[i], t2 - t1)
+    return [(b - a) / (m2 - m1) for a, b in zip(t_m1, t_m2)], models
 
 
 def gmr_mse(priors, means, covs, X_test, W_test):
@@ -95,7 +112,7 @@ def main():
     print(blas_info())
     print(f"N = 500 train / 100 test, synthetic min-norm-like data; iterations m1={m1}, m2={m2}")
     header = (
-        f"{'shape':>12} {'K':>4} {'TaskMP ms/it':>13} {'sklearn ms/it':>14} {'ratio':>6} | "
+        f"{'shape':>12} {'K':>4} {'TaskMP cpu-ms/it':>16} {'sklearn cpu-ms/it':>17} {'ratio':>6} | "
         f"{'MSE best-exp':>12} {'MSE mix-mean':>12} {'MSE GMR(skl)':>12} {'MSE gmr-EM':>12} {'gmr ms/it':>9}"
     )
     print(header)
@@ -105,14 +122,15 @@ def main():
         X, W, Xt, Wt = X_all[:500], W_all[:500], X_all[500:], W_all[500:]
         Z = np.hstack([X, W])
         for K in ks:
-            ours_t, ours = per_iteration(
-                lambda m: TaskMP(n_components=K, tol=0.0, max_iter=m, random_state=0), (X, W), m1, m2, args.repeats
-            )
-            skl_t, skl = per_iteration(
-                lambda m: GaussianMixture(
-                    n_components=K, covariance_type="full", tol=0.0, max_iter=m, reg_covar=1e-6, random_state=0
-                ),
-                (Z,),
+            (ours_t, skl_t), (ours, skl) = per_iteration(
+                [
+                    lambda m: TaskMP(n_components=K, tol=0.0, max_iter=m, random_state=0),
+                    lambda m: GaussianMixture(
+                        n_components=K, covariance_type="full", tol=0.0, max_iter=m, reg_covar=1e-6,
+                        random_state=0,
+                    ),
+                ],
+                [(X, W), (Z,)],
                 m1,
                 m2,
                 args.repeats,
@@ -125,16 +143,16 @@ def main():
                 import gmr
 
                 try:
-                    t0 = time.perf_counter()
+                    t0 = time.process_time()
                     g = gmr.GMM(n_components=K, random_state=0).from_samples(
                         Z, R_diff=0.0, n_iter=m2, init_params="kmeans++"
                     )
-                    gmr_t = (time.perf_counter() - t0) / m2  # includes its k-means++ init
+                    gmr_t = (time.process_time() - t0) / m2  # includes its k-means++ init
                     mse_gmr_own = gmr_mse(g.priors, g.means, g.covariances, Xt, Wt)
                 except (np.linalg.LinAlgError, ValueError) as exc:  # singular joint covariances
                     print(f"  gmr EM failed at K={K}: {type(exc).__name__}: {exc}")
             print(
-                f"{name:>12} {K:>4} {ours_t * 1e3:13.1f} {skl_t * 1e3:14.1f} {ours_t / skl_t:6.2f} | "
+                f"{name:>12} {K:>4} {ours_t * 1e3:16.1f} {skl_t * 1e3:17.1f} {ours_t / skl_t:6.2f} | "
                 f"{mse_best:12.3e} {mse_mix:12.3e} {mse_gmr_skl:12.3e} {mse_gmr_own:12.3e} {gmr_t * 1e3:9.1f}",
                 flush=True,
             )

@@ -451,3 +451,42 @@ def test_bad_input(fitted):
         fitted.gating_proba(Xn)
     with pytest.raises(ValueError, match="dimension"):
         fitted.predict(X[0])
+
+
+# ----------------------------------------------------------------------------------------------
+# real demonstrations (slow: generates or loads cached Task2 demos)
+# ----------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def task2_demos():
+    demos = pytest.importorskip("taskmp_drake.demos")
+    evaluation = pytest.importorskip("taskmp_drake.evaluation")
+    if not hasattr(demos, "generate_demos") or not hasattr(evaluation, "mse"):
+        pytest.skip("taskmp_drake.demos.generate_demos / evaluation.mse not available")
+    d = demos.generate_demos("task2", 600, seed=0, n_jobs=1, progress=False)
+    return d, evaluation
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("reg_covar", [1e-6, 1e-2])
+def test_objective_monotone_on_task2_demos(task2_demos, reg_covar):
+    d, _ = task2_demos
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        m = TaskMP(n_components=20, reg_covar=reg_covar, tol=0.0, max_iter=40, random_state=0)
+        m.fit(d.X[:500], d.W[:500])
+    _assert_monotone(m.log_likelihood_history_)
+
+
+@pytest.mark.slow
+def test_task2_test_cycle_mse_falls_with_k(task2_demos):
+    """Sec. 3.5 test cycle on Task2 (500 train / 100 test): the task-space MSE falls with K."""
+    d, evaluation = task2_demos
+    X, W, Xt = d.X[:500], d.W[:500], d.X[500:]
+    errs = {}
+    for K in (1, 5, 20):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ConvergenceWarning)
+            m = TaskMP(n_components=K, reg_covar=1e-2, random_state=0).fit(X, W)
+        errs[K] = evaluation.mse(d.task, d.basis, m.predict(Xt), Xt)
+    assert errs[5] < 0.1 * errs[1], errs
+    assert errs[20] < errs[5], errs
