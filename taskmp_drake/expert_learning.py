@@ -1,0 +1,840 @@
+"""Expert learning of the product of mixtures (thesis Sec. 5, Eq. 43-56): :class:`ProductOfMixtures`.
+
+Model (Eq. 47-50). One Gaussian gating network over the P = I*J expert pairs and two expert sets
+whose means both read the *main* task x (x_b = [x, 1], bias last)::
+
+    p(w | x)       = sum_k p(k | x) N(w | mu_k(x), Sigma_k),     k = i * J + j  (C order)
+    p(k | x)       ∝ pi_k N(x | m_k, G_k)                                      (Eq. 50)
+    mu_1i(x) = beta_1i x_b,  mu_2j(x) = beta_2j x_b                             (Eq. 49)
+    N(w|mu_1i,S_1i) N(w|mu_2j,S_2j) / N(mu_1i|mu_2j,S_1i+S_2j) = N(w|mu_k(x), Sigma_k)   (Eq. 48)
+
+with Sigma_k = (S_1i^-1 + S_2j^-1)^-1 and mu_k(x) = Sigma_k (S_1i^-1 beta_1i + S_2j^-1 beta_2j) x_b:
+the normalised product is a plain Gaussian in precision form (DESIGN.md), evaluated that way.
+
+Training: EM. E-step = pair responsibilities (Eq. 43) in log space; gating M-step in closed form
+(Eq. 45-46); expert M-step = :func:`taskmp_drake.expert_mstep.solve_expert_mstep` (solver
+``"convex"``: a global SDP in natural parameters; ``"cholesky"``: the thesis's Eq. 56 form), which
+only accepts a step that raises the regularised l2. Initialisation as the thesis did: the naive
+product of two TaskMPs fitted in *split* mode on the sub-task columns of X
+(:meth:`taskmp_drake.product.ProductTaskMP.fit_split`) with a re-learned Gaussian gating over its
+pairs (:class:`taskmp_drake.gates.GaussianGate`). The factors' sub-task betas (acting on
+[x_m, 1]) are embedded exactly into the main-task parametrisation (zeros on the other columns), so
+the initial model's pair means *are* the naive product's.
+
+Objective tracked by ``fit`` (``log_likelihood_history_``), per sample::
+
+    L = 1/n sum_n log sum_k pi_k N(x_n | m_k, G_k) N(w_n | mu_k(x_n), Sigma_k) exp(-reg/2 tr Sigma_k^-1)
+        - c/(2n) sum_k tr G_k^-1,        c = reg_covar * n / P.
+
+The first part is the joint generative model behind Eq. 43-46 (its posteriors are Eq. 43, Eq. 45-46
+maximise its gate part), times the expert regulariser of ``expert_mstep`` (``reg``: the expected
+log-density under N(0, reg I) noise on w, -reg/2 tr P per point and pair; it keeps the likelihood
+bounded on rank-deficient, deterministic demonstrations). The second part is the gate prior that
+gives G_k = (S_k + c I) / N_k (as :class:`~taskmp_drake.taskmp.TaskMP`). EM's Jensen argument needs
+only non-negative per-pair factors, so L never decreases: the E-step (with the same
+exp(-reg/2 tr P_k) factor) is exact, the gate M-step is the exact maximiser, and the expert M-step
+never lowers the regularised l2. For reg -> 0, reg_covar -> 0, L is the plain joint
+log-likelihood. Predictions, gates and :meth:`ProductOfMixtures.log_likelihood` use the plain
+Gaussians. ``q_history_`` holds the thesis's complete-data Q (Eq. 52: conditional gate p(k|x), not
+monotone in general) for comparison with Fig. 11/18.
+
+Dimension: ``pca=None`` works in the full weight space; ``pca="rank"`` projects W (centred) onto its
+numerical rank (min-norm demonstrations span at most n_joints directions of the weight space, so no
+information is lost -- ``pca_reconstruction_error_`` reports it); ``pca=int`` keeps that many
+principal directions (the thesis used 10). Every public method takes and returns full-space W.
+"""
+
+import numbers
+import time
+import warnings
+
+import numpy as np
+from scipy.special import logsumexp
+from sklearn.base import BaseEstimator
+from sklearn.exceptions import ConvergenceWarning
+from sklearn.utils.validation import check_is_fitted
+
+from taskmp_drake._checks import (
+    as_float_array,
+    check_int,
+    check_positive,
+    check_random_state,
+    check_same_length,
+)
+from taskmp_drake.expert_mstep import ExpertParams, expert_objective, solve_expert_mstep, sufficient_statistics
+from taskmp_drake.taskmp import _expert_log_density, add_bias, factorize, gaussian_log_density
+
+__all__ = ["ProductOfMixtures", "embed_product"]
+
+_LOG_2PI = np.log(2.0 * np.pi)
+# a pair whose total responsibility falls below this many points is dead: pi_k = 0 from then on
+_MIN_COUNT = 1e-8
+_SOLVERS = ("convex", "cholesky", "lbfgs", "lbfgs-fd")
+
+
+# --------------------------------------------------------------------------------------------
+# helpers
+# --------------------------------------------------------------------------------------------
+def embed_product(product):
+    """Expert parameters of a two-factor naive product in the main-task parametrisation.
+
+    Factor m of a :class:`~taskmp_drake.product.ProductTaskMP` has betas (K_m, dw, dx_m + 1) acting
+    on [x_m, 1] (x_m = its columns of x). Embedded: beta acting on the full x_b = [x, 1], with the
+    factor's slopes in its own columns, zeros elsewhere, and the bias last. Exact:
+    ``beta_full @ [x, 1] == beta_m @ [x_m, 1]`` for every x.
+
+    Parameters
+    ----------
+    product : ProductTaskMP
+        With exactly two factors.
+
+    Returns
+    -------
+    ExpertParams
+        betas1 (I, dw, dx + 1), covs1 (I, dw, dw), betas2 (J, dw, dx + 1), covs2 (J, dw, dw).
+    """
+    if getattr(product, "n_factors", None) != 2:
+        raise ValueError(
+            f"the initial product must have exactly two factors, got {getattr(product, 'n_factors', None)!r}"
+        )
+    dx = int(product.n_features)
+    out = []
+    for m, factor in enumerate(product.factors):
+        betas = np.asarray(factor.betas_, dtype=float)  # (K, dw, dx_m + 1)
+        cols = product.columns_[m]
+        full = np.zeros((betas.shape[0], betas.shape[1], dx + 1))
+        full[:, :, cols] = betas[:, :, :-1]
+        full[:, :, -1] = betas[:, :, -1]
+        out += [full, np.asarray(factor.expert_covariances_, dtype=float)]
+    return ExpertParams(betas1=out[0], covs1=out[1], betas2=out[2], covs2=out[3])
+
+
+class _Projection:
+    """W -> coordinates Z = (W - mean) V and back; identity when ``components`` is None.
+
+    Attributes
+    ----------
+    mean : ndarray, shape (dw,)
+    components : ndarray, shape (dw, r) or None
+        Orthonormal columns (principal directions).
+    singular_values : ndarray, shape (min(n, dw),)
+    """
+
+    def __init__(self, W, pca):
+        n, dw = W.shape
+        self.n_full = dw
+        self.mean = np.zeros(dw)
+        self.components = None
+        self.singular_values = None
+        if pca is None:
+            return
+        self.mean = W.mean(axis=0)
+        _, s, vt = np.linalg.svd(W - self.mean, full_matrices=False)
+        # deterministic signs: the largest-magnitude entry of every direction is positive
+        big = np.argmax(np.abs(vt), axis=1)
+        vt = vt * np.sign(vt[np.arange(len(vt)), big])[:, None]
+        self.singular_values = s
+        if isinstance(pca, str):
+            if pca != "rank":
+                raise ValueError(f"pca must be None, 'rank' or a positive int, got {pca!r}")
+            # numerical rank as numpy.linalg.matrix_rank defines it
+            tol = (s[0] if s.size else 0.0) * max(n, dw) * np.finfo(float).eps
+            r = max(1, int(np.sum(s > tol)))
+        else:
+            r = check_int("pca", pca, minimum=1, maximum=min(n, dw))
+        self.components = vt[:r].T.copy()
+
+    @property
+    def dim(self):
+        return self.n_full if self.components is None else self.components.shape[1]
+
+    def forward(self, W):
+        """(n, dw) -> (n, r)."""
+        return W if self.components is None else (W - self.mean) @ self.components
+
+    def backward(self, Z):
+        """(..., r) -> (..., dw)."""
+        return Z if self.components is None else Z @ self.components.T + self.mean
+
+
+def _check_n_components(value):
+    if isinstance(value, numbers.Integral) and not isinstance(value, bool):
+        value = (value, value)
+    try:
+        value = tuple(value)
+    except TypeError:
+        raise TypeError(f"n_components must be an int or a pair (I, J) of ints, got {value!r}") from None
+    if len(value) != 2:
+        raise ValueError(f"n_components must be a pair (I, J), got {value!r}")
+    return tuple(check_int(f"n_components[{m}]", v, minimum=1) for m, v in enumerate(value))
+
+
+class ProductOfMixtures(BaseEstimator):
+    r"""Jointly learned product of two mixtures of linear Gaussian experts (thesis Sec. 5).
+
+    ``p(w|x) = sum_ij p(k_ij|x) N(w | mu_ij(x), Sigma_ij)``: one Gaussian gating over the I*J
+    pairs and the normalised products of two expert sets that both read the main task x (see the
+    module docstring for the model and the monotone objective).
+
+    Parameters
+    ----------
+    n_components : int or (int, int), default (3, 3)
+        (I, J) experts per set; an int means I = J.
+    solver : {"convex", "cholesky", "lbfgs", "lbfgs-fd"}, default "convex"
+        Expert M-step solver of :func:`~taskmp_drake.expert_mstep.solve_expert_mstep`.
+    max_iter : int >= 0, default 20
+        EM iterations (0: the initialisation itself).
+    tol : float >= 0, default 1e-4
+        EM stops when the per-sample objective changes by less than ``tol``.
+    reg : float >= 0, default 1e-6
+        Expert regulariser (a variance in w units, see ``expert_mstep``), in the coordinates the
+        model works in (the PCA coordinates when ``pca`` is set -- orthonormal, same units).
+    reg_covar : float >= 0, default 1e-6
+        Gate covariance regulariser: G_k = (S_k + c I) / N_k, c = reg_covar * n / P. Also passed
+        to the initial TaskMPs.
+    pca : None, "rank" or int, default None
+        Dimension of the weight space the model works in (see module docstring).
+    split_columns : sequence of two column selectors, optional
+        Columns of X the two initial TaskMPs read; default ([0], [1]) for dx = 2, else the first
+        half and the rest of the columns.
+    init_kwargs : dict, optional
+        Extra keyword arguments of the initial TaskMPs (``ridge``, ``tol``, ``max_iter``,
+        ``n_init``).
+    gate_kwargs : dict, optional
+        Extra keyword arguments of the re-learned initial :class:`~taskmp_drake.gates.GaussianGate`.
+    mstep_options : dict, optional
+        Extra options of ``solve_expert_mstep`` (e.g. ``{"max_iter": 5}`` for ``"cholesky"``, the
+        thesis's five iterations per M-step).
+    random_state : None, int or RandomState
+        Seeds the initial TaskMPs and gate (EM itself is deterministic).
+    verbose : int, default 0
+        1: one line per fit, 2: one per EM iteration.
+
+    Attributes
+    ----------
+    experts_ : ExpertParams
+        betas1_ (I, p, dx+1), covs1 (I, p, p), betas2 (J, p, dx+1), covs2 (J, p, p) in the model's
+        coordinates (p = ``n_dims_``).
+    weights_ : ndarray, shape (P,)
+        pi_k (0 for dead pairs).
+    gate_means_ : ndarray, shape (P, dx)
+    gate_covariances_ : ndarray, shape (P, dx, dx)
+    pair_betas_ : ndarray, shape (P, p, dx + 1)
+        mu_k(x) = pair_betas_[k] @ x_b (model coordinates).
+    pair_covariances_ : ndarray, shape (P, p, p)
+    n_experts : int
+        P = I * J.
+    n_components_ : (int, int)
+    n_features_in_ : int
+        dx.
+    n_outputs_ : int
+        Full weight dimension dw.
+    n_dims_ : int
+        Dimension p the model works in (dw without PCA).
+    pca_components_ : ndarray, shape (dw, p) or None
+    pca_mean_ : ndarray, shape (dw,)
+    pca_reconstruction_error_ : float
+        ||W - back(forward(W))||_F / ||W - mean||_F on the training data (0 without PCA).
+    init_product_ : ProductTaskMP
+        The naive product used for the initialisation (in the model coordinates).
+    init_gate_ : GaussianGate or object
+        Its re-learned gate.
+    initial_experts_, initial_gate_params_ :
+        The starting parameters (see :meth:`initialization`).
+    log_likelihood_history_ : ndarray, shape (n_iter_ + 1,)
+        Per-sample objective L after the initialisation and after every EM iteration.
+    conditional_log_likelihood_history_ : ndarray, shape (n_iter_ + 1,)
+        Mean log p(w|x) (plain Gaussians) at the same points.
+    q_history_ : ndarray, shape (n_iter_ + 1,)
+        Thesis's Eq. 52 per sample (conditional gate), not guaranteed monotone.
+    mstep_history_ : list of dict
+        One per EM iteration: ``l2_before``, ``l2_after`` (regularised l2), ``l2_trace`` (values
+        inside the solve), ``accepted``, ``reason``, ``status``, ``time``.
+    iteration_times_ : ndarray, shape (n_iter_,)
+        Wall time (s) of every EM iteration (E-step + both M-steps).
+    converged_ : bool
+    n_iter_ : int
+    lower_bound_ : float
+
+    Notes
+    -----
+    **Failure handling.** Non-finite X or W, wrong shapes and bad parameters raise ValueError or
+    TypeError. A non-positive-definite start (an ``init`` whose covariances are not PD) raises
+    ValueError. A solver that reports failure or returns invalid (non-PD, non-finite) parameters
+    is handled by ``solve_expert_mstep``: the old expert parameters stay; an M-step that *raises*
+    RuntimeError (no solver available) or LinAlgError (e.g. NaN solver output reaching an
+    eigen-decomposition) is treated the same way (RuntimeWarning, old parameters kept,
+    ``accepted=False``).
+    Parameters are checked to be finite after every iteration; they are never NaN.
+    """
+
+    def __init__(
+        self,
+        n_components=(3, 3),
+        solver="convex",
+        max_iter=20,
+        tol=1e-4,
+        reg=1e-6,
+        reg_covar=1e-6,
+        pca=None,
+        split_columns=None,
+        init_kwargs=None,
+        gate_kwargs=None,
+        mstep_options=None,
+        random_state=None,
+        verbose=0,
+    ):
+        self.n_components = n_components
+        self.solver = solver
+        self.max_iter = max_iter
+        self.tol = tol
+        self.reg = reg
+        self.reg_covar = reg_covar
+        self.pca = pca
+        self.split_columns = split_columns
+        self.init_kwargs = init_kwargs
+        self.gate_kwargs = gate_kwargs
+        self.mstep_options = mstep_options
+        self.random_state = random_state
+        self.verbose = verbose
+
+    # ---------------------------------------------------------------------------------------
+    # parameters
+    # ---------------------------------------------------------------------------------------
+    def _check_params(self, n, dx):
+        I, J = _check_n_components(self.n_components)
+        if self.solver not in _SOLVERS:
+            raise ValueError(f"solver must be one of {_SOLVERS}, got {self.solver!r}")
+        check_int("max_iter", self.max_iter, minimum=0)
+        check_positive("tol", self.tol, allow_zero=True)
+        check_positive("reg", self.reg, allow_zero=True)
+        check_positive("reg_covar", self.reg_covar, allow_zero=True)
+        check_int("verbose", self.verbose, minimum=0)
+        if self.pca is not None and not isinstance(self.pca, (str, numbers.Integral)):
+            raise TypeError(f"pca must be None, 'rank' or a positive int, got {self.pca!r}")
+        for name in ("init_kwargs", "gate_kwargs", "mstep_options"):
+            value = getattr(self, name)
+            if value is not None and not isinstance(value, dict):
+                raise TypeError(f"{name} must be a dict or None, got {type(value).__name__}")
+        if max(I, J) > n:
+            raise ValueError(f"n_components {(I, J)} must not exceed the number of samples {n}")
+        if self.split_columns is None:
+            if dx < 2:
+                raise ValueError(f"the main task needs dx >= 2 columns to split into two sub-tasks, got {dx}")
+            half = dx // 2
+            split = [list(range(half)), list(range(half, dx))]
+        else:
+            split = list(self.split_columns)
+            if len(split) != 2:
+                raise ValueError(f"split_columns must hold two column selectors, got {len(split)}")
+        return I, J, split
+
+    # ---------------------------------------------------------------------------------------
+    # fitting
+    # ---------------------------------------------------------------------------------------
+    def fit(self, X, W, init=None):
+        """Fit by EM from the naive split-mode product with its re-learned Gaussian gating.
+
+        Parameters
+        ----------
+        X : array_like, shape (n, dx)
+            Main task.
+        W : array_like, shape (n, dw)
+            Weights (full space; projected internally when ``pca`` is set).
+        init : None, ProductTaskMP or (ProductTaskMP, gate), optional
+            A fitted naive product to start from instead of ``fit_split`` (it must work in the
+            model's coordinates: dw without PCA, the PCA dimension with it), and optionally its
+            gate (with ``weights_``, ``means_``, ``covariances_`` over its pairs); without a gate,
+            a GaussianGate is re-learned on it.
+
+        Returns
+        -------
+        self
+        """
+        X = as_float_array("X", X, ndim=2)
+        W = as_float_array("W", W, ndim=2)
+        check_same_length(X=X, W=W)
+        n, dx = X.shape
+        I, J, split = self._check_params(n, dx)
+        P = I * J
+        proj = _Projection(W, self.pca)
+        Z = proj.forward(W)
+        recon = proj.backward(Z)
+        denom = np.linalg.norm(W - W.mean(axis=0))
+        self.pca_reconstruction_error_ = float(np.linalg.norm(W - recon) / denom) if denom > 0 else 0.0
+        self._proj = proj
+        self.pca_components_ = proj.components
+        self.pca_mean_ = proj.mean
+        self.pca_singular_values_ = proj.singular_values
+        self.n_features_in_ = dx
+        self.n_outputs_ = W.shape[1]
+        self.n_dims_ = proj.dim
+        self.n_components_ = (I, J)
+        self.n_experts = P
+        self.x_scale_ = X.std(axis=0)
+
+        rng = check_random_state(self.random_state)
+        product, gate = self._initial_product(X, Z, init, split, (I, J), rng)
+        experts = embed_product(product)
+        if experts.n_weights != self.n_dims_ or experts.n_task_b != dx + 1:
+            raise ValueError(
+                f"init works in dimension {experts.n_weights} with dx = {experts.n_task_b - 1}, "
+                f"the model needs dimension {self.n_dims_} (pca={self.pca!r}) and dx = {dx}"
+            )
+        if (experts.n_experts1, experts.n_experts2) != (I, J):
+            raise ValueError(
+                f"init has {(experts.n_experts1, experts.n_experts2)} experts per set, "
+                f"n_components is {(I, J)}"
+            )
+        gate_params = _gate_parameters(gate, P, dx)
+        self.init_product_ = product
+        self.init_gate_ = gate
+        self.initial_experts_ = experts
+        self.initial_gate_params_ = gate_params
+        self._c = float(self.reg_covar) * n / P
+        self._run_em(X, Z, experts, gate_params)
+        return self
+
+    def _initial_product(self, X, Z, init, split, ks, rng):
+        from taskmp_drake.product import ProductTaskMP
+
+        gate = None
+        if init is None:
+            product = ProductTaskMP.fit_split(
+                X, Z, n_components=list(ks), split=split,
+                random_state=int(rng.randint(np.iinfo(np.int32).max)),
+                **({"reg_covar": self.reg_covar} | (self.init_kwargs or {})),
+            )
+        else:
+            if isinstance(init, (tuple, list)):
+                if len(init) != 2:
+                    raise ValueError("init must be a ProductTaskMP or a pair (ProductTaskMP, gate)")
+                product, gate = init
+            else:
+                product = init
+            if not isinstance(product, ProductTaskMP):
+                raise TypeError(f"init must be a fitted ProductTaskMP, got {type(product).__name__}")
+            if product.n_features != X.shape[1]:
+                raise ValueError(f"init reads dx = {product.n_features}, X has {X.shape[1]} columns")
+        if gate is None:
+            gate = _fit_gaussian_gate(product, X, Z, int(rng.randint(np.iinfo(np.int32).max)),
+                                      self.reg_covar, self.gate_kwargs or {})
+        return product, gate
+
+    def _run_em(self, X, Z, experts, gate_params):
+        n = X.shape[0]
+        I, J = self.n_components_
+        opts = dict(self.mstep_options or {})
+        self._set(experts, gate_params)
+        obj, q, cond, log_resp = self._e_step(X, Z)
+        history, q_hist, cond_hist = [obj], [q], [cond]
+        mstep_history, times = [], []
+        converged = False
+        change = np.inf
+        it = 0
+        for it in range(1, int(self.max_iter) + 1):
+            t0 = time.perf_counter()
+            resp = np.exp(log_resp)  # (n, P)
+            gate_params = self._gate_m_step(X, resp, gate_params)
+            gamma = resp.reshape(n, I, J)
+            stats = sufficient_statistics(X, Z, gamma)
+            try:
+                new_experts, info = solve_expert_mstep(
+                    X, Z, gamma, self.experts_, solver=self.solver, reg=self.reg, stats=stats, **opts
+                )
+            except (RuntimeError, np.linalg.LinAlgError) as exc:
+                warnings.warn(f"expert M-step solver failed ({exc}); keeping the previous experts",
+                              RuntimeWarning, stacklevel=3)
+                new_experts = self.experts_
+                l2 = expert_objective(self.experts_, stats, self.reg)
+                info = dict(solver=self.solver, l2_before=l2, l2_after=l2, l2_trace=[], accepted=False,
+                            reason="solver raised", status=str(exc), time=np.nan, details={})
+            self._set(new_experts, gate_params)
+            obj, q, cond, log_resp = self._e_step(X, Z)
+            times.append(time.perf_counter() - t0)
+            change = obj - history[-1]
+            history.append(obj)
+            q_hist.append(q)
+            cond_hist.append(cond)
+            mstep_history.append({k: info.get(k) for k in (
+                "l2_before", "l2_after", "l2_trace", "accepted", "reason", "status", "time")})
+            if self.verbose >= 2:
+                print(f"  EM iter {it:3d}  objective {obj:.8g}  change {change:.3e}  "
+                      f"l2 {info['l2_before']:.6g} -> {info['l2_after']:.6g} ({info['reason']}, "
+                      f"{times[-1]:.2f} s)")
+            if abs(change) < self.tol:
+                converged = True
+                break
+        if self.verbose >= 1:
+            print(f"ProductOfMixtures{self.n_components_}: objective {history[-1]:.8g} after {it} "
+                  f"iterations, converged={converged}")
+        if not converged and self.max_iter > 0:
+            warnings.warn(
+                f"EM did not converge in max_iter={self.max_iter} iterations (last change "
+                f"{abs(change):.3e} >= tol={self.tol})", ConvergenceWarning, stacklevel=3)
+        self.log_likelihood_history_ = np.asarray(history)
+        self.q_history_ = np.asarray(q_hist)
+        self.conditional_log_likelihood_history_ = np.asarray(cond_hist)
+        self.mstep_history_ = mstep_history
+        self.iteration_times_ = np.asarray(times)
+        self.converged_ = converged
+        self.n_iter_ = it if self.max_iter > 0 else 0
+        self.lower_bound_ = float(history[-1])
+
+    def _set(self, experts, gate_params):
+        """Install parameters and the pair Gaussians derived from them (raises if not finite/PD)."""
+        weights, means, covs = gate_params
+        for name, arr in (("gate weights", weights), ("gate means", means), ("gate covariances", covs)):
+            if not np.all(np.isfinite(arr)):
+                raise ValueError(f"{name} became non-finite; check the data and reg_covar")
+        pair_betas, pair_covs = experts.pair_gaussians()  # (I, J, p, dx+1), (I, J, p, p)
+        P = self.n_experts
+        pair_betas = pair_betas.reshape(P, *pair_betas.shape[2:])
+        pair_covs = pair_covs.reshape(P, *pair_covs.shape[2:])
+        if not (np.all(np.isfinite(pair_betas)) and np.all(np.isfinite(pair_covs))):
+            raise ValueError("pair parameters became non-finite")
+        _, gate_prec = factorize("gate covariance", covs)
+        _, pair_prec = factorize("pair covariance", pair_covs)
+        self.experts_ = experts
+        self.weights_ = weights
+        self.gate_means_ = means
+        self.gate_covariances_ = covs
+        self.pair_betas_ = pair_betas
+        self.pair_covariances_ = pair_covs
+        self._gate_prec = gate_prec
+        self._pair_prec = pair_prec
+
+    # ---------------------------------------------------------------------------------------
+    # EM steps
+    # ---------------------------------------------------------------------------------------
+    def _log_gate_joint(self, X):
+        # (n, P): log pi_k + log N(x_n | m_k, G_k); dead pairs -inf
+        with np.errstate(divide="ignore"):
+            log_w = np.log(self.weights_)
+        return log_w[None, :] + gaussian_log_density(X, self.gate_means_, self._gate_prec)
+
+    def _e_step(self, X, Z):
+        """Objective L, thesis Q, mean conditional log-likelihood and log responsibilities (n, P)."""
+        n = X.shape[0]
+        log_gate_joint = self._log_gate_joint(X)  # (n, P)
+        log_exp = _expert_log_density(add_bias(X), Z, self.pair_betas_, self._pair_prec)  # (n, P)
+        # tr Sigma_k^-1 = ||L_k^-1||_F^2 : (P,)
+        tr_prec = np.sum(self._pair_prec**2, axis=(1, 2))
+        log_joint = log_gate_joint + log_exp - 0.5 * self.reg * tr_prec[None, :]
+        log_norm = logsumexp(log_joint, axis=1)  # (n,)
+        log_resp = log_joint - log_norm[:, None]
+        alive = self.weights_ > 0
+        gate_prior = -0.5 * self._c * float(np.sum(self._gate_prec[alive] ** 2))
+        obj = (float(log_norm.sum()) + gate_prior) / n
+        log_cond_gate = log_gate_joint - logsumexp(log_gate_joint, axis=1, keepdims=True)
+        resp = np.exp(log_resp)
+        q = float(np.sum(resp[:, alive] * (log_cond_gate + log_exp)[:, alive])) / n
+        cond = float(np.mean(logsumexp(log_cond_gate + log_exp, axis=1)))
+        if not np.isfinite(obj):
+            raise ValueError(f"EM produced a non-finite objective ({obj}); check the data")
+        return obj, q, cond, log_resp
+
+    def _gate_m_step(self, X, resp, previous):
+        """Closed-form gating M-step (Eq. 45-46) with the gate prior; dead pairs keep old m_k, G_k.
+
+        Parameters
+        ----------
+        X : ndarray, shape (n, dx)
+        resp : ndarray, shape (n, P)
+        previous : tuple (weights (P,), means (P, dx), covariances (P, dx, dx))
+
+        Returns
+        -------
+        tuple (weights (P,), means (P, dx), covariances (P, dx, dx))
+        """
+        _, old_means, old_covs = previous
+        dx = X.shape[1]
+        Nk = resp.sum(axis=0)  # (P,)
+        alive = Nk >= _MIN_COUNT
+        weights = np.where(alive, Nk, 0.0)
+        weights = weights / weights.sum()
+        Na = Nk[alive]
+        ra = resp[:, alive]
+        means = old_means.copy()
+        covs = old_covs.copy()
+        m = (ra.T @ X) / Na[:, None]  # (A, dx)
+        diff = X[None, :, :] - m[:, None, :]  # (A, n, dx)
+        # (A, dx, dx) = sum_n gamma_nk d_kn d_kn^T
+        S = (diff * ra.T[:, :, None]).transpose(0, 2, 1) @ diff
+        means[alive] = m
+        covs[alive] = (S + self._c * np.eye(dx)) / Na[:, None, None]
+        return weights, means, 0.5 * (covs + np.swapaxes(covs, 1, 2))
+
+    # ---------------------------------------------------------------------------------------
+    # input checks
+    # ---------------------------------------------------------------------------------------
+    def _check_X(self, X):
+        check_is_fitted(self, "experts_")
+        X = as_float_array("X", X, ndim=2)
+        if X.shape[1] != self.n_features_in_:
+            raise ValueError(f"X must have shape (n, {self.n_features_in_}), got {X.shape}")
+        return X
+
+    def _check_XW(self, X, W):
+        X = self._check_X(X)
+        W = as_float_array("W", W, ndim=2)
+        if W.shape[1] != self.n_outputs_:
+            raise ValueError(f"W must have shape (n, {self.n_outputs_}), got {W.shape}")
+        check_same_length(X=X, W=W)
+        return X, W
+
+    # ---------------------------------------------------------------------------------------
+    # expert source interface (for taskmp_drake.gates) and prediction
+    # ---------------------------------------------------------------------------------------
+    @property
+    def n_features(self):
+        """dx (expert-source interface of ``taskmp_drake.gates``)."""
+        return self.n_features_in_
+
+    @property
+    def n_weights(self):
+        """Full weight dimension dw (expert-source interface)."""
+        return self.n_outputs_
+
+    @property
+    def pair_tuples_(self):
+        """(P, 2) int: (i, j) of every flattened pair index k = i * J + j."""
+        I, J = self.n_components_
+        return np.stack(np.unravel_index(np.arange(I * J), (I, J)), axis=1).astype(np.intp)
+
+    def _reduced_means(self, X):
+        # (n, P, p) = x_b (n, dx+1) . pair_betas (P, p, dx+1)
+        return np.einsum("pdz,nz->npd", self.pair_betas_, add_bias(X))
+
+    def expert_means(self, X):
+        """Mean of every pair at every point, in the full weight space.
+
+        Parameters
+        ----------
+        X : array_like, shape (n, dx)
+
+        Returns
+        -------
+        means : ndarray, shape (n, P, dw)
+        """
+        X = self._check_X(X)
+        return self._proj.backward(self._reduced_means(X))
+
+    def pair_means(self, X, pairs):
+        """Means of chosen pairs only (one or m per point), full weight space.
+
+        Parameters
+        ----------
+        X : array_like, shape (n, dx)
+        pairs : array_like of int, shape (n,) or (n, m)
+
+        Returns
+        -------
+        means : ndarray, shape (n, dw) or (n, m, dw)
+        """
+        X = self._check_X(X)
+        pairs = np.asarray(pairs)
+        n = X.shape[0]
+        if pairs.ndim not in (1, 2) or pairs.shape[0] != n or not np.issubdtype(pairs.dtype, np.integer):
+            raise ValueError(
+                f"pairs must be an integer array of shape ({n},) or ({n}, m), got {pairs.dtype} {pairs.shape}"
+            )
+        if pairs.size and (pairs.min() < 0 or pairs.max() >= self.n_experts):
+            raise ValueError(f"pairs must lie in [0, {self.n_experts}), got [{pairs.min()}, {pairs.max()}]")
+        xb = add_bias(X)
+        if pairs.ndim == 1:
+            # (n, p) = pair_betas[pairs] (n, p, dx+1) . x_b (n, dx+1)
+            red = np.einsum("npz,nz->np", self.pair_betas_[pairs], xb)
+        else:
+            # (n, m, p) = pair_betas[pairs] (n, m, p, dx+1) . x_b (n, dx+1)
+            red = np.einsum("nmpz,nz->nmp", self.pair_betas_[pairs], xb)
+        return self._proj.backward(red)
+
+    def expert_log_prob(self, X, W):
+        """log N(w_n | mu_k(x_n), Sigma_k) for every point and pair (model coordinates of W).
+
+        Parameters
+        ----------
+        X : array_like, shape (n, dx)
+        W : array_like, shape (n, dw)
+            Full-space weights (projected when ``pca`` is set: the density of the projection).
+
+        Returns
+        -------
+        log_prob : ndarray, shape (n, P)
+        """
+        X, W = self._check_XW(X, W)
+        return _expert_log_density(add_bias(X), self._proj.forward(W), self.pair_betas_, self._pair_prec)
+
+    def log_gating_proba(self, X):
+        """log p(k|x) of the model's own Gaussian gating (Eq. 50).
+
+        Parameters
+        ----------
+        X : array_like, shape (n, dx)
+
+        Returns
+        -------
+        log_g : ndarray, shape (n, P)
+        """
+        X = self._check_X(X)
+        lj = self._log_gate_joint(X)
+        return lj - logsumexp(lj, axis=1, keepdims=True)
+
+    def gating_proba(self, X):
+        """p(k|x) (Eq. 50), (n, P); rows sum to one."""
+        return np.exp(self.log_gating_proba(X))
+
+    def predict_pair(self, X, gate=None):
+        """Pair index per point: own gating's argmax, or ``gate.choose(X)``.
+
+        Parameters
+        ----------
+        X : array_like, shape (n, dx)
+        gate : None or a fitted gate with ``choose(X)`` -> (n,) ints
+
+        Returns
+        -------
+        pairs : ndarray of int, shape (n,)
+        """
+        X = self._check_X(X)
+        if gate is None:
+            return np.argmax(self.log_gating_proba(X), axis=1)
+        if not hasattr(gate, "choose"):
+            raise TypeError(f"gate must have a choose(X) method, got {type(gate).__name__}")
+        return np.asarray(gate.choose(X))
+
+    def predict(self, X, gate=None):
+        """Mean of the chosen pair (the test cycle, Eq. 30-32), full weight space.
+
+        Parameters
+        ----------
+        X : array_like, shape (n, dx)
+        gate : None or a fitted gate with ``choose(X)``
+            None: the model's own Gaussian gating (highest p(k|x)).
+
+        Returns
+        -------
+        W : ndarray, shape (n, dw)
+        """
+        return self.pair_means(X, self.predict_pair(X, gate))
+
+    def log_likelihood(self, X, W):
+        """Per-sample log p(w_n | x_n) = log sum_k p(k|x_n) N(w_n | mu_k(x_n), Sigma_k).
+
+        Parameters
+        ----------
+        X : array_like, shape (n, dx)
+        W : array_like, shape (n, dw)
+
+        Returns
+        -------
+        log_p : ndarray, shape (n,)
+            In the model's coordinates (with PCA: the density of the projected weights).
+        """
+        return logsumexp(self.log_gating_proba(X) + self.expert_log_prob(X, W), axis=1)
+
+    def score(self, X, W):
+        """Mean per-sample log p(w|x) (float)."""
+        return float(np.mean(self.log_likelihood(X, W)))
+
+    # ---------------------------------------------------------------------------------------
+    # analysis
+    # ---------------------------------------------------------------------------------------
+    def initialization(self):
+        """The starting model (the embedded naive product with its gate) as a new object.
+
+        Returns
+        -------
+        ProductOfMixtures
+            Same settings, parameters ``initial_experts_`` / ``initial_gate_params_``,
+            ``max_iter`` reported as 0, no history beyond its first entry.
+        """
+        check_is_fitted(self, "experts_")
+        new = self.__class__(**self.get_params())
+        for key in ("_proj", "pca_components_", "pca_mean_", "pca_singular_values_",
+                    "pca_reconstruction_error_", "n_features_in_", "n_outputs_", "n_dims_",
+                    "n_components_", "n_experts", "x_scale_", "init_product_", "init_gate_",
+                    "initial_experts_", "initial_gate_params_", "_c"):
+            setattr(new, key, getattr(self, key))
+        new._set(self.initial_experts_, self.initial_gate_params_)
+        new.log_likelihood_history_ = self.log_likelihood_history_[:1].copy()
+        new.q_history_ = self.q_history_[:1].copy()
+        new.conditional_log_likelihood_history_ = self.conditional_log_likelihood_history_[:1].copy()
+        new.mstep_history_ = []
+        new.iteration_times_ = np.zeros(0)
+        new.converged_ = False
+        new.n_iter_ = 0
+        new.lower_bound_ = float(self.log_likelihood_history_[0])
+        return new
+
+    def beta_dependence(self):
+        """How strongly each expert set depends on each task dimension.
+
+        Two measures per set s and task dimension d, both scaled by the training std of x_d (so
+        they are sensitivities of the mean, in w units per std of x_d):
+
+        - ``"beta"``: ||beta_sk[:, d]|| * std(x_d) for every expert k of the set, the direct
+          reading the issue asks for. Note that the split of a pair between its two factors is
+          not identified (``expert_mstep`` docstring): (P_1i + C, P_2j - C, H_1i + D, H_2j - D)
+          give the same pairs, so this raw reading also reflects the gauge the solver picked.
+        - ``"info_spread"``: column norms of the within-set centred information matrices
+          H_sk - mean_k H_sk (H = Sigma^-1 beta), times std(x_d) -- invariant under that gauge.
+        - ``"share"``: per set, the fraction of sum_k ``beta`` on each dimension, (dx,) each;
+          ``"info_share"`` the same for ``info_spread``.
+
+        For the split initialisation set 1 has share (1, 0) and set 2 (0, 1) exactly (Task1:
+        y_11 vs y_ee); a learned task decomposition would keep a clear split.
+
+        Returns
+        -------
+        dict
+            ``"beta"``: (beta1 (I, dx), beta2 (J, dx)); ``"info_spread"``: ((I, dx), (J, dx));
+            ``"share"``: ((dx,), (dx,)); ``"info_share"``: ((dx,), (dx,)).
+        """
+        check_is_fitted(self, "experts_")
+        dx = self.n_features_in_
+        scale = self.x_scale_
+        p1, h1, p2, h2 = self.experts_.to_natural()
+        out = {"beta": [], "info_spread": [], "share": [], "info_share": []}
+        for betas, info in ((self.experts_.betas1, h1), (self.experts_.betas2, h2)):
+            # (K, dx): column norms of the slopes (orthonormal PCA keeps them)
+            b = np.linalg.norm(betas[:, :, :dx], axis=1) * scale[None, :]
+            centred = info - info.mean(axis=0, keepdims=True)
+            h = np.linalg.norm(centred[:, :, :dx], axis=1) * scale[None, :]
+            out["beta"].append(b)
+            out["info_spread"].append(h)
+            out["share"].append(b.sum(0) / max(b.sum(), 1e-300))
+            out["info_share"].append(h.sum(0) / max(h.sum(), 1e-300))
+        return {k: tuple(v) for k, v in out.items()}
+
+
+# --------------------------------------------------------------------------------------------
+# adapters to taskmp_drake.gates
+# --------------------------------------------------------------------------------------------
+def _fit_gaussian_gate(product, X, Z, seed, reg_covar, gate_kwargs):
+    """Re-learned Gaussian gating over the product's pairs (Sec. 4.3) from ``taskmp_drake.gates``."""
+    from taskmp_drake import gates
+
+    kwargs = dict(gate_kwargs)
+    return gates.GaussianGate(**kwargs).fit(product, X, Z)
+
+
+def _gate_parameters(gate, P, dx):
+    """(weights (P,), means (P, dx), covariances (P, dx, dx)) of a fitted Gaussian gate."""
+    names = [("weights_", "means_", "covariances_"), ("weights_", "gate_means_", "gate_covariances_")]
+    for trio in names:
+        if all(hasattr(gate, a) for a in trio):
+            w, m, c = (np.asarray(getattr(gate, a), dtype=float) for a in trio)
+            break
+    else:
+        raise TypeError(
+            f"the initial gate ({type(gate).__name__}) must expose weights_ (P,), means_ (P, dx) and "
+            "covariances_ (P, dx, dx) of a Gaussian gating over the pairs"
+        )
+    w = as_float_array("gate weights_", w, shape=(P,))
+    m = as_float_array("gate means_", m, shape=(P, dx))
+    c = as_float_array("gate covariances_", c, shape=(P, dx, dx))
+    if np.any(w < 0) or w.sum() <= 0:
+        raise ValueError("gate weights_ must be non-negative with a positive sum")
+    return w / w.sum(), m, 0.5 * (c + np.swapaxes(c, 1, 2))
