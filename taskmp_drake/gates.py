@@ -695,6 +695,16 @@ class DiscriminativeGate(_Gate):
       distance weights, or kernel ridge on RBF features) and choose the predicted minimum;
       probabilities are softmax(-predicted log error). Trains to minimise task error directly.
 
+    What was tried (Task1, split mode, 500 train / 100 test, 3 trials, ratio of the test MSE to
+    the best-pair oracle's under the same criterion, constraint / task labels): at 9 x 9 pairs the
+    log-error KNN regressor (default) reached 1.54 / 1.49, the RBF log-error regressor 1.36 / 1.87,
+    logistic regression on cubic features 3.0 / 3.7 (cost-sensitive soft labels 2.1 / 4.0), KNN
+    classification 2.9 / 40 (k = 1) and 1.7 / 1.7 (k = 5, distance weights); locally weighted
+    linear/quadratic regression of raw, square-root or log errors was not better (1.1-4600, unstable)
+    and was dropped. At 3 x 3 and 5 x 5 every learned gate was within 1.06-1.43 of the oracle. No
+    x-only gate reached the 10 % goal at 9 x 9; :class:`VerifiedGate` around this one (top 5 of 81
+    pairs checked by the test cycle) reached 1.03 / 1.06.
+
     Parameters
     ----------
     method : {"classifier", "regression"}, default "regression"

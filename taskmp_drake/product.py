@@ -148,6 +148,7 @@ class ProductTaskMP:
     Parameters
     ----------
     factors : sequence of fitted TaskMP
+        M >= 2 for a product; M = 1 is accepted and reproduces the factor's own experts (a check).
         Each needs ``betas_`` (K_m, dw, dx_m + 1) with the bias last, ``expert_covariances_``
         (K_m, dw, dw) and, for the product-of-gatings gate, ``log_gating_proba(X_m)``. All must
         share dw (and the basis, when they carry one as ``basis_``/``basis``).
