@@ -314,16 +314,21 @@ def test_many_reference_solutions(name, n):
 
 
 @pytest.mark.slow
-def test_random_seeds_never_beat_ik_seed_by_much_on_task2():
-    """Stress: random trajectory seeds reach feasible, structured local minima."""
-    task = make_task("task2")
-    x = task.sample(1, 7)[0]
-    costs = []
-    for seed in range(5):
-        res = trajopt.solve_full_trajectory(task, x, q_seed="random", random_state=seed)
-        _independent_checks(task, x, res)
-        costs.append(res.cost)
-    assert np.isfinite(costs).all()
+@pytest.mark.parametrize("name,n_tasks,n_seeds", [("task2", 3, 6), ("task1", 1, 4)])
+def test_random_trajectory_seeds_never_beat_fast_solver(name, n_tasks, n_seeds):
+    """Stress: full-trajectory solves from random control points reach feasible, structured local
+    minima, and none is cheaper than the fast solver's demo (its global-optimality claim)."""
+    task = make_task(name)
+    X = task.sample(n_tasks, 7)
+    Q = _fast_postures(task, X)
+    c = optimal_profile(0.5)[1]
+    for q_v, x in zip(Q, X):
+        for seed in range(n_seeds):
+            res = trajopt.solve_full_trajectory(
+                task, x, q_seed="random", random_state=seed, random_scale=0.5
+            )
+            _independent_checks(task, x, res)
+            assert res.cost >= c * q_v @ q_v * (1 - 1e-6)
 
 
 # ----------------------------------------------------------------------------- bad input
