@@ -30,8 +30,10 @@ Fast solver (all demos x starts at once in numpy, then Drake)
    seed only. The best candidate is the smallest norm; ties within 1e-9 relative go to the lowest
    start index.
 3. Warm-start passes: every demo is re-solved from the postures of its ``n_neighbours`` nearest
-   solved demos (task space scaled by the range widths) and keeps the result when its norm drops by
-   more than 1e-9 relative; repeated until no demo changes or ``max_passes``.
+   solved demos (task space scaled by the range widths) and keeps the result when its norm drops
+   by more than 1e-9 relative; repeated until no demo changes or ``max_passes``. With 5 neighbours
+   2 of 150 Task1 demos stayed above the best of 128 extra random starts; with 10, none (measured;
+   adding mirror-image demos ``(mirror(x), -q)`` to the pool made it worse at equal k).
 4. Drake polish/verify of each demo's posture: a small ``MathematicalProgram``
    (``min |q|^2 s.t. r(q) = 0``, the analytic Jacobian in a custom constraint) solved by SNOPT from
    the Newton point (``polish="snopt"``, the result kept only when it is feasible to 1e-10 and not
@@ -185,7 +187,7 @@ def solve_min_norm(task, X, Q0, max_iter=100, tol=1e-11, stat_tol=1e-9, eig_floo
             break
         keep = ~done
         idx, qa, Xa, r, Y, Z, R, lam = (a[keep] for a in (idx, qa, Xa, r, Y, Z, R, lam))
-        H = np.eye(n) + task.lagrangian_hessian(qa, lam)  # (k, n, n)
+        H = np.eye(n) + task._lagrangian_hessian(qa, lam)  # (k, n, n)
         # range step: J dy = -r with dy in range(J^T) = span(Y): dy = -Y R^-T r
         dy = -np.einsum("knm,km->kn", Y, _solve(np.swapaxes(R, 1, 2), r))
         Zt = np.swapaxes(Z, 1, 2)
@@ -215,7 +217,7 @@ def solve_min_norm(task, X, Q0, max_iter=100, tol=1e-11, stat_tol=1e-9, eig_floo
             # with J from the current point (range basis Y, factor R)
             rt = np.zeros((todo.size, m))
             if correction:
-                rt[finite] = task.residual(trial[finite], Xa[todo[finite]])
+                rt[finite] = task._evaluate(trial[finite], Xa[todo[finite]], False)[0]
                 trial = trial - np.einsum(
                     "knm,km->kn", Y[todo], _solve(np.swapaxes(R[todo], 1, 2), rt)
                 )
@@ -253,7 +255,7 @@ def solve_min_norm(task, X, Q0, max_iter=100, tol=1e-11, stat_tol=1e-9, eig_floo
 
 def _merit_ok(task, trial, X, mu, merit0, slope, alpha):
     """Armijo test on the l1 merit for finite trial points (k, n)."""
-    merit = 0.5 * np.sum(trial**2, -1) + mu * np.abs(task.residual(trial, X)).sum(-1)
+    merit = 0.5 * np.sum(trial**2, -1) + mu * np.abs(task._evaluate(trial, X, False)[0]).sum(-1)
     return merit <= merit0 + 1e-4 * alpha * slope
 
 
@@ -270,7 +272,7 @@ def _kkt_pieces(task, q, X):
     singular posture gives a large but finite step (the line search and the convergence test
     handle it).
     """
-    r, J = task.residual_and_jacobian(q, X)
+    r, J = task._evaluate(q, X, jacobian=True)  # inputs checked by the caller
     m = J.shape[-2]
     Qf, R = np.linalg.qr(np.swapaxes(J, 1, 2), mode="complete")  # (k, n, n), (k, n, m)
     R = R[:, :m, :].copy()
@@ -385,20 +387,31 @@ def _newton_batch(task, X, Q0, opts, pool, progress, desc, chunk_rows):
 
 
 # ---------------------------------------------------------------------- Drake polish / verify
-def _polish(task, X, Q, mode):
+POLISH_GROUP = 8  # demos per MathematicalProgram in the Drake polish (measured fastest, 7-link)
+
+
+def _polish(task, X, Q, mode, group=POLISH_GROUP):
     """Drake ``MathematicalProgram`` polish (SNOPT) or check of every posture.
+
+    Demos are polished in fixed groups of ``group``: one program per group with the separable cost
+    ``sum_k |q_k|^2`` and one vectorised constraint ``[r(q_1, x_1); ...; r(q_k, x_k)] = 0`` whose
+    block-diagonal Jacobian comes from the analytic task Jacobians (one Python callback per
+    evaluation for the whole group: 0.27 ms per 7-link demo against 1.1 ms with one program per
+    demo, measured). Each demo's result is kept only when it is feasible to 1e-10 and its norm did
+    not grow.
 
     Parameters
     ----------
     X : ndarray, shape (k, dim)
     Q : ndarray, shape (k, n)
     mode : {"snopt", "verify"}
+    group : int
 
     Returns
     -------
     out : dict
-        ``q`` (k, n) polished postures (unchanged where SNOPT failed or got worse); ``feasible``
-        (k,) bool, the program's constraint satisfied to 1e-9 by ``q``; ``changed`` (k,) bool.
+        ``q`` (k, n) polished postures; ``feasible`` (k,) bool, the Drake program's constraint
+        (``EvalBinding``) within 1e-9 at ``q``; ``changed`` (k,) bool.
     """
     from pydrake.autodiffutils import ExtractGradient, ExtractValue, InitializeAutoDiff
     from pydrake.solvers import MathematicalProgram, SnoptSolver
@@ -410,30 +423,35 @@ def _polish(task, X, Q, mode):
     Q_out = Q.copy()
     feasible = np.zeros(len(X), dtype=bool)
     changed = np.zeros(len(X), dtype=bool)
-    for i, (x, q0) in enumerate(zip(X, Q)):
+    for start in range(0, len(X), group):
+        Xg, Qg = X[start : start + group], Q[start : start + group]
+        k = len(Xg)
 
-        def constraint(z, x=x):
-            if z.dtype == object:  # AutoDiffXd: chain our analytic Jacobian
-                value = ExtractValue(z).reshape(-1)
-                r, J = task.residual_and_jacobian(value, x)
-                return InitializeAutoDiff(r, J @ ExtractGradient(z))
-            return task.residual(z, x)
+        def constraint(z, Xg=Xg, k=k):
+            if z.dtype == object:  # AutoDiffXd: chain the analytic block-diagonal Jacobian
+                r, J = task.residual_and_jacobian(ExtractValue(z).reshape(k, n), Xg)
+                G = ExtractGradient(z).reshape(k, n, -1)
+                # (k, m, n) x (k, n, g) -> (k, m, g)
+                return InitializeAutoDiff(r.reshape(-1), np.einsum("kmn,kng->kmg", J, G).reshape(k * m, -1))
+            return task.residual(np.asarray(z, dtype=float).reshape(k, n), Xg).reshape(-1)
 
         prog = MathematicalProgram()
-        qv = prog.NewContinuousVariables(n, "q")
-        prog.AddQuadraticCost(2.0 * np.eye(n), np.zeros(n), qv, is_convex=True)
-        binding = prog.AddConstraint(constraint, np.zeros(m), np.zeros(m), qv)
+        qv = prog.NewContinuousVariables(k * n, "q")
+        prog.AddQuadraticCost(2.0 * np.eye(k * n), np.zeros(k * n), qv, is_convex=True)
+        binding = prog.AddConstraint(constraint, np.zeros(k * m), np.zeros(k * m), qv)
+        sl = slice(start, start + k)
         if solver is not None:
-            result = solver.Solve(prog, q0, None)
-            q1 = result.GetSolution(qv)
-            if (
-                result.is_success()
-                and np.abs(task.residual(q1, x)).max() <= 1e-10
-                and q1 @ q1 <= q0 @ q0 * (1 + 1e-12)
-            ):
-                changed[i] = not np.array_equal(q1, q0)
-                Q_out[i] = q1
-        feasible[i] = prog.CheckSatisfied(binding, Q_out[i], tol=1e-9)
+            result = solver.Solve(prog, Qg.reshape(-1), None)
+            Q1 = result.GetSolution(qv).reshape(k, n)
+            keep = (
+                np.all(np.isfinite(Q1), axis=1)
+                & (np.abs(task.residual(np.nan_to_num(Q1), Xg)).max(axis=1) <= 1e-10)
+                & (np.sum(Q1**2, 1) <= np.sum(Qg**2, 1) * (1 + 1e-12))
+            )
+            Q_out[sl][keep] = Q1[keep]
+            changed[sl] = keep & np.any(Q1 != Qg, axis=1)
+        viol = np.abs(prog.EvalBinding(binding, Q_out[sl].reshape(-1))).reshape(k, m)
+        feasible[sl] = viol.max(axis=1) <= 1e-9
     return {"q": Q_out, "feasible": feasible, "changed": changed}
 
 
@@ -461,7 +479,7 @@ def solve_postures(
     X,
     seed=0,
     n_starts=8,
-    n_neighbours=5,
+    n_neighbours=10,
     max_passes=3,
     polish="snopt",
     max_iter=100,
@@ -751,7 +769,7 @@ def _git_commit():
 
 
 def demo_config(task, n, seed, n_basis=10, n_times=100, n_starts=8, basis_kind="gaussian",
-                ridge=1e-10, n_neighbours=5, max_passes=3, polish="snopt", max_iter=100):
+                ridge=1e-10, n_neighbours=10, max_passes=3, polish="snopt", max_iter=100):
     """The full configuration of a dataset (a JSON-able dict); its SHA-256 is the cache key."""
     return {
         "format_version": FORMAT_VERSION,
@@ -790,7 +808,7 @@ def generate_demos(
     progress=True,
     basis_kind="gaussian",
     ridge=1e-10,
-    n_neighbours=5,
+    n_neighbours=10,
     max_passes=3,
     polish="snopt",
     max_iter=100,

@@ -335,6 +335,10 @@ class Task:
         lam = as_float_array("lam", lam)
         if lam.ndim < 1 or lam.shape[-1] != self.n_constraints:
             raise ValueError(f"lam must have shape (..., {self.n_constraints}), got {lam.shape}")
+        return self._lagrangian_hessian(q_v, lam)
+
+    def _lagrangian_hessian(self, q_v, lam):
+        """:meth:`lagrangian_hessian` without input checks (the solver's hot path)."""
         n = self.n_links
         points, _ = planar_fk(q_v, self.link_length)  # (..., n+1, 2)
         shape = np.broadcast_shapes(q_v.shape[:-1], lam.shape[:-1])
@@ -346,6 +350,22 @@ class Task:
             rel = points[..., tip + 1, None, coord] - points[..., :-1, coord]  # (..., n)
             S = S + lam[..., i, None] * np.where(joint <= tip, rel, 0.0)
         return -S[..., np.maximum.outer(joint, joint)]
+
+    def mirror(self, X):
+        """Task variables of the mirror-image targets (reflection about the x axis).
+
+        Posture q meets x exactly when -q meets ``mirror(x)`` (joint angles change sign under the
+        reflection), so a solved demo of x gives a start for its mirror image.
+
+        Parameters
+        ----------
+        X : array_like, shape (..., dim)
+
+        Returns
+        -------
+        X_mirror : ndarray, shape (..., dim)
+        """
+        return self._check_x(X) * self._mirror_signs
 
     def reachable(self, X):
         """Whether each task variable can be met by some posture, shape (...,) bool.
@@ -375,6 +395,7 @@ class Task2(Task):
         return ((self.n_links - 1, 0), (self.n_links - 1, 1), (-1, None))
     min_links = 3
     default_ranges = {"x": (2.0, 5.0), "y": (-2.0, 2.0), "phi": (-np.pi / 3, np.pi / 3)}
+    _mirror_signs = np.array([1.0, -1.0, -1.0])  # (x, y, phi) -> (x, -y, -phi)
 
     def _wrist(self, X):
         """Tip of link n-1 implied by the pose: (x, y) - L (cos phi, sin phi), shape (..., 2)."""
@@ -430,6 +451,7 @@ class _Task1Base(Task):
     default_n_links = 20
     min_links = LINK_11 + 3  # link 11 plus at least two more links, so the end-effector can move
     default_ranges = {"y_11": (-4.0, 4.0), "y_ee": (-4.0, 4.0)}
+    _mirror_signs = -1.0  # every height changes sign; x_c stays
 
     def __init__(self, arm=None, n_links=None, link_length=1.0, via_time=0.5, ranges=None, x_c=8.0):
         if isinstance(x_c, bool) or not isinstance(x_c, numbers.Real) or not np.isfinite(x_c):

@@ -203,6 +203,24 @@ def test_mirror_targets_equal_cost_at_xc8():
     out = solve_postures(task, X, seed=0, polish="verify")
     assert out["solved"].all()
     np.testing.assert_allclose(out["norms"][0::2], out["norms"][1::2], rtol=1e-9)
+    # and the postures are mirror images (q -> -q), not just equal norms
+    np.testing.assert_allclose(out["q_v"][0::2], -out["q_v"][1::2], atol=1e-7)
+
+
+def test_warm_start_passes_only_lower_norms_and_count_them():
+    task = Task1()
+    X = task.sample(30, random_state=8)
+    no_pass = solve_postures(task, X, seed=0, n_neighbours=0, polish="none")
+    full = solve_postures(task, X, seed=0, polish="none")
+    assert no_pass["passes"] == [] and not no_pass["improved"].any()
+    assert np.all(full["norms"] <= no_pass["norms"] * (1 + 1e-12))
+    lower = full["norms"] < no_pass["norms"] * (1 - 1e-9)
+    assert lower.any()  # on Task1 random starts alone leave some demos above the best minimum
+    np.testing.assert_array_equal(lower, full["improved"])
+    assert sum(full["passes"]) >= lower.sum()  # a demo may improve in several passes
+    assert full["passes"][-1] == 0 or len(full["passes"]) == 3  # stops when nothing changes
+    # unimproved demos are bit-identical to the random-start result
+    np.testing.assert_array_equal(full["q_v"][~lower], no_pass["q_v"][~lower])
 
 
 def test_deterministic_and_independent_of_order():

@@ -260,3 +260,14 @@ def test_lagrangian_hessian_matches_finite_differences(tasks, name):
     np.testing.assert_allclose(H, fd, atol=1e-7)
     with pytest.raises(ValueError, match="lam must have shape"):
         task.lagrangian_hessian(q, lam[:, :1])
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_mirror_maps_postures_to_negated_postures(tasks, name):
+    task = tasks[name]
+    q = np.random.default_rng(9).normal(size=(5, task.n_links))
+    X = task.sample(5, 3)
+    np.testing.assert_allclose(task.achieved(-q), task.mirror(task.achieved(q)), atol=1e-12)
+    np.testing.assert_allclose(np.abs(task.residual(-q, task.mirror(X))), np.abs(task.residual(q, X)),
+                               atol=1e-12)
+    np.testing.assert_array_equal(task.mirror(task.mirror(X)), X)
