@@ -122,8 +122,10 @@ def factorize(name, covs):
     chol = cholesky(name, covs)
     prec = np.empty_like(chol)
     for k in range(chol.shape[0]):
-        # dtrtri overwrites the lower triangle of a copy; the upper one stays zero as in chol[k]
-        prec[k], info = lapack.dtrtri(chol[k], lower=1)
+        # chol[k].T is the upper factor L^T as a Fortran-ordered view (no copy for LAPACK);
+        # (L^T)^-1 transposed is L^-1, lower with a zero upper triangle
+        inv_upper, info = lapack.dtrtri(chol[k].T, lower=0)
+        prec[k] = inv_upper.T
         if info != 0:
             raise ValueError(f"{name} {k} is singular (LAPACK dtrtri info={info})")
     return chol, prec

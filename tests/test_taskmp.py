@@ -36,26 +36,26 @@ def sample_true(n, seed):
     weights, means, gate_covs, betas, covs = true_model()
     rng = np.random.RandomState(seed)
     k = rng.choice(TRUE_K, size=n, p=weights)
-    X = np.array([rng.multivariate_normal(means[j], gate_covs[j]) for j in k])
+    X = np.empty((n, 2))
+    noise = np.empty((n, 3))
+    for j in range(TRUE_K):
+        idx = np.flatnonzero(k == j)
+        X[idx] = rng.multivariate_normal(means[j], gate_covs[j], size=idx.size)
+        noise[idx] = rng.multivariate_normal(np.zeros(3), covs[j], size=idx.size)
     Xb = np.hstack([X, np.ones((n, 1))])
-    W = np.array([rng.multivariate_normal(betas[j] @ xb, covs[j]) for j, xb in zip(k, Xb)])
+    W = np.einsum("ndi,ni->nd", betas[k], Xb) + noise
     return X, W, k
 
 
 def true_log_p(X, W):
-    """log p(w|x) of the true model, brute force with scipy.stats."""
+    """log p(w|x) of the true model, with scipy.stats."""
     weights, means, gate_covs, betas, covs = true_model()
     Xb = np.hstack([X, np.ones((len(X), 1))])
     lg = np.column_stack(
         [np.log(weights[j]) + mvn(means[j], gate_covs[j]).logpdf(X) for j in range(TRUE_K)]
     )
     lg -= logsumexp(lg, axis=1, keepdims=True)
-    le = np.column_stack(
-        [
-            [mvn(betas[j] @ xb, covs[j]).logpdf(w) for xb, w in zip(Xb, W)]
-            for j in range(TRUE_K)
-        ]
-    )
+    le = np.column_stack([mvn(np.zeros(3), covs[j]).logpdf(W - Xb @ betas[j].T) for j in range(TRUE_K)])
     return logsumexp(lg + le, axis=1), np.argmax(lg, axis=1)
 
 
