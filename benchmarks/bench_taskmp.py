@@ -96,7 +96,9 @@ def gmr_mse(priors, means, covs, X_test, W_test):
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--quick", action="store_true", help="K in 5 20 only and fewer iterations")
     parser.add_argument("--ks", type=int, nargs="*", default=None, help="override the K list")
     parser.add_argument("--repeats", type=int, default=3)
@@ -113,7 +115,8 @@ def main():
     print(f"N = 500 train / 100 test, synthetic min-norm-like data; iterations m1={m1}, m2={m2}")
     header = (
         f"{'shape':>12} {'K':>4} {'TaskMP cpu-ms/it':>16} {'sklearn cpu-ms/it':>17} {'ratio':>6} | "
-        f"{'MSE best-exp':>12} {'MSE mix-mean':>12} {'MSE GMR(skl)':>12} {'MSE gmr-EM':>12} {'gmr ms/it':>9}"
+        f"{'MSE best-exp':>12} {'MSE mix-mean':>12} {'MSE GMR(skl)':>12} {'MSE gmr-EM':>12} "
+        f"{'gmr ms/it':>9}"
     )
     print(header)
     print("-" * len(header))
@@ -152,8 +155,10 @@ def main():
                 except (np.linalg.LinAlgError, ValueError) as exc:  # singular joint covariances
                     print(f"  gmr EM failed at K={K}: {type(exc).__name__}: {exc}")
             print(
-                f"{name:>12} {K:>4} {ours_t * 1e3:16.1f} {skl_t * 1e3:17.1f} {ours_t / skl_t:6.2f} | "
-                f"{mse_best:12.3e} {mse_mix:12.3e} {mse_gmr_skl:12.3e} {mse_gmr_own:12.3e} {gmr_t * 1e3:9.1f}",
+                f"{name:>12} {K:>4} {ours_t * 1e3:16.1f} {skl_t * 1e3:17.1f} "
+                f"{ours_t / skl_t:6.2f} | "
+                f"{mse_best:12.3e} {mse_mix:12.3e} {mse_gmr_skl:12.3e} {mse_gmr_own:12.3e} "
+                f"{gmr_t * 1e3:9.1f}",
                 flush=True,
             )
 

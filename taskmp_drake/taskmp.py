@@ -11,14 +11,18 @@ The model behind the EM of Eq. 25-29 is the *joint* generative model
 ``p(x, w) = sum_k pi_k N(x | mu_k, G_k) N(w | beta_k x_b, Sigma_k)``; p(w|x) of Eq. 23 is its
 conditional. Eq. 25's responsibilities are exactly this joint model's posteriors, and the M-step of
 Eq. 27-29 maximises its expected complete-data log-likelihood, so EM never decreases the joint
-log-likelihood -- see :class:`TaskMP` for the precise (MAP) objective that is tracked.
+log-likelihood -- see the Notes of :class:`TaskMP` for the precise regularised objective that is
+tracked, and why the thesis's Eq. 26 is not it.
+
+Module-level helpers (``add_bias``, ``factorize``, ``gaussian_log_density``, ``logsumexp``) are
+public so that the product-of-TaskMPs code can reuse them.
 """
 
 import json
 import warnings
 
 import numpy as np
-from scipy.linalg import lapack, solve_triangular
+from scipy.linalg import lapack
 from sklearn.base import BaseEstimator
 from sklearn.cluster import KMeans
 from sklearn.exceptions import ConvergenceWarning
@@ -33,7 +37,15 @@ from taskmp_drake._checks import (
     cholesky,
 )
 
-__all__ = ["TaskMP", "FORMAT_NAME", "FORMAT_VERSION"]
+__all__ = [
+    "TaskMP",
+    "FORMAT_NAME",
+    "FORMAT_VERSION",
+    "add_bias",
+    "factorize",
+    "gaussian_log_density",
+    "logsumexp",
+]
 
 FORMAT_NAME = "taskmp_drake.TaskMP"
 FORMAT_VERSION = 1
@@ -440,7 +452,6 @@ class TaskMP(BaseEstimator):
 
     def _run_em(self, Xb, W, resp, reg, init):
         """One EM run from hard responsibilities; returns a dict with params and histories."""
-        n = W.shape[0]
         n_dropped = 0
         resp, dropped = _drop_dead(resp)
         n_dropped += dropped
@@ -1003,7 +1014,8 @@ def _e_step(Xb, W, params, reg, ridge):
     )
     log_exp = _expert_log_density(Xb, W, params["betas"], params["expert_prec"])  # (n, K)
     # (K,): tr(G_k^-1) + tr(Sigma_k^-1) = ||L^-1||_F^2 of both factors
-    tr = np.sum(params["gate_prec"] ** 2, axis=(1, 2)) + np.sum(params["expert_prec"] ** 2, axis=(1, 2))
+    tr = np.sum(params["gate_prec"] ** 2, axis=(1, 2))
+    tr += np.sum(params["expert_prec"] ** 2, axis=(1, 2))
     # regularised factors pi_k Ñ(x|k) Ñ(w|k): the jitter term -(r/2) tr(S^-1) per component
     log_joint = log_gate_joint + log_exp - 0.5 * reg * tr[None, :]
     log_norm = logsumexp(log_joint, axis=1)  # (n,)

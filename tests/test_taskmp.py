@@ -1,4 +1,6 @@
-"""Tests of taskmp_drake.taskmp.TaskMP against independent computations (scipy.stats, closed forms)."""
+"""Tests of taskmp_drake.taskmp.TaskMP against independent computations."""
+
+# Independent references: scipy.stats densities, np.linalg closed forms, brute-force loops.
 
 import json
 import warnings
@@ -55,7 +57,9 @@ def true_log_p(X, W):
         [np.log(weights[j]) + mvn(means[j], gate_covs[j]).logpdf(X) for j in range(TRUE_K)]
     )
     lg -= logsumexp(lg, axis=1, keepdims=True)
-    le = np.column_stack([mvn(np.zeros(3), covs[j]).logpdf(W - Xb @ betas[j].T) for j in range(TRUE_K)])
+    le = np.column_stack(
+        [mvn(np.zeros(3), covs[j]).logpdf(W - Xb @ betas[j].T) for j in range(TRUE_K)]
+    )
     return logsumexp(lg + le, axis=1), np.argmax(lg, axis=1)
 
 
@@ -64,7 +68,13 @@ def deterministic_data(n=300, dw=30, seed=0):
     rng = np.random.RandomState(seed)
     X = rng.uniform(-1.0, 1.0, size=(n, 3))
     F = np.column_stack(
-        [np.sin(2 * X[:, 0]), np.cos(3 * X[:, 1]) * X[:, 2], X[:, 0] * X[:, 1], np.tanh(4 * X[:, 2]), X[:, 0] ** 2]
+        [
+            np.sin(2 * X[:, 0]),
+            np.cos(3 * X[:, 1]) * X[:, 2],
+            X[:, 0] * X[:, 1],
+            np.tanh(4 * X[:, 2]),
+            X[:, 0] ** 2,
+        ]
     )
     return X, F @ rng.normal(size=(5, dw))
 
@@ -158,11 +168,18 @@ def test_complete_data_q_matches_eq26_brute_force(fitted, synthetic):
     Xb = np.hstack([X, np.ones((len(X), 1))])
     K = fitted.n_components_
     lg = np.column_stack(
-        [np.log(fitted.weights_[k]) + mvn(fitted.gate_means_[k], fitted.gate_covariances_[k]).logpdf(X) for k in range(K)]
+        [
+            np.log(fitted.weights_[k])
+            + mvn(fitted.gate_means_[k], fitted.gate_covariances_[k]).logpdf(X)
+            for k in range(K)
+        ]
     )
     log_cond_gate = lg - logsumexp(lg, axis=1, keepdims=True)
     le = np.column_stack(
-        [[mvn(fitted.betas_[k] @ xb, fitted.expert_covariances_[k]).logpdf(w) for xb, w in zip(Xb, W)] for k in range(K)]
+        [
+            mvn(np.zeros(3), fitted.expert_covariances_[k]).logpdf(W - Xb @ fitted.betas_[k].T)
+            for k in range(K)
+        ]
     )
     gamma = np.exp(log_cond_gate + le - logsumexp(log_cond_gate + le, axis=1, keepdims=True))
     q = np.sum(gamma * (log_cond_gate + le)) / len(X)
@@ -195,7 +212,9 @@ def test_sample_matches_model_moments(fitted):
     np.testing.assert_allclose(S.mean(0), fitted.predict(x)[0], atol=0.02)
     np.testing.assert_allclose(np.cov(S.T), fitted.expert_covariances_[k], atol=0.01)
     # deterministic under random_state
-    np.testing.assert_array_equal(fitted.sample(x, random_state=5), fitted.sample(x, random_state=5))
+    np.testing.assert_array_equal(
+        fitted.sample(x, random_state=5), fitted.sample(x, random_state=5)
+    )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -217,7 +236,9 @@ def test_single_component_is_ridge_regression_and_one_gaussian():
     beta_ls = np.linalg.lstsq(aug, np.vstack([W, np.zeros((dx, dw))]), rcond=None)[0].T
     np.testing.assert_allclose(m.betas_[0], beta_ls, rtol=1e-9, atol=1e-11)
     np.testing.assert_allclose(m.gate_means_[0], X.mean(0), rtol=1e-12)
-    np.testing.assert_allclose(m.gate_covariances_[0], np.cov(X.T, bias=True) + reg * np.eye(dx), rtol=1e-10)
+    np.testing.assert_allclose(
+        m.gate_covariances_[0], np.cov(X.T, bias=True) + reg * np.eye(dx), rtol=1e-10
+    )
     R = W - Xb @ beta.T
     bd = beta[:, :dx]
     expected = (R.T @ R + ridge * bd @ bd.T) / n + reg * np.eye(dw)
@@ -253,7 +274,10 @@ def test_log_likelihood_and_gating_brute_force(fitted, synthetic):
     gates = np.empty((len(Xt), K))
     for i, (x, xb, w) in enumerate(zip(Xt, Xb, Wt)):
         g = np.array(
-            [fitted.weights_[k] * mvn(fitted.gate_means_[k], fitted.gate_covariances_[k]).pdf(x) for k in range(K)]
+            [
+                fitted.weights_[k] * mvn(fitted.gate_means_[k], fitted.gate_covariances_[k]).pdf(x)
+                for k in range(K)
+            ]
         )
         gates[i] = g / g.sum()
         dens = [mvn(fitted.betas_[k] @ xb, fitted.expert_covariances_[k]).pdf(w) for k in range(K)]
@@ -267,7 +291,10 @@ def test_log_likelihood_and_gating_brute_force(fitted, synthetic):
     assert means.shape == (len(Xt), K, 3)
     np.testing.assert_allclose(means[5, 2], fitted.betas_[2] @ Xb[5], rtol=1e-12)
     np.testing.assert_allclose(
-        fitted.predict_mixture_mean(Xt), np.einsum("nk,nkd->nd", gates, means), rtol=1e-7, atol=1e-10
+        fitted.predict_mixture_mean(Xt),
+        np.einsum("nk,nkd->nd", gates, means),
+        rtol=1e-7,
+        atol=1e-10,
     )
 
 
@@ -325,7 +352,8 @@ def test_determinism_and_restarts(synthetic):
         a = TaskMP(**kw).fit(X, W)
         b = TaskMP(**kw).fit(X, W)
         c = TaskMP(n_init=4, **kw).fit(X, W)
-    for key in ("weights_", "gate_means_", "betas_", "expert_covariances_", "log_likelihood_history_"):
+    keys = ("weights_", "gate_means_", "betas_", "expert_covariances_", "log_likelihood_history_")
+    for key in keys:
         np.testing.assert_array_equal(getattr(a, key), getattr(b, key))
     # n_init=4 draws the same first seed, so its best run is at least as good
     assert c.lower_bound_ >= a.lower_bound_ - 1e-12
