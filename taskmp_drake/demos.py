@@ -23,7 +23,9 @@ Fast solver (all demos x starts at once in numpy, then Drake)
    every (demo, start) pair: a range-space step ``-J^+ r`` plus a null-space Newton step on the
    exact Lagrangian Hessian ``I + sum_i lam_i d^2 r_i`` (analytic, :meth:`Task.lagrangian_hessian`)
    with its reduced eigenvalues floored (modified Newton), and a backtracking line search on the
-   l1 merit ``|q|^2/2 + mu |r|_1``. Converged points are KKT points (``r = 0``, q in the row space
+   l1 merit ``|q|^2/2 + mu |r|_1`` whose trial points get a second-order correction
+   ``-J^+ r(trial)`` back towards the constraint manifold (measured on 7-link Task2: median 7
+   iterations, the slowest 37, against a tail beyond 100 without it). Converged points are KKT points (``r = 0``, q in the row space
    of J); second-order sufficiency (reduced Hessian positive) is checked.
 2. Starts: ``n_starts`` random postures shared by all demos (drawn from the seed, in mirrored pairs
    ``(s, -s)`` so mirror-image targets see mirror-image starts), so a demo depends on its x and the
@@ -205,8 +207,8 @@ def solve_min_norm(task, X, Q0, max_iter=100, tol=1e-11, stat_tol=1e-9, eig_floo
         merit0 = 0.5 * np.sum(qa**2, -1) + mk * r1
         slope = np.minimum(np.sum(qa * d, -1) - mk * r1, 0.0)
         # backtracking: try alpha = 1, 1/2, ... on the rows not yet accepted; near a solution
-        # (|r| and |d| small) the full Newton step is taken, which avoids the Maratos effect of the
-        # l1 merit (full steps rejected, linear convergence); the final test still checks KKT.
+        # (|r| and |d| small) the full Newton step is taken without a line search (local
+        # quadratic convergence); the final test still checks the KKT conditions.
         new_q = qa + d
         near = (np.abs(r).max(-1) < 1e-6) & (np.abs(d).max(-1) < 1e-3)
         todo = np.flatnonzero(~near)
