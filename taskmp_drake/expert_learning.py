@@ -816,7 +816,7 @@ def _fit_gaussian_gate(product, X, Z, seed, reg_covar, gate_kwargs):
     """Re-learned Gaussian gating over the product's pairs (Sec. 4.3) from ``taskmp_drake.gates``."""
     from taskmp_drake import gates
 
-    kwargs = dict(gate_kwargs)
+    kwargs = {"reg_covar": reg_covar, "random_state": seed} | dict(gate_kwargs)
     return gates.GaussianGate(**kwargs).fit(product, X, Z)
 
 

@@ -347,3 +347,23 @@ def test_methods_check_their_inputs(convex_model, problem):
 
     with pytest.raises(NotFittedError):
         ProductOfMixtures().predict(X)
+
+
+# ------------------------------------------------------------------------------ Task1 (slow)
+@pytest.mark.slow
+def test_task1_learned_best_pair_not_worse_than_initialisation():
+    from taskmp_drake.demos import generate_demos
+    from taskmp_drake.gates import pair_errors
+
+    ds = generate_demos("task1", 600, seed=0, progress=False)
+    Xtr, Wtr, Xte = ds.X[:500], ds.W[:500], ds.X[500:]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        model = ProductOfMixtures((3, 3), solver="convex", max_iter=3, pca=10, random_state=0).fit(Xtr, Wtr)
+    h = model.log_likelihood_history_
+    assert np.all(np.diff(h) >= -1e-9 * np.abs(h[1:]))
+    oracle = {}
+    for name, m in (("init", model.initialization()), ("learned", model)):
+        E = pair_errors(m, Xte, ds.task, ds.basis, criterion="task")
+        oracle[name] = E.min(axis=1).mean()
+    assert oracle["learned"] <= oracle["init"] + 0.02, oracle
