@@ -25,21 +25,25 @@ Fast solver (all demos x starts at once in numpy, then Drake)
    with its reduced eigenvalues floored (modified Newton), and a backtracking line search on the
    l1 merit ``|q|^2/2 + mu |r|_1`` whose trial points get a second-order correction
    ``-J^+ r(trial)`` back towards the constraint manifold (measured on 7-link Task2: median 7
-   iterations, the slowest 37, against a tail beyond 100 without it). Converged points are KKT points (``r = 0``, q in the row space
-   of J); second-order sufficiency (reduced Hessian positive) is checked.
+   iterations, the slowest 37, against a tail beyond 100 without it). Converged points are KKT
+   points (``r = 0``, q in the row space of J); second-order sufficiency (reduced Hessian
+   positive) is checked.
 2. Starts: ``n_starts`` random postures shared by all demos (drawn from the seed, in mirrored pairs
-   ``(s, -s)`` so mirror-image targets see mirror-image starts), so a demo depends on its x and the
-   seed only. The best candidate is the smallest norm; ties within 1e-9 relative go to the lowest
-   start index.
+   ``(s, -s)`` so mirror-image targets see mirror-image starts), so this stage's result depends on
+   x and the seed only. The best candidate is the smallest norm; ties within 1e-9 relative go to
+   the lowest start index.
 3. Warm-start passes: every demo is re-solved from the postures of its ``n_neighbours`` nearest
    solved demos (task space scaled by the range widths) and keeps the result when its norm drops
    by more than 1e-9 relative; repeated until no demo changes or ``max_passes``. With 5 neighbours
    2 of 150 Task1 demos stayed above the best of 128 extra random starts; with 10, none (measured;
-   adding mirror-image demos ``(mirror(x), -q)`` to the pool made it worse at equal k).
-4. Drake polish/verify of each demo's posture: a small ``MathematicalProgram``
-   (``min |q|^2 s.t. r(q) = 0``, the analytic Jacobian in a custom constraint) solved by SNOPT from
-   the Newton point (``polish="snopt"``, the result kept only when it is feasible to 1e-10 and not
-   worse), or only checked with ``CheckSatisfied`` (``polish="verify"``).
+   adding mirror-image demos ``(mirror(x), -q)`` to the pool made it worse at equal k). The
+   passes only lower norms towards the best minimum found, so the same x gives the same demo in
+   another set or order once they reach it (tested); the run itself is deterministic.
+4. Drake polish/verify of each demo's posture: small ``MathematicalProgram`` s
+   (``min |q|^2 s.t. r(q) = 0``, the analytic Jacobian in a custom constraint; 8 independent demos
+   per program, see :func:`_polish`) solved by SNOPT from the Newton point (``polish="snopt"``,
+   each result kept only when it is feasible to 1e-10 and not worse), or only evaluated by Drake
+   (``polish="verify"``); a demo the Drake program finds infeasible (1e-9) counts as unsolved.
 
 Failures are never dropped silently: an unreachable target raises ``ValueError`` naming it; an
 unsolved one is reported by :func:`solve_postures` (``solved`` mask); :func:`generate_demos`
