@@ -184,9 +184,15 @@ def test_objective_never_decreases_and_matches_brute_force(convex_model, problem
     assert m.conditional_log_likelihood_history_[-1] == pytest.approx(m.score(X, W), rel=1e-10)
 
 
-def test_cholesky_solver_runs_em_and_convex_is_at_least_as_good(problem):
+@pytest.fixture(scope="module")
+def convex_one(problem):
     X, W, _ = problem
-    mc = fit(X, W, solver="convex", max_iter=1)
+    return fit(X, W, solver="convex", max_iter=1)
+
+
+def test_cholesky_solver_runs_em_and_convex_is_at_least_as_good(problem, convex_one):
+    X, W, _ = problem
+    mc = convex_one
     mh = fit(X, W, solver="cholesky", max_iter=1)
     rc, rh = mc.mstep_history_[0], mh.mstep_history_[0]
     # same start, same gamma: same l2 before the step
@@ -199,12 +205,10 @@ def test_cholesky_solver_runs_em_and_convex_is_at_least_as_good(problem):
     assert mh.log_likelihood_history_[1] >= mh.log_likelihood_history_[0]
 
 
-def test_deterministic_under_seed(problem):
-    X, W, _ = problem
-    a = fit(X, W, max_iter=1)
-    b = fit(X, W, max_iter=1)
-    np.testing.assert_array_equal(a.pair_betas_, b.pair_betas_)
-    np.testing.assert_array_equal(a.log_likelihood_history_, b.log_likelihood_history_)
+def test_deterministic_under_seed(convex_one, convex_model):
+    # a separate 1-iteration fit reproduces the first iteration of the 4-iteration fit exactly
+    np.testing.assert_array_equal(convex_one.log_likelihood_history_, convex_model.log_likelihood_history_[:2])
+    assert convex_one.mstep_history_[0]["l2_after"] == convex_model.mstep_history_[0]["l2_after"]
 
 
 # ------------------------------------------------------------------------------ PCA
