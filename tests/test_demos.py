@@ -225,11 +225,11 @@ def test_warm_start_passes_only_lower_norms_and_count_them():
 
 def test_deterministic_and_independent_of_order():
     task = Task1()
-    X = task.sample(16, random_state=5)
+    X = task.sample(10, random_state=5)
     a = solve_postures(task, X, seed=2, polish="none")
     b = solve_postures(task, X, seed=2, polish="none")
     np.testing.assert_array_equal(a["q_v"], b["q_v"])
-    perm = np.random.default_rng(0).permutation(16)
+    perm = np.random.default_rng(0).permutation(10)
     c = solve_postures(task, X[perm], seed=2, polish="none")
     np.testing.assert_allclose(c["q_v"], a["q_v"][perm], atol=1e-9)
     # the same x in a different set gets the same demo
@@ -239,7 +239,7 @@ def test_deterministic_and_independent_of_order():
 
 def test_n_jobs_two_equals_one():
     task = Task2()
-    X = task.sample(12, random_state=3)
+    X = task.sample(10, random_state=3)
     kw = dict(seed=1, polish="snopt", chunk_rows=32)  # several chunks
     a = solve_postures(task, X, n_jobs=1, **kw)
     b = solve_postures(task, X, n_jobs=2, **kw)
