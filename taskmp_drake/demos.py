@@ -837,7 +837,9 @@ def generate_demos(
     n_starts : int
         Random starts per demo.
     n_jobs : int
-        Worker processes (results identical for every value).
+        Worker processes (results identical for every value). Workers are started with the
+        ``spawn`` method, so a script that calls this with n_jobs > 1 needs the usual
+        ``if __name__ == "__main__":`` guard.
     cache_dir : str or Path, optional
         Default :func:`default_cache_dir`. The file is ``demos_<task>_<sha256[:20]>.npz``.
     progress : bool
