@@ -184,6 +184,16 @@ def test_objective_never_decreases_and_matches_brute_force(convex_model, problem
     assert m.conditional_log_likelihood_history_[-1] == pytest.approx(m.score(X, W), rel=1e-10)
 
 
+def test_objective_never_decreases_with_a_truncated_local_solver(problem):
+    # generalised EM: a few L-BFGS-B iterations per M-step (accepted only if l2 rises) is still monotone
+    X, W, _ = problem
+    m = fit(X, W, solver="lbfgs", max_iter=3, mstep_options={"max_iter": 20})
+    h = m.log_likelihood_history_
+    assert np.all(np.diff(h) >= -1e-9 * np.abs(h[1:])) and h[-1] > h[0]
+    assert all(r["l2_after"] >= r["l2_before"] for r in m.mstep_history_)
+    assert m.lower_bound_ == pytest.approx(brute_objective(m, X, W), rel=1e-9)
+
+
 @pytest.fixture(scope="module")
 def convex_one(problem):
     X, W, _ = problem
