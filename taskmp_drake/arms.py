@@ -121,6 +121,44 @@ def planar_fk(Q, link_length=1.0):
     return np.concatenate([base, np.cumsum(steps, axis=-2)], axis=-2), angles
 
 
+def planar_tip_kinematics(Q, link_length=1.0, tips=None):
+    """Positions and position Jacobians of selected link tips (pure numpy, batched).
+
+    The one place the planar tip Jacobian is written: ``d tip_a / d q_j = z x (tip_a - base_j)``
+    for every joint j at or before tip a, zero after it.
+
+    Parameters
+    ----------
+    Q : ndarray, shape (..., n_links)
+        Joint angles in radians.
+    link_length : float
+    tips : sequence of int, optional
+        0-based tip indices (tip i is the end of link i + 1); default all n_links tips.
+
+    Returns
+    -------
+    P : ndarray, shape (..., k, 2)
+        Tip positions (k = len(tips)).
+    J : ndarray, shape (..., k, 2, n_links)
+        ``J[..., a, :, j] = d P[..., a, :] / d q_j``.
+    angles : ndarray, shape (..., n_links)
+        Cumulative joint angles (``angles[..., -1]`` is the end-effector orientation).
+    """
+    points, angles = planar_fk(Q, link_length)  # (..., n+1, 2)
+    n = Q.shape[-1]
+    tips = np.arange(n) if tips is None else np.asarray(tips, dtype=np.intp).reshape(-1)
+    if tips.size and (tips.min() < 0 or tips.max() >= n):
+        raise ValueError(f"tips must be 0-based tip indices in [0, {n}), got {tips.tolist()}")
+    P = points[..., tips + 1, :]  # (..., k, 2)
+    bases = points[..., :-1, :]  # (..., n, 2): position of joint j
+    # rel[..., a, j, :] = P_a - base_j    (..., k, n, 2)
+    rel = P[..., :, None, :] - bases[..., None, :, :]
+    mask = (np.arange(n)[None, :] <= tips[:, None]).astype(float)  # (k, n): joint j moves tip a
+    # d P_a / d q_j = z x (P_a - base_j) = (-rel_y, rel_x)    (..., k, 2, n)
+    J = np.stack([-rel[..., 1], rel[..., 0]], axis=-2) * mask[:, None, :]
+    return P, J, angles
+
+
 class PlanarArm:
     """A planar N-link arm: a Drake ``MultibodyPlant`` plus a vectorised FK path.
 
@@ -207,28 +245,22 @@ class PlanarArm:
         points, angles = planar_fk(self._check_q(Q), self.link_length)
         return np.concatenate([points[..., -1, :], angles[..., -1:]], axis=-1)
 
-    def tip_jacobians(self, Q):
-        """Jacobians of every link tip's position with respect to q.
+    def tip_jacobians(self, Q, tips=None):
+        """Jacobians of link tip positions with respect to q (:func:`planar_tip_kinematics`).
 
         Parameters
         ----------
         Q : array_like, shape (..., n_links)
+        tips : sequence of int, optional
+            0-based tips to return (default all); ``[n_links - 1]`` is the end-effector alone.
 
         Returns
         -------
-        J : ndarray, shape (..., n_links, 2, n_links)
-            ``J[..., i, :, j]`` = d tip_i / d q_j; zero for j > i. The end-effector orientation's
-            Jacobian is a row of ones and is not included.
+        J : ndarray, shape (..., k, 2, n_links)
+            ``J[..., i, :, j]`` = d tip_i / d q_j; zero for j > i (k = n_links by default). The
+            end-effector orientation's Jacobian is a row of ones and is not included.
         """
-        points = self.joint_positions(Q)
-        tips = points[..., 1:, :]  # (..., n, 2): tip i
-        bases = points[..., :-1, :]  # (..., n, 2): joint j's position
-        # rel[..., i, j, :] = tip_i - base_j   (..., n, n, 2)
-        rel = tips[..., :, None, :] - bases[..., None, :, :]
-        lower = np.tril(np.ones((self.n_links, self.n_links)))  # j <= i
-        # d tip_i / d q_j = z x (tip_i - base_j) = (-rel_y, rel_x)
-        J = np.stack([-rel[..., 1], rel[..., 0]], axis=-2) * lower[:, None, :]
-        return J
+        return planar_tip_kinematics(self._check_q(Q), self.link_length, tips)[1]
 
     # ------------------------------------------------------------------ Drake reference path
     def _set_q(self, q):

@@ -75,3 +75,25 @@ def test_bad_construction():
         PlanarArm(3, link_length=-1.0)
     with pytest.raises(ValueError):
         PlanarArm(3).plant_tip_jacobian(np.zeros(3), 3)
+
+
+def test_selected_tip_kinematics_are_rows_of_the_full_ones(arm):
+    from taskmp_drake.arms import planar_tip_kinematics
+
+    rng = np.random.default_rng(3)
+    Q = rng.uniform(-np.pi, np.pi, size=(4, 3, arm.n_links))
+    full = arm.tip_jacobians(Q)
+    tips = sorted({arm.n_links - 1, arm.n_links // 2, 0})
+    P, J, angles = planar_tip_kinematics(Q, arm.link_length, tips)
+    np.testing.assert_array_equal(J, full[..., tips, :, :])
+    np.testing.assert_array_equal(arm.tip_jacobians(Q, tips=tips), J)
+    np.testing.assert_allclose(P, arm.link_tips(Q)[..., tips, :], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(angles[..., -1], arm.end_effector_pose(Q)[..., 2], rtol=0, atol=1e-12)
+    # against the plant, for the end-effector alone
+    q = Q[0, 0]
+    np.testing.assert_allclose(arm.tip_jacobians(q, tips=[arm.n_links - 1])[0],
+                               arm.plant_tip_jacobian(q, arm.n_links - 1), atol=1e-9, rtol=0)
+    with pytest.raises(ValueError, match="tips"):
+        planar_tip_kinematics(Q, arm.link_length, [arm.n_links])
+    with pytest.raises(ValueError, match="tips"):
+        arm.tip_jacobians(q, tips=[-1])
