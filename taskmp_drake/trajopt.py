@@ -154,11 +154,16 @@ def basis_matrix(knots, t, derivative=0):
     knots = as_float_array("knots", knots, ndim=1)
     t = as_float_array("t", t, ndim=1)
     derivative = check_int("derivative", derivative, minimum=0, maximum=DEGREE)
+    if t.size and (t.min() < -1e-12 or t.max() > 1.0 + 1e-12):
+        raise ValueError(f"t must lie in [0, 1], got values in [{t.min():g}, {t.max():g}]")
     K = knots.size - ORDER
     spline = BSpline(knots, np.eye(K), DEGREE, extrapolate=False)
     if derivative:
         spline = spline.derivative(derivative)
-    return np.nan_to_num(spline(np.clip(t, 0.0, 1.0)))
+    B = spline(np.clip(t, 0.0, 1.0))  # clip only removes the 1e-12 round-off slack
+    if not np.all(np.isfinite(B)):
+        raise ValueError("B-spline basis is undefined at some times (knots not clamped on [0, 1]?)")
+    return B
 
 
 def acceleration_gram(knots):
@@ -236,7 +241,7 @@ class EndEffectorPoseTask:
     def residual_jacobian(self, q_v, X):
         """d residual / d q_v, shape (..., 3, n_links)."""
         q_v = np.asarray(q_v, dtype=float)
-        J_pos = self.arm.tip_jacobians(q_v)[..., -1, :, :]  # (..., 2, n)
+        J_pos = self.arm.tip_jacobians(q_v, tips=[self.arm.n_links - 1])[..., 0, :, :]  # (..., 2, n)
         ones = np.ones(q_v.shape[:-1] + (1, self.arm.n_links))
         return np.concatenate([J_pos, ones], axis=-2)
 

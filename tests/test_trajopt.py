@@ -367,3 +367,10 @@ def test_bad_inputs(task2):
         trajopt.solve_full_trajectories(task2, np.zeros((0, 3)))
     with pytest.raises(ValueError, match="derivative"):
         trajopt.basis_matrix(trajopt.make_knots(8), [0.5], derivative=4)
+    # times outside the spline's [0, 1] are an error, not silently clamped to the end values
+    knots = trajopt.make_knots(8)
+    with pytest.raises(ValueError, match=r"\[0, 1\]"):
+        trajopt.basis_matrix(knots, [0.5, 1.2])
+    with pytest.raises(ValueError, match=r"\[0, 1\]"):
+        trajopt.basis_matrix(knots, [-0.1], derivative=2)
+    np.testing.assert_allclose(trajopt.basis_matrix(knots, [1.0 + 1e-13]), trajopt.basis_matrix(knots, [1.0]))
