@@ -47,6 +47,7 @@ from scipy.special import logsumexp
 
 from taskmp_drake._checks import as_float_array, check_int, check_positive, check_random_state
 from taskmp_drake._checks import cholesky as _cholesky
+from taskmp_drake.taskmp import factorize, gaussian_log_density
 
 __all__ = [
     "TaskMPExperts",
@@ -348,15 +349,6 @@ class ProductOfGatingsGate(_Gate):
         return lg - logsumexp(lg, axis=1, keepdims=True)
 
 
-def _gauss_logpdf(X, means, chol):
-    """log N(x_n | mu_t, G_t), (n, P) for X (n, d), means (P, d), chol (P, d, d) lower."""
-    diff = np.transpose(X[None, :, :] - means[:, None, :], (0, 2, 1))  # (P, d, n)
-    z = solve_triangular(chol, diff, lower=True)  # (P, d, n)
-    maha = np.einsum("pdn,pdn->np", z, z)
-    half_logdet = np.sum(np.log(np.diagonal(chol, axis1=1, axis2=2)), axis=1)  # (P,)
-    return -0.5 * (maha + X.shape[1] * _LOG_2PI) - half_logdet[None, :]
-
-
 class GaussianGate(_Gate):
     """Gaussian gating re-learned over the P pairs by EM with the experts fixed (Eq. 43-46).
 
@@ -441,7 +433,7 @@ class GaussianGate(_Gate):
                 if abs(history[-1] - history[-2]) < tol:
                     converged = True
                     break
-        self.weights_, self.means_, self.covariances_, self._chol = params
+        self.weights_, self.means_, self.covariances_, self._prec_chol = params
         self.alive_ = alive
         self.log_likelihood_history_ = np.asarray(history)
         self.lower_bound_ = float(history[-1])
@@ -496,28 +488,26 @@ class GaussianGate(_Gate):
         else:
             covs[~alive] = np.eye(d)
         covs = 0.5 * (covs + np.swapaxes(covs, 1, 2))
-        chol = _cholesky("Gaussian gate covariance (raise reg_covar)", covs)
-        return (weights, means, covs, chol), alive
+        _, prec_chol = factorize("Gaussian gate covariance (raise reg_covar)", covs)
+        return (weights, means, covs, prec_chol), alive
 
     @staticmethod
     def _e_step(X, L_exp, params, c, alive):
-        weights, means, covs, chol = params
+        weights, means, covs, prec_chol = params
         with np.errstate(divide="ignore"):
             log_w = np.log(weights)
-        lj = log_w[None, :] + _gauss_logpdf(X, means, chol) + L_exp  # (N, P)
+        lj = log_w[None, :] + gaussian_log_density(X, means, prec_chol) + L_exp  # (N, P)
         ll = logsumexp(lj, axis=1)  # (N,)
         resp = np.exp(lj - ll[:, None])
-        # tr(G_t^-1) = ||L_t^-1||_F^2
-        eye = np.broadcast_to(np.eye(X.shape[1]), chol.shape)
-        Linv = solve_triangular(chol, eye, lower=True)
-        tr = np.einsum("pij,pij->p", Linv, Linv)
+        # tr(G_t^-1) = ||L_t^-1||_F^2 with G_t = L_t L_t^T: (P,)
+        tr = np.einsum("pij,pij->p", prec_chol, prec_chol)
         obj = (ll.sum() - 0.5 * c * tr[alive].sum()) / X.shape[0]
         return float(obj), resp
 
     def log_pair_proba(self, X):
         X = self._check_X(X)
         with np.errstate(divide="ignore"):
-            lj = np.log(self.weights_)[None, :] + _gauss_logpdf(X, self.means_, self._chol)
+            lj = np.log(self.weights_)[None, :] + gaussian_log_density(X, self.means_, self._prec_chol)
         return lj - logsumexp(lj, axis=1, keepdims=True)
 
 

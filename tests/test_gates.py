@@ -163,6 +163,48 @@ def test_gaussian_gate_recovers_a_gate_that_generated_the_data():
     np.testing.assert_allclose(gate.means_, r.T @ X / Nt[:, None], atol=1e-4)
 
 
+@pytest.mark.parametrize("reg_covar", [0.0, 1e-1])
+def test_gaussian_gate_m_step_is_the_closed_form_map_maximiser(reg_covar):
+    # max_iter=0: one M-step from the "uniform" responsibilities softmax_t log N(w_n | t, x_n),
+    # then one E-step. Eq. 45-46 with the Wishart prior, written out independently here.
+    prod, rng = smooth_product()
+    X = rng.uniform(-1, 1, size=(300, 2))
+    true = 3 * (X[:, 0] > 0) + (X[:, 1] > 0.3) + (X[:, 1] > -0.3)
+    W = sample_from_pairs(prod, X, true, rng)
+    gate = GaussianGate(init="uniform", reg_covar=reg_covar, max_iter=0).fit(prod, X, W)
+    L = np.array([[multivariate_normal(prod.expert_means(X[[n]])[0, t], prod.covariances_[t]).logpdf(W[n])
+                   for t in range(prod.n_experts)] for n in range(len(X))])  # (N, P) by scipy
+    r = np.exp(L - logsumexp(L, axis=1, keepdims=True))
+    N, P = r.shape
+    c = reg_covar * N / P
+    Nt = r.sum(0)
+    mu = r.T @ X / Nt[:, None]
+    S = np.stack([(r[:, t, None] * (X - mu[t])).T @ (X - mu[t]) for t in range(P)])
+    G = (S + c * np.eye(2)) / Nt[:, None, None]
+    np.testing.assert_allclose(gate.covariance_prior_, c)
+    np.testing.assert_allclose(gate.weights_, Nt / N, rtol=1e-10)
+    np.testing.assert_allclose(gate.means_, mu, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(gate.covariances_, G, rtol=1e-9, atol=1e-12)
+    # the tracked objective: (1/N)[sum_n log sum_t pi_t N(x_n|t) N(w_n|t,x_n) - c/2 sum_t tr G_t^-1]
+    lj = np.log(Nt / N) + np.stack([multivariate_normal(mu[t], G[t]).logpdf(X) for t in range(P)], 1) + L
+    obj = (logsumexp(lj, axis=1).sum() - 0.5 * c * sum(np.trace(np.linalg.inv(g)) for g in G)) / N
+    np.testing.assert_allclose(gate.log_likelihood_history_, [obj], rtol=1e-10)
+    lg = lj - L  # the gate p(t|x) alone: pi_t N(x|t), normalised over t
+    np.testing.assert_allclose(gate.pair_proba(X), np.exp(lg - logsumexp(lg, axis=1, keepdims=True)),
+                               rtol=1e-8, atol=1e-12)
+
+    def q(w, m, g):  # the M-step's objective at fixed responsibilities r
+        ll = np.stack([multivariate_normal(m[t], g[t]).logpdf(X) for t in range(P)], 1)
+        return np.sum(r * (np.log(w) + ll)) - 0.5 * c * sum(np.trace(np.linalg.inv(a)) for a in g)
+
+    best = q(gate.weights_, gate.means_, gate.covariances_)
+    for _ in range(10):  # any nearby parameters are worse
+        A = np.eye(2) + 1e-3 * rng.normal(size=(P, 2, 2))  # G -> A G A^T stays positive definite
+        dw = gate.weights_ * np.exp(1e-3 * rng.normal(size=P))
+        dm = 1e-3 * np.einsum("pij,pj->pi", np.linalg.cholesky(gate.covariances_), rng.normal(size=(P, 2)))
+        assert q(dw / dw.sum(), gate.means_ + dm, A @ gate.covariances_ @ np.swapaxes(A, 1, 2)) < best
+
+
 def test_knn_k1_reproduces_oracle_labels_and_oracle_is_best_per_point():
     prod, rng = smooth_product()
     Xtr = rng.uniform(-1, 1, size=(250, 2))
