@@ -135,7 +135,7 @@ def figure_curves(path, panels, title=None, xlabel="number of mixture components
         if panel.get("title"):
             ax.set_title(panel["title"], fontsize=10)
         if ax.get_legend_handles_labels()[0]:
-            ax.legend(fontsize=8)
+            ax.legend(fontsize=7, framealpha=0.7)
     if title:
         fig.suptitle(title, fontsize=11)
     fig.tight_layout()

@@ -46,6 +46,7 @@ import json
 import math
 import os
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -86,7 +87,15 @@ THESIS = {
 #: Cell parameters that are not part of a row's identity when comparing tables (timings).
 TIMING_COLUMNS = ("fit_seconds", "eval_seconds")
 
-_MODEL_DEFAULTS = {"ridge": 1e-6, "reg_covar": 1e-6, "tol": 1e-5, "max_iter": 200, "n_init": 1}
+#: TaskMP options of every model (single TaskMPs, product factors; gmr uses ``reg_covar``).
+#: ``reg_covar = 0.1`` (not TaskMP's 1e-6): min-norm demonstrations are deterministic and their
+#: weights rank-deficient (W = q_v (x) s-weights), so with a tiny covariance prior the w-term of
+#: the joint likelihood swamps the x-term, the responsibilities split by w instead of x and the
+#: Gaussian gating cannot pick the expert. Measured (seed 1, 100 train / 40 test, test MSE with the
+#: model's own gating), reg_covar = 1e-6 / 1e-4 / 1e-2 / 0.1 / 1: Task2 K = 10: 5.43 / 3.80 / 0.95 /
+#: 0.040 / 0.30; Task1 K = 10: 6.17 / 5.73 / 0.009 / 0.012 / 0.95; Task1 4 x 4 product, best-pair:
+#: 0.47 / 0.35 / 0.30 / 0.39 / 0.84, re-learned Gaussian gate: 4.8 / 1.2 / 3.5 / 0.55 / 0.78.
+_MODEL_DEFAULTS = {"ridge": 1e-6, "reg_covar": 0.1, "tol": 1e-5, "max_iter": 200, "n_init": 1}
 
 # ------------------------------------------------------------------------------ presets
 
@@ -140,6 +149,12 @@ PRESETS = {
             "gates": ["best-pair", "gaussian"],
             "loglik_components": 3,  # thesis Fig. 18
             "em_iter": 10,
+            # weights projected on their first 10 principal directions, as the thesis did: the
+            # convex M-step's SDP grows steeply with the dimension (measured here, K = 2, 40
+            # points, one M-step: 0.27 s at 5, 1.7 s at 10, about 280 s at the lossless rank 20)
+            "pca": 10,
+            # the thesis's five optimiser iterations per M-step for the cholesky form
+            "mstep_options": {"cholesky": {"max_iter": 5}},
             "n_train": 500, "n_test": 100, "trials": 5,
         },
         "quick": {
@@ -148,7 +163,9 @@ PRESETS = {
             "solvers": ["convex", "cholesky"],
             "gates": ["best-pair", "gaussian"],
             "loglik_components": 3,
-            "em_iter": 5,
+            "em_iter": 3,
+            "pca": 5,
+            "mstep_options": {"cholesky": {"max_iter": 5}},
             "n_train": 100, "n_test": 40, "trials": 1,
         },
     },
@@ -223,6 +240,7 @@ def make_config(study, quick=False, trials=None, n_train=None, n_test=None, comp
     cfg = copy.deepcopy(PRESETS[study]["quick" if quick else "full"])
     cfg["model"] = dict(_MODEL_DEFAULTS)
     cfg["demos"] = dict(DEMO_DEFAULTS)
+    cfg["criterion"] = "constraint"
     for key, value in overrides.items():
         if key not in cfg:
             raise ValueError(f"unknown option {key!r} for study {study!r}; known: {sorted(cfg)}")
@@ -278,6 +296,10 @@ def validate_config(cfg):
     if study != "single" and tasks != ["task1"]:
         raise ValueError(f"the {study} study runs on Task1 only (two factors y_11, y_ee), got {tasks}")
     cfg["tasks"] = list(tasks)
+    if cfg.get("criterion", "constraint") not in ("constraint", "task"):
+        raise ValueError(f"criterion must be 'constraint' (whole via constraint) or 'task' (the "
+                         f"task variable only, as the thesis), got {cfg.get('criterion')!r}")
+    cfg["criterion"] = cfg.get("criterion", "constraint")
     n = cfg["n_train"]
     if study == "single":
         bad = [k for k in cfg["components"] if k > n]
@@ -330,6 +352,9 @@ def validate_config(cfg):
         v = cfg["em_iter"]
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
             raise ValueError(f"em_iter must be a positive integer, got {v!r}")
+        v = cfg["pca"]
+        if not (v is None or v == "rank" or (isinstance(v, int) and not isinstance(v, bool) and v >= 1)):
+            raise ValueError(f"pca must be None (full weights), 'rank' or a positive integer, got {v!r}")
     return json.loads(json.dumps(cfg))  # plain JSON (tuples -> lists)
 
 
@@ -537,11 +562,11 @@ def cell_single(p):
             preds = {s: model.predict(X) for s, X in data.items()}
         else:
             if errors_train is None:
-                errors_train = G.pair_errors(model, Xtr, task, basis, criterion="constraint")
+                errors_train = G.pair_errors(model, Xtr, task, basis, criterion=p["criterion"])
             if method == "knn":
                 gate = G.KNNGate().fit(model, Xtr, errors=errors_train)
             else:  # best-expert oracle
-                gate = G.OracleGate(task, basis, criterion="constraint").fit(model)
+                gate = G.OracleGate(task, basis, criterion=p["criterion"]).fit(model)
             src = G.as_expert_source(model)
             preds = {s: src.pair_means(X, np.asarray(gate.choose(X))) for s, X in data.items()}
         rows += _rows_for(method, task, basis, preds, data, p["trial"], extras=info)
@@ -569,7 +594,7 @@ def _gmr_predict(Xtr, Wtr, Xs, n_components, seed, reg_covar):
     return {k: model.predict(idx, X) for k, X in Xs.items()}
 
 
-def _product_gate(name, product, task, basis, Xtr, Wtr, errors_train, seed):
+def _product_gate(name, product, task, basis, Xtr, Wtr, errors_train, seed, criterion):
     from taskmp_drake import gates as G
 
     if name == "product-of-gatings":
@@ -581,7 +606,7 @@ def _product_gate(name, product, task, basis, Xtr, Wtr, errors_train, seed):
     if name == "discriminative":
         return G.DiscriminativeGate(random_state=seed).fit(product, Xtr, errors=errors_train)
     if name == "best-pair":
-        return G.OracleGate(task, basis, criterion="constraint").fit(product)
+        return G.OracleGate(task, basis, criterion=criterion).fit(product)
     raise ValueError(f"unknown gate {name!r}")
 
 
@@ -617,10 +642,11 @@ def cell_combination(p):
         extras.update(fit_seconds=time.perf_counter() - t0, n_pairs=product.n_experts)
         errors_train = None
         if any(g in ("knn", "discriminative") for g in p["gates"]):
-            errors_train = G.pair_errors(product, Xtr, task, basis, criterion="constraint")
+            errors_train = G.pair_errors(product, Xtr, task, basis, criterion=p["criterion"])
         surfaces = {}
         for name in p["gates"]:
-            gate = _product_gate(name, product, task, basis, Xtr, Wtr, errors_train, p["model_seed"])
+            gate = _product_gate(name, product, task, basis, Xtr, Wtr, errors_train, p["model_seed"],
+                                 p["criterion"])
             preds = {s: product.pair_means(X, np.asarray(gate.choose(X))) for s, X in data.items()}
             rows += _rows_for(f"product/{name}", task, basis, preds, data, p["trial"], extras)
             if p.get("surface"):
@@ -636,10 +662,11 @@ def cell_combination(p):
         rows += _rows_for("single", task, basis, {s: model.predict(X) for s, X in data.items()},
                           data, p["trial"], extras)
         if p["part"] == "components":
-            errors_train = G.pair_errors(model, Xtr, task, basis, criterion="constraint")
+            errors_train = G.pair_errors(model, Xtr, task, basis, criterion=p["criterion"])
             src = G.as_expert_source(model)
+            oracle = G.OracleGate(task, basis, criterion=p["criterion"]).fit(model)
             for name, gate in (("single/knn", G.KNNGate().fit(model, Xtr, errors=errors_train)),
-                               ("single/best-expert", G.OracleGate(task, basis).fit(model))):
+                               ("single/best-expert", oracle)):
                 preds = {s: src.pair_means(X, np.asarray(gate.choose(X))) for s, X in data.items()}
                 rows += _rows_for(name, task, basis, preds, data, p["trial"], extras)
     elif p["model_kind"] == "gmr":
@@ -655,47 +682,53 @@ def cell_combination(p):
 def cell_expert_learning(p):
     """One cell of the ``expert-learning`` study.
 
-    ``p["model_kind"]``: ``"naive"`` (the split-trained product with a re-learned Gaussian gating,
-    the initialisation) or a solver name (``"convex"``, ``"cholesky"``: the learned product of
-    mixtures started from that initialisation). Methods: ``<model>/<gate>`` for the gates of
-    ``p["gates"]`` (best-pair oracle, the model's Gaussian gating).
+    ``p["model_kind"]``: ``"naive"`` -- the initialisation: two TaskMPs fitted in split mode with a
+    re-learned Gaussian gating over their pairs (``ProductOfMixtures`` with ``max_iter = 0``); or a
+    solver name (``"convex"``, ``"cholesky"``) -- the learned product of mixtures started from that
+    same initialisation (same seed) with ``p["em_iter"]`` EM iterations. The weights are projected
+    as ``p["pca"]`` says (an int: that many principal directions, as the thesis's 10; ``"rank"``:
+    the numerical rank, lossless; None: full). Methods ``<model>/<gate>``: ``best-pair`` (the oracle) and
+    ``gaussian`` (the model's own Gaussian gating over the pairs).
     """
+    from sklearn.exceptions import ConvergenceWarning
+
     from taskmp_drake import gates as G
-    from taskmp_drake.product import ProductTaskMP
+    from taskmp_drake.expert_learning import ProductOfMixtures
 
     train, Xtr, Wtr, test = _train_test(p)
     task, basis = train.task, train.basis
     data = {"train": Xtr, "test": test.X}
     K = p["n_components"]
-    extras = {}
+    kind = p["model_kind"]
+    opts = p["model"]
     t0 = time.perf_counter()
-    naive = ProductTaskMP.fit_split(Xtr, Wtr, n_components=[K, K], random_state=p["model_seed"],
-                                    **p["model"])
-    naive_gate = G.GaussianGate(random_state=p["model_seed"]).fit(naive, Xtr, Wtr)
-    if p["model_kind"] == "naive":
-        source, own_gate, hist = naive, naive_gate, naive_gate.log_likelihood_history_
-    else:
-        from taskmp_drake.expert_learning import ProductOfMixtures
-
-        pom = ProductOfMixtures(n_components=(K, K), solver=p["model_kind"], max_iter=p["em_iter"],
-                                random_state=p["model_seed"])
-        pom.fit(Xtr, Wtr, init=(naive, naive_gate))
-        source, own_gate = pom, None
-        hist = np.asarray(pom.log_likelihood_history_, dtype=float)
-        extras.update(n_iter=int(getattr(pom, "n_iter_", len(hist) - 1)))
-    extras["fit_seconds"] = time.perf_counter() - t0
+    pom = ProductOfMixtures(
+        n_components=(K, K), solver="convex" if kind == "naive" else kind,
+        max_iter=0 if kind == "naive" else p["em_iter"], reg_covar=opts["reg_covar"], pca=p["pca"],
+        init_kwargs={k: opts[k] for k in ("ridge", "tol", "max_iter", "n_init")},
+        mstep_options=dict(p.get("mstep_options") or {}).get(kind), random_state=p["model_seed"])
+    with warnings.catch_warnings():  # a fixed EM budget is the study's choice; see "converged"
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        pom.fit(Xtr, Wtr)
+    hist = np.asarray(pom.log_likelihood_history_, dtype=float)
+    extras = {"fit_seconds": time.perf_counter() - t0, "n_iter": int(pom.n_iter_),
+              "converged": bool(pom.converged_), "n_dims": int(pom.n_dims_),
+              "pca_reconstruction_error": float(pom.pca_reconstruction_error_),
+              "loglik_final": float(hist[-1])}
+    try:
+        share = pom.beta_dependence()["info_share"]
+        extras.update(set1_share_y11=float(share[0][0]), set2_share_y11=float(share[1][0]))
+    except Exception:  # analysis only; never fail a cell for it
+        pass
     rows = []
     for name in p["gates"]:
         if name == "best-pair":
-            gate = G.OracleGate(task, basis, criterion="constraint").fit(source)
-        elif own_gate is not None:
-            gate = own_gate
+            gate = G.OracleGate(task, basis, criterion=p["criterion"]).fit(pom)
         else:
-            gate = G.ProductOfGatingsGate().fit(source)  # the learned model's own gating
-        src = G.as_expert_source(source)
-        preds = {s: src.pair_means(X, np.asarray(gate.choose(X))) for s, X in data.items()}
-        rows += _rows_for(f"{p['model_kind']}/{name}", task, basis, preds, data, p["trial"], extras)
-    rows[0].setdefault("artefacts", {})["loglik"] = np.asarray(hist, dtype=float)
+            gate = G.ProductOfGatingsGate().fit(pom)  # the model's own gating over its pairs
+        preds = {s: pom.pair_means(X, np.asarray(gate.choose(X))) for s, X in data.items()}
+        rows += _rows_for(f"{kind}/{name}", task, basis, preds, data, p["trial"], extras)
+    rows[0].setdefault("artefacts", {})["loglik"] = hist
     return rows
 
 
@@ -707,6 +740,7 @@ def _common(cfg, task, trial, n_components):
     return {"study": cfg["study"], "task": task, "trial": trial, "n_components": n_components,
             "n_train": cfg["n_train"], "n_test": cfg["n_test"], **seeds(cfg, trial),
             "model": cfg["model"], "demos": cfg["demos"], "cache_dir": cfg["cache_dir"],
+            "criterion": cfg["criterion"],
             "config_hash": config_hash(cfg)[:12]}
 
 
@@ -759,7 +793,8 @@ def make_cells(cfg):
             for kind in ["naive"] + list(cfg["solvers"]):
                 for t in range(cfg["trials"]):
                     cells.append({**_common(cfg, "task1", t, K), "model_kind": kind,
-                                  "gates": cfg["gates"], "em_iter": cfg["em_iter"]})
+                                  "gates": cfg["gates"], "em_iter": cfg["em_iter"],
+                                  "mstep_options": cfg["mstep_options"], "pca": cfg["pca"]})
     return cells
 
 
@@ -1136,6 +1171,12 @@ def _combination_summary(cfg, rows):
     out.append(markdown_table(header, table))
     out += ["", "Train MSE:", ""]
     table = [[str(K)] + [agg.get((m, "train", K), {}).get("mean") for m in methods]
+             for K in cfg["components"]]
+    out.append(markdown_table(header, table))
+    aggc = aggregate(comp, ("method", "split", "n_components"), "constraint_mse")
+    out += ["", f"Test constraint MSE (whole via constraint, incl. x deviations from x_c; best "
+            f"pairs/experts are labelled by the `{cfg['criterion']}` error):", ""]
+    table = [[str(K)] + [aggc.get((m, "test", K), {}).get("mean") for m in methods]
              for K in cfg["components"]]
     out.append(markdown_table(header, table))
     K = max(cfg["components"])

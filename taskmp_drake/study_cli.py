@@ -47,6 +47,11 @@ def add_arguments(parser, study=None):
                              "200 300 500; at most --n-train)")
     parser.add_argument("--size-components", type=int, default=None, metavar="K",
                         help="combination: components per factor in the size sweep (default 5)")
+    parser.add_argument("--reg-covar", type=float, default=None, metavar="C",
+                        help="covariance prior of every TaskMP / factor / gmr (default 0.1)")
+    parser.add_argument("--criterion", choices=("constraint", "task"), default="constraint",
+                        help="error that labels best experts/pairs (oracle, KNN, discriminative): "
+                             "the whole via constraint (default) or the task variable only (thesis)")
     parser.add_argument("--seed", type=int, default=0, help="base seed (default 0)")
     parser.add_argument("--out", default="logs", metavar="DIR",
                         help="root of the run folders (default logs)")
@@ -71,9 +76,11 @@ def configs(args):
                 extra["size_components"] = args.size_components
         elif args.name != "all" and (args.sizes is not None or args.size_components is not None):
             raise ValueError("--sizes and --size-components apply to the combination study only")
+        if args.reg_covar is not None:
+            extra["model"] = {"reg_covar": args.reg_covar}
         out.append(S.make_config(name, quick=args.quick, trials=args.trials, n_train=args.n_train,
                                  n_test=args.n_test, components=args.components, seed=args.seed,
-                                 cache_dir=args.cache_dir, **extra))
+                                 cache_dir=args.cache_dir, criterion=args.criterion, **extra))
     return out
 
 

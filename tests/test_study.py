@@ -31,7 +31,7 @@ def tiny(study, cache_dir, **kw):
     if study == "combination":
         extra.update(sizes=[20, 40], size_components=1, surface_components=2, surface_grid=9)
     if study == "expert-learning":
-        extra.update(em_iter=2, loglik_components=2)
+        extra.update(em_iter=2, loglik_components=2, pca=4)
     extra.update(kw)
     return S.make_config(study, cache_dir=cache_dir, **extra)
 
@@ -306,7 +306,6 @@ def test_combination_tiny_run_writes_every_artefact(tmp_path, cache_dir):
     assert topics["/results"] == len(rows)
 
 
-@pytest.mark.slow
 def test_expert_learning_tiny_run_writes_every_artefact(tmp_path, cache_dir):
     pytest.importorskip("taskmp_drake.expert_learning")
     cfg = tiny("expert-learning", cache_dir)
