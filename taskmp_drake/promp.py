@@ -85,6 +85,14 @@ class Phase:
         """Phase velocity ``dz/dt``, shape (T,) (constant ``speed``)."""
         return np.full(self.check_times(t).shape, self.speed)
 
+    def __eq__(self, other):
+        if not isinstance(other, Phase):
+            return NotImplemented
+        return self.speed == other.speed
+
+    def __hash__(self):
+        return hash(("Phase", self.speed))
+
     def __repr__(self):
         return f"Phase(speed={self.speed!r})"
 
@@ -292,6 +300,17 @@ class Basis:
         # (T, B) x (N, D, B) -> (N, T, D)
         Y = np.einsum("tb,ndb->ntd", phi, W3)
         return Y[0] if W.ndim == 1 else Y
+
+    def __eq__(self, other):
+        """Equal when they give the same features: same count, kind, exact width and phase."""
+        if not isinstance(other, Basis):
+            return NotImplemented
+        return (self.n_basis, self.kind, self.width, self.phase) == (
+            other.n_basis, other.kind, other.width, other.phase
+        )
+
+    def __hash__(self):
+        return hash(("Basis", self.n_basis, self.kind, self.width, self.phase))
 
     def __repr__(self):
         return (
@@ -705,7 +724,7 @@ def blend(promps, t, activations, derivative=0):
     derivs = _check_derivatives(derivative)
     means, covs = _marginals_of(promps, t, derivs)  # (I, T, m), (I, T, m, m)
     I, T, m = means.shape
-    times = np.array(t, dtype=float, ndmin=1)
+    times = np.array(as_float_array("t", t, ndim=(0, 1)), dtype=float, ndmin=1)
     if times.shape != (T,):
         raise ValueError(f"t must have shape ({T},) to match the primitives' marginals, got {times.shape}")
     alpha = as_float_array("activations", activations, ndim=(1, 2))

@@ -630,3 +630,20 @@ def test_blend_rejects_bad_input():
         coactivate([p1, Marginal(np.zeros((5, 2)), np.zeros((5, 2, 2)))], t)
     with pytest.raises(ValueError, match="shape"):
         coactivate([Marginal(np.zeros((5, 2)), np.zeros((5, 2, 2))) for _ in range(2)], t[:3])
+
+
+def test_basis_and_phase_equality_is_exact():
+    assert Basis(6) == Basis(6) and hash(Basis(6)) == hash(Basis(6))
+    assert Basis(6) != Basis(7)
+    assert Basis(6, kind="vonmises") != Basis(6)
+    a, b = Basis(6, width=0.010101), Basis(6, width=0.010102)
+    assert repr(a) == repr(b) and a != b  # reprs agree to 4 digits, the bases do not
+    assert Basis(6, phase=Phase(2.0)) != Basis(6)
+    assert Phase(2.0) == Phase(2.0) and Phase(2.0) != Phase(1.0)
+    assert Basis(6) != "Basis(6)"
+
+
+def test_blend_of_marginals_validates_times():
+    m = Marginal(np.zeros((2, 1)), np.ones((2, 1, 1)))
+    with pytest.raises(ValueError, match="NaN"):
+        blend([m, m], [0.0, np.nan], [1.0, 1.0])
