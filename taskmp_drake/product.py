@@ -109,13 +109,20 @@ def _factor_basis(factor):
 
 
 def _same_basis(a, b):
+    """True when two factors' bases are the same weight space.
+
+    A type with its own ``__eq__`` (``promp.Basis`` compares count, kind, exact width and phase)
+    is trusted; otherwise (identity equality only) the reprs are compared.
+    """
     if a is b:
         return True
-    try:
-        if bool(a == b):
-            return True
-    except Exception:  # noqa: BLE001  (an __eq__ that cannot compare counts as different)
-        pass
+    if type(a).__eq__ is not object.__eq__:
+        try:
+            eq = a == b
+            if eq is not NotImplemented:
+                return bool(eq)
+        except Exception:  # noqa: BLE001  (an __eq__ that cannot compare: judge by repr)
+            pass
     return repr(a) == repr(b)
 
 
@@ -455,6 +462,8 @@ class ProductTaskMP:
                 raise TypeError(f"factors[{m}] ({type(f).__name__}) has no log_gating_proba(X)")
             lg = as_float_array(f"factors[{m}].log_gating_proba(X)", f.log_gating_proba(Xm),
                                 shape=(n, self.n_components_[m]), allow_nonfinite=True)
+            if np.any(np.isnan(lg)) or np.any(lg == np.inf):
+                raise ValueError(f"factors[{m}].log_gating_proba(X) returned NaN or +inf")
             log_g += lg[:, self.pair_tuples_[:, m]]
         return log_g - logsumexp(log_g, axis=1, keepdims=True)
 
@@ -612,4 +621,6 @@ def _gate_log_proba(gate, X, P):
         raise TypeError(f"gate {type(gate).__name__} has neither log_pair_proba(X) nor pair_proba(X)")
     if log_g.shape != (X.shape[0], P):
         raise ValueError(f"gate probabilities must have shape ({X.shape[0]}, {P}), got {log_g.shape}")
+    if np.any(np.isnan(log_g)) or np.any(log_g == np.inf):
+        raise ValueError("gate probabilities contain NaN or +inf (log); the gate returned invalid values")
     return log_g

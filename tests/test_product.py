@@ -260,3 +260,42 @@ def test_bad_input():
     bad = FakeTaskMP(f1.betas_, -f1.expert_covariances_)
     with pytest.raises(ValueError, match="not positive definite"):
         ProductTaskMP([f1, bad])
+
+
+def test_basis_check_uses_exact_equality_of_promp_bases():
+    from taskmp_drake.promp import Basis, Phase
+
+    rng = np.random.default_rng(7)
+    f1 = random_factor(rng, 2, 3, 1)
+    same = [FakeTaskMP(f1.betas_, f1.expert_covariances_, basis=Basis(10, width=0.0061728)) for _ in range(2)]
+    ProductTaskMP(same)  # equal (distinct objects) bases are accepted
+    # widths that agree to the 4 digits of Basis.__repr__ are still different weight spaces
+    near = FakeTaskMP(f1.betas_, f1.expert_covariances_, basis=Basis(10, width=0.0061731))
+    assert repr(near.basis_) == repr(same[0].basis_)
+    with pytest.raises(ValueError, match="different bases"):
+        ProductTaskMP([same[0], near])
+    slow = FakeTaskMP(f1.betas_, f1.expert_covariances_, basis=Basis(10, width=0.0061728, phase=Phase(2.0)))
+    with pytest.raises(ValueError, match="different bases"):
+        ProductTaskMP([same[0], slow])
+
+
+def test_invalid_gate_values_are_rejected(pair):
+    prod, f1, f2, rng = pair
+    X, W = rng.normal(size=(3, 3)), rng.normal(size=(3, 4))
+
+    class NaNGate:
+        def log_pair_proba(self, X):
+            out = np.log(np.full((len(X), 6), 1 / 6))
+            out[1, 2] = np.nan
+            return out
+
+    with pytest.raises(ValueError, match="NaN"):
+        prod.log_likelihood(X, W, NaNGate())
+
+    class BadFactor(FakeTaskMP):
+        def log_gating_proba(self, X):
+            return np.full((len(X), 2), np.nan)
+
+    bad = ProductTaskMP([f1, BadFactor(f2.betas_, f2.expert_covariances_, gate_means=f2.gate_means_)])
+    with pytest.raises(ValueError, match="NaN"):
+        bad.log_gating_proba(X)
