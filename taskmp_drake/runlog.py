@@ -34,6 +34,7 @@ import struct
 import subprocess
 import sys
 import time
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
@@ -67,29 +68,37 @@ PALETTE = np.array(
 # JSON helpers
 
 
-def to_jsonable(value):
+def to_jsonable(value, stringify_keys=False):
     """Convert numpy arrays/scalars (nested in dicts, lists, tuples) to plain JSON values.
 
-    Non-finite floats become ``None`` (JSON has no NaN or infinity).
+    Non-finite floats become ``None`` (JSON has no NaN or infinity). The one converter of the
+    package: the sweep store uses it for result rows (with ``stringify_keys=True``).
+
+    Parameters
+    ----------
+    value : object
+    stringify_keys : bool, default False
+        Write non-string mapping keys as ``str(key)`` instead of raising.
 
     Raises
     ------
     TypeError
-        If a value has no JSON representation (e.g. an arbitrary object).
+        If a value has no JSON representation (e.g. an arbitrary object), or a key is not a str
+        (unless ``stringify_keys``).
     """
-    if isinstance(value, dict):
+    if isinstance(value, Mapping):
         out = {}
         for k, v in value.items():
             if not isinstance(k, str):
-                raise TypeError(f"JSON object keys must be str, got {type(k).__name__} {k!r}")
-            out[k] = to_jsonable(v)
+                if not stringify_keys:
+                    raise TypeError(f"JSON object keys must be str, got {type(k).__name__} {k!r}")
+                k = str(k)
+            out[k] = to_jsonable(v, stringify_keys)
         return out
     if isinstance(value, (list, tuple)):
-        return [to_jsonable(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return to_jsonable(value.tolist())
-    if isinstance(value, np.generic):
-        return to_jsonable(value.item())
+        return [to_jsonable(v, stringify_keys) for v in value]
+    if isinstance(value, (np.ndarray, np.generic)):
+        return to_jsonable(value.tolist(), stringify_keys)
     if value is None or isinstance(value, (bool, str)):
         return value
     if isinstance(value, numbers.Integral):
@@ -272,14 +281,16 @@ class RunLog:
         if self._closed:
             return
         self._closed = True
-        if self._writer is not None:
-            try:
-                self._writer.finish()
-            finally:
-                self._mcap_file.close()
-        if self._rec is not None:
-            self._rec.flush()
-            self._rec.disconnect()
+        try:
+            if self._writer is not None:
+                try:
+                    self._writer.finish()
+                finally:
+                    self._mcap_file.close()
+        finally:  # a failing MCAP finish must not leave the .rrd without its footer
+            if self._rec is not None:
+                self._rec.flush()
+                self._rec.disconnect()
 
     @property
     def closed(self):

@@ -367,30 +367,17 @@ class _Store:
         self._lock.close()
 
 
-def _row_value(value, where):
-    """JSON value of a result field: arrays -> lists, numpy scalars -> Python, NaN/inf -> None."""
-    if isinstance(value, Mapping):
-        return {str(k): _row_value(v, where) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_row_value(v, where) for v in value]
-    if hasattr(value, "tolist") and hasattr(value, "dtype"):  # numpy array or scalar
-        return _row_value(value.tolist(), where)
-    if value is None or isinstance(value, (bool, str)):
-        return value
-    if isinstance(value, numbers.Integral):
-        return int(value)
-    if isinstance(value, numbers.Real):
-        value = float(value)
-        return value if math.isfinite(value) else None
-    raise TypeError(f"{where}: result values must be JSON values, got {type(value).__name__} "
-                    f"{value!r:.60}")
-
-
 def _check_rows(rows, cell):
     if not isinstance(rows, (list, tuple)) or not all(isinstance(r, Mapping) for r in rows):
         raise TypeError(f"cell function must return a list of dicts, got "
                         f"{type(rows).__name__} for {cell!r}")
-    return [_row_value(dict(r), f"rows of {cell!r}") for r in rows]
+    from taskmp_drake.runlog import to_jsonable  # numpy: loaded in the parent only, on demand
+
+    try:
+        # arrays -> lists, numpy scalars -> Python, NaN/inf -> None, keys -> str
+        return [to_jsonable(dict(r), stringify_keys=True) for r in rows]
+    except TypeError as exc:
+        raise TypeError(f"rows of {cell!r}: result values must be JSON values ({exc})") from None
 
 
 # --------------------------------------------------------------------------------------------

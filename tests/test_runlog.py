@@ -227,6 +227,9 @@ def test_to_jsonable_and_schema():
         to_jsonable({"x": object()})
     with pytest.raises(TypeError, match="keys must be str"):
         to_jsonable({1: 2})
+    assert to_jsonable({1: {np.int64(2): np.arange(2)}}, stringify_keys=True) == {"1": {"2": [0, 1]}}
+    with pytest.raises(TypeError, match="not JSON-serialisable"):
+        to_jsonable({1: object()}, stringify_keys=True)
     schema = infer_json_schema(out, "t")
     assert schema["properties"]["b"]["type"] == ["array", "null"]
     assert schema["properties"]["d"]["type"] == "null"
@@ -288,3 +291,18 @@ def test_sections_do_not_inherit_sticky_time(tmp_path):
 
     later = [c for c in RrdReader(str(tmp_path / "run.rrd")).stream() if c.entity_path == "/later"]
     assert later and all("time" not in c.timeline_names for c in later)
+
+
+def test_failing_mcap_finish_still_finishes_the_rrd(tmp_path):
+    log = RunLog(tmp_path, "r")
+    log.log_scalars("c", np.arange(3), np.zeros(3), mcap_topic=False)
+
+    def broken_finish():
+        raise OSError("disk full")
+
+    log._writer.finish = broken_finish
+    with pytest.raises(OSError, match="disk full"):
+        log.close()
+    assert log.closed and log._mcap_file.closed
+    ok, text = verify_rrd(tmp_path / "run.rrd")  # the footer was written: disconnect ran
+    assert ok, text

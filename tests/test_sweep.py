@@ -332,6 +332,12 @@ def test_nan_results_are_stored_as_null(tmp_path):
     rows = run_sweep(lambda p: [{"mse": np.float64("nan"), "w": np.arange(2)}], grid(seed=[0]),
                      tmp_path / "s.jsonl", n_jobs=1, progress=False)
     assert rows == [{"seed": 0, "mse": None, "w": [0, 1]}]
+    # nested numpy values, non-str keys and infinities, through the one JSON converter
+    rows = run_sweep(lambda p: [{"counts": {np.int64(3): np.float32(0.5), 7: -np.inf},
+                                 "pair": (np.int32(1), np.array([[1.5]]))}],
+                     grid(seed=[0]), tmp_path / "t.jsonl", n_jobs=1, progress=False)
+    assert rows == [{"seed": 0, "counts": {"3": 0.5, "7": None}, "pair": [1, [[1.5]]]}]
+    assert type(rows[0]["pair"][0]) is int
 
 
 def test_on_result_streams_new_cells_to_a_run_log(tmp_path):
