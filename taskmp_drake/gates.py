@@ -234,6 +234,9 @@ def _error_function(task, basis, criterion, error_fn):
             E = E.sum(axis=2)
         if E.shape != Wp.shape[:2]:
             raise ValueError(f"error_fn must return shape (n, P) or (n, P, dim), got {E.shape}")
+        if np.any(np.isnan(E)):
+            # argmin would take a NaN as the best pair
+            raise ValueError(f"the test-cycle errors contain {int(np.isnan(E).sum())} NaN value(s)")
         return E
 
     return summed
@@ -304,6 +307,8 @@ class _Gate:
                 raise ValueError(
                     f"errors must have shape (n, {self.n_experts_}) matching X, got {errors.shape}"
                 )
+            if np.any(np.isnan(errors)):
+                raise ValueError("errors contain NaN; a NaN would be taken as a pair's best error")
         self._fit(X, W, errors)
         self.fitted_ = True
         return self

@@ -293,6 +293,13 @@ def test_bad_input():
         pair_errors(prod, X, error_fn=lambda Wp, Xq: np.zeros((len(Xq), 2)))
     with pytest.raises(ValueError, match="2-D task"):
         decision_surface(KNNGate(1).fit(*_one_d()), [0.0], [0.0])
+    # a NaN error must not become the "best" pair (np.argmin returns the first NaN)
+    E = np.ones((20, 9))
+    E[3, 4] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        KNNGate().fit(prod, X, errors=E)
+    with pytest.raises(ValueError, match="NaN"):
+        best_pairs(prod, X=X, error_fn=lambda Wp, Xq: np.where(Wp[..., 0] > 0, np.nan, 1.0))
 
 
 def _one_d():
