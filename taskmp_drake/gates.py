@@ -47,7 +47,7 @@ from scipy.special import logsumexp
 
 from taskmp_drake._checks import as_float_array, check_int, check_positive, check_random_state
 from taskmp_drake._checks import cholesky as _cholesky
-from taskmp_drake.taskmp import factorize, gaussian_log_density
+from taskmp_drake.taskmp import _expert_log_density, add_bias, factorize, gaussian_log_density
 
 __all__ = [
     "TaskMPExperts",
@@ -64,7 +64,6 @@ __all__ = [
     "decision_surface",
 ]
 
-_LOG_2PI = np.log(2.0 * np.pi)
 _CHUNK_ELEMENTS = 4_000_000
 CRITERIA = ("constraint", "task")
 
@@ -97,9 +96,7 @@ class TaskMPExperts:
         self.n_experts, self.n_weights, dxb = betas.shape
         self.n_features = dxb - 1
         self._betas = betas
-        L = _cholesky("taskmp.expert_covariances_", covs)  # (K, dw, dw)
-        self._chol = L
-        self._half_logdet = np.sum(np.log(np.diagonal(L, axis1=1, axis2=2)), axis=1)  # (K,)
+        _, self._prec_chol = factorize("taskmp.expert_covariances_", covs)  # L_k^-1: (K, dw, dw)
 
     def _check_X(self, X):
         X = as_float_array("X", X, ndim=2)
@@ -110,19 +107,16 @@ class TaskMPExperts:
     def expert_means(self, X):
         """Every expert's mean, (n, K, dw) for X (n, dx)."""
         X = self._check_X(X)
-        Xb = np.hstack([X, np.ones((X.shape[0], 1))])
         # einsum: (K, dw, dx+1) x (n, dx+1) -> (n, K, dw)
-        return np.einsum("kdi,ni->nkd", self._betas, Xb)
+        return np.einsum("kdi,ni->nkd", self._betas, add_bias(X))
 
     def pair_means(self, X, pairs):
         """Means of chosen experts, (n, dw) for pairs (n,) or (n, m, dw) for pairs (n, m)."""
+        from taskmp_drake.product import check_pairs
+
         X = self._check_X(X)
-        pairs = np.asarray(pairs)
-        if pairs.ndim not in (1, 2) or pairs.shape[0] != X.shape[0] or not np.issubdtype(pairs.dtype, np.integer):
-            raise ValueError(f"pairs must be an integer array of shape ({X.shape[0]},) or ({X.shape[0]}, m), got {pairs.shape}")
-        if pairs.size and (pairs.min() < 0 or pairs.max() >= self.n_experts):
-            raise ValueError(f"pairs must lie in [0, {self.n_experts})")
-        Xb = np.hstack([X, np.ones((X.shape[0], 1))])
+        pairs = check_pairs(pairs, X.shape[0], self.n_experts)
+        Xb = add_bias(X)
         if pairs.ndim == 1:
             # einsum: (n, dw, dx+1) x (n, dx+1) -> (n, dw)
             return np.einsum("ndi,ni->nd", self._betas[pairs], Xb)
@@ -130,20 +124,24 @@ class TaskMPExperts:
         return np.einsum("nmdi,ni->nmd", self._betas[pairs], Xb)
 
     def expert_log_prob(self, X, W):
-        """log N(w_n | beta_k x_bn, Sigma_k), (n, K) for X (n, dx), W (n, dw)."""
+        """log N(w_n | beta_k x_bn, Sigma_k), (n, K) for X (n, dx), W (n, dw).
+
+        The TaskMP's own expert density (``taskmp._expert_log_density``), not a second copy.
+        """
         X = self._check_X(X)
         W = as_float_array("W", W, ndim=2)
         if W.shape != (X.shape[0], self.n_weights):
             raise ValueError(f"W must have shape ({X.shape[0]}, {self.n_weights}), got {W.shape}")
-        means = self.expert_means(X)  # (n, K, dw)
-        diff = np.transpose(W[:, None, :] - means, (1, 2, 0))  # (K, dw, n)
-        z = solve_triangular(self._chol, diff, lower=True)  # (K, dw, n)
-        maha = np.einsum("kdn,kdn->nk", z, z)
-        return -0.5 * (maha + self.n_weights * _LOG_2PI) - self._half_logdet[None, :]
+        return _expert_log_density(add_bias(X), W, self._betas, self._prec_chol)
 
     def log_gating_proba(self, X):
         """The TaskMP's own gating log p(k|x), (n, K)."""
-        return np.asarray(self.taskmp.log_gating_proba(self._check_X(X)), dtype=float)
+        X = self._check_X(X)
+        lg = as_float_array("taskmp.log_gating_proba(X)", self.taskmp.log_gating_proba(X),
+                            shape=(X.shape[0], self.n_experts), allow_nonfinite=True)
+        if np.any(np.isnan(lg)) or np.any(lg == np.inf):
+            raise ValueError("taskmp.log_gating_proba(X) returned NaN or +inf")
+        return lg
 
     def __repr__(self):
         return f"TaskMPExperts(K={self.n_experts}, dx={self.n_features}, dw={self.n_weights})"

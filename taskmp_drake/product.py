@@ -47,7 +47,7 @@ from scipy.special import logsumexp
 from taskmp_drake._checks import as_float_array, check_int, check_random_state, check_same_length
 from taskmp_drake._checks import cholesky as _cholesky
 
-__all__ = ["ProductTaskMP", "ExpertProducts", "factor_arrays"]
+__all__ = ["ProductTaskMP", "ExpertProducts", "factor_arrays", "check_pairs"]
 
 _LOG_2PI = np.log(2.0 * np.pi)
 # points per chunk when an (n, P, rows) temporary would otherwise get large
@@ -99,6 +99,31 @@ def factor_arrays(factor, name="factor"):
         raise ValueError(f"{name}.betas_ must have shape (K, dw, dx + 1) with dx >= 1, got {betas.shape}")
     covs = as_float_array(f"{name}.expert_covariances_", factor.expert_covariances_, shape=(K, dw, dw))
     return betas, covs
+
+
+def check_pairs(pairs, n, n_experts):
+    """Validate flattened pair (expert) indices, one or m per point.
+
+    Parameters
+    ----------
+    pairs : array_like of int, shape (n,) or (n, m)
+    n : int
+        Number of points.
+    n_experts : int
+        P; every index must lie in [0, P).
+
+    Returns
+    -------
+    pairs : ndarray of intp, shape (n,) or (n, m)
+    """
+    pairs = np.asarray(pairs)
+    if pairs.ndim not in (1, 2) or pairs.shape[0] != n or not np.issubdtype(pairs.dtype, np.integer):
+        raise ValueError(
+            f"pairs must be an integer array of shape ({n},) or ({n}, m), got {pairs.dtype} {pairs.shape}"
+        )
+    if pairs.size and (pairs.min() < 0 or pairs.max() >= n_experts):
+        raise ValueError(f"pairs must lie in [0, {n_experts}), got range [{pairs.min()}, {pairs.max()}]")
+    return pairs.astype(np.intp)
 
 
 def _factor_basis(factor):
@@ -376,14 +401,7 @@ class ProductTaskMP:
         return np.einsum("nmdz,nz->nmd", self.mean_maps_[pairs], Z)
 
     def _check_pairs(self, pairs, n):
-        pairs = np.asarray(pairs)
-        if pairs.ndim not in (1, 2) or pairs.shape[0] != n or not np.issubdtype(pairs.dtype, np.integer):
-            raise ValueError(
-                f"pairs must be an integer array of shape ({n},) or ({n}, m), got {pairs.dtype} {pairs.shape}"
-            )
-        if pairs.size and (pairs.min() < 0 or pairs.max() >= self.n_experts):
-            raise ValueError(f"pairs must lie in [0, {self.n_experts}), got range [{pairs.min()}, {pairs.max()}]")
-        return pairs.astype(np.intp)
+        return check_pairs(pairs, n, self.n_experts)
 
     def log_normalizers(self, X):
         """log Z_t(x) of every pair at every point (Eq. 41; for M > 2 the M-Gaussian integral).

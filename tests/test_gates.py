@@ -300,6 +300,13 @@ def test_bad_input():
         KNNGate().fit(prod, X, errors=E)
     with pytest.raises(ValueError, match="NaN"):
         best_pairs(prod, X=X, error_fn=lambda Wp, Xq: np.where(Wp[..., 0] > 0, np.nan, 1.0))
+    # a single TaskMP's own gating is checked like the product's
+    f = FakeTaskMP(np.zeros((2, 1, 2)), np.ones((2, 1, 1)), gate_means=[[-1.0], [1.0]])
+    f.weights_ = np.array([np.nan, 1.0])
+    with pytest.raises(ValueError, match="NaN"):
+        ProductOfGatingsGate().fit(TaskMPExperts(f)).choose(np.zeros((2, 1)))
+    with pytest.raises(ValueError, match="pairs must lie"):
+        TaskMPExperts(f).pair_means(np.zeros((2, 1)), np.array([0, 2]))
 
 
 def _one_d():
