@@ -118,7 +118,7 @@ def test_local_processes_equal_in_process(tmp_path):
 def test_workers_pin_blas_to_one_thread(tmp_path):
     rows = run_sweep(blas_threads_cell, grid(i=range(4)), tmp_path / "t.jsonl", n_jobs=2,
                      progress=False)
-    assert {r["pid"] for r in rows} != {os.getpid()}
+    assert os.getpid() not in {r["pid"] for r in rows}  # every cell ran in a worker
     assert all(r["threads"] and set(r["threads"]) == {1} for r in rows), rows
 
 
