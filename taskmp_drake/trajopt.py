@@ -340,6 +340,10 @@ class TrajectoryResult:
     seed_kind : str
         ``"ik"``, ``"random"``, ``"posture"`` or ``"control_points"``.
     via_time : float
+    info : dict
+        ``n_free_variables``, ``n_control_points``, ``formulation``, ``via_variable``,
+        ``knot_at_via`` and ``ik_feasible`` (whether the IK seed's posture met the via constraint;
+        None for other seeds).
     """
 
     times: np.ndarray
@@ -531,8 +535,9 @@ def solve_full_trajectory(
     support = free[np.abs(b_v[free]) > 1e-14]  # control points that move q(t_v)
 
     # ---- seed
+    ik_feasible = None  # only the IK seed knows whether its posture met the via constraint
     if q_seed is None or (isinstance(q_seed, str) and q_seed == "ik"):
-        q_post, _ = solve_posture(task, x, _ik_starts(n, n_ik_starts))
+        q_post, ik_feasible = solve_posture(task, x, _ik_starts(n, n_ik_starts))
         seed_kind, P0 = "ik", None
     elif isinstance(q_seed, str) and q_seed == "random":
         rng = check_random_state(random_state)
@@ -563,8 +568,10 @@ def solve_full_trajectory(
     # ---- program
     m = np.asarray(task.residual(np.zeros(n), x)).reshape(-1).size
     if formulation == "kto":
-        return _solve_kto(task, x, K, knots, G, b_v, P0, m, solver, solver_options, fallback,
-                          times, t_start, seed_kind)
+        res = _solve_kto(task, x, K, knots, G, b_v, P0, m, solver, solver_options, fallback,
+                         times, t_start, seed_kind)
+        res.info["ik_feasible"] = ik_feasible
+        return res
     prog = MathematicalProgram()
     if formulation == "whitened":
         # Whitened control points: P[free] = L^{-T} Y with G_ff = L L^T, so the cost is |Y|^2 and
@@ -623,6 +630,7 @@ def solve_full_trajectory(
         "formulation": formulation,
         "via_variable": via_variable,
         "knot_at_via": bool(np.min(np.abs(knots - t_v)) < 1e-12),
+        "ik_feasible": ik_feasible,
     }
     return _make_result(task, x, P, knots, G, times, result, used, solve_time, t_start, seed_kind,
                         info)

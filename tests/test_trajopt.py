@@ -203,6 +203,7 @@ def test_other_formulations_and_ipopt_agree_with_default(task2, solved):
         assert other.cost == pytest.approx(ref.cost, rel=1e-7)
     assert ipopt.solver == "ipopt"
     assert kto.info["formulation"] == "kto" and kto.info["knot_at_via"]
+    assert ref.info["ik_feasible"] is True and kto.info["ik_feasible"] is True
     # Drake's KTO basis is uniform: the same knots as make_knots(21, knot_at_via=False) ...
     np.testing.assert_allclose(kto.knots, trajopt.make_knots(21, 0.5, knot_at_via=False))
     # ... which for K = 21 at t_v = 0.5 coincide with the via-knot vector
@@ -238,6 +239,7 @@ def test_random_seed_is_deterministic_and_feasible(task2):
 def test_posture_and_control_point_seeds(task2, solved):
     task, x, ref = next(s for s in solved if s[0] is task2)
     res = trajopt.solve_full_trajectory(task, x, q_seed=ref.q_via)
+    assert res.info["ik_feasible"] is None  # no IK seed ran
     assert res.seed_kind == "posture" and res.cost == pytest.approx(ref.cost, rel=1e-7)
     res = trajopt.solve_full_trajectory(task, x, q_seed=ref.control_points)
     assert res.seed_kind == "control_points" and res.cost == pytest.approx(ref.cost, rel=1e-7)
@@ -374,3 +376,10 @@ def test_bad_inputs(task2):
     with pytest.raises(ValueError, match=r"\[0, 1\]"):
         trajopt.basis_matrix(knots, [-0.1], derivative=2)
     np.testing.assert_allclose(trajopt.basis_matrix(knots, [1.0 + 1e-13]), trajopt.basis_matrix(knots, [1.0]))
+
+
+def test_ik_seed_reports_an_unreachable_task(task2):
+    x = np.array([50.0, 0.0, 0.0])  # 50 m away from the base of a 7 m arm
+    q_v, feasible = trajopt.solve_posture(task2, x, trajopt._ik_starts(7, 2))
+    assert not feasible and q_v.shape == (7,)
+    assert np.max(np.abs(task2.residual(q_v, x))) > 1.0
