@@ -43,11 +43,10 @@ import numbers
 import numpy as np
 from scipy.linalg import solve_triangular
 from scipy.optimize import linear_sum_assignment
-from scipy.special import logsumexp
 
 from taskmp_drake._checks import as_float_array, check_int, check_positive, check_random_state
 from taskmp_drake._checks import cholesky as _cholesky
-from taskmp_drake.taskmp import _expert_log_density, add_bias, factorize, gaussian_log_density
+from taskmp_drake.taskmp import _expert_log_density, add_bias, factorize, gaussian_log_density, logsumexp
 
 __all__ = [
     "TaskMPExperts",

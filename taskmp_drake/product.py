@@ -42,10 +42,10 @@ from typing import NamedTuple
 
 import numpy as np
 from scipy.linalg import solve_triangular
-from scipy.special import logsumexp
 
 from taskmp_drake._checks import as_float_array, check_int, check_random_state, check_same_length
 from taskmp_drake._checks import cholesky as _cholesky
+from taskmp_drake.taskmp import logsumexp
 
 __all__ = ["ProductTaskMP", "ExpertProducts", "factor_arrays", "check_pairs"]
 
