@@ -714,6 +714,8 @@ class DiscriminativeGate(_Gate):
     gamma : float or None
         RBF width 1 / (2 l^2) on standardised x (None: 1 / dx).
     random_state : None, int or RandomState
+        Passed to ``LogisticRegression`` (its default lbfgs solver is deterministic anyway; the
+        regression methods draw no random numbers).
     """
 
     def __init__(self, method="regression", degree=3, C=10.0, temperature=None, regressor="knn",
@@ -749,7 +751,7 @@ class DiscriminativeGate(_Gate):
         labels = np.argmin(errors, axis=1)
         self.model_ = make_pipeline(
             StandardScaler(), PolynomialFeatures(degree), StandardScaler(),
-            LogisticRegression(C=C, max_iter=2000),
+            LogisticRegression(C=C, max_iter=2000, random_state=self.random_state),
         )
         if self.temperature is None:
             if np.unique(labels).size == 1:
