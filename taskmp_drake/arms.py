@@ -102,6 +102,10 @@ def write_model_files(n_links_list=(7, 20), directory=MODELS_DIR):
 def planar_fk(Q, link_length=1.0):
     """Joint positions of planar arms for a batch of configurations (pure numpy).
 
+    Not validated (a hot path): NaN in Q propagates to the output, which the batched Newton
+    solver in ``demos.py`` relies on to drop diverged trial steps. :class:`PlanarArm` methods
+    check their input.
+
     Parameters
     ----------
     Q : ndarray, shape (..., n_links)
