@@ -28,9 +28,8 @@ Default ranges (metres, radians), all inside reach (checked exactly when a task 
 * Task2: ``x`` in [2, 5], ``y`` in [-2, 2], ``phi`` in [-pi/3, pi/3]. Reach: the wrist (tip of link
   6) ``(x, y) - (cos phi, sin phi)`` is within 6 m of the base everywhere in the box (max 5.63 m).
 
-Residual Jacobians are built from the joint positions of the numpy FK path; they are the rows of
-:meth:`PlanarArm.tip_jacobians` for the constrained tips (tested against it), computed for those
-tips only instead of all N.
+Residual Jacobians come from :func:`taskmp_drake.arms.planar_tip_kinematics` (the one place the
+planar tip Jacobian is written), evaluated for the constrained tips only instead of all N.
 """
 
 import numbers
@@ -38,7 +37,7 @@ import numbers
 import numpy as np
 
 from taskmp_drake._checks import as_float_array, check_int, check_positive, check_random_state
-from taskmp_drake.arms import PlanarArm, planar_fk
+from taskmp_drake.arms import PlanarArm, planar_fk, planar_tip_kinematics
 
 LINK_11 = 10  # array index of the tip of link 11 (links are 1-based in names, 0-based in arrays)
 
@@ -50,37 +49,6 @@ def _reach_interval(n_links, link_length):
     if n_links == 1:
         return link_length, link_length
     return 0.0, n_links * link_length
-
-
-def _tip_positions_and_jacobians(Q, link_length, tips):
-    """Positions and Jacobians of selected link tips (vectorised planar FK).
-
-    Parameters
-    ----------
-    Q : ndarray, shape (..., n)
-    link_length : float
-    tips : sequence of int
-        0-based tip indices (tip i is the end of link i + 1).
-
-    Returns
-    -------
-    P : ndarray, shape (..., k, 2)
-        Tip positions.
-    J : ndarray, shape (..., k, 2, n)
-        ``J[..., a, :, j] = d P[..., a, :] / d q_j = z x (P_a - base_j)`` for ``j <= tips[a]``, else 0.
-    angles : ndarray, shape (..., n)
-        Cumulative joint angles (``angles[..., -1]`` is the end-effector orientation).
-    """
-    points, angles = planar_fk(Q, link_length)  # (..., n+1, 2)
-    n = Q.shape[-1]
-    tips = np.asarray(tips)
-    P = points[..., tips + 1, :]  # (..., k, 2)
-    bases = points[..., :-1, :]  # (..., n, 2): position of joint j
-    # rel[..., a, j, :] = P_a - base_j    (..., k, n, 2)
-    rel = P[..., :, None, :] - bases[..., None, :, :]
-    mask = (np.arange(n)[None, :] <= tips[:, None]).astype(float)  # (k, n)
-    J = np.stack([-rel[..., 1], rel[..., 0]], axis=-2) * mask[:, None, :]  # (..., k, 2, n)
-    return P, J, angles
 
 
 class Task:
@@ -432,7 +400,7 @@ class Task2(Task):
             )
 
     def _evaluate(self, q, X, jacobian):
-        P, J, angles = _tip_positions_and_jacobians(q, self.link_length, [self.n_links - 1])
+        P, J, angles = planar_tip_kinematics(q, self.link_length, [self.n_links - 1])
         pose = np.concatenate([P[..., 0, :], angles[..., -1:]], axis=-1)  # (..., 3)
         r = pose - X
         if not jacobian:
@@ -474,7 +442,7 @@ class _Task1Base(Task):
 
     def _points(self, q):
         """Tip 11 and end-effector positions (..., 2, 2) and their Jacobians (..., 2, 2, n)."""
-        P, J, _ = _tip_positions_and_jacobians(q, self.link_length, [LINK_11, self.n_links - 1])
+        P, J, _ = planar_tip_kinematics(q, self.link_length, [LINK_11, self.n_links - 1])
         return P, J
 
     def _achieved(self, q):
