@@ -663,7 +663,7 @@ def _build_convex_program(stats, reg, eps):
     return prog, prec_vars, info_vars
 
 
-def _solve_convex_drake(stats, reg, eps, backend="clarabel", verbose=False, tol=1e-10):
+def _solve_convex_drake(stats, reg, eps, backend="clarabel", verbose=False, tol=1e-10, scs_tol=1e-7):
     """Solve the convex M-step with Drake.
 
     ``reg`` is a scalar or a (p, p) matrix R (scatter term S_ww + N_ij R). Returns
@@ -695,8 +695,8 @@ def _solve_convex_drake(stats, reg, eps, backend="clarabel", verbose=False, tol=
             for key in ("tol_gap_abs", "tol_gap_rel", "tol_feas"):
                 opts.SetOption(ClarabelSolver.id(), key, float(tol))
         if name == "scs":
-            opts.SetOption(ScsSolver.id(), "eps_abs", 1e-7)
-            opts.SetOption(ScsSolver.id(), "eps_rel", 1e-7)
+            opts.SetOption(ScsSolver.id(), "eps_abs", float(scs_tol))
+            opts.SetOption(ScsSolver.id(), "eps_rel", float(scs_tol))
             opts.SetOption(ScsSolver.id(), "max_iters", 200000)
         result = solver.Solve(prog, None, opts)
         tried.append(f"{name}: {result.get_solution_result().name}")
@@ -915,7 +915,10 @@ def solve_expert_mstep(X, W, gamma, init_params, solver="convex", reg=1e-6, stat
         exceeds 1/min_precision times the global residual variance, without it
         ``min_precision`` / average data variance), ``min_precision`` (1e-6), ``tol`` (Clarabel
         gap/feasibility tolerances, 1e-10), ``regauge`` (True: split closest to the start).
-        cholesky: ``nlp`` ("snopt" | "ipopt"), ``max_iter`` (200), ``tol`` (1e-8),
+        convex with ``backend="scs"``: ``scs_tol`` (eps_abs = eps_rel, 1e-7).
+        cholesky / lbfgs / lbfgs-fd: ``whiten`` (False: the thesis's problem on the raw data; True:
+        the same objective in the whitened coordinates of :class:`_Whitening`, better conditioned).
+        cholesky: ``nlp`` ("snopt" | "ipopt"), ``max_iter`` (500 SNOPT major iterations), ``tol`` (1e-8),
         ``full_triangle`` (False: only upper-triangle variables; True: the thesis's full A with
         the lower half held at zero).
         lbfgs / lbfgs-fd: ``max_iter`` (15000), ``tol`` (1e-8), ``maxfun`` (None).
@@ -948,10 +951,10 @@ def solve_expert_mstep(X, W, gamma, init_params, solver="convex", reg=1e-6, stat
         raise TypeError(f"stats must be an ExpertStats, got {type(stats).__name__}")
     _check_stats_params(init_params, stats)
     allowed = {
-        "convex": {"backend", "eps", "min_precision", "regauge", "verbose", "whiten", "tol"},
-        "cholesky": {"nlp", "max_iter", "tol", "full_triangle"},
-        "lbfgs": {"max_iter", "tol", "maxfun", "full_triangle"},
-        "lbfgs-fd": {"max_iter", "tol", "maxfun", "full_triangle"},
+        "convex": {"backend", "eps", "min_precision", "regauge", "verbose", "whiten", "tol", "scs_tol"},
+        "cholesky": {"whiten", "nlp", "max_iter", "tol", "full_triangle"},
+        "lbfgs": {"whiten", "max_iter", "tol", "maxfun", "full_triangle"},
+        "lbfgs-fd": {"whiten", "max_iter", "tol", "maxfun", "full_triangle"},
     }[solver]
     unknown = set(opts) - allowed
     if unknown:
@@ -981,6 +984,7 @@ def solve_expert_mstep(X, W, gamma, init_params, solver="convex", reg=1e-6, stat
             nat, status, details = _solve_convex_drake(
                 s_solve, reg_solve, eps, backend=opts.get("backend", "clarabel"),
                 verbose=opts.get("verbose", False), tol=opts.get("tol", 1e-10),
+                scs_tol=opts.get("scs_tol", 1e-7),
             )
             info["details"] = details | {"eps": eps, "whiten": whiten}
             if nat is not None:
@@ -990,21 +994,32 @@ def solve_expert_mstep(X, W, gamma, init_params, solver="convex", reg=1e-6, stat
                 candidate = ExpertParams.from_natural(*(white.backward(nat) if whiten else nat))
         else:
             full = bool(opts.get("full_triangle", False))
-            theta0, layout = params_to_cholesky(init_params, full=full)
-            max_iter = opts.get("max_iter", 200 if solver == "cholesky" else 15000)
+            whiten = bool(opts.get("whiten", False))
+            white = _Whitening(stats, reg) if whiten else None
+            s_solve = white.stats(stats) if whiten else stats
+            reg_solve = white.reg if whiten else reg
+            start = ExpertParams.from_natural(*white.forward(init_params.to_natural())) if whiten else init_params
+            theta0, layout = params_to_cholesky(start, full=full)
+            max_iter = opts.get("max_iter", 500 if solver == "cholesky" else 15000)
             tol = opts.get("tol", 1e-8)
             if solver == "cholesky":
                 theta, status, details = _solve_cholesky_drake(
-                    theta0, layout, stats, reg, max_iter, tol, opts.get("nlp", "snopt"), info["l2_trace"]
+                    theta0, layout, s_solve, reg_solve, max_iter, tol, opts.get("nlp", "snopt"), info["l2_trace"]
                 )
             else:
                 theta, status, details = _solve_cholesky_scipy(
-                    theta0, layout, stats, reg, max_iter, tol, solver == "lbfgs-fd",
+                    theta0, layout, s_solve, reg_solve, max_iter, tol, solver == "lbfgs-fd",
                     opts.get("maxfun"), info["l2_trace"],
                 )
-            info["details"] = details
+            info["details"] = details | {"whiten": whiten, "n_variables": layout.size}
+            if whiten:  # traces were recorded in whitened coordinates: shift by the constant
+                offset = l2_before - natural_objective_and_grad(
+                    *white.forward(init_params.to_natural()), s_solve, reg=reg_solve, grad=False)[0]
+                info["l2_trace"][:] = [v + offset for v in info["l2_trace"]]
             if np.all(np.isfinite(theta)):
                 candidate = cholesky_to_params(theta, layout)
+                if whiten:
+                    candidate = ExpertParams.from_natural(*white.backward(candidate.to_natural()))
     except ValueError as exc:  # candidate parameters not PD / non-finite: keep the old ones
         if "not positive definite" not in str(exc) and "NaN or inf" not in str(exc) and "must be" not in str(exc):
             raise

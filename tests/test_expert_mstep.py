@@ -260,12 +260,15 @@ def test_cholesky_never_above_convex_and_reaches_it_from_good_start(data, convex
         opt.betas1 + 0.01 * rng.normal(size=opt.betas1.shape), opt.covs1 * 1.05,
         opt.betas2 + 0.01 * rng.normal(size=opt.betas2.shape), opt.covs2 * 0.95,
     )
-    for solver in ("cholesky", "lbfgs"):
-        _, info = solve_expert_mstep(X, W, gamma, start, solver=solver, reg=REG, stats=stats)
+    for solver, opts in (("cholesky", {}), ("lbfgs", {}), ("lbfgs", {"whiten": True}),
+                         ("cholesky", {"whiten": True, "full_triangle": True})):
+        _, info = solve_expert_mstep(X, W, gamma, start, solver=solver, reg=REG, stats=stats, **opts)
         assert info["accepted"]
         assert info["l2_after"] <= best + 1e-6 * abs(best)
-        assert info["l2_after"] == pytest.approx(best, rel=1e-4), solver
+        assert info["l2_after"] == pytest.approx(best, rel=1e-4), (solver, opts)
+        # the recorded trace is in the caller's (raw) coordinates and ends near the result
         assert len(info["l2_trace"]) > 0
+        assert max(info["l2_trace"]) == pytest.approx(info["l2_after"], rel=1e-6)
 
 
 def test_cholesky_from_random_start_stays_below_convex(data, convex_solution):
