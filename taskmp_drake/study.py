@@ -160,7 +160,10 @@ PRESETS = {
         "quick": {
             "tasks": ["task1"],
             "components": [2, 3],
-            "solvers": ["convex", "cholesky"],
+            # cholesky only: at 100 points the convex M-step's Clarabel solve often ends in
+            # InsufficientProgress and falls back to SCS (up to 200000 iterations): measured
+            # about 440 s per cell of 3 EM iterations, K = 2, PCA 5 (vs 0.7 s for cholesky)
+            "solvers": ["cholesky"],
             "gates": ["best-pair", "gaussian"],
             "loglik_components": 3,
             "em_iter": 3,

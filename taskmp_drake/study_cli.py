@@ -42,6 +42,8 @@ def add_arguments(parser, study=None):
                         help="test points (default 100; quick 40)")
     parser.add_argument("--components", type=int, nargs="+", default=None, metavar="K",
                         help="numbers of components (per factor for the product studies)")
+    parser.add_argument("--tasks", nargs="+", choices=("task1", "task2"), default=None,
+                        help="single: tasks to run (default task1 task2)")
     parser.add_argument("--sizes", type=int, nargs="+", default=None, metavar="N",
                         help="combination: training-set sizes of the size sweep (default 50 100 "
                              "200 300 500; at most --n-train)")
@@ -76,6 +78,11 @@ def configs(args):
                 extra["size_components"] = args.size_components
         elif args.name != "all" and (args.sizes is not None or args.size_components is not None):
             raise ValueError("--sizes and --size-components apply to the combination study only")
+        if args.tasks is not None:
+            if name == "single":
+                extra["tasks"] = args.tasks
+            elif args.name != "all":
+                raise ValueError("--tasks applies to the single study only (the others are Task1)")
         if args.reg_covar is not None:
             extra["model"] = {"reg_covar": args.reg_covar}
         out.append(S.make_config(name, quick=args.quick, trials=args.trials, n_train=args.n_train,

@@ -337,3 +337,14 @@ def test_study_scripts_are_thin_wrappers(tmp_path, capsys):
         assert mod.main(["--n-train", "4", "--components", "9", "--out", str(tmp_path)]) == 2
         assert "error" in capsys.readouterr().err
     assert not any((tmp_path / n).exists() for n in S.STUDIES)
+
+
+@pytest.mark.slow
+def test_study_on_a_dask_local_cluster_equals_the_local_run(tmp_path, cache_dir, single_run):
+    pytest.importorskip("distributed")
+    cfg, res = single_run
+    dask = S.run_study(cfg, out=tmp_path, scheduler="local", n_jobs=2, progress=False)
+    assert dask["n_computed"] == dask["n_cells"]
+    a = without_timings(read_csv(res["run_dir"] / "results.csv"))
+    b = without_timings(read_csv(dask["run_dir"] / "results.csv"))
+    assert a == b
