@@ -266,6 +266,16 @@ class ProductOfMixtures(BaseEstimator):
     eigen-decomposition) is treated the same way (RuntimeWarning, old parameters kept,
     ``accepted=False``).
     Parameters are checked to be finite after every iteration; they are never NaN.
+
+    **Solver choice, measured** (Task1, 500 demos, seed 0, one M-step at the initialisation's
+    gamma, ``benchmarks/run_expert_learning.py --compare-mstep``; a loaded 2-core machine):
+    at PCA 10, K = 2: ``"convex"`` l2 = 16591.4 in 5.8 s, ``"lbfgs"`` (to its 15000-evaluation
+    limit) 16541.8 in 73 s, ``"cholesky"`` (SNOPT, 200 major iterations) 15933.4 in 5.7 s; K = 3:
+    convex 17457.2 in 64 s, lbfgs 17459.1 in 102 s, cholesky 16859.4 in 8.6 s. At the lossless
+    dimension (PCA to rank 20) one convex M-step took > 10 min (Clarabel reported
+    InsufficientProgress and fell back to SCS). A truncated local M-step (``solver="lbfgs"``,
+    ``mstep_options={"max_iter": 100}``: 2.5-3.8 s per EM iteration at rank 20, K = 2-5) keeps EM
+    monotone (generalised EM) and is the practical choice at the full rank.
     """
 
     def __init__(
