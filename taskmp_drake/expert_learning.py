@@ -49,7 +49,6 @@ import time
 import warnings
 
 import numpy as np
-from scipy.special import logsumexp
 from sklearn.base import BaseEstimator
 from sklearn.exceptions import ConvergenceWarning
 from sklearn.utils.validation import check_is_fitted
@@ -62,7 +61,8 @@ from taskmp_drake._checks import (
     check_same_length,
 )
 from taskmp_drake.expert_mstep import ExpertParams, expert_objective, solve_expert_mstep, sufficient_statistics
-from taskmp_drake.taskmp import _expert_log_density, add_bias, factorize, gaussian_log_density
+from taskmp_drake.product import check_pairs
+from taskmp_drake.taskmp import add_bias, expert_log_density, factorize, gaussian_log_density, logsumexp
 
 __all__ = ["ProductOfMixtures", "embed_product"]
 
@@ -527,7 +527,7 @@ class ProductOfMixtures(BaseEstimator):
         """Objective L, thesis Q, mean conditional log-likelihood and log responsibilities (n, P)."""
         n = X.shape[0]
         log_gate_joint = self._log_gate_joint(X)  # (n, P)
-        log_exp = _expert_log_density(add_bias(X), Z, self.pair_betas_, self._pair_prec)  # (n, P)
+        log_exp = expert_log_density(add_bias(X), Z, self.pair_betas_, self._pair_prec)  # (n, P)
         # tr Sigma_k^-1 = ||L_k^-1||_F^2 : (P,)
         tr_prec = np.sum(self._pair_prec**2, axis=(1, 2))
         log_joint = log_gate_joint + log_exp - 0.5 * self.reg * tr_prec[None, :]
@@ -643,14 +643,7 @@ class ProductOfMixtures(BaseEstimator):
         means : ndarray, shape (n, dw) or (n, m, dw)
         """
         X = self._check_X(X)
-        pairs = np.asarray(pairs)
-        n = X.shape[0]
-        if pairs.ndim not in (1, 2) or pairs.shape[0] != n or not np.issubdtype(pairs.dtype, np.integer):
-            raise ValueError(
-                f"pairs must be an integer array of shape ({n},) or ({n}, m), got {pairs.dtype} {pairs.shape}"
-            )
-        if pairs.size and (pairs.min() < 0 or pairs.max() >= self.n_experts):
-            raise ValueError(f"pairs must lie in [0, {self.n_experts}), got [{pairs.min()}, {pairs.max()}]")
+        pairs = check_pairs(pairs, X.shape[0], self.n_experts)
         xb = add_bias(X)
         if pairs.ndim == 1:
             # (n, p) = pair_betas[pairs] (n, p, dx+1) . x_b (n, dx+1)
@@ -674,7 +667,7 @@ class ProductOfMixtures(BaseEstimator):
         log_prob : ndarray, shape (n, P)
         """
         X, W = self._check_XW(X, W)
-        return _expert_log_density(add_bias(X), self._proj.forward(W), self.pair_betas_, self._pair_prec)
+        return expert_log_density(add_bias(X), self._proj.forward(W), self.pair_betas_, self._pair_prec)
 
     def log_gating_proba(self, X):
         """log p(k|x) of the model's own Gaussian gating (Eq. 50).

@@ -46,7 +46,7 @@ from scipy.optimize import linear_sum_assignment
 
 from taskmp_drake._checks import as_float_array, check_int, check_positive, check_random_state
 from taskmp_drake._checks import cholesky as _cholesky
-from taskmp_drake.taskmp import _expert_log_density, add_bias, factorize, gaussian_log_density, logsumexp
+from taskmp_drake.taskmp import expert_log_density, add_bias, factorize, gaussian_log_density, logsumexp
 
 __all__ = [
     "TaskMPExperts",
@@ -125,13 +125,13 @@ class TaskMPExperts:
     def expert_log_prob(self, X, W):
         """log N(w_n | beta_k x_bn, Sigma_k), (n, K) for X (n, dx), W (n, dw).
 
-        The TaskMP's own expert density (``taskmp._expert_log_density``), not a second copy.
+        The TaskMP's own expert density (``taskmp.expert_log_density``), not a second copy.
         """
         X = self._check_X(X)
         W = as_float_array("W", W, ndim=2)
         if W.shape != (X.shape[0], self.n_weights):
             raise ValueError(f"W must have shape ({X.shape[0]}, {self.n_weights}), got {W.shape}")
-        return _expert_log_density(add_bias(X), W, self._betas, self._prec_chol)
+        return expert_log_density(add_bias(X), W, self._betas, self._prec_chol)
 
     def log_gating_proba(self, X):
         """The TaskMP's own gating log p(k|x), (n, K)."""

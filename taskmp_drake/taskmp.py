@@ -43,6 +43,7 @@ __all__ = [
     "FORMAT_VERSION",
     "add_bias",
     "factorize",
+    "expert_log_density",
     "gaussian_log_density",
     "logsumexp",
 ]
@@ -166,7 +167,7 @@ def gaussian_log_density(X, means, prec_chol):
     return -0.5 * (maha + logdet[None, :] + d * _LOG_2PI)
 
 
-def _expert_log_density(Xb, W, betas, prec_chol):
+def expert_log_density(Xb, W, betas, prec_chol):
     """log N(w_n | beta_k x_bn, Sigma_k) for all n and k.
 
     One residual and one GEMM per component: a fully batched version would hold the (K, n, dw)
@@ -675,7 +676,7 @@ class TaskMP(BaseEstimator):
         X, W = self._check_XW(X, W)
         lj = self._log_gate_joint(X)
         log_gate = lj - logsumexp(lj, axis=1, keepdims=True)
-        log_exp = _expert_log_density(add_bias(X), W, self.betas_, self._expert_prec)
+        log_exp = expert_log_density(add_bias(X), W, self.betas_, self._expert_prec)
         return logsumexp(log_gate + log_exp, axis=1)
 
     def score(self, X, W):
@@ -706,7 +707,7 @@ class TaskMP(BaseEstimator):
         """
         X, W = self._check_XW(X, W)
         lj = self._log_gate_joint(X)
-        log_exp = _expert_log_density(add_bias(X), W, self.betas_, self._expert_prec)
+        log_exp = expert_log_density(add_bias(X), W, self.betas_, self._expert_prec)
         return logsumexp(lj + log_exp, axis=1)
 
     def objective(self, X, W):
@@ -1012,7 +1013,7 @@ def _e_step(Xb, W, params, reg, ridge):
     log_gate_joint = np.log(params["weights"])[None, :] + gaussian_log_density(
         Xb[:, :dx], params["gate_means"], params["gate_prec"]
     )
-    log_exp = _expert_log_density(Xb, W, params["betas"], params["expert_prec"])  # (n, K)
+    log_exp = expert_log_density(Xb, W, params["betas"], params["expert_prec"])  # (n, K)
     # (K,): tr(G_k^-1) + tr(Sigma_k^-1) = ||L^-1||_F^2 of both factors
     tr = np.sum(params["gate_prec"] ** 2, axis=(1, 2))
     tr += np.sum(params["expert_prec"] ** 2, axis=(1, 2))
