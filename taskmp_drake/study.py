@@ -88,14 +88,23 @@ THESIS = {
 TIMING_COLUMNS = ("fit_seconds", "eval_seconds")
 
 #: TaskMP options of every model (single TaskMPs, product factors; gmr uses ``reg_covar``).
-#: ``reg_covar = 0.1`` (not TaskMP's 1e-6): min-norm demonstrations are deterministic and their
+#: ``reg_covar = 0.03`` (not TaskMP's 1e-6): min-norm demonstrations are deterministic and their
 #: weights rank-deficient (W = q_v (x) s-weights), so with a tiny covariance prior the w-term of
 #: the joint likelihood swamps the x-term, the responsibilities split by w instead of x and the
-#: Gaussian gating cannot pick the expert. Measured (seed 1, 100 train / 40 test, test MSE with the
-#: model's own gating), reg_covar = 1e-6 / 1e-4 / 1e-2 / 0.1 / 1: Task2 K = 10: 5.43 / 3.80 / 0.95 /
-#: 0.040 / 0.30; Task1 K = 10: 6.17 / 5.73 / 0.009 / 0.012 / 0.95; Task1 4 x 4 product, best-pair:
-#: 0.47 / 0.35 / 0.30 / 0.39 / 0.84, re-learned Gaussian gate: 4.8 / 1.2 / 3.5 / 0.55 / 0.78.
-_MODEL_DEFAULTS = {"ridge": 1e-6, "reg_covar": 0.1, "tol": 1e-5, "max_iter": 200, "n_init": 1}
+#: Gaussian gating cannot pick the expert; too large a prior blurs the experts. Measured here
+#: (seed 1, test MSE with the model's own gating unless stated):
+#:
+#: ========================================  =====  =====  =====  =====  =====  =====
+#: reg_covar                                 1e-6   1e-4   1e-2   3e-2   0.1    1
+#: ========================================  =====  =====  =====  =====  =====  =====
+#: Task2, K = 10, 100 train / 40 test        5.43   3.80   0.95   --     0.040  0.30
+#: Task2, K = 50, 500 train / 100 test       --     --     0.24   0.0064 0.017  --
+#: Task2, K = 110, 500 / 100                 --     --     --     0.0053 0.0165 --
+#: Task1, K = 10, 100 / 40                   6.17   5.73   0.009  0.012  0.012  0.95
+#: Task1, 4 x 4 product, best-pair, 100/40   0.47   0.35   0.30   0.24   0.39   0.84
+#: Task1, 4 x 4 product, Gaussian gate       4.8    1.2    3.5    0.37   0.55   0.78
+#: ========================================  =====  =====  =====  =====  =====  =====
+_MODEL_DEFAULTS = {"ridge": 1e-6, "reg_covar": 0.03, "tol": 1e-5, "max_iter": 200, "n_init": 1}
 
 # ------------------------------------------------------------------------------ presets
 
@@ -1339,6 +1348,9 @@ def write_summary(cfg, run_dir, body, seconds, data_seconds, n_cells, n_computed
              f"config sha256 {config_hash(cfg)[:12]}.",
              f"Wall time of this invocation: {seconds:.1f} s (datasets {data_seconds:.1f} s); "
              f"{n_computed} of {n_cells} cells computed now, the rest resumed from `cells.jsonl`.",
+             f"Model options (every TaskMP / factor): {json.dumps(cfg['model'], sort_keys=True)}; "
+             f"best experts/pairs labelled by the `{cfg['criterion']}` error; demonstrations "
+             f"{json.dumps(cfg['demos'], sort_keys=True)}.",
              "", "MSE = squared task-variable error summed over its dimensions, averaged over points "
              "(the thesis's measure); `results.csv` also has `constraint_mse` (whole via "
              "constraint).", "", body, "",
