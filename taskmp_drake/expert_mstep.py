@@ -37,7 +37,13 @@ Solvers
     stated as a Drake ``MathematicalProgram``: ``AddMaximizeLogDeterminantCost`` per pair, an epigraph
     matrix T_ij with the Schur-complement LMI [[T, (HL)^T], [HL, P]] >= 0 for the matrix-fractional
     term, and P_1i >= eps I, P_2j >= eps I so that every factor covariance exists. Solved by Clarabel
-    (fallback SCS). Global optimum (up to eps and solver tolerance).
+    (fallback SCS). Global optimum (up to eps and solver tolerance). By default it is solved in
+    whitened coordinates (:class:`_Whitening`: w' = M (w - B x_b), x centred and scaled), an exact
+    affine change of variables that leaves the optimum unchanged; on near-deterministic data it cut
+    Clarabel's iterations from 58 to 18 and the objective error from 8e-6 to 4e-13 (relative).
+    Size: per pair one 2p x 2p PSD block and p exponential cones (log det) and one (p + dx + 1) LMI,
+    independent of n -- but interior-point cost grows steeply with p: measured under load here
+    p = 5, 2 x 2 pairs: 0.1-0.2 s; p = 20, 3 x 3 pairs: Clarabel 380 s, SCS (eps 1e-7) 68 s.
 ``"cholesky"`` (the thesis's)
     Sigma = A^T A + exp(a) I with A upper-triangular (Eq. 56); only the upper-triangle entries are
     decision variables (no equality constraints), the cost is a custom Drake cost that returns our
