@@ -70,12 +70,13 @@ import time
 
 import numpy as np
 
-from ._checks import as_float_array, check_positive
+from ._checks import as_float_array, check_int, check_positive
 
 __all__ = [
     "ExpertParams",
     "ExpertStats",
     "sufficient_statistics",
+    "pair_log_likelihood",
     "expert_objective",
     "natural_objective_and_grad",
     "cholesky_objective_and_grad",
@@ -301,6 +302,36 @@ def sufficient_statistics(X, W, gamma):
     # (I, J, dx+1, dx+1) <- (n, I, J), (n, dx+1), (n, dx+1)
     s_xx = np.einsum("nij,nd,ne->ijde", gamma, xb, xb, optimize=True)
     return ExpertStats(n=n_ij, s_ww=_sym(s_ww), s_wx=s_wx, s_xx=_sym(s_xx))
+
+
+def pair_log_likelihood(params, X, W):
+    """log N(w_n | mu_ij(x_n), Sigma_ij) of every point under every pair (for the E-step).
+
+    Parameters
+    ----------
+    params : ExpertParams
+    X : array_like, shape (n, dx)
+    W : array_like, shape (n, p)
+
+    Returns
+    -------
+    ndarray, shape (n, I, J)
+    """
+    if not isinstance(params, ExpertParams):
+        raise TypeError(f"params must be an ExpertParams, got {type(params).__name__}")
+    X = as_float_array("X", X, ndim=2, shape=(None, params.n_task_b - 1))
+    W = as_float_array("W", W, ndim=2, shape=(len(X), params.n_weights))
+    p1, h1, p2, h2 = params.to_natural()
+    # (I, J, p, p), (I, J, p, dx+1)
+    prec = p1[:, None] + p2[None, :]
+    info = h1[:, None] + h2[None, :]
+    xb = np.concatenate([X, np.ones((len(X), 1))], axis=1)
+    beta, logdet = _spd_solve("pair precision", prec, info)
+    # (n, I, J, p) <- (n, p) - (I, J, p, d) x (n, d): residuals
+    resid = W[:, None, None, :] - np.einsum("ijad,nd->nija", beta, xb)
+    # (n, I, J) <- (n, I, J, p), (I, J, p, p), (n, I, J, p): Mahalanobis terms
+    maha = np.einsum("nija,ijab,nijb->nij", resid, prec, resid, optimize=True)
+    return 0.5 * (logdet[None] - params.n_weights * _LOG2PI - maha)
 
 
 def _check_stats_params(params, stats):
@@ -912,8 +943,8 @@ def solve_expert_mstep(X, W, gamma, init_params, solver="convex", reg=1e-6, stat
     reg : float, >= 0
         Regulariser (variance added to each point's weight scatter; see module docstring).
     stats : ExpertStats, optional
-        Precomputed :func:`sufficient_statistics` of (X, W, gamma) (then X, W, gamma are only
-        checked for shape).
+        Precomputed :func:`sufficient_statistics` of (X, W, gamma); when given, X, W and gamma
+        are not used (pass None) -- the EM loop computes the statistics once per M-step.
     **opts
         convex: ``backend`` ("clarabel" | "scs"), ``whiten`` (True: solve in the whitened
         coordinates of :class:`_Whitening`), ``eps`` (lower bound on factor precisions in the
@@ -965,6 +996,17 @@ def solve_expert_mstep(X, W, gamma, init_params, solver="convex", reg=1e-6, stat
     unknown = set(opts) - allowed
     if unknown:
         raise ValueError(f"unknown option(s) {sorted(unknown)} for solver {solver!r}; allowed {sorted(allowed)}")
+
+    if opts.get("backend", "clarabel") not in ("clarabel", "scs"):
+        raise ValueError(f"backend must be 'clarabel' or 'scs', got {opts['backend']!r}")
+    if opts.get("nlp", "snopt") not in ("snopt", "ipopt"):
+        raise ValueError(f"nlp must be 'snopt' or 'ipopt', got {opts['nlp']!r}")
+    for key in ("eps", "min_precision", "tol", "scs_tol"):
+        if opts.get(key) is not None:
+            check_positive(key, opts[key])
+    for key in ("max_iter", "maxfun"):
+        if opts.get(key) is not None:
+            check_int(key, opts[key], minimum=1)
 
     l2_before = expert_objective(init_params, stats, reg)
     info = {
@@ -1026,9 +1068,7 @@ def solve_expert_mstep(X, W, gamma, init_params, solver="convex", reg=1e-6, stat
                 candidate = cholesky_to_params(theta, layout)
                 if whiten:
                     candidate = ExpertParams.from_natural(*white.backward(candidate.to_natural()))
-    except ValueError as exc:  # candidate parameters not PD / non-finite: keep the old ones
-        if "not positive definite" not in str(exc) and "NaN or inf" not in str(exc) and "must be" not in str(exc):
-            raise
+    except ValueError as exc:  # options were checked above: this is an invalid solver result
         status = f"solver returned invalid parameters: {exc}"
         candidate = None
     info["time"] = time.perf_counter() - t0

@@ -12,6 +12,7 @@ from taskmp_drake.expert_mstep import (
     convex_mstep_cvxpy,
     expert_objective,
     natural_objective_and_grad,
+    pair_log_likelihood,
     params_to_cholesky,
     solve_expert_mstep,
     sufficient_statistics,
@@ -77,6 +78,17 @@ def test_objective_from_stats_equals_direct_sum(data, reg):
     X, W, gamma, stats = data
     params = random_params()
     assert expert_objective(params, stats, reg) == pytest.approx(direct_l2(params, X, W, gamma, reg), rel=1e-11)
+
+
+def test_pair_log_likelihood_matches_scipy_and_l2(data):
+    X, W, gamma, stats = data
+    params = random_params(6)
+    logp = pair_log_likelihood(params, X, W)
+    betas, covs = params.pair_gaussians()
+    xb = np.column_stack([X, np.ones(len(X))])
+    ref = multivariate_normal(mean=np.zeros(P), cov=covs[1, 0]).logpdf(W - xb @ betas[1, 0].T)
+    np.testing.assert_allclose(logp[:, 1, 0], ref, rtol=1e-11)
+    assert np.sum(gamma * logp) == pytest.approx(expert_objective(params, stats), rel=1e-11)
 
 
 def test_pair_gaussian_is_normalised_product(data):
@@ -346,6 +358,14 @@ def test_bad_inputs(data):
         solve_expert_mstep(X, W, gamma, params, solver="newton")
     with pytest.raises(ValueError, match="unknown option"):
         solve_expert_mstep(X, W, gamma, params, solver="convex", max_iter=3)
+    with pytest.raises(ValueError, match="backend"):
+        solve_expert_mstep(X, W, gamma, params, backend="mosek")
+    with pytest.raises(ValueError, match="nlp"):
+        solve_expert_mstep(X, W, gamma, params, solver="cholesky", nlp="fmincon")
+    with pytest.raises(ValueError, match="eps"):
+        solve_expert_mstep(X, W, gamma, params, eps=-1.0)
+    with pytest.raises(TypeError, match="max_iter"):
+        solve_expert_mstep(X, W, gamma, params, solver="lbfgs", max_iter=2.5)
     with pytest.raises(ValueError, match="reg"):
         solve_expert_mstep(X, W, gamma, params, reg=-1.0)
     with pytest.raises(TypeError, match="ExpertParams"):
