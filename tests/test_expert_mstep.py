@@ -242,6 +242,18 @@ def test_convex_single_pair_equals_closed_form():
     np.testing.assert_allclose(s_pair[0, 0], cov, rtol=1e-4, atol=1e-7)
 
 
+def test_empty_pair_is_handled(data):
+    """A pair with zero responsibility contributes nothing; the solvers still agree."""
+    X, W, gamma, _ = data
+    gamma = gamma.copy()
+    gamma[:, 1, 1] = 0.0
+    stats = sufficient_statistics(X, W, gamma)
+    params, info = solve_expert_mstep(X, W, gamma, random_params(), reg=REG)
+    assert info["accepted"]
+    _, ref_value = convex_mstep_cvxpy(stats, reg=REG)
+    assert info["l2_after"] == pytest.approx(ref_value, rel=1e-5)
+
+
 def test_regulariser_bounds_rank_deficient_data():
     """W exactly affine in x (zero residual): the regularised optimum is finite, Sigma_ij >= reg I."""
     rng = np.random.default_rng(11)
