@@ -253,6 +253,15 @@ class TaskMP(BaseEstimator):
         Added to the diagonal of every gate and expert covariance in the M-step, as
         scikit-learn's ``reg_covar``; see Notes for the objective that makes this exact. 0 is
         allowed, but then singular data raise a ValueError.
+    standardize : bool, default False
+        If True, EM runs on standardised data -- every column of X scaled to zero mean and
+        unit variance, W centred and divided by one scalar ``sqrt(tr Cov(W) / dw)`` -- so that
+        ``reg_covar`` and ``ridge`` are *relative* to the data's scale; the fitted parameters
+        are mapped back exactly (an affine change of variables), so every fitted attribute,
+        prediction and density is in the original units. Recommended for demonstration data,
+        whose scale differs by orders of magnitude between tasks and ranges (measured on Task2:
+        relative reg_covar 1e-2 was best or within 5 % of the best in every range box tried,
+        absolute values swung by more than 10x; ``benchmarks/task2_gap.py``).
     tol : float >= 0, default 1e-5
         EM stops when the per-sample objective changes by less than ``tol``.
     max_iter : int >= 0, default 200
@@ -287,6 +296,8 @@ class TaskMP(BaseEstimator):
     log_likelihood_history_ : ndarray, shape (n_iter_ + 1,)
         Per-sample objective after the k-means M-step and after every EM iteration; never
         decreases (up to round-off and the O(1e-6) effect of dropping a dead component).
+        With ``standardize=True`` it is the standardised problem's objective plus the constant
+        log-Jacobian of the change of variables (so its likelihood part is in original units).
     q_history_ : ndarray, shape (n_iter_ + 1,)
         The thesis's Eq. 26 (per sample) at the same points, for comparison only: it is *not*
         guaranteed to be monotone.
@@ -362,6 +373,7 @@ class TaskMP(BaseEstimator):
         n_components=5,
         ridge=1e-6,
         reg_covar=1e-6,
+        standardize=False,
         tol=1e-5,
         max_iter=200,
         n_init=1,
@@ -371,6 +383,7 @@ class TaskMP(BaseEstimator):
         self.n_components = n_components
         self.ridge = ridge
         self.reg_covar = reg_covar
+        self.standardize = standardize
         self.tol = tol
         self.max_iter = max_iter
         self.n_init = n_init
@@ -388,6 +401,8 @@ class TaskMP(BaseEstimator):
             )
         check_positive("ridge", self.ridge, allow_zero=True)
         check_positive("reg_covar", self.reg_covar, allow_zero=True)
+        if not isinstance(self.standardize, (bool, np.bool_)):
+            raise TypeError(f"standardize must be a bool, got {self.standardize!r}")
         check_positive("tol", self.tol, allow_zero=True)
         check_int("max_iter", self.max_iter, minimum=0)
         check_int("n_init", self.n_init, minimum=1)
@@ -415,6 +430,9 @@ class TaskMP(BaseEstimator):
         if n < 1:
             raise ValueError("X and W must contain at least one sample")
         K = self._check_params(n)
+        scaling = _Scaling.of(X, W) if self.standardize else None
+        if scaling is not None:
+            X, W = scaling.forward(X, W)
         Xb = add_bias(X)
         reg = float(self.reg_covar)
         rng = check_random_state(self.random_state)
@@ -441,13 +459,16 @@ class TaskMP(BaseEstimator):
                 ConvergenceWarning,
                 stacklevel=2,
             )
-        self._set_parameters(best["params"])
+        params, shift = best["params"], 0.0
+        if scaling is not None:
+            params, shift = scaling.backward(params), scaling.log_jacobian
+        self._set_parameters(params)
         self.n_features_in_ = X.shape[1]
         self.n_outputs_ = W.shape[1]
         self.converged_ = bool(best["converged"])
         self.n_iter_ = int(best["n_iter"])
-        self.log_likelihood_history_ = np.asarray(best["history"])
-        self.q_history_ = np.asarray(best["q_history"])
+        self.log_likelihood_history_ = np.asarray(best["history"]) + shift
+        self.q_history_ = np.asarray(best["q_history"]) + shift
         self.lower_bound_ = float(self.log_likelihood_history_[-1])
         return self
 
@@ -881,6 +902,62 @@ class TaskMP(BaseEstimator):
         model.log_likelihood_history_ = arrays["log_likelihood_history_"]
         model.q_history_ = arrays["q_history_"]
         return model
+
+
+class _Scaling:
+    """Affine standardisation of (X, W) for ``TaskMP(standardize=True)`` and its exact inverse.
+
+    x' = (x - mx) / sx per column, w' = (w - mw) / s with one scalar s = sqrt(tr Cov(W) / dw).
+    A model fitted on (x', w') maps back to the original units exactly: gate means
+    mu = sx * mu' + mx, gate covariances D G' D (D = diag sx), expert slopes s * B' / sx, bias
+    s * (b' - B' mx / sx) + mw, expert covariances s^2 Sigma'. Densities of the mapped-back
+    model differ from the standardised ones by the constant log-Jacobian.
+    """
+
+    def __init__(self, x_mean, x_scale, w_mean, w_scale):
+        self.x_mean, self.x_scale, self.w_mean, self.w_scale = x_mean, x_scale, w_mean, w_scale
+
+    @classmethod
+    def of(cls, X, W):
+        x_scale = X.std(axis=0)
+        x_scale[x_scale <= 0] = 1.0  # a constant column stays as it is
+        w_scale = float(np.sqrt(np.mean(W.var(axis=0))))
+        return cls(X.mean(axis=0), x_scale, W.mean(axis=0), w_scale if w_scale > 0 else 1.0)
+
+    def forward(self, X, W):
+        return (X - self.x_mean) / self.x_scale, (W - self.w_mean) / self.w_scale
+
+    @property
+    def log_jacobian(self):
+        """log |d(x', w') / d(x, w)| per sample: add it to standardised log-densities."""
+        return -float(np.sum(np.log(self.x_scale))) - self.w_mean.size * np.log(self.w_scale)
+
+    def backward(self, params):
+        sx, s = self.x_scale, self.w_scale
+        slopes = params["betas"][:, :, :-1]  # (K, dw, dx)
+        bias = params["betas"][:, :, -1]  # (K, dw)
+        betas = np.concatenate(
+            [
+                s * slopes / sx,
+                (s * (bias - slopes @ (self.x_mean / sx)) + self.w_mean)[:, :, None],
+            ],
+            axis=2,
+        )
+        gate_covs = params["gate_covs"] * sx[None, :, None] * sx[None, None, :]
+        expert_covs = s**2 * params["expert_covs"]
+        gate_chol, gate_prec = factorize("gate_covariances_", gate_covs)
+        expert_chol, expert_prec = factorize("expert_covariances_", expert_covs)
+        return dict(
+            weights=params["weights"],
+            gate_means=params["gate_means"] * sx + self.x_mean,
+            gate_covs=gate_covs,
+            gate_chol=gate_chol,
+            gate_prec=gate_prec,
+            betas=betas,
+            expert_covs=expert_covs,
+            expert_chol=expert_chol,
+            expert_prec=expert_prec,
+        )
 
 
 # --------------------------------------------------------------------------------------------
