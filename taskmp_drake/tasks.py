@@ -25,8 +25,14 @@ Default ranges (metres, radians), all inside reach (checked exactly when a task 
   norm from the solver (DESIGN.md); exact mirror symmetry q -> -q makes their true optima equal.
   Reach: tip 11 within 11 m of the base (max sqrt(8^2 + 4^2) = 8.94), end-effector within 20 m
   (8.94) and at most 9 m from tip 11 (max |y_ee - y_11| = 8).
-* Task2: ``x`` in [2, 5], ``y`` in [-2, 2], ``phi`` in [-pi/3, pi/3]. Reach: the wrist (tip of link
-  6) ``(x, y) - (cos phi, sin phi)`` is within 6 m of the base everywhere in the box (max 5.63 m).
+* Task2: ``x`` in [5, 6], ``y`` in [-1, 1], ``phi`` in [0, pi/3]. Reach: the wrist (tip of link 6)
+  ``(x, y) - (cos phi, sin phi)`` is within 6 m of the base everywhere in the box. Why one sign
+  of ``phi``: the minimum-norm posture map has a genuine jump on the plane ``phi = 0`` (postures
+  on either side differ by 3-6 rad at equal norm, a tie between two branches; measured on 26 scan
+  lines, ``benchmarks/task2_gap.py``), and in a box that straddles it a single TaskMP's test error
+  is dominated by a few points near the plane (test MSE 0.12-0.3 at K = 50 against 1.6e-4 in the
+  default box). The wider, harder box of earlier versions is :data:`TASK2_WIDE_RANGES`
+  (``x`` in [2, 5], ``y`` in [-2, 2], ``phi`` in [-pi/3, pi/3]); pass it as ``ranges=``.
 
 Residual Jacobians come from :func:`taskmp_drake.arms.planar_tip_kinematics` (the one place the
 planar tip Jacobian is written), evaluated for the constrained tips only instead of all N.
@@ -38,6 +44,10 @@ import numpy as np
 
 from taskmp_drake._checks import as_float_array, check_int, check_positive, check_random_state
 from taskmp_drake.arms import PlanarArm, planar_fk, planar_tip_kinematics
+
+#: The wide Task2 box (x, y, phi) of earlier versions; it straddles the jump of the min-norm map
+#: at phi = 0 (see the module docstring), which makes it much harder for a single TaskMP.
+TASK2_WIDE_RANGES = {"x": (2.0, 5.0), "y": (-2.0, 2.0), "phi": (-np.pi / 3, np.pi / 3)}
 
 LINK_11 = 10  # array index of the tip of link 11 (links are 1-based in names, 0-based in arrays)
 
@@ -362,7 +372,7 @@ class Task2(Task):
     def _rows(self):
         return ((self.n_links - 1, 0), (self.n_links - 1, 1), (-1, None))
     min_links = 3
-    default_ranges = {"x": (2.0, 5.0), "y": (-2.0, 2.0), "phi": (-np.pi / 3, np.pi / 3)}
+    default_ranges = {"x": (5.0, 6.0), "y": (-1.0, 1.0), "phi": (0.0, np.pi / 3)}
     _mirror_signs = np.array([1.0, -1.0, -1.0])  # (x, y, phi) -> (x, -y, -phi)
 
     def _wrist(self, X):

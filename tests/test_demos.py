@@ -278,7 +278,7 @@ def test_demoset_contents(tmp_path):
     m = ds.metadata
     assert m["seed"] == 4 and m["failures"]["n_replaced"] == 0 and m["arm"]["n_links"] == 7
     assert m["basis"]["n_basis"] == 6 and m["version"]["package"]
-    assert m["ranges"]["x"] == [2.0, 5.0] and "int_0^1" in m["cost"]["definition"]
+    assert m["ranges"]["x"] == [5.0, 6.0] and "int_0^1" in m["cost"]["definition"]
     json.dumps(m)  # JSON-able
 
 

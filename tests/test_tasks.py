@@ -8,7 +8,7 @@ import pytest
 from scipy.optimize import least_squares
 
 from taskmp_drake.arms import PlanarArm
-from taskmp_drake.tasks import TASKS, Task1, Task1Y11, Task1Yee, Task2, make_task, task_from_config
+from taskmp_drake.tasks import TASK2_WIDE_RANGES, TASKS, Task1, Task1Y11, Task1Yee, Task2, make_task, task_from_config
 
 NAMES = sorted(TASKS)
 
@@ -92,8 +92,10 @@ def test_jacobian_matches_arm_and_finite_differences(tasks, name):
 def test_default_ranges_documented_values():
     t1, t2 = Task1(), Task2()
     assert t1.x_c == 8.0 and t1.ranges == {"y_11": (-4.0, 4.0), "y_ee": (-4.0, 4.0)}
-    assert t2.ranges["x"] == (2.0, 5.0) and t2.ranges["y"] == (-2.0, 2.0)
-    np.testing.assert_allclose(t2.ranges["phi"], (-np.pi / 3, np.pi / 3))
+    assert t2.ranges["x"] == (5.0, 6.0) and t2.ranges["y"] == (-1.0, 1.0)
+    np.testing.assert_allclose(t2.ranges["phi"], (0.0, np.pi / 3))
+    wide = Task2(ranges=TASK2_WIDE_RANGES)
+    assert wide.ranges["x"] == (2.0, 5.0) and wide.reachable(wide.sample(200, 0)).all()
     assert t1.n_links == 20 and t2.n_links == 7 and t1.via_time == 0.5
     assert t1.variable_names == ("y_11", "y_ee") and t2.units == ("m", "m", "rad")
 
@@ -145,7 +147,9 @@ def test_task2_range_check_agrees_with_brute_force():
         return np.max(np.hypot(x - np.cos(p), y - np.sin(p)))
 
     assert max_wrist(Task2().ranges) <= 6.0
-    assert np.isclose(max_wrist(Task2().ranges), np.hypot(5 - np.cos(np.pi / 3), 2 + np.sin(np.pi / 3)))
+    assert np.isclose(max_wrist(Task2().ranges), np.hypot(6 - np.cos(np.pi / 3), 1 + np.sin(np.pi / 3)))
+    assert max_wrist(TASK2_WIDE_RANGES) <= 6.0
+    assert np.isclose(max_wrist(TASK2_WIDE_RANGES), np.hypot(5 - np.cos(np.pi / 3), 2 + np.sin(np.pi / 3)))
     bad = {"x": (2.0, 5.0), "y": (-2.0, 2.0), "phi": (-2.0, 2.0)}
     assert max_wrist(bad) > 6.0
     with pytest.raises(ValueError, match="not all reachable"):
