@@ -92,6 +92,9 @@ def draw_curves(ax, curves, error_bars=True, x_min=None, log_y=True):
             ax.plot(x, m, label=c["label"], **style)
     if log_y and positive:
         ax.set_yscale("log")
+    from matplotlib.ticker import MaxNLocator
+
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))  # components, points: integers
     ax.grid(True, which="both", alpha=0.3)
     return ax
 
@@ -235,6 +238,9 @@ def figure_loglik(path, histories, title, xlabel="EM iteration",
         if h.ndim != 1 or h.size == 0:
             raise ValueError(f"history {label!r} must be a non-empty 1-D array, got shape {h.shape}")
         ax.plot(np.arange(h.size), h, marker="o", markersize=3, label=label)
+    from matplotlib.ticker import MaxNLocator
+
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     ax.set_title(title, fontsize=10)

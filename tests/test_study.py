@@ -348,3 +348,20 @@ def test_study_on_a_dask_local_cluster_equals_the_local_run(tmp_path, cache_dir,
     a = without_timings(read_csv(res["run_dir"] / "results.csv"))
     b = without_timings(read_csv(dask["run_dir"] / "results.csv"))
     assert a == b
+
+
+def test_plotting_writes_pngs_and_rejects_bad_input(tmp_path):
+    from taskmp_drake import plotting as P
+
+    c = {"label": "test", "x": [1, 2, 5], "mean": [3.0, 2.0, 1.0], "std": [0.1, 0.2, 0.1]}
+    for path in (P.figure_error_vs_components(tmp_path / "a.png", [c], "t", zoom_from=2),
+                 P.figure_loglik(tmp_path / "b.png", {"run": [1.0, 2.0, 2.5]}, "t"),
+                 P.figure_decision_surfaces(tmp_path / "c.png", {"oracle": np.array([[0, 3], [3, 7]])},
+                                            (-4, 4, -4, 4))):
+        assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    with pytest.raises(ValueError, match="equal"):
+        P.figure_curves(tmp_path / "d.png", [{"curves": [{**c, "mean": [1.0, 2.0]}]}])
+    with pytest.raises(ValueError, match="integer image"):
+        P.figure_decision_surfaces(tmp_path / "e.png", {"x": np.zeros((2, 2))}, (0, 1, 0, 1))
+    with pytest.raises(ValueError, match="non-empty"):
+        P.figure_loglik(tmp_path / "f.png", {}, "t")
