@@ -42,8 +42,10 @@ Solvers
     affine change of variables that leaves the optimum unchanged; on near-deterministic data it cut
     Clarabel's iterations from 58 to 18 and the objective error from 8e-6 to 4e-13 (relative).
     Size: per pair one 2p x 2p PSD block and p exponential cones (log det) and one (p + dx + 1) LMI,
-    independent of n -- but interior-point cost grows steeply with p: measured under load here
-    p = 5, 2 x 2 pairs: 0.1-0.2 s; p = 20, 3 x 3 pairs: Clarabel 380 s, SCS (eps 1e-7) 68 s.
+    independent of n -- but interior-point cost grows steeply with p: measured on this (loaded)
+    machine p = 5, 2 x 2 pairs: Clarabel 0.1-0.2 s; p = 20, 3 x 3 pairs: Clarabel 380-430 s (15
+    iterations), SCS 16-21 s (first-order, ~1200 iterations, l2 within 1e-6 relative of Clarabel's).
+    Hence ``backend="auto"`` (default): Clarabel for p <= 10, SCS above.
 ``"cholesky"`` (the thesis's)
     Sigma = A^T A + exp(a) I with A upper-triangular (Eq. 56); only the upper-triangle entries are
     decision variables (no equality constraints), the cost is a custom Drake cost that returns our
@@ -89,6 +91,7 @@ __all__ = [
 
 SOLVERS = ("convex", "cholesky", "lbfgs", "lbfgs-fd")
 _LOG2PI = np.log(2.0 * np.pi)
+_CLARABEL_MAX_P = 10  # backend="auto": Clarabel up to this p, SCS above (see module docstring)
 _MAX_LOG_DIAG = 600.0  # exp(a) beyond this overflows the objective; such points count as infeasible
 
 
@@ -946,7 +949,8 @@ def solve_expert_mstep(X, W, gamma, init_params, solver="convex", reg=1e-6, stat
         Precomputed :func:`sufficient_statistics` of (X, W, gamma); when given, X, W and gamma
         are not used (pass None) -- the EM loop computes the statistics once per M-step.
     **opts
-        convex: ``backend`` ("clarabel" | "scs"), ``whiten`` (True: solve in the whitened
+        convex: ``backend`` ("auto" | "clarabel" | "scs"; auto = Clarabel for p <= 10, else SCS),
+        ``whiten`` (True: solve in the whitened
         coordinates of :class:`_Whitening`), ``eps`` (lower bound on factor precisions in the
         solver's coordinates; default ``min_precision``, i.e. with whitening no factor variance
         exceeds 1/min_precision times the global residual variance, without it
@@ -997,8 +1001,8 @@ def solve_expert_mstep(X, W, gamma, init_params, solver="convex", reg=1e-6, stat
     if unknown:
         raise ValueError(f"unknown option(s) {sorted(unknown)} for solver {solver!r}; allowed {sorted(allowed)}")
 
-    if opts.get("backend", "clarabel") not in ("clarabel", "scs"):
-        raise ValueError(f"backend must be 'clarabel' or 'scs', got {opts['backend']!r}")
+    if opts.get("backend", "auto") not in ("auto", "clarabel", "scs"):
+        raise ValueError(f"backend must be 'auto', 'clarabel' or 'scs', got {opts['backend']!r}")
     if opts.get("nlp", "snopt") not in ("snopt", "ipopt"):
         raise ValueError(f"nlp must be 'snopt' or 'ipopt', got {opts['nlp']!r}")
     for key in ("eps", "min_precision", "tol", "scs_tol"):
@@ -1029,8 +1033,11 @@ def solve_expert_mstep(X, W, gamma, init_params, solver="convex", reg=1e-6, stat
                 min_precision = check_positive("min_precision", opts.get("min_precision", 1e-6))
                 eps = min_precision if whiten else _default_eps(stats, reg, min_precision)
             eps = check_positive("eps", eps)
+            backend = opts.get("backend", "auto")
+            if backend == "auto":
+                backend = "clarabel" if stats.shape[2] <= _CLARABEL_MAX_P else "scs"
             nat, status, details = _solve_convex_drake(
-                s_solve, reg_solve, eps, backend=opts.get("backend", "clarabel"),
+                s_solve, reg_solve, eps, backend=backend,
                 verbose=opts.get("verbose", False), tol=opts.get("tol", 1e-10),
                 scs_tol=opts.get("scs_tol", 1e-7),
             )
