@@ -49,7 +49,13 @@ Solvers
 ``"cholesky"`` (the thesis's)
     Sigma = A^T A + exp(a) I with A upper-triangular (Eq. 56); only the upper-triangle entries are
     decision variables (no equality constraints), the cost is a custom Drake cost that returns our
-    analytic gradient; SNOPT (fallback IPOPT). Local optimum.
+    analytic gradient; SNOPT (fallback IPOPT). Local optimum. The thesis's alternative -- the full A
+    as variables with the strictly-lower entries bounded to zero -- is ``full_triangle=True``; it was
+    slower in every run (benchmarks/bench_expert_mstep.py: 9.0 vs 7.5 s for 5000 SNOPT iterations
+    at p = 5, 153 vs 41 s for 500 at p = 20), because SNOPT's dense quasi-Newton work grows with the
+    number of variables (p^2 vs p(p+1)/2 per factor) and the bounds add nothing. Convergence from a
+    random start is slow (the parametrisation is badly conditioned and redundant: exp(a) trades
+    against A, plus the gauge above); the convex form is the reference for what a step can reach.
 ``"lbfgs"`` / ``"lbfgs-fd"``
     ``scipy.optimize.minimize(method="L-BFGS-B")`` on the same Cholesky objective with the analytic
     gradient / with finite differences (peers for benchmarks).
