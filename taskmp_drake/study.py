@@ -1034,11 +1034,6 @@ def _log_curves(log, entity, curves, timeline="n_components"):
 # ------------------------------------------------------------------------------ study outputs
 
 
-def _mse_table(rows, methods, value="mse"):
-    agg = aggregate(rows, ("task", "method", "split", "n_components"), value)
-    return agg
-
-
 def _single_outputs(cfg, run_dir, rows, log):
     from taskmp_drake import plotting
 
@@ -1071,7 +1066,6 @@ def _single_outputs(cfg, run_dir, rows, log):
 
 
 def _single_summary_lines(cfg, rows, task):
-    agg = aggregate(rows, ("method", "split", "n_components"))
     th = THESIS["single"][task]
     out = [f"### {task}", "",
            f"Thesis ({th['where']}): train {th['train']:.3g}, test {th['test']:.3g}.", ""]
@@ -1141,7 +1135,8 @@ def _combination_outputs(cfg, run_dir, rows, log):
         s = surf_rows[0]["artefacts"]["surfaces"]
         task = _task("task1")
         gx, gy = _surface_grid(task, cfg["surface_grid"])
-        order = [g for g in ("best-pair", "gaussian", "knn", "discriminative", "product-of-gatings") if g in s]
+        order = [g for g in ("best-pair", "gaussian", "knn", "discriminative", "product-of-gatings")
+                 if g in s]
         imgs = {g: np.asarray(s[g], dtype=np.int64) for g in order}
         figures.append(plotting.figure_decision_surfaces(
             run_dir / "fig16_decision_surfaces.png", imgs, (gx[0], gx[-1], gy[0], gy[-1]),
@@ -1273,8 +1268,9 @@ def _expert_outputs(cfg, run_dir, rows, log):
     if hists:
         out += ["", f"### Fig. 18: log-likelihood per EM iteration at K = {K}", ""]
         for name, h in hists.items():
+            monotone = bool(np.all(np.diff(h) >= -1e-8 * np.abs(h).max()))
             out.append(f"- {name}: {' -> '.join(f'{v:.4g}' for v in h[:12])}"
-                       f"{' ...' if len(h) > 12 else ''} (monotone: {bool(np.all(np.diff(h) >= -1e-8 * np.abs(h[:-1]).max()))})")
+                       f"{' ...' if len(h) > 12 else ''} (monotone: {monotone})")
     return figures, "\n".join(out)
 
 
@@ -1358,10 +1354,3 @@ def write_summary(cfg, run_dir, body, seconds, data_seconds, n_cells, n_computed
              "`config.json`, `cells.jsonl` (resumable store), PNG figures, `run.rrd` "
              "(`rerun run.rrd`), `run.mcap` (Foxglove, `mcap cat --json run.mcap`).", ""]
     (run_dir / "summary.md").write_text("\n".join(lines))
-
-
-def study_main(study, argv=None):
-    """Entry point of the thin scripts in ``studies/``: ``taskmp study <study>`` with argv."""
-    from taskmp_drake import study_cli
-
-    return study_cli.main([study] + list(argv or []))

@@ -1,16 +1,13 @@
 """Run a study of Sec. 6 and write logs/<study>/<run-id>/ (results.csv, figures, run.rrd, run.mcap,
 summary.md).
 
-Studies: ``single`` (Fig. 13, 14), ``combination`` (Fig. 15, 16 and the training-size check),
-``expert-learning`` (Fig. 17, 18), or ``all`` (the three in turn). Defaults are the thesis's (500
-training / 100 test points, 5 trials, its component ranges); ``--quick`` is a small preset for a
-first look. Rerunning the same command resumes: finished cells are skipped.
-
-Examples::
-
-    taskmp study all --quick
-    taskmp study single --trials 3 --components 10 20 50
-    taskmp study combination --scheduler tcp://host:8786
+Studies: single (Fig. 13, 14), combination (Fig. 15, 16 and the training-size check),
+expert-learning (Fig. 17, 18), or all (the three in turn). Defaults are the thesis's (500
+training / 100 test points, 5 trials, its component ranges); --quick is a small preset for a first
+look (all three in about a minute on 2 cores, demonstrations included). Rerunning the same command
+resumes: finished cells are skipped. Examples: `taskmp study all --quick`;
+`taskmp study single --tasks task2 --components 10 20 50`;
+`taskmp study combination --scheduler tcp://host:8786`.
 """
 
 import argparse

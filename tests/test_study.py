@@ -2,7 +2,6 @@
 
 import csv
 import json
-import os
 import signal
 import socket
 import subprocess
@@ -166,7 +165,8 @@ def test_rerun_skips_finished_cells(single_run):
     assert (res["run_dir"] / "cells.jsonl").read_text().count("\n") == lines  # nothing repeated
     assert (res["run_dir"] / "results.csv").read_text() == before
     # the regenerated MCAP still holds every row (earlier cells are re-logged first)
-    assert mcap_topic_counts(res["run_dir"] / "run.mcap")["/results"] == len(read_csv(res["run_dir"] / "results.csv"))
+    n_rows = len(read_csv(res["run_dir"] / "results.csv"))
+    assert mcap_topic_counts(res["run_dir"] / "run.mcap")["/results"] == n_rows
 
 
 def test_aggregate_and_curve_against_numpy():
