@@ -275,9 +275,14 @@ def test_kill_mid_run_then_resume_equals_uninterrupted(tmp_path, cache_dir):
 # ---------------------------------------------------------------------------- other studies
 
 
-def test_combination_tiny_run_writes_every_artefact(tmp_path, cache_dir):
+def test_combination_tiny_run_writes_every_artefact(tmp_path, cache_dir, single_run):
     cfg = tiny("combination", cache_dir)
+    before = set(Path(cache_dir).glob("demos_*.npz"))
     res = S.run_study(cfg, out=tmp_path, n_jobs=1, progress=False)
+    # datasets are shared through the demo cache: the single study's Task1 sets are reused, only
+    # the narrow-range train and test sets are new
+    new = set(Path(cache_dir).glob("demos_*.npz")) - before
+    assert len(new) == 2 and all(p.name.startswith("demos_task1_") for p in new)
     run_dir = res["run_dir"]
     for name in ("results.csv", "config.json", "run.rrd", "run.mcap", "summary.md",
                  "fig15_combination_error_vs_components.png", "fig16_decision_surfaces.png",
