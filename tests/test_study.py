@@ -121,8 +121,12 @@ def test_single_mse_matches_an_independent_test_cycle(single_run, cache_dir):
 
 
 def test_single_logs_read_back(single_run):
+    from taskmp_drake.runlog import verify_rrd
+
     cfg, res = single_run
     run_dir = res["run_dir"]
+    ok, text = verify_rrd(run_dir / "run.rrd")
+    assert ok, text
     counts = rrd_entity_row_counts(run_dir / "run.rrd", kind="temporal")
     nK = len(cfg["components"])
     for t in cfg["tasks"]:
