@@ -41,6 +41,12 @@ def add_arguments(parser, study=None):
                         help="numbers of components (per factor for the product studies)")
     parser.add_argument("--tasks", nargs="+", choices=("task1", "task2"), default=None,
                         help="single: tasks to run (default task1 task2)")
+    parser.add_argument("--solvers", nargs="+", choices=("convex", "cholesky"), default=None,
+                        help="expert-learning: M-step solvers (default convex cholesky; quick "
+                             "cholesky)")
+    parser.add_argument("--pca", default=None, metavar="P",
+                        help="expert-learning: weight dimension, an int, 'rank' or 'none' "
+                             "(default 10 as the thesis; quick 5)")
     parser.add_argument("--sizes", type=int, nargs="+", default=None, metavar="N",
                         help="combination: training-set sizes of the size sweep (default 50 100 "
                              "200 300 500; at most --n-train)")
@@ -62,6 +68,17 @@ def add_arguments(parser, study=None):
     return parser
 
 
+def _pca(text):
+    if text.lower() == "none":
+        return None
+    if text == "rank":
+        return "rank"
+    try:
+        return int(text)
+    except ValueError:
+        raise ValueError(f"--pca must be an integer, 'rank' or 'none', got {text!r}") from None
+
+
 def configs(args):
     """The validated configurations the arguments ask for (one per study), before any work."""
     names = S.STUDIES if args.name == "all" else (args.name,)
@@ -75,6 +92,13 @@ def configs(args):
                 extra["size_components"] = args.size_components
         elif args.name != "all" and (args.sizes is not None or args.size_components is not None):
             raise ValueError("--sizes and --size-components apply to the combination study only")
+        if name == "expert-learning":
+            if args.solvers is not None:
+                extra["solvers"] = args.solvers
+            if args.pca is not None:
+                extra["pca"] = _pca(args.pca)
+        elif args.name != "all" and (args.solvers is not None or args.pca is not None):
+            raise ValueError("--solvers and --pca apply to the expert-learning study only")
         if args.tasks is not None:
             if name == "single":
                 extra["tasks"] = args.tasks

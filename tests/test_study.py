@@ -226,6 +226,10 @@ def test_bad_inputs_fail_before_any_work(tmp_path, capsys):
                         f"tcp://127.0.0.1:{_free_port()}", "--connect-timeout", "0.5"]) == 2
     assert "cannot reach the Dask scheduler" in capsys.readouterr().err
     assert main(base + ["--out", str(tmp_path / "o"), "--scheduler", "not-an-address"]) == 2
+    assert main(base + ["--out", str(tmp_path / "o"), "--pca", "5"]) == 2
+    assert "expert-learning study only" in capsys.readouterr().err
+    assert main(["study", "expert-learning", "--pca", "abc", "--out", str(tmp_path / "o")]) == 2
+    assert "--pca must be" in capsys.readouterr().err
     assert time.perf_counter() - t0 < 30
     assert not cache.exists() or not any(cache.iterdir())  # no demonstration was generated
     assert not (tmp_path / "o" / "single").exists()  # no run folder was started
