@@ -902,7 +902,7 @@ def aggregate(rows, by, value="mse"):
     Returns
     -------
     groups : dict
-        ``{tuple of by-values: {"mean", "std", "n"}}`` in first-seen order.
+        ``{tuple of by-values: {"mean", "std", "median", "n"}}`` in first-seen order.
     """
     groups = {}
     for r in rows:
@@ -910,8 +910,8 @@ def aggregate(rows, by, value="mse"):
         if v is None or (isinstance(v, float) and not math.isfinite(v)):
             continue
         groups.setdefault(tuple(r.get(b) for b in by), []).append(float(v))
-    return {k: {"mean": float(np.mean(v)), "std": float(np.std(v)), "n": len(v)}
-            for k, v in groups.items()}
+    return {k: {"mean": float(np.mean(v)), "std": float(np.std(v)), "median": float(np.median(v)),
+                "n": len(v)} for k, v in groups.items()}
 
 
 def curve(rows, x, label, value="mse", style=None, **match):
@@ -1072,6 +1072,8 @@ def _single_summary_lines(cfg, rows, task):
     sub = [r for r in rows if r["task"] == task]
     agg = aggregate(sub, ("method", "split", "n_components"))
     header = ["K"] + [f"{m} {s}" for m in cfg["methods"] for s in ("train", "test")]
+    if cfg["trials"] > 1 and "gating" in cfg["methods"]:
+        header.append("gating test (median)")
     table = []
     for K in cfg["components"]:
         row = [str(K)]
@@ -1079,6 +1081,8 @@ def _single_summary_lines(cfg, rows, task):
             for s in ("train", "test"):
                 g = agg.get((m, s, K))
                 row.append(None if g is None else g["mean"])
+        if len(header) > len(row):
+            row.append(agg.get(("gating", "test", K), {}).get("median"))
         table.append(row)
     out.append("Task MSE (mean over trials):")
     out.append("")
