@@ -62,7 +62,13 @@ from taskmp_drake._checks import (
 )
 from taskmp_drake.expert_mstep import ExpertParams, expert_objective, solve_expert_mstep, sufficient_statistics
 from taskmp_drake.product import check_pairs
-from taskmp_drake.taskmp import add_bias, expert_log_density, factorize, gaussian_log_density, logsumexp
+from taskmp_drake.taskmp import (
+    GaussianGatedMixture,
+    add_bias,
+    expert_log_density,
+    factorize,
+    logsumexp,
+)
 
 __all__ = ["ProductOfMixtures", "embed_product"]
 
@@ -169,7 +175,7 @@ def _check_n_components(value):
     return tuple(check_int(f"n_components[{m}]", v, minimum=1) for m, v in enumerate(value))
 
 
-class ProductOfMixtures(BaseEstimator):
+class ProductOfMixtures(GaussianGatedMixture, BaseEstimator):
     r"""Jointly learned product of two mixtures of linear Gaussian experts (thesis Sec. 5).
 
     ``p(w|x) = sum_ij p(k_ij|x) N(w | mu_ij(x), Sigma_ij)``: one Gaussian gating over the I*J
@@ -517,12 +523,6 @@ class ProductOfMixtures(BaseEstimator):
     # ---------------------------------------------------------------------------------------
     # EM steps
     # ---------------------------------------------------------------------------------------
-    def _log_gate_joint(self, X):
-        # (n, P): log pi_k + log N(x_n | m_k, G_k); dead pairs -inf
-        with np.errstate(divide="ignore"):
-            log_w = np.log(self.weights_)
-        return log_w[None, :] + gaussian_log_density(X, self.gate_means_, self._gate_prec)
-
     def _e_step(self, X, Z):
         """Objective L, thesis Q, mean conditional log-likelihood and log responsibilities (n, P)."""
         n = X.shape[0]
@@ -669,25 +669,6 @@ class ProductOfMixtures(BaseEstimator):
         X, W = self._check_XW(X, W)
         return expert_log_density(add_bias(X), self._proj.forward(W), self.pair_betas_, self._pair_prec)
 
-    def log_gating_proba(self, X):
-        """log p(k|x) of the model's own Gaussian gating (Eq. 50).
-
-        Parameters
-        ----------
-        X : array_like, shape (n, dx)
-
-        Returns
-        -------
-        log_g : ndarray, shape (n, P)
-        """
-        X = self._check_X(X)
-        lj = self._log_gate_joint(X)
-        return lj - logsumexp(lj, axis=1, keepdims=True)
-
-    def gating_proba(self, X):
-        """p(k|x) (Eq. 50), (n, P); rows sum to one."""
-        return np.exp(self.log_gating_proba(X))
-
     def predict_pair(self, X, gate=None):
         """Pair index per point: own gating's argmax, or ``gate.choose(X)``.
 
@@ -736,10 +717,6 @@ class ProductOfMixtures(BaseEstimator):
             In the model's coordinates (with PCA: the density of the projected weights).
         """
         return logsumexp(self.log_gating_proba(X) + self.expert_log_prob(X, W), axis=1)
-
-    def score(self, X, W):
-        """Mean per-sample log p(w|x) (float)."""
-        return float(np.mean(self.log_likelihood(X, W)))
 
     # ---------------------------------------------------------------------------------------
     # analysis

@@ -39,6 +39,7 @@ from taskmp_drake._checks import (
 
 __all__ = [
     "TaskMP",
+    "GaussianGatedMixture",
     "FORMAT_NAME",
     "FORMAT_VERSION",
     "add_bias",
@@ -234,7 +235,64 @@ def _kmeans_responsibilities(X, n_components, seed):
     return resp
 
 
-class TaskMP(BaseEstimator):
+class GaussianGatedMixture:
+    """Gaussian gating p(k|x) ∝ pi_k N(x | mu_k, G_k) shared by the mixture models (Eq. 24, 50).
+
+    A subclass sets ``weights_`` (K,), ``gate_means_`` (K, dx), ``_gate_prec`` (K, dx, dx) (the
+    lower inverse Cholesky factors of :func:`factorize`), implements ``_check_X`` and
+    ``log_likelihood(X, W)``; a component with weight 0 is absent (log-gate -inf).
+    """
+
+    def _log_gate_joint(self, X):
+        # (n, K): log pi_k + log N(x_n | mu_k, G_k); zero-weight components -inf
+        with np.errstate(divide="ignore"):
+            log_w = np.log(self.weights_)
+        return log_w[None, :] + gaussian_log_density(X, self.gate_means_, self._gate_prec)
+
+    def log_gating_proba(self, X):
+        """log p(k|x), normalised in log space.
+
+        Parameters
+        ----------
+        X : array_like, shape (n, dx)
+
+        Returns
+        -------
+        log_gate : ndarray, shape (n, K)
+        """
+        X = self._check_X(X)
+        lj = self._log_gate_joint(X)
+        return lj - logsumexp(lj, axis=1, keepdims=True)
+
+    def gating_proba(self, X):
+        """p(k|x); rows sum to one.
+
+        Parameters
+        ----------
+        X : array_like, shape (n, dx)
+
+        Returns
+        -------
+        gate : ndarray, shape (n, K)
+        """
+        return np.exp(self.log_gating_proba(X))
+
+    def score(self, X, W):
+        """Mean per-sample log p(w|x) (as ``GaussianMixture.score`` is for its density).
+
+        Parameters
+        ----------
+        X : array_like, shape (n, dx)
+        W : array_like, shape (n, dw)
+
+        Returns
+        -------
+        score : float
+        """
+        return float(np.mean(self.log_likelihood(X, W)))
+
+
+class TaskMP(GaussianGatedMixture, BaseEstimator):
     r"""Task-dependent ProMP p(w|x): mixture of linear Gaussian experts with Gaussian gating.
 
     ``p(w|x) = sum_k p(k|x) N(w | beta_k x_b, Sigma_k)`` (Eq. 23) with ``x_b = [x, 1]`` and
@@ -552,40 +610,6 @@ class TaskMP(BaseEstimator):
     # ---------------------------------------------------------------------------------------
     # gating
     # ---------------------------------------------------------------------------------------
-    def _log_gate_joint(self, X):
-        # (n, K): log pi_k + log N(x_n | mu_k, G_k)
-        return np.log(self.weights_)[None, :] + gaussian_log_density(
-            X, self.gate_means_, self._gate_prec
-        )
-
-    def log_gating_proba(self, X):
-        """log p(k|x) (Eq. 24), normalised in log space.
-
-        Parameters
-        ----------
-        X : array_like, shape (n, dx)
-
-        Returns
-        -------
-        log_gate : ndarray, shape (n, K)
-        """
-        X = self._check_X(X)
-        lj = self._log_gate_joint(X)
-        return lj - logsumexp(lj, axis=1, keepdims=True)
-
-    def gating_proba(self, X):
-        """p(k|x) (Eq. 24); rows sum to one.
-
-        Parameters
-        ----------
-        X : array_like, shape (n, dx)
-
-        Returns
-        -------
-        gate : ndarray, shape (n, K)
-        """
-        return np.exp(self.log_gating_proba(X))
-
     def predict_expert(self, X):
         """Index of the expert with the highest gate, k_best (Eq. 30).
 
@@ -699,20 +723,6 @@ class TaskMP(BaseEstimator):
         log_gate = lj - logsumexp(lj, axis=1, keepdims=True)
         log_exp = expert_log_density(add_bias(X), W, self.betas_, self._expert_prec)
         return logsumexp(log_gate + log_exp, axis=1)
-
-    def score(self, X, W):
-        """Mean per-sample log p(w|x) (as ``GaussianMixture.score`` is for its density).
-
-        Parameters
-        ----------
-        X : array_like, shape (n, dx)
-        W : array_like, shape (n, dw)
-
-        Returns
-        -------
-        score : float
-        """
-        return float(np.mean(self.log_likelihood(X, W)))
 
     def joint_log_likelihood(self, X, W):
         """Per-sample log p(x_n, w_n) of the joint generative model EM maximises.
