@@ -87,24 +87,21 @@ THESIS = {
 #: Cell parameters that are not part of a row's identity when comparing tables (timings).
 TIMING_COLUMNS = ("fit_seconds", "eval_seconds")
 
-#: TaskMP options of every model (single TaskMPs, product factors; gmr uses ``reg_covar``).
-#: ``reg_covar = 0.03`` (not TaskMP's 1e-6): min-norm demonstrations are deterministic and their
-#: weights rank-deficient (W = q_v (x) s-weights), so with a tiny covariance prior the w-term of
-#: the joint likelihood swamps the x-term, the responsibilities split by w instead of x and the
-#: Gaussian gating cannot pick the expert; too large a prior blurs the experts. Measured here
-#: (seed 1, test MSE with the model's own gating unless stated):
-#:
-#: ========================================  =====  =====  =====  =====  =====  =====
-#: reg_covar                                 1e-6   1e-4   1e-2   3e-2   0.1    1
-#: ========================================  =====  =====  =====  =====  =====  =====
-#: Task2, K = 10, 100 train / 40 test        5.43   3.80   0.95   --     0.040  0.30
-#: Task2, K = 50, 500 train / 100 test       --     --     0.24   0.0064 0.017  --
-#: Task2, K = 110, 500 / 100                 --     --     --     0.0053 0.0165 --
-#: Task1, K = 10, 100 / 40                   6.17   5.73   0.009  0.012  0.012  0.95
-#: Task1, 4 x 4 product, best-pair, 100/40   0.47   0.35   0.30   0.24   0.39   0.84
-#: Task1, 4 x 4 product, Gaussian gate       4.8    1.2    3.5    0.37   0.55   0.78
-#: ========================================  =====  =====  =====  =====  =====  =====
-_MODEL_DEFAULTS = {"ridge": 1e-6, "reg_covar": 0.03, "tol": 1e-5, "max_iter": 200, "n_init": 1}
+#: TaskMP options of every model (single TaskMPs, product factors, the initial TaskMPs of expert
+#: learning; gmr uses ``reg_covar`` on its joint mixture). ``standardize=True`` with
+#: ``reg_covar = 1e-2`` (relative to the data's scale), the setting the README's measurements use
+#: (Task2 K = 50 test MSE 1.6e-4). A tiny prior fails here: min-norm demonstrations are
+#: deterministic and their weights rank-deficient (W = q_v (x) s-weights), so the w-term of the
+#: joint likelihood swamps the x-term, the responsibilities split by w instead of x and the
+#: Gaussian gating cannot pick the expert. Measured with absolute priors (no standardisation;
+#: seed 1, test MSE with the model's own gating), reg_covar = 1e-6 / 1e-4 / 1e-2 / 3e-2 / 0.1 / 1:
+#: Task2 (old wide box) K = 10, 100 train / 40 test: 5.43 / 3.80 / 0.95 / -- / 0.040 / 0.30;
+#: Task1 K = 10, 100 / 40: 6.17 / 5.73 / 0.009 / 0.012 / 0.012 / 0.95.
+_MODEL_DEFAULTS = {"ridge": 1e-6, "reg_covar": 1e-2, "standardize": True, "tol": 1e-5,
+                   "max_iter": 200, "n_init": 1}
+
+#: The KNN gate over best-expert / best-pair labels (5 neighbours, distance weights).
+KNN_OPTIONS = {"n_neighbors": 5, "weights": "distance"}
 
 # ------------------------------------------------------------------------------ presets
 
@@ -534,6 +531,11 @@ def _rows_for(method, task, basis, preds, data, trial, extras=None, n_examples=3
 # ------------------------------------------------------------------------------ cells
 
 
+def _knn(X):
+    """KNN gate options, with no more neighbours than training points."""
+    return {**KNN_OPTIONS, "n_neighbors": min(KNN_OPTIONS["n_neighbors"], len(X))}
+
+
 def _taskmp(p, n_components, seed):
     from taskmp_drake.taskmp import TaskMP
 
@@ -576,7 +578,7 @@ def cell_single(p):
             if errors_train is None:
                 errors_train = G.pair_errors(model, Xtr, task, basis, criterion=p["criterion"])
             if method == "knn":
-                gate = G.KNNGate().fit(model, Xtr, errors=errors_train)
+                gate = G.KNNGate(**_knn(Xtr)).fit(model, Xtr, errors=errors_train)
             else:  # best-expert oracle
                 gate = G.OracleGate(task, basis, criterion=p["criterion"]).fit(model)
             src = G.as_expert_source(model)
@@ -614,7 +616,7 @@ def _product_gate(name, product, task, basis, Xtr, Wtr, errors_train, seed, crit
     if name == "gaussian":
         return G.GaussianGate(random_state=seed).fit(product, Xtr, Wtr)
     if name == "knn":
-        return G.KNNGate().fit(product, Xtr, errors=errors_train)
+        return G.KNNGate(**_knn(Xtr)).fit(product, Xtr, errors=errors_train)
     if name == "discriminative":
         return G.DiscriminativeGate(random_state=seed).fit(product, Xtr, errors=errors_train)
     if name == "best-pair":
@@ -677,8 +679,8 @@ def cell_combination(p):
             errors_train = G.pair_errors(model, Xtr, task, basis, criterion=p["criterion"])
             src = G.as_expert_source(model)
             oracle = G.OracleGate(task, basis, criterion=p["criterion"]).fit(model)
-            for name, gate in (("single/knn", G.KNNGate().fit(model, Xtr, errors=errors_train)),
-                               ("single/best-expert", oracle)):
+            knn = G.KNNGate(**_knn(Xtr)).fit(model, Xtr, errors=errors_train)
+            for name, gate in (("single/knn", knn), ("single/best-expert", oracle)):
                 preds = {s: src.pair_means(X, np.asarray(gate.choose(X))) for s, X in data.items()}
                 rows += _rows_for(name, task, basis, preds, data, p["trial"], extras)
     elif p["model_kind"] == "gmr":
@@ -717,7 +719,8 @@ def cell_expert_learning(p):
     pom = ProductOfMixtures(
         n_components=(K, K), solver="convex" if kind == "naive" else kind,
         max_iter=0 if kind == "naive" else p["em_iter"], reg_covar=opts["reg_covar"], pca=p["pca"],
-        init_kwargs={k: opts[k] for k in ("ridge", "tol", "max_iter", "n_init")},
+        init_kwargs={k: opts[k] for k in ("ridge", "standardize", "tol", "max_iter", "n_init")
+                     if k in opts},
         mstep_options=dict(p.get("mstep_options") or {}).get(kind), random_state=p["model_seed"])
     with warnings.catch_warnings():  # a fixed EM budget is the study's choice; see "converged"
         warnings.simplefilter("ignore", ConvergenceWarning)

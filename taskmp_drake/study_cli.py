@@ -53,7 +53,7 @@ def add_arguments(parser, study=None):
     parser.add_argument("--size-components", type=int, default=None, metavar="K",
                         help="combination: components per factor in the size sweep (default 5)")
     parser.add_argument("--reg-covar", type=float, default=None, metavar="C",
-                        help="covariance prior of every TaskMP / factor / gmr (default 0.03)")
+                        help="covariance prior of every TaskMP / factor / gmr (default 1e-2, relative: the models standardise x and w)")
     parser.add_argument("--criterion", choices=("constraint", "task"), default="constraint",
                         help="error that labels best experts/pairs (oracle, KNN, discriminative): "
                              "the whole via constraint (default) or the task variable only (thesis)")
