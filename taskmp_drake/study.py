@@ -89,15 +89,20 @@ TIMING_COLUMNS = ("fit_seconds", "eval_seconds")
 
 #: TaskMP options of every model (single TaskMPs, product factors, the initial TaskMPs of expert
 #: learning; gmr uses ``reg_covar`` on its joint mixture). ``standardize=True`` with
-#: ``reg_covar = 1e-2`` (relative to the data's scale), the setting the README's measurements use
-#: (Task2 K = 50 test MSE 1.6e-4). A tiny prior fails here: min-norm demonstrations are
+#: ``reg_covar = 3e-2`` (relative to the data's scale): the one setting, of absolute 0.03 / 0.1 and
+#: relative 1e-3 / 1e-2 / 3e-2 / 0.1, that was never far off on Task2, Task1 single TaskMPs and Task1
+#: products (500 train / 100 test, 4-6 seeds; test MSE with own gating, K = 20 / 50): Task1 single
+#: 7.4e-4 / 1.3e-3 (relative 1e-2: 0.205 / 0.076, its gating failing on 13 of 18 fits; absolute
+#: 0.03: 0.025 / 0.135); Task2 2.0e-4 / 1.1e-4 (relative 1e-2: 2.4e-4 / 1.5e-4); Task1 5 x 5 product
+#: with the re-learned Gaussian gate 0.039 (relative 1e-2: 0.19; absolute 0.03: 0.32), though at
+#: 9 x 9 relative 1e-2 was 2.5x better (0.0100 vs 0.025). A tiny prior fails here: min-norm demonstrations are
 #: deterministic and their weights rank-deficient (W = q_v (x) s-weights), so the w-term of the
 #: joint likelihood swamps the x-term, the responsibilities split by w instead of x and the
 #: Gaussian gating cannot pick the expert. Measured with absolute priors (no standardisation;
 #: seed 1, test MSE with the model's own gating), reg_covar = 1e-6 / 1e-4 / 1e-2 / 3e-2 / 0.1 / 1:
 #: Task2 (old wide box) K = 10, 100 train / 40 test: 5.43 / 3.80 / 0.95 / -- / 0.040 / 0.30;
 #: Task1 K = 10, 100 / 40: 6.17 / 5.73 / 0.009 / 0.012 / 0.012 / 0.95.
-_MODEL_DEFAULTS = {"ridge": 1e-6, "reg_covar": 1e-2, "standardize": True, "tol": 1e-5,
+_MODEL_DEFAULTS = {"ridge": 1e-6, "reg_covar": 3e-2, "standardize": True, "tol": 1e-5,
                    "max_iter": 200, "n_init": 1}
 
 #: The KNN gate over best-expert / best-pair labels (5 neighbours, distance weights).
@@ -151,7 +156,11 @@ PRESETS = {
         "full": {
             "tasks": ["task1"],
             "components": [2, 3, 4, 5],  # per expert set (thesis Fig. 17)
-            "solvers": ["convex", "cholesky"],
+            # cholesky only by default: on Task1 demonstrations the convex M-step's Clarabel solve
+            # ends in InsufficientProgress and falls back to SCS, measured 5.8 s (K = 2) to 262 s
+            # (K = 5) per EM iteration at PCA 10 and 500 points (benchmarks/run_expert_learning.py);
+            # add it with --solvers convex cholesky
+            "solvers": ["cholesky"],
             "gates": ["best-pair", "gaussian"],
             "loglik_components": 3,  # thesis Fig. 18
             "em_iter": 10,
