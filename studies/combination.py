@@ -6,7 +6,6 @@ of trained components and gmr as baselines; decision surfaces; error vs training
 range settings. Writes logs/combination/<run-id>/. Same options as `taskmp study combination`.
 """
 
-import argparse
 import sys
 
 from taskmp_drake import study_cli
@@ -15,11 +14,7 @@ STUDY = "combination"
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    study_cli.add_arguments(parser, study=STUDY)
-    args = parser.parse_args(argv)
-    return study_cli.run(args)
+    return study_cli.main(argv, study=STUDY, description=__doc__)
 
 
 if __name__ == "__main__":

@@ -5,7 +5,6 @@ the best-pair oracle and with its Gaussian gating, and the log-likelihood per EM
 logs/expert-learning/<run-id>/. Same options as `taskmp study expert-learning`.
 """
 
-import argparse
 import sys
 
 from taskmp_drake import study_cli
@@ -14,11 +13,7 @@ STUDY = "expert-learning"
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    study_cli.add_arguments(parser, study=STUDY)
-    args = parser.parse_args(argv)
-    return study_cli.run(args)
+    return study_cli.main(argv, study=STUDY, description=__doc__)
 
 
 if __name__ == "__main__":

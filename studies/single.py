@@ -6,7 +6,6 @@ logs/single/<run-id>/ (results.csv, figures, run.rrd, run.mcap, summary.md). Sam
 `taskmp study single`; e.g. `python studies/single.py --quick`.
 """
 
-import argparse
 import sys
 
 from taskmp_drake import study_cli
@@ -15,11 +14,7 @@ STUDY = "single"
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    study_cli.add_arguments(parser, study=STUDY)
-    args = parser.parse_args(argv)
-    return study_cli.run(args)
+    return study_cli.main(argv, study=STUDY, description=__doc__)
 
 
 if __name__ == "__main__":

@@ -143,11 +143,23 @@ def run(args):
     return 0
 
 
-def main(argv=None):
-    """Stand-alone entry point (``python -m taskmp_drake.study_cli NAME ...``)."""
-    parser = argparse.ArgumentParser(prog="taskmp study", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_arguments(parser)
+def main(argv=None, study=None, description=None):
+    """Entry point of ``python -m taskmp_drake.study_cli NAME ...`` and of ``studies/*.py``.
+
+    Parameters
+    ----------
+    argv : list of str, optional
+    study : str, optional
+        Fix the study (the scripts in ``studies/`` do); then NAME is not asked for.
+    description : str, optional
+        Help text (a script's module docstring); default this module's.
+    """
+    parser = argparse.ArgumentParser(
+        prog="taskmp study" if study is None else None,
+        description=__doc__ if description is None else description,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    add_arguments(parser, study=study)
     return run(parser.parse_args(argv))
 
 
