@@ -53,6 +53,32 @@ def via_postures(task, basis, W_pred):
     return Y[:, 0, :].reshape(lead + (task.n_links,))  # Y: (N, 1, n_links)
 
 
+def evaluate(task, basis, W_pred, X):
+    """One pass of the test cycle: achieved task, task errors and constraint errors.
+
+    The postures at the via time are computed once and serve all three outputs, so a caller that
+    needs more than one of them does not repeat the basis evaluation and the FK.
+
+    Parameters
+    ----------
+    task, basis, W_pred, X
+        As in :func:`task_errors`.
+
+    Returns
+    -------
+    achieved : ndarray, shape (n, dim) or (n, P, dim)
+    task_err : ndarray, shape (n, dim) or (n, P, dim)
+        ``(x - x_achieved)^2``, as :func:`task_errors`.
+    constraint_err : ndarray, shape (n, m) or (n, P, m)
+        As :func:`constraint_errors`.
+    """
+    W, X = _check(task, basis, W_pred, X)
+    q_v = via_postures(task, basis, W)
+    Xb = X if W.ndim == 2 else X[:, None, :]
+    achieved = task.achieved(q_v)
+    return achieved, (Xb - achieved) ** 2, task.constraint_error(q_v, Xb)
+
+
 def task_errors(task, basis, W_pred, X):
     """Squared task error per point (and candidate) and task dimension (Eq. 33).
 

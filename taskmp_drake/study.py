@@ -466,45 +466,6 @@ def _train_test(p):
 # ------------------------------------------------------------------------------ evaluation
 
 
-def evaluate_weights(task, basis, W, X):
-    """Test cycle of predicted weights: per-point task and constraint squared errors.
-
-    Parameters
-    ----------
-    task : Task
-    basis : Basis
-    W : ndarray, shape (n, dw)
-        Predicted weights.
-    X : ndarray, shape (n, dim)
-        Asked task variables.
-
-    Returns
-    -------
-    task_err : ndarray, shape (n, dim)
-        Squared error of every task dimension.
-    constraint_err : ndarray, shape (n, m)
-        Squared violation of every via-constraint row.
-    achieved : ndarray, shape (n, dim)
-        Achieved task variable.
-    """
-    from taskmp_drake import evaluation
-
-    W = np.asarray(W, dtype=float)
-    X = np.asarray(X, dtype=float)
-    te = np.asarray(evaluation.task_errors(task, basis, W, X), dtype=float)
-    ce = np.asarray(evaluation.constraint_errors(task, basis, W, X), dtype=float)
-    te = te[:, None] if te.ndim == 1 else te
-    ce = ce[:, None] if ce.ndim == 1 else ce
-    return te, ce, achieved_task(task, basis, W)
-
-
-def achieved_task(task, basis, W):
-    """Achieved task variable of weights W (n, dw) -> (n, dim) (FK at t_v)."""
-    from taskmp_drake.evaluation import via_postures
-
-    return task.achieved(via_postures(task, basis, W))
-
-
 def _error_row(te, ce):
     row = {"mse": float(np.mean(np.sum(te, axis=1))),
            "constraint_mse": float(np.mean(np.sum(ce, axis=1))),
@@ -520,10 +481,12 @@ def _rows_for(method, task, basis, preds, data, trial, extras=None, n_examples=3
     ``preds`` maps split -> predicted W; ``data`` split -> X. Trial 0's test row carries
     ``artefacts`` (per-point errors, achieved task, example weights) for the run logs.
     """
+    from taskmp_drake.evaluation import evaluate
+
     rows = []
     for split in ("train", "test"):
         t0 = time.perf_counter()
-        te, ce, ach = evaluate_weights(task, basis, preds[split], data[split])
+        ach, te, ce = evaluate(task, basis, preds[split], data[split])
         row = {"method": method, "split": split, **_error_row(te, ce)}
         row["eval_seconds"] = time.perf_counter() - t0
         if extras:

@@ -83,3 +83,16 @@ def test_bad_input(demos):
         task_errors(task, basis, demos.W[0], demos.X)
     with pytest.raises(TypeError, match="Task"):
         task_errors("task1", basis, demos.W, demos.X)
+
+
+def test_evaluate_is_one_pass_of_task_and_constraint_errors(demos):
+    """evaluate() returns exactly task_errors, constraint_errors and the FK of the via postures."""
+    from taskmp_drake.evaluation import evaluate
+
+    task, basis = demos.task, demos.basis
+    rng = np.random.default_rng(0)
+    for W in (demos.W + 0.01 * rng.normal(size=demos.W.shape), np.stack([demos.W, demos.W[::-1]], axis=1)):
+        achieved, te, ce = evaluate(task, basis, W, demos.X)
+        np.testing.assert_array_equal(te, task_errors(task, basis, W, demos.X))
+        np.testing.assert_array_equal(ce, constraint_errors(task, basis, W, demos.X))
+        np.testing.assert_array_equal(achieved, task.achieved(via_postures(task, basis, W)))
