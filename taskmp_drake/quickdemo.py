@@ -14,6 +14,7 @@ import sys
 import numpy as np
 
 from taskmp_drake._checks import check_int, check_random_state
+from taskmp_drake.demos import time_profile
 from taskmp_drake.promp import Basis, ProMP
 
 N_JOINTS = 7
@@ -21,12 +22,6 @@ T_VIA = 0.5
 # sampling distribution of the via posture q_v (radians), one entry per joint
 QV_MEAN = np.array([0.8, -0.5, 0.4, -0.3, 0.2, -0.1, 0.1])
 QV_STD = np.array([0.30, 0.25, 0.20, 0.15, 0.10, 0.10, 0.05])
-
-
-def profile(t):
-    """Two-cubic rest-to-rest profile ``s(t)``, 0 at t = 0 and 1, peak 1 at t = 0.5; shape (T,)."""
-    u = np.minimum(t, 1.0 - t) / T_VIA  # symmetric about T_VIA, u in [0, 1]
-    return 3.0 * u**2 - 2.0 * u**3
 
 
 def demonstrations(n_demos, random_state=None, n_times=101):
@@ -43,7 +38,7 @@ def demonstrations(n_demos, random_state=None, n_times=101):
     t = np.linspace(0.0, 1.0, n_times)
     q_v = QV_MEAN + QV_STD * rng.standard_normal((n_demos, N_JOINTS))
     # (T,) x (N, D) -> (N, T, D)
-    Y = np.einsum("t,nd->ntd", profile(t), q_v)
+    Y = np.einsum("t,nd->ntd", time_profile(t, T_VIA), q_v)
     return t, Y, q_v
 
 
@@ -59,7 +54,7 @@ def summarise(n_demos=50, seed=0, n_basis=12):
     q_new = QV_MEAN + 1.5 * QV_STD  # a via posture at the edge of the demonstrated range
     post = promp.condition(T_VIA, q_new)
     post_marg = post.marginal(probe)
-    truth = np.outer(profile(probe), q_new)  # the exact optimum through q_new, (P, 7)
+    truth = np.outer(time_profile(probe, T_VIA), q_new)  # the exact optimum through q_new, (P, 7)
     return {
         "basis": basis,
         "t_probe": probe,

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from taskmp_drake import quickdemo
+from taskmp_drake.demos import time_profile
 from taskmp_drake.cli import main
 
 
@@ -16,7 +17,9 @@ def test_demonstrations_are_rest_to_rest_through_the_via_posture():
     np.testing.assert_allclose(Y[:, k], q_v)
     # zero velocity at 0, 0.5 and 1 (one-sided finite differences of the profile)
     h = 1e-6
-    s = quickdemo.profile
+    def s(t):  # the profile the demo uses
+        return time_profile(t, quickdemo.T_VIA)
+
     for t0, sign in [(0.0, 1), (0.5, -1), (0.5, 1), (1.0, -1)]:
         assert abs(s(np.array([t0 + sign * h]))[0] - s(np.array([t0]))[0]) / h < 1e-4  # O(h): a nonzero velocity gives O(1)
 
