@@ -1,0 +1,132 @@
+"""Safe file writes and folder locks: the only way the package puts bytes on disk.
+
+A write goes to a temporary file created exclusively (``O_CREAT | O_EXCL``, unpredictable name,
+never following a symlink) in the target's own folder, is flushed and fsynced, and then replaces
+the target with ``os.replace``; the folder is fsynced too. A kill at any moment therefore leaves
+either the old file or the new one, never a mixture, and a symlink planted at a predictable name
+cannot redirect the write.
+
+A :class:`FolderLock` is an exclusive, non-blocking ``flock`` on ``<folder>/.lock`` held for as long
+as the context is open; a second holder gets :class:`LockedError` at once, with one line saying
+which folder is busy. The lock dies with its process, so a killed run never leaves a stale lock.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import fcntl
+import os
+import tempfile
+from pathlib import Path
+
+__all__ = ["LockedError", "FolderLock", "atomic_open", "atomic_write", "fsync_dir"]
+
+
+class LockedError(RuntimeError):
+    """Another process holds the folder's lock."""
+
+
+def fsync_dir(folder) -> None:
+    """Flush a folder's entry table to disk (so a rename inside it survives a power cut)."""
+    try:
+        fd = os.open(folder, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+@contextlib.contextmanager
+def atomic_open(path, mode: str = "wb", encoding: str | None = None, newline: str | None = None):
+    """Open a temporary file beside ``path``; on a clean exit it atomically becomes ``path``.
+
+    ``mode`` is ``"wb"`` or ``"w"``. On an exception the temporary file is removed and the old
+    ``path`` (if any) is untouched. The temporary name comes from :func:`tempfile.mkstemp`
+    (exclusive creation, random suffix), so it never follows a planted symlink.
+    """
+    if mode not in ("wb", "w"):
+        raise ValueError(f"atomic_open mode must be 'wb' or 'w', got {mode!r}")
+    path = Path(path)
+    folder = path.parent if str(path.parent) else Path(".")
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
+    try:
+        if mode == "wb":
+            fh = os.fdopen(fd, "wb")
+        else:
+            fh = os.fdopen(fd, "w", encoding=encoding or "utf-8", newline=newline)
+        with fh:
+            yield fh
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+    fsync_dir(folder)
+
+
+def atomic_write(path, data) -> Path:
+    """Write ``data`` (``bytes`` or ``str``, UTF-8) to ``path`` atomically; return the path."""
+    if isinstance(data, str):
+        data = data.encode("utf-8")
+    elif not isinstance(data, (bytes, bytearray, memoryview)):
+        raise TypeError(f"atomic_write needs bytes or str, got {type(data).__name__}")
+    with atomic_open(path, "wb") as fh:
+        fh.write(data)
+    return Path(path)
+
+
+class FolderLock:
+    """Exclusive lock on a folder for the life of a run: ``with FolderLock(run_dir): ...``.
+
+    Raises :class:`LockedError` immediately (never waits) when another process holds it. The lock
+    file ``.lock`` is opened without following symlinks and is left in place (harmless: the lock is
+    the ``flock``, not the file's existence).
+    """
+
+    def __init__(self, folder, name: str = ".lock"):
+        self.folder = Path(folder)
+        self.path = self.folder / name
+        self._fd: int | None = None
+
+    def acquire(self) -> "FolderLock":
+        if self._fd is not None:
+            return self
+        flags = os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0)
+        fd = os.open(self.path, flags, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as exc:
+            os.close(fd)
+            if exc.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+                raise LockedError(
+                    f"{self.folder} is in use by another run (lock {self.path}); "
+                    "wait for it to finish or choose another folder") from None
+            raise
+        self._fd = fd
+        return self
+
+    def release(self) -> None:
+        if self._fd is not None:
+            try:
+                fcntl.flock(self._fd, fcntl.LOCK_UN)
+            finally:
+                os.close(self._fd)
+                self._fd = None
+
+    @property
+    def held(self) -> bool:
+        return self._fd is not None
+
+    def __enter__(self):
+        return self.acquire()
+
+    def __exit__(self, *exc):
+        self.release()
+        return False
