@@ -61,6 +61,8 @@ __all__ = [
     "DiscriminativeGate",
     "VerifiedGate",
     "decision_surface",
+    "GATES",
+    "GateEntry",
 ]
 
 _CHUNK_ELEMENTS = 4_000_000
@@ -847,3 +849,65 @@ def decision_surface(gate, grid_x, grid_y):
     GX, GY = np.meshgrid(gx, gy)  # (ny, nx)
     X = np.column_stack([GX.ravel(), GY.ravel()])
     return np.asarray(gate.choose(X)).reshape(gy.size, gx.size).astype(np.intp)
+
+
+# ------------------------------------------------------------------------------ registry
+
+
+def _make_knn(ctx):
+    return KNNGate(n_neighbors=min(int(ctx.get("knn_neighbors", 5)), int(ctx["n_train"])),
+                   weights="distance")
+
+
+def _make_verified(ctx):
+    inner = GaussianGate(random_state=ctx.get("random_state"))
+    return VerifiedGate(inner, n_candidates=int(ctx.get("n_candidates", 3)), task=ctx["task"],
+                        basis=ctx["basis"], criterion=ctx.get("criterion", "constraint"))
+
+
+class GateEntry:
+    """One registered gate: how to build it and what it costs.
+
+    Attributes
+    ----------
+    make : callable
+        ``make(ctx) -> unfitted gate``; ``ctx`` is a dict with ``task``, ``basis``, ``criterion``,
+        ``random_state``, ``n_train`` and gate options (``knn_neighbors``, ``n_candidates``).
+        The gate is then fitted as every gate is: ``gate.fit(source, X, W, errors)``.
+    needs_errors : bool
+        The fit needs the training points' (n, P) error table (:func:`pair_errors`).
+    fk_per_query : callable
+        ``fk_per_query(P, ctx) -> int``: test-cycle (forward-kinematics) evaluations per query
+        point (P for the exhaustive oracle, m for the verified top-m gate, 0 for learned gates).
+    colour : str
+        One matplotlib colour per gate in every figure.
+    label : str
+        One line for tables and legends.
+    """
+
+    __slots__ = ("make", "needs_errors", "fk_per_query", "colour", "label")
+
+    def __init__(self, make, needs_errors, fk_per_query, colour, label):
+        self.make, self.needs_errors, self.fk_per_query = make, needs_errors, fk_per_query
+        self.colour, self.label = colour, label
+
+
+#: Gate name -> :class:`GateEntry`. Studies, their configuration's choices and the figures read
+#: this; adding a gate is one entry here.
+GATES = {
+    "product-of-gatings": GateEntry(lambda ctx: ProductOfGatingsGate(), False, lambda P, ctx: 0,
+                                    "tab:purple", "product of the factors' gatings (Eq. 42)"),
+    "gaussian": GateEntry(lambda ctx: GaussianGate(random_state=ctx.get("random_state")), False,
+                          lambda P, ctx: 0, "tab:red", "re-learned Gaussian gating (Eq. 43-46)"),
+    "knn": GateEntry(_make_knn, True, lambda P, ctx: 0, "tab:blue", "KNN over best-pair labels"),
+    "discriminative": GateEntry(lambda ctx: DiscriminativeGate(random_state=ctx.get("random_state")),
+                                True, lambda P, ctx: 0, "tab:orange",
+                                "discriminative (regression of log pair errors)"),
+    "verified": GateEntry(_make_verified, False,
+                          lambda P, ctx: min(int(ctx.get("n_candidates", 3)), P), "tab:cyan",
+                          "Gaussian gate's top-m pairs verified by the test cycle"),
+    "best-pair": GateEntry(lambda ctx: OracleGate(ctx["task"], ctx["basis"],
+                                                  criterion=ctx.get("criterion", "constraint")),
+                           False, lambda P, ctx: P, "tab:green",
+                           "exhaustive FK-verified selection (every pair, the 'oracle')"),
+}

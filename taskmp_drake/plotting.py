@@ -1,8 +1,10 @@
-"""Figures of the studies, drawn like the thesis's Figures 13-18 (matplotlib, Agg backend).
+"""Figures of the studies, drawn like the thesis's Figures 13-18 (matplotlib, object API).
 
 Every function takes plain data (aggregated curves, integer images, arrays), draws one figure,
 saves it as a PNG and returns the path. Nothing here fits a model or reads a run directory; the
 studies (``taskmp_drake.study``) aggregate their result tables and call these functions.
+Figures are ``matplotlib.figure.Figure`` objects drawn straight to a PNG canvas: no pyplot, no
+backend is selected and no environment variable is touched, on import or ever.
 
 A *curve* is a dict::
 
@@ -13,34 +15,44 @@ A *curve* is a dict::
 error bars; the overview panels do not).
 """
 
-import os
 from pathlib import Path
 
 import numpy as np
 
-os.environ.setdefault("MPLBACKEND", "Agg")
-
-#: Fixed colours per method family, so one method has one colour in every figure.
+#: Fixed colours of what is not a gate (gates take theirs from ``gates.GATES``).
 COLOURS = {
     "train": "tab:green",
     "test": "tab:red",
-    "gaussian": "tab:red",
-    "knn": "tab:blue",
-    "best-pair": "tab:green",
-    "product-of-gatings": "tab:purple",
-    "discriminative": "tab:orange",
+    "gating": "tab:red",
     "single": "tab:gray",
     "gmr": "tab:brown",
 }
 
 
-def _pyplot():
-    import matplotlib
+def colour(name):
+    """One colour per method family in every figure: a registered gate's, else :data:`COLOURS`."""
+    from taskmp_drake.gates import GATES
 
-    matplotlib.use("Agg", force=True)
-    import matplotlib.pyplot as plt
+    if name in GATES:
+        return GATES[name].colour
+    return COLOURS.get(name, "k")
 
-    return plt
+
+def method_linestyle(method):
+    """Line style of a single-TaskMP evaluation method (own gating solid, gates dashed/dotted)."""
+    return {"gating": "-", "knn": "--", "best-pair": ":", "verified": "-."}.get(method, (0, (3, 1, 1, 1)))
+
+
+def _figure(**kwargs):
+    from matplotlib.figure import Figure
+
+    return Figure(**kwargs)
+
+
+def _subplots(n, figsize):
+    fig = _figure(figsize=figsize)
+    axes = fig.subplots(1, n, squeeze=False)
+    return fig, axes
 
 
 def _check_curves(curves):
@@ -100,10 +112,15 @@ def draw_curves(ax, curves, error_bars=True, x_min=None, log_y=True):
 
 
 def _finish(fig, path):
+    import io
+
+    from taskmp_drake.fileio import atomic_write
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110, bbox_inches="tight")
-    _pyplot().close(fig)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+    atomic_write(path, buf.getvalue())
     return path
 
 
@@ -126,10 +143,9 @@ def figure_curves(path, panels, title=None, xlabel="number of mixture components
     -------
     path : Path
     """
-    plt = _pyplot()
     if not isinstance(panels, (list, tuple)) or not panels:
         raise ValueError("panels must be a non-empty list of dicts")
-    fig, axes = plt.subplots(1, len(panels), figsize=(5.6 * len(panels), 4.2), squeeze=False)
+    fig, axes = _subplots(len(panels), (5.6 * len(panels), 4.2))
     for ax, panel in zip(axes[0], panels):
         draw_curves(ax, panel["curves"], error_bars=panel.get("error_bars", True),
                     x_min=panel.get("x_min"), log_y=log_y)
@@ -171,7 +187,7 @@ def figure_error_vs_components(path, curves, title, zoom_from=None):
 
 
 def figure_decision_surfaces(path, surfaces, extent, xlabel="y_11 [m]", ylabel="y_ee [m]",
-                             title=None):
+                             title=None, pair_names=None):
     """Fig. 16: decision surfaces (the chosen expert pair over a task grid) as integer images.
 
     Parameters
@@ -182,14 +198,18 @@ def figure_decision_surfaces(path, surfaces, extent, xlabel="y_11 [m]", ylabel="
         smallest ``xlabel`` value.
     extent : tuple of 4 floats
         ``(x_min, x_max, y_min, y_max)`` of the grid.
+    pair_names : dict[int, str], optional
+        Label -> name in the colour key (e.g. ``"(2, 3)"``: expert 2 of the y_11 factor with
+        expert 3 of the y_ee factor); default the label itself.
 
     Notes
     -----
     Colours index the pair: the same pair has the same colour in every panel (a fixed
-    qualitative colour map over the union of labels).
+    qualitative colour map over the union of labels), and a key below the panels maps each colour
+    to its pair.
     """
-    plt = _pyplot()
     from matplotlib.colors import BoundaryNorm, ListedColormap
+    from matplotlib.patches import Patch
 
     if not isinstance(surfaces, dict) or not surfaces:
         raise ValueError("surfaces must be a non-empty dict title -> integer image")
@@ -200,22 +220,30 @@ def figure_decision_surfaces(path, surfaces, extent, xlabel="y_11 [m]", ylabel="
             raise ValueError(f"surface {name!r} must be a 2-D integer image, got {arr.dtype} {arr.shape}")
         images[name] = arr
     labels = np.unique(np.concatenate([a.ravel() for a in images.values()]))
-    lookup = {int(v): i for i, v in enumerate(labels)}
-    base = plt.get_cmap("tab20").colors
-    cmap = ListedColormap([base[i % len(base)] for i in range(len(labels))])
+    from matplotlib import colormaps
+
+    base = colormaps["tab20"].colors
+    colours = [base[i % len(base)] for i in range(len(labels))]
+    cmap = ListedColormap(colours)
     norm = BoundaryNorm(np.arange(len(labels) + 1) - 0.5, len(labels))
-    fig, axes = plt.subplots(1, len(images), figsize=(4.8 * len(images), 4.3), squeeze=False)
+    fig, axes = _subplots(len(images), (4.8 * len(images), 5.0))
     for ax, (name, arr) in zip(axes[0], images.items()):
-        idx = np.vectorize(lookup.get)(arr)
+        idx = np.searchsorted(labels, arr)
         ax.imshow(idx, cmap=cmap, norm=norm, extent=extent, origin="upper", aspect="auto",
                   interpolation="nearest")
-        n_used = len(np.unique(arr))
-        ax.set_title(f"{name} ({n_used} pairs used)", fontsize=10)
+        ax.set_title(f"{name} ({len(np.unique(arr))} pairs used)", fontsize=10)
         ax.set_xlabel(xlabel)
         ax.set_ylabel(ylabel)
+    names = pair_names or {}
+    handles = [Patch(facecolor=c, edgecolor="0.3", label=names.get(int(v), str(int(v))))
+               for v, c in zip(labels, colours)]
+    fig.legend(handles=handles, loc="lower center", ncol=min(len(handles), 12), fontsize=7,
+               title="pair (expert of factor 1, expert of factor 2)", title_fontsize=8,
+               frameon=False)
     if title:
         fig.suptitle(title, fontsize=11)
-    fig.tight_layout()
+    rows = -(-len(handles) // 12)
+    fig.tight_layout(rect=(0, 0.06 + 0.04 * rows, 1, 1))
     return _finish(fig, path)
 
 
@@ -229,10 +257,10 @@ def figure_loglik(path, histories, title, xlabel="EM iteration",
     histories : dict[str, array_like, shape (n_iter,)]
         Label -> log-likelihood after every iteration (iteration 0 = the initialisation).
     """
-    plt = _pyplot()
     if not isinstance(histories, dict) or not histories:
         raise ValueError("histories must be a non-empty dict label -> 1-D array")
-    fig, ax = plt.subplots(figsize=(5.6, 4.2))
+    fig, axes = _subplots(1, (5.6, 4.2))
+    ax = axes[0][0]
     for label, h in histories.items():
         h = np.asarray(h, dtype=float)
         if h.ndim != 1 or h.size == 0:
@@ -261,10 +289,9 @@ def figure_arm_motions(path, motions, title):
         "target": (m, 2) or None}``: joint positions over time (base first); the last time step
         drawn bold, earlier ones faint.
     """
-    plt = _pyplot()
     if not motions:
         raise ValueError("motions must be a non-empty list")
-    fig, axes = plt.subplots(1, len(motions), figsize=(4.2 * len(motions), 4.2), squeeze=False)
+    fig, axes = _subplots(len(motions), (4.2 * len(motions), 4.4))
     for ax, m in zip(axes[0], motions):
         for key, colour in (("desired", "0.45"), ("achieved", "tab:blue")):
             pts = np.asarray(m[key], dtype=float)
@@ -276,6 +303,8 @@ def figure_arm_motions(path, motions, title):
             tg = np.asarray(m["target"], dtype=float).reshape(-1, 2)
             ax.plot(tg[:, 0], tg[:, 1], "x", color="tab:red", markersize=9, label="target")
         ax.set_aspect("equal")
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m]")
         ax.set_title(m["label"], fontsize=9)
         ax.grid(True, alpha=0.3)
     axes[0][0].legend(fontsize=8)

@@ -1,7 +1,10 @@
-"""Studies: every artefact of a tiny run, table shape and values, logs read back, resume, kill, bad input."""
+"""Studies: protocol (disjoint seeds, selection on validation only), artefacts, tables rebuilt
+from results.csv, logs read back, resume, kill, lock, bad input."""
 
 import csv
 import json
+import os
+import re
 import signal
 import socket
 import subprocess
@@ -17,7 +20,9 @@ from taskmp_drake.arms import planar_fk
 from taskmp_drake.runlog import mcap_topic_counts, read_mcap_messages, rrd_entity_row_counts
 
 REPO = Path(__file__).resolve().parent.parent
-TINY = dict(trials=1, n_train=40, n_test=20, components=[1, 2])
+TINY = dict(trials=1, n_train=40, n_validation=20, n_test=20, components=[1, 2],
+            reg_covar_grid=[1e-2, 3e-2], selection_components=[2])
+SPLITS = ("train", "validation", "test")
 
 
 @pytest.fixture(scope="module")
@@ -25,14 +30,17 @@ def cache_dir(tmp_path_factory):
     return tmp_path_factory.mktemp("demo-cache")
 
 
-def tiny(study, cache_dir, **kw):
+def tiny(study, **kw):
     extra = dict(TINY)
+    if study in ("single", "combination"):
+        extra.update(knn_grid=[1, 3])
     if study == "combination":
-        extra.update(sizes=[20, 40], size_components=1, surface_components=2, surface_grid=9)
+        extra.update(sizes=[20, 40], size_components=1, surface_components=2, surface_grid=9,
+                     components=[1, 2], n_train=40, selection_components=[1])
     if study == "expert-learning":
-        extra.update(em_iter=2, loglik_components=2, pca=4)
+        extra.update(em_iter=2, loglik_components=2, pca=4, selection_components=[2])
     extra.update(kw)
-    return S.make_config(study, cache_dir=cache_dir, **extra)
+    return S.make_config(study, **extra)
 
 
 def read_csv(path):
@@ -47,9 +55,101 @@ def without_timings(rows):
 @pytest.fixture(scope="module")
 def single_run(tmp_path_factory, cache_dir):
     out = tmp_path_factory.mktemp("out")
-    cfg = tiny("single", cache_dir)
-    res = S.run_study(cfg, out=out, n_jobs=1, progress=False)
+    cfg = tiny("single")
+    res = S.run_study(cfg, out=out, n_jobs=1, progress=False, cache_dir=cache_dir)
     return cfg, res
+
+
+# ---------------------------------------------------------------------------- protocol
+
+
+def test_seed_lists_are_disjoint_and_recorded(single_run):
+    cfg, res = single_run
+    saved = json.loads((res["run_dir"] / "config.json").read_text())
+    assert saved == cfg.to_json()
+    seeds = saved["seeds"]
+    assert set(seeds) == set(SPLITS)
+    assert all(len(seeds[s]) == cfg.trials for s in SPLITS)
+    for a in SPLITS:
+        for b in SPLITS:
+            if a != b:
+                assert not set(seeds[a]) & set(seeds[b]), (a, b)
+    # disjoint over many trials and neighbouring base seeds too
+    many = S.make_config("single", trials=300, seed=1)
+    lists = many.seed_lists()
+    flat = [x for s in SPLITS for x in lists[s]]
+    other = S.make_config("single", trials=300, seed=2).seed_lists()
+    assert len(set(flat)) == len(flat)
+    assert not set(flat) & {x for s in SPLITS for x in other[s]}
+    with pytest.raises(S.ConfigError, match="trials"):
+        S.make_config("single", trials=334)
+
+
+def test_selection_never_receives_test_data(tmp_path, cache_dir, monkeypatch):
+    """Record every demonstration set loaded while the selection runs: no test seed among them;
+    the selection function itself refuses non-validation rows."""
+    from taskmp_drake.study import data, selection
+
+    cfg = tiny("single", tasks=["task2"], components=[1])
+    test_seeds = set(cfg.seed_lists()["test"])
+    seen = []
+    real_load = data.load_demos
+    real_choose = selection.choose
+    phase = {"selection": True}
+
+    def spy_load(task, n, seed, *a, **k):
+        seen.append((phase["selection"], seed))
+        return real_load(task, n, seed, *a, **k)
+
+    def spy_choose(cfg_, choices, rows):
+        assert {r["split"] for r in rows} == {"validation"}
+        assert all("test_seed" not in r for r in rows)
+        out = real_choose(cfg_, choices, rows)
+        phase["selection"] = False
+        return out
+
+    monkeypatch.setattr(data, "load_demos", spy_load)
+    monkeypatch.setattr(selection, "choose", spy_choose)
+    S.run_study(cfg, out=tmp_path, n_jobs=1, progress=False, cache_dir=cache_dir)
+    during = [s for sel, s in seen if sel]
+    after = [s for sel, s in seen if not sel]
+    assert during and not set(during) & test_seeds
+    assert set(after) & test_seeds  # the final cells do read the test sets
+    with pytest.raises(ValueError, match="validation only"):
+        real_choose(cfg, S.get("single").CHOICES, [{"split": "test", "task": "task2"}])
+    for c in S.get("single").selection_cells(cfg):
+        assert "test_seed" not in c and "n_test" not in c
+
+
+def test_selection_rule_against_an_independent_computation(single_run):
+    cfg, res = single_run
+    run_dir = res["run_dir"]
+    rows = read_csv(run_dir / "selection.csv")
+    sel = json.loads((run_dir / "selection.json").read_text())
+    assert {r["split"] for r in rows} == {"validation"}
+    for task in cfg.tasks:
+        scores = {}
+        for v in cfg.reg_covar_grid:
+            per_k = {}
+            for r in rows:
+                if r["task"] == task and r["method"] == "gating" and float(r["reg_covar"]) == v:
+                    per_k.setdefault(r["n_components"], []).append(float(r["mse"]))
+            scores[v] = np.exp(np.mean([np.log(np.median(x)) for x in per_k.values()]))
+        best = min(cfg.reg_covar_grid, key=lambda v: (scores[v], cfg.reg_covar_grid.index(v)))
+        assert sel["chosen"]["reg_covar"][task] == best
+    # the final cells use the chosen values
+    for r in read_csv(run_dir / "results.csv"):
+        assert float(r["reg_covar"]) == sel["chosen"]["reg_covar"][r["task"]]
+        assert json.loads(r["model"])["reg_covar"] == float(r["reg_covar"])
+        assert int(r["knn_neighbors"]) == sel["chosen"]["knn_neighbors"][r["task"]]
+    assert "Rule:" in (run_dir / "selection.md").read_text()
+
+
+def test_given_hyper_parameters_skip_the_selection(tmp_path, cache_dir):
+    cfg = tiny("single", tasks=["task2"], components=[1], reg_covar=3e-2, knn_neighbors=2)
+    res = S.run_study(cfg, out=tmp_path, n_jobs=1, progress=False, cache_dir=cache_dir)
+    assert res["chosen"] == {"reg_covar": {"task2": 3e-2}, "knn_neighbors": {"task2": 2}}
+    assert not (res["run_dir"] / "selection.jsonl").exists()
 
 
 # ---------------------------------------------------------------------------- single
@@ -59,13 +159,13 @@ def test_single_writes_every_artefact(single_run):
     cfg, res = single_run
     run_dir = res["run_dir"]
     for name in ("results.csv", "config.json", "cells.jsonl", "run.rrd", "run.mcap", "summary.md",
+                 "selection.md", "selection.json", "selection.csv", "tables.json",
                  "fig13_14_task1_error_vs_components.png", "fig13_14_task2_error_vs_components.png",
                  "arm_task1.png", "arm_task2.png"):
         assert (run_dir / name).is_file() and (run_dir / name).stat().st_size > 0, name
     assert run_dir.parent.name == "single" and run_dir.name == S.default_run_id(cfg)
-    assert json.loads((run_dir / "config.json").read_text()) == cfg
     summary = (run_dir / "summary.md").read_text()
-    assert "2.78e-4" in summary or "0.000278" in summary  # the thesis's Task2 number beside ours
+    assert "Thesis" in summary and "0.000278" in summary or "2.78e-04" in summary
     assert res["n_computed"] == res["n_cells"] == 2 * 2 * 1
 
 
@@ -73,27 +173,30 @@ def test_single_table_one_row_per_task_method_components_trial_split(single_run)
     cfg, res = single_run
     rows = read_csv(res["run_dir"] / "results.csv")
     keys = [(r["task"], r["method"], r["n_components"], r["trial"], r["split"]) for r in rows]
-    expected = {(t, m, str(k), "0", s) for t in cfg["tasks"] for m in cfg["methods"]
-                for k in cfg["components"] for s in ("train", "test")}
+    expected = {(t, m, str(k), "0", s) for t in cfg.tasks for m in cfg.methods
+                for k in cfg.components for s in SPLITS}
     assert len(keys) == len(set(keys)) == len(expected)
     assert set(keys) == expected
-    for r in rows:  # the exact configuration and seeds travel with every row
-        assert int(r["train_seed"]) == S.seeds(cfg, 0)["train_seed"]
-        assert int(r["test_seed"]) == S.seeds(cfg, 0)["test_seed"]
-        assert json.loads(r["model"]) == cfg["model"]
-        assert r["config_hash"] == S.config_hash(cfg)[:12]
+    s = cfg.seeds(0)
+    for r in rows:
+        assert int(r["train_seed"]) == s["train_seed"] and int(r["test_seed"]) == s["test_seed"]
+        assert int(r["validation_seed"]) == s["validation_seed"]
         assert np.isfinite(float(r["mse"])) and float(r["mse"]) >= 0
-        assert int(r["n_points"]) == (cfg["n_train"] if r["split"] == "train" else cfg["n_test"])
-    # the oracle is the best single expert by the constraint error on the points it is asked
-    by = {(r["task"], r["method"], r["n_components"], r["split"]): float(r["constraint_mse"]) for r in rows}
-    for t in cfg["tasks"]:
-        for k in cfg["components"]:
-            for s in ("train", "test"):
-                best = by[(t, "best-expert", str(k), s)]
-                assert best <= by[(t, "gating", str(k), s)] + 1e-12
-                assert best <= by[(t, "knn", str(k), s)] + 1e-12
-        # with one component every method picks the same expert
-        assert by[(t, "gating", "1", "test")] == pytest.approx(by[(t, "best-expert", "1", "test")])
+        assert int(r["n_points"]) == getattr(cfg, f"n_{r['split']}")
+    by = {(r["task"], r["method"], r["n_components"], r["split"]): float(r["constraint_mse"])
+          for r in rows}
+    for t in cfg.tasks:
+        for k in cfg.components:
+            for s_ in SPLITS:
+                best = by[(t, "best-pair", str(k), s_)]
+                for m in cfg.methods:
+                    assert best <= by[(t, m, str(k), s_)] + 1e-12
+        assert by[(t, "gating", "1", "test")] == pytest.approx(by[(t, "best-pair", "1", "test")])
+    # cost per query: the exhaustive selection evaluates every expert, the verified gate m of them
+    for r in rows:
+        P = int(r["n_components"])
+        want = {"gating": 0, "knn": 0, "verified": min(cfg.n_candidates, P), "best-pair": P}
+        assert int(r["fk_per_query"]) == want[r["method"]]
 
 
 def test_single_mse_matches_an_independent_test_cycle(single_run, cache_dir):
@@ -103,18 +206,18 @@ def test_single_mse_matches_an_independent_test_cycle(single_run, cache_dir):
 
     cfg, res = single_run
     rows = read_csv(res["run_dir"] / "results.csv")
-    s = S.seeds(cfg, 0)
-    train = generate_demos("task1", cfg["n_train"], s["train_seed"], cache_dir=cache_dir, progress=False)
-    test = generate_demos("task1", cfg["n_test"], s["test_seed"], cache_dir=cache_dir, progress=False)
-    model = TaskMP(n_components=2, random_state=s["model_seed"], **cfg["model"]).fit(train.X, train.W)
-    W = model.predict(test.X)
+    row = next(r for r in rows if r["task"] == "task1" and r["method"] == "gating"
+               and r["n_components"] == "2" and r["split"] == "test")
+    s = cfg.seeds(0)
+    train = generate_demos("task1", cfg.n_train, s["train_seed"], cache_dir=cache_dir, progress=False)
+    test = generate_demos("task1", cfg.n_test, s["test_seed"], cache_dir=cache_dir, progress=False)
+    model = TaskMP(n_components=2, random_state=s["model_seed"], **json.loads(row["model"]))
+    W = model.fit(train.X, train.W).predict(test.X)
     B = train.metadata["basis"]["n_basis"]
     phi = train.basis.features(np.array([0.5]))[0]  # (B,)
     q_v = W.reshape(len(W), 20, B) @ phi  # (n, 20)
     pts, _ = planar_fk(q_v)  # (n, 21, 2)
     err = (pts[:, 11, 1] - test.X[:, 0]) ** 2 + (pts[:, 20, 1] - test.X[:, 1]) ** 2
-    row = next(r for r in rows if r["task"] == "task1" and r["method"] == "gating"
-               and r["n_components"] == "2" and r["split"] == "test")
     assert float(row["mse"]) == pytest.approx(err.mean(), rel=1e-9)
     cons = err + (pts[:, 11, 0] - 8.0) ** 2 + (pts[:, 20, 0] - 8.0) ** 2
     assert float(row["constraint_mse"]) == pytest.approx(cons.mean(), rel=1e-9)
@@ -128,30 +231,20 @@ def test_single_logs_read_back(single_run):
     ok, text = verify_rrd(run_dir / "run.rrd")
     assert ok, text
     counts = rrd_entity_row_counts(run_dir / "run.rrd", kind="temporal")
-    nK = len(cfg["components"])
-    for t in cfg["tasks"]:
-        for m in cfg["methods"]:
+    nK = len(cfg.components)
+    for t in cfg.tasks:
+        for m in cfg.methods:
             for s in ("train", "test"):
                 assert counts[f"/curves/{t}/{m}_{s}"] == nK
         arms = [e for e in counts if e.startswith(f"/arm/{t}/gating/") and e.endswith("/achieved")]
-        assert len(arms) == 3  # three test points, desired vs achieved over the time line
+        assert len(arms) == 3
         for e in arms:
             assert counts[e] == 50 and counts[e.replace("achieved", "desired")] == 50
-        err = [e for e in counts if e.startswith(f"/errors/{t}/") and e.endswith("squared_error")]
-        assert len(err) == 1 and counts[err[0]] == cfg["n_test"]
-        for k in cfg["components"]:
-            assert counts[f"/training/{t}/K{k}/loglik"] >= 1
     topics = mcap_topic_counts(run_dir / "run.mcap")
     n_rows = len(read_csv(run_dir / "results.csv"))
-    assert topics["/results"] == n_rows
-    assert topics["/training/loglik"] == res["n_cells"]  # one curve per fitted model
+    assert topics["/results"] == n_rows  # one message per row, logged cell by cell
+    assert topics["/training/loglik"] == res["n_cells"]
     assert topics["/config"] == 1
-    for t in cfg["tasks"]:
-        assert topics[f"/joints/{t}/desired"] == topics[f"/joints/{t}/achieved"] == 3
-    msgs = read_mcap_messages(run_dir / "run.mcap", topics=[f"/joints/task1/achieved"])
-    q = np.asarray(msgs[0]["data"]["positions"])
-    assert q.shape == (50, 20)
-    # the MCAP result messages carry the same numbers as the table
     table = {(r["task"], r["method"], int(r["n_components"]), r["split"]): float(r["mse"])
              for r in read_csv(run_dir / "results.csv")}
     for m in read_mcap_messages(run_dir / "run.mcap", topics=["/results"]):
@@ -159,33 +252,163 @@ def test_single_logs_read_back(single_run):
         assert d["mse"] == pytest.approx(table[(d["task"], d["method"], d["n_components"], d["split"])])
 
 
-def test_rerun_skips_finished_cells(single_run):
+def test_rerun_skips_finished_cells_and_cache_dir_is_not_identity(single_run, tmp_path):
     cfg, res = single_run
     before = (res["run_dir"] / "results.csv").read_text()
     lines = (res["run_dir"] / "cells.jsonl").read_text().count("\n")
-    again = S.run_study(cfg, out=res["run_dir"].parent.parent, n_jobs=1, progress=False)
+    # another cache folder (empty: nothing may be generated in it for finished cells... but the
+    # runner prepares datasets first, so point it at a copy of the same cache)
+    import shutil
+
+    cache2 = tmp_path / "cache-copy"
+    shutil.copytree(cfg._cache_dir, cache2)
+    again = S.run_study(cfg, out=res["run_dir"].parent.parent, n_jobs=1, progress=False,
+                        cache_dir=cache2)
     assert again["run_dir"] == res["run_dir"]
     assert again["n_computed"] == 0
-    assert (res["run_dir"] / "cells.jsonl").read_text().count("\n") == lines  # nothing repeated
+    assert (res["run_dir"] / "cells.jsonl").read_text().count("\n") == lines
     assert (res["run_dir"] / "results.csv").read_text() == before
-    # the regenerated MCAP still holds every row (earlier cells are re-logged first)
     n_rows = len(read_csv(res["run_dir"] / "results.csv"))
     assert mcap_topic_counts(res["run_dir"] / "run.mcap")["/results"] == n_rows
 
 
-def test_aggregate_and_curve_against_numpy():
-    rows = [{"method": "a", "n_components": k, "trial": t, "mse": float(k * 10 + t)}
-            for k in (1, 2) for t in range(3)] + [{"method": "b", "n_components": 1, "trial": 0, "mse": None}]
-    agg = S.aggregate(rows, ("method", "n_components"))
-    assert set(agg) == {("a", 1), ("a", 2)}
-    assert agg[("a", 2)]["mean"] == pytest.approx(np.mean([20, 21, 22]))
-    assert agg[("a", 2)]["std"] == pytest.approx(np.std([20, 21, 22]))
-    c = S.curve(rows, "n_components", "a", method="a")
-    np.testing.assert_allclose(c["x"], [1, 2])
-    np.testing.assert_allclose(c["mean"], [11, 21])
+# ---------------------------------------------------------------------------- tables
 
 
-# ---------------------------------------------------------------------------- bad input
+def _parse_tables(md):
+    """{title: (header, body rows)} of every '**title**' + markdown table in summary.md."""
+    out = {}
+    blocks = re.split(r"\n\*\*(.+?)\*\*\n\n", "\n" + md)
+    for title, body in zip(blocks[1::2], blocks[2::2]):
+        lines = [ln for ln in body.split("\n\n")[0].splitlines() if ln.startswith("|")]
+        cells = [[c.strip() for c in ln.strip("|").split("|")] for ln in lines]
+        out[title] = (cells[0], cells[2:])
+    return out
+
+
+def _typed(v):
+    try:
+        return int(v)
+    except ValueError:
+        try:
+            return float(v)
+        except ValueError:
+            return v
+
+
+def _boot(v, n_boot=2000, seed=0):
+    v = np.asarray(v, float)
+    if v.size == 1:
+        return v[0], v[0]
+    idx = np.random.default_rng(seed).integers(0, v.size, size=(n_boot, v.size))
+    m = v[idx].mean(axis=1)
+    return tuple(np.quantile(m, [0.025, 0.975]))
+
+
+def _g(v):
+    return f"{v:.3g}"
+
+
+def _cell_text(vals, stat):
+    if not vals:
+        return "—"
+    v = np.asarray(vals, float)
+    lo, hi = _boot(v)
+    if stat == "mean_ci":
+        return f"{_g(v.mean())} [{_g(lo)}, {_g(hi)}]"
+    if stat == "failure_rate":
+        return f"{100 * np.mean(v > 10 * np.median(v)):.0f} %"
+    if stat == "n":
+        return str(v.size)
+    return _g({"mean": v.mean(), "median": np.median(v), "ci_low": lo, "ci_high": hi}[stat])
+
+
+def _select(rows, where):
+    return [r for r in rows if all(_typed(r.get(k, "")) == v if not isinstance(v, str)
+                                   else r.get(k) == v for k, v in where.items())]
+
+
+def rebuild_and_compare(run_dir):
+    """Every number of every summary.md table, recomputed from results.csv by its spec."""
+    rows = read_csv(run_dir / "results.csv")
+    specs = json.loads((run_dir / "tables.json").read_text())
+    parsed = _parse_tables((run_dir / "summary.md").read_text())
+    assert len(specs) == len(parsed) or set(s["title"] for s in specs) <= set(parsed)
+    n_numbers = 0
+    for spec in specs:
+        header, body = parsed[spec["title"]]
+        if spec["kind"] == "claims":
+            assert len(body) == len(spec["claims"])
+            for c, line in zip(spec["claims"], body):
+                a = {int(r["trial"]): float(r[spec["value"]]) for r in _select(rows, c["a"])}
+                b = {int(r["trial"]): float(r[spec["value"]]) for r in _select(rows, c["b"])}
+                t = sorted(set(a) & set(b))
+                d = np.log([a[i] for i in t]) - np.log([b[i] for i in t])
+                lo, hi = _boot(d)
+                assert line[1] == _g(np.mean([a[i] for i in t]))
+                assert line[2] == _g(np.mean([b[i] for i in t]))
+                assert line[3] == f"{_g(np.exp(d.mean()))} [{_g(np.exp(lo))}, {_g(np.exp(hi))}]"
+                v = ("holds" if hi < 0 else "fails" if lo > 0 else "not resolved") \
+                    if len(t) >= 5 else "not resolved"
+                assert line[4].startswith(v), (line, v)
+                n_numbers += 3
+            continue
+        assert "split" in spec["where"]
+        assert header[1:] == [c["label"] for c in spec["columns"]]
+        assert [ln[0] for ln in body] == [r["label"] for r in spec["rows"]]
+        for rspec, line in zip(spec["rows"], body):
+            for cspec, text in zip(spec["columns"], line[1:]):
+                sel = _select(rows, {**spec["where"], **rspec["where"], **cspec["where"]})
+                assert len({r["trial"] for r in sel}) == len(sel)  # one row per trial
+                assert all(r["split"] == spec["where"]["split"] for r in sel)
+                vals = [float(r[spec["value"]]) for r in sel if r[spec["value"]] != ""]
+                assert text == _cell_text(vals, cspec["stat"]), (spec["title"], rspec, cspec)
+                n_numbers += 1
+    return n_numbers
+
+
+def test_every_summary_number_is_rebuilt_from_results_csv(single_run, combination_run,
+                                                           expert_run):
+    for _cfg, res in (single_run, combination_run, expert_run):
+        assert rebuild_and_compare(res["run_dir"]) > 20
+
+
+def test_a_drifted_table_is_caught(single_run, tmp_path):
+    import shutil
+
+    _cfg, res = single_run
+    run_dir = tmp_path / "copy"
+    shutil.copytree(res["run_dir"], run_dir)
+    rows = read_csv(run_dir / "results.csv")
+    i = next(i for i, r in enumerate(rows) if r["split"] == "test" and r["method"] == "gating")
+    rows[i]["mse"] = str(float(rows[i]["mse"]) * 1.5)
+    with open(run_dir / "results.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    with pytest.raises(AssertionError):
+        rebuild_and_compare(run_dir)
+
+
+def test_stats_against_numpy():
+    from taskmp_drake.study import stats
+
+    v = [1.0, 2.0, 3.0, 40.0, 2.5]
+    d = stats.describe(v)
+    assert d["mean"] == pytest.approx(np.mean(v)) and d["median"] == pytest.approx(2.5)
+    assert d["failure_rate"] == pytest.approx(0.2)  # 40 > 10 x 2.5
+    lo, hi = _boot(v)
+    assert (d["ci_low"], d["ci_high"]) == pytest.approx((lo, hi))
+    assert d["ci_low"] < d["mean"] < d["ci_high"]
+    assert stats.compare([1.0] * 6, [2.0, 2.1, 1.9, 2.2, 2.0, 2.05])["verdict"] == "holds"
+    assert stats.compare([2.0, 2.1, 1.9, 2.2, 2.0, 2.05], [1.0] * 6)["verdict"] == "fails"
+    assert stats.compare([1.0, 3.0, 1.0, 3.0, 1.0, 3.0], [2.0] * 6)["verdict"].startswith("not")
+    assert stats.compare([1.0, 1.0], [2.0, 2.0])["verdict"].startswith("not resolved")
+    with pytest.raises(ValueError):
+        stats.compare([1.0], [1.0, 2.0])
+
+
+# ---------------------------------------------------------------------------- bad input, lock
 
 
 def _free_port():
@@ -195,7 +418,6 @@ def _free_port():
 
 
 def test_bad_inputs_fail_before_any_work(tmp_path, capsys):
-    from taskmp_drake import study_cli
     from taskmp_drake.cli import main
 
     cache = tmp_path / "cache"
@@ -205,42 +427,113 @@ def test_bad_inputs_fail_before_any_work(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         main(["study", "single", "--no-such-option"])
     assert e.value.code == 2
-    with pytest.raises(ValueError, match="exceed the 40 training points"):
+    with pytest.raises(S.ConfigError, match="exceed the 40 training points"):
         S.make_config("single", n_train=40, components=[1, 50])
-    with pytest.raises(ValueError, match="need 8 <= n_train"):
+    with pytest.raises(S.ConfigError, match="need 8 <= n_train"):
         S.make_config("combination", n_train=6, components=[4], sizes=[6])
-    with pytest.raises(ValueError, match="unknown option"):
+    with pytest.raises(S.ConfigError, match="unknown option"):
         S.make_config("single", gates=["knn"])
-    with pytest.raises(ValueError, match="unknown study"):
+    with pytest.raises(S.ConfigError, match="unknown study"):
         S.make_config("singles")
     blocker = tmp_path / "a-file"
     blocker.write_text("x")
+    capsys.readouterr()
     base = ["study", "single", "--n-train", "40", "--n-test", "20", "--components", "1",
             "--trials", "1", "--cache-dir", str(cache), "--no-progress"]
+    o = ["--out", str(tmp_path / "o")]
     t0 = time.perf_counter()
-    assert main(base + ["--out", str(blocker / "sub")]) == 2
-    assert "cannot create the output folder" in capsys.readouterr().err
-    assert main(base + ["--components", "1", "41", "--out", str(tmp_path / "o")]) == 2
-    assert "exceed the 40 training points" in capsys.readouterr().err
-    assert main(base + ["--out", str(tmp_path / "o"), "--scheduler",
-                        f"tcp://127.0.0.1:{_free_port()}", "--connect-timeout", "0.5"]) == 2
-    assert "cannot reach the Dask scheduler" in capsys.readouterr().err
-    assert main(base + ["--out", str(tmp_path / "o"), "--scheduler", "not-an-address"]) == 2
-    assert main(base + ["--out", str(tmp_path / "o"), "--pca", "5"]) == 2
-    assert "expert-learning study only" in capsys.readouterr().err
-    assert main(["study", "expert-learning", "--pca", "abc", "--out", str(tmp_path / "o")]) == 2
-    assert "--pca must be" in capsys.readouterr().err
+    cases = [
+        (base + ["--out", str(blocker / "sub")], "argument --out: cannot create the output folder"),
+        (base + ["--components", "1", "41"] + o, "argument --components: [41] exceed the 40"),
+        (base + o + ["--scheduler", f"tcp://127.0.0.1:{_free_port()}", "--connect-timeout",
+                     "0.5"], "cannot reach the Dask scheduler"),
+        (base + o + ["--scheduler", "not-an-address"], "scheduler address"),
+        (base + o + ["--pca", "5"], "argument --pca: applies to the expert-learning study only"),
+        (base + o + ["--sizes", "10"], "argument --sizes: applies to the combination study only"),
+        (base + o + ["--trials", "0"], "argument --trials: expected a value >= 1"),
+        (base + o + ["--reg-covar", "-1"], "argument --reg-covar: expected a value >= 0"),
+        (base + o + ["--jobs", "0"], "argument --jobs"),
+        (base + o + ["--run-id", ".."], "argument --run-id"),
+        (base + o + ["--selection-components", "50"], "argument --selection-components: [50] "
+                                                       "exceed the 40"),
+    ]
+    for argv, message in cases:
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and message in err, (argv, err)
+    with pytest.raises(SystemExit) as e:
+        main(["study", "expert-learning", "--pca", "abc"] + o)
+    assert e.value.code == 2
+    assert "--pca" in capsys.readouterr().err
     assert time.perf_counter() - t0 < 30
     assert not cache.exists() or not any(cache.iterdir())  # no demonstration was generated
     assert not (tmp_path / "o" / "single").exists()  # no run folder was started
-    # a run folder of another configuration is refused
-    cfg = S.make_config("single", **TINY, cache_dir=cache)
-    run_dir = S.prepare_run_dir(cfg, tmp_path / "o", "fixed")
-    other = S.make_config("single", **{**TINY, "trials": 2}, cache_dir=cache)
+
+
+def test_explicit_none_differs_from_not_given():
+    from taskmp_drake.study.cli import add_arguments, configs
+    import argparse
+
+    def cfg(argv):
+        p = argparse.ArgumentParser()
+        add_arguments(p)
+        return configs(p.parse_args(argv))[0]
+
+    default = cfg(["expert-learning"])
+    none = cfg(["expert-learning", "--pca", "none"])
+    assert default.pca == 10 and none.pca is None
+    assert S.default_run_id(default) != S.default_run_id(none)
+    assert cfg(["expert-learning", "--pca", "rank"]).pca == "rank"
+    assert cfg(["single", "--reg-covar", "none"]).reg_covar is None
+    assert cfg(["single", "--reg-covar", "0.03"]).reg_covar == 0.03
+
+
+def test_help_states_the_defaults_of_the_code(capsys):
+    from taskmp_drake.cli import main
+
+    with pytest.raises(SystemExit):
+        main(["study", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    cls = S.get("single").Config
+    assert f"(default {cls.__dataclass_fields__['trials'].default};" in text
+    assert "--reg-covar-grid" in text and "0.01 0.03 0.1" in text
+    assert "default cholesky" in text  # the expert-learning solvers
+
+
+def test_run_folder_lock_config_and_advice(tmp_path, cache_dir, capsys):
+    from taskmp_drake.fileio import FolderLock, LockedError
+
+    cfg = tiny("single", tasks=["task2"], components=[1])
+    run_dir = S.prepare_run_dir(cfg, tmp_path, "fixed")
+    other = tiny("single", tasks=["task2"], components=[1], trials=2)
     with pytest.raises(ValueError, match="different configuration"):
-        S.prepare_run_dir(other, tmp_path / "o", "fixed")
-    assert run_dir.is_dir()
-    assert study_cli.NAMES[-1] == "all"
+        S.prepare_run_dir(other, tmp_path, "fixed")
+    # a second run on a locked folder refuses at once, with one line, touching nothing
+    before = sorted(p.name for p in run_dir.iterdir())
+    with FolderLock(run_dir):
+        with pytest.raises(LockedError, match="in use by another run"):
+            S.run_study(cfg, out=tmp_path, run_id="fixed", n_jobs=1, progress=False,
+                        cache_dir=cache_dir)
+        from taskmp_drake.cli import main
+
+        argv = ["study", "single", "--tasks", "task2", "--components", "1", "--trials", "1",
+                "--n-train", "40", "--n-validation", "20", "--n-test", "20",
+                "--reg-covar-grid", "0.01", "0.03", "--selection-components", "2",
+                "--knn-grid", "1", "3", "--out", str(tmp_path), "--run-id", "fixed",
+                "--cache-dir", str(cache_dir), "--no-progress"]
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "in use by another run" in err
+    assert sorted(p.name for p in run_dir.iterdir()) == before
+    # an empty config.json: refused with advice that keeps the finished cells
+    (run_dir / "cells.jsonl").write_text('{"v": 1}\n')
+    (run_dir / "config.json").write_text("")
+    with pytest.raises(ValueError) as e:
+        S.prepare_run_dir(cfg, tmp_path, "fixed")
+    msg = str(e.value)
+    assert "1 finished cell(s)" in msg and "kept" in msg and "another --run-id" in msg
+    assert "remove" not in msg and "delete" not in msg
+    assert (run_dir / "cells.jsonl").read_text() == '{"v": 1}\n'
 
 
 # ---------------------------------------------------------------------------- kill and resume
@@ -248,15 +541,15 @@ def test_bad_inputs_fail_before_any_work(tmp_path, capsys):
 
 def test_kill_mid_run_then_resume_equals_uninterrupted(tmp_path, cache_dir):
     comps = [1, 2, 3, 4, 5, 6]
-    cfg = S.make_config("single", trials=1, n_train=40, n_test=20, components=comps,
-                        tasks=["task2"], cache_dir=cache_dir)
-    ref = S.run_study(cfg, out=tmp_path / "ref", n_jobs=1, progress=False)  # also fills the cache
-    # Task2 only (the CLI has no --tasks): the same configuration through a two-line script.
+    kw = dict(trials=1, n_train=40, n_validation=20, n_test=20, components=comps,
+              tasks=["task2"], reg_covar=3e-2, knn_neighbors=3)
+    cfg = S.make_config("single", **kw)
+    ref = S.run_study(cfg, out=tmp_path / "ref", n_jobs=1, progress=False, cache_dir=cache_dir)
     script = (
         "import sys; from taskmp_drake import study as S;"
-        f"cfg = S.make_config('single', trials=1, n_train=40, n_test=20, components={comps},"
-        f" tasks=['task2'], cache_dir={str(cache_dir)!r});"
-        f"S.run_study(cfg, out={str(tmp_path / 'killed')!r}, n_jobs=1, progress=False)"
+        f"cfg = S.make_config('single', **{kw!r});"
+        f"S.run_study(cfg, out={str(tmp_path / 'killed')!r}, n_jobs=1, progress=False,"
+        f" cache_dir={str(cache_dir)!r})"
     )
     store = tmp_path / "killed" / "single" / S.default_run_id(cfg) / "cells.jsonl"
     proc = subprocess.Popen([sys.executable, "-c", script], cwd=REPO,
@@ -272,8 +565,9 @@ def test_kill_mid_run_then_resume_equals_uninterrupted(tmp_path, cache_dir):
     proc.wait()
     done = store.read_bytes().count(b"\n")
     assert 1 <= done < len(comps), f"kill landed after {done} of {len(comps)} cells"
-    resumed = S.run_study(cfg, out=tmp_path / "killed", n_jobs=1, progress=False)
-    assert resumed["n_computed"] == len(comps) - done  # no finished cell lost or repeated
+    resumed = S.run_study(cfg, out=tmp_path / "killed", n_jobs=1, progress=False,
+                          cache_dir=cache_dir)
+    assert resumed["n_computed"] == len(comps) - done
     assert store.read_bytes().count(b"\n") == len(comps)
     a = without_timings(read_csv(ref["run_dir"] / "results.csv"))
     b = without_timings(read_csv(resumed["run_dir"] / "results.csv"))
@@ -283,14 +577,23 @@ def test_kill_mid_run_then_resume_equals_uninterrupted(tmp_path, cache_dir):
 # ---------------------------------------------------------------------------- other studies
 
 
-def test_combination_tiny_run_writes_every_artefact(tmp_path, cache_dir, single_run):
-    cfg = tiny("combination", cache_dir)
-    before = set(Path(cache_dir).glob("demos_*.npz"))
-    res = S.run_study(cfg, out=tmp_path, n_jobs=1, progress=False)
-    # datasets are shared through the demo cache: the single study's Task1 sets are reused, only
-    # the narrow-range train and test sets are new
-    new = set(Path(cache_dir).glob("demos_*.npz")) - before
-    assert len(new) == 2 and all(p.name.startswith("demos_task1_") for p in new)
+@pytest.fixture(scope="module")
+def combination_run(tmp_path_factory, cache_dir, single_run):
+    cfg = tiny("combination")
+    out = tmp_path_factory.mktemp("comb")
+    return cfg, S.run_study(cfg, out=out, n_jobs=1, progress=False, cache_dir=cache_dir)
+
+
+@pytest.fixture(scope="module")
+def expert_run(tmp_path_factory, cache_dir, single_run):
+    pytest.importorskip("taskmp_drake.expert_learning")
+    cfg = tiny("expert-learning")
+    out = tmp_path_factory.mktemp("expert")
+    return cfg, S.run_study(cfg, out=out, n_jobs=1, progress=False, cache_dir=cache_dir)
+
+
+def test_combination_tiny_run_writes_every_artefact(combination_run):
+    cfg, res = combination_run
     run_dir = res["run_dir"]
     for name in ("results.csv", "config.json", "run.rrd", "run.mcap", "summary.md",
                  "fig15_combination_error_vs_components.png", "fig16_decision_surfaces.png",
@@ -299,38 +602,37 @@ def test_combination_tiny_run_writes_every_artefact(tmp_path, cache_dir, single_
     rows = read_csv(run_dir / "results.csv")
     comp = [r for r in rows if r["part"] == "components"]
     methods = {r["method"] for r in comp}
-    assert methods == {f"product/{g}" for g in cfg["gates"]} | {"single", "single/knn",
-                                                               "single/best-expert", "gmr"}
+    assert methods == {f"product/{g}" for g in cfg.gates} | {"single", "single/knn",
+                                                            "single/best-pair", "gmr"}
     keys = [(r["method"], r["n_components"], r["trial"], r["split"]) for r in comp]
-    assert len(keys) == len(set(keys)) == len(methods) * len(cfg["components"]) * 2
+    assert len(keys) == len(set(keys)) == len(methods) * len(cfg.components) * 3
     sizes = [r for r in rows if r["part"] == "sizes"]
     keys = [(r["range_setting"], r["n_used"], r["method"], r["split"]) for r in sizes]
-    assert len(keys) == len(set(keys)) == 2 * 2 * (len(cfg["gates"]) - 1 + 1) * 2
-    # the oracle has the lowest constraint error among the product's gates
-    for K in cfg["components"]:
-        for s in ("train", "test"):
+    assert len(keys) == len(set(keys)) == 2 * 2 * (len(cfg.gates) - 1 + 1) * 3
+    for K in cfg.components:
+        for s in SPLITS:
             vals = {r["method"]: float(r["constraint_mse"]) for r in comp
-                    if r["n_components"] == str(K) and r["split"] == s and r["method"].startswith("product/")}
+                    if r["n_components"] == str(K) and r["split"] == s
+                    and r["method"].startswith("product/")}
             assert vals["product/best-pair"] <= min(vals.values()) + 1e-12
     counts = rrd_entity_row_counts(run_dir / "run.rrd")
-    for g in cfg["gates"]:
+    for g in cfg.gates:
         assert counts[f"/decision_surfaces/{g}/labels"] == 1
-    topics = mcap_topic_counts(run_dir / "run.mcap")
-    assert topics["/results"] == len(rows)
+    assert mcap_topic_counts(run_dir / "run.mcap")["/results"] == len(rows)
+    summary = (run_dir / "summary.md").read_text()
+    assert "exhaustive FK-verified selection" in summary and "Thesis:" in summary
 
 
-def test_expert_learning_tiny_run_writes_every_artefact(tmp_path, cache_dir):
-    pytest.importorskip("taskmp_drake.expert_learning")
-    cfg = tiny("expert-learning", cache_dir)
-    res = S.run_study(cfg, out=tmp_path, n_jobs=1, progress=False)
+def test_expert_learning_tiny_run_writes_every_artefact(expert_run):
+    cfg, res = expert_run
     run_dir = res["run_dir"]
     for name in ("results.csv", "run.rrd", "run.mcap", "summary.md", "fig17_expert_learning.png",
                  "fig18_expert_learning_loglik.png"):
         assert (run_dir / name).is_file(), name
     rows = read_csv(run_dir / "results.csv")
     keys = [(r["method"], r["n_components"], r["trial"], r["split"]) for r in rows]
-    kinds = ["naive"] + cfg["solvers"]
-    assert len(keys) == len(set(keys)) == len(kinds) * len(cfg["gates"]) * len(cfg["components"]) * 2
+    kinds = ["naive"] + cfg.solvers
+    assert len(keys) == len(set(keys)) == len(kinds) * len(cfg.gates) * len(cfg.components) * 3
     for m in read_mcap_messages(run_dir / "run.mcap", topics=["/training/loglik"]):
         h = np.asarray(m["data"]["loglik"], dtype=float)
         if not m["data"]["method"].startswith("naive"):
@@ -346,17 +648,31 @@ def test_study_scripts_are_thin_wrappers(tmp_path, capsys):
         mod = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(mod)
         assert mod.STUDY == name and mod.__doc__.strip()
-        # bad input fails before any work, with the study's own validation
+        assert len((REPO / "studies" / file).read_text().splitlines()) < 30
         assert mod.main(["--n-train", "4", "--components", "9", "--out", str(tmp_path)]) == 2
         assert "error" in capsys.readouterr().err
     assert not any((tmp_path / n).exists() for n in S.STUDIES)
+
+
+def test_registries_drive_choices():
+    from taskmp_drake.gates import GATES
+    from taskmp_drake.tasks import TASKS
+
+    comb = S.get("combination").Config.__dataclass_fields__["gates"].metadata["choices"]()
+    assert set(comb) == set(GATES)
+    from taskmp_drake.study.data import task_names
+
+    assert set(TASKS) <= set(task_names())
+    with pytest.raises(S.ConfigError, match="gates"):
+        S.make_config("combination", gates=["no-such-gate"])
 
 
 @pytest.mark.slow
 def test_study_on_a_dask_local_cluster_equals_the_local_run(tmp_path, cache_dir, single_run):
     pytest.importorskip("distributed")
     cfg, res = single_run
-    dask = S.run_study(cfg, out=tmp_path, scheduler="local", n_jobs=2, progress=False)
+    dask = S.run_study(cfg, out=tmp_path, scheduler="local", n_jobs=2, progress=False,
+                       cache_dir=cache_dir)
     assert dask["n_computed"] == dask["n_cells"]
     a = without_timings(read_csv(res["run_dir"] / "results.csv"))
     b = without_timings(read_csv(dask["run_dir"] / "results.csv"))
@@ -370,7 +686,7 @@ def test_plotting_writes_pngs_and_rejects_bad_input(tmp_path):
     for path in (P.figure_error_vs_components(tmp_path / "a.png", [c], "t", zoom_from=2),
                  P.figure_loglik(tmp_path / "b.png", {"run": [1.0, 2.0, 2.5]}, "t"),
                  P.figure_decision_surfaces(tmp_path / "c.png", {"oracle": np.array([[0, 3], [3, 7]])},
-                                            (-4, 4, -4, 4))):
+                                            (-4, 4, -4, 4), pair_names={0: "(1, 1)"})):
         assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     with pytest.raises(ValueError, match="equal"):
         P.figure_curves(tmp_path / "d.png", [{"curves": [{**c, "mean": [1.0, 2.0]}]}])
@@ -378,3 +694,15 @@ def test_plotting_writes_pngs_and_rejects_bad_input(tmp_path):
         P.figure_decision_surfaces(tmp_path / "e.png", {"x": np.zeros((2, 2))}, (0, 1, 0, 1))
     with pytest.raises(ValueError, match="non-empty"):
         P.figure_loglik(tmp_path / "f.png", {}, "t")
+
+
+def test_importing_the_study_layer_has_no_side_effects():
+    code = ("import os, sys; before = dict(os.environ);"
+            "import taskmp_drake.plotting, taskmp_drake.study, taskmp_drake.study.cli;"
+            "assert dict(os.environ) == before, 'environment changed';"
+            "assert 'matplotlib.pyplot' not in sys.modules;"
+            "import matplotlib; print(matplotlib.get_backend() if 'matplotlib' in sys.modules else '')")
+    env = {k: v for k, v in os.environ.items() if k != "MPLBACKEND"}
+    out = subprocess.run([sys.executable, "-c", code], cwd=REPO, env=env, capture_output=True,
+                         text=True)
+    assert out.returncode == 0, out.stderr

@@ -1,0 +1,95 @@
+"""Which demonstration sets a study reads, and preparing them before the sweep.
+
+A *task key* names a task of :data:`taskmp_drake.tasks.TASKS` or a study variant of one with
+other ranges (:data:`VARIANTS`: e.g. ``task2-wide`` is Task2 in ``tasks.TASK2_WIDE_RANGES``,
+``task1-narrow`` Task1 in a box of a quarter of the side). The same (task key, n, seed) is the
+same cached demonstration set in every study (``taskmp_drake.demos`` cache); smaller training sets
+of a training-size sweep are the first n points of the largest one. Datasets are generated in the
+parent process before the sweep, so workers only read the cache.
+"""
+
+import os
+import time
+
+
+def _variants():
+    from taskmp_drake.tasks import TASK2_WIDE_RANGES
+
+    return {
+        "task1-narrow": ("task1", {"y_11": (-1.0, 1.0), "y_ee": (-1.0, 1.0)}),
+        "task2-wide": ("task2", dict(TASK2_WIDE_RANGES)),
+    }
+
+
+#: Study variants: key -> (task name, ranges). Filled lazily (reads ``tasks``).
+VARIANTS = None
+
+
+def variants():
+    global VARIANTS
+    if VARIANTS is None:
+        VARIANTS = _variants()
+    return VARIANTS
+
+
+def task_names():
+    """Every task key a study accepts: the task registry plus the range variants."""
+    from taskmp_drake.tasks import TASKS
+
+    return tuple(sorted(set(TASKS) | set(variants())))
+
+
+def make_task(key):
+    """The task object of a task key."""
+    from taskmp_drake.tasks import make_task as _make
+
+    if key in variants():
+        name, ranges = variants()[key]
+        return _make(name, ranges={k: tuple(v) for k, v in ranges.items()})
+    return _make(key)
+
+
+def load_demos(task_key, n, seed, demos, cache_dir=None, progress=False, n_jobs=1):
+    """The cached demonstration set of (task key, n, seed); generated if missing.
+
+    Returns
+    -------
+    DemoSet
+        ``X`` (n, dim), ``W`` (n, dw), ``basis``, ``task``.
+    """
+    from taskmp_drake.demos import generate_demos
+
+    return generate_demos(make_task(task_key), n, seed, cache_dir=cache_dir, progress=progress,
+                          n_jobs=n_jobs, **dict(demos))
+
+
+def prepare(cfg, cache_dir=None, progress=True, n_jobs=None, splits=("train", "validation", "test")):
+    """Generate (or load) every dataset of the study in this process, before the sweep.
+
+    Returns
+    -------
+    seconds : float
+        Wall time spent (mostly demonstration solves on an empty cache).
+    """
+    from tqdm.auto import tqdm
+
+    start = time.perf_counter()
+    n_jobs = (os.cpu_count() or 1) if n_jobs in (None, -1) else n_jobs
+    specs = [s for s in cfg.dataset_specs() if s[3] in splits]
+    for task, n, seed, _split in tqdm(specs, desc="datasets", unit="set", disable=not progress,
+                                      dynamic_ncols=True):
+        load_demos(task, n, seed, cfg.demo_options(), cache_dir, progress=False, n_jobs=n_jobs)
+    return time.perf_counter() - start
+
+
+def cell_data(p, cache_dir, splits=("train", "test")):
+    """The demonstration sets of a cell: ``{split: DemoSet}`` plus the training arrays cut to
+    ``n_used``. A cell receives the seeds of exactly the splits it may read: selection cells get
+    no test seed (and so cannot load test data)."""
+    out = {}
+    for split in splits:
+        seed = p[f"{split}_seed"]
+        out[split] = load_demos(p["task"], p[f"n_{split}"], seed, p["demos"], cache_dir)
+    n_used = p.get("n_used", p["n_train"])
+    Xtr, Wtr = out["train"].X[:n_used], out["train"].W[:n_used]
+    return out, Xtr, Wtr

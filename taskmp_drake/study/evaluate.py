@@ -1,0 +1,95 @@
+"""Shared pieces of study cells: fitting a TaskMP, building registered gates, error rows.
+
+Errors: every test cycle (predicted w -> q(t_v) -> forward kinematics -> achieved task) reports
+the *task* MSE (``mse``: squared error of the task variable summed over its dimensions, averaged
+over points -- the thesis's measure) and the *constraint* MSE (``constraint_mse``: the whole via
+constraint summed over its rows, for Task1 including both points' distances from x = x_c).
+"""
+
+import time
+
+import numpy as np
+
+#: Cell columns that are timings (not part of a row's identity when comparing runs).
+TIMING_COLUMNS = ("fit_seconds", "eval_seconds", "choose_seconds", "choose_us_per_query")
+
+
+def error_row(te, ce):
+    row = {"mse": float(np.mean(np.sum(te, axis=1))),
+           "constraint_mse": float(np.mean(np.sum(ce, axis=1))), "n_points": int(te.shape[0])}
+    for d in range(te.shape[1]):
+        row[f"mse_dim{d}"] = float(np.mean(te[:, d]))
+    return row
+
+
+def rows_for(method, task, basis, predict, data, trial, extras=None, n_examples=3):
+    """Rows (one per split of ``data``) of one method.
+
+    ``predict(X) -> W`` gives the method's weights; ``data`` maps split -> X. The time of
+    ``predict`` on each split is ``choose_seconds`` (for gates: choosing the pair and taking its
+    mean) and ``choose_us_per_query`` per point. Trial 0's test row carries ``artefacts``
+    (per-point errors, achieved task, example weights) for the run logs.
+    """
+    from taskmp_drake.evaluation import evaluate
+
+    rows = []
+    for split, X in data.items():
+        t0 = time.perf_counter()
+        W = predict(X)
+        t1 = time.perf_counter()
+        ach, te, ce = evaluate(task, basis, W, X)
+        row = {"method": method, "split": split, **error_row(te, ce),
+               "choose_seconds": t1 - t0, "choose_us_per_query": 1e6 * (t1 - t0) / len(X),
+               "eval_seconds": time.perf_counter() - t1}
+        if extras:
+            row.update(extras)
+        if split == "test" and trial == 0:
+            row["artefacts"] = {"errors": np.sum(te, axis=1), "achieved": ach,
+                                "example_weights": W[:n_examples]}
+        rows.append(row)
+    return rows
+
+
+def fit_taskmp(model_options, n_components, seed, X, W):
+    from taskmp_drake.taskmp import TaskMP
+
+    t0 = time.perf_counter()
+    model = TaskMP(n_components=n_components, random_state=seed, **model_options).fit(X, W)
+    return model, fit_info(model, time.perf_counter() - t0)
+
+
+def fit_info(model, seconds):
+    return {"fit_seconds": seconds, "n_iter": int(getattr(model, "n_iter_", -1)),
+            "converged": bool(getattr(model, "converged_", False)),
+            "n_components_fitted": int(getattr(model, "n_components_", -1))}
+
+
+def gate_context(task, basis, criterion, seed, n_train, **options):
+    return {"task": task, "basis": basis, "criterion": criterion, "random_state": seed,
+            "n_train": n_train, **options}
+
+
+def fitted_gate(name, source, X, W, ctx, errors_cache):
+    """Build registered gate ``name`` (``gates.GATES``) and fit it on the training points.
+
+    ``errors_cache`` is a dict holding the (n, P) training error table once computed, so several
+    gates share one computation.
+    """
+    from taskmp_drake import gates as G
+
+    entry = G.GATES[name]
+    errors = None
+    if entry.needs_errors:
+        if "errors" not in errors_cache:
+            errors_cache["errors"] = G.pair_errors(source, X, ctx["task"], ctx["basis"],
+                                                   criterion=ctx["criterion"])
+        errors = errors_cache["errors"]
+    gate = entry.make(ctx).fit(source, X, W, errors)
+    return gate, entry
+
+
+def gate_predict(source, gate):
+    from taskmp_drake import gates as G
+
+    src = G.as_expert_source(source)
+    return lambda X: src.pair_means(X, np.asarray(gate.choose(X)))

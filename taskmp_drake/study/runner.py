@@ -1,0 +1,249 @@
+"""Run a study: folder, lock, configuration, selection, data, sweep, CSV, logs, summary.
+
+The runner knows no study by name: it reads everything from the study's module (see the package
+docstring for the interface) through :func:`taskmp_drake.study.get`.
+"""
+
+import csv
+import io
+import json
+import os
+import time
+from functools import partial
+from pathlib import Path
+
+from taskmp_drake.fileio import FolderLock, atomic_write
+from taskmp_drake.study import config as C
+from taskmp_drake.study import data, logs, selection, tables
+
+
+def config_hash(cfg):
+    return C.config_hash(cfg.to_json())
+
+
+def default_run_id(cfg):
+    """``<preset>-<sha256[:8]>``: the same command maps to the same run folder (resume)."""
+    return f"{cfg.preset}-{config_hash(cfg)[:8]}"
+
+
+def check_output_dir(out):
+    """Create ``out`` if needed and check it is a writable folder (ValueError otherwise)."""
+    out = Path(out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ValueError(f"cannot create the output folder {str(out)!r}: {exc}") from None
+    if not out.is_dir():
+        raise ValueError(f"output path {str(out)!r} is not a folder")
+    if not os.access(out, os.W_OK | os.X_OK):
+        raise ValueError(f"output folder {str(out)!r} is not writable")
+    return out
+
+
+def check_run_id(run_id):
+    if not isinstance(run_id, str) or not run_id or "/" in run_id or run_id in (".", "..") \
+            or run_id.startswith("."):
+        raise ValueError(f"run id must be a non-empty folder name without '/' or a leading '.', "
+                         f"got {run_id!r}")
+    return run_id
+
+
+def check_scheduler(scheduler, connect_timeout=5.0):
+    """Contact a Dask scheduler address once (before any work); raise if unreachable."""
+    if scheduler is None or scheduler == "local":
+        return
+    from taskmp_drake.sweep import _connect
+
+    if not isinstance(scheduler, str) or "://" not in scheduler:
+        raise ValueError(f"scheduler address must look like 'tcp://host:8786' (or be 'local'), "
+                         f"got {scheduler!r}")
+    _client, cleanup = _connect(scheduler, 1, connect_timeout)
+    for close in cleanup:
+        close()
+
+
+def run_dir_of(cfg, out="logs", run_id=None):
+    return Path(out) / cfg.STUDY / check_run_id(default_run_id(cfg) if run_id is None else run_id)
+
+
+def write_config(cfg, run_dir):
+    """Write ``config.json`` (or check the one there); the caller holds the folder's lock.
+
+    Refuses a folder of another configuration, and an empty or corrupt ``config.json`` with
+    advice that keeps the finished cells.
+    """
+    path = run_dir / "config.json"
+    want = cfg.to_json()
+    if path.exists():
+        try:
+            old = json.loads(path.read_text())
+            if not isinstance(old, dict):
+                raise ValueError("not an object")
+        except ValueError:
+            n = 0
+            store = run_dir / "cells.jsonl"
+            if store.exists():
+                n = sum(1 for line in store.read_bytes().split(b"\n") if line.strip())
+            raise ValueError(
+                f"{path} is empty or not valid JSON; the {n} finished cell(s) in cells.jsonl are "
+                "kept: restore config.json (from a backup or by rerunning with --run-id NEW and "
+                "copying that run's config.json here if the options are the same), or start a "
+                "new run with another --run-id") from None
+        if old != want:
+            raise ValueError(f"{str(run_dir)!r} holds a run of a different configuration; pass "
+                             "another --run-id to start a new run (this folder is left as it is)")
+        return path
+    atomic_write(path, json.dumps(want, indent=2, sort_keys=True) + "\n")
+    return path
+
+
+def prepare_run_dir(cfg, out="logs", run_id=None):
+    """``<out>/<study>/<run-id>/`` with ``config.json`` (taking and releasing the folder lock)."""
+    run_dir = check_output_dir(run_dir_of(cfg, check_output_dir(out), run_id))
+    with FolderLock(run_dir):
+        write_config(cfg, run_dir)
+    return run_dir
+
+
+def csv_text(rows):
+    """CSV of rows (dicts); columns are all keys in first-seen order, lists/dicts as JSON."""
+    columns = list(dict.fromkeys(k for r in rows for k in r))
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(columns)
+    for r in rows:
+        w.writerow(["" if r.get(c) is None else json.dumps(r[c]) if isinstance(r.get(c), (list, dict))
+                    else r[c] for c in columns])
+    return buf.getvalue()
+
+
+def _chosen_fixed(cfg, choices):
+    return {ch.param: {t: getattr(cfg, ch.param) for t in cfg.tasks} for ch in choices}
+
+
+def run(cfg, out="logs", run_id=None, n_jobs=None, scheduler=None, progress=True,
+        connect_timeout=5.0, cache_dir=None):
+    """Run (or resume) a study and write every artefact of its run folder.
+
+    Parameters
+    ----------
+    cfg : StudyConfig
+        From :func:`taskmp_drake.study.make_config`.
+    out : str or Path
+        Root of the run folders (default ``logs``).
+    run_id : str, optional
+        Default ``<preset>-<config hash>`` (so the same command resumes the same run).
+    n_jobs, scheduler, progress, connect_timeout
+        As :func:`taskmp_drake.sweep.run_sweep`.
+    cache_dir : str or Path, optional
+        Demonstration cache (default ``$TASKMP_CACHE_DIR`` or ``logs/cache``); not part of the
+        run's identity.
+
+    Returns
+    -------
+    result : dict
+        ``run_dir``, ``rows`` (with artefacts), ``chosen``, ``n_cells``, ``n_computed``,
+        ``seconds``, ``data_seconds``, ``files``.
+    """
+    from taskmp_drake.runlog import RunLog
+    from taskmp_drake.study import get
+    from taskmp_drake.sweep import read_store, run_sweep
+
+    start = time.perf_counter()
+    module = get(cfg.STUDY)
+    check_scheduler(scheduler, connect_timeout)
+    cache_dir = None if cache_dir is None else str(Path(cache_dir).resolve())
+    cfg._cache_dir = cache_dir
+    run_dir = check_output_dir(run_dir_of(cfg, check_output_dir(out), run_id))
+    sweep = dict(n_jobs=n_jobs, scheduler=scheduler, progress=progress,
+                 connect_timeout=connect_timeout)
+    with FolderLock(run_dir):  # held for the whole run, before anything in the folder is touched
+        write_config(cfg, run_dir)
+        # ---- selection on validation data (no test seed reaches these cells)
+        choices = module.CHOICES
+        data_seconds = data.prepare(cfg, cache_dir, progress, n_jobs, ("train", "validation"))
+        if all(getattr(cfg, ch.param) is not None for ch in choices):
+            chosen, sel_table, sel_rows = _chosen_fixed(cfg, choices), [], []
+        else:
+            sel_cells = module.selection_cells(cfg)
+            sel_rows = run_sweep(partial(module.selection_cell, cache_dir=cache_dir), sel_cells,
+                                 run_dir / "selection.jsonl", **sweep)
+            sel_rows = logs.strip_artefacts(sel_rows)
+            chosen, sel_table = selection.choose(cfg, choices, sel_rows)
+            atomic_write(run_dir / "selection.csv", csv_text(sel_rows))
+        sel_md = selection.markdown(cfg, choices, sel_table) if sel_table else \
+            "Every selected hyper-parameter was given: " + ", ".join(
+                f"`{ch.param}` = {getattr(cfg, ch.param)!r}" for ch in choices)
+        atomic_write(run_dir / "selection.json", json.dumps(
+            {"rule": selection.RULE, "grids": {ch.param: selection.candidates(cfg, ch)
+                                               for ch in choices},
+             "chosen": chosen, "table": sel_table}, indent=2, sort_keys=True) + "\n")
+        atomic_write(run_dir / "selection.md", f"# Selection on validation data\n\n{sel_md}\n")
+        # ---- final cells (train, validation, test)
+        data_seconds += data.prepare(cfg, cache_dir, progress, n_jobs, ("test",))
+        cells = module.cells(cfg, chosen)
+        store = run_dir / "cells.jsonl"
+        finished = read_store(store)
+        computed = []
+        with RunLog(run_dir, f"{cfg.STUDY}-{run_dir.name}") as log:
+            log.log_json("/config", cfg.to_json())
+            for rec in finished.values():  # cells of earlier runs go to the new log first
+                logs.cell(log, [{**rec["params"], **r} for r in rec["rows"]])
+
+            def on_result(cell, rows):
+                computed.append(cell.key)
+                logs.cell(log, rows)
+
+            rows = run_sweep(partial(module.cell, cache_dir=cache_dir), cells, store,
+                             on_result=on_result, **sweep)
+            table = logs.strip_artefacts(rows)
+            atomic_write(run_dir / "results.csv", csv_text(table))
+            figures, sections = module.report(cfg, run_dir, rows, log)
+        seconds = time.perf_counter() - start
+        specs = [t for s in sections for t in s["tables"]]
+        atomic_write(run_dir / "tables.json", json.dumps(specs, indent=1) + "\n")
+        atomic_write(run_dir / "summary.md", summary(cfg, run_dir, sections, table, sel_md, chosen,
+                                                     seconds, data_seconds, len(cells),
+                                                     len(computed)))
+    return {"run_dir": run_dir, "rows": rows, "chosen": chosen, "n_cells": len(cells),
+            "n_computed": len(computed), "seconds": seconds, "data_seconds": data_seconds,
+            "files": sorted(p.name for p in run_dir.iterdir())}
+
+
+def summary(cfg, run_dir, sections, rows, sel_md, chosen, seconds, data_seconds, n_cells,
+            n_computed):
+    """summary.md: configuration, seeds, selection, wall time, then every table of the study."""
+    seeds = cfg.seed_lists()
+    lines = [f"# {cfg.STUDY} study — run `{run_dir.name}`", "",
+             f"Preset `{cfg.preset}`: {cfg.n_train} training / {cfg.n_validation} validation / "
+             f"{cfg.n_test} test points, {cfg.trials} trial(s), components {cfg.components}, base "
+             f"seed {cfg.seed}, config sha256 {config_hash(cfg)[:12]}.",
+             f"Seeds (disjoint): train {_short(seeds['train'])}, validation "
+             f"{_short(seeds['validation'])}, test {_short(seeds['test'])}. Test data is read "
+             "only by the final cells.",
+             f"Wall time of this invocation: {seconds:.1f} s (datasets {data_seconds:.1f} s; "
+             f"shared machine); {n_computed} of {n_cells} final cells computed now, the rest "
+             "resumed from `cells.jsonl`.",
+             f"Chosen on validation data: {json.dumps(chosen, sort_keys=True)}.",
+             "", "MSE = squared task-variable error summed over its dimensions, averaged over points "
+             "(the thesis's measure). Each table names its split; every number is rebuilt from "
+             "`results.csv` by the spec of the same title in `tables.json`. Statistics over "
+             "trials: mean, median, 95 % percentile-bootstrap interval of the mean, failure rate "
+             "= share of trials above 10x the cell's median. Claims compare paired trials by the "
+             "geometric mean of the error ratio: *holds* / *fails* when its 95 % interval "
+             "excludes 1, else *not resolved*. Lines starting \"Thesis:\" are the thesis's.",
+             "", "## Selection on validation data", "", sel_md, ""]
+    for s in sections:
+        lines += [f"## {s['title']}", ""]
+        for t in s.get("text", []):
+            lines += [t, ""]
+        for t in s["tables"]:
+            lines += [tables.render(t, rows), ""]
+    lines += ["Files: `results.csv` (one row per cell × method × split), `config.json`, "
+              "`selection.{md,json,csv}`, `cells.jsonl` (resumable store), `tables.json`, PNG "
+              "figures, `run.rrd` (`rerun run.rrd`), `run.mcap` (`mcap cat --json run.mcap`).", ""]
+    return "\n".join(lines)
+
+
+def _short(xs):
+    return str(xs) if len(xs) <= 4 else f"[{xs[0]}, {xs[1]}, …, {xs[-1]}]"

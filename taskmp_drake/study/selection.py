@@ -1,0 +1,119 @@
+"""Hyper-parameter selection on validation data.
+
+A study declares its choices (:class:`Choice`): a configuration field (``None`` there means
+"select"; a value given by the user fixes it and skips the selection), the field holding the
+candidate grid, and the method whose validation error decides. Its selection cells fit the models
+on the training set of every trial and evaluate them on that trial's *validation* set only: the
+cells are given no test seed, so they cannot read test data.
+
+Rule (:data:`RULE`): for every task and candidate value, the median over trials of the validation
+task MSE at each selection K, then the geometric mean over those K; the lowest score wins (ties:
+the earlier grid value). A choice with ``after`` is made on the rows at the values already chosen
+for those fields (e.g. KNN neighbours at the chosen prior). The grid, the rule and the table of
+scores are written to the run folder (``selection.md``, ``selection.json``, ``selection.csv``).
+"""
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+RULE = ("lowest geometric mean over the selection K of the median over trials of the validation "
+        "task MSE (ties: the earlier grid value)")
+
+
+@dataclass(frozen=True)
+class Choice:
+    """One hyper-parameter chosen on validation data.
+
+    Attributes
+    ----------
+    param : str
+        Configuration field; ``None`` = select, a value = fixed by the user.
+    grid : str
+        Configuration field holding the candidates.
+    method : str
+        Result-row method whose validation error decides.
+    after : tuple of str
+        Params chosen before this one, whose chosen values filter the rows.
+    """
+
+    param: str
+    grid: str
+    method: str
+    after: tuple = ()
+
+
+def candidates(cfg, choice):
+    """The values a choice tries: the given value alone, else the grid."""
+    given = getattr(cfg, choice.param)
+    return [given] if given is not None else list(getattr(cfg, choice.grid))
+
+
+def choose(cfg, choices, rows):
+    """Apply :data:`RULE`; return ``(chosen, table)``.
+
+    Parameters
+    ----------
+    rows : list of dict
+        Validation rows of the selection cells (``split == "validation"``; anything else raises).
+
+    Returns
+    -------
+    chosen : dict
+        ``{param: {task: value}}``.
+    table : list of dict
+        One row per (param, task, candidate): score, trials, chosen flag.
+    """
+    bad = {r.get("split") for r in rows} - {"validation"}
+    if bad:
+        raise ValueError(f"selection got rows of split(s) {sorted(bad)}; it reads validation only")
+    chosen, table = {}, []
+    for ch in choices:
+        chosen[ch.param] = {}
+        for task in cfg.tasks:
+            scores = {}
+            for v in candidates(cfg, ch):
+                sel = [r for r in rows if r["task"] == task and r["method"] == ch.method
+                       and r[ch.param] == v
+                       and all(r[a] == chosen[a][task] for a in ch.after)]
+                per_k = {}
+                for r in sel:
+                    per_k.setdefault(r["n_components"], []).append(r["mse"])
+                if not per_k:
+                    continue
+                meds = [float(np.median(x)) for x in per_k.values()]
+                score = float(np.exp(np.mean(np.log(np.maximum(meds, 1e-300)))))
+                scores[v] = (score, min(len(x) for x in per_k.values()), sorted(per_k))
+            if not scores:
+                raise ValueError(f"no validation rows for {ch.param} on {task}")
+            best = min(scores, key=lambda v: (scores[v][0], candidates(cfg, ch).index(v)))
+            chosen[ch.param][task] = best
+            for v, (score, n, ks) in scores.items():
+                table.append({"param": ch.param, "task": task, "value": v, "method": ch.method,
+                              "components": ks, "trials": n, "score": score,
+                              "chosen": v == best,
+                              "fixed_by_user": getattr(cfg, ch.param) is not None})
+    return chosen, table
+
+
+def markdown(cfg, choices, table):
+    """The selection table as markdown (for ``selection.md`` and the summary)."""
+    from taskmp_drake.study.tables import markdown_table
+
+    lines = [f"Rule: {RULE}.", ""]
+    for ch in choices:
+        given = getattr(cfg, ch.param)
+        lines.append(f"- `{ch.param}`: " + (f"fixed to {given!r} by the user (not selected)"
+                     if given is not None else f"grid {candidates(cfg, ch)}, decided by the "
+                     f"`{ch.method}` rows" + (f" at the chosen {', '.join(ch.after)}"
+                                              if ch.after else "")))
+    lines += ["", markdown_table(
+        ["parameter", "task", "value", "at K", "trials", "score (validation MSE)", "chosen"],
+        [[t["param"], t["task"], str(t["value"]), " ".join(map(str, t["components"])),
+          str(t["trials"]), t["score"], "**yes**" if t["chosen"] else ""] for t in table])]
+    return "\n".join(lines)
+
+
+def finite(x):
+    return x is not None and math.isfinite(x)

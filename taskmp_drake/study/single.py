@@ -1,0 +1,221 @@
+"""Single TaskMP: train and test error vs number of components (thesis Fig. 13, 14).
+
+One TaskMP per (task, K, trial), evaluated with the thesis's own Gaussian gating (method
+``gating``) and with registered gates over its experts (``gates.GATES``: by default the KNN gate
+over best-expert labels and the exhaustive FK-verified selection ``best-pair``, which reads only x
+and the forward kinematics of every expert's predicted posture). The covariance prior and the KNN
+neighbours are chosen on validation data (:mod:`.selection`) unless given.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from taskmp_drake.study import evaluate as E
+from taskmp_drake.study.config import ConfigError, StudyConfig, option, thesis
+from taskmp_drake.study.selection import Choice
+
+NAME = "single"
+
+
+def _method_choices():
+    from taskmp_drake.gates import GATES
+
+    return ("gating",) + tuple(g for g in GATES if g != "product-of-gatings")
+
+
+@dataclass
+class Config(StudyConfig):
+    STUDY = NAME
+
+    tasks: list = option(["task1", "task2"], "tasks to run", "strs",
+                         choices=StudyConfig.__dataclass_fields__["tasks"].metadata["choices"])
+    methods: list = option(["gating", "knn", "verified", "best-pair"],
+                           "evaluations of each fitted TaskMP: its own gating or a registered gate",
+                           "strs", choices=_method_choices)
+    knn_neighbors: int = option(None, "KNN gate neighbours; none = chosen on validation from "
+                                "--knn-grid", "int", minimum=1, nullable=True)
+    knn_grid: list = option([1, 3, 5, 10], "candidate KNN neighbours", "ints", minimum=1)
+    n_candidates: int = option(3, "pairs the verified gate checks by the test cycle", "int",
+                               minimum=1)
+    selection_components: list = option([10, 50], "components at which hyper-parameters are "
+                                         "selected", "ints", minimum=1, metavar="K")
+
+    def check(self):
+        super().check()
+        bad = [k for k in self.selection_components if k > self.n_train]
+        if bad:
+            raise ConfigError("selection_components", f"{bad} exceed the {self.n_train} training "
+                                                      "points")
+
+
+CHOICES = (Choice("reg_covar", "reg_covar_grid", "gating"),
+           Choice("knn_neighbors", "knn_grid", "knn", after=("reg_covar",)))
+
+
+def _common(cfg, task, trial, K, splits):
+    s = cfg.seeds(trial)
+    p = {"study": NAME, "task": task, "trial": trial, "n_components": K,
+         "model_seed": s["model_seed"], "demos": cfg.demo_options(), "criterion": cfg.criterion}
+    for split in splits:
+        p[f"{split}_seed"] = s[f"{split}_seed"]
+        p[f"n_{split}"] = getattr(cfg, f"n_{split}")
+    return p
+
+
+# ---------------------------------------------------------------------------- selection
+
+
+def selection_cells(cfg):
+    from taskmp_drake.study.selection import candidates
+
+    out = []
+    for task in cfg.tasks:
+        for v in candidates(cfg, CHOICES[0]):
+            for K in cfg.selection_components:
+                for t in range(cfg.trials):
+                    out.append({**_common(cfg, task, t, K, ("train", "validation")),
+                                "model": cfg.model_options(v), "reg_covar": v,
+                                "knn_grid": candidates(cfg, CHOICES[1])})
+    return out
+
+
+def selection_cell(p, cache_dir=None):
+    """Fit on train, evaluate the own gating and KNN for every neighbour count on validation."""
+    from taskmp_drake.study.data import cell_data
+
+    sets, Xtr, Wtr = cell_data(p, cache_dir, ("train", "validation"))
+    task, basis = sets["train"].task, sets["train"].basis
+    model, info = E.fit_taskmp(p["model"], p["n_components"], p["model_seed"], Xtr, Wtr)
+    data = {"validation": sets["validation"].X}
+    rows = E.rows_for("gating", task, basis, model.predict, data, p["trial"], info)
+    cache = {}
+    for k in p["knn_grid"]:
+        ctx = E.gate_context(task, basis, p["criterion"], p["model_seed"], len(Xtr), knn_neighbors=k)
+        gate, _ = E.fitted_gate("knn", model, Xtr, Wtr, ctx, cache)
+        for r in E.rows_for("knn", task, basis, E.gate_predict(model, gate), data, p["trial"], info):
+            rows.append({**r, "knn_neighbors": k})
+    for r in rows:
+        r.setdefault("knn_neighbors", None)
+    return rows
+
+
+# ---------------------------------------------------------------------------- cells
+
+
+def cells(cfg, chosen):
+    out = []
+    for task in cfg.tasks:
+        for K in cfg.components:
+            for t in range(cfg.trials):
+                rc = chosen["reg_covar"][task]
+                out.append({**_common(cfg, task, t, K, ("train", "validation", "test")),
+                            "model": cfg.model_options(rc), "reg_covar": rc, "methods": cfg.methods,
+                            "knn_neighbors": chosen["knn_neighbors"][task],
+                            "n_candidates": cfg.n_candidates})
+    return out
+
+
+def cell(p, cache_dir=None):
+    """One TaskMP with K components, evaluated by each method on train, validation and test."""
+    from taskmp_drake.study.data import cell_data
+
+    sets, Xtr, Wtr = cell_data(p, cache_dir, ("train", "validation", "test"))
+    task, basis = sets["train"].task, sets["train"].basis
+    model, info = E.fit_taskmp(p["model"], p["n_components"], p["model_seed"], Xtr, Wtr)
+    data = {"train": Xtr, "validation": sets["validation"].X, "test": sets["test"].X}
+    ctx = E.gate_context(task, basis, p["criterion"], p["model_seed"], len(Xtr),
+                         knn_neighbors=p["knn_neighbors"], n_candidates=p["n_candidates"])
+    rows, cache = [], {}
+    P = p["n_components"]
+    for method in p["methods"]:
+        if method == "gating":
+            predict, fk = model.predict, 0
+        else:
+            gate, entry = E.fitted_gate(method, model, Xtr, Wtr, ctx, cache)
+            predict, fk = E.gate_predict(model, gate), entry.fk_per_query(P, ctx)
+        rows += E.rows_for(method, task, basis, predict, data, p["trial"],
+                           {**info, "fk_per_query": fk})
+    hist = np.asarray(getattr(model, "log_likelihood_history_", []), dtype=float)
+    rows[0].setdefault("artefacts", {})["loglik"] = hist
+    return rows
+
+
+# ---------------------------------------------------------------------------- report
+
+
+ZOOM = {"task1": 15, "task2": 10, "task2-wide": 10}
+
+
+def report(cfg, run_dir, rows, log):
+    """Figures (Fig. 13/14 per task, arm motions) and summary sections with table specs."""
+    from taskmp_drake import plotting
+    from taskmp_drake.study import logs
+    from taskmp_drake.study.tables import claims_table, curve, stats_columns, table
+
+    figures, sections = [], []
+    th = thesis(NAME)
+    for task in cfg.tasks:
+        curves = []
+        for method in cfg.methods:
+            for split in ("train", "test"):
+                style = {"color": plotting.COLOURS[split],
+                         "linestyle": plotting.method_linestyle(method)}
+                curves.append(curve(rows, "n_components", f"{method} {split}", task=task,
+                                    method=method, split=split, style=style))
+        figures.append(plotting.figure_error_vs_components(
+            run_dir / f"fig13_14_{task}_error_vs_components.png", curves,
+            f"{task}: single TaskMP, MSE vs components ({cfg.n_train} train / {cfg.n_test} test, "
+            f"{cfg.trials} trial(s))", zoom_from=ZOOM.get(task)))
+        logs.curves(log, f"curves/{task}", curves)
+        for r in rows:
+            h = (r.get("artefacts") or {}).get("loglik")
+            if r["task"] == task and h is not None and len(h) and r["trial"] == 0:
+                log.log_scalars(f"training/{task}/K{r['n_components']}/loglik", np.arange(len(h)),
+                                np.asarray(h, float), names=["log-likelihood per point"])
+        Ks = [(str(K), {"n_components": K}) for K in cfg.components]
+        tables = [
+            table(f"{task}: test MSE, mean over trials [95 % bootstrap CI]", {"task": task,
+                  "split": "test"}, Ks, [(m, {"method": m}, "mean_ci") for m in cfg.methods]),
+            table(f"{task}: test MSE of the thesis's gating, every statistic",
+                  {"task": task, "split": "test", "method": "gating"}, Ks, stats_columns()),
+            table(f"{task}: train MSE, mean over trials", {"task": task, "split": "train"}, Ks,
+                  [(m, {"method": m}, "mean") for m in cfg.methods]),
+            table(f"{task}: test-cycle (FK) evaluations per query at K = {max(cfg.components)}",
+                  {"task": task, "split": "test", "n_components": max(cfg.components)},
+                  [(m, {"method": m}) for m in cfg.methods], [("evaluations", {}, "mean")],
+                  value="fk_per_query", row_label="method"),
+            table(f"{task}: time to choose and predict, microseconds per query at "
+                  f"K = {max(cfg.components)} (shared machine)",
+                  {"task": task, "split": "test", "n_components": max(cfg.components)},
+                  [(m, {"method": m}) for m in cfg.methods],
+                  [("mean", {}, "mean"), ("median", {}, "median")],
+                  value="choose_us_per_query", row_label="method"),
+        ]
+        claims = []
+        Kset = set(cfg.components)
+        g = {"task": task, "split": "test", "method": "gating"}
+        if task.startswith("task2") and {10, 50, 110} <= Kset:
+            claims += [("Thesis: the test error falls from K = 10 to its minimum at K = 50",
+                        {**g, "n_components": 50}, {**g, "n_components": 10}),
+                       ("Thesis: over-fitting beyond K = 50 (K = 50 lower than K = 110)",
+                        {**g, "n_components": 50}, {**g, "n_components": 110})]
+        if task == "task1" and {5, 20} <= Kset:
+            claims.append(("Thesis: Task1 converges with more components (K = 20 below K = 5)",
+                           {**g, "n_components": 20}, {**g, "n_components": 5}))
+        for m in cfg.methods:
+            if m != "gating" and m != "best-pair" and cfg.components:
+                K = max(cfg.components)
+                claims.append((f"ours: {m} below the own gating at K = {K}",
+                               {"task": task, "split": "test", "method": m, "n_components": K},
+                               {**g, "n_components": K}))
+        if claims:
+            tables.append(claims_table(f"{task}: claims (paired trials)", claims))
+        text = []
+        if task in th:
+            t = th[task]
+            text.append(f"Thesis ({t['where']}): train {t['train']:.3g}, test {t['test']:.3g}.")
+        sections.append({"title": f"Single TaskMP, {task} (Fig. 13, 14)", "text": text,
+                         "tables": tables})
+    figures += logs.examples(log, run_dir, cfg, rows, "gating")
+    return figures, sections
