@@ -5,6 +5,48 @@ import numbers
 import numpy as np
 from sklearn.utils import check_random_state  # noqa: F401  (re-exported for the package)
 
+#: log(2 pi), the constant of every Gaussian log-density in the package
+LOG_2PI = float(np.log(2.0 * np.pi))
+
+#: largest |value| accepted in model inputs: squares and sums of squares of n <= 1e8 such values
+#: stay finite in float64 (sqrt(max float) / 1e4)
+MAX_ABS_INPUT = float(np.sqrt(np.finfo(float).max) / 1e4)
+
+
+class ComplexInputError(TypeError, ValueError):
+    """Complex input where real numbers are needed (a TypeError; also a ValueError, which is what
+    scikit-learn's estimator checks expect for "Complex data not supported")."""
+
+
+def reject_complex(**arrays):
+    """Raise :class:`ComplexInputError` if any given array-like holds complex numbers.
+
+    Dropping the imaginary part silently (numpy's ComplexWarning) would fit or predict on data
+    the caller did not give.
+    """
+    for name, value in arrays.items():
+        dtype = getattr(value, "dtype", None)
+        if dtype is None and value is not None and not hasattr(value, "__array__"):
+            try:
+                dtype = np.asarray(value).dtype
+            except (TypeError, ValueError):
+                continue
+        if dtype is not None and np.issubdtype(dtype, np.complexfloating):
+            raise ComplexInputError(
+                f"Complex data not supported: {name} has dtype {dtype}; pass the real part "
+                "explicitly if that is what is meant"
+            )
+
+
+def check_scale(**arrays):
+    """Raise ValueError if an array has entries so large that second moments overflow float64."""
+    for name, arr in arrays.items():
+        if arr.size and np.max(np.abs(arr)) > MAX_ABS_INPUT:
+            raise ValueError(
+                f"{name} has entries up to {np.max(np.abs(arr)):.3e}; beyond {MAX_ABS_INPUT:.1e} "
+                "the covariances overflow float64 -- rescale the data (e.g. to unit variance)"
+            )
+
 
 def as_float_array(name, value, ndim=None, shape=None, allow_nonfinite=False):
     """Return ``value`` as a float ndarray after checking dimensionality, shape and finiteness.

@@ -20,43 +20,49 @@ public so that the product-of-TaskMPs code can reuse them.
 
 import json
 import warnings
+import zipfile
+import zlib
 
 import numpy as np
 from scipy.linalg import lapack
 from sklearn.base import BaseEstimator
 from sklearn.cluster import KMeans
 from sklearn.exceptions import ConvergenceWarning
-from sklearn.utils.validation import check_is_fitted
+from sklearn.utils.validation import check_array, check_is_fitted, validate_data
 
 from taskmp_drake._checks import (
-    as_float_array,
+    LOG_2PI,
     check_int,
     check_positive,
     check_random_state,
     check_same_length,
+    check_scale,
     cholesky,
+    reject_complex,
 )
+from taskmp_drake.em import EMMixture
+from taskmp_drake.fileio import atomic_open
 
 __all__ = [
     "TaskMP",
     "GaussianGatedMixture",
     "FORMAT_NAME",
     "FORMAT_VERSION",
+    "INIT_PARAMS",
+    "LOG_2PI",
     "add_bias",
     "factorize",
     "expert_log_density",
     "gaussian_log_density",
     "logsumexp",
+    "low_rank_tolerance",
 ]
 
 FORMAT_NAME = "taskmp_drake.TaskMP"
 FORMAT_VERSION = 1
 
-# A component whose total responsibility N_k falls below this many (effective) data points is
-# dropped. Removing it changes the objective by O(N_k * dim), far below ``tol`` at this size.
-_MIN_COUNT = 1e-6
-
-_LOG_2PI = np.log(2.0 * np.pi)
+#: initialisations of :class:`TaskMP` (besides ``warm_start``)
+INIT_PARAMS = ("kmeans", "random")
 
 _ARRAY_KEYS = (
     "weights_",
@@ -165,7 +171,7 @@ def gaussian_log_density(X, means, prec_chol):
     maha = np.einsum("knd,knd->nk", z, z)
     # (K,): log |Sigma_k| = -2 sum log diag L_k^-1
     logdet = -2.0 * np.log(np.diagonal(prec_chol, axis1=1, axis2=2)).sum(axis=1)
-    return -0.5 * (maha + logdet[None, :] + d * _LOG_2PI)
+    return -0.5 * (maha + logdet[None, :] + d * LOG_2PI)
 
 
 def expert_log_density(Xb, W, betas, prec_chol):
@@ -198,7 +204,7 @@ def expert_log_density(Xb, W, betas, prec_chol):
         np.multiply(z, z, out=z)
         z.sum(axis=1, out=maha[k])
     logdet = -2.0 * np.log(np.diagonal(prec_chol, axis1=1, axis2=2)).sum(axis=1)
-    return -0.5 * (maha.T + logdet[None, :] + dw * _LOG_2PI)
+    return -0.5 * (maha.T + logdet[None, :] + dw * LOG_2PI)
 
 
 def _ridge_mask(dx):
@@ -277,22 +283,22 @@ class GaussianGatedMixture:
         """
         return np.exp(self.log_gating_proba(X))
 
-    def score(self, X, W):
-        """Mean per-sample log p(w|x) (as ``GaussianMixture.score`` is for its density).
+    def score(self, X, y):
+        """Mean per-sample log p(y|x), y the weights (as ``GaussianMixture.score`` is for its density).
 
         Parameters
         ----------
         X : array_like, shape (n, dx)
-        W : array_like, shape (n, dw)
+        y : array_like, shape (n, dw)
 
         Returns
         -------
         score : float
         """
-        return float(np.mean(self.log_likelihood(X, W)))
+        return float(np.mean(self.log_likelihood(X, y)))
 
 
-class TaskMP(GaussianGatedMixture, BaseEstimator):
+class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
     r"""Task-dependent ProMP p(w|x): mixture of linear Gaussian experts with Gaussian gating.
 
     ``p(w|x) = sum_k p(k|x) N(w | beta_k x_b, Sigma_k)`` (Eq. 23) with ``x_b = [x, 1]`` and
@@ -309,8 +315,11 @@ class TaskMP(GaussianGatedMixture, BaseEstimator):
         positive definite whenever N_k > 0.
     reg_covar : float >= 0, default 1e-6
         Added to the diagonal of every gate and expert covariance in the M-step, as
-        scikit-learn's ``reg_covar``; see Notes for the objective that makes this exact. 0 is
-        allowed, but then singular data raise a ValueError.
+        scikit-learn's ``reg_covar`` (in the units of the data EM sees: the standardised ones
+        with ``standardize=True``, where it is relative to the data's variance); see Notes for
+        the objective that makes this exact. 0 is allowed, but then singular data raise a
+        ValueError. (Not a Wishart scale: ``ProductOfMixtures`` calls its prior on the pair
+        covariances ``wishart_scale``.)
     standardize : bool, default False
         If True, EM runs on standardised data -- every column of X scaled to zero mean and
         unit variance, W centred and divided by one scalar ``sqrt(tr Cov(W) / dw)`` -- so that
@@ -318,16 +327,34 @@ class TaskMP(GaussianGatedMixture, BaseEstimator):
         are mapped back exactly (an affine change of variables), so every fitted attribute,
         prediction and density is in the original units. Recommended for demonstration data,
         whose scale differs by orders of magnitude between tasks and ranges (measured on Task2:
-        relative reg_covar 1e-2 was best or within 5 % of the best in every range box tried,
-        absolute values swung by more than 10x; ``benchmarks/task2_gap.py``).
+        see RESULTS.md and ``benchmarks/task2_gap.py``).
     tol : float >= 0, default 1e-5
         EM stops when the per-sample objective changes by less than ``tol``.
     max_iter : int >= 0, default 200
         EM iterations per initialisation (0: keep the k-means initialisation's M-step).
     n_init : int >= 1, default 1
         Restarts (each its own k-means seed); the one with the highest final objective is kept.
+    init_params : {"kmeans", "random"}, default "kmeans"
+        Initial responsibilities: hard k-means labels of the standardised X (see Notes), or
+        random ones (uniform draws normalised per row, as scikit-learn's ``"random"``).
+    warm_start : bool, default False
+        If True and the model is fitted, ``fit`` starts from the current parameters: the first
+        M-step uses the fitted model's posteriors p(k | x_n, w_n) on the new data (one run,
+        ``n_init`` ignored; ``n_components`` must equal ``n_components_``).
+    low_rank : bool or float, default True
+        Fit in the span of the (standardised) weight vectors: W = Z V^T with V (dw, p)
+        orthonormal, p the numerical rank of W -- singular values above ``s_max * max(n, dw) *
+        eps`` for True (numpy's ``matrix_rank`` rule), above ``low_rank * s_max`` for a float in
+        (0, 1). EM then runs on Z (n, p) and the parameters are mapped back exactly:
+        beta = V beta_Z and Sigma = V Sigma_Z V^T + reg_covar (I - V V^T). This is the full
+        model's fit, not an approximation: the model is equivariant under rotations of w, and in
+        the rotated coordinates [Z, 0] the null block's M-step gives beta = 0 and covariance
+        reg_covar I, which adds the same constant to every component's log-density (so the
+        responsibilities, hence every iterate, are those of the full fit; the constant is added
+        back to the histories). Used only when reg_covar > 0 and p < dw; ``rank_`` reports p.
     random_state : None, int or RandomState
-        Seeds k-means of every restart (and nothing else: E- and M-steps are deterministic).
+        Seeds the initialisation of every restart (and nothing else: E- and M-steps are
+        deterministic).
     verbose : int, default 0
         1 prints one line per initialisation, 2 one per iteration.
 
@@ -345,7 +372,9 @@ class TaskMP(GaussianGatedMixture, BaseEstimator):
     n_features_in_ : int
         dx.
     n_outputs_ : int
-        dw.
+        dw (1 for a 1-D y).
+    rank_ : int
+        Dimension p of the weight space EM ran in (dw unless ``low_rank`` projected).
     converged_ : bool
     n_iter_ : int
         EM iterations (M-step + E-step) of the kept initialisation.
@@ -435,6 +464,9 @@ class TaskMP(GaussianGatedMixture, BaseEstimator):
         tol=1e-5,
         max_iter=200,
         n_init=1,
+        init_params="kmeans",
+        warm_start=False,
+        low_rank=True,
         random_state=None,
         verbose=0,
     ):
@@ -445,131 +477,152 @@ class TaskMP(GaussianGatedMixture, BaseEstimator):
         self.tol = tol
         self.max_iter = max_iter
         self.n_init = n_init
+        self.init_params = init_params
+        self.warm_start = warm_start
+        self.low_rank = low_rank
         self.random_state = random_state
         self.verbose = verbose
 
     # ---------------------------------------------------------------------------------------
     # fitting
     # ---------------------------------------------------------------------------------------
+    def __sklearn_tags__(self):
+        tags = super().__sklearn_tags__()
+        tags.target_tags.required = True
+        tags.target_tags.single_output = True
+        tags.target_tags.multi_output = True
+        return tags
+
     def _check_params(self, n_samples):
         K = check_int("n_components", self.n_components, minimum=1)
         if K > n_samples:
             raise ValueError(
-                f"n_components must be <= n_samples, got n_components={K} and {n_samples} samples"
+                f"n_components must be <= n_samples, got n_components={K} with n_samples={n_samples}"
             )
         check_positive("ridge", self.ridge, allow_zero=True)
         check_positive("reg_covar", self.reg_covar, allow_zero=True)
-        if not isinstance(self.standardize, (bool, np.bool_)):
-            raise TypeError(f"standardize must be a bool, got {self.standardize!r}")
+        for name in ("standardize", "warm_start"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise TypeError(f"{name} must be a bool, got {getattr(self, name)!r}")
+        if self.init_params not in INIT_PARAMS:
+            raise ValueError(f"init_params must be one of {INIT_PARAMS}, got {self.init_params!r}")
         check_positive("tol", self.tol, allow_zero=True)
         check_int("max_iter", self.max_iter, minimum=0)
         check_int("n_init", self.n_init, minimum=1)
         check_int("verbose", self.verbose, minimum=0)
+        low_rank_tolerance(self.low_rank)
         return K
 
-    def fit(self, X, W):
-        """Fit by EM with k-means initialisation; keep the best of ``n_init`` restarts.
+    def fit(self, X, y):
+        """Fit by EM (the shared driver of :mod:`taskmp_drake.em`); keep the best of ``n_init``.
 
         Parameters
         ----------
         X : array_like, shape (n, dx)
             Task variables.
-        W : array_like, shape (n, dw)
-            ProMP weight vectors.
+        y : array_like, shape (n, dw) or (n,)
+            ProMP weight vectors (a 1-D y is one output: predictions are then 1-D too).
 
         Returns
         -------
         self : TaskMP
         """
-        X = as_float_array("X", X, ndim=2)
-        W = as_float_array("W", W, ndim=2)
-        check_same_length(X=X, W=W)
+        warm = bool(self.warm_start) and hasattr(self, "betas_")
+        prev_shape = (self.n_features_in_, self.n_outputs_) if warm else None
+        X, W = self._validate_fit_data(X, y)
         n = X.shape[0]
-        if n < 1:
-            raise ValueError("X and W must contain at least one sample")
         K = self._check_params(n)
+        if warm:
+            if (X.shape[1], W.shape[1]) != prev_shape:
+                raise ValueError(
+                    f"warm_start needs data of the fitted shape (dx, dw) = {prev_shape}, got "
+                    f"{(X.shape[1], W.shape[1])}"
+                )
+            self._warm_resp = self._posterior(X, W, K)
         scaling = _Scaling.of(X, W) if self.standardize else None
         if scaling is not None:
             X, W = scaling.forward(X, W)
-        Xb = add_bias(X)
-        reg = float(self.reg_covar)
-        rng = check_random_state(self.random_state)
-        seeds = rng.randint(np.iinfo(np.int32).max, size=self.n_init)
-
-        best = None
-        for init, seed in enumerate(seeds):
-            resp = _kmeans_responsibilities(X, K, int(seed))
-            result = self._run_em(Xb, W, resp, reg, init)
-            if best is None or result["history"][-1] > best["history"][-1]:
-                best = result
-
-        if best["n_dropped"]:
-            warnings.warn(
-                f"{best['n_dropped']} of {K} components lost all responsibility and were "
-                f"dropped; n_components_ = {K - best['n_dropped']}",
-                UserWarning,
-                stacklevel=2,
-            )
-        if not best["converged"] and self.max_iter > 0:
-            warnings.warn(
-                f"EM did not converge in max_iter={self.max_iter} iterations (last change "
-                f"{best['last_change']:.3e} >= tol={self.tol}); increase max_iter or tol",
-                ConvergenceWarning,
-                stacklevel=2,
-            )
-        params, shift = best["params"], 0.0
+        proj = _Projection.of(W, low_rank_tolerance(self.low_rank), float(self.reg_covar))
+        Wp = proj.forward(W) if proj is not None else W
+        try:
+            result = self._run_em((add_bias(X), Wp), self.random_state, n_init=1 if warm else None)
+        finally:
+            self._warm_resp = None
+        params = result.params
+        obj_shift, q_shift = 0.0, 0.0
+        if proj is not None:
+            params, obj_shift, q_shift = proj.backward(params, float(self.reg_covar))
         if scaling is not None:
-            params, shift = scaling.backward(params), scaling.log_jacobian
+            params = scaling.backward(params)
+            obj_shift += scaling.log_jacobian
+            q_shift += scaling.log_jacobian
+        _check_fitted_parameters(params)
         self._set_parameters(params)
         self.n_features_in_ = X.shape[1]
         self.n_outputs_ = W.shape[1]
-        self.converged_ = bool(best["converged"])
-        self.n_iter_ = int(best["n_iter"])
-        self.log_likelihood_history_ = np.asarray(best["history"]) + shift
-        self.q_history_ = np.asarray(best["q_history"]) + shift
-        self.lower_bound_ = float(self.log_likelihood_history_[-1])
+        self.rank_ = W.shape[1] if proj is None else proj.rank
+        self._store_em_result(result, obj_shift, {"q": q_shift})
         return self
 
-    def _run_em(self, Xb, W, resp, reg, init):
-        """One EM run from hard responsibilities; returns a dict with params and histories."""
-        n_dropped = 0
-        resp, dropped = _drop_dead(resp)
-        n_dropped += dropped
-        params = _m_step(Xb, W, resp, reg, self.ridge)
-        obj, q, resp = _e_step(Xb, W, params, reg, self.ridge)
-        history, q_history = [obj], [q]
-        converged = False
-        n_iter = 0
-        change = np.inf
-        for n_iter in range(1, self.max_iter + 1):
-            resp, dropped = _drop_dead(resp)
-            n_dropped += dropped
-            params = _m_step(Xb, W, resp, reg, self.ridge)
-            obj, q, resp = _e_step(Xb, W, params, reg, self.ridge)
-            change = obj - history[-1]
-            history.append(obj)
-            q_history.append(q)
-            if self.verbose >= 2:
-                print(f"  init {init} iter {n_iter:4d}  objective {obj:.8g}  change {change:.3e}")
-            if abs(change) < self.tol:
-                converged = True
-                break
-        if self.verbose >= 1:
-            print(
-                f"init {init}: objective {history[-1]:.8g} after {n_iter} iterations, "
-                f"converged={converged}, n_components={params['weights'].size}"
+    def _posterior(self, X, W, n_components):
+        """Responsibilities p(k | x_n, w_n) of the fitted joint model (the warm-start initialisation).
+
+        Parameters
+        ----------
+        X : ndarray, shape (n, dx)
+        W : ndarray, shape (n, dw)
+        n_components : int
+            The K the new fit asks for; must equal ``n_components_``.
+
+        Returns
+        -------
+        resp : ndarray, shape (n, K)
+        """
+        if n_components != self.n_components_:
+            raise ValueError(
+                f"warm_start needs n_components == the fitted n_components_ ({self.n_components_}), "
+                f"got {n_components}"
             )
-        if not np.isfinite(history[-1]):
-            raise ValueError(f"EM produced a non-finite objective ({history[-1]}); check the data")
-        return dict(
-            params=params,
-            history=history,
-            q_history=q_history,
-            converged=converged,
-            n_iter=n_iter,
-            n_dropped=n_dropped,
-            last_change=abs(change),
+        lj = self._log_gate_joint(X) + expert_log_density(
+            add_bias(X), W, self.betas_, self._expert_prec
         )
+        return np.exp(lj - logsumexp(lj, axis=1, keepdims=True))
+
+    def _validate_fit_data(self, X, y):
+        reject_complex(X=X, y=y)
+        X, y = validate_data(self, X, y, multi_output=True, y_numeric=True, dtype=np.float64)
+        self._y_1d = y.ndim == 1
+        W = y.reshape(-1, 1) if y.ndim == 1 else y
+        check_scale(X=X, y=W)
+        return X, W
+
+    # EM hooks (see taskmp_drake.em) -------------------------------------------------------------
+    def _em_initial_resp(self, data, seed):
+        Xb, _ = data
+        K = int(self.n_components)
+        if getattr(self, "_warm_resp", None) is not None:
+            return self._warm_resp
+        if self.init_params == "random":
+            r = check_random_state(seed).uniform(size=(Xb.shape[0], K))
+            return r / r.sum(axis=1, keepdims=True)
+        return _kmeans_responsibilities(Xb[:, :-1], K, seed)
+
+    def _m_step(self, data, resp, alive, previous):
+        Xb, W = data
+        r = resp if alive.all() else resp[:, alive]
+        return _m_step_arrays(Xb, W, r, float(self.reg_covar), float(self.ridge))
+
+    def _e_step(self, data, params, alive):
+        Xb, W = data
+        obj, q, r = _e_step_arrays(Xb, W, params, float(self.reg_covar), float(self.ridge))
+        if not alive.all():
+            full = np.zeros((r.shape[0], alive.size))
+            full[:, alive] = r
+            r = full
+        return obj, r, {"q": q}
+
+    def _get_parameters(self):
+        return self._params()
 
     def _set_parameters(self, params):
         self.weights_ = params["weights"]
@@ -588,24 +641,26 @@ class TaskMP(GaussianGatedMixture, BaseEstimator):
     # ---------------------------------------------------------------------------------------
     def _check_X(self, X):
         check_is_fitted(self, "betas_")
-        X = as_float_array("X", X, ndim=2)
-        if X.shape[1] != self.n_features_in_:
-            raise ValueError(
-                f"X has {X.shape[1]} features, but this TaskMP was fitted with "
-                f"{self.n_features_in_} (shape (n, {self.n_features_in_}) expected)"
-            )
-        return X
+        reject_complex(X=X)
+        return validate_data(self, X, reset=False, dtype=np.float64)
 
-    def _check_XW(self, X, W):
+    def _check_XW(self, X, W, name="y"):
         X = self._check_X(X)
-        W = as_float_array("W", W, ndim=2)
-        if W.shape[1] != self.n_outputs_:
+        reject_complex(**{name: W})
+        W = check_array(W, ensure_2d=False, dtype=np.float64, input_name=name)
+        if W.ndim == 1 and self.n_outputs_ == 1:
+            W = W[:, None]
+        if W.ndim != 2 or W.shape[1] != self.n_outputs_:
             raise ValueError(
-                f"W has {W.shape[1]} columns, but this TaskMP was fitted with "
-                f"{self.n_outputs_} (shape (n, {self.n_outputs_}) expected)"
+                f"{name} has shape {W.shape}, but this TaskMP was fitted with "
+                f"{self.n_outputs_} outputs (shape (n, {self.n_outputs_}) expected)"
             )
-        check_same_length(X=X, W=W)
+        check_same_length(X=X, **{name: W})
         return X, W
+
+    def _out(self, W):
+        """Predictions as fitted: 1-D when the model was fitted on a 1-D y."""
+        return W[..., 0] if getattr(self, "_y_1d", False) else W
 
     # ---------------------------------------------------------------------------------------
     # gating
@@ -656,7 +711,38 @@ class TaskMP(GaussianGatedMixture, BaseEstimator):
         X = self._check_X(X)
         k = np.argmax(self._log_gate_joint(X), axis=1)
         # (n, dw) = betas[k_n] (n, dw, dx+1) . x_bn (n, dx+1)
-        return np.einsum("ndi,ni->nd", self.betas_[k], add_bias(X))
+        return self._out(np.einsum("ndi,ni->nd", self.betas_[k], add_bias(X)))
+
+    def predict_proba(self, X):
+        """Gate probabilities p(k|x) (Eq. 24), as ``GaussianMixture.predict_proba``; rows sum to one.
+
+        Parameters
+        ----------
+        X : array_like, shape (n, dx)
+
+        Returns
+        -------
+        proba : ndarray, shape (n, K)
+        """
+        return self.gating_proba(X)
+
+    def score_samples(self, X, y=None):
+        """Per-sample log-density of what is given: log p(y|x) (Eq. 23), or log p(x) without y.
+
+        Parameters
+        ----------
+        X : array_like, shape (n, dx)
+        y : array_like, shape (n, dw), optional
+            The weights. Without it, the log-density of x under the gating mixture
+            sum_k pi_k N(x | mu_k, G_k) (the x-marginal of the joint model EM fits).
+
+        Returns
+        -------
+        log_p : ndarray, shape (n,)
+        """
+        if y is not None:
+            return self.log_likelihood(X, y)
+        return logsumexp(self._log_gate_joint(self._check_X(X)), axis=1)
 
     def predict_mixture_mean(self, X):
         """Mean of the full mixture, E[w|x] = sum_k p(k|x) beta_k x_b.
@@ -669,12 +755,12 @@ class TaskMP(GaussianGatedMixture, BaseEstimator):
         -------
         W_mean : ndarray, shape (n, dw)
         """
+        X = self._check_X(X)
         gate = self.gating_proba(X)
-        X = np.asarray(X, dtype=float)
         K, dw, dxb = self.betas_.shape
         # (n, K*(dx+1)): gate_nk * x_bn,i -- then one matmul with betas as (K*(dx+1), dw)
         gx = (gate[:, :, None] * add_bias(X)[:, None, :]).reshape(X.shape[0], K * dxb)
-        return gx @ self.betas_.transpose(0, 2, 1).reshape(K * dxb, dw)
+        return self._out(gx @ self.betas_.transpose(0, 2, 1).reshape(K * dxb, dw))
 
     def sample(self, X, random_state=None):
         """Draw one w ~ p(w|x) per row of X (component from the gate, then the expert).
@@ -701,7 +787,7 @@ class TaskMP(GaussianGatedMixture, BaseEstimator):
         for comp in np.unique(k):  # one BLAS call per component that was drawn
             idx = np.flatnonzero(k == comp)
             out[idx] = Xb[idx] @ self.betas_[comp].T + z[idx] @ self._expert_chol[comp].T
-        return out
+        return self._out(out)
 
     # ---------------------------------------------------------------------------------------
     # likelihoods
@@ -718,7 +804,7 @@ class TaskMP(GaussianGatedMixture, BaseEstimator):
         -------
         log_p : ndarray, shape (n,)
         """
-        X, W = self._check_XW(X, W)
+        X, W = self._check_XW(X, W, "W")
         lj = self._log_gate_joint(X)
         log_gate = lj - logsumexp(lj, axis=1, keepdims=True)
         log_exp = expert_log_density(add_bias(X), W, self.betas_, self._expert_prec)
@@ -736,7 +822,7 @@ class TaskMP(GaussianGatedMixture, BaseEstimator):
         -------
         log_p : ndarray, shape (n,)
         """
-        X, W = self._check_XW(X, W)
+        X, W = self._check_XW(X, W, "W")
         lj = self._log_gate_joint(X)
         log_exp = expert_log_density(add_bias(X), W, self.betas_, self._expert_prec)
         return logsumexp(lj + log_exp, axis=1)
@@ -754,8 +840,8 @@ class TaskMP(GaussianGatedMixture, BaseEstimator):
         objective : float
             Equals ``lower_bound_`` on the training data.
         """
-        X, W = self._check_XW(X, W)
-        obj, _, _ = _e_step(add_bias(X), W, self._params(), self.reg_covar, self.ridge)
+        X, W = self._check_XW(X, W, "W")
+        obj, _, _ = _e_step_arrays(add_bias(X), W, self._params(), self.reg_covar, self.ridge)
         return obj
 
     def complete_data_q(self, X, W):
@@ -774,8 +860,8 @@ class TaskMP(GaussianGatedMixture, BaseEstimator):
         -------
         q : float
         """
-        X, W = self._check_XW(X, W)
-        _, q, _ = _e_step(add_bias(X), W, self._params(), self.reg_covar, self.ridge)
+        X, W = self._check_XW(X, W, "W")
+        _, q, _ = _e_step_arrays(add_bias(X), W, self._params(), self.reg_covar, self.ridge)
         return q
 
     def _params(self):
@@ -795,17 +881,21 @@ class TaskMP(GaussianGatedMixture, BaseEstimator):
     # persistence
     # ---------------------------------------------------------------------------------------
     def save(self, path):
-        """Save a fitted model as a versioned ``.npz`` file (no pickle).
+        """Save a fitted model as a versioned ``.npz`` file (no pickle), atomically.
 
         Format ``taskmp_drake.TaskMP`` version 1: an uncompressed npz holding
 
         - ``header``: a 0-d unicode array with a JSON object ``{"format":
           "taskmp_drake.TaskMP", "version": 1, "params": get_params() (random_state only if it
           is an int or None, else null), "n_features_in": dx, "n_outputs": dw,
-          "n_components": K, "converged": bool, "n_iter": int, "lower_bound": float}``;
+          "n_components": K, "converged": bool, "n_iter": int, "lower_bound": float,
+          "y_1d": bool}`` (``y_1d`` optional, default false);
         - float64 arrays ``weights_`` (K,), ``gate_means_`` (K, dx), ``gate_covariances_``
           (K, dx, dx), ``betas_`` (K, dw, dx+1), ``expert_covariances_`` (K, dw, dw),
           ``log_likelihood_history_`` (T,), ``q_history_`` (T,).
+
+        The bytes go to a temporary file in the target's folder, fsynced, then renamed over
+        ``path`` (``fileio.atomic_open``): a kill at any moment leaves the old file or the new one.
 
         Parameters
         ----------
@@ -829,14 +919,15 @@ class TaskMP(GaussianGatedMixture, BaseEstimator):
             converged=bool(self.converged_),
             n_iter=int(self.n_iter_),
             lower_bound=float(self.lower_bound_),
+            y_1d=bool(getattr(self, "_y_1d", False)),
         )
         arrays = {key: np.asarray(getattr(self, key), dtype=float) for key in _ARRAY_KEYS}
-        with open(path, "wb") as fh:
+        with atomic_open(path, "wb") as fh:
             np.savez(fh, header=np.array(json.dumps(header)), **arrays)
 
     @classmethod
     def load(cls, path):
-        """Load a model written by :meth:`save`.
+        """Load a model written by :meth:`save`, checking everything it reads.
 
         Parameters
         ----------
@@ -849,69 +940,139 @@ class TaskMP(GaussianGatedMixture, BaseEstimator):
         Raises
         ------
         ValueError
-            If the file is not an npz, is not a ``taskmp_drake.TaskMP`` file, has another
-            version, or has inconsistent arrays.
+            Naming the file and the problem, if the file is missing, empty, truncated or
+            corrupted, not a ``taskmp_drake.TaskMP`` file, of another version, or holds
+            parameters that are inconsistent in shape, not finite, not real, with weights that
+            are negative or do not sum to one, or covariances that are not symmetric positive
+            definite.
         """
         try:
-            data = np.load(path, allow_pickle=False)
-        except (OSError, ValueError) as exc:
-            raise ValueError(f"{path!s} is not a readable {FORMAT_NAME} .npz file: {exc}") from None
+            return cls._load(path)
+        except _LoadError as exc:
+            raise ValueError(f"{path!s}: {exc}") from None
+        except (OSError, EOFError, KeyError, TypeError, ValueError, zipfile.BadZipFile,
+                zlib.error, UnicodeError) as exc:
+            raise ValueError(
+                f"{path!s} is not a readable {FORMAT_NAME} .npz file ({type(exc).__name__}: {exc})"
+            ) from None
+
+    @classmethod
+    def _load(cls, path):
+        data = np.load(path, allow_pickle=False)
         if not hasattr(data, "files"):
-            raise ValueError(f"{path!s} holds a single array, not a {FORMAT_NAME} .npz archive")
+            raise _LoadError(f"holds a single array, not a {FORMAT_NAME} .npz archive")
         with data:
             if "header" not in data.files:
-                raise ValueError(f"{path!s} has no 'header' entry: not a {FORMAT_NAME} file")
+                raise _LoadError(f"has no 'header' entry: not a {FORMAT_NAME} file")
+            raw = data["header"]
+            if raw.shape != () or raw.dtype.kind != "U":
+                raise _LoadError("header is not a 0-d unicode array")
             try:
-                header = json.loads(str(data["header"][()]))
-            except (ValueError, TypeError) as exc:
-                raise ValueError(f"{path!s}: header is not valid JSON ({exc})") from None
+                header = json.loads(str(raw[()]))
+            except ValueError as exc:
+                raise _LoadError(f"header is not valid JSON ({exc})") from None
             if not isinstance(header, dict) or header.get("format") != FORMAT_NAME:
                 fmt = header.get("format") if isinstance(header, dict) else None
-                raise ValueError(f"{path!s} is a {fmt!r} file, expected format {FORMAT_NAME!r}")
+                raise _LoadError(f"is a {fmt!r} file, expected format {FORMAT_NAME!r}")
             if header.get("version") != FORMAT_VERSION:
-                raise ValueError(
-                    f"{path!s} is {FORMAT_NAME} version {header.get('version')!r}; this code "
+                raise _LoadError(
+                    f"is {FORMAT_NAME} version {header.get('version')!r}; this code "
                     f"reads version {FORMAT_VERSION} only"
                 )
             missing = [k for k in _ARRAY_KEYS if k not in data.files]
             if missing:
-                raise ValueError(f"{path!s} lacks arrays {missing}")
-            arrays = {k: np.array(data[k], dtype=float) for k in _ARRAY_KEYS}
-        model = cls(**header["params"])
-        K, dx, dw = header["n_components"], header["n_features_in"], header["n_outputs"]
+                raise _LoadError(f"lacks arrays {missing}")
+            arrays = {}
+            for k in _ARRAY_KEYS:
+                a = data[k]
+                if a.dtype != np.float64:
+                    raise _LoadError(f"{k} has dtype {a.dtype}, expected float64")
+                arrays[k] = np.array(a)
+        model = cls._from_header(header)
+        K, dx, dw = (header[k] for k in ("n_components", "n_features_in", "n_outputs"))
+        T = header["n_iter"] + 1
         expected = {
             "weights_": (K,),
             "gate_means_": (K, dx),
             "gate_covariances_": (K, dx, dx),
             "betas_": (K, dw, dx + 1),
             "expert_covariances_": (K, dw, dw),
+            "log_likelihood_history_": (T,),
+            "q_history_": (T,),
         }
         for key, shape in expected.items():
             if arrays[key].shape != shape:
-                raise ValueError(f"{path!s}: {key} has shape {arrays[key].shape}, expected {shape}")
-        gate_chol, gate_prec = factorize("gate_covariances_", arrays["gate_covariances_"])
-        expert_chol, expert_prec = factorize("expert_covariances_", arrays["expert_covariances_"])
+                raise _LoadError(f"{key} has shape {arrays[key].shape}, expected {shape}")
+            if not np.all(np.isfinite(arrays[key])):
+                raise _LoadError(f"{key} contains NaN or inf")
+        w = arrays["weights_"]
+        if np.any(w < 0) or abs(w.sum() - 1.0) > 1e-9:
+            raise _LoadError(f"weights_ must be non-negative and sum to one, sum {w.sum()!r}")
+        factors = {}
+        for key in ("gate_covariances_", "expert_covariances_"):
+            c = arrays[key]
+            asym = np.max(np.abs(c - np.swapaxes(c, 1, 2)))
+            if asym > 1e-12 * max(1.0, float(np.max(np.abs(c)))):
+                raise _LoadError(f"{key} is not symmetric (max asymmetry {asym:.3e})")
+            try:
+                factors[key] = factorize(key, c)
+            except ValueError as exc:
+                raise _LoadError(str(exc)) from None
         model._set_parameters(
             dict(
-                weights=arrays["weights_"],
+                weights=w,
                 gate_means=arrays["gate_means_"],
                 gate_covs=arrays["gate_covariances_"],
-                gate_chol=gate_chol,
-                gate_prec=gate_prec,
+                gate_chol=factors["gate_covariances_"][0],
+                gate_prec=factors["gate_covariances_"][1],
                 betas=arrays["betas_"],
                 expert_covs=arrays["expert_covariances_"],
-                expert_chol=expert_chol,
-                expert_prec=expert_prec,
+                expert_chol=factors["expert_covariances_"][0],
+                expert_prec=factors["expert_covariances_"][1],
             )
         )
         model.n_features_in_ = dx
         model.n_outputs_ = dw
-        model.converged_ = bool(header["converged"])
-        model.n_iter_ = int(header["n_iter"])
-        model.lower_bound_ = float(header["lower_bound"])
+        model.rank_ = dw
+        model._y_1d = header["y_1d"]
+        model.converged_ = header["converged"]
+        model.n_iter_ = header["n_iter"]
+        model.lower_bound_ = header["lower_bound"]
         model.log_likelihood_history_ = arrays["log_likelihood_history_"]
         model.q_history_ = arrays["q_history_"]
         return model
+
+    @classmethod
+    def _from_header(cls, header):
+        """The unfitted model of a header, with every field's type checked."""
+        params = header.get("params")
+        if not isinstance(params, dict):
+            raise _LoadError("header 'params' is not an object")
+        unknown = set(params) - set(cls._get_param_names())
+        if unknown:
+            raise _LoadError(f"header 'params' has unknown names {sorted(unknown)}")
+        for key in ("n_components", "n_features_in", "n_outputs", "n_iter"):
+            v = header.get(key)
+            if isinstance(v, bool) or not isinstance(v, int) or v < (0 if key == "n_iter" else 1):
+                raise _LoadError(f"header {key!r} must be a positive integer, got {v!r}")
+        for key in ("converged", "y_1d"):
+            header.setdefault("y_1d", False)
+            if not isinstance(header.get(key), bool):
+                raise _LoadError(f"header {key!r} must be true or false, got {header.get(key)!r}")
+        lb = header.get("lower_bound")
+        if isinstance(lb, bool) or not isinstance(lb, (int, float)) or not np.isfinite(lb):
+            raise _LoadError(f"header 'lower_bound' must be a finite number, got {lb!r}")
+        header["lower_bound"] = float(lb)
+        model = cls(**params)
+        try:
+            model._check_params(header["n_components"])
+        except (TypeError, ValueError) as exc:
+            raise _LoadError(f"header 'params' are invalid: {exc}") from None
+        return model
+
+
+class _LoadError(Exception):
+    """A problem found in a model file (reported as ValueError with the file's name)."""
 
 
 class _Scaling:
@@ -970,30 +1131,91 @@ class _Scaling:
         )
 
 
-# --------------------------------------------------------------------------------------------
-# EM steps (module level: pure functions of arrays)
-# --------------------------------------------------------------------------------------------
-def _drop_dead(resp):
-    """Remove components with N_k < _MIN_COUNT and renormalise the rows.
+def low_rank_tolerance(low_rank):
+    """The relative singular-value tolerance of a ``low_rank`` option (None: no projection).
 
     Parameters
     ----------
-    resp : ndarray, shape (n, K)
+    low_rank : bool or float
+        True: numpy's ``matrix_rank`` rule (returned as the string "auto", resolved per data set
+        to ``max(n, d) * eps``); False: None; a float in (0, 1): itself.
 
     Returns
     -------
-    resp : ndarray, shape (n, K')
-    n_dropped : int
+    tol : None, "auto" or float
     """
-    alive = resp.sum(axis=0) >= _MIN_COUNT
-    if alive.all():
-        return resp, 0
-    resp = resp[:, alive]
-    resp = resp / resp.sum(axis=1, keepdims=True)
-    return resp, int((~alive).sum())
+    if isinstance(low_rank, (bool, np.bool_)):
+        return "auto" if low_rank else None
+    if isinstance(low_rank, (float, np.floating)) and 0.0 < float(low_rank) < 1.0:
+        return float(low_rank)
+    raise ValueError(f"low_rank must be a bool or a float in (0, 1), got {low_rank!r}")
 
 
-def _m_step(Xb, W, resp, reg, ridge):
+class _Projection:
+    """Exact reduction of TaskMP's EM to the span of the weight vectors (the ``low_rank`` option).
+
+    W = Z V^T with V (dw, p) orthonormal (the leading right singular vectors of W). A model fitted
+    on Z maps back by beta = V beta_Z, Sigma = V Sigma_Z V^T + r (I - V V^T); each of the dw - p
+    null directions adds log N(0 | 0, r) - 1/2 (its jitter term) to every component's
+    log-density, so the per-sample objective of the full problem is the reduced one plus
+    -(dw - p)/2 (log(2 pi r) + 1), and the thesis's Q plus -(dw - p)/2 log(2 pi r).
+    """
+
+    def __init__(self, V):
+        self.V = V
+
+    @property
+    def rank(self):
+        return int(self.V.shape[1])
+
+    @classmethod
+    def of(cls, W, rtol, reg):
+        """The projection for W (n, dw), or None when it would not be exact or not help."""
+        if rtol is None or reg <= 0:
+            return None
+        n, dw = W.shape
+        _, s, Vt = np.linalg.svd(W, full_matrices=False)
+        if s.size == 0 or s[0] == 0:
+            return None
+        tol = s[0] * (max(n, dw) * np.finfo(float).eps if rtol == "auto" else rtol)
+        p = max(1, int(np.sum(s > tol)))
+        if p >= dw:
+            return None
+        return cls(np.ascontiguousarray(Vt[:p].T))
+
+    def forward(self, W):
+        return W @ self.V
+
+    def backward(self, params, reg):
+        V = self.V
+        dw, p = V.shape
+        betas = V[None] @ params["betas"]  # (K, dw, dx+1)
+        null = reg * (np.eye(dw) - V @ V.T)
+        expert_covs = V[None] @ params["expert_covs"] @ V.T[None] + null[None]
+        expert_covs = 0.5 * (expert_covs + np.swapaxes(expert_covs, 1, 2))
+        expert_chol, expert_prec = factorize("expert covariance", expert_covs)
+        out = dict(params, betas=betas, expert_covs=expert_covs, expert_chol=expert_chol,
+                   expert_prec=expert_prec)
+        n_null = dw - p
+        q_shift = -0.5 * n_null * (LOG_2PI + np.log(reg))
+        return out, q_shift - 0.5 * n_null, q_shift
+
+
+def _check_fitted_parameters(params):
+    """Refuse parameters that are not finite (e.g. data whose scale overflows float64)."""
+    for key in ("weights", "gate_means", "gate_covs", "betas", "expert_covs"):
+        if not np.all(np.isfinite(params[key])):
+            raise ValueError(
+                f"the fitted {key} are not finite: the data's scale overflows float64 in the "
+                "model's units; rescale X and y (standardize=True does not help when the "
+                "original-unit covariances themselves overflow)"
+            )
+
+
+# --------------------------------------------------------------------------------------------
+# EM steps (module level: pure functions of arrays)
+# --------------------------------------------------------------------------------------------
+def _m_step_arrays(Xb, W, resp, reg, ridge):
     """Closed-form penalised M-step (Eq. 27-29 with the priors of :class:`TaskMP`).
 
     Parameters
@@ -1074,7 +1296,7 @@ def _m_step(Xb, W, resp, reg, ridge):
     )
 
 
-def _e_step(Xb, W, params, reg, ridge):
+def _e_step_arrays(Xb, W, params, reg, ridge):
     """E-step (Eq. 25) in log space, plus the tracked objective and the thesis's Eq. 26.
 
     Parameters
@@ -1082,7 +1304,7 @@ def _e_step(Xb, W, params, reg, ridge):
     Xb : ndarray, shape (n, dx + 1)
     W : ndarray, shape (n, dw)
     params : dict
-        As returned by :func:`_m_step`.
+        As returned by :func:`_m_step_arrays`.
     reg, ridge : float
         reg_covar and A.
 

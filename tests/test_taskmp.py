@@ -443,11 +443,11 @@ def test_bad_input(fitted):
     Xn[3, 1] = np.nan
     Wi = W.copy()
     Wi[0, 0] = np.inf
-    with pytest.raises(ValueError, match="NaN or inf"):
+    with pytest.raises(ValueError, match="Input X contains NaN"):
         TaskMP(2).fit(Xn, W)
-    with pytest.raises(ValueError, match="NaN or inf"):
+    with pytest.raises(ValueError, match="Input y contains infinity"):
         TaskMP(2).fit(X, Wi)
-    with pytest.raises(ValueError, match="same number of rows"):
+    with pytest.raises(ValueError, match="inconsistent numbers of samples"):
         TaskMP(2).fit(X, W[:-1])
     with pytest.raises(ValueError, match="n_components must be >= 1"):
         TaskMP(0).fit(X, W)
@@ -463,21 +463,21 @@ def test_bad_input(fitted):
         TaskMP(2, max_iter=-1).fit(X, W)
     with pytest.raises(ValueError, match="n_init"):
         TaskMP(2, n_init=0).fit(X, W)
-    with pytest.raises(ValueError, match="dimension"):
+    with pytest.raises(ValueError, match="Expected 2D array"):
         TaskMP(2).fit(X[:, 0], W)
     with pytest.raises(NotFittedError):
         TaskMP(2).predict(X)
     with pytest.raises(NotFittedError):
         TaskMP(2).save("never_written.npz")
-    with pytest.raises(ValueError, match="X has 3 features"):
+    with pytest.raises(ValueError, match="X has 3 features, but TaskMP is expecting 2"):
         fitted.predict(np.zeros((4, 3)))
-    with pytest.raises(ValueError, match="W has 2 columns"):
+    with pytest.raises(ValueError, match=r"has shape \(20, 2\).*3 outputs"):
         fitted.score(X, W[:, :2])
     with pytest.raises(ValueError, match="same number of rows"):
         fitted.log_likelihood(X, W[:5])
-    with pytest.raises(ValueError, match="NaN or inf"):
+    with pytest.raises(ValueError, match="Input X contains NaN"):
         fitted.gating_proba(Xn)
-    with pytest.raises(ValueError, match="dimension"):
+    with pytest.raises(ValueError, match="Expected 2D array"):
         fitted.predict(X[0])
 
 
