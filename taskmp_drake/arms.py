@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from taskmp_drake._checks import as_float_array, check_int, check_positive
+from taskmp_drake.fileio import atomic_write
 
 MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
 
@@ -94,7 +95,7 @@ def write_model_files(n_links_list=(7, 20), directory=MODELS_DIR):
     paths = []
     for n in n_links_list:
         path = directory / f"planar_arm_{n}.sdf"
-        path.write_text(planar_arm_sdf(n))
+        atomic_write(path, planar_arm_sdf(n))
         paths.append(path)
     return paths
 

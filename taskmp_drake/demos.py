@@ -68,6 +68,7 @@ from pathlib import Path
 import numpy as np
 
 from taskmp_drake._checks import as_float_array, check_int
+from taskmp_drake.fileio import atomic_open
 from taskmp_drake.tasks import Task, make_task, task_from_config
 
 FORMAT_VERSION = 1
@@ -685,16 +686,22 @@ class DemoSet:
 
     @property
     def task(self):
-        """The :class:`Task` rebuilt from the metadata."""
-        return task_from_config(self.metadata["task"])
+        """The :class:`Task`, rebuilt from the hashed configuration (``metadata["config"]``)."""
+        meta = self.metadata
+        return task_from_config(meta["config"]["task"] if "config" in meta else meta["task"])
 
     @property
     def basis(self):
-        """The :class:`~taskmp_drake.promp.Basis` the weights were fitted with."""
+        """The :class:`~taskmp_drake.promp.Basis` the weights were fitted with.
+
+        Built from the hashed configuration (number and kind of basis functions; the width is
+        the :class:`~taskmp_drake.promp.Basis` default, as in :func:`generate_demos`), so no
+        unchecked field of the file can change it.
+        """
         from taskmp_drake.promp import Basis
 
-        b = self.metadata["basis"]
-        return Basis(b["n_basis"], kind=b["kind"], width=b["width"])
+        b = self.metadata["config"]["basis"] if "config" in self.metadata else self.metadata["basis"]
+        return Basis(b["n_basis"], kind=b["kind"], width=b.get("width"))
 
     def arrays_sha256(self):
         """SHA-256 over every array's name, dtype, shape and bytes."""
@@ -705,27 +712,39 @@ class DemoSet:
             h.update(a.tobytes())
         return h.hexdigest()
 
-    def save(self, path):
-        """Write an ``.npz`` (no pickles) with the metadata and the arrays' hash as a JSON string.
+    @staticmethod
+    def metadata_sha256(metadata):
+        """SHA-256 of the metadata's canonical JSON (sorted keys), hash fields excluded."""
+        meta = {k: v for k, v in metadata.items() if k not in _HASH_FIELDS}
+        return hashlib.sha256(json.dumps(meta, sort_keys=True).encode()).hexdigest()
 
-        The file is written to a temporary name and renamed, so a crash never leaves a partial
-        file under ``path``.
+    def save(self, path):
+        """Write an ``.npz`` (no pickles) with the metadata and two hashes as a JSON string.
+
+        The hashes cover every array and the whole metadata, so :meth:`load` refuses a file in
+        which anything was changed. The file is written to an exclusively created temporary
+        file in the target folder (never following a symlink), fsynced and renamed over
+        ``path``, so a kill at any moment leaves the old file or the new one.
         """
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        meta = dict(self.metadata, arrays_sha256=self.arrays_sha256())
-        tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-        with open(tmp, "wb") as fh:
+        meta = dict(self.metadata, arrays_sha256=self.arrays_sha256(),
+                    metadata_sha256=self.metadata_sha256(self.metadata))
+        with atomic_open(path, "wb") as fh:
             np.savez(
                 fh, metadata_json=np.array(json.dumps(meta, sort_keys=True)),
                 **{k: getattr(self, k) for k in self.ARRAYS},
             )
-        os.replace(tmp, path)
         return path
 
     @classmethod
     def load(cls, path, expected_config=None):
-        """Read a file written by :meth:`save`; ``ValueError`` if it is corrupt or mismatched.
+        """Read a file written by :meth:`save`; ``ValueError`` naming the file and the problem.
+
+        Refused: unreadable or truncated files, missing members, another format version,
+        arrays or metadata that do not match their stored hashes (an edited file), arrays of
+        inconsistent shapes or with non-finite values, and a stored configuration other than
+        ``expected_config``.
 
         Parameters
         ----------
@@ -736,17 +755,50 @@ class DemoSet:
         path = Path(path)
         try:
             with np.load(path, allow_pickle=False) as data:
+                if not hasattr(data, "files"):
+                    raise ValueError("not an .npz archive")
                 meta = json.loads(str(data["metadata_json"][()]))
                 arrays = {k: data[k] for k in cls.ARRAYS}
+            if not isinstance(meta, dict):
+                raise ValueError("metadata is not a JSON object")
         except Exception as exc:  # truncated zip, missing member, bad JSON, ...
             raise ValueError(f"{path} is not a readable demo set: {type(exc).__name__}: {exc}") from None
+        config = meta.get("config")
+        if not isinstance(config, dict) or config.get("format_version") != FORMAT_VERSION:
+            got = config.get("format_version") if isinstance(config, dict) else None
+            raise ValueError(f"{path}: demo set format version {got!r}, expected {FORMAT_VERSION}")
+        if expected_config is not None and config != expected_config:
+            raise ValueError(f"{path}: stored configuration differs from the requested one")
         stored_hash = meta.pop("arrays_sha256", None)
+        stored_meta_hash = meta.pop("metadata_sha256", None)
         demo = cls(metadata=meta, **arrays)
         if stored_hash != demo.arrays_sha256():
             raise ValueError(f"{path}: array hash does not match its metadata (corrupt file)")
-        if expected_config is not None and meta.get("config") != expected_config:
-            raise ValueError(f"{path}: stored configuration differs from the requested one")
+        if stored_meta_hash != cls.metadata_sha256(meta):
+            raise ValueError(f"{path}: metadata hash does not match (edited or corrupt file, or "
+                             "written by a version without a metadata hash)")
+        demo._check_consistent(path)
         return demo
+
+    def _check_consistent(self, path):
+        """Shapes agree with each other and with the configuration; values are finite."""
+        cfg = self.metadata["config"]
+        try:
+            n, n_times, n_basis = cfg["n"], cfg["n_times"], cfg["basis"]["n_basis"]
+            dim, n_links = len(cfg["task"]["ranges"]), self.metadata["arm"]["n_links"]
+        except (KeyError, TypeError) as exc:
+            raise ValueError(f"{path}: metadata lacks {exc}") from None
+        want = {"X": (n, dim), "q_v": (n, n_links), "times": (n_times,),
+                "Q": (n, n_times, n_links), "W": (n, n_links * n_basis), "costs": (n,)}
+        for name, shape in want.items():
+            a = getattr(self, name)
+            if a.shape != shape:
+                raise ValueError(f"{path}: {name} has shape {a.shape}, expected {shape}")
+            if a.dtype.kind != "f" or not np.all(np.isfinite(a)):
+                raise ValueError(f"{path}: {name} must hold finite floats")
+
+
+_HASH_FIELDS = ("arrays_sha256", "metadata_sha256")
 
 
 def default_cache_dir():
@@ -841,7 +893,9 @@ def generate_demos(
         ``spawn`` method, so a script that calls this with n_jobs > 1 needs the usual
         ``if __name__ == "__main__":`` guard.
     cache_dir : str or Path, optional
-        Default :func:`default_cache_dir`. The file is ``demos_<task>_<sha256[:20]>.npz``.
+        Default :func:`default_cache_dir`. The file is ``demos_<task>_<sha256[:20]>.npz``. A
+        cache file that does not pass :meth:`DemoSet.load` is rebuilt (with a warning); a cache
+        that cannot be written (read-only, full) only warns and the demonstrations are returned.
     progress : bool
         tqdm progress bars.
     basis_kind : {"gaussian", "vonmises"}
@@ -944,7 +998,11 @@ def generate_demos(
     }
     demos = DemoSet(X=X, q_v=q_v, times=times, Q=Q, W=W, costs=costs, metadata=meta)
     if use_cache:
-        demos.save(path)
+        try:
+            demos.save(path)
+        except OSError as exc:  # read-only or full cache: keep what was just computed
+            warnings.warn(f"demo cache not written ({path}: {exc.strerror or exc}); returning "
+                          "the demonstrations without caching them", RuntimeWarning, stacklevel=2)
     return demos
 
 
@@ -958,17 +1016,55 @@ def _drake_version():
 
 
 # ---------------------------------------------------------------------- CLI
+def _int_at_least(minimum):
+    """argparse type: an integer >= minimum (argparse names the option in its one-line error)."""
+    import argparse
+
+    def parse(text):
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {minimum}, got {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {minimum}, got {value}")
+        return value
+
+    parse.__name__ = f"integer >= {minimum}"
+    return parse
+
+
+def _folder(text):
+    """argparse type: a folder path that is not an existing non-folder (created when needed)."""
+    import argparse
+
+    if not text:
+        raise argparse.ArgumentTypeError("expected a folder path, got an empty string")
+    path = Path(text).expanduser()
+    for parent in (path, *path.parents):  # the first existing ancestor must be a folder
+        if parent.exists() or parent.is_symlink():
+            if not parent.is_dir():
+                raise argparse.ArgumentTypeError(
+                    f"expected a folder, but {str(parent)!r} exists and is not a folder")
+            break
+    return path
+
+
 def add_arguments(parser):
-    """Arguments of ``taskmp demos``."""
+    """Arguments of ``taskmp demos``; every value is checked here, before any work starts."""
     parser.add_argument("--task", required=True, choices=["task1", "task2", "task1-y11", "task1-yee"])
-    parser.add_argument("--n", type=int, required=True, help="number of demonstrations")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", default=None, help="directory to write the .npz into")
-    parser.add_argument("--n-starts", type=int, default=8)
-    parser.add_argument("--n-basis", type=int, default=10)
-    parser.add_argument("--n-jobs", type=int, default=os.cpu_count() or 1)
+    parser.add_argument("--n", type=_int_at_least(1), required=True,
+                        help="number of demonstrations (>= 1)")
+    parser.add_argument("--seed", type=_int_at_least(0), default=0, help="random seed (>= 0)")
+    parser.add_argument("--out", type=_folder, default=None, help="directory to write the .npz into")
+    parser.add_argument("--n-starts", type=_int_at_least(1), default=8,
+                        help="random starts per demonstration (>= 1)")
+    parser.add_argument("--n-basis", type=_int_at_least(1), default=10,
+                        help="basis functions per joint (>= 1)")
+    parser.add_argument("--n-jobs", type=_int_at_least(1), default=os.cpu_count() or 1,
+                        help="worker processes (>= 1)")
     parser.add_argument("--polish", choices=["snopt", "verify", "none"], default="snopt")
-    parser.add_argument("--cache-dir", default=None)
+    parser.add_argument("--cache-dir", type=_folder, default=None,
+                        help="cache folder (default $TASKMP_CACHE_DIR or logs/cache)")
     parser.add_argument("--no-cache", action="store_true", help="always recompute")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
@@ -986,7 +1082,11 @@ def run(args):
     print(f"wall time {wall:.2f} s (includes cache load/save)")
     if args.out:
         out = Path(args.out) / f"demos_{args.task}_n{args.n}_seed{args.seed}.npz"
-        demos.save(out)
+        try:
+            demos.save(out)
+        except OSError as exc:
+            raise SystemExit(f"taskmp demos: error: cannot write {out}: "
+                             f"{exc.strerror or exc}") from None
         print(f"wrote {out}")
     return 0
 

@@ -27,7 +27,9 @@ Resumable store (JSON lines): each finished cell is appended as it completes, as
 parent process only. A line torn by a kill (no final newline) never counts as finished: it is
 ignored on read and cut off before the next append. Re-running the same sweep on the same store
 skips finished cells. Results are always returned in *cell order*, whatever the completion
-order. An advisory lock (``<store>.lock``) stops two sweeps from appending to one store at once.
+order. An advisory lock (``<store>.lock``) stops two sweeps from appending to one store at once;
+a write error (e.g. a full disk) stops the run with :class:`StoreWriteError`, earlier cells kept.
+Local worker processes end themselves when the sweep's process dies (even by SIGKILL).
 
 Example
 -------
@@ -48,6 +50,7 @@ from collections.abc import Mapping
 from pathlib import Path
 
 from taskmp_drake._threads import pin_blas_threads
+from taskmp_drake.fileio import FolderLock, LockedError, atomic_open
 
 # This module avoids importing numpy/scikit-learn at import time: worker processes import it
 # before their first cell, and scikit-learn alone takes ~2 s to import here.
@@ -61,6 +64,17 @@ class SweepError(RuntimeError):
 
 class SchedulerUnreachableError(ConnectionError):
     """The Dask scheduler could not be reached (or had no workers) within the connect timeout."""
+
+
+class SchedulerLostError(ConnectionError):
+    """The Dask scheduler went away during the sweep (no cell is to blame); finished cells stay."""
+
+
+class StoreWriteError(SweepError):
+    """A finished cell could not be appended to the store (e.g. a full disk); the run stops.
+
+    The cells stored before stay; the partial line is cut off, so a rerun resumes cleanly.
+    """
 
 
 # --------------------------------------------------------------------------------------------
@@ -300,12 +314,13 @@ def load_results(store_path, cells=None, missing="error"):
 def write_csv(rows, path):
     """Write rows (dicts) as CSV; columns are all keys in first-seen order.
 
-    Lists and dicts are written as JSON text, ``None`` as an empty field.
+    Lists and dicts are written as JSON text, ``None`` as an empty field. The file is replaced
+    atomically (:func:`taskmp_drake.fileio.atomic_open`): a kill leaves the old table or the new.
     """
     if not isinstance(rows, (list, tuple)) or not all(isinstance(r, Mapping) for r in rows):
         raise TypeError("rows must be a list of dicts")
     columns = list(dict.fromkeys(k for r in rows for k in r))
-    with open(path, "w", newline="") as f:
+    with atomic_open(path, "w", newline="") as f:
         writer = csv.writer(f)
         writer.writerow(columns)
         for r in rows:
@@ -323,31 +338,41 @@ def write_csv(rows, path):
 
 
 class _Store:
-    """Appends finished cells to the JSON-lines file under an exclusive advisory lock."""
+    """Appends finished cells to the JSON-lines file; an exclusive lock guards it.
 
-    def __init__(self, path):
-        import fcntl
+    ``lock=True`` takes a :class:`~taskmp_drake.fileio.FolderLock` on ``<store>.lock`` (a file
+    of its own, so it never conflicts with a caller's lock on the folder, ``<folder>/.lock``);
+    ``lock=False`` is for a caller that already holds a lock guarding the whole folder. The store
+    is opened without following symlinks.
+    """
 
+    def __init__(self, path, lock=True):
         self.path = Path(path)
+        self._file = None
+        self._lock = None
         parent = self.path.parent
         try:
             parent.mkdir(parents=True, exist_ok=True)
-            self._lock = open(str(self.path) + ".lock", "a")
+            if lock:
+                self._lock = FolderLock(parent, name=self.path.name + ".lock").acquire()
+        except LockedError:
+            raise ValueError(f"another sweep is writing {str(self.path)!r} (its lock file is "
+                             "held); wait for it or use another store") from None
         except OSError as exc:
             raise ValueError(f"cannot write the sweep store {str(self.path)!r}: {exc}") from None
         try:
-            fcntl.flock(self._lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            self._lock.close()
-            raise ValueError(f"another sweep is writing {str(self.path)!r} (its lock file is "
-                             "held); wait for it or use another store") from None
-        try:
-            data = self.path.read_bytes() if self.path.exists() else b""
+            flags = (os.O_RDWR | os.O_CREAT | os.O_APPEND | getattr(os, "O_NOFOLLOW", 0)
+                     | getattr(os, "O_CLOEXEC", 0))
+            try:
+                fd = os.open(self.path, flags, 0o644)
+            except OSError as exc:
+                raise ValueError(f"cannot write the sweep store {str(self.path)!r}: {exc}") from None
+            self._file = os.fdopen(fd, "r+b", buffering=0)
+            data = self._file.read()
             self.records, end, torn = _parse_store(data)
-            self._file = open(self.path, "ab")
             if torn:  # cut the torn line off so the next record starts on a fresh line
-                self._file.truncate(end)
-                self._file.seek(end)
+                os.ftruncate(fd, end)
+            self._end = end
         except BaseException:
             self.close()
             raise
@@ -355,16 +380,31 @@ class _Store:
     def append(self, cell, rows):
         rec = {"v": STORE_VERSION, "key": cell.key, "params": cell.params, "rows": rows}
         line = (json.dumps(rec, separators=(",", ":"), allow_nan=False) + "\n").encode()
-        self._file.write(line)
-        self._file.flush()
-        os.fsync(self._file.fileno())
+        fd = self._file.fileno()
+        try:
+            view = memoryview(line)
+            while view:  # os.write may write less than asked
+                view = view[os.write(fd, view):]
+            os.fsync(fd)
+        except OSError as exc:
+            try:  # drop the partial line, so the store stays a clean prefix
+                os.ftruncate(fd, self._end)
+            except OSError:
+                pass  # a torn last line is ignored on read and cut off on the next open
+            raise StoreWriteError(
+                f"cannot append to the sweep store {str(self.path)!r} "
+                f"({exc.strerror or exc}); the run stops here, the {len(self.records)} cells "
+                "stored before are kept; fix the cause and rerun to resume") from None
+        self._end += len(line)
         self.records[cell.key] = rec
 
     def close(self):
-        f = getattr(self, "_file", None)
-        if f is not None:
-            f.close()
-        self._lock.close()
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+        if self._lock is not None:
+            self._lock.release()
+            self._lock = None
 
 
 def _check_rows(rows, cell):
@@ -396,10 +436,46 @@ def _run_cell(fn, params):
     return fn(params)
 
 
-def _worker_init():
+def _exit_when_gone(parent_pid):
+    """Block until process ``parent_pid`` has exited, then end this process at once."""
+    try:
+        import select
+
+        fd = os.pidfd_open(parent_pid)
+    except ProcessLookupError:
+        os._exit(70)
+    except (AttributeError, OSError):  # no pidfd (old kernel / not Linux): poll
+        import time
+
+        while True:
+            try:
+                os.kill(parent_pid, 0)
+            except ProcessLookupError:
+                os._exit(70)
+            except OSError:
+                pass
+            time.sleep(0.5)
+    select.select([fd], [], [])  # readable once the process has exited
+    os._exit(70)
+
+
+def _worker_init(parent_pid=None):
+    """Worker initialiser: pin BLAS threads, and die with the sweep's parent process.
+
+    Workers are children of the fork server, not of the sweep's process, so a killed parent
+    would leave them (and through their inherited pipes the fork server and the resource
+    tracker) alive for ever. A daemon thread waits on the parent (``pidfd``) and ends the
+    worker with ``os._exit`` as soon as it is gone (at the latest when the running cell next
+    holds the interpreter lock).
+    """
     global _PINNED
     pin_blas_threads()
     _PINNED = True
+    if parent_pid is not None:
+        import threading
+
+        threading.Thread(target=_exit_when_gone, args=(parent_pid,), daemon=True,
+                         name="taskmp-parent-watch").start()
 
 
 def _connect(scheduler, n_jobs, connect_timeout):
@@ -415,8 +491,16 @@ def _connect(scheduler, n_jobs, connect_timeout):
         raise TypeError("scheduler must be None, 'local', an address like 'tcp://host:8786' or a "
                         f"distributed.Client, got {type(scheduler).__name__}")
     if scheduler == "local":
-        cluster = LocalCluster(n_workers=n_jobs, threads_per_worker=1, processes=True,
-                               dashboard_address=None)
+        import dask
+
+        # localhost only, and no dashboard: the scheduler's HTTP server (always started by
+        # distributed) gets a random local port and no routes. For a dashboard, start your own
+        # LocalCluster and pass its Client.
+        with dask.config.set({"distributed.scheduler.http.routes": [],
+                              "distributed.worker.http.routes": []}):
+            cluster = LocalCluster(n_workers=n_jobs, threads_per_worker=1, processes=True,
+                                   host="127.0.0.1", dashboard_address="127.0.0.1:0",
+                                   scheduler_kwargs={"dashboard": False})
         client = Client(cluster)
         return client, [client.close, cluster.close]
     if "://" not in scheduler:
@@ -445,7 +529,7 @@ def _fail(cell, exc):
 
 
 def run_sweep(fn, cells, store_path, n_jobs=None, scheduler=None, progress=True,
-              connect_timeout=5.0, on_result=None):
+              connect_timeout=5.0, on_result=None, lock=True):
     """Run every unfinished cell of a sweep and return all result rows in cell order.
 
     Parameters
@@ -472,6 +556,10 @@ def run_sweep(fn, cells, store_path, n_jobs=None, scheduler=None, progress=True,
         cell is stored (completion order), with the :class:`Cell` and its rows merged with the
         parameters; e.g. to stream result rows and curves to a :class:`~taskmp_drake.runlog.RunLog`
         as the sweep goes. Not called for cells finished in an earlier run.
+    lock : bool
+        Take the store's own lock (``<store>.lock``; default). ``False`` only when the caller
+        already holds a lock that guards the store's whole folder (e.g. a
+        :class:`~taskmp_drake.fileio.FolderLock` on the run folder for the run's life).
 
     Returns
     -------
@@ -485,6 +573,10 @@ def run_sweep(fn, cells, store_path, n_jobs=None, scheduler=None, progress=True,
         A cell function raised (message names the cell); cells finished before stay stored.
     SchedulerUnreachableError
         The scheduler did not answer within ``connect_timeout``; nothing has run.
+    SchedulerLostError
+        The scheduler went away during the run; finished cells stay stored.
+    StoreWriteError
+        A finished cell could not be written (full disk, I/O error); earlier cells stay stored.
     """
     if not callable(fn):
         raise TypeError(f"fn must be callable (params -> list of dicts), got {type(fn).__name__}")
@@ -529,7 +621,9 @@ def run_sweep(fn, cells, store_path, n_jobs=None, scheduler=None, progress=True,
 
     from tqdm.auto import tqdm
 
-    store = _Store(store_path)
+    if not isinstance(lock, bool):
+        raise TypeError(f"lock must be a bool, got {type(lock).__name__}")
+    store = _Store(store_path, lock=lock)
     cleanup = []
     try:
         pending = [c for c in cells if c.key not in store.records]
@@ -596,7 +690,7 @@ def _run_processes(fn, pending, record, n_jobs):
 
     workers = min(n_jobs, len(pending))
     with ProcessPoolExecutor(max_workers=workers, mp_context=_mp_context(fn),
-                             initializer=_worker_init) as pool:
+                             initializer=_worker_init, initargs=(os.getpid(),)) as pool:
         futures = {pool.submit(_run_cell, fn, cell.params): cell for cell in pending}
         try:
             remaining = set(futures)
@@ -614,25 +708,68 @@ def _run_processes(fn, pending, record, n_jobs):
             raise
 
 
+def _scheduler_lost(client, exc):
+    """True when ``exc`` comes from losing the scheduler rather than from the cell itself."""
+    import asyncio
+    import concurrent.futures
+
+    from distributed.comm.core import CommClosedError
+
+    if isinstance(exc, (CommClosedError, asyncio.CancelledError,
+                        concurrent.futures.CancelledError, asyncio.TimeoutError)):
+        return True
+    if type(exc).__name__ in ("FutureCancelledError", "CancelledError"):
+        return True
+    return getattr(client, "status", "running") not in ("running", "connecting")
+
+
+def _lost(client, done, total, exc):
+    try:
+        address = client.scheduler.address
+    except Exception:
+        address = "?"
+    return SchedulerLostError(
+        f"lost the Dask scheduler at {address} after {done} of {total} new cells "
+        f"({type(exc).__name__}: {exc}); finished cells are kept in the store, rerun to resume"
+    )
+
+
 def _run_dask(fn, pending, record, client):
     from distributed import as_completed
 
     futures = {}
+    done = 0
     try:
-        for cell in pending:
-            futures[client.submit(_run_cell, fn, cell.params, pure=False)] = cell
-        for fut in as_completed(list(futures)):
+        try:
+            for cell in pending:
+                futures[client.submit(_run_cell, fn, cell.params, pure=False)] = cell
+            completed = as_completed(list(futures))
+        except Exception as exc:
+            raise _lost(client, done, len(pending), exc) from exc
+        while True:
+            try:
+                fut = next(completed)
+            except StopIteration:
+                break
+            except Exception as exc:
+                raise _lost(client, done, len(pending), exc) from exc
             cell = futures[fut]
             try:
                 rows = fut.result()
             except Exception as exc:
+                if _scheduler_lost(client, exc):
+                    raise _lost(client, done, len(pending), exc) from exc
                 raise _fail(cell, exc) from exc
             record(cell, rows)
+            done += 1
             fut.release()
     finally:
         for fut in futures:
-            if fut.status == "pending":
-                fut.cancel()
+            try:
+                if fut.status == "pending":
+                    fut.cancel()
+            except Exception:  # the scheduler may be gone
+                pass
 
 
 # --------------------------------------------------------------------------------------------
