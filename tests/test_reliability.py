@@ -1,0 +1,728 @@
+"""Fault injection: kills, write errors, planted symlinks, tampered files, bad arguments.
+
+One test (or a few) per failure of the reliability review; each fails on the code before the
+fixes. Tests of behaviour owned by a branch that has not landed yet are marked
+``xfail(strict=True)`` with the branch named, so they flip to errors the moment it lands and
+must then be unmarked.
+"""
+
+import errno
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import taskmp_drake.demos as demos_mod
+from taskmp_drake.demos import DemoSet, generate_demos
+from taskmp_drake.fileio import FolderLock
+from taskmp_drake.sweep import (
+    SchedulerLostError,
+    StoreWriteError,
+    SweepError,
+    demo_cell,
+    grid,
+    read_store,
+    run_sweep,
+    write_csv,
+)
+
+REPO = Path(__file__).resolve().parent.parent
+MODELS = pytest.mark.xfail(reason="needs models branch", strict=True)
+MSTEP = pytest.mark.xfail(reason="needs mstep branch", strict=True)
+STUDY = pytest.mark.xfail(reason="needs study branch", strict=True)
+PACKAGE = pytest.mark.xfail(reason="needs package branch", strict=True)
+
+
+def _small(cache_dir, **kw):
+    kw.setdefault("progress", False)
+    kw.setdefault("polish", "verify")
+    return generate_demos("task2", 6, 4, n_basis=6, n_times=40, cache_dir=cache_dir, **kw)
+
+
+def _npz_members(path):
+    with np.load(path, allow_pickle=False) as f:
+        return {k: f[k] for k in f.files}
+
+
+def _env():
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    env["PYTHONPATH"] = os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")])
+    return env
+
+
+# ------------------------------------------------------------------ demo cache (item 1, 2)
+
+
+@pytest.fixture(scope="module")
+def demo_file(tmp_path_factory):
+    cache = tmp_path_factory.mktemp("demo-cache")
+    ds = _small(cache)
+    (path,) = cache.glob("demos_task2_*.npz")
+    return ds, path, path.read_bytes()
+
+
+@pytest.mark.parametrize("edit", ["basis_width", "task_ranges", "arm", "timings_only"])
+def test_edited_cache_metadata_is_rebuilt_never_used(tmp_path, demo_file, edit):
+    """Row 'demo cache with edited metadata': arrays and config untouched, metadata edited."""
+    ds, original, data = demo_file
+    path = tmp_path / original.name
+    path.write_bytes(data)
+    content = _npz_members(path)
+    meta = json.loads(str(content["metadata_json"]))
+    if edit == "basis_width":
+        meta["basis"]["width"] = 1.0
+    elif edit == "task_ranges":
+        meta["task"]["ranges"]["x"] = [2.0, 3.0]
+        meta["ranges"]["x"] = [2.0, 3.0]
+    elif edit == "arm":
+        meta["arm"]["n_links"] = 3
+    else:
+        meta["timings"]["total"] = 123.0
+    np.savez(path, **dict(content, metadata_json=np.array(json.dumps(meta))))
+    with pytest.raises(ValueError, match=f"{path.name}.*metadata hash"):
+        DemoSet.load(path)
+    with pytest.warns(RuntimeWarning, match="rebuilding the demo cache"):
+        again = _small(tmp_path)
+    assert again.metadata == ds.metadata or again.metadata["config"] == ds.metadata["config"]
+    assert again.basis.width == ds.basis.width == 0.5 / 5**2
+    assert again.task.ranges == ds.task.ranges
+    DemoSet.load(path)  # the rebuilt file is valid
+
+
+def test_demo_set_task_and_basis_come_from_the_hashed_config(demo_file):
+    ds = demo_file[0]
+    meta = dict(ds.metadata, basis=dict(ds.metadata["basis"], width=9.0),
+                task=dict(ds.metadata["task"], ranges={"x": [2, 3], "y": [0, 1], "phi": [0, 1]}))
+    other = DemoSet(ds.X, ds.q_v, ds.times, ds.Q, ds.W, ds.costs, meta)
+    assert other.basis.width == ds.basis.width and other.task.ranges == ds.task.ranges
+
+
+@pytest.mark.parametrize("mutation", ["empty", "truncated", "bitflip", "foreign", "version",
+                                      "nan", "shape"])
+def test_demo_cache_loader_refuses_bad_files_with_value_error(tmp_path, demo_file, mutation):
+    ds, original, data = demo_file
+    path = tmp_path / "d.npz"
+    if mutation == "empty":
+        path.write_bytes(b"")
+    elif mutation == "truncated":
+        path.write_bytes(data[: len(data) * 2 // 3])
+    elif mutation == "bitflip":
+        b = bytearray(data)
+        b[len(b) // 2] ^= 0x10
+        path.write_bytes(bytes(b))
+    elif mutation == "foreign":
+        np.save(path, np.arange(3))
+    else:
+        content = _npz_members(original)
+        meta = json.loads(str(content["metadata_json"]))
+        if mutation == "version":
+            meta["config"]["format_version"] = 99
+        elif mutation == "nan":
+            content["W"] = content["W"].copy()
+            content["W"][0, 0] = np.nan
+        else:
+            content["W"] = content["W"][:, :-1]
+        ds2 = DemoSet(metadata={k: v for k, v in meta.items() if "sha256" not in k},
+                      **{k: content[k] for k in DemoSet.ARRAYS})
+        if mutation == "version":
+            ds2.save(path)
+        else:  # consistent hashes, so only the content checks can catch it
+            ds2.save(path)
+    with pytest.raises(ValueError, match="d.npz"):
+        DemoSet.load(path)
+
+
+def test_kill_during_cache_save_keeps_the_old_file(tmp_path, demo_file, monkeypatch):
+    """Item 1: an exception (or kill) in the middle of the write leaves the old file."""
+    ds, original, data = demo_file
+    path = tmp_path / "d.npz"
+    path.write_bytes(data)
+    real = np.savez
+
+    def dying_savez(fh, **arrays):
+        fh.write(b"PK\x03\x04 half a file")
+        raise KeyboardInterrupt  # stands in for a kill mid-write
+
+    monkeypatch.setattr(demos_mod.np, "savez", dying_savez)
+    with pytest.raises(KeyboardInterrupt):
+        ds.save(path)
+    monkeypatch.setattr(demos_mod.np, "savez", real)
+    assert path.read_bytes() == data
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["d.npz"]  # no temporary left behind
+
+
+def test_symlink_planted_at_the_old_temp_name_is_not_followed(tmp_path, demo_file):
+    """Row 'writes at predictable temp names': <cache>.npz.tmp<PID> used to be followed."""
+    ds, original, data = demo_file
+    victim = tmp_path / "victim.txt"
+    victim.write_text("precious")
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    target = cache / original.name
+    os.symlink(victim, target.with_name(target.name + f".tmp{os.getpid()}"))
+    ds.save(target)
+    assert victim.read_text() == "precious"
+    DemoSet.load(target)
+    # a symlink at the target itself is replaced, its destination untouched
+    link = cache / "link.npz"
+    os.symlink(victim, link)
+    ds.save(link)
+    assert victim.read_text() == "precious" and not link.is_symlink()
+
+
+def test_read_only_cache_returns_the_demonstrations_with_a_warning(tmp_path, monkeypatch):
+    """Row 'CLI bad arguments': a read-only cache discarded the demonstrations just computed."""
+    def refuse(*a, **k):
+        raise PermissionError(errno.EACCES, "Permission denied")
+
+    monkeypatch.setattr(demos_mod, "atomic_open", refuse)  # root ignores chmod, so inject
+    with pytest.warns(RuntimeWarning, match="demo cache not written.*Permission denied"):
+        ds = _small(tmp_path)
+    assert len(ds) == 6 and np.all(np.isfinite(ds.W))
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_full_disk_cache_returns_the_demonstrations_with_a_warning(tmp_path, monkeypatch):
+    real_fsync = os.fsync
+
+    def full(fd):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(os, "fsync", full)
+    with pytest.warns(RuntimeWarning, match="No space left"):
+        ds = _small(tmp_path)
+    monkeypatch.setattr(os, "fsync", real_fsync)
+    assert len(ds) == 6 and list(tmp_path.iterdir()) == []
+
+
+# ------------------------------------------------------------------ taskmp demos CLI (item 4)
+
+
+DEMOS_BAD = [
+    (["--n", "0"], "--n"), (["--n", "-3"], "--n"), (["--n", "x"], "--n"), (["--n", "2.5"], "--n"),
+    (["--n", "3", "--seed", "-1"], "--seed"), (["--n", "3", "--n-starts", "0"], "--n-starts"),
+    (["--n", "3", "--n-basis", "0"], "--n-basis"), (["--n", "3", "--n-jobs", "0"], "--n-jobs"),
+    (["--n", "3", "--polish", "ipopt"], "--polish"), (["--n", "3", "--task", "task9"], "--task"),
+    (["--n", "3", "--cache-dir", "{file}"], "--cache-dir"),
+    (["--n", "3", "--cache-dir", "{file}/sub"], "--cache-dir"),
+    (["--n", "3", "--out", "{file}"], "--out"), (["--n", "3", "--cache-dir", ""], "--cache-dir"),
+]
+
+
+@pytest.mark.parametrize("argv,option", DEMOS_BAD, ids=[" ".join(a) for a, _ in DEMOS_BAD])
+def test_demos_cli_bad_argument_exit_2_one_line_before_any_work(tmp_path, monkeypatch, capsys,
+                                                                 argv, option):
+    from taskmp_drake.cli import main
+
+    blocker = tmp_path / "a-file"
+    blocker.write_text("x")
+    argv = [a.replace("{file}", str(blocker)) for a in argv]
+    if "--task" not in argv:
+        argv = ["--task", "task2"] + argv
+
+    def no_work(*a, **k):
+        raise AssertionError("heavy work started before the arguments were checked")
+
+    monkeypatch.setattr(demos_mod, "generate_demos", no_work)
+    with pytest.raises(SystemExit) as info:
+        main(["demos", *argv])
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    errors = [line for line in err.splitlines() if "error:" in line]
+    assert len(errors) == 1 and option in errors[0] and "Traceback" not in err
+
+
+def test_demos_cli_unwritable_out_is_one_line(tmp_path, monkeypatch, capsys):
+    from taskmp_drake.cli import main
+
+    monkeypatch.setattr(demos_mod.DemoSet, "save", lambda self, p: (_ for _ in ()).throw(
+        OSError(errno.ENOSPC, "No space left on device")))
+    with pytest.raises(SystemExit) as info:
+        main(["demos", "--task", "task2", "--n", "3", "--quiet", "--n-jobs", "1", "--polish",
+              "verify", "--no-cache", "--out", str(tmp_path / "o")])
+    assert "No space left" in str(info.value.code) and "\n" not in str(info.value.code)
+
+
+# ------------------------------------------------------------------ sweep store (items 1, 3)
+
+
+def test_sweep_full_disk_stops_with_one_clear_error_and_keeps_finished_cells(tmp_path,
+                                                                             monkeypatch):
+    store = tmp_path / "cells.jsonl"
+    cells = grid(seed=range(4))
+    real_write = os.write
+    calls = {"n": 0}
+
+    def filling_write(fd, data):
+        if os.path.realpath(f"/proc/self/fd/{fd}") == str(store.resolve()):
+            calls["n"] += 1
+            if calls["n"] == 3:  # the third cell's line hits a full disk after a partial write
+                real_write(fd, bytes(data)[:10])
+                raise OSError(errno.ENOSPC, "No space left on device")
+        return real_write(fd, data)
+
+    monkeypatch.setattr(os, "write", filling_write)
+    with pytest.raises(StoreWriteError) as info:
+        run_sweep(demo_cell, cells, store, n_jobs=1, progress=False)
+    msg = str(info.value)
+    assert "\n" not in msg and "No space left on device" in msg and "cells.jsonl" in msg
+    assert "2 cells stored before are kept" in msg
+    monkeypatch.setattr(os, "write", real_write)
+    assert store.read_bytes().endswith(b"\n")  # the partial line was cut off
+    assert len(read_store(store)) == 2
+    rows = run_sweep(demo_cell, cells, store, n_jobs=1, progress=False)  # resumes cleanly
+    assert rows == run_sweep(demo_cell, cells, tmp_path / "fresh.jsonl", n_jobs=1, progress=False)
+
+
+def test_sweep_store_symlink_is_refused_and_csv_replaces_a_symlink(tmp_path):
+    victim = tmp_path / "victim.txt"
+    victim.write_text("precious")
+    store = tmp_path / "cells.jsonl"
+    os.symlink(victim, store)
+    with pytest.raises(ValueError, match="cannot write the sweep store"):
+        run_sweep(demo_cell, grid(seed=[0]), store, n_jobs=1, progress=False)
+    csv_link = tmp_path / "results.csv"
+    os.symlink(victim, csv_link)
+    write_csv([{"a": 1}], csv_link)
+    assert victim.read_text() == "precious" and csv_link.read_text().splitlines() == ["a", "1"]
+
+
+def test_csv_write_killed_midway_keeps_the_old_table(tmp_path):
+    path = tmp_path / "results.csv"
+    write_csv([{"a": 1}], path)
+
+    class Boom(dict):
+        def get(self, key, default=None):
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        write_csv([{"a": 2}] * 1000 + [Boom(a=3)], path)
+    assert path.read_text().splitlines() == ["a", "1"]
+    assert [p.name for p in tmp_path.iterdir()] == ["results.csv"]
+
+
+def test_store_lock_does_not_conflict_with_a_folder_lock(tmp_path):
+    """The study holds FolderLock(run_dir) for the run's life; the store must still open."""
+    with FolderLock(tmp_path):
+        rows = run_sweep(demo_cell, grid(seed=[0]), tmp_path / "cells.jsonl", n_jobs=1,
+                         progress=False)
+        assert len(rows) == 2
+        rows = run_sweep(demo_cell, grid(seed=[0, 1]), tmp_path / "cells.jsonl", n_jobs=1,
+                         progress=False, lock=False)
+        assert len(rows) == 4
+
+
+KILL_SCRIPT = """
+import sys
+from taskmp_drake.sweep import demo_cell, grid, run_sweep
+if __name__ == "__main__":
+    run_sweep(demo_cell, grid(seed=range(40), sleep=0.3), sys.argv[1], n_jobs=2, progress=False)
+"""
+
+
+@pytest.mark.slow
+def test_workers_die_with_a_killed_parent(tmp_path):
+    """Row 'parent killed': fork server, resource tracker and workers outlived a SIGKILL."""
+    psutil = pytest.importorskip("psutil")
+    script = tmp_path / "sweep_script.py"
+    script.write_text(KILL_SCRIPT)
+    store = tmp_path / "cells.jsonl"
+    proc = subprocess.Popen([sys.executable, str(script), str(store)], env=_env(), cwd=tmp_path)
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and len(read_store(store)) < 2:
+            time.sleep(0.05)
+        assert len(read_store(store)) >= 2, "the sweep did not start"
+        kids = psutil.Process(proc.pid).children(recursive=True)
+        assert len(kids) >= 3  # fork server, resource tracker, workers
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    _gone, alive = psutil.wait_procs(kids, timeout=10)
+    for p in alive:  # clean up before failing
+        p.kill()
+    assert alive == [], f"{len(alive)} processes outlived their killed parent"
+    assert 2 <= len(read_store(store)) < 40  # finished cells kept (a rerun resumes them)
+
+
+# ------------------------------------------------------------------ Dask (item 6)
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.slow
+def test_local_cluster_listens_on_localhost_without_dashboard(tmp_path):
+    psutil = pytest.importorskip("psutil")
+    pytest.importorskip("distributed")
+    from taskmp_drake.sweep import _connect
+
+    client, cleanup = _connect("local", 1, 10.0)
+    try:
+        import urllib.request
+        conns = [c for c in psutil.Process().net_connections(kind="tcp") if c.status == "LISTEN"]
+        assert conns and all(c.laddr.ip == "127.0.0.1" for c in conns)
+        assert 8787 not in {c.laddr.port for c in conns}
+        for c in conns:
+            for route in ("/status", "/info/main/workers.html", "/json/counts.json", "/health"):
+                try:
+                    urllib.request.urlopen(f"http://127.0.0.1:{c.laddr.port}{route}", timeout=2)
+                except Exception:
+                    continue
+                raise AssertionError(f"port {c.laddr.port} serves {route}")
+    finally:
+        for close in cleanup:
+            close()
+
+
+@pytest.mark.slow
+def test_lost_scheduler_is_a_clear_error_that_blames_no_cell(tmp_path):
+    pytest.importorskip("distributed")
+    port = _free_port()
+    address = f"tcp://127.0.0.1:{port}"
+    bindir = Path(sys.executable).parent
+    sched = subprocess.Popen([str(bindir / "dask"), "scheduler", "--host", "127.0.0.1", "--port",
+                              str(port), "--dashboard-address", "127.0.0.1:0"], env=_env(),
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    worker = subprocess.Popen([str(bindir / "dask"), "worker", address, "--nthreads", "1",
+                               "--nworkers", "1", "--no-dashboard"], env=_env(),
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    store = tmp_path / "cells.jsonl"
+    try:
+        def kill_scheduler(cell, rows):
+            if sched.poll() is None:
+                sched.kill()
+
+        with pytest.raises(SchedulerLostError, match="lost the Dask scheduler") as info:
+            run_sweep(demo_cell, grid(seed=range(8), sleep=0.5), store, scheduler=address,
+                      progress=False, connect_timeout=30, on_result=kill_scheduler)
+        assert not isinstance(info.value, SweepError) and "cell {" not in str(info.value)
+        assert len(read_store(store)) >= 1
+    finally:
+        for p in (sched, worker):
+            p.kill()
+            p.wait()
+
+
+# ------------------------------------------------------------------ TaskMP files (models)
+
+
+def _tiny_taskmp():
+    from taskmp_drake.taskmp import TaskMP
+
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(60, 2))
+    W = np.c_[X @ rng.normal(size=(2, 3)), rng.normal(size=(60, 1))] + 0.01 * rng.normal(size=(60, 4))
+    return TaskMP(n_components=2, random_state=0, max_iter=20).fit(X, W), X
+
+
+@MODELS
+def test_taskmp_save_killed_midway_keeps_the_previous_model(tmp_path, monkeypatch):
+    import taskmp_drake.taskmp as tm
+
+    model, X = _tiny_taskmp()
+    path = tmp_path / "m.npz"
+    model.save(path)
+    before = path.read_bytes()
+
+    def dying_savez(fh, *a, **k):
+        fh.write(b"PK\x03\x04 half a model")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(tm.np, "savez", dying_savez)
+    with pytest.raises(KeyboardInterrupt):
+        model.save(path)
+    monkeypatch.undo()
+    assert path.read_bytes() == before
+    np.testing.assert_array_equal(type(model).load(path).predict(X), model.predict(X))
+
+
+@MODELS
+@pytest.mark.parametrize("mutation", ["empty", "truncated", "bitflip", "nan", "n_components"])
+def test_taskmp_load_refuses_bad_files_with_value_error(tmp_path, mutation):
+    model, _ = _tiny_taskmp()
+    path = tmp_path / "m.npz"
+    model.save(path)
+    data = path.read_bytes()
+    if mutation == "empty":
+        path.write_bytes(b"")
+    elif mutation == "truncated":
+        path.write_bytes(data[: len(data) // 2])
+    elif mutation == "bitflip":
+        b = bytearray(data)
+        b[len(b) * 3 // 4] ^= 0x01
+        path.write_bytes(bytes(b))
+    else:
+        content = _npz_members(path)
+        if mutation == "nan":
+            name = next(k for k in content if k != "header" and content[k].dtype.kind == "f")
+            content[name] = np.full_like(content[name], np.nan)
+        else:
+            header = json.loads(str(content["header"]))
+            header["params"]["n_components"] = -5
+            content["header"] = np.array(json.dumps(header))
+        np.savez(path, **content)
+    with pytest.raises(ValueError, match="m.npz"):
+        type(model).load(path)
+
+
+@MODELS
+def test_complex_input_is_a_type_error():
+    from taskmp_drake.taskmp import TaskMP
+
+    X = np.ones((20, 2)) + 1j
+    with pytest.raises(TypeError, match="complex"):
+        TaskMP(n_components=1).fit(X, np.ones((20, 3)))
+    with pytest.raises(TypeError, match="complex"):
+        TaskMP(n_components=1).fit(np.ones((20, 2)), np.ones((20, 3)) * 1j)
+
+
+@MODELS
+def test_huge_inputs_with_standardisation_never_give_nan_parameters():
+    from taskmp_drake.taskmp import TaskMP
+
+    rng = np.random.default_rng(1)
+    X = rng.normal(size=(40, 2)) * 1e155
+    W = rng.normal(size=(40, 3))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        try:
+            model = TaskMP(n_components=2, standardize=True, random_state=0).fit(X, W)
+        except ValueError as exc:
+            assert "X" in str(exc)
+            return
+    assert np.isfinite(model.lower_bound_)
+    assert np.all(np.isfinite(model.predict(X)))
+
+
+@MODELS
+def test_em_objective_never_decreases_on_large_unstandardised_duplicated_data():
+    """Row 'EM without standardisation, x ~ 1e5, duplicated rows' (seed 46 decreased by 6e-5)."""
+    from taskmp_drake.taskmp import TaskMP
+
+    fitted = 0
+    for seed in (44, 45, 46, 47):
+        rng = np.random.default_rng(seed)
+        X = rng.normal(size=(20, 2)) * 1e5
+        X = np.r_[X, X, X[:5]]  # duplicated rows
+        W = rng.normal(size=(len(X), 3))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            try:
+                model = TaskMP(n_components=3, standardize=False, random_state=seed,
+                               max_iter=50, tol=0).fit(X, W)
+            except ValueError:
+                assert seed != 46
+                continue
+        fitted += 1
+        hist = np.asarray(model.log_likelihood_history_)
+        assert np.all(np.diff(hist) >= -1e-9 * np.abs(hist[1:])), (seed, np.diff(hist).min())
+    assert fitted >= 1
+
+
+# ------------------------------------------------------------------ expert learning (mstep)
+
+
+OOM_SCRIPT = """
+import resource, sys
+import numpy as np
+resource.setrlimit(resource.RLIMIT_AS, (6 << 30, 6 << 30))
+from taskmp_drake.expert_learning import ProductOfMixtures
+rng = np.random.default_rng(0)
+X = rng.normal(size=(80, 2)); W = rng.normal(size=(80, 200))
+try:
+    ProductOfMixtures(n_components=(2, 2), solver="cholesky", pca=None, max_iter=1).fit(X, W)
+except ValueError as exc:
+    print("REFUSED", exc); sys.exit(3)
+print("OK")
+"""
+
+
+@pytest.mark.slow
+@MSTEP
+def test_full_dimension_expert_learning_runs_in_bounded_memory_or_refuses_up_front(tmp_path):
+    script = tmp_path / "oom.py"
+    script.write_text(OOM_SCRIPT)
+    out = subprocess.run([sys.executable, str(script)], env=_env(), capture_output=True,
+                         text=True, timeout=600)
+    if out.returncode == 3:
+        assert "memory" in out.stdout.lower() and "Unable to allocate" not in out.stdout
+    else:
+        assert out.returncode == 0 and "OK" in out.stdout, out.stderr[-2000:]
+
+
+# ------------------------------------------------------------------ run folders (study, package)
+
+
+def _tiny_cfg(cache):
+    import taskmp_drake.study as S
+
+    return S.make_config("single", trials=1, n_train=20, n_test=10, components=[1],
+                         tasks=["task2"], cache_dir=cache)
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory):
+    import taskmp_drake.study as S
+
+    base = tmp_path_factory.mktemp("runs")
+    cfg = _tiny_cfg(base / "cache")
+    res = S.run_study(cfg, out=base / "out", n_jobs=1, progress=False)
+    return base, cfg, res["run_dir"]
+
+
+def _log_state(run_dir):
+    from taskmp_drake.runlog import mcap_topic_counts, rrd_entity_row_counts
+
+    return (sum(mcap_topic_counts(run_dir / "run.mcap").values()),
+            sum(rrd_entity_row_counts(run_dir / "run.rrd").values()))
+
+
+@pytest.mark.slow
+@STUDY
+def test_second_run_on_a_busy_folder_refuses_before_touching_anything(finished_run):
+    import taskmp_drake.study as S
+
+    base, cfg, run_dir = finished_run
+    before = {p.name: p.read_bytes() for p in run_dir.iterdir() if p.is_file() and p.name != ".lock"}
+    with FolderLock(run_dir):  # what a running study holds for its whole life
+        with pytest.raises(Exception, match="in use") as info:
+            S.run_study(cfg, out=base / "out", n_jobs=1, progress=False)
+        assert "\n" not in str(info.value)
+    after = {p.name: p.read_bytes() for p in run_dir.iterdir() if p.is_file() and p.name != ".lock"}
+    assert after == before
+
+
+@pytest.mark.slow
+@PACKAGE
+def test_rerun_killed_early_does_not_truncate_the_logs(finished_run, monkeypatch):
+    import taskmp_drake.study as S
+    import taskmp_drake.sweep as sweep_mod
+
+    base, cfg, run_dir = finished_run
+    before = _log_state(run_dir)
+
+    def killed(*a, **k):
+        raise KeyboardInterrupt  # stands in for a SIGKILL right after the logs were opened
+
+    monkeypatch.setattr(sweep_mod, "run_sweep", killed)
+    with pytest.raises(KeyboardInterrupt):
+        S.run_study(cfg, out=base / "out", n_jobs=1, progress=False)
+    monkeypatch.undo()
+    assert _log_state(run_dir) >= before
+
+
+@pytest.mark.slow
+@PACKAGE
+def test_rrd_holds_the_finished_cells_of_an_interrupted_sweep(tmp_path, monkeypatch):
+    import taskmp_drake.study as S
+
+    cfg = S.make_config("single", trials=2, n_train=20, n_test=10, components=[1],
+                        tasks=["task2"], cache_dir=tmp_path / "cache")
+    real = S.CELL_FUNCTIONS["single"]
+    calls = {"n": 0}
+
+    def second_fails(p):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise RuntimeError("injected")
+        return real(p)
+
+    monkeypatch.setitem(S.CELL_FUNCTIONS, "single", second_fails)
+    with pytest.raises(Exception, match="injected"):
+        S.run_study(cfg, out=tmp_path / "out", n_jobs=1, progress=False)
+    (run_dir,) = (tmp_path / "out" / "single").iterdir()
+    from taskmp_drake.runlog import rrd_entity_row_counts
+
+    rows = rrd_entity_row_counts(run_dir / "run.rrd")
+    assert any("results" in k and v > 0 for k, v in rows.items()), rows
+
+
+@pytest.mark.slow
+@STUDY
+def test_cache_dir_on_resume_does_not_recompute(finished_run):
+    import taskmp_drake.study as S
+
+    base, cfg, run_dir = finished_run
+    lines = (run_dir / "cells.jsonl").read_bytes().count(b"\n")
+    other = _tiny_cfg(base / "another-cache")
+    res = S.run_study(other, out=base / "out", n_jobs=1, progress=False)
+    assert res["run_dir"] == run_dir
+    assert (run_dir / "cells.jsonl").read_bytes().count(b"\n") == lines
+
+
+@STUDY
+def test_empty_config_json_gives_no_advice_to_delete_the_folder(tmp_path):
+    import taskmp_drake.study as S
+
+    cfg = _tiny_cfg(tmp_path / "cache")
+    run_dir = S.prepare_run_dir(cfg, out=tmp_path / "out")
+    (run_dir / "cells.jsonl").write_text("")
+    (run_dir / "config.json").write_text("")
+    with pytest.raises(ValueError) as info:
+        S.prepare_run_dir(cfg, out=tmp_path / "out")
+    msg = str(info.value).lower()
+    assert "config.json" in msg and "remove" not in msg and "delete" not in msg
+
+
+@STUDY
+def test_symlink_at_the_write_probe_name_is_not_followed(tmp_path):
+    import taskmp_drake.study as S
+
+    victim = tmp_path / "victim.txt"
+    victim.write_text("precious")
+    out = tmp_path / "out"
+    out.mkdir()
+    os.symlink(victim, out / f".write-test-{os.getpid()}")
+    S.check_output_dir(out)
+    assert victim.read_text() == "precious"
+    assert os.path.islink(out / f".write-test-{os.getpid()}")  # not replaced or removed
+
+
+STUDY_BAD = [(["--reg-covar", "-1"], "--reg-covar"), (["--reg-covar", "0"], "--reg-covar"),
+             (["--trials", "0"], "--trials"), (["--n-train", "-2"], "--n-train"),
+             (["--components", "0"], "--components"), (["--out", "{file}"], "--out"),
+             (["--cache-dir", "{file}"], "--cache-dir")]
+
+
+@STUDY
+@pytest.mark.parametrize("argv,option", STUDY_BAD, ids=[" ".join(a) for a, _ in STUDY_BAD])
+def test_study_cli_bad_argument_exit_2_one_line(tmp_path, monkeypatch, capsys, argv, option):
+    import taskmp_drake.study as S
+    from taskmp_drake.cli import main
+
+    blocker = tmp_path / "a-file"
+    blocker.write_text("x")
+    argv = [a.replace("{file}", str(blocker)) for a in argv]
+    monkeypatch.setattr(S, "prepare_datasets", lambda *a, **k: (_ for _ in ()).throw(
+        AssertionError("work started before the arguments were checked")))
+    with pytest.raises(SystemExit) as info:
+        main(["study", "single", "--out", str(tmp_path / "o"), *argv])
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    errors = [line for line in err.splitlines() if "error" in line.lower()]
+    assert errors and option in errors[-1] and "Traceback" not in err
+
+
+@STUDY
+def test_study_scheduler_without_distributed_is_exit_2(tmp_path, monkeypatch, capsys):
+    from taskmp_drake.cli import main
+
+    monkeypatch.setitem(sys.modules, "distributed", None)  # import distributed -> ImportError
+    with pytest.raises(SystemExit) as info:
+        main(["study", "single", "--out", str(tmp_path / "o"), "--scheduler",
+              "tcp://127.0.0.1:1"])
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert "--scheduler" in err and "distributed" in err and "Traceback" not in err
