@@ -10,7 +10,7 @@ from scipy.optimize import least_squares
 from taskmp_drake.arms import PlanarArm
 from taskmp_drake.tasks import TASK2_WIDE_RANGES, TASKS, Task1, Task1Y11, Task1Yee, Task2, make_task, task_from_config
 
-NAMES = sorted(TASKS)
+NAMES = sorted(n for n in TASKS if not n.startswith("task3"))  # task3: tests/test_task3.py
 
 
 @pytest.fixture(scope="module")
@@ -210,7 +210,7 @@ def test_other_bad_input():
     with pytest.raises(TypeError, match="PlanarArm"):
         Task2(arm="seven links")
     with pytest.raises(ValueError, match="unknown task"):
-        make_task("task3")
+        make_task("task4")
     with pytest.raises(ValueError, match="not all reachable"):
         Task2(ranges={"x": (2.0, 7.5), "y": (-2.0, 2.0), "phi": (-0.5, 0.5)})
     with pytest.raises(ValueError, match="not all reachable"):
