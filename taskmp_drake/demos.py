@@ -138,8 +138,8 @@ def time_profile(t, via_time, derivative=0):
 
 # ---------------------------------------------------------------------- batched Newton-KKT
 def solve_min_norm(task, X, Q0, max_iter=100, tol=1e-11, stat_tol=1e-9, eig_floor=1e-2,
-                   correction=True):
-    """Batched Newton-KKT solve of ``min |q|^2 s.t. task.residual(q, x) = 0`` per row.
+                   correction=True, q_ref=None):
+    """Batched Newton-KKT solve of ``min |q - q_ref|^2 s.t. task.residual(q, x) = 0`` per row.
 
     Parameters
     ----------
@@ -158,11 +158,16 @@ def solve_min_norm(task, X, Q0, max_iter=100, tol=1e-11, stat_tol=1e-9, eig_floo
     correction : bool
         Apply a second-order correction ``-J^+ r(trial)`` to every line-search trial point (keeps
         full steps along the curved constraint manifold; cuts the slow tail of iterations).
+    q_ref : array_like, shape (n_links,) or (N, n_links), optional
+        Nominal posture of every problem (default 0: the minimum-norm posture). The objective's
+        gradient is ``q - q_ref``; its Hessian (the identity) and hence the Lagrangian Hessian do
+        not depend on ``q_ref``.
 
     Returns
     -------
     result : dict
-        ``q`` (N, n) final postures; ``residual`` (N,) max |r|; ``stationarity`` (N,) max |Z^T q|;
+        ``q`` (N, n) final postures; ``residual`` (N,) max |r|; ``stationarity`` (N,)
+        max |Z^T (q - q_ref)|;
         ``converged`` (N,) bool; ``local_min`` (N,) bool (converged and reduced Hessian positive
         semi-definite to -1e-8); ``iterations`` (N,) int.
 
@@ -174,6 +179,7 @@ def solve_min_norm(task, X, Q0, max_iter=100, tol=1e-11, stat_tol=1e-9, eig_floo
     X = as_float_array("X", X, ndim=2, shape=(None, task.dim))
     q = as_float_array("Q0", Q0, ndim=2, shape=(len(X), task.n_links)).copy()
     N, n = q.shape
+    q_ref = _check_q_ref(q_ref, N, n)
     m = task.n_constraints
     mu = np.ones(N)
     active = np.ones(N, dtype=bool)
@@ -183,16 +189,19 @@ def solve_min_norm(task, X, Q0, max_iter=100, tol=1e-11, stat_tol=1e-9, eig_floo
         idx = np.flatnonzero(active)
         if idx.size == 0:
             break
-        qa, Xa = q[idx], X[idx]
-        r, J, Y, Z, R, lam = _kkt_pieces(task, qa, Xa)
-        # (k, n - m, n) x (k, n) -> (k, n - m): null-space component of q
-        zq = np.einsum("kjn,kn->kj", np.swapaxes(Z, 1, 2), qa)
+        qa, Xa, qra = q[idx], X[idx], q_ref[idx]
+        r, J, Y, Z, R, lam = _kkt_pieces(task, qa, Xa, qra)
+        ga = qa - qra  # gradient of the objective |q - q_ref|^2 / 2
+        # (k, n - m, n) x (k, n) -> (k, n - m): null-space component of the gradient
+        zq = np.einsum("kjn,kn->kj", np.swapaxes(Z, 1, 2), ga)
         done = (np.abs(r).max(-1) <= tol) & (np.abs(zq).max(-1, initial=0.0) <= stat_tol)
         active[idx[done]] = False
         if np.all(done) or iterations[idx[0]] >= max_iter:
             break
         keep = ~done
-        idx, qa, Xa, r, Y, Z, R, lam = (a[keep] for a in (idx, qa, Xa, r, Y, Z, R, lam))
+        idx, qa, Xa, qra, ga, r, Y, Z, R, lam = (
+            a[keep] for a in (idx, qa, Xa, qra, ga, r, Y, Z, R, lam)
+        )
         H = np.eye(n) + task._lagrangian_hessian(qa, lam)  # (k, n, n)
         # range step: J dy = -r with dy in range(J^T) = span(Y): dy = -Y R^-T r
         dy = -np.einsum("knm,km->kn", Y, _solve(np.swapaxes(R, 1, 2), r))
@@ -200,16 +209,16 @@ def solve_min_norm(task, X, Q0, max_iter=100, tol=1e-11, stat_tol=1e-9, eig_floo
         Hr = Zt @ H @ Z  # (k, n-m, n-m) reduced Hessian
         w, V = np.linalg.eigh(Hr)
         w = np.maximum(np.abs(w), eig_floor)
-        # (k, n-m, n) x (k, n) -> (k, n-m): reduced gradient Z^T (q + H dy)
-        g = np.einsum("kjn,kn->kj", Zt, qa + np.einsum("kab,kb->ka", H, dy))
+        # (k, n-m, n) x (k, n) -> (k, n-m): reduced gradient Z^T (q - q_ref + H dy)
+        g = np.einsum("kjn,kn->kj", Zt, ga + np.einsum("kab,kb->ka", H, dy))
         # dz = -V diag(1/w) V^T g
         dz = -np.einsum("kij,kj->ki", V, np.einsum("kji,kj->ki", V, g) / w)
         d = dy + np.einsum("knj,kj->kn", Z, dz)
         mu[idx] = np.maximum(mu[idx], 2.0 * np.abs(lam).max(-1) + 1e-3)
         mk = mu[idx]
         r1 = np.abs(r).sum(-1)
-        merit0 = 0.5 * np.sum(qa**2, -1) + mk * r1
-        slope = np.minimum(np.sum(qa * d, -1) - mk * r1, 0.0)
+        merit0 = 0.5 * np.sum(ga**2, -1) + mk * r1
+        slope = np.minimum(np.sum(ga * d, -1) - mk * r1, 0.0)
         # backtracking: try alpha = 1, 1/2, ... on the rows not yet accepted; near a solution
         # (|r| and |d| small) the full Newton step is taken without a line search (local
         # quadratic convergence); the final test still checks the KKT conditions.
@@ -230,8 +239,9 @@ def solve_min_norm(task, X, Q0, max_iter=100, tol=1e-11, stat_tol=1e-9, eig_floo
             finite &= np.all(np.isfinite(trial), -1)
             accept = np.zeros(todo.size, dtype=bool)
             if finite.any():
-                accept[finite] = _merit_ok(task, trial[finite], Xa[todo[finite]], mk[todo[finite]],
-                                           merit0[todo[finite]], slope[todo[finite]], alpha)
+                f = todo[finite]
+                accept[finite] = _merit_ok(task, trial[finite], Xa[f], qra[f], mk[f], merit0[f],
+                                           slope[f], alpha)
             if j == len(alphas) - 1:
                 accept = finite  # no sufficient decrease: take the shortest finite step
             new_q[todo[accept]] = trial[accept]
@@ -241,8 +251,8 @@ def solve_min_norm(task, X, Q0, max_iter=100, tol=1e-11, stat_tol=1e-9, eig_floo
         new_q[todo] = qa[todo]  # no finite step at all: stay (the row will not converge)
         q[idx] = new_q
         iterations[idx] += 1
-    r, J, Y, Z, R, lam = _kkt_pieces(task, q, X)
-    zq = np.einsum("kjn,kn->kj", np.swapaxes(Z, 1, 2), q)
+    r, J, Y, Z, R, lam = _kkt_pieces(task, q, X, q_ref)
+    zq = np.einsum("kjn,kn->kj", np.swapaxes(Z, 1, 2), q - q_ref)
     res = np.abs(r).max(-1)
     stat = np.abs(zq).max(-1, initial=0.0)
     converged = (res <= tol) & (stat <= stat_tol) & np.all(np.isfinite(q), -1)
@@ -259,9 +269,22 @@ def solve_min_norm(task, X, Q0, max_iter=100, tol=1e-11, stat_tol=1e-9, eig_floo
     }
 
 
-def _merit_ok(task, trial, X, mu, merit0, slope, alpha):
+def _check_q_ref(q_ref, N, n):
+    """Nominal postures as an (N, n) array (zeros when None); ``ValueError`` on a bad shape."""
+    if q_ref is None:
+        return np.zeros((N, n))
+    q_ref = as_float_array("q_ref", q_ref)
+    if q_ref.shape not in ((n,), (N, n)):
+        raise ValueError(f"q_ref must have shape ({n},) or ({N}, {n}), got {q_ref.shape}")
+    if not np.all(np.isfinite(q_ref)):
+        raise ValueError("q_ref must be finite")
+    return np.broadcast_to(q_ref, (N, n)).copy()
+
+
+def _merit_ok(task, trial, X, q_ref, mu, merit0, slope, alpha):
     """Armijo test on the l1 merit for finite trial points (k, n)."""
-    merit = 0.5 * np.sum(trial**2, -1) + mu * np.abs(task._evaluate(trial, X, False)[0]).sum(-1)
+    merit = (0.5 * np.sum((trial - q_ref) ** 2, -1)
+             + mu * np.abs(task._evaluate(trial, X, False)[0]).sum(-1))
     return merit <= merit0 + 1e-4 * alpha * slope
 
 
@@ -270,11 +293,11 @@ def _solve(A, b):
     return np.linalg.solve(A, b[..., None])[..., 0]
 
 
-def _kkt_pieces(task, q, X):
+def _kkt_pieces(task, q, X, q_ref):
     """Residual, Jacobian, range/null bases of J^T, R factor and least-squares multipliers.
 
     Returns r (k, m), J (k, m, n), Y (k, n, m), Z (k, n, n - m), R (k, m, m) with J^T = Y R, and
-    lam (k, m) minimising |q + J^T lam|. Near-singular R diagonals are floored at 1e-10 so a
+    lam (k, m) minimising |q - q_ref + J^T lam|. Near-singular R diagonals are floored at 1e-10 so a
     singular posture gives a large but finite step (the line search and the convergence test
     handle it).
     """
@@ -287,8 +310,8 @@ def _kkt_pieces(task, q, X):
     if np.any(small):
         R[:, np.arange(m), np.arange(m)] = np.where(small, np.where(diag < 0, -1e-10, 1e-10), diag)
     Y, Z = Qf[..., :m], Qf[..., m:]
-    # lam = -R^-1 Y^T q
-    lam = -_solve(R, np.einsum("knm,kn->km", Y, q))
+    # lam = -R^-1 Y^T (q - q_ref)
+    lam = -_solve(R, np.einsum("knm,kn->km", Y, q - q_ref))
     return r, J, Y, Z, R, lam
 
 
@@ -337,14 +360,14 @@ def _best_candidate(norms, ok):
 
 # ---------------------------------------------------------------------- parallel chunks
 def _newton_chunk(args):
-    task, X, Q0, opts = args
-    out = solve_min_norm(task, X, Q0, **opts)
+    task, X, Q0, q_ref, opts = args
+    out = solve_min_norm(task, X, Q0, q_ref=q_ref, **opts)
     return {k: out[k] for k in ("q", "residual", "local_min", "converged", "iterations")}
 
 
 def _polish_chunk(args):
-    task, X, Q, mode = args
-    return _polish(task, X, Q, mode)
+    task, X, Q, mode, q_ref = args
+    return _polish(task, X, Q, mode, q_ref=q_ref)
 
 
 def _worker_init():
@@ -382,10 +405,10 @@ def _map_chunks(fn, jobs, pool, progress, desc):
     return results
 
 
-def _newton_batch(task, X, Q0, opts, pool, progress, desc, chunk_rows):
+def _newton_batch(task, X, Q0, q_ref, opts, pool, progress, desc, chunk_rows):
     """solve_min_norm over fixed-size row chunks (the same chunks whatever n_jobs)."""
     jobs = [
-        (task, X[i : i + chunk_rows], Q0[i : i + chunk_rows], opts)
+        (task, X[i : i + chunk_rows], Q0[i : i + chunk_rows], q_ref[i : i + chunk_rows], opts)
         for i in range(0, len(X), chunk_rows)
     ]
     parts = _map_chunks(_newton_chunk, jobs, pool, progress, desc)
@@ -396,11 +419,11 @@ def _newton_batch(task, X, Q0, opts, pool, progress, desc, chunk_rows):
 POLISH_GROUP = 8  # demos per MathematicalProgram in the Drake polish (measured fastest, 7-link)
 
 
-def _polish(task, X, Q, mode, group=POLISH_GROUP):
+def _polish(task, X, Q, mode, group=POLISH_GROUP, q_ref=None):
     """Drake ``MathematicalProgram`` polish (SNOPT) or check of every posture.
 
     Demos are polished in fixed groups of ``group``: one program per group with the separable cost
-    ``sum_k |q_k|^2`` and one vectorised constraint ``[r(q_1, x_1); ...; r(q_k, x_k)] = 0`` whose
+    ``sum_k |q_k - q_ref_k|^2`` and one vectorised constraint ``[r(q_1, x_1); ...; r(q_k, x_k)] = 0`` whose
     block-diagonal Jacobian comes from the analytic task Jacobians (one Python callback per
     evaluation for the whole group: 0.27 ms per 7-link demo against 1.1 ms with one program per
     demo, measured). Each demo's result is kept only when it is feasible to 1e-10 and its norm did
@@ -412,6 +435,8 @@ def _polish(task, X, Q, mode, group=POLISH_GROUP):
     Q : ndarray, shape (k, n)
     mode : {"snopt", "verify"}
     group : int
+    q_ref : ndarray, shape (k, n) or (n,), optional
+        Nominal postures (default 0).
 
     Returns
     -------
@@ -426,11 +451,13 @@ def _polish(task, X, Q, mode, group=POLISH_GROUP):
     if solver is not None and not solver.available():
         raise RuntimeError("SNOPT is not available in this Drake build; use polish='verify'")
     n, m = task.n_links, task.n_constraints
+    q_ref = _check_q_ref(q_ref, len(X), n)
     Q_out = Q.copy()
     feasible = np.zeros(len(X), dtype=bool)
     changed = np.zeros(len(X), dtype=bool)
     for start in range(0, len(X), group):
         Xg, Qg = X[start : start + group], Q[start : start + group]
+        Rg = q_ref[start : start + group]
         k = len(Xg)
 
         def constraint(z, Xg=Xg, k=k):
@@ -443,7 +470,7 @@ def _polish(task, X, Q, mode, group=POLISH_GROUP):
 
         prog = MathematicalProgram()
         qv = prog.NewContinuousVariables(k * n, "q")
-        prog.AddQuadraticCost(2.0 * np.eye(k * n), np.zeros(k * n), qv, is_convex=True)
+        prog.AddQuadraticCost(2.0 * np.eye(k * n), -2.0 * Rg.reshape(-1), qv, is_convex=True)
         binding = prog.AddConstraint(constraint, np.zeros(k * m), np.zeros(k * m), qv)
         sl = slice(start, start + k)
         if solver is not None:
@@ -452,7 +479,7 @@ def _polish(task, X, Q, mode, group=POLISH_GROUP):
             keep = (
                 np.all(np.isfinite(Q1), axis=1)
                 & (np.abs(task.residual(np.nan_to_num(Q1), Xg)).max(axis=1) <= 1e-10)
-                & (np.sum(Q1**2, 1) <= np.sum(Qg**2, 1) * (1 + 1e-12))
+                & (np.sum((Q1 - Rg) ** 2, 1) <= np.sum((Qg - Rg) ** 2, 1) * (1 + 1e-12))
             )
             Q_out[sl][keep] = Q1[keep]
             changed[sl] = keep & np.any(Q1 != Qg, axis=1)
@@ -493,8 +520,12 @@ def solve_postures(
     progress=False,
     chunk_rows=2048,
     reference=None,
+    q_ref=None,
 ):
     """Minimum-norm via postures for task variables X (the fast path; see the module docstring).
+
+    With ``q_ref`` the posture minimises ``|q_v - q_ref|^2`` instead (a nominal posture per demo);
+    the trajectory stays ``s(t) q_v``.
 
     Parameters
     ----------
@@ -520,11 +551,15 @@ def solve_postures(
         Rows (demo x start pairs) per chunk.
     reference : tuple (X_ref (R, dim), Q_ref (R, n)), optional
         Extra solved demos whose postures also serve as warm starts (used for replacements).
+    q_ref : array_like, shape (n_links,) or (N, n_links), optional
+        Nominal posture(s); default 0 (the minimum-norm posture). The random starts are
+        ``q_ref + S`` (S the shared starts of :func:`start_postures`).
 
     Returns
     -------
     result : dict
-        ``q_v`` (N, n); ``solved`` (N,) bool; ``norms`` (N,) |q_v|; ``residual`` (N,) max |r|;
+        ``q_v`` (N, n); ``solved`` (N,) bool; ``norms`` (N,) |q_v - q_ref| (the minimised
+        distance; |q_v| when q_ref is 0); ``residual`` (N,) max |r|;
         ``passes`` list of per-pass improvement counts; ``improved`` (N,) bool (any pass lowered
         the norm); ``polish_changed`` (N,) bool; ``timings`` dict (seconds per stage).
     """
@@ -549,18 +584,19 @@ def solve_postures(
             f"{bad.size} of {N} task variables are out of reach for {task.name} "
             f"({task.n_links} links): {shown}{' ...' if bad.size > 5 else ''}"
         )
+    q_ref = _check_q_ref(q_ref, N, task.n_links)
     opts = {"max_iter": check_int("max_iter", max_iter, minimum=1)}
     pool = _make_pool(n_jobs)
     try:
         return _solve_postures(task, X, seed, n_starts, n_neighbours, max_passes, polish, opts,
-                               pool, progress, chunk_rows, reference)
+                               pool, progress, chunk_rows, reference, q_ref)
     finally:
         if pool is not None:
             pool.shutdown()
 
 
 def _solve_postures(task, X, seed, n_starts, n_neighbours, max_passes, polish, opts, pool,
-                    progress, chunk_rows, reference):
+                    progress, chunk_rows, reference, q_ref):
     N = len(X)
     n = task.n_links
     timings = {}
@@ -569,9 +605,10 @@ def _solve_postures(task, X, seed, n_starts, n_neighbours, max_passes, polish, o
     t0 = time.perf_counter()
     S = start_postures(n, n_starts, seed)  # (K, n)
     XX = np.repeat(X, n_starts, axis=0)
-    QQ = np.tile(S, (N, 1))
-    out = _newton_batch(task, XX, QQ, opts, pool, progress, "random starts", chunk_rows)
-    norms = np.linalg.norm(out["q"], axis=1).reshape(N, n_starts)
+    RR = np.repeat(q_ref, n_starts, axis=0)
+    QQ = np.tile(S, (N, 1)) + RR
+    out = _newton_batch(task, XX, QQ, RR, opts, pool, progress, "random starts", chunk_rows)
+    norms = np.linalg.norm(out["q"] - RR, axis=1).reshape(N, n_starts)
     ok = out["local_min"].reshape(N, n_starts)
     best, solved = _best_candidate(norms, ok)
     q_v = out["q"].reshape(N, n_starts, n)[np.arange(N), best]
@@ -600,9 +637,10 @@ def _solve_postures(task, X, seed, n_starts, n_neighbours, max_passes, polish, o
         order = np.argsort(own, axis=1, kind="stable")
         ind = np.take_along_axis(ind, order, axis=1)[:, :k]  # (N, k)
         XX = np.repeat(X, k, axis=0)
+        RR = np.repeat(q_ref, k, axis=0)
         QQ = Q_ref[ind].reshape(N * k, n)
-        out = _newton_batch(task, XX, QQ, opts, pool, progress, "warm starts", chunk_rows)
-        cand_norms = np.linalg.norm(out["q"], axis=1).reshape(N, k)
+        out = _newton_batch(task, XX, QQ, RR, opts, pool, progress, "warm starts", chunk_rows)
+        cand_norms = np.linalg.norm(out["q"] - RR, axis=1).reshape(N, k)
         cand_ok = out["local_min"].reshape(N, k)
         cbest, cfound = _best_candidate(cand_norms, cand_ok)
         cnorm = np.where(cfound, cand_norms[np.arange(N), cbest], np.inf)
@@ -622,7 +660,8 @@ def _solve_postures(task, X, seed, n_starts, n_neighbours, max_passes, polish, o
     if polish != "none" and solved.any():
         ids = np.flatnonzero(solved)
         size = 64
-        jobs = [(task, X[ids[i : i + size]], q_v[ids[i : i + size]], polish) for i in range(0, ids.size, size)]
+        jobs = [(task, X[ids[i : i + size]], q_v[ids[i : i + size]], polish, q_ref[ids[i : i + size]])
+                for i in range(0, ids.size, size)]
         parts = _map_chunks(_polish_chunk, jobs, pool, progress, f"drake {polish}")
         q_pol = np.concatenate([p["q"] for p in parts])
         feas = np.concatenate([p["feasible"] for p in parts])
@@ -636,7 +675,7 @@ def _solve_postures(task, X, seed, n_starts, n_neighbours, max_passes, polish, o
     return {
         "q_v": q_v,
         "solved": solved,
-        "norms": np.linalg.norm(q_v, axis=1),
+        "norms": np.linalg.norm(q_v - q_ref, axis=1),
         "residual": residual,
         "passes": passes,
         "improved": improved,
@@ -819,6 +858,7 @@ def generate_demos(
     polish="snopt",
     max_iter=100,
     use_cache=True,
+    q_ref=None,
 ):
     """Sample n task variables and compute their optimal demonstrations (cached).
 
@@ -851,6 +891,11 @@ def generate_demos(
         See :func:`solve_postures`.
     use_cache : bool
         False: always compute (and do not write).
+    q_ref : array_like, shape (n_links,) or (n, n_links), optional
+        Nominal via posture of every demonstration: the posture minimises ``|q_v - q_ref|^2``
+        subject to the task (default 0, the minimum-norm posture); the trajectory stays
+        ``s(t) q_v`` and ``costs`` stay ``int |q''|^2``. A replaced sample keeps its row's
+        ``q_ref``. Its SHA-256 enters the cache key.
 
     Returns
     -------
@@ -874,6 +919,10 @@ def generate_demos(
     basis = Basis(n_basis, kind=basis_kind)
     config = demo_config(task, n, seed, n_basis, n_times, n_starts, basis_kind, ridge, n_neighbours,
                          max_passes, polish, max_iter)
+    if q_ref is not None:
+        q_ref = _check_q_ref(q_ref, n, task.n_links)
+        config["solver"]["q_ref_sha256"] = hashlib.sha256(
+            np.ascontiguousarray(q_ref).tobytes()).hexdigest()
     key = config_key(config)
     path = Path(cache_dir if cache_dir is not None else default_cache_dir())
     path = path / f"demos_{task.name}_{key[:20]}.npz"
@@ -887,7 +936,7 @@ def generate_demos(
     solver_kw = dict(seed=seed, n_starts=n_starts, n_neighbours=n_neighbours, max_passes=max_passes,
                      polish=polish, max_iter=max_iter, n_jobs=n_jobs, progress=progress)
     X = task.sample(n, random_state=seed)
-    sol = solve_postures(task, X, **solver_kw)
+    sol = solve_postures(task, X, q_ref=q_ref, **solver_kw)
     q_v, solved = sol["q_v"], sol["solved"].copy()
     replacements = []
     for round_ in range(1, 4):
@@ -900,7 +949,8 @@ def generate_demos(
                 {"index": int(i), "round": round_, "old_x": X[i].tolist(), "new_x": x.tolist()}
             )
         X[bad] = new_X
-        sub = solve_postures(task, new_X, reference=(X[solved], q_v[solved]), **solver_kw)
+        sub = solve_postures(task, new_X, reference=(X[solved], q_v[solved]),
+                             q_ref=None if q_ref is None else q_ref[bad], **solver_kw)
         q_v[bad] = sub["q_v"]
         solved[bad] = sub["solved"]
     if not np.all(solved):

@@ -398,3 +398,46 @@ def test_cli_writes_and_summarises(tmp_path, capsys):
     assert "n = 5" in text and "correlation of y_11 and y_ee" in text and "failures replaced: 0" in text
     ds = DemoSet.load(tmp_path / "out" / "demos_task1_n5_seed2.npz")
     assert isinstance(ds.task, Task1) and ds.W.shape == (5, 200)
+
+
+# ---------------------------------------------------------------------- nominal posture q_ref
+def test_nominal_posture_kkt_and_independent_check():
+    """With q_ref the posture is a KKT point of min |q - q_ref|^2 (q - q_ref in the row space of
+    J, checked by an independent least-squares solve), no closer posture is found from many extra
+    starts around q_ref, and q_ref = 0 reproduces the default exactly."""
+    task = make_task("task2")
+    X = task.sample(6, random_state=5)
+    q_ref = np.random.default_rng(3).normal(scale=0.4, size=(6, task.n_links))
+    out = solve_postures(task, X, seed=0, polish="snopt", q_ref=q_ref)
+    assert out["solved"].all()
+    assert np.abs(task.residual(out["q_v"], X)).max() < 1e-9
+    d = out["q_v"] - q_ref
+    np.testing.assert_allclose(out["norms"], np.linalg.norm(d, axis=1))
+    J = task.residual_jacobian(out["q_v"], X)
+    for Ji, di in zip(J, d):
+        lam = np.linalg.lstsq(Ji.T, di, rcond=None)[0]
+        assert np.abs(di - Ji.T @ lam).max() < 1e-8
+    # the nominal posture moved the solution towards q_ref: closer than the min-norm posture
+    base = solve_postures(task, X, seed=0, polish="none")
+    assert np.all(out["norms"] <= np.linalg.norm(base["q_v"] - q_ref, axis=1) * (1 + 1e-9))
+    S = np.random.default_rng(7).normal(size=(48, task.n_links)) * np.repeat([0.3, 1.0, 2.0], 16)[:, None]
+    res = solve_min_norm(task, np.repeat(X, 48, 0), np.tile(S, (6, 1)) + np.repeat(q_ref, 48, 0),
+                         q_ref=np.repeat(q_ref, 48, 0))
+    dist = np.where(res["local_min"], np.linalg.norm(res["q"] - np.repeat(q_ref, 48, 0), axis=1),
+                    np.inf).reshape(6, 48)
+    assert np.all(dist.min(axis=1) >= out["norms"] * (1 - 1e-6))
+    zero = solve_postures(task, X, seed=0, polish="none", q_ref=np.zeros(task.n_links))
+    np.testing.assert_array_equal(zero["q_v"], base["q_v"])
+
+
+def test_nominal_posture_in_generate_demos_and_cache_key(tmp_path):
+    task = make_task("task2")
+    q_ref = np.full(task.n_links, 0.2)
+    a = generate_demos(task, 4, 1, n_basis=5, n_times=20, cache_dir=tmp_path, progress=False,
+                       polish="none", q_ref=q_ref)
+    b = generate_demos(task, 4, 1, n_basis=5, n_times=20, cache_dir=tmp_path, progress=False,
+                       polish="none")
+    assert a.metadata["cache_key"] != b.metadata["cache_key"]
+    assert np.all(np.linalg.norm(a.q_v - q_ref, axis=1) <= np.linalg.norm(b.q_v - q_ref, axis=1) + 1e-9)
+    with pytest.raises(ValueError, match="q_ref"):
+        solve_postures(task, a.X, q_ref=np.zeros(3))
