@@ -20,6 +20,7 @@ pin_blas_threads()
 _EXPORTS = {
     "ProMP": "taskmp_drake.promp",
     "Basis": "taskmp_drake.promp",
+    "Arm": "taskmp_drake.arms",
     "PlanarArm": "taskmp_drake.arms",
     "TaskMP": "taskmp_drake.taskmp",
     "ProductTaskMP": "taskmp_drake.product",

@@ -1,4 +1,18 @@
-"""Planar N-link arms as Drake ``MultibodyPlant``s, with a fast vectorised forward-kinematics path.
+"""Arms as Drake ``MultibodyPlant``s, with fast vectorised forward kinematics.
+
+* :class:`Arm`: any serial chain of revolute joints in a finalised plant with a named end-effector
+  frame (``ee`` by default). Its kinematic chain (:class:`KinematicChain`, plain numpy arrays read
+  from the plant) gives batched poses and geometric Jacobians of the end-effector frame for many
+  configurations at once; the joint limits come from the plant. :meth:`Arm.from_model` parses a
+  shipped model, e.g. ``"iiwa14"`` (a spatial 7-DoF arm with the kinematics of a KUKA LBR iiwa 14,
+  :func:`iiwa14_sdf`).
+* :class:`PlanarArm`: the thesis's planar N-link arms, one case of :class:`Arm` with extra planar
+  helpers (link tips, planar pose).
+
+Model files are located by one function, :func:`model_file`.
+
+Planar arms
+-----------
 
 Every arm has ``n_links`` links of length ``link_length`` (1 m by default) joined by revolute joints
 about z, the first one attached to the world at the origin; the arm moves in the x-y plane. At
@@ -78,23 +92,130 @@ def planar_arm_sdf(n_links, link_length=1.0):
             "<limit><lower>-1e16</lower><upper>1e16</upper></limit></axis>",
             "    </joint>",
         ]
-    parts += ["  </model>", "</sdf>", ""]
+    parts += [
+        f'    <frame name="ee" attached_to="link_{n_links}">',
+        f"      <pose>{length:.17g} 0 0 0 0 0</pose>",
+        "    </frame>",
+        "  </model>", "</sdf>", "",
+    ]
     return "\n".join(parts)
 
 
-def model_file(n_links):
-    """Path of the shipped model file ``models/planar_arm_<n_links>.sdf`` (7 and 20 are shipped)."""
-    return MODELS_DIR / f"planar_arm_{check_int('n_links', n_links, minimum=1)}.sdf"
+#: Joint limits of the KUKA LBR iiwa 14 (degrees, symmetric), from its public data sheet.
+IIWA14_LIMITS_DEG = (170.0, 120.0, 170.0, 120.0, 170.0, 120.0, 175.0)
+#: Axis of every iiwa joint in its (unrotated) link frame: alternating z and y.
+IIWA14_AXES = ("0 0 1", "0 1 0", "0 0 1", "0 1 0", "0 0 1", "0 1 0", "0 0 1")
+#: Height of joints 1..7 above the base at q = 0 (arm upright), metres. The public link offsets are
+#: 0.36 (base to joint 2), 0.42 (joint 2 to 4), 0.40 (joint 4 to 6) and 0.126 (joint 6 to the
+#: flange); joints 1, 3, 5 and 7 turn about the chain's own axis, so where they sit along it does
+#: not change the kinematics (the values follow the real arm's housings).
+IIWA14_JOINT_Z = (0.1575, 0.36, 0.5645, 0.78, 0.9645, 1.18, 1.261)
+IIWA14_EE_Z = 1.306  # flange: joint 6 + 0.126
+IIWA14_MASSES = (5.0, 4.0, 4.0, 3.0, 2.7, 1.7, 1.8, 0.3)  # link_0 (base) .. link_7, kg (approximate)
 
 
-def write_model_files(n_links_list=(7, 20), directory=MODELS_DIR):
-    """Write ``planar_arm_<N>.sdf`` for each N into ``directory`` (regenerates ``models/``)."""
+def iiwa14_sdf():
+    """SDFormat text of a spatial 7-DoF arm with the kinematics of a KUKA LBR iiwa 14.
+
+    Links ``link_0`` (the base, welded to the world at the origin) to ``link_7``, revolute joints
+    ``joint_1 .. joint_7`` about z, y, z, y, z, y, z of their link frames, which are all parallel to
+    the world frame at q = 0, where the arm stands upright along +z. The end-effector frame ``ee``
+    is the flange, 0.126 m above joint 6 on link 7. Every link carries a solid-cylinder inertia
+    (radius 0.06 m, from its joint to the next one) of an approximate mass; joint limits are
+    :data:`IIWA14_LIMITS_DEG`.
+    """
+    z = (0.0,) + IIWA14_JOINT_Z  # origin of link_0 .. link_7
+    ends = z[1:] + (IIWA14_EE_Z,)  # where each link ends (the next joint, or the flange)
+    radius = 0.06
+    parts = ['<?xml version="1.0"?>', '<sdf version="1.9">', '  <model name="iiwa14">']
+    for i in range(8):
+        length = ends[i] - z[i]
+        m = IIWA14_MASSES[i]
+        i_perp = m * (3 * radius**2 + length**2) / 12.0
+        i_axial = m * radius**2 / 2.0
+        parts += [
+            f'    <link name="link_{i}">',
+            f"      <pose>0 0 {z[i]:.17g} 0 0 0</pose>",
+            "      <inertial>",
+            f"        <pose>0 0 {length / 2:.17g} 0 0 0</pose>",
+            f"        <mass>{m:.17g}</mass>",
+            "        <inertia>",
+            f"          <ixx>{i_perp:.17g}</ixx><iyy>{i_perp:.17g}</iyy><izz>{i_axial:.17g}</izz>",
+            "          <ixy>0</ixy><ixz>0</ixz><iyz>0</iyz>",
+            "        </inertia>",
+            "      </inertial>",
+            f'      <visual name="link_{i}_visual">',
+            f"        <pose>0 0 {length / 2:.17g} 0 0 0</pose>",
+            f"        <geometry><cylinder><radius>{radius:.17g}</radius><length>{length:.17g}"
+            "</length></cylinder></geometry>",
+            "      </visual>",
+            "    </link>",
+        ]
+        if i == 0:
+            parts += [
+                '    <joint name="base_weld" type="fixed">',
+                "      <parent>world</parent>",
+                "      <child>link_0</child>",
+                "    </joint>",
+            ]
+        else:
+            lim = np.deg2rad(IIWA14_LIMITS_DEG[i - 1])
+            parts += [
+                f'    <joint name="joint_{i}" type="revolute">',
+                f"      <parent>link_{i - 1}</parent>",
+                f"      <child>link_{i}</child>",
+                f"      <axis><xyz>{IIWA14_AXES[i - 1]}</xyz>"
+                f"<limit><lower>{-lim:.17g}</lower><upper>{lim:.17g}</upper></limit></axis>",
+                "    </joint>",
+            ]
+    parts += [
+        '    <frame name="ee" attached_to="link_7">',
+        f"      <pose>0 0 {IIWA14_EE_Z - z[7]:.17g} 0 0 0</pose>",
+        "    </frame>",
+        "  </model>", "</sdf>", "",
+    ]
+    return "\n".join(parts)
+
+
+def _model_text(name):
+    """Generator output of a shipped model name (``planar_arm_<N>`` or ``iiwa14``)."""
+    if name == "iiwa14":
+        return iiwa14_sdf()
+    if name.startswith("planar_arm_") and name[len("planar_arm_"):].isdigit():
+        return planar_arm_sdf(int(name[len("planar_arm_"):]))
+    raise ValueError(f"unknown model {name!r}; expected 'iiwa14' or 'planar_arm_<N>'")
+
+
+def model_file(name):
+    """Path of a shipped model file: the one place model files are located.
+
+    Parameters
+    ----------
+    name : str or int
+        ``"iiwa14"``, ``"planar_arm_7"``, ``"planar_arm_20"``; an int N means ``planar_arm_<N>``.
+    """
+    if isinstance(name, (int, np.integer)) and not isinstance(name, bool):
+        name = f"planar_arm_{check_int('n_links', name, minimum=1)}"
+    if not isinstance(name, str):
+        raise TypeError(f"model name must be a str or an int, got {type(name).__name__}")
+    _model_text(name)  # validates the name
+    return MODELS_DIR / f"{name}.sdf"
+
+
+SHIPPED_MODELS = ("planar_arm_7", "planar_arm_20", "iiwa14")
+
+
+def write_model_files(names=SHIPPED_MODELS, directory=MODELS_DIR):
+    """Write ``<name>.sdf`` for each shipped model into ``directory`` (regenerates ``models/``)."""
+    from taskmp_drake.fileio import atomic_write
+
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     paths = []
-    for n in n_links_list:
-        path = directory / f"planar_arm_{n}.sdf"
-        path.write_text(planar_arm_sdf(n))
+    for name in names:
+        name = f"planar_arm_{name}" if isinstance(name, (int, np.integer)) else name
+        path = directory / f"{name}.sdf"
+        atomic_write(path, _model_text(name))
         paths.append(path)
     return paths
 
@@ -163,8 +284,270 @@ def planar_tip_kinematics(Q, link_length=1.0, tips=None):
     return P, J, angles
 
 
-class PlanarArm:
+# ---------------------------------------------------------------------- general serial arms
+def _skew(v):
+    """Cross-product matrices of vectors, (..., 3) -> (..., 3, 3)."""
+    z = np.zeros(v.shape[:-1])
+    x, y, w = v[..., 0], v[..., 1], v[..., 2]
+    return np.stack([np.stack([z, -w, y], -1), np.stack([w, z, -x], -1), np.stack([-y, x, z], -1)], -2)
+
+
+class KinematicChain:
+    """Forward kinematics of a serial chain of revolute joints as plain numpy arrays (picklable).
+
+    The end-effector pose is ``X_WE(q) = F_0 Rot(a_1, q_1) F_1 ... Rot(a_n, q_n) F_n``: fixed
+    transforms ``F_i`` (rotation ``R_fixed[i]``, translation ``p_fixed[i]``) between the joint
+    frames, read once from the plant, and rotations about the unit axes ``axes[i]`` of the joint
+    frames (Rodrigues' formula, evaluated for the whole batch at once).
+
+    Parameters
+    ----------
+    R_fixed : ndarray, shape (n + 1, 3, 3)
+    p_fixed : ndarray, shape (n + 1, 3)
+    axes : ndarray, shape (n, 3)
+        Unit joint axes, each in its joint frame.
+    columns : ndarray, shape (n,) int
+        Index in q of each joint, in chain order from the base.
+    lower, upper : ndarray, shape (n,)
+        Joint limits in q order.
+    """
+
+    def __init__(self, R_fixed, p_fixed, axes, columns, lower, upper):
+        self.R_fixed = np.asarray(R_fixed, dtype=float)
+        self.p_fixed = np.asarray(p_fixed, dtype=float)
+        self.axes = np.asarray(axes, dtype=float)
+        self.columns = np.asarray(columns, dtype=np.intp)
+        self.lower = np.asarray(lower, dtype=float)
+        self.upper = np.asarray(upper, dtype=float)
+        self.n = len(self.axes)
+        self._K = _skew(self.axes)  # (n, 3, 3)
+        self._K2 = self._K @ self._K
+
+    def frames(self, Q):
+        """World poses of the joint frames and the end-effector (pure numpy, batched, unchecked).
+
+        Parameters
+        ----------
+        Q : ndarray, shape (..., n)
+
+        Returns
+        -------
+        origins : ndarray, shape (..., n + 1, 3)
+            Origins of joint frames 1..n (each after its fixed transform, before its rotation),
+            then the end-effector.
+        axes : ndarray, shape (..., n, 3)
+            World directions of the joint axes.
+        R : ndarray, shape (..., 3, 3)
+            End-effector orientation.
+        """
+        Qc = Q[..., self.columns]  # chain order
+        shape = Q.shape[:-1]
+        R = np.broadcast_to(self.R_fixed[0], shape + (3, 3))
+        p = np.broadcast_to(self.p_fixed[0], shape + (3,))
+        s, c = np.sin(Qc), np.cos(Qc)
+        origins, axes = [], []
+        for i in range(self.n):
+            origins.append(p)
+            axes.append(R @ self.axes[i])
+            # Rot(a, q) = I + sin q K + (1 - cos q) K^2
+            rot = (np.eye(3) + s[..., i, None, None] * self._K[i]
+                   + (1.0 - c[..., i, None, None]) * self._K2[i])
+            R = R @ rot
+            p = p + R @ self.p_fixed[i + 1]
+            R = R @ self.R_fixed[i + 1]
+        origins.append(p)
+        return np.stack(origins, -2), np.stack(axes, -2), R
+
+    def pose_and_jacobian(self, Q, jacobian=True):
+        """End-effector position, orientation and geometric Jacobians (batched, unchecked).
+
+        Returns
+        -------
+        p : ndarray, shape (..., 3)
+        R : ndarray, shape (..., 3, 3)
+        Jv, Jw : ndarray, shape (..., 3, n) or None
+            Translational and angular velocity Jacobians in the world frame, columns in q order:
+            ``Jv[:, j] = a_j x (p - o_j)``, ``Jw[:, j] = a_j`` for revolute joints.
+        """
+        origins, axes, R = self.frames(Q)
+        p = origins[..., -1, :]
+        if not jacobian:
+            return p, R, None, None
+        Jv_c = np.cross(axes, p[..., None, :] - origins[..., :-1, :])  # (..., n, 3) chain order
+        Jv = np.zeros(Q.shape[:-1] + (3, Q.shape[-1]))
+        Jw = np.zeros_like(Jv)
+        Jv[..., self.columns] = np.swapaxes(Jv_c, -1, -2)
+        Jw[..., self.columns] = np.swapaxes(axes, -1, -2)
+        return p, R, Jv, Jw
+
+
+def _chain_from_plant(plant, ee_frame):
+    """Walk from ``ee_frame``'s body to the world and build the :class:`KinematicChain`."""
+    from pydrake.multibody.tree import RevoluteJoint, WeldJoint
+
+    child_joint = {}
+    for index in plant.GetJointIndices():
+        joint = plant.get_joint(index)
+        child_joint[int(joint.child_body().index())] = joint
+    X = ee_frame.GetFixedPoseInBodyFrame()  # end-effector in its body
+    body = ee_frame.body()
+    world = plant.world_body().index()
+    fixed, axes, columns = [X], [], []  # built from the end-effector back to the base
+    while body.index() != world:
+        joint = child_joint.get(int(body.index()))
+        if joint is None:
+            raise ValueError(f"body {body.name()!r} is not connected to the world by a joint")
+        X_PF = joint.frame_on_parent().GetFixedPoseInBodyFrame()
+        X_CM = joint.frame_on_child().GetFixedPoseInBodyFrame()
+        if isinstance(joint, RevoluteJoint):
+            fixed[-1] = X_CM.inverse().multiply(fixed[-1])
+            axes.append(np.asarray(joint.revolute_axis(), dtype=float))
+            columns.append(joint.position_start())
+            fixed.append(X_PF)
+        elif isinstance(joint, WeldJoint):
+            fixed[-1] = X_PF.multiply(joint.X_FM()).multiply(X_CM.inverse()).multiply(fixed[-1])
+        else:
+            raise ValueError(
+                f"joint {joint.name()!r} is a {type(joint).__name__}; an Arm needs revolute "
+                "(or weld) joints only"
+            )
+        body = joint.parent_body()
+    fixed, axes, columns = fixed[::-1], axes[::-1], columns[::-1]
+    if sorted(columns) != list(range(plant.num_positions())):
+        raise ValueError(
+            f"the chain to {ee_frame.name()!r} has {len(columns)} revolute joints but the plant has "
+            f"{plant.num_positions()} positions; an Arm needs every position on that chain"
+        )
+    return KinematicChain(
+        np.array([X.rotation().matrix() for X in fixed]),
+        np.array([X.translation() for X in fixed]),
+        np.array(axes),
+        np.array(columns),
+        np.asarray(plant.GetPositionLowerLimits(), dtype=float),
+        np.asarray(plant.GetPositionUpperLimits(), dtype=float),
+    )
+
+
+class Arm:
+    """A serial arm of revolute joints in a finalised Drake ``MultibodyPlant``.
+
+    Parameters
+    ----------
+    plant : pydrake.multibody.plant.MultibodyPlant
+        Finalised, continuous or discrete; every position must be a revolute joint on the chain
+        from the world to ``ee_frame``'s body (welds anywhere on it are allowed).
+    ee_frame : str
+        Name of the end-effector frame (a body frame or a fixed offset frame, e.g. SDFormat's
+        ``<frame name="ee" attached_to=...>``).
+    model_instance : ModelInstanceIndex, optional
+        Where to look the frame up (default: any instance holding a frame of that name).
+
+    Attributes
+    ----------
+    plant, chain : MultibodyPlant, KinematicChain
+    n_joints, n_links : int
+        Number of joints (``n_links`` is the name the tasks and the trajectory code use).
+    lower, upper : ndarray, shape (n_joints,)
+        Joint position limits from the plant (``-inf``/``inf`` when unlimited).
+    """
+
+    def __init__(self, plant, ee_frame="ee", model_instance=None):
+        self._init_arm(plant, ee_frame, model_instance)
+
+    def _init_arm(self, plant, ee_frame, model_instance):
+        if not plant.is_finalized():
+            raise ValueError("the plant must be finalised before building an Arm")
+        if not isinstance(ee_frame, str):
+            raise TypeError(f"ee_frame must be a frame name, got {type(ee_frame).__name__}")
+        try:
+            frame = (plant.GetFrameByName(ee_frame) if model_instance is None
+                     else plant.GetFrameByName(ee_frame, model_instance))
+        except RuntimeError as exc:
+            raise ValueError(f"the plant has no frame {ee_frame!r}: {exc}") from None
+        self.plant = plant
+        self.ee_frame_name = ee_frame
+        self._ee_frame = frame
+        self.chain = _chain_from_plant(plant, frame)
+        self.n_joints = plant.num_positions()
+        self.n_links = self.n_joints  # the name the tasks and the trajectory code use
+        self.lower, self.upper = self.chain.lower.copy(), self.chain.upper.copy()
+        self._context = plant.CreateDefaultContext()
+
+    @classmethod
+    def from_model(cls, name, ee_frame="ee"):
+        """Parse a shipped model (:func:`model_file`) into a continuous plant and wrap it."""
+        from pydrake.multibody.parsing import Parser
+        from pydrake.multibody.plant import MultibodyPlant
+
+        plant = MultibodyPlant(time_step=0.0)
+        (instance,) = Parser(plant).AddModels(str(model_file(name)))
+        plant.Finalize()
+        return cls(plant, ee_frame, instance)
+
+    def __repr__(self):
+        return f"Arm(n_joints={self.n_joints}, ee_frame={self.ee_frame_name!r})"
+
+    def _check_config(self, Q):
+        Q = as_float_array("Q", Q)
+        if Q.ndim < 1 or Q.shape[-1] != self.n_joints:
+            raise ValueError(
+                f"Q must have shape (..., {self.n_joints}) for a {self.n_joints}-joint arm, "
+                f"got {Q.shape}"
+            )
+        return Q
+
+    def within_limits(self, Q, tol=0.0):
+        """Whether every joint of each configuration is within [lower - tol, upper + tol]."""
+        Q = self._check_config(Q)
+        return np.all((Q >= self.lower - tol) & (Q <= self.upper + tol), axis=-1)
+
+    # ------------------------------------------------------------------ fast numpy path
+    def ee_pose(self, Q):
+        """End-effector position (..., 3) and rotation matrix (..., 3, 3) in the world frame."""
+        p, R, _, _ = self.chain.pose_and_jacobian(self._check_config(Q), jacobian=False)
+        return p, R
+
+    def ee_jacobian(self, Q):
+        """Geometric Jacobian of the end-effector frame, shape (..., 6, n): rows angular, linear.
+
+        Same layout as Drake's ``CalcJacobianSpatialVelocity`` (``kQDot``, about the frame origin,
+        expressed in the world): rows 0-2 the angular velocity, 3-5 the origin's velocity.
+        """
+        _, _, Jv, Jw = self.chain.pose_and_jacobian(self._check_config(Q))
+        return np.concatenate([Jw, Jv], axis=-2)
+
+    def link_frame_origins(self, Q):
+        """Origins of the joint frames and the end-effector, (..., n + 1, 3): the arm's skeleton."""
+        return self.chain.frames(self._check_config(Q))[0]
+
+    # ------------------------------------------------------------------ Drake reference path
+    def _set_config(self, q):
+        q = self._check_config(q)
+        if q.ndim != 1:
+            raise ValueError(f"the plant path takes one configuration of shape ({self.n_joints},)")
+        self.plant.SetPositions(self._context, q)
+        return q
+
+    def plant_ee_pose(self, q):
+        """End-effector position (3,) and rotation (3, 3) from the plant."""
+        self._set_config(q)
+        X = self._ee_frame.CalcPoseInWorld(self._context)
+        return np.asarray(X.translation()), np.asarray(X.rotation().matrix())
+
+    def plant_ee_jacobian(self, q):
+        """``CalcJacobianSpatialVelocity`` of the end-effector frame origin, shape (6, n)."""
+        from pydrake.multibody.tree import JacobianWrtVariable
+
+        self._set_config(q)
+        world = self.plant.world_frame()
+        return np.asarray(self.plant.CalcJacobianSpatialVelocity(
+            self._context, JacobianWrtVariable.kQDot, self._ee_frame, np.zeros(3), world, world))
+
+
+class PlanarArm(Arm):
     """A planar N-link arm: a Drake ``MultibodyPlant`` plus a vectorised FK path.
+
+    An :class:`Arm` (end-effector frame ``ee`` at the tip of the last link) with planar helpers.
 
     Parameters
     ----------
@@ -199,8 +582,7 @@ class PlanarArm:
             raise RuntimeError(
                 f"parsed plant has {plant.num_positions()} positions, expected {self.n_links}"
             )
-        self.plant = plant
-        self._context = plant.CreateDefaultContext()
+        self._init_arm(plant, "ee", self.model_instance)
         self._frames = [
             plant.GetBodyByName(f"link_{i}", self.model_instance).body_frame()
             for i in range(1, self.n_links + 1)

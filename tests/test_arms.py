@@ -97,3 +97,92 @@ def test_selected_tip_kinematics_are_rows_of_the_full_ones(arm):
         planar_tip_kinematics(Q, arm.link_length, [arm.n_links])
     with pytest.raises(ValueError, match="tips"):
         arm.tip_jacobians(q, tips=[-1])
+
+
+# ---------------------------------------------------------------------- general arms, iiwa14
+from taskmp_drake.arms import IIWA14_LIMITS_DEG, SHIPPED_MODELS, Arm, _model_text  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def iiwa():
+    return Arm.from_model("iiwa14")
+
+
+def test_all_model_files_equal_generator():
+    for name in SHIPPED_MODELS:
+        assert model_file(name).read_text() == _model_text(name)
+    assert model_file(7) == model_file("planar_arm_7")
+    with pytest.raises(ValueError, match="unknown model"):
+        model_file("ur5")
+    with pytest.raises(TypeError):
+        model_file(1.5)
+
+
+@pytest.mark.parametrize("which", ["iiwa14", "planar7"])
+def test_general_fk_and_jacobian_match_plant(which, iiwa):
+    arm = iiwa if which == "iiwa14" else PlanarArm(7)
+    rng = np.random.default_rng(4)
+    lo, hi = np.maximum(arm.lower, -np.pi), np.minimum(arm.upper, np.pi)
+    Q = rng.uniform(lo, hi, size=(30, arm.n_joints))
+    p, R = arm.ee_pose(Q)
+    J = arm.ee_jacobian(Q)
+    assert p.shape == (30, 3) and R.shape == (30, 3, 3) and J.shape == (30, 6, arm.n_joints)
+    for q, pi, Ri, Ji in zip(Q, p, R, J):
+        pp, RR = arm.plant_ee_pose(q)
+        np.testing.assert_allclose(pi, pp, atol=1e-9, rtol=0)
+        np.testing.assert_allclose(Ri, RR, atol=1e-9, rtol=0)
+        np.testing.assert_allclose(Ji, arm.plant_ee_jacobian(q), atol=1e-9, rtol=0)
+    # independent check of the Jacobian: finite differences of the pose
+    q, eps = Q[0], 1e-6
+    for j in range(arm.n_joints):
+        e = np.eye(arm.n_joints)[j] * eps
+        (p1, R1), (p0, R0) = arm.ee_pose(q + e), arm.ee_pose(q - e)
+        np.testing.assert_allclose((p1 - p0) / (2 * eps), J[0, 3:, j], atol=1e-7)
+        W = (R1 - R0) / (2 * eps) @ R[0].T  # skew(omega)
+        np.testing.assert_allclose([W[2, 1], W[0, 2], W[1, 0]], J[0, :3, j], atol=1e-7)
+    if which == "planar7":
+        np.testing.assert_allclose(p[:, :2], arm.end_effector_pose(Q)[:, :2], atol=1e-12)
+
+
+def test_iiwa_geometry_and_limits_from_plant(iiwa):
+    np.testing.assert_allclose(iiwa.lower, -np.deg2rad(IIWA14_LIMITS_DEG))
+    np.testing.assert_allclose(iiwa.upper, np.deg2rad(IIWA14_LIMITS_DEG))
+    np.testing.assert_allclose(iiwa.plant.GetPositionUpperLimits(), iiwa.upper)
+    p, R = iiwa.ee_pose(np.zeros(7))
+    np.testing.assert_allclose(p, [0, 0, 0.36 + 0.42 + 0.40 + 0.126], atol=1e-12)
+    np.testing.assert_allclose(R, np.eye(3), atol=1e-12)
+    # joint 2 (about y) by 90 deg lays the arm along +x: shoulder at 0.36, reach 0.946 beyond it
+    p, _ = iiwa.ee_pose([0, np.pi / 2, 0, 0, 0, 0, 0])
+    np.testing.assert_allclose(p, [0.42 + 0.40 + 0.126, 0, 0.36], atol=1e-12)
+    assert iiwa.within_limits(np.zeros(7)) and not iiwa.within_limits(np.r_[0, 2.2, 0, 0, 0, 0, 0])
+    skel = iiwa.link_frame_origins(np.zeros((2, 7)))
+    assert skel.shape == (2, 8, 3)
+    # every inertia is valid and the masses are positive
+    ctx = iiwa.plant.CreateDefaultContext()
+    assert iiwa.plant.CalcTotalMass(ctx) > 0
+    with pytest.raises(ValueError):
+        iiwa.ee_pose(np.zeros(6))
+
+
+def test_arm_bad_plants():
+    from pydrake.multibody.parsing import Parser
+    from pydrake.multibody.plant import MultibodyPlant
+
+    plant = MultibodyPlant(0.0)
+    Parser(plant).AddModels(str(model_file("iiwa14")))
+    with pytest.raises(ValueError, match="finalised"):
+        Arm(plant)
+    plant.Finalize()
+    with pytest.raises(ValueError, match="no frame"):
+        Arm(plant, ee_frame="tool0")
+    with pytest.raises(TypeError):
+        Arm(plant, ee_frame=3)
+    # a free-floating body adds positions off the chain
+    plant2 = MultibodyPlant(0.0)
+    (inst,) = Parser(plant2).AddModels(str(model_file("iiwa14")))
+    from pydrake.multibody.tree import SpatialInertia
+
+    plant2.AddRigidBody("loose", inst, SpatialInertia.SolidSphereWithMass(1.0, 0.1))
+    plant2.Finalize()
+    with pytest.raises(ValueError, match="positions"):
+        Arm(plant2)
