@@ -114,7 +114,10 @@ def subtask_demos(combined, factor, variability, n, seed, *, scale=NOMINAL_SCALE
         # the combined demo meets the sub-task: its constraint rows are among the combined ones
         if np.abs(sub_task.residual(full.q_v, X)).max() > 1e-8:
             raise RuntimeError(f"{combined} demonstrations do not meet {sub}")
-        meta = dict(full.metadata, task=sub_task.config(),
+        # the set's configuration is the combined one with the recorded task in its place, so
+        # DemoSet.task (derived from the configuration) is the sub-task
+        config = dict(full.metadata["config"], task=sub_task.config())
+        meta = dict(full.metadata, config=config, task=sub_task.config(),
                     ranges={k: list(v) for k, v in sub_task.ranges.items()},
                     variability={"model": variability, "seed": seed,
                                  "source": {"task": combined, "cache_key": full.metadata.get("cache_key"),
