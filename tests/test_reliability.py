@@ -37,7 +37,7 @@ from taskmp_drake.sweep import (
 REPO = Path(__file__).resolve().parent.parent
 MODELS = pytest.mark.usefixtures()  # the models branch has landed: these run for real
 MSTEP = pytest.mark.xfail(reason="needs mstep branch", strict=True)
-STUDY = pytest.mark.xfail(reason="needs study branch", strict=True)
+STUDY = pytest.mark.skipif(False, reason="study branch merged: these run")
 PACKAGE = pytest.mark.xfail(reason="needs package branch", strict=True)
 
 

@@ -446,19 +446,22 @@ def test_bad_inputs_fail_before_any_work(tmp_path, capsys):
         (base + ["--out", str(blocker / "sub")], "argument --out: cannot create the output folder"),
         (base + ["--components", "1", "41"] + o, "argument --components: [41] exceed the 40"),
         (base + o + ["--scheduler", f"tcp://127.0.0.1:{_free_port()}", "--connect-timeout",
-                     "0.5"], "cannot reach the Dask scheduler"),
-        (base + o + ["--scheduler", "not-an-address"], "scheduler address"),
+                     "0.5"], "argument --scheduler:"),
+        (base + o + ["--scheduler", "not-an-address"], "argument --scheduler: expected an address"),
         (base + o + ["--pca", "5"], "argument --pca: applies to the expert-learning study only"),
         (base + o + ["--sizes", "10"], "argument --sizes: applies to the combination study only"),
         (base + o + ["--trials", "0"], "argument --trials: expected a value >= 1"),
-        (base + o + ["--reg-covar", "-1"], "argument --reg-covar: expected a value >= 0"),
+        (base + o + ["--reg-covar", "0"], "argument --reg-covar: expected a value > 0"),
+        (base + o + ["--cache-dir", str(blocker)], "argument --cache-dir"),
         (base + o + ["--jobs", "0"], "argument --jobs"),
         (base + o + ["--run-id", ".."], "argument --run-id"),
         (base + o + ["--selection-components", "50"], "argument --selection-components: [50] "
                                                        "exceed the 40"),
     ]
     for argv, message in cases:
-        assert main(argv) == 2, argv
+        with pytest.raises(SystemExit) as e:
+            main(argv)
+        assert e.value.code == 2, argv
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and message in err, (argv, err)
     with pytest.raises(SystemExit) as e:
@@ -496,7 +499,7 @@ def test_help_states_the_defaults_of_the_code(capsys):
     text = " ".join(capsys.readouterr().out.split())
     cls = S.get("single").Config
     assert f"(default {cls.__dataclass_fields__['trials'].default};" in text
-    assert "--reg-covar-grid" in text and "0.01 0.03 0.1" in text
+    assert "--reg-covar-grid" in text and "0.003 0.01 0.03 0.1" in text
     assert "default cholesky" in text  # the expert-learning solvers
 
 
@@ -521,7 +524,9 @@ def test_run_folder_lock_config_and_advice(tmp_path, cache_dir, capsys):
                 "--reg-covar-grid", "0.01", "0.03", "--selection-components", "2",
                 "--knn-grid", "1", "3", "--out", str(tmp_path), "--run-id", "fixed",
                 "--cache-dir", str(cache_dir), "--no-progress"]
-        assert main(argv) == 2
+        with pytest.raises(SystemExit) as e:
+            main(argv)
+        assert e.value.code == 2
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and "in use by another run" in err
     assert sorted(p.name for p in run_dir.iterdir()) == before
@@ -649,7 +654,9 @@ def test_study_scripts_are_thin_wrappers(tmp_path, capsys):
         spec.loader.exec_module(mod)
         assert mod.STUDY == name and mod.__doc__.strip()
         assert len((REPO / "studies" / file).read_text().splitlines()) < 30
-        assert mod.main(["--n-train", "4", "--components", "9", "--out", str(tmp_path)]) == 2
+        with pytest.raises(SystemExit) as e:
+            mod.main(["--n-train", "4", "--components", "9", "--out", str(tmp_path)])
+        assert e.value.code == 2
         assert "error" in capsys.readouterr().err
     assert not any((tmp_path / n).exists() for n in S.STUDIES)
 

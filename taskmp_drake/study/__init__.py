@@ -60,13 +60,33 @@ def get(name):
     return import_module(STUDIES[name])
 
 
-def make_config(study, quick=False, **options):
+class _CellFunctions(dict):
+    """Study name -> its cell function ``cell(params)``, imported on first use."""
+
+    def __missing__(self, name):
+        fn = get(name).cell
+        self[name] = fn
+        return fn
+
+
+#: Study name -> cell function; the runner looks the function up here for every cell.
+CELL_FUNCTIONS = _CellFunctions()
+
+
+def make_config(study, quick=False, cache_dir=None, **options):
     """Validated configuration of a study from its preset plus options (field name -> value).
 
     Options left out or equal to :data:`NOT_GIVEN` take the preset's / field's default; ``None``
     is a value (e.g. ``reg_covar=None``: choose it on validation data). When ``n_train`` is given
-    and ``sizes`` is not (combination), the size sweep is cut to ``n_train``.
+    and ``sizes`` is not (combination), the size sweep is cut to ``n_train``. ``cache_dir`` (the
+    demonstration cache) travels with the configuration but is not part of it.
     """
+    cfg = _make_config(study, quick, **options)
+    cfg._cache_dir = None if cache_dir is None else str(cache_dir)
+    return cfg
+
+
+def _make_config(study, quick, **options):
     if not isinstance(quick, bool):
         raise TypeError(f"quick must be a bool, got {quick!r}")
     cls = get(study).Config
@@ -114,11 +134,26 @@ def default_run_id(cfg):
     return _d(cfg)
 
 
+def check_output_dir(out):
+    from taskmp_drake.study.runner import check_output_dir as _c
+
+    return _c(out)
+
+
+def prepare_datasets(cfg, progress=True, n_jobs=None, cache_dir=None):
+    """Generate (or load) every demonstration set of a study; returns the seconds spent."""
+    from taskmp_drake.study.data import prepare
+
+    return prepare(cfg, cache_dir if cache_dir is not None else getattr(cfg, "_cache_dir", None),
+                   progress, n_jobs)
+
+
 def prepare_run_dir(cfg, out="logs", run_id=None):
     from taskmp_drake.study.runner import prepare_run_dir as _p
 
     return _p(cfg, out, run_id)
 
 
-__all__ = ["STUDIES", "NOT_GIVEN", "ConfigError", "TIMING_COLUMNS", "get", "make_config",
-           "run_study", "config_hash", "default_run_id", "prepare_run_dir"]
+__all__ = ["STUDIES", "CELL_FUNCTIONS", "NOT_GIVEN", "ConfigError", "TIMING_COLUMNS", "get",
+           "make_config", "run_study", "config_hash", "default_run_id", "check_output_dir",
+           "prepare_datasets", "prepare_run_dir"]

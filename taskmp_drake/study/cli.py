@@ -84,6 +84,9 @@ def _help(md, per_study, fixed):
     else:
         d += "; quick " + "; ".join(f"{s} {_fmt_default(v[1])}" for s, v in vals.items())
     only = "" if fixed or len(vals) == len(STUDIES) else f"{', '.join(vals)} only: "
+    choices = _choices(md) if md["kind"] in ("str", "strs") else None
+    if choices and md.get("metavar"):
+        text += f"; of {', '.join(choices)}"
     return f"{only}{text} ({d})".replace("%", "%%")
 
 
@@ -163,8 +166,15 @@ def _error(exc):
     return str(exc)
 
 
+def _fail(exc):
+    """One line on stderr, exit status 2 (as argparse's own errors)."""
+    print(f"taskmp study: error: {_error(exc)}", file=sys.stderr)
+    raise SystemExit(2)
+
+
 def run(args):
-    """Run the study (or all of them); print where the results are. Returns an exit code."""
+    """Run the study (or all of them); print where the results are. Returns 0; a bad argument or
+    a refused run folder ends it with one line on stderr and ``SystemExit(2)``."""
     from taskmp_drake.fileio import LockedError
     from taskmp_drake.study import run_study
     from taskmp_drake.study.runner import check_output_dir, check_run_id, check_scheduler
@@ -186,10 +196,14 @@ def run(args):
             check_output_dir(args.out)
         except ValueError as exc:
             raise ConfigError("out", str(exc)) from None
+        if args.cache_dir is not None:
+            try:
+                check_output_dir(args.cache_dir)
+            except ValueError as exc:
+                raise ConfigError("cache_dir", str(exc)) from None
         check_scheduler(args.scheduler, args.connect_timeout)
     except (ValueError, TypeError, SchedulerUnreachableError) as exc:
-        print(f"taskmp study: error: {_error(exc)}", file=sys.stderr)
-        return 2
+        _fail(exc)
     total = 0.0
     for cfg in cfgs:
         try:
@@ -197,8 +211,7 @@ def run(args):
                             scheduler=args.scheduler, progress=not args.no_progress,
                             connect_timeout=args.connect_timeout, cache_dir=args.cache_dir)
         except (ValueError, LockedError, SchedulerUnreachableError) as exc:
-            print(f"taskmp study: error: {_error(exc)}", file=sys.stderr)
-            return 2
+            _fail(exc)
         total += res["seconds"]
         print(f"{cfg.STUDY}: {res['n_computed']} of {res['n_cells']} cells computed, "
               f"{res['seconds']:.1f} s (datasets {res['data_seconds']:.1f} s) -> {res['run_dir']}")

@@ -45,7 +45,8 @@ class Config(StudyConfig):
     components: list = option([2, 3, 4, 5, 6, 7, 8, 9], "components per factor (Fig. 15)",
                               "ints", minimum=1, metavar="K")
     gates: list = option(["product-of-gatings", "gaussian", "knn", "discriminative", "verified",
-                          "best-pair"], "gates of the product", "strs", choices=_gate_choices)
+                          "best-pair"], "gates of the product", "strs", choices=_gate_choices,
+                         metavar="GATE")
     baselines: list = option(["single", "gmr"], "baselines with 2 K components", "strs",
                              choices=("single", "gmr"))
     surface_components: int = option(5, "components per factor of the decision surfaces (Fig. 16)",
@@ -126,11 +127,11 @@ def selection_cells(cfg):
     return out
 
 
-def selection_cell(p, cache_dir=None):
+def selection_cell(p):
     """Fit the product on train; its Gaussian gate and KNN (every grid value) on validation."""
     from taskmp_drake.study.data import cell_data
 
-    sets, Xtr, Wtr = cell_data(p, cache_dir, ("train", "validation"))
+    sets, Xtr, Wtr = cell_data(p, ("train", "validation"))
     task, basis = sets["train"].task, sets["train"].basis
     product, info = _fit_product(p, Xtr, Wtr)
     data = {"validation": sets["validation"].X}
@@ -211,13 +212,13 @@ def surface_grid(task, n):
     return np.linspace(lo[0], hi[0], n), np.linspace(lo[1], hi[1], n)
 
 
-def cell(p, cache_dir=None):
+def cell(p):
     """One cell: ``model_kind`` product (every gate), single (2 K, own gating; for reference also
     KNN and the exhaustive selection over its experts) or gmr (2 K)."""
     from taskmp_drake import gates as G
     from taskmp_drake.study.data import cell_data
 
-    sets, Xtr, Wtr = cell_data(p, cache_dir, ("train", "validation", "test"))
+    sets, Xtr, Wtr = cell_data(p, ("train", "validation", "test"))
     task, basis = sets["train"].task, sets["train"].basis
     data = {"train": Xtr, "validation": sets["validation"].X, "test": sets["test"].X}
     K = p["n_components"]

@@ -50,7 +50,7 @@ class ConfigError(ValueError):
 
 
 def option(default, help, kind, *, choices=None, minimum=None, nullable=False, cli=True,
-           metavar=None):
+           metavar=None, positive=False):
     """A configuration field.
 
     Parameters
@@ -70,7 +70,7 @@ def option(default, help, kind, *, choices=None, minimum=None, nullable=False, c
         Offer it as a command-line option.
     """
     md = {"help": help, "kind": kind, "choices": choices, "minimum": minimum,
-          "nullable": nullable, "cli": cli, "metavar": metavar}
+          "nullable": nullable, "cli": cli, "metavar": metavar, "positive": positive}
     if isinstance(default, (list, dict)):
         value = json.loads(json.dumps(default))
         return field(default_factory=lambda: json.loads(json.dumps(value)), metadata=md)
@@ -104,6 +104,8 @@ def check_value(name, value, md):
                                     f"got {value!r}")
         if minimum is not None and value < minimum:
             raise ConfigError(name, f"expected a value >= {minimum:g}, got {value!r}")
+        if md.get("positive") and not value > 0:
+            raise ConfigError(name, f"expected a value > 0, got {value!r}")
         return int(value) if kind == "int" else float(value)
     if kind == "bool":
         if not isinstance(value, bool):
@@ -162,7 +164,7 @@ class StudyConfig:
     components: list = option([1, 2, 3, 5, 7, 10, 15, 20, 30, 40, 50, 70, 90, 110],
                               "numbers of components (per factor / expert set for the products)",
                               "ints", minimum=1, metavar="K")
-    tasks: list = option(["task1"], "tasks to run", "strs", choices=_task_choices)
+    tasks: list = option(["task1"], "tasks to run", "strs", choices=_task_choices, metavar="TASK")
     seed: int = option(0, "base seed (train / validation / test seeds derive from it)", "int",
                        minimum=0)
     criterion: str = option("constraint", "error that labels best experts / pairs: the whole via "
@@ -170,9 +172,9 @@ class StudyConfig:
                             choices=("constraint", "task"))
     reg_covar: float = option(None, "covariance prior of every model (relative: models "
                               "standardise x and w); none = chosen on validation data from "
-                              "--reg-covar-grid", "float", minimum=0.0, nullable=True)
-    reg_covar_grid: list = option([1e-2, 3e-2, 1e-1], "candidate priors for the validation "
-                                  "selection", "floats", minimum=0.0)
+                              "--reg-covar-grid", "float", positive=True, nullable=True)
+    reg_covar_grid: list = option([3e-3, 1e-2, 3e-2, 1e-1], "candidate priors for the validation "
+                                  "selection", "floats", positive=True)
     ridge: float = option(1e-6, "ridge of the TaskMP's expert regressions", "float", minimum=0.0)
     standardize: bool = option(True, "models standardise x and w", "bool", cli=False)
     tol: float = option(1e-5, "EM tolerance of every TaskMP", "float", minimum=0.0)

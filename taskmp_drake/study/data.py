@@ -49,8 +49,22 @@ def make_task(key):
     return _make(key)
 
 
+_CACHE = {"dir": None}
+
+
+def use_cache_dir(cache_dir):
+    """Set the demonstration cache folder of this process's study cells (None: the default).
+
+    The runner calls it in every process before a cell runs: the folder is not a cell parameter,
+    so it is not part of a cell's key or a run's identity.
+    """
+    _CACHE["dir"] = None if cache_dir is None else str(cache_dir)
+
+
 def load_demos(task_key, n, seed, demos, cache_dir=None, progress=False, n_jobs=1):
     """The cached demonstration set of (task key, n, seed); generated if missing.
+
+    ``cache_dir`` None: the folder set by :func:`use_cache_dir`, else the demos default.
 
     Returns
     -------
@@ -59,6 +73,7 @@ def load_demos(task_key, n, seed, demos, cache_dir=None, progress=False, n_jobs=
     """
     from taskmp_drake.demos import generate_demos
 
+    cache_dir = _CACHE["dir"] if cache_dir is None else cache_dir
     return generate_demos(make_task(task_key), n, seed, cache_dir=cache_dir, progress=progress,
                           n_jobs=n_jobs, **dict(demos))
 
@@ -82,14 +97,14 @@ def prepare(cfg, cache_dir=None, progress=True, n_jobs=None, splits=("train", "v
     return time.perf_counter() - start
 
 
-def cell_data(p, cache_dir, splits=("train", "test")):
+def cell_data(p, splits=("train", "test")):
     """The demonstration sets of a cell: ``{split: DemoSet}`` plus the training arrays cut to
     ``n_used``. A cell receives the seeds of exactly the splits it may read: selection cells get
     no test seed (and so cannot load test data)."""
     out = {}
     for split in splits:
         seed = p[f"{split}_seed"]
-        out[split] = load_demos(p["task"], p[f"n_{split}"], seed, p["demos"], cache_dir)
+        out[split] = load_demos(p["task"], p[f"n_{split}"], seed, p["demos"])
     n_used = p.get("n_used", p["n_train"])
     Xtr, Wtr = out["train"].X[:n_used], out["train"].W[:n_used]
     return out, Xtr, Wtr

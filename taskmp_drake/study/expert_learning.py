@@ -120,10 +120,10 @@ def selection_cells(cfg):
             for K in cfg.selection_components for t in range(cfg.trials)]
 
 
-def selection_cell(p, cache_dir=None):
+def selection_cell(p):
     from taskmp_drake.study.data import cell_data
 
-    sets, Xtr, Wtr = cell_data(p, cache_dir, ("train", "validation"))
+    sets, Xtr, Wtr = cell_data(p, ("train", "validation"))
     pom, _hist, extras = _fit(p, "naive", Xtr, Wtr)
     return _evaluate(pom, "naive", ("gaussian",), p, sets["train"].task, sets["train"].basis,
                      {"validation": sets["validation"].X}, extras)
@@ -137,10 +137,10 @@ def cells(cfg, chosen):
             for t in range(cfg.trials)]
 
 
-def cell(p, cache_dir=None):
+def cell(p):
     from taskmp_drake.study.data import cell_data
 
-    sets, Xtr, Wtr = cell_data(p, cache_dir, ("train", "validation", "test"))
+    sets, Xtr, Wtr = cell_data(p, ("train", "validation", "test"))
     kind = p["model_kind"]
     pom, hist, extras = _fit(p, kind, Xtr, Wtr)
     data = {"train": Xtr, "validation": sets["validation"].X, "test": sets["test"].X}

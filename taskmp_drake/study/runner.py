@@ -49,17 +49,41 @@ def check_run_id(run_id):
 
 
 def check_scheduler(scheduler, connect_timeout=5.0):
-    """Contact a Dask scheduler address once (before any work); raise if unreachable."""
-    if scheduler is None or scheduler == "local":
+    """Contact a Dask scheduler address once (before any work).
+
+    Raises :class:`~taskmp_drake.study.config.ConfigError` (field ``scheduler``) for a bad
+    address, a missing ``distributed`` package or an unreachable scheduler.
+    """
+    if scheduler is None:
+        return
+    try:
+        import distributed  # noqa: F401
+    except ImportError:
+        raise C.ConfigError("scheduler", "running on Dask needs the 'distributed' package "
+                                         "(pip install distributed)") from None
+    if scheduler == "local":
         return
     from taskmp_drake.sweep import _connect
 
     if not isinstance(scheduler, str) or "://" not in scheduler:
-        raise ValueError(f"scheduler address must look like 'tcp://host:8786' (or be 'local'), "
-                         f"got {scheduler!r}")
-    _client, cleanup = _connect(scheduler, 1, connect_timeout)
-    for close in cleanup:
+        raise C.ConfigError("scheduler", f"expected an address like 'tcp://host:8786' or "
+                                         f"'local', got {scheduler!r}")
+    try:
+        parts = _connect(scheduler, 1, connect_timeout)
+    except (ConnectionError, OSError, TimeoutError, ImportError) as exc:
+        raise C.ConfigError("scheduler", str(exc).splitlines()[0]) from None
+    for close in parts[-1]:
         close()
+
+
+def call_cell(kind, study, cache_dir, p):
+    """Run one cell of ``study`` in this process: ``kind`` "cell" (``CELL_FUNCTIONS``) or
+    "selection" (the module's ``selection_cell``), reading demonstrations from ``cache_dir``."""
+    from taskmp_drake.study import CELL_FUNCTIONS, get
+
+    data.use_cache_dir(cache_dir)
+    fn = CELL_FUNCTIONS[study] if kind == "cell" else get(study).selection_cell
+    return fn(p)
 
 
 def run_dir_of(cfg, out="logs", run_id=None):
@@ -152,11 +176,15 @@ def run(cfg, out="logs", run_id=None, n_jobs=None, scheduler=None, progress=True
     start = time.perf_counter()
     module = get(cfg.STUDY)
     check_scheduler(scheduler, connect_timeout)
+    if cache_dir is None:
+        cache_dir = getattr(cfg, "_cache_dir", None)
     cache_dir = None if cache_dir is None else str(Path(cache_dir).resolve())
     cfg._cache_dir = cache_dir
+    data.use_cache_dir(cache_dir)
     run_dir = check_output_dir(run_dir_of(cfg, check_output_dir(out), run_id))
+    # the folder lock guards every store in the folder: the stores take no lock of their own
     sweep = dict(n_jobs=n_jobs, scheduler=scheduler, progress=progress,
-                 connect_timeout=connect_timeout)
+                 connect_timeout=connect_timeout, lock=False)
     with FolderLock(run_dir):  # held for the whole run, before anything in the folder is touched
         write_config(cfg, run_dir)
         # ---- selection on validation data (no test seed reaches these cells)
@@ -166,7 +194,7 @@ def run(cfg, out="logs", run_id=None, n_jobs=None, scheduler=None, progress=True
             chosen, sel_table, sel_rows = _chosen_fixed(cfg, choices), [], []
         else:
             sel_cells = module.selection_cells(cfg)
-            sel_rows = run_sweep(partial(module.selection_cell, cache_dir=cache_dir), sel_cells,
+            sel_rows = run_sweep(partial(call_cell, "selection", cfg.STUDY, cache_dir), sel_cells,
                                  run_dir / "selection.jsonl", **sweep)
             sel_rows = logs.strip_artefacts(sel_rows)
             chosen, sel_table = selection.choose(cfg, choices, sel_rows)
@@ -194,7 +222,7 @@ def run(cfg, out="logs", run_id=None, n_jobs=None, scheduler=None, progress=True
                 computed.append(cell.key)
                 logs.cell(log, rows)
 
-            rows = run_sweep(partial(module.cell, cache_dir=cache_dir), cells, store,
+            rows = run_sweep(partial(call_cell, "cell", cfg.STUDY, cache_dir), cells, store,
                              on_result=on_result, **sweep)
             table = logs.strip_artefacts(rows)
             atomic_write(run_dir / "results.csv", csv_text(table))

@@ -29,16 +29,17 @@ class Config(StudyConfig):
     STUDY = NAME
 
     tasks: list = option(["task1", "task2"], "tasks to run", "strs",
-                         choices=StudyConfig.__dataclass_fields__["tasks"].metadata["choices"])
+                         choices=StudyConfig.__dataclass_fields__["tasks"].metadata["choices"],
+                         metavar="TASK")
     methods: list = option(["gating", "knn", "verified", "best-pair"],
                            "evaluations of each fitted TaskMP: its own gating or a registered gate",
-                           "strs", choices=_method_choices)
+                           "strs", choices=_method_choices, metavar="METHOD")
     knn_neighbors: int = option(None, "KNN gate neighbours; none = chosen on validation from "
                                 "--knn-grid", "int", minimum=1, nullable=True)
     knn_grid: list = option([1, 3, 5, 10], "candidate KNN neighbours", "ints", minimum=1)
     n_candidates: int = option(3, "pairs the verified gate checks by the test cycle", "int",
                                minimum=1)
-    selection_components: list = option([10, 50], "components at which hyper-parameters are "
+    selection_components: list = option([20, 50], "components at which hyper-parameters are "
                                          "selected", "ints", minimum=1, metavar="K")
 
     def check(self):
@@ -80,11 +81,11 @@ def selection_cells(cfg):
     return out
 
 
-def selection_cell(p, cache_dir=None):
+def selection_cell(p):
     """Fit on train, evaluate the own gating and KNN for every neighbour count on validation."""
     from taskmp_drake.study.data import cell_data
 
-    sets, Xtr, Wtr = cell_data(p, cache_dir, ("train", "validation"))
+    sets, Xtr, Wtr = cell_data(p, ("train", "validation"))
     task, basis = sets["train"].task, sets["train"].basis
     model, info = E.fit_taskmp(p["model"], p["n_components"], p["model_seed"], Xtr, Wtr)
     data = {"validation": sets["validation"].X}
@@ -116,11 +117,11 @@ def cells(cfg, chosen):
     return out
 
 
-def cell(p, cache_dir=None):
+def cell(p):
     """One TaskMP with K components, evaluated by each method on train, validation and test."""
     from taskmp_drake.study.data import cell_data
 
-    sets, Xtr, Wtr = cell_data(p, cache_dir, ("train", "validation", "test"))
+    sets, Xtr, Wtr = cell_data(p, ("train", "validation", "test"))
     task, basis = sets["train"].task, sets["train"].basis
     model, info = E.fit_taskmp(p["model"], p["n_components"], p["model_seed"], Xtr, Wtr)
     data = {"train": Xtr, "validation": sets["validation"].X, "test": sets["test"].X}
