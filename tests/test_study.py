@@ -713,3 +713,18 @@ def test_importing_the_study_layer_has_no_side_effects():
     out = subprocess.run([sys.executable, "-c", code], cwd=REPO, env=env, capture_output=True,
                          text=True)
     assert out.returncode == 0, out.stderr
+
+
+def test_results_md_tables_equal_the_summary_tables(single_run, tmp_path):
+    from taskmp_drake.study import results
+
+    cfg, res = single_run
+    (tmp_path / "h.md").write_text("# Results\n")
+    out = tmp_path / "R.md"
+    assert results.main([str(res["run_dir"].parent.parent), "--header", str(tmp_path / "h.md"),
+                         "--out", str(out)]) == 0
+    text = out.read_text()
+    summary = (res["run_dir"] / "summary.md").read_text()
+    blocks = [b for b in text.split("\n\n") if b.startswith("| ")]
+    assert len(blocks) >= 4 and all(b in summary for b in blocks)
+    assert "--trials 1 --n-train 40" in text  # the command that reproduces the run

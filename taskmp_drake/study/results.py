@@ -1,0 +1,118 @@
+"""RESULTS.md from run folders: every number re-rendered from each run's ``results.csv``.
+
+``python -m taskmp_drake.study.results logs --header HEADER.md --out RESULTS.md`` collects the
+finished runs under ``logs/<study>/<run-id>/`` (those with a ``summary.md``), names each by the
+options in which its configuration differs from the study's defaults (so the command that
+reproduces it can be read off), and renders their tables from ``tables.json`` + ``results.csv``
+with the same code as ``summary.md`` -- RESULTS.md cannot drift from the data either.
+"""
+
+import argparse
+import csv
+import dataclasses
+import json
+import re
+import sys
+from pathlib import Path
+
+from taskmp_drake.study import STUDIES, get
+from taskmp_drake.study.tables import render
+
+#: Tables of a run that RESULTS.md shows (titles matching one of these; claims always).
+HEADLINE = (r"mean over trials \[95", r"mean \[95", r"every statistic", r"cost per query",
+            r"microseconds per query", r"FK\) evaluations", r"information share")
+
+
+def _typed_rows(path):
+    def typed(v):
+        if v == "":
+            return None
+        for f in (int, float):
+            try:
+                return f(v)
+            except ValueError:
+                pass
+        if v in ("True", "False"):
+            return v == "True"
+        return v
+
+    with open(path, newline="") as f:
+        return [{k: typed(v) for k, v in r.items()} for r in csv.DictReader(f)]
+
+
+def differences(study, cfg_json):
+    """Options (CLI spelling) in which a run's configuration differs from the full defaults."""
+    cls = get(study).Config
+    out = []
+    for f in dataclasses.fields(cls):
+        default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
+        v = cfg_json.get(f.name)
+        if v != default:
+            text = " ".join(map(str, v)) if isinstance(v, list) else ("none" if v is None else v)
+            out.append(f"--{f.name.replace('_', '-')} {text}")
+    return out
+
+
+def runs(root):
+    """Finished runs under ``root``: list of dicts (study, run_dir, config, command, wall)."""
+    found = []
+    for study in STUDIES:
+        for d in sorted((Path(root) / study).glob("*/summary.md")):
+            run_dir = d.parent
+            cfg = json.loads((run_dir / "config.json").read_text())
+            if cfg.get("preset") != "full":
+                continue
+            diff = differences(study, cfg)
+            m = re.search(r"Wall time of this invocation: ([\d.]+) s \(datasets ([\d.]+) s",
+                          d.read_text())
+            found.append({"study": study, "run_dir": run_dir, "config": cfg, "diff": diff,
+                          "command": " ".join(["taskmp study", study] + diff),
+                          "wall": None if m is None else float(m.group(1)),
+                          "data": None if m is None else float(m.group(2))})
+    found.sort(key=lambda r: (list(STUDIES).index(r["study"]), len(r["diff"]), r["command"]))
+    return found
+
+
+def render_run(run, headline_only=True):
+    run_dir = run["run_dir"]
+    rows = _typed_rows(run_dir / "results.csv")
+    specs = json.loads((run_dir / "tables.json").read_text())
+    sel = json.loads((run_dir / "selection.json").read_text())
+    lines = [f"### `{run['command']}`", "",
+             f"Run `{run_dir.parent.name}/{run_dir.name}`: {run['config']['trials']} trials, "
+             f"{run['config']['n_train']} train / {run['config']['n_validation']} validation / "
+             f"{run['config']['n_test']} test points, base seed {run['config']['seed']}; wall time "
+             f"{run['wall']} s (datasets {run['data']} s; shared machine). Chosen on validation "
+             f"data: {json.dumps(sel['chosen'], sort_keys=True)}.", ""]
+    for spec in specs:
+        if headline_only and spec["kind"] != "claims" and not any(
+                re.search(p, spec["title"]) for p in HEADLINE):
+            continue
+        lines += [render(spec, rows), ""]
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("root", help="folder holding <study>/<run-id>/ run folders (e.g. logs)")
+    p.add_argument("--header", required=True, help="markdown file with the hand-written opening")
+    p.add_argument("--footer", default=None, help="markdown file with the closing notes")
+    p.add_argument("--out", default="RESULTS.md")
+    args = p.parse_args(argv)
+    from taskmp_drake.fileio import atomic_write
+
+    parts = [Path(args.header).read_text().rstrip(), ""]
+    for study in STUDIES:
+        mine = [r for r in runs(args.root) if r["study"] == study]
+        if mine:
+            parts += [f"## {study}", ""]
+            parts += [render_run(r) for r in mine]
+    if args.footer:
+        parts += [Path(args.footer).read_text().rstrip(), ""]
+    atomic_write(args.out, "\n".join(parts) + "\n")
+    print(f"wrote {args.out} from {sum(1 for _ in runs(args.root))} run(s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
