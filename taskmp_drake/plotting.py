@@ -291,7 +291,12 @@ def figure_arm_motions(path, motions, title):
     """
     if not motions:
         raise ValueError("motions must be a non-empty list")
-    fig, axes = _subplots(len(motions), (4.2 * len(motions), 4.4))
+    # panel height from the drawn extent, so equal-aspect axes leave no empty band (tight layout)
+    pts = np.concatenate([np.asarray(m[k], dtype=float).reshape(-1, 2) for m in motions
+                          for k in ("desired", "achieved")])
+    span = np.ptp(pts, axis=0) + 0.5
+    height = float(np.clip(3.6 * span[1] / span[0] + 1.4, 2.4, 6.0))
+    fig, axes = _subplots(len(motions), (4.2 * len(motions), height))
     for ax, m in zip(axes[0], motions):
         for key, colour in (("desired", "0.45"), ("achieved", "tab:blue")):
             pts = np.asarray(m[key], dtype=float)
