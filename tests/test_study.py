@@ -343,6 +343,9 @@ def rebuild_and_compare(run_dir):
                 a = {int(r["trial"]): float(r[spec["value"]]) for r in _select(rows, c["a"])}
                 b = {int(r["trial"]): float(r[spec["value"]]) for r in _select(rows, c["b"])}
                 t = sorted(set(a) & set(b))
+                if not t:
+                    assert line[1:] == ["—"] * 4
+                    continue
                 d = np.log([a[i] for i in t]) - np.log([b[i] for i in t])
                 lo, hi = _boot(d)
                 assert line[1] == _g(np.mean([a[i] for i in t]))
@@ -728,3 +731,22 @@ def test_results_md_tables_equal_the_summary_tables(single_run, tmp_path):
     blocks = [b for b in text.split("\n\n") if b.startswith("| ")]
     assert len(blocks) >= 4 and all(b in summary for b in blocks)
     assert "--trials 1 --n-train 40" in text  # the command that reproduces the run
+
+
+def test_report_only_renders_an_interrupted_run_from_its_finished_cells(single_run, tmp_path):
+    import shutil
+
+    cfg, res = single_run
+    out = tmp_path / "out"
+    run_dir = out / "single" / res["run_dir"].name
+    shutil.copytree(res["run_dir"], run_dir)
+    store = run_dir / "cells.jsonl"
+    store.write_bytes(b"".join(store.read_bytes().splitlines(keepends=True)[:2]))
+    for name in ("summary.md", "results.csv"):
+        (run_dir / name).unlink()
+    again = S.run_study(cfg, out=out, n_jobs=1, progress=False, report_only=True)
+    assert again["n_computed"] == 0
+    assert store.read_bytes().count(b"\n") == 2  # nothing computed, nothing appended
+    assert "Interrupted run: 2 of 4 final cells finished" in (run_dir / "summary.md").read_text()
+    assert len(read_csv(run_dir / "results.csv")) == 2 * len(cfg.methods) * 3
+    assert rebuild_and_compare(run_dir) > 0

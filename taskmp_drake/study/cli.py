@@ -130,6 +130,9 @@ def add_arguments(parser, study=None):
                         help="root of the run folders (default logs)")
     parser.add_argument("--run-id", default=None, metavar="ID",
                         help="run folder name (default <preset>-<config hash>: reruns resume)")
+    parser.add_argument("--report-only", action="store_true",
+                        help="compute nothing: write results.csv, figures and summary.md from "
+                             "the cells an interrupted run finished")
     parser.add_argument("--cache-dir", default=None, metavar="DIR",
                         help="demonstration cache (default $TASKMP_CACHE_DIR or logs/cache; not "
                              "part of the run's identity)")
@@ -209,7 +212,8 @@ def run(args):
         try:
             res = run_study(cfg, out=args.out, run_id=args.run_id, n_jobs=args.jobs,
                             scheduler=args.scheduler, progress=not args.no_progress,
-                            connect_timeout=args.connect_timeout, cache_dir=args.cache_dir)
+                            connect_timeout=args.connect_timeout, cache_dir=args.cache_dir,
+                            report_only=args.report_only)
         except (ValueError, LockedError, SchedulerUnreachableError) as exc:
             _fail(exc)
         total += res["seconds"]

@@ -146,7 +146,7 @@ def _chosen_fixed(cfg, choices):
 
 
 def run(cfg, out="logs", run_id=None, n_jobs=None, scheduler=None, progress=True,
-        connect_timeout=5.0, cache_dir=None):
+        connect_timeout=5.0, cache_dir=None, report_only=False):
     """Run (or resume) a study and write every artefact of its run folder.
 
     Parameters
@@ -162,6 +162,10 @@ def run(cfg, out="logs", run_id=None, n_jobs=None, scheduler=None, progress=True
     cache_dir : str or Path, optional
         Demonstration cache (default ``$TASKMP_CACHE_DIR`` or ``logs/cache``); not part of the
         run's identity.
+    report_only : bool
+        Compute nothing: write ``results.csv``, the figures and ``summary.md`` from the cells
+        finished so far (an interrupted run; needs its finished selection). The summary says how
+        many cells it holds.
 
     Returns
     -------
@@ -189,8 +193,16 @@ def run(cfg, out="logs", run_id=None, n_jobs=None, scheduler=None, progress=True
         write_config(cfg, run_dir)
         # ---- selection on validation data (no test seed reaches these cells)
         choices = module.CHOICES
-        data_seconds = data.prepare(cfg, cache_dir, progress, n_jobs, ("train", "validation"))
-        if all(getattr(cfg, ch.param) is not None for ch in choices):
+        data_seconds = 0.0 if report_only else data.prepare(cfg, cache_dir, progress, n_jobs,
+                                                              ("train", "validation"))
+        if report_only:
+            path = run_dir / "selection.json"
+            if not path.exists():
+                raise ValueError(f"{run_dir} has no finished selection (selection.json): nothing "
+                                 "to report; run without --report-only")
+            saved = json.loads(path.read_text())
+            chosen, sel_table, sel_rows = saved["chosen"], saved["table"], []
+        elif all(getattr(cfg, ch.param) is not None for ch in choices):
             chosen, sel_table, sel_rows = _chosen_fixed(cfg, choices), [], []
         else:
             sel_cells = module.selection_cells(cfg)
@@ -202,13 +214,15 @@ def run(cfg, out="logs", run_id=None, n_jobs=None, scheduler=None, progress=True
         sel_md = selection.markdown(cfg, choices, sel_table) if sel_table else \
             "Every selected hyper-parameter was given: " + ", ".join(
                 f"`{ch.param}` = {getattr(cfg, ch.param)!r}" for ch in choices)
-        atomic_write(run_dir / "selection.json", json.dumps(
+        if not report_only:
+            atomic_write(run_dir / "selection.json", json.dumps(
             {"rule": selection.RULE, "grids": {ch.param: selection.candidates(cfg, ch)
                                                for ch in choices},
              "chosen": chosen, "table": sel_table}, indent=2, sort_keys=True) + "\n")
-        atomic_write(run_dir / "selection.md", f"# Selection on validation data\n\n{sel_md}\n")
+            atomic_write(run_dir / "selection.md", f"# Selection on validation data\n\n{sel_md}\n")
         # ---- final cells (train, validation, test)
-        data_seconds += data.prepare(cfg, cache_dir, progress, n_jobs, ("test",))
+        if not report_only:
+            data_seconds += data.prepare(cfg, cache_dir, progress, n_jobs, ("test",))
         cells = module.cells(cfg, chosen)
         store = run_dir / "cells.jsonl"
         finished = read_store(store)
@@ -222,24 +236,32 @@ def run(cfg, out="logs", run_id=None, n_jobs=None, scheduler=None, progress=True
                 computed.append(cell.key)
                 logs.cell(log, rows)
 
-            rows = run_sweep(partial(call_cell, "cell", cfg.STUDY, cache_dir), cells, store,
-                             on_result=on_result, **sweep)
+            if report_only:
+                from taskmp_drake.sweep import Cell
+
+                keys = [Cell(c).key for c in cells]
+                rows = [{**finished[k]["params"], **r} for k in keys if k in finished
+                        for r in finished[k]["rows"]]
+            else:
+                rows = run_sweep(partial(call_cell, "cell", cfg.STUDY, cache_dir), cells, store,
+                                 on_result=on_result, **sweep)
             table = logs.strip_artefacts(rows)
             atomic_write(run_dir / "results.csv", csv_text(table))
             figures, sections = module.report(cfg, run_dir, rows, log)
         seconds = time.perf_counter() - start
         specs = [t for s in sections for t in s["tables"]]
         atomic_write(run_dir / "tables.json", json.dumps(specs, indent=1) + "\n")
+        n_done = len(cells) if not report_only else sum(Cell(c).key in finished for c in cells)
         atomic_write(run_dir / "summary.md", summary(cfg, run_dir, sections, table, sel_md, chosen,
                                                      seconds, data_seconds, len(cells),
-                                                     len(computed)))
+                                                     len(computed), n_done))
     return {"run_dir": run_dir, "rows": rows, "chosen": chosen, "n_cells": len(cells),
             "n_computed": len(computed), "seconds": seconds, "data_seconds": data_seconds,
             "files": sorted(p.name for p in run_dir.iterdir())}
 
 
 def summary(cfg, run_dir, sections, rows, sel_md, chosen, seconds, data_seconds, n_cells,
-            n_computed):
+            n_computed, n_done=None):
     """summary.md: configuration, seeds, selection, wall time, then every table of the study."""
     seeds = cfg.seed_lists()
     lines = [f"# {cfg.STUDY} study — run `{run_dir.name}`", "",
@@ -252,7 +274,11 @@ def summary(cfg, run_dir, sections, rows, sel_md, chosen, seconds, data_seconds,
              f"Wall time of this invocation: {seconds:.1f} s (datasets {data_seconds:.1f} s; "
              f"shared machine); {n_computed} of {n_cells} final cells computed now, the rest "
              "resumed from `cells.jsonl`.",
-             f"Chosen on validation data: {json.dumps(chosen, sort_keys=True)}.",
+             f"Chosen on validation data: {json.dumps(chosen, sort_keys=True)}."]
+    if n_done is not None and n_done < n_cells:
+        lines.append(f"> Interrupted run: {n_done} of {n_cells} final cells finished; the tables "
+                     "hold only their trials (cells not run are missing, not zero).")
+    lines += [
              "", "MSE = squared task-variable error summed over its dimensions, averaged over points "
              "(the thesis's measure). Each table names its split; every number is rebuilt from "
              "`results.csv` by the spec of the same title in `tables.json`. Statistics over "
