@@ -23,14 +23,15 @@ the initial model's pair means *are* the naive product's.
 
 Objective tracked by ``fit`` (``log_likelihood_history_``), per sample::
 
-    L = 1/n sum_n log sum_k pi_k N(x_n | m_k, G_k) N(w_n | mu_k(x_n), Sigma_k) exp(-reg/2 tr Sigma_k^-1)
-        - c/(2n) sum_k tr G_k^-1,        c = reg_covar * n / P.
+    L = 1/n sum_n log sum_k pi_k N(x_n | m_k, G_k) N(w_n | mu_k(x_n), Sigma_k)
+                            exp(-reg/2 tr Sigma_k^-1 - reg_covar/2 tr G_k^-1).
 
 The first part is the joint generative model behind Eq. 43-46 (its posteriors are Eq. 43, Eq. 45-46
 maximise its gate part), times the expert regulariser of ``expert_mstep`` (``reg``: the expected
 log-density under N(0, reg I) noise on w, -reg/2 tr P per point and pair; it keeps the likelihood
-bounded on rank-deficient, deterministic demonstrations). The second part is the gate prior that
-gives G_k = (S_k + c I) / N_k (as :class:`~taskmp_drake.taskmp.TaskMP`). EM's Jensen argument needs
+bounded on rank-deficient, deterministic demonstrations). The gate factor's jitter term gives
+G_k = S_k / N_k + reg_covar I (reg_covar on the diagonal, as in :class:`~taskmp_drake.taskmp.TaskMP`
+and the re-learned :class:`~taskmp_drake.gates.GaussianGate`). EM's Jensen argument needs
 only non-negative per-pair factors, so L never decreases: the E-step (with the same
 exp(-reg/2 tr P_k) factor) is exact, the gate M-step is the exact maximiser, and the expert M-step
 never lowers the regularised l2. For reg -> 0, reg_covar -> 0, L is the plain joint
@@ -196,8 +197,8 @@ class ProductOfMixtures(GaussianGatedMixture, BaseEstimator):
         Expert regulariser (a variance in w units, see ``expert_mstep``), in the coordinates the
         model works in (the PCA coordinates when ``pca`` is set -- orthonormal, same units).
     reg_covar : float >= 0, default 1e-6
-        Gate covariance regulariser: G_k = (S_k + c I) / N_k, c = reg_covar * n / P. Also passed
-        to the initial TaskMPs.
+        Gate covariance regulariser, added to the diagonal: G_k = S_k / N_k + reg_covar I (as in
+        TaskMP and GaussianGate). Also passed to the initial TaskMPs and gate.
     pca : None, "rank" or int, default None
         Dimension of the weight space the model works in (see module docstring).
     split_columns : sequence of two column selectors, optional
@@ -407,7 +408,7 @@ class ProductOfMixtures(GaussianGatedMixture, BaseEstimator):
         self.init_gate_ = gate
         self.initial_experts_ = experts
         self.initial_gate_params_ = gate_params
-        self._c = float(self.reg_covar) * n / P
+        self._c = float(self.reg_covar)
         self._run_em(X, Z, experts, gate_params)
         return self
 
@@ -530,12 +531,12 @@ class ProductOfMixtures(GaussianGatedMixture, BaseEstimator):
         log_exp = expert_log_density(add_bias(X), Z, self.pair_betas_, self._pair_prec)  # (n, P)
         # tr Sigma_k^-1 = ||L_k^-1||_F^2 : (P,)
         tr_prec = np.sum(self._pair_prec**2, axis=(1, 2))
-        log_joint = log_gate_joint + log_exp - 0.5 * self.reg * tr_prec[None, :]
+        tr_gate = np.sum(self._gate_prec**2, axis=(1, 2))  # tr G_k^-1 : (P,)
+        log_joint = log_gate_joint + log_exp - 0.5 * (self.reg * tr_prec + self._c * tr_gate)[None, :]
         log_norm = logsumexp(log_joint, axis=1)  # (n,)
         log_resp = log_joint - log_norm[:, None]
         alive = self.weights_ > 0
-        gate_prior = -0.5 * self._c * float(np.sum(self._gate_prec[alive] ** 2))
-        obj = (float(log_norm.sum()) + gate_prior) / n
+        obj = float(log_norm.sum()) / n
         log_cond_gate = log_gate_joint - logsumexp(log_gate_joint, axis=1, keepdims=True)
         resp = np.exp(log_resp)
         q = float(np.sum(resp[:, alive] * (log_cond_gate + log_exp)[:, alive])) / n
@@ -572,7 +573,7 @@ class ProductOfMixtures(GaussianGatedMixture, BaseEstimator):
         # (A, dx, dx) = sum_n gamma_nk d_kn d_kn^T
         S = (diff * ra.T[:, :, None]).transpose(0, 2, 1) @ diff
         means[alive] = m
-        covs[alive] = (S + self._c * np.eye(dx)) / Na[:, None, None]
+        covs[alive] = S / Na[:, None, None] + self._c * np.eye(dx)
         return weights, means, 0.5 * (covs + np.swapaxes(covs, 1, 2))
 
     # ---------------------------------------------------------------------------------------

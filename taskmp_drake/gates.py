@@ -43,9 +43,11 @@ import numbers
 import numpy as np
 from scipy.linalg import solve_triangular
 from scipy.optimize import linear_sum_assignment
+from sklearn.cluster import KMeans
 
 from taskmp_drake._checks import as_float_array, check_int, check_positive, check_random_state
 from taskmp_drake._checks import cholesky as _cholesky
+from taskmp_drake.em import EMMixture
 from taskmp_drake.taskmp import expert_log_density, add_bias, factorize, gaussian_log_density, logsumexp
 
 __all__ = [
@@ -351,29 +353,32 @@ class ProductOfGatingsGate(_Gate):
         return lg - logsumexp(lg, axis=1, keepdims=True)
 
 
-class GaussianGate(_Gate):
+class GaussianGate(EMMixture, _Gate):
     """Gaussian gating re-learned over the P pairs by EM with the experts fixed (Eq. 43-46).
 
-    p(t|x) ∝ pi_t N(x | mu_t, G_t). EM on the joint model
-    p(x, w) = sum_t pi_t N(x | mu_t, G_t) N(w | mu_t(x), Sigma_t), where the pair density is the
-    normalised product Gaussian (Eq. 44 in precision form, ``source.expert_log_prob``) and stays
-    fixed. E-step in log space (Eq. 43); M-step in closed form (Eq. 45-46) with a covariance
-    prior, exactly as ``TaskMP`` regularises its gate:
+    p(t|x) ∝ pi_t N(x | mu_t, G_t). EM (the shared driver of :mod:`taskmp_drake.em`) on the joint
+    model p(x, w) = sum_t pi_t N(x | mu_t, G_t) N(w | mu_t(x), Sigma_t), where the pair density is
+    the normalised product Gaussian (Eq. 44 in precision form, ``source.expert_log_prob``) and
+    stays fixed. E-step in log space (Eq. 43); M-step in closed form (Eq. 45-46) with
+    ``reg_covar`` in exactly the meaning it has in ``TaskMP`` and scikit-learn -- added to the
+    diagonal of every gate covariance, in the units of x:
 
-        G_t = (S_t + c I) / N_t,   c = reg_covar * N / P,
+        G_t = S_t / N_t + reg_covar I.
 
-    the exact maximiser under a Wishart prior on the precision (d + 1 degrees of freedom, scale
-    c^-1 I), so a pair holding its fair share N/P of the points gets ``reg_covar`` on the diagonal.
-    The tracked objective (per sample),
+    This is the exact maximiser of the regularised objective that is tracked (per sample),
 
-        L = (1/N) [ sum_n log sum_t pi_t N(x_n|t) N(w_n|t, x_n) - c/2 sum_t tr(G_t^-1) ],
+        L = (1/N) sum_n log sum_t pi_t Ñ(x_n|t) N(w_n|t, x_n),
+        log Ñ(x | mu, G) = log N(x | mu, G) - (reg_covar / 2) tr(G^-1),
 
-    therefore never decreases (``log_likelihood_history_``). A pair whose responsibility N_t drops
-    below 1e-6 points is switched off (pi_t = 0) and stays off.
+    (``log Ñ`` is the expected log-density of x jittered by N(0, reg_covar I) noise), so L never
+    decreases (``log_likelihood_history_``). A pair whose responsibility N_t drops below
+    ``em.MIN_COUNT`` points is switched off (pi_t = 0) and stays off (quietly: most of P pairs
+    may be unused).
 
     Parameters
     ----------
     reg_covar : float >= 0, default 1e-6
+        Added to the diagonal of every gate covariance (units of x squared).
     tol : float >= 0, default 1e-6
         Stop when L changes by less than ``tol``.
     max_iter : int >= 0, default 200
@@ -384,79 +389,64 @@ class GaussianGate(_Gate):
         one pair by a linear assignment maximising the summed pair log-density of its points.
     random_state : None, int or RandomState
         Seeds k-means only.
+    verbose : int, default 0
 
     Attributes
     ----------
     weights_ : ndarray, shape (P,)
     means_ : ndarray, shape (P, dx)
     covariances_ : ndarray, shape (P, dx, dx)
+    alive_ : ndarray of bool, shape (P,)
     log_likelihood_history_ : ndarray, shape (n_iter_ + 1,)
         L after the initial M-step and after every EM iteration.
     lower_bound_ : float
     converged_ : bool
     n_iter_ : int
-    covariance_prior_ : float
-        c.
     """
 
-    def __init__(self, reg_covar=1e-6, tol=1e-6, max_iter=200, init="uniform", random_state=None):
+    _em_warn_dead = False
+
+    def __init__(self, reg_covar=1e-6, tol=1e-6, max_iter=200, init="uniform", random_state=None,
+                 verbose=0):
         self.reg_covar = reg_covar
         self.tol = tol
         self.max_iter = max_iter
         self.init = init
         self.random_state = random_state
+        self.verbose = verbose
 
     def _fit(self, X, W, errors):
         self._need("X (n, dx) and W (n, dw)", X if W is not None else None, "GaussianGate")
-        reg = check_positive("reg_covar", self.reg_covar, allow_zero=True)
-        tol = check_positive("tol", self.tol, allow_zero=True)
-        max_iter = check_int("max_iter", self.max_iter, minimum=0)
+        check_positive("reg_covar", self.reg_covar, allow_zero=True)
+        check_positive("tol", self.tol, allow_zero=True)
+        check_int("max_iter", self.max_iter, minimum=0)
+        check_int("verbose", self.verbose, minimum=0)
         if self.init not in ("uniform", "gating", "kmeans"):
             raise ValueError(f"init must be 'uniform', 'gating' or 'kmeans', got {self.init!r}")
-        N, d = X.shape
+        N = X.shape[0]
         P = self.n_experts_
         L_exp = np.asarray(self.source_.expert_log_prob(X, W), dtype=float)  # (N, P), fixed
         if L_exp.shape != (N, P):
             raise ValueError(f"source.expert_log_prob returned {L_exp.shape}, expected {(N, P)}")
-        c = reg * N / P
-        self.covariance_prior_ = c
-        resp = self._initial_resp(X, L_exp)
-        alive = np.ones(P, dtype=bool)
-        history = []
-        params = None
-        converged = False
-        n_iter = 0
-        for it in range(max_iter + 1):
-            params, alive = self._m_step(X, resp, c, alive, params)
-            obj, resp = self._e_step(X, L_exp, params, c, alive)
-            history.append(obj)
-            if it > 0:
-                n_iter = it
-                if abs(history[-1] - history[-2]) < tol:
-                    converged = True
-                    break
-        self.weights_, self.means_, self.covariances_, self._prec_chol = params
-        self.alive_ = alive
-        self.log_likelihood_history_ = np.asarray(history)
-        self.lower_bound_ = float(history[-1])
-        self.converged_ = converged or max_iter == 0
-        self.n_iter_ = n_iter
+        result = self._run_em((X, L_exp), self.random_state, n_init=1)
+        self.weights_, self.means_, self.covariances_, self._prec_chol = result.params
+        self.alive_ = result.alive
+        self._store_em_result(result)
 
-    def _initial_resp(self, X, L_exp):
+    # EM hooks (see taskmp_drake.em) -------------------------------------------------------------
+    def _em_initial_resp(self, data, seed):
+        X, L_exp = data
         N, P = L_exp.shape
         if self.init == "uniform":
             lj = L_exp
         elif self.init == "gating":
             lj = np.asarray(self.source_.log_gating_proba(X), dtype=float) + L_exp
         else:
-            from sklearn.cluster import KMeans
-
             if P > N:
                 raise ValueError(f"init='kmeans' needs at least P = {P} points, got {N}")
             scale = X.std(axis=0)
             Xs = (X - X.mean(axis=0)) / np.where(scale > 0, scale, 1.0)
-            seed = check_random_state(self.random_state).randint(np.iinfo(np.int32).max)
-            lab = KMeans(n_clusters=P, n_init=1, random_state=int(seed)).fit_predict(Xs)
+            lab = KMeans(n_clusters=P, n_init=1, random_state=seed).fit_predict(Xs)
             onehot = np.zeros((N, P))
             onehot[np.arange(N), lab] = 1.0
             # score[c, t] = sum_{n in cluster c} log N(w_n | t, x_n); assign clusters to pairs
@@ -469,42 +459,38 @@ class GaussianGate(_Gate):
             return resp
         return np.exp(lj - logsumexp(lj, axis=1, keepdims=True))
 
-    @staticmethod
-    def _m_step(X, resp, c, alive, prev):
+    def _m_step(self, data, resp, alive, previous):
+        X, _ = data
         N, d = X.shape
-        Nt = resp.sum(axis=0)  # (P,)
-        alive = alive & (Nt >= 1e-6)
-        if not np.any(alive):
-            raise ValueError("every pair lost its responsibility; check the expert densities")
-        P = resp.shape[1]
+        Nt = resp.sum(axis=0)  # (P,); zero for dead pairs
         weights = np.where(alive, Nt / N, 0.0)
         safe = np.where(alive, Nt, 1.0)
         means = (resp.T @ X) / safe[:, None]  # (P, d)
         diff = X[None, :, :] - means[:, None, :]  # (P, N, d)
-        # einsum: (N, P) x (P, N, d) x (P, N, d) -> (P, d, d)
-        S = np.einsum("np,pni,pnj->pij", resp, diff, diff)
-        covs = (S + c * np.eye(d)[None]) / safe[:, None, None]
-        if prev is not None:  # dead pairs keep finite placeholder parameters
-            means[~alive] = prev[1][~alive]
-            covs[~alive] = prev[2][~alive]
+        # (P, d, d) = sum_n gamma_nt d_tn d_tn^T  (batched GEMM)
+        S = (diff * resp.T[:, :, None]).transpose(0, 2, 1) @ diff
+        covs = S / safe[:, None, None] + float(self.reg_covar) * np.eye(d)[None]
+        if previous is not None:  # dead pairs keep finite placeholder parameters
+            means[~alive] = previous[1][~alive]
+            covs[~alive] = previous[2][~alive]
         else:
             covs[~alive] = np.eye(d)
         covs = 0.5 * (covs + np.swapaxes(covs, 1, 2))
         _, prec_chol = factorize("Gaussian gate covariance (raise reg_covar)", covs)
-        return (weights, means, covs, prec_chol), alive
+        return weights, means, covs, prec_chol
 
-    @staticmethod
-    def _e_step(X, L_exp, params, c, alive):
+    def _e_step(self, data, params, alive):
+        X, L_exp = data
         weights, means, covs, prec_chol = params
         with np.errstate(divide="ignore"):
             log_w = np.log(weights)
-        lj = log_w[None, :] + gaussian_log_density(X, means, prec_chol) + L_exp  # (N, P)
+        # tr(G_t^-1) = ||L_t^-1||_F^2 with G_t = L_t L_t^T: (P,)
+        tr = np.sum(prec_chol**2, axis=(1, 2))
+        log_gate = log_w[None, :] + gaussian_log_density(X, means, prec_chol) - 0.5 * float(self.reg_covar) * tr
+        lj = log_gate + L_exp  # (N, P)
         ll = logsumexp(lj, axis=1)  # (N,)
         resp = np.exp(lj - ll[:, None])
-        # tr(G_t^-1) = ||L_t^-1||_F^2 with G_t = L_t L_t^T: (P,)
-        tr = np.einsum("pij,pij->p", prec_chol, prec_chol)
-        obj = (ll.sum() - 0.5 * c * tr[alive].sum()) / X.shape[0]
-        return float(obj), resp
+        return float(ll.sum() / X.shape[0]), resp, {}
 
     def log_pair_proba(self, X):
         X = self._check_X(X)

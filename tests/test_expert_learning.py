@@ -60,11 +60,9 @@ def brute_objective(model, X, W):
         lw = np.array([multivariate_normal(m, model.pair_covariances_[k]).logpdf(w) for m, w in zip(mu, W)])
         lj[:, k] = (np.log(model.weights_[k])
                     + multivariate_normal(model.gate_means_[k], model.gate_covariances_[k]).logpdf(X)
-                    + lw - 0.5 * model.reg * np.trace(prec))
-    c = model.reg_covar * n / P
-    prior = -0.5 * c * sum(np.trace(np.linalg.inv(model.gate_covariances_[k]))
-                           for k in range(P) if model.weights_[k] > 0)
-    return (logsumexp(lj, axis=1).sum() + prior) / n
+                    + lw - 0.5 * model.reg * np.trace(prec)
+                    - 0.5 * model.reg_covar * np.trace(np.linalg.inv(model.gate_covariances_[k])))
+    return logsumexp(lj, axis=1).sum() / n
 
 
 # ------------------------------------------------------------------------------ model basics

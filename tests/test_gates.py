@@ -166,7 +166,7 @@ def test_gaussian_gate_recovers_a_gate_that_generated_the_data():
 @pytest.mark.parametrize("reg_covar", [0.0, 1e-1])
 def test_gaussian_gate_m_step_is_the_closed_form_map_maximiser(reg_covar):
     # max_iter=0: one M-step from the "uniform" responsibilities softmax_t log N(w_n | t, x_n),
-    # then one E-step. Eq. 45-46 with the Wishart prior, written out independently here.
+    # then one E-step. Eq. 45-46 with reg_covar on the diagonal, written out independently here.
     prod, rng = smooth_product()
     X = rng.uniform(-1, 1, size=(300, 2))
     true = 3 * (X[:, 0] > 0) + (X[:, 1] > 0.3) + (X[:, 1] > -0.3)
@@ -176,26 +176,28 @@ def test_gaussian_gate_m_step_is_the_closed_form_map_maximiser(reg_covar):
                    for t in range(prod.n_experts)] for n in range(len(X))])  # (N, P) by scipy
     r = np.exp(L - logsumexp(L, axis=1, keepdims=True))
     N, P = r.shape
-    c = reg_covar * N / P
+    c = reg_covar
     Nt = r.sum(0)
     mu = r.T @ X / Nt[:, None]
     S = np.stack([(r[:, t, None] * (X - mu[t])).T @ (X - mu[t]) for t in range(P)])
-    G = (S + c * np.eye(2)) / Nt[:, None, None]
-    np.testing.assert_allclose(gate.covariance_prior_, c)
+    G = S / Nt[:, None, None] + c * np.eye(2)  # reg_covar on the diagonal, as in TaskMP/sklearn
     np.testing.assert_allclose(gate.weights_, Nt / N, rtol=1e-10)
     np.testing.assert_allclose(gate.means_, mu, rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(gate.covariances_, G, rtol=1e-9, atol=1e-12)
-    # the tracked objective: (1/N)[sum_n log sum_t pi_t N(x_n|t) N(w_n|t,x_n) - c/2 sum_t tr G_t^-1]
-    lj = np.log(Nt / N) + np.stack([multivariate_normal(mu[t], G[t]).logpdf(X) for t in range(P)], 1) + L
-    obj = (logsumexp(lj, axis=1).sum() - 0.5 * c * sum(np.trace(np.linalg.inv(g)) for g in G)) / N
+    # the tracked objective: (1/N) sum_n log sum_t pi_t N(x_n|t) exp(-c/2 tr G_t^-1) N(w_n|t,x_n)
+    jit = np.array([-0.5 * c * np.trace(np.linalg.inv(g)) for g in G])
+    lg = np.log(Nt / N) + np.stack([multivariate_normal(mu[t], G[t]).logpdf(X) for t in range(P)], 1)
+    lj = lg + jit + L
+    obj = logsumexp(lj, axis=1).sum() / N
     np.testing.assert_allclose(gate.log_likelihood_history_, [obj], rtol=1e-10)
-    lg = lj - L  # the gate p(t|x) alone: pi_t N(x|t), normalised over t
+    # the gate p(t|x) alone: pi_t N(x|t), normalised over t (no jitter term in predictions)
     np.testing.assert_allclose(gate.pair_proba(X), np.exp(lg - logsumexp(lg, axis=1, keepdims=True)),
                                rtol=1e-8, atol=1e-12)
 
     def q(w, m, g):  # the M-step's objective at fixed responsibilities r
-        ll = np.stack([multivariate_normal(m[t], g[t]).logpdf(X) for t in range(P)], 1)
-        return np.sum(r * (np.log(w) + ll)) - 0.5 * c * sum(np.trace(np.linalg.inv(a)) for a in g)
+        ll = np.stack([multivariate_normal(m[t], g[t]).logpdf(X) - 0.5 * c * np.trace(np.linalg.inv(g[t]))
+                       for t in range(P)], 1)
+        return np.sum(r * (np.log(w) + ll))
 
     best = q(gate.weights_, gate.means_, gate.covariances_)
     for _ in range(10):  # any nearby parameters are worse
