@@ -207,13 +207,6 @@ def expert_log_density(Xb, W, betas, prec_chol):
     return -0.5 * (maha.T + logdet[None, :] + dw * LOG_2PI)
 
 
-def _ridge_mask(dx):
-    """D = diag(1, ..., 1, 0): the ridge acts on the slopes only, never on the bias (last)."""
-    mask = np.ones(dx + 1)
-    mask[-1] = 0.0
-    return np.diag(mask)
-
-
 def _kmeans_responsibilities(X, n_components, seed):
     """Hard responsibilities (n, K) from k-means on the column-standardised task variables X.
 
@@ -539,9 +532,10 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
                     f"{(X.shape[1], W.shape[1])}"
                 )
             self._warm_resp = self._posterior(X, W, K)
-        scaling = _Scaling.of(X, W) if self.standardize else None
-        if scaling is not None:
-            X, W = scaling.forward(X, W)
+        # EM always runs on centred data (exact: the model is translation-equivariant in x and w,
+        # the bias being unpenalised); this avoids cancellation when |x| or |w| is far from 0
+        scaling = _Scaling.of(X, W) if self.standardize else _Scaling.centring(X, W)
+        X, W = scaling.forward(X, W)
         proj = _Projection.of(W, low_rank_tolerance(self.low_rank), float(self.reg_covar))
         Wp = proj.forward(W) if proj is not None else W
         try:
@@ -552,10 +546,9 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
         obj_shift, q_shift = 0.0, 0.0
         if proj is not None:
             params, obj_shift, q_shift = proj.backward(params, float(self.reg_covar))
-        if scaling is not None:
-            params = scaling.backward(params)
-            obj_shift += scaling.log_jacobian
-            q_shift += scaling.log_jacobian
+        params = scaling.backward(params)
+        obj_shift += scaling.log_jacobian
+        q_shift += scaling.log_jacobian
         _check_fitted_parameters(params)
         self._set_parameters(params)
         self.n_features_in_ = X.shape[1]
@@ -625,11 +618,12 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
         return self._params()
 
     def _set_parameters(self, params):
-        self.weights_ = params["weights"]
-        self.gate_means_ = params["gate_means"]
-        self.gate_covariances_ = params["gate_covs"]
-        self.betas_ = params["betas"]
-        self.expert_covariances_ = params["expert_covs"]
+        # C order, as a loaded model has it: predictions are then bit-identical after save/load
+        self.weights_ = np.ascontiguousarray(params["weights"])
+        self.gate_means_ = np.ascontiguousarray(params["gate_means"])
+        self.gate_covariances_ = np.ascontiguousarray(params["gate_covs"])
+        self.betas_ = np.ascontiguousarray(params["betas"])
+        self.expert_covariances_ = np.ascontiguousarray(params["expert_covs"])
         self.n_components_ = int(self.weights_.size)
         self._gate_chol = params["gate_chol"]
         self._gate_prec = params["gate_prec"]
@@ -1095,6 +1089,11 @@ class _Scaling:
         w_scale = float(np.sqrt(np.mean(W.var(axis=0))))
         return cls(X.mean(axis=0), x_scale, W.mean(axis=0), w_scale if w_scale > 0 else 1.0)
 
+    @classmethod
+    def centring(cls, X, W):
+        """Translation only (unit scales, log-Jacobian 0)."""
+        return cls(X.mean(axis=0), np.ones(X.shape[1]), W.mean(axis=0), 1.0)
+
     def forward(self, X, W):
         return (X - self.x_mean) / self.x_scale, (W - self.w_mean) / self.w_scale
 
@@ -1249,35 +1248,42 @@ def _m_step_arrays(Xb, W, resp, reg, ridge):
     Sx = (diff * resp.T[:, :, None]).transpose(0, 2, 1) @ diff
     gate_covs = Sx / Nk[:, None, None] + reg * np.eye(dx)
 
-    # experts (Eq. 28): normal matrices (K, dx+1, dx+1) and right-hand sides (K, dx+1, dw)
-    D = _ridge_mask(dx)
-    # (n, K*(dx+1)) = gamma_nk x_bn,i ; one GEMM each gives X_b^T R_k X_b and X_b^T R_k W
-    rx = (resp[:, :, None] * Xb[:, None, :]).reshape(n, K * dxb)
-    G = (rx.T @ Xb).reshape(K, dxb, dxb) + ridge * D  # (K, dx+1, dx+1)
-    H = (rx.T @ W).reshape(K, dxb, dw)  # (K, dx+1, dw)
+    # experts (Eq. 28) in centred form: with the bias unpenalised, the ridge solution is
+    # slopes B_k = (S_xw,k)^T (S_x,k + A I)^-1 on the component-centred data and bias
+    # b_k = wbar_k - B_k xbar_k -- the same minimiser as the [x, 1] normal equations, without
+    # their conditioning loss when |x| is far from 0 (cancellation between slope and bias terms).
+    wbar = (resp.T @ W) / Nk[:, None]  # (K, dw)
+    rdiff = diff * resp.T[:, :, None]  # (K, n, dx) = gamma_nk (x_n - xbar_k)
+    Sxw = rdiff.transpose(0, 2, 1) @ W  # (K, dx, dw); sum_n gamma_nk d_kn = 0, so W needs no centring
+    # Jacobi scaling d_i = sqrt(S_ii + A) makes the solve scale-free (exactly equivalent system)
+    d = np.sqrt(np.diagonal(Sx, axis1=1, axis2=2) + ridge)  # (K, dx)
+    d = np.where(d > 0, d, 1.0)
+    A = Sx / (d[:, :, None] * d[:, None, :]) + ridge * np.eye(dx) / (d[:, :, None] * d[:, None, :])
     try:
-        betas_t = np.linalg.solve(G, H)  # (K, dx+1, dw) = beta_k^T
+        slopes_t = np.linalg.solve(A, Sxw / d[:, :, None]) / d[:, :, None]  # (K, dx, dw) = B_k^T
     except np.linalg.LinAlgError:
         raise ValueError(
             "a weighted ridge system of Eq. 28 is singular; use ridge > 0 "
             "(the task variables of some component are collinear)"
         ) from None
-    betas = betas_t.transpose(0, 2, 1).copy()  # (K, dw, dx+1)
+    bias = wbar - np.einsum("kid,ki->kd", slopes_t, gate_means)  # (K, dw) = wbar_k - B_k xbar_k
+    betas = np.concatenate([slopes_t.transpose(0, 2, 1), bias[:, :, None]], axis=2)  # (K, dw, dx+1)
 
     # experts (Eq. 29): one residual scatter per component (SYRK into a reused buffer);
-    # batching would hold the (K, n, dw) residuals at once
-    # The last dx rows of the buffer hold sqrt(A) (beta_k D^(1/2))^T, so that one SYRK gives
-    # sum_n gamma_nk r_nk r_nk^T + A beta_k D beta_k^T.
+    # batching would hold the (K, n, dw) residuals at once. Residuals in centred form,
+    # r_nk = (w_n - wbar_k) - B_k (x_n - xbar_k). The last dx rows of the buffer hold
+    # sqrt(A) B_k^T, so that one SYRK gives sum_n gamma_nk r_nk r_nk^T + A B_k B_k^T.
     expert_covs = np.empty((K, dw, dw))
     sqrt_resp = np.sqrt(resp)
     buf = np.empty((n + dx, dw))
     top = buf[:n]
     sqrt_ridge = np.sqrt(ridge)
     for k in range(K):
-        np.matmul(Xb, betas_t[k], out=top)
+        np.matmul(diff[k], slopes_t[k], out=top)
         np.subtract(W, top, out=top)
+        top -= wbar[k]
         np.multiply(top, sqrt_resp[:, k : k + 1], out=top)  # sqrt(gamma_nk) r_nk
-        np.multiply(betas_t[k, :dx], sqrt_ridge, out=buf[n:])
+        np.multiply(slopes_t[k], sqrt_ridge, out=buf[n:])
         np.matmul(buf.T, buf, out=expert_covs[k])
     expert_covs /= Nk[:, None, None]
     expert_covs[:, np.arange(dw), np.arange(dw)] += reg

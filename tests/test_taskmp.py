@@ -520,3 +520,198 @@ def test_task2_test_cycle_mse_falls_with_k(task2_demos):
     assert errs[1] > errs[5] > errs[20] > errs[50], errs
     assert errs[50] < 0.05 * errs[1], errs
     assert errs[50] <= 2.8e-4, errs
+
+
+# ----------------------------------------------------------------------------------------------
+# scikit-learn conventions beyond the estimator checks (tests/test_sklearn_checks.py)
+# ----------------------------------------------------------------------------------------------
+def test_one_d_y_is_one_output(synthetic):
+    X, W, Xt, _ = synthetic
+    a = TaskMP(3, random_state=0).fit(X[:300], W[:300, 0])
+    b = TaskMP(3, random_state=0).fit(X[:300], W[:300, :1])
+    assert a.n_outputs_ == 1 and a.predict(Xt).shape == (500,) and b.predict(Xt).shape == (500, 1)
+    np.testing.assert_allclose(a.predict(Xt), b.predict(Xt)[:, 0], rtol=1e-12)
+    np.testing.assert_allclose(a.score(Xt, Wt := Xt[:, 0]), b.score(Xt, Wt[:, None]), rtol=1e-12)
+
+
+def test_predict_proba_and_score_samples_brute_force(fitted, synthetic):
+    _, _, Xt, Wt = synthetic
+    np.testing.assert_allclose(fitted.predict_proba(Xt), fitted.gating_proba(Xt))
+    np.testing.assert_allclose(fitted.score_samples(Xt, Wt), fitted.log_likelihood(Xt, Wt))
+    # without y: log p(x) = log sum_k pi_k N(x | mu_k, G_k), by scipy
+    ref = logsumexp(np.column_stack([np.log(w) + mvn(m, c).logpdf(Xt) for w, m, c in zip(
+        fitted.weights_, fitted.gate_means_, fitted.gate_covariances_)]), axis=1)
+    np.testing.assert_allclose(fitted.score_samples(Xt), ref, rtol=1e-10)
+
+
+def test_init_params_and_warm_start(synthetic):
+    X, W, _, _ = synthetic
+    X, W = X[:400], W[:400]
+    r = TaskMP(3, init_params="random", random_state=3).fit(X, W)
+    r2 = TaskMP(3, init_params="random", random_state=3).fit(X, W)
+    np.testing.assert_array_equal(r.betas_, r2.betas_)
+    with pytest.raises(ValueError, match="init_params"):
+        TaskMP(3, init_params="kmeans++").fit(X, W)
+    m = TaskMP(3, tol=1e-8, random_state=0).fit(X, W)
+    # refitting from the fitted parameters: already at the optimum, so few iterations and no loss
+    m.set_params(warm_start=True)
+    before = m.lower_bound_
+    m.fit(X, W)
+    assert m.n_iter_ <= 3 and m.lower_bound_ >= before - 1e-8
+    with pytest.raises(ValueError, match="warm_start"):
+        m.set_params(n_components=4).fit(X, W)
+    with pytest.raises(ValueError, match="warm_start"):
+        m.set_params(n_components=3).fit(X[:, :1], W)
+
+
+@pytest.mark.parametrize("standardize", [False, True])
+def test_low_rank_projection_is_the_full_fit(standardize):
+    X, W = deterministic_data(n=200, dw=30)  # rank 5 of 30 (6 uncentred)
+    kw = dict(n_components=4, reg_covar=1e-3, max_iter=30, tol=0.0, random_state=0, standardize=standardize)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        low = TaskMP(low_rank=True, **kw).fit(X, W)
+        full = TaskMP(low_rank=False, **kw).fit(X, W)
+    assert low.rank_ == 5 and full.rank_ == 30
+    for key in ("weights_", "gate_means_", "gate_covariances_", "betas_", "expert_covariances_"):
+        np.testing.assert_allclose(getattr(low, key), getattr(full, key), rtol=1e-7, atol=1e-9, err_msg=key)
+    np.testing.assert_allclose(low.log_likelihood_history_, full.log_likelihood_history_, rtol=1e-9)
+    np.testing.assert_allclose(low.q_history_, full.q_history_, rtol=1e-9)
+    if not standardize:  # (with standardize, reg_covar acts in the standardised units)
+        np.testing.assert_allclose(low.objective(X, W), low.lower_bound_, rtol=1e-10)
+    _assert_monotone(low.log_likelihood_history_)
+    with pytest.raises(ValueError, match="low_rank"):
+        TaskMP(2, low_rank=2.0).fit(X, W)
+
+
+# ----------------------------------------------------------------------------------------------
+# numerics of hostile input
+# ----------------------------------------------------------------------------------------------
+def test_complex_input_is_a_type_error(fitted):
+    X = np.random.RandomState(0).normal(size=(20, 2))
+    W = np.random.RandomState(1).normal(size=(20, 3))
+    with pytest.raises(TypeError, match="Complex data not supported: X"):
+        TaskMP(2).fit(X + 1e-3j, W)
+    with pytest.raises(TypeError, match="Complex data not supported: y"):
+        TaskMP(2).fit(X, W.astype(complex))
+    with pytest.raises(TypeError, match="Complex"):
+        fitted.predict(X.astype(complex))
+    with pytest.raises(TypeError, match="Complex"):
+        fitted.log_likelihood(X, W * 1j)
+
+
+@pytest.mark.parametrize("standardize", [False, True])
+def test_overflowing_scale_is_a_clear_error(standardize):
+    rng = np.random.RandomState(0)
+    X, W = rng.normal(size=(30, 2)), rng.normal(size=(30, 3))
+    with pytest.raises(ValueError, match="overflow"):
+        TaskMP(2, standardize=standardize).fit(X * 1e155, W)
+    with pytest.raises(ValueError, match="overflow"):
+        TaskMP(2, standardize=standardize).fit(X, W * 1e200)
+    # large but representable: a finite model with finite predictions
+    m = TaskMP(2, standardize=standardize, random_state=0).fit(X * 1e120, W)
+    assert np.all(np.isfinite(m.predict(X * 1e120))) and np.isfinite(m.lower_bound_)
+
+
+def test_fuzzed_non_monotone_cases_are_monotone():
+    """Unstandardised x ~ 1e5, duplicated rows, tiny reg_covar: the centred, Jacobi-scaled M-step
+    keeps the objective monotone (these cases decreased it by up to 1 nat per sample before)."""
+    worst = 0.0
+    for seed in (17, 49, 86, 129):
+        rng = np.random.RandomState(seed)
+        n, dx, dw = rng.randint(10, 60), rng.randint(1, 4), rng.randint(1, 8)
+        X = rng.normal(size=(n, dx)) * 10 ** rng.uniform(-3, 5)
+        W = rng.normal(size=(n, dw)) * 10 ** rng.uniform(-3, 3)
+        idx = rng.randint(0, n, size=n)
+        X, W = X[idx] + 5e4, W[idx]
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            m = TaskMP(int(rng.randint(2, 6)), reg_covar=1e-4, tol=0.0, max_iter=50, random_state=seed).fit(X, W)
+        _assert_monotone(m.log_likelihood_history_)
+        worst = min(worst, float(np.diff(m.log_likelihood_history_).min()))
+    assert worst > -1e-9
+
+
+# ----------------------------------------------------------------------------------------------
+# file safety
+# ----------------------------------------------------------------------------------------------
+def test_save_is_atomic_a_failed_write_keeps_the_old_model(fitted, tmp_path, monkeypatch):
+    path = tmp_path / "m.npz"
+    fitted.save(path)
+    good = path.read_bytes()
+
+    def boom(fh, **arrays):
+        fh.write(b"partial garbage")
+        raise OSError("disk full")
+
+    monkeypatch.setattr(np, "savez", boom)
+    with pytest.raises(OSError, match="disk full"):
+        fitted.save(path)
+    monkeypatch.undo()
+    assert path.read_bytes() == good
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.npz"]  # no temporary left behind
+    TaskMP.load(path)
+
+
+def _edit_array(src, dst, key, fn):
+    with np.load(src, allow_pickle=False) as data:
+        arrays = {k: np.array(data[k]) for k in data.files}
+    arrays[key] = fn(arrays[key])
+    with open(dst, "wb") as fh:
+        np.savez(fh, **arrays)
+
+
+def test_load_rejects_damaged_and_edited_files(fitted, tmp_path):
+    good = tmp_path / "good.npz"
+    fitted.save(good)
+    raw = good.read_bytes()
+    # empty file, truncations, bit flips: always ValueError naming the file
+    cases = {"empty": b""}
+    for frac in (0.1, 0.5, 0.9, 0.999):
+        cases[f"trunc{frac}"] = raw[: int(len(raw) * frac)]
+    rng = np.random.RandomState(0)
+    for i in range(40):
+        b = bytearray(raw)
+        pos = rng.randint(len(b))
+        b[pos] ^= 1 << rng.randint(8)
+        cases[f"flip{i}"] = bytes(b)
+    loaded = 0
+    for name, content in cases.items():
+        p = tmp_path / f"{name}.npz"
+        p.write_bytes(content)
+        try:
+            m = TaskMP.load(p)
+        except ValueError as exc:
+            assert str(p) in str(exc)
+        else:  # a flip in an unchecked byte (e.g. a zip timestamp): the model must be intact
+            loaded += 1
+            np.testing.assert_array_equal(m.betas_, fitted.betas_)
+            np.testing.assert_array_equal(m.expert_covariances_, fitted.expert_covariances_)
+    assert loaded < len(cases) // 2
+    with pytest.raises(ValueError, match="missing.npz"):
+        TaskMP.load(tmp_path / "missing.npz")
+    edits = {
+        "nan": ("betas_", lambda a: np.where(np.arange(a.size).reshape(a.shape) == 0, np.nan, a),
+                "NaN or inf"),
+        "negative weight": ("weights_", lambda a: a * np.r_[-1.0, np.ones(a.size - 1)], "non-negative"),
+        "weights not summing": ("weights_", lambda a: a * 1.1, "sum to one"),
+        "asymmetric": ("gate_covariances_", lambda a: a + np.triu(np.ones(a.shape[1:]), 1) * 1e-3,
+                       "not symmetric"),
+        "not pd": ("expert_covariances_", lambda a: a - 10 * np.eye(a.shape[1]) * np.abs(a).max(),
+                   "not positive definite"),
+        "complex": ("gate_means_", lambda a: a.astype(complex), "dtype complex"),
+        "wrong shape": ("gate_means_", lambda a: a[:, :1], "shape"),
+    }
+    for name, (key, fn, match) in edits.items():
+        p = tmp_path / f"{name}.npz"
+        _edit_array(good, p, key, fn)
+        with pytest.raises(ValueError, match=match):
+            TaskMP.load(p)
+    for change, match in [({"n_components": -5}, "n_components"), ({"n_outputs": "3"}, "n_outputs"),
+                          ({"params": {"n_components": 3, "bogus": 1}}, "unknown"),
+                          ({"params": {"n_components": 3, "reg_covar": -1.0}}, "reg_covar"),
+                          ({"lower_bound": None}, "lower_bound")]:
+        p = tmp_path / "hdr.npz"
+        _rewrite_header(good, p, **change)
+        with pytest.raises(ValueError, match=match):
+            TaskMP.load(p)
