@@ -42,6 +42,7 @@ from taskmp_drake._checks import (
 )
 from taskmp_drake.em import EMMixture
 from taskmp_drake.fileio import atomic_open
+from taskmp_drake.promp import ProMP
 
 __all__ = [
     "TaskMP",
@@ -782,6 +783,53 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
             idx = np.flatnonzero(k == comp)
             out[idx] = Xb[idx] @ self.betas_[comp].T + z[idx] @ self._expert_chol[comp].T
         return self._out(out)
+
+    def to_promp(self, x, basis, n_dofs, mode="expert", obs_cov=0.0):
+        """The weight distribution for one task x as a :class:`~taskmp_drake.promp.ProMP`.
+
+        The bridge to ProMP operations: the returned primitive conditions (e.g. on the start
+        state), samples and gives marginals like any other.
+
+        Parameters
+        ----------
+        x : array_like, shape (dx,) or (1, dx)
+        basis : promp.Basis
+            The basis the weights were computed with (``dw = n_dofs * basis.n_basis``).
+        n_dofs : int
+        mode : {"expert", "mixture"}, default "expert"
+            "expert": the gate's most probable expert, N(beta_k x_b, Sigma_k) -- the prediction
+            rule of Eq. 30-32, so ``to_promp(x).mean == predict(x)``. "mixture": the
+            moment-matched Gaussian of the whole mixture p(w|x): mean m = sum_k g_k mu_k,
+            covariance sum_k g_k (Sigma_k + mu_k mu_k^T) - m m^T (g_k = p(k|x)); it keeps the
+            spread between experts, but for multi-modal p(w|x) its mean may lie between modes.
+        obs_cov : float or array_like
+            Observation noise of the ProMP (see ``ProMP``).
+
+        Returns
+        -------
+        ProMP
+        """
+        if mode not in ("expert", "mixture"):
+            raise ValueError(f"mode must be 'expert' or 'mixture', got {mode!r}")
+        check_is_fitted(self, "betas_")
+        reject_complex(x=x)
+        x = np.asarray(x, dtype=float)
+        if x.ndim == 1:
+            x = x[None, :]
+        if x.ndim != 2 or x.shape[0] != 1:
+            raise ValueError(f"x must be one task, shape ({self.n_features_in_},), got {x.shape}")
+        X = self._check_X(x)
+        means = self.expert_means(X)[0]  # (K, dw)
+        if mode == "expert":
+            k = int(np.argmax(self._log_gate_joint(X)[0]))
+            mean, cov = means[k], self.expert_covariances_[k]
+        else:
+            g = self.gating_proba(X)[0]  # (K,)
+            mean = g @ means
+            d = means - mean  # (K, dw): sum_k g_k (Sigma_k + d_k d_k^T), stable form
+            cov = np.einsum("k,kij->ij", g, self.expert_covariances_) + (d * g[:, None]).T @ d
+            cov = 0.5 * (cov + cov.T)
+        return ProMP(basis, n_dofs, mean, cov, obs_cov=obs_cov)
 
     # ---------------------------------------------------------------------------------------
     # likelihoods

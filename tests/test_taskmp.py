@@ -715,3 +715,40 @@ def test_load_rejects_damaged_and_edited_files(fitted, tmp_path):
         _rewrite_header(good, p, **change)
         with pytest.raises(ValueError, match=match):
             TaskMP.load(p)
+
+
+# ----------------------------------------------------------------------------------------------
+# bridge to ProMP
+# ----------------------------------------------------------------------------------------------
+def test_to_promp_expert_and_mixture_by_hand():
+    from taskmp_drake.promp import Basis, ProMP
+
+    basis, D = Basis(4), 2
+    rng = np.random.RandomState(0)
+    X = rng.uniform(-1, 1, size=(200, 2))
+    W = np.column_stack([np.sin(3 * X[:, 0]), X[:, 1] ** 2, X[:, 0] * X[:, 1], np.cos(X[:, 1])]) @ rng.normal(size=(4, 8))
+    W += 0.01 * rng.normal(size=W.shape)
+    m = TaskMP(3, random_state=0).fit(X, W)
+    x = np.array([0.3, -0.2])
+    pe = m.to_promp(x, basis, D)
+    assert isinstance(pe, ProMP)
+    np.testing.assert_allclose(pe.mean, m.predict(x[None])[0], rtol=1e-12)
+    k = m.predict_expert(x[None])[0]
+    np.testing.assert_allclose(pe.cov, m.expert_covariances_[k], rtol=1e-12)
+    pm = m.to_promp(x[None], basis, D, mode="mixture")
+    g = m.gating_proba(x[None])[0]
+    mus = np.array([m.betas_[j] @ np.r_[x, 1.0] for j in range(3)])
+    mean = sum(g[j] * mus[j] for j in range(3))
+    second = sum(g[j] * (m.expert_covariances_[j] + np.outer(mus[j], mus[j])) for j in range(3))
+    np.testing.assert_allclose(pm.mean, mean, rtol=1e-12)
+    np.testing.assert_allclose(pm.mean, m.predict_mixture_mean(x[None])[0], rtol=1e-12)
+    np.testing.assert_allclose(pm.cov, second - np.outer(mean, mean), rtol=1e-8, atol=1e-12)
+    # it conditions like any ProMP: the conditioned mean passes through the via point
+    t0, y0 = np.array([0.0]), np.array([[0.5, -0.25]])
+    c = pm.condition(t0, y0)
+    np.testing.assert_allclose(c.marginal(t0).mean, y0, atol=1e-6)
+    assert pm.sample(np.linspace(0, 1, 5), 3, random_state=0).shape == (3, 5, D)
+    with pytest.raises(ValueError, match="mode"):
+        m.to_promp(x, basis, D, mode="best")
+    with pytest.raises(ValueError, match="one task"):
+        m.to_promp(np.zeros((2, 2)), basis, D)
