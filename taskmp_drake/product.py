@@ -26,9 +26,10 @@ mu_t(x) = B_t z and L_m^-1 (mu_m - mu_t) = R_tm z.
 Pair (tuple) index: tuples are flattened in C order, k = np.ravel_multi_index((i_1, ..., i_M),
 (K_1, ..., K_M)); for two factors k = i * K2 + j. ``pair_tuples_[k]`` gives the tuple back.
 
-Training the factors (both named, both class methods):
+Training the factors:
 
-- ``ProductTaskMP.fit_split(X, W, n_components, split)`` -- every factor is fitted on the *same*
+- ``ProductTaskMP(n_components=..., split=..., taskmp_params=...).fit(X, y)`` (or the class method
+  ``ProductTaskMP.fit_split(X, W, n_components, split)``) -- every factor is fitted on the *same*
   main-task demonstrations (X, W), each on its own column(s) of X (Task1: y_11 and y_ee).
 - ``ProductTaskMP.fit_independent((X1, W1), (X2, W2), n_components=...)`` -- each factor is fitted
   on demonstrations of its own sub-task (Task1 sub-task datasets "task1-y11", "task1-yee").
@@ -45,11 +46,10 @@ from scipy.linalg import solve_triangular
 
 from taskmp_drake._checks import as_float_array, check_int, check_random_state, check_same_length
 from taskmp_drake._checks import cholesky as _cholesky
-from taskmp_drake.taskmp import logsumexp
+from taskmp_drake.taskmp import LOG_2PI, TaskMP, logsumexp
 
 __all__ = ["ProductTaskMP", "ExpertProducts", "factor_arrays", "check_pairs"]
 
-_LOG_2PI = np.log(2.0 * np.pi)
 # points per chunk when an (n, P, rows) temporary would otherwise get large
 _CHUNK_ELEMENTS = 4_000_000
 
@@ -177,18 +177,33 @@ def _as_columns(name, sel, n_features=None):
 class ProductTaskMP:
     """Product of M >= 2 fitted TaskMPs as a mixture over prod_m K_m expert tuples.
 
+    Two ways to build one: from fitted factors, ``ProductTaskMP(factors, split=...)`` (ready at
+    once), or as an estimator, ``ProductTaskMP(n_components=(3, 3), split=..., taskmp_params={...},
+    random_state=0).fit(X, y)``, which trains every factor on the same main-task demonstrations,
+    each on its own columns of X (*split* training; :meth:`fit_split` is a thin wrapper of it).
+
     Parameters
     ----------
-    factors : sequence of fitted TaskMP
+    factors : sequence of fitted TaskMP, optional
         M >= 2 for a product; M = 1 is accepted and reproduces the factor's own experts (a check).
+        None: an unfitted estimator, built by :meth:`fit`.
         Each needs ``betas_`` (K_m, dw, dx_m + 1) with the bias last, ``expert_covariances_``
         (K_m, dw, dw) and, for the product-of-gatings gate, ``log_gating_proba(X_m)``. All must
         share dw (and the basis, when they carry one as ``basis_``/``basis``).
     split : sequence of column selectors, optional
         Which columns of the main task x factor m reads (int, slice or sequence of ints, one per
         factor). Default: consecutive blocks whose widths are the factors' dx_m.
+        For :meth:`fit`: default one factor per column of X.
     n_features : int, optional
-        Width dx of the main task x. Default: the largest selected column + 1.
+        Width dx of the main task x. Default: the largest selected column + 1 (for :meth:`fit`:
+        X's width).
+    n_components : int or sequence of int, default 3
+        K_m per factor, for :meth:`fit` (an int: the same K for every factor).
+    taskmp_params : dict, optional
+        Keyword arguments of every factor's ``TaskMP`` (reg_covar, ridge, standardize, tol, ...),
+        for :meth:`fit`.
+    random_state : None, int or RandomState
+        Seeds the factors in :meth:`fit` (one derived seed each).
 
     Attributes
     ----------
@@ -209,7 +224,56 @@ class ProductTaskMP:
         B_t with mu_t(x) = B_t z, z = [x_1, 1, ..., x_M, 1].
     """
 
-    def __init__(self, factors, split=None, n_features=None):
+    def __init__(self, factors=None, split=None, n_features=None, n_components=3, taskmp_params=None,
+                 random_state=None):
+        self.factors = factors
+        self.split = split
+        self.n_features = n_features
+        self.n_components = n_components
+        self.taskmp_params = taskmp_params
+        self.random_state = random_state
+        # once built, ``factors`` and ``n_features`` hold the fitted factors and dx; fit() reads
+        # the width asked for here
+        self._n_features_param = n_features
+        if factors is not None:
+            self._build(factors, split, n_features)
+
+    def fit(self, X, y):
+        """*Split* training: fit one TaskMP per factor on (X[:, split[m]], y); returns self.
+
+        Parameters
+        ----------
+        X : array_like, shape (n, dx)
+            Main-task variables (Task1: (y_11, y_ee)).
+        y : array_like, shape (n, dw)
+            Weight vectors.
+
+        Returns
+        -------
+        self : ProductTaskMP
+        """
+        X = as_float_array("X", X, ndim=2)
+        W = as_float_array("y", y, ndim=2)
+        check_same_length(X=X, y=W)
+        split = [[c] for c in range(X.shape[1])] if self.split is None else list(self.split)
+        ks = _components(self.n_components, len(split))
+        cols = [_as_columns(f"split[{m}]", s, X.shape[1]) for m, s in enumerate(split)]
+        if max(int(c.max()) for c in cols) >= X.shape[1]:
+            raise ValueError(f"split selects a column beyond X's width {X.shape[1]}")
+        params = dict(self.taskmp_params or {})
+        bad = {"n_components", "random_state"} & set(params)
+        if bad:
+            raise ValueError(f"taskmp_params must not set {sorted(bad)} (they are ProductTaskMP's own)")
+        seeds = check_random_state(self.random_state).randint(np.iinfo(np.int32).max, size=len(cols))
+        factors = [
+            TaskMP(n_components=k, random_state=int(s), **params).fit(X[:, c], W)
+            for k, c, s in zip(ks, cols, seeds)
+        ]
+        n_features = X.shape[1] if self._n_features_param is None else self._n_features_param
+        self._build(factors, cols, n_features)
+        return self
+
+    def _build(self, factors, split, n_features):
         try:
             factors = tuple(factors)
         except TypeError:
@@ -309,7 +373,7 @@ class ProductTaskMP:
         )
         # x-independent part of log Z_t: (P,)
         self._logz_const = (
-            -0.5 * (M - 1) * dw * _LOG_2PI - 0.5 * logdet_sum - 0.5 * self._logdet_prec
+            -0.5 * (M - 1) * dw * LOG_2PI - 0.5 * logdet_sum - 0.5 * self._logdet_prec
         )
         self._covariances = None
 
@@ -459,7 +523,7 @@ class ProductTaskMP:
             # u = L_P^T (w - mu), rows as (P, c, dw) = (P, c, dw) @ (P, dw, dw): batched GEMM
             u = diff @ self._prec_chol
             out[sl] = -0.5 * np.einsum("pne,pne->np", u, u)
-        return out + 0.5 * (self._logdet_prec - dw * _LOG_2PI)[None, :]
+        return out + 0.5 * (self._logdet_prec - dw * LOG_2PI)[None, :]
 
     def log_gating_proba(self, X):
         """Product of the factors' gatings (Eq. 42), normalised over tuples.
@@ -546,25 +610,11 @@ class ProductTaskMP:
         Returns
         -------
         ProductTaskMP
+            ``ProductTaskMP(n_components=..., split=..., taskmp_params=..., random_state=...)
+            .fit(X, W)``.
         """
-        from taskmp_drake.taskmp import TaskMP
-
-        X = as_float_array("X", X, ndim=2)
-        W = as_float_array("W", W, ndim=2)
-        check_same_length(X=X, W=W)
-        if split is None:
-            split = [[c] for c in range(X.shape[1])]
-        split = list(split)
-        ks = _components(n_components, len(split))
-        cols = [_as_columns(f"split[{m}]", s, X.shape[1]) for m, s in enumerate(split)]
-        if max(int(c.max()) for c in cols) >= X.shape[1]:
-            raise ValueError(f"split selects a column beyond X's width {X.shape[1]}")
-        seeds = check_random_state(random_state).randint(np.iinfo(np.int32).max, size=len(cols))
-        factors = [
-            TaskMP(n_components=k, random_state=int(s), **taskmp_kwargs).fit(X[:, c], W)
-            for k, c, s in zip(ks, cols, seeds)
-        ]
-        return cls(factors, split=cols, n_features=X.shape[1])
+        return cls(n_components=n_components, split=split, random_state=random_state,
+                   taskmp_params=taskmp_kwargs).fit(X, W)
 
     @classmethod
     def fit_independent(cls, *datasets, n_components, split=None, random_state=None, **taskmp_kwargs):
@@ -585,8 +635,6 @@ class ProductTaskMP:
         -------
         ProductTaskMP
         """
-        from taskmp_drake.taskmp import TaskMP
-
         if len(datasets) < 1:
             raise ValueError("fit_independent needs one (X_m, W_m) dataset per factor")
         data = []

@@ -219,6 +219,13 @@ def test_fit_split_and_fit_independent_with_real_taskmp():
     np.testing.assert_allclose(prod.factors[1].betas_, direct.betas_)
     again = ProductTaskMP.fit_split(X, W, n_components=[2, 3], random_state=0, max_iter=30)
     np.testing.assert_array_equal(again.expert_means(X), prod.expert_means(X))
+    # the estimator form: parameters in the constructor, fit(X, y); fit_split is a wrapper of it
+    est = ProductTaskMP(n_components=[2, 3], random_state=0, taskmp_params=dict(max_iter=30))
+    assert est.fit(X, W) is est
+    np.testing.assert_array_equal(est.expert_means(X), prod.expert_means(X))
+    np.testing.assert_array_equal(est.expert_log_prob(X, W), prod.expert_log_prob(X, W))
+    with pytest.raises(ValueError, match="taskmp_params"):
+        ProductTaskMP(taskmp_params=dict(n_components=2)).fit(X, W)
 
     ind = ProductTaskMP.fit_independent((X[:60, 0], W[:60]), (X[60:, 1:], W[60:]),
                                         n_components=2, random_state=1, max_iter=30)
