@@ -24,7 +24,7 @@ import zipfile
 import zlib
 
 import numpy as np
-from scipy.linalg import lapack
+from scipy.linalg import blas, lapack
 from sklearn.base import BaseEstimator
 from sklearn.cluster import KMeans
 from sklearn.exceptions import ConvergenceWarning
@@ -82,8 +82,8 @@ _ARRAY_KEYS = (
 def logsumexp(a, axis=1, keepdims=False):
     """log sum exp along ``axis``, stable (max shift); rows of all -inf give -inf.
 
-    A lean numpy version: scipy.special.logsumexp's array-API dispatch cost ~0.4 ms per call
-    here, comparable to a whole small EM iteration.
+    A lean numpy version: scipy.special.logsumexp's array-API dispatch costs about as much as a
+    small EM iteration (``benchmarks/bench_taskmp.py`` times the iterations).
 
     Parameters
     ----------
@@ -121,10 +121,10 @@ def factorize(name, covs):
     """Cholesky factors and their inverses (the precision Cholesky factors) of a stack.
 
     Mahalanobis distances are computed as ||L^-1 r||^2 with the triangular inverse (LAPACK
-    dtrtri, d^3/3 flops) applied by GEMM. This is a deliberate exception to "solve, never
-    invert": measured here at d = 70, n = 500, one triangular solve took 0.29 ms against
-    0.03 ms (dtrtri) + 0.12 ms (GEMM), and the inverse is also what the log-prior's
-    tr(Sigma^-1) needs. The inverse of a Cholesky factor is as accurate as a triangular solve
+    dtrtri, d^3/3 flops) applied by a triangular multiply. This is a deliberate exception to
+    "solve, never invert": a triangular solve per component was several times slower than
+    dtrtri plus the multiply (RESULTS.md, "TaskMP design measurements"), and the inverse is
+    also what the log-prior's tr(Sigma^-1) needs. The inverse of a Cholesky factor is as accurate as a triangular solve
     with it (both are backward stable; scikit-learn's GaussianMixture does the same).
 
     Parameters
@@ -178,8 +178,8 @@ def gaussian_log_density(X, means, prec_chol):
 def expert_log_density(Xb, W, betas, prec_chol):
     """log N(w_n | beta_k x_bn, Sigma_k) for all n and k.
 
-    One residual and one GEMM per component: a fully batched version would hold the (K, n, dw)
-    residual array at once (88 MB at K = 110, n = 500, dw = 200) for no speed gain.
+    One residual and one triangular multiply per component: a fully batched version would hold
+    the (K, n, dw) residual array at once for no speed gain.
 
     Parameters
     ----------
@@ -201,8 +201,12 @@ def expert_log_density(Xb, W, betas, prec_chol):
     for k in range(K):  # reused buffers: no (n, dw) allocation per component
         np.matmul(Xb, betas[k].T, out=resid)
         np.subtract(W, resid, out=resid)  # r_nk = w_n - beta_k x_bn
-        np.matmul(resid, prec_chol[k].T, out=z)  # (n, dw) = r_nk^T L_k^-T
-        np.multiply(z, z, out=z)
+        # L_k^-1 r^T in place by a triangular multiply (half a GEMM's flops): resid.T is the
+        # Fortran view BLAS wants, prec_chol[k].T the upper factor (L^-1)^T, applied transposed
+        zt = blas.dtrmm(1.0, prec_chol[k].T, resid.T, side=0, lower=0, trans_a=1, overwrite_b=1)
+        if not np.shares_memory(zt, resid):  # (an unusual BLAS build copied instead)
+            resid[...] = zt.T
+        np.multiply(resid, resid, out=z)
         z.sum(axis=1, out=maha[k])
     logdet = -2.0 * np.log(np.diagonal(prec_chol, axis1=1, axis2=2)).sum(axis=1)
     return -0.5 * (maha.T + logdet[None, :] + dw * LOG_2PI)
@@ -320,8 +324,8 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
         ``reg_covar`` and ``ridge`` are *relative* to the data's scale; the fitted parameters
         are mapped back exactly (an affine change of variables), so every fitted attribute,
         prediction and density is in the original units. Recommended for demonstration data,
-        whose scale differs by orders of magnitude between tasks and ranges (measured on Task2:
-        see RESULTS.md and ``benchmarks/task2_gap.py``).
+        whose scale differs by orders of magnitude between tasks and ranges (RESULTS.md,
+        ``benchmarks/task2_gap.py``).
     tol : float >= 0, default 1e-5
         EM stops when the per-sample objective changes by less than ``tol``.
     max_iter : int >= 0, default 200
@@ -416,25 +420,22 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
 
     Why not a fixed Wishart prior (Sigma_k = (S_k + c I) / N_k)? Its floor c / N_k shrinks as
     a component grows; on rank-deficient data (W spanning 5 of 30 dimensions) that favours big
-    components by (null dims / 2) log(N_j / N_k) nats per point, and measured here 2 of 3 and 4
-    of 6 components collapsed. Adding r I after an unregularised M-step (scikit-learn) is not an
+    components by (null dims / 2) log(N_j / N_k) nats per point, and components collapsed in
+    practice (RESULTS.md). Adding r I after an unregularised M-step (scikit-learn) is not an
     exact maximiser of anything and carries no monotonicity guarantee.
 
     **Eq. 26 is not that objective.** The thesis's Q = sum_nk gamma_nk (ln p(k|x_n) +
     ln p(w_n|k, x_n)) uses the *conditional* gate p(k|x), while Eq. 27 maximises
-    sum gamma ln pi_k N(x|k); so Q can decrease under Eq. 27-29 (it does, by ~1e-5 per sample,
-    on smooth deterministic data). It is kept as :meth:`complete_data_q` and ``q_history_`` for
+    sum gamma ln pi_k N(x|k); so Q can decrease under Eq. 27-29 (it does, slightly, on smooth
+    deterministic data). It is kept as :meth:`complete_data_q` and ``q_history_`` for
     comparison, with gamma of Eq. 25.
 
     **Initialisation.** Hard responsibilities from scikit-learn's ``KMeans`` (one k-means run
     per restart) on the column-standardised task variables X, not on [x, w]: the gate only sees
     x, so clusters compact in x give gates that can select them; with dim w = 70-200 against
     dim x = 2-3, k-means on [x, w] is dominated by w and returns clusters that overlap in x.
-    Standardising puts positions (m) and angles (rad) on one scale. Measured on Task2 demos
-    (500 train / 100 test, mean of 3 seeds, w-space MSE of the best-expert prediction): X
-    2.95e-2 / 3.51e-2 at K = 20 / 50, against 3.28e-2 / 4.17e-2 for standardised [x, w] with
-    equal block weights and 4.17e-2 / 4.69e-2 for per-column standardised [x, w] ([x, w] reached
-    a slightly higher training objective, +1.4 nats per sample, but predicted worse).
+    Standardising puts positions (m) and angles (rad) on one scale. On Task2 demonstrations
+    k-means on X predicted better than on standardised [x, w] (RESULTS.md).
 
     **Degenerate cases.**
 
