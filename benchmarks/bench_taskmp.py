@@ -17,8 +17,23 @@ scikit-learn joint GMM, evaluated with ``gmr`` (a peer users would pick), and gm
 (``gmr.GMM.from_samples``, k-means++ init) for K <= --gmr-max-k (its EM is slower). The task-space
 test-cycle MSE (Eq. 33) needs the arms/demos pipeline and is not measured here.
 
-    python benchmarks/bench_taskmp.py            # K in 5 20 50 110, both shapes
+The per-iteration table runs TaskMP with ``low_rank=False`` (the synthetic W carry 1e-3 noise, so
+they are full-rank anyway): the ratio is the EM code's own speed, no projection.
+
+A second table fits both on real Task1 demonstrations (500 train / 100 test, ``generate_demos``;
+cached after the first run), each to its own convergence rule: TaskMP as the studies use it
+(``standardize=True, reg_covar=3e-2``; its default ``low_rank=True`` fits in the span of the
+demonstrations, numerical rank p = 20 of dw = 200, exactly), and beside it with ``low_rank=False``;
+scikit-learn's ``GaussianMixture(full, reg_covar=3e-2)`` on the joint [x, w] standardised with the
+same transform. It prints the fit CPU times, their ratio, the held-out mean log p(w|x) in original
+units (for the joint GMM: log p(x, w) - log p(x)) and the test-cycle MSE (Eq. 33) of each model's
+best-component prediction (for the GMM its conditional mean E[w | x, k] of the most probable k).
+The GMM is run twice: with its own default tol = 1e-3 (it then stops after a few iterations) and
+with TaskMP's tol = 1e-5; the speed ratio is against the latter (equal stopping rules).
+
+    python benchmarks/bench_taskmp.py            # K in 5 20 50 110, both shapes; Task1 fits
     python benchmarks/bench_taskmp.py --quick    # K in 5 20, fewer iterations
+    python benchmarks/bench_taskmp.py --no-demos # skip the Task1 demonstration table
 """
 
 import argparse
@@ -26,6 +41,7 @@ import time
 import warnings
 
 import numpy as np
+from scipy.special import logsumexp
 
 import taskmp_drake  # noqa: F401  (pins BLAS to one thread on import)
 from taskmp_drake._threads import blas_info, pin_blas_threads
@@ -103,12 +119,17 @@ def main():
     parser.add_argument("--ks", type=int, nargs="*", default=None, help="override the K list")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--gmr-max-k", type=int, default=20, help="largest K for gmr's own EM")
+    parser.add_argument("--no-demos", action="store_true", help="skip the Task1 demonstration fits")
+    parser.add_argument("--no-iterations", action="store_true", help="skip the per-iteration table")
+    parser.add_argument("--demo-ks", type=int, nargs="*", default=[5, 20, 50],
+                        help="K list of the Task1 demonstration fits")
     args = parser.parse_args()
     pin_blas_threads(1)
     from sklearn.exceptions import ConvergenceWarning
     from sklearn.mixture import GaussianMixture
 
     warnings.simplefilter("ignore", ConvergenceWarning)
+    warnings.filterwarnings("ignore", message=".*lost all responsibility")
     ks = args.ks or ([5, 20] if args.quick else [5, 20, 50, 110])
     m1, m2 = (2, 10) if args.quick else (5, 20)
     print(blas_info())
@@ -120,14 +141,14 @@ def main():
     )
     print(header)
     print("-" * len(header))
-    for name, dx, n_joints in (("Task2 D=73", 3, 7), ("Task1 D=202", 2, 20)):
+    for name, dx, n_joints in () if args.no_iterations else (("Task2 D=73", 3, 7), ("Task1 D=202", 2, 20)):
         X_all, W_all = make_data(600, dx, n_joints)
         X, W, Xt, Wt = X_all[:500], W_all[:500], X_all[500:], W_all[500:]
         Z = np.hstack([X, W])
         for K in ks:
             (ours_t, skl_t), (ours, skl) = per_iteration(
                 [
-                    lambda m: TaskMP(n_components=K, tol=0.0, max_iter=m, random_state=0),
+                    lambda m: TaskMP(n_components=K, tol=0.0, max_iter=m, random_state=0, low_rank=False),
                     lambda m: GaussianMixture(
                         n_components=K, covariance_type="full", tol=0.0, max_iter=m, reg_covar=1e-6,
                         random_state=0,
@@ -161,6 +182,91 @@ def main():
                 f"{gmr_t * 1e3:9.1f}",
                 flush=True,
             )
+
+    if not args.no_demos:
+        task1_fits(args.demo_ks, args.repeats)
+
+
+def gmm_conditional(gmm, X, dx):
+    """log p(x) of the x-marginal and every component's E[w | x, k] of a joint GaussianMixture.
+
+    Returns
+    -------
+    log_px : ndarray, shape (n,)
+    log_post : ndarray, shape (n, K)
+        log p(k | x).
+    cond_means : ndarray, shape (n, K, dw)
+    """
+    from scipy.stats import multivariate_normal
+
+    K = gmm.n_components
+    lj = np.column_stack([
+        np.log(gmm.weights_[k]) + multivariate_normal(gmm.means_[k, :dx], gmm.covariances_[k, :dx, :dx]).logpdf(X)
+        for k in range(K)
+    ]).reshape(X.shape[0], K)
+    log_px = logsumexp(lj, axis=1)
+    cm = np.empty((X.shape[0], K, gmm.means_.shape[1] - dx))
+    for k in range(K):
+        S = gmm.covariances_[k]
+        gain = np.linalg.solve(S[:dx, :dx], S[:dx, dx:])  # (dx, dw) = Sxx^-1 Sxw
+        cm[:, k] = gmm.means_[k, dx:] + (X - gmm.means_[k, :dx]) @ gain
+    return log_px, lj - log_px[:, None], cm
+
+
+def task1_fits(ks, repeats):
+    """TaskMP vs sklearn GaussianMixture fitted on Task1 demonstrations (see module docstring)."""
+    from sklearn.mixture import GaussianMixture
+
+    from taskmp_drake import demos, evaluation
+
+    d = demos.generate_demos("task1", 600, seed=0, progress=False)
+    X, W, Xt, Wt = d.X[:500], d.W[:500], d.X[500:], d.W[500:]
+    dx, dw = X.shape[1], W.shape[1]
+    # TaskMP's standardize transform, applied by hand for the joint GMM
+    mx, sx = X.mean(0), X.std(0)
+    mw, s = W.mean(0), float(np.sqrt(np.mean(W.var(0))))
+    Z = np.hstack([(X - mx) / sx, (W - mw) / s])
+    Xts = (Xt - mx) / sx
+    log_jac_w = -dw * np.log(s)  # log p(w|x) = log p(w'|x') + this
+    print()
+    print(f"Task1 demonstrations: 500 train / 100 test, dx = {dx}, dw = {dw}, numerical rank "
+          f"{np.linalg.matrix_rank(W - W.mean(0))}; fit CPU seconds (min of {repeats}), each to its "
+          "own convergence rule")
+    header = (f"{'K':>4} {'model':>23} {'fit cpu-s':>9} {'iters':>5} {'skl(1e-5)/this':>14} "
+              f"{'test log p(w|x)':>15} {'test-cycle MSE':>14}")
+    print(header)
+    print("-" * len(header))
+    for K in ks:
+        rows = []
+        for label, make in (
+            ("TaskMP low_rank", lambda: TaskMP(K, reg_covar=3e-2, standardize=True, random_state=0)),
+            ("TaskMP full", lambda: TaskMP(K, reg_covar=3e-2, standardize=True, random_state=0, low_rank=False)),
+        ):
+            t, m = _best_time(lambda: make().fit(X, W), repeats)
+            ll = float(np.mean(m.log_likelihood(Xt, Wt)))
+            err = float(evaluation.mse(d.task, d.basis, m.predict(Xt), Xt))
+            rows.append((label, t, m.n_iter_, ll, err))
+        for label, tol in (("sklearn tol=1e-3 (its)", 1e-3), ("sklearn tol=1e-5 (ours)", 1e-5)):
+            t, g = _best_time(lambda: GaussianMixture(K, covariance_type="full", reg_covar=3e-2, tol=tol,
+                                                        max_iter=200, random_state=0).fit(Z), repeats)
+            log_px, log_post, cm = gmm_conditional(g, Xts, dx)
+            ll = float(np.mean(g.score_samples(np.hstack([Xts, (Wt - mw) / s])) - log_px)) + log_jac_w
+            best = np.argmax(log_post, axis=1)
+            Wp = cm[np.arange(len(Xt)), best] * s + mw
+            err = float(evaluation.mse(d.task, d.basis, Wp, Xt))
+            rows.append((label, t, g.n_iter_, ll, err))
+        t_skl = rows[-1][1]
+        for label, t, it, ll, err in rows:
+            print(f"{K:>4} {label:>23} {t:9.3f} {it:>5} {t_skl / t:14.1f} {ll:15.2f} {err:14.3e}", flush=True)
+
+
+def _best_time(fn, repeats):
+    best, out = np.inf, None
+    for _ in range(repeats):
+        t0 = time.process_time()
+        out = fn()
+        best = min(best, time.process_time() - t0)
+    return best, out
 
 
 if __name__ == "__main__":

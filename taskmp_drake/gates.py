@@ -38,16 +38,21 @@ Gates
 (Fig. 16).
 """
 
-import numbers
 
 import numpy as np
 from scipy.linalg import solve_triangular
 from scipy.optimize import linear_sum_assignment
 from sklearn.cluster import KMeans
+from sklearn.linear_model import LogisticRegression
+from sklearn.neighbors import KNeighborsClassifier, KNeighborsRegressor
+from sklearn.pipeline import make_pipeline
+from sklearn.preprocessing import PolynomialFeatures, StandardScaler
 
-from taskmp_drake._checks import as_float_array, check_int, check_positive, check_random_state
+from taskmp_drake._checks import as_float_array, check_int, check_positive
 from taskmp_drake._checks import cholesky as _cholesky
+from taskmp_drake import evaluation
 from taskmp_drake.em import EMMixture
+from taskmp_drake.product import check_pairs, factor_arrays
 from taskmp_drake.taskmp import expert_log_density, add_bias, factorize, gaussian_log_density, logsumexp
 
 __all__ = [
@@ -90,8 +95,6 @@ class TaskMPExperts:
     """
 
     def __init__(self, taskmp):
-        from taskmp_drake.product import factor_arrays
-
         betas, covs = factor_arrays(taskmp, "taskmp")
         self.taskmp = taskmp
         self.n_experts, self.n_weights, dxb = betas.shape
@@ -113,8 +116,6 @@ class TaskMPExperts:
 
     def pair_means(self, X, pairs):
         """Means of chosen experts, (n, dw) for pairs (n,) or (n, m, dw) for pairs (n, m)."""
-        from taskmp_drake.product import check_pairs
-
         X = self._check_X(X)
         pairs = check_pairs(pairs, X.shape[0], self.n_experts)
         Xb = add_bias(X)
@@ -217,8 +218,6 @@ def _error_function(task, basis, criterion, error_fn):
             raise ValueError(f"criterion must be one of {CRITERIA}, got {criterion!r}")
         if task is None or basis is None:
             raise ValueError("the test-cycle errors need task and basis (or an error_fn)")
-        from taskmp_drake import evaluation
-
         fn = evaluation.constraint_errors if criterion == "constraint" else evaluation.task_errors
 
         def error_fn(Wp, Xc):
@@ -547,10 +546,6 @@ class KNNGate(_Gate):
             self._labels = None
 
     def _fit(self, X, W, errors):
-        from sklearn.neighbors import KNeighborsClassifier
-        from sklearn.pipeline import make_pipeline
-        from sklearn.preprocessing import StandardScaler
-
         self._need("X (n, dx)", X, "KNNGate")
         labels = _labels_from(errors, getattr(self, "_labels", None), self.n_experts_, "KNNGate")
         if labels.shape[0] != X.shape[0]:
@@ -673,15 +668,8 @@ class DiscriminativeGate(_Gate):
       distance weights, or kernel ridge on RBF features) and choose the predicted minimum;
       probabilities are softmax(-predicted log error). Trains to minimise task error directly.
 
-    What was tried (Task1, split mode, 500 train / 100 test, 3 trials, ratio of the test MSE to
-    the best-pair oracle's under the same criterion, constraint / task labels): at 9 x 9 pairs the
-    log-error KNN regressor (default) reached 1.54 / 1.49, the RBF log-error regressor 1.36 / 1.87,
-    logistic regression on cubic features 3.0 / 3.7 (cost-sensitive soft labels 2.1 / 4.0), KNN
-    classification 2.9 / 40 (k = 1) and 1.7 / 1.7 (k = 5, distance weights); locally weighted
-    linear/quadratic regression of raw, square-root or log errors was not better (1.1-4600, unstable)
-    and was dropped. At 3 x 3 and 5 x 5 every learned gate was within 1.06-1.43 of the oracle. No
-    x-only gate reached the 10 % goal at 9 x 9; :class:`VerifiedGate` around this one (top 5 of 81
-    pairs checked by the test cycle) reached 1.03 / 1.06.
+    The regression method with KNN (the default) was the best x-only gate among those tried;
+    RESULTS.md ("Gate design measurements") lists what was tried and measured.
 
     Parameters
     ----------
@@ -727,10 +715,6 @@ class DiscriminativeGate(_Gate):
             raise ValueError(f"method must be 'classifier' or 'regression', got {self.method!r}")
 
     def _fit_classifier(self, X, errors):
-        from sklearn.linear_model import LogisticRegression
-        from sklearn.pipeline import make_pipeline
-        from sklearn.preprocessing import PolynomialFeatures, StandardScaler
-
         degree = check_int("degree", self.degree, minimum=1)
         C = check_positive("C", self.C)
         n, P = errors.shape
@@ -767,8 +751,6 @@ class DiscriminativeGate(_Gate):
         Xs = (X - self._mu) / self._sd
         Y = np.log(np.maximum(errors, 1e-300))  # (n, P)
         if self.regressor == "knn":
-            from sklearn.neighbors import KNeighborsRegressor
-
             k = check_int("n_neighbors", self.n_neighbors, minimum=1, maximum=X.shape[0])
             self.model_ = KNeighborsRegressor(n_neighbors=k, weights="distance").fit(Xs, Y)
         elif self.regressor == "rbf":
