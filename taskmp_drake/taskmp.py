@@ -197,7 +197,6 @@ def expert_log_density(Xb, W, betas, prec_chol):
     K = betas.shape[0]
     maha = np.empty((K, n))
     resid = np.empty((n, dw))
-    z = np.empty((n, dw))
     for k in range(K):  # reused buffers: no (n, dw) allocation per component
         np.matmul(Xb, betas[k].T, out=resid)
         np.subtract(W, resid, out=resid)  # r_nk = w_n - beta_k x_bn
@@ -206,8 +205,7 @@ def expert_log_density(Xb, W, betas, prec_chol):
         zt = blas.dtrmm(1.0, prec_chol[k].T, resid.T, side=0, lower=0, trans_a=1, overwrite_b=1)
         if not np.shares_memory(zt, resid):  # (an unusual BLAS build copied instead)
             resid[...] = zt.T
-        np.multiply(resid, resid, out=z)
-        z.sum(axis=1, out=maha[k])
+        np.einsum("nd,nd->n", resid, resid, out=maha[k])  # one pass: square and sum
     logdet = -2.0 * np.log(np.diagonal(prec_chol, axis1=1, axis2=2)).sum(axis=1)
     return -0.5 * (maha.T + logdet[None, :] + dw * LOG_2PI)
 
