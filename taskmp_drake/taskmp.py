@@ -378,7 +378,13 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
         Final per-sample objective of the kept initialisation (that of the returned parameters).
     log_likelihood_history_ : ndarray, shape (n_iter_ + 1,)
         Per-sample objective after the k-means M-step and after every EM iteration; never
-        decreases (up to round-off and the O(1e-6) effect of dropping a dead component).
+        decreases in exact arithmetic (up to the O(1e-6) effect of dropping a dead component).
+        In float64 the guarantee holds to round-off when every covariance's condition number is
+        far below 1 / eps, which reg_covar ensures if reg_covar >= 1e-10 times the largest
+        variance of the data EM sees (any reg_covar >= 1e-10 with ``standardize=True``). Below
+        that -- e.g. x ~ 1e5 unstandardised with reg_covar = 1e-6, a ratio of 1e-16 -- a
+        component collapsed on duplicated points has a covariance below the round-off of its
+        scatter matrix, and decreases of ~1e-4 nats per sample have been seen.
         With ``standardize=True`` it is the standardised problem's objective plus the constant
         log-Jacobian of the change of variables (so its likelihood part is in original units).
     q_history_ : ndarray, shape (n_iter_ + 1,)

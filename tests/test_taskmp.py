@@ -752,3 +752,19 @@ def test_to_promp_expert_and_mixture_by_hand():
         m.to_promp(x, basis, D, mode="best")
     with pytest.raises(ValueError, match="one task"):
         m.to_promp(np.zeros((2, 2)), basis, D)
+
+
+@pytest.mark.parametrize("standardize", [True, False])
+def test_monotone_guarantee_holds_under_its_stated_condition(standardize):
+    """reg_covar >= 1e-10 x the largest variance EM sees: monotone to round-off, even for
+    x ~ 1e5 with duplicated rows (where reg_covar = 1e-6 unstandardised is outside the condition)."""
+    for seed in range(44, 52):
+        rng = np.random.default_rng(seed)
+        X = rng.normal(size=(20, 2)) * 1e5
+        X = np.r_[X, X, X[:5]]  # duplicated rows
+        W = rng.normal(size=(len(X), 3))
+        reg = 1e-10 if standardize else 1e-10 * X.var(axis=0).max()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            m = TaskMP(3, standardize=standardize, reg_covar=reg, random_state=seed, max_iter=50, tol=0).fit(X, W)
+        _assert_monotone(m.log_likelihood_history_)
