@@ -62,7 +62,11 @@ def as_float_array(name, value, ndim=None, shape=None, allow_nonfinite=False):
         Expected shape; ``None`` entries match any size.
     allow_nonfinite : bool
         If False (default) NaN or inf raise ``ValueError``.
+
+    Complex input raises :class:`ComplexInputError` (a TypeError) instead of losing its
+    imaginary part.
     """
+    reject_complex(**{name: value})
     try:
         arr = np.asarray(value, dtype=float)
     except (TypeError, ValueError) as exc:

@@ -598,6 +598,14 @@ def test_complex_input_is_a_type_error(fitted):
         fitted.predict(X.astype(complex))
     with pytest.raises(TypeError, match="Complex"):
         fitted.log_likelihood(X, W * 1j)
+    # the package's shared validator (products, gates, ProMPs) refuses complex input the same way
+    from taskmp_drake._checks import as_float_array
+    from taskmp_drake.gates import as_expert_source
+
+    with pytest.raises(TypeError, match="Complex data not supported: X"):
+        as_float_array("X", [1 + 2j, 3])
+    with pytest.raises(TypeError, match="Complex"):
+        as_expert_source(fitted).expert_means(X.astype(complex))
 
 
 @pytest.mark.parametrize("standardize", [False, True])
