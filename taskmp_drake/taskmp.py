@@ -141,12 +141,13 @@ def factorize(name, covs):
         Lower L_k^-1, so Sigma_k^-1 = L_k^-T L_k^-1.
     """
     chol = cholesky(name, covs)
-    prec = np.empty_like(chol)
+    prec = chol.copy()
     for k in range(chol.shape[0]):
-        # chol[k].T is the upper factor L^T as a Fortran-ordered view (no copy for LAPACK);
-        # (L^T)^-1 transposed is L^-1, lower with a zero upper triangle
-        inv_upper, info = lapack.dtrtri(chol[k].T, lower=0)
-        prec[k] = inv_upper.T
+        # prec[k].T is the upper factor L^T as a Fortran-ordered view (no copy for LAPACK),
+        # inverted in place: (L^T)^-1 transposed is L^-1, lower with a zero upper triangle
+        inv_upper, info = lapack.dtrtri(prec[k].T, lower=0, overwrite_c=1)
+        if not np.shares_memory(inv_upper, prec):  # (a LAPACK wrapper that copied)
+            prec[k] = inv_upper.T
         if info != 0:
             raise ValueError(f"{name} {k} is singular (LAPACK dtrtri info={info})")
     return chol, prec
@@ -1331,10 +1332,12 @@ def _m_step_arrays(Xb, W, resp, reg, ridge):
     buf = np.empty((n + dx, dw))
     top = buf[:n]
     sqrt_ridge = np.sqrt(ridge)
+    # [x_n - xbar_k, 1] @ [B_k^T; wbar_k] = wbar_k + B_k (x_n - xbar_k) in one product
+    diff1 = np.concatenate([diff, np.ones((K, n, 1))], axis=2)  # (K, n, dx+1)
+    maps = np.concatenate([slopes_t, wbar[:, None, :]], axis=1)  # (K, dx+1, dw)
     for k in range(K):
-        np.matmul(diff[k], slopes_t[k], out=top)
+        np.matmul(diff1[k], maps[k], out=top)
         np.subtract(W, top, out=top)
-        top -= wbar[k]
         np.multiply(top, sqrt_resp[:, k : k + 1], out=top)  # sqrt(gamma_nk) r_nk
         np.multiply(slopes_t[k], sqrt_ridge, out=buf[n:])
         np.matmul(buf.T, buf, out=expert_covs[k])
