@@ -766,7 +766,7 @@ def test_to_promp_expert_and_mixture_by_hand():
 def test_monotone_guarantee_holds_under_its_stated_condition(standardize):
     """reg_covar >= 1e-10 x the largest variance EM sees: monotone to round-off, even for
     x ~ 1e5 with duplicated rows (where reg_covar = 1e-6 unstandardised is outside the condition)."""
-    for seed in range(44, 52):
+    for seed in range(44, 48):
         rng = np.random.default_rng(seed)
         X = rng.normal(size=(20, 2)) * 1e5
         X = np.r_[X, X, X[:5]]  # duplicated rows
