@@ -52,7 +52,7 @@ from taskmp_drake._checks import as_float_array, check_int, check_positive
 from taskmp_drake._checks import cholesky as _cholesky
 from taskmp_drake import evaluation
 from taskmp_drake.em import EMMixture
-from taskmp_drake.product import check_pairs, factor_arrays
+from taskmp_drake.product import CHUNK_ELEMENTS, check_pairs, factor_arrays
 from taskmp_drake.taskmp import expert_log_density, add_bias, factorize, gaussian_log_density, logsumexp
 
 __all__ = [
@@ -70,7 +70,6 @@ __all__ = [
     "decision_surface",
 ]
 
-_CHUNK_ELEMENTS = 4_000_000
 CRITERIA = ("constraint", "task")
 
 
@@ -204,7 +203,7 @@ def pair_errors(source, X, task=None, basis=None, criterion="constraint", error_
     fn = _error_function(task, basis, criterion, error_fn)
     n, P = X.shape[0], source.n_experts
     out = np.empty((n, P))
-    step = max(1, _CHUNK_ELEMENTS // max(1, P * getattr(source, "n_weights", 64)))
+    step = max(1, CHUNK_ELEMENTS // max(1, P * getattr(source, "n_weights", 64)))
     for s in range(0, n, step):
         sl = slice(s, min(n, s + step))
         out[sl] = fn(source.expert_means(X[sl]), X[sl])  # means (c, P, dw) -> (c, P)

@@ -50,8 +50,8 @@ from taskmp_drake.taskmp import LOG_2PI, TaskMP, logsumexp
 
 __all__ = ["ProductTaskMP", "ExpertProducts", "factor_arrays", "check_pairs"]
 
-# points per chunk when an (n, P, rows) temporary would otherwise get large
-_CHUNK_ELEMENTS = 4_000_000
+#: elements of an (n, P, rows) temporary above which the product and the gates work in chunks of points
+CHUNK_ELEMENTS = 4_000_000
 
 
 class ExpertProducts(NamedTuple):
@@ -424,7 +424,7 @@ class ProductTaskMP:
         return [X[:, c] for c in self.columns_]
 
     def _chunks(self, n, rows):
-        step = max(1, _CHUNK_ELEMENTS // max(1, self.n_experts * rows))
+        step = max(1, CHUNK_ELEMENTS // max(1, self.n_experts * rows))
         return [slice(s, min(n, s + step)) for s in range(0, n, step)]
 
     # ------------------------------------------------------------------ expert products
