@@ -925,6 +925,99 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
             expert_prec=self._expert_prec,
         )
 
+    @classmethod
+    def from_parameters(cls, weights, gate_means, gate_covariances, betas, expert_covariances, **params):
+        """A fitted TaskMP from given parameters (checked), e.g. a known model or another fit's.
+
+        Parameters
+        ----------
+        weights : array_like, shape (K,)
+            Non-negative, summing to one.
+        gate_means : array_like, shape (K, dx)
+        gate_covariances : array_like, shape (K, dx, dx)
+            Symmetric positive definite.
+        betas : array_like, shape (K, dw, dx + 1)
+            Bias last.
+        expert_covariances : array_like, shape (K, dw, dw)
+            Symmetric positive definite.
+        **params
+            Constructor parameters (used by a later ``fit``, e.g. with ``warm_start=True``).
+
+        Returns
+        -------
+        model : TaskMP
+            With ``n_iter_ = 0``, empty histories, ``lower_bound_ = nan`` and ``converged_ =
+            False`` (it was not fitted); it predicts, scores, saves and loads like a fitted one.
+        """
+        model = cls(**params)
+        arrays = dict(weights_=weights, gate_means_=gate_means, gate_covariances_=gate_covariances,
+                      betas_=betas, expert_covariances_=expert_covariances)
+        for key, value in arrays.items():
+            reject_complex(**{key: value})
+            arrays[key] = np.array(value, dtype=float)
+        K = arrays["weights_"].shape[0] if arrays["weights_"].ndim == 1 else -1
+        gm = arrays["gate_means_"]
+        be = arrays["betas_"]
+        if K < 1 or gm.ndim != 2 or be.ndim != 3:
+            raise ValueError(
+                "from_parameters needs weights (K,), gate_means (K, dx), betas (K, dw, dx + 1); got "
+                f"shapes {arrays['weights_'].shape}, {gm.shape}, {be.shape}"
+            )
+        try:
+            model._install(arrays, K, gm.shape[1], be.shape[1])
+        except _LoadError as exc:
+            raise ValueError(str(exc)) from None
+        model.converged_, model.n_iter_ = False, 0
+        model.log_likelihood_history_ = np.empty(0)
+        model.q_history_ = np.empty(0)
+        model.lower_bound_ = np.nan
+        model.rank_ = be.shape[1]
+        model._y_1d = False
+        return model
+
+    def _install(self, arrays, K, dx, dw):
+        """Check parameter arrays (shapes, finiteness, weights, SPD covariances) and set them."""
+        expected = {
+            "weights_": (K,),
+            "gate_means_": (K, dx),
+            "gate_covariances_": (K, dx, dx),
+            "betas_": (K, dw, dx + 1),
+            "expert_covariances_": (K, dw, dw),
+        }
+        for key, shape in expected.items():
+            if arrays[key].shape != shape:
+                raise _LoadError(f"{key} has shape {arrays[key].shape}, expected {shape}")
+            if not np.all(np.isfinite(arrays[key])):
+                raise _LoadError(f"{key} contains NaN or inf")
+        w = arrays["weights_"]
+        if np.any(w < 0) or abs(w.sum() - 1.0) > 1e-9:
+            raise _LoadError(f"weights_ must be non-negative and sum to one, sum {w.sum()!r}")
+        factors = {}
+        for key in ("gate_covariances_", "expert_covariances_"):
+            c = arrays[key]
+            asym = np.max(np.abs(c - np.swapaxes(c, 1, 2)))
+            if asym > 1e-12 * max(1.0, float(np.max(np.abs(c)))):
+                raise _LoadError(f"{key} is not symmetric (max asymmetry {asym:.3e})")
+            try:
+                factors[key] = factorize(key, c)
+            except ValueError as exc:
+                raise _LoadError(str(exc)) from None
+        self._set_parameters(
+            dict(
+                weights=w,
+                gate_means=arrays["gate_means_"],
+                gate_covs=arrays["gate_covariances_"],
+                gate_chol=factors["gate_covariances_"][0],
+                gate_prec=factors["gate_covariances_"][1],
+                betas=arrays["betas_"],
+                expert_covs=arrays["expert_covariances_"],
+                expert_chol=factors["expert_covariances_"][0],
+                expert_prec=factors["expert_covariances_"][1],
+            )
+        )
+        self.n_features_in_ = dx
+        self.n_outputs_ = dw
+
     # ---------------------------------------------------------------------------------------
     # persistence
     # ---------------------------------------------------------------------------------------
@@ -966,7 +1059,7 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
             n_components=int(self.n_components_),
             converged=bool(self.converged_),
             n_iter=int(self.n_iter_),
-            lower_bound=float(self.lower_bound_),
+            lower_bound=float(self.lower_bound_) if np.isfinite(self.lower_bound_) else None,
             y_1d=bool(getattr(self, "_y_1d", False)),
         )
         arrays = {key: np.asarray(getattr(self, key), dtype=float) for key in _ARRAY_KEYS}
@@ -1038,49 +1131,16 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
                 arrays[k] = np.array(a)
         model = cls._from_header(header)
         K, dx, dw = (header[k] for k in ("n_components", "n_features_in", "n_outputs"))
-        T = header["n_iter"] + 1
-        expected = {
-            "weights_": (K,),
-            "gate_means_": (K, dx),
-            "gate_covariances_": (K, dx, dx),
-            "betas_": (K, dw, dx + 1),
-            "expert_covariances_": (K, dw, dw),
-            "log_likelihood_history_": (T,),
-            "q_history_": (T,),
-        }
-        for key, shape in expected.items():
-            if arrays[key].shape != shape:
-                raise _LoadError(f"{key} has shape {arrays[key].shape}, expected {shape}")
+        # a model built by from_parameters has no history (and a null lower bound)
+        T = 0 if np.isnan(header["lower_bound"]) else header["n_iter"] + 1
+        if T == 0 and arrays["log_likelihood_history_"].size:
+            raise _LoadError("header 'lower_bound' is null but the file holds a fit history")
+        for key in ("log_likelihood_history_", "q_history_"):
+            if arrays[key].shape != (T,):
+                raise _LoadError(f"{key} has shape {arrays[key].shape}, expected {(T,)}")
             if not np.all(np.isfinite(arrays[key])):
                 raise _LoadError(f"{key} contains NaN or inf")
-        w = arrays["weights_"]
-        if np.any(w < 0) or abs(w.sum() - 1.0) > 1e-9:
-            raise _LoadError(f"weights_ must be non-negative and sum to one, sum {w.sum()!r}")
-        factors = {}
-        for key in ("gate_covariances_", "expert_covariances_"):
-            c = arrays[key]
-            asym = np.max(np.abs(c - np.swapaxes(c, 1, 2)))
-            if asym > 1e-12 * max(1.0, float(np.max(np.abs(c)))):
-                raise _LoadError(f"{key} is not symmetric (max asymmetry {asym:.3e})")
-            try:
-                factors[key] = factorize(key, c)
-            except ValueError as exc:
-                raise _LoadError(str(exc)) from None
-        model._set_parameters(
-            dict(
-                weights=w,
-                gate_means=arrays["gate_means_"],
-                gate_covs=arrays["gate_covariances_"],
-                gate_chol=factors["gate_covariances_"][0],
-                gate_prec=factors["gate_covariances_"][1],
-                betas=arrays["betas_"],
-                expert_covs=arrays["expert_covariances_"],
-                expert_chol=factors["expert_covariances_"][0],
-                expert_prec=factors["expert_covariances_"][1],
-            )
-        )
-        model.n_features_in_ = dx
-        model.n_outputs_ = dw
+        model._install(arrays, K, dx, dw)
         model.rank_ = dw
         model._y_1d = header["y_1d"]
         model.converged_ = header["converged"]
@@ -1108,9 +1168,10 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
             if not isinstance(header.get(key), bool):
                 raise _LoadError(f"header {key!r} must be true or false, got {header.get(key)!r}")
         lb = header.get("lower_bound")
-        if isinstance(lb, bool) or not isinstance(lb, (int, float)) or not np.isfinite(lb):
-            raise _LoadError(f"header 'lower_bound' must be a finite number, got {lb!r}")
-        header["lower_bound"] = float(lb)
+        if lb is not None and (isinstance(lb, bool) or not isinstance(lb, (int, float))
+                               or not np.isfinite(lb)):
+            raise _LoadError(f"header 'lower_bound' must be a finite number or null, got {lb!r}")
+        header["lower_bound"] = np.nan if lb is None else float(lb)
         model = cls(**params)
         try:
             model._check_params(header["n_components"])

@@ -776,3 +776,29 @@ def test_monotone_guarantee_holds_under_its_stated_condition(standardize):
             warnings.simplefilter("ignore")
             m = TaskMP(3, standardize=standardize, reg_covar=reg, random_state=seed, max_iter=50, tol=0).fit(X, W)
         _assert_monotone(m.log_likelihood_history_)
+
+
+def test_from_parameters_is_the_model_it_is_given(fitted, synthetic, tmp_path):
+    _, _, Xt, Wt = synthetic
+    m = TaskMP.from_parameters(fitted.weights_, fitted.gate_means_, fitted.gate_covariances_,
+                               fitted.betas_, fitted.expert_covariances_, n_components=3)
+    np.testing.assert_allclose(m.log_likelihood(Xt, Wt), fitted.log_likelihood(Xt, Wt), rtol=1e-12)
+    np.testing.assert_array_equal(m.predict(Xt), fitted.predict(Xt))
+    assert m.n_iter_ == 0 and m.log_likelihood_history_.size == 0
+    m.save(tmp_path / "p.npz")
+    np.testing.assert_array_equal(TaskMP.load(tmp_path / "p.npz").predict(Xt), m.predict(Xt))
+    # usable as the start of a fit (warm_start)
+    m.set_params(warm_start=True, max_iter=5, tol=0.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        m.fit(*synthetic[:2])
+    assert m.n_iter_ == 5
+    with pytest.raises(ValueError, match="sum to one"):
+        TaskMP.from_parameters(fitted.weights_ * 2, fitted.gate_means_, fitted.gate_covariances_,
+                               fitted.betas_, fitted.expert_covariances_)
+    with pytest.raises(ValueError, match="not positive definite"):
+        TaskMP.from_parameters(fitted.weights_, fitted.gate_means_, -fitted.gate_covariances_,
+                               fitted.betas_, fitted.expert_covariances_)
+    with pytest.raises(ValueError, match="shape"):
+        TaskMP.from_parameters(fitted.weights_, fitted.gate_means_[:, :1], fitted.gate_covariances_,
+                               fitted.betas_, fitted.expert_covariances_)
