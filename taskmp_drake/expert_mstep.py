@@ -77,6 +77,7 @@ import dataclasses
 import time
 
 import numpy as np
+import scipy.linalg
 
 from ._checks import as_float_array, check_int, check_positive
 
@@ -93,11 +94,14 @@ __all__ = [
     "solve_expert_mstep",
     "convex_mstep_cvxpy",
     "SOLVERS",
+    "MIN_PRECISION",
 ]
 
 SOLVERS = ("convex", "cholesky", "lbfgs", "lbfgs-fd")
 _LOG2PI = np.log(2.0 * np.pi)
-_CLARABEL_MAX_P = 10  # backend="auto": Clarabel up to this p, SCS above (see module docstring)
+#: Default lower bound on factor precisions in whitened coordinates: no factor variance exceeds
+#: 1 / MIN_PRECISION times the global residual variance (every factor covariance exists).
+MIN_PRECISION = 1e-3
 _MAX_LOG_DIAG = 600.0  # exp(a) beyond this overflows the objective; such points count as infeasible
 
 
@@ -765,7 +769,8 @@ def _solve_convex_drake(stats, reg, eps, backend="clarabel", verbose=False, tol=
     return (sol[0][0], sol[1][0], sol[0][1], sol[1][1]), "; ".join(tried), details
 
 
-def convex_mstep_cvxpy(stats, reg=1e-6, eps=None, min_precision=1e-6, solver="CLARABEL"):
+def convex_mstep_cvxpy(stats, reg=1e-6, eps=None, min_precision=None, solver="CLARABEL", whiten=True,
+                       solver_options=None):
     """Independent cvxpy formulation of the convex M-step (``cp.log_det``, ``cp.matrix_frac``).
 
     Parameters
@@ -773,47 +778,60 @@ def convex_mstep_cvxpy(stats, reg=1e-6, eps=None, min_precision=1e-6, solver="CL
     stats : ExpertStats
     reg : float
     eps : float, optional
-        Lower bound on factor precisions; default from ``min_precision`` as in the Drake solver.
+        Lower bound on factor precisions in the solver's coordinates; default ``min_precision``
+        with whitening (the same problem as ``solve_expert_mstep(..., solver="convex")``), else
+        ``min_precision`` / average data variance.
     solver : str
         cvxpy solver name.
+    whiten : bool
+        Solve in the whitened coordinates of :class:`_Whitening` (the same feasible set as the
+        default convex M-step, so the optima are comparable).
+    solver_options : dict, optional
+        Passed to ``cvxpy.Problem.solve``.
 
     Returns
     -------
     params : ExpertParams
     value : float
         The regularised l2 of ``params`` (evaluated with :func:`expert_objective`).
+    status : str
+        cvxpy's status.
     """
     import cvxpy as cp
 
-    n_i, n_j, p, d = stats.shape
+    reg = check_positive("reg", reg, allow_zero=True)
+    white = _Whitening(stats, reg) if whiten else None
+    s_solve = white.stats(stats) if whiten else stats
+    reg_mat = _reg_matrix(white.reg if whiten else reg, stats.shape[2])
     if eps is None:
-        eps = _default_eps(stats, reg, min_precision)
-    p1 = [cp.Variable((p, p), PSD=True) for _ in range(n_i)]
-    p2 = [cp.Variable((p, p), PSD=True) for _ in range(n_j)]
+        min_precision = MIN_PRECISION if min_precision is None else check_positive("min_precision", min_precision)
+        eps = min_precision if whiten else _default_eps(stats, reg, min_precision)
+    n_i, n_j, p, d = s_solve.shape
+    p1 = [cp.Variable((p, p), symmetric=True) for _ in range(n_i)]
+    p2 = [cp.Variable((p, p), symmetric=True) for _ in range(n_j)]
     h1 = [cp.Variable((p, d)) for _ in range(n_i)]
     h2 = [cp.Variable((p, d)) for _ in range(n_j)]
     eye = np.eye(p)
     cons = [m >> eps * eye for m in p1 + p2]
     terms = []
-    for i, j in _active_pairs(stats):
+    for i, j in _active_pairs(s_solve):
         prec = p1[i] + p2[j]
         info = h1[i] + h2[j]
-        s_reg = stats.s_ww[i, j] + reg * stats.n[i, j] * eye
-        term = 0.5 * stats.n[i, j] * cp.log_det(prec) - 0.5 * cp.trace(prec @ s_reg)
-        term += cp.trace(info @ stats.s_wx[i, j].T)
-        low = _matrix_sqrt_factor(stats.s_xx[i, j])
+        s_reg = s_solve.s_ww[i, j] + s_solve.n[i, j] * reg_mat
+        term = 0.5 * s_solve.n[i, j] * cp.log_det(prec) - 0.5 * cp.trace(prec @ s_reg)
+        term += cp.trace(info @ s_solve.s_wx[i, j].T)
+        low = _matrix_sqrt_factor(s_solve.s_xx[i, j])
         if low.shape[1]:
             term -= 0.5 * cp.matrix_frac(info @ low, prec)
         terms.append(term)
     problem = cp.Problem(cp.Maximize(cp.sum(terms)), cons)
-    problem.solve(solver=solver)
+    problem.solve(solver=solver, **(solver_options or {}))
     if problem.status not in ("optimal", "optimal_inaccurate"):
         raise RuntimeError(f"cvxpy could not solve the convex M-step: status {problem.status}")
-    params = ExpertParams.from_natural(
-        np.array([_sym(m.value) for m in p1]), np.array([m.value for m in h1]),
-        np.array([_sym(m.value) for m in p2]), np.array([m.value for m in h2]),
-    )
-    return params, expert_objective(params, stats, reg)
+    nat = (np.array([_sym(m.value) for m in p1]), np.array([m.value for m in h1]),
+           np.array([_sym(m.value) for m in p2]), np.array([m.value for m in h2]))
+    params = ExpertParams.from_natural(*(white.backward(nat) if whiten else nat))
+    return params, expert_objective(params, stats, reg), str(problem.status)
 
 
 def _regauge(nat_new, nat_ref, eps):
@@ -840,6 +858,276 @@ def _regauge(nat_new, nat_ref, eps):
             lo, hi = (mid, hi) if ok(mid) else (lo, mid)
         t = lo
     return p1 + t * c, h1 + dm, p2 - t * c, h2 - dm
+
+
+# --------------------------------------------------------------------------------------------
+# convex solver: structured Newton barrier method (numpy)
+# --------------------------------------------------------------------------------------------
+
+
+class _NewtonLayout:
+    """Flat vector of the Newton solver: per factor [upper triangle of P (p(p+1)/2), H (p*d)].
+
+    Factors k = 0..I-1 are set 1, I..I+J-1 set 2. Only ``free`` factors (those with at least one
+    active pair) are optimised, the others keep their start. The information matrix of the last
+    free factor is held at its start value: that removes the gauge (H_1i + D, H_2j - D), which
+    leaves every pair unchanged, so the optimum value is the same.
+    """
+
+    def __init__(self, n_i, n_j, p, d, free):
+        self.n_i, self.n_j, self.p, self.d = n_i, n_j, p, d
+        self.iu = np.triu_indices(p)
+        self.n_p = len(self.iu[0])
+        self.m = self.n_p + p * d
+        # row-major flat indices of (a, b) and (b, a) for every upper-triangle entry (a <= b)
+        self.idx_ab = self.iu[0] * p + self.iu[1]
+        self.idx_ba = self.iu[1] * p + self.iu[0]
+        self.half_diag = np.where(self.iu[0] == self.iu[1], 0.5, 1.0)
+        local = np.zeros((n_i + n_j, self.m), dtype=bool)
+        local[free] = True
+        local[int(np.flatnonzero(free)[-1]), self.n_p:] = False
+        self.mask = local.ravel()  # variables among the (I + J) * m entries
+        self.size = int(self.mask.sum())
+
+    def reduce(self, x, axis):
+        """U^T along ``axis`` (length p*p, row-major symmetric-matrix variations) -> upper triangle.
+
+        U maps upper-triangle coordinates y to vec(P) (P_ab = P_ba = y_ab); for a symmetric
+        matrix gradient G, U^T vec(G) is G_aa on the diagonal and G_ab + G_ba off it.
+        """
+        x = np.moveaxis(x, axis, -1)
+        out = (x[..., self.idx_ab] + x[..., self.idx_ba]) * self.half_diag
+        return np.moveaxis(out, -1, axis)
+
+    def unpack(self, vec, start):
+        """Flat variables + start (n_f, m) -> precisions (n_f, p, p), information (n_f, p, d)."""
+        full = start.copy().ravel()
+        full[self.mask] = vec
+        full = full.reshape(-1, self.m)
+        prec = np.zeros((len(full), self.p, self.p))
+        prec[:, self.iu[0], self.iu[1]] = full[:, : self.n_p]
+        prec = prec + np.swapaxes(np.triu(prec, 1), -1, -2)
+        return prec, full[:, self.n_p:].reshape(-1, self.p, self.d)
+
+    def pack(self, prec, info):
+        """(n_f, p, p), (n_f, p, d) -> the full (n_f, m) block array."""
+        return np.concatenate([prec[:, self.iu[0], self.iu[1]], info.reshape(len(info), -1)], axis=1)
+
+
+def _pair_curvature(prec, info, stats, layout):
+    """Negated Hessian of every pair's l2 in [upper(P), vec(H)] coordinates, (I, J, m, m).
+
+    With P = L L^T, A = L^-T (so Sigma = P^-1 = A A^T), B = Sigma H and S_xx = F F^T, the
+    second differential of a pair's l2 along (dP, dH) is minus
+
+        N/2 ||A^T dP A||_F^2 + ||A^T (dH - dP B) F||_F^2,
+
+    (log det part, matrix-fractional part). Both are squared norms of linear maps of (dP, dH), so
+    the curvature is assembled as a Gram matrix G^T G -- positive semidefinite by construction,
+    however ill-conditioned P is (the expanded Kronecker form cancels large terms and loses
+    definiteness in round-off). Row-major vec: (X Y Z).ravel() = kron(X, Z^T) Y.ravel().
+    """
+    p, d = layout.p, layout.d
+    low = np.linalg.cholesky(prec)  # (I, J, p, p)
+    eye = np.broadcast_to(np.eye(p), prec.shape)
+    a_t = np.linalg.solve(low, eye)  # A^T = L^-1, lower triangular
+    beta = np.linalg.solve(np.swapaxes(low, -1, -2), a_t @ info)  # Sigma H
+    # F: per pair square-root factor of S_xx (d x d, eigen-based: S_xx may be singular)
+    eig, vec = np.linalg.eigh(stats.s_xx)
+    fac = vec * np.sqrt(np.clip(eig, 0.0, None))[..., None, :]  # (I, J, d, d)
+
+    def kron(x, y):
+        # (..., rx*ry, cx*cy) <- (..., rx, cx), (..., ry, cy), batched Kronecker product
+        out = x[..., :, None, :, None] * y[..., None, :, None, :]
+        sh = out.shape
+        return out.reshape(*sh[:-4], sh[-4] * sh[-3], sh[-2] * sh[-1])
+
+    bf_t = np.swapaxes(beta @ fac, -1, -2)  # (I, J, d, p): (B F)^T
+    g_fp = -layout.reduce(kron(a_t, bf_t), -1)  # (I, J, p*d, n_p): dP part of A^T dP B F
+    g_fh = kron(a_t, np.swapaxes(fac, -1, -2))  # (I, J, p*d, p*d)
+    g_fp_t = np.swapaxes(g_fp, -1, -2)
+    k_pp = g_fp_t @ g_fp + 0.5 * stats.n[..., None, None] * _sym_kron_reduced(a_t, layout)
+    k_hp = np.swapaxes(g_fh, -1, -2) @ g_fp  # (I, J, p*d, n_p)
+    k_hh = np.swapaxes(g_fh, -1, -2) @ g_fh
+    top = np.concatenate([k_pp, np.swapaxes(k_hp, -1, -2)], axis=-1)
+    return np.concatenate([top, np.concatenate([k_hp, k_hh], axis=-1)], axis=-2)
+
+
+def _sym_kron_reduced(a_t, layout):
+    """U^T kron(Sigma, Sigma) U for Sigma = A A^T, in upper-triangle coordinates, (..., n_p, n_p).
+
+    Entry (ab, cd) is h_ab h_cd (2 Sigma_ac Sigma_bd + 2 Sigma_ad Sigma_bc), h = 1/2 on the
+    diagonal (a = b) and 1 off it: the quadratic form tr(Sigma dP Sigma dP) in those coordinates.
+    """
+    cov = np.swapaxes(a_t, -1, -2) @ a_t  # Sigma = A A^T, PSD by construction
+    ia, ib = layout.iu
+    s_ac = cov[..., ia[:, None], ia[None, :]]
+    s_bd = cov[..., ib[:, None], ib[None, :]]
+    s_ad = cov[..., ia[:, None], ib[None, :]]
+    s_bc = cov[..., ib[:, None], ia[None, :]]
+    h = layout.half_diag
+    return 2.0 * (h[:, None] * h[None, :]) * (s_ac * s_bd + s_ad * s_bc)
+
+
+def _psd_solve(kmat, g):
+    """Solve K s = g for a symmetric PSD K by Cholesky, adding a growing ridge if round-off
+    makes a pivot non-positive (the curvature is PSD in exact arithmetic). None if hopeless."""
+    # symmetric Jacobi scaling D^-1/2 K D^-1/2 first: the factor blocks differ by many decades
+    diag = np.diagonal(kmat).copy()
+    diag = np.where(diag > 1e-300 * max(float(diag.max()), 1e-300), diag, 1.0)
+    dinv = 1.0 / np.sqrt(diag)
+    ks = kmat * dinv[:, None] * dinv[None, :]
+    eye = np.eye(len(g))
+    for ridge in (1e-14, 1e-12, 1e-10, 1e-8):
+        try:
+            cf = scipy.linalg.cho_factor(ks + ridge * eye, check_finite=False)
+        except np.linalg.LinAlgError:
+            continue
+        return dinv * scipy.linalg.cho_solve(cf, dinv * g, check_finite=False)
+    return None
+
+
+def _solve_convex_newton(stats, reg, eps, start, tol=1e-10, max_newton=300, mu_factor=0.05, mu0=10.0, loose=0.1):
+    """Maximise the regularised l2 over factor natural parameters with P_k >= eps I: barrier Newton.
+
+    A primal log-barrier method on F_mu = l2 + mu sum_k log det(P_k - eps I): Newton steps with
+    the exact Hessian (assembled pair by pair: pair (i, j) couples only factors 1i and 2j, so
+    the system is sum over pairs of 2 x 2 factor blocks), backtracking to stay strictly feasible
+    and to increase F_mu, mu reduced by ``mu_factor`` after every centring until the duality gap
+    bound mu * (I + J) * p is below ``tol`` times the total weight. The objective is concave, so
+    the result is the global optimum to that gap.
+
+    Parameters
+    ----------
+    stats : ExpertStats
+    reg : float or ndarray (p, p)
+    eps : float
+    start : tuple (P1, H1, P2, H2)
+        Start (need not be strictly feasible: precisions are lifted to >= 2 eps).
+    tol, max_newton, mu_factor : float, int, float
+
+    Returns
+    -------
+    nat : tuple (P1, H1, P2, H2) or None
+    status : str
+    details : dict
+        ``iterations`` (Newton steps), ``centrings``, ``gap_bound``.
+    """
+    n_i, n_j, p, d = stats.shape
+    active = stats.n > 1e-12 * max(1.0, float(stats.n.max()))
+    free = np.concatenate([active.any(axis=1), active.any(axis=0)])
+    if not free.any():
+        return tuple(start), "newton: no data", {"iterations": 0}
+    # dead pairs contribute nothing: zero their statistics so they drop out of sums and curvature
+    st = ExpertStats(n=np.where(active, stats.n, 0.0),
+                     s_ww=np.where(active[..., None, None], stats.s_ww, 0.0),
+                     s_wx=np.where(active[..., None, None], stats.s_wx, 0.0),
+                     s_xx=np.where(active[..., None, None], stats.s_xx, 0.0))
+    layout = _NewtonLayout(n_i, n_j, p, d, free)
+    eye = np.eye(p)
+    prec0 = np.concatenate([start[0], start[2]])
+    info0 = np.concatenate([start[1], start[3]])
+    # lift the start into the strict interior (P_k - eps I >= eps I)
+    low = np.linalg.eigvalsh(prec0)[:, 0]
+    prec0 = prec0 + np.maximum(2.0 * eps - low, 0.0)[:, None, None] * eye
+    base = layout.pack(prec0, info0)
+    x = base.ravel()[layout.mask].copy()
+    n_f = n_i + n_j
+    n_tot = float(st.n.sum())
+    n_barrier = int(free.sum()) * p
+    gap_target = tol * max(n_tot, 1.0)
+
+    def split(prec, info):
+        return prec[:n_i], info[:n_i], prec[n_i:], info[n_i:]
+
+    def value(vec, mu):
+        prec, info = layout.unpack(vec, base)
+        try:
+            low_b = np.linalg.cholesky(prec[free] - eps * eye)
+        except np.linalg.LinAlgError:
+            return -np.inf
+        try:
+            val, _ = natural_objective_and_grad(*split(prec, info), st, reg=reg, grad=False)
+        except ValueError:
+            return -np.inf
+        return val + mu * 2.0 * float(np.sum(np.log(np.diagonal(low_b, axis1=-2, axis2=-1))))
+
+    def grad_curv(vec, mu):
+        prec, info = layout.unpack(vec, base)
+        p1, h1, p2, h2 = split(prec, info)
+        val, (gp1, gh1, gp2, gh2) = natural_objective_and_grad(p1, h1, p2, h2, st, reg=reg)
+        # barrier: gradient mu (P_k - eps I)^-1 and curvature mu ||C^-1 dP C^-T||^2 (Gram form,
+        # PSD by construction) with P_k - eps I = C C^T
+        c_inv = np.linalg.solve(np.linalg.cholesky(prec[free] - eps * eye), np.broadcast_to(eye, prec[free].shape))
+        slack_inv = np.swapaxes(c_inv, -1, -2) @ c_inv  # (F, p, p)
+        g_prec = np.concatenate([gp1, gp2])
+        g_prec[free] += mu * slack_inv
+        g_info = np.concatenate([gh1, gh2])
+        g_full = np.concatenate([layout.reduce(g_prec.reshape(n_f, p * p), -1),
+                                 g_info.reshape(n_f, p * d)], axis=1)
+        # curvature: pair blocks summed into the (n_f x n_f) factor block matrix
+        pairs = _pair_curvature(p1[:, None] + p2[None, :], h1[:, None] + h2[None, :], st, layout)
+        m = layout.m
+        big = np.zeros((n_f, m, n_f, m))
+        big[np.arange(n_i), :, np.arange(n_i), :] = pairs.sum(axis=1)
+        big[n_i + np.arange(n_j), :, n_i + np.arange(n_j), :] = pairs.sum(axis=0)
+        cross = pairs.transpose(0, 2, 1, 3)  # (I, m, J, m)
+        big[:n_i, :, n_i:, :] = cross
+        big[n_i:, :, :n_i, :] = pairs.transpose(1, 3, 0, 2)  # [2j, b, 1i, a] = pairs[i, j, a, b]
+        # barrier curvature mu kron(A, A), A = (P_k - eps I)^-1, on the P blocks of free factors
+        gb = (c_inv[:, :, None, :, None] * c_inv[:, None, :, None, :]).reshape(-1, p * p, p * p)
+        gb = layout.reduce(gb, -1)  # (F, p*p, n_p)
+        kb = mu * (np.swapaxes(gb, -1, -2) @ gb)
+        fi = np.flatnonzero(free)
+        big[fi[:, None, None], np.arange(layout.n_p)[None, :, None], fi[:, None, None],
+            np.arange(layout.n_p)[None, None, :]] += kb
+        big = big.reshape(n_f * m, n_f * m)[np.ix_(layout.mask, layout.mask)]
+        return g_full.ravel()[layout.mask], big
+
+    mu = mu0
+    n_newton = 0
+    centrings = 0
+    per_centring = []
+    status = "newton: iteration limit"
+    f_cur = value(x, mu)
+    while n_newton < max_newton:
+        # centring: Newton on F_mu to a small decrement
+        centred = False
+        while n_newton < max_newton:
+            g, kmat = grad_curv(x, mu)
+            step = _psd_solve(kmat, g)
+            if step is None:
+                return None, "newton: curvature not positive definite", {"iterations": n_newton}
+            decrement = float(g @ step)
+            n_newton += 1
+            final = mu * n_barrier <= gap_target
+            # centred enough (Newton decrement), or below what round-off in F lets us resolve
+            if decrement <= max(2e-3 * gap_target if final else loose * mu * n_barrier,
+                                1e-14 * abs(f_cur)):
+                centred = True
+                break
+            t = 1.0
+            while t > 1e-10:
+                f_new = value(x + t * step, mu)
+                if f_new > f_cur and f_new >= f_cur + 0.25 * t * decrement:
+                    break
+                t *= 0.5
+            else:
+                break  # no progress possible at this mu (round-off): move on
+            x = x + t * step
+            f_cur = f_new
+        centrings += 1
+        per_centring.append(n_newton - sum(per_centring))
+        if mu * n_barrier <= gap_target:
+            # stalled by round-off but within the gap target by the Newton decrement: also optimal
+            ok = centred or 0.5 * decrement <= gap_target
+            status = "newton: optimal" if ok else "newton: stalled in the last centring (round-off)"
+            break
+        mu *= mu_factor
+        f_cur = value(x, mu)
+    prec, info = layout.unpack(x, base)
+    return split(prec, info), status, {"iterations": n_newton, "centrings": per_centring,
+                                       "gap_bound": mu * n_barrier}
 
 
 # --------------------------------------------------------------------------------------------
@@ -960,7 +1248,7 @@ def solve_expert_mstep(X, W, gamma, init_params, solver="convex", reg=1e-6, stat
         coordinates of :class:`_Whitening`), ``eps`` (lower bound on factor precisions in the
         solver's coordinates; default ``min_precision``, i.e. with whitening no factor variance
         exceeds 1/min_precision times the global residual variance, without it
-        ``min_precision`` / average data variance), ``min_precision`` (1e-6), ``tol`` (Clarabel
+        ``min_precision`` / average data variance), ``min_precision`` (``MIN_PRECISION``), ``tol`` (Newton / Clarabel
         gap/feasibility tolerances, 1e-10), ``regauge`` (True: split closest to the start).
         convex with ``backend="scs"``: ``scs_tol`` (eps_abs = eps_rel, 1e-7).
         cholesky / lbfgs / lbfgs-fd: ``whiten`` (False: the thesis's problem on the raw data; True:
@@ -1007,8 +1295,8 @@ def solve_expert_mstep(X, W, gamma, init_params, solver="convex", reg=1e-6, stat
     if unknown:
         raise ValueError(f"unknown option(s) {sorted(unknown)} for solver {solver!r}; allowed {sorted(allowed)}")
 
-    if opts.get("backend", "auto") not in ("auto", "clarabel", "scs"):
-        raise ValueError(f"backend must be 'auto', 'clarabel' or 'scs', got {opts['backend']!r}")
+    if opts.get("backend", "auto") not in ("auto", "newton", "clarabel", "scs"):
+        raise ValueError(f"backend must be 'auto', 'newton', 'clarabel' or 'scs', got {opts['backend']!r}")
     if opts.get("nlp", "snopt") not in ("snopt", "ipopt"):
         raise ValueError(f"nlp must be 'snopt' or 'ipopt', got {opts['nlp']!r}")
     for key in ("eps", "min_precision", "tol", "scs_tol"):
@@ -1036,17 +1324,21 @@ def solve_expert_mstep(X, W, gamma, init_params, solver="convex", reg=1e-6, stat
             reg_solve = white.reg if whiten else reg
             eps = opts.get("eps")
             if eps is None:
-                min_precision = check_positive("min_precision", opts.get("min_precision", 1e-6))
+                min_precision = check_positive("min_precision", opts.get("min_precision", MIN_PRECISION))
                 eps = min_precision if whiten else _default_eps(stats, reg, min_precision)
             eps = check_positive("eps", eps)
             backend = opts.get("backend", "auto")
-            if backend == "auto":
-                backend = "clarabel" if stats.shape[2] <= _CLARABEL_MAX_P else "scs"
-            nat, status, details = _solve_convex_drake(
-                s_solve, reg_solve, eps, backend=backend,
-                verbose=opts.get("verbose", False), tol=opts.get("tol", 1e-10),
-                scs_tol=opts.get("scs_tol", 1e-7),
-            )
+            if backend in ("auto", "newton"):
+                ref = init_params.to_natural()
+                nat, status, details = _solve_convex_newton(
+                    s_solve, reg_solve, eps, start=white.forward(ref) if whiten else ref,
+                    tol=opts.get("tol", 1e-10))
+            else:
+                nat, status, details = _solve_convex_drake(
+                    s_solve, reg_solve, eps, backend=backend,
+                    verbose=opts.get("verbose", False), tol=opts.get("tol", 1e-10),
+                    scs_tol=opts.get("scs_tol", 1e-7),
+                )
             info["details"] = details | {"eps": eps, "whiten": whiten}
             if nat is not None:
                 if opts.get("regauge", True):

@@ -325,6 +325,7 @@ def test_solver_failure_keeps_previous_experts(problem, monkeypatch):
 
     for fake in (reported_failure, nan_solution):
         monkeypatch.setattr(expert_mstep, "_solve_convex_drake", fake)
+        monkeypatch.setattr(expert_mstep, "_solve_convex_newton", fake)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             m = fit(X, W, max_iter=2)

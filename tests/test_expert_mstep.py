@@ -185,7 +185,7 @@ def test_natural_gradient_matches_finite_differences(data):
 def test_drake_convex_matches_cvxpy(data, convex_solution):
     stats = data[3]
     params, info = convex_solution
-    ref_params, ref_value = convex_mstep_cvxpy(stats, reg=REG)
+    ref_params, ref_value, _ = convex_mstep_cvxpy(stats, reg=REG)
     assert info["l2_after"] == pytest.approx(ref_value, rel=1e-5)
     # same pair densities (the factor split is not identified, the pairs are)
     b_d, s_d = params.pair_gaussians()
@@ -250,7 +250,7 @@ def test_empty_pair_is_handled(data):
     stats = sufficient_statistics(X, W, gamma)
     params, info = solve_expert_mstep(X, W, gamma, random_params(), reg=REG)
     assert info["accepted"]
-    _, ref_value = convex_mstep_cvxpy(stats, reg=REG)
+    _, ref_value, _ = convex_mstep_cvxpy(stats, reg=REG)
     assert info["l2_after"] == pytest.approx(ref_value, rel=1e-5)
 
 
@@ -333,6 +333,7 @@ def test_bad_solver_result_keeps_old_params(data, monkeypatch):
         return worse, "fake: solved", {"backend": "fake"}
 
     monkeypatch.setattr(em, "_solve_convex_drake", worse_solution)
+    monkeypatch.setattr(em, "_solve_convex_newton", worse_solution)
     new, info = solve_expert_mstep(X, W, gamma, start, reg=REG, regauge=False, whiten=False)
     assert expert_objective(ExpertParams.from_natural(*worse), stats, REG) < info["l2_before"]
     assert new is start and not info["accepted"] and info["reason"] == "l2 did not improve"
@@ -341,6 +342,7 @@ def test_bad_solver_result_keeps_old_params(data, monkeypatch):
         return None, "fake: kSolverSpecificError", {"backend": "fake"}
 
     monkeypatch.setattr(em, "_solve_convex_drake", failed)
+    monkeypatch.setattr(em, "_solve_convex_newton", failed)
     new, info = solve_expert_mstep(X, W, gamma, start, reg=REG)
     assert new is start and not info["accepted"] and "failed" in info["reason"]
 
@@ -350,6 +352,7 @@ def test_bad_solver_result_keeps_old_params(data, monkeypatch):
         return tuple(nat), "fake: solved", {"backend": "fake"}
 
     monkeypatch.setattr(em, "_solve_convex_drake", nan_solution)
+    monkeypatch.setattr(em, "_solve_convex_newton", nan_solution)
     new, info = solve_expert_mstep(X, W, gamma, start, reg=REG, regauge=False, whiten=False)
     assert new is start and not info["accepted"]
     assert info["l2_after"] == info["l2_before"]
