@@ -45,7 +45,7 @@ def compare_mstep(args, pca, mopts, Xtr, Wtr):
             init = ProductOfMixtures((K, K), max_iter=0, reg=args.reg, pca=pca,
                                      random_state=args.seed).fit(Xtr, Wtr)
         Z = init._proj.forward(Wtr)
-        gamma = np.exp(init._e_step(Xtr, Z)[3]).reshape(len(Xtr), K, K)
+        gamma = np.exp(init._e_step_values(Xtr, Z)[3]).reshape(len(Xtr), K, K)
         stats = sufficient_statistics(Xtr, Z, gamma)
         for solver in args.solvers:
             t0 = time.perf_counter()

@@ -24,7 +24,7 @@ the initial model's pair means *are* the naive product's.
 Objective tracked by ``fit`` (``log_likelihood_history_``), per sample::
 
     L = 1/n sum_n log sum_k pi_k N(x_n | m_k, G_k) N(w_n | mu_k(x_n), Sigma_k) exp(-reg/2 tr Sigma_k^-1)
-        - c/(2n) sum_k tr G_k^-1,        c = reg_covar * n / P.
+        - c/(2n) sum_k tr G_k^-1,        c = wishart_scale * n / P.
 
 The first part is the joint generative model behind Eq. 43-46 (its posteriors are Eq. 43, Eq. 45-46
 maximise its gate part), times the expert regulariser of ``expert_mstep`` (``reg``: the expected
@@ -33,15 +33,18 @@ bounded on rank-deficient, deterministic demonstrations). The second part is the
 gives G_k = (S_k + c I) / N_k (as :class:`~taskmp_drake.taskmp.TaskMP`). EM's Jensen argument needs
 only non-negative per-pair factors, so L never decreases: the E-step (with the same
 exp(-reg/2 tr P_k) factor) is exact, the gate M-step is the exact maximiser, and the expert M-step
-never lowers the regularised l2. For reg -> 0, reg_covar -> 0, L is the plain joint
+never lowers the regularised l2. For reg -> 0, wishart_scale -> 0, L is the plain joint
 log-likelihood. Predictions, gates and :meth:`ProductOfMixtures.log_likelihood` use the plain
 Gaussians. ``q_history_`` holds the thesis's complete-data Q (Eq. 52: conditional gate p(k|x), not
 monotone in general) for comparison with Fig. 11/18.
 
-Dimension: ``pca=None`` works in the full weight space; ``pca="rank"`` projects W (centred) onto its
-numerical rank (min-norm demonstrations span at most n_joints directions of the weight space, so no
-information is lost -- ``pca_reconstruction_error_`` reports it); ``pca=int`` keeps that many
-principal directions (the thesis used 10). Every public method takes and returns full-space W.
+Dimension: ``pca="rank"`` (default) projects W (centred) onto its numerical rank, the tolerance of
+``numpy.linalg.matrix_rank`` (min-norm demonstrations span at most n_joints directions of the weight
+space, so no information is lost -- ``pca_reconstruction_error_`` reports it, and the parameters
+map back exactly: mean = back(pair mean), covariance = V Sigma V^T on the span); ``pca=None`` works in
+the full weight space (refused up front with the memory it would need when a solver cannot do
+that in :data:`~taskmp_drake.expert_mstep.MAX_MEMORY`); ``pca=int`` keeps that many principal
+directions (the thesis used 10). Every public method takes and returns full-space W.
 """
 
 import numbers
@@ -60,8 +63,16 @@ from taskmp_drake._checks import (
     check_random_state,
     check_same_length,
 )
-from taskmp_drake.expert_mstep import ExpertParams, expert_objective, solve_expert_mstep, sufficient_statistics
-from taskmp_drake.product import check_pairs
+from taskmp_drake.em import EMMixture
+from taskmp_drake.expert_mstep import (
+    ExpertParams,
+    check_mstep_memory,
+    expert_objective,
+    solve_expert_mstep,
+    sufficient_statistics,
+)
+from taskmp_drake.gates import GaussianGate
+from taskmp_drake.product import ProductTaskMP, check_pairs
 from taskmp_drake.taskmp import (
     GaussianGatedMixture,
     add_bias,
@@ -73,8 +84,6 @@ from taskmp_drake.taskmp import (
 __all__ = ["ProductOfMixtures", "embed_product"]
 
 _LOG_2PI = np.log(2.0 * np.pi)
-# a pair whose total responsibility falls below this many points is dead: pi_k = 0 from then on
-_MIN_COUNT = 1e-8
 _SOLVERS = ("convex", "cholesky", "lbfgs", "lbfgs-fd")
 
 
@@ -175,7 +184,7 @@ def _check_n_components(value):
     return tuple(check_int(f"n_components[{m}]", v, minimum=1) for m, v in enumerate(value))
 
 
-class ProductOfMixtures(GaussianGatedMixture, BaseEstimator):
+class ProductOfMixtures(GaussianGatedMixture, EMMixture, BaseEstimator):
     r"""Jointly learned product of two mixtures of linear Gaussian experts (thesis Sec. 5).
 
     ``p(w|x) = sum_ij p(k_ij|x) N(w | mu_ij(x), Sigma_ij)``: one Gaussian gating over the I*J
@@ -196,10 +205,19 @@ class ProductOfMixtures(GaussianGatedMixture, BaseEstimator):
         Expert regulariser (a variance in w units, see ``expert_mstep``), in the coordinates the
         model works in (the PCA coordinates when ``pca`` is set -- orthonormal, same units).
     reg_covar : float >= 0, default 1e-6
-        Gate covariance regulariser: G_k = (S_k + c I) / N_k, c = reg_covar * n / P. Also passed
-        to the initial TaskMPs.
-    pca : None, "rank" or int, default None
-        Dimension of the weight space the model works in (see module docstring).
+        Covariance regulariser of the initial TaskMPs and of their re-learned Gaussian gate, with
+        the meaning those classes give it (:class:`~taskmp_drake.taskmp.TaskMP`: added to the
+        standardised covariances when they standardise).
+    wishart_scale : float >= 0, default 1e-6
+        Scale of the Wishart prior on the gate covariances of expert learning:
+        G_k = (S_k + c I) / N_k with c = wishart_scale * n / P, i.e. relative to the average
+        number of points per pair: a pair holding its average share n / P of the data gets
+        ``wishart_scale`` added to its covariance, in the (unstandardised) units of x squared.
+    pca : None, "rank" or int, default "rank"
+        Dimension of the weight space the model works in (see module docstring). The default
+        ``"rank"`` is lossless: W is fitted in the span of its centred training data, at the
+        numerical rank with the tolerance of ``numpy.linalg.matrix_rank`` (singular values above
+        s_max * max(n, dw) * machine epsilon), and every mean maps back exactly.
     split_columns : sequence of two column selectors, optional
         Columns of X the two initial TaskMPs read; default ([0], [1]) for dx = 2, else the first
         half and the rest of the columns.
@@ -284,6 +302,9 @@ class ProductOfMixtures(GaussianGatedMixture, BaseEstimator):
     monotone (generalised EM) and is the practical choice at the full rank.
     """
 
+    #: a gate over I*J pairs often loses a few; that is the model's normal behaviour, not a warning
+    _em_warn_dead = False
+
     def __init__(
         self,
         n_components=(3, 3),
@@ -292,7 +313,8 @@ class ProductOfMixtures(GaussianGatedMixture, BaseEstimator):
         tol=1e-4,
         reg=1e-6,
         reg_covar=1e-6,
-        pca=None,
+        wishart_scale=1e-6,
+        pca="rank",
         split_columns=None,
         init_kwargs=None,
         gate_kwargs=None,
@@ -306,6 +328,7 @@ class ProductOfMixtures(GaussianGatedMixture, BaseEstimator):
         self.tol = tol
         self.reg = reg
         self.reg_covar = reg_covar
+        self.wishart_scale = wishart_scale
         self.pca = pca
         self.split_columns = split_columns
         self.init_kwargs = init_kwargs
@@ -325,6 +348,7 @@ class ProductOfMixtures(GaussianGatedMixture, BaseEstimator):
         check_positive("tol", self.tol, allow_zero=True)
         check_positive("reg", self.reg, allow_zero=True)
         check_positive("reg_covar", self.reg_covar, allow_zero=True)
+        check_positive("wishart_scale", self.wishart_scale, allow_zero=True)
         check_int("verbose", self.verbose, minimum=0)
         if self.pca is not None and not isinstance(self.pca, (str, numbers.Integral)):
             raise TypeError(f"pca must be None, 'rank' or a positive int, got {self.pca!r}")
@@ -348,14 +372,18 @@ class ProductOfMixtures(GaussianGatedMixture, BaseEstimator):
     # ---------------------------------------------------------------------------------------
     # fitting
     # ---------------------------------------------------------------------------------------
-    def fit(self, X, W, init=None):
+    def fit(self, X, y, init=None):
         """Fit by EM from the naive split-mode product with its re-learned Gaussian gating.
+
+        EM runs on the package's shared driver (:class:`taskmp_drake.em.EMMixture`: one loop,
+        stopping rule, dead-pair rule and ``ConvergenceWarning``); this class supplies the E-step
+        and the two M-steps.
 
         Parameters
         ----------
         X : array_like, shape (n, dx)
             Main task.
-        W : array_like, shape (n, dw)
+        y : array_like, shape (n, dw)
             Weights (full space; projected internally when ``pca`` is set).
         init : None, ProductTaskMP or (ProductTaskMP, gate), optional
             A fitted naive product to start from instead of ``fit_split`` (it must work in the
@@ -368,8 +396,8 @@ class ProductOfMixtures(GaussianGatedMixture, BaseEstimator):
         self
         """
         X = as_float_array("X", X, ndim=2)
-        W = as_float_array("W", W, ndim=2)
-        check_same_length(X=X, W=W)
+        W = as_float_array("y", y, ndim=2)
+        check_same_length(X=X, y=W)
         n, dx = X.shape
         I, J, split = self._check_params(n, dx)
         P = I * J
@@ -387,6 +415,11 @@ class ProductOfMixtures(GaussianGatedMixture, BaseEstimator):
         self.n_dims_ = proj.dim
         self.n_components_ = (I, J)
         self.n_experts = P
+        if self.max_iter > 0:  # refuse before any fitting if one M-step cannot fit in memory
+            mopts = self.mstep_options or {}
+            check_mstep_memory(self.solver, (I, J, proj.dim, dx + 1), mopts.get("max_memory"),
+                               backend=mopts.get("backend", "auto"),
+                               full_triangle=bool(mopts.get("full_triangle", False)))
         self.x_scale_ = X.std(axis=0)
 
         rng = check_random_state(self.random_state)
@@ -407,13 +440,15 @@ class ProductOfMixtures(GaussianGatedMixture, BaseEstimator):
         self.init_gate_ = gate
         self.initial_experts_ = experts
         self.initial_gate_params_ = gate_params
-        self._c = float(self.reg_covar) * n / P
-        self._run_em(X, Z, experts, gate_params)
+        self._c = float(self.wishart_scale) * n / P
+        result = self._run_em((X, Z), None, n_init=1)
+        self._store_em_result(result)
+        self._set(*result.params)
+        self.mstep_history_ = self._mstep_log
+        self.iteration_times_ = np.asarray(result.times, dtype=float)
         return self
 
     def _initial_product(self, X, Z, init, split, ks, rng):
-        from taskmp_drake.product import ProductTaskMP
-
         gate = None
         if init is None:
             product = ProductTaskMP.fit_split(
@@ -437,72 +472,63 @@ class ProductOfMixtures(GaussianGatedMixture, BaseEstimator):
                                       self.reg_covar, self.gate_kwargs or {})
         return product, gate
 
-    def _run_em(self, X, Z, experts, gate_params):
+    # ---------------------------------------------------------------------------------------
+    # EM on the shared driver (taskmp_drake.em): hooks
+    # ---------------------------------------------------------------------------------------
+    def _em_initial_resp(self, data, seed):
+        """Responsibilities of the initialisation (the embedded naive product with its gate)."""
+        self._set(self.initial_experts_, self.initial_gate_params_)
+        return self._e_step(data, (self.initial_experts_, self.initial_gate_params_), None)[1]
+
+    def _m_step(self, data, resp, alive, previous):
+        """Gate M-step (closed form) and expert M-step (``solve_expert_mstep``).
+
+        The first call of a run (``previous`` None) returns the initialisation itself: the
+        starting point of expert learning is the naive product, not an M-step from its
+        responsibilities, so the first history entry is the initialisation's objective.
+        """
+        if previous is None:
+            self._mstep_log = []
+            return self.initial_experts_, self.initial_gate_params_
+        X, Z = data
         n = X.shape[0]
         I, J = self.n_components_
+        experts, gate_params = previous
+        gate_params = self._gate_m_step(X, resp, alive, gate_params)
+        gamma = resp.reshape(n, I, J)
+        stats = sufficient_statistics(X, Z, gamma)
         opts = dict(self.mstep_options or {})
-        self._set(experts, gate_params)
-        obj, q, cond, log_resp = self._e_step(X, Z)
-        history, q_hist, cond_hist = [obj], [q], [cond]
-        mstep_history, times = [], []
-        converged = False
-        change = np.inf
-        it = 0
-        for it in range(1, int(self.max_iter) + 1):
-            t0 = time.perf_counter()
-            resp = np.exp(log_resp)  # (n, P)
-            gate_params = self._gate_m_step(X, resp, gate_params)
-            gamma = resp.reshape(n, I, J)
-            stats = sufficient_statistics(X, Z, gamma)
-            try:
-                new_experts, info = solve_expert_mstep(
-                    X, Z, gamma, self.experts_, solver=self.solver, reg=self.reg, stats=stats, **opts
-                )
-            except (RuntimeError, np.linalg.LinAlgError) as exc:
-                warnings.warn(f"expert M-step solver failed ({exc}); keeping the previous experts",
-                              RuntimeWarning, stacklevel=3)
-                new_experts = self.experts_
-                l2 = expert_objective(self.experts_, stats, self.reg)
-                info = dict(solver=self.solver, l2_before=l2, l2_after=l2, l2_trace=[], accepted=False,
-                            reason="solver raised", status=str(exc), time=np.nan, details={})
-            self._set(new_experts, gate_params)
-            obj, q, cond, log_resp = self._e_step(X, Z)
-            times.append(time.perf_counter() - t0)
-            change = obj - history[-1]
-            history.append(obj)
-            q_hist.append(q)
-            cond_hist.append(cond)
-            mstep_history.append({k: info.get(k) for k in (
-                "l2_before", "l2_after", "l2_trace", "accepted", "reason", "status", "time")})
-            if self.verbose >= 2:
-                print(f"  EM iter {it:3d}  objective {obj:.8g}  change {change:.3e}  "
-                      f"l2 {info['l2_before']:.6g} -> {info['l2_after']:.6g} ({info['reason']}, "
-                      f"{times[-1]:.2f} s)")
-            if abs(change) < self.tol:
-                converged = True
-                break
-        if self.verbose >= 1:
-            print(f"ProductOfMixtures{self.n_components_}: objective {history[-1]:.8g} after {it} "
-                  f"iterations, converged={converged}")
-        if not converged and self.max_iter > 0:
-            warnings.warn(
-                f"EM did not converge in max_iter={self.max_iter} iterations (last change "
-                f"{abs(change):.3e} >= tol={self.tol})", ConvergenceWarning, stacklevel=3)
-        self.log_likelihood_history_ = np.asarray(history)
-        self.q_history_ = np.asarray(q_hist)
-        self.conditional_log_likelihood_history_ = np.asarray(cond_hist)
-        self.mstep_history_ = mstep_history
-        self.iteration_times_ = np.asarray(times)
-        self.converged_ = converged
-        self.n_iter_ = it if self.max_iter > 0 else 0
-        self.lower_bound_ = float(history[-1])
+        try:
+            new_experts, info = solve_expert_mstep(
+                X, Z, gamma, experts, solver=self.solver, reg=self.reg, stats=stats, **opts
+            )
+        except (RuntimeError, np.linalg.LinAlgError) as exc:
+            warnings.warn(f"expert M-step solver failed ({exc}); keeping the previous experts",
+                          RuntimeWarning, stacklevel=4)
+            new_experts = experts
+            l2 = expert_objective(experts, stats, self.reg)
+            info = dict(solver=self.solver, l2_before=l2, l2_after=l2, l2_trace=[], accepted=False,
+                        reason="solver raised", status=str(exc), time=np.nan, details={})
+        self._mstep_log.append({k: info.get(k) for k in (
+            "l2_before", "l2_after", "l2_trace", "accepted", "reason", "status", "time")})
+        if self.verbose >= 2:
+            print(f"  expert M-step l2 {info['l2_before']:.6g} -> {info['l2_after']:.6g} "
+                  f"({info['reason']}, {info.get('time', np.nan):.2f} s)")
+        return new_experts, gate_params
+
+    def _e_step(self, data, params, alive):
+        """Objective L, responsibilities (n, P) and extras (thesis Q, mean log p(w|x))."""
+        X, Z = data
+        self._set(*params)
+        obj, q, cond, log_resp = self._e_step_values(X, Z)
+        return obj, np.exp(log_resp), {"q": q, "conditional_log_likelihood": cond}
 
     def _set(self, experts, gate_params):
         """Install parameters and the pair Gaussians derived from them (raises if not finite/PD)."""
         weights, means, covs = gate_params
         for name, arr in (("gate weights", weights), ("gate means", means), ("gate covariances", covs)):
             if not np.all(np.isfinite(arr)):
-                raise ValueError(f"{name} became non-finite; check the data and reg_covar")
+                raise ValueError(f"{name} became non-finite; check the data and wishart_scale")
         pair_betas, pair_covs = experts.pair_gaussians()  # (I, J, p, dx+1), (I, J, p, p)
         P = self.n_experts
         pair_betas = pair_betas.reshape(P, *pair_betas.shape[2:])
@@ -523,7 +549,7 @@ class ProductOfMixtures(GaussianGatedMixture, BaseEstimator):
     # ---------------------------------------------------------------------------------------
     # EM steps
     # ---------------------------------------------------------------------------------------
-    def _e_step(self, X, Z):
+    def _e_step_values(self, X, Z):
         """Objective L, thesis Q, mean conditional log-likelihood and log responsibilities (n, P)."""
         n = X.shape[0]
         log_gate_joint = self._log_gate_joint(X)  # (n, P)
@@ -544,13 +570,15 @@ class ProductOfMixtures(GaussianGatedMixture, BaseEstimator):
             raise ValueError(f"EM produced a non-finite objective ({obj}); check the data")
         return obj, q, cond, log_resp
 
-    def _gate_m_step(self, X, resp, previous):
+    def _gate_m_step(self, X, resp, alive, previous):
         """Closed-form gating M-step (Eq. 45-46) with the gate prior; dead pairs keep old m_k, G_k.
 
         Parameters
         ----------
         X : ndarray, shape (n, dx)
         resp : ndarray, shape (n, P)
+        alive : ndarray of bool, shape (P,)
+            Pairs alive by the driver's dead-component rule (``taskmp_drake.em.MIN_COUNT``).
         previous : tuple (weights (P,), means (P, dx), covariances (P, dx, dx))
 
         Returns
@@ -560,7 +588,7 @@ class ProductOfMixtures(GaussianGatedMixture, BaseEstimator):
         _, old_means, old_covs = previous
         dx = X.shape[1]
         Nk = resp.sum(axis=0)  # (P,)
-        alive = Nk >= _MIN_COUNT
+        alive = np.asarray(alive, dtype=bool) & (Nk > 0)
         weights = np.where(alive, Nk, 0.0)
         weights = weights / weights.sum()
         Na = Nk[alive]
@@ -794,10 +822,8 @@ class ProductOfMixtures(GaussianGatedMixture, BaseEstimator):
 # --------------------------------------------------------------------------------------------
 def _fit_gaussian_gate(product, X, Z, seed, reg_covar, gate_kwargs):
     """Re-learned Gaussian gating over the product's pairs (Sec. 4.3) from ``taskmp_drake.gates``."""
-    from taskmp_drake import gates
-
     kwargs = {"reg_covar": reg_covar, "random_state": seed} | dict(gate_kwargs)
-    return gates.GaussianGate(**kwargs).fit(product, X, Z)
+    return GaussianGate(**kwargs).fit(product, X, Z)
 
 
 def _gate_parameters(gate, P, dx):

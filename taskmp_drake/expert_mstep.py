@@ -95,6 +95,9 @@ __all__ = [
     "convex_mstep_cvxpy",
     "SOLVERS",
     "MIN_PRECISION",
+    "MAX_MEMORY",
+    "mstep_memory",
+    "check_mstep_memory",
 ]
 
 SOLVERS = ("convex", "cholesky", "lbfgs", "lbfgs-fd")
@@ -1220,6 +1223,66 @@ def _solve_cholesky_scipy(theta0, layout, stats, reg, max_iter, tol, fd, maxfun,
 
 
 # --------------------------------------------------------------------------------------------
+# memory
+# --------------------------------------------------------------------------------------------
+
+#: Default cap on the working memory one M-step may need (bytes); larger problems are refused up
+#: front with the estimate (option ``max_memory`` of :func:`solve_expert_mstep`).
+MAX_MEMORY = 4 << 30
+
+
+def mstep_memory(solver, n_experts1, n_experts2, n_weights, n_task_b, backend="auto", full_triangle=False):
+    """Estimated peak working memory (bytes) of one expert M-step, from the problem's shape alone.
+
+    ``"cholesky"``: Drake hands the cost an AutoDiff vector whose gradient is the identity over
+    all (I + J) * (p * (dx + 1) + p(p+1)/2 + 1) variables, i.e. a dense n_var x n_var matrix,
+    and SNOPT keeps a dense quasi-Newton matrix of the same size: 2 * 8 * n_var^2.
+    ``"convex"`` (Newton): the assembled (I + J) m x (I + J) m curvature, m = p(p+1)/2 + p(dx+1),
+    in three copies, plus per pair the Kronecker blocks (p^2 x p^2) of the curvature assembly.
+    ``"convex"`` with a Drake conic backend: one dense (2p)(2p+1)/2 block per pair (log-det
+    cone) in the KKT factor. ``"lbfgs"``/``"lbfgs-fd"``: O(I * J * p^2) (analytic gradient).
+    """
+    n_i, n_j, p, d = (int(v) for v in (n_experts1, n_experts2, n_weights, n_task_b))
+    n_f, n_pairs = n_i + n_j, n_i * n_j
+    if solver == "cholesky":
+        n_a = p * p if full_triangle else p * (p + 1) // 2
+        n_var = n_f * (p * d + n_a + 1)
+        return 2 * 8 * n_var**2
+    if solver == "convex":
+        if backend in ("auto", "newton"):
+            m = p * (p + 1) // 2 + p * d
+            return 8 * (3 * (n_f * m) ** 2 + 4 * n_pairs * (p * p) ** 2 + 3 * n_pairs * m * m)
+        cone = (2 * p) * (2 * p + 1) // 2
+        return 8 * 2 * n_pairs * cone**2
+    return 8 * 20 * (n_pairs + n_f) * (p * p + p * d)
+
+
+def check_mstep_memory(solver, shape, limit=None, **kwargs):
+    """Raise ValueError naming the estimated memory if one M-step would need more than ``limit``.
+
+    Parameters
+    ----------
+    solver : str
+    shape : tuple (I, J, p, dx + 1)
+    limit : int, optional
+        Bytes (default :data:`MAX_MEMORY`).
+    **kwargs
+        ``backend``, ``full_triangle`` as for :func:`mstep_memory`.
+    """
+    limit = MAX_MEMORY if limit is None else int(check_positive("max_memory", limit))
+    need = mstep_memory(solver, *shape, **kwargs)
+    if need > limit:
+        n_i, n_j, p, _ = shape
+        raise ValueError(
+            f"the {solver!r} expert M-step at weight dimension p = {p} with {n_i} x {n_j} experts would "
+            f"need about {need / 2**30:.1f} GiB of memory (limit {limit / 2**30:.1f} GiB, option "
+            "max_memory); project the weights losslessly to their numerical rank (pca='rank') or use "
+            "solver='lbfgs' (analytic gradient, O(p^2) memory per pair)"
+        )
+    return need
+
+
+# --------------------------------------------------------------------------------------------
 # driver
 # --------------------------------------------------------------------------------------------
 
@@ -1257,6 +1320,8 @@ def solve_expert_mstep(X, W, gamma, init_params, solver="convex", reg=1e-6, stat
         ``full_triangle`` (False: only upper-triangle variables; True: the thesis's full A with
         the lower half held at zero).
         lbfgs / lbfgs-fd: ``max_iter`` (15000), ``tol`` (1e-8), ``maxfun`` (None).
+        every solver: ``max_memory`` (bytes, default :data:`MAX_MEMORY`): refuse up front (ValueError
+        with the estimate of :func:`mstep_memory`) instead of running out of memory.
 
     Returns
     -------
@@ -1290,7 +1355,7 @@ def solve_expert_mstep(X, W, gamma, init_params, solver="convex", reg=1e-6, stat
         "cholesky": {"whiten", "nlp", "max_iter", "tol", "full_triangle"},
         "lbfgs": {"whiten", "max_iter", "tol", "maxfun", "full_triangle"},
         "lbfgs-fd": {"whiten", "max_iter", "tol", "maxfun", "full_triangle"},
-    }[solver]
+    }[solver] | {"max_memory"}
     unknown = set(opts) - allowed
     if unknown:
         raise ValueError(f"unknown option(s) {sorted(unknown)} for solver {solver!r}; allowed {sorted(allowed)}")
@@ -1306,6 +1371,8 @@ def solve_expert_mstep(X, W, gamma, init_params, solver="convex", reg=1e-6, stat
         if opts.get(key) is not None:
             check_int(key, opts[key], minimum=1)
 
+    check_mstep_memory(solver, stats.shape, opts.get("max_memory"), backend=opts.get("backend", "auto"),
+                       full_triangle=bool(opts.get("full_triangle", False)))
     l2_before = expert_objective(init_params, stats, reg)
     info = {
         "solver": solver,

@@ -691,6 +691,7 @@ def cell_expert_learning(p):
     pom = ProductOfMixtures(
         n_components=(K, K), solver="convex" if kind == "naive" else kind,
         max_iter=0 if kind == "naive" else p["em_iter"], reg_covar=opts["reg_covar"], pca=p["pca"],
+        wishart_scale=opts["reg_covar"],  # the gate prior's own name; this value keeps the old setting
         init_kwargs={k: opts[k] for k in ("ridge", "standardize", "tol", "max_iter", "n_init")
                      if k in opts},
         mstep_options=dict(p.get("mstep_options") or {}).get(kind), random_state=p["model_seed"])

@@ -35,7 +35,7 @@ def problem():
 
 
 def fit(X, W, **kw):
-    kw = {"n_components": (2, 2), "random_state": 0, "max_iter": 4} | kw
+    kw = {"n_components": (2, 2), "random_state": 0, "max_iter": 4, "pca": None} | kw
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # ConvergenceWarning at small max_iter
         return ProductOfMixtures(**kw).fit(X, W)
@@ -61,7 +61,7 @@ def brute_objective(model, X, W):
         lj[:, k] = (np.log(model.weights_[k])
                     + multivariate_normal(model.gate_means_[k], model.gate_covariances_[k]).logpdf(X)
                     + lw - 0.5 * model.reg * np.trace(prec))
-    c = model.reg_covar * n / P
+    c = model.wishart_scale * n / P
     prior = -0.5 * c * sum(np.trace(np.linalg.inv(model.gate_covariances_[k]))
                            for k in range(P) if model.weights_[k] > 0)
     return (logsumexp(lj, axis=1).sum() + prior) / n
@@ -142,7 +142,7 @@ def test_initial_model_equals_naive_product_with_its_gate(problem):
     assert m.log_likelihood_history_[0] < m_noreg.log_likelihood_history_[0]  # -reg/2 tr P < 0
     assert m.n_iter_ == 0 and len(m.mstep_history_) == 0
     # passing the same product + gate as init gives the same model
-    m2 = ProductOfMixtures((2, 2), max_iter=0).fit(X, W, init=(prod, gate))
+    m2 = ProductOfMixtures((2, 2), max_iter=0, pca=None).fit(X, W, init=(prod, gate))
     np.testing.assert_allclose(m2.expert_means(X), m.expert_means(X), atol=1e-12)
 
 
@@ -308,7 +308,7 @@ def test_non_pd_start_raises(problem):
     bad[1] = -np.eye(P_DIM)
     prod.factors[0].expert_covariances_ = bad
     with pytest.raises(ValueError, match="positive definite"):
-        ProductOfMixtures((2, 2), max_iter=1).fit(X, W, init=prod)
+        ProductOfMixtures((2, 2), max_iter=1, pca=None).fit(X, W, init=prod)
 
 
 def test_solver_failure_keeps_previous_experts(problem, monkeypatch):
@@ -340,7 +340,7 @@ def test_solver_failure_keeps_previous_experts(problem, monkeypatch):
 
     monkeypatch.setattr(expert_learning, "solve_expert_mstep", raising)
     with pytest.warns(RuntimeWarning, match="keeping the previous experts"):
-        m = ProductOfMixtures((2, 2), max_iter=1, random_state=0).fit(X, W)
+        m = ProductOfMixtures((2, 2), max_iter=1, random_state=0, pca=None).fit(X, W)
     assert m.mstep_history_[0]["accepted"] is False
     np.testing.assert_array_equal(m.experts_.betas2, start.experts_.betas2)
 
@@ -382,3 +382,36 @@ def test_task1_learned_best_pair_not_worse_than_initialisation():
         E = pair_errors(m, Xte, ds.task, ds.basis, criterion="task")
         oracle[name] = E.min(axis=1).mean()
     assert oracle["learned"] <= oracle["init"] + 0.02, oracle
+
+
+# ------------------------------------------------------------------ shared EM driver, priors, memory
+def test_em_runs_on_the_shared_driver(problem):
+    from taskmp_drake.em import EMMixture
+    from sklearn.exceptions import ConvergenceWarning
+
+    X, W, _ = problem
+    assert issubclass(ProductOfMixtures, EMMixture)
+    with pytest.warns(ConvergenceWarning):
+        m = ProductOfMixtures((2, 2), max_iter=1, tol=0.0, pca=None, random_state=0).fit(X, y=W)
+    assert len(m.log_likelihood_history_) == 2 == len(m.q_history_) == len(m.conditional_log_likelihood_history_)
+    assert len(m.mstep_history_) == 1 and m.iteration_times_.shape == (1,)
+    assert not m.converged_ and m.n_iter_ == 1
+
+
+def test_wishart_scale_is_the_gate_prior_and_reg_covar_is_not(problem):
+    X, W, _ = problem
+    a = fit(X, W, max_iter=1, wishart_scale=1e-6, reg_covar=1e-6)
+    b = fit(X, W, max_iter=1, wishart_scale=1e-1, reg_covar=1e-6)
+    n, P = len(X), a.n_experts
+    assert b._c == pytest.approx(1e-1 * n / P)
+    # same initialisation (reg_covar), different gate prior after the first gate M-step
+    np.testing.assert_array_equal(a.initial_gate_params_[2], b.initial_gate_params_[2])
+    assert not np.allclose(a.gate_covariances_, b.gate_covariances_)
+    assert b.log_likelihood_history_[-1] == pytest.approx(brute_objective(b, X, W), rel=1e-9)
+
+
+def test_full_dimension_refused_before_fitting():
+    rng = np.random.default_rng(0)
+    X, W = rng.normal(size=(40, 2)), rng.normal(size=(40, 200))
+    with pytest.raises(ValueError, match="memory"):
+        ProductOfMixtures((2, 2), solver="cholesky", pca=None, max_iter=1).fit(X, W)

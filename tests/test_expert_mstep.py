@@ -405,3 +405,98 @@ def test_results_deterministic(data):
     b = solve_expert_mstep(X, W, gamma, random_params(), solver="lbfgs", reg=REG, max_iter=50)[0]
     np.testing.assert_array_equal(a.covs1, b.covs1)
     np.testing.assert_array_equal(a.betas2, b.betas2)
+
+
+# ---------------------------------------------------------------- Newton barrier solver
+
+
+def test_newton_is_the_default_and_reports_optimal(convex_solution):
+    _, info = convex_solution
+    assert info["status"] == "newton: optimal" and info["details"]["iterations"] > 0
+
+
+def test_newton_matches_drake_clarabel(data, convex_solution):
+    X, W, gamma, stats = data
+    _, info = solve_expert_mstep(X, W, gamma, random_params(), solver="convex", reg=REG, backend="clarabel")
+    assert info["accepted"]
+    assert convex_solution[1]["l2_after"] == pytest.approx(info["l2_after"], rel=1e-6)
+
+
+def test_newton_curvature_matches_finite_differences():
+    """The pair curvature (Gram form) is minus the Hessian of one pair's l2, by central differences."""
+    X, W, gamma = make_data(3, n=60, p=3)
+    stats = sufficient_statistics(X, W, gamma)
+    p, d = 3, DX + 1
+    layout = em._NewtonLayout(I, J, p, d, np.ones(I + J, dtype=bool))
+    nat = random_params(2, p=3).to_natural()
+    prec = nat[0][:, None] + nat[2][None, :]
+    info = nat[1][:, None] + nat[3][None, :]
+    curv = em._pair_curvature(prec, info, stats, layout)
+    i, j = 1, 0
+    one = em.ExpertStats(n=stats.n[i:i + 1, j:j + 1], s_ww=stats.s_ww[i:i + 1, j:j + 1],
+                         s_wx=stats.s_wx[i:i + 1, j:j + 1], s_xx=stats.s_xx[i:i + 1, j:j + 1])
+
+    def f(u):
+        pm = np.zeros((p, p))
+        pm[layout.iu] = u[: layout.n_p]
+        pm = pm + np.triu(pm, 1).T
+        return natural_objective_and_grad(pm[None], u[layout.n_p:].reshape(1, p, d), np.zeros((1, p, p)),
+                                          np.zeros((1, p, d)), one, reg=REG, grad=False)[0]
+
+    u0 = np.concatenate([prec[i, j][layout.iu], info[i, j].ravel()])
+    h, eye = 1e-4, np.eye(len(u0))
+    hess = np.array([[(f(u0 + h * a + h * b) - f(u0 + h * a - h * b) - f(u0 - h * a + h * b)
+                       + f(u0 - h * a - h * b)) / (4 * h * h) for b in eye] for a in eye])
+    np.testing.assert_allclose(curv[i, j], -hess, atol=1e-4 * np.abs(hess).max())
+    assert np.linalg.eigvalsh(curv[i, j]).min() > -1e-10 * np.abs(curv[i, j]).max()  # PSD
+
+
+def test_newton_beats_random_local_search():
+    """No random feasible perturbation of the Newton optimum has a higher objective (brute force)."""
+    X, W, gamma = make_data(5, n=80, p=2)
+    stats = sufficient_statistics(X, W, gamma)
+    params, info = solve_expert_mstep(X, W, gamma, random_params(4, p=2), solver="convex", reg=REG)
+    best = info["l2_after"]
+    rng = np.random.default_rng(0)
+    nat = params.to_natural()
+    for scale in (1e-2, 1e-3):
+        for _ in range(40):
+            trial = [a + scale * rng.normal(size=a.shape) * (1 + np.abs(a)) for a in nat]
+            trial[0], trial[2] = em._sym(trial[0]), em._sym(trial[2])
+            try:
+                value = expert_objective(ExpertParams.from_natural(*trial), stats, REG)
+            except ValueError:
+                continue
+            assert value <= best + 1e-9 * abs(best)
+
+
+# ---------------------------------------------------------------- memory
+
+
+def test_full_dimension_cholesky_is_refused_up_front_with_the_memory():
+    X, W, gamma = make_data(0, n=30, p=200)
+    start = random_params(1, p=200)
+    with pytest.raises(ValueError, match=r"memory.*GiB.*pca='rank'"):
+        solve_expert_mstep(X, W, gamma, start, solver="cholesky", reg=REG)
+    with pytest.raises(ValueError, match="memory"):
+        solve_expert_mstep(X, W, gamma, start, solver="convex", reg=REG)
+    # the estimate is the dense n_var x n_var AutoDiff gradient (and SNOPT's matrix) of ~82k variables
+    n_var = 4 * (200 * 3 + 200 * 201 // 2 + 1)
+    assert em.mstep_memory("cholesky", 2, 2, 200, 3) == 16 * n_var**2
+
+
+def test_lbfgs_mstep_memory_is_order_p_squared_per_pair():
+    """The analytic-gradient path never builds anything quadratic in the number of variables."""
+    import tracemalloc
+
+    p = 60
+    X, W, gamma = make_data(0, n=100, p=p)
+    stats = sufficient_statistics(X, W, gamma)
+    start = random_params(1, p=p)
+    tracemalloc.start()
+    solve_expert_mstep(None, None, None, start, solver="lbfgs", reg=REG, stats=stats, max_iter=5)
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    n_var = 4 * (p * 3 + p * (p + 1) // 2 + 1)
+    # O(I J p^2) working arrays: far below one n_var x n_var matrix (8 n_var^2 bytes)
+    assert peak < 200 * (I * J + I + J) * p * p * 8 < 8 * n_var**2
