@@ -52,8 +52,10 @@ in round k = 1, 2, 3), records them in ``metadata["failures"]``, and raises ``Ru
 remain unsolved.
 
 Datasets are cached as ``.npz`` (``allow_pickle=False``) with the metadata as an embedded JSON
-string that carries the full configuration and a SHA-256 of every array; a file whose hash or
-configuration does not match is rebuilt, never used.
+string that carries the full configuration and SHA-256 hashes of every array and of the metadata
+itself; a file whose hashes, shapes or configuration do not match is rebuilt, never used, and the
+task and basis of a loaded set are rebuilt from the hashed configuration. Cache files are written
+atomically (temporary file in the same folder, fsync, rename); an unwritable cache only warns.
 """
 
 import hashlib

@@ -55,6 +55,7 @@ def atomic_open(path, mode: str = "wb", encoding: str | None = None, newline: st
     folder = path.parent if str(path.parent) else Path(".")
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
     try:
+        os.fchmod(fd, 0o666 & ~_umask())  # mkstemp makes 0600; give what open() would
         if mode == "wb":
             fh = os.fdopen(fd, "wb")
         else:
@@ -69,6 +70,20 @@ def atomic_open(path, mode: str = "wb", encoding: str | None = None, newline: st
             os.unlink(tmp)
         raise
     fsync_dir(folder)
+
+
+def _umask() -> int:
+    """The process umask, read without changing it where the system allows (Linux)."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    mask = os.umask(0o022)  # elsewhere: read it by setting it (briefly) and restoring it
+    os.umask(mask)
+    return mask
 
 
 def atomic_write(path, data) -> Path:

@@ -9,6 +9,7 @@ must then be unmarked.
 import errno
 import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -726,3 +727,51 @@ def test_study_scheduler_without_distributed_is_exit_2(tmp_path, monkeypatch, ca
     assert info.value.code == 2
     err = capsys.readouterr().err
     assert "--scheduler" in err and "distributed" in err and "Traceback" not in err
+
+
+def test_atomic_writes_get_the_usual_permissions(tmp_path):
+    """mkstemp creates 0600 files; a written table or cache must be as readable as open() makes it."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    path = write_csv([{"a": 1}], tmp_path / "results.csv")
+    assert (path.stat().st_mode & 0o777) == 0o666 & ~mask
+
+
+# ------------------------------------------------------------------ full disk (package, study)
+
+
+def _can_mount_tmpfs():
+    if sys.platform != "linux" or not shutil.which("unshare") or os.geteuid() != 0:
+        return False
+    probe = subprocess.run(["unshare", "-m", "--propagation", "private", "sh", "-c",
+                            "mount -t tmpfs -o size=64k tmpfs /mnt"], capture_output=True)
+    return probe.returncode == 0
+
+
+@pytest.mark.slow
+@PACKAGE
+@pytest.mark.parametrize("size_kib", [24, 96, 200, 320])
+def test_full_disk_ends_the_study_with_one_line_no_hang_cells_kept(tmp_path, size_kib,
+                                                                   finished_run):
+    """Row 'full disk (small tmpfs)': a private tmpfs (own mount namespace) too small for a run."""
+    if not _can_mount_tmpfs():
+        pytest.skip("needs root and unshare to mount a private tmpfs")
+    base, cfg, _ = finished_run  # its demo cache is reused, so only the run's files hit the disk
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    study = (f"{sys.executable} -m taskmp_drake.cli study single --trials 2 --n-train 20 "
+             f"--n-test 10 --components 1 --tasks task2 --jobs 1 --no-progress "
+             f"--cache-dir {base / 'cache'} --out {disk}")
+    script = (f"mount -t tmpfs -o size={size_kib}k tmpfs {disk} && {study}; rc=$?; "
+              f"cat {disk}/single/*/cells.jsonl > {tmp_path}/cells.jsonl 2>/dev/null; exit $rc")
+    try:
+        out = subprocess.run(["unshare", "-m", "--propagation", "private", "sh", "-c", script],
+                             env=_env(), capture_output=True, text=True, timeout=180)
+    except subprocess.TimeoutExpired:
+        pytest.fail(f"the study hung on a full disk ({size_kib} KiB)")
+    assert out.returncode != 0
+    lines = [line for line in out.stderr.splitlines() if line.strip() and "%" not in line]
+    assert "Traceback" not in out.stderr and lines, out.stderr[-3000:]
+    assert "No space left on device" in lines[-1]
+    if (tmp_path / "cells.jsonl").exists():
+        read_store(tmp_path / "cells.jsonl")  # a clean prefix: finished cells kept
