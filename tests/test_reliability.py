@@ -160,6 +160,43 @@ def test_kill_during_cache_save_keeps_the_old_file(tmp_path, demo_file, monkeypa
     assert sorted(p.name for p in tmp_path.iterdir()) == ["d.npz"]  # no temporary left behind
 
 
+SAVE_LOOP = """
+import sys
+from taskmp_drake.demos import DemoSet
+ds = DemoSet.load(sys.argv[1])
+print("ready", flush=True)
+i = 0
+while True:
+    ds.metadata["timings"]["total"] = float(i)  # every save writes different bytes
+    ds.save(sys.argv[2])
+    i += 1
+"""
+
+
+@pytest.mark.slow
+def test_sigkill_during_repeated_cache_saves_always_leaves_a_valid_file(tmp_path, demo_file):
+    """Item 7 'kill during save', with real SIGKILLs at random moments of a save loop."""
+    ds, original, data = demo_file
+    source = tmp_path / "source.npz"
+    source.write_bytes(data)
+    target = tmp_path / "target.npz"
+    target.write_bytes(data)
+    script = tmp_path / "save_loop.py"
+    script.write_text(SAVE_LOOP)
+    rng = np.random.default_rng(0)
+    for _ in range(6):
+        proc = subprocess.Popen([sys.executable, str(script), str(source), str(target)],
+                                env=_env(), stdout=subprocess.PIPE, text=True)
+        assert proc.stdout.readline().strip() == "ready"
+        time.sleep(rng.uniform(0.01, 0.2))
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        proc.stdout.close()
+        DemoSet.load(target, expected_config=ds.metadata["config"])  # old or new, never torn
+    leftovers = [p.name for p in tmp_path.iterdir() if p.name.startswith(".target.npz.")]
+    assert len(leftovers) <= 6  # a killed write may leave its own temporary, never the target
+
+
 def test_symlink_planted_at_the_old_temp_name_is_not_followed(tmp_path, demo_file):
     """Row 'writes at predictable temp names': <cache>.npz.tmp<PID> used to be followed."""
     ds, original, data = demo_file
@@ -536,8 +573,9 @@ def test_em_objective_never_decreases_on_large_unstandardised_duplicated_data():
 
 
 OOM_SCRIPT = """
-import resource, sys
+import resource, sys, warnings
 import numpy as np
+warnings.filterwarnings("error", message=".*bad_alloc")  # a swallowed allocation failure fails
 resource.setrlimit(resource.RLIMIT_AS, (6 << 30, 6 << 30))
 from taskmp_drake.expert_learning import ProductOfMixtures
 rng = np.random.default_rng(0)
@@ -764,14 +802,18 @@ def test_full_disk_ends_the_study_with_one_line_no_hang_cells_kept(tmp_path, siz
              f"--cache-dir {base / 'cache'} --out {disk}")
     script = (f"mount -t tmpfs -o size={size_kib}k tmpfs {disk} && {study}; rc=$?; "
               f"cat {disk}/single/*/cells.jsonl > {tmp_path}/cells.jsonl 2>/dev/null; exit $rc")
+    proc = subprocess.Popen(["unshare", "-m", "--propagation", "private", "sh", "-c", script],
+                            env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
     try:
-        out = subprocess.run(["unshare", "-m", "--propagation", "private", "sh", "-c", script],
-                             env=_env(), capture_output=True, text=True, timeout=180)
+        _, err = proc.communicate(timeout=180)
     except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)  # the whole session started here, hung study included
+        proc.communicate()
         pytest.fail(f"the study hung on a full disk ({size_kib} KiB)")
-    assert out.returncode != 0
-    lines = [line for line in out.stderr.splitlines() if line.strip() and "%" not in line]
-    assert "Traceback" not in out.stderr and lines, out.stderr[-3000:]
+    assert proc.returncode != 0
+    lines = [line for line in err.splitlines() if line.strip() and "%" not in line]
+    assert "Traceback" not in err and lines, err[-3000:]
     assert "No space left on device" in lines[-1]
     if (tmp_path / "cells.jsonl").exists():
         read_store(tmp_path / "cells.jsonl")  # a clean prefix: finished cells kept
