@@ -788,7 +788,7 @@ def _can_mount_tmpfs():
 
 @pytest.mark.slow
 @PACKAGE
-@pytest.mark.parametrize("size_kib", [24, 96, 200, 320])
+@pytest.mark.parametrize("size_kib", [24, 64, 160, 320])
 def test_full_disk_ends_the_study_with_one_line_no_hang_cells_kept(tmp_path, size_kib,
                                                                    finished_run):
     """Row 'full disk (small tmpfs)': a private tmpfs (own mount namespace) too small for a run."""
