@@ -234,8 +234,11 @@ def _as_cells(cells):
 # Store
 
 
-def _parse_store(data):
-    """(records by key in file order, byte length of the complete part, number of torn bytes)."""
+def _parse_store(data, path="sweep store"):
+    """(records by key in file order, byte length of the complete part, number of torn bytes).
+
+    ``ValueError`` naming ``path`` and the line for anything but a torn last line.
+    """
     records = {}
     end = data.rfind(b"\n") + 1  # everything after the last newline is a torn line
     for lineno, line in enumerate(data[:end].split(b"\n")[:-1], start=1):
@@ -244,14 +247,21 @@ def _parse_store(data):
         try:
             rec = json.loads(line)
             key, params, rows = rec["key"], rec["params"], rec["rows"]
-        except (ValueError, KeyError, TypeError) as exc:
-            raise ValueError(f"sweep store line {lineno} is corrupt ({exc}); it is not a torn "
-                             "last line, so the file was changed by something else") from None
-        if rec.get("v") != STORE_VERSION:
-            raise ValueError(f"sweep store line {lineno} has format version {rec.get('v')!r}, "
+            version = rec.get("v")
+        except (ValueError, KeyError, TypeError, AttributeError) as exc:
+            raise ValueError(f"{path}: line {lineno} is corrupt ({type(exc).__name__}: {exc}); it "
+                             "is not a torn last line, so the file was changed by something "
+                             "else") from None
+        if version != STORE_VERSION:
+            raise ValueError(f"{path}: line {lineno} has format version {version!r}, "
                              f"expected {STORE_VERSION}")
-        if Cell(params).key != key:
-            raise ValueError(f"sweep store line {lineno}: key does not match its params")
+        try:
+            cell_key = Cell(params).key
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"{path}: line {lineno} has invalid params ({exc})") from None
+        if cell_key != key or not isinstance(rows, list):
+            raise ValueError(f"{path}: line {lineno}: key does not match its params, or rows "
+                             "is not a list (edited or corrupt file)")
         records.setdefault(key, {"key": key, "params": params, "rows": rows})
     return records, end, len(data) - end
 
@@ -259,12 +269,17 @@ def _parse_store(data):
 def read_store(store_path):
     """Finished cells of a store: ``{key: {"key", "params", "rows"}}`` in file order.
 
-    A missing file is an empty store; a torn last line is ignored.
+    A missing file is an empty store; a torn last line is ignored. ``ValueError`` naming the
+    file for a corrupt one, or one that cannot be read.
     """
     path = Path(store_path)
     if not path.exists():
         return {}
-    return _parse_store(path.read_bytes())[0]
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise ValueError(f"cannot read the sweep store {str(path)!r}: {exc}") from None
+    return _parse_store(data, str(path))[0]
 
 
 def _merge_rows(params, rows):
@@ -369,7 +384,7 @@ class _Store:
                 raise ValueError(f"cannot write the sweep store {str(self.path)!r}: {exc}") from None
             self._file = os.fdopen(fd, "r+b", buffering=0)
             data = self._file.read()
-            self.records, end, torn = _parse_store(data)
+            self.records, end, torn = _parse_store(data, str(self.path))
             if torn:  # cut the torn line off so the next record starts on a fresh line
                 os.ftruncate(fd, end)
             self._end = end

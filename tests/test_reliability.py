@@ -320,6 +320,34 @@ def test_sweep_full_disk_stops_with_one_clear_error_and_keeps_finished_cells(tmp
     assert rows == run_sweep(demo_cell, cells, tmp_path / "fresh.jsonl", n_jobs=1, progress=False)
 
 
+@pytest.mark.parametrize("tamper", ["garbage", "list", "params", "key", "version", "rows",
+                                    "binary"])
+def test_tampered_sweep_store_is_refused_naming_the_file(tmp_path, tamper):
+    store = tmp_path / "cells.jsonl"
+    run_sweep(demo_cell, grid(seed=range(3)), store, n_jobs=1, progress=False)
+    lines = store.read_bytes().split(b"\n")
+    rec = json.loads(lines[1])
+    if tamper == "garbage":
+        lines[1] = b"{not json"
+    elif tamper == "list":
+        lines[1] = b"[1, 2]"
+    elif tamper == "params":
+        lines[1] = json.dumps(dict(rec, params=5)).encode()
+    elif tamper == "key":
+        lines[1] = json.dumps(dict(rec, params={"seed": 7})).encode()
+    elif tamper == "version":
+        lines[1] = json.dumps(dict(rec, v=2)).encode()
+    elif tamper == "rows":
+        lines[1] = json.dumps(dict(rec, rows="x")).encode()
+    else:
+        lines[1] = b"\xff\xfe\x00"
+    store.write_bytes(b"\n".join(lines))
+    with pytest.raises(ValueError, match="cells.jsonl.*line 2"):
+        read_store(store)
+    with pytest.raises(ValueError, match="cells.jsonl.*line 2"):
+        run_sweep(demo_cell, grid(seed=range(3)), store, n_jobs=1, progress=False)
+
+
 def test_sweep_store_symlink_is_refused_and_csv_replaces_a_symlink(tmp_path):
     victim = tmp_path / "victim.txt"
     victim.write_text("precious")
