@@ -350,10 +350,14 @@ def _polish_chunk(args):
     return _polish(task, X, Q, mode)
 
 
-def _worker_init():
+def _worker_init(parent_pid=None):
     from taskmp_drake._threads import pin_blas_threads
 
     pin_blas_threads(1)
+    if parent_pid is not None:  # a killed parent must not leave its workers running
+        from taskmp_drake.sweep import exit_with_parent
+
+        exit_with_parent(parent_pid)
 
 
 def _make_pool(n_jobs):
@@ -362,7 +366,8 @@ def _make_pool(n_jobs):
         return None
     import multiprocessing as mp
 
-    return ProcessPoolExecutor(n_jobs, mp_context=mp.get_context("spawn"), initializer=_worker_init)
+    return ProcessPoolExecutor(n_jobs, mp_context=mp.get_context("spawn"), initializer=_worker_init,
+                               initargs=(os.getpid(),))
 
 
 def _map_chunks(fn, jobs, pool, progress, desc):

@@ -474,23 +474,33 @@ def _exit_when_gone(parent_pid):
     os._exit(70)
 
 
+def exit_with_parent(parent_pid):
+    """Make this (worker) process end itself as soon as process ``parent_pid`` is gone.
+
+    For pool initialisers: a worker blocked on its task queue, or busy with a task, would
+    otherwise outlive a killed parent for ever (and through its inherited pipes keep the fork
+    server and the resource tracker alive). A daemon thread waits on the parent (a ``pidfd``;
+    polling where there is none) and calls ``os._exit`` when it exits -- at the latest when the
+    running task next releases the interpreter lock.
+    """
+    import threading
+
+    threading.Thread(target=_exit_when_gone, args=(int(parent_pid),), daemon=True,
+                     name="taskmp-parent-watch").start()
+
+
 def _worker_init(parent_pid=None):
     """Worker initialiser: pin BLAS threads, and die with the sweep's parent process.
 
-    Workers are children of the fork server, not of the sweep's process, so a killed parent
-    would leave them (and through their inherited pipes the fork server and the resource
-    tracker) alive for ever. A daemon thread waits on the parent (``pidfd``) and ends the
-    worker with ``os._exit`` as soon as it is gone (at the latest when the running cell next
-    holds the interpreter lock).
+    Workers are children of the fork server, not of the sweep's process, so the usual
+    parent-death signal would watch the wrong process; :func:`exit_with_parent` watches the
+    sweep's process itself.
     """
     global _PINNED
     pin_blas_threads()
     _PINNED = True
     if parent_pid is not None:
-        import threading
-
-        threading.Thread(target=_exit_when_gone, args=(parent_pid,), daemon=True,
-                         name="taskmp-parent-watch").start()
+        exit_with_parent(parent_pid)
 
 
 def _connect(scheduler, n_jobs, connect_timeout):

@@ -419,6 +419,37 @@ def test_workers_die_with_a_killed_parent(tmp_path):
     assert 2 <= len(read_store(store)) < 40  # finished cells kept (a rerun resumes them)
 
 
+DEMOS_KILL_SCRIPT = """
+from taskmp_drake.demos import generate_demos
+if __name__ == "__main__":
+    generate_demos("task1", 3000, 5, n_jobs=2, use_cache=False, progress=False)
+"""
+
+
+@pytest.mark.slow
+def test_posture_solver_workers_die_with_a_killed_parent(tmp_path):
+    """Same row for the demo generator's spawn pool: busy workers outlived a SIGKILL."""
+    psutil = pytest.importorskip("psutil")
+    script = tmp_path / "demos_script.py"
+    script.write_text(DEMOS_KILL_SCRIPT)
+    proc = subprocess.Popen([sys.executable, str(script)], env=_env(), cwd=tmp_path)
+    try:
+        deadline = time.monotonic() + 60
+        kids = []
+        while time.monotonic() < deadline and len(kids) < 3:
+            time.sleep(0.2)
+            kids = psutil.Process(proc.pid).children(recursive=True)
+        assert len(kids) >= 3, "the pool did not start"  # resource tracker + 2 workers
+        time.sleep(1.0)  # workers busy with a chunk
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    _gone, alive = psutil.wait_procs(kids, timeout=15)
+    for p in alive:
+        p.kill()
+    assert alive == [], f"{len(alive)} processes outlived their killed parent"
+
+
 # ------------------------------------------------------------------ Dask (item 6)
 
 
