@@ -783,6 +783,20 @@ class DemoSet:
             )
         return path
 
+    def save_to_cache(self, path):
+        """:meth:`save` for a cache: a write error (read-only or full cache) only warns.
+
+        Returns True when the file was written. The demonstrations just computed stay usable
+        either way, so a cache that cannot be written never discards work.
+        """
+        try:
+            self.save(path)
+        except OSError as exc:
+            warnings.warn(f"demo cache not written ({path}: {exc.strerror or exc}); returning "
+                          "the demonstrations without caching them", RuntimeWarning, stacklevel=3)
+            return False
+        return True
+
     @classmethod
     def load(cls, path, expected_config=None):
         """Read a file written by :meth:`save`; ``ValueError`` naming the file and the problem.
@@ -1055,11 +1069,7 @@ def generate_demos(
     }
     demos = DemoSet(X=X, q_v=q_v, times=times, Q=Q, W=W, costs=costs, metadata=meta)
     if use_cache:
-        try:
-            demos.save(path)
-        except OSError as exc:  # read-only or full cache: keep what was just computed
-            warnings.warn(f"demo cache not written ({path}: {exc.strerror or exc}); returning "
-                          "the demonstrations without caching them", RuntimeWarning, stacklevel=2)
+        demos.save_to_cache(path)
     return demos
 
 

@@ -313,5 +313,5 @@ def _nominal_demos(task, n, seed, scale, cache_dir, progress, use_cache, n_basis
     }
     demos = DemoSet(X=X, q_v=q_v, times=times, Q=Q, W=W, costs=costs, metadata=meta)
     if use_cache:
-        demos.save(path)
+        demos.save_to_cache(path)  # a read-only or full cache warns, the demos are returned
     return demos

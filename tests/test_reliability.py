@@ -228,6 +228,16 @@ def test_read_only_cache_returns_the_demonstrations_with_a_warning(tmp_path, mon
     assert list(tmp_path.iterdir()) == []
 
 
+def test_read_only_cache_keeps_nominal_posture_subtask_demos(tmp_path, monkeypatch):
+    from taskmp_drake import subtask_demos as sd
+
+    monkeypatch.setattr(demos_mod, "atomic_open", lambda *a, **k: (_ for _ in ()).throw(
+        PermissionError(errno.EROFS, "Read-only file system")))
+    with pytest.warns(RuntimeWarning, match="demo cache not written.*Read-only"):
+        ds = sd.subtask_demos("task1", 0, "nominal-posture", 6, 1, cache_dir=tmp_path)
+    assert len(ds) == 6 and list(tmp_path.iterdir()) == []
+
+
 def test_full_disk_cache_returns_the_demonstrations_with_a_warning(tmp_path, monkeypatch):
     real_fsync = os.fsync
 
