@@ -714,23 +714,39 @@ def _run_processes(fn, pending, record, n_jobs):
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
     workers = min(n_jobs, len(pending))
-    with ProcessPoolExecutor(max_workers=workers, mp_context=_mp_context(fn),
-                             initializer=_worker_init, initargs=(os.getpid(),)) as pool:
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=_mp_context(fn),
+                               initializer=_worker_init, initargs=(os.getpid(),))
+    try:
         futures = {pool.submit(_run_cell, fn, cell.params): cell for cell in pending}
+        remaining = set(futures)
+        while remaining:
+            done, remaining = wait(remaining, return_when=FIRST_COMPLETED)
+            for fut in done:
+                cell = futures[fut]
+                exc = fut.exception()
+                if exc is not None:
+                    raise _fail(cell, exc) from exc
+                record(cell, fut.result())
+    except BaseException:
+        _abandon(pool)  # a failed cell, a write error or Ctrl-C: stop now, not after the others
+        raise
+    pool.shutdown(wait=True)
+
+
+def _abandon(pool):
+    """Cancel queued cells and end running workers at once (their results could not be kept)."""
+    processes = list((getattr(pool, "_processes", None) or {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for proc in processes:
         try:
-            remaining = set(futures)
-            while remaining:
-                done, remaining = wait(remaining, return_when=FIRST_COMPLETED)
-                for fut in done:
-                    cell = futures[fut]
-                    exc = fut.exception()
-                    if exc is not None:
-                        raise _fail(cell, exc) from exc
-                    record(cell, fut.result())
-        except BaseException:
-            for fut in futures:
-                fut.cancel()
-            raise
+            proc.terminate()
+        except Exception:  # already gone
+            pass
+    for proc in processes:
+        try:
+            proc.join(5)
+        except Exception:
+            pass
 
 
 def _scheduler_lost(client, exc):

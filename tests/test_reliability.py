@@ -358,6 +358,27 @@ def test_tampered_sweep_store_is_refused_naming_the_file(tmp_path, tamper):
         run_sweep(demo_cell, grid(seed=range(3)), store, n_jobs=1, progress=False)
 
 
+def test_write_error_with_workers_stops_at_once_not_after_the_running_cells(tmp_path,
+                                                                           monkeypatch):
+    """With local workers a full disk ends the run at once; cells still running are dropped."""
+    store = tmp_path / "cells.jsonl"
+    cells = [{"seed": 0}] + [{"seed": s, "sleep": 20.0} for s in range(1, 3)]
+    real_fsync = os.fsync
+
+    def full(fd):
+        if os.path.realpath(f"/proc/self/fd/{fd}") == str(store.resolve()):
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real_fsync(fd)
+
+    monkeypatch.setattr(os, "fsync", full)
+    t0 = time.monotonic()
+    with pytest.raises(StoreWriteError, match="No space left"):
+        run_sweep(demo_cell, cells, store, n_jobs=2, progress=False)
+    assert time.monotonic() - t0 < 15  # did not wait for the 20 s cells
+    monkeypatch.undo()
+    assert read_store(store) == {}
+
+
 def test_sweep_store_symlink_is_refused_and_csv_replaces_a_symlink(tmp_path):
     victim = tmp_path / "victim.txt"
     victim.write_text("precious")
