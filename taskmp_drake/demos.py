@@ -52,8 +52,10 @@ in round k = 1, 2, 3), records them in ``metadata["failures"]``, and raises ``Ru
 remain unsolved.
 
 Datasets are cached as ``.npz`` (``allow_pickle=False``) with the metadata as an embedded JSON
-string that carries the full configuration and a SHA-256 of every array; a file whose hash or
-configuration does not match is rebuilt, never used.
+string that carries the full configuration and SHA-256 hashes of every array and of the metadata
+itself; a file whose hashes, shapes or configuration do not match is rebuilt, never used, and the
+task and basis of a loaded set are rebuilt from the hashed configuration. Cache files are written
+atomically (temporary file in the same folder, fsync, rename); an unwritable cache only warns.
 """
 
 import hashlib
@@ -371,10 +373,14 @@ def _polish_chunk(args):
     return _polish(task, X, Q, mode, q_ref=q_ref)
 
 
-def _worker_init():
+def _worker_init(parent_pid=None):
     from taskmp_drake._threads import pin_blas_threads
 
     pin_blas_threads(1)
+    if parent_pid is not None:  # a killed parent must not leave its workers running
+        from taskmp_drake.sweep import exit_with_parent
+
+        exit_with_parent(parent_pid)
 
 
 def _make_pool(n_jobs):
@@ -383,7 +389,8 @@ def _make_pool(n_jobs):
         return None
     import multiprocessing as mp
 
-    return ProcessPoolExecutor(n_jobs, mp_context=mp.get_context("spawn"), initializer=_worker_init)
+    return ProcessPoolExecutor(n_jobs, mp_context=mp.get_context("spawn"), initializer=_worker_init,
+                               initargs=(os.getpid(),))
 
 
 def _map_chunks(fn, jobs, pool, progress, desc):
@@ -776,6 +783,20 @@ class DemoSet:
             )
         return path
 
+    def save_to_cache(self, path):
+        """:meth:`save` for a cache: a write error (read-only or full cache) only warns.
+
+        Returns True when the file was written. The demonstrations just computed stay usable
+        either way, so a cache that cannot be written never discards work.
+        """
+        try:
+            self.save(path)
+        except OSError as exc:
+            warnings.warn(f"demo cache not written ({path}: {exc.strerror or exc}); returning "
+                          "the demonstrations without caching them", RuntimeWarning, stacklevel=3)
+            return False
+        return True
+
     @classmethod
     def load(cls, path, expected_config=None):
         """Read a file written by :meth:`save`; ``ValueError`` naming the file and the problem.
@@ -1048,11 +1069,7 @@ def generate_demos(
     }
     demos = DemoSet(X=X, q_v=q_v, times=times, Q=Q, W=W, costs=costs, metadata=meta)
     if use_cache:
-        try:
-            demos.save(path)
-        except OSError as exc:  # read-only or full cache: keep what was just computed
-            warnings.warn(f"demo cache not written ({path}: {exc.strerror or exc}); returning "
-                          "the demonstrations without caching them", RuntimeWarning, stacklevel=2)
+        demos.save_to_cache(path)
     return demos
 
 

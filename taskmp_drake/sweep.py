@@ -234,8 +234,11 @@ def _as_cells(cells):
 # Store
 
 
-def _parse_store(data):
-    """(records by key in file order, byte length of the complete part, number of torn bytes)."""
+def _parse_store(data, path="sweep store"):
+    """(records by key in file order, byte length of the complete part, number of torn bytes).
+
+    ``ValueError`` naming ``path`` and the line for anything but a torn last line.
+    """
     records = {}
     end = data.rfind(b"\n") + 1  # everything after the last newline is a torn line
     for lineno, line in enumerate(data[:end].split(b"\n")[:-1], start=1):
@@ -244,14 +247,21 @@ def _parse_store(data):
         try:
             rec = json.loads(line)
             key, params, rows = rec["key"], rec["params"], rec["rows"]
-        except (ValueError, KeyError, TypeError) as exc:
-            raise ValueError(f"sweep store line {lineno} is corrupt ({exc}); it is not a torn "
-                             "last line, so the file was changed by something else") from None
-        if rec.get("v") != STORE_VERSION:
-            raise ValueError(f"sweep store line {lineno} has format version {rec.get('v')!r}, "
+            version = rec.get("v")
+        except (ValueError, KeyError, TypeError, AttributeError) as exc:
+            raise ValueError(f"{path}: line {lineno} is corrupt ({type(exc).__name__}: {exc}); it "
+                             "is not a torn last line, so the file was changed by something "
+                             "else") from None
+        if version != STORE_VERSION:
+            raise ValueError(f"{path}: line {lineno} has format version {version!r}, "
                              f"expected {STORE_VERSION}")
-        if Cell(params).key != key:
-            raise ValueError(f"sweep store line {lineno}: key does not match its params")
+        try:
+            cell_key = Cell(params).key
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"{path}: line {lineno} has invalid params ({exc})") from None
+        if cell_key != key or not isinstance(rows, list):
+            raise ValueError(f"{path}: line {lineno}: key does not match its params, or rows "
+                             "is not a list (edited or corrupt file)")
         records.setdefault(key, {"key": key, "params": params, "rows": rows})
     return records, end, len(data) - end
 
@@ -259,12 +269,17 @@ def _parse_store(data):
 def read_store(store_path):
     """Finished cells of a store: ``{key: {"key", "params", "rows"}}`` in file order.
 
-    A missing file is an empty store; a torn last line is ignored.
+    A missing file is an empty store; a torn last line is ignored. ``ValueError`` naming the
+    file for a corrupt one, or one that cannot be read.
     """
     path = Path(store_path)
     if not path.exists():
         return {}
-    return _parse_store(path.read_bytes())[0]
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise ValueError(f"cannot read the sweep store {str(path)!r}: {exc}") from None
+    return _parse_store(data, str(path))[0]
 
 
 def _merge_rows(params, rows):
@@ -369,7 +384,7 @@ class _Store:
                 raise ValueError(f"cannot write the sweep store {str(self.path)!r}: {exc}") from None
             self._file = os.fdopen(fd, "r+b", buffering=0)
             data = self._file.read()
-            self.records, end, torn = _parse_store(data)
+            self.records, end, torn = _parse_store(data, str(self.path))
             if torn:  # cut the torn line off so the next record starts on a fresh line
                 os.ftruncate(fd, end)
             self._end = end
@@ -459,23 +474,33 @@ def _exit_when_gone(parent_pid):
     os._exit(70)
 
 
+def exit_with_parent(parent_pid):
+    """Make this (worker) process end itself as soon as process ``parent_pid`` is gone.
+
+    For pool initialisers: a worker blocked on its task queue, or busy with a task, would
+    otherwise outlive a killed parent for ever (and through its inherited pipes keep the fork
+    server and the resource tracker alive). A daemon thread waits on the parent (a ``pidfd``;
+    polling where there is none) and calls ``os._exit`` when it exits -- at the latest when the
+    running task next releases the interpreter lock.
+    """
+    import threading
+
+    threading.Thread(target=_exit_when_gone, args=(int(parent_pid),), daemon=True,
+                     name="taskmp-parent-watch").start()
+
+
 def _worker_init(parent_pid=None):
     """Worker initialiser: pin BLAS threads, and die with the sweep's parent process.
 
-    Workers are children of the fork server, not of the sweep's process, so a killed parent
-    would leave them (and through their inherited pipes the fork server and the resource
-    tracker) alive for ever. A daemon thread waits on the parent (``pidfd``) and ends the
-    worker with ``os._exit`` as soon as it is gone (at the latest when the running cell next
-    holds the interpreter lock).
+    Workers are children of the fork server, not of the sweep's process, so the usual
+    parent-death signal would watch the wrong process; :func:`exit_with_parent` watches the
+    sweep's process itself.
     """
     global _PINNED
     pin_blas_threads()
     _PINNED = True
     if parent_pid is not None:
-        import threading
-
-        threading.Thread(target=_exit_when_gone, args=(parent_pid,), daemon=True,
-                         name="taskmp-parent-watch").start()
+        exit_with_parent(parent_pid)
 
 
 def _connect(scheduler, n_jobs, connect_timeout):
@@ -689,23 +714,39 @@ def _run_processes(fn, pending, record, n_jobs):
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
     workers = min(n_jobs, len(pending))
-    with ProcessPoolExecutor(max_workers=workers, mp_context=_mp_context(fn),
-                             initializer=_worker_init, initargs=(os.getpid(),)) as pool:
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=_mp_context(fn),
+                               initializer=_worker_init, initargs=(os.getpid(),))
+    try:
         futures = {pool.submit(_run_cell, fn, cell.params): cell for cell in pending}
+        remaining = set(futures)
+        while remaining:
+            done, remaining = wait(remaining, return_when=FIRST_COMPLETED)
+            for fut in done:
+                cell = futures[fut]
+                exc = fut.exception()
+                if exc is not None:
+                    raise _fail(cell, exc) from exc
+                record(cell, fut.result())
+    except BaseException:
+        _abandon(pool)  # a failed cell, a write error or Ctrl-C: stop now, not after the others
+        raise
+    pool.shutdown(wait=True)
+
+
+def _abandon(pool):
+    """Cancel queued cells and end running workers at once (their results could not be kept)."""
+    processes = list((getattr(pool, "_processes", None) or {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for proc in processes:
         try:
-            remaining = set(futures)
-            while remaining:
-                done, remaining = wait(remaining, return_when=FIRST_COMPLETED)
-                for fut in done:
-                    cell = futures[fut]
-                    exc = fut.exception()
-                    if exc is not None:
-                        raise _fail(cell, exc) from exc
-                    record(cell, fut.result())
-        except BaseException:
-            for fut in futures:
-                fut.cancel()
-            raise
+            proc.terminate()
+        except Exception:  # already gone
+            pass
+    for proc in processes:
+        try:
+            proc.join(5)
+        except Exception:
+            pass
 
 
 def _scheduler_lost(client, exc):
