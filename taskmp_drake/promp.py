@@ -20,6 +20,7 @@ from typing import NamedTuple
 
 import numpy as np
 from scipy.linalg import cho_factor, cho_solve
+from scipy.linalg.lapack import dpotrf, dtrtrs
 
 from taskmp_drake._checks import (
     as_float_array,
@@ -32,6 +33,24 @@ __all__ = ["Phase", "Basis", "ProMP", "Marginal", "coactivate", "blend"]
 
 # Relative slack on the phase range, so that e.g. ``np.linspace(0, 1 / speed, T)`` is accepted.
 _TIME_SLACK = 1e-9
+
+
+def _floats(name, value, ndim):
+    """Fast path of :func:`as_float_array` for the per-call arguments of the operators.
+
+    Accepts real numeric input of the allowed dimensionality with finite entries; anything else
+    (complex, non-numeric, wrong ndim, NaN/inf) is handed to :func:`as_float_array`, which raises
+    its usual error.
+    """
+    kind = getattr(getattr(value, "dtype", None), "kind", None)
+    if kind in ("f", "i", "u") or (kind is None and isinstance(value, (float, int, list, tuple))):
+        try:
+            arr = np.asarray(value, dtype=float)
+        except (TypeError, ValueError):
+            arr = None
+        if arr is not None and arr.ndim in ndim and np.isfinite(arr).all():
+            return arr
+    return as_float_array(name, value, ndim=ndim)
 
 
 class Phase:
@@ -64,12 +83,12 @@ class Phase:
         ValueError
             If ``t`` is not 0-D/1-D, is empty, is not finite, or lies outside ``[0, 1/speed]``.
         """
-        arr = as_float_array(name, t, ndim=(0, 1))
+        arr = _floats(name, t, (0, 1))
         arr = np.array(arr, dtype=float, ndmin=1)  # a copy: the caller's array is never touched
         if arr.size == 0:
             raise ValueError(f"{name} must contain at least one time, got an empty array")
         slack = _TIME_SLACK * self.duration
-        lo, hi = arr.min(), arr.max()
+        lo, hi = (arr[0], arr[0]) if arr.size == 1 else (arr.min(), arr.max())
         if lo < -slack or hi > self.duration + slack:
             raise ValueError(
                 f"{name} must lie in the phase range [0, {self.duration:g}] (1/speed, speed="
@@ -158,7 +177,19 @@ class Basis:
         return np.cos(angle) / self.width, -2.0 * np.pi * np.sin(angle) / self.width
 
     def _phi_and_dphidz(self, t):
-        z = self.phase.z(t)
+        return self._phi_and_dphidz_of_z(self.phase.z(t))
+
+    def _phi_of_z(self, z):
+        """Normalised features of phases z (T,) without their derivative: shape (T, B)."""
+        diff = z[:, None] - self.centres
+        if self.kind == "gaussian":
+            a = diff * diff * (-0.5 / self.width)
+        else:
+            a = np.cos(2.0 * np.pi * diff) / self.width
+        e = np.exp(a - a.max(axis=1, keepdims=True))
+        return e / e.sum(axis=1, keepdims=True)
+
+    def _phi_and_dphidz_of_z(self, z):
         a, slope = self._log_b_and_slope(z)
         e = np.exp(a - a.max(axis=1, keepdims=True))
         phi = e / e.sum(axis=1, keepdims=True)  # (T, B), rows sum to one
@@ -271,6 +302,44 @@ class Basis:
         W = sol.transpose(1, 2, 0).reshape(N, D * B)  # stacked per joint
         return W[0] if single else W
 
+    def _weights_per_grid(self, times, Y, starts, ridge=1e-10, residuals=False):
+        """Ridge weights of N demonstrations, each on its own time grid (concatenated rows).
+
+        ``times`` (S,), ``Y`` (S, D) and ``starts`` (N,) as from the per-demonstration split of
+        :meth:`ProMP.fit`. Every demo gets its own Gram matrix ``Phi_n^T Phi_n + ridge I``,
+        accumulated for all demos at once with ``np.add.reduceat`` and solved as one batch.
+        Returns ``W`` (N, D*B) and, if ``residuals``, the per-DoF mean squared fit residual (D,).
+        """
+        phi = self.features(times)  # (S, B)
+        S, B = phi.shape
+        if Y.shape[0] == 0 or Y.shape[1] == 0:
+            raise ValueError(f"Y must have at least one sample and one DoF, got {Y.shape}")
+        lengths = np.diff(np.append(starts, S))
+        if np.any(lengths == 0):
+            raise ValueError(f"demonstration {int(np.argmax(lengths == 0))} has no samples")
+        ridge = check_positive("ridge", ridge, allow_zero=True)
+        N, D = len(starts), Y.shape[1]
+        # (S, B, B) outer products summed per demo -> (N, B, B); (S, B, D) likewise -> (N, B, D)
+        gram = np.add.reduceat(phi[:, :, None] * phi[:, None, :], starts, axis=0)
+        gram += ridge * np.eye(B)
+        rhs = np.add.reduceat(phi[:, :, None] * Y[:, None, :], starts, axis=0)
+        try:
+            np.linalg.cholesky(gram)
+        except np.linalg.LinAlgError:
+            bad = int(np.argmin(np.linalg.eigvalsh(gram)[:, 0]))
+            raise ValueError(
+                f"Phi^T Phi + ridge*I of demonstration {bad} is singular ({lengths[bad]} times, "
+                f"B={B} basis functions, ridge={ridge:g}); use more distinct times or a positive "
+                "ridge"
+            ) from None
+        sol = np.linalg.solve(gram, rhs)  # (N, B, D)
+        W = sol.transpose(0, 2, 1).reshape(N, D * B)  # stacked per joint
+        if not residuals:
+            return W, None
+        demo = np.repeat(np.arange(N), lengths)  # (S,) demo of every row
+        fitted = np.einsum("sb,sbd->sd", phi, sol[demo])
+        return W, np.mean((Y - fitted) ** 2, axis=0)
+
     def trajectories(self, t, W, n_dofs, derivative=0):
         """Positions (or velocities) ``Psi_t W`` of one or many weight vectors.
 
@@ -322,6 +391,8 @@ class Basis:
 # ====================================================================== primitive
 def _check_derivatives(derivative):
     """Normalise ``derivative`` (0, 1, or a sequence of them) to a tuple such as (0,) or (0, 1)."""
+    if type(derivative) is int and derivative in (0, 1):  # the common case, decided cheaply
+        return (derivative,)
     if isinstance(derivative, numbers.Integral) and not isinstance(derivative, bool):
         derivs = (int(derivative),)
     elif isinstance(derivative, (tuple, list)) and len(derivative) > 0:
@@ -338,20 +409,78 @@ def _check_derivatives(derivative):
     return tuple(int(d) for d in derivs)
 
 
-def _check_psd(name, matrix, shape):
-    """Validate a symmetric positive semi-definite matrix; return its symmetrised copy."""
-    M = as_float_array(name, matrix, ndim=2, shape=shape)
-    scale = max(1.0, float(np.max(np.abs(M)))) if M.size else 1.0
-    if not np.allclose(M, M.T, rtol=0.0, atol=1e-10 * scale):
-        raise ValueError(f"{name} must be symmetric; max |M - M^T| = {np.max(np.abs(M - M.T)):.3e}")
-    M = 0.5 * (M + M.T)
-    if M.size:
-        lo = float(np.linalg.eigvalsh(M)[0])
-        if lo < -1e-9 * scale:
-            raise ValueError(
-                f"{name} must be positive semi-definite; its smallest eigenvalue is {lo:.3e}"
-            )
+def _check_psd(name, matrix, shape, copy=True, checked=False):
+    """Validate a symmetric positive semi-definite matrix; return it symmetrised.
+
+    Tolerances are relative to ``max(1, max |M_ij|)``: asymmetry up to 1e-10 and eigenvalues down
+    to -1e-9 of it are accepted as rounding. The common case (exactly symmetric, positive
+    definite) is decided by one Cholesky factorisation; eigenvalues are computed only for
+    singular or indefinite input. With ``copy=False`` an exactly symmetric input may be returned
+    as is (callers that only read it).
+    """
+    M = matrix if checked else _floats(name, matrix, (2,))
+    if M.shape != shape:
+        M = as_float_array(name, M, ndim=2, shape=shape)  # raises the shape error
+    if not M.size:
+        return M.copy()
+    if (M == M.T).all():
+        if dpotrf(M, lower=1)[1] == 0:  # positive definite (dpotrf works on its own copy)
+            return M.copy() if copy else M
+        M = M.copy()
+        scale = max(1.0, float(np.abs(M).max()))
+    else:
+        scale = max(1.0, float(np.abs(M).max()))
+        asym = float(np.abs(M - M.T).max())
+        if asym > 1e-10 * scale:
+            raise ValueError(f"{name} must be symmetric; max |M - M^T| = {asym:.3e}")
+        M = 0.5 * (M + M.T)
+    lo = float(np.linalg.eigvalsh(M)[0])
+    if lo < -1e-9 * scale:
+        raise ValueError(f"{name} must be positive semi-definite; its smallest eigenvalue is {lo:.3e}")
     return M
+
+
+def _per_demo_grids(t, Y):
+    """``None`` for one shared time grid, else (times, Y, starts) concatenated over demos.
+
+    Per-demonstration grids are a 2-D ``t`` of shape (N, T) with ``Y`` of shape (N, T, D), or
+    sequences of N 1-D time arrays and N (T_n, D) arrays. ``times`` is (sum T_n,), ``Y`` is
+    (sum T_n, D) and ``starts`` (N,) the first row of each demonstration.
+    """
+    if isinstance(t, (list, tuple)) and not isinstance(Y, (list, tuple)):
+        t = as_float_array("t", t, ndim=(1, 2))
+        if t.ndim == 1:
+            return None
+    if isinstance(t, np.ndarray) and t.ndim == 2 and not isinstance(Y, (list, tuple)):
+        t = as_float_array("t", t, ndim=2)
+        Y = as_float_array("Y", Y, ndim=3)
+        if Y.shape[:2] != t.shape:
+            raise ValueError(
+                f"with one time grid per demonstration t has shape (N, T) = {t.shape}, so Y must "
+                f"have shape (N, T, D) = ({t.shape[0]}, {t.shape[1]}, D); got {Y.shape}"
+            )
+        N, T, D = Y.shape
+        return t.reshape(N * T), Y.reshape(N * T, D), np.arange(N) * T
+    if isinstance(Y, (list, tuple)):
+        if not isinstance(t, (list, tuple)) or len(t) != len(Y):
+            raise ValueError(
+                "when Y is a sequence of demonstrations, t must be a sequence of the same length "
+                f"(one time grid per demonstration); got {type(t).__name__} for {len(Y)} demos"
+            )
+        if len(Y) == 0:
+            raise ValueError("Y must contain at least one demonstration")
+        ts = [as_float_array(f"t[{n}]", tn, ndim=1) for n, tn in enumerate(t)]
+        ys = [as_float_array(f"Y[{n}]", yn, ndim=2) for n, yn in enumerate(Y)]
+        D = ys[0].shape[1]
+        for n, (tn, yn) in enumerate(zip(ts, ys)):
+            if yn.shape != (tn.shape[0], D):
+                raise ValueError(
+                    f"Y[{n}] must have shape (len(t[{n}]), D) = ({tn.shape[0]}, {D}), got {yn.shape}"
+                )
+        lengths = np.array([tn.shape[0] for tn in ts])
+        starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+        return np.concatenate(ts), np.concatenate(ys), starts
+    return None
 
 
 class Marginal(NamedTuple):
@@ -427,6 +556,57 @@ class ProMP:
             f"covariance of [q; qdot]; got shape {arr.shape}"
         )
 
+    @classmethod
+    def from_gaussian(cls, basis, mean, cov, n_dofs=None, obs_cov=0.0):
+        """Build a ProMP from a weight distribution ``N(mean, cov)`` over a given basis.
+
+        The bridge for models that predict weights (e.g. a TaskMP expert for a task x): the DoF
+        count is inferred from ``len(mean) / basis.n_basis`` unless given. Arguments are validated
+        like the constructor's (finite, matching shapes, symmetric positive semi-definite ``cov``).
+
+        Parameters
+        ----------
+        basis : Basis
+        mean : array_like, shape (D*B,)
+            Weights stacked per joint.
+        cov : array_like, shape (D*B, D*B)
+        n_dofs : int, optional
+            D; must divide ``len(mean)`` into blocks of ``basis.n_basis``.
+        obs_cov : float or array_like, default 0.0
+            As in :class:`ProMP`.
+
+        Returns
+        -------
+        ProMP
+        """
+        if not isinstance(basis, Basis):
+            raise TypeError(f"basis must be a Basis, got {type(basis).__name__}")
+        mean = as_float_array("mean", mean, ndim=1)
+        if n_dofs is None:
+            B = basis.n_basis
+            if mean.shape[0] == 0 or mean.shape[0] % B:
+                raise ValueError(
+                    f"mean has {mean.shape[0]} entries, not a positive multiple of the basis size "
+                    f"{B}; weights must be stacked per joint (D*B entries)"
+                )
+            n_dofs = mean.shape[0] // B
+        return cls(basis, n_dofs, mean, cov, obs_cov=obs_cov)
+
+    @classmethod
+    def _trusted(cls, basis, n_dofs, mean, cov, obs_cov):
+        """Wrap arrays this class computed itself (no re-validation of its own results).
+
+        ``obs_cov`` must already be the (2D, 2D) array; ``cov`` symmetric. Used by the operators
+        so that e.g. conditioning does not pay an eigen-decomposition to re-check the covariance
+        it just produced; every user-supplied argument is still validated on the way in.
+        """
+        self = cls.__new__(cls)
+        self.basis, self.n_dofs = basis, n_dofs
+        for arr in (mean, cov, obs_cov):
+            arr.setflags(write=False)
+        self.mean, self.cov, self.obs_cov = mean, cov, obs_cov
+        return self
+
     @property
     def n_weights(self):
         """Weight dimension ``D * B``."""
@@ -447,8 +627,11 @@ class ProMP:
         Parameters
         ----------
         basis : Basis
-        t : array_like, shape (T,)
-        Y : array_like, shape (N, T, D) or (T, D)
+        t : array_like, shape (T,) or (N, T), or a sequence of N arrays of shape (T_n,)
+            Sample times: one grid shared by all demonstrations, or one grid per demonstration
+            (as movement_primitives' ``imitate(Ts, Ys)``); per-demonstration grids may differ in
+            length when ``Y`` is a sequence too.
+        Y : array_like, shape (N, T, D) or (T, D), or a sequence of N arrays of shape (T_n, D)
             Demonstrated positions (a single demonstration gives ``Sigma_w = reg_covar * I``).
         ridge : float, default 1e-10
             Ridge of the per-demonstration regression.
@@ -456,7 +639,8 @@ class ProMP:
             Added to the diagonal of ``Sigma_w`` (>= 0).
         obs_cov : float or array_like, optional
             Observation noise (see :class:`ProMP`). Default: the ML estimate from the fit residuals,
-            ``diag_d(mean_{n,t} (Y - Phi W)_{ntd}^2)`` on the positions, zero on the velocities.
+            ``diag_d(mean_{n,t} (Y - Phi W)_{ntd}^2)`` over all samples of all demonstrations, on
+            the positions, zero on the velocities.
 
         Returns
         -------
@@ -464,23 +648,31 @@ class ProMP:
         """
         if not isinstance(basis, Basis):
             raise TypeError(f"basis must be a Basis, got {type(basis).__name__}")
-        Y = as_float_array("Y", Y, ndim=(2, 3))
-        Y3 = Y[None] if Y.ndim == 2 else Y
         reg_covar = check_positive("reg_covar", reg_covar, allow_zero=True)
-        W = basis.weights(t, Y3, ridge=ridge)  # (N, D*B)
-        N, _, D = Y3.shape
+        per_demo = _per_demo_grids(t, Y)
+        if per_demo is None:
+            Y = as_float_array("Y", Y, ndim=(2, 3))
+            Y3 = Y[None] if Y.ndim == 2 else Y
+            W = basis.weights(t, Y3, ridge=ridge)  # (N, D*B)
+            D = Y3.shape[2]
+            resid_sq = None
+            if obs_cov is None:
+                resid_sq = np.mean((Y3 - basis.trajectories(t, W, D)) ** 2, axis=(0, 1))
+        else:
+            W, resid_sq = basis._weights_per_grid(*per_demo, ridge=ridge, residuals=obs_cov is None)
+            D = per_demo[1].shape[1]
+        N = W.shape[0]
         mu = W.mean(axis=0)
         centred = W - mu
         cov = centred.T @ centred / N + reg_covar * np.eye(W.shape[1])
         if obs_cov is None:
-            resid = Y3 - basis.trajectories(t, W, D)  # (N, T, D)
-            obs_cov = np.diag(np.mean(resid**2, axis=(0, 1)))
+            obs_cov = np.diag(resid_sq)
         return cls(basis, D, mu, cov, obs_cov=obs_cov)
 
     # ------------------------------------------------------------------ distributions
     def _check_dofs(self, dofs):
         if dofs is None:
-            return np.arange(self.n_dofs)
+            return np.arange(self.n_dofs)  # a fresh array each time: callers may index with it
         if isinstance(dofs, numbers.Integral) and not isinstance(dofs, bool):
             dofs = [dofs]
         try:
@@ -609,29 +801,74 @@ class ProMP:
         K, m = len(times), len(dofs) * len(derivs)
         y = self._check_targets(y, K, m)
         noise = self._check_via_cov(cov, K, m)
-        H = self._observation_matrix(times, derivs, dofs).reshape(K * m, self.n_weights)
+        H = self._via_rows(times, derivs, dofs)  # (Km, DB)
         HS = H @ self.cov  # (Km, DB)
-        S = HS @ H.T + noise
-        S = 0.5 * (S + S.T)
-        eig = np.linalg.eigvalsh(S)
-        # scale S would have if Sigma_w were not degenerate along H: judges "numerically zero"
-        scale = max(eig[-1], np.max(np.sum(H**2, axis=1)) * np.max(np.abs(self.cov)))
-        if scale <= 0 or eig[0] <= 1e-11 * scale:
+        S = HS @ H.T + noise  # only its lower triangle is read below
+        # scale S would have if Sigma_w were not degenerate along H: judges "numerically zero".
+        # A Cholesky pivot below it (or a failed factorisation) means S is singular to working
+        # precision; only then are the eigenvalues computed, for the message.
+        # (|H|_F^2 bounds the largest squared row norm of H from above, at most K*m times over)
+        h = H.ravel()
+        scale = max(float(S.diagonal().max()), float(h @ h) * self._cov_absmax())
+        L, info = dpotrf(S, lower=1, clean=1)
+        if scale <= 0 or info != 0 or float(L.diagonal().min()) ** 2 <= 1e-11 * scale:
+            S = 0.5 * (S + S.T)
+            eig = np.linalg.eigvalsh(S)
             raise ValueError(
                 "singular conditioning update: S = cov + H Sigma_w H^T is singular "
                 f"(eigenvalues in [{eig[0]:.3e}, {eig[-1]:.3e}]); the via-points are redundant or "
                 "not determined by the primitive at those times. Use a positive via-point cov, "
                 "drop duplicate via-points, or fit with reg_covar > 0"
             )
-        factor = cho_factor(S, lower=True)
-        mean = self.mean + HS.T @ cho_solve(factor, y.reshape(K * m) - H @ self.mean)
-        cov_new = self.cov - HS.T @ cho_solve(factor, HS)
-        cov_new = 0.5 * (cov_new + cov_new.T)
-        return ProMP(self.basis, self.n_dofs, mean, cov_new, obs_cov=self.obs_cov)
+        # S = L L^T: with [r | G] = L^{-1} [y - H mu | H Sigma] (one triangular solve),
+        # mu' = mu + G^T r and Sigma' = Sigma - G^T G (a symmetric rank-Km downdate, exactly
+        # symmetric as computed)
+        rhs = np.empty((K * m, 1 + self.n_weights), order="F")  # LAPACK's layout: no copy
+        rhs[:, 0] = y.reshape(K * m) - H @ self.mean
+        rhs[:, 1:] = HS
+        sol = dtrtrs(L, rhs, lower=1, overwrite_b=1)[0]
+        G = sol[:, 1:]
+        mean = self.mean + G.T @ sol[:, 0]
+        cov_new = G.T @ G
+        np.subtract(self.cov, cov_new, out=cov_new)
+        # the result is this primitive's own algebra: wrap it without re-checking cov_new (the
+        # user's y, cov, t and dofs were validated above)
+        return ProMP._trusted(self.basis, self.n_dofs, mean, cov_new, self.obs_cov)
+
+    def _cov_absmax(self):
+        """``max |Sigma_w|``, computed once per (immutable) primitive."""
+        value = self.__dict__.get("_absmax")
+        if value is None:
+            value = float(np.max(np.abs(self.cov))) if self.cov.size else 0.0
+            self.__dict__["_absmax"] = value
+        return value
+
+    def _via_rows(self, times, derivs, dofs):
+        """Observation matrix ``H`` (K*m, D*B) of validated times, derivative-major rows per time.
+
+        Built directly from the (K, B) features instead of the full block-diagonal ``Psi_t``:
+        row ``(k, j)`` holds ``phi_k`` (or its time derivative) in the columns of DoF ``dofs[j]``.
+        """
+        basis = self.basis
+        z = basis.phase.speed * times
+        if derivs == (0,):
+            feats = basis._phi_of_z(z)[:, None, :]  # (K, 1, B)
+        else:
+            phi, dphi_dz = basis._phi_and_dphidz_of_z(z)
+            by_order = {0: phi, 1: dphi_dz * basis.phase.speed}
+            feats = np.stack([by_order[k] for k in derivs], axis=1)  # (K, len(derivs), B)
+        K, B, nd = len(times), basis.n_basis, len(dofs)
+        eye = self.__dict__.get("_eye")
+        if eye is None:
+            eye = self.__dict__["_eye"] = np.eye(self.n_dofs)
+        select = eye[dofs]  # (nd, D): row j picks DoF dofs[j]
+        # H[k, i, j, d, b] = feats[k, i, b] * [d == dofs[j]]
+        H = feats[:, :, None, None, :] * select[None, None, :, :, None]
+        return H.reshape(K * len(derivs) * nd, self.n_weights)
 
     @staticmethod
     def _check_targets(y, K, m):
-        y = as_float_array("y", y, ndim=(0, 1, 2))
+        y = _floats("y", y, (0, 1, 2))
         if y.ndim == 2 and y.shape == (K, m):
             return y
         if y.ndim == 1 and K == 1 and y.shape[0] == m:
@@ -647,14 +884,19 @@ class ProMP:
 
     @staticmethod
     def _check_via_cov(cov, K, m):
-        if isinstance(cov, numbers.Real) and not isinstance(cov, bool):
+        if type(cov) is not np.ndarray and isinstance(cov, numbers.Real) and not isinstance(cov, bool):
             return check_positive("cov", cov, allow_zero=True) * np.eye(K * m)
-        arr = as_float_array("cov", cov, ndim=(2, 3))
+        arr = _floats("cov", cov, (2, 3))
         if arr.shape == (m, m):
-            block = _check_psd("cov", arr, (m, m))
-            return np.kron(np.eye(K), block)
+            block = _check_psd("cov", arr, (m, m), copy=False, checked=True)  # only read below
+            if K == 1:
+                return block
+            full = np.zeros((K, m, K, m))
+            idx = np.arange(K)
+            full[idx, :, idx, :] = block  # block diagonal
+            return full.reshape(K * m, K * m)
         if arr.shape == (K * m, K * m):
-            return _check_psd("cov", arr, (K * m, K * m))
+            return _check_psd("cov", arr, (K * m, K * m), checked=True)
         if arr.shape == (K, m, m):
             full = np.zeros((K * m, K * m))
             for k in range(K):  # K via-points: a handful, not a hot loop

@@ -647,3 +647,79 @@ def test_blend_of_marginals_validates_times():
     m = Marginal(np.zeros((2, 1)), np.ones((2, 1, 1)))
     with pytest.raises(ValueError, match="NaN"):
         blend([m, m], [0.0, np.nan], [1.0, 1.0])
+
+
+# ---------------------------------------------------------------------------- bridges
+def test_fit_one_time_grid_per_demo_matches_independent_regressions():
+    """Per-demo grids (different lengths and spacings) against one Basis.weights call per demo."""
+    rng = np.random.default_rng(41)
+    basis = Basis(6)
+    ts = [np.sort(rng.uniform(0, 1, n)) for n in (30, 45, 60, 38)]
+    Ys = [np.column_stack([np.sin(3 * tn + k), np.cos(2 * tn - k)]) + 0.01 * rng.standard_normal((len(tn), 2))
+          for k, tn in enumerate(ts)]
+    promp = ProMP.fit(basis, ts, Ys, ridge=1e-6, reg_covar=1e-5)
+    W = np.array([basis.weights(tn, yn, ridge=1e-6) for tn, yn in zip(ts, Ys)])
+    np.testing.assert_allclose(promp.mean, W.mean(0), atol=1e-10)
+    np.testing.assert_allclose(promp.cov, np.cov(W.T, bias=True) + 1e-5 * np.eye(12), atol=1e-10)
+    resid = np.concatenate([yn - basis.trajectories(tn, w, 2) for tn, yn, w in zip(ts, Ys, W)])
+    np.testing.assert_allclose(np.diag(promp.obs_cov)[:2], (resid**2).mean(axis=0), rtol=1e-8)
+    # (N, T) grids with (N, T, D) demos, as movement_primitives' imitate(Ts, Ys)
+    T2 = np.stack([np.linspace(0, 1, 40), np.linspace(0, 1, 40) ** 1.5])
+    Y2 = np.stack([np.column_stack([np.sin(t), t]) for t in T2])
+    a = ProMP.fit(basis, T2, Y2)
+    b = ProMP.fit(basis, list(T2), list(Y2))
+    np.testing.assert_allclose(a.mean, b.mean, atol=1e-12)
+    W2 = np.array([basis.weights(t, y) for t, y in zip(T2, Y2)])
+    np.testing.assert_allclose(a.mean, W2.mean(0), atol=1e-9)
+
+
+def test_fit_per_demo_grids_rejects_bad_input():
+    basis = Basis(4)
+    t = np.linspace(0, 1, 20)
+    with pytest.raises(ValueError, match="sequence of the same length"):
+        ProMP.fit(basis, t, [np.zeros((20, 1))])
+    with pytest.raises(ValueError, match=r"Y\[1\] must have shape"):
+        ProMP.fit(basis, [t, t], [np.zeros((20, 1)), np.zeros((19, 1))])
+    with pytest.raises(ValueError, match=r"\(N, T, D\)"):
+        ProMP.fit(basis, np.stack([t, t]), np.zeros((2, 19, 1)))
+    with pytest.raises(ValueError, match="phase range"):
+        ProMP.fit(basis, [t, t + 2.0], [np.zeros((20, 1))] * 2)
+    with pytest.raises(ValueError, match="singular"):
+        ProMP.fit(basis, [t, t[:2]], [np.zeros((20, 1)), np.zeros((2, 1))], ridge=0.0)
+    with pytest.raises(ValueError, match="NaN"):
+        ProMP.fit(basis, [t], [np.full((20, 1), np.nan)])
+
+
+def test_from_gaussian_infers_dofs_and_validates():
+    rng = np.random.default_rng(43)
+    basis = Basis(5)
+    A = rng.standard_normal((15, 15))
+    p = ProMP.from_gaussian(basis, np.arange(15.0), A @ A.T)
+    assert p.n_dofs == 3 and p.n_weights == 15
+    with pytest.raises(ValueError, match="multiple of the basis size"):
+        ProMP.from_gaussian(basis, np.zeros(14), np.eye(14))
+    with pytest.raises(ValueError, match="symmetric"):
+        ProMP.from_gaussian(basis, np.zeros(15), A)
+    with pytest.raises(ValueError, match="positive semi-definite"):
+        ProMP.from_gaussian(basis, np.zeros(15), -np.eye(15))
+    with pytest.raises(TypeError, match="Basis"):
+        ProMP.from_gaussian("basis", np.zeros(15), np.eye(15))
+
+
+def test_condition_result_is_exactly_symmetric_read_only_and_leaves_inputs_alone():
+    rng = np.random.default_rng(47)
+    promp = random_promp(rng, n_basis=6, n_dofs=3)
+    y = rng.standard_normal((2, 3))
+    via = 1e-4 * np.eye(3)
+    y0, via0 = y.copy(), via.copy()
+    post = promp.condition([0.3, 0.7], y, cov=via)
+    assert np.array_equal(post.cov, post.cov.T)
+    assert not post.cov.flags.writeable and not post.mean.flags.writeable
+    np.testing.assert_array_equal(y, y0)
+    np.testing.assert_array_equal(via, via0)
+    assert via.flags.writeable and y.flags.writeable
+    # the user's via-point covariance is still validated: asymmetric, indefinite
+    with pytest.raises(ValueError, match="symmetric"):
+        promp.condition(0.3, y[0], cov=via + np.triu(np.ones((3, 3)), 1))
+    with pytest.raises(ValueError, match="positive semi-definite"):
+        promp.condition(0.3, y[0], cov=-via)
