@@ -3,18 +3,18 @@
 Data flows one way: task sample x -> optimal trajectory q(t) -> ProMP weights w -> model p(w|x)
 -> predicted w -> q(t) -> forward kinematics -> achieved task -> error.
 
-BLAS is pinned to one thread per process on import (on 2-core machines two OpenBLAS threads ran
-10-34x slower, see ``../shared/DESIGN.md``); set ``TASKMP_BLAS_THREADS=N`` to choose another count.
-Public names are imported lazily, so ``import taskmp_drake`` stays cheap and does not load Drake.
+Importing the package has no side effects on its host process: thread pools, environment variables
+and the matplotlib backend are left alone, and public names are imported lazily (so ``import
+taskmp_drake`` stays cheap and does not load Drake). The ``taskmp`` command, study workers and
+benchmarks pin BLAS to one thread per process; library users call :func:`pin_blas_threads` (on
+2-core machines two OpenBLAS threads per process ran 10-34x slower than one).
 """
 
 from importlib import import_module
 
 from taskmp_drake._threads import pin_blas_threads
 
-__version__ = "0.1.0"
-
-pin_blas_threads()
+__version__ = "0.1.0"  # the single source: pyproject.toml reads it from here
 
 # public name -> module that defines it
 _EXPORTS = {
@@ -26,7 +26,7 @@ _EXPORTS = {
     "ProductOfMixtures": "taskmp_drake.expert_learning",
 }
 
-__all__ = sorted(_EXPORTS) + ["__version__"]
+__all__ = sorted(_EXPORTS) + ["__version__", "pin_blas_threads"]
 
 
 def __getattr__(name):
