@@ -5,6 +5,7 @@ import os
 import subprocess
 import sys
 
+import numpy  # noqa: F401  (loads the BLAS pools the pinning test inspects)
 import pytest
 
 import taskmp_drake
