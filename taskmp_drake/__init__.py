@@ -20,6 +20,7 @@ __version__ = "0.1.0"  # the single source: pyproject.toml reads it from here
 _EXPORTS = {
     "ProMP": "taskmp_drake.promp",
     "Basis": "taskmp_drake.promp",
+    "Arm": "taskmp_drake.arms",
     "PlanarArm": "taskmp_drake.arms",
     "TaskMP": "taskmp_drake.taskmp",
     "ProductTaskMP": "taskmp_drake.product",
