@@ -34,7 +34,13 @@ import numpy as np
 
 from taskmp_drake._checks import as_float_array, check_int, check_positive
 
-MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
+def _models_dir():
+    from taskmp_drake._paths import models_dir
+
+    return models_dir()
+
+
+MODELS_DIR = _models_dir()  # package data ``taskmp_drake.models`` (the repository's models/)
 
 
 def planar_arm_sdf(n_links, link_length=1.0):

@@ -1,24 +1,52 @@
-"""The ``taskmp`` command line.
+"""The ``taskmp`` command line (also ``python -m taskmp_drake``).
 
 Each sub-command lives in the module that owns its concept; that module provides
-``add_arguments(parser)`` and ``run(args) -> int``. This file only lists them, so adding a
-command is one line here and nothing else.
+``add_arguments(parser)`` and ``run(args) -> int``, and may set ``CLI_DESCRIPTION`` (plain text)
+for its ``--help`` page. This file lists them, so adding a command is one line here.
+
+The command owns its process, so unlike ``import taskmp_drake`` it may configure it: BLAS is
+pinned (one thread, or ``$TASKMP_BLAS_THREADS``; workers inherit it) and matplotlib gets the
+headless Agg backend before any figure is drawn. Expected failures — bad arguments (``ValueError``,
+``TypeError``), file-system errors (``OSError``, e.g. a full disk or a read-only folder) and a busy
+run folder (:class:`taskmp_drake.fileio.LockedError`) — end with ONE line on stderr and exit
+status 2; ``--debug`` shows the traceback instead.
 """
 
 import argparse
+import os
 import sys
 from importlib import import_module
 
 # sub-command -> (module, one-line help)
 COMMANDS = {
-    "demo": ("taskmp_drake.quickdemo", "fit a ProMP to sampled arm trajectories and print it"),
+    "demo": ("taskmp_drake.quickdemo",
+             "fit a ProMP to sampled 7-joint trajectories (no Drake), condition it, print it"),
     "demos": ("taskmp_drake.demos", "generate optimal via-point demonstrations for a task"),
-    "study": ("taskmp_drake.study_cli", "run a study (single, combination, expert-learning)"),
+    "study": ("taskmp_drake.study_cli", "run a study: single, combination, expert-learning or all"),
 }
+
+DESCRIPTION = (
+    "Task-dependent probabilistic movement primitives (TaskMPs) on Drake: generate optimal "
+    "demonstrations, fit and combine models, and run the studies of the thesis 'Combination of "
+    "Movement Primitives for Robotics'. Run 'taskmp COMMAND --help' for a command's options."
+)
+
+EXIT_USAGE = 2  # argparse's own status for bad arguments; used for every expected failure
+
+
+def _version():
+    from taskmp_drake import __version__
+
+    return __version__
 
 
 def build_parser():
-    parser = argparse.ArgumentParser(prog="taskmp", description=__doc__.splitlines()[0])
+    """The argument parser with every available sub-command."""
+    parser = argparse.ArgumentParser(prog="taskmp", description=DESCRIPTION)
+    parser.add_argument("--version", action="version", version=f"taskmp_drake {_version()}",
+                        help="print the package version and exit")
+    parser.add_argument("--debug", action="store_true",
+                        help="show the full traceback of an error instead of one line")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (module_name, help_text) in COMMANDS.items():
         try:
@@ -27,19 +55,56 @@ def build_parser():
             if exc.name != module_name:
                 raise
             continue  # a command whose module is not written yet is simply not offered
-        p = sub.add_parser(name, help=help_text, description=module.__doc__)
+        description = getattr(module, "CLI_DESCRIPTION", None) or help_text[0].upper() + help_text[1:] + "."
+        p = sub.add_parser(name, help=help_text, description=description,
+                           formatter_class=argparse.RawDescriptionHelpFormatter)
         module.add_arguments(p)
         p.set_defaults(_run=module.run)
     return parser
 
 
+def _configure_process():
+    """What an entry point (not the library) decides: BLAS threads and a headless backend."""
+    from taskmp_drake._threads import pin_blas_threads
+
+    pin_blas_threads()
+    os.environ["MPLBACKEND"] = "Agg"  # read by matplotlib at import: figures are files, no display
+    if "matplotlib" in sys.modules:  # already imported by a host (python -m inside a session)
+        sys.modules["matplotlib"].use("Agg")
+
+
+def _one_line(exc):
+    """``<Type>: <message>`` on one line (multi-line messages are joined)."""
+    text = " ".join(str(exc).split()) or repr(exc)
+    if isinstance(exc, OSError) and exc.filename is not None and str(exc.filename) not in text:
+        text = f"{text}: {exc.filename}"
+    return f"{type(exc).__name__}: {text}"
+
+
 def main(argv=None):
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if not getattr(args, "command", None):
-        parser.print_help()
-        return 0
-    return int(args._run(args) or 0)
+    """Run ``taskmp``; returns the exit status (0 success, 2 expected failure, 130 interrupted)."""
+    from taskmp_drake.fileio import LockedError
+
+    argv = sys.argv[1:] if argv is None else list(argv)
+    debug = "--debug" in argv  # known before parsing, so parser-building errors obey it too
+    try:
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        if not getattr(args, "command", None):
+            parser.print_help()
+            return 0
+        _configure_process()
+        return int(args._run(args) or 0)
+    except KeyboardInterrupt:
+        if debug:
+            raise
+        print("taskmp: interrupted", file=sys.stderr)
+        return 130
+    except (ValueError, TypeError, OSError, LockedError) as exc:
+        if debug:
+            raise
+        print(f"taskmp: error: {_one_line(exc)}", file=sys.stderr)
+        return EXIT_USAGE
 
 
 if __name__ == "__main__":

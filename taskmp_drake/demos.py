@@ -72,7 +72,6 @@ from taskmp_drake.fileio import atomic_open
 from taskmp_drake.tasks import Task, make_task, task_from_config
 
 FORMAT_VERSION = 1
-REPO_ROOT = Path(__file__).resolve().parent.parent
 COST_TEXT = (
     "int_0^1 |q''(t)|^2 dt, q(0)=q(1)=0, q'(0)=q'(1)=0, via constraint at t_v; "
     "optimum q(t) = s(t) q_v, cost = 3/(t_v(1-t_v))^3 |q_v|^2"
@@ -841,9 +840,10 @@ _HASH_FIELDS = ("arrays_sha256", "metadata_sha256")
 
 
 def default_cache_dir():
-    """``$TASKMP_CACHE_DIR`` if set, else ``logs/cache`` under the repository root."""
-    env = os.environ.get("TASKMP_CACHE_DIR")
-    return Path(env) if env else REPO_ROOT / "logs" / "cache"
+    """``$TASKMP_CACHE_DIR`` if set, else the user cache directory (see :mod:`taskmp_drake._paths`)."""
+    from taskmp_drake._paths import cache_dir
+
+    return cache_dir()
 
 
 def _version():
@@ -853,16 +853,9 @@ def _version():
 
 
 def _git_commit():
-    try:
-        import subprocess
+    from taskmp_drake._paths import git_commit
 
-        out = subprocess.run(
-            ["git", "-C", str(REPO_ROOT), "rev-parse", "HEAD"], capture_output=True, text=True,
-            timeout=5,
-        )
-        return out.stdout.strip() or None
-    except Exception:
-        return None
+    return git_commit()
 
 
 def demo_config(task, n, seed, n_basis=10, n_times=100, n_starts=8, basis_kind="gaussian",
@@ -1101,7 +1094,8 @@ def _folder(text):
 
 def add_arguments(parser):
     """Arguments of ``taskmp demos``; every value is checked here, before any work starts."""
-    parser.add_argument("--task", required=True, choices=["task1", "task2", "task1-y11", "task1-yee"])
+    parser.add_argument("--task", required=True, choices=["task1", "task2", "task1-y11", "task1-yee"],
+                        help="task: task1 (20 links), task2 (7 links), or a task1 sub-task")
     parser.add_argument("--n", type=_int_at_least(1), required=True,
                         help="number of demonstrations (>= 1)")
     parser.add_argument("--seed", type=_int_at_least(0), default=0, help="random seed (>= 0)")
@@ -1112,9 +1106,11 @@ def add_arguments(parser):
                         help="basis functions per joint (>= 1)")
     parser.add_argument("--n-jobs", type=_int_at_least(1), default=os.cpu_count() or 1,
                         help="worker processes (>= 1)")
-    parser.add_argument("--polish", choices=["snopt", "verify", "none"], default="snopt")
+    parser.add_argument("--polish", choices=["snopt", "verify", "none"], default="snopt",
+                        help="Drake step after the numpy solve: snopt polish, verify only, or none")
     parser.add_argument("--cache-dir", type=_folder, default=None,
-                        help="cache folder (default $TASKMP_CACHE_DIR or logs/cache)")
+                        help="cache folder (default $TASKMP_CACHE_DIR, else the user cache "
+                             "directory)")
     parser.add_argument("--no-cache", action="store_true", help="always recompute")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 

@@ -77,3 +77,120 @@ def test_blas_thread_count_from_env(monkeypatch):
     monkeypatch.setenv("TASKMP_BLAS_THREADS", "zero")
     with pytest.raises(ValueError, match="TASKMP_BLAS_THREADS"):
         blas_thread_count()
+
+
+# ---------------------------------------------------------------------------- command line
+def _option_actions(parser):
+    import argparse
+
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                for inner in _option_actions(sub):
+                    yield (name,) + inner[1:]
+        elif not isinstance(action, argparse._HelpAction):
+            yield ("taskmp", action)
+
+
+def test_every_option_of_every_command_has_help_and_no_rst():
+    from taskmp_drake.cli import COMMANDS, build_parser
+
+    parser = build_parser()
+    missing = [(cmd, a.dest) for cmd, a in _option_actions(parser) if not a.help]
+    assert not missing, f"options without help: {missing}"
+    import argparse
+
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    assert set(sub.choices) == set(COMMANDS)
+    for name, p in sub.choices.items():
+        text = p.format_help()
+        assert "``" not in text and ":func:" not in text and ":class:" not in text, name
+        assert len(p.description) < 1500, f"{name}: the description should be short"
+
+
+def test_version_and_python_dash_m(capsys):
+    from taskmp_drake.cli import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(["--version"])
+    assert exc.value.code == 0
+    assert capsys.readouterr().out.strip() == f"taskmp_drake {taskmp_drake.__version__}"
+    import runpy
+
+    monkey_argv = sys.argv
+    sys.argv = ["taskmp_drake", "--help"]
+    try:
+        with pytest.raises(SystemExit) as exc:
+            runpy.run_module("taskmp_drake", run_name="__main__", alter_sys=True)
+    finally:
+        sys.argv = monkey_argv
+    assert exc.value.code == 0
+    out = capsys.readouterr().out
+    assert "usage: taskmp" in out and "--debug" in out
+
+
+@pytest.fixture
+def fake_command(monkeypatch):
+    """A sub-command ``boom`` whose run raises the exception given by ``--kind``."""
+    import types
+
+    from taskmp_drake import cli
+    from taskmp_drake.fileio import LockedError
+
+    errors = {"value": ValueError("--alpha must be > 0, got -1"),
+              "type": TypeError("X must be a numeric array"),
+              "os": OSError(28, "No space left on device", "/tmp/run/run.rrd"),
+              "locked": LockedError("logs/x is in use by another run"),
+              "bug": KeyError("internal"),
+              "multi": ValueError("first line\nsecond line")}
+    mod = types.ModuleType("taskmp_fake_boom")
+
+    def add_arguments(p):
+        p.add_argument("--kind", choices=sorted(errors), help="what to raise")
+
+    def run(args):
+        raise errors[args.kind]
+
+    mod.add_arguments, mod.run = add_arguments, run
+    monkeypatch.setitem(sys.modules, "taskmp_fake_boom", mod)
+    monkeypatch.setattr(cli, "COMMANDS", {"boom": ("taskmp_fake_boom", "raise an error")})
+    monkeypatch.setattr(cli, "_configure_process", lambda: None)
+    return cli.main
+
+
+@pytest.mark.parametrize("kind,needle", [("value", "ValueError: --alpha must be > 0, got -1"),
+                                         ("type", "TypeError: X must be a numeric array"),
+                                         ("os", "No space left on device"),
+                                         ("locked", "LockedError: logs/x is in use"),
+                                         ("multi", "first line second line")])
+def test_expected_errors_are_one_line_and_status_2(fake_command, capsys, kind, needle):
+    assert fake_command(["boom", "--kind", kind]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and needle in err and "Traceback" not in err
+    assert err.startswith("taskmp: error: ")
+
+
+def test_debug_shows_the_traceback_and_bugs_are_not_hidden(fake_command, capsys):
+    with pytest.raises(ValueError, match="alpha"):
+        fake_command(["--debug", "boom", "--kind", "value"])
+    with pytest.raises(KeyError):  # an unexpected exception is a bug: never swallowed
+        fake_command(["boom", "--kind", "bug"])
+    with pytest.raises(SystemExit) as exc:  # argparse's own errors keep their status 2
+        fake_command(["boom", "--kind", "nope"])
+    assert exc.value.code == 2
+
+
+def test_cli_configures_its_own_process_only(monkeypatch):
+    """The CLI pins BLAS and selects Agg; done in the CLI process, not on import."""
+    code = ("import os, sys\n"
+            "from taskmp_drake import cli\n"
+            "assert 'MPLBACKEND' not in os.environ\n"
+            "cli._configure_process()\n"
+            "from threadpoolctl import threadpool_info\n"
+            "import numpy, matplotlib\n"
+            "print(os.environ['MPLBACKEND'], os.environ['OPENBLAS_NUM_THREADS'], matplotlib.get_backend(),"
+            " sorted({d['num_threads'] for d in threadpool_info()}))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         env=_clean_env(OPENBLAS_NUM_THREADS="2"))
+    assert [w.lower() for w in out.stdout.split()[:3]] == ["agg", "1", "agg"]
+    assert out.stdout.strip().endswith("[1]")
