@@ -87,6 +87,56 @@ def _check_via_time(via_time):
     return via_time
 
 
+def profile_range(via_time):
+    """Smallest and largest value of the profile s(t) on [0, 1]: ``(s_min, s_max)``.
+
+    Each piece is a cubic, so its extrema are at the ends of the piece or where its derivative (a
+    quadratic in tau) vanishes; all of them are evaluated here exactly. At t_v = 0.5 the via slope
+    v is 0 and both pieces rise monotonically to 1, so s(t) lies in [0, 1] and joint limits that
+    hold at q_v and at 0 hold along the whole motion ``s(t) q_v``. For t_v != 0.5, v != 0 and s
+    overshoots 1 on one side of t_v (s_max > 1), so the limits must hold at ``s_max q_v``
+    (and at ``s_min q_v``): :func:`via_limits` scales them.
+    """
+    a = _check_via_time(via_time)
+    b = 1.0 - a
+    v = 1.5 * (1.0 / a - 1.0 / b)
+    cand = [0.0, a, 1.0]
+    # left derivative * a: 6 tau - 6 tau^2 + (3 tau^2 - 2 tau) a v = tau (6 - 2 a v + (3 a v - 6) tau)
+    # right derivative * b: 6 tau^2 - 6 tau + (3 tau^2 - 4 tau + 1) b v
+    for coeffs, h, t0 in (((3 * a * v - 6, 6 - 2 * a * v, 0.0), a, 0.0),
+                          ((6 + 3 * b * v, -6 - 4 * b * v, b * v), b, a)):
+        for root in np.roots(coeffs):
+            if abs(root.imag) < 1e-12 and 0.0 <= root.real <= 1.0:
+                cand.append(t0 + h * root.real)
+    s = time_profile(np.clip(np.array(cand), 0.0, 1.0), a)
+    return float(s.min()), float(s.max())
+
+
+def via_limits(task):
+    """Bounds on the via posture that keep ``s(t) q_v`` within the task's joint limits for all t.
+
+    Returns ``(lo, hi)`` arrays of shape (n_links,) or None when the task has no finite limits
+    (the planar arms). With ``s(t)`` in ``[s_min, s_max]`` (:func:`profile_range`, s_min <= 0 <=
+    1 <= s_max) and limits lower < 0 < upper, joint j stays within them iff
+    ``s_max q_j <= upper_j`` and ``s_min q_j >= lower_j`` for q_j >= 0 (mirrored for q_j < 0).
+    """
+    limits = getattr(task, "joint_limits", None)
+    if limits is None:
+        return None
+    lower, upper = (np.asarray(a, dtype=float) for a in limits)
+    if not (np.all(np.isfinite(lower)) or np.all(np.isfinite(upper))):
+        return None
+    if np.any(lower >= 0) or np.any(upper <= 0):
+        raise ValueError("joint limits must contain q = 0 (the rest posture)")
+    s_min, s_max = profile_range(task.via_time)
+    hi = upper / s_max
+    lo = lower / s_max
+    if s_min < 0:
+        hi = np.minimum(hi, lower / s_min)
+        lo = np.maximum(lo, upper / s_min)
+    return lo, hi
+
+
 def profile_cost(via_time):
     """Minimum of ``int_0^1 s''^2`` with rest at both ends and ``s(t_v) = 1``: ``3/(t_v(1-t_v))^3``."""
     a = _check_via_time(via_time)
@@ -138,7 +188,7 @@ def time_profile(t, via_time, derivative=0):
 
 # ---------------------------------------------------------------------- batched Newton-KKT
 def solve_min_norm(task, X, Q0, max_iter=100, tol=1e-11, stat_tol=1e-9, eig_floor=1e-2,
-                   correction=True, q_ref=None):
+                   correction=True, q_ref=None, max_step=None):
     """Batched Newton-KKT solve of ``min |q - q_ref|^2 s.t. task.residual(q, x) = 0`` per row.
 
     Parameters
@@ -162,6 +212,10 @@ def solve_min_norm(task, X, Q0, max_iter=100, tol=1e-11, stat_tol=1e-9, eig_floo
         Nominal posture of every problem (default 0: the minimum-norm posture). The objective's
         gradient is ``q - q_ref``; its Hessian (the identity) and hence the Lagrangian Hessian do
         not depend on ``q_ref``.
+    max_step : float, optional
+        Largest change of any joint per Newton step (radians); the step is scaled down to it.
+        Default ``task.newton_max_step`` when the task defines one (the spatial arm, whose upright
+        rest posture is singular: uncapped range steps there jump to far-away minima), else none.
 
     Returns
     -------
@@ -180,6 +234,8 @@ def solve_min_norm(task, X, Q0, max_iter=100, tol=1e-11, stat_tol=1e-9, eig_floo
     q = as_float_array("Q0", Q0, ndim=2, shape=(len(X), task.n_links)).copy()
     N, n = q.shape
     q_ref = _check_q_ref(q_ref, N, n)
+    if max_step is None:
+        max_step = getattr(task, "newton_max_step", None)
     m = task.n_constraints
     mu = np.ones(N)
     active = np.ones(N, dtype=bool)
@@ -214,6 +270,8 @@ def solve_min_norm(task, X, Q0, max_iter=100, tol=1e-11, stat_tol=1e-9, eig_floo
         # dz = -V diag(1/w) V^T g
         dz = -np.einsum("kij,kj->ki", V, np.einsum("kji,kj->ki", V, g) / w)
         d = dy + np.einsum("knj,kj->kn", Z, dz)
+        if max_step is not None:  # cap the step's largest joint change (trust-region-like)
+            d = d * np.minimum(1.0, max_step / np.maximum(np.abs(d).max(-1), 1e-300))[:, None]
         mu[idx] = np.maximum(mu[idx], 2.0 * np.abs(lam).max(-1) + 1e-3)
         mk = mu[idx]
         r1 = np.abs(r).sum(-1)
@@ -233,9 +291,11 @@ def solve_min_norm(task, X, Q0, max_iter=100, tol=1e-11, stat_tol=1e-9, eig_floo
             rt = np.zeros((todo.size, m))
             if correction:
                 rt[finite] = task._evaluate(trial[finite], Xa[todo[finite]], False)[0]
-                trial = trial - np.einsum(
-                    "knm,km->kn", Y[todo], _solve(np.swapaxes(R[todo], 1, 2), rt)
-                )
+                corr = np.einsum("knm,km->kn", Y[todo], _solve(np.swapaxes(R[todo], 1, 2), rt))
+                if max_step is not None:
+                    corr = corr * np.minimum(
+                        1.0, max_step / np.maximum(np.abs(corr).max(-1), 1e-300))[:, None]
+                trial = trial - corr
             finite &= np.all(np.isfinite(trial), -1)
             accept = np.zeros(todo.size, dtype=bool)
             if finite.any():
@@ -366,8 +426,8 @@ def _newton_chunk(args):
 
 
 def _polish_chunk(args):
-    task, X, Q, mode, q_ref = args
-    return _polish(task, X, Q, mode, q_ref=q_ref)
+    task, X, Q, mode, q_ref, limits, from_outside = args
+    return _polish(task, X, Q, mode, q_ref=q_ref, limits=limits, from_outside=from_outside)
 
 
 def _worker_init():
@@ -419,7 +479,7 @@ def _newton_batch(task, X, Q0, q_ref, opts, pool, progress, desc, chunk_rows):
 POLISH_GROUP = 8  # demos per MathematicalProgram in the Drake polish (measured fastest, 7-link)
 
 
-def _polish(task, X, Q, mode, group=POLISH_GROUP, q_ref=None):
+def _polish(task, X, Q, mode, group=POLISH_GROUP, q_ref=None, limits=None, from_outside=False):
     """Drake ``MathematicalProgram`` polish (SNOPT) or check of every posture.
 
     Demos are polished in fixed groups of ``group``: one program per group with the separable cost
@@ -437,6 +497,11 @@ def _polish(task, X, Q, mode, group=POLISH_GROUP, q_ref=None):
     group : int
     q_ref : ndarray, shape (k, n) or (n,), optional
         Nominal postures (default 0).
+    limits : tuple (lo (n,), hi (n,)), optional
+        Bounds on every posture (:func:`via_limits`), added to the program as a bounding box.
+    from_outside : bool
+        The starts are infeasible points (postures clipped to the limits): keep every feasible
+        result instead of only those whose distance to q_ref did not grow.
 
     Returns
     -------
@@ -472,6 +537,8 @@ def _polish(task, X, Q, mode, group=POLISH_GROUP, q_ref=None):
         qv = prog.NewContinuousVariables(k * n, "q")
         prog.AddQuadraticCost(2.0 * np.eye(k * n), -2.0 * Rg.reshape(-1), qv, is_convex=True)
         binding = prog.AddConstraint(constraint, np.zeros(k * m), np.zeros(k * m), qv)
+        if limits is not None:
+            prog.AddBoundingBoxConstraint(np.tile(limits[0], k), np.tile(limits[1], k), qv)
         sl = slice(start, start + k)
         if solver is not None:
             result = solver.Solve(prog, Qg.reshape(-1), None)
@@ -479,12 +546,17 @@ def _polish(task, X, Q, mode, group=POLISH_GROUP, q_ref=None):
             keep = (
                 np.all(np.isfinite(Q1), axis=1)
                 & (np.abs(task.residual(np.nan_to_num(Q1), Xg)).max(axis=1) <= 1e-10)
-                & (np.sum((Q1 - Rg) ** 2, 1) <= np.sum((Qg - Rg) ** 2, 1) * (1 + 1e-12))
             )
+            if not from_outside:
+                keep &= np.sum((Q1 - Rg) ** 2, 1) <= np.sum((Qg - Rg) ** 2, 1) * (1 + 1e-12)
+            if limits is not None:
+                keep &= np.all((Q1 >= limits[0]) & (Q1 <= limits[1]), axis=1)
             Q_out[sl][keep] = Q1[keep]
             changed[sl] = keep & np.any(Q1 != Qg, axis=1)
         viol = np.abs(prog.EvalBinding(binding, Q_out[sl].reshape(-1))).reshape(k, m)
         feasible[sl] = viol.max(axis=1) <= 1e-9
+        if limits is not None:
+            feasible[sl] &= np.all((Q_out[sl] >= limits[0]) & (Q_out[sl] <= limits[1]), axis=1)
     return {"q": Q_out, "feasible": feasible, "changed": changed}
 
 
@@ -610,6 +682,15 @@ def _solve_postures(task, X, seed, n_starts, n_neighbours, max_passes, polish, o
     out = _newton_batch(task, XX, QQ, RR, opts, pool, progress, "random starts", chunk_rows)
     norms = np.linalg.norm(out["q"] - RR, axis=1).reshape(N, n_starts)
     ok = out["local_min"].reshape(N, n_starts)
+    limits = via_limits(task)
+    if limits is not None:
+        inside = np.all((out["q"] >= limits[0]) & (out["q"] <= limits[1]), axis=1).reshape(N, n_starts)
+        # the lowest local minimum ignoring the limits: when it lies outside them, the constrained
+        # optimum may sit on the limits (handled by the bounded SNOPT polish below)
+        any_best, any_found = _best_candidate(norms, ok)
+        q_any = out["q"].reshape(N, n_starts, n)[np.arange(N), any_best]
+        norm_any = np.where(any_found, norms[np.arange(N), any_best], np.inf)
+        ok = ok & inside
     best, solved = _best_candidate(norms, ok)
     q_v = out["q"].reshape(N, n_starts, n)[np.arange(N), best]
     norm = np.where(solved, norms[np.arange(N), best], np.inf)
@@ -618,6 +699,9 @@ def _solve_postures(task, X, seed, n_starts, n_neighbours, max_passes, polish, o
         "local_min_fraction": float(ok.mean()),
         "median_iterations": float(np.median(out["iterations"])),
     }
+    if limits is not None:
+        start_stats["outside_limits_fraction"] = float(
+            (out["local_min"].reshape(N, n_starts) & ~inside).mean())
 
     # 2. warm-start passes from the nearest solved neighbours
     t0 = time.perf_counter()
@@ -642,6 +726,8 @@ def _solve_postures(task, X, seed, n_starts, n_neighbours, max_passes, polish, o
         out = _newton_batch(task, XX, QQ, RR, opts, pool, progress, "warm starts", chunk_rows)
         cand_norms = np.linalg.norm(out["q"] - RR, axis=1).reshape(N, k)
         cand_ok = out["local_min"].reshape(N, k)
+        if limits is not None:
+            cand_ok &= np.all((out["q"] >= limits[0]) & (out["q"] <= limits[1]), axis=1).reshape(N, k)
         cbest, cfound = _best_candidate(cand_norms, cand_ok)
         cnorm = np.where(cfound, cand_norms[np.arange(N), cbest], np.inf)
         better = cfound & (~solved | (cnorm < norm * (1 - 1e-9)))
@@ -660,8 +746,8 @@ def _solve_postures(task, X, seed, n_starts, n_neighbours, max_passes, polish, o
     if polish != "none" and solved.any():
         ids = np.flatnonzero(solved)
         size = 64
-        jobs = [(task, X[ids[i : i + size]], q_v[ids[i : i + size]], polish, q_ref[ids[i : i + size]])
-                for i in range(0, ids.size, size)]
+        jobs = [(task, X[ids[i : i + size]], q_v[ids[i : i + size]], polish,
+                 q_ref[ids[i : i + size]], limits, False) for i in range(0, ids.size, size)]
         parts = _map_chunks(_polish_chunk, jobs, pool, progress, f"drake {polish}")
         q_pol = np.concatenate([p["q"] for p in parts])
         feas = np.concatenate([p["feasible"] for p in parts])
@@ -670,8 +756,31 @@ def _solve_postures(task, X, seed, n_starts, n_neighbours, max_passes, polish, o
         solved[ids[~feas]] = False
     timings["drake_" + polish] = time.perf_counter() - t0
 
+    # 4. joint limits: where a lower local minimum lies outside them, the constrained optimum may
+    # sit on a limit; SNOPT with the bounds from that minimum clipped to them looks for it
+    if limits is not None:
+        t0 = time.perf_counter()
+        norm = np.where(solved, np.linalg.norm(q_v - q_ref, axis=1), np.inf)
+        ids = np.flatnonzero(norm_any < norm * (1 - 1e-9))
+        start_stats["limit_candidates"] = int(ids.size)
+        start_stats["limit_improved"] = 0
+        if polish == "snopt" and ids.size:
+            Q0 = np.clip(q_any[ids], limits[0], limits[1])
+            jobs = [(task, X[ids[i : i + 64]], Q0[i : i + 64], "snopt", q_ref[ids[i : i + 64]],
+                     limits, True) for i in range(0, ids.size, 64)]
+            parts = _map_chunks(_polish_chunk, jobs, pool, progress, "limits")
+            q_b = np.concatenate([p["q"] for p in parts])
+            ok_b = np.concatenate([p["feasible"] & p["changed"] for p in parts])
+            better = ok_b & (np.linalg.norm(q_b - q_ref[ids], axis=1) < norm[ids] * (1 - 1e-9))
+            q_v[ids[better]] = q_b[better]
+            solved[ids[better]] = True
+            start_stats["limit_improved"] = int(better.sum())
+        timings["limits"] = time.perf_counter() - t0
+
     residual = np.abs(task.residual(q_v, X)).max(axis=1)
     solved &= residual <= 1e-9
+    if limits is not None:
+        solved &= np.all((q_v >= limits[0]) & (q_v <= limits[1]), axis=1)
     return {
         "q_v": q_v,
         "solved": solved,

@@ -8,6 +8,10 @@ A task says what the arm must do at the via time ``t_v``; the arm starts and end
   lie on the vertical line ``x = x_c`` at heights ``(y_11, y_ee)``.
 * :class:`Task1Y11`, :class:`Task1Yee`: its sub-tasks. Each keeps *both* points on the line
   ``x = x_c`` and prescribes one height only (the other height is free).
+* :class:`SpatialPose` (``spatial-pose``, the 7-DoF iiwa14 arm): the ``ee`` frame's position
+  (x, y, z) and orientation, a rotation vector (rx, ry, rz) about a nominal orientation (see
+  :class:`_SpatialTask` for why); sub-tasks :class:`SpatialPosition` and
+  :class:`SpatialOrientation` each prescribe one and leave the other free.
 
 Every task offers the same small interface, used by the demonstration solver (``demos.py``), the
 reference trajectory optimiser (``trajopt.py``) and the test cycle (``evaluation.py``):
@@ -38,12 +42,13 @@ Residual Jacobians come from :func:`taskmp_drake.arms.planar_tip_kinematics` (th
 planar tip Jacobian is written), evaluated for the constrained tips only instead of all N.
 """
 
+import functools
 import numbers
 
 import numpy as np
 
 from taskmp_drake._checks import as_float_array, check_int, check_positive, check_random_state
-from taskmp_drake.arms import PlanarArm, planar_fk, planar_tip_kinematics
+from taskmp_drake.arms import Arm, PlanarArm, planar_fk, planar_tip_kinematics
 
 #: The wide Task2 box (x, y, phi) of earlier versions; it straddles the jump of the min-norm map
 #: at phi = 0 (see the module docstring), which makes it much harder for a single TaskMP.
@@ -580,18 +585,293 @@ class Task1Yee(_Task1Base):
             )
 
 
+# ---------------------------------------------------------------------- spatial tasks (iiwa14)
+def _rotation_log(A):
+    """Rotation vectors of rotation matrices, (..., 3, 3) -> (..., 3), for angles below pi.
+
+    Returns (phi, theta) with theta = |phi|; near theta = 0 the series theta / sin theta ~ 1 +
+    theta^2 / 6 avoids the 0/0.
+    """
+    cos = np.clip((np.einsum("...ii->...", A) - 1.0) / 2.0, -1.0, 1.0)
+    theta = np.arccos(cos)
+    vee = np.stack([A[..., 2, 1] - A[..., 1, 2], A[..., 0, 2] - A[..., 2, 0],
+                    A[..., 1, 0] - A[..., 0, 1]], axis=-1)
+    small = theta < 1e-4
+    sin = np.sin(theta)
+    factor = np.where(small, 0.5 + theta**2 / 12.0, theta / (2.0 * np.where(small, 1.0, sin)))
+    return factor[..., None] * vee, theta
+
+
+def _rotation_exp(phi):
+    """Rotation matrices of rotation vectors, (..., 3) -> (..., 3, 3) (Rodrigues)."""
+    theta = np.linalg.norm(phi, axis=-1)
+    small = theta < 1e-8
+    safe = np.where(small, 1.0, theta)
+    a = np.where(small, 1.0 - theta**2 / 6.0, np.sin(theta) / safe)
+    b = np.where(small, 0.5 - theta**2 / 24.0, (1.0 - np.cos(theta)) / safe**2)
+    K = _skew3(phi)
+    return np.eye(3) + a[..., None, None] * K + b[..., None, None] * (K @ K)
+
+
+def _skew3(v):
+    z = np.zeros(v.shape[:-1])
+    return np.stack([np.stack([z, -v[..., 2], v[..., 1]], -1),
+                     np.stack([v[..., 2], z, -v[..., 0]], -1),
+                     np.stack([-v[..., 1], v[..., 0], z], -1)], -2)
+
+
+def _right_jacobian_inverse(phi, theta):
+    """Inverse right Jacobian of SO(3): d phi / dt = J_r^-1(phi) omega_body, shape (..., 3, 3).
+
+    ``J_r^-1 = I + [phi]/2 + (1/theta^2 - (1 + cos theta) / (2 theta sin theta)) [phi]^2``; the
+    coefficient tends to 1/12 as theta -> 0.
+    """
+    small = theta < 1e-4
+    t = np.where(small, 1.0, theta)
+    c = np.where(small, 1.0 / 12.0 + theta**2 / 720.0,
+                 1.0 / t**2 - (1.0 + np.cos(t)) / (2.0 * t * np.sin(t)))
+    K = _skew3(phi)
+    return np.eye(3) + 0.5 * K + c[..., None, None] * (K @ K)
+
+
+#: Nominal end-effector orientation of the spatial tasks: the tool axis (the ee frame's z) points
+#: along world +x (forward, horizontal), the ee frame's x axis down: a rotation by +pi/2 about y.
+SPATIAL_NOMINAL_ROTATION = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
+
+_IIWA_SHOULDER = np.array([0.0, 0.0, 0.36])  # joint 2 (fixed whatever q_1)
+_IIWA_UPPER, _IIWA_FORE, _IIWA_FLANGE = 0.42, 0.40, 0.126  # joint 2-4, 4-6, 6-flange
+
+
+@functools.lru_cache(maxsize=None)
+def _shipped_arm(model):
+    return Arm.from_model(model)
+
+
+class _SpatialTask(Task):
+    """Via-point task on the spatial 7-DoF arm (``models/iiwa14.sdf``), end-effector frame ``ee``.
+
+    Task variables: the ``ee`` origin (x, y, z) in the world frame (metres) and/or the rotation
+    vector (rx, ry, rz) (radians) of the ``ee`` orientation about the nominal orientation
+    :data:`SPATIAL_NOMINAL_ROTATION`: ``R_ee = R_nom exp([r])``.
+
+    Why a rotation vector about a nominal orientation: it is minimal (three numbers, no unit-norm
+    constraint or double cover as with quaternions), smooth and free of singularities for
+    |r| < pi (Euler angles lock at pitch +-pi/2), and |r| is the geodesic angle to the nominal
+    orientation, so near it the coordinates are close to Euclidean -- the metric the TaskMPs'
+    Gaussians assume in task space. The orientation residual ``log(R_nom^T R_ee) - r`` is affine
+    in r and zero exactly when the orientation is met (angles below pi, far outside the ranges).
+
+    Joint limits are the plant's; the solver keeps every demonstration within them along the whole
+    motion (:func:`taskmp_drake.demos.via_limits`).
+
+    Reachability: necessary condition without joint limits on joints 1-3 and 5-7 -- the wrist
+    (joint 6, 0.126 m behind the flange along the tool axis) must lie between
+    ``d(120 deg)`` and 0.82 m from the shoulder (joint 2), where ``d(q_4)`` is the shoulder-wrist
+    distance at elbow angle q_4 (joint 4's limit). Checked on a grid of the range box when the task
+    is built; that every demonstration in the default box is solved within the limits is tested.
+    """
+
+    default_n_links = 7
+    min_links = 7
+    model = "iiwa14"
+    #: largest joint change per Newton step of the demonstration solver (radians)
+    newton_max_step = 0.5
+    _position = False
+    _orientation = False
+    _ALL = ("x", "y", "z", "rx", "ry", "rz")
+    _DEFAULT = {"x": (0.55, 0.70), "y": (-0.15, 0.15), "z": (0.30, 0.55),
+                "rx": (-0.4, 0.4), "ry": (-0.4, 0.4), "rz": (-0.4, 0.4)}
+
+    def __init__(self, arm=None, n_links=None, link_length=None, via_time=0.5, ranges=None,
+                 model="iiwa14"):
+        if model != "iiwa14":
+            raise ValueError(f"spatial tasks are defined on model 'iiwa14', got {model!r}")
+        if arm is None:
+            arm = _shipped_arm(model)
+        if not isinstance(arm, Arm) or isinstance(arm, PlanarArm):
+            raise TypeError(f"arm must be a spatial Arm, got {type(arm).__name__}")
+        if n_links is not None and n_links != arm.n_joints:
+            raise ValueError(f"n_links={n_links} disagrees with the arm's {arm.n_joints} joints")
+        self._arm = arm
+        self.chain = arm.chain
+        self.n_links = arm.n_joints
+        self.link_length = None
+        if isinstance(via_time, bool) or not isinstance(via_time, numbers.Real):
+            raise TypeError(f"via_time must be a real number, got {type(via_time).__name__}")
+        via_time = float(via_time)
+        if not (0.0 < via_time < 1.0):
+            raise ValueError(f"via_time must lie in the open interval (0, 1), got {via_time}")
+        self.via_time = via_time
+        if ranges is None:
+            ranges = {k: self._DEFAULT[k] for k in self.variable_names}
+        self.ranges = self._parse_ranges(ranges)
+        self._check_ranges()
+
+    @property
+    def default_ranges(self):
+        return {k: self._DEFAULT[k] for k in self.variable_names}
+
+    @property
+    def arm(self):
+        if self._arm is None:
+            self._arm = _shipped_arm(self.model)
+        return self._arm
+
+    @property
+    def joint_limits(self):
+        """Joint position limits (lower, upper), each (n_links,)."""
+        return self.chain.lower, self.chain.upper
+
+    def config(self):
+        return {"name": self.name, "model": self.model, "n_links": self.n_links,
+                "via_time": self.via_time, "ranges": {k: list(v) for k, v in self.ranges.items()}}
+
+    def __repr__(self):
+        return f"{type(self).__name__}(model={self.model!r}, via_time={self.via_time:g}, ranges={self.ranges})"
+
+    def mirror(self, X):
+        raise NotImplementedError(f"{self.name} has no mirror symmetry")
+
+    # ------------------------------------------------------------------ kinematics
+    def _pose(self, q, jacobian):
+        p, R, Jv, Jw = self.chain.pose_and_jacobian(q, jacobian)
+        A = SPATIAL_NOMINAL_ROTATION.T @ R
+        phi, theta = _rotation_log(A)
+        if not jacobian:
+            return p, phi, None, None
+        # d phi/dt = J_r^-1(phi) omega_body, omega_body = R^T omega_world = R^T Jw qdot
+        Jphi = _right_jacobian_inverse(phi, theta) @ np.swapaxes(R, -1, -2) @ Jw
+        return p, phi, Jv, Jphi
+
+    def _evaluate(self, q, X, jacobian):
+        p, phi, Jv, Jphi = self._pose(q, jacobian)
+        parts, jparts = [], []
+        col = 0
+        if self._position:
+            parts.append(p - X[..., col : col + 3])
+            jparts.append(Jv)
+            col += 3
+        if self._orientation:
+            parts.append(phi - X[..., col : col + 3])
+            jparts.append(Jphi)
+        r = np.concatenate(parts, axis=-1) if len(parts) > 1 else parts[0]
+        if not jacobian:
+            return r, None
+        return r, (np.concatenate(jparts, axis=-2) if len(jparts) > 1 else jparts[0])
+
+    def _achieved(self, q):
+        p, phi, _, _ = self._pose(q, False)
+        return np.concatenate([a for a, use in ((p, self._position), (phi, self._orientation))
+                               if use], axis=-1)
+
+    def _lagrangian_hessian(self, q_v, lam, eps=1e-5):
+        """``d/dq (J^T lam)`` by central differences of the analytic Jacobian (2 n evaluations).
+
+        Truncation error O(eps^2) times the third derivatives of the residual and rounding
+        O(1e-16 / eps): about 1e-10 at eps = 1e-5, well below the reduced-Hessian tolerance
+        (-1e-8) of the local-minimum test; the KKT convergence test itself is exact.
+        """
+        n = self.n_links
+        shape = np.broadcast_shapes(q_v.shape[:-1], lam.shape[:-1])
+        q = np.broadcast_to(q_v, shape + (n,))
+        E = np.eye(n) * eps
+        Qs = np.concatenate([q[..., None, :] + E, q[..., None, :] - E], axis=-2)  # (..., 2n, n)
+        X0 = np.zeros(Qs.shape[:-1] + (self.dim,))
+        _, J = self._evaluate(Qs, X0, True)  # (..., 2n, m, n)
+        G = np.einsum("...kmn,...m->...kn", J, lam)  # (..., 2n, n): J^T lam at the shifted points
+        H = (G[..., :n, :] - G[..., n:, :]) / (2 * eps)
+        return 0.5 * (H + np.swapaxes(H, -1, -2))
+
+    # ------------------------------------------------------------------ reachability
+    def _wrist_distance(self, X):
+        """Shoulder-wrist distance implied by pose targets (x, y, z, rx, ry, rz), shape (...,)."""
+        R = SPATIAL_NOMINAL_ROTATION @ _rotation_exp(X[..., 3:6])
+        wrist = X[..., :3] - _IIWA_FLANGE * R[..., :, 2]
+        return np.linalg.norm(wrist - _IIWA_SHOULDER, axis=-1)
+
+    @staticmethod
+    def _wrist_interval():
+        a, b = _IIWA_UPPER, _IIWA_FORE
+        c4 = np.cos(np.deg2rad(120.0))
+        return np.sqrt(a * a + b * b + 2 * a * b * c4), a + b
+
+    def _reachable(self, X):
+        lo_d, hi_d = self._wrist_interval()
+        if self._orientation and not self._position:
+            return np.ones(X.shape[:-1], dtype=bool)  # any orientation is reached near q = 0
+        if self._position and not self._orientation:
+            # some orientation puts the wrist within [lo_d, hi_d]: |p - s| within
+            # [lo_d - 0.126, hi_d + 0.126] suffices (a line from the flange through the shoulder)
+            d = np.linalg.norm(X[..., :3] - _IIWA_SHOULDER, axis=-1)
+            return (d >= lo_d - _IIWA_FLANGE - 1e-12) & (d <= hi_d + _IIWA_FLANGE + 1e-12)
+        d = self._wrist_distance(X)
+        return (d >= lo_d - 1e-12) & (d <= hi_d + 1e-12)
+
+    def _check_ranges(self):
+        lo, hi = self._bounds()
+        grids = np.meshgrid(*[np.linspace(a, b, 5) for a, b in zip(lo, hi)], indexing="ij")
+        G = np.stack([g.ravel() for g in grids], axis=-1)
+        ok = self._reachable(G)
+        if not np.all(ok):
+            lo_d, hi_d = self._wrist_interval()
+            raise ValueError(
+                f"{self.name} ranges {self.ranges} leave the iiwa14's workspace: the wrist must "
+                f"stay {lo_d:.3f}-{hi_d:.3f} m from the shoulder; e.g. {G[~ok][0].tolist()} "
+                "is out of reach"
+            )
+
+
+class SpatialPose(_SpatialTask):
+    """``ee`` pose at t_v on the iiwa14: position (x, y, z) and rotation vector (rx, ry, rz).
+
+    Constraint rows: ``[p_ee - p*, log(R_nom^T R_ee) - r*]`` (6 rows; one redundant degree of
+    freedom, the elbow's self-motion, is what the minimum-norm objective chooses).
+    """
+
+    name = "spatial-pose"
+    variable_names = ("x", "y", "z", "rx", "ry", "rz")
+    units = ("m", "m", "m", "rad", "rad", "rad")
+    constraint_names = ("x_ee - x", "y_ee - y", "z_ee - z", "rx_ee - rx", "ry_ee - ry", "rz_ee - rz")
+    _position = True
+    _orientation = True
+
+
+class SpatialPosition(_SpatialTask):
+    """Sub-task of :class:`SpatialPose`: the ``ee`` origin at (x, y, z), orientation free."""
+
+    name = "spatial-position"
+    variable_names = ("x", "y", "z")
+    units = ("m", "m", "m")
+    constraint_names = ("x_ee - x", "y_ee - y", "z_ee - z")
+    _position = True
+
+
+class SpatialOrientation(_SpatialTask):
+    """Sub-task of :class:`SpatialPose`: the ``ee`` orientation (rx, ry, rz), position free."""
+
+    name = "spatial-orientation"
+    variable_names = ("rx", "ry", "rz")
+    units = ("rad", "rad", "rad")
+    constraint_names = ("rx_ee - rx", "ry_ee - ry", "rz_ee - rz")
+    _orientation = True
+
+
 TASKS = {cls.name: cls for cls in (Task1, Task2, Task1Y11, Task1Yee)}
+#: The spatial tasks on the iiwa14 (looked up by :func:`make_task` beside :data:`TASKS`).
+SPATIAL_TASKS = {cls.name: cls for cls in (SpatialPose, SpatialPosition, SpatialOrientation)}
 
 
 def make_task(name, **kwargs):
-    """Build a task by name: ``"task1"``, ``"task2"``, ``"task1-y11"`` or ``"task1-yee"``.
+    """Build a task by name: ``"task1"``, ``"task2"``, ``"task1-y11"``, ``"task1-yee"``, or the
+    spatial ``"spatial-pose"``, ``"spatial-position"``, ``"spatial-orientation"``.
 
     Keyword arguments go to the task's constructor (``arm``, ``n_links``, ``via_time``, ``ranges``,
-    and ``x_c`` for the Task1 family).
+    ``x_c`` for the Task1 family, ``model`` for the spatial tasks).
     """
-    if not isinstance(name, str) or name not in TASKS:
-        raise ValueError(f"unknown task {name!r}; expected one of {sorted(TASKS)}")
-    return TASKS[name](**kwargs)
+    registry = {**TASKS, **SPATIAL_TASKS}
+    if not isinstance(name, str) or name not in registry:
+        raise ValueError(f"unknown task {name!r}; expected one of {sorted(registry)}")
+    return registry[name](**kwargs)
 
 
 def task_from_config(config):
