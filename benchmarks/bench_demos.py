@@ -1,7 +1,7 @@
 """Benchmark: reference full-trajectory optimisation vs the fast min-norm-posture demo generator.
 
 In one process, BLAS pinned to one thread for both sides, on the same sampled tasks of both arms
-(Task2, 7 links; Task1, 20 links):
+(Task2, 7 links; Task1, 20 links; spatial-pose on the 7-DoF iiwa14 with joint limits):
 
 * reference: :func:`taskmp_drake.trajopt.solve_full_trajectory` per task (IK seed included), in the
   formulations given by ``--reference`` (default ``whitened,kto``: whitened B-spline control points,
@@ -17,7 +17,8 @@ printed because the machine may be shared. Prints per-demo median times, the spe
 reference/fast, and the per-demo cost ratio fast/ref against the lowest reference cost per demo
 (<= 1 + 1e-6 means the fast demo is at least as good).
 
-Run:  .venv/bin/python benchmarks/bench_demos.py [--n-task2 20] [--n-task1 5] [--seed 0]
+Run:  .venv/bin/python benchmarks/bench_demos.py [--n-task2 20] [--n-task1 5] [--n-spatial 10]
+      [--seed 0]
 """
 
 import argparse
@@ -117,6 +118,11 @@ def _bench(name, n, seed, repeats, formulations):
         f"max {ratio_cost.max():.9f}; fast <= ref*(1+1e-6) for "
         f"{int(np.sum(ratio_cost <= 1 + 1e-6))}/{n}; fast residual max {sol['residual'].max():.1e}"
     )
+    limits = getattr(task, "joint_limits", None)
+    if limits is not None:
+        inside = np.all((ds.Q >= limits[0]) & (ds.Q <= limits[1]), axis=(1, 2))
+        print(f"fast demonstrations within the joint limits along the whole motion: "
+              f"{int(inside.sum())}/{len(inside)}")
     worse = np.flatnonzero(ratio_cost > 1 + 1e-6)
     if worse.size:
         print(f"  fast worse than reference on rows {worse.tolist()}: X = {X[worse].tolist()}")
@@ -132,6 +138,8 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--n-task2", type=int, default=20, help="Task2 (7-link) tasks")
     parser.add_argument("--n-task1", type=int, default=5, help="Task1 (20-link) tasks")
+    parser.add_argument("--n-spatial", type=int, default=10,
+                        help="spatial-pose tasks (7-DoF iiwa14, joint limits)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the task samples and starts")
     parser.add_argument("--repeats", type=int, default=3, help="repeats of the fast path")
     parser.add_argument(
@@ -149,7 +157,8 @@ def main(argv=None):
     from importlib.metadata import version
 
     print(f"drake {version('drake')}, one process, wall and CPU (process_time) per demo")
-    for name, n in (("task2", args.n_task2), ("task1", args.n_task1)):
+    for name, n in (("task2", args.n_task2), ("task1", args.n_task1),
+                    ("spatial-pose", args.n_spatial)):
         if n > 0:
             _bench(name, n, args.seed, args.repeats, formulations)
     return 0

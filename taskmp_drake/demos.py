@@ -706,12 +706,15 @@ def _solve_postures(task, X, seed, n_starts, n_neighbours, max_passes, polish, o
     # 2. warm-start passes from the nearest solved neighbours
     t0 = time.perf_counter()
     passes, improved = [], np.zeros(N, dtype=bool)
+    n_ref = 0 if reference is None else len(reference[0])
+    prev_gid, changed = None, np.zeros(N + n_ref, dtype=bool)
     for _ in range(max_passes if n_neighbours > 0 else 0):
         X_ref, Q_ref, ref_ids = X[solved], q_v[solved], np.flatnonzero(solved)
         if reference is not None:  # extra solved demos (never the query itself)
             X_ref = np.concatenate([X_ref, reference[0]])
             Q_ref = np.concatenate([Q_ref, reference[1]])
-            ref_ids = np.concatenate([ref_ids, np.full(len(reference[0]), -1)])
+            ref_ids = np.concatenate([ref_ids, np.full(n_ref, -1)])
+        ref_gid = np.concatenate([np.flatnonzero(solved), N + np.arange(n_ref)])
         k = min(n_neighbours, len(X_ref) - 1)
         if k < 1:
             break
@@ -720,21 +723,38 @@ def _solve_postures(task, X, seed, n_starts, n_neighbours, max_passes, polish, o
         # drop the demo itself (at most once per row), keep the k nearest others in order
         order = np.argsort(own, axis=1, kind="stable")
         ind = np.take_along_axis(ind, order, axis=1)[:, :k]  # (N, k)
-        XX = np.repeat(X, k, axis=0)
-        RR = np.repeat(q_ref, k, axis=0)
-        QQ = Q_ref[ind].reshape(N * k, n)
+        gid = ref_gid[ind]
+        # A row whose warm starts are the same postures as in the previous pass would get the
+        # same Newton results (rows are independent) and could not improve again: only rows with
+        # a new neighbour or a neighbour whose posture changed are solved (same result, less work).
+        if prev_gid is None or prev_gid.shape != gid.shape:
+            rows = np.arange(N)
+        else:
+            rows = np.flatnonzero(np.any(gid != prev_gid, axis=1) | np.any(changed[gid], axis=1))
+        prev_gid = gid
+        changed[:] = False
+        if rows.size == 0:
+            passes.append(0)
+            break
+        Nr = rows.size
+        XX = np.repeat(X[rows], k, axis=0)
+        RR = np.repeat(q_ref[rows], k, axis=0)
+        QQ = Q_ref[ind[rows]].reshape(Nr * k, n)
         out = _newton_batch(task, XX, QQ, RR, opts, pool, progress, "warm starts", chunk_rows)
-        cand_norms = np.linalg.norm(out["q"] - RR, axis=1).reshape(N, k)
-        cand_ok = out["local_min"].reshape(N, k)
+        cand_norms = np.linalg.norm(out["q"] - RR, axis=1).reshape(Nr, k)
+        cand_ok = out["local_min"].reshape(Nr, k)
         if limits is not None:
-            cand_ok &= np.all((out["q"] >= limits[0]) & (out["q"] <= limits[1]), axis=1).reshape(N, k)
+            cand_ok &= np.all((out["q"] >= limits[0]) & (out["q"] <= limits[1]), axis=1).reshape(Nr, k)
         cbest, cfound = _best_candidate(cand_norms, cand_ok)
-        cnorm = np.where(cfound, cand_norms[np.arange(N), cbest], np.inf)
-        better = cfound & (~solved | (cnorm < norm * (1 - 1e-9)))
-        q_v[better] = out["q"].reshape(N, k, n)[np.flatnonzero(better), cbest[better]]
-        norm[better] = cnorm[better]
+        cnorm = np.where(cfound, cand_norms[np.arange(Nr), cbest], np.inf)
+        better_r = cfound & (~solved[rows] | (cnorm < norm[rows] * (1 - 1e-9)))
+        better = np.zeros(N, dtype=bool)
+        better[rows[better_r]] = True
+        q_v[better] = out["q"].reshape(Nr, k, n)[np.flatnonzero(better_r), cbest[better_r]]
+        norm[better] = cnorm[better_r]
         solved |= better
         improved |= better
+        changed[:N] = better
         passes.append(int(better.sum()))
         if not better.any():
             break
@@ -1119,7 +1139,9 @@ def _drake_version():
 # ---------------------------------------------------------------------- CLI
 def add_arguments(parser):
     """Arguments of ``taskmp demos``."""
-    parser.add_argument("--task", required=True, choices=["task1", "task2", "task1-y11", "task1-yee"])
+    from taskmp_drake.tasks import SPATIAL_TASKS, TASKS
+
+    parser.add_argument("--task", required=True, choices=sorted({**TASKS, **SPATIAL_TASKS}))
     parser.add_argument("--n", type=int, required=True, help="number of demonstrations")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default=None, help="directory to write the .npz into")

@@ -634,6 +634,36 @@ def _right_jacobian_inverse(phi, theta):
     return np.eye(3) + 0.5 * K + c[..., None, None] * (K @ K)
 
 
+def _dM_contract(phi, theta, lam, b):
+    """``g_l = lam^T (d M / d phi_l) b`` for the inverse right Jacobian M(phi), batched over b.
+
+    With ``M = I + [phi]/2 + c(theta) [phi]^2``:
+    ``g = (b x lam)/2 + (c'(theta)/theta) (lam . phi x (phi x b)) phi
+    + c ((phi x b) x lam - b x (phi x lam))``, where
+    ``c = 1/theta^2 - cot(theta/2)/(2 theta)`` and ``c'/theta -> 1/360`` as theta -> 0.
+
+    Parameters
+    ----------
+    phi : (..., 3); theta : (...,); lam : (..., 3); b : (..., n, 3)
+
+    Returns
+    -------
+    g : ndarray, shape (..., n, 3)
+    """
+    small = theta < 1e-3
+    t = np.where(small, 1.0, theta)
+    cot = 1.0 / np.tan(t / 2)
+    c = np.where(small, 1.0 / 12.0 + theta**2 / 720.0, 1.0 / t**2 - cot / (2 * t))
+    dc = -2.0 / t**3 + (t / np.sin(t / 2) ** 2 + 2 * cot) / (4 * t**2)
+    dc_over_t = np.where(small, 1.0 / 360.0, dc / t)
+    ph, la = phi[..., None, :], lam[..., None, :]
+    pxb = np.cross(ph, b)
+    g = 0.5 * np.cross(b, la)
+    g = g + (dc_over_t[..., None, None] * np.sum(la * np.cross(ph, pxb), -1, keepdims=True)) * ph
+    g = g + c[..., None, None] * (np.cross(pxb, la) - np.cross(b, np.cross(ph, la)))
+    return g
+
+
 #: Nominal end-effector orientation of the spatial tasks: the tool axis (the ee frame's z) points
 #: along world +x (forward, horizontal), the ee frame's x axis down: a rotation by +pi/2 about y.
 SPATIAL_NOMINAL_ROTATION = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
@@ -764,22 +794,52 @@ class _SpatialTask(Task):
         return np.concatenate([a for a, use in ((p, self._position), (phi, self._orientation))
                                if use], axis=-1)
 
-    def _lagrangian_hessian(self, q_v, lam, eps=1e-5):
-        """``d/dq (J^T lam)`` by central differences of the analytic Jacobian (2 n evaluations).
+    def _lagrangian_hessian(self, q_v, lam):
+        """``sum_i lam_i d^2 r_i / dq dq``, analytic (revolute chain identities, no differences).
 
-        Truncation error O(eps^2) times the third derivatives of the residual and rounding
-        O(1e-16 / eps): about 1e-10 at eps = 1e-5, well below the reduced-Hessian tolerance
-        (-1e-8) of the local-minimum test; the KKT convergence test itself is exact.
+        Position rows: ``d^2 p / dq_j dq_k = a_e x J_l`` with e the earlier and l the later of the
+        two joints along the chain (a: world joint axes, J_l = a_l x (p - o_l)); so the weighted
+        sum is ``a_e . (J_l x lam_p)``.
+
+        Orientation rows ``phi = log(R_nom^T R)``: ``J_phi = M(phi) B`` with M the inverse right
+        Jacobian and ``B = R^T Jw`` the body-frame axes b_k, whose derivatives are
+        ``d b_k / dq_j = b_k x b_j`` when j comes after k and 0 otherwise. Then
+        ``d (lam^T J_phi[:, k]) / dq_j = g(b_k) . J_phi[:, j] + mu . d b_k / dq_j`` with
+        ``mu = M^T lam_o`` and ``g_l(b) = lam^T (dM / dphi_l) b``, written out in
+        :func:`_dM_contract`. Symmetrised (exact up to round-off; tested against differences).
         """
         n = self.n_links
         shape = np.broadcast_shapes(q_v.shape[:-1], lam.shape[:-1])
         q = np.broadcast_to(q_v, shape + (n,))
-        E = np.eye(n) * eps
-        Qs = np.concatenate([q[..., None, :] + E, q[..., None, :] - E], axis=-2)  # (..., 2n, n)
-        X0 = np.zeros(Qs.shape[:-1] + (self.dim,))
-        _, J = self._evaluate(Qs, X0, True)  # (..., 2n, m, n)
-        G = np.einsum("...kmn,...m->...kn", J, lam)  # (..., 2n, n): J^T lam at the shifted points
-        H = (G[..., :n, :] - G[..., n:, :]) / (2 * eps)
+        lam = np.broadcast_to(lam, shape + lam.shape[-1:])
+        p, R, Jv, Jw = self.chain.pose_and_jacobian(q, True)
+        rank = np.empty(n, dtype=np.intp)
+        rank[self.chain.columns] = np.arange(n)
+        later = rank[:, None] > rank[None, :]  # later[j, k]: joint j comes after joint k
+        H = np.zeros(shape + (n, n))
+        col = 0
+        if self._position:
+            lp = lam[..., 0:3]
+            C = np.cross(np.swapaxes(Jv, -1, -2), lp[..., None, :])  # (..., n, 3): J_k x lam
+            M = np.einsum("...aj,...ka->...jk", Jw, C)  # M[j, k] = a_j . (J_k x lam)
+            # H[j, k] = M[earlier, later]
+            H = H + np.where(later, np.swapaxes(M, -1, -2), M)
+            col = 3
+        if self._orientation:
+            lo = lam[..., col : col + 3]
+            A = SPATIAL_NOMINAL_ROTATION.T @ R
+            phi, theta = _rotation_log(A)
+            Minv = _right_jacobian_inverse(phi, theta)  # (..., 3, 3)
+            B = np.swapaxes(R, -1, -2) @ Jw  # (..., 3, n) body-frame axes
+            Jphi = Minv @ B
+            Bt = np.swapaxes(B, -1, -2)  # (..., n, 3)
+            G = _dM_contract(phi, theta, lo, Bt)  # (..., n, 3): g(b_k)
+            T1 = np.einsum("...ka,...aj->...jk", G, Jphi)  # T1[j, k] = g(b_k) . Jphi_j
+            mu = np.einsum("...ab,...a->...b", Minv, lo)  # M^T lam
+            # T2[j, k] = mu . (b_k x b_j) when j comes after k
+            cross = np.cross(Bt[..., None, :, :], Bt[..., :, None, :])  # [j, k] = b_k x b_j
+            T2 = np.where(later, np.einsum("...jka,...a->...jk", cross, mu), 0.0)
+            H = H + T1 + T2
         return 0.5 * (H + np.swapaxes(H, -1, -2))
 
     # ------------------------------------------------------------------ reachability

@@ -419,6 +419,9 @@ def solve_posture(task, x, q_starts, solver_options=None):
     prog.AddQuadraticCost(2.0 * np.eye(n), np.zeros(n), q, is_convex=True)
     m = np.asarray(task.residual(np.zeros(n), x)).size
     prog.AddConstraint(_ViaConstraint(task, x, np.ones(1), n), np.zeros(m), np.zeros(m), q)
+    limits = _joint_limits(task)
+    if limits is not None:
+        prog.AddBoundingBoxConstraint(limits[0], limits[1], q)
     best, best_key = None, None
     for q0 in q_starts:
         result, _ = _solve(prog, "snopt", q0, solver_options)
@@ -428,6 +431,20 @@ def solve_posture(task, x, q_starts, solver_options=None):
         if best_key is None or key < best_key:
             best, best_key = q_v, key
     return best, not best_key[0]
+
+
+def _joint_limits(task):
+    """The task's joint limits (lower, upper) when it has finite ones (the spatial arm), else None.
+
+    On the spline they bound every control point: a clamped B-spline lies in the convex hull of
+    its control points, so the whole trajectory is then within the limits (conservative: the
+    control polygon may overshoot the curve where a limit is active).
+    """
+    limits = getattr(task, "joint_limits", None)
+    if limits is None:
+        return None
+    lower, upper = (np.asarray(a, dtype=float) for a in limits)
+    return (lower, upper) if np.all(np.isfinite(lower)) and np.all(np.isfinite(upper)) else None
 
 
 def _ik_starts(n, n_starts):
@@ -593,6 +610,11 @@ def solve_full_trajectory(
     # 0.5 y^T Q y), so no Python runs for the cost and its AutoDiff work is O(F^3) per joint.
     for j in range(n):
         prog.AddQuadraticCost(2.0 * cost_matrix, np.zeros(free.size), Y[:, j], is_convex=True)
+    limits = _joint_limits(task)
+    if limits is not None:  # P[free, j] = to_P @ Y[:, j] within [lower_j, upper_j]
+        for j in range(n):
+            prog.AddLinearConstraint(to_P, np.full(free.size, limits[0][j]),
+                                     np.full(free.size, limits[1][j]), Y[:, j])
     if via_variable:
         # q_v as n extra variables tied to the spline by a linear equality, and the nonlinear task
         # constraint on q_v alone (the Python callback then sees n AutoDiff inputs, not S*n).
@@ -677,6 +699,9 @@ def _solve_kto(task, x, K, knots, G, b_v, P0, m, solver, solver_options, fallbac
     for s in (0.0, 1.0):
         kto.AddPathPositionConstraint(zero, zero, s)
         kto.AddPathVelocityConstraint(zero, zero, s)
+    limits = _joint_limits(task)
+    if limits is not None:
+        kto.AddPositionBounds(limits[0], limits[1])
     CP = kto.control_points()  # (n, K) decision variables
     # cost = sum_j CP[j]^T G CP[j], one QuadraticCost per joint (Drake: 0.5 y^T Q y)
     for j in range(n):
