@@ -72,6 +72,9 @@ from taskmp_drake.fileio import atomic_open
 from taskmp_drake.tasks import Task, make_task, task_from_config
 
 FORMAT_VERSION = 1
+#: Version of the posture solver; part of every cache key, so a change of the generator's output
+#: rebuilds stale caches. 2: joint limits, step cap and nominal postures (planar output unchanged).
+SOLVER_VERSION = 2
 REPO_ROOT = Path(__file__).resolve().parent.parent
 COST_TEXT = (
     "int_0^1 |q''(t)|^2 dt, q(0)=q(1)=0, q'(0)=q'(1)=0, via constraint at t_v; "
@@ -1007,6 +1010,7 @@ def demo_config(task, n, seed, n_basis=10, n_times=100, n_starts=8, basis_kind="
         "n_times": n_times,
         "solver": {
             "method": "batched Newton-KKT min-norm posture + neighbour warm starts + Drake",
+            "version": SOLVER_VERSION,
             "n_starts": n_starts,
             "start_scales": list(START_SCALES),
             "n_neighbours": n_neighbours,
