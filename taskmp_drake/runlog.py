@@ -464,12 +464,13 @@ class RunLog:
 
     def log_arm_motion(self, entity, times, link_points_desired, link_points_achieved,
                        target=None, timeline="time"):
-        """Log a planar arm moving over a duration timeline: desired vs achieved configurations.
+        """Log an arm moving over a duration timeline: desired vs achieved configurations.
 
         Writes, with one ``send_columns`` call each, ``<entity>/desired`` and
         ``<entity>/achieved`` (``LineStrips2D``, one strip of the joint positions per time) and
         ``<entity>/desired/ee``, ``<entity>/achieved/ee`` (``Points2D`` of the end-effector, the
-        last point). An optional task ``target`` goes to ``<entity>/target`` (static
+        last point). Points with three coordinates (a spatial arm: the origins of its link
+        frames) are logged as ``LineStrips3D`` / ``Points3D`` instead. An optional task ``target`` goes to ``<entity>/target`` (static
         ``Points2D``). Rerun only (the joint trajectories belong in
         :meth:`log_joint_trajectories`).
 
@@ -478,9 +479,10 @@ class RunLog:
         entity : str
         times : array_like, shape (T,)
             Seconds.
-        link_points_desired, link_points_achieved : array_like, shape (T, n_links + 1, 2)
-            Base and joint/tip positions of the arm at each time (base first, end-effector last).
-        target : array_like, shape (m, 2) or (2,), optional
+        link_points_desired, link_points_achieved : array_like, shape (T, n_links + 1, d)
+            Base and joint/tip positions of the arm at each time (base first, end-effector last),
+            d = 2 (planar) or 3 (spatial).
+        target : array_like, shape (m, d) or (d,), optional
             Task-space target point(s), e.g. the asked via-point position.
         timeline : str
             Name of the duration timeline.
@@ -489,7 +491,10 @@ class RunLog:
         entity = self._entity(entity).rstrip("/")
         t = as_float_array("times", times, ndim=1)
         desired = as_float_array("link_points_desired", link_points_desired, ndim=3,
-                                 shape=(t.shape[0], None, 2))
+                                 shape=(t.shape[0], None, None))
+        dim = desired.shape[-1]
+        if dim not in (2, 3):
+            raise ValueError(f"link points must have 2 or 3 coordinates, got shape {desired.shape}")
         achieved = as_float_array("link_points_achieved", link_points_achieved, ndim=3,
                                   shape=desired.shape)
         if desired.shape[1] < 2:
@@ -497,22 +502,25 @@ class RunLog:
                 f"an arm needs at least 2 points per configuration, got {desired.shape}"
             )
         if target is not None:
-            target = as_float_array("target", target, ndim=(1, 2)).reshape(-1, 2)
+            target = as_float_array("target", target, ndim=(1, 2)).reshape(-1, dim)
         if self._rec is None:
             return
         rr = self._rr
+        strips, points = ((rr.LineStrips2D, rr.Points2D) if dim == 2
+                          else (rr.LineStrips3D, rr.Points3D))
         index = [rr.TimeColumn(timeline, duration=t)]
         colours = {"desired": (110, 110, 110), "achieved": (31, 119, 180)}
         for name, pts in (("desired", desired), ("achieved", achieved)):
-            self._rec.log(f"{entity}/{name}", rr.LineStrips2D.from_fields(colors=[colours[name]]),
+            self._rec.log(f"{entity}/{name}", strips.from_fields(colors=[colours[name]]),
                           static=True)
             self._rec.send_columns(f"{entity}/{name}", indexes=index,
-                                   columns=rr.LineStrips2D.columns(strips=list(pts)))
+                                   columns=strips.columns(strips=list(pts)))
             self._rec.send_columns(f"{entity}/{name}/ee", indexes=index,
-                                   columns=rr.Points2D.columns(positions=pts[:, -1, :]))
+                                   columns=points.columns(positions=pts[:, -1, :]))
         if target is not None:
-            self._rec.log(f"{entity}/target", rr.Points2D(target, colors=[(214, 39, 40)],
-                                                          radii=[0.08]), static=True)
+            radius = 0.08 if dim == 2 else 0.02
+            self._rec.log(f"{entity}/target", points(target, colors=[(214, 39, 40)],
+                                                     radii=[radius]), static=True)
         self._rec.reset_time()
 
     def log_task_errors(self, entity, X_desired, X_achieved, mcap_topic=None):

@@ -334,6 +334,20 @@ class Task:
             S = S + lam[..., i, None] * np.where(joint <= tip, rel, 0.0)
         return -S[..., np.maximum.outer(joint, joint)]
 
+    def link_points(self, Q):
+        """Base and link-tip positions for drawing the arm, shape (..., n_links + 1, 2)."""
+        return planar_fk(self._check_q(Q), self.link_length)[0]
+
+    def target_points(self, x):
+        """Task-space points to draw for one task variable x, shape (k, 2) (may be empty)."""
+        x = self._check_x(x)
+        if self.name == "task2":
+            return x[None, :2]
+        if hasattr(self, "x_c"):
+            names = list(self.variable_names)
+            return np.array([[self.x_c, x[names.index(v)]] for v in names])
+        return np.zeros((0, 2))
+
     def mirror(self, X):
         """Task variables of the mirror-image targets (reflection about the x axis).
 
@@ -761,6 +775,17 @@ class _SpatialTask(Task):
 
     def mirror(self, X):
         raise NotImplementedError(f"{self.name} has no mirror symmetry")
+
+    def link_points(self, Q):
+        """Base and the origins of the joint frames and the ``ee`` frame, (..., n_links + 2, 3)."""
+        origins = self.chain.frames(self._check_q(Q))[0]
+        base = np.zeros(origins.shape[:-2] + (1, 3))
+        return np.concatenate([base, origins], axis=-2)
+
+    def target_points(self, x):
+        """The target ``ee`` position (1, 3), or none (0, 3) for the orientation sub-task."""
+        x = self._check_x(x)
+        return x[None, :3] if self._position else np.zeros((0, 3))
 
     # ------------------------------------------------------------------ kinematics
     def _pose(self, q, jacobian):

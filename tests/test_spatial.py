@@ -121,3 +121,22 @@ def test_generated_spatial_demos_within_limits_along_trajectories(tmp_path):
     again = generate_demos(task, 12, 3, n_basis=8, n_times=101, cache_dir=tmp_path, progress=False)
     np.testing.assert_array_equal(again.q_v, ds.q_v)
     assert ds.task.config() == task.config()
+
+
+def test_link_points_and_3d_arm_motion_in_rerun(tmp_path, tasks):
+    from taskmp_drake.runlog import RunLog, rrd_entity_row_counts
+
+    task = tasks["spatial-pose"]
+    Q = np.linspace(0, 1, 15)[:, None] * np.full(7, 0.3)
+    P = task.link_points(Q)
+    assert P.shape == (15, 9, 3)
+    np.testing.assert_allclose(P[:, -1], task.arm.ee_pose(Q)[0], atol=1e-12)
+    np.testing.assert_allclose(P[0, :, :2], 0.0, atol=1e-12)  # upright at q = 0
+    x = task.sample(1, random_state=0)[0]
+    np.testing.assert_array_equal(task.target_points(x), x[None, :3])
+    assert tasks["spatial-orientation"].target_points(np.zeros(3)).shape == (0, 3)
+    with RunLog(tmp_path, "spatial") as log:
+        log.log_arm_motion("arm/spatial", np.linspace(0, 1, 15), P, P + 0.01,
+                           target=task.target_points(x))
+    counts = rrd_entity_row_counts(tmp_path / "run.rrd")
+    assert any("arm/spatial/achieved" in k for k in counts)
