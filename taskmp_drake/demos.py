@@ -1234,9 +1234,9 @@ def _folder(text):
 
 def add_arguments(parser):
     """Arguments of ``taskmp demos``; every value is checked here, before any work starts."""
-    from taskmp_drake.tasks import SPATIAL_TASKS, TASKS
+    from taskmp_drake.tasks import TASKS
 
-    parser.add_argument("--task", required=True, choices=sorted({**TASKS, **SPATIAL_TASKS}))
+    parser.add_argument("--task", required=True, choices=sorted(TASKS))
     parser.add_argument("--n", type=_int_at_least(1), required=True,
                         help="number of demonstrations (>= 1)")
     parser.add_argument("--seed", type=_int_at_least(0), default=0, help="random seed (>= 0)")

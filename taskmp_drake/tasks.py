@@ -942,8 +942,9 @@ class SpatialOrientation(_SpatialTask):
 
 
 TASKS = {cls.name: cls for cls in (Task1, Task2, Task1Y11, Task1Yee)}
-#: The spatial tasks on the iiwa14 (looked up by :func:`make_task` beside :data:`TASKS`).
+#: The spatial tasks on the iiwa14 (entries of :data:`TASKS`).
 SPATIAL_TASKS = {cls.name: cls for cls in (SpatialPose, SpatialPosition, SpatialOrientation)}
+TASKS.update(SPATIAL_TASKS)
 
 
 def make_task(name, **kwargs):
@@ -953,10 +954,9 @@ def make_task(name, **kwargs):
     Keyword arguments go to the task's constructor (``arm``, ``n_links``, ``via_time``, ``ranges``,
     ``x_c`` for the Task1 family, ``model`` for the spatial tasks).
     """
-    registry = {**TASKS, **SPATIAL_TASKS}
-    if not isinstance(name, str) or name not in registry:
-        raise ValueError(f"unknown task {name!r}; expected one of {sorted(registry)}")
-    return registry[name](**kwargs)
+    if not isinstance(name, str) or name not in TASKS:
+        raise ValueError(f"unknown task {name!r}; expected one of {sorted(TASKS)}")
+    return TASKS[name](**kwargs)
 
 
 def task_from_config(config):
@@ -1142,3 +1142,4 @@ TASKS.update({cls.name: cls for cls in (Task3, Task3Y7, Task3Y14, Task3Yee)})
 
 #: The sub-tasks of every composed task, in the column order of its task variable.
 SUB_TASKS = {"task1": ("task1-y11", "task1-yee"), "task3": ("task3-y7", "task3-y14", "task3-yee")}
+SUB_TASKS["spatial-pose"] = ("spatial-position", "spatial-orientation")
