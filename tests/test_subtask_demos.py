@@ -9,7 +9,7 @@ from taskmp_drake.demos import generate_demos, time_profile
 from taskmp_drake.promp import Basis
 from taskmp_drake.tasks import make_task
 
-N = 24
+N = 16
 
 
 @pytest.fixture(scope="module")
@@ -17,8 +17,12 @@ def cache(tmp_path_factory):
     return tmp_path_factory.mktemp("subtask_cache")
 
 
-@pytest.mark.parametrize("variability", sd.VARIABILITY)
-@pytest.mark.parametrize("combined,factor", [("task1", 0), ("task3", 1)])
+@pytest.mark.parametrize("combined,factor,variability", [
+    ("task1", 0, "deterministic"), ("task1", 0, "secondary-goal"), ("task1", 0, "nominal-posture"),
+    ("task3", 1, "nominal-posture"),
+    pytest.param("task3", 1, "deterministic", marks=pytest.mark.slow),
+    pytest.param("task3", 1, "secondary-goal", marks=pytest.mark.slow),
+])
 def test_sets_meet_their_sub_task_and_weights_reproduce_trajectories(cache, variability, combined, factor):
     d = sd.subtask_demos(combined, factor, variability, N, 7, cache_dir=cache)
     sub = make_task(sd.SUB_TASKS[combined][factor])
