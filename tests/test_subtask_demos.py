@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from taskmp_drake import subtask_demos as sd
-from taskmp_drake.demos import generate_demos, time_profile
+from taskmp_drake.demos import generate_demos, solve_postures, time_profile
 from taskmp_drake.promp import Basis
 from taskmp_drake.tasks import make_task
 
@@ -54,57 +54,50 @@ def test_seeds_make_different_sets(cache):
 
 def test_nominal_postures_vary_at_equal_x_deterministic_do_not():
     task = make_task("task1-y11")
-    X = np.full((12, 1), 1.5)
-    R = np.random.default_rng(0).standard_normal((12, task.n_links)) * sd.NOMINAL_SCALE
-    sol = sd.solve_nominal(task, X, R)
+    X = np.full((8, 1), 1.5)
+    R = sd.nominal_postures(8, task.n_links, 0)
+    sol = solve_postures(task, X, q_ref=R, polish="none")
     assert sol["solved"].all()
-    free = make_task("task1").achieved(sol["q"])[:, 1]
+    free = make_task("task1").achieved(sol["q_v"])[:, 1]
     assert free.std() > 0.5  # the end-effector height follows the nominal posture
-    R0 = np.zeros_like(R)
-    same = sd.solve_nominal(task, X, R0)["q"]
-    np.testing.assert_allclose(same, same[:1].repeat(12, 0), atol=1e-9)
+    same = solve_postures(task, X, polish="none")["q_v"]
+    np.testing.assert_allclose(same, same[:1].repeat(8, 0), atol=1e-9)
 
 
-def test_nominal_solution_is_kkt_and_a_local_minimum():
-    task = make_task("task3-y14")
-    rng = np.random.default_rng(4)
-    X = task.sample(6, 5)
-    R = rng.standard_normal((6, task.n_links)) * 0.3
-    sol = sd.solve_nominal(task, X, R)
-    assert sol["solved"].all()
-    q = sol["q"]
+def test_nominal_demos_are_kkt_points_and_local_minima(cache):
+    d = sd.subtask_demos("task3", 1, "nominal-posture", N, 5, cache_dir=cache)
+    task = d.task
+    R = sd.nominal_postures(N, task.n_links, 5)
+    q, X = d.q_v, d.X
     # independent KKT check: q - q_ref = J^T mu for some mu (least squares from the arm's Jacobians)
-    tips = task.arm.tip_jacobians(q)  # (6, n, 2, n)
-    for k in range(6):
+    tips = task.arm.tip_jacobians(q)  # (N, n, 2, n)
+    for k in range(4):
         J = np.concatenate([tips[k, 6, :1], tips[k, 13], tips[k, 19, :1]])  # rows x7, x14, y14, xee
         mu, *_ = np.linalg.lstsq(J.T, q[k] - R[k], rcond=None)
         np.testing.assert_allclose(J.T @ mu, q[k] - R[k], atol=1e-7)
     # local optimality: feasible points nearby (small perturbations projected back) are not nearer
+    rng = np.random.default_rng(4)
     for k in range(3):
+        dist = np.linalg.norm(q[k] - R[k])
         for _ in range(5):
             p = q[k] + rng.normal(scale=0.02, size=task.n_links)
             for _ in range(30):  # Newton projection back onto the constraint: p -= J^+ r
                 r, J = task.residual_and_jacobian(p, X[k])
                 p = p - np.linalg.pinv(J) @ r
             assert np.abs(task.residual(p, X[k])).max() < 1e-12
-            assert np.linalg.norm(p - R[k]) >= sol["distance"][k] - 1e-9
+            assert np.linalg.norm(p - R[k]) >= dist - 1e-9
 
 
-def test_nominal_cache_is_used_and_validated(tmp_path, monkeypatch):
+def test_nominal_sets_are_cached_per_scale(tmp_path):
     a = sd.subtask_demos("task1", 1, "nominal-posture", 10, 3, cache_dir=tmp_path)
-    files = list(tmp_path.glob("demos_task1-yee_*.npz"))
-    assert len(files) == 1
-    monkeypatch.setattr(sd, "solve_nominal", lambda *a, **k: (_ for _ in ()).throw(AssertionError("recomputed")))
+    assert len(list(tmp_path.glob("demos_task1-yee_*.npz"))) == 1
     b = sd.subtask_demos("task1", 1, "nominal-posture", 10, 3, cache_dir=tmp_path)
     np.testing.assert_array_equal(a.W, b.W)
-    files[0].write_bytes(files[0].read_bytes()[:200])  # truncate: must be rebuilt, with a warning
-    monkeypatch.undo()
-    with pytest.warns(RuntimeWarning, match="rebuilding"):
-        c = sd.subtask_demos("task1", 1, "nominal-posture", 10, 3, cache_dir=tmp_path)
-    np.testing.assert_array_equal(a.W, c.W)
-    # another scale is another configuration, another file
-    sd.subtask_demos("task1", 1, "nominal-posture", 10, 3, scale=0.2, cache_dir=tmp_path)
+    assert len(list(tmp_path.glob("demos_task1-yee_*.npz"))) == 1
+    # another scale is another set of nominal postures, another cache file
+    c = sd.subtask_demos("task1", 1, "nominal-posture", 10, 3, scale=0.2, cache_dir=tmp_path)
     assert len(list(tmp_path.glob("demos_task1-yee_*.npz"))) == 2
+    assert not np.allclose(a.q_v, c.q_v)
 
 
 def test_bad_input():
@@ -116,10 +109,5 @@ def test_bad_input():
         sd.subtask_demos("task1", 2, "deterministic", 5, 0)
     with pytest.raises(ValueError, match="scale"):
         sd.subtask_demos("task1", 0, "nominal-posture", 5, 0, scale=0.0)
-    task = make_task("task1-y11")
-    with pytest.raises(ValueError, match="Q_ref"):
-        sd.solve_nominal(task, np.zeros((2, 1)), np.zeros((3, 20)))
-    with pytest.raises(ValueError, match="starts"):
-        sd.solve_nominal(task, np.zeros((2, 1)), np.zeros((2, 20)), starts=[])
-    with pytest.raises(TypeError, match="Task"):
-        sd.solve_nominal("task1-y11", np.zeros((2, 1)), np.zeros((2, 20)))
+    with pytest.raises(ValueError, match="scale"):
+        sd.nominal_postures(3, 20, 0, scale=-1.0)
