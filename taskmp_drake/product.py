@@ -328,8 +328,67 @@ class ProductTaskMP:
         self._precompute(arrays)
 
     # ------------------------------------------------------------------ precomputation
+    def _common_span(self):
+        """(V (dw, p), nu (M,), offset (dw,)) when every factor was fitted in one span, else None.
+
+        A TaskMP fitted with its ``low_rank`` projection has every expert mean in
+        ``weight_offset_ + span(weight_basis_)`` and every expert covariance
+        V S V^T + ``null_variance_`` (I - V V^T). When all factors share the span and the offset
+        (split training: the same demonstrations), every pair Gaussian has that structure too, with
+        null variance 1 / sum_m (1 / nu_m), and all pair computations run in p dimensions, exactly.
+        """
+        Vs = [getattr(f, "weight_basis_", None) for f in self.factors]
+        if any(V is None for V in Vs):
+            return None
+        V = np.asarray(Vs[0], dtype=float)
+        if V.ndim != 2 or V.shape[0] != self.n_weights or V.shape[1] >= self.n_weights:
+            return None
+        for Vm in Vs[1:]:
+            Vm = np.asarray(Vm, dtype=float)
+            if Vm.shape != V.shape or not np.allclose(Vm @ (Vm.T @ V), V, rtol=0, atol=1e-10):
+                return None
+        offsets = [np.asarray(getattr(f, "weight_offset_", None), dtype=float) for f in self.factors]
+        scale = max(1.0, float(np.max(np.abs(offsets[0]))))
+        if any(o.shape != (self.n_weights,) or not np.allclose(o, offsets[0], rtol=0, atol=1e-10 * scale)
+               for o in offsets):
+            return None
+        nus = np.array([float(getattr(f, "null_variance_", 0.0) or 0.0) for f in self.factors])
+        if np.any(~np.isfinite(nus)) or np.any(nus <= 0):
+            return None
+        return V, nus, offsets[0]
+
     def _precompute(self, arrays):
-        M, dw, T = self.n_factors, self.n_weights, self.pair_tuples_
+        span = self._common_span()
+        self._span = None
+        if span is None:
+            self._precompute_in(arrays, self.n_weights)
+            return
+        V, nus, offset = span
+        dw, p = V.shape
+        M = self.n_factors
+        # the factors in span coordinates: V^T beta (K, p, dx+1), V^T Sigma V (K, p, p)
+        reduced = []
+        for b, c in arrays:
+            cz = V.T[None] @ c @ V[None]
+            reduced.append((V.T[None] @ b, 0.5 * (cz + np.swapaxes(cz, 1, 2))))
+        self._precompute_in(reduced, p)
+        n_null = dw - p
+        nu_t = 1.0 / np.sum(1.0 / nus)
+        # null block: M isotropic Gaussians with equal means (the offset) -> only log-dets remain
+        self._logz_const = self._logz_const + (
+            -0.5 * (M - 1) * n_null * LOG_2PI - 0.5 * n_null * np.sum(np.log(nus)) + 0.5 * n_null * np.log(nu_t)
+        )
+        self._mean_maps_z = self.mean_maps_  # (P, p, dz)
+        lifted = V[None] @ self._mean_maps_z  # (P, dw, dz)
+        bias_cols = self._z_offsets[1:] - 1  # z = [x_1, 1, ..., x_M, 1]: each bias is 1
+        lifted[:, :, bias_cols] += offset[None, :, None] / M
+        self.mean_maps_ = lifted
+        null_proj = np.eye(dw) - V @ V.T
+        self.precisions_ = V[None] @ self.precisions_ @ V.T[None] + null_proj[None] / nu_t
+        self._span = (V, nu_t, offset, null_proj)
+
+    def _precompute_in(self, arrays, dw):
+        M, T = self.n_factors, self.pair_tuples_
         P = self.n_experts
         dz_parts = [b.shape[2] for b, _ in arrays]
         self._z_offsets = np.concatenate([[0], np.cumsum(dz_parts)]).astype(int)
@@ -380,9 +439,12 @@ class ProductTaskMP:
     @property
     def covariances_(self):
         if self._covariances is None:
-            eye = np.broadcast_to(np.eye(self.n_weights), self._prec_chol.shape)
+            eye = np.broadcast_to(np.eye(self._prec_chol.shape[1]), self._prec_chol.shape)
             y = solve_triangular(self._prec_chol, eye, lower=True)
             cov = solve_triangular(self._prec_chol, y, lower=True, trans="T")
+            if self._span is not None:  # V C V^T + nu_t (I - V V^T)
+                V, nu_t, _, null_proj = self._span
+                cov = V[None] @ cov @ V.T[None] + nu_t * null_proj[None]
             self._covariances = 0.5 * (cov + np.swapaxes(cov, 1, 2))
         return self._covariances
 
@@ -515,15 +577,26 @@ class ProductTaskMP:
         """
         Z = self.design(X)
         W = self._check_W(W, Z.shape[0])
-        n, dw = W.shape
+        n = W.shape[0]
+        maps, extra = self.mean_maps_, 0.0
+        if self._span is not None:
+            # span part in p dimensions; null part: |(I - V V^T) w - offset|^2 / nu_t, same for all t
+            V, nu_t, offset, _ = self._span
+            Wz = W @ V
+            null_res = W - Wz @ V.T - offset
+            n_null = V.shape[0] - V.shape[1]
+            extra = (-0.5 * np.einsum("nd,nd->n", null_res, null_res) / nu_t
+                     - 0.5 * n_null * (LOG_2PI + np.log(nu_t)))[:, None]
+            W, maps = Wz, self._mean_maps_z
+        dw = W.shape[1]
         out = np.empty((n, self.n_experts))
         for sl in self._chunks(n, dw):
             # mu_t(x_n) as (P, c, dw) = (c, dz) @ (P, dz, dw)
-            diff = W[None, sl, :] - Z[sl] @ np.swapaxes(self.mean_maps_, 1, 2)
+            diff = W[None, sl, :] - Z[sl] @ np.swapaxes(maps, 1, 2)
             # u = L_P^T (w - mu), rows as (P, c, dw) = (P, c, dw) @ (P, dw, dw): batched GEMM
             u = diff @ self._prec_chol
             out[sl] = -0.5 * np.einsum("pne,pne->np", u, u)
-        return out + 0.5 * (self._logdet_prec - dw * LOG_2PI)[None, :]
+        return out + 0.5 * (self._logdet_prec - dw * LOG_2PI)[None, :] + extra
 
     def log_gating_proba(self, X):
         """Product of the factors' gatings (Eq. 42), normalised over tuples.

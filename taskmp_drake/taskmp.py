@@ -372,6 +372,14 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
         dw (1 for a 1-D y).
     rank_ : int
         Dimension p of the weight space EM ran in (dw unless ``low_rank`` projected).
+    weight_basis_ : ndarray, shape (dw, p), or None
+        With the projection: the orthonormal V; every expert mean lies in ``weight_offset_`` +
+        span(V) and every expert covariance is V S_k V^T + ``null_variance_`` (I - V V^T).
+        Products of TaskMPs sharing V work in p dimensions. None without the projection (and
+        after ``load``).
+    null_variance_ : float or None
+    weight_offset_ : ndarray, shape (dw,), or None
+        The component of the weights' mean orthogonal to span(V).
     converged_ : bool
     n_iter_ : int
         EM iterations (M-step + E-step) of the kept initialisation.
@@ -561,6 +569,16 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
         self.n_features_in_ = X.shape[1]
         self.n_outputs_ = W.shape[1]
         self.rank_ = W.shape[1] if proj is None else proj.rank
+        # the span structure, for products of TaskMPs: every expert mean lies in
+        # weight_offset_ + span(weight_basis_), every expert covariance is
+        # V S V^T + null_variance_ (I - V V^T)  (None without the projection)
+        if proj is None:
+            self.weight_basis_, self.null_variance_, self.weight_offset_ = None, None, None
+        else:
+            V = proj.V
+            self.weight_basis_ = V
+            self.null_variance_ = float(self.reg_covar) * scaling.w_scale**2
+            self.weight_offset_ = scaling.w_mean - V @ (V.T @ scaling.w_mean)
         self._store_em_result(result, obj_shift, {"q": q_shift})
         return self
 
@@ -1017,6 +1035,7 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
         )
         self.n_features_in_ = dx
         self.n_outputs_ = dw
+        self.weight_basis_, self.null_variance_, self.weight_offset_ = None, None, None
 
     # ---------------------------------------------------------------------------------------
     # persistence

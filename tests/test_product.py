@@ -306,3 +306,32 @@ def test_invalid_gate_values_are_rejected(pair):
     bad = ProductTaskMP([f1, BadFactor(f2.betas_, f2.expert_covariances_, gate_means=f2.gate_means_)])
     with pytest.raises(ValueError, match="NaN"):
         bad.log_gating_proba(X)
+
+
+@pytest.mark.parametrize("standardize", [False, True])
+def test_product_in_the_common_span_equals_the_full_product(standardize):
+    """Factors fitted in the span of the same demonstrations (TaskMP's low_rank): the pair
+    Gaussians are computed in p dimensions and lifted exactly; every output equals the product of
+    the same factors without the span structure, also for weights off the span."""
+    rng = np.random.default_rng(3)
+    X = rng.uniform(-1, 1, size=(150, 2))
+    F = np.column_stack([np.sin(2 * X[:, 0]), X[:, 1] ** 2, X[:, 0] * X[:, 1], np.cos(X[:, 1])])
+    W = F @ rng.normal(size=(4, 12)) + 3.0  # rank 4 (+ offset) in dw = 12
+    kw = dict(reg_covar=1e-2, max_iter=30, tol=1e-2, standardize=standardize)
+    prod = ProductTaskMP(n_components=[2, 3], random_state=0, taskmp_params=kw).fit(X, W)
+    assert prod._span is not None and prod.factors[0].rank_ == 4
+    bases = [f.weight_basis_ for f in prod.factors]
+    for f in prod.factors:  # the same fitted factors, their span structure hidden
+        f.weight_basis_ = None
+    full = ProductTaskMP(prod.factors, split=[[0], [1]])
+    for f, V in zip(prod.factors, bases):
+        f.weight_basis_ = V
+    assert full._span is None
+    Xt = rng.uniform(-1, 1, size=(40, 2))
+    Wt = rng.normal(size=(40, 12)) + 3.0  # off the span
+    np.testing.assert_allclose(prod.expert_means(Xt), full.expert_means(Xt), rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(prod.expert_log_prob(Xt, Wt), full.expert_log_prob(Xt, Wt), rtol=1e-9)
+    np.testing.assert_allclose(prod.expert_log_prob(X, W), full.expert_log_prob(X, W), rtol=1e-9)
+    np.testing.assert_allclose(prod.log_normalizers(Xt), full.log_normalizers(Xt), rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(prod.covariances_, full.covariances_, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(prod.precisions_, full.precisions_, rtol=1e-8, atol=1e-8)
