@@ -33,7 +33,8 @@ with TaskMP's tol = 1e-5; the speed ratio is against the latter (equal stopping 
 
     python benchmarks/bench_taskmp.py            # K in 5 20 50 110, both shapes; Task1 fits
     python benchmarks/bench_taskmp.py --quick    # K in 5 20, fewer iterations
-    python benchmarks/bench_taskmp.py --no-demos # skip the Task1 demonstration table
+    python benchmarks/bench_taskmp.py --no-demos # skip the Task1 demonstration tables
+    python benchmarks/bench_taskmp.py --no-iterations --demo-ks   # only the product-in-span timing
 """
 
 import argparse
@@ -258,6 +259,31 @@ def task1_fits(ks, repeats):
         t_skl = rows[-1][1]
         for label, t, it, ll, err in rows:
             print(f"{K:>4} {label:>23} {t:9.3f} {it:>5} {t_skl / t:14.1f} {ll:15.2f} {err:14.3e}", flush=True)
+    product_span(d, repeats)
+
+
+def product_span(d, repeats):
+    """A 9 x 9 split product on the Task1 demonstrations: pair Gaussians in the factors' common
+    span (TaskMP's low_rank) against the same factors with the span structure hidden."""
+    from taskmp_drake.product import ProductTaskMP
+
+    X, W = d.X[:500], d.W[:500]
+    prod = ProductTaskMP(n_components=[9, 9], random_state=0,
+                         taskmp_params=dict(reg_covar=3e-2, standardize=True)).fit(X, W)
+    bases = [f.weight_basis_ for f in prod.factors]
+    for f in prod.factors:
+        f.weight_basis_ = None
+    t_full, full = _best_time(lambda: ProductTaskMP(prod.factors, split=[[0], [1]]), repeats)
+    for f, V in zip(prod.factors, bases):
+        f.weight_basis_ = V
+    t_span, span = _best_time(lambda: ProductTaskMP(prod.factors, split=[[0], [1]]), repeats)
+    e_full, lf = _best_time(lambda: full.expert_log_prob(X, W), repeats)
+    e_span, ls = _best_time(lambda: span.expert_log_prob(X, W), repeats)
+    rel = float(np.max(np.abs(ls - lf) / np.maximum(1.0, np.abs(lf))))
+    print(f"\nProduct 9 x 9 (81 pairs) on the Task1 demonstrations, span p = {bases[0].shape[1]} of "
+          f"dw = {bases[0].shape[0]}: build {t_span * 1e3:.1f} ms vs {t_full * 1e3:.1f} ms full "
+          f"({t_full / t_span:.0f}x), expert_log_prob(500 points) {e_span * 1e3:.1f} ms vs "
+          f"{e_full * 1e3:.1f} ms ({e_full / e_span:.0f}x); max relative difference {rel:.1e}")
 
 
 def _best_time(fn, repeats):
