@@ -65,6 +65,9 @@ FORMAT_VERSION = 1
 #: initialisations of :class:`TaskMP` (besides ``warm_start``)
 INIT_PARAMS = ("kmeans", "random")
 
+# optional: the span structure of a projected fit (``weight_basis_``), see TaskMP.low_rank
+_SPAN_KEYS = ("weight_basis_", "weight_offset_")
+
 _ARRAY_KEYS = (
     "weights_",
     "gate_means_",
@@ -375,8 +378,7 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
     weight_basis_ : ndarray, shape (dw, p), or None
         With the projection: the orthonormal V; every expert mean lies in ``weight_offset_`` +
         span(V) and every expert covariance is V S_k V^T + ``null_variance_`` (I - V V^T).
-        Products of TaskMPs sharing V work in p dimensions. None without the projection (and
-        after ``load``).
+        Products of TaskMPs sharing V work in p dimensions. None without the projection.
     null_variance_ : float or None
     weight_offset_ : ndarray, shape (dw,), or None
         The component of the weights' mean orthogonal to span(V).
@@ -1052,7 +1054,9 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
           "y_1d": bool}`` (``y_1d`` optional, default false);
         - float64 arrays ``weights_`` (K,), ``gate_means_`` (K, dx), ``gate_covariances_``
           (K, dx, dx), ``betas_`` (K, dw, dx+1), ``expert_covariances_`` (K, dw, dw),
-          ``log_likelihood_history_`` (T,), ``q_history_`` (T,).
+          ``log_likelihood_history_`` (T,), ``q_history_`` (T,);
+        - optional, for a fit in the span of its data (``weight_basis_`` not None): arrays
+          ``weight_basis_`` (dw, p), ``weight_offset_`` (dw,) and ``"null_variance"`` in the header.
 
         The bytes go to a temporary file in the target's folder, fsynced, then renamed over
         ``path`` (``fileio.atomic_open``): a kill at any moment leaves the old file or the new one.
@@ -1082,6 +1086,10 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
             y_1d=bool(getattr(self, "_y_1d", False)),
         )
         arrays = {key: np.asarray(getattr(self, key), dtype=float) for key in _ARRAY_KEYS}
+        if getattr(self, "weight_basis_", None) is not None:
+            header["null_variance"] = float(self.null_variance_)
+            arrays["weight_basis_"] = np.asarray(self.weight_basis_, dtype=float)
+            arrays["weight_offset_"] = np.asarray(self.weight_offset_, dtype=float)
         with atomic_open(path, "wb") as fh:
             np.savez(fh, header=np.array(json.dumps(header)), **arrays)
 
@@ -1148,6 +1156,11 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
                 if a.dtype != np.float64:
                     raise _LoadError(f"{k} has dtype {a.dtype}, expected float64")
                 arrays[k] = np.array(a)
+            for k in _SPAN_KEYS:
+                if k in data.files:
+                    if data[k].dtype != np.float64:
+                        raise _LoadError(f"{k} has dtype {data[k].dtype}, expected float64")
+                    arrays[k] = np.array(data[k])
         model = cls._from_header(header)
         K, dx, dw = (header[k] for k in ("n_components", "n_features_in", "n_outputs"))
         # a model built by from_parameters has no history (and a null lower bound)
@@ -1161,6 +1174,8 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
                 raise _LoadError(f"{key} contains NaN or inf")
         model._install(arrays, K, dx, dw)
         model.rank_ = dw
+        if "weight_basis_" in arrays:
+            model._install_span(arrays, header.get("null_variance"))
         model._y_1d = header["y_1d"]
         model.converged_ = header["converged"]
         model.n_iter_ = header["n_iter"]
@@ -1168,6 +1183,31 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
         model.log_likelihood_history_ = arrays["log_likelihood_history_"]
         model.q_history_ = arrays["q_history_"]
         return model
+
+    def _install_span(self, arrays, nu):
+        """Check and set the optional span structure of a saved projected fit."""
+        V, off = arrays.get("weight_basis_"), arrays.get("weight_offset_")
+        dw = self.n_outputs_
+        if V is None or off is None or V.ndim != 2 or V.shape[0] != dw or not 0 < V.shape[1] < dw:
+            raise _LoadError("weight_basis_ (dw, p) with 0 < p < dw and weight_offset_ (dw,) go together")
+        if off.shape != (dw,) or not (np.all(np.isfinite(V)) and np.all(np.isfinite(off))):
+            raise _LoadError("weight_offset_ must be a finite (dw,) array and weight_basis_ finite")
+        if isinstance(nu, bool) or not isinstance(nu, (int, float)) or not np.isfinite(nu) or nu <= 0:
+            raise _LoadError(f"header 'null_variance' must be a positive number, got {nu!r}")
+        if np.max(np.abs(V.T @ V - np.eye(V.shape[1]))) > 1e-10:
+            raise _LoadError("weight_basis_ is not orthonormal")
+        # the structure a product relies on: Sigma_k = V S V^T + nu (I - V V^T), means in off + span
+        N = np.eye(dw) - V @ V.T
+        scale = max(1.0, float(np.max(np.abs(self.expert_covariances_))))
+        if (np.max(np.abs(N @ self.expert_covariances_ @ N - nu * N)) > 1e-8 * scale
+                or np.max(np.abs(N @ self.expert_covariances_ @ V)) > 1e-8 * scale):
+            raise _LoadError("expert_covariances_ do not have the saved span structure")
+        bscale = max(1.0, float(np.max(np.abs(self.betas_))))
+        if (np.max(np.abs(N @ self.betas_[:, :, :-1])) > 1e-8 * bscale
+                or np.max(np.abs(N @ self.betas_[:, :, -1:] - off[None, :, None])) > 1e-8 * bscale):
+            raise _LoadError("betas_ do not have the saved span structure")
+        self.weight_basis_, self.null_variance_, self.weight_offset_ = V, float(nu), off
+        self.rank_ = V.shape[1]
 
     @classmethod
     def _from_header(cls, header):

@@ -335,3 +335,25 @@ def test_product_in_the_common_span_equals_the_full_product(standardize):
     np.testing.assert_allclose(prod.log_normalizers(Xt), full.log_normalizers(Xt), rtol=1e-9, atol=1e-9)
     np.testing.assert_allclose(prod.covariances_, full.covariances_, rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(prod.precisions_, full.precisions_, rtol=1e-8, atol=1e-8)
+
+
+def test_span_structure_survives_save_and_load(tmp_path):
+    from taskmp_drake.taskmp import TaskMP
+
+    rng = np.random.default_rng(4)
+    X = rng.uniform(-1, 1, size=(100, 2))
+    W = np.column_stack([np.sin(2 * X[:, 0]), X[:, 1] ** 2, X[:, 0]]) @ rng.normal(size=(3, 9)) + 1.0
+    m = TaskMP(2, reg_covar=1e-2, standardize=True, random_state=0).fit(X, W)
+    assert m.rank_ == 3
+    m.save(tmp_path / "m.npz")
+    back = TaskMP.load(tmp_path / "m.npz")
+    assert back.rank_ == 3 and back.null_variance_ == m.null_variance_
+    np.testing.assert_array_equal(back.weight_basis_, m.weight_basis_)
+    # an edited basis (no longer orthonormal) is refused
+    with np.load(tmp_path / "m.npz", allow_pickle=False) as data:
+        arrays = {k: np.array(data[k]) for k in data.files}
+    arrays["weight_basis_"] = arrays["weight_basis_"] * 1.01
+    with open(tmp_path / "bad.npz", "wb") as fh:
+        np.savez(fh, **arrays)
+    with pytest.raises(ValueError, match="orthonormal"):
+        TaskMP.load(tmp_path / "bad.npz")
