@@ -1,179 +1,148 @@
-"""Benchmark of one expert M-step (Sec. 5): convex SDP vs the thesis's Cholesky form.
+"""Benchmark of one expert M-step (thesis Sec. 5) on Task1 demonstrations: convex vs Cholesky form.
 
-Solvers on the same data, the same responsibilities and the same start, in one process with BLAS
-pinned to one thread:
+Cases: the Task1 demonstrations of ``generate_demos(make_task("task1"), 500, seed=0)`` (cached), the
+initialisation the expert-learning study uses (split-mode naive product with its re-learned
+Gaussian gate, ``ProductOfMixtures(max_iter=0)`` with the study's model options), its pair
+responsibilities as gamma, weights projected by PCA to 10 directions and to the data's numerical
+rank (lossless), 3 x 3 and 5 x 5 pairs. On each case, in one process with BLAS pinned to one thread:
 
-* ``convex``   -- natural-parameter SDP, Drake MathematicalProgram + Clarabel (global optimum); on
-  the large case SCS (eps 1e-6) by default, Clarabel with ``--clarabel-large``;
-* ``cholesky`` -- Eq. 56 as a Drake MathematicalProgram with our analytic gradient, SNOPT
-  (upper-triangle variables; also the thesis's full A with the lower half bounded to zero);
-* ``lbfgs``    -- scipy L-BFGS-B on the Cholesky objective with the analytic gradient (raw data, and
-  in whitened coordinates); also re-run for exactly the iterations the finite-difference run made,
-  which gives the like-for-like time ratio analytic vs finite differences;
-* ``lbfgs-fd`` -- the same with finite-difference gradients (evaluations capped on the large case).
+* ``convex newton``   -- the default convex M-step: structured Newton barrier method in numpy;
+* ``convex drake``    -- the same problem as a Drake MathematicalProgram (log-det cost, Schur LMIs),
+  Clarabel (``--drake-max-p``: only up to that p by default, it is slow at the rank);
+* ``cvxpy``           -- the independent cvxpy formulation, Clarabel (``--cvxpy-max-p`` likewise);
+* ``cholesky best/S`` -- the thesis's Eq. 56 form with SNOPT from S starts (the naive product and
+  S - 1 random perturbations of it), ``--snopt-iter`` major iterations each; best l2 and mean time.
 
-Cases: "small" (p = 5, 2 x 2 pairs, 300 points, random start, as in DESIGN.md) and "large"
-(Task1-like: 500 points, x in [-4, 4]^2, 3 x 3 pairs, W = a deterministic 20-dimensional
-function of x with a branch jump, reduced by PCA to its numerical rank). The large case uses the
-demonstrations of ``taskmp_drake.demos`` when that module offers ``generate_demos`` (flag
-``--demos``), else the synthetic stand-in described above.
+Every l2 is the regularised objective evaluated by ``expert_objective`` on the returned parameters
+(not the solver's own number), so rows are comparable; "rel" columns are |l2 - l2_newton| / |l2|,
+and the last line of each case gives Drake vs cvxpy. Timings are wall times on a shared machine:
+compare rows of one run.
 
-Run:  .venv/bin/python benchmarks/bench_expert_mstep.py [--case small|large|both] [--fd-maxfun N]
+Run:  python benchmarks/bench_expert_mstep.py [--cases 10:3 10:5 rank:3 rank:5] [--starts 3]
 """
 
 import argparse
+import sys
 import time
+import warnings
 
 import numpy as np
 
+from taskmp_drake import ProductOfMixtures
 from taskmp_drake._threads import blas_info, pin_blas_threads
+from taskmp_drake.demos import generate_demos
 from taskmp_drake.expert_mstep import (
     ExpertParams,
-    params_to_cholesky,
+    convex_mstep_cvxpy,
+    expert_objective,
     solve_expert_mstep,
     sufficient_statistics,
 )
+from taskmp_drake.tasks import make_task
+
+#: the expert-learning study's model options (standardised initial TaskMPs, relative prior 3e-2)
+STUDY_INIT = {"ridge": 1e-6, "standardize": True, "tol": 1e-5}
+STUDY_REG_COVAR = 3e-2
 
 
-def soft_gamma(X, n_i, n_j, rng, sharpness=2.0):
-    """Responsibilities of I*J pairs from a soft nearest-centre assignment in x, shape (n, I, J)."""
-    centres = X[rng.choice(len(X), n_i * n_j, replace=False)]
-    d2 = ((X[:, None, :] - centres[None]) ** 2).sum(-1)
-    logits = -sharpness * d2 / d2.mean()
-    logits -= logits.max(1, keepdims=True)
-    g = np.exp(logits)
-    g /= g.sum(1, keepdims=True)
-    return g.reshape(len(X), n_i, n_j)
+def build_case(X, W, pca, K, reg, seed=0):
+    """Initialisation, model-coordinate weights, gamma and statistics of one case."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        init = ProductOfMixtures((K, K), max_iter=0, reg=reg, reg_covar=STUDY_REG_COVAR,
+                                 wishart_scale=STUDY_REG_COVAR, pca=pca, init_kwargs=STUDY_INIT,
+                                 random_state=seed).fit(X, W)
+    Z = init.project(W)
+    gamma = init.pair_responsibilities(X, W)
+    return init, Z, gamma, sufficient_statistics(X, Z, gamma)
 
 
-def pca_to_rank(W, rtol=1e-9):
-    """Project centred W onto its numerically non-zero principal directions (lossless)."""
-    mean = W.mean(0)
-    _, s, vt = np.linalg.svd(W - mean, full_matrices=False)
-    rank = int(np.sum(s > rtol * s[0]))
-    return (W - mean) @ vt[:rank].T, rank
+def perturbed(params, rng, scale=0.1):
+    """A random start near ``params``: betas and covariances perturbed by ~``scale`` relative."""
+    out = []
+    for beta, cov in ((params.betas1, params.covs1), (params.betas2, params.covs2)):
+        b = beta + scale * rng.normal(size=beta.shape) * np.abs(beta).mean()
+        a = rng.normal(size=cov.shape) * np.sqrt(scale / cov.shape[-1])
+        factor = np.eye(cov.shape[-1]) + a
+        out += [b, factor @ cov @ np.swapaxes(factor, -1, -2)]
+    return ExpertParams(*out)
 
 
-def small_case(seed=0):
-    rng = np.random.default_rng(seed)
-    n, dx, p, n_i, n_j = 300, 2, 5, 2, 2
-    X = rng.uniform(-1, 1, (n, dx))
-    W = np.tanh(2.0 * X @ rng.normal(size=(dx, p))) + 0.05 * rng.normal(size=(n, p))
-    gamma = soft_gamma(X, n_i, n_j, rng)
-    a = rng.normal(size=(n_i + n_j, p, p))
-    covs = a @ np.swapaxes(a, -1, -2) / p + 0.5 * np.eye(p)
-    start = ExpertParams(rng.normal(size=(n_i, p, dx + 1)), covs[:n_i],
-                         rng.normal(size=(n_j, p, dx + 1)), covs[n_i:])
-    return "small: p=5, 2x2 pairs, 300 points, random start", X, W, gamma, start
+def timed(fn):
+    t0 = time.perf_counter()
+    out = fn()
+    return out, time.perf_counter() - t0
 
 
-def task1_like(n, rng, p_raw=20):
-    """Deterministic Task1 stand-in: x = (y_11, y_ee) in [-4, 4]^2, w = f(x) with a branch jump."""
-    X = rng.uniform(-4, 4, (n, 2))
-    hidden = np.tanh(X @ rng.normal(size=(2, p_raw)) / 3.0 + rng.normal(size=p_raw))
-    branch = np.sign(X[:, 1] - X[:, 0] - 1.0)[:, None]  # posture switches along y_ee - y_11 = 1
-    W = hidden @ rng.normal(size=(p_raw, p_raw)) + branch * rng.normal(size=p_raw)
-    return X, W
+def run_case(X, W, pca, K, args):
+    init, Z, gamma, stats = build_case(X, W, pca, K, args.reg)
+    p = Z.shape[1]
+    start = init.experts_
+    print(f"\n== Task1, 500 demos, pca={pca!r} (p = {p}), {K} x {K} pairs, reg = {args.reg:g}; "
+          f"start l2 = {expert_objective(start, stats, args.reg):.4f}", flush=True)
+    print(f"{'solver':28s} {'status':44s} {'l2':>14s} {'s/M-step':>9s} {'rel to newton':>14s}")
+    rows = {}
 
+    def show(key, name, status, l2, sec):
+        ref = rows.get("newton", (None, l2))[1]
+        rel = abs(l2 - ref) / abs(l2) if np.isfinite(l2) else np.inf
+        print(f"{name:28s} {status[:44]:44s} {l2:14.6f} {sec:9.2f} {rel:14.2e}", flush=True)
+        rows[key] = (status, l2)
 
-def large_case(seed=0, use_demos=False):
-    rng = np.random.default_rng(seed)
-    n, n_i, n_j = 500, 3, 3
-    source = "synthetic Task1-like"
-    X = W = None
-    if use_demos:
+    (_, info), sec = timed(lambda: solve_expert_mstep(None, None, None, start, solver="convex",
+                                                      reg=args.reg, stats=stats))
+    show("newton", "convex newton", info["status"], info["l2_after"], sec)
+    if p <= args.drake_max_p:
+        (_, info), sec = timed(lambda: solve_expert_mstep(None, None, None, start, solver="convex",
+                                                          reg=args.reg, stats=stats, backend="clarabel"))
+        l2 = info["l2_after"] if info["accepted"] else info.get("l2_candidate", -np.inf)
+        show("drake", "convex drake (Clarabel)", info["status"], l2, sec)
+    else:
+        print(f"{'convex drake (Clarabel)':28s} skipped (p > --drake-max-p {args.drake_max_p})")
+    if p <= args.cvxpy_max_p:
         try:
-            from taskmp_drake.demos import generate_demos
-            from taskmp_drake.tasks import Task1
-
-            data = generate_demos(Task1(), n, seed)
-            X, W = np.asarray(data["X"] if isinstance(data, dict) else data.X), None
-            W = np.asarray(data["W"] if isinstance(data, dict) else data.W)
-            source = "Task1 demos"
-        except Exception as exc:  # the demos module is another helper's; fall back, say so
-            print(f"demos unavailable ({type(exc).__name__}: {exc}); using the synthetic stand-in")
-            X = None
-    if X is None:
-        X, W = task1_like(n, rng)
-    W, rank = pca_to_rank(W)
-    gamma = soft_gamma(X, n_i, n_j, rng)
-    # start: every factor at the global linear fit, covariances twice the residual one, so that
-    # each pair starts at the global fit (the naive-product-like start), slightly perturbed
-    xb = np.column_stack([X, np.ones(n)])
-    beta = np.linalg.lstsq(xb, W, rcond=None)[0].T
-    resid = W - xb @ beta.T
-    cov = 2.0 * (resid.T @ resid / n + 1e-3 * np.eye(rank))
-    p, d = beta.shape
-    start = ExpertParams(
-        beta + 0.1 * rng.normal(size=(n_i, p, d)), np.repeat(cov[None], n_i, 0),
-        beta + 0.1 * rng.normal(size=(n_j, p, d)), np.repeat(cov[None], n_j, 0),
-    )
-    return f"large: {source}, 500 points, 3x3 pairs, PCA to rank p={rank}", X, W, gamma, start
+            (params, l2, status), sec = timed(lambda: convex_mstep_cvxpy(stats, reg=args.reg))
+        except RuntimeError as exc:  # cvxpy reports a failed solve
+            status, l2, sec = str(exc), -np.inf, np.nan
+        show("cvxpy", "cvxpy (Clarabel)", status, l2, sec)
+    else:
+        print(f"{'cvxpy (Clarabel)':28s} skipped (p > --cvxpy-max-p {args.cvxpy_max_p})")
+    rng = np.random.default_rng(0)
+    best, times, statuses = -np.inf, [], []
+    for s in range(args.starts):
+        s0 = start if s == 0 else perturbed(start, rng)
+        (_, info), sec = timed(lambda: solve_expert_mstep(None, None, None, s0, solver="cholesky",
+                                                          reg=args.reg, stats=stats,
+                                                          max_iter=args.snopt_iter))
+        times.append(sec)
+        statuses.append(info["status"].split(":")[-1].strip())
+        best = max(best, info["l2_after"])
+    show("cholesky", f"cholesky best/{args.starts}", ", ".join(sorted(set(statuses))), best, float(np.mean(times)))
+    if "drake" in rows and "cvxpy" in rows:
+        a, b = rows["drake"][1], rows["cvxpy"][1]
+        print(f"Drake vs cvxpy: |l2 difference| / |l2| = {abs(a - b) / abs(b):.2e}")
+    print(f"convex newton - cholesky best = {rows['newton'][1] - best:.4f}")
 
 
-def run_case(title, X, W, gamma, start, fd_maxfun, convex_opts, snopt_iter, lbfgs_maxfun, reg_rel=1e-4):
-    stats = sufficient_statistics(X, W, gamma)
-    reg = reg_rel * float(np.mean(np.var(W, axis=0)))
-    theta, _ = params_to_cholesky(start)
-    print(f"\n== {title}; reg = {reg:.3g} ({reg_rel:g} x mean variance); "
-          f"{theta.size} Cholesky variables")
-    runs = [
-        (f"convex (Drake + {convex_opts.get('backend', 'clarabel')})", "convex", convex_opts),
-        (f"cholesky SNOPT, upper-triangle vars ({snopt_iter} it)", "cholesky", {"max_iter": snopt_iter}),
-        (f"cholesky SNOPT, full A + zero bounds ({snopt_iter} it)", "cholesky",
-         {"max_iter": snopt_iter, "full_triangle": True}),
-        (f"L-BFGS-B analytic (maxfun {lbfgs_maxfun})", "lbfgs", {"max_iter": 10**6, "maxfun": lbfgs_maxfun}),
-        (f"L-BFGS-B analytic, whitened (maxfun {lbfgs_maxfun})", "lbfgs",
-         {"max_iter": 10**6, "maxfun": lbfgs_maxfun, "whiten": True}),
-        (f"L-BFGS-B finite differences (maxfun {fd_maxfun})", "lbfgs-fd", {"max_iter": 10**6, "maxfun": fd_maxfun}),
-    ]
-    res = {}
-    print(f"{'solver':52s} {'time [s]':>9s} {'l2 reached':>14s} {'convex - l2':>12s}  status")
-
-    def one(label, solver, opts):
-        t0 = time.perf_counter()
-        _, info = solve_expert_mstep(X, W, gamma, start, solver=solver, reg=reg, stats=stats, **opts)
-        wall = time.perf_counter() - t0
-        gap = res["convex"][1] - info["l2_after"] if "convex" in res else 0.0
-        print(f"{label:52s} {wall:9.3f} {info['l2_after']:14.6f} {gap:12.3e}  {info['status'][:58]}", flush=True)
-        return wall, info["l2_after"], info
-
-    for label, solver, opts in runs:
-        key = label.split(" (")[0]
-        res["convex" if solver == "convex" else key] = one(label, solver, opts)
-    fd_iters = res["L-BFGS-B finite differences"][2]["details"]["iterations"]
-    same = one(f"L-BFGS-B analytic, same {fd_iters} iterations as fd", "lbfgs", {"max_iter": max(fd_iters, 1)})
-    t_cvx, l_cvx, info0 = res["convex"]
-    t_lb, l_lb, _ = res["L-BFGS-B analytic"]
-    t_fd, l_fd, _ = res["L-BFGS-B finite differences"]
-    print(f"start l2 = {info0['l2_before']:.6f}")
-    print(f"L-BFGS-B analytic / convex time: {t_lb / t_cvx:.2f} (convex faster if > 1); "
-          f"l2 convex - lbfgs = {l_cvx - l_lb:.3e}")
-    print(f"finite differences / convex time: {t_fd / t_cvx:.1f}x (fd l2 gap {l_cvx - l_fd:.3e}, capped at "
-          f"maxfun {fd_maxfun})")
-    print(f"finite differences / analytic at the same {fd_iters} iterations: {t_fd / same[0]:.1f}x "
-          f"(l2 fd {l_fd:.6f} vs analytic {same[1]:.6f})")
-    return res
-
-
-def main():
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--case", choices=("small", "large", "both"), default="both")
-    parser.add_argument("--fd-maxfun", type=int, default=None,
-                        help="cap on L-BFGS-B finite-difference evaluations (default 40000 small, 20000 large)")
-    parser.add_argument("--demos", action="store_true", help="use taskmp_drake.demos for the large case")
-    parser.add_argument("--clarabel-large", action="store_true",
-                        help="solve the large case with Clarabel instead of SCS (slow: ~380 s measured)")
-    args = parser.parse_args()
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--cases", nargs="+", default=["10:3", "10:5", "rank:3", "rank:5"],
+                        help="pca:K pairs, pca = an int or 'rank'")
+    parser.add_argument("--reg", type=float, default=1e-6, help="expert regulariser (study default)")
+    parser.add_argument("--starts", type=int, default=3, help="Cholesky starts")
+    parser.add_argument("--snopt-iter", type=int, default=500, help="SNOPT major iterations per start")
+    parser.add_argument("--drake-max-p", type=int, default=10)
+    parser.add_argument("--cvxpy-max-p", type=int, default=10)
+    args = parser.parse_args(argv)
     pin_blas_threads(1)
+    print("command:", " ".join(["python", *sys.argv]))
     print(blas_info())
-    if args.case in ("small", "both"):
-        run_case(*small_case(), fd_maxfun=args.fd_maxfun or 40000, convex_opts={},
-                 snopt_iter=5000, lbfgs_maxfun=20000)
-    if args.case in ("large", "both"):
-        backend = {"backend": "clarabel"} if args.clarabel_large else {"backend": "scs", "scs_tol": 1e-6}
-        run_case(*large_case(use_demos=args.demos), fd_maxfun=args.fd_maxfun or 20000,
-                 convex_opts=backend, snopt_iter=500, lbfgs_maxfun=20000)
+    ds = generate_demos(make_task("task1"), 500, seed=0, progress=False)
+    for case in args.cases:
+        pca, K = case.split(":")
+        run_case(ds.X, ds.W, pca if pca == "rank" else int(pca), int(K), args)
+    return 0
+
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

@@ -25,6 +25,7 @@ import numpy as np
 from taskmp_drake import ProductOfMixtures
 from taskmp_drake._threads import blas_info
 from taskmp_drake.demos import generate_demos
+from taskmp_drake.expert_mstep import solve_expert_mstep, sufficient_statistics
 from taskmp_drake.gates import chosen_errors, pair_errors
 
 
@@ -36,16 +37,14 @@ def evaluate(model, Xte, task, basis):
 
 def compare_mstep(args, pca, mopts, Xtr, Wtr):
     """One M-step per solver at the same gamma (the E-step of the initialisation): time and l2."""
-    from taskmp_drake.expert_mstep import solve_expert_mstep, sufficient_statistics
-
     print(f"{'K':>2} {'solver':>8} {'time [s]':>9} {'l2 before':>12} {'l2 after':>12}  status")
     for K in args.ks:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             init = ProductOfMixtures((K, K), max_iter=0, reg=args.reg, pca=pca,
                                      random_state=args.seed).fit(Xtr, Wtr)
-        Z = init._proj.forward(Wtr)
-        gamma = np.exp(init._e_step_values(Xtr, Z)[3]).reshape(len(Xtr), K, K)
+        Z = init.project(Wtr)
+        gamma = init.pair_responsibilities(Xtr, Wtr)
         stats = sufficient_statistics(Xtr, Z, gamma)
         for solver in args.solvers:
             t0 = time.perf_counter()

@@ -291,15 +291,12 @@ class ProductOfMixtures(GaussianGatedMixture, EMMixture, BaseEstimator):
     ``accepted=False``).
     Parameters are checked to be finite after every iteration; they are never NaN.
 
-    **Solver choice, measured** (Task1, 500 demos, seed 0, one M-step at the initialisation's
-    gamma, ``benchmarks/run_expert_learning.py --compare-mstep``; a loaded 2-core machine):
-    at PCA 10, K = 2: ``"convex"`` l2 = 16591.4 in 5.8 s, ``"lbfgs"`` (to its 15000-evaluation
-    limit) 16541.8 in 73 s, ``"cholesky"`` (SNOPT, 200 major iterations) 15933.4 in 5.7 s; K = 3:
-    convex 17457.2 in 64 s, lbfgs 17459.1 in 102 s, cholesky 16859.4 in 8.6 s. At the lossless
-    dimension (PCA to rank 20) one convex M-step took > 10 min (Clarabel reported
-    InsufficientProgress and fell back to SCS). A truncated local M-step (``solver="lbfgs"``,
-    ``mstep_options={"max_iter": 100}``: 2.5-3.8 s per EM iteration at rank 20, K = 2-5) keeps EM
-    monotone (generalised EM) and is the practical choice at the full rank.
+    **Solver choice.** ``"convex"`` (default) solves every expert M-step globally (Newton barrier
+    method, see ``expert_mstep``); ``"cholesky"`` is the thesis's local form; a truncated local
+    M-step (``solver="lbfgs"``, ``mstep_options={"max_iter": 100}``) still keeps EM monotone
+    (generalised EM). Their l2 and time per M-step on Task1 demonstrations are printed side by
+    side by ``benchmarks/bench_expert_mstep.py`` and ``benchmarks/run_expert_learning.py
+    --compare-mstep``.
     """
 
     #: a gate over I*J pairs often loses a few; that is the model's normal behaviour, not a warning
@@ -680,6 +677,22 @@ class ProductOfMixtures(GaussianGatedMixture, EMMixture, BaseEstimator):
             # (n, m, p) = pair_betas[pairs] (n, m, p, dx+1) . x_b (n, dx+1)
             red = np.einsum("nmpz,nz->nmp", self.pair_betas_[pairs], xb)
         return self._proj.backward(red)
+
+    def project(self, W):
+        """Full-space weights (n, dw) -> the model's coordinates (n, n_dims_) (identity without PCA)."""
+        check_is_fitted(self, "experts_")
+        W = as_float_array("W", W, ndim=2, shape=(None, self.n_outputs_))
+        return self._proj.forward(W)
+
+    def pair_responsibilities(self, X, W):
+        """Posterior of the pairs (the E-step of :meth:`fit`), shape (n, I, J).
+
+        Includes the expert regulariser's factor exp(-reg/2 tr Sigma_k^-1), as the E-step does, so
+        these are the gamma of the next expert M-step.
+        """
+        X, W = self._check_XW(X, W)
+        log_resp = self._e_step_values(X, self._proj.forward(W))[3]
+        return np.exp(log_resp).reshape(len(X), *self.n_components_)
 
     def expert_log_prob(self, X, W):
         """log N(w_n | mu_k(x_n), Sigma_k) for every point and pair (model coordinates of W).

@@ -33,29 +33,39 @@ Solvers
 
         1/2 N log det P - 1/2 tr(P S_ww) + tr(H S_wx^T) - 1/2 tr((HL)^T P^-1 (HL)) + const,
 
-    which is jointly concave (log det concave, matrix-fractional term convex, rest linear). It is
-    stated as a Drake ``MathematicalProgram``: ``AddMaximizeLogDeterminantCost`` per pair, an epigraph
-    matrix T_ij with the Schur-complement LMI [[T, (HL)^T], [HL, P]] >= 0 for the matrix-fractional
-    term, and P_1i >= eps I, P_2j >= eps I so that every factor covariance exists. Solved by Clarabel
-    (fallback SCS). Global optimum (up to eps and solver tolerance). By default it is solved in
-    whitened coordinates (:class:`_Whitening`: w' = M (w - B x_b), x centred and scaled), an exact
-    affine change of variables that leaves the optimum unchanged; on near-deterministic data it cut
-    Clarabel's iterations from 58 to 18 and the objective error from 8e-6 to 4e-13 (relative).
-    Size: per pair one 2p x 2p PSD block and p exponential cones (log det) and one (p + dx + 1) LMI,
-    independent of n -- but interior-point cost grows steeply with p: measured on this (loaded)
-    machine p = 5, 2 x 2 pairs: Clarabel 0.1-0.2 s; p = 20, 3 x 3 pairs: Clarabel 380-430 s (15
-    iterations), SCS 16-21 s (first-order, ~1200 iterations, l2 within 1e-6 relative of Clarabel's).
-    Hence ``backend="auto"`` (default): Clarabel for p <= 10, SCS above.
+    which is jointly concave (log det concave, matrix-fractional term convex, rest linear), with
+    P_1i >= eps I, P_2j >= eps I so that every factor covariance exists. Global optimum (up to eps
+    and the solver tolerance). Solved in whitened coordinates (:class:`_Whitening`: w' = M (w - B x_b),
+    x centred and scaled), an exact affine change of variables that leaves the optimum unchanged
+    and gives the solvers residual variances of order one instead of a spread of many decades.
+    Backends (option ``backend``):
+
+    ``"newton"`` (default, ``"auto"``)
+        A primal log-barrier method in numpy (:func:`_solve_convex_newton`): Newton steps on
+        l2 + mu sum_k log det(P_k - eps I) with the exact Hessian, mu reduced geometrically until
+        the duality-gap bound mu (I + J) p is below ``tol`` times the total weight. The pair
+        structure is exploited: pair (i, j) couples only factors 1i and 2j, so the Hessian is a
+        sum of 2 x 2 factor-block pieces of size m = p(p+1)/2 + p(dx+1), each assembled as a Gram
+        matrix (positive semidefinite by construction, which the expanded Kronecker form is not
+        in round-off on near-deterministic data), then Jacobi-scaled and Cholesky-factorised.
+        The information gauge (H_1i + D, H_2j - D) is removed by holding one factor's H fixed.
+    ``"clarabel"`` / ``"scs"``
+        The same problem as a Drake ``MathematicalProgram``: ``AddMaximizeLogDeterminantCost``
+        per pair, an epigraph matrix T_ij with the Schur-complement LMI [[T, (HL)^T], [HL, P]] >= 0
+        for the matrix-fractional term, LMIs for the bounds. Per pair one 2p x 2p PSD block and p
+        exponential cones (log det) and one (p + r) LMI, independent of n; interior-point cost
+        grows steeply with p (``benchmarks/bench_expert_mstep.py`` compares the backends).
 ``"cholesky"`` (the thesis's)
     Sigma = A^T A + exp(a) I with A upper-triangular (Eq. 56); only the upper-triangle entries are
     decision variables (no equality constraints), the cost is a custom Drake cost that returns our
     analytic gradient; SNOPT (fallback IPOPT). Local optimum. The thesis's alternative -- the full A
-    as variables with the strictly-lower entries bounded to zero -- is ``full_triangle=True``; it was
-    slower in every run (benchmarks/bench_expert_mstep.py: 9.0 vs 7.5 s for 5000 SNOPT iterations
-    at p = 5, 153 vs 41 s for 500 at p = 20), because SNOPT's dense quasi-Newton work grows with the
-    number of variables (p^2 vs p(p+1)/2 per factor) and the bounds add nothing. Convergence from a
-    random start is slow (the parametrisation is badly conditioned and redundant: exp(a) trades
-    against A, plus the gauge above); the convex form is the reference for what a step can reach.
+    as variables with the strictly-lower entries bounded to zero -- is ``full_triangle=True``
+    (SNOPT's dense quasi-Newton work grows with the number of variables, p^2 vs p(p+1)/2 per
+    factor, and the bounds add nothing). Convergence from a random start is slow (the
+    parametrisation is badly conditioned and redundant: exp(a) trades against A, plus the gauge
+    below); the convex form is the reference for what a step can reach. Drake passes the cost an
+    AutoDiff vector with a dense n_var x n_var gradient, so memory grows as n_var^2
+    (:func:`mstep_memory`; refused up front above ``max_memory``).
 ``"lbfgs"`` / ``"lbfgs-fd"``
     ``scipy.optimize.minimize(method="L-BFGS-B")`` on the same Cholesky objective with the analytic
     gradient / with finite differences (peers for benchmarks).
@@ -979,11 +989,15 @@ def _psd_solve(kmat, g):
     diag = np.diagonal(kmat).copy()
     diag = np.where(diag > 1e-300 * max(float(diag.max()), 1e-300), diag, 1.0)
     dinv = 1.0 / np.sqrt(diag)
-    ks = kmat * dinv[:, None] * dinv[None, :]
-    eye = np.eye(len(g))
+    ks = kmat * dinv[:, None]
+    ks *= dinv[None, :]
+    unit = np.einsum("ii->i", ks)  # view of the diagonal (ones after scaling)
+    added = 0.0
     for ridge in (1e-14, 1e-12, 1e-10, 1e-8):
+        unit += ridge - added
+        added = ridge
         try:
-            cf = scipy.linalg.cho_factor(ks + ridge * eye, check_finite=False)
+            cf = scipy.linalg.cho_factor(ks, lower=True, overwrite_a=False, check_finite=False)
         except np.linalg.LinAlgError:
             continue
         return dinv * scipy.linalg.cho_solve(cf, dinv * g, check_finite=False)
