@@ -45,9 +45,12 @@ Solvers
         l2 + mu sum_k log det(P_k - eps I) with the exact Hessian, mu reduced geometrically until
         the duality-gap bound mu (I + J) p is below ``tol`` times the total weight. The pair
         structure is exploited: pair (i, j) couples only factors 1i and 2j, so the Hessian is a
-        sum of 2 x 2 factor-block pieces of size m = p(p+1)/2 + p(dx+1), each assembled as a Gram
-        matrix (positive semidefinite by construction, which the expanded Kronecker form is not
-        in round-off on near-deterministic data), then Jacobi-scaled and Cholesky-factorised.
+        sum of 2 x 2 factor-block pieces of size m = p(p+1)/2 + p(dx+1) (the matrix-fractional
+        part assembled as a Gram matrix: positive semidefinite by construction, which the
+        expanded Kronecker form is not in round-off on near-deterministic data), and within each
+        expert set the factors do not couple: [[A, C], [C^T, D]] with A, D block-diagonal. The
+        Jacobi-scaled system is solved by eliminating A block by block and factorising the
+        J m x J m Schur complement (:func:`_block_psd_solve`) instead of the (I + J) m system.
         The information gauge (H_1i + D, H_2j - D) is removed by holding one factor's H fixed.
     ``"clarabel"`` / ``"scs"``
         The same problem as a Drake ``MathematicalProgram``: ``AddMaximizeLogDeterminantCost``
@@ -982,25 +985,53 @@ def _sym_kron_reduced(a_t, layout):
     return 2.0 * (h[:, None] * h[None, :]) * (s_ac * s_bd + s_ad * s_bc)
 
 
-def _psd_solve(kmat, g):
-    """Solve K s = g for a symmetric PSD K by Cholesky, adding a growing ridge if round-off
-    makes a pivot non-positive (the curvature is PSD in exact arithmetic). None if hopeless."""
-    # symmetric Jacobi scaling D^-1/2 K D^-1/2 first: the factor blocks differ by many decades
-    diag = np.diagonal(kmat).copy()
-    diag = np.where(diag > 1e-300 * max(float(diag.max()), 1e-300), diag, 1.0)
-    dinv = 1.0 / np.sqrt(diag)
-    ks = kmat * dinv[:, None]
-    ks *= dinv[None, :]
-    unit = np.einsum("ii->i", ks)  # view of the diagonal (ones after scaling)
-    added = 0.0
+def _block_psd_solve(a_blocks, cross, d_blocks, g1, g2):
+    """Solve [[A, C], [C^T, D]] [x1; x2] = [g1; g2] for the PSD Newton matrix of the pair structure.
+
+    A = blockdiag(a_blocks) (I, m, m), D = blockdiag(d_blocks) (J, m, m), C = cross (I, m, J, m).
+    Symmetric Jacobi scaling first (the factor blocks differ by many decades), then block
+    elimination of A: with A_i = L_i L_i^T and F_i = L_i^-1 C_i, the Schur complement
+    S = D - sum_i F_i^T F_i is factorised once. A growing ridge is added if round-off makes a
+    pivot non-positive (the matrix is PSD in exact arithmetic); None if that does not help.
+
+    Returns
+    -------
+    ndarray, shape (I + J, m), or None
+    """
+    n_i, m = a_blocks.shape[:2]
+    n_j = d_blocks.shape[0]
+    da = np.sqrt(np.maximum(np.einsum("kii->ki", a_blocks), 1e-300))  # (I, m)
+    dd = np.sqrt(np.maximum(np.einsum("kii->ki", d_blocks), 1e-300))  # (J, m)
+    a_s = a_blocks / (da[:, :, None] * da[:, None, :])
+    d_s = d_blocks / (dd[:, :, None] * dd[:, None, :])
+    c_s = cross / (da[:, :, None, None] * dd[None, None, :, :])
+    g1s, g2s = g1 / da, g2 / dd
+    ii = np.arange(m)
     for ridge in (1e-14, 1e-12, 1e-10, 1e-8):
-        unit += ridge - added
-        added = ridge
         try:
-            cf = scipy.linalg.cho_factor(ks, lower=True, overwrite_a=False, check_finite=False)
+            low = np.linalg.cholesky(a_s + ridge * np.eye(m))  # (I, m, m)
         except np.linalg.LinAlgError:
             continue
-        return dinv * scipy.linalg.cho_solve(cf, dinv * g, check_finite=False)
+        # F_i = L_i^-1 C_i (m x J m) and y_i = L_i^-1 g1_i, one triangular solve per set-1 factor
+        rhs = np.concatenate([c_s.reshape(n_i, m, n_j * m), g1s[:, :, None]], axis=2)
+        sol = np.stack([scipy.linalg.solve_triangular(low[k], rhs[k], lower=True, check_finite=False)
+                        for k in range(n_i)])
+        f_all = sol[:, :, :-1].reshape(n_i * m, n_j * m)
+        y1 = sol[:, :, -1]  # (I, m)
+        schur = -(f_all.T @ f_all)
+        blocks = schur.reshape(n_j, m, n_j, m)
+        for k in range(n_j):  # add the block-diagonal D (J blocks) and the ridge
+            blocks[k, :, k, :] += d_s[k]
+            blocks[k, ii, k, ii] += ridge
+        try:
+            cf = scipy.linalg.cho_factor(schur, lower=True, overwrite_a=True, check_finite=False)
+        except np.linalg.LinAlgError:
+            continue
+        x2 = scipy.linalg.cho_solve(cf, g2s.ravel() - f_all.T @ y1.ravel(), check_finite=False)
+        r1 = (y1.ravel() - f_all @ x2).reshape(n_i, m)
+        x1 = np.stack([scipy.linalg.solve_triangular(low[k], r1[k], lower=True, trans="T",
+                                                     check_finite=False) for k in range(n_i)])
+        return np.concatenate([x1 / da, x2.reshape(n_j, m) / dd])
     return None
 
 
@@ -1081,25 +1112,29 @@ def _solve_convex_newton(stats, reg, eps, start, tol=1e-10, max_newton=300, mu_f
         g_prec[free] += mu * slack_inv
         g_info = np.concatenate([gh1, gh2])
         g_full = np.concatenate([layout.reduce(g_prec.reshape(n_f, p * p), -1),
-                                 g_info.reshape(n_f, p * d)], axis=1)
-        # curvature: pair blocks summed into the (n_f x n_f) factor block matrix
+                                 g_info.reshape(n_f, p * d)], axis=1)  # (n_f, m)
+        # curvature blocks: set-1 factors couple only to set-2 factors (through their pair), so
+        # the matrix is [[A, C], [C^T, D]] with A (I blocks) and D (J blocks) block-diagonal
         pairs = _pair_curvature(p1[:, None] + p2[None, :], h1[:, None] + h2[None, :], st, layout)
-        m = layout.m
-        big = np.zeros((n_f, m, n_f, m))
-        big[np.arange(n_i), :, np.arange(n_i), :] = pairs.sum(axis=1)
-        big[n_i + np.arange(n_j), :, n_i + np.arange(n_j), :] = pairs.sum(axis=0)
-        cross = pairs.transpose(0, 2, 1, 3)  # (I, m, J, m)
-        big[:n_i, :, n_i:, :] = cross
-        big[n_i:, :, :n_i, :] = pairs.transpose(1, 3, 0, 2)  # [2j, b, 1i, a] = pairs[i, j, a, b]
-        # barrier curvature mu kron(A, A), A = (P_k - eps I)^-1, on the P blocks of free factors
-        gb = (c_inv[:, :, None, :, None] * c_inv[:, None, :, None, :]).reshape(-1, p * p, p * p)
-        gb = layout.reduce(gb, -1)  # (F, p*p, n_p)
-        kb = mu * (np.swapaxes(gb, -1, -2) @ gb)
-        fi = np.flatnonzero(free)
-        big[fi[:, None, None], np.arange(layout.n_p)[None, :, None], fi[:, None, None],
-            np.arange(layout.n_p)[None, None, :]] += kb
-        big = big.reshape(n_f * m, n_f * m)[np.ix_(layout.mask, layout.mask)]
-        return g_full.ravel()[layout.mask], big
+        diag_blocks = np.concatenate([pairs.sum(axis=1), pairs.sum(axis=0)])  # (n_f, m, m)
+        n_p = layout.n_p
+        # barrier curvature mu U^T kron(S^-1, S^-1) U on the P block of every free factor
+        diag_blocks[free, :n_p, :n_p] += mu * _sym_kron_reduced(c_inv, layout)
+        cross = pairs.transpose(0, 2, 1, 3).copy()  # (I, m, J, m)
+        # fixed entries (frozen factors, the gauge-fixing H): zero rows/columns, unit diagonal
+        fixed = ~layout.mask.reshape(n_f, layout.m)
+        diag_blocks[np.broadcast_to(fixed[:, :, None], diag_blocks.shape)] = 0.0
+        diag_blocks[np.broadcast_to(fixed[:, None, :], diag_blocks.shape)] = 0.0
+        ii = np.arange(layout.m)
+        diag_blocks[:, ii, ii] += fixed
+        cross[fixed[:n_i]] = 0.0
+        cross[:, :, fixed[n_i:]] = 0.0
+        g_full[fixed] = 0.0
+        return g_full, diag_blocks, cross
+
+    def newton_step(g_full, diag_blocks, cross):
+        step = _block_psd_solve(diag_blocks[:n_i], cross, diag_blocks[n_i:], g_full[:n_i], g_full[n_i:])
+        return None if step is None else step.ravel()[layout.mask], g_full.ravel()[layout.mask]
 
     mu = mu0
     n_newton = 0
@@ -1111,8 +1146,7 @@ def _solve_convex_newton(stats, reg, eps, start, tol=1e-10, max_newton=300, mu_f
         # centring: Newton on F_mu to a small decrement
         centred = False
         while n_newton < max_newton:
-            g, kmat = grad_curv(x, mu)
-            step = _psd_solve(kmat, g)
+            step, g = newton_step(*grad_curv(x, mu))
             if step is None:
                 return None, "newton: curvature not positive definite", {"iterations": n_newton}
             decrement = float(g @ step)
@@ -1136,8 +1170,9 @@ def _solve_convex_newton(stats, reg, eps, start, tol=1e-10, max_newton=300, mu_f
         centrings += 1
         per_centring.append(n_newton - sum(per_centring))
         if mu * n_barrier <= gap_target:
-            # stalled by round-off but within the gap target by the Newton decrement: also optimal
-            ok = centred or 0.5 * decrement <= gap_target
+            # stalled by round-off, but the Newton decrement bounds the distance to the centre
+            # (lambda^2 / 2) below the gap target or the resolution of F: also optimal
+            ok = centred or 0.5 * decrement <= max(gap_target, 1e-10 * abs(f_cur))
             status = "newton: optimal" if ok else "newton: stalled in the last centring (round-off)"
             break
         mu *= mu_factor
@@ -1251,8 +1286,9 @@ def mstep_memory(solver, n_experts1, n_experts2, n_weights, n_task_b, backend="a
     ``"cholesky"``: Drake hands the cost an AutoDiff vector whose gradient is the identity over
     all (I + J) * (p * (dx + 1) + p(p+1)/2 + 1) variables, i.e. a dense n_var x n_var matrix,
     and SNOPT keeps a dense quasi-Newton matrix of the same size: 2 * 8 * n_var^2.
-    ``"convex"`` (Newton): the assembled (I + J) m x (I + J) m curvature, m = p(p+1)/2 + p(dx+1),
-    in three copies, plus per pair the Kronecker blocks (p^2 x p^2) of the curvature assembly.
+    ``"convex"`` (Newton): per pair an m x m curvature block (m = p(p+1)/2 + p(dx+1)) in a few
+    copies and its Kronecker pieces (p^2 x p d), the I m x J m eliminated coupling and the
+    J m x J m Schur complement of the block solve.
     ``"convex"`` with a Drake conic backend: one dense (2p)(2p+1)/2 block per pair (log-det
     cone) in the KKT factor. ``"lbfgs"``/``"lbfgs-fd"``: O(I * J * p^2) (analytic gradient).
     """
@@ -1265,7 +1301,8 @@ def mstep_memory(solver, n_experts1, n_experts2, n_weights, n_task_b, backend="a
     if solver == "convex":
         if backend in ("auto", "newton"):
             m = p * (p + 1) // 2 + p * d
-            return 8 * (3 * (n_f * m) ** 2 + 4 * n_pairs * (p * p) ** 2 + 3 * n_pairs * m * m)
+            return 8 * (4 * n_pairs * m * m + 2 * n_pairs * p**3 * d + 3 * (n_i * m) * (n_j * m)
+                        + 2 * (n_j * m) ** 2)
         cone = (2 * p) * (2 * p + 1) // 2
         return 8 * 2 * n_pairs * cone**2
     return 8 * 20 * (n_pairs + n_f) * (p * p + p * d)
