@@ -11,8 +11,11 @@ import pytest
 from scipy.special import logsumexp
 from scipy.stats import multivariate_normal
 
+from sklearn.exceptions import ConvergenceWarning
+
 import taskmp_drake
 from taskmp_drake import expert_learning, expert_mstep
+from taskmp_drake.em import EMMixture
 from taskmp_drake.expert_learning import ProductOfMixtures, embed_product
 from taskmp_drake.gates import GaussianGate, KNNGate, OracleGate, best_pairs
 from taskmp_drake.product import ProductTaskMP
@@ -386,9 +389,6 @@ def test_task1_learned_best_pair_not_worse_than_initialisation():
 
 # ------------------------------------------------------------------ shared EM driver, priors, memory
 def test_em_runs_on_the_shared_driver(problem):
-    from taskmp_drake.em import EMMixture
-    from sklearn.exceptions import ConvergenceWarning
-
     X, W, _ = problem
     assert issubclass(ProductOfMixtures, EMMixture)
     with pytest.warns(ConvergenceWarning):

@@ -1,5 +1,7 @@
 """Tests of the expert M-step (Sec. 5): objective, gradients, convex vs cvxpy, solvers, acceptance."""
 
+import tracemalloc
+
 import numpy as np
 import pytest
 from scipy.stats import multivariate_normal
@@ -487,8 +489,6 @@ def test_full_dimension_cholesky_is_refused_up_front_with_the_memory():
 
 def test_lbfgs_mstep_memory_is_order_p_squared_per_pair():
     """The analytic-gradient path never builds anything quadratic in the number of variables."""
-    import tracemalloc
-
     p = 60
     X, W, gamma = make_data(0, n=100, p=p)
     stats = sufficient_statistics(X, W, gamma)
