@@ -91,6 +91,7 @@ import time
 
 import numpy as np
 import scipy.linalg
+import scipy.linalg.blas
 
 from ._checks import as_float_array, check_int, check_positive
 
@@ -1018,13 +1019,14 @@ def _block_psd_solve(a_blocks, cross, d_blocks, g1, g2):
                         for k in range(n_i)])
         f_all = sol[:, :, :-1].reshape(n_i * m, n_j * m)
         y1 = sol[:, :, -1]  # (I, m)
-        schur = -(f_all.T @ f_all)
+        # S = D - F^T F: only the upper triangle is formed (BLAS syrk) and read by the Cholesky
+        schur = scipy.linalg.blas.dsyrk(-1.0, f_all.T, trans=0, lower=0)  # f_all.T is Fortran-ordered
         blocks = schur.reshape(n_j, m, n_j, m)
         for k in range(n_j):  # add the block-diagonal D (J blocks) and the ridge
             blocks[k, :, k, :] += d_s[k]
             blocks[k, ii, k, ii] += ridge
         try:
-            cf = scipy.linalg.cho_factor(schur, lower=True, overwrite_a=True, check_finite=False)
+            cf = scipy.linalg.cho_factor(schur, lower=False, overwrite_a=True, check_finite=False)
         except np.linalg.LinAlgError:
             continue
         x2 = scipy.linalg.cho_solve(cf, g2s.ravel() - f_all.T @ y1.ravel(), check_finite=False)
