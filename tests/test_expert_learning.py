@@ -139,8 +139,9 @@ def test_initial_model_equals_naive_product_with_its_gate(problem):
     np.testing.assert_allclose(m.expert_log_prob(X, W), prod.expert_log_prob(X, W), atol=1e-8)
     np.testing.assert_allclose(m.log_gating_proba(X), gate.log_pair_proba(X), atol=1e-9)
     np.testing.assert_array_equal(m.predict_pair(X), gate.choose(X))
-    # without the expert regulariser the initial objective is the re-learned gate's own one
-    m_noreg = fit(X, W, max_iter=0, reg=0.0)
+    # without the expert regulariser and the gate priors (the gate's jitter prior and our Wishart one
+    # differ) the initial objective is the re-learned gate's own one
+    m_noreg = fit(X, W, max_iter=0, reg=0.0, wishart_scale=0.0, gate_kwargs={"reg_covar": 0.0})
     assert m_noreg.log_likelihood_history_[0] == pytest.approx(m_noreg.init_gate_.lower_bound_, rel=1e-10)
     assert m.log_likelihood_history_[0] < m_noreg.log_likelihood_history_[0]  # -reg/2 tr P < 0
     assert m.n_iter_ == 0 and len(m.mstep_history_) == 0
