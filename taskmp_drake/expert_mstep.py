@@ -119,6 +119,7 @@ _LOG2PI = np.log(2.0 * np.pi)
 #: Default lower bound on factor precisions in whitened coordinates: no factor variance exceeds
 #: 1 / MIN_PRECISION times the global residual variance (every factor covariance exists).
 MIN_PRECISION = 1e-3
+_WARM_MU0 = 1e-4  # first barrier weight of a warm-started Newton solve (option warm_start)
 _MAX_LOG_DIAG = 600.0  # exp(a) beyond this overflows the objective; such points count as infeasible
 
 
@@ -1367,6 +1368,9 @@ def solve_expert_mstep(X, W, gamma, init_params, solver="convex", reg=1e-6, stat
         ``min_precision`` / average data variance), ``min_precision`` (``MIN_PRECISION``), ``tol`` (Newton / Clarabel
         gap/feasibility tolerances, 1e-10), ``regauge`` (True: split closest to the start).
         convex with ``backend="scs"``: ``scs_tol`` (eps_abs = eps_rel, 1e-7).
+        convex with the Newton backend: ``warm_start`` (False; True: ``init_params`` is near the
+        optimum, e.g. the previous EM iteration's convex solution, so the barrier starts at a
+        small weight; a cold solve follows if that does not end optimal).
         cholesky / lbfgs / lbfgs-fd: ``whiten`` (False: the thesis's problem on the raw data; True:
         the same objective in the whitened coordinates of :class:`_Whitening`, better conditioned).
         cholesky: ``nlp`` ("snopt" | "ipopt"), ``max_iter`` (500 SNOPT major iterations), ``tol`` (1e-8),
@@ -1404,7 +1408,8 @@ def solve_expert_mstep(X, W, gamma, init_params, solver="convex", reg=1e-6, stat
         raise TypeError(f"stats must be an ExpertStats, got {type(stats).__name__}")
     _check_stats_params(init_params, stats)
     allowed = {
-        "convex": {"backend", "eps", "min_precision", "regauge", "verbose", "whiten", "tol", "scs_tol"},
+        "convex": {"backend", "eps", "min_precision", "regauge", "verbose", "whiten", "tol", "scs_tol",
+                   "warm_start"},
         "cholesky": {"whiten", "nlp", "max_iter", "tol", "full_triangle"},
         "lbfgs": {"whiten", "max_iter", "tol", "maxfun", "full_triangle"},
         "lbfgs-fd": {"whiten", "max_iter", "tol", "maxfun", "full_triangle"},
@@ -1450,9 +1455,17 @@ def solve_expert_mstep(X, W, gamma, init_params, solver="convex", reg=1e-6, stat
             backend = opts.get("backend", "auto")
             if backend in ("auto", "newton"):
                 ref = init_params.to_natural()
-                nat, status, details = _solve_convex_newton(
-                    s_solve, reg_solve, eps, start=white.forward(ref) if whiten else ref,
-                    tol=opts.get("tol", 1e-10))
+                start = white.forward(ref) if whiten else ref
+                tol = opts.get("tol", 1e-10)
+                nat, status, details = None, "", {}
+                if opts.get("warm_start", False):
+                    # a start near the optimum (the previous EM iteration's convex solution) is
+                    # close to the central path at a small mu: begin there, fall back to a cold
+                    # start (mu0 = 10) if that does not end optimal
+                    nat, status, details = _solve_convex_newton(
+                        s_solve, reg_solve, eps, start=start, tol=tol, mu0=_WARM_MU0)
+                if not status.endswith("optimal"):
+                    nat, status, details = _solve_convex_newton(s_solve, reg_solve, eps, start=start, tol=tol)
             else:
                 nat, status, details = _solve_convex_drake(
                     s_solve, reg_solve, eps, backend=backend,

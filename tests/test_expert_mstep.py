@@ -500,3 +500,15 @@ def test_lbfgs_mstep_memory_is_order_p_squared_per_pair():
     n_var = 4 * (p * 3 + p * (p + 1) // 2 + 1)
     # O(I J p^2) working arrays: far below one n_var x n_var matrix (8 n_var^2 bytes)
     assert peak < 200 * (I * J + I + J) * p * p * 8 < 8 * n_var**2
+
+
+def test_warm_start_reaches_the_same_optimum_in_fewer_newton_steps(data, convex_solution):
+    X, W, gamma, stats = data
+    params, cold = convex_solution
+    gamma2 = gamma * np.exp(0.1 * np.random.default_rng(0).normal(size=gamma.shape))
+    gamma2 /= gamma2.sum(axis=(1, 2), keepdims=True)
+    _, c = solve_expert_mstep(X, W, gamma2, params, solver="convex", reg=REG)
+    _, w = solve_expert_mstep(X, W, gamma2, params, solver="convex", reg=REG, warm_start=True)
+    assert w["status"] == c["status"] == "newton: optimal"
+    assert w["l2_after"] == pytest.approx(c["l2_after"], rel=1e-9)
+    assert w["details"]["iterations"] < c["details"]["iterations"]
