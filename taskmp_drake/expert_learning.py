@@ -48,12 +48,10 @@ directions (the thesis used 10). Every public method takes and returns full-spac
 """
 
 import numbers
-import time
 import warnings
 
 import numpy as np
 from sklearn.base import BaseEstimator
-from sklearn.exceptions import ConvergenceWarning
 from sklearn.utils.validation import check_is_fitted
 
 from taskmp_drake._checks import (
@@ -65,6 +63,7 @@ from taskmp_drake._checks import (
 )
 from taskmp_drake.em import EMMixture
 from taskmp_drake.expert_mstep import (
+    SOLVERS,
     ExpertParams,
     check_mstep_memory,
     expert_objective,
@@ -82,9 +81,6 @@ from taskmp_drake.taskmp import (
 )
 
 __all__ = ["ProductOfMixtures", "embed_product"]
-
-_LOG_2PI = np.log(2.0 * np.pi)
-_SOLVERS = ("convex", "cholesky", "lbfgs", "lbfgs-fd")
 
 
 # --------------------------------------------------------------------------------------------
@@ -339,8 +335,8 @@ class ProductOfMixtures(GaussianGatedMixture, EMMixture, BaseEstimator):
     # ---------------------------------------------------------------------------------------
     def _check_params(self, n, dx):
         I, J = _check_n_components(self.n_components)
-        if self.solver not in _SOLVERS:
-            raise ValueError(f"solver must be one of {_SOLVERS}, got {self.solver!r}")
+        if self.solver not in SOLVERS:
+            raise ValueError(f"solver must be one of {SOLVERS}, got {self.solver!r}")
         check_int("max_iter", self.max_iter, minimum=0)
         check_positive("tol", self.tol, allow_zero=True)
         check_positive("reg", self.reg, allow_zero=True)

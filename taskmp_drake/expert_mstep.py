@@ -737,7 +737,7 @@ def _solve_convex_drake(stats, reg, eps, backend="clarabel", verbose=False, tol=
     ``reg`` is a scalar or a (p, p) matrix R (scatter term S_ww + N_ij R). Returns
     ((prec1, info1, prec2, info2) or None, status string, details dict).
     """
-    from pydrake.solvers import ClarabelSolver, ScsSolver, SolverOptions
+    from pydrake.solvers import ClarabelSolver, CommonSolverOption, ScsSolver, SolverOptions
 
     # numpy checks the FPU flags after object-dtype loops over Drake symbolic values and then
     # warns spuriously ("invalid value"); the expressions themselves are exact
@@ -756,8 +756,6 @@ def _solve_convex_drake(stats, reg, eps, backend="clarabel", verbose=False, tol=
             continue
         opts = SolverOptions()
         if verbose:
-            from pydrake.solvers import CommonSolverOption
-
             opts.SetOption(CommonSolverOption.kPrintToConsole, 1)
         if name == "clarabel":
             for key in ("tol_gap_abs", "tol_gap_rel", "tol_feas"):
