@@ -13,10 +13,11 @@ rank (lossless), 3 x 3 and 5 x 5 pairs. On each case, in one process with BLAS p
 * ``cholesky best/S`` -- the thesis's Eq. 56 form with SNOPT from S starts (the naive product and
   S - 1 random perturbations of it), ``--snopt-iter`` major iterations each; best l2 and mean time.
 
-Every l2 is the regularised objective evaluated by ``expert_objective`` on the returned parameters
-(not the solver's own number), so rows are comparable; "rel" columns are |l2 - l2_newton| / |l2|,
-and the last line of each case gives Drake vs cvxpy. Timings are wall times on a shared machine:
-compare rows of one run.
+"s/M-step" is wall time, "cpu s" the process CPU time of the same call (less sensitive to other
+load on a shared machine). Every l2 is the regularised objective evaluated by ``expert_objective``
+on the returned parameters (not the solver's own number), so rows are comparable; "rel to newton"
+is |l2 - l2_newton| / |l2|, and the last lines of each case give Drake vs cvxpy and the gain over
+the Cholesky form. Compare rows of one run.
 
 Run:  python benchmarks/bench_expert_mstep.py [--cases 10:3 10:5 rank:3 rank:5] [--starts 3]
 """
@@ -69,8 +70,10 @@ def perturbed(params, rng, scale=0.1):
 
 
 def timed(fn):
-    t0 = time.perf_counter()
+    """(result, wall seconds); the process CPU seconds of the call are kept in ``timed.cpu``."""
+    t0, c0 = time.perf_counter(), time.process_time()
     out = fn()
+    timed.cpu = time.process_time() - c0
     return out, time.perf_counter() - t0
 
 
@@ -80,13 +83,14 @@ def run_case(X, W, pca, K, args):
     start = init.experts_
     print(f"\n== Task1, 500 demos, pca={pca!r} (p = {p}), {K} x {K} pairs, reg = {args.reg:g}; "
           f"start l2 = {expert_objective(start, stats, args.reg):.4f}", flush=True)
-    print(f"{'solver':28s} {'status':44s} {'l2':>14s} {'s/M-step':>9s} {'rel to newton':>14s}")
+    print(f"{'solver':28s} {'status':44s} {'l2':>14s} {'s/M-step':>9s} {'cpu s':>8s} {'rel to newton':>14s}")
     rows = {}
 
-    def show(key, name, status, l2, sec):
+    def show(key, name, status, l2, sec, cpu=None):
+        cpu = timed.cpu if cpu is None else cpu
         ref = rows.get("newton", (None, l2))[1]
         rel = abs(l2 - ref) / abs(l2) if np.isfinite(l2) else np.inf
-        print(f"{name:28s} {status[:44]:44s} {l2:14.6f} {sec:9.2f} {rel:14.2e}", flush=True)
+        print(f"{name:28s} {status[:44]:44s} {l2:14.6f} {sec:9.2f} {cpu:8.2f} {rel:14.2e}", flush=True)
         rows[key] = (status, l2)
 
     (_, info), sec = timed(lambda: solve_expert_mstep(None, None, None, start, solver="convex",
@@ -103,25 +107,30 @@ def run_case(X, W, pca, K, args):
         try:
             (params, l2, status), sec = timed(lambda: convex_mstep_cvxpy(stats, reg=args.reg))
         except RuntimeError as exc:  # cvxpy reports a failed solve
-            status, l2, sec = str(exc), -np.inf, np.nan
+            status, l2, sec, timed.cpu = str(exc), -np.inf, np.nan, np.nan
         show("cvxpy", "cvxpy (Clarabel)", status, l2, sec)
     else:
         print(f"{'cvxpy (Clarabel)':28s} skipped (p > --cvxpy-max-p {args.cvxpy_max_p})")
     rng = np.random.default_rng(0)
-    best, times, statuses = -np.inf, [], []
+    if args.convex_only:
+        return
+    best, times, cpus, statuses = -np.inf, [], [], []
     for s in range(args.starts):
         s0 = start if s == 0 else perturbed(start, rng)
         (_, info), sec = timed(lambda: solve_expert_mstep(None, None, None, s0, solver="cholesky",
                                                           reg=args.reg, stats=stats,
                                                           max_iter=args.snopt_iter))
         times.append(sec)
+        cpus.append(timed.cpu)
         statuses.append(info["status"].split(":")[-1].strip())
         best = max(best, info["l2_after"])
-    show("cholesky", f"cholesky best/{args.starts}", ", ".join(sorted(set(statuses))), best, float(np.mean(times)))
+    show("cholesky", f"cholesky best/{args.starts}", ", ".join(sorted(set(statuses))), best,
+         float(np.mean(times)), float(np.mean(cpus)))
     if "drake" in rows and "cvxpy" in rows:
         a, b = rows["drake"][1], rows["cvxpy"][1]
         print(f"Drake vs cvxpy: |l2 difference| / |l2| = {abs(a - b) / abs(b):.2e}")
     print(f"convex newton - cholesky best = {rows['newton'][1] - best:.4f}")
+    return rows
 
 
 def main(argv=None):
@@ -133,6 +142,7 @@ def main(argv=None):
     parser.add_argument("--snopt-iter", type=int, default=500, help="SNOPT major iterations per start")
     parser.add_argument("--drake-max-p", type=int, default=10)
     parser.add_argument("--cvxpy-max-p", type=int, default=10)
+    parser.add_argument("--convex-only", action="store_true", help="only the convex solvers")
     args = parser.parse_args(argv)
     pin_blas_threads(1)
     print("command:", " ".join(["python", *sys.argv]))
