@@ -11,8 +11,11 @@ import pytest
 from scipy.special import logsumexp
 from scipy.stats import multivariate_normal
 
+from sklearn.exceptions import ConvergenceWarning
+
 import taskmp_drake
 from taskmp_drake import expert_learning, expert_mstep
+from taskmp_drake.em import EMMixture
 from taskmp_drake.expert_learning import ProductOfMixtures, embed_product
 from taskmp_drake.gates import GaussianGate, KNNGate, OracleGate, best_pairs
 from taskmp_drake.product import ProductTaskMP
@@ -136,9 +139,9 @@ def test_initial_model_equals_naive_product_with_its_gate(problem):
     np.testing.assert_allclose(m.expert_log_prob(X, W), prod.expert_log_prob(X, W), atol=1e-8)
     np.testing.assert_allclose(m.log_gating_proba(X), gate.log_pair_proba(X), atol=1e-9)
     np.testing.assert_array_equal(m.predict_pair(X), gate.choose(X))
-    # without regularisers the initial objective is the re-learned gate's own one (the gate's
-    # diagonal reg_covar and the product's Wishart scale are different priors, so both are off)
-    m_noreg = fit(X, W, max_iter=0, reg=0.0, wishart_scale=0.0, reg_covar=0.0)
+    # without the expert regulariser and the gate priors (the gate's jitter prior and our Wishart one
+    # differ) the initial objective is the re-learned gate's own one
+    m_noreg = fit(X, W, max_iter=0, reg=0.0, wishart_scale=0.0, gate_kwargs={"reg_covar": 0.0})
     assert m_noreg.log_likelihood_history_[0] == pytest.approx(m_noreg.init_gate_.lower_bound_, rel=1e-10)
     assert m.log_likelihood_history_[0] < m_noreg.log_likelihood_history_[0]  # -reg/2 tr P < 0
     assert m.n_iter_ == 0 and len(m.mstep_history_) == 0
@@ -387,9 +390,6 @@ def test_task1_learned_best_pair_not_worse_than_initialisation():
 
 # ------------------------------------------------------------------ shared EM driver, priors, memory
 def test_em_runs_on_the_shared_driver(problem):
-    from taskmp_drake.em import EMMixture
-    from sklearn.exceptions import ConvergenceWarning
-
     X, W, _ = problem
     assert issubclass(ProductOfMixtures, EMMixture)
     with pytest.warns(ConvergenceWarning):
