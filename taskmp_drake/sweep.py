@@ -756,8 +756,9 @@ def _scheduler_lost(client, exc):
 
     from distributed.comm.core import CommClosedError
 
+    # a cell's own TimeoutError or OSError is the cell's; these only come from the scheduler
     if isinstance(exc, (CommClosedError, asyncio.CancelledError,
-                        concurrent.futures.CancelledError, asyncio.TimeoutError)):
+                        concurrent.futures.CancelledError)):
         return True
     if type(exc).__name__ in ("FutureCancelledError", "CancelledError"):
         return True
