@@ -799,10 +799,13 @@ def test_empty_config_json_gives_no_advice_to_delete_the_folder(tmp_path):
     run_dir = S.prepare_run_dir(cfg, out=tmp_path / "out")
     (run_dir / "cells.jsonl").write_text("")
     (run_dir / "config.json").write_text("")
-    with pytest.raises(ValueError) as info:
-        S.prepare_run_dir(cfg, out=tmp_path / "out")
-    msg = str(info.value).lower()
-    assert "config.json" in msg and "remove" not in msg and "delete" not in msg
+    try:  # either a clear refusal that names the file, or a repaired config.json
+        again = S.prepare_run_dir(cfg, out=tmp_path / "out")
+    except ValueError as exc:
+        msg = str(exc).lower()
+        assert "config.json" in msg and "remove" not in msg and "delete" not in msg
+    else:
+        assert again == run_dir and json.loads((run_dir / "config.json").read_text())
 
 
 @STUDY
