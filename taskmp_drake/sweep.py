@@ -70,10 +70,12 @@ class SchedulerLostError(ConnectionError):
     """The Dask scheduler went away during the sweep (no cell is to blame); finished cells stay."""
 
 
-class StoreWriteError(SweepError):
+class StoreWriteError(SweepError, OSError):
     """A finished cell could not be appended to the store (e.g. a full disk); the run stops.
 
-    The cells stored before stay; the partial line is cut off, so a rerun resumes cleanly.
+    The cells stored before stay; the partial line is cut off, so a rerun resumes cleanly. It is
+    both a :class:`SweepError` and an ``OSError``, so a command line that reports ``OSError``
+    in one line reports this one too.
     """
 
 

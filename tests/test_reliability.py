@@ -322,6 +322,7 @@ def test_sweep_full_disk_stops_with_one_clear_error_and_keeps_finished_cells(tmp
         run_sweep(demo_cell, cells, store, n_jobs=1, progress=False)
     msg = str(info.value)
     assert "\n" not in msg and "No space left on device" in msg and "cells.jsonl" in msg
+    assert isinstance(info.value, OSError)  # the CLI reports OSError in one line
     assert "2 cells stored before are kept" in msg
     monkeypatch.setattr(os, "write", real_write)
     assert store.read_bytes().endswith(b"\n")  # the partial line was cut off
