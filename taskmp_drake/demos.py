@@ -789,6 +789,8 @@ class DemoSet:
         Returns True when the file was written. The demonstrations just computed stay usable
         either way, so a cache that cannot be written never discards work.
         """
+        path = Path(path)
+        _remove_stale_temporaries(path)
         try:
             self.save(path)
         except OSError as exc:
@@ -859,6 +861,22 @@ class DemoSet:
 
 
 _HASH_FIELDS = ("arrays_sha256", "metadata_sha256")
+STALE_SECONDS = 3600.0  # a temporary this old belongs to a killed write, not a running one
+
+
+def _remove_stale_temporaries(path):
+    """Delete ``.<name>.*.tmp`` files beside ``path`` left by writes killed over an hour ago."""
+    now = time.time()
+    try:
+        candidates = list(path.parent.glob(f".{path.name}.*.tmp"))
+    except OSError:
+        return
+    for tmp in candidates:
+        try:
+            if now - tmp.lstat().st_mtime > STALE_SECONDS:
+                tmp.unlink()  # a symlink is removed itself, never followed
+        except OSError:
+            pass
 
 
 def default_cache_dir():

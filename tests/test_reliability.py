@@ -197,6 +197,18 @@ def test_sigkill_during_repeated_cache_saves_always_leaves_a_valid_file(tmp_path
     assert len(leftovers) <= 6  # a killed write may leave its own temporary, never the target
 
 
+def test_stale_temporaries_of_killed_cache_writes_are_removed(tmp_path, demo_file):
+    ds, original, data = demo_file
+    target = tmp_path / original.name
+    old, young = tmp_path / f".{target.name}.abc123.tmp", tmp_path / f".{target.name}.def456.tmp"
+    for p in (old, young):
+        p.write_bytes(b"half a file")
+    os.utime(old, (time.time() - 2 * 3600,) * 2)
+    assert ds.save_to_cache(target)
+    assert not old.exists() and young.exists()  # a young one may be another process's write
+    DemoSet.load(target)
+
+
 def test_symlink_planted_at_the_old_temp_name_is_not_followed(tmp_path, demo_file):
     """Row 'writes at predictable temp names': <cache>.npz.tmp<PID> used to be followed."""
     ds, original, data = demo_file
