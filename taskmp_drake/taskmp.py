@@ -24,7 +24,7 @@ import zipfile
 import zlib
 
 import numpy as np
-from scipy.linalg import lapack
+from scipy.linalg import blas, lapack
 from sklearn.base import BaseEstimator
 from sklearn.cluster import KMeans
 from sklearn.exceptions import ConvergenceWarning
@@ -42,6 +42,7 @@ from taskmp_drake._checks import (
 )
 from taskmp_drake.em import EMMixture
 from taskmp_drake.fileio import atomic_open
+from taskmp_drake.promp import ProMP
 
 __all__ = [
     "TaskMP",
@@ -81,8 +82,8 @@ _ARRAY_KEYS = (
 def logsumexp(a, axis=1, keepdims=False):
     """log sum exp along ``axis``, stable (max shift); rows of all -inf give -inf.
 
-    A lean numpy version: scipy.special.logsumexp's array-API dispatch cost ~0.4 ms per call
-    here, comparable to a whole small EM iteration.
+    A lean numpy version: scipy.special.logsumexp's array-API dispatch costs about as much as a
+    small EM iteration (``benchmarks/bench_taskmp.py`` times the iterations).
 
     Parameters
     ----------
@@ -120,10 +121,10 @@ def factorize(name, covs):
     """Cholesky factors and their inverses (the precision Cholesky factors) of a stack.
 
     Mahalanobis distances are computed as ||L^-1 r||^2 with the triangular inverse (LAPACK
-    dtrtri, d^3/3 flops) applied by GEMM. This is a deliberate exception to "solve, never
-    invert": measured here at d = 70, n = 500, one triangular solve took 0.29 ms against
-    0.03 ms (dtrtri) + 0.12 ms (GEMM), and the inverse is also what the log-prior's
-    tr(Sigma^-1) needs. The inverse of a Cholesky factor is as accurate as a triangular solve
+    dtrtri, d^3/3 flops) applied by a triangular multiply. This is a deliberate exception to
+    "solve, never invert": a triangular solve per component was several times slower than
+    dtrtri plus the multiply (RESULTS.md, "TaskMP design measurements"), and the inverse is
+    also what the log-prior's tr(Sigma^-1) needs. The inverse of a Cholesky factor is as accurate as a triangular solve
     with it (both are backward stable; scikit-learn's GaussianMixture does the same).
 
     Parameters
@@ -177,8 +178,8 @@ def gaussian_log_density(X, means, prec_chol):
 def expert_log_density(Xb, W, betas, prec_chol):
     """log N(w_n | beta_k x_bn, Sigma_k) for all n and k.
 
-    One residual and one GEMM per component: a fully batched version would hold the (K, n, dw)
-    residual array at once (88 MB at K = 110, n = 500, dw = 200) for no speed gain.
+    One residual and one triangular multiply per component: a fully batched version would hold
+    the (K, n, dw) residual array at once for no speed gain.
 
     Parameters
     ----------
@@ -196,22 +197,17 @@ def expert_log_density(Xb, W, betas, prec_chol):
     K = betas.shape[0]
     maha = np.empty((K, n))
     resid = np.empty((n, dw))
-    z = np.empty((n, dw))
     for k in range(K):  # reused buffers: no (n, dw) allocation per component
         np.matmul(Xb, betas[k].T, out=resid)
         np.subtract(W, resid, out=resid)  # r_nk = w_n - beta_k x_bn
-        np.matmul(resid, prec_chol[k].T, out=z)  # (n, dw) = r_nk^T L_k^-T
-        np.multiply(z, z, out=z)
-        z.sum(axis=1, out=maha[k])
+        # L_k^-1 r^T in place by a triangular multiply (half a GEMM's flops): resid.T is the
+        # Fortran view BLAS wants, prec_chol[k].T the upper factor (L^-1)^T, applied transposed
+        zt = blas.dtrmm(1.0, prec_chol[k].T, resid.T, side=0, lower=0, trans_a=1, overwrite_b=1)
+        if not np.shares_memory(zt, resid):  # (an unusual BLAS build copied instead)
+            resid[...] = zt.T
+        np.einsum("nd,nd->n", resid, resid, out=maha[k])  # one pass: square and sum
     logdet = -2.0 * np.log(np.diagonal(prec_chol, axis1=1, axis2=2)).sum(axis=1)
     return -0.5 * (maha.T + logdet[None, :] + dw * LOG_2PI)
-
-
-def _ridge_mask(dx):
-    """D = diag(1, ..., 1, 0): the ridge acts on the slopes only, never on the bias (last)."""
-    mask = np.ones(dx + 1)
-    mask[-1] = 0.0
-    return np.diag(mask)
 
 
 def _kmeans_responsibilities(X, n_components, seed):
@@ -326,8 +322,8 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
         ``reg_covar`` and ``ridge`` are *relative* to the data's scale; the fitted parameters
         are mapped back exactly (an affine change of variables), so every fitted attribute,
         prediction and density is in the original units. Recommended for demonstration data,
-        whose scale differs by orders of magnitude between tasks and ranges (measured on Task2:
-        see RESULTS.md and ``benchmarks/task2_gap.py``).
+        whose scale differs by orders of magnitude between tasks and ranges (RESULTS.md,
+        ``benchmarks/task2_gap.py``).
     tol : float >= 0, default 1e-5
         EM stops when the per-sample objective changes by less than ``tol``.
     max_iter : int >= 0, default 200
@@ -382,7 +378,13 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
         Final per-sample objective of the kept initialisation (that of the returned parameters).
     log_likelihood_history_ : ndarray, shape (n_iter_ + 1,)
         Per-sample objective after the k-means M-step and after every EM iteration; never
-        decreases (up to round-off and the O(1e-6) effect of dropping a dead component).
+        decreases in exact arithmetic (up to the O(1e-6) effect of dropping a dead component).
+        In float64 the guarantee holds to round-off when every covariance's condition number is
+        far below 1 / eps, which reg_covar ensures if reg_covar >= 1e-10 times the largest
+        variance of the data EM sees (any reg_covar >= 1e-10 with ``standardize=True``). Below
+        that -- e.g. x ~ 1e5 unstandardised with reg_covar = 1e-6, a ratio of 1e-16 -- a
+        component collapsed on duplicated points has a covariance below the round-off of its
+        scatter matrix, and decreases of ~1e-4 nats per sample have been seen.
         With ``standardize=True`` it is the standardised problem's objective plus the constant
         log-Jacobian of the change of variables (so its likelihood part is in original units).
     q_history_ : ndarray, shape (n_iter_ + 1,)
@@ -422,25 +424,22 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
 
     Why not a fixed Wishart prior (Sigma_k = (S_k + c I) / N_k)? Its floor c / N_k shrinks as
     a component grows; on rank-deficient data (W spanning 5 of 30 dimensions) that favours big
-    components by (null dims / 2) log(N_j / N_k) nats per point, and measured here 2 of 3 and 4
-    of 6 components collapsed. Adding r I after an unregularised M-step (scikit-learn) is not an
+    components by (null dims / 2) log(N_j / N_k) nats per point, and components collapsed in
+    practice (RESULTS.md). Adding r I after an unregularised M-step (scikit-learn) is not an
     exact maximiser of anything and carries no monotonicity guarantee.
 
     **Eq. 26 is not that objective.** The thesis's Q = sum_nk gamma_nk (ln p(k|x_n) +
     ln p(w_n|k, x_n)) uses the *conditional* gate p(k|x), while Eq. 27 maximises
-    sum gamma ln pi_k N(x|k); so Q can decrease under Eq. 27-29 (it does, by ~1e-5 per sample,
-    on smooth deterministic data). It is kept as :meth:`complete_data_q` and ``q_history_`` for
+    sum gamma ln pi_k N(x|k); so Q can decrease under Eq. 27-29 (it does, slightly, on smooth
+    deterministic data). It is kept as :meth:`complete_data_q` and ``q_history_`` for
     comparison, with gamma of Eq. 25.
 
     **Initialisation.** Hard responsibilities from scikit-learn's ``KMeans`` (one k-means run
     per restart) on the column-standardised task variables X, not on [x, w]: the gate only sees
     x, so clusters compact in x give gates that can select them; with dim w = 70-200 against
     dim x = 2-3, k-means on [x, w] is dominated by w and returns clusters that overlap in x.
-    Standardising puts positions (m) and angles (rad) on one scale. Measured on Task2 demos
-    (500 train / 100 test, mean of 3 seeds, w-space MSE of the best-expert prediction): X
-    2.95e-2 / 3.51e-2 at K = 20 / 50, against 3.28e-2 / 4.17e-2 for standardised [x, w] with
-    equal block weights and 4.17e-2 / 4.69e-2 for per-column standardised [x, w] ([x, w] reached
-    a slightly higher training objective, +1.4 nats per sample, but predicted worse).
+    Standardising puts positions (m) and angles (rad) on one scale. On Task2 demonstrations
+    k-means on X predicted better than on standardised [x, w] (RESULTS.md).
 
     **Degenerate cases.**
 
@@ -539,9 +538,10 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
                     f"{(X.shape[1], W.shape[1])}"
                 )
             self._warm_resp = self._posterior(X, W, K)
-        scaling = _Scaling.of(X, W) if self.standardize else None
-        if scaling is not None:
-            X, W = scaling.forward(X, W)
+        # EM always runs on centred data (exact: the model is translation-equivariant in x and w,
+        # the bias being unpenalised); this avoids cancellation when |x| or |w| is far from 0
+        scaling = _Scaling.of(X, W) if self.standardize else _Scaling.centring(X, W)
+        X, W = scaling.forward(X, W)
         proj = _Projection.of(W, low_rank_tolerance(self.low_rank), float(self.reg_covar))
         Wp = proj.forward(W) if proj is not None else W
         try:
@@ -552,10 +552,9 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
         obj_shift, q_shift = 0.0, 0.0
         if proj is not None:
             params, obj_shift, q_shift = proj.backward(params, float(self.reg_covar))
-        if scaling is not None:
-            params = scaling.backward(params)
-            obj_shift += scaling.log_jacobian
-            q_shift += scaling.log_jacobian
+        params = scaling.backward(params)
+        obj_shift += scaling.log_jacobian
+        q_shift += scaling.log_jacobian
         _check_fitted_parameters(params)
         self._set_parameters(params)
         self.n_features_in_ = X.shape[1]
@@ -625,11 +624,12 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
         return self._params()
 
     def _set_parameters(self, params):
-        self.weights_ = params["weights"]
-        self.gate_means_ = params["gate_means"]
-        self.gate_covariances_ = params["gate_covs"]
-        self.betas_ = params["betas"]
-        self.expert_covariances_ = params["expert_covs"]
+        # C order, as a loaded model has it: predictions are then bit-identical after save/load
+        self.weights_ = np.ascontiguousarray(params["weights"])
+        self.gate_means_ = np.ascontiguousarray(params["gate_means"])
+        self.gate_covariances_ = np.ascontiguousarray(params["gate_covs"])
+        self.betas_ = np.ascontiguousarray(params["betas"])
+        self.expert_covariances_ = np.ascontiguousarray(params["expert_covs"])
         self.n_components_ = int(self.weights_.size)
         self._gate_chol = params["gate_chol"]
         self._gate_prec = params["gate_prec"]
@@ -788,6 +788,53 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
             idx = np.flatnonzero(k == comp)
             out[idx] = Xb[idx] @ self.betas_[comp].T + z[idx] @ self._expert_chol[comp].T
         return self._out(out)
+
+    def to_promp(self, x, basis, n_dofs, mode="expert", obs_cov=0.0):
+        """The weight distribution for one task x as a :class:`~taskmp_drake.promp.ProMP`.
+
+        The bridge to ProMP operations: the returned primitive conditions (e.g. on the start
+        state), samples and gives marginals like any other.
+
+        Parameters
+        ----------
+        x : array_like, shape (dx,) or (1, dx)
+        basis : promp.Basis
+            The basis the weights were computed with (``dw = n_dofs * basis.n_basis``).
+        n_dofs : int
+        mode : {"expert", "mixture"}, default "expert"
+            "expert": the gate's most probable expert, N(beta_k x_b, Sigma_k) -- the prediction
+            rule of Eq. 30-32, so ``to_promp(x).mean == predict(x)``. "mixture": the
+            moment-matched Gaussian of the whole mixture p(w|x): mean m = sum_k g_k mu_k,
+            covariance sum_k g_k (Sigma_k + mu_k mu_k^T) - m m^T (g_k = p(k|x)); it keeps the
+            spread between experts, but for multi-modal p(w|x) its mean may lie between modes.
+        obs_cov : float or array_like
+            Observation noise of the ProMP (see ``ProMP``).
+
+        Returns
+        -------
+        ProMP
+        """
+        if mode not in ("expert", "mixture"):
+            raise ValueError(f"mode must be 'expert' or 'mixture', got {mode!r}")
+        check_is_fitted(self, "betas_")
+        reject_complex(x=x)
+        x = np.asarray(x, dtype=float)
+        if x.ndim == 1:
+            x = x[None, :]
+        if x.ndim != 2 or x.shape[0] != 1:
+            raise ValueError(f"x must be one task, shape ({self.n_features_in_},), got {x.shape}")
+        X = self._check_X(x)
+        means = self.expert_means(X)[0]  # (K, dw)
+        if mode == "expert":
+            k = int(np.argmax(self._log_gate_joint(X)[0]))
+            mean, cov = means[k], self.expert_covariances_[k]
+        else:
+            g = self.gating_proba(X)[0]  # (K,)
+            mean = g @ means
+            d = means - mean  # (K, dw): sum_k g_k (Sigma_k + d_k d_k^T), stable form
+            cov = np.einsum("k,kij->ij", g, self.expert_covariances_) + (d * g[:, None]).T @ d
+            cov = 0.5 * (cov + cov.T)
+        return ProMP(basis, n_dofs, mean, cov, obs_cov=obs_cov)
 
     # ---------------------------------------------------------------------------------------
     # likelihoods
@@ -1095,6 +1142,11 @@ class _Scaling:
         w_scale = float(np.sqrt(np.mean(W.var(axis=0))))
         return cls(X.mean(axis=0), x_scale, W.mean(axis=0), w_scale if w_scale > 0 else 1.0)
 
+    @classmethod
+    def centring(cls, X, W):
+        """Translation only (unit scales, log-Jacobian 0)."""
+        return cls(X.mean(axis=0), np.ones(X.shape[1]), W.mean(axis=0), 1.0)
+
     def forward(self, X, W):
         return (X - self.x_mean) / self.x_scale, (W - self.w_mean) / self.w_scale
 
@@ -1249,35 +1301,42 @@ def _m_step_arrays(Xb, W, resp, reg, ridge):
     Sx = (diff * resp.T[:, :, None]).transpose(0, 2, 1) @ diff
     gate_covs = Sx / Nk[:, None, None] + reg * np.eye(dx)
 
-    # experts (Eq. 28): normal matrices (K, dx+1, dx+1) and right-hand sides (K, dx+1, dw)
-    D = _ridge_mask(dx)
-    # (n, K*(dx+1)) = gamma_nk x_bn,i ; one GEMM each gives X_b^T R_k X_b and X_b^T R_k W
-    rx = (resp[:, :, None] * Xb[:, None, :]).reshape(n, K * dxb)
-    G = (rx.T @ Xb).reshape(K, dxb, dxb) + ridge * D  # (K, dx+1, dx+1)
-    H = (rx.T @ W).reshape(K, dxb, dw)  # (K, dx+1, dw)
+    # experts (Eq. 28) in centred form: with the bias unpenalised, the ridge solution is
+    # slopes B_k = (S_xw,k)^T (S_x,k + A I)^-1 on the component-centred data and bias
+    # b_k = wbar_k - B_k xbar_k -- the same minimiser as the [x, 1] normal equations, without
+    # their conditioning loss when |x| is far from 0 (cancellation between slope and bias terms).
+    wbar = (resp.T @ W) / Nk[:, None]  # (K, dw)
+    rdiff = diff * resp.T[:, :, None]  # (K, n, dx) = gamma_nk (x_n - xbar_k)
+    Sxw = rdiff.transpose(0, 2, 1) @ W  # (K, dx, dw); sum_n gamma_nk d_kn = 0, so W needs no centring
+    # Jacobi scaling d_i = sqrt(S_ii + A) makes the solve scale-free (exactly equivalent system)
+    d = np.sqrt(np.diagonal(Sx, axis1=1, axis2=2) + ridge)  # (K, dx)
+    d = np.where(d > 0, d, 1.0)
+    A = Sx / (d[:, :, None] * d[:, None, :]) + ridge * np.eye(dx) / (d[:, :, None] * d[:, None, :])
     try:
-        betas_t = np.linalg.solve(G, H)  # (K, dx+1, dw) = beta_k^T
+        slopes_t = np.linalg.solve(A, Sxw / d[:, :, None]) / d[:, :, None]  # (K, dx, dw) = B_k^T
     except np.linalg.LinAlgError:
         raise ValueError(
             "a weighted ridge system of Eq. 28 is singular; use ridge > 0 "
             "(the task variables of some component are collinear)"
         ) from None
-    betas = betas_t.transpose(0, 2, 1).copy()  # (K, dw, dx+1)
+    bias = wbar - np.einsum("kid,ki->kd", slopes_t, gate_means)  # (K, dw) = wbar_k - B_k xbar_k
+    betas = np.concatenate([slopes_t.transpose(0, 2, 1), bias[:, :, None]], axis=2)  # (K, dw, dx+1)
 
     # experts (Eq. 29): one residual scatter per component (SYRK into a reused buffer);
-    # batching would hold the (K, n, dw) residuals at once
-    # The last dx rows of the buffer hold sqrt(A) (beta_k D^(1/2))^T, so that one SYRK gives
-    # sum_n gamma_nk r_nk r_nk^T + A beta_k D beta_k^T.
+    # batching would hold the (K, n, dw) residuals at once. Residuals in centred form,
+    # r_nk = (w_n - wbar_k) - B_k (x_n - xbar_k). The last dx rows of the buffer hold
+    # sqrt(A) B_k^T, so that one SYRK gives sum_n gamma_nk r_nk r_nk^T + A B_k B_k^T.
     expert_covs = np.empty((K, dw, dw))
     sqrt_resp = np.sqrt(resp)
     buf = np.empty((n + dx, dw))
     top = buf[:n]
     sqrt_ridge = np.sqrt(ridge)
     for k in range(K):
-        np.matmul(Xb, betas_t[k], out=top)
+        np.matmul(diff[k], slopes_t[k], out=top)
         np.subtract(W, top, out=top)
+        top -= wbar[k]
         np.multiply(top, sqrt_resp[:, k : k + 1], out=top)  # sqrt(gamma_nk) r_nk
-        np.multiply(betas_t[k, :dx], sqrt_ridge, out=buf[n:])
+        np.multiply(slopes_t[k], sqrt_ridge, out=buf[n:])
         np.matmul(buf.T, buf, out=expert_covs[k])
     expert_covs /= Nk[:, None, None]
     expert_covs[:, np.arange(dw), np.arange(dw)] += reg
