@@ -1,9 +1,8 @@
 """Fault injection: kills, write errors, planted symlinks, tampered files, bad arguments.
 
 One test (or a few) per failure of the reliability review; each fails on the code before the
-fixes. Tests of behaviour owned by a branch that has not landed yet are marked
-``xfail(strict=True)`` with the branch named, so they flip to errors the moment it lands and
-must then be unmarked.
+fixes. Tests of behaviour not yet delivered are marked ``xfail(strict=True)`` with the owner
+named, so they turn into failures the moment the behaviour lands and must then be unmarked.
 """
 
 import errno
@@ -36,10 +35,8 @@ from taskmp_drake.sweep import (
 )
 
 REPO = Path(__file__).resolve().parent.parent
-MODELS = pytest.mark.usefixtures()  # the models branch has landed: these run for real
-MSTEP = pytest.mark.xfail(reason="needs mstep branch", strict=True)
-STUDY = pytest.mark.skipif(False, reason="study branch merged: these run")
-PACKAGE = pytest.mark.xfail(reason="needs package branch", strict=True)
+PACKAGE = pytest.mark.xfail(reason="needs package branch: RunLog keeps a finished run's logs on "
+                            "rerun and writes Rerun content as cells finish", strict=True)
 
 
 def _small(cache_dir, **kw):
@@ -568,7 +565,6 @@ def _tiny_taskmp():
     return TaskMP(n_components=2, random_state=0, max_iter=20).fit(X, W), X
 
 
-@MODELS
 def test_taskmp_save_killed_midway_keeps_the_previous_model(tmp_path, monkeypatch):
     import taskmp_drake.taskmp as tm
 
@@ -589,7 +585,6 @@ def test_taskmp_save_killed_midway_keeps_the_previous_model(tmp_path, monkeypatc
     np.testing.assert_array_equal(type(model).load(path).predict(X), model.predict(X))
 
 
-@MODELS
 @pytest.mark.parametrize("mutation", ["empty", "truncated", "bitflip", "nan", "n_components"])
 def test_taskmp_load_refuses_bad_files_with_value_error(tmp_path, mutation):
     model, _ = _tiny_taskmp()
@@ -618,7 +613,6 @@ def test_taskmp_load_refuses_bad_files_with_value_error(tmp_path, mutation):
         type(model).load(path)
 
 
-@MODELS
 def test_complex_input_is_a_type_error():
     from taskmp_drake.taskmp import TaskMP
 
@@ -629,7 +623,6 @@ def test_complex_input_is_a_type_error():
         TaskMP(n_components=1).fit(np.ones((20, 2)), np.ones((20, 3)) * 1j)
 
 
-@MODELS
 def test_huge_inputs_with_standardisation_never_give_nan_parameters():
     from taskmp_drake.taskmp import TaskMP
 
@@ -692,7 +685,6 @@ print("OK")
 
 
 @pytest.mark.slow
-@MSTEP
 def test_full_dimension_expert_learning_runs_in_bounded_memory_or_refuses_up_front(tmp_path):
     script = tmp_path / "oom.py"
     script.write_text(OOM_SCRIPT)
@@ -732,7 +724,6 @@ def _log_state(run_dir):
 
 
 @pytest.mark.slow
-@STUDY
 def test_second_run_on_a_busy_folder_refuses_before_touching_anything(finished_run):
     import taskmp_drake.study as S
 
@@ -755,8 +746,12 @@ def test_rerun_killed_early_does_not_truncate_the_logs(finished_run, monkeypatch
     base, cfg, run_dir = finished_run
     before = _log_state(run_dir)
 
-    def killed(*a, **k):
-        raise KeyboardInterrupt  # stands in for a SIGKILL right after the logs were opened
+    real = sweep_mod.run_sweep
+
+    def killed(fn, cells, store, *a, **k):
+        if Path(store).name == "cells.jsonl":  # the sweep that runs with the logs open
+            raise KeyboardInterrupt  # stands in for a SIGKILL right after the logs were opened
+        return real(fn, cells, store, *a, **k)
 
     monkeypatch.setattr(sweep_mod, "run_sweep", killed)
     with pytest.raises(KeyboardInterrupt):
@@ -792,7 +787,6 @@ def test_rrd_holds_the_finished_cells_of_an_interrupted_sweep(tmp_path, monkeypa
 
 
 @pytest.mark.slow
-@STUDY
 def test_cache_dir_on_resume_does_not_recompute(finished_run):
     import taskmp_drake.study as S
 
@@ -804,7 +798,6 @@ def test_cache_dir_on_resume_does_not_recompute(finished_run):
     assert (run_dir / "cells.jsonl").read_bytes().count(b"\n") == lines
 
 
-@STUDY
 def test_empty_config_json_gives_no_advice_to_delete_the_folder(tmp_path):
     import taskmp_drake.study as S
 
@@ -821,7 +814,6 @@ def test_empty_config_json_gives_no_advice_to_delete_the_folder(tmp_path):
         assert again == run_dir and json.loads((run_dir / "config.json").read_text())
 
 
-@STUDY
 def test_symlink_at_the_write_probe_name_is_not_followed(tmp_path):
     import taskmp_drake.study as S
 
@@ -841,7 +833,6 @@ STUDY_BAD = [(["--reg-covar", "-1"], "--reg-covar"), (["--reg-covar", "0"], "--r
              (["--cache-dir", "{file}"], "--cache-dir")]
 
 
-@STUDY
 @pytest.mark.parametrize("argv,option", STUDY_BAD, ids=[" ".join(a) for a, _ in STUDY_BAD])
 def test_study_cli_bad_argument_exit_2_one_line(tmp_path, monkeypatch, capsys, argv, option):
     import taskmp_drake.study as S
@@ -860,7 +851,6 @@ def test_study_cli_bad_argument_exit_2_one_line(tmp_path, monkeypatch, capsys, a
     assert errors and option in errors[-1] and "Traceback" not in err
 
 
-@STUDY
 def test_study_scheduler_without_distributed_is_exit_2(tmp_path, monkeypatch, capsys):
     from taskmp_drake.cli import main
 
@@ -893,7 +883,6 @@ def _can_mount_tmpfs():
 
 
 @pytest.mark.slow
-@PACKAGE
 @pytest.mark.parametrize("size_kib", [24, 64, 160, 320])
 def test_full_disk_ends_the_study_with_one_line_no_hang_cells_kept(tmp_path, size_kib,
                                                                    finished_run):
