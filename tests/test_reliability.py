@@ -368,6 +368,7 @@ def test_tampered_sweep_store_is_refused_naming_the_file(tmp_path, tamper):
         run_sweep(demo_cell, grid(seed=range(3)), store, n_jobs=1, progress=False)
 
 
+@pytest.mark.slow
 def test_write_error_with_workers_stops_at_once_not_after_the_running_cells(tmp_path,
                                                                            monkeypatch):
     """With local workers a full disk ends the run at once; cells still running are dropped."""
