@@ -472,7 +472,10 @@ def _exit_when_gone(parent_pid):
             except OSError:
                 pass
             time.sleep(0.5)
-    select.select([fd], [], [])  # readable once the process has exited
+    poller = select.poll()  # poll, not select: any fd number works
+    poller.register(fd, select.POLLIN)
+    while not poller.poll():  # readable once the process has exited
+        pass
     os._exit(70)
 
 
