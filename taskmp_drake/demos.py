@@ -961,7 +961,10 @@ class DemoSet:
             got = config.get("format_version") if isinstance(config, dict) else None
             raise ValueError(f"{path}: demo set format version {got!r}, expected {FORMAT_VERSION}")
         if expected_config is not None and config != expected_config:
-            raise ValueError(f"{path}: stored configuration differs from the requested one")
+            keys = sorted(k for k in set(config) | set(expected_config)
+                          if config.get(k) != expected_config.get(k))
+            raise ValueError(f"{path}: stored configuration differs from the requested one "
+                             f"(in {', '.join(keys)})")
         stored_hash = meta.pop("arrays_sha256", None)
         stored_meta_hash = meta.pop("metadata_sha256", None)
         demo = cls(metadata=meta, **arrays)
