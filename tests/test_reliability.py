@@ -35,8 +35,8 @@ from taskmp_drake.sweep import (
 )
 
 REPO = Path(__file__).resolve().parent.parent
-PACKAGE = pytest.mark.xfail(reason="needs package branch: RunLog keeps a finished run's logs on "
-                            "rerun and writes Rerun content as cells finish", strict=True)
+PACKAGE = pytest.mark.xfail(reason="needs package (RunLog) / study (logs.cell): keep a finished "
+                            "run's logs on rerun, write Rerun content as cells finish", strict=True)
 
 
 def _small(cache_dir, **kw):
