@@ -138,6 +138,35 @@ def test_demo_cache_loader_refuses_bad_files_with_value_error(tmp_path, demo_fil
         DemoSet.load(path)
 
 
+def test_demo_cache_loader_fuzz_only_value_errors_or_the_original(tmp_path, demo_file):
+    """90 random truncations, bit flips and byte overwrites: ValueError, or the same data."""
+    ds, original, data = demo_file
+    rng = np.random.default_rng(13)
+    path = tmp_path / "fuzz.npz"
+    outcomes = {"refused": 0, "same": 0}
+    for i in range(90):
+        b = bytearray(data)
+        kind = i % 3
+        if kind == 0:
+            b = b[: int(rng.integers(0, len(b)))]
+        elif kind == 1:
+            pos = int(rng.integers(0, len(b)))
+            b[pos] ^= 1 << int(rng.integers(0, 8))
+        else:
+            pos = int(rng.integers(0, len(b) - 8))
+            b[pos:pos + 8] = rng.bytes(8)
+        path.write_bytes(bytes(b))
+        try:
+            got = DemoSet.load(path, expected_config=ds.metadata["config"])
+        except ValueError:
+            outcomes["refused"] += 1
+            continue
+        assert got.metadata == ds.metadata  # a mutation in bytes nothing reads
+        assert all(np.array_equal(getattr(got, k), getattr(ds, k)) for k in DemoSet.ARRAYS)
+        outcomes["same"] += 1
+    assert outcomes["refused"] > 60
+
+
 def test_kill_during_cache_save_keeps_the_old_file(tmp_path, demo_file, monkeypatch):
     """Item 1: an exception (or kill) in the middle of the write leaves the old file."""
     ds, original, data = demo_file
