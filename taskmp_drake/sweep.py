@@ -23,8 +23,9 @@ Where cells run (:func:`run_sweep`):
   :class:`SchedulerUnreachableError`. Workers need ``taskmp_drake`` and ``fn``'s module.
 
 Resumable store (JSON lines): each finished cell is appended as it completes, as one line
-``{"v": 1, "key": ..., "params": {...}, "rows": [...]}``, flushed and ``fsync``-ed, by the
-parent process only. A line torn by a kill (no final newline) never counts as finished: it is
+``{"v": 1, "key": ..., "params": {...}, "rows": [...], "rows_sha256": ...}`` (the key hashes the
+parameters, ``rows_sha256`` the rows, so an edited line is refused), flushed and ``fsync``-ed, by
+the parent process only. A line torn by a kill (no final newline) never counts as finished: it is
 ignored on read and cut off before the next append. Re-running the same sweep on the same store
 skips finished cells. Results are always returned in *cell order*, whatever the completion
 order. An advisory lock (``<store>.lock``) stops two sweeps from appending to one store at once;
@@ -264,8 +265,17 @@ def _parse_store(data, path="sweep store"):
         if cell_key != key or not isinstance(rows, list):
             raise ValueError(f"{path}: line {lineno}: key does not match its params, or rows "
                              "is not a list (edited or corrupt file)")
+        digest = rec.get("rows_sha256")  # absent in lines of older versions
+        if digest is not None and digest != _rows_digest(rows):
+            raise ValueError(f"{path}: line {lineno}: rows do not match their hash (edited or "
+                             "corrupt file)")
         records.setdefault(key, {"key": key, "params": params, "rows": rows})
     return records, end, len(data) - end
+
+
+def _rows_digest(rows):
+    """SHA-256 of a cell's result rows (canonical JSON), so an edited line is refused."""
+    return hashlib.sha256(canonical_json(rows).encode("ascii")).hexdigest()
 
 
 def read_store(store_path):
@@ -395,7 +405,8 @@ class _Store:
             raise
 
     def append(self, cell, rows):
-        rec = {"v": STORE_VERSION, "key": cell.key, "params": cell.params, "rows": rows}
+        rec = {"v": STORE_VERSION, "key": cell.key, "params": cell.params, "rows": rows,
+               "rows_sha256": _rows_digest(rows)}
         line = (json.dumps(rec, separators=(",", ":"), allow_nan=False) + "\n").encode()
         fd = self._file.fileno()
         try:

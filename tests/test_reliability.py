@@ -419,6 +419,31 @@ def test_write_error_with_workers_stops_at_once_not_after_the_running_cells(tmp_
     assert read_store(store) == {}
 
 
+def test_sweep_store_fuzz_refused_or_a_prefix_never_edited_rows(tmp_path):
+    """Random byte edits of a finished store: ValueError, or only cells cut off at the end."""
+    store = tmp_path / "cells.jsonl"
+    run_sweep(demo_cell, grid(seed=range(4)), store, n_jobs=1, progress=False)
+    data = store.read_bytes()
+    good = read_store(store)
+    rng = np.random.default_rng(5)
+    refused = 0
+    for i in range(120):
+        b = bytearray(data)
+        if i % 2:
+            b = b[: int(rng.integers(0, len(b)))]
+        else:
+            pos = int(rng.integers(0, len(b)))
+            b[pos] = int(rng.integers(0, 256))
+        store.write_bytes(bytes(b))
+        try:
+            got = read_store(store)
+        except ValueError:
+            refused += 1
+            continue
+        assert all(got[k] == good[k] for k in got)  # whatever is read is exactly what was stored
+    assert refused > 30
+
+
 def test_sweep_store_symlink_is_refused_and_csv_replaces_a_symlink(tmp_path):
     victim = tmp_path / "victim.txt"
     victim.write_text("precious")
