@@ -26,6 +26,7 @@ or ``rerun analytics disable`` was run once. :func:`rerun_cli_env` returns an en
 calling the CLI with analytics off, and :func:`verify_rrd` uses it.
 """
 
+import errno
 import json
 import math
 import numbers
@@ -42,6 +43,10 @@ import numpy as np
 from taskmp_drake._checks import as_float_array
 
 APPLICATION_ID = "taskmp_drake"
+#: Recording streams whose file sink failed: kept alive (never dropped, flushed or shut down).
+_ABANDONED = []
+#: Free bytes the run folder needs before the logs are opened (see ``RunLog._check_free_space``).
+_MIN_FREE_BYTES = 1 << 20
 RRD_NAME = "run.rrd"
 MCAP_NAME = "run.mcap"
 
@@ -109,39 +114,106 @@ def to_jsonable(value, stringify_keys=False):
     raise TypeError(f"value of type {type(value).__name__} is not JSON-serialisable: {value!r}")
 
 
-def _json_type(value):
+def _value_schema(value):
+    """Typed JSON schema of one (already :func:`to_jsonable`) value, recursing into containers.
+
+    Integers are ``"integer"``, other numbers ``"number"`` (nullable: NaN and infinity are written
+    as null), arrays carry ``items`` (the schema of their elements; mixed integer and real elements
+    are numbers), objects their ``properties``. Only a value that is itself null is typed null.
+    """
+    if value is None:
+        return {"type": "null"}
     if isinstance(value, bool):
-        return "boolean"
+        return {"type": "boolean"}
     if isinstance(value, int):
-        return "integer"
+        return {"type": "integer"}
     if isinstance(value, float):
-        return "number"
+        return {"type": ["number", "null"]}
     if isinstance(value, str):
-        return "string"
+        return {"type": "string"}
     if isinstance(value, list):
-        return "array"
+        items = [_value_schema(v) for v in value if v is not None]
+        if not items:
+            return {"type": "array"}
+        first = items[0]
+        if all(it == first for it in items):
+            item = first
+        elif all(it.get("type") in ("integer", ["number", "null"]) for it in items):
+            item = {"type": ["number", "null"]}
+        else:
+            item = {}
+        if len(items) < len(value) and item.get("type") not in (None, ["number", "null"]):
+            kind = item["type"]
+            item = {**item, "type": [kind, "null"]}
+        return {"type": "array", "items": item} if item else {"type": "array"}
     if isinstance(value, dict):
-        return "object"
-    return "null"
+        return {"type": "object", "properties": {k: _value_schema(v) for k, v in value.items()}}
+    raise TypeError(f"no JSON schema for a value of type {type(value).__name__}")
 
 
 def infer_json_schema(message, title):
-    """A shallow JSON schema (draft 2020-12) of a message dict: property names and top-level types.
+    """An explicit JSON schema (draft 2020-12) of a message dict, derived from an example.
 
-    Numbers are declared ``"number"`` (integers are numbers too) and every property also allows
-    ``null`` so that later messages with missing or non-finite values stay valid.
+    Every field is typed (integer, number, string, boolean, nested object, array with ``items``)
+    rather than left open, so tools such as Foxglove can plot its numbers; see
+    :func:`_value_schema` for the rules. Fields are not marked required (rows of one topic may
+    carry different optional columns).
     """
-    props = {}
-    for key, val in message.items():
-        kind = _json_type(val)
-        kind = "number" if kind == "integer" else kind
-        props[key] = {"type": [kind, "null"] if kind != "null" else "null"}
-    return {
-        "$schema": "https://json-schema.org/draft/2020-12/schema",
-        "title": title,
+    schema = _value_schema(to_jsonable(message))
+    if schema.get("type") != "object":
+        raise TypeError(f"a message must be a dict, got {type(message).__name__}")
+    return {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": title, **schema}
+
+
+def _number_array(depth=1):
+    item = {"type": ["number", "null"]}
+    for _ in range(depth):
+        item = {"type": "array", "items": item}
+    return item
+
+
+#: Explicit schemas of the channels :class:`RunLog` itself defines (one message per time step
+#: where a plot over time is natural).
+SCHEMAS = {
+    "joint_step": {
         "type": "object",
-        "properties": props,
-    }
+        "properties": {
+            "trajectory": {"type": "integer", "description": "index of the trajectory"},
+            "step": {"type": "integer", "description": "sample index along the trajectory"},
+            "time": {"type": "number", "description": "seconds from the start of the motion"},
+            "n_joints": {"type": "integer"},
+            "positions": {**_number_array(1), "description": "joint angles (rad) at this time"},
+        },
+        "required": ["trajectory", "step", "time", "positions"],
+    },
+    "curve_step": {
+        "type": "object",
+        "properties": {
+            "entity": {"type": "string"},
+            "timeline": {"type": "string", "description": "name of the x axis"},
+            "step": {"type": "integer", "description": "x value (e.g. number of components)"},
+            "values": {"type": "object", "description": "one number per series name",
+                       "additionalProperties": {"type": ["number", "null"]}},
+        },
+        "required": ["entity", "timeline", "step", "values"],
+    },
+    "task_errors": {
+        "type": "object",
+        "properties": {
+            "entity": {"type": "string"},
+            "X_desired": _number_array(2),
+            "X_achieved": _number_array(2),
+            "squared_error": _number_array(1),
+            "mse": {"type": ["number", "null"]},
+        },
+        "required": ["entity", "X_desired", "X_achieved", "squared_error", "mse"],
+    },
+}
+
+
+def _titled(name, title):
+    return {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": title,
+            **SCHEMAS[name]}
 
 
 # --------------------------------------------------------------------------------------------
@@ -199,6 +271,58 @@ def verify_rrd(path):
     return proc.returncode == 0, (proc.stdout + proc.stderr).strip()
 
 
+def _free_bytes(folder):
+    """Bytes available to this user in ``folder``'s file system (a large number if unknown)."""
+    try:
+        st = os.statvfs(folder)
+    except (OSError, AttributeError):
+        return 1 << 62
+    return st.f_bavail * st.f_frsize
+
+
+def default_blueprint():
+    """The layout ``run.rrd`` opens in: the arm motion, the error plots and the curves.
+
+    Left: the arm moving (desired grey, model blue) on the ``time`` timeline. Right, stacked: the
+    per-point task errors, the study curves (MSE against the number of components or training
+    size) and the per-cell results as they finished; a second tab holds training curves and
+    decision surfaces. Views are rooted at the entity trees the studies write (``/arm``,
+    ``/errors``, ``/curves``, ``/results``, ``/training``, ``/decision_surfaces``); an empty tree
+    just shows an empty view.
+    """
+    import rerun.blueprint as rrb
+
+    main = rrb.Horizontal(
+        rrb.Spatial2DView(name="Arm motion", origin="/arm"),
+        rrb.Vertical(
+            rrb.TimeSeriesView(name="Task errors (per test point)", origin="/errors"),
+            rrb.TimeSeriesView(name="Curves", origin="/curves"),
+            rrb.TimeSeriesView(name="Results of finished cells", origin="/results"),
+        ),
+        column_shares=[3, 2],
+        name="Run",
+    )
+    extra = rrb.Horizontal(
+        rrb.TimeSeriesView(name="Training log-likelihood", origin="/training"),
+        rrb.Spatial2DView(name="Decision surfaces", origin="/decision_surfaces"),
+        name="Training and gates",
+    )
+    return rrb.Blueprint(rrb.Tabs(main, extra), rrb.TimePanel(timeline="time"),
+                         collapse_panels=False)
+
+
+def _segment_path(path):
+    """``run.rrd`` if it does not exist yet, else the first free ``run.<k>.rrd`` (k = 1, 2, ...)."""
+    if not path.exists():
+        return path
+    k = 1
+    while True:
+        candidate = path.with_name(f"{path.stem}.{k}{path.suffix}")
+        if not candidate.exists():
+            return candidate
+        k += 1
+
+
 # --------------------------------------------------------------------------------------------
 # The run log
 
@@ -225,9 +349,20 @@ class RunLog:
 
     Every method is a no-op for a disabled sink. Methods raise ``RuntimeError`` after
     :meth:`close`.
+
+    Reruns never truncate: when ``run.rrd`` / ``run.mcap`` already exist (a finished or killed
+    earlier run of the same folder), this log writes new segments ``run.<k>.rrd`` /
+    ``run.<k>.mcap`` beside them and, on a clean :meth:`close`, atomically replaces the old files
+    with them (a study re-logs its finished cells first, so the new files hold everything). A
+    rerun that is killed leaves the earlier files untouched and its own segment readable. The
+    caller holds the run folder's lock (:class:`taskmp_drake.fileio.FolderLock`), so no two logs
+    write one folder.
+
+    Write errors never hang: Rerun flushes wait at most ``flush_timeout`` seconds, and a failed
+    write (e.g. a full disk) raises ``OSError`` naming the file.
     """
 
-    def __init__(self, directory, run_name, rerun=True, mcap=True):
+    def __init__(self, directory, run_name, rerun=True, mcap=True, flush_timeout=30.0):
         if not isinstance(run_name, str) or not run_name.strip():
             raise ValueError(f"run_name must be a non-empty string, got {run_name!r}")
         if not isinstance(directory, (str, os.PathLike)):
@@ -241,26 +376,39 @@ class RunLog:
             ) from None
         if not self.directory.is_dir() or not os.access(self.directory, os.W_OK | os.X_OK):
             raise ValueError(f"run-log folder {str(self.directory)!r} is not a writable directory")
+        if isinstance(flush_timeout, bool) or not isinstance(flush_timeout, numbers.Real) \
+                or not flush_timeout > 0:
+            raise ValueError(f"flush_timeout must be a positive number of seconds, got {flush_timeout!r}")
+        self.flush_timeout = float(flush_timeout)
         self.run_name = run_name
+        # final names, and the files written now (a new segment when the final one exists)
         self.rrd_path = self.directory / RRD_NAME if rerun else None
         self.mcap_path = self.directory / MCAP_NAME if mcap else None
+        self._rrd_file = _segment_path(self.rrd_path) if rerun else None
+        self._mcap_target = _segment_path(self.mcap_path) if mcap else None
+        self._n_cells = 0
+        self._rerun_failed = None
         self._closed = False
         self._rec = None
         self._mcap_file = None
         self._writer = None
         self._channels = {}  # topic -> channel id
         self._sequence = {}  # channel id -> next sequence number
+        self._check_free_space(_MIN_FREE_BYTES)
         if rerun:
             import rerun as rr
 
             self._rr = rr
             self._rec = rr.RecordingStream(application_id=APPLICATION_ID, recording_id=run_name)
-            self._rec.save(self.rrd_path)  # the sink must exist before anything is logged
+            # the sink must exist before anything is logged; the blueprint is the file's default
+            self._rec.save(self._rrd_file, default_blueprint=default_blueprint())
             self._rec.send_recording_name(run_name)
         if mcap:
             from mcap.writer import Writer
 
-            self._mcap_file = open(self.mcap_path, "wb")
+            # exclusive creation, never through a symlink: the segment name was free above
+            flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0)
+            self._mcap_file = os.fdopen(os.open(self._mcap_target, flags, 0o666), "wb")
             # Unchunked: every record goes straight to the file, so a killed writer loses nothing
             # that was flushed (with the default 1 MB chunks a killed writer leaves no messages).
             self._writer = Writer(self._mcap_file, use_chunking=False)
@@ -273,24 +421,104 @@ class RunLog:
         return self
 
     def __exit__(self, exc_type, exc, tb):
-        self.close()
+        # an exception (or interrupt) leaves a rerun's segments beside the earlier files
+        self.close(promote=exc_type is None)
         return False
 
-    def close(self):
-        """Finish both files: MCAP summary/footer, and Rerun ``disconnect`` (writes the footer)."""
+    def close(self, promote=True):
+        """Finish both files: MCAP summary/footer, and Rerun ``disconnect`` (writes the footer).
+
+        With ``promote`` (the default, and a clean exit of the ``with`` block) a rerun's segments
+        then replace the earlier ``run.rrd`` / ``run.mcap``; otherwise (an exception ended the
+        block) they stay beside them. If finishing fails (e.g. a full disk) the error is raised
+        after both files were closed and the earlier files are left as they were.
+        """
         if self._closed:
             return
         self._closed = True
+        mcap_ok = rrd_ok = False
         try:
             if self._writer is not None:
                 try:
                     self._writer.finish()
+                    self._mcap_file.flush()
+                    os.fsync(self._mcap_file.fileno())
+                    mcap_ok = True
                 finally:
-                    self._mcap_file.close()
+                    try:
+                        self._mcap_file.close()
+                    except OSError:
+                        if mcap_ok:
+                            raise
         finally:  # a failing MCAP finish must not leave the .rrd without its footer
             if self._rec is not None:
-                self._rec.flush()
-                self._rec.disconnect()
+                try:
+                    self._flush_rerun()
+                    rrd_ok = True
+                finally:
+                    if rrd_ok:
+                        self._rec.disconnect()  # writes the footer; only after a good flush
+        for ok, written, final in ((mcap_ok, self._mcap_target, self.mcap_path),
+                                   (rrd_ok, self._rrd_file, self.rrd_path)):
+            if promote and ok and written is not None and written != final:
+                os.replace(written, final)
+
+    def _flush_rerun(self):
+        """Flush the Rerun stream, waiting at most ``flush_timeout``; OSError if it cannot write.
+
+        The Rerun SDK writes from a background thread; a failed write (a full disk) surfaces as a
+        ``RuntimeError`` of the next flush ("file-writer thread shut down", "flush timed out"),
+        which is turned into an ``OSError`` naming the file.
+        """
+        if self._rerun_failed is not None:
+            raise self._rerun_failed
+        try:
+            self._rec.flush(timeout_sec=self.flush_timeout)
+        except RuntimeError as exc:
+            self._rerun_failed = self._rrd_error(str(exc))
+            self._abandon_rerun()
+            raise self._rerun_failed from None
+        self._check_free_space(_MIN_FREE_BYTES // 64)
+
+    def _abandon_rerun(self):
+        """After a failed write: never wait on this stream again (nor let Rerun's exit hook).
+
+        A file sink that failed mid-write can block every later flush, ``disconnect`` and the
+        SDK's own ``atexit`` shutdown forever; the stream is parked (kept referenced, never
+        flushed) and that hook removed, so the process still ends. Other recordings of the
+        process lose only their final flush at exit.
+        """
+        import atexit
+        import ctypes
+
+        atexit.unregister(self._rr.rerun_shutdown)
+        rec = self._rec
+        # no __del__ (it would flush and disconnect orphaned recordings at interpreter exit), and
+        # one reference on the native stream that is never released (its drop joins the writer)
+        rec.__class__ = type("_ParkedRecordingStream", (type(rec),), {"__del__": lambda self: None})
+        native = getattr(rec, "inner", None)
+        if native is not None:
+            ctypes.pythonapi.Py_IncRef(ctypes.py_object(native))
+        _ABANDONED.append(rec)
+
+    def _rrd_error(self, detail):
+        if _free_bytes(self._rrd_file.parent) < _MIN_FREE_BYTES:
+            return OSError(errno.ENOSPC, f"No space left on device: cannot write the Rerun "
+                                         f"recording ({detail})", str(self._rrd_file))
+        return OSError(errno.EIO, f"cannot write the Rerun recording ({detail})",
+                       str(self._rrd_file))
+
+    def _check_free_space(self, need):
+        """Raise ``OSError`` (ENOSPC) when the run folder has fewer than ``need`` bytes free.
+
+        Checked before the Rerun file is opened: with a nearly full disk ``RecordingStream.save``
+        blocks forever instead of failing, so the run refuses up front with one clear error.
+        """
+        free = _free_bytes(self.directory)
+        if free < need:
+            raise OSError(errno.ENOSPC, f"No space left on device: {free} bytes free in the run "
+                                        f"folder, the run logs need at least {need}",
+                          str(self.directory))
 
     @property
     def closed(self):
@@ -360,29 +588,37 @@ class RunLog:
             self._sequence[channel] = 0
         seq = self._sequence[channel]
         self._sequence[channel] = seq + 1
-        self._writer.add_message(
-            channel_id=channel, log_time=int(log_time_ns), data=data,
-            publish_time=int(log_time_ns), sequence=seq,
-        )
-        self._mcap_file.flush()  # the guarantee: once this returns, a SIGKILL loses nothing
+        try:
+            self._writer.add_message(
+                channel_id=channel, log_time=int(log_time_ns), data=data,
+                publish_time=int(log_time_ns), sequence=seq,
+            )
+            self._mcap_file.flush()  # the guarantee: once this returns, a SIGKILL loses nothing
+        except OSError as exc:
+            raise OSError(exc.errno, f"cannot write the MCAP log: {exc.strerror or exc}",
+                          str(self._mcap_target)) from None
 
     def log_joint_trajectories(self, topic, times, Q, extra=None, log_time_ns=None):
-        """Write joint trajectories to MCAP, one message per trajectory.
+        """Write joint trajectories to MCAP, one message per trajectory and time step.
 
         Parameters
         ----------
         topic : str
         times : array_like, shape (T,)
-            Time stamps of the samples, seconds.
+            Time stamps of the samples, seconds (>= 0).
         Q : array_like, shape (n_traj, T, n_joints) or (T, n_joints)
             Joint positions; a single trajectory may be given without the first axis.
-        extra : list of dict, optional, length n_traj
-            Fields merged into each message (e.g. the task sample ``x``, a test index).
+        extra : list of dict, optional
+            Per-trajectory fields merged into each of its messages (e.g. the task x).
         log_time_ns : int, optional
-            Log time of the first message; message i gets ``log_time_ns + i``.
+            Start of the motions; step k of trajectory i is logged at
+            ``log_time_ns + round(times[k] * 1e9) + i`` (so a plot over log time shows the motion,
+            trajectories overlaid). Default ``time.time_ns()``.
 
-        Each message is ``{"index": i, "times": [T], "positions": [T][n_joints],
-        "n_joints": n_joints, **extra[i]}``.
+        Each message is ``{"trajectory": i, "step": k, "time": times[k], "n_joints": n,
+        "positions": Q[i, k], **extra[i]}`` on a channel with an explicit schema
+        (:data:`SCHEMAS` ``["joint_step"]``, plus the extra fields), so a plot of
+        ``<topic>.positions[j]`` is joint j over time.
         """
         self._check_open()
         times = as_float_array("times", times, ndim=1)
@@ -394,16 +630,30 @@ class RunLog:
                 f"Q must have shape (n_traj, T, n_joints) with T = len(times) = {times.shape[0]}, "
                 f"got {Q.shape}"
             )
+        if times.size and times.min() < 0:
+            raise ValueError(f"times must be >= 0 seconds, got minimum {times.min():g}")
         if extra is not None:
             if not isinstance(extra, (list, tuple)) or len(extra) != Q.shape[0] \
                     or not all(isinstance(e, dict) for e in extra):
                 raise ValueError(f"extra must be a list of {Q.shape[0]} dicts, got {extra!r:.80}")
+        if self._writer is None:
+            return
         t0 = time.time_ns() if log_time_ns is None else log_time_ns
+        offsets = np.rint(times * 1e9).astype(np.int64)
+        schema = None
+        if topic not in self._channels:
+            schema = _titled("joint_step", topic)
+            if extra:
+                extra_props = _value_schema(to_jsonable(extra[0]))["properties"]
+                schema["properties"] = {**extra_props, **schema["properties"]}
+        n_joints = Q.shape[2]
         for i in range(Q.shape[0]):
-            msg = {"index": i, "times": times, "positions": Q[i], "n_joints": Q.shape[2]}
-            if extra is not None:
-                msg.update(extra[i])
-            self.log_json(topic, msg, log_time_ns=t0 + i)
+            fields = to_jsonable(extra[i]) if extra is not None else {}
+            rows = Q[i].tolist()
+            for k in range(Q.shape[1]):
+                msg = {**fields, "trajectory": i, "step": k, "time": float(times[k]),
+                       "n_joints": n_joints, "positions": rows[k]}
+                self.log_json(topic, msg, log_time_ns=int(t0 + offsets[k] + i), schema=schema)
 
     # -- Rerun (and MCAP where useful) ---------------------------------------------------------
 
@@ -424,8 +674,10 @@ class RunLog:
         names : list of str, optional, length k
             Series names (Rerun ``SeriesLines`` names, logged static) and MCAP field names.
         mcap_topic : str, optional
-            Also write one MCAP message ``{"entity", "timeline", "times", "values", "names"}``
-            on this topic (default: ``"/" + entity``). Pass ``False`` to skip MCAP.
+            Also write the curve to MCAP on this topic (default: ``"/" + entity``), one message
+            per x value: ``{"entity", "timeline", "step": times[k], "values": {name: value}}``
+            (names default to ``"value"`` or ``"value_<j>"``), at log time ``step`` ns after the
+            first message, with an explicit schema. Pass ``False`` to skip MCAP.
         """
         self._check_open()
         entity = self._entity(entity)
@@ -459,8 +711,17 @@ class RunLog:
             )
         if mcap_topic is not False and self._writer is not None:
             topic = "/" + entity.strip("/") if mcap_topic is None else mcap_topic
-            self.log_json(topic, {"entity": entity, "timeline": timeline, "times": t,
-                                  "values": v, "names": names})
+            keys = names if names is not None else (["value"] if k == 1 else
+                                                    [f"value_{j}" for j in range(k)])
+            schema = _titled("curve_step", topic)
+            schema["properties"]["values"] = {
+                "type": "object", "properties": {n: {"type": ["number", "null"]} for n in keys}}
+            V = v.reshape(v.shape[0], k).tolist()
+            t0 = time.time_ns()
+            for step, row in zip(t.tolist(), V):
+                self.log_json(topic, {"entity": entity, "timeline": timeline, "step": step,
+                                      "values": dict(zip(keys, row))},
+                              log_time_ns=t0 + max(step, 0), schema=schema)
 
     def log_arm_motion(self, entity, times, link_points_desired, link_points_achieved,
                        target=None, timeline="time"):
@@ -563,8 +824,66 @@ class RunLog:
         if mcap_topic is not False and self._writer is not None:
             topic = "/" + entity.strip("/") if mcap_topic is None else mcap_topic
             self.log_json(topic, {"entity": entity, "X_desired": Xd, "X_achieved": Xa,
-                                  "squared_error": err, "mse": float(np.mean(err))})
+                                  "squared_error": err, "mse": float(np.mean(err))},
+                          schema=_titled("task_errors", topic))
         return err
+
+    def cell(self, rows, group=("task", "method", "split"), metrics=None, entity="results"):
+        """Log the result rows of one finished cell to Rerun now (and flush it to disk).
+
+        Called by a study runner once per finished cell, so ``run.rrd`` grows while a sweep runs
+        and a killed sweep leaves the finished cells readable. Every numeric metric of each row is
+        a point on the sequence timeline ``"cell"`` (the count of cells logged so far) under
+        ``<entity>/<group values...>/<metric>``, e.g. ``results/task2/gating/test/mse``. Non-finite
+        values are skipped. Rerun only; the study writes the rows to MCAP itself.
+
+        Parameters
+        ----------
+        rows : list of dict
+            The cell's result rows (plain values; nested dicts/lists such as artefacts are ignored).
+        group : sequence of str
+            Row fields that name the series (those present are used, in this order).
+        metrics : sequence of str, optional
+            Fields to plot; default every int/float field that is not a group field, an
+            identifier (``trial``, ``seed``, ``n_components``, ``n_train``) or boolean.
+
+        Returns
+        -------
+        int
+            The cell's index on the ``"cell"`` timeline.
+        """
+        self._check_open()
+        if not isinstance(rows, (list, tuple)) or not all(isinstance(r, Mapping) for r in rows):
+            raise TypeError("rows must be a list of dicts (one per result row)")
+        group = (group,) if isinstance(group, str) else tuple(group)
+        if metrics is not None:
+            metrics = (metrics,) if isinstance(metrics, str) else tuple(metrics)
+        entity = self._entity(entity).strip("/")
+        index = self._n_cells
+        self._n_cells += 1
+        if self._rec is None:
+            return index
+        rr = self._rr
+        ids = {"trial", "seed", "n_components", "n_train", "n_test", "cell", "index"}
+        self._rec.set_time("cell", sequence=index)
+        try:
+            for r in rows:
+                path = "/".join([entity] + [str(r[g]).replace("/", "_") for g in group if g in r])
+                names = metrics if metrics is not None else [
+                    key for key, val in r.items()
+                    if key not in group and key not in ids and not isinstance(val, bool)
+                    and isinstance(val, (numbers.Real, np.floating, np.integer))]
+                for key in names:
+                    val = r.get(key)
+                    if val is None or isinstance(val, bool) or not isinstance(val, numbers.Real):
+                        continue
+                    val = float(val)
+                    if math.isfinite(val):
+                        self._rec.log(f"{path}/{key}", rr.Scalars(val))
+        finally:
+            self._rec.reset_time()
+        self._flush_rerun()
+        return index
 
     def log_image(self, entity, int_image, class_names=None):
         """Log an integer label image (e.g. a decision surface) to Rerun.

@@ -111,8 +111,10 @@ def test_rrd_verifies_with_cli_without_analytics(small_run, tmp_path, monkeypatc
 
 def test_mcap_counts_and_content(small_run):
     path = small_run["dir"] / "run.mcap"
-    assert mcap_topic_counts(path) == {"/curves/loglik": 1, "/errors/task2": 1, "/results": 4,
-                                       "/trajectories": 3}
+    T = small_run["T"]
+    # curves and joint trajectories: one message per time step (plots over time in Foxglove)
+    assert mcap_topic_counts(path) == {"/curves/loglik": 25, "/errors/task2": 1, "/results": 4,
+                                       "/trajectories": 3 * T}
     results = read_mcap_messages(path, topics="/results")
     assert [m["data"]["trial"] for m in results] == [0, 1, 2, 3]
     assert [m["sequence"] for m in results] == [0, 1, 2, 3]
@@ -120,12 +122,21 @@ def test_mcap_counts_and_content(small_run):
     assert [m["data"]["mse"] for m in results] == [i / 7 for i in range(4)]  # exact round trip
     assert results[3]["data"]["arr"] == [0, 1, 2]
     traj = read_mcap_messages(path, topics=["/trajectories"])
-    for i, m in enumerate(traj):
-        np.testing.assert_array_equal(np.array(m["data"]["positions"]), small_run["Q"][i])
-        assert m["data"]["x"] == [float(i), 2.0] and m["data"]["n_joints"] == 7
-    curve = read_mcap_messages(path, topics="/curves/loglik")[0]["data"]
-    np.testing.assert_array_equal(np.array(curve["values"]), small_run["curves"])
-    assert curve["names"] == ["train", "test"]
+    Q = np.zeros_like(small_run["Q"])
+    times = np.linspace(0.0, 1.0, T)
+    for m in traj:
+        d = m["data"]
+        Q[d["trajectory"], d["step"]] = d["positions"]
+        assert d["time"] == times[d["step"]] and d["n_joints"] == 7
+        assert d["x"] == [float(d["trajectory"]), 2.0]
+    np.testing.assert_array_equal(Q, small_run["Q"])
+    # log times follow the motion: within one trajectory they grow by the sample spacing
+    first = [m["log_time"] for m in traj if m["data"]["trajectory"] == 0]
+    np.testing.assert_allclose(np.diff(first), np.diff(times) * 1e9, atol=1)
+    curve = read_mcap_messages(path, topics="/curves/loglik")
+    assert [m["data"]["step"] for m in curve] == list(range(25))
+    values = np.array([[m["data"]["values"]["train"], m["data"]["values"]["test"]] for m in curve])
+    np.testing.assert_array_equal(values, small_run["curves"])
     err = read_mcap_messages(path, topics="/errors/task2")[0]["data"]
     assert err["mse"] == pytest.approx(np.mean(small_run["err"]))
 
@@ -137,10 +148,25 @@ def test_mcap_file_is_complete_and_indexed(small_run):
     with open(small_run["dir"] / "run.mcap", "rb") as f:
         reader = make_reader(f)
         summary = reader.get_summary()
-        assert summary.statistics.message_count == 9
+        assert summary.statistics.message_count == 25 + 1 + 4 + 3 * small_run["T"]
         schemas = {s.name: json.loads(s.data) for s in summary.schemas.values()}
-        assert schemas["/results"]["properties"]["trial"]["type"] == ["number", "null"]
         assert {c.message_encoding for c in summary.channels.values()} == {"json"}
+    # explicit, typed schemas: integers, numbers, arrays with items, nested objects
+    res = schemas["/results"]["properties"]
+    assert res["trial"] == {"type": "integer"} and res["mse"]["type"] == ["number", "null"]
+    assert res["arr"] == {"type": "array"}  # the first message had an empty array
+    traj = schemas["/trajectories"]["properties"]
+    assert traj["positions"] == {"type": "array", "items": {"type": ["number", "null"]},
+                                 "description": traj["positions"]["description"]}
+    assert traj["step"]["type"] == "integer" and traj["x"]["items"] == {"type": ["number", "null"]}
+    curve = schemas["/curves/loglik"]["properties"]
+    assert set(curve["values"]["properties"]) == {"train", "test"}
+    err = schemas["/errors/task2"]["properties"]
+    assert err["X_desired"]["items"]["items"] == {"type": ["number", "null"]}
+    # every message validates against its channel's schema (independent validator if present)
+    jsonschema = pytest.importorskip("jsonschema")
+    for m in read_mcap_messages(small_run["dir"] / "run.mcap"):
+        jsonschema.validate(m["data"], schemas[m["topic"]])
 
 
 def test_truncated_mcap_yields_a_prefix(small_run):
@@ -231,8 +257,17 @@ def test_to_jsonable_and_schema():
     with pytest.raises(TypeError, match="not JSON-serialisable"):
         to_jsonable({1: object()}, stringify_keys=True)
     schema = infer_json_schema(out, "t")
-    assert schema["properties"]["b"]["type"] == ["array", "null"]
-    assert schema["properties"]["d"]["type"] == "null"
+    props = schema["properties"]
+    assert props["b"] == {"type": "array", "items": {"type": "integer"}}
+    assert props["c"] == {"type": "array", "items": {"type": "integer"}} or \
+        props["c"]["items"]["type"] in (["integer", "null"], ["number", "null"])
+    assert props["a"]["type"] == ["number", "null"] and props["f"] == {"type": "boolean"}
+    assert props["d"]["type"] == "null"
+    nested = infer_json_schema({"m": [[1.0, 2.0]], "o": {"k": 3, "s": "x"}}, "n")["properties"]
+    assert nested["m"]["items"]["items"] == {"type": ["number", "null"]}
+    assert nested["o"]["properties"] == {"k": {"type": "integer"}, "s": {"type": "string"}}
+    assert infer_json_schema({"mix": [1, 2.5]}, "m")["properties"]["mix"]["items"] == \
+        {"type": ["number", "null"]}
 
 
 def test_bad_inputs(tmp_path):
