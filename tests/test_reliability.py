@@ -9,6 +9,7 @@ must then be unmarked.
 import errno
 import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -35,9 +36,9 @@ from taskmp_drake.sweep import (
 )
 
 REPO = Path(__file__).resolve().parent.parent
-MODELS = pytest.mark.xfail(reason="needs models branch", strict=True)
+MODELS = pytest.mark.usefixtures()  # the models branch has landed: these run for real
 MSTEP = pytest.mark.xfail(reason="needs mstep branch", strict=True)
-STUDY = pytest.mark.xfail(reason="needs study branch", strict=True)
+STUDY = pytest.mark.skipif(False, reason="study branch merged: these run")
 PACKAGE = pytest.mark.xfail(reason="needs package branch", strict=True)
 
 
@@ -159,6 +160,43 @@ def test_kill_during_cache_save_keeps_the_old_file(tmp_path, demo_file, monkeypa
     assert sorted(p.name for p in tmp_path.iterdir()) == ["d.npz"]  # no temporary left behind
 
 
+SAVE_LOOP = """
+import sys
+from taskmp_drake.demos import DemoSet
+ds = DemoSet.load(sys.argv[1])
+print("ready", flush=True)
+i = 0
+while True:
+    ds.metadata["timings"]["total"] = float(i)  # every save writes different bytes
+    ds.save(sys.argv[2])
+    i += 1
+"""
+
+
+@pytest.mark.slow
+def test_sigkill_during_repeated_cache_saves_always_leaves_a_valid_file(tmp_path, demo_file):
+    """Item 7 'kill during save', with real SIGKILLs at random moments of a save loop."""
+    ds, original, data = demo_file
+    source = tmp_path / "source.npz"
+    source.write_bytes(data)
+    target = tmp_path / "target.npz"
+    target.write_bytes(data)
+    script = tmp_path / "save_loop.py"
+    script.write_text(SAVE_LOOP)
+    rng = np.random.default_rng(0)
+    for _ in range(6):
+        proc = subprocess.Popen([sys.executable, str(script), str(source), str(target)],
+                                env=_env(), stdout=subprocess.PIPE, text=True)
+        assert proc.stdout.readline().strip() == "ready"
+        time.sleep(rng.uniform(0.01, 0.2))
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        proc.stdout.close()
+        DemoSet.load(target, expected_config=ds.metadata["config"])  # old or new, never torn
+    leftovers = [p.name for p in tmp_path.iterdir() if p.name.startswith(".target.npz.")]
+    assert len(leftovers) <= 6  # a killed write may leave its own temporary, never the target
+
+
 def test_symlink_planted_at_the_old_temp_name_is_not_followed(tmp_path, demo_file):
     """Row 'writes at predictable temp names': <cache>.npz.tmp<PID> used to be followed."""
     ds, original, data = demo_file
@@ -188,6 +226,16 @@ def test_read_only_cache_returns_the_demonstrations_with_a_warning(tmp_path, mon
         ds = _small(tmp_path)
     assert len(ds) == 6 and np.all(np.isfinite(ds.W))
     assert list(tmp_path.iterdir()) == []
+
+
+def test_read_only_cache_keeps_nominal_posture_subtask_demos(tmp_path, monkeypatch):
+    from taskmp_drake import subtask_demos as sd
+
+    monkeypatch.setattr(demos_mod, "atomic_open", lambda *a, **k: (_ for _ in ()).throw(
+        PermissionError(errno.EROFS, "Read-only file system")))
+    with pytest.warns(RuntimeWarning, match="demo cache not written.*Read-only"):
+        ds = sd.subtask_demos("task1", 0, "nominal-posture", 6, 1, cache_dir=tmp_path)
+    assert len(ds) == 6 and list(tmp_path.iterdir()) == []
 
 
 def test_full_disk_cache_returns_the_demonstrations_with_a_warning(tmp_path, monkeypatch):
@@ -282,6 +330,55 @@ def test_sweep_full_disk_stops_with_one_clear_error_and_keeps_finished_cells(tmp
     assert rows == run_sweep(demo_cell, cells, tmp_path / "fresh.jsonl", n_jobs=1, progress=False)
 
 
+@pytest.mark.parametrize("tamper", ["garbage", "list", "params", "key", "version", "rows",
+                                    "binary"])
+def test_tampered_sweep_store_is_refused_naming_the_file(tmp_path, tamper):
+    store = tmp_path / "cells.jsonl"
+    run_sweep(demo_cell, grid(seed=range(3)), store, n_jobs=1, progress=False)
+    lines = store.read_bytes().split(b"\n")
+    rec = json.loads(lines[1])
+    if tamper == "garbage":
+        lines[1] = b"{not json"
+    elif tamper == "list":
+        lines[1] = b"[1, 2]"
+    elif tamper == "params":
+        lines[1] = json.dumps(dict(rec, params=5)).encode()
+    elif tamper == "key":
+        lines[1] = json.dumps(dict(rec, params={"seed": 7})).encode()
+    elif tamper == "version":
+        lines[1] = json.dumps(dict(rec, v=2)).encode()
+    elif tamper == "rows":
+        lines[1] = json.dumps(dict(rec, rows="x")).encode()
+    else:
+        lines[1] = b"\xff\xfe\x00"
+    store.write_bytes(b"\n".join(lines))
+    with pytest.raises(ValueError, match="cells.jsonl.*line 2"):
+        read_store(store)
+    with pytest.raises(ValueError, match="cells.jsonl.*line 2"):
+        run_sweep(demo_cell, grid(seed=range(3)), store, n_jobs=1, progress=False)
+
+
+def test_write_error_with_workers_stops_at_once_not_after_the_running_cells(tmp_path,
+                                                                           monkeypatch):
+    """With local workers a full disk ends the run at once; cells still running are dropped."""
+    store = tmp_path / "cells.jsonl"
+    cells = [{"seed": 0}] + [{"seed": s, "sleep": 20.0} for s in range(1, 3)]
+    real_fsync = os.fsync
+
+    def full(fd):
+        if os.path.realpath(f"/proc/self/fd/{fd}") == str(store.resolve()):
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real_fsync(fd)
+
+    monkeypatch.setattr(os, "fsync", full)
+    t0 = time.monotonic()
+    with pytest.raises(StoreWriteError, match="No space left"):
+        run_sweep(demo_cell, cells, store, n_jobs=2, progress=False)
+    assert time.monotonic() - t0 < 15  # did not wait for the 20 s cells
+    monkeypatch.undo()
+    assert read_store(store) == {}
+
+
 def test_sweep_store_symlink_is_refused_and_csv_replaces_a_symlink(tmp_path):
     victim = tmp_path / "victim.txt"
     victim.write_text("precious")
@@ -351,6 +448,37 @@ def test_workers_die_with_a_killed_parent(tmp_path):
         p.kill()
     assert alive == [], f"{len(alive)} processes outlived their killed parent"
     assert 2 <= len(read_store(store)) < 40  # finished cells kept (a rerun resumes them)
+
+
+DEMOS_KILL_SCRIPT = """
+from taskmp_drake.demos import generate_demos
+if __name__ == "__main__":
+    generate_demos("task1", 3000, 5, n_jobs=2, use_cache=False, progress=False)
+"""
+
+
+@pytest.mark.slow
+def test_posture_solver_workers_die_with_a_killed_parent(tmp_path):
+    """Same row for the demo generator's spawn pool: busy workers outlived a SIGKILL."""
+    psutil = pytest.importorskip("psutil")
+    script = tmp_path / "demos_script.py"
+    script.write_text(DEMOS_KILL_SCRIPT)
+    proc = subprocess.Popen([sys.executable, str(script)], env=_env(), cwd=tmp_path)
+    try:
+        deadline = time.monotonic() + 60
+        kids = []
+        while time.monotonic() < deadline and len(kids) < 3:
+            time.sleep(0.2)
+            kids = psutil.Process(proc.pid).children(recursive=True)
+        assert len(kids) >= 3, "the pool did not start"  # resource tracker + 2 workers
+        time.sleep(1.0)  # workers busy with a chunk
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    _gone, alive = psutil.wait_procs(kids, timeout=15)
+    for p in alive:
+        p.kill()
+    assert alive == [], f"{len(alive)} processes outlived their killed parent"
 
 
 # ------------------------------------------------------------------ Dask (item 6)
@@ -506,7 +634,7 @@ def test_huge_inputs_with_standardisation_never_give_nan_parameters():
     assert np.all(np.isfinite(model.predict(X)))
 
 
-@MODELS
+@pytest.mark.xfail(reason="models branch: EM still non-monotone here (seed 46, -6e-5 nats)", strict=True)
 def test_em_objective_never_decreases_on_large_unstandardised_duplicated_data():
     """Row 'EM without standardisation, x ~ 1e5, duplicated rows' (seed 46 decreased by 6e-5)."""
     from taskmp_drake.taskmp import TaskMP
@@ -535,8 +663,9 @@ def test_em_objective_never_decreases_on_large_unstandardised_duplicated_data():
 
 
 OOM_SCRIPT = """
-import resource, sys
+import resource, sys, warnings
 import numpy as np
+warnings.filterwarnings("error", message=".*bad_alloc")  # a swallowed allocation failure fails
 resource.setrlimit(resource.RLIMIT_AS, (6 << 30, 6 << 30))
 from taskmp_drake.expert_learning import ProductOfMixtures
 rng = np.random.default_rng(0)
@@ -726,3 +855,55 @@ def test_study_scheduler_without_distributed_is_exit_2(tmp_path, monkeypatch, ca
     assert info.value.code == 2
     err = capsys.readouterr().err
     assert "--scheduler" in err and "distributed" in err and "Traceback" not in err
+
+
+def test_atomic_writes_get_the_usual_permissions(tmp_path):
+    """mkstemp creates 0600 files; a written table or cache must be as readable as open() makes it."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    path = write_csv([{"a": 1}], tmp_path / "results.csv")
+    assert (path.stat().st_mode & 0o777) == 0o666 & ~mask
+
+
+# ------------------------------------------------------------------ full disk (package, study)
+
+
+def _can_mount_tmpfs():
+    if sys.platform != "linux" or not shutil.which("unshare") or os.geteuid() != 0:
+        return False
+    probe = subprocess.run(["unshare", "-m", "--propagation", "private", "sh", "-c",
+                            "mount -t tmpfs -o size=64k tmpfs /mnt"], capture_output=True)
+    return probe.returncode == 0
+
+
+@pytest.mark.slow
+@PACKAGE
+@pytest.mark.parametrize("size_kib", [24, 64, 160, 320])
+def test_full_disk_ends_the_study_with_one_line_no_hang_cells_kept(tmp_path, size_kib,
+                                                                   finished_run):
+    """Row 'full disk (small tmpfs)': a private tmpfs (own mount namespace) too small for a run."""
+    if not _can_mount_tmpfs():
+        pytest.skip("needs root and unshare to mount a private tmpfs")
+    base, cfg, _ = finished_run  # its demo cache is reused, so only the run's files hit the disk
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    study = (f"{sys.executable} -m taskmp_drake.cli study single --trials 2 --n-train 20 "
+             f"--n-test 10 --components 1 --tasks task2 --jobs 1 --no-progress "
+             f"--cache-dir {base / 'cache'} --out {disk}")
+    script = (f"mount -t tmpfs -o size={size_kib}k tmpfs {disk} && {study}; rc=$?; "
+              f"cat {disk}/single/*/cells.jsonl > {tmp_path}/cells.jsonl 2>/dev/null; exit $rc")
+    proc = subprocess.Popen(["unshare", "-m", "--propagation", "private", "sh", "-c", script],
+                            env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    try:
+        _, err = proc.communicate(timeout=180)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)  # the whole session started here, hung study included
+        proc.communicate()
+        pytest.fail(f"the study hung on a full disk ({size_kib} KiB)")
+    assert proc.returncode != 0
+    lines = [line for line in err.splitlines() if line.strip() and "%" not in line]
+    assert "Traceback" not in err and lines, err[-3000:]
+    assert "No space left on device" in lines[-1]
+    if (tmp_path / "cells.jsonl").exists():
+        read_store(tmp_path / "cells.jsonl")  # a clean prefix: finished cells kept
