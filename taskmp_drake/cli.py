@@ -7,9 +7,10 @@ for its ``--help`` page. This file lists them, so adding a command is one line h
 The command owns its process, so unlike ``import taskmp_drake`` it may configure it: BLAS is
 pinned (one thread, or ``$TASKMP_BLAS_THREADS``; workers inherit it) and matplotlib gets the
 headless Agg backend before any figure is drawn. Expected failures — bad arguments (``ValueError``,
-``TypeError``), file-system errors (``OSError``, e.g. a full disk or a read-only folder) and a busy
-run folder (:class:`taskmp_drake.fileio.LockedError`) — end with ONE line on stderr and exit
-status 2; ``--debug`` shows the traceback instead.
+``TypeError``), file-system errors (``OSError``, e.g. a full disk or a read-only folder, and the
+sweep's ``StoreWriteError``) and a busy run folder (:class:`taskmp_drake.fileio.LockedError`) —
+end with ONE line on stderr and exit status 2; ``--debug`` shows the traceback instead. Anything
+else is a bug and keeps its traceback.
 """
 
 import argparse
@@ -84,7 +85,9 @@ def _one_line(exc):
 def main(argv=None):
     """Run ``taskmp``; returns the exit status (0 success, 2 expected failure, 130 interrupted)."""
     from taskmp_drake.fileio import LockedError
+    from taskmp_drake.sweep import StoreWriteError  # a full disk while storing a finished cell
 
+    expected = (ValueError, TypeError, OSError, LockedError, StoreWriteError)
     argv = sys.argv[1:] if argv is None else list(argv)
     debug = "--debug" in argv  # known before parsing, so parser-building errors obey it too
     try:
@@ -100,7 +103,7 @@ def main(argv=None):
             raise
         print("taskmp: interrupted", file=sys.stderr)
         return 130
-    except (ValueError, TypeError, OSError, LockedError) as exc:
+    except expected as exc:
         if debug:
             raise
         print(f"taskmp: error: {_one_line(exc)}", file=sys.stderr)

@@ -836,24 +836,37 @@ class RunLog:
                           schema=_titled("task_errors", topic))
         return err
 
-    def cell(self, rows, group=("task", "method", "split"), metrics=None, entity="results"):
-        """Log the result rows of one finished cell to Rerun now (and flush it to disk).
+    def cell(self, rows, group=("task", "method", "split"), metrics=None, entity="results",
+             topic="/results", curve_keys=("loglik",)):
+        """Log the result rows of one finished cell now: Rerun points (flushed) and MCAP messages.
 
         Called by a study runner once per finished cell, so ``run.rrd`` grows while a sweep runs
-        and a killed sweep leaves the finished cells readable. Every numeric metric of each row is
-        a point on the sequence timeline ``"cell"`` (the count of cells logged so far) under
-        ``<entity>/<group values...>/<metric>``, e.g. ``results/task2/gating/test/mse``. Non-finite
-        values are skipped. Rerun only; the study writes the rows to MCAP itself.
+        and a killed sweep leaves the finished cells readable in both files.
+
+        * Rerun: every numeric metric of each row is a point on the sequence timeline ``"cell"``
+          (the count of cells logged so far) under ``<entity>/<group values...>/<metric>``, e.g.
+          ``results/task2/gating/test/mse``; non-finite values are skipped. The stream is then
+          flushed to disk.
+        * MCAP: one message per row on ``topic`` with the row's plain fields (nested values and the
+          ``artefacts`` entry left out), and, for each key of ``curve_keys`` found in a row's
+          ``artefacts``, one message on ``/training/<key>`` with the row's identifying fields and
+          the curve (e.g. the EM log-likelihood per iteration).
 
         Parameters
         ----------
         rows : list of dict
-            The cell's result rows (plain values; nested dicts/lists such as artefacts are ignored).
+            The cell's result rows.
         group : sequence of str
-            Row fields that name the series (those present are used, in this order).
+            Row fields that name the Rerun series (those present are used, in this order).
         metrics : sequence of str, optional
             Fields to plot; default every int/float field that is not a group field, an
-            identifier (``trial``, ``seed``, ``n_components``, ``n_train``) or boolean.
+            identifier (``trial``, ``seed``, ``n_components``, ``n_train``, ...) or a boolean.
+        entity : str
+            Root of the Rerun series.
+        topic : str or False
+            MCAP topic of the rows (``False``: no MCAP).
+        curve_keys : sequence of str
+            Artefact arrays written as training curves.
 
         Returns
         -------
@@ -869,18 +882,32 @@ class RunLog:
         entity = self._entity(entity).strip("/")
         index = self._n_cells
         self._n_cells += 1
+        ids = ("task", "method", "split", "n_components", "trial", "seed", "n_train", "gate")
+        if topic is not False and self._writer is not None:
+            for r in rows:
+                plain = {k: v for k, v in r.items()
+                         if k != "artefacts" and not isinstance(v, (Mapping, list, tuple, np.ndarray))}
+                self.log_json(topic, plain)
+                art = r.get("artefacts")
+                if isinstance(art, Mapping):
+                    for key in curve_keys:
+                        curve = art.get(key)
+                        if curve is not None and len(curve):
+                            self.log_json(f"/training/{key}", {
+                                **{k: plain[k] for k in ids if k in plain},
+                                key: np.asarray(curve, dtype=float)})
         if self._rec is None:
             return index
         rr = self._rr
-        ids = {"trial", "seed", "n_components", "n_train", "n_test", "cell", "index"}
+        skip = set(ids) | {"n_test", "cell", "index"}
         self._rec.set_time("cell", sequence=index)
         try:
             for r in rows:
                 path = "/".join([entity] + [str(r[g]).replace("/", "_") for g in group if g in r])
                 names = metrics if metrics is not None else [
                     key for key, val in r.items()
-                    if key not in group and key not in ids and not isinstance(val, bool)
-                    and isinstance(val, (numbers.Real, np.floating, np.integer))]
+                    if key not in group and key not in skip and not isinstance(val, bool)
+                    and isinstance(val, numbers.Real)]
                 for key in names:
                     val = r.get(key)
                     if val is None or isinstance(val, bool) or not isinstance(val, numbers.Real):

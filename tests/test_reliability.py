@@ -734,7 +734,6 @@ def test_second_run_on_a_busy_folder_refuses_before_touching_anything(finished_r
 
 
 @pytest.mark.slow
-@PACKAGE
 def test_rerun_killed_early_does_not_truncate_the_logs(finished_run, monkeypatch):
     import taskmp_drake.study as S
     import taskmp_drake.sweep as sweep_mod
@@ -753,7 +752,6 @@ def test_rerun_killed_early_does_not_truncate_the_logs(finished_run, monkeypatch
 
 
 @pytest.mark.slow
-@PACKAGE
 def test_rrd_holds_the_finished_cells_of_an_interrupted_sweep(tmp_path, monkeypatch):
     import taskmp_drake.study as S
 
@@ -877,7 +875,6 @@ def _can_mount_tmpfs():
 
 
 @pytest.mark.slow
-@PACKAGE
 @pytest.mark.parametrize("size_kib", [24, 64, 160, 320])
 def test_full_disk_ends_the_study_with_one_line_no_hang_cells_kept(tmp_path, size_kib,
                                                                    finished_run):
