@@ -341,3 +341,137 @@ def test_failing_mcap_finish_still_finishes_the_rrd(tmp_path):
     assert log.closed and log._mcap_file.closed
     ok, text = verify_rrd(tmp_path / "run.rrd")  # the footer was written: disconnect ran
     assert ok, text
+
+
+# ---------------------------------------------------------------------------- layout, cells, reruns
+def test_rrd_carries_the_default_blueprint(small_run):
+    from rerun.chunk import RrdReader
+
+    reader = RrdReader(str(small_run["dir"] / "run.rrd"))
+    assert len(reader.blueprints()) >= 1
+    from taskmp_drake.runlog import default_blueprint
+
+    bp = default_blueprint()  # the views are rooted at the trees the studies write
+    import rerun.blueprint as rrb
+
+    origins = set()
+
+    def walk(part):
+        if isinstance(part, rrb.View):
+            origins.add(str(part.origin))
+        for child in getattr(part, "contents", []) or []:
+            walk(child)
+
+    walk(bp.root_container)
+    assert {"/arm", "/errors", "/curves", "/results"} <= origins
+
+
+def test_cell_writes_rerun_points_and_mcap_rows_as_cells_finish(tmp_path):
+    rows0 = [{"task": "task2", "method": "gating", "split": "test", "n_components": 5,
+              "trial": 0, "mse": 0.25, "flag": True, "artefacts": {"loglik": [1.0, 2.0]}}]
+    rows1 = [{"task": "task2", "method": "gating", "split": "test", "n_components": 5,
+              "trial": 1, "mse": float("nan")},
+             {"task": "task2", "method": "gating", "split": "train", "n_components": 5,
+              "trial": 1, "mse": 0.125}]
+    log = RunLog(tmp_path, "cells")
+    assert log.cell(rows0) == 0
+    # before close: the point is already on disk (flushed), the MCAP rows too
+    counts = rrd_entity_row_counts(tmp_path / "run.rrd", kind="temporal")
+    assert counts == {"/results/task2/gating/test/mse": 1}
+    assert log.cell(rows1) == 1
+    log.close()
+    values = _rrd_columns(tmp_path / "run.rrd", "/results/task2/gating/test/mse", "Scalars:scalars")
+    assert [v[0] for v in values] == [0.25]  # the NaN of cell 1 is skipped
+    assert rrd_entity_row_counts(tmp_path / "run.rrd", kind="temporal")[
+        "/results/task2/gating/train/mse"] == 1
+    res = read_mcap_messages(tmp_path / "run.mcap", topics="/results")
+    assert [m["data"]["trial"] for m in res] == [0, 1, 1]
+    assert "artefacts" not in res[0]["data"] and res[1]["data"]["mse"] is None
+    (curve,) = read_mcap_messages(tmp_path / "run.mcap", topics="/training/loglik")
+    assert curve["data"] == {"task": "task2", "method": "gating", "split": "test",
+                             "n_components": 5, "trial": 0, "loglik": [1.0, 2.0]}
+    with pytest.raises(TypeError, match="list of dicts"):
+        RunLog(tmp_path / "other", "x").cell({"mse": 1.0})
+
+
+def test_rerun_writes_segments_and_promotes_them_only_on_a_clean_close(tmp_path):
+    with RunLog(tmp_path, "r") as log:
+        for i in range(3):
+            log.log_json("/results", {"i": i})
+    first_mcap = (tmp_path / "run.mcap").read_bytes()
+    first_rrd = (tmp_path / "run.rrd").read_bytes()
+    # a rerun that dies: the earlier files are untouched, its segment stays readable beside them
+    with pytest.raises(KeyboardInterrupt):
+        with RunLog(tmp_path, "r") as log:
+            log.log_json("/results", {"i": 99})
+            assert (tmp_path / "run.1.mcap").exists() and (tmp_path / "run.1.rrd").exists()
+            raise KeyboardInterrupt
+    assert (tmp_path / "run.mcap").read_bytes() == first_mcap
+    assert (tmp_path / "run.rrd").read_bytes() == first_rrd
+    assert mcap_topic_counts(tmp_path / "run.1.mcap") == {"/results": 1}
+    # a rerun that finishes replaces the files with its own (a study re-logs earlier cells)
+    with RunLog(tmp_path, "r") as log:
+        assert log._mcap_target.name == "run.2.mcap"
+        for i in range(4):
+            log.log_json("/results", {"i": i})
+    assert mcap_topic_counts(tmp_path / "run.mcap") == {"/results": 4}
+    assert not (tmp_path / "run.2.mcap").exists() and not (tmp_path / "run.2.rrd").exists()
+    ok, text = verify_rrd(tmp_path / "run.rrd")
+    assert ok, text
+
+
+def test_mcap_is_never_written_through_a_planted_symlink(tmp_path):
+    outside = tmp_path / "outside.txt"
+    outside.write_text("keep")
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "run.mcap").symlink_to(outside)  # an existing name: the log takes a new segment
+    with RunLog(run, "r", rerun=False) as log:
+        log.log_json("/x", {"a": 1})
+    assert outside.read_text() == "keep"
+    assert not (run / "run.mcap").is_symlink()
+    assert mcap_topic_counts(run / "run.mcap") == {"/x": 1}
+
+
+def test_write_errors_raise_oserror_naming_the_file_and_never_hang(tmp_path, monkeypatch):
+    import taskmp_drake.runlog as runlog
+
+    # too little free space: refused before the Rerun sink (whose save would block) is opened
+    monkeypatch.setattr(runlog, "_free_bytes", lambda folder: 10_000)
+    with pytest.raises(OSError, match="No space left on device") as info:
+        RunLog(tmp_path / "a", "r")
+    assert info.value.errno == 28 and "\n" not in str(info.value)
+    monkeypatch.undo()
+    # a Rerun flush that fails (the SDK's writer thread died) -> OSError naming run.rrd, once
+    log = RunLog(tmp_path / "b", "r", mcap=False, flush_timeout=0.5)
+
+    class Broken:
+        def __getattr__(self, name):
+            return getattr(real, name)
+
+        def flush(self, timeout_sec):
+            raise RuntimeError("File-writer thread shut down prematurely")
+
+    real = log._rec
+    parked = []
+    monkeypatch.setattr(log, "_abandon_rerun", lambda: parked.append(True))
+    log._rec = Broken()
+    with pytest.raises(OSError, match="cannot write the Rerun recording") as info:
+        log.cell([{"task": "t", "mse": 1.0}])
+    assert str(tmp_path / "b" / "run.rrd") in str(info.value) and parked == [True]
+    with pytest.raises(OSError):  # close reports it again instead of waiting on the stream
+        log.close()
+    log._rec = real
+    real.disconnect()
+    # an MCAP write error names the file
+    log = RunLog(tmp_path / "c", "r", rerun=False)
+
+    def full(*a, **k):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(log._writer, "add_message", full)
+    with pytest.raises(OSError, match="cannot write the MCAP log") as info:
+        log.log_json("/x", {"a": 1})
+    assert info.value.filename == str(tmp_path / "c" / "run.mcap")
+    with pytest.raises(ValueError, match="flush_timeout"):
+        RunLog(tmp_path / "d", "r", flush_timeout=0)
