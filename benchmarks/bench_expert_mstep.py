@@ -12,7 +12,7 @@ pinned to one thread:
   which gives the like-for-like time ratio analytic vs finite differences;
 * ``lbfgs-fd`` -- the same with finite-difference gradients (evaluations capped on the large case).
 
-Cases: "small" (p = 5, 2 x 2 pairs, 300 points, random start, as in DESIGN.md) and "large"
+Cases: "small" (p = 5, 2 x 2 pairs, 300 points, random start, as in docs/design.md) and "large"
 (Task1-like: 500 points, x in [-4, 4]^2, 3 x 3 pairs, W = a deterministic 20-dimensional
 function of x with a branch jump, reduced by PCA to its numerical rank). The large case uses the
 demonstrations of ``taskmp_drake.demos`` when that module offers ``generate_demos`` (flag

@@ -24,7 +24,7 @@ generated string rather than a programmatic ``AddRigidBody`` build was chosen be
 is written to ``models/planar_arm_<N>.sdf`` (a test checks the files equal the generator's output),
 so the files users open in a viewer and the plants the library builds can never drift apart.
 
-Drake's FK costs about 9 microseconds per call whatever N (binding overhead, DESIGN.md); the numpy
+Drake's FK costs about 9 microseconds per call whatever N (binding overhead, docs/design.md); the numpy
 path here evaluates a whole batch at once and agrees with the plant to round-off (tested to 1e-9).
 """
 

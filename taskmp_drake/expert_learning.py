@@ -9,7 +9,7 @@ whose means both read the *main* task x (x_b = [x, 1], bias last)::
     N(w|mu_1i,S_1i) N(w|mu_2j,S_2j) / N(mu_1i|mu_2j,S_1i+S_2j) = N(w|mu_k(x), Sigma_k)   (Eq. 48)
 
 with Sigma_k = (S_1i^-1 + S_2j^-1)^-1 and mu_k(x) = Sigma_k (S_1i^-1 beta_1i + S_2j^-1 beta_2j) x_b:
-the normalised product is a plain Gaussian in precision form (DESIGN.md), evaluated that way.
+the normalised product is a plain Gaussian in precision form (docs/design.md), evaluated that way.
 
 Training: EM. E-step = pair responsibilities (Eq. 43) in log space; gating M-step in closed form
 (Eq. 45-46); expert M-step = :func:`taskmp_drake.expert_mstep.solve_expert_mstep` (solver

@@ -1,7 +1,7 @@
 """Expert M-step of the jointly learned product of mixtures (thesis Sec. 5, Eq. 54-56).
 
 With the responsibilities ``gamma`` of the I*J expert pairs fixed, the expert part of the
-Q-function is (Eq. 54, simplified by the product identity of DESIGN.md)
+Q-function is (Eq. 54, simplified by the product identity in docs/design.md)
 
     l2 = sum_n sum_ij gamma_nij log N(w_n | mu_ij(x_n), Sigma_ij),
 

@@ -2,7 +2,7 @@
 
 The demonstrations need no Drake: each is the rest-to-rest via-point optimum of the
 ``int |q''|^2`` cost, ``q(t) = s(t) * q_v`` with the two-cubic profile ``s`` (``s(0) = s(1) = 0``,
-``s(0.5) = 1``, zero velocity at 0, 0.5 and 1; see DESIGN.md) and a random via posture ``q_v``
+``s(0.5) = 1``, zero velocity at 0, 0.5 and 1; see docs/design.md) and a random via posture ``q_v``
 per demonstration. A ProMP is fitted, its mean and spread are compared with the sampling
 distribution of ``q_v``, and it is conditioned on a new via posture at ``t = 0.5``; the
 conditioned mean is then compared with the true optimum ``s(t) * q_v_new``.

@@ -1060,3 +1060,92 @@ def rrd_entity_row_counts(path, include_internal=False, kind="all"):
             continue
         counts[entity] = counts.get(entity, 0) + chunk.num_rows
     return counts
+
+
+# --------------------------------------------------------------------------------------------
+# ``taskmp logs``: inspect a run's logs from the installed environment
+
+CLI_DESCRIPTION = """Summarise the logs of a run folder (or one .mcap / .rrd file).
+
+Prints the MCAP topics with their message counts and schemas' field names, and the Rerun
+entities with their row counts; --topic prints that topic's messages as JSON lines (like
+'mcap cat --json'), --verify checks run.rrd with 'rerun rrd verify'. Works wherever the package
+is installed: no separate mcap command line tool is needed.
+
+Example: taskmp logs logs/single/<run-id> --topic /results
+"""
+
+
+def add_arguments(parser):
+    """Arguments of ``taskmp logs``."""
+    parser.add_argument("path", help="run folder (holding run.mcap / run.rrd) or one log file")
+    parser.add_argument("--topic", default=None,
+                        help="print the messages of this MCAP topic as JSON lines")
+    parser.add_argument("--limit", type=int, default=None,
+                        help="with --topic: print at most this many messages")
+    parser.add_argument("--verify", action="store_true",
+                        help="also check run.rrd with 'rerun rrd verify'")
+
+
+def _log_files(path):
+    path = Path(path)
+    if path.is_dir():
+        mcap, rrd = path / MCAP_NAME, path / RRD_NAME
+        if not mcap.is_file() and not rrd.is_file():
+            raise ValueError(f"{str(path)!r} holds neither {MCAP_NAME} nor {RRD_NAME}")
+        return (mcap if mcap.is_file() else None), (rrd if rrd.is_file() else None)
+    if path.suffix == ".mcap" and path.is_file():
+        return path, None
+    if path.suffix == ".rrd" and path.is_file():
+        return None, path
+    raise ValueError(f"{str(path)!r} is not a run folder, an .mcap file or an .rrd file")
+
+
+def run(args):
+    """Print the summary (or one topic's messages) of a run's logs."""
+    if args.limit is not None and args.limit < 1:
+        raise ValueError(f"--limit must be >= 1, got {args.limit}")
+    mcap, rrd = _log_files(args.path)
+    if args.topic is not None:
+        if mcap is None:
+            raise ValueError(f"no MCAP file at {str(args.path)!r} to read --topic from")
+        n = 0
+        for msg in read_mcap_messages(mcap, topics=[args.topic]):
+            print(json.dumps({"topic": msg["topic"], "log_time": msg["log_time"],
+                              "data": msg["data"]}, allow_nan=False))
+            n += 1
+            if args.limit is not None and n >= args.limit:
+                break
+        if n == 0:
+            raise ValueError(f"topic {args.topic!r} has no messages in {mcap}")
+        return 0
+    if mcap is not None:
+        from mcap.reader import NonSeekingReader
+
+        fields = {}
+        with open(mcap, "rb") as f:
+            for record in NonSeekingReader(f).iter_messages(log_time_order=False):
+                schema, channel = record[0], record[1]
+                if channel.topic not in fields and schema is not None:
+                    try:
+                        fields[channel.topic] = sorted(json.loads(schema.data).get("properties", {}))
+                    except ValueError:
+                        fields[channel.topic] = []
+                if len(fields) > 10_000:
+                    break
+        counts = mcap_topic_counts(mcap)
+        print(f"{mcap}: {sum(counts.values())} messages on {len(counts)} topics")
+        for topic in sorted(counts):
+            keys = ", ".join(fields.get(topic, []))
+            print(f"  {topic:<48} {counts[topic]:>7}  {keys}")
+    if rrd is not None:
+        counts = rrd_entity_row_counts(rrd)
+        print(f"{rrd}: {sum(counts.values())} rows on {len(counts)} entities")
+        for entity in sorted(counts):
+            print(f"  {entity:<48} {counts[entity]:>7}")
+        if args.verify:
+            ok, text = verify_rrd(rrd)
+            print(f"rerun rrd verify: {'ok' if ok else 'FAILED'}")
+            if not ok:
+                raise ValueError(f"{rrd} does not verify: {' '.join(text.split())[:300]}")
+    return 0

@@ -26,7 +26,7 @@ Default ranges (metres, radians), all inside reach (checked exactly when a task 
 * Task1 and its sub-tasks, ``x_c = 8``: ``y_11`` in [-4, 4], ``y_ee`` in [-4, 4], sampled
   independently and uniformly, so the two heights are uncorrelated with a large spread (Fig. 12).
   ``x_c = 8`` because there mirror-image targets (y_11, y_ee) and (-y_11, -y_ee) get the same best
-  norm from the solver (DESIGN.md); exact mirror symmetry q -> -q makes their true optima equal.
+  norm from the solver (docs/design.md); exact mirror symmetry q -> -q makes their true optima equal.
   Reach: tip 11 within 11 m of the base (max sqrt(8^2 + 4^2) = 8.94), end-effector within 20 m
   (8.94) and at most 9 m from tip 11 (max |y_ee - y_11| = 8).
 * Task2: ``x`` in [5, 6], ``y`` in [-1, 1], ``phi`` in [0, pi/3]. Reach: the wrist (tip of link 6)

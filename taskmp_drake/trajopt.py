@@ -31,7 +31,7 @@ Formulations (``formulation``), all the same program with the same local minima:
 Via constraint: q(t_v) = b_v^T P with b_v the basis values at t_v; at most 4 are non-zero, so on the
 plain control points the custom constraint is bound only to those (whitened: q(t_v) =
 (L^{-1} b_v[free])^T Y, dense). Its Jacobian is the task's analytic Jacobian times the basis weights
-(chain rule); AutoDiffXd input is handled in :class:`_ViaConstraint` (DESIGN.md: AutoDiff through
+(chain rule); AutoDiffXd input is handled in :class:`_ViaConstraint` (docs/design.md: AutoDiff through
 Python objects is 10-20x slower). ``via_variable=True`` instead adds q_v as n variables tied to
 the spline by a linear equality.
 
@@ -59,7 +59,7 @@ profile), an array of shape (K, n_links) the control points.
 Solver: SNOPT (``pydrake.solvers.SnoptSolver``) with :data:`SNOPT_OPTIONS` (tight tolerances) and
 the Hessian approximation of :data:`SNOPT_HESSIAN` for the formulation; if SNOPT does not report success (or is unavailable) and ``fallback=True``,
 IPOPT is run from SNOPT's last point with :data:`IPOPT_OPTIONS` (``max_iter`` caps its heavy tail,
-DESIGN.md). ``solver="ipopt"`` uses IPOPT alone.
+docs/design.md). ``solver="ipopt"`` uses IPOPT alone.
 """
 
 import time
