@@ -1,6 +1,7 @@
 """Packaging conventions: no import side effects, thread pinning on request, CLI behaviour."""
 
 import json
+from pathlib import Path
 import os
 import subprocess
 import sys
@@ -194,3 +195,44 @@ def test_cli_configures_its_own_process_only(monkeypatch):
                          env=_clean_env(OPENBLAS_NUM_THREADS="2"))
     assert [w.lower() for w in out.stdout.split()[:3]] == ["agg", "1", "agg"]
     assert out.stdout.strip().endswith("[1]")
+
+
+# ---------------------------------------------------------------------------- installs anywhere
+def test_cache_dir_env_then_user_cache(monkeypatch, tmp_path):
+    from taskmp_drake import _paths
+    from taskmp_drake.demos import default_cache_dir
+
+    monkeypatch.setenv("TASKMP_CACHE_DIR", str(tmp_path / "c"))
+    assert default_cache_dir() == tmp_path / "c"
+    monkeypatch.delenv("TASKMP_CACHE_DIR")
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    path = _paths.cache_dir()
+    assert path.name == "taskmp_drake" and tmp_path in path.parents
+    import taskmp_drake
+
+    package_dir = Path(taskmp_drake.__file__).resolve().parent
+    assert package_dir not in path.parents and package_dir.parent not in path.parents
+
+
+def test_model_files_are_package_data(monkeypatch):
+    from importlib.resources import files
+
+    from taskmp_drake import _paths
+    from taskmp_drake.arms import model_file
+
+    shipped = Path(str(files("taskmp_drake.models")))
+    for name in ("planar_arm_7", "planar_arm_20", "iiwa14"):
+        assert model_file(name) == shipped / f"{name}.sdf" and model_file(name).is_file()
+    assert _paths.models_dir() == shipped
+
+
+def test_git_is_asked_only_inside_a_checkout(monkeypatch):
+    import subprocess as sp
+
+    from taskmp_drake import _paths
+
+    calls = []
+    monkeypatch.setattr(sp, "run", lambda *a, **k: calls.append(a) or sp.CompletedProcess(a, 0, "", ""))
+    monkeypatch.setattr(_paths, "source_checkout", lambda: None)  # as in site-packages
+    assert _paths.git_commit() is None and calls == []
