@@ -43,6 +43,8 @@ import numpy as np
 from taskmp_drake._checks import as_float_array
 
 APPLICATION_ID = "taskmp_drake"
+#: Name endings of row fields that :meth:`RunLog.cell` does not plot by default.
+_NOT_METRICS = ("_seconds", "_per_query", "_seed", "seed")
 #: Recording streams whose file sink failed: kept alive (never dropped, flushed or shut down).
 _ABANDONED = []
 #: Free bytes the run folder needs before the logs are opened (see ``RunLog._check_free_space``).
@@ -860,7 +862,8 @@ class RunLog:
             Row fields that name the Rerun series (those present are used, in this order).
         metrics : sequence of str, optional
             Fields to plot; default every int/float field that is not a group field, an
-            identifier (``trial``, ``seed``, ``n_components``, ``n_train``, ...) or a boolean.
+            identifier (``trial``, ``seed``, ``n_components``, ``n_train``, ...), a timing or a
+            seed (names ending in ``_seconds``, ``_per_query``, ``_seed``) or a boolean.
         entity : str
             Root of the Rerun series.
         topic : str or False
@@ -907,7 +910,7 @@ class RunLog:
                 names = metrics if metrics is not None else [
                     key for key, val in r.items()
                     if key not in group and key not in skip and not isinstance(val, bool)
-                    and isinstance(val, numbers.Real)]
+                    and isinstance(val, numbers.Real) and not key.endswith(_NOT_METRICS)]
                 for key in names:
                     val = r.get(key)
                     if val is None or isinstance(val, bool) or not isinstance(val, numbers.Real):
