@@ -790,7 +790,6 @@ def test_second_run_on_a_busy_folder_refuses_before_touching_anything(finished_r
 
 
 @pytest.mark.slow
-@PACKAGE
 def test_rerun_killed_early_does_not_truncate_the_logs(finished_run, monkeypatch):
     import taskmp_drake.study as S
     import taskmp_drake.sweep as sweep_mod
@@ -813,7 +812,6 @@ def test_rerun_killed_early_does_not_truncate_the_logs(finished_run, monkeypatch
 
 
 @pytest.mark.slow
-@PACKAGE
 def test_rrd_holds_the_finished_cells_of_an_interrupted_sweep(tmp_path, monkeypatch):
     import taskmp_drake.study as S
 
