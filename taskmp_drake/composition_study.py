@@ -1,4 +1,4 @@
-"""``taskmp study composition``: separately trained TaskMPs composed, against split and single.
+"""Cells, statistics, figure and summary of ``taskmp study composition`` (``study/composition.py``).
 
 Rows: ``mode`` in {single, split, independent} x ``variability`` (independent mode: the
 demonstrator models of ``subtask_demos``; the other modes read combined demonstrations,
@@ -18,112 +18,22 @@ between modes are paired (the same test tasks for every mode of a trial). Failur
 fraction of test points whose squared task error exceeds ``FAILURE_THRESHOLD`` (0.01 m^2,
 i.e. 10 cm).
 
-Run folder ``<out>/composition/<run-id>/``: ``config.json``, ``cells.jsonl`` (resumable),
-``results.csv`` (columns ``mode``, ``n_factors``, ``variability``, ``method``, ``split``, ``mse``
-and every cell parameter), ``composition_error_vs_demos.png``, ``run.rrd``, ``run.mcap``,
-``summary.md``.
+The configuration ``cfg`` of these functions is a plain dict (``study.composition.Config
+.study_dict()``): ``n_factors``, ``sizes``, ``components``, ``variability``, ``modes``,
+``trials``, ``n_gate``, ``n_validation``, ``n_test``, ``seed``, ``criterion``, ``model``,
+``demos``.
 """
 
-import copy
-import hashlib
-import json
 import math
 import time
-from pathlib import Path
 
 import numpy as np
 
-from taskmp_drake.composition import COMBINED, METHODS, ORACLE_METHODS, MODES, composition_cell, make_loader, trial_seeds
-from taskmp_drake.subtask_demos import VARIABILITY
+from taskmp_drake.composition import (COMBINED, METHODS, ORACLE_METHODS, composition_cell,
+                                      make_loader, trial_seeds)
 
 FAILURE_THRESHOLD = 0.01
 N_BOOTSTRAP = 2000
-
-#: TaskMP options of every model: the studies' setting (standardised x and w, relative prior
-#: 3e-2, see the combination study).
-MODEL = {"ridge": 1e-6, "reg_covar": 3e-2, "standardize": True, "tol": 1e-5, "max_iter": 200,
-         "n_init": 1}
-
-PRESETS = {
-    "full": {"n_factors": [2, 3], "sizes": [50, 100, 200, 500], "components": [2, 3, 4, 5],
-             "variability": list(VARIABILITY), "modes": list(MODES), "trials": 5,
-             "n_gate": 500, "n_validation": 100, "n_test": 100},
-    "quick": {"n_factors": [2, 3], "sizes": [25, 50], "components": [2, 3],
-              "variability": list(VARIABILITY), "modes": list(MODES), "trials": 1,
-              "n_gate": 100, "n_validation": 30, "n_test": 40},
-}
-DEMOS = {"n_basis": 10, "n_times": 100}
-
-
-# ------------------------------------------------------------------------------ configuration
-def _ints(name, v, minimum=1):
-    if not isinstance(v, (list, tuple)) or not v:
-        raise TypeError(f"{name} must be a non-empty list of integers, got {v!r}")
-    for x in v:
-        if isinstance(x, bool) or not isinstance(x, (int, np.integer)) or x < minimum:
-            raise ValueError(f"{name} must hold integers >= {minimum}, got {x!r}")
-    if len(set(v)) != len(v):
-        raise ValueError(f"{name} has duplicates: {list(v)}")
-    return sorted(int(x) for x in v)
-
-
-def make_config(quick=False, seed=0, cache_dir=None, **overrides):
-    """Validated configuration (JSON-able) from a preset plus overrides (any preset key, ``model``)."""
-    if not isinstance(quick, bool):
-        raise TypeError(f"quick must be a bool, got {quick!r}")
-    cfg = copy.deepcopy(PRESETS["quick" if quick else "full"])
-    cfg["model"] = dict(MODEL)
-    cfg["demos"] = dict(DEMOS)
-    cfg["criterion"] = "constraint"
-    for k, v in overrides.items():
-        if v is None:
-            continue
-        if k not in cfg:
-            raise ValueError(f"unknown option {k!r} for the composition study; known: {sorted(cfg)}")
-        if k == "model":
-            unknown = set(v) - set(MODEL)
-            if unknown:
-                raise ValueError(f"unknown model option(s) {sorted(unknown)}")
-            cfg[k].update(v)
-        else:
-            cfg[k] = v
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
-    cfg.update(study="composition", preset="quick" if quick else "full", seed=int(seed),
-               cache_dir=None if cache_dir is None else str(Path(cache_dir).resolve()))
-    return validate_config(cfg)
-
-
-def validate_config(cfg):
-    """Check a configuration; return it normalised (plain JSON)."""
-    cfg["n_factors"] = _ints("n_factors", cfg["n_factors"])
-    bad = [m for m in cfg["n_factors"] if m not in COMBINED]
-    if bad:
-        raise ValueError(f"n_factors must be among {sorted(COMBINED)}, got {bad}")
-    cfg["sizes"] = _ints("sizes", cfg["sizes"], minimum=2)
-    cfg["components"] = _ints("components", cfg["components"])
-    for key in ("trials", "n_gate", "n_validation", "n_test"):
-        v = cfg[key]
-        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
-            raise ValueError(f"{key} must be a positive integer, got {v!r}")
-    for v in cfg["variability"]:
-        if v not in VARIABILITY:
-            raise ValueError(f"unknown variability {v!r}; expected some of {VARIABILITY}")
-    for m in cfg["modes"]:
-        if m not in MODES:
-            raise ValueError(f"unknown mode {m!r}; expected some of {MODES}")
-    if max(cfg["components"]) > min(cfg["sizes"]):
-        raise ValueError(f"components up to {max(cfg['components'])} exceed the smallest training "
-                         f"set ({min(cfg['sizes'])} demonstrations per primitive)")
-    if cfg["criterion"] not in ("constraint", "task"):
-        raise ValueError(f"criterion must be 'constraint' or 'task', got {cfg['criterion']!r}")
-    return json.loads(json.dumps(cfg))
-
-
-def config_hash(cfg):
-    ident = {k: v for k, v in cfg.items() if k != "cache_dir"}
-    return hashlib.sha256(json.dumps(ident, sort_keys=True).encode()).hexdigest()
-
 
 def make_cells(cfg):
     """Every cell: trial x n_factors x mode(/variability) x size x K."""
@@ -144,7 +54,7 @@ def make_cells(cfg):
                             "model": cfg["model"], "criterion": cfg["criterion"],
                             "n_gate": cfg["n_gate"], "n_validation": cfg["n_validation"],
                             "n_test": cfg["n_test"], "seeds": s, "trial": t,
-                            "demos": cfg["demos"], "cache_dir": cfg["cache_dir"]})
+                            "demos": cfg["demos"]})
     return cells
 
 
@@ -164,14 +74,22 @@ def dataset_requests(cfg):
     return list(dict.fromkeys(out))
 
 
-def cell(p):
-    """Sweep entry point (module level, picklable): :func:`composition.composition_cell`."""
-    rows = composition_cell(p, make_loader(p["cache_dir"], p["demos"]))
+def cell(p, cache_dir=None):
+    """One cell (:func:`composition.composition_cell`); per-point test errors go to ``artefacts``.
+
+    ``cache_dir`` (the demonstration cache; None: the default) is not a cell parameter.
+    """
+    rows = composition_cell(p, make_loader(cache_dir, p["demos"]))
     for r in rows:
         errs = r.pop("_errors")
         if r["split"] == "test":
-            r["test_errors"] = np.asarray(errs, dtype=float)
+            r["artefacts"] = {"test_errors": np.asarray(errs, dtype=float)}
     return rows
+
+
+def _test_errors(row):
+    art = row.get("artefacts") or {}
+    return np.asarray(art["test_errors"] if "test_errors" in art else row["test_errors"], float)
 
 
 # ------------------------------------------------------------------------------ statistics
@@ -219,7 +137,7 @@ def select(rows, mode, M, variability, n, methods):
                 continue
             if best is None or v < best["validation_mse"]:
                 test = sorted((r for r in sel if r["split"] == "test"), key=lambda r: r["trial"])
-                errs = np.concatenate([np.asarray(r["test_errors"], float) for r in test])
+                errs = np.concatenate([_test_errors(r) for r in test])
                 best = {"method": method, "n_components": K, "validation_mse": v,
                         "test_mse": _mean(test), "test_errors": errs,
                         "failure_rate": float(np.mean(errs > FAILURE_THRESHOLD))}
@@ -317,12 +235,12 @@ def summary_markdown(cfg, table):
 
 
 # ------------------------------------------------------------------------------ running
-def prepare_datasets(cfg, progress=True, n_jobs=1):
+def prepare_datasets(cfg, cache_dir=None, progress=True, n_jobs=1):
     """Generate (or load) every dataset the cells read, in this process; returns seconds."""
     from tqdm.auto import tqdm
 
     start = time.perf_counter()
-    load = make_loader(cfg["cache_dir"], cfg["demos"], n_jobs=n_jobs)
+    load = make_loader(cache_dir, cfg["demos"], n_jobs=n_jobs)
     for req in tqdm(dataset_requests(cfg), desc="datasets", unit="set", disable=not progress):
         load(*req)
     return time.perf_counter() - start
@@ -352,72 +270,21 @@ def _curves(cfg, table, M):
     return curves
 
 
-def run_study(cfg, out="logs", run_id=None, n_jobs=1, progress=True):
-    """Run (or resume) the composition study; write every artefact of its run folder.
-
-    Returns
-    -------
-    result : dict
-        ``run_dir``, ``rows``, ``table`` (from :func:`summarise`), ``seconds``, ``files``.
-    """
+def figure(cfg, table, run_dir, log):
+    """``composition_error_vs_demos.png`` (one panel per number of sub-tasks) and its curves in
+    the run logs; returns the figure's path."""
     from taskmp_drake import plotting
-    from taskmp_drake.fileio import atomic_write
-    from taskmp_drake.runlog import RunLog
-    from taskmp_drake.sweep import run_sweep, write_csv
 
-    start = time.perf_counter()
-    cfg = validate_config(dict(cfg))
-    run_id = run_id or f"{cfg['preset']}-{config_hash(cfg)[:8]}"
-    run_dir = Path(out) / "composition" / run_id
-    run_dir.mkdir(parents=True, exist_ok=True)
-    cfg_path = run_dir / "config.json"
-    ident = {k: v for k, v in cfg.items() if k != "cache_dir"}
-    if cfg_path.exists():
-        old = json.loads(cfg_path.read_text())
-        if {k: v for k, v in old.items() if k != "cache_dir"} != ident:
-            raise ValueError(f"{str(run_dir)!r} holds a run of a different configuration; pass "
-                             "another run id")
-    atomic_write(cfg_path, json.dumps(cfg, indent=2, sort_keys=True) + "\n")
-    data_seconds = prepare_datasets(cfg, progress=progress)
-    with RunLog(run_dir, f"composition-{run_dir.name}") as log:
-        log.log_json("/config", cfg)
-
-        def on_result(_cell, rows):
-            for r in rows:
-                log.log_json("/results", {k: v for k, v in r.items()
-                                          if not isinstance(v, (dict, list, np.ndarray))})
-
-        rows = run_sweep(cell, make_cells(cfg), run_dir / "cells.jsonl", n_jobs=n_jobs,
-                         progress=progress, on_result=on_result)
-        first = ("mode", "n_factors", "variability", "method", "split", "mse", "constraint_mse",
-                 "n_per_primitive", "n_total_demos", "n_components", "trial")
-        skip = ("test_errors", "seeds", "methods", "model", "demos", "n", "cache_dir")
-        flat = [{**{k: r.get(k) for k in first},
-                 **{k: v for k, v in r.items() if k not in skip and k not in first}} for r in rows]
-        write_csv(flat, run_dir / "results.csv")
-        table = summarise(cfg, rows)
-        panels = []
-        for M in cfg["n_factors"]:
-            curves = _curves(cfg, table, M)
-            panels.append({"curves": curves, "title": f"{COMBINED[M]}: {M} sub-tasks",
-                           "error_bars": False, "xlabel": "demonstrations per primitive"})
-            for c in curves:
-                log.log_scalars(f"curves/{COMBINED[M]}/{c['label'].replace(' ', '_')}",
-                                c["x"].astype(int), c["mean"], timeline="n_per_primitive",
-                                names=[c["label"]])
-        plotting.figure_curves(run_dir / "composition_error_vs_demos.png", panels,
-                               title="test MSE (validation-selected gate and K) vs demonstrations "
-                                     "per primitive", xlabel="demonstrations per primitive")
-        body = summary_markdown(cfg, table)
-        log.log_json("/summary", {"markdown": body})
-    seconds = time.perf_counter() - start
-    lines = [f"# composition study — run `{run_dir.name}`", "",
-             f"Preset `{cfg['preset']}`, {cfg['trials']} trial(s), sizes {cfg['sizes']}, components "
-             f"{cfg['components']}, seed {cfg['seed']}, config sha256 {config_hash(cfg)[:12]}.",
-             f"Wall time {seconds:.1f} s (datasets {data_seconds:.1f} s), shared machine.", "",
-             "MSE: squared task-variable error summed over its dimensions, mean over test points. "
-             "Gates labelled by the `" + cfg["criterion"] + "` error at sampled combined tasks.",
-             "", body, ""]
-    atomic_write(run_dir / "summary.md", "\n".join(lines))
-    return {"run_dir": run_dir, "rows": rows, "table": table, "seconds": seconds,
-            "files": sorted(p.name for p in run_dir.iterdir())}
+    panels = []
+    for M in cfg["n_factors"]:
+        curves = _curves(cfg, table, M)
+        panels.append({"curves": curves, "title": f"{COMBINED[M]}: {M} sub-tasks",
+                       "error_bars": False, "xlabel": "demonstrations per primitive"})
+        for c in curves:
+            log.log_scalars(f"curves/{COMBINED[M]}/{c['label'].replace(' ', '_')}",
+                            c["x"].astype(int), c["mean"], timeline="n_per_primitive",
+                            names=[c["label"]])
+    return plotting.figure_curves(
+        run_dir / "composition_error_vs_demos.png", panels,
+        title="test MSE (validation-selected gate and K) vs demonstrations per primitive",
+        xlabel="demonstrations per primitive")

@@ -1,5 +1,6 @@
-"""Tests of taskmp_drake.composition_study: configuration checks, cells, selection on validation,
-paired bootstrap intervals, and (slow) a tiny end-to-end run with every artefact."""
+"""Tests of the composition study (``study/composition.py`` on ``composition_study``): configuration
+checks, cells, selection on validation, paired bootstrap intervals, and (slow) a tiny end-to-end
+run with every artefact."""
 
 import csv
 
@@ -7,26 +8,29 @@ import numpy as np
 import pytest
 
 from taskmp_drake import composition_study as CS
+from taskmp_drake.study import ConfigError, make_config, run_study
+from taskmp_drake.subtask_demos import VARIABILITY
 
 
 def test_config_presets_and_bad_options():
-    full, quick = CS.make_config(), CS.make_config(quick=True)
-    assert full["n_factors"] == [2, 3] and max(full["sizes"]) == 500 and full["trials"] == 5
-    assert quick["trials"] == 1 and set(quick["variability"]) == set(CS.VARIABILITY)
-    with pytest.raises(ValueError, match="unknown option"):
-        CS.make_config(gates=["knn"])
-    with pytest.raises(ValueError, match="n_factors"):
-        CS.make_config(n_factors=[4])
-    with pytest.raises(ValueError, match="variability"):
-        CS.make_config(variability=["noisy"])
-    with pytest.raises(ValueError, match="exceed the smallest"):
-        CS.make_config(sizes=[3, 10], components=[4])
-    with pytest.raises(ValueError, match="seed"):
-        CS.make_config(seed=-1)
+    full, quick = make_config("composition"), make_config("composition", quick=True)
+    assert full.n_factors == [2, 3] and max(full.n_per_primitive) == 500 and full.trials == 5
+    assert quick.trials == 1 and set(quick.variability) == set(VARIABILITY)
+    assert full.reg_covar == 0.03
+    with pytest.raises(ConfigError, match="n_factors"):
+        make_config("composition", n_factors=[4])
+    with pytest.raises(ConfigError, match="variability"):
+        make_config("composition", variability=["noisy"])
+    with pytest.raises(ConfigError, match="exceed the smallest"):
+        make_config("composition", n_per_primitive=[3, 10], components=[4])
+    with pytest.raises(ConfigError, match="fixed covariance prior"):
+        make_config("composition", reg_covar=None)
+    with pytest.raises(ConfigError, match="unknown option"):
+        make_config("composition", gates=["knn"])
 
 
 def test_cells_cover_the_grid_with_distinct_seeds():
-    cfg = CS.make_config(quick=True, trials=2)
+    cfg = make_config("composition", quick=True, trials=2).study_dict()
     cells = CS.make_cells(cfg)
     variants = 2 + len(cfg["variability"])  # single, split, one independent per variability
     assert len(cells) == 2 * len(cfg["n_factors"]) * variants * len(cfg["sizes"]) * len(cfg["components"])
@@ -47,7 +51,7 @@ def _rows():
                 r = {"mode": "split", "n_factors": 2, "variability": "none", "n_per_primitive": 50,
                      "method": "knn", "n_components": K, "split": split, "mse": v, "trial": trial}
                 if split == "test":
-                    r["test_errors"] = rng.exponential(v, size=20)
+                    r["artefacts"] = {"test_errors": rng.exponential(v, size=20)}
                 rows.append(r)
     return rows
 
@@ -71,17 +75,17 @@ def test_paired_ratio_interval_contains_truth_and_is_paired():
 
 @pytest.mark.slow
 def test_tiny_run_writes_every_artefact(tmp_path):
-    cfg = CS.make_config(quick=True, sizes=[12], components=[2], n_gate=20, n_validation=8,
-                         n_test=10, cache_dir=tmp_path / "cache")
-    res = CS.run_study(cfg, out=tmp_path / "out", progress=False)
+    cfg = make_config("composition", quick=True, n_per_primitive=[12], components=[2], n_gate=20,
+                      n_validation=8, n_test=10, cache_dir=tmp_path / "cache")
+    res = run_study(cfg, out=tmp_path / "out", progress=False, n_jobs=1)
     files = set(res["files"])
     assert {"config.json", "cells.jsonl", "results.csv", "composition_error_vs_demos.png",
             "run.rrd", "run.mcap", "summary.md"} <= files
     with open(res["run_dir"] / "results.csv") as f:
         rows = list(csv.DictReader(f))
-    assert list(rows[0])[:6] == ["mode", "n_factors", "variability", "method", "split", "mse"]
+    assert {"mode", "n_factors", "variability", "method", "split", "mse"} <= set(rows[0])
     assert {r["mode"] for r in rows} == {"single", "split", "independent"}
     assert {r["n_factors"] for r in rows} == {"2", "3"}
     assert "Claims" in (res["run_dir"] / "summary.md").read_text()
-    again = CS.run_study(cfg, out=tmp_path / "out", progress=False)  # resumes: same rows
-    assert len(again["rows"]) == len(res["rows"])
+    again = run_study(cfg, out=tmp_path / "out", progress=False, n_jobs=1)  # resumes
+    assert again["n_computed"] == 0 and len(again["rows"]) == len(res["rows"])

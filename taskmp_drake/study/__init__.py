@@ -49,6 +49,7 @@ STUDIES = {
     "single": "taskmp_drake.study.single",
     "combination": "taskmp_drake.study.combination",
     "expert-learning": "taskmp_drake.study.expert_learning",
+    "composition": "taskmp_drake.study.composition",
 }
 
 
