@@ -140,3 +140,21 @@ def test_link_points_and_3d_arm_motion_in_rerun(tmp_path, tasks):
                            target=task.target_points(x))
     counts = rrd_entity_row_counts(tmp_path / "run.rrd")
     assert any("arm/spatial/achieved" in k for k in counts)
+
+
+@pytest.mark.slow
+def test_fast_demos_not_worse_than_kinematic_trajectory_optimization():
+    """The reference (Drake's KinematicTrajectoryOptimization + SNOPT, joint limits on the control
+    points) never finds a lower cost than the fast path on the same targets."""
+    from taskmp_drake.trajopt import solve_full_trajectory
+
+    task = make_task("spatial-pose")
+    X = task.sample(3, random_state=8)
+    out = solve_postures(task, X, seed=0)
+    fast = 192.0 * np.sum(out["q_v"] ** 2, axis=1)
+    for x, c in zip(X, fast):
+        ref = solve_full_trajectory(task, x, formulation="kto")
+        assert ref.residual_norm < 1e-8
+        lower, upper = task.joint_limits
+        assert np.all((ref.q >= lower - 1e-9) & (ref.q <= upper + 1e-9))
+        assert c <= ref.cost * (1 + 1e-6)
