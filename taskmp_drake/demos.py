@@ -52,8 +52,10 @@ in round k = 1, 2, 3), records them in ``metadata["failures"]``, and raises ``Ru
 remain unsolved.
 
 Datasets are cached as ``.npz`` (``allow_pickle=False``) with the metadata as an embedded JSON
-string that carries the full configuration and a SHA-256 of every array; a file whose hash or
-configuration does not match is rebuilt, never used.
+string that carries the full configuration and SHA-256 hashes of every array and of the metadata
+itself; a file whose hashes, shapes or configuration do not match is rebuilt, never used, and the
+task and basis of a loaded set are rebuilt from the hashed configuration. Cache files are written
+atomically (temporary file in the same folder, fsync, rename); an unwritable cache only warns.
 """
 
 import hashlib
@@ -69,13 +71,12 @@ import numpy as np
 
 from taskmp_drake._checks import as_float_array, check_int
 from taskmp_drake.fileio import atomic_open
-from taskmp_drake.tasks import Task, make_task, task_from_config
+from taskmp_drake.tasks import TASKS, Task, make_task, task_from_config
 
 FORMAT_VERSION = 1
 #: Version of the posture solver; part of every cache key, so a change of the generator's output
 #: rebuilds stale caches. 2: joint limits, step cap and nominal postures (planar output unchanged).
 SOLVER_VERSION = 2
-REPO_ROOT = Path(__file__).resolve().parent.parent
 COST_TEXT = (
     "int_0^1 |q''(t)|^2 dt, q(0)=q(1)=0, q'(0)=q'(1)=0, via constraint at t_v; "
     "optimum q(t) = s(t) q_v, cost = 3/(t_v(1-t_v))^3 |q_v|^2"
@@ -434,10 +435,14 @@ def _polish_chunk(args):
     return _polish(task, X, Q, mode, q_ref=q_ref, limits=limits, from_outside=from_outside)
 
 
-def _worker_init():
+def _worker_init(parent_pid=None):
     from taskmp_drake._threads import pin_blas_threads
 
     pin_blas_threads(1)
+    if parent_pid is not None:  # a killed parent must not leave its workers running
+        from taskmp_drake.sweep import exit_with_parent
+
+        exit_with_parent(parent_pid)
 
 
 def _make_pool(n_jobs):
@@ -446,7 +451,8 @@ def _make_pool(n_jobs):
         return None
     import multiprocessing as mp
 
-    return ProcessPoolExecutor(n_jobs, mp_context=mp.get_context("spawn"), initializer=_worker_init)
+    return ProcessPoolExecutor(n_jobs, mp_context=mp.get_context("spawn"), initializer=_worker_init,
+                               initargs=(os.getpid(),))
 
 
 def _map_chunks(fn, jobs, pool, progress, desc):
@@ -908,6 +914,20 @@ class DemoSet:
             )
         return path
 
+    def save_to_cache(self, path):
+        """:meth:`save` for a cache: a write error (read-only or full cache) only warns.
+
+        Returns True when the file was written. The demonstrations just computed stay usable
+        either way, so a cache that cannot be written never discards work.
+        """
+        try:
+            self.save(path)
+        except OSError as exc:
+            warnings.warn(f"demo cache not written ({path}: {exc.strerror or exc}); returning "
+                          "the demonstrations without caching them", RuntimeWarning, stacklevel=3)
+            return False
+        return True
+
     @classmethod
     def load(cls, path, expected_config=None):
         """Read a file written by :meth:`save`; ``ValueError`` naming the file and the problem.
@@ -973,9 +993,10 @@ _HASH_FIELDS = ("arrays_sha256", "metadata_sha256")
 
 
 def default_cache_dir():
-    """``$TASKMP_CACHE_DIR`` if set, else ``logs/cache`` under the repository root."""
-    env = os.environ.get("TASKMP_CACHE_DIR")
-    return Path(env) if env else REPO_ROOT / "logs" / "cache"
+    """``$TASKMP_CACHE_DIR`` if set, else the user cache directory (see :mod:`taskmp_drake._paths`)."""
+    from taskmp_drake._paths import cache_dir
+
+    return cache_dir()
 
 
 def _version():
@@ -985,16 +1006,9 @@ def _version():
 
 
 def _git_commit():
-    try:
-        import subprocess
+    from taskmp_drake._paths import git_commit
 
-        out = subprocess.run(
-            ["git", "-C", str(REPO_ROOT), "rev-parse", "HEAD"], capture_output=True, text=True,
-            timeout=5,
-        )
-        return out.stdout.strip() or None
-    except Exception:
-        return None
+    return git_commit()
 
 
 def demo_config(task, n, seed, n_basis=10, n_times=100, n_starts=8, basis_kind="gaussian",
@@ -1181,11 +1195,7 @@ def generate_demos(
     }
     demos = DemoSet(X=X, q_v=q_v, times=times, Q=Q, W=W, costs=costs, metadata=meta)
     if use_cache:
-        try:
-            demos.save(path)
-        except OSError as exc:  # read-only or full cache: keep what was just computed
-            warnings.warn(f"demo cache not written ({path}: {exc.strerror or exc}); returning "
-                          "the demonstrations without caching them", RuntimeWarning, stacklevel=2)
+        demos.save_to_cache(path)
     return demos
 
 
@@ -1234,9 +1244,8 @@ def _folder(text):
 
 def add_arguments(parser):
     """Arguments of ``taskmp demos``; every value is checked here, before any work starts."""
-    from taskmp_drake.tasks import TASKS
-
-    parser.add_argument("--task", required=True, choices=sorted(TASKS))
+    parser.add_argument("--task", required=True, choices=sorted(TASKS),
+                        help="task to demonstrate (a name of the task registry tasks.TASKS)")
     parser.add_argument("--n", type=_int_at_least(1), required=True,
                         help="number of demonstrations (>= 1)")
     parser.add_argument("--seed", type=_int_at_least(0), default=0, help="random seed (>= 0)")
@@ -1247,9 +1256,11 @@ def add_arguments(parser):
                         help="basis functions per joint (>= 1)")
     parser.add_argument("--n-jobs", type=_int_at_least(1), default=os.cpu_count() or 1,
                         help="worker processes (>= 1)")
-    parser.add_argument("--polish", choices=["snopt", "verify", "none"], default="snopt")
+    parser.add_argument("--polish", choices=["snopt", "verify", "none"], default="snopt",
+                        help="Drake step after the numpy solve: snopt polish, verify only, or none")
     parser.add_argument("--cache-dir", type=_folder, default=None,
-                        help="cache folder (default $TASKMP_CACHE_DIR or logs/cache)")
+                        help="cache folder (default $TASKMP_CACHE_DIR, else the user cache "
+                             "directory)")
     parser.add_argument("--no-cache", action="store_true", help="always recompute")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
