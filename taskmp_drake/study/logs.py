@@ -35,23 +35,24 @@ def curves(log, entity, curve_list, timeline="n_components"):
 
 
 def _motions(task, basis, W_desired, W_achieved, times):
-    from taskmp_drake.arms import planar_fk
-
     out = []
     for wd, wa in zip(W_desired, W_achieved):
         qd = basis.trajectories(times, wd, task.n_links)  # (T, n)
         qa = basis.trajectories(times, wa, task.n_links)
-        pd, _ = planar_fk(qd, task.link_length)  # (T, n+1, 2)
-        pa, _ = planar_fk(qa, task.link_length)
-        out.append((qd, qa, pd, pa))
+        # (T, points, 2) planar, (T, points, 3) spatial: the arm's skeleton (Task.link_points)
+        out.append((qd, qa, task.link_points(qd), task.link_points(qa)))
     return out
 
 
 def _targets(task, x):
-    """Task-space target points (m, 2) to draw for a task variable x."""
-    if task.name == "task2":
-        return np.asarray(x[:2])[None, :]
-    return np.array([[task.x_c, x[0]], [task.x_c, x[1]]])
+    """Task-space target points (m, 2) or (m, 3) to draw for a task variable x (or None)."""
+    pts = task.target_points(x)
+    return pts if len(pts) else None
+
+
+def _side(points):
+    """Points for the 2-D figure: planar as they are, spatial as the side view (x, z)."""
+    return None if points is None else (points[..., [0, 2]] if points.shape[-1] == 3 else points)
 
 
 def examples(log, run_dir, cfg, rows, method, cache_dir=None, n_times=50):
@@ -92,10 +93,11 @@ def examples(log, run_dir, cfg, rows, method, cache_dir=None, n_times=50):
                                                "n_components": best["n_components"]}])
             iv = int(np.argmin(np.abs(times - task.via_time)))
             fig_motions.append({"label": f"test point {i}: x = {np.round(test.X[i], 2).tolist()}",
-                                "desired": pd[:iv + 1], "achieved": pa[:iv + 1],
-                                "target": _targets(task, test.X[i])})
+                                "desired": _side(pd[:iv + 1]), "achieved": _side(pa[:iv + 1]),
+                                "target": _side(_targets(task, test.X[i]))})
         log.log_task_errors(f"errors/{base}", test.X, np.asarray(art["achieved"], dtype=float))
         figures.append(plotting.figure_arm_motions(
             run_dir / f"arm_{task_name}.png", fig_motions,
-            f"{task_name}: {method}, K = {best['n_components']} (posture at t_v; grey demo, blue model)"))
+            f"{task_name}: {method}, K = {best['n_components']} (posture at t_v; grey demo, blue model"
+            f"{'; side view, vertical axis z' if task.link_points(np.zeros(task.n_links)).shape[-1] == 3 else ''})"))
     return figures
