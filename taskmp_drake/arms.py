@@ -291,6 +291,21 @@ def planar_tip_kinematics(Q, link_length=1.0, tips=None):
 
 
 # ---------------------------------------------------------------------- general serial arms
+def cross3(a, b):
+    """Cross product over the last axis (size 3) with broadcasting; a lean ``np.cross``.
+
+    ``np.cross`` moves axes and normalises arguments on every call, which dominated the solver's
+    small batched kinematics; this writes the three components directly.
+    """
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[..., 0] = a1 * b2 - a2 * b1
+    out[..., 1] = a2 * b0 - a0 * b2
+    out[..., 2] = a0 * b1 - a1 * b0
+    return out
+
+
 def _skew(v):
     """Cross-product matrices of vectors, (..., 3) -> (..., 3, 3)."""
     z = np.zeros(v.shape[:-1])
@@ -326,8 +341,13 @@ class KinematicChain:
         self.lower = np.asarray(lower, dtype=float)
         self.upper = np.asarray(upper, dtype=float)
         self.n = len(self.axes)
-        self._K = _skew(self.axes)  # (n, 3, 3)
-        self._K2 = self._K @ self._K
+        K = _skew(self.axes)  # (n, 3, 3)
+        K2 = K @ K
+        Rf, pf = self.R_fixed[1:], self.p_fixed[1:, :, None]  # fixed transform after joint i
+        # (n, 13, 3): [Rf, K Rf, K^2 Rf, pf, K pf, K^2 pf, a]^T for the one GEMM per joint
+        fold = np.concatenate([Rf, K @ Rf, K2 @ Rf, pf, K @ pf, K2 @ pf, self.axes[:, :, None]],
+                              axis=-1)
+        self._fold_T = np.ascontiguousarray(np.swapaxes(fold, -1, -2))
 
     def frames(self, Q):
         """World poses of the joint frames and the end-effector (pure numpy, batched, unchecked).
@@ -346,23 +366,32 @@ class KinematicChain:
         R : ndarray, shape (..., 3, 3)
             End-effector orientation.
         """
-        Qc = Q[..., self.columns]  # chain order
         shape = Q.shape[:-1]
-        R = np.broadcast_to(self.R_fixed[0], shape + (3, 3))
-        p = np.broadcast_to(self.p_fixed[0], shape + (3,))
-        s, c = np.sin(Qc), np.cos(Qc)
-        origins, axes = [], []
+        Qc = Q.reshape(-1, Q.shape[-1])[:, self.columns]  # (N, n) chain order
+        N = Qc.shape[0]
+        # Layout for one plain GEMM per joint: RT[b, 3 k + a] = R_k[a, b] (column b of the k-th
+        # rotation in row b), so R_k M for a fixed M (3, c) is the (c, 3N) product M^T RT.
+        s3 = np.repeat(np.sin(Qc), 3, axis=0).T  # (n, 3N): the joint's sine per row (k, a)
+        c3 = np.repeat(1.0 - np.cos(Qc), 3, axis=0).T
+        RT = np.tile(self.R_fixed[0].T, (1, N))  # (3, 3N)
+        p = np.tile(self.p_fixed[0], N)  # (3N,): p[3 k + a]
+        origins = np.empty((self.n + 1, 3 * N))
+        axes = np.empty((self.n, 3 * N))
         for i in range(self.n):
-            origins.append(p)
-            axes.append(R @ self.axes[i])
-            # Rot(a, q) = I + sin q K + (1 - cos q) K^2
-            rot = (np.eye(3) + s[..., i, None, None] * self._K[i]
-                   + (1.0 - c[..., i, None, None]) * self._K2[i])
-            R = R @ rot
-            p = p + R @ self.p_fixed[i + 1]
-            R = R @ self.R_fixed[i + 1]
-        origins.append(p)
-        return np.stack(origins, -2), np.stack(axes, -2), R
+            origins[i] = p
+            # Rot(a, q) = I + sin q K + (1 - cos q) K^2 (Rodrigues) folded with the next fixed
+            # transform: G = [Rf, K Rf, K^2 Rf, pf, K pf, K^2 pf, a]^T R^T   (13, 3N)
+            G = self._fold_T[i] @ RT
+            si, ci = s3[i], c3[i]
+            axes[i] = G[12]
+            p = p + G[9] + si * G[10] + ci * G[11]
+            RT = G[0:3] + si * G[3:6] + ci * G[6:9]
+        origins[self.n] = p
+        origins = origins.reshape(self.n + 1, N, 3).transpose(1, 0, 2)
+        axes = axes.reshape(self.n, N, 3).transpose(1, 0, 2)
+        R = RT.reshape(3, N, 3).transpose(1, 2, 0)
+        return (origins.reshape(shape + (self.n + 1, 3)), axes.reshape(shape + (self.n, 3)),
+                R.reshape(shape + (3, 3)))
 
     def pose_and_jacobian(self, Q, jacobian=True):
         """End-effector position, orientation and geometric Jacobians (batched, unchecked).
@@ -379,7 +408,7 @@ class KinematicChain:
         p = origins[..., -1, :]
         if not jacobian:
             return p, R, None, None
-        Jv_c = np.cross(axes, p[..., None, :] - origins[..., :-1, :])  # (..., n, 3) chain order
+        Jv_c = cross3(axes, p[..., None, :] - origins[..., :-1, :])  # (..., n, 3) chain order
         Jv = np.zeros(Q.shape[:-1] + (3, Q.shape[-1]))
         Jw = np.zeros_like(Jv)
         Jv[..., self.columns] = np.swapaxes(Jv_c, -1, -2)

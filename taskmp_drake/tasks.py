@@ -48,7 +48,7 @@ import numbers
 import numpy as np
 
 from taskmp_drake._checks import as_float_array, check_int, check_positive, check_random_state
-from taskmp_drake.arms import Arm, PlanarArm, planar_fk, planar_tip_kinematics
+from taskmp_drake.arms import Arm, PlanarArm, cross3, planar_fk, planar_tip_kinematics
 
 #: The wide Task2 box (x, y, phi) of earlier versions; it straddles the jump of the min-norm map
 #: at phi = 0 (see the module docstring), which makes it much harder for a single TaskMP.
@@ -671,10 +671,10 @@ def _dM_contract(phi, theta, lam, b):
     dc = -2.0 / t**3 + (t / np.sin(t / 2) ** 2 + 2 * cot) / (4 * t**2)
     dc_over_t = np.where(small, 1.0 / 360.0, dc / t)
     ph, la = phi[..., None, :], lam[..., None, :]
-    pxb = np.cross(ph, b)
-    g = 0.5 * np.cross(b, la)
-    g = g + (dc_over_t[..., None, None] * np.sum(la * np.cross(ph, pxb), -1, keepdims=True)) * ph
-    g = g + c[..., None, None] * (np.cross(pxb, la) - np.cross(b, np.cross(ph, la)))
+    pxb = cross3(ph, b)
+    g = 0.5 * cross3(b, la)
+    g = g + (dc_over_t[..., None, None] * np.sum(la * cross3(ph, pxb), -1, keepdims=True)) * ph
+    g = g + c[..., None, None] * (cross3(pxb, la) - cross3(b, cross3(ph, la)))
     return g
 
 
@@ -845,7 +845,7 @@ class _SpatialTask(Task):
         col = 0
         if self._position:
             lp = lam[..., 0:3]
-            C = np.cross(np.swapaxes(Jv, -1, -2), lp[..., None, :])  # (..., n, 3): J_k x lam
+            C = cross3(np.swapaxes(Jv, -1, -2), lp[..., None, :])  # (..., n, 3): J_k x lam
             M = np.einsum("...aj,...ka->...jk", Jw, C)  # M[j, k] = a_j . (J_k x lam)
             # H[j, k] = M[earlier, later]
             H = H + np.where(later, np.swapaxes(M, -1, -2), M)
@@ -862,7 +862,7 @@ class _SpatialTask(Task):
             T1 = np.einsum("...ka,...aj->...jk", G, Jphi)  # T1[j, k] = g(b_k) . Jphi_j
             mu = np.einsum("...ab,...a->...b", Minv, lo)  # M^T lam
             # T2[j, k] = mu . (b_k x b_j) when j comes after k
-            cross = np.cross(Bt[..., None, :, :], Bt[..., :, None, :])  # [j, k] = b_k x b_j
+            cross = cross3(Bt[..., None, :, :], Bt[..., :, None, :])  # [j, k] = b_k x b_j
             T2 = np.where(later, np.einsum("...jka,...a->...jk", cross, mu), 0.0)
             H = H + T1 + T2
         return 0.5 * (H + np.swapaxes(H, -1, -2))
