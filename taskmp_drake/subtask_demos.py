@@ -100,8 +100,9 @@ def subtask_demos(combined, factor, variability, n, seed, *, scale=NOMINAL_SCALE
     if variability == "secondary-goal":
         full = generate_demos(make_task(combined), n, seed, **kw, **demo_options)
         sub_task = make_task(sub)
-        col = list(full.task.variable_names).index(sub_task.variable_names[0])
-        X = full.X[:, [col]]
+        cols = [list(full.task.variable_names).index(v) for v in sub_task.variable_names]
+        col = cols[0] if len(cols) == 1 else cols  # spatial sub-tasks record three columns
+        X = full.X[:, cols]
         # the combined demo meets the sub-task: its constraint rows are among the combined ones
         if np.abs(sub_task.residual(full.q_v, X)).max() > 1e-8:
             raise RuntimeError(f"{combined} demonstrations do not meet {sub}")
