@@ -23,8 +23,9 @@ Where cells run (:func:`run_sweep`):
   :class:`SchedulerUnreachableError`. Workers need ``taskmp_drake`` and ``fn``'s module.
 
 Resumable store (JSON lines): each finished cell is appended as it completes, as one line
-``{"v": 1, "key": ..., "params": {...}, "rows": [...]}``, flushed and ``fsync``-ed, by the
-parent process only. A line torn by a kill (no final newline) never counts as finished: it is
+``{"v": 1, "key": ..., "params": {...}, "rows": [...], "rows_sha256": ...}`` (the key hashes the
+parameters, ``rows_sha256`` the rows, so an edited line is refused), flushed and ``fsync``-ed, by
+the parent process only. A line torn by a kill (no final newline) never counts as finished: it is
 ignored on read and cut off before the next append. Re-running the same sweep on the same store
 skips finished cells. Results are always returned in *cell order*, whatever the completion
 order. An advisory lock (``<store>.lock``) stops two sweeps from appending to one store at once;
@@ -70,10 +71,12 @@ class SchedulerLostError(ConnectionError):
     """The Dask scheduler went away during the sweep (no cell is to blame); finished cells stay."""
 
 
-class StoreWriteError(SweepError):
+class StoreWriteError(SweepError, OSError):
     """A finished cell could not be appended to the store (e.g. a full disk); the run stops.
 
-    The cells stored before stay; the partial line is cut off, so a rerun resumes cleanly.
+    The cells stored before stay; the partial line is cut off, so a rerun resumes cleanly. It is
+    both a :class:`SweepError` and an ``OSError``, so a command line that reports ``OSError``
+    in one line reports this one too.
     """
 
 
@@ -262,8 +265,17 @@ def _parse_store(data, path="sweep store"):
         if cell_key != key or not isinstance(rows, list):
             raise ValueError(f"{path}: line {lineno}: key does not match its params, or rows "
                              "is not a list (edited or corrupt file)")
+        digest = rec.get("rows_sha256")  # absent in lines of older versions
+        if digest is not None and digest != _rows_digest(rows):
+            raise ValueError(f"{path}: line {lineno}: rows do not match their hash (edited or "
+                             "corrupt file)")
         records.setdefault(key, {"key": key, "params": params, "rows": rows})
     return records, end, len(data) - end
+
+
+def _rows_digest(rows):
+    """SHA-256 of a cell's result rows (canonical JSON), so an edited line is refused."""
+    return hashlib.sha256(canonical_json(rows).encode("ascii")).hexdigest()
 
 
 def read_store(store_path):
@@ -393,7 +405,8 @@ class _Store:
             raise
 
     def append(self, cell, rows):
-        rec = {"v": STORE_VERSION, "key": cell.key, "params": cell.params, "rows": rows}
+        rec = {"v": STORE_VERSION, "key": cell.key, "params": cell.params, "rows": rows,
+               "rows_sha256": _rows_digest(rows)}
         line = (json.dumps(rec, separators=(",", ":"), allow_nan=False) + "\n").encode()
         fd = self._file.fileno()
         try:
@@ -470,7 +483,10 @@ def _exit_when_gone(parent_pid):
             except OSError:
                 pass
             time.sleep(0.5)
-    select.select([fd], [], [])  # readable once the process has exited
+    poller = select.poll()  # poll, not select: any fd number works
+    poller.register(fd, select.POLLIN)
+    while not poller.poll():  # readable once the process has exited
+        pass
     os._exit(70)
 
 
@@ -756,8 +772,9 @@ def _scheduler_lost(client, exc):
 
     from distributed.comm.core import CommClosedError
 
+    # a cell's own TimeoutError or OSError is the cell's; these only come from the scheduler
     if isinstance(exc, (CommClosedError, asyncio.CancelledError,
-                        concurrent.futures.CancelledError, asyncio.TimeoutError)):
+                        concurrent.futures.CancelledError)):
         return True
     if type(exc).__name__ in ("FutureCancelledError", "CancelledError"):
         return True
