@@ -1358,8 +1358,9 @@ def solve_expert_mstep(X, W, gamma, init_params, solver="convex", reg=1e-6, stat
         Precomputed :func:`sufficient_statistics` of (X, W, gamma); when given, X, W and gamma
         are not used (pass None) -- the EM loop computes the statistics once per M-step.
     **opts
-        convex: ``backend`` ("auto" | "clarabel" | "scs"; auto = Clarabel for p <= 10, else SCS),
-        ``whiten`` (True: solve in the whitened
+        convex: ``backend`` ("auto" = "newton": the numpy barrier method; "clarabel" | "scs":
+        the Drake conic program, falling back to the other conic solver), ``whiten`` (True: solve
+        in the whitened
         coordinates of :class:`_Whitening`), ``eps`` (lower bound on factor precisions in the
         solver's coordinates; default ``min_precision``, i.e. with whitening no factor variance
         exceeds 1/min_precision times the global residual variance, without it
