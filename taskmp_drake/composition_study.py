@@ -361,7 +361,7 @@ def run_study(cfg, out="logs", run_id=None, n_jobs=1, progress=True):
         ``run_dir``, ``rows``, ``table`` (from :func:`summarise`), ``seconds``, ``files``.
     """
     from taskmp_drake import plotting
-    from taskmp_drake.fileio import atomic_write
+    from taskmp_drake.fileio import FolderLock, atomic_write
     from taskmp_drake.runlog import RunLog
     from taskmp_drake.sweep import run_sweep, write_csv
 
@@ -379,7 +379,8 @@ def run_study(cfg, out="logs", run_id=None, n_jobs=1, progress=True):
                              "another run id")
     atomic_write(cfg_path, json.dumps(cfg, indent=2, sort_keys=True) + "\n")
     data_seconds = prepare_datasets(cfg, progress=progress)
-    with RunLog(run_dir, f"composition-{run_dir.name}") as log:
+    # one run per folder: a second one is refused before it touches the logs or the store
+    with FolderLock(run_dir), RunLog(run_dir, f"composition-{run_dir.name}") as log:
         log.log_json("/config", cfg)
 
         def on_result(_cell, rows):
