@@ -790,7 +790,6 @@ def test_second_run_on_a_busy_folder_refuses_before_touching_anything(finished_r
 
 
 @pytest.mark.slow
-@pytest.mark.slow
 def test_second_composition_run_on_a_busy_folder_refuses_before_touching_the_logs(tmp_path):
     from taskmp_drake import composition_study as CS
     from taskmp_drake.fileio import LockedError
@@ -808,7 +807,7 @@ def test_second_composition_run_on_a_busy_folder_refuses_before_touching_the_log
     assert not (run_dir / "cells.jsonl").exists()
 
 
-@PACKAGE
+@pytest.mark.slow
 def test_rerun_killed_early_does_not_truncate_the_logs(finished_run, monkeypatch):
     import taskmp_drake.study as S
     import taskmp_drake.sweep as sweep_mod
@@ -831,7 +830,6 @@ def test_rerun_killed_early_does_not_truncate_the_logs(finished_run, monkeypatch
 
 
 @pytest.mark.slow
-@PACKAGE
 def test_rrd_holds_the_finished_cells_of_an_interrupted_sweep(tmp_path, monkeypatch):
     import taskmp_drake.study as S
 
