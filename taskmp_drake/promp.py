@@ -796,20 +796,30 @@ class ProMP:
             ``cov = 0``).
         """
         derivs = _check_derivatives(derivative)
+        all_dofs = dofs is None
         dofs = self._check_dofs(dofs)
         times = self.basis.phase.check_times(t)
         K, m = len(times), len(dofs) * len(derivs)
         y = self._check_targets(y, K, m)
         noise = self._check_via_cov(cov, K, m)
-        H = self._via_rows(times, derivs, dofs)  # (Km, DB)
-        HS = H @ self.cov  # (Km, DB)
-        S = HS @ H.T + noise  # only its lower triangle is read below
+        if derivs == (0,):
+            # positions only: H = (rows phi_k in the blocks of the observed DoFs) is never built;
+            # H Sigma, H Sigma H^T and H mu come from the (K, B) features and the (D, B, DB) view
+            # of Sigma, a factor D fewer flops than with the dense H
+            HS, S, Hmu, h2 = self._position_products(times, None if all_dofs else dofs)
+        else:
+            H = self._via_rows(times, derivs, None if all_dofs else dofs)  # (Km, DB)
+            HS = H @ self.cov  # (Km, DB)
+            S = HS @ H.T
+            Hmu = H @ self.mean
+            h = H.ravel()
+            h2 = float(h @ h)
+        S += noise  # only its lower triangle is read below
         # scale S would have if Sigma_w were not degenerate along H: judges "numerically zero".
         # A Cholesky pivot below it (or a failed factorisation) means S is singular to working
         # precision; only then are the eigenvalues computed, for the message.
         # (|H|_F^2 bounds the largest squared row norm of H from above, at most K*m times over)
-        h = H.ravel()
-        scale = max(float(S.diagonal().max()), float(h @ h) * self._cov_absmax())
+        scale = max(float(S.diagonal().max()), h2 * self._cov_absmax())
         L, info = dpotrf(S, lower=1, clean=1)
         if scale <= 0 or info != 0 or float(L.diagonal().min()) ** 2 <= 1e-11 * scale:
             S = 0.5 * (S + S.T)
@@ -824,7 +834,7 @@ class ProMP:
         # mu' = mu + G^T r and Sigma' = Sigma - G^T G (a symmetric rank-Km downdate, exactly
         # symmetric as computed)
         rhs = np.empty((K * m, 1 + self.n_weights), order="F")  # LAPACK's layout: no copy
-        rhs[:, 0] = y.reshape(K * m) - H @ self.mean
+        rhs[:, 0] = y.reshape(K * m) - Hmu
         rhs[:, 1:] = HS
         sol = dtrtrs(L, rhs, lower=1, overwrite_b=1)[0]
         G = sol[:, 1:]
@@ -834,6 +844,31 @@ class ProMP:
         # the result is this primitive's own algebra: wrap it without re-checking cov_new (the
         # user's y, cov, t and dofs were validated above)
         return ProMP._trusted(self.basis, self.n_dofs, mean, cov_new, self.obs_cov)
+
+    def _position_products(self, times, dofs):
+        """``H Sigma`` (Km, DB), ``H Sigma H^T`` (Km, Km), ``H mu`` (Km,) and ``|H|_F^2`` for
+        position observations of the DoFs ``dofs`` (None: all) at validated times; rows ordered
+        (time, DoF) as in :meth:`_via_rows`."""
+        basis = self.basis
+        phi = basis._phi_of_z(basis.phase.speed * times)  # (K, B)
+        K, B = phi.shape
+        D, n = self.n_dofs, self.n_weights
+        cov3 = self.cov.reshape(D, B, n)
+        mean2 = self.mean.reshape(D, B)
+        if dofs is not None:
+            cov3, mean2 = cov3[dofs], mean2[dofs]
+        nd = cov3.shape[0]
+        # (K, B) x (nd, B, n) -> (nd, K, n) -> rows (k, j)
+        HS = np.matmul(phi, cov3)
+        HS = HS.reshape(K * nd, n) if K == 1 else HS.transpose(1, 0, 2).reshape(K * nd, n)
+        HS4 = HS.reshape(K * nd, D, B)
+        if dofs is not None:
+            HS4 = HS4[:, dofs, :]
+        # (Km, nd, B) x (B, K) -> (Km, nd, K) -> columns (l, i)
+        S = np.matmul(HS4, phi.T)
+        S = S.reshape(K * nd, nd) if K == 1 else S.transpose(0, 2, 1).reshape(K * nd, K * nd)
+        Hmu = (phi @ mean2.T).reshape(K * nd)  # (K, nd): rows (k, j)
+        return HS, S, Hmu, nd * float(np.einsum("kb,kb->", phi, phi))
 
     def _cov_absmax(self):
         """``max |Sigma_w|``, computed once per (immutable) primitive."""
@@ -846,6 +881,8 @@ class ProMP:
     def _via_rows(self, times, derivs, dofs):
         """Observation matrix ``H`` (K*m, D*B) of validated times, derivative-major rows per time.
 
+        ``dofs`` is a validated index array, or None for all DoFs in order.
+
         Built directly from the (K, B) features instead of the full block-diagonal ``Psi_t``:
         row ``(k, j)`` holds ``phi_k`` (or its time derivative) in the columns of DoF ``dofs[j]``.
         """
@@ -857,11 +894,11 @@ class ProMP:
             phi, dphi_dz = basis._phi_and_dphidz_of_z(z)
             by_order = {0: phi, 1: dphi_dz * basis.phase.speed}
             feats = np.stack([by_order[k] for k in derivs], axis=1)  # (K, len(derivs), B)
-        K, B, nd = len(times), basis.n_basis, len(dofs)
         eye = self.__dict__.get("_eye")
         if eye is None:
             eye = self.__dict__["_eye"] = np.eye(self.n_dofs)
-        select = eye[dofs]  # (nd, D): row j picks DoF dofs[j]
+        select = eye if dofs is None else eye[dofs]  # (nd, D): row j picks DoF dofs[j]
+        K, B, nd = len(times), basis.n_basis, select.shape[0]
         # H[k, i, j, d, b] = feats[k, i, b] * [d == dofs[j]]
         H = feats[:, :, None, None, :] * select[None, None, :, :, None]
         return H.reshape(K * len(derivs) * nd, self.n_weights)
