@@ -19,7 +19,7 @@ from threadpoolctl import threadpool_info
 keys = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "MPLBACKEND")
 before = ([(d["internal_api"], d["num_threads"]) for d in threadpool_info()],
           {k: os.environ.get(k) for k in keys})
-import taskmp_drake, taskmp_drake.promp, taskmp_drake.runlog, taskmp_drake.cli
+import taskmp_drake, taskmp_drake.promp, taskmp_drake.runlog, taskmp_drake.cli, taskmp_drake.plotting
 after = ([(d["internal_api"], d["num_threads"]) for d in threadpool_info()],
          {k: os.environ.get(k) for k in keys})
 print(json.dumps({"before": before, "after": after,
