@@ -12,13 +12,14 @@ import time
 import numpy as np
 
 from taskmp_drake import Arm, PlanarArm
-from taskmp_drake._threads import blas_info
+from taskmp_drake._threads import blas_info, pin_blas_threads
 
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--n", type=int, default=10_000, help="configurations per arm")
     args = parser.parse_args()
+    pin_blas_threads(1)  # the benchmark owns its process (importing the package pins nothing)
     print(blas_info())
     rng = np.random.default_rng(0)
     print(f"{'links':>5} {'numpy batch [s]':>16} {'plant loop [s]':>15} {'ratio':>8} {'max |diff|':>11}")

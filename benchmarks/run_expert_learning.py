@@ -23,7 +23,7 @@ import warnings
 import numpy as np
 
 from taskmp_drake import ProductOfMixtures
-from taskmp_drake._threads import blas_info
+from taskmp_drake._threads import blas_info, pin_blas_threads
 from taskmp_drake.demos import generate_demos
 from taskmp_drake.expert_mstep import solve_expert_mstep, sufficient_statistics
 from taskmp_drake.gates import chosen_errors, pair_errors
@@ -75,6 +75,7 @@ def main(argv=None):
     mopts = json.loads(args.mstep_options)
 
     print("command:", " ".join([sys.executable.rsplit("/", 1)[-1], *sys.argv]))
+    pin_blas_threads(1)  # the benchmark owns its process (importing the package pins nothing)
     print(blas_info())
     ds = generate_demos("task1", args.n_train + args.n_test, seed=args.seed, progress=False)
     task, basis = ds.task, ds.basis

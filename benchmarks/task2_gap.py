@@ -34,7 +34,7 @@ import warnings
 import numpy as np
 
 import taskmp_drake  # noqa: F401  (pins BLAS to one thread on import)
-from taskmp_drake._threads import blas_info
+from taskmp_drake._threads import blas_info, pin_blas_threads
 from taskmp_drake.demos import generate_demos, solve_postures
 from taskmp_drake.evaluation import task_errors
 from taskmp_drake.gates import (KNNGate, ProductOfGatingsGate, VerifiedGate, chosen_errors,
@@ -120,6 +120,7 @@ def main():
     parser.add_argument("--cache-dir", default=None, help="demo cache (default: the library's)")
     args = parser.parse_args()
     warnings.simplefilter("ignore")
+    pin_blas_threads(1)  # the benchmark owns its process (importing the package pins nothing)
     print(blas_info())
     print(f"reg_covar {args.reg_covar:g} ({'relative: standardised data' if args.scale else 'absolute'}), "
           f"ridge {args.ridge:g}, n_basis {args.n_basis}, seeds {args.seeds}")

@@ -65,7 +65,7 @@ def build_parser():
     return parser
 
 
-def _configure_process():
+def configure_process():
     """What an entry point (not the library) decides: BLAS threads and a headless backend."""
     from taskmp_drake._threads import pin_blas_threads
 
@@ -97,7 +97,7 @@ def main(argv=None):
         if not getattr(args, "command", None):
             parser.print_help()
             return 0
-        _configure_process()
+        configure_process()
         return int(args._run(args) or 0)
     except KeyboardInterrupt:
         if debug:

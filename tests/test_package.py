@@ -155,7 +155,7 @@ def fake_command(monkeypatch):
     mod.add_arguments, mod.run = add_arguments, run
     monkeypatch.setitem(sys.modules, "taskmp_fake_boom", mod)
     monkeypatch.setattr(cli, "COMMANDS", {"boom": ("taskmp_fake_boom", "raise an error")})
-    monkeypatch.setattr(cli, "_configure_process", lambda: None)
+    monkeypatch.setattr(cli, "configure_process", lambda: None)
     return cli.main
 
 
@@ -186,7 +186,7 @@ def test_cli_configures_its_own_process_only(monkeypatch):
     code = ("import os, sys\n"
             "from taskmp_drake import cli\n"
             "assert 'MPLBACKEND' not in os.environ\n"
-            "cli._configure_process()\n"
+            "cli.configure_process()\n"
             "from threadpoolctl import threadpool_info\n"
             "import numpy, matplotlib\n"
             "print(os.environ['MPLBACKEND'], os.environ['OPENBLAS_NUM_THREADS'], matplotlib.get_backend(),"

@@ -245,7 +245,11 @@ def main(argv=None, study=None, description=None):
         description=DESCRIPTION if description is None else description,
         formatter_class=argparse.RawDescriptionHelpFormatter)
     add_arguments(parser, study=study)
-    return run(parser.parse_args(argv))
+    args = parser.parse_args(argv)
+    from taskmp_drake.cli import configure_process
+
+    configure_process()  # an entry point: pin BLAS, headless matplotlib (the import pins nothing)
+    return run(args)
 
 
 if __name__ == "__main__":
