@@ -13,7 +13,8 @@ Science-agnostic sinks for the studies. A :class:`RunLog` owns
   (``use_chunking=False``) and the file is flushed after every message, so a run that is killed
   (even with SIGKILL) leaves every message logged so far readable with :func:`read_mcap_messages`
   (the flush hands the bytes to the operating system; it does not ``fsync``, so a power cut may
-  still lose the tail). Open it with Foxglove Studio, or ``mcap info`` / ``mcap cat --json``.
+  still lose the tail). Open it with Foxglove Studio; ``taskmp logs <dir>`` summarises it (and
+  ``run.rrd``) from the installed environment, ``--topic T`` prints a topic as JSON lines.
 
 Timelines: curves use a ``sequence`` timeline (default ``"iteration"``); arm motions use a
 ``duration`` timeline ``"time"`` in seconds. Bulk data goes through ``send_columns``, which does

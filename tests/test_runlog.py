@@ -475,3 +475,21 @@ def test_write_errors_raise_oserror_naming_the_file_and_never_hang(tmp_path, mon
     assert info.value.filename == str(tmp_path / "c" / "run.mcap")
     with pytest.raises(ValueError, match="flush_timeout"):
         RunLog(tmp_path / "d", "r", flush_timeout=0)
+
+
+def test_taskmp_logs_command(small_run, capsys, tmp_path):
+    from taskmp_drake.cli import main
+
+    assert main(["logs", str(small_run["dir"])]) == 0
+    out = capsys.readouterr().out
+    assert "/results" in out and "/curves/loglik" in out and "/arm/test_0/desired" in out
+    assert main(["logs", str(small_run["dir"]), "--topic", "/results", "--limit", "2"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == 2 and json.loads(lines[0])["data"]["trial"] == 0
+    assert main(["logs", str(small_run["dir"] / "run.mcap")]) == 0
+    capsys.readouterr()
+    assert main(["logs", str(tmp_path)]) == 2  # neither file: one line, status 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "holds neither" in err
+    assert main(["logs", str(small_run["dir"]), "--topic", "/nope"]) == 2
+    assert "no messages" in capsys.readouterr().err
