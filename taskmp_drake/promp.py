@@ -15,6 +15,7 @@ position of DoF ``d`` at time ``t`` is ``phi_t @ w[d*B:(d+1)*B]``. Every functio
 array and never writes to it.
 """
 
+import math
 import numbers
 from typing import NamedTuple
 
@@ -83,6 +84,9 @@ class Phase:
         ValueError
             If ``t`` is not 0-D/1-D, is empty, is not finite, or lies outside ``[0, 1/speed]``.
         """
+        if type(t) is float and math.isfinite(t) and -_TIME_SLACK * self.duration <= t \
+                <= (1.0 + _TIME_SLACK) * self.duration:
+            return np.array([t])  # one plain time in range: the common case, decided cheaply
         arr = _floats(name, t, (0, 1))
         arr = np.array(arr, dtype=float, ndmin=1)  # a copy: the caller's array is never touched
         if arr.size == 0:
