@@ -4,8 +4,8 @@ Run: ``pip install -e '.[bench]' && python benchmarks/bench_promp_conditioning.p
 
 Both libraries get the same weight distribution (fitted by us to random smooth demonstrations on
 the same normalised Gaussian basis: movement_primitives' centres and width), in one process with
-BLAS pinned to one thread, timed in alternating rounds (best round kept) so shared-machine load
-hits both alike. Single
+BLAS pinned to one thread, timed in paired rounds (ours, then theirs) so shared-machine load hits
+both alike; the ratio printed is the median of the per-round ratios. Single
 via-point: one ``condition`` call against one ``condition_position`` call. K via-points:
 movement_primitives conditions on one position at a time, so K chained ``condition_position`` calls
 against one ``condition`` call with all K stacked. Before timing, the conditioned means and
@@ -24,20 +24,22 @@ from taskmp_drake._threads import blas_info
 from taskmp_drake.promp import Basis, ProMP
 
 
-def _interleaved_min_times(fa, fb, repeats, number):
-    """Best (minimum) mean time of ``number`` calls over ``repeats`` rounds, A and B alternating.
+def _paired_rounds(fa, fb, repeats, number):
+    """Per round, the mean time of ``number`` calls of A then of B.
 
-    The minimum is the least load-distorted estimate on a shared machine; alternating A and B in
-    every round exposes both to the same background load.
+    Returns the best (minimum) time of each side and the MEDIAN of the per-round ratios A/B:
+    pairing A and B in every round keeps the ratio meaningful when the machine's speed drifts
+    (shared cores), and the median is not moved by one lucky or unlucky round.
     """
-    best = [np.inf, np.inf]
+    ta, tb = [], []
     for _ in range(repeats):
-        for i, fn in enumerate((fa, fb)):
+        for out, fn in ((ta, fa), (tb, fb)):
             t0 = time.perf_counter()
             for _ in range(number):
                 fn()
-            best[i] = min(best[i], (time.perf_counter() - t0) / number)
-    return best
+            out.append((time.perf_counter() - t0) / number)
+    ta, tb = np.array(ta), np.array(tb)
+    return ta.min(), tb.min(), float(np.median(ta / tb))
 
 
 def _case(n_dofs, n_basis, n_via, rng, repeats, number):
@@ -70,13 +72,13 @@ def _case(n_dofs, n_basis, n_via, rng, repeats, number):
     scale = max(1.0, float(np.max(np.abs(a.cov))))
     dmean = float(np.max(np.abs(a.mean - b.weight_mean)))
     dcov = float(np.max(np.abs(a.cov - b.weight_cov))) / scale
-    t_ours, t_theirs = _interleaved_min_times(run_ours, run_theirs, repeats, number)
-    return t_ours, t_theirs, dmean, dcov
+    t_ours, t_theirs, ratio = _paired_rounds(run_ours, run_theirs, repeats, number)
+    return t_ours, t_theirs, ratio, dmean, dcov
 
 
 def main():
     parser = argparse.ArgumentParser(description="ProMP conditioning against movement_primitives.")
-    parser.add_argument("--repeats", type=int, default=15, help="alternating timing rounds (best kept)")
+    parser.add_argument("--repeats", type=int, default=31, help="paired timing rounds (A then B)")
     parser.add_argument("--number", type=int, default=100, help="calls per side and round")
     parser.add_argument("--seed", type=int, default=0, help="seed of the random demonstrations")
     args = parser.parse_args()
@@ -88,11 +90,11 @@ def main():
     worst = 0.0
     for n_dofs, n_basis in ((7, 10), (20, 10)):
         for n_via in (1, 3):
-            to, tt, dm, dc = _case(n_dofs, n_basis, n_via, rng, args.repeats, args.number)
-            worst = max(worst, to / tt)
+            to, tt, ratio, dm, dc = _case(n_dofs, n_basis, n_via, rng, args.repeats, args.number)
+            worst = max(worst, ratio)
             print(f"{n_dofs:>3} {n_basis:>3} {n_via:>4} {1e6 * to:>10.1f} {1e6 * tt:>10.1f} "
-                  f"{to / tt:>8.2f} {dm:>11.1e} {dc:>12.1e}")
-    print(f"worst ratio ours/movement_primitives: {worst:.2f}")
+                  f"{ratio:>8.2f} {dm:>11.1e} {dc:>12.1e}")
+    print(f"worst median ratio ours/movement_primitives: {worst:.2f} (times: best round of each)")
 
 
 if __name__ == "__main__":
