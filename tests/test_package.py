@@ -19,7 +19,7 @@ from threadpoolctl import threadpool_info
 keys = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "MPLBACKEND")
 before = ([(d["internal_api"], d["num_threads"]) for d in threadpool_info()],
           {k: os.environ.get(k) for k in keys})
-import taskmp_drake, taskmp_drake.promp, taskmp_drake.runlog, taskmp_drake.cli
+import taskmp_drake, taskmp_drake.promp, taskmp_drake.runlog, taskmp_drake.cli, taskmp_drake.plotting
 after = ([(d["internal_api"], d["num_threads"]) for d in threadpool_info()],
          {k: os.environ.get(k) for k in keys})
 print(json.dumps({"before": before, "after": after,
@@ -155,7 +155,7 @@ def fake_command(monkeypatch):
     mod.add_arguments, mod.run = add_arguments, run
     monkeypatch.setitem(sys.modules, "taskmp_fake_boom", mod)
     monkeypatch.setattr(cli, "COMMANDS", {"boom": ("taskmp_fake_boom", "raise an error")})
-    monkeypatch.setattr(cli, "_configure_process", lambda: None)
+    monkeypatch.setattr(cli, "configure_process", lambda: None)
     return cli.main
 
 
@@ -186,7 +186,7 @@ def test_cli_configures_its_own_process_only(monkeypatch):
     code = ("import os, sys\n"
             "from taskmp_drake import cli\n"
             "assert 'MPLBACKEND' not in os.environ\n"
-            "cli._configure_process()\n"
+            "cli.configure_process()\n"
             "from threadpoolctl import threadpool_info\n"
             "import numpy, matplotlib\n"
             "print(os.environ['MPLBACKEND'], os.environ['OPENBLAS_NUM_THREADS'], matplotlib.get_backend(),"
