@@ -48,6 +48,8 @@ def main(argv=None):
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--n-starts", type=int, default=8, help="generator's random starts")
     parser.add_argument("--rtol", type=float, default=1e-6)
+    parser.add_argument("--max-passes", type=int, default=None,
+                        help="generator's warm-start passes (default: solve_postures' default)")
     parser.add_argument("--chunk", type=int, default=25, help="demos per independent batch")
     parser.add_argument("--method", choices=["newton", "gn"], default="newton",
                         help="solver of the independent starts")
@@ -60,7 +62,8 @@ def main(argv=None):
     task = make_task(args.task)
     X = task.sample(args.n, random_state=args.seed)
     c0 = time.process_time()
-    gen = solve_postures(task, X, seed=args.seed, n_starts=args.n_starts, polish="none")
+    kw = {} if args.max_passes is None else {"max_passes": args.max_passes}
+    gen = solve_postures(task, X, seed=args.seed, n_starts=args.n_starts, polish="none", **kw)
     t_gen = time.process_time() - c0
     print(f"{args.task}: generator (n_starts {args.n_starts}) {1e3 * t_gen / args.n:.2f} ms CPU per "
           f"demo, solved {int(gen['solved'].sum())}/{args.n}, passes {gen['passes']}")

@@ -34,7 +34,8 @@ Fast solver (all demos x starts at once in numpy, then Drake)
    the lowest start index.
 3. Warm-start passes: every demo is re-solved from the postures of its ``n_neighbours`` nearest
    solved demos (task space scaled by the range widths) and keeps the result when its norm drops
-   by more than 1e-9 relative; repeated until no demo changes or ``max_passes``. With 5 neighbours
+   by more than 1e-9 relative; repeated until no demo changes (``max_passes`` is only a cap; a
+   pass after the first re-solves only demos with a new or changed neighbour). With 5 neighbours
    2 of 150 Task1 demos stayed above the best of 128 extra random starts; with 10, none (measured;
    adding mirror-image demos ``(mirror(x), -q)`` to the pool made it worse at equal k). The
    passes only lower norms towards the best minimum found, so the same x gives the same demo in
@@ -75,8 +76,12 @@ from taskmp_drake.tasks import TASKS, Task, make_task, task_from_config
 
 FORMAT_VERSION = 1
 #: Version of the posture solver; part of every cache key, so a change of the generator's output
-#: rebuilds stale caches. 2: joint limits, step cap and nominal postures (planar output unchanged).
-SOLVER_VERSION = 2
+#: rebuilds stale caches. 2: joint limits, step cap and nominal postures (planar output unchanged);
+#: 3: warm-start passes until no demo improves (at most 3 before).
+SOLVER_VERSION = 3
+#: Warm-start passes at most; they stop as soon as a pass improves no demo, and every pass after
+#: the first re-solves only demos with a new or changed neighbour, so a high cap costs little.
+MAX_PASSES = 50
 COST_TEXT = (
     "int_0^1 |q''(t)|^2 dt, q(0)=q(1)=0, q'(0)=q'(1)=0, via constraint at t_v; "
     "optimum q(t) = s(t) q_v, cost = 3/(t_v(1-t_v))^3 |q_v|^2"
@@ -595,7 +600,7 @@ def solve_postures(
     seed=0,
     n_starts=8,
     n_neighbours=10,
-    max_passes=3,
+    max_passes=MAX_PASSES,
     polish="snopt",
     max_iter=100,
     n_jobs=1,
@@ -621,7 +626,8 @@ def solve_postures(
     n_neighbours : int
         Neighbours per demo in each warm-start pass (0 disables the passes).
     max_passes : int
-        Maximum number of warm-start passes.
+        Maximum number of warm-start passes (default :data:`MAX_PASSES`: in practice the passes
+        stop when no demo improves; three passes were not always enough, see RESULTS.md).
     polish : {"snopt", "verify", "none"}
     max_iter : int
         Newton iterations per start.
@@ -1012,7 +1018,7 @@ def _git_commit():
 
 
 def demo_config(task, n, seed, n_basis=10, n_times=100, n_starts=8, basis_kind="gaussian",
-                ridge=1e-10, n_neighbours=10, max_passes=3, polish="snopt", max_iter=100):
+                ridge=1e-10, n_neighbours=10, max_passes=MAX_PASSES, polish="snopt", max_iter=100):
     """The full configuration of a dataset (a JSON-able dict); its SHA-256 is the cache key."""
     return {
         "format_version": FORMAT_VERSION,
@@ -1053,7 +1059,7 @@ def generate_demos(
     basis_kind="gaussian",
     ridge=1e-10,
     n_neighbours=10,
-    max_passes=3,
+    max_passes=MAX_PASSES,
     polish="snopt",
     max_iter=100,
     use_cache=True,

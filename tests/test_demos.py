@@ -441,3 +441,28 @@ def test_nominal_posture_in_generate_demos_and_cache_key(tmp_path):
     assert np.all(np.linalg.norm(a.q_v - q_ref, axis=1) <= np.linalg.norm(b.q_v - q_ref, axis=1) + 1e-9)
     with pytest.raises(ValueError, match="q_ref"):
         solve_postures(task, a.X, q_ref=np.zeros(3))
+
+
+@pytest.mark.slow
+def test_task1_batch_no_lower_cost_from_independent_gauss_newton_starts():
+    """Task1, 500 demos (seed 2, where three warm-start passes left 18 demos 0.4-15 % above a
+    lower-cost posture): with passes until no demo improves, 64 independent starts of a different
+    solver (plain Gauss-Newton on q = J^T mu, ends checked by Newton-KKT) never find a lower cost."""
+    task = make_task("task1")
+    X = task.sample(500, random_state=2)
+    out = solve_postures(task, X, seed=2, polish="none")
+    assert out["passes"][-1] == 0
+    rng = np.random.default_rng([2, 424242])
+    S = rng.standard_normal((64, task.n_links)) * np.resize([0.2, 0.5, 1.0, 2.0], 64)[:, None]
+    best = np.full(len(X), np.inf)
+    for i in range(0, len(X), 50):
+        XX, Q = np.repeat(X[i : i + 50], 64, 0), np.tile(S, (len(X[i : i + 50]), 1))
+        for _ in range(60):  # q+ = J^T (J J^T)^-1 (J q - r), capped at 0.5 rad
+            r, J = task.residual_and_jacobian(Q, XX)
+            mu = np.linalg.solve(J @ np.swapaxes(J, 1, 2), (np.einsum("kmn,kn->km", J, Q) - r)[..., None])[..., 0]
+            d = np.einsum("kmn,km->kn", J, mu) - Q
+            Q = Q + d * np.minimum(1.0, 0.5 / np.maximum(np.abs(d).max(-1), 1e-300))[:, None]
+        res = solve_min_norm(task, XX, Q, max_iter=10)
+        n = np.where(res["local_min"], np.linalg.norm(res["q"], axis=1), np.inf)
+        best[i : i + 50] = n.reshape(-1, 64).min(axis=1)
+    assert np.all(best >= out["norms"] * (1 - 1e-6)), np.flatnonzero(best < out["norms"] * (1 - 1e-6))
