@@ -162,7 +162,9 @@ def composition_cell(p, load):
     Parameters
     ----------
     p : dict
-        ``mode``, ``n_factors`` (2 or 3), ``variability`` (independent mode; else ``"none"``),
+        ``mode``, ``n_factors`` (2 or 3), optionally ``combined`` (a task of ``tasks.SUB_TASKS``
+        with n_factors sub-tasks, e.g. ``"spatial-pose"``; default ``COMBINED[n_factors]``),
+        ``variability`` (independent mode; else ``"none"``),
         ``n`` (demonstrations per primitive), ``n_max`` (the size of the cached sets, smaller
         sizes are their prefixes), ``n_components`` (K per factor), ``methods``, ``model``
         (TaskMP options), ``criterion``, ``n_gate``, ``n_validation``, ``n_test``, ``seeds``
@@ -183,9 +185,9 @@ def composition_cell(p, load):
     mode, M, n, K = p["mode"], p["n_factors"], p["n"], p["n_components"]
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
-    if M not in COMBINED:
+    combined = p.get("combined") or COMBINED.get(M)  # e.g. "spatial-pose" (2 factors, 3-D each)
+    if combined is None or len(SUB_TASKS.get(combined, ())) != M:
         raise ValueError(f"n_factors must be one of {sorted(COMBINED)}, got {M!r}")
-    combined = COMBINED[M]
     task = make_task(combined)
     s = p["seeds"]
     data = {"validation": task.sample(p["n_validation"], s["validation"]),
@@ -227,7 +229,10 @@ def composition_cell(p, load):
         D = load("combined", combined, M * p["n_max"], s["combined"])
         Xtr, Wtr = D.X[:n], D.W[:n]
         basis = D.basis
-        product = ProductTaskMP.fit_split(Xtr, Wtr, n_components=[K] * M, random_state=s["model"],
+        names = list(task.variable_names)  # each factor on its sub-task's columns of x
+        split = [[names.index(v) for v in make_task(sub).variable_names] for sub in SUB_TASKS[combined]]
+        product = ProductTaskMP.fit_split(Xtr, Wtr, n_components=[K] * M, split=split,
+                                          random_state=s["model"],
                                           **p["model"])
         Xg_w, Wg_w = Xtr, Wtr
         extras.update(n_total_demos=n, uses_combined_demos=True)

@@ -91,3 +91,16 @@ def test_bad_cells(loader):
         C.composition_cell(_cell("split", 4), loader)
     with pytest.raises(ValueError, match="kind"):
         loader("both", "task1", 3, 0)
+
+
+@pytest.mark.parametrize("mode", ["split", "independent"])
+def test_spatial_pose_cell_position_times_orientation(loader, mode):
+    """The combined task can be named: spatial-pose splits into its 3-D position and orientation
+    factors (fit_split on the sub-tasks' columns, fit_independent on their own demos)."""
+    p = _cell(mode, 2, variability="deterministic", n=12)
+    p["combined"] = "spatial-pose"
+    p["methods"] = ["product-of-gatings", "best-pair"]
+    rows = C.composition_cell(p, loader)
+    assert {r["method"] for r in rows} == {"product-of-gatings", "best-pair"}
+    assert all(np.isfinite(r["mse"]) for r in rows)
+    assert rows[0]["n_tuples"] == 4
