@@ -34,7 +34,8 @@ Fast solver (all demos x starts at once in numpy, then Drake)
    the lowest start index.
 3. Warm-start passes: every demo is re-solved from the postures of its ``n_neighbours`` nearest
    solved demos (task space scaled by the range widths) and keeps the result when its norm drops
-   by more than 1e-9 relative; repeated until no demo changes or ``max_passes``. With 5 neighbours
+   by more than 1e-9 relative; repeated until no demo changes (``max_passes`` is only a cap; a
+   pass after the first re-solves only demos with a new or changed neighbour). With 5 neighbours
    2 of 150 Task1 demos stayed above the best of 128 extra random starts; with 10, none (measured;
    adding mirror-image demos ``(mirror(x), -q)`` to the pool made it worse at equal k). The
    passes only lower norms towards the best minimum found, so the same x gives the same demo in
@@ -52,8 +53,10 @@ in round k = 1, 2, 3), records them in ``metadata["failures"]``, and raises ``Ru
 remain unsolved.
 
 Datasets are cached as ``.npz`` (``allow_pickle=False``) with the metadata as an embedded JSON
-string that carries the full configuration and a SHA-256 of every array; a file whose hash or
-configuration does not match is rebuilt, never used.
+string that carries the full configuration and SHA-256 hashes of every array and of the metadata
+itself; a file whose hashes, shapes or configuration do not match is rebuilt, never used, and the
+task and basis of a loaded set are rebuilt from the hashed configuration. Cache files are written
+atomically (temporary file in the same folder, fsync, rename); an unwritable cache only warns.
 """
 
 import hashlib
@@ -69,10 +72,16 @@ import numpy as np
 
 from taskmp_drake._checks import as_float_array, check_int
 from taskmp_drake.fileio import atomic_open
-from taskmp_drake.tasks import Task, make_task, task_from_config
+from taskmp_drake.tasks import TASKS, Task, make_task, task_from_config
 
 FORMAT_VERSION = 1
-REPO_ROOT = Path(__file__).resolve().parent.parent
+#: Version of the posture solver; part of every cache key, so a change of the generator's output
+#: rebuilds stale caches. 2: joint limits, step cap and nominal postures (planar output unchanged);
+#: 3: warm-start passes until no demo improves (at most 3 before).
+SOLVER_VERSION = 3
+#: Warm-start passes at most; they stop as soon as a pass improves no demo, and every pass after
+#: the first re-solves only demos with a new or changed neighbour, so a high cap costs little.
+MAX_PASSES = 50
 COST_TEXT = (
     "int_0^1 |q''(t)|^2 dt, q(0)=q(1)=0, q'(0)=q'(1)=0, via constraint at t_v; "
     "optimum q(t) = s(t) q_v, cost = 3/(t_v(1-t_v))^3 |q_v|^2"
@@ -86,6 +95,56 @@ def _check_via_time(via_time):
     if not (0.0 < via_time < 1.0):
         raise ValueError(f"via_time must lie in the open interval (0, 1), got {via_time}")
     return via_time
+
+
+def profile_range(via_time):
+    """Smallest and largest value of the profile s(t) on [0, 1]: ``(s_min, s_max)``.
+
+    Each piece is a cubic, so its extrema are at the ends of the piece or where its derivative (a
+    quadratic in tau) vanishes; all of them are evaluated here exactly. At t_v = 0.5 the via slope
+    v is 0 and both pieces rise monotonically to 1, so s(t) lies in [0, 1] and joint limits that
+    hold at q_v and at 0 hold along the whole motion ``s(t) q_v``. For t_v != 0.5, v != 0 and s
+    overshoots 1 on one side of t_v (s_max > 1), so the limits must hold at ``s_max q_v``
+    (and at ``s_min q_v``): :func:`via_limits` scales them.
+    """
+    a = _check_via_time(via_time)
+    b = 1.0 - a
+    v = 1.5 * (1.0 / a - 1.0 / b)
+    cand = [0.0, a, 1.0]
+    # left derivative * a: 6 tau - 6 tau^2 + (3 tau^2 - 2 tau) a v = tau (6 - 2 a v + (3 a v - 6) tau)
+    # right derivative * b: 6 tau^2 - 6 tau + (3 tau^2 - 4 tau + 1) b v
+    for coeffs, h, t0 in (((3 * a * v - 6, 6 - 2 * a * v, 0.0), a, 0.0),
+                          ((6 + 3 * b * v, -6 - 4 * b * v, b * v), b, a)):
+        for root in np.roots(coeffs):
+            if abs(root.imag) < 1e-12 and 0.0 <= root.real <= 1.0:
+                cand.append(t0 + h * root.real)
+    s = time_profile(np.clip(np.array(cand), 0.0, 1.0), a)
+    return float(s.min()), float(s.max())
+
+
+def via_limits(task):
+    """Bounds on the via posture that keep ``s(t) q_v`` within the task's joint limits for all t.
+
+    Returns ``(lo, hi)`` arrays of shape (n_links,) or None when the task has no finite limits
+    (the planar arms). With ``s(t)`` in ``[s_min, s_max]`` (:func:`profile_range`, s_min <= 0 <=
+    1 <= s_max) and limits lower < 0 < upper, joint j stays within them iff
+    ``s_max q_j <= upper_j`` and ``s_min q_j >= lower_j`` for q_j >= 0 (mirrored for q_j < 0).
+    """
+    limits = getattr(task, "joint_limits", None)
+    if limits is None:
+        return None
+    lower, upper = (np.asarray(a, dtype=float) for a in limits)
+    if not (np.all(np.isfinite(lower)) or np.all(np.isfinite(upper))):
+        return None
+    if np.any(lower >= 0) or np.any(upper <= 0):
+        raise ValueError("joint limits must contain q = 0 (the rest posture)")
+    s_min, s_max = profile_range(task.via_time)
+    hi = upper / s_max
+    lo = lower / s_max
+    if s_min < 0:
+        hi = np.minimum(hi, lower / s_min)
+        lo = np.maximum(lo, upper / s_min)
+    return lo, hi
 
 
 def profile_cost(via_time):
@@ -139,7 +198,7 @@ def time_profile(t, via_time, derivative=0):
 
 # ---------------------------------------------------------------------- batched Newton-KKT
 def solve_min_norm(task, X, Q0, max_iter=100, tol=1e-11, stat_tol=1e-9, eig_floor=1e-2,
-                   correction=True, q_ref=None):
+                   correction=True, q_ref=None, max_step=None):
     """Batched Newton-KKT solve of ``min |q - q_ref|^2 s.t. task.residual(q, x) = 0`` per row.
 
     Parameters
@@ -163,6 +222,10 @@ def solve_min_norm(task, X, Q0, max_iter=100, tol=1e-11, stat_tol=1e-9, eig_floo
         Nominal posture of every problem (default 0: the minimum-norm posture). The objective's
         gradient is ``q - q_ref``; its Hessian (the identity) and hence the Lagrangian Hessian do
         not depend on ``q_ref``.
+    max_step : float, optional
+        Largest change of any joint per Newton step (radians); the step is scaled down to it.
+        Default ``task.newton_max_step`` when the task defines one (the spatial arm, whose upright
+        rest posture is singular: uncapped range steps there jump to far-away minima), else none.
 
     Returns
     -------
@@ -181,6 +244,8 @@ def solve_min_norm(task, X, Q0, max_iter=100, tol=1e-11, stat_tol=1e-9, eig_floo
     q = as_float_array("Q0", Q0, ndim=2, shape=(len(X), task.n_links)).copy()
     N, n = q.shape
     q_ref = _check_q_ref(q_ref, N, n)
+    if max_step is None:
+        max_step = getattr(task, "newton_max_step", None)
     m = task.n_constraints
     mu = np.ones(N)
     active = np.ones(N, dtype=bool)
@@ -215,6 +280,8 @@ def solve_min_norm(task, X, Q0, max_iter=100, tol=1e-11, stat_tol=1e-9, eig_floo
         # dz = -V diag(1/w) V^T g
         dz = -np.einsum("kij,kj->ki", V, np.einsum("kji,kj->ki", V, g) / w)
         d = dy + np.einsum("knj,kj->kn", Z, dz)
+        if max_step is not None:  # cap the step's largest joint change (trust-region-like)
+            d = d * np.minimum(1.0, max_step / np.maximum(np.abs(d).max(-1), 1e-300))[:, None]
         mu[idx] = np.maximum(mu[idx], 2.0 * np.abs(lam).max(-1) + 1e-3)
         mk = mu[idx]
         r1 = np.abs(r).sum(-1)
@@ -234,9 +301,11 @@ def solve_min_norm(task, X, Q0, max_iter=100, tol=1e-11, stat_tol=1e-9, eig_floo
             rt = np.zeros((todo.size, m))
             if correction:
                 rt[finite] = task._evaluate(trial[finite], Xa[todo[finite]], False)[0]
-                trial = trial - np.einsum(
-                    "knm,km->kn", Y[todo], _solve(np.swapaxes(R[todo], 1, 2), rt)
-                )
+                corr = np.einsum("knm,km->kn", Y[todo], _solve(np.swapaxes(R[todo], 1, 2), rt))
+                if max_step is not None:
+                    corr = corr * np.minimum(
+                        1.0, max_step / np.maximum(np.abs(corr).max(-1), 1e-300))[:, None]
+                trial = trial - corr
             finite &= np.all(np.isfinite(trial), -1)
             accept = np.zeros(todo.size, dtype=bool)
             if finite.any():
@@ -367,14 +436,18 @@ def _newton_chunk(args):
 
 
 def _polish_chunk(args):
-    task, X, Q, mode, q_ref = args
-    return _polish(task, X, Q, mode, q_ref=q_ref)
+    task, X, Q, mode, q_ref, limits, from_outside = args
+    return _polish(task, X, Q, mode, q_ref=q_ref, limits=limits, from_outside=from_outside)
 
 
-def _worker_init():
+def _worker_init(parent_pid=None):
     from taskmp_drake._threads import pin_blas_threads
 
     pin_blas_threads(1)
+    if parent_pid is not None:  # a killed parent must not leave its workers running
+        from taskmp_drake.sweep import exit_with_parent
+
+        exit_with_parent(parent_pid)
 
 
 def _make_pool(n_jobs):
@@ -383,7 +456,8 @@ def _make_pool(n_jobs):
         return None
     import multiprocessing as mp
 
-    return ProcessPoolExecutor(n_jobs, mp_context=mp.get_context("spawn"), initializer=_worker_init)
+    return ProcessPoolExecutor(n_jobs, mp_context=mp.get_context("spawn"), initializer=_worker_init,
+                               initargs=(os.getpid(),))
 
 
 def _map_chunks(fn, jobs, pool, progress, desc):
@@ -420,7 +494,7 @@ def _newton_batch(task, X, Q0, q_ref, opts, pool, progress, desc, chunk_rows):
 POLISH_GROUP = 8  # demos per MathematicalProgram in the Drake polish (measured fastest, 7-link)
 
 
-def _polish(task, X, Q, mode, group=POLISH_GROUP, q_ref=None):
+def _polish(task, X, Q, mode, group=POLISH_GROUP, q_ref=None, limits=None, from_outside=False):
     """Drake ``MathematicalProgram`` polish (SNOPT) or check of every posture.
 
     Demos are polished in fixed groups of ``group``: one program per group with the separable cost
@@ -438,6 +512,11 @@ def _polish(task, X, Q, mode, group=POLISH_GROUP, q_ref=None):
     group : int
     q_ref : ndarray, shape (k, n) or (n,), optional
         Nominal postures (default 0).
+    limits : tuple (lo (n,), hi (n,)), optional
+        Bounds on every posture (:func:`via_limits`), added to the program as a bounding box.
+    from_outside : bool
+        The starts are infeasible points (postures clipped to the limits): keep every feasible
+        result instead of only those whose distance to q_ref did not grow.
 
     Returns
     -------
@@ -473,6 +552,8 @@ def _polish(task, X, Q, mode, group=POLISH_GROUP, q_ref=None):
         qv = prog.NewContinuousVariables(k * n, "q")
         prog.AddQuadraticCost(2.0 * np.eye(k * n), -2.0 * Rg.reshape(-1), qv, is_convex=True)
         binding = prog.AddConstraint(constraint, np.zeros(k * m), np.zeros(k * m), qv)
+        if limits is not None:
+            prog.AddBoundingBoxConstraint(np.tile(limits[0], k), np.tile(limits[1], k), qv)
         sl = slice(start, start + k)
         if solver is not None:
             result = solver.Solve(prog, Qg.reshape(-1), None)
@@ -480,12 +561,17 @@ def _polish(task, X, Q, mode, group=POLISH_GROUP, q_ref=None):
             keep = (
                 np.all(np.isfinite(Q1), axis=1)
                 & (np.abs(task.residual(np.nan_to_num(Q1), Xg)).max(axis=1) <= 1e-10)
-                & (np.sum((Q1 - Rg) ** 2, 1) <= np.sum((Qg - Rg) ** 2, 1) * (1 + 1e-12))
             )
+            if not from_outside:
+                keep &= np.sum((Q1 - Rg) ** 2, 1) <= np.sum((Qg - Rg) ** 2, 1) * (1 + 1e-12)
+            if limits is not None:
+                keep &= np.all((Q1 >= limits[0]) & (Q1 <= limits[1]), axis=1)
             Q_out[sl][keep] = Q1[keep]
             changed[sl] = keep & np.any(Q1 != Qg, axis=1)
         viol = np.abs(prog.EvalBinding(binding, Q_out[sl].reshape(-1))).reshape(k, m)
         feasible[sl] = viol.max(axis=1) <= 1e-9
+        if limits is not None:
+            feasible[sl] &= np.all((Q_out[sl] >= limits[0]) & (Q_out[sl] <= limits[1]), axis=1)
     return {"q": Q_out, "feasible": feasible, "changed": changed}
 
 
@@ -514,7 +600,7 @@ def solve_postures(
     seed=0,
     n_starts=8,
     n_neighbours=10,
-    max_passes=3,
+    max_passes=MAX_PASSES,
     polish="snopt",
     max_iter=100,
     n_jobs=1,
@@ -540,7 +626,8 @@ def solve_postures(
     n_neighbours : int
         Neighbours per demo in each warm-start pass (0 disables the passes).
     max_passes : int
-        Maximum number of warm-start passes.
+        Maximum number of warm-start passes (default :data:`MAX_PASSES`: in practice the passes
+        stop when no demo improves; three passes were not always enough, see RESULTS.md).
     polish : {"snopt", "verify", "none"}
     max_iter : int
         Newton iterations per start.
@@ -611,6 +698,15 @@ def _solve_postures(task, X, seed, n_starts, n_neighbours, max_passes, polish, o
     out = _newton_batch(task, XX, QQ, RR, opts, pool, progress, "random starts", chunk_rows)
     norms = np.linalg.norm(out["q"] - RR, axis=1).reshape(N, n_starts)
     ok = out["local_min"].reshape(N, n_starts)
+    limits = via_limits(task)
+    if limits is not None:
+        inside = np.all((out["q"] >= limits[0]) & (out["q"] <= limits[1]), axis=1).reshape(N, n_starts)
+        # the lowest local minimum ignoring the limits: when it lies outside them, the constrained
+        # optimum may sit on the limits (handled by the bounded SNOPT polish below)
+        any_best, any_found = _best_candidate(norms, ok)
+        q_any = out["q"].reshape(N, n_starts, n)[np.arange(N), any_best]
+        norm_any = np.where(any_found, norms[np.arange(N), any_best], np.inf)
+        ok = ok & inside
     best, solved = _best_candidate(norms, ok)
     q_v = out["q"].reshape(N, n_starts, n)[np.arange(N), best]
     norm = np.where(solved, norms[np.arange(N), best], np.inf)
@@ -619,16 +715,22 @@ def _solve_postures(task, X, seed, n_starts, n_neighbours, max_passes, polish, o
         "local_min_fraction": float(ok.mean()),
         "median_iterations": float(np.median(out["iterations"])),
     }
+    if limits is not None:
+        start_stats["outside_limits_fraction"] = float(
+            (out["local_min"].reshape(N, n_starts) & ~inside).mean())
 
     # 2. warm-start passes from the nearest solved neighbours
     t0 = time.perf_counter()
     passes, improved = [], np.zeros(N, dtype=bool)
+    n_ref = 0 if reference is None else len(reference[0])
+    prev_gid, changed = None, np.zeros(N + n_ref, dtype=bool)
     for _ in range(max_passes if n_neighbours > 0 else 0):
         X_ref, Q_ref, ref_ids = X[solved], q_v[solved], np.flatnonzero(solved)
         if reference is not None:  # extra solved demos (never the query itself)
             X_ref = np.concatenate([X_ref, reference[0]])
             Q_ref = np.concatenate([Q_ref, reference[1]])
-            ref_ids = np.concatenate([ref_ids, np.full(len(reference[0]), -1)])
+            ref_ids = np.concatenate([ref_ids, np.full(n_ref, -1)])
+        ref_gid = np.concatenate([np.flatnonzero(solved), N + np.arange(n_ref)])
         k = min(n_neighbours, len(X_ref) - 1)
         if k < 1:
             break
@@ -637,19 +739,38 @@ def _solve_postures(task, X, seed, n_starts, n_neighbours, max_passes, polish, o
         # drop the demo itself (at most once per row), keep the k nearest others in order
         order = np.argsort(own, axis=1, kind="stable")
         ind = np.take_along_axis(ind, order, axis=1)[:, :k]  # (N, k)
-        XX = np.repeat(X, k, axis=0)
-        RR = np.repeat(q_ref, k, axis=0)
-        QQ = Q_ref[ind].reshape(N * k, n)
+        gid = ref_gid[ind]
+        # A row whose warm starts are the same postures as in the previous pass would get the
+        # same Newton results (rows are independent) and could not improve again: only rows with
+        # a new neighbour or a neighbour whose posture changed are solved (same result, less work).
+        if prev_gid is None or prev_gid.shape != gid.shape:
+            rows = np.arange(N)
+        else:
+            rows = np.flatnonzero(np.any(gid != prev_gid, axis=1) | np.any(changed[gid], axis=1))
+        prev_gid = gid
+        changed[:] = False
+        if rows.size == 0:
+            passes.append(0)
+            break
+        Nr = rows.size
+        XX = np.repeat(X[rows], k, axis=0)
+        RR = np.repeat(q_ref[rows], k, axis=0)
+        QQ = Q_ref[ind[rows]].reshape(Nr * k, n)
         out = _newton_batch(task, XX, QQ, RR, opts, pool, progress, "warm starts", chunk_rows)
-        cand_norms = np.linalg.norm(out["q"] - RR, axis=1).reshape(N, k)
-        cand_ok = out["local_min"].reshape(N, k)
+        cand_norms = np.linalg.norm(out["q"] - RR, axis=1).reshape(Nr, k)
+        cand_ok = out["local_min"].reshape(Nr, k)
+        if limits is not None:
+            cand_ok &= np.all((out["q"] >= limits[0]) & (out["q"] <= limits[1]), axis=1).reshape(Nr, k)
         cbest, cfound = _best_candidate(cand_norms, cand_ok)
-        cnorm = np.where(cfound, cand_norms[np.arange(N), cbest], np.inf)
-        better = cfound & (~solved | (cnorm < norm * (1 - 1e-9)))
-        q_v[better] = out["q"].reshape(N, k, n)[np.flatnonzero(better), cbest[better]]
-        norm[better] = cnorm[better]
+        cnorm = np.where(cfound, cand_norms[np.arange(Nr), cbest], np.inf)
+        better_r = cfound & (~solved[rows] | (cnorm < norm[rows] * (1 - 1e-9)))
+        better = np.zeros(N, dtype=bool)
+        better[rows[better_r]] = True
+        q_v[better] = out["q"].reshape(Nr, k, n)[np.flatnonzero(better_r), cbest[better_r]]
+        norm[better] = cnorm[better_r]
         solved |= better
         improved |= better
+        changed[:N] = better
         passes.append(int(better.sum()))
         if not better.any():
             break
@@ -661,8 +782,8 @@ def _solve_postures(task, X, seed, n_starts, n_neighbours, max_passes, polish, o
     if polish != "none" and solved.any():
         ids = np.flatnonzero(solved)
         size = 64
-        jobs = [(task, X[ids[i : i + size]], q_v[ids[i : i + size]], polish, q_ref[ids[i : i + size]])
-                for i in range(0, ids.size, size)]
+        jobs = [(task, X[ids[i : i + size]], q_v[ids[i : i + size]], polish,
+                 q_ref[ids[i : i + size]], limits, False) for i in range(0, ids.size, size)]
         parts = _map_chunks(_polish_chunk, jobs, pool, progress, f"drake {polish}")
         q_pol = np.concatenate([p["q"] for p in parts])
         feas = np.concatenate([p["feasible"] for p in parts])
@@ -671,8 +792,31 @@ def _solve_postures(task, X, seed, n_starts, n_neighbours, max_passes, polish, o
         solved[ids[~feas]] = False
     timings["drake_" + polish] = time.perf_counter() - t0
 
+    # 4. joint limits: where a lower local minimum lies outside them, the constrained optimum may
+    # sit on a limit; SNOPT with the bounds from that minimum clipped to them looks for it
+    if limits is not None:
+        t0 = time.perf_counter()
+        norm = np.where(solved, np.linalg.norm(q_v - q_ref, axis=1), np.inf)
+        ids = np.flatnonzero(norm_any < norm * (1 - 1e-9))
+        start_stats["limit_candidates"] = int(ids.size)
+        start_stats["limit_improved"] = 0
+        if polish == "snopt" and ids.size:
+            Q0 = np.clip(q_any[ids], limits[0], limits[1])
+            jobs = [(task, X[ids[i : i + 64]], Q0[i : i + 64], "snopt", q_ref[ids[i : i + 64]],
+                     limits, True) for i in range(0, ids.size, 64)]
+            parts = _map_chunks(_polish_chunk, jobs, pool, progress, "limits")
+            q_b = np.concatenate([p["q"] for p in parts])
+            ok_b = np.concatenate([p["feasible"] & p["changed"] for p in parts])
+            better = ok_b & (np.linalg.norm(q_b - q_ref[ids], axis=1) < norm[ids] * (1 - 1e-9))
+            q_v[ids[better]] = q_b[better]
+            solved[ids[better]] = True
+            start_stats["limit_improved"] = int(better.sum())
+        timings["limits"] = time.perf_counter() - t0
+
     residual = np.abs(task.residual(q_v, X)).max(axis=1)
     solved &= residual <= 1e-9
+    if limits is not None:
+        solved &= np.all((q_v >= limits[0]) & (q_v <= limits[1]), axis=1)
     return {
         "q_v": q_v,
         "solved": solved,
@@ -776,6 +920,22 @@ class DemoSet:
             )
         return path
 
+    def save_to_cache(self, path):
+        """:meth:`save` for a cache: a write error (read-only or full cache) only warns.
+
+        Returns True when the file was written. The demonstrations just computed stay usable
+        either way, so a cache that cannot be written never discards work.
+        """
+        path = Path(path)
+        _remove_stale_temporaries(path)
+        try:
+            self.save(path)
+        except OSError as exc:
+            warnings.warn(f"demo cache not written ({path}: {exc.strerror or exc}); returning "
+                          "the demonstrations without caching them", RuntimeWarning, stacklevel=3)
+            return False
+        return True
+
     @classmethod
     def load(cls, path, expected_config=None):
         """Read a file written by :meth:`save`; ``ValueError`` naming the file and the problem.
@@ -807,7 +967,10 @@ class DemoSet:
             got = config.get("format_version") if isinstance(config, dict) else None
             raise ValueError(f"{path}: demo set format version {got!r}, expected {FORMAT_VERSION}")
         if expected_config is not None and config != expected_config:
-            raise ValueError(f"{path}: stored configuration differs from the requested one")
+            keys = sorted(k for k in set(config) | set(expected_config)
+                          if config.get(k) != expected_config.get(k))
+            raise ValueError(f"{path}: stored configuration differs from the requested one "
+                             f"(in {', '.join(keys)})")
         stored_hash = meta.pop("arrays_sha256", None)
         stored_meta_hash = meta.pop("metadata_sha256", None)
         demo = cls(metadata=meta, **arrays)
@@ -838,12 +1001,29 @@ class DemoSet:
 
 
 _HASH_FIELDS = ("arrays_sha256", "metadata_sha256")
+STALE_SECONDS = 3600.0  # a temporary this old belongs to a killed write, not a running one
+
+
+def _remove_stale_temporaries(path):
+    """Delete ``.<name>.*.tmp`` files beside ``path`` left by writes killed over an hour ago."""
+    now = time.time()
+    try:
+        candidates = list(path.parent.glob(f".{path.name}.*.tmp"))
+    except OSError:
+        return
+    for tmp in candidates:
+        try:
+            if now - tmp.lstat().st_mtime > STALE_SECONDS:
+                tmp.unlink()  # a symlink is removed itself, never followed
+        except OSError:
+            pass
 
 
 def default_cache_dir():
-    """``$TASKMP_CACHE_DIR`` if set, else ``logs/cache`` under the repository root."""
-    env = os.environ.get("TASKMP_CACHE_DIR")
-    return Path(env) if env else REPO_ROOT / "logs" / "cache"
+    """``$TASKMP_CACHE_DIR`` if set, else the user cache directory (see :mod:`taskmp_drake._paths`)."""
+    from taskmp_drake._paths import cache_dir
+
+    return cache_dir()
 
 
 def _version():
@@ -853,20 +1033,13 @@ def _version():
 
 
 def _git_commit():
-    try:
-        import subprocess
+    from taskmp_drake._paths import git_commit
 
-        out = subprocess.run(
-            ["git", "-C", str(REPO_ROOT), "rev-parse", "HEAD"], capture_output=True, text=True,
-            timeout=5,
-        )
-        return out.stdout.strip() or None
-    except Exception:
-        return None
+    return git_commit()
 
 
 def demo_config(task, n, seed, n_basis=10, n_times=100, n_starts=8, basis_kind="gaussian",
-                ridge=1e-10, n_neighbours=10, max_passes=3, polish="snopt", max_iter=100):
+                ridge=1e-10, n_neighbours=10, max_passes=MAX_PASSES, polish="snopt", max_iter=100):
     """The full configuration of a dataset (a JSON-able dict); its SHA-256 is the cache key."""
     return {
         "format_version": FORMAT_VERSION,
@@ -878,6 +1051,7 @@ def demo_config(task, n, seed, n_basis=10, n_times=100, n_starts=8, basis_kind="
         "n_times": n_times,
         "solver": {
             "method": "batched Newton-KKT min-norm posture + neighbour warm starts + Drake",
+            "version": SOLVER_VERSION,
             "n_starts": n_starts,
             "start_scales": list(START_SCALES),
             "n_neighbours": n_neighbours,
@@ -906,7 +1080,7 @@ def generate_demos(
     basis_kind="gaussian",
     ridge=1e-10,
     n_neighbours=10,
-    max_passes=3,
+    max_passes=MAX_PASSES,
     polish="snopt",
     max_iter=100,
     use_cache=True,
@@ -1048,11 +1222,7 @@ def generate_demos(
     }
     demos = DemoSet(X=X, q_v=q_v, times=times, Q=Q, W=W, costs=costs, metadata=meta)
     if use_cache:
-        try:
-            demos.save(path)
-        except OSError as exc:  # read-only or full cache: keep what was just computed
-            warnings.warn(f"demo cache not written ({path}: {exc.strerror or exc}); returning "
-                          "the demonstrations without caching them", RuntimeWarning, stacklevel=2)
+        demos.save_to_cache(path)
     return demos
 
 
@@ -1101,7 +1271,8 @@ def _folder(text):
 
 def add_arguments(parser):
     """Arguments of ``taskmp demos``; every value is checked here, before any work starts."""
-    parser.add_argument("--task", required=True, choices=["task1", "task2", "task1-y11", "task1-yee"])
+    parser.add_argument("--task", required=True, choices=sorted(TASKS),
+                        help="task to demonstrate (a name of the task registry tasks.TASKS)")
     parser.add_argument("--n", type=_int_at_least(1), required=True,
                         help="number of demonstrations (>= 1)")
     parser.add_argument("--seed", type=_int_at_least(0), default=0, help="random seed (>= 0)")
@@ -1112,9 +1283,11 @@ def add_arguments(parser):
                         help="basis functions per joint (>= 1)")
     parser.add_argument("--n-jobs", type=_int_at_least(1), default=os.cpu_count() or 1,
                         help="worker processes (>= 1)")
-    parser.add_argument("--polish", choices=["snopt", "verify", "none"], default="snopt")
+    parser.add_argument("--polish", choices=["snopt", "verify", "none"], default="snopt",
+                        help="Drake step after the numpy solve: snopt polish, verify only, or none")
     parser.add_argument("--cache-dir", type=_folder, default=None,
-                        help="cache folder (default $TASKMP_CACHE_DIR or logs/cache)")
+                        help="cache folder (default $TASKMP_CACHE_DIR, else the user cache "
+                             "directory)")
     parser.add_argument("--no-cache", action="store_true", help="always recompute")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 

@@ -1,7 +1,7 @@
 """Expert M-step of the jointly learned product of mixtures (thesis Sec. 5, Eq. 54-56).
 
 With the responsibilities ``gamma`` of the I*J expert pairs fixed, the expert part of the
-Q-function is (Eq. 54, simplified by the product identity of DESIGN.md)
+Q-function is (Eq. 54, simplified by the product identity in docs/design.md)
 
     l2 = sum_n sum_ij gamma_nij log N(w_n | mu_ij(x_n), Sigma_ij),
 
@@ -33,29 +33,42 @@ Solvers
 
         1/2 N log det P - 1/2 tr(P S_ww) + tr(H S_wx^T) - 1/2 tr((HL)^T P^-1 (HL)) + const,
 
-    which is jointly concave (log det concave, matrix-fractional term convex, rest linear). It is
-    stated as a Drake ``MathematicalProgram``: ``AddMaximizeLogDeterminantCost`` per pair, an epigraph
-    matrix T_ij with the Schur-complement LMI [[T, (HL)^T], [HL, P]] >= 0 for the matrix-fractional
-    term, and P_1i >= eps I, P_2j >= eps I so that every factor covariance exists. Solved by Clarabel
-    (fallback SCS). Global optimum (up to eps and solver tolerance). By default it is solved in
-    whitened coordinates (:class:`_Whitening`: w' = M (w - B x_b), x centred and scaled), an exact
-    affine change of variables that leaves the optimum unchanged; on near-deterministic data it cut
-    Clarabel's iterations from 58 to 18 and the objective error from 8e-6 to 4e-13 (relative).
-    Size: per pair one 2p x 2p PSD block and p exponential cones (log det) and one (p + dx + 1) LMI,
-    independent of n -- but interior-point cost grows steeply with p: measured on this (loaded)
-    machine p = 5, 2 x 2 pairs: Clarabel 0.1-0.2 s; p = 20, 3 x 3 pairs: Clarabel 380-430 s (15
-    iterations), SCS 16-21 s (first-order, ~1200 iterations, l2 within 1e-6 relative of Clarabel's).
-    Hence ``backend="auto"`` (default): Clarabel for p <= 10, SCS above.
+    which is jointly concave (log det concave, matrix-fractional term convex, rest linear), with
+    P_1i >= eps I, P_2j >= eps I so that every factor covariance exists. Global optimum (up to eps
+    and the solver tolerance). Solved in whitened coordinates (:class:`_Whitening`: w' = M (w - B x_b),
+    x centred and scaled), an exact affine change of variables that leaves the optimum unchanged
+    and gives the solvers residual variances of order one instead of a spread of many decades.
+    Backends (option ``backend``):
+
+    ``"newton"`` (default, ``"auto"``)
+        A primal log-barrier method in numpy (:func:`_solve_convex_newton`): Newton steps on
+        l2 + mu sum_k log det(P_k - eps I) with the exact Hessian, mu reduced geometrically until
+        the duality-gap bound mu (I + J) p is below ``tol`` times the total weight. The pair
+        structure is exploited: pair (i, j) couples only factors 1i and 2j, so the Hessian is a
+        sum of 2 x 2 factor-block pieces of size m = p(p+1)/2 + p(dx+1) (the matrix-fractional
+        part assembled as a Gram matrix: positive semidefinite by construction, which the
+        expanded Kronecker form is not in round-off on near-deterministic data), and within each
+        expert set the factors do not couple: [[A, C], [C^T, D]] with A, D block-diagonal. The
+        Jacobi-scaled system is solved by eliminating A block by block and factorising the
+        J m x J m Schur complement (:func:`_block_psd_solve`) instead of the (I + J) m system.
+        The information gauge (H_1i + D, H_2j - D) is removed by holding one factor's H fixed.
+    ``"clarabel"`` / ``"scs"``
+        The same problem as a Drake ``MathematicalProgram``: ``AddMaximizeLogDeterminantCost``
+        per pair, an epigraph matrix T_ij with the Schur-complement LMI [[T, (HL)^T], [HL, P]] >= 0
+        for the matrix-fractional term, LMIs for the bounds. Per pair one 2p x 2p PSD block and p
+        exponential cones (log det) and one (p + r) LMI, independent of n; interior-point cost
+        grows steeply with p (``benchmarks/bench_expert_mstep.py`` compares the backends).
 ``"cholesky"`` (the thesis's)
     Sigma = A^T A + exp(a) I with A upper-triangular (Eq. 56); only the upper-triangle entries are
     decision variables (no equality constraints), the cost is a custom Drake cost that returns our
     analytic gradient; SNOPT (fallback IPOPT). Local optimum. The thesis's alternative -- the full A
-    as variables with the strictly-lower entries bounded to zero -- is ``full_triangle=True``; it was
-    slower in every run (benchmarks/bench_expert_mstep.py: 9.0 vs 7.5 s for 5000 SNOPT iterations
-    at p = 5, 153 vs 41 s for 500 at p = 20), because SNOPT's dense quasi-Newton work grows with the
-    number of variables (p^2 vs p(p+1)/2 per factor) and the bounds add nothing. Convergence from a
-    random start is slow (the parametrisation is badly conditioned and redundant: exp(a) trades
-    against A, plus the gauge above); the convex form is the reference for what a step can reach.
+    as variables with the strictly-lower entries bounded to zero -- is ``full_triangle=True``
+    (SNOPT's dense quasi-Newton work grows with the number of variables, p^2 vs p(p+1)/2 per
+    factor, and the bounds add nothing). Convergence from a random start is slow (the
+    parametrisation is badly conditioned and redundant: exp(a) trades against A, plus the gauge
+    below); the convex form is the reference for what a step can reach. Drake passes the cost an
+    AutoDiff vector with a dense n_var x n_var gradient, so memory grows as n_var^2
+    (:func:`mstep_memory`; refused up front above ``max_memory``).
 ``"lbfgs"`` / ``"lbfgs-fd"``
     ``scipy.optimize.minimize(method="L-BFGS-B")`` on the same Cholesky objective with the analytic
     gradient / with finite differences (peers for benchmarks).
@@ -77,6 +90,8 @@ import dataclasses
 import time
 
 import numpy as np
+import scipy.linalg
+import scipy.linalg.blas
 
 from ._checks import as_float_array, check_int, check_positive
 
@@ -93,11 +108,18 @@ __all__ = [
     "solve_expert_mstep",
     "convex_mstep_cvxpy",
     "SOLVERS",
+    "MIN_PRECISION",
+    "MAX_MEMORY",
+    "mstep_memory",
+    "check_mstep_memory",
 ]
 
 SOLVERS = ("convex", "cholesky", "lbfgs", "lbfgs-fd")
 _LOG2PI = np.log(2.0 * np.pi)
-_CLARABEL_MAX_P = 10  # backend="auto": Clarabel up to this p, SCS above (see module docstring)
+#: Default lower bound on factor precisions in whitened coordinates: no factor variance exceeds
+#: 1 / MIN_PRECISION times the global residual variance (every factor covariance exists).
+MIN_PRECISION = 1e-3
+_WARM_MU0 = 1e-4  # first barrier weight of a warm-started Newton solve (option warm_start)
 _MAX_LOG_DIAG = 600.0  # exp(a) beyond this overflows the objective; such points count as infeasible
 
 
@@ -715,7 +737,7 @@ def _solve_convex_drake(stats, reg, eps, backend="clarabel", verbose=False, tol=
     ``reg`` is a scalar or a (p, p) matrix R (scatter term S_ww + N_ij R). Returns
     ((prec1, info1, prec2, info2) or None, status string, details dict).
     """
-    from pydrake.solvers import ClarabelSolver, ScsSolver, SolverOptions
+    from pydrake.solvers import ClarabelSolver, CommonSolverOption, ScsSolver, SolverOptions
 
     # numpy checks the FPU flags after object-dtype loops over Drake symbolic values and then
     # warns spuriously ("invalid value"); the expressions themselves are exact
@@ -734,8 +756,6 @@ def _solve_convex_drake(stats, reg, eps, backend="clarabel", verbose=False, tol=
             continue
         opts = SolverOptions()
         if verbose:
-            from pydrake.solvers import CommonSolverOption
-
             opts.SetOption(CommonSolverOption.kPrintToConsole, 1)
         if name == "clarabel":
             for key in ("tol_gap_abs", "tol_gap_rel", "tol_feas"):
@@ -765,7 +785,8 @@ def _solve_convex_drake(stats, reg, eps, backend="clarabel", verbose=False, tol=
     return (sol[0][0], sol[1][0], sol[0][1], sol[1][1]), "; ".join(tried), details
 
 
-def convex_mstep_cvxpy(stats, reg=1e-6, eps=None, min_precision=1e-6, solver="CLARABEL"):
+def convex_mstep_cvxpy(stats, reg=1e-6, eps=None, min_precision=None, solver="CLARABEL", whiten=True,
+                       solver_options=None):
     """Independent cvxpy formulation of the convex M-step (``cp.log_det``, ``cp.matrix_frac``).
 
     Parameters
@@ -773,47 +794,60 @@ def convex_mstep_cvxpy(stats, reg=1e-6, eps=None, min_precision=1e-6, solver="CL
     stats : ExpertStats
     reg : float
     eps : float, optional
-        Lower bound on factor precisions; default from ``min_precision`` as in the Drake solver.
+        Lower bound on factor precisions in the solver's coordinates; default ``min_precision``
+        with whitening (the same problem as ``solve_expert_mstep(..., solver="convex")``), else
+        ``min_precision`` / average data variance.
     solver : str
         cvxpy solver name.
+    whiten : bool
+        Solve in the whitened coordinates of :class:`_Whitening` (the same feasible set as the
+        default convex M-step, so the optima are comparable).
+    solver_options : dict, optional
+        Passed to ``cvxpy.Problem.solve``.
 
     Returns
     -------
     params : ExpertParams
     value : float
         The regularised l2 of ``params`` (evaluated with :func:`expert_objective`).
+    status : str
+        cvxpy's status.
     """
     import cvxpy as cp
 
-    n_i, n_j, p, d = stats.shape
+    reg = check_positive("reg", reg, allow_zero=True)
+    white = _Whitening(stats, reg) if whiten else None
+    s_solve = white.stats(stats) if whiten else stats
+    reg_mat = _reg_matrix(white.reg if whiten else reg, stats.shape[2])
     if eps is None:
-        eps = _default_eps(stats, reg, min_precision)
-    p1 = [cp.Variable((p, p), PSD=True) for _ in range(n_i)]
-    p2 = [cp.Variable((p, p), PSD=True) for _ in range(n_j)]
+        min_precision = MIN_PRECISION if min_precision is None else check_positive("min_precision", min_precision)
+        eps = min_precision if whiten else _default_eps(stats, reg, min_precision)
+    n_i, n_j, p, d = s_solve.shape
+    p1 = [cp.Variable((p, p), symmetric=True) for _ in range(n_i)]
+    p2 = [cp.Variable((p, p), symmetric=True) for _ in range(n_j)]
     h1 = [cp.Variable((p, d)) for _ in range(n_i)]
     h2 = [cp.Variable((p, d)) for _ in range(n_j)]
     eye = np.eye(p)
     cons = [m >> eps * eye for m in p1 + p2]
     terms = []
-    for i, j in _active_pairs(stats):
+    for i, j in _active_pairs(s_solve):
         prec = p1[i] + p2[j]
         info = h1[i] + h2[j]
-        s_reg = stats.s_ww[i, j] + reg * stats.n[i, j] * eye
-        term = 0.5 * stats.n[i, j] * cp.log_det(prec) - 0.5 * cp.trace(prec @ s_reg)
-        term += cp.trace(info @ stats.s_wx[i, j].T)
-        low = _matrix_sqrt_factor(stats.s_xx[i, j])
+        s_reg = s_solve.s_ww[i, j] + s_solve.n[i, j] * reg_mat
+        term = 0.5 * s_solve.n[i, j] * cp.log_det(prec) - 0.5 * cp.trace(prec @ s_reg)
+        term += cp.trace(info @ s_solve.s_wx[i, j].T)
+        low = _matrix_sqrt_factor(s_solve.s_xx[i, j])
         if low.shape[1]:
             term -= 0.5 * cp.matrix_frac(info @ low, prec)
         terms.append(term)
     problem = cp.Problem(cp.Maximize(cp.sum(terms)), cons)
-    problem.solve(solver=solver)
+    problem.solve(solver=solver, **(solver_options or {}))
     if problem.status not in ("optimal", "optimal_inaccurate"):
         raise RuntimeError(f"cvxpy could not solve the convex M-step: status {problem.status}")
-    params = ExpertParams.from_natural(
-        np.array([_sym(m.value) for m in p1]), np.array([m.value for m in h1]),
-        np.array([_sym(m.value) for m in p2]), np.array([m.value for m in h2]),
-    )
-    return params, expert_objective(params, stats, reg)
+    nat = (np.array([_sym(m.value) for m in p1]), np.array([m.value for m in h1]),
+           np.array([_sym(m.value) for m in p2]), np.array([m.value for m in h2]))
+    params = ExpertParams.from_natural(*(white.backward(nat) if whiten else nat))
+    return params, expert_objective(params, stats, reg), str(problem.status)
 
 
 def _regauge(nat_new, nat_ref, eps):
@@ -840,6 +874,313 @@ def _regauge(nat_new, nat_ref, eps):
             lo, hi = (mid, hi) if ok(mid) else (lo, mid)
         t = lo
     return p1 + t * c, h1 + dm, p2 - t * c, h2 - dm
+
+
+# --------------------------------------------------------------------------------------------
+# convex solver: structured Newton barrier method (numpy)
+# --------------------------------------------------------------------------------------------
+
+
+class _NewtonLayout:
+    """Flat vector of the Newton solver: per factor [upper triangle of P (p(p+1)/2), H (p*d)].
+
+    Factors k = 0..I-1 are set 1, I..I+J-1 set 2. Only ``free`` factors (those with at least one
+    active pair) are optimised, the others keep their start. The information matrix of the last
+    free factor is held at its start value: that removes the gauge (H_1i + D, H_2j - D), which
+    leaves every pair unchanged, so the optimum value is the same.
+    """
+
+    def __init__(self, n_i, n_j, p, d, free):
+        self.n_i, self.n_j, self.p, self.d = n_i, n_j, p, d
+        self.iu = np.triu_indices(p)
+        self.n_p = len(self.iu[0])
+        self.m = self.n_p + p * d
+        # row-major flat indices of (a, b) and (b, a) for every upper-triangle entry (a <= b)
+        self.idx_ab = self.iu[0] * p + self.iu[1]
+        self.idx_ba = self.iu[1] * p + self.iu[0]
+        self.half_diag = np.where(self.iu[0] == self.iu[1], 0.5, 1.0)
+        local = np.zeros((n_i + n_j, self.m), dtype=bool)
+        local[free] = True
+        local[int(np.flatnonzero(free)[-1]), self.n_p:] = False
+        self.mask = local.ravel()  # variables among the (I + J) * m entries
+        self.size = int(self.mask.sum())
+
+    def reduce(self, x, axis):
+        """U^T along ``axis`` (length p*p, row-major symmetric-matrix variations) -> upper triangle.
+
+        U maps upper-triangle coordinates y to vec(P) (P_ab = P_ba = y_ab); for a symmetric
+        matrix gradient G, U^T vec(G) is G_aa on the diagonal and G_ab + G_ba off it.
+        """
+        x = np.moveaxis(x, axis, -1)
+        out = (x[..., self.idx_ab] + x[..., self.idx_ba]) * self.half_diag
+        return np.moveaxis(out, -1, axis)
+
+    def unpack(self, vec, start):
+        """Flat variables + start (n_f, m) -> precisions (n_f, p, p), information (n_f, p, d)."""
+        full = start.copy().ravel()
+        full[self.mask] = vec
+        full = full.reshape(-1, self.m)
+        prec = np.zeros((len(full), self.p, self.p))
+        prec[:, self.iu[0], self.iu[1]] = full[:, : self.n_p]
+        prec = prec + np.swapaxes(np.triu(prec, 1), -1, -2)
+        return prec, full[:, self.n_p:].reshape(-1, self.p, self.d)
+
+    def pack(self, prec, info):
+        """(n_f, p, p), (n_f, p, d) -> the full (n_f, m) block array."""
+        return np.concatenate([prec[:, self.iu[0], self.iu[1]], info.reshape(len(info), -1)], axis=1)
+
+
+def _pair_curvature(prec, info, stats, layout):
+    """Negated Hessian of every pair's l2 in [upper(P), vec(H)] coordinates, (I, J, m, m).
+
+    With P = L L^T, A = L^-T (so Sigma = P^-1 = A A^T), B = Sigma H and S_xx = F F^T, the
+    second differential of a pair's l2 along (dP, dH) is minus
+
+        N/2 ||A^T dP A||_F^2 + ||A^T (dH - dP B) F||_F^2,
+
+    (log det part, matrix-fractional part). Both are squared norms of linear maps of (dP, dH), so
+    the curvature is assembled as a Gram matrix G^T G -- positive semidefinite by construction,
+    however ill-conditioned P is (the expanded Kronecker form cancels large terms and loses
+    definiteness in round-off). Row-major vec: (X Y Z).ravel() = kron(X, Z^T) Y.ravel().
+    """
+    p, d = layout.p, layout.d
+    low = np.linalg.cholesky(prec)  # (I, J, p, p)
+    eye = np.broadcast_to(np.eye(p), prec.shape)
+    a_t = np.linalg.solve(low, eye)  # A^T = L^-1, lower triangular
+    beta = np.linalg.solve(np.swapaxes(low, -1, -2), a_t @ info)  # Sigma H
+    # F: per pair square-root factor of S_xx (d x d, eigen-based: S_xx may be singular)
+    eig, vec = np.linalg.eigh(stats.s_xx)
+    fac = vec * np.sqrt(np.clip(eig, 0.0, None))[..., None, :]  # (I, J, d, d)
+
+    def kron(x, y):
+        # (..., rx*ry, cx*cy) <- (..., rx, cx), (..., ry, cy), batched Kronecker product
+        out = x[..., :, None, :, None] * y[..., None, :, None, :]
+        sh = out.shape
+        return out.reshape(*sh[:-4], sh[-4] * sh[-3], sh[-2] * sh[-1])
+
+    bf_t = np.swapaxes(beta @ fac, -1, -2)  # (I, J, d, p): (B F)^T
+    g_fp = -layout.reduce(kron(a_t, bf_t), -1)  # (I, J, p*d, n_p): dP part of A^T dP B F
+    g_fh = kron(a_t, np.swapaxes(fac, -1, -2))  # (I, J, p*d, p*d)
+    g_fp_t = np.swapaxes(g_fp, -1, -2)
+    k_pp = g_fp_t @ g_fp + 0.5 * stats.n[..., None, None] * _sym_kron_reduced(a_t, layout)
+    k_hp = np.swapaxes(g_fh, -1, -2) @ g_fp  # (I, J, p*d, n_p)
+    k_hh = np.swapaxes(g_fh, -1, -2) @ g_fh
+    top = np.concatenate([k_pp, np.swapaxes(k_hp, -1, -2)], axis=-1)
+    return np.concatenate([top, np.concatenate([k_hp, k_hh], axis=-1)], axis=-2)
+
+
+def _sym_kron_reduced(a_t, layout):
+    """U^T kron(Sigma, Sigma) U for Sigma = A A^T, in upper-triangle coordinates, (..., n_p, n_p).
+
+    Entry (ab, cd) is h_ab h_cd (2 Sigma_ac Sigma_bd + 2 Sigma_ad Sigma_bc), h = 1/2 on the
+    diagonal (a = b) and 1 off it: the quadratic form tr(Sigma dP Sigma dP) in those coordinates.
+    """
+    cov = np.swapaxes(a_t, -1, -2) @ a_t  # Sigma = A A^T, PSD by construction
+    ia, ib = layout.iu
+    s_ac = cov[..., ia[:, None], ia[None, :]]
+    s_bd = cov[..., ib[:, None], ib[None, :]]
+    s_ad = cov[..., ia[:, None], ib[None, :]]
+    s_bc = cov[..., ib[:, None], ia[None, :]]
+    h = layout.half_diag
+    return 2.0 * (h[:, None] * h[None, :]) * (s_ac * s_bd + s_ad * s_bc)
+
+
+def _block_psd_solve(a_blocks, cross, d_blocks, g1, g2):
+    """Solve [[A, C], [C^T, D]] [x1; x2] = [g1; g2] for the PSD Newton matrix of the pair structure.
+
+    A = blockdiag(a_blocks) (I, m, m), D = blockdiag(d_blocks) (J, m, m), C = cross (I, m, J, m).
+    Symmetric Jacobi scaling first (the factor blocks differ by many decades), then block
+    elimination of A: with A_i = L_i L_i^T and F_i = L_i^-1 C_i, the Schur complement
+    S = D - sum_i F_i^T F_i is factorised once. A growing ridge is added if round-off makes a
+    pivot non-positive (the matrix is PSD in exact arithmetic); None if that does not help.
+
+    Returns
+    -------
+    ndarray, shape (I + J, m), or None
+    """
+    n_i, m = a_blocks.shape[:2]
+    n_j = d_blocks.shape[0]
+    da = np.sqrt(np.maximum(np.einsum("kii->ki", a_blocks), 1e-300))  # (I, m)
+    dd = np.sqrt(np.maximum(np.einsum("kii->ki", d_blocks), 1e-300))  # (J, m)
+    a_s = a_blocks / (da[:, :, None] * da[:, None, :])
+    d_s = d_blocks / (dd[:, :, None] * dd[:, None, :])
+    c_s = cross / (da[:, :, None, None] * dd[None, None, :, :])
+    g1s, g2s = g1 / da, g2 / dd
+    ii = np.arange(m)
+    for ridge in (1e-14, 1e-12, 1e-10, 1e-8):
+        try:
+            low = np.linalg.cholesky(a_s + ridge * np.eye(m))  # (I, m, m)
+        except np.linalg.LinAlgError:
+            continue
+        # F_i = L_i^-1 C_i (m x J m) and y_i = L_i^-1 g1_i, one triangular solve per set-1 factor
+        rhs = np.concatenate([c_s.reshape(n_i, m, n_j * m), g1s[:, :, None]], axis=2)
+        sol = np.stack([scipy.linalg.solve_triangular(low[k], rhs[k], lower=True, check_finite=False)
+                        for k in range(n_i)])
+        f_all = sol[:, :, :-1].reshape(n_i * m, n_j * m)
+        y1 = sol[:, :, -1]  # (I, m)
+        # S = D - F^T F: only the upper triangle is formed (BLAS syrk) and read by the Cholesky
+        schur = scipy.linalg.blas.dsyrk(-1.0, f_all.T, trans=0, lower=0)  # f_all.T is Fortran-ordered
+        blocks = schur.reshape(n_j, m, n_j, m)
+        for k in range(n_j):  # add the block-diagonal D (J blocks) and the ridge
+            blocks[k, :, k, :] += d_s[k]
+            blocks[k, ii, k, ii] += ridge
+        try:
+            cf = scipy.linalg.cho_factor(schur, lower=False, overwrite_a=True, check_finite=False)
+        except np.linalg.LinAlgError:
+            continue
+        x2 = scipy.linalg.cho_solve(cf, g2s.ravel() - f_all.T @ y1.ravel(), check_finite=False)
+        r1 = (y1.ravel() - f_all @ x2).reshape(n_i, m)
+        x1 = np.stack([scipy.linalg.solve_triangular(low[k], r1[k], lower=True, trans="T",
+                                                     check_finite=False) for k in range(n_i)])
+        return np.concatenate([x1 / da, x2.reshape(n_j, m) / dd])
+    return None
+
+
+def _solve_convex_newton(stats, reg, eps, start, tol=1e-10, max_newton=300, mu_factor=0.05, mu0=10.0, loose=0.1):
+    """Maximise the regularised l2 over factor natural parameters with P_k >= eps I: barrier Newton.
+
+    A primal log-barrier method on F_mu = l2 + mu sum_k log det(P_k - eps I): Newton steps with
+    the exact Hessian (assembled pair by pair: pair (i, j) couples only factors 1i and 2j, so
+    the system is sum over pairs of 2 x 2 factor blocks), backtracking to stay strictly feasible
+    and to increase F_mu, mu reduced by ``mu_factor`` after every centring until the duality gap
+    bound mu * (I + J) * p is below ``tol`` times the total weight. The objective is concave, so
+    the result is the global optimum to that gap.
+
+    Parameters
+    ----------
+    stats : ExpertStats
+    reg : float or ndarray (p, p)
+    eps : float
+    start : tuple (P1, H1, P2, H2)
+        Start (need not be strictly feasible: precisions are lifted to >= 2 eps).
+    tol, max_newton, mu_factor : float, int, float
+
+    Returns
+    -------
+    nat : tuple (P1, H1, P2, H2) or None
+    status : str
+    details : dict
+        ``iterations`` (Newton steps), ``centrings``, ``gap_bound``.
+    """
+    n_i, n_j, p, d = stats.shape
+    active = stats.n > 1e-12 * max(1.0, float(stats.n.max()))
+    free = np.concatenate([active.any(axis=1), active.any(axis=0)])
+    if not free.any():
+        return tuple(start), "newton: no data", {"iterations": 0}
+    # dead pairs contribute nothing: zero their statistics so they drop out of sums and curvature
+    st = ExpertStats(n=np.where(active, stats.n, 0.0),
+                     s_ww=np.where(active[..., None, None], stats.s_ww, 0.0),
+                     s_wx=np.where(active[..., None, None], stats.s_wx, 0.0),
+                     s_xx=np.where(active[..., None, None], stats.s_xx, 0.0))
+    layout = _NewtonLayout(n_i, n_j, p, d, free)
+    eye = np.eye(p)
+    prec0 = np.concatenate([start[0], start[2]])
+    info0 = np.concatenate([start[1], start[3]])
+    # lift the start into the strict interior (P_k - eps I >= eps I)
+    low = np.linalg.eigvalsh(prec0)[:, 0]
+    prec0 = prec0 + np.maximum(2.0 * eps - low, 0.0)[:, None, None] * eye
+    base = layout.pack(prec0, info0)
+    x = base.ravel()[layout.mask].copy()
+    n_f = n_i + n_j
+    n_tot = float(st.n.sum())
+    n_barrier = int(free.sum()) * p
+    gap_target = tol * max(n_tot, 1.0)
+
+    def split(prec, info):
+        return prec[:n_i], info[:n_i], prec[n_i:], info[n_i:]
+
+    def value(vec, mu):
+        prec, info = layout.unpack(vec, base)
+        try:
+            low_b = np.linalg.cholesky(prec[free] - eps * eye)
+        except np.linalg.LinAlgError:
+            return -np.inf
+        try:
+            val, _ = natural_objective_and_grad(*split(prec, info), st, reg=reg, grad=False)
+        except ValueError:
+            return -np.inf
+        return val + mu * 2.0 * float(np.sum(np.log(np.diagonal(low_b, axis1=-2, axis2=-1))))
+
+    def grad_curv(vec, mu):
+        prec, info = layout.unpack(vec, base)
+        p1, h1, p2, h2 = split(prec, info)
+        val, (gp1, gh1, gp2, gh2) = natural_objective_and_grad(p1, h1, p2, h2, st, reg=reg)
+        # barrier: gradient mu (P_k - eps I)^-1 and curvature mu ||C^-1 dP C^-T||^2 (Gram form,
+        # PSD by construction) with P_k - eps I = C C^T
+        c_inv = np.linalg.solve(np.linalg.cholesky(prec[free] - eps * eye), np.broadcast_to(eye, prec[free].shape))
+        slack_inv = np.swapaxes(c_inv, -1, -2) @ c_inv  # (F, p, p)
+        g_prec = np.concatenate([gp1, gp2])
+        g_prec[free] += mu * slack_inv
+        g_info = np.concatenate([gh1, gh2])
+        g_full = np.concatenate([layout.reduce(g_prec.reshape(n_f, p * p), -1),
+                                 g_info.reshape(n_f, p * d)], axis=1)  # (n_f, m)
+        # curvature blocks: set-1 factors couple only to set-2 factors (through their pair), so
+        # the matrix is [[A, C], [C^T, D]] with A (I blocks) and D (J blocks) block-diagonal
+        pairs = _pair_curvature(p1[:, None] + p2[None, :], h1[:, None] + h2[None, :], st, layout)
+        diag_blocks = np.concatenate([pairs.sum(axis=1), pairs.sum(axis=0)])  # (n_f, m, m)
+        n_p = layout.n_p
+        # barrier curvature mu U^T kron(S^-1, S^-1) U on the P block of every free factor
+        diag_blocks[free, :n_p, :n_p] += mu * _sym_kron_reduced(c_inv, layout)
+        cross = pairs.transpose(0, 2, 1, 3).copy()  # (I, m, J, m)
+        # fixed entries (frozen factors, the gauge-fixing H): zero rows/columns, unit diagonal
+        fixed = ~layout.mask.reshape(n_f, layout.m)
+        diag_blocks[np.broadcast_to(fixed[:, :, None], diag_blocks.shape)] = 0.0
+        diag_blocks[np.broadcast_to(fixed[:, None, :], diag_blocks.shape)] = 0.0
+        ii = np.arange(layout.m)
+        diag_blocks[:, ii, ii] += fixed
+        cross[fixed[:n_i]] = 0.0
+        cross[:, :, fixed[n_i:]] = 0.0
+        g_full[fixed] = 0.0
+        return g_full, diag_blocks, cross
+
+    def newton_step(g_full, diag_blocks, cross):
+        step = _block_psd_solve(diag_blocks[:n_i], cross, diag_blocks[n_i:], g_full[:n_i], g_full[n_i:])
+        return None if step is None else step.ravel()[layout.mask], g_full.ravel()[layout.mask]
+
+    mu = mu0
+    n_newton = 0
+    centrings = 0
+    per_centring = []
+    status = "newton: iteration limit"
+    f_cur = value(x, mu)
+    while n_newton < max_newton:
+        # centring: Newton on F_mu to a small decrement
+        centred = False
+        while n_newton < max_newton:
+            step, g = newton_step(*grad_curv(x, mu))
+            if step is None:
+                return None, "newton: curvature not positive definite", {"iterations": n_newton}
+            decrement = float(g @ step)
+            n_newton += 1
+            final = mu * n_barrier <= gap_target
+            # centred enough (Newton decrement), or below what round-off in F lets us resolve
+            if decrement <= max(2e-3 * gap_target if final else loose * mu * n_barrier,
+                                1e-14 * abs(f_cur)):
+                centred = True
+                break
+            t = 1.0
+            while t > 1e-10:
+                f_new = value(x + t * step, mu)
+                if f_new > f_cur and f_new >= f_cur + 0.25 * t * decrement:
+                    break
+                t *= 0.5
+            else:
+                break  # no progress possible at this mu (round-off): move on
+            x = x + t * step
+            f_cur = f_new
+        centrings += 1
+        per_centring.append(n_newton - sum(per_centring))
+        if mu * n_barrier <= gap_target:
+            # stalled by round-off, but the Newton decrement bounds the distance to the centre
+            # (lambda^2 / 2) below the gap target or the resolution of F: also optimal
+            ok = centred or 0.5 * decrement <= max(gap_target, 1e-10 * abs(f_cur))
+            status = "newton: optimal" if ok else "newton: stalled in the last centring (round-off)"
+            break
+        mu *= mu_factor
+        f_cur = value(x, mu)
+    prec, info = layout.unpack(x, base)
+    return split(prec, info), status, {"iterations": n_newton, "centrings": per_centring,
+                                       "gap_bound": mu * n_barrier}
 
 
 # --------------------------------------------------------------------------------------------
@@ -932,6 +1273,68 @@ def _solve_cholesky_scipy(theta0, layout, stats, reg, max_iter, tol, fd, maxfun,
 
 
 # --------------------------------------------------------------------------------------------
+# memory
+# --------------------------------------------------------------------------------------------
+
+#: Default cap on the working memory one M-step may need (bytes); larger problems are refused up
+#: front with the estimate (option ``max_memory`` of :func:`solve_expert_mstep`).
+MAX_MEMORY = 4 << 30
+
+
+def mstep_memory(solver, n_experts1, n_experts2, n_weights, n_task_b, backend="auto", full_triangle=False):
+    """Estimated peak working memory (bytes) of one expert M-step, from the problem's shape alone.
+
+    ``"cholesky"``: Drake hands the cost an AutoDiff vector whose gradient is the identity over
+    all (I + J) * (p * (dx + 1) + p(p+1)/2 + 1) variables, i.e. a dense n_var x n_var matrix,
+    and SNOPT keeps a dense quasi-Newton matrix of the same size: 2 * 8 * n_var^2.
+    ``"convex"`` (Newton): per pair an m x m curvature block (m = p(p+1)/2 + p(dx+1)) in a few
+    copies and its Kronecker pieces (p^2 x p d), the I m x J m eliminated coupling and the
+    J m x J m Schur complement of the block solve.
+    ``"convex"`` with a Drake conic backend: one dense (2p)(2p+1)/2 block per pair (log-det
+    cone) in the KKT factor. ``"lbfgs"``/``"lbfgs-fd"``: O(I * J * p^2) (analytic gradient).
+    """
+    n_i, n_j, p, d = (int(v) for v in (n_experts1, n_experts2, n_weights, n_task_b))
+    n_f, n_pairs = n_i + n_j, n_i * n_j
+    if solver == "cholesky":
+        n_a = p * p if full_triangle else p * (p + 1) // 2
+        n_var = n_f * (p * d + n_a + 1)
+        return 2 * 8 * n_var**2
+    if solver == "convex":
+        if backend in ("auto", "newton"):
+            m = p * (p + 1) // 2 + p * d
+            return 8 * (4 * n_pairs * m * m + 2 * n_pairs * p**3 * d + 3 * (n_i * m) * (n_j * m)
+                        + 2 * (n_j * m) ** 2)
+        cone = (2 * p) * (2 * p + 1) // 2
+        return 8 * 2 * n_pairs * cone**2
+    return 8 * 20 * (n_pairs + n_f) * (p * p + p * d)
+
+
+def check_mstep_memory(solver, shape, limit=None, **kwargs):
+    """Raise ValueError naming the estimated memory if one M-step would need more than ``limit``.
+
+    Parameters
+    ----------
+    solver : str
+    shape : tuple (I, J, p, dx + 1)
+    limit : int, optional
+        Bytes (default :data:`MAX_MEMORY`).
+    **kwargs
+        ``backend``, ``full_triangle`` as for :func:`mstep_memory`.
+    """
+    limit = MAX_MEMORY if limit is None else int(check_positive("max_memory", limit))
+    need = mstep_memory(solver, *shape, **kwargs)
+    if need > limit:
+        n_i, n_j, p, _ = shape
+        raise ValueError(
+            f"the {solver!r} expert M-step at weight dimension p = {p} with {n_i} x {n_j} experts would "
+            f"need about {need / 2**30:.1f} GiB of memory (limit {limit / 2**30:.1f} GiB, option "
+            "max_memory); project the weights losslessly to their numerical rank (pca='rank') or use "
+            "solver='lbfgs' (analytic gradient, O(p^2) memory per pair)"
+        )
+    return need
+
+
+# --------------------------------------------------------------------------------------------
 # driver
 # --------------------------------------------------------------------------------------------
 
@@ -955,20 +1358,26 @@ def solve_expert_mstep(X, W, gamma, init_params, solver="convex", reg=1e-6, stat
         Precomputed :func:`sufficient_statistics` of (X, W, gamma); when given, X, W and gamma
         are not used (pass None) -- the EM loop computes the statistics once per M-step.
     **opts
-        convex: ``backend`` ("auto" | "clarabel" | "scs"; auto = Clarabel for p <= 10, else SCS),
-        ``whiten`` (True: solve in the whitened
+        convex: ``backend`` ("auto" = "newton": the numpy barrier method; "clarabel" | "scs":
+        the Drake conic program, falling back to the other conic solver), ``whiten`` (True: solve
+        in the whitened
         coordinates of :class:`_Whitening`), ``eps`` (lower bound on factor precisions in the
         solver's coordinates; default ``min_precision``, i.e. with whitening no factor variance
         exceeds 1/min_precision times the global residual variance, without it
-        ``min_precision`` / average data variance), ``min_precision`` (1e-6), ``tol`` (Clarabel
+        ``min_precision`` / average data variance), ``min_precision`` (``MIN_PRECISION``), ``tol`` (Newton / Clarabel
         gap/feasibility tolerances, 1e-10), ``regauge`` (True: split closest to the start).
         convex with ``backend="scs"``: ``scs_tol`` (eps_abs = eps_rel, 1e-7).
+        convex with the Newton backend: ``warm_start`` (False; True: ``init_params`` is near the
+        optimum, e.g. the previous EM iteration's convex solution, so the barrier starts at a
+        small weight; a cold solve follows if that does not end optimal).
         cholesky / lbfgs / lbfgs-fd: ``whiten`` (False: the thesis's problem on the raw data; True:
         the same objective in the whitened coordinates of :class:`_Whitening`, better conditioned).
         cholesky: ``nlp`` ("snopt" | "ipopt"), ``max_iter`` (500 SNOPT major iterations), ``tol`` (1e-8),
         ``full_triangle`` (False: only upper-triangle variables; True: the thesis's full A with
         the lower half held at zero).
         lbfgs / lbfgs-fd: ``max_iter`` (15000), ``tol`` (1e-8), ``maxfun`` (None).
+        every solver: ``max_memory`` (bytes, default :data:`MAX_MEMORY`): refuse up front (ValueError
+        with the estimate of :func:`mstep_memory`) instead of running out of memory.
 
     Returns
     -------
@@ -998,17 +1407,18 @@ def solve_expert_mstep(X, W, gamma, init_params, solver="convex", reg=1e-6, stat
         raise TypeError(f"stats must be an ExpertStats, got {type(stats).__name__}")
     _check_stats_params(init_params, stats)
     allowed = {
-        "convex": {"backend", "eps", "min_precision", "regauge", "verbose", "whiten", "tol", "scs_tol"},
+        "convex": {"backend", "eps", "min_precision", "regauge", "verbose", "whiten", "tol", "scs_tol",
+                   "warm_start"},
         "cholesky": {"whiten", "nlp", "max_iter", "tol", "full_triangle"},
         "lbfgs": {"whiten", "max_iter", "tol", "maxfun", "full_triangle"},
         "lbfgs-fd": {"whiten", "max_iter", "tol", "maxfun", "full_triangle"},
-    }[solver]
+    }[solver] | {"max_memory"}
     unknown = set(opts) - allowed
     if unknown:
         raise ValueError(f"unknown option(s) {sorted(unknown)} for solver {solver!r}; allowed {sorted(allowed)}")
 
-    if opts.get("backend", "auto") not in ("auto", "clarabel", "scs"):
-        raise ValueError(f"backend must be 'auto', 'clarabel' or 'scs', got {opts['backend']!r}")
+    if opts.get("backend", "auto") not in ("auto", "newton", "clarabel", "scs"):
+        raise ValueError(f"backend must be 'auto', 'newton', 'clarabel' or 'scs', got {opts['backend']!r}")
     if opts.get("nlp", "snopt") not in ("snopt", "ipopt"):
         raise ValueError(f"nlp must be 'snopt' or 'ipopt', got {opts['nlp']!r}")
     for key in ("eps", "min_precision", "tol", "scs_tol"):
@@ -1018,6 +1428,8 @@ def solve_expert_mstep(X, W, gamma, init_params, solver="convex", reg=1e-6, stat
         if opts.get(key) is not None:
             check_int(key, opts[key], minimum=1)
 
+    check_mstep_memory(solver, stats.shape, opts.get("max_memory"), backend=opts.get("backend", "auto"),
+                       full_triangle=bool(opts.get("full_triangle", False)))
     l2_before = expert_objective(init_params, stats, reg)
     info = {
         "solver": solver,
@@ -1036,17 +1448,29 @@ def solve_expert_mstep(X, W, gamma, init_params, solver="convex", reg=1e-6, stat
             reg_solve = white.reg if whiten else reg
             eps = opts.get("eps")
             if eps is None:
-                min_precision = check_positive("min_precision", opts.get("min_precision", 1e-6))
+                min_precision = check_positive("min_precision", opts.get("min_precision", MIN_PRECISION))
                 eps = min_precision if whiten else _default_eps(stats, reg, min_precision)
             eps = check_positive("eps", eps)
             backend = opts.get("backend", "auto")
-            if backend == "auto":
-                backend = "clarabel" if stats.shape[2] <= _CLARABEL_MAX_P else "scs"
-            nat, status, details = _solve_convex_drake(
-                s_solve, reg_solve, eps, backend=backend,
-                verbose=opts.get("verbose", False), tol=opts.get("tol", 1e-10),
-                scs_tol=opts.get("scs_tol", 1e-7),
-            )
+            if backend in ("auto", "newton"):
+                ref = init_params.to_natural()
+                start = white.forward(ref) if whiten else ref
+                tol = opts.get("tol", 1e-10)
+                nat, status, details = None, "", {}
+                if opts.get("warm_start", False):
+                    # a start near the optimum (the previous EM iteration's convex solution) is
+                    # close to the central path at a small mu: begin there, fall back to a cold
+                    # start (mu0 = 10) if that does not end optimal
+                    nat, status, details = _solve_convex_newton(
+                        s_solve, reg_solve, eps, start=start, tol=tol, mu0=_WARM_MU0)
+                if not status.endswith("optimal"):
+                    nat, status, details = _solve_convex_newton(s_solve, reg_solve, eps, start=start, tol=tol)
+            else:
+                nat, status, details = _solve_convex_drake(
+                    s_solve, reg_solve, eps, backend=backend,
+                    verbose=opts.get("verbose", False), tol=opts.get("tol", 1e-10),
+                    scs_tol=opts.get("scs_tol", 1e-7),
+                )
             info["details"] = details | {"eps": eps, "whiten": whiten}
             if nat is not None:
                 if opts.get("regauge", True):

@@ -26,9 +26,10 @@ mu_t(x) = B_t z and L_m^-1 (mu_m - mu_t) = R_tm z.
 Pair (tuple) index: tuples are flattened in C order, k = np.ravel_multi_index((i_1, ..., i_M),
 (K_1, ..., K_M)); for two factors k = i * K2 + j. ``pair_tuples_[k]`` gives the tuple back.
 
-Training the factors (both named, both class methods):
+Training the factors:
 
-- ``ProductTaskMP.fit_split(X, W, n_components, split)`` -- every factor is fitted on the *same*
+- ``ProductTaskMP(n_components=..., split=..., taskmp_params=...).fit(X, y)`` (or the class method
+  ``ProductTaskMP.fit_split(X, W, n_components, split)``) -- every factor is fitted on the *same*
   main-task demonstrations (X, W), each on its own column(s) of X (Task1: y_11 and y_ee).
 - ``ProductTaskMP.fit_independent((X1, W1), (X2, W2), n_components=...)`` -- each factor is fitted
   on demonstrations of its own sub-task (Task1 sub-task datasets "task1-y11", "task1-yee").
@@ -45,13 +46,12 @@ from scipy.linalg import solve_triangular
 
 from taskmp_drake._checks import as_float_array, check_int, check_random_state, check_same_length
 from taskmp_drake._checks import cholesky as _cholesky
-from taskmp_drake.taskmp import logsumexp
+from taskmp_drake.taskmp import LOG_2PI, TaskMP, logsumexp
 
 __all__ = ["ProductTaskMP", "ExpertProducts", "factor_arrays", "check_pairs"]
 
-_LOG_2PI = np.log(2.0 * np.pi)
-# points per chunk when an (n, P, rows) temporary would otherwise get large
-_CHUNK_ELEMENTS = 4_000_000
+#: elements of an (n, P, rows) temporary above which the product and the gates work in chunks of points
+CHUNK_ELEMENTS = 4_000_000
 
 
 class ExpertProducts(NamedTuple):
@@ -177,18 +177,33 @@ def _as_columns(name, sel, n_features=None):
 class ProductTaskMP:
     """Product of M >= 2 fitted TaskMPs as a mixture over prod_m K_m expert tuples.
 
+    Two ways to build one: from fitted factors, ``ProductTaskMP(factors, split=...)`` (ready at
+    once), or as an estimator, ``ProductTaskMP(n_components=(3, 3), split=..., taskmp_params={...},
+    random_state=0).fit(X, y)``, which trains every factor on the same main-task demonstrations,
+    each on its own columns of X (*split* training; :meth:`fit_split` is a thin wrapper of it).
+
     Parameters
     ----------
-    factors : sequence of fitted TaskMP
+    factors : sequence of fitted TaskMP, optional
         M >= 2 for a product; M = 1 is accepted and reproduces the factor's own experts (a check).
+        None: an unfitted estimator, built by :meth:`fit`.
         Each needs ``betas_`` (K_m, dw, dx_m + 1) with the bias last, ``expert_covariances_``
         (K_m, dw, dw) and, for the product-of-gatings gate, ``log_gating_proba(X_m)``. All must
         share dw (and the basis, when they carry one as ``basis_``/``basis``).
     split : sequence of column selectors, optional
         Which columns of the main task x factor m reads (int, slice or sequence of ints, one per
         factor). Default: consecutive blocks whose widths are the factors' dx_m.
+        For :meth:`fit`: default one factor per column of X.
     n_features : int, optional
-        Width dx of the main task x. Default: the largest selected column + 1.
+        Width dx of the main task x. Default: the largest selected column + 1 (for :meth:`fit`:
+        X's width).
+    n_components : int or sequence of int, default 3
+        K_m per factor, for :meth:`fit` (an int: the same K for every factor).
+    taskmp_params : dict, optional
+        Keyword arguments of every factor's ``TaskMP`` (reg_covar, ridge, standardize, tol, ...),
+        for :meth:`fit`.
+    random_state : None, int or RandomState
+        Seeds the factors in :meth:`fit` (one derived seed each).
 
     Attributes
     ----------
@@ -209,7 +224,56 @@ class ProductTaskMP:
         B_t with mu_t(x) = B_t z, z = [x_1, 1, ..., x_M, 1].
     """
 
-    def __init__(self, factors, split=None, n_features=None):
+    def __init__(self, factors=None, split=None, n_features=None, n_components=3, taskmp_params=None,
+                 random_state=None):
+        self.factors = factors
+        self.split = split
+        self.n_features = n_features
+        self.n_components = n_components
+        self.taskmp_params = taskmp_params
+        self.random_state = random_state
+        # once built, ``factors`` and ``n_features`` hold the fitted factors and dx; fit() reads
+        # the width asked for here
+        self._n_features_param = n_features
+        if factors is not None:
+            self._build(factors, split, n_features)
+
+    def fit(self, X, y):
+        """*Split* training: fit one TaskMP per factor on (X[:, split[m]], y); returns self.
+
+        Parameters
+        ----------
+        X : array_like, shape (n, dx)
+            Main-task variables (Task1: (y_11, y_ee)).
+        y : array_like, shape (n, dw)
+            Weight vectors.
+
+        Returns
+        -------
+        self : ProductTaskMP
+        """
+        X = as_float_array("X", X, ndim=2)
+        W = as_float_array("y", y, ndim=2)
+        check_same_length(X=X, y=W)
+        split = [[c] for c in range(X.shape[1])] if self.split is None else list(self.split)
+        ks = _components(self.n_components, len(split))
+        cols = [_as_columns(f"split[{m}]", s, X.shape[1]) for m, s in enumerate(split)]
+        if max(int(c.max()) for c in cols) >= X.shape[1]:
+            raise ValueError(f"split selects a column beyond X's width {X.shape[1]}")
+        params = dict(self.taskmp_params or {})
+        bad = {"n_components", "random_state"} & set(params)
+        if bad:
+            raise ValueError(f"taskmp_params must not set {sorted(bad)} (they are ProductTaskMP's own)")
+        seeds = check_random_state(self.random_state).randint(np.iinfo(np.int32).max, size=len(cols))
+        factors = [
+            TaskMP(n_components=k, random_state=int(s), **params).fit(X[:, c], W)
+            for k, c, s in zip(ks, cols, seeds)
+        ]
+        n_features = X.shape[1] if self._n_features_param is None else self._n_features_param
+        self._build(factors, cols, n_features)
+        return self
+
+    def _build(self, factors, split, n_features):
         try:
             factors = tuple(factors)
         except TypeError:
@@ -264,8 +328,67 @@ class ProductTaskMP:
         self._precompute(arrays)
 
     # ------------------------------------------------------------------ precomputation
+    def _common_span(self):
+        """(V (dw, p), nu (M,), offset (dw,)) when every factor was fitted in one span, else None.
+
+        A TaskMP fitted with its ``low_rank`` projection has every expert mean in
+        ``weight_offset_ + span(weight_basis_)`` and every expert covariance
+        V S V^T + ``null_variance_`` (I - V V^T). When all factors share the span and the offset
+        (split training: the same demonstrations), every pair Gaussian has that structure too, with
+        null variance 1 / sum_m (1 / nu_m), and all pair computations run in p dimensions, exactly.
+        """
+        Vs = [getattr(f, "weight_basis_", None) for f in self.factors]
+        if any(V is None for V in Vs):
+            return None
+        V = np.asarray(Vs[0], dtype=float)
+        if V.ndim != 2 or V.shape[0] != self.n_weights or V.shape[1] >= self.n_weights:
+            return None
+        for Vm in Vs[1:]:
+            Vm = np.asarray(Vm, dtype=float)
+            if Vm.shape != V.shape or not np.allclose(Vm @ (Vm.T @ V), V, rtol=0, atol=1e-10):
+                return None
+        offsets = [np.asarray(getattr(f, "weight_offset_", None), dtype=float) for f in self.factors]
+        scale = max(1.0, float(np.max(np.abs(offsets[0]))))
+        if any(o.shape != (self.n_weights,) or not np.allclose(o, offsets[0], rtol=0, atol=1e-10 * scale)
+               for o in offsets):
+            return None
+        nus = np.array([float(getattr(f, "null_variance_", 0.0) or 0.0) for f in self.factors])
+        if np.any(~np.isfinite(nus)) or np.any(nus <= 0):
+            return None
+        return V, nus, offsets[0]
+
     def _precompute(self, arrays):
-        M, dw, T = self.n_factors, self.n_weights, self.pair_tuples_
+        span = self._common_span()
+        self._span = None
+        if span is None:
+            self._precompute_in(arrays, self.n_weights)
+            return
+        V, nus, offset = span
+        dw, p = V.shape
+        M = self.n_factors
+        # the factors in span coordinates: V^T beta (K, p, dx+1), V^T Sigma V (K, p, p)
+        reduced = []
+        for b, c in arrays:
+            cz = V.T[None] @ c @ V[None]
+            reduced.append((V.T[None] @ b, 0.5 * (cz + np.swapaxes(cz, 1, 2))))
+        self._precompute_in(reduced, p)
+        n_null = dw - p
+        nu_t = 1.0 / np.sum(1.0 / nus)
+        # null block: M isotropic Gaussians with equal means (the offset) -> only log-dets remain
+        self._logz_const = self._logz_const + (
+            -0.5 * (M - 1) * n_null * LOG_2PI - 0.5 * n_null * np.sum(np.log(nus)) + 0.5 * n_null * np.log(nu_t)
+        )
+        self._mean_maps_z = self.mean_maps_  # (P, p, dz)
+        lifted = V[None] @ self._mean_maps_z  # (P, dw, dz)
+        bias_cols = self._z_offsets[1:] - 1  # z = [x_1, 1, ..., x_M, 1]: each bias is 1
+        lifted[:, :, bias_cols] += offset[None, :, None] / M
+        self.mean_maps_ = lifted
+        null_proj = np.eye(dw) - V @ V.T
+        self.precisions_ = V[None] @ self.precisions_ @ V.T[None] + null_proj[None] / nu_t
+        self._span = (V, nu_t, offset, null_proj)
+
+    def _precompute_in(self, arrays, dw):
+        M, T = self.n_factors, self.pair_tuples_
         P = self.n_experts
         dz_parts = [b.shape[2] for b, _ in arrays]
         self._z_offsets = np.concatenate([[0], np.cumsum(dz_parts)]).astype(int)
@@ -309,16 +432,19 @@ class ProductTaskMP:
         )
         # x-independent part of log Z_t: (P,)
         self._logz_const = (
-            -0.5 * (M - 1) * dw * _LOG_2PI - 0.5 * logdet_sum - 0.5 * self._logdet_prec
+            -0.5 * (M - 1) * dw * LOG_2PI - 0.5 * logdet_sum - 0.5 * self._logdet_prec
         )
         self._covariances = None
 
     @property
     def covariances_(self):
         if self._covariances is None:
-            eye = np.broadcast_to(np.eye(self.n_weights), self._prec_chol.shape)
+            eye = np.broadcast_to(np.eye(self._prec_chol.shape[1]), self._prec_chol.shape)
             y = solve_triangular(self._prec_chol, eye, lower=True)
             cov = solve_triangular(self._prec_chol, y, lower=True, trans="T")
+            if self._span is not None:  # V C V^T + nu_t (I - V V^T)
+                V, nu_t, _, null_proj = self._span
+                cov = V[None] @ cov @ V.T[None] + nu_t * null_proj[None]
             self._covariances = 0.5 * (cov + np.swapaxes(cov, 1, 2))
         return self._covariances
 
@@ -360,7 +486,7 @@ class ProductTaskMP:
         return [X[:, c] for c in self.columns_]
 
     def _chunks(self, n, rows):
-        step = max(1, _CHUNK_ELEMENTS // max(1, self.n_experts * rows))
+        step = max(1, CHUNK_ELEMENTS // max(1, self.n_experts * rows))
         return [slice(s, min(n, s + step)) for s in range(0, n, step)]
 
     # ------------------------------------------------------------------ expert products
@@ -451,15 +577,26 @@ class ProductTaskMP:
         """
         Z = self.design(X)
         W = self._check_W(W, Z.shape[0])
-        n, dw = W.shape
+        n = W.shape[0]
+        maps, extra = self.mean_maps_, 0.0
+        if self._span is not None:
+            # span part in p dimensions; null part: |(I - V V^T) w - offset|^2 / nu_t, same for all t
+            V, nu_t, offset, _ = self._span
+            Wz = W @ V
+            null_res = W - Wz @ V.T - offset
+            n_null = V.shape[0] - V.shape[1]
+            extra = (-0.5 * np.einsum("nd,nd->n", null_res, null_res) / nu_t
+                     - 0.5 * n_null * (LOG_2PI + np.log(nu_t)))[:, None]
+            W, maps = Wz, self._mean_maps_z
+        dw = W.shape[1]
         out = np.empty((n, self.n_experts))
         for sl in self._chunks(n, dw):
             # mu_t(x_n) as (P, c, dw) = (c, dz) @ (P, dz, dw)
-            diff = W[None, sl, :] - Z[sl] @ np.swapaxes(self.mean_maps_, 1, 2)
+            diff = W[None, sl, :] - Z[sl] @ np.swapaxes(maps, 1, 2)
             # u = L_P^T (w - mu), rows as (P, c, dw) = (P, c, dw) @ (P, dw, dw): batched GEMM
             u = diff @ self._prec_chol
             out[sl] = -0.5 * np.einsum("pne,pne->np", u, u)
-        return out + 0.5 * (self._logdet_prec - dw * _LOG_2PI)[None, :]
+        return out + 0.5 * (self._logdet_prec - dw * LOG_2PI)[None, :] + extra
 
     def log_gating_proba(self, X):
         """Product of the factors' gatings (Eq. 42), normalised over tuples.
@@ -546,25 +683,11 @@ class ProductTaskMP:
         Returns
         -------
         ProductTaskMP
+            ``ProductTaskMP(n_components=..., split=..., taskmp_params=..., random_state=...)
+            .fit(X, W)``.
         """
-        from taskmp_drake.taskmp import TaskMP
-
-        X = as_float_array("X", X, ndim=2)
-        W = as_float_array("W", W, ndim=2)
-        check_same_length(X=X, W=W)
-        if split is None:
-            split = [[c] for c in range(X.shape[1])]
-        split = list(split)
-        ks = _components(n_components, len(split))
-        cols = [_as_columns(f"split[{m}]", s, X.shape[1]) for m, s in enumerate(split)]
-        if max(int(c.max()) for c in cols) >= X.shape[1]:
-            raise ValueError(f"split selects a column beyond X's width {X.shape[1]}")
-        seeds = check_random_state(random_state).randint(np.iinfo(np.int32).max, size=len(cols))
-        factors = [
-            TaskMP(n_components=k, random_state=int(s), **taskmp_kwargs).fit(X[:, c], W)
-            for k, c, s in zip(ks, cols, seeds)
-        ]
-        return cls(factors, split=cols, n_features=X.shape[1])
+        return cls(n_components=n_components, split=split, random_state=random_state,
+                   taskmp_params=taskmp_kwargs).fit(X, W)
 
     @classmethod
     def fit_independent(cls, *datasets, n_components, split=None, random_state=None, **taskmp_kwargs):
@@ -585,8 +708,6 @@ class ProductTaskMP:
         -------
         ProductTaskMP
         """
-        from taskmp_drake.taskmp import TaskMP
-
         if len(datasets) < 1:
             raise ValueError("fit_independent needs one (X_m, W_m) dataset per factor")
         data = []

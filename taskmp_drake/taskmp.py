@@ -24,7 +24,7 @@ import zipfile
 import zlib
 
 import numpy as np
-from scipy.linalg import lapack
+from scipy.linalg import blas, lapack
 from sklearn.base import BaseEstimator
 from sklearn.cluster import KMeans
 from sklearn.exceptions import ConvergenceWarning
@@ -42,6 +42,7 @@ from taskmp_drake._checks import (
 )
 from taskmp_drake.em import EMMixture
 from taskmp_drake.fileio import atomic_open
+from taskmp_drake.promp import ProMP
 
 __all__ = [
     "TaskMP",
@@ -64,6 +65,9 @@ FORMAT_VERSION = 1
 #: initialisations of :class:`TaskMP` (besides ``warm_start``)
 INIT_PARAMS = ("kmeans", "random")
 
+# optional: the span structure of a projected fit (``weight_basis_``), see TaskMP.low_rank
+_SPAN_KEYS = ("weight_basis_", "weight_offset_")
+
 _ARRAY_KEYS = (
     "weights_",
     "gate_means_",
@@ -81,8 +85,8 @@ _ARRAY_KEYS = (
 def logsumexp(a, axis=1, keepdims=False):
     """log sum exp along ``axis``, stable (max shift); rows of all -inf give -inf.
 
-    A lean numpy version: scipy.special.logsumexp's array-API dispatch cost ~0.4 ms per call
-    here, comparable to a whole small EM iteration.
+    A lean numpy version: scipy.special.logsumexp's array-API dispatch costs about as much as a
+    small EM iteration (``benchmarks/bench_taskmp.py`` times the iterations).
 
     Parameters
     ----------
@@ -120,10 +124,10 @@ def factorize(name, covs):
     """Cholesky factors and their inverses (the precision Cholesky factors) of a stack.
 
     Mahalanobis distances are computed as ||L^-1 r||^2 with the triangular inverse (LAPACK
-    dtrtri, d^3/3 flops) applied by GEMM. This is a deliberate exception to "solve, never
-    invert": measured here at d = 70, n = 500, one triangular solve took 0.29 ms against
-    0.03 ms (dtrtri) + 0.12 ms (GEMM), and the inverse is also what the log-prior's
-    tr(Sigma^-1) needs. The inverse of a Cholesky factor is as accurate as a triangular solve
+    dtrtri, d^3/3 flops) applied by a triangular multiply. This is a deliberate exception to
+    "solve, never invert": a triangular solve per component was several times slower than
+    dtrtri plus the multiply (RESULTS.md, "TaskMP design measurements"), and the inverse is
+    also what the log-prior's tr(Sigma^-1) needs. The inverse of a Cholesky factor is as accurate as a triangular solve
     with it (both are backward stable; scikit-learn's GaussianMixture does the same).
 
     Parameters
@@ -140,12 +144,13 @@ def factorize(name, covs):
         Lower L_k^-1, so Sigma_k^-1 = L_k^-T L_k^-1.
     """
     chol = cholesky(name, covs)
-    prec = np.empty_like(chol)
+    prec = chol.copy()
     for k in range(chol.shape[0]):
-        # chol[k].T is the upper factor L^T as a Fortran-ordered view (no copy for LAPACK);
-        # (L^T)^-1 transposed is L^-1, lower with a zero upper triangle
-        inv_upper, info = lapack.dtrtri(chol[k].T, lower=0)
-        prec[k] = inv_upper.T
+        # prec[k].T is the upper factor L^T as a Fortran-ordered view (no copy for LAPACK),
+        # inverted in place: (L^T)^-1 transposed is L^-1, lower with a zero upper triangle
+        inv_upper, info = lapack.dtrtri(prec[k].T, lower=0, overwrite_c=1)
+        if not np.shares_memory(inv_upper, prec):  # (a LAPACK wrapper that copied)
+            prec[k] = inv_upper.T
         if info != 0:
             raise ValueError(f"{name} {k} is singular (LAPACK dtrtri info={info})")
     return chol, prec
@@ -177,8 +182,8 @@ def gaussian_log_density(X, means, prec_chol):
 def expert_log_density(Xb, W, betas, prec_chol):
     """log N(w_n | beta_k x_bn, Sigma_k) for all n and k.
 
-    One residual and one GEMM per component: a fully batched version would hold the (K, n, dw)
-    residual array at once (88 MB at K = 110, n = 500, dw = 200) for no speed gain.
+    One residual and one triangular multiply per component: a fully batched version would hold
+    the (K, n, dw) residual array at once for no speed gain.
 
     Parameters
     ----------
@@ -196,22 +201,17 @@ def expert_log_density(Xb, W, betas, prec_chol):
     K = betas.shape[0]
     maha = np.empty((K, n))
     resid = np.empty((n, dw))
-    z = np.empty((n, dw))
     for k in range(K):  # reused buffers: no (n, dw) allocation per component
         np.matmul(Xb, betas[k].T, out=resid)
         np.subtract(W, resid, out=resid)  # r_nk = w_n - beta_k x_bn
-        np.matmul(resid, prec_chol[k].T, out=z)  # (n, dw) = r_nk^T L_k^-T
-        np.multiply(z, z, out=z)
-        z.sum(axis=1, out=maha[k])
+        # L_k^-1 r^T in place by a triangular multiply (half a GEMM's flops): resid.T is the
+        # Fortran view BLAS wants, prec_chol[k].T the upper factor (L^-1)^T, applied transposed
+        zt = blas.dtrmm(1.0, prec_chol[k].T, resid.T, side=0, lower=0, trans_a=1, overwrite_b=1)
+        if not np.shares_memory(zt, resid):  # (an unusual BLAS build copied instead)
+            resid[...] = zt.T
+        np.einsum("nd,nd->n", resid, resid, out=maha[k])  # one pass: square and sum
     logdet = -2.0 * np.log(np.diagonal(prec_chol, axis1=1, axis2=2)).sum(axis=1)
     return -0.5 * (maha.T + logdet[None, :] + dw * LOG_2PI)
-
-
-def _ridge_mask(dx):
-    """D = diag(1, ..., 1, 0): the ridge acts on the slopes only, never on the bias (last)."""
-    mask = np.ones(dx + 1)
-    mask[-1] = 0.0
-    return np.diag(mask)
 
 
 def _kmeans_responsibilities(X, n_components, seed):
@@ -326,8 +326,8 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
         ``reg_covar`` and ``ridge`` are *relative* to the data's scale; the fitted parameters
         are mapped back exactly (an affine change of variables), so every fitted attribute,
         prediction and density is in the original units. Recommended for demonstration data,
-        whose scale differs by orders of magnitude between tasks and ranges (measured on Task2:
-        see RESULTS.md and ``benchmarks/task2_gap.py``).
+        whose scale differs by orders of magnitude between tasks and ranges (RESULTS.md,
+        ``benchmarks/task2_gap.py``).
     tol : float >= 0, default 1e-5
         EM stops when the per-sample objective changes by less than ``tol``.
     max_iter : int >= 0, default 200
@@ -375,6 +375,13 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
         dw (1 for a 1-D y).
     rank_ : int
         Dimension p of the weight space EM ran in (dw unless ``low_rank`` projected).
+    weight_basis_ : ndarray, shape (dw, p), or None
+        With the projection: the orthonormal V; every expert mean lies in ``weight_offset_`` +
+        span(V) and every expert covariance is V S_k V^T + ``null_variance_`` (I - V V^T).
+        Products of TaskMPs sharing V work in p dimensions. None without the projection.
+    null_variance_ : float or None
+    weight_offset_ : ndarray, shape (dw,), or None
+        The component of the weights' mean orthogonal to span(V).
     converged_ : bool
     n_iter_ : int
         EM iterations (M-step + E-step) of the kept initialisation.
@@ -382,7 +389,13 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
         Final per-sample objective of the kept initialisation (that of the returned parameters).
     log_likelihood_history_ : ndarray, shape (n_iter_ + 1,)
         Per-sample objective after the k-means M-step and after every EM iteration; never
-        decreases (up to round-off and the O(1e-6) effect of dropping a dead component).
+        decreases in exact arithmetic (up to the O(1e-6) effect of dropping a dead component).
+        In float64 the guarantee holds to round-off when every covariance's condition number is
+        far below 1 / eps, which reg_covar ensures if reg_covar >= 1e-10 times the largest
+        variance of the data EM sees (any reg_covar >= 1e-10 with ``standardize=True``). Below
+        that -- e.g. x ~ 1e5 unstandardised with reg_covar = 1e-6, a ratio of 1e-16 -- a
+        component collapsed on duplicated points has a covariance below the round-off of its
+        scatter matrix, and decreases of ~1e-4 nats per sample have been seen.
         With ``standardize=True`` it is the standardised problem's objective plus the constant
         log-Jacobian of the change of variables (so its likelihood part is in original units).
     q_history_ : ndarray, shape (n_iter_ + 1,)
@@ -422,25 +435,22 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
 
     Why not a fixed Wishart prior (Sigma_k = (S_k + c I) / N_k)? Its floor c / N_k shrinks as
     a component grows; on rank-deficient data (W spanning 5 of 30 dimensions) that favours big
-    components by (null dims / 2) log(N_j / N_k) nats per point, and measured here 2 of 3 and 4
-    of 6 components collapsed. Adding r I after an unregularised M-step (scikit-learn) is not an
+    components by (null dims / 2) log(N_j / N_k) nats per point, and components collapsed in
+    practice (RESULTS.md). Adding r I after an unregularised M-step (scikit-learn) is not an
     exact maximiser of anything and carries no monotonicity guarantee.
 
     **Eq. 26 is not that objective.** The thesis's Q = sum_nk gamma_nk (ln p(k|x_n) +
     ln p(w_n|k, x_n)) uses the *conditional* gate p(k|x), while Eq. 27 maximises
-    sum gamma ln pi_k N(x|k); so Q can decrease under Eq. 27-29 (it does, by ~1e-5 per sample,
-    on smooth deterministic data). It is kept as :meth:`complete_data_q` and ``q_history_`` for
+    sum gamma ln pi_k N(x|k); so Q can decrease under Eq. 27-29 (it does, slightly, on smooth
+    deterministic data). It is kept as :meth:`complete_data_q` and ``q_history_`` for
     comparison, with gamma of Eq. 25.
 
     **Initialisation.** Hard responsibilities from scikit-learn's ``KMeans`` (one k-means run
     per restart) on the column-standardised task variables X, not on [x, w]: the gate only sees
     x, so clusters compact in x give gates that can select them; with dim w = 70-200 against
     dim x = 2-3, k-means on [x, w] is dominated by w and returns clusters that overlap in x.
-    Standardising puts positions (m) and angles (rad) on one scale. Measured on Task2 demos
-    (500 train / 100 test, mean of 3 seeds, w-space MSE of the best-expert prediction): X
-    2.95e-2 / 3.51e-2 at K = 20 / 50, against 3.28e-2 / 4.17e-2 for standardised [x, w] with
-    equal block weights and 4.17e-2 / 4.69e-2 for per-column standardised [x, w] ([x, w] reached
-    a slightly higher training objective, +1.4 nats per sample, but predicted worse).
+    Standardising puts positions (m) and angles (rad) on one scale. On Task2 demonstrations
+    k-means on X predicted better than on standardised [x, w] (RESULTS.md).
 
     **Degenerate cases.**
 
@@ -539,9 +549,10 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
                     f"{(X.shape[1], W.shape[1])}"
                 )
             self._warm_resp = self._posterior(X, W, K)
-        scaling = _Scaling.of(X, W) if self.standardize else None
-        if scaling is not None:
-            X, W = scaling.forward(X, W)
+        # EM always runs on centred data (exact: the model is translation-equivariant in x and w,
+        # the bias being unpenalised); this avoids cancellation when |x| or |w| is far from 0
+        scaling = _Scaling.of(X, W) if self.standardize else _Scaling.centring(X, W)
+        X, W = scaling.forward(X, W)
         proj = _Projection.of(W, low_rank_tolerance(self.low_rank), float(self.reg_covar))
         Wp = proj.forward(W) if proj is not None else W
         try:
@@ -552,15 +563,24 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
         obj_shift, q_shift = 0.0, 0.0
         if proj is not None:
             params, obj_shift, q_shift = proj.backward(params, float(self.reg_covar))
-        if scaling is not None:
-            params = scaling.backward(params)
-            obj_shift += scaling.log_jacobian
-            q_shift += scaling.log_jacobian
+        params = scaling.backward(params)
+        obj_shift += scaling.log_jacobian
+        q_shift += scaling.log_jacobian
         _check_fitted_parameters(params)
         self._set_parameters(params)
         self.n_features_in_ = X.shape[1]
         self.n_outputs_ = W.shape[1]
         self.rank_ = W.shape[1] if proj is None else proj.rank
+        # the span structure, for products of TaskMPs: every expert mean lies in
+        # weight_offset_ + span(weight_basis_), every expert covariance is
+        # V S V^T + null_variance_ (I - V V^T)  (None without the projection)
+        if proj is None:
+            self.weight_basis_, self.null_variance_, self.weight_offset_ = None, None, None
+        else:
+            V = proj.V
+            self.weight_basis_ = V
+            self.null_variance_ = float(self.reg_covar) * scaling.w_scale**2
+            self.weight_offset_ = scaling.w_mean - V @ (V.T @ scaling.w_mean)
         self._store_em_result(result, obj_shift, {"q": q_shift})
         return self
 
@@ -625,11 +645,12 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
         return self._params()
 
     def _set_parameters(self, params):
-        self.weights_ = params["weights"]
-        self.gate_means_ = params["gate_means"]
-        self.gate_covariances_ = params["gate_covs"]
-        self.betas_ = params["betas"]
-        self.expert_covariances_ = params["expert_covs"]
+        # C order, as a loaded model has it: predictions are then bit-identical after save/load
+        self.weights_ = np.ascontiguousarray(params["weights"])
+        self.gate_means_ = np.ascontiguousarray(params["gate_means"])
+        self.gate_covariances_ = np.ascontiguousarray(params["gate_covs"])
+        self.betas_ = np.ascontiguousarray(params["betas"])
+        self.expert_covariances_ = np.ascontiguousarray(params["expert_covs"])
         self.n_components_ = int(self.weights_.size)
         self._gate_chol = params["gate_chol"]
         self._gate_prec = params["gate_prec"]
@@ -789,6 +810,53 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
             out[idx] = Xb[idx] @ self.betas_[comp].T + z[idx] @ self._expert_chol[comp].T
         return self._out(out)
 
+    def to_promp(self, x, basis, n_dofs, mode="expert", obs_cov=0.0):
+        """The weight distribution for one task x as a :class:`~taskmp_drake.promp.ProMP`.
+
+        The bridge to ProMP operations: the returned primitive conditions (e.g. on the start
+        state), samples and gives marginals like any other.
+
+        Parameters
+        ----------
+        x : array_like, shape (dx,) or (1, dx)
+        basis : promp.Basis
+            The basis the weights were computed with (``dw = n_dofs * basis.n_basis``).
+        n_dofs : int
+        mode : {"expert", "mixture"}, default "expert"
+            "expert": the gate's most probable expert, N(beta_k x_b, Sigma_k) -- the prediction
+            rule of Eq. 30-32, so ``to_promp(x).mean == predict(x)``. "mixture": the
+            moment-matched Gaussian of the whole mixture p(w|x): mean m = sum_k g_k mu_k,
+            covariance sum_k g_k (Sigma_k + mu_k mu_k^T) - m m^T (g_k = p(k|x)); it keeps the
+            spread between experts, but for multi-modal p(w|x) its mean may lie between modes.
+        obs_cov : float or array_like
+            Observation noise of the ProMP (see ``ProMP``).
+
+        Returns
+        -------
+        ProMP
+        """
+        if mode not in ("expert", "mixture"):
+            raise ValueError(f"mode must be 'expert' or 'mixture', got {mode!r}")
+        check_is_fitted(self, "betas_")
+        reject_complex(x=x)
+        x = np.asarray(x, dtype=float)
+        if x.ndim == 1:
+            x = x[None, :]
+        if x.ndim != 2 or x.shape[0] != 1:
+            raise ValueError(f"x must be one task, shape ({self.n_features_in_},), got {x.shape}")
+        X = self._check_X(x)
+        means = self.expert_means(X)[0]  # (K, dw)
+        if mode == "expert":
+            k = int(np.argmax(self._log_gate_joint(X)[0]))
+            mean, cov = means[k], self.expert_covariances_[k]
+        else:
+            g = self.gating_proba(X)[0]  # (K,)
+            mean = g @ means
+            d = means - mean  # (K, dw): sum_k g_k (Sigma_k + d_k d_k^T), stable form
+            cov = np.einsum("k,kij->ij", g, self.expert_covariances_) + (d * g[:, None]).T @ d
+            cov = 0.5 * (cov + cov.T)
+        return ProMP(basis, n_dofs, mean, cov, obs_cov=obs_cov)
+
     # ---------------------------------------------------------------------------------------
     # likelihoods
     # ---------------------------------------------------------------------------------------
@@ -877,6 +945,100 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
             expert_prec=self._expert_prec,
         )
 
+    @classmethod
+    def from_parameters(cls, weights, gate_means, gate_covariances, betas, expert_covariances, **params):
+        """A fitted TaskMP from given parameters (checked), e.g. a known model or another fit's.
+
+        Parameters
+        ----------
+        weights : array_like, shape (K,)
+            Non-negative, summing to one.
+        gate_means : array_like, shape (K, dx)
+        gate_covariances : array_like, shape (K, dx, dx)
+            Symmetric positive definite.
+        betas : array_like, shape (K, dw, dx + 1)
+            Bias last.
+        expert_covariances : array_like, shape (K, dw, dw)
+            Symmetric positive definite.
+        **params
+            Constructor parameters (used by a later ``fit``, e.g. with ``warm_start=True``).
+
+        Returns
+        -------
+        model : TaskMP
+            With ``n_iter_ = 0``, empty histories, ``lower_bound_ = nan`` and ``converged_ =
+            False`` (it was not fitted); it predicts, scores, saves and loads like a fitted one.
+        """
+        model = cls(**params)
+        arrays = dict(weights_=weights, gate_means_=gate_means, gate_covariances_=gate_covariances,
+                      betas_=betas, expert_covariances_=expert_covariances)
+        for key, value in arrays.items():
+            reject_complex(**{key: value})
+            arrays[key] = np.array(value, dtype=float)
+        K = arrays["weights_"].shape[0] if arrays["weights_"].ndim == 1 else -1
+        gm = arrays["gate_means_"]
+        be = arrays["betas_"]
+        if K < 1 or gm.ndim != 2 or be.ndim != 3:
+            raise ValueError(
+                "from_parameters needs weights (K,), gate_means (K, dx), betas (K, dw, dx + 1); got "
+                f"shapes {arrays['weights_'].shape}, {gm.shape}, {be.shape}"
+            )
+        try:
+            model._install(arrays, K, gm.shape[1], be.shape[1])
+        except _LoadError as exc:
+            raise ValueError(str(exc)) from None
+        model.converged_, model.n_iter_ = False, 0
+        model.log_likelihood_history_ = np.empty(0)
+        model.q_history_ = np.empty(0)
+        model.lower_bound_ = np.nan
+        model.rank_ = be.shape[1]
+        model._y_1d = False
+        return model
+
+    def _install(self, arrays, K, dx, dw):
+        """Check parameter arrays (shapes, finiteness, weights, SPD covariances) and set them."""
+        expected = {
+            "weights_": (K,),
+            "gate_means_": (K, dx),
+            "gate_covariances_": (K, dx, dx),
+            "betas_": (K, dw, dx + 1),
+            "expert_covariances_": (K, dw, dw),
+        }
+        for key, shape in expected.items():
+            if arrays[key].shape != shape:
+                raise _LoadError(f"{key} has shape {arrays[key].shape}, expected {shape}")
+            if not np.all(np.isfinite(arrays[key])):
+                raise _LoadError(f"{key} contains NaN or inf")
+        w = arrays["weights_"]
+        if np.any(w < 0) or abs(w.sum() - 1.0) > 1e-9:
+            raise _LoadError(f"weights_ must be non-negative and sum to one, sum {w.sum()!r}")
+        factors = {}
+        for key in ("gate_covariances_", "expert_covariances_"):
+            c = arrays[key]
+            asym = np.max(np.abs(c - np.swapaxes(c, 1, 2)))
+            if asym > 1e-12 * max(1.0, float(np.max(np.abs(c)))):
+                raise _LoadError(f"{key} is not symmetric (max asymmetry {asym:.3e})")
+            try:
+                factors[key] = factorize(key, c)
+            except ValueError as exc:
+                raise _LoadError(str(exc)) from None
+        self._set_parameters(
+            dict(
+                weights=w,
+                gate_means=arrays["gate_means_"],
+                gate_covs=arrays["gate_covariances_"],
+                gate_chol=factors["gate_covariances_"][0],
+                gate_prec=factors["gate_covariances_"][1],
+                betas=arrays["betas_"],
+                expert_covs=arrays["expert_covariances_"],
+                expert_chol=factors["expert_covariances_"][0],
+                expert_prec=factors["expert_covariances_"][1],
+            )
+        )
+        self.n_features_in_ = dx
+        self.n_outputs_ = dw
+        self.weight_basis_, self.null_variance_, self.weight_offset_ = None, None, None
+
     # ---------------------------------------------------------------------------------------
     # persistence
     # ---------------------------------------------------------------------------------------
@@ -892,7 +1054,9 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
           "y_1d": bool}`` (``y_1d`` optional, default false);
         - float64 arrays ``weights_`` (K,), ``gate_means_`` (K, dx), ``gate_covariances_``
           (K, dx, dx), ``betas_`` (K, dw, dx+1), ``expert_covariances_`` (K, dw, dw),
-          ``log_likelihood_history_`` (T,), ``q_history_`` (T,).
+          ``log_likelihood_history_`` (T,), ``q_history_`` (T,);
+        - optional, for a fit in the span of its data (``weight_basis_`` not None): arrays
+          ``weight_basis_`` (dw, p), ``weight_offset_`` (dw,) and ``"null_variance"`` in the header.
 
         The bytes go to a temporary file in the target's folder, fsynced, then renamed over
         ``path`` (``fileio.atomic_open``): a kill at any moment leaves the old file or the new one.
@@ -918,10 +1082,14 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
             n_components=int(self.n_components_),
             converged=bool(self.converged_),
             n_iter=int(self.n_iter_),
-            lower_bound=float(self.lower_bound_),
+            lower_bound=float(self.lower_bound_) if np.isfinite(self.lower_bound_) else None,
             y_1d=bool(getattr(self, "_y_1d", False)),
         )
         arrays = {key: np.asarray(getattr(self, key), dtype=float) for key in _ARRAY_KEYS}
+        if getattr(self, "weight_basis_", None) is not None:
+            header["null_variance"] = float(self.null_variance_)
+            arrays["weight_basis_"] = np.asarray(self.weight_basis_, dtype=float)
+            arrays["weight_offset_"] = np.asarray(self.weight_offset_, dtype=float)
         with atomic_open(path, "wb") as fh:
             np.savez(fh, header=np.array(json.dumps(header)), **arrays)
 
@@ -988,52 +1156,26 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
                 if a.dtype != np.float64:
                     raise _LoadError(f"{k} has dtype {a.dtype}, expected float64")
                 arrays[k] = np.array(a)
+            for k in _SPAN_KEYS:
+                if k in data.files:
+                    if data[k].dtype != np.float64:
+                        raise _LoadError(f"{k} has dtype {data[k].dtype}, expected float64")
+                    arrays[k] = np.array(data[k])
         model = cls._from_header(header)
         K, dx, dw = (header[k] for k in ("n_components", "n_features_in", "n_outputs"))
-        T = header["n_iter"] + 1
-        expected = {
-            "weights_": (K,),
-            "gate_means_": (K, dx),
-            "gate_covariances_": (K, dx, dx),
-            "betas_": (K, dw, dx + 1),
-            "expert_covariances_": (K, dw, dw),
-            "log_likelihood_history_": (T,),
-            "q_history_": (T,),
-        }
-        for key, shape in expected.items():
-            if arrays[key].shape != shape:
-                raise _LoadError(f"{key} has shape {arrays[key].shape}, expected {shape}")
+        # a model built by from_parameters has no history (and a null lower bound)
+        T = 0 if np.isnan(header["lower_bound"]) else header["n_iter"] + 1
+        if T == 0 and arrays["log_likelihood_history_"].size:
+            raise _LoadError("header 'lower_bound' is null but the file holds a fit history")
+        for key in ("log_likelihood_history_", "q_history_"):
+            if arrays[key].shape != (T,):
+                raise _LoadError(f"{key} has shape {arrays[key].shape}, expected {(T,)}")
             if not np.all(np.isfinite(arrays[key])):
                 raise _LoadError(f"{key} contains NaN or inf")
-        w = arrays["weights_"]
-        if np.any(w < 0) or abs(w.sum() - 1.0) > 1e-9:
-            raise _LoadError(f"weights_ must be non-negative and sum to one, sum {w.sum()!r}")
-        factors = {}
-        for key in ("gate_covariances_", "expert_covariances_"):
-            c = arrays[key]
-            asym = np.max(np.abs(c - np.swapaxes(c, 1, 2)))
-            if asym > 1e-12 * max(1.0, float(np.max(np.abs(c)))):
-                raise _LoadError(f"{key} is not symmetric (max asymmetry {asym:.3e})")
-            try:
-                factors[key] = factorize(key, c)
-            except ValueError as exc:
-                raise _LoadError(str(exc)) from None
-        model._set_parameters(
-            dict(
-                weights=w,
-                gate_means=arrays["gate_means_"],
-                gate_covs=arrays["gate_covariances_"],
-                gate_chol=factors["gate_covariances_"][0],
-                gate_prec=factors["gate_covariances_"][1],
-                betas=arrays["betas_"],
-                expert_covs=arrays["expert_covariances_"],
-                expert_chol=factors["expert_covariances_"][0],
-                expert_prec=factors["expert_covariances_"][1],
-            )
-        )
-        model.n_features_in_ = dx
-        model.n_outputs_ = dw
+        model._install(arrays, K, dx, dw)
         model.rank_ = dw
+        if "weight_basis_" in arrays:
+            model._install_span(arrays, header.get("null_variance"))
         model._y_1d = header["y_1d"]
         model.converged_ = header["converged"]
         model.n_iter_ = header["n_iter"]
@@ -1041,6 +1183,31 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
         model.log_likelihood_history_ = arrays["log_likelihood_history_"]
         model.q_history_ = arrays["q_history_"]
         return model
+
+    def _install_span(self, arrays, nu):
+        """Check and set the optional span structure of a saved projected fit."""
+        V, off = arrays.get("weight_basis_"), arrays.get("weight_offset_")
+        dw = self.n_outputs_
+        if V is None or off is None or V.ndim != 2 or V.shape[0] != dw or not 0 < V.shape[1] < dw:
+            raise _LoadError("weight_basis_ (dw, p) with 0 < p < dw and weight_offset_ (dw,) go together")
+        if off.shape != (dw,) or not (np.all(np.isfinite(V)) and np.all(np.isfinite(off))):
+            raise _LoadError("weight_offset_ must be a finite (dw,) array and weight_basis_ finite")
+        if isinstance(nu, bool) or not isinstance(nu, (int, float)) or not np.isfinite(nu) or nu <= 0:
+            raise _LoadError(f"header 'null_variance' must be a positive number, got {nu!r}")
+        if np.max(np.abs(V.T @ V - np.eye(V.shape[1]))) > 1e-10:
+            raise _LoadError("weight_basis_ is not orthonormal")
+        # the structure a product relies on: Sigma_k = V S V^T + nu (I - V V^T), means in off + span
+        N = np.eye(dw) - V @ V.T
+        scale = max(1.0, float(np.max(np.abs(self.expert_covariances_))))
+        if (np.max(np.abs(N @ self.expert_covariances_ @ N - nu * N)) > 1e-8 * scale
+                or np.max(np.abs(N @ self.expert_covariances_ @ V)) > 1e-8 * scale):
+            raise _LoadError("expert_covariances_ do not have the saved span structure")
+        bscale = max(1.0, float(np.max(np.abs(self.betas_))))
+        if (np.max(np.abs(N @ self.betas_[:, :, :-1])) > 1e-8 * bscale
+                or np.max(np.abs(N @ self.betas_[:, :, -1:] - off[None, :, None])) > 1e-8 * bscale):
+            raise _LoadError("betas_ do not have the saved span structure")
+        self.weight_basis_, self.null_variance_, self.weight_offset_ = V, float(nu), off
+        self.rank_ = V.shape[1]
 
     @classmethod
     def _from_header(cls, header):
@@ -1060,9 +1227,10 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
             if not isinstance(header.get(key), bool):
                 raise _LoadError(f"header {key!r} must be true or false, got {header.get(key)!r}")
         lb = header.get("lower_bound")
-        if isinstance(lb, bool) or not isinstance(lb, (int, float)) or not np.isfinite(lb):
-            raise _LoadError(f"header 'lower_bound' must be a finite number, got {lb!r}")
-        header["lower_bound"] = float(lb)
+        if lb is not None and (isinstance(lb, bool) or not isinstance(lb, (int, float))
+                               or not np.isfinite(lb)):
+            raise _LoadError(f"header 'lower_bound' must be a finite number or null, got {lb!r}")
+        header["lower_bound"] = np.nan if lb is None else float(lb)
         model = cls(**params)
         try:
             model._check_params(header["n_components"])
@@ -1094,6 +1262,11 @@ class _Scaling:
         x_scale[x_scale <= 0] = 1.0  # a constant column stays as it is
         w_scale = float(np.sqrt(np.mean(W.var(axis=0))))
         return cls(X.mean(axis=0), x_scale, W.mean(axis=0), w_scale if w_scale > 0 else 1.0)
+
+    @classmethod
+    def centring(cls, X, W):
+        """Translation only (unit scales, log-Jacobian 0)."""
+        return cls(X.mean(axis=0), np.ones(X.shape[1]), W.mean(axis=0), 1.0)
 
     def forward(self, X, W):
         return (X - self.x_mean) / self.x_scale, (W - self.w_mean) / self.w_scale
@@ -1249,35 +1422,44 @@ def _m_step_arrays(Xb, W, resp, reg, ridge):
     Sx = (diff * resp.T[:, :, None]).transpose(0, 2, 1) @ diff
     gate_covs = Sx / Nk[:, None, None] + reg * np.eye(dx)
 
-    # experts (Eq. 28): normal matrices (K, dx+1, dx+1) and right-hand sides (K, dx+1, dw)
-    D = _ridge_mask(dx)
-    # (n, K*(dx+1)) = gamma_nk x_bn,i ; one GEMM each gives X_b^T R_k X_b and X_b^T R_k W
-    rx = (resp[:, :, None] * Xb[:, None, :]).reshape(n, K * dxb)
-    G = (rx.T @ Xb).reshape(K, dxb, dxb) + ridge * D  # (K, dx+1, dx+1)
-    H = (rx.T @ W).reshape(K, dxb, dw)  # (K, dx+1, dw)
+    # experts (Eq. 28) in centred form: with the bias unpenalised, the ridge solution is
+    # slopes B_k = (S_xw,k)^T (S_x,k + A I)^-1 on the component-centred data and bias
+    # b_k = wbar_k - B_k xbar_k -- the same minimiser as the [x, 1] normal equations, without
+    # their conditioning loss when |x| is far from 0 (cancellation between slope and bias terms).
+    wbar = (resp.T @ W) / Nk[:, None]  # (K, dw)
+    rdiff = diff * resp.T[:, :, None]  # (K, n, dx) = gamma_nk (x_n - xbar_k)
+    Sxw = rdiff.transpose(0, 2, 1) @ W  # (K, dx, dw); sum_n gamma_nk d_kn = 0, so W needs no centring
+    # Jacobi scaling d_i = sqrt(S_ii + A) makes the solve scale-free (exactly equivalent system)
+    d = np.sqrt(np.diagonal(Sx, axis1=1, axis2=2) + ridge)  # (K, dx)
+    d = np.where(d > 0, d, 1.0)
+    A = Sx / (d[:, :, None] * d[:, None, :]) + ridge * np.eye(dx) / (d[:, :, None] * d[:, None, :])
     try:
-        betas_t = np.linalg.solve(G, H)  # (K, dx+1, dw) = beta_k^T
+        slopes_t = np.linalg.solve(A, Sxw / d[:, :, None]) / d[:, :, None]  # (K, dx, dw) = B_k^T
     except np.linalg.LinAlgError:
         raise ValueError(
             "a weighted ridge system of Eq. 28 is singular; use ridge > 0 "
             "(the task variables of some component are collinear)"
         ) from None
-    betas = betas_t.transpose(0, 2, 1).copy()  # (K, dw, dx+1)
+    bias = wbar - np.einsum("kid,ki->kd", slopes_t, gate_means)  # (K, dw) = wbar_k - B_k xbar_k
+    betas = np.concatenate([slopes_t.transpose(0, 2, 1), bias[:, :, None]], axis=2)  # (K, dw, dx+1)
 
     # experts (Eq. 29): one residual scatter per component (SYRK into a reused buffer);
-    # batching would hold the (K, n, dw) residuals at once
-    # The last dx rows of the buffer hold sqrt(A) (beta_k D^(1/2))^T, so that one SYRK gives
-    # sum_n gamma_nk r_nk r_nk^T + A beta_k D beta_k^T.
+    # batching would hold the (K, n, dw) residuals at once. Residuals in centred form,
+    # r_nk = (w_n - wbar_k) - B_k (x_n - xbar_k). The last dx rows of the buffer hold
+    # sqrt(A) B_k^T, so that one SYRK gives sum_n gamma_nk r_nk r_nk^T + A B_k B_k^T.
     expert_covs = np.empty((K, dw, dw))
     sqrt_resp = np.sqrt(resp)
     buf = np.empty((n + dx, dw))
     top = buf[:n]
     sqrt_ridge = np.sqrt(ridge)
+    # [x_n - xbar_k, 1] @ [B_k^T; wbar_k] = wbar_k + B_k (x_n - xbar_k) in one product
+    diff1 = np.concatenate([diff, np.ones((K, n, 1))], axis=2)  # (K, n, dx+1)
+    maps = np.concatenate([slopes_t, wbar[:, None, :]], axis=1)  # (K, dx+1, dw)
     for k in range(K):
-        np.matmul(Xb, betas_t[k], out=top)
+        np.matmul(diff1[k], maps[k], out=top)
         np.subtract(W, top, out=top)
         np.multiply(top, sqrt_resp[:, k : k + 1], out=top)  # sqrt(gamma_nk) r_nk
-        np.multiply(betas_t[k, :dx], sqrt_ridge, out=buf[n:])
+        np.multiply(slopes_t[k], sqrt_ridge, out=buf[n:])
         np.matmul(buf.T, buf, out=expert_covs[k])
     expert_covs /= Nk[:, None, None]
     expert_covs[:, np.arange(dw), np.arange(dw)] += reg

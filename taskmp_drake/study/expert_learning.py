@@ -80,7 +80,9 @@ def _fit(p, kind, Xtr, Wtr):
     pom = ProductOfMixtures(
         n_components=(K, K), solver="convex" if kind == "naive" else kind,
         max_iter=0 if kind == "naive" else p["em_iter"], reg_covar=opts["reg_covar"], pca=p["pca"],
-        init_kwargs={k: opts[k] for k in ("ridge", "standardize", "tol", "max_iter", "n_init")},
+        wishart_scale=opts["reg_covar"],  # the gate prior's own name; this value keeps the old setting
+        init_kwargs={k: opts[k] for k in ("ridge", "standardize", "tol", "max_iter", "n_init")
+                     if k in opts},
         mstep_options=dict(p.get("mstep_options") or {}).get(kind), random_state=p["model_seed"])
     with warnings.catch_warnings():  # a fixed EM budget is the study's choice; see "converged"
         warnings.simplefilter("ignore", ConvergenceWarning)
