@@ -41,11 +41,15 @@ def _typed_rows(path):
 
 
 def differences(study, cfg_json):
-    """Options (CLI spelling) in which a run's configuration differs from the full defaults."""
+    """Options (CLI spelling) in which a run's configuration differs from the full preset."""
+    from taskmp_drake.study.config import preset
+
     cls = get(study).Config
+    full = preset(study, "full")
     out = []
     for f in dataclasses.fields(cls):
         default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
+        default = full.get(f.name, default)
         v = cfg_json.get(f.name)
         if v != default:
             text = " ".join(map(str, v)) if isinstance(v, list) else ("none" if v is None else v)
