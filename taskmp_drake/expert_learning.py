@@ -491,9 +491,6 @@ class ProductOfMixtures(GaussianGatedMixture, EMMixture, BaseEstimator):
         gamma = resp.reshape(n, I, J)
         stats = sufficient_statistics(X, Z, gamma)
         opts = dict(self.mstep_options or {})
-        if (self.solver == "convex" and self._mstep_log and opts.get("backend", "auto") in ("auto", "newton")
-                and "warm_start" not in opts):
-            opts["warm_start"] = True  # the experts are the previous iteration's convex optimum
         try:
             new_experts, info = solve_expert_mstep(
                 X, Z, gamma, experts, solver=self.solver, reg=self.reg, stats=stats, **opts

@@ -120,6 +120,7 @@ _LOG2PI = np.log(2.0 * np.pi)
 #: 1 / MIN_PRECISION times the global residual variance (every factor covariance exists).
 MIN_PRECISION = 1e-3
 _WARM_MU0 = 1e-4  # first barrier weight of a warm-started Newton solve (option warm_start)
+_WARM_MAX_NEWTON = 60  # Newton steps a warm start may take before the cold solve takes over
 _MAX_LOG_DIAG = 600.0  # exp(a) beyond this overflows the objective; such points count as infeasible
 
 
@@ -1368,8 +1369,10 @@ def solve_expert_mstep(X, W, gamma, init_params, solver="convex", reg=1e-6, stat
         gap/feasibility tolerances, 1e-10), ``regauge`` (True: split closest to the start).
         convex with ``backend="scs"``: ``scs_tol`` (eps_abs = eps_rel, 1e-7).
         convex with the Newton backend: ``warm_start`` (False; True: ``init_params`` is near the
-        optimum, e.g. the previous EM iteration's convex solution, so the barrier starts at a
-        small weight; a cold solve follows if that does not end optimal).
+        optimum, so the barrier starts at a small weight; a cold solve follows if that does not
+        end optimal within a few dozen steps). It pays only when gamma changed little; between
+        EM iterations on Task1 the responsibilities move too far and the warm attempt is wasted,
+        so :class:`~taskmp_drake.expert_learning.ProductOfMixtures` does not use it.
         cholesky / lbfgs / lbfgs-fd: ``whiten`` (False: the thesis's problem on the raw data; True:
         the same objective in the whitened coordinates of :class:`_Whitening`, better conditioned).
         cholesky: ``nlp`` ("snopt" | "ipopt"), ``max_iter`` (500 SNOPT major iterations), ``tol`` (1e-8),
@@ -1462,7 +1465,8 @@ def solve_expert_mstep(X, W, gamma, init_params, solver="convex", reg=1e-6, stat
                     # close to the central path at a small mu: begin there, fall back to a cold
                     # start (mu0 = 10) if that does not end optimal
                     nat, status, details = _solve_convex_newton(
-                        s_solve, reg_solve, eps, start=start, tol=tol, mu0=_WARM_MU0)
+                        s_solve, reg_solve, eps, start=start, tol=tol, mu0=_WARM_MU0,
+                        max_newton=_WARM_MAX_NEWTON)
                 if not status.endswith("optimal"):
                     nat, status, details = _solve_convex_newton(s_solve, reg_solve, eps, start=start, tol=tol)
             else:
