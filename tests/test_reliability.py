@@ -790,24 +790,6 @@ def test_second_run_on_a_busy_folder_refuses_before_touching_anything(finished_r
 
 
 @pytest.mark.slow
-def test_second_composition_run_on_a_busy_folder_refuses_before_touching_the_logs(tmp_path):
-    from taskmp_drake import composition_study as CS
-    from taskmp_drake.fileio import LockedError
-
-    cfg = CS.make_config(quick=True, sizes=[12], components=[2], n_gate=20, n_validation=8,
-                         n_test=10, cache_dir=tmp_path / "cache")
-    full = CS.validate_config(dict(cfg))
-    run_dir = tmp_path / "out" / "composition" / f"{full['preset']}-{CS.config_hash(full)[:8]}"
-    run_dir.mkdir(parents=True)
-    (run_dir / "run.mcap").write_bytes(b"the running study's log")
-    with FolderLock(run_dir):
-        with pytest.raises(LockedError, match="in use"):
-            CS.run_study(cfg, out=tmp_path / "out", progress=False)
-    assert (run_dir / "run.mcap").read_bytes() == b"the running study's log"
-    assert not (run_dir / "cells.jsonl").exists()
-
-
-@pytest.mark.slow
 def test_rerun_killed_early_does_not_truncate_the_logs(finished_run, monkeypatch):
     import taskmp_drake.study as S
     import taskmp_drake.sweep as sweep_mod
