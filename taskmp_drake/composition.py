@@ -57,11 +57,10 @@ KNN_OPTIONS = {"n_neighbors": 5, "weights": "distance"}
 VERIFIED_CANDIDATES = 5
 
 
-def trial_seeds(seed, trial, role_offset=0):
-    """Seeds of one trial (all distinct): combined set, the M <= 3 sub-task sets, gate x, model.
-
-    ``role_offset`` separates training (0), validation (1) and test (2) draws of x.
-    """
+def trial_seeds(seed, trial):
+    """Seeds of one trial, all distinct across roles and trials (trial < 50): the combined
+    training set, the M <= 3 sub-task sets, the sampled gate tasks, the model, the validation
+    and the test tasks."""
     base = 100_000 + seed * 1000 + 20 * trial
     return {"combined": base + 1, "sub": [base + 2, base + 3, base + 4], "gate": base + 5,
             "model": base + 6, "validation": base + 7, "test": base + 8}
