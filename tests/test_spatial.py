@@ -158,3 +158,14 @@ def test_fast_demos_not_worse_than_kinematic_trajectory_optimization():
         lower, upper = task.joint_limits
         assert np.all((ref.q >= lower - 1e-9) & (ref.q <= upper + 1e-9))
         assert c <= ref.cost * (1 + 1e-6)
+
+
+@pytest.mark.slow
+def test_spatial_results_do_not_depend_on_n_jobs():
+    task = make_task("spatial-pose")
+    X = task.sample(40, random_state=3)
+    kw = dict(seed=1, chunk_rows=64, polish="verify")
+    a = solve_postures(task, X, n_jobs=1, **kw)
+    b = solve_postures(task, X, n_jobs=2, **kw)
+    np.testing.assert_array_equal(a["q_v"], b["q_v"])
+    assert a["solved"].all()
