@@ -45,6 +45,15 @@ Fast solver (all demos x starts at once in numpy, then Drake)
    per program, see :func:`_polish`) solved by SNOPT from the Newton point (``polish="snopt"``,
    each result kept only when it is feasible to 1e-10 and not worse), or only evaluated by Drake
    (``polish="verify"``); a demo the Drake program finds infeasible (1e-9) counts as unsolved.
+5. Joint limits (tasks with a ``joint_limits`` attribute, the spatial arm): only candidates within
+   :func:`via_limits` (the limits scaled so that the whole motion ``s(t) q_v`` stays within
+   them, :func:`profile_range`) are kept; the polish carries them as bounds; where the lowest
+   local minimum found lies outside them, SNOPT with the bounds from that minimum clipped to them
+   looks for a lower posture on the limits. Tasks may cap the Newton step
+   (``task.newton_max_step``; the iiwa's upright rest posture is singular).
+
+Nominal postures: every stage takes ``q_ref`` (one per demo) and minimises ``|q_v - q_ref|^2``
+instead; the trajectory stays ``s(t) q_v`` and the cost ``int |q''|^2``.
 
 Failures are never dropped silently: an unreachable target raises ``ValueError`` naming it; an
 unsolved one is reported by :func:`solve_postures` (``solved`` mask); :func:`generate_demos`
