@@ -165,7 +165,7 @@ def test_single_writes_every_artefact(single_run):
         assert (run_dir / name).is_file() and (run_dir / name).stat().st_size > 0, name
     assert run_dir.parent.name == "single" and run_dir.name == S.default_run_id(cfg)
     summary = (run_dir / "summary.md").read_text()
-    assert "Thesis" in summary and "0.000278" in summary or "2.78e-04" in summary
+    assert "Thesis" in summary and ("0.000278" in summary or "2.78e-04" in summary)
     assert res["n_computed"] == res["n_cells"] == 2 * 2 * 1
 
 
