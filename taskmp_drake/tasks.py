@@ -442,15 +442,16 @@ class Task2(Task):
         return np.concatenate([points[..., -1, :], angles[..., -1:]], axis=-1)
 
 
-class _Task1Base(Task):
-    """Shared geometry of Task1 and its sub-tasks: tip 11 and end-effector on the line x = x_c."""
+class _OnVerticalLine(Task):
+    """Tasks whose constrained points lie on the vertical line x = x_c (Task1, Task3 and their
+    sub-tasks): the line's position is part of the configuration; ranges default to the class's
+    ``default_ranges`` restricted to the task's own variables."""
 
-    default_n_links = 20
-    min_links = LINK_11 + 3  # link 11 plus at least two more links, so the end-effector can move
-    default_ranges = {"y_11": (-4.0, 4.0), "y_ee": (-4.0, 4.0)}
-    _mirror_signs = -1.0  # every height changes sign; x_c stays
+    default_x_c = 8.0
 
-    def __init__(self, arm=None, n_links=None, link_length=1.0, via_time=0.5, ranges=None, x_c=8.0):
+    def __init__(self, arm=None, n_links=None, link_length=1.0, via_time=0.5, ranges=None, x_c=None):
+        if x_c is None:
+            x_c = self.default_x_c
         if isinstance(x_c, bool) or not isinstance(x_c, numbers.Real) or not np.isfinite(x_c):
             raise TypeError(f"x_c must be a finite real number, got {x_c!r}")
         self.x_c = float(x_c)
@@ -460,6 +461,16 @@ class _Task1Base(Task):
 
     def _extra_config(self):
         return {"x_c": self.x_c}
+
+
+class _Task1Base(_OnVerticalLine):
+    """Shared geometry of Task1 and its sub-tasks: tip 11 and end-effector on the line x = x_c."""
+
+    default_n_links = 20
+    min_links = LINK_11 + 3  # link 11 plus at least two more links, so the end-effector can move
+    default_ranges = {"y_11": (-4.0, 4.0), "y_ee": (-4.0, 4.0)}
+    _mirror_signs = -1.0  # every height changes sign; x_c stays
+
 
     @property
     def _reach11(self):
@@ -969,7 +980,7 @@ def task_from_config(config):
 
 
 # ---------------------------------------------------------------------- three sub-tasks (Task3)
-class _LineTipsTask(Task):
+class _LineTipsTask(_OnVerticalLine):
     """Several link tips of a planar arm on the vertical line x = x_c, some heights prescribed.
 
     Every tip in :attr:`tips` keeps its x coordinate at ``x_c`` (one residual row each); the tips
@@ -989,17 +1000,7 @@ class _LineTipsTask(Task):
     tip_names = ()
     prescribed = ()  # indices into ``tips`` whose heights are the task variables
     _mirror_signs = -1.0
-
-    def __init__(self, arm=None, n_links=None, link_length=1.0, via_time=0.5, ranges=None, x_c=5.0):
-        if isinstance(x_c, bool) or not isinstance(x_c, numbers.Real) or not np.isfinite(x_c):
-            raise TypeError(f"x_c must be a finite real number, got {x_c!r}")
-        self.x_c = float(x_c)
-        if ranges is None:
-            ranges = {k: v for k, v in self.default_ranges.items() if k in self.variable_names}
-        super().__init__(arm, n_links, link_length, via_time, ranges)
-
-    def _extra_config(self):
-        return {"x_c": self.x_c}
+    default_x_c = 5.0
 
     @property
     def tips(self):
