@@ -8,7 +8,7 @@ range settings. Writes logs/combination/<run-id>/. Same options as `taskmp study
 
 import sys
 
-from taskmp_drake import study_cli
+from taskmp_drake.study import cli as study_cli
 
 STUDY = "combination"
 

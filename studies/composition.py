@@ -10,7 +10,7 @@ logs/composition/<run-id>/ (results.csv, figure, run.rrd, run.mcap, summary.md).
 
 import sys
 
-from taskmp_drake import study_cli
+from taskmp_drake.study import cli as study_cli
 
 STUDY = "composition"
 

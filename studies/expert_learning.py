@@ -7,7 +7,7 @@ logs/expert-learning/<run-id>/. Same options as `taskmp study expert-learning`.
 
 import sys
 
-from taskmp_drake import study_cli
+from taskmp_drake.study import cli as study_cli
 
 STUDY = "expert-learning"
 

@@ -8,7 +8,7 @@ logs/single/<run-id>/ (results.csv, figures, run.rrd, run.mcap, summary.md). Sam
 
 import sys
 
-from taskmp_drake import study_cli
+from taskmp_drake.study import cli as study_cli
 
 STUDY = "single"
 

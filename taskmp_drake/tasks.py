@@ -471,7 +471,6 @@ class _Task1Base(_OnVerticalLine):
     default_ranges = {"y_11": (-4.0, 4.0), "y_ee": (-4.0, 4.0)}
     _mirror_signs = -1.0  # every height changes sign; x_c stays
 
-
     @property
     def _reach11(self):
         return (LINK_11 + 1) * self.link_length

@@ -225,11 +225,11 @@ def run(args):
     return 0
 
 
-DESCRIPTION = """Run a study of Sec. 6 and write logs/<study>/<run-id>/ (results.csv, selection, figures,
+DESCRIPTION = CLI_DESCRIPTION = """Run a study of Sec. 6 and write logs/<study>/<run-id>/ (results.csv, selection, figures,
 run.rrd, run.mcap, summary.md).
 
 Studies: single (Fig. 13, 14), combination (Fig. 15, 16 and the training-size check),
-expert-learning (Fig. 17, 18), or all (each in turn). Every trial has train, validation and test
+expert-learning (Fig. 17, 18), composition (separately trained primitives), or all (each in turn). Every trial has train, validation and test
 sets from disjoint seeds; unfixed hyper-parameters (none) are chosen on validation data; test data
 is read only for the final numbers. --quick is a small preset for a first look. Rerunning the
 same command resumes: finished cells are skipped. Examples: `taskmp study all --quick`;
