@@ -47,6 +47,7 @@ import math
 import numbers
 import os
 import pickle
+import time
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -473,8 +474,6 @@ def _exit_when_gone(parent_pid):
     except ProcessLookupError:
         os._exit(70)
     except (AttributeError, OSError):  # no pidfd (old kernel / not Linux): poll
-        import time
-
         while True:
             try:
                 os.kill(parent_pid, 0)
@@ -792,6 +791,41 @@ def _lost(client, done, total, exc):
     )
 
 
+#: How long a Dask sweep waits with no worker at all before it gives up (a cluster whose workers
+#: died would otherwise leave the sweep waiting for ever), and how often it looks.
+NO_WORKER_SECONDS = 60.0
+WAIT_POLL_SECONDS = 0.05
+WORKER_CHECK_SECONDS = 2.0
+
+
+class _WorkerWatch:
+    """Raises :class:`SchedulerLostError` once the scheduler has had no worker for too long."""
+
+    def __init__(self, client):
+        self.client = client
+        self.last_check = time.monotonic()
+        self.idle_since = None
+
+    def check(self, done, total):
+        now = time.monotonic()
+        if now - self.last_check < WORKER_CHECK_SECONDS:
+            return
+        self.last_check = now
+        try:
+            n_workers = len(self.client.scheduler_info().get("workers", {}))
+        except Exception as exc:
+            raise _lost(self.client, done, total, exc) from exc
+        if n_workers:
+            self.idle_since = None
+        elif self.idle_since is None:
+            self.idle_since = now
+        elif now - self.idle_since >= NO_WORKER_SECONDS:
+            raise SchedulerLostError(
+                f"the Dask scheduler has had no worker for {now - self.idle_since:.0f} s after "
+                f"{done} of {total} new cells; finished cells are kept in the store, start "
+                "workers (or rerun) to resume")
+
+
 def _run_dask(fn, pending, record, client):
     from distributed import as_completed
 
@@ -804,7 +838,12 @@ def _run_dask(fn, pending, record, client):
             completed = as_completed(list(futures))
         except Exception as exc:
             raise _lost(client, done, len(pending), exc) from exc
-        while True:
+        watch = _WorkerWatch(client)
+        while not completed.is_empty():
+            if not completed.has_ready():
+                watch.check(done, len(pending))
+                time.sleep(WAIT_POLL_SECONDS)
+                continue
             try:
                 fut = next(completed)
             except StopIteration:
@@ -860,8 +899,6 @@ def demo_cell(params):
     (seed default 0), splits them in half and returns two rows ``{"split", "mean", "var"}``.
     ``params["sleep"]`` (seconds) makes it slow; ``params["fail"]`` makes it raise ValueError.
     """
-    import time
-
     import numpy as np
 
     if params.get("fail"):

@@ -134,6 +134,26 @@ def test_dask_local_cluster_equals_local(tmp_path):
     assert rows == ref
 
 
+def test_dask_sweep_with_no_worker_left_ends_instead_of_hanging(tmp_path, monkeypatch):
+    """A cluster whose workers are all gone must not leave the sweep waiting for ever."""
+    import threading
+
+    from distributed import Client, LocalCluster
+
+    from taskmp_drake import sweep as SW
+
+    monkeypatch.setattr(SW, "NO_WORKER_SECONDS", 1.0)
+    monkeypatch.setattr(SW, "WORKER_CHECK_SECONDS", 0.1)
+    cells = [dict(c, sleep=0.5) for c in CELLS]
+    with LocalCluster(processes=False, n_workers=1, threads_per_worker=1,
+                      dashboard_address=None) as cluster, Client(cluster) as client:
+        threading.Timer(0.3, lambda: cluster.scale(0)).start()
+        t0 = time.monotonic()
+        with pytest.raises(SW.SchedulerLostError, match="no worker"):
+            run_sweep(demo_cell, cells, tmp_path / "d.jsonl", scheduler=client, progress=False)
+        assert time.monotonic() - t0 < 20
+
+
 @pytest.mark.slow
 def test_dask_scheduler_local_processes(tmp_path):
     ref = run_sweep(demo_cell, CELLS, tmp_path / "a.jsonl", n_jobs=1, progress=False)
