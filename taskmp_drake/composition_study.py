@@ -35,6 +35,16 @@ from taskmp_drake.composition import (COMBINED, METHODS, ORACLE_METHODS, composi
 FAILURE_THRESHOLD = 0.01
 N_BOOTSTRAP = 2000
 
+
+def variants(cfg):
+    """(mode, variability) pairs of a configuration: ``none`` for the modes that read combined
+    demonstrations, every demonstrator model for the independent mode."""
+    out = [(m, "none") for m in cfg["modes"] if m != "independent"]
+    if "independent" in cfg["modes"]:
+        out += [("independent", v) for v in cfg["variability"]]
+    return out
+
+
 def make_cells(cfg):
     """Every cell: trial x n_factors x mode(/variability) x size x K."""
     cells = []
@@ -42,10 +52,7 @@ def make_cells(cfg):
     for t in range(cfg["trials"]):
         s = trial_seeds(cfg["seed"], t)
         for M in cfg["n_factors"]:
-            variants = [(m, "none") for m in cfg["modes"] if m != "independent"]
-            if "independent" in cfg["modes"]:
-                variants += [("independent", v) for v in cfg["variability"]]
-            for mode, var in variants:
+            for mode, var in variants(cfg):
                 for n in cfg["sizes"]:
                     for K in cfg["components"]:
                         cells.append({
@@ -154,10 +161,7 @@ def summarise(cfg, rows):
     """Selected errors per (mode, variability, n_factors, n) and the claim's comparisons."""
     table = []
     for M in cfg["n_factors"]:
-        variants = [(m, "none") for m in cfg["modes"] if m != "independent"]
-        if "independent" in cfg["modes"]:
-            variants += [("independent", v) for v in cfg["variability"]]
-        for mode, var in variants:
+        for mode, var in variants(cfg):
             for n in cfg["sizes"]:
                 entry = {"n_factors": M, "mode": mode, "variability": var, "n": n}
                 entry["best"] = select(rows, mode, M, var, n, _non_oracle(mode))
