@@ -20,20 +20,23 @@ test-cycle MSE (Eq. 33) needs the arms/demos pipeline and is not measured here.
 The per-iteration table runs TaskMP with ``low_rank=False`` (the synthetic W carry 1e-3 noise, so
 they are full-rank anyway): the ratio is the EM code's own speed, no projection.
 
-A second table fits both on real Task1 demonstrations (500 train / 100 test, ``generate_demos``;
-cached after the first run), each to its own convergence rule: TaskMP as the studies use it
-(``standardize=True, reg_covar=3e-2``; its default ``low_rank=True`` fits in the span of the
-demonstrations, numerical rank p = 20 of dw = 200, exactly), and beside it with ``low_rank=False``;
-scikit-learn's ``GaussianMixture(full, reg_covar=3e-2)`` on the joint [x, w] standardised with the
-same transform. It prints the fit CPU times, their ratio, the held-out mean log p(w|x) in original
-units (for the joint GMM: log p(x, w) - log p(x)) and the test-cycle MSE (Eq. 33) of each model's
-best-component prediction (for the GMM its conditional mean E[w | x, k] of the most probable k).
-The GMM is run twice: with its own default tol = 1e-3 (it then stops after a few iterations) and
-with TaskMP's tol = 1e-5; the speed ratio is against the latter (equal stopping rules).
+Two more tables fit both on real demonstrations, Task1 then Task2 (500 train / 100 test,
+``generate_demos``; cached after the first run), each to its own convergence rule: TaskMP as the
+studies use it (``standardize=True, reg_covar=3e-2``, default ``init_params="kmeans"`` on the
+standardised [x, w]; its default ``low_rank=True`` fits in the span of the demonstrations,
+exactly), beside it with ``init_params="kmeans_x"`` (k-means on x alone, the earlier default) and
+with ``low_rank=False``; scikit-learn's ``GaussianMixture(full, reg_covar=3e-2)`` on the joint
+[x, w] standardised with the same transform. It prints the fit CPU times, their ratio, the
+held-out mean log p(w|x) in original units (for the joint GMM: log p(x, w) - log p(x)) and the
+test-cycle MSE (Eq. 33) of each model's best-component prediction (for the GMM its conditional
+mean E[w | x, k] of the most probable k). The GMM is run twice: with its own default tol = 1e-3
+(it then stops after a few iterations) and with TaskMP's tol = 1e-5; the speed ratio is against
+the latter (equal stopping rules). A last line per task says, per K, whether the default TaskMP
+is >= 10x faster at equal or better log p and MSE than both GMM runs.
 
-    python benchmarks/bench_taskmp.py            # K in 5 20 50 110, both shapes; Task1 fits
+    python benchmarks/bench_taskmp.py            # K in 5 20 50 110, both shapes; Task1/Task2 fits
     python benchmarks/bench_taskmp.py --quick    # K in 5 20, fewer iterations
-    python benchmarks/bench_taskmp.py --no-demos # skip the Task1 demonstration tables
+    python benchmarks/bench_taskmp.py --no-demos # skip the demonstration tables
     python benchmarks/bench_taskmp.py --no-iterations --demo-ks   # only the product-in-span timing
 """
 
@@ -185,7 +188,9 @@ def main():
             )
 
     if not args.no_demos:
-        task1_fits(args.demo_ks, args.repeats)
+        d = demo_fits("task1", args.demo_ks, args.repeats)
+        demo_fits("task2", args.demo_ks, args.repeats)
+        product_span(d, args.repeats)
 
 
 def gmm_conditional(gmm, X, dx):
@@ -214,13 +219,16 @@ def gmm_conditional(gmm, X, dx):
     return log_px, lj - log_px[:, None], cm
 
 
-def task1_fits(ks, repeats):
-    """TaskMP vs sklearn GaussianMixture fitted on Task1 demonstrations (see module docstring)."""
+def demo_fits(task, ks, repeats):
+    """TaskMP vs sklearn GaussianMixture fitted on one task's demonstrations (module docstring).
+
+    Returns the demonstration set (for :func:`product_span`).
+    """
     from sklearn.mixture import GaussianMixture
 
     from taskmp_drake import demos, evaluation
 
-    d = demos.generate_demos("task1", 600, seed=0, progress=False)
+    d = demos.generate_demos(task, 600, seed=0, progress=False)
     X, W, Xt, Wt = d.X[:500], d.W[:500], d.X[500:], d.W[500:]
     dx, dw = X.shape[1], W.shape[1]
     # TaskMP's standardize transform, applied by hand for the joint GMM
@@ -230,20 +238,23 @@ def task1_fits(ks, repeats):
     Xts = (Xt - mx) / sx
     log_jac_w = -dw * np.log(s)  # log p(w|x) = log p(w'|x') + this
     print()
-    print(f"Task1 demonstrations: 500 train / 100 test, dx = {dx}, dw = {dw}, numerical rank "
+    print(f"{task} demonstrations: 500 train / 100 test, dx = {dx}, dw = {dw}, numerical rank "
           f"{np.linalg.matrix_rank(W - W.mean(0))}; fit CPU seconds (min of {repeats}), each to its "
           "own convergence rule")
-    header = (f"{'K':>4} {'model':>23} {'fit cpu-s':>9} {'iters':>5} {'skl(1e-5)/this':>14} "
+    header = (f"{'K':>4} {'model':>25} {'fit cpu-s':>9} {'iters':>5} {'skl(1e-5)/this':>14} "
               f"{'test log p(w|x)':>15} {'test-cycle MSE':>14}")
     print(header)
     print("-" * len(header))
+    verdicts = []
     for K in ks:
         rows = []
-        for label, make in (
-            ("TaskMP low_rank", lambda: TaskMP(K, reg_covar=3e-2, standardize=True, random_state=0)),
-            ("TaskMP full", lambda: TaskMP(K, reg_covar=3e-2, standardize=True, random_state=0, low_rank=False)),
+        for label, kw in (
+            ("TaskMP (default)", {}),
+            ("TaskMP init=kmeans_x", dict(init_params="kmeans_x")),
+            ("TaskMP low_rank=False", dict(low_rank=False)),
         ):
-            t, m = _best_time(lambda: make().fit(X, W), repeats)
+            t, m = _best_time(lambda: TaskMP(K, reg_covar=3e-2, standardize=True, random_state=0,
+                                             **kw).fit(X, W), repeats)
             ll = float(np.mean(m.log_likelihood(Xt, Wt)))
             err = float(evaluation.mse(d.task, d.basis, m.predict(Xt), Xt))
             rows.append((label, t, m.n_iter_, ll, err))
@@ -258,8 +269,18 @@ def task1_fits(ks, repeats):
             rows.append((label, t, g.n_iter_, ll, err))
         t_skl = rows[-1][1]
         for label, t, it, ll, err in rows:
-            print(f"{K:>4} {label:>23} {t:9.3f} {it:>5} {t_skl / t:14.1f} {ll:15.2f} {err:14.3e}", flush=True)
-    product_span(d, repeats)
+            print(f"{K:>4} {label:>25} {t:9.3f} {it:>5} {t_skl / t:14.1f} {ll:15.2f} {err:14.3e}", flush=True)
+        ours, gmm = rows[0], rows[-1]
+        # the issue's target: >= 10x faster at equal or better held-out log p and test-cycle MSE
+        # (against both stopping rules of the GMM)
+        met = (gmm[1] / ours[1] >= 10 and ours[3] >= max(rows[3][3], gmm[3])
+               and ours[4] <= min(rows[3][4], gmm[4]))
+        verdicts.append(f"K={K}: {gmm[1] / ours[1]:.1f}x, log p {ours[3]:.2f} vs "
+                        f"{max(rows[3][3], gmm[3]):.2f}, MSE {ours[4]:.2e} vs {min(rows[3][4], gmm[4]):.2e} "
+                        f"{'met' if met else 'MISSED'}")
+    print(f"{task} target (default TaskMP >= 10x faster than GaussianMixture(tol=1e-5), log p and MSE "
+          "equal or better than either GMM): " + "; ".join(verdicts))
+    return d
 
 
 def product_span(d, repeats):

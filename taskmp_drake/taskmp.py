@@ -24,7 +24,7 @@ import zipfile
 import zlib
 
 import numpy as np
-from scipy.linalg import blas, lapack
+from scipy.linalg import blas, lapack, qr
 from sklearn.base import BaseEstimator
 from sklearn.cluster import KMeans
 from sklearn.exceptions import ConvergenceWarning
@@ -54,7 +54,12 @@ __all__ = [
     "add_bias",
     "factorize",
     "expert_log_density",
+    "factored_parameters",
+    "gate_log_terms",
     "gaussian_log_density",
+    "kmeans_responsibilities",
+    "standardize_columns",
+    "weighted_scatter",
     "logsumexp",
     "low_rank_tolerance",
 ]
@@ -63,7 +68,7 @@ FORMAT_NAME = "taskmp_drake.TaskMP"
 FORMAT_VERSION = 1
 
 #: initialisations of :class:`TaskMP` (besides ``warm_start``)
-INIT_PARAMS = ("kmeans", "random")
+INIT_PARAMS = ("kmeans", "kmeans_x", "random")
 
 # optional: the span structure of a projected fit (``weight_basis_``), see TaskMP.low_rank
 _SPAN_KEYS = ("weight_basis_", "weight_offset_")
@@ -214,12 +219,88 @@ def expert_log_density(Xb, W, betas, prec_chol):
     return -0.5 * (maha.T + logdet[None, :] + dw * LOG_2PI)
 
 
-def _kmeans_responsibilities(X, n_components, seed):
-    """Hard responsibilities (n, K) from k-means on the column-standardised task variables X.
+def weighted_scatter(X, resp):
+    """Weighted counts, means, centred points and scatter matrices of every column of ``resp``.
+
+    The closed-form Gaussian M-step shared by the gates of :class:`TaskMP` (Eq. 27) and
+    ``gates.GaussianGate`` (Eq. 45-46). A column with N_k = 0 (a dead component) gets a zero
+    scatter and the unweighted mean 0 (finite placeholders).
 
     Parameters
     ----------
-    X : ndarray, shape (n, dx)
+    X : ndarray, shape (n, d)
+    resp : ndarray, shape (n, K)
+
+    Returns
+    -------
+    Nk : ndarray, shape (K,)
+        sum_n gamma_nk.
+    means : ndarray, shape (K, d)
+        sum_n gamma_nk x_n / N_k.
+    diff : ndarray, shape (K, n, d)
+        x_n - mean_k.
+    rdiff : ndarray, shape (K, n, d)
+        gamma_nk (x_n - mean_k).
+    scatter : ndarray, shape (K, d, d)
+        sum_n gamma_nk (x_n - mean_k)(x_n - mean_k)^T.
+    """
+    Nk = resp.sum(axis=0)
+    safe = np.where(Nk > 0, Nk, 1.0)
+    means = (resp.T @ X) / safe[:, None]
+    diff = X[None, :, :] - means[:, None, :]
+    rdiff = diff * resp.T[:, :, None]
+    # batched GEMM; einsum is 5-10x slower here
+    return Nk, means, diff, rdiff, rdiff.transpose(0, 2, 1) @ diff
+
+
+def gate_log_terms(X, weights, means, prec_chol):
+    """log pi_k + log N(x_n | mu_k, G_k) and tr(G_k^-1), the gate's part of a regularised E-step.
+
+    The tracked objectives of :class:`TaskMP` and ``gates.GaussianGate`` use the jittered
+    density log Ñ = log N - (reg_covar / 2) tr(G^-1); both terms come from the precision
+    Cholesky factors (tr G^-1 = ||L^-1||_F^2). Zero weights give -inf (dead components).
+
+    Parameters
+    ----------
+    X : ndarray, shape (n, d)
+    weights : ndarray, shape (K,)
+    means : ndarray, shape (K, d)
+    prec_chol : ndarray, shape (K, d, d)
+
+    Returns
+    -------
+    log_gate_joint : ndarray, shape (n, K)
+    trace : ndarray, shape (K,)
+    """
+    with np.errstate(divide="ignore"):
+        log_w = np.log(weights)
+    return (log_w[None, :] + gaussian_log_density(X, means, prec_chol),
+            np.sum(prec_chol**2, axis=(1, 2)))
+
+
+def factored_parameters(weights, gate_means, gate_covs, betas, expert_covs):
+    """TaskMP's parameter dict with the Cholesky factors of both covariance stacks.
+
+    Returns
+    -------
+    params : dict of ndarray
+        weights, gate_means, gate_covs, gate_chol, gate_prec, betas, expert_covs, expert_chol,
+        expert_prec (``*_chol`` lower L, ``*_prec`` lower L^-1, see :func:`factorize`).
+    """
+    gate_chol, gate_prec = factorize("gate covariance", gate_covs)
+    expert_chol, expert_prec = factorize("expert covariance", expert_covs)
+    return dict(weights=weights, gate_means=gate_means, gate_covs=gate_covs, gate_chol=gate_chol,
+                gate_prec=gate_prec, betas=betas, expert_covs=expert_covs, expert_chol=expert_chol,
+                expert_prec=expert_prec)
+
+
+def kmeans_responsibilities(Z, n_components, seed):
+    """Hard responsibilities (n, K) from one scikit-learn k-means run on the rows of Z.
+
+    Parameters
+    ----------
+    Z : ndarray, shape (n, d)
+        Already scaled as the caller wants distances measured.
     n_components : int
     seed : int
 
@@ -228,17 +309,39 @@ def _kmeans_responsibilities(X, n_components, seed):
     resp : ndarray, shape (n, K)
         One-hot rows; a column may be all zero if k-means leaves a cluster empty (duplicates).
     """
-    scale = X.std(axis=0)
-    scale[scale == 0] = 1.0
-    Z = (X - X.mean(axis=0)) / scale
     with warnings.catch_warnings():
         # "Number of distinct clusters found smaller than n_clusters": the empty clusters are
         # dropped by the EM loop, which reports it in its own warning.
         warnings.simplefilter("ignore", ConvergenceWarning)
         labels = KMeans(n_clusters=n_components, n_init=1, random_state=seed).fit_predict(Z)
-    resp = np.zeros((X.shape[0], n_components))
-    resp[np.arange(X.shape[0]), labels] = 1.0
+    resp = np.zeros((Z.shape[0], n_components))
+    resp[np.arange(Z.shape[0]), labels] = 1.0
     return resp
+
+
+def standardize_columns(X):
+    """Every column of X to zero mean and unit variance (constant columns only centred)."""
+    scale = X.std(axis=0)
+    scale[scale == 0] = 1.0
+    return (X - X.mean(axis=0)) / scale
+
+
+def _joint_init_data(X, W):
+    """The points k-means clusters for ``init_params="kmeans"``: standardised [x, w].
+
+    x column-wise to unit variance; w centred and divided by one scalar so that its mean variance
+    per dimension *of its span* is one: ``tr Cov(W) / p`` with p the numerical rank of W (numpy's
+    ``matrix_rank`` rule). Measured per span dimension, the result is the same whether W is given
+    in the full weight space or in span coordinates (the ``low_rank`` projection), so a projected
+    fit starts -- and stays -- where the full one does; measured per weight dimension, the dw - p
+    empty directions would count as if they carried variance.
+    """
+    Wc = W - W.mean(axis=0)
+    total = float(np.sum(Wc**2)) / W.shape[0]
+    if total <= 0:
+        return standardize_columns(X)
+    p = max(1, int(np.linalg.matrix_rank(Wc)))
+    return np.hstack([standardize_columns(X), Wc / np.sqrt(total / p)])
 
 
 class GaussianGatedMixture:
@@ -251,9 +354,7 @@ class GaussianGatedMixture:
 
     def _log_gate_joint(self, X):
         # (n, K): log pi_k + log N(x_n | mu_k, G_k); zero-weight components -inf
-        with np.errstate(divide="ignore"):
-            log_w = np.log(self.weights_)
-        return log_w[None, :] + gaussian_log_density(X, self.gate_means_, self._gate_prec)
+        return gate_log_terms(X, self.weights_, self.gate_means_, self._gate_prec)[0]
 
     def log_gating_proba(self, X):
         """log p(k|x), normalised in log space.
@@ -334,9 +435,12 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
         EM iterations per initialisation (0: keep the k-means initialisation's M-step).
     n_init : int >= 1, default 1
         Restarts (each its own k-means seed); the one with the highest final objective is kept.
-    init_params : {"kmeans", "random"}, default "kmeans"
-        Initial responsibilities: hard k-means labels of the standardised X (see Notes), or
-        random ones (uniform draws normalised per row, as scikit-learn's ``"random"``).
+    init_params : {"kmeans", "kmeans_x", "random"}, default "kmeans"
+        Initial responsibilities (see Notes, Initialisation). "kmeans": hard k-means labels of
+        the standardised joint data [x, w], the space the joint model p(x, w) lives in (x per
+        column to unit variance, w by one scalar to unit mean variance per dimension of its
+        span); "kmeans_x": hard k-means labels of the standardised X alone; "random": uniform
+        draws normalised per row (as scikit-learn's ``"random"``).
     warm_start : bool, default False
         If True and the model is fitted, ``fit`` starts from the current parameters: the first
         M-step uses the fitted model's posteriors p(k | x_n, w_n) on the new data (one run,
@@ -445,12 +549,17 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
     deterministic data). It is kept as :meth:`complete_data_q` and ``q_history_`` for
     comparison, with gamma of Eq. 25.
 
-    **Initialisation.** Hard responsibilities from scikit-learn's ``KMeans`` (one k-means run
-    per restart) on the column-standardised task variables X, not on [x, w]: the gate only sees
-    x, so clusters compact in x give gates that can select them; with dim w = 70-200 against
-    dim x = 2-3, k-means on [x, w] is dominated by w and returns clusters that overlap in x.
-    Standardising puts positions (m) and angles (rad) on one scale. On Task2 demonstrations
-    k-means on X predicted better than on standardised [x, w] (RESULTS.md).
+    **Initialisation.** Hard responsibilities from one scikit-learn ``KMeans`` run per restart
+    on the standardised joint data [x, w] (``init_params="kmeans"``): EM fits the joint model,
+    and its posteriors depend on w as much as on x. Where the weights are a multi-valued or
+    discontinuous function of x (posture branches: the same x reached by different postures),
+    clusters compact in x alone (``"kmeans_x"``) mix the branches, and their linear experts
+    average postures from different branches; EM does not always separate them afterwards
+    (``benchmarks/bench_taskmp.py`` prints both on the Task1 and Task2 demonstrations). The w
+    block is scaled per dimension of its *span* (its numerical rank p), not per weight
+    dimension, so that the start is the same with and without the ``low_rank`` projection and
+    the dw - p empty directions do not count as if they carried variance. ``n_init`` restarts
+    draw new k-means seeds and keep the highest training objective.
 
     **Degenerate cases.**
 
@@ -618,14 +727,16 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
 
     # EM hooks (see taskmp_drake.em) -------------------------------------------------------------
     def _em_initial_resp(self, data, seed):
-        Xb, _ = data
+        Xb, W = data
         K = int(self.n_components)
         if getattr(self, "_warm_resp", None) is not None:
             return self._warm_resp
         if self.init_params == "random":
             r = check_random_state(seed).uniform(size=(Xb.shape[0], K))
             return r / r.sum(axis=1, keepdims=True)
-        return _kmeans_responsibilities(Xb[:, :-1], K, seed)
+        if self.init_params == "kmeans_x":
+            return kmeans_responsibilities(standardize_columns(Xb[:, :-1]), K, seed)
+        return kmeans_responsibilities(_joint_init_data(Xb[:, :-1], W), K, seed)
 
     def _m_step(self, data, resp, alive, previous):
         Xb, W = data
@@ -1288,20 +1399,8 @@ class _Scaling:
             axis=2,
         )
         gate_covs = params["gate_covs"] * sx[None, :, None] * sx[None, None, :]
-        expert_covs = s**2 * params["expert_covs"]
-        gate_chol, gate_prec = factorize("gate_covariances_", gate_covs)
-        expert_chol, expert_prec = factorize("expert_covariances_", expert_covs)
-        return dict(
-            weights=params["weights"],
-            gate_means=params["gate_means"] * sx + self.x_mean,
-            gate_covs=gate_covs,
-            gate_chol=gate_chol,
-            gate_prec=gate_prec,
-            betas=betas,
-            expert_covs=expert_covs,
-            expert_chol=expert_chol,
-            expert_prec=expert_prec,
-        )
+        return factored_parameters(params["weights"], params["gate_means"] * sx + self.x_mean,
+                                   gate_covs, betas, s**2 * params["expert_covs"])
 
 
 def low_rank_tolerance(low_rank):
@@ -1347,7 +1446,10 @@ class _Projection:
         if rtol is None or reg <= 0:
             return None
         n, dw = W.shape
-        _, s, Vt = np.linalg.svd(W, full_matrices=False)
+        # W = Q R first (the triangular R has W's singular values and right singular vectors):
+        # for n > dw this halves the cost of the SVD of W itself
+        R = qr(W, mode="r", check_finite=False)[0][: min(n, dw)] if n > dw else W
+        _, s, Vt = np.linalg.svd(R, full_matrices=False)
         if s.size == 0 or s[0] == 0:
             return None
         tol = s[0] * (max(n, dw) * np.finfo(float).eps if rtol == "auto" else rtol)
@@ -1366,9 +1468,8 @@ class _Projection:
         null = reg * (np.eye(dw) - V @ V.T)
         expert_covs = V[None] @ params["expert_covs"] @ V.T[None] + null[None]
         expert_covs = 0.5 * (expert_covs + np.swapaxes(expert_covs, 1, 2))
-        expert_chol, expert_prec = factorize("expert covariance", expert_covs)
-        out = dict(params, betas=betas, expert_covs=expert_covs, expert_chol=expert_chol,
-                   expert_prec=expert_prec)
+        # (the factors are recomputed once, by _Scaling.backward, from the final covariances)
+        out = dict(params, betas=betas, expert_covs=expert_covs, expert_chol=None, expert_prec=None)
         n_null = dw - p
         q_shift = -0.5 * n_null * (LOG_2PI + np.log(reg))
         return out, q_shift - 0.5 * n_null, q_shift
@@ -1412,14 +1513,9 @@ def _m_step_arrays(Xb, W, resp, reg, ridge):
     dw = W.shape[1]
     K = resp.shape[1]
     X = Xb[:, :dx]
-    Nk = resp.sum(axis=0)  # (K,)
-    weights = Nk / Nk.sum()
-
     # gate (Eq. 27): (K, dx) weighted means, (K, dx, dx) weighted scatter
-    gate_means = (resp.T @ X) / Nk[:, None]
-    diff = X[None, :, :] - gate_means[:, None, :]  # (K, n, dx)
-    # (K, dx, dx) = sum_n gamma_nk d_kn d_kn^T  (batched GEMM; einsum is 5-10x slower here)
-    Sx = (diff * resp.T[:, :, None]).transpose(0, 2, 1) @ diff
+    Nk, gate_means, diff, rdiff, Sx = weighted_scatter(X, resp)
+    weights = Nk / Nk.sum()
     gate_covs = Sx / Nk[:, None, None] + reg * np.eye(dx)
 
     # experts (Eq. 28) in centred form: with the bias unpenalised, the ridge solution is
@@ -1427,7 +1523,6 @@ def _m_step_arrays(Xb, W, resp, reg, ridge):
     # b_k = wbar_k - B_k xbar_k -- the same minimiser as the [x, 1] normal equations, without
     # their conditioning loss when |x| is far from 0 (cancellation between slope and bias terms).
     wbar = (resp.T @ W) / Nk[:, None]  # (K, dw)
-    rdiff = diff * resp.T[:, :, None]  # (K, n, dx) = gamma_nk (x_n - xbar_k)
     Sxw = rdiff.transpose(0, 2, 1) @ W  # (K, dx, dw); sum_n gamma_nk d_kn = 0, so W needs no centring
     # Jacobi scaling d_i = sqrt(S_ii + A) makes the solve scale-free (exactly equivalent system)
     d = np.sqrt(np.diagonal(Sx, axis1=1, axis2=2) + ridge)  # (K, dx)
@@ -1463,19 +1558,7 @@ def _m_step_arrays(Xb, W, resp, reg, ridge):
         np.matmul(buf.T, buf, out=expert_covs[k])
     expert_covs /= Nk[:, None, None]
     expert_covs[:, np.arange(dw), np.arange(dw)] += reg
-    gate_chol, gate_prec = factorize("gate covariance", gate_covs)
-    expert_chol, expert_prec = factorize("expert covariance", expert_covs)
-    return dict(
-        weights=weights,
-        gate_means=gate_means,
-        gate_covs=gate_covs,
-        gate_chol=gate_chol,
-        gate_prec=gate_prec,
-        betas=betas,
-        expert_covs=expert_covs,
-        expert_chol=expert_chol,
-        expert_prec=expert_prec,
-    )
+    return factored_parameters(weights, gate_means, gate_covs, betas, expert_covs)
 
 
 def _e_step_arrays(Xb, W, params, reg, ridge):
@@ -1500,14 +1583,11 @@ def _e_step_arrays(Xb, W, params, reg, ridge):
     """
     n, dxb = Xb.shape
     dx = dxb - 1
-    # (n, K): log pi_k + log N(x_n | k)
-    log_gate_joint = np.log(params["weights"])[None, :] + gaussian_log_density(
-        Xb[:, :dx], params["gate_means"], params["gate_prec"]
-    )
+    # (n, K): log pi_k + log N(x_n | k); (K,) tr(G_k^-1)
+    log_gate_joint, tr = gate_log_terms(Xb[:, :dx], params["weights"], params["gate_means"],
+                                        params["gate_prec"])
     log_exp = expert_log_density(Xb, W, params["betas"], params["expert_prec"])  # (n, K)
-    # (K,): tr(G_k^-1) + tr(Sigma_k^-1) = ||L^-1||_F^2 of both factors
-    tr = np.sum(params["gate_prec"] ** 2, axis=(1, 2))
-    tr += np.sum(params["expert_prec"] ** 2, axis=(1, 2))
+    tr = tr + np.sum(params["expert_prec"] ** 2, axis=(1, 2))  # + tr(Sigma_k^-1)
     # regularised factors pi_k Ñ(x|k) Ñ(w|k): the jitter term -(r/2) tr(S^-1) per component
     log_joint = log_gate_joint + log_exp - 0.5 * reg * tr[None, :]
     log_norm = logsumexp(log_joint, axis=1)  # (n,)

@@ -564,6 +564,25 @@ def test_init_params_and_warm_start(synthetic):
         m.set_params(n_components=3).fit(X[:, :1], W)
 
 
+def test_joint_kmeans_init_separates_branches_that_x_alone_mixes():
+    # two posture branches over the same x: w = +-(1 + x) v. k-means on x alone splits by x and
+    # gives both components points of both branches; on standardised [x, w] each component is
+    # one branch from the start (max_iter=0: the initial M-step only)
+    rng = np.random.RandomState(0)
+    x = rng.uniform(-1, 1, size=(200, 1))
+    branch = rng.randint(2, size=200)
+    v = rng.normal(size=6)
+    W = np.where(branch[:, None] == 1, 1.0, -1.0) * (1 + x) * v + 1e-3 * rng.normal(size=(200, 6))
+    kw = dict(n_components=2, max_iter=0, reg_covar=1e-3, standardize=True, random_state=0)
+    joint = TaskMP(init_params="kmeans", **kw).fit(x, W)
+    only_x = TaskMP(init_params="kmeans_x", **kw).fit(x, W)
+    own = np.where(branch[:, None] == 1, 1.0, -1.0) * (1 + x) * v  # the branch's own posture
+    err_joint = np.min((joint.expert_means(x) - own[:, None, :]) ** 2, axis=1).sum(1).mean()
+    err_x = np.min((only_x.expert_means(x) - own[:, None, :]) ** 2, axis=1).sum(1).mean()
+    assert err_joint < 1e-4 < 0.1 < err_x, (err_joint, err_x)
+    assert joint.lower_bound_ > only_x.lower_bound_
+
+
 @pytest.mark.parametrize("standardize", [False, True])
 def test_low_rank_projection_is_the_full_fit(standardize):
     X, W = deterministic_data(n=200, dw=30)  # rank 5 of 30 (6 uncentred)
