@@ -42,7 +42,6 @@ Gates
 import numpy as np
 from scipy.linalg import solve_triangular
 from scipy.optimize import linear_sum_assignment
-from sklearn.cluster import KMeans
 from sklearn.linear_model import LogisticRegression
 from sklearn.neighbors import KNeighborsClassifier, KNeighborsRegressor
 from sklearn.pipeline import make_pipeline
@@ -53,7 +52,16 @@ from taskmp_drake._checks import cholesky as _cholesky
 from taskmp_drake import evaluation
 from taskmp_drake.em import EMMixture
 from taskmp_drake.product import CHUNK_ELEMENTS, check_pairs, factor_arrays
-from taskmp_drake.taskmp import expert_log_density, add_bias, factorize, gaussian_log_density, logsumexp
+from taskmp_drake.taskmp import (
+    add_bias,
+    expert_log_density,
+    factorize,
+    gate_log_terms,
+    kmeans_responsibilities,
+    logsumexp,
+    standardize_columns,
+    weighted_scatter,
+)
 
 __all__ = [
     "TaskMPExperts",
@@ -360,8 +368,9 @@ class GaussianGate(EMMixture, _Gate):
     model p(x, w) = sum_t pi_t N(x | mu_t, G_t) N(w | mu_t(x), Sigma_t), where the pair density is
     the normalised product Gaussian (Eq. 44 in precision form, ``source.expert_log_prob``) and
     stays fixed. E-step in log space (Eq. 43); M-step in closed form (Eq. 45-46) with
-    ``reg_covar`` in exactly the meaning it has in ``TaskMP`` and scikit-learn -- added to the
-    diagonal of every gate covariance, in the units of x:
+    ``reg_covar`` in exactly the meaning it has in ``TaskMP`` -- added to the diagonal of every
+    gate covariance in the units EM sees (those of x, or with ``standardize=True`` the
+    column-standardised x, as ``TaskMP(standardize=True)`` standardises it):
 
         G_t = S_t / N_t + reg_covar I.
 
@@ -378,7 +387,15 @@ class GaussianGate(EMMixture, _Gate):
     Parameters
     ----------
     reg_covar : float >= 0, default 1e-6
-        Added to the diagonal of every gate covariance (units of x squared).
+        Added to the diagonal of every gate covariance: in units of x squared, or with
+        ``standardize=True`` relative to every column's variance (the meaning of
+        ``TaskMP(standardize=True).reg_covar`` for its gate, so one study value means the same
+        for both). Not a Wishart scale (``ProductOfMixtures.wishart_scale``).
+    standardize : bool, default False
+        Run EM on x standardised per column (zero mean, unit variance) and map the fitted means
+        and covariances back exactly (an affine change of variables); the objective history is
+        then in original units (plus the constant log-Jacobian) with ``reg_covar`` acting in the
+        standardised ones.
     tol : float >= 0, default 1e-6
         Stop when L changes by less than ``tol``.
     max_iter : int >= 0, default 200
@@ -406,9 +423,10 @@ class GaussianGate(EMMixture, _Gate):
 
     _em_warn_dead = False
 
-    def __init__(self, reg_covar=1e-6, tol=1e-6, max_iter=200, init="uniform", random_state=None,
-                 verbose=0):
+    def __init__(self, reg_covar=1e-6, standardize=False, tol=1e-6, max_iter=200, init="uniform",
+                 random_state=None, verbose=0):
         self.reg_covar = reg_covar
+        self.standardize = standardize
         self.tol = tol
         self.max_iter = max_iter
         self.init = init
@@ -428,10 +446,22 @@ class GaussianGate(EMMixture, _Gate):
         L_exp = np.asarray(self.source_.expert_log_prob(X, W), dtype=float)  # (N, P), fixed
         if L_exp.shape != (N, P):
             raise ValueError(f"source.expert_log_prob returned {L_exp.shape}, expected {(N, P)}")
-        result = self._run_em((X, L_exp), self.random_state, n_init=1)
-        self.weights_, self.means_, self.covariances_, self._prec_chol = result.params
+        if not isinstance(self.standardize, (bool, np.bool_)):
+            raise TypeError(f"standardize must be a bool, got {self.standardize!r}")
+        self._reg = float(self.reg_covar)
+        mean, scale = np.zeros(X.shape[1]), np.ones(X.shape[1])
+        if self.standardize:
+            mean, scale = X.mean(axis=0), X.std(axis=0)
+            scale[scale <= 0] = 1.0
+        result = self._run_em(((X - mean) / scale, L_exp), self.random_state, n_init=1)
+        weights, means, covs, prec_chol = result.params
+        if self.standardize:  # back to the units of x: mu = s mu' + m, G = D G' D
+            means = means * scale + mean
+            covs = covs * scale[None, :, None] * scale[None, None, :]
+            _, prec_chol = factorize("Gaussian gate covariance", covs)
+        self.weights_, self.means_, self.covariances_, self._prec_chol = weights, means, covs, prec_chol
         self.alive_ = result.alive
-        self._store_em_result(result)
+        self._store_em_result(result, shift=-float(np.sum(np.log(scale))))
 
     # EM hooks (see taskmp_drake.em) -------------------------------------------------------------
     def _em_initial_resp(self, data, seed):
@@ -444,11 +474,8 @@ class GaussianGate(EMMixture, _Gate):
         else:
             if P > N:
                 raise ValueError(f"init='kmeans' needs at least P = {P} points, got {N}")
-            scale = X.std(axis=0)
-            Xs = (X - X.mean(axis=0)) / np.where(scale > 0, scale, 1.0)
-            lab = KMeans(n_clusters=P, n_init=1, random_state=seed).fit_predict(Xs)
-            onehot = np.zeros((N, P))
-            onehot[np.arange(N), lab] = 1.0
+            onehot = kmeans_responsibilities(standardize_columns(X), P, seed)
+            lab = np.argmax(onehot, axis=1)
             # score[c, t] = sum_{n in cluster c} log N(w_n | t, x_n); assign clusters to pairs
             score = onehot.T @ L_exp
             rows, cols = linear_sum_assignment(-score)
@@ -462,14 +489,10 @@ class GaussianGate(EMMixture, _Gate):
     def _m_step(self, data, resp, alive, previous):
         X, _ = data
         N, d = X.shape
-        Nt = resp.sum(axis=0)  # (P,); zero for dead pairs
+        Nt, means, _, _, S = weighted_scatter(X, resp)  # Nt zero for dead pairs
         weights = np.where(alive, Nt / N, 0.0)
         safe = np.where(alive, Nt, 1.0)
-        means = (resp.T @ X) / safe[:, None]  # (P, d)
-        diff = X[None, :, :] - means[:, None, :]  # (P, N, d)
-        # (P, d, d) = sum_n gamma_nt d_tn d_tn^T  (batched GEMM)
-        S = (diff * resp.T[:, :, None]).transpose(0, 2, 1) @ diff
-        covs = S / safe[:, None, None] + float(self.reg_covar) * np.eye(d)[None]
+        covs = S / safe[:, None, None] + self._reg * np.eye(d)[None]
         if previous is not None:  # dead pairs keep finite placeholder parameters
             means[~alive] = previous[1][~alive]
             covs[~alive] = previous[2][~alive]
@@ -482,20 +505,15 @@ class GaussianGate(EMMixture, _Gate):
     def _e_step(self, data, params, alive):
         X, L_exp = data
         weights, means, covs, prec_chol = params
-        with np.errstate(divide="ignore"):
-            log_w = np.log(weights)
-        # tr(G_t^-1) = ||L_t^-1||_F^2 with G_t = L_t L_t^T: (P,)
-        tr = np.sum(prec_chol**2, axis=(1, 2))
-        log_gate = log_w[None, :] + gaussian_log_density(X, means, prec_chol) - 0.5 * float(self.reg_covar) * tr
-        lj = log_gate + L_exp  # (N, P)
+        log_gate, tr = gate_log_terms(X, weights, means, prec_chol)
+        lj = log_gate - 0.5 * self._reg * tr[None, :] + L_exp  # (N, P)
         ll = logsumexp(lj, axis=1)  # (N,)
         resp = np.exp(lj - ll[:, None])
         return float(ll.sum() / X.shape[0]), resp, {}
 
     def log_pair_proba(self, X):
         X = self._check_X(X)
-        with np.errstate(divide="ignore"):
-            lj = np.log(self.weights_)[None, :] + gaussian_log_density(X, self.means_, self._prec_chol)
+        lj = gate_log_terms(X, self.weights_, self.means_, self._prec_chol)[0]
         return lj - logsumexp(lj, axis=1, keepdims=True)
 
 
@@ -826,8 +844,15 @@ def _make_knn(ctx):
                    weights="distance")
 
 
+def _make_gaussian(ctx):
+    # the study's covariance prior, in the meaning the TaskMPs of the study give it
+    return GaussianGate(reg_covar=float(ctx.get("reg_covar", 1e-6)),
+                        standardize=bool(ctx.get("standardize", False)),
+                        random_state=ctx.get("random_state"))
+
+
 def _make_verified(ctx):
-    inner = GaussianGate(random_state=ctx.get("random_state"))
+    inner = _make_gaussian(ctx)
     return VerifiedGate(inner, n_candidates=int(ctx.get("n_candidates", 3)), task=ctx["task"],
                         basis=ctx["basis"], criterion=ctx.get("criterion", "constraint"))
 
@@ -839,7 +864,8 @@ class GateEntry:
     ----------
     make : callable
         ``make(ctx) -> unfitted gate``; ``ctx`` is a dict with ``task``, ``basis``, ``criterion``,
-        ``random_state``, ``n_train`` and gate options (``knn_neighbors``, ``n_candidates``).
+        ``random_state``, ``n_train`` and gate options (``knn_neighbors``, ``n_candidates``, and
+        for the Gaussian gates ``reg_covar`` and ``standardize``, as the source TaskMPs use them).
         The gate is then fitted as every gate is: ``gate.fit(source, X, W, errors)``.
     needs_errors : bool
         The fit needs the training points' (n, P) error table (:func:`pair_errors`).
@@ -864,7 +890,7 @@ class GateEntry:
 GATES = {
     "product-of-gatings": GateEntry(lambda ctx: ProductOfGatingsGate(), False, lambda P, ctx: 0,
                                     "tab:purple", "product of the factors' gatings (Eq. 42)"),
-    "gaussian": GateEntry(lambda ctx: GaussianGate(random_state=ctx.get("random_state")), False,
+    "gaussian": GateEntry(_make_gaussian, False,
                           lambda P, ctx: 0, "tab:red", "re-learned Gaussian gating (Eq. 43-46)"),
     "knn": GateEntry(_make_knn, True, lambda P, ctx: 0, "tab:blue", "KNN over best-pair labels"),
     "discriminative": GateEntry(lambda ctx: DiscriminativeGate(random_state=ctx.get("random_state")),

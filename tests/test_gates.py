@@ -1,5 +1,7 @@
 """Gates over products and single TaskMPs, on synthetic problems with known answers."""
 
+import warnings
+
 import numpy as np
 import pytest
 from scipy.special import logsumexp
@@ -140,6 +142,32 @@ def test_gaussian_gate_em_never_decreases(init, reg_covar):
     assert h[-1] > h[0]
     np.testing.assert_allclose(gate.pair_proba(X).sum(1), 1.0)
     assert np.isclose(gate.weights_.sum(), 1.0)
+
+
+def test_gaussian_gate_standardize_is_the_fit_on_standardised_x_mapped_back():
+    # reg_covar relative to x's per-column variance: the same as fitting on x' = (x - m) / s
+    # with the absolute reg_covar and mapping the Gaussians back (x scaled very unevenly here)
+    prod, rng = smooth_product()
+    X = rng.uniform(-1, 1, size=(200, 2))
+    W = sample_from_pairs(prod, X, 3 * (X[:, 0] > 0) + (X[:, 1] > 0), rng)
+    m, s = X.mean(0), X.std(0)
+    kw = dict(reg_covar=0.05, tol=0.0, max_iter=15, random_state=0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        std = GaussianGate(standardize=True, **kw).fit(prod, X, W)
+        # the source sees the same x either way: a wrapper feeding it original units
+        ref = GaussianGate(**kw)
+        ref.source_ = prod
+        ref.n_experts_ = prod.n_experts
+        ref._reg = 0.05
+        res = ref._run_em(((X - m) / s, prod.expert_log_prob(X, W)), 0, n_init=1)
+        plain = GaussianGate(reg_covar=0.05, tol=0.0, max_iter=15).fit(prod, X, W)
+    np.testing.assert_allclose(std.means_, res.params[1] * s + m, rtol=1e-10)
+    np.testing.assert_allclose(std.covariances_, res.params[2] * np.outer(s, s)[None], rtol=1e-10)
+    np.testing.assert_allclose(std.log_likelihood_history_, np.asarray(res.history) - np.log(s).sum(),
+                               rtol=1e-12)
+    assert not np.allclose(std.covariances_, plain.covariances_)  # the prior's meaning differs
+    assert np.all(np.diff(std.log_likelihood_history_) >= -1e-10)
 
 
 def test_gaussian_gate_recovers_a_gate_that_generated_the_data():

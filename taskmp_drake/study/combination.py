@@ -136,7 +136,7 @@ def selection_cell(p):
     product, info = _fit_product(p, Xtr, Wtr)
     data = {"validation": sets["validation"].X}
     rows, cache = [], {}
-    ctx = E.gate_context(task, basis, p["criterion"], p["model_seed"], len(Xtr))
+    ctx = E.gate_context(task, basis, p["criterion"], p["model_seed"], len(Xtr), **_gate_prior(p))
     gate, _ = E.fitted_gate("gaussian", product, Xtr, Wtr, ctx, cache)
     rows += E.rows_for("product/gaussian", task, basis, E.gate_predict(product, gate), data,
                        p["trial"], info)
@@ -188,20 +188,36 @@ def nearest(ks, want):
     return max(below) if below else min(ks)
 
 
+def _gate_prior(p):
+    """The re-learned Gaussian gates get the TaskMPs' covariance prior in the TaskMPs' meaning."""
+    return {"reg_covar": p["model"]["reg_covar"], "standardize": p["model"]["standardize"]}
+
+
 def _gmr_predict(Xtr, Wtr, n_components, seed, reg_covar):
     """gmr's Gaussian mixture regression: a GMM on [x, w] conditioned on x (its mean).
 
-    The joint mixture is fitted with scikit-learn's ``GaussianMixture`` (``reg_covar`` keeps the
-    rank-deficient weight covariances positive definite; gmr's own ``from_samples`` has no
-    regulariser), then handed to ``gmr.GMM`` whose ``predict`` conditions on x.
+    The joint mixture is fitted with scikit-learn's ``GaussianMixture`` on [x, w] standardised as
+    ``TaskMP(standardize=True)`` standardises them (x per column, w by one scalar), so that
+    ``reg_covar`` -- added to the diagonal of every standardised covariance, keeping the
+    rank-deficient weight covariances positive definite -- means what it means for the study's
+    TaskMPs. The mixture is mapped back to original units exactly (means m + D mu', covariances
+    D C' D) and handed to ``gmr.GMM``, whose ``predict`` conditions on x. (gmr's own
+    ``from_samples`` has no regulariser.)
     """
     from gmr import GMM
     from sklearn.mixture import GaussianMixture
 
+    Z = np.hstack([Xtr, Wtr])
+    x_scale = Xtr.std(axis=0)
+    w_scale = float(np.sqrt(np.mean(Wtr.var(axis=0))))
+    scale = np.concatenate([np.where(x_scale > 0, x_scale, 1.0),
+                            np.full(Wtr.shape[1], w_scale if w_scale > 0 else 1.0)])
+    shift = Z.mean(axis=0)
     gm = GaussianMixture(n_components=n_components, covariance_type="full", reg_covar=reg_covar,
-                         random_state=seed, max_iter=200).fit(np.hstack([Xtr, Wtr]))
-    model = GMM(n_components=n_components, priors=gm.weights_, means=gm.means_,
-                covariances=gm.covariances_, random_state=seed)
+                         random_state=seed, max_iter=200).fit((Z - shift) / scale)
+    model = GMM(n_components=n_components, priors=gm.weights_, means=gm.means_ * scale + shift,
+                covariances=gm.covariances_ * scale[None, :, None] * scale[None, None, :],
+                random_state=seed)
     idx = np.arange(Xtr.shape[1])
     return lambda X: model.predict(idx, X)
 
@@ -223,7 +239,7 @@ def cell(p):
     data = {"train": Xtr, "validation": sets["validation"].X, "test": sets["test"].X}
     K = p["n_components"]
     extras = {"trained_components": 2 * K}
-    ctx = E.gate_context(task, basis, p["criterion"], p["model_seed"], len(Xtr),
+    ctx = E.gate_context(task, basis, p["criterion"], p["model_seed"], len(Xtr), **_gate_prior(p),
                          knn_neighbors=p["knn_neighbors"], n_candidates=p["n_candidates"])
     rows, cache = [], {}
     if p["model_kind"] == "product":
