@@ -249,7 +249,7 @@ def weighted_scatter(X, resp):
     means = (resp.T @ X) / safe[:, None]
     diff = X[None, :, :] - means[:, None, :]
     rdiff = diff * resp.T[:, :, None]
-    # batched GEMM; einsum is 5-10x slower here
+    # batched GEMM (faster than einsum here: benchmarks/bench_taskmp.py times the iterations)
     return Nk, means, diff, rdiff, rdiff.transpose(0, 2, 1) @ diff
 
 
@@ -1447,7 +1447,7 @@ class _Projection:
             return None
         n, dw = W.shape
         # W = Q R first (the triangular R has W's singular values and right singular vectors):
-        # for n > dw this halves the cost of the SVD of W itself
+        # for n > dw this is cheaper than the SVD of W itself
         R = qr(W, mode="r", check_finite=False)[0][: min(n, dw)] if n > dw else W
         _, s, Vt = np.linalg.svd(R, full_matrices=False)
         if s.size == 0 or s[0] == 0:
