@@ -278,8 +278,9 @@ def demo_fits(task, ks, repeats):
         verdicts.append(f"K={K}: {gmm[1] / ours[1]:.1f}x, log p {ours[3]:.2f} vs "
                         f"{max(rows[3][3], gmm[3]):.2f}, MSE {ours[4]:.2e} vs {min(rows[3][4], gmm[4]):.2e} "
                         f"{'met' if met else 'MISSED'}")
-    print(f"{task} target (default TaskMP >= 10x faster than GaussianMixture(tol=1e-5), log p and MSE "
-          "equal or better than either GMM): " + "; ".join(verdicts))
+    scope = "issue 14's target" if task == "task1" else "Task1's target, shown for comparison"
+    print(f"{task} against {scope} (default TaskMP >= 10x faster than GaussianMixture(tol=1e-5), "
+          "log p and MSE equal or better than either GMM run): " + "; ".join(verdicts))
     return d
 
 
