@@ -631,6 +631,92 @@ def test_combination_tiny_run_writes_every_artefact(combination_run):
     assert "exhaustive FK-verified selection" in summary and "Thesis:" in summary
 
 
+# ---- the combination study on other combined tasks of tasks.SUB_TASKS (spatial-pose)
+
+
+def test_combination_factors_sit_on_their_sub_tasks_columns():
+    from taskmp_drake.study import combination as C
+    from taskmp_drake.tasks import SUB_TASKS
+
+    assert C.sub_columns("task1") == C.sub_columns("task1-narrow") == [[0], [1]]
+    assert C.sub_columns("spatial-pose") == [[0, 1, 2], [3, 4, 5]]
+    assert C.error_groups("task1") == {}  # one-variable sub-tasks: the mse_dim columns
+    groups = C.error_groups("spatial-pose-narrow")
+    assert {k: v[1:] for k, v in groups.items()} == {
+        "mse_spatial-position": ([0, 1, 2], "m²"), "mse_spatial-orientation": ([3, 4, 5], "rad²")}
+    choices = S.get("combination").Config.__dataclass_fields__["tasks"].metadata["choices"]()
+    assert set(choices) == set(SUB_TASKS)
+    with pytest.raises(S.ConfigError, match="tasks"):
+        S.make_config("combination", tasks=["task2"])  # no sub-tasks
+    cfg = S.make_config("combination", quick=True, tasks=["spatial-pose"])
+    assert cfg.task_keys() == ["spatial-pose", "spatial-pose-narrow"]
+    assert S.make_config("combination", quick=True).task_keys() == ["task1", "task1-narrow"]
+
+
+def test_spatial_narrow_variant_is_the_default_box_at_a_quarter_of_its_side():
+    from taskmp_drake.study.data import make_task
+
+    wide, narrow = make_task("spatial-pose").ranges, make_task("spatial-pose-narrow").ranges
+    assert set(wide) == set(narrow)
+    for v, (lo, hi) in wide.items():
+        c, h = 0.5 * (lo + hi), (hi - lo) / 8
+        assert narrow[v] == pytest.approx((c - h, c + h), abs=1e-12), v
+
+
+def test_task1_product_on_its_sub_task_columns_equals_the_default_split():
+    """Task1 runs are unchanged by reading the factors' columns from SUB_TASKS."""
+    from taskmp_drake.product import ProductTaskMP
+    from taskmp_drake.study.combination import sub_columns
+
+    rng = np.random.default_rng(0)
+    X = rng.uniform(-1, 1, size=(60, 2))
+    W = np.column_stack([np.sin(3 * X[:, 0]), X[:, 1] ** 2, X @ [1.0, -2.0]]) \
+        + 0.01 * rng.normal(size=(60, 3))
+    kw = dict(n_components=[2, 2], random_state=3, reg_covar=1e-2, standardize=True)
+    a = ProductTaskMP.fit_split(X, W, **kw)
+    b = ProductTaskMP.fit_split(X, W, split=sub_columns("task1"), **kw)
+    np.testing.assert_array_equal(a.expert_means(X), b.expert_means(X))
+    np.testing.assert_array_equal(a.log_gating_proba(X), b.log_gating_proba(X))
+
+
+@pytest.fixture(scope="module")
+def spatial_combination_run(tmp_path_factory, cache_dir):
+    cfg = tiny("combination", tasks=["spatial-pose"])
+    out = tmp_path_factory.mktemp("comb-spatial")
+    return cfg, S.run_study(cfg, out=out, n_jobs=1, progress=False, cache_dir=cache_dir)
+
+
+@pytest.mark.slow
+def test_spatial_combination_rebuilt_with_errors_per_sub_task(spatial_combination_run):
+    from rerun.chunk import RrdReader
+
+    cfg, res = spatial_combination_run
+    run_dir = res["run_dir"]
+    assert rebuild_and_compare(run_dir) > 100
+    for name in ("fig15_combination_error_vs_components_spatial-pose.png",
+                 "combination_error_vs_training_size_spatial-pose.png", "arm_spatial-pose.png"):
+        assert (run_dir / name).is_file(), name
+    assert not list(run_dir.glob("fig16*"))  # no decision surface over a 6-D x
+    rows = read_csv(run_dir / "results.csv")
+    assert {r["task"] for r in rows} == {"spatial-pose", "spatial-pose-narrow"}
+    assert {r["trained_components"] for r in rows} == {str(2 * k) for k in cfg.components} \
+        | {str(2 * cfg.size_components)}
+    for r in rows:  # position (m²) and orientation (rad²) apart; the task MSE is their sum
+        pos, ori = float(r["mse_spatial-position"]), float(r["mse_spatial-orientation"])
+        assert pos == pytest.approx(sum(float(r[f"mse_dim{d}"]) for d in range(3)), rel=1e-12)
+        assert ori == pytest.approx(sum(float(r[f"mse_dim{d}"]) for d in range(3, 6)), rel=1e-12)
+        assert float(r["mse"]) == pytest.approx(pos + ori, rel=1e-9)
+    summary = (run_dir / "summary.md").read_text()
+    assert "Test MSE of spatial-position (m²)" in summary
+    assert "Test MSE of spatial-orientation (rad²)" in summary
+    arms = {}  # the arm drawn in 3-D: link-frame origins as LineStrips3D
+    for c in RrdReader(str(run_dir / "run.rrd")).stream():
+        if c.entity_path.startswith("/arm/spatial-pose/"):
+            arms.setdefault(c.entity_path, set()).update(c.to_record_batch().schema.names)
+    strips = [e for e, names in arms.items() if "LineStrips3D:strips" in names]
+    assert {e.rsplit("/", 1)[1] for e in strips} == {"desired", "achieved"}
+
+
 def test_expert_learning_tiny_run_writes_every_artefact(expert_run):
     cfg, res = expert_run
     run_dir = res["run_dir"]

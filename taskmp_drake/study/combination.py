@@ -1,12 +1,22 @@
-"""Combination of two TaskMPs on Task1 (thesis Fig. 15, 16) and "fewer components, less data".
+"""Combination of TaskMPs on a combined task (thesis Fig. 15, 16) and "fewer components, less data".
 
-A product of two split-trained TaskMPs (y_11 and y_ee factors) with K components each, evaluated
-with every registered gate of ``gates.GATES`` -- including the exhaustive FK-verified selection
-``best-pair`` (P = K^2 test-cycle evaluations per query, reads only x and the forward kinematics of
-each pair's predicted posture: a deployable method, not a peek at the test w) and the verified
-top-m gate -- against a single TaskMP of the same number of *trained* components (2 K) and gmr's
-Gaussian mixture regression. Decision surfaces (Fig. 16) at ``surface_components``; test error vs
-training-set size in two range settings at ``size_components``.
+A combined task is a task of ``tasks.SUB_TASKS`` (``--tasks``, default Task1: sub-tasks y_11 and
+y_ee; ``spatial-pose``: the ``ee`` position (x, y, z) and orientation (rx, ry, rz) of the 7-DoF
+arm; Task3: three heights). The product has one split-trained TaskMP factor per sub-task, each on
+that sub-task's columns of x (read from the sub-task's variable names), with K components each,
+evaluated with every registered gate of ``gates.GATES`` -- including the exhaustive FK-verified
+selection ``best-pair`` (P = K^M test-cycle evaluations per query, reads only x and the forward
+kinematics of each pair's predicted posture: a deployable method, not a peek at the test w) and
+the verified top-m gate -- against a single TaskMP of the same number of *trained* components
+(M K) and gmr's Gaussian mixture regression. Decision surfaces (Fig. 16) at
+``surface_components`` for tasks with a 2-D x; test error vs training-set size in two range
+settings at ``size_components`` (narrow: the ``<task>-narrow`` variant of ``study.data``).
+
+Errors: ``mse`` sums the squared errors of every task variable (on ``spatial-pose`` metres² of
+the position plus radians² of the orientation); a sub-task with more than one variable also gets
+its own column ``mse_<sub-task>`` (the sum over its variables: ``mse_spatial-position`` in m²,
+``mse_spatial-orientation`` in rad²), and the summary reports it separately. One-variable
+sub-tasks (Task1's heights) are the ``mse_dim<d>`` columns already.
 
 Best pairs are labelled by the ``criterion`` error (default: the whole via constraint, which also
 penalises a posture whose tips leave the line x = x_c). That is why the exhaustive selection can
@@ -22,12 +32,13 @@ import numpy as np
 
 from taskmp_drake.study import evaluate as E
 from taskmp_drake.study.config import ConfigError, StudyConfig, option, thesis
+from taskmp_drake.study.data import base_task, make_task, task_names
 from taskmp_drake.study.selection import Choice
 
 NAME = "combination"
 
-#: Range settings of the size sweep -> task key (``study.data``).
-RANGE_SETTINGS = {"wide": "task1", "narrow": "task1-narrow"}
+#: Range settings of the size sweep -> the suffix of the combined task's key (``study.data``).
+RANGE_SETTINGS = {"wide": "", "narrow": "-narrow"}
 
 
 def _gate_choices():
@@ -36,12 +47,60 @@ def _gate_choices():
     return tuple(GATES)
 
 
+def _combined_choices():
+    from taskmp_drake.tasks import SUB_TASKS
+
+    return tuple(SUB_TASKS)
+
+
+def range_key(task, setting):
+    """Task key of combined task ``task`` in range setting ``setting`` (wide: the task itself)."""
+    return task + RANGE_SETTINGS[setting]
+
+
+def sub_tasks(task_key):
+    """The sub-tasks (``tasks.SUB_TASKS``) of the combined task of a task key."""
+    from taskmp_drake.tasks import SUB_TASKS
+
+    return SUB_TASKS[base_task(task_key)]
+
+
+def sub_columns(task_key):
+    """Columns of the combined task's x that each sub-task's variables occupy (one list each)."""
+    names = list(make_task(task_key).variable_names)
+    return [[names.index(v) for v in make_task(sub).variable_names] for sub in sub_tasks(task_key)]
+
+
+def error_groups(task_key):
+    """``{column: (sub-task, x columns, unit)}`` of the sub-tasks with more than one variable.
+
+    Their squared errors summed over the sub-task's variables get a result column of their own
+    (``mse_<sub-task>``); one-variable sub-tasks are the ``mse_dim<d>`` columns already.
+    """
+    task = make_task(task_key)
+    out = {}
+    for sub, cols in zip(sub_tasks(task_key), sub_columns(task_key)):
+        if len(cols) > 1:
+            units = sorted({task.units[c] for c in cols})
+            out[f"mse_{sub}"] = (sub, cols, f"{units[0]}²" if len(units) == 1 else "mixed units")
+    return out
+
+
+def _with_groups(rows, groups):
+    """Rows with one ``mse_<sub-task>`` column per error group (sum of its ``mse_dim`` columns)."""
+    for r in rows:
+        for col, (_sub, cols, _unit) in groups.items():
+            r[col] = float(sum(r[f"mse_dim{d}"] for d in cols))
+    return rows
+
+
 @dataclass
 class Config(StudyConfig):
     STUDY = NAME
 
-    tasks: list = option(["task1"], "tasks to run (Task1 only: two factors y_11, y_ee)", "strs",
-                         choices=("task1",), cli=False)
+    tasks: list = option(["task1"], "combined tasks to run (tasks with sub-tasks in "
+                         "tasks.SUB_TASKS: one product factor per sub-task)", "strs",
+                         choices=_combined_choices, metavar="TASK")
     components: list = option([2, 3, 4, 5, 6, 7, 8, 9], "components per factor (Fig. 15)",
                               "ints", minimum=1, metavar="K")
     gates: list = option(["product-of-gatings", "gaussian", "knn", "discriminative", "verified",
@@ -67,31 +126,38 @@ class Config(StudyConfig):
 
     def check(self):
         n = self.n_train
-        need = 2 * max(self.components) if self.baselines else max(self.components)
+        M = max(len(sub_tasks(t)) for t in self.tasks)
+        need = M * max(self.components) if self.baselines else max(self.components)
         if need > n:
             raise ConfigError("components", f"up to {max(self.components)} per factor need "
                                             f"{need} <= n_train = {n} training points (the single "
-                                            "baseline has 2 K)")
+                                            f"baseline has M K, M = {M} factors)")
+        missing = [range_key(t, r) for t in self.tasks for r in self.range_settings
+                   if range_key(t, r) not in task_names()]
+        if missing:
+            raise ConfigError("range_settings", f"no task variant {', '.join(missing)} "
+                                                "(study.data.VARIANTS)")
         if max(self.sizes) > n:
             raise ConfigError("sizes", f"{self.sizes} exceed n_train = {n} (smaller sets are "
                                        "prefixes of the n_train set)")
-        if 2 * self.size_components > min(self.sizes):
-            raise ConfigError("size_components", f"{self.size_components} needs 2 K = "
-                                                 f"{2 * self.size_components} <= the smallest "
+        if M * self.size_components > min(self.sizes):
+            raise ConfigError("size_components", f"{self.size_components} needs M K = "
+                                                 f"{M * self.size_components} <= the smallest "
                                                  f"training-set size {min(self.sizes)}")
-        if 2 * max(self.selection_components) > n:
+        if M * max(self.selection_components) > n:
             raise ConfigError("selection_components", f"{self.selection_components} exceed "
-                                                      f"n_train / 2 = {n // 2}")
+                                                      f"n_train / M = {n // M}")
 
     def task_keys(self):
-        return list(dict.fromkeys(["task1"] + [RANGE_SETTINGS[r] for r in self.range_settings]))
+        return list(dict.fromkeys([k for t in self.tasks for k in
+                                   [t] + [range_key(t, r) for r in self.range_settings]]))
 
 
 CHOICES = (Choice("reg_covar", "reg_covar_grid", "product/gaussian"),
            Choice("knn_neighbors", "knn_grid", "product/knn", after=("reg_covar",)))
 
 
-def _common(cfg, trial, K, splits, task="task1"):
+def _common(cfg, task, trial, K, splits):
     s = cfg.seeds(trial)
     p = {"study": NAME, "task": task, "trial": trial, "n_components": K,
          "model_seed": s["model_seed"], "demos": cfg.demo_options(), "criterion": cfg.criterion}
@@ -106,8 +172,9 @@ def _fit_product(p, Xtr, Wtr):
 
     t0 = time.perf_counter()
     K = p["n_components"]
-    product = ProductTaskMP.fit_split(Xtr, Wtr, n_components=[K, K], random_state=p["model_seed"],
-                                      **p["model"])
+    split = sub_columns(p["task"])
+    product = ProductTaskMP.fit_split(Xtr, Wtr, n_components=[K] * len(split), split=split,
+                                      random_state=p["model_seed"], **p["model"])
     return product, {"fit_seconds": time.perf_counter() - t0, "n_pairs": product.n_experts}
 
 
@@ -118,12 +185,13 @@ def selection_cells(cfg):
     from taskmp_drake.study.selection import candidates
 
     out = []
-    for v in candidates(cfg, CHOICES[0]):
-        for K in cfg.selection_components:
-            for t in range(cfg.trials):
-                out.append({**_common(cfg, t, K, ("train", "validation")),
-                            "model": cfg.model_options(v), "reg_covar": v,
-                            "knn_grid": candidates(cfg, CHOICES[1])})
+    for task in cfg.tasks:
+        for v in candidates(cfg, CHOICES[0]):
+            for K in cfg.selection_components:
+                for t in range(cfg.trials):
+                    out.append({**_common(cfg, task, t, K, ("train", "validation")),
+                                "model": cfg.model_options(v), "reg_covar": v,
+                                "knn_grid": candidates(cfg, CHOICES[1])})
     return out
 
 
@@ -147,22 +215,35 @@ def selection_cell(p):
             rows.append({**r, "knn_neighbors": k})
     for r in rows:
         r.setdefault("knn_neighbors", None)
-    return rows
+    return _with_groups(rows, error_groups(p["task"]))
 
 
 # ---------------------------------------------------------------------------- cells
 
 
 def cells(cfg, chosen):
-    splits = ("train", "validation", "test")
-    rc, kn = chosen["reg_covar"]["task1"], chosen["knn_neighbors"]["task1"]
-    extra = {"model": cfg.model_options(rc), "reg_covar": rc, "knn_neighbors": kn, "n_candidates": cfg.n_candidates}
     out = []
-    surf_K = nearest(cfg.components, cfg.surface_components)
+    for task in cfg.tasks:
+        out += _task_cells(cfg, chosen, task)
+    return out
+
+
+def has_surface(task):
+    """Decision surfaces are drawn over a 2-D task variable only."""
+    return len(make_task(task).variable_names) == 2
+
+
+def _task_cells(cfg, chosen, task):
+    splits = ("train", "validation", "test")
+    rc, kn = chosen["reg_covar"][task], chosen["knn_neighbors"][task]
+    extra = {"model": cfg.model_options(rc), "reg_covar": rc, "knn_neighbors": kn,
+             "n_candidates": cfg.n_candidates}
+    out = []
+    surf_K = nearest(cfg.components, cfg.surface_components) if has_surface(task) else None
     for K in cfg.components:
         for kind in ["product"] + list(cfg.baselines):
             for t in range(cfg.trials):
-                c = {**_common(cfg, t, K, splits), **extra, "part": "components",
+                c = {**_common(cfg, task, t, K, splits), **extra, "part": "components",
                      "model_kind": kind, "range_setting": "wide", "n_used": cfg.n_train}
                 if kind == "product":
                     c.update(gates=cfg.gates, surface=bool(t == 0 and K == surf_K),
@@ -172,7 +253,7 @@ def cells(cfg, chosen):
         for n in cfg.sizes:
             for kind in ("product", "single"):
                 for t in range(cfg.trials):
-                    c = {**_common(cfg, t, cfg.size_components, splits, RANGE_SETTINGS[rs]),
+                    c = {**_common(cfg, range_key(task, rs), t, cfg.size_components, splits),
                          **extra, "part": "sizes", "model_kind": kind, "range_setting": rs,
                          "n_used": n}
                     if kind == "product":
@@ -213,8 +294,8 @@ def surface_grid(task, n):
 
 
 def cell(p):
-    """One cell: ``model_kind`` product (every gate), single (2 K, own gating; for reference also
-    KNN and the exhaustive selection over its experts) or gmr (2 K)."""
+    """One cell: ``model_kind`` product (every gate), single (M K, own gating; for reference also
+    KNN and the exhaustive selection over its experts) or gmr (M K), M = number of sub-tasks."""
     from taskmp_drake import gates as G
     from taskmp_drake.study.data import cell_data
 
@@ -222,7 +303,8 @@ def cell(p):
     task, basis = sets["train"].task, sets["train"].basis
     data = {"train": Xtr, "validation": sets["validation"].X, "test": sets["test"].X}
     K = p["n_components"]
-    extras = {"trained_components": 2 * K}
+    KM = len(sub_tasks(p["task"])) * K  # components a single model gets: the product's total
+    extras = {"trained_components": KM}
     ctx = E.gate_context(task, basis, p["criterion"], p["model_seed"], len(Xtr),
                          knn_neighbors=p["knn_neighbors"], n_candidates=p["n_candidates"])
     rows, cache = [], {}
@@ -242,7 +324,7 @@ def cell(p):
             rows[-1].setdefault("artefacts", {})["surfaces"] = surfaces
             rows[-1]["artefacts"]["pair_index"] = [[i // K, i % K] for i in range(K * K)]
     elif p["model_kind"] == "single":
-        model, info = E.fit_taskmp(p["model"], 2 * K, p["model_seed"], Xtr, Wtr)
+        model, info = E.fit_taskmp(p["model"], KM, p["model_seed"], Xtr, Wtr)
         extras.update(info)
         rows += E.rows_for("single", task, basis, model.predict, data, p["trial"],
                            {**extras, "fk_per_query": 0})
@@ -251,16 +333,16 @@ def cell(p):
                 gate, entry = E.fitted_gate(name, model, Xtr, Wtr, ctx, cache)
                 rows += E.rows_for(label, task, basis, E.gate_predict(model, gate), data,
                                    p["trial"], {**extras, "fk_per_query":
-                                                entry.fk_per_query(2 * K, ctx)})
+                                                entry.fk_per_query(KM, ctx)})
     elif p["model_kind"] == "gmr":
         t0 = time.perf_counter()
-        predict = _gmr_predict(Xtr, Wtr, 2 * K, p["model_seed"], p["model"]["reg_covar"])
+        predict = _gmr_predict(Xtr, Wtr, KM, p["model_seed"], p["model"]["reg_covar"])
         extras["fit_seconds"] = time.perf_counter() - t0
         rows += E.rows_for("gmr", task, basis, predict, data, p["trial"],
                            {**extras, "fk_per_query": 0})
     else:
         raise ValueError(f"unknown model kind {p['model_kind']!r}")
-    return rows
+    return _with_groups(rows, error_groups(p["task"]))
 
 
 # ---------------------------------------------------------------------------- report
@@ -285,12 +367,42 @@ def _style(method):
             "marker": "o" if method.startswith("product/") else "s"}
 
 
+def _file(stem, task):
+    """Figure file of a task: Task1 keeps the thesis's figure names, other tasks add their key."""
+    return f"{stem}.png" if task == "task1" else f"{stem}_{task}.png"
+
+
+def _values(task):
+    """(result column, label) of the errors the tables report: the task MSE, then per group."""
+    groups = error_groups(task)
+    return [("mse", "Test MSE" + (" (all task variables: " + " + ".join(
+        u for _s, _c, u in groups.values()) + ")" if groups else ""))] + \
+        [(col, f"Test MSE of {sub} ({unit})") for col, (sub, _c, unit) in groups.items()]
+
+
 def report(cfg, run_dir, rows, log):
+    from taskmp_drake.study import logs
+
+    figures, sections = [], []
+    for task in cfg.tasks:
+        keys = {task} | {range_key(task, r) for r in cfg.range_settings}
+        f, sec = _task_report(cfg, run_dir, [r for r in rows if r.get("task") in keys], log, task)
+        figures += f
+        sections += sec
+    comp = [r for r in rows if r.get("part") == "components"]
+    figures += logs.examples(log, run_dir, cfg, comp, "product/knn" if "knn" in cfg.gates
+                             else f"product/{cfg.gates[0]}")
+    return figures, sections
+
+
+def _task_report(cfg, run_dir, rows, log, task):
     from taskmp_drake import plotting
     from taskmp_drake.study import logs
-    from taskmp_drake.study.data import make_task
     from taskmp_drake.study.tables import claims_table, curve, stats_columns, table
 
+    M = len(sub_tasks(task))
+    MK = f"{M} K"
+    values = _values(task)
     figures = []
     comp = [r for r in rows if r.get("part") == "components"]
     methods = _methods(cfg)
@@ -302,27 +414,35 @@ def report(cfg, run_dir, rows, log):
                 right.append(curve(comp, "n_components", f"{m} {split}", method=m, split=split,
                                    style={"color": plotting.colour(m.split("/")[1]),
                                           "linestyle": "-" if split == "test" else "--"}))
+    panels = [{"curves": left, "title": f"test MSE per gate (single/gmr: {MK} components)"},
+              {"curves": right, "title": "train vs test"}]
+    for col, label in values[1:]:
+        cs = [curve(comp, "n_components", m, value=col, method=m, split="test", style=_style(m))
+              for m in methods]
+        panels.append({"curves": cs, "title": label})
+        logs.curves(log, f"curves/{task}/test_{col}", cs)
     figures.append(plotting.figure_curves(
-        run_dir / "fig15_combination_error_vs_components.png",
-        [{"curves": left, "title": "test MSE per gate (single/gmr: 2 K components)"},
-         {"curves": right, "title": "train vs test"}],
-        title=f"Task1: product of two TaskMPs ({cfg.n_train} train / {cfg.n_test} test, "
+        run_dir / _file("fig15_combination_error_vs_components", task), panels,
+        title=f"{task}: product of {M} TaskMPs ({cfg.n_train} train / {cfg.n_test} test, "
               f"{cfg.trials} trial(s))", xlabel="components per TaskMP (K)"))
-    logs.curves(log, "curves/task1/test", left)
-    logs.curves(log, "curves/task1/train_vs_test", right)
+    logs.curves(log, f"curves/{task}/test", left)
+    logs.curves(log, f"curves/{task}/train_vs_test", right)
     surf = [r for r in comp if (r.get("artefacts") or {}).get("surfaces")]
     if surf:
         s = surf[0]["artefacts"]["surfaces"]
-        gx, gy = surface_grid(make_task("task1"), cfg.surface_grid)
+        gx, gy = surface_grid(make_task(task), cfg.surface_grid)
         imgs = {g: np.asarray(s[g], dtype=np.int64) for g in cfg.gates if g in s}
         K = surf[0]["n_components"]
         names = {i: f"({i // K + 1}, {i % K + 1})" for i in range(K * K)}
+        axes = ", ".join(make_task(task).variable_names)
         figures.append(plotting.figure_decision_surfaces(
-            run_dir / "fig16_decision_surfaces.png", imgs, (gx[0], gx[-1], gy[0], gy[-1]),
-            title=f"Task1: chosen pair (y_11 expert, y_ee expert) over (y_11, y_ee), K = {K} per "
-                  "factor", pair_names=names))
+            run_dir / _file("fig16_decision_surfaces", task), imgs,
+            (gx[0], gx[-1], gy[0], gy[-1]),
+            title=f"{task}: chosen pair ({' expert, '.join(sub_tasks(task))} expert) over "
+                  f"({axes}), K = {K} per factor", pair_names=names))
         for g, img in imgs.items():
-            log.log_image(f"decision_surfaces/{g}", img)
+            log.log_image(f"decision_surfaces/{g}" if task == "task1"
+                          else f"decision_surfaces/{task}/{g}", img)
     sizes = [r for r in rows if r.get("part") == "sizes"]
     panels = []
     size_methods = [f"product/{g}" for g in cfg.gates if g != "product-of-gatings"] + ["single"]
@@ -330,95 +450,115 @@ def report(cfg, run_dir, rows, log):
         cs = [curve(sizes, "n_used", m, method=m, split="test", range_setting=rs, style=_style(m))
               for m in size_methods]
         panels.append({"curves": cs, "title": f"{rs} ranges", "xlabel": "training points"})
-        logs.curves(log, f"curves/task1/sizes/{rs}", cs, timeline="n_train")
+        logs.curves(log, f"curves/{task}/sizes/{rs}", cs, timeline="n_train")
     if panels:
         figures.append(plotting.figure_curves(
-            run_dir / "combination_error_vs_training_size.png", panels,
-            title=f"Task1 test MSE vs training-set size: product {cfg.size_components} + "
-                  f"{cfg.size_components} vs single TaskMP of {2 * cfg.size_components}"))
-    figures += logs.examples(log, run_dir, cfg, comp, "product/knn" if "knn" in cfg.gates
-                             else f"product/{cfg.gates[0]}")
+            run_dir / _file("combination_error_vs_training_size", task), panels,
+            title=f"{task} test MSE vs training-set size: product {M} x {cfg.size_components} "
+                  f"vs single TaskMP of {M * cfg.size_components}"))
     # ---- tables
     th = thesis(NAME)
     Ks = [(str(K), {"n_components": K}) for K in cfg.components]
-    base = {"part": "components", "split": "test"}
+    base = {"task": task, "part": "components", "split": "test"}
     Kmax = max(cfg.components)
-    tables = [
-        table("Test MSE per factor K, mean over trials [95 % bootstrap CI] (single/gmr: 2 K "
-              "components)", base, Ks, [(m, {"method": m}, "mean_ci") for m in methods]),
-        table("Test MSE, median over trials", base, Ks, [(m, {"method": m}, "median")
-                                                         for m in methods]),
-        table("Test MSE, share of failed trials (> 10x the cell median)", base, Ks,
-              [(m, {"method": m}, "failure_rate") for m in methods]),
-        table("Train MSE, mean over trials", {**base, "split": "train"}, Ks,
-              [(m, {"method": m}, "mean") for m in methods]),
-        table(f"Test MSE at K = {Kmax} per factor, every statistic", {**base, "n_components": Kmax},
-              [(m, {"method": m}) for m in methods], stats_columns(), row_label="method"),
-        table(f"Test constraint MSE (whole via constraint; best pairs labelled by the "
+    g = {**base, "n_components": Kmax}
+    tables = []
+    for col, label in values:
+        tables += [
+            table(f"{task}: {label} per factor K, mean over trials [95 % bootstrap CI] "
+                  f"(single/gmr: {MK} components)", base, Ks,
+                  [(m, {"method": m}, "mean_ci") for m in methods], value=col),
+            table(f"{task}: {label}, median over trials", base, Ks,
+                  [(m, {"method": m}, "median") for m in methods], value=col)]
+        if col == "mse":
+            tables += [
+                table(f"{task}: Test MSE, share of failed trials (> 10x the cell median)", base,
+                      Ks, [(m, {"method": m}, "failure_rate") for m in methods]),
+                table(f"{task}: Train MSE, mean over trials", {**base, "split": "train"}, Ks,
+                      [(m, {"method": m}, "mean") for m in methods])]
+        tables.append(table(f"{task}: {label} at K = {Kmax} per factor, every statistic", g,
+                            [(m, {"method": m}) for m in methods], stats_columns(),
+                            row_label="method", value=col))
+    tables += [
+        table(f"{task}: Test constraint MSE (whole via constraint; best pairs labelled by the "
               f"`{cfg.criterion}` error), mean", base, Ks,
               [(m, {"method": m}, "mean") for m in methods], value="constraint_mse"),
-        table(f"Cost per query at K = {Kmax}: test-cycle (FK) evaluations", {**base,
-              "n_components": Kmax}, [(m, {"method": m}) for m in methods],
+        table(f"{task}: Cost per query at K = {Kmax}: test-cycle (FK) evaluations", g,
+              [(m, {"method": m}) for m in methods],
               [("evaluations", {}, "mean")], value="fk_per_query", row_label="method"),
-        table(f"Cost per query at K = {Kmax}: microseconds to choose and predict (shared "
-              "machine)", {**base, "n_components": Kmax}, [(m, {"method": m}) for m in methods],
+        table(f"{task}: Cost per query at K = {Kmax}: microseconds to choose and predict (shared "
+              "machine)", g, [(m, {"method": m}) for m in methods],
               [("mean", {}, "mean"), ("median", {}, "median")], value="choose_us_per_query",
               row_label="method"),
     ]
+    src = "Thesis" if task == "task1" else "Thesis (on Task1)"
     claims = []
-    g = {**base, "n_components": Kmax}
     if "best-pair" in cfg.gates:
         for gate in ("gaussian", "knn"):
             if gate in cfg.gates:
-                claims.append((f"Thesis: exhaustive selection below the {gate} gate at K = {Kmax}",
+                claims.append((f"{src}: exhaustive selection below the {gate} gate at K = {Kmax}",
                                {**g, "method": "product/best-pair"}, {**g, "method": f"product/{gate}"}))
     if "knn" in cfg.gates and "gaussian" in cfg.gates:
-        claims.append((f"Thesis: KNN below the re-learned Gaussian gating at K = {Kmax}",
+        claims.append((f"{src}: KNN below the re-learned Gaussian gating at K = {Kmax}",
                        {**g, "method": "product/knn"}, {**g, "method": "product/gaussian"}))
     if "product-of-gatings" in cfg.gates and "gaussian" in cfg.gates:
-        claims.append((f"Thesis: the re-learned gating below the product of gatings (Eq. 42) at "
+        claims.append((f"{src}: the re-learned gating below the product of gatings (Eq. 42) at "
                        f"K = {Kmax}", {**g, "method": "product/gaussian"},
                        {**g, "method": "product/product-of-gatings"}))
     if "single" in cfg.baselines and "knn" in cfg.gates:
-        claims.append((f"Thesis: the product (KNN) below a single TaskMP of 2 K = {2 * Kmax}",
+        claims.append((f"{src}: the product (KNN) below a single TaskMP of {MK} = {M * Kmax}",
                        {**g, "method": "product/knn"}, {**g, "method": "single"}))
     if "gmr" in cfg.baselines and "knn" in cfg.gates:
-        claims.append((f"ours: the product (KNN) below gmr with 2 K = {2 * Kmax}",
+        claims.append((f"ours: the product (KNN) below gmr with {MK} = {M * Kmax}",
                        {**g, "method": "product/knn"}, {**g, "method": "gmr"}))
     if "verified" in cfg.gates and "gaussian" in cfg.gates:
         claims.append((f"ours: verified top-{cfg.n_candidates} below the Gaussian gate it wraps",
                        {**g, "method": "product/verified"}, {**g, "method": "product/gaussian"}))
-    tables.append(claims_table("Claims at the largest K (paired trials)", claims))
-    sections = [{"title": "Combination of two TaskMPs, Task1 (Fig. 15, 16)",
-                 "text": [f"Thesis: {th.get('text', '')}",
-                          "Best pairs are found by exhaustive FK-verified selection: every pair's "
-                          "predicted posture is put through the forward kinematics at the query x "
-                          "(P = K^2 evaluations per query, no test w is read), and the lowest "
-                          f"`{cfg.criterion}` error wins; it can lose to a learned gate on the task "
-                          "MSE because it minimises the constraint error, not the task error."],
+    if "best-pair" in cfg.gates and "single" in cfg.baselines:
+        claims.append((f"ours: the product's exhaustive selection below a single TaskMP of {MK} "
+                       f"= {M * Kmax}", {**g, "method": "product/best-pair"},
+                       {**g, "method": "single"}))
+    for col, label in values:
+        tables.append(claims_table(f"{task}: claims at the largest K (paired trials), "
+                                   f"{label.lower()}", claims, value=col))
+    text = [f"Thesis: {th.get('text', '')}" if task == "task1" else
+            f"Not in the thesis (which combines the two heights of Task1): one factor per "
+            f"sub-task of {task} ({', '.join(sub_tasks(task))}), each on its own columns of x.",
+            f"Best pairs are found by exhaustive FK-verified selection: every pair's "
+            f"predicted posture is put through the forward kinematics at the query x "
+            f"(P = K^{M} evaluations per query, no test w is read), and the lowest "
+            f"`{cfg.criterion}` error wins; it can lose to a learned gate on the task "
+            "MSE because it minimises the constraint error, not the task error."]
+    if len(values) > 1:
+        text.append("The task MSE sums the squared errors of every task variable ("
+                    + " + ".join(u for _s, _c, u in error_groups(task).values())
+                    + "); the tables per sub-task report each group on its own: "
+                    + ", ".join(f"`{c}`" for c, _l in values[1:]) + ".")
+    sections = [{"title": f"Combination of {M} TaskMPs, {task} (Fig. 15, 16)", "text": text,
                  "tables": tables}]
     if sizes:
         sz = [(str(n), {"n_used": n}) for n in cfg.sizes]
         st = []
         size_claims = []
         for rs in cfg.range_settings:
-            st.append(table(f"{rs} ranges: test MSE vs training points, mean [95 % CI] (product "
-                            f"{cfg.size_components} + {cfg.size_components} vs single "
-                            f"{2 * cfg.size_components})", {"part": "sizes", "split": "test",
-                                                           "range_setting": rs}, sz,
-                            [(m, {"method": m}, "mean_ci") for m in size_methods],
-                            row_label="n_train"))
-            st.append(table(f"{rs} ranges: test MSE vs training points, median",
-                            {"part": "sizes", "split": "test", "range_setting": rs}, sz,
-                            [(m, {"method": m}, "median") for m in size_methods],
-                            row_label="n_train"))
+            w0 = {"task": range_key(task, rs), "part": "sizes", "split": "test",
+                  "range_setting": rs}
+            for col, label in values:
+                st.append(table(f"{task}, {rs} ranges: {label} vs training points, mean "
+                                f"[95 % CI] (product {M} x {cfg.size_components} vs single "
+                                f"{M * cfg.size_components})", w0, sz,
+                                [(m, {"method": m}, "mean_ci") for m in size_methods],
+                                row_label="n_train", value=col))
+                st.append(table(f"{task}, {rs} ranges: {label} vs training points, median",
+                                w0, sz, [(m, {"method": m}, "median") for m in size_methods],
+                                row_label="n_train", value=col))
             gate = "knn" if "knn" in cfg.gates else size_methods[0].split("/")[-1]
             for n in cfg.sizes:
-                w = {"part": "sizes", "split": "test", "range_setting": rs, "n_used": n}
-                size_claims.append((f"Thesis: fewer components, less data — product ({gate}) "
+                w = {**w0, "n_used": n}
+                size_claims.append((f"{src}: fewer components, less data — product ({gate}) "
                                     f"below single, {rs}, n = {n}",
                                     {**w, "method": f"product/{gate}"}, {**w, "method": "single"}))
-        st.append(claims_table("Claims of the size sweep (paired trials)", size_claims))
-        sections.append({"title": "Fewer components, less data (test split only)", "text": [],
-                         "tables": st})
+        st.append(claims_table(f"{task}: claims of the size sweep (paired trials)", size_claims))
+        sections.append({"title": f"{task}: fewer components, less data (test split only)",
+                         "text": [], "tables": st})
     return figures, sections

@@ -2,10 +2,10 @@
 
 A *task key* names a task of :data:`taskmp_drake.tasks.TASKS` or a study variant of one with
 other ranges (:data:`VARIANTS`: e.g. ``task2-wide`` is Task2 in ``tasks.TASK2_WIDE_RANGES``,
-``task1-narrow`` Task1 in a box of a quarter of the side). The same (task key, n, seed) is the
-same cached demonstration set in every study (``taskmp_drake.demos`` cache); smaller training sets
-of a training-size sweep are the first n points of the largest one. Datasets are generated in the
-parent process before the sweep, so workers only read the cache.
+``task1-narrow`` Task1 in a box of a quarter of the side, ``spatial-pose-narrow`` likewise). The
+same (task key, n, seed) is the same cached demonstration set in every study (``taskmp_drake.demos``
+cache); smaller training sets of a training-size sweep are the first n points of the largest one.
+Datasets are generated in the parent process before the sweep, so workers only read the cache.
 """
 
 import os
@@ -18,6 +18,11 @@ def _variants():
     return {
         "task1-narrow": ("task1", {"y_11": (-1.0, 1.0), "y_ee": (-1.0, 1.0)}),
         "task2-wide": ("task2", dict(TASK2_WIDE_RANGES)),
+        # spatial-pose's default box shrunk to a quarter of its side about its centre, as
+        # task1-narrow (written out: building the task here would parse the plant; tested)
+        "spatial-pose-narrow": ("spatial-pose", {
+            "x": (0.60625, 0.64375), "y": (-0.0375, 0.0375), "z": (0.39375, 0.45625),
+            "rx": (-0.1, 0.1), "ry": (-0.1, 0.1), "rz": (-0.1, 0.1)}),
     }
 
 
@@ -37,6 +42,11 @@ def task_names():
     from taskmp_drake.tasks import TASKS
 
     return tuple(sorted(set(TASKS) | set(variants())))
+
+
+def base_task(key):
+    """The registry task of a task key (a variant's task, else the key itself)."""
+    return variants()[key][0] if key in variants() else key
 
 
 def make_task(key):
