@@ -17,6 +17,11 @@ weights, forward kinematics): position MSE (m^2, summed over x, y, z) and orient
 (rad^2, summed over the rotation vector), mean over points, median over trials printed beside
 the mean.
 
+The registry path of the split product is the combination study (``taskmp study combination
+--tasks spatial-pose``: every registered gate, selection on validation data, per-sub-task errors,
+tables rebuilt from results.csv); this script stays for the independent product, which the
+composition study does not run on ``spatial-pose`` yet.
+
 Run:  .venv/bin/python benchmarks/spatial_study.py [--n 500] [--n-test 100] [--trials 3]
       [--k-single 5,10,20] [--k-product 3,5] [--quick]
 """

@@ -787,11 +787,12 @@ class RunLog:
                                                      radii=[radius]), static=True)
         self._rec.reset_time()
 
-    def log_task_errors(self, entity, X_desired, X_achieved, mcap_topic=None):
+    def log_task_errors(self, entity, X_desired, X_achieved, mcap_topic=None, dims=2):
         """Log per-point task-space errors.
 
         Rerun: ``<entity>/desired`` and ``<entity>/achieved`` as static ``Points2D`` (the first two
-        task coordinates) and ``<entity>/squared_error`` as ``Scalars`` over the sequence
+        task coordinates; ``Points3D`` of the first three with ``dims=3``, e.g. the ``ee`` position
+        of a spatial task) and ``<entity>/squared_error`` as ``Scalars`` over the sequence
         timeline ``"point"`` (one row per point). MCAP: one message on ``mcap_topic`` (default
         ``"/" + entity``) with the points, the squared errors and their mean. Pass
         ``mcap_topic=False`` to skip MCAP.
@@ -801,6 +802,8 @@ class RunLog:
         entity : str
         X_desired, X_achieved : array_like, shape (n_points, d)
             Asked and achieved task variables (d >= 1; d = 1 is drawn against the point index).
+        dims : {2, 3}
+            Task coordinates drawn as points (3 needs d >= 3).
 
         Returns
         -------
@@ -817,18 +820,22 @@ class RunLog:
             raise ValueError(
                 f"X_achieved must have the shape of X_desired {Xd.shape}, got {Xa.shape}"
             )
+        if dims not in (2, 3) or (dims == 3 and Xd.shape[1] < 3):
+            raise ValueError(f"dims must be 2 or 3 (3 needs >= 3 task coordinates), got {dims!r} "
+                             f"for {Xd.shape[1]} coordinate(s)")
         err = np.sum((Xa - Xd) ** 2, axis=1)
         if self._rec is not None:
             rr = self._rr
             idx = np.arange(Xd.shape[0])
 
-            def planar(X):
-                return X[:, :2] if X.shape[1] >= 2 else np.column_stack([idx, X[:, 0]])
+            def points(X, colour):
+                if dims == 3:
+                    return rr.Points3D(X[:, :3], colors=[colour])
+                return rr.Points2D(X[:, :2] if X.shape[1] >= 2 else
+                                   np.column_stack([idx, X[:, 0]]), colors=[colour])
 
-            self._rec.log(f"{entity}/desired", rr.Points2D(planar(Xd), colors=[(110, 110, 110)]),
-                          static=True)
-            self._rec.log(f"{entity}/achieved", rr.Points2D(planar(Xa), colors=[(31, 119, 180)]),
-                          static=True)
+            self._rec.log(f"{entity}/desired", points(Xd, (110, 110, 110)), static=True)
+            self._rec.log(f"{entity}/achieved", points(Xa, (31, 119, 180)), static=True)
             self._rec.send_columns(f"{entity}/squared_error",
                                    indexes=[rr.TimeColumn("point", sequence=idx)],
                                    columns=rr.Scalars.columns(scalars=err))

@@ -142,6 +142,29 @@ def test_link_points_and_3d_arm_motion_in_rerun(tmp_path, tasks):
     assert any("arm/spatial/achieved" in k for k in counts)
 
 
+def test_task_errors_of_a_spatial_task_as_3d_points(tmp_path):
+    from rerun.chunk import RrdReader
+
+    from taskmp_drake.runlog import RunLog
+
+    rng = np.random.default_rng(1)
+    Xd = rng.normal(size=(5, 6))
+    Xa = Xd + 0.01 * rng.normal(size=(5, 6))
+    with RunLog(tmp_path, "errors") as log:
+        err = log.log_task_errors("errors/pose", Xd, Xa, dims=3)
+        with pytest.raises(ValueError, match="dims"):
+            log.log_task_errors("errors/bad", Xd[:, :2], Xa[:, :2], dims=3)
+    np.testing.assert_allclose(err, ((Xa - Xd) ** 2).sum(1))
+    got = {}
+    for c in RrdReader(str(tmp_path / "run.rrd")).stream():
+        if c.entity_path in ("/errors/pose/desired", "/errors/pose/achieved"):
+            batch = c.to_record_batch()
+            if "Points3D:positions" in batch.schema.names:
+                got[c.entity_path] = np.array(batch.column("Points3D:positions").to_pylist()[0])
+    np.testing.assert_allclose(got["/errors/pose/desired"], Xd[:, :3], rtol=1e-6)
+    np.testing.assert_allclose(got["/errors/pose/achieved"], Xa[:, :3], rtol=1e-6)
+
+
 @pytest.mark.slow
 def test_fast_demos_not_worse_than_kinematic_trajectory_optimization():
     """The reference (Drake's KinematicTrajectoryOptimization + SNOPT, joint limits on the control

@@ -709,12 +709,15 @@ def test_spatial_combination_rebuilt_with_errors_per_sub_task(spatial_combinatio
     summary = (run_dir / "summary.md").read_text()
     assert "Test MSE of spatial-position (m²)" in summary
     assert "Test MSE of spatial-orientation (rad²)" in summary
-    arms = {}  # the arm drawn in 3-D: link-frame origins as LineStrips3D
+    arms = {}  # the arm drawn in 3-D: link-frame origins as LineStrips3D, errors as Points3D
     for c in RrdReader(str(run_dir / "run.rrd")).stream():
-        if c.entity_path.startswith("/arm/spatial-pose/"):
+        if c.entity_path.startswith(("/arm/spatial-pose/", "/errors/spatial-pose/")):
             arms.setdefault(c.entity_path, set()).update(c.to_record_batch().schema.names)
     strips = [e for e, names in arms.items() if "LineStrips3D:strips" in names]
-    assert {e.rsplit("/", 1)[1] for e in strips} == {"desired", "achieved"}
+    assert strips and {e.rsplit("/", 1)[1] for e in strips} == {"desired", "achieved"}
+    points = [e for e, names in arms.items() if "Points3D:positions" in names
+              and e.startswith("/errors/")]
+    assert {e.rsplit("/", 1)[1] for e in points} == {"desired", "achieved"}
 
 
 def test_expert_learning_tiny_run_writes_every_artefact(expert_run):

@@ -95,9 +95,12 @@ def examples(log, run_dir, cfg, rows, method, cache_dir=None, n_times=50):
             fig_motions.append({"label": f"test point {i}: x = {np.round(test.X[i], 2).tolist()}",
                                 "desired": _side(pd[:iv + 1]), "achieved": _side(pa[:iv + 1]),
                                 "target": _side(_targets(task, test.X[i]))})
-        log.log_task_errors(f"errors/{base}", test.X, np.asarray(art["achieved"], dtype=float))
+        spatial = task.link_points(np.zeros(task.n_links)).shape[-1] == 3
+        # spatial tasks: the first three task coordinates are 3-D (ee position or rotation vector)
+        log.log_task_errors(f"errors/{base}", test.X, np.asarray(art["achieved"], dtype=float),
+                            dims=3 if spatial and test.X.shape[1] >= 3 else 2)
         figures.append(plotting.figure_arm_motions(
             run_dir / f"arm_{task_name}.png", fig_motions,
             f"{task_name}: {method}, K = {best['n_components']} (posture at t_v; grey demo, blue model"
-            f"{'; side view, vertical axis z' if task.link_points(np.zeros(task.n_links)).shape[-1] == 3 else ''})"))
+            f"{'; side view, vertical axis z' if spatial else ''})"))
     return figures
