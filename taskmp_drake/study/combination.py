@@ -519,8 +519,8 @@ def _task_report(cfg, run_dir, rows, log, task):
                        f"= {M * Kmax}", {**g, "method": "product/best-pair"},
                        {**g, "method": "single"}))
     for col, label in values:
-        tables.append(claims_table(f"{task}: claims at the largest K (paired trials), "
-                                   f"{label.lower()}", claims, value=col))
+        tables.append(claims_table(f"{task}: claims at the largest K (paired trials), {label}",
+                                   claims, value=col))
     text = [f"Thesis: {th.get('text', '')}" if task == "task1" else
             f"Not in the thesis (which combines the two heights of Task1): one factor per "
             f"sub-task of {task} ({', '.join(sub_tasks(task))}), each on its own columns of x.",
