@@ -14,8 +14,9 @@ Eq. 27-29 maximises its expected complete-data log-likelihood, so EM never decre
 log-likelihood -- see the Notes of :class:`TaskMP` for the precise regularised objective that is
 tracked, and why the thesis's Eq. 26 is not it.
 
-Module-level helpers (``add_bias``, ``factorize``, ``gaussian_log_density``, ``logsumexp``) are
-public so that the product-of-TaskMPs code can reuse them.
+Module-level helpers (``add_bias``, ``factorize``, ``gaussian_log_density``, ``logsumexp``, and
+the Gaussian M/E-step pieces ``weighted_scatter``, ``gate_log_terms``, ``kmeans_responsibilities``)
+are public so that the product-of-TaskMPs code and the gates can reuse them.
 """
 
 import json
