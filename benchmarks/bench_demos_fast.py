@@ -1,15 +1,27 @@
-"""Fast demonstration path alone: per-demo time of every stage, both arms (BLAS pinned to 1 thread).
+"""Fast demonstration path against Drake's KinematicTrajectoryOptimization, batches 20 and 500.
 
-Runs :func:`taskmp_drake.demos.generate_demos` (no cache, n_jobs=1) for Task2 (7-link) and Task1
-(20-link) and prints the per-demo wall time of the whole path and of its stages (random starts,
-warm-start passes, Drake polish), the fraction of demos the warm-start passes improved, and the
-correlation of y_11 and y_ee for Task1. The reference solver is timed against this path in
-``benchmarks/bench_demos.py``; this script only breaks the fast path down.
+In one process, BLAS pinned to one thread, for Task2 (7 links), Task1 (20 links) and spatial-pose
+(iiwa14, joint limits):
 
-Run:  .venv/bin/python benchmarks/bench_demos_fast.py [--n 500] [--seed 0] [--polish snopt]
+* reference: :func:`taskmp_drake.trajopt.solve_full_trajectory` with ``formulation="kto"`` (Drake's
+  ``KinematicTrajectoryOptimization``, SNOPT, IK seed included) on the first ``--n-kto`` task samples
+  of the seed, one demo at a time (median per-demo wall and CPU time);
+* fast: :func:`taskmp_drake.demos.generate_demos` without cache (every random start, every
+  warm-start pass, the Drake stage, trajectories and ProMP weights) at each batch size of
+  ``--batches``, with ``polish="snopt"`` and ``polish="none"``; per-demo time = batch time / N.
+
+The samples of a seed are nested (``task.sample(n, seed)`` starts with ``task.sample(k, seed)``),
+so the KTO demos are the first rows of every batch and their costs are compared: ``cost fast/KTO``
+<= 1 + 1e-6 means the fast demo is at least as good. Prints per-stage times, the speed ratio
+KTO/fast (wall and CPU) and the load average (the machine may be shared: CPU ratios are the
+robust figure).
+
+Run:  .venv/bin/python benchmarks/bench_demos_fast.py [--batches 20,500] [--tasks task2,task1,spatial-pose]
+      [--n-kto 10,3,10] [--seed 0]
 """
 
 import argparse
+import os
 import time
 
 import numpy as np
@@ -17,37 +29,72 @@ import numpy as np
 from taskmp_drake._threads import blas_info, pin_blas_threads
 
 
-def main():
+def _kto(task, X):
+    from taskmp_drake.trajopt import solve_full_trajectory
+
+    wall, cpu, cost = [], [], []
+    for x in X:
+        w0, c0 = time.perf_counter(), time.process_time()
+        r = solve_full_trajectory(task, x, formulation="kto")
+        wall.append(time.perf_counter() - w0)
+        cpu.append(time.process_time() - c0)
+        cost.append(r.cost if r.success else np.inf)
+    return np.median(wall), np.median(cpu), np.array(cost)
+
+
+def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--n", type=int, default=500)
+    parser.add_argument("--batches", default="20,500")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--polish", default="snopt", choices=["snopt", "verify", "none"])
-    parser.add_argument("--tasks", default="task2,task1")
-    args = parser.parse_args()
+    parser.add_argument("--tasks", default="task2,task1,spatial-pose")
+    parser.add_argument("--n-kto", default="10,3,10", help="KTO demos per task (comma list)")
+    parser.add_argument("--polish", default="snopt,none")
+    args = parser.parse_args(argv)
     pin_blas_threads(1)
     from taskmp_drake.demos import generate_demos
+    from taskmp_drake.tasks import make_task
 
+    names = args.tasks.split(",")
+    n_kto = [int(v) for v in args.n_kto.split(",")]
+    n_kto = (n_kto + n_kto[-1:] * len(names))[: len(names)]
+    batches = [int(b) for b in args.batches.split(",")]
+    polishes = args.polish.split(",")
     print(blas_info())
-    generate_demos("task2", 4, 99, use_cache=False, progress=False, polish=args.polish)  # warm-up
-    for name in args.tasks.split(","):
-        t0, c0 = time.perf_counter(), time.process_time()
-        ds = generate_demos(name, args.n, args.seed, use_cache=False, progress=False,
-                            polish=args.polish, n_jobs=1)
-        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-        t = ds.metadata["timings"]
-        ws = ds.metadata["warm_start"]
-        stages = ", ".join(f"{k} {1e3 * v / args.n:.3f}" for k, v in t.items()
-                           if k not in ("total", "per_demo"))
-        print(f"{name} ({ds.metadata['arm']['n_links']} links), n = {args.n}, polish = {args.polish}: "
-              f"{1e3 * wall / args.n:.3f} ms/demo wall, {1e3 * cpu / args.n:.3f} ms/demo CPU")
-        print(f"  stages (ms/demo): {stages}")
-        print(f"  warm-start passes improved {100 * ws['improved_fraction']:.1f} % of demos "
-              f"(per pass {ws['passes']}); polish changed {100 * ws['polish_changed_fraction']:.1f} %; "
-              f"replaced failures {ds.metadata['failures']['n_replaced']}")
-        if name == "task1":
-            rho = np.corrcoef(ds.X.T)[0, 1]
-            print(f"  correlation(y_11, y_ee) = {rho:+.4f}; std = {ds.X.std(axis=0).round(3).tolist()}")
+    print(f"load average at start: {os.getloadavg()[0]:.2f}")
+    generate_demos("task2", 4, 99, use_cache=False, progress=False)  # warm-up (imports, SNOPT)
+    rows = []
+    for name, k in zip(names, n_kto):
+        task = make_task(name)
+        _kto(task, task.sample(1, random_state=args.seed + 1000))  # warm-up
+        X_kto = task.sample(k, random_state=args.seed)
+        kto_wall, kto_cpu, kto_cost = _kto(task, X_kto)
+        print(f"\n== {name} ({task.n_links} joints): KTO + SNOPT on {k} demos: "
+              f"{1e3 * kto_wall:.1f} ms wall, {1e3 * kto_cpu:.1f} ms CPU per demo (median)", flush=True)
+        for polish in polishes:
+            for n in batches:
+                w0, c0 = time.perf_counter(), time.process_time()
+                ds = generate_demos(name, n, args.seed, use_cache=False, progress=False,
+                                    polish=polish, n_jobs=1)
+                wall, cpu = (time.perf_counter() - w0) / n, (time.process_time() - c0) / n
+                if not np.array_equal(ds.X[:k], X_kto):
+                    raise RuntimeError(f"{name}: the batch does not start with the KTO samples")
+                ratio = ds.costs[:k] / kto_cost
+                stages = ", ".join(f"{s} {1e3 * v / n:.3f}" for s, v in ds.metadata["timings"].items()
+                                   if s not in ("total", "per_demo"))
+                limits = getattr(task, "joint_limits", None)
+                inside = ("" if limits is None else
+                          f"; within joint limits {int(np.all((ds.Q >= limits[0]) & (ds.Q <= limits[1]), axis=(1, 2)).sum())}/{n}")
+                print(f"  batch {n:4d}, polish {polish:5s}: {1e3 * wall:7.3f} ms wall, {1e3 * cpu:7.3f} ms "
+                      f"CPU per demo; KTO/fast {kto_wall / wall:7.1f}x wall, {kto_cpu / cpu:7.1f}x CPU; "
+                      f"cost fast/KTO max {ratio.max():.9f} (<= 1+1e-6: {int(np.sum(ratio <= 1 + 1e-6))}/{k})"
+                      f"{inside}; load {os.getloadavg()[0]:.2f}", flush=True)
+                print(f"    stages (ms/demo): {stages}; passes {ds.metadata['warm_start']['passes']}")
+                rows.append((name, n, polish, 1e3 * cpu, kto_cpu / cpu))
+    print("\nsummary (ms CPU per demo, KTO/fast CPU ratio):")
+    for name, n, polish, ms, r in rows:
+        print(f"  {name:13s} batch {n:4d} polish {polish:5s} {ms:8.3f} ms  {r:8.1f}x")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

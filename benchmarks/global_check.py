@@ -8,13 +8,19 @@ reached a feasible local minimum (within the joint limits where the task has the
 lower by more than ``--rtol``, with the relative gaps. The reverse (the generator lower than all
 independent starts) is printed too.
 
-``--method gn`` uses a different solver for the independent starts, so it does not share the
-generator's basins of attraction: plain batched Gauss-Newton on the stationarity condition
-``q = J^T mu`` -- every step is the point nearest 0 on the linearised constraint,
-``q+ = J^T (J J^T)^-1 (J q - r)``, capped at 0.5 rad per joint -- and each end point is then
-checked (KKT, second order) by a few iterations of the generator's Newton-KKT solve from it.
+Independent solvers (``--method``): ``newton`` -- the Newton-KKT solve (``solve_min_norm``) straight
+from the random starts, without the generator's Gauss-Newton stage, so its basins of attraction
+differ from the generator's; ``gn`` -- this script's own plain batched Gauss-Newton on the
+stationarity condition ``q = J^T mu`` (every step the point nearest 0 on the linearised
+constraint, ``q+ = J^T (J J^T)^-1 (J q - r)``, capped at 0.5 rad per joint, 60 iterations, no
+early stop) with each end point checked (KKT, second order) by a few Newton-KKT iterations;
+``both`` -- the lower of the two per demo (twice the starts).
 
-Run:  .venv/bin/python benchmarks/global_check.py --task task1 [--n 500] [--extra 128] [--seed 0]
+``--reference FILE.npy`` adds the postures of another generator for the same samples (e.g. the
+previous version's ``q_v``, saved from a run of ``generate_demos(task, n, seed)``): its misses
+against the same independent starts are counted too.
+
+Run:  .venv/bin/python benchmarks/global_check.py --task task1 --method both --extra 512 --n 300
 """
 
 import argparse
@@ -46,13 +52,16 @@ def main(argv=None):
     parser.add_argument("--n", type=int, default=500)
     parser.add_argument("--extra", type=int, default=128, help="independent starts per demo")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--n-starts", type=int, default=8, help="generator's random starts")
+    parser.add_argument("--n-starts", type=int, default=None,
+                        help="generator's random starts (default: solve_postures' default)")
     parser.add_argument("--rtol", type=float, default=1e-6)
     parser.add_argument("--max-passes", type=int, default=None,
                         help="generator's warm-start passes (default: solve_postures' default)")
     parser.add_argument("--chunk", type=int, default=25, help="demos per independent batch")
-    parser.add_argument("--method", choices=["newton", "gn"], default="newton",
+    parser.add_argument("--method", choices=["newton", "gn", "both"], default="both",
                         help="solver of the independent starts")
+    parser.add_argument("--reference", default=None,
+                        help=".npy of another generator's postures (n, n_links) for the same samples")
     args = parser.parse_args(argv)
     pin_blas_threads(1)
     from taskmp_drake.demos import solve_min_norm, solve_postures, via_limits
@@ -63,9 +72,11 @@ def main(argv=None):
     X = task.sample(args.n, random_state=args.seed)
     c0 = time.process_time()
     kw = {} if args.max_passes is None else {"max_passes": args.max_passes}
-    gen = solve_postures(task, X, seed=args.seed, n_starts=args.n_starts, polish="none", **kw)
+    if args.n_starts is not None:
+        kw["n_starts"] = args.n_starts
+    gen = solve_postures(task, X, seed=args.seed, polish="none", **kw)
     t_gen = time.process_time() - c0
-    print(f"{args.task}: generator (n_starts {args.n_starts}) {1e3 * t_gen / args.n:.2f} ms CPU per "
+    print(f"{args.task} seed {args.seed}: generator (n_starts {args.n_starts or 'default'}) {1e3 * t_gen / args.n:.2f} ms CPU per "
           f"demo, solved {int(gen['solved'].sum())}/{args.n}, passes {gen['passes']}")
     rng = np.random.default_rng([args.seed, 424242])
     scales = np.resize([0.2, 0.5, 1.0, 2.0], args.extra)
@@ -76,24 +87,27 @@ def main(argv=None):
     c0 = time.process_time()
     for i in range(0, args.n, args.chunk):
         sub = X[i : i + args.chunk]
-        XX, Q0 = np.repeat(sub, args.extra, 0), np.tile(S, (len(sub), 1))
-        if args.method == "gn":
-            Q0 = _gauss_newton(task, XX, Q0)
-            res = solve_min_norm(task, XX, Q0, max_iter=10)
-        else:
-            res = solve_min_norm(task, XX, Q0)
-        ok = res["local_min"]
-        if limits is not None:
-            ok &= np.all((res["q"] >= limits[0]) & (res["q"] <= limits[1]), axis=1)
-        n_ok += int(ok.sum())
-        norms = np.where(ok, np.linalg.norm(res["q"], axis=1), np.inf)
-        best[i : i + args.chunk] = norms.reshape(len(sub), args.extra).min(axis=1)
+        XX, S0 = np.repeat(sub, args.extra, 0), np.tile(S, (len(sub), 1))
+        methods = ("newton", "gn") if args.method == "both" else (args.method,)
+        for method in methods:
+            if method == "gn":
+                res = solve_min_norm(task, XX, _gauss_newton(task, XX, S0), max_iter=10)
+            else:
+                res = solve_min_norm(task, XX, S0)
+            ok = res["local_min"]
+            if limits is not None:
+                ok &= np.all((res["q"] >= limits[0]) & (res["q"] <= limits[1]), axis=1)
+            n_ok += int(ok.sum())
+            norms = np.where(ok, np.linalg.norm(res["q"], axis=1), np.inf)
+            best[i : i + args.chunk] = np.minimum(best[i : i + args.chunk],
+                                                  norms.reshape(len(sub), args.extra).min(axis=1))
     t_ind = time.process_time() - c0
     g = gen["norms"]
     lower = best < g * (1 - args.rtol)
     gap = 1 - best[lower] / g[lower]
     print(f"independent ({args.method}): {args.extra} starts per demo, {t_ind:.1f} s CPU, "
-          f"{100 * n_ok / (args.n * args.extra):.1f} % of them ended at a local minimum")
+          f"{100 * n_ok / (args.n * args.extra * (2 if args.method == 'both' else 1)):.1f} % of "
+          "them ended at a local minimum (within the limits)")
     print(f"independent starts found a lower cost (|q|^2) for {int(lower.sum())}/{args.n} demos "
           f"({100 * lower.mean():.2f} %)" + (
               f"; cost gaps {100 * (1 - (1 - gap) ** 2).min():.3f}-{100 * (1 - (1 - gap) ** 2).max():.3f} %"
@@ -102,6 +116,18 @@ def main(argv=None):
     print(f"generator lower than every independent start for {int(higher.sum())}/{args.n} demos")
     if lower.any():
         print(f"  rows {np.flatnonzero(lower)[:20].tolist()}")
+    if args.reference is not None:
+        q_old = np.load(args.reference)[: args.n]  # a longer set of the same seed: its first rows
+        if q_old.shape != (args.n, task.n_links):
+            raise SystemExit(f"--reference must hold ({args.n}, {task.n_links}) postures, got {q_old.shape}")
+        if np.abs(task.residual(q_old, X)).max() > 1e-8:
+            raise SystemExit("--reference postures do not meet this task's samples (other n or seed?)")
+        g_old = np.linalg.norm(q_old, axis=1)
+        miss = best < g_old * (1 - args.rtol)
+        print(f"reference: independent starts found a lower cost for {int(miss.sum())}/{args.n} demos"
+              + (f" (cost gaps up to {100 * (1 - (best[miss] / g_old[miss]) ** 2).max():.3f} %), rows "
+                 f"{np.flatnonzero(miss)[:20].tolist()}" if miss.any() else "")
+              + f"; max |q_new - q_ref| {np.abs(gen['q_v'] - q_old).max():.2e}")
 
 
 if __name__ == "__main__":

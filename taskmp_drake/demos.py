@@ -19,18 +19,27 @@ p = 1/a, q = 1/b the total is ``12 (p^3 + q^3) - 12 v (p^2 - q^2) + 4 v^2 (p + q
 
 Fast solver (all demos x starts at once in numpy, then Drake)
 -------------------------------------------------------------
-1. :func:`solve_min_norm`: a batched Newton-KKT iteration for ``min |q|^2 s.t. r(q) = 0`` over
-   every (demo, start) pair: a range-space step ``-J^+ r`` plus a null-space Newton step on the
-   exact Lagrangian Hessian ``I + sum_i lam_i d^2 r_i`` (analytic, :meth:`Task.lagrangian_hessian`)
-   with its reduced eigenvalues floored (modified Newton), and a backtracking line search on the
-   l1 merit ``|q|^2/2 + mu |r|_1`` whose trial points get a second-order correction
-   ``-J^+ r(trial)`` back towards the constraint manifold (measured on 7-link Task2: median 7
-   iterations, the slowest 37, against a tail beyond 100 without it). Converged points are KKT
-   points (``r = 0``, q in the row space of J); second-order sufficiency (reduced Hessian
-   positive) is checked.
+1. Every (demo, start) pair is solved in two stages, all pairs at once. :func:`gauss_newton`: plain
+   Gauss-Newton on the stationarity condition ``q = J^T mu`` (each step the point nearest the
+   origin on the linearised constraint; one m x m solve per row and iteration) until its step
+   falls below 1e-6 rad; then :func:`solve_min_norm`, a batched Newton-KKT iteration for
+   ``min |q|^2 s.t. r(q) = 0`` from its end point: a range-space step ``-J^+ r`` plus a
+   null-space Newton step on the exact Lagrangian Hessian ``I + sum_i lam_i d^2 r_i``
+   (analytic, :meth:`Task.lagrangian_hessian`) with its reduced eigenvalues floored (modified
+   Newton; where every eigenvalue is above the floor -- tested by a batched Cholesky factorisation
+   -- that is a plain solve, and only the other rows pay for an eigendecomposition), and a
+   backtracking line search on the l1 merit ``|q|^2/2 + mu |r|_1`` whose trial points get a
+   second-order correction ``-J^+ r(trial)`` back towards the constraint manifold. Gauss-Newton
+   iterations are cheap and are attracted only by local minima (a fixed point attracts iff the
+   reduced Hessian's eigenvalues lie in (0, 2), so never a maximum or saddle); Newton converges
+   quadratically from their end points, so the pair costs a fraction of Newton from a random
+   start (per-stage times: ``benchmarks/bench_demos_fast.py``).
+   Converged points are KKT points (``r = 0``, q in the row space of J); second-order sufficiency
+   (reduced Hessian positive) is checked.
 2. Starts: ``n_starts`` random postures shared by all demos (drawn from the seed, in mirrored pairs
    ``(s, -s)`` so mirror-image targets see mirror-image starts), so this stage's result depends on
-   x and the seed only. The best candidate is the smallest norm; ties within 1e-9 relative go to
+   x and the seed only; by default ``max(8, n - m)`` of them (:func:`default_n_starts`: 16 on
+   Task1, 8 on Task2 and the iiwa). The best candidate is the smallest norm; ties within 1e-9 relative go to
    the lowest start index.
 3. Warm-start passes: every demo is re-solved from the postures of its ``n_neighbours`` nearest
    solved demos (task space scaled by the range widths) and keeps the result when its norm drops
@@ -86,8 +95,9 @@ from taskmp_drake.tasks import TASKS, Task, make_task, task_from_config
 FORMAT_VERSION = 1
 #: Version of the posture solver; part of every cache key, so a change of the generator's output
 #: rebuilds stale caches. 2: joint limits, step cap and nominal postures (planar output unchanged);
-#: 3: warm-start passes until no demo improves (at most 3 before).
-SOLVER_VERSION = 3
+#: 3: warm-start passes until no demo improves (at most 3 before); 4: Gauss-Newton before every
+#: Newton-KKT solve, default starts max(8, n - m) (16 on Task1), Cholesky-tested Newton steps.
+SOLVER_VERSION = 4
 #: Warm-start passes at most; they stop as soon as a pass improves no demo, and every pass after
 #: the first re-solves only demos with a new or changed neighbour, so a high cap costs little.
 MAX_PASSES = 50
@@ -95,6 +105,10 @@ COST_TEXT = (
     "int_0^1 |q''(t)|^2 dt, q(0)=q(1)=0, q'(0)=q'(1)=0, via constraint at t_v; "
     "optimum q(t) = s(t) q_v, cost = 3/(t_v(1-t_v))^3 |q_v|^2"
 )
+#: Gauss-Newton iterations before the Newton-KKT solve (:func:`gauss_newton`) and their step cap
+GN_ITERATIONS = 30
+GN_MAX_STEP = 0.5
+GN_TOL = 1e-6  # a row leaves Gauss-Newton (linear convergence) once its step is this small
 START_SCALES = (0.3, 0.6, 1.0)  # standard deviations (rad) of the random starts, cycled per pair
 
 
@@ -282,12 +296,9 @@ def solve_min_norm(task, X, Q0, max_iter=100, tol=1e-11, stat_tol=1e-9, eig_floo
         dy = -np.einsum("knm,km->kn", Y, _solve(np.swapaxes(R, 1, 2), r))
         Zt = np.swapaxes(Z, 1, 2)
         Hr = Zt @ H @ Z  # (k, n-m, n-m) reduced Hessian
-        w, V = np.linalg.eigh(Hr)
-        w = np.maximum(np.abs(w), eig_floor)
         # (k, n-m, n) x (k, n) -> (k, n-m): reduced gradient Z^T (q - q_ref + H dy)
         g = np.einsum("kjn,kn->kj", Zt, ga + np.einsum("kab,kb->ka", H, dy))
-        # dz = -V diag(1/w) V^T g
-        dz = -np.einsum("kij,kj->ki", V, np.einsum("kji,kj->ki", V, g) / w)
+        dz = -_modified_newton_solve(Hr, g, eig_floor)
         d = dy + np.einsum("knj,kj->kn", Z, dz)
         if max_step is not None:  # cap the step's largest joint change (trust-region-like)
             d = d * np.minimum(1.0, max_step / np.maximum(np.abs(d).max(-1), 1e-300))[:, None]
@@ -337,15 +348,68 @@ def solve_min_norm(task, X, Q0, max_iter=100, tol=1e-11, stat_tol=1e-9, eig_floo
     converged = (res <= tol) & (stat <= stat_tol) & np.all(np.isfinite(q), -1)
     H = np.eye(n) + task.lagrangian_hessian(q, lam)
     Zt = np.swapaxes(Z, 1, 2)
-    min_eig = np.linalg.eigvalsh(Zt @ H @ Z)[:, 0] if n > m else np.zeros(N)
+    # second-order test: Z^T H Z + 1e-8 I positive definite <=> smallest eigenvalue > -1e-8
+    psd = (_batched_cholesky(Zt @ H @ Z + 1e-8 * np.eye(n - m))[1] if n > m
+           else np.ones(N, dtype=bool))
     return {
         "q": q,
         "residual": res,
         "stationarity": stat,
         "converged": converged,
-        "local_min": converged & (min_eig >= -1e-8),
+        "local_min": converged & psd,
         "iterations": iterations,
     }
+
+
+def gauss_newton(task, X, Q0, q_ref=None, max_iter=GN_ITERATIONS, max_step=GN_MAX_STEP, tol=GN_TOL):
+    """Batched Gauss-Newton on the stationarity condition ``q - q_ref = J^T mu`` (no curvature).
+
+    Every step goes to the point nearest ``q_ref`` on the constraint linearised at q:
+    ``q+ = q_ref + J^T (J J^T)^-1 (J (q - q_ref) - r)`` (one small m x m solve per row), capped at
+    ``max_step`` radians per joint. It is Newton's method with the Lagrangian Hessian replaced by
+    the identity, so an iteration costs one kinematics pass and no factorisation of the
+    (n - m)-dimensional reduced Hessian; it converges (linearly) to KKT points whose reduced
+    Hessian has its eigenvalues in (0, 2) -- local minima, not maxima or saddles -- and its
+    end points are finished and certified by :func:`solve_min_norm`.
+
+    Parameters
+    ----------
+    task : Task
+    X : array_like, shape (N, dim)
+    Q0 : array_like, shape (N, n_links)
+    q_ref : array_like, shape (n_links,) or (N, n_links), optional
+        Nominal postures (default 0).
+    max_iter : int
+        Iterations at most; a row stops when its step falls below ``tol`` (radians).
+    max_step : float
+    tol : float
+
+    Returns
+    -------
+    Q : ndarray, shape (N, n_links)
+        End points (a row whose step is not finite stays where it was).
+    """
+    X = as_float_array("X", X, ndim=2, shape=(None, task.dim))
+    Q = as_float_array("Q0", Q0, ndim=2, shape=(len(X), task.n_links)).copy()
+    q_ref = _check_q_ref(q_ref, len(X), task.n_links)
+    active = np.arange(len(Q))
+    eye = np.eye(task.n_constraints)
+    for _ in range(max_iter):
+        qa, qra = Q[active], q_ref[active]
+        r, J = task._evaluate(qa, X[active], True)
+        A = J @ np.swapaxes(J, 1, 2)  # (k, m, m)
+        # a relative 1e-13 ridge keeps exactly singular postures (the iiwa upright) solvable
+        A += (1e-13 * np.einsum("kii->k", A) + 1e-300)[:, None, None] * eye
+        b = np.einsum("kmn,kn->km", J, qa - qra) - r
+        d = qra + np.einsum("kmn,km->kn", J, _solve(A, b)) - qa
+        size = np.abs(d).max(-1)
+        d *= np.minimum(1.0, max_step / np.maximum(size, 1e-300))[:, None]
+        finite = np.isfinite(size)
+        Q[active[finite]] = qa[finite] + d[finite]
+        active = active[finite & (size > tol)]
+        if active.size == 0:
+            break
+    return Q
 
 
 def _check_q_ref(q_ref, N, n):
@@ -358,6 +422,63 @@ def _check_q_ref(q_ref, N, n):
     if not np.all(np.isfinite(q_ref)):
         raise ValueError("q_ref must be finite")
     return np.broadcast_to(q_ref, (N, n)).copy()
+
+
+def _batched_cholesky(A):
+    """Lower Cholesky factors of a stack of symmetric matrices and which of them are positive definite.
+
+    Parameters
+    ----------
+    A : ndarray, shape (k, p, p)
+
+    Returns
+    -------
+    L : ndarray, shape (k, p, p)
+        ``L L^T = A`` where ``ok``; meaningless elsewhere (failed pivots are replaced by 1).
+    ok : ndarray, shape (k,) bool
+        Every pivot was positive (A positive definite up to round-off).
+
+    Why not ``numpy.linalg.cholesky``: on a stack it raises when any one matrix is not positive
+    definite; this column loop (p steps of batched vector operations) reports it per matrix and is
+    several times cheaper than the batched ``eigh`` it replaces for the small p of the posture solve.
+    """
+    k, p, _ = A.shape
+    L = np.zeros_like(A)
+    ok = np.ones(k, dtype=bool)
+    for j in range(p):
+        row = L[:, j, :j]
+        d = A[:, j, j] - np.einsum("ki,ki->k", row, row)
+        pos = d > 0
+        ok &= pos
+        s = np.sqrt(np.where(pos, d, 1.0))
+        L[:, j, j] = s
+        if j + 1 < p:
+            # (k, p-j-1, j) x (k, j) -> (k, p-j-1)
+            L[:, j + 1 :, j] = (A[:, j + 1 :, j] - np.einsum("kai,ki->ka", L[:, j + 1 :, :j], row)) / s[:, None]
+    return L, ok
+
+
+def _modified_newton_solve(Hr, g, eig_floor):
+    """``V diag(1 / max(|w|, eig_floor)) V^T g`` for each reduced Hessian ``Hr = V diag(w) V^T``.
+
+    Where every eigenvalue exceeds ``eig_floor`` (``Hr - eig_floor I`` has a Cholesky factor) the
+    modification does nothing and this is ``Hr^-1 g``, solved by LU; only the other rows pay for an
+    eigendecomposition. Same step as the eigendecomposition everywhere (up to round-off).
+    """
+    p = Hr.shape[-1]
+    out = np.zeros_like(g)
+    if p == 0:
+        return out
+    ok = _batched_cholesky(Hr - eig_floor * np.eye(p))[1]
+    if ok.any():
+        out[ok] = _solve(Hr[ok], g[ok])
+    bad = ~ok
+    if bad.any():
+        w, V = np.linalg.eigh(Hr[bad])
+        w = np.maximum(np.abs(w), eig_floor)
+        # V diag(1/w) V^T g
+        out[bad] = np.einsum("kij,kj->ki", V, np.einsum("kji,kj->ki", V, g[bad]) / w)
+    return out
 
 
 def _merit_ok(task, trial, X, q_ref, mu, merit0, slope, alpha):
@@ -392,6 +513,17 @@ def _kkt_pieces(task, q, X, q_ref):
     # lam = -R^-1 Y^T (q - q_ref)
     lam = -_solve(R, np.einsum("knm,kn->km", Y, q - q_ref))
     return r, J, Y, Z, R, lam
+
+
+def default_n_starts(task):
+    """Random starts per demo when none are given: ``max(8, n - m)`` rounded up to even.
+
+    Local minima multiply with the redundancy (the null-space dimension n - m); 8 starts found
+    every lowest minimum on the 7-link Task2 and the iiwa, but not on the 20-link Task1 (n - m = 16),
+    where 16 did (see RESULTS.md and ``benchmarks/global_check.py``). Even, for the mirrored pairs.
+    """
+    k = max(8, task.n_links - task.n_constraints)
+    return k + (k % 2)
 
 
 def start_postures(n_links, n_starts, seed):
@@ -439,8 +571,11 @@ def _best_candidate(norms, ok):
 
 # ---------------------------------------------------------------------- parallel chunks
 def _newton_chunk(args):
+    """Gauss-Newton from the starts, then the Newton-KKT solve from its end points."""
     task, X, Q0, q_ref, opts = args
-    out = solve_min_norm(task, X, Q0, q_ref=q_ref, **opts)
+    Q1 = gauss_newton(task, X, Q0, q_ref=q_ref, max_iter=GN_ITERATIONS,
+                      max_step=getattr(task, "newton_max_step", None) or GN_MAX_STEP)
+    out = solve_min_norm(task, X, Q1, q_ref=q_ref, **opts)
     return {k: out[k] for k in ("q", "residual", "local_min", "converged", "iterations")}
 
 
@@ -607,7 +742,7 @@ def solve_postures(
     task,
     X,
     seed=0,
-    n_starts=8,
+    n_starts=None,
     n_neighbours=10,
     max_passes=MAX_PASSES,
     polish="snopt",
@@ -630,8 +765,8 @@ def solve_postures(
         Task variables; every row must be reachable (``ValueError`` naming the rows otherwise).
     seed : int
         Seed of the shared random starts.
-    n_starts : int
-        Random starts per demo (>= 1).
+    n_starts : int, optional
+        Random starts per demo (>= 1; default :func:`default_n_starts`).
     n_neighbours : int
         Neighbours per demo in each warm-start pass (0 disables the passes).
     max_passes : int
@@ -666,7 +801,7 @@ def solve_postures(
     N = len(X)
     if N == 0:
         raise ValueError("X must hold at least one task variable")
-    n_starts = check_int("n_starts", n_starts, minimum=1)
+    n_starts = default_n_starts(task) if n_starts is None else check_int("n_starts", n_starts, minimum=1)
     n_neighbours = check_int("n_neighbours", n_neighbours, minimum=0)
     max_passes = check_int("max_passes", max_passes, minimum=0)
     n_jobs = check_int("n_jobs", n_jobs, minimum=1)
@@ -1047,7 +1182,7 @@ def _git_commit():
     return git_commit()
 
 
-def demo_config(task, n, seed, n_basis=10, n_times=100, n_starts=8, basis_kind="gaussian",
+def demo_config(task, n, seed, n_basis=10, n_times=100, n_starts=None, basis_kind="gaussian",
                 ridge=1e-10, n_neighbours=10, max_passes=MAX_PASSES, polish="snopt", max_iter=100):
     """The full configuration of a dataset (a JSON-able dict); its SHA-256 is the cache key."""
     return {
@@ -1059,9 +1194,10 @@ def demo_config(task, n, seed, n_basis=10, n_times=100, n_starts=8, basis_kind="
         "basis": {"n_basis": n_basis, "kind": basis_kind, "ridge": ridge},
         "n_times": n_times,
         "solver": {
-            "method": "batched Newton-KKT min-norm posture + neighbour warm starts + Drake",
+            "method": "batched Gauss-Newton + Newton-KKT min-norm posture + neighbour warm starts "
+                      "+ Drake",
             "version": SOLVER_VERSION,
-            "n_starts": n_starts,
+            "n_starts": default_n_starts(task) if n_starts is None else n_starts,
             "start_scales": list(START_SCALES),
             "n_neighbours": n_neighbours,
             "max_passes": max_passes,
@@ -1082,7 +1218,7 @@ def generate_demos(
     seed,
     n_basis=10,
     n_times=100,
-    n_starts=8,
+    n_starts=None,
     n_jobs=1,
     cache_dir=None,
     progress=True,
@@ -1109,8 +1245,8 @@ def generate_demos(
         Basis functions per joint.
     n_times : int
         Sample times ``linspace(0, 1, n_times)`` of the trajectories (>= 2).
-    n_starts : int
-        Random starts per demo.
+    n_starts : int, optional
+        Random starts per demo (default :func:`default_n_starts`).
     n_jobs : int
         Worker processes (results identical for every value). Workers are started with the
         ``spawn`` method, so a script that calls this with n_jobs > 1 needs the usual
@@ -1286,8 +1422,9 @@ def add_arguments(parser):
                         help="number of demonstrations (>= 1)")
     parser.add_argument("--seed", type=_int_at_least(0), default=0, help="random seed (>= 0)")
     parser.add_argument("--out", type=_folder, default=None, help="directory to write the .npz into")
-    parser.add_argument("--n-starts", type=_int_at_least(1), default=8,
-                        help="random starts per demonstration (>= 1)")
+    parser.add_argument("--n-starts", type=_int_at_least(1), default=None,
+                        help="random starts per demonstration (>= 1; default max(8, n - m) rounded "
+                             "up to even, n joints, m constraint rows)")
     parser.add_argument("--n-basis", type=_int_at_least(1), default=10,
                         help="basis functions per joint (>= 1)")
     parser.add_argument("--n-jobs", type=_int_at_least(1), default=os.cpu_count() or 1,

@@ -39,6 +39,7 @@ seed made it.
 import numpy as np
 
 from taskmp_drake._checks import check_int, check_positive
+from taskmp_drake.demos import DemoSet, generate_demos, via_limits
 from taskmp_drake.tasks import SUB_TASKS, make_task
 
 __all__ = ["VARIABILITY", "subtask_demos", "nominal_postures"]
@@ -85,8 +86,6 @@ def subtask_demos(combined, factor, variability, n, seed, *, scale=NOMINAL_SCALE
     DemoSet
         ``X`` (n, dx_m) the sub-task's variable(s); ``task`` the sub-task.
     """
-    from taskmp_drake.demos import DemoSet, generate_demos
-
     combined, sub, factor = _combined_and_sub(combined, factor)
     if variability not in VARIABILITY:
         raise ValueError(f"variability must be one of {VARIABILITY}, got {variability!r}")
@@ -118,7 +117,7 @@ def subtask_demos(combined, factor, variability, n, seed, *, scale=NOMINAL_SCALE
         return DemoSet(X=X, q_v=full.q_v, times=full.times, Q=full.Q, W=full.W, costs=full.costs,
                        metadata=meta)
     task = make_task(sub)
-    q_ref = nominal_postures(n, task.n_links, seed, scale)
+    q_ref = nominal_postures(n, task.n_links, seed, scale, limits=via_limits(task))
     d = generate_demos(task, n, seed, q_ref=q_ref, **kw, **demo_options)
     meta = dict(d.metadata, variability={
         "model": variability, "seed": seed, "scale": scale,
@@ -127,14 +126,25 @@ def subtask_demos(combined, factor, variability, n, seed, *, scale=NOMINAL_SCALE
 
 
 # ---------------------------------------------------------------------- nominal postures
-def nominal_postures(n, n_links, seed, scale=NOMINAL_SCALE):
+def nominal_postures(n, n_links, seed, scale=NOMINAL_SCALE, limits=None):
     """The per-demonstration nominal postures ``q_ref ~ N(0, scale^2 I)``, shape (n, n_links).
 
     Drawn from their own stream (``default_rng([seed, 5])``), so the task samples of the same
-    seed are unchanged.
+    seed are unchanged. With ``limits`` (``(lo, hi)``, each (n_links,): the via-posture bounds of
+    :func:`~taskmp_drake.demos.via_limits`, which keep the whole motion ``s(t) q_v`` within the
+    joint limits) every posture is clipped into them: a demonstrator's comfortable posture is one
+    the arm can take. The demonstrations themselves are kept within the limits by the solver
+    either way; the clip only matters for draws beyond them (none at the default scale on the
+    iiwa, whose tightest bound is 120 degrees).
     """
     n = check_int("n", n, minimum=1)
     n_links = check_int("n_links", n_links, minimum=1)
     scale = check_positive("scale", scale)
     rng = np.random.default_rng([check_int("seed", seed, minimum=0), 5])
-    return rng.standard_normal((n, n_links)) * scale
+    q_ref = rng.standard_normal((n, n_links)) * scale
+    if limits is not None:
+        lo, hi = (np.asarray(a, dtype=float) for a in limits)
+        if lo.shape != (n_links,) or hi.shape != (n_links,) or np.any(lo > hi):
+            raise ValueError(f"limits must be two ({n_links},) arrays with lo <= hi")
+        q_ref = np.clip(q_ref, lo, hi)
+    return q_ref

@@ -11,6 +11,8 @@ from scipy.integrate import quad
 import taskmp_drake.demos as demos_mod
 from taskmp_drake.demos import (
     DemoSet,
+    default_n_starts,
+    gauss_newton,
     generate_demos,
     profile_cost,
     solve_min_norm,
@@ -104,11 +106,11 @@ def solved():
     return out
 
 
-def _null_component(task, q, X):
-    """|q - projection of q onto the row space of J| by an independent least-squares solve."""
+def _null_component(task, q, X, q_ref=None):
+    """|q - q_ref - its projection onto the row space of J(q)| by an independent least-squares solve."""
     J = task.residual_jacobian(q, X)
     res = []
-    for Ji, qi in zip(J, q):
+    for Ji, qi in zip(J, q if q_ref is None else q - q_ref):
         lam = np.linalg.lstsq(Ji.T, qi, rcond=None)[0]
         res.append(np.abs(qi - Ji.T @ lam).max())
     return np.array(res)
@@ -188,6 +190,51 @@ def test_second_order_flags_match_independent_check():
     assert not solve_min_norm(task, x0[None], (q0 + 0.3)[None], max_iter=1)["converged"][0]
 
 
+def test_batched_cholesky_and_modified_newton_step_match_eigendecomposition():
+    """The Cholesky test flags exactly the non-positive-definite matrices (eigvalsh), its factors
+    match numpy's, and the step equals V diag(1/max(|w|, floor)) V^T g from numpy's eigh."""
+    rng = np.random.default_rng(3)
+    B = rng.standard_normal((300, 9, 9))
+    A = B @ np.swapaxes(B, 1, 2) / 9 + rng.uniform(-1.5, 0.5, (300, 1, 1)) * np.eye(9)
+    L, ok = demos_mod._batched_cholesky(A)
+    np.testing.assert_array_equal(ok, np.linalg.eigvalsh(A)[:, 0] > 0)
+    assert 20 < ok.sum() < 280  # both kinds present
+    np.testing.assert_allclose(L[ok], np.linalg.cholesky(A[ok]), atol=1e-10)
+    g = rng.standard_normal((300, 9))
+    w, V = np.linalg.eigh(A)
+    want = np.einsum("kij,kj->ki", V, np.einsum("kji,kj->ki", V, g) / np.maximum(np.abs(w), 0.05))
+    np.testing.assert_allclose(demos_mod._modified_newton_solve(A, g, 0.05), want, rtol=1e-8, atol=1e-8)
+    assert demos_mod._modified_newton_solve(A[:, :0, :0], g[:, :0], 0.05).shape == (300, 0)
+
+
+@pytest.mark.parametrize("name", ["task2", "task1", "spatial-pose"])
+def test_gauss_newton_ends_near_kkt_points_that_newton_certifies(name):
+    """Gauss-Newton's end points nearly meet the task and the stationarity q - q_ref = J^T mu
+    (checked by an independent least-squares solve); the Newton-KKT solve from them converges in
+    a few iterations to local minima with r = 0 to 1e-11."""
+    task = make_task(name)
+    X = task.sample(6, random_state=4)
+    q_ref = np.random.default_rng(1).normal(scale=0.2, size=(6 * 4, task.n_links))
+    XX = np.repeat(X, 4, 0)
+    Q0 = np.tile(start_postures(task.n_links, 4, 0), (6, 1)) + q_ref
+    Q = gauss_newton(task, XX, Q0, q_ref=q_ref, max_iter=200, tol=1e-12)
+    assert np.abs(task.residual(Q, XX)).max() < 1e-8
+    assert _null_component(task, Q, XX, q_ref).max() < 1e-6
+    res = solve_min_norm(task, XX, Q, q_ref=q_ref)
+    assert res["local_min"].mean() > 0.9 and res["residual"].max() < 1e-11
+    assert res["iterations"].max() <= 5
+    np.testing.assert_allclose(res["q"], Q, atol=1e-6)
+
+
+def test_default_starts_follow_the_redundancy():
+    assert default_n_starts(make_task("task2")) == 8  # n - m = 4
+    assert default_n_starts(make_task("task1")) == 16  # 20 - 4
+    assert default_n_starts(make_task("task1-yee")) == 18  # 20 - 2
+    assert default_n_starts(make_task("spatial-pose")) == 8  # 7 - 6
+    assert generate_demos("task2", 2, 0, use_cache=False, progress=False, polish="none").metadata[
+        "config"]["solver"]["n_starts"] == 8
+
+
 def test_start_postures_mirrored_and_seeded():
     S = start_postures(7, 8, 4)
     assert S.shape == (8, 7)
@@ -210,15 +257,16 @@ def test_mirror_targets_equal_cost_at_xc8():
 def test_warm_start_passes_only_lower_norms_and_count_them():
     task = Task1()
     X = task.sample(30, random_state=8)
-    no_pass = solve_postures(task, X, seed=0, n_neighbours=0, polish="none")
-    full = solve_postures(task, X, seed=0, polish="none")
+    # one start, so that the random starts alone leave demos above the best minimum
+    no_pass = solve_postures(task, X, seed=0, n_starts=1, n_neighbours=0, polish="none")
+    full = solve_postures(task, X, seed=0, n_starts=1, polish="none")
     assert no_pass["passes"] == [] and not no_pass["improved"].any()
     assert np.all(full["norms"] <= no_pass["norms"] * (1 + 1e-12))
     lower = full["norms"] < no_pass["norms"] * (1 - 1e-9)
     assert lower.any()  # on Task1 random starts alone leave some demos above the best minimum
     np.testing.assert_array_equal(lower, full["improved"])
     assert sum(full["passes"]) >= lower.sum()  # a demo may improve in several passes
-    assert full["passes"][-1] == 0 or len(full["passes"]) == 3  # stops when nothing changes
+    assert full["passes"][-1] == 0  # stops when nothing changes
     # unimproved demos are bit-identical to the random-start result
     np.testing.assert_array_equal(full["q_v"][~lower], no_pass["q_v"][~lower])
 
@@ -370,7 +418,8 @@ def test_failures_replaced_and_reported(tmp_path, monkeypatch):
     assert np.abs(task.residual(ds.q_v, ds.X)).max() < 1e-9
 
 
-def test_unsolvable_raises_clear_error(tmp_path):
+def test_unsolvable_raises_clear_error(tmp_path, monkeypatch):
+    monkeypatch.setattr(demos_mod, "GN_ITERATIONS", 0)  # one Newton step from the random starts
     with pytest.raises(RuntimeError, match=r"6 of 6 task2 demonstrations stayed unsolved.*#0"):
         _small(cache_dir=tmp_path, max_iter=1)
 

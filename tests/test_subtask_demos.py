@@ -111,3 +111,24 @@ def test_bad_input():
         sd.subtask_demos("task1", 0, "nominal-posture", 5, 0, scale=0.0)
     with pytest.raises(ValueError, match="scale"):
         sd.nominal_postures(3, 20, 0, scale=-1.0)
+
+
+def test_nominal_postures_clipped_into_limits_and_spatial_demos_within_them(tmp_path):
+    """The q_ref path honours the iiwa's joint limits: nominal postures are drawn within the via
+    bounds, and every demonstration's whole motion s(t) q_v stays within the plant's limits
+    (checked on the trajectories, independently of the solver's own bound test), even at a scale
+    whose draws go far beyond them."""
+    task = make_task("spatial-position")
+    lo, hi = task.joint_limits
+    raw = sd.nominal_postures(12, 7, 1, scale=3.0)
+    clipped = sd.nominal_postures(12, 7, 1, scale=3.0, limits=(lo, hi))
+    assert np.any((raw < lo) | (raw > hi))  # the draw leaves the limits ...
+    assert np.all((clipped >= lo) & (clipped <= hi))  # ... its clip does not
+    inside = (raw >= lo) & (raw <= hi)
+    np.testing.assert_array_equal(clipped[inside], raw[inside])
+    d = sd.subtask_demos("spatial-pose", 0, "nominal-posture", 8, 1, scale=3.0, cache_dir=tmp_path,
+                         polish="none")
+    assert np.all((d.Q >= lo - 1e-12) & (d.Q <= hi + 1e-12))
+    assert np.abs(d.task.residual(d.q_v, d.X)).max() < 1e-9
+    with pytest.raises(ValueError, match="limits"):
+        sd.nominal_postures(3, 7, 0, limits=(hi, lo))
