@@ -16,6 +16,10 @@ constraint, ``q+ = J^T (J J^T)^-1 (J q - r)``, capped at 0.5 rad per joint, 60 i
 early stop) with each end point checked (KKT, second order) by a few Newton-KKT iterations;
 ``both`` -- the lower of the two per demo (twice the starts).
 
+``--nominal SCALE`` checks the nominal-posture problems instead (``min |q - q_ref|^2`` with the
+nominal postures of ``subtask_demos.nominal_postures`` for the same seed; run it on a sub-task,
+e.g. ``--task task1-yee --nominal 0.3``); every start is then ``q_ref + s``.
+
 ``--reference FILE.npy`` adds the postures of another generator for the same samples (e.g. the
 previous version's ``q_v``, saved from a run of ``generate_demos(task, n, seed)``): its misses
 against the same independent starts are counted too.
@@ -31,16 +35,16 @@ import numpy as np
 from taskmp_drake._threads import blas_info, pin_blas_threads
 
 
-def _gauss_newton(task, X, Q, iters=60, max_step=0.5):
-    """Plain batched Gauss-Newton on q = J^T mu (module docstring); returns the end points."""
+def _gauss_newton(task, X, Q, R, iters=60, max_step=0.5):
+    """Plain batched Gauss-Newton on q - R = J^T mu (module docstring); returns the end points."""
     Q = Q.copy()
     for _ in range(iters):
         r, J = task.residual_and_jacobian(Q, X)
         A = J @ np.swapaxes(J, 1, 2)  # (k, m, m)
-        b = np.einsum("kmn,kn->km", J, Q) - r
+        b = np.einsum("kmn,kn->km", J, Q - R) - r
         A += 1e-12 * np.eye(A.shape[-1])
         mu = np.linalg.solve(A, b[..., None])[..., 0]
-        d = np.einsum("kmn,km->kn", J, mu) - Q
+        d = R + np.einsum("kmn,km->kn", J, mu) - Q
         d *= np.minimum(1.0, max_step / np.maximum(np.abs(d).max(-1), 1e-300))[:, None]
         Q = np.where(np.isfinite(d), Q + d, Q)
     return Q
@@ -62,9 +66,13 @@ def main(argv=None):
                         help="solver of the independent starts")
     parser.add_argument("--reference", default=None,
                         help=".npy of another generator's postures (n, n_links) for the same samples")
+    parser.add_argument("--nominal", type=float, default=None, metavar="SCALE",
+                        help="minimise |q - q_ref| about the nominal postures of the nominal-posture "
+                             "sub-task sets (subtask_demos.nominal_postures at this scale, e.g. 0.3)")
     args = parser.parse_args(argv)
     pin_blas_threads(1)
     from taskmp_drake.demos import solve_min_norm, solve_postures, via_limits
+    from taskmp_drake.subtask_demos import nominal_postures
     from taskmp_drake.tasks import make_task
 
     print(blas_info())
@@ -74,31 +82,34 @@ def main(argv=None):
     kw = {} if args.max_passes is None else {"max_passes": args.max_passes}
     if args.n_starts is not None:
         kw["n_starts"] = args.n_starts
-    gen = solve_postures(task, X, seed=args.seed, polish="none", **kw)
+    limits = via_limits(task)
+    q_ref = (np.zeros((args.n, task.n_links)) if args.nominal is None else
+             nominal_postures(args.n, task.n_links, args.seed, args.nominal, limits=limits))
+    gen = solve_postures(task, X, seed=args.seed, polish="none", q_ref=q_ref, **kw)
     t_gen = time.process_time() - c0
     print(f"{args.task} seed {args.seed}: generator (n_starts {args.n_starts or 'default'}) {1e3 * t_gen / args.n:.2f} ms CPU per "
           f"demo, solved {int(gen['solved'].sum())}/{args.n}, passes {gen['passes']}")
     rng = np.random.default_rng([args.seed, 424242])
     scales = np.resize([0.2, 0.5, 1.0, 2.0], args.extra)
     S = rng.standard_normal((args.extra, task.n_links)) * scales[:, None]
-    limits = via_limits(task)
     best = np.full(args.n, np.inf)
     n_ok = 0
     c0 = time.process_time()
     for i in range(0, args.n, args.chunk):
         sub = X[i : i + args.chunk]
-        XX, S0 = np.repeat(sub, args.extra, 0), np.tile(S, (len(sub), 1))
+        XX, RR = np.repeat(sub, args.extra, 0), np.repeat(q_ref[i : i + args.chunk], args.extra, 0)
+        S0 = np.tile(S, (len(sub), 1)) + RR
         methods = ("newton", "gn") if args.method == "both" else (args.method,)
         for method in methods:
             if method == "gn":
-                res = solve_min_norm(task, XX, _gauss_newton(task, XX, S0), max_iter=10)
+                res = solve_min_norm(task, XX, _gauss_newton(task, XX, S0, RR), q_ref=RR, max_iter=10)
             else:
-                res = solve_min_norm(task, XX, S0)
+                res = solve_min_norm(task, XX, S0, q_ref=RR)
             ok = res["local_min"]
             if limits is not None:
                 ok &= np.all((res["q"] >= limits[0]) & (res["q"] <= limits[1]), axis=1)
             n_ok += int(ok.sum())
-            norms = np.where(ok, np.linalg.norm(res["q"], axis=1), np.inf)
+            norms = np.where(ok, np.linalg.norm(res["q"] - RR, axis=1), np.inf)
             best[i : i + args.chunk] = np.minimum(best[i : i + args.chunk],
                                                   norms.reshape(len(sub), args.extra).min(axis=1))
     t_ind = time.process_time() - c0
@@ -108,7 +119,7 @@ def main(argv=None):
     print(f"independent ({args.method}): {args.extra} starts per demo, {t_ind:.1f} s CPU, "
           f"{100 * n_ok / (args.n * args.extra * (2 if args.method == 'both' else 1)):.1f} % of "
           "them ended at a local minimum (within the limits)")
-    print(f"independent starts found a lower cost (|q|^2) for {int(lower.sum())}/{args.n} demos "
+    print(f"independent starts found a lower cost (|q - q_ref|^2) for {int(lower.sum())}/{args.n} demos "
           f"({100 * lower.mean():.2f} %)" + (
               f"; cost gaps {100 * (1 - (1 - gap) ** 2).min():.3f}-{100 * (1 - (1 - gap) ** 2).max():.3f} %"
               if lower.any() else ""))
@@ -122,7 +133,7 @@ def main(argv=None):
             raise SystemExit(f"--reference must hold ({args.n}, {task.n_links}) postures, got {q_old.shape}")
         if np.abs(task.residual(q_old, X)).max() > 1e-8:
             raise SystemExit("--reference postures do not meet this task's samples (other n or seed?)")
-        g_old = np.linalg.norm(q_old, axis=1)
+        g_old = np.linalg.norm(q_old - q_ref, axis=1)
         miss = best < g_old * (1 - args.rtol)
         print(f"reference: independent starts found a lower cost for {int(miss.sum())}/{args.n} demos"
               + (f" (cost gaps up to {100 * (1 - (best[miss] / g_old[miss]) ** 2).max():.3f} %), rows "

@@ -44,9 +44,11 @@ Fast solver (all demos x starts at once in numpy, then Drake)
 3. Warm-start passes: every demo is re-solved from the postures of its ``n_neighbours`` nearest
    solved demos (task space scaled by the range widths) and keeps the result when its norm drops
    by more than 1e-9 relative; repeated until no demo changes (``max_passes`` is only a cap; a
-   pass after the first re-solves only demos with a new or changed neighbour). With 5 neighbours
-   2 of 150 Task1 demos stayed above the best of 128 extra random starts; with 10, none (measured;
-   adding mirror-image demos ``(mirror(x), -q)`` to the pool made it worse at equal k). The
+   pass after the first re-solves only demos with a new or changed neighbour; a neighbour's
+   posture within :data:`PASS_SKIP` of the demo's own lies in the basin of the minimum the demo
+   already has and is not solved from). Fewer neighbours left Task1 demos above the best of many
+   independent starts (RESULTS.md); mirror-image demos ``(mirror(x), -q)`` in the pool did not
+   help at equal k. The
    passes only lower norms towards the best minimum found, so the same x gives the same demo in
    another set or order once they reach it (tested); the run itself is deterministic.
 4. Drake polish/verify of each demo's posture: small ``MathematicalProgram`` s
@@ -105,6 +107,9 @@ COST_TEXT = (
     "int_0^1 |q''(t)|^2 dt, q(0)=q(1)=0, q'(0)=q'(1)=0, via constraint at t_v; "
     "optimum q(t) = s(t) q_v, cost = 3/(t_v(1-t_v))^3 |q_v|^2"
 )
+#: Warm-start passes skip a neighbour's posture this close (max joint difference, rad) to the demo's
+#: own: it lies in the basin of the minimum the demo already has (0 solves from every neighbour)
+PASS_SKIP = 0.1
 #: Gauss-Newton iterations before the Newton-KKT solve (:func:`gauss_newton`) and their step cap
 GN_ITERATIONS = 30
 GN_MAX_STEP = 0.5
@@ -897,14 +902,24 @@ def _solve_postures(task, X, seed, n_starts, n_neighbours, max_passes, polish, o
             passes.append(0)
             break
         Nr = rows.size
-        XX = np.repeat(X[rows], k, axis=0)
+        starts = Q_ref[ind[rows]]  # (Nr, k, n)
+        # a neighbour's posture within PASS_SKIP (max joint difference) of the demo's own posture
+        # lies in the basin of the demo's own minimum: solving from it is skipped
+        run = ~(solved[rows, None]
+                & (np.abs(starts - q_v[rows, None, :]).max(-1) < PASS_SKIP)).reshape(-1)
+        XX = np.repeat(X[rows], k, axis=0)[run]
         RR = np.repeat(q_ref[rows], k, axis=0)
-        QQ = Q_ref[ind[rows]].reshape(Nr * k, n)
-        out = _newton_batch(task, XX, QQ, RR, opts, pool, progress, "warm starts", chunk_rows)
-        cand_norms = np.linalg.norm(out["q"] - RR, axis=1).reshape(Nr, k)
-        cand_ok = out["local_min"].reshape(Nr, k)
+        q_all = np.zeros((Nr * k, n))
+        ok_all = np.zeros(Nr * k, dtype=bool)
+        if run.any():
+            out = _newton_batch(task, XX, starts.reshape(Nr * k, n)[run], RR[run], opts, pool,
+                                progress, "warm starts", chunk_rows)
+            q_all[run], ok_all[run] = out["q"], out["local_min"]
+        out = {"q": q_all}
+        cand_norms = np.linalg.norm(q_all - RR, axis=1).reshape(Nr, k)
+        cand_ok = ok_all.reshape(Nr, k)
         if limits is not None:
-            cand_ok &= np.all((out["q"] >= limits[0]) & (out["q"] <= limits[1]), axis=1).reshape(Nr, k)
+            cand_ok &= np.all((q_all >= limits[0]) & (q_all <= limits[1]), axis=1).reshape(Nr, k)
         cbest, cfound = _best_candidate(cand_norms, cand_ok)
         cnorm = np.where(cfound, cand_norms[np.arange(Nr), cbest], np.inf)
         better_r = cfound & (~solved[rows] | (cnorm < norm[rows] * (1 - 1e-9)))
