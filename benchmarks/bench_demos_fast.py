@@ -6,8 +6,8 @@ In one process, BLAS pinned to one thread, for Task2 (7 links), Task1 (20 links)
 * reference: :func:`taskmp_drake.trajopt.solve_full_trajectory` with ``formulation="kto"`` (Drake's
   ``KinematicTrajectoryOptimization``, SNOPT, IK seed included) on the first ``--n-kto`` task samples
   of the seed, one demo at a time (median per-demo wall and CPU time);
-* fast: :func:`taskmp_drake.demos.generate_demos` without cache (every random start, every
-  warm-start pass, the Drake stage, trajectories and ProMP weights) at each batch size of
+* fast: :func:`taskmp_drake.demos.generate_demos` on the same task object without cache (every
+  random start, every warm-start pass, the Drake stage, trajectories and ProMP weights) at each batch size of
   ``--batches``, with ``polish="snopt"`` and ``polish="none"``; per-demo time = batch time / N.
 
 The samples of a seed are nested (``task.sample(n, seed)`` starts with ``task.sample(k, seed)``),
@@ -73,7 +73,7 @@ def main(argv=None):
         for polish in polishes:
             for n in batches:
                 w0, c0 = time.perf_counter(), time.process_time()
-                ds = generate_demos(name, n, args.seed, use_cache=False, progress=False,
+                ds = generate_demos(task, n, args.seed, use_cache=False, progress=False,
                                     polish=polish, n_jobs=1)
                 wall, cpu = (time.perf_counter() - w0) / n, (time.process_time() - c0) / n
                 if not np.array_equal(ds.X[:k], X_kto):

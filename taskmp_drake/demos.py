@@ -38,8 +38,8 @@ Fast solver (all demos x starts at once in numpy, then Drake)
    (reduced Hessian positive) is checked.
 2. Starts: ``n_starts`` random postures shared by all demos (drawn from the seed, in mirrored pairs
    ``(s, -s)`` so mirror-image targets see mirror-image starts), so this stage's result depends on
-   x and the seed only; by default ``max(8, n - m)`` of them (:func:`default_n_starts`: 16 on
-   Task1, 8 on Task2 and the iiwa). The best candidate is the smallest norm; ties within 1e-9 relative go to
+   x and the seed only; by default ``max(8, n - m)`` of them, three times as many with joint
+   limits (:func:`default_n_starts`: 16 on Task1, 8 on Task2, 24 on the iiwa). The best candidate is the smallest norm; ties within 1e-9 relative go to
    the lowest start index.
 3. Warm-start passes: every demo is re-solved from the postures of its ``n_neighbours`` nearest
    solved demos (task space scaled by the range widths) and keeps the result when its norm drops
@@ -79,6 +79,7 @@ task and basis of a loaded set are rebuilt from the hashed configuration. Cache 
 atomically (temporary file in the same folder, fsync, rename); an unwritable cache only warns.
 """
 
+import functools
 import hashlib
 import json
 import os
@@ -98,7 +99,8 @@ FORMAT_VERSION = 1
 #: Version of the posture solver; part of every cache key, so a change of the generator's output
 #: rebuilds stale caches. 2: joint limits, step cap and nominal postures (planar output unchanged);
 #: 3: warm-start passes until no demo improves (at most 3 before); 4: Gauss-Newton before every
-#: Newton-KKT solve, default starts max(8, n - m) (16 on Task1), Cholesky-tested Newton steps.
+#: Newton-KKT solve, default starts max(8, n - m) (16 on Task1; x3 with joint limits: 24 on the
+#: iiwa), Cholesky-tested Newton steps, passes skip neighbour postures in the demo's own basin.
 SOLVER_VERSION = 4
 #: Warm-start passes at most; they stop as soon as a pass improves no demo, and every pass after
 #: the first re-solves only demos with a new or changed neighbour, so a high cap costs little.
@@ -521,13 +523,18 @@ def _kkt_pieces(task, q, X, q_ref):
 
 
 def default_n_starts(task):
-    """Random starts per demo when none are given: ``max(8, n - m)`` rounded up to even.
+    """Random starts per demo when none are given: ``max(8, n - m)``, three times that for a task
+    with joint limits, rounded up to even.
 
-    Local minima multiply with the redundancy (the null-space dimension n - m); 8 starts found
-    every lowest minimum on the 7-link Task2 and the iiwa, but not on the 20-link Task1 (n - m = 16),
-    where 16 did (see RESULTS.md and ``benchmarks/global_check.py``). Even, for the mirrored pairs.
+    Local minima multiply with the redundancy (the null-space dimension n - m): 8 starts missed
+    lowest minima on the 20-link Task1 (n - m = 16) that 16 found. Joint limits make part of the
+    minima infeasible, so fewer starts end at usable ones: on the iiwa's position sub-task about a
+    nominal posture 16 starts still missed a lowest minimum that 24 found
+    (``benchmarks/global_check.py``; figures in RESULTS.md). Even, for the mirrored pairs.
     """
     k = max(8, task.n_links - task.n_constraints)
+    if via_limits(task) is not None:
+        k *= 3
     return k + (k % 2)
 
 
@@ -577,8 +584,8 @@ def _best_candidate(norms, ok):
 # ---------------------------------------------------------------------- parallel chunks
 def _newton_chunk(args):
     """Gauss-Newton from the starts, then the Newton-KKT solve from its end points."""
-    task, X, Q0, q_ref, opts = args
-    Q1 = gauss_newton(task, X, Q0, q_ref=q_ref, max_iter=GN_ITERATIONS,
+    task, X, Q0, q_ref, opts, gn_iter = args
+    Q1 = gauss_newton(task, X, Q0, q_ref=q_ref, max_iter=gn_iter, tol=GN_TOL,
                       max_step=getattr(task, "newton_max_step", None) or GN_MAX_STEP)
     out = solve_min_norm(task, X, Q1, q_ref=q_ref, **opts)
     return {k: out[k] for k in ("q", "residual", "local_min", "converged", "iterations")}
@@ -629,10 +636,12 @@ def _map_chunks(fn, jobs, pool, progress, desc):
     return results
 
 
-def _newton_batch(task, X, Q0, q_ref, opts, pool, progress, desc, chunk_rows):
-    """solve_min_norm over fixed-size row chunks (the same chunks whatever n_jobs)."""
+def _newton_batch(task, X, Q0, q_ref, opts, pool, progress, desc, chunk_rows, gn_iter):
+    """Gauss-Newton (``gn_iter`` iterations at most) then solve_min_norm over fixed-size row
+    chunks (the same chunks whatever n_jobs)."""
     jobs = [
-        (task, X[i : i + chunk_rows], Q0[i : i + chunk_rows], q_ref[i : i + chunk_rows], opts)
+        (task, X[i : i + chunk_rows], Q0[i : i + chunk_rows], q_ref[i : i + chunk_rows], opts,
+         gn_iter)
         for i in range(0, len(X), chunk_rows)
     ]
     parts = _map_chunks(_newton_chunk, jobs, pool, progress, desc)
@@ -844,7 +853,8 @@ def _solve_postures(task, X, seed, n_starts, n_neighbours, max_passes, polish, o
     XX = np.repeat(X, n_starts, axis=0)
     RR = np.repeat(q_ref, n_starts, axis=0)
     QQ = np.tile(S, (N, 1)) + RR
-    out = _newton_batch(task, XX, QQ, RR, opts, pool, progress, "random starts", chunk_rows)
+    out = _newton_batch(task, XX, QQ, RR, opts, pool, progress, "random starts", chunk_rows,
+                        GN_ITERATIONS)
     norms = np.linalg.norm(out["q"] - RR, axis=1).reshape(N, n_starts)
     ok = out["local_min"].reshape(N, n_starts)
     limits = via_limits(task)
@@ -913,7 +923,7 @@ def _solve_postures(task, X, seed, n_starts, n_neighbours, max_passes, polish, o
         ok_all = np.zeros(Nr * k, dtype=bool)
         if run.any():
             out = _newton_batch(task, XX, starts.reshape(Nr * k, n)[run], RR[run], opts, pool,
-                                progress, "warm starts", chunk_rows)
+                                progress, "warm starts", chunk_rows, GN_ITERATIONS)
             q_all[run], ok_all[run] = out["q"], out["local_min"]
         out = {"q": q_all}
         cand_norms = np.linalg.norm(q_all - RR, axis=1).reshape(Nr, k)
@@ -1191,10 +1201,19 @@ def _version():
     return taskmp_drake.__version__
 
 
+@functools.lru_cache(maxsize=1)
 def _git_commit():
+    """The checkout's commit, asked once per process (a ``git`` subprocess costs ~10 ms per set)."""
     from taskmp_drake._paths import git_commit
 
     return git_commit()
+
+
+@functools.lru_cache(maxsize=32)
+def _named_task(name):
+    """``make_task(name)``, built once per process: building checks the range box against the
+    workspace (a grid of 5^6 points for the spatial pose), which would dominate small sets."""
+    return make_task(name)
 
 
 def demo_config(task, n, seed, n_basis=10, n_times=100, n_starts=None, basis_kind="gaussian",
@@ -1297,7 +1316,7 @@ def generate_demos(
     from taskmp_drake.promp import Basis
 
     if isinstance(task, str):
-        task = make_task(task)
+        task = _named_task(task)
     if not isinstance(task, Task):
         raise TypeError(f"task must be a Task or a task name, got {type(task).__name__}")
     n = check_int("n", n, minimum=1)

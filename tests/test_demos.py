@@ -230,7 +230,7 @@ def test_default_starts_follow_the_redundancy():
     assert default_n_starts(make_task("task2")) == 8  # n - m = 4
     assert default_n_starts(make_task("task1")) == 16  # 20 - 4
     assert default_n_starts(make_task("task1-yee")) == 18  # 20 - 2
-    assert default_n_starts(make_task("spatial-pose")) == 8  # 7 - 6
+    assert default_n_starts(make_task("spatial-pose")) == 24  # 7 - 6, joint limits
     assert generate_demos("task2", 2, 0, use_cache=False, progress=False, polish="none").metadata[
         "config"]["solver"]["n_starts"] == 8
 
@@ -515,3 +515,35 @@ def test_task1_batch_no_lower_cost_from_independent_gauss_newton_starts():
         n = np.where(res["local_min"], np.linalg.norm(res["q"], axis=1), np.inf)
         best[i : i + 50] = n.reshape(-1, 64).min(axis=1)
     assert np.all(best >= out["norms"] * (1 - 1e-6)), np.flatnonzero(best < out["norms"] * (1 - 1e-6))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name,nominal", [("task1-yee", 0.3), ("spatial-pose", None)])
+def test_no_lower_cost_from_many_independent_starts_nominal_and_limits(name, nominal):
+    """The nominal-posture problem (min |q - q_ref|) on a redundant sub-task, and the iiwa with its
+    joint limits: 256 independent starts per demo (Newton-KKT straight from q_ref + s, no
+    Gauss-Newton stage, other seed and wider scales) never end at a feasible local minimum nearer
+    q_ref than the generator's demo."""
+    from taskmp_drake.demos import via_limits
+    from taskmp_drake.subtask_demos import nominal_postures
+
+    task = make_task(name)
+    n, K = 60, 256
+    X = task.sample(n, random_state=9)
+    lim = via_limits(task)
+    R = np.zeros((n, task.n_links)) if nominal is None else nominal_postures(n, task.n_links, 9, nominal)
+    out = solve_postures(task, X, seed=9, q_ref=R, polish="none")
+    assert out["solved"].all()
+    S = np.random.default_rng(77).standard_normal((K, task.n_links)) * np.resize([0.2, 0.5, 1.0, 2.0], K)[:, None]
+    best = np.full(n, np.inf)
+    for i in range(0, n, 20):
+        RR = np.repeat(R[i : i + 20], K, 0)
+        res = solve_min_norm(task, np.repeat(X[i : i + 20], K, 0), np.tile(S, (len(RR) // K, 1)) + RR, q_ref=RR)
+        ok = res["local_min"]
+        if lim is not None:
+            ok &= np.all((res["q"] >= lim[0]) & (res["q"] <= lim[1]), axis=1)
+        d = np.where(ok, np.linalg.norm(res["q"] - RR, axis=1), np.inf)
+        best[i : i + 20] = d.reshape(-1, K).min(axis=1)
+    assert np.all(best >= out["norms"] * (1 - 1e-6)), np.flatnonzero(best < out["norms"] * (1 - 1e-6))
+    if lim is not None:
+        assert np.all((out["q_v"] >= lim[0]) & (out["q_v"] <= lim[1]))
