@@ -38,8 +38,9 @@ Fast solver (all demos x starts at once in numpy, then Drake)
    (reduced Hessian positive) is checked.
 2. Starts: ``n_starts`` random postures shared by all demos (drawn from the seed, in mirrored pairs
    ``(s, -s)`` so mirror-image targets see mirror-image starts), so this stage's result depends on
-   x and the seed only; by default ``max(8, n - m)`` of them, three times as many with joint
-   limits (:func:`default_n_starts`: 16 on Task1, 8 on Task2, 24 on the iiwa). The best candidate is the smallest norm; ties within 1e-9 relative go to
+   x and the seed only; by default ``max(8, n - m)`` of them, ``max(8, 6 (n - m))`` with joint
+   limits (:func:`default_n_starts`: 16 on Task1, 8 on Task2 and the iiwa's pose, 24 on its
+   position and orientation sub-tasks). The best candidate is the smallest norm; ties within 1e-9 relative go to
    the lowest start index.
 3. Warm-start passes: every demo is re-solved from the postures of its ``n_neighbours`` nearest
    solved demos (task space scaled by the range widths) and keeps the result when its norm drops
@@ -99,8 +100,9 @@ FORMAT_VERSION = 1
 #: Version of the posture solver; part of every cache key, so a change of the generator's output
 #: rebuilds stale caches. 2: joint limits, step cap and nominal postures (planar output unchanged);
 #: 3: warm-start passes until no demo improves (at most 3 before); 4: Gauss-Newton before every
-#: Newton-KKT solve, default starts max(8, n - m) (16 on Task1; x3 with joint limits: 24 on the
-#: iiwa), Cholesky-tested Newton steps, passes skip neighbour postures in the demo's own basin.
+#: Newton-KKT solve, default starts max(8, n - m) (16 on Task1; max(8, 6 (n - m)) with joint
+#: limits: 24 on the iiwa's sub-tasks), Cholesky-tested Newton steps, passes skip neighbour
+#: postures in the demo's own basin.
 SOLVER_VERSION = 4
 #: Warm-start passes at most; they stop as soon as a pass improves no demo, and every pass after
 #: the first re-solves only demos with a new or changed neighbour, so a high cap costs little.
@@ -523,18 +525,18 @@ def _kkt_pieces(task, q, X, q_ref):
 
 
 def default_n_starts(task):
-    """Random starts per demo when none are given: ``max(8, n - m)``, three times that for a task
-    with joint limits, rounded up to even.
+    """Random starts per demo when none are given: ``max(8, n - m)`` without joint limits,
+    ``max(8, 6 (n - m))`` with them, rounded up to even.
 
     Local minima multiply with the redundancy (the null-space dimension n - m): 8 starts missed
     lowest minima on the 20-link Task1 (n - m = 16) that 16 found. Joint limits make part of the
     minima infeasible, so fewer starts end at usable ones: on the iiwa's position sub-task about a
-    nominal posture 16 starts still missed a lowest minimum that 24 found
+    nominal posture (n - m = 4) 16 starts still missed a lowest minimum that 24 found, while on
+    the full pose (n - m = 1, the elbow's self-motion) 8 missed none
     (``benchmarks/global_check.py``; figures in RESULTS.md). Even, for the mirrored pairs.
     """
-    k = max(8, task.n_links - task.n_constraints)
-    if via_limits(task) is not None:
-        k *= 3
+    k = task.n_links - task.n_constraints
+    k = max(8, 6 * k if via_limits(task) is not None else k)
     return k + (k % 2)
 
 

@@ -230,7 +230,8 @@ def test_default_starts_follow_the_redundancy():
     assert default_n_starts(make_task("task2")) == 8  # n - m = 4
     assert default_n_starts(make_task("task1")) == 16  # 20 - 4
     assert default_n_starts(make_task("task1-yee")) == 18  # 20 - 2
-    assert default_n_starts(make_task("spatial-pose")) == 24  # 7 - 6, joint limits
+    assert default_n_starts(make_task("spatial-pose")) == 8  # 6 (7 - 6), joint limits
+    assert default_n_starts(make_task("spatial-position")) == 24  # 6 (7 - 3)
     assert generate_demos("task2", 2, 0, use_cache=False, progress=False, polish="none").metadata[
         "config"]["solver"]["n_starts"] == 8
 
