@@ -53,6 +53,9 @@ METHODS = {
 }
 #: Gates that see the test-cycle error at the query x (not deployable without checking).
 ORACLE_METHODS = ("best-pair", "single/best-expert")
+#: Gates trained on the tuple errors at sampled combined tasks (they need :func:`gate_labels`).
+LABELLED_METHODS = ("knn", "discriminative", "verified", "single/knn")
+SPLITS = ("train", "validation", "test")
 KNN_OPTIONS = {"n_neighbors": 5, "weights": "distance"}
 VERIFIED_CANDIDATES = 5
 
@@ -150,8 +153,7 @@ def _error_rows(method, task, basis, preds, data, extras):
         per_point = te.sum(axis=1)
         rows.append({"method": method, "split": split, "mse": float(per_point.mean()),
                      "constraint_mse": float(ce.sum(axis=1).mean()),
-                     "median_se": float(np.median(per_point)), "n_points": int(len(X)), **extras,
-                     "_errors": per_point})
+                     "median_se": float(np.median(per_point)), "n_points": int(len(X)), **extras})
     return rows
 
 
@@ -167,7 +169,11 @@ def composition_cell(p, load):
         ``n`` (demonstrations per primitive), ``n_max`` (the size of the cached sets, smaller
         sizes are their prefixes), ``n_components`` (K per factor), ``methods``, ``model``
         (TaskMP options), ``criterion``, ``n_gate``, ``n_validation``, ``n_test``, ``seeds``
-        (from :func:`trial_seeds`), ``trial``.
+        (from :func:`trial_seeds`), ``trial``; optionally ``splits`` (default :data:`SPLITS`),
+        the splits evaluated: a cell without ``"test"`` needs no ``seeds["test"]`` nor
+        ``n_test`` and samples no test task (the selection cells of the study); without
+        ``"train"`` and without a labelled gate (:data:`LABELLED_METHODS`) no gate task is
+        sampled or labelled either.
     load : callable
         As :func:`make_loader` returns.
 
@@ -175,7 +181,7 @@ def composition_cell(p, load):
     -------
     rows : list of dict
         One per method x split (``train`` = the points the gates were labelled on / the model
-        was trained on, ``validation``, ``test``); ``_errors`` holds the per-point errors.
+        was trained on, ``validation``, ``test``) of the splits asked for.
     """
     from taskmp_drake import gates as G
     from taskmp_drake.product import ProductTaskMP
@@ -189,9 +195,13 @@ def composition_cell(p, load):
         raise ValueError(f"n_factors must be one of {sorted(COMBINED)}, got {M!r}")
     task = make_task(combined)
     s = p["seeds"]
-    data = {"validation": task.sample(p["n_validation"], s["validation"]),
-            "test": task.sample(p["n_test"], s["test"])}
+    splits = tuple(p.get("splits", SPLITS))
+    bad = set(splits) - set(SPLITS)
+    if bad or not splits:
+        raise ValueError(f"splits must be a non-empty subset of {SPLITS}, got {splits!r}")
+    data = {k: task.sample(p[f"n_{k}"], s[k]) for k in ("validation", "test") if k in splits}
     methods = [m for m in p["methods"] if m in METHODS[mode]]
+    labelled = "train" in splits or bool(set(methods) & set(LABELLED_METHODS))
     crit = p["criterion"]
     extras = {"mode": mode, "n_factors": M, "variability": p["variability"] if mode == "independent"
               else "none", "n_per_primitive": n, "n_components": K, "trial": p["trial"]}
@@ -203,7 +213,8 @@ def composition_cell(p, load):
         model = TaskMP(n_components=M * K, random_state=s["model"], **p["model"]).fit(Xtr, Wtr)
         extras.update(n_total_demos=M * n, trained_components=M * K, uses_combined_demos=True,
                       fit_seconds=time.perf_counter() - t0)
-        data = {"train": Xtr, **data}
+        if "train" in splits:
+            data = {"train": Xtr, **data}
         src = G.as_expert_source(model)
         rows = []
         errors = None
@@ -222,7 +233,6 @@ def composition_cell(p, load):
             rows += _error_rows(method, task, basis, preds, data, extras)
         return rows
 
-    X_gate = task.sample(p["n_gate"], s["gate"])
     Xg_w = Wg_w = None
     if mode == "split":
         D = load("combined", combined, M * p["n_max"], s["combined"])
@@ -248,10 +258,14 @@ def composition_cell(p, load):
             Xg_w, Wg_w = D.X[:n], D.W[:n]
     extras.update(trained_components=M * K, n_tuples=product.n_experts,
                   fit_seconds=time.perf_counter() - t0)
-    t1 = time.perf_counter()
-    errors = gate_labels(product, task, basis, X_gate, crit)
-    extras["label_seconds"] = time.perf_counter() - t1
-    data = {"train": X_gate, **data}
+    X_gate = errors = None
+    if labelled:
+        t1 = time.perf_counter()
+        X_gate = task.sample(p["n_gate"], s["gate"])
+        errors = gate_labels(product, task, basis, X_gate, crit)
+        extras["label_seconds"] = time.perf_counter() - t1
+    if "train" in splits:
+        data = {"train": X_gate, **data}
     rows = []
     for name, gate in product_gates(product, methods, task, basis, X_gate, errors, s["model"], crit,
                                     Wg_w, Xg_w).items():

@@ -1,5 +1,10 @@
 """Tests of taskmp_drake.composition: the independent path reads no combined demonstration, products
-of three (K^3 tuples) against an explicit per-tuple computation, every mode runs."""
+of three (K^3 tuples) against an explicit per-tuple computation, every mode runs, selection-style
+cells read no test task.
+
+Demonstrations dominate the cost: every test reads the sets of trial 0 (seeds
+``trial_seeds(0, 0)``, N = 8 per primitive, secondary-goal sub-task sets) from one session cache,
+the same sets as the composition study's tiny run in tests/test_study.py."""
 
 import numpy as np
 import pytest
@@ -14,9 +19,13 @@ class CombinedRefused(AssertionError):
     pass
 
 
+N = 8
+VARIABILITY = "secondary-goal"
+
+
 @pytest.fixture(scope="module")
-def loader(tmp_path_factory):
-    return C.make_loader(cache_dir=tmp_path_factory.mktemp("composition_cache"))
+def loader(composition_cache):
+    return C.make_loader(cache_dir=composition_cache)
 
 
 def _guarded(load):
@@ -28,20 +37,20 @@ def _guarded(load):
     return guarded
 
 
-def _cell(mode, M, variability="nominal-posture", methods=None, n=16, K=2):
-    return dict(mode=mode, n_factors=M, variability=variability, n=n, n_max=n, n_components=K,
-                methods=methods or C.METHODS.get(mode, ()), model=MODEL, criterion="constraint", n_gate=30,
-                n_validation=10, n_test=12, seeds=C.trial_seeds(0, 0), trial=0)
+def _cell(mode, M, variability=VARIABILITY, methods=None, n=N, K=2):
+    return dict(mode=mode, n_factors=M, variability=variability, n=n, n_max=N, n_components=K,
+                methods=methods or C.METHODS.get(mode, ()), model=MODEL, criterion="constraint", n_gate=12,
+                n_validation=6, n_test=7, seeds=C.trial_seeds(0, 0), trial=0)
 
 
-@pytest.mark.parametrize("M", [2, 3])
+@pytest.mark.parametrize("M", [2, pytest.param(3, marks=pytest.mark.slow)])
 def test_independent_path_never_reads_combined_demonstrations(loader, M):
     methods = [m for m in C.METHODS["independent"] if m != "gaussian+combined"]
     rows = C.composition_cell(_cell("independent", M, methods=methods), _guarded(loader))
     assert {r["method"] for r in rows} == set(methods)
     assert {r["split"] for r in rows} == {"train", "validation", "test"}
     assert all(not r["uses_combined_demos"] and np.isfinite(r["mse"]) for r in rows)
-    assert rows[0]["n_tuples"] == 2**M and rows[0]["n_total_demos"] == M * 16
+    assert rows[0]["n_tuples"] == 2**M and rows[0]["n_total_demos"] == M * N
     # the oracle is a lower bound of every gate under its own criterion (constraint) -- on the
     # test split the chosen tuples' task MSE is reported, so compare the constraint MSE
     test = {r["method"]: r["constraint_mse"] for r in rows if r["split"] == "test"}
@@ -51,12 +60,14 @@ def test_independent_path_never_reads_combined_demonstrations(loader, M):
         C.composition_cell(_cell("independent", M, methods=["gaussian+combined"]), _guarded(loader))
 
 
+@pytest.mark.slow
 def test_three_factor_tuple_errors_match_explicit_products(loader):
     from taskmp_drake.gates import pair_errors
     from taskmp_drake.product import ProductTaskMP
     from taskmp_drake.tasks import make_task
 
-    sets = [loader("sub", "task3", m, "nominal-posture", 16, 10 + m) for m in range(3)]
+    seeds = C.trial_seeds(0, 0)["sub"]  # the sets of the M = 3 independent test
+    sets = [loader("sub", "task3", m, VARIABILITY, N, seeds[m]) for m in range(3)]
     prod = ProductTaskMP.fit_independent(*[(d.X, d.W) for d in sets], n_components=[2, 3, 2],
                                          random_state=0, **MODEL)
     assert prod.n_experts == 12 and prod.pair_tuples_.shape == (12, 3)
@@ -75,13 +86,41 @@ def test_three_factor_tuple_errors_match_explicit_products(loader):
                                    rtol=1e-6, atol=1e-10)
 
 
-@pytest.mark.parametrize("mode", ["single", "split"])
+@pytest.mark.parametrize("mode", [pytest.param("single", marks=pytest.mark.slow), "split"])
 def test_single_and_split_run_on_combined_demonstrations(loader, mode):
-    rows = C.composition_cell(_cell(mode, 2, n=12), loader)
+    rows = C.composition_cell(_cell(mode, 2, n=6), loader)  # a prefix of the N-per-primitive set
     assert {r["method"] for r in rows} == set(C.METHODS[mode])
     assert all(r["uses_combined_demos"] and r["variability"] == "none" for r in rows)
-    total = {"single": 24, "split": 12}[mode]
+    total = {"single": 12, "split": 6}[mode]
     assert rows[0]["n_total_demos"] == total
+    # train = the 2 x 6 demonstrations (single) / the 12 gate tasks (split)
+    assert all(r["n_points"] == {"train": 12, "validation": 6, "test": 7}[r["split"]] for r in rows)
+
+
+def test_validation_only_cell_samples_no_test_task(loader, monkeypatch):
+    """A cell asked for the validation split alone (the study's selection cells) needs no test
+    seed, samples no test task and no gate task, and returns validation rows only."""
+    from taskmp_drake.tasks import Task
+
+    p = _cell("split", 2, methods=["best-pair"])
+    test_seed, gate_seed = p["seeds"]["test"], p["seeds"]["gate"]
+    p["seeds"] = {k: v for k, v in p["seeds"].items() if k != "test"}
+    p["splits"] = ["validation"]
+    del p["n_test"]
+    sampled = []
+    real = Task.sample
+
+    def spy(self, n, random_state=None):
+        sampled.append(random_state)
+        return real(self, n, random_state)
+
+    monkeypatch.setattr(Task, "sample", spy)
+    rows = C.composition_cell(p, loader)
+    assert [(r["method"], r["split"]) for r in rows] == [("best-pair", "validation")]
+    assert sampled == [p["seeds"]["validation"]] and test_seed not in sampled \
+        and gate_seed not in sampled
+    with pytest.raises(ValueError, match="splits"):
+        C.composition_cell({**p, "splits": ["holdout"]}, loader)
 
 
 def test_bad_cells(loader):
@@ -93,11 +132,12 @@ def test_bad_cells(loader):
         loader("both", "task1", 3, 0)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", ["split", "independent"])
 def test_spatial_pose_cell_position_times_orientation(loader, mode):
     """The combined task can be named: spatial-pose splits into its 3-D position and orientation
     factors (fit_split on the sub-tasks' columns, fit_independent on their own demos)."""
-    p = _cell(mode, 2, variability="deterministic", n=12)
+    p = _cell(mode, 2, variability="deterministic")
     p["combined"] = "spatial-pose"
     p["methods"] = ["product-of-gatings", "best-pair"]
     rows = C.composition_cell(p, loader)

@@ -1,91 +1,121 @@
-"""Tests of the composition study (``study/composition.py`` on ``composition_study``): configuration
-checks, cells, selection on validation, paired bootstrap intervals, and (slow) a tiny end-to-end
-run with every artefact."""
+"""Tests of the composition study module (``study/composition.py``): configuration checks, the
+selection units and cells (no test seed in a selection cell), the validation choice of gate and
+K against hand-made rows, and the "A below f B" claims. The tiny end-to-end run (artefacts, the
+selection spy, every summary number rebuilt) is in tests/test_study.py."""
 
-import csv
+import math
 
 import numpy as np
 import pytest
 
-from taskmp_drake import composition_study as CS
-from taskmp_drake.study import ConfigError, make_config, run_study
+from taskmp_drake import composition as C
+from taskmp_drake.study import ConfigError, get, make_config
+from taskmp_drake.study import composition as SC
+from taskmp_drake.study import tables
+from taskmp_drake.study.config import StudyConfig
 from taskmp_drake.subtask_demos import VARIABILITY
 
 
 def test_config_presets_and_bad_options():
     full, quick = make_config("composition"), make_config("composition", quick=True)
-    assert full.n_factors == [2, 3] and max(full.n_per_primitive) == 500 and full.trials == 5
+    assert full.n_factors == [2, 3] and max(full.n_per_primitive) == 500
     assert quick.trials == 1 and set(quick.variability) == set(VARIABILITY)
-    assert full.reg_covar == 0.03
-    with pytest.raises(ConfigError, match="n_factors"):
-        make_config("composition", n_factors=[4])
-    with pytest.raises(ConfigError, match="variability"):
-        make_config("composition", variability=["noisy"])
-    with pytest.raises(ConfigError, match="exceed the smallest"):
-        make_config("composition", n_per_primitive=[3, 10], components=[4])
-    with pytest.raises(ConfigError, match="fixed covariance prior"):
-        make_config("composition", reg_covar=None)
-    with pytest.raises(ConfigError, match="unknown option"):
-        make_config("composition", gates=["knn"])
+    assert full.reg_covar is None and quick.reg_covar is None  # chosen on validation
+    assert [c.param for c in SC.CHOICES] == ["reg_covar"]
+    assert full.tasks == [u["key"] for u in SC.units(full)]
+    assert len(full.tasks) == 2 * (2 + len(VARIABILITY)) * 4 == len(set(full.tasks))
+    assert "task3/independent/secondary-goal/200" in full.tasks
+    again = SC.Config.from_json(full.to_json())
+    assert again.fields() == full.fields()
+    assert make_config("composition", reg_covar=0.03).reg_covar == 0.03
+    for bad, match in ((dict(n_factors=[4]), "n_factors"), (dict(variability=["noisy"]), "variability"),
+                       (dict(n_per_primitive=[3, 10], components=[4]), "exceed the smallest"),
+                       (dict(n_per_primitive=[3, 10], components=[2], selection_components=[5]),
+                        "selection_components"),
+                       (dict(trials=51), "trials"), (dict(gates=["knn"]), "unknown option")):
+        with pytest.raises(ConfigError, match=match):
+            make_config("composition", **bad)
 
 
-def test_cells_cover_the_grid_with_distinct_seeds():
-    cfg = make_config("composition", quick=True, trials=2).study_dict()
-    cells = CS.make_cells(cfg)
-    variants = 2 + len(cfg["variability"])  # single, split, one independent per variability
-    assert len(cells) == 2 * len(cfg["n_factors"]) * variants * len(cfg["sizes"]) * len(cfg["components"])
-    s0, s1 = cells[0]["seeds"], cells[-1]["seeds"]
+def test_cells_cover_the_grid_and_selection_cells_get_no_test_seed(monkeypatch):
+    monkeypatch.setattr(SC, "prepare_datasets", lambda *a, **k: 0.0)  # no demonstrations here
+    cfg = make_config("composition", quick=True, trials=2)
+    n_units = len(cfg.n_factors) * (2 + len(cfg.variability)) * len(cfg.n_per_primitive)
+    sel = SC.selection_cells(cfg)
+    assert len(sel) == n_units * len(cfg.reg_covar_grid) * len(cfg.selection_components) * 2
+    test_seeds = set(cfg.seed_lists()["test"])
+    for p in sel:
+        assert "test" not in p["seeds"] and "n_test" not in p and p["splits"] == ["validation"]
+        flat = [v for v in p["seeds"].values() if isinstance(v, int)] + p["seeds"]["sub"]
+        assert not set(flat) & test_seeds
+        assert p["methods"] == (["single/best-expert"] if p["mode"] == "single" else ["best-pair"])
+    chosen = {"reg_covar": {k: 0.01 for k in cfg.tasks}}
+    final = SC.cells(cfg, chosen)
+    assert len(final) == n_units * len(cfg.components) * 2
+    assert all(p["splits"] == list(C.SPLITS) and p["model"]["reg_covar"] == 0.01 for p in final)
+    s0, s1 = final[0]["seeds"], final[-1]["seeds"]
     flat = lambda s: [s["combined"], *s["sub"], s["gate"], s["model"], s["validation"], s["test"]]  # noqa: E731
     assert len(set(flat(s0))) == len(flat(s0)) and not set(flat(s0)) & set(flat(s1))
-    reqs = CS.dataset_requests(cfg)
+    reqs = SC.dataset_requests(cfg)
     assert len(reqs) == len(set(reqs))
     assert ("combined", "task3", 3 * 50, s0["combined"]) in reqs
+    # the package's seed lists are the trial seeds the cells use
+    assert cfg.seed_lists()["test"] == [C.trial_seeds(cfg.seed, t)["test"] for t in range(2)]
 
 
 def _rows():
-    rng = np.random.default_rng(0)
     rows = []
-    for K, val, test in ((2, 1.0, 0.5), (3, 0.2, 0.9)):  # K = 3 wins on validation, loses on test
-        for split, v in (("validation", val), ("test", test)):
-            for trial in range(2):
-                r = {"mode": "split", "n_factors": 2, "variability": "none", "n_per_primitive": 50,
-                     "method": "knn", "n_components": K, "split": split, "mse": v, "trial": trial}
-                if split == "test":
-                    r["artefacts"] = {"test_errors": rng.exponential(v, size=20)}
-                rows.append(r)
+    unit = {"n_factors": 2, "mode": "split", "variability": "none", "n_per_primitive": 50}
+    # (method, K) -> (validation per trial, test per trial): knn K = 3 wins on validation
+    # (median 0.2) but loses on test; discriminative K = 2 ties knn K = 3 on the median
+    # (0.2) and comes later, so knn wins the tie; best-pair is never the best non-oracle
+    table = {("knn", 2): ([1.0, 1.1], [0.5, 0.5]), ("knn", 3): ([0.1, 0.3], [0.9, 0.8]),
+             ("discriminative", 2): ([0.2, 0.2], [0.1, 0.1]),
+             ("discriminative", 3): ([0.01, math.nan], [0.1, 0.1]),
+             ("best-pair", 2): ([0.001, 0.001], [0.001, 0.001])}
+    for (m, K), (val, test) in table.items():
+        for split, vals in (("validation", val), ("test", test)):
+            for t, v in enumerate(vals):
+                rows.append({**unit, "method": m, "n_components": K, "split": split, "mse": v,
+                             "trial": t})
     return rows
 
 
-def test_selection_uses_validation_only():
-    best = CS.select(_rows(), "split", 2, "none", 50, ["knn"])
-    assert best["n_components"] == 3 and best["test_mse"] == 0.9
-    assert best["test_errors"].shape == (40,)
-    assert CS.select(_rows(), "split", 2, "none", 100, ["knn"]) is None
+def test_gate_and_k_chosen_on_validation_only():
+    u = {"n_factors": 2, "mode": "split", "variability": "none", "n": 50}
+    best = SC.select(_rows(), u, SC.non_oracle("split"), [2, 3], 2)
+    assert (best["method"], best["n_components"]) == ("knn", 3)  # not the test-best
+    assert best["validation_median"] == pytest.approx(0.2)
+    # a candidate missing a trial (or with a non-finite one) is not chosen
+    assert SC.select(_rows(), u, ["discriminative"], [2, 3], 2)["n_components"] == 2
+    assert SC.select(_rows(), u, ["knn"], [2, 3], 3) is None
+    assert SC.select(_rows(), {**u, "n": 100}, ["knn"], [2, 3], 2) is None
+    assert "best-pair" not in SC.non_oracle("split") and "verified" not in SC.non_oracle("split")
+    assert SC.non_oracle("single") == ["single/gating", "single/knn"]
+    assert "gaussian+combined" not in SC.non_oracle("independent")
 
 
-def test_paired_ratio_interval_contains_truth_and_is_paired():
-    rng = np.random.default_rng(1)
-    b = rng.exponential(1.0, size=400)
-    r, lo, hi = CS._paired_ratio(2.0 * b, b)  # exactly 2 at every point: a degenerate interval
-    assert r == pytest.approx(2.0) and lo == pytest.approx(2.0) and hi == pytest.approx(2.0)
-    a = rng.exponential(2.0, size=400)
-    r, lo, hi = CS._paired_ratio(a, b)
-    assert lo < r < hi and lo < 2.0 < hi * 1.3
+def test_claim_with_a_factor_is_judged_on_a_over_f_b():
+    rows = [{"m": m, "trial": t, "split": "test", "mse": v}
+            for t in range(6) for m, v in (("a", 1.5 * (1 + 0.01 * t)), ("b", 1.0))]
+    spec = tables.claims_table("t", [("a < 2 b", {"m": "a", "split": "test"},
+                                      {"m": "b", "split": "test"}, 2.0),
+                                     ("a < b", {"m": "a", "split": "test"},
+                                      {"m": "b", "split": "test"})])
+    assert spec["claims"][0]["factor"] == 2.0 and "factor" not in spec["claims"][1]
+    within = tables.compare_claim(rows, spec["claims"][0]["a"], spec["claims"][0]["b"], "mse", 2.0)
+    plain = tables.compare_claim(rows, spec["claims"][1]["a"], spec["claims"][1]["b"], "mse")
+    assert within["verdict"] == "holds" and plain["verdict"] == "fails"
+    assert within["ratio"] == pytest.approx(plain["ratio"]) and within["ratio"] == pytest.approx(
+        np.exp(np.mean(np.log([1.5 * (1 + 0.01 * t) for t in range(6)]))))
+    text = tables.render(spec, rows)
+    assert text.count("holds") == 1 and text.count("fails") == 1
+    with pytest.raises(ValueError, match="factor"):
+        tables.claims_table("t", [("x", {"split": "test"}, {"split": "test"}, -1)])
 
 
-@pytest.mark.slow
-def test_tiny_run_writes_every_artefact(tmp_path):
-    cfg = make_config("composition", quick=True, n_per_primitive=[12], components=[2], n_gate=20,
-                      n_validation=8, n_test=10, cache_dir=tmp_path / "cache")
-    res = run_study(cfg, out=tmp_path / "out", progress=False, n_jobs=1)
-    files = set(res["files"])
-    assert {"config.json", "cells.jsonl", "results.csv", "composition_error_vs_demos.png",
-            "run.rrd", "run.mcap", "summary.md"} <= files
-    with open(res["run_dir"] / "results.csv") as f:
-        rows = list(csv.DictReader(f))
-    assert {"mode", "n_factors", "variability", "method", "split", "mse"} <= set(rows[0])
-    assert {r["mode"] for r in rows} == {"single", "split", "independent"}
-    assert {r["n_factors"] for r in rows} == {"2", "3"}
-    assert "Claims" in (res["run_dir"] / "summary.md").read_text()
-    again = run_study(cfg, out=tmp_path / "out", progress=False, n_jobs=1)  # resumes
-    assert again["n_computed"] == 0 and len(again["rows"]) == len(res["rows"])
+def test_module_has_the_study_interface():
+    mod = get("composition")
+    assert mod is SC and issubclass(SC.Config, StudyConfig)
+    for name in ("NAME", "CHOICES", "selection_cells", "selection_cell", "cells", "cell", "report"):
+        assert hasattr(mod, name), name

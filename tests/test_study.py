@@ -346,11 +346,13 @@ def rebuild_and_compare(run_dir):
                 if not t:
                     assert line[1:] == ["—"] * 4
                     continue
-                d = np.log([a[i] for i in t]) - np.log([b[i] for i in t])
+                f = c.get("factor", 1.0)  # the claim "A below f B": judged on A / (f B)
+                d = np.log([a[i] for i in t]) - np.log([f * b[i] for i in t])
                 lo, hi = _boot(d)
                 assert line[1] == _g(np.mean([a[i] for i in t]))
                 assert line[2] == _g(np.mean([b[i] for i in t]))
-                assert line[3] == f"{_g(np.exp(d.mean()))} [{_g(np.exp(lo))}, {_g(np.exp(hi))}]"
+                assert line[3] == (f"{_g(f * np.exp(d.mean()))} [{_g(f * np.exp(lo))}, "
+                                   f"{_g(f * np.exp(hi))}]")
                 v = ("holds" if hi < 0 else "fails" if lo > 0 else "not resolved") \
                     if len(t) >= 5 else "not resolved"
                 assert line[4].startswith(v), (line, v)
@@ -371,8 +373,8 @@ def rebuild_and_compare(run_dir):
 
 
 def test_every_summary_number_is_rebuilt_from_results_csv(single_run, combination_run,
-                                                           expert_run):
-    for _cfg, res in (single_run, combination_run, expert_run):
+                                                           expert_run, composition_run):
+    for _cfg, res in (single_run, combination_run, expert_run, composition_run):
         assert rebuild_and_compare(res["run_dir"]) > 20
 
 
@@ -598,6 +600,94 @@ def expert_run(tmp_path_factory, cache_dir, single_run):
     cfg = tiny("expert-learning")
     out = tmp_path_factory.mktemp("expert")
     return cfg, S.run_study(cfg, out=out, n_jobs=1, progress=False, cache_dir=cache_dir)
+
+
+COMPOSITION_TINY = dict(trials=1, n_factors=[2], variability=["secondary-goal"],
+                        n_per_primitive=[8], components=[1, 2], selection_components=[1],
+                        reg_covar_grid=[1e-2, 3e-2], n_gate=12, n_validation=6, n_test=7)
+
+
+@pytest.fixture(scope="module")
+def composition_run(tmp_path_factory, composition_cache):
+    """A tiny composition run (trial 0: the demonstration sets of tests/test_composition.py),
+    recording every task sample and demonstration load while the selection runs."""
+    from taskmp_drake import composition as C
+    from taskmp_drake.study import selection
+    from taskmp_drake.tasks import Task
+
+    cfg = S.make_config("composition", quick=True, cache_dir=composition_cache,
+                        **COMPOSITION_TINY)
+    seen, phase = [], {"selection": True}
+    real_sample, real_loader, real_choose = Task.sample, C.make_loader, selection.choose
+
+    def spy_sample(self, n, random_state=None):
+        seen.append((phase["selection"], "sample", random_state))
+        return real_sample(self, n, random_state)
+
+    def spy_loader(*a, **k):
+        load = real_loader(*a, **k)
+
+        def spied(kind, *args):
+            seen.append((phase["selection"], kind, args[-1]))  # the set's seed
+            return load(kind, *args)
+        return spied
+
+    def spy_choose(cfg_, choices, rows):
+        assert {r["split"] for r in rows} == {"validation"}
+        out = real_choose(cfg_, choices, rows)
+        phase["selection"] = False
+        return out
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(Task, "sample", spy_sample)
+        mp.setattr(C, "make_loader", spy_loader)
+        mp.setattr(selection, "choose", spy_choose)
+        res = S.run_study(cfg, out=tmp_path_factory.mktemp("compose"), n_jobs=1, progress=False)
+    res["seen"] = seen
+    return cfg, res
+
+
+def test_composition_selection_never_receives_test_data(composition_run):
+    """No test seed reaches a selection cell (params in selection.jsonl), none is sampled or
+    loaded before the choice is made; the final cells do sample the test tasks."""
+    from taskmp_drake.sweep import read_store
+
+    cfg, res = composition_run
+    test_seeds = set(cfg.seed_lists()["test"])
+    sel = read_store(res["run_dir"] / "selection.jsonl")
+    assert len(sel) == len(S.get("composition").units(cfg)) * len(cfg.reg_covar_grid)
+    for rec in sel.values():
+        p = rec["params"]
+        assert "test" not in p["seeds"] and "n_test" not in p and p["splits"] == ["validation"]
+        assert {r["split"] for r in rec["rows"]} == {"validation"}
+    during = [x for sel_, _kind, x in res["seen"] if sel_]
+    after = [x for sel_, kind, x in res["seen"] if not sel_ and kind == "sample"]
+    assert during and not set(during) & test_seeds
+    assert set(after) & test_seeds
+    saved = json.loads((res["run_dir"] / "selection.json").read_text())
+    assert set(saved["chosen"]["reg_covar"]) == set(cfg.tasks)
+
+
+def test_composition_tiny_run_writes_every_artefact(composition_run):
+    cfg, res = composition_run
+    run_dir = res["run_dir"]
+    for name in ("config.json", "cells.jsonl", "results.csv", "composition_error_vs_demos.png",
+                 "run.rrd", "run.mcap", "summary.md", "tables.json", "selection.md"):
+        assert (run_dir / name).is_file(), name
+    rows = read_csv(run_dir / "results.csv")
+    assert {"mode", "n_factors", "variability", "method", "split", "mse"} <= set(rows[0])
+    assert {(r["mode"], r["variability"]) for r in rows} == {
+        ("single", "none"), ("split", "none"), ("independent", "secondary-goal")}
+    keys = [(r["task"], r["method"], r["n_components"], r["trial"], r["split"]) for r in rows]
+    assert len(keys) == len(set(keys))
+    chosen = json.loads((run_dir / "selection.json").read_text())["chosen"]["reg_covar"]
+    assert all(float(r["reg_covar"]) == chosen[r["task"]] for r in rows)
+    assert mcap_topic_counts(run_dir / "run.mcap")["/results"] == len(rows)
+    summary = (run_dir / "summary.md").read_text()
+    assert "Thesis:" in summary and "within 2x of split" in summary
+    specs = json.loads((run_dir / "tables.json").read_text())
+    factors = [c.get("factor") for t in specs if t["kind"] == "claims" for c in t["claims"]]
+    assert 2.0 in factors  # the "within 2x" target is the claim A < 2 B
 
 
 def test_combination_tiny_run_writes_every_artefact(combination_run):

@@ -2,35 +2,71 @@
 
 Rows ``mode`` in {single, split, independent} x ``variability`` (the sub-task demonstrator models
 of ``taskmp_drake.subtask_demos``, independent mode only; ``none`` otherwise) x ``n_factors`` in
-{2 (Task1), 3 (Task3)} x demonstrations per primitive x components per factor x method x split,
-at equal *total* demonstrations (see ``taskmp_drake.composition``). The cells, statistics and the
-summary text are :mod:`taskmp_drake.composition_study`; this module plugs them into the study
-package.
+{2 (Task1), 3 (Task3)} x demonstrations per primitive ``n_per_primitive`` x components per factor
+``n_components`` x ``method`` (gate) x ``split`` x trial, at equal *total* demonstrations: the
+single TaskMP gets ``M n`` combined demonstrations (and ``M K`` components), each independent
+factor ``n`` of its own sub-task, the split product ``n`` combined ones shared by its factors
+(cells: :func:`taskmp_drake.composition.composition_cell`).
 
-Protocol. Every trial has its own seeds for the combined training set, each sub-task set, the
-sampled combined tasks that label the gates, the validation tasks and the test tasks
-(``composition.trial_seeds``; the package's train / validation / test seed lists of
-``config.json`` are not used by this study's cells). The gate and the number of components are
-chosen per (mode, variability, n_factors, n) on the validation tasks only, in the report, and the
-test error is reported at that choice; the covariance prior is fixed (``reg_covar``, the studies'
-3e-2), so there are no selection cells. Intervals are bootstrap intervals over test points pooled
-over trials (paired between modes: the same test tasks), failure rate = share of test points with
-squared task error above 0.01 m^2.
+Protocol (the studies' shared one, :mod:`taskmp_drake.study`):
+
+* Seeds. Every trial has its own seeds for the combined training set, each sub-task set, the
+  sampled combined tasks that label the gates, the model, the validation tasks and the test tasks
+  (``composition.trial_seeds``); ``config.json`` records the combined-training, validation and
+  test seeds as the package's train / validation / test lists. Validation and test data are
+  sampled combined tasks x, scored by the test cycle (forward kinematics of the predicted
+  posture): no demonstration of them exists.
+* Selection of the covariance prior (:data:`CHOICES`, rule :data:`selection.RULE`). A *unit*
+  is one (n_factors, mode, variability, n_per_primitive) -- its key stands in the package's
+  ``tasks`` list (:func:`unit_key`), so the prior is chosen per unit from ``--reg-covar-grid``.
+  The selection cells fit the unit's model at ``selection_components`` on its training
+  demonstrations and score it on the trial's validation tasks by the exhaustive FK-verified
+  selection over its experts / expert tuples (method ``best-pair``; for the single TaskMP its
+  M K experts): that measures the expert set the prior shapes, whatever gate later picks from
+  it, and needs no gate labels. The selection cells are given no test seed (they sample no test
+  task).
+* Gate and K. At the chosen prior, the final cells run every gate at every K; for each
+  (unit, method) the K, and for "best non-oracle" the (method, K) jointly, are chosen by the
+  lowest median over trials of the validation MSE (ties: the earlier method, the smaller K,
+  :func:`select`). Oracle gates (``best-pair``, ``single/best-expert``), the verified gate (it
+  checks candidates by the test cycle at the query) and ``gaussian+combined`` (it reads combined
+  demonstrations) are reported beside, each at its own validation-chosen K.
+* Statistics (:mod:`.stats`): mean, median, 95 % bootstrap interval over trials, failure rate
+  (share of trials above 10x the cell's median). Claims compare *paired trials* -- the same
+  trial's test tasks for every mode -- by the interval of the geometric-mean error ratio; the
+  target "within 2x of split" is the claim A < 2 B. Every table is a spec of :mod:`.tables`
+  rebuilt from ``results.csv``.
 """
 
+import time
 from dataclasses import dataclass
 
-from taskmp_drake.composition import COMBINED, MODES
+import numpy as np
+
+from taskmp_drake import composition as C
+from taskmp_drake.study import data
 from taskmp_drake.study.config import ConfigError, StudyConfig, option
+from taskmp_drake.study.selection import Choice, candidates
+from taskmp_drake.study.tables import claims_table, match, table
 from taskmp_drake.subtask_demos import VARIABILITY
 
 NAME = "composition"
+#: Method of the selection rows (exhaustive FK-verified selection over the model's experts).
+SELECTION_METHOD = "best-pair"
+#: Gates reported beside the best non-oracle one (never chosen as it).
+BESIDE = ("verified", "gaussian+combined") + C.ORACLE_METHODS
+#: Most trials: ``composition.trial_seeds`` keeps the seeds of 50 trials per base seed disjoint.
+MAX_TRIALS = 50
 
 
 @dataclass
 class Config(StudyConfig):
     STUDY = NAME
 
+    tasks: list = option(["derived"], "selection units n_factors/mode/variability/n (derived from "
+                         "the other options, see unit_key)", "strs", cli=False)
+    components: list = option([2, 3, 4, 5], "components per factor (the single TaskMP has "
+                              "n_factors times as many)", "ints", minimum=1, metavar="K")
     n_factors: list = option([2, 3], "numbers of sub-tasks: 2 (task1) and/or 3 (task3)", "ints",
                              minimum=2)
     n_per_primitive: list = option([50, 100, 200, 500], "demonstrations per primitive (per "
@@ -38,84 +74,333 @@ class Config(StudyConfig):
                                    "ints", minimum=2, metavar="N")
     variability: list = option(list(VARIABILITY), "sub-task demonstrator models of the "
                                "independent mode", "strs", choices=VARIABILITY)
-    modes: list = option(list(MODES), "training modes", "strs", choices=MODES)
+    modes: list = option(list(C.MODES), "training modes", "strs", choices=C.MODES)
     n_gate: int = option(500, "sampled combined tasks whose test-cycle errors label the gates",
                          "int", minimum=1)
+    selection_components: list = option([3], "components per factor at which the covariance "
+                                         "prior is selected", "ints", minimum=1, metavar="K")
 
     def check(self):
-        bad = [m for m in self.n_factors if m not in COMBINED]
+        bad = [m for m in self.n_factors if m not in C.COMBINED]
         if bad:
-            raise ConfigError("n_factors", f"expected some of {sorted(COMBINED)}, got {bad}")
+            raise ConfigError("n_factors", f"expected some of {sorted(C.COMBINED)}, got {bad}")
+        if self.trials > MAX_TRIALS:
+            raise ConfigError("trials", f"expected at most {MAX_TRIALS} (seed blocks of "
+                                        f"composition.trial_seeds), got {self.trials}")
         if max(self.components) > min(self.n_per_primitive):
             raise ConfigError("components", f"up to {max(self.components)} exceed the smallest "
                                             f"training set ({min(self.n_per_primitive)} per "
                                             "primitive)")
-        if self.reg_covar is None:
-            raise ConfigError("reg_covar", "the composition study needs a fixed covariance prior "
-                                           "(it has no selection cells)")
+        if max(self.selection_components) > min(self.n_per_primitive):
+            raise ConfigError("selection_components", f"{self.selection_components} exceed the "
+                                                      f"smallest training set "
+                                                      f"({min(self.n_per_primitive)})")
+        self.tasks = [u["key"] for u in units(self)]
 
     def seeds(self, trial):
         """The trial's seeds as the package reports them: ``train_seed`` is the combined
         training set's (the sub-task sets and the gate tasks have their own, see
         ``composition.trial_seeds``)."""
-        from taskmp_drake.composition import trial_seeds
-
-        s = trial_seeds(self.seed, trial)
+        s = C.trial_seeds(self.seed, trial)
         return {"train_seed": s["combined"], "validation_seed": s["validation"],
                 "test_seed": s["test"], "model_seed": s["model"]}
 
     def dataset_specs(self):
-        # the sets are sub-task and combined sets of composition_study.dataset_requests,
-        # generated in the parent by cells() before the sweep
+        # combined and sub-task sets (composition.make_loader), prepared by prepare_datasets
         return []
 
-    def study_dict(self):
-        """The plain configuration dict of ``composition_study`` (its cells and summary)."""
-        return {"n_factors": self.n_factors, "sizes": self.n_per_primitive,
-                "components": self.components,
-                "variability": self.variability, "modes": self.modes, "trials": self.trials,
-                "n_gate": self.n_gate, "n_validation": self.n_validation, "n_test": self.n_test,
-                "seed": self.seed, "criterion": self.criterion,
-                "model": self.model_options(self.reg_covar), "demos": self.demo_options()}
+
+CHOICES = (Choice("reg_covar", "reg_covar_grid", SELECTION_METHOD),)
 
 
-CHOICES = ()
+def variants(cfg):
+    """(mode, variability) pairs: ``none`` for the modes that read combined demonstrations,
+    every demonstrator model for the independent mode."""
+    out = [(m, "none") for m in cfg.modes if m != "independent"]
+    if "independent" in cfg.modes:
+        out += [("independent", v) for v in cfg.variability]
+    return out
+
+
+def unit_key(M, mode, variability, n):
+    """The selection unit's key, e.g. ``task3/independent/secondary-goal/200``."""
+    return f"{C.COMBINED[M]}/{mode}/{variability}/{n}"
+
+
+def units(cfg):
+    """Every (n_factors, mode, variability, n_per_primitive) of a configuration, with its key."""
+    return [{"n_factors": M, "mode": mode, "variability": var, "n": n,
+             "key": unit_key(M, mode, var, n)}
+            for M in cfg.n_factors for mode, var in variants(cfg) for n in cfg.n_per_primitive]
+
+
+def dataset_requests(cfg):
+    """Every (kind, ...) the cells load, de-duplicated: generated in the parent before a sweep."""
+    n_max = max(cfg.n_per_primitive)
+    out = []
+    for t in range(cfg.trials):
+        s = C.trial_seeds(cfg.seed, t)
+        for M in cfg.n_factors:
+            name = C.COMBINED[M]
+            out.append(("combined", name, M * n_max, s["combined"]))
+            if "independent" in cfg.modes:
+                for v in cfg.variability:
+                    out += [("sub", name, m, v, n_max, s["sub"][m]) for m in range(M)]
+    return list(dict.fromkeys(out))
+
+
+def prepare_datasets(cfg, cache_dir=None, progress=False, n_jobs=1):
+    """Generate (or load) every demonstration set the cells read, in this process; seconds."""
+    from tqdm.auto import tqdm
+
+    start = time.perf_counter()
+    load = C.make_loader(cache_dir, cfg.demo_options(), n_jobs=n_jobs)
+    for req in tqdm(dataset_requests(cfg), desc="datasets", unit="set", disable=not progress):
+        load(*req)
+    return time.perf_counter() - start
+
+
+def _cell(cfg, unit, trial, K, reg_covar, methods, splits):
+    s = C.trial_seeds(cfg.seed, trial)
+    seeds = {k: v for k, v in s.items() if k not in ("validation", "test") or k in splits}
+    p = {"study": NAME, "task": unit["key"], "mode": unit["mode"],
+         "n_factors": unit["n_factors"], "variability": unit["variability"], "n": unit["n"],
+         "n_max": max(cfg.n_per_primitive), "n_components": K, "methods": list(methods),
+         "model": cfg.model_options(reg_covar), "reg_covar": reg_covar,
+         "criterion": cfg.criterion, "n_gate": cfg.n_gate, "seeds": seeds, "trial": trial,
+         "demos": cfg.demo_options(), "splits": list(splits)}
+    for split in ("validation", "test"):
+        if split in splits:
+            p[f"n_{split}"] = getattr(cfg, f"n_{split}")
+    return p
+
+
+def _selection_methods(mode):
+    return ["single/best-expert"] if mode == "single" else [SELECTION_METHOD]
+
+
+# ---------------------------------------------------------------------------- selection
 
 
 def selection_cells(cfg):
-    return []
+    """Per unit x prior x selection K x trial: fit on the training demonstrations, score
+    ``best-pair`` on the validation tasks (no test seed, no gate labels). The demonstration sets
+    are generated here, in the parent."""
+    prepare_datasets(cfg, cache_dir=data.current_cache_dir())
+    return [_cell(cfg, u, t, K, v, _selection_methods(u["mode"]), ("validation",))
+            for u in units(cfg) for v in candidates(cfg, CHOICES[0])
+            for K in cfg.selection_components for t in range(cfg.trials)]
 
 
-def selection_cell(p, cache_dir=None):  # pragma: no cover - no selection cells
-    raise AssertionError("the composition study has no selection cells")
+def selection_cell(p):
+    """One selection cell: validation rows of the exhaustive selection (method ``best-pair``;
+    the single TaskMP's ``single/best-expert`` is the same selection over its experts)."""
+    rows = _run(p)
+    for r in rows:
+        r["method"] = SELECTION_METHOD
+    return rows
+
+
+# ---------------------------------------------------------------------------- cells
 
 
 def cells(cfg, chosen):
-    """The final cells; the demonstration sets they read are generated here, in the parent."""
-    from taskmp_drake import composition_study as CS
-    from taskmp_drake.study import data
-
-    d = cfg.study_dict()
-    CS.prepare_datasets(d, cache_dir=data._CACHE["dir"], progress=False)
-    return CS.make_cells(d)
+    """The final cells (every split) at the chosen priors; demonstration sets prepared here."""
+    prepare_datasets(cfg, cache_dir=data.current_cache_dir())
+    return [_cell(cfg, u, t, K, chosen["reg_covar"][u["key"]], C.METHODS[u["mode"]], C.SPLITS)
+            for u in units(cfg) for K in cfg.components for t in range(cfg.trials)]
 
 
-def cell(p, cache_dir=None):
-    """One composition cell (``composition_study.cell``) reading the study's cache folder."""
-    from taskmp_drake import composition_study as CS
-    from taskmp_drake.study import data
+def _run(p):
+    t0 = time.process_time()
+    rows = C.composition_cell(p, C.make_loader(data.current_cache_dir(), p["demos"]))
+    cpu = time.process_time() - t0
+    return [{**r, "task": p["task"], "reg_covar": p["reg_covar"], "cell_cpu_seconds": cpu}
+            for r in rows]
 
-    return CS.cell(p, cache_dir=data._CACHE["dir"] if cache_dir is None else cache_dir)
+
+def cell(p):
+    """One final cell: a model of the unit, every gate of its mode, every split."""
+    return _run(p)
+
+
+# ---------------------------------------------------------------------------- report
+
+
+def _validation_score(rows, where, trials):
+    """Median over trials of the validation MSE, None unless every trial has a finite one."""
+    v = [r["mse"] for r in match(rows, {**where, "split": "validation"})]
+    if len(v) != trials or not all(np.isfinite(v)):
+        return None
+    return float(np.median(v))
+
+
+def select(rows, unit, methods, components, trials):
+    """The (method, K) of ``methods`` x ``components`` with the lowest median validation MSE over
+    trials (ties: the earlier method, the smaller K); None if no candidate has every trial.
+
+    Returns
+    -------
+    dict or None
+        ``{"method", "n_components", "validation_median"}``.
+    """
+    best = None
+    base = {"n_factors": unit["n_factors"], "mode": unit["mode"],
+            "variability": unit["variability"], "n_per_primitive": unit["n"]}
+    for m in methods:
+        for K in sorted(components):
+            score = _validation_score(rows, {**base, "method": m, "n_components": K}, trials)
+            if score is not None and (best is None or score < best["validation_median"]):
+                best = {"method": m, "n_components": K, "validation_median": score}
+    return best
+
+
+def non_oracle(mode):
+    """The gates of a mode that "best non-oracle" chooses among."""
+    return [m for m in C.METHODS[mode] if m not in BESIDE]
+
+
+def _where(unit, choice):
+    return {"n_factors": unit["n_factors"], "mode": unit["mode"],
+            "variability": unit["variability"], "n_per_primitive": unit["n"],
+            "method": choice["method"], "n_components": choice["n_components"]}
+
+
+def _label(unit):
+    mode = unit["mode"] if unit["mode"] != "independent" else f"independent ({unit['variability']})"
+    total = unit["n"] * (unit["n_factors"] if unit["mode"] != "split" else 1)
+    return f"{mode}, n = {unit['n']} (total {total})"
+
+
+def selections(cfg, rows):
+    """Per unit: ``best`` (best non-oracle (method, K)) and ``per_method`` ({method: choice})."""
+    out = {}
+    for u in units(cfg):
+        per = {m: select(rows, u, [m], cfg.components, cfg.trials) for m in C.METHODS[u["mode"]]}
+        out[u["key"]] = {"unit": u, "best": select(rows, u, non_oracle(u["mode"]), cfg.components,
+                                                   cfg.trials),
+                         "per_method": {m: c for m, c in per.items() if c is not None}}
+    return out
+
+
+STAT_COLUMNS = [("trials", {}, "n"), ("mean [95 % CI]", {}, "mean_ci"), ("median", {}, "median"),
+                ("failed (> 10x median)", {}, "failure_rate")]
+
+
+def _tables(cfg, sel):
+    out = []
+    test = {"split": "test"}
+    n_top = max(cfg.n_per_primitive)
+    for M in cfg.n_factors:
+        mine = [e for e in sel.values() if e["unit"]["n_factors"] == M]
+        rows = [(f"{_label(e['unit'])}: {e['best']['method']} (K = {e['best']['n_components']})",
+                 _where(e["unit"], e["best"])) for e in mine if e["best"]]
+        out.append(table(f"{C.COMBINED[M]} ({M} sub-tasks): test MSE of the best non-oracle gate "
+                         "and K (chosen on validation), statistics over trials", test, rows,
+                         STAT_COLUMNS, row_label="mode, demonstrations per primitive: gate (K)"))
+        rows = [(f"{_label(e['unit'])}: {m} (K = {c['n_components']})", _where(e["unit"], c))
+                for e in mine if e["unit"]["n"] == n_top for m, c in e["per_method"].items()]
+        out.append(table(f"{C.COMBINED[M]} ({M} sub-tasks), n = {n_top} per primitive: test MSE "
+                         "of every gate at its validation-chosen K (oracle, verified and "
+                         "gaussian+combined included)", test, rows, STAT_COLUMNS,
+                         row_label="mode: gate (K)"))
+    return out
+
+
+def _claims(cfg, sel):
+    """Paired claims of the two targets of issue 11 and the split-vs-single comparison."""
+    n_top = max(cfg.n_per_primitive)
+    test = {"split": "test"}
+    claims = []
+
+    def side(M, mode, var, n):
+        e = sel.get(unit_key(M, mode, var, n))
+        return None if e is None or e["best"] is None else {**test, **_where(e["unit"], e["best"])}
+
+    for M in cfg.n_factors:
+        name = f"{C.COMBINED[M]} ({M} sub-tasks)"
+        for var in cfg.variability if "independent" in cfg.modes else []:
+            a, b = side(M, "independent", var, n_top), side(M, "split", "none", n_top)
+            if a and b:
+                claims.append((f"target: {name}, independent ({var}) within 2x of split, "
+                               f"n = {n_top} per primitive (A < 2 B)", a, b, 2.0))
+        for var in cfg.variability if "independent" in cfg.modes else []:
+            for n in cfg.n_per_primitive:
+                a, b = side(M, "independent", var, n), side(M, "single", "none", n)
+                if a and b:
+                    claims.append((f"{'target' if M == 3 and n <= 200 else 'ours'}: {name}, "
+                                   f"independent ({var}) below a single TaskMP at equal total "
+                                   f"demonstrations, n = {n} per primitive", a, b))
+        for n in cfg.n_per_primitive:
+            a, b = side(M, "split", "none", n), side(M, "single", "none", n)
+            if a and b:
+                claims.append((f"ours: {name}, split below a single TaskMP with {M}x its "
+                               f"demonstrations, n = {n}", a, b))
+    return claims_table("Claims of the composition study (paired trials: the same test tasks "
+                        "in every mode)", claims)
+
+
+def _curves(cfg, sel, rows, M):
+    from taskmp_drake import plotting
+    from taskmp_drake.study.stats import describe
+
+    var_colours = {"deterministic": "tab:red", "secondary-goal": "tab:green",
+                   "nominal-posture": "tab:orange"}
+    styles = {"single": {"color": plotting.COLOURS["single"], "linestyle": "--", "marker": "s"},
+              "split": {"color": "tab:blue", "linestyle": "-", "marker": "o"}}
+    curves = []
+    for mode, var in variants(cfg):
+        pts = []
+        for n in cfg.n_per_primitive:
+            e = sel[unit_key(M, mode, var, n)]
+            if e["best"]:
+                d = describe([r["mse"] for r in match(rows, {"split": "test",
+                                                             **_where(e["unit"], e["best"])})])
+                if d:
+                    pts.append((n, d["mean"]))
+        if not pts:
+            continue
+        xs, ys = zip(*pts)
+        label = mode if mode != "independent" else f"independent ({var})"
+        style = styles.get(mode) or {"color": var_colours.get(var, "tab:gray"), "linestyle": "-",
+                                     "marker": "^"}
+        curves.append({"label": label, "x": np.array(xs, float), "mean": np.array(ys, float),
+                       "std": None, "style": style})
+    return curves
 
 
 def report(cfg, run_dir, rows, log):
-    """The error-vs-demonstrations figure, curves in the logs, and the summary section."""
-    from taskmp_drake import composition_study as CS
+    """The error-vs-demonstrations figure (curves also in the logs) and the summary section."""
+    from taskmp_drake import plotting
 
-    d = cfg.study_dict()
-    table = CS.summarise(d, rows)
-    figures = [CS.figure(d, table, run_dir, log)]
-    log.log_json("/summary", {"markdown": CS.summary_markdown(d, table)})
-    text = [CS.summary_markdown(d, table)]
+    sel = selections(cfg, rows)
+    panels = []
+    for M in cfg.n_factors:
+        curves = _curves(cfg, sel, rows, M)
+        panels.append({"curves": curves, "title": f"{C.COMBINED[M]}: {M} sub-tasks",
+                       "error_bars": False, "xlabel": "demonstrations per primitive"})
+        for c in curves:
+            log.log_scalars(f"curves/{C.COMBINED[M]}/{c['label'].replace(' ', '_')}",
+                            c["x"].astype(int), c["mean"], timeline="n_per_primitive",
+                            names=[c["label"]])
+    log.log_json("/composition/selected", {k: {"best": e["best"], "per_method": e["per_method"]}
+                                           for k, e in sel.items()})
+    figures = [plotting.figure_curves(
+        run_dir / "composition_error_vs_demos.png", panels,
+        title="test MSE (validation-selected gate and K) vs demonstrations per primitive",
+        xlabel="demonstrations per primitive")]
+    text = ["Thesis: \"if the primitives A and B are able to solve two separate tasks, it is "
+            "possible to solve all combinations of these single tasks by the combination of the "
+            "two primitives\".",
+            "Modes at equal total demonstrations: *single* = one TaskMP on n_factors x n combined "
+            "demonstrations with n_factors x K components; *split* = the product of TaskMPs all "
+            "trained on the same n combined demonstrations; *independent* = each factor trained "
+            "only on its own n sub-task demonstrations (demonstrator model in brackets), gates "
+            "labelled by forward kinematics at sampled combined tasks, no combined demonstration "
+            "read (except `gaussian+combined`, reported beside). The covariance prior is chosen "
+            "per row unit on validation (see the selection), the gate and K on the validation "
+            "rows of the final cells (lowest median over trials); `best-pair` / "
+            "`single/best-expert` (exhaustive FK-verified selection, K^n_factors test-cycle "
+            "evaluations per query) and `verified` are never chosen as the best non-oracle gate."]
     return figures, [{"title": "Composition of separately trained TaskMPs", "text": text,
-                      "tables": []}]
+                      "tables": _tables(cfg, sel) + [_claims(cfg, sel)]}]

@@ -61,6 +61,11 @@ def use_cache_dir(cache_dir):
     _CACHE["dir"] = None if cache_dir is None else str(cache_dir)
 
 
+def current_cache_dir():
+    """The folder set by :func:`use_cache_dir` (None: the demos default)."""
+    return _CACHE["dir"]
+
+
 def load_demos(task_key, n, seed, demos, cache_dir=None, progress=False, n_jobs=1):
     """The cached demonstration set of (task key, n, seed); generated if missing.
 

@@ -8,8 +8,9 @@ filter + the column's filter -- one row per trial. The run writes every spec of 
 ``summary.md`` to ``tables.json``, so a test (and a reader) can rebuild every number from
 ``results.csv`` alone.
 
-A *claims* table (:func:`claims_table`) lists claims "A lower than B", each with the filters of A
-and B; its numbers are :func:`.stats.compare` of their paired trials.
+A *claims* table (:func:`claims_table`) lists claims "A lower than B" (or "A lower than f B"
+for a claim with a ``factor`` f, e.g. "within 2x of B"), each with the filters of A and B; its
+numbers are :func:`.stats.compare` of their paired trials (of A and f B; the ratio shown is A / B).
 """
 
 import math
@@ -56,12 +57,20 @@ def table(title, where, rows, columns, value="mse", row_label="K", note=None):
 
 
 def claims_table(title, claims, value="mse"):
-    """A claims spec: ``claims`` is a list of ``(text, where_a, where_b)`` (each with its split)."""
-    for text, wa, wb in claims:
+    """A claims spec: ``claims`` is a list of ``(text, where_a, where_b)`` (each with its split),
+    or ``(text, where_a, where_b, factor)`` for the claim "A lower than factor x B"."""
+    out = []
+    for c in claims:
+        text, wa, wb = c[:3]
         if "split" not in wa or "split" not in wb:
             raise ValueError(f"claim {text!r}: both sides must name the split")
-    return {"kind": "claims", "title": title, "value": value,
-            "claims": [{"text": t, "a": dict(a), "b": dict(b)} for t, a, b in claims]}
+        entry = {"text": text, "a": dict(wa), "b": dict(wb)}
+        if len(c) > 3 and c[3] != 1:
+            if not (isinstance(c[3], (int, float)) and c[3] > 0):
+                raise ValueError(f"claim {text!r}: factor must be a positive number, got {c[3]!r}")
+            entry["factor"] = float(c[3])
+        out.append(entry)
+    return {"kind": "claims", "title": title, "value": value, "claims": out}
 
 
 def match(rows, where):
@@ -90,14 +99,19 @@ def render_cell(d, stat):
     return fmt(d[stat], stat)
 
 
-def compare_claim(rows, a, b, value):
+def compare_claim(rows, a, b, value, factor=None):
     va, vb = _values(rows, a, value), _values(rows, b, value)
     common = sorted(set(va) & set(vb))
     xs = [va[t] for t in common if va[t] is not None and vb[t] is not None]
     ys = [vb[t] for t in common if va[t] is not None and vb[t] is not None]
     if not xs:
         return None
-    out = stats.compare(xs, ys)
+    if factor is not None:  # "A lower than factor x B": judged on A / (f B), shown as A / B
+        out = stats.compare(xs, [factor * y for y in ys])
+        for k in ("ratio", "ratio_low", "ratio_high"):
+            out[k] *= factor
+    else:
+        out = stats.compare(xs, ys)
     out["mean_a"] = sum(xs) / len(xs)
     out["mean_b"] = sum(ys) / len(ys)
     return out
@@ -113,7 +127,7 @@ def render(spec, rows):
         header = CLAIM_HEADER
         body = []
         for c in spec["claims"]:
-            r = compare_claim(rows, c["a"], c["b"], spec["value"])
+            r = compare_claim(rows, c["a"], c["b"], spec["value"], c.get("factor"))
             if r is None:
                 body.append([c["text"], "—", "—", "—", "—"])
             else:
