@@ -29,7 +29,10 @@ Tuple errors are computed in batches, all n x P means through one FK call per ch
 (``gates.pair_errors``).
 
 Data access of a cell goes through one ``load`` callable (:func:`make_loader`), so a test can hand
-the independent path a loader that refuses combined demonstrations.
+the independent path a loader that refuses combined demonstrations. A cell evaluates the splits it
+is asked for (``p["splits"]``): the study's selection cells ask for ``validation`` only and are
+given no test seed (``taskmp_drake.study.composition`` runs these cells under the studies'
+protocol).
 """
 
 import time
@@ -38,8 +41,8 @@ import numpy as np
 
 from taskmp_drake.tasks import SUB_TASKS, make_task
 
-__all__ = ["MODES", "COMBINED", "METHODS", "trial_seeds", "make_loader", "gate_labels",
-           "product_gates", "composition_cell"]
+__all__ = ["MODES", "COMBINED", "METHODS", "ORACLE_METHODS", "LABELLED_METHODS", "SPLITS",
+           "trial_seeds", "make_loader", "gate_labels", "product_gates", "composition_cell"]
 
 MODES = ("single", "split", "independent")
 #: Combined task of each number of factors.

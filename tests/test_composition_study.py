@@ -32,7 +32,8 @@ def test_config_presets_and_bad_options():
                        (dict(n_per_primitive=[3, 10], components=[4]), "exceed the smallest"),
                        (dict(n_per_primitive=[3, 10], components=[2], selection_components=[5]),
                         "selection_components"),
-                       (dict(trials=51), "trials"), (dict(gates=["knn"]), "unknown option")):
+                       (dict(trials=51), "trials"), (dict(gates=["knn"]), "unknown option"),
+                       (dict(tasks=["task1"]), "no task list")):
         with pytest.raises(ConfigError, match=match):
             make_config("composition", **bad)
 

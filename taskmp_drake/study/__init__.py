@@ -5,7 +5,9 @@ Studies (``taskmp study NAME``, ``studies/NAME.py``):
 * ``single`` -- one TaskMP, error vs number of components on Task1 and Task2 (Fig. 13, 14);
 * ``combination`` -- product of two TaskMPs on Task1 with every registered gate, against a single
   TaskMP and gmr (Fig. 15, 16), and the "fewer components, less data" size sweep;
-* ``expert-learning`` -- the learned product of mixtures vs its initialisation (Fig. 17, 18).
+* ``expert-learning`` -- the learned product of mixtures vs its initialisation (Fig. 17, 18);
+* ``composition`` -- separately trained TaskMPs composed (independent mode) against split training
+  and a single TaskMP at equal total demonstrations, on 2 and 3 sub-tasks (issue 11).
 
 Protocol. Every trial has three disjoint splits -- train, validation, test -- from their own seeds
 (``config.StudyConfig``), recorded in ``config.json`` as ``"seeds": {"train": [...],

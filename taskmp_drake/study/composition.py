@@ -95,7 +95,12 @@ class Config(StudyConfig):
             raise ConfigError("selection_components", f"{self.selection_components} exceed the "
                                                       f"smallest training set "
                                                       f"({min(self.n_per_primitive)})")
-        self.tasks = [u["key"] for u in units(self)]
+        derived = [u["key"] for u in units(self)]
+        if self.tasks not in (["derived"], derived):
+            raise ConfigError("tasks", "the composition study takes no task list: its selection "
+                                       "units follow from n_factors, modes, variability and "
+                                       "n_per_primitive")
+        self.tasks = derived
 
     def seeds(self, trial):
         """The trial's seeds as the package reports them: ``train_seed`` is the combined
@@ -186,7 +191,7 @@ def selection_cells(cfg):
     """Per unit x prior x selection K x trial: fit on the training demonstrations, score
     ``best-pair`` on the validation tasks (no test seed, no gate labels). The demonstration sets
     are generated here, in the parent."""
-    prepare_datasets(cfg, cache_dir=data.current_cache_dir())
+    prepare_datasets(cfg, cache_dir=data.current_cache_dir(), n_jobs=data.current_jobs())
     return [_cell(cfg, u, t, K, v, _selection_methods(u["mode"]), ("validation",))
             for u in units(cfg) for v in candidates(cfg, CHOICES[0])
             for K in cfg.selection_components for t in range(cfg.trials)]
@@ -206,7 +211,7 @@ def selection_cell(p):
 
 def cells(cfg, chosen):
     """The final cells (every split) at the chosen priors; demonstration sets prepared here."""
-    prepare_datasets(cfg, cache_dir=data.current_cache_dir())
+    prepare_datasets(cfg, cache_dir=data.current_cache_dir(), n_jobs=data.current_jobs())
     return [_cell(cfg, u, t, K, chosen["reg_covar"][u["key"]], C.METHODS[u["mode"]], C.SPLITS)
             for u in units(cfg) for K in cfg.components for t in range(cfg.trials)]
 

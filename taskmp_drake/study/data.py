@@ -61,6 +61,21 @@ def use_cache_dir(cache_dir):
     _CACHE["dir"] = None if cache_dir is None else str(cache_dir)
 
 
+_JOBS = {"n": None}
+
+
+def use_jobs(n_jobs):
+    """Set the processes this (parent) process may use to generate datasets before a sweep
+    (None or -1: all cores); the runner calls it with the run's ``n_jobs``."""
+    _JOBS["n"] = n_jobs
+
+
+def current_jobs():
+    """The processes set by :func:`use_jobs`, as a count."""
+    n = _JOBS["n"]
+    return (os.cpu_count() or 1) if n in (None, -1) else n
+
+
 def current_cache_dir():
     """The folder set by :func:`use_cache_dir` (None: the demos default)."""
     return _CACHE["dir"]

@@ -185,6 +185,7 @@ def run(cfg, out="logs", run_id=None, n_jobs=None, scheduler=None, progress=True
     cache_dir = None if cache_dir is None else str(Path(cache_dir).resolve())
     cfg._cache_dir = cache_dir
     data.use_cache_dir(cache_dir)
+    data.use_jobs(n_jobs)
     run_dir = check_output_dir(run_dir_of(cfg, check_output_dir(out), run_id))
     # the folder lock guards every store in the folder: the stores take no lock of their own
     sweep = dict(n_jobs=n_jobs, scheduler=scheduler, progress=progress,
