@@ -279,10 +279,14 @@ def _label(unit):
 
 def selections(cfg, rows):
     """Per unit: ``best`` (best non-oracle (method, K)) and ``per_method`` ({method: choice})."""
+    by_unit = {}
+    for r in rows:
+        by_unit.setdefault(r.get("task"), []).append(r)
     out = {}
     for u in units(cfg):
-        per = {m: select(rows, u, [m], cfg.components, cfg.trials) for m in C.METHODS[u["mode"]]}
-        out[u["key"]] = {"unit": u, "best": select(rows, u, non_oracle(u["mode"]), cfg.components,
+        mine = by_unit.get(u["key"], [])
+        per = {m: select(mine, u, [m], cfg.components, cfg.trials) for m in C.METHODS[u["mode"]]}
+        out[u["key"]] = {"unit": u, "best": select(mine, u, non_oracle(u["mode"]), cfg.components,
                                                    cfg.trials),
                          "per_method": {m: c for m, c in per.items() if c is not None}}
     return out
