@@ -31,6 +31,10 @@ Protocol (the studies' shared one, :mod:`taskmp_drake.study`):
   :func:`select`). Oracle gates (``best-pair``, ``single/best-expert``), the verified gate (it
   checks candidates by the test cycle at the query) and ``gaussian+combined`` (it reads combined
   demonstrations) are reported beside, each at its own validation-chosen K.
+* Size. The full preset's number of trials is what fits the budget of about 20 minutes with
+  ``--jobs 2`` on an idle 2-core machine, estimated from the per-cell CPU times
+  (``cell_cpu_seconds`` of every row) of a reduced run plus the demonstration cost, which
+  dominates (the estimate is in issue 11's closing note).
 * Statistics (:mod:`.stats`): mean, median, 95 % bootstrap interval over trials, failure rate
   (share of trials above 10x the cell's median). Claims compare *paired trials* -- the same
   trial's test tasks for every mode -- by the interval of the geometric-mean error ratio; the
