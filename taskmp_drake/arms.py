@@ -33,9 +33,10 @@ from pathlib import Path
 import numpy as np
 
 from taskmp_drake._checks import as_float_array, check_int, check_positive
+from taskmp_drake._paths import models_dir
+from taskmp_drake.fileio import atomic_write
 
 def _models_dir():
-    from taskmp_drake._paths import models_dir
 
     return models_dir()
 
@@ -213,7 +214,6 @@ SHIPPED_MODELS = ("planar_arm_7", "planar_arm_20", "iiwa14")
 
 def write_model_files(names=SHIPPED_MODELS, directory=MODELS_DIR):
     """Write ``<name>.sdf`` for each shipped model into ``directory`` (regenerates ``models/``)."""
-    from taskmp_drake.fileio import atomic_write
 
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)

@@ -17,6 +17,10 @@ import argparse
 import os
 import sys
 from importlib import import_module
+from taskmp_drake import __version__
+from taskmp_drake._threads import pin_blas_threads
+from taskmp_drake.fileio import LockedError
+from taskmp_drake.sweep import StoreWriteError
 
 # sub-command -> (module, one-line help)
 COMMANDS = {
@@ -37,7 +41,6 @@ EXIT_USAGE = 2  # argparse's own status for bad arguments; used for every expect
 
 
 def _version():
-    from taskmp_drake import __version__
 
     return __version__
 
@@ -67,7 +70,6 @@ def build_parser():
 
 def configure_process():
     """What an entry point (not the library) decides: BLAS threads and a headless backend."""
-    from taskmp_drake._threads import pin_blas_threads
 
     pin_blas_threads()
     os.environ["MPLBACKEND"] = "Agg"  # read by matplotlib at import: figures are files, no display
@@ -85,8 +87,6 @@ def _one_line(exc):
 
 def main(argv=None):
     """Run ``taskmp``; returns the exit status (0 success, 2 expected failure, 130 interrupted)."""
-    from taskmp_drake.fileio import LockedError
-    from taskmp_drake.sweep import StoreWriteError  # a full disk while storing a finished cell
 
     expected = (ValueError, TypeError, OSError, LockedError, StoreWriteError)
     argv = sys.argv[1:] if argv is None else list(argv)

@@ -40,6 +40,13 @@ import time
 import numpy as np
 
 from taskmp_drake.tasks import SUB_TASKS, make_task
+from taskmp_drake import gates as G
+from taskmp_drake.demos import generate_demos
+from taskmp_drake.evaluation import evaluate
+from taskmp_drake.gates import pair_errors
+from taskmp_drake.product import ProductTaskMP
+from taskmp_drake.subtask_demos import subtask_demos
+from taskmp_drake.taskmp import TaskMP
 
 __all__ = ["MODES", "COMBINED", "METHODS", "ORACLE_METHODS", "LABELLED_METHODS", "SPLITS",
            "trial_seeds", "make_loader", "gate_labels", "product_gates", "composition_cell"]
@@ -78,8 +85,6 @@ def make_loader(cache_dir=None, demos=None, n_jobs=1, progress=False):
     ``load("combined", task_name, n, seed)`` -> DemoSet of the combined task;
     ``load("sub", combined_name, factor, variability, n, seed)`` -> DemoSet of a sub-task.
     """
-    from taskmp_drake.demos import generate_demos
-    from taskmp_drake.subtask_demos import subtask_demos
 
     opts = dict(demos or {})
 
@@ -113,7 +118,6 @@ def gate_labels(product, task, basis, X, criterion="constraint"):
     -------
     errors : ndarray, shape (n, P)
     """
-    from taskmp_drake.gates import pair_errors
 
     return pair_errors(product, X, task, basis, criterion=criterion)
 
@@ -121,7 +125,6 @@ def gate_labels(product, task, basis, X, criterion="constraint"):
 def product_gates(product, names, task, basis, X_gate, errors, seed, criterion="constraint",
                   W_gaussian=None, X_gaussian=None):
     """Fitted gates by name (see the module docstring); ``gaussian`` needs (X_gaussian, W_gaussian)."""
-    from taskmp_drake import gates as G
 
     out = {}
     for name in names:
@@ -148,7 +151,6 @@ def product_gates(product, names, task, basis, X_gate, errors, seed, criterion="
 
 
 def _error_rows(method, task, basis, preds, data, extras):
-    from taskmp_drake.evaluation import evaluate
 
     rows = []
     for split, X in data.items():
@@ -186,9 +188,6 @@ def composition_cell(p, load):
         One per method x split (``train`` = the points the gates were labelled on / the model
         was trained on, ``validation``, ``test``) of the splits asked for.
     """
-    from taskmp_drake import gates as G
-    from taskmp_drake.product import ProductTaskMP
-    from taskmp_drake.taskmp import TaskMP
 
     mode, M, n, K = p["mode"], p["n_factors"], p["n"], p["n_components"]
     if mode not in MODES:

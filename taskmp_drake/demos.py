@@ -95,6 +95,12 @@ import numpy as np
 from taskmp_drake._checks import as_float_array, check_int
 from taskmp_drake.fileio import atomic_open
 from taskmp_drake.tasks import TASKS, Task, make_task, task_from_config
+from taskmp_drake._paths import cache_dir
+from taskmp_drake._paths import git_commit
+from taskmp_drake._threads import pin_blas_threads
+from taskmp_drake.promp import Basis
+from taskmp_drake.sweep import exit_with_parent
+import taskmp_drake
 
 FORMAT_VERSION = 1
 #: Version of the posture solver; part of every cache key, so a change of the generator's output
@@ -599,11 +605,9 @@ def _polish_chunk(args):
 
 
 def _worker_init(parent_pid=None):
-    from taskmp_drake._threads import pin_blas_threads
 
     pin_blas_threads(1)
     if parent_pid is not None:  # a killed parent must not leave its workers running
-        from taskmp_drake.sweep import exit_with_parent
 
         exit_with_parent(parent_pid)
 
@@ -1052,7 +1056,6 @@ class DemoSet:
         the :class:`~taskmp_drake.promp.Basis` default, as in :func:`generate_demos`), so no
         unchecked field of the file can change it.
         """
-        from taskmp_drake.promp import Basis
 
         b = self.metadata["config"]["basis"] if "config" in self.metadata else self.metadata["basis"]
         return Basis(b["n_basis"], kind=b["kind"], width=b.get("width"))
@@ -1192,13 +1195,11 @@ def _remove_stale_temporaries(path):
 
 def default_cache_dir():
     """``$TASKMP_CACHE_DIR`` if set, else the user cache directory (see :mod:`taskmp_drake._paths`)."""
-    from taskmp_drake._paths import cache_dir
 
     return cache_dir()
 
 
 def _version():
-    import taskmp_drake
 
     return taskmp_drake.__version__
 
@@ -1206,7 +1207,6 @@ def _version():
 @functools.lru_cache(maxsize=1)
 def _git_commit():
     """The checkout's commit, asked once per process (a ``git`` subprocess costs ~10 ms per set)."""
-    from taskmp_drake._paths import git_commit
 
     return git_commit()
 
@@ -1315,7 +1315,6 @@ def generate_demos(
     RuntimeError
         If some samples stay unsolved after three replacement rounds; the message names them.
     """
-    from taskmp_drake.promp import Basis
 
     if isinstance(task, str):
         task = _named_task(task)

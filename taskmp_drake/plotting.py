@@ -18,6 +18,8 @@ error bars; the overview panels do not).
 from pathlib import Path
 
 import numpy as np
+from taskmp_drake.fileio import atomic_write
+from taskmp_drake.gates import GATES
 
 #: Fixed colours of what is not a gate (gates take theirs from ``gates.GATES``).
 COLOURS = {
@@ -31,7 +33,6 @@ COLOURS = {
 
 def colour(name):
     """One colour per method family in every figure: a registered gate's, else :data:`COLOURS`."""
-    from taskmp_drake.gates import GATES
 
     if name in GATES:
         return GATES[name].colour
@@ -114,7 +115,6 @@ def draw_curves(ax, curves, error_bars=True, x_min=None, log_y=True):
 def _finish(fig, path):
     import io
 
-    from taskmp_drake.fileio import atomic_write
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

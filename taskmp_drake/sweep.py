@@ -53,6 +53,7 @@ from pathlib import Path
 
 from taskmp_drake._threads import pin_blas_threads
 from taskmp_drake.fileio import FolderLock, LockedError, atomic_open
+from taskmp_drake.runlog import to_jsonable
 
 # This module avoids importing numpy/scikit-learn at import time: worker processes import it
 # before their first cell, and scikit-learn alone takes ~2 s to import here.
@@ -440,7 +441,6 @@ def _check_rows(rows, cell):
     if not isinstance(rows, (list, tuple)) or not all(isinstance(r, Mapping) for r in rows):
         raise TypeError(f"cell function must return a list of dicts, got "
                         f"{type(rows).__name__} for {cell!r}")
-    from taskmp_drake.runlog import to_jsonable  # numpy: loaded in the parent only, on demand
 
     try:
         # arrays -> lists, numpy scalars -> Python, NaN/inf -> None, keys -> str

@@ -70,6 +70,7 @@ from scipy.interpolate import BSpline
 from scipy.linalg import solve_triangular
 
 from taskmp_drake._checks import as_float_array, check_int, check_positive, check_random_state
+from taskmp_drake.arms import PlanarArm
 
 ORDER = 4  # cubic B-spline
 DEGREE = ORDER - 1
@@ -247,7 +248,6 @@ class EndEffectorPoseTask:
 
 
 def _as_task(task_or_arm, via_time):
-    from taskmp_drake.arms import PlanarArm
 
     if isinstance(task_or_arm, PlanarArm):
         return EndEffectorPoseTask(task_or_arm, 0.5 if via_time is None else via_time)

@@ -12,8 +12,13 @@ import argparse
 import dataclasses
 import sys
 
-from taskmp_drake.study import NOT_GIVEN, STUDIES, ConfigError, get
+from taskmp_drake.study import NOT_GIVEN, STUDIES, ConfigError, get, make_config, run_study
 from taskmp_drake.study.config import _choices, preset
+from taskmp_drake.cli import configure_process
+from taskmp_drake.fileio import LockedError
+from taskmp_drake.study.runner import check_output_dir, check_run_id, check_scheduler
+from taskmp_drake.sweep import SchedulerUnreachableError
+from taskmp_drake.sweep import add_sweep_arguments
 
 ALL = "all"
 
@@ -92,7 +97,6 @@ def _help(md, per_study, fixed):
 
 def add_arguments(parser, study=None):
     """Options of ``taskmp study``; with ``study`` given (``studies/*.py``) NAME is fixed."""
-    from taskmp_drake.sweep import add_sweep_arguments
 
     if study is None:
         parser.add_argument("name", metavar="NAME", choices=_names(),
@@ -155,7 +159,6 @@ def configs(args):
             elif args.name != ALL:
                 studies = [s for s in STUDIES if name != s and k in get(s).Config.__dataclass_fields__]
                 raise ConfigError(k, f"applies to the {' and '.join(studies)} study only")
-        from taskmp_drake.study import make_config
 
         out.append(make_config(name, quick=args.quick, **mine))
     return out
@@ -178,10 +181,6 @@ def _fail(exc):
 def run(args):
     """Run the study (or all of them); print where the results are. Returns 0; a bad argument or
     a refused run folder ends it with one line on stderr and ``SystemExit(2)``."""
-    from taskmp_drake.fileio import LockedError
-    from taskmp_drake.study import run_study
-    from taskmp_drake.study.runner import check_output_dir, check_run_id, check_scheduler
-    from taskmp_drake.sweep import SchedulerUnreachableError
 
     try:
         cfgs = configs(args)
@@ -246,7 +245,6 @@ def main(argv=None, study=None, description=None):
         formatter_class=argparse.RawDescriptionHelpFormatter)
     add_arguments(parser, study=study)
     args = parser.parse_args(argv)
-    from taskmp_drake.cli import configure_process
 
     configure_process()  # an entry point: pin BLAS, headless matplotlib (the import pins nothing)
     return run(args)

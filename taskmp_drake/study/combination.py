@@ -34,6 +34,15 @@ from taskmp_drake.study import evaluate as E
 from taskmp_drake.study.config import ConfigError, StudyConfig, option, thesis
 from taskmp_drake.study.data import base_task, make_task, task_names
 from taskmp_drake.study.selection import Choice
+from taskmp_drake import gates as G
+from taskmp_drake import plotting
+from taskmp_drake.gates import GATES
+from taskmp_drake.product import ProductTaskMP
+from taskmp_drake.study import logs
+from taskmp_drake.study.data import cell_data
+from taskmp_drake.study.selection import candidates
+from taskmp_drake.study.tables import claims_table, curve, stats_columns, table
+from taskmp_drake.tasks import SUB_TASKS
 
 NAME = "combination"
 
@@ -42,13 +51,11 @@ RANGE_SETTINGS = {"wide": "", "narrow": "-narrow"}
 
 
 def _gate_choices():
-    from taskmp_drake.gates import GATES
 
     return tuple(GATES)
 
 
 def _combined_choices():
-    from taskmp_drake.tasks import SUB_TASKS
 
     return tuple(SUB_TASKS)
 
@@ -60,7 +67,6 @@ def range_key(task, setting):
 
 def sub_tasks(task_key):
     """The sub-tasks (``tasks.SUB_TASKS``) of the combined task of a task key."""
-    from taskmp_drake.tasks import SUB_TASKS
 
     return SUB_TASKS[base_task(task_key)]
 
@@ -168,7 +174,6 @@ def _common(cfg, task, trial, K, splits):
 
 
 def _fit_product(p, Xtr, Wtr):
-    from taskmp_drake.product import ProductTaskMP
 
     t0 = time.perf_counter()
     K = p["n_components"]
@@ -182,7 +187,6 @@ def _fit_product(p, Xtr, Wtr):
 
 
 def selection_cells(cfg):
-    from taskmp_drake.study.selection import candidates
 
     out = []
     for task in cfg.tasks:
@@ -197,7 +201,6 @@ def selection_cells(cfg):
 
 def selection_cell(p):
     """Fit the product on train; its Gaussian gate and KNN (every grid value) on validation."""
-    from taskmp_drake.study.data import cell_data
 
     sets, Xtr, Wtr = cell_data(p, ("train", "validation"))
     task, basis = sets["train"].task, sets["train"].basis
@@ -312,8 +315,6 @@ def surface_grid(task, n):
 def cell(p):
     """One cell: ``model_kind`` product (every gate), single (M K, own gating; for reference also
     KNN and the exhaustive selection over its experts) or gmr (M K), M = number of sub-tasks."""
-    from taskmp_drake import gates as G
-    from taskmp_drake.study.data import cell_data
 
     sets, Xtr, Wtr = cell_data(p, ("train", "validation", "test"))
     task, basis = sets["train"].task, sets["train"].basis
@@ -374,7 +375,6 @@ def _methods(cfg):
 
 
 def _style(method):
-    from taskmp_drake import plotting
 
     fam = method.split("/")[-1] if method.startswith("product/") else method.split("/")[0]
     return {"color": plotting.colour(fam),
@@ -397,7 +397,6 @@ def _values(task):
 
 
 def report(cfg, run_dir, rows, log):
-    from taskmp_drake.study import logs
 
     figures, sections = [], []
     for task in cfg.tasks:
@@ -412,9 +411,6 @@ def report(cfg, run_dir, rows, log):
 
 
 def _task_report(cfg, run_dir, rows, log, task):
-    from taskmp_drake import plotting
-    from taskmp_drake.study import logs
-    from taskmp_drake.study.tables import claims_table, curve, stats_columns, table
 
     M = len(sub_tasks(task))
     MK = f"{M} K"

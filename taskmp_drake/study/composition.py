@@ -53,6 +53,8 @@ from taskmp_drake.study.config import ConfigError, StudyConfig, option
 from taskmp_drake.study.selection import Choice, candidates
 from taskmp_drake.study.tables import claims_table, match, table
 from taskmp_drake.subtask_demos import VARIABILITY
+from taskmp_drake import plotting
+from taskmp_drake.study.stats import describe
 
 NAME = "composition"
 #: Method of the selection rows (exhaustive FK-verified selection over the model's experts).
@@ -354,8 +356,6 @@ def _claims(cfg, sel):
 
 
 def _curves(cfg, sel, rows, M):
-    from taskmp_drake import plotting
-    from taskmp_drake.study.stats import describe
 
     var_colours = {"deterministic": "tab:red", "secondary-goal": "tab:green",
                    "nominal-posture": "tab:orange"}
@@ -384,7 +384,6 @@ def _curves(cfg, sel, rows, M):
 
 def report(cfg, run_dir, rows, log):
     """The error-vs-demonstrations figure (curves also in the logs) and the summary section."""
-    from taskmp_drake import plotting
 
     sel = selections(cfg, rows)
     panels = []

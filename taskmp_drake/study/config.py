@@ -22,6 +22,7 @@ import json
 import numbers
 from dataclasses import dataclass, field
 from importlib import resources
+from taskmp_drake.study.data import task_names
 
 
 class _NotGiven:
@@ -140,7 +141,6 @@ def check_value(name, value, md):
 
 
 def _task_choices():
-    from taskmp_drake.study.data import task_names
 
     return task_names()
 

@@ -10,10 +10,13 @@ Datasets are generated in the parent process before the sweep, so workers only r
 
 import os
 import time
+from taskmp_drake.demos import generate_demos
+from taskmp_drake.tasks import TASK2_WIDE_RANGES
+from taskmp_drake.tasks import TASKS
+from taskmp_drake.tasks import make_task as _make
 
 
 def _variants():
-    from taskmp_drake.tasks import TASK2_WIDE_RANGES
 
     return {
         "task1-narrow": ("task1", {"y_11": (-1.0, 1.0), "y_ee": (-1.0, 1.0)}),
@@ -39,7 +42,6 @@ def variants():
 
 def task_names():
     """Every task key a study accepts: the task registry plus the range variants."""
-    from taskmp_drake.tasks import TASKS
 
     return tuple(sorted(set(TASKS) | set(variants())))
 
@@ -51,7 +53,6 @@ def base_task(key):
 
 def make_task(key):
     """The task object of a task key."""
-    from taskmp_drake.tasks import make_task as _make
 
     if key in variants():
         name, ranges = variants()[key]
@@ -101,7 +102,6 @@ def load_demos(task_key, n, seed, demos, cache_dir=None, progress=False, n_jobs=
     DemoSet
         ``X`` (n, dim), ``W`` (n, dw), ``basis``, ``task``.
     """
-    from taskmp_drake.demos import generate_demos
 
     cache_dir = _CACHE["dir"] if cache_dir is None else cache_dir
     return generate_demos(make_task(task_key), n, seed, cache_dir=cache_dir, progress=progress,

@@ -9,6 +9,9 @@ constraint summed over its rows, for Task1 including both points' distances from
 import time
 
 import numpy as np
+from taskmp_drake import gates as G
+from taskmp_drake.evaluation import evaluate
+from taskmp_drake.taskmp import TaskMP
 
 #: Cell columns that are timings (not part of a row's identity when comparing runs).
 TIMING_COLUMNS = ("fit_seconds", "eval_seconds", "choose_seconds", "choose_us_per_query")
@@ -30,7 +33,6 @@ def rows_for(method, task, basis, predict, data, trial, extras=None, n_examples=
     mean) and ``choose_us_per_query`` per point. Trial 0's test row carries ``artefacts``
     (per-point errors, achieved task, example weights) for the run logs.
     """
-    from taskmp_drake.evaluation import evaluate
 
     rows = []
     for split, X in data.items():
@@ -51,7 +53,6 @@ def rows_for(method, task, basis, predict, data, trial, extras=None, n_examples=
 
 
 def fit_taskmp(model_options, n_components, seed, X, W):
-    from taskmp_drake.taskmp import TaskMP
 
     t0 = time.perf_counter()
     model = TaskMP(n_components=n_components, random_state=seed, **model_options).fit(X, W)
@@ -75,7 +76,6 @@ def fitted_gate(name, source, X, W, ctx, errors_cache):
     ``errors_cache`` is a dict holding the (n, P) training error table once computed, so several
     gates share one computation.
     """
-    from taskmp_drake import gates as G
 
     entry = G.GATES[name]
     errors = None
@@ -89,7 +89,6 @@ def fitted_gate(name, source, X, W, ctx, errors_cache):
 
 
 def gate_predict(source, gate):
-    from taskmp_drake import gates as G
 
     src = G.as_expert_source(source)
     return lambda X: src.pair_means(X, np.asarray(gate.choose(X)))

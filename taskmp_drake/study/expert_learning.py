@@ -18,6 +18,14 @@ import numpy as np
 from taskmp_drake.study import evaluate as E
 from taskmp_drake.study.config import ConfigError, StudyConfig, option, thesis
 from taskmp_drake.study.selection import Choice
+from taskmp_drake import gates as G
+from taskmp_drake import plotting
+from taskmp_drake.expert_learning import ProductOfMixtures
+from taskmp_drake.study import logs
+from taskmp_drake.study.combination import nearest
+from taskmp_drake.study.data import cell_data
+from taskmp_drake.study.selection import candidates
+from taskmp_drake.study.tables import claims_table, curve, table
 
 NAME = "expert-learning"
 GATES = ("best-pair", "gaussian")
@@ -73,7 +81,6 @@ def _fit(p, kind, Xtr, Wtr):
     """The product of mixtures of a cell (``kind``: "naive" or a solver), fitted."""
     from sklearn.exceptions import ConvergenceWarning
 
-    from taskmp_drake.expert_learning import ProductOfMixtures
 
     opts, K = p["model"], p["n_components"]
     t0 = time.perf_counter()
@@ -101,7 +108,6 @@ def _fit(p, kind, Xtr, Wtr):
 
 
 def _evaluate(pom, kind, gates, p, task, basis, data, extras):
-    from taskmp_drake import gates as G
 
     rows = []
     for name in gates:
@@ -115,7 +121,6 @@ def _evaluate(pom, kind, gates, p, task, basis, data, extras):
 
 
 def selection_cells(cfg):
-    from taskmp_drake.study.selection import candidates
 
     return [{**_common(cfg, t, K, ("train", "validation")), "model": cfg.model_options(v),
              "reg_covar": v} for v in candidates(cfg, CHOICES[0])
@@ -123,7 +128,6 @@ def selection_cells(cfg):
 
 
 def selection_cell(p):
-    from taskmp_drake.study.data import cell_data
 
     sets, Xtr, Wtr = cell_data(p, ("train", "validation"))
     pom, _hist, extras = _fit(p, "naive", Xtr, Wtr)
@@ -140,7 +144,6 @@ def cells(cfg, chosen):
 
 
 def cell(p):
-    from taskmp_drake.study.data import cell_data
 
     sets, Xtr, Wtr = cell_data(p, ("train", "validation", "test"))
     kind = p["model_kind"]
@@ -153,10 +156,6 @@ def cell(p):
 
 
 def report(cfg, run_dir, rows, log):
-    from taskmp_drake import plotting
-    from taskmp_drake.study import logs
-    from taskmp_drake.study.combination import nearest
-    from taskmp_drake.study.tables import claims_table, curve, table
 
     figures = []
     kinds = ["naive"] + list(cfg.solvers)

@@ -1,6 +1,8 @@
 """Rows, curves and example motions of a study -> the run's Rerun / MCAP logs (``RunLog``)."""
 
 import numpy as np
+from taskmp_drake import plotting
+from taskmp_drake.study.data import load_demos
 
 
 def strip_artefacts(rows):
@@ -63,8 +65,6 @@ def examples(log, run_dir, cfg, rows, method, cache_dir=None, n_times=50):
     -------
     figures : list of Path
     """
-    from taskmp_drake import plotting
-    from taskmp_drake.study.data import load_demos
 
     cache_dir = getattr(cfg, "_cache_dir", cache_dir)
     figures = []

@@ -15,8 +15,10 @@ import re
 import sys
 from pathlib import Path
 
-from taskmp_drake.study import STUDIES, get
+from taskmp_drake.study.registry import STUDIES, get
 from taskmp_drake.study.tables import render
+from taskmp_drake.fileio import atomic_write
+from taskmp_drake.study.config import preset
 
 #: Tables of a run that RESULTS.md shows (titles matching one of these; claims always).
 HEADLINE = (r"mean over trials \[95", r"mean \[95", r"every statistic", r"cost per query",
@@ -42,7 +44,6 @@ def _typed_rows(path):
 
 def differences(study, cfg_json):
     """Options (CLI spelling) in which a run's configuration differs from the full preset."""
-    from taskmp_drake.study.config import preset
 
     cls = get(study).Config
     full = preset(study, "full")
@@ -103,7 +104,6 @@ def main(argv=None):
     p.add_argument("--footer", default=None, help="markdown file with the closing notes")
     p.add_argument("--out", default="RESULTS.md")
     args = p.parse_args(argv)
-    from taskmp_drake.fileio import atomic_write
 
     parts = [Path(args.header).read_text().rstrip(), ""]
     for study in STUDIES:

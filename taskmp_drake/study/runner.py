@@ -15,6 +15,11 @@ from pathlib import Path
 from taskmp_drake.fileio import FolderLock, atomic_write
 from taskmp_drake.study import config as C
 from taskmp_drake.study import data, logs, selection, tables
+from taskmp_drake.runlog import RunLog
+from taskmp_drake.study.registry import CELL_FUNCTIONS, get
+from taskmp_drake.sweep import Cell
+from taskmp_drake.sweep import _connect
+from taskmp_drake.sweep import read_store, run_sweep
 
 
 def config_hash(cfg):
@@ -63,7 +68,6 @@ def check_scheduler(scheduler, connect_timeout=5.0):
                                          "(pip install distributed)") from None
     if scheduler == "local":
         return
-    from taskmp_drake.sweep import _connect
 
     if not isinstance(scheduler, str) or "://" not in scheduler:
         raise C.ConfigError("scheduler", f"expected an address like 'tcp://host:8786' or "
@@ -79,7 +83,6 @@ def check_scheduler(scheduler, connect_timeout=5.0):
 def call_cell(kind, study, cache_dir, p):
     """Run one cell of ``study`` in this process: ``kind`` "cell" (``CELL_FUNCTIONS``) or
     "selection" (the module's ``selection_cell``), reading demonstrations from ``cache_dir``."""
-    from taskmp_drake.study import CELL_FUNCTIONS, get
 
     data.use_cache_dir(cache_dir)
     fn = CELL_FUNCTIONS[study] if kind == "cell" else get(study).selection_cell
@@ -173,9 +176,6 @@ def run(cfg, out="logs", run_id=None, n_jobs=None, scheduler=None, progress=True
         ``run_dir``, ``rows`` (with artefacts), ``chosen``, ``n_cells``, ``n_computed``,
         ``seconds``, ``data_seconds``, ``files``.
     """
-    from taskmp_drake.runlog import RunLog
-    from taskmp_drake.study import get
-    from taskmp_drake.sweep import read_store, run_sweep
 
     start = time.perf_counter()
     module = get(cfg.STUDY)
@@ -238,7 +238,6 @@ def run(cfg, out="logs", run_id=None, n_jobs=None, scheduler=None, progress=True
                 logs.cell(log, rows)
 
             if report_only:
-                from taskmp_drake.sweep import Cell
 
                 keys = [Cell(c).key for c in cells]
                 rows = [{**finished[k]["params"], **r} for k in keys if k in finished

@@ -17,6 +17,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from taskmp_drake.study.tables import markdown_table
 
 RULE = ("lowest geometric mean over the selection K of the median over trials of the validation "
         "task MSE (ties: the earlier grid value)")
@@ -99,7 +100,6 @@ def choose(cfg, choices, rows):
 
 def markdown(cfg, choices, table):
     """The selection table as markdown (for ``selection.md`` and the summary)."""
-    from taskmp_drake.study.tables import markdown_table
 
     lines = [f"Rule: {RULE}.", ""]
     for ch in choices:

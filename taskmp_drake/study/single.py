@@ -14,12 +14,17 @@ import numpy as np
 from taskmp_drake.study import evaluate as E
 from taskmp_drake.study.config import ConfigError, StudyConfig, option, thesis
 from taskmp_drake.study.selection import Choice
+from taskmp_drake import plotting
+from taskmp_drake.gates import GATES
+from taskmp_drake.study import logs
+from taskmp_drake.study.data import cell_data
+from taskmp_drake.study.selection import candidates
+from taskmp_drake.study.tables import claims_table, curve, stats_columns, table
 
 NAME = "single"
 
 
 def _method_choices():
-    from taskmp_drake.gates import GATES
 
     return ("gating",) + tuple(g for g in GATES if g != "product-of-gatings")
 
@@ -68,7 +73,6 @@ def _common(cfg, task, trial, K, splits):
 
 
 def selection_cells(cfg):
-    from taskmp_drake.study.selection import candidates
 
     out = []
     for task in cfg.tasks:
@@ -83,7 +87,6 @@ def selection_cells(cfg):
 
 def selection_cell(p):
     """Fit on train, evaluate the own gating and KNN for every neighbour count on validation."""
-    from taskmp_drake.study.data import cell_data
 
     sets, Xtr, Wtr = cell_data(p, ("train", "validation"))
     task, basis = sets["train"].task, sets["train"].basis
@@ -119,7 +122,6 @@ def cells(cfg, chosen):
 
 def cell(p):
     """One TaskMP with K components, evaluated by each method on train, validation and test."""
-    from taskmp_drake.study.data import cell_data
 
     sets, Xtr, Wtr = cell_data(p, ("train", "validation", "test"))
     task, basis = sets["train"].task, sets["train"].basis
@@ -150,9 +152,6 @@ ZOOM = {"task1": 15, "task2": 10, "task2-wide": 10}
 
 def report(cfg, run_dir, rows, log):
     """Figures (Fig. 13/14 per task, arm motions) and summary sections with table specs."""
-    from taskmp_drake import plotting
-    from taskmp_drake.study import logs
-    from taskmp_drake.study.tables import claims_table, curve, stats_columns, table
 
     figures, sections = [], []
     th = thesis(NAME)
