@@ -60,7 +60,7 @@ def jump_scan(task, n_lines=3, seed=0, n=200):
     -------
     rows : list of (x, y, step size, phi before, phi after)
     """
-    lo, hi = task._bounds()
+    lo, hi = task.bounds()
     rng = np.random.RandomState(seed)
     rows = []
     for x, y in rng.uniform(lo[:2], hi[:2], size=(n_lines, 2)):

@@ -111,6 +111,17 @@ def check_positive(name, value, allow_zero=False):
     return value
 
 
+def check_via_time(via_time):
+    """The via time as float, raising unless it is a real number in the open interval (0, 1)."""
+    if isinstance(via_time, bool) or not isinstance(via_time, numbers.Real):
+        raise TypeError(f"via_time must be a real number, got {type(via_time).__name__} "
+                        f"{via_time!r}")
+    t_v = float(via_time)
+    if not 0.0 < t_v < 1.0:  # also refuses NaN
+        raise ValueError(f"via_time must lie in the open interval (0, 1), got {t_v}")
+    return t_v
+
+
 def check_same_length(**arrays):
     """Raise ValueError unless all given arrays have the same first dimension."""
     lengths = {k: len(v) for k, v in arrays.items()}

@@ -92,7 +92,7 @@ from pathlib import Path
 
 import numpy as np
 
-from taskmp_drake._checks import as_float_array, check_int
+from taskmp_drake._checks import as_float_array, check_int, check_via_time
 from taskmp_drake.fileio import atomic_open
 from taskmp_drake.tasks import TASKS, Task, make_task, task_from_config
 from taskmp_drake._paths import cache_dir
@@ -128,13 +128,6 @@ START_SCALES = (0.3, 0.6, 1.0)  # standard deviations (rad) of the random starts
 
 
 # ---------------------------------------------------------------------- time profile
-def _check_via_time(via_time):
-    via_time = float(via_time)
-    if not (0.0 < via_time < 1.0):
-        raise ValueError(f"via_time must lie in the open interval (0, 1), got {via_time}")
-    return via_time
-
-
 def profile_range(via_time):
     """Smallest and largest value of the profile s(t) on [0, 1]: ``(s_min, s_max)``.
 
@@ -145,7 +138,7 @@ def profile_range(via_time):
     overshoots 1 on one side of t_v (s_max > 1), so the limits must hold at ``s_max q_v``
     (and at ``s_min q_v``): :func:`via_limits` scales them.
     """
-    a = _check_via_time(via_time)
+    a = check_via_time(via_time)
     b = 1.0 - a
     v = 1.5 * (1.0 / a - 1.0 / b)
     cand = [0.0, a, 1.0]
@@ -187,7 +180,7 @@ def via_limits(task):
 
 def profile_cost(via_time):
     """Minimum of ``int_0^1 s''^2`` with rest at both ends and ``s(t_v) = 1``: ``3/(t_v(1-t_v))^3``."""
-    a = _check_via_time(via_time)
+    a = check_via_time(via_time)
     return 3.0 / (a * (1.0 - a)) ** 3
 
 
@@ -208,7 +201,7 @@ def time_profile(t, via_time, derivative=0):
         Piecewise cubic, C^2, with ``s(0) = s(1) = 0``, zero slope at both ends and
         ``s(t_v) = 1``; slope at t_v ``v = 3/2 (1/t_v - 1/(1 - t_v))``.
     """
-    a = _check_via_time(via_time)
+    a = check_via_time(via_time)
     t = as_float_array("t", t, ndim=1)
     if np.any(t < 0) or np.any(t > 1):
         raise ValueError("t must lie in [0, 1]")
@@ -306,7 +299,7 @@ def solve_min_norm(task, X, Q0, max_iter=100, tol=1e-11, stat_tol=1e-9, eig_floo
         idx, qa, Xa, qra, ga, r, Y, Z, R, lam = (
             a[keep] for a in (idx, qa, Xa, qra, ga, r, Y, Z, R, lam)
         )
-        H = np.eye(n) + task._lagrangian_hessian(qa, lam)  # (k, n, n)
+        H = np.eye(n) + task.lagrangian_hessian(qa, lam, check=False)  # (k, n, n)
         # range step: J dy = -r with dy in range(J^T) = span(Y): dy = -Y R^-T r
         dy = -np.einsum("knm,km->kn", Y, _solve(np.swapaxes(R, 1, 2), r))
         Zt = np.swapaxes(Z, 1, 2)
@@ -335,7 +328,7 @@ def solve_min_norm(task, X, Q0, max_iter=100, tol=1e-11, stat_tol=1e-9, eig_floo
             # with J from the current point (range basis Y, factor R)
             rt = np.zeros((todo.size, m))
             if correction:
-                rt[finite] = task._evaluate(trial[finite], Xa[todo[finite]], False)[0]
+                rt[finite] = task.residual(trial[finite], Xa[todo[finite]], check=False)
                 corr = np.einsum("knm,km->kn", Y[todo], _solve(np.swapaxes(R[todo], 1, 2), rt))
                 if max_step is not None:
                     corr = corr * np.minimum(
@@ -411,7 +404,7 @@ def gauss_newton(task, X, Q0, q_ref=None, max_iter=GN_ITERATIONS, max_step=GN_MA
     eye = np.eye(task.n_constraints)
     for _ in range(max_iter):
         qa, qra = Q[active], q_ref[active]
-        r, J = task._evaluate(qa, X[active], True)
+        r, J = task.residual_and_jacobian(qa, X[active], check=False)
         A = J @ np.swapaxes(J, 1, 2)  # (k, m, m)
         # a relative 1e-13 ridge keeps exactly singular postures (the iiwa upright) solvable
         A += (1e-13 * np.einsum("kii->k", A) + 1e-300)[:, None, None] * eye
@@ -499,7 +492,7 @@ def _modified_newton_solve(Hr, g, eig_floor):
 def _merit_ok(task, trial, X, q_ref, mu, merit0, slope, alpha):
     """Armijo test on the l1 merit for finite trial points (k, n)."""
     merit = (0.5 * np.sum((trial - q_ref) ** 2, -1)
-             + mu * np.abs(task._evaluate(trial, X, False)[0]).sum(-1))
+             + mu * np.abs(task.residual(trial, X, check=False)).sum(-1))
     return merit <= merit0 + 1e-4 * alpha * slope
 
 
@@ -516,7 +509,7 @@ def _kkt_pieces(task, q, X, q_ref):
     singular posture gives a large but finite step (the line search and the convergence test
     handle it).
     """
-    r, J = task._evaluate(q, X, jacobian=True)  # inputs checked by the caller
+    r, J = task.residual_and_jacobian(q, X, check=False)  # inputs checked by the caller
     m = J.shape[-2]
     Qf, R = np.linalg.qr(np.swapaxes(J, 1, 2), mode="complete")  # (k, n, n), (k, n, m)
     R = R[:, :m, :].copy()
@@ -741,7 +734,7 @@ def _polish(task, X, Q, mode, group=POLISH_GROUP, q_ref=None, limits=None, from_
 
 # ---------------------------------------------------------------------- the full fast path
 def _scaled(task, X):
-    lo, hi = task._bounds()
+    lo, hi = task.bounds()
     width = np.where(hi > lo, hi - lo, 1.0)
     return (X - lo) / width
 

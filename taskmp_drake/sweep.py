@@ -518,7 +518,7 @@ def _worker_init(parent_pid=None):
         exit_with_parent(parent_pid)
 
 
-def _connect(scheduler, n_jobs, connect_timeout):
+def connect(scheduler, n_jobs, connect_timeout):
     """(client, cleanup callables) for a scheduler spec; errors before any work starts."""
     try:
         from distributed import Client, LocalCluster
@@ -669,7 +669,7 @@ def run_sweep(fn, cells, store_path, n_jobs=None, scheduler=None, progress=True,
         pending = [c for c in cells if c.key not in store.records]
         client = None
         if pending and scheduler is not None:  # fail fast, before any cell runs
-            client, cleanup = _connect(scheduler, n_jobs, connect_timeout)
+            client, cleanup = connect(scheduler, n_jobs, connect_timeout)
         bar = tqdm(total=len(cells), initial=len(cells) - len(pending), desc="sweep",
                    unit="cell", disable=not progress, dynamic_ncols=True)
 

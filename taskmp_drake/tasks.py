@@ -171,7 +171,7 @@ class Task:
             parsed[name] = (lo, hi)
         return parsed
 
-    def _bounds(self):
+    def bounds(self):
         """Lower and upper corners of the range box, two arrays of shape (dim,)."""
         lo = np.array([self.ranges[k][0] for k in self.variable_names])
         hi = np.array([self.ranges[k][1] for k in self.variable_names])
@@ -179,7 +179,7 @@ class Task:
 
     def _corners(self):
         """All 2^dim corners of the range box, shape (2^dim, dim)."""
-        lo, hi = self._bounds()
+        lo, hi = self.bounds()
         grids = np.meshgrid(*[[a, b] for a, b in zip(lo, hi)], indexing="ij")
         return np.stack([g.ravel() for g in grids], axis=-1)
 
@@ -247,10 +247,10 @@ class Task:
         """
         n = check_int("n", n, minimum=1)
         rng = check_random_state(random_state)
-        lo, hi = self._bounds()
+        lo, hi = self.bounds()
         return lo + (hi - lo) * rng.uniform(size=(n, self.dim))
 
-    def residual(self, q_v, X):
+    def residual(self, q_v, X, *, check=True):
         """Via constraint at t_v, zero when met.
 
         Parameters
@@ -259,13 +259,17 @@ class Task:
             Posture(s) at the via time.
         X : array_like, shape (..., dim)
             Task variables (broadcast against ``q_v``'s leading dimensions).
+        check : bool
+            ``False`` skips the input checks (solvers' hot paths, arrays already validated).
 
         Returns
         -------
         r : ndarray, shape (..., m)
             Rows named by ``constraint_names``.
         """
-        return self._evaluate(self._check_q(q_v), self._check_x(X), jacobian=False)[0]
+        if check:
+            q_v, X = self._check_q(q_v), self._check_x(X)
+        return self._evaluate(q_v, X, jacobian=False)[0]
 
     def residual_jacobian(self, q_v, X):
         """Jacobian of :meth:`residual` with respect to q_v.
@@ -282,8 +286,14 @@ class Task:
         """
         return self.residual_and_jacobian(q_v, X)[1]
 
-    def residual_and_jacobian(self, q_v, X):
-        """:meth:`residual` and :meth:`residual_jacobian` from one FK pass: (..., m), (..., m, n)."""
+    def residual_and_jacobian(self, q_v, X, *, check=True):
+        """:meth:`residual` and :meth:`residual_jacobian` from one FK pass: (..., m), (..., m, n).
+
+        ``check=False`` skips the input checks and the broadcast of J to the leading shape of
+        ``q_v`` and ``X`` together (solvers' hot paths, where both have the same leading shape).
+        """
+        if not check:
+            return self._evaluate(q_v, X, jacobian=True)
         q_v, X = self._check_q(q_v), self._check_x(X)
         r, J = self._evaluate(q_v, X, jacobian=True)
         shape = np.broadcast_shapes(q_v.shape[:-1], X.shape[:-1])
@@ -297,7 +307,7 @@ class Task:
         """Task variable achieved by posture(s) at t_v (forward kinematics), shape (..., dim)."""
         return self._achieved(self._check_q(q_v))
 
-    def lagrangian_hessian(self, q_v, lam):
+    def lagrangian_hessian(self, q_v, lam, *, check=True):
         """Multiplier-weighted sum of the residual Hessians, ``sum_i lam_i d^2 r_i / dq dq``.
 
         Each residual row is one coordinate c of one link tip P_a (or the orientation, whose
@@ -313,7 +323,11 @@ class Task:
         -------
         H : ndarray, shape (..., n_links, n_links)
             Symmetric.
+
+        ``check=False`` skips the input checks (the solver's hot path).
         """
+        if not check:
+            return self._lagrangian_hessian(q_v, lam)
         q_v = self._check_q(q_v)
         lam = as_float_array("lam", lam)
         if lam.ndim < 1 or lam.shape[-1] != self.n_constraints:
@@ -408,7 +422,7 @@ class Task2(Task):
         # For a fixed phi the wrist distance |p - L u(phi)| is convex in p = (x, y), so its maximum
         # over the box sits at a corner of (x, y); over phi it grows with the angle between u(phi)
         # and -p, so it is |p| + L when -p's direction lies in the phi range, else at an end of it.
-        lo, hi = self._bounds()
+        lo, hi = self.bounds()
         L = self.link_length
         _, reach = _reach_interval(self.n_links - 1, L)
         corners = self._corners()  # (8, 3)
@@ -903,7 +917,7 @@ class _SpatialTask(Task):
         return (d >= lo_d - 1e-12) & (d <= hi_d + 1e-12)
 
     def _check_ranges(self):
-        lo, hi = self._bounds()
+        lo, hi = self.bounds()
         grids = np.meshgrid(*[np.linspace(a, b, 5) for a, b in zip(lo, hi)], indexing="ij")
         G = np.stack([g.ravel() for g in grids], axis=-1)
         ok = self._reachable(G)

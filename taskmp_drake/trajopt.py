@@ -69,7 +69,7 @@ import numpy as np
 from scipy.interpolate import BSpline
 from scipy.linalg import solve_triangular
 
-from taskmp_drake._checks import as_float_array, check_int, check_positive, check_random_state
+from taskmp_drake._checks import as_float_array, check_int, check_positive, check_random_state, check_via_time
 from taskmp_drake.arms import PlanarArm
 
 ORDER = 4  # cubic B-spline
@@ -123,7 +123,7 @@ def make_knots(n_control_points, via_time=0.5, knot_at_via=True):
     knots : ndarray, shape (K + 4,)
     """
     K = check_int("n_control_points", n_control_points, minimum=5)
-    t_v = _check_via_time(via_time)
+    t_v = check_via_time(via_time)
     n_intervals = K - DEGREE
     if knot_at_via:
         n_a = int(np.clip(round(n_intervals * t_v), 1, n_intervals - 1))
@@ -208,7 +208,7 @@ def bump_profile(t, via_time=0.5):
         s(0) = s(1) = 0, s'(0) = s'(1) = 0, s(t_v) = 1.
     """
     t = as_float_array("t", t, ndim=1)
-    t_v = _check_via_time(via_time)
+    t_v = check_via_time(via_time)
     left = np.sin(0.5 * np.pi * np.clip(t / t_v, 0.0, 1.0)) ** 2
     right = np.sin(0.5 * np.pi * np.clip((1.0 - t) / (1.0 - t_v), 0.0, 1.0)) ** 2
     return np.where(t <= t_v, left, right)
@@ -233,7 +233,7 @@ class EndEffectorPoseTask:
 
     def __init__(self, arm, via_time=0.5):
         self.arm = arm
-        self.via_time = _check_via_time(via_time)
+        self.via_time = check_via_time(via_time)
 
     def residual(self, q_v, X):
         """Pose error, shape (..., 3), for q_v (..., n_links) and X (..., 3)."""
@@ -263,15 +263,8 @@ def _as_task(task_or_arm, via_time):
             f"via_time={via_time} given with a task whose via_time is {task_or_arm.via_time}; "
             "pass via_time only with an arm"
         )
-    _check_via_time(task_or_arm.via_time)
+    check_via_time(task_or_arm.via_time)
     return task_or_arm
-
-
-def _check_via_time(via_time):
-    t_v = check_positive("via_time", via_time)
-    if not t_v < 1.0:
-        raise ValueError(f"via_time must lie in (0, 1), got {t_v}")
-    return t_v
 
 
 # ----------------------------------------------------------------------------- constraints

@@ -559,9 +559,9 @@ def _free_port():
 def test_local_cluster_listens_on_localhost_without_dashboard(tmp_path):
     psutil = pytest.importorskip("psutil")
     pytest.importorskip("distributed")
-    from taskmp_drake.sweep import _connect
+    from taskmp_drake.sweep import connect
 
-    client, cleanup = _connect("local", 1, 10.0)
+    client, cleanup = connect("local", 1, 10.0)
     try:
         import urllib.request
         conns = [c for c in psutil.Process().net_connections(kind="tcp") if c.status == "LISTEN"]

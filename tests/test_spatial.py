@@ -55,7 +55,7 @@ def test_default_ranges_are_solved_within_limits(tasks):
     """Corners and random points of every default box get a demonstration within the limits."""
     for name in NAMES:
         task = tasks[name]
-        lo, hi = task._bounds()
+        lo, hi = task.bounds()
         rng = np.random.default_rng(5)
         corners = np.where(rng.uniform(size=(8, task.dim)) < 0.5, lo, hi)
         X = np.concatenate([corners, task.sample(8, random_state=2)])

@@ -929,3 +929,18 @@ def test_report_only_renders_an_interrupted_run_from_its_finished_cells(single_r
     assert "Interrupted run: 2 of 4 final cells finished" in (run_dir / "summary.md").read_text()
     assert len(read_csv(run_dir / "results.csv")) == 2 * len(cfg.methods) * 3
     assert rebuild_and_compare(run_dir) > 0
+
+
+def test_run_folder_records_every_code_that_computed_its_cells(tmp_path):
+    """Resumed cells keep the results of the code that computed them: code.json names it."""
+    from taskmp_drake.study.runner import code_identity, record_code
+
+    now = code_identity()
+    assert now.startswith("taskmp_drake ")
+    assert record_code(tmp_path) == [now]
+    assert record_code(tmp_path) == [now]  # the same code is recorded once
+    (tmp_path / "code.json").write_text('["taskmp_drake 0.0.1 @ 000000000000"]')
+    assert record_code(tmp_path) == ["taskmp_drake 0.0.1 @ 000000000000", now]
+    (tmp_path / "code.json").write_text('{"not": "a list"}')
+    with pytest.raises(ValueError, match="code.json is not valid"):
+        record_code(tmp_path)

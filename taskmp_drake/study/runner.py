@@ -9,16 +9,19 @@ import io
 import json
 import os
 import time
+import warnings
 from functools import partial
 from pathlib import Path
 
+from taskmp_drake import __version__
+from taskmp_drake._paths import git_commit
 from taskmp_drake.fileio import FolderLock, atomic_write
 from taskmp_drake.study import config as C
 from taskmp_drake.study import data, logs, selection, tables
 from taskmp_drake.runlog import RunLog
 from taskmp_drake.study.registry import CELL_FUNCTIONS, get
 from taskmp_drake.sweep import Cell
-from taskmp_drake.sweep import _connect
+from taskmp_drake.sweep import connect
 from taskmp_drake.sweep import read_store, run_sweep
 
 
@@ -73,7 +76,7 @@ def check_scheduler(scheduler, connect_timeout=5.0):
         raise C.ConfigError("scheduler", f"expected an address like 'tcp://host:8786' or "
                                          f"'local', got {scheduler!r}")
     try:
-        parts = _connect(scheduler, 1, connect_timeout)
+        parts = connect(scheduler, 1, connect_timeout)
     except (ConnectionError, OSError, TimeoutError, ImportError) as exc:
         raise C.ConfigError("scheduler", str(exc).splitlines()[0]) from None
     for close in parts[-1]:
@@ -122,6 +125,36 @@ def write_config(cfg, run_dir):
         return path
     atomic_write(path, json.dumps(want, indent=2, sort_keys=True) + "\n")
     return path
+
+
+def code_identity():
+    """The code computing cells now: ``taskmp_drake <version>`` plus the git commit in a checkout."""
+    commit = git_commit()
+    return f"taskmp_drake {__version__}" + ("" if commit is None else f" @ {commit[:12]}")
+
+
+def record_code(run_dir):
+    """Append this invocation's code identity to ``code.json``; returns every identity recorded.
+
+    Finished cells are resumed by their parameters only, so a folder whose cells were computed by
+    other code would silently mix results: the caller warns about it and the summary lists every
+    identity (start a new ``--run-id`` to recompute everything with the current code).
+    """
+    path = run_dir / "code.json"
+    seen = []
+    if path.exists():
+        try:
+            seen = json.loads(path.read_text())
+            if not (isinstance(seen, list) and all(isinstance(x, str) for x in seen)):
+                raise ValueError("not a list of strings")
+        except ValueError as exc:
+            raise ValueError(f"{path} is not valid ({exc}); delete it to continue (it only "
+                             "records which code computed the cells)") from None
+    now = code_identity()
+    if now not in seen:
+        seen = seen + [now]
+        atomic_write(path, json.dumps(seen, indent=1) + "\n")
+    return seen
 
 
 def prepare_run_dir(cfg, out="logs", run_id=None):
@@ -192,6 +225,12 @@ def run(cfg, out="logs", run_id=None, n_jobs=None, scheduler=None, progress=True
                  connect_timeout=connect_timeout, lock=False)
     with FolderLock(run_dir):  # held for the whole run, before anything in the folder is touched
         write_config(cfg, run_dir)
+        codes = record_code(run_dir)
+        if len(codes) > 1 and not report_only and (run_dir / "cells.jsonl").exists():
+            warnings.warn(f"{run_dir}: finished cells were computed by other code "
+                          f"({', '.join(codes[:-1])}) than this invocation ({codes[-1]}); they are "
+                          "resumed as they are -- pass another --run-id to recompute everything",
+                          stacklevel=2)
         # ---- selection on validation data (no test seed reaches these cells)
         choices = module.CHOICES
         data_seconds = 0.0 if report_only else data.prepare(cfg, cache_dir, progress, n_jobs,
@@ -274,7 +313,9 @@ def summary(cfg, run_dir, sections, rows, sel_md, chosen, seconds, data_seconds,
              f"Wall time of this invocation: {seconds:.1f} s (datasets {data_seconds:.1f} s; "
              f"shared machine); {n_computed} of {n_cells} final cells computed now, the rest "
              "resumed from `cells.jsonl`.",
-             f"Chosen on validation data: {json.dumps(chosen, sort_keys=True)}."]
+             f"Chosen on validation data: {json.dumps(chosen, sort_keys=True)}.",
+             "Code: " + "; ".join(f"`{c}`" for c in record_code(run_dir))
+             + " (every code that computed cells of this folder, `code.json`)."]
     if n_done is not None and n_done < n_cells:
         lines.append(f"> Interrupted run: {n_done} of {n_cells} final cells finished; the tables "
                      "hold only their trials (cells not run are missing, not zero).")
