@@ -41,10 +41,20 @@ monotone in general) for comparison with Fig. 11/18.
 Dimension: ``pca="rank"`` (default) projects W (centred) onto its numerical rank, the tolerance of
 ``numpy.linalg.matrix_rank`` (min-norm demonstrations span at most n_joints directions of the weight
 space, so no information is lost -- ``pca_reconstruction_error_`` reports it, and the parameters
-map back exactly: mean = back(pair mean), covariance = V Sigma V^T on the span); ``pca=None`` works in
-the full weight space (refused up front with the memory it would need when a solver cannot do
-that in :data:`~taskmp_drake.expert_mstep.MAX_MEMORY`); ``pca=int`` keeps that many principal
-directions (the thesis used 10). Every public method takes and returns full-space W.
+map back exactly: mean = back(pair mean), covariance = V Sigma V^T on the span; densities are those
+of the projected weights); ``pca=None`` is the full-space model: with ``low_rank`` (default) it is
+fitted in the span of the centred weights at their numerical rank p (tolerance of ``low_rank``, as
+:class:`~taskmp_drake.taskmp.TaskMP`) and is *the same fit* as the unprojected one -- the data are
+constant on the dw - p null directions, where the global M-step gives every pair that constant as
+mean and variance ``reg`` (N/2 log det P - N reg/2 tr P is maximal at P = I / reg there), which adds
+the same constant to every pair's log-density, so responsibilities, gate and every iterate are
+the unprojected ones (the constant is added back to the histories; ``full_experts`` /
+``full_pair_gaussians`` map the parameters back, densities are full-space). Memory per pair is then
+O(p^2) in the solver and O(dw^2) for the mapped-back covariances. Without the projection
+(``low_rank=False``, reg = 0, an explicit ``init``, or full-rank W) the full weight space is used
+(refused up front with the memory it would need when a solver cannot do that in
+:data:`~taskmp_drake.expert_mstep.MAX_MEMORY`); ``pca=int`` keeps that many principal directions
+(the thesis used 10). Every public method takes and returns full-space W.
 """
 
 import numbers
@@ -55,6 +65,7 @@ from sklearn.base import BaseEstimator
 from sklearn.utils.validation import check_is_fitted
 
 from taskmp_drake._checks import (
+    LOG_2PI,
     as_float_array,
     check_int,
     check_positive,
@@ -78,6 +89,7 @@ from taskmp_drake.taskmp import (
     expert_log_density,
     factorize,
     logsumexp,
+    low_rank_tolerance,
 )
 
 __all__ = ["ProductOfMixtures", "embed_product"]
@@ -131,13 +143,15 @@ class _Projection:
     singular_values : ndarray, shape (min(n, dw),)
     """
 
-    def __init__(self, W, pca):
+    def __init__(self, W, pca, rtol=None):
         n, dw = W.shape
         self.n_full = dw
         self.mean = np.zeros(dw)
         self.components = None
         self.singular_values = None
-        if pca is None:
+        #: True for the exact span projection of ``pca=None`` with ``low_rank`` (full-space model)
+        self.span = False
+        if pca is None and rtol is None:
             return
         self.mean = W.mean(axis=0)
         _, s, vt = np.linalg.svd(W - self.mean, full_matrices=False)
@@ -145,12 +159,17 @@ class _Projection:
         big = np.argmax(np.abs(vt), axis=1)
         vt = vt * np.sign(vt[np.arange(len(vt)), big])[:, None]
         self.singular_values = s
-        if isinstance(pca, str):
-            if pca != "rank":
+        if pca is None or isinstance(pca, str):
+            if pca is not None and pca != "rank":
                 raise ValueError(f"pca must be None, 'rank' or a positive int, got {pca!r}")
-            # numerical rank as numpy.linalg.matrix_rank defines it
-            tol = (s[0] if s.size else 0.0) * max(n, dw) * np.finfo(float).eps
-            r = max(1, int(np.sum(s > tol)))
+            # numerical rank: numpy.linalg.matrix_rank's rule (rtol "auto") or rtol * s_max
+            rel = max(n, dw) * np.finfo(float).eps if rtol in (None, "auto") else float(rtol)
+            r = max(1, int(np.sum(s > (s[0] if s.size else 0.0) * rel)))
+            if pca is None and r >= dw:  # nothing to gain: work in the full space
+                self.mean = np.zeros(dw)
+                self.singular_values = None
+                return
+            self.span = pca is None
         else:
             r = check_int("pca", pca, minimum=1, maximum=min(n, dw))
         self.components = vt[:r].T.copy()
@@ -214,6 +233,12 @@ class ProductOfMixtures(GaussianGatedMixture, EMMixture, BaseEstimator):
         ``"rank"`` is lossless: W is fitted in the span of its centred training data, at the
         numerical rank with the tolerance of ``numpy.linalg.matrix_rank`` (singular values above
         s_max * max(n, dw) * machine epsilon), and every mean maps back exactly.
+    low_rank : bool or float, default True
+        With ``pca=None``: fit in the span of the centred weights (exact, see module docstring) at
+        their numerical rank -- singular values above ``s_max * max(n, dw) * eps`` for True
+        (numpy's ``matrix_rank`` rule), above ``low_rank * s_max`` for a float in (0, 1) (then
+        exact up to the dropped directions). Used only when reg > 0, ``init`` is None and the
+        rank is below dw. Ignored when ``pca`` is set.
     split_columns : sequence of two column selectors, optional
         Columns of X the two initial TaskMPs read; default ([0], [1]) for dx = 2, else the first
         half and the rest of the columns.
@@ -253,6 +278,9 @@ class ProductOfMixtures(GaussianGatedMixture, EMMixture, BaseEstimator):
         Dimension p the model works in (dw without PCA).
     pca_components_ : ndarray, shape (dw, p) or None
     pca_mean_ : ndarray, shape (dw,)
+    null_variance_ : float or None
+        reg for a span fit (``pca=None`` with ``low_rank``): the variance of every pair on the
+        null directions of the data; None otherwise (no full-space covariance with ``pca``).
     pca_reconstruction_error_ : float
         ||W - back(forward(W))||_F / ||W - mean||_F on the training data (0 without PCA).
     init_product_ : ProductTaskMP
@@ -308,6 +336,7 @@ class ProductOfMixtures(GaussianGatedMixture, EMMixture, BaseEstimator):
         reg_covar=1e-6,
         wishart_scale=1e-6,
         pca="rank",
+        low_rank=True,
         split_columns=None,
         init_kwargs=None,
         gate_kwargs=None,
@@ -323,6 +352,7 @@ class ProductOfMixtures(GaussianGatedMixture, EMMixture, BaseEstimator):
         self.reg_covar = reg_covar
         self.wishart_scale = wishart_scale
         self.pca = pca
+        self.low_rank = low_rank
         self.split_columns = split_columns
         self.init_kwargs = init_kwargs
         self.gate_kwargs = gate_kwargs
@@ -345,6 +375,7 @@ class ProductOfMixtures(GaussianGatedMixture, EMMixture, BaseEstimator):
         check_int("verbose", self.verbose, minimum=0)
         if self.pca is not None and not isinstance(self.pca, (str, numbers.Integral)):
             raise TypeError(f"pca must be None, 'rank' or a positive int, got {self.pca!r}")
+        low_rank_tolerance(self.low_rank)  # validates
         for name in ("init_kwargs", "gate_kwargs", "mstep_options"):
             value = getattr(self, name)
             if value is not None and not isinstance(value, dict):
@@ -394,7 +425,11 @@ class ProductOfMixtures(GaussianGatedMixture, EMMixture, BaseEstimator):
         n, dx = X.shape
         I, J, split = self._check_params(n, dx)
         P = I * J
-        proj = _Projection(W, self.pca)
+        # pca=None with low_rank: the exact span projection (needs reg > 0: the null directions
+        # get variance reg; an explicit init works in the space it was fitted in)
+        rtol = (low_rank_tolerance(self.low_rank)
+                if self.pca is None and init is None and float(self.reg) > 0 else None)
+        proj = _Projection(W, self.pca, rtol)
         Z = proj.forward(W)
         recon = proj.backward(Z)
         denom = np.linalg.norm(W - W.mean(axis=0))
@@ -406,6 +441,7 @@ class ProductOfMixtures(GaussianGatedMixture, EMMixture, BaseEstimator):
         self.n_features_in_ = dx
         self.n_outputs_ = W.shape[1]
         self.n_dims_ = proj.dim
+        self.null_variance_ = float(self.reg) if proj.span else None
         self.n_components_ = (I, J)
         self.n_experts = P
         if self.max_iter > 0:  # refuse before any fitting if one M-step cannot fit in memory
@@ -435,7 +471,12 @@ class ProductOfMixtures(GaussianGatedMixture, EMMixture, BaseEstimator):
         self.initial_gate_params_ = gate_params
         self._c = float(self.wishart_scale) * n / P
         result = self._run_em((X, Z), None, n_init=1)
-        self._store_em_result(result)
+        # the span fit's full-space objective: each of the dw - p null directions adds
+        # log N(0 | 0, reg) - 1/2 (its regulariser term -reg/2 * 1/reg) to every pair alike
+        n_null = W.shape[1] - proj.dim if proj.span else 0
+        c_null = -0.5 * n_null * (LOG_2PI + np.log(self.reg)) if n_null else 0.0
+        self._store_em_result(result, c_null - 0.5 * n_null,
+                              {"q": c_null, "conditional_log_likelihood": c_null})
         self._set(*result.params)
         self.mstep_history_ = self._mstep_log
         self.iteration_times_ = np.asarray(result.times, dtype=float)
@@ -704,7 +745,63 @@ class ProductOfMixtures(GaussianGatedMixture, EMMixture, BaseEstimator):
         log_prob : ndarray, shape (n, P)
         """
         X, W = self._check_XW(X, W)
-        return expert_log_density(add_bias(X), self._proj.forward(W), self.pair_betas_, self._pair_prec)
+        Z = self._proj.forward(W)
+        out = expert_log_density(add_bias(X), Z, self.pair_betas_, self._pair_prec)
+        nu = getattr(self, "null_variance_", None)
+        if nu is not None:  # span fit: the full-space density, N(0, nu) on the null directions
+            resid = W - self._proj.backward(Z)  # (n, dw), orthogonal to the span
+            n_null = self.n_outputs_ - self.n_dims_
+            out = out - 0.5 * (n_null * (LOG_2PI + np.log(nu)) + np.sum(resid**2, axis=1) / nu)[:, None]
+        return out
+
+    def full_experts(self):
+        """The expert parameters in the full weight space (dw), mapped back exactly.
+
+        Span fit (``null_variance_`` set): factor betas V beta + mean (bias column) and factor
+        covariances V S V^T + 2 nu (I - V V^T), so that every pair has mean V mu + mean and
+        covariance V Sigma V^T + nu (I - V V^T) -- the unprojected model's optimum (the data are
+        constant on the null directions, which the M-step fits with variance nu = reg in every
+        pair; the split nu/2 + nu/2 of that precision between the factors is one of the
+        equivalent gauges). Without a projection: ``experts_`` itself. With ``pca`` (lossy or
+        ``"rank"``): refused, the model has no full-space covariance.
+
+        Returns
+        -------
+        ExpertParams
+            betas (I|J, dw, dx + 1), covariances (I|J, dw, dw).
+        """
+        check_is_fitted(self, "experts_")
+        if self._proj.components is None:
+            return self.experts_
+        if self.null_variance_ is None:
+            raise ValueError("with pca set the model has no full-space covariances; use pca=None "
+                             "(the exact span fit) for them")
+        V = self._proj.components
+        null = 2.0 * self.null_variance_ * (np.eye(V.shape[0]) - V @ V.T)
+        out = []
+        for beta, cov in ((self.experts_.betas1, self.experts_.covs1),
+                          (self.experts_.betas2, self.experts_.covs2)):
+            b = V[None] @ beta  # (K, dw, dx+1)
+            b[:, :, -1] += self._proj.mean
+            out += [b, V[None] @ cov @ V.T[None] + null[None]]
+        return ExpertParams(*out)
+
+    def full_pair_gaussians(self):
+        """Pair regression matrices (P, dw, dx + 1) and covariances (P, dw, dw) in the full space.
+
+        The pairs of :meth:`full_experts` (computed from the model-coordinate pairs, O(dw^2) per
+        pair): mean V mu_k(x) + mean, covariance V Sigma_k V^T + nu (I - V V^T).
+        """
+        check_is_fitted(self, "experts_")
+        if self._proj.components is None:
+            return self.pair_betas_, self.pair_covariances_
+        self.full_experts()  # refuses the lossy projections
+        V = self._proj.components
+        betas = V[None] @ self.pair_betas_
+        betas[:, :, -1] += self._proj.mean
+        covs = V[None] @ self.pair_covariances_ @ V.T[None]
+        covs = covs + self.null_variance_ * (np.eye(V.shape[0]) - V @ V.T)[None]
+        return betas, 0.5 * (covs + np.swapaxes(covs, 1, 2))
 
     def predict_pair(self, X, gate=None):
         """Pair index per point: own gating's argmax, or ``gate.choose(X)``.
@@ -771,7 +868,7 @@ class ProductOfMixtures(GaussianGatedMixture, EMMixture, BaseEstimator):
         new = self.__class__(**self.get_params())
         for key in ("_proj", "pca_components_", "pca_mean_", "pca_singular_values_",
                     "pca_reconstruction_error_", "n_features_in_", "n_outputs_", "n_dims_",
-                    "n_components_", "n_experts", "x_scale_", "init_product_", "init_gate_",
+                    "n_components_", "n_experts", "x_scale_", "null_variance_", "init_product_", "init_gate_",
                     "initial_experts_", "initial_gate_params_", "_c"):
             setattr(new, key, getattr(self, key))
         new._set(self.initial_experts_, self.initial_gate_params_)

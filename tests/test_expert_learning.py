@@ -415,4 +415,53 @@ def test_full_dimension_refused_before_fitting():
     rng = np.random.default_rng(0)
     X, W = rng.normal(size=(40, 2)), rng.normal(size=(40, 200))
     with pytest.raises(ValueError, match="memory"):
-        ProductOfMixtures((2, 2), solver="cholesky", pca=None, max_iter=1).fit(X, W)
+        ProductOfMixtures((2, 2), solver="cholesky", pca=None, low_rank=False, max_iter=1).fit(X, W)
+
+
+# ------------------------------------------------------------------------------ span fit
+@pytest.fixture(scope="module")
+def span_problem():
+    """Deterministic weights of rank 2 (centred) in 6 dimensions, with an offset off the span."""
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(2, 6))
+    X = rng.uniform(-1, 1, (60, 2))
+    return X, target(X, A) + rng.normal(size=6)
+
+
+def test_span_fit_equals_the_unprojected_fit(span_problem):
+    X, W = span_problem
+    kw = {"solver": "convex", "max_iter": 3, "reg": 1e-3, "reg_covar": 2e-3, "pca": None}
+    span = fit(X, W, **kw)
+    full = fit(X, W, low_rank=False, **kw)
+    assert span.n_dims_ == 2 and span.null_variance_ == 1e-3 and span.pca_reconstruction_error_ < 1e-12
+    assert full.n_dims_ == 6 and full.null_variance_ is None
+    np.testing.assert_allclose(span.log_likelihood_history_, full.log_likelihood_history_, rtol=1e-6)
+    np.testing.assert_allclose(span.conditional_log_likelihood_history_,
+                               full.conditional_log_likelihood_history_, rtol=1e-6)
+    np.testing.assert_allclose(span.weights_, full.weights_, atol=1e-6)
+    for a, b in zip(span.full_pair_gaussians(), full.full_pair_gaussians()):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6 * np.abs(b).max())
+    np.testing.assert_allclose(span.log_likelihood(X, W), full.log_likelihood(X, W), rtol=1e-5)
+    np.testing.assert_allclose(span.predict(X), full.predict(X), atol=1e-6)
+    # the mapped-back factors are a valid split of the same pairs
+    betas, covs = ExpertParams_pairs(span.full_experts())
+    np.testing.assert_allclose(betas, span.full_pair_gaussians()[0], atol=1e-9)
+    np.testing.assert_allclose(covs, span.full_pair_gaussians()[1], atol=1e-12)
+
+
+def ExpertParams_pairs(params):
+    b, c = params.pair_gaussians()
+    return b.reshape(-1, *b.shape[2:]), c.reshape(-1, *c.shape[2:])
+
+
+def test_span_fit_full_space_density_against_scipy(span_problem):
+    X, W = span_problem
+    m = fit(X, W, solver="convex", max_iter=1, reg=1e-3, reg_covar=2e-3)
+    betas, covs = m.full_pair_gaussians()
+    Xb = np.hstack([X[:5], np.ones((5, 1))])
+    Wq = W[:5] + 1e-2 * np.random.default_rng(0).normal(size=(5, W.shape[1]))  # off the span too
+    want = np.array([[multivariate_normal(Xb[n] @ betas[k].T, covs[k]).logpdf(Wq[n])
+                      for k in range(m.n_experts)] for n in range(5)])
+    np.testing.assert_allclose(m.expert_log_prob(X[:5], Wq), want, rtol=1e-9)
+    with pytest.raises(ValueError, match="pca"):
+        fit(X, W, solver="convex", max_iter=0, pca=2).full_experts()
