@@ -13,6 +13,9 @@ rank (lossless), 3 x 3 and 5 x 5 pairs. On each case, in one process with BLAS p
 * ``cholesky best/S`` -- the thesis's Eq. 56 form with SNOPT from S starts (the naive product and
   S - 1 random perturbations of it), ``--snopt-iter`` major iterations each; best l2 and mean time.
 
+The run ends with one summary line per case (the issue's table): Newton status, convex l2, CPU s
+per M-step, the Cholesky best of S starts, Drake vs cvxpy.
+
 "s/M-step" is wall time, "cpu s" the process CPU time of the same call (less sensitive to other
 load on a shared machine). Every l2 is the regularised objective evaluated by ``expert_objective``
 on the returned parameters (not the solver's own number), so rows are comparable; "rel to newton"
@@ -96,6 +99,7 @@ def run_case(X, W, pca, K, args):
     (_, info), sec = timed(lambda: solve_expert_mstep(None, None, None, start, solver="convex",
                                                       reg=args.reg, stats=stats))
     show("newton", "convex newton", info["status"], info["l2_after"], sec)
+    rows["newton_cpu"] = ("", timed.cpu)
     if p <= args.drake_max_p:
         (_, info), sec = timed(lambda: solve_expert_mstep(None, None, None, start, solver="convex",
                                                           reg=args.reg, stats=stats, backend="clarabel"))
@@ -105,7 +109,9 @@ def run_case(X, W, pca, K, args):
         print(f"{'convex drake (Clarabel)':28s} skipped (p > --drake-max-p {args.drake_max_p})")
     if p <= args.cvxpy_max_p:
         try:
-            (params, l2, status), sec = timed(lambda: convex_mstep_cvxpy(stats, reg=args.reg))
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", UserWarning)  # "solution may be inaccurate"
+                (params, l2, status), sec = timed(lambda: convex_mstep_cvxpy(stats, reg=args.reg))
         except RuntimeError as exc:  # cvxpy reports a failed solve
             status, l2, sec, timed.cpu = str(exc), -np.inf, np.nan, np.nan
         show("cvxpy", "cvxpy (Clarabel)", status, l2, sec)
@@ -113,7 +119,7 @@ def run_case(X, W, pca, K, args):
         print(f"{'cvxpy (Clarabel)':28s} skipped (p > --cvxpy-max-p {args.cvxpy_max_p})")
     rng = np.random.default_rng(0)
     if args.convex_only:
-        return
+        return rows
     best, times, cpus, statuses = -np.inf, [], [], []
     for s in range(args.starts):
         s0 = start if s == 0 else perturbed(start, rng)
@@ -148,9 +154,22 @@ def main(argv=None):
     print("command:", " ".join(["python", *sys.argv]))
     print(blas_info())
     ds = generate_demos(make_task("task1"), 500, seed=0, progress=False)
+    summary = []
     for case in args.cases:
         pca, K = case.split(":")
-        run_case(ds.X, ds.W, pca if pca == "rank" else int(pca), int(K), args)
+        summary.append((case, run_case(ds.X, ds.W, pca if pca == "rank" else int(pca), int(K), args)))
+    print("\nsummary (Task1, 500 points; cpu s of the Newton M-step; rel = |l2_drake - l2_cvxpy| / |l2|)")
+    print(f"{'case':8s} {'newton status':32s} {'convex l2':>12s} {'cpu s':>7s} {'cholesky best':>14s} "
+          f"{'drake vs cvxpy':>14s} {'conic below newton':>18s}")
+
+    def rel(rows, a, b):
+        return f"{abs(rows[a][1] - rows[b][1]) / abs(rows[b][1]):.1e}" if a in rows and b in rows else "not run"
+
+    for case, rows in summary:
+        chol = f"{rows['cholesky'][1]:.1f}" if "cholesky" in rows else "not run"
+        print(f"{case:8s} {rows['newton'][0]:32s} {rows['newton'][1]:12.1f} {rows['newton_cpu'][1]:7.2f} "
+              f"{chol:>14s} {rel(rows, 'drake', 'cvxpy'):>14s} {rel(rows, 'cvxpy', 'newton'):>18s}")
+    print(f"load average at the end: {open('/proc/loadavg').read().split()[:3]}")
     return 0
 
 

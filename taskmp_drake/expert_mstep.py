@@ -119,7 +119,9 @@ _LOG2PI = np.log(2.0 * np.pi)
 #: Default lower bound on factor precisions in whitened coordinates: no factor variance exceeds
 #: 1 / MIN_PRECISION times the global residual variance (every factor covariance exists).
 MIN_PRECISION = 1e-3
-_NEWTON_TOL = 1e-10  # duality-gap target of the Newton solver, per unit of total weight
+#: duality-gap target of the Newton solver per unit of total weight (nats per data point): far below
+#: anything EM resolves, and above the round-off of l2 on near-deterministic data (1e-10 stalled)
+NEWTON_TOL = 1e-8
 _WARM_MU0 = 1e-4  # first barrier weight of a warm-started Newton solve (option warm_start)
 _WARM_MAX_NEWTON = 60  # Newton steps a warm start may take before the cold solve takes over
 _MAX_LOG_DIAG = 600.0  # exp(a) beyond this overflows the objective; such points count as infeasible
@@ -788,7 +790,7 @@ def _solve_convex_drake(stats, reg, eps, backend="clarabel", verbose=False, tol=
 
 
 def convex_mstep_cvxpy(stats, reg=1e-6, eps=None, min_precision=None, solver="CLARABEL", whiten=True,
-                       solver_options=None, polish=False):
+                       solver_options=None):
     """Independent cvxpy formulation of the convex M-step (``cp.log_det``, ``cp.matrix_frac``).
 
     Parameters
@@ -806,9 +808,6 @@ def convex_mstep_cvxpy(stats, reg=1e-6, eps=None, min_precision=None, solver="CL
         default convex M-step, so the optima are comparable).
     solver_options : dict, optional
         Passed to ``cvxpy.Problem.solve``.
-    polish : bool
-        Continue from cvxpy's point with warm-started Newton barrier steps (the default convex
-        M-step's method); the status then says so.
 
     Returns
     -------
@@ -851,25 +850,8 @@ def convex_mstep_cvxpy(stats, reg=1e-6, eps=None, min_precision=None, solver="CL
         raise RuntimeError(f"cvxpy could not solve the convex M-step: status {problem.status}")
     nat = (np.array([_sym(m.value) for m in p1]), np.array([m.value for m in h1]),
            np.array([_sym(m.value) for m in p2]), np.array([m.value for m in h2]))
-    status = str(problem.status)
-    if polish:
-        nat, status, _ = _newton_polish(s_solve, reg_mat, eps, nat, status, {}, _NEWTON_TOL)
     params = ExpertParams.from_natural(*(white.backward(nat) if whiten else nat))
-    return params, expert_objective(params, stats, reg), status
-
-
-def _newton_polish(stats, reg, eps, nat, status, details, tol):
-    """Newton barrier steps from a conic solver's point (warm start at a small barrier weight).
-
-    Interior-point conic solvers stop at their own (scaled) tolerances; on near-deterministic
-    data that leaves the l2 visibly below the optimum. The polish keeps the conic point if the
-    warm-started Newton solve does not end optimal.
-    """
-    new, st, det = _solve_convex_newton(stats, reg, eps, start=nat, tol=tol, mu0=_WARM_MU0,
-                                        max_newton=_WARM_MAX_NEWTON)
-    if not st.endswith("optimal"):
-        return nat, f"{status}; polish: {st} (kept the conic point)", details
-    return new, f"{status}; polished by newton ({det['iterations']} steps)", details | {"polish": det}
+    return params, expert_objective(params, stats, reg), str(problem.status)
 
 
 def _regauge(nat_new, nat_ref, eps):
@@ -1058,7 +1040,7 @@ def _block_psd_solve(a_blocks, cross, d_blocks, g1, g2):
     return None
 
 
-def _solve_convex_newton(stats, reg, eps, start, tol=1e-10, max_newton=300, mu_factor=0.05, mu0=10.0, loose=0.1):
+def _solve_convex_newton(stats, reg, eps, start, tol=NEWTON_TOL, max_newton=300, mu_factor=0.05, mu0=10.0, loose=0.1):
     """Maximise the regularised l2 over factor natural parameters with P_k >= eps I: barrier Newton.
 
     A primal log-barrier method on F_mu = l2 + mu sum_k log det(P_k - eps I): Newton steps with
@@ -1386,12 +1368,9 @@ def solve_expert_mstep(X, W, gamma, init_params, solver="convex", reg=1e-6, stat
         coordinates of :class:`_Whitening`), ``eps`` (lower bound on factor precisions in the
         solver's coordinates; default ``min_precision``, i.e. with whitening no factor variance
         exceeds 1/min_precision times the global residual variance, without it
-        ``min_precision`` / average data variance), ``min_precision`` (``MIN_PRECISION``), ``tol`` (Newton / Clarabel
-        gap/feasibility tolerances, 1e-10), ``regauge`` (True: split closest to the start).
+        ``min_precision`` / average data variance), ``min_precision`` (``MIN_PRECISION``), ``tol`` (Newton
+        duality-gap target per unit weight, ``NEWTON_TOL``; Clarabel gap/feasibility tolerances, 1e-10), ``regauge`` (True: split closest to the start).
         convex with ``backend="scs"``: ``scs_tol`` (eps_abs = eps_rel, 1e-7).
-        convex with a conic backend: ``polish`` (False; True: continue from the conic point with
-        warm-started Newton barrier steps -- the conic solvers stop at their own scaled
-        tolerances, visibly below the optimum on near-deterministic demonstrations).
         convex with the Newton backend: ``warm_start`` (False; True: ``init_params`` is near the
         optimum, so the barrier starts at a small weight; a cold solve follows if that does not
         end optimal within a few dozen steps). It pays only when gamma changed little; between
@@ -1435,7 +1414,7 @@ def solve_expert_mstep(X, W, gamma, init_params, solver="convex", reg=1e-6, stat
     _check_stats_params(init_params, stats)
     allowed = {
         "convex": {"backend", "eps", "min_precision", "regauge", "verbose", "whiten", "tol", "scs_tol",
-                   "warm_start", "polish"},
+                   "warm_start"},
         "cholesky": {"whiten", "nlp", "max_iter", "tol", "full_triangle"},
         "lbfgs": {"whiten", "max_iter", "tol", "maxfun", "full_triangle"},
         "lbfgs-fd": {"whiten", "max_iter", "tol", "maxfun", "full_triangle"},
@@ -1482,7 +1461,7 @@ def solve_expert_mstep(X, W, gamma, init_params, solver="convex", reg=1e-6, stat
             if backend in ("auto", "newton"):
                 ref = init_params.to_natural()
                 start = white.forward(ref) if whiten else ref
-                tol = opts.get("tol", _NEWTON_TOL)
+                tol = opts.get("tol", NEWTON_TOL)
                 nat, status, details = None, "", {}
                 if opts.get("warm_start", False):
                     # a start near the optimum (the previous EM iteration's convex solution) is
@@ -1499,9 +1478,6 @@ def solve_expert_mstep(X, W, gamma, init_params, solver="convex", reg=1e-6, stat
                     verbose=opts.get("verbose", False), tol=opts.get("tol", 1e-10),
                     scs_tol=opts.get("scs_tol", 1e-7),
                 )
-                if nat is not None and opts.get("polish", False):
-                    nat, status, details = _newton_polish(s_solve, reg_solve, eps, nat, status, details,
-                                                          opts.get("tol", _NEWTON_TOL))
             info["details"] = details | {"eps": eps, "whiten": whiten}
             if nat is not None:
                 if opts.get("regauge", True):

@@ -512,15 +512,3 @@ def test_warm_start_reaches_the_same_optimum_in_fewer_newton_steps(data, convex_
     assert w["status"] == c["status"] == "newton: optimal"
     assert w["l2_after"] == pytest.approx(c["l2_after"], rel=1e-9)
     assert w["details"]["iterations"] < c["details"]["iterations"]
-
-
-def test_newton_polish_of_conic_points_reaches_the_newton_optimum(data, convex_solution):
-    X, W, gamma, stats = data
-    ref = convex_solution[1]["l2_after"]
-    _, value, status = convex_mstep_cvxpy(stats, reg=REG, polish=True)
-    assert "polished by newton" in status
-    assert value == pytest.approx(ref, rel=1e-9)
-    _, info = solve_expert_mstep(X, W, gamma, random_params(), solver="convex", reg=REG,
-                                 backend="clarabel", polish=True)
-    assert "polished by newton" in info["status"]
-    assert info["l2_after"] == pytest.approx(ref, rel=1e-9)
