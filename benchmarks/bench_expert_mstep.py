@@ -22,7 +22,14 @@ on the returned parameters (not the solver's own number), so rows are comparable
 is |l2 - l2_newton| / |l2|, and the last lines of each case give Drake vs cvxpy and the gain over
 the Cholesky form. Compare rows of one run.
 
+``--gate-diagnosis`` instead runs expert learning (K x K pairs, PCA 10, 10 EM iterations, the
+study's model options; 500 training / 100 test demonstrations) with both solvers and prints why the
+model's own gating chooses worse pairs than the best one: test-cycle MSE of the best pair, of the
+own gate, of the pair the posterior p(k | x, w) prefers on the training data (the labels the gate
+is fitted to), and of the own gate with the broadest pair (largest covariance eigenvalue) removed.
+
 Run:  python benchmarks/bench_expert_mstep.py [--cases 10:3 10:5 rank:3 rank:5] [--starts 3]
+      python benchmarks/bench_expert_mstep.py --gate-diagnosis [--gate-k 3]
 """
 
 import argparse
@@ -139,6 +146,48 @@ def run_case(X, W, pca, K, args):
     return rows
 
 
+def gate_diagnosis(K, pca=10, em_iter=10):
+    """Own gating vs best pair after expert learning (see module docstring)."""
+    from taskmp_drake.evaluation import evaluate
+
+    task = make_task("task1")
+    train = generate_demos(task, 500, seed=0, progress=False)
+    test = generate_demos(task, 100, seed=1, progress=False)
+    print(f"\n== gate diagnosis: Task1, {K} x {K} pairs, pca={pca}, {em_iter} EM iterations "
+          "(test-cycle MSE, sum over task dimensions)")
+    print(f"{'solver':9s} {'objective':>9s} {'split':6s} {'best pair':>10s} {'own gate':>9s} "
+          f"{'posterior':>10s} {'broad pair':>10s} {'gated to it':>11s} {'gate w/o it':>11s}")
+    for solver in ("convex", "cholesky"):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            m = ProductOfMixtures((K, K), solver=solver, max_iter=em_iter, reg=1e-6,
+                                  reg_covar=STUDY_REG_COVAR, wishart_scale=STUDY_REG_COVAR, pca=pca,
+                                  init_kwargs=STUDY_INIT, random_state=0,
+                                  mstep_options={"max_iter": 5} if solver == "cholesky" else None
+                                  ).fit(train.X, train.W)
+        broad = int(np.argmax(np.linalg.eigvalsh(m.pair_covariances_)[:, -1] * (m.weights_ > 0)))
+        for split, ds in (("train", train), ("test", test)):
+            means = m.expert_means(ds.X)  # (n, P, dw)
+            # (n, P): task error of every pair's mean at every point
+            errs = np.stack([evaluate(task, train.basis, means[:, k], ds.X)[1].sum(axis=1)
+                             for k in range(m.n_experts)], axis=1)
+            idx = np.arange(len(ds.X))
+            log_gate = m.log_gating_proba(ds.X)
+            own = log_gate.argmax(axis=1)
+            log_gate[:, broad] = -np.inf
+            without = log_gate.argmax(axis=1)
+            post = (m.pair_responsibilities(ds.X, ds.W).reshape(len(ds.X), -1).argmax(axis=1)
+                    if split == "train" else None)
+            post_mse = f"{errs[idx, post].mean():10.4f}" if post is not None else f"{'':10s}"
+            print(f"{solver:9s} {m.log_likelihood_history_[-1]:9.3f} {split:6s} {errs.min(axis=1).mean():10.4f} "
+                  f"{errs[idx, own].mean():9.4f} {post_mse} {broad:10d} {np.mean(own == broad):11.2f} "
+                  f"{errs[idx, without].mean():11.4f}")
+        var = np.linalg.eigvalsh(m.pair_covariances_)
+        print(f"{'':9s} pair weights {np.round(m.weights_, 3).tolist()}; broad pair {broad}: weight "
+              f"{m.weights_[broad]:.3f}, variances {var[broad, 0]:.1e} .. {var[broad, -1]:.1e} "
+              f"(other live pairs at most {np.max(np.delete(var[:, -1], broad)[np.delete(m.weights_ > 0, broad)]):.1e})")
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cases", nargs="+", default=["10:3", "10:5", "rank:3", "rank:5"],
@@ -149,10 +198,16 @@ def main(argv=None):
     parser.add_argument("--drake-max-p", type=int, default=10)
     parser.add_argument("--cvxpy-max-p", type=int, default=10)
     parser.add_argument("--convex-only", action="store_true", help="only the convex solvers")
+    parser.add_argument("--gate-diagnosis", action="store_true",
+                        help="expert learning with both solvers: why the own gate picks worse pairs")
+    parser.add_argument("--gate-k", type=int, default=3, help="pairs per set of --gate-diagnosis")
     args = parser.parse_args(argv)
     pin_blas_threads(1)
     print("command:", " ".join(["python", *sys.argv]))
     print(blas_info())
+    if args.gate_diagnosis:
+        gate_diagnosis(args.gate_k)
+        return 0
     ds = generate_demos(make_task("task1"), 500, seed=0, progress=False)
     summary = []
     for case in args.cases:

@@ -315,6 +315,21 @@ class ProductOfMixtures(GaussianGatedMixture, EMMixture, BaseEstimator):
     ``accepted=False``).
     Parameters are checked to be finite after every iteration; they are never NaN.
 
+    **Own gating vs best pair.** The model is a maximum-likelihood fit of the demonstrated w,
+    and on near-deterministic demonstrations the global M-step makes most pairs very precise
+    (variances near ``reg``) while a pair whose factors are broad along some direction survives
+    as a "background" pair: the demonstrations no precise pair fits (to within its tiny
+    variance) have non-negligible density only under it, so their posterior p(k | x, w) -- the
+    labels the Gaussian gate is fitted to -- is that pair, although its mean misses the task.
+    The gate reproduces these labels faithfully and picks the background pair in its region of
+    x, so the gated test-cycle error is far above the best pair's, while the best pair (another,
+    precise pair whose mean meets the task with weights far from the demonstration's: the task is
+    redundant in w) is excellent. The local Cholesky M-step keeps the pairs broader, and the
+    background pair dies. This is the model's criterion (likelihood of w, not task error), not
+    an inconsistency of the parameters: ``benchmarks/bench_expert_mstep.py --gate-diagnosis``
+    prints the evidence (posterior-label error on the training data, the share of test points
+    gated to the broadest pair, the gated error without it).
+
     **Solver choice.** ``"convex"`` (default) solves every expert M-step globally (Newton barrier
     method, see ``expert_mstep``); ``"cholesky"`` is the thesis's local form; a truncated local
     M-step (``solver="lbfgs"``, ``mstep_options={"max_iter": 100}``) still keeps EM monotone
