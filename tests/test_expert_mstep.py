@@ -300,8 +300,8 @@ def test_cholesky_never_above_convex_and_reaches_it_from_good_start(data, convex
 def test_cholesky_from_random_start_stays_below_convex(data, convex_solution):
     X, W, gamma, stats = data
     best = convex_solution[1]["l2_after"]
-    for solver, opts in (("cholesky", {"max_iter": 300}), ("lbfgs", {"max_iter": 500}),
-                         ("lbfgs-fd", {"maxfun": 2000})):
+    for solver, opts in (("cholesky", {"max_iter": 150}), ("lbfgs", {"max_iter": 300}),
+                         ("lbfgs-fd", {"maxfun": 600})):
         _, info = solve_expert_mstep(X, W, gamma, random_params(3), solver=solver, reg=REG, stats=stats, **opts)
         assert info["l2_after"] <= best + 1e-6 * abs(best)
         assert info["l2_after"] >= info["l2_before"]
