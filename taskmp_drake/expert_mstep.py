@@ -109,6 +109,7 @@ __all__ = [
     "convex_mstep_cvxpy",
     "SOLVERS",
     "MIN_PRECISION",
+    "NEWTON_TOL",
     "MAX_MEMORY",
     "mstep_memory",
     "check_mstep_memory",
