@@ -109,6 +109,7 @@ __all__ = [
     "convex_mstep_cvxpy",
     "SOLVERS",
     "MIN_PRECISION",
+    "NEWTON_TOL",
     "MAX_MEMORY",
     "mstep_memory",
     "check_mstep_memory",
@@ -119,6 +120,9 @@ _LOG2PI = np.log(2.0 * np.pi)
 #: Default lower bound on factor precisions in whitened coordinates: no factor variance exceeds
 #: 1 / MIN_PRECISION times the global residual variance (every factor covariance exists).
 MIN_PRECISION = 1e-3
+#: duality-gap target of the Newton solver per unit of total weight (nats per data point): far below
+#: anything EM resolves, and above the round-off of l2 on near-deterministic data (1e-10 stalled)
+NEWTON_TOL = 1e-8
 _WARM_MU0 = 1e-4  # first barrier weight of a warm-started Newton solve (option warm_start)
 _WARM_MAX_NEWTON = 60  # Newton steps a warm start may take before the cold solve takes over
 _MAX_LOG_DIAG = 600.0  # exp(a) beyond this overflows the objective; such points count as infeasible
@@ -1037,7 +1041,7 @@ def _block_psd_solve(a_blocks, cross, d_blocks, g1, g2):
     return None
 
 
-def _solve_convex_newton(stats, reg, eps, start, tol=1e-10, max_newton=300, mu_factor=0.05, mu0=10.0, loose=0.1):
+def _solve_convex_newton(stats, reg, eps, start, tol=NEWTON_TOL, max_newton=300, mu_factor=0.05, mu0=10.0, loose=0.1):
     """Maximise the regularised l2 over factor natural parameters with P_k >= eps I: barrier Newton.
 
     A primal log-barrier method on F_mu = l2 + mu sum_k log det(P_k - eps I): Newton steps with
@@ -1365,8 +1369,8 @@ def solve_expert_mstep(X, W, gamma, init_params, solver="convex", reg=1e-6, stat
         coordinates of :class:`_Whitening`), ``eps`` (lower bound on factor precisions in the
         solver's coordinates; default ``min_precision``, i.e. with whitening no factor variance
         exceeds 1/min_precision times the global residual variance, without it
-        ``min_precision`` / average data variance), ``min_precision`` (``MIN_PRECISION``), ``tol`` (Newton / Clarabel
-        gap/feasibility tolerances, 1e-10), ``regauge`` (True: split closest to the start).
+        ``min_precision`` / average data variance), ``min_precision`` (``MIN_PRECISION``), ``tol`` (Newton
+        duality-gap target per unit weight, ``NEWTON_TOL``; Clarabel gap/feasibility tolerances, 1e-10), ``regauge`` (True: split closest to the start).
         convex with ``backend="scs"``: ``scs_tol`` (eps_abs = eps_rel, 1e-7).
         convex with the Newton backend: ``warm_start`` (False; True: ``init_params`` is near the
         optimum, so the barrier starts at a small weight; a cold solve follows if that does not
@@ -1458,7 +1462,7 @@ def solve_expert_mstep(X, W, gamma, init_params, solver="convex", reg=1e-6, stat
             if backend in ("auto", "newton"):
                 ref = init_params.to_natural()
                 start = white.forward(ref) if whiten else ref
-                tol = opts.get("tol", 1e-10)
+                tol = opts.get("tol", NEWTON_TOL)
                 nat, status, details = None, "", {}
                 if opts.get("warm_start", False):
                     # a start near the optimum (the previous EM iteration's convex solution) is
