@@ -37,7 +37,6 @@ from taskmp_drake._paths import models_dir
 from taskmp_drake.fileio import atomic_write
 
 def _models_dir():
-
     return models_dir()
 
 

@@ -41,7 +41,6 @@ EXIT_USAGE = 2  # argparse's own status for bad arguments; used for every expect
 
 
 def _version():
-
     return __version__
 
 

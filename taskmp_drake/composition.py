@@ -151,7 +151,6 @@ def product_gates(product, names, task, basis, X_gate, errors, seed, criterion="
 
 
 def _error_rows(method, task, basis, preds, data, extras):
-
     rows = []
     for split, X in data.items():
         _, te, ce = evaluate(task, basis, preds[split], X)

@@ -598,7 +598,6 @@ def _polish_chunk(args):
 
 
 def _worker_init(parent_pid=None):
-
     pin_blas_threads(1)
     if parent_pid is not None:  # a killed parent must not leave its workers running
 
@@ -1193,7 +1192,6 @@ def default_cache_dir():
 
 
 def _version():
-
     return taskmp_drake.__version__
 
 

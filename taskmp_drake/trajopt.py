@@ -248,7 +248,6 @@ class EndEffectorPoseTask:
 
 
 def _as_task(task_or_arm, via_time):
-
     if isinstance(task_or_arm, PlanarArm):
         return EndEffectorPoseTask(task_or_arm, 0.5 if via_time is None else via_time)
     required = ("arm", "via_time", "residual", "residual_jacobian")

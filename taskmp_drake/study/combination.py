@@ -33,14 +33,13 @@ import numpy as np
 from taskmp_drake.study import evaluate as E
 from taskmp_drake.study.config import ConfigError, StudyConfig, option, thesis
 from taskmp_drake.study.data import base_task, make_task, task_names
-from taskmp_drake.study.selection import Choice
+from taskmp_drake.study.selection import Choice, prior_and_knn_cells
 from taskmp_drake import gates as G
 from taskmp_drake import plotting
 from taskmp_drake.gates import GATES
 from taskmp_drake.product import ProductTaskMP
 from taskmp_drake.study import logs
 from taskmp_drake.study.data import cell_data
-from taskmp_drake.study.selection import candidates
 from taskmp_drake.study.tables import claims_table, curve, stats_columns, table
 from taskmp_drake.tasks import SUB_TASKS
 
@@ -51,12 +50,10 @@ RANGE_SETTINGS = {"wide": "", "narrow": "-narrow"}
 
 
 def _gate_choices():
-
     return tuple(GATES)
 
 
 def _combined_choices():
-
     return tuple(SUB_TASKS)
 
 
@@ -174,7 +171,6 @@ def _common(cfg, task, trial, K, splits):
 
 
 def _fit_product(p, Xtr, Wtr):
-
     t0 = time.perf_counter()
     K = p["n_components"]
     split = sub_columns(p["task"])
@@ -187,16 +183,8 @@ def _fit_product(p, Xtr, Wtr):
 
 
 def selection_cells(cfg):
-
-    out = []
-    for task in cfg.tasks:
-        for v in candidates(cfg, CHOICES[0]):
-            for K in cfg.selection_components:
-                for t in range(cfg.trials):
-                    out.append({**_common(cfg, task, t, K, ("train", "validation")),
-                                "model": cfg.model_options(v), "reg_covar": v,
-                                "knn_grid": candidates(cfg, CHOICES[1])})
-    return out
+    """One cell per (task, prior on the grid, selection K, trial), on train and validation only."""
+    return prior_and_knn_cells(cfg, CHOICES, _common)
 
 
 def selection_cell(p):
@@ -375,7 +363,6 @@ def _methods(cfg):
 
 
 def _style(method):
-
     fam = method.split("/")[-1] if method.startswith("product/") else method.split("/")[0]
     return {"color": plotting.colour(fam),
             "linestyle": "-" if method.startswith("product/") else
@@ -397,7 +384,6 @@ def _values(task):
 
 
 def report(cfg, run_dir, rows, log):
-
     figures, sections = [], []
     for task in cfg.tasks:
         keys = {task} | {range_key(task, r) for r in cfg.range_settings}
@@ -411,7 +397,6 @@ def report(cfg, run_dir, rows, log):
 
 
 def _task_report(cfg, run_dir, rows, log, task):
-
     M = len(sub_tasks(task))
     MK = f"{M} K"
     values = _values(task)

@@ -356,7 +356,6 @@ def _claims(cfg, sel):
 
 
 def _curves(cfg, sel, rows, M):
-
     var_colours = {"deterministic": "tab:red", "secondary-goal": "tab:green",
                    "nominal-posture": "tab:orange"}
     styles = {"single": {"color": plotting.COLOURS["single"], "linestyle": "--", "marker": "s"},

@@ -141,7 +141,6 @@ def check_value(name, value, md):
 
 
 def _task_choices():
-
     return task_names()
 
 

@@ -17,7 +17,6 @@ from taskmp_drake.tasks import make_task as _make
 
 
 def _variants():
-
     return {
         "task1-narrow": ("task1", {"y_11": (-1.0, 1.0), "y_ee": (-1.0, 1.0)}),
         "task2-wide": ("task2", dict(TASK2_WIDE_RANGES)),

@@ -53,7 +53,6 @@ def rows_for(method, task, basis, predict, data, trial, extras=None, n_examples=
 
 
 def fit_taskmp(model_options, n_components, seed, X, W):
-
     t0 = time.perf_counter()
     model = TaskMP(n_components=n_components, random_state=seed, **model_options).fit(X, W)
     return model, fit_info(model, time.perf_counter() - t0)
@@ -89,6 +88,5 @@ def fitted_gate(name, source, X, W, ctx, errors_cache):
 
 
 def gate_predict(source, gate):
-
     src = G.as_expert_source(source)
     return lambda X: src.pair_means(X, np.asarray(gate.choose(X)))

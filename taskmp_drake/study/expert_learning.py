@@ -108,7 +108,6 @@ def _fit(p, kind, Xtr, Wtr):
 
 
 def _evaluate(pom, kind, gates, p, task, basis, data, extras):
-
     rows = []
     for name in gates:
         if name == "best-pair":
@@ -121,14 +120,12 @@ def _evaluate(pom, kind, gates, p, task, basis, data, extras):
 
 
 def selection_cells(cfg):
-
     return [{**_common(cfg, t, K, ("train", "validation")), "model": cfg.model_options(v),
              "reg_covar": v} for v in candidates(cfg, CHOICES[0])
             for K in cfg.selection_components for t in range(cfg.trials)]
 
 
 def selection_cell(p):
-
     sets, Xtr, Wtr = cell_data(p, ("train", "validation"))
     pom, _hist, extras = _fit(p, "naive", Xtr, Wtr)
     return _evaluate(pom, "naive", ("gaussian",), p, sets["train"].task, sets["train"].basis,
@@ -144,7 +141,6 @@ def cells(cfg, chosen):
 
 
 def cell(p):
-
     sets, Xtr, Wtr = cell_data(p, ("train", "validation", "test"))
     kind = p["model_kind"]
     pom, hist, extras = _fit(p, kind, Xtr, Wtr)
@@ -156,7 +152,6 @@ def cell(p):
 
 
 def report(cfg, run_dir, rows, log):
-
     figures = []
     kinds = ["naive"] + list(cfg.solvers)
     colours = {"naive": "tab:green", "convex": "tab:red", "cholesky": "tab:blue"}

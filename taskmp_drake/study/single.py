@@ -13,19 +13,17 @@ import numpy as np
 
 from taskmp_drake.study import evaluate as E
 from taskmp_drake.study.config import ConfigError, StudyConfig, option, thesis
-from taskmp_drake.study.selection import Choice
+from taskmp_drake.study.selection import Choice, prior_and_knn_cells
 from taskmp_drake import plotting
 from taskmp_drake.gates import GATES
 from taskmp_drake.study import logs
 from taskmp_drake.study.data import cell_data
-from taskmp_drake.study.selection import candidates
 from taskmp_drake.study.tables import claims_table, curve, stats_columns, table
 
 NAME = "single"
 
 
 def _method_choices():
-
     return ("gating",) + tuple(g for g in GATES if g != "product-of-gatings")
 
 
@@ -73,16 +71,8 @@ def _common(cfg, task, trial, K, splits):
 
 
 def selection_cells(cfg):
-
-    out = []
-    for task in cfg.tasks:
-        for v in candidates(cfg, CHOICES[0]):
-            for K in cfg.selection_components:
-                for t in range(cfg.trials):
-                    out.append({**_common(cfg, task, t, K, ("train", "validation")),
-                                "model": cfg.model_options(v), "reg_covar": v,
-                                "knn_grid": candidates(cfg, CHOICES[1])})
-    return out
+    """One cell per (task, prior on the grid, selection K, trial), on train and validation only."""
+    return prior_and_knn_cells(cfg, CHOICES, _common)
 
 
 def selection_cell(p):
