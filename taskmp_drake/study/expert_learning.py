@@ -14,6 +14,7 @@ import warnings
 from dataclasses import dataclass
 
 import numpy as np
+from sklearn.exceptions import ConvergenceWarning
 
 from taskmp_drake.study import evaluate as E
 from taskmp_drake.study.config import ConfigError, StudyConfig, option, thesis
@@ -39,7 +40,7 @@ class Config(StudyConfig):
                          cli=False)
     components: list = option([2, 3, 4, 5], "components per expert set (Fig. 17)", "ints",
                               minimum=1, metavar="K")
-    solvers: list = option(["cholesky"], "M-step solvers (convex: slow on these demonstrations)",
+    solvers: list = option(["cholesky"], "M-step solvers (convex: the global natural-parameter M-step)",
                            "strs", choices=("convex", "cholesky"))
     gates: list = option(list(GATES), "evaluations of each product", "strs", choices=GATES)
     loglik_components: int = option(3, "components per set of the log-likelihood figure (Fig. 18)",
@@ -50,6 +51,10 @@ class Config(StudyConfig):
     mstep_options: dict = option({"cholesky": {"max_iter": 5}}, "per-solver M-step options (the "
                                  "thesis's five optimiser iterations for cholesky)", "dict",
                                  cli=False)
+    wishart_scale: float = option(None, "Wishart scale of the learned product's gate prior "
+                                  "(ProductOfMixtures: relative to the average per-point "
+                                  "scatter; not TaskMP's reg_covar); none = the number chosen "
+                                  "for reg_covar", "float", nullable=True, minimum=0)
     selection_components: list = option([3], "components per set at which the prior is selected",
                                         "ints", minimum=1, metavar="K")
 
@@ -70,7 +75,8 @@ def _common(cfg, trial, K, splits):
     s = cfg.seeds(trial)
     p = {"study": NAME, "task": "task1", "trial": trial, "n_components": K,
          "model_seed": s["model_seed"], "demos": cfg.demo_options(), "criterion": cfg.criterion,
-         "em_iter": cfg.em_iter, "pca": cfg.pca, "mstep_options": cfg.mstep_options}
+         "em_iter": cfg.em_iter, "pca": cfg.pca, "mstep_options": cfg.mstep_options,
+         "wishart_scale": cfg.wishart_scale}
     for split in splits:
         p[f"{split}_seed"] = s[f"{split}_seed"]
         p[f"n_{split}"] = getattr(cfg, f"n_{split}")
@@ -79,15 +85,12 @@ def _common(cfg, trial, K, splits):
 
 def _fit(p, kind, Xtr, Wtr):
     """The product of mixtures of a cell (``kind``: "naive" or a solver), fitted."""
-    from sklearn.exceptions import ConvergenceWarning
-
-
     opts, K = p["model"], p["n_components"]
     t0 = time.perf_counter()
     pom = ProductOfMixtures(
         n_components=(K, K), solver="convex" if kind == "naive" else kind,
         max_iter=0 if kind == "naive" else p["em_iter"], reg_covar=opts["reg_covar"], pca=p["pca"],
-        wishart_scale=opts["reg_covar"],  # the gate prior's own name; this value keeps the old setting
+        wishart_scale=opts["reg_covar"] if p.get("wishart_scale") is None else p["wishart_scale"],
         init_kwargs={k: opts[k] for k in ("ridge", "standardize", "tol", "max_iter", "n_init")
                      if k in opts},
         mstep_options=dict(p.get("mstep_options") or {}).get(kind), random_state=p["model_seed"])
@@ -213,7 +216,11 @@ def report(cfg, run_dir, rows, log):
                                {**w, "method": f"{s}/gaussian"}, {**w, "method": "naive/gaussian"}))
     tables.append(claims_table("Claims (paired trials)", claims))
     text = [f"Thesis: {thesis(NAME).get('text', '')}",
-            f"Ours: {cfg.n_train} training points, PCA {cfg.pca}, {cfg.em_iter} EM iterations."]
+            f"Ours: {cfg.n_train} training points, PCA {cfg.pca}, {cfg.em_iter} EM iterations; "
+            "Wishart scale of the learned product's gate "
+            + (f"{cfg.wishart_scale} (given)." if cfg.wishart_scale is not None else
+               "= the number chosen for reg_covar (a scale relative to the average per-point "
+               "scatter, not TaskMP's prior on standardised covariances).")]
     if hists:
         for name, h in hists.items():
             monotone = bool(np.all(np.diff(h) >= -1e-8 * np.abs(h).max()))
