@@ -502,10 +502,16 @@ def test_help_states_the_defaults_of_the_code(capsys):
     with pytest.raises(SystemExit):
         main(["study", "--help"])
     text = " ".join(capsys.readouterr().out.split())
-    cls = S.get("single").Config
-    assert f"(default {cls.__dataclass_fields__['trials'].default};" in text
+    # the defaults stated are what a run without --quick uses: the field default or the preset's
+    trials = {name: S.make_config(name).trials for name in S.STUDIES}
+    quick = {name: S.make_config(name, quick=True).trials for name in S.STUDIES}
+    stated = "(default " + "; ".join(f"{n} {t}" for n, t in trials.items()) + "; quick " + \
+        "; ".join(f"{n} {t}" for n, t in quick.items()) + ")"
+    assert stated in text, stated
+    assert trials["composition"] != trials["single"]  # the preset's value, not the field's
     assert "--reg-covar-grid" in text and "0.003 0.01 0.03 0.1" in text
-    assert "default cholesky" in text  # the expert-learning solvers
+    solvers = " ".join(S.make_config("expert-learning").solvers)
+    assert f"(default {solvers})" in text  # the expert-learning solvers of its full preset
 
 
 def test_run_folder_lock_config_and_advice(tmp_path, cache_dir, capsys):

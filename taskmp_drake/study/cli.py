@@ -56,16 +56,17 @@ def _fmt_default(v):
 
 
 def _options():
-    """Option name -> (field metadata, {study: (default, quick value)}) over all studies."""
+    """Option name -> (field metadata, {study: (full-preset value, quick value)}) over all studies."""
     out = {}
     for name in STUDIES:
         cls = get(name).Config
-        quick = preset(name, "quick")
+        quick, full = preset(name, "quick"), preset(name, "full")
         for f in dataclasses.fields(cls):
             if not f.metadata.get("cli", True):
                 continue
             default = f.default_factory() if f.default_factory is not dataclasses.MISSING \
                 else f.default
+            default = full.get(f.name, default)  # what a run without --quick uses
             entry = out.setdefault(f.name, (f.metadata, {}))
             entry[1][name] = (default, quick.get(f.name, default))
     return out
