@@ -160,16 +160,6 @@ CHOICES = (Choice("reg_covar", "reg_covar_grid", "product/gaussian"),
            Choice("knn_neighbors", "knn_grid", "product/knn", after=("reg_covar",)))
 
 
-def _common(cfg, task, trial, K, splits):
-    s = cfg.seeds(trial)
-    p = {"study": NAME, "task": task, "trial": trial, "n_components": K,
-         "model_seed": s["model_seed"], "demos": cfg.demo_options(), "criterion": cfg.criterion}
-    for split in splits:
-        p[f"{split}_seed"] = s[f"{split}_seed"]
-        p[f"n_{split}"] = getattr(cfg, f"n_{split}")
-    return p
-
-
 def _fit_product(p, Xtr, Wtr):
     t0 = time.perf_counter()
     K = p["n_components"]
@@ -184,7 +174,7 @@ def _fit_product(p, Xtr, Wtr):
 
 def selection_cells(cfg):
     """One cell per (task, prior on the grid, selection K, trial), on train and validation only."""
-    return prior_and_knn_cells(cfg, CHOICES, _common)
+    return prior_and_knn_cells(cfg, CHOICES)
 
 
 def selection_cell(p):
@@ -234,7 +224,7 @@ def _task_cells(cfg, chosen, task):
     for K in cfg.components:
         for kind in ["product"] + list(cfg.baselines):
             for t in range(cfg.trials):
-                c = {**_common(cfg, task, t, K, splits), **extra, "part": "components",
+                c = {**cfg.cell_params(task, t, K, splits), **extra, "part": "components",
                      "model_kind": kind, "range_setting": "wide", "n_used": cfg.n_train}
                 if kind == "product":
                     c.update(gates=cfg.gates, surface=bool(t == 0 and K == surf_K),
@@ -244,7 +234,7 @@ def _task_cells(cfg, chosen, task):
         for n in cfg.sizes:
             for kind in ("product", "single"):
                 for t in range(cfg.trials):
-                    c = {**_common(cfg, range_key(task, rs), t, cfg.size_components, splits),
+                    c = {**cfg.cell_params(range_key(task, rs), t, cfg.size_components, splits),
                          **extra, "part": "sizes", "model_kind": kind, "range_setting": rs,
                          "n_used": n}
                     if kind == "product":

@@ -214,6 +214,19 @@ class StudyConfig:
                 "validation": [x["validation_seed"] for x in s],
                 "test": [x["test_seed"] for x in s]}
 
+    def cell_params(self, task, trial, K, splits):
+        """The parameters every cell of a study shares: task, trial, K, the trial's model seed,
+        demonstration options, criterion, and the seed and size of each split the cell reads
+        (a selection cell gets no test seed)."""
+        s = self.seeds(trial)
+        p = {"study": self.STUDY, "task": task, "trial": trial, "n_components": K,
+             "model_seed": s["model_seed"], "demos": self.demo_options(),
+             "criterion": self.criterion}
+        for split in splits:
+            p[f"{split}_seed"] = s[f"{split}_seed"]
+            p[f"n_{split}"] = getattr(self, f"n_{split}")
+        return p
+
     def model_options(self, reg_covar):
         """Keyword arguments of every TaskMP (``reg_covar`` as selected or given)."""
         return {"ridge": self.ridge, "reg_covar": float(reg_covar), "standardize": self.standardize,

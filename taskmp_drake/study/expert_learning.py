@@ -72,15 +72,8 @@ CHOICES = (Choice("reg_covar", "reg_covar_grid", "naive/gaussian"),)
 
 
 def _common(cfg, trial, K, splits):
-    s = cfg.seeds(trial)
-    p = {"study": NAME, "task": "task1", "trial": trial, "n_components": K,
-         "model_seed": s["model_seed"], "demos": cfg.demo_options(), "criterion": cfg.criterion,
-         "em_iter": cfg.em_iter, "pca": cfg.pca, "mstep_options": cfg.mstep_options,
-         "wishart_scale": cfg.wishart_scale}
-    for split in splits:
-        p[f"{split}_seed"] = s[f"{split}_seed"]
-        p[f"n_{split}"] = getattr(cfg, f"n_{split}")
-    return p
+    return {**cfg.cell_params("task1", trial, K, splits), "em_iter": cfg.em_iter, "pca": cfg.pca,
+            "mstep_options": cfg.mstep_options, "wishart_scale": cfg.wishart_scale}
 
 
 def _fit(p, kind, Xtr, Wtr):

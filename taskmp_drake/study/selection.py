@@ -119,17 +119,16 @@ def finite(x):
     return x is not None and math.isfinite(x)
 
 
-def prior_and_knn_cells(cfg, choices, common):
+def prior_and_knn_cells(cfg, choices):
     """Selection cells of a study choosing (covariance prior, KNN neighbours): one cell per
     (task, prior on the grid of ``choices[0]``, selection K, trial), on train and validation only;
-    each cell evaluates every neighbour count of ``choices[1]``'s grid. ``common(cfg, task, trial,
-    K, splits)`` is the study's cell parameters."""
+    each cell evaluates every neighbour count of ``choices[1]``'s grid."""
     out = []
     for task in cfg.tasks:
         for v in candidates(cfg, choices[0]):
             for K in cfg.selection_components:
                 for t in range(cfg.trials):
-                    out.append({**common(cfg, task, t, K, ("train", "validation")),
+                    out.append({**cfg.cell_params(task, t, K, ("train", "validation")),
                                 "model": cfg.model_options(v), "reg_covar": v,
                                 "knn_grid": candidates(cfg, choices[1])})
     return out

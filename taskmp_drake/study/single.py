@@ -57,22 +57,12 @@ CHOICES = (Choice("reg_covar", "reg_covar_grid", "gating"),
            Choice("knn_neighbors", "knn_grid", "knn", after=("reg_covar",)))
 
 
-def _common(cfg, task, trial, K, splits):
-    s = cfg.seeds(trial)
-    p = {"study": NAME, "task": task, "trial": trial, "n_components": K,
-         "model_seed": s["model_seed"], "demos": cfg.demo_options(), "criterion": cfg.criterion}
-    for split in splits:
-        p[f"{split}_seed"] = s[f"{split}_seed"]
-        p[f"n_{split}"] = getattr(cfg, f"n_{split}")
-    return p
-
-
 # ---------------------------------------------------------------------------- selection
 
 
 def selection_cells(cfg):
     """One cell per (task, prior on the grid, selection K, trial), on train and validation only."""
-    return prior_and_knn_cells(cfg, CHOICES, _common)
+    return prior_and_knn_cells(cfg, CHOICES)
 
 
 def selection_cell(p):
@@ -103,7 +93,7 @@ def cells(cfg, chosen):
         for K in cfg.components:
             for t in range(cfg.trials):
                 rc = chosen["reg_covar"][task]
-                out.append({**_common(cfg, task, t, K, ("train", "validation", "test")),
+                out.append({**cfg.cell_params(task, t, K, ("train", "validation", "test")),
                             "model": cfg.model_options(rc), "reg_covar": rc, "methods": cfg.methods,
                             "knn_neighbors": chosen["knn_neighbors"][task],
                             "n_candidates": cfg.n_candidates})
