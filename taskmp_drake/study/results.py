@@ -15,14 +15,14 @@ import re
 import sys
 from pathlib import Path
 
-from taskmp_drake.study.registry import STUDIES, get
+from taskmp_drake.study.registry import STUDIES, get, make_config
 from taskmp_drake.study.tables import render
 from taskmp_drake.fileio import atomic_write
-from taskmp_drake.study.config import preset
 
 #: Tables of a run that RESULTS.md shows (titles matching one of these; claims always).
 HEADLINE = (r"mean over trials \[95", r"mean \[95", r"every statistic", r"cost per query",
-            r"microseconds per query", r"FK\) evaluations", r"information share")
+            r"microseconds per query", r"FK\) evaluations", r"information share",
+            r"best non-oracle gate")
 
 
 def _typed_rows(path):
@@ -43,16 +43,16 @@ def _typed_rows(path):
 
 
 def differences(study, cfg_json):
-    """Options (CLI spelling) in which a run's configuration differs from the full preset."""
+    """Options (CLI spelling) in which a run's configuration differs from the full preset's.
 
-    cls = get(study).Config
-    full = preset(study, "full")
+    Compared with the configuration a run at the defaults gets (so fields a study derives from
+    others, e.g. the composition study's selection units in ``tasks``, differ only when those
+    others do)."""
+    default = make_config(study).fields()
     out = []
-    for f in dataclasses.fields(cls):
-        default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
-        default = full.get(f.name, default)
+    for f in dataclasses.fields(get(study).Config):
         v = cfg_json.get(f.name)
-        if v != default:
+        if v != default[f.name]:
             text = " ".join(map(str, v)) if isinstance(v, list) else ("none" if v is None else v)
             out.append(f"--{f.name.replace('_', '-')} {text}")
     return out
