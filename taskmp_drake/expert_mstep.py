@@ -1291,7 +1291,9 @@ def mstep_memory(solver, n_experts1, n_experts2, n_weights, n_task_b, backend="a
 
     ``"cholesky"``: Drake hands the cost an AutoDiff vector whose gradient is the identity over
     all (I + J) * (p * (dx + 1) + p(p+1)/2 + 1) variables, i.e. a dense n_var x n_var matrix,
-    and SNOPT keeps a dense quasi-Newton matrix of the same size: 2 * 8 * n_var^2.
+    the cost's AutoDiff temporaries hold at least two more of that size, and SNOPT keeps a dense
+    quasi-Newton matrix of the same size: 4 * 8 * n_var^2 (two copies underestimated it: a 2 x 2
+    M-step at p = 80 estimated at 2.9 GiB ran out of a 6 GiB address space).
     ``"convex"`` (Newton): per pair an m x m curvature block (m = p(p+1)/2 + p(dx+1)) in a few
     copies and its Kronecker pieces (p^2 x p d), the I m x J m eliminated coupling and the
     J m x J m Schur complement of the block solve.
@@ -1303,7 +1305,7 @@ def mstep_memory(solver, n_experts1, n_experts2, n_weights, n_task_b, backend="a
     if solver == "cholesky":
         n_a = p * p if full_triangle else p * (p + 1) // 2
         n_var = n_f * (p * d + n_a + 1)
-        return 2 * 8 * n_var**2
+        return 4 * 8 * n_var**2
     if solver == "convex":
         if backend in ("auto", "newton"):
             m = p * (p + 1) // 2 + p * d

@@ -482,9 +482,10 @@ def test_full_dimension_cholesky_is_refused_up_front_with_the_memory():
         solve_expert_mstep(X, W, gamma, start, solver="cholesky", reg=REG)
     with pytest.raises(ValueError, match="memory"):
         solve_expert_mstep(X, W, gamma, start, solver="convex", reg=REG)
-    # the estimate is the dense n_var x n_var AutoDiff gradient (and SNOPT's matrix) of ~82k variables
+    # the estimate is four dense n_var x n_var matrices (the AutoDiff gradient, two temporaries of
+    # the cost, SNOPT's quasi-Newton matrix) of ~82k variables
     n_var = 4 * (200 * 3 + 200 * 201 // 2 + 1)
-    assert em.mstep_memory("cholesky", 2, 2, 200, 3) == 16 * n_var**2
+    assert em.mstep_memory("cholesky", 2, 2, 200, 3) == 32 * n_var**2
 
 
 def test_lbfgs_mstep_memory_is_order_p_squared_per_pair():

@@ -792,19 +792,19 @@ def test_second_run_on_a_busy_folder_refuses_before_touching_anything(finished_r
 @pytest.mark.slow
 def test_rerun_killed_early_does_not_truncate_the_logs(finished_run, monkeypatch):
     import taskmp_drake.study as S
-    import taskmp_drake.sweep as sweep_mod
+    import taskmp_drake.study.runner as runner_mod
 
     base, cfg, run_dir = finished_run
     before = _log_state(run_dir)
 
-    real = sweep_mod.run_sweep
+    real = runner_mod.run_sweep
 
     def killed(fn, cells, store, *a, **k):
         if Path(store).name == "cells.jsonl":  # the sweep that runs with the logs open
             raise KeyboardInterrupt  # stands in for a SIGKILL right after the logs were opened
         return real(fn, cells, store, *a, **k)
 
-    monkeypatch.setattr(sweep_mod, "run_sweep", killed)
+    monkeypatch.setattr(runner_mod, "run_sweep", killed)  # the name the runner calls
     with pytest.raises(KeyboardInterrupt):
         S.run_study(cfg, out=base / "out", n_jobs=1, progress=False)
     monkeypatch.undo()

@@ -2,7 +2,7 @@
 
 import numpy as np
 from taskmp_drake import plotting
-from taskmp_drake.study.data import load_demos
+from taskmp_drake.study import data
 
 
 def strip_artefacts(rows):
@@ -76,7 +76,7 @@ def examples(log, run_dir, cfg, rows, method, cache_dir=None, n_times=50):
         if not cand:
             continue
         best = min(cand, key=lambda r: r["mse"])
-        test = load_demos(task_name, best["n_test"], best["test_seed"], cfg.demo_options(),
+        test = data.load_demos(task_name, best["n_test"], best["test_seed"], cfg.demo_options(),
                           cache_dir)
         task, basis = test.task, test.basis
         art = best["artefacts"]
