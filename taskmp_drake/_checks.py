@@ -88,6 +88,15 @@ def as_float_array(name, value, ndim=None, shape=None, allow_nonfinite=False):
     return arr
 
 
+def as_trailing_array(name, value, n, context=""):
+    """``value`` as a float array of shape (..., n) (checked by :func:`as_float_array`); the
+    error names the wanted shape, then ``context`` (e.g. " for a 7-joint arm"), then the shape."""
+    value = as_float_array(name, value)
+    if value.ndim < 1 or value.shape[-1] != n:
+        raise ValueError(f"{name} must have shape (..., {n}){context}, got {value.shape}")
+    return value
+
+
 def check_int(name, value, minimum=None, maximum=None):
     """Return ``value`` as int, raising TypeError for non-integers and ValueError out of range."""
     if isinstance(value, bool) or not isinstance(value, numbers.Integral):

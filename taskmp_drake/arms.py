@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from taskmp_drake._checks import as_float_array, check_int, check_positive
+from taskmp_drake._checks import as_trailing_array, check_int, check_positive
 from taskmp_drake._paths import models_dir
 from taskmp_drake.fileio import atomic_write
 
@@ -522,13 +522,7 @@ class Arm:
         return f"Arm(n_joints={self.n_joints}, ee_frame={self.ee_frame_name!r})"
 
     def _check_config(self, Q):
-        Q = as_float_array("Q", Q)
-        if Q.ndim < 1 or Q.shape[-1] != self.n_joints:
-            raise ValueError(
-                f"Q must have shape (..., {self.n_joints}) for a {self.n_joints}-joint arm, "
-                f"got {Q.shape}"
-            )
-        return Q
+        return as_trailing_array("Q", Q, self.n_joints, f" for a {self.n_joints}-joint arm")
 
     def within_limits(self, Q, tol=0.0):
         """Whether every joint of each configuration is within [lower - tol, upper + tol]."""
@@ -635,12 +629,7 @@ class PlanarArm(Arm):
 
     # ------------------------------------------------------------------ fast numpy path
     def _check_q(self, Q):
-        Q = as_float_array("Q", Q)
-        if Q.ndim < 1 or Q.shape[-1] != self.n_links:
-            raise ValueError(
-                f"Q must have shape (..., {self.n_links}) for a {self.n_links}-link arm, got {Q.shape}"
-            )
-        return Q
+        return as_trailing_array("Q", Q, self.n_links, f" for a {self.n_links}-link arm")
 
     def joint_positions(self, Q):
         """Base and tip positions of every link.

@@ -47,7 +47,8 @@ import numbers
 
 import numpy as np
 
-from taskmp_drake._checks import as_float_array, check_int, check_positive, check_random_state
+from taskmp_drake._checks import (as_float_array, as_trailing_array, check_int, check_positive,
+                                  check_random_state)
 from taskmp_drake.arms import Arm, PlanarArm, cross3, planar_fk, planar_tip_kinematics
 
 #: The wide Task2 box (x, y, phi) of earlier versions; it straddles the jump of the min-norm map
@@ -213,22 +214,10 @@ class Task:
 
     # ------------------------------------------------------------------ input checks
     def _check_q(self, q_v):
-        q_v = as_float_array("q_v", q_v)
-        if q_v.ndim < 1 or q_v.shape[-1] != self.n_links:
-            raise ValueError(
-                f"q_v must have shape (..., {self.n_links}) for the {self.n_links}-link arm, "
-                f"got {q_v.shape}"
-            )
-        return q_v
+        return as_trailing_array("q_v", q_v, self.n_links, f" for the {self.n_links}-link arm")
 
     def _check_x(self, X):
-        X = as_float_array("X", X)
-        if X.ndim < 1 or X.shape[-1] != self.dim:
-            raise ValueError(
-                f"X must have shape (..., {self.dim}) with columns {list(self.variable_names)}, "
-                f"got {X.shape}"
-            )
-        return X
+        return as_trailing_array("X", X, self.dim, f" with columns {list(self.variable_names)}")
 
     # ------------------------------------------------------------------ public interface
     def sample(self, n, random_state=None):
@@ -329,9 +318,7 @@ class Task:
         if not check:
             return self._lagrangian_hessian(q_v, lam)
         q_v = self._check_q(q_v)
-        lam = as_float_array("lam", lam)
-        if lam.ndim < 1 or lam.shape[-1] != self.n_constraints:
-            raise ValueError(f"lam must have shape (..., {self.n_constraints}), got {lam.shape}")
+        lam = as_trailing_array("lam", lam, self.n_constraints)
         return self._lagrangian_hessian(q_v, lam)
 
     def _lagrangian_hessian(self, q_v, lam):
