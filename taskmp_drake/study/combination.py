@@ -479,32 +479,27 @@ def _task_report(cfg, run_dir, rows, log, task):
               row_label="method"),
     ]
     src = "Thesis" if task == "task1" else "Thesis (on Task1)"
-    claims = []
-    if "best-pair" in cfg.gates:
-        for gate in ("gaussian", "knn"):
-            if gate in cfg.gates:
-                claims.append((f"{src}: exhaustive selection below the {gate} gate at K = {Kmax}",
-                               {**g, "method": "product/best-pair"}, {**g, "method": f"product/{gate}"}))
-    if "knn" in cfg.gates and "gaussian" in cfg.gates:
-        claims.append((f"{src}: KNN below the re-learned Gaussian gating at K = {Kmax}",
-                       {**g, "method": "product/knn"}, {**g, "method": "product/gaussian"}))
-    if "product-of-gatings" in cfg.gates and "gaussian" in cfg.gates:
-        claims.append((f"{src}: the re-learned gating below the product of gatings (Eq. 42) at "
-                       f"K = {Kmax}", {**g, "method": "product/gaussian"},
-                       {**g, "method": "product/product-of-gatings"}))
-    if "single" in cfg.baselines and "knn" in cfg.gates:
-        claims.append((f"{src}: the product (KNN) below a single TaskMP of {MK} = {M * Kmax}",
-                       {**g, "method": "product/knn"}, {**g, "method": "single"}))
-    if "gmr" in cfg.baselines and "knn" in cfg.gates:
-        claims.append((f"ours: the product (KNN) below gmr with {MK} = {M * Kmax}",
-                       {**g, "method": "product/knn"}, {**g, "method": "gmr"}))
-    if "verified" in cfg.gates and "gaussian" in cfg.gates:
-        claims.append((f"ours: verified top-{cfg.n_candidates} below the Gaussian gate it wraps",
-                       {**g, "method": "product/verified"}, {**g, "method": "product/gaussian"}))
-    if "best-pair" in cfg.gates and "single" in cfg.baselines:
-        claims.append((f"ours: the product's exhaustive selection below a single TaskMP of {MK} "
-                       f"= {M * Kmax}", {**g, "method": "product/best-pair"},
-                       {**g, "method": "single"}))
+    # (claim, method A, method B); a claim is made when the run has both methods
+    candidates = [
+        (f"{src}: exhaustive selection below the gaussian gate at K = {Kmax}",
+         "product/best-pair", "product/gaussian"),
+        (f"{src}: exhaustive selection below the knn gate at K = {Kmax}",
+         "product/best-pair", "product/knn"),
+        (f"{src}: KNN below the re-learned Gaussian gating at K = {Kmax}",
+         "product/knn", "product/gaussian"),
+        (f"{src}: the re-learned gating below the product of gatings (Eq. 42) at K = {Kmax}",
+         "product/gaussian", "product/product-of-gatings"),
+        (f"{src}: the product (KNN) below a single TaskMP of {MK} = {M * Kmax}",
+         "product/knn", "single"),
+        (f"ours: the product (KNN) below gmr with {MK} = {M * Kmax}", "product/knn", "gmr"),
+        (f"ours: verified top-{cfg.n_candidates} below the Gaussian gate it wraps",
+         "product/verified", "product/gaussian"),
+        (f"ours: the product's exhaustive selection below a single TaskMP of {MK} = {M * Kmax}",
+         "product/best-pair", "single"),
+    ]
+    present = {f"product/{gate}" for gate in cfg.gates} | set(cfg.baselines)
+    claims = [(title, {**g, "method": a}, {**g, "method": b}) for title, a, b in candidates
+              if a in present and b in present]
     for col, label in values:
         tables.append(claims_table(f"{task}: claims at the largest K (paired trials), {label}",
                                    claims, value=col))
