@@ -293,15 +293,17 @@ def run(cfg, out="logs", run_id=None, n_jobs=None, scheduler=None, progress=True
         n_done = len(cells) if not report_only else sum(Cell(c).key in finished for c in cells)
         atomic_write(run_dir / "summary.md", summary(cfg, run_dir, sections, table, sel_md, chosen,
                                                      seconds, data_seconds, len(cells),
-                                                     len(computed), n_done))
+                                                     len(computed), n_done, codes))
     return {"run_dir": run_dir, "rows": rows, "chosen": chosen, "n_cells": len(cells),
             "n_computed": len(computed), "seconds": seconds, "data_seconds": data_seconds,
             "files": sorted(p.name for p in run_dir.iterdir())}
 
 
 def summary(cfg, run_dir, sections, rows, sel_md, chosen, seconds, data_seconds, n_cells,
-            n_computed, n_done=None):
-    """summary.md: configuration, seeds, selection, wall time, then every table of the study."""
+            n_computed, n_done=None, codes=()):
+    """summary.md: configuration, seeds, selection, wall time, then every table of the study.
+
+    ``codes``: the code identities that computed the folder's cells (:func:`record_code`)."""
     seeds = cfg.seed_lists()
     lines = [f"# {cfg.STUDY} study — run `{run_dir.name}`", "",
              f"Preset `{cfg.preset}`: {cfg.n_train} training / {cfg.n_validation} validation / "
@@ -314,7 +316,7 @@ def summary(cfg, run_dir, sections, rows, sel_md, chosen, seconds, data_seconds,
              f"shared machine); {n_computed} of {n_cells} final cells computed now, the rest "
              "resumed from `cells.jsonl`.",
              f"Chosen on validation data: {json.dumps(chosen, sort_keys=True)}.",
-             "Code: " + "; ".join(f"`{c}`" for c in record_code(run_dir))
+             "Code: " + "; ".join(f"`{c}`" for c in codes)
              + " (every code that computed cells of this folder, `code.json`)."]
     if n_done is not None and n_done < n_cells:
         lines.append(f"> Interrupted run: {n_done} of {n_cells} final cells finished; the tables "
