@@ -939,7 +939,7 @@ def test_report_only_renders_an_interrupted_run_from_its_finished_cells(single_r
 
 def test_run_folder_records_every_code_that_computed_its_cells(tmp_path):
     """Resumed cells keep the results of the code that computed them: code.json names it."""
-    from taskmp_drake.study.runner import code_identity, record_code
+    from taskmp_drake.study.runner import UNKNOWN_CODE, code_identity, record_code
 
     now = code_identity()
     assert now.startswith("taskmp_drake ")
@@ -947,6 +947,27 @@ def test_run_folder_records_every_code_that_computed_its_cells(tmp_path):
     assert record_code(tmp_path) == [now]  # the same code is recorded once
     (tmp_path / "code.json").write_text('["taskmp_drake 0.0.1 @ 000000000000"]')
     assert record_code(tmp_path) == ["taskmp_drake 0.0.1 @ 000000000000", now]
+    assert record_code(tmp_path, computes=False) == ["taskmp_drake 0.0.1 @ 000000000000", now]
+    # cells stored before code.json existed are of unknown code; a report-only run adds nothing
+    other = tmp_path / "old"
+    other.mkdir()
+    (other / "cells.jsonl").write_text('{"key": "k"}\n')
+    assert record_code(other, computes=False) == [UNKNOWN_CODE]
+    assert record_code(other) == [UNKNOWN_CODE, now]
     (tmp_path / "code.json").write_text('{"not": "a list"}')
     with pytest.raises(ValueError, match="code.json is not valid"):
         record_code(tmp_path)
+
+
+def test_resuming_cells_of_other_code_warns_and_the_summary_names_both(tmp_path, cache_dir):
+    from taskmp_drake.study.runner import code_identity
+
+    cfg = tiny("single", tasks=["task2"], components=[1])
+    run_dir = S.run_study(cfg, out=tmp_path, n_jobs=1, progress=False,
+                          cache_dir=cache_dir)["run_dir"]
+    assert json.loads((run_dir / "code.json").read_text()) == [code_identity()]
+    (run_dir / "code.json").write_text('["taskmp_drake 0.0.1 @ 000000000000"]')
+    with pytest.warns(UserWarning, match="computed by other code.*0.0.1"):
+        S.run_study(cfg, out=tmp_path, n_jobs=1, progress=False, cache_dir=cache_dir)
+    text = (run_dir / "summary.md").read_text()
+    assert "`taskmp_drake 0.0.1 @ 000000000000`" in text and f"`{code_identity()}`" in text

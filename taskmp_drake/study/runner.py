@@ -16,13 +16,10 @@ from pathlib import Path
 from taskmp_drake import __version__
 from taskmp_drake._paths import git_commit
 from taskmp_drake.fileio import FolderLock, atomic_write
-from taskmp_drake.study import config as C
-from taskmp_drake.study import data, logs, selection, tables
+from taskmp_drake.study import config as C, data, logs, selection, tables
 from taskmp_drake.runlog import RunLog
 from taskmp_drake.study.registry import CELL_FUNCTIONS, get
-from taskmp_drake.sweep import Cell
-from taskmp_drake.sweep import connect
-from taskmp_drake.sweep import read_store, run_sweep
+from taskmp_drake.sweep import Cell, connect, read_store, run_sweep
 
 
 def config_hash(cfg):
@@ -133,15 +130,22 @@ def code_identity():
     return f"taskmp_drake {__version__}" + ("" if commit is None else f" @ {commit[:12]}")
 
 
-def record_code(run_dir):
-    """Append this invocation's code identity to ``code.json``; returns every identity recorded.
+#: The identity recorded for cells a folder held before it had a ``code.json``.
+UNKNOWN_CODE = "unknown (cells computed before code.json was kept)"
+
+
+def record_code(run_dir, computes=True, now=None):
+    """Every code identity that computed cells of ``run_dir`` (``code.json``), with this
+    invocation's (``now``, default :func:`code_identity`) appended when it ``computes`` (a
+    ``--report-only`` run computes nothing).
 
     Finished cells are resumed by their parameters only, so a folder whose cells were computed by
     other code would silently mix results: the caller warns about it and the summary lists every
     identity (start a new ``--run-id`` to recompute everything with the current code).
     """
     path = run_dir / "code.json"
-    seen = []
+    store = run_dir / "cells.jsonl"
+    seen = [UNKNOWN_CODE] if not path.exists() and store.exists() and store.stat().st_size else []
     if path.exists():
         try:
             seen = json.loads(path.read_text())
@@ -150,8 +154,8 @@ def record_code(run_dir):
         except ValueError as exc:
             raise ValueError(f"{path} is not valid ({exc}); delete it to continue (it only "
                              "records which code computed the cells)") from None
-    now = code_identity()
-    if now not in seen:
+    now = code_identity() if now is None else now
+    if computes and now not in seen:
         seen = seen + [now]
         atomic_write(path, json.dumps(seen, indent=1) + "\n")
     return seen
@@ -225,10 +229,12 @@ def run(cfg, out="logs", run_id=None, n_jobs=None, scheduler=None, progress=True
                  connect_timeout=connect_timeout, lock=False)
     with FolderLock(run_dir):  # held for the whole run, before anything in the folder is touched
         write_config(cfg, run_dir)
-        codes = record_code(run_dir)
-        if len(codes) > 1 and not report_only and (run_dir / "cells.jsonl").exists():
+        now = code_identity()
+        codes = record_code(run_dir, computes=not report_only, now=now)
+        others = [c for c in codes if c != now]
+        if others and not report_only:
             warnings.warn(f"{run_dir}: finished cells were computed by other code "
-                          f"({', '.join(codes[:-1])}) than this invocation ({codes[-1]}); they are "
+                          f"({', '.join(others)}) than this invocation ({now}); they are "
                           "resumed as they are -- pass another --run-id to recompute everything",
                           stacklevel=2)
         # ---- selection on validation data (no test seed reaches these cells)
