@@ -95,8 +95,7 @@ import numpy as np
 from taskmp_drake._checks import as_float_array, check_int, check_via_time
 from taskmp_drake.fileio import atomic_open
 from taskmp_drake.tasks import TASKS, Task, make_task, task_from_config
-from taskmp_drake._paths import cache_dir
-from taskmp_drake._paths import git_commit
+from taskmp_drake._paths import cache_dir, git_commit
 from taskmp_drake._threads import pin_blas_threads
 from taskmp_drake.promp import Basis
 from taskmp_drake.sweep import exit_with_parent

@@ -17,8 +17,7 @@ from taskmp_drake.study.config import _choices, preset
 from taskmp_drake.cli import configure_process
 from taskmp_drake.fileio import LockedError
 from taskmp_drake.study.runner import check_output_dir, check_run_id, check_scheduler
-from taskmp_drake.sweep import SchedulerUnreachableError
-from taskmp_drake.sweep import add_sweep_arguments
+from taskmp_drake.sweep import SchedulerUnreachableError, add_sweep_arguments
 
 ALL = "all"
 

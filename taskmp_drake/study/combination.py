@@ -30,16 +30,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from taskmp_drake.study import evaluate as E
+from taskmp_drake.study import evaluate as E, logs
 from taskmp_drake.study.config import ConfigError, StudyConfig, option, thesis
-from taskmp_drake.study.data import base_task, make_task, task_names
+from taskmp_drake.study.data import base_task, cell_data, make_task, task_names
 from taskmp_drake.study.selection import Choice, prior_and_knn_cells
-from taskmp_drake import gates as G
-from taskmp_drake import plotting
+from taskmp_drake import gates as G, plotting
 from taskmp_drake.gates import GATES
 from taskmp_drake.product import ProductTaskMP
-from taskmp_drake.study import logs
-from taskmp_drake.study.data import cell_data
 from taskmp_drake.study.tables import claims_table, curve, stats_columns, table
 from taskmp_drake.tasks import SUB_TASKS
 

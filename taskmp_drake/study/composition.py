@@ -47,13 +47,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from taskmp_drake import composition as C
+from taskmp_drake import composition as C, plotting
 from taskmp_drake.study import data
 from taskmp_drake.study.config import ConfigError, StudyConfig, option
 from taskmp_drake.study.selection import Choice, candidates
 from taskmp_drake.study.tables import claims_table, match, table
 from taskmp_drake.subtask_demos import VARIABILITY
-from taskmp_drake import plotting
 from taskmp_drake.study.stats import describe
 
 NAME = "composition"

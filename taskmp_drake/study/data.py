@@ -11,9 +11,7 @@ Datasets are generated in the parent process before the sweep, so workers only r
 import os
 import time
 from taskmp_drake.demos import generate_demos
-from taskmp_drake.tasks import TASK2_WIDE_RANGES
-from taskmp_drake.tasks import TASKS
-from taskmp_drake.tasks import make_task as _make
+from taskmp_drake.tasks import TASK2_WIDE_RANGES, TASKS, make_task as _make
 
 
 def _variants():

@@ -16,16 +16,13 @@ from dataclasses import dataclass
 import numpy as np
 from sklearn.exceptions import ConvergenceWarning
 
-from taskmp_drake.study import evaluate as E
+from taskmp_drake.study import evaluate as E, logs
 from taskmp_drake.study.config import ConfigError, StudyConfig, option, thesis
-from taskmp_drake.study.selection import Choice
-from taskmp_drake import gates as G
-from taskmp_drake import plotting
+from taskmp_drake.study.selection import Choice, candidates
+from taskmp_drake import gates as G, plotting
 from taskmp_drake.expert_learning import ProductOfMixtures
-from taskmp_drake.study import logs
 from taskmp_drake.study.combination import nearest
 from taskmp_drake.study.data import cell_data
-from taskmp_drake.study.selection import candidates
 from taskmp_drake.study.tables import claims_table, curve, table
 
 NAME = "expert-learning"

@@ -11,12 +11,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from taskmp_drake.study import evaluate as E
+from taskmp_drake.study import evaluate as E, logs
 from taskmp_drake.study.config import ConfigError, StudyConfig, option, thesis
 from taskmp_drake.study.selection import Choice, prior_and_knn_cells
 from taskmp_drake import plotting
 from taskmp_drake.gates import GATES
-from taskmp_drake.study import logs
 from taskmp_drake.study.data import cell_data
 from taskmp_drake.study.tables import claims_table, curve, stats_columns, table
 
