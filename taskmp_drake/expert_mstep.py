@@ -124,6 +124,10 @@ MIN_PRECISION = 1e-3
 #: anything EM resolves, and above the round-off of l2 on near-deterministic data (1e-10 stalled)
 NEWTON_TOL = 1e-8
 _WARM_MU0 = 1e-4  # first barrier weight of a warm-started Newton solve (option warm_start)
+#: duality-gap bound of the first centring of a cold Newton solve, nats per unit of total weight:
+#: the first barrier weight is mu0 = NEWTON_GAP0 * total weight / (number of barrier terms)
+NEWTON_GAP0 = 0.1
+_MAX_EXPAND = 10  # a full Newton step may be stretched up to 2**_MAX_EXPAND times (forward tracking)
 _WARM_MAX_NEWTON = 60  # Newton steps a warm start may take before the cold solve takes over
 _MAX_LOG_DIAG = 600.0  # exp(a) beyond this overflows the objective; such points count as infeasible
 
@@ -1041,7 +1045,7 @@ def _block_psd_solve(a_blocks, cross, d_blocks, g1, g2):
     return None
 
 
-def _solve_convex_newton(stats, reg, eps, start, tol=NEWTON_TOL, max_newton=300, mu_factor=0.05, mu0=10.0, loose=0.1):
+def _solve_convex_newton(stats, reg, eps, start, tol=NEWTON_TOL, max_newton=300, mu_factor=0.01, mu0=None, loose=0.1):
     """Maximise the regularised l2 over factor natural parameters with P_k >= eps I: barrier Newton.
 
     A primal log-barrier method on F_mu = l2 + mu sum_k log det(P_k - eps I): Newton steps with
@@ -1051,6 +1055,14 @@ def _solve_convex_newton(stats, reg, eps, start, tol=NEWTON_TOL, max_newton=300,
     bound mu * (I + J) * p is below ``tol`` times the total weight. The objective is concave, so
     the result is the global optimum to that gap.
 
+    Two choices set the number of Newton steps. The first barrier weight (``mu0`` None) gives a
+    gap bound of ``NEWTON_GAP0`` nats per unit of weight: a large mu0 only adds centrings, since the
+    start (an under-confident naive product) is far from every centre anyway. And a full Newton
+    step that increases F_mu is stretched (t = 2, 4, ...) while F_mu keeps increasing: from
+    precisions too small by a factor s, Newton on N/2 log det P - 1/2 tr(P S) only doubles them
+    per step (about log2 s damped steps of N p/2 log 2 each); forward tracking covers that
+    distance in a few. Any step that increases F_mu keeps the method's convergence guarantee.
+
     Parameters
     ----------
     stats : ExpertStats
@@ -1059,6 +1071,8 @@ def _solve_convex_newton(stats, reg, eps, start, tol=NEWTON_TOL, max_newton=300,
     start : tuple (P1, H1, P2, H2)
         Start (need not be strictly feasible: precisions are lifted to >= 2 eps).
     tol, max_newton, mu_factor : float, int, float
+    mu0 : float, optional
+        First barrier weight; None: from ``NEWTON_GAP0`` (a warm start passes a small one).
 
     Returns
     -------
@@ -1090,6 +1104,8 @@ def _solve_convex_newton(stats, reg, eps, start, tol=NEWTON_TOL, max_newton=300,
     n_tot = float(st.n.sum())
     n_barrier = int(free.sum()) * p
     gap_target = tol * max(n_tot, 1.0)
+    if mu0 is None:
+        mu0 = NEWTON_GAP0 * max(n_tot, 1.0) / n_barrier
 
     def split(prec, info):
         return prec[:n_i], info[:n_i], prec[n_i:], info[n_i:]
@@ -1171,6 +1187,11 @@ def _solve_convex_newton(stats, reg, eps, start, tol=NEWTON_TOL, max_newton=300,
                 t *= 0.5
             else:
                 break  # no progress possible at this mu (round-off): move on
+            for _ in range(_MAX_EXPAND if t == 1.0 else 0):  # forward tracking (see docstring)
+                f_try = value(x + 2.0 * t * step, mu)
+                if not f_try > f_new:
+                    break
+                t, f_new = 2.0 * t, f_try
             x = x + t * step
             f_cur = f_new
         centrings += 1
@@ -1469,7 +1490,7 @@ def solve_expert_mstep(X, W, gamma, init_params, solver="convex", reg=1e-6, stat
                 if opts.get("warm_start", False):
                     # a start near the optimum (the previous EM iteration's convex solution) is
                     # close to the central path at a small mu: begin there, fall back to a cold
-                    # start (mu0 = 10) if that does not end optimal
+                    # start if that does not end optimal
                     nat, status, details = _solve_convex_newton(
                         s_solve, reg_solve, eps, start=start, tol=tol, mu0=_WARM_MU0,
                         max_newton=_WARM_MAX_NEWTON)
