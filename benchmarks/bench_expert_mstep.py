@@ -8,7 +8,7 @@ rank (lossless), 3 x 3 and 5 x 5 pairs. On each case, in one process with BLAS p
 
 * ``convex newton``   -- the default convex M-step: structured Newton barrier method in numpy;
 * ``convex drake``    -- the same problem as a Drake MathematicalProgram (log-det cost, Schur LMIs),
-  Clarabel (``--drake-max-p``: only up to that p by default, it is slow at the rank);
+  Clarabel (only up to p = ``--drake-max-p``; at the rank it takes tens of seconds);
 * ``cvxpy``           -- the independent cvxpy formulation, Clarabel (``--cvxpy-max-p`` likewise);
 * ``cholesky best/S`` -- the thesis's Eq. 56 form with SNOPT from S starts (the naive product and
   S - 1 random perturbations of it), ``--snopt-iter`` major iterations each; best l2 and mean time.
@@ -195,8 +195,8 @@ def main(argv=None):
     parser.add_argument("--reg", type=float, default=1e-6, help="expert regulariser (study default)")
     parser.add_argument("--starts", type=int, default=3, help="Cholesky starts")
     parser.add_argument("--snopt-iter", type=int, default=500, help="SNOPT major iterations per start")
-    parser.add_argument("--drake-max-p", type=int, default=10)
-    parser.add_argument("--cvxpy-max-p", type=int, default=10)
+    parser.add_argument("--drake-max-p", type=int, default=30)
+    parser.add_argument("--cvxpy-max-p", type=int, default=30)
     parser.add_argument("--convex-only", action="store_true", help="only the convex solvers")
     parser.add_argument("--gate-diagnosis", action="store_true",
                         help="expert learning with both solvers: why the own gate picks worse pairs")

@@ -53,11 +53,14 @@ Solvers
         J m x J m Schur complement (:func:`_block_psd_solve`) instead of the (I + J) m system.
         The information gauge (H_1i + D, H_2j - D) is removed by holding one factor's H fixed.
     ``"clarabel"`` / ``"scs"``
-        The same problem as a Drake ``MathematicalProgram``: ``AddMaximizeLogDeterminantCost``
-        per pair, an epigraph matrix T_ij with the Schur-complement LMI [[T, (HL)^T], [HL, P]] >= 0
-        for the matrix-fractional term, LMIs for the bounds. Per pair one 2p x 2p PSD block and p
-        exponential cones (log det) and one (p + r) LMI, independent of n; interior-point cost
-        grows steeply with p (``benchmarks/bench_expert_mstep.py`` compares the backends).
+        The same problem as a Drake ``MathematicalProgram`` in the residual form and within-pair
+        scaling of :class:`_ConicFrame` (exact rewrites without which the conic solvers stop far
+        short of the optimum on near-deterministic demonstrations): ``AddMaximizeLogDeterminantCost``
+        per pair, an epigraph matrix T_ij with the Schur-complement LMI [[T, E^T], [E, P]] >= 0,
+        E = (H - P beta*) F, for the matrix-fractional term, LMIs for the bounds. Per pair one
+        2p x 2p PSD block and p exponential cones (log det) and one (p + r) LMI, independent of n;
+        interior-point cost grows steeply with p (``benchmarks/bench_expert_mstep.py`` compares
+        the backends with each other and with :func:`convex_mstep_cvxpy`).
 ``"cholesky"`` (the thesis's)
     Sigma = A^T A + exp(a) I with A upper-triangular (Eq. 56); only the upper-triangle entries are
     decision variables (no equality constraints), the cost is a custom Drake cost that returns our
@@ -698,52 +701,133 @@ def _active_pairs(stats, tol=1e-12):
     return [(i, j) for i, j in zip(*np.nonzero(stats.n > tol * max(1.0, float(stats.n.max()))))]
 
 
-def _build_convex_program(stats, reg, eps):
-    """MathematicalProgram of the convex M-step (minimises -l2 up to a constant)."""
+class _ConicFrame:
+    """Data and coordinates of the conic formulations (Drake, cvxpy) of the convex M-step.
+
+    Interior-point conic solvers stop far short of the optimum on near-deterministic
+    demonstrations (or fail with "insufficient progress") when given the natural-parameter form
+    directly. Two exact rewrites fix that; the optimum is unchanged.
+
+    *Residual form.* With a pair's own least-squares fit beta*_ij = S_wx S_xx^+ and residual
+    scatter R_ij = S_ww - beta* S_xx beta*^T (S_wx lies in the row space of S_xx, so this is exact),
+
+        tr(P S_ww) - 2 tr(H S_wx^T) + tr(H^T P^-1 H S_xx) = tr(P R) + tr(E^T P^-1 E),
+        E = (H - P beta*) F,  F F^T = S_xx,
+
+    so a pair contributes N/2 log det P - 1/2 tr(P (R + N reg)) - 1/2 tr(E^T P^-1 E), with E affine
+    in (P, H) and zero at the pair's own fit. The natural form instead asks the solver to cancel
+    terms of the size of the between-pair mean structure, many decades above the residuals.
+
+    *Within-pair scaling.* w'' = L^-1 w with L L^T = sum_ij (R_ij + N_ij reg) / sum_ij N_ij, the
+    pooled within-pair residual covariance: precisions P'' = L^T P L, information H'' = L^T H;
+    the bound P >= eps I becomes P'' >= eps L^T L. The global whitening (:class:`_Whitening`)
+    makes the *global* residual of order one, but the pairs' own residuals are many decades
+    smaller on near-deterministic demonstrations; this scaling brings them to order one too.
+
+    Factors without an active pair are not variables (their value does not change the
+    objective); :meth:`solution` gives them ``fill`` or the broadest allowed precision, 2 eps I,
+    with zero information.
+    """
+
+    def __init__(self, stats, reg, eps, rtol=1e-12):
+        n_i, n_j, p, d = stats.shape
+        self.shape = stats.shape
+        self.pairs = _active_pairs(stats)
+        active = np.zeros((n_i, n_j), dtype=bool)
+        for i, j in self.pairs:
+            active[i, j] = True
+        self.free = (active.any(axis=1), active.any(axis=0))
+        reg_mat = _reg_matrix(reg, p)
+        eps_mat = _reg_matrix(eps, p)
+        self.eps = eps_mat
+        fits = []
+        pooled = np.zeros((p, p))
+        for i, j in self.pairs:
+            eig, vec = np.linalg.eigh(stats.s_xx[i, j])
+            keep = eig > rtol * max(float(eig[-1]), 1e-300)
+            vec, eig = vec[:, keep], eig[keep]
+            beta = (stats.s_wx[i, j] @ vec) / eig @ vec.T  # S_wx S_xx^+
+            resid = _sym(stats.s_ww[i, j] - (stats.s_wx[i, j] @ vec) / eig @ (stats.s_wx[i, j] @ vec).T)
+            resid = resid + stats.n[i, j] * reg_mat
+            fits.append((beta, resid, vec * np.sqrt(eig)))
+            pooled += resid
+        n_tot = float(sum(stats.n[i, j] for i, j in self.pairs))
+        low = np.linalg.cholesky(_sym(pooled) / max(n_tot, 1e-300) + 1e-12 * np.trace(reg_mat) / p * np.eye(p))
+        self.low = low  # L: P'' = L^T P L, H'' = L^T H
+        self.low_inv = scipy.linalg.solve_triangular(low, np.eye(p), lower=True)
+        m = self.low_inv
+        #: per active pair: (n, R'' + n reg'', beta'', F) in the scaled coordinates
+        self.data = [(float(stats.n[i, j]), _sym(m @ resid @ m.T), m @ beta, fac)
+                     for (i, j), (beta, resid, fac) in zip(self.pairs, fits)]
+        self.bound = _sym(low.T @ eps_mat @ low)  # P'' >= bound
+
+    def linear_coefficients(self):
+        """Per factor, the matrix C_k of the linear cost 1/2 tr(P''_k C_k): sums of R'' over its pairs."""
+        n_i, n_j, p, _ = self.shape
+        coef = (np.zeros((n_i, p, p)), np.zeros((n_j, p, p)))
+        for (i, j), (_, resid, _, _) in zip(self.pairs, self.data):
+            coef[0][i] += resid
+            coef[1][j] += resid
+        return coef
+
+    def solution(self, prec1, info1, prec2, info2, fill=None):
+        """Scaled-coordinate factors (None for a factor without pairs) -> solver coordinates."""
+        n_i, n_j, p, d = self.shape
+        out = []
+        for k, (precs, infos) in enumerate(((prec1, info1), (prec2, info2))):
+            pk = np.empty((len(precs), p, p))
+            hk = np.empty((len(precs), p, d))
+            for m, (pr, hi) in enumerate(zip(precs, infos)):
+                if pr is None:
+                    pk[m] = fill[2 * k][m] if fill is not None else 2.0 * self.eps
+                    hk[m] = fill[2 * k + 1][m] if fill is not None else 0.0
+                else:
+                    pk[m] = _sym(self.low_inv.T @ _sym(pr) @ self.low_inv)
+                    hk[m] = self.low_inv.T @ hi
+            out += [pk, hk]
+        return tuple(out)
+
+
+def _build_convex_program(frame):
+    """MathematicalProgram of the convex M-step in the frame's residual form (minimises -l2 + const)."""
     from pydrake.solvers import MathematicalProgram
 
-    n_i, n_j, p, d = stats.shape
+    n_i, n_j, p, d = frame.shape
     prog = MathematicalProgram()
     iu = np.triu_indices(p)
-    # symmetric weight matrix mapping upper-triangle entries to tr(S P)
+    # symmetric weight matrix mapping upper-triangle entries to tr(C P)
     tri_w = np.where(iu[0] == iu[1], 1.0, 2.0)
-    prec_vars = [[prog.NewSymmetricContinuousVariables(p, f"P{k}_{m}") for m in range(n)]
-                 for k, n in ((1, n_i), (2, n_j))]
-    info_vars = [[prog.NewContinuousVariables(p, d, f"H{k}_{m}") for m in range(n)]
-                 for k, n in ((1, n_i), (2, n_j))]
-    eye = np.eye(p)
-    for pv in prec_vars[0] + prec_vars[1]:
-        prog.AddLinearMatrixInequalityConstraint(pv - eps * eye)
-    # linear part of the objective, accumulated per factor: minimise
-    #   1/2 tr(P_k * sum (S_ww + N R)) - tr(H_k * sum S_wx^T) + 1/2 sum tr(T)
-    s_reg = stats.s_ww + stats.n[..., None, None] * _reg_matrix(reg, p)
-    coef_p = (s_reg.sum(1), s_reg.sum(0))
-    coef_h = (stats.s_wx.sum(1), stats.s_wx.sum(0))
+    prec_vars = [[prog.NewSymmetricContinuousVariables(p, f"P{k}_{m}") if frame.free[k - 1][m] else None
+                  for m in range(n)] for k, n in ((1, n_i), (2, n_j))]
+    info_vars = [[prog.NewContinuousVariables(p, d, f"H{k}_{m}") if frame.free[k - 1][m] else None
+                  for m in range(n)] for k, n in ((1, n_i), (2, n_j))]
+    coef = frame.linear_coefficients()
     for k in range(2):
-        for m, (pv, hv) in enumerate(zip(prec_vars[k], info_vars[k])):
-            prog.AddLinearCost(0.5 * coef_p[k][m][iu] * tri_w, 0.0, pv[iu])
-            prog.AddLinearCost(-coef_h[k][m].ravel(), 0.0, hv.ravel())
-    for i, j in _active_pairs(stats):
+        for m, pv in enumerate(prec_vars[k]):
+            if pv is None:
+                continue
+            prog.AddLinearMatrixInequalityConstraint(pv - frame.bound)
+            prog.AddLinearCost(0.5 * coef[k][m][iu] * tri_w, 0.0, pv[iu])
+    for (i, j), (n, _, beta, fac) in zip(frame.pairs, frame.data):
         prec = prec_vars[0][i] + prec_vars[1][j]
         cost, _, _ = prog.AddMaximizeLogDeterminantCost(prec)
         ev = cost.evaluator()
-        ev.UpdateCoefficients(0.5 * stats.n[i, j] * ev.a(), 0.5 * stats.n[i, j] * ev.b())
-        low = _matrix_sqrt_factor(stats.s_xx[i, j])
-        r = low.shape[1]
+        ev.UpdateCoefficients(0.5 * n * ev.a(), 0.5 * n * ev.b())
+        r = fac.shape[1]
         if r == 0:
             continue
         tvar = prog.NewSymmetricContinuousVariables(r, f"T_{i}_{j}")
         prog.AddLinearCost(0.5 * np.ones(r), 0.0, np.diagonal(tvar).copy())
-        hl = (info_vars[0][i] + info_vars[1][j]) @ low  # (p, r) expressions
-        lmi = np.block([[tvar, hl.T], [hl, prec]])
-        prog.AddLinearMatrixInequalityConstraint(lmi)
+        resid = (info_vars[0][i] + info_vars[1][j] - prec @ beta) @ fac  # (p, r) affine expressions
+        prog.AddLinearMatrixInequalityConstraint(np.block([[tvar, resid.T], [resid, prec]]))
     return prog, prec_vars, info_vars
 
 
-def _solve_convex_drake(stats, reg, eps, backend="clarabel", verbose=False, tol=1e-10, scs_tol=1e-7):
-    """Solve the convex M-step with Drake.
+def _solve_convex_drake(stats, reg, eps, backend="clarabel", verbose=False, tol=1e-10, scs_tol=1e-7, fill=None):
+    """Solve the convex M-step with Drake (in the coordinates of :class:`_ConicFrame`).
 
-    ``reg`` is a scalar or a (p, p) matrix R (scatter term S_ww + N_ij R). Returns
+    ``reg`` is a scalar or a (p, p) matrix R (scatter term S_ww + N_ij R). ``fill``: factors
+    (P1, H1, P2, H2) whose entries are returned for factors without an active pair. Returns
     ((prec1, info1, prec2, info2) or None, status string, details dict).
     """
     from pydrake.solvers import ClarabelSolver, CommonSolverOption, ScsSolver, SolverOptions
@@ -751,7 +835,8 @@ def _solve_convex_drake(stats, reg, eps, backend="clarabel", verbose=False, tol=
     # numpy checks the FPU flags after object-dtype loops over Drake symbolic values and then
     # warns spuriously ("invalid value"); the expressions themselves are exact
     with np.errstate(invalid="ignore", over="ignore"):
-        prog, prec_vars, info_vars = _build_convex_program(stats, reg, eps)
+        frame = _ConicFrame(stats, reg, eps)
+        prog, prec_vars, info_vars = _build_convex_program(frame)
     solvers = {"clarabel": ClarabelSolver, "scs": ScsSolver}
     if backend not in solvers:
         raise ValueError(f"backend must be one of {sorted(solvers)}, got {backend!r}")
@@ -787,16 +872,19 @@ def _solve_convex_drake(stats, reg, eps, backend="clarabel", verbose=False, tol=
         details["iterations"] = int(getattr(det, "iterations", getattr(det, "iter", -1)))
     except Exception:  # solver details are informational only
         pass
-    sol = [
-        [np.array([_sym(result.GetSolution(pv)) for pv in prec_vars[k]]) for k in range(2)],
-        [np.array([result.GetSolution(hv) for hv in info_vars[k]]) for k in range(2)],
-    ]
-    return (sol[0][0], sol[1][0], sol[0][1], sol[1][1]), "; ".join(tried), details
+    sol = [[[None if v is None else result.GetSolution(v) for v in vars_[k]] for k in range(2)]
+           for vars_ in (prec_vars, info_vars)]
+    return frame.solution(sol[0][0], sol[1][0], sol[0][1], sol[1][1], fill=fill), "; ".join(tried), details
 
 
 def convex_mstep_cvxpy(stats, reg=1e-6, eps=None, min_precision=None, solver="CLARABEL", whiten=True,
                        solver_options=None):
     """Independent cvxpy formulation of the convex M-step (``cp.log_det``, ``cp.matrix_frac``).
+
+    The problem is the one :func:`solve_expert_mstep` solves, posed in the residual form and the
+    within-pair scaling of :class:`_ConicFrame` (exact rewrites that the conic solvers need on
+    near-deterministic demonstrations); cvxpy's own canonicalisation and solver do the rest, so
+    agreement with the Drake program and the Newton solver checks all three.
 
     Parameters
     ----------
@@ -821,40 +909,44 @@ def convex_mstep_cvxpy(stats, reg=1e-6, eps=None, min_precision=None, solver="CL
         The regularised l2 of ``params`` (evaluated with :func:`expert_objective`).
     status : str
         cvxpy's status.
+
+    Raises
+    ------
+    RuntimeError
+        If the solver fails or ends with a status other than optimal (inaccurate).
     """
     import cvxpy as cp
 
     reg = check_positive("reg", reg, allow_zero=True)
     white = _Whitening(stats, reg) if whiten else None
     s_solve = white.stats(stats) if whiten else stats
-    reg_mat = _reg_matrix(white.reg if whiten else reg, stats.shape[2])
+    reg_solve = white.reg if whiten else reg
     if eps is None:
         min_precision = MIN_PRECISION if min_precision is None else check_positive("min_precision", min_precision)
         eps = min_precision if whiten else _default_eps(stats, reg, min_precision)
-    n_i, n_j, p, d = s_solve.shape
-    p1 = [cp.Variable((p, p), symmetric=True) for _ in range(n_i)]
-    p2 = [cp.Variable((p, p), symmetric=True) for _ in range(n_j)]
-    h1 = [cp.Variable((p, d)) for _ in range(n_i)]
-    h2 = [cp.Variable((p, d)) for _ in range(n_j)]
-    eye = np.eye(p)
-    cons = [m >> eps * eye for m in p1 + p2]
+    frame = _ConicFrame(s_solve, reg_solve, eps)
+    n_i, n_j, p, d = frame.shape
+    prec = [[cp.Variable((p, p), symmetric=True) if frame.free[k][m] else None for m in range(n)]
+            for k, n in enumerate((n_i, n_j))]
+    info = [[cp.Variable((p, d)) if frame.free[k][m] else None for m in range(n)]
+            for k, n in enumerate((n_i, n_j))]
+    cons = [v >> frame.bound for v in prec[0] + prec[1] if v is not None]
     terms = []
-    for i, j in _active_pairs(s_solve):
-        prec = p1[i] + p2[j]
-        info = h1[i] + h2[j]
-        s_reg = s_solve.s_ww[i, j] + s_solve.n[i, j] * reg_mat
-        term = 0.5 * s_solve.n[i, j] * cp.log_det(prec) - 0.5 * cp.trace(prec @ s_reg)
-        term += cp.trace(info @ s_solve.s_wx[i, j].T)
-        low = _matrix_sqrt_factor(s_solve.s_xx[i, j])
-        if low.shape[1]:
-            term -= 0.5 * cp.matrix_frac(info @ low, prec)
+    for (i, j), (n, resid, beta, fac) in zip(frame.pairs, frame.data):
+        pair_prec = prec[0][i] + prec[1][j]
+        term = 0.5 * n * cp.log_det(pair_prec) - 0.5 * cp.trace(pair_prec @ resid)
+        if fac.shape[1]:
+            term -= 0.5 * cp.matrix_frac((info[0][i] + info[1][j] - pair_prec @ beta) @ fac, pair_prec)
         terms.append(term)
     problem = cp.Problem(cp.Maximize(cp.sum(terms)), cons)
-    problem.solve(solver=solver, **(solver_options or {}))
+    try:
+        problem.solve(solver=solver, **(solver_options or {}))
+    except cp.error.SolverError as exc:
+        raise RuntimeError(f"cvxpy could not solve the convex M-step: {exc}") from exc
     if problem.status not in ("optimal", "optimal_inaccurate"):
         raise RuntimeError(f"cvxpy could not solve the convex M-step: status {problem.status}")
-    nat = (np.array([_sym(m.value) for m in p1]), np.array([m.value for m in h1]),
-           np.array([_sym(m.value) for m in p2]), np.array([m.value for m in h2]))
+    nat = frame.solution(*[[None if v is None else v.value for v in vars_[k]]
+                           for k in range(2) for vars_ in (prec, info)])
     params = ExpertParams.from_natural(*(white.backward(nat) if whiten else nat))
     return params, expert_objective(params, stats, reg), str(problem.status)
 
@@ -1497,10 +1589,11 @@ def solve_expert_mstep(X, W, gamma, init_params, solver="convex", reg=1e-6, stat
                 if not status.endswith("optimal"):
                     nat, status, details = _solve_convex_newton(s_solve, reg_solve, eps, start=start, tol=tol)
             else:
+                ref = init_params.to_natural()
                 nat, status, details = _solve_convex_drake(
                     s_solve, reg_solve, eps, backend=backend,
                     verbose=opts.get("verbose", False), tol=opts.get("tol", 1e-10),
-                    scs_tol=opts.get("scs_tol", 1e-7),
+                    scs_tol=opts.get("scs_tol", 1e-7), fill=white.forward(ref) if whiten else ref,
                 )
             info["details"] = details | {"eps": eps, "whiten": whiten}
             if nat is not None:

@@ -223,6 +223,70 @@ def test_whitening_is_an_exact_change_of_coordinates(data):
     np.testing.assert_allclose(offsets, offsets[0], rtol=1e-9)
 
 
+def _frame_objective(frame, nat):
+    """l2 in the residual form of the conic frame, up to a constant (independent code path)."""
+    p1, h1, p2, h2 = nat
+    low = frame.low
+    total = 0.0
+    for (i, j), (n, resid, beta, fac) in zip(frame.pairs, frame.data):
+        prec = low.T @ (p1[i] + p2[j]) @ low
+        info = low.T @ (h1[i] + h2[j])
+        e = (info - prec @ beta) @ fac
+        total += 0.5 * n * np.linalg.slogdet(prec)[1] - 0.5 * np.trace(prec @ resid)
+        total -= 0.5 * np.trace(e.T @ np.linalg.solve(prec, e))
+    return total
+
+
+def test_conic_frame_is_an_exact_rewrite(data):
+    """Residual form + within-pair scaling = natural form + one constant; solution() inverts the scaling."""
+    stats = data[3]
+    frame = em._ConicFrame(stats, REG, 1e-3)
+    offsets = []
+    for seed in (1, 2, 3):
+        nat = random_params(seed).to_natural()
+        natural = natural_objective_and_grad(*nat, stats, reg=REG, grad=False)[0]
+        offsets.append(natural - _frame_objective(frame, nat))
+        low = frame.low
+        scaled = [np.array([low.T @ m @ low for m in nat[0]]), np.array([low.T @ m for m in nat[1]]),
+                  np.array([low.T @ m @ low for m in nat[2]]), np.array([low.T @ m for m in nat[3]])]
+        for a, b in zip(frame.solution(*scaled), nat):
+            np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(offsets, offsets[0], rtol=1e-9)
+    # the bound P >= eps I reads P'' >= eps L^T L in the scaled coordinates
+    np.testing.assert_allclose(frame.bound, 1e-3 * frame.low.T @ frame.low)
+
+
+def piecewise_data(seed=3, n=300, p=4, small=1e-3):
+    """Hard responsibilities, each pair's w exactly affine in x up to noise ``small`` in all but one direction.
+
+    Near-deterministic demonstrations in miniature: the pairs' own residuals are decades below the
+    between-pair spread. Before the residual form, Clarabel stopped 1.5-2.4 % short of the optimum
+    here while reporting success (Drake and cvxpy alike).
+    """
+    rng = np.random.default_rng(seed)
+    X = rng.uniform(-1, 1, (n, 2))
+    i, j = (X[:, 0] > 0).astype(int), (X[:, 1] > 0).astype(int)
+    betas = rng.normal(size=(2, 2, p, 3))
+    scales = np.full(p, small)
+    scales[0] = 0.3
+    W = np.einsum("npd,nd->np", betas[i, j], np.column_stack([X, np.ones(n)])) + rng.normal(size=(n, p)) * scales
+    gamma = np.full((n, 2, 2), 1e-6)
+    gamma[np.arange(n), i, j] = 1.0
+    return X, W, gamma / gamma.sum(axis=(1, 2), keepdims=True)
+
+
+def test_conic_solvers_agree_on_near_deterministic_data():
+    """Newton, Drake (Clarabel) and cvxpy reach one optimum where the natural form made Clarabel stop short."""
+    stats = sufficient_statistics(*piecewise_data())
+    reg = 1e-10
+    _, newton = solve_expert_mstep(None, None, None, random_params(), reg=reg, stats=stats)
+    _, drake = solve_expert_mstep(None, None, None, random_params(), reg=reg, stats=stats, backend="clarabel")
+    _, cvx_value, status = convex_mstep_cvxpy(stats, reg=reg)
+    assert newton["status"] == "newton: optimal" and drake["accepted"] and status == "optimal"
+    assert drake["l2_after"] == pytest.approx(newton["l2_after"], rel=1e-8)
+    assert cvx_value == pytest.approx(newton["l2_after"], rel=1e-7)
+
+
 def test_convex_with_and_without_whitening_agree(data, convex_solution):
     X, W, gamma, stats = data
     _, info = solve_expert_mstep(X, W, gamma, random_params(), reg=REG, whiten=False, stats=stats)
