@@ -318,8 +318,9 @@ def summary(cfg, run_dir, sections, rows, sel_md, chosen, seconds, data_seconds,
              f"Seeds (disjoint): train {_short(seeds['train'])}, validation "
              f"{_short(seeds['validation'])}, test {_short(seeds['test'])}. Test data is read "
              "only by the final cells.",
-             f"Wall time of this invocation: {seconds:.1f} s (datasets {data_seconds:.1f} s; "
-             f"shared machine); {n_computed} of {n_cells} final cells computed now, the rest "
+             f"Wall time of this invocation: {seconds:.1f} s (datasets prepared before the cells "
+             f"{data_seconds:.1f} s, demonstrations a study generates inside its cells count as "
+             f"cell time; shared machine); {n_computed} of {n_cells} final cells computed now, the rest "
              "resumed from `cells.jsonl`.",
              f"Chosen on validation data: {json.dumps(chosen, sort_keys=True)}.",
              "Code: " + "; ".join(f"`{c}`" for c in codes)
