@@ -145,6 +145,21 @@ def test_selection_rule_against_an_independent_computation(single_run):
     assert "Rule:" in (run_dir / "selection.md").read_text()
 
 
+def test_selection_flags_a_value_chosen_at_the_end_of_its_grid():
+    """A choice at either end of its grid is flagged in the table and in selection.md; inside, not."""
+    from taskmp_drake.study import selection
+
+    cfg = tiny("single", tasks=["task2"], components=[1], reg_covar_grid=[1e-3, 1e-2, 1e-1])
+    choice = selection.Choice("reg_covar", "reg_covar_grid", "gating")
+    for best, edge in ((1e-2, False), (1e-3, True), (1e-1, True)):
+        rows = [{"split": "validation", "task": "task2", "method": "gating", "reg_covar": v,
+                 "n_components": 1, "mse": 1.0 + (v != best)} for v in cfg.reg_covar_grid]
+        chosen, table = selection.choose(cfg, [choice], rows)
+        assert chosen["reg_covar"]["task2"] == best
+        assert [t["value"] for t in table if t["at_grid_edge"]] == ([best] if edge else [])
+        assert ("end of its grid" in selection.markdown(cfg, [choice], table)) == edge
+
+
 def test_given_hyper_parameters_skip_the_selection(tmp_path, cache_dir):
     cfg = tiny("single", tasks=["task2"], components=[1], reg_covar=3e-2, knn_neighbors=2)
     res = S.run_study(cfg, out=tmp_path, n_jobs=1, progress=False, cache_dir=cache_dir)

@@ -15,6 +15,7 @@ import re
 import sys
 from pathlib import Path
 
+from taskmp_drake.study import selection
 from taskmp_drake.study.registry import STUDIES, get, make_config
 from taskmp_drake.study.tables import render
 from taskmp_drake.fileio import atomic_write
@@ -68,7 +69,8 @@ def runs(root):
             if cfg.get("preset") != "full":
                 continue
             diff = differences(study, cfg)
-            m = re.search(r"Wall time of this invocation: ([\d.]+) s \(datasets ([\d.]+) s",
+            m = re.search(r"Wall time of this invocation: ([\d.]+) s \(datasets (?:prepared before the "
+                          r"cells )?([\d.]+) s",
                           d.read_text())
             found.append({"study": study, "run_dir": run_dir, "config": cfg, "diff": diff,
                           "command": " ".join(["taskmp study", study] + diff),
@@ -87,8 +89,11 @@ def render_run(run, headline_only=True):
              f"Run `{run_dir.parent.name}/{run_dir.name}`: {run['config']['trials']} trials, "
              f"{run['config']['n_train']} train / {run['config']['n_validation']} validation / "
              f"{run['config']['n_test']} test points, base seed {run['config']['seed']}; wall time "
-             f"{run['wall']} s (datasets {run['data']} s; shared machine). Chosen on validation "
-             f"data: {json.dumps(sel['chosen'], sort_keys=True)}.", ""]
+             f"{run['wall']} s (datasets prepared before the cells {run['data']} s; shared "
+             f"machine). Chosen on validation data: {json.dumps(sel['chosen'], sort_keys=True)}.", ""]
+    note = selection.edge_note(sel["chosen"], sel.get("grids", {}))
+    if note:
+        lines += [note, ""]
     for spec in specs:
         if headline_only and spec["kind"] != "claims" and not any(
                 re.search(p, spec["title"]) for p in HEADLINE):

@@ -10,7 +10,8 @@ Rule (:data:`RULE`): for every task and candidate value, the median over trials 
 task MSE at each selection K, then the geometric mean over those K; the lowest score wins (ties:
 the earlier grid value). A choice with ``after`` is made on the rows at the values already chosen
 for those fields (e.g. KNN neighbours at the chosen prior). The grid, the rule and the table of
-scores are written to the run folder (``selection.md``, ``selection.json``, ``selection.csv``).
+scores are written to the run folder (``selection.md``, ``selection.json``, ``selection.csv``);
+a value chosen at an end of its grid is flagged there (the optimum may lie outside the grid).
 """
 
 import math
@@ -90,12 +91,35 @@ def choose(cfg, choices, rows):
                 raise ValueError(f"no validation rows for {ch.param} on {task}")
             best = min(scores, key=lambda v: (scores[v][0], candidates(cfg, ch).index(v)))
             chosen[ch.param][task] = best
+            edge = at_grid_edge(best, candidates(cfg, ch))
             for v, (score, n, ks) in scores.items():
                 table.append({"param": ch.param, "task": task, "value": v, "method": ch.method,
                               "components": ks, "trials": n, "score": score,
-                              "chosen": v == best,
+                              "chosen": v == best, "at_grid_edge": v == best and edge,
                               "fixed_by_user": getattr(cfg, ch.param) is not None})
     return chosen, table
+
+
+def at_grid_edge(value, grid):
+    """Whether ``value`` is the first or last of a grid of two or more candidates."""
+    return len(grid) > 1 and value in (grid[0], grid[-1])
+
+
+def edge_note(chosen, grids):
+    """One markdown line naming the choices made at an end of their grid ('' if none).
+
+    ``chosen``: ``{param: {task: value}}``; ``grids``: ``{param: list}`` (as in ``selection.json``)."""
+    edges = []
+    for param, per_task in chosen.items():
+        by_value = {}
+        for task, value in per_task.items():
+            if at_grid_edge(value, grids.get(param, [])):
+                by_value.setdefault(value, []).append(task)
+        for value, tasks in by_value.items():
+            where = ", ".join(tasks) if len(tasks) <= 3 else f"{len(tasks)} of {len(per_task)} units"
+            edges.append(f"`{param}` = {value!r} for {where}")
+    return ("> Chosen at an end of its grid (the best value may lie outside it): "
+            + "; ".join(edges) + ".") if edges else ""
 
 
 def markdown(cfg, choices, table):
@@ -108,6 +132,11 @@ def markdown(cfg, choices, table):
                      if given is not None else f"grid {candidates(cfg, ch)}, decided by the "
                      f"`{ch.method}` rows" + (f" at the chosen {', '.join(ch.after)}"
                                               if ch.after else "")))
+    note = edge_note({ch.param: {t["task"]: t["value"] for t in table if t["param"] == ch.param
+                                  and t.get("at_grid_edge")} for ch in choices},
+                     {ch.param: candidates(cfg, ch) for ch in choices})
+    if note:
+        lines += ["", note]
     lines += ["", markdown_table(
         ["parameter", "task", "value", "at K", "trials", "score (validation MSE)", "chosen"],
         [[t["param"], t["task"], str(t["value"]), " ".join(map(str, t["components"])),
