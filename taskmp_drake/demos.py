@@ -52,16 +52,26 @@ Fast solver (all demos x starts at once in numpy, then Drake)
    help at equal k. The
    passes only lower norms towards the best minimum found, so the same x gives the same demo in
    another set or order once they reach it (tested); the run itself is deterministic.
-4. Drake polish/verify of each demo's posture: small ``MathematicalProgram`` s
-   (``min |q|^2 s.t. r(q) = 0``, the analytic Jacobian in a custom constraint; 8 independent demos
-   per program, see :func:`_polish`) solved by SNOPT from the Newton point (``polish="snopt"``,
-   each result kept only when it is feasible to 1e-10 and not worse), or only evaluated by Drake
-   (``polish="verify"``); a demo the Drake program finds infeasible (1e-9) counts as unsolved.
+4. Drake stage, an independent check of every demonstration. The *plant check*
+   (:func:`drake_residual_error`): each posture is set in a context of the task's
+   ``MultibodyPlant`` and the via constraint is evaluated with Drake's forward kinematics, not
+   the solver's numpy kinematics; a demo whose residual there exceeds :data:`DRAKE_TOL` counts as
+   unsolved. The *SNOPT polish*: small ``MathematicalProgram`` s (``min |q|^2 s.t. r(q) = 0``,
+   the analytic Jacobian in a custom constraint; 8 independent demos per program, see
+   :func:`_polish`) solved by SNOPT from the Newton point, each result kept only when it is
+   feasible to 1e-10 and not worse. With the default ``polish="certify"`` SNOPT re-solves only
+   the demos whose Newton-KKT point lacks the certificate (converged: ``|r| <= 1e-11``,
+   ``|Z^T (q - q_ref)| <= 1e-9``; every reduced-Hessian eigenvalue above :data:`CERT_MIN_EIG`)
+   or lies within :data:`LIMIT_MARGIN` of a joint limit: from a certified strict local minimum
+   SNOPT returns the same point (it changed no posture in 4500 demos of the three tasks at
+   ``SOLVER_VERSION`` 4, RESULTS.md), so the re-solve adds cost and no check. ``"snopt"``
+   polishes every demo, ``"verify"`` runs the plant check only, ``"none"`` no Drake stage.
 5. Joint limits (tasks with a ``joint_limits`` attribute, the spatial arm): only candidates within
    :func:`via_limits` (the limits scaled so that the whole motion ``s(t) q_v`` stays within
    them, :func:`profile_range`) are kept; the polish carries them as bounds; where the lowest
    local minimum found lies outside them, SNOPT with the bounds from that minimum clipped to them
-   looks for a lower posture on the limits. Tasks may cap the Newton step
+   looks for a lower posture on the limits (``"certify"`` and ``"snopt"``; its results pass the
+   plant check too). Tasks may cap the Newton step
    (``task.newton_max_step``; the iiwa's upright rest posture is singular).
 
 Nominal postures: every stage takes ``q_ref`` (one per demo) and minimises ``|q_v - q_ref|^2``
@@ -93,8 +103,9 @@ from pathlib import Path
 import numpy as np
 
 from taskmp_drake._checks import as_float_array, check_int, check_via_time
+from taskmp_drake.arms import PlanarArm
 from taskmp_drake.fileio import atomic_open
-from taskmp_drake.tasks import TASKS, Task, make_task, task_from_config
+from taskmp_drake.tasks import SPATIAL_NOMINAL_ROTATION, TASKS, Task, make_task, task_from_config
 from taskmp_drake._paths import cache_dir, git_commit
 from taskmp_drake._threads import pin_blas_threads
 from taskmp_drake.promp import Basis
@@ -107,8 +118,11 @@ FORMAT_VERSION = 1
 #: 3: warm-start passes until no demo improves (at most 3 before); 4: Gauss-Newton before every
 #: Newton-KKT solve, default starts max(8, n - m) (16 on Task1; max(8, 6 (n - m)) with joint
 #: limits: 24 on the iiwa's sub-tasks), Cholesky-tested Newton steps, passes skip neighbour
-#: postures in the demo's own basin.
-SOLVER_VERSION = 4
+#: postures in the demo's own basin; 5: the Drake stage checks every demo with the plant's own
+#: kinematics (:func:`drake_residual_error`) and the default ``polish="certify"`` runs SNOPT only
+#: where the Newton-KKT certificate fails ("verify" no longer evaluates the numpy constraint
+#: inside a Drake program).
+SOLVER_VERSION = 5
 #: Warm-start passes at most; they stop as soon as a pass improves no demo, and every pass after
 #: the first re-solves only demos with a new or changed neighbour, so a high cap costs little.
 MAX_PASSES = 50
@@ -124,6 +138,18 @@ GN_ITERATIONS = 30
 GN_MAX_STEP = 0.5
 GN_TOL = 1e-6  # a row leaves Gauss-Newton (linear convergence) once its step is this small
 START_SCALES = (0.3, 0.6, 1.0)  # standard deviations (rad) of the random starts, cycled per pair
+#: Second-order certificate of a Newton-KKT point (:func:`solve_min_norm`, ``certified``): every
+#: eigenvalue of the reduced Hessian ``Z^T (I + sum lam_i d^2 r_i) Z`` above this (the objective's
+#: own Hessian is the identity, so this is relative to it). Certified points skip SNOPT in the
+#: default ``polish="certify"``; the others are re-solved by it.
+CERT_MIN_EIG = 1e-6
+#: Drake check: a demo is verified when the task residual with the kinematics of Drake's
+#: ``MultibodyPlant`` (:func:`drake_residual_error`) is at most this
+DRAKE_TOL = 1e-9
+#: A certified posture with a joint this close (rad) to its via limit is re-solved by SNOPT with
+#: the bounds, like an uncertified one
+LIMIT_MARGIN = 1e-6
+POLISH_MODES = ("certify", "snopt", "verify", "none")
 
 
 # ---------------------------------------------------------------------- time profile
@@ -263,7 +289,9 @@ def solve_min_norm(task, X, Q0, max_iter=100, tol=1e-11, stat_tol=1e-9, eig_floo
         ``q`` (N, n) final postures; ``residual`` (N,) max |r|; ``stationarity`` (N,)
         max |Z^T (q - q_ref)|;
         ``converged`` (N,) bool; ``local_min`` (N,) bool (converged and reduced Hessian positive
-        semi-definite to -1e-8); ``iterations`` (N,) int.
+        semi-definite to -1e-8); ``certified`` (N,) bool (converged and every reduced-Hessian
+        eigenvalue above :data:`CERT_MIN_EIG`: a strict local minimum, the certificate that lets
+        the default Drake stage skip the SNOPT re-solve); ``iterations`` (N,) int.
 
     Notes
     -----
@@ -355,15 +383,23 @@ def solve_min_norm(task, X, Q0, max_iter=100, tol=1e-11, stat_tol=1e-9, eig_floo
     converged = (res <= tol) & (stat <= stat_tol) & np.all(np.isfinite(q), -1)
     H = np.eye(n) + task.lagrangian_hessian(q, lam)
     Zt = np.swapaxes(Z, 1, 2)
-    # second-order test: Z^T H Z + 1e-8 I positive definite <=> smallest eigenvalue > -1e-8
-    psd = (_batched_cholesky(Zt @ H @ Z + 1e-8 * np.eye(n - m))[1] if n > m
-           else np.ones(N, dtype=bool))
+    # second-order tests: Z^T H Z + 1e-8 I positive definite <=> smallest eigenvalue > -1e-8
+    # (local_min); Z^T H Z - CERT_MIN_EIG I positive definite <=> smallest eigenvalue above
+    # CERT_MIN_EIG (strict local minimum: the certificate)
+    if n > m:
+        Hr = Zt @ H @ Z
+        eye = np.eye(n - m)
+        psd = _batched_cholesky(Hr + 1e-8 * eye)[1]
+        strict = _batched_cholesky(Hr - CERT_MIN_EIG * eye)[1]
+    else:
+        psd = strict = np.ones(N, dtype=bool)
     return {
         "q": q,
         "residual": res,
         "stationarity": stat,
         "converged": converged,
         "local_min": converged & psd,
+        "certified": converged & strict,
         "iterations": iterations,
     }
 
@@ -588,12 +624,17 @@ def _newton_chunk(args):
     Q1 = gauss_newton(task, X, Q0, q_ref=q_ref, max_iter=gn_iter, tol=GN_TOL,
                       max_step=getattr(task, "newton_max_step", None) or GN_MAX_STEP)
     out = solve_min_norm(task, X, Q1, q_ref=q_ref, **opts)
-    return {k: out[k] for k in ("q", "residual", "local_min", "converged", "iterations")}
+    return {k: out[k] for k in ("q", "residual", "local_min", "certified", "converged", "iterations")}
 
 
 def _polish_chunk(args):
-    task, X, Q, mode, q_ref, limits, from_outside = args
-    return _polish(task, X, Q, mode, q_ref=q_ref, limits=limits, from_outside=from_outside)
+    task, X, Q, q_ref, limits, from_outside = args
+    return _polish(task, X, Q, q_ref=q_ref, limits=limits, from_outside=from_outside)
+
+
+def _drake_chunk(args):
+    task, X, Q = args
+    return drake_residual_error(task, Q, X)
 
 
 def _worker_init(parent_pid=None):
@@ -645,12 +686,87 @@ def _newton_batch(task, X, Q0, q_ref, opts, pool, progress, desc, chunk_rows, gn
     return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
 
-# ---------------------------------------------------------------------- Drake polish / verify
+# ---------------------------------------------------------------------- Drake check and polish
 POLISH_GROUP = 8  # demos per MathematicalProgram in the Drake polish (measured fastest, 7-link)
+DRAKE_CHUNK = 256  # postures per Drake-check job (the unit of work on a process pool)
 
 
-def _polish(task, X, Q, mode, group=POLISH_GROUP, q_ref=None, limits=None, from_outside=False):
-    """Drake ``MathematicalProgram`` polish (SNOPT) or check of every posture.
+def drake_residual_error(task, Q, X):
+    """Largest via-constraint residual of every posture with the kinematics of Drake's plant.
+
+    The independent check of the demonstrations: the solver's kinematics are numpy
+    (:func:`~taskmp_drake.arms.planar_tip_kinematics`, the spatial arm's ``KinematicChain``); here
+    every posture is set in a context of the task's ``MultibodyPlant`` and its forward kinematics
+    are Drake's own (one ``SetPositions`` per posture, then body or frame poses).
+
+    * Planar arms: every residual row of a planar task is one coordinate of a link tip, or the
+      end-effector angle, minus a target. The plant gives every link tip (body pose times the
+      tip point ``(L, 0, 0)``) and the last body's x axis (the end-effector direction); with
+      ``d`` the largest deviation of those from the numpy values (tips, and the direction vector
+      against ``(cos, sin)`` of the summed joint angles, the unwrapped angle the task uses), the
+      residual with the plant's kinematics is at most ``max |r| + d``, which is returned.
+    * Spatial arms: the residual itself from the plant's ``ee`` frame pose: position rows
+      ``p - p*`` and rotation rows from Drake's ``RotationMatrix.ToAngleAxis`` of
+      ``R_nom^T R`` (``angle * axis - r*``), in the task's row order; ``max |r|`` is returned.
+
+    Parameters
+    ----------
+    task : Task
+    Q : array_like, shape (N, n_links)
+    X : array_like, shape (N, dim)
+
+    Returns
+    -------
+    err : ndarray, shape (N,)
+        ``inf`` where a posture or its kinematics are not finite.
+    """
+    Q = as_float_array("Q", Q, ndim=2, shape=(None, task.n_links), allow_nonfinite=True)
+    X = as_float_array("X", X, ndim=2, shape=(len(Q), task.dim))
+    finite = np.all(np.isfinite(Q), axis=1)
+    Q = np.where(finite[:, None], Q, 0.0)  # evaluated at 0, reported as inf below
+    arm = task.arm
+    plant = arm.plant
+    context = plant.CreateDefaultContext()
+    N = len(Q)
+    if isinstance(arm, PlanarArm):
+        bodies = [plant.GetBodyByName(f"link_{i}") for i in range(1, task.n_links + 1)]
+        M = np.empty((N, len(bodies), 4, 4))  # world poses of every link body
+        for k, q in enumerate(Q):
+            plant.SetPositions(context, q)
+            for j, body in enumerate(bodies):
+                M[k, j] = plant.EvalBodyPoseInWorld(context, body).GetAsMatrix4()
+        tips = M[..., :2, 3] + arm.link_length * M[..., :2, 0]  # (N, n, 2)
+        phi = Q.sum(axis=1)
+        direction = np.stack([np.cos(phi), np.sin(phi)], axis=1)
+        dev = np.maximum(np.abs(tips - task.link_points(Q)[:, 1:]).max(axis=(1, 2)),
+                         np.abs(M[:, -1, :2, 0] - direction).max(axis=1))
+        err = np.abs(task.residual(Q, X)).max(axis=1) + dev
+    else:
+        from pydrake.math import RotationMatrix
+
+        frame = plant.GetFrameByName(arm.ee_frame_name)
+        R_nom_T = RotationMatrix(SPATIAL_NOMINAL_ROTATION.T)
+        p = np.empty((N, 3))
+        rot = np.empty((N, 3))
+        for k, q in enumerate(Q):
+            plant.SetPositions(context, q)
+            pose = frame.CalcPoseInWorld(context)
+            p[k] = pose.translation()
+            aa = R_nom_T.multiply(pose.rotation()).ToAngleAxis()
+            rot[k] = aa.angle() * aa.axis()
+        names = list(task.variable_names)
+        parts = []
+        for cols, values in ((("x", "y", "z"), p), (("rx", "ry", "rz"), rot)):
+            if cols[0] in names:
+                parts.append(values - X[:, [names.index(c) for c in cols]])
+        if sum(part.shape[1] for part in parts) != task.n_constraints:
+            raise TypeError(f"no Drake residual for the rows {task.constraint_names} of {task.name}")
+        err = np.abs(np.concatenate(parts, axis=1)).max(axis=1)
+    return np.where(np.isfinite(err) & finite, err, np.inf)
+
+
+def _polish(task, X, Q, group=POLISH_GROUP, q_ref=None, limits=None, from_outside=False):
+    """Drake ``MathematicalProgram`` polish (SNOPT) of every posture.
 
     Demos are polished in fixed groups of ``group``: one program per group with the separable cost
     ``sum_k |q_k - q_ref_k|^2`` and one vectorised constraint ``[r(q_1, x_1); ...; r(q_k, x_k)] = 0`` whose
@@ -663,7 +779,6 @@ def _polish(task, X, Q, mode, group=POLISH_GROUP, q_ref=None, limits=None, from_
     ----------
     X : ndarray, shape (k, dim)
     Q : ndarray, shape (k, n)
-    mode : {"snopt", "verify"}
     group : int
     q_ref : ndarray, shape (k, n) or (n,), optional
         Nominal postures (default 0).
@@ -682,8 +797,8 @@ def _polish(task, X, Q, mode, group=POLISH_GROUP, q_ref=None, limits=None, from_
     from pydrake.autodiffutils import ExtractGradient, ExtractValue, InitializeAutoDiff
     from pydrake.solvers import MathematicalProgram, SnoptSolver
 
-    solver = SnoptSolver() if mode == "snopt" else None
-    if solver is not None and not solver.available():
+    solver = SnoptSolver()
+    if not solver.available():
         raise RuntimeError("SNOPT is not available in this Drake build; use polish='verify'")
     n, m = task.n_links, task.n_constraints
     q_ref = _check_q_ref(q_ref, len(X), n)
@@ -710,19 +825,18 @@ def _polish(task, X, Q, mode, group=POLISH_GROUP, q_ref=None, limits=None, from_
         if limits is not None:
             prog.AddBoundingBoxConstraint(np.tile(limits[0], k), np.tile(limits[1], k), qv)
         sl = slice(start, start + k)
-        if solver is not None:
-            result = solver.Solve(prog, Qg.reshape(-1), None)
-            Q1 = result.GetSolution(qv).reshape(k, n)
-            keep = (
-                np.all(np.isfinite(Q1), axis=1)
-                & (np.abs(task.residual(np.nan_to_num(Q1), Xg)).max(axis=1) <= 1e-10)
-            )
-            if not from_outside:
-                keep &= np.sum((Q1 - Rg) ** 2, 1) <= np.sum((Qg - Rg) ** 2, 1) * (1 + 1e-12)
-            if limits is not None:
-                keep &= np.all((Q1 >= limits[0]) & (Q1 <= limits[1]), axis=1)
-            Q_out[sl][keep] = Q1[keep]
-            changed[sl] = keep & np.any(Q1 != Qg, axis=1)
+        result = solver.Solve(prog, Qg.reshape(-1), None)
+        Q1 = result.GetSolution(qv).reshape(k, n)
+        keep = (
+            np.all(np.isfinite(Q1), axis=1)
+            & (np.abs(task.residual(np.nan_to_num(Q1), Xg)).max(axis=1) <= 1e-10)
+        )
+        if not from_outside:
+            keep &= np.sum((Q1 - Rg) ** 2, 1) <= np.sum((Qg - Rg) ** 2, 1) * (1 + 1e-12)
+        if limits is not None:
+            keep &= np.all((Q1 >= limits[0]) & (Q1 <= limits[1]), axis=1)
+        Q_out[sl][keep] = Q1[keep]
+        changed[sl] = keep & np.any(Q1 != Qg, axis=1)
         viol = np.abs(prog.EvalBinding(binding, Q_out[sl].reshape(-1))).reshape(k, m)
         feasible[sl] = viol.max(axis=1) <= 1e-9
         if limits is not None:
@@ -756,7 +870,7 @@ def solve_postures(
     n_starts=None,
     n_neighbours=10,
     max_passes=MAX_PASSES,
-    polish="snopt",
+    polish="certify",
     max_iter=100,
     n_jobs=1,
     progress=False,
@@ -783,7 +897,12 @@ def solve_postures(
     max_passes : int
         Maximum number of warm-start passes (default :data:`MAX_PASSES`: in practice the passes
         stop when no demo improves; three passes were not always enough, see RESULTS.md).
-    polish : {"snopt", "verify", "none"}
+    polish : {"certify", "snopt", "verify", "none"}
+        The Drake stage (module docstring, item 4). ``"certify"`` (default): the plant check of
+        every demo, SNOPT only for demos without the Newton-KKT certificate or near a joint limit,
+        and the search on the joint limits; ``"snopt"``: SNOPT from every demo, then the plant
+        check, and the limit search; ``"verify"``: the plant check only; ``"none"``: no Drake.
+        A demo that fails the plant check is reported unsolved.
     max_iter : int
         Newton iterations per start.
     n_jobs : int
@@ -817,8 +936,8 @@ def solve_postures(
     max_passes = check_int("max_passes", max_passes, minimum=0)
     n_jobs = check_int("n_jobs", n_jobs, minimum=1)
     chunk_rows = check_int("chunk_rows", chunk_rows, minimum=1)
-    if polish not in ("snopt", "verify", "none"):
-        raise ValueError(f"polish must be 'snopt', 'verify' or 'none', got {polish!r}")
+    if polish not in POLISH_MODES:
+        raise ValueError(f"polish must be one of {', '.join(map(repr, POLISH_MODES))}, got {polish!r}")
     reach = task.reachable(X)
     if not np.all(reach):
         bad = np.flatnonzero(~reach)
@@ -865,6 +984,7 @@ def _solve_postures(task, X, seed, n_starts, n_neighbours, max_passes, polish, o
         ok = ok & inside
     best, solved = _best_candidate(norms, ok)
     q_v = out["q"].reshape(N, n_starts, n)[np.arange(N), best]
+    cert = solved & out["certified"].reshape(N, n_starts)[np.arange(N), best]
     norm = np.where(solved, norms[np.arange(N), best], np.inf)
     timings["random_starts"] = time.perf_counter() - t0
     start_stats = {
@@ -918,10 +1038,11 @@ def _solve_postures(task, X, seed, n_starts, n_neighbours, max_passes, polish, o
         RR = np.repeat(q_ref[rows], k, axis=0)
         q_all = np.zeros((Nr * k, n))
         ok_all = np.zeros(Nr * k, dtype=bool)
+        cert_all = np.zeros(Nr * k, dtype=bool)
         if run.any():
             out = _newton_batch(task, XX, starts.reshape(Nr * k, n)[run], RR[run], opts, pool,
                                 progress, "warm starts", chunk_rows, GN_ITERATIONS)
-            q_all[run], ok_all[run] = out["q"], out["local_min"]
+            q_all[run], ok_all[run], cert_all[run] = out["q"], out["local_min"], out["certified"]
         out = {"q": q_all}
         cand_norms = np.linalg.norm(q_all - RR, axis=1).reshape(Nr, k)
         cand_ok = ok_all.reshape(Nr, k)
@@ -933,6 +1054,7 @@ def _solve_postures(task, X, seed, n_starts, n_neighbours, max_passes, polish, o
         better = np.zeros(N, dtype=bool)
         better[rows[better_r]] = True
         q_v[better] = out["q"].reshape(Nr, k, n)[np.flatnonzero(better_r), cbest[better_r]]
+        cert[better] = cert_all.reshape(Nr, k)[np.flatnonzero(better_r), cbest[better_r]]
         norm[better] = cnorm[better_r]
         solved |= better
         improved |= better
@@ -942,21 +1064,36 @@ def _solve_postures(task, X, seed, n_starts, n_neighbours, max_passes, polish, o
             break
     timings["warm_start_passes"] = time.perf_counter() - t0
 
-    # 3. Drake polish / verification
+    # 3. Drake: the SNOPT polish (every demo with "snopt"; with "certify" only the demos without
+    # the second-order certificate or near a joint limit), then the plant check of every demo
     t0 = time.perf_counter()
     polish_changed = np.zeros(N, dtype=bool)
+    start_stats["snopt_polished"] = 0
+    if polish in ("certify", "snopt") and solved.any():
+        todo = solved.copy()
+        if polish == "certify":
+            todo &= ~cert
+            if limits is not None:
+                todo |= solved & np.any((q_v - limits[0] < LIMIT_MARGIN)
+                                        | (limits[1] - q_v < LIMIT_MARGIN), axis=1)
+        ids = np.flatnonzero(todo)
+        start_stats["snopt_polished"] = int(ids.size)
+        if ids.size:
+            jobs = [(task, X[ids[i : i + 64]], q_v[ids[i : i + 64]], q_ref[ids[i : i + 64]], limits,
+                     False) for i in range(0, ids.size, 64)]
+            parts = _map_chunks(_polish_chunk, jobs, pool, progress, "drake snopt")
+            q_v[ids] = np.concatenate([p["q"] for p in parts])
+            polish_changed[ids] = np.concatenate([p["changed"] for p in parts])
+            solved[ids[~np.concatenate([p["feasible"] for p in parts])]] = False
+    timings["drake_snopt"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    start_stats["drake_check_failed"] = 0
     if polish != "none" and solved.any():
         ids = np.flatnonzero(solved)
-        size = 64
-        jobs = [(task, X[ids[i : i + size]], q_v[ids[i : i + size]], polish,
-                 q_ref[ids[i : i + size]], limits, False) for i in range(0, ids.size, size)]
-        parts = _map_chunks(_polish_chunk, jobs, pool, progress, f"drake {polish}")
-        q_pol = np.concatenate([p["q"] for p in parts])
-        feas = np.concatenate([p["feasible"] for p in parts])
-        polish_changed[ids] = np.concatenate([p["changed"] for p in parts])
-        q_v[ids] = q_pol
-        solved[ids[~feas]] = False
-    timings["drake_" + polish] = time.perf_counter() - t0
+        verified = _drake_check(task, X[ids], q_v[ids], pool, progress)
+        solved[ids[~verified]] = False
+        start_stats["drake_check_failed"] = int((~verified).sum())
+    timings["drake_check"] = time.perf_counter() - t0
 
     # 4. joint limits: where a lower local minimum lies outside them, the constrained optimum may
     # sit on a limit; SNOPT with the bounds from that minimum clipped to them looks for it
@@ -966,14 +1103,16 @@ def _solve_postures(task, X, seed, n_starts, n_neighbours, max_passes, polish, o
         ids = np.flatnonzero(norm_any < norm * (1 - 1e-9))
         start_stats["limit_candidates"] = int(ids.size)
         start_stats["limit_improved"] = 0
-        if polish == "snopt" and ids.size:
+        if polish in ("certify", "snopt") and ids.size:
             Q0 = np.clip(q_any[ids], limits[0], limits[1])
-            jobs = [(task, X[ids[i : i + 64]], Q0[i : i + 64], "snopt", q_ref[ids[i : i + 64]],
-                     limits, True) for i in range(0, ids.size, 64)]
+            jobs = [(task, X[ids[i : i + 64]], Q0[i : i + 64], q_ref[ids[i : i + 64]], limits, True)
+                    for i in range(0, ids.size, 64)]
             parts = _map_chunks(_polish_chunk, jobs, pool, progress, "limits")
             q_b = np.concatenate([p["q"] for p in parts])
             ok_b = np.concatenate([p["feasible"] & p["changed"] for p in parts])
             better = ok_b & (np.linalg.norm(q_b - q_ref[ids], axis=1) < norm[ids] * (1 - 1e-9))
+            if better.any():  # the plant check of the postures found on the limits
+                better[better] = _drake_check(task, X[ids[better]], q_b[better], pool, progress)
             q_v[ids[better]] = q_b[better]
             solved[ids[better]] = True
             start_stats["limit_improved"] = int(better.sum())
@@ -994,6 +1133,12 @@ def _solve_postures(task, X, seed, n_starts, n_neighbours, max_passes, polish, o
         "start_stats": start_stats,
         "timings": timings,
     }
+
+
+def _drake_check(task, X, Q, pool, progress):
+    """:func:`drake_residual_error` <= :data:`DRAKE_TOL` for every posture, in chunks (on the pool)."""
+    jobs = [(task, X[i : i + DRAKE_CHUNK], Q[i : i + DRAKE_CHUNK]) for i in range(0, len(X), DRAKE_CHUNK)]
+    return np.concatenate(_map_chunks(_drake_chunk, jobs, pool, progress, "drake check")) <= DRAKE_TOL
 
 
 # ---------------------------------------------------------------------- datasets
@@ -1209,7 +1354,7 @@ def _named_task(name):
 
 
 def demo_config(task, n, seed, n_basis=10, n_times=100, n_starts=None, basis_kind="gaussian",
-                ridge=1e-10, n_neighbours=10, max_passes=MAX_PASSES, polish="snopt", max_iter=100):
+                ridge=1e-10, n_neighbours=10, max_passes=MAX_PASSES, polish="certify", max_iter=100):
     """The full configuration of a dataset (a JSON-able dict); its SHA-256 is the cache key."""
     return {
         "format_version": FORMAT_VERSION,
@@ -1252,7 +1397,7 @@ def generate_demos(
     ridge=1e-10,
     n_neighbours=10,
     max_passes=MAX_PASSES,
-    polish="snopt",
+    polish="certify",
     max_iter=100,
     use_cache=True,
     q_ref=None,
@@ -1454,8 +1599,10 @@ def add_arguments(parser):
                         help="basis functions per joint (>= 1)")
     parser.add_argument("--n-jobs", type=_int_at_least(1), default=os.cpu_count() or 1,
                         help="worker processes (>= 1)")
-    parser.add_argument("--polish", choices=["snopt", "verify", "none"], default="snopt",
-                        help="Drake step after the numpy solve: snopt polish, verify only, or none")
+    parser.add_argument("--polish", choices=POLISH_MODES, default="certify",
+                        help="Drake step after the numpy solve: certify (Drake-plant check of every "
+                             "demo, SNOPT where the Newton-KKT certificate fails), snopt (SNOPT "
+                             "polish of every demo and the check), verify (the check only), none")
     parser.add_argument("--cache-dir", type=_folder, default=None,
                         help="cache folder (default $TASKMP_CACHE_DIR, else the user cache "
                              "directory)")

@@ -158,13 +158,111 @@ def test_newton_agrees_with_snopt(solved):
     """The Drake polish (SNOPT from the Newton point) never found a lower norm."""
     for name in ("task2", "task1"):
         task, X, out = solved[name]
-        pol = demos_mod._polish(task, X[:6], out["q_v"][:6], "snopt")
+        pol = demos_mod._polish(task, X[:6], out["q_v"][:6])
         assert pol["feasible"].all()
         np.testing.assert_allclose(np.linalg.norm(pol["q"], axis=1), out["norms"][:6], rtol=1e-9)
 
 
-def test_second_order_flags_match_independent_check():
-    """Every converged row flagged a local minimum has a positive reduced Hessian, computed here
+# ---------------------------------------------------------------------- Drake check and certificate
+@pytest.mark.parametrize("name", ["task2", "task1", "task3", "task1-yee", "spatial-pose",
+                                  "spatial-position", "spatial-orientation"])
+def test_drake_residual_agrees_with_numpy_residual(name):
+    """At random postures (far from any solution) the residual with the plant's kinematics equals
+    the numpy residual to round-off: two independent kinematics, one constraint."""
+    task = make_task(name)
+    X = task.sample(40, random_state=1)
+    Q = np.random.default_rng(2).normal(scale=0.6, size=(40, task.n_links))
+    err = demos_mod.drake_residual_error(task, Q, X)
+    want = np.abs(task.residual(Q, X)).max(axis=1)
+    assert want.min() > 1e-3
+    # (relative 1e-9: random iiwa postures reach rotation angles near pi, where the log is steep)
+    np.testing.assert_allclose(err, want, rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("name", ["task2", "task1", "spatial-pose"])
+def test_drake_check_sees_a_moved_target_and_bad_postures(name):
+    task = make_task(name)
+    X = task.sample(6, random_state=3)
+    out = solve_postures(task, X, seed=0, polish="none")
+    err = demos_mod.drake_residual_error(task, out["q_v"], X)
+    assert err.max() < 1e-11
+    shift = np.zeros(task.dim)
+    shift[0] = 3e-9  # a target moved by 3x DRAKE_TOL along its first coordinate
+    moved = demos_mod.drake_residual_error(task, out["q_v"], X + shift)
+    np.testing.assert_allclose(moved, 3e-9, rtol=1e-2)
+    Q = out["q_v"].copy()
+    Q[2, 1] = np.nan
+    assert demos_mod.drake_residual_error(task, Q, X)[2] == np.inf
+    with pytest.raises(ValueError, match="Q must have shape"):
+        demos_mod.drake_residual_error(task, Q[:, :3], X)
+    with pytest.raises(ValueError, match="X must have shape"):
+        demos_mod.drake_residual_error(task, Q, X[:3])
+
+
+@pytest.mark.parametrize("polish", ["certify", "snopt", "verify"])
+def test_drake_check_catches_wrong_numpy_kinematics(polish):
+    """Injected fault: the solver's numpy kinematics use links 1e-7 m longer than the plant's.
+    Every posture meets the (wrong) numpy constraint and has its certificate, yet none passes
+    the plant check, so every demo is reported unsolved; without the Drake stage all pass."""
+    task = Task2()
+    task.arm  # the plant is built with the true link length
+    task.link_length = 1.0 + 1e-7
+    X = task.sample(5, random_state=0)
+    base = solve_postures(task, X, seed=0, polish="none")
+    assert base["solved"].all()
+    out = solve_postures(task, X, seed=0, polish=polish)
+    assert not out["solved"].any()
+    assert out["start_stats"]["drake_check_failed"] == 5
+
+
+def test_certify_skips_snopt_only_where_certified(monkeypatch):
+    """Default: the plant check of every demo and no SNOPT on certified Task2 demos; with an
+    impossible certificate threshold SNOPT re-solves every demo, and it returns the same postures
+    (the certified points are strict local minima)."""
+    task = Task2()
+    X = task.sample(12, random_state=6)
+    calls = {"snopt": 0, "check": 0}
+    real_polish, real_check = demos_mod._polish, demos_mod.drake_residual_error
+
+    def polish_spy(task, X, Q, **kw):
+        calls["snopt"] += len(X)
+        return real_polish(task, X, Q, **kw)
+
+    def check_spy(task, Q, X):
+        calls["check"] += len(X)
+        return real_check(task, Q, X)
+
+    monkeypatch.setattr(demos_mod, "_polish", polish_spy)
+    monkeypatch.setattr(demos_mod, "drake_residual_error", check_spy)
+    out = solve_postures(task, X, seed=0)
+    assert out["solved"].all() and out["start_stats"]["snopt_polished"] == 0
+    assert calls == {"snopt": 0, "check": 12}
+    monkeypatch.setattr(demos_mod, "CERT_MIN_EIG", 1e6)
+    forced = solve_postures(task, X, seed=0)
+    assert forced["start_stats"]["snopt_polished"] == 12 and calls == {"snopt": 12, "check": 24}
+    assert forced["solved"].all()
+    np.testing.assert_allclose(forced["q_v"], out["q_v"], atol=1e-9)
+    snopt = solve_postures(task, X, seed=0, polish="snopt")
+    assert snopt["start_stats"]["snopt_polished"] == 12
+    np.testing.assert_allclose(snopt["q_v"], out["q_v"], atol=1e-9)
+
+
+def test_certify_polishes_postures_near_joint_limits(monkeypatch):
+    """On the iiwa a certified posture within LIMIT_MARGIN of a via limit goes to SNOPT (with the
+    bounds); a margin wider than every limit sends every demo there, with the same result."""
+    task = make_task("spatial-pose")
+    X = task.sample(6, random_state=2)
+    out = solve_postures(task, X, seed=0)
+    assert out["solved"].all()
+    monkeypatch.setattr(demos_mod, "LIMIT_MARGIN", 10.0)
+    near = solve_postures(task, X, seed=0)
+    assert near["start_stats"]["snopt_polished"] == 6 and near["solved"].all()
+    np.testing.assert_allclose(near["q_v"], out["q_v"], atol=1e-9)
+
+
+def test_second_order_flags_match_independent_check(monkeypatch):
+    """Every converged row flagged a local minimum has a positive semi-definite reduced Hessian,
+    and every certified row one with its eigenvalues above CERT_MIN_EIG, computed here
     independently (SVD null space, Hessian of the Lagrangian by finite differences)."""
     task = make_task("task1-yee")
     X = task.sample(3, random_state=0)
@@ -173,7 +271,9 @@ def test_second_order_flags_match_independent_check():
     assert res["converged"].sum() >= 12
     eps = 1e-6
     E = np.eye(task.n_links)
-    for q, x, flag, conv in zip(res["q"], np.repeat(X, 8, 0), res["local_min"], res["converged"]):
+    eigs = []
+    for q, x, flag, cert, conv in zip(res["q"], np.repeat(X, 8, 0), res["local_min"],
+                                      res["certified"], res["converged"]):
         if not conv:
             continue
         J = task.residual_jacobian(q, x)
@@ -181,7 +281,18 @@ def test_second_order_flags_match_independent_check():
         grad = lambda qq: qq + task.residual_jacobian(qq, x).T @ lam  # noqa: E731
         H = np.stack([(grad(q + eps * e) - grad(q - eps * e)) / (2 * eps) for e in E], axis=1)
         Z = np.linalg.svd(J)[2][task.n_constraints :].T
-        assert (np.linalg.eigvalsh(Z.T @ (H + H.T) / 2 @ Z).min() > -1e-6) == flag
+        eig = np.linalg.eigvalsh(Z.T @ (H + H.T) / 2 @ Z).min()
+        assert (eig > -1e-6) == flag
+        assert (eig > demos_mod.CERT_MIN_EIG) == cert
+        eigs.append((eig, q, x))
+    # the certificate's threshold: just above a point's smallest eigenvalue it fails, just below
+    # it holds (the point is already converged, so one iteration only re-tests it)
+    eig, q, x = min(eigs, key=lambda e: e[0] if e[0] > 0 else np.inf)
+    for factor, want in ((1.001, False), (0.999, True)):
+        monkeypatch.setattr(demos_mod, "CERT_MIN_EIG", factor * eig)
+        again = solve_min_norm(task, x[None], q[None], max_iter=1)
+        assert again["converged"][0] and again["certified"][0] == want
+    monkeypatch.undo()
     # a feasible but non-stationary posture is not converged
     q0 = res["q"][res["converged"]][0]
     x0 = np.repeat(X, 8, 0)[res["converged"]][0]
