@@ -309,6 +309,11 @@ def solve_min_norm(task, X, Q0, max_iter=100, tol=1e-11, stat_tol=1e-9, eig_floo
     active = np.ones(N, dtype=bool)
     iterations = np.zeros(N, dtype=int)
     alphas = 0.5 ** np.arange(12)
+    # the KKT pieces of every row at its final iterate: each pass computes them at the current
+    # point of every active row before any step, and a row leaves the loop (converged, or at
+    # max_iter) right after such a pass, so the final test needs no second evaluation
+    res, stat = np.empty(N), np.empty(N)
+    lam_f, Z_f = np.empty((N, m)), np.empty((N, n, n - m))
     for _ in range(max_iter + 1):
         idx = np.flatnonzero(active)
         if idx.size == 0:
@@ -318,7 +323,9 @@ def solve_min_norm(task, X, Q0, max_iter=100, tol=1e-11, stat_tol=1e-9, eig_floo
         ga = qa - qra  # gradient of the objective |q - q_ref|^2 / 2
         # (k, n - m, n) x (k, n) -> (k, n - m): null-space component of the gradient
         zq = np.einsum("kjn,kn->kj", np.swapaxes(Z, 1, 2), ga)
-        done = (np.abs(r).max(-1) <= tol) & (np.abs(zq).max(-1, initial=0.0) <= stat_tol)
+        res[idx], stat[idx] = np.abs(r).max(-1), np.abs(zq).max(-1, initial=0.0)
+        lam_f[idx], Z_f[idx] = lam, Z
+        done = (res[idx] <= tol) & (stat[idx] <= stat_tol)
         active[idx[done]] = False
         if np.all(done) or iterations[idx[0]] >= max_iter:
             break
@@ -376,30 +383,26 @@ def solve_min_norm(task, X, Q0, max_iter=100, tol=1e-11, stat_tol=1e-9, eig_floo
         new_q[todo] = qa[todo]  # no finite step at all: stay (the row will not converge)
         q[idx] = new_q
         iterations[idx] += 1
-    r, J, Y, Z, R, lam = _kkt_pieces(task, q, X, q_ref)
-    zq = np.einsum("kjn,kn->kj", np.swapaxes(Z, 1, 2), q - q_ref)
-    res = np.abs(r).max(-1)
-    stat = np.abs(zq).max(-1, initial=0.0)
     converged = (res <= tol) & (stat <= stat_tol) & np.all(np.isfinite(q), -1)
-    H = np.eye(n) + task.lagrangian_hessian(q, lam)
-    Zt = np.swapaxes(Z, 1, 2)
-    # second-order tests: Z^T H Z + 1e-8 I positive definite <=> smallest eigenvalue > -1e-8
-    # (local_min); Z^T H Z - CERT_MIN_EIG I positive definite <=> smallest eigenvalue above
-    # CERT_MIN_EIG (strict local minimum: the certificate)
-    if n > m:
-        Hr = Zt @ H @ Z
+    # second-order tests of the converged rows: Z^T H Z + 1e-8 I positive definite <=> smallest
+    # eigenvalue > -1e-8 (local_min); Z^T H Z - CERT_MIN_EIG I positive definite <=> smallest
+    # eigenvalue above CERT_MIN_EIG (strict local minimum: the certificate)
+    psd, strict = converged.copy(), converged.copy()
+    c = np.flatnonzero(converged)
+    if n > m and c.size:
+        H = np.eye(n) + task.lagrangian_hessian(q[c], lam_f[c])
+        Z = Z_f[c]
+        Hr = np.swapaxes(Z, 1, 2) @ H @ Z
         eye = np.eye(n - m)
-        psd = _batched_cholesky(Hr + 1e-8 * eye)[1]
-        strict = _batched_cholesky(Hr - CERT_MIN_EIG * eye)[1]
-    else:
-        psd = strict = np.ones(N, dtype=bool)
+        psd[c] = _batched_cholesky(Hr + 1e-8 * eye)[1]
+        strict[c] = _batched_cholesky(Hr - CERT_MIN_EIG * eye)[1]
     return {
         "q": q,
         "residual": res,
         "stationarity": stat,
         "converged": converged,
-        "local_min": converged & psd,
-        "certified": converged & strict,
+        "local_min": psd,
+        "certified": strict,
         "iterations": iterations,
     }
 
