@@ -7,8 +7,12 @@ In one process, BLAS pinned to one thread, for Task2 (7 links), Task1 (20 links)
   ``KinematicTrajectoryOptimization``, SNOPT, IK seed included) on the first ``--n-kto`` task samples
   of the seed, one demo at a time (median per-demo wall and CPU time);
 * fast: :func:`taskmp_drake.demos.generate_demos` on the same task object without cache (every
-  random start, every warm-start pass, the Drake stage, trajectories and ProMP weights) at each batch size of
-  ``--batches``, with ``polish="snopt"`` and ``polish="none"``; per-demo time = batch time / N.
+  random start, every warm-start pass, the Drake stage, trajectories and ProMP weights) at each
+  batch size of ``--batches``, for every Drake stage of ``--polish``: the default ``certify``
+  (the Drake-plant check of every demo, SNOPT only where the Newton-KKT certificate fails) beside
+  ``snopt`` (SNOPT polish of every demo, then the check), ``verify`` (the check alone) and
+  ``none``; per-demo time = batch time / N. Each row prints the per-stage times and how many
+  demos SNOPT re-solved; the final table puts the modes side by side (CPU and wall ms per demo).
 
 The samples of a seed are nested (``task.sample(n, seed)`` starts with ``task.sample(k, seed)``),
 so the KTO demos are the first rows of every batch and their costs are compared: ``cost fast/KTO``
@@ -17,7 +21,7 @@ KTO/fast (wall and CPU) and the load average (the machine may be shared: CPU rat
 robust figure).
 
 Run:  .venv/bin/python benchmarks/bench_demos_fast.py [--batches 20,500] [--tasks task2,task1,spatial-pose]
-      [--n-kto 10,3,10] [--seed 0]
+      [--n-kto 10,3,10] [--seed 0] [--polish certify,snopt,verify,none]
 """
 
 import argparse
@@ -48,7 +52,8 @@ def main(argv=None):
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--tasks", default="task2,task1,spatial-pose")
     parser.add_argument("--n-kto", default="10,3,10", help="KTO demos per task (comma list)")
-    parser.add_argument("--polish", default="snopt,none")
+    parser.add_argument("--polish", default="certify,snopt,verify,none",
+                        help="Drake stages to time (comma list; the first is shown as the default)")
     args = parser.parse_args(argv)
     pin_blas_threads(1)
     from taskmp_drake.demos import generate_demos
@@ -62,7 +67,7 @@ def main(argv=None):
     print(blas_info())
     print(f"load average at start: {os.getloadavg()[0]:.2f}")
     generate_demos("task2", 4, 99, use_cache=False, progress=False)  # warm-up (imports, SNOPT)
-    rows = []
+    rows = {}
     for name, k in zip(names, n_kto):
         task = make_task(name)
         _kto(task, task.sample(1, random_state=args.seed + 1000))  # warm-up
@@ -84,15 +89,21 @@ def main(argv=None):
                 limits = getattr(task, "joint_limits", None)
                 inside = ("" if limits is None else
                           f"; within joint limits {int(np.all((ds.Q >= limits[0]) & (ds.Q <= limits[1]), axis=(1, 2)).sum())}/{n}")
-                print(f"  batch {n:4d}, polish {polish:5s}: {1e3 * wall:7.3f} ms wall, {1e3 * cpu:7.3f} ms "
+                print(f"  batch {n:4d}, polish {polish:7s}: {1e3 * wall:7.3f} ms wall, {1e3 * cpu:7.3f} ms "
                       f"CPU per demo; KTO/fast {kto_wall / wall:7.1f}x wall, {kto_cpu / cpu:7.1f}x CPU; "
                       f"cost fast/KTO max {ratio.max():.9f} (<= 1+1e-6: {int(np.sum(ratio <= 1 + 1e-6))}/{k})"
                       f"{inside}; load {os.getloadavg()[0]:.2f}", flush=True)
-                print(f"    stages (ms/demo): {stages}; passes {ds.metadata['warm_start']['passes']}")
-                rows.append((name, n, polish, 1e3 * cpu, kto_cpu / cpu))
-    print("\nsummary (ms CPU per demo, KTO/fast CPU ratio):")
-    for name, n, polish, ms, r in rows:
-        print(f"  {name:13s} batch {n:4d} polish {polish:5s} {ms:8.3f} ms  {r:8.1f}x")
+                ws = ds.metadata["warm_start"]
+                print(f"    stages (ms/demo): {stages}; passes {ws['passes']}; SNOPT re-solved "
+                      f"{ws.get('snopt_polished', 0)}/{n}, Drake check failed {ws.get('drake_check_failed', 0)}")
+                rows[name, n, polish] = (1e3 * cpu, 1e3 * wall, kto_cpu / cpu, os.getloadavg()[0])
+    print(f"\nsummary: ms per demo, CPU (wall) [KTO/fast CPU ratio]; {polishes[0]} is the default "
+          f"path; load average at the end {os.getloadavg()[0]:.2f}")
+    print(f"  {'task':13s} {'batch':>5s}  " + "  ".join(f"{p:>24s}" for p in polishes))
+    for name in names:
+        for n in batches:
+            cells = ("{:7.3f} ({:7.3f}) [{:6.0f}x]".format(*rows[name, n, p][:3]) for p in polishes)
+            print(f"  {name:13s} {n:5d}  " + "  ".join(f"{c:>24s}" for c in cells))
     return 0
 
 

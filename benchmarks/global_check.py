@@ -1,8 +1,9 @@
 """Global-optimality check of the demonstration generator: do independent starts find lower costs?
 
 For a batch of task samples, solves the postures with the generator (``solve_postures``, the
-default settings unless ``--n-starts`` is given; no Drake polish so both sides are the same
-Newton solver), then re-solves every demo from ``--extra`` independent random starts (other seed,
+default settings unless ``--n-starts`` is given, with its default Drake stage ``--polish certify``:
+the Drake-plant check of every demo and SNOPT where the Newton-KKT certificate fails; ``--polish
+none`` checks the numpy solver alone), then re-solves every demo from ``--extra`` independent random starts (other seed,
 scales 0.2, 0.5, 1, 2 rad, no warm starts) and counts the demos for which some independent start
 reached a feasible local minimum (within the joint limits where the task has them) whose norm is
 lower by more than ``--rtol``, with the relative gaps. The reverse (the generator lower than all
@@ -62,6 +63,8 @@ def main(argv=None):
     parser.add_argument("--max-passes", type=int, default=None,
                         help="generator's warm-start passes (default: solve_postures' default)")
     parser.add_argument("--chunk", type=int, default=25, help="demos per independent batch")
+    parser.add_argument("--polish", default="certify", choices=["certify", "snopt", "verify", "none"],
+                        help="the generator's Drake stage (default: solve_postures' default)")
     parser.add_argument("--method", choices=["newton", "gn", "both"], default="both",
                         help="solver of the independent starts")
     parser.add_argument("--reference", default=None,
@@ -85,10 +88,13 @@ def main(argv=None):
     limits = via_limits(task)
     q_ref = (np.zeros((args.n, task.n_links)) if args.nominal is None else
              nominal_postures(args.n, task.n_links, args.seed, args.nominal, limits=limits))
-    gen = solve_postures(task, X, seed=args.seed, polish="none", q_ref=q_ref, **kw)
+    gen = solve_postures(task, X, seed=args.seed, polish=args.polish, q_ref=q_ref, **kw)
     t_gen = time.process_time() - c0
-    print(f"{args.task} seed {args.seed}: generator (n_starts {args.n_starts or 'default'}) {1e3 * t_gen / args.n:.2f} ms CPU per "
-          f"demo, solved {int(gen['solved'].sum())}/{args.n}, passes {gen['passes']}")
+    st = gen["start_stats"]
+    print(f"{args.task} seed {args.seed}: generator (n_starts {args.n_starts or 'default'}, polish "
+          f"{args.polish}) {1e3 * t_gen / args.n:.2f} ms CPU per demo, solved "
+          f"{int(gen['solved'].sum())}/{args.n}, passes {gen['passes']}, SNOPT re-solved "
+          f"{st['snopt_polished']}, Drake check failed {st['drake_check_failed']}")
     rng = np.random.default_rng([args.seed, 424242])
     scales = np.resize([0.2, 0.5, 1.0, 2.0], args.extra)
     S = rng.standard_normal((args.extra, task.n_links)) * scales[:, None]
