@@ -63,9 +63,9 @@ Fast solver (all demos x starts at once in numpy, then Drake)
    the demos whose Newton-KKT point lacks the certificate (converged: ``|r| <= 1e-11``,
    ``|Z^T (q - q_ref)| <= 1e-9``; every reduced-Hessian eigenvalue above :data:`CERT_MIN_EIG`)
    or lies within :data:`LIMIT_MARGIN` of a joint limit: from a certified strict local minimum
-   SNOPT returns the same point (it changed no posture in 4500 demos of the three tasks at
-   ``SOLVER_VERSION`` 4, RESULTS.md), so the re-solve adds cost and no check. ``"snopt"``
-   polishes every demo, ``"verify"`` runs the plant check only, ``"none"`` no Drake stage.
+   SNOPT returns the same point (the comparison is in RESULTS.md), so the re-solve adds cost and
+   no check; the independent check is the plant's. ``"snopt"`` polishes every demo (then the
+   plant check), ``"verify"`` runs the plant check only, ``"none"`` no Drake stage.
 5. Joint limits (tasks with a ``joint_limits`` attribute, the spatial arm): only candidates within
    :func:`via_limits` (the limits scaled so that the whole motion ``s(t) q_v`` stays within
    them, :func:`profile_range`) are kept; the polish carries them as bounds; where the lowest
@@ -774,9 +774,8 @@ def _polish(task, X, Q, group=POLISH_GROUP, q_ref=None, limits=None, from_outsid
     Demos are polished in fixed groups of ``group``: one program per group with the separable cost
     ``sum_k |q_k - q_ref_k|^2`` and one vectorised constraint ``[r(q_1, x_1); ...; r(q_k, x_k)] = 0`` whose
     block-diagonal Jacobian comes from the analytic task Jacobians (one Python callback per
-    evaluation for the whole group: 0.27 ms per 7-link demo against 1.1 ms with one program per
-    demo, measured). Each demo's result is kept only when it is feasible to 1e-10 and its norm did
-    not grow.
+    evaluation for the whole group, several times cheaper than one program per demo). Each demo's
+    result is kept only when it is feasible to 1e-10 and its norm did not grow.
 
     Parameters
     ----------
@@ -1544,7 +1543,10 @@ def generate_demos(
     return demos
 
 
+@functools.lru_cache(maxsize=1)
 def _drake_version():
+    """The installed Drake's version, asked once per process (reading the package metadata for every
+    set was a visible part of a small set's time)."""
     try:
         from importlib.metadata import version
 
