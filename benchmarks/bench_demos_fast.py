@@ -11,8 +11,11 @@ In one process, BLAS pinned to one thread, for Task2 (7 links), Task1 (20 links)
   batch size of ``--batches``, for every Drake stage of ``--polish``: the default ``certify``
   (the Drake-plant check of every demo, SNOPT only where the Newton-KKT certificate fails) beside
   ``snopt`` (SNOPT polish of every demo, then the check), ``verify`` (the check alone) and
-  ``none``; per-demo time = batch time / N. Each row prints the per-stage times and how many
-  demos SNOPT re-solved; the final table puts the modes side by side (CPU and wall ms per demo).
+  ``none``; per-demo time = batch time / N, the median of ``--repeats`` runs with the modes
+  interleaved (after one warm-up run per task object, which builds the Drake plant of the check).
+  Each row prints the per-stage times and how many demos SNOPT re-solved, and says when a mode's
+  postures differ from the first mode's; the final table puts the modes side by side (CPU and
+  wall ms per demo).
 
 The samples of a seed are nested (``task.sample(n, seed)`` starts with ``task.sample(k, seed)``),
 so the KTO demos are the first rows of every batch and their costs are compared: ``cost fast/KTO``
@@ -21,7 +24,7 @@ KTO/fast (wall and CPU) and the load average (the machine may be shared: CPU rat
 robust figure).
 
 Run:  .venv/bin/python benchmarks/bench_demos_fast.py [--batches 20,500] [--tasks task2,task1,spatial-pose]
-      [--n-kto 10,3,10] [--seed 0] [--polish certify,snopt,verify,none]
+      [--n-kto 10,3,10] [--seed 0] [--polish certify,snopt,verify,none] [--repeats 3]
 """
 
 import argparse
@@ -52,6 +55,8 @@ def main(argv=None):
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--tasks", default="task2,task1,spatial-pose")
     parser.add_argument("--n-kto", default="10,3,10", help="KTO demos per task (comma list)")
+    parser.add_argument("--repeats", type=int, default=3,
+                        help="runs per (batch, mode), interleaved; the median is printed")
     parser.add_argument("--polish", default="certify,snopt,verify,none",
                         help="Drake stages to time (comma list; the first is shown as the default)")
     args = parser.parse_args(argv)
@@ -75,12 +80,21 @@ def main(argv=None):
         kto_wall, kto_cpu, kto_cost = _kto(task, X_kto)
         print(f"\n== {name} ({task.n_links} joints): KTO + SNOPT on {k} demos: "
               f"{1e3 * kto_wall:.1f} ms wall, {1e3 * kto_cpu:.1f} ms CPU per demo (median)", flush=True)
-        for polish in polishes:
-            for n in batches:
-                w0, c0 = time.perf_counter(), time.process_time()
-                ds = generate_demos(task, n, args.seed, use_cache=False, progress=False,
-                                    polish=polish, n_jobs=1)
-                wall, cpu = (time.perf_counter() - w0) / n, (time.process_time() - c0) / n
+        # warm-up of this task object's fast path (the Drake plant of the check is built on first
+        # use, once per task object; the named tasks of generate_demos("task2", ...) are cached)
+        generate_demos(task, 4, args.seed + 1000, use_cache=False, progress=False, polish=polishes[0])
+        for n in batches:
+            times = {p: [] for p in polishes}
+            last = {}
+            for _ in range(args.repeats):  # the modes interleaved, so drifting load hits all alike
+                for polish in polishes:
+                    w0, c0 = time.perf_counter(), time.process_time()
+                    last[polish] = generate_demos(task, n, args.seed, use_cache=False, progress=False,
+                                                  polish=polish, n_jobs=1)
+                    times[polish].append(((time.perf_counter() - w0) / n, (time.process_time() - c0) / n))
+            for polish in polishes:
+                ds = last[polish]
+                wall, cpu = np.median(np.array(times[polish]), axis=0)
                 if not np.array_equal(ds.X[:k], X_kto):
                     raise RuntimeError(f"{name}: the batch does not start with the KTO samples")
                 ratio = ds.costs[:k] / kto_cost
@@ -90,13 +104,17 @@ def main(argv=None):
                 inside = ("" if limits is None else
                           f"; within joint limits {int(np.all((ds.Q >= limits[0]) & (ds.Q <= limits[1]), axis=(1, 2)).sum())}/{n}")
                 print(f"  batch {n:4d}, polish {polish:7s}: {1e3 * wall:7.3f} ms wall, {1e3 * cpu:7.3f} ms "
-                      f"CPU per demo; KTO/fast {kto_wall / wall:7.1f}x wall, {kto_cpu / cpu:7.1f}x CPU; "
-                      f"cost fast/KTO max {ratio.max():.9f} (<= 1+1e-6: {int(np.sum(ratio <= 1 + 1e-6))}/{k})"
-                      f"{inside}; load {os.getloadavg()[0]:.2f}", flush=True)
+                      f"CPU per demo (median of {args.repeats}); KTO/fast {kto_wall / wall:7.1f}x wall, "
+                      f"{kto_cpu / cpu:7.1f}x CPU; cost fast/KTO max {ratio.max():.9f} "
+                      f"(<= 1+1e-6: {int(np.sum(ratio <= 1 + 1e-6))}/{k}){inside}; "
+                      f"load {os.getloadavg()[0]:.2f}", flush=True)
                 ws = ds.metadata["warm_start"]
-                print(f"    stages (ms/demo): {stages}; passes {ws['passes']}; SNOPT re-solved "
+                print(f"    stages (ms/demo, last run): {stages}; passes {ws['passes']}; SNOPT re-solved "
                       f"{ws.get('snopt_polished', 0)}/{n}, Drake check failed {ws.get('drake_check_failed', 0)}")
-                rows[name, n, polish] = (1e3 * cpu, 1e3 * wall, kto_cpu / cpu, os.getloadavg()[0])
+                rows[name, n, polish] = (1e3 * cpu, 1e3 * wall, kto_cpu / cpu)
+                if polish != polishes[0] and not np.array_equal(ds.q_v, last[polishes[0]].q_v):
+                    dq = np.abs(ds.q_v - last[polishes[0]].q_v).max()
+                    print(f"    postures differ from {polishes[0]}'s: max |dq| {dq:.2e}")
     print(f"\nsummary: ms per demo, CPU (wall) [KTO/fast CPU ratio]; {polishes[0]} is the default "
           f"path; load average at the end {os.getloadavg()[0]:.2f}")
     print(f"  {'task':13s} {'batch':>5s}  " + "  ".join(f"{p:>24s}" for p in polishes))
