@@ -172,7 +172,7 @@ class StudyConfig:
     reg_covar: float = option(None, "covariance prior of every model (relative: models "
                               "standardise x and w); none = chosen on validation data from "
                               "--reg-covar-grid", "float", positive=True, nullable=True)
-    reg_covar_grid: list = option([1e-3, 3e-3, 1e-2, 3e-2, 1e-1], "candidate priors for the validation "
+    reg_covar_grid: list = option([1e-4, 3e-4, 1e-3, 3e-3, 1e-2, 3e-2, 1e-1], "candidate priors for the validation "
                                   "selection", "floats", positive=True)
     ridge: float = option(1e-6, "ridge of the TaskMP's expert regressions", "float", minimum=0.0)
     standardize: bool = option(True, "models standardise x and w", "bool", cli=False)

@@ -38,7 +38,7 @@ class Config(StudyConfig):
                            "strs", choices=_method_choices, metavar="METHOD")
     knn_neighbors: int = option(None, "KNN gate neighbours; none = chosen on validation from "
                                 "--knn-grid", "int", minimum=1, nullable=True)
-    knn_grid: list = option([1, 3, 5, 10, 20], "candidate KNN neighbours", "ints", minimum=1)
+    knn_grid: list = option([1, 3, 5, 10, 20, 50], "candidate KNN neighbours", "ints", minimum=1)
     n_candidates: int = option(3, "pairs the verified gate checks by the test cycle", "int",
                                minimum=1)
     selection_components: list = option([20, 50], "components at which hyper-parameters are "
