@@ -54,9 +54,10 @@ Fast solver (all demos x starts at once in numpy, then Drake)
    another set or order once they reach it (tested); the run itself is deterministic.
 4. Drake stage, an independent check of every demonstration. The *plant check*
    (:func:`drake_residual_error`): each posture is set in a context of the task's
-   ``MultibodyPlant`` and the via constraint is evaluated with Drake's forward kinematics, not
-   the solver's numpy kinematics; a demo whose residual there exceeds :data:`DRAKE_TOL` counts as
-   unsolved. The *SNOPT polish*: small ``MathematicalProgram`` s (``min |q|^2 s.t. r(q) = 0``,
+   ``MultibodyPlant`` and every row of the via constraint is rebuilt from Drake's forward
+   kinematics and the task's row names (``constraint_names``), using neither the solver's numpy
+   kinematics nor its residual code; a demo whose residual there exceeds :data:`DRAKE_TOL`
+   counts as unsolved. The *SNOPT polish*: small ``MathematicalProgram`` s (``min |q|^2 s.t. r(q) = 0``,
    the analytic Jacobian in a custom constraint; 8 independent demos per program, see
    :func:`_polish`) solved by SNOPT from the Newton point, each result kept only when it is
    feasible to 1e-10 and not worse. With the default ``polish="certify"`` SNOPT re-solves only
@@ -143,7 +144,7 @@ START_SCALES = (0.3, 0.6, 1.0)  # standard deviations (rad) of the random starts
 #: own Hessian is the identity, so this is relative to it). Certified points skip SNOPT in the
 #: default ``polish="certify"``; the others are re-solved by it.
 CERT_MIN_EIG = 1e-6
-#: Drake check: a demo is verified when the task residual with the kinematics of Drake's
+#: Drake check: a demo is verified when the via-constraint residual rebuilt from Drake's
 #: ``MultibodyPlant`` (:func:`drake_residual_error`) is at most this
 DRAKE_TOL = 1e-9
 #: A certified posture with a joint this close (rad) to its via limit is re-solved by SNOPT with
@@ -694,23 +695,41 @@ POLISH_GROUP = 8  # demos per MathematicalProgram in the Drake polish (measured 
 DRAKE_CHUNK = 256  # postures per Drake-check job (the unit of work on a process pool)
 
 
+def _constraint_rows(task):
+    """Each residual row as ``(quantity, point, target)`` read from ``task.constraint_names``.
+
+    The row names are the tasks' own declaration of their constraints, ``"<quantity>_<point> -
+    <target>"``: quantity ``x``, ``y``, ``z``, ``phi`` (planar angle) or ``rx``, ``ry``, ``rz``
+    (rotation vector); point ``ee`` (the end-effector) or ``k`` (the tip of link k, 1-based);
+    target ``x_c`` (the task's line) or a task variable (a trailing ``*`` marks a prescribed
+    value). ``target`` is a column of X or the string ``"x_c"``. ``TypeError`` for other names.
+    """
+    names = list(task.variable_names)
+    rows = []
+    for row in task.constraint_names:
+        lhs, sep, rhs = row.partition(" - ")
+        quantity, _, point = lhs.partition("_")
+        rhs = rhs.rstrip("*")
+        known = quantity in ("x", "y", "z", "phi", "rx", "ry", "rz") and (
+            point == "ee" or point.isdigit())
+        if not sep or not known or not (rhs == "x_c" or rhs in names):
+            raise TypeError(f"no Drake residual for the row {row!r} of {task.name}")
+        rows.append((quantity, point, rhs if rhs == "x_c" else names.index(rhs)))
+    return rows
+
+
 def drake_residual_error(task, Q, X):
-    """Largest via-constraint residual of every posture with the kinematics of Drake's plant.
+    """Largest via-constraint residual of every posture, rebuilt from Drake's plant.
 
-    The independent check of the demonstrations: the solver's kinematics are numpy
-    (:func:`~taskmp_drake.arms.planar_tip_kinematics`, the spatial arm's ``KinematicChain``); here
-    every posture is set in a context of the task's ``MultibodyPlant`` and its forward kinematics
-    are Drake's own (one ``SetPositions`` per posture, then body or frame poses).
-
-    * Planar arms: every residual row of a planar task is one coordinate of a link tip, or the
-      end-effector angle, minus a target. The plant gives every link tip (body pose times the
-      tip point ``(L, 0, 0)``) and the last body's x axis (the end-effector direction); with
-      ``d`` the largest deviation of those from the numpy values (tips, and the direction vector
-      against ``(cos, sin)`` of the summed joint angles, the unwrapped angle the task uses), the
-      residual with the plant's kinematics is at most ``max |r| + d``, which is returned.
-    * Spatial arms: the residual itself from the plant's ``ee`` frame pose: position rows
-      ``p - p*`` and rotation rows from Drake's ``RotationMatrix.ToAngleAxis`` of
-      ``R_nom^T R`` (``angle * axis - r*``), in the task's row order; ``max |r|`` is returned.
+    The independent check of the demonstrations. The solver's residual is numpy code (the tasks'
+    ``_evaluate`` on :func:`~taskmp_drake.arms.planar_tip_kinematics` or the spatial arm's
+    ``KinematicChain``); here neither is used: every posture is set in a context of the task's
+    ``MultibodyPlant``, the points and frames its rows name (:func:`_constraint_rows`, from
+    ``task.constraint_names``) come from Drake's forward kinematics, and each row is rebuilt as
+    plant value minus target (the line ``task.x_c`` or a column of X). A link tip is the body
+    pose applied to ``(L, 0, 0)``; a planar angle is the body x axis' angle, unwrapped by the
+    whole turns of the summed joint angles (a pose cannot show them); rotation-vector rows are
+    Drake's ``RotationMatrix.ToAngleAxis`` of ``R_nom^T R_ee`` (angle times axis).
 
     Parameters
     ----------
@@ -721,50 +740,51 @@ def drake_residual_error(task, Q, X):
     Returns
     -------
     err : ndarray, shape (N,)
-        ``inf`` where a posture or its kinematics are not finite.
+        ``max |r|`` per posture; ``inf`` where a posture is not finite.
     """
     Q = as_float_array("Q", Q, ndim=2, shape=(None, task.n_links), allow_nonfinite=True)
     X = as_float_array("X", X, ndim=2, shape=(len(Q), task.dim))
+    rows = _constraint_rows(task)
     finite = np.all(np.isfinite(Q), axis=1)
     Q = np.where(finite[:, None], Q, 0.0)  # evaluated at 0, reported as inf below
     arm = task.arm
     plant = arm.plant
     context = plant.CreateDefaultContext()
-    N = len(Q)
-    if isinstance(arm, PlanarArm):
-        bodies = [plant.GetBodyByName(f"link_{i}") for i in range(1, task.n_links + 1)]
-        M = np.empty((N, len(bodies), 4, 4))  # world poses of every link body
-        for k, q in enumerate(Q):
+    N, n = Q.shape
+    planar = isinstance(arm, PlanarArm)
+    points = sorted({n if p == "ee" else int(p) for _, p, _ in rows}) if planar else ["ee"]
+    if planar:
+        bodies = [plant.GetBodyByName(f"link_{k}") for k in points]
+        M = np.empty((N, len(bodies), 4, 4))  # world poses of the named link bodies
+        for i, q in enumerate(Q):
             plant.SetPositions(context, q)
             for j, body in enumerate(bodies):
-                M[k, j] = plant.EvalBodyPoseInWorld(context, body).GetAsMatrix4()
-        tips = M[..., :2, 3] + arm.link_length * M[..., :2, 0]  # (N, n, 2)
-        phi = Q.sum(axis=1)
-        direction = np.stack([np.cos(phi), np.sin(phi)], axis=1)
-        dev = np.maximum(np.abs(tips - task.link_points(Q)[:, 1:]).max(axis=(1, 2)),
-                         np.abs(M[:, -1, :2, 0] - direction).max(axis=1))
-        err = np.abs(task.residual(Q, X)).max(axis=1) + dev
+                M[i, j] = plant.EvalBodyPoseInWorld(context, body).GetAsMatrix4()
+        tip = M[..., :3, 3] + arm.link_length * M[..., :3, 0]  # (N, points, 3)
+        angle = np.arctan2(M[..., 1, 0], M[..., 0, 0])
+        turns = np.round((np.cumsum(Q, axis=1)[:, np.array(points) - 1] - angle) / (2 * np.pi))
+        values = {"x": tip[..., 0], "y": tip[..., 1], "phi": angle + 2 * np.pi * turns}
     else:
         from pydrake.math import RotationMatrix
 
         frame = plant.GetFrameByName(arm.ee_frame_name)
         R_nom_T = RotationMatrix(SPATIAL_NOMINAL_ROTATION.T)
-        p = np.empty((N, 3))
-        rot = np.empty((N, 3))
-        for k, q in enumerate(Q):
+        pose = np.empty((N, 1, 6))
+        for i, q in enumerate(Q):
             plant.SetPositions(context, q)
-            pose = frame.CalcPoseInWorld(context)
-            p[k] = pose.translation()
-            aa = R_nom_T.multiply(pose.rotation()).ToAngleAxis()
-            rot[k] = aa.angle() * aa.axis()
-        names = list(task.variable_names)
-        parts = []
-        for cols, values in ((("x", "y", "z"), p), (("rx", "ry", "rz"), rot)):
-            if cols[0] in names:
-                parts.append(values - X[:, [names.index(c) for c in cols]])
-        if sum(part.shape[1] for part in parts) != task.n_constraints:
-            raise TypeError(f"no Drake residual for the rows {task.constraint_names} of {task.name}")
-        err = np.abs(np.concatenate(parts, axis=1)).max(axis=1)
+            X_WE = frame.CalcPoseInWorld(context)
+            aa = R_nom_T.multiply(X_WE.rotation()).ToAngleAxis()
+            pose[i, 0, :3] = X_WE.translation()
+            pose[i, 0, 3:] = aa.angle() * aa.axis()
+        values = dict(zip(("x", "y", "z", "rx", "ry", "rz"), np.moveaxis(pose, -1, 0)))
+    r = np.empty((N, len(rows)))
+    for c, (quantity, point, target) in enumerate(rows):
+        if quantity not in values or (not planar and point != "ee"):
+            raise TypeError(f"no Drake residual for the row {task.constraint_names[c]!r} of "
+                            f"{task.name}")
+        at = points.index(n if point == "ee" else int(point)) if planar else 0
+        r[:, c] = values[quantity][:, at] - (task.x_c if target == "x_c" else X[:, target])
+    err = np.abs(r).max(axis=1)
     return np.where(np.isfinite(err) & finite, err, np.inf)
 
 

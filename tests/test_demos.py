@@ -164,11 +164,12 @@ def test_newton_agrees_with_snopt(solved):
 
 
 # ---------------------------------------------------------------------- Drake check and certificate
-@pytest.mark.parametrize("name", ["task2", "task1", "task3", "task1-yee", "spatial-pose",
-                                  "spatial-position", "spatial-orientation"])
+@pytest.mark.parametrize("name", ["task2", "task1", "task1-y11", "task1-yee", "task3", "task3-y14",
+                                  "spatial-pose", "spatial-position", "spatial-orientation"])
 def test_drake_residual_agrees_with_numpy_residual(name):
-    """At random postures (far from any solution) the residual with the plant's kinematics equals
-    the numpy residual to round-off: two independent kinematics, one constraint."""
+    """At random postures (far from any solution) the residual rebuilt from the plant and the row
+    names equals the numpy residual to round-off: two independent implementations of every
+    task's constraint (kinematics and targets)."""
     task = make_task(name)
     X = task.sample(40, random_state=1)
     Q = np.random.default_rng(2).normal(scale=0.6, size=(40, task.n_links))
@@ -213,6 +214,35 @@ def test_drake_check_catches_wrong_numpy_kinematics(polish):
     out = solve_postures(task, X, seed=0, polish=polish)
     assert not out["solved"].any()
     assert out["start_stats"]["drake_check_failed"] == 5
+
+
+class _OffsetTask2(Task2):
+    """Injected fault in the task definition: the numpy constraint asks for phi + 0.01."""
+
+    def _evaluate(self, q, X, jacobian):
+        r, J = super()._evaluate(q, X, jacobian)
+        return r - np.array([0.0, 0.0, 0.01]), J
+
+
+def test_drake_check_catches_a_wrong_numpy_constraint():
+    """The numpy residual is met exactly (to 1e-11) with every certificate, but its orientation
+    target is off by 0.01 rad: the residual rebuilt from the plant and the row names sees it."""
+    task = _OffsetTask2()
+    X = task.sample(4, random_state=1)
+    base = solve_postures(task, X, seed=0, polish="none")
+    assert base["solved"].all()
+    np.testing.assert_allclose(demos_mod.drake_residual_error(task, base["q_v"], X), 0.01, rtol=1e-6)
+    out = solve_postures(task, X, seed=0)
+    assert not out["solved"].any() and out["start_stats"]["drake_check_failed"] == 4
+
+
+def test_drake_check_refuses_rows_it_cannot_rebuild():
+    class Renamed(Task2):
+        constraint_names = ("x_ee - x", "y_ee - y", "psi_ee - phi")
+
+    task = Renamed()
+    with pytest.raises(TypeError, match="psi_ee - phi"):
+        demos_mod.drake_residual_error(task, np.zeros((1, 7)), task.sample(1, 0))
 
 
 def test_certify_skips_snopt_only_where_certified(monkeypatch):
