@@ -1,10 +1,10 @@
 """Global-optimality check of the demonstration generator: do independent starts find lower costs?
 
 For a batch of task samples, solves the postures with the generator (``solve_postures``, the
-default settings unless ``--n-starts`` is given, with its default Drake stage ``--polish certify``:
-the Drake-plant check of every demo and SNOPT where the Newton-KKT certificate fails; ``--polish
-none`` checks the numpy solver alone), then re-solves every demo from ``--extra`` independent random starts (other seed,
-scales 0.2, 0.5, 1, 2 rad, no warm starts) and counts the demos for which some independent start
+default settings unless ``--n-starts`` is given, with its default Drake stage ``--polish
+certify``: the Drake-plant check of every demo and SNOPT where the Newton-KKT certificate fails;
+``--polish none`` checks the numpy solver alone), then re-solves every demo from ``--extra``
+independent random starts (other seed, scales 0.2, 0.5, 1, 2 rad, no warm starts) and counts the demos for which some independent start
 reached a feasible local minimum (within the joint limits where the task has them) whose norm is
 lower by more than ``--rtol``, with the relative gaps. The reverse (the generator lower than all
 independent starts) is printed too.

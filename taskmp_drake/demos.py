@@ -57,11 +57,11 @@ Fast solver (all demos x starts at once in numpy, then Drake)
    ``MultibodyPlant`` and every row of the via constraint is rebuilt from Drake's forward
    kinematics and the task's row names (``constraint_names``), using neither the solver's numpy
    kinematics nor its residual code; a demo whose residual there exceeds :data:`DRAKE_TOL`
-   counts as unsolved. The *SNOPT polish*: small ``MathematicalProgram`` s (``min |q|^2 s.t. r(q) = 0``,
-   the analytic Jacobian in a custom constraint; 8 independent demos per program, see
-   :func:`_polish`) solved by SNOPT from the Newton point, each result kept only when it is
-   feasible to 1e-10 and not worse. With the default ``polish="certify"`` SNOPT re-solves only
-   the demos whose Newton-KKT point lacks the certificate (converged: ``|r| <= 1e-11``,
+   counts as unsolved. The *SNOPT polish*: small ``MathematicalProgram`` s
+   (``min |q|^2 s.t. r(q) = 0``, the analytic Jacobian in a custom constraint; 8 independent
+   demos per program, see :func:`_polish`) solved by SNOPT from the Newton point, each result
+   kept only when it is feasible to 1e-10 and not worse. With the default ``polish="certify"``
+   SNOPT re-solves only the demos whose Newton-KKT point lacks the certificate (converged: ``|r| <= 1e-11``,
    ``|Z^T (q - q_ref)| <= 1e-9``; every reduced-Hessian eigenvalue above :data:`CERT_MIN_EIG`)
    or lies within :data:`LIMIT_MARGIN` of a joint limit: from a certified strict local minimum
    SNOPT returns the same point (the comparison is in RESULTS.md), so the re-solve adds cost and
@@ -119,10 +119,10 @@ FORMAT_VERSION = 1
 #: 3: warm-start passes until no demo improves (at most 3 before); 4: Gauss-Newton before every
 #: Newton-KKT solve, default starts max(8, n - m) (16 on Task1; max(8, 6 (n - m)) with joint
 #: limits: 24 on the iiwa's sub-tasks), Cholesky-tested Newton steps, passes skip neighbour
-#: postures in the demo's own basin; 5: the Drake stage checks every demo with the plant's own
-#: kinematics (:func:`drake_residual_error`) and the default ``polish="certify"`` runs SNOPT only
-#: where the Newton-KKT certificate fails ("verify" no longer evaluates the numpy constraint
-#: inside a Drake program).
+#: postures in the demo's own basin; 5: the Drake stage checks every demo by its constraint
+#: rebuilt from the plant's kinematics (:func:`drake_residual_error`) and the default
+#: ``polish="certify"`` runs SNOPT only where the Newton-KKT certificate fails ("verify" no longer
+#: evaluates the numpy constraint inside a Drake program; postures unchanged).
 SOLVER_VERSION = 5
 #: Warm-start passes at most; they stop as soon as a pass improves no demo, and every pass after
 #: the first re-solves only demos with a new or changed neighbour, so a high cap costs little.
@@ -628,7 +628,8 @@ def _newton_chunk(args):
     Q1 = gauss_newton(task, X, Q0, q_ref=q_ref, max_iter=gn_iter, tol=GN_TOL,
                       max_step=getattr(task, "newton_max_step", None) or GN_MAX_STEP)
     out = solve_min_norm(task, X, Q1, q_ref=q_ref, **opts)
-    return {k: out[k] for k in ("q", "residual", "local_min", "certified", "converged", "iterations")}
+    keys = ("q", "residual", "local_min", "certified", "converged", "iterations")
+    return {k: out[k] for k in keys}
 
 
 def _polish_chunk(args):
@@ -721,8 +722,8 @@ def _constraint_rows(task):
 def drake_residual_error(task, Q, X):
     """Largest via-constraint residual of every posture, rebuilt from Drake's plant.
 
-    The independent check of the demonstrations. The solver's residual is numpy code (the tasks'
-    ``_evaluate`` on :func:`~taskmp_drake.arms.planar_tip_kinematics` or the spatial arm's
+    The independent check of the demonstrations. The solver's residual is numpy code (each
+    task's residual on :func:`~taskmp_drake.arms.planar_tip_kinematics` or the spatial arm's
     ``KinematicChain``); here neither is used: every posture is set in a context of the task's
     ``MultibodyPlant``, the points and frames its rows name (:func:`_constraint_rows`, from
     ``task.constraint_names``) come from Drake's forward kinematics, and each row is rebuilt as
@@ -959,7 +960,8 @@ def solve_postures(
     n_jobs = check_int("n_jobs", n_jobs, minimum=1)
     chunk_rows = check_int("chunk_rows", chunk_rows, minimum=1)
     if polish not in POLISH_MODES:
-        raise ValueError(f"polish must be one of {', '.join(map(repr, POLISH_MODES))}, got {polish!r}")
+        raise ValueError(
+            f"polish must be one of {', '.join(map(repr, POLISH_MODES))}, got {polish!r}")
     reach = task.reachable(X)
     if not np.all(reach):
         bad = np.flatnonzero(~reach)
@@ -1158,9 +1160,11 @@ def _solve_postures(task, X, seed, n_starts, n_neighbours, max_passes, polish, o
 
 
 def _drake_check(task, X, Q, pool, progress):
-    """:func:`drake_residual_error` <= :data:`DRAKE_TOL` for every posture, in chunks (on the pool)."""
-    jobs = [(task, X[i : i + DRAKE_CHUNK], Q[i : i + DRAKE_CHUNK]) for i in range(0, len(X), DRAKE_CHUNK)]
-    return np.concatenate(_map_chunks(_drake_chunk, jobs, pool, progress, "drake check")) <= DRAKE_TOL
+    """:func:`drake_residual_error` <= :data:`DRAKE_TOL` per posture, in chunks (on the pool)."""
+    jobs = [(task, X[i : i + DRAKE_CHUNK], Q[i : i + DRAKE_CHUNK])
+            for i in range(0, len(X), DRAKE_CHUNK)]
+    err = np.concatenate(_map_chunks(_drake_chunk, jobs, pool, progress, "drake check"))
+    return err <= DRAKE_TOL
 
 
 # ---------------------------------------------------------------------- datasets
@@ -1376,7 +1380,8 @@ def _named_task(name):
 
 
 def demo_config(task, n, seed, n_basis=10, n_times=100, n_starts=None, basis_kind="gaussian",
-                ridge=1e-10, n_neighbours=10, max_passes=MAX_PASSES, polish="certify", max_iter=100):
+                ridge=1e-10, n_neighbours=10, max_passes=MAX_PASSES, polish="certify",
+                max_iter=100):
     """The full configuration of a dataset (a JSON-able dict); its SHA-256 is the cache key."""
     return {
         "format_version": FORMAT_VERSION,
