@@ -377,6 +377,13 @@ def pair_log_likelihood(params, X, W):
     return 0.5 * (logdet[None] - params.n_weights * _LOG2PI - maha)
 
 
+def _check_total_weight(stats):
+    """The M-steps need data: a positive total responsibility (else every estimate is undefined)."""
+    total = float(np.sum(stats.n))
+    if not total > 0.0:
+        raise ValueError(f"the responsibilities have total weight {total:g}: no pair has data to fit")
+
+
 def _check_stats_params(params, stats):
     if not isinstance(params, ExpertParams):
         raise TypeError(f"params must be an ExpertParams, got {type(params).__name__}")
@@ -752,7 +759,13 @@ class _ConicFrame:
             fits.append((beta, resid, vec * np.sqrt(eig)))
             pooled += resid
         n_tot = float(sum(stats.n[i, j] for i, j in self.pairs))
-        low = np.linalg.cholesky(_sym(pooled) / max(n_tot, 1e-300) + 1e-12 * np.trace(reg_mat) / p * np.eye(p))
+        cov = _sym(pooled) / max(n_tot, 1e-300)
+        jitter = 1e-12 * max(float(np.trace(cov)) / p, 1e-300)
+        try:
+            low = np.linalg.cholesky(cov + jitter * np.eye(p))
+        except np.linalg.LinAlgError:
+            raise ValueError("the pooled within-pair residual covariance is not positive definite "
+                             "(no active pair, or reg = 0 on exact data): use reg > 0") from None
         self.low = low  # L: P'' = L^T P L, H'' = L^T H
         self.low_inv = scipy.linalg.solve_triangular(low, np.eye(p), lower=True)
         m = self.low_inv
@@ -918,6 +931,7 @@ def convex_mstep_cvxpy(stats, reg=1e-6, eps=None, min_precision=None, solver="CL
     import cvxpy as cp
 
     reg = check_positive("reg", reg, allow_zero=True)
+    _check_total_weight(stats)
     white = _Whitening(stats, reg) if whiten else None
     s_solve = white.stats(stats) if whiten else stats
     reg_solve = white.reg if whiten else reg
@@ -1550,6 +1564,7 @@ def solve_expert_mstep(X, W, gamma, init_params, solver="convex", reg=1e-6, stat
         if opts.get(key) is not None:
             check_int(key, opts[key], minimum=1)
 
+    _check_total_weight(stats)
     check_mstep_memory(solver, stats.shape, opts.get("max_memory"), backend=opts.get("backend", "auto"),
                        full_triangle=bool(opts.get("full_triangle", False)))
     l2_before = expert_objective(init_params, stats, reg)

@@ -287,6 +287,17 @@ def test_conic_solvers_agree_on_near_deterministic_data():
     assert cvx_value == pytest.approx(newton["l2_after"], rel=1e-7)
 
 
+@pytest.mark.parametrize("backend", ["newton", "clarabel", "cvxpy"])
+def test_zero_total_weight_is_a_clear_error(backend):
+    X, W, gamma = make_data()
+    gamma = np.zeros_like(gamma)
+    with pytest.raises(ValueError, match="total weight 0"):
+        if backend == "cvxpy":
+            convex_mstep_cvxpy(sufficient_statistics(X, W, gamma))
+        else:
+            solve_expert_mstep(X, W, gamma, random_params(), backend=backend)
+
+
 def test_convex_with_and_without_whitening_agree(data, convex_solution):
     X, W, gamma, stats = data
     _, info = solve_expert_mstep(X, W, gamma, random_params(), reg=REG, whiten=False, stats=stats)

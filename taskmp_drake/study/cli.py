@@ -217,7 +217,7 @@ def run(args):
             _fail(exc)
         total += res["seconds"]
         print(f"{cfg.STUDY}: {res['n_computed']} of {res['n_cells']} cells computed, "
-              f"{res['seconds']:.1f} s (datasets {res['data_seconds']:.1f} s) -> {res['run_dir']}")
+              f"{res['seconds']:.1f} s (datasets prepared before the cells {res['data_seconds']:.1f} s) -> {res['run_dir']}")
         print(f"  summary: {res['run_dir'] / 'summary.md'}")
     if len(cfgs) > 1:
         print(f"all studies: {total:.1f} s")
