@@ -933,6 +933,30 @@ def test_results_md_tables_equal_the_summary_tables(single_run, tmp_path):
     assert "--trials 1 --n-train 40" in text  # the command that reproduces the run
 
 
+def test_results_comparison_pairs_runs_apart_from_the_grids_and_lists_changed_verdicts(monkeypatch):
+    from taskmp_drake.study import results
+
+    def run(study, diff, tag):
+        return {"study": study, "diff": diff, "command": " ".join(["taskmp study", study] + diff),
+                "tag": tag}
+
+    earlier = [run("single", ["--reg-covar-grid 0.01 0.1"], "old"), run("single", ["--seed 1"], "old1")]
+    current = [run("single", [], "new"), run("single", ["--seed 1"], "new1"),
+               run("combination", [], "unpaired")]
+    verdicts = {"old": {("t", "c1"): (0.5, 0.4, 0.6, "holds"), ("t", "c2"): (1.0, 0.8, 1.2, "not resolved")},
+                "new": {("t", "c1"): (2.0, 1.5, 2.5, "fails"), ("t", "c2"): (1.0, 0.9, 1.1, "not resolved"),
+                        ("t", "c3"): (0.1, 0.05, 0.2, "holds")},
+                "old1": {("t", "c1"): (0.5, 0.4, 0.6, "holds")}, "new1": {("t", "c1"): (0.5, 0.4, 0.6, "holds")}}
+    monkeypatch.setattr(results, "runs", lambda root: earlier)
+    monkeypatch.setattr(results, "claim_verdicts", lambda r: verdicts[r["tag"]])
+    text = results.render_comparison("EARLIER", current)
+    assert "1 of 3 paired claims changed verdict" in text  # c3 has no earlier twin; seed 1 unchanged
+    table = [line for line in text.splitlines() if line.startswith("| `")]
+    assert table == ["| `taskmp study single` | t | c1 | 0.5 [0.4, 0.6] holds | 2 [1.5, 2.5] fails |"]
+    monkeypatch.setattr(results, "runs", lambda root: [])
+    assert results.render_comparison("EARLIER", current) == ""
+
+
 def test_report_only_renders_an_interrupted_run_from_its_finished_cells(single_run, tmp_path):
     import shutil
 

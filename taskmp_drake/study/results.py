@@ -5,6 +5,10 @@ finished runs under ``logs/<study>/<run-id>/`` (those with a ``summary.md``), na
 options in which its configuration differs from the study's defaults (so the command that
 reproduces it can be read off), and renders their tables from ``tables.json`` + ``results.csv``
 with the same code as ``summary.md`` -- RESULTS.md cannot drift from the data either.
+
+``--compare EARLIER`` adds a table of every claim's verdict in an earlier set of run folders
+beside the current one: runs are paired by study and command line apart from the selection
+grids (:data:`GRID_OPTIONS`), claims by table title and text; changed verdicts are marked.
 """
 
 import argparse
@@ -17,13 +21,17 @@ from pathlib import Path
 
 from taskmp_drake.study import selection
 from taskmp_drake.study.registry import STUDIES, get, make_config
-from taskmp_drake.study.tables import render
+from taskmp_drake.study.tables import compare_claim, fmt, markdown_table, render
 from taskmp_drake.fileio import atomic_write
 
 #: Tables of a run that RESULTS.md shows (titles matching one of these; claims always).
 HEADLINE = (r"mean over trials \[95", r"mean \[95", r"every statistic", r"cost per query",
             r"microseconds per query", r"FK\) evaluations", r"information share",
             r"best non-oracle gate")
+
+
+#: Options that only widen the hyper-parameter search; runs differing only in them are paired.
+GRID_OPTIONS = ("--reg-covar-grid", "--knn-grid")
 
 
 def _typed_rows(path):
@@ -102,12 +110,65 @@ def render_run(run, headline_only=True):
     return "\n".join(lines)
 
 
+def claim_verdicts(run):
+    """``{(table title, claim text): (ratio, low, high, verdict)}`` of a run, from its results.csv."""
+    rows = _typed_rows(run["run_dir"] / "results.csv")
+    out = {}
+    for spec in json.loads((run["run_dir"] / "tables.json").read_text()):
+        if spec["kind"] != "claims":
+            continue
+        for c in spec["claims"]:
+            r = compare_claim(rows, c["a"], c["b"], spec["value"], c.get("factor"))
+            if r is not None:
+                out[(spec["title"], c["text"])] = (r["ratio"], r["ratio_low"], r["ratio_high"], r["verdict"])
+    return out
+
+
+def _search_free(run):
+    return (run["study"], tuple(d for d in run["diff"] if not d.startswith(GRID_OPTIONS)))
+
+
+def _fmt_claim(c):
+    return f"{fmt(c[0])} [{fmt(c[1])}, {fmt(c[2])}] {c[3]}"
+
+
+def render_comparison(earlier_root, current):
+    """Markdown: claims of the current runs beside the same claims of paired earlier runs."""
+    earlier = {_search_free(r): r for r in runs(earlier_root)}
+    lines = ["## Verdicts against the earlier runs", "",
+             f"Every claim of the runs above beside the same claim in the earlier run folders "
+             f"(`{earlier_root}`), paired by study and command line apart from the selection grids; "
+             "A / B [95 % CI] and verdict, each recomputed from its run's `results.csv`.", ""]
+    body, n_paired = [], 0
+    for run in current:
+        old = earlier.get(_search_free(run))
+        if old is None:
+            continue
+        before, now = claim_verdicts(old), claim_verdicts(run)
+        for key, c_now in now.items():
+            if key not in before:
+                continue
+            n_paired += 1
+            if before[key][3] != c_now[3]:
+                body.append([f"`{run['command']}`", key[0], key[1], _fmt_claim(before[key]),
+                             _fmt_claim(c_now)])
+    if not n_paired:
+        return ""
+    lines += [f"{len(body)} of {n_paired} paired claims changed verdict"
+              + (" (the unchanged ones are in each run's claims tables above):" if body else "."), ""]
+    if body:
+        lines += [markdown_table(["run", "table", "claim", "earlier", "now"], body), ""]
+    return "\n".join(lines)
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("root", help="folder holding <study>/<run-id>/ run folders (e.g. logs)")
     p.add_argument("--header", required=True, help="markdown file with the hand-written opening")
     p.add_argument("--footer", default=None, help="markdown file with the closing notes")
     p.add_argument("--out", default="RESULTS.md")
+    p.add_argument("--compare", default=None, metavar="EARLIER",
+                   help="folder of earlier run folders: add their claims' verdicts beside the current ones")
     args = p.parse_args(argv)
 
     parts = [Path(args.header).read_text().rstrip(), ""]
@@ -116,6 +177,10 @@ def main(argv=None):
         if mine:
             parts += [f"## {study}", ""]
             parts += [render_run(r) for r in mine]
+    if args.compare:
+        comparison = render_comparison(args.compare, runs(args.root))
+        if comparison:
+            parts += [comparison]
     if args.footer:
         parts += [Path(args.footer).read_text().rstrip(), ""]
     atomic_write(args.out, "\n".join(parts) + "\n")
