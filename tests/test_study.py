@@ -938,7 +938,7 @@ def test_results_comparison_pairs_runs_apart_from_the_grids_and_lists_changed_ve
 
     def run(study, diff, tag):
         return {"study": study, "diff": diff, "command": " ".join(["taskmp study", study] + diff),
-                "tag": tag}
+                "tag": tag, "run_dir": Path("/nowhere") / study / tag}
 
     earlier = [run("single", ["--reg-covar-grid 0.01 0.1"], "old"), run("single", ["--seed 1"], "old1")]
     current = [run("single", [], "new"), run("single", ["--seed 1"], "new1"),
@@ -951,6 +951,7 @@ def test_results_comparison_pairs_runs_apart_from_the_grids_and_lists_changed_ve
     monkeypatch.setattr(results, "claim_verdicts", lambda r: verdicts[r["tag"]])
     text = results.render_comparison("EARLIER", current)
     assert "1 of 3 paired claims changed verdict" in text  # c3 has no earlier twin; seed 1 unchanged
+    assert "`single/old`, `single/old1`" in text and "nowhere" not in text
     table = [line for line in text.splitlines() if line.startswith("| `")]
     assert table == ["| `taskmp study single` | t | c1 | 0.5 [0.4, 0.6] holds | 2 [1.5, 2.5] fails |"]
     monkeypatch.setattr(results, "runs", lambda root: [])

@@ -135,15 +135,12 @@ def _fmt_claim(c):
 def render_comparison(earlier_root, current):
     """Markdown: claims of the current runs beside the same claims of paired earlier runs."""
     earlier = {_search_free(r): r for r in runs(earlier_root)}
-    lines = ["## Verdicts against the earlier runs", "",
-             f"Every claim of the runs above beside the same claim in the earlier run folders "
-             f"(`{earlier_root}`), paired by study and command line apart from the selection grids; "
-             "A / B [95 % CI] and verdict, each recomputed from its run's `results.csv`.", ""]
-    body, n_paired = [], 0
+    body, n_paired, paired_ids = [], 0, []
     for run in current:
         old = earlier.get(_search_free(run))
         if old is None:
             continue
+        paired_ids.append(f"`{old['study']}/{old['run_dir'].name}`")
         before, now = claim_verdicts(old), claim_verdicts(run)
         for key, c_now in now.items():
             if key not in before:
@@ -154,6 +151,11 @@ def render_comparison(earlier_root, current):
                              _fmt_claim(c_now)])
     if not n_paired:
         return ""
+    lines = ["## Verdicts against the earlier runs", "",
+             "Every claim of the runs above beside the same claim in an earlier run folder (paired "
+             "by study and command line apart from the selection grids; earlier runs "
+             + ", ".join(paired_ids) + "): A / B [95 % CI] and verdict, each recomputed from its "
+             "run's `results.csv`.", ""]
     lines += [f"{len(body)} of {n_paired} paired claims changed verdict"
               + (" (the unchanged ones are in each run's claims tables above):" if body else "."), ""]
     if body:
