@@ -704,8 +704,13 @@ class _Whitening:
         return tuple(out)
 
 
+def _active_mask(stats, tol=1e-12):
+    """(I, J) bool: pairs whose weight is not negligible (relative to the largest, at least 1)."""
+    return stats.n > tol * max(1.0, float(stats.n.max()))
+
+
 def _active_pairs(stats, tol=1e-12):
-    return [(i, j) for i, j in zip(*np.nonzero(stats.n > tol * max(1.0, float(stats.n.max()))))]
+    return [(i, j) for i, j in zip(*np.nonzero(_active_mask(stats, tol)))]
 
 
 class _ConicFrame:
@@ -740,9 +745,7 @@ class _ConicFrame:
         n_i, n_j, p, d = stats.shape
         self.shape = stats.shape
         self.pairs = _active_pairs(stats)
-        active = np.zeros((n_i, n_j), dtype=bool)
-        for i, j in self.pairs:
-            active[i, j] = True
+        active = _active_mask(stats)
         self.free = (active.any(axis=1), active.any(axis=0))
         reg_mat = _reg_matrix(reg, p)
         eps_mat = _reg_matrix(eps, p)
@@ -753,9 +756,9 @@ class _ConicFrame:
             eig, vec = np.linalg.eigh(stats.s_xx[i, j])
             keep = eig > rtol * max(float(eig[-1]), 1e-300)
             vec, eig = vec[:, keep], eig[keep]
-            beta = (stats.s_wx[i, j] @ vec) / eig @ vec.T  # S_wx S_xx^+
-            resid = _sym(stats.s_ww[i, j] - (stats.s_wx[i, j] @ vec) / eig @ (stats.s_wx[i, j] @ vec).T)
-            resid = resid + stats.n[i, j] * reg_mat
+            swx_v = stats.s_wx[i, j] @ vec
+            beta = swx_v / eig @ vec.T  # S_wx S_xx^+
+            resid = _sym(stats.s_ww[i, j] - swx_v / eig @ swx_v.T) + stats.n[i, j] * reg_mat
             fits.append((beta, resid, vec * np.sqrt(eig)))
             pooled += resid
         n_tot = float(sum(stats.n[i, j] for i, j in self.pairs))
@@ -1188,7 +1191,7 @@ def _solve_convex_newton(stats, reg, eps, start, tol=NEWTON_TOL, max_newton=300,
         ``iterations`` (Newton steps), ``centrings``, ``gap_bound``.
     """
     n_i, n_j, p, d = stats.shape
-    active = stats.n > 1e-12 * max(1.0, float(stats.n.max()))
+    active = _active_mask(stats)
     free = np.concatenate([active.any(axis=1), active.any(axis=0)])
     if not free.any():
         return tuple(start), "newton: no data", {"iterations": 0}
@@ -1589,9 +1592,9 @@ def solve_expert_mstep(X, W, gamma, init_params, solver="convex", reg=1e-6, stat
                 eps = min_precision if whiten else _default_eps(stats, reg, min_precision)
             eps = check_positive("eps", eps)
             backend = opts.get("backend", "auto")
+            ref = init_params.to_natural()
+            start = white.forward(ref) if whiten else ref  # the start in the solver's coordinates
             if backend in ("auto", "newton"):
-                ref = init_params.to_natural()
-                start = white.forward(ref) if whiten else ref
                 tol = opts.get("tol", NEWTON_TOL)
                 nat, status, details = None, "", {}
                 if opts.get("warm_start", False):
@@ -1604,17 +1607,15 @@ def solve_expert_mstep(X, W, gamma, init_params, solver="convex", reg=1e-6, stat
                 if not status.endswith("optimal"):
                     nat, status, details = _solve_convex_newton(s_solve, reg_solve, eps, start=start, tol=tol)
             else:
-                ref = init_params.to_natural()
                 nat, status, details = _solve_convex_drake(
                     s_solve, reg_solve, eps, backend=backend,
                     verbose=opts.get("verbose", False), tol=opts.get("tol", 1e-10),
-                    scs_tol=opts.get("scs_tol", 1e-7), fill=white.forward(ref) if whiten else ref,
+                    scs_tol=opts.get("scs_tol", 1e-7), fill=start,
                 )
             info["details"] = details | {"eps": eps, "whiten": whiten}
             if nat is not None:
                 if opts.get("regauge", True):
-                    ref = init_params.to_natural()
-                    nat = _regauge(nat, white.forward(ref) if whiten else ref, eps)
+                    nat = _regauge(nat, start, eps)
                 candidate = ExpertParams.from_natural(*(white.backward(nat) if whiten else nat))
         else:
             full = bool(opts.get("full_triangle", False))

@@ -133,7 +133,7 @@ def markdown(cfg, choices, table):
                      f"`{ch.method}` rows" + (f" at the chosen {', '.join(ch.after)}"
                                               if ch.after else "")))
     note = edge_note({ch.param: {t["task"]: t["value"] for t in table if t["param"] == ch.param
-                                  and t.get("at_grid_edge")} for ch in choices},
+                                  and t["chosen"]} for ch in choices},
                      {ch.param: candidates(cfg, ch) for ch in choices})
     if note:
         lines += ["", note]
