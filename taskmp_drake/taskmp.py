@@ -1529,13 +1529,7 @@ def _m_step_arrays(Xb, W, resp, reg, ridge):
     d = np.sqrt(np.diagonal(Sx, axis1=1, axis2=2) + ridge)  # (K, dx)
     d = np.where(d > 0, d, 1.0)
     A = Sx / (d[:, :, None] * d[:, None, :]) + ridge * np.eye(dx) / (d[:, :, None] * d[:, None, :])
-    try:
-        slopes_t = np.linalg.solve(A, Sxw / d[:, :, None]) / d[:, :, None]  # (K, dx, dw) = B_k^T
-    except np.linalg.LinAlgError:
-        raise ValueError(
-            "a weighted ridge system of Eq. 28 is singular; use ridge > 0 "
-            "(the task variables of some component are collinear)"
-        ) from None
+    slopes_t = _ridge_solve(A, Sxw / d[:, :, None], n) / d[:, :, None]  # (K, dx, dw) = B_k^T
     bias = wbar - np.einsum("kid,ki->kd", slopes_t, gate_means)  # (K, dw) = wbar_k - B_k xbar_k
     betas = np.concatenate([slopes_t.transpose(0, 2, 1), bias[:, :, None]], axis=2)  # (K, dw, dx+1)
 
@@ -1560,6 +1554,46 @@ def _m_step_arrays(Xb, W, resp, reg, ridge):
     expert_covs /= Nk[:, None, None]
     expert_covs[:, np.arange(dw), np.arange(dw)] += reg
     return factored_parameters(weights, gate_means, gate_covs, betas, expert_covs)
+
+
+def _ridge_solve(A, B, n):
+    """Solve the Jacobi-scaled ridge systems A_k X_k = B_k of Eq. 28, also where A_k is singular.
+
+    A component whose task variables are collinear to round-off (e.g. one on two distinct
+    points with |x| ~ 1e5, where a ridge of 1e-6 is below the round-off of S_x) has a
+    numerically singular A_k. Along its null directions B_k is zero in exact arithmetic (the
+    centred points have no extent there), so the exact ridge solution has no component there:
+    the pseudo-inverse with the cutoff max(n, dx) * eps * largest eigenvalue (the round-off of a
+    scatter matrix summed over n points, as ``numpy.linalg.lstsq``'s default) gives it. Components with a
+    well-conditioned A_k keep the LU solve (bit-identical results); a zero A_k (every point of
+    the component on one point) gives zero slopes.
+
+    Parameters
+    ----------
+    A : ndarray, shape (K, dx, dx)
+        Symmetric positive semi-definite (unit diagonal up to the ridge).
+    B : ndarray, shape (K, dx, dw)
+    n : int
+        Number of points the scatter matrices sum over.
+
+    Returns
+    -------
+    X : ndarray, shape (K, dx, dw)
+    """
+    dx = A.shape[1]
+    lam, U = np.linalg.eigh(A)
+    cutoff = max(n, dx) * np.finfo(float).eps * np.maximum(lam[:, -1:], 0.0)
+    rank_deficient = np.any(lam <= cutoff, axis=1)
+    X = np.empty(B.shape)
+    ok = ~rank_deficient
+    if np.any(ok):
+        X[ok] = np.linalg.solve(A[ok], B[ok])
+    if np.any(rank_deficient):
+        keep = lam[rank_deficient] > cutoff[rank_deficient]
+        inv = np.where(keep, 1.0 / np.where(keep, lam[rank_deficient], 1.0), 0.0)
+        Ur = U[rank_deficient]
+        X[rank_deficient] = Ur @ (inv[:, :, None] * (Ur.transpose(0, 2, 1) @ B[rank_deficient]))
+    return X
 
 
 def _e_step_arrays(Xb, W, params, reg, ridge):
