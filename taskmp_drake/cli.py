@@ -38,6 +38,26 @@ DESCRIPTION = (
 )
 
 EXIT_USAGE = 2  # argparse's own status for bad arguments; used for every expected failure
+EXIT_TERMINATED = 128 + 15  # the shell's status for a process ended by SIGTERM
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where the program is, like Ctrl-C: every cleanup path that handles an
+    interrupt (workers cancelled, logs closed without promoting, finished cells kept) runs."""
+
+
+def _raise_terminated(signum, frame):
+    raise Terminated()
+
+
+def _install_sigterm():
+    """SIGTERM behaves like SIGINT (main thread only; a host's own handler is replaced only by
+    the command, never on import)."""
+    import signal
+    import threading
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _raise_terminated)
 
 
 def _version():
@@ -85,7 +105,8 @@ def _one_line(exc):
 
 
 def main(argv=None):
-    """Run ``taskmp``; returns the exit status (0 success, 2 expected failure, 130 interrupted)."""
+    """Run ``taskmp``; returns the exit status (0 success, 2 expected failure, 130 interrupted,
+    143 terminated by SIGTERM)."""
 
     expected = (ValueError, TypeError, OSError, LockedError, StoreWriteError)
     argv = sys.argv[1:] if argv is None else list(argv)
@@ -97,7 +118,13 @@ def main(argv=None):
             parser.print_help()
             return 0
         configure_process()
+        _install_sigterm()
         return int(args._run(args) or 0)
+    except Terminated:
+        if debug:
+            raise
+        print("taskmp: terminated (SIGTERM); run the same command again to resume", file=sys.stderr)
+        return EXIT_TERMINATED
     except KeyboardInterrupt:
         if debug:
             raise

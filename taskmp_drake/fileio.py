@@ -4,7 +4,9 @@ A write goes to a temporary file created exclusively (``O_CREAT | O_EXCL``, unpr
 never following a symlink) in the target's own folder, is flushed and fsynced, and then replaces
 the target with ``os.replace``; the folder is fsynced too. A kill at any moment therefore leaves
 either the old file or the new one, never a mixture, and a symlink planted at a predictable name
-cannot redirect the write.
+cannot redirect the write. The writer holds an ``flock`` on its temporary file; the next write of
+the same target removes the temporaries of writers that died (a killed save leaves one behind),
+recognised by a lock nobody holds.
 
 A :class:`FolderLock` is an exclusive, non-blocking ``flock`` on ``<folder>/.lock`` held for as long
 as the context is open; a second holder gets :class:`LockedError` at once, with one line saying
@@ -16,11 +18,17 @@ from __future__ import annotations
 import contextlib
 import errno
 import fcntl
+import hashlib
 import os
 import tempfile
+import time
 from pathlib import Path
 
-__all__ = ["LockedError", "FolderLock", "atomic_open", "atomic_write", "fsync_dir"]
+__all__ = ["LockedError", "FolderLock", "atomic_open", "atomic_write", "fsync_dir",
+           "remove_stale_temporaries", "content_digest"]
+
+#: a temporary younger than this is never removed (its writer may not hold its lock yet)
+STALE_AFTER_S = 10.0
 
 
 class LockedError(RuntimeError):
@@ -52,9 +60,13 @@ def atomic_open(path, mode: str = "wb", encoding: str | None = None, newline: st
     if mode not in ("wb", "w"):
         raise ValueError(f"atomic_open mode must be 'wb' or 'w', got {mode!r}")
     path = Path(path)
+    if path.is_dir():
+        raise IsADirectoryError(f"{path} is a folder; give a file name to write")
     folder = path.parent if str(path.parent) else Path(".")
+    remove_stale_temporaries(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
     try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # "my writer is alive" (dies with it)
         os.fchmod(fd, 0o666 & ~_umask())  # mkstemp makes 0600; give what open() would
         if mode == "wb":
             fh = os.fdopen(fd, "wb")
@@ -70,6 +82,56 @@ def atomic_open(path, mode: str = "wb", encoding: str | None = None, newline: st
             os.unlink(tmp)
         raise
     fsync_dir(folder)
+
+
+def remove_stale_temporaries(path, suffix: str = ".tmp") -> list:
+    """Remove the temporaries ``.<name>.*<suffix>`` beside ``path`` whose writer died.
+
+    A temporary is stale when nobody holds its ``flock`` (every writer of :func:`atomic_open`
+    holds one until it renames or removes the file) and it is older than
+    :data:`STALE_AFTER_S`. Symlinks are never followed (a planted link is left alone). Returns
+    the removed paths.
+    """
+    path = Path(path)
+    folder = path.parent if str(path.parent) else Path(".")
+    prefix = f".{path.name}."
+    removed = []
+    try:
+        names = [n for n in os.listdir(folder) if n.startswith(prefix) and n.endswith(suffix)]
+    except OSError:
+        return removed
+    now = time.time()
+    for name in names:
+        tmp = folder / name
+        try:
+            fd = os.open(tmp, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0))
+        except OSError:
+            continue
+        try:
+            if now - os.fstat(fd).st_mtime < STALE_AFTER_S:
+                continue
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                continue  # a live writer
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(tmp)
+                removed.append(tmp)
+        finally:
+            os.close(fd)
+    return removed
+
+
+def content_digest(arrays) -> str:
+    """SHA-256 (hex) of named arrays: names, dtypes, shapes and C-order bytes, in name order."""
+    import numpy as np  # only the callers that hash arrays need numpy
+
+    h = hashlib.sha256()
+    for name in sorted(arrays):
+        a = np.ascontiguousarray(arrays[name])
+        h.update(f"{name}\0{a.dtype.str}\0{a.shape}\0".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
 
 
 def _umask() -> int:

@@ -27,11 +27,13 @@ or ``rerun analytics disable`` was run once. :func:`rerun_cli_env` returns an en
 calling the CLI with analytics off, and :func:`verify_rrd` uses it.
 """
 
+import contextlib
 import errno
 import json
 import math
 import numbers
 import os
+import re
 import struct
 import subprocess
 import sys
@@ -52,6 +54,8 @@ _ABANDONED = []
 _MIN_FREE_BYTES = 1 << 20
 RRD_NAME = "run.rrd"
 MCAP_NAME = "run.mcap"
+#: MCAP topic where a finished run records its Rerun recording's rows per entity
+RRD_ROWS_TOPIC = "/log/rrd_rows"
 
 #: Fixed categorical palette (RGB, uint8) for integer label images; label k gets
 #: ``PALETTE[k % len(PALETTE)]``. Colour-blind-friendly ("tab10"-like) order.
@@ -261,8 +265,23 @@ def rerun_cli_env(base=None):
 
 
 def _rerun_executable():
+    """The ``rerun`` command line tool of this environment (ValueError if it is not installed)."""
+    import importlib.util
+    import shutil
+
     candidate = Path(sys.executable).with_name("rerun")
-    return str(candidate) if candidate.exists() else "rerun"
+    if candidate.exists():
+        return str(candidate)
+    found = shutil.which("rerun")
+    if found:
+        return found
+    spec = importlib.util.find_spec("rerun_cli")  # the binary rerun-sdk ships
+    if spec is not None and spec.origin:
+        candidate = Path(spec.origin).with_name("rerun")
+        if candidate.exists():
+            return str(candidate)
+    raise ValueError("the 'rerun' command line tool is not installed (pip install rerun-sdk); "
+                     "it is needed for --verify")
 
 
 def verify_rrd(path):
@@ -315,15 +334,36 @@ def default_blueprint():
 
 
 def _segment_path(path):
-    """``run.rrd`` if it does not exist yet, else the first free ``run.<k>.rrd`` (k = 1, 2, ...)."""
-    if not path.exists():
+    """``run.rrd`` if the name is free, else the first free ``run.<k>.rrd`` (k = 1, 2, ...).
+
+    A name is taken by anything, a dangling symlink included (``os.path.lexists``): a segment is
+    always a new file, never written through a link.
+    """
+    if not os.path.lexists(path):
         return path
     k = 1
     while True:
         candidate = path.with_name(f"{path.stem}.{k}{path.suffix}")
-        if not candidate.exists():
+        if not os.path.lexists(candidate):
             return candidate
         k += 1
+
+
+def _create_exclusive(path):
+    """Create ``path`` as a new empty file (``O_EXCL | O_NOFOLLOW``); return its binary handle."""
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0)
+    return os.fdopen(os.open(path, flags, 0o666), "wb")
+
+
+def _other_segments(path, keep):
+    """Segments ``run.<k>.rrd`` of ``path`` other than ``keep`` (left by killed reruns)."""
+    pattern = re.compile(rf"{re.escape(path.stem)}\.\d+{re.escape(path.suffix)}")
+    try:
+        names = os.listdir(path.parent)
+    except OSError:
+        return []
+    return [path.parent / n for n in sorted(names)
+            if pattern.fullmatch(n) and path.parent / n != keep]
 
 
 # --------------------------------------------------------------------------------------------
@@ -403,6 +443,9 @@ class RunLog:
 
             self._rr = rr
             self._rec = rr.RecordingStream(application_id=APPLICATION_ID, recording_id=run_name)
+            # the file is created here, exclusively and not through a symlink (as the MCAP side);
+            # Rerun then opens that new regular file
+            _create_exclusive(self._rrd_file).close()
             # the sink must exist before anything is logged; the blueprint is the file's default
             self._rec.save(self._rrd_file, default_blueprint=default_blueprint())
             self._rec.send_recording_name(run_name)
@@ -410,8 +453,7 @@ class RunLog:
             from mcap.writer import Writer
 
             # exclusive creation, never through a symlink: the segment name was free above
-            flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0)
-            self._mcap_file = os.fdopen(os.open(self._mcap_target, flags, 0o666), "wb")
+            self._mcap_file = _create_exclusive(self._mcap_target)
             # Unchunked: every record goes straight to the file, so a killed writer loses nothing
             # that was flushed (with the default 1 MB chunks a killed writer leaves no messages).
             self._writer = Writer(self._mcap_file, use_chunking=False)
@@ -441,6 +483,16 @@ class RunLog:
         self._closed = True
         mcap_ok = rrd_ok = False
         try:
+            if self._rec is not None:
+                try:
+                    self._flush_rerun()
+                    rrd_ok = True
+                finally:
+                    if rrd_ok:
+                        self._rec.disconnect()  # writes the footer; only after a good flush
+                if rrd_ok and self._writer is not None:
+                    self._record_rrd_rows()
+        finally:  # a failing Rerun finish must not leave the MCAP file without its summary
             if self._writer is not None:
                 try:
                     self._writer.finish()
@@ -453,18 +505,27 @@ class RunLog:
                     except OSError:
                         if mcap_ok:
                             raise
-        finally:  # a failing MCAP finish must not leave the .rrd without its footer
-            if self._rec is not None:
-                try:
-                    self._flush_rerun()
-                    rrd_ok = True
-                finally:
-                    if rrd_ok:
-                        self._rec.disconnect()  # writes the footer; only after a good flush
         for ok, written, final in ((mcap_ok, self._mcap_target, self.mcap_path),
                                    (rrd_ok, self._rrd_file, self.rrd_path)):
-            if promote and ok and written is not None and written != final:
-                os.replace(written, final)
+            if promote and ok and written is not None:
+                if written != final:
+                    os.replace(written, final)
+                # segments of earlier killed reruns: superseded (a study re-logs its finished
+                # cells first, so the promoted file holds everything); the caller holds the lock
+                for leftover in _other_segments(final, written):
+                    with contextlib.suppress(FileNotFoundError):
+                        os.unlink(leftover)
+
+    def _record_rrd_rows(self):
+        """Write the finished recording's rows per entity to MCAP topic :data:`RRD_ROWS_TOPIC`.
+
+        ``taskmp logs --verify`` compares the recording with it: a file damaged later (a flipped
+        byte can leave Rerun's reader with 0 rows and ``rerun rrd verify`` content) is caught.
+        """
+        counts = rrd_entity_row_counts(self._rrd_file)
+        self._write_json(RRD_ROWS_TOPIC, {"file": self.rrd_path.name, "rows": counts,
+                                          "total": int(sum(counts.values()))},
+                         time.time_ns(), None)
 
     def _flush_rerun(self):
         """Flush the Rerun stream, waiting at most ``flush_timeout``; OSError if it cannot write.
@@ -573,6 +634,9 @@ class RunLog:
             raise ValueError(f"log_time_ns must be a non-negative integer, got {log_time_ns!r}")
         if self._writer is None:
             return
+        self._write_json(topic, message, log_time_ns, schema)
+
+    def _write_json(self, topic, message, log_time_ns, schema):
         payload = to_jsonable(message)
         data = json.dumps(payload, separators=(",", ":"), allow_nan=False).encode()
         channel = self._channels.get(topic)
@@ -982,17 +1046,72 @@ class RunLog:
 # Readers
 
 
-def read_mcap_messages(path, topics=None):
-    """Read every complete message of an MCAP file, even one whose writer was killed.
+MCAP_MAGIC = b"\x89MCAP0\r\n"
 
-    Reads the file as a stream (``NonSeekingReader``, file order) and stops cleanly at the
-    first truncated record, so a file without summary/footer yields all messages before the cut.
+
+def iter_mcap_records(path, report=None):
+    """Yield ``(schema, channel, message)`` of every complete message of an MCAP file, in file order.
+
+    Reads the file as a stream (``NonSeekingReader``) and stops cleanly at the first truncated or
+    damaged record, so a file whose writer was killed yields every message before the cut.
+
+    Parameters
+    ----------
+    path : str or Path
+    report : dict, optional
+        Receives ``"damage"``: None for a complete file, else one sentence saying where reading
+        stopped (a truncated tail, a damaged record).
+
+    Raises
+    ------
+    ValueError
+        The file is missing or not an MCAP file (no MCAP magic at its start; an empty file or
+        a cut magic is a killed writer's: no messages, and the damage is reported).
+    """
+    from mcap.exceptions import EndOfFile, McapError
+    from mcap.reader import NonSeekingReader
+
+    report = {} if report is None else report
+    report["damage"] = None
+    path = Path(path)
+    try:
+        f = open(path, "rb")
+    except OSError as exc:
+        raise ValueError(f"cannot read the MCAP file {str(path)!r}: {exc.strerror or exc}") from None
+    with f:
+        head = f.read(len(MCAP_MAGIC))
+        if len(head) < len(MCAP_MAGIC) and MCAP_MAGIC.startswith(head):
+            report["damage"] = (f"it is empty ({len(head)} bytes; a writer killed as it started?)")
+            return
+        if head != MCAP_MAGIC:
+            raise ValueError(f"{path} is not an MCAP file (it does not start with the MCAP magic)")
+        f.seek(0)
+        it = NonSeekingReader(f).iter_messages(log_time_order=False)
+        while True:
+            try:
+                record = next(it)
+            except StopIteration:
+                return
+            except (EndOfFile, struct.error):
+                report["damage"] = "it ends inside a record (a killed writer or a cut file)"
+                return
+            except (McapError, ValueError, KeyError, UnicodeError, MemoryError) as exc:
+                report["damage"] = f"a damaged record ({type(exc).__name__}: {' '.join(str(exc).split())[:120]})"
+                return
+            yield record
+
+
+def read_mcap_messages(path, topics=None, report=None):
+    """Read every complete message of an MCAP file, even one whose writer was killed.
 
     Parameters
     ----------
     path : str or Path
     topics : iterable of str, optional
         Keep only these topics.
+    report : dict, optional
+        As for :func:`iter_mcap_records` (also set when a message's JSON does not decode:
+        reading stops there).
 
     Returns
     -------
@@ -1000,45 +1119,38 @@ def read_mcap_messages(path, topics=None):
         In file order, each ``{"topic", "log_time", "sequence", "schema", "data"}`` where
         ``data`` is the decoded JSON (or raw bytes for a non-JSON channel).
     """
-    from mcap.exceptions import EndOfFile
-    from mcap.reader import NonSeekingReader
-
     wanted = None if topics is None else set([topics] if isinstance(topics, str) else topics)
+    report = {} if report is None else report
     out = []
-    with open(path, "rb") as f:
-        reader = NonSeekingReader(f)
-        it = reader.iter_messages(log_time_order=False)
-        while True:
+    for schema, channel, message in iter_mcap_records(path, report):
+        if wanted is not None and channel.topic not in wanted:
+            continue
+        data = message.data
+        if channel.message_encoding == "json":
             try:
-                schema, channel, message = next(it)
-            except StopIteration:
-                break
-            except (EndOfFile, struct.error):
-                break  # truncated tail: every earlier record was complete
-            if wanted is not None and channel.topic not in wanted:
-                continue
-            data = message.data
-            if channel.message_encoding == "json":
                 data = json.loads(data)
-            out.append({
-                "topic": channel.topic,
-                "log_time": message.log_time,
-                "sequence": message.sequence,
-                "schema": None if schema is None else schema.name,
-                "data": data,
-            })
+            except ValueError:
+                report["damage"] = f"a message on {channel.topic} whose JSON does not decode"
+                break
+        out.append({
+            "topic": channel.topic,
+            "log_time": message.log_time,
+            "sequence": message.sequence,
+            "schema": None if schema is None else schema.name,
+            "data": data,
+        })
     return out
 
 
-def mcap_topic_counts(path):
-    """Readable messages per topic, ``{topic: count}`` (see :func:`read_mcap_messages`)."""
+def mcap_topic_counts(path, report=None):
+    """Readable messages per topic, ``{topic: count}`` (see :func:`iter_mcap_records`)."""
     counts = {}
-    for msg in read_mcap_messages(path):
-        counts[msg["topic"]] = counts.get(msg["topic"], 0) + 1
+    for _schema, channel, _message in iter_mcap_records(path, report):
+        counts[channel.topic] = counts.get(channel.topic, 0) + 1
     return counts
 
 
-def rrd_entity_row_counts(path, include_internal=False, kind="all"):
+def rrd_entity_row_counts(path, include_internal=False, kind="all", report=None):
     """Rows per entity in a Rerun ``.rrd`` file, read back with ``rerun.chunk.RrdReader``.
 
     Parameters
@@ -1048,6 +1160,9 @@ def rrd_entity_row_counts(path, include_internal=False, kind="all"):
         Keep Rerun's own entities (``/__properties``, ...).
     kind : {"all", "temporal", "static"}
         Count all rows, only rows on a timeline, or only static rows.
+    report : dict, optional
+        Receives ``"damage"``: None, or where reading stopped in a damaged file (the counts are
+        then those of the chunks before it).
 
     Returns
     -------
@@ -1055,21 +1170,33 @@ def rrd_entity_row_counts(path, include_internal=False, kind="all"):
         Entity path as Rerun spells it (leading slash, e.g. ``"/curves/loglik"``) -> total number
         of rows over all its chunks (static and temporal) in the first recording of the file.
     """
+    import warnings
+
     from rerun.chunk import RrdReader
 
     if kind not in ("all", "temporal", "static"):
         raise ValueError(f"kind must be 'all', 'temporal' or 'static', got {kind!r}")
     if not Path(path).is_file():
         raise ValueError(f"no such .rrd file: {str(path)!r}")
-    reader = RrdReader(str(path))
+    report = {} if report is None else report
+    report["damage"] = None
     counts = {}
-    for chunk in reader.stream():
-        entity = chunk.entity_path
-        if not include_internal and entity.startswith("/__"):
-            continue
-        if (kind == "temporal" and chunk.is_static) or (kind == "static" and not chunk.is_static):
-            continue
-        counts[entity] = counts.get(entity, 0) + chunk.num_rows
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # "no footer": reported below as damage instead
+            reader = RrdReader(str(path))
+            for chunk in reader.stream():
+                entity = chunk.entity_path
+                if not include_internal and entity.startswith("/__"):
+                    continue
+                if (kind == "temporal" and chunk.is_static) or (kind == "static" and not chunk.is_static):
+                    continue
+                counts[entity] = counts.get(entity, 0) + chunk.num_rows
+    except (RuntimeError, ValueError, OSError) as exc:
+        text = " ".join(str(exc).split())[:200]
+        if not counts:
+            raise ValueError(f"{path} is not a readable Rerun recording ({text})") from None
+        report["damage"] = f"reading stopped at a damaged chunk ({text})"
     return counts
 
 
@@ -1079,12 +1206,17 @@ def rrd_entity_row_counts(path, include_internal=False, kind="all"):
 CLI_DESCRIPTION = """Summarise the logs of a run folder (or one .mcap / .rrd file).
 
 Prints the MCAP topics with their message counts and schemas' field names, and the Rerun
-entities with their row counts; --topic prints that topic's messages as JSON lines (like
-'mcap cat --json'), --verify checks run.rrd with 'rerun rrd verify'. Works wherever the package
-is installed: no separate mcap command line tool is needed.
+entities with their row counts (the largest few; --verbose lists all); --topic prints that
+topic's messages as JSON lines; --verify checks run.rrd with 'rerun rrd verify' and compares its
+rows per entity with those the run recorded when it finished. Works wherever the package is
+installed: no separate mcap command line tool is needed. A damaged, truncated or empty file
+(e.g. of a killed run) gives what is readable, then one line and exit status 2.
 
 Example: taskmp logs logs/single/<run-id> --topic /results
 """
+
+#: entries listed per file without --verbose
+SHOWN = 8
 
 
 def add_arguments(parser):
@@ -1095,7 +1227,9 @@ def add_arguments(parser):
     parser.add_argument("--limit", type=int, default=None,
                         help="with --topic: print at most this many messages")
     parser.add_argument("--verify", action="store_true",
-                        help="also check run.rrd with 'rerun rrd verify'")
+                        help="also check run.rrd: 'rerun rrd verify' and the rows the run recorded")
+    parser.add_argument("--verbose", action="store_true",
+                        help=f"list every topic and entity (default: the {SHOWN} largest)")
 
 
 def _log_files(path):
@@ -1112,51 +1246,100 @@ def _log_files(path):
     raise ValueError(f"{str(path)!r} is not a run folder, an .mcap file or an .rrd file")
 
 
+def _print_table(counts, extra, verbose):
+    order = sorted(counts, key=lambda k: (-counts[k], k))
+    shown = order if verbose else order[:SHOWN]
+    for key in sorted(shown):
+        print(f"  {key:<48} {counts[key]:>7}  {extra.get(key, '')}".rstrip())
+    if len(order) > len(shown):
+        print(f"  ... and {len(order) - len(shown)} more (--verbose lists all)")
+
+
+def _compare_rows(rrd, found, recorded):
+    """Problems of a recording against the rows its run recorded (empty list: it matches)."""
+    wrong = [f"{e}: {found.get(e, 0)} of {n}" for e, n in sorted(recorded.items())
+             if found.get(e, 0) != n]
+    extra = sorted(set(found) - set(recorded))
+    out = []
+    if wrong:
+        out.append(f"{len(wrong)} entities lack rows the run wrote ({'; '.join(wrong[:3])}"
+                   f"{'; ...' if len(wrong) > 3 else ''})")
+    if extra:
+        out.append(f"{len(extra)} entities the run did not record ({', '.join(extra[:3])})")
+    return out
+
+
 def run(args):
     """Print the summary (or one topic's messages) of a run's logs."""
     if args.limit is not None and args.limit < 1:
         raise ValueError(f"--limit must be >= 1, got {args.limit}")
+    verbose = bool(getattr(args, "verbose", False))
     mcap, rrd = _log_files(args.path)
+    problems = []
     if args.topic is not None:
         if mcap is None:
             raise ValueError(f"no MCAP file at {str(args.path)!r} to read --topic from")
+        report = {}
         n = 0
-        for msg in read_mcap_messages(mcap, topics=[args.topic]):
+        for msg in read_mcap_messages(mcap, topics=[args.topic], report=report):
             print(json.dumps({"topic": msg["topic"], "log_time": msg["log_time"],
                               "data": msg["data"]}, allow_nan=False))
             n += 1
             if args.limit is not None and n >= args.limit:
                 break
+        if report["damage"] and (args.limit is None or n < args.limit):
+            raise ValueError(f"{mcap}: reading stopped after {n} messages of {args.topic}: "
+                             f"{report['damage']}")
         if n == 0:
             raise ValueError(f"topic {args.topic!r} has no messages in {mcap}")
         return 0
+    recorded = None
     if mcap is not None:
-        from mcap.reader import NonSeekingReader
-
-        fields = {}
-        with open(mcap, "rb") as f:
-            for record in NonSeekingReader(f).iter_messages(log_time_order=False):
-                schema, channel = record[0], record[1]
-                if channel.topic not in fields and schema is not None:
+        report = {}
+        counts, fields = {}, {}
+        for schema, channel, message in iter_mcap_records(mcap, report):
+            topic = channel.topic
+            counts[topic] = counts.get(topic, 0) + 1
+            if topic not in fields:
+                fields[topic] = ""
+                if schema is not None:
                     try:
-                        fields[channel.topic] = sorted(json.loads(schema.data).get("properties", {}))
-                    except ValueError:
-                        fields[channel.topic] = []
-                if len(fields) > 10_000:
-                    break
-        counts = mcap_topic_counts(mcap)
+                        fields[topic] = ", ".join(sorted(json.loads(schema.data).get("properties", {})))
+                    except (ValueError, AttributeError):
+                        pass
+            if topic == RRD_ROWS_TOPIC:
+                try:
+                    recorded = json.loads(message.data)["rows"]
+                except (ValueError, KeyError, TypeError):
+                    recorded = None
         print(f"{mcap}: {sum(counts.values())} messages on {len(counts)} topics")
-        for topic in sorted(counts):
-            keys = ", ".join(fields.get(topic, []))
-            print(f"  {topic:<48} {counts[topic]:>7}  {keys}")
+        _print_table(counts, fields, verbose)
+        if report["damage"]:
+            problems.append(f"{mcap}: reading stopped after {sum(counts.values())} messages: "
+                            f"{report['damage']}")
     if rrd is not None:
-        counts = rrd_entity_row_counts(rrd)
+        report = {}
+        counts = rrd_entity_row_counts(rrd, report=report)
         print(f"{rrd}: {sum(counts.values())} rows on {len(counts)} entities")
-        for entity in sorted(counts):
-            print(f"  {entity:<48} {counts[entity]:>7}")
+        _print_table(counts, {}, verbose)
+        if report["damage"]:
+            problems.append(f"{rrd}: {report['damage']}")
         if args.verify:
             ok, text = verify_rrd(rrd)
-            print(f"rerun rrd verify: {'ok' if ok else 'FAILED'}")
             if not ok:
-                raise ValueError(f"{rrd} does not verify: {' '.join(text.split())[:300]}")
+                problems.append(f"{rrd}: 'rerun rrd verify' failed: {' '.join(text.split())[:200]}")
+            if recorded is None:
+                print("rows: not compared (no row record in run.mcap: the run did not finish, "
+                      "or ran without MCAP)")
+            else:
+                wrong = _compare_rows(rrd, counts, recorded)
+                problems.extend(f"{rrd}: {w}" for w in wrong)
+                if not wrong:
+                    print(f"rows: all {sum(recorded.values())} rows the run wrote are there")
+            print(f"verify: {'FAILED' if problems else 'ok'}")
+    elif args.verify:
+        raise ValueError(f"no {RRD_NAME} at {str(args.path)!r} to verify")
+    if problems:
+        raise ValueError(problems[0] + (f" (and {len(problems) - 1} more problem(s))"
+                                        if len(problems) > 1 else ""))
     return 0

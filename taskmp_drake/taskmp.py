@@ -42,7 +42,7 @@ from taskmp_drake._checks import (
     reject_complex,
 )
 from taskmp_drake.em import EMMixture
-from taskmp_drake.fileio import atomic_open
+from taskmp_drake.fileio import atomic_open, content_digest
 from taskmp_drake.promp import ProMP
 
 __all__ = [
@@ -1168,7 +1168,9 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
           (K, dx, dx), ``betas_`` (K, dw, dx+1), ``expert_covariances_`` (K, dw, dw),
           ``log_likelihood_history_`` (T,), ``q_history_`` (T,);
         - optional, for a fit in the span of its data (``weight_basis_`` not None): arrays
-          ``weight_basis_`` (dw, p), ``weight_offset_`` (dw,) and ``"null_variance"`` in the header.
+          ``weight_basis_`` (dw, p), ``weight_offset_`` (dw,) and ``"null_variance"`` in the header;
+        - ``"sha256"`` in the header: :func:`taskmp_drake.fileio.content_digest` of every array,
+          checked on load (a finite, valid edit of an array is refused too).
 
         The bytes go to a temporary file in the target's folder, fsynced, then renamed over
         ``path`` (``fileio.atomic_open``): a kill at any moment leaves the old file or the new one.
@@ -1202,6 +1204,7 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
             header["null_variance"] = float(self.null_variance_)
             arrays["weight_basis_"] = np.asarray(self.weight_basis_, dtype=float)
             arrays["weight_offset_"] = np.asarray(self.weight_offset_, dtype=float)
+        header["sha256"] = content_digest(arrays)
         with atomic_open(path, "wb") as fh:
             np.savez(fh, header=np.array(json.dumps(header)), **arrays)
 
@@ -1294,6 +1297,10 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
         model.lower_bound_ = header["lower_bound"]
         model.log_likelihood_history_ = arrays["log_likelihood_history_"]
         model.q_history_ = arrays["q_history_"]
+        if "sha256" not in header:
+            raise _LoadError("header has no content hash 'sha256'; save the model again")
+        if header["sha256"] != content_digest(arrays):
+            raise _LoadError("content hash mismatch: its arrays were changed after it was saved")
         return model
 
     def _install_span(self, arrays, nu):

@@ -650,9 +650,12 @@ def test_taskmp_load_refuses_bad_files_with_value_error(tmp_path, mutation):
         path.write_bytes(b"")
     elif mutation == "truncated":
         path.write_bytes(data[: len(data) // 2])
-    elif mutation == "bitflip":
+    elif mutation == "bitflip":  # the last byte of an array's data (a byte that is read)
+        import zipfile
+        with zipfile.ZipFile(path) as z:
+            info = z.getinfo("betas_.npy")
         b = bytearray(data)
-        b[len(b) * 3 // 4] ^= 0x01
+        b[data.index(b"betas_.npy", info.header_offset) + len("betas_.npy") + 20 + info.file_size - 1] ^= 0x01
         path.write_bytes(bytes(b))
     else:
         content = _npz_members(path)

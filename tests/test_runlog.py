@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from taskmp_drake.runlog import (
+    RRD_ROWS_TOPIC,
     PALETTE,
     RunLog,
     infer_json_schema,
@@ -114,7 +115,7 @@ def test_mcap_counts_and_content(small_run):
     T = small_run["T"]
     # curves and joint trajectories: one message per time step (plots over time in Foxglove)
     assert mcap_topic_counts(path) == {"/curves/loglik": 25, "/errors/task2": 1, "/results": 4,
-                                       "/trajectories": 3 * T}
+                                       "/trajectories": 3 * T, RRD_ROWS_TOPIC: 1}
     results = read_mcap_messages(path, topics="/results")
     assert [m["data"]["trial"] for m in results] == [0, 1, 2, 3]
     assert [m["sequence"] for m in results] == [0, 1, 2, 3]
@@ -148,7 +149,7 @@ def test_mcap_file_is_complete_and_indexed(small_run):
     with open(small_run["dir"] / "run.mcap", "rb") as f:
         reader = make_reader(f)
         summary = reader.get_summary()
-        assert summary.statistics.message_count == 25 + 1 + 4 + 3 * small_run["T"]
+        assert summary.statistics.message_count == 25 + 1 + 4 + 3 * small_run["T"] + 1  # + rrd rows
         schemas = {s.name: json.loads(s.data) for s in summary.schemas.values()}
         assert {c.message_encoding for c in summary.channels.values()} == {"json"}
     # explicit, typed schemas: integers, numbers, arrays with items, nested objects
@@ -408,14 +409,16 @@ def test_rerun_writes_segments_and_promotes_them_only_on_a_clean_close(tmp_path)
             raise KeyboardInterrupt
     assert (tmp_path / "run.mcap").read_bytes() == first_mcap
     assert (tmp_path / "run.rrd").read_bytes() == first_rrd
-    assert mcap_topic_counts(tmp_path / "run.1.mcap") == {"/results": 1}
+    assert mcap_topic_counts(tmp_path / "run.1.mcap") == {"/results": 1, RRD_ROWS_TOPIC: 1}
     # a rerun that finishes replaces the files with its own (a study re-logs earlier cells)
     with RunLog(tmp_path, "r") as log:
         assert log._mcap_target.name == "run.2.mcap"
         for i in range(4):
             log.log_json("/results", {"i": i})
-    assert mcap_topic_counts(tmp_path / "run.mcap") == {"/results": 4}
+    assert mcap_topic_counts(tmp_path / "run.mcap") == {"/results": 4, RRD_ROWS_TOPIC: 1}
     assert not (tmp_path / "run.2.mcap").exists() and not (tmp_path / "run.2.rrd").exists()
+    # the killed rerun's segments are superseded and removed (issue 24, N5)
+    assert not (tmp_path / "run.1.mcap").exists() and not (tmp_path / "run.1.rrd").exists()
     ok, text = verify_rrd(tmp_path / "run.rrd")
     assert ok, text
 
