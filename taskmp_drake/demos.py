@@ -105,7 +105,7 @@ import numpy as np
 
 from taskmp_drake._checks import as_float_array, check_int, check_via_time
 from taskmp_drake.arms import PlanarArm
-from taskmp_drake.fileio import atomic_open
+from taskmp_drake.fileio import atomic_open, available_memory, check_writable_dir
 from taskmp_drake.tasks import SPATIAL_NOMINAL_ROTATION, TASKS, Task, make_task, task_from_config
 from taskmp_drake._paths import cache_dir, git_commit
 from taskmp_drake._threads import pin_blas_threads
@@ -1642,6 +1642,9 @@ def add_arguments(parser):
 
 def run(args):
     """Generate (or load) a demo set, print a summary, optionally write it to ``--out``."""
+    check_demo_count(args.n)
+    if args.out:
+        check_writable_dir(args.out)  # before the work, not after it
     t0 = time.perf_counter()
     demos = generate_demos(
         args.task, args.n, args.seed, n_basis=args.n_basis, n_starts=args.n_starts,
@@ -1660,6 +1663,19 @@ def run(args):
                              f"{exc.strerror or exc}") from None
         print(f"wrote {out}")
     return 0
+
+
+#: a lower bound on the bytes one demonstration holds (2 joints, 100 times: Q and its weights)
+_MIN_DEMO_BYTES = 8 * (100 * 2 + 2 * 2 + 8)
+
+
+def check_demo_count(n, available=None):
+    """ValueError when ``n`` demonstrations cannot fit in the available memory (lower bound)."""
+    available = available_memory() if available is None else available
+    need = int(n) * _MIN_DEMO_BYTES
+    if need > available:
+        raise ValueError(f"--n {n} needs at least {need / 2**30:.3g} GiB for the demonstrations; "
+                         f"{available / 2**30:.3g} GiB of memory are available")
 
 
 def summary(demos):

@@ -25,7 +25,7 @@ import time
 from pathlib import Path
 
 __all__ = ["LockedError", "FolderLock", "atomic_open", "atomic_write", "fsync_dir",
-           "remove_stale_temporaries", "content_digest"]
+           "remove_stale_temporaries", "content_digest", "check_writable_dir", "available_memory"]
 
 #: a temporary younger than this is never removed (its writer may not hold its lock yet)
 STALE_AFTER_S = 10.0
@@ -120,6 +120,43 @@ def remove_stale_temporaries(path, suffix: str = ".tmp") -> list:
         finally:
             os.close(fd)
     return removed
+
+
+def check_writable_dir(folder, what: str = "output folder") -> Path:
+    """Create ``folder`` if needed and prove it writable by creating and removing a file in it.
+
+    Called before any work, so that a run never computes everything and then fails to write.
+    Raises ``ValueError`` with one line naming the folder.
+    """
+    folder = Path(folder)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ValueError(f"cannot create the {what} {str(folder)!r}: {exc.strerror or exc}") from None
+    if not folder.is_dir():
+        raise ValueError(f"the {what} {str(folder)!r} is not a folder")
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".write-check.", dir=folder)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise ValueError(f"the {what} {str(folder)!r} is not writable: {exc.strerror or exc}") from None
+    return folder
+
+
+def available_memory() -> int:
+    """Bytes of memory available to a new allocation (``MemAvailable``; a large number if unknown)."""
+    try:
+        with open("/proc/meminfo", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return 1 << 62
 
 
 def content_digest(arrays) -> str:

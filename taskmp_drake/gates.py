@@ -56,6 +56,7 @@ from taskmp_drake.taskmp import (
     add_bias,
     expert_log_density,
     factorize,
+    gate_log_relative,
     gate_log_terms,
     kmeans_responsibilities,
     logsumexp,
@@ -333,11 +334,21 @@ class _Gate:
 
     def pair_proba(self, X):
         """Probability of every pair, (n, P) for X (n, dx); rows sum to one."""
-        return np.exp(self.log_pair_proba(X))
+        return np.exp(self._checked_log_pair_proba(X))
 
     def choose(self, X):
         """Chosen pair per point, (n,) int (argmax of the pair probabilities; ties: lowest index)."""
-        return np.argmax(self.log_pair_proba(X), axis=1)
+        return np.argmax(self._checked_log_pair_proba(X), axis=1)
+
+    def _checked_log_pair_proba(self, X):
+        """``log_pair_proba`` with a clear error instead of NaN (never an arbitrary choice)."""
+        lp = self.log_pair_proba(X)
+        bad = np.isnan(lp).any(axis=1) | ~np.isfinite(lp).any(axis=1)
+        if np.any(bad):
+            raise ValueError(
+                f"{type(self).__name__}: the pair probabilities of {int(bad.sum())} point(s) are "
+                "not defined (NaN or every pair -inf: inputs too far from the training data?)")
+        return lp
 
     @staticmethod
     def _need(what, value, name):
@@ -513,8 +524,18 @@ class GaussianGate(EMMixture, _Gate):
 
     def log_pair_proba(self, X):
         X = self._check_X(X)
-        lj = gate_log_terms(X, self.weights_, self.means_, self._prec_chol)[0]
+        lj = gate_log_relative(X, self.weights_, self.means_, self._prec_chol)  # finite far out
         return lj - logsumexp(lj, axis=1, keepdims=True)
+
+
+def _check_distances(X, name):
+    """ValueError when squared distances of X overflow float64 (every neighbour would tie)."""
+    with np.errstate(over="ignore"):
+        sq = np.einsum("ij,ij->i", X, X)
+    bad = ~np.isfinite(sq)
+    if np.any(bad):
+        raise ValueError(f"{name}: {int(bad.sum())} point(s) are too far from the training data "
+                         f"(squared distances overflow float64, |x| up to {np.max(np.abs(X)):.3g})")
 
 
 def _labels_from(errors, labels, P, name):
@@ -578,6 +599,7 @@ class KNNGate(_Gate):
 
     def log_pair_proba(self, X):
         X = self._check_X(X)
+        _check_distances(X, type(self).__name__)
         return _full_log_proba(self.model_.predict_proba(X), self.classes_, self.n_experts_)
 
 
@@ -790,6 +812,7 @@ class DiscriminativeGate(_Gate):
         if self.method != "regression":
             raise ValueError("predicted_log_errors needs method='regression'")
         Xs = (X - self._mu) / self._sd
+        _check_distances(Xs, type(self).__name__)
         if self.regressor == "knn":
             return self.model_.predict(Xs)
         return self._rbf_features(Xs) @ self._coef + self._ymean

@@ -58,6 +58,8 @@ __all__ = [
     "factored_parameters",
     "gate_log_terms",
     "gaussian_log_density",
+    "gaussian_log_density_relative",
+    "gate_log_relative",
     "kmeans_responsibilities",
     "standardize_columns",
     "weighted_scatter",
@@ -183,6 +185,55 @@ def gaussian_log_density(X, means, prec_chol):
     # (K,): log |Sigma_k| = -2 sum log diag L_k^-1
     logdet = -2.0 * np.log(np.diagonal(prec_chol, axis1=1, axis2=2)).sum(axis=1)
     return -0.5 * (maha + logdet[None, :] + d * LOG_2PI)
+
+
+def gaussian_log_density_relative(X, means, prec_chol):
+    """log N(x_n | mu_k, Sigma_k) up to a constant per row, finite where the densities underflow.
+
+    For posteriors over k (gates, ``argmax``): far from every component the Mahalanobis
+    distances overflow (|z| > 1e154), :func:`gaussian_log_density` gives -inf for every k and a
+    normalisation would give NaN. Those rows are recomputed on the standardised scale: with
+    s_n = max_k |z_kn|_inf and m_kn = |z_kn / s_n|^2, row n is
+    -0.5 (s_n^2 (m_kn - min_k m_kn) + log|Sigma_k| + d log 2 pi), the exact density shifted by
+    0.5 s_n^2 min_k m_kn (so the nearest component in Mahalanobis terms keeps a finite value and
+    the others their exact difference, which may be -inf). Other rows are exactly
+    :func:`gaussian_log_density`'s.
+
+    Raises
+    ------
+    ValueError
+        If x - mu itself overflows (|x| near the float64 limit): no posterior can be computed.
+    """
+    out = gaussian_log_density(X, means, prec_chol)
+    bad = ~np.all(np.isfinite(out), axis=1) & np.all(np.isfinite(X), axis=1)
+    if not np.any(bad):
+        return out
+    d = X.shape[1]
+    with np.errstate(over="ignore", invalid="ignore"):
+        z = (X[bad][None, :, :] - means[:, None, :]) @ prec_chol.transpose(0, 2, 1)  # (K, b, d)
+    if not np.all(np.isfinite(z)):
+        raise ValueError(
+            f"{int(np.sum(~np.all(np.isfinite(z), axis=(0, 2))))} point(s) of X are too far from "
+            f"the model (|x - mean| / scale overflows float64, |x| up to "
+            f"{np.max(np.abs(X[bad])):.3g}); no probability can be computed there")
+    scale = np.max(np.abs(z), axis=(0, 2))  # (b,), > 0: these rows overflowed
+    zs = z / scale[None, :, None]
+    m = np.einsum("kbd,kbd->bk", zs, zs)
+    gap = m - m.min(axis=1, keepdims=True)
+    with np.errstate(over="ignore", invalid="ignore"):
+        rel = (gap * scale[:, None]) * scale[:, None]
+    rel = np.where(gap == 0, 0.0, rel)
+    logdet = -2.0 * np.log(np.diagonal(prec_chol, axis1=1, axis2=2)).sum(axis=1)
+    out[bad] = -0.5 * (rel + logdet[None, :] + d * LOG_2PI)
+    return out
+
+
+def gate_log_relative(X, weights, means, prec_chol):
+    """log pi_k + log N(x_n | mu_k, G_k) up to a constant per row (for posteriors over k; see
+    :func:`gaussian_log_density_relative`). Zero weights give -inf."""
+    with np.errstate(divide="ignore"):
+        log_w = np.log(weights)
+    return log_w[None, :] + gaussian_log_density_relative(X, means, prec_chol)
 
 
 def expert_log_density(Xb, W, betas, prec_chol):
@@ -357,6 +408,10 @@ class GaussianGatedMixture:
         # (n, K): log pi_k + log N(x_n | mu_k, G_k); zero-weight components -inf
         return gate_log_terms(X, self.weights_, self.gate_means_, self._gate_prec)[0]
 
+    def _log_gate_relative(self, X):
+        # (n, K): _log_gate_joint up to a constant per row, finite far from the data (posteriors)
+        return gate_log_relative(X, self.weights_, self.gate_means_, self._gate_prec)
+
     def log_gating_proba(self, X):
         """log p(k|x), normalised in log space.
 
@@ -369,7 +424,7 @@ class GaussianGatedMixture:
         log_gate : ndarray, shape (n, K)
         """
         X = self._check_X(X)
-        lj = self._log_gate_joint(X)
+        lj = self._log_gate_relative(X)
         return lj - logsumexp(lj, axis=1, keepdims=True)
 
     def gating_proba(self, X):
@@ -842,7 +897,7 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
         W_pred : ndarray, shape (n, dw)
         """
         X = self._check_X(X)
-        k = np.argmax(self._log_gate_joint(X), axis=1)
+        k = np.argmax(self._log_gate_relative(X), axis=1)
         # (n, dw) = betas[k_n] (n, dw, dx+1) . x_bn (n, dx+1)
         return self._out(np.einsum("ndi,ni->nd", self.betas_[k], add_bias(X)))
 
@@ -959,7 +1014,7 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
         X = self._check_X(x)
         means = self.expert_means(X)[0]  # (K, dw)
         if mode == "expert":
-            k = int(np.argmax(self._log_gate_joint(X)[0]))
+            k = int(np.argmax(self._log_gate_relative(X)[0]))
             mean, cov = means[k], self.expert_covariances_[k]
         else:
             g = self.gating_proba(X)[0]  # (K,)
@@ -985,7 +1040,7 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
         log_p : ndarray, shape (n,)
         """
         X, W = self._check_XW(X, W, "W")
-        lj = self._log_gate_joint(X)
+        lj = self._log_gate_relative(X)
         log_gate = lj - logsumexp(lj, axis=1, keepdims=True)
         log_exp = expert_log_density(add_bias(X), W, self.betas_, self._expert_prec)
         return logsumexp(log_gate + log_exp, axis=1)

@@ -19,6 +19,7 @@ k-means of EM) use the training seed. The three lists are disjoint by constructi
 import dataclasses
 import hashlib
 import json
+import math
 import numbers
 from dataclasses import dataclass, field
 from importlib import resources
@@ -39,6 +40,7 @@ class _NotGiven:
 NOT_GIVEN = _NotGiven()
 
 MAX_TRIALS = 333  # 3 t + 3 < 1000: the seed blocks of two base seeds never overlap
+MAX_SEED = 2**32 - 1  # numpy's RandomState (scikit-learn's random_state) takes seeds below 2**32
 
 
 class ConfigError(ValueError):
@@ -103,6 +105,8 @@ def check_value(name, value, md):
         if not ok:
             raise ConfigError(name, f"expected {'an integer' if kind == 'int' else 'a number'}, "
                                     f"got {value!r}")
+        if kind == "float" and not math.isfinite(value):
+            raise ConfigError(name, f"expected a finite number, got {value!r}")
         if minimum is not None and value < minimum:
             raise ConfigError(name, f"expected a value >= {minimum:g}, got {value!r}")
         if md.get("positive") and not value > 0:
@@ -191,6 +195,9 @@ class StudyConfig:
         if self.trials > MAX_TRIALS:
             raise ConfigError("trials", f"expected at most {MAX_TRIALS} (seed blocks), got "
                                         f"{self.trials}")
+        if max(self.seeds(self.trials - 1).values()) > MAX_SEED:
+            raise ConfigError("seed", f"expected at most {(MAX_SEED - 3 * self.trials) // 1000} "
+                                      f"(derived seeds must be below 2**32), got {self.seed}")
         self.check()
 
     # ---- study-specific rules

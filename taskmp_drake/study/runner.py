@@ -15,7 +15,7 @@ from pathlib import Path
 
 from taskmp_drake import __version__
 from taskmp_drake._paths import git_commit
-from taskmp_drake.fileio import FolderLock, atomic_write
+from taskmp_drake.fileio import FolderLock, atomic_write, check_writable_dir
 from taskmp_drake.study import config as C, data, logs, selection, tables
 from taskmp_drake.runlog import RunLog
 from taskmp_drake.study.registry import CELL_FUNCTIONS, get
@@ -33,16 +33,7 @@ def default_run_id(cfg):
 
 def check_output_dir(out):
     """Create ``out`` if needed and check it is a writable folder (ValueError otherwise)."""
-    out = Path(out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise ValueError(f"cannot create the output folder {str(out)!r}: {exc}") from None
-    if not out.is_dir():
-        raise ValueError(f"output path {str(out)!r} is not a folder")
-    if not os.access(out, os.W_OK | os.X_OK):
-        raise ValueError(f"output folder {str(out)!r} is not writable")
-    return out
+    return check_writable_dir(out)
 
 
 def check_run_id(run_id):
