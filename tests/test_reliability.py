@@ -965,3 +965,293 @@ def test_full_disk_ends_the_study_with_one_line_no_hang_cells_kept(tmp_path, siz
     assert "No space left on device" in lines[-1]
     if (tmp_path / "cells.jsonl").exists():
         read_store(tmp_path / "cells.jsonl")  # a clean prefix: finished cells kept
+
+
+# ------------------------------------------------------------------ third pass (issue 24)
+# One test per row of the issue's table; each fails on cdad555.
+
+
+def _far_setup():
+    from taskmp_drake.taskmp import TaskMP
+
+    rng = np.random.default_rng(0)
+    X = rng.uniform(-1, 1, size=(200, 2))
+    W = np.c_[np.sin(3 * X[:, 0]), X[:, 1] ** 2, X[:, 0] * X[:, 1]] + 0.01 * rng.normal(size=(200, 3))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return TaskMP(3, random_state=0).fit(X, W), X, W
+
+
+def test_N1_far_inputs_give_the_limit_posterior_or_a_clear_error():
+    """At 1e154 x the densities underflow; the posterior is the limit one (brute force: the
+    component with the smallest |L_k^-1 x|, i.e. the widest in x's direction), never NaN."""
+    m, X, _ = _far_setup()
+    far = X[:60] * 1e154
+    proba = m.predict_proba(far)
+    assert np.all(np.isfinite(proba)) and np.allclose(proba.sum(axis=1), 1)
+    prec = np.linalg.inv(np.linalg.cholesky(m.gate_covariances_))  # independent: plain inverse
+    u = X[:60] / np.abs(X[:60]).max(axis=1, keepdims=True)  # the direction (means negligible)
+    dist = np.einsum("kij,nj->nki", prec, u)
+    np.testing.assert_array_equal(proba.argmax(axis=1), np.argmin((dist**2).sum(axis=2), axis=1))
+    assert np.all(np.isfinite(m.predict(far)))
+    with pytest.raises(ValueError, match="too far"):
+        m.predict_proba(np.full((1, 2), 1.7e308))  # x - mu scaled by the precision overflows
+
+
+def test_N1_gates_never_choose_pair_zero_for_nan():
+    from taskmp_drake.gates import DiscriminativeGate, GaussianGate, KNNGate
+    from taskmp_drake.product import ProductTaskMP
+    from taskmp_drake.taskmp import TaskMP
+
+    f1, X, W = _far_setup()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        f2 = TaskMP(3, random_state=1).fit(X, W + 0.1)
+    prod = ProductTaskMP([f1, f2])
+    X2 = np.c_[X, X]
+    errors = np.abs(np.random.default_rng(1).normal(size=(len(X2), 9))) + (X2[:, :1] > 0) * np.arange(9)
+    gate = GaussianGate(random_state=0).fit(prod, X2, W)
+    p = gate.pair_proba(X2[:20] * 1e154)
+    assert np.all(np.isfinite(p)) and np.allclose(p.sum(axis=1), 1)
+    assert np.all(np.isfinite(prod.predict(X2[:20] * 1e154, gate)))
+    for g in (DiscriminativeGate(), KNNGate()):
+        g.fit(prod, X2, W, errors=errors)
+        with pytest.raises(ValueError, match="too far"):
+            g.choose(X2[:20] * 1e154)
+        with pytest.raises(ValueError, match="too far"):
+            prod.predict(X2[:20] * 1e154, g)
+
+
+def _finished_log(folder):
+    from taskmp_drake.runlog import RunLog
+
+    with RunLog(folder, "r24") as log:
+        for i in range(30):
+            log.log_json("/results", {"i": i, "mse": 0.1 * i})
+        log.log_scalars("curves/loglik", np.arange(100), np.linspace(0, 1, 100))
+    return folder
+
+
+def _logs_cli(capsys, *argv):
+    from taskmp_drake.cli import main
+
+    rc = main(["logs", *map(str, argv)])
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+@pytest.mark.parametrize("damage", ["cut", "empty", "random", "rrd_flip12"])
+def test_N2_damaged_logs_one_line_and_exit_2(tmp_path, capsys, damage):
+    run = _finished_log(tmp_path / "run")
+    mcap, rrd = run / "run.mcap", run / "run.rrd"
+    data = mcap.read_bytes()
+    if damage == "cut":  # what a killed writer leaves: the tail of a record missing
+        mcap.write_bytes(data[: len(data) * 2 // 3])
+    elif damage == "empty":
+        mcap.write_bytes(b"")
+    elif damage == "random":
+        mcap.write_bytes(np.random.default_rng(0).bytes(4000))
+        rrd.write_bytes(np.random.default_rng(1).bytes(4000))
+    else:
+        b = bytearray(rrd.read_bytes())
+        b[12] ^= 0xFF
+        rrd.write_bytes(bytes(b))
+    rc, out, err = _logs_cli(capsys, run, "--verify")
+    assert rc == 2 and len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+    if damage == "rrd_flip12":  # Rerun's reader reads 0 rows of it and its verify is content
+        assert "lack rows the run wrote" in err, err
+    if damage == "cut":  # what is readable of a killed run's MCAP is read
+        assert "/results" in out
+        rc, out, err = _logs_cli(capsys, run, "--topic", "/results")
+        assert rc == 2 and len(out.splitlines()) == 30 and len(err.strip().splitlines()) == 1
+
+
+def test_N2_verify_compares_the_rows_the_run_wrote(tmp_path, capsys):
+    run = _finished_log(tmp_path / "run")
+    rc, out, err = _logs_cli(capsys, run, "--verify")
+    assert rc == 0, err
+    assert "rows: all 100 rows the run wrote are there" in out and len(out.splitlines()) <= 20
+
+
+def test_N3_cli_numbers_refused_before_any_work(tmp_path, monkeypatch, capsys):
+    import taskmp_drake.demos as demos
+    from taskmp_drake.cli import main
+
+    out = tmp_path / "logs"
+    for bad in (["--reg-covar", "inf"], ["--tol", "nan"], ["--seed", "1180591620717411303424"]):
+        with pytest.raises(SystemExit) as exc:
+            main(["study", "single", "--quick", "--out", str(out), *bad])
+        assert exc.value.code == 2
+        err = capsys.readouterr().err
+        assert len(err.strip().splitlines()) == 1 and f"argument {bad[0]}" in err
+    assert not (out / "single").exists()  # nothing started
+
+    def no_work(*a, **k):
+        raise AssertionError("work started")
+
+    monkeypatch.setattr(demos, "generate_demos", no_work)
+    assert main(["demos", "--task", "spatial-pose", "--n", "1000000000000"]) == 2
+    assert "GiB" in capsys.readouterr().err
+    assert main(["demos", "--task", "task1", "--n", "5", "--out", "/proc/nope"]) == 2
+    assert "/proc/nope" in capsys.readouterr().err
+
+
+def test_N8_rerun_never_writes_through_a_planted_symlink(tmp_path):
+    from taskmp_drake.runlog import RunLog
+
+    run = tmp_path / "run"
+    run.mkdir()
+    target = tmp_path / "victim.rrd"
+    (run / "run.rrd").symlink_to(target)  # dangling: a fresh run
+    with RunLog(run, "r", mcap=False) as log:
+        log.log_scalars("c", np.arange(5), np.arange(5.0))
+    assert not target.exists() and not (run / "run.rrd").is_symlink()
+    target2 = tmp_path / "victim2.rrd"
+    (run / "run.1.rrd").symlink_to(target2)  # dangling at the rerun's segment name
+    with RunLog(run, "r", mcap=False) as log:
+        log.log_scalars("c", np.arange(5), np.arange(5.0))
+    assert not target2.exists() and not (run / "run.rrd").is_symlink()
+
+
+def test_N9_ridge_system_of_a_collinear_far_component_is_solved_exactly():
+    """The row's failure on cdad555 (a component on two distinct points at |x| ~ 1e5: the ridge
+    below the round-off of S_x made Eq. 28 singular). The M-step's slopes along the points' line
+    are the weighted least-squares ones (brute force: lstsq on the centred data)."""
+    from taskmp_drake.taskmp import _m_step_arrays
+
+    rng = np.random.default_rng(3)
+    a, b = rng.normal(size=2) * 1e5, rng.normal(size=2) * 1e5
+    X = np.r_[np.tile(a, (3, 1)), np.tile(b, (2, 1)), rng.normal(size=(10, 2)) * 1e5]
+    W = rng.normal(size=(len(X), 3))
+    resp = np.zeros((len(X), 2))
+    resp[:5, 0] = 1.0
+    resp[5:, 1] = 1.0
+    params = _m_step_arrays(np.c_[X, np.ones(len(X))], W, resp, 1e-10 * X.var(axis=0).max(), 1e-6)
+    Xc = X[:5] - X[:5].mean(axis=0)
+    slopes = np.linalg.lstsq(Xc, W[:5] - W[:5].mean(axis=0), rcond=None)[0]  # min-norm
+    pred = params["betas"][0] @ np.c_[X[:5], np.ones(5)].T
+    np.testing.assert_allclose(pred.T, W[:5].mean(axis=0) + Xc @ slopes, rtol=1e-6, atol=1e-9)
+
+
+def test_N4_killed_saves_leave_no_temporaries(tmp_path):
+    """A temporary of a dead writer (no flock held) is removed by the next save; a live one stays."""
+    import fcntl
+
+    model, _ = _tiny_taskmp()
+    path = tmp_path / "m.npz"
+    dead = tmp_path / ".m.npz.killed1.tmp"
+    dead.write_bytes(b"x" * 1000)
+    live = tmp_path / ".m.npz.live.tmp"
+    live.write_bytes(b"y")
+    old = time.time() - 3600
+    for p in (dead, live):
+        os.utime(p, (old, old))
+    with open(live, "rb") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)  # its writer is alive
+        model.save(path)
+        assert not dead.exists() and live.exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".m.npz.live.tmp", "m.npz"]
+
+
+KILLED_SAVES = """
+import sys, numpy as np
+from taskmp_drake.taskmp import TaskMP
+rng = np.random.default_rng(0)
+X = rng.normal(size=(400, 2)); W = rng.normal(size=(400, 1200))  # ~23 MB files
+m = TaskMP(2, random_state=0, max_iter=2, low_rank=False).fit(X, W)
+print("ready", flush=True)
+while True:
+    m.save(sys.argv[1])
+"""
+
+
+@pytest.mark.slow
+def test_N4_real_kills_during_saves_lose_nothing_and_leave_nothing(tmp_path):
+    from taskmp_drake.taskmp import TaskMP
+
+    script = tmp_path / "saves.py"
+    script.write_text(KILLED_SAVES)
+    path = tmp_path / "m.npz"
+    for i in range(3):
+        proc = subprocess.Popen([sys.executable, str(script), str(path)], env=_env(),
+                                stdout=subprocess.PIPE, text=True)
+        assert proc.stdout.readline().strip() == "ready"
+        time.sleep(0.3 + 0.2 * i)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        proc.stdout.close()
+        TaskMP.load(path)  # the last complete model
+    old = time.time() - 3600  # older than any writer's window between creating and locking
+    for p in tmp_path.glob(".m.npz.*.tmp"):
+        os.utime(p, (old, old))
+    left = len(list(tmp_path.glob(".m.npz.*.tmp")))
+    TaskMP.load(path).save(path)
+    assert left >= 1  # a kill landed inside a save (the row's case)
+    assert list(tmp_path.glob(".m.npz.*")) == []
+
+
+def test_N5_killed_reruns_segments_removed_by_a_finished_resume(tmp_path):
+    from taskmp_drake.runlog import RunLog
+
+    _finished_log(tmp_path)
+    with pytest.raises(KeyboardInterrupt):  # a rerun killed midway
+        with RunLog(tmp_path, "r24") as log:
+            log.log_json("/results", {"i": 0})
+            raise KeyboardInterrupt
+    assert (tmp_path / "run.1.mcap").exists() and (tmp_path / "run.1.rrd").exists()
+    _finished_log(tmp_path)  # the resume finishes
+    names = sorted(p.name for p in tmp_path.iterdir() if not p.name.startswith("."))
+    assert names == ["run.mcap", "run.rrd"]
+
+
+SLEEP_COMMAND = """
+import sys, time
+def add_arguments(parser):
+    pass
+def run(args):
+    print("ready", flush=True)
+    time.sleep(60)
+    return 0
+"""
+
+
+def test_N6_sigterm_is_handled_like_sigint(tmp_path):
+    (tmp_path / "sleepcmd.py").write_text(SLEEP_COMMAND)
+    code = ("import sys; from taskmp_drake import cli; "
+            "cli.COMMANDS['sleep'] = ('sleepcmd', 'sleeps'); sys.exit(cli.main(['sleep']))")
+    env = _env()
+    env["PYTHONPATH"] = os.pathsep.join([str(tmp_path), env["PYTHONPATH"]])
+    proc = subprocess.Popen([sys.executable, "-c", code], env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "ready"
+        proc.send_signal(signal.SIGTERM)
+        _out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 143
+    assert len(err.strip().splitlines()) == 1 and "terminated" in err and "Traceback" not in err
+
+
+def test_N7_save_to_a_folder_is_a_clear_error(tmp_path):
+    model, _ = _tiny_taskmp()
+    folder = tmp_path / "models"
+    folder.mkdir()
+    with pytest.raises(IsADirectoryError, match="models is a folder"):
+        model.save(folder)
+    assert list(tmp_path.iterdir()) == [folder] and list(folder.iterdir()) == []
+
+
+def test_model_files_carry_a_content_hash(tmp_path):
+    """A finite, valid edit (a gate mean x 2) is refused, naming the file."""
+    from taskmp_drake.taskmp import TaskMP
+
+    model, _ = _tiny_taskmp()
+    path = tmp_path / "m.npz"
+    model.save(path)
+    content = _npz_members(path)
+    content["gate_means_"] = content["gate_means_"] * 2
+    np.savez(path, **content)
+    with pytest.raises(ValueError, match=r"m\.npz.*content hash"):
+        TaskMP.load(path)
