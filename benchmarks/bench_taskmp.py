@@ -292,13 +292,13 @@ def product_span(d, repeats):
     X, W = d.X[:500], d.W[:500]
     prod = ProductTaskMP(n_components=[9, 9], random_state=0,
                          taskmp_params=dict(reg_covar=3e-2, standardize=True)).fit(X, W)
-    bases = [f.weight_basis_ for f in prod.factors]
-    for f in prod.factors:
+    bases = [f.weight_basis_ for f in prod.factors_]
+    for f in prod.factors_:
         f.weight_basis_ = None
-    t_full, full = _best_time(lambda: ProductTaskMP(prod.factors, split=[[0], [1]]), repeats)
-    for f, V in zip(prod.factors, bases):
+    t_full, full = _best_time(lambda: ProductTaskMP(prod.factors_, split=[[0], [1]]).fit(), repeats)
+    for f, V in zip(prod.factors_, bases):
         f.weight_basis_ = V
-    t_span, span = _best_time(lambda: ProductTaskMP(prod.factors, split=[[0], [1]]), repeats)
+    t_span, span = _best_time(lambda: ProductTaskMP(prod.factors_, split=[[0], [1]]).fit(), repeats)
     e_full, lf = _best_time(lambda: full.expert_log_prob(X, W), repeats)
     e_span, ls = _best_time(lambda: span.expert_log_prob(X, W), repeats)
     rel = float(np.max(np.abs(ls - lf) / np.maximum(1.0, np.abs(lf))))

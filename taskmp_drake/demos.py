@@ -1419,7 +1419,7 @@ def generate_demos(
     n_starts=None,
     n_jobs=1,
     cache_dir=None,
-    progress=True,
+    progress=False,
     basis_kind="gaussian",
     ridge=1e-10,
     n_neighbours=10,
@@ -1453,8 +1453,8 @@ def generate_demos(
         Default :func:`default_cache_dir`. The file is ``demos_<task>_<sha256[:20]>.npz``. A
         cache file that does not pass :meth:`DemoSet.load` is rebuilt (with a warning); a cache
         that cannot be written (read-only, full) only warns and the demonstrations are returned.
-    progress : bool
-        tqdm progress bars.
+    progress : bool, default False
+        tqdm progress bars (the ``taskmp demos`` command shows them; a library stays quiet).
     basis_kind : {"gaussian", "vonmises"}
     ridge : float
         Ridge of the weight regression.

@@ -62,7 +62,7 @@ import warnings
 
 import numpy as np
 from sklearn.base import BaseEstimator
-from sklearn.utils.validation import check_is_fitted
+from sklearn.utils.validation import check_is_fitted, validate_data
 
 from taskmp_drake._checks import (
     LOG_2PI,
@@ -85,6 +85,7 @@ from taskmp_drake.gates import GaussianGate
 from taskmp_drake.product import ProductTaskMP, check_pairs
 from taskmp_drake.taskmp import (
     GaussianGatedMixture,
+    TaskMP,
     add_bias,
     expert_log_density,
     factorize,
@@ -120,9 +121,9 @@ def embed_product(product):
         raise ValueError(
             f"the initial product must have exactly two factors, got {getattr(product, 'n_factors', None)!r}"
         )
-    dx = int(product.n_features)
+    dx = int(product.n_features_in_)
     out = []
-    for m, factor in enumerate(product.factors):
+    for m, factor in enumerate(product.factors_):
         betas = np.asarray(factor.betas_, dtype=float)  # (K, dw, dx_m + 1)
         cols = product.columns_[m]
         full = np.zeros((betas.shape[0], betas.shape[1], dx + 1))
@@ -399,7 +400,8 @@ class ProductOfMixtures(GaussianGatedMixture, EMMixture, BaseEstimator):
             raise ValueError(f"n_components {(I, J)} must not exceed the number of samples {n}")
         if self.split_columns is None:
             if dx < 2:
-                raise ValueError(f"the main task needs dx >= 2 columns to split into two sub-tasks, got {dx}")
+                raise ValueError(f"the main task needs dx >= 2 columns to split into two sub-tasks, "
+                                 f"got n_features = {dx}")
             half = dx // 2
             split = [list(range(half)), list(range(half, dx))]
         else:
@@ -434,9 +436,7 @@ class ProductOfMixtures(GaussianGatedMixture, EMMixture, BaseEstimator):
         -------
         self
         """
-        X = as_float_array("X", X, ndim=2)
-        W = as_float_array("y", y, ndim=2)
-        check_same_length(X=X, y=W)
+        X, W = TaskMP._validate_fit_data(self, X, y)
         n, dx = X.shape
         I, J, split = self._check_params(n, dx)
         P = I * J
@@ -458,7 +458,6 @@ class ProductOfMixtures(GaussianGatedMixture, EMMixture, BaseEstimator):
         self.n_dims_ = proj.dim
         self.null_variance_ = float(self.reg) if proj.span else None
         self.n_components_ = (I, J)
-        self.n_experts = P
         if self.max_iter > 0:  # refuse before any fitting if one M-step cannot fit in memory
             mopts = self.mstep_options or {}
             check_mstep_memory(self.solver, (I, J, proj.dim, dx + 1), mopts.get("max_memory"),
@@ -514,8 +513,8 @@ class ProductOfMixtures(GaussianGatedMixture, EMMixture, BaseEstimator):
                 product = init
             if not isinstance(product, ProductTaskMP):
                 raise TypeError(f"init must be a fitted ProductTaskMP, got {type(product).__name__}")
-            if product.n_features != X.shape[1]:
-                raise ValueError(f"init reads dx = {product.n_features}, X has {X.shape[1]} columns")
+            if product.n_features_in_ != X.shape[1]:
+                raise ValueError(f"init reads dx = {product.n_features_in_}, X has {X.shape[1]} columns")
         if gate is None:
             gate = _fit_gaussian_gate(product, X, Z, int(rng.randint(np.iinfo(np.int32).max)),
                                       self.reg_covar, self.gate_kwargs or {})
@@ -657,14 +656,12 @@ class ProductOfMixtures(GaussianGatedMixture, EMMixture, BaseEstimator):
     # ---------------------------------------------------------------------------------------
     def _check_X(self, X):
         check_is_fitted(self, "experts_")
-        X = as_float_array("X", X, ndim=2)
-        if X.shape[1] != self.n_features_in_:
-            raise ValueError(f"X must have shape (n, {self.n_features_in_}), got {X.shape}")
-        return X
+        return as_float_array("X", validate_data(self, X, reset=False, dtype=np.float64), ndim=2)
 
     def _check_XW(self, X, W):
         X = self._check_X(X)
-        W = as_float_array("W", W, ndim=2)
+        W = as_float_array("W", W, ndim=(1, 2))
+        W = W[:, None] if W.ndim == 1 else W  # one weight (scikit-learn's 1-D y)
         if W.shape[1] != self.n_outputs_:
             raise ValueError(f"W must have shape (n, {self.n_outputs_}), got {W.shape}")
         check_same_length(X=X, W=W)
@@ -677,6 +674,13 @@ class ProductOfMixtures(GaussianGatedMixture, EMMixture, BaseEstimator):
     def n_features(self):
         """dx (expert-source interface of ``taskmp_drake.gates``)."""
         return self.n_features_in_
+
+    @property
+    def n_experts(self):
+        """P = I * J, the number of pairs (expert-source interface)."""
+        check_is_fitted(self, "n_components_")
+        I, J = self.n_components_
+        return I * J
 
     @property
     def n_weights(self):
@@ -883,7 +887,7 @@ class ProductOfMixtures(GaussianGatedMixture, EMMixture, BaseEstimator):
         new = self.__class__(**self.get_params())
         for key in ("_proj", "pca_components_", "pca_mean_", "pca_singular_values_",
                     "pca_reconstruction_error_", "n_features_in_", "n_outputs_", "n_dims_",
-                    "n_components_", "n_experts", "x_scale_", "null_variance_", "init_product_", "init_gate_",
+                    "n_components_", "x_scale_", "null_variance_", "init_product_", "init_gate_",
                     "initial_experts_", "initial_gate_params_", "_c"):
             setattr(new, key, getattr(self, key))
         new._set(self.initial_experts_, self.initial_gate_params_)

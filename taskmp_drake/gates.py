@@ -3,16 +3,26 @@
 Every gate has the same interface, so a study can loop over gates::
 
     gate.fit(source, X, W=None, errors=None)   -> gate   (uses what it needs, says what is missing)
+    Gate(..., source=model).fit(X, W)           -> gate   (the same in scikit-learn's form)
     gate.log_pair_proba(X)                      -> (n, P) log probabilities (where available)
     gate.pair_proba(X)                          -> (n, P)
     gate.choose(X)                              -> (n,) int, the chosen expert/pair per point
 
-``source`` is an *expert source*: anything with ``n_experts`` (P), ``n_features`` (dx),
+``source`` is an *expert source*: anything with ``n_experts`` (P), ``n_features_in_`` (dx),
 ``expert_means(X)`` (n, P, dw), ``pair_means(X, pairs)`` ((n,) -> (n, dw), (n, m) -> (n, m, dw)),
 ``expert_log_prob(X, W)`` (n, P) and ``log_gating_proba(X)`` (n, P, its own gating). A :class:`~taskmp_drake.product.ProductTaskMP` is one (P = prod K_m pairs);
 a single fitted ``TaskMP`` becomes one through :func:`as_expert_source` (P = K experts), so every
 gate, the oracle and the error functions work on either. Gates call :func:`as_expert_source`
 themselves, so a TaskMP can be passed directly.
+
+Every gate is a scikit-learn estimator: its ``__init__`` only stores parameters (``get_params``,
+``set_params`` and ``clone`` work), everything fitted ends in ``_``, it takes ``verbose``, and
+scikit-learn's estimator checks pass (``tests/test_sklearn_checks.py``). In scikit-learn's form
+``fit(X, y)`` the source is the gate's ``source`` parameter: a fitted model is used as it is, an
+unfitted estimator (e.g. ``TaskMP(n_components=3)``) is cloned and fitted on (X, y) first; y is
+the demonstrations' weights W, and the gates that learn from best-pair labels (KNN,
+discriminative) take ``errors=`` or else label every point by the pair whose mean lies nearest
+to its w.
 
 ``errors`` is the (n, P) matrix of per-point, per-expert test-cycle errors from
 :func:`pair_errors` (the best-pair oracle's raw material); gates that learn from best-pair labels
@@ -42,6 +52,9 @@ Gates
 import numpy as np
 from scipy.linalg import solve_triangular
 from scipy.optimize import linear_sum_assignment
+from sklearn.base import BaseEstimator, clone
+from sklearn.exceptions import NotFittedError
+from sklearn.utils.validation import check_is_fitted
 from sklearn.linear_model import LogisticRegression
 from sklearn.neighbors import KNeighborsClassifier, KNeighborsRegressor
 from sklearn.pipeline import make_pipeline
@@ -53,6 +66,7 @@ from taskmp_drake import evaluation
 from taskmp_drake.em import EMMixture
 from taskmp_drake.product import CHUNK_ELEMENTS, check_pairs, factor_arrays
 from taskmp_drake.taskmp import (
+    TaskMP,
     add_bias,
     expert_log_density,
     factorize,
@@ -97,7 +111,7 @@ class TaskMPExperts:
     ----------
     n_experts : int
         K.
-    n_features : int
+    n_features_in_ : int
         dx.
     n_weights : int
         dw.
@@ -107,14 +121,14 @@ class TaskMPExperts:
         betas, covs = factor_arrays(taskmp, "taskmp")
         self.taskmp = taskmp
         self.n_experts, self.n_weights, dxb = betas.shape
-        self.n_features = dxb - 1
+        self.n_features_in_ = dxb - 1
         self._betas = betas
         _, self._prec_chol = factorize("taskmp.expert_covariances_", covs)  # L_k^-1: (K, dw, dw)
 
     def _check_X(self, X):
         X = as_float_array("X", X, ndim=2)
-        if X.shape[1] != self.n_features:
-            raise ValueError(f"X must have shape (n, {self.n_features}), got {X.shape}")
+        if X.shape[1] != self.n_features_in_:
+            raise ValueError(f"X must have shape (n, {self.n_features_in_}), got {X.shape}")
         return X
 
     def expert_means(self, X):
@@ -155,10 +169,10 @@ class TaskMPExperts:
         return lg
 
     def __repr__(self):
-        return f"TaskMPExperts(K={self.n_experts}, dx={self.n_features}, dw={self.n_weights})"
+        return f"TaskMPExperts(K={self.n_experts}, dx={self.n_features_in_}, dw={self.n_weights})"
 
 
-_SOURCE_API = ("n_experts", "n_features", "expert_means", "pair_means", "expert_log_prob", "log_gating_proba")
+_SOURCE_API = ("n_experts", "n_features_in_", "expert_means", "pair_means", "expert_log_prob", "log_gating_proba")
 
 
 def as_expert_source(obj):
@@ -173,10 +187,35 @@ def as_expert_source(obj):
     )
 
 
+def _is_data(obj):
+    """Whether ``obj`` is an array of data (scikit-learn's X) rather than an expert source."""
+    return isinstance(obj, (np.ndarray, list, tuple)) or hasattr(obj, "__array__") or hasattr(obj, "shape")
+
+
+def _fitted_source(source, X, W):
+    """The fitted expert source of scikit-learn's ``fit(X, y)``: ``source`` itself when fitted,
+    else a clone of it fitted on (X, W)."""
+    if source is None:
+        raise ValueError("fit(X, y) needs the gate's source parameter (a fitted TaskMP, ProductTaskMP "
+                         "or ProductOfMixtures, or an unfitted estimator to fit on (X, y)); or call "
+                         "fit(source, X, W, errors)")
+    if isinstance(source, BaseEstimator):
+        try:
+            check_is_fitted(source)
+        except NotFittedError:
+            return clone(source).fit(X, W)
+    return source
+
+
+def _nearest_mean_errors(source, X, W):
+    """(n, P) squared distance of every pair's mean to the demonstration's w (weight-space labels)."""
+    return np.sum((source.expert_means(X) - W[:, None, :]) ** 2, axis=2)
+
+
 def _check_source_X(source, X, name="X"):
     X = as_float_array(name, X, ndim=2)
-    if X.shape[1] != source.n_features:
-        raise ValueError(f"{name} must have shape (n, {source.n_features}), got {X.shape}")
+    if X.shape[1] != source.n_features_in_:
+        raise ValueError(f"{name} must have shape (n, {source.n_features_in_}), got {X.shape}")
     return X
 
 
@@ -294,14 +333,41 @@ def chosen_errors(errors, choice):
 
 
 # ============================================================================ gates
-class _Gate:
+class _Gate(BaseEstimator):
     """Shared interface: subclasses implement ``_fit`` and ``log_pair_proba``."""
 
-    def fit(self, source, X=None, W=None, errors=None):
-        """Fit the gate for ``source`` (see the module docstring); returns self."""
+    #: learns from the training points' (n, P) error table (best-pair labels)
+    _learns_from_errors = False
+
+    def __sklearn_tags__(self):
+        tags = super().__sklearn_tags__()
+        tags.target_tags.required = True
+        tags.target_tags.single_output = True
+        tags.target_tags.multi_output = True
+        return tags
+
+    def fit(self, X, y=None, W=None, errors=None):
+        """Fit the gate; returns self. Two forms (see the module docstring):
+
+        * ``fit(source, X=None, W=None, errors=None)``: the first argument is the expert source (a
+          fitted TaskMP, ProductTaskMP, ProductOfMixtures or TaskMPExperts); every gate uses what
+          it needs of X (n, dx), W (n, dw) and errors (n, P) and says what is missing.
+        * scikit-learn's ``fit(X, y, errors=None)``: X (n, dx), y = W (n, dw) or (n,); the source
+          is the ``source`` parameter (fitted: used as is; unfitted: a clone fitted on (X, y)).
+        """
+        if not _is_data(X):
+            source, X = X, y
+        else:
+            if W is not None:
+                raise TypeError("fit(X, y) takes the weights as y; W is for fit(source, X, W)")
+            X, W = TaskMP._validate_fit_data(self, X, y)
+            source = as_expert_source(_fitted_source(self.source, X, W))
+            if errors is None and self._learns_from_errors:
+                errors = _nearest_mean_errors(source, _check_source_X(source, X), W)
+        check_int("verbose", self.verbose, minimum=0)
         self.source_ = as_expert_source(source)
         self.n_experts_ = int(self.source_.n_experts)
-        self.n_features_in_ = int(self.source_.n_features)
+        self.n_features_in_ = int(self.source_.n_features_in_)
         if X is not None:
             X = _check_source_X(self.source_, X)
         if W is not None:
@@ -350,7 +416,18 @@ class ProductOfGatingsGate(_Gate):
 
     For a single TaskMP this is the TaskMP's own Gaussian gating (Eq. 24). Needs nothing but the
     source: ``fit(source)``.
+
+    Parameters
+    ----------
+    source : expert source or estimator, optional
+        For scikit-learn's ``fit(X, y)`` (see the module docstring).
+    verbose : int, default 0
+        Accepted for scikit-learn's convention; this gate prints nothing.
     """
+
+    def __init__(self, source=None, verbose=0):
+        self.source = source
+        self.verbose = verbose
 
     def _fit(self, X, W, errors):
         pass
@@ -407,6 +484,9 @@ class GaussianGate(EMMixture, _Gate):
     random_state : None, int or RandomState
         Seeds k-means only.
     verbose : int, default 0
+        EM's progress report (as ``TaskMP``).
+    source : expert source or estimator, optional
+        For scikit-learn's ``fit(X, y)`` (see the module docstring).
 
     Attributes
     ----------
@@ -424,7 +504,8 @@ class GaussianGate(EMMixture, _Gate):
     _em_warn_dead = False
 
     def __init__(self, reg_covar=1e-6, standardize=False, tol=1e-6, max_iter=200, init="uniform",
-                 random_state=None, verbose=0):
+                 random_state=None, verbose=0, source=None):
+        self.source = source
         self.reg_covar = reg_covar
         self.standardize = standardize
         self.tol = tol
@@ -549,12 +630,20 @@ class KNNGate(_Gate):
     weights : {"uniform", "distance"}, default "uniform"
     standardize : bool, default False
         Scale the columns of x to unit variance first (Task1's two heights share units).
+    source : expert source or estimator, optional
+        For scikit-learn's ``fit(X, y)`` (see the module docstring).
+    verbose : int, default 0
+        Accepted for scikit-learn's convention; this gate prints nothing.
     """
 
-    def __init__(self, n_neighbors=1, weights="uniform", standardize=False):
+    _learns_from_errors = True
+
+    def __init__(self, n_neighbors=1, weights="uniform", standardize=False, source=None, verbose=0):
         self.n_neighbors = n_neighbors
         self.weights = weights
         self.standardize = standardize
+        self.source = source
+        self.verbose = verbose
 
     def fit_labels(self, source, X, labels):
         """Fit on given pair labels (n,) instead of an error table; returns self."""
@@ -593,13 +682,20 @@ class OracleGate(_Gate):
     criterion : {"constraint", "task"}, default "constraint"
     error_fn : callable, optional
         As in :func:`pair_errors`.
+    source : expert source or estimator, optional
+        For scikit-learn's ``fit(X, y)`` (see the module docstring).
+    verbose : int, default 0
+        Accepted for scikit-learn's convention; this gate prints nothing.
     """
 
-    def __init__(self, task=None, basis=None, criterion="constraint", error_fn=None):
+    def __init__(self, task=None, basis=None, criterion="constraint", error_fn=None, source=None,
+                 verbose=0):
         self.task = task
         self.basis = basis
         self.criterion = criterion
         self.error_fn = error_fn
+        self.source = source
+        self.verbose = verbose
 
     def _fit(self, X, W, errors):
         _error_function(self.task, self.basis, self.criterion, self.error_fn)  # checks the arguments
@@ -630,13 +726,20 @@ class VerifiedGate(_Gate):
     Parameters
     ----------
     gate : gate
-        Fitted together with this one (``fit`` fits it).
+        ``fit`` fits a clone of it (``gate_``) on the same data.
     n_candidates : int, default 3
     task, basis, criterion, error_fn
         As in :class:`OracleGate`.
+    source : expert source or estimator, optional
+        For scikit-learn's ``fit(X, y)`` (see the module docstring).
+    verbose : int, default 0
+        Accepted for scikit-learn's convention; this gate prints nothing.
     """
 
-    def __init__(self, gate, n_candidates=3, task=None, basis=None, criterion="constraint", error_fn=None):
+    def __init__(self, gate, n_candidates=3, task=None, basis=None, criterion="constraint", error_fn=None,
+                 source=None, verbose=0):
+        self.source = source
+        self.verbose = verbose
         self.gate = gate
         self.n_candidates = n_candidates
         self.task = task
@@ -645,16 +748,16 @@ class VerifiedGate(_Gate):
         self.error_fn = error_fn
 
     def _fit(self, X, W, errors):
-        self._fn = _error_function(self.task, self.basis, self.criterion, self.error_fn)
+        _error_function(self.task, self.basis, self.criterion, self.error_fn)  # checks the arguments
         check_int("n_candidates", self.n_candidates, minimum=1)
         if not hasattr(self.gate, "log_pair_proba"):
             raise TypeError(f"gate must have log_pair_proba(X), got {type(self.gate).__name__}")
-        self.gate.fit(self.source_, X, W, errors)
+        self.gate_ = clone(self.gate).fit(self.source_, X, W, errors)
 
     def candidates(self, X):
         """The inner gate's m most probable pairs, (n, m), most probable first."""
         X = self._check_X(X)
-        lp = self.gate.log_pair_proba(X)
+        lp = self.gate_.log_pair_proba(X)
         m = min(self.n_candidates, self.n_experts_)
         top = np.argpartition(-lp, m - 1, axis=1)[:, :m]
         order = np.argsort(-np.take_along_axis(lp, top, axis=1), axis=1, kind="stable")
@@ -663,7 +766,8 @@ class VerifiedGate(_Gate):
     def choose(self, X):
         X = self._check_X(X)
         cand = self.candidates(X)  # (n, m)
-        E = self._fn(self.source_.pair_means(X, cand), X)  # (n, m)
+        fn = _error_function(self.task, self.basis, self.criterion, self.error_fn)
+        E = fn(self.source_.pair_means(X, cand), X)  # (n, m)
         return cand[np.arange(X.shape[0]), np.argmin(E, axis=1)]
 
     def log_pair_proba(self, X):
@@ -709,10 +813,18 @@ class DiscriminativeGate(_Gate):
     random_state : None, int or RandomState
         Passed to ``LogisticRegression`` (its default lbfgs solver is deterministic anyway; the
         regression methods draw no random numbers).
+    source : expert source or estimator, optional
+        For scikit-learn's ``fit(X, y)`` (see the module docstring).
+    verbose : int, default 0
+        Accepted for scikit-learn's convention; this gate prints nothing.
     """
 
+    _learns_from_errors = True
+
     def __init__(self, method="regression", degree=3, C=10.0, temperature=None, regressor="knn",
-                 n_neighbors=5, alpha=1e-3, gamma=None, random_state=None):
+                 n_neighbors=5, alpha=1e-3, gamma=None, random_state=None, source=None, verbose=0):
+        self.source = source
+        self.verbose = verbose
         self.method = method
         self.degree = degree
         self.C = C

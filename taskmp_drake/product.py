@@ -28,6 +28,8 @@ Pair (tuple) index: tuples are flattened in C order, k = np.ravel_multi_index((i
 
 Training the factors:
 
+- ``ProductTaskMP(factors, split=...).fit()`` -- the product of given fitted factors (nothing is
+  trained; ``fit`` only combines them).
 - ``ProductTaskMP(n_components=..., split=..., taskmp_params=...).fit(X, y)`` (or the class method
   ``ProductTaskMP.fit_split(X, W, n_components, split)``) -- every factor is fitted on the *same*
   main-task demonstrations (X, W), each on its own column(s) of X (Task1: y_11 and y_ee).
@@ -35,14 +37,20 @@ Training the factors:
   on demonstrations of its own sub-task (Task1 sub-task datasets "task1-y11", "task1-yee").
 
 Gates (which pair to use for an x) live in ``taskmp_drake.gates``; ``ProductTaskMP`` is an
-"expert source" for them (``n_experts``, ``expert_means``, ``expert_log_prob``,
-``log_gating_proba``).
+"expert source" for them (``n_experts``, ``n_features_in_``, ``expert_means``,
+``expert_log_prob``, ``log_gating_proba``).
+
+``ProductTaskMP`` follows scikit-learn's conventions: ``__init__`` only stores its parameters
+(``get_params`` / ``set_params`` / ``clone`` work), everything fitted ends in ``_`` and is set by
+``fit``, and scikit-learn's estimator checks pass (``tests/test_sklearn_checks.py``).
 """
 
 from typing import NamedTuple
 
 import numpy as np
 from scipy.linalg import solve_triangular
+from sklearn.base import BaseEstimator
+from sklearn.utils.validation import check_is_fitted, validate_data
 
 from taskmp_drake._checks import as_float_array, check_int, check_random_state, check_same_length
 from taskmp_drake._checks import cholesky as _cholesky
@@ -174,11 +182,11 @@ def _as_columns(name, sel, n_features=None):
     return cols
 
 
-class ProductTaskMP:
+class ProductTaskMP(BaseEstimator):
     """Product of M >= 2 fitted TaskMPs as a mixture over prod_m K_m expert tuples.
 
-    Two ways to build one: from fitted factors, ``ProductTaskMP(factors, split=...)`` (ready at
-    once), or as an estimator, ``ProductTaskMP(n_components=(3, 3), split=..., taskmp_params={...},
+    Two ways to build one: from fitted factors, ``ProductTaskMP(factors, split=...).fit()`` (``fit``
+    only combines them), or as an estimator, ``ProductTaskMP(n_components=(3, 3), split=..., taskmp_params={...},
     random_state=0).fit(X, y)``, which trains every factor on the same main-task demonstrations,
     each on its own columns of X (*split* training; :meth:`fit_split` is a thin wrapper of it).
 
@@ -186,7 +194,7 @@ class ProductTaskMP:
     ----------
     factors : sequence of fitted TaskMP, optional
         M >= 2 for a product; M = 1 is accepted and reproduces the factor's own experts (a check).
-        None: an unfitted estimator, built by :meth:`fit`.
+        None: :meth:`fit` trains the factors on (X, y).
         Each needs ``betas_`` (K_m, dw, dx_m + 1) with the bias last, ``expert_covariances_``
         (K_m, dw, dw) and, for the product-of-gatings gate, ``log_gating_proba(X_m)``. All must
         share dw (and the basis, when they carry one as ``basis_``/``basis``).
@@ -204,16 +212,25 @@ class ProductTaskMP:
         for :meth:`fit`.
     random_state : None, int or RandomState
         Seeds the factors in :meth:`fit` (one derived seed each).
+    verbose : int, default 0
+        Passed to every trained factor's ``TaskMP`` (unless ``taskmp_params`` sets it).
 
     Attributes
     ----------
-    factors : tuple of TaskMP
+    factors_ : tuple of TaskMP
+        The fitted factors (the given ones, or those :meth:`fit` trained).
     columns_ : tuple of ndarray of int
         The main-task columns of every factor.
+    n_features_in_ : int
+        dx, the width of the main task x.
     n_components_ : tuple of int
         (K_1, ..., K_M).
     n_experts : int
-        Number of tuples P = prod_m K_m.
+        Number of tuples P = prod_m K_m (read-only, from ``n_components_``).
+    n_weights : int
+        dw (read-only).
+    n_factors : int
+        M (read-only).
     pair_tuples_ : ndarray of int, shape (P, M)
         The tuple of every flattened index (C order: for M = 2, k = i * K2 + j).
     precisions_ : ndarray, shape (P, dw, dw)
@@ -225,42 +242,55 @@ class ProductTaskMP:
     """
 
     def __init__(self, factors=None, split=None, n_features=None, n_components=3, taskmp_params=None,
-                 random_state=None):
+                 random_state=None, verbose=0):
         self.factors = factors
         self.split = split
         self.n_features = n_features
         self.n_components = n_components
         self.taskmp_params = taskmp_params
         self.random_state = random_state
-        # once built, ``factors`` and ``n_features`` hold the fitted factors and dx; fit() reads
-        # the width asked for here
-        self._n_features_param = n_features
-        if factors is not None:
-            self._build(factors, split, n_features)
+        self.verbose = verbose
 
-    def fit(self, X, y):
-        """*Split* training: fit one TaskMP per factor on (X[:, split[m]], y); returns self.
+    def __sklearn_tags__(self):
+        tags = super().__sklearn_tags__()
+        tags.target_tags.required = True
+        tags.target_tags.single_output = True
+        tags.target_tags.multi_output = True
+        return tags
+
+    def fit(self, X=None, y=None):
+        """Build the product: of the given ``factors``, or by *split* training on (X, y).
+
+        With ``factors`` given nothing is trained and X, y are not needed (if X is given, its
+        width must be the product's dx). Otherwise one TaskMP per factor is fitted on
+        (X[:, split[m]], y).
 
         Parameters
         ----------
         X : array_like, shape (n, dx)
             Main-task variables (Task1: (y_11, y_ee)).
-        y : array_like, shape (n, dw)
+        y : array_like, shape (n, dw) or (n,)
             Weight vectors.
 
         Returns
         -------
         self : ProductTaskMP
         """
-        X = as_float_array("X", X, ndim=2)
-        W = as_float_array("y", y, ndim=2)
-        check_same_length(X=X, y=W)
+        if self.factors is not None:
+            self._build(self.factors, self.split, self.n_features)
+            if X is not None:
+                self._check_X(X)
+            return self
+        if X is None:
+            raise ValueError("ProductTaskMP.fit needs X and y (or fitted factors as the factors parameter)")
+        X, W = TaskMP._validate_fit_data(self, X, y)
+        check_int("verbose", self.verbose, minimum=0)
         split = [[c] for c in range(X.shape[1])] if self.split is None else list(self.split)
         ks = _components(self.n_components, len(split))
         cols = [_as_columns(f"split[{m}]", s, X.shape[1]) for m, s in enumerate(split)]
         if max(int(c.max()) for c in cols) >= X.shape[1]:
             raise ValueError(f"split selects a column beyond X's width {X.shape[1]}")
-        params = dict(self.taskmp_params or {})
+        params = {"verbose": self.verbose, **(self.taskmp_params or {})}
         bad = {"n_components", "random_state"} & set(params)
         if bad:
             raise ValueError(f"taskmp_params must not set {sorted(bad)} (they are ProductTaskMP's own)")
@@ -269,7 +299,7 @@ class ProductTaskMP:
             TaskMP(n_components=k, random_state=int(s), **params).fit(X[:, c], W)
             for k, c, s in zip(ks, cols, seeds)
         ]
-        n_features = X.shape[1] if self._n_features_param is None else self._n_features_param
+        n_features = X.shape[1] if self.n_features is None else self.n_features
         self._build(factors, cols, n_features)
         return self
 
@@ -315,17 +345,33 @@ class ProductTaskMP:
         n_features = check_int("n_features", n_features, minimum=1)
         if max_col > n_features:
             raise ValueError(f"split selects column {max_col - 1} but n_features = {n_features}")
-        self.factors = factors
+        self.factors_ = factors
         self.columns_ = tuple(columns)
-        self.n_features = n_features
-        self.n_weights = dws[0]
+        self.n_features_in_ = n_features
         self.n_components_ = tuple(b.shape[0] for b, _ in arrays)
-        self.n_factors = len(factors)
-        self.n_experts = int(np.prod(self.n_components_))
+        self._n_weights = dws[0]
         self.pair_tuples_ = np.stack(
             np.unravel_index(np.arange(self.n_experts), self.n_components_), axis=1
         ).astype(np.intp)
         self._precompute(arrays)
+
+    @property
+    def n_experts(self):
+        """P = prod_m K_m, the number of tuples (expert-source interface)."""
+        check_is_fitted(self, "n_components_")
+        return int(np.prod(self.n_components_))
+
+    @property
+    def n_weights(self):
+        """dw (expert-source interface)."""
+        check_is_fitted(self, "n_components_")
+        return self._n_weights
+
+    @property
+    def n_factors(self):
+        """M, the number of factors."""
+        check_is_fitted(self, "n_components_")
+        return len(self.factors_)
 
     # ------------------------------------------------------------------ precomputation
     def _common_span(self):
@@ -337,7 +383,7 @@ class ProductTaskMP:
         (split training: the same demonstrations), every pair Gaussian has that structure too, with
         null variance 1 / sum_m (1 / nu_m), and all pair computations run in p dimensions, exactly.
         """
-        Vs = [getattr(f, "weight_basis_", None) for f in self.factors]
+        Vs = [getattr(f, "weight_basis_", None) for f in self.factors_]
         if any(V is None for V in Vs):
             return None
         V = np.asarray(Vs[0], dtype=float)
@@ -347,12 +393,12 @@ class ProductTaskMP:
             Vm = np.asarray(Vm, dtype=float)
             if Vm.shape != V.shape or not np.allclose(Vm @ (Vm.T @ V), V, rtol=0, atol=1e-10):
                 return None
-        offsets = [np.asarray(getattr(f, "weight_offset_", None), dtype=float) for f in self.factors]
+        offsets = [np.asarray(getattr(f, "weight_offset_", None), dtype=float) for f in self.factors_]
         scale = max(1.0, float(np.max(np.abs(offsets[0]))))
         if any(o.shape != (self.n_weights,) or not np.allclose(o, offsets[0], rtol=0, atol=1e-10 * scale)
                for o in offsets):
             return None
-        nus = np.array([float(getattr(f, "null_variance_", 0.0) or 0.0) for f in self.factors])
+        nus = np.array([float(getattr(f, "null_variance_", 0.0) or 0.0) for f in self.factors_])
         if np.any(~np.isfinite(nus)) or np.any(nus <= 0):
             return None
         return V, nus, offsets[0]
@@ -450,15 +496,13 @@ class ProductTaskMP:
 
     # ------------------------------------------------------------------ helpers
     def _check_X(self, X, name="X"):
-        X = as_float_array(name, X, ndim=2)
-        if X.shape[1] != self.n_features:
-            raise ValueError(
-                f"{name} must have shape (n, {self.n_features}) (the main task x), got {X.shape}"
-            )
-        return X
+        check_is_fitted(self, "n_components_")
+        X = validate_data(self, X, reset=False, dtype=np.float64)
+        return as_float_array(name, X, ndim=2)
 
     def _check_W(self, W, n, name="W"):
-        W = as_float_array(name, W, ndim=2)
+        W = as_float_array(name, W, ndim=(1, 2))
+        W = W[:, None] if W.ndim == 1 else W  # one weight (scikit-learn's 1-D y)
         if W.shape[1] != self.n_weights:
             raise ValueError(f"{name} must have shape (n, {self.n_weights}), got {W.shape}")
         if W.shape[0] != n:
@@ -612,7 +656,7 @@ class ProductTaskMP:
         parts = self.sub_tasks(X)
         n = parts[0].shape[0]
         log_g = np.zeros((n, self.n_experts))
-        for m, (f, Xm) in enumerate(zip(self.factors, parts)):
+        for m, (f, Xm) in enumerate(zip(self.factors_, parts)):
             if not hasattr(f, "log_gating_proba"):
                 raise TypeError(f"factors[{m}] ({type(f).__name__}) has no log_gating_proba(X)")
             lg = as_float_array(f"factors[{m}].log_gating_proba(X)", f.log_gating_proba(Xm),
@@ -623,42 +667,45 @@ class ProductTaskMP:
         return log_g - logsumexp(log_g, axis=1, keepdims=True)
 
     # ------------------------------------------------------------------ gated mixture
-    def log_likelihood(self, X, W, gate):
+    def log_likelihood(self, X, W, gate=None):
         """Per-point log p(w|x) of the gated product mixture sum_t g_t(x) N(w | mu_t(x), Sigma_t).
 
         Parameters
         ----------
         X : array_like, shape (n, dx)
         W : array_like, shape (n, dw)
-        gate : fitted gate
-            With ``log_pair_proba(X)`` or ``pair_proba(X)`` returning (n, P).
+        gate : fitted gate, optional
+            With ``log_pair_proba(X)`` or ``pair_proba(X)`` returning (n, P). Default: the
+            product of the factors' own gatings (:meth:`log_gating_proba`, Eq. 42).
 
         Returns
         -------
         ll : ndarray, shape (n,)
         """
         X = self._check_X(X)
-        log_g = _gate_log_proba(gate, X, self.n_experts)
+        log_g = self.log_gating_proba(X) if gate is None else _gate_log_proba(gate, X, self.n_experts)
         return logsumexp(log_g + self.expert_log_prob(X, W), axis=1)
 
-    def score(self, X, W, gate):
-        """Mean per-point log-likelihood of the gated product mixture (float)."""
-        return float(np.mean(self.log_likelihood(X, W, gate)))
+    def score(self, X, y, gate=None):
+        """Mean per-point log-likelihood of the gated product mixture (float; y: the weights W)."""
+        return float(np.mean(self.log_likelihood(X, y, gate)))
 
-    def predict(self, X, gate):
+    def predict(self, X, gate=None):
         """Mean of the pair chosen by ``gate`` at every point (the test cycle, Eq. 30-32).
 
         Parameters
         ----------
         X : array_like, shape (n, dx)
-        gate : fitted gate with ``choose(X)`` -> (n,) pair indices
+        gate : fitted gate with ``choose(X)`` -> (n,) pair indices, optional
+            Default: the most probable pair under the factors' own gatings (Eq. 42).
 
         Returns
         -------
         W : ndarray, shape (n, dw)
         """
         X = self._check_X(X)
-        return self.pair_means(X, np.asarray(gate.choose(X)))
+        choice = np.argmax(self.log_gating_proba(X), axis=1) if gate is None else gate.choose(X)
+        return self.pair_means(X, np.asarray(choice))
 
     # ------------------------------------------------------------------ training
     @classmethod
@@ -728,13 +775,7 @@ class ProductTaskMP:
             TaskMP(n_components=k, random_state=int(s), **taskmp_kwargs).fit(Xm, Wm)
             for k, (Xm, Wm), s in zip(ks, data, seeds)
         ]
-        return cls(factors, split=split)
-
-    def __repr__(self):
-        return (
-            f"ProductTaskMP(n_components={self.n_components_}, columns="
-            f"{[c.tolist() for c in self.columns_]}, n_weights={self.n_weights})"
-        )
+        return cls(factors, split=split).fit()
 
 
 def _components(n_components, M):

@@ -568,7 +568,7 @@ def _fail(cell, exc):
     return SweepError(f"cell {cell.to_json()} failed: {type(exc).__name__}: {exc}")
 
 
-def run_sweep(fn, cells, store_path, n_jobs=None, scheduler=None, progress=True,
+def run_sweep(fn, cells, store_path, n_jobs=None, scheduler=None, progress=False,
               connect_timeout=5.0, on_result=None, lock=True):
     """Run every unfinished cell of a sweep and return all result rows in cell order.
 
@@ -587,7 +587,7 @@ def run_sweep(fn, cells, store_path, n_jobs=None, scheduler=None, progress=True,
         a scheduler address or Client it is ignored.
     scheduler : None, "local", str address or distributed.Client
         Run on Dask instead of local processes (see module docstring).
-    progress : bool
+    progress : bool, default False
         Show a tqdm progress bar (stderr) over all cells, starting at the finished count.
     connect_timeout : float
         Seconds to wait for a Dask scheduler (and its first worker) before failing.

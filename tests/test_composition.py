@@ -76,7 +76,7 @@ def test_three_factor_tuple_errors_match_explicit_products(loader):
     E = pair_errors(prod, X, task, basis)  # batched over 7 x 12
     for t, (i, j, k) in enumerate(prod.pair_tuples_):
         prec, info = 0, 0
-        for f, e, col in zip(prod.factors, (i, j, k), range(3)):
+        for f, e, col in zip(prod.factors_, (i, j, k), range(3)):
             cov = f.expert_covariances_[e]
             mu = f.betas_[e] @ np.column_stack([X[:, col], np.ones(7)]).T  # (dw, 7)
             prec = prec + np.linalg.inv(cov)

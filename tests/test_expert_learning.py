@@ -125,7 +125,7 @@ def test_embedding_is_exact(problem):
         sub = np.hstack([X[:, prod.columns_[m]], np.ones((N, 1))])
         np.testing.assert_allclose(
             np.einsum("kpz,nz->nkp", betas, Xb),
-            np.einsum("kpz,nz->nkp", prod.factors[m].betas_, sub), atol=1e-12)
+            np.einsum("kpz,nz->nkp", prod.factors_[m].betas_, sub), atol=1e-12)
         other = 1 - m
         assert np.all(betas[:, :, other] == 0.0)
 
@@ -281,13 +281,13 @@ def test_bad_inputs_raise_clear_errors(problem):
     X, W, _ = problem
     Xn = X.copy()
     Xn[3, 1] = np.nan
-    with pytest.raises(ValueError, match="NaN or inf"):
+    with pytest.raises(ValueError, match="NaN"):
         ProductOfMixtures().fit(Xn, W)
     Wn = W.copy()
     Wn[0, 0] = np.inf
-    with pytest.raises(ValueError, match="NaN or inf"):
+    with pytest.raises(ValueError, match="infinity|NaN or inf"):
         ProductOfMixtures().fit(X, Wn)
-    with pytest.raises(ValueError, match="same number of rows"):
+    with pytest.raises(ValueError, match="same number of rows|inconsistent numbers of samples"):
         ProductOfMixtures().fit(X, W[:-1])
     with pytest.raises(ValueError, match="solver"):
         ProductOfMixtures(solver="fmincon").fit(X, W)
@@ -308,9 +308,9 @@ def test_bad_inputs_raise_clear_errors(problem):
 def test_non_pd_start_raises(problem):
     X, W, _ = problem
     prod = ProductTaskMP.fit_split(X, W, n_components=[2, 2], split=[[0], [1]], random_state=0)
-    bad = prod.factors[0].expert_covariances_.copy()
+    bad = prod.factors_[0].expert_covariances_.copy()
     bad[1] = -np.eye(P_DIM)
-    prod.factors[0].expert_covariances_ = bad
+    prod.factors_[0].expert_covariances_ = bad
     with pytest.raises(ValueError, match="positive definite"):
         ProductOfMixtures((2, 2), max_iter=1, pca=None).fit(X, W, init=prod)
 
@@ -352,9 +352,9 @@ def test_solver_failure_keeps_previous_experts(problem, monkeypatch):
 def test_methods_check_their_inputs(convex_model, problem):
     X, W, _ = problem
     m = convex_model
-    with pytest.raises(ValueError, match="shape"):
+    with pytest.raises(ValueError, match="expecting 2 features"):
         m.predict(np.zeros((3, 3)))
-    with pytest.raises(ValueError, match="NaN or inf"):
+    with pytest.raises(ValueError, match="NaN"):
         m.predict(np.full((2, 2), np.nan))
     with pytest.raises(ValueError, match="pairs must lie"):
         m.pair_means(X[:2], np.array([0, 9]))

@@ -53,7 +53,7 @@ def constructed_product():
     betas = np.array([[[0.0, 0.0]], [[0.0, 2.0]]])  # (K=2, dw=1, dx+1=2)
     covs = np.ones((2, 1, 1))
     f = FakeTaskMP(betas, covs, gate_means=[[-1.0], [1.0]])
-    return ProductTaskMP([f, FakeTaskMP(betas, covs, gate_means=[[-1.0], [1.0]])])
+    return ProductTaskMP([f, FakeTaskMP(betas, covs, gate_means=[[-1.0], [1.0]])]).fit()
 
 
 def diagonal_errors(Wp, X):
@@ -112,7 +112,7 @@ def smooth_product(seed=1, K=(3, 3), dw=3):
         A = rng.normal(size=(k, dw, dw))
         covs = 0.05 * (A @ np.swapaxes(A, 1, 2) / dw + 0.5 * np.eye(dw))
         factors.append(FakeTaskMP(betas, covs, gate_means=rng.uniform(-1, 1, size=(k, 1)), gate_var=0.3))
-    return ProductTaskMP(factors), rng
+    return ProductTaskMP(factors).fit(), rng
 
 
 def nonlinear_errors(Wp, X):
@@ -342,7 +342,7 @@ def test_bad_input():
 def _one_d():
     betas = np.array([[[1.0, 0.0]], [[-1.0, 0.0]]])
     f = FakeTaskMP(betas, np.ones((2, 1, 1)), gate_means=[[-1.0], [1.0]])
-    src = ProductTaskMP([f])
+    src = ProductTaskMP([f]).fit()
     X = np.array([[-1.0], [1.0]])
     return src, X, None, np.array([[0.0, 1.0], [1.0, 0.0]])
 

@@ -50,7 +50,7 @@ def pair():
     rng = np.random.default_rng(0)
     f1 = random_factor(rng, 3, 4, 1)
     f2 = random_factor(rng, 2, 4, 2)
-    return ProductTaskMP([f1, f2]), f1, f2, rng
+    return ProductTaskMP([f1, f2]).fit(), f1, f2, rng
 
 
 def test_against_eq_39_41_literally(pair):
@@ -97,7 +97,7 @@ def test_information_form_of_the_issue(pair):
 def test_numeric_product_on_a_1d_grid(M):
     rng = np.random.default_rng(1)
     factors = [random_factor(rng, 2, 1, 1, scale=0.5) for _ in range(M)]
-    prod = ProductTaskMP(factors)
+    prod = ProductTaskMP(factors).fit()
     x = rng.normal(size=(1, M))
     out = prod.expert_products(x)
     grid = np.linspace(-15, 15, 60001)
@@ -116,7 +116,7 @@ def test_numeric_product_on_a_1d_grid(M):
 def test_numeric_product_on_a_2d_grid():
     rng = np.random.default_rng(2)
     f1, f2 = random_factor(rng, 2, 2, 1, 0.5), random_factor(rng, 2, 2, 1, 0.5)
-    prod = ProductTaskMP([f1, f2])
+    prod = ProductTaskMP([f1, f2]).fit()
     x = np.array([[0.3, -0.7]])
     out = prod.expert_products(x)
     g = np.linspace(-9, 9, 901)
@@ -181,7 +181,7 @@ def test_product_of_gatings_is_normalised_product(pair):
 def test_single_factor_product_is_the_factor():
     rng = np.random.default_rng(3)
     f = random_factor(rng, 4, 3, 2)
-    prod = ProductTaskMP([f])
+    prod = ProductTaskMP([f]).fit()
     X = rng.normal(size=(5, 2))
     np.testing.assert_allclose(prod.expert_means(X), f.expert_means(X), rtol=1e-9, atol=1e-10)
     np.testing.assert_allclose(prod.log_normalizers(X), 0.0, atol=1e-9)
@@ -192,8 +192,8 @@ def test_split_columns_are_honoured():
     rng = np.random.default_rng(4)
     f1, f2 = random_factor(rng, 2, 3, 1), random_factor(rng, 2, 3, 1)
     X = rng.normal(size=(4, 2))
-    a = ProductTaskMP([f1, f2])
-    b = ProductTaskMP([f2, f1], split=[[1], [0]])
+    a = ProductTaskMP([f1, f2]).fit()
+    b = ProductTaskMP([f2, f1], split=[[1], [0]]).fit()
     # pair (i of f1, j of f2) in a == pair (j of f2, i of f1) in b
     ma, mb = a.expert_means(X), b.expert_means(X)
     for i in range(2):
@@ -212,11 +212,11 @@ def test_fit_split_and_fit_independent_with_real_taskmp():
     prod = ProductTaskMP.fit_split(X, W, n_components=[2, 3], random_state=0, max_iter=30)
     assert prod.n_components_ == (2, 3) and prod.n_experts == 6
     assert [c.tolist() for c in prod.columns_] == [[0], [1]]
-    assert prod.factors[0].n_features_in_ == 1 and prod.factors[1].n_features_in_ == 1
+    assert prod.factors_[0].n_features_in_ == 1 and prod.factors_[1].n_features_in_ == 1
     # factor 1 is a TaskMP on column 1 only: same fit as a direct call with its derived seed
     seed1 = np.random.RandomState(0).randint(np.iinfo(np.int32).max, size=2)[1]
     direct = TaskMP(n_components=3, random_state=int(seed1), max_iter=30).fit(X[:, [1]], W)
-    np.testing.assert_allclose(prod.factors[1].betas_, direct.betas_)
+    np.testing.assert_allclose(prod.factors_[1].betas_, direct.betas_)
     again = ProductTaskMP.fit_split(X, W, n_components=[2, 3], random_state=0, max_iter=30)
     np.testing.assert_array_equal(again.expert_means(X), prod.expert_means(X))
     # the estimator form: parameters in the constructor, fit(X, y); fit_split is a wrapper of it
@@ -229,8 +229,8 @@ def test_fit_split_and_fit_independent_with_real_taskmp():
 
     ind = ProductTaskMP.fit_independent((X[:60, 0], W[:60]), (X[60:, 1:], W[60:]),
                                         n_components=2, random_state=1, max_iter=30)
-    assert ind.n_features == 2 and ind.n_experts == 4
-    assert ind.factors[0].n_features_in_ == 1
+    assert ind.n_features_in_ == 2 and ind.n_experts == 4
+    assert ind.factors_[0].n_features_in_ == 1
     assert ind.expert_means(X).shape == (120, 4, 3)
 
 
@@ -238,35 +238,35 @@ def test_bad_input():
     rng = np.random.default_rng(6)
     f1 = random_factor(rng, 2, 3, 1)
     with pytest.raises(ValueError, match="same weight dimension"):
-        ProductTaskMP([f1, random_factor(rng, 2, 4, 1)])
+        ProductTaskMP([f1, random_factor(rng, 2, 4, 1)]).fit()
 
     class Unfitted:
         pass
 
     with pytest.raises(ValueError, match="not fitted"):
-        ProductTaskMP([f1, Unfitted()])
+        ProductTaskMP([f1, Unfitted()]).fit()
     from taskmp_drake.taskmp import TaskMP
 
     with pytest.raises(ValueError, match="not fitted"):
-        ProductTaskMP([f1, TaskMP(n_components=2)])
+        ProductTaskMP([f1, TaskMP(n_components=2)]).fit()
     b1 = FakeTaskMP(f1.betas_, f1.expert_covariances_, basis="Basis(n_basis=10)")
     b2 = FakeTaskMP(f1.betas_, f1.expert_covariances_, basis="Basis(n_basis=12)")
     with pytest.raises(ValueError, match="different bases"):
-        ProductTaskMP([b1, b2])
-    prod = ProductTaskMP([f1, random_factor(rng, 2, 3, 1)])
-    with pytest.raises(ValueError, match=r"shape \(n, 2\)"):
+        ProductTaskMP([b1, b2]).fit()
+    prod = ProductTaskMP([f1, random_factor(rng, 2, 3, 1)]).fit()
+    with pytest.raises(ValueError, match="expecting 2 features"):
         prod.expert_means(np.zeros((3, 3)))
     with pytest.raises(ValueError, match=r"shape \(n, 3\)"):
         prod.expert_log_prob(np.zeros((3, 2)), np.zeros((3, 4)))
     with pytest.raises(ValueError, match="selects 2 column"):
-        ProductTaskMP([f1, f1], split=[[0, 1], [2]])
+        ProductTaskMP([f1, f1], split=[[0, 1], [2]]).fit()
     with pytest.raises(ValueError, match="one column selector per factor"):
-        ProductTaskMP([f1, f1], split=[[0]])
+        ProductTaskMP([f1, f1], split=[[0]]).fit()
     with pytest.raises(ValueError, match="pairs must lie"):
         prod.pair_means(np.zeros((2, 2)), np.array([0, 4]))
     bad = FakeTaskMP(f1.betas_, -f1.expert_covariances_)
     with pytest.raises(ValueError, match="not positive definite"):
-        ProductTaskMP([f1, bad])
+        ProductTaskMP([f1, bad]).fit()
 
 
 def test_basis_check_uses_exact_equality_of_promp_bases():
@@ -275,15 +275,15 @@ def test_basis_check_uses_exact_equality_of_promp_bases():
     rng = np.random.default_rng(7)
     f1 = random_factor(rng, 2, 3, 1)
     same = [FakeTaskMP(f1.betas_, f1.expert_covariances_, basis=Basis(10, width=0.0061728)) for _ in range(2)]
-    ProductTaskMP(same)  # equal (distinct objects) bases are accepted
+    ProductTaskMP(same).fit()  # equal (distinct objects) bases are accepted
     # widths that agree to the 4 digits of Basis.__repr__ are still different weight spaces
     near = FakeTaskMP(f1.betas_, f1.expert_covariances_, basis=Basis(10, width=0.0061731))
     assert repr(near.basis_) == repr(same[0].basis_)
     with pytest.raises(ValueError, match="different bases"):
-        ProductTaskMP([same[0], near])
+        ProductTaskMP([same[0], near]).fit()
     slow = FakeTaskMP(f1.betas_, f1.expert_covariances_, basis=Basis(10, width=0.0061728, phase=Phase(2.0)))
     with pytest.raises(ValueError, match="different bases"):
-        ProductTaskMP([same[0], slow])
+        ProductTaskMP([same[0], slow]).fit()
 
 
 def test_invalid_gate_values_are_rejected(pair):
@@ -303,7 +303,7 @@ def test_invalid_gate_values_are_rejected(pair):
         def log_gating_proba(self, X):
             return np.full((len(X), 2), np.nan)
 
-    bad = ProductTaskMP([f1, BadFactor(f2.betas_, f2.expert_covariances_, gate_means=f2.gate_means_)])
+    bad = ProductTaskMP([f1, BadFactor(f2.betas_, f2.expert_covariances_, gate_means=f2.gate_means_)]).fit()
     with pytest.raises(ValueError, match="NaN"):
         bad.log_gating_proba(X)
 
@@ -319,12 +319,12 @@ def test_product_in_the_common_span_equals_the_full_product(standardize):
     W = F @ rng.normal(size=(4, 12)) + 3.0  # rank 4 (+ offset) in dw = 12
     kw = dict(reg_covar=1e-2, max_iter=30, tol=1e-2, standardize=standardize)
     prod = ProductTaskMP(n_components=[2, 3], random_state=0, taskmp_params=kw).fit(X, W)
-    assert prod._span is not None and prod.factors[0].rank_ == 4
-    bases = [f.weight_basis_ for f in prod.factors]
-    for f in prod.factors:  # the same fitted factors, their span structure hidden
+    assert prod._span is not None and prod.factors_[0].rank_ == 4
+    bases = [f.weight_basis_ for f in prod.factors_]
+    for f in prod.factors_:  # the same fitted factors, their span structure hidden
         f.weight_basis_ = None
-    full = ProductTaskMP(prod.factors, split=[[0], [1]])
-    for f, V in zip(prod.factors, bases):
+    full = ProductTaskMP(prod.factors_, split=[[0], [1]]).fit()
+    for f, V in zip(prod.factors_, bases):
         f.weight_basis_ = V
     assert full._span is None
     Xt = rng.uniform(-1, 1, size=(40, 2))

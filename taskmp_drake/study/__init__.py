@@ -53,7 +53,7 @@ def run_study(cfg, **kwargs):
     return run(cfg, **kwargs)
 
 
-def prepare_datasets(cfg, progress=True, n_jobs=None, cache_dir=None):
+def prepare_datasets(cfg, progress=False, n_jobs=None, cache_dir=None):
     """Generate (or load) every demonstration set of a study; returns the seconds spent."""
     return prepare(cfg, cache_dir if cache_dir is not None else getattr(cfg, "_cache_dir", None),
                    progress, n_jobs)

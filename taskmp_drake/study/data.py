@@ -105,7 +105,7 @@ def load_demos(task_key, n, seed, demos, cache_dir=None, progress=False, n_jobs=
                           n_jobs=n_jobs, **dict(demos))
 
 
-def prepare(cfg, cache_dir=None, progress=True, n_jobs=None, splits=("train", "validation", "test")):
+def prepare(cfg, cache_dir=None, progress=False, n_jobs=None, splits=("train", "validation", "test")):
     """Generate (or load) every dataset of the study in this process, before the sweep.
 
     Returns

@@ -185,7 +185,7 @@ def _chosen_fixed(cfg, choices):
     return {ch.param: {t: getattr(cfg, ch.param) for t in cfg.tasks} for ch in choices}
 
 
-def run(cfg, out="logs", run_id=None, n_jobs=None, scheduler=None, progress=True,
+def run(cfg, out="logs", run_id=None, n_jobs=None, scheduler=None, progress=False,
         connect_timeout=5.0, cache_dir=None, report_only=False):
     """Run (or resume) a study and write every artefact of its run folder.
 
