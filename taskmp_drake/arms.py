@@ -184,12 +184,21 @@ def iiwa14_sdf():
 
 
 def _model_text(name):
-    """Generator output of a shipped model name (``planar_arm_<N>`` or ``iiwa14``)."""
+    """Generator output of a shipped model name (``planar_arm_<N>``, ``iiwa14`` or ``ur5e``)."""
     if name == "iiwa14":
         return iiwa14_sdf()
+    if name == "ur5e":
+        from taskmp_drake.ur5e_model import ur5e_urdf
+
+        return ur5e_urdf()
     if name.startswith("planar_arm_") and name[len("planar_arm_"):].isdigit():
         return planar_arm_sdf(int(name[len("planar_arm_"):]))
-    raise ValueError(f"unknown model {name!r}; expected 'iiwa14' or 'planar_arm_<N>'")
+    raise ValueError(f"unknown model {name!r}; expected one of 'iiwa14', 'ur5e' or "
+                     "'planar_arm_<N>'")
+
+
+def _model_suffix(name):
+    return ".urdf" if name == "ur5e" else ".sdf"
 
 
 def model_file(name):
@@ -198,31 +207,65 @@ def model_file(name):
     Parameters
     ----------
     name : str or int
-        ``"iiwa14"``, ``"planar_arm_7"``, ``"planar_arm_20"``; an int N means ``planar_arm_<N>``.
+        ``"iiwa14"``, ``"ur5e"``, ``"planar_arm_7"``, ``"planar_arm_20"``; an int N means
+        ``planar_arm_<N>``.
     """
     if isinstance(name, (int, np.integer)) and not isinstance(name, bool):
         name = f"planar_arm_{check_int('n_links', name, minimum=1)}"
     if not isinstance(name, str):
         raise TypeError(f"model name must be a str or an int, got {type(name).__name__}")
     _model_text(name)  # validates the name
-    return MODELS_DIR / f"{name}.sdf"
+    return MODELS_DIR / f"{name}{_model_suffix(name)}"
 
 
-SHIPPED_MODELS = ("planar_arm_7", "planar_arm_20", "iiwa14")
+SHIPPED_MODELS = ("planar_arm_7", "planar_arm_20", "iiwa14", "ur5e")
+
+#: What the spatial tasks need to know about a shipped spatial model beyond its file: the
+#: end-effector frame, and, for the iiwa14, the nominal orientation and task ranges that have
+#: been its defaults since before ranges were derived from the workspace (kept so its
+#: demonstration sets and cell keys stay the same). A model without ``ranges`` gets them from its
+#: sampled workspace (:mod:`taskmp_drake.workspace`).
+SPATIAL_MODELS = {
+    "iiwa14": {
+        "ee_frame": "ee",
+        # the tool axis (the ee frame's z) along world +x, the ee frame's x axis down
+        "nominal_rotation": ((0.0, 0.0, 1.0), (0.0, 1.0, 0.0), (-1.0, 0.0, 0.0)),
+        "ranges": {"x": (0.55, 0.70), "y": (-0.15, 0.15), "z": (0.30, 0.55),
+                   "rx": (-0.4, 0.4), "ry": (-0.4, 0.4), "rz": (-0.4, 0.4)},
+    },
+    "ur5e": {"ee_frame": "tool0"},
+}
 
 
 def write_model_files(names=SHIPPED_MODELS, directory=MODELS_DIR):
-    """Write ``<name>.sdf`` for each shipped model into ``directory`` (regenerates ``models/``)."""
+    """Write each shipped model's file into ``directory`` (regenerates ``models/``)."""
 
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     paths = []
     for name in names:
         name = f"planar_arm_{name}" if isinstance(name, (int, np.integer)) else name
-        path = directory / f"{name}.sdf"
+        path = directory / f"{name}{_model_suffix(name)}"
         atomic_write(path, _model_text(name))
         paths.append(path)
     return paths
+
+
+def default_rest_posture(lower, upper):
+    """The default rest posture of an arm with joint limits ``lower``, ``upper``.
+
+    Per joint: 0 where 0 lies strictly inside the limits (every arm shipped before the UR5e-like
+    one, so their demonstrations are unchanged); otherwise the limits' midpoint moved towards 0
+    as far as a quarter of the range from the limit nearest to 0, i.e. ``clip(0, lower + w/4,
+    upper - w/4)`` with ``w = upper - lower``: inside the limits with room to move both ways, and
+    as close to 0 as that allows.
+    """
+    lower, upper = np.asarray(lower, dtype=float), np.asarray(upper, dtype=float)
+    inside = (lower < 0.0) & (upper > 0.0)
+    w = upper - lower
+    with np.errstate(invalid="ignore"):
+        clipped = np.clip(0.0, lower + w / 4, upper - w / 4)
+    return np.where(inside, 0.0, clipped)
 
 
 def planar_fk(Q, link_length=1.0):
@@ -415,6 +458,19 @@ class KinematicChain:
         return p, R, Jv, Jw
 
 
+def _weld_free_root(plant, instance):
+    """Weld the one body of ``instance`` that no joint moves relative to a parent (the root of a
+    URDF without a ``world`` link) to the world at the origin; nothing when there is none."""
+    children = {int(plant.get_joint(i).child_body().index()) for i in plant.GetJointIndices()}
+    roots = [plant.get_body(i) for i in plant.GetBodyIndices(instance)
+             if int(i) not in children and int(i) != int(plant.world_body().index())]
+    if len(roots) == 1:
+        plant.WeldFrames(plant.world_frame(), roots[0].body_frame())
+    elif len(roots) > 1:
+        raise ValueError(f"the model has {len(roots)} unconnected root links "
+                         f"({', '.join(b.name() for b in roots)}); an Arm needs one serial chain")
+
+
 def _chain_from_plant(plant, ee_frame):
     """Walk from ``ee_frame``'s body to the world and build the :class:`KinematicChain`."""
     from pydrake.multibody.tree import RevoluteJoint, WeldJoint
@@ -442,15 +498,20 @@ def _chain_from_plant(plant, ee_frame):
             fixed[-1] = X_PF.multiply(joint.X_FM()).multiply(X_CM.inverse()).multiply(fixed[-1])
         else:
             raise ValueError(
-                f"joint {joint.name()!r} is a {type(joint).__name__}; an Arm needs revolute "
-                "(or weld) joints only"
+                f"joint {joint.name()!r} is a {type(joint).__name__}; an Arm needs a serial chain "
+                "of revolute (or weld) joints only"
             )
         body = joint.parent_body()
     fixed, axes, columns = fixed[::-1], axes[::-1], columns[::-1]
     if sorted(columns) != list(range(plant.num_positions())):
+        on_chain = set(columns)
+        off = [plant.get_joint(i).name() for i in plant.GetJointIndices()
+               if plant.get_joint(i).num_positions() > 0
+               and plant.get_joint(i).position_start() not in on_chain]
         raise ValueError(
             f"the chain to {ee_frame.name()!r} has {len(columns)} revolute joints but the plant has "
-            f"{plant.num_positions()} positions; an Arm needs every position on that chain"
+            f"{plant.num_positions()} positions; an Arm needs a serial chain with every position "
+            f"on it (joints off the chain: {off})"
         )
     return KinematicChain(
         np.array([X.rotation().matrix() for X in fixed]),
@@ -472,9 +533,12 @@ class Arm:
         from the world to ``ee_frame``'s body (welds anywhere on it are allowed).
     ee_frame : str
         Name of the end-effector frame (a body frame or a fixed offset frame, e.g. SDFormat's
-        ``<frame name="ee" attached_to=...>``).
+        ``<frame name="ee" attached_to=...>`` or a URDF link on a fixed joint such as ``tool0``).
     model_instance : ModelInstanceIndex, optional
         Where to look the frame up (default: any instance holding a frame of that name).
+    q_rest : array_like, shape (n_joints,), optional
+        Rest posture: every demonstration starts and ends there at rest. Default
+        :func:`default_rest_posture` of the limits (0 where 0 is inside them).
 
     Attributes
     ----------
@@ -483,12 +547,21 @@ class Arm:
         Number of joints (``n_links`` is the name the tasks and the trajectory code use).
     lower, upper : ndarray, shape (n_joints,)
         Joint position limits from the plant (``-inf``/``inf`` when unlimited).
+    q_rest : ndarray, shape (n_joints,)
+    model : str or None
+        Where the plant came from, to rebuild it elsewhere (a worker process, a cached dataset):
+        a shipped model name (:meth:`from_model`), an absolute file path (:meth:`from_file`), or
+        None for a plant built by the caller.
+    model_sha256 : str or None
+        SHA-256 of the file of :meth:`from_file` (None otherwise).
     """
 
-    def __init__(self, plant, ee_frame="ee", model_instance=None):
-        self._init_arm(plant, ee_frame, model_instance)
+    def __init__(self, plant, ee_frame="ee", model_instance=None, q_rest=None):
+        self._init_arm(plant, ee_frame, model_instance, q_rest)
 
-    def _init_arm(self, plant, ee_frame, model_instance):
+    def _init_arm(self, plant, ee_frame, model_instance, q_rest=None):
+        from pydrake.multibody.tree import ModelInstanceIndex
+
         if not plant.is_finalized():
             raise ValueError("the plant must be finalised before building an Arm")
         if not isinstance(ee_frame, str):
@@ -496,8 +569,14 @@ class Arm:
         try:
             frame = (plant.GetFrameByName(ee_frame) if model_instance is None
                      else plant.GetFrameByName(ee_frame, model_instance))
-        except RuntimeError as exc:
-            raise ValueError(f"the plant has no frame {ee_frame!r}: {exc}") from None
+        except RuntimeError:
+            instances = ([model_instance] if model_instance is not None else
+                         [plant.GetModelInstanceByName(plant.GetModelInstanceName(
+                             ModelInstanceIndex(k))) for k in range(plant.num_model_instances())])
+            names = sorted({plant.get_frame(i).name() for m in instances
+                            for i in plant.GetFrameIndices(m)} - {"", "__model__"})
+            raise ValueError(f"the plant has no frame {ee_frame!r}; its frames: "
+                             f"{', '.join(names)}") from None
         self.plant = plant
         self.ee_frame_name = ee_frame
         self._ee_frame = frame
@@ -505,18 +584,106 @@ class Arm:
         self.n_joints = plant.num_positions()
         self.n_links = self.n_joints  # the name the tasks and the trajectory code use
         self.lower, self.upper = self.chain.lower.copy(), self.chain.upper.copy()
+        self.q_rest = self._check_rest(q_rest)
         self._context = plant.CreateDefaultContext()
+        self.model = getattr(self, "model", None)
+        self.model_sha256 = getattr(self, "model_sha256", None)
+
+    def _check_rest(self, q_rest):
+        if q_rest is None:
+            return default_rest_posture(self.lower, self.upper)
+        q_rest = as_trailing_array("q_rest", q_rest, self.n_joints,
+                                   f" for a {self.n_joints}-joint arm")
+        if q_rest.ndim != 1 or not np.all(np.isfinite(q_rest)):
+            raise ValueError(f"q_rest must be one finite posture of shape ({self.n_joints},)")
+        bad = np.flatnonzero((q_rest < self.lower) | (q_rest > self.upper))
+        if bad.size:
+            raise ValueError(f"q_rest is outside the joint limits at joints {bad.tolist()}: "
+                             f"{q_rest[bad].tolist()} not in [{self.lower[bad].tolist()}, "
+                             f"{self.upper[bad].tolist()}]")
+        return q_rest.astype(float).copy()
 
     @classmethod
-    def from_model(cls, name, ee_frame="ee"):
-        """Parse a shipped model (:func:`model_file`) into a continuous plant and wrap it."""
+    def from_model(cls, name, ee_frame=None, q_rest=None):
+        """Parse a shipped model (:func:`model_file`) into a continuous plant and wrap it.
+
+        ``ee_frame`` defaults to the model's own (``ee``; ``tool0`` for ``ur5e``).
+        """
         from pydrake.multibody.parsing import Parser
         from pydrake.multibody.plant import MultibodyPlant
 
+        if ee_frame is None:
+            ee_frame = SPATIAL_MODELS.get(name, {}).get("ee_frame", "ee")
         plant = MultibodyPlant(time_step=0.0)
         (instance,) = Parser(plant).AddModels(str(model_file(name)))
         plant.Finalize()
-        return cls(plant, ee_frame, instance)
+        arm = cls.__new__(cls)
+        arm.model = name
+        arm._init_arm(plant, ee_frame, instance, q_rest)
+        return arm
+
+    @classmethod
+    def from_file(cls, path, ee_frame="ee", q_rest=None):
+        """Parse a URDF or SDFormat file with Drake's ``Parser`` and wrap the arm it describes.
+
+        Parameters
+        ----------
+        path : str or Path
+            A ``.urdf`` or ``.sdf`` file holding one model: a serial chain of revolute joints,
+            every one with finite position limits. A root link without a joint to the world (a
+            URDF without a ``world`` link) is welded to the world at the origin.
+        ee_frame : str
+            The end-effector frame (e.g. ``"tool0"``).
+        q_rest : array_like, optional
+            Rest posture (default :func:`default_rest_posture`).
+
+        Raises
+        ------
+        FileNotFoundError
+            No such file.
+        ValueError
+            Another suffix; a file Drake cannot parse (its message is included); no frame of
+            that name (the message lists the model's frames); a chain that is not serial or has
+            other than revolute joints; a joint without finite limits.
+        """
+        import hashlib
+
+        from pydrake.multibody.parsing import Parser
+        from pydrake.multibody.plant import MultibodyPlant
+
+        if not isinstance(ee_frame, str):
+            raise TypeError(f"ee_frame must be a frame name, got {type(ee_frame).__name__}")
+        path = Path(path).expanduser()
+        if not path.is_file():
+            raise FileNotFoundError(f"no model file {str(path)!r}")
+        if path.suffix.lower() not in (".urdf", ".sdf"):
+            raise ValueError(f"{path}: expected a .urdf or .sdf file, got {path.suffix!r}")
+        path = path.resolve()
+        data = path.read_bytes()
+        plant = MultibodyPlant(time_step=0.0)
+        try:
+            instances = Parser(plant).AddModels(str(path))
+        except RuntimeError as exc:
+            raise ValueError(f"Drake cannot parse {path}: {exc}") from None
+        if len(instances) != 1:
+            raise ValueError(f"{path} holds {len(instances)} models; an Arm needs exactly one")
+        (instance,) = instances
+        _weld_free_root(plant, instance)
+        plant.Finalize()
+        arm = cls.__new__(cls)
+        arm.model = str(path)
+        arm.model_sha256 = hashlib.sha256(data).hexdigest()
+        arm._init_arm(plant, ee_frame, instance, q_rest)
+        unlimited = [plant.get_joint(i).name() for i in plant.GetJointIndices()
+                     if plant.get_joint(i).num_positions() == 1
+                     and not (np.isfinite(plant.get_joint(i).position_lower_limits()[0])
+                              and np.isfinite(plant.get_joint(i).position_upper_limits()[0]))]
+        if unlimited:
+            raise ValueError(f"{path}: joints {unlimited} have no finite position limits (a URDF "
+                             "'continuous' joint, or a revolute joint without <limit lower= "
+                             "upper=>); the demonstrations keep every joint within its limits, "
+                             "so give each joint its limits")
+        return arm
 
     def __repr__(self):
         return f"Arm(n_joints={self.n_joints}, ee_frame={self.ee_frame_name!r})"

@@ -106,7 +106,7 @@ import numpy as np
 from taskmp_drake._checks import as_float_array, check_int, check_via_time
 from taskmp_drake.arms import PlanarArm
 from taskmp_drake.fileio import atomic_open
-from taskmp_drake.tasks import SPATIAL_NOMINAL_ROTATION, TASKS, Task, make_task, task_from_config
+from taskmp_drake.tasks import SPATIAL_KINDS, TASKS, Task, make_task, task_from_config
 from taskmp_drake._paths import cache_dir, git_commit
 from taskmp_drake._threads import pin_blas_threads
 from taskmp_drake.promp import Basis
@@ -180,12 +180,15 @@ def profile_range(via_time):
 
 
 def via_limits(task):
-    """Bounds on the via posture that keep ``s(t) q_v`` within the task's joint limits for all t.
+    """Bounds on the via posture that keep the whole motion within the task's joint limits.
 
     Returns ``(lo, hi)`` arrays of shape (n_links,) or None when the task has no finite limits
-    (the planar arms). With ``s(t)`` in ``[s_min, s_max]`` (:func:`profile_range`, s_min <= 0 <=
-    1 <= s_max) and limits lower < 0 < upper, joint j stays within them iff
-    ``s_max q_j <= upper_j`` and ``s_min q_j >= lower_j`` for q_j >= 0 (mirrored for q_j < 0).
+    (the planar arms). The motion is ``q(t) = q_rest + s(t) (q_v - q_rest)`` (``q_rest``: the
+    task's rest posture, 0 unless it has one). With ``s(t)`` in ``[s_min, s_max]``
+    (:func:`profile_range`, s_min <= 0 <= 1 <= s_max) and ``d = q_v - q_rest`` between the
+    limits relative to the rest, ``lower - q_rest <= 0 <= upper - q_rest``, joint j stays within
+    them iff ``s_max d_j <= upper_j - q_rest_j`` and ``s_min d_j >= lower_j - q_rest_j`` for
+    d_j >= 0 (mirrored for d_j < 0).
     """
     limits = getattr(task, "joint_limits", None)
     if limits is None:
@@ -193,15 +196,33 @@ def via_limits(task):
     lower, upper = (np.asarray(a, dtype=float) for a in limits)
     if not (np.all(np.isfinite(lower)) or np.all(np.isfinite(upper))):
         return None
-    if np.any(lower >= 0) or np.any(upper <= 0):
-        raise ValueError("joint limits must contain q = 0 (the rest posture)")
+    q_rest = rest_posture(task)
+    if q_rest is not None:
+        lower, upper = lower - q_rest, upper - q_rest
+    if np.any(lower > 0) or np.any(upper < 0) or np.any(lower == upper):
+        raise ValueError("joint limits must contain the rest posture "
+                         f"({'q = 0' if q_rest is None else 'q_rest'}) with room to move")
+    if np.any(lower == 0) or np.any(upper == 0):
+        raise ValueError("the rest posture lies on a joint limit; choose a rest posture inside "
+                         "the limits (Arm q_rest=)")
     s_min, s_max = profile_range(task.via_time)
     hi = upper / s_max
     lo = lower / s_max
     if s_min < 0:
         hi = np.minimum(hi, lower / s_min)
         lo = np.maximum(lo, upper / s_min)
+    if q_rest is not None:
+        lo, hi = lo + q_rest, hi + q_rest
     return lo, hi
+
+
+def rest_posture(task):
+    """The task's rest posture ``q_rest`` (n_links,), or None when it is q = 0 (every planar task,
+    the iiwa14): demonstrations start and end there, ``q(t) = q_rest + s(t) (q_v - q_rest)``."""
+    q_rest = getattr(task, "q_rest", None)
+    if q_rest is None or not np.any(q_rest):
+        return None
+    return np.asarray(q_rest, dtype=float)
 
 
 def profile_cost(via_time):
@@ -769,7 +790,7 @@ def drake_residual_error(task, Q, X):
         from pydrake.math import RotationMatrix
 
         frame = plant.GetFrameByName(arm.ee_frame_name)
-        R_nom_T = RotationMatrix(SPATIAL_NOMINAL_ROTATION.T)
+        R_nom_T = RotationMatrix(np.asarray(task.nominal_rotation).T)
         pose = np.empty((N, 1, 6))
         for i, q in enumerate(Q):
             plant.SetPositions(context, q)
@@ -970,7 +991,7 @@ def solve_postures(
             f"{bad.size} of {N} task variables are out of reach for {task.name} "
             f"({task.n_links} links): {shown}{' ...' if bad.size > 5 else ''}"
         )
-    q_ref = _check_q_ref(q_ref, N, task.n_links)
+    q_ref = _check_q_ref(rest_posture(task) if q_ref is None else q_ref, N, task.n_links)
     opts = {"max_iter": check_int("max_iter", max_iter, minimum=1)}
     pool = _make_pool(n_jobs)
     try:
@@ -1164,7 +1185,29 @@ def _drake_check(task, X, Q, pool, progress):
     jobs = [(task, X[i : i + DRAKE_CHUNK], Q[i : i + DRAKE_CHUNK])
             for i in range(0, len(X), DRAKE_CHUNK)]
     err = np.concatenate(_map_chunks(_drake_chunk, jobs, pool, progress, "drake check"))
-    return err <= DRAKE_TOL
+    ok = err <= DRAKE_TOL
+    if getattr(task, "joint_limits", None) is not None:
+        ok &= motion_within_plant_limits(task, Q)
+    return ok
+
+
+def motion_within_plant_limits(task, Q, tol=1e-10):
+    """Whether each whole motion ``q_rest + s(t) (q_v - q_rest)`` stays within the limits the
+    plant itself reports (``GetPositionLowerLimits`` / ``Upper``), to ``tol``; shape (N,).
+
+    The motion is affine in s, so its extremes are at ``s_min`` and ``s_max``
+    (:func:`profile_range`) and the rest posture (s = 0).
+    """
+    plant = task.arm.plant
+    lower = np.asarray(plant.GetPositionLowerLimits()) - tol
+    upper = np.asarray(plant.GetPositionUpperLimits()) + tol
+    q0 = rest_posture(task)
+    q0 = np.zeros(task.n_links) if q0 is None else q0
+    ok = np.all((q0 >= lower) & (q0 <= upper)) & np.ones(len(Q), dtype=bool)
+    for s in profile_range(task.via_time):
+        q = q0 + s * (Q - q0)
+        ok &= np.all((q >= lower) & (q <= upper), axis=1)
+    return ok
 
 
 # ---------------------------------------------------------------------- datasets
@@ -1532,10 +1575,14 @@ def generate_demos(
 
     times = np.linspace(0.0, 1.0, n_times)
     s = time_profile(times, task.via_time)
+    q_rest = rest_posture(task)  # None: rest at q = 0 (the arithmetic of every earlier arm)
+    d_v = q_v if q_rest is None else q_v - q_rest
     # (T,) x (n, n_links) -> (n, T, n_links)
-    Q = np.einsum("t,nd->ntd", s, q_v)
+    Q = np.einsum("t,nd->ntd", s, d_v)
+    if q_rest is not None:
+        Q += q_rest
     W = basis.weights(times, Q, ridge=ridge)
-    costs = profile_cost(task.via_time) * np.sum(q_v**2, axis=1)
+    costs = profile_cost(task.via_time) * np.sum(d_v**2, axis=1)
     elapsed = time.perf_counter() - t_start
     meta = {
         "config": config,

@@ -49,7 +49,8 @@ import numpy as np
 
 from taskmp_drake._checks import (as_float_array, as_trailing_array, check_int, check_positive,
                                   check_random_state)
-from taskmp_drake.arms import Arm, PlanarArm, cross3, planar_fk, planar_tip_kinematics
+from taskmp_drake.arms import (SPATIAL_MODELS, Arm, PlanarArm, cross3, planar_fk,
+                               planar_tip_kinematics)
 
 #: The wide Task2 box (x, y, phi) of earlier versions; it straddles the jump of the min-norm map
 #: at phi = 0 (see the module docstring), which makes it much harder for a single TaskMP.
@@ -689,25 +690,80 @@ def _dM_contract(phi, theta, lam, b):
     return g
 
 
-#: Nominal end-effector orientation of the spatial tasks: the tool axis (the ee frame's z) points
-#: along world +x (forward, horizontal), the ee frame's x axis down: a rotation by +pi/2 about y.
-SPATIAL_NOMINAL_ROTATION = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
+#: Nominal end-effector orientation of the spatial tasks on the iiwa14: the tool axis (the ee
+#: frame's z) points along world +x (forward, horizontal), the ee frame's x axis down: a rotation by
+#: +pi/2 about y. Other arms get theirs from their sampled workspace (:func:`spatial_task_space`).
+SPATIAL_NOMINAL_ROTATION = np.array(SPATIAL_MODELS["iiwa14"]["nominal_rotation"])
 
-_IIWA_SHOULDER = np.array([0.0, 0.0, 0.36])  # joint 2 (fixed whatever q_1)
-_IIWA_UPPER, _IIWA_FORE, _IIWA_FLANGE = 0.42, 0.40, 0.126  # joint 2-4, 4-6, 6-flange
+#: Short names of the spatial tasks (``taskmp demos --model FILE --task pose``).
+SPATIAL_KINDS = {"pose": "spatial-pose", "position": "spatial-position",
+                 "orientation": "spatial-orientation"}
+_POSE_NAMES = ("x", "y", "z", "rx", "ry", "rz")
 
 
-@functools.lru_cache(maxsize=None)
-def _shipped_arm(model):
-    return Arm.from_model(model)
+@functools.lru_cache(maxsize=16)
+def _spatial_arm(model, ee_frame=None, q_rest=None):
+    """The :class:`Arm` of a shipped spatial model name or a model file (built once per process)."""
+    if not isinstance(model, str):
+        raise ValueError(f"model must be a shipped spatial model ({', '.join(SPATIAL_MODELS)}) or "
+                         f"a .urdf / .sdf file, got {model!r}")
+    if model in SPATIAL_MODELS:
+        return Arm.from_model(model, ee_frame, q_rest)
+    if model.lower().endswith((".urdf", ".sdf")):
+        return Arm.from_file(model, "ee" if ee_frame is None else ee_frame, q_rest)
+    raise ValueError(f"unknown model {model!r}: expected a shipped spatial model "
+                     f"({', '.join(SPATIAL_MODELS)}) or a .urdf / .sdf file")
+
+
+def spatial_task_space(arm):
+    """Nominal orientation (3, 3) and the six pose ranges of the spatial tasks on ``arm``.
+
+    The iiwa14 keeps its written defaults (:data:`taskmp_drake.arms.SPATIAL_MODELS`); every other
+    arm gets them from its sampled workspace (:mod:`taskmp_drake.workspace`): the centre is the
+    pose of a well-conditioned posture near the rest posture, its orientation the nominal one,
+    and the box is shrunk until every checked point of it is met within the joint limits. The
+    sub-tasks use the position and the orientation part of the same box. Computed once per arm.
+    """
+    cached = getattr(arm, "_task_space", None)
+    if cached is not None:
+        return cached
+    preset = SPATIAL_MODELS.get(arm.model, {}) if isinstance(arm.model, str) else {}
+    if "ranges" in preset:
+        space = (np.array(preset["nominal_rotation"], dtype=float), dict(preset["ranges"]))
+    else:
+        from taskmp_drake import workspace
+
+        Q = workspace.sample_postures(arm)
+        q_c = workspace.central_posture(arm, arm.q_rest, Q=Q)
+        p_c, R_c = arm.ee_pose(q_c)
+        _, _, reach = workspace.reach_bounds(arm, Q)
+        probe = SpatialPose(arm=arm, nominal_rotation=R_c,
+                            ranges={k: (float(v), float(v)) for k, v in zip(_POSE_NAMES[:3], p_c)}
+                            | {k: (0.0, 0.0) for k in _POSE_NAMES[3:]})
+        centre = np.r_[p_c, np.zeros(3)]
+        half = np.r_[np.full(3, workspace.POSITION_HALF_WIDTH * reach),
+                     np.full(3, workspace.ORIENTATION_HALF_WIDTH)]
+        space = (R_c, workspace.verified_box(probe, q_c, centre, half))
+    arm._task_space = space
+    return space
+
+
+def _reach_bounds(arm):
+    cached = getattr(arm, "_reach_bounds", None)
+    if cached is None:
+        from taskmp_drake import workspace
+
+        cached = arm._reach_bounds = workspace.reach_bounds(arm)
+    return cached
 
 
 class _SpatialTask(Task):
-    """Via-point task on the spatial 7-DoF arm (``models/iiwa14.sdf``), end-effector frame ``ee``.
+    """Via-point task on a spatial arm: the iiwa14 (``models/iiwa14.sdf``, frame ``ee``) by
+    default, the UR5e-like ``ur5e`` (frame ``tool0``), or any arm read from a URDF / SDFormat file.
 
-    Task variables: the ``ee`` origin (x, y, z) in the world frame (metres) and/or the rotation
-    vector (rx, ry, rz) (radians) of the ``ee`` orientation about the nominal orientation
-    :data:`SPATIAL_NOMINAL_ROTATION`: ``R_ee = R_nom exp([r])``.
+    Task variables: the end-effector frame's origin (x, y, z) in the world frame (metres) and/or
+    the rotation vector (rx, ry, rz) (radians) of its orientation about the nominal orientation
+    ``R_nom`` (:attr:`nominal_rotation`): ``R_ee = R_nom exp([r])``.
 
     Why a rotation vector about a nominal orientation: it is minimal (three numbers, no unit-norm
     constraint or double cover as with quaternions), smooth and free of singularities for
@@ -716,60 +772,95 @@ class _SpatialTask(Task):
     Gaussians assume in task space. The orientation residual ``log(R_nom^T R_ee) - r`` is affine
     in r and zero exactly when the orientation is met (angles below pi, far outside the ranges).
 
-    Joint limits are the plant's; the solver keeps every demonstration within them along the whole
-    motion (:func:`taskmp_drake.demos.via_limits`).
+    Default ranges and nominal orientation: :func:`spatial_task_space` (the iiwa14's written box,
+    else derived from the arm's sampled workspace). Joint limits are the plant's; every
+    demonstration rests at the arm's rest posture ``q_rest`` at both ends and the solver keeps it
+    within the limits along the whole motion (:func:`taskmp_drake.demos.via_limits`).
 
-    Reachability: necessary condition without joint limits on joints 1-3 and 5-7 -- the wrist
-    (joint 6, 0.126 m behind the flange along the tool axis) must lie between
-    ``d(120 deg)`` and 0.82 m from the shoulder (joint 2), where ``d(q_4)`` is the shoulder-wrist
-    distance at elbow angle q_4 (joint 4's limit). Checked on a grid of the range box when the task
-    is built; that every demonstration in the default box is solved within the limits is tested.
+    Reachability: a necessary condition -- the target position's distance from the arm's base
+    point lies within :func:`taskmp_drake.workspace.reach_bounds` (orientation targets alone are
+    not restricted). Checked on a grid of the range box when the task is built.
+
+    Parameters
+    ----------
+    arm : Arm, optional
+        A spatial :class:`~taskmp_drake.arms.Arm`; default the arm of ``model``.
+    model : str
+        A shipped spatial model (``"iiwa14"``, ``"ur5e"``) or the path of a ``.urdf`` / ``.sdf``
+        file (ignored when ``arm`` is given: the arm's own model is recorded).
+    ee_frame : str, optional
+        End-effector frame (default the model's: ``ee``, ``tool0`` for ``ur5e``; ``ee`` for files).
+    q_rest : array_like, optional
+        Rest posture (default the arm's, :func:`taskmp_drake.arms.default_rest_posture`).
+    nominal_rotation : array_like (3, 3), optional
+        Default :func:`spatial_task_space`.
+    model_sha256 : str, optional
+        Expected SHA-256 of the model file (a dataset's configuration records it): a changed file
+        is refused.
     """
 
     default_n_links = 7
-    min_links = 7
-    model = "iiwa14"
+    min_links = 1
     #: largest joint change per Newton step of the demonstration solver (radians)
     newton_max_step = 0.5
     _position = False
     _orientation = False
-    _ALL = ("x", "y", "z", "rx", "ry", "rz")
-    _DEFAULT = {"x": (0.55, 0.70), "y": (-0.15, 0.15), "z": (0.30, 0.55),
-                "rx": (-0.4, 0.4), "ry": (-0.4, 0.4), "rz": (-0.4, 0.4)}
+    _ALL = _POSE_NAMES
 
     def __init__(self, arm=None, n_links=None, link_length=None, via_time=0.5, ranges=None,
-                 model="iiwa14"):
-        if model != "iiwa14":
-            raise ValueError(f"spatial tasks are defined on model 'iiwa14', got {model!r}")
+                 model="iiwa14", ee_frame=None, q_rest=None, nominal_rotation=None,
+                 model_sha256=None):
         if arm is None:
-            arm = _shipped_arm(model)
+            rest = None if q_rest is None else tuple(np.asarray(q_rest, dtype=float).tolist())
+            arm = _spatial_arm(model, ee_frame, rest)
         if not isinstance(arm, Arm) or isinstance(arm, PlanarArm):
             raise TypeError(f"arm must be a spatial Arm, got {type(arm).__name__}")
         if n_links is not None and n_links != arm.n_joints:
             raise ValueError(f"n_links={n_links} disagrees with the arm's {arm.n_joints} joints")
+        if q_rest is not None and not np.array_equal(arm._check_rest(q_rest), arm.q_rest):
+            raise ValueError(f"q_rest={q_rest} differs from the arm's rest posture "
+                             f"{arm.q_rest.tolist()}; build the arm with it")
+        if model_sha256 is not None and model_sha256 != arm.model_sha256:
+            raise ValueError(f"the model file {arm.model} changed: its SHA-256 is "
+                             f"{arm.model_sha256}, the configuration expects {model_sha256}")
         self._arm = arm
         self.chain = arm.chain
         self.n_links = arm.n_joints
         self.link_length = None
+        self.model = arm.model
+        self.ee_frame = arm.ee_frame_name
+        self.q_rest = arm.q_rest.copy()
+        self.model_sha256 = arm.model_sha256
         if isinstance(via_time, bool) or not isinstance(via_time, numbers.Real):
             raise TypeError(f"via_time must be a real number, got {type(via_time).__name__}")
         via_time = float(via_time)
         if not (0.0 < via_time < 1.0):
             raise ValueError(f"via_time must lie in the open interval (0, 1), got {via_time}")
         self.via_time = via_time
+        if nominal_rotation is None:
+            nominal_rotation = spatial_task_space(arm)[0]
+        R = as_float_array("nominal_rotation", nominal_rotation, shape=(3, 3))
+        if not np.allclose(R.T @ R, np.eye(3), atol=1e-9) or np.linalg.det(R) < 0:
+            raise ValueError("nominal_rotation must be a rotation matrix")
+        self.nominal_rotation = R
         if ranges is None:
-            ranges = {k: self._DEFAULT[k] for k in self.variable_names}
+            ranges = self.default_ranges
         self.ranges = self._parse_ranges(ranges)
         self._check_ranges()
 
     @property
     def default_ranges(self):
-        return {k: self._DEFAULT[k] for k in self.variable_names}
+        box = spatial_task_space(self.arm)[1]
+        return {k: box[k] for k in self.variable_names}
 
     @property
     def arm(self):
         if self._arm is None:
-            self._arm = _shipped_arm(self.model)
+            if self.model is None:
+                raise RuntimeError(f"{self.name}: the arm was built from a plant, not a model "
+                                   "file, so it cannot be rebuilt here (pass the task its arm)")
+            rest = tuple(self.q_rest.tolist())
+            self._arm = _spatial_arm(self.model, self.ee_frame, rest)
         return self._arm
 
     @property
@@ -778,8 +869,19 @@ class _SpatialTask(Task):
         return self.chain.lower, self.chain.upper
 
     def config(self):
-        return {"name": self.name, "model": self.model, "n_links": self.n_links,
-                "via_time": self.via_time, "ranges": {k: list(v) for k, v in self.ranges.items()}}
+        cfg = {"name": self.name, "model": self.model, "n_links": self.n_links,
+               "via_time": self.via_time, "ranges": {k: list(v) for k, v in self.ranges.items()}}
+        preset = SPATIAL_MODELS.get(self.model, {}) if isinstance(self.model, str) else {}
+        if self.ee_frame != preset.get("ee_frame", "ee"):
+            cfg["ee_frame"] = self.ee_frame
+        if np.any(self.q_rest != 0.0):
+            cfg["q_rest"] = self.q_rest.tolist()
+        if "nominal_rotation" not in preset or not np.array_equal(
+                self.nominal_rotation, np.array(preset["nominal_rotation"])):
+            cfg["nominal_rotation"] = self.nominal_rotation.tolist()
+        if self.model_sha256 is not None:
+            cfg["model_sha256"] = self.model_sha256
+        return cfg
 
     def __repr__(self):
         return f"{type(self).__name__}(model={self.model!r}, via_time={self.via_time:g}, ranges={self.ranges})"
@@ -801,7 +903,7 @@ class _SpatialTask(Task):
     # ------------------------------------------------------------------ kinematics
     def _pose(self, q, jacobian):
         p, R, Jv, Jw = self.chain.pose_and_jacobian(q, jacobian)
-        A = SPATIAL_NOMINAL_ROTATION.T @ R
+        A = self.nominal_rotation.T @ R
         phi, theta = _rotation_log(A)
         if not jacobian:
             return p, phi, None, None
@@ -863,7 +965,7 @@ class _SpatialTask(Task):
             col = 3
         if self._orientation:
             lo = lam[..., col : col + 3]
-            A = SPATIAL_NOMINAL_ROTATION.T @ R
+            A = self.nominal_rotation.T @ R
             phi, theta = _rotation_log(A)
             Minv = _right_jacobian_inverse(phi, theta)  # (..., 3, 3)
             B = np.swapaxes(R, -1, -2) @ Jw  # (..., 3, n) body-frame axes
@@ -879,29 +981,19 @@ class _SpatialTask(Task):
         return 0.5 * (H + np.swapaxes(H, -1, -2))
 
     # ------------------------------------------------------------------ reachability
-    def _wrist_distance(self, X):
-        """Shoulder-wrist distance implied by pose targets (x, y, z, rx, ry, rz), shape (...,)."""
-        R = SPATIAL_NOMINAL_ROTATION @ _rotation_exp(X[..., 3:6])
-        wrist = X[..., :3] - _IIWA_FLANGE * R[..., :, 2]
-        return np.linalg.norm(wrist - _IIWA_SHOULDER, axis=-1)
-
-    @staticmethod
-    def _wrist_interval():
-        a, b = _IIWA_UPPER, _IIWA_FORE
-        c4 = np.cos(np.deg2rad(120.0))
-        return np.sqrt(a * a + b * b + 2 * a * b * c4), a + b
-
     def _reachable(self, X):
-        lo_d, hi_d = self._wrist_interval()
-        if self._orientation and not self._position:
-            return np.ones(X.shape[:-1], dtype=bool)  # any orientation is reached near q = 0
-        if self._position and not self._orientation:
-            # some orientation puts the wrist within [lo_d, hi_d]: |p - s| within
-            # [lo_d - 0.126, hi_d + 0.126] suffices (a line from the flange through the shoulder)
-            d = np.linalg.norm(X[..., :3] - _IIWA_SHOULDER, axis=-1)
-            return (d >= lo_d - _IIWA_FLANGE - 1e-12) & (d <= hi_d + _IIWA_FLANGE + 1e-12)
-        d = self._wrist_distance(X)
-        return (d >= lo_d - 1e-12) & (d <= hi_d + 1e-12)
+        if not self._position:
+            return np.ones(X.shape[:-1], dtype=bool)  # orientations alone are not restricted
+        base, d_min, d_max = self.reach_bounds
+        d = np.linalg.norm(X[..., :3] - base, axis=-1)
+        return (d >= d_min - 1e-12) & (d <= d_max + 1e-12)
+
+    @property
+    def reach_bounds(self):
+        """``(base point (3,), d_min, d_max)`` of :func:`taskmp_drake.workspace.reach_bounds`."""
+        if getattr(self, "_reach", None) is None:
+            self._reach = _reach_bounds(self.arm)
+        return self._reach
 
     def _check_ranges(self):
         lo, hi = self.bounds()
@@ -909,11 +1001,11 @@ class _SpatialTask(Task):
         G = np.stack([g.ravel() for g in grids], axis=-1)
         ok = self._reachable(G)
         if not np.all(ok):
-            lo_d, hi_d = self._wrist_interval()
+            base, d_min, d_max = self.reach_bounds
             raise ValueError(
-                f"{self.name} ranges {self.ranges} leave the iiwa14's workspace: the wrist must "
-                f"stay {lo_d:.3f}-{hi_d:.3f} m from the shoulder; e.g. {G[~ok][0].tolist()} "
-                "is out of reach"
+                f"{self.name} ranges {self.ranges} leave the {self.model}'s workspace: the "
+                f"end-effector stays {d_min:.3f}-{d_max:.3f} m from the base point "
+                f"{np.round(base, 4).tolist()}; e.g. {G[~ok][0].tolist()} is out of reach"
             )
 
 
