@@ -1663,8 +1663,16 @@ def _folder(text):
 
 def add_arguments(parser):
     """Arguments of ``taskmp demos``; every value is checked here, before any work starts."""
-    parser.add_argument("--task", required=True, choices=sorted(TASKS),
-                        help="task to demonstrate (a name of the task registry tasks.TASKS)")
+    parser.add_argument("--task", required=True, choices=sorted(TASKS) + sorted(SPATIAL_KINDS),
+                        help="task to demonstrate (a name of the task registry tasks.TASKS; "
+                             "pose, position, orientation: the spatial tasks, e.g. with --model)")
+    parser.add_argument("--model", default=None, metavar="FILE",
+                        help="the arm: a .urdf or .sdf file (a serial chain of revolute joints "
+                             "with limits) or a shipped model (iiwa14, ur5e); spatial tasks only; "
+                             "default the task's own arm")
+    parser.add_argument("--ee-frame", default=None, metavar="F",
+                        help="end-effector frame of --model (default: the shipped model's, else "
+                             "'ee')")
     parser.add_argument("--n", type=_int_at_least(1), required=True,
                         help="number of demonstrations (>= 1)")
     parser.add_argument("--seed", type=_int_at_least(0), default=0, help="random seed (>= 0)")
@@ -1690,8 +1698,13 @@ def add_arguments(parser):
 def run(args):
     """Generate (or load) a demo set, print a summary, optionally write it to ``--out``."""
     t0 = time.perf_counter()
+    task = args.task
+    if args.model is not None or args.ee_frame is not None or task in SPATIAL_KINDS:
+        from taskmp_drake.tasks import task_on_model
+
+        task = task_on_model(args.task, args.model, args.ee_frame)
     demos = generate_demos(
-        args.task, args.n, args.seed, n_basis=args.n_basis, n_starts=args.n_starts,
+        task, args.n, args.seed, n_basis=args.n_basis, n_starts=args.n_starts,
         n_jobs=args.n_jobs, cache_dir=args.cache_dir, progress=not args.quiet, polish=args.polish,
         use_cache=not args.no_cache,
     )
@@ -1723,6 +1736,10 @@ def summary(demos):
         f"generation time {meta['timings']['total']:.2f} s "
         f"({1e3 * meta['timings']['per_demo']:.2f} ms per demo)",
     ]
+    if meta["task"].get("model") not in (None, "iiwa14"):
+        lines.insert(1, f"arm {meta['task']['model']} (end-effector frame "
+                        f"{meta['task'].get('ee_frame', 'tool0' if meta['task']['model'] == 'ur5e' else 'ee')}"
+                        f"), rest posture {np.round(meta['task'].get('q_rest', [0.0] * demos.q_v.shape[1]), 4).tolist()}")
     if meta["task"]["name"] == "task1":
         rho = np.corrcoef(demos.X.T)[0, 1]
         lines.append(f"correlation of y_11 and y_ee: {rho:+.3f}; std {demos.X.std(axis=0).round(3).tolist()}")

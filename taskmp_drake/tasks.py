@@ -1062,6 +1062,21 @@ def make_task(name, **kwargs):
     return TASKS[name](**kwargs)
 
 
+def task_on_model(name, model=None, ee_frame=None, **kwargs):
+    """The task ``name`` on an arm model: ``name`` is a registry name or a short spatial name of
+    :data:`SPATIAL_KINDS` (``pose``, ``position``, ``orientation``); ``model`` a shipped spatial
+    model or a ``.urdf`` / ``.sdf`` file (None: the task's default arm); ``ee_frame`` its
+    end-effector frame. ``ValueError`` for a planar task with a model."""
+    name = SPATIAL_KINDS.get(name, name)
+    if model is None and ee_frame is None:
+        return make_task(name, **kwargs)
+    if name not in SPATIAL_TASKS:
+        raise ValueError(f"a model file needs a spatial task ({', '.join(SPATIAL_KINDS)} or "
+                         f"{', '.join(sorted(SPATIAL_TASKS))}), got {name!r}")
+    return make_task(name, model="iiwa14" if model is None else str(model), ee_frame=ee_frame,
+                     **kwargs)
+
+
 def task_from_config(config):
     """Rebuild a task from :meth:`Task.config` output."""
     if not isinstance(config, dict) or "name" not in config:

@@ -181,6 +181,11 @@ class StudyConfig:
     n_init: int = option(1, "EM restarts of every TaskMP", "int", minimum=1)
     n_basis: int = option(10, "ProMP basis functions per joint", "int", minimum=1)
     n_times: int = option(100, "time samples of each demonstration", "int", minimum=2)
+    model: str = option(None, "the arm of the spatial tasks: a .urdf / .sdf file or a shipped "
+                        "model (iiwa14, ur5e); none = each task's own arm", "str", nullable=True,
+                        metavar="FILE")
+    ee_frame: str = option(None, "end-effector frame of --model (none = the shipped model's, "
+                           "else 'ee')", "str", nullable=True, metavar="F")
 
     def __post_init__(self):
         for f in dataclasses.fields(self):
@@ -196,10 +201,48 @@ class StudyConfig:
     # ---- study-specific rules
     def check(self):
         """Cross-field rules of the study (subclasses extend); raise :class:`ConfigError`."""
+        self._check_model()
         bad = [k for k in self.components if k > self.n_train]
         if bad:
             raise ConfigError("components", f"{bad} exceed the {self.n_train} training points "
                                             "(a TaskMP needs K <= n_train)")
+
+    def _check_model(self):
+        """--model / --ee-frame: an existing file or a shipped model, spatial registry tasks only."""
+        if self.model is None:
+            if self.ee_frame is not None:
+                raise ConfigError("ee_frame", "needs --model")
+            return
+        from taskmp_drake.arms import SPATIAL_MODELS
+
+        if self.model not in SPATIAL_MODELS:
+            from pathlib import Path
+
+            path = Path(self.model).expanduser()
+            if not path.is_file():
+                raise ConfigError("model", f"no such file {self.model!r} (and not a shipped "
+                                           f"model: {', '.join(SPATIAL_MODELS)})")
+            self.model = str(path.resolve())
+        from taskmp_drake.tasks import SPATIAL_TASKS
+
+        bad = [t for t in self.task_keys() if t not in SPATIAL_TASKS]
+        if bad:
+            raise ConfigError("model", f"applies to the spatial registry tasks "
+                                       f"({', '.join(sorted(SPATIAL_TASKS))}) only; the task keys "
+                                       f"{bad} are not (a range variant has the iiwa14's box)")
+
+    def model_spec(self):
+        """The arm of the spatial tasks as a JSON-able dict (None: each task's own arm): the
+        shipped name or the absolute file path, its SHA-256 for a file, and the frame."""
+        if self.model is None:
+            return None
+        spec = {"model": self.model, "ee_frame": self.ee_frame}
+        if self.model.lower().endswith((".urdf", ".sdf")):
+            import hashlib
+            from pathlib import Path
+
+            spec["model_sha256"] = hashlib.sha256(Path(self.model).read_bytes()).hexdigest()
+        return spec
 
     # ---- derived values
     def seeds(self, trial):
@@ -233,10 +276,20 @@ class StudyConfig:
                 "tol": self.tol, "max_iter": self.max_iter, "n_init": self.n_init}
 
     def demo_options(self):
-        return {"n_basis": self.n_basis, "n_times": self.n_times}
+        """Options of every demonstration set; with --model also the arm (:meth:`model_spec`),
+        so cell keys and caches differ by model (and stay as before without one)."""
+        out = {"n_basis": self.n_basis, "n_times": self.n_times}
+        if self.model is not None:
+            out["arm"] = self.model_spec()
+        return out
+
+    #: fields left out of :meth:`fields` (config.json, the run id) while None, so runs without
+    #: them keep their identity
+    _OMIT_WHEN_NONE = ("model", "ee_frame")
 
     def fields(self):
-        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
+                if not (f.name in self._OMIT_WHEN_NONE and getattr(self, f.name) is None)}
 
     @property
     def preset(self):

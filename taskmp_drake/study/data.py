@@ -48,9 +48,15 @@ def base_task(key):
     return variants()[key][0] if key in variants() else key
 
 
-def make_task(key):
-    """The task object of a task key."""
+def make_task(key, arm=None):
+    """The task object of a task key; ``arm`` a study's model spec
+    (:meth:`~taskmp_drake.study.config.StudyConfig.model_spec`) or None (the task's own arm)."""
 
+    if arm is not None:
+        from taskmp_drake.tasks import task_on_model
+
+        return task_on_model(base_task(key), arm["model"], arm.get("ee_frame"),
+                             model_sha256=arm.get("model_sha256"))
     if key in variants():
         name, ranges = variants()[key]
         return _make(name, ranges={k: tuple(v) for k, v in ranges.items()})
@@ -101,8 +107,10 @@ def load_demos(task_key, n, seed, demos, cache_dir=None, progress=False, n_jobs=
     """
 
     cache_dir = _CACHE["dir"] if cache_dir is None else cache_dir
-    return generate_demos(make_task(task_key), n, seed, cache_dir=cache_dir, progress=progress,
-                          n_jobs=n_jobs, **dict(demos))
+    demos = dict(demos)
+    task = make_task(task_key, demos.pop("arm", None))
+    return generate_demos(task, n, seed, cache_dir=cache_dir, progress=progress,
+                          n_jobs=n_jobs, **demos)
 
 
 def prepare(cfg, cache_dir=None, progress=True, n_jobs=None, splits=("train", "validation", "test")):
