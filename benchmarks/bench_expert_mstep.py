@@ -1,10 +1,13 @@
 """Benchmark of one expert M-step (thesis Sec. 5) on Task1 demonstrations: convex vs Cholesky form.
 
-Cases: the Task1 demonstrations of ``generate_demos(make_task("task1"), 500, seed=0)`` (cached), the
-initialisation the expert-learning study uses (split-mode naive product with its re-learned
-Gaussian gate, ``ProductOfMixtures(max_iter=0)`` with the study's model options), its pair
+Cases: exactly the start of the expert-learning study's first M-step: its trial-0 training set (500
+Task1 demonstrations, the study's seeds), its naive product (``study.expert_learning._fit``: split-
+mode TaskMPs with the re-learned Gaussian gate, ``max_iter=0``, the study's model options) at the
+prior the study chooses (``study_prior``: the study's own validation selection, run here, or read
+from a run's ``selection.json`` with ``--selection``; ``--reg-covar`` fixes it), the pair
 responsibilities as gamma, weights projected by PCA to 10 directions and to the data's numerical
-rank (lossless), 3 x 3 and 5 x 5 pairs. On each case, in one process with BLAS pinned to one thread:
+rank (lossless), 3 x 3 and 5 x 5 pairs; then the same cases at the older prior 3e-2 (skip with
+``--no-old-cases``). On each case, in one process with BLAS pinned to one thread:
 
 * ``convex newton``   -- the default convex M-step: structured Newton barrier method in numpy;
 * ``convex drake``    -- the same problem as a Drake MathematicalProgram (log-det cost, Schur LMIs),
@@ -29,6 +32,7 @@ own gate, of the pair the posterior p(k | x, w) prefers on the training data (th
 is fitted to), and of the own gate with the broadest pair (largest covariance eigenvalue) removed.
 
 Run:  python benchmarks/bench_expert_mstep.py [--cases 10:3 10:5 rank:3 rank:5] [--starts 3]
+                                             [--selection RUN/selection.json | --reg-covar 1e-4]
       python benchmarks/bench_expert_mstep.py --gate-diagnosis [--gate-k 3]
 """
 
@@ -51,18 +55,52 @@ from taskmp_drake.expert_mstep import (
 )
 from taskmp_drake.tasks import make_task
 
-#: the expert-learning study's model options (standardised initial TaskMPs, relative prior 3e-2)
+#: the expert-learning study's model options (standardised initial TaskMPs); used by --gate-diagnosis
 STUDY_INIT = {"ridge": 1e-6, "standardize": True, "tol": 1e-5}
-STUDY_REG_COVAR = 3e-2
+#: the relative prior of the older benchmark cases (kept: ``--reg-covar 3e-2``)
+OLD_REG_COVAR = 3e-2
+STUDY_REG_COVAR = OLD_REG_COVAR  # --gate-diagnosis
 
 
-def build_case(X, W, pca, K, reg, seed=0):
-    """Initialisation, model-coordinate weights, gamma and statistics of one case."""
+def study_prior(selection=None):
+    """(reg_covar, source): Task1's prior as the expert-learning study chooses it.
+
+    ``selection``: a run's ``selection.json`` (the study's own choice, read back); None: the
+    study's selection is run here (its full-preset cells on validation data, its rule).
+    """
+    import json
+    from pathlib import Path
+
+    from taskmp_drake.study import expert_learning as EL, selection as S
+    from taskmp_drake.study.config import build
+
+    if selection is not None:
+        chosen = json.loads(Path(selection).read_text())["chosen"]["reg_covar"]["task1"]
+        return float(chosen), f"read from {selection}"
+    cfg = build(EL.Config)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        init = ProductOfMixtures((K, K), max_iter=0, reg=reg, reg_covar=STUDY_REG_COVAR,
-                                 wishart_scale=STUDY_REG_COVAR, pca=pca, init_kwargs=STUDY_INIT,
-                                 random_state=seed).fit(X, W)
+        rows = [{**c, **r} for c in EL.selection_cells(cfg) for r in EL.selection_cell(c)]
+    chosen, _ = S.choose(cfg, EL.CHOICES, [r for r in rows if r["split"] == "validation"])
+    return float(chosen["reg_covar"]["task1"]), (
+        f"the study's selection (full preset, {cfg.trials} trials, grid {cfg.reg_covar_grid})")
+
+
+def build_case(pca, K, reg_covar, reg):
+    """The study's naive product of trial 0 (its data, seeds and model options), model-coordinate
+    weights, gamma and statistics: the start of the study's first expert M-step."""
+    from taskmp_drake.study import expert_learning as EL
+    from taskmp_drake.study.config import build
+    from taskmp_drake.study.data import cell_data
+
+    cfg = build(EL.Config, components=[K], trials=1, pca=pca, solvers=["convex"],
+                reg_covar=reg_covar)
+    p = next(c for c in EL.cells(cfg, {"reg_covar": {"task1": reg_covar}})
+             if c["model_kind"] == "naive")
+    _, X, W = cell_data(p, ("train",))
+    init = EL._fit(p, "naive", X, W)[0]
+    if init.reg != reg:
+        raise ValueError(f"the study's expert regulariser is {init.reg:g}, not --reg {reg:g}")
     Z = init.project(W)
     gamma = init.pair_responsibilities(X, W)
     return init, Z, gamma, sufficient_statistics(X, Z, gamma)
@@ -87,11 +125,12 @@ def timed(fn):
     return out, time.perf_counter() - t0
 
 
-def run_case(X, W, pca, K, args):
-    init, Z, gamma, stats = build_case(X, W, pca, K, args.reg)
+def run_case(pca, K, reg_covar, args):
+    init, Z, gamma, stats = build_case(pca, K, reg_covar, args.reg)
     p = Z.shape[1]
     start = init.experts_
-    print(f"\n== Task1, 500 demos, pca={pca!r} (p = {p}), {K} x {K} pairs, reg = {args.reg:g}; "
+    print(f"\n== Task1, {len(Z)} demos (study trial 0), reg_covar {reg_covar:g}, pca={pca!r} (p = {p}), "
+          f"{K} x {K} pairs, reg = {args.reg:g}; "
           f"start l2 = {expert_objective(start, stats, args.reg):.4f}", flush=True)
     print(f"{'solver':28s} {'status':44s} {'l2':>14s} {'s/M-step':>9s} {'cpu s':>8s} {'rel to newton':>14s}")
     rows = {}
@@ -193,6 +232,13 @@ def main(argv=None):
     parser.add_argument("--cases", nargs="+", default=["10:3", "10:5", "rank:3", "rank:5"],
                         help="pca:K pairs, pca = an int or 'rank'")
     parser.add_argument("--reg", type=float, default=1e-6, help="expert regulariser (study default)")
+    parser.add_argument("--reg-covar", type=float, default=None,
+                        help="the naive product's prior; default: Task1's as the study chooses it")
+    parser.add_argument("--selection", default=None,
+                        help="a study run's selection.json to read the chosen prior from (default: "
+                             "run the study's selection here)")
+    parser.add_argument("--no-old-cases", dest="old_cases", action="store_false",
+                        help=f"skip the cases at the older prior {OLD_REG_COVAR:g}")
     parser.add_argument("--starts", type=int, default=3, help="Cholesky starts")
     parser.add_argument("--snopt-iter", type=int, default=500, help="SNOPT major iterations per start")
     parser.add_argument("--drake-max-p", type=int, default=30)
@@ -208,22 +254,31 @@ def main(argv=None):
     if args.gate_diagnosis:
         gate_diagnosis(args.gate_k)
         return 0
-    ds = generate_demos(make_task("task1"), 500, seed=0, progress=False)
+    if args.reg_covar is not None:
+        prior, source = args.reg_covar, "given (--reg-covar)"
+    else:
+        prior, source = study_prior(args.selection)
+    priors = [prior] + ([OLD_REG_COVAR] if args.old_cases and prior != OLD_REG_COVAR else [])
+    print(f"reg_covar {prior:g}: {source}" + (f"; the older cases at {OLD_REG_COVAR:g} follow"
+                                              if len(priors) > 1 else ""), flush=True)
     summary = []
-    for case in args.cases:
-        pca, K = case.split(":")
-        summary.append((case, run_case(ds.X, ds.W, pca if pca == "rank" else int(pca), int(K), args)))
-    print("\nsummary (Task1, 500 points; cpu s of the Newton M-step; rel = |l2_drake - l2_cvxpy| / |l2|)")
-    print(f"{'case':8s} {'newton status':32s} {'convex l2':>12s} {'cpu s':>7s} {'cholesky best':>14s} "
-          f"{'drake vs cvxpy':>14s} {'conic below newton':>18s}")
+    for rc in priors:
+        for case in args.cases:
+            pca, K = case.split(":")
+            summary.append((f"{rc:g} {case}", run_case(pca if pca == "rank" else int(pca), int(K), rc, args)))
+    print("\nsummary (Task1, the study's trial-0 training set; cpu s of the Newton M-step; "
+          "rel = |l2_drake - l2_cvxpy| / |l2|)")
+    print(f"{'prior case':15s} {'newton status':32s} {'convex l2':>12s} {'cpu s':>7s} {'cholesky best':>14s} "
+          f"{'drake vs cvxpy':>14s} {'cvxpy vs newton':>15s} {'drake vs newton':>15s}")
 
     def rel(rows, a, b):
         return f"{abs(rows[a][1] - rows[b][1]) / abs(rows[b][1]):.1e}" if a in rows and b in rows else "not run"
 
     for case, rows in summary:
         chol = f"{rows['cholesky'][1]:.1f}" if "cholesky" in rows else "not run"
-        print(f"{case:8s} {rows['newton'][0]:32s} {rows['newton'][1]:12.1f} {rows['newton_cpu'][1]:7.2f} "
-              f"{chol:>14s} {rel(rows, 'drake', 'cvxpy'):>14s} {rel(rows, 'cvxpy', 'newton'):>18s}")
+        print(f"{case:15s} {rows['newton'][0]:32s} {rows['newton'][1]:12.1f} {rows['newton_cpu'][1]:7.2f} "
+              f"{chol:>14s} {rel(rows, 'drake', 'cvxpy'):>14s} {rel(rows, 'cvxpy', 'newton'):>15s} "
+              f"{rel(rows, 'drake', 'newton'):>15s}")
     print(f"load average at the end: {open('/proc/loadavg').read().split()[:3]}")
     return 0
 

@@ -52,6 +52,10 @@ Solvers
         Jacobi-scaled system is solved by eliminating A block by block and factorising the
         J m x J m Schur complement (:func:`_block_psd_solve`) instead of the (I + J) m system.
         The information gauge (H_1i + D, H_2j - D) is removed by holding one factor's H fixed.
+        The solve starts at a well-centred point (:func:`_central_start`: every pair at the
+        global fit, P = I / 2 per factor in whitened coordinates), not at ``init_params``: the
+        naive products the studies start from lie on the boundary P_k = eps I, where the barrier
+        method jams. ``init_params`` picks the factor split of the optimum.
     ``"clarabel"`` / ``"scs"``
         The same problem as a Drake ``MathematicalProgram`` in the residual form and within-pair
         scaling of :class:`_ConicFrame` (exact rewrites without which the conic solvers stop far
@@ -1154,6 +1158,25 @@ def _block_psd_solve(a_blocks, cross, d_blocks, g1, g2):
     return None
 
 
+def _central_start(shape, white, whitened):
+    """Well-centred start of the cold Newton solve: every pair at the global least-squares fit.
+
+    In whitened coordinates every factor gets P = I / 2 and H = 0 (each pair: precision I, the
+    global residual covariance, and mean the global fit); ``whitened`` False maps that back to
+    raw coordinates. The solve does not start at the caller's parameters: the naive product's
+    factors have precisions at the bound eps in the directions the other set models and 1e4 above
+    it in others, and from such a point on the boundary the primal barrier method jams (steps
+    halved against the boundary, 0.04 nats per step, iteration limit on Task1 at reg_covar 1e-4).
+    The objective is concave, so the optimum does not depend on the start; the caller's
+    parameters only pick the factor split (:func:`_regauge`).
+    """
+    n_i, n_j, p, d = shape
+    half = 0.5 * np.eye(p)
+    nat = (np.broadcast_to(half, (n_i, p, p)).copy(), np.zeros((n_i, p, d)),
+           np.broadcast_to(half, (n_j, p, p)).copy(), np.zeros((n_j, p, d)))
+    return nat if whitened else white.backward(nat)
+
+
 def _solve_convex_newton(stats, reg, eps, start, tol=NEWTON_TOL, max_newton=300, mu_factor=0.01, mu0=None, loose=0.1):
     """Maximise the regularised l2 over factor natural parameters with P_k >= eps I: barrier Newton.
 
@@ -1166,7 +1189,7 @@ def _solve_convex_newton(stats, reg, eps, start, tol=NEWTON_TOL, max_newton=300,
 
     Two choices set the number of Newton steps. The first barrier weight (``mu0`` None) gives a
     gap bound of ``NEWTON_GAP0`` nats per unit of weight: a large mu0 only adds centrings, since the
-    start (an under-confident naive product) is far from every centre anyway. And a full Newton
+    start (the central point of :func:`_central_start`, under-confident) is far from every centre anyway. And a full Newton
     step that increases F_mu is stretched (t = 2, 4, ...) while F_mu keeps increasing: from
     precisions too small by a factor s, Newton on N/2 log det P - 1/2 tr(P S) only doubles them
     per step (about log2 s damped steps of N p/2 log 2 each); forward tracking covers that
@@ -1605,7 +1628,8 @@ def solve_expert_mstep(X, W, gamma, init_params, solver="convex", reg=1e-6, stat
                         s_solve, reg_solve, eps, start=start, tol=tol, mu0=_WARM_MU0,
                         max_newton=_WARM_MAX_NEWTON)
                 if not status.endswith("optimal"):
-                    nat, status, details = _solve_convex_newton(s_solve, reg_solve, eps, start=start, tol=tol)
+                    centre = _central_start(stats.shape, white if whiten else _Whitening(stats, reg), whiten)
+                    nat, status, details = _solve_convex_newton(s_solve, reg_solve, eps, start=centre, tol=tol)
             else:
                 nat, status, details = _solve_convex_drake(
                     s_solve, reg_solve, eps, backend=backend,

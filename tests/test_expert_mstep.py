@@ -588,3 +588,39 @@ def test_warm_start_reaches_the_same_optimum_in_fewer_newton_steps(data, convex_
     assert w["status"] == c["status"] == "newton: optimal"
     assert w["l2_after"] == pytest.approx(c["l2_after"], rel=1e-9)
     assert w["details"]["iterations"] < c["details"]["iterations"]
+
+
+# ------------------------------------------------------------- starts the expert-learning study gives
+
+BOUNDARY_START = __import__("pathlib").Path(__file__).parent / "data" / "mstep_boundary_start.npz"
+
+
+def _boundary_case():
+    """The naive product of Task1 (500 points, reg_covar 1e-4, PCA 10, 3 x 3 pairs) and its pair
+    statistics: factors at the precision bound in the directions the other set models, 1e4 above
+    it in others. Newton started there jammed against the bound (iteration limit, 60 nats short)."""
+    d = np.load(BOUNDARY_START)
+    start = ExpertParams(d["betas1"], d["covs1"], d["betas2"], d["covs2"])
+    return start, em.ExpertStats(n=d["n"], s_ww=d["s_ww"], s_wx=d["s_wx"], s_xx=d["s_xx"])
+
+
+def test_newton_from_the_studys_boundary_start_reaches_the_cvxpy_optimum():
+    start, stats = _boundary_case()
+    params, info = solve_expert_mstep(None, None, None, start, stats=stats, reg=1e-6)
+    assert info["status"] == "newton: optimal" and info["accepted"]
+    _, l2_cvxpy, _ = convex_mstep_cvxpy(stats, reg=1e-6)
+    assert abs(info["l2_after"] - l2_cvxpy) <= 1e-6 * abs(l2_cvxpy)
+    # the returned split is still the one closest to the start (same pairs, gauge from the start)
+    assert info["l2_after"] == pytest.approx(expert_objective(params, stats, 1e-6), rel=1e-12)
+
+
+def test_newton_started_at_the_boundary_start_itself_jams():
+    """Why the solve starts at the central point: the start as given stops short."""
+    start, stats = _boundary_case()
+    white = em._Whitening(stats, 1e-6)
+    nat, status, _ = em._solve_convex_newton(white.stats(stats), white.reg, em.MIN_PRECISION,
+                                             white.forward(start.to_natural()), max_newton=60)
+    central, _ = solve_expert_mstep(None, None, None, start, stats=stats, reg=1e-6)
+    jammed = ExpertParams.from_natural(*white.backward(nat))
+    assert status != "newton: optimal"
+    assert expert_objective(jammed, stats, 1e-6) < expert_objective(central, stats, 1e-6) - 1.0

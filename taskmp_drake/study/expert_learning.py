@@ -92,6 +92,10 @@ def _fit(p, kind, Xtr, Wtr):
               "converged": bool(pom.converged_), "n_dims": int(pom.n_dims_),
               "pca_reconstruction_error": float(pom.pca_reconstruction_error_),
               "loglik_final": float(hist[-1])}
+    if kind != "naive":  # the M-step's own status per EM iteration (convex: "newton: optimal")
+        statuses = [str(m.get("status", "")) for m in getattr(pom, "mstep_history_", [])]
+        extras.update(mstep_status="; ".join(statuses), mstep_steps=len(statuses),
+                      mstep_optimal=sum(s.endswith("optimal") for s in statuses))
     try:
         share = pom.beta_dependence()["info_share"]
         extras.update(set1_share_y11=float(share[0][0]), set2_share_y11=float(share[1][0]))
@@ -142,6 +146,26 @@ def cell(p):
                      extras)
     rows[0].setdefault("artefacts", {})["loglik"] = hist
     return rows
+
+
+def mstep_notes(cfg, rows):
+    """Summary lines on the convex M-step: global optimum only where every M-step said "optimal"."""
+    if "convex" not in cfg.solvers:
+        return []
+    cells = {}
+    for r in rows:
+        if r["method"].startswith("convex/") and r.get("split") == "train" and "mstep_steps" in r:
+            cells[(r["n_components"], r["trial"])] = r
+    bad = sorted(k for k, r in cells.items() if r["mstep_optimal"] < r["mstep_steps"])
+    steps = sum(r["mstep_steps"] for r in cells.values())
+    optimal = sum(r["mstep_optimal"] for r in cells.values())
+    line = (f"Convex M-step: {optimal} of {steps} M-steps ended optimal (columns mstep_status, "
+            "mstep_optimal of results.csv); ")
+    if not bad:
+        return [line + "every convex cell's M-steps reached the global optimum of their step."]
+    return [line + "NOT the global optimum in the cells (K, trial) "
+            + ", ".join(f"({k}, {t})" for k, t in bad)
+            + ": their M-steps stopped short (status in results.csv); those cells are not global."]
 
 
 def report(cfg, run_dir, rows, log):
@@ -211,6 +235,7 @@ def report(cfg, run_dir, rows, log):
             + (f"{cfg.wishart_scale} (given)." if cfg.wishart_scale is not None else
                "= the number chosen for reg_covar (a scale relative to the average per-point "
                "scatter, not TaskMP's prior on standardised covariances).")]
+    text += mstep_notes(cfg, rows)
     if hists:
         for name, h in hists.items():
             monotone = bool(np.all(np.diff(h) >= -1e-8 * np.abs(h).max()))
