@@ -1379,9 +1379,22 @@ def _named_task(name):
     return make_task(name)
 
 
+#: Weight fits of :func:`generate_demos` (the first is the default).
+WEIGHT_FITS = ("via-exact", "ridge")
+
+
+def fit_weights(basis, times, Q, q_v, via_time, ridge, weight_fit="via-exact"):
+    """ProMP weights of trajectories ``Q`` (n, T, D) whose via postures are ``q_v`` (n, D) at
+    ``via_time``: the thesis's ridge fit, or (``"via-exact"``) that fit constrained to reproduce
+    ``q_v`` exactly at ``via_time``."""
+    if weight_fit == "ridge":
+        return basis.weights(times, Q, ridge=ridge)
+    return basis.weights(times, Q, ridge=ridge, via_times=[via_time], via_values=q_v[:, None, :])
+
+
 def demo_config(task, n, seed, n_basis=10, n_times=100, n_starts=None, basis_kind="gaussian",
                 ridge=1e-10, n_neighbours=10, max_passes=MAX_PASSES, polish="certify",
-                max_iter=100):
+                max_iter=100, weight_fit="via-exact"):
     """The full configuration of a dataset (a JSON-able dict); its SHA-256 is the cache key."""
     return {
         "format_version": FORMAT_VERSION,
@@ -1389,7 +1402,7 @@ def demo_config(task, n, seed, n_basis=10, n_times=100, n_starts=None, basis_kin
         "task": task.config(),
         "n": n,
         "seed": seed,
-        "basis": {"n_basis": n_basis, "kind": basis_kind, "ridge": ridge},
+        "basis": {"n_basis": n_basis, "kind": basis_kind, "ridge": ridge, "fit": weight_fit},
         "n_times": n_times,
         "solver": {
             "method": "batched Gauss-Newton + Newton-KKT min-norm posture + neighbour warm starts "
@@ -1428,6 +1441,7 @@ def generate_demos(
     max_iter=100,
     use_cache=True,
     q_ref=None,
+    weight_fit="via-exact",
 ):
     """Sample n task variables and compute their optimal demonstrations (cached).
 
@@ -1458,6 +1472,11 @@ def generate_demos(
     basis_kind : {"gaussian", "vonmises"}
     ridge : float
         Ridge of the weight regression.
+    weight_fit : {"via-exact", "ridge"}
+        ``"via-exact"`` (default): the ridge fit constrained to pass exactly through the via
+        posture at ``t_v`` (``Basis.weights(..., via_times=...)``), so the demonstrations' own
+        weights have no representation floor; ``"ridge"``: the thesis's plain fit (Eq. 6), whose
+        10-function basis stores the via posture as 0.998957 q_v. Part of the cache key.
     n_neighbours, max_passes, polish, max_iter
         See :func:`solve_postures`.
     use_cache : bool
@@ -1486,9 +1505,11 @@ def generate_demos(
     seed = check_int("seed", seed, minimum=0)
     n_times = check_int("n_times", n_times, minimum=2)
     n_basis = check_int("n_basis", n_basis, minimum=1)
+    if weight_fit not in WEIGHT_FITS:
+        raise ValueError(f"weight_fit must be one of {WEIGHT_FITS}, got {weight_fit!r}")
     basis = Basis(n_basis, kind=basis_kind)
     config = demo_config(task, n, seed, n_basis, n_times, n_starts, basis_kind, ridge, n_neighbours,
-                         max_passes, polish, max_iter)
+                         max_passes, polish, max_iter, weight_fit)
     if q_ref is not None:
         q_ref = _check_q_ref(q_ref, n, task.n_links)
         config["solver"]["q_ref_sha256"] = hashlib.sha256(
@@ -1534,7 +1555,7 @@ def generate_demos(
     s = time_profile(times, task.via_time)
     # (T,) x (n, n_links) -> (n, T, n_links)
     Q = np.einsum("t,nd->ntd", s, q_v)
-    W = basis.weights(times, Q, ridge=ridge)
+    W = fit_weights(basis, times, Q, q_v, task.via_time, ridge, weight_fit)
     costs = profile_cost(task.via_time) * np.sum(q_v**2, axis=1)
     elapsed = time.perf_counter() - t_start
     meta = {
@@ -1543,7 +1564,8 @@ def generate_demos(
         "task": task.config(),
         "ranges": {k: list(v) for k, v in task.ranges.items()},
         "arm": {"n_links": task.n_links, "link_length": task.link_length},
-        "basis": {"n_basis": n_basis, "kind": basis_kind, "width": basis.width, "ridge": ridge},
+        "basis": {"n_basis": n_basis, "kind": basis_kind, "width": basis.width, "ridge": ridge,
+                  "fit": weight_fit},
         "solver": config["solver"],
         "cost": {
             "definition": COST_TEXT,

@@ -20,7 +20,7 @@ import numbers
 from typing import NamedTuple
 
 import numpy as np
-from scipy.linalg import cho_factor, cho_solve
+from scipy.linalg import cho_factor, cho_solve, lu_factor, lu_solve
 from scipy.linalg.lapack import dpotrf, dtrtrs
 
 from taskmp_drake._checks import (
@@ -258,11 +258,19 @@ class Basis:
         return psi.reshape(T, D, D * B)
 
     # ------------------------------------------------------------------ regression
-    def weights(self, t, Y, ridge=1e-10):
+    def weights(self, t, Y, ridge=1e-10, via_times=None, via_values=None):
         """Ridge-regression weights of one or many demonstrations (Eq. 6), stacked per joint.
 
+        Plain fit (the thesis's Eq. 6, ``via_times`` None):
         ``W_d = (Phi^T Phi + ridge I)^{-1} Phi^T Y_d`` for every demonstration and DoF with one
         Cholesky factorisation and one triangular solve for all of them.
+
+        Via-exact fit (``via_times`` given): the same ridge cost subject to the equalities
+        ``phi(t_v)^T W_d = y_d(t_v)`` at every via time, so the weights reproduce the via postures
+        exactly (a plain fit of a profile the basis does not span misses them, e.g. by a factor
+        0.998957 for the 10-function basis and the via-point profile). Solved as one KKT system
+        ``[[Phi^T Phi + ridge I, A^T], [A, 0]] [W; nu] = [Phi^T Y; b]`` (``A`` the (V, B) features at
+        the via times), factorised once for every demonstration and DoF.
 
         Parameters
         ----------
@@ -273,6 +281,11 @@ class Basis:
         ridge : float, default 1e-10
             Ridge ``lambda`` (>= 0). With 0, ``Phi^T Phi`` must be positive definite (T >= B
             distinct times).
+        via_times : array_like, shape (V,), optional
+            Times at which the fit must pass exactly through ``via_values`` (V <= B, distinct).
+        via_values : array_like, shape (V, D) or (N, V, D), optional
+            Positions at the via times (required with ``via_times``; (V, D) only for one
+            demonstration).
 
         Returns
         -------
@@ -293,18 +306,58 @@ class Basis:
         ridge = check_positive("ridge", ridge, allow_zero=True)
         N, _, D = Y3.shape
         gram = phi.T @ phi + ridge * np.eye(B)  # (B, B)
-        try:
-            factor = cho_factor(gram, lower=True)
-        except np.linalg.LinAlgError:
-            raise ValueError(
-                f"Phi^T Phi + ridge*I is singular (T={T} times, B={B} basis functions, "
-                f"ridge={ridge:g}); use more distinct times or a positive ridge"
-            ) from None
         # (T, B) x (N, T, D) -> (B, N, D): right-hand sides Phi^T Y for every demo and DoF
         rhs = np.einsum("tb,ntd->bnd", phi, Y3)
-        sol = cho_solve(factor, rhs.reshape(B, N * D)).reshape(B, N, D)
+        if via_times is None:
+            if via_values is not None:
+                raise ValueError("via_values given without via_times")
+            try:
+                factor = cho_factor(gram, lower=True)
+            except np.linalg.LinAlgError:
+                raise ValueError(
+                    f"Phi^T Phi + ridge*I is singular (T={T} times, B={B} basis functions, "
+                    f"ridge={ridge:g}); use more distinct times or a positive ridge"
+                ) from None
+            sol = cho_solve(factor, rhs.reshape(B, N * D)).reshape(B, N, D)
+        else:
+            sol = self._via_exact_solve(gram, rhs, via_times, via_values, N, D, single)
         W = sol.transpose(1, 2, 0).reshape(N, D * B)  # stacked per joint
         return W[0] if single else W
+
+    def _via_exact_solve(self, gram, rhs, via_times, via_values, N, D, single):
+        """The KKT solve of the via-exact fit: (B, N, D) weights for rhs Phi^T Y of (B, N, D)."""
+        B = self.n_basis
+        tv = as_float_array("via_times", via_times, ndim=1)
+        V = tv.shape[0]
+        if V == 0 or V > B or len(np.unique(tv)) != V:
+            raise ValueError(f"via_times must hold 1 to B = {B} distinct times, got {tv}")
+        if via_values is None:
+            raise ValueError("via_times given without via_values")
+        b = as_float_array("via_values", via_values, ndim=(2, 3))
+        if b.ndim == 2:
+            if not single and N != 1:
+                raise ValueError(f"via_values must have shape (N, V, D) = ({N}, {V}, {D}) for "
+                                 f"{N} demonstrations, got {b.shape}")
+            b = b[None]
+        if b.shape != (N, V, D):
+            raise ValueError(f"via_values must have shape (N, V, D) = ({N}, {V}, {D}), "
+                             f"got {b.shape}")
+        A = self.features(tv)  # (V, B)
+        kkt = np.zeros((B + V, B + V))
+        kkt[:B, :B] = gram
+        kkt[:B, B:] = A.T
+        kkt[B:, :B] = A
+        right = np.concatenate([rhs.reshape(B, N * D), b.transpose(1, 0, 2).reshape(V, N * D)])
+        try:
+            with np.errstate(all="raise"):
+                lu = lu_factor(kkt, check_finite=False)
+            if np.any(np.abs(np.diag(lu[0])) <= np.finfo(float).eps * np.abs(kkt).max()):
+                raise np.linalg.LinAlgError
+            sol = lu_solve(lu, right, check_finite=False)
+        except (np.linalg.LinAlgError, FloatingPointError):
+            raise ValueError(f"the via-exact KKT system is singular (B={B}, via times {tv}); "
+                             "use a positive ridge or fewer via times") from None
+        return sol[:B].reshape(B, N, D)
 
     def _weights_per_grid(self, times, Y, starts, ridge=1e-10, residuals=False):
         """Ridge weights of N demonstrations, each on its own time grid (concatenated rows).

@@ -460,7 +460,8 @@ def test_demoset_contents(tmp_path):
     np.testing.assert_array_equal(ds.X, task.sample(6, 4))  # no replacements needed
     np.testing.assert_allclose(task.achieved(ds.q_v), ds.X, atol=1e-9)
     np.testing.assert_allclose(ds.Q, time_profile(ds.times, 0.5)[None, :, None] * ds.q_v[:, None])
-    np.testing.assert_allclose(ds.W, Basis(6).weights(ds.times, ds.Q, ridge=1e-10))
+    np.testing.assert_allclose(ds.W, Basis(6).weights(ds.times, ds.Q, ridge=1e-10, via_times=[0.5],
+                                                      via_values=ds.q_v[:, None]))
     np.testing.assert_allclose(ds.costs, 192 * np.sum(ds.q_v**2, 1))
     # cost = the numeric integral of |q''|^2 along the stored trajectory profile
     f = lambda t: time_profile(np.array([t]), 0.5, 2)[0] ** 2  # noqa: E731

@@ -23,6 +23,9 @@ REPO = Path(__file__).resolve().parent.parent
 TINY = dict(trials=1, n_train=40, n_validation=20, n_test=20, components=[1, 2],
             reg_covar_grid=[1e-2, 3e-2], selection_components=[2])
 SPLITS = ("train", "validation", "test")
+#: Baselines of the tiny single / combination runs (the cheap ones; each adds one cell per task
+#: and trial, plus one floor cell per task and trial).
+TINY_BASELINES = ("knn-regression", "nearest+ik1")
 
 
 @pytest.fixture(scope="module")
@@ -33,7 +36,7 @@ def cache_dir(tmp_path_factory):
 def tiny(study, **kw):
     extra = dict(TINY)
     if study in ("single", "combination"):
-        extra.update(knn_grid=[1, 3])
+        extra.update(knn_grid=[1, 3], baseline_methods=list(TINY_BASELINES))
     if study == "combination":
         extra.update(sizes=[20, 40], size_components=1, surface_components=2, surface_grid=9,
                      components=[1, 2], n_train=40, selection_components=[1])
@@ -139,6 +142,8 @@ def test_selection_rule_against_an_independent_computation(single_run):
         assert sel["chosen"]["reg_covar"][task] == best
     # the final cells use the chosen values
     for r in read_csv(run_dir / "results.csv"):
+        if r.get("baseline") or r["method"] == "demo-weights":  # no covariance prior, no KNN
+            continue
         assert float(r["reg_covar"]) == sel["chosen"]["reg_covar"][r["task"]]
         assert json.loads(r["model"])["reg_covar"] == float(r["reg_covar"])
         assert int(r["knn_neighbors"]) == sel["chosen"]["knn_neighbors"][r["task"]]
@@ -181,7 +186,9 @@ def test_single_writes_every_artefact(single_run):
     assert run_dir.parent.name == "single" and run_dir.name == S.default_run_id(cfg)
     summary = (run_dir / "summary.md").read_text()
     assert "Thesis" in summary and ("0.000278" in summary or "2.78e-04" in summary)
-    assert res["n_computed"] == res["n_cells"] == 2 * 2 * 1
+    n_baseline = len(cfg.tasks) * cfg.trials * (1 + len(TINY_BASELINES))
+    assert res["n_computed"] == res["n_cells"] == 2 * 2 * 1 + n_baseline
+    assert "representation floor" in summary
 
 
 def test_single_table_one_row_per_task_method_components_trial_split(single_run):
@@ -190,6 +197,18 @@ def test_single_table_one_row_per_task_method_components_trial_split(single_run)
     keys = [(r["task"], r["method"], r["n_components"], r["trial"], r["split"]) for r in rows]
     expected = {(t, m, str(k), "0", s) for t in cfg.tasks for m in cfg.methods
                 for k in cfg.components for s in SPLITS}
+    # the baselines and the floor: validation and test rows, no K
+    expected |= {(t, m, "", "0", s) for t in cfg.tasks
+                 for m in ("demo-weights",) + TINY_BASELINES for s in ("validation", "test")}
+    # every TaskMP method again at the K its trial chose on validation (method "<m>@val-K")
+    chosen = {}
+    for r in rows:
+        if r["method"] in cfg.methods and r["split"] == "validation":
+            key = (r["task"], r["method"], r["trial"])
+            cand = (float(r["mse"]), int(r["n_components"]))
+            chosen[key] = min(chosen.get(key, cand), cand)
+    expected |= {(t, f"{m}@val-K", str(chosen[(t, m, tr)][1]), tr, s)
+                 for (t, m, tr) in chosen for s in SPLITS}
     assert len(keys) == len(set(keys)) == len(expected)
     assert set(keys) == expected
     s = cfg.seeds(0)
@@ -208,10 +227,16 @@ def test_single_table_one_row_per_task_method_components_trial_split(single_run)
                     assert best <= by[(t, m, str(k), s_)] + 1e-12
         assert by[(t, "gating", "1", "test")] == pytest.approx(by[(t, "best-pair", "1", "test")])
     # cost per query: the exhaustive selection evaluates every expert, the verified gate m of them
+    from taskmp_drake.baselines import BASELINES
+
     for r in rows:
+        if r.get("baseline"):  # the registry's count (the floor reads no FK)
+            b = BASELINES.get(r["method"])
+            assert int(r["fk_per_query"]) == (0 if b is None else b.fk_per_query)
+            continue
         P = int(r["n_components"])
         want = {"gating": 0, "knn": 0, "verified": min(cfg.n_candidates, P), "best-pair": P}
-        assert int(r["fk_per_query"]) == want[r["method"]]
+        assert int(r["fk_per_query"]) == want[r["method"].removesuffix("@val-K")]
 
 
 def test_single_mse_matches_an_independent_test_cycle(single_run, cache_dir):
@@ -355,8 +380,11 @@ def rebuild_and_compare(run_dir):
         if spec["kind"] == "claims":
             assert len(body) == len(spec["claims"])
             for c, line in zip(spec["claims"], body):
-                a = {int(r["trial"]): float(r[spec["value"]]) for r in _select(rows, c["a"])}
-                b = {int(r["trial"]): float(r[spec["value"]]) for r in _select(rows, c["b"])}
+                # empty cells (e.g. no test point near a jump) are left out, as the code does
+                a = {int(r["trial"]): float(r[spec["value"]]) for r in _select(rows, c["a"])
+                     if r[spec["value"]] != ""}
+                b = {int(r["trial"]): float(r[spec["value"]]) for r in _select(rows, c["b"])
+                     if r[spec["value"]] != ""}
                 t = sorted(set(a) & set(b))
                 if not t:
                     assert line[1:] == ["—"] * 4
@@ -381,7 +409,8 @@ def rebuild_and_compare(run_dir):
                 sel = _select(rows, {**spec["where"], **rspec["where"], **cspec["where"]})
                 assert len({r["trial"] for r in sel}) == len(sel)  # one row per trial
                 assert all(r["split"] == spec["where"]["split"] for r in sel)
-                vals = [float(r[spec["value"]]) for r in sel if r[spec["value"]] != ""]
+                value = cspec.get("value", spec["value"])  # a column may read its own value
+                vals = [float(r[value]) for r in sel if r.get(value, "") != ""]
                 assert text == _cell_text(vals, cspec["stat"]), (spec["title"], rspec, cspec)
                 n_numbers += 1
     return n_numbers
@@ -573,7 +602,7 @@ def test_run_folder_lock_config_and_advice(tmp_path, cache_dir, capsys):
 def test_kill_mid_run_then_resume_equals_uninterrupted(tmp_path, cache_dir):
     comps = [1, 2, 3, 4, 5, 6]
     kw = dict(trials=1, n_train=40, n_validation=20, n_test=20, components=comps,
-              tasks=["task2"], reg_covar=3e-2, knn_neighbors=3)
+              tasks=["task2"], reg_covar=3e-2, knn_neighbors=3, baseline_methods=["nearest+ik1"])
     cfg = S.make_config("single", **kw)
     ref = S.run_study(cfg, out=tmp_path / "ref", n_jobs=1, progress=False, cache_dir=cache_dir)
     script = (
@@ -595,11 +624,13 @@ def test_kill_mid_run_then_resume_equals_uninterrupted(tmp_path, cache_dir):
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     done = store.read_bytes().count(b"\n")
-    assert 1 <= done < len(comps), f"kill landed after {done} of {len(comps)} cells"
+    n_cells = ref["n_cells"]  # the K sweep, the floor cell and the baseline cell
+    assert n_cells == len(comps) + 2
+    assert 1 <= done < n_cells, f"kill landed after {done} of {n_cells} cells"
     resumed = S.run_study(cfg, out=tmp_path / "killed", n_jobs=1, progress=False,
                           cache_dir=cache_dir)
-    assert resumed["n_computed"] == len(comps) - done
-    assert store.read_bytes().count(b"\n") == len(comps)
+    assert resumed["n_computed"] == n_cells - done
+    assert store.read_bytes().count(b"\n") == n_cells
     a = without_timings(read_csv(ref["run_dir"] / "results.csv"))
     b = without_timings(read_csv(resumed["run_dir"] / "results.csv"))
     assert a == b
@@ -719,7 +750,14 @@ def test_combination_tiny_run_writes_every_artefact(combination_run):
                  "combination_error_vs_training_size.png"):
         assert (run_dir / name).is_file(), name
     rows = read_csv(run_dir / "results.csv")
-    comp = [r for r in rows if r["part"] == "components"]
+    # the baselines and the floor, then the rows at the K chosen per trial, apart
+    base = [r for r in rows if r.get("baseline")]
+    assert {r["method"] for r in base} == {"demo-weights", *TINY_BASELINES}
+    assert {r["method"] for r in rows if r.get("k_selection")} == {
+        f"{m}@val-K" for m in {r["method"] for r in rows if r["part"] == "components"
+                               and not r.get("baseline") and not r.get("k_selection")}}
+    comp = [r for r in rows if r["part"] == "components" and not r.get("baseline")
+            and not r.get("k_selection")]
     methods = {r["method"] for r in comp}
     assert methods == {f"product/{g}" for g in cfg.gates} | {"single", "single/knn",
                                                             "single/best-pair", "gmr"}
@@ -972,8 +1010,11 @@ def test_report_only_renders_an_interrupted_run_from_its_finished_cells(single_r
     again = S.run_study(cfg, out=out, n_jobs=1, progress=False, report_only=True)
     assert again["n_computed"] == 0
     assert store.read_bytes().count(b"\n") == 2  # nothing computed, nothing appended
-    assert "Interrupted run: 2 of 4 final cells finished" in (run_dir / "summary.md").read_text()
-    assert len(read_csv(run_dir / "results.csv")) == 2 * len(cfg.methods) * 3
+    n_cells = 4 + len(cfg.tasks) * cfg.trials * (1 + len(TINY_BASELINES))
+    assert f"Interrupted run: 2 of {n_cells} final cells finished" in \
+        (run_dir / "summary.md").read_text()
+    # two K cells of task1, then each method again at the K chosen on validation
+    assert len(read_csv(run_dir / "results.csv")) == 3 * len(cfg.methods) * 3
     assert rebuild_and_compare(run_dir) > 0
 
 

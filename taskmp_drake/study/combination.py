@@ -30,7 +30,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from taskmp_drake.study import evaluate as E, logs
+from taskmp_drake.baselines import BASELINES
+from taskmp_drake.study import baselines as SB, evaluate as E, logs
 from taskmp_drake.study.config import ConfigError, StudyConfig, option, thesis
 from taskmp_drake.study.data import base_task, cell_data, make_task, task_names
 from taskmp_drake.study.selection import Choice, prior_and_knn_cells
@@ -108,6 +109,9 @@ class Config(StudyConfig):
                          metavar="GATE")
     baselines: list = option(["single", "gmr"], "baselines with 2 K components", "strs",
                              choices=("single", "gmr"))
+    baseline_methods: list = option(list(BASELINES), "baselines from outside the thesis "
+                                    "(taskmp_drake.baselines) on the combined task", "strs",
+                                    choices=lambda: tuple(BASELINES), metavar="BASELINE")
     surface_components: int = option(5, "components per factor of the decision surfaces (Fig. 16)",
                                      "int", minimum=1)
     surface_grid: int = option(61, "decision-surface grid points per axis", "int", minimum=2)
@@ -203,7 +207,14 @@ def cells(cfg, chosen):
     out = []
     for task in cfg.tasks:
         out += _task_cells(cfg, chosen, task)
-    return out
+    return out + SB.cells(cfg, cfg.baseline_methods, part="components", range_setting="wide",
+                          n_used=cfg.n_train)
+
+
+def derived_rows(cfg, rows):
+    """Rows of every K-swept method at the K chosen per trial on that trial's validation set."""
+    comp = [r for r in rows if r.get("part") == "components"]
+    return SB.selected_k_rows(comp, set(_methods(cfg)), group=("task", "part"))
 
 
 def has_surface(task):
@@ -289,8 +300,11 @@ def surface_grid(task, n):
 
 def cell(p):
     """One cell: ``model_kind`` product (every gate), single (M K, own gating; for reference also
-    KNN and the exhaustive selection over its experts) or gmr (M K), M = number of sub-tasks."""
+    KNN and the exhaustive selection over its experts) or gmr (M K), M = number of sub-tasks;
+    or one baseline of :mod:`taskmp_drake.baselines` (:func:`.baselines.cell`)."""
 
+    if "baseline" in p:
+        return _with_groups(SB.cell(p), error_groups(p["task"]))
     sets, Xtr, Wtr = cell_data(p, ("train", "validation", "test"))
     task, basis = sets["train"].task, sets["train"].basis
     data = {"train": Xtr, "validation": sets["validation"].X, "test": sets["test"].X}
@@ -300,13 +314,18 @@ def cell(p):
     ctx = E.gate_context(task, basis, p["criterion"], p["model_seed"], len(Xtr), **_gate_prior(p),
                          knn_neighbors=p["knn_neighbors"], n_candidates=p["n_candidates"])
     rows, cache = [], {}
+    mask = SB.test_mask(sets, p.get("n_used"))
+
+    def rows_for(*args):  # the evaluate rows plus the near-jump split of the test row
+        return SB.rows_for(*args, mask=mask)
+
     if p["model_kind"] == "product":
         product, info = _fit_product(p, Xtr, Wtr)
         extras.update(info)
         surfaces = {}
         for name in p["gates"]:
             gate, entry = E.fitted_gate(name, product, Xtr, Wtr, ctx, cache)
-            rows += E.rows_for(f"product/{name}", task, basis, E.gate_predict(product, gate), data,
+            rows += rows_for(f"product/{name}", task, basis, E.gate_predict(product, gate), data,
                                p["trial"], {**extras, "fk_per_query":
                                             entry.fk_per_query(product.n_experts, ctx)})
             if p.get("surface"):
@@ -318,19 +337,19 @@ def cell(p):
     elif p["model_kind"] == "single":
         model, info = E.fit_taskmp(p["model"], KM, p["model_seed"], Xtr, Wtr)
         extras.update(info)
-        rows += E.rows_for("single", task, basis, model.predict, data, p["trial"],
+        rows += rows_for("single", task, basis, model.predict, data, p["trial"],
                            {**extras, "fk_per_query": 0})
         if p["part"] == "components":
             for name, label in (("knn", "single/knn"), ("best-pair", "single/best-pair")):
                 gate, entry = E.fitted_gate(name, model, Xtr, Wtr, ctx, cache)
-                rows += E.rows_for(label, task, basis, E.gate_predict(model, gate), data,
+                rows += rows_for(label, task, basis, E.gate_predict(model, gate), data,
                                    p["trial"], {**extras, "fk_per_query":
                                                 entry.fk_per_query(KM, ctx)})
     elif p["model_kind"] == "gmr":
         t0 = time.perf_counter()
         predict = _gmr_predict(Xtr, Wtr, KM, p["model_seed"], p["model"]["reg_covar"])
         extras["fit_seconds"] = time.perf_counter() - t0
-        rows += E.rows_for("gmr", task, basis, predict, data, p["trial"],
+        rows += rows_for("gmr", task, basis, predict, data, p["trial"],
                            {**extras, "fk_per_query": 0})
     else:
         raise ValueError(f"unknown model kind {p['model_kind']!r}")
@@ -381,6 +400,38 @@ def report(cfg, run_dir, rows, log):
     figures += logs.examples(log, run_dir, cfg, comp, "product/knn" if "knn" in cfg.gates
                              else f"product/{cfg.gates[0]}")
     return figures, sections
+
+
+def _baseline_tables(cfg, task, present):
+    """The floor, every method side by side (K chosen per trial on validation), and the claims
+    at equal information: without FK at query time, and with FK at a stated budget."""
+    M = len(sub_tasks(task))
+    where = {"task": task, "part": "components"}
+    methods = _methods(cfg)
+    out = [SB.floor_table(f"{task}: representation floor, test-cycle task MSE of the test "
+                          f"demonstrations' own weights ({cfg.weight_fit} fit)", where),
+           SB.method_table(f"{task}: every method, test MSE at the K chosen per trial on its "
+                           "validation set (TaskMP products, single, gmr) beside the baselines",
+                           where, SB.method_rows(methods, cfg.baseline_methods))]
+    no_fk = [m for m in methods if m in ("product/knn", "product/gaussian", "single", "gmr")]
+    fk = [(m, b) for m, b in (("product/verified", str(cfg.n_candidates)),
+                              ("product/best-pair", f"K^{M}"), ("single/best-pair", f"{M} K"))
+          if m in methods]
+    claims = SB.equal_information_claims(where, no_fk, fk, cfg.baseline_methods)
+    if "product/best-pair" in methods and "single/best-pair" in methods:
+        w = {**where, "split": "test"}
+        claims.append((f"with FK: the product's exhaustive selection (K^{M} FK / query) below "
+                       f"the single TaskMP's exhaustive selection over its {M} K experts "
+                       f"({M} K FK / query)", {**w, "method": SB.selected("product/best-pair")},
+                       {**w, "method": SB.selected("single/best-pair")}))
+    if claims:
+        out.append(claims_table(f"{task}: claims at equal information (paired trials, K chosen "
+                                "per trial on validation)", claims))
+        for value, part in (("mse_near_jump", "near a jump"), ("mse_smooth", "elsewhere")):
+            out.append(claims_table(f"{task}: the same claims on the test points {part} (nearest "
+                                    f"training demo's posture > {SB.JUMP_RAD:g} rad away: "
+                                    "near a jump)", claims, value=value))
+    return out
 
 
 def _task_report(cfg, run_dir, rows, log, task):
@@ -500,6 +551,7 @@ def _task_report(cfg, run_dir, rows, log, task):
     for col, label in values:
         tables.append(claims_table(f"{task}: claims at the largest K (paired trials), {label}",
                                    claims, value=col))
+    tables += _baseline_tables(cfg, task, present)
     text = [f"Thesis: {th.get('text', '')}" if task == "task1" else
             f"Not in the thesis (which combines the two heights of Task1): one factor per "
             f"sub-task of {task} ({', '.join(sub_tasks(task))}), each on its own columns of x.",

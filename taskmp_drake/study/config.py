@@ -181,6 +181,10 @@ class StudyConfig:
     n_init: int = option(1, "EM restarts of every TaskMP", "int", minimum=1)
     n_basis: int = option(10, "ProMP basis functions per joint", "int", minimum=1)
     n_times: int = option(100, "time samples of each demonstration", "int", minimum=2)
+    weight_fit: str = option("via-exact", "demonstration weight fit: the ridge fit constrained to "
+                             "reproduce the via posture exactly, or the thesis's plain ridge fit "
+                             "(Eq. 6; its basis stores the via posture as 0.999 q_v)", "str",
+                             choices=("via-exact", "ridge"))
 
     def __post_init__(self):
         for f in dataclasses.fields(self):
@@ -233,7 +237,7 @@ class StudyConfig:
                 "tol": self.tol, "max_iter": self.max_iter, "n_init": self.n_init}
 
     def demo_options(self):
-        return {"n_basis": self.n_basis, "n_times": self.n_times}
+        return {"n_basis": self.n_basis, "n_times": self.n_times, "weight_fit": self.weight_fit}
 
     def fields(self):
         return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}

@@ -290,6 +290,12 @@ def run(cfg, out="logs", run_id=None, n_jobs=None, scheduler=None, progress=True
             else:
                 rows = run_sweep(partial(call_cell, "cell", cfg.STUDY, cache_dir), cells, store,
                                  on_result=on_result, **sweep)
+            # rows a study derives from its cells (e.g. the K chosen per trial on validation)
+            derived = getattr(module, "derived_rows", None)
+            if derived is not None:
+                extra = derived(cfg, rows)
+                logs.cell(log, extra)
+                rows = rows + extra
             table = logs.strip_artefacts(rows)
             atomic_write(run_dir / "results.csv", csv_text(table))
             figures, sections = module.report(cfg, run_dir, rows, log)

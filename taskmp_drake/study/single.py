@@ -11,7 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from taskmp_drake.study import evaluate as E, logs
+from taskmp_drake.baselines import BASELINES
+from taskmp_drake.study import baselines as SB, evaluate as E, logs
 from taskmp_drake.study.config import ConfigError, StudyConfig, option, thesis
 from taskmp_drake.study.selection import Choice, prior_and_knn_cells
 from taskmp_drake import plotting
@@ -43,6 +44,9 @@ class Config(StudyConfig):
                                minimum=1)
     selection_components: list = option([20, 50], "components at which hyper-parameters are "
                                          "selected", "ints", minimum=1, metavar="K")
+    baseline_methods: list = option(list(BASELINES), "baselines from outside the thesis "
+                                    "(taskmp_drake.baselines) beside the TaskMP methods", "strs",
+                                    choices=lambda: tuple(BASELINES), metavar="BASELINE")
 
     def check(self):
         super().check()
@@ -96,18 +100,30 @@ def cells(cfg, chosen):
                             "model": cfg.model_options(rc), "reg_covar": rc, "methods": cfg.methods,
                             "knn_neighbors": chosen["knn_neighbors"][task],
                             "n_candidates": cfg.n_candidates})
-    return out
+    return out + SB.cells(cfg, cfg.baseline_methods)
+
+
+def gate_ctx(p, task, basis, n_train):
+    """The gate context of a final cell: the re-learned Gaussian gate of ``verified`` gets the
+    TaskMP's covariance prior in the TaskMP's meaning (the chosen ``reg_covar``, standardised)."""
+    return E.gate_context(task, basis, p["criterion"], p["model_seed"], n_train,
+                          knn_neighbors=p["knn_neighbors"], n_candidates=p["n_candidates"],
+                          reg_covar=p["model"]["reg_covar"],
+                          standardize=p["model"]["standardize"])
 
 
 def cell(p):
-    """One TaskMP with K components, evaluated by each method on train, validation and test."""
+    """One TaskMP with K components, evaluated by each method on train, validation and test (or
+    one baseline of :mod:`taskmp_drake.baselines`, :func:`.baselines.cell`)."""
 
+    if "baseline" in p:
+        return SB.cell(p)
     sets, Xtr, Wtr = cell_data(p, ("train", "validation", "test"))
     task, basis = sets["train"].task, sets["train"].basis
     model, info = E.fit_taskmp(p["model"], p["n_components"], p["model_seed"], Xtr, Wtr)
     data = {"train": Xtr, "validation": sets["validation"].X, "test": sets["test"].X}
-    ctx = E.gate_context(task, basis, p["criterion"], p["model_seed"], len(Xtr),
-                         knn_neighbors=p["knn_neighbors"], n_candidates=p["n_candidates"])
+    mask = SB.test_mask(sets)
+    ctx = gate_ctx(p, task, basis, len(Xtr))
     rows, cache = [], {}
     P = p["n_components"]
     for method in p["methods"]:
@@ -116,14 +132,41 @@ def cell(p):
         else:
             gate, entry = E.fitted_gate(method, model, Xtr, Wtr, ctx, cache)
             predict, fk = E.gate_predict(model, gate), entry.fk_per_query(P, ctx)
-        rows += E.rows_for(method, task, basis, predict, data, p["trial"],
-                           {**info, "fk_per_query": fk})
+        rows += SB.rows_for(method, task, basis, predict, data, p["trial"],
+                            {**info, "fk_per_query": fk}, mask)
     hist = np.asarray(getattr(model, "log_likelihood_history_", []), dtype=float)
     rows[0].setdefault("artefacts", {})["loglik"] = hist
     return rows
 
 
+def derived_rows(cfg, rows):
+    """Rows of every TaskMP method at the K chosen per trial on that trial's validation set."""
+    return SB.selected_k_rows(rows, cfg.methods)
+
+
 # ---------------------------------------------------------------------------- report
+
+
+def baseline_tables(cfg, task):
+    """The floor, every method side by side, and the claims at equal information."""
+    where = {"task": task}
+    out = [SB.floor_table(f"{task}: representation floor, test-cycle task MSE of the test "
+                          f"demonstrations' own weights ({cfg.weight_fit} fit)", where),
+           SB.method_table(f"{task}: every method, test MSE at the K chosen per trial on its "
+                           "validation set (TaskMP) beside the baselines", where,
+                           SB.method_rows(cfg.methods, cfg.baseline_methods))]
+    no_fk = [m for m in cfg.methods if m in ("gating", "knn")]
+    fk = [(m, f"{cfg.n_candidates}" if m == "verified" else "K") for m in cfg.methods
+          if m in ("verified", "best-pair")]
+    claims = SB.equal_information_claims(where, no_fk, fk, cfg.baseline_methods)
+    if claims:
+        out.append(claims_table(f"{task}: claims at equal information (paired trials, K chosen "
+                                "per trial on validation)", claims))
+        for value, part in (("mse_near_jump", "near a jump"), ("mse_smooth", "elsewhere")):
+            out.append(claims_table(f"{task}: the same claims on the test points {part} (nearest "
+                                    f"training demo's posture > {SB.JUMP_RAD:g} rad away: "
+                                    "near a jump)", claims, value=value))
+    return out
 
 
 ZOOM = {"task1": 15, "task2": 10, "task2-wide": 10}
@@ -190,6 +233,7 @@ def report(cfg, run_dir, rows, log):
                                {**g, "n_components": K}))
         if claims:
             tables.append(claims_table(f"{task}: claims (paired trials)", claims))
+        tables += baseline_tables(cfg, task)
         text = []
         if task in th:
             t = th[task]

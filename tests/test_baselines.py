@@ -1,0 +1,97 @@
+"""Baselines from outside the thesis (issue 21): the Gauss-Newton step against an independent
+least-squares solve, the weight-space posture shift, every registered baseline on a small set,
+and the single study's verified gate getting the chosen prior (issue 26)."""
+
+import numpy as np
+import pytest
+
+from taskmp_drake import gates as G
+from taskmp_drake.baselines import (BASELINES, _WeightCoordinates, fit_baseline,
+                                    gauss_newton_steps, posture_shift_weights, via_postures)
+from taskmp_drake.demos import generate_demos
+from taskmp_drake.evaluation import task_errors
+from taskmp_drake.promp import Basis
+from taskmp_drake.study import single
+from taskmp_drake.tasks import make_task
+
+
+@pytest.fixture(scope="module")
+def sets(tmp_path_factory):
+    d = tmp_path_factory.mktemp("demos")
+    kw = dict(progress=False, polish="verify", cache_dir=d)
+    return {s: generate_demos("task2", n, seed, **kw)
+            for s, n, seed in (("train", 60, 11), ("validation", 20, 12), ("test", 20, 13))}
+
+
+def test_gauss_newton_step_is_the_min_norm_least_squares_step():
+    task = make_task("task1")
+    rng = np.random.RandomState(0)
+    q = rng.uniform(-1, 1, (5, task.n_links))
+    X = task.sample(5, 1)
+    r, J = task.residual_and_jacobian(q, X)
+    want = np.stack([q[n] - np.linalg.lstsq(J[n], r[n], rcond=None)[0] for n in range(5)])
+    np.testing.assert_allclose(gauss_newton_steps(task, q, X, 1), want, atol=1e-10)
+    np.testing.assert_array_equal(gauss_newton_steps(task, q, X, 0), q)
+    with pytest.raises(ValueError, match="n_steps"):
+        gauss_newton_steps(task, q, X, -1)
+
+
+def test_gauss_newton_converges_quadratically_near_a_solution(sets):
+    tr = sets["train"]
+    q0 = tr.q_v[:10] + 1e-3 * np.random.RandomState(1).randn(10, tr.q_v.shape[1])
+    res = [np.abs(tr.task.residual(gauss_newton_steps(tr.task, q0, tr.X[:10], k), tr.X[:10])).max()
+           for k in range(3)]
+    assert res[1] < 1e-2 * res[0] and res[2] < 1e-2 * res[1]  # quadratic: each step squares
+
+
+def test_posture_shift_moves_the_via_posture_exactly():
+    b = Basis(10)
+    e = posture_shift_weights(b, 0.5)
+    assert abs(b.features(np.array([0.5]))[0] @ e - 1.0) < 1e-14
+
+
+def test_weight_coordinates_round_trip(sets):
+    W = sets["train"].W
+    c = _WeightCoordinates().fit(W)
+    assert c.basis.shape[0] <= sets["train"].q_v.shape[1]
+    np.testing.assert_allclose(c.back(c.forward(W)), W, atol=1e-12)
+
+
+@pytest.mark.parametrize("name", sorted(BASELINES))
+def test_every_baseline_predicts_weights(sets, name):
+    tr, va, te = sets["train"], sets["validation"], sets["test"]
+    ctx = {"task": tr.task, "basis": tr.basis, "random_state": 13}
+    est, seconds = fit_baseline(name, ctx, tr.X, tr.W, va.X, va.W)
+    W = est.predict(te.X)
+    assert W.shape == te.W.shape and np.all(np.isfinite(W)) and seconds >= 0
+    mse = np.mean(np.sum(task_errors(te.task, te.basis, W, te.X), axis=1))
+    assert mse < np.mean(np.sum((te.X - te.X.mean(0)) ** 2, axis=1))  # better than the mean
+    if name == "online":  # the solver with the test set's seed reproduces the test demos
+        np.testing.assert_allclose(W, te.W, atol=1e-8)
+    if name.startswith("nearest"):  # the via posture moved by GN steps from the nearest demo
+        assert mse < 1e-3
+
+
+def test_nearest_with_zero_steps_is_the_nearest_demo(sets):
+    from taskmp_drake.baselines import NearestIKBaseline
+
+    tr = sets["train"]
+    est = NearestIKBaseline({"task": tr.task, "basis": tr.basis}, 0).fit(tr.X, tr.W)
+    np.testing.assert_allclose(est.predict(tr.X[:5]), tr.W[:5], atol=1e-12)
+    np.testing.assert_allclose(via_postures(tr.task, tr.basis, tr.W[:5]), tr.q_v[:5], atol=1e-12)
+
+
+def test_unknown_baseline():
+    with pytest.raises(ValueError, match="unknown baseline"):
+        fit_baseline("svr", {}, np.zeros((2, 1)), np.zeros((2, 1)), None, None)
+
+
+def test_single_study_verified_gate_gets_the_chosen_prior(sets):
+    """Issue 26: the verified gate's Gaussian gate is built with the cell's reg_covar,
+    standardised, not GaussianGate's defaults (1e-6, unstandardised)."""
+    tr = sets["train"]
+    p = {"criterion": "constraint", "model_seed": 1, "knn_neighbors": 3, "n_candidates": 3,
+         "model": {"reg_covar": 3e-2, "standardize": True}}
+    gate = G.GATES["verified"].make(single.gate_ctx(p, tr.task, tr.basis, len(tr.X)))
+    inner = gate.gate
+    assert isinstance(inner, G.GaussianGate) and inner.reg_covar == 3e-2 and inner.standardize is True
