@@ -130,31 +130,60 @@ def test_selection_rule_against_an_independent_computation(single_run):
     rows = read_csv(run_dir / "selection.csv")
     sel = json.loads((run_dir / "selection.json").read_text())
     assert {r["split"] for r in rows} == {"validation"}
+    assert cfg.selection_scope == "per-trial"  # the default: every trial chooses on its own
     for task in cfg.tasks:
-        scores = {}
-        for v in cfg.reg_covar_grid:
-            per_k = {}
-            for r in rows:
-                if r["task"] == task and r["method"] == "gating" and float(r["reg_covar"]) == v:
-                    per_k.setdefault(r["n_components"], []).append(float(r["mse"]))
-            scores[v] = np.exp(np.mean([np.log(np.median(x)) for x in per_k.values()]))
-        best = min(cfg.reg_covar_grid, key=lambda v: (scores[v], cfg.reg_covar_grid.index(v)))
-        assert sel["chosen"]["reg_covar"][task] == best
-    # the final cells use the chosen values
+        for trial in range(cfg.trials):
+            scores = {}
+            for v in cfg.reg_covar_grid:
+                per_k = {}
+                for r in rows:
+                    if r["task"] == task and r["method"] == "gating" and float(r["reg_covar"]) == v \
+                            and int(r["trial"]) == trial:
+                        per_k.setdefault(r["n_components"], []).append(float(r["mse"]))
+                scores[v] = np.exp(np.mean([np.log(np.median(x)) for x in per_k.values()]))
+            best = min(cfg.reg_covar_grid, key=lambda v: (scores[v], cfg.reg_covar_grid.index(v)))
+            assert sel["chosen"]["reg_covar"][task][str(trial)] == best
+    # the final cells use the chosen values of their trial
     for r in read_csv(run_dir / "results.csv"):
         if r.get("baseline") or r["method"] == "demo-weights":  # no covariance prior, no KNN
             continue
-        assert float(r["reg_covar"]) == sel["chosen"]["reg_covar"][r["task"]]
+        assert float(r["reg_covar"]) == sel["chosen"]["reg_covar"][r["task"]][r["trial"]]
         assert json.loads(r["model"])["reg_covar"] == float(r["reg_covar"])
-        assert int(r["knn_neighbors"]) == sel["chosen"]["knn_neighbors"][r["task"]]
+        assert int(r["knn_neighbors"]) == sel["chosen"]["knn_neighbors"][r["task"]][r["trial"]]
     assert "Rule:" in (run_dir / "selection.md").read_text()
+
+
+def test_per_trial_selection_chooses_on_each_trials_rows_alone():
+    """Two trials whose validation errors prefer different priors: per trial, each keeps its own
+    choice (and its edge flag); pooled, the median over the trials decides for both."""
+    from taskmp_drake.study import selection
+
+    choice = selection.Choice("reg_covar", "reg_covar_grid", "gating")
+    grid = [1e-3, 1e-2, 1e-1]
+    mse = {0: {1e-3: 1.0, 1e-2: 2.0, 1e-1: 3.0}, 1: {1e-3: 9.0, 1e-2: 1.0, 1e-1: 2.0},
+           2: {1e-3: 9.0, 1e-2: 1.5, 1e-1: 0.5}}
+    rows = [{"split": "validation", "task": "task2", "method": "gating", "reg_covar": v,
+             "n_components": 1, "trial": t, "mse": mse[t][v]} for t in mse for v in grid]
+    cfg = tiny("single", tasks=["task2"], components=[1], reg_covar_grid=grid, trials=3)
+    chosen, table = selection.choose(cfg, (choice,), rows)
+    assert chosen == {"reg_covar": {"task2": {"0": 1e-3, "1": 1e-2, "2": 1e-1}}}
+    assert [t["trial"] for t in table if t["chosen"]] == [0, 1, 2]
+    assert selection.value(chosen, "reg_covar", "task2", 1) == 1e-2
+    note = selection.edge_note(chosen, {"reg_covar": grid})
+    assert "1e-3" in note.replace("0.001", "1e-3") and "task2 (1 of 3 trials)" in note
+    pooled = tiny("single", tasks=["task2"], components=[1], reg_covar_grid=grid, trials=3,
+                  selection_scope="pooled")
+    chosen, _ = selection.choose(pooled, (choice,), rows)
+    assert chosen == {"reg_covar": {"task2": 1e-2}}  # medians 9, 1.5, 2
+    assert selection.value(chosen, "reg_covar", "task2", 2) == 1e-2
 
 
 def test_selection_flags_a_value_chosen_at_the_end_of_its_grid():
     """A choice at either end of its grid is flagged in the table and in selection.md; inside, not."""
     from taskmp_drake.study import selection
 
-    cfg = tiny("single", tasks=["task2"], components=[1], reg_covar_grid=[1e-3, 1e-2, 1e-1])
+    cfg = tiny("single", tasks=["task2"], components=[1], reg_covar_grid=[1e-3, 1e-2, 1e-1],
+               selection_scope="pooled")  # synthetic rows without trials
     choice = selection.Choice("reg_covar", "reg_covar_grid", "gating")
     for best, edge in ((1e-2, False), (1e-3, True), (1e-1, True)):
         rows = [{"split": "validation", "task": "task2", "method": "gating", "reg_covar": v,

@@ -34,7 +34,7 @@ from taskmp_drake.baselines import BASELINES
 from taskmp_drake.study import baselines as SB, evaluate as E, logs
 from taskmp_drake.study.config import ConfigError, StudyConfig, option, thesis
 from taskmp_drake.study.data import base_task, cell_data, make_task, task_names
-from taskmp_drake.study.selection import Choice, prior_and_knn_cells
+from taskmp_drake.study.selection import Choice, prior_and_knn_cells, value
 from taskmp_drake import gates as G, plotting
 from taskmp_drake.gates import GATES
 from taskmp_drake.product import ProductTaskMP
@@ -109,6 +109,10 @@ class Config(StudyConfig):
                          metavar="GATE")
     baselines: list = option(["single", "gmr"], "baselines with 2 K components", "strs",
                              choices=("single", "gmr"))
+    selection_scope: str = option("per-trial", "choose the hyper-parameters on each trial's own "
+                                  "validation set (per-trial: the intervals include the "
+                                  "selection's variability) or once on all trials (pooled)", "str",
+                                  choices=("per-trial", "pooled"))
     baseline_methods: list = option(list(BASELINES), "baselines from outside the thesis "
                                     "(taskmp_drake.baselines) on the combined task", "strs",
                                     choices=lambda: tuple(BASELINES), metavar="BASELINE")
@@ -224,15 +228,17 @@ def has_surface(task):
 
 def _task_cells(cfg, chosen, task):
     splits = ("train", "validation", "test")
-    rc, kn = chosen["reg_covar"][task], chosen["knn_neighbors"][task]
-    extra = {"model": cfg.model_options(rc), "reg_covar": rc, "knn_neighbors": kn,
-             "n_candidates": cfg.n_candidates}
+    def extras(t):  # the trial's chosen prior and neighbours (pooled: the same for every trial)
+        rc, kn = value(chosen, "reg_covar", task, t), value(chosen, "knn_neighbors", task, t)
+        return {"model": cfg.model_options(rc), "reg_covar": rc, "knn_neighbors": kn,
+                "n_candidates": cfg.n_candidates}
+
     out = []
     surf_K = nearest(cfg.components, cfg.surface_components) if has_surface(task) else None
     for K in cfg.components:
         for kind in ["product"] + list(cfg.baselines):
             for t in range(cfg.trials):
-                c = {**cfg.cell_params(task, t, K, splits), **extra, "part": "components",
+                c = {**cfg.cell_params(task, t, K, splits), **extras(t), "part": "components",
                      "model_kind": kind, "range_setting": "wide", "n_used": cfg.n_train}
                 if kind == "product":
                     c.update(gates=cfg.gates, surface=bool(t == 0 and K == surf_K),
@@ -243,7 +249,7 @@ def _task_cells(cfg, chosen, task):
             for kind in ("product", "single"):
                 for t in range(cfg.trials):
                     c = {**cfg.cell_params(range_key(task, rs), t, cfg.size_components, splits),
-                         **extra, "part": "sizes", "model_kind": kind, "range_setting": rs,
+                         **extras(t), "part": "sizes", "model_kind": kind, "range_setting": rs,
                          "n_used": n}
                     if kind == "product":
                         c.update(gates=[g for g in cfg.gates if g != "product-of-gatings"],

@@ -12,6 +12,13 @@ the earlier grid value). A choice with ``after`` is made on the rows at the valu
 for those fields (e.g. KNN neighbours at the chosen prior). The grid, the rule and the table of
 scores are written to the run folder (``selection.md``, ``selection.json``, ``selection.csv``);
 a value chosen at an end of its grid is flagged there (the optimum may lie outside the grid).
+
+Scope: a study whose configuration has ``selection_scope = "per-trial"`` applies the rule to each
+trial's validation rows alone, so trial t's final cells use the values trial t chose
+(``chosen[param][task][str(t)]``, read with :func:`value`): the intervals over trials then include
+the selection's variability. It costs no extra fits (the selection cells are per trial anyway);
+each choice is decided on one validation set instead of the median over all trials, so it is
+noisier. ``"pooled"`` (and studies without the field) choose one value per task for every trial.
 """
 
 import math
@@ -52,8 +59,39 @@ def candidates(cfg, choice):
     return [given] if given is not None else list(getattr(cfg, choice.grid))
 
 
+def value(chosen, param, task, trial):
+    """The value of ``param`` for ``task`` that trial ``trial``'s cells use (pooled or per trial)."""
+    v = chosen[param][task]
+    return v[str(trial)] if isinstance(v, dict) else v
+
+
+def _validation_only(rows):
+    bad = {r.get("split") for r in rows} - {"validation"}
+    if bad:
+        raise ValueError(f"selection got rows of split(s) {sorted(bad)}; it reads validation only")
+
+
+def per_trial(cfg):
+    return getattr(cfg, "selection_scope", "pooled") == "per-trial"
+
+
 def choose(cfg, choices, rows):
-    """Apply :data:`RULE`; return ``(chosen, table)``.
+    """Apply :data:`RULE` (per trial when ``cfg.selection_scope == "per-trial"``)."""
+    _validation_only(rows)
+    if not per_trial(cfg):
+        return choose_pooled(cfg, choices, rows)
+    chosen, table = {ch.param: {task: {} for task in cfg.tasks} for ch in choices}, []
+    for t in sorted({r["trial"] for r in rows}):
+        c, tab = choose_pooled(cfg, choices, [r for r in rows if r["trial"] == t])
+        for param, per_task in c.items():
+            for task, v in per_task.items():
+                chosen[param][task][str(t)] = v
+        table += [{**row, "trial": t} for row in tab]
+    return chosen, table
+
+
+def choose_pooled(cfg, choices, rows):
+    """Apply :data:`RULE` to all trials' rows together; return ``(chosen, table)``.
 
     Parameters
     ----------
@@ -67,9 +105,7 @@ def choose(cfg, choices, rows):
     table : list of dict
         One row per (param, task, candidate): score, trials, chosen flag.
     """
-    bad = {r.get("split") for r in rows} - {"validation"}
-    if bad:
-        raise ValueError(f"selection got rows of split(s) {sorted(bad)}; it reads validation only")
+    _validation_only(rows)
     chosen, table = {}, []
     for ch in choices:
         chosen[ch.param] = {}
@@ -112,12 +148,16 @@ def edge_note(chosen, grids):
     edges = []
     for param, per_task in chosen.items():
         by_value = {}
-        for task, value in per_task.items():
-            if at_grid_edge(value, grids.get(param, [])):
-                by_value.setdefault(value, []).append(task)
-        for value, tasks in by_value.items():
+        for task, v in per_task.items():
+            per = v if isinstance(v, dict) else {None: v}  # per trial, or one value
+            at = [t for t, x in per.items() if at_grid_edge(x, grids.get(param, []))]
+            for x in dict.fromkeys(per[t] for t in at):
+                n = sum(per[t] == x for t in at)
+                by_value.setdefault(x, []).append(
+                    task if None in per else f"{task} ({n} of {len(per)} trials)")
+        for x, tasks in by_value.items():
             where = ", ".join(tasks) if len(tasks) <= 3 else f"{len(tasks)} of {len(per_task)} units"
-            edges.append(f"`{param}` = {value!r} for {where}")
+            edges.append(f"`{param}` = {x!r} for {where}")
     return ("> Chosen at an end of its grid (the best value may lie outside it): "
             + "; ".join(edges) + ".") if edges else ""
 
@@ -132,15 +172,25 @@ def markdown(cfg, choices, table):
                      if given is not None else f"grid {candidates(cfg, ch)}, decided by the "
                      f"`{ch.method}` rows" + (f" at the chosen {', '.join(ch.after)}"
                                               if ch.after else "")))
-    note = edge_note({ch.param: {t["task"]: t["value"] for t in table if t["param"] == ch.param
-                                  and t["chosen"]} for ch in choices},
-                     {ch.param: candidates(cfg, ch) for ch in choices})
+    chosen = {}
+    for t in table:
+        if t["chosen"]:
+            slot = chosen.setdefault(t["param"], {})
+            if "trial" in t:
+                slot.setdefault(t["task"], {})[str(t["trial"])] = t["value"]
+            else:
+                slot[t["task"]] = t["value"]
+    note = edge_note(chosen, {ch.param: candidates(cfg, ch) for ch in choices})
+    if per_trial(cfg):
+        lines.append("- scope: each trial chooses on its own validation set (the rows carry "
+                     "their trial); its final cells use its own choice")
     if note:
         lines += ["", note]
     lines += ["", markdown_table(
         ["parameter", "task", "value", "at K", "trials", "score (validation MSE)", "chosen"],
         [[t["param"], t["task"], str(t["value"]), " ".join(map(str, t["components"])),
-          str(t["trials"]), t["score"], "**yes**" if t["chosen"] else ""] for t in table])]
+          str(t["trials"]) if "trial" not in t else f"trial {t['trial']}", t["score"],
+          "**yes**" if t["chosen"] else ""] for t in table])]
     return "\n".join(lines)
 
 

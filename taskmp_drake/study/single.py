@@ -14,7 +14,7 @@ import numpy as np
 from taskmp_drake.baselines import BASELINES
 from taskmp_drake.study import baselines as SB, evaluate as E, logs
 from taskmp_drake.study.config import ConfigError, StudyConfig, option, thesis
-from taskmp_drake.study.selection import Choice, prior_and_knn_cells
+from taskmp_drake.study.selection import Choice, prior_and_knn_cells, value
 from taskmp_drake import plotting
 from taskmp_drake.gates import GATES
 from taskmp_drake.study.data import cell_data
@@ -44,6 +44,10 @@ class Config(StudyConfig):
                                minimum=1)
     selection_components: list = option([20, 50], "components at which hyper-parameters are "
                                          "selected", "ints", minimum=1, metavar="K")
+    selection_scope: str = option("per-trial", "choose the hyper-parameters on each trial's own "
+                                  "validation set (per-trial: the intervals include the "
+                                  "selection's variability) or once on all trials (pooled)", "str",
+                                  choices=("per-trial", "pooled"))
     baseline_methods: list = option(list(BASELINES), "baselines from outside the thesis "
                                     "(taskmp_drake.baselines) beside the TaskMP methods", "strs",
                                     choices=lambda: tuple(BASELINES), metavar="BASELINE")
@@ -95,10 +99,10 @@ def cells(cfg, chosen):
     for task in cfg.tasks:
         for K in cfg.components:
             for t in range(cfg.trials):
-                rc = chosen["reg_covar"][task]
+                rc = value(chosen, "reg_covar", task, t)
                 out.append({**cfg.cell_params(task, t, K, ("train", "validation", "test")),
                             "model": cfg.model_options(rc), "reg_covar": rc, "methods": cfg.methods,
-                            "knn_neighbors": chosen["knn_neighbors"][task],
+                            "knn_neighbors": value(chosen, "knn_neighbors", task, t),
                             "n_candidates": cfg.n_candidates})
     return out + SB.cells(cfg, cfg.baseline_methods)
 
