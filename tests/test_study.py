@@ -995,9 +995,54 @@ def test_results_md_tables_equal_the_summary_tables(single_run, tmp_path):
                          "--out", str(out)]) == 0
     text = out.read_text()
     summary = (res["run_dir"] / "summary.md").read_text()
-    blocks = [b for b in text.split("\n\n") if b.startswith("| ")]
+    per_run = text[text.index("\n## single\n"):]  # after the claims index, methods and figures
+    blocks = [b for b in per_run.split("\n\n") if b.startswith("| ")]
     assert len(blocks) >= 4 and all(b in summary for b in blocks)
     assert "--trials 1 --n-train 40" in text  # the command that reproduces the run
+
+
+def test_results_claims_index_pairs_the_second_seed_and_moves_tables_to_the_appendix(
+        single_run, cache_dir, tmp_path):
+    """Two base seeds of one command: the index lists every claim of the seed-0 run with the seed-1
+    verdict beside it, robust only where both hold or both fail; per-run tables go to the
+    appendix; figures are embedded by paths that exist."""
+    import shutil
+
+    from taskmp_drake.study import results
+    from taskmp_drake.study.tables import compare_claim
+
+    cfg, res = single_run
+    root = tmp_path / "logs"
+    shutil.copytree(res["run_dir"], root / "single" / res["run_dir"].name)
+    cfg1 = tiny("single", seed=1)
+    S.run_study(cfg1, out=root, n_jobs=1, progress=False, cache_dir=cache_dir)
+    (tmp_path / "h.md").write_text("# Results\n")
+    out, app = tmp_path / "R.md", tmp_path / "R-appendix.md"
+    assert results.main([str(root), "--header", str(tmp_path / "h.md"), "--out", str(out),
+                         "--appendix", str(app)]) == 0
+    text, appendix = out.read_text(), app.read_text()
+    assert text.index("## Claims index") < text.index("## Every method") < text.index("## Key fig")
+    assert "## single" not in text and "## single" in appendix and "R-appendix.md" in text
+    for img in re.findall(r"!\[[^]]*\]\(([^)]+)\)", text):
+        assert (tmp_path / img).is_file(), img
+    runs = {r["config"]["seed"]: r for r in results.runs(root)}
+    rows = {s_: [results._typed_rows(runs[s_]["run_dir"] / "results.csv")] for s_ in (0, 1)}
+    specs = json.loads((runs[0]["run_dir"] / "tables.json").read_text())
+    index = [ln for ln in text.split("## Claims index")[1].split("## Every method")[0].splitlines()
+             if ln.startswith("| ") and not ln.startswith("| claim")]
+    n = 0
+    for spec in (x for x in specs if x["kind"] == "claims"):
+        for c in spec["claims"]:
+            v = [compare_claim(rows[s_][0], c["a"], c["b"], spec["value"], c.get("factor"))
+                 for s_ in (0, 1)]
+            if v[0] is None:
+                continue
+            line = next(ln for ln in index if ln.startswith(f"| {c['text']} ("))
+            w = [x["verdict"].split(" (")[0] if x else None for x in v]
+            robust = w[0] == w[1] and w[0] in ("holds", "fails")
+            assert ("**robust**" in line) == robust, line
+            n += 1
+    assert n == len(index) > 5
 
 
 def test_results_comparison_pairs_runs_apart_from_the_grids_and_lists_changed_verdicts(monkeypatch):

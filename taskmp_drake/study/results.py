@@ -9,19 +9,27 @@ with the same code as ``summary.md`` -- RESULTS.md cannot drift from the data ei
 ``--compare EARLIER`` adds a table of every claim's verdict in an earlier set of run folders
 beside the current one: runs are paired by study and command line apart from the selection
 grids (:data:`GRID_OPTIONS`), claims by table title and text; changed verdicts are marked.
+
+The first page is a *claims index* (:func:`render_index`): every claim of the runs at the base
+seed, its verdict, ratio [95 % CI], the same claim in the replicate run (the same command with
+another ``--seed``) and the run; a verdict is labelled *robust* only where both seeds give the same
+*holds* or *fails*. Then every method side by side over the studies and tasks (the "every method"
+tables, :func:`render_methods`), and the runs' figures. ``--appendix FILE`` moves the per-run
+tables there (RESULTS.md links to it).
 """
 
 import argparse
 import csv
 import dataclasses
 import json
+import os
 import re
 import sys
 from pathlib import Path
 
 from taskmp_drake.study import selection
 from taskmp_drake.study.registry import STUDIES, get, make_config
-from taskmp_drake.study.tables import compare_claim, fmt, markdown_table, render
+from taskmp_drake.study.tables import cell_stats, compare_claim, fmt, markdown_table, render
 from taskmp_drake.fileio import atomic_write
 
 #: Tables of a run that RESULTS.md shows (titles matching one of these; claims always).
@@ -163,6 +171,111 @@ def render_comparison(earlier_root, current):
     return "\n".join(lines)
 
 
+SEED_OPTION = "--seed"
+
+
+def _replicate_key(run):
+    """Runs that differ only in their base seed share this key."""
+    return (run["study"], tuple(d for d in run["diff"] if not d.startswith(SEED_OPTION + " ")))
+
+
+def replicates(found):
+    """``[(base run, replicate run or None)]``: each run at the default seed with the run of the
+    same command at another seed (the first such, by seed)."""
+    others = {}
+    for r in sorted(found, key=lambda r: r["config"].get("seed", 0)):
+        if any(d.startswith(SEED_OPTION + " ") for d in r["diff"]):
+            others.setdefault(_replicate_key(r), r)
+    return [(r, others.get(_replicate_key(r))) for r in found
+            if not any(d.startswith(SEED_OPTION + " ") for d in r["diff"])]
+
+
+def robustness(a, b):
+    """The label of a claim's verdict ``a`` given the replicate's ``b`` (None: not replicated)."""
+    if b is None:
+        return "not replicated"
+    if a == b and a in ("holds", "fails"):
+        return "robust"
+    if a.startswith("not resolved") and b.startswith("not resolved"):
+        return "not resolved on both seeds"
+    return "not robust"
+
+
+def _verdict_word(v):
+    return "not resolved" if v.startswith("not resolved") else v
+
+
+def render_index(pairs):
+    """Markdown claims index: claim | verdict | ratio [CI] | second seed | run."""
+    body, counts = [], {}
+    for base, rep in pairs:
+        now = claim_verdicts(base)
+        other = claim_verdicts(rep) if rep is not None else {}
+        for (title, text), c in now.items():
+            o = other.get((title, text))
+            label = robustness(_verdict_word(c[3]), None if o is None else _verdict_word(o[3]))
+            counts[label] = counts.get(label, 0) + 1
+            body.append([f"{text} ({title.split(':')[0]})", f"{c[3]} — **{label}**",
+                         f"{fmt(c[0])} [{fmt(c[1])}, {fmt(c[2])}]",
+                         "—" if o is None else f"{_fmt_claim(o)} (seed {rep['config']['seed']})",
+                         f"`{base['study']}/{base['run_dir'].name}`"])
+    if not body:
+        return ""
+    lines = ["## Claims index", "",
+             "Every claim of the runs at the base seed (A / B = geometric mean over paired trials "
+             "[95 % bootstrap CI]) beside the same claim in the run of the same command at a second "
+             "base seed. *robust*: both seeds give the same holds / fails; *not robust*: they "
+             "differ; recomputed from each run's `results.csv`. Counts: "
+             + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())) + ".", "",
+             markdown_table(["claim (table)", "verdict", "A / B [95 % CI]", "second seed", "run"],
+                            body), ""]
+    return "\n".join(lines)
+
+
+def render_methods(pairs):
+    """Every method beside the others: mean test MSE [95 % CI] of the "every method" tables of
+    all base-seed runs, one column per (study, task)."""
+    columns, cells, order = [], {}, []
+    for base, _rep in pairs:
+        specs = json.loads((base["run_dir"] / "tables.json").read_text())
+        mine = [s for s in specs if s["kind"] == "stats" and ": every method," in s["title"]]
+        if not mine:
+            continue
+        rows = _typed_rows(base["run_dir"] / "results.csv")
+        for spec in mine:
+            col = f"{base['study']}: {spec['title'].split(':')[0]}"
+            columns.append(col)
+            for r in spec["rows"]:
+                label = r["label"]
+                if label not in order:
+                    order.append(label)
+                d = cell_stats(rows, {**spec["where"], **r["where"]}, spec["value"])
+                cells[(label, col)] = "—" if d is None else \
+                    f"{fmt(d['mean'])} [{fmt(d['ci_low'])}, {fmt(d['ci_high'])}]"
+    if not columns:
+        return ""
+    body = [[m] + [cells.get((m, c), "—") for c in columns] for m in order]
+    return "\n".join(["## Every method, every task", "",
+                      "Test-cycle task MSE, mean over trials [95 % bootstrap CI] (TaskMP methods at "
+                      "the K each trial chose on its validation set; `demo-weights` is the "
+                      "representation floor: the test demonstrations' own weights).", "",
+                      markdown_table(["method"] + columns, body), ""])
+
+
+def render_figures(pairs, out_dir):
+    """The base-seed runs' figures, embedded by their path relative to RESULTS.md."""
+    lines = []
+    for base, _rep in pairs:
+        figs = sorted(p for p in base["run_dir"].glob("fig*.png"))
+        if figs:
+            lines += [f"**`{base['command']}`**", ""]
+            for f in figs:
+                rel = os.path.relpath(f, out_dir)
+                lines.append(f"![{f.stem}]({rel})")
+            lines.append("")
+    return "\n".join(["## Key figures", ""] + lines) if lines else ""
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("root", help="folder holding <study>/<run-id>/ run folders (e.g. logs)")
@@ -171,14 +284,31 @@ def main(argv=None):
     p.add_argument("--out", default="RESULTS.md")
     p.add_argument("--compare", default=None, metavar="EARLIER",
                    help="folder of earlier run folders: add their claims' verdicts beside the current ones")
+    p.add_argument("--appendix", default=None, metavar="FILE",
+                   help="write the per-run tables to FILE (RESULTS.md keeps the index and figures)")
     args = p.parse_args(argv)
 
+    found = runs(args.root)
+    pairs = replicates(found)
+    out_dir = Path(args.out).resolve().parent
     parts = [Path(args.header).read_text().rstrip(), ""]
+    for block in (render_index(pairs), render_methods(pairs), render_figures(pairs, out_dir)):
+        if block:
+            parts += [block, ""]
+    per_run = []
     for study in STUDIES:
-        mine = [r for r in runs(args.root) if r["study"] == study]
+        mine = [r for r in found if r["study"] == study]
         if mine:
-            parts += [f"## {study}", ""]
-            parts += [render_run(r) for r in mine]
+            per_run += [f"## {study}", ""]
+            per_run += [render_run(r) for r in mine]
+    if args.appendix:
+        atomic_write(args.appendix, "\n".join(["# Results: every run's tables", "",
+                                               f"The appendix of `{Path(args.out).name}`.", ""]
+                                              + per_run) + "\n")
+        parts += [f"Every run's tables: [{Path(args.appendix).name}]"
+                  f"({os.path.relpath(Path(args.appendix).resolve(), out_dir)}).", ""]
+    else:
+        parts += per_run
     if args.compare:
         comparison = render_comparison(args.compare, runs(args.root))
         if comparison:
