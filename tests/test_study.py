@@ -218,6 +218,8 @@ def test_single_writes_every_artefact(single_run):
     n_baseline = len(cfg.tasks) * cfg.trials * (1 + len(TINY_BASELINES))
     assert res["n_computed"] == res["n_cells"] == 2 * 2 * 1 + n_baseline
     assert "representation floor" in summary
+    for png in run_dir.glob("*.png"):  # every figure embedded in the summary
+        assert f"]({png.name})" in summary
 
 
 def test_single_table_one_row_per_task_method_components_trial_split(single_run):

@@ -349,6 +349,9 @@ def summary(cfg, run_dir, sections, rows, sel_md, chosen, seconds, data_seconds,
             lines += [t, ""]
         for t in s["tables"]:
             lines += [tables.render(t, rows), ""]
+    figures = sorted(Path(run_dir).glob("*.png"))
+    if figures:  # embedded, so the summary reads on its own
+        lines += ["## Figures", ""] + [f"![{f.stem}]({f.name})" for f in figures] + [""]
     lines += ["Files: `results.csv` (one row per cell × method × split), `config.json`, "
               "`selection.{md,json,csv}`, `cells.jsonl` (resumable store), `tables.json`, PNG "
               "figures, `run.rrd` (`rerun run.rrd`), `run.mcap` (`mcap cat --json run.mcap`).", ""]
