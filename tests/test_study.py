@@ -23,6 +23,9 @@ REPO = Path(__file__).resolve().parent.parent
 TINY = dict(trials=1, n_train=40, n_validation=20, n_test=20, components=[1, 2],
             reg_covar_grid=[1e-2, 3e-2], selection_components=[2])
 SPLITS = ("train", "validation", "test")
+#: Baselines of the tiny single / combination runs (the cheap ones; each adds one cell per task
+#: and trial, plus one floor cell per task and trial).
+TINY_BASELINES = ("knn-regression", "nearest+ik1")
 
 
 @pytest.fixture(scope="module")
@@ -33,7 +36,7 @@ def cache_dir(tmp_path_factory):
 def tiny(study, **kw):
     extra = dict(TINY)
     if study in ("single", "combination"):
-        extra.update(knn_grid=[1, 3])
+        extra.update(knn_grid=[1, 3], baseline_methods=list(TINY_BASELINES))
     if study == "combination":
         extra.update(sizes=[20, 40], size_components=1, surface_components=2, surface_grid=9,
                      components=[1, 2], n_train=40, selection_components=[1])
@@ -127,29 +130,60 @@ def test_selection_rule_against_an_independent_computation(single_run):
     rows = read_csv(run_dir / "selection.csv")
     sel = json.loads((run_dir / "selection.json").read_text())
     assert {r["split"] for r in rows} == {"validation"}
+    assert cfg.selection_scope == "per-trial"  # the default: every trial chooses on its own
     for task in cfg.tasks:
-        scores = {}
-        for v in cfg.reg_covar_grid:
-            per_k = {}
-            for r in rows:
-                if r["task"] == task and r["method"] == "gating" and float(r["reg_covar"]) == v:
-                    per_k.setdefault(r["n_components"], []).append(float(r["mse"]))
-            scores[v] = np.exp(np.mean([np.log(np.median(x)) for x in per_k.values()]))
-        best = min(cfg.reg_covar_grid, key=lambda v: (scores[v], cfg.reg_covar_grid.index(v)))
-        assert sel["chosen"]["reg_covar"][task] == best
-    # the final cells use the chosen values
+        for trial in range(cfg.trials):
+            scores = {}
+            for v in cfg.reg_covar_grid:
+                per_k = {}
+                for r in rows:
+                    if r["task"] == task and r["method"] == "gating" and float(r["reg_covar"]) == v \
+                            and int(r["trial"]) == trial:
+                        per_k.setdefault(r["n_components"], []).append(float(r["mse"]))
+                scores[v] = np.exp(np.mean([np.log(np.median(x)) for x in per_k.values()]))
+            best = min(cfg.reg_covar_grid, key=lambda v: (scores[v], cfg.reg_covar_grid.index(v)))
+            assert sel["chosen"]["reg_covar"][task][str(trial)] == best
+    # the final cells use the chosen values of their trial
     for r in read_csv(run_dir / "results.csv"):
-        assert float(r["reg_covar"]) == sel["chosen"]["reg_covar"][r["task"]]
+        if r.get("baseline") or r["method"] == "demo-weights":  # no covariance prior, no KNN
+            continue
+        assert float(r["reg_covar"]) == sel["chosen"]["reg_covar"][r["task"]][r["trial"]]
         assert json.loads(r["model"])["reg_covar"] == float(r["reg_covar"])
-        assert int(r["knn_neighbors"]) == sel["chosen"]["knn_neighbors"][r["task"]]
+        assert int(r["knn_neighbors"]) == sel["chosen"]["knn_neighbors"][r["task"]][r["trial"]]
     assert "Rule:" in (run_dir / "selection.md").read_text()
+
+
+def test_per_trial_selection_chooses_on_each_trials_rows_alone():
+    """Two trials whose validation errors prefer different priors: per trial, each keeps its own
+    choice (and its edge flag); pooled, the median over the trials decides for both."""
+    from taskmp_drake.study import selection
+
+    choice = selection.Choice("reg_covar", "reg_covar_grid", "gating")
+    grid = [1e-3, 1e-2, 1e-1]
+    mse = {0: {1e-3: 1.0, 1e-2: 2.0, 1e-1: 3.0}, 1: {1e-3: 9.0, 1e-2: 1.0, 1e-1: 2.0},
+           2: {1e-3: 9.0, 1e-2: 1.5, 1e-1: 0.5}}
+    rows = [{"split": "validation", "task": "task2", "method": "gating", "reg_covar": v,
+             "n_components": 1, "trial": t, "mse": mse[t][v]} for t in mse for v in grid]
+    cfg = tiny("single", tasks=["task2"], components=[1], reg_covar_grid=grid, trials=3)
+    chosen, table = selection.choose(cfg, (choice,), rows)
+    assert chosen == {"reg_covar": {"task2": {"0": 1e-3, "1": 1e-2, "2": 1e-1}}}
+    assert [t["trial"] for t in table if t["chosen"]] == [0, 1, 2]
+    assert selection.value(chosen, "reg_covar", "task2", 1) == 1e-2
+    note = selection.edge_note(chosen, {"reg_covar": grid})
+    assert "1e-3" in note.replace("0.001", "1e-3") and "task2 (1 of 3 trials)" in note
+    pooled = tiny("single", tasks=["task2"], components=[1], reg_covar_grid=grid, trials=3,
+                  selection_scope="pooled")
+    chosen, _ = selection.choose(pooled, (choice,), rows)
+    assert chosen == {"reg_covar": {"task2": 1e-2}}  # medians 9, 1.5, 2
+    assert selection.value(chosen, "reg_covar", "task2", 2) == 1e-2
 
 
 def test_selection_flags_a_value_chosen_at_the_end_of_its_grid():
     """A choice at either end of its grid is flagged in the table and in selection.md; inside, not."""
     from taskmp_drake.study import selection
 
-    cfg = tiny("single", tasks=["task2"], components=[1], reg_covar_grid=[1e-3, 1e-2, 1e-1])
+    cfg = tiny("single", tasks=["task2"], components=[1], reg_covar_grid=[1e-3, 1e-2, 1e-1],
+               selection_scope="pooled")  # synthetic rows without trials
     choice = selection.Choice("reg_covar", "reg_covar_grid", "gating")
     for best, edge in ((1e-2, False), (1e-3, True), (1e-1, True)):
         rows = [{"split": "validation", "task": "task2", "method": "gating", "reg_covar": v,
@@ -181,7 +215,11 @@ def test_single_writes_every_artefact(single_run):
     assert run_dir.parent.name == "single" and run_dir.name == S.default_run_id(cfg)
     summary = (run_dir / "summary.md").read_text()
     assert "Thesis" in summary and ("0.000278" in summary or "2.78e-04" in summary)
-    assert res["n_computed"] == res["n_cells"] == 2 * 2 * 1
+    n_baseline = len(cfg.tasks) * cfg.trials * (1 + len(TINY_BASELINES))
+    assert res["n_computed"] == res["n_cells"] == 2 * 2 * 1 + n_baseline
+    assert "representation floor" in summary
+    for png in run_dir.glob("*.png"):  # every figure embedded in the summary
+        assert f"]({png.name})" in summary
 
 
 def test_single_table_one_row_per_task_method_components_trial_split(single_run):
@@ -190,6 +228,18 @@ def test_single_table_one_row_per_task_method_components_trial_split(single_run)
     keys = [(r["task"], r["method"], r["n_components"], r["trial"], r["split"]) for r in rows]
     expected = {(t, m, str(k), "0", s) for t in cfg.tasks for m in cfg.methods
                 for k in cfg.components for s in SPLITS}
+    # the baselines and the floor: validation and test rows, no K
+    expected |= {(t, m, "", "0", s) for t in cfg.tasks
+                 for m in ("demo-weights",) + TINY_BASELINES for s in ("validation", "test")}
+    # every TaskMP method again at the K its trial chose on validation (method "<m>@val-K")
+    chosen = {}
+    for r in rows:
+        if r["method"] in cfg.methods and r["split"] == "validation":
+            key = (r["task"], r["method"], r["trial"])
+            cand = (float(r["mse"]), int(r["n_components"]))
+            chosen[key] = min(chosen.get(key, cand), cand)
+    expected |= {(t, f"{m}@val-K", str(chosen[(t, m, tr)][1]), tr, s)
+                 for (t, m, tr) in chosen for s in SPLITS}
     assert len(keys) == len(set(keys)) == len(expected)
     assert set(keys) == expected
     s = cfg.seeds(0)
@@ -208,10 +258,16 @@ def test_single_table_one_row_per_task_method_components_trial_split(single_run)
                     assert best <= by[(t, m, str(k), s_)] + 1e-12
         assert by[(t, "gating", "1", "test")] == pytest.approx(by[(t, "best-pair", "1", "test")])
     # cost per query: the exhaustive selection evaluates every expert, the verified gate m of them
+    from taskmp_drake.baselines import BASELINES
+
     for r in rows:
+        if r.get("baseline"):  # the registry's count (the floor reads no FK)
+            b = BASELINES.get(r["method"])
+            assert int(r["fk_per_query"]) == (0 if b is None else b.fk_per_query)
+            continue
         P = int(r["n_components"])
         want = {"gating": 0, "knn": 0, "verified": min(cfg.n_candidates, P), "best-pair": P}
-        assert int(r["fk_per_query"]) == want[r["method"]]
+        assert int(r["fk_per_query"]) == want[r["method"].removesuffix("@val-K")]
 
 
 def test_single_mse_matches_an_independent_test_cycle(single_run, cache_dir):
@@ -355,8 +411,11 @@ def rebuild_and_compare(run_dir):
         if spec["kind"] == "claims":
             assert len(body) == len(spec["claims"])
             for c, line in zip(spec["claims"], body):
-                a = {int(r["trial"]): float(r[spec["value"]]) for r in _select(rows, c["a"])}
-                b = {int(r["trial"]): float(r[spec["value"]]) for r in _select(rows, c["b"])}
+                # empty cells (e.g. no test point near a jump) are left out, as the code does
+                a = {int(r["trial"]): float(r[spec["value"]]) for r in _select(rows, c["a"])
+                     if r[spec["value"]] != ""}
+                b = {int(r["trial"]): float(r[spec["value"]]) for r in _select(rows, c["b"])
+                     if r[spec["value"]] != ""}
                 t = sorted(set(a) & set(b))
                 if not t:
                     assert line[1:] == ["—"] * 4
@@ -381,7 +440,8 @@ def rebuild_and_compare(run_dir):
                 sel = _select(rows, {**spec["where"], **rspec["where"], **cspec["where"]})
                 assert len({r["trial"] for r in sel}) == len(sel)  # one row per trial
                 assert all(r["split"] == spec["where"]["split"] for r in sel)
-                vals = [float(r[spec["value"]]) for r in sel if r[spec["value"]] != ""]
+                value = cspec.get("value", spec["value"])  # a column may read its own value
+                vals = [float(r[value]) for r in sel if r.get(value, "") != ""]
                 assert text == _cell_text(vals, cspec["stat"]), (spec["title"], rspec, cspec)
                 n_numbers += 1
     return n_numbers
@@ -573,7 +633,7 @@ def test_run_folder_lock_config_and_advice(tmp_path, cache_dir, capsys):
 def test_kill_mid_run_then_resume_equals_uninterrupted(tmp_path, cache_dir):
     comps = [1, 2, 3, 4, 5, 6]
     kw = dict(trials=1, n_train=40, n_validation=20, n_test=20, components=comps,
-              tasks=["task2"], reg_covar=3e-2, knn_neighbors=3)
+              tasks=["task2"], reg_covar=3e-2, knn_neighbors=3, baseline_methods=["nearest+ik1"])
     cfg = S.make_config("single", **kw)
     ref = S.run_study(cfg, out=tmp_path / "ref", n_jobs=1, progress=False, cache_dir=cache_dir)
     script = (
@@ -595,11 +655,13 @@ def test_kill_mid_run_then_resume_equals_uninterrupted(tmp_path, cache_dir):
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     done = store.read_bytes().count(b"\n")
-    assert 1 <= done < len(comps), f"kill landed after {done} of {len(comps)} cells"
+    n_cells = ref["n_cells"]  # the K sweep, the floor cell and the baseline cell
+    assert n_cells == len(comps) + 2
+    assert 1 <= done < n_cells, f"kill landed after {done} of {n_cells} cells"
     resumed = S.run_study(cfg, out=tmp_path / "killed", n_jobs=1, progress=False,
                           cache_dir=cache_dir)
-    assert resumed["n_computed"] == len(comps) - done
-    assert store.read_bytes().count(b"\n") == len(comps)
+    assert resumed["n_computed"] == n_cells - done
+    assert store.read_bytes().count(b"\n") == n_cells
     a = without_timings(read_csv(ref["run_dir"] / "results.csv"))
     b = without_timings(read_csv(resumed["run_dir"] / "results.csv"))
     assert a == b
@@ -719,7 +781,14 @@ def test_combination_tiny_run_writes_every_artefact(combination_run):
                  "combination_error_vs_training_size.png"):
         assert (run_dir / name).is_file(), name
     rows = read_csv(run_dir / "results.csv")
-    comp = [r for r in rows if r["part"] == "components"]
+    # the baselines and the floor, then the rows at the K chosen per trial, apart
+    base = [r for r in rows if r.get("baseline")]
+    assert {r["method"] for r in base} == {"demo-weights", *TINY_BASELINES}
+    assert {r["method"] for r in rows if r.get("k_selection")} == {
+        f"{m}@val-K" for m in {r["method"] for r in rows if r["part"] == "components"
+                               and not r.get("baseline") and not r.get("k_selection")}}
+    comp = [r for r in rows if r["part"] == "components" and not r.get("baseline")
+            and not r.get("k_selection")]
     methods = {r["method"] for r in comp}
     assert methods == {f"product/{g}" for g in cfg.gates} | {"single", "single/knn",
                                                             "single/best-pair", "gmr"}
@@ -928,9 +997,54 @@ def test_results_md_tables_equal_the_summary_tables(single_run, tmp_path):
                          "--out", str(out)]) == 0
     text = out.read_text()
     summary = (res["run_dir"] / "summary.md").read_text()
-    blocks = [b for b in text.split("\n\n") if b.startswith("| ")]
+    per_run = text[text.index("\n## single\n"):]  # after the claims index, methods and figures
+    blocks = [b for b in per_run.split("\n\n") if b.startswith("| ")]
     assert len(blocks) >= 4 and all(b in summary for b in blocks)
     assert "--trials 1 --n-train 40" in text  # the command that reproduces the run
+
+
+def test_results_claims_index_pairs_the_second_seed_and_moves_tables_to_the_appendix(
+        single_run, cache_dir, tmp_path):
+    """Two base seeds of one command: the index lists every claim of the seed-0 run with the seed-1
+    verdict beside it, robust only where both hold or both fail; per-run tables go to the
+    appendix; figures are embedded by paths that exist."""
+    import shutil
+
+    from taskmp_drake.study import results
+    from taskmp_drake.study.tables import compare_claim
+
+    cfg, res = single_run
+    root = tmp_path / "logs"
+    shutil.copytree(res["run_dir"], root / "single" / res["run_dir"].name)
+    cfg1 = tiny("single", seed=1)
+    S.run_study(cfg1, out=root, n_jobs=1, progress=False, cache_dir=cache_dir)
+    (tmp_path / "h.md").write_text("# Results\n")
+    out, app = tmp_path / "R.md", tmp_path / "R-appendix.md"
+    assert results.main([str(root), "--header", str(tmp_path / "h.md"), "--out", str(out),
+                         "--appendix", str(app)]) == 0
+    text, appendix = out.read_text(), app.read_text()
+    assert text.index("## Claims index") < text.index("## Every method") < text.index("## Key fig")
+    assert "## single" not in text and "## single" in appendix and "R-appendix.md" in text
+    for img in re.findall(r"!\[[^]]*\]\(([^)]+)\)", text):
+        assert (tmp_path / img).is_file(), img
+    runs = {r["config"]["seed"]: r for r in results.runs(root)}
+    rows = {s_: [results._typed_rows(runs[s_]["run_dir"] / "results.csv")] for s_ in (0, 1)}
+    specs = json.loads((runs[0]["run_dir"] / "tables.json").read_text())
+    index = [ln for ln in text.split("## Claims index")[1].split("## Every method")[0].splitlines()
+             if ln.startswith("| ") and not ln.startswith("| claim")]
+    n = 0
+    for spec in (x for x in specs if x["kind"] == "claims"):
+        for c in spec["claims"]:
+            v = [compare_claim(rows[s_][0], c["a"], c["b"], spec["value"], c.get("factor"))
+                 for s_ in (0, 1)]
+            if v[0] is None:
+                continue
+            line = next(ln for ln in index if ln.startswith(f"| {c['text']} ("))
+            w = [x["verdict"].split(" (")[0] if x else None for x in v]
+            robust = w[0] == w[1] and w[0] in ("holds", "fails")
+            assert ("**robust**" in line) == robust, line
+            n += 1
+    assert n == len(index) > 5
 
 
 def test_results_comparison_pairs_runs_apart_from_the_grids_and_lists_changed_verdicts(monkeypatch):
@@ -972,8 +1086,11 @@ def test_report_only_renders_an_interrupted_run_from_its_finished_cells(single_r
     again = S.run_study(cfg, out=out, n_jobs=1, progress=False, report_only=True)
     assert again["n_computed"] == 0
     assert store.read_bytes().count(b"\n") == 2  # nothing computed, nothing appended
-    assert "Interrupted run: 2 of 4 final cells finished" in (run_dir / "summary.md").read_text()
-    assert len(read_csv(run_dir / "results.csv")) == 2 * len(cfg.methods) * 3
+    n_cells = 4 + len(cfg.tasks) * cfg.trials * (1 + len(TINY_BASELINES))
+    assert f"Interrupted run: 2 of {n_cells} final cells finished" in \
+        (run_dir / "summary.md").read_text()
+    # two K cells of task1, then each method again at the K chosen on validation
+    assert len(read_csv(run_dir / "results.csv")) == 3 * len(cfg.methods) * 3
     assert rebuild_and_compare(run_dir) > 0
 
 

@@ -190,6 +190,10 @@ class StudyConfig:
                         metavar="FILE")
     ee_frame: str = option(None, "end-effector frame of --model (none = the shipped model's, "
                            "else 'ee')", "str", nullable=True, metavar="F")
+    weight_fit: str = option("via-exact", "demonstration weight fit: the ridge fit constrained to "
+                             "reproduce the via posture exactly, or the thesis's plain ridge fit "
+                             "(Eq. 6; its basis stores the via posture as 0.999 q_v)", "str",
+                             choices=("via-exact", "ridge"))
 
     def __post_init__(self):
         for f in dataclasses.fields(self):
@@ -285,7 +289,7 @@ class StudyConfig:
     def demo_options(self):
         """Options of every demonstration set; with --model also the arm (:meth:`model_spec`),
         so cell keys and caches differ by model (and stay as before without one)."""
-        out = {"n_basis": self.n_basis, "n_times": self.n_times}
+        out = {"n_basis": self.n_basis, "n_times": self.n_times, "weight_fit": self.weight_fit}
         if self.model is not None:
             out["arm"] = self.model_spec()
         return out

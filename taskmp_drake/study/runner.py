@@ -281,6 +281,12 @@ def run(cfg, out="logs", run_id=None, n_jobs=None, scheduler=None, progress=Fals
             else:
                 rows = run_sweep(partial(call_cell, "cell", cfg.STUDY, cache_dir), cells, store,
                                  on_result=on_result, **sweep)
+            # rows a study derives from its cells (e.g. the K chosen per trial on validation)
+            derived = getattr(module, "derived_rows", None)
+            if derived is not None:
+                extra = derived(cfg, rows)
+                logs.cell(log, extra)
+                rows = rows + extra
             table = logs.strip_artefacts(rows)
             atomic_write(run_dir / "results.csv", csv_text(table))
             figures, sections = module.report(cfg, run_dir, rows, log)
@@ -334,6 +340,9 @@ def summary(cfg, run_dir, sections, rows, sel_md, chosen, seconds, data_seconds,
             lines += [t, ""]
         for t in s["tables"]:
             lines += [tables.render(t, rows), ""]
+    figures = sorted(Path(run_dir).glob("*.png"))
+    if figures:  # embedded, so the summary reads on its own
+        lines += ["## Figures", ""] + [f"![{f.stem}]({f.name})" for f in figures] + [""]
     lines += ["Files: `results.csv` (one row per cell × method × split), `config.json`, "
               "`selection.{md,json,csv}`, `cells.jsonl` (resumable store), `tables.json`, PNG "
               "figures, `run.rrd` (`rerun run.rrd`), `run.mcap` (`mcap cat --json run.mcap`).", ""]
