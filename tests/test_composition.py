@@ -3,7 +3,7 @@ of three (K^3 tuples) against an explicit per-tuple computation, every mode runs
 cells read no test task.
 
 Demonstrations dominate the cost: every test reads the sets of trial 0 (seeds
-``trial_seeds(0, 0)``, N = 8 per primitive, secondary-goal sub-task sets) from one session cache,
+``trial_seeds(0, 0)``, N = 8 per primitive, free-secondary-goal sub-task sets) from one session cache,
 the same sets as the composition study's tiny run in tests/test_study.py."""
 
 import numpy as np
@@ -20,21 +20,12 @@ class CombinedRefused(AssertionError):
 
 
 N = 8
-VARIABILITY = "secondary-goal"
+VARIABILITY = "free-secondary-goal"
 
 
 @pytest.fixture(scope="module")
 def loader(composition_cache):
     return C.make_loader(cache_dir=composition_cache)
-
-
-def _guarded(load):
-    """A loader that serves sub-task sets only; any request for combined demonstrations raises."""
-    def guarded(kind, *args):
-        if kind != "sub":
-            raise CombinedRefused(f"the independent path asked for {kind} demonstrations {args}")
-        return load(kind, *args)
-    return guarded
 
 
 def _cell(mode, M, variability=VARIABILITY, methods=None, n=N, K=2):
@@ -43,10 +34,29 @@ def _cell(mode, M, variability=VARIABILITY, methods=None, n=N, K=2):
                 n_validation=6, n_test=7, seeds=C.trial_seeds(0, 0), trial=0)
 
 
+def _refuse_combined_generation(monkeypatch, combined):
+    """Every demonstration generator the loader can reach (``generate_demos`` as imported by
+    ``composition`` and by ``subtask_demos``) raises when asked for the combined task, whatever
+    the cache holds: the guard sits on the call, not on the loader's ``kind``."""
+    from taskmp_drake import demos, subtask_demos
+
+    real = demos.generate_demos
+
+    def guarded(task, *args, **kwargs):
+        name = task if isinstance(task, str) else task.name
+        if name == combined:
+            raise CombinedRefused(f"combined demonstrations of {name} were generated or read")
+        return real(task, *args, **kwargs)
+
+    monkeypatch.setattr(C, "generate_demos", guarded)
+    monkeypatch.setattr(subtask_demos, "generate_demos", guarded)
+
+
 @pytest.mark.parametrize("M", [2, pytest.param(3, marks=pytest.mark.slow)])
-def test_independent_path_never_reads_combined_demonstrations(loader, M):
+def test_independent_path_never_reads_combined_demonstrations(loader, M, monkeypatch):
+    _refuse_combined_generation(monkeypatch, C.COMBINED[M])
     methods = [m for m in C.METHODS["independent"] if m != "gaussian+combined"]
-    rows = C.composition_cell(_cell("independent", M, methods=methods), _guarded(loader))
+    rows = C.composition_cell(_cell("independent", M, methods=methods), loader)
     assert {r["method"] for r in rows} == set(methods)
     assert {r["split"] for r in rows} == {"train", "validation", "test"}
     assert all(not r["uses_combined_demos"] and np.isfinite(r["mse"]) for r in rows)
@@ -55,9 +65,12 @@ def test_independent_path_never_reads_combined_demonstrations(loader, M):
     # test split the chosen tuples' task MSE is reported, so compare the constraint MSE
     test = {r["method"]: r["constraint_mse"] for r in rows if r["split"] == "test"}
     assert all(test["best-pair"] <= v + 1e-12 for v in test.values())
-    # the Gaussian gate needs combined demonstrations: asking for it must reach the guard
+    # the guard can fail: the Gaussian gate and the hidden-label reference read combined demos
     with pytest.raises(CombinedRefused):
-        C.composition_cell(_cell("independent", M, methods=["gaussian+combined"]), _guarded(loader))
+        C.composition_cell(_cell("independent", M, methods=["gaussian+combined"]), loader)
+    with pytest.raises(CombinedRefused):
+        C.composition_cell(_cell("independent", M, variability="hidden-label",
+                                 methods=["product-of-gatings"]), loader)
 
 
 @pytest.mark.slow

@@ -24,7 +24,7 @@ def test_config_presets_and_bad_options():
     assert [c.param for c in SC.CHOICES] == ["reg_covar"]
     assert full.tasks == [u["key"] for u in SC.units(full)]
     assert len(full.tasks) == 2 * (2 + len(VARIABILITY)) * 4 == len(set(full.tasks))
-    assert "task3/independent/secondary-goal/200" in full.tasks
+    assert "task3/independent/free-secondary-goal/200" in full.tasks
     again = SC.Config.from_json(full.to_json())
     assert again.fields() == full.fields()
     assert make_config("composition", reg_covar=0.03).reg_covar == 0.03

@@ -623,7 +623,7 @@ def expert_run(tmp_path_factory, cache_dir, single_run):
     return cfg, S.run_study(cfg, out=out, n_jobs=1, progress=False, cache_dir=cache_dir)
 
 
-COMPOSITION_TINY = dict(trials=1, n_factors=[2], variability=["secondary-goal"],
+COMPOSITION_TINY = dict(trials=1, n_factors=[2], variability=["hidden-label"],
                         n_per_primitive=[8], components=[1, 2], selection_components=[1],
                         reg_covar_grid=[1e-2, 3e-2], n_gate=12, n_validation=6, n_test=7)
 
@@ -698,7 +698,7 @@ def test_composition_tiny_run_writes_every_artefact(composition_run):
     rows = read_csv(run_dir / "results.csv")
     assert {"mode", "n_factors", "variability", "method", "split", "mse"} <= set(rows[0])
     assert {(r["mode"], r["variability"]) for r in rows} == {
-        ("single", "none"), ("split", "none"), ("independent", "secondary-goal")}
+        ("single", "none"), ("split", "none"), ("independent", "hidden-label")}
     keys = [(r["task"], r["method"], r["n_components"], r["trial"], r["split"]) for r in rows]
     assert len(keys) == len(set(keys))
     chosen = json.loads((run_dir / "selection.json").read_text())["chosen"]["reg_covar"]

@@ -1,5 +1,6 @@
-"""Tests of taskmp_drake.subtask_demos: the three demonstrator models, the nominal-posture solver
-(KKT and local optimality checked independently), caching and bad input."""
+"""Tests of taskmp_drake.subtask_demos: the demonstrator models of both sub-task families, the
+independence of the point family's generators from the combined task (patched to raise), the
+nominal-posture solver (KKT and local optimality checked independently), caching and bad input."""
 
 import numpy as np
 import pytest
@@ -18,14 +19,16 @@ def cache(tmp_path_factory):
 
 
 @pytest.mark.parametrize("combined,factor,variability", [
-    ("task1", 0, "deterministic"), ("task1", 0, "secondary-goal"), ("task1", 0, "nominal-posture"),
-    ("task3", 1, "nominal-posture"),
+    ("task1", 0, "deterministic"), ("task1", 0, "hidden-label"), ("task1", 0, "nominal-posture"),
+    ("task3", 1, "nominal-posture"), ("task1", 0, "free-secondary-goal"),
+    ("task1", 1, "point-nominal-posture"), ("task3", 2, "free-secondary-goal"),
+    pytest.param("task1", 1, "point-deterministic", marks=pytest.mark.slow),
     pytest.param("task3", 1, "deterministic", marks=pytest.mark.slow),
-    pytest.param("task3", 1, "secondary-goal", marks=pytest.mark.slow),
+    pytest.param("task3", 1, "hidden-label", marks=pytest.mark.slow),
 ])
 def test_sets_meet_their_sub_task_and_weights_reproduce_trajectories(cache, variability, combined, factor):
     d = sd.subtask_demos(combined, factor, variability, N, 7, cache_dir=cache)
-    sub = make_task(sd.SUB_TASKS[combined][factor])
+    sub = make_task(sd.sub_task_names(combined, variability)[factor])
     assert d.task.name == sub.name and d.X.shape == (N, 1) and len(d) == N
     assert d.metadata["variability"]["model"] == variability
     np.testing.assert_allclose(sub.residual(d.q_v, d.X), 0, atol=1e-9)
@@ -36,14 +39,66 @@ def test_sets_meet_their_sub_task_and_weights_reproduce_trajectories(cache, vari
     assert d.basis == Basis(10)
 
 
-def test_secondary_goal_is_the_combined_set_with_a_column_dropped(cache):
-    d = sd.subtask_demos("task1", 1, "secondary-goal", N, 9, cache_dir=cache)
+def test_hidden_label_is_the_combined_set_with_a_column_dropped(cache):
+    d = sd.subtask_demos("task1", 1, "hidden-label", N, 9, cache_dir=cache)
     full = generate_demos("task1", N, 9, cache_dir=cache, progress=False)
     np.testing.assert_array_equal(d.X[:, 0], full.X[:, 1])
     np.testing.assert_array_equal(d.W, full.W)
-    # the unrecorded secondary goal: the free height (y_11) spreads over the combined box
+    # the dropped label: the free height (y_11) is the combined set's own
     free = make_task("task1").achieved(d.q_v)[:, 0]
     np.testing.assert_allclose(free, full.X[:, 0], atol=1e-8)
+    assert sd.combined_share(d, "task1") == 1.0
+
+
+INDEPENDENT = [("task1", 0), ("task1", 1), pytest.param("task3", 0, marks=pytest.mark.slow),
+               ("task3", 1), pytest.param("task3", 2, marks=pytest.mark.slow)]
+
+
+def _raise(*args, **kwargs):
+    raise AssertionError("the generator of an independent factor evaluated a forbidden task")
+
+
+@pytest.mark.parametrize("combined,factor", INDEPENDENT)
+@pytest.mark.parametrize("variability", ["free-secondary-goal", "point-nominal-posture",
+                                         pytest.param("point-deterministic", marks=pytest.mark.slow)])
+def test_independent_generators_never_touch_the_combined_task_or_another_sub_task(
+        monkeypatch, combined, factor, variability):
+    """With the combined task, the thesis's line sub-tasks and every *other* point sub-task
+    unbuildable and their constraints raising, the generator still runs (uncached); its set meets
+    its own sub-task, and (checked afterwards, with the real classes) almost none of its
+    demonstrations already meets the combined task at its own achieved values."""
+    from taskmp_drake import tasks as T
+
+    own = sd.sub_task_names(combined, variability)[factor]
+    forbidden = [combined, *T.SUB_TASKS[combined],
+                 *(s for s in sd.sub_task_names(combined, variability) if s != own)]
+    for name in forbidden:
+        monkeypatch.setattr(T.TASKS[name], "_evaluate", _raise)
+        monkeypatch.setattr(T.TASKS[name], "__init__", _raise)
+    d = sd.subtask_demos(combined, factor, variability, N, 11, use_cache=False)
+    monkeypatch.undo()
+    assert d.task.name == own and d.metadata["variability"]["independent"]
+    assert np.abs(d.task.residual(d.q_v, d.X)).max() < 1e-8
+    share = sd.combined_share(d, combined)
+    print(f"{combined} factor {factor} {variability}: share meeting {combined} = {share:.2f}")
+    assert share <= 0.1
+
+
+def test_line_family_always_meets_the_combined_task(cache):
+    """The thesis's setting: every demonstration of a line sub-task meets Task1 at its heights."""
+    for v in ("deterministic", "nominal-posture"):
+        assert sd.combined_share(sd.subtask_demos("task1", 0, v, N, 7, cache_dir=cache), "task1") == 1.0
+
+
+def test_free_goals_spread_over_their_box_and_are_recorded_nowhere(cache):
+    d = sd.subtask_demos("task1", 0, "free-secondary-goal", N, 3, cache_dir=cache)
+    goal = make_task("task1-y11-point+goal")
+    achieved = goal.achieved(d.q_v)  # (y_11, x_ee, y_ee)
+    np.testing.assert_allclose(achieved[:, 0], d.X[:, 0], atol=1e-8)
+    lo, hi = goal.bounds()
+    assert np.all((achieved[:, 1:] >= lo[1:] - 1e-8) & (achieved[:, 1:] <= hi[1:] + 1e-8))
+    assert achieved[:, 1].std() > 0.5 and achieved[:, 2].std() > 1.0
+    assert d.X.shape == (N, 1) and d.metadata["config"]["recorded"]["from"] == goal.name
 
 
 def test_seeds_make_different_sets(cache):
@@ -105,6 +160,8 @@ def test_bad_input():
         sd.subtask_demos("task1", 0, "noisy", 5, 0)
     with pytest.raises(ValueError, match="combined"):
         sd.subtask_demos("task2", 0, "deterministic", 5, 0)
+    with pytest.raises(ValueError, match="combined"):
+        sd.subtask_demos("task2", 0, "free-secondary-goal", 5, 0)
     with pytest.raises(ValueError, match="factor"):
         sd.subtask_demos("task1", 2, "deterministic", 5, 0)
     with pytest.raises(ValueError, match="scale"):

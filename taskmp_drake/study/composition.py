@@ -133,7 +133,7 @@ def variants(cfg):
 
 
 def unit_key(M, mode, variability, n):
-    """The selection unit's key, e.g. ``task3/independent/secondary-goal/200``."""
+    """The selection unit's key, e.g. ``task3/independent/free-secondary-goal/200``."""
     return f"{C.COMBINED[M]}/{mode}/{variability}/{n}"
 
 
@@ -355,8 +355,9 @@ def _claims(cfg, sel):
 
 
 def _curves(cfg, sel, rows, M):
-    var_colours = {"deterministic": "tab:red", "secondary-goal": "tab:green",
-                   "nominal-posture": "tab:orange"}
+    var_colours = {"deterministic": "tab:red", "hidden-label": "tab:gray",
+                   "nominal-posture": "tab:orange", "free-secondary-goal": "tab:green",
+                   "point-nominal-posture": "tab:olive", "point-deterministic": "tab:brown"}
     styles = {"single": {"color": plotting.COLOURS["single"], "linestyle": "--", "marker": "s"},
               "split": {"color": "tab:blue", "linestyle": "-", "marker": "o"}}
     curves = []
