@@ -1,0 +1,368 @@
+"""Task-space conditioning of a predicted Gaussian over ProMP weights, and plain local IK.
+
+The modulation operator p(w | x) ∝ p(x | w) p(w) with the nonlinear task map: a model predicts
+N(mu, Sigma) over the weights w for a task x (an expert, a pair, a composed tuple); the via
+posture is ``q_v = Psi_v w`` and the task residual ``r(q_v, x)`` (``task.residual``) is zero when
+the task is met. Conditioning on ``r = 0`` by iterated linearisation (an iterated Kalman /
+Gauss-Newton step in the metric of Sigma): at the current w_k, ``A = J_r(q_v(w_k)) Psi_v`` and
+
+    w_{k+1} = mu + Sigma A^T (A Sigma A^T + R)^+ (A (w_k - mu) - r_k),
+
+the point nearest to mu in the metric Sigma^-1 on the constraint linearised at w_k (R -> 0 for a
+hard constraint). Everything happens in joint space: with ``S = Psi_v Sigma Psi_v^T``
+(n_links x n_links) and ``C = Sigma Psi_v^T`` the iterate's posture is
+``q_{k+1} = q_mu + S J^T (J S J^T + R)^+ (J (q_k - q_mu) - r_k)`` and the weights are
+``mu + C J^T (...)`` of the last step, so a step costs one FK + Jacobian evaluation and an m x m
+solve per query, batched over queries.
+
+* Rank-deficient Sigma (a product's weights often span fewer than n_links directions of q): the
+  update lies in the span of Sigma by construction; ``(J S J^T + R)^+`` is the pseudo-inverse by
+  a batched eigendecomposition (eigenvalues below ``rcond`` times the largest dropped), so a
+  constraint that cannot be met within the span is met in least squares there.
+* Joint limits (``lo <= q_v <= hi``, e.g. :func:`taskmp_drake.demos.via_limits`): a joint that
+  a step would take out of them joins that step's constraint as the extra row
+  ``q_j - bound = 0`` (weighted :data:`HOLD_WEIGHT`; the set is rebuilt at every linearisation),
+  so every iterate stays within them when the mean posture does.
+* :func:`local_ik` is the same iteration with the identity metric in joint space about a start
+  posture (``S = I``, anchor = start): what a user without primitives would run from the rest
+  posture, or from a nearest demonstration's posture.
+
+Globalisation: a step is shortened to at most ``max_step`` rad per joint (trust region) and halved
+while the l1 merit ``1/2 |q - anchor|^2_{S^-1} + nu |r|_1`` does not drop (up to
+``MAX_BACKTRACKS``; nu above the step's multipliers, so the step is a descent direction); a
+rejected full step first gets one second-order correction (a restoration step from the trial
+point with the same Jacobian; against the Maratos effect near the constraint). The
+anchored Gauss-Newton iteration alone cycles from far starts (e.g. the straight rest posture).
+
+Both count FK evaluations per query: one at the start, one per accepted or rejected trial point
+(the accepted one is the next linearisation); the last step allowed is taken unevaluated, so
+``steps=1`` costs exactly one FK evaluation.
+"""
+
+import numpy as np
+
+from taskmp_drake._checks import as_float_array, check_int, check_positive
+from taskmp_drake.evaluation import via_postures
+
+__all__ = ["condition", "local_ik", "gauss_newton", "ConditionedPredictor", "via_map"]
+
+#: Default tolerance on the largest absolute residual row (metres / radians).
+TOL = 1e-7
+#: Anchored solves also need the last step's largest joint change below this (rad) to stop.
+STEP_TOL = 1e-9
+#: Default most steps of a "converged" solve.
+MAX_STEPS = 50
+#: Largest joint change (rad) of one step; a longer Gauss-Newton step is shortened to it.
+MAX_STEP = 0.5
+#: Halvings of a step whose merit does not drop (each costs one FK evaluation).
+MAX_BACKTRACKS = 6
+#: Weight of a held joint's row against the task rows in the least-squares step.
+HOLD_WEIGHT = 1e4
+#: Violation of a joint bound (rad) below which a joint is not held (the held rows are met in
+#: least squares, to about 1e-8).
+LIMIT_SLACK = 1e-7
+
+
+def via_map(task, basis):
+    """``Psi_v`` (n_links, n_links * n_basis): the via posture ``q_v = Psi_v w``."""
+    return basis.block_features(np.array([task.via_time]), task.n_links)[0]
+
+
+def _pinv_solve(S, b, rcond):
+    """``S^+ b`` for symmetric PSD S (n, m, m), b (n, m), by a batched eigendecomposition."""
+    lam, V = np.linalg.eigh(S)
+    keep = lam > rcond * np.maximum(lam[:, -1:], np.finfo(float).tiny)
+    inv = np.where(keep, 1.0 / np.where(keep, lam, 1.0), 0.0)
+    return np.einsum("nij,nj->ni", V, inv * np.einsum("nji,nj->ni", V, b))
+
+
+def _step(J, r, S, dq, R, rcond, held=None):
+    """``J^T y`` of one full Gauss-Newton step, ``y = (J S J^T + R)^+ (J dq - r)`` (batched); ``held``
+    = (mask, q - bound): extra rows ``q_j - bound_j`` for the held joints (zero rows elsewhere)."""
+    if held is not None:
+        act, off = held
+        nl = act.shape[1]
+        # held rows weighted HOLD_WEIGHT: when the task and the held joints cannot all be met
+        # (more rows than the metric's rank) the least-squares step meets the bounds first
+        J = np.concatenate([J, HOLD_WEIGHT * np.where(act[:, :, None], np.eye(nl)[None], 0.0)],
+                           axis=1)
+        r = np.concatenate([r, HOLD_WEIGHT * np.where(act, off, 0.0)], axis=1)
+    M = J @ S @ np.swapaxes(J, 1, 2)  # (t, m', m')
+    if R > 0:
+        M = M + R * np.eye(M.shape[1])
+    b = np.einsum("tij,tj->ti", J, dq) - r
+    y = _pinv_solve(M, b, rcond)
+    return np.einsum("tji,tj->ti", J, y), y
+
+
+def _merit(G, S, r, nu, dist=1.0):
+    """l1 merit ``dist/2 G^T S G + nu |r|_1`` per query."""
+    return dist * 0.5 * np.einsum("ti,tij,tj->t", G, S, G) + nu * np.abs(r).sum(axis=1)
+
+
+def gauss_newton(task, X, q_anchor, S, steps=MAX_STEPS, tol=TOL, R=0.0,
+                 limits=None, rcond=1e-12, max_step=MAX_STEP, anchored=True, step_tol=STEP_TOL):
+    """Batched Gauss-Newton in joint space: the point nearest ``q_anchor`` in the metric ``S^-1``
+    on the task constraint, by iterated linearisation starting at the anchor.
+
+    Parameters
+    ----------
+    task : Task
+    X : ndarray, shape (n, dim)
+    q_anchor : ndarray, shape (n, n_links)
+        The metric's centre (the predicted mean posture; the start for local IK).
+    S : ndarray, shape (n, n_links, n_links) or (n_links, n_links)
+        Metric (the predicted posture covariance ``Psi_v Sigma Psi_v^T``; identity for IK), PSD.
+    steps : int
+        Most linearisations (>= 1); a query stops earlier once its largest residual row is <= tol
+        (anchored: and its last step changed no joint by more than ``step_tol``).
+    tol, step_tol : float
+    R : float
+        Constraint noise (>= 0) added to the diagonal of ``J S J^T`` (0: hard constraint).
+    limits : (lo, hi) arrays of shape (n_links,), optional
+        Joint bounds kept by an active set (module docstring): every iterate stays within them
+        when the anchor does (a shortened step is a convex combination of two such postures).
+    rcond : float
+        Relative eigenvalue floor of the pseudo-inverse.
+    max_step : float
+        Largest joint change (rad) of one step; a longer step is shortened (a plain trust
+        region: far from the constraint a full Gauss-Newton step overshoots).
+    anchored : bool
+        True: the nearest point to the anchor (the conditioning update). False: classic
+        Gauss-Newton IK, every step the smallest change (metric S^-1) that zeroes the linearised
+        residual from the current posture (``q_{k+1} = q_k - S J^T (J S J^T)^+ r_k``); the merit
+        is then ``|r|_1`` alone.
+
+    Returns
+    -------
+    q : ndarray, shape (n, n_links)
+        The last iterate, ``q_anchor + S g`` with ``g = info["Jty"]``.
+    info : dict
+        ``Jty`` (n, n_links): g, the running combination of the steps' ``J^T y``, ``y = (J S J^T
+        + R)^+ (J (q_k - q_anchor) - r_k)`` (zero for a query that met the task at its start);
+        ``fk_evaluations`` (n,) int: one at the start, one per step except the last allowed
+        one, one per halving of a step whose residual norm did not drop (``MAX_BACKTRACKS``);
+        ``steps`` (n,) int; ``converged`` (n,) bool: a check found
+        the largest residual row <= tol (the iterate after the last allowed step is not
+        checked); ``residual`` (n,): that row at the last check; ``active`` (n, n_links) bool:
+        joints held at a bound.
+    """
+    X = as_float_array("X", X, ndim=2, shape=(None, task.dim))
+    n, nl = X.shape[0], task.n_links
+    q_anchor = as_float_array("q_anchor", q_anchor, shape=(n, nl))
+    q = q_anchor.copy()
+    S = as_float_array("S", S)
+    if S.shape == (nl, nl):
+        S = np.broadcast_to(S, (n, nl, nl))
+    if S.shape != (n, nl, nl):
+        raise ValueError(f"S must have shape ({nl}, {nl}) or ({n}, {nl}, {nl}), got {S.shape}")
+    steps = check_int("steps", steps, minimum=1)
+    tol = check_positive("tol", tol, allow_zero=True)
+    R = check_positive("R", R, allow_zero=True)
+    if limits is not None:
+        lo, hi = (as_float_array("limits", a, shape=(nl,)) for a in limits)
+        if np.any(lo > hi):
+            raise ValueError("limits must have lo <= hi")
+    active = np.zeros((n, nl), dtype=bool)
+    bound = np.zeros((n, nl))
+    fk = np.ones(n, dtype=int)
+    n_steps = np.zeros(n, dtype=int)
+    converged = np.zeros(n, dtype=bool)
+    resid = np.full(n, np.inf)
+    G = np.zeros((n, nl))  # q = q_anchor + S G
+    nu = np.zeros(n)  # penalty of the merit function
+    last_change = np.zeros(n)  # largest joint change of the last accepted step
+    r_all, J_all = task.residual_and_jacobian(q, X)
+    r_all, J_all = r_all.copy(), np.array(J_all)
+    todo = np.arange(n)
+    for it in range(steps):
+        worst = np.abs(r_all[todo]).max(axis=1)
+        if limits is not None:
+            held = np.where(active[todo], q[todo] - bound[todo], 0.0)
+            worst = np.maximum(worst, np.abs(held).max(axis=1))
+        resid[todo] = worst
+        # anchored: feasible and the last step short (the tangential part of the anchored
+        # iteration converges linearly, after feasibility)
+        done = (worst <= tol) & ((last_change[todo] <= step_tol) if anchored else True)
+        converged[todo[done]] = True
+        todo = todo[~done]
+        if todo.size == 0:
+            break
+        r, J, St = r_all[todo], J_all[todo], S[todo]
+        if limits is not None:  # the held set is rebuilt at every linearisation
+            active[todo] = False
+        for _ in range(nl + 1 if limits is not None else 1):
+            dq = q[todo] - q_anchor[todo] if anchored else np.zeros((todo.size, nl))
+            g, y = _step(J, r, St, dq, R, rcond,
+                         None if limits is None else (active[todo], q[todo] - bound[todo]))
+            y = y[:, : r.shape[1]]
+            if not anchored:  # the step from the current point, as a change of G
+                g = G[todo] + g
+            q_new = q_anchor[todo] + np.einsum("tij,tj->ti", St, g)
+            # trust region: a step longer than max_step (largest joint change) is shortened
+            change = np.abs(q_new - q[todo]).max(axis=1)
+            alpha = np.minimum(1.0, max_step / np.maximum(change, 1e-300))
+            if limits is None:
+                break
+            # a joint the (shortened) step takes out of its bounds is held at the bound for this
+            # step; the step is re-solved at the same linearisation (no FK) until none leaves
+            q_try = q[todo] + alpha[:, None] * (q_new - q[todo])
+            newly = ((q_try < lo - LIMIT_SLACK) | (q_try > hi + LIMIT_SLACK)) & ~active[todo]
+            if not newly.any():
+                break
+            bound[todo] = np.where(newly, np.clip(q_try, lo, hi), bound[todo])
+            active[todo] |= newly
+        n_steps[todo] += 1
+        if it == steps - 1:  # the last step allowed: taken, not evaluated
+            G[todo] = (1.0 - alpha[:, None]) * G[todo] + alpha[:, None] * g
+            q[todo] = q_anchor[todo] + np.einsum("tij,tj->ti", St, G[todo])
+            break
+        # backtracking on the l1 merit of the constrained problem, phi = 1/2 G^T S G + nu |r|_1
+        # (G^T S G is the squared distance to the anchor in the metric S^-1, also for a rank-
+        # deficient S); nu above the step's multipliers |y| makes the Gauss-Newton (SQP) step a
+        # descent direction. The accepted point's FK is the next linearisation.
+        if anchored:
+            nu[todo] = np.maximum(nu[todo], 2.0 * np.abs(y).max(axis=1) + 1e-8)
+        else:
+            nu[todo] = 1.0
+        dist = 1.0 if anchored else 0.0
+        phi0 = _merit(G[todo], St, r, nu[todo], dist)
+        pending = np.arange(todo.size)
+        for bt in range(MAX_BACKTRACKS + 1):
+            rows = todo[pending]
+            a = alpha[pending, None]
+            Gc = (1.0 - a) * G[rows] + a * g[pending]
+            qc = q_anchor[rows] + np.einsum("tij,tj->ti", St[pending], Gc)
+            rc, Jc = task.residual_and_jacobian(qc, X[rows])
+            rc, Jc = np.array(rc), np.array(Jc)
+            fk[rows] += 1
+            ok = ((_merit(Gc, St[pending], rc, nu[rows], dist) < phi0[pending])
+                  | (bt == MAX_BACKTRACKS))
+            if bt == 0 and not ok.all():
+                # second-order correction of a rejected full step (the Maratos effect near the
+                # constraint): a restoration step from the trial point with the same Jacobian
+                bad = ~ok
+                Jb, Sb = J[pending[bad]], St[pending[bad]]
+                Mb = Jb @ Sb @ np.swapaxes(Jb, 1, 2)
+                corr = np.einsum("tji,tj->ti", Jb, _pinv_solve(Mb, -rc[bad], rcond))
+                Gs = Gc[bad] + corr
+                qs = q_anchor[rows[bad]] + np.einsum("tij,tj->ti", Sb, Gs)
+                rs, Js = task.residual_and_jacobian(qs, X[rows[bad]])
+                fk[rows[bad]] += 1
+                good = _merit(Gs, Sb, rs, nu[rows[bad]], dist) < phi0[pending[bad]]
+                if limits is not None:  # a correction may not leave the bounds
+                    good &= np.all((qs >= lo - LIMIT_SLACK) & (qs <= hi + LIMIT_SLACK), axis=1)
+                idx = np.flatnonzero(bad)[good]
+                Gc[idx], qc[idx], rc[idx], Jc[idx] = Gs[good], qs[good], rs[good], Js[good]
+                ok[idx] = True
+            acc = rows[ok]
+            last_change[acc] = np.abs(qc[ok] - q[acc]).max(axis=1)
+            G[acc], q[acc], r_all[acc], J_all[acc] = Gc[ok], qc[ok], rc[ok], Jc[ok]
+            pending = pending[~ok]
+            alpha[pending] *= 0.5
+            if pending.size == 0:
+                break
+    return q, {"Jty": G, "fk_evaluations": fk, "steps": n_steps, "converged": converged,
+               "residual": resid, "active": active}
+
+
+def condition(task, basis, mean, cov, X, steps=MAX_STEPS, tol=TOL, R=0.0, limits=None,
+              cov_index=None, rcond=1e-12, max_step=MAX_STEP):
+    """Condition predicted Gaussians N(mean, cov) over ProMP weights on the task constraint.
+
+    Parameters
+    ----------
+    task : Task
+    basis : promp.Basis
+    mean : ndarray, shape (n, dw)
+        Predicted means (dw = n_links * n_basis).
+    cov : ndarray, shape (dw, dw), (n, dw, dw) or (P, dw, dw) with ``cov_index``
+        Predicted covariances (PSD; rank-deficient allowed).
+    X : ndarray, shape (n, dim)
+    steps, tol, R, limits, rcond, max_step
+        As in :func:`gauss_newton` (``steps=1``: one linearisation at the mean).
+    cov_index : ndarray of int, shape (n,), optional
+        Row of ``cov`` of every query (e.g. the chosen tuple of a product), so the P covariances
+        are mapped to joint space once each instead of once per query.
+
+    Returns
+    -------
+    W : ndarray, shape (n, dw)
+        Conditioned weights; ``via_postures(task, basis, W)`` is the last Gauss-Newton iterate.
+    info : dict
+        As :func:`gauss_newton` (``fk_evaluations``, ``steps``, ``converged``, ``residual``,
+        ``active``).
+    """
+    mean = as_float_array("mean", mean, ndim=2)
+    X = as_float_array("X", X, ndim=2, shape=(mean.shape[0], task.dim))
+    n, dw = mean.shape
+    if dw != task.n_links * basis.n_basis:
+        raise ValueError(f"mean must have n_links * n_basis = {task.n_links * basis.n_basis} "
+                         f"columns, got {dw}")
+    cov = as_float_array("cov", cov, ndim=(2, 3))
+    if cov.ndim == 2:
+        cov, cov_index = cov[None], np.zeros(n, dtype=int)
+    if cov.shape[1:] != (dw, dw):
+        raise ValueError(f"cov must be ({dw}, {dw}) per Gaussian, got {cov.shape}")
+    if cov_index is None:
+        if cov.shape[0] != n:
+            raise ValueError(f"cov has {cov.shape[0]} Gaussians for {n} queries; pass cov_index")
+        cov_index = np.arange(n)
+    cov_index = np.asarray(cov_index)
+    if cov_index.shape != (n,) or cov_index.min(initial=0) < 0 or cov_index.max(initial=0) >= len(cov):
+        raise ValueError(f"cov_index must be ({n},) ints in [0, {len(cov)})")
+    Psi = via_map(task, basis)  # (nl, dw)
+    used, inverse = np.unique(cov_index, return_inverse=True)
+    C = cov[used] @ Psi.T  # (u, dw, nl)
+    S = Psi[None] @ C  # (u, nl, nl)
+    S = 0.5 * (S + np.swapaxes(S, 1, 2))
+    q_mu = mean @ Psi.T
+    q, info = gauss_newton(task, X, q_mu, S[inverse], steps=steps, tol=tol, R=R, limits=limits,
+                           rcond=rcond, max_step=max_step)
+    # the weight step is C J^T y of the last linearisation (q = q_mu + S J^T y, S = Psi C)
+    W = mean + np.einsum("ndk,nk->nd", C[inverse], info.pop("Jty"))
+    return W, info
+
+
+def local_ik(task, X, q_start, steps=MAX_STEPS, tol=TOL, limits=None, rcond=1e-12,
+             max_step=MAX_STEP, anchored=False):
+    """Plain local IK: Gauss-Newton from ``q_start`` to the task in the identity metric, batched.
+
+    ``anchored=False`` (default): classic IK, each step the smallest joint change zeroing the
+    linearised residual (``q <- q - J^+ r``, trust region and backtracking on ``|r|_1``) -- what a
+    user without primitives runs from the rest posture. ``anchored=True``: the posture nearest
+    the start on the constraint (the conditioning update with ``Sigma = I`` in joint space; e.g.
+    a nearest demonstration's posture as the start). Returns ``(q_v, info)`` as
+    :func:`gauss_newton`.
+    """
+    q_start = as_float_array("q_start", q_start, ndim=2)
+    q, info = gauss_newton(task, X, q_start, np.eye(task.n_links), steps=steps, tol=tol,
+                           limits=limits, rcond=rcond, max_step=max_step, anchored=anchored)
+    info.pop("Jty")
+    return q, info
+
+
+class ConditionedPredictor:
+    """Any model + gate as a conditioned predictor: the gate's chosen Gaussian, conditioned.
+
+    Parameters
+    ----------
+    source : expert source (``ProductTaskMP``, or a ``TaskMP`` through ``gates.as_expert_source``)
+        With ``pair_means(X, choice)`` and ``covariances_`` (P, dw, dw).
+    gate : fitted gate with ``choose(X)`` -> (n,) indices
+    task, basis
+    steps, tol, R, limits
+        As in :func:`condition`.
+    """
+
+    def __init__(self, source, gate, task, basis, steps=MAX_STEPS, tol=TOL, R=0.0, limits=None,
+                 max_step=MAX_STEP):
+        self.source, self.gate, self.task, self.basis = source, gate, task, basis
+        self.steps, self.tol, self.R, self.limits, self.max_step = steps, tol, R, limits, max_step
+
+    def predict(self, X, return_info=False):
+        choice = np.asarray(self.gate.choose(X))
+        W, info = condition(self.task, self.basis, self.source.pair_means(X, choice),
+                            self.source.covariances_, X, steps=self.steps, tol=self.tol, R=self.R,
+                            limits=self.limits, cov_index=choice, max_step=self.max_step)
+        return (W, info) if return_info else W
