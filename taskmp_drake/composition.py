@@ -40,18 +40,20 @@ import time
 import numpy as np
 
 from taskmp_drake.tasks import SUB_TASKS, make_task
-from taskmp_drake import gates as G
-from taskmp_drake.demos import generate_demos
-from taskmp_drake.evaluation import evaluate
+from taskmp_drake import conditioning as CD, demos as _demos, gates as G
+from taskmp_drake.demos import generate_demos, via_limits
+from taskmp_drake.evaluation import via_postures
 from taskmp_drake.gates import pair_errors
+from taskmp_drake.optimality import optimality_summary, posture_weights
 from taskmp_drake.product import ProductTaskMP
 from taskmp_drake.subtask_demos import subtask_demos
 from taskmp_drake.taskmp import TaskMP
 
 __all__ = ["MODES", "COMBINED", "METHODS", "ORACLE_METHODS", "LABELLED_METHODS", "SPLITS",
-           "trial_seeds", "make_loader", "gate_labels", "product_gates", "composition_cell"]
+           "CONDITIONING", "trial_seeds", "make_loader", "gate_labels", "product_gates",
+           "composition_cell", "base_method"]
 
-MODES = ("single", "split", "independent")
+MODES = ("single", "split", "independent", "reference")
 #: Combined task of each number of factors.
 COMBINED = {2: "task1", 3: "task3"}
 #: Methods per mode (gate names; ``single/...`` for the single TaskMP).
@@ -60,7 +62,17 @@ METHODS = {
     "split": ("product-of-gatings", "gaussian", "knn", "discriminative", "verified", "best-pair"),
     "independent": ("product-of-gatings", "gaussian+combined", "knn", "discriminative", "verified",
                     "best-pair"),
+    # no model: a local IK solve from the rest posture and the full demonstration solver online
+    "reference": ("local-ik", "full-solver"),
 }
+#: Conditioned variants of a gate's prediction: method suffix -> Gauss-Newton steps (None: to
+#: the tolerance, at most ``conditioning.MAX_STEPS``); e.g. ``"discriminative+cond2"``.
+CONDITIONING = {"+cond1": 1, "+cond2": 2, "+cond": None}
+#: "One factor alone, conditioned on the whole combined task": ``factor<m>+cond`` (the factor's
+#: own gating picks its expert for its columns of x; the thesis's modulation of one primitive).
+FACTOR_ALONE = "factor{m}+cond"
+#: Largest task MSE of a point that counts as solved (the ``solved`` share of a row).
+SOLVED_TOL = 1e-10
 #: Gates that see the test-cycle error at the query x (not deployable without checking).
 ORACLE_METHODS = ("best-pair", "single/best-expert")
 #: Gates trained on the tuple errors at sampled combined tasks (they need :func:`gate_labels`).
@@ -83,7 +95,10 @@ def make_loader(cache_dir=None, demos=None, n_jobs=1, progress=False):
     """The default ``load(kind, ...)`` of a cell, reading the demonstration cache.
 
     ``load("combined", task_name, n, seed)`` -> DemoSet of the combined task;
-    ``load("sub", combined_name, factor, variability, n, seed)`` -> DemoSet of a sub-task.
+    ``load("sub", combined_name, factor, variability, n, seed)`` -> DemoSet of a sub-task;
+    ``load("reference", combined_name, n, seed)`` -> the combined task's optimal demonstrations
+    at the evaluation points ``task.sample(n, seed)`` (the denominator of ``cost_ratio`` and the
+    "full solver" row; evaluation only, never training data).
     """
 
     opts = dict(demos or {})
@@ -97,7 +112,12 @@ def make_loader(cache_dir=None, demos=None, n_jobs=1, progress=False):
             combined, factor, variability, n, seed = args
             return subtask_demos(combined, factor, variability, n, seed, cache_dir=cache_dir,
                                  n_jobs=n_jobs, progress=progress, **opts)
-        raise ValueError(f"unknown dataset kind {kind!r}; expected 'combined' or 'sub'")
+        if kind == "reference":
+            name, n, seed = args
+            return _demos.generate_demos(make_task(name), n, seed, cache_dir=cache_dir,
+                                         n_jobs=n_jobs, progress=progress, **opts)
+        raise ValueError(f"unknown dataset kind {kind!r}; expected 'combined', 'sub' or "
+                         "'reference'")
 
     return load
 
@@ -150,14 +170,95 @@ def product_gates(product, names, task, basis, X_gate, errors, seed, criterion="
     return out
 
 
-def _error_rows(method, task, basis, preds, data, extras):
+def base_method(method):
+    """The gate (or method) a conditioned variant is of: ``"knn+cond2"`` -> ``"knn"``."""
+    for suffix in CONDITIONING:
+        if method.endswith(suffix):
+            return method[: -len(suffix)]
+    return method
+
+
+def _gate_fk(name, n_tuples):
+    """Test-cycle evaluations per query of a gate (as ``gates.GATES[...].fk_per_query``)."""
+    return {"best-pair": n_tuples, "single/best-expert": n_tuples,
+            "verified": min(VERIFIED_CANDIDATES, n_tuples)}.get(name, 0)
+
+
+def _rows_of(method, task, basis, predict, data, refs, extras):
+    """Rows of one method on every split: errors, optimality against the reference (where one
+    exists), microseconds and FK evaluations per query.
+
+    ``predict(X)`` -> (W (n, dw), fk (n,) FK evaluations per point) or (W, fk, q_v): a method
+    whose trajectory is ``s(t) q_v`` (local IK, the full solver) is scored at its own via
+    posture, not at the basis fit's (which reproduces q_v only as 0.998957 q_v)."""
     rows = []
     for split, X in data.items():
-        _, te, ce = evaluate(task, basis, preds[split], X)
+        t0 = time.perf_counter()
+        W, fk, *q = predict(X)
+        seconds = time.perf_counter() - t0
+        q = q[0] if q else via_postures(task, basis, W)
+        achieved = task.achieved(q)
+        te, ce = (X - achieved) ** 2, task.constraint_error(q, X)
         per_point = te.sum(axis=1)
-        rows.append({"method": method, "split": split, "mse": float(per_point.mean()),
-                     "constraint_mse": float(ce.sum(axis=1).mean()),
-                     "median_se": float(np.median(per_point)), "n_points": int(len(X)), **extras})
+        row = {"method": method, "split": split, "mse": float(per_point.mean()),
+               "constraint_mse": float(ce.sum(axis=1).mean()),
+               "median_se": float(np.median(per_point)), "n_points": int(len(X)),
+               "solved": float(np.mean(per_point <= SOLVED_TOL)),
+               "us_per_query": 1e6 * seconds / len(X), "fk_per_query": float(np.mean(fk)),
+               **extras}
+        ref = refs.get(split)
+        if ref is not None:
+            row.update(optimality_summary(basis, W, q, ref.W, ref.q_v, task.n_links))
+        rows.append(row)
+    return rows
+
+
+def _conditioned(task, basis, means_fn, covs, steps, limits):
+    """``predict`` of a Gaussian source conditioned on the task: ``means_fn(X)`` -> (mean,
+    cov_index, gate FK per point)."""
+
+    def predict(X):
+        mean, index, gate_fk = means_fn(X)
+        kw = {"steps": steps} if steps is not None else {}
+        W, info = CD.condition(task, basis, mean, covs, X, cov_index=index, limits=limits, **kw)
+        return W, gate_fk + info["fk_evaluations"]
+
+    return predict
+
+
+def _methods_of(names, conditioning):
+    """Base methods and their conditioned variants, in order."""
+    out = []
+    for m in names:
+        out.append(m)
+        out += [m + suffix for suffix in conditioning]
+    return out
+
+
+def _reference_rows(p, load, task, data, refs, extras):
+    """Rows of the model-free methods (mode ``reference``)."""
+    rows = []
+    some = next(iter(refs.values()))
+    basis = some.basis
+    limits = via_limits(task)
+    for method in p["methods"]:
+        if method == "local-ik":
+            def predict(X):
+                q, info = CD.local_ik(task, X, np.zeros((len(X), task.n_links)), limits=limits)
+                return posture_weights(basis, task.via_time, q), info["fk_evaluations"], q
+            rows += _rows_of(method, task, basis, predict, data, refs, extras)
+        elif method == "full-solver":
+            for split, X in data.items():
+                ref = refs[split]
+                r = _rows_of(method, task, basis,
+                             lambda X, ref=ref: (ref.W, np.zeros(len(X)), ref.q_v),
+                             {split: X}, refs, extras)[0]
+                # its time per query is the solver's own (wall, when the set was generated)
+                r["us_per_query"] = 1e6 * float(ref.metadata["timings"]["per_demo"])
+                r["fk_per_query"] = float("nan")
+                rows.append(r)
+        else:
+            raise ValueError(f"unknown reference method {method!r}")
     return rows
 
 
@@ -177,7 +278,11 @@ def composition_cell(p, load):
         the splits evaluated: a cell without ``"test"`` needs no ``seeds["test"]`` nor
         ``n_test`` and samples no test task (the selection cells of the study); without
         ``"train"`` and without a labelled gate (:data:`LABELLED_METHODS`) no gate task is
-        sampled or labelled either.
+        sampled or labelled either. Optionally ``conditioning`` (suffixes of
+        :data:`CONDITIONING`: every gate's prediction also conditioned on the combined task),
+        ``factor_alone`` (bool: the product modes add ``factor<m>+cond`` per factor) and
+        ``optimality`` (bool: the validation and test points are the reference sets'
+        ``load("reference", ...)``, and rows get ``cost_ratio_*`` and ``branch_ok``).
     load : callable
         As :func:`make_loader` returns.
 
@@ -185,7 +290,11 @@ def composition_cell(p, load):
     -------
     rows : list of dict
         One per method x split (``train`` = the points the gates were labelled on / the model
-        was trained on, ``validation``, ``test``) of the splits asked for.
+        was trained on, ``validation``, ``test``) of the splits asked for. Every row has
+        ``mse``, ``constraint_mse``, ``median_se``, ``solved`` (share of points with task
+        squared error <= :data:`SOLVED_TOL`), ``us_per_query`` and ``fk_per_query``; with
+        ``optimality`` the validation and test rows also ``cost_ratio_median``,
+        ``cost_ratio_p95``, ``cost_ratio_mean`` and ``branch_ok`` (``taskmp_drake.optimality``).
     """
 
     mode, M, n, K = p["mode"], p["n_factors"], p["n"], p["n_components"]
@@ -200,12 +309,28 @@ def composition_cell(p, load):
     bad = set(splits) - set(SPLITS)
     if bad or not splits:
         raise ValueError(f"splits must be a non-empty subset of {SPLITS}, got {splits!r}")
-    data = {k: task.sample(p[f"n_{k}"], s[k]) for k in ("validation", "test") if k in splits}
+    conditioning = tuple(p.get("conditioning", ()))
+    if set(conditioning) - set(CONDITIONING):
+        raise ValueError(f"conditioning must be suffixes of {list(CONDITIONING)}, got "
+                         f"{conditioning!r}")
+    refs = {}
+    if p.get("optimality") or mode == "reference":
+        refs = {k: load("reference", combined, p[f"n_{k}"], s[k]) for k in ("validation", "test")
+                if k in splits}
+        data = {k: d.X for k, d in refs.items()}
+    else:
+        data = {k: task.sample(p[f"n_{k}"], s[k]) for k in ("validation", "test") if k in splits}
     methods = [m for m in p["methods"] if m in METHODS[mode]]
     labelled = "train" in splits or bool(set(methods) & set(LABELLED_METHODS))
     crit = p["criterion"]
-    extras = {"mode": mode, "n_factors": M, "variability": p["variability"] if mode == "independent"
-              else "none", "n_per_primitive": n, "n_components": K, "trial": p["trial"]}
+    limits = via_limits(task)
+    extras = {"mode": mode, "n_factors": M, "combined": combined,
+              "variability": p["variability"] if mode == "independent" else "none",
+              "n_per_primitive": n, "n_components": K, "trial": p["trial"]}
+    if mode == "reference":
+        data = {k: X for k, X in data.items()}
+        return _reference_rows({**p, "methods": methods}, load, task, data, refs,
+                               {**extras, "uses_combined_demos": False, "n_total_demos": 0})
     t0 = time.perf_counter()
     if mode == "single":
         D = load("combined", combined, M * p["n_max"], s["combined"])
@@ -221,7 +346,8 @@ def composition_cell(p, load):
         errors = None
         for method in methods:
             if method == "single/gating":
-                preds = {k: model.predict(X) for k, X in data.items()}
+                choose = lambda X: np.argmax(model.log_gating_proba(X), axis=1)  # noqa: E731
+                plain = lambda X: (model.predict(X), np.zeros(len(X)))  # noqa: E731
             else:
                 if method == "single/knn":
                     if errors is None:
@@ -230,8 +356,18 @@ def composition_cell(p, load):
                         model, Xtr, errors=errors)
                 else:
                     gate = G.OracleGate(task, basis, criterion=crit).fit(model)
-                preds = {k: src.pair_means(X, np.asarray(gate.choose(X))) for k, X in data.items()}
-            rows += _error_rows(method, task, basis, preds, data, extras)
+                choose = lambda X, gate=gate: np.asarray(gate.choose(X))  # noqa: E731
+                fk0 = _gate_fk(method, src.n_experts)
+                plain = lambda X, choose=choose, fk0=fk0: (  # noqa: E731
+                    src.pair_means(X, choose(X)), np.full(len(X), float(fk0)))
+            rows += _rows_of(method, task, basis, plain, data, refs, extras)
+            fk0 = _gate_fk(method, src.n_experts)
+            for suffix in conditioning:
+                means = lambda X, choose=choose, fk0=fk0: (  # noqa: E731
+                    src.pair_means(X, c := choose(X)), c, np.full(len(X), float(fk0)))
+                rows += _rows_of(method + suffix, task, basis, _conditioned(
+                    task, basis, means, model.expert_covariances_, CONDITIONING[suffix], limits),
+                    data, refs, extras)
         return rows
 
     Xg_w = Wg_w = None
@@ -268,9 +404,26 @@ def composition_cell(p, load):
     if "train" in splits:
         data = {"train": X_gate, **data}
     rows = []
+    covs = product.covariances_ if conditioning else None
     for name, gate in product_gates(product, methods, task, basis, X_gate, errors, s["model"], crit,
                                     Wg_w, Xg_w).items():
-        preds = {k: product.pair_means(X, np.asarray(gate.choose(X))) for k, X in data.items()}
         flag = {"uses_combined_demos": True} if name == "gaussian+combined" else {}
-        rows += _error_rows(name, task, basis, preds, data, {**extras, **flag})
+        fk0 = float(_gate_fk(name, product.n_experts))
+        plain = lambda X, gate=gate, fk0=fk0: (  # noqa: E731
+            product.pair_means(X, np.asarray(gate.choose(X))), np.full(len(X), fk0))
+        rows += _rows_of(name, task, basis, plain, data, refs, {**extras, **flag})
+        for suffix in conditioning:
+            means = lambda X, gate=gate, fk0=fk0: (  # noqa: E731
+                product.pair_means(X, c := np.asarray(gate.choose(X))), c, np.full(len(X), fk0))
+            rows += _rows_of(name + suffix, task, basis, _conditioned(
+                task, basis, means, covs, CONDITIONING[suffix], limits), data, refs,
+                {**extras, **flag})
+    if p.get("factor_alone"):
+        for m, f in enumerate(product.factors):
+            src_m, cols = G.as_expert_source(f), product.columns_[m]
+            means = lambda X, f=f, src_m=src_m, cols=cols: (  # noqa: E731
+                src_m.pair_means(X[:, cols], c := np.argmax(f.log_gating_proba(X[:, cols]), 1)),
+                c, np.zeros(len(X)))
+            rows += _rows_of(FACTOR_ALONE.format(m=m), task, basis, _conditioned(
+                task, basis, means, f.expert_covariances_, None, limits), data, refs, extras)
     return rows
