@@ -1144,3 +1144,5 @@ TASKS.update({cls.name: cls for cls in (Task3, Task3Y7, Task3Y14, Task3Yee)})
 #: The sub-tasks of every composed task, in the column order of its task variable.
 SUB_TASKS = {"task1": ("task1-y11", "task1-yee"), "task3": ("task3-y7", "task3-y14", "task3-yee")}
 SUB_TASKS["spatial-pose"] = ("spatial-position", "spatial-orientation")
+
+import taskmp_drake.sequential  # noqa: E402,F401  registers the sequential tasks into TASKS

@@ -10,7 +10,7 @@ from scipy.optimize import least_squares
 from taskmp_drake.arms import PlanarArm
 from taskmp_drake.tasks import TASK2_WIDE_RANGES, TASKS, Task1, Task1Y11, Task1Yee, Task2, make_task, task_from_config
 
-NAMES = sorted(n for n in TASKS if not n.startswith(("task3", "spatial")))  # own test files
+NAMES = sorted(n for n in TASKS if not n.startswith(("task3", "spatial", "seq-")))  # own test files
 
 
 @pytest.fixture(scope="module")
