@@ -743,3 +743,30 @@ def solve_sequential_trajectory(task, x, q_seed=None, n_control_points=24, n_ik_
         q_via=q_via, residual_norm=float(np.max(np.abs(res))),
         success=bool(result.is_success()), status=result.get_solution_result().name,
         motion_min=fine.min(axis=0), motion_max=fine.max(axis=0))
+
+
+# ---------------------------------------------------------------------- the test cycle
+def via_postures(task, basis, W):
+    """Postures ``(q(t1), q(t2))`` (N, n) of weights W (N, n * n_basis)."""
+    W = as_float_array("W", W, ndim=2, shape=(None, task.n_links * basis.n_basis))
+    Y = basis.trajectories(np.array(task.via_times), W, task.n_links)  # (N, 2, n)
+    return Y[:, 0], Y[:, 1]
+
+
+def trajectory_cost(basis, W, n_dofs, n_intervals=200):
+    """``int_0^1 |q''|^2 dt`` of the basis trajectories of W (N, dw), (N,).
+
+    ``q''`` as the central difference (step 1e-6) of the analytic basis velocities, integrated by
+    5-point Gauss-Legendre on ``n_intervals`` equal intervals (relative error below 1e-8 for
+    smooth bases such as the normalised Gaussians).
+    """
+    W = as_float_array("W", W, ndim=2)
+    nodes, weights = np.polynomial.legendre.leggauss(5)
+    edges = np.linspace(0.0, 1.0, check_int("n_intervals", n_intervals, minimum=1) + 1)
+    half, mid = 0.5 * np.diff(edges), 0.5 * (edges[1:] + edges[:-1])
+    t = (mid[:, None] + half[:, None] * nodes).ravel()
+    w = (half[:, None] * weights).ravel()
+    h = 1e-6
+    acc = (basis.trajectories(t + h, W, n_dofs, derivative=1)
+           - basis.trajectories(t - h, W, n_dofs, derivative=1)) / (2 * h)  # (N, T, D)
+    return np.einsum("t,nt->n", w, np.sum(acc**2, axis=-1))
