@@ -15,6 +15,7 @@ STUDIES = {
     "combination": "taskmp_drake.study.combination",
     "expert-learning": "taskmp_drake.study.expert_learning",
     "composition": "taskmp_drake.study.composition",
+    "blending": "taskmp_drake.study.blending",
 }
 
 
