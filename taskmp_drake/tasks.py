@@ -1254,3 +1254,4 @@ SUB_TASKS["spatial-pose"] = ("spatial-position", "spatial-orientation")
 
 # the point sub-tasks (each constrains its own point only) and their goal tasks register here
 from taskmp_drake import point_tasks as _point_tasks  # noqa: E402,F401
+import taskmp_drake.sequential  # noqa: E402,F401  registers the sequential tasks into TASKS
