@@ -185,7 +185,12 @@ class SpatialPositionGoal(T.SpatialPose):
     sub-task's box plus a random orientation from a wide range (rotation vector in [-1, 1]^3)."""
 
     name = "spatial-position+goal"
-    _DEFAULT = {**T.SpatialPose._DEFAULT, "rx": (-1.0, 1.0), "ry": (-1.0, 1.0), "rz": (-1.0, 1.0)}
+
+    @property
+    def default_ranges(self):
+        box = T.spatial_task_space(self.arm)[1]
+        return {**{k: box[k] for k in ("x", "y", "z")},
+                "rx": (-1.0, 1.0), "ry": (-1.0, 1.0), "rz": (-1.0, 1.0)}
 
 
 class SpatialOrientationGoal(T.SpatialPose):
@@ -193,7 +198,15 @@ class SpatialOrientationGoal(T.SpatialPose):
     the sub-task's box plus a random position from a box wider than the combined task's."""
 
     name = "spatial-orientation+goal"
-    _DEFAULT = {**T.SpatialPose._DEFAULT, "x": (0.55, 0.75), "y": (-0.25, 0.25), "z": (0.3, 0.6)}
+    #: the iiwa14's wider position box (other arms: their derived workspace box)
+    _IIWA_POSITION = {"x": (0.55, 0.75), "y": (-0.25, 0.25), "z": (0.3, 0.6)}
+
+    @property
+    def default_ranges(self):
+        box = T.spatial_task_space(self.arm)[1]
+        position = self._IIWA_POSITION if self.model == "iiwa14" else \
+            {k: box[k] for k in ("x", "y", "z")}
+        return {**position, **{k: box[k] for k in ("rx", "ry", "rz")}}
 
 
 POINT_SUB_TASKS["spatial-pose"] = T.SUB_TASKS["spatial-pose"]
