@@ -69,7 +69,7 @@ def differences(study, cfg_json):
     out = []
     for f in dataclasses.fields(get(study).Config):
         v = cfg_json.get(f.name)
-        if v != default[f.name]:
+        if v != default.get(f.name):  # fields() omits options left None (model, ee_frame)
             text = " ".join(map(str, v)) if isinstance(v, list) else ("none" if v is None else v)
             out.append(f"--{f.name.replace('_', '-')} {text}")
     return out
