@@ -28,9 +28,12 @@ Drake's FK costs about 9 microseconds per call whatever N (binding overhead, doc
 path here evaluates a whole batch at once and agrees with the plant to round-off (tested to 1e-9).
 """
 
+import os
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from taskmp_drake._checks import as_trailing_array, check_int, check_positive
 from taskmp_drake._paths import models_dir
@@ -43,7 +46,7 @@ def _models_dir():
 MODELS_DIR = _models_dir()  # package data ``taskmp_drake.models`` (the repository's models/)
 
 
-def planar_arm_sdf(n_links, link_length=1.0):
+def planar_arm_sdf(n_links: int, link_length: float = 1.0) -> str:
     """SDFormat text of a planar ``n_links``-link arm.
 
     Parameters
@@ -192,7 +195,7 @@ def _model_text(name):
     raise ValueError(f"unknown model {name!r}; expected 'iiwa14' or 'planar_arm_<N>'")
 
 
-def model_file(name):
+def model_file(name: str):
     """Path of a shipped model file: the one place model files are located.
 
     Parameters
@@ -211,7 +214,7 @@ def model_file(name):
 SHIPPED_MODELS = ("planar_arm_7", "planar_arm_20", "iiwa14")
 
 
-def write_model_files(names=SHIPPED_MODELS, directory=MODELS_DIR):
+def write_model_files(names: Sequence[str] = SHIPPED_MODELS, directory: str | os.PathLike = MODELS_DIR):
     """Write ``<name>.sdf`` for each shipped model into ``directory`` (regenerates ``models/``)."""
 
     directory = Path(directory)
@@ -225,7 +228,7 @@ def write_model_files(names=SHIPPED_MODELS, directory=MODELS_DIR):
     return paths
 
 
-def planar_fk(Q, link_length=1.0):
+def planar_fk(Q: ArrayLike, link_length: float = 1.0) -> tuple:
     """Joint positions of planar arms for a batch of configurations (pure numpy).
 
     Not validated (a hot path): NaN in Q propagates to the output, which the batched Newton
@@ -251,7 +254,7 @@ def planar_fk(Q, link_length=1.0):
     return np.concatenate([base, np.cumsum(steps, axis=-2)], axis=-2), angles
 
 
-def planar_tip_kinematics(Q, link_length=1.0, tips=None):
+def planar_tip_kinematics(Q: ArrayLike, link_length: float = 1.0, tips: Sequence[int] | None = None) -> tuple:
     """Positions and position Jacobians of selected link tips (pure numpy, batched).
 
     The one place the planar tip Jacobian is written: ``d tip_a / d q_j = z x (tip_a - base_j)``
@@ -290,7 +293,7 @@ def planar_tip_kinematics(Q, link_length=1.0, tips=None):
 
 
 # ---------------------------------------------------------------------- general serial arms
-def cross3(a, b):
+def cross3(a: ArrayLike, b: ArrayLike):
     """Cross product over the last axis (size 3) with broadcasting; a lean ``np.cross``.
 
     ``np.cross`` moves axes and normalises arguments on every call, which dominated the solver's
@@ -332,7 +335,7 @@ class KinematicChain:
         Joint limits in q order.
     """
 
-    def __init__(self, R_fixed, p_fixed, axes, columns, lower, upper):
+    def __init__(self, R_fixed, p_fixed, axes, columns, lower: ArrayLike, upper: ArrayLike) -> None:
         self.R_fixed = np.asarray(R_fixed, dtype=float)
         self.p_fixed = np.asarray(p_fixed, dtype=float)
         self.axes = np.asarray(axes, dtype=float)
@@ -348,7 +351,7 @@ class KinematicChain:
                               axis=-1)
         self._fold_T = np.ascontiguousarray(np.swapaxes(fold, -1, -2))
 
-    def frames(self, Q):
+    def frames(self, Q: ArrayLike) -> tuple:
         """World poses of the joint frames and the end-effector (pure numpy, batched, unchecked).
 
         Parameters
@@ -392,7 +395,7 @@ class KinematicChain:
         return (origins.reshape(shape + (self.n + 1, 3)), axes.reshape(shape + (self.n, 3)),
                 R.reshape(shape + (3, 3)))
 
-    def pose_and_jacobian(self, Q, jacobian=True):
+    def pose_and_jacobian(self, Q: ArrayLike, jacobian: bool = True) -> tuple:
         """End-effector position, orientation and geometric Jacobians (batched, unchecked).
 
         Returns
@@ -485,7 +488,7 @@ class Arm:
         Joint position limits from the plant (``-inf``/``inf`` when unlimited).
     """
 
-    def __init__(self, plant, ee_frame="ee", model_instance=None):
+    def __init__(self, plant, ee_frame: str = "ee", model_instance=None) -> None:
         self._init_arm(plant, ee_frame, model_instance)
 
     def _init_arm(self, plant, ee_frame, model_instance):
@@ -508,7 +511,7 @@ class Arm:
         self._context = plant.CreateDefaultContext()
 
     @classmethod
-    def from_model(cls, name, ee_frame="ee"):
+    def from_model(cls, name: str, ee_frame: str = "ee"):
         """Parse a shipped model (:func:`model_file`) into a continuous plant and wrap it."""
         from pydrake.multibody.parsing import Parser
         from pydrake.multibody.plant import MultibodyPlant
@@ -524,18 +527,18 @@ class Arm:
     def _check_config(self, Q):
         return as_trailing_array("Q", Q, self.n_joints, f" for a {self.n_joints}-joint arm")
 
-    def within_limits(self, Q, tol=0.0):
+    def within_limits(self, Q: ArrayLike, tol: float = 0.0):
         """Whether every joint of each configuration is within [lower - tol, upper + tol]."""
         Q = self._check_config(Q)
         return np.all((Q >= self.lower - tol) & (Q <= self.upper + tol), axis=-1)
 
     # ------------------------------------------------------------------ fast numpy path
-    def ee_pose(self, Q):
+    def ee_pose(self, Q: ArrayLike):
         """End-effector position (..., 3) and rotation matrix (..., 3, 3) in the world frame."""
         p, R, _, _ = self.chain.pose_and_jacobian(self._check_config(Q), jacobian=False)
         return p, R
 
-    def ee_jacobian(self, Q):
+    def ee_jacobian(self, Q: ArrayLike) -> np.ndarray:
         """Geometric Jacobian of the end-effector frame, shape (..., 6, n): rows angular, linear.
 
         Same layout as Drake's ``CalcJacobianSpatialVelocity`` (``kQDot``, about the frame origin,
@@ -544,7 +547,7 @@ class Arm:
         _, _, Jv, Jw = self.chain.pose_and_jacobian(self._check_config(Q))
         return np.concatenate([Jw, Jv], axis=-2)
 
-    def link_frame_origins(self, Q):
+    def link_frame_origins(self, Q: ArrayLike):
         """Origins of the joint frames and the end-effector, (..., n + 1, 3): the arm's skeleton."""
         return self.chain.frames(self._check_config(Q))[0]
 
@@ -556,13 +559,13 @@ class Arm:
         self.plant.SetPositions(self._context, q)
         return q
 
-    def plant_ee_pose(self, q):
+    def plant_ee_pose(self, q: ArrayLike):
         """End-effector position (3,) and rotation (3, 3) from the plant."""
         self._set_config(q)
         X = self._ee_frame.CalcPoseInWorld(self._context)
         return np.asarray(X.translation()), np.asarray(X.rotation().matrix())
 
-    def plant_ee_jacobian(self, q):
+    def plant_ee_jacobian(self, q: ArrayLike) -> np.ndarray:
         """``CalcJacobianSpatialVelocity`` of the end-effector frame origin, shape (6, n)."""
         from pydrake.multibody.tree import JacobianWrtVariable
 
@@ -596,7 +599,7 @@ class PlanarArm(Arm):
     (``link_11``) and 0..N-1 in array indices, so the tip of link 11 is ``link_tips(Q)[..., 10, :]``.
     """
 
-    def __init__(self, n_links, link_length=1.0):
+    def __init__(self, n_links: int, link_length: float = 1.0) -> None:
         from pydrake.multibody.parsing import Parser
         from pydrake.multibody.plant import MultibodyPlant
 
@@ -631,7 +634,7 @@ class PlanarArm(Arm):
     def _check_q(self, Q):
         return as_trailing_array("Q", Q, self.n_links, f" for a {self.n_links}-link arm")
 
-    def joint_positions(self, Q):
+    def joint_positions(self, Q: ArrayLike) -> np.ndarray:
         """Base and tip positions of every link.
 
         Parameters
@@ -645,16 +648,16 @@ class PlanarArm(Arm):
         """
         return planar_fk(self._check_q(Q), self.link_length)[0]
 
-    def link_tips(self, Q):
+    def link_tips(self, Q: ArrayLike) -> np.ndarray:
         """Tip position of every link, shape (..., n_links, 2) for Q of shape (..., n_links)."""
         return self.joint_positions(Q)[..., 1:, :]
 
-    def end_effector_pose(self, Q):
+    def end_effector_pose(self, Q: ArrayLike) -> np.ndarray:
         """End-effector pose [x, y, phi], shape (..., 3); phi = sum of joint angles (not wrapped)."""
         points, angles = planar_fk(self._check_q(Q), self.link_length)
         return np.concatenate([points[..., -1, :], angles[..., -1:]], axis=-1)
 
-    def tip_jacobians(self, Q, tips=None):
+    def tip_jacobians(self, Q: ArrayLike, tips: Sequence[int] | None = None) -> np.ndarray:
         """Jacobians of link tip positions with respect to q (:func:`planar_tip_kinematics`).
 
         Parameters
@@ -679,7 +682,7 @@ class PlanarArm(Arm):
         self.plant.SetPositions(self._context, q)
         return q
 
-    def plant_link_tips(self, q):
+    def plant_link_tips(self, q: ArrayLike) -> np.ndarray:
         """Tip of every link from the plant (``CalcPointsPositions``), shape (n_links, 2)."""
         self._set_q(q)
         tip = np.array([[self.link_length], [0.0], [0.0]])
@@ -688,7 +691,7 @@ class PlanarArm(Arm):
             [self.plant.CalcPointsPositions(self._context, f, tip, world)[:2, 0] for f in self._frames]
         )
 
-    def plant_end_effector_pose(self, q):
+    def plant_end_effector_pose(self, q: ArrayLike):
         """End-effector [x, y, phi] from the plant's body pose (phi in (-pi, pi])."""
         self._set_q(q)
         pose = self.plant.EvalBodyPoseInWorld(self._context, self._frames[-1].body())
@@ -696,7 +699,7 @@ class PlanarArm(Arm):
         rot = pose.rotation().matrix()
         return np.array([tip[0], tip[1], np.arctan2(rot[1, 0], rot[0, 0])])
 
-    def plant_tip_jacobian(self, q, link):
+    def plant_tip_jacobian(self, q: ArrayLike, link: int):
         """Translational Jacobian (2, n_links) of the tip of ``link`` (0-based index) from the plant."""
         from pydrake.multibody.tree import JacobianWrtVariable
 

@@ -97,11 +97,13 @@ import json
 import os
 import time
 import warnings
+from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from taskmp_drake._checks import as_float_array, check_int, check_via_time
 from taskmp_drake.arms import PlanarArm
@@ -154,7 +156,7 @@ POLISH_MODES = ("certify", "snopt", "verify", "none")
 
 
 # ---------------------------------------------------------------------- time profile
-def profile_range(via_time):
+def profile_range(via_time: float):
     """Smallest and largest value of the profile s(t) on [0, 1]: ``(s_min, s_max)``.
 
     Each piece is a cubic, so its extrema are at the ends of the piece or where its derivative (a
@@ -204,13 +206,13 @@ def via_limits(task):
     return lo, hi
 
 
-def profile_cost(via_time):
+def profile_cost(via_time: float):
     """Minimum of ``int_0^1 s''^2`` with rest at both ends and ``s(t_v) = 1``: ``3/(t_v(1-t_v))^3``."""
     a = check_via_time(via_time)
     return 3.0 / (a * (1.0 - a)) ** 3
 
 
-def time_profile(t, via_time, derivative=0):
+def time_profile(t: ArrayLike, via_time: float, derivative: int | Sequence[int] = 0) -> np.ndarray:
     """Optimal scalar profile s(t) (or its first/second derivative) of the via-point demos.
 
     Parameters
@@ -254,8 +256,9 @@ def time_profile(t, via_time, derivative=0):
 
 
 # ---------------------------------------------------------------------- batched Newton-KKT
-def solve_min_norm(task, X, Q0, max_iter=100, tol=1e-11, stat_tol=1e-9, eig_floor=1e-2,
-                   correction=True, q_ref=None, max_step=None):
+def solve_min_norm(task: Task, X: ArrayLike, Q0: ArrayLike, max_iter: int = 100, tol: float = 1e-11,
+                   stat_tol=1e-9, eig_floor=1e-2, correction=True, q_ref: ArrayLike | None = None,
+                   max_step=None) -> tuple:
     """Batched Newton-KKT solve of ``min |q - q_ref|^2 s.t. task.residual(q, x) = 0`` per row.
 
     Parameters
@@ -408,7 +411,8 @@ def solve_min_norm(task, X, Q0, max_iter=100, tol=1e-11, stat_tol=1e-9, eig_floo
     }
 
 
-def gauss_newton(task, X, Q0, q_ref=None, max_iter=GN_ITERATIONS, max_step=GN_MAX_STEP, tol=GN_TOL):
+def gauss_newton(task: Task, X: ArrayLike, Q0: ArrayLike, q_ref: ArrayLike | None = None,
+                 max_iter: int = GN_ITERATIONS, max_step=GN_MAX_STEP, tol: float = GN_TOL) -> np.ndarray:
     """Batched Gauss-Newton on the stationarity condition ``q - q_ref = J^T mu`` (no curvature).
 
     Every step goes to the point nearest ``q_ref`` on the constraint linearised at q:
@@ -562,7 +566,7 @@ def _kkt_pieces(task, q, X, q_ref):
     return r, J, Y, Z, R, lam
 
 
-def default_n_starts(task):
+def default_n_starts(task) -> int:
     """Random starts per demo when none are given: ``max(8, n - m)`` without joint limits,
     ``max(8, 6 (n - m))`` with them, rounded up to even.
 
@@ -578,7 +582,7 @@ def default_n_starts(task):
     return k + (k % 2)
 
 
-def start_postures(n_links, n_starts, seed):
+def start_postures(n_links: int, n_starts: int | None, seed: int) -> np.ndarray:
     """Random start postures shared by every demo, in mirrored pairs.
 
     Parameters
@@ -719,7 +723,7 @@ def _constraint_rows(task):
     return rows
 
 
-def drake_residual_error(task, Q, X):
+def drake_residual_error(task: Task, Q: ArrayLike, X: ArrayLike) -> np.ndarray:
     """Largest via-constraint residual of every posture, rebuilt from Drake's plant.
 
     The independent check of the demonstrations. The solver's residual is numpy code (each
@@ -887,20 +891,20 @@ def _neighbour_indices(task, X_query, X_ref, k):
 
 
 def solve_postures(
-    task,
-    X,
-    seed=0,
-    n_starts=None,
+    task: Task,
+    X: ArrayLike,
+    seed: int = 0,
+    n_starts: int | None = None,
     n_neighbours=10,
-    max_passes=MAX_PASSES,
-    polish="certify",
-    max_iter=100,
-    n_jobs=1,
-    progress=False,
+    max_passes: int = MAX_PASSES,
+    polish: str = "certify",
+    max_iter: int = 100,
+    n_jobs: int = 1,
+    progress: bool = False,
     chunk_rows=2048,
     reference=None,
-    q_ref=None,
-):
+    q_ref: ArrayLike | None = None,
+) -> dict:
     """Minimum-norm via postures for task variables X (the fast path; see the module docstring).
 
     With ``q_ref`` the posture minimises ``|q_v - q_ref|^2`` instead (a nominal posture per demo);
@@ -1237,7 +1241,7 @@ class DemoSet:
         meta = {k: v for k, v in metadata.items() if k not in _HASH_FIELDS}
         return hashlib.sha256(json.dumps(meta, sort_keys=True).encode()).hexdigest()
 
-    def save(self, path):
+    def save(self, path: str | os.PathLike):
         """Write an ``.npz`` (no pickles) with the metadata and two hashes as a JSON string.
 
         The hashes cover every array and the whole metadata, so :meth:`load` refuses a file in
@@ -1256,7 +1260,7 @@ class DemoSet:
             )
         return path
 
-    def save_to_cache(self, path):
+    def save_to_cache(self, path: str | os.PathLike):
         """:meth:`save` for a cache: a write error (read-only or full cache) only warns.
 
         Returns True when the file was written. The demonstrations just computed stay usable
@@ -1273,7 +1277,7 @@ class DemoSet:
         return True
 
     @classmethod
-    def load(cls, path, expected_config=None):
+    def load(cls, path: str | os.PathLike, expected_config=None):
         """Read a file written by :meth:`save`; ``ValueError`` naming the file and the problem.
 
         Refused: unreadable or truncated files, missing members, another format version,
@@ -1379,9 +1383,9 @@ def _named_task(name):
     return make_task(name)
 
 
-def demo_config(task, n, seed, n_basis=10, n_times=100, n_starts=None, basis_kind="gaussian",
-                ridge=1e-10, n_neighbours=10, max_passes=MAX_PASSES, polish="certify",
-                max_iter=100):
+def demo_config(task, n: int, seed: int, n_basis: int = 10, n_times: int = 100, n_starts: int | None = None,
+                basis_kind: str = "gaussian", ridge: float = 1e-10, n_neighbours=10,
+                max_passes: int = MAX_PASSES, polish: str = "certify", max_iter: int = 100):
     """The full configuration of a dataset (a JSON-able dict); its SHA-256 is the cache key."""
     return {
         "format_version": FORMAT_VERSION,
@@ -1411,24 +1415,24 @@ def config_key(config):
 
 
 def generate_demos(
-    task,
-    n,
-    seed,
-    n_basis=10,
-    n_times=100,
-    n_starts=None,
-    n_jobs=1,
-    cache_dir=None,
-    progress=False,
-    basis_kind="gaussian",
-    ridge=1e-10,
+    task: Task | str,
+    n: int,
+    seed: int,
+    n_basis: int = 10,
+    n_times: int = 100,
+    n_starts: int | None = None,
+    n_jobs: int = 1,
+    cache_dir: str | os.PathLike | None = None,
+    progress: bool = False,
+    basis_kind: str = "gaussian",
+    ridge: float = 1e-10,
     n_neighbours=10,
-    max_passes=MAX_PASSES,
-    polish="certify",
-    max_iter=100,
-    use_cache=True,
-    q_ref=None,
-):
+    max_passes: int = MAX_PASSES,
+    polish: str = "certify",
+    max_iter: int = 100,
+    use_cache: bool = True,
+    q_ref: ArrayLike | None = None,
+) -> tuple:
     """Sample n task variables and compute their optimal demonstrations (cached).
 
     Parameters

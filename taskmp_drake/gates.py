@@ -49,7 +49,10 @@ Gates
 """
 
 
+from collections.abc import Callable
+
 import numpy as np
+from numpy.typing import ArrayLike
 from scipy.linalg import solve_triangular
 from scipy.optimize import linear_sum_assignment
 from sklearn.base import BaseEstimator, clone
@@ -64,7 +67,7 @@ from taskmp_drake._checks import as_float_array, check_int, check_positive
 from taskmp_drake._checks import cholesky as _cholesky
 from taskmp_drake import evaluation
 from taskmp_drake.em import EMMixture
-from taskmp_drake.product import CHUNK_ELEMENTS, check_pairs, factor_arrays
+from taskmp_drake.product import CHUNK_ELEMENTS, check_pairs, factor_arrays, weights_as_target
 from taskmp_drake.taskmp import (
     TaskMP,
     add_bias,
@@ -117,7 +120,7 @@ class TaskMPExperts:
         dw.
     """
 
-    def __init__(self, taskmp):
+    def __init__(self, taskmp) -> None:
         betas, covs = factor_arrays(taskmp, "taskmp")
         self.taskmp = taskmp
         self.n_experts, self.n_weights, dxb = betas.shape
@@ -131,13 +134,13 @@ class TaskMPExperts:
             raise ValueError(f"X must have shape (n, {self.n_features_in_}), got {X.shape}")
         return X
 
-    def expert_means(self, X):
+    def expert_means(self, X: ArrayLike) -> np.ndarray:
         """Every expert's mean, (n, K, dw) for X (n, dx)."""
         X = self._check_X(X)
         # einsum: (K, dw, dx+1) x (n, dx+1) -> (n, K, dw)
         return np.einsum("kdi,ni->nkd", self._betas, add_bias(X))
 
-    def pair_means(self, X, pairs):
+    def pair_means(self, X: ArrayLike, pairs: ArrayLike) -> np.ndarray:
         """Means of chosen experts, (n, dw) for pairs (n,) or (n, m, dw) for pairs (n, m)."""
         X = self._check_X(X)
         pairs = check_pairs(pairs, X.shape[0], self.n_experts)
@@ -148,7 +151,7 @@ class TaskMPExperts:
         # einsum: (n, m, dw, dx+1) x (n, dx+1) -> (n, m, dw)
         return np.einsum("nmdi,ni->nmd", self._betas[pairs], Xb)
 
-    def expert_log_prob(self, X, W):
+    def expert_log_prob(self, X: ArrayLike, W: ArrayLike) -> np.ndarray:
         """log N(w_n | beta_k x_bn, Sigma_k), (n, K) for X (n, dx), W (n, dw).
 
         The TaskMP's own expert density (``taskmp.expert_log_density``), not a second copy.
@@ -159,7 +162,7 @@ class TaskMPExperts:
             raise ValueError(f"W must have shape ({X.shape[0]}, {self.n_weights}), got {W.shape}")
         return expert_log_density(add_bias(X), W, self._betas, self._prec_chol)
 
-    def log_gating_proba(self, X):
+    def log_gating_proba(self, X: ArrayLike) -> np.ndarray:
         """The TaskMP's own gating log p(k|x), (n, K)."""
         X = self._check_X(X)
         lg = as_float_array("taskmp.log_gating_proba(X)", self.taskmp.log_gating_proba(X),
@@ -220,7 +223,8 @@ def _check_source_X(source, X, name="X"):
 
 
 # ============================================================================ test-cycle errors
-def pair_errors(source, X, task=None, basis=None, criterion="constraint", error_fn=None):
+def pair_errors(source, X: ArrayLike, task=None, basis=None, criterion: str = "constraint",
+                error_fn: Callable | None = None) -> np.ndarray:
     """Test-cycle error of every expert/pair at every point (the best-pair oracle's table).
 
     The mean w of every pair at every point goes through the test cycle in one batched call
@@ -288,8 +292,8 @@ def _error_function(task, basis, criterion, error_fn):
     return summed
 
 
-def best_pairs(source, task=None, basis=None, X=None, criterion="constraint", error_fn=None,
-               return_errors=False):
+def best_pairs(source, task=None, basis=None, X: ArrayLike | None = None, criterion: str = "constraint",
+               error_fn: Callable | None = None, return_errors: bool = False) -> tuple:
     """Lowest-error pair of every point (Sec. 4.2): the oracle labels.
 
     Parameters
@@ -313,7 +317,7 @@ def best_pairs(source, task=None, basis=None, X=None, criterion="constraint", er
     return (labels, E) if return_errors else labels
 
 
-def chosen_errors(errors, choice):
+def chosen_errors(errors: ArrayLike, choice: ArrayLike) -> np.ndarray:
     """Errors of a choice: ``errors[n, choice[n]]``.
 
     Parameters
@@ -340,11 +344,7 @@ class _Gate(BaseEstimator):
     _learns_from_errors = False
 
     def __sklearn_tags__(self):
-        tags = super().__sklearn_tags__()
-        tags.target_tags.required = True
-        tags.target_tags.single_output = True
-        tags.target_tags.multi_output = True
-        return tags
+        return weights_as_target(super().__sklearn_tags__())
 
     def fit(self, X, y=None, W=None, errors=None):
         """Fit the gate; returns self. Two forms (see the module docstring):
@@ -425,14 +425,14 @@ class ProductOfGatingsGate(_Gate):
         Accepted for scikit-learn's convention; this gate prints nothing.
     """
 
-    def __init__(self, source=None, verbose=0):
+    def __init__(self, source=None, verbose: int = 0) -> None:
         self.source = source
         self.verbose = verbose
 
     def _fit(self, X, W, errors):
         pass
 
-    def log_pair_proba(self, X):
+    def log_pair_proba(self, X: ArrayLike):
         X = self._check_X(X)
         lg = np.asarray(self.source_.log_gating_proba(X), dtype=float)
         return lg - logsumexp(lg, axis=1, keepdims=True)
@@ -503,8 +503,10 @@ class GaussianGate(EMMixture, _Gate):
 
     _em_warn_dead = False
 
-    def __init__(self, reg_covar=1e-6, standardize=False, tol=1e-6, max_iter=200, init="uniform",
-                 random_state=None, verbose=0, source=None):
+    def __init__(self, reg_covar: float = 1e-6, standardize: bool = False, tol: float = 1e-6,
+                 max_iter: int = 200, init: str = "uniform",
+                 random_state: int | np.random.RandomState | None = None, verbose: int = 0,
+                 source=None) -> None:
         self.source = source
         self.reg_covar = reg_covar
         self.standardize = standardize
@@ -592,7 +594,7 @@ class GaussianGate(EMMixture, _Gate):
         resp = np.exp(lj - ll[:, None])
         return float(ll.sum() / X.shape[0]), resp, {}
 
-    def log_pair_proba(self, X):
+    def log_pair_proba(self, X: ArrayLike):
         X = self._check_X(X)
         lj = gate_log_terms(X, self.weights_, self.means_, self._prec_chol)[0]
         return lj - logsumexp(lj, axis=1, keepdims=True)
@@ -638,14 +640,15 @@ class KNNGate(_Gate):
 
     _learns_from_errors = True
 
-    def __init__(self, n_neighbors=1, weights="uniform", standardize=False, source=None, verbose=0):
+    def __init__(self, n_neighbors: int = 1, weights: str = "uniform", standardize: bool = False, source=None,
+                 verbose: int = 0) -> None:
         self.n_neighbors = n_neighbors
         self.weights = weights
         self.standardize = standardize
         self.source = source
         self.verbose = verbose
 
-    def fit_labels(self, source, X, labels):
+    def fit_labels(self, source, X: ArrayLike, labels: ArrayLike) -> "KNNGate":
         """Fit on given pair labels (n,) instead of an error table; returns self."""
         self._labels = labels
         try:
@@ -665,7 +668,7 @@ class KNNGate(_Gate):
         self.labels_ = labels
         self.classes_ = knn.classes_
 
-    def log_pair_proba(self, X):
+    def log_pair_proba(self, X: ArrayLike):
         X = self._check_X(X)
         return _full_log_proba(self.model_.predict_proba(X), self.classes_, self.n_experts_)
 
@@ -688,8 +691,8 @@ class OracleGate(_Gate):
         Accepted for scikit-learn's convention; this gate prints nothing.
     """
 
-    def __init__(self, task=None, basis=None, criterion="constraint", error_fn=None, source=None,
-                 verbose=0):
+    def __init__(self, task=None, basis=None, criterion: str = "constraint", error_fn: Callable | None = None,
+                 source=None, verbose: int = 0) -> None:
         self.task = task
         self.basis = basis
         self.criterion = criterion
@@ -700,15 +703,15 @@ class OracleGate(_Gate):
     def _fit(self, X, W, errors):
         _error_function(self.task, self.basis, self.criterion, self.error_fn)  # checks the arguments
 
-    def errors(self, X):
+    def errors(self, X: ArrayLike) -> np.ndarray:
         """(n, P) test-cycle errors at X (see :func:`pair_errors`)."""
         X = self._check_X(X)
         return pair_errors(self.source_, X, self.task, self.basis, self.criterion, self.error_fn)
 
-    def choose(self, X):
+    def choose(self, X: ArrayLike):
         return np.argmin(self.errors(X), axis=1)
 
-    def log_pair_proba(self, X):
+    def log_pair_proba(self, X: ArrayLike):
         idx = self.choose(X)
         out = np.full((idx.shape[0], self.n_experts_), -np.inf)
         out[np.arange(idx.shape[0]), idx] = 0.0
@@ -736,8 +739,8 @@ class VerifiedGate(_Gate):
         Accepted for scikit-learn's convention; this gate prints nothing.
     """
 
-    def __init__(self, gate, n_candidates=3, task=None, basis=None, criterion="constraint", error_fn=None,
-                 source=None, verbose=0):
+    def __init__(self, gate, n_candidates: int = 3, task=None, basis=None, criterion: str = "constraint",
+                 error_fn: Callable | None = None, source=None, verbose: int = 0) -> None:
         self.source = source
         self.verbose = verbose
         self.gate = gate
@@ -754,7 +757,7 @@ class VerifiedGate(_Gate):
             raise TypeError(f"gate must have log_pair_proba(X), got {type(self.gate).__name__}")
         self.gate_ = clone(self.gate).fit(self.source_, X, W, errors)
 
-    def candidates(self, X):
+    def candidates(self, X: ArrayLike) -> np.ndarray:
         """The inner gate's m most probable pairs, (n, m), most probable first."""
         X = self._check_X(X)
         lp = self.gate_.log_pair_proba(X)
@@ -763,14 +766,14 @@ class VerifiedGate(_Gate):
         order = np.argsort(-np.take_along_axis(lp, top, axis=1), axis=1, kind="stable")
         return np.take_along_axis(top, order, axis=1)
 
-    def choose(self, X):
+    def choose(self, X: ArrayLike):
         X = self._check_X(X)
         cand = self.candidates(X)  # (n, m)
         fn = _error_function(self.task, self.basis, self.criterion, self.error_fn)
         E = fn(self.source_.pair_means(X, cand), X)  # (n, m)
         return cand[np.arange(X.shape[0]), np.argmin(E, axis=1)]
 
-    def log_pair_proba(self, X):
+    def log_pair_proba(self, X: ArrayLike):
         idx = self.choose(X)
         out = np.full((idx.shape[0], self.n_experts_), -np.inf)
         out[np.arange(idx.shape[0]), idx] = 0.0
@@ -821,8 +824,11 @@ class DiscriminativeGate(_Gate):
 
     _learns_from_errors = True
 
-    def __init__(self, method="regression", degree=3, C=10.0, temperature=None, regressor="knn",
-                 n_neighbors=5, alpha=1e-3, gamma=None, random_state=None, source=None, verbose=0):
+    def __init__(self, method: str = "regression", degree: int = 3, C: float = 10.0,
+                 temperature: float | None = None, regressor: str = "knn", n_neighbors: int = 5,
+                 alpha: float = 1e-3, gamma: float | None = None,
+                 random_state: int | np.random.RandomState | None = None, source=None,
+                 verbose: int = 0) -> None:
         self.source = source
         self.verbose = verbose
         self.method = method
@@ -896,7 +902,7 @@ class DiscriminativeGate(_Gate):
         else:
             raise ValueError(f"regressor must be 'knn' or 'rbf', got {self.regressor!r}")
 
-    def predicted_log_errors(self, X):
+    def predicted_log_errors(self, X: ArrayLike) -> np.ndarray:
         """Predicted log error of every pair (method="regression"), (n, P)."""
         X = self._check_X(X)
         if self.method != "regression":
@@ -906,7 +912,7 @@ class DiscriminativeGate(_Gate):
             return self.model_.predict(Xs)
         return self._rbf_features(Xs) @ self._coef + self._ymean
 
-    def log_pair_proba(self, X):
+    def log_pair_proba(self, X: ArrayLike):
         X = self._check_X(X)
         if self.method == "regression":
             s = -self.predicted_log_errors(X)
@@ -920,7 +926,7 @@ class DiscriminativeGate(_Gate):
 
 
 # ============================================================================ decision surfaces
-def decision_surface(gate, grid_x, grid_y):
+def decision_surface(gate, grid_x: ArrayLike, grid_y: ArrayLike) -> np.ndarray:
     """Chosen pair of ``gate`` over a grid of the (2-D) task variable (Fig. 16).
 
     Parameters
@@ -992,7 +998,7 @@ class GateEntry:
 
     __slots__ = ("make", "needs_errors", "fk_per_query", "colour", "label")
 
-    def __init__(self, make, needs_errors, fk_per_query, colour, label):
+    def __init__(self, make, needs_errors, fk_per_query, colour, label) -> None:
         self.make, self.needs_errors, self.fk_per_query = make, needs_errors, fk_per_query
         self.colour, self.label = colour, label
 

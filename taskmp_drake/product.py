@@ -45,9 +45,11 @@ Gates (which pair to use for an x) live in ``taskmp_drake.gates``; ``ProductTask
 ``fit``, and scikit-learn's estimator checks pass (``tests/test_sklearn_checks.py``).
 """
 
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import numpy as np
+from numpy.typing import ArrayLike
 from scipy.linalg import solve_triangular
 from sklearn.base import BaseEstimator
 from sklearn.utils.validation import check_is_fitted, validate_data
@@ -56,7 +58,7 @@ from taskmp_drake._checks import as_float_array, check_int, check_random_state, 
 from taskmp_drake._checks import cholesky as _cholesky
 from taskmp_drake.taskmp import LOG_2PI, TaskMP, logsumexp
 
-__all__ = ["ProductTaskMP", "ExpertProducts", "factor_arrays", "check_pairs"]
+__all__ = ["ProductTaskMP", "ExpertProducts", "factor_arrays", "check_pairs", "weights_as_target"]
 
 #: elements of an (n, P, rows) temporary above which the product and the gates work in chunks of points
 CHUNK_ELEMENTS = 4_000_000
@@ -80,7 +82,7 @@ class ExpertProducts(NamedTuple):
     log_normalizers: np.ndarray
 
 
-def factor_arrays(factor, name="factor"):
+def factor_arrays(factor: TaskMP, name: str = "factor") -> tuple:
     """Fitted parameters of a TaskMP-like object, checked.
 
     Parameters
@@ -109,7 +111,15 @@ def factor_arrays(factor, name="factor"):
     return betas, covs
 
 
-def check_pairs(pairs, n, n_experts):
+def weights_as_target(tags):
+    """scikit-learn tags of an estimator fitted on (X, y = W): y required, one or many outputs."""
+    tags.target_tags.required = True
+    tags.target_tags.single_output = True
+    tags.target_tags.multi_output = True
+    return tags
+
+
+def check_pairs(pairs: ArrayLike, n: int, n_experts: int) -> np.ndarray:
     """Validate flattened pair (expert) indices, one or m per point.
 
     Parameters
@@ -241,8 +251,10 @@ class ProductTaskMP(BaseEstimator):
         B_t with mu_t(x) = B_t z, z = [x_1, 1, ..., x_M, 1].
     """
 
-    def __init__(self, factors=None, split=None, n_features=None, n_components=3, taskmp_params=None,
-                 random_state=None, verbose=0):
+    def __init__(self, factors: Sequence[TaskMP] | None = None, split: Sequence | None = None,
+                 n_features: int | None = None, n_components: int | Sequence[int] = 3,
+                 taskmp_params: dict | None = None, random_state: int | np.random.RandomState | None = None,
+                 verbose: int = 0) -> None:
         self.factors = factors
         self.split = split
         self.n_features = n_features
@@ -252,13 +264,9 @@ class ProductTaskMP(BaseEstimator):
         self.verbose = verbose
 
     def __sklearn_tags__(self):
-        tags = super().__sklearn_tags__()
-        tags.target_tags.required = True
-        tags.target_tags.single_output = True
-        tags.target_tags.multi_output = True
-        return tags
+        return weights_as_target(super().__sklearn_tags__())
 
-    def fit(self, X=None, y=None):
+    def fit(self, X: ArrayLike | None = None, y: ArrayLike | None = None) -> "ProductTaskMP":
         """Build the product: of the given ``factors``, or by *split* training on (X, y).
 
         With ``factors`` given nothing is trained and X, y are not needed (if X is given, its
@@ -509,7 +517,7 @@ class ProductTaskMP(BaseEstimator):
             raise ValueError(f"X has {n} rows but {name} has {W.shape[0]}")
         return W
 
-    def design(self, X):
+    def design(self, X: ArrayLike) -> np.ndarray:
         """Stacked design vectors z = [x_1, 1, ..., x_M, 1].
 
         Parameters
@@ -524,7 +532,7 @@ class ProductTaskMP(BaseEstimator):
         ones = np.ones((X.shape[0], 1))
         return np.concatenate([np.hstack([X[:, c], ones]) for c in self.columns_], axis=1)
 
-    def sub_tasks(self, X):
+    def sub_tasks(self, X: ArrayLike) -> list:
         """Columns of X that each factor reads: list of M arrays (n, dx_m)."""
         X = self._check_X(X)
         return [X[:, c] for c in self.columns_]
@@ -534,7 +542,7 @@ class ProductTaskMP(BaseEstimator):
         return [slice(s, min(n, s + step)) for s in range(0, n, step)]
 
     # ------------------------------------------------------------------ expert products
-    def expert_means(self, X):
+    def expert_means(self, X: ArrayLike) -> np.ndarray:
         """Mean mu_t(x) of every pair at every point.
 
         Parameters
@@ -549,7 +557,7 @@ class ProductTaskMP(BaseEstimator):
         # einsum: (P, dw, dz) x (n, dz) -> (n, P, dw)
         return np.einsum("pdz,nz->npd", self.mean_maps_, Z)
 
-    def pair_means(self, X, pairs):
+    def pair_means(self, X: ArrayLike, pairs: ArrayLike) -> np.ndarray:
         """Means of chosen pairs only (one or m per point), without forming all P.
 
         Parameters
@@ -573,7 +581,7 @@ class ProductTaskMP(BaseEstimator):
     def _check_pairs(self, pairs, n):
         return check_pairs(pairs, n, self.n_experts)
 
-    def log_normalizers(self, X):
+    def log_normalizers(self, X: ArrayLike) -> np.ndarray:
         """log Z_t(x) of every pair at every point (Eq. 41; for M > 2 the M-Gaussian integral).
 
         Parameters
@@ -593,7 +601,7 @@ class ProductTaskMP(BaseEstimator):
             q[sl] = np.einsum("npr,npr->np", r, r)
         return self._logz_const[None, :] - 0.5 * q
 
-    def expert_products(self, X):
+    def expert_products(self, X: ArrayLike) -> "ExpertProducts":
         """Product Gaussian of every pair at every point (Eq. 38-41, 44).
 
         Parameters
@@ -607,7 +615,7 @@ class ProductTaskMP(BaseEstimator):
         """
         return ExpertProducts(self.expert_means(X), self.covariances_, self.log_normalizers(X))
 
-    def expert_log_prob(self, X, W):
+    def expert_log_prob(self, X: ArrayLike, W: ArrayLike) -> np.ndarray:
         """log N(w_n | mu_t(x_n), Sigma_t) for every point and pair (the normalised Eq. 44).
 
         Parameters
@@ -642,7 +650,7 @@ class ProductTaskMP(BaseEstimator):
             out[sl] = -0.5 * np.einsum("pne,pne->np", u, u)
         return out + 0.5 * (self._logdet_prec - dw * LOG_2PI)[None, :] + extra
 
-    def log_gating_proba(self, X):
+    def log_gating_proba(self, X: ArrayLike) -> np.ndarray:
         """Product of the factors' gatings (Eq. 42), normalised over tuples.
 
         Parameters
@@ -667,7 +675,7 @@ class ProductTaskMP(BaseEstimator):
         return log_g - logsumexp(log_g, axis=1, keepdims=True)
 
     # ------------------------------------------------------------------ gated mixture
-    def log_likelihood(self, X, W, gate=None):
+    def log_likelihood(self, X: ArrayLike, W: ArrayLike, gate=None) -> np.ndarray:
         """Per-point log p(w|x) of the gated product mixture sum_t g_t(x) N(w | mu_t(x), Sigma_t).
 
         Parameters
@@ -686,11 +694,11 @@ class ProductTaskMP(BaseEstimator):
         log_g = self.log_gating_proba(X) if gate is None else _gate_log_proba(gate, X, self.n_experts)
         return logsumexp(log_g + self.expert_log_prob(X, W), axis=1)
 
-    def score(self, X, y, gate=None):
+    def score(self, X: ArrayLike, y: ArrayLike, gate=None):
         """Mean per-point log-likelihood of the gated product mixture (float; y: the weights W)."""
         return float(np.mean(self.log_likelihood(X, y, gate)))
 
-    def predict(self, X, gate=None):
+    def predict(self, X: ArrayLike, gate=None) -> np.ndarray:
         """Mean of the pair chosen by ``gate`` at every point (the test cycle, Eq. 30-32).
 
         Parameters
@@ -709,7 +717,9 @@ class ProductTaskMP(BaseEstimator):
 
     # ------------------------------------------------------------------ training
     @classmethod
-    def fit_split(cls, X, W, n_components, split=None, random_state=None, **taskmp_kwargs):
+    def fit_split(cls, X: ArrayLike, W: ArrayLike, n_components: int | Sequence[int],
+                  split: Sequence | None = None, random_state: int | np.random.RandomState | None = None,
+                  **taskmp_kwargs) -> "ProductTaskMP":
         """*Split* training: every factor fitted on the same main-task demos, on its own columns.
 
         Parameters
@@ -737,7 +747,9 @@ class ProductTaskMP(BaseEstimator):
                    taskmp_params=taskmp_kwargs).fit(X, W)
 
     @classmethod
-    def fit_independent(cls, *datasets, n_components, split=None, random_state=None, **taskmp_kwargs):
+    def fit_independent(cls, *datasets, n_components: int | Sequence[int], split: Sequence | None = None,
+                        random_state: int | np.random.RandomState | None = None,
+                        **taskmp_kwargs) -> "ProductTaskMP":
         """*Independent* training: factor m fitted on demos (X_m, W_m) of its own sub-task.
 
         Parameters

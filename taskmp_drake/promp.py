@@ -17,9 +17,11 @@ array and never writes to it.
 
 import math
 import numbers
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import numpy as np
+from numpy.typing import ArrayLike
 from scipy.linalg import cho_factor, cho_solve
 from scipy.linalg.lapack import dpotrf, dtrtrs
 
@@ -63,7 +65,7 @@ class Phase:
         Phase velocity ``dz/dt`` (> 0). ``speed = 2`` executes the movement in half the time.
     """
 
-    def __init__(self, speed=1.0):
+    def __init__(self, speed: float = 1.0) -> None:
         self.speed = check_positive("speed", speed)
 
     @property
@@ -71,7 +73,7 @@ class Phase:
         """Length ``1 / speed`` of the valid time range."""
         return 1.0 / self.speed
 
-    def check_times(self, t, name="t"):
+    def check_times(self, t: ArrayLike, name: str = "t") -> np.ndarray:
         """Validate times and return them as a new float array of shape (T,).
 
         Parameters
@@ -100,11 +102,11 @@ class Phase:
             )
         return arr
 
-    def z(self, t):
+    def z(self, t: ArrayLike) -> np.ndarray:
         """Phase ``z(t)``, shape (T,)."""
         return self.speed * self.check_times(t)
 
-    def z_dot(self, t):
+    def z_dot(self, t: ArrayLike) -> np.ndarray:
         """Phase velocity ``dz/dt``, shape (T,) (constant ``speed``)."""
         return np.full(self.check_times(t).shape, self.speed)
 
@@ -150,7 +152,7 @@ class Basis:
 
     KINDS = ("gaussian", "vonmises")
 
-    def __init__(self, n_basis, kind="gaussian", width=None, phase=None):
+    def __init__(self, n_basis: int, kind: str = "gaussian", width: float | None = None, phase=None) -> None:
         self.n_basis = check_int("n_basis", n_basis, minimum=1)
         if not isinstance(kind, str) or kind not in self.KINDS:
             raise ValueError(f"kind must be one of {self.KINDS}, got {kind!r}")
@@ -200,7 +202,7 @@ class Basis:
         dphi_dz = phi * (slope - np.sum(phi * slope, axis=1, keepdims=True))  # (T, B)
         return phi, dphi_dz
 
-    def features(self, t):
+    def features(self, t: ArrayLike) -> np.ndarray:
         """Normalised basis ``phi(z(t))``.
 
         Parameters
@@ -214,7 +216,7 @@ class Basis:
         """
         return self._phi_and_dphidz(t)[0]
 
-    def features_dot(self, t):
+    def features_dot(self, t: ArrayLike) -> np.ndarray:
         """Time derivative ``d phi(z(t)) / dt = phi'(z) * dz/dt``.
 
         Parameters
@@ -234,7 +236,7 @@ class Basis:
             raise ValueError(f"derivative must be 0 (positions) or 1 (velocities), got {derivative!r}")
         return self.features(t) if derivative == 0 else self.features_dot(t)
 
-    def block_features(self, t, n_dofs, derivative=0):
+    def block_features(self, t: ArrayLike, n_dofs: int, derivative: int | Sequence[int] = 0) -> np.ndarray:
         """Block-diagonal multi-DoF basis ``Psi_t = I_D (x) phi_t`` so that ``Y[t] = Psi[t] @ w``.
 
         Parameters
@@ -258,7 +260,7 @@ class Basis:
         return psi.reshape(T, D, D * B)
 
     # ------------------------------------------------------------------ regression
-    def weights(self, t, Y, ridge=1e-10):
+    def weights(self, t: ArrayLike, Y: ArrayLike, ridge: float = 1e-10) -> np.ndarray:
         """Ridge-regression weights of one or many demonstrations (Eq. 6), stacked per joint.
 
         ``W_d = (Phi^T Phi + ridge I)^{-1} Phi^T Y_d`` for every demonstration and DoF with one
@@ -344,7 +346,8 @@ class Basis:
         fitted = np.einsum("sb,sbd->sd", phi, sol[demo])
         return W, np.mean((Y - fitted) ** 2, axis=0)
 
-    def trajectories(self, t, W, n_dofs, derivative=0):
+    def trajectories(self, t: ArrayLike, W: ArrayLike, n_dofs: int,
+                     derivative: int | Sequence[int] = 0) -> np.ndarray:
         """Positions (or velocities) ``Psi_t W`` of one or many weight vectors.
 
         Parameters
@@ -502,7 +505,7 @@ class Marginal(NamedTuple):
     cov: np.ndarray
 
     @property
-    def std(self):
+    def std(self) -> np.ndarray:
         """Marginal standard deviations, shape (T, m)."""
         return np.sqrt(np.clip(np.diagonal(self.cov, axis1=1, axis2=2), 0.0, None))
 
@@ -528,7 +531,8 @@ class ProMP:
         a (D, D) array is the position noise (no velocity noise); a (2D, 2D) array is used as is.
     """
 
-    def __init__(self, basis, n_dofs, mean, cov, obs_cov=0.0):
+    def __init__(self, basis, n_dofs: int, mean: ArrayLike, cov: float | ArrayLike,
+                 obs_cov: float | ArrayLike = 0.0) -> None:
         if not isinstance(basis, Basis):
             raise TypeError(f"basis must be a Basis, got {type(basis).__name__}")
         self.basis = basis
@@ -561,7 +565,8 @@ class ProMP:
         )
 
     @classmethod
-    def from_gaussian(cls, basis, mean, cov, n_dofs=None, obs_cov=0.0):
+    def from_gaussian(cls, basis, mean: ArrayLike, cov: float | ArrayLike, n_dofs: int | None = None,
+                      obs_cov: float | ArrayLike = 0.0) -> "ProMP":
         """Build a ProMP from a weight distribution ``N(mean, cov)`` over a given basis.
 
         The bridge for models that predict weights (e.g. a TaskMP expert for a task x): the DoF
@@ -621,7 +626,8 @@ class ProMP:
 
     # ------------------------------------------------------------------ learning
     @classmethod
-    def fit(cls, basis, t, Y, ridge=1e-10, reg_covar=1e-6, obs_cov=None):
+    def fit(cls, basis, t: ArrayLike, Y: ArrayLike, ridge: float = 1e-10, reg_covar: float = 1e-6,
+            obs_cov: float | ArrayLike | None = None) -> "ProMP":
         """Fit ``mu_w, Sigma_w`` by maximum likelihood to the ridge weights of demonstrations.
 
         ``W_n`` = ridge weights of demo n (Eq. 6); ``mu_w = mean_n W_n``;
@@ -703,7 +709,8 @@ class ProMP:
         blocks = [self.basis.block_features(t, self.n_dofs, k)[:, dofs, :] for k in derivs]
         return np.concatenate(blocks, axis=1)
 
-    def marginal(self, t, derivative=0, dofs=None):
+    def marginal(self, t: ArrayLike, derivative: int | Sequence[int] = 0,
+                 dofs: int | Sequence[int] | None = None) -> "Marginal":
         """Marginal distribution of ``y_t`` at each time (Eq. 17), including ``obs_cov``.
 
         ``y_t = Psi_t^T w + e_y``: mean ``Psi_t mu_w``, covariance ``Psi_t Sigma_w Psi_t^T + Sigma_y``
@@ -733,7 +740,8 @@ class ProMP:
         cov = cov + self.obs_cov[np.ix_(rows, rows)][None]
         return Marginal(mean, 0.5 * (cov + cov.transpose(0, 2, 1)))
 
-    def sample_weights(self, n_samples, random_state=None):
+    def sample_weights(self, n_samples: int,
+                       random_state: int | np.random.RandomState | None = None) -> np.ndarray:
         """Draw weight vectors ``w ~ N(mean, cov)``: shape (n_samples, D*B).
 
         Uses an eigen-decomposition square root, so a singular (e.g. conditioned) ``cov`` is fine.
@@ -745,7 +753,8 @@ class ProMP:
         z = rng.standard_normal((n_samples, self.n_weights))
         return self.mean + z @ root.T
 
-    def sample(self, t, n_samples, random_state=None, derivative=0):
+    def sample(self, t: ArrayLike, n_samples: int, random_state: int | np.random.RandomState | None = None,
+               derivative: int | Sequence[int] = 0) -> np.ndarray:
         """Sample trajectories ``Psi_t w`` with ``w ~ N(mean, cov)`` (no observation noise).
 
         Parameters
@@ -763,7 +772,8 @@ class ProMP:
         return self.basis.trajectories(t, W, self.n_dofs, derivative)
 
     # ------------------------------------------------------------------ operators
-    def condition(self, t, y, dofs=None, derivative=0, cov=0.0):
+    def condition(self, t: ArrayLike, y: ArrayLike, dofs: int | Sequence[int] | None = None,
+                  derivative: int | Sequence[int] = 0, cov: float | ArrayLike = 0.0) -> tuple:
         """Condition on one or several via-points (modulation); returns a new ProMP.
 
         Via-point k says ``Psi_{t_k} w = y_k + e_k`` with ``e_k ~ N(0, cov_k)`` for the given
@@ -979,7 +989,7 @@ def _marginals_of(promps, t, derivs):
     return np.stack(means), np.stack(covs)
 
 
-def blend(promps, t, activations, derivative=0):
+def blend(promps, t: ArrayLike, activations: ArrayLike, derivative: int | Sequence[int] = 0) -> "Marginal":
     """Blend primitives with time-varying activations (Eq. 19-21), per time step.
 
     ``p_new(y_t) ∝ prod_i p_i(y_t)^{alpha_t^i}`` is the Gaussian with precision
@@ -1050,7 +1060,7 @@ def blend(promps, t, activations, derivative=0):
     return Marginal(out[..., m], cov)
 
 
-def coactivate(promps, t, derivative=0):
+def coactivate(promps, t: ArrayLike, derivative: int | Sequence[int] = 0):
     """Co-activate primitives: the normalised product ``prod_i p_i(y_t)`` per time (Eq. 18, 20-21).
 
     Same as :func:`blend` with every ``alpha = 1``. Returns a :class:`Marginal` with ``mean``

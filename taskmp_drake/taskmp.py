@@ -20,11 +20,13 @@ are public so that the product-of-TaskMPs code and the gates can reuse them.
 """
 
 import json
+import os
 import warnings
 import zipfile
 import zlib
 
 import numpy as np
+from numpy.typing import ArrayLike
 from scipy.linalg import blas, lapack, qr
 from sklearn.base import BaseEstimator
 from sklearn.cluster import KMeans
@@ -88,7 +90,7 @@ _ARRAY_KEYS = (
 # --------------------------------------------------------------------------------------------
 # small numerical helpers (module level so the product-of-TaskMPs code can reuse them)
 # --------------------------------------------------------------------------------------------
-def logsumexp(a, axis=1, keepdims=False):
+def logsumexp(a: ArrayLike, axis: int | None = 1, keepdims: bool = False) -> np.ndarray:
     """log sum exp along ``axis``, stable (max shift); rows of all -inf give -inf.
 
     A lean numpy version: scipy.special.logsumexp's array-API dispatch costs about as much as a
@@ -111,7 +113,7 @@ def logsumexp(a, axis=1, keepdims=False):
     return out if keepdims else np.squeeze(out, axis=axis)
 
 
-def add_bias(X):
+def add_bias(X: ArrayLike) -> np.ndarray:
     """Return ``x_b = [x, 1]`` for every row.
 
     Parameters
@@ -126,7 +128,7 @@ def add_bias(X):
     return np.hstack([X, np.ones((X.shape[0], 1))])
 
 
-def factorize(name, covs):
+def factorize(name: str, covs: ArrayLike) -> tuple:
     """Cholesky factors and their inverses (the precision Cholesky factors) of a stack.
 
     Mahalanobis distances are computed as ||L^-1 r||^2 with the triangular inverse (LAPACK
@@ -162,7 +164,7 @@ def factorize(name, covs):
     return chol, prec
 
 
-def gaussian_log_density(X, means, prec_chol):
+def gaussian_log_density(X: ArrayLike, means: ArrayLike, prec_chol: ArrayLike) -> np.ndarray:
     """log N(x_n | mu_k, Sigma_k) for all n and k, given the precision Cholesky factors.
 
     Parameters
@@ -185,7 +187,7 @@ def gaussian_log_density(X, means, prec_chol):
     return -0.5 * (maha + logdet[None, :] + d * LOG_2PI)
 
 
-def expert_log_density(Xb, W, betas, prec_chol):
+def expert_log_density(Xb: ArrayLike, W: ArrayLike, betas: ArrayLike, prec_chol: ArrayLike) -> np.ndarray:
     """log N(w_n | beta_k x_bn, Sigma_k) for all n and k.
 
     One residual and one triangular multiply per component: a fully batched version would hold
@@ -220,7 +222,7 @@ def expert_log_density(Xb, W, betas, prec_chol):
     return -0.5 * (maha.T + logdet[None, :] + dw * LOG_2PI)
 
 
-def weighted_scatter(X, resp):
+def weighted_scatter(X: ArrayLike, resp: ArrayLike) -> tuple:
     """Weighted counts, means, centred points and scatter matrices of every column of ``resp``.
 
     The closed-form Gaussian M-step shared by the gates of :class:`TaskMP` (Eq. 27) and
@@ -254,7 +256,7 @@ def weighted_scatter(X, resp):
     return Nk, means, diff, rdiff, rdiff.transpose(0, 2, 1) @ diff
 
 
-def gate_log_terms(X, weights, means, prec_chol):
+def gate_log_terms(X: ArrayLike, weights: ArrayLike, means: ArrayLike, prec_chol: ArrayLike) -> tuple:
     """log pi_k + log N(x_n | mu_k, G_k) and tr(G_k^-1), the gate's part of a regularised E-step.
 
     The tracked objectives of :class:`TaskMP` and ``gates.GaussianGate`` use the jittered
@@ -279,7 +281,7 @@ def gate_log_terms(X, weights, means, prec_chol):
             np.sum(prec_chol**2, axis=(1, 2)))
 
 
-def factored_parameters(weights, gate_means, gate_covs, betas, expert_covs):
+def factored_parameters(weights: ArrayLike, gate_means, gate_covs, betas: ArrayLike, expert_covs) -> dict:
     """TaskMP's parameter dict with the Cholesky factors of both covariance stacks.
 
     Returns
@@ -295,7 +297,7 @@ def factored_parameters(weights, gate_means, gate_covs, betas, expert_covs):
                 expert_prec=expert_prec)
 
 
-def kmeans_responsibilities(Z, n_components, seed):
+def kmeans_responsibilities(Z: ArrayLike, n_components: int, seed: int) -> np.ndarray:
     """Hard responsibilities (n, K) from one scikit-learn k-means run on the rows of Z.
 
     Parameters
@@ -320,7 +322,7 @@ def kmeans_responsibilities(Z, n_components, seed):
     return resp
 
 
-def standardize_columns(X):
+def standardize_columns(X: ArrayLike):
     """Every column of X to zero mean and unit variance (constant columns only centred)."""
     scale = X.std(axis=0)
     scale[scale == 0] = 1.0
@@ -357,7 +359,7 @@ class GaussianGatedMixture:
         # (n, K): log pi_k + log N(x_n | mu_k, G_k); zero-weight components -inf
         return gate_log_terms(X, self.weights_, self.gate_means_, self._gate_prec)[0]
 
-    def log_gating_proba(self, X):
+    def log_gating_proba(self, X: ArrayLike) -> np.ndarray:
         """log p(k|x), normalised in log space.
 
         Parameters
@@ -372,7 +374,7 @@ class GaussianGatedMixture:
         lj = self._log_gate_joint(X)
         return lj - logsumexp(lj, axis=1, keepdims=True)
 
-    def gating_proba(self, X):
+    def gating_proba(self, X: ArrayLike) -> np.ndarray:
         """p(k|x); rows sum to one.
 
         Parameters
@@ -385,7 +387,7 @@ class GaussianGatedMixture:
         """
         return np.exp(self.log_gating_proba(X))
 
-    def score(self, X, y):
+    def score(self, X: ArrayLike, y: ArrayLike) -> float:
         """Mean per-sample log p(y|x), y the weights (as ``GaussianMixture.score`` is for its density).
 
         Parameters
@@ -577,19 +579,19 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
 
     def __init__(
         self,
-        n_components=5,
-        ridge=1e-6,
-        reg_covar=1e-6,
-        standardize=False,
-        tol=1e-5,
-        max_iter=200,
-        n_init=1,
-        init_params="kmeans",
-        warm_start=False,
-        low_rank=True,
-        random_state=None,
-        verbose=0,
-    ):
+        n_components: int = 5,
+        ridge: float = 1e-6,
+        reg_covar: float = 1e-6,
+        standardize: bool = False,
+        tol: float = 1e-5,
+        max_iter: int = 200,
+        n_init: int = 1,
+        init_params: str = "kmeans",
+        warm_start: bool = False,
+        low_rank: bool | float = True,
+        random_state: int | np.random.RandomState | None = None,
+        verbose: int = 0,
+    ) -> None:
         self.n_components = n_components
         self.ridge = ridge
         self.reg_covar = reg_covar
@@ -633,7 +635,7 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
         low_rank_tolerance(self.low_rank)
         return K
 
-    def fit(self, X, y):
+    def fit(self, X: ArrayLike, y: ArrayLike) -> "TaskMP":
         """Fit by EM (the shared driver of :mod:`taskmp_drake.em`); keep the best of ``n_init``.
 
         Parameters
@@ -798,7 +800,7 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
     # ---------------------------------------------------------------------------------------
     # gating
     # ---------------------------------------------------------------------------------------
-    def predict_expert(self, X):
+    def predict_expert(self, X: ArrayLike) -> np.ndarray:
         """Index of the expert with the highest gate, k_best (Eq. 30).
 
         Parameters
@@ -814,7 +816,7 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
     # ---------------------------------------------------------------------------------------
     # prediction
     # ---------------------------------------------------------------------------------------
-    def expert_means(self, X):
+    def expert_means(self, X: ArrayLike) -> np.ndarray:
         """Every expert's mean beta_k x_b.
 
         Parameters
@@ -830,7 +832,7 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
         # (n, K*dw) = x_b (n, dx+1) @ betas reshaped (dx+1, K*dw)
         return (add_bias(X) @ self.betas_.reshape(K * dw, dxb).T).reshape(X.shape[0], K, dw)
 
-    def predict(self, X):
+    def predict(self, X: ArrayLike) -> np.ndarray:
         """Best-expert mean w_new = beta_kbest x_b (Eq. 30-32).
 
         Parameters
@@ -846,7 +848,7 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
         # (n, dw) = betas[k_n] (n, dw, dx+1) . x_bn (n, dx+1)
         return self._out(np.einsum("ndi,ni->nd", self.betas_[k], add_bias(X)))
 
-    def predict_proba(self, X):
+    def predict_proba(self, X: ArrayLike) -> np.ndarray:
         """Gate probabilities p(k|x) (Eq. 24), as ``GaussianMixture.predict_proba``; rows sum to one.
 
         Parameters
@@ -859,7 +861,7 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
         """
         return self.gating_proba(X)
 
-    def score_samples(self, X, y=None):
+    def score_samples(self, X: ArrayLike, y: ArrayLike | None = None) -> np.ndarray:
         """Per-sample log-density of what is given: log p(y|x) (Eq. 23), or log p(x) without y.
 
         Parameters
@@ -877,7 +879,7 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
             return self.log_likelihood(X, y)
         return logsumexp(self._log_gate_joint(self._check_X(X)), axis=1)
 
-    def predict_mixture_mean(self, X):
+    def predict_mixture_mean(self, X: ArrayLike) -> np.ndarray:
         """Mean of the full mixture, E[w|x] = sum_k p(k|x) beta_k x_b.
 
         Parameters
@@ -895,7 +897,7 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
         gx = (gate[:, :, None] * add_bias(X)[:, None, :]).reshape(X.shape[0], K * dxb)
         return self._out(gx @ self.betas_.transpose(0, 2, 1).reshape(K * dxb, dw))
 
-    def sample(self, X, random_state=None):
+    def sample(self, X: ArrayLike, random_state: int | np.random.RandomState | None = None) -> np.ndarray:
         """Draw one w ~ p(w|x) per row of X (component from the gate, then the expert).
 
         Parameters
@@ -922,7 +924,8 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
             out[idx] = Xb[idx] @ self.betas_[comp].T + z[idx] @ self._expert_chol[comp].T
         return self._out(out)
 
-    def to_promp(self, x, basis, n_dofs, mode="expert", obs_cov=0.0):
+    def to_promp(self, x: ArrayLike, basis, n_dofs: int, mode="expert",
+                 obs_cov: float | ArrayLike = 0.0) -> "ProMP":
         """The weight distribution for one task x as a :class:`~taskmp_drake.promp.ProMP`.
 
         The bridge to ProMP operations: the returned primitive conditions (e.g. on the start
@@ -972,7 +975,7 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
     # ---------------------------------------------------------------------------------------
     # likelihoods
     # ---------------------------------------------------------------------------------------
-    def log_likelihood(self, X, W):
+    def log_likelihood(self, X: ArrayLike, W: ArrayLike) -> np.ndarray:
         """Per-sample conditional log-density log p(w_n | x_n) (Eq. 23).
 
         Parameters
@@ -990,7 +993,7 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
         log_exp = expert_log_density(add_bias(X), W, self.betas_, self._expert_prec)
         return logsumexp(log_gate + log_exp, axis=1)
 
-    def joint_log_likelihood(self, X, W):
+    def joint_log_likelihood(self, X: ArrayLike, W: ArrayLike) -> np.ndarray:
         """Per-sample log p(x_n, w_n) of the joint generative model EM maximises.
 
         Parameters
@@ -1007,7 +1010,7 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
         log_exp = expert_log_density(add_bias(X), W, self.betas_, self._expert_prec)
         return logsumexp(lj + log_exp, axis=1)
 
-    def objective(self, X, W):
+    def objective(self, X: ArrayLike, W: ArrayLike) -> float:
         """The per-sample MAP objective tracked by ``fit`` (see Notes), at the fitted parameters.
 
         Parameters
@@ -1024,7 +1027,7 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
         obj, _, _ = _e_step_arrays(add_bias(X), W, self._params(), self.reg_covar, self.ridge)
         return obj
 
-    def complete_data_q(self, X, W):
+    def complete_data_q(self, X: ArrayLike, W: ArrayLike) -> float:
         """The thesis's Eq. 26 per sample, with gamma from the current parameters (Eq. 25).
 
         ``(1/N) sum_nk gamma_nk (ln p(k|x_n) + ln N(w_n | beta_k x_bn, Sigma_k))`` with the
@@ -1058,7 +1061,8 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
         )
 
     @classmethod
-    def from_parameters(cls, weights, gate_means, gate_covariances, betas, expert_covariances, **params):
+    def from_parameters(cls, weights: ArrayLike, gate_means, gate_covariances, betas: ArrayLike,
+                        expert_covariances, **params) -> "TaskMP":
         """A fitted TaskMP from given parameters (checked), e.g. a known model or another fit's.
 
         Parameters
@@ -1154,7 +1158,7 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
     # ---------------------------------------------------------------------------------------
     # persistence
     # ---------------------------------------------------------------------------------------
-    def save(self, path):
+    def save(self, path: str | os.PathLike):
         """Save a fitted model as a versioned ``.npz`` file (no pickle), atomically.
 
         Format ``taskmp_drake.TaskMP`` version 1: an uncompressed npz holding
@@ -1206,7 +1210,7 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
             np.savez(fh, header=np.array(json.dumps(header)), **arrays)
 
     @classmethod
-    def load(cls, path):
+    def load(cls, path: str | os.PathLike) -> tuple:
         """Load a model written by :meth:`save`, checking everything it reads.
 
         Parameters
@@ -1404,7 +1408,7 @@ class _Scaling:
                                    gate_covs, betas, s**2 * params["expert_covs"])
 
 
-def low_rank_tolerance(low_rank):
+def low_rank_tolerance(low_rank: bool | float):
     """The relative singular-value tolerance of a ``low_rank`` option (None: no projection).
 
     Parameters
