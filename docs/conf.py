@@ -27,7 +27,7 @@ html_title = f"taskmp_drake {release}"
 
 # API pages: members in source order, no inherited members (the scikit-learn base classes'
 # methods are documented there)
-autodoc_default_options = {"members": True, "member-order": "bysource", "show-inheritance": False}
+autodoc_default_options = {"members": True, "member-order": "bysource"}
 autodoc_typehints = "description"
 autosummary_generate = False
 numpydoc_show_class_members = False  # autodoc lists them; a second table would repeat them
