@@ -419,7 +419,7 @@ def composition_cell(p, load):
                 task, basis, means, covs, CONDITIONING[suffix], limits), data, refs,
                 {**extras, **flag})
     if p.get("factor_alone"):
-        for m, f in enumerate(product.factors):
+        for m, f in enumerate(product.factors_):
             src_m, cols = G.as_expert_source(f), product.columns_[m]
             means = lambda X, f=f, src_m=src_m, cols=cols: (  # noqa: E731
                 src_m.pair_means(X[:, cols], c := np.argmax(f.log_gating_proba(X[:, cols]), 1)),

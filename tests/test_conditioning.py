@@ -169,7 +169,7 @@ def test_conditioned_predictor_of_a_product():
     W = np.concatenate([np.tile(rng.normal(size=(1, 20 * NB)), (30, 1)) +
                         0.05 * rng.normal(size=(30, 20 * NB))])
     f = [TaskMP(n_components=2, random_state=0, reg_covar=1e-2).fit(Xs[:, [m]], W) for m in range(2)]
-    prod = ProductTaskMP(f)
+    prod = ProductTaskMP(f).fit()
     gate = ProductOfGatingsGate().fit(prod)
     pred = K.ConditionedPredictor(prod, gate, task, basis, tol=1e-10)
     X = task.sample(5, 9)

@@ -1007,7 +1007,7 @@ def test_N1_gates_never_choose_pair_zero_for_nan():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         f2 = TaskMP(3, random_state=1).fit(X, W + 0.1)
-    prod = ProductTaskMP([f1, f2])
+    prod = ProductTaskMP([f1, f2]).fit()
     X2 = np.c_[X, X]
     errors = np.abs(np.random.default_rng(1).normal(size=(len(X2), 9))) + (X2[:, :1] > 0) * np.arange(9)
     gate = GaussianGate(random_state=0).fit(prod, X2, W)
