@@ -3,7 +3,17 @@
 import numbers
 
 import numpy as np
-from sklearn.utils import check_random_state  # noqa: F401  (re-exported for the package)
+
+
+def check_random_state(seed):
+    """scikit-learn's ``check_random_state`` (None, int or RandomState -> RandomState).
+
+    Imported on first use, so that importing the package's light modules (the command line's
+    help, the study configurations) does not load scikit-learn.
+    """
+    from sklearn.utils import check_random_state as _check
+
+    return _check(seed)
 
 #: log(2 pi), the constant of every Gaussian log-density in the package
 LOG_2PI = float(np.log(2.0 * np.pi))

@@ -20,7 +20,6 @@ from importlib import import_module
 from taskmp_drake import __version__
 from taskmp_drake._threads import pin_blas_threads
 from taskmp_drake.fileio import LockedError
-from taskmp_drake.sweep import StoreWriteError
 
 # sub-command -> (module, one-line help)
 COMMANDS = {
@@ -28,7 +27,7 @@ COMMANDS = {
              "fit a ProMP to sampled 7-joint trajectories (no Drake), condition it, print it"),
     "demos": ("taskmp_drake.demos", "generate optimal via-point demonstrations for a task"),
     "study": ("taskmp_drake.study.cli", "run a study: single, combination, expert-learning, composition or all"),
-    "logs": ("taskmp_drake.runlog", "summarise a run's logs (MCAP topics, Rerun entities)"),
+    "logs": ("taskmp_drake.logread", "summarise a run's logs (MCAP topics, Rerun entities)"),
 }
 
 DESCRIPTION = (
@@ -64,8 +63,24 @@ def _version():
     return __version__
 
 
-def build_parser():
-    """The argument parser with every available sub-command."""
+ALL = object()  # build_parser(ALL): every command's full parser
+
+
+def command_of(argv):
+    """The sub-command ``argv`` asks for (its first non-option word), or None."""
+    for word in argv:
+        if word == "--":
+            return None
+        if not word.startswith("-"):
+            return word if word in COMMANDS else None
+    return None
+
+
+def build_parser(command=ALL):
+    """The argument parser; ``command`` (a name, None or :data:`ALL`) is the one sub-command whose
+    module is imported and whose options are added (the others are listed by name and help
+    only), so ``taskmp --help`` and ``taskmp COMMAND --help`` load no heavy module they do not
+    need. The default builds every command in full."""
     parser = argparse.ArgumentParser(prog="taskmp", description=DESCRIPTION)
     parser.add_argument("--version", action="version", version=f"taskmp_drake {_version()}",
                         help="print the package version and exit")
@@ -73,6 +88,9 @@ def build_parser():
                         help="show the full traceback of an error instead of one line")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (module_name, help_text) in COMMANDS.items():
+        if command is not ALL and name != command:
+            sub.add_parser(name, help=help_text)  # listed only; never run unbuilt
+            continue
         try:
             module = import_module(module_name)
         except ModuleNotFoundError as exc:
@@ -96,6 +114,13 @@ def configure_process():
         sys.modules["matplotlib"].use("Agg")
 
 
+def _expected():
+    """The exception types that end a command with one line (the sweep's only if it was loaded)."""
+    sweep = sys.modules.get("taskmp_drake.sweep")
+    extra = (sweep.StoreWriteError,) if sweep is not None else ()
+    return (ValueError, TypeError, OSError, LockedError) + extra
+
+
 def _one_line(exc):
     """``<Type>: <message>`` on one line (multi-line messages are joined)."""
     text = " ".join(str(exc).split()) or repr(exc)
@@ -108,11 +133,10 @@ def main(argv=None):
     """Run ``taskmp``; returns the exit status (0 success, 2 expected failure, 130 interrupted,
     143 terminated by SIGTERM)."""
 
-    expected = (ValueError, TypeError, OSError, LockedError, StoreWriteError)
     argv = sys.argv[1:] if argv is None else list(argv)
     debug = "--debug" in argv  # known before parsing, so parser-building errors obey it too
     try:
-        parser = build_parser()
+        parser = build_parser(command_of(argv))
         args = parser.parse_args(argv)
         if not getattr(args, "command", None):
             parser.print_help()
@@ -130,8 +154,8 @@ def main(argv=None):
             raise
         print("taskmp: interrupted", file=sys.stderr)
         return 130
-    except expected as exc:
-        if debug:
+    except Exception as exc:
+        if debug or not isinstance(exc, _expected()):
             raise
         print(f"taskmp: error: {_one_line(exc)}", file=sys.stderr)
         return EXIT_USAGE

@@ -20,8 +20,6 @@ import numbers
 from typing import NamedTuple
 
 import numpy as np
-from scipy.linalg import cho_factor, cho_solve
-from scipy.linalg.lapack import dpotrf, dtrtrs
 
 from taskmp_drake._checks import (
     as_float_array,
@@ -293,6 +291,8 @@ class Basis:
         ridge = check_positive("ridge", ridge, allow_zero=True)
         N, _, D = Y3.shape
         gram = phi.T @ phi + ridge * np.eye(B)  # (B, B)
+        from scipy.linalg import cho_factor, cho_solve  # scipy.linalg on first use (cheap --help)
+
         try:
             factor = cho_factor(gram, lower=True)
         except np.linalg.LinAlgError:
@@ -428,6 +428,8 @@ def _check_psd(name, matrix, shape, copy=True, checked=False):
     if not M.size:
         return M.copy()
     if (M == M.T).all():
+        from scipy.linalg.lapack import dpotrf
+
         if dpotrf(M, lower=1)[1] == 0:  # positive definite (dpotrf works on its own copy)
             return M.copy() if copy else M
         M = M.copy()
@@ -824,6 +826,8 @@ class ProMP:
         # precision; only then are the eigenvalues computed, for the message.
         # (|H|_F^2 bounds the largest squared row norm of H from above, at most K*m times over)
         scale = max(float(S.diagonal().max()), h2 * self._cov_absmax())
+        from scipy.linalg.lapack import dpotrf, dtrtrs
+
         L, info = dpotrf(S, lower=1, clean=1)
         if scale <= 0 or info != 0 or float(L.diagonal().min()) ** 2 <= 1e-11 * scale:
             S = 0.5 * (S + S.T)

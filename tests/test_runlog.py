@@ -13,6 +13,7 @@ import pytest
 
 from taskmp_drake.runlog import (
     RRD_ROWS_TOPIC,
+    TRAJECTORY_GAP_NS,
     PALETTE,
     RunLog,
     infer_json_schema,
@@ -496,3 +497,23 @@ def test_taskmp_logs_command(small_run, capsys, tmp_path):
     assert err.count("\n") == 1 and "holds neither" in err
     assert main(["logs", str(small_run["dir"]), "--topic", "/nope"]) == 2
     assert "no messages" in capsys.readouterr().err
+
+
+def test_joint_trajectories_occupy_consecutive_log_time_windows(tmp_path):
+    """One log_time timeline per test point (issue 23): a plot of a topic over log time shows one
+    trajectory after the other, whether they come in one call or one call per point."""
+    times = np.linspace(0.0, 1.0, 11)
+    with RunLog(tmp_path, "w", rerun=False) as log:
+        log.log_joint_trajectories("/joints/one_call", times, np.zeros((3, 11, 2)))
+        for i in range(3):
+            log.log_joint_trajectories("/joints/per_point", times, np.zeros((11, 2)),
+                                       extra=[{"test_index": i}])
+    for topic, key in (("/joints/one_call", "trajectory"), ("/joints/per_point", "test_index")):
+        msgs = read_mcap_messages(tmp_path / "run.mcap", topics=topic)
+        t = np.array([m["log_time"] for m in msgs])
+        assert np.all(np.diff(t) > 0)  # file order is log-time order: no interleaving
+        ids = [m["data"][key] for m in msgs]
+        assert ids == sorted(ids)
+        windows = [(t[np.array(ids) == i].min(), t[np.array(ids) == i].max()) for i in range(3)]
+        for (a0, a1), (b0, b1) in zip(windows, windows[1:]):
+            assert a1 - a0 == 10**9 and b0 >= a1 + TRAJECTORY_GAP_NS

@@ -10,6 +10,7 @@ ends the command with exit status 2 and one line naming the option, before any w
 
 import argparse
 import dataclasses
+import math
 import sys
 
 from taskmp_drake.study import NOT_GIVEN, STUDIES, ConfigError, get, make_config, run_study
@@ -138,8 +139,8 @@ def add_arguments(parser, study=None):
                         help="compute nothing: write results.csv, figures and summary.md from "
                              "the cells an interrupted run finished")
     parser.add_argument("--cache-dir", default=None, metavar="DIR",
-                        help="demonstration cache (default $TASKMP_CACHE_DIR or logs/cache; not "
-                             "part of the run's identity)")
+                        help="demonstration cache (default $TASKMP_CACHE_DIR, else the user "
+                             "cache directory; not part of the run's identity)")
     add_sweep_arguments(parser)
     return parser
 
@@ -186,7 +187,7 @@ def run(args):
         cfgs = configs(args)
         if args.jobs is not None and args.jobs < 1 and args.jobs != -1:
             raise ConfigError("jobs", f"expected >= 1 (or -1 for all cores), got {args.jobs}")
-        if args.connect_timeout <= 0:
+        if not (math.isfinite(args.connect_timeout) and args.connect_timeout > 0):
             raise ConfigError("connect_timeout", f"expected a positive number of seconds, got "
                                                  f"{args.connect_timeout}")
         if args.run_id is not None:

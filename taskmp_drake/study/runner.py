@@ -336,7 +336,7 @@ def summary(cfg, run_dir, sections, rows, sel_md, chosen, seconds, data_seconds,
             lines += [tables.render(t, rows), ""]
     lines += ["Files: `results.csv` (one row per cell × method × split), `config.json`, "
               "`selection.{md,json,csv}`, `cells.jsonl` (resumable store), `tables.json`, PNG "
-              "figures, `run.rrd` (`rerun run.rrd`), `run.mcap` (`mcap cat --json run.mcap`).", ""]
+              "figures, `run.rrd` (`rerun run.rrd`), `run.mcap` (`taskmp logs <run folder>`, `--topic T` for one topic).", ""]
     return "\n".join(lines)
 
 
