@@ -22,8 +22,6 @@ from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike
-from scipy.linalg import cho_factor, cho_solve, lu_factor, lu_solve
-from scipy.linalg.lapack import dpotrf, dtrtrs
 
 from taskmp_drake._checks import (
     as_float_array,
@@ -313,6 +311,8 @@ class Basis:
         if via_times is None:
             if via_values is not None:
                 raise ValueError("via_values given without via_times")
+            from scipy.linalg import cho_factor, cho_solve  # scipy.linalg on first use (cheap --help)
+
             try:
                 factor = cho_factor(gram, lower=True)
             except np.linalg.LinAlgError:
@@ -344,6 +344,8 @@ class Basis:
         if b.shape != (N, V, D):
             raise ValueError(f"via_values must have shape (N, V, D) = ({N}, {V}, {D}), "
                              f"got {b.shape}")
+        from scipy.linalg import lu_factor, lu_solve  # scipy.linalg on first use (cheap --help)
+
         A = self.features(tv)  # (V, B)
         kkt = np.zeros((B + V, B + V))
         kkt[:B, :B] = gram
@@ -484,6 +486,8 @@ def _check_psd(name, matrix, shape, copy=True, checked=False):
     if not M.size:
         return M.copy()
     if (M == M.T).all():
+        from scipy.linalg.lapack import dpotrf
+
         if dpotrf(M, lower=1)[1] == 0:  # positive definite (dpotrf works on its own copy)
             return M.copy() if copy else M
         M = M.copy()
@@ -887,6 +891,8 @@ class ProMP:
         # precision; only then are the eigenvalues computed, for the message.
         # (|H|_F^2 bounds the largest squared row norm of H from above, at most K*m times over)
         scale = max(float(S.diagonal().max()), h2 * self._cov_absmax())
+        from scipy.linalg.lapack import dpotrf, dtrtrs
+
         L, info = dpotrf(S, lower=1, clean=1)
         if scale <= 0 or info != 0 or float(L.diagonal().min()) ** 2 <= 1e-11 * scale:
             S = 0.5 * (S + S.T)

@@ -345,7 +345,7 @@ def summary(cfg, run_dir, sections, rows, sel_md, chosen, seconds, data_seconds,
         lines += ["## Figures", ""] + [f"![{f.stem}]({f.name})" for f in figures] + [""]
     lines += ["Files: `results.csv` (one row per cell × method × split), `config.json`, "
               "`selection.{md,json,csv}`, `cells.jsonl` (resumable store), `tables.json`, PNG "
-              "figures, `run.rrd` (`rerun run.rrd`), `run.mcap` (`mcap cat --json run.mcap`).", ""]
+              "figures, `run.rrd` (`rerun run.rrd`), `run.mcap` (`taskmp logs <run folder>`, `--topic T` for one topic).", ""]
     return "\n".join(lines)
 
 
