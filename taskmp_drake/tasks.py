@@ -817,6 +817,9 @@ class _SpatialTask(Task):
             raise TypeError(f"arm must be a spatial Arm, got {type(arm).__name__}")
         if n_links is not None and n_links != arm.n_joints:
             raise ValueError(f"n_links={n_links} disagrees with the arm's {arm.n_joints} joints")
+        if arm.n_joints < len(self.constraint_names):
+            raise ValueError(f"{self.name} prescribes {len(self.constraint_names)} coordinates; an "
+                             f"arm with {arm.n_joints} joints cannot meet them in general")
         if q_rest is not None and not np.array_equal(arm._check_rest(q_rest), arm.q_rest):
             raise ValueError(f"q_rest={q_rest} differs from the arm's rest posture "
                              f"{arm.q_rest.tolist()}; build the arm with it")

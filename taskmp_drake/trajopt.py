@@ -257,6 +257,11 @@ def _as_task(task_or_arm, via_time):
             "task_or_arm must be a PlanarArm or a task with attributes "
             f"{', '.join(required)}; {type(task_or_arm).__name__} lacks {', '.join(missing)}"
         )
+    q_rest = getattr(task_or_arm, "q_rest", None)
+    if q_rest is not None and np.any(q_rest):
+        raise NotImplementedError(
+            "the reference trajectory optimisation rests at q = 0; this task's arm rests at "
+            f"q_rest = {np.asarray(q_rest).tolist()} (shift the joints by q_rest to use it)")
     if via_time is not None and float(via_time) != float(task_or_arm.via_time):
         raise ValueError(
             f"via_time={via_time} given with a task whose via_time is {task_or_arm.via_time}; "

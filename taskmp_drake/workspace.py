@@ -72,7 +72,7 @@ def reach_bounds(arm, Q=None):
 
     ``d_max`` is exact for every posture (triangle inequality over the joint origins, whose
     consecutive distances no joint changes); ``d_min`` is the smallest distance over the sampled
-    postures ``Q`` (default :func:`sample_postures`) less ``REACH_TOL * d_max``, at least 0.
+    postures ``Q`` (default :func:`sample_postures` within the full limits) less ``REACH_TOL * d_max``, at least 0.
     """
     chain = arm.chain
     origins, axes, _ = chain.frames(np.zeros((1, arm.n_joints)))
@@ -85,7 +85,7 @@ def reach_bounds(arm, Q=None):
     d_max = float(np.linalg.norm(origins[1] - base)
                   + np.linalg.norm(np.diff(origins[1:], axis=0), axis=1).sum())
     if Q is None:
-        Q = sample_postures(arm)
+        Q = sample_postures(arm, margin=0.0)
     p = chain.frames(Q)[0][:, -1]
     d_min = max(0.0, float(np.linalg.norm(p - base, axis=1).min()) - REACH_TOL * d_max)
     return base, d_min, d_max

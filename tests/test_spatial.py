@@ -192,3 +192,41 @@ def test_spatial_results_do_not_depend_on_n_jobs():
     b = solve_postures(task, X, n_jobs=2, **kw)
     np.testing.assert_array_equal(a["q_v"], b["q_v"])
     assert a["solved"].all()
+
+
+def test_spatial_task_on_an_arm_built_from_a_plant_gets_its_own_workspace_box():
+    """``SpatialPose(arm=...)`` on another arm does not keep the iiwa's box or orientation."""
+    from pydrake.multibody.parsing import Parser
+    from pydrake.multibody.plant import MultibodyPlant
+
+    from taskmp_drake.arms import Arm, model_file
+    from taskmp_drake.tasks import SpatialPose
+
+    plant = MultibodyPlant(0.0)
+    Parser(plant).AddModels(str(model_file("ur5e")))
+    plant.Finalize()
+    arm = Arm(plant, ee_frame="tool0")
+    task = SpatialPose(arm=arm)
+    iiwa = make_task("spatial-pose")
+    assert task.ranges != iiwa.ranges and task.model is None
+    assert not np.allclose(task.nominal_rotation, SPATIAL_NOMINAL_ROTATION)
+    # the same box as the shipped model's (same kinematics and rest posture, same samples)
+    assert task.ranges == make_task("spatial-pose", model="ur5e").ranges
+    # every checked point of the box is met within the limits (solved by the demo solver too)
+    X = np.concatenate([task._corners()[::7], task.sample(8, random_state=0)])
+    out = solve_postures(task, X, seed=0, polish="none")
+    assert out["solved"].all()
+    # its configuration cannot name a model file: rebuilding it says so
+    clone = pickle.loads(pickle.dumps(task))
+    with pytest.raises(RuntimeError, match="built from a plant"):
+        clone.arm
+
+
+def test_iiwa_reach_bounds_are_its_link_lengths():
+    task = make_task("spatial-position")
+    base, d_min, d_max = task.reach_bounds
+    np.testing.assert_allclose(base, [0, 0, 0.36], atol=1e-12)
+    assert np.isclose(d_max, 0.42 + 0.40 + 0.126)
+    # sampled lower bound: below the true one (elbow at its 120 deg limit, flange folded back)
+    a, b = 0.42, 0.40
+    assert d_min <= np.sqrt(a * a + b * b + 2 * a * b * np.cos(np.deg2rad(120))) - 0.126 + 0.05

@@ -283,13 +283,12 @@ class StudyConfig:
             out["arm"] = self.model_spec()
         return out
 
-    #: fields left out of :meth:`fields` (config.json, the run id) while None, so runs without
+    #: fields left out of :meth:`to_json` (config.json, the run id) while None, so runs without
     #: them keep their identity
     _OMIT_WHEN_NONE = ("model", "ee_frame")
 
     def fields(self):
-        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
-                if not (f.name in self._OMIT_WHEN_NONE and getattr(self, f.name) is None)}
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
 
     @property
     def preset(self):
@@ -297,8 +296,9 @@ class StudyConfig:
 
     def to_json(self):
         """The JSON of ``config.json`` (study, preset, every field, seed lists)."""
-        return {"study": self.STUDY, "preset": self.preset, **self.fields(),
-                "seeds": self.seed_lists()}
+        fields = {k: v for k, v in self.fields().items()
+                  if not (k in self._OMIT_WHEN_NONE and v is None)}
+        return {"study": self.STUDY, "preset": self.preset, **fields, "seeds": self.seed_lists()}
 
     @classmethod
     def from_json(cls, data):
