@@ -664,7 +664,10 @@ class Arm:
         try:
             instances = Parser(plant).AddModels(str(path))
         except RuntimeError as exc:
-            raise ValueError(f"Drake cannot parse {path}: {exc}") from None
+            hint = ("; the file names package:// resources: parse it with your own Parser whose "
+                    "package_map knows the package, then use Arm(plant, ee_frame)"
+                    if "package://" in str(exc) else "")
+            raise ValueError(f"Drake cannot parse {path}: {exc}{hint}") from None
         if len(instances) != 1:
             raise ValueError(f"{path} holds {len(instances)} models; an Arm needs exactly one")
         (instance,) = instances

@@ -8,7 +8,10 @@ problem separates per joint: with the via posture ``q_v`` fixed, every joint fol
 profile, ``q(t) = s(t) q_v``, where ``s`` minimises ``int s''^2`` subject to
 ``s(0) = s'(0) = s(1) = s'(1) = 0`` and ``s(t_v) = 1`` (:func:`time_profile`). So
 ``J = c(t_v) |q_v|^2`` with ``c(t_v) = 3 / (t_v (1 - t_v))^3`` (:func:`profile_cost`, 192 at 0.5),
-and the optimal demonstration is the *minimum-norm posture* meeting the via constraint.
+and the optimal demonstration is the *minimum-norm posture* meeting the via constraint. An arm whose
+rest posture ``q_rest`` is not 0 (a task attribute, :func:`rest_posture`) rests there at both ends:
+with ``q = q_rest + d`` the same holds for d, so ``q(t) = q_rest + s(t) (q_v - q_rest)``,
+``J = c(t_v) |q_v - q_rest|^2``, and the solver's nominal posture defaults to ``q_rest``.
 
 Derivation of s: each side of t_v is a cubic (Euler-Lagrange ``s'''' = 0``) with the end values
 and slopes fixed, i.e. a Hermite cubic with the unknown via slope v. The energy of a Hermite cubic

@@ -1,6 +1,7 @@
 """Task definitions (Sec. 3.3, 6): task variables, their ranges, the via constraint and its Jacobian.
 
-A task says what the arm must do at the via time ``t_v``; the arm starts and ends at q = 0 at rest.
+A task says what the arm must do at the via time ``t_v``; the arm starts and ends at rest at its
+rest posture (q = 0 for the planar arms and the iiwa14; ``q_rest`` of a spatial arm otherwise).
 
 * :class:`Task2` (7-link arm, Sec. 3.3): the end-effector reaches the pose ``(x, y, phi)`` at
   ``t_v``; ``phi`` is the *unwrapped* planar orientation, the sum of the joint angles.
@@ -8,10 +9,12 @@ A task says what the arm must do at the via time ``t_v``; the arm starts and end
   lie on the vertical line ``x = x_c`` at heights ``(y_11, y_ee)``.
 * :class:`Task1Y11`, :class:`Task1Yee`: its sub-tasks. Each keeps *both* points on the line
   ``x = x_c`` and prescribes one height only (the other height is free).
-* :class:`SpatialPose` (``spatial-pose``, the 7-DoF iiwa14 arm): the ``ee`` frame's position
-  (x, y, z) and orientation, a rotation vector (rx, ry, rz) about a nominal orientation (see
-  :class:`_SpatialTask` for why); sub-tasks :class:`SpatialPosition` and
-  :class:`SpatialOrientation` each prescribe one and leave the other free.
+* :class:`SpatialPose` (``spatial-pose``; the 7-DoF iiwa14 arm by default, any spatial arm with
+  ``model=`` a shipped name or a URDF / SDFormat file, :func:`task_on_model`): the end-effector
+  frame's position (x, y, z) and orientation, a rotation vector (rx, ry, rz) about a nominal
+  orientation (see :class:`_SpatialTask` for why); sub-tasks :class:`SpatialPosition` and
+  :class:`SpatialOrientation` each prescribe one and leave the other free. Ranges not given come
+  from the arm's sampled workspace (:func:`spatial_task_space`).
 
 Every task offers the same small interface, used by the demonstration solver (``demos.py``), the
 reference trajectory optimiser (``trajopt.py``) and the test cycle (``evaluation.py``):

@@ -287,3 +287,11 @@ def test_quick_single_study_on_a_model(tmp_path, urdf, which):
     assert test_mse and np.all(np.isfinite(test_mse))
     saved = json.loads((res["run_dir"] / "config.json").read_text())
     assert saved["model"] == cfg.model
+
+
+def test_an_sdformat_file_reads_as_the_shipped_model():
+    sdf = Arm.from_file(model_file("iiwa14"))
+    ref = Arm.from_model("iiwa14")
+    Q = np.random.default_rng(0).uniform(ref.lower, ref.upper, size=(10, 7))
+    np.testing.assert_array_equal(sdf.ee_pose(Q)[0], ref.ee_pose(Q)[0])
+    assert sdf.model == str(model_file("iiwa14").resolve()) and ref.model == "iiwa14"
