@@ -67,6 +67,15 @@ def test_mask(sets, n_used=None):
     return jump_mask(tr.X[:n], tr.q_v[:n], te.X, te.q_v)
 
 
+def methods_option():
+    """The ``baseline_methods`` field of a study that runs baselines (default: all of them)."""
+    from taskmp_drake.study.config import option
+
+    return option(list(BASELINES), "baselines from outside the thesis (taskmp_drake.baselines) "
+                  "beside the TaskMP methods", "strs", choices=lambda: tuple(BASELINES),
+                  metavar="BASELINE")
+
+
 #: The pseudo-method of the test demonstrations' own weights (the representation floor).
 FLOOR = "demo-weights"
 
@@ -193,4 +202,19 @@ def equal_information_claims(where, no_fk, fk, baselines):
                 out.append((f"with FK: {m} ({budget} FK / query) below {b} "
                             f"({BASELINES[b].fk_per_query} FK + Jacobian / query)",
                             {**w, "method": selected(m)}, {**w, "method": b}))
+    return out
+
+
+def claims_tables(task, claims):
+    """The claims at equal information on every test point, then split by the near-jump mask."""
+    from taskmp_drake.study.tables import claims_table
+
+    if not claims:
+        return []
+    out = [claims_table(f"{task}: claims at equal information (paired trials, K chosen per trial "
+                        "on validation)", claims)]
+    for value, part in (("mse_near_jump", "near a jump"), ("mse_smooth", "elsewhere")):
+        out.append(claims_table(f"{task}: the same claims on the test points {part} (nearest "
+                                f"training demo's posture > {JUMP_RAD:g} rad away: near a jump)",
+                                claims, value=value))
     return out

@@ -30,11 +30,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from taskmp_drake.baselines import BASELINES
 from taskmp_drake.study import baselines as SB, evaluate as E, logs
 from taskmp_drake.study.config import ConfigError, StudyConfig, option, thesis
 from taskmp_drake.study.data import base_task, cell_data, make_task, task_names
-from taskmp_drake.study.selection import Choice, prior_and_knn_cells, value
+from taskmp_drake.study.selection import Choice, prior_and_knn_cells, scope_option, value
 from taskmp_drake import gates as G, plotting
 from taskmp_drake.gates import GATES
 from taskmp_drake.product import ProductTaskMP
@@ -109,13 +108,8 @@ class Config(StudyConfig):
                          metavar="GATE")
     baselines: list = option(["single", "gmr"], "baselines with 2 K components", "strs",
                              choices=("single", "gmr"))
-    selection_scope: str = option("per-trial", "choose the hyper-parameters on each trial's own "
-                                  "validation set (per-trial: the intervals include the "
-                                  "selection's variability) or once on all trials (pooled)", "str",
-                                  choices=("per-trial", "pooled"))
-    baseline_methods: list = option(list(BASELINES), "baselines from outside the thesis "
-                                    "(taskmp_drake.baselines) on the combined task", "strs",
-                                    choices=lambda: tuple(BASELINES), metavar="BASELINE")
+    selection_scope: str = scope_option()
+    baseline_methods: list = SB.methods_option()
     surface_components: int = option(5, "components per factor of the decision surfaces (Fig. 16)",
                                      "int", minimum=1)
     surface_grid: int = option(61, "decision-surface grid points per axis", "int", minimum=2)
@@ -430,14 +424,7 @@ def _baseline_tables(cfg, task, present):
                        f"the single TaskMP's exhaustive selection over its {M} K experts "
                        f"({M} K FK / query)", {**w, "method": SB.selected("product/best-pair")},
                        {**w, "method": SB.selected("single/best-pair")}))
-    if claims:
-        out.append(claims_table(f"{task}: claims at equal information (paired trials, K chosen "
-                                "per trial on validation)", claims))
-        for value, part in (("mse_near_jump", "near a jump"), ("mse_smooth", "elsewhere")):
-            out.append(claims_table(f"{task}: the same claims on the test points {part} (nearest "
-                                    f"training demo's posture > {SB.JUMP_RAD:g} rad away: "
-                                    "near a jump)", claims, value=value))
-    return out
+    return out + SB.claims_tables(task, claims)
 
 
 def _task_report(cfg, run_dir, rows, log, task):

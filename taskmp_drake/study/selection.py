@@ -71,6 +71,15 @@ def _validation_only(rows):
         raise ValueError(f"selection got rows of split(s) {sorted(bad)}; it reads validation only")
 
 
+def scope_option():
+    """The ``selection_scope`` field of a study that selects per trial (default) or pooled."""
+    from taskmp_drake.study.config import option
+
+    return option("per-trial", "choose the hyper-parameters on each trial's own validation set "
+                  "(per-trial: the intervals include the selection's variability) or once on all "
+                  "trials (pooled)", "str", choices=("per-trial", "pooled"))
+
+
 def per_trial(cfg):
     return getattr(cfg, "selection_scope", "pooled") == "per-trial"
 

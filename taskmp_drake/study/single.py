@@ -11,10 +11,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from taskmp_drake.baselines import BASELINES
 from taskmp_drake.study import baselines as SB, evaluate as E, logs
 from taskmp_drake.study.config import ConfigError, StudyConfig, option, thesis
-from taskmp_drake.study.selection import Choice, prior_and_knn_cells, value
+from taskmp_drake.study.selection import Choice, prior_and_knn_cells, scope_option, value
 from taskmp_drake import plotting
 from taskmp_drake.gates import GATES
 from taskmp_drake.study.data import cell_data
@@ -44,13 +43,8 @@ class Config(StudyConfig):
                                minimum=1)
     selection_components: list = option([20, 50], "components at which hyper-parameters are "
                                          "selected", "ints", minimum=1, metavar="K")
-    selection_scope: str = option("per-trial", "choose the hyper-parameters on each trial's own "
-                                  "validation set (per-trial: the intervals include the "
-                                  "selection's variability) or once on all trials (pooled)", "str",
-                                  choices=("per-trial", "pooled"))
-    baseline_methods: list = option(list(BASELINES), "baselines from outside the thesis "
-                                    "(taskmp_drake.baselines) beside the TaskMP methods", "strs",
-                                    choices=lambda: tuple(BASELINES), metavar="BASELINE")
+    selection_scope: str = scope_option()
+    baseline_methods: list = SB.methods_option()
 
     def check(self):
         super().check()
@@ -163,14 +157,7 @@ def baseline_tables(cfg, task):
     fk = [(m, f"{cfg.n_candidates}" if m == "verified" else "K") for m in cfg.methods
           if m in ("verified", "best-pair")]
     claims = SB.equal_information_claims(where, no_fk, fk, cfg.baseline_methods)
-    if claims:
-        out.append(claims_table(f"{task}: claims at equal information (paired trials, K chosen "
-                                "per trial on validation)", claims))
-        for value, part in (("mse_near_jump", "near a jump"), ("mse_smooth", "elsewhere")):
-            out.append(claims_table(f"{task}: the same claims on the test points {part} (nearest "
-                                    f"training demo's posture > {SB.JUMP_RAD:g} rad away: "
-                                    "near a jump)", claims, value=value))
-    return out
+    return out + SB.claims_tables(task, claims)
 
 
 ZOOM = {"task1": 15, "task2": 10, "task2-wide": 10}
