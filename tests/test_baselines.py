@@ -95,3 +95,32 @@ def test_single_study_verified_gate_gets_the_chosen_prior(sets):
     gate = G.GATES["verified"].make(single.gate_ctx(p, tr.task, tr.basis, len(tr.X)))
     inner = gate.gate
     assert isinstance(inner, G.GaussianGate) and inner.reg_covar == 3e-2 and inner.standardize is True
+
+
+@pytest.mark.parametrize("study", ["single", "combination"])
+def test_quick_and_full_runs_have_a_cell_for_every_baseline_and_the_floor(study):
+    from taskmp_drake.study import get, make_config
+
+    for quick in (True, False):
+        cfg = make_config(study, quick=quick)
+        assert cfg.baseline_methods == list(BASELINES)
+        chosen = {"reg_covar": {t: 1e-2 for t in cfg.tasks},
+                  "knn_neighbors": {t: 3 for t in cfg.tasks}}
+        cells = [c for c in get(study).cells(cfg, chosen) if "baseline" in c]
+        for task in cfg.tasks:
+            for t in range(cfg.trials):
+                names = [c["baseline"] for c in cells if c["task"] == task and c["trial"] == t]
+                assert sorted(names) == sorted(["demo-weights", *BASELINES])
+
+
+def test_selected_k_rows_pick_each_trials_validation_minimum():
+    from taskmp_drake.study.baselines import selected_k_rows
+
+    val = {0: {1: 3.0, 2: 1.0, 3: 2.0}, 1: {1: 0.5, 2: 1.0, 3: 0.5}}
+    rows = [{"task": "t", "method": "gating", "trial": tr, "n_components": k, "split": s,
+             "mse": val[tr][k] if s == "validation" else 10 * k + tr}
+            for tr in val for k in (1, 2, 3) for s in ("validation", "test")]
+    out = selected_k_rows(rows, {"gating"})
+    test = {r["trial"]: r for r in out if r["split"] == "test"}
+    assert test[0]["n_components"] == 2 and test[1]["n_components"] == 1  # ties: the smaller K
+    assert {r["method"] for r in out} == {"gating@val-K"} and len(out) == 4
