@@ -907,6 +907,11 @@ def test_expert_learning_tiny_run_writes_every_artefact(expert_run):
                  "fig18_expert_learning_loglik.png"):
         assert (run_dir / name).is_file(), name
     rows = read_csv(run_dir / "results.csv")
+    # the representation floor of the test sets (the runner's, this study has no floor cells)
+    floor = [r for r in rows if r["method"] == "demo-weights"]
+    assert len(floor) == cfg.trials and all(float(r["mse"]) < 1e-20 for r in floor)
+    assert "representation floor" in (run_dir / "summary.md").read_text()
+    rows = [r for r in rows if r["method"] != "demo-weights"]
     keys = [(r["method"], r["n_components"], r["trial"], r["split"]) for r in rows]
     kinds = ["naive"] + cfg.solvers
     assert len(keys) == len(set(keys)) == len(kinds) * len(cfg.gates) * len(cfg.components) * 3

@@ -218,3 +218,32 @@ def claims_tables(task, claims):
                                 f"training demo's posture > {JUMP_RAD:g} rad away: near a jump)",
                                 claims, value=value))
     return out
+
+
+def floor_rows(cfg):
+    """:data:`FLOOR` test rows of a study without floor cells, from the test sets it declares
+    (``cfg.dataset_specs()``): one row per (task key, trial); ``[]`` when it declares none."""
+    from taskmp_drake.study.data import load_demos
+
+    specs = set(cfg.dataset_specs())
+    out = []
+    for t in range(cfg.trials):
+        seed = cfg.seeds(t)["test_seed"]
+        for task in cfg.task_keys():
+            if (task, cfg.n_test, seed, "test") not in specs:
+                continue
+            te = load_demos(task, cfg.n_test, seed, cfg.demo_options())
+            rows = E.rows_for(FLOOR, te.task, te.basis, lambda X, W=te.W: W, {"test": te.X}, t,
+                              {"fit_seconds": 0.0, "fk_per_query": 0})
+            out += [{**{k: v for k, v in r.items() if k != "artefacts"}, "study": cfg.STUDY,
+                     "task": task, "trial": t, "test_seed": seed} for r in rows]
+    return out
+
+
+def floor_section(cfg, rows):
+    """A summary section with the floor table of every task key of ``rows``."""
+    tasks = list(dict.fromkeys(r["task"] for r in rows))
+    return {"title": "Representation floor", "text": [],
+            "tables": [floor_table(f"{task}: representation floor, test-cycle task MSE of the test "
+                                   f"demonstrations' own weights ({cfg.weight_fit} fit)",
+                                   {"task": task}) for task in tasks]}

@@ -16,7 +16,7 @@ from pathlib import Path
 from taskmp_drake import __version__
 from taskmp_drake._paths import git_commit
 from taskmp_drake.fileio import FolderLock, atomic_write
-from taskmp_drake.study import config as C, data, logs, selection, tables
+from taskmp_drake.study import baselines, config as C, data, logs, selection, tables
 from taskmp_drake.runlog import RunLog
 from taskmp_drake.study.registry import CELL_FUNCTIONS, get
 from taskmp_drake.sweep import Cell, connect, read_store, run_sweep
@@ -296,9 +296,18 @@ def run(cfg, out="logs", run_id=None, n_jobs=None, scheduler=None, progress=True
                 extra = derived(cfg, rows)
                 logs.cell(log, extra)
                 rows = rows + extra
+            # every study's summary shows the representation floor: from its floor cells, else
+            # (a study without them) from the test sets it declares
+            floor = [] if any(c.get("baseline") == baselines.FLOOR for c in cells) \
+                else baselines.floor_rows(cfg)
+            if floor:
+                logs.cell(log, floor)
+                rows = rows + floor
             table = logs.strip_artefacts(rows)
             atomic_write(run_dir / "results.csv", csv_text(table))
             figures, sections = module.report(cfg, run_dir, rows, log)
+            if floor:
+                sections = sections + [baselines.floor_section(cfg, floor)]
         seconds = time.perf_counter() - start
         specs = [t for s in sections for t in s["tables"]]
         atomic_write(run_dir / "tables.json", json.dumps(specs, indent=1) + "\n")
