@@ -124,3 +124,19 @@ def test_selected_k_rows_pick_each_trials_validation_minimum():
     test = {r["trial"]: r for r in out if r["split"] == "test"}
     assert test[0]["n_components"] == 2 and test[1]["n_components"] == 1  # ties: the smaller K
     assert {r["method"] for r in out} == {"gating@val-K"} and len(out) == 4
+
+
+def test_jump_mask_against_brute_force():
+    from taskmp_drake.study.baselines import jump_mask
+
+    rng = np.random.RandomState(3)
+    Xtr, Xte = rng.randn(40, 2) * [1.0, 5.0], rng.randn(15, 2) * [1.0, 5.0]
+    f = lambda X: np.where(X[:, :1] > 0, 1.0, -1.0) * np.ones((1, 3))  # noqa: E731  a jump at 0
+    qtr, qte = f(Xtr), f(Xte)
+    m = jump_mask(Xtr, qtr, Xte, qte, threshold=1.0, n_neighbours=5)
+    Z = lambda X: (X - Xtr.mean(0)) / Xtr.std(0)  # noqa: E731
+    for i in range(len(Xte)):
+        d = np.linalg.norm(Z(Xtr) - Z(Xte[i:i + 1]), axis=1)
+        near = np.argsort(d)[:5]
+        assert m[i] == any(np.linalg.norm(qtr[j] - qte[i]) > 1.0 for j in near)
+    assert m.any() and not m.all()

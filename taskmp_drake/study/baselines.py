@@ -4,10 +4,11 @@ test row, and the per-trial selection of K -- shared by any study that lists bas
 * :func:`cells` / :func:`cell`: one cell per (task, trial, baseline) on train, validation (the
   baselines that tune, tune on it) and test; rows carry ``fit_seconds``, ``choose_us_per_query``
   and ``fk_per_query`` like the TaskMP methods, ``n_components`` empty.
-* :func:`jump_mask`: a test point is *near a jump* when the training demonstration nearest to it
-  in standardised x has a via posture more than :data:`JUMP_RAD` away (Euclidean, radians) from the
-  test point's own demonstrated posture -- the posture map changes branch between them (Task1's
-  mirror branches), so a smooth regressor averaging across the neighbours leaves both branches.
+* :func:`jump_mask`: a test point is *near a jump* when one of its :data:`JUMP_NEIGHBOURS`
+  nearest training demonstrations (standardised x) has a via posture more than :data:`JUMP_RAD`
+  away (Euclidean, radians) from the test point's own demonstrated posture -- the posture map
+  changes branch between them (Task1's mirror branches), so a smooth regressor averaging across
+  the neighbours leaves both branches.
   :func:`rows_for` adds ``mse_near_jump``, ``mse_smooth`` and ``near_jump_share`` to test rows.
 * :func:`selected_k_rows`: for every (task, method, trial) of the K-swept methods the K with the
   lowest *validation* task MSE of that trial, its rows copied with ``k_selection = "validation"``
@@ -24,20 +25,24 @@ from taskmp_drake.evaluation import task_errors
 from taskmp_drake.study import evaluate as E
 from taskmp_drake.study.data import cell_data
 
-#: Posture distance (radians, Euclidean) between a test demo and its nearest training demo above
-#: which the test point counts as near a jump of the posture map.
+#: Posture distance (radians, Euclidean) between a test demo and one of its nearest training
+#: demos above which the test point counts as near a jump of the posture map.
 JUMP_RAD = 1.0
+#: Training neighbours (in standardised x) a test point's posture is compared with.
+JUMP_NEIGHBOURS = 5
 
 
-def jump_mask(X_train, q_train, X_test, q_test, threshold=JUMP_RAD):
-    """(n_test,) bool: the nearest training point (x standardised by the training set) has a via
-    posture more than ``threshold`` radians from the test point's own."""
+def jump_mask(X_train, q_train, X_test, q_test, threshold=JUMP_RAD, n_neighbours=JUMP_NEIGHBOURS):
+    """(n_test,) bool: one of the ``n_neighbours`` nearest training points (x standardised by the
+    training set) has a via posture more than ``threshold`` radians from the test point's own."""
     mean, scale = X_train.mean(axis=0), X_train.std(axis=0)
     scale = np.where(scale > 0, scale, 1.0)
     a, b = (X_test - mean) / scale, (X_train - mean) / scale
     d2 = np.sum(a * a, axis=1)[:, None] - 2 * a @ b.T + np.sum(b * b, axis=1)[None, :]
-    nn = np.argmin(d2, axis=1)
-    return np.linalg.norm(q_train[nn] - q_test, axis=1) > threshold
+    k = min(int(n_neighbours), len(X_train))
+    nn = np.argpartition(d2, k - 1, axis=1)[:, :k]  # (n_test, k)
+    dist = np.linalg.norm(q_train[nn] - q_test[:, None, :], axis=2)
+    return np.any(dist > threshold, axis=1)
 
 
 def rows_for(method, task, basis, predict, data, trial, extras, mask):
@@ -214,9 +219,9 @@ def claims_tables(task, claims):
     out = [claims_table(f"{task}: claims at equal information (paired trials, K chosen per trial "
                         "on validation)", claims)]
     for value, part in (("mse_near_jump", "near a jump"), ("mse_smooth", "elsewhere")):
-        out.append(claims_table(f"{task}: the same claims on the test points {part} (nearest "
-                                f"training demo's posture > {JUMP_RAD:g} rad away: near a jump)",
-                                claims, value=value))
+        out.append(claims_table(f"{task}: the same claims on the test points {part} (near a "
+                                f"jump: one of the {JUMP_NEIGHBOURS} nearest training demos' "
+                                f"postures > {JUMP_RAD:g} rad away)", claims, value=value))
     return out
 
 
