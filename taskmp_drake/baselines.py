@@ -88,6 +88,21 @@ def posture_shift_weights(basis, via_time):
     return basis.weights(t, s, via_times=[via_time], via_values=[[1.0]])
 
 
+def with_ik(predict, task, basis, n_steps):
+    """``predict`` (X -> W) followed by ``n_steps`` Gauss-Newton steps on the via constraint from
+    its via posture; the posture change enters the weights as ``kron(dq, e)``
+    (:func:`posture_shift_weights`), so the profile's shape is kept."""
+    e = posture_shift_weights(basis, task.via_time)
+
+    def corrected(X):
+        W0 = np.asarray(predict(X), float)
+        q0 = via_postures(task, basis, W0)
+        q = gauss_newton_steps(task, q0, X, n_steps)
+        return W0 + np.einsum("nd,b->ndb", q - q0, e).reshape(W0.shape)
+
+    return corrected
+
+
 def via_postures(task, basis, W):
     """Postures at t_v of weights W (N, n_links * B)."""
     B = basis.n_basis
@@ -252,17 +267,12 @@ class NearestIKBaseline:
         self.sx = _Standardiser().fit(X)
         self.nn = NearestNeighbors(n_neighbors=1).fit(self.sx(X))
         self.W = np.asarray(W, float)
-        self.e = posture_shift_weights(self.ctx["basis"], self.ctx["task"].via_time)
+        self.predict = with_ik(self.nearest, self.ctx["task"], self.ctx["basis"], self.n_steps)
         self.info = {"n_steps": self.n_steps}
         return self
 
-    def predict(self, X):
-        task, basis = self.ctx["task"], self.ctx["basis"]
-        idx = self.nn.kneighbors(self.sx(X), return_distance=False)[:, 0]
-        W0 = self.W[idx]
-        q0 = via_postures(task, basis, W0)
-        q = gauss_newton_steps(task, q0, X, self.n_steps)
-        return W0 + np.einsum("nd,b->ndb", q - q0, self.e).reshape(W0.shape)
+    def nearest(self, X):
+        return self.W[self.nn.kneighbors(self.sx(X), return_distance=False)[:, 0]]
 
 
 class OnlineBaseline:

@@ -140,3 +140,16 @@ def test_jump_mask_against_brute_force():
         near = np.argsort(d)[:5]
         assert m[i] == any(np.linalg.norm(qtr[j] - qte[i]) > 1.0 for j in near)
     assert m.any() and not m.all()
+
+
+def test_with_ik_moves_a_prediction_towards_its_task(sets):
+    from taskmp_drake.baselines import with_ik
+
+    tr, te = sets["train"], sets["test"]
+    W0 = np.repeat(tr.W[:1], len(te.X), axis=0)  # one posture for every query
+    err = lambda W: np.mean(np.sum(task_errors(te.task, te.basis, W, te.X), axis=1))  # noqa
+    W2 = with_ik(lambda X: W0, te.task, te.basis, 2)(te.X)
+    assert err(W2) < 1e-2 * err(W0)
+    np.testing.assert_allclose(with_ik(lambda X: te.W, te.task, te.basis, 1)(te.X), te.W,
+                               atol=1e-9)  # a solution stays put
+    assert single.split_ik("gating+ik2") == ("gating", 2) and single.split_ik("knn") == ("knn", 0)

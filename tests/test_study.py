@@ -255,7 +255,8 @@ def test_single_table_one_row_per_task_method_components_trial_split(single_run)
             for s_ in SPLITS:
                 best = by[(t, "best-pair", str(k), s_)]
                 for m in cfg.methods:
-                    assert best <= by[(t, m, str(k), s_)] + 1e-12
+                    if "+ik" not in m:  # a Gauss-Newton step may go below every expert
+                        assert best <= by[(t, m, str(k), s_)] + 1e-12
         assert by[(t, "gating", "1", "test")] == pytest.approx(by[(t, "best-pair", "1", "test")])
     # cost per query: the exhaustive selection evaluates every expert, the verified gate m of them
     from taskmp_drake.baselines import BASELINES
@@ -267,7 +268,8 @@ def test_single_table_one_row_per_task_method_components_trial_split(single_run)
             continue
         P = int(r["n_components"])
         want = {"gating": 0, "knn": 0, "verified": min(cfg.n_candidates, P), "best-pair": P}
-        assert int(r["fk_per_query"]) == want[r["method"].removesuffix("@val-K")]
+        base, _, steps = r["method"].removesuffix("@val-K").partition("+ik")
+        assert int(r["fk_per_query"]) == want[base] + int(steps or 0)  # + one FK per GN step
 
 
 def test_single_mse_matches_an_independent_test_cycle(single_run, cache_dir):

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from taskmp_drake.baselines import with_ik
 from taskmp_drake.study import baselines as SB, evaluate as E, logs
 from taskmp_drake.study.config import ConfigError, StudyConfig, option, thesis
 from taskmp_drake.study.selection import Choice, prior_and_knn_cells, scope_option, value
@@ -22,8 +23,19 @@ from taskmp_drake.study.tables import claims_table, curve, stats_columns, table
 NAME = "single"
 
 
+#: Methods followed by k Gauss-Newton steps on the task (``<method>+ik<k>``, k FK per query more).
+IK_STEPS = (1, 2)
+
+
 def _method_choices():
-    return ("gating",) + tuple(g for g in GATES if g != "product-of-gatings")
+    base = ("gating",) + tuple(g for g in GATES if g != "product-of-gatings")
+    return base + tuple(f"{m}+ik{k}" for m in base for k in IK_STEPS)
+
+
+def split_ik(method):
+    """``(base method, Gauss-Newton steps)`` of a method name (``"gating+ik1"`` -> ("gating", 1))."""
+    base, sep, k = method.rpartition("+ik")
+    return (base, int(k)) if sep and k.isdigit() else (method, 0)
 
 
 @dataclass
@@ -33,7 +45,7 @@ class Config(StudyConfig):
     tasks: list = option(["task1", "task2"], "tasks to run", "strs",
                          choices=StudyConfig.__dataclass_fields__["tasks"].metadata["choices"],
                          metavar="TASK")
-    methods: list = option(["gating", "knn", "verified", "best-pair"],
+    methods: list = option(["gating", "knn", "verified", "best-pair", "gating+ik1"],
                            "evaluations of each fitted TaskMP: its own gating or a registered gate",
                            "strs", choices=_method_choices, metavar="METHOD")
     knn_neighbors: int = option(None, "KNN gate neighbours; none = chosen on validation from "
@@ -125,11 +137,14 @@ def cell(p):
     rows, cache = [], {}
     P = p["n_components"]
     for method in p["methods"]:
-        if method == "gating":
+        base, steps = split_ik(method)
+        if base == "gating":
             predict, fk = model.predict, 0
         else:
-            gate, entry = E.fitted_gate(method, model, Xtr, Wtr, ctx, cache)
+            gate, entry = E.fitted_gate(base, model, Xtr, Wtr, ctx, cache)
             predict, fk = E.gate_predict(model, gate), entry.fk_per_query(P, ctx)
+        if steps:
+            predict, fk = with_ik(predict, task, basis, steps), fk + steps
         rows += SB.rows_for(method, task, basis, predict, data, p["trial"],
                             {**info, "fk_per_query": fk}, mask)
     hist = np.asarray(getattr(model, "log_likelihood_history_", []), dtype=float)
@@ -154,8 +169,13 @@ def baseline_tables(cfg, task):
                            "validation set (TaskMP) beside the baselines", where,
                            SB.method_rows(cfg.methods, cfg.baseline_methods))]
     no_fk = [m for m in cfg.methods if m in ("gating", "knn")]
-    fk = [(m, f"{cfg.n_candidates}" if m == "verified" else "K") for m in cfg.methods
-          if m in ("verified", "best-pair")]
+    budget = {"gating": 0, "knn": 0, "verified": cfg.n_candidates, "best-pair": "K"}
+    fk = []
+    for m in cfg.methods:
+        base, steps = split_ik(m)
+        if base in ("verified", "best-pair") or steps:
+            b = budget.get(base, 0)
+            fk.append((m, f"{b} + {steps}" if steps and b else str(b or steps)))
     claims = SB.equal_information_claims(where, no_fk, fk, cfg.baseline_methods)
     return out + SB.claims_tables(task, claims)
 
