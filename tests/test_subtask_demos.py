@@ -30,9 +30,10 @@ def test_sets_meet_their_sub_task_and_weights_reproduce_trajectories(cache, vari
     assert d.metadata["variability"]["model"] == variability
     np.testing.assert_allclose(sub.residual(d.q_v, d.X), 0, atol=1e-9)
     assert np.all(sub.reachable(d.X))
-    # trajectories are s(t) q_v and the weights their ridge fit in the stored basis
+    # trajectories are s(t) q_v and the weights their via-exact ridge fit in the stored basis
     np.testing.assert_allclose(d.Q, time_profile(d.times, 0.5)[None, :, None] * d.q_v[:, None, :])
-    np.testing.assert_allclose(d.W, Basis(10).weights(d.times, d.Q, ridge=1e-10), atol=1e-10)
+    np.testing.assert_allclose(d.W, Basis(10).weights(d.times, d.Q, ridge=1e-10, via_times=[0.5],
+                                                      via_values=d.q_v[:, None]), atol=1e-10)
     assert d.basis == Basis(10)
 
 
