@@ -35,7 +35,7 @@ from taskmp_drake.fileio import atomic_write
 #: Tables of a run that RESULTS.md shows (titles matching one of these; claims always).
 HEADLINE = (r"mean over trials \[95", r"mean \[95", r"every statistic", r"cost per query",
             r"microseconds per query", r"FK\) evaluations", r"information share",
-            r"best non-oracle gate")
+            r"best non-oracle gate", r"every method", r"representation floor")
 
 
 #: Options that only widen the hyper-parameter search; runs differing only in them are paired.
