@@ -289,7 +289,8 @@ class OnlineBaseline:
         from taskmp_drake.demos import fit_weights, solve_postures, time_profile
 
         task, basis = self.ctx["task"], self.ctx["basis"]
-        sol = solve_postures(task, X, seed=self.ctx.get("random_state", 0))
+        sol = solve_postures(task, X, seed=self.ctx.get("solver_seed",
+                                                         self.ctx.get("random_state", 0)))
         q = sol["q_v"]
         times = np.linspace(0.0, 1.0, self.ctx.get("n_times", 100))
         Q = np.einsum("t,nd->ntd", time_profile(times, task.via_time), q)
@@ -309,7 +310,7 @@ class Baseline:
     make : callable
         ``ctx -> estimator`` with ``fit(X, W, X_val, W_val)`` and ``predict(X) -> W``; ``ctx``
         holds ``task``, ``basis``, ``random_state`` and optionally ``n_times``, ``ridge``,
-        ``weight_fit``.
+        ``weight_fit``, ``solver_seed`` (the demonstration solver's, for ``online``).
     fk_per_query : int or None
         Forward-kinematics (+ Jacobian) evaluations per query at prediction time (None: not
         counted, e.g. the solver's).

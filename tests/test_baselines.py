@@ -60,7 +60,7 @@ def test_weight_coordinates_round_trip(sets):
 @pytest.mark.parametrize("name", sorted(BASELINES))
 def test_every_baseline_predicts_weights(sets, name):
     tr, va, te = sets["train"], sets["validation"], sets["test"]
-    ctx = {"task": tr.task, "basis": tr.basis, "random_state": 13}
+    ctx = {"task": tr.task, "basis": tr.basis, "random_state": 11, "solver_seed": 13}
     est, seconds = fit_baseline(name, ctx, tr.X, tr.W, va.X, va.W)
     W = est.predict(te.X)
     assert W.shape == te.W.shape and np.all(np.isfinite(W)) and seconds >= 0

@@ -110,7 +110,9 @@ def cell(p):
         own = {id(data["validation"]): sets["validation"].W, id(data["test"]): sets["test"].W}
         return rows_for(FLOOR, task, basis, lambda X: own[id(X)], data, p["trial"],
                         {"fit_seconds": 0.0, "fk_per_query": 0, "uses_fk": False}, mask)
-    ctx = {"task": task, "basis": basis, "random_state": p["test_seed"],
+    # models draw from the training seed; the solver of "online" gets the test set's own seed
+    ctx = {"task": task, "basis": basis, "random_state": p["model_seed"],
+           "solver_seed": p["test_seed"],
            "n_times": p["demos"]["n_times"], "weight_fit": p["demos"].get("weight_fit",
                                                                             "via-exact")}
     est, seconds = fit_baseline(name, ctx, Xtr, Wtr, sets["validation"].X, sets["validation"].W)
