@@ -68,6 +68,8 @@ def differences(study, cfg_json):
     default = make_config(study).fields()
     out = []
     for f in dataclasses.fields(get(study).Config):
+        if f.name not in cfg_json:  # a run made before the option existed (paired as it was)
+            continue
         v = cfg_json.get(f.name)
         if v != default[f.name]:
             text = " ".join(map(str, v)) if isinstance(v, list) else ("none" if v is None else v)
