@@ -60,7 +60,7 @@ def test_weight_coordinates_round_trip(sets):
 @pytest.mark.parametrize("name", sorted(BASELINES))
 def test_every_baseline_predicts_weights(sets, name):
     tr, va, te = sets["train"], sets["validation"], sets["test"]
-    ctx = {"task": tr.task, "basis": tr.basis, "random_state": 13}
+    ctx = {"task": tr.task, "basis": tr.basis, "random_state": 11, "solver_seed": 13}
     est, seconds = fit_baseline(name, ctx, tr.X, tr.W, va.X, va.W)
     W = est.predict(te.X)
     assert W.shape == te.W.shape and np.all(np.isfinite(W)) and seconds >= 0
@@ -95,3 +95,61 @@ def test_single_study_verified_gate_gets_the_chosen_prior(sets):
     gate = G.GATES["verified"].make(single.gate_ctx(p, tr.task, tr.basis, len(tr.X)))
     inner = gate.gate
     assert isinstance(inner, G.GaussianGate) and inner.reg_covar == 3e-2 and inner.standardize is True
+
+
+@pytest.mark.parametrize("study", ["single", "combination"])
+def test_quick_and_full_runs_have_a_cell_for_every_baseline_and_the_floor(study):
+    from taskmp_drake.study import get, make_config
+
+    for quick in (True, False):
+        cfg = make_config(study, quick=quick)
+        assert cfg.baseline_methods == list(BASELINES)
+        chosen = {"reg_covar": {t: 1e-2 for t in cfg.tasks},
+                  "knn_neighbors": {t: 3 for t in cfg.tasks}}
+        cells = [c for c in get(study).cells(cfg, chosen) if "baseline" in c]
+        for task in cfg.tasks:
+            for t in range(cfg.trials):
+                names = [c["baseline"] for c in cells if c["task"] == task and c["trial"] == t]
+                assert sorted(names) == sorted(["demo-weights", *BASELINES])
+
+
+def test_selected_k_rows_pick_each_trials_validation_minimum():
+    from taskmp_drake.study.baselines import selected_k_rows
+
+    val = {0: {1: 3.0, 2: 1.0, 3: 2.0}, 1: {1: 0.5, 2: 1.0, 3: 0.5}}
+    rows = [{"task": "t", "method": "gating", "trial": tr, "n_components": k, "split": s,
+             "mse": val[tr][k] if s == "validation" else 10 * k + tr}
+            for tr in val for k in (1, 2, 3) for s in ("validation", "test")]
+    out = selected_k_rows(rows, {"gating"})
+    test = {r["trial"]: r for r in out if r["split"] == "test"}
+    assert test[0]["n_components"] == 2 and test[1]["n_components"] == 1  # ties: the smaller K
+    assert {r["method"] for r in out} == {"gating@val-K"} and len(out) == 4
+
+
+def test_jump_mask_against_brute_force():
+    from taskmp_drake.study.baselines import jump_mask
+
+    rng = np.random.RandomState(3)
+    Xtr, Xte = rng.randn(40, 2) * [1.0, 5.0], rng.randn(15, 2) * [1.0, 5.0]
+    f = lambda X: np.where(X[:, :1] > 0, 1.0, -1.0) * np.ones((1, 3))  # noqa: E731  a jump at 0
+    qtr, qte = f(Xtr), f(Xte)
+    m = jump_mask(Xtr, qtr, Xte, qte, threshold=1.0, n_neighbours=5)
+    Z = lambda X: (X - Xtr.mean(0)) / Xtr.std(0)  # noqa: E731
+    for i in range(len(Xte)):
+        d = np.linalg.norm(Z(Xtr) - Z(Xte[i:i + 1]), axis=1)
+        near = np.argsort(d)[:5]
+        assert m[i] == any(np.linalg.norm(qtr[j] - qte[i]) > 1.0 for j in near)
+    assert m.any() and not m.all()
+
+
+def test_with_ik_moves_a_prediction_towards_its_task(sets):
+    from taskmp_drake.baselines import with_ik
+
+    tr, te = sets["train"], sets["test"]
+    W0 = np.repeat(tr.W[:1], len(te.X), axis=0)  # one posture for every query
+    err = lambda W: np.mean(np.sum(task_errors(te.task, te.basis, W, te.X), axis=1))  # noqa
+    W2 = with_ik(lambda X: W0, te.task, te.basis, 2)(te.X)
+    assert err(W2) < 1e-2 * err(W0)
+    np.testing.assert_allclose(with_ik(lambda X: te.W, te.task, te.basis, 1)(te.X), te.W,
+                               atol=1e-9)  # a solution stays put
+    assert single.split_ik("gating+ik2") == ("gating", 2) and single.split_ik("knn") == ("knn", 0)

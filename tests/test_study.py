@@ -255,7 +255,8 @@ def test_single_table_one_row_per_task_method_components_trial_split(single_run)
             for s_ in SPLITS:
                 best = by[(t, "best-pair", str(k), s_)]
                 for m in cfg.methods:
-                    assert best <= by[(t, m, str(k), s_)] + 1e-12
+                    if "+ik" not in m:  # a Gauss-Newton step may go below every expert
+                        assert best <= by[(t, m, str(k), s_)] + 1e-12
         assert by[(t, "gating", "1", "test")] == pytest.approx(by[(t, "best-pair", "1", "test")])
     # cost per query: the exhaustive selection evaluates every expert, the verified gate m of them
     from taskmp_drake.baselines import BASELINES
@@ -267,7 +268,8 @@ def test_single_table_one_row_per_task_method_components_trial_split(single_run)
             continue
         P = int(r["n_components"])
         want = {"gating": 0, "knn": 0, "verified": min(cfg.n_candidates, P), "best-pair": P}
-        assert int(r["fk_per_query"]) == want[r["method"].removesuffix("@val-K")]
+        base, _, steps = r["method"].removesuffix("@val-K").partition("+ik")
+        assert int(r["fk_per_query"]) == want[base] + int(steps or 0)  # + one FK per GN step
 
 
 def test_single_mse_matches_an_independent_test_cycle(single_run, cache_dir):
@@ -907,6 +909,11 @@ def test_expert_learning_tiny_run_writes_every_artefact(expert_run):
                  "fig18_expert_learning_loglik.png"):
         assert (run_dir / name).is_file(), name
     rows = read_csv(run_dir / "results.csv")
+    # the representation floor of the test sets (the runner's, this study has no floor cells)
+    floor = [r for r in rows if r["method"] == "demo-weights"]
+    assert len(floor) == cfg.trials and all(float(r["mse"]) < 1e-20 for r in floor)
+    assert "representation floor" in (run_dir / "summary.md").read_text()
+    rows = [r for r in rows if r["method"] != "demo-weights"]
     keys = [(r["method"], r["n_components"], r["trial"], r["split"]) for r in rows]
     kinds = ["naive"] + cfg.solvers
     assert len(keys) == len(set(keys)) == len(kinds) * len(cfg.gates) * len(cfg.components) * 3

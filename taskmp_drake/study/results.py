@@ -35,7 +35,7 @@ from taskmp_drake.fileio import atomic_write
 #: Tables of a run that RESULTS.md shows (titles matching one of these; claims always).
 HEADLINE = (r"mean over trials \[95", r"mean \[95", r"every statistic", r"cost per query",
             r"microseconds per query", r"FK\) evaluations", r"information share",
-            r"best non-oracle gate")
+            r"best non-oracle gate", r"every method", r"representation floor")
 
 
 #: Options that only widen the hyper-parameter search; runs differing only in them are paired.
@@ -68,6 +68,8 @@ def differences(study, cfg_json):
     default = make_config(study).fields()
     out = []
     for f in dataclasses.fields(get(study).Config):
+        if f.name not in cfg_json:  # a run made before the option existed (paired as it was)
+            continue
         v = cfg_json.get(f.name)
         if v != default.get(f.name):  # fields() omits options left None (model, ee_frame)
             text = " ".join(map(str, v)) if isinstance(v, list) else ("none" if v is None else v)

@@ -11,10 +11,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from taskmp_drake.baselines import BASELINES
+from taskmp_drake.baselines import with_ik
 from taskmp_drake.study import baselines as SB, evaluate as E, logs
 from taskmp_drake.study.config import ConfigError, StudyConfig, option, thesis
-from taskmp_drake.study.selection import Choice, prior_and_knn_cells, value
+from taskmp_drake.study.selection import Choice, prior_and_knn_cells, scope_option, value
 from taskmp_drake import plotting
 from taskmp_drake.gates import GATES
 from taskmp_drake.study.data import cell_data
@@ -23,8 +23,19 @@ from taskmp_drake.study.tables import claims_table, curve, stats_columns, table
 NAME = "single"
 
 
+#: Methods followed by k Gauss-Newton steps on the task (``<method>+ik<k>``, k FK per query more).
+IK_STEPS = (1, 2)
+
+
 def _method_choices():
-    return ("gating",) + tuple(g for g in GATES if g != "product-of-gatings")
+    base = ("gating",) + tuple(g for g in GATES if g != "product-of-gatings")
+    return base + tuple(f"{m}+ik{k}" for m in base for k in IK_STEPS)
+
+
+def split_ik(method):
+    """``(base method, Gauss-Newton steps)`` of a method name (``"gating+ik1"`` -> ("gating", 1))."""
+    base, sep, k = method.rpartition("+ik")
+    return (base, int(k)) if sep and k.isdigit() else (method, 0)
 
 
 @dataclass
@@ -34,7 +45,7 @@ class Config(StudyConfig):
     tasks: list = option(["task1", "task2"], "tasks to run", "strs",
                          choices=StudyConfig.__dataclass_fields__["tasks"].metadata["choices"],
                          metavar="TASK")
-    methods: list = option(["gating", "knn", "verified", "best-pair"],
+    methods: list = option(["gating", "knn", "verified", "best-pair", "gating+ik1"],
                            "evaluations of each fitted TaskMP: its own gating or a registered gate",
                            "strs", choices=_method_choices, metavar="METHOD")
     knn_neighbors: int = option(None, "KNN gate neighbours; none = chosen on validation from "
@@ -44,13 +55,8 @@ class Config(StudyConfig):
                                minimum=1)
     selection_components: list = option([20, 50], "components at which hyper-parameters are "
                                          "selected", "ints", minimum=1, metavar="K")
-    selection_scope: str = option("per-trial", "choose the hyper-parameters on each trial's own "
-                                  "validation set (per-trial: the intervals include the "
-                                  "selection's variability) or once on all trials (pooled)", "str",
-                                  choices=("per-trial", "pooled"))
-    baseline_methods: list = option(list(BASELINES), "baselines from outside the thesis "
-                                    "(taskmp_drake.baselines) beside the TaskMP methods", "strs",
-                                    choices=lambda: tuple(BASELINES), metavar="BASELINE")
+    selection_scope: str = scope_option()
+    baseline_methods: list = SB.methods_option()
 
     def check(self):
         super().check()
@@ -131,11 +137,14 @@ def cell(p):
     rows, cache = [], {}
     P = p["n_components"]
     for method in p["methods"]:
-        if method == "gating":
+        base, steps = split_ik(method)
+        if base == "gating":
             predict, fk = model.predict, 0
         else:
-            gate, entry = E.fitted_gate(method, model, Xtr, Wtr, ctx, cache)
+            gate, entry = E.fitted_gate(base, model, Xtr, Wtr, ctx, cache)
             predict, fk = E.gate_predict(model, gate), entry.fk_per_query(P, ctx)
+        if steps:
+            predict, fk = with_ik(predict, task, basis, steps), fk + steps
         rows += SB.rows_for(method, task, basis, predict, data, p["trial"],
                             {**info, "fk_per_query": fk}, mask)
     hist = np.asarray(getattr(model, "log_likelihood_history_", []), dtype=float)
@@ -160,17 +169,15 @@ def baseline_tables(cfg, task):
                            "validation set (TaskMP) beside the baselines", where,
                            SB.method_rows(cfg.methods, cfg.baseline_methods))]
     no_fk = [m for m in cfg.methods if m in ("gating", "knn")]
-    fk = [(m, f"{cfg.n_candidates}" if m == "verified" else "K") for m in cfg.methods
-          if m in ("verified", "best-pair")]
+    budget = {"gating": 0, "knn": 0, "verified": cfg.n_candidates, "best-pair": "K"}
+    fk = []
+    for m in cfg.methods:
+        base, steps = split_ik(m)
+        if base in ("verified", "best-pair") or steps:
+            b = budget.get(base, 0)
+            fk.append((m, f"{b} + {steps}" if steps and b else str(b or steps)))
     claims = SB.equal_information_claims(where, no_fk, fk, cfg.baseline_methods)
-    if claims:
-        out.append(claims_table(f"{task}: claims at equal information (paired trials, K chosen "
-                                "per trial on validation)", claims))
-        for value, part in (("mse_near_jump", "near a jump"), ("mse_smooth", "elsewhere")):
-            out.append(claims_table(f"{task}: the same claims on the test points {part} (nearest "
-                                    f"training demo's posture > {SB.JUMP_RAD:g} rad away: "
-                                    "near a jump)", claims, value=value))
-    return out
+    return out + SB.claims_tables(task, claims)
 
 
 ZOOM = {"task1": 15, "task2": 10, "task2-wide": 10}
