@@ -117,3 +117,19 @@ def test_bad_activations():
         BL._check_alpha(-np.ones((3, 2)), 3, 2)
     with pytest.raises(TypeError):
         BL.blend_promps([], np.linspace(0, 1, 20), BL.PRODUCT)
+
+
+def test_single_via_demonstrations_at_their_own_via_time(setup, tmp_path):
+    """Sub-task demonstrations follow the single-via optimum at t1 (t2), and their cache key
+    differs from the default t_v = 0.5 set's (the default sets are untouched)."""
+    from taskmp_drake.demos import config_key, demo_config, profile_cost, time_profile
+
+    task = make_task("seq-task2")
+    d = BL.subtask_demos(task, 0, 6, 4, cache_dir=tmp_path)
+    s = time_profile(d.times, 0.35)
+    np.testing.assert_allclose(d.Q, s[None, :, None] * d.q_v[:, None], atol=1e-12)
+    np.testing.assert_allclose(d.costs, profile_cost(0.35) * np.sum(d.q_v**2, 1))
+    np.testing.assert_allclose(task.subtasks[0].achieved(d.q_v), d.X, atol=1e-9)
+    default = make_task("task2")
+    assert config_key(demo_config(task.subtasks[0], 6, 4)) != config_key(demo_config(default, 6, 4))
+    assert demo_config(default, 6, 4)["task"]["via_time"] == 0.5
