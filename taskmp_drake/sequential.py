@@ -521,13 +521,14 @@ def SequentialDemoSet():  # noqa: N802 (a class, built on first use: demos impor
 
 
 def sequential_demo_config(task, n, seed, n_basis=10, n_times=100, n_starts=None,
-                           n_neighbours=10, polish="certify"):
+                           n_neighbours=10, polish="certify", weight_fit="via-exact"):
     from taskmp_drake import demos as D
 
     coupled = CoupledPostures(task)
     return {"format_version": D.FORMAT_VERSION, "package_version": D._version(),
             "task": task.config(), "n": n, "seed": seed,
-            "basis": {"n_basis": n_basis, "kind": "gaussian", "ridge": 1e-10}, "n_times": n_times,
+            "basis": {"n_basis": n_basis, "kind": "gaussian", "ridge": 1e-10, "fit": weight_fit},
+            "n_times": n_times,
             "solver": {"method": "coupled min-norm posture pair (demos.solve_postures) + Drake",
                        "version": D.SOLVER_VERSION, "sequential_version": SEQUENTIAL_VERSION,
                        "n_starts": D.default_n_starts(coupled) if n_starts is None else n_starts,
@@ -535,15 +536,17 @@ def sequential_demo_config(task, n, seed, n_basis=10, n_times=100, n_starts=None
 
 
 def generate_sequential_demos(task, n, seed, n_basis=10, n_times=100, n_starts=None,
-                              n_neighbours=10, polish="certify", cache_dir=None, use_cache=True):
+                              n_neighbours=10, polish="certify", cache_dir=None, use_cache=True,
+                              weight_fit="via-exact"):
     """Sample n sequential tasks and compute their optimal demonstrations (cached).
 
     Like :func:`taskmp_drake.demos.generate_demos`: ``task.sample(n, seed)``, the fast path
     :func:`solve_sequential_postures`, unsolved samples replaced by fresh draws from
     ``RandomState([seed, k])`` (rounds k = 1, 2, 3; recorded in ``metadata["failures"]``),
     ``RuntimeError`` if any stay unsolved; the trajectories ``s_1(t) a + s_2(t) b`` on
-    ``linspace(0, 1, n_times)`` and their ridge weights. Cached like the single-via sets (same
-    folder, hashed configuration, atomic writes).
+    ``linspace(0, 1, n_times)`` and their weights: ``weight_fit="via-exact"`` (default) the ridge
+    fit constrained to reproduce both via postures exactly, ``"ridge"`` the thesis's plain fit.
+    Cached like the single-via sets (same folder, hashed configuration, atomic writes).
 
     Returns
     -------
@@ -561,7 +564,10 @@ def generate_sequential_demos(task, n, seed, n_basis=10, n_times=100, n_starts=N
     seed = check_int("seed", seed, minimum=0)
     n_times = check_int("n_times", n_times, minimum=2)
     basis = Basis(check_int("n_basis", n_basis, minimum=1))
-    config = sequential_demo_config(task, n, seed, n_basis, n_times, n_starts, n_neighbours, polish)
+    if weight_fit not in D.WEIGHT_FITS:
+        raise ValueError(f"weight_fit must be one of {D.WEIGHT_FITS}, got {weight_fit!r}")
+    config = sequential_demo_config(task, n, seed, n_basis, n_times, n_starts, n_neighbours, polish,
+                                    weight_fit)
     key = D.config_key(config)
     path = Path(cache_dir if cache_dir is not None else D.default_cache_dir())
     path = path / f"demos_{task.name}_{key[:20]}.npz"
@@ -599,14 +605,18 @@ def generate_sequential_demos(task, n, seed, n_basis=10, n_times=100, n_starts=N
     times = np.linspace(0.0, 1.0, n_times)
     S = sequential_profiles(times, task.via_times)  # (T, 2)
     Q = S[None, :, 0, None] * A[:, None, :] + S[None, :, 1, None] * B[:, None, :]
-    W = basis.weights(times, Q, ridge=1e-10)
+    if weight_fit == "ridge":
+        W = basis.weights(times, Q, ridge=1e-10)
+    else:
+        W = basis.weights(times, Q, ridge=1e-10, via_times=list(task.via_times),
+                          via_values=np.stack([A, B], axis=1))
     costs = sequential_cost(A, B, task.via_times)
     elapsed = time.perf_counter() - t_start
     meta = {"config": config, "cache_key": key, "task": task.config(),
             "ranges": {k: list(v) for k, v in task.ranges.items()},
             "arm": {"n_links": task.n_links},
             "basis": {"n_basis": basis.n_basis, "kind": "gaussian", "width": basis.width,
-                      "ridge": 1e-10},
+                      "ridge": 1e-10, "fit": weight_fit},
             "solver": config["solver"],
             "cost": {"definition": COST_TEXT, "gram": profile_gram(task.via_times).tolist(),
                      "min": float(costs.min()), "median": float(np.median(costs)),

@@ -168,6 +168,27 @@ def test_demo_set_cached_and_consistent(tmp_path):
         S.generate_sequential_demos(make_task("task2"), 3, 0)
 
 
+
+def test_via_exact_weights_reproduce_both_via_postures(tmp_path):
+    """The default fit passes through q(t1) and q(t2) exactly; the thesis's ridge fit does not."""
+    from taskmp_drake.promp import Basis
+
+    task = make_task("seq-task2")
+    exact = S.generate_sequential_demos(task, 6, seed=4, cache_dir=tmp_path)
+    ridge = S.generate_sequential_demos(task, 6, seed=4, cache_dir=tmp_path, weight_fit="ridge")
+    phi = Basis(10).features(np.asarray(task.via_times))  # (2, B)
+    for d, tol in ((exact, 1e-12), (ridge, None)):
+        W = d.W.reshape(len(d), 7, 10)  # (n, D, B)
+        at = np.einsum("vb,ndb->nvd", phi, W)
+        gap = np.abs(at - np.stack([d.q_v, d.q_v2], axis=1)).max()
+        if tol is None:
+            assert gap > 1e-6
+        else:
+            assert gap < tol
+    np.testing.assert_array_equal(exact.q_v, ridge.q_v)
+    with pytest.raises(ValueError, match="weight_fit"):
+        S.generate_sequential_demos(task, 3, 0, cache_dir=tmp_path, weight_fit="bogus")
+
 def test_bad_via_times():
     for bad in [(0.5, 0.5), (0.0, 0.5), (0.3, 1.0), (0.3,)]:
         with pytest.raises(ValueError):
