@@ -67,10 +67,12 @@ METHODS = {
 }
 #: Conditioned variants of a gate's prediction: method suffix -> Gauss-Newton steps (None: to
 #: the tolerance, at most ``conditioning.MAX_STEPS``); e.g. ``"discriminative+cond2"``.
-CONDITIONING = {"+cond1": 1, "+cond2": 2, "+cond": None}
+CONDITIONING = {"+cond1": 1, "+cond2": 2, "+cond": None}  # None: CONVERGED_STEPS at most
 #: "One factor alone, conditioned on the whole combined task": ``factor<m>+cond`` (the factor's
 #: own gating picks its expert for its columns of x; the thesis's modulation of one primitive).
 FACTOR_ALONE = "factor{m}+cond"
+#: Most Gauss-Newton steps of a ``+cond`` (to tolerance) variant in the study's cells.
+CONVERGED_STEPS = 20
 #: Largest task MSE of a point that counts as solved (the ``solved`` share of a row).
 SOLVED_TOL = 1e-10
 #: Gates that see the test-cycle error at the query x (not deployable without checking).
@@ -184,6 +186,12 @@ def _gate_fk(name, n_tuples):
             "verified": min(VERIFIED_CANDIDATES, n_tuples)}.get(name, 0)
 
 
+def _evaluated(data):
+    """The splits a conditioned or factor-alone method is scored on: validation and test (the
+    gate-label points of ``train`` would only repeat the conditioning's cost)."""
+    return {k: X for k, X in data.items() if k != "train"}
+
+
 def _rows_of(method, task, basis, predict, data, refs, extras):
     """Rows of one method on every split: errors, optimality against the reference (where one
     exists), microseconds and FK evaluations per query.
@@ -219,8 +227,8 @@ def _conditioned(task, basis, means_fn, covs, steps, limits):
 
     def predict(X):
         mean, index, gate_fk = means_fn(X)
-        kw = {"steps": steps} if steps is not None else {}
-        W, info = CD.condition(task, basis, mean, covs, X, cov_index=index, limits=limits, **kw)
+        W, info = CD.condition(task, basis, mean, covs, X, cov_index=index, limits=limits,
+                               steps=CONVERGED_STEPS if steps is None else steps)
         return W, gate_fk + info["fk_evaluations"]
 
     return predict
@@ -367,7 +375,7 @@ def composition_cell(p, load):
                     src.pair_means(X, c := choose(X)), c, np.full(len(X), float(fk0)))
                 rows += _rows_of(method + suffix, task, basis, _conditioned(
                     task, basis, means, model.expert_covariances_, CONDITIONING[suffix], limits),
-                    data, refs, extras)
+                    _evaluated(data), refs, extras)
         return rows
 
     Xg_w = Wg_w = None
@@ -416,7 +424,7 @@ def composition_cell(p, load):
             means = lambda X, gate=gate, fk0=fk0: (  # noqa: E731
                 product.pair_means(X, c := np.asarray(gate.choose(X))), c, np.full(len(X), fk0))
             rows += _rows_of(name + suffix, task, basis, _conditioned(
-                task, basis, means, covs, CONDITIONING[suffix], limits), data, refs,
+                task, basis, means, covs, CONDITIONING[suffix], limits), _evaluated(data), refs,
                 {**extras, **flag})
     if p.get("factor_alone"):
         for m, f in enumerate(product.factors):
@@ -425,5 +433,6 @@ def composition_cell(p, load):
                 src_m.pair_means(X[:, cols], c := np.argmax(f.log_gating_proba(X[:, cols]), 1)),
                 c, np.zeros(len(X)))
             rows += _rows_of(FACTOR_ALONE.format(m=m), task, basis, _conditioned(
-                task, basis, means, f.expert_covariances_, None, limits), data, refs, extras)
+                task, basis, means, f.expert_covariances_, None, limits), _evaluated(data), refs,
+                extras)
     return rows

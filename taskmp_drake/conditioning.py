@@ -233,7 +233,7 @@ def gauss_newton(task, X, q_anchor, S, steps=MAX_STEPS, tol=TOL, R=0.0,
             a = alpha[pending, None]
             Gc = (1.0 - a) * G[rows] + a * g[pending]
             qc = q_anchor[rows] + np.einsum("tij,tj->ti", St[pending], Gc)
-            rc, Jc = task.residual_and_jacobian(qc, X[rows])
+            rc, Jc = task.residual_and_jacobian(qc, X[rows], check=False)
             rc, Jc = np.array(rc), np.array(Jc)
             fk[rows] += 1
             ok = ((_merit(Gc, St[pending], rc, nu[rows], dist) < phi0[pending])
@@ -247,7 +247,7 @@ def gauss_newton(task, X, q_anchor, S, steps=MAX_STEPS, tol=TOL, R=0.0,
                 corr = np.einsum("tji,tj->ti", Jb, _pinv_solve(Mb, -rc[bad], rcond))
                 Gs = Gc[bad] + corr
                 qs = q_anchor[rows[bad]] + np.einsum("tij,tj->ti", Sb, Gs)
-                rs, Js = task.residual_and_jacobian(qs, X[rows[bad]])
+                rs, Js = task.residual_and_jacobian(qs, X[rows[bad]], check=False)
                 fk[rows[bad]] += 1
                 good = _merit(Gs, Sb, rs, nu[rows[bad]], dist) < phi0[pending[bad]]
                 if limits is not None:  # a correction may not leave the bounds

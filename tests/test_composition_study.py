@@ -19,7 +19,9 @@ from taskmp_drake.subtask_demos import VARIABILITY
 def test_config_presets_and_bad_options():
     full, quick = make_config("composition"), make_config("composition", quick=True)
     assert full.n_factors == [2, 3] and max(full.n_per_primitive) == 500
-    assert quick.trials == 1 and set(quick.variability) == set(VARIABILITY)
+    assert quick.trials == 1 and quick.n_factors == [2]
+    assert set(quick.variability) == {"free-secondary-goal", "hidden-label"}
+    assert set(full.variability) == set(VARIABILITY)
     assert full.reg_covar is None and quick.reg_covar is None  # chosen on validation
     assert [c.param for c in SC.CHOICES] == ["reg_covar"]
     assert full.tasks == [u["key"] for u in SC.units(full)]
@@ -52,21 +54,26 @@ def test_cells_cover_the_grid_and_selection_cells_get_no_test_seed(monkeypatch):
         assert p["methods"] == (["single/best-expert"] if p["mode"] == "single" else ["best-pair"])
     chosen = {"reg_covar": {k: 0.01 for k in cfg.tasks}}
     final = SC.cells(cfg, chosen)
-    assert len(final) == n_units * len(cfg.components) * 2
-    assert all(p["splits"] == list(C.SPLITS) and p["model"]["reg_covar"] == 0.01 for p in final)
-    s0, s1 = final[0]["seeds"], final[-1]["seeds"]
+    n_ref = len(SC.reference_units(cfg))
+    assert n_ref == len(SC.combined_tasks(cfg))  # one model-free unit per combined task
+    assert len(final) == (n_units * len(cfg.components) + n_ref) * 2
+    trained = [p for p in final if p["mode"] != "reference"]
+    assert all(p["splits"] == list(C.SPLITS) and p["model"]["reg_covar"] == 0.01 for p in trained)
+    assert all(p["conditioning"] == list(C.CONDITIONING) and p["optimality"] for p in final)
+    s0, s1 = trained[0]["seeds"], trained[-1]["seeds"]
     flat = lambda s: [s["combined"], *s["sub"], s["gate"], s["model"], s["validation"], s["test"]]  # noqa: E731
     assert len(set(flat(s0))) == len(flat(s0)) and not set(flat(s0)) & set(flat(s1))
     reqs = SC.dataset_requests(cfg)
     assert len(reqs) == len(set(reqs))
-    assert ("combined", "task3", 3 * 50, s0["combined"]) in reqs
+    assert ("combined", "task1", 2 * 50, s0["combined"]) in reqs
+    assert ("reference", "task1", cfg.n_test, s0["test"]) in reqs
     # the package's seed lists are the trial seeds the cells use
     assert cfg.seed_lists()["test"] == [C.trial_seeds(cfg.seed, t)["test"] for t in range(2)]
 
 
 def _rows():
     rows = []
-    unit = {"n_factors": 2, "mode": "split", "variability": "none", "n_per_primitive": 50}
+    unit = {"combined": "task1", "mode": "split", "variability": "none", "n_per_primitive": 50}
     # (method, K) -> (validation per trial, test per trial): knn K = 3 wins on validation
     # (median 0.2) but loses on test; discriminative K = 2 ties knn K = 3 on the median
     # (0.2) and comes later, so knn wins the tie; best-pair is never the best non-oracle
@@ -83,7 +90,7 @@ def _rows():
 
 
 def test_gate_and_k_chosen_on_validation_only():
-    u = {"n_factors": 2, "mode": "split", "variability": "none", "n": 50}
+    u = {"combined": "task1", "mode": "split", "variability": "none", "n": 50}
     best = SC.select(_rows(), u, SC.non_oracle("split"), [2, 3], 2)
     assert (best["method"], best["n_components"]) == ("knn", 3)  # not the test-best
     assert best["validation_median"] == pytest.approx(0.2)
@@ -94,6 +101,20 @@ def test_gate_and_k_chosen_on_validation_only():
     assert "best-pair" not in SC.non_oracle("split") and "verified" not in SC.non_oracle("split")
     assert SC.non_oracle("single") == ["single/gating", "single/knn"]
     assert "gaussian+combined" not in SC.non_oracle("independent")
+
+
+def test_conditioned_methods_are_chosen_by_the_validation_cost_ratio():
+    """A conditioned variant's K is chosen by its validation cost ratio, not its MSE (which sits
+    at the solver's tolerance): K = 3 has the lower MSE, K = 2 the lower cost ratio."""
+    unit = {"combined": "task1", "mode": "split", "variability": "none", "n_per_primitive": 50}
+    rows = [{**unit, "method": "knn+cond", "n_components": K, "split": "validation", "trial": t,
+             "mse": mse, "cost_ratio_median": cr}
+            for t in range(2) for K, mse, cr in ((2, 1e-20, 1.01), (3, 1e-25, 1.2))]
+    u = {"combined": "task1", "mode": "split", "variability": "none", "n": 50}
+    assert SC.score_column("knn+cond") == "cost_ratio_median" and SC.score_column("knn") == "mse"
+    assert SC.score_column("factor0+cond") == "cost_ratio_median"
+    assert SC.select(rows, u, ["knn+cond"], [2, 3], 2)["n_components"] == 2
+    assert C.base_method("knn+cond2") == "knn" and C.base_method("knn") == "knn"
 
 
 def test_claim_with_a_factor_is_judged_on_a_over_f_b():

@@ -381,7 +381,8 @@ def rebuild_and_compare(run_dir):
                 sel = _select(rows, {**spec["where"], **rspec["where"], **cspec["where"]})
                 assert len({r["trial"] for r in sel}) == len(sel)  # one row per trial
                 assert all(r["split"] == spec["where"]["split"] for r in sel)
-                vals = [float(r[spec["value"]]) for r in sel if r[spec["value"]] != ""]
+                value = cspec.get("value", spec["value"])
+                vals = [float(r[value]) for r in sel if r.get(value, "") != ""]
                 assert text == _cell_text(vals, cspec["stat"]), (spec["title"], rspec, cspec)
                 n_numbers += 1
     return n_numbers

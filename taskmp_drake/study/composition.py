@@ -1,4 +1,4 @@
-"""Composition of separately trained TaskMPs: independent vs split vs single (issue 11).
+"""Composition of separately trained TaskMPs: independent vs split vs single (issues 11, 20).
 
 Rows ``mode`` in {single, split, independent} x ``variability`` (the sub-task demonstrator models
 of ``taskmp_drake.subtask_demos``, independent mode only; ``none`` otherwise) x ``n_factors`` in
@@ -35,6 +35,16 @@ Protocol (the studies' shared one, :mod:`taskmp_drake.study`):
   ``--jobs 2`` on an idle 2-core machine, estimated from the per-cell CPU times
   (``cell_cpu_seconds`` of every row) of a reduced run plus the demonstration cost, which
   dominates (the estimate is in issue 11's closing note).
+* Conditioning (issue 20). Every gate's prediction is also conditioned on the combined task
+  (``--conditioning``: ``+cond1``, ``+cond2`` Gauss-Newton steps, ``+cond`` to tolerance;
+  ``taskmp_drake.conditioning``), one factor alone conditioned on the whole task
+  (``factor<m>+cond``), and the model-free mode ``reference`` adds a local IK solve from the rest
+  posture and the full demonstration solver online. The validation and test points are the
+  reference sets' (the combined task's optimal demonstrations there, evaluation only), so every
+  row has ``cost_ratio_*`` and ``branch_ok`` (``taskmp_drake.optimality``), ``solved``,
+  ``us_per_query`` and ``fk_per_query``. A conditioned method's K is chosen by the lowest median
+  over trials of its validation ``cost_ratio_median`` (its MSE is at the solver's tolerance);
+  "best conditioned" is the ``+cond`` variant of a non-oracle gate chosen that way.
 * Statistics (:mod:`.stats`): mean, median, 95 % bootstrap interval over trials, failure rate
   (share of trials above 10x the cell's median). Claims compare *paired trials* -- the same
   trial's test tasks for every mode -- by the interval of the geometric-mean error ratio; the
@@ -52,8 +62,9 @@ from taskmp_drake.study import data
 from taskmp_drake.study.config import ConfigError, StudyConfig, option
 from taskmp_drake.study.selection import Choice, candidates
 from taskmp_drake.study.tables import claims_table, match, table
-from taskmp_drake.subtask_demos import VARIABILITY
+from taskmp_drake.subtask_demos import DEMONSTRATORS, VARIABILITY
 from taskmp_drake.study.stats import describe
+from taskmp_drake.tasks import SUB_TASKS
 
 NAME = "composition"
 #: Method of the selection rows (exhaustive FK-verified selection over the model's experts).
@@ -79,7 +90,15 @@ class Config(StudyConfig):
                                    "ints", minimum=2, metavar="N")
     variability: list = option(list(VARIABILITY), "sub-task demonstrator models of the "
                                "independent mode", "strs", choices=VARIABILITY)
-    modes: list = option(list(C.MODES), "training modes", "strs", choices=C.MODES)
+    modes: list = option(list(C.MODES), "training modes (reference: local IK and the full "
+                         "solver, no model)", "strs", choices=C.MODES)
+    spatial_pose: bool = option(False, "also compose spatial-pose (iiwa14: position x "
+                                "orientation) beside n_factors' task1 / task3", "bool")
+    conditioning: list = option(list(C.CONDITIONING), "conditioned variants of every gate "
+                                "(Gauss-Newton steps: +cond1, +cond2, +cond to tolerance)",
+                                "strs", choices=tuple(C.CONDITIONING))
+    factor_alone: bool = option(True, "add one factor alone conditioned on the whole combined "
+                                "task (factor<m>+cond)", "bool")
     n_gate: int = option(500, "sampled combined tasks whose test-cycle errors label the gates",
                          "int", minimum=1)
     selection_components: list = option([3], "components per factor at which the covariance "
@@ -116,7 +135,8 @@ class Config(StudyConfig):
                 "test_seed": s["test"], "model_seed": s["model"]}
 
     def dataset_specs(self):
-        # combined and sub-task sets (composition.make_loader), prepared by prepare_datasets
+        # combined, sub-task and reference sets (composition.make_loader), prepared by
+        # prepare_datasets
         return []
 
 
@@ -124,38 +144,60 @@ CHOICES = (Choice("reg_covar", "reg_covar_grid", SELECTION_METHOD),)
 
 
 def variants(cfg):
-    """(mode, variability) pairs: ``none`` for the modes that read combined demonstrations,
-    every demonstrator model for the independent mode."""
-    out = [(m, "none") for m in cfg.modes if m != "independent"]
+    """(mode, variability) pairs of the trained modes: ``none`` for the modes that read combined
+    demonstrations, every demonstrator model for the independent mode."""
+    out = [(m, "none") for m in cfg.modes if m not in ("independent", "reference")]
     if "independent" in cfg.modes:
         out += [("independent", v) for v in cfg.variability]
     return out
 
 
-def unit_key(M, mode, variability, n):
-    """The selection unit's key, e.g. ``task3/independent/free-secondary-goal/200``."""
-    return f"{C.COMBINED[M]}/{mode}/{variability}/{n}"
+def combined_tasks(cfg):
+    """The combined tasks of a configuration: task1 / task3 by ``n_factors``, then the extras."""
+    return [C.COMBINED[M] for M in cfg.n_factors] + (["spatial-pose"] if cfg.spatial_pose else [])
+
+
+def unit_key(combined, mode, variability, n):
+    """The selection unit's key, e.g. ``task3/independent/free-secondary-goal/200`` (``combined``
+    a task name, or a number of factors for task1 / task3)."""
+    name = C.COMBINED[combined] if isinstance(combined, int) else combined
+    return f"{name}/{mode}/{variability}/{n}"
 
 
 def units(cfg):
-    """Every (n_factors, mode, variability, n_per_primitive) of a configuration, with its key."""
-    return [{"n_factors": M, "mode": mode, "variability": var, "n": n,
-             "key": unit_key(M, mode, var, n)}
-            for M in cfg.n_factors for mode, var in variants(cfg) for n in cfg.n_per_primitive]
+    """Every (combined, mode, variability, n_per_primitive) with a trained model, with its key
+    (the selection units; the reference mode has none, see :func:`reference_units`)."""
+    return [{"combined": comb, "n_factors": len(SUB_TASKS[comb]), "mode": mode, "variability": var,
+             "n": n, "key": unit_key(comb, mode, var, n)}
+            for comb in combined_tasks(cfg) for mode, var in variants(cfg)
+            for n in cfg.n_per_primitive]
+
+
+def reference_units(cfg):
+    """One model-free unit per combined task (mode ``reference``), if that mode is asked for."""
+    if "reference" not in cfg.modes:
+        return []
+    return [{"combined": comb, "n_factors": len(SUB_TASKS[comb]), "mode": "reference",
+             "variability": "none", "n": 0, "key": f"{comb}/reference"}
+            for comb in combined_tasks(cfg)]
 
 
 def dataset_requests(cfg):
     """Every (kind, ...) the cells load, de-duplicated: generated in the parent before a sweep."""
     n_max = max(cfg.n_per_primitive)
     out = []
+    trained = {m for m, _ in variants(cfg)}
     for t in range(cfg.trials):
         s = C.trial_seeds(cfg.seed, t)
-        for M in cfg.n_factors:
-            name = C.COMBINED[M]
-            out.append(("combined", name, M * n_max, s["combined"]))
+        for name in combined_tasks(cfg):
+            M = len(SUB_TASKS[name])
+            if trained & {"single", "split"}:
+                out.append(("combined", name, M * n_max, s["combined"]))
             if "independent" in cfg.modes:
                 for v in cfg.variability:
                     out += [("sub", name, m, v, n_max, s["sub"][m]) for m in range(M)]
+            out += [("reference", name, cfg.n_validation, s["validation"]),
+                    ("reference", name, cfg.n_test, s["test"])]
     return list(dict.fromkeys(out))
 
 
@@ -173,12 +215,16 @@ def prepare_datasets(cfg, cache_dir=None, progress=False, n_jobs=1):
 def _cell(cfg, unit, trial, K, reg_covar, methods, splits):
     s = C.trial_seeds(cfg.seed, trial)
     seeds = {k: v for k, v in s.items() if k not in ("validation", "test") or k in splits}
-    p = {"study": NAME, "task": unit["key"], "mode": unit["mode"],
+    p = {"study": NAME, "task": unit["key"], "mode": unit["mode"], "combined": unit["combined"],
          "n_factors": unit["n_factors"], "variability": unit["variability"], "n": unit["n"],
          "n_max": max(cfg.n_per_primitive), "n_components": K, "methods": list(methods),
-         "model": cfg.model_options(reg_covar), "reg_covar": reg_covar,
+         "model": cfg.model_options(reg_covar) if reg_covar is not None else {},
+         "reg_covar": reg_covar,
          "criterion": cfg.criterion, "n_gate": cfg.n_gate, "seeds": seeds, "trial": trial,
          "demos": cfg.demo_options(), "splits": list(splits)}
+    if "test" in splits:  # final cells: conditioned variants and optimality columns
+        p.update(conditioning=list(cfg.conditioning), factor_alone=cfg.factor_alone,
+                 optimality=True)
     for split in ("validation", "test"):
         if split in splits:
             p[f"n_{split}"] = getattr(cfg, f"n_{split}")
@@ -217,8 +263,12 @@ def selection_cell(p):
 def cells(cfg, chosen):
     """The final cells (every split) at the chosen priors; demonstration sets prepared here."""
     prepare_datasets(cfg, cache_dir=data.current_cache_dir(), n_jobs=data.current_jobs())
-    return [_cell(cfg, u, t, K, chosen["reg_covar"][u["key"]], C.METHODS[u["mode"]], C.SPLITS)
-            for u in units(cfg) for K in cfg.components for t in range(cfg.trials)]
+    out = [_cell(cfg, u, t, K, chosen["reg_covar"][u["key"]], C.METHODS[u["mode"]], C.SPLITS)
+           for u in units(cfg) for K in cfg.components for t in range(cfg.trials)]
+    # the model-free methods: one cell per combined task and trial (no K, no prior)
+    out += [_cell(cfg, u, t, 0, None, C.METHODS["reference"], ("validation", "test"))
+            for u in reference_units(cfg) for t in range(cfg.trials)]
+    return out
 
 
 def _run(p):
@@ -237,17 +287,28 @@ def cell(p):
 # ---------------------------------------------------------------------------- report
 
 
+def score_column(method):
+    """The validation column a method's K is chosen by: ``cost_ratio_median`` for a conditioned
+    or model-free method (its task error sits at the solver's tolerance), else ``mse``."""
+    conditioned = C.base_method(method) != method or method.startswith("factor")
+    return "cost_ratio_median" if conditioned or method in C.METHODS["reference"] else "mse"
+
+
 def _validation_score(rows, where, trials):
-    """Median over trials of the validation MSE, None unless every trial has a finite one."""
-    v = [r["mse"] for r in match(rows, {**where, "split": "validation"})]
+    """Median over trials of the validation score (:func:`score_column`), None unless every
+    trial has a finite one."""
+    col = score_column(where["method"])
+    v = [r.get(col) for r in match(rows, {**where, "split": "validation"})]
+    v = [x for x in v if x is not None]
     if len(v) != trials or not all(np.isfinite(v)):
         return None
     return float(np.median(v))
 
 
 def select(rows, unit, methods, components, trials):
-    """The (method, K) of ``methods`` x ``components`` with the lowest median validation MSE over
-    trials (ties: the earlier method, the smaller K); None if no candidate has every trial.
+    """The (method, K) of ``methods`` x ``components`` with the lowest median validation score
+    over trials (:func:`score_column`; ties: the earlier method, the smaller K); None if no
+    candidate has every trial.
 
     Returns
     -------
@@ -255,7 +316,7 @@ def select(rows, unit, methods, components, trials):
         ``{"method", "n_components", "validation_median"}``.
     """
     best = None
-    base = {"n_factors": unit["n_factors"], "mode": unit["mode"],
+    base = {"combined": unit["combined"], "mode": unit["mode"],
             "variability": unit["variability"], "n_per_primitive": unit["n"]}
     for m in methods:
         for K in sorted(components):
@@ -270,8 +331,16 @@ def non_oracle(mode):
     return [m for m in C.METHODS[mode] if m not in BESIDE]
 
 
+def unit_methods(cfg, unit):
+    """Every method a unit's final cells report (gates, their conditioned variants, factors)."""
+    out = C._methods_of(C.METHODS[unit["mode"]], cfg.conditioning)
+    if cfg.factor_alone and unit["mode"] in ("split", "independent"):
+        out += [C.FACTOR_ALONE.format(m=m) for m in range(unit["n_factors"])]
+    return out
+
+
 def _where(unit, choice):
-    return {"n_factors": unit["n_factors"], "mode": unit["mode"],
+    return {"combined": unit["combined"], "mode": unit["mode"],
             "variability": unit["variability"], "n_per_primitive": unit["n"],
             "method": choice["method"], "n_components": choice["n_components"]}
 
@@ -283,78 +352,152 @@ def _label(unit):
 
 
 def selections(cfg, rows):
-    """Per unit: ``best`` (best non-oracle (method, K)) and ``per_method`` ({method: choice})."""
+    """Per unit: ``best`` (best non-oracle (method, K)), ``best_conditioned`` (the ``+cond``
+    variant of a non-oracle gate with the lowest validation cost ratio) and ``per_method``
+    ({method: choice}); per reference unit ``per_method`` at K = 0."""
     by_unit = {}
     for r in rows:
         by_unit.setdefault(r.get("task"), []).append(r)
     out = {}
     for u in units(cfg):
         mine = by_unit.get(u["key"], [])
-        per = {m: select(mine, u, [m], cfg.components, cfg.trials) for m in C.METHODS[u["mode"]]}
+        per = {m: select(mine, u, [m], cfg.components, cfg.trials) for m in unit_methods(cfg, u)}
+        cond = [m + "+cond" for m in non_oracle(u["mode"])] if "+cond" in cfg.conditioning else []
         out[u["key"]] = {"unit": u, "best": select(mine, u, non_oracle(u["mode"]), cfg.components,
                                                    cfg.trials),
+                         "best_conditioned": select(mine, u, cond, cfg.components, cfg.trials)
+                         if cond else None,
+                         "per_method": {m: c for m, c in per.items() if c is not None}}
+    for u in reference_units(cfg):
+        mine = by_unit.get(u["key"], [])
+        per = {m: select(mine, u, [m], [0], cfg.trials) for m in C.METHODS["reference"]}
+        out[u["key"]] = {"unit": u, "best": None, "best_conditioned": None,
                          "per_method": {m: c for m, c in per.items() if c is not None}}
     return out
 
 
 STAT_COLUMNS = [("trials", {}, "n"), ("mean [95 % CI]", {}, "mean_ci"), ("median", {}, "median"),
                 ("failed (> 10x median)", {}, "failure_rate")]
+#: Columns of the conditioning tables: medians over trials of per-trial values.
+OPTIMALITY_COLUMNS = [("trials", {}, "n", "solved"), ("solved (task MSE <= 1e-10)", {}, "median", "solved"),
+                      ("cost ratio: median", {}, "median", "cost_ratio_median"),
+                      ("cost ratio: 95th pct.", {}, "median", "cost_ratio_p95"),
+                      ("branch ok", {}, "median", "branch_ok"),
+                      ("us / query", {}, "median", "us_per_query"),
+                      ("FK / query", {}, "median", "fk_per_query"),
+                      ("test MSE", {}, "median", "mse")]
 
 
 def _tables(cfg, sel):
     out = []
     test = {"split": "test"}
     n_top = max(cfg.n_per_primitive)
-    for M in cfg.n_factors:
-        mine = [e for e in sel.values() if e["unit"]["n_factors"] == M]
+    for comb in combined_tasks(cfg):
+        M = len(SUB_TASKS[comb])
+        mine = [e for e in sel.values() if e["unit"]["combined"] == comb
+                and e["unit"]["mode"] != "reference"]
         rows = [(f"{_label(e['unit'])}: {e['best']['method']} (K = {e['best']['n_components']})",
                  _where(e["unit"], e["best"])) for e in mine if e["best"]]
-        out.append(table(f"{C.COMBINED[M]} ({M} sub-tasks): test MSE of the best non-oracle gate "
+        out.append(table(f"{comb} ({M} sub-tasks): test MSE of the best non-oracle gate "
                          "and K (chosen on validation), statistics over trials", test, rows,
                          STAT_COLUMNS, row_label="mode, demonstrations per primitive: gate (K)"))
         rows = [(f"{_label(e['unit'])}: {m} (K = {c['n_components']})", _where(e["unit"], c))
-                for e in mine if e["unit"]["n"] == n_top for m, c in e["per_method"].items()]
-        out.append(table(f"{C.COMBINED[M]} ({M} sub-tasks), n = {n_top} per primitive: test MSE "
+                for e in mine if e["unit"]["n"] == n_top for m, c in e["per_method"].items()
+                if C.base_method(m) == m and not m.startswith("factor")]
+        out.append(table(f"{comb} ({M} sub-tasks), n = {n_top} per primitive: test MSE "
                          "of every gate at its validation-chosen K (oracle, verified and "
                          "gaussian+combined included)", test, rows, STAT_COLUMNS,
                          row_label="mode: gate (K)"))
+        rows = []
+        for e in sel.values():
+            u = e["unit"]
+            if u["combined"] != comb or (u["mode"] != "reference" and u["n"] != n_top):
+                continue
+            label = "reference" if u["mode"] == "reference" else _label(u)
+            for m, c in e["per_method"].items():
+                if u["mode"] == "reference" or C.base_method(m) != m or m.startswith("factor") \
+                        or (e["best"] and m == e["best"]["method"]):
+                    rows.append((f"{label}: {m} (K = {c['n_components']})", _where(u, c)))
+        if rows:
+            out.append(table(f"{comb} ({M} sub-tasks), n = {n_top} per primitive: conditioned "
+                             "and model-free methods (K chosen by the validation cost ratio), "
+                             "medians over trials of per-trial values", test, rows,
+                             OPTIMALITY_COLUMNS, value="cost_ratio_median",
+                             row_label="mode: method (K)",
+                             note="cost ratio = int |q''|^2 of the prediction / that of the "
+                                  "combined task's optimal demonstration at the same x, per "
+                                  "test point (per-trial median and 95th percentile); branch ok "
+                                  "= share of test points whose via posture is within 0.5 rad "
+                                  "(every joint) of the optimum's; us / query is wall time "
+                                  "(shared machine), the full solver's at its generation"))
     return out
 
 
+def _kind(var):
+    """How a demonstrator model's rows count: evidence of reuse only for independent sub-tasks."""
+    d = DEMONSTRATORS[var]
+    return ("reference (combined-task motions)" if d.reference else
+            "reuse" if d.independent else "thesis's setting (line sub-tasks)")
+
+
 def _claims(cfg, sel):
-    """Paired claims of the two targets of issue 11 and the split-vs-single comparison."""
+    """Paired claims of issue 11's targets (MSE) and issue 20's (cost ratio, conditioned)."""
     n_top = max(cfg.n_per_primitive)
     test = {"split": "test"}
-    claims = []
+    claims, cost_claims = [], []
 
-    def side(M, mode, var, n):
-        e = sel.get(unit_key(M, mode, var, n))
-        return None if e is None or e["best"] is None else {**test, **_where(e["unit"], e["best"])}
+    def side(comb, mode, var, n, key="best"):
+        e = sel.get(unit_key(comb, mode, var, n))
+        return None if e is None or e[key] is None else {**test, **_where(e["unit"], e[key])}
 
-    for M in cfg.n_factors:
-        name = f"{C.COMBINED[M]} ({M} sub-tasks)"
-        for var in cfg.variability if "independent" in cfg.modes else []:
-            a, b = side(M, "independent", var, n_top), side(M, "split", "none", n_top)
+    def method_side(comb, mode, var, n, method):
+        e = sel.get(unit_key(comb, mode, var, n) if mode != "reference" else f"{comb}/reference")
+        c = None if e is None else e["per_method"].get(method)
+        return None if c is None else {**test, **_where(e["unit"], c)}
+
+    variabilities = cfg.variability if "independent" in cfg.modes else []
+    for comb in combined_tasks(cfg):
+        M = len(SUB_TASKS[comb])
+        name = f"{comb} ({M} sub-tasks)"
+        for var in variabilities:
+            a, b = side(comb, "independent", var, n_top), side(comb, "split", "none", n_top)
             if a and b:
-                claims.append((f"target: {name}, independent ({var}) within 2x of split, "
-                               f"n = {n_top} per primitive (A < 2 B)", a, b, 2.0))
-        for var in cfg.variability if "independent" in cfg.modes else []:
+                claims.append((f"target: {name}, independent ({var}; {_kind(var)}) within 2x of "
+                               f"split, n = {n_top} per primitive (A < 2 B)", a, b, 2.0))
+        for var in variabilities:
             for n in cfg.n_per_primitive:
-                a, b = side(M, "independent", var, n), side(M, "single", "none", n)
+                a, b = side(comb, "independent", var, n), side(comb, "single", "none", n)
                 if a and b:
                     claims.append((f"{'target' if M == 3 and n <= 200 else 'ours'}: {name}, "
-                                   f"independent ({var}) below a single TaskMP at equal total "
-                                   f"demonstrations, n = {n} per primitive", a, b))
+                                   f"independent ({var}; {_kind(var)}) below a single TaskMP at "
+                                   f"equal total demonstrations, n = {n} per primitive", a, b))
         for n in cfg.n_per_primitive:
-            a, b = side(M, "split", "none", n), side(M, "single", "none", n)
+            a, b = side(comb, "split", "none", n), side(comb, "single", "none", n)
             if a and b:
                 claims.append((f"ours: {name}, split below a single TaskMP with {M}x its "
                                f"demonstrations, n = {n}", a, b))
-    return claims_table("Claims of the composition study (paired trials: the same test tasks "
-                        "in every mode)", claims)
+        for var in variabilities:
+            a = side(comb, "independent", var, n_top, "best_conditioned")
+            if not a:
+                continue
+            others = [(f"factor {m} alone, conditioned", method_side(
+                comb, "independent", var, n_top, C.FACTOR_ALONE.format(m=m))) for m in range(M)]
+            others.append(("local IK from the rest posture",
+                           method_side(comb, "reference", "none", 0, "local-ik")))
+            for what, b in others:
+                if b:
+                    cost_claims.append((f"target: {name}, independent ({var}; {_kind(var)}), "
+                                        f"conditioned composition below {what} in median cost "
+                                        f"ratio, n = {n_top} per primitive", a, b))
+    out = [claims_table("Claims of the composition study (paired trials: the same test tasks "
+                        "in every mode)", claims)]
+    if cost_claims:
+        out.append(claims_table("Claims on the conditioned composition: median cost ratio per "
+                                "trial (paired trials)", cost_claims, value="cost_ratio_median"))
+    return out
 
 
-def _curves(cfg, sel, rows, M):
+def _curves(cfg, sel, rows, comb):
     var_colours = {"deterministic": "tab:red", "hidden-label": "tab:gray",
                    "nominal-posture": "tab:orange", "free-secondary-goal": "tab:green",
                    "point-nominal-posture": "tab:olive", "point-deterministic": "tab:brown"}
@@ -364,7 +507,7 @@ def _curves(cfg, sel, rows, M):
     for mode, var in variants(cfg):
         pts = []
         for n in cfg.n_per_primitive:
-            e = sel[unit_key(M, mode, var, n)]
+            e = sel[unit_key(comb, mode, var, n)]
             if e["best"]:
                 d = describe([r["mse"] for r in match(rows, {"split": "test",
                                                              **_where(e["unit"], e["best"])})])
@@ -386,15 +529,16 @@ def report(cfg, run_dir, rows, log):
 
     sel = selections(cfg, rows)
     panels = []
-    for M in cfg.n_factors:
-        curves = _curves(cfg, sel, rows, M)
-        panels.append({"curves": curves, "title": f"{C.COMBINED[M]}: {M} sub-tasks",
+    for comb in combined_tasks(cfg):
+        curves = _curves(cfg, sel, rows, comb)
+        panels.append({"curves": curves, "title": f"{comb}: {len(SUB_TASKS[comb])} sub-tasks",
                        "error_bars": False, "xlabel": "demonstrations per primitive"})
         for c in curves:
-            log.log_scalars(f"curves/{C.COMBINED[M]}/{c['label'].replace(' ', '_')}",
+            log.log_scalars(f"curves/{comb}/{c['label'].replace(' ', '_')}",
                             c["x"].astype(int), c["mean"], timeline="n_per_primitive",
                             names=[c["label"]])
-    log.log_json("/composition/selected", {k: {"best": e["best"], "per_method": e["per_method"]}
+    log.log_json("/composition/selected", {k: {"best": e["best"], "best_conditioned":
+                                               e["best_conditioned"], "per_method": e["per_method"]}
                                            for k, e in sel.items()})
     figures = [plotting.figure_curves(
         run_dir / "composition_error_vs_demos.png", panels,
@@ -412,6 +556,17 @@ def report(cfg, run_dir, rows, log):
             "per row unit on validation (see the selection), the gate and K on the validation "
             "rows of the final cells (lowest median over trials); `best-pair` / "
             "`single/best-expert` (exhaustive FK-verified selection, K^n_factors test-cycle "
-            "evaluations per query) and `verified` are never chosen as the best non-oracle gate."]
+            "evaluations per query) and `verified` are never chosen as the best non-oracle gate.",
+            "Demonstrator models: only those on sub-tasks that constrain their own point "
+            "(`free-secondary-goal`, `point-nominal-posture`, `point-deterministic`) test reuse; "
+            "the line sub-tasks (`deterministic`, `nominal-posture`) are the thesis's setting, "
+            "in which every sub-task demonstration already meets the combined task, and "
+            "`hidden-label` (combined-task motions with the other labels dropped) is a "
+            "reference row, never evidence of reuse.",
+            "Conditioned methods (`+cond1`, `+cond2`: Gauss-Newton steps; `+cond`: to "
+            "tolerance) condition the gate's chosen Gaussian on the combined task through the "
+            "arm's kinematics in the metric of its covariance; `factor<m>+cond` conditions one "
+            "factor's own prediction; `local-ik` runs Gauss-Newton from the rest posture; "
+            "`full-solver` is the demonstration solver (cost ratio 1 by definition)."]
     return figures, [{"title": "Composition of separately trained TaskMPs", "text": text,
-                      "tables": _tables(cfg, sel) + [_claims(cfg, sel)]}]
+                      "tables": _tables(cfg, sel) + _claims(cfg, sel)}]

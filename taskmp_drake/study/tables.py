@@ -43,8 +43,9 @@ def table(title, where, rows, columns, value="mse", row_label="K", note=None):
     where : dict
         Filter of every counted row; must include ``split``.
     rows : list of (label, dict)
-    columns : list of (label, dict, stat)
-        ``stat`` in :data:`.stats.STATS` or ``"mean_ci"`` (mean with its interval).
+    columns : list of (label, dict, stat) or (label, dict, stat, value)
+        ``stat`` in :data:`.stats.STATS` or ``"mean_ci"`` (mean with its interval); ``value``
+        a column's own result column (default the table's).
     value : str
         Result column summarised.
     """
@@ -53,7 +54,8 @@ def table(title, where, rows, columns, value="mse", row_label="K", note=None):
     return {"kind": "stats", "title": title, "where": dict(where), "value": value,
             "row_label": row_label, "note": note,
             "rows": [{"label": str(lb), "where": dict(w)} for lb, w in rows],
-            "columns": [{"label": str(lb), "where": dict(w), "stat": s} for lb, w, s in columns]}
+            "columns": [{"label": str(c[0]), "where": dict(c[1]), "stat": c[2],
+                         **({"value": c[3]} if len(c) > 3 else {})} for c in columns]}
 
 
 def claims_table(title, claims, value="mse"):
@@ -140,7 +142,8 @@ def render(spec, rows):
         for r in spec["rows"]:
             line = [r["label"]]
             for c in spec["columns"]:
-                d = cell_stats(rows, {**spec["where"], **r["where"], **c["where"]}, spec["value"])
+                d = cell_stats(rows, {**spec["where"], **r["where"], **c["where"]},
+                               c.get("value", spec["value"]))
                 line.append(render_cell(d, c["stat"]))
             body.append(line)
     lines.append(markdown_table(header, body))
