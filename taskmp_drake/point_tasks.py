@@ -150,7 +150,8 @@ def _point_class(name, family, targets, n_links, min_links, x_c, heights):
     doc = (f"{family} point sub-task ``{name}``: " + ", ".join(
         (f"tip {label} at (x_c, y_{label})" if own else f"tip {label} at a goal (gx_{label}, gy_{label})")
         for _, label, own in targets) + "; every other point free.")
-    return type(name.replace("-", "_").replace("+", "_"), (PointTask,), {
+    cls_name = "".join(part.capitalize() for part in name.replace("+", "-").split("-"))
+    return type(cls_name, (PointTask,), {
         "name": name, "family": family, "targets": tuple(targets), "default_n_links": n_links,
         "min_links": min_links, "default_x_c": x_c, "default_ranges": ranges, "__doc__": doc,
         "__module__": __name__})
@@ -204,3 +205,4 @@ for _name, _cls in _CLASSES.items():
     if _name in T.TASKS and T.TASKS[_name] is not _cls:
         raise RuntimeError(f"task name {_name!r} is registered twice")
     T.TASKS[_name] = _cls
+    globals()[_cls.__name__] = _cls  # module attributes: the classes pickle (worker processes)

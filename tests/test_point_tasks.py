@@ -53,6 +53,7 @@ def test_residual_matches_plant_and_jacobian_finite_differences(name):
     np.testing.assert_allclose(task.residual(Q, A)[:, own_rows], 0, atol=1e-12)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["task1-y11-point+goal", "task3-y14-point+goal"])
 def test_reach_agrees_with_a_least_squares_solve(name):
     task = make_task(name)
@@ -70,3 +71,11 @@ def test_reach_agrees_with_a_least_squares_solve(name):
 def test_bad_ranges():
     with pytest.raises(ValueError, match="reach"):
         make_task("task1-y11-point+goal", ranges={"y_11": (-4, 4), "gx_ee": (6, 30), "gy_ee": (-4, 4)})
+
+
+def test_point_tasks_pickle_for_worker_processes():
+    import pickle
+
+    for name in PLANAR:
+        t = make_task(name)
+        assert pickle.loads(pickle.dumps(t)).config() == t.config()

@@ -699,11 +699,13 @@ def test_composition_tiny_run_writes_every_artefact(composition_run):
     rows = read_csv(run_dir / "results.csv")
     assert {"mode", "n_factors", "variability", "method", "split", "mse"} <= set(rows[0])
     assert {(r["mode"], r["variability"]) for r in rows} == {
-        ("single", "none"), ("split", "none"), ("independent", "hidden-label")}
+        ("single", "none"), ("split", "none"), ("independent", "hidden-label"),
+        ("reference", "none")}
     keys = [(r["task"], r["method"], r["n_components"], r["trial"], r["split"]) for r in rows]
     assert len(keys) == len(set(keys))
     chosen = json.loads((run_dir / "selection.json").read_text())["chosen"]["reg_covar"]
-    assert all(float(r["reg_covar"]) == chosen[r["task"]] for r in rows)
+    assert all(float(r["reg_covar"]) == chosen[r["task"]] for r in rows if r["mode"] != "reference")
+    assert all(r["reg_covar"] == "" for r in rows if r["mode"] == "reference")  # no model
     assert mcap_topic_counts(run_dir / "run.mcap")["/results"] == len(rows)
     summary = (run_dir / "summary.md").read_text()
     assert "Thesis:" in summary and "within 2x of split" in summary

@@ -182,8 +182,10 @@ def reference_units(cfg):
             for comb in combined_tasks(cfg)]
 
 
-def dataset_requests(cfg):
-    """Every (kind, ...) the cells load, de-duplicated: generated in the parent before a sweep."""
+def dataset_requests(cfg, references=True):
+    """Every (kind, ...) the cells load, de-duplicated: generated in the parent before a sweep.
+    ``references=False``: without the reference sets of the validation and test points (the
+    selection cells read none; the test points' set is not even generated before the choice)."""
     n_max = max(cfg.n_per_primitive)
     out = []
     trained = {m for m, _ in variants(cfg)}
@@ -196,18 +198,20 @@ def dataset_requests(cfg):
             if "independent" in cfg.modes:
                 for v in cfg.variability:
                     out += [("sub", name, m, v, n_max, s["sub"][m]) for m in range(M)]
-            out += [("reference", name, cfg.n_validation, s["validation"]),
-                    ("reference", name, cfg.n_test, s["test"])]
+            if references:
+                out += [("reference", name, cfg.n_validation, s["validation"]),
+                        ("reference", name, cfg.n_test, s["test"])]
     return list(dict.fromkeys(out))
 
 
-def prepare_datasets(cfg, cache_dir=None, progress=False, n_jobs=1):
+def prepare_datasets(cfg, cache_dir=None, progress=False, n_jobs=1, references=True):
     """Generate (or load) every demonstration set the cells read, in this process; seconds."""
     from tqdm.auto import tqdm
 
     start = time.perf_counter()
     load = C.make_loader(cache_dir, cfg.demo_options(), n_jobs=n_jobs)
-    for req in tqdm(dataset_requests(cfg), desc="datasets", unit="set", disable=not progress):
+    for req in tqdm(dataset_requests(cfg, references), desc="datasets", unit="set",
+                    disable=not progress):
         load(*req)
     return time.perf_counter() - start
 
@@ -241,8 +245,9 @@ def _selection_methods(mode):
 def selection_cells(cfg):
     """Per unit x prior x selection K x trial: fit on the training demonstrations, score
     ``best-pair`` on the validation tasks (no test seed, no gate labels). The demonstration sets
-    are generated here, in the parent."""
-    prepare_datasets(cfg, cache_dir=data.current_cache_dir(), n_jobs=data.current_jobs())
+    are generated here, in the parent (not the reference sets: no test point exists yet)."""
+    prepare_datasets(cfg, cache_dir=data.current_cache_dir(), n_jobs=data.current_jobs(),
+                     references=False)
     return [_cell(cfg, u, t, K, v, _selection_methods(u["mode"]), ("validation",))
             for u in units(cfg) for v in candidates(cfg, CHOICES[0])
             for K in cfg.selection_components for t in range(cfg.trials)]
