@@ -42,7 +42,6 @@ Both count FK evaluations per query: one at the start, one per accepted or rejec
 import numpy as np
 
 from taskmp_drake._checks import as_float_array, check_int, check_positive
-from taskmp_drake.evaluation import via_postures
 
 __all__ = ["condition", "local_ik", "gauss_newton", "ConditionedPredictor", "via_map"]
 
