@@ -31,10 +31,12 @@ Protocol (the studies' shared one, :mod:`taskmp_drake.study`):
   :func:`select`). Oracle gates (``best-pair``, ``single/best-expert``), the verified gate (it
   checks candidates by the test cycle at the query) and ``gaussian+combined`` (it reads combined
   demonstrations) are reported beside, each at its own validation-chosen K.
-* Size. The full preset's number of trials is what fits the budget of about 20 minutes with
-  ``--jobs 2`` on an idle 2-core machine, estimated from the per-cell CPU times
-  (``cell_cpu_seconds`` of every row) of a reduced run plus the demonstration cost, which
-  dominates (the estimate is in issue 11's closing note).
+* Size. The full preset's number of trials was set (issue 11) to fit about 20 minutes with
+  ``--jobs 2`` on an idle 2-core machine; with six demonstrator models, the reference mode and
+  the conditioned variants (issue 20) its final cells cost about 0.6 (single), 1.1 (split) and
+  1.4 (independent) CPU s each on Task1 at n = 500 (``cell_cpu_seconds``), so the whole preset
+  is estimated at about 1.5-2 CPU hours (issue 20's closing note); ``--variability`` and
+  ``--conditioning`` narrow it.
 * Conditioning (issue 20). Every gate's prediction is also conditioned on the combined task
   (``--conditioning``: ``+cond1``, ``+cond2`` Gauss-Newton steps, ``+cond`` to tolerance;
   ``taskmp_drake.conditioning``), one factor alone conditioned on the whole task
