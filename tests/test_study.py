@@ -308,7 +308,8 @@ def test_single_logs_read_back(single_run):
     for t in cfg.tasks:
         for m in cfg.methods:
             for s in ("train", "test"):
-                assert counts[f"/curves/{t}/{m}_{s}"] == nK
+                # Rerun escapes '+' in entity paths (gating+ik1 -> gating\+ik1)
+                assert counts[f"/curves/{t}/{m}_{s}".replace("+", "\\+")] == nK
         arms = [e for e in counts if e.startswith(f"/arm/{t}/gating/") and e.endswith("/achieved")]
         assert len(arms) == 3
         for e in arms:
@@ -316,13 +317,23 @@ def test_single_logs_read_back(single_run):
     topics = mcap_topic_counts(run_dir / "run.mcap")
     n_rows = len(read_csv(run_dir / "results.csv"))
     assert topics["/results"] == n_rows  # one message per row, logged cell by cell
-    assert topics["/training/loglik"] == res["n_cells"]
+    # one EM history per TaskMP cell (baseline and floor cells fit no TaskMP)
+    assert topics["/training/loglik"] == len(cfg.tasks) * len(cfg.components) * cfg.trials
     assert topics["/config"] == 1
-    table = {(r["task"], r["method"], int(r["n_components"]), r["split"]): float(r["mse"])
-             for r in read_csv(run_dir / "results.csv")}
+    # baseline rows have no K (empty n_components); TaskMP rows one per (task, method, K, split)
+    def k(v):
+        return None if v in ("", None) else int(v)
+
+    table = {(r["task"], r["method"], k(r["n_components"]), r["split"], r["trial"]): float(r["mse"])
+             for r in read_csv(run_dir / "results.csv") if r["mse"] != ""}
+    n_checked = 0
     for m in read_mcap_messages(run_dir / "run.mcap", topics=["/results"]):
         d = m["data"]
-        assert d["mse"] == pytest.approx(table[(d["task"], d["method"], d["n_components"], d["split"])])
+        key = (d["task"], d["method"], k(d.get("n_components")), d["split"], str(d["trial"]))
+        if key in table:
+            assert d["mse"] == pytest.approx(table[key])
+            n_checked += 1
+    assert n_checked == len(table)
 
 
 def test_rerun_skips_finished_cells_and_cache_dir_is_not_identity(single_run, tmp_path):
