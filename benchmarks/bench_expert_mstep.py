@@ -62,11 +62,12 @@ OLD_REG_COVAR = 3e-2
 STUDY_REG_COVAR = OLD_REG_COVAR  # --gate-diagnosis
 
 
-def study_prior(selection=None):
-    """(reg_covar, source): Task1's prior as the expert-learning study chooses it.
+def study_prior(pca, selection=None, _memo={}):
+    """(reg_covar, source): Task1's prior as the expert-learning study chooses it at ``pca``.
 
     ``selection``: a run's ``selection.json`` (the study's own choice, read back); None: the
-    study's selection is run here (its full-preset cells on validation data, its rule).
+    study's selection is run here (its full-preset cells at this ``pca`` on validation data, its
+    rule), once per ``pca``.
     """
     import json
     from pathlib import Path
@@ -77,13 +78,17 @@ def study_prior(selection=None):
     if selection is not None:
         chosen = json.loads(Path(selection).read_text())["chosen"]["reg_covar"]["task1"]
         return float(chosen), f"read from {selection}"
-    cfg = build(EL.Config)
+    if pca in _memo:
+        return _memo[pca]
+    cfg = build(EL.Config, pca=pca)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         rows = [{**c, **r} for c in EL.selection_cells(cfg) for r in EL.selection_cell(c)]
     chosen, _ = S.choose(cfg, EL.CHOICES, [r for r in rows if r["split"] == "validation"])
-    return float(chosen["reg_covar"]["task1"]), (
-        f"the study's selection (full preset, {cfg.trials} trials, grid {cfg.reg_covar_grid})")
+    _memo[pca] = float(chosen["reg_covar"]["task1"]), (
+        f"the study's selection (full preset at pca={pca!r}: {cfg.trials} trials, K = "
+        f"{cfg.selection_components}, grid {cfg.reg_covar_grid})")
+    return _memo[pca]
 
 
 def build_case(pca, K, reg_covar, reg):
@@ -254,18 +259,17 @@ def main(argv=None):
     if args.gate_diagnosis:
         gate_diagnosis(args.gate_k)
         return 0
-    if args.reg_covar is not None:
-        prior, source = args.reg_covar, "given (--reg-covar)"
-    else:
-        prior, source = study_prior(args.selection)
-    priors = [prior] + ([OLD_REG_COVAR] if args.old_cases and prior != OLD_REG_COVAR else [])
-    print(f"reg_covar {prior:g}: {source}" + (f"; the older cases at {OLD_REG_COVAR:g} follow"
-                                              if len(priors) > 1 else ""), flush=True)
     summary = []
-    for rc in priors:
-        for case in args.cases:
-            pca, K = case.split(":")
-            summary.append((f"{rc:g} {case}", run_case(pca if pca == "rank" else int(pca), int(K), rc, args)))
+    for case in args.cases:
+        pca, K = case.split(":")
+        pca = pca if pca == "rank" else int(pca)
+        if args.reg_covar is not None:
+            prior, source = args.reg_covar, "given (--reg-covar)"
+        else:
+            prior, source = study_prior(pca, args.selection)
+        print(f"\ncase {case}: reg_covar {prior:g}: {source}", flush=True)
+        for rc in [prior] + ([OLD_REG_COVAR] if args.old_cases and prior != OLD_REG_COVAR else []):
+            summary.append((f"{rc:g} {case}", run_case(pca, int(K), rc, args)))
     print("\nsummary (Task1, the study's trial-0 training set; cpu s of the Newton M-step; "
           "rel = |l2_drake - l2_cvxpy| / |l2|)")
     print(f"{'prior case':15s} {'newton status':32s} {'convex l2':>12s} {'cpu s':>7s} {'cholesky best':>14s} "

@@ -801,18 +801,18 @@ class ProMP:
         """
         derivs = _check_derivatives(derivative)
         all_dofs = dofs is None
-        dofs = self._check_dofs(dofs)
+        dofs = None if all_dofs else self._check_dofs(dofs)
         times = self.basis.phase.check_times(t)
-        K, m = len(times), len(dofs) * len(derivs)
+        K, m = len(times), (self.n_dofs if all_dofs else len(dofs)) * len(derivs)
         y = self._check_targets(y, K, m)
         noise = self._check_via_cov(cov, K, m)
         if derivs == (0,):
             # positions only: H = (rows phi_k in the blocks of the observed DoFs) is never built;
             # H Sigma, H Sigma H^T and H mu come from the (K, B) features and the (D, B, DB) view
             # of Sigma, a factor D fewer flops than with the dense H
-            HS, S, Hmu, h2 = self._position_products(times, None if all_dofs else dofs)
+            HS, S, Hmu, h2 = self._position_products(times, dofs)
         else:
-            H = self._via_rows(times, derivs, None if all_dofs else dofs)  # (Km, DB)
+            H = self._via_rows(times, derivs, dofs)  # (Km, DB)
             HS = H @ self.cov  # (Km, DB)
             S = HS @ H.T
             Hmu = H @ self.mean
@@ -843,7 +843,7 @@ class ProMP:
         sol = dtrtrs(L, rhs, lower=1, overwrite_b=1)[0]
         G = sol[:, 1:]
         mean = self.mean + G.T @ sol[:, 0]
-        cov_new = G.T @ G
+        cov_new = G.T @ G  # numpy's syrk path: exactly symmetric
         np.subtract(self.cov, cov_new, out=cov_new)
         # the result is this primitive's own algebra: wrap it without re-checking cov_new (the
         # user's y, cov, t and dofs were validated above)
@@ -872,7 +872,7 @@ class ProMP:
         S = np.matmul(HS4, phi.T)
         S = S.reshape(K * nd, nd) if K == 1 else S.transpose(0, 2, 1).reshape(K * nd, K * nd)
         Hmu = (phi @ mean2.T).reshape(K * nd)  # (K, nd): rows (k, j)
-        return HS, S, Hmu, nd * float(np.einsum("kb,kb->", phi, phi))
+        return HS, S, Hmu, nd * float(np.vdot(phi, phi))
 
     def _cov_absmax(self):
         """``max |Sigma_w|``, computed once per (immutable) primitive."""
