@@ -99,6 +99,7 @@ import time
 import numpy as np
 import scipy.linalg
 import scipy.linalg.blas
+import scipy.sparse.csgraph
 
 from ._checks import as_float_array, check_int, check_positive
 
@@ -1107,7 +1108,7 @@ def _sym_kron_reduced(a_t, layout):
     return 2.0 * (h[:, None] * h[None, :]) * (s_ac * s_bd + s_ad * s_bc)
 
 
-def _block_psd_solve(a_blocks, cross, d_blocks, g1, g2):
+def _block_psd_solve(a_blocks, cross, d_blocks, g1, g2, active=None):
     """Solve [[A, C], [C^T, D]] [x1; x2] = [g1; g2] for the PSD Newton matrix of the pair structure.
 
     A = blockdiag(a_blocks) (I, m, m), D = blockdiag(d_blocks) (J, m, m), C = cross (I, m, J, m).
@@ -1115,6 +1116,9 @@ def _block_psd_solve(a_blocks, cross, d_blocks, g1, g2):
     elimination of A: with A_i = L_i L_i^T and F_i = L_i^-1 C_i, the Schur complement
     S = D - sum_i F_i^T F_i is factorised once. A growing ridge is added if round-off makes a
     pivot non-positive (the matrix is PSD in exact arithmetic); None if that does not help.
+    ``active`` (I, J) bool: the blocks C_ij that may be non-zero (the active pairs; the others
+    must be zero): F_i and F_i^T F_i are then formed on factor i's active columns only, a few
+    of the J on the sparse pair graphs of expert learning.
 
     Returns
     -------
@@ -1134,6 +1138,11 @@ def _block_psd_solve(a_blocks, cross, d_blocks, g1, g2):
             low = np.linalg.cholesky(a_s + ridge * np.eye(m))  # (I, m, m)
         except np.linalg.LinAlgError:
             continue
+        if active is not None:
+            out = _sparse_schur_solve(low, c_s, d_s, g1s, g2s, active, ridge)
+            if out is None:
+                continue
+            return np.concatenate([out[0] / da, out[1] / dd])
         # F_i = L_i^-1 C_i (m x J m) and y_i = L_i^-1 g1_i, one triangular solve per set-1 factor
         rhs = np.concatenate([c_s.reshape(n_i, m, n_j * m), g1s[:, :, None]], axis=2)
         sol = np.stack([scipy.linalg.solve_triangular(low[k], rhs[k], lower=True, check_finite=False)
@@ -1175,6 +1184,50 @@ def _central_start(shape, white, whitened):
     nat = (np.broadcast_to(half, (n_i, p, p)).copy(), np.zeros((n_i, p, d)),
            np.broadcast_to(half, (n_j, p, p)).copy(), np.zeros((n_j, p, d)))
     return nat if whitened else white.backward(nat)
+
+
+def _sparse_schur_solve(low, c_s, d_s, g1s, g2s, active, ridge):
+    """The elimination of :func:`_block_psd_solve` on the non-zero blocks of C only.
+
+    ``low`` (I, m, m): Cholesky factors of the scaled A blocks; returns (x1 (I, m), x2 (J, m)) or
+    None if the Schur complement is not positive definite.
+    """
+    n_i, m = g1s.shape
+    n_j = g2s.shape[0]
+    schur = np.zeros((n_j, m, n_j, m))
+    rhs2 = g2s.copy()
+    pieces = []
+    for k in range(n_i):
+        cols = np.flatnonzero(active[k])
+        rhs = np.concatenate([c_s[k][:, cols, :].reshape(m, len(cols) * m), g1s[k][:, None]], axis=1)
+        sol = scipy.linalg.solve_triangular(low[k], rhs, lower=True, check_finite=False)
+        f_k, y_k = sol[:, :-1], sol[:, -1]
+        if len(cols):
+            a = len(cols)
+            schur[cols[:, None], :, cols[None, :], :] -= (f_k.T @ f_k).reshape(a, m, a, m).transpose(0, 2, 1, 3)
+            rhs2[cols] -= (f_k.T @ y_k).reshape(a, m)
+        pieces.append((cols, f_k, y_k))
+    ii = np.arange(m)
+    for k in range(n_j):
+        schur[k, :, k, :] += d_s[k]
+        schur[k, ii, k, ii] += ridge
+    # set-2 factors that share no set-1 factor do not couple in S: factorise each group's block
+    linked = (active.T.astype(int) @ active.astype(int)) > 0
+    _, label = scipy.sparse.csgraph.connected_components(linked, directed=False)
+    x2 = np.empty((n_j, m))
+    for g in np.unique(label):
+        idx = np.flatnonzero(label == g)
+        block = schur[idx[:, None], :, idx[None, :], :].transpose(0, 2, 1, 3).reshape(len(idx) * m, -1)
+        try:
+            cf = scipy.linalg.cho_factor(block, lower=False, overwrite_a=True, check_finite=False)
+        except np.linalg.LinAlgError:
+            return None
+        x2[idx] = scipy.linalg.cho_solve(cf, rhs2[idx].ravel(), check_finite=False).reshape(len(idx), m)
+    x1 = np.empty((n_i, m))
+    for k, (cols, f_k, y_k) in enumerate(pieces):
+        r1 = y_k - f_k @ x2[cols].ravel() if len(cols) else y_k
+        x1[k] = scipy.linalg.solve_triangular(low[k], r1, lower=True, trans="T", check_finite=False)
+    return x1, x2
 
 
 def _solve_convex_newton(stats, reg, eps, start, tol=NEWTON_TOL, max_newton=300, mu_factor=0.01, mu0=None, loose=0.1):
@@ -1224,6 +1277,9 @@ def _solve_convex_newton(stats, reg, eps, start, tol=NEWTON_TOL, max_newton=300,
                      s_wx=np.where(active[..., None, None], stats.s_wx, 0.0),
                      s_xx=np.where(active[..., None, None], stats.s_xx, 0.0))
     layout = _NewtonLayout(n_i, n_j, p, d, free)
+    act_i, act_j = np.nonzero(active)
+    act_stats = ExpertStats(n=st.n[act_i, act_j][:, None], s_ww=st.s_ww[act_i, act_j][:, None],
+                            s_wx=st.s_wx[act_i, act_j][:, None], s_xx=st.s_xx[act_i, act_j][:, None])
     eye = np.eye(p)
     prec0 = np.concatenate([start[0], start[2]])
     info0 = np.concatenate([start[1], start[3]])
@@ -1269,12 +1325,20 @@ def _solve_convex_newton(stats, reg, eps, start, tol=NEWTON_TOL, max_newton=300,
                                  g_info.reshape(n_f, p * d)], axis=1)  # (n_f, m)
         # curvature blocks: set-1 factors couple only to set-2 factors (through their pair), so
         # the matrix is [[A, C], [C^T, D]] with A (I blocks) and D (J blocks) block-diagonal
-        pairs = _pair_curvature(p1[:, None] + p2[None, :], h1[:, None] + h2[None, :], st, layout)
-        diag_blocks = np.concatenate([pairs.sum(axis=1), pairs.sum(axis=0)])  # (n_f, m, m)
+        # only active pairs have curvature (a dead pair's statistics are zero): assembled for
+        # those alone, scattered into the factor blocks
+        curv = _pair_curvature((p1[act_i] + p2[act_j])[:, None], (h1[act_i] + h2[act_j])[:, None],
+                               act_stats, layout)[:, 0]  # (n_active, m, m)
+        mm = layout.m
+        diag_blocks = np.zeros((n_f, mm, mm))
+        for k, (i, j) in enumerate(zip(act_i, n_i + act_j)):  # the active pairs: a handful
+            diag_blocks[i] += curv[k]
+            diag_blocks[j] += curv[k]
         n_p = layout.n_p
         # barrier curvature mu U^T kron(S^-1, S^-1) U on the P block of every free factor
         diag_blocks[free, :n_p, :n_p] += mu * _sym_kron_reduced(c_inv, layout)
-        cross = pairs.transpose(0, 2, 1, 3).copy()  # (I, m, J, m)
+        cross = np.zeros((n_i, mm, n_j, mm))
+        cross[act_i, :, act_j, :] = curv  # (I, m, J, m), zero outside the active pairs
         # fixed entries (frozen factors, the gauge-fixing H): zero rows/columns, unit diagonal
         fixed = ~layout.mask.reshape(n_f, layout.m)
         diag_blocks[np.broadcast_to(fixed[:, :, None], diag_blocks.shape)] = 0.0
@@ -1287,7 +1351,8 @@ def _solve_convex_newton(stats, reg, eps, start, tol=NEWTON_TOL, max_newton=300,
         return g_full, diag_blocks, cross
 
     def newton_step(g_full, diag_blocks, cross):
-        step = _block_psd_solve(diag_blocks[:n_i], cross, diag_blocks[n_i:], g_full[:n_i], g_full[n_i:])
+        step = _block_psd_solve(diag_blocks[:n_i], cross, diag_blocks[n_i:], g_full[:n_i], g_full[n_i:],
+                                active=active)
         return None if step is None else step.ravel()[layout.mask], g_full.ravel()[layout.mask]
 
     mu = mu0
