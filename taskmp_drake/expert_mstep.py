@@ -1114,11 +1114,12 @@ def _block_psd_solve(a_blocks, cross, d_blocks, g1, g2, active=None):
     A = blockdiag(a_blocks) (I, m, m), D = blockdiag(d_blocks) (J, m, m), C = cross (I, m, J, m).
     Symmetric Jacobi scaling first (the factor blocks differ by many decades), then block
     elimination of A: with A_i = L_i L_i^T and F_i = L_i^-1 C_i, the Schur complement
-    S = D - sum_i F_i^T F_i is factorised once. A growing ridge is added if round-off makes a
+    S = D - sum_i F_i^T F_i is factorised. A growing ridge is added if round-off makes a
     pivot non-positive (the matrix is PSD in exact arithmetic); None if that does not help.
-    ``active`` (I, J) bool: the blocks C_ij that may be non-zero (the active pairs; the others
-    must be zero): F_i and F_i^T F_i are then formed on factor i's active columns only, a few
-    of the J on the sparse pair graphs of expert learning.
+    ``active`` (I, J) bool (default all): the blocks C_ij that may be non-zero (the active pairs;
+    the others must be zero): F_i and F_i^T F_i are formed on factor i's active columns only (a
+    few of the J on the sparse pair graphs of expert learning), and S is factorised per group of
+    coupled set-2 factors (:func:`_sparse_schur_solve`).
 
     Returns
     -------
@@ -1126,44 +1127,21 @@ def _block_psd_solve(a_blocks, cross, d_blocks, g1, g2, active=None):
     """
     n_i, m = a_blocks.shape[:2]
     n_j = d_blocks.shape[0]
+    active = np.ones((n_i, n_j), dtype=bool) if active is None else active
     da = np.sqrt(np.maximum(np.einsum("kii->ki", a_blocks), 1e-300))  # (I, m)
     dd = np.sqrt(np.maximum(np.einsum("kii->ki", d_blocks), 1e-300))  # (J, m)
     a_s = a_blocks / (da[:, :, None] * da[:, None, :])
     d_s = d_blocks / (dd[:, :, None] * dd[:, None, :])
     c_s = cross / (da[:, :, None, None] * dd[None, None, :, :])
     g1s, g2s = g1 / da, g2 / dd
-    ii = np.arange(m)
     for ridge in (1e-14, 1e-12, 1e-10, 1e-8):
         try:
             low = np.linalg.cholesky(a_s + ridge * np.eye(m))  # (I, m, m)
         except np.linalg.LinAlgError:
             continue
-        if active is not None:
-            out = _sparse_schur_solve(low, c_s, d_s, g1s, g2s, active, ridge)
-            if out is None:
-                continue
+        out = _sparse_schur_solve(low, c_s, d_s, g1s, g2s, active, ridge)
+        if out is not None:
             return np.concatenate([out[0] / da, out[1] / dd])
-        # F_i = L_i^-1 C_i (m x J m) and y_i = L_i^-1 g1_i, one triangular solve per set-1 factor
-        rhs = np.concatenate([c_s.reshape(n_i, m, n_j * m), g1s[:, :, None]], axis=2)
-        sol = np.stack([scipy.linalg.solve_triangular(low[k], rhs[k], lower=True, check_finite=False)
-                        for k in range(n_i)])
-        f_all = sol[:, :, :-1].reshape(n_i * m, n_j * m)
-        y1 = sol[:, :, -1]  # (I, m)
-        # S = D - F^T F: only the upper triangle is formed (BLAS syrk) and read by the Cholesky
-        schur = scipy.linalg.blas.dsyrk(-1.0, f_all.T, trans=0, lower=0)  # f_all.T is Fortran-ordered
-        blocks = schur.reshape(n_j, m, n_j, m)
-        for k in range(n_j):  # add the block-diagonal D (J blocks) and the ridge
-            blocks[k, :, k, :] += d_s[k]
-            blocks[k, ii, k, ii] += ridge
-        try:
-            cf = scipy.linalg.cho_factor(schur, lower=False, overwrite_a=True, check_finite=False)
-        except np.linalg.LinAlgError:
-            continue
-        x2 = scipy.linalg.cho_solve(cf, g2s.ravel() - f_all.T @ y1.ravel(), check_finite=False)
-        r1 = (y1.ravel() - f_all @ x2).reshape(n_i, m)
-        x1 = np.stack([scipy.linalg.solve_triangular(low[k], r1[k], lower=True, trans="T",
-                                                     check_finite=False) for k in range(n_i)])
-        return np.concatenate([x1 / da, x2.reshape(n_j, m) / dd])
     return None
 
 
