@@ -290,10 +290,25 @@ def planar_fk(Q, link_length=1.0):
     angles : ndarray, shape (..., n_links)
         Absolute orientation of every link (cumulative joint angles).
     """
+    angles, px, py = _planar_fk_xy(Q, link_length)
+    return np.stack([px, py], axis=-1), angles
+
+
+def _planar_fk_xy(Q, link_length):
+    """Cumulative angles (..., n) and the x and y coordinates (..., n + 1) of the base and tips.
+
+    The one FK pass of :func:`planar_fk` and :func:`planar_tip_kinematics`: each coordinate is a
+    running sum over a contiguous axis (the same sequential additions as summing the stacked
+    steps, so the same bits), with the trigonometry computed once per call.
+    """
     angles = np.cumsum(Q, axis=-1)
-    steps = link_length * np.stack([np.cos(angles), np.sin(angles)], axis=-1)
-    base = np.zeros(Q.shape[:-1] + (1, 2))
-    return np.concatenate([base, np.cumsum(steps, axis=-2)], axis=-2), angles
+    lead, n = Q.shape[:-1], Q.shape[-1]
+    px, py = np.empty(lead + (n + 1,)), np.empty(lead + (n + 1,))
+    px[..., 0] = 0.0
+    py[..., 0] = 0.0
+    np.cumsum(np.multiply(link_length, np.cos(angles)), axis=-1, out=px[..., 1:])
+    np.cumsum(np.multiply(link_length, np.sin(angles)), axis=-1, out=py[..., 1:])
+    return angles, px, py
 
 
 def planar_tip_kinematics(Q: ArrayLike, link_length: float = 1.0, tips: Sequence[int] | None = None) -> tuple:
@@ -319,19 +334,20 @@ def planar_tip_kinematics(Q: ArrayLike, link_length: float = 1.0, tips: Sequence
     angles : ndarray, shape (..., n_links)
         Cumulative joint angles (``angles[..., -1]`` is the end-effector orientation).
     """
-    points, angles = planar_fk(Q, link_length)  # (..., n+1, 2)
     n = Q.shape[-1]
     tips = np.arange(n) if tips is None else np.asarray(tips, dtype=np.intp).reshape(-1)
     if tips.size and (tips.min() < 0 or tips.max() >= n):
         raise ValueError(f"tips must be 0-based tip indices in [0, {n}), got {tips.tolist()}")
-    P = points[..., tips + 1, :]  # (..., k, 2)
-    bases = points[..., :-1, :]  # (..., n, 2): position of joint j
-    # rel[..., a, j, :] = P_a - base_j    (..., k, n, 2)
-    rel = P[..., :, None, :] - bases[..., None, :, :]
+    angles, px, py = _planar_fk_xy(Q, link_length)  # (..., n), (..., n + 1) twice
+    Px, Py = px[..., tips + 1], py[..., tips + 1]  # (..., k)
     mask = (np.arange(n)[None, :] <= tips[:, None]).astype(float)  # (k, n): joint j moves tip a
-    # d P_a / d q_j = z x (P_a - base_j) = (-rel_y, rel_x)    (..., k, 2, n)
-    J = np.stack([-rel[..., 1], rel[..., 0]], axis=-2) * mask[:, None, :]
-    return P, J, angles
+    # d P_a / d q_j = z x (P_a - base_j) = (base_j,y - P_a,y, P_a,x - base_j,x)    (..., k, 2, n)
+    # (b - a is exactly -(a - b) in floating point: the same bits as negating the difference)
+    J = np.empty(Q.shape[:-1] + (tips.size, 2, n))
+    np.subtract(py[..., None, :n], Py[..., :, None], out=J[..., 0, :])
+    np.subtract(Px[..., :, None], px[..., None, :n], out=J[..., 1, :])
+    J *= mask[:, None, :]
+    return np.stack([Px, Py], axis=-1), J, angles
 
 
 # ---------------------------------------------------------------------- general serial arms
