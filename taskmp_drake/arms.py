@@ -290,11 +290,11 @@ def planar_fk(Q, link_length=1.0):
     angles : ndarray, shape (..., n_links)
         Absolute orientation of every link (cumulative joint angles).
     """
-    angles, px, py = _planar_fk_xy(Q, link_length)
+    angles, px, py = planar_fk_coordinates(Q, link_length)
     return np.stack([px, py], axis=-1), angles
 
 
-def _planar_fk_xy(Q, link_length):
+def planar_fk_coordinates(Q, link_length):
     """Cumulative angles (..., n) and the x and y coordinates (..., n + 1) of the base and tips.
 
     The one FK pass of :func:`planar_fk` and :func:`planar_tip_kinematics`: each coordinate is a
@@ -338,7 +338,7 @@ def planar_tip_kinematics(Q: ArrayLike, link_length: float = 1.0, tips: Sequence
     tips = np.arange(n) if tips is None else np.asarray(tips, dtype=np.intp).reshape(-1)
     if tips.size and (tips.min() < 0 or tips.max() >= n):
         raise ValueError(f"tips must be 0-based tip indices in [0, {n}), got {tips.tolist()}")
-    angles, px, py = _planar_fk_xy(Q, link_length)  # (..., n), (..., n + 1) twice
+    angles, px, py = planar_fk_coordinates(Q, link_length)  # (..., n), (..., n + 1) twice
     Px, Py = px[..., tips + 1], py[..., tips + 1]  # (..., k)
     mask = (np.arange(n)[None, :] <= tips[:, None]).astype(float)  # (k, n): joint j moves tip a
     # d P_a / d q_j = z x (P_a - base_j) = (base_j,y - P_a,y, P_a,x - base_j,x)    (..., k, 2, n)

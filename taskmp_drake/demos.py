@@ -422,8 +422,10 @@ def solve_min_norm(task: Task, X: ArrayLike, Q0: ArrayLike, max_iter: int = 100,
         Z = Z_f[c]
         Hr = np.swapaxes(Z, 1, 2) @ H @ Z
         eye = np.eye(n - m)
-        psd[c] = _batched_cholesky(Hr + 1e-8 * eye)[1]
-        strict[c] = _batched_cholesky(Hr - CERT_MIN_EIG * eye)[1]
+        strict[c] = _positive_definite(Hr - CERT_MIN_EIG * eye)
+        # strictly above CERT_MIN_EIG implies above -1e-8: only the other rows need the PSD test
+        weak = ~strict[c]
+        psd[c[weak]] = _positive_definite(Hr[weak] + 1e-8 * eye)
     return {
         "q": q,
         "residual": res,
@@ -533,6 +535,25 @@ def _batched_cholesky(A):
     return L, ok
 
 
+def _positive_definite(A):
+    """Which matrices of a stack ``A`` (k, p, p) are positive definite (Cholesky succeeds), (k,) bool.
+
+    LAPACK's Cholesky over the whole stack (numpy's gufunc, which writes NaN for a matrix whose
+    factorisation fails instead of raising for the stack) -- the same pivot test ``d > 0`` as
+    :func:`_batched_cholesky`, several times cheaper than its column loop; that loop is the
+    fallback when numpy's gufunc is not available.
+    """
+    if A.shape[0] == 0 or A.shape[-1] == 0:
+        return np.ones(A.shape[0], dtype=bool)
+    try:
+        from numpy.linalg._umath_linalg import cholesky_lo
+    except ImportError:  # pragma: no cover - numpy without the gufunc
+        return _batched_cholesky(A)[1]
+    with np.errstate(all="ignore"):
+        L = cholesky_lo(A, signature="d->d")
+    return np.isfinite(np.einsum("kii->k", L))
+
+
 def _modified_newton_solve(Hr, g, eig_floor):
     """``V diag(1 / max(|w|, eig_floor)) V^T g`` for each reduced Hessian ``Hr = V diag(w) V^T``.
 
@@ -544,7 +565,7 @@ def _modified_newton_solve(Hr, g, eig_floor):
     out = np.zeros_like(g)
     if p == 0:
         return out
-    ok = _batched_cholesky(Hr - eig_floor * np.eye(p))[1]
+    ok = _positive_definite(Hr - eig_floor * np.eye(p))
     if ok.any():
         out[ok] = _solve(Hr[ok], g[ok])
     bad = ~ok
@@ -925,7 +946,7 @@ def solve_postures(
     max_iter: int = 100,
     n_jobs: int = 1,
     progress: bool = False,
-    chunk_rows=2048,
+    chunk_rows=4096,
     reference=None,
     q_ref: ArrayLike | None = None,
 ) -> dict:

@@ -53,7 +53,7 @@ import numpy as np
 from taskmp_drake._checks import (as_float_array, as_trailing_array, check_int, check_positive,
                                   check_random_state)
 from taskmp_drake.arms import (SPATIAL_MODELS, Arm, PlanarArm, cross3, planar_fk,
-                               planar_tip_kinematics)
+                               planar_fk_coordinates, planar_tip_kinematics)
 
 #: The wide Task2 box (x, y, phi) of earlier versions; it straddles the jump of the min-norm map
 #: at phi = 0 (see the module docstring), which makes it much harder for a single TaskMP.
@@ -328,15 +328,16 @@ class Task:
     def _lagrangian_hessian(self, q_v, lam):
         """:meth:`lagrangian_hessian` without input checks (the solver's hot path)."""
         n = self.n_links
-        points, _ = planar_fk(q_v, self.link_length)  # (..., n+1, 2)
+        coords = planar_fk_coordinates(q_v, self.link_length)[1:]  # x and y, (..., n + 1) each
         shape = np.broadcast_shapes(q_v.shape[:-1], lam.shape[:-1])
         S = np.zeros(shape + (n,))  # S[..., j] = sum_i lam_i (P_a(i) - base_j)_c(i), j <= a(i)
-        joint = np.arange(n)
         for i, (tip, coord) in enumerate(self._rows()):
             if tip < 0:
                 continue
-            rel = points[..., tip + 1, None, coord] - points[..., :-1, coord]  # (..., n)
-            S = S + lam[..., i, None] * np.where(joint <= tip, rel, 0.0)
+            c = coords[coord]
+            # joints after the tip do not move it: their entries stay (exactly) as they are
+            S[..., : tip + 1] += lam[..., i, None] * (c[..., tip + 1, None] - c[..., : tip + 1])
+        joint = np.arange(n)
         return -S[..., np.maximum.outer(joint, joint)]
 
     def link_points(self, Q):
@@ -512,10 +513,11 @@ class Task1(_Task1Base):
 
     def _evaluate(self, q, X, jacobian):
         P, J = self._points(q)
-        target = np.stack(
-            np.broadcast_arrays(self.x_c, X[..., 0], self.x_c, X[..., 1]), axis=-1
-        )  # (..., 4)
-        r = P.reshape(P.shape[:-2] + (4,)) - target
+        # r = [x_11, y_11, x_ee, y_ee] - [x_c, y_11*, x_c, y_ee*], written row by row (no target)
+        P = P.reshape(P.shape[:-2] + (4,))
+        r = np.empty(np.broadcast_shapes(P.shape[:-1], X.shape[:-1]) + (4,))
+        np.subtract(P[..., 0::2], self.x_c, out=r[..., 0::2])
+        np.subtract(P[..., 1::2], X[..., :2], out=r[..., 1::2])
         return r, (J.reshape(J.shape[:-3] + (4, self.n_links)) if jacobian else None)
 
     def _conditions(self, X):
