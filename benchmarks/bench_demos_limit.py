@@ -13,14 +13,16 @@ CPU seconds (``time.process_time``) beside wall seconds and the load average:
   ``max |r| <= 1e-9`` per demo. Two plain variants: ``gn60`` is ``global_check._gauss_newton``
   (60 iterations, no early stop: the definition the issue's ratios were measured with) and
   ``gn-stop`` the generator's own ``gauss_newton`` (rows leave once their step is below 1e-10 rad,
-  ``--plain-iters`` iterations at most). The postures are compared per demo: the share where the
+  ``--plain-iters`` iterations at most). A diagnostic row times the product path with the plain
+  solve's start count (not the default; it shows what the certificates cost per start). The postures are compared per demo: the share where the
   plain solve found a worse minimum (cost ``|q|^2`` higher by more than 1e-6 relative), a lower
   one, none, and the largest ``|dq|`` where both agree.
 * **spatial-pose** (iiwa14, joint limits): Drake's ``KinematicTrajectoryOptimization``
   (:func:`taskmp_drake.trajopt.solve_full_trajectory`, ``formulation="kto"``, SNOPT, IK seed
   included) on the first ``--n-kto`` samples, one at a time (median per demo), against
-  ``generate_demos`` at every batch of ``--batches``; KTO's time for a batch of N is N x its
-  measured per-demo median (extrapolated from the ``--n-kto`` demos, never run on all N).
+  ``generate_demos`` at every batch of ``--batches``, the two interleaved in every repeat (so
+  both see the same load); KTO's time for a batch of N is N x its measured per-demo median
+  (extrapolated from the ``--n-kto`` demos, never run on all N).
 
 Run:  .venv/bin/python benchmarks/bench_demos_limit.py [--n 500] [--repeats 3] [--seed 0]
       [--batches 20,500] [--n-kto 10] [--tasks task1,spatial-pose]
@@ -67,7 +69,7 @@ def plain_min_norm(task, X, n_starts, seed, variant, iters):
 
 
 def _task1(args):
-    from taskmp_drake.demos import generate_demos
+    from taskmp_drake.demos import default_n_starts, generate_demos
     from taskmp_drake.tasks import make_task
 
     task = make_task("task1")
@@ -76,12 +78,17 @@ def _task1(args):
     variants = ("gn60", "gn-stop")
     for v in variants:
         plain_min_norm(task, X[:8], args.plain_starts, args.seed, v, args.plain_iters)
-    times = {k: [] for k in ("product",) + variants}
+    times = {k: [] for k in ("product", "product-equal-starts") + variants}
     out = {}
     for _ in range(args.repeats):  # interleaved: drifting load hits every side alike
         out["product"], w, c = _timed(lambda: generate_demos(task, args.n, args.seed, use_cache=False,
                                                              progress=False, n_jobs=1))
         times["product"].append((w, c))
+        # diagnostic only (not the default): the product path with the plain solve's start count
+        out["product-equal-starts"], w, c = _timed(lambda: generate_demos(
+            task, args.n, args.seed, use_cache=False, progress=False, n_jobs=1,
+            n_starts=args.plain_starts))
+        times["product-equal-starts"].append((w, c))
         for v in variants:
             out[v], w, c = _timed(lambda v=v: plain_min_norm(task, X, args.plain_starts, args.seed, v,
                                                              args.plain_iters))
@@ -99,6 +106,13 @@ def _task1(args):
                        if s not in ("total", "per_demo"))
     print(f"   stages (ms/demo wall, last run): {stages}")
     c_prod = np.sum(ds.q_v**2, -1)
+    we, ce = np.median(times["product-equal-starts"], axis=0)
+    de = out["product-equal-starts"]
+    c_eq = np.sum(de.q_v**2, -1)
+    print(f"   diagnostic, product path with {args.plain_starts} starts (the default is "
+          f"{default_n_starts(task)}): "
+          f"{1e3 * ce / args.n:.3f} ms CPU ({1e3 * we / args.n:.3f} wall) per demo; higher cost than "
+          f"the default's for {int(np.sum(c_eq > c_prod * (1 + 1e-6)))}/{args.n} demos")
     for v in variants:
         w, c = np.median(times[v], axis=0)
         q = out[v]
@@ -124,32 +138,34 @@ def _spatial(args):
 
     task = make_task("spatial-pose")
     solve_full_trajectory(task, task.sample(1, random_state=args.seed + 1000)[0], formulation="kto")
-    X_kto = task.sample(args.n_kto, random_state=args.seed)
-    kw, kc, cost = [], [], []
-    for x in X_kto:
-        r, w, c = _timed(lambda x=x: solve_full_trajectory(task, x, formulation="kto"))
-        kw.append(w)
-        kc.append(c)
-        cost.append(r.cost if r.success else np.inf)
-    kto_w, kto_c, cost = np.median(kw), np.median(kc), np.array(cost)
-    print(f"\n== spatial-pose: KTO + SNOPT {1e3 * kto_c:.1f} ms CPU ({1e3 * kto_w:.1f} wall) per demo, "
-          f"median of {args.n_kto} demos (batch of N: N x this, extrapolated)")
     generate_demos(task, 4, args.seed + 1000, use_cache=False, progress=False)  # warm-up
-    for n in [int(b) for b in args.batches.split(",")]:
-        t, last = [], None
-        for _ in range(args.repeats):
-            last, w, c = _timed(lambda: generate_demos(task, n, args.seed, use_cache=False,
-                                                       progress=False, n_jobs=1))
-            t.append((w / n, c / n))
-        w, c = np.median(t, axis=0)
+    X_kto = task.sample(args.n_kto, random_state=args.seed)
+    batches = [int(b) for b in args.batches.split(",")]
+    kto, fast, last = [], {n: [] for n in batches}, {}
+    cost = np.full(args.n_kto, np.inf)
+    for _ in range(args.repeats):  # KTO and the fast path interleaved: both see the same load
+        for i, x in enumerate(X_kto):
+            r, w, c = _timed(lambda x=x: solve_full_trajectory(task, x, formulation="kto"))
+            kto.append((w, c))
+            cost[i] = r.cost if r.success else np.inf
+        for n in batches:
+            last[n], w, c = _timed(lambda n=n: generate_demos(task, n, args.seed, use_cache=False,
+                                                             progress=False, n_jobs=1))
+            fast[n].append((w / n, c / n))
+    kto_w, kto_c = np.median(kto, axis=0)
+    print(f"\n== spatial-pose: KTO + SNOPT {1e3 * kto_c:.1f} ms CPU ({1e3 * kto_w:.1f} wall) per demo, "
+          f"median over {args.n_kto} demos x {args.repeats} repeats (a batch of N costs N x this: "
+          f"measured on {args.n_kto} demos, extrapolated to larger N)")
+    for n in batches:
+        w, c = np.median(fast[n], axis=0)
         k = min(n, args.n_kto)
-        ratio = last.costs[:k] / cost[:k]
-        ws = last.metadata["warm_start"]
+        ratio = last[n].costs[:k] / cost[:k]
+        ws = last[n].metadata["warm_start"]
         print(f"   batch {n:4d}: {1e3 * c:.3f} ms CPU ({1e3 * w:.3f} wall) per demo, median of "
-              f"{args.repeats}; KTO/fast {kto_c / c:.1f}x CPU, {kto_w / w:.1f}x wall (target >= 100x"
-              f"{'; KTO extrapolated' if n > args.n_kto else ''}); cost fast/KTO max {ratio.max():.9f} "
-              f"on the first {k}; SNOPT re-solved {ws.get('snopt_polished', 0)}/{n}, Drake check "
-              f"failed {ws.get('drake_check_failed', 0)}; load {os.getloadavg()[0]:.2f}")
+              f"{args.repeats}; KTO/fast {kto_c / c:.1f}x CPU, {kto_w / w:.1f}x wall (target >= 100x); "
+              f"cost fast/KTO max {ratio.max():.9f} on the first {k}; SNOPT re-solved "
+              f"{ws.get('snopt_polished', 0)}/{n}, Drake check failed "
+              f"{ws.get('drake_check_failed', 0)}; load {os.getloadavg()[0]:.2f}")
 
 
 def main(argv=None):

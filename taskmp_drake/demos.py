@@ -358,9 +358,10 @@ def solve_min_norm(task: Task, X: ArrayLike, Q0: ArrayLike, max_iter: int = 100,
         if np.all(done) or iterations[idx[0]] >= max_iter:
             break
         keep = ~done
-        idx, qa, Xa, qra, ga, r, Y, Z, R, lam = (
-            a[keep] for a in (idx, qa, Xa, qra, ga, r, Y, Z, R, lam)
-        )
+        if not keep.all():  # (no copies while every row is still running)
+            idx, qa, Xa, qra, ga, r, Y, Z, R, lam = (
+                a[keep] for a in (idx, qa, Xa, qra, ga, r, Y, Z, R, lam)
+            )
         H = np.eye(n) + task.lagrangian_hessian(qa, lam, check=False)  # (k, n, n)
         # range step: J dy = -r with dy in range(J^T) = span(Y): dy = -Y R^-T r
         dy = -np.einsum("knm,km->kn", Y, _solve(np.swapaxes(R, 1, 2), r))
@@ -472,8 +473,11 @@ def gauss_newton(task: Task, X: ArrayLike, Q0: ArrayLike, q_ref: ArrayLike | Non
     active = np.arange(len(Q))
     eye = np.eye(task.n_constraints)
     for _ in range(max_iter):
-        qa, qra = Q[active], q_ref[active]
-        r, J = task.residual_and_jacobian(qa, X[active], check=False)
+        if active.size == len(Q):  # every row still running: views instead of copies
+            qa, qra, Xa = Q, q_ref, X  # (read only: Q is written after the step is computed)
+        else:
+            qa, qra, Xa = Q[active], q_ref[active], X[active]
+        r, J = task.residual_and_jacobian(qa, Xa, check=False)
         A = J @ np.swapaxes(J, 1, 2)  # (k, m, m)
         # a relative 1e-13 ridge keeps exactly singular postures (the iiwa upright) solvable
         A += (1e-13 * np.einsum("kii->k", A) + 1e-300)[:, None, None] * eye
