@@ -348,6 +348,24 @@ def test_batched_cholesky_and_modified_newton_step_match_eigendecomposition():
     assert demos_mod._modified_newton_solve(A[:, :0, :0], g[:, :0], 0.05).shape == (300, 0)
 
 
+def test_positive_definite_flags_match_eigenvalues_and_the_column_loop():
+    """The LAPACK test of the solver flags exactly the matrices whose smallest eigenvalue is
+    positive (eigvalsh), as the column-loop Cholesky does, per matrix of a mixed stack; NaN
+    matrices are not positive definite; empty stacks and 0 x 0 matrices are handled."""
+    rng = np.random.default_rng(5)
+    B = rng.standard_normal((400, 16, 16))
+    A = B @ np.swapaxes(B, 1, 2) / 16 + rng.uniform(-1.0, 0.3, (400, 1, 1)) * np.eye(16)
+    A[7, 3, 3] = np.nan
+    ok = demos_mod._positive_definite(A)
+    want = np.linalg.eigvalsh(np.nan_to_num(A))[:, 0] > 0
+    want[7] = False
+    np.testing.assert_array_equal(ok, want)
+    np.testing.assert_array_equal(ok, demos_mod._batched_cholesky(A)[1])
+    assert 40 < ok.sum() < 360  # both kinds present
+    assert demos_mod._positive_definite(A[:0]).shape == (0,)
+    assert demos_mod._positive_definite(np.zeros((3, 0, 0))).all()
+
+
 @pytest.mark.parametrize("name", ["task2", "task1", "spatial-pose"])
 def test_gauss_newton_ends_near_kkt_points_that_newton_certifies(name):
     """Gauss-Newton's end points nearly meet the task and the stationarity q - q_ref = J^T mu
