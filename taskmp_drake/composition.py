@@ -40,14 +40,15 @@ import time
 import numpy as np
 
 from taskmp_drake.tasks import SUB_TASKS, make_task
-from taskmp_drake import conditioning as CD, demos as _demos, gates as G
+from taskmp_drake import conditioning as CD, demos as _demos
+from taskmp_drake._lazy import LazyModule
 from taskmp_drake.demos import generate_demos, via_limits
 from taskmp_drake.evaluation import via_postures
-from taskmp_drake.gates import pair_errors
 from taskmp_drake.optimality import optimality_summary, posture_weights
-from taskmp_drake.product import ProductTaskMP
 from taskmp_drake.subtask_demos import subtask_demos
-from taskmp_drake.taskmp import TaskMP
+
+# estimators load when a cell runs, so the study configuration (--help) stays import-light
+G = LazyModule("taskmp_drake.gates")
 
 __all__ = ["MODES", "COMBINED", "METHODS", "ORACLE_METHODS", "LABELLED_METHODS", "SPLITS",
            "CONDITIONING", "trial_seeds", "make_loader", "gate_labels", "product_gates",
@@ -141,7 +142,7 @@ def gate_labels(product, task, basis, X, criterion="constraint"):
     errors : ndarray, shape (n, P)
     """
 
-    return pair_errors(product, X, task, basis, criterion=criterion)
+    return G.pair_errors(product, X, task, basis, criterion=criterion)
 
 
 def product_gates(product, names, task, basis, X_gate, errors, seed, criterion="constraint",
@@ -304,6 +305,9 @@ def composition_cell(p, load):
         ``optimality`` the validation and test rows also ``cost_ratio_median``,
         ``cost_ratio_p95``, ``cost_ratio_mean`` and ``branch_ok`` (``taskmp_drake.optimality``).
     """
+    from taskmp_drake.product import ProductTaskMP
+    from taskmp_drake.taskmp import TaskMP
+
 
     mode, M, n, K = p["mode"], p["n_factors"], p["n"], p["n_components"]
     if mode not in MODES:

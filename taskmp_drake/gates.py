@@ -66,6 +66,8 @@ from sklearn.preprocessing import PolynomialFeatures, StandardScaler
 from taskmp_drake._checks import as_float_array, check_int, check_positive
 from taskmp_drake._checks import cholesky as _cholesky
 from taskmp_drake import evaluation
+# the registry (name -> GateEntry) lives apart, import-light; GATES here is the same dict
+from taskmp_drake.gate_registry import GATES, GateEntry
 from taskmp_drake.em import EMMixture
 from taskmp_drake.product import CHUNK_ELEMENTS, check_pairs, factor_arrays, weights_as_target
 from taskmp_drake.taskmp import (
@@ -998,50 +1000,14 @@ def _make_verified(ctx):
                         basis=ctx["basis"], criterion=ctx.get("criterion", "constraint"))
 
 
-class GateEntry:
-    """One registered gate: how to build it and what it costs.
-
-    Attributes
-    ----------
-    make : callable
-        ``make(ctx) -> unfitted gate``; ``ctx`` is a dict with ``task``, ``basis``, ``criterion``,
-        ``random_state``, ``n_train`` and gate options (``knn_neighbors``, ``n_candidates``, and
-        for the Gaussian gates ``reg_covar`` and ``standardize``, as the source TaskMPs use them).
-        The gate is then fitted as every gate is: ``gate.fit(source, X, W, errors)``.
-    needs_errors : bool
-        The fit needs the training points' (n, P) error table (:func:`pair_errors`).
-    fk_per_query : callable
-        ``fk_per_query(P, ctx) -> int``: test-cycle (forward-kinematics) evaluations per query
-        point (P for the exhaustive oracle, m for the verified top-m gate, 0 for learned gates).
-    colour : str
-        One matplotlib colour per gate in every figure.
-    label : str
-        One line for tables and legends.
-    """
-
-    __slots__ = ("make", "needs_errors", "fk_per_query", "colour", "label")
-
-    def __init__(self, make, needs_errors, fk_per_query, colour, label) -> None:
-        self.make, self.needs_errors, self.fk_per_query = make, needs_errors, fk_per_query
-        self.colour, self.label = colour, label
+def _make_product_of_gatings(ctx):
+    return ProductOfGatingsGate()
 
 
-#: Gate name -> :class:`GateEntry`. Studies, their configuration's choices and the figures read
-#: this; adding a gate is one entry here.
-GATES = {
-    "product-of-gatings": GateEntry(lambda ctx: ProductOfGatingsGate(), False, lambda P, ctx: 0,
-                                    "tab:purple", "product of the factors' gatings (Eq. 42)"),
-    "gaussian": GateEntry(_make_gaussian, False,
-                          lambda P, ctx: 0, "tab:red", "re-learned Gaussian gating (Eq. 43-46)"),
-    "knn": GateEntry(_make_knn, True, lambda P, ctx: 0, "tab:blue", "KNN over best-pair labels"),
-    "discriminative": GateEntry(lambda ctx: DiscriminativeGate(random_state=ctx.get("random_state")),
-                                True, lambda P, ctx: 0, "tab:orange",
-                                "discriminative (regression of log pair errors)"),
-    "verified": GateEntry(_make_verified, False,
-                          lambda P, ctx: min(int(ctx.get("n_candidates", 3)), P), "tab:cyan",
-                          "Gaussian gate's top-m pairs verified by the test cycle"),
-    "best-pair": GateEntry(lambda ctx: OracleGate(ctx["task"], ctx["basis"],
-                                                  criterion=ctx.get("criterion", "constraint")),
-                           False, lambda P, ctx: P, "tab:green",
-                           "exhaustive FK-verified selection (every pair, the 'oracle')"),
-}
+def _make_discriminative(ctx):
+    return DiscriminativeGate(random_state=ctx.get("random_state"))
+
+
+def _make_best_pair(ctx):
+    return OracleGate(ctx["task"], ctx["basis"], criterion=ctx.get("criterion", "constraint"))
+

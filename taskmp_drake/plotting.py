@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 from taskmp_drake.fileio import atomic_write
-from taskmp_drake.gates import GATES
+from taskmp_drake.gate_registry import GATES
 
 #: Fixed colours of what is not a gate (gates take theirs from ``gates.GATES``).
 COLOURS = {

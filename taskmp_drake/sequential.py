@@ -41,8 +41,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy.interpolate import CubicSpline
-from scipy.linalg import solve_triangular
 
 from taskmp_drake._checks import as_float_array, check_int, check_random_state
 from taskmp_drake.tasks import TASKS, Task, make_task
@@ -69,6 +67,8 @@ def check_via_times(via_times):
 def _spline(via_times):
     t1, t2 = check_via_times(via_times)
     values = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [0.0, 0.0]])
+    from scipy.interpolate import CubicSpline  # lazy: the CLI help loads the task registry
+
     return CubicSpline([0.0, t1, t2, 1.0], values, bc_type="clamped")
 
 
@@ -307,6 +307,8 @@ TASKS.update(SEQUENTIAL_TASKS)
 # ---------------------------------------------------------------------- coupled posture problem
 def whitening(via_times):
     """``(M, c0)`` with ``[a b] = U M`` and cost ``c0 |U|^2``: ``M = sqrt(c0) L^-1``, C = L L^T."""
+    from scipy.linalg import solve_triangular
+
     C = profile_gram(via_times)
     L = np.linalg.cholesky(C)
     c0 = 0.5 * float(np.trace(C))
@@ -701,6 +703,7 @@ def solve_sequential_trajectory(task, x, q_seed=None, n_control_points=24, n_ik_
     SequentialTrajectory
     """
     from pydrake.solvers import MathematicalProgram
+    from scipy.linalg import solve_triangular
 
     from taskmp_drake import trajopt as T
 

@@ -236,3 +236,34 @@ def test_git_is_asked_only_inside_a_checkout(monkeypatch):
     monkeypatch.setattr(sp, "run", lambda *a, **k: calls.append(a) or sp.CompletedProcess(a, 0, "", ""))
     monkeypatch.setattr(_paths, "source_checkout", lambda: None)  # as in site-packages
     assert _paths.git_commit() is None and calls == []
+
+
+_HELP_PROBE = r"""
+import contextlib, io, json, sys
+from taskmp_drake.cli import build_parser
+argv = sys.argv[1:]
+with contextlib.redirect_stdout(io.StringIO()) as out:
+    try:
+        build_parser(argv[0] if argv[0] != "--help" else None).parse_args(argv)
+    except SystemExit:
+        pass
+heavy = ("sklearn", "pydrake", "rerun", "matplotlib", "scipy.optimize", "taskmp_drake.gates",
+         "taskmp_drake.taskmp")
+print(json.dumps({"loaded": sorted(m for m in heavy if m in sys.modules),
+                  "help": out.getvalue()}))
+"""
+
+
+@pytest.mark.parametrize("argv", [["study", "--help"], ["study", "combination", "--help"],
+                                  ["study", "all", "--help"], ["--help"]])
+def test_help_pages_import_no_estimator_drake_rerun_or_matplotlib(argv):
+    """``taskmp [study [NAME]] --help`` builds every study's typed Config (gate, task and
+    demonstrator choices included) without loading scikit-learn, Drake, Rerun or matplotlib."""
+    out = subprocess.run([sys.executable, "-c", _HELP_PROBE, *argv], capture_output=True,
+                         text=True, check=True)
+    res = json.loads(out.stdout)
+    assert res["loaded"] == []
+    assert "usage: taskmp" in res["help"]
+    if argv[0] == "study":
+        # the choices read from the registries still reach the help text
+        assert "best-pair" in res["help"] and "--tasks" in res["help"]

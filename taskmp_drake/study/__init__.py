@@ -41,20 +41,36 @@ Gates come from ``taskmp_drake.gates.GATES`` and tasks from ``taskmp_drake.tasks
 the range variants of :mod:`.data`): adding one is one registry entry.
 """
 from taskmp_drake.study.config import NOT_GIVEN, ConfigError
-from taskmp_drake.study.data import prepare
-from taskmp_drake.study.evaluate import TIMING_COLUMNS
 from taskmp_drake.study.registry import CELL_FUNCTIONS, STUDIES, get, make_config
-from taskmp_drake.study.runner import check_output_dir, config_hash, default_run_id, \
-    prepare_run_dir, run
+
+# The runner, data and evaluation modules (demonstrations, estimators, logs) load on first use,
+# so that reading configurations -- ``taskmp study --help`` -- imports none of them.
+_LAZY = {"TIMING_COLUMNS": "taskmp_drake.study.evaluate",
+         **{name: "taskmp_drake.study.runner" for name in
+            ("check_output_dir", "config_hash", "default_run_id", "prepare_run_dir", "run")}}
+
+
+def __getattr__(name):
+    if name in _LAZY:
+        from importlib import import_module
+
+        value = getattr(import_module(_LAZY[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def run_study(cfg, **kwargs):
     """Run (or resume) a study; see :func:`.runner.run`."""
+    from taskmp_drake.study.runner import run
+
     return run(cfg, **kwargs)
 
 
 def prepare_datasets(cfg, progress=False, n_jobs=None, cache_dir=None):
     """Generate (or load) every demonstration set of a study; returns the seconds spent."""
+    from taskmp_drake.study.data import prepare
+
     return prepare(cfg, cache_dir if cache_dir is not None else getattr(cfg, "_cache_dir", None),
                    progress, n_jobs)
 

@@ -17,7 +17,6 @@ from taskmp_drake.study import NOT_GIVEN, STUDIES, ConfigError, get, make_config
 from taskmp_drake.study.config import _choices, preset
 from taskmp_drake.cli import configure_process
 from taskmp_drake.fileio import LockedError
-from taskmp_drake.study.runner import check_output_dir, check_run_id, check_scheduler
 from taskmp_drake.sweep import SchedulerUnreachableError, add_sweep_arguments
 
 ALL = "all"
@@ -182,6 +181,8 @@ def _fail(exc):
 def run(args):
     """Run the study (or all of them); print where the results are. Returns 0; a bad argument or
     a refused run folder ends it with one line on stderr and ``SystemExit(2)``."""
+    # the runner (and through it the estimators) loads only when a study runs, not for --help
+    from taskmp_drake.study.runner import check_output_dir, check_run_id, check_scheduler
 
     try:
         cfgs = configs(args)

@@ -34,11 +34,14 @@ from taskmp_drake.study import baselines as SB, evaluate as E, logs
 from taskmp_drake.study.config import ConfigError, StudyConfig, option, thesis
 from taskmp_drake.study.data import base_task, cell_data, make_task, task_names
 from taskmp_drake.study.selection import Choice, prior_and_knn_cells, scope_option, value
-from taskmp_drake import gates as G, plotting
-from taskmp_drake.gates import GATES
-from taskmp_drake.product import ProductTaskMP
+from taskmp_drake import plotting
+from taskmp_drake._lazy import LazyModule
+from taskmp_drake.gate_registry import GATES
 from taskmp_drake.study.tables import claims_table, curve, stats_columns, table
 from taskmp_drake.tasks import SUB_TASKS
+
+# estimators load when a cell runs, so the study configuration (--help) stays import-light
+G = LazyModule("taskmp_drake.gates")
 
 NAME = "combination"
 
@@ -163,6 +166,8 @@ def _fit_product(p, Xtr, Wtr):
     t0 = time.perf_counter()
     K = p["n_components"]
     split = sub_columns(p["task"])
+    from taskmp_drake.product import ProductTaskMP
+
     product = ProductTaskMP.fit_split(Xtr, Wtr, n_components=[K] * len(split), split=split,
                                       random_state=p["model_seed"], **p["model"])
     return product, {"fit_seconds": time.perf_counter() - t0, "n_pairs": product.n_experts}

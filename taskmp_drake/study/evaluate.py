@@ -9,9 +9,11 @@ constraint summed over its rows, for Task1 including both points' distances from
 import time
 
 import numpy as np
-from taskmp_drake import gates as G
+from taskmp_drake._lazy import LazyModule
 from taskmp_drake.evaluation import evaluate
-from taskmp_drake.taskmp import TaskMP
+
+# estimators load when a cell runs, so the study configuration (--help) stays import-light
+G = LazyModule("taskmp_drake.gates")
 
 #: Cell columns that are timings (not part of a row's identity when comparing runs).
 TIMING_COLUMNS = ("fit_seconds", "eval_seconds", "choose_seconds", "choose_us_per_query")
@@ -54,6 +56,8 @@ def rows_for(method, task, basis, predict, data, trial, extras=None, n_examples=
 
 def fit_taskmp(model_options, n_components, seed, X, W):
     t0 = time.perf_counter()
+    from taskmp_drake.taskmp import TaskMP
+
     model = TaskMP(n_components=n_components, random_state=seed, **model_options).fit(X, W)
     return model, fit_info(model, time.perf_counter() - t0)
 

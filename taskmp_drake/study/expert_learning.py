@@ -14,16 +14,18 @@ import warnings
 from dataclasses import dataclass
 
 import numpy as np
-from sklearn.exceptions import ConvergenceWarning
 
 from taskmp_drake.study import evaluate as E, logs
 from taskmp_drake.study.config import ConfigError, StudyConfig, option, thesis
 from taskmp_drake.study.selection import Choice, candidates
-from taskmp_drake import gates as G, plotting
-from taskmp_drake.expert_learning import ProductOfMixtures
+from taskmp_drake import plotting
+from taskmp_drake._lazy import LazyModule
 from taskmp_drake.study.combination import nearest
 from taskmp_drake.study.data import cell_data
 from taskmp_drake.study.tables import claims_table, curve, table
+
+# estimators load when a cell runs, so the study configuration (--help) stays import-light
+G = LazyModule("taskmp_drake.gates")
 
 NAME = "expert-learning"
 GATES = ("best-pair", "gaussian")
@@ -75,6 +77,10 @@ def _common(cfg, trial, K, splits):
 
 def _fit(p, kind, Xtr, Wtr):
     """The product of mixtures of a cell (``kind``: "naive" or a solver), fitted."""
+    from sklearn.exceptions import ConvergenceWarning
+
+    from taskmp_drake.expert_learning import ProductOfMixtures
+
     opts, K = p["model"], p["n_components"]
     t0 = time.perf_counter()
     pom = ProductOfMixtures(

@@ -16,7 +16,7 @@ from taskmp_drake.study import baselines as SB, evaluate as E, logs
 from taskmp_drake.study.config import ConfigError, StudyConfig, option, thesis
 from taskmp_drake.study.selection import Choice, prior_and_knn_cells, scope_option, value
 from taskmp_drake import plotting
-from taskmp_drake.gates import GATES
+from taskmp_drake.gate_registry import GATES
 from taskmp_drake.study.data import cell_data
 from taskmp_drake.study.tables import claims_table, curve, stats_columns, table
 
