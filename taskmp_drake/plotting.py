@@ -113,13 +113,16 @@ def draw_curves(ax, curves, error_bars=True, x_min=None, log_y=True):
 
 
 def _finish(fig, path):
+    """Write the figure as PNG, drawing it once. Every figure is laid out by ``tight_layout``
+    before this, so the canvas is saved as it is: ``bbox_inches="tight"``, or the placeholder
+    layout engine ``tight_layout`` leaves behind, would make ``savefig`` draw it twice."""
     import io
-
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    fig.set_layout_engine(None)  # the layout is fixed (default rc: no engine, one draw)
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+    fig.savefig(buf, format="png", dpi=110)
     atomic_write(path, buf.getvalue())
     return path
 

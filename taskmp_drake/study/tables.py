@@ -76,7 +76,13 @@ def claims_table(title, claims, value="mse"):
 
 
 def match(rows, where):
-    return [r for r in rows if all(r.get(k) == v for k, v in where.items())]
+    """The rows whose values equal ``where``'s (in their order). One key per pass: the first
+    pass over every row compares one value, the rest only the survivors (reports call this
+    thousands of times)."""
+    out = rows
+    for k, v in where.items():
+        out = [r for r in out if r.get(k) == v]
+    return list(out)
 
 
 def _values(rows, where, value):
