@@ -153,3 +153,35 @@ def test_with_ik_moves_a_prediction_towards_its_task(sets):
     np.testing.assert_allclose(with_ik(lambda X: te.W, te.task, te.basis, 1)(te.X), te.W,
                                atol=1e-9)  # a solution stays put
     assert single.split_ik("gating+ik2") == ("gating", 2) and single.split_ik("knn") == ("knn", 0)
+
+
+def test_a_baseline_cell_of_the_same_inputs_is_computed_once_per_process(sets, monkeypatch):
+    """The single and combination studies share Task1's baseline cells: the second study's cell
+    (other study fields, same inputs) returns the first's rows without fitting again, while a
+    cell with another seed fits anew; the reused rows are equal copies, not the same objects."""
+    from taskmp_drake.study import baselines as SB
+
+    fits = []
+
+    def counting(*args, **kwargs):
+        fits.append(args[0])
+        return fit_baseline(*args, **kwargs)
+
+    monkeypatch.setattr(SB, "fit_baseline", counting)
+    monkeypatch.setattr(SB, "_COMPUTED", {})
+    monkeypatch.setattr(SB, "cell_data", lambda p, splits: (sets, sets["train"].X,
+                                                            sets["train"].W))
+    p = {"study": "single", "baseline": "knn-regression", "trial": 0, "model_seed": 11,
+         "test_seed": 13, "demos": {"n_basis": 10, "n_times": 100}, "task": "task2"}
+    first = SB.cell(p)
+    again = SB.cell({**p, "study": "combination", "n_used": len(sets["train"].X)})
+    assert fits == ["knn-regression"]
+    assert len(again) == len(first) and again is not first and again[0] is not first[0]
+    for a, b in zip(again, first):
+        assert {k: v for k, v in a.items() if k != "artefacts"} == \
+            {k: v for k, v in b.items() if k != "artefacts"}
+        for k, v in b.get("artefacts", {}).items():
+            assert a["artefacts"][k] is not v
+            np.testing.assert_array_equal(a["artefacts"][k], v)
+    SB.cell({**p, "model_seed": 12})
+    assert fits == ["knn-regression"] * 2

@@ -16,6 +16,8 @@ test row, and the per-trial selection of K -- shared by any study that lists bas
   variability).
 """
 
+import copy
+import hashlib
 import json
 
 import numpy as np
@@ -97,11 +99,41 @@ def cells(cfg, names, tasks=None, **extra):
     return out
 
 
+#: Rows of the baseline cells this process computed, by :func:`_cell_key` (what determines
+#: them). The single and combination studies fit the same baselines on the same Task1 sets; the
+#: second reuses the rows -- the fit and choose times measured when they were computed included
+#: -- instead of fitting again. Never written; results are identical either way.
+_COMPUTED = {}
+
+
+def _cell_key(p, sets, n_used):
+    """SHA-256 of a baseline cell's inputs: the baseline, trial and seeds its models draw from,
+    the demonstration options and task, and every array it reads."""
+    task = sets["train"].task
+    h = hashlib.sha256(json.dumps(
+        {"baseline": p["baseline"], "trial": p["trial"], "model_seed": p["model_seed"],
+         "test_seed": p["test_seed"], "demos": p["demos"], "n_used": int(n_used),
+         "task": task.config() if hasattr(task, "config") else task.name},
+        sort_keys=True, default=str).encode())
+    for split in ("train", "validation", "test"):
+        for a in (sets[split].X, sets[split].W, sets[split].q_v):
+            h.update(np.ascontiguousarray(a, dtype=float).tobytes())
+    return h.hexdigest()
+
+
 def cell(p):
     """Fit baseline ``p["baseline"]`` on train (tuning on validation), rows on validation and
     test; the :data:`FLOOR` cell gives the rows of the validation and test demonstrations' own
-    weights (the representation floor)."""
+    weights (the representation floor). A cell whose inputs this process already computed
+    (:data:`_COMPUTED`) returns a copy of those rows."""
     sets, Xtr, Wtr = cell_data(p, ("train", "validation", "test"))
+    key = _cell_key(p, sets, len(Xtr))
+    if key not in _COMPUTED:
+        _COMPUTED[key] = _cell(p, sets, Xtr, Wtr)
+    return copy.deepcopy(_COMPUTED[key])
+
+
+def _cell(p, sets, Xtr, Wtr):
     task, basis = sets["train"].task, sets["train"].basis
     name = p["baseline"]
     data = {"validation": sets["validation"].X, "test": sets["test"].X}
