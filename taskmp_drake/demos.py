@@ -1498,6 +1498,21 @@ def config_key(config):
     return hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()
 
 
+def cached_demo_set(cls, task, config, cache_dir=None, use_cache=True):
+    """``(key, path, demos)``: the cache key of ``config``, its file in the cache folder, and the
+    set of class ``cls`` stored there (None when absent, not asked for, or stale -- a stale or
+    damaged file warns and is rebuilt by the caller)."""
+    key = config_key(config)
+    path = Path(cache_dir if cache_dir is not None else default_cache_dir())
+    path = path / f"demos_{task.name}_{key[:20]}.npz"
+    if use_cache and path.exists():
+        try:
+            return key, path, cls.load(path, expected_config=config)
+        except ValueError as exc:
+            warnings.warn(f"rebuilding the demo cache: {exc}", RuntimeWarning, stacklevel=3)
+    return key, path, None
+
+
 def generate_demos(
     task: Task | str,
     n: int,
@@ -1589,14 +1604,9 @@ def generate_demos(
         q_ref = _check_q_ref(q_ref, n, task.n_links)
         config["solver"]["q_ref_sha256"] = hashlib.sha256(
             np.ascontiguousarray(q_ref).tobytes()).hexdigest()
-    key = config_key(config)
-    path = Path(cache_dir if cache_dir is not None else default_cache_dir())
-    path = path / f"demos_{task.name}_{key[:20]}.npz"
-    if use_cache and path.exists():
-        try:
-            return DemoSet.load(path, expected_config=config)
-        except ValueError as exc:
-            warnings.warn(f"rebuilding the demo cache: {exc}", RuntimeWarning, stacklevel=2)
+    key, path, cached = cached_demo_set(DemoSet, task, config, cache_dir, use_cache)
+    if cached is not None:
+        return cached
 
     t_start = time.perf_counter()
     solver_kw = dict(seed=seed, n_starts=n_starts, n_neighbours=n_neighbours, max_passes=max_passes,

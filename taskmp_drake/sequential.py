@@ -38,7 +38,6 @@ both via constraints, SNOPT.
 
 import time
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
@@ -570,17 +569,10 @@ def generate_sequential_demos(task, n, seed, n_basis=10, n_times=100, n_starts=N
         raise ValueError(f"weight_fit must be one of {D.WEIGHT_FITS}, got {weight_fit!r}")
     config = sequential_demo_config(task, n, seed, n_basis, n_times, n_starts, n_neighbours, polish,
                                     weight_fit)
-    key = D.config_key(config)
-    path = Path(cache_dir if cache_dir is not None else D.default_cache_dir())
-    path = path / f"demos_{task.name}_{key[:20]}.npz"
     cls = SequentialDemoSet()
-    if use_cache and path.exists():
-        try:
-            return cls.load(path, expected_config=config)
-        except ValueError as exc:
-            import warnings
-
-            warnings.warn(f"rebuilding the demo cache: {exc}", RuntimeWarning, stacklevel=2)
+    key, path, cached = D.cached_demo_set(cls, task, config, cache_dir, use_cache)
+    if cached is not None:
+        return cached
     t_start = time.perf_counter()
     kw = dict(seed=seed, n_starts=n_starts, n_neighbours=n_neighbours, polish=polish)
     X = task.sample(n, random_state=seed)
