@@ -1065,6 +1065,14 @@ def test_results_claims_index_pairs_the_second_seed_and_moves_tables_to_the_appe
             assert ("**robust**" in line) == robust, line
             n += 1
     assert n == len(index) > 5
+    # --figures: the embedded figures are copied into a folder of their own and linked there
+    figs = tmp_path / "figs"
+    assert results.main([str(root), "--header", str(tmp_path / "h.md"), "--out", str(out),
+                         "--appendix", str(app), "--figures", str(figs)]) == 0
+    links = re.findall(r"!\[[^]]*\]\(([^)]+)\)", out.read_text())
+    assert links and all(link.startswith("figs/") and (tmp_path / link).is_file() for link in links)
+    src = sorted(runs[0]["run_dir"].glob("fig*.png"))
+    assert sorted(p.read_bytes() for p in figs.iterdir()) == sorted(p.read_bytes() for p in src)
 
 
 def test_results_comparison_pairs_runs_apart_from_the_grids_and_lists_changed_verdicts(monkeypatch):

@@ -264,16 +264,24 @@ def render_methods(pairs):
                       markdown_table(["method"] + columns, body), ""])
 
 
-def render_figures(pairs, out_dir):
-    """The base-seed runs' figures, embedded by their path relative to RESULTS.md."""
+def render_figures(pairs, out_dir, figures_dir=None):
+    """The base-seed runs' figures, embedded by their path relative to RESULTS.md; with
+    ``figures_dir`` each is first copied there (``<study>-<run id>-<name>.png``, atomically), so a
+    RESULTS.md kept in a repository shows figures whose run folders are not tracked."""
     lines = []
+    if figures_dir is not None:
+        Path(figures_dir).mkdir(parents=True, exist_ok=True)
     for base, _rep in pairs:
         figs = sorted(p for p in base["run_dir"].glob("fig*.png"))
         if figs:
             lines += [f"**`{base['command']}`**", ""]
             for f in figs:
-                rel = os.path.relpath(f, out_dir)
-                lines.append(f"![{f.stem}]({rel})")
+                if figures_dir is not None:
+                    run = base["run_dir"]
+                    f = atomic_write(Path(figures_dir) / f"{run.parent.name}-{run.name}-{f.name}",
+                                     f.read_bytes())
+                rel = os.path.relpath(Path(f).resolve(), out_dir)
+                lines.append(f"![{Path(f).stem}]({rel})")
             lines.append("")
     return "\n".join(["## Key figures", ""] + lines) if lines else ""
 
@@ -286,6 +294,8 @@ def main(argv=None):
     p.add_argument("--out", default="RESULTS.md")
     p.add_argument("--compare", default=None, metavar="EARLIER",
                    help="folder of earlier run folders: add their claims' verdicts beside the current ones")
+    p.add_argument("--figures", default=None, metavar="DIR",
+                   help="copy the embedded figures into DIR (e.g. a tracked folder) and link them there")
     p.add_argument("--appendix", default=None, metavar="FILE",
                    help="write the per-run tables to FILE (RESULTS.md keeps the index and figures)")
     args = p.parse_args(argv)
@@ -294,7 +304,7 @@ def main(argv=None):
     pairs = replicates(found)
     out_dir = Path(args.out).resolve().parent
     parts = [Path(args.header).read_text().rstrip(), ""]
-    for block in (render_index(pairs), render_methods(pairs), render_figures(pairs, out_dir)):
+    for block in (render_index(pairs), render_methods(pairs), render_figures(pairs, out_dir, args.figures)):
         if block:
             parts += [block, ""]
     per_run = []
