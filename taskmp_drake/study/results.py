@@ -217,7 +217,7 @@ def render_index(pairs):
             o = other.get((title, text))
             label = robustness(_verdict_word(c[3]), None if o is None else _verdict_word(o[3]))
             counts[label] = counts.get(label, 0) + 1
-            body.append([f"{text} ({title.split(':')[0]})", f"{c[3]} — **{label}**",
+            body.append([f"{text} ({title.split(' (')[0]})", f"{c[3]} — **{label}**",
                          f"{fmt(c[0])} [{fmt(c[1])}, {fmt(c[2])}]",
                          "—" if o is None else f"{_fmt_claim(o)} (seed {rep['config']['seed']})",
                          f"`{base['study']}/{base['run_dir'].name}`"])
