@@ -1498,6 +1498,35 @@ def config_key(config):
     return hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()
 
 
+def replace_unsolved(task, X, seed, solved, resolve, note=None, rounds=3):
+    """Redraw the unsolved samples of ``X`` and solve them again, in place; the replacement records.
+
+    Round k = 1 .. ``rounds`` draws the still-unsolved rows anew from ``RandomState([seed, k])``
+    (deterministic), writes them into ``X`` and calls ``resolve(bad, new_X)``, which stores the new
+    solutions in the caller's arrays and returns their solved flags (``solved`` is updated here;
+    while ``resolve`` runs, ``solved[bad]`` is still False, so ``X[solved]`` are the solved rows).
+    ``note(i)`` adds fields to row i's record. ``RuntimeError`` if rows stay unsolved.
+    """
+    replacements = []
+    for round_ in range(1, rounds + 1):
+        bad = np.flatnonzero(~solved)
+        if bad.size == 0:
+            break
+        new_X = task.sample(bad.size, random_state=np.random.RandomState([seed, round_]))
+        for i, x in zip(bad, new_X):
+            replacements.append({"index": int(i), "round": round_, "old_x": X[i].tolist(),
+                                 "new_x": x.tolist(), **(note(i) if note else {})})
+        X[bad] = new_X
+        solved[bad] = resolve(bad, new_X)
+    if not np.all(solved):
+        bad = np.flatnonzero(~solved)
+        raise RuntimeError(
+            f"{bad.size} of {len(X)} {task.name} demonstrations stayed unsolved after {rounds} "
+            "replacement rounds: " + "; ".join(f"#{i}: {X[i].tolist()}" for i in bad[:5])
+        )
+    return replacements
+
+
 def cached_demo_set(cls, task, config, cache_dir=None, use_cache=True):
     """``(key, path, demos)``: the cache key of ``config``, its file in the cache folder, and the
     set of class ``cls`` stored there (None when absent, not asked for, or stale -- a stale or
@@ -1614,27 +1643,14 @@ def generate_demos(
     X = task.sample(n, random_state=seed)
     sol = solve_postures(task, X, q_ref=q_ref, **solver_kw)
     q_v, solved = sol["q_v"], sol["solved"].copy()
-    replacements = []
-    for round_ in range(1, 4):
-        bad = np.flatnonzero(~solved)
-        if bad.size == 0:
-            break
-        new_X = task.sample(bad.size, random_state=np.random.RandomState([seed, round_]))
-        for i, x in zip(bad, new_X):
-            replacements.append(
-                {"index": int(i), "round": round_, "old_x": X[i].tolist(), "new_x": x.tolist()}
-            )
-        X[bad] = new_X
+
+    def resolve(bad, new_X):
         sub = solve_postures(task, new_X, reference=(X[solved], q_v[solved]),
                              q_ref=None if q_ref is None else q_ref[bad], **solver_kw)
         q_v[bad] = sub["q_v"]
-        solved[bad] = sub["solved"]
-    if not np.all(solved):
-        bad = np.flatnonzero(~solved)
-        raise RuntimeError(
-            f"{bad.size} of {n} {task.name} demonstrations stayed unsolved after 3 replacement "
-            "rounds: " + "; ".join(f"#{i}: {X[i].tolist()}" for i in bad[:5])
-        )
+        return sub["solved"]
+
+    replacements = replace_unsolved(task, X, seed, solved, resolve)
 
     times = np.linspace(0.0, 1.0, n_times)
     s = time_profile(times, task.via_time)

@@ -578,24 +578,15 @@ def generate_sequential_demos(task, n, seed, n_basis=10, n_times=100, n_starts=N
     X = task.sample(n, random_state=seed)
     sol = solve_sequential_postures(task, X, **kw)
     A, B, U, solved = sol["A"], sol["B"], sol["U"], sol["solved"].copy()
-    replacements = []
-    for round_ in range(1, 4):
-        bad = np.flatnonzero(~solved)
-        if bad.size == 0:
-            break
-        new_X = task.sample(bad.size, random_state=np.random.RandomState([seed, round_]))
-        for i, x in zip(bad, new_X):
-            replacements.append({"index": int(i), "round": round_, "old_x": X[i].tolist(),
-                                 "new_x": x.tolist(),
-                                 "within_limits": bool(sol["within_limits"][i])})
-        X[bad] = new_X
+
+    def resolve(bad, new_X):
         sub = solve_sequential_postures(task, new_X, reference=(X[solved], U[solved]), **kw)
-        A[bad], B[bad], U[bad], solved[bad] = sub["A"], sub["B"], sub["U"], sub["solved"]
-    if not np.all(solved):
-        bad = np.flatnonzero(~solved)
-        raise RuntimeError(f"{bad.size} of {n} {task.name} demonstrations stayed unsolved after 3 "
-                           "replacement rounds: " + "; ".join(f"#{i}: {X[i].tolist()}"
-                                                              for i in bad[:5]))
+        A[bad], B[bad], U[bad] = sub["A"], sub["B"], sub["U"]
+        return sub["solved"]
+
+    replacements = D.replace_unsolved(
+        task, X, seed, solved, resolve,
+        note=lambda i: {"within_limits": bool(sol["within_limits"][i])})
     times = np.linspace(0.0, 1.0, n_times)
     S = sequential_profiles(times, task.via_times)  # (T, 2)
     Q = S[None, :, 0, None] * A[:, None, :] + S[None, :, 1, None] * B[:, None, :]
