@@ -30,7 +30,7 @@ for _v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_v, "1")
 
 #: results.csv columns that measure time (substring match), dropped before comparing.
-TIME_MARKERS = ("seconds", "_us", "us_per", "time", "_s_", "per_query", "wall", "cpu")
+TIME_MARKERS = ("seconds", "_us", "us_per", "time", "_s_", "wall", "cpu")
 
 
 def _is_time_column(name):
@@ -70,12 +70,19 @@ def main(argv=None):
     ap.add_argument("--out", required=True)
     ap.add_argument("--studies", nargs="*", default=None)
     ap.add_argument("--no-runs", action="store_true", help="cell keys only (seconds, not minutes)")
+    ap.add_argument("--rebuild", action="store_true",
+                    help="rewrite the quick runs' fingerprints from the run folders already in OUT/logs")
     args = ap.parse_args(argv)
     from taskmp_drake.study import registry
     studies = args.studies or list(registry.STUDIES)
     out = Path(args.out)
     fp = out / "fingerprint"
     fp.mkdir(parents=True, exist_ok=True)
+    if args.rebuild:
+        for study in studies:
+            for run_dir in sorted((out / "logs" / study).glob("quick-*")):
+                write_run(fp, study, run_dir)
+        return 0
     for study in studies:
         for preset in ("quick", "full"):
             (fp / f"{study}.{preset}.keys").write_text("\n".join(cell_keys(study, preset)) + "\n")
@@ -84,13 +91,17 @@ def main(argv=None):
         from taskmp_drake.study import runner
         cfg = registry.make_config(study, quick=True, cache_dir=str(out / "cache"))
         res = runner.run(cfg, out=str(out / "logs"), n_jobs=1)
-        run_dir = Path(res["run_dir"])
-        (fp / f"{study}.quick.results.csv").write_text(strip_time((run_dir / "results.csv").read_text()))
-        keys = sorted(json.loads(line)["key"] for line in (run_dir / "cells.jsonl").read_text().splitlines()
-                      if line.strip() and "key" in json.loads(line))
-        (fp / f"{study}.quick.cells").write_text("\n".join(keys) + "\n")
-        print(f"{study}: {len(keys)} cells, results.csv fingerprinted", file=sys.stderr)
+        write_run(fp, study, Path(res["run_dir"]))
     return 0
+
+
+def write_run(fp, study, run_dir):
+    """The fingerprint files of one quick run folder."""
+    (fp / f"{study}.quick.results.csv").write_text(strip_time((run_dir / "results.csv").read_text()))
+    keys = sorted(json.loads(line)["key"] for line in (run_dir / "cells.jsonl").read_text().splitlines()
+                  if line.strip() and "key" in json.loads(line))
+    (fp / f"{study}.quick.cells").write_text("\n".join(keys) + "\n")
+    print(f"{study}: {len(keys)} cells, results.csv fingerprinted", file=sys.stderr)
 
 
 if __name__ == "__main__":
