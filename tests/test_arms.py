@@ -100,7 +100,7 @@ def test_selected_tip_kinematics_are_rows_of_the_full_ones(arm):
 
 
 # ---------------------------------------------------------------------- general arms, iiwa14
-from taskmp_drake.arms import IIWA14_LIMITS_DEG, SHIPPED_MODELS, Arm, _model_text  # noqa: E402
+from taskmp_drake.arms import IIWA14_LIMITS_DEG, SHIPPED_MODELS, Arm, model_text  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -110,9 +110,9 @@ def iiwa():
 
 def test_all_model_files_equal_generator():
     for name in SHIPPED_MODELS:
-        assert model_file(name).read_text() == _model_text(name)
+        assert model_file(name).read_text() == model_text(name)
     assert model_file(7) == model_file("planar_arm_7")
-    with pytest.raises(ValueError, match="unknown model"):
+    with pytest.raises(ValueError, match="unknown arm model"):
         model_file("ur5")
     with pytest.raises(TypeError):
         model_file(1.5)
@@ -186,3 +186,34 @@ def test_arm_bad_plants():
     plant2.Finalize()
     with pytest.raises(ValueError, match="positions"):
         Arm(plant2)
+
+
+# ---------------------------------------------------------------------- the arm model registry
+def test_a_registered_arm_model_is_usable_by_name(tmp_path):
+    """One registration makes a model (or a family of models) buildable and writable by name;
+    an unknown name raises a ValueError naming the registered models."""
+    from taskmp_drake.arms import ARM_MODELS, ArmModel, write_model_files
+
+    def toy(n=2):
+        return planar_arm_sdf(n).replace(f'name="planar_arm_{n}"', f'name="toy_{n}"')
+
+    ARM_MODELS.register("toy_arm", ArmModel(toy))
+    ARM_MODELS.register("toy_chain_<N>", ArmModel(toy))
+    try:
+        assert Arm.from_model("toy_arm").n_joints == 2  # parsed from the generator's text
+        assert Arm.from_model("toy_chain_3").n_joints == 3
+        assert model_text("toy_chain_4") == toy(4)
+        (path,) = write_model_files(["toy_chain_5"], tmp_path)
+        assert path == tmp_path / "toy_chain_5.sdf" and path.read_text() == toy(5)
+        with pytest.raises(ValueError, match="arm model 'toy_arm' is registered already"):
+            ARM_MODELS.register("toy_arm", ArmModel(toy))
+        with pytest.raises(ValueError, match=r"unknown arm model 'toy'; expected one of .*iiwa14"
+                                             r".*planar_arm_<N>.*toy_arm.*toy_chain_<N>"):
+            model_file("toy")
+        with pytest.raises(ValueError, match="names a family"):
+            model_text("toy_chain_<N>")
+    finally:
+        for name in ("toy_arm", "toy_chain_<N>"):
+            dict.pop(ARM_MODELS, name)
+    with pytest.raises(ValueError, match="unknown arm model 'toy_arm'"):
+        Arm.from_model("toy_arm")
