@@ -32,12 +32,14 @@ distance is reachable); the distances are convex in X, so the box corners suffic
 import numpy as np
 
 from taskmp_drake import tasks as T
-from taskmp_drake.arms import planar_fk, planar_tip_kinematics
+from taskmp_drake.kinematics import planar_fk, planar_tip_kinematics
 
 __all__ = ["POINT_SUB_TASKS", "GOAL_TASKS", "GOAL_BOX", "PointTask"]
 
 #: Box (x range, y range) of the free points' random goals per composed task (from reach alone).
 GOAL_BOX = {"task1": ((6.0, 10.0), (-4.0, 4.0)), "task3": ((4.0, 6.0), (-2.5, 2.5))}
+#: Slack (m) of the reach check: a target exactly at a chain's full length is reachable.
+REACH_SLACK = 1e-12
 
 
 class PointTask(T._OnVerticalLine):
@@ -53,32 +55,29 @@ class PointTask(T._OnVerticalLine):
     family = None  # "task1" or "task3": the goal box and the combined task this sub-task is of
 
     # ------------------------------------------------------------------ names
-    @property
-    def variable_names(self):
+    def _per_target(self, part):
+        """One per-target piece, concatenated over the targets in tip order.
+
+        ``part``: ``"variables"`` (``y_<label>`` of an own point, ``gx_<label>``, ``gy_<label>``
+        of a goal), ``"units"``, ``"rows"`` (the constraint names) or ``"mirror"`` (the signs of
+        the variables under reflection about the x axis: heights and goal y flip, goal x stays).
+        """
         out = []
         for _, label, own in self.targets:
-            out += [f"y_{label}"] if own else [f"gx_{label}", f"gy_{label}"]
+            if own:
+                pieces = {"variables": (f"y_{label}",), "units": ("m",), "mirror": (-1.0,),
+                          "rows": (f"x_{label} - x_c", f"y_{label} - y_{label}*")}
+            else:
+                pieces = {"variables": (f"gx_{label}", f"gy_{label}"), "units": ("m", "m"),
+                          "mirror": (1.0, -1.0),
+                          "rows": (f"x_{label} - gx_{label}", f"y_{label} - gy_{label}")}
+            out += pieces[part]
         return tuple(out)
 
-    @property
-    def units(self):
-        return ("m",) * len(self.variable_names)
-
-    @property
-    def constraint_names(self):
-        out = []
-        for _, label, own in self.targets:
-            out += ([f"x_{label} - x_c", f"y_{label} - y_{label}*"] if own else
-                    [f"x_{label} - gx_{label}", f"y_{label} - gy_{label}"])
-        return tuple(out)
-
-    @property
-    def _mirror_signs(self):
-        # reflection about the x axis: heights and goal y flip, goal x stays
-        signs = []
-        for _, _, own in self.targets:
-            signs += [-1.0] if own else [1.0, -1.0]
-        return np.array(signs)
+    variable_names = property(lambda self: self._per_target("variables"))
+    units = property(lambda self: self._per_target("units"))
+    constraint_names = property(lambda self: self._per_target("rows"))
+    _mirror_signs = property(lambda self: np.array(self._per_target("mirror")))
 
     @property
     def tips(self):
@@ -124,7 +123,7 @@ class PointTask(T._OnVerticalLine):
         base = np.zeros(P.shape[:-2] + (1, 2))
         gaps = np.linalg.norm(np.diff(np.concatenate([base, P], axis=-2), axis=-2), axis=-1)
         chains = np.diff(np.concatenate([[-1], self.tips])) * self.link_length
-        return np.all(gaps <= chains + 1e-12, axis=-1)
+        return np.all(gaps <= chains + REACH_SLACK, axis=-1)
 
     def _check_ranges(self):
         tips = np.array(self.tips)
