@@ -54,13 +54,18 @@ import numpy as np
 from taskmp_drake._checks import check_int, check_positive
 from taskmp_drake.demos import DemoSet, generate_demos, via_limits
 from taskmp_drake.point_tasks import GOAL_TASKS, POINT_SUB_TASKS
+from taskmp_drake.registry import Registry
 from taskmp_drake.tasks import SUB_TASKS, make_task
 
-__all__ = ["DEMONSTRATORS", "VARIABILITY", "Demonstrator", "sub_task_names", "subtask_demos",
-           "nominal_postures", "combined_share"]
+__all__ = ["DEMONSTRATORS", "VARIABILITY", "Demonstrator", "register_demonstrator",
+           "sub_task_names", "subtask_demos", "nominal_postures", "combined_share"]
 
 #: Standard deviation (rad) of every joint of the random nominal posture.
 NOMINAL_SCALE = 0.3
+#: Largest residual (absolute, per row) of a recorded sub-task set on its sub-task.
+RECORDED_TOL = 1e-8
+#: Largest residual (absolute, per row) that counts as meeting the combined task.
+COMBINED_TOL = 1e-6
 
 
 def _meta(d, **variability):
@@ -91,7 +96,7 @@ def _recorded(full, sub_task, source_name, seed, extra):
     cols = [list(full.task.variable_names).index(v) for v in sub_task.variable_names]
     col = cols[0] if len(cols) == 1 else cols  # spatial sub-tasks record three columns
     X = full.X[:, cols]
-    if np.abs(sub_task.residual(full.q_v, X)).max() > 1e-8:
+    if np.abs(sub_task.residual(full.q_v, X)).max() > RECORDED_TOL:
         raise RuntimeError(f"{source_name} demonstrations do not meet {sub_task.name}")
     config = dict(full.metadata["config"], task=sub_task.config(),
                   recorded={"from": source_name, "column": col})
@@ -137,33 +142,37 @@ class Demonstrator:
         return SUB_TASKS if self.family == "line" else POINT_SUB_TASKS
 
 
-#: The demonstrator models by name (module docstring).
-DEMONSTRATORS = {d.name: d for d in (
-    Demonstrator("deterministic", "line", _deterministic, False,
-                 summary="min-norm posture of the thesis's line sub-task"),
-    Demonstrator("hidden-label", "line", _hidden_label, False, reference=True,
-                 summary="combined-task motions with the other labels dropped (reference)"),
-    Demonstrator("nominal-posture", "line", _nominal, False,
-                 summary="min-distance to a random nominal posture, line sub-task"),
-    Demonstrator("free-secondary-goal", "point", _free_goal, True,
-                 summary="min-effort motion to the point sub-task and a random goal for the rest"),
-    Demonstrator("point-nominal-posture", "point", _nominal, True,
-                 summary="min-distance to a random nominal posture, point sub-task"),
-    Demonstrator("point-deterministic", "point", _deterministic, True,
-                 summary="min-norm posture of the point sub-task (failing baseline)"),
-)}
+#: The demonstrator models by name (module docstring), in the order the studies list them.
+DEMONSTRATORS = Registry("demonstrator model")
+
+
+def register_demonstrator(name, family, generate, independent, reference=False, summary=""):
+    """Add demonstrator model ``name`` to :data:`DEMONSTRATORS`: one entry (a
+    :class:`Demonstrator`) of its sub-task family, its generator and its documentation line."""
+    return DEMONSTRATORS.register(name, Demonstrator(name, family, generate, independent,
+                                                     reference, summary))
+
+
+register_demonstrator("deterministic", "line", _deterministic, False,
+                      summary="min-norm posture of the thesis's line sub-task")
+register_demonstrator("hidden-label", "line", _hidden_label, False, reference=True,
+                      summary="combined-task motions with the other labels dropped (reference)")
+register_demonstrator("nominal-posture", "line", _nominal, False,
+                      summary="min-distance to a random nominal posture, line sub-task")
+register_demonstrator("free-secondary-goal", "point", _free_goal, True,
+                      summary="min-effort motion to the point sub-task and a random goal for "
+                      "the rest")
+register_demonstrator("point-nominal-posture", "point", _nominal, True,
+                      summary="min-distance to a random nominal posture, point sub-task")
+register_demonstrator("point-deterministic", "point", _deterministic, True,
+                      summary="min-norm posture of the point sub-task (failing baseline)")
+#: The names of the shipped demonstrator models (the registry's state on import).
 VARIABILITY = tuple(DEMONSTRATORS)
-
-
-def _demonstrator(variability):
-    if variability not in DEMONSTRATORS:
-        raise ValueError(f"variability must be one of {VARIABILITY}, got {variability!r}")
-    return DEMONSTRATORS[variability]
 
 
 def sub_task_names(combined, variability):
     """The sub-task names of ``combined`` that demonstrator model ``variability`` demonstrates."""
-    subs = _demonstrator(variability).sub_tasks
+    subs = DEMONSTRATORS.get(variability).sub_tasks
     if combined not in subs:
         raise ValueError(f"combined must be one of {sorted(subs)}, got {combined!r}")
     return subs[combined]
@@ -181,7 +190,8 @@ def subtask_demos(combined, factor, variability, n, seed, *, scale=NOMINAL_SCALE
     factor : int
         Which sub-task (Task1: 0 = y_11, 1 = y_ee; Task3: 0 = y_7, 1 = y_14, 2 = y_ee).
     variability : str
-        The demonstrator model, a key of :data:`DEMONSTRATORS` (module docstring).
+        The demonstrator model, a name of :data:`DEMONSTRATORS` (module docstring); an unknown
+        one raises ValueError naming the registered ones.
     n : int
         Number of demonstrations.
     seed : int
@@ -198,7 +208,7 @@ def subtask_demos(combined, factor, variability, n, seed, *, scale=NOMINAL_SCALE
     DemoSet
         ``X`` (n, dx_m) the sub-task's variable(s); ``task`` the sub-task.
     """
-    model = _demonstrator(variability)
+    model = DEMONSTRATORS.get(variability)
     subs = sub_task_names(combined, variability)
     factor = check_int("factor", factor, minimum=0, maximum=len(subs) - 1)
     n = check_int("n", n, minimum=1)
@@ -212,7 +222,7 @@ def subtask_demos(combined, factor, variability, n, seed, *, scale=NOMINAL_SCALE
     return d
 
 
-def combined_share(demos, combined, tol=1e-6):
+def combined_share(demos, combined, tol=COMBINED_TOL):
     """Share of a sub-task set whose postures already meet the whole combined task at their own
     achieved values (1 for every line-family set; about 0 for an independent demonstrator).
 

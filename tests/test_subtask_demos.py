@@ -157,7 +157,8 @@ def test_nominal_sets_are_cached_per_scale(tmp_path):
 
 
 def test_bad_input():
-    with pytest.raises(ValueError, match="variability"):
+    with pytest.raises(ValueError, match="unknown demonstrator model 'noisy'; expected one of "
+                                         "deterministic, free-secondary-goal, hidden-label"):
         sd.subtask_demos("task1", 0, "noisy", 5, 0)
     with pytest.raises(ValueError, match="combined"):
         sd.subtask_demos("task2", 0, "deterministic", 5, 0)
@@ -190,3 +191,25 @@ def test_nominal_postures_clipped_into_limits_and_spatial_demos_within_them(tmp_
     assert np.abs(d.task.residual(d.q_v, d.X)).max() < 1e-9
     with pytest.raises(ValueError, match="limits"):
         sd.nominal_postures(3, 7, 0, limits=(hi, lo))
+
+
+def test_a_registered_demonstrator_model_is_usable_by_name(cache):
+    """One registration makes a demonstrator model usable by name (here a copy of the
+    deterministic one under another name: the same set, recorded as made by the new model); a
+    name registered twice is refused, an unknown one raises naming the registered models."""
+    sd.register_demonstrator("toy-copy", "line", sd.DEMONSTRATORS["deterministic"].generate,
+                             False, summary="the deterministic model under another name")
+    try:
+        d = sd.subtask_demos("task1", 0, "toy-copy", N, 7, cache_dir=cache)
+        ref = sd.subtask_demos("task1", 0, "deterministic", N, 7, cache_dir=cache)
+        np.testing.assert_array_equal(d.W, ref.W)
+        assert d.metadata["variability"]["model"] == "toy-copy"
+        assert sd.sub_task_names("task1", "toy-copy") == sd.sub_task_names("task1", "deterministic")
+        with pytest.raises(ValueError, match="demonstrator model 'toy-copy' is registered already"):
+            sd.register_demonstrator("toy-copy", "line", sd.DEMONSTRATORS["deterministic"].generate,
+                                     False)
+        with pytest.raises(ValueError, match="unknown demonstrator model 'toy'; .*toy-copy"):
+            sd.subtask_demos("task1", 0, "toy", N, 7, cache_dir=cache)
+    finally:
+        dict.pop(sd.DEMONSTRATORS, "toy-copy")
+    assert "toy-copy" not in sd.DEMONSTRATORS and "toy-copy" not in sd.VARIABILITY
