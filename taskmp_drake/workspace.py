@@ -44,12 +44,20 @@ SHRINK, MAX_SHRINKS = 0.7, 8
 #: tolerance of the sampled lower reach bound, as a fraction of the reach
 REACH_TOL = 0.05
 SEED = 20231
+#: a joint limit beyond this magnitude (rad) counts as no limit (SDFormat's "unlimited" +-1e16)
+UNLIMITED = 1e15
+#: floor of the reach when position rows are scaled by it (m), for a degenerate arm
+MIN_REACH = 1e-12
+#: residual tolerance of the check solves, and the damping of their Gauss-Newton steps
+SOLVE_TOL, SOLVE_DAMPING = 1e-10, 1e-10
+#: floor of the largest step component when capping a step (keeps a zero step finite)
+TINY_STEP = 1e-300
 
 
 def finite_limits(arm):
     """Joint limits with infinite ones replaced by +-pi about 0 (lower (n,), upper (n,))."""
-    lower = np.where(np.isfinite(arm.lower) & (arm.lower > -1e15), arm.lower, -np.pi)
-    upper = np.where(np.isfinite(arm.upper) & (arm.upper < 1e15), arm.upper, np.pi)
+    lower = np.where(np.isfinite(arm.lower) & (arm.lower > -UNLIMITED), arm.lower, -np.pi)
+    upper = np.where(np.isfinite(arm.upper) & (arm.upper < UNLIMITED), arm.upper, np.pi)
     return lower, upper
 
 
@@ -97,7 +105,7 @@ def central_posture(arm, q_rest, position=True, orientation=True, Q=None):
         Q = sample_postures(arm)
     _, _, reach = reach_bounds(arm, Q)
     _, _, Jv, Jw = arm.chain.pose_and_jacobian(Q, True)
-    rows = ([Jv / max(reach, 1e-12)] if position else []) + ([Jw] if orientation else [])
+    rows = ([Jv / max(reach, MIN_REACH)] if position else []) + ([Jw] if orientation else [])
     J = np.concatenate(rows, axis=-2)
     sigma = np.linalg.svd(J, compute_uv=False)[:, -1]
     k = max(1, int(np.ceil(TOP_FRACTION * len(Q))))
@@ -106,7 +114,7 @@ def central_posture(arm, q_rest, position=True, orientation=True, Q=None):
     return Q[top[near]].copy()
 
 
-def solve_from(task, X, q0, lo, hi, max_iter=200, max_step=0.3, tol=1e-10):
+def solve_from(task, X, q0, lo, hi, max_iter=200, max_step=0.3, tol=SOLVE_TOL):
     """Damped Gauss-Newton from ``q0`` towards ``task.residual(q, x) = 0`` for every row of X.
 
     Returns
@@ -122,9 +130,9 @@ def solve_from(task, X, q0, lo, hi, max_iter=200, max_step=0.3, tol=1e-10):
         r, J = task.residual_and_jacobian(Q, X, check=False)
         if np.abs(r).max() < tol:
             break
-        A = J @ np.swapaxes(J, 1, 2) + 1e-10 * np.eye(m)
+        A = J @ np.swapaxes(J, 1, 2) + SOLVE_DAMPING * np.eye(m)
         d = -np.einsum("kmn,km->kn", J, np.linalg.solve(A, r[..., None])[..., 0])
-        d *= np.minimum(1.0, max_step / np.maximum(np.abs(d).max(-1), 1e-300))[:, None]
+        d *= np.minimum(1.0, max_step / np.maximum(np.abs(d).max(-1), TINY_STEP))[:, None]
         Q = Q + d
     r = task.residual(Q, X, check=False)
     ok = (np.abs(r).max(-1) < tol) & np.all((Q >= lo) & (Q <= hi), axis=1)
