@@ -29,7 +29,7 @@ so the files users open in a viewer and the plants the library builds can never 
 
 import dataclasses
 import re
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 
 import numpy as np
@@ -194,22 +194,59 @@ def iiwa14_sdf():
 
 @dataclasses.dataclass(frozen=True)
 class ArmModel:
-    """One arm model of :data:`ARM_MODELS`: how its text is generated, in which file format.
+    """One arm model of :data:`ARM_MODELS`: how its text is generated, in which file format, and
+    what the spatial tasks need to know about it.
 
     ``text()`` returns the model's URDF or SDFormat text; for a family (a name ending in
     ``<N>``) ``text(N)`` that of member N. ``suffix`` is the file's suffix (``".sdf"`` or
-    ``".urdf"``).
+    ``".urdf"``). ``spatial`` (None for an arm the spatial tasks do not offer) is what they need
+    beyond the file: the end-effector frame ``ee_frame`` and, optionally, the ``nominal_rotation``
+    and task ``ranges`` (the iiwa14's, its defaults since before ranges were derived from the
+    workspace, kept so its demonstration sets and cell keys stay the same); a model without
+    ``ranges`` gets them from its sampled workspace (:mod:`taskmp_drake.workspace`).
     """
 
     text: Callable
     suffix: str = ".sdf"
+    spatial: dict | None = None
 
 
 #: The shipped arm models by name (one entry each; ``planar_arm_<N>`` the planar family).
 ARM_MODELS = Registry("arm model")
 ARM_MODELS.register("planar_arm_<N>", ArmModel(planar_arm_sdf))
-ARM_MODELS.register("iiwa14", ArmModel(iiwa14_sdf))
-ARM_MODELS.register("ur5e", ArmModel(ur5e_urdf, ".urdf"))
+ARM_MODELS.register("iiwa14", ArmModel(iiwa14_sdf, spatial={
+    "ee_frame": "ee",
+    # the tool axis (the ee frame's z) along world +x, the ee frame's x axis down
+    "nominal_rotation": ((0.0, 0.0, 1.0), (0.0, 1.0, 0.0), (-1.0, 0.0, 0.0)),
+    "ranges": {"x": (0.55, 0.70), "y": (-0.15, 0.15), "z": (0.30, 0.55),
+               "rx": (-0.4, 0.4), "ry": (-0.4, 0.4), "rz": (-0.4, 0.4)},
+}))
+ARM_MODELS.register("ur5e", ArmModel(ur5e_urdf, ".urdf", spatial={"ee_frame": "tool0"}))
+
+
+class _SpatialModels(Mapping):
+    """Name -> ``spatial`` of every :data:`ARM_MODELS` entry that has one (a live, read-only
+    view: a model registered later is in it)."""
+
+    def _entries(self):
+        return {name: entry.spatial for name, entry in ARM_MODELS.items()
+                if isinstance(entry, ArmModel) and entry.spatial is not None}
+
+    def __getitem__(self, name):
+        return self._entries()[name]
+
+    def __iter__(self):
+        return iter(self._entries())
+
+    def __len__(self):
+        return len(self._entries())
+
+    def __repr__(self):
+        return f"SPATIAL_MODELS({self._entries()!r})"
+
+
+#: The spatial models (name -> end-effector frame and presets, :class:`ArmModel` ``spatial``).
+SPATIAL_MODELS = _SpatialModels()
 
 
 def _lookup(name):
@@ -255,23 +292,6 @@ def model_file(name: str):
 
 
 SHIPPED_MODELS = ("planar_arm_7", "planar_arm_20", "iiwa14", "ur5e")
-
-#: What the spatial tasks need to know about a shipped spatial model beyond its file: the
-#: end-effector frame, and, for the iiwa14, the nominal orientation and task ranges that have
-#: been its defaults since before ranges were derived from the workspace (kept so its
-#: demonstration sets and cell keys stay the same). A model without ``ranges`` gets them from its
-#: sampled workspace (:mod:`taskmp_drake.workspace`).
-SPATIAL_MODELS = {
-    "iiwa14": {
-        "ee_frame": "ee",
-        # the tool axis (the ee frame's z) along world +x, the ee frame's x axis down
-        "nominal_rotation": ((0.0, 0.0, 1.0), (0.0, 1.0, 0.0), (-1.0, 0.0, 0.0)),
-        "ranges": {"x": (0.55, 0.70), "y": (-0.15, 0.15), "z": (0.30, 0.55),
-                   "rx": (-0.4, 0.4), "ry": (-0.4, 0.4), "rz": (-0.4, 0.4)},
-    },
-    "ur5e": {"ee_frame": "tool0"},
-}
-
 
 def write_model_files(names=SHIPPED_MODELS, directory=MODELS_DIR):
     """Write each shipped model's file into ``directory`` (regenerates ``models/``)."""

@@ -192,15 +192,19 @@ def test_arm_bad_plants():
 def test_a_registered_arm_model_is_usable_by_name(tmp_path):
     """One registration makes a model (or a family of models) buildable and writable by name;
     an unknown name raises a ValueError naming the registered models."""
-    from taskmp_drake.arms import ARM_MODELS, ArmModel, write_model_files
+    from taskmp_drake.arms import ARM_MODELS, SPATIAL_MODELS, ArmModel, write_model_files
 
     def toy(n=2):
         return planar_arm_sdf(n).replace(f'name="planar_arm_{n}"', f'name="toy_{n}"')
 
-    ARM_MODELS.register("toy_arm", ArmModel(toy))
+    ARM_MODELS.register("toy_arm", ArmModel(toy, spatial={"ee_frame": "link_2"}))
     ARM_MODELS.register("toy_chain_<N>", ArmModel(toy))
     try:
-        assert Arm.from_model("toy_arm").n_joints == 2  # parsed from the generator's text
+        arm = Arm.from_model("toy_arm")  # parsed from the generator's text
+        assert arm.n_joints == 2 and arm.ee_frame_name == "link_2"  # its spatial ee frame
+        assert SPATIAL_MODELS["toy_arm"] == {"ee_frame": "link_2"}
+        assert "toy_chain_<N>" not in SPATIAL_MODELS
+        assert Arm.from_model("toy_chain_2").ee_frame_name == "ee"
         assert Arm.from_model("toy_chain_3").n_joints == 3
         assert model_text("toy_chain_4") == toy(4)
         (path,) = write_model_files(["toy_chain_5"], tmp_path)
@@ -215,5 +219,6 @@ def test_a_registered_arm_model_is_usable_by_name(tmp_path):
     finally:
         for name in ("toy_arm", "toy_chain_<N>"):
             dict.pop(ARM_MODELS, name)
+    assert list(SPATIAL_MODELS) == ["iiwa14", "ur5e"]
     with pytest.raises(ValueError, match="unknown arm model 'toy_arm'"):
         Arm.from_model("toy_arm")
