@@ -291,8 +291,9 @@ class Arm:
     def __repr__(self):
         return f"Arm(n_joints={self.n_joints}, ee_frame={self.ee_frame_name!r})"
 
-    def _check_config(self, Q):
-        return as_trailing_array("Q", Q, self.n_joints, f" for a {self.n_joints}-joint arm")
+    def _check_config(self, Q, part="joint"):
+        """Q as an array (..., n_joints); errors name the arm an ``n``-``part`` arm."""
+        return as_trailing_array("Q", Q, self.n_joints, f" for a {self.n_joints}-{part} arm")
 
     def within_limits(self, Q: ArrayLike, tol: float = 0.0):
         """Whether every joint of each configuration is within [lower - tol, upper + tol]."""
@@ -319,8 +320,9 @@ class Arm:
         return self.chain.frames(self._check_config(Q))[0]
 
     # ------------------------------------------------------------------ Drake reference path
-    def _set_config(self, q):
-        q = self._check_config(q)
+    def _set_config(self, q, part="joint"):
+        """Set the plant context's positions to the one configuration ``q`` (n_joints,)."""
+        q = self._check_config(q, part)
         if q.ndim != 1:
             raise ValueError(f"the plant path takes one configuration of shape ({self.n_joints},)")
         self.plant.SetPositions(self._context, q)
@@ -398,13 +400,10 @@ class PlanarArm(Arm):
         return self.n_links * self.link_length
 
     # ------------------------------------------------------------------ fast numpy path
-    def _check_q(self, Q):
-        return as_trailing_array("Q", Q, self.n_links, f" for a {self.n_links}-link arm")
-
     def joint_positions(self, Q: ArrayLike) -> np.ndarray:
         """Base and tip positions of every link, shape (..., n_links + 1, 2) for Q of shape
         (..., n_links): row 0 is the base, row i the tip of link i."""
-        return planar_fk(self._check_q(Q), self.link_length)[0]
+        return planar_fk(self._check_config(Q, "link"), self.link_length)[0]
 
     def link_tips(self, Q: ArrayLike) -> np.ndarray:
         """Tip position of every link, shape (..., n_links, 2) for Q of shape (..., n_links)."""
@@ -412,7 +411,7 @@ class PlanarArm(Arm):
 
     def end_effector_pose(self, Q: ArrayLike) -> np.ndarray:
         """End-effector pose [x, y, phi], shape (..., 3); phi = sum of joint angles (not wrapped)."""
-        points, angles = planar_fk(self._check_q(Q), self.link_length)
+        points, angles = planar_fk(self._check_config(Q, "link"), self.link_length)
         return np.concatenate([points[..., -1, :], angles[..., -1:]], axis=-1)
 
     def tip_jacobians(self, Q: ArrayLike, tips: Sequence[int] | None = None) -> np.ndarray:
@@ -430,19 +429,12 @@ class PlanarArm(Arm):
             ``J[..., i, :, j]`` = d tip_i / d q_j; zero for j > i (k = n_links by default). The
             end-effector orientation's Jacobian is a row of ones and is not included.
         """
-        return planar_tip_kinematics(self._check_q(Q), self.link_length, tips)[1]
+        return planar_tip_kinematics(self._check_config(Q, "link"), self.link_length, tips)[1]
 
     # ------------------------------------------------------------------ Drake reference path
-    def _set_q(self, q):
-        q = self._check_q(q)
-        if q.ndim != 1:
-            raise ValueError(f"the plant path takes one configuration of shape ({self.n_links},)")
-        self.plant.SetPositions(self._context, q)
-        return q
-
     def plant_link_tips(self, q: ArrayLike) -> np.ndarray:
         """Tip of every link from the plant (``CalcPointsPositions``), shape (n_links, 2)."""
-        self._set_q(q)
+        self._set_config(q, "link")
         tip = np.array([[self.link_length], [0.0], [0.0]])
         world = self.plant.world_frame()
         return np.array(
@@ -451,7 +443,7 @@ class PlanarArm(Arm):
 
     def plant_end_effector_pose(self, q: ArrayLike):
         """End-effector [x, y, phi] from the plant's body pose (phi in (-pi, pi])."""
-        self._set_q(q)
+        self._set_config(q, "link")
         pose = self.plant.EvalBodyPoseInWorld(self._context, self._frames[-1].body())
         tip = pose.multiply(np.array([self.link_length, 0.0, 0.0]))
         rot = pose.rotation().matrix()
@@ -462,7 +454,7 @@ class PlanarArm(Arm):
         from pydrake.multibody.tree import JacobianWrtVariable
 
         link = check_int("link", link, minimum=0, maximum=self.n_links - 1)
-        self._set_q(q)
+        self._set_config(q, "link")
         world = self.plant.world_frame()
         J = self.plant.CalcJacobianTranslationalVelocity(
             self._context,
