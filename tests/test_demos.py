@@ -262,12 +262,12 @@ def test_certify_skips_snopt_only_where_certified(monkeypatch):
         calls["check"] += len(X)
         return real_check(task, Q, X)
 
-    monkeypatch.setattr(demos_mod, "_polish", polish_spy)
-    monkeypatch.setattr(demos_mod, "drake_residual_error", check_spy)
+    monkeypatch.setattr(demos_mod.postures, "_polish", polish_spy)
+    monkeypatch.setattr(demos_mod.postures, "drake_residual_error", check_spy)
     out = solve_postures(task, X, seed=0)
     assert out["solved"].all() and out["start_stats"]["snopt_polished"] == 0
     assert calls == {"snopt": 0, "check": 12}
-    monkeypatch.setattr(demos_mod, "CERT_MIN_EIG", 1e6)
+    monkeypatch.setattr(demos_mod.solver, "CERT_MIN_EIG", 1e6)
     forced = solve_postures(task, X, seed=0)
     assert forced["start_stats"]["snopt_polished"] == 12 and calls == {"snopt": 12, "check": 24}
     assert forced["solved"].all()
@@ -284,7 +284,7 @@ def test_certify_polishes_postures_near_joint_limits(monkeypatch):
     X = task.sample(6, random_state=2)
     out = solve_postures(task, X, seed=0)
     assert out["solved"].all()
-    monkeypatch.setattr(demos_mod, "LIMIT_MARGIN", 10.0)
+    monkeypatch.setattr(demos_mod.postures, "LIMIT_MARGIN", 10.0)
     near = solve_postures(task, X, seed=0)
     assert near["start_stats"]["snopt_polished"] == 6 and near["solved"].all()
     np.testing.assert_allclose(near["q_v"], out["q_v"], atol=1e-9)
@@ -313,13 +313,13 @@ def test_second_order_flags_match_independent_check(monkeypatch):
         Z = np.linalg.svd(J)[2][task.n_constraints :].T
         eig = np.linalg.eigvalsh(Z.T @ (H + H.T) / 2 @ Z).min()
         assert (eig > -1e-6) == flag
-        assert (eig > demos_mod.CERT_MIN_EIG) == cert
+        assert (eig > demos_mod.solver.CERT_MIN_EIG) == cert
         eigs.append((eig, q, x))
     # the certificate's threshold: just above a point's smallest eigenvalue it fails, just below
     # it holds (the point is already converged, so one iteration only re-tests it)
     eig, q, x = min(eigs, key=lambda e: e[0] if e[0] > 0 else np.inf)
     for factor, want in ((1.001, False), (0.999, True)):
-        monkeypatch.setattr(demos_mod, "CERT_MIN_EIG", factor * eig)
+        monkeypatch.setattr(demos_mod.solver, "CERT_MIN_EIG", factor * eig)
         again = solve_min_norm(task, x[None], q[None], max_iter=1)
         assert again["converged"][0] and again["certified"][0] == want
     monkeypatch.undo()
@@ -504,7 +504,7 @@ def test_cache_hit_corrupt_and_mismatch(tmp_path, monkeypatch):
         calls.append(1)
         return real(*a, **k)
 
-    monkeypatch.setattr(demos_mod, "solve_postures", counting)
+    monkeypatch.setattr(demos_mod.generate, "solve_postures", counting)
     hit = _small(cache_dir=tmp_path)
     assert calls == [] and np.array_equal(hit.W, ds.W) and hit.metadata == ds.metadata
 
@@ -566,7 +566,7 @@ def test_failures_replaced_and_reported(tmp_path, monkeypatch):
             out["solved"][[1, 4]] = False  # pretend two demos failed
         return out
 
-    monkeypatch.setattr(demos_mod, "solve_postures", flaky)
+    monkeypatch.setattr(demos_mod.generate, "solve_postures", flaky)
     ds = _small(cache_dir=tmp_path)
     task = ds.task
     fails = ds.metadata["failures"]
@@ -580,7 +580,7 @@ def test_failures_replaced_and_reported(tmp_path, monkeypatch):
 
 
 def test_unsolvable_raises_clear_error(tmp_path, monkeypatch):
-    monkeypatch.setattr(demos_mod, "GN_ITERATIONS", 0)  # one Newton step from the random starts
+    monkeypatch.setattr(demos_mod.postures, "GN_ITERATIONS", 0)  # one Newton step from the random starts
     with pytest.raises(RuntimeError, match=r"6 of 6 task2 demonstrations stayed unsolved.*#0"):
         _small(cache_dir=tmp_path, max_iter=1)
 

@@ -259,7 +259,7 @@ def test_read_only_cache_returns_the_demonstrations_with_a_warning(tmp_path, mon
     def refuse(*a, **k):
         raise PermissionError(errno.EACCES, "Permission denied")
 
-    monkeypatch.setattr(demos_mod, "atomic_open", refuse)  # root ignores chmod, so inject
+    monkeypatch.setattr(demos_mod.dataset, "atomic_open", refuse)  # root ignores chmod, so inject
     with pytest.warns(RuntimeWarning, match="demo cache not written.*Permission denied"):
         ds = _small(tmp_path)
     assert len(ds) == 6 and np.all(np.isfinite(ds.W))
@@ -269,7 +269,7 @@ def test_read_only_cache_returns_the_demonstrations_with_a_warning(tmp_path, mon
 def test_read_only_cache_keeps_nominal_posture_subtask_demos(tmp_path, monkeypatch):
     from taskmp_drake import subtask_demos as sd
 
-    monkeypatch.setattr(demos_mod, "atomic_open", lambda *a, **k: (_ for _ in ()).throw(
+    monkeypatch.setattr(demos_mod.dataset, "atomic_open", lambda *a, **k: (_ for _ in ()).throw(
         PermissionError(errno.EROFS, "Read-only file system")))
     with pytest.warns(RuntimeWarning, match="demo cache not written.*Read-only"):
         ds = sd.subtask_demos("task1", 0, "nominal-posture", 6, 1, cache_dir=tmp_path)

@@ -25,7 +25,7 @@ from taskmp_drake.fileio import LockedError
 COMMANDS = {
     "demo": ("taskmp_drake.quickdemo",
              "fit a ProMP to sampled 7-joint trajectories (no Drake), condition it, print it"),
-    "demos": ("taskmp_drake.demos", "generate optimal via-point demonstrations for a task"),
+    "demos": ("taskmp_drake.cli.demos", "generate optimal via-point demonstrations for a task"),
     "study": ("taskmp_drake.study.cli", "run a study: single, combination, expert-learning, composition or all"),
     "logs": ("taskmp_drake.logread", "summarise a run's logs (MCAP topics, Rerun entities)"),
 }
