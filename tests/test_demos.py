@@ -21,7 +21,7 @@ from taskmp_drake.demos import (
     time_profile,
 )
 from taskmp_drake.promp import Basis
-from taskmp_drake.tasks import Task1, Task2, make_task
+from taskmp_drake.tasks import Task, Task1, Task2, make_task
 
 VIA_TIMES = [0.5, 0.3, 0.77, 0.1]
 
@@ -237,12 +237,48 @@ def test_drake_check_catches_a_wrong_numpy_constraint():
 
 
 def test_drake_check_refuses_rows_it_cannot_rebuild():
+    from taskmp_drake.tasks import PlantRow
+
     class Renamed(Task2):
         constraint_names = ("x_ee - x", "y_ee - y", "psi_ee - phi")
+
+        def plant_constraints(self):
+            return (PlantRow("x", "ee", 0), PlantRow("y", "ee", 1), PlantRow("psi", "ee", 2))
 
     task = Renamed()
     with pytest.raises(TypeError, match="psi_ee - phi"):
         demos_mod.drake_residual_error(task, np.zeros((1, 7)), task.sample(1, 0))
+
+    class NamesOnly(Task2):  # no declaration of its own: the rows are read from the names
+        constraint_names = ("x_ee - x", "y_ee - y", "psi_ee - phi")
+        plant_constraints = Task.plant_constraints
+
+    with pytest.raises(TypeError, match="psi_ee - phi"):
+        demos_mod.drake_residual_error(NamesOnly(), np.zeros((1, 7)), task.sample(1, 0))
+
+
+def test_every_task_declares_the_plant_rows_its_names_describe():
+    """Each family's own declaration of its constraint (what the plant check rebuilds) says what
+    its row names say, and a wrong declaration is caught by the plant check."""
+    from taskmp_drake.tasks import TASKS, PlantRow, Task3, rows_from_names
+
+    for name, cls in TASKS.items():
+        if isinstance(cls, type) and issubclass(cls, Task):
+            task = make_task(name)
+            assert task.plant_constraints() == rows_from_names(task), name
+    task = Task3()
+    rows = task.plant_constraints()
+    assert rows[0] == PlantRow("x", 7, "x_c") and rows[-1] == PlantRow("y", "ee", 2)
+
+    class Swapped(Task2):  # declares y where the residual has x: the plant sees the mismatch
+        def plant_constraints(self):
+            return (PlantRow("y", "ee", 0), PlantRow("x", "ee", 1), PlantRow("phi", "ee", 2))
+
+    task = Swapped()
+    X = task.sample(3, random_state=0)
+    q = solve_postures(task, X, seed=0, polish="none")["q_v"]
+    assert np.all(demos_mod.drake_residual_error(task, q, X) > 1e-3)
+    assert np.all(demos_mod.drake_residual_error(Task2(), q, X) <= demos_mod.DRAKE_TOL)
 
 
 def test_certify_skips_snopt_only_where_certified(monkeypatch):

@@ -58,8 +58,8 @@ Fast solver (all demos x starts at once in numpy, then Drake)
 4. Drake stage, an independent check of every demonstration. The *plant check*
    (:func:`drake_residual_error`): each posture is set in a context of the task's
    ``MultibodyPlant`` and every row of the via constraint is rebuilt from Drake's forward
-   kinematics and the task's row names (``constraint_names``), using neither the solver's numpy
-   kinematics nor its residual code; a demo whose residual there exceeds :data:`DRAKE_TOL`
+   kinematics and the task's own declaration of its rows (``task.plant_constraints()``), using
+   neither the solver's numpy kinematics nor its residual code; a demo whose residual there exceeds :data:`DRAKE_TOL`
    counts as unsolved. The *SNOPT polish*: small ``MathematicalProgram`` s
    (``min |q|^2 s.t. r(q) = 0``, the analytic Jacobian in a custom constraint; 8 independent
    demos per program, see :func:`_polish`) solved by SNOPT from the Newton point, each result

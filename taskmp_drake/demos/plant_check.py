@@ -10,33 +10,26 @@ from numpy.typing import ArrayLike
 from taskmp_drake._checks import as_float_array
 from taskmp_drake.arms import PlanarArm
 from taskmp_drake.demos.profile import profile_range, rest_posture
-from taskmp_drake.tasks import Task
+from taskmp_drake.tasks import PLANT_QUANTITIES, Task
 
 #: Drake check: a demo is verified when the via-constraint residual rebuilt from Drake's
 #: ``MultibodyPlant`` (:func:`drake_residual_error`) is at most this
 DRAKE_TOL = 1e-9
 
 
-def _constraint_rows(task):
-    """Each residual row as ``(quantity, point, target)`` read from ``task.constraint_names``.
-
-    The row names are the tasks' own declaration of their constraints, ``"<quantity>_<point> -
-    <target>"``: quantity ``x``, ``y``, ``z``, ``phi`` (planar angle) or ``rx``, ``ry``, ``rz``
-    (rotation vector); point ``ee`` (the end-effector) or ``k`` (the tip of link k, 1-based);
-    target ``x_c`` (the task's line) or a task variable (a trailing ``*`` marks a prescribed
-    value). ``target`` is a column of X or the string ``"x_c"``. ``TypeError`` for other names.
-    """
-    names = list(task.variable_names)
-    rows = []
-    for row in task.constraint_names:
-        lhs, sep, rhs = row.partition(" - ")
-        quantity, _, point = lhs.partition("_")
-        rhs = rhs.rstrip("*")
-        known = quantity in ("x", "y", "z", "phi", "rx", "ry", "rz") and (
-            point == "ee" or point.isdigit())
-        if not sep or not known or not (rhs == "x_c" or rhs in names):
-            raise TypeError(f"no Drake residual for the row {row!r} of {task.name}")
-        rows.append((quantity, point, rhs if rhs == "x_c" else names.index(rhs)))
+def _plant_rows(task):
+    """The task's :meth:`~taskmp_drake.tasks.Task.plant_constraints`, checked: one row per
+    residual row, each one this check can rebuild (``TypeError`` naming the row otherwise)."""
+    rows = tuple(task.plant_constraints())
+    names = task.constraint_names
+    if len(rows) != len(names):
+        raise TypeError(f"{task.name} declares {len(rows)} plant rows for its {len(names)} "
+                        "constraint rows")
+    for name, (quantity, point, target) in zip(names, rows):
+        point_ok = point == "ee" or (isinstance(point, int) and point >= 1)
+        target_ok = target == "x_c" or (isinstance(target, int) and 0 <= target < task.dim)
+        if quantity not in PLANT_QUANTITIES or not point_ok or not target_ok:
+            raise TypeError(f"no Drake residual for the row {name!r} of {task.name}")
     return rows
 
 
@@ -46,8 +39,9 @@ def drake_residual_error(task: Task, Q: ArrayLike, X: ArrayLike) -> np.ndarray:
     The independent check of the demonstrations. The solver's residual is numpy code (each
     task's residual on :func:`~taskmp_drake.arms.planar_tip_kinematics` or the spatial arm's
     ``KinematicChain``); here neither is used: every posture is set in a context of the task's
-    ``MultibodyPlant``, the points and frames its rows name (:func:`_constraint_rows`, from
-    ``task.constraint_names``) come from Drake's forward kinematics, and each row is rebuilt as
+    ``MultibodyPlant``, the points and frames its rows name (the task's own declaration,
+    :meth:`~taskmp_drake.tasks.Task.plant_constraints`) come from Drake's forward kinematics,
+    and each row is rebuilt as
     plant value minus target (the line ``task.x_c`` or a column of X). A link tip is the body
     pose applied to ``(L, 0, 0)``; a planar angle is the body x axis' angle, unwrapped by the
     whole turns of the summed joint angles (a pose cannot show them); rotation-vector rows are
@@ -66,7 +60,7 @@ def drake_residual_error(task: Task, Q: ArrayLike, X: ArrayLike) -> np.ndarray:
     """
     Q = as_float_array("Q", Q, ndim=2, shape=(None, task.n_links), allow_nonfinite=True)
     X = as_float_array("X", X, ndim=2, shape=(len(Q), task.dim))
-    rows = _constraint_rows(task)
+    rows = _plant_rows(task)
     finite = np.all(np.isfinite(Q), axis=1)
     Q = np.where(finite[:, None], Q, 0.0)  # evaluated at 0, reported as inf below
     arm = task.arm
@@ -74,7 +68,7 @@ def drake_residual_error(task: Task, Q: ArrayLike, X: ArrayLike) -> np.ndarray:
     context = plant.CreateDefaultContext()
     N, n = Q.shape
     planar = isinstance(arm, PlanarArm)
-    points = sorted({n if p == "ee" else int(p) for _, p, _ in rows}) if planar else ["ee"]
+    points = sorted({n if p == "ee" else p for _, p, _ in rows}) if planar else ["ee"]
     if planar:
         bodies = [plant.GetBodyByName(f"link_{k}") for k in points]
         M = np.empty((N, len(bodies), 4, 4))  # world poses of the named link bodies
@@ -104,7 +98,7 @@ def drake_residual_error(task: Task, Q: ArrayLike, X: ArrayLike) -> np.ndarray:
         if quantity not in values or (not planar and point != "ee"):
             raise TypeError(f"no Drake residual for the row {task.constraint_names[c]!r} of "
                             f"{task.name}")
-        at = points.index(n if point == "ee" else int(point)) if planar else 0
+        at = points.index(n if point == "ee" else point) if planar else 0
         r[:, c] = values[quantity][:, at] - (task.x_c if target == "x_c" else X[:, target])
     err = np.abs(r).max(axis=1)
     return np.where(np.isfinite(err) & finite, err, np.inf)
