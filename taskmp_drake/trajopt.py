@@ -66,14 +66,12 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.interpolate import BSpline
 from scipy.linalg import solve_triangular
 
 from taskmp_drake._checks import as_float_array, check_int, check_positive, check_random_state, check_via_time
 from taskmp_drake.arms import PlanarArm
-
-ORDER = 4  # cubic B-spline
-DEGREE = ORDER - 1
+from taskmp_drake.bspline import (DEGREE, ORDER, acceleration_gram, basis_matrix,  # noqa: F401
+                                  bump_profile, make_knots)
 
 #: SNOPT options used by the reference solver (tight, so the reference is a trustworthy yardstick).
 SNOPT_OPTIONS = {
@@ -100,118 +98,8 @@ IPOPT_OPTIONS = {
 }
 
 _FEASIBLE = 1e-8  # residual norm below which an IK posture counts as feasible
-
-
-# ----------------------------------------------------------------------------- spline basis
-def make_knots(n_control_points, via_time=0.5, knot_at_via=True):
-    """Clamped cubic knot vector on [0, 1].
-
-    Parameters
-    ----------
-    n_control_points : int
-        K >= 5 (the first two and last two control points are fixed by rest-to-rest, so K - 4 >= 1
-        are free).
-    via_time : float
-        t_v in (0, 1).
-    knot_at_via : bool
-        If True, the K - 3 intervals are split between [0, t_v] and [t_v, 1] in proportion to their
-        lengths (at least one each) and spaced uniformly on each side, so t_v is a knot. If False,
-        the interior knots are uniform on [0, 1].
-
-    Returns
-    -------
-    knots : ndarray, shape (K + 4,)
-    """
-    K = check_int("n_control_points", n_control_points, minimum=5)
-    t_v = check_via_time(via_time)
-    n_intervals = K - DEGREE
-    if knot_at_via:
-        n_a = int(np.clip(round(n_intervals * t_v), 1, n_intervals - 1))
-        n_b = n_intervals - n_a
-        interior = np.concatenate(
-            [np.linspace(0.0, t_v, n_a + 1)[1:], np.linspace(t_v, 1.0, n_b + 1)[1:-1]]
-        )
-    else:
-        interior = np.linspace(0.0, 1.0, n_intervals + 1)[1:-1]
-    return np.concatenate([np.zeros(ORDER), interior, np.ones(ORDER)])
-
-
-def basis_matrix(knots, t, derivative=0):
-    """B-spline basis functions (or a derivative of them) at times ``t``.
-
-    Parameters
-    ----------
-    knots : ndarray, shape (K + 4,)
-    t : array_like, shape (T,)
-        Times in [0, 1].
-    derivative : int
-        0, 1 or 2 (order of the time derivative).
-
-    Returns
-    -------
-    B : ndarray, shape (T, K)
-        ``B[i, k]`` = d^derivative B_k / dt^derivative at t[i]; q(t) = B @ P for P (K, n).
-    """
-    knots = as_float_array("knots", knots, ndim=1)
-    t = as_float_array("t", t, ndim=1)
-    derivative = check_int("derivative", derivative, minimum=0, maximum=DEGREE)
-    if t.size and (t.min() < -1e-12 or t.max() > 1.0 + 1e-12):
-        raise ValueError(f"t must lie in [0, 1], got values in [{t.min():g}, {t.max():g}]")
-    K = knots.size - ORDER
-    spline = BSpline(knots, np.eye(K), DEGREE, extrapolate=False)
-    if derivative:
-        spline = spline.derivative(derivative)
-    B = spline(np.clip(t, 0.0, 1.0))  # clip only removes the 1e-12 round-off slack
-    if not np.all(np.isfinite(B)):
-        raise ValueError("B-spline basis is undefined at some times (knots not clamped on [0, 1]?)")
-    return B
-
-
-def acceleration_gram(knots):
-    """Gram matrix of the basis second derivatives, exact.
-
-    Parameters
-    ----------
-    knots : ndarray, shape (K + 4,)
-
-    Returns
-    -------
-    G : ndarray, shape (K, K)
-        ``G[k, l]`` = integral_0^1 B_k''(t) B_l''(t) dt, so that integral |q''|^2 dt =
-        sum_j P[:, j]^T G P[:, j]. B'' is linear on each knot interval; 3-point Gauss-Legendre per
-        interval integrates the quadratic products exactly.
-    """
-    knots = as_float_array("knots", knots, ndim=1)
-    breaks = np.unique(knots)
-    nodes, weights = np.polynomial.legendre.leggauss(3)
-    half = 0.5 * np.diff(breaks)  # (I,)
-    mid = 0.5 * (breaks[1:] + breaks[:-1])  # (I,)
-    t = (mid[:, None] + half[:, None] * nodes[None, :]).ravel()  # (I*3,)
-    w = (half[:, None] * weights[None, :]).ravel()  # (I*3,)
-    B2 = basis_matrix(knots, t, derivative=2)  # (I*3, K)
-    # G[k, l] = sum_i w_i B2[i, k] B2[i, l]   (K, K)
-    G = np.einsum("i,ik,il->kl", w, B2, B2)
-    return 0.5 * (G + G.T)
-
-
-def bump_profile(t, via_time=0.5):
-    """A rest-to-rest seed profile (NOT the optimal one): sin^2 rising to 1 at t_v and back.
-
-    Parameters
-    ----------
-    t : array_like, shape (T,)
-    via_time : float
-
-    Returns
-    -------
-    s : ndarray, shape (T,)
-        s(0) = s(1) = 0, s'(0) = s'(1) = 0, s(t_v) = 1.
-    """
-    t = as_float_array("t", t, ndim=1)
-    t_v = check_via_time(via_time)
-    left = np.sin(0.5 * np.pi * np.clip(t / t_v, 0.0, 1.0)) ** 2
-    right = np.sin(0.5 * np.pi * np.clip((1.0 - t) / (1.0 - t_v), 0.0, 1.0)) ** 2
-    return np.where(t <= t_v, left, right)
+SUPPORT_TOL = 1e-14  # a control point whose basis value at t_v is above this moves q(t_v)
+KNOT_TOL = 1e-12  # t_v is a knot when a knot lies this close to it
 
 
 # ----------------------------------------------------------------------------- task adapters
@@ -517,12 +405,47 @@ def solve_full_trajectory(
     -------
     result : TrajectoryResult
     """
-    from pydrake.solvers import MathematicalProgram, SnoptSolver
-
     t_start = time.perf_counter()
     task = _as_task(task_or_arm, via_time)
     t_v = float(task.via_time)
     n = task.arm.n_links
+    x, K, solver, n_ik_starts, times = _checked_inputs(task, x, n_control_points, solver,
+                                                       n_ik_starts, times, formulation,
+                                                       via_variable)
+    knots = make_knots(K, t_v, knot_at_via and formulation != "kto")
+    G = acceleration_gram(knots)  # (K, K)
+    b_v = basis_matrix(knots, np.array([t_v]))[0]  # (K,)
+    P0, seed_kind, ik_feasible = _seed(task, x, q_seed, knots, K, n_ik_starts, random_state,
+                                       random_scale)
+    m = np.asarray(task.residual(np.zeros(n), x)).reshape(-1).size
+    if formulation == "kto":
+        res = _solve_kto(task, x, K, knots, G, b_v, P0, m, solver, solver_options, fallback,
+                         times, t_start, seed_kind)
+        res.info["ik_feasible"] = ik_feasible
+        return res
+    prog, Y, to_P = _spline_program(task, x, formulation, via_variable, G, b_v, P0, m)
+    result, solve_time, used = _solve_with_fallback(prog, solver, solver_options, formulation,
+                                                    fallback)
+    P = np.zeros((K, n))
+    P[_interior(K)] = to_P @ result.GetSolution(Y)
+    info = {
+        "n_free_variables": int(prog.num_vars()),
+        "n_control_points": K,
+        "formulation": formulation,
+        "via_variable": via_variable,
+        "knot_at_via": bool(np.min(np.abs(knots - t_v)) < KNOT_TOL),
+        "ik_feasible": ik_feasible,
+    }
+    return _make_result(task, x, P, knots, G, times, result, used, solve_time, t_start, seed_kind,
+                        info)
+
+
+def _checked_inputs(task, x, n_control_points, solver, n_ik_starts, times, formulation,
+                    via_variable):
+    """The arguments of :func:`solve_full_trajectory`, checked: ``(x, K, solver, n_ik_starts,
+    times)`` (``solver`` falls back to IPOPT where SNOPT is not available)."""
+    from pydrake.solvers import SnoptSolver
+
     dim = getattr(task, "dim", None)
     x = as_float_array("x", x, ndim=1, shape=None if dim is None else (dim,))
     K = check_int("n_control_points", n_control_points, minimum=5)
@@ -534,21 +457,25 @@ def solve_full_trajectory(
     times = np.linspace(0.0, 1.0, 101) if times is None else as_float_array("times", times, ndim=1)
     if times.size and (times.min() < 0.0 or times.max() > 1.0):
         raise ValueError("times must lie in [0, 1]")
-
     if formulation not in ("whitened", "plain", "kto"):
         raise ValueError(
             f"formulation must be 'whitened', 'plain' or 'kto', got {formulation!r}"
         )
     if formulation == "kto" and via_variable:
         raise ValueError("via_variable=True is not available with formulation='kto'")
-    knots = make_knots(K, t_v, knot_at_via and formulation != "kto")
-    G = acceleration_gram(knots)  # (K, K)
-    free = np.arange(2, K - 2)  # interior control points
-    G_ff = G[np.ix_(free, free)]  # (F, F)
-    b_v = basis_matrix(knots, np.array([t_v]))[0]  # (K,)
-    support = free[np.abs(b_v[free]) > 1e-14]  # control points that move q(t_v)
+    return x, K, solver, n_ik_starts, times
 
-    # ---- seed
+
+def _interior(K):
+    """Indices of the free (interior) control points: rest at both ends fixes two at each end."""
+    return np.arange(2, K - 2)
+
+
+def _seed(task, x, q_seed, knots, K, n_ik_starts, random_state, random_scale):
+    """The initial control points ``P0`` (K, n) of ``q_seed``, its kind, and (IK seed only)
+    whether the IK posture met the via constraint (None otherwise)."""
+    n, t_v = task.arm.n_links, float(task.via_time)
+    free = _interior(K)
     ik_feasible = None  # only the IK seed knows whether its posture met the via constraint
     if q_seed is None or (isinstance(q_seed, str) and q_seed == "ik"):
         q_post, ik_feasible = solve_posture(task, x, _ik_starts(n, n_ik_starts))
@@ -578,14 +505,19 @@ def solve_full_trajectory(
         c = np.linalg.lstsq(B_fit, bump_profile(t_fit, t_v), rcond=None)[0]  # (F,)
         P0 = np.zeros((K, n))
         P0[free] = c[:, None] * q_post[None, :]
+    return P0, seed_kind, ik_feasible
 
-    # ---- program
-    m = np.asarray(task.residual(np.zeros(n), x)).reshape(-1).size
-    if formulation == "kto":
-        res = _solve_kto(task, x, K, knots, G, b_v, P0, m, solver, solver_options, fallback,
-                         times, t_start, seed_kind)
-        res.info["ik_feasible"] = ik_feasible
-        return res
+
+def _spline_program(task, x, formulation, via_variable, G, b_v, P0, m):
+    """The ``MathematicalProgram`` over the interior control points (whitened or plain), with
+    the exact cost, the joint limits and the via constraint; ``(prog, Y, to_P)`` with the
+    decision variables Y (F, n) and the map ``P[free] = to_P @ Y``."""
+    from pydrake.solvers import MathematicalProgram
+
+    K, n = len(b_v), task.arm.n_links
+    free = _interior(K)
+    G_ff = G[np.ix_(free, free)]  # (F, F)
+    support = free[np.abs(b_v[free]) > SUPPORT_TOL]  # control points that move q(t_v)
     prog = MathematicalProgram()
     if formulation == "whitened":
         # Whitened control points: P[free] = L^{-T} Y with G_ff = L L^T, so the cost is |Y|^2 and
@@ -612,6 +544,15 @@ def solve_full_trajectory(
         for j in range(n):
             prog.AddLinearConstraint(to_P, np.full(free.size, limits[0][j]),
                                      np.full(free.size, limits[1][j]), Y[:, j])
+    _add_via_constraint(prog, task, x, via_variable, weights, Y_via, b_v, P0, m)
+    prog.SetInitialGuess(Y, guess_Y)
+    return prog, Y, to_P
+
+
+def _add_via_constraint(prog, task, x, via_variable, weights, Y_via, b_v, P0, m):
+    """The task's via constraint on ``q(t_v) = sum_s weights[s] Y_via[s]``: through extra
+    variables q_v tied to the spline (``via_variable``) or by the chain rule in the callback."""
+    n = task.arm.n_links
     if via_variable:
         # q_v as n extra variables tied to the spline by a linear equality, and the nonlinear task
         # constraint on q_v alone (the Python callback then sees n AutoDiff inputs, not S*n).
@@ -632,27 +573,18 @@ def solve_full_trajectory(
             _ViaConstraint(task, x, weights, n), np.zeros(m), np.zeros(m), Y_via.reshape(-1),
             description="via",
         )
-    prog.SetInitialGuess(Y, guess_Y)
 
+
+def _solve_with_fallback(prog, solver, solver_options, formulation, fallback):
+    """``(result, solve_time, used)``: ``solver`` on ``prog``, then IPOPT from SNOPT's last point
+    when SNOPT did not succeed and ``fallback`` (``used`` is then ``"snopt+ipopt"``)."""
     result, solve_time = _solve(prog, solver, None, solver_options, formulation)
     used = solver
     if fallback and solver == "snopt" and not result.is_success():
         result, extra = _solve(prog, "ipopt", result.get_x_val(), None)
         solve_time += extra
         used = "snopt+ipopt"
-
-    P = np.zeros((K, n))
-    P[free] = to_P @ result.GetSolution(Y)
-    info = {
-        "n_free_variables": int(prog.num_vars()),
-        "n_control_points": K,
-        "formulation": formulation,
-        "via_variable": via_variable,
-        "knot_at_via": bool(np.min(np.abs(knots - t_v)) < 1e-12),
-        "ik_feasible": ik_feasible,
-    }
-    return _make_result(task, x, P, knots, G, times, result, used, solve_time, t_start, seed_kind,
-                        info)
+    return result, solve_time, used
 
 
 def _make_result(task, x, P, knots, G, times, result, used, solve_time, t_start, seed_kind, info):
@@ -703,23 +635,18 @@ def _solve_kto(task, x, K, knots, G, b_v, P0, m, solver, solver_options, fallbac
     # cost = sum_j CP[j]^T G CP[j], one QuadraticCost per joint (Drake: 0.5 y^T Q y)
     for j in range(n):
         prog.AddQuadraticCost(2.0 * G, np.zeros(K), CP[j], is_convex=True)
-    support = np.flatnonzero(np.abs(b_v) > 1e-14)
+    support = np.flatnonzero(np.abs(b_v) > SUPPORT_TOL)
     prog.AddConstraint(
         _ViaConstraint(task, x, b_v[support], n), np.zeros(m), np.zeros(m),
         CP[:, support].T.reshape(-1), description="via",
     )
     prog.SetInitialGuess(CP, P0.T)
     prog.SetInitialGuess(kto.duration(), 1.0)
-    result, solve_time = _solve(prog, solver, None, solver_options, "kto")
-    used = solver
-    if fallback and solver == "snopt" and not result.is_success():
-        result, extra = _solve(prog, "ipopt", result.get_x_val(), None)
-        solve_time += extra
-        used = "snopt+ipopt"
+    result, solve_time, used = _solve_with_fallback(prog, solver, solver_options, "kto", fallback)
     P = result.GetSolution(CP).T  # (K, n)
     info = {"n_free_variables": int(prog.num_vars()), "n_control_points": K,
             "formulation": "kto", "via_variable": False,
-            "knot_at_via": bool(np.min(np.abs(knots - task.via_time)) < 1e-12)}
+            "knot_at_via": bool(np.min(np.abs(knots - task.via_time)) < KNOT_TOL)}
     return _make_result(task, x, P, knots, G, times, result, used, solve_time, t_start, seed_kind,
                         info)
 
