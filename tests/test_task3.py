@@ -1,6 +1,6 @@
 """Tests of Task3 (three points on the line x = x_c) and its sub-tasks: residuals against the Drake
-plant, Jacobians and Lagrangian Hessians against finite differences, reach against least squares
-and points just outside, bad input."""
+plant, reach against least squares and points just outside, bad input (Jacobians, Lagrangian
+Hessians and mirror symmetry: the planar tests of test_tasks.py)."""
 
 import numpy as np
 import pytest
@@ -53,28 +53,6 @@ def test_residual_and_achieved_match_plant(tasks, name):
     tips = task.arm.link_tips(Q)
     expected = np.stack([tips[:, HEIGHT_TIP[v], 1] for v in task.variable_names], -1)
     np.testing.assert_allclose(task.achieved(Q), expected, atol=1e-12)
-
-
-@pytest.mark.parametrize("name", NAMES)
-def test_jacobian_and_hessian_match_finite_differences(tasks, name):
-    task = tasks[name]
-    rng = np.random.default_rng(3)
-    Q = rng.normal(size=(2, task.n_links))
-    X = task.sample(2, random_state=4)
-    eps, E = 1e-6, np.eye(task.n_links)
-    J = task.residual_jacobian(Q, X)
-    fd = np.stack([(task.residual(Q + eps * E[j], X) - task.residual(Q - eps * E[j], X)) / (2 * eps)
-                   for j in range(task.n_links)], axis=-1)
-    np.testing.assert_allclose(J, fd, atol=1e-7)
-    lam = rng.normal(size=(2, task.n_constraints))
-    H = task.lagrangian_hessian(Q, lam)
-    grad = lambda qq: np.einsum("...mn,...m->...n", task.residual_jacobian(qq, X), lam)  # noqa: E731
-    fdH = np.stack([(grad(Q + eps * E[k]) - grad(Q - eps * E[k])) / (2 * eps)
-                    for k in range(task.n_links)], axis=-1)
-    np.testing.assert_allclose(H, fdH, atol=1e-7)
-    # mirror symmetry q -> -q
-    np.testing.assert_allclose(np.abs(task.residual(-Q, task.mirror(X))), np.abs(task.residual(Q, X)),
-                               atol=1e-12)
 
 
 @pytest.mark.parametrize("name", NAMES)

@@ -11,11 +11,13 @@ from taskmp_drake.arms import PlanarArm
 from taskmp_drake.tasks import TASK2_WIDE_RANGES, TASKS, Task1, Task1Y11, Task1Yee, Task2, make_task, task_from_config
 
 NAMES = sorted(n for n in TASKS if not n.startswith(("task3", "spatial", "seq-")) and "-point" not in n)  # own test files
+#: every planar line and pose task: the derivative and mirror tests below serve them all
+PLANAR = NAMES + ["task3", "task3-y7", "task3-y14", "task3-yee"]
 
 
 @pytest.fixture(scope="module")
 def tasks():
-    return {name: make_task(name) for name in NAMES}
+    return {name: make_task(name) for name in PLANAR}
 
 
 def _plant_residual(task, q, x):
@@ -58,7 +60,7 @@ def test_residual_and_achieved_match_plant(tasks, name):
         np.testing.assert_allclose(A, np.stack([heights[v] for v in task.variable_names], -1))
 
 
-@pytest.mark.parametrize("name", NAMES)
+@pytest.mark.parametrize("name", PLANAR)
 def test_jacobian_matches_arm_and_finite_differences(tasks, name):
     task = tasks[name]
     rng = np.random.default_rng(3)
@@ -72,12 +74,13 @@ def test_jacobian_matches_arm_and_finite_differences(tasks, name):
     ee, t11 = Jt[..., -1, :, :], Jt[..., min(10, task.n_links - 1), :, :]
     ones = np.ones(Q.shape[:-1] + (1, task.n_links))
     expected = {
-        "task2": np.concatenate([ee, ones], -2),
-        "task1": np.concatenate([t11, ee], -2),
-        "task1-y11": np.concatenate([t11, ee[..., :1, :]], -2),
-        "task1-yee": np.concatenate([t11[..., :1, :], ee], -2),
-    }[name]
-    np.testing.assert_allclose(J, expected, atol=1e-12)
+        "task2": lambda: np.concatenate([ee, ones], -2),
+        "task1": lambda: np.concatenate([t11, ee], -2),
+        "task1-y11": lambda: np.concatenate([t11, ee[..., :1, :]], -2),
+        "task1-yee": lambda: np.concatenate([t11[..., :1, :], ee], -2),
+    }.get(name)
+    if expected is not None:  # (the Task3 family: finite differences only)
+        np.testing.assert_allclose(J, expected(), atol=1e-12)
     # central finite differences
     eps = 1e-6
     E = np.eye(task.n_links)
@@ -245,7 +248,7 @@ def test_arm_passed_in_config_roundtrip_and_pickle():
         Task2(arm=PlanarArm(7), n_links=8)
 
 
-@pytest.mark.parametrize("name", NAMES)
+@pytest.mark.parametrize("name", PLANAR)
 def test_lagrangian_hessian_matches_finite_differences(tasks, name):
     task = tasks[name]
     rng = np.random.default_rng(8)
@@ -266,7 +269,7 @@ def test_lagrangian_hessian_matches_finite_differences(tasks, name):
         task.lagrangian_hessian(q, lam[:, :1])
 
 
-@pytest.mark.parametrize("name", NAMES)
+@pytest.mark.parametrize("name", PLANAR)
 def test_mirror_maps_postures_to_negated_postures(tasks, name):
     task = tasks[name]
     q = np.random.default_rng(9).normal(size=(5, task.n_links))

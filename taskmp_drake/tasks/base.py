@@ -64,6 +64,16 @@ def _reach_interval(n_links, link_length):
     return 0.0, n_links * link_length
 
 
+def _check_via_time(via_time):
+    """``via_time`` as a float in the open interval (0, 1) (``TypeError`` / ``ValueError``)."""
+    if isinstance(via_time, bool) or not isinstance(via_time, numbers.Real):
+        raise TypeError(f"via_time must be a real number, got {type(via_time).__name__}")
+    via_time = float(via_time)
+    if not (0.0 < via_time < 1.0):
+        raise ValueError(f"via_time must lie in the open interval (0, 1), got {via_time}")
+    return via_time
+
+
 class Task:
     """Base class of a via-point task at time ``via_time`` on a planar arm.
 
@@ -121,12 +131,7 @@ class Task:
                 f"{self.name} needs an arm with at least {self.min_links} links, "
                 f"got {self.n_links} links"
             )
-        if isinstance(via_time, bool) or not isinstance(via_time, numbers.Real):
-            raise TypeError(f"via_time must be a real number, got {type(via_time).__name__}")
-        via_time = float(via_time)
-        if not (0.0 < via_time < 1.0):
-            raise ValueError(f"via_time must lie in the open interval (0, 1), got {via_time}")
-        self.via_time = via_time
+        self.via_time = _check_via_time(via_time)
         self.ranges = self._parse_ranges(self.default_ranges if ranges is None else ranges)
         self._check_ranges()
 

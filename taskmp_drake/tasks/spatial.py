@@ -1,13 +1,12 @@
 """The spatial family: :class:`SpatialPose` and its sub-tasks on the iiwa14 or any spatial arm."""
 
 import functools
-import numbers
 
 import numpy as np
 
 from taskmp_drake._checks import as_float_array
 from taskmp_drake.arms import SPATIAL_MODELS, Arm, PlanarArm, cross3
-from taskmp_drake.tasks.base import TASKS, PlantRow, Task, make_task
+from taskmp_drake.tasks.base import TASKS, PlantRow, Task, _check_via_time, make_task
 
 # ---------------------------------------------------------------------- spatial tasks (iiwa14)
 def _rotation_log(A):
@@ -205,6 +204,16 @@ class _SpatialTask(Task):
     _orientation = False
     _ALL = _POSE_NAMES
 
+    def __init_subclass__(cls, **kwargs):
+        """Names, units and constraint rows follow from which parts of the pose are prescribed:
+        the position (x, y, z) in metres and/or the rotation vector (rx, ry, rz) in radians."""
+        super().__init_subclass__(**kwargs)
+        parts = ([(_POSE_NAMES[:3], "m")] * cls._position
+                 + [(_POSE_NAMES[3:], "rad")] * cls._orientation)
+        cls.variable_names = tuple(v for names, _ in parts for v in names)
+        cls.units = tuple(unit for names, unit in parts for _ in names)
+        cls.constraint_names = tuple(f"{v}_ee - {v}" for v in cls.variable_names)
+
     def __init__(self, arm=None, n_links=None, link_length=None, via_time=0.5, ranges=None,
                  model="iiwa14", ee_frame=None, q_rest=None, nominal_rotation=None,
                  model_sha256=None):
@@ -232,12 +241,7 @@ class _SpatialTask(Task):
         self.ee_frame = arm.ee_frame_name
         self.q_rest = arm.q_rest.copy()
         self.model_sha256 = arm.model_sha256
-        if isinstance(via_time, bool) or not isinstance(via_time, numbers.Real):
-            raise TypeError(f"via_time must be a real number, got {type(via_time).__name__}")
-        via_time = float(via_time)
-        if not (0.0 < via_time < 1.0):
-            raise ValueError(f"via_time must lie in the open interval (0, 1), got {via_time}")
-        self.via_time = via_time
+        self.via_time = _check_via_time(via_time)
         if nominal_rotation is None:
             nominal_rotation = spatial_task_space(arm)[0]
         R = as_float_array("nominal_rotation", nominal_rotation, shape=(3, 3))
@@ -422,9 +426,6 @@ class SpatialPose(_SpatialTask):
     """
 
     name = "spatial-pose"
-    variable_names = ("x", "y", "z", "rx", "ry", "rz")
-    units = ("m", "m", "m", "rad", "rad", "rad")
-    constraint_names = ("x_ee - x", "y_ee - y", "z_ee - z", "rx_ee - rx", "ry_ee - ry", "rz_ee - rz")
     _position = True
     _orientation = True
 
@@ -433,9 +434,6 @@ class SpatialPosition(_SpatialTask):
     """Sub-task of :class:`SpatialPose`: the ``ee`` origin at (x, y, z), orientation free."""
 
     name = "spatial-position"
-    variable_names = ("x", "y", "z")
-    units = ("m", "m", "m")
-    constraint_names = ("x_ee - x", "y_ee - y", "z_ee - z")
     _position = True
 
 
@@ -443,9 +441,6 @@ class SpatialOrientation(_SpatialTask):
     """Sub-task of :class:`SpatialPose`: the ``ee`` orientation (rx, ry, rz), position free."""
 
     name = "spatial-orientation"
-    variable_names = ("rx", "ry", "rz")
-    units = ("rad", "rad", "rad")
-    constraint_names = ("rx_ee - rx", "ry_ee - ry", "rz_ee - rz")
     _orientation = True
 
 #: The spatial tasks on the iiwa14 (entries of :data:`TASKS`).
