@@ -50,7 +50,7 @@ Seed (``q_seed``): ``None``/``"ik"`` (default) solves a small posture program --
 subject to the via constraint, SNOPT, from ``n_ik_starts`` deterministic starts, keeping the
 lowest-norm feasible posture -- and multiplies that posture with a *non-optimal* rest-to-rest bump
 profile (sin^2 on each side of t_v) fitted into the spline, so the trajectory program still has to
-shape the whole time profile itself. This seed is independent of the fast solver in ``demos.py``
+shape the whole time profile itself. This seed is independent of the fast solver in ``demos``
 (its own few starts, no warm-start passes), so it can land in a worse posture minimum than the fast
 solver. ``"random"`` draws the interior control points from N(0, random_scale^2) with
 ``random_state`` (stress tests); an array of shape (n_links,) is a seed posture (with the bump

@@ -3,7 +3,7 @@
 Independent yardsticks: the closed-form optimal time profile (two cubics, solved here from its own
 4x4 linear system), Drake's BsplineTrajectory (values and derivatives), brute-force quadrature,
 finite differences, the first-order condition of the min-norm posture problem, a second formulation
-(plain control points) and a second solver (IPOPT); and, when demos.py provides it, the fast solver.
+(plain control points) and a second solver (IPOPT); and, when demos provides it, the fast solver.
 """
 
 import numpy as np
@@ -247,7 +247,7 @@ def test_posture_and_control_point_seeds(task2, solved):
 
 # ----------------------------------------------------------------------------- fast vs reference
 def _fast_postures(task, X):
-    """The fast solver's postures for rows of X, or skip when demos.py does not provide one."""
+    """The fast solver's postures for rows of X, or skip when demos does not provide one."""
     demos = pytest.importorskip("taskmp_drake.demos")
     if not hasattr(demos, "solve_postures"):
         pytest.skip("taskmp_drake.demos has no solve_postures yet")

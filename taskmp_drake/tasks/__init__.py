@@ -16,7 +16,7 @@ rest posture (q = 0 for the planar arms and the iiwa14; ``q_rest`` of a spatial 
   :class:`SpatialOrientation` each prescribe one and leave the other free. Ranges not given come
   from the arm's sampled workspace (:func:`spatial_task_space`).
 
-Every task offers the same small interface, used by the demonstration solver (``demos.py``), the
+Every task offers the same small interface, used by the demonstration solver (``demos``), the
 reference trajectory optimiser (``trajopt.py``) and the test cycle (``evaluation.py``):
 
 ``sample(n, random_state)`` -> X (n, dim); ``residual(q_v, X)`` -> (..., m), zero when the via
@@ -40,6 +40,12 @@ Default ranges (metres, radians), all inside reach (checked exactly when a task 
   is dominated by a few points near the plane (test MSE 0.12-0.3 at K = 50 against 1.6e-4 in the
   default box). The wider, harder box of earlier versions is :data:`TASK2_WIDE_RANGES`
   (``x`` in [2, 5], ``y`` in [-2, 2], ``phi`` in [-pi/3, pi/3]); pass it as ``ranges=``.
+
+The package: :mod:`~taskmp_drake.tasks.base` (the registry :data:`TASKS`, the base class
+:class:`Task` and :class:`PlantRow`, a row as the Drake plant check rebuilds it) above the families
+:mod:`~taskmp_drake.tasks.planar` (Task2, Task1 and its sub-tasks), :mod:`~taskmp_drake.tasks.lines`
+(the Task3 family) and :mod:`~taskmp_drake.tasks.spatial`; each family registers its classes where
+they are defined.
 
 Residual Jacobians come from :func:`taskmp_drake.arms.planar_tip_kinematics` (the one place the
 planar tip Jacobian is written), evaluated for the constrained tips only instead of all N.
