@@ -10,6 +10,7 @@ from taskmp_drake._checks import as_float_array, check_int, check_via_time
 
 ORDER = 4  # cubic B-spline
 DEGREE = ORDER - 1
+TIME_TOL = 1e-12  # sample times may leave [0, 1] by this (round-off)
 
 
 def make_knots(n_control_points, via_time=0.5, knot_at_via=True):
@@ -64,7 +65,7 @@ def basis_matrix(knots, t, derivative=0):
     knots = as_float_array("knots", knots, ndim=1)
     t = as_float_array("t", t, ndim=1)
     derivative = check_int("derivative", derivative, minimum=0, maximum=DEGREE)
-    if t.size and (t.min() < -1e-12 or t.max() > 1.0 + 1e-12):
+    if t.size and (t.min() < -TIME_TOL or t.max() > 1.0 + TIME_TOL):
         raise ValueError(f"t must lie in [0, 1], got values in [{t.min():g}, {t.max():g}]")
     K = knots.size - ORDER
     spline = BSpline(knots, np.eye(K), DEGREE, extrapolate=False)

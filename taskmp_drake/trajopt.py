@@ -100,6 +100,7 @@ IPOPT_OPTIONS = {
 _FEASIBLE = 1e-8  # residual norm below which an IK posture counts as feasible
 SUPPORT_TOL = 1e-14  # a control point whose basis value at t_v is above this moves q(t_v)
 KNOT_TOL = 1e-12  # t_v is a knot when a knot lies this close to it
+KNOTS_MATCH_TOL = 1e-14  # KinematicTrajectoryOptimization's knots must equal make_knots' to this
 
 
 # ----------------------------------------------------------------------------- task adapters
@@ -620,7 +621,7 @@ def _solve_kto(task, x, K, knots, G, b_v, P0, m, solver, solver_options, fallbac
 
     n = task.arm.n_links
     kto = KinematicTrajectoryOptimization(n, K, ORDER, 1.0)
-    if not np.allclose(np.asarray(kto.basis().knots()), knots, atol=1e-14):
+    if not np.allclose(np.asarray(kto.basis().knots()), knots, atol=KNOTS_MATCH_TOL):
         raise RuntimeError("KinematicTrajectoryOptimization's knots differ from make_knots")
     prog = kto.get_mutable_prog()
     zero = np.zeros(n)

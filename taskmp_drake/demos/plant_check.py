@@ -15,6 +15,8 @@ from taskmp_drake.tasks import PLANT_QUANTITIES, Task
 #: Drake check: a demo is verified when the via-constraint residual rebuilt from Drake's
 #: ``MultibodyPlant`` (:func:`drake_residual_error`) is at most this
 DRAKE_TOL = 1e-9
+#: The whole motion may exceed the plant's own joint limits by at most this (rad)
+PLANT_LIMIT_TOL = 1e-10
 
 
 def _plant_rows(task):
@@ -50,8 +52,11 @@ def drake_residual_error(task: Task, Q: ArrayLike, X: ArrayLike) -> np.ndarray:
     Parameters
     ----------
     task : Task
+        Its :meth:`~taskmp_drake.tasks.Task.plant_constraints` name the rows to rebuild.
     Q : array_like, shape (N, n_links)
+        Via postures; rows with non-finite entries are allowed (reported as ``inf``).
     X : array_like, shape (N, dim)
+        Task variables, the targets of the rows that name a column.
 
     Returns
     -------
@@ -104,7 +109,7 @@ def drake_residual_error(task: Task, Q: ArrayLike, X: ArrayLike) -> np.ndarray:
     return np.where(np.isfinite(err) & finite, err, np.inf)
 
 
-def motion_within_plant_limits(task, Q, tol=1e-10):
+def motion_within_plant_limits(task, Q, tol=PLANT_LIMIT_TOL):
     """Whether each whole motion ``q_rest + s(t) (q_v - q_rest)`` stays within the limits the
     plant itself reports (``GetPositionLowerLimits`` / ``Upper``), to ``tol``; shape (N,).
 

@@ -5,6 +5,12 @@ import numpy as np
 from taskmp_drake.demos.solver import _check_q_ref
 
 POLISH_GROUP = 8  # demos per MathematicalProgram in the Drake polish (measured fastest, 7-link)
+#: A polished posture is kept when its numpy residual is at most POLISH_FEASIBLE and its distance
+#: to q_ref grew by at most the relative NORM_SLACK; it is feasible when the program's own
+#: constraint (``EvalBinding``) is within PROGRAM_FEASIBLE
+POLISH_FEASIBLE = 1e-10
+NORM_SLACK = 1e-12
+PROGRAM_FEASIBLE = 1e-9
 
 
 def _polish(task, X, Q, group=POLISH_GROUP, q_ref=None, limits=None, from_outside=False):
@@ -70,16 +76,16 @@ def _polish(task, X, Q, group=POLISH_GROUP, q_ref=None, limits=None, from_outsid
         Q1 = result.GetSolution(qv).reshape(k, n)
         keep = (
             np.all(np.isfinite(Q1), axis=1)
-            & (np.abs(task.residual(np.nan_to_num(Q1), Xg)).max(axis=1) <= 1e-10)
+            & (np.abs(task.residual(np.nan_to_num(Q1), Xg)).max(axis=1) <= POLISH_FEASIBLE)
         )
         if not from_outside:
-            keep &= np.sum((Q1 - Rg) ** 2, 1) <= np.sum((Qg - Rg) ** 2, 1) * (1 + 1e-12)
+            keep &= np.sum((Q1 - Rg) ** 2, 1) <= np.sum((Qg - Rg) ** 2, 1) * (1 + NORM_SLACK)
         if limits is not None:
             keep &= np.all((Q1 >= limits[0]) & (Q1 <= limits[1]), axis=1)
         Q_out[sl][keep] = Q1[keep]
         changed[sl] = keep & np.any(Q1 != Qg, axis=1)
         viol = np.abs(prog.EvalBinding(binding, Q_out[sl].reshape(-1))).reshape(k, m)
-        feasible[sl] = viol.max(axis=1) <= 1e-9
+        feasible[sl] = viol.max(axis=1) <= PROGRAM_FEASIBLE
         if limits is not None:
             feasible[sl] &= np.all((Q_out[sl] >= limits[0]) & (Q_out[sl] <= limits[1]), axis=1)
     return {"q": Q_out, "feasible": feasible, "changed": changed}

@@ -30,12 +30,22 @@ NEAR_STEP = 1e-3
 #: Step lengths of the backtracking line search, and its Armijo sufficient-decrease factor
 LINE_SEARCH_ALPHAS = 0.5 ** np.arange(12)
 ARMIJO = 1e-4
+#: Newton-KKT convergence: max |r| at most KKT_TOL and max |Z^T (q - q_ref)| at most STATIONARITY_TOL
+KKT_TOL = 1e-11
+STATIONARITY_TOL = 1e-9
+#: Gauss-Newton's relative ridge on J J^T (exactly singular postures stay solvable)
+GN_RIDGE = 1e-13
+#: Floor of |diag R| in the QR factor of J^T (a singular posture gives a large but finite step)
+R_FLOOR = 1e-10
+#: Candidates within TIE_REL (relative) + TIE_ABS of the smallest norm tie; the lowest index wins
+TIE_REL = 1e-9
+TIE_ABS = 1e-12
 #: The l1 merit's penalty exceeds twice the largest multiplier by this
 MERIT_MARGIN = 1e-3
 
 
-def solve_min_norm(task: Task, X: ArrayLike, Q0: ArrayLike, max_iter: int = 100, tol: float = 1e-11,
-                   stat_tol=1e-9, eig_floor=1e-2, correction=True, q_ref: ArrayLike | None = None,
+def solve_min_norm(task: Task, X: ArrayLike, Q0: ArrayLike, max_iter: int = 100, tol: float = KKT_TOL,
+                   stat_tol=STATIONARITY_TOL, eig_floor=1e-2, correction=True, q_ref: ArrayLike | None = None,
                    max_step=None) -> tuple:
     """Batched Newton-KKT solve of ``min |q - q_ref|^2 s.t. task.residual(q, x) = 0`` per row.
 
@@ -261,8 +271,8 @@ def gauss_newton(task: Task, X: ArrayLike, Q0: ArrayLike, q_ref: ArrayLike | Non
             qa, qra, Xa = Q[active], q_ref[active], X[active]
         r, J = task.residual_and_jacobian(qa, Xa, check=False)
         A = J @ np.swapaxes(J, 1, 2)  # (k, m, m)
-        # a relative 1e-13 ridge keeps exactly singular postures (the iiwa upright) solvable
-        A += (1e-13 * np.einsum("kii->k", A) + 1e-300)[:, None, None] * eye
+        # a relative GN_RIDGE keeps exactly singular postures (the iiwa upright) solvable
+        A += (GN_RIDGE * np.einsum("kii->k", A) + 1e-300)[:, None, None] * eye
         b = np.einsum("kmn,kn->km", J, qa - qra) - r
         d = qra + np.einsum("kmn,km->kn", J, _solve(A, b)) - qa
         size = np.abs(d).max(-1)
@@ -388,9 +398,9 @@ def _kkt_pieces(task, q, X, q_ref):
     Qf, R = np.linalg.qr(np.swapaxes(J, 1, 2), mode="complete")  # (k, n, n), (k, n, m)
     R = R[:, :m, :].copy()
     diag = np.einsum("kii->ki", R)
-    small = np.abs(diag) < 1e-10
+    small = np.abs(diag) < R_FLOOR
     if np.any(small):
-        R[:, np.arange(m), np.arange(m)] = np.where(small, np.where(diag < 0, -1e-10, 1e-10), diag)
+        R[:, np.arange(m), np.arange(m)] = np.where(small, np.where(diag < 0, -R_FLOOR, R_FLOOR), diag)
     Y, Z = Qf[..., :m], Qf[..., m:]
     # lam = -R^-1 Y^T (q - q_ref)
     lam = -_solve(R, np.einsum("knm,kn->km", Y, q - q_ref))
@@ -452,5 +462,5 @@ def _best_candidate(norms, ok):
     """
     big = np.where(ok, norms, np.inf)
     low = big.min(axis=1, keepdims=True)
-    near = ok & (big <= low * (1 + 1e-9) + 1e-12)
+    near = ok & (big <= low * (1 + TIE_REL) + TIE_ABS)
     return near.argmax(axis=1), ok.any(axis=1)

@@ -21,6 +21,8 @@ TASKS = Registry("task")
 
 #: The quantities a via-constraint row may prescribe (:class:`PlantRow`)
 PLANT_QUANTITIES = ("x", "y", "z", "phi", "rx", "ry", "rz")
+#: A target this far outside an exact reach bound still counts as reachable (round-off)
+REACH_TOL = 1e-12
 
 
 class PlantRow(NamedTuple):

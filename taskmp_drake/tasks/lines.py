@@ -3,7 +3,7 @@
 import numpy as np
 
 from taskmp_drake.arms import planar_fk, planar_tip_kinematics
-from taskmp_drake.tasks.base import TASKS, PlantRow
+from taskmp_drake.tasks.base import REACH_TOL, TASKS, PlantRow
 from taskmp_drake.tasks.planar import _OnVerticalLine
 
 class _LineTipsTask(_OnVerticalLine):
@@ -99,7 +99,7 @@ class _LineTipsTask(_OnVerticalLine):
     def _reachable(self, X):
         if abs(self.x_c) > self._segments()[0]:
             return np.zeros(X.shape[:-1], dtype=bool)
-        return np.all(self._conditions(X) >= -1e-12, axis=-1)
+        return np.all(self._conditions(X) >= -REACH_TOL, axis=-1)
 
     def _check_ranges(self):
         seg = self._segments()

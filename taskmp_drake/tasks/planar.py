@@ -6,7 +6,7 @@ import numbers
 import numpy as np
 
 from taskmp_drake.arms import planar_fk, planar_tip_kinematics
-from taskmp_drake.tasks.base import TASKS, PlantRow, Task, _reach_interval
+from taskmp_drake.tasks.base import REACH_TOL, TASKS, PlantRow, Task, _reach_interval
 
 #: The wide Task2 box (x, y, phi) of earlier versions; it straddles the jump of the min-norm map
 #: at phi = 0 (see the module docstring), which makes it much harder for a single TaskMP.
@@ -46,7 +46,7 @@ class Task2(Task):
     def _reachable(self, X):
         lo, hi = _reach_interval(self.n_links - 1, self.link_length)
         d = np.linalg.norm(self._wrist(X), axis=-1)
-        return (d >= lo - 1e-12) & (d <= hi + 1e-12)
+        return (d >= lo - REACH_TOL) & (d <= hi + REACH_TOL)
 
     def _check_ranges(self):
         # For a fixed phi the wrist distance |p - L u(phi)| is convex in p = (x, y), so its maximum
@@ -175,7 +175,7 @@ class Task1(_Task1Base):
         )
 
     def _reachable(self, X):
-        return np.all(self._conditions(X) >= -1e-12, axis=-1)
+        return np.all(self._conditions(X) >= -REACH_TOL, axis=-1)
 
     def _check_ranges(self):
         corners = self._corners()  # every condition is convex in X: corners suffice
@@ -216,7 +216,7 @@ class Task1Y11(_Task1Base):
 
     def _reachable(self, X):
         # the end-effector can always stay at tip 11's height (>= 2 links after link 11)
-        return np.hypot(self.x_c, X[..., 0]) <= self._reach11 + 1e-12
+        return np.hypot(self.x_c, X[..., 0]) <= self._reach11 + REACH_TOL
 
     def _check_ranges(self):
         corners = self._corners()
@@ -255,7 +255,7 @@ class Task1Yee(_Task1Base):
         if abs(self.x_c) > self._reach11:
             return np.zeros(X.shape[:-1], dtype=bool)
         h = np.sqrt(self._reach11**2 - self.x_c**2)
-        return np.abs(X[..., 0]) <= h + self._reach_rest + 1e-12
+        return np.abs(X[..., 0]) <= h + self._reach_rest + REACH_TOL
 
     def _check_ranges(self):
         corners = self._corners()

@@ -6,7 +6,12 @@ import numpy as np
 
 from taskmp_drake._checks import as_float_array
 from taskmp_drake.arms import SPATIAL_MODELS, Arm, PlanarArm, cross3
-from taskmp_drake.tasks.base import TASKS, PlantRow, Task, _check_via_time, make_task
+from taskmp_drake.tasks.base import REACH_TOL, TASKS, PlantRow, Task, _check_via_time, make_task
+
+#: Below this angle (rad) the rotation log and its Jacobian use their series expansions
+SMALL_ANGLE = 1e-4
+#: A nominal orientation must be orthonormal to this (``R^T R = I``)
+ROTATION_TOL = 1e-9
 
 # ---------------------------------------------------------------------- spatial tasks (iiwa14)
 def _rotation_log(A):
@@ -19,21 +24,10 @@ def _rotation_log(A):
     theta = np.arccos(cos)
     vee = np.stack([A[..., 2, 1] - A[..., 1, 2], A[..., 0, 2] - A[..., 2, 0],
                     A[..., 1, 0] - A[..., 0, 1]], axis=-1)
-    small = theta < 1e-4
+    small = theta < SMALL_ANGLE
     sin = np.sin(theta)
     factor = np.where(small, 0.5 + theta**2 / 12.0, theta / (2.0 * np.where(small, 1.0, sin)))
     return factor[..., None] * vee, theta
-
-
-def _rotation_exp(phi):
-    """Rotation matrices of rotation vectors, (..., 3) -> (..., 3, 3) (Rodrigues)."""
-    theta = np.linalg.norm(phi, axis=-1)
-    small = theta < 1e-8
-    safe = np.where(small, 1.0, theta)
-    a = np.where(small, 1.0 - theta**2 / 6.0, np.sin(theta) / safe)
-    b = np.where(small, 0.5 - theta**2 / 24.0, (1.0 - np.cos(theta)) / safe**2)
-    K = _skew3(phi)
-    return np.eye(3) + a[..., None, None] * K + b[..., None, None] * (K @ K)
 
 
 def _skew3(v):
@@ -49,7 +43,7 @@ def _right_jacobian_inverse(phi, theta):
     ``J_r^-1 = I + [phi]/2 + (1/theta^2 - (1 + cos theta) / (2 theta sin theta)) [phi]^2``; the
     coefficient tends to 1/12 as theta -> 0.
     """
-    small = theta < 1e-4
+    small = theta < SMALL_ANGLE
     t = np.where(small, 1.0, theta)
     c = np.where(small, 1.0 / 12.0 + theta**2 / 720.0,
                  1.0 / t**2 - (1.0 + np.cos(t)) / (2.0 * t * np.sin(t)))
@@ -202,7 +196,6 @@ class _SpatialTask(Task):
     newton_max_step = 0.5
     _position = False
     _orientation = False
-    _ALL = _POSE_NAMES
 
     def __init_subclass__(cls, **kwargs):
         """Names, units and constraint rows follow from which parts of the pose are prescribed:
@@ -245,7 +238,7 @@ class _SpatialTask(Task):
         if nominal_rotation is None:
             nominal_rotation = spatial_task_space(arm)[0]
         R = as_float_array("nominal_rotation", nominal_rotation, shape=(3, 3))
-        if not np.allclose(R.T @ R, np.eye(3), atol=1e-9) or np.linalg.det(R) < 0:
+        if not np.allclose(R.T @ R, np.eye(3), atol=ROTATION_TOL) or np.linalg.det(R) < 0:
             raise ValueError("nominal_rotation must be a rotation matrix")
         self.nominal_rotation = R
         if ranges is None:
@@ -395,7 +388,7 @@ class _SpatialTask(Task):
             return np.ones(X.shape[:-1], dtype=bool)  # orientations alone are not restricted
         base, d_min, d_max = self.reach_bounds
         d = np.linalg.norm(X[..., :3] - base, axis=-1)
-        return (d >= d_min - 1e-12) & (d <= d_max + 1e-12)
+        return (d >= d_min - REACH_TOL) & (d <= d_max + REACH_TOL)
 
     @property
     def reach_bounds(self):
