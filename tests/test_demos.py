@@ -646,6 +646,25 @@ def test_cli_writes_and_summarises(tmp_path, capsys):
     assert isinstance(ds.task, Task1) and ds.W.shape == (5, 200)
 
 
+def test_cli_module_imports_no_solver():
+    """``taskmp demos`` stays light: importing the command's module loads neither the demos nor
+    the tasks package, and building its parser (``--help``) no Drake (a fresh interpreter, so
+    this process's imports hide nothing)."""
+    import subprocess
+    import sys
+
+    def loaded(code):
+        probe = ("; print(sorted(m for m in sys.modules if m.startswith(('taskmp_drake.demos', "
+                 "'taskmp_drake.tasks', 'pydrake'))))")
+        out = subprocess.run([sys.executable, "-c", "import sys, argparse; " + code + probe],
+                             capture_output=True, text=True, check=True)
+        return out.stdout.strip()
+
+    assert loaded("import taskmp_drake.cli.demos") == "[]"
+    parser = loaded("import taskmp_drake.cli.demos as c; c.add_arguments(argparse.ArgumentParser())")
+    assert "taskmp_drake.tasks" in parser and "pydrake" not in parser
+
+
 # ---------------------------------------------------------------------- nominal posture q_ref
 def test_nominal_posture_kkt_and_independent_check():
     """With q_ref the posture is a KKT point of min |q - q_ref|^2 (q - q_ref in the row space of

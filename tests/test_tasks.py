@@ -278,3 +278,30 @@ def test_mirror_maps_postures_to_negated_postures(tasks, name):
     np.testing.assert_allclose(np.abs(task.residual(-q, task.mirror(X))), np.abs(task.residual(q, X)),
                                atol=1e-12)
     np.testing.assert_array_equal(task.mirror(task.mirror(X)), X)
+
+
+def test_tasks_registry_refuses_a_name_twice_and_a_new_task_is_one_entry():
+    """TASKS is the one extension mechanism's Registry: a second class under a registered name is
+    refused, and a new task is one entry where its class is defined (then built by name, rebuilt
+    from its configuration, and checked on the plant through its inherited row declaration)."""
+    from taskmp_drake.demos import drake_residual_error
+    from taskmp_drake.registry import Registry
+
+    assert isinstance(TASKS, Registry)
+    with pytest.raises(ValueError, match="registered already"):
+        TASKS.register("task2", Task2)
+
+    class ShortTask2(Task2):
+        name = "task2-test-short"
+        default_ranges = {"x": (5.0, 5.5), "y": (-0.5, 0.5), "phi": (0.0, 0.5)}
+
+    TASKS.register(ShortTask2.name, ShortTask2)
+    try:
+        task = make_task("task2-test-short")
+        assert type(task) is ShortTask2 and task.ranges == ShortTask2.default_ranges
+        assert type(task_from_config(task.config())) is ShortTask2
+        X = task.sample(2, random_state=0)
+        assert np.all(drake_residual_error(task, np.zeros((2, 7)), X) > 0.1)
+    finally:
+        dict.pop(TASKS, ShortTask2.name)
+    assert "task2-test-short" not in TASKS
