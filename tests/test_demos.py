@@ -21,7 +21,7 @@ from taskmp_drake.demos import (
     time_profile,
 )
 from taskmp_drake.promp import Basis
-from taskmp_drake.tasks import Task1, Task2, make_task
+from taskmp_drake.tasks import Task, Task1, Task2, make_task
 
 VIA_TIMES = [0.5, 0.3, 0.77, 0.1]
 
@@ -237,12 +237,48 @@ def test_drake_check_catches_a_wrong_numpy_constraint():
 
 
 def test_drake_check_refuses_rows_it_cannot_rebuild():
+    from taskmp_drake.tasks import PlantRow
+
     class Renamed(Task2):
         constraint_names = ("x_ee - x", "y_ee - y", "psi_ee - phi")
+
+        def plant_constraints(self):
+            return (PlantRow("x", "ee", 0), PlantRow("y", "ee", 1), PlantRow("psi", "ee", 2))
 
     task = Renamed()
     with pytest.raises(TypeError, match="psi_ee - phi"):
         demos_mod.drake_residual_error(task, np.zeros((1, 7)), task.sample(1, 0))
+
+    class NamesOnly(Task2):  # no declaration of its own: the rows are read from the names
+        constraint_names = ("x_ee - x", "y_ee - y", "psi_ee - phi")
+        plant_constraints = Task.plant_constraints
+
+    with pytest.raises(TypeError, match="psi_ee - phi"):
+        demos_mod.drake_residual_error(NamesOnly(), np.zeros((1, 7)), task.sample(1, 0))
+
+
+def test_every_task_declares_the_plant_rows_its_names_describe():
+    """Each family's own declaration of its constraint (what the plant check rebuilds) says what
+    its row names say, and a wrong declaration is caught by the plant check."""
+    from taskmp_drake.tasks import TASKS, PlantRow, Task3, rows_from_names
+
+    for name, cls in TASKS.items():
+        if isinstance(cls, type) and issubclass(cls, Task):
+            task = make_task(name)
+            assert task.plant_constraints() == rows_from_names(task), name
+    task = Task3()
+    rows = task.plant_constraints()
+    assert rows[0] == PlantRow("x", 7, "x_c") and rows[-1] == PlantRow("y", "ee", 2)
+
+    class Swapped(Task2):  # declares y where the residual has x: the plant sees the mismatch
+        def plant_constraints(self):
+            return (PlantRow("y", "ee", 0), PlantRow("x", "ee", 1), PlantRow("phi", "ee", 2))
+
+    task = Swapped()
+    X = task.sample(3, random_state=0)
+    q = solve_postures(task, X, seed=0, polish="none")["q_v"]
+    assert np.all(demos_mod.drake_residual_error(task, q, X) > 1e-3)
+    assert np.all(demos_mod.drake_residual_error(Task2(), q, X) <= demos_mod.DRAKE_TOL)
 
 
 def test_certify_skips_snopt_only_where_certified(monkeypatch):
@@ -262,12 +298,12 @@ def test_certify_skips_snopt_only_where_certified(monkeypatch):
         calls["check"] += len(X)
         return real_check(task, Q, X)
 
-    monkeypatch.setattr(demos_mod, "_polish", polish_spy)
-    monkeypatch.setattr(demos_mod, "drake_residual_error", check_spy)
+    monkeypatch.setattr(demos_mod.postures, "_polish", polish_spy)
+    monkeypatch.setattr(demos_mod.postures, "drake_residual_error", check_spy)
     out = solve_postures(task, X, seed=0)
     assert out["solved"].all() and out["start_stats"]["snopt_polished"] == 0
     assert calls == {"snopt": 0, "check": 12}
-    monkeypatch.setattr(demos_mod, "CERT_MIN_EIG", 1e6)
+    monkeypatch.setattr(demos_mod.solver, "CERT_MIN_EIG", 1e6)
     forced = solve_postures(task, X, seed=0)
     assert forced["start_stats"]["snopt_polished"] == 12 and calls == {"snopt": 12, "check": 24}
     assert forced["solved"].all()
@@ -284,7 +320,7 @@ def test_certify_polishes_postures_near_joint_limits(monkeypatch):
     X = task.sample(6, random_state=2)
     out = solve_postures(task, X, seed=0)
     assert out["solved"].all()
-    monkeypatch.setattr(demos_mod, "LIMIT_MARGIN", 10.0)
+    monkeypatch.setattr(demos_mod.postures, "LIMIT_MARGIN", 10.0)
     near = solve_postures(task, X, seed=0)
     assert near["start_stats"]["snopt_polished"] == 6 and near["solved"].all()
     np.testing.assert_allclose(near["q_v"], out["q_v"], atol=1e-9)
@@ -313,13 +349,13 @@ def test_second_order_flags_match_independent_check(monkeypatch):
         Z = np.linalg.svd(J)[2][task.n_constraints :].T
         eig = np.linalg.eigvalsh(Z.T @ (H + H.T) / 2 @ Z).min()
         assert (eig > -1e-6) == flag
-        assert (eig > demos_mod.CERT_MIN_EIG) == cert
+        assert (eig > demos_mod.solver.CERT_MIN_EIG) == cert
         eigs.append((eig, q, x))
     # the certificate's threshold: just above a point's smallest eigenvalue it fails, just below
     # it holds (the point is already converged, so one iteration only re-tests it)
     eig, q, x = min(eigs, key=lambda e: e[0] if e[0] > 0 else np.inf)
     for factor, want in ((1.001, False), (0.999, True)):
-        monkeypatch.setattr(demos_mod, "CERT_MIN_EIG", factor * eig)
+        monkeypatch.setattr(demos_mod.solver, "CERT_MIN_EIG", factor * eig)
         again = solve_min_norm(task, x[None], q[None], max_iter=1)
         assert again["converged"][0] and again["certified"][0] == want
     monkeypatch.undo()
@@ -504,7 +540,7 @@ def test_cache_hit_corrupt_and_mismatch(tmp_path, monkeypatch):
         calls.append(1)
         return real(*a, **k)
 
-    monkeypatch.setattr(demos_mod, "solve_postures", counting)
+    monkeypatch.setattr(demos_mod.generate, "solve_postures", counting)
     hit = _small(cache_dir=tmp_path)
     assert calls == [] and np.array_equal(hit.W, ds.W) and hit.metadata == ds.metadata
 
@@ -566,7 +602,7 @@ def test_failures_replaced_and_reported(tmp_path, monkeypatch):
             out["solved"][[1, 4]] = False  # pretend two demos failed
         return out
 
-    monkeypatch.setattr(demos_mod, "solve_postures", flaky)
+    monkeypatch.setattr(demos_mod.generate, "solve_postures", flaky)
     ds = _small(cache_dir=tmp_path)
     task = ds.task
     fails = ds.metadata["failures"]
@@ -580,7 +616,7 @@ def test_failures_replaced_and_reported(tmp_path, monkeypatch):
 
 
 def test_unsolvable_raises_clear_error(tmp_path, monkeypatch):
-    monkeypatch.setattr(demos_mod, "GN_ITERATIONS", 0)  # one Newton step from the random starts
+    monkeypatch.setattr(demos_mod.postures, "GN_ITERATIONS", 0)  # one Newton step from the random starts
     with pytest.raises(RuntimeError, match=r"6 of 6 task2 demonstrations stayed unsolved.*#0"):
         _small(cache_dir=tmp_path, max_iter=1)
 
@@ -608,6 +644,25 @@ def test_cli_writes_and_summarises(tmp_path, capsys):
     assert "n = 5" in text and "correlation of y_11 and y_ee" in text and "failures replaced: 0" in text
     ds = DemoSet.load(tmp_path / "out" / "demos_task1_n5_seed2.npz")
     assert isinstance(ds.task, Task1) and ds.W.shape == (5, 200)
+
+
+def test_cli_module_imports_no_solver():
+    """``taskmp demos`` stays light: importing the command's module loads neither the demos nor
+    the tasks package, and building its parser (``--help``) no Drake (a fresh interpreter, so
+    this process's imports hide nothing)."""
+    import subprocess
+    import sys
+
+    def loaded(code):
+        probe = ("; print(sorted(m for m in sys.modules if m.startswith(('taskmp_drake.demos', "
+                 "'taskmp_drake.tasks', 'pydrake'))))")
+        out = subprocess.run([sys.executable, "-c", "import sys, argparse; " + code + probe],
+                             capture_output=True, text=True, check=True)
+        return out.stdout.strip()
+
+    assert loaded("import taskmp_drake.cli.demos") == "[]"
+    parser = loaded("import taskmp_drake.cli.demos as c; c.add_arguments(argparse.ArgumentParser())")
+    assert "taskmp_drake.tasks" in parser and "pydrake" not in parser
 
 
 # ---------------------------------------------------------------------- nominal posture q_ref
