@@ -32,6 +32,7 @@ import numpy as np
 
 from taskmp_drake.study import baselines as SB, evaluate as E, logs
 from taskmp_drake.study.config import ConfigError, StudyConfig, option, thesis
+from taskmp_drake.study.context import gate_config
 from taskmp_drake.study.data import base_task, cell_data, make_task, task_names
 from taskmp_drake.study.selection import Choice, prior_and_knn_cells, scope_option, value
 from taskmp_drake import plotting
@@ -181,20 +182,21 @@ def selection_cells(cfg):
     return prior_and_knn_cells(cfg, CHOICES)
 
 
-def selection_cell(p):
-    """Fit the product on train; its Gaussian gate and KNN (every grid value) on validation."""
+def selection_cell(p, run=None):
+    """Fit the product on train; its Gaussian gate and KNN (every grid value) on validation
+    (``run``: the :class:`~taskmp_drake.study.context.RunContext`)."""
 
-    sets, Xtr, Wtr = cell_data(p, ("train", "validation"))
+    sets, Xtr, Wtr = cell_data(p, ("train", "validation"), run)
     task, basis = sets["train"].task, sets["train"].basis
     product, info = _fit_product(p, Xtr, Wtr)
     data = {"validation": sets["validation"].X}
     rows, cache = [], {}
-    ctx = E.gate_context(task, basis, p["criterion"], p["model_seed"], len(Xtr), **_gate_prior(p))
-    gate, _ = E.fitted_gate("gaussian", product, Xtr, Wtr, ctx, cache)
+    gate, _ = G.fit_gate("gaussian", product, Xtr, Wtr, gate_config(p), task, basis, cache)
     rows += E.rows_for("product/gaussian", task, basis, E.gate_predict(product, gate), data,
                        p["trial"], info)
     for k in p["knn_grid"]:
-        gate, _ = E.fitted_gate("knn", product, Xtr, Wtr, {**ctx, "knn_neighbors": k}, cache)
+        gate, _ = G.fit_gate("knn", product, Xtr, Wtr, gate_config(p, knn_neighbors=k), task,
+                             basis, cache)
         for r in E.rows_for("product/knn", task, basis, E.gate_predict(product, gate), data,
                             p["trial"], info):
             rows.append({**r, "knn_neighbors": k})
@@ -263,11 +265,6 @@ def nearest(ks, want):
     return max(below) if below else min(ks)
 
 
-def _gate_prior(p):
-    """The re-learned Gaussian gates get the TaskMPs' covariance prior in the TaskMPs' meaning."""
-    return {"reg_covar": p["model"]["reg_covar"], "standardize": p["model"]["standardize"]}
-
-
 def _gmr_predict(Xtr, Wtr, n_components, seed, reg_covar):
     """gmr's Gaussian mixture regression: a GMM on [x, w] conditioned on x (its mean).
 
@@ -303,21 +300,22 @@ def surface_grid(task, n):
     return np.linspace(lo[0], hi[0], n), np.linspace(lo[1], hi[1], n)
 
 
-def cell(p):
+def cell(p, run=None):
     """One cell: ``model_kind`` product (every gate), single (M K, own gating; for reference also
     KNN and the exhaustive selection over its experts) or gmr (M K), M = number of sub-tasks;
-    or one baseline of :mod:`taskmp_drake.baselines` (:func:`.baselines.cell`)."""
+    or one baseline of :mod:`taskmp_drake.baselines` (:func:`.baselines.cell`). The re-learned
+    Gaussian gates get the TaskMPs' covariance prior in the TaskMPs' meaning
+    (:func:`.context.gate_config`)."""
 
     if "baseline" in p:
         return _with_groups(SB.cell(p), error_groups(p["task"]))
-    sets, Xtr, Wtr = cell_data(p, ("train", "validation", "test"))
+    sets, Xtr, Wtr = cell_data(p, ("train", "validation", "test"), run)
     task, basis = sets["train"].task, sets["train"].basis
     data = {"train": Xtr, "validation": sets["validation"].X, "test": sets["test"].X}
     K = p["n_components"]
     KM = len(sub_tasks(p["task"])) * K  # components a single model gets: the product's total
     extras = {"trained_components": KM}
-    ctx = E.gate_context(task, basis, p["criterion"], p["model_seed"], len(Xtr), **_gate_prior(p),
-                         knn_neighbors=p["knn_neighbors"], n_candidates=p["n_candidates"])
+    gates = gate_config(p)
     rows, cache = [], {}
     mask = SB.test_mask(sets, p.get("n_used"))
 
@@ -329,10 +327,10 @@ def cell(p):
         extras.update(info)
         surfaces = {}
         for name in p["gates"]:
-            gate, entry = E.fitted_gate(name, product, Xtr, Wtr, ctx, cache)
+            gate, entry = G.fit_gate(name, product, Xtr, Wtr, gates, task, basis, cache)
             rows += rows_for(f"product/{name}", task, basis, E.gate_predict(product, gate), data,
                                p["trial"], {**extras, "fk_per_query":
-                                            entry.fk_per_query(product.n_experts, ctx)})
+                                            entry.fk_per_query(product.n_experts, gates)})
             if p.get("surface"):
                 gx, gy = surface_grid(task, p["surface_grid"])
                 surfaces[name] = np.flipud(G.decision_surface(gate, gx, gy))  # row 0 = top
@@ -346,10 +344,10 @@ def cell(p):
                            {**extras, "fk_per_query": 0})
         if p["part"] == "components":
             for name, label in (("knn", "single/knn"), ("best-pair", "single/best-pair")):
-                gate, entry = E.fitted_gate(name, model, Xtr, Wtr, ctx, cache)
+                gate, entry = G.fit_gate(name, model, Xtr, Wtr, gates, task, basis, cache)
                 rows += rows_for(label, task, basis, E.gate_predict(model, gate), data,
                                    p["trial"], {**extras, "fk_per_query":
-                                                entry.fk_per_query(KM, ctx)})
+                                                entry.fk_per_query(KM, gates)})
     elif p["model_kind"] == "gmr":
         t0 = time.perf_counter()
         predict = _gmr_predict(Xtr, Wtr, KM, p["model_seed"], p["model"]["reg_covar"])
@@ -394,7 +392,7 @@ def _values(task):
         [(col, f"Test MSE of {sub} ({unit})") for col, (sub, _c, unit) in groups.items()]
 
 
-def report(cfg, run_dir, rows, log):
+def report(cfg, run_dir, rows, log, run=None):
     figures, sections = [], []
     for task in cfg.tasks:
         keys = {task} | {range_key(task, r) for r in cfg.range_settings}
@@ -403,7 +401,8 @@ def report(cfg, run_dir, rows, log):
         sections += sec
     comp = [r for r in rows if r.get("part") == "components"]
     figures += logs.examples(log, run_dir, cfg, comp, "product/knn" if "knn" in cfg.gates
-                             else f"product/{cfg.gates[0]}")
+                             else f"product/{cfg.gates[0]}",
+                             cache_dir=None if run is None else run.cache_dir)
     return figures, sections
 
 

@@ -144,6 +144,54 @@ def check_value(name, value, md):
     raise AssertionError(f"unknown option kind {kind!r}")
 
 
+@dataclass(frozen=True)
+class ModelConfig:
+    """Options of every TaskMP of a study (``reg_covar`` as selected on validation or given).
+
+    A cell's parameters hold :meth:`options` (the dict its key hashes); a cell rebuilds the typed
+    object with :meth:`from_options`."""
+
+    ridge: float
+    reg_covar: float
+    standardize: bool
+    tol: float
+    max_iter: int
+    n_init: int
+
+    def options(self):
+        """Keyword arguments of ``TaskMP`` / ``ProductTaskMP.fit_split`` (a cell's ``"model"``)."""
+        return {"ridge": self.ridge, "reg_covar": float(self.reg_covar),
+                "standardize": self.standardize, "tol": self.tol, "max_iter": self.max_iter,
+                "n_init": self.n_init}
+
+    @classmethod
+    def from_options(cls, options):
+        return cls(**options)
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    """Options of every demonstration set of a study; ``arm`` the spatial tasks' arm
+    (:meth:`StudyConfig.model_spec`) or None (each task's own)."""
+
+    n_basis: int
+    n_times: int
+    weight_fit: str
+    arm: dict | None = None
+
+    def options(self):
+        """A cell's ``"demos"``: the arm only when given, so cell keys and caches stay as they
+        were without one."""
+        out = {"n_basis": self.n_basis, "n_times": self.n_times, "weight_fit": self.weight_fit}
+        if self.arm is not None:
+            out["arm"] = self.arm
+        return out
+
+    @classmethod
+    def from_options(cls, options):
+        return cls(**options)
+
+
 def _task_choices():
     return task_names()
 
@@ -281,18 +329,25 @@ class StudyConfig:
             p[f"n_{split}"] = getattr(self, f"n_{split}")
         return p
 
+    def model_config(self, reg_covar):
+        """The typed options of every TaskMP (:class:`ModelConfig`, ``reg_covar`` as selected or
+        given)."""
+        return ModelConfig(ridge=self.ridge, reg_covar=reg_covar, standardize=self.standardize,
+                           tol=self.tol, max_iter=self.max_iter, n_init=self.n_init)
+
     def model_options(self, reg_covar):
-        """Keyword arguments of every TaskMP (``reg_covar`` as selected or given)."""
-        return {"ridge": self.ridge, "reg_covar": float(reg_covar), "standardize": self.standardize,
-                "tol": self.tol, "max_iter": self.max_iter, "n_init": self.n_init}
+        """Keyword arguments of every TaskMP (``model_config(reg_covar).options()``)."""
+        return self.model_config(reg_covar).options()
+
+    def demo_config(self):
+        """The typed options of every demonstration set (:class:`DemoConfig`); with --model also
+        the arm (:meth:`model_spec`), so cell keys and caches differ by model."""
+        return DemoConfig(n_basis=self.n_basis, n_times=self.n_times, weight_fit=self.weight_fit,
+                          arm=None if self.model is None else self.model_spec())
 
     def demo_options(self):
-        """Options of every demonstration set; with --model also the arm (:meth:`model_spec`),
-        so cell keys and caches differ by model (and stay as before without one)."""
-        out = {"n_basis": self.n_basis, "n_times": self.n_times, "weight_fit": self.weight_fit}
-        if self.model is not None:
-            out["arm"] = self.model_spec()
-        return out
+        """Options of every demonstration set (``demo_config().options()``)."""
+        return self.demo_config().options()
 
     #: fields left out of :meth:`to_json` (config.json, the run id) while None, so runs without
     #: them keep their identity
@@ -371,5 +426,4 @@ def build(cls, quick=False, **given):
     values.update(given)
     cfg = cls(**values)
     cfg._preset = "quick" if quick else "full"
-    cfg._given = sorted(given)
     return cfg

@@ -63,42 +63,38 @@ def make_task(key, arm=None):
     return _make(key)
 
 
+# Deprecated: the cache folder and jobs as process state, for study modules whose cells take no
+# run context yet (``cell(p)``); the runner still sets them. Typed path: ``cell(p, run)`` with a
+# :class:`~taskmp_drake.study.context.RunContext`, ``cell_data(p, splits, run)``.
 _CACHE = {"dir": None}
-
-
-def use_cache_dir(cache_dir):
-    """Set the demonstration cache folder of this process's study cells (None: the default).
-
-    The runner calls it in every process before a cell runs: the folder is not a cell parameter,
-    so it is not part of a cell's key or a run's identity.
-    """
-    _CACHE["dir"] = None if cache_dir is None else str(cache_dir)
-
-
 _JOBS = {"n": None}
 
 
+def use_cache_dir(cache_dir):
+    """Deprecated (pass a RunContext): set the demonstration cache folder of this process's cells."""
+    _CACHE["dir"] = None if cache_dir is None else str(cache_dir)
+
+
 def use_jobs(n_jobs):
-    """Set the processes this (parent) process may use to generate datasets before a sweep
-    (None or -1: all cores); the runner calls it with the run's ``n_jobs``."""
+    """Deprecated (pass a RunContext): set the processes the parent may use to generate datasets."""
     _JOBS["n"] = n_jobs
 
 
 def current_jobs():
-    """The processes set by :func:`use_jobs`, as a count."""
+    """Deprecated (``RunContext.jobs``): the processes set by :func:`use_jobs`, as a count."""
     n = _JOBS["n"]
     return (os.cpu_count() or 1) if n in (None, -1) else n
 
 
 def current_cache_dir():
-    """The folder set by :func:`use_cache_dir` (None: the demos default)."""
+    """Deprecated (``RunContext.cache_dir``): the folder set by :func:`use_cache_dir`."""
     return _CACHE["dir"]
 
 
 def load_demos(task_key, n, seed, demos, cache_dir=None, progress=False, n_jobs=1):
     """The cached demonstration set of (task key, n, seed); generated if missing.
 
-    ``cache_dir`` None: the folder set by :func:`use_cache_dir`, else the demos default.
+    ``cache_dir`` None: the demos default (or, deprecated, the folder set by :func:`use_cache_dir`).
 
     Returns
     -------
@@ -132,14 +128,17 @@ def prepare(cfg, cache_dir=None, progress=False, n_jobs=None, splits=("train", "
     return time.perf_counter() - start
 
 
-def cell_data(p, splits=("train", "test")):
+def cell_data(p, splits=("train", "test"), run=None):
     """The demonstration sets of a cell: ``{split: DemoSet}`` plus the training arrays cut to
-    ``n_used``. A cell receives the seeds of exactly the splits it may read: selection cells get
-    no test seed (and so cannot load test data)."""
+    ``n_used``, read from ``run.cache_dir`` (``run`` a
+    :class:`~taskmp_drake.study.context.RunContext`; None: deprecated, the folder set by
+    :func:`use_cache_dir`). A cell receives the seeds of exactly the splits it may read:
+    selection cells get no test seed (and so cannot load test data)."""
     out = {}
+    cache_dir = None if run is None else run.cache_dir
     for split in splits:
         seed = p[f"{split}_seed"]
-        out[split] = load_demos(p["task"], p[f"n_{split}"], seed, p["demos"])
+        out[split] = load_demos(p["task"], p[f"n_{split}"], seed, p["demos"], cache_dir)
     n_used = p.get("n_used", p["n_train"])
     Xtr, Wtr = out["train"].X[:n_used], out["train"].W[:n_used]
     return out, Xtr, Wtr

@@ -128,8 +128,8 @@ def selection_cells(cfg):
             for K in cfg.selection_components for t in range(cfg.trials)]
 
 
-def selection_cell(p):
-    sets, Xtr, Wtr = cell_data(p, ("train", "validation"))
+def selection_cell(p, run=None):
+    sets, Xtr, Wtr = cell_data(p, ("train", "validation"), run)
     pom, _hist, extras = _fit(p, "naive", Xtr, Wtr)
     return _evaluate(pom, "naive", ("gaussian",), p, sets["train"].task, sets["train"].basis,
                      {"validation": sets["validation"].X}, extras)
@@ -143,8 +143,8 @@ def cells(cfg, chosen):
             for t in range(cfg.trials)]
 
 
-def cell(p):
-    sets, Xtr, Wtr = cell_data(p, ("train", "validation", "test"))
+def cell(p, run=None):
+    sets, Xtr, Wtr = cell_data(p, ("train", "validation", "test"), run)
     kind = p["model_kind"]
     pom, hist, extras = _fit(p, kind, Xtr, Wtr)
     data = {"train": Xtr, "validation": sets["validation"].X, "test": sets["test"].X}
@@ -174,7 +174,7 @@ def mstep_notes(cfg, rows):
             + ": their M-steps stopped short (status in results.csv); those cells are not global."]
 
 
-def report(cfg, run_dir, rows, log):
+def report(cfg, run_dir, rows, log, run=None):
     figures = []
     kinds = ["naive"] + list(cfg.solvers)
     colours = {"naive": "tab:green", "convex": "tab:red", "cholesky": "tab:blue"}
@@ -205,7 +205,8 @@ def report(cfg, run_dir, rows, log):
             run_dir / "fig18_expert_learning_loglik.png", hists,
             f"Task1: expert learning, {K} components per set (trial 0)"))
     figures += logs.examples(log, run_dir, cfg, rows, f"{cfg.solvers[0]}/best-pair"
-                             if "best-pair" in cfg.gates else f"{cfg.solvers[0]}/{cfg.gates[0]}")
+                             if "best-pair" in cfg.gates else f"{cfg.solvers[0]}/{cfg.gates[0]}",
+                             cache_dir=None if run is None else run.cache_dir)
     Ks = [(str(k), {"n_components": k}) for k in cfg.components]
     methods = [f"{k}/{g}" for g in cfg.gates for k in kinds]
     tables = [

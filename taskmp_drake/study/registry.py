@@ -3,20 +3,28 @@
 Study modules import the study package's shared modules (config, data, runner, ...), and the
 runner looks cell functions up here by study name, so the registry imports study modules lazily
 by name (:func:`importlib.import_module`) -- the one place where a study is named.
+
+Adding a study is one module (its ``Config``, ``CHOICES``, ``selection_cells``, ``selection_cell``,
+``cells``, ``cell`` and ``report``; see the package docstring) plus one call::
+
+    from taskmp_drake.study.registry import STUDIES
+
+    STUDIES.register("my-study", "my_package.my_study")
 """
 
 from importlib import import_module
 
+from taskmp_drake.registry import Registry
 from taskmp_drake.study.config import NOT_GIVEN, ConfigError, build, preset
 
-#: Study name -> module (``taskmp_drake.study.<module>``).
-STUDIES = {
+#: Study name -> its module's import name (a :class:`~taskmp_drake.registry.Registry`).
+STUDIES = Registry("study", {
     "single": "taskmp_drake.study.single",
     "combination": "taskmp_drake.study.combination",
     "expert-learning": "taskmp_drake.study.expert_learning",
     "composition": "taskmp_drake.study.composition",
     "blending": "taskmp_drake.study.blending",
-}
+})
 
 
 def get(name):
@@ -45,8 +53,11 @@ def make_config(study, quick=False, cache_dir=None, **options):
 
     Options left out or equal to :data:`NOT_GIVEN` take the preset's / field's default; ``None``
     is a value (e.g. ``reg_covar=None``: choose it on validation data). When ``n_train`` is given
-    and ``sizes`` is not (combination), the size sweep is cut to ``n_train``. ``cache_dir`` (the
-    demonstration cache) travels with the configuration but is not part of it.
+    and ``sizes`` is not (combination), the size sweep is cut to ``n_train``.
+
+    ``cache_dir`` is deprecated: pass the demonstration cache to ``run_study(cfg, cache_dir=...)``
+    (it reaches the cells in their :class:`~taskmp_drake.study.context.RunContext`); given here it
+    is kept beside the configuration (not part of it) as the run's default.
     """
     cfg = _make_config(study, quick, **options)
     cfg._cache_dir = None if cache_dir is None else str(cache_dir)

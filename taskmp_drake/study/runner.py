@@ -5,9 +5,9 @@ docstring for the interface) through :func:`taskmp_drake.study.get`.
 """
 
 import csv
+import inspect
 import io
 import json
-import os
 import time
 import warnings
 from functools import partial
@@ -18,6 +18,7 @@ from taskmp_drake._paths import git_commit
 from taskmp_drake.fileio import FolderLock, atomic_write, check_writable_dir
 from taskmp_drake.study import baselines, config as C, data, logs, selection, tables
 from taskmp_drake.runlog import RunLog
+from taskmp_drake.study.context import RunContext
 from taskmp_drake.study.registry import CELL_FUNCTIONS, get
 from taskmp_drake.sweep import Cell, connect, read_store, run_sweep
 
@@ -71,13 +72,25 @@ def check_scheduler(scheduler, connect_timeout=5.0):
         close()
 
 
-def call_cell(kind, study, cache_dir, p):
-    """Run one cell of ``study`` in this process: ``kind`` "cell" (``CELL_FUNCTIONS``) or
-    "selection" (the module's ``selection_cell``), reading demonstrations from ``cache_dir``."""
+def _takes_run(fn):
+    """Whether cell function ``fn`` takes the run context (``fn(p, run)``)."""
+    try:
+        return "run" in inspect.signature(fn).parameters
+    except (TypeError, ValueError):
+        return False
 
-    data.use_cache_dir(cache_dir)
+
+def call_cell(kind, study, run, p):
+    """Run one cell of ``study`` in this process: ``kind`` "cell" (``CELL_FUNCTIONS``) or
+    "selection" (the module's ``selection_cell``), with the run context ``run`` (a
+    :class:`~taskmp_drake.study.context.RunContext`; a cache folder or None is accepted,
+    deprecated). A cell function is called ``fn(p, run=run)`` when it takes ``run``, else
+    ``fn(p)`` (deprecated: it then reads the folder :func:`.data.use_cache_dir` set)."""
+    if not isinstance(run, RunContext):
+        run = RunContext(cache_dir=None if run is None else str(run))
+    data.use_cache_dir(run.cache_dir)  # deprecated process state, for cells without ``run``
     fn = CELL_FUNCTIONS[study] if kind == "cell" else get(study).selection_cell
-    return fn(p)
+    return fn(p, run=run) if _takes_run(fn) else fn(p)
 
 
 def run_dir_of(cfg, out="logs", run_id=None):
@@ -176,6 +189,16 @@ def _chosen_fixed(cfg, choices):
     return {ch.param: {t: getattr(cfg, ch.param) for t in cfg.tasks} for ch in choices}
 
 
+def run_context(cfg, cache_dir=None, n_jobs=None):
+    """The :class:`~taskmp_drake.study.context.RunContext` of a run: ``cache_dir`` resolved to an
+    absolute folder (None: deprecated, the one given to ``make_config``, else the demos
+    default)."""
+    if cache_dir is None:
+        cache_dir = getattr(cfg, "_cache_dir", None)  # deprecated: make_config(cache_dir=...)
+    return RunContext(cache_dir=None if cache_dir is None else str(Path(cache_dir).resolve()),
+                      n_jobs=n_jobs)
+
+
 def run(cfg, out="logs", run_id=None, n_jobs=None, scheduler=None, progress=False,
         connect_timeout=5.0, cache_dir=None, report_only=False):
     """Run (or resume) a study and write every artefact of its run folder.
@@ -192,7 +215,7 @@ def run(cfg, out="logs", run_id=None, n_jobs=None, scheduler=None, progress=Fals
         As :func:`taskmp_drake.sweep.run_sweep`.
     cache_dir : str or Path, optional
         Demonstration cache (default ``$TASKMP_CACHE_DIR`` or ``logs/cache``); not part of the
-        run's identity.
+        run's identity. It reaches the cells in their :class:`~.context.RunContext`.
     report_only : bool
         Compute nothing: write ``results.csv``, the figures and ``summary.md`` from the cells
         finished so far (an interrupted run; needs its finished selection). The summary says how
@@ -208,11 +231,8 @@ def run(cfg, out="logs", run_id=None, n_jobs=None, scheduler=None, progress=Fals
     start = time.perf_counter()
     module = get(cfg.STUDY)
     check_scheduler(scheduler, connect_timeout)
-    if cache_dir is None:
-        cache_dir = getattr(cfg, "_cache_dir", None)
-    cache_dir = None if cache_dir is None else str(Path(cache_dir).resolve())
-    cfg._cache_dir = cache_dir
-    data.use_cache_dir(cache_dir)
+    ctx = run_context(cfg, cache_dir, n_jobs)
+    data.use_cache_dir(ctx.cache_dir)  # deprecated process state, for studies without ``run``
     data.use_jobs(n_jobs)
     run_dir = check_output_dir(run_dir_of(cfg, check_output_dir(out), run_id))
     # the folder lock guards every store in the folder: the stores take no lock of their own
@@ -220,95 +240,123 @@ def run(cfg, out="logs", run_id=None, n_jobs=None, scheduler=None, progress=Fals
                  connect_timeout=connect_timeout, lock=False)
     with FolderLock(run_dir):  # held for the whole run, before anything in the folder is touched
         write_config(cfg, run_dir)
-        now = code_identity()
-        codes = record_code(run_dir, computes=not report_only, now=now)
-        others = [c for c in codes if c != now]
-        if others and not report_only:
-            warnings.warn(f"{run_dir}: finished cells were computed by other code "
-                          f"({', '.join(others)}) than this invocation ({now}); they are "
-                          "resumed as they are -- pass another --run-id to recompute everything",
-                          stacklevel=2)
-        # ---- selection on validation data (no test seed reaches these cells)
-        choices = module.CHOICES
-        data_seconds = 0.0 if report_only else data.prepare(cfg, cache_dir, progress, n_jobs,
-                                                              ("train", "validation"))
-        if report_only:
-            path = run_dir / "selection.json"
-            if not path.exists():
-                raise ValueError(f"{run_dir} has no finished selection (selection.json): nothing "
-                                 "to report; run without --report-only")
-            saved = json.loads(path.read_text())
-            chosen, sel_table, sel_rows = saved["chosen"], saved["table"], []
-        elif all(getattr(cfg, ch.param) is not None for ch in choices):
-            chosen, sel_table, sel_rows = _chosen_fixed(cfg, choices), [], []
-        else:
-            sel_cells = module.selection_cells(cfg)
-            sel_rows = run_sweep(partial(call_cell, "selection", cfg.STUDY, cache_dir), sel_cells,
-                                 run_dir / "selection.jsonl", **sweep)
-            sel_rows = logs.strip_artefacts(sel_rows)
-            chosen, sel_table = selection.choose(cfg, choices, sel_rows)
-            atomic_write(run_dir / "selection.csv", csv_text(sel_rows))
-        sel_md = selection.markdown(cfg, choices, sel_table) if sel_table else \
-            "Every selected hyper-parameter was given: " + ", ".join(
-                f"`{ch.param}` = {getattr(cfg, ch.param)!r}" for ch in choices)
-        if not report_only:
-            atomic_write(run_dir / "selection.json", json.dumps(
+        codes = _record_code(run_dir, report_only)
+        sel = _selection_phase(cfg, module, run_dir, ctx, sweep, progress, report_only)
+        final = _final_phase(cfg, module, run_dir, ctx, sel["chosen"], sweep, progress,
+                             report_only)
+        seconds = time.perf_counter() - start
+        cells, sections = final["cells"], final["sections"]
+        specs = [t for s in sections for t in s["tables"]]
+        atomic_write(run_dir / "tables.json", json.dumps(specs, indent=1) + "\n")
+        atomic_write(run_dir / "summary.md", summary(
+            cfg, run_dir, sections, final["table"], sel["md"], sel["chosen"], seconds,
+            sel["data_seconds"] + final["data_seconds"], len(cells), len(final["computed"]),
+            final["n_done"], codes))
+    return {"run_dir": run_dir, "rows": final["rows"], "chosen": sel["chosen"],
+            "n_cells": len(cells), "n_computed": len(final["computed"]), "seconds": seconds,
+            "data_seconds": sel["data_seconds"] + final["data_seconds"],
+            "files": sorted(p.name for p in run_dir.iterdir())}
+
+
+def _record_code(run_dir, report_only):
+    """:func:`record_code`, warning when finished cells were computed by other code."""
+    now = code_identity()
+    codes = record_code(run_dir, computes=not report_only, now=now)
+    others = [c for c in codes if c != now]
+    if others and not report_only:
+        warnings.warn(f"{run_dir}: finished cells were computed by other code "
+                      f"({', '.join(others)}) than this invocation ({now}); they are "
+                      "resumed as they are -- pass another --run-id to recompute everything",
+                      stacklevel=3)
+    return codes
+
+
+def _selection_phase(cfg, module, run_dir, ctx, sweep, progress, report_only):
+    """Selection on validation data (no test seed reaches these cells): the chosen values, the
+    selection's markdown and the seconds spent preparing train and validation sets."""
+    choices = module.CHOICES
+    data_seconds = 0.0 if report_only else data.prepare(cfg, ctx.cache_dir, progress,
+                                                          ctx.n_jobs, ("train", "validation"))
+    if report_only:
+        path = run_dir / "selection.json"
+        if not path.exists():
+            raise ValueError(f"{run_dir} has no finished selection (selection.json): nothing "
+                             "to report; run without --report-only")
+        saved = json.loads(path.read_text())
+        chosen, sel_table = saved["chosen"], saved["table"]
+    elif all(getattr(cfg, ch.param) is not None for ch in choices):
+        chosen, sel_table = _chosen_fixed(cfg, choices), []
+    else:
+        sel_rows = run_sweep(partial(call_cell, "selection", cfg.STUDY, ctx),
+                             module.selection_cells(cfg), run_dir / "selection.jsonl", **sweep)
+        sel_rows = logs.strip_artefacts(sel_rows)
+        chosen, sel_table = selection.choose(cfg, choices, sel_rows)
+        atomic_write(run_dir / "selection.csv", csv_text(sel_rows))
+    sel_md = selection.markdown(cfg, choices, sel_table) if sel_table else \
+        "Every selected hyper-parameter was given: " + ", ".join(
+            f"`{ch.param}` = {getattr(cfg, ch.param)!r}" for ch in choices)
+    if not report_only:
+        atomic_write(run_dir / "selection.json", json.dumps(
             {"rule": selection.RULE, "grids": {ch.param: selection.candidates(cfg, ch)
                                                for ch in choices},
              "chosen": chosen, "table": sel_table}, indent=2, sort_keys=True) + "\n")
-            atomic_write(run_dir / "selection.md", f"# Selection on validation data\n\n{sel_md}\n")
-        # ---- final cells (train, validation, test)
-        if not report_only:
-            data_seconds += data.prepare(cfg, cache_dir, progress, n_jobs, ("test",))
-        cells = module.cells(cfg, chosen)
-        store = run_dir / "cells.jsonl"
-        finished = read_store(store)
-        computed = []
-        with RunLog(run_dir, f"{cfg.STUDY}-{run_dir.name}") as log:
-            log.log_json("/config", cfg.to_json())
-            for rec in finished.values():  # cells of earlier runs go to the new log first
-                logs.cell(log, [{**rec["params"], **r} for r in rec["rows"]])
+        atomic_write(run_dir / "selection.md", f"# Selection on validation data\n\n{sel_md}\n")
+    return {"chosen": chosen, "md": sel_md, "data_seconds": data_seconds}
 
-            def on_result(cell, rows):
-                computed.append(cell.key)
-                logs.cell(log, rows)
 
-            if report_only:
+def _final_phase(cfg, module, run_dir, ctx, chosen, sweep, progress, report_only):
+    """The final cells (train, validation, test), their log, ``results.csv`` and the study's
+    report (figures and sections)."""
+    data_seconds = 0.0 if report_only else data.prepare(cfg, ctx.cache_dir, progress,
+                                                          ctx.n_jobs, ("test",))
+    cells = module.cells(cfg, chosen)
+    store = run_dir / "cells.jsonl"
+    finished = read_store(store)
+    computed = []
+    with RunLog(run_dir, f"{cfg.STUDY}-{run_dir.name}") as log:
+        log.log_json("/config", cfg.to_json())
+        for rec in finished.values():  # cells of earlier runs go to the new log first
+            logs.cell(log, [{**rec["params"], **r} for r in rec["rows"]])
 
-                keys = [Cell(c).key for c in cells]
-                rows = [{**finished[k]["params"], **r} for k in keys if k in finished
-                        for r in finished[k]["rows"]]
-            else:
-                rows = run_sweep(partial(call_cell, "cell", cfg.STUDY, cache_dir), cells, store,
-                                 on_result=on_result, **sweep)
-            # rows a study derives from its cells (e.g. the K chosen per trial on validation)
-            derived = getattr(module, "derived_rows", None)
-            if derived is not None:
-                extra = derived(cfg, rows)
-                logs.cell(log, extra)
-                rows = rows + extra
-            # every study's summary shows the representation floor: from its floor cells, else
-            # (a study without them) from the test sets it declares
-            floor = [] if any(c.get("baseline") == baselines.FLOOR for c in cells) \
-                else baselines.floor_rows(cfg)
-            if floor:
-                logs.cell(log, floor)
-                rows = rows + floor
-            table = logs.strip_artefacts(rows)
-            atomic_write(run_dir / "results.csv", csv_text(table))
-            figures, sections = module.report(cfg, run_dir, rows, log)
-            if floor:
-                sections = sections + [baselines.floor_section(cfg, floor)]
-        seconds = time.perf_counter() - start
-        specs = [t for s in sections for t in s["tables"]]
-        atomic_write(run_dir / "tables.json", json.dumps(specs, indent=1) + "\n")
-        n_done = len(cells) if not report_only else sum(Cell(c).key in finished for c in cells)
-        atomic_write(run_dir / "summary.md", summary(cfg, run_dir, sections, table, sel_md, chosen,
-                                                     seconds, data_seconds, len(cells),
-                                                     len(computed), n_done, codes))
-    return {"run_dir": run_dir, "rows": rows, "chosen": chosen, "n_cells": len(cells),
-            "n_computed": len(computed), "seconds": seconds, "data_seconds": data_seconds,
-            "files": sorted(p.name for p in run_dir.iterdir())}
+        def on_result(cell, rows):
+            computed.append(cell.key)
+            logs.cell(log, rows)
+
+        if report_only:
+            keys = [Cell(c).key for c in cells]
+            rows = [{**finished[k]["params"], **r} for k in keys if k in finished
+                    for r in finished[k]["rows"]]
+        else:
+            rows = run_sweep(partial(call_cell, "cell", cfg.STUDY, ctx), cells, store,
+                             on_result=on_result, **sweep)
+        rows, floor = _derived_and_floor(cfg, module, cells, rows, log)
+        table = logs.strip_artefacts(rows)
+        atomic_write(run_dir / "results.csv", csv_text(table))
+        report = module.report
+        _figures, sections = report(cfg, run_dir, rows, log, run=ctx) if _takes_run(report) \
+            else report(cfg, run_dir, rows, log)
+        if floor:
+            sections = sections + [baselines.floor_section(cfg, floor)]
+    n_done = len(cells) if not report_only else sum(Cell(c).key in finished for c in cells)
+    return {"cells": cells, "rows": rows, "table": table, "sections": sections,
+            "computed": computed, "n_done": n_done, "data_seconds": data_seconds}
+
+
+def _derived_and_floor(cfg, module, cells, rows, log):
+    """The rows plus those a study derives from its cells (e.g. the K chosen per trial on
+    validation) and the representation floor's (from its floor cells, else -- a study without
+    them -- from the test sets it declares); returns (rows, floor rows)."""
+    derived = getattr(module, "derived_rows", None)
+    if derived is not None:
+        extra = derived(cfg, rows)
+        logs.cell(log, extra)
+        rows = rows + extra
+    floor = [] if any(c.get("baseline") == baselines.FLOOR for c in cells) \
+        else baselines.floor_rows(cfg)
+    if floor:
+        logs.cell(log, floor)
+        rows = rows + floor
+    return rows, floor
 
 
 def summary(cfg, run_dir, sections, rows, sel_md, chosen, seconds, data_seconds, n_cells,

@@ -16,9 +16,14 @@ from taskmp_drake.study import baselines as SB, evaluate as E, logs
 from taskmp_drake.study.config import ConfigError, StudyConfig, option, thesis
 from taskmp_drake.study.selection import Choice, prior_and_knn_cells, scope_option, value
 from taskmp_drake import plotting
+from taskmp_drake._lazy import LazyModule
 from taskmp_drake.gate_registry import GATES
+from taskmp_drake.study.context import gate_config
 from taskmp_drake.study.data import cell_data
 from taskmp_drake.study.tables import claims_table, curve, stats_columns, table
+
+# estimators load when a cell runs, so the study configuration (--help) stays import-light
+G = LazyModule("taskmp_drake.gates")
 
 NAME = "single"
 
@@ -78,18 +83,19 @@ def selection_cells(cfg):
     return prior_and_knn_cells(cfg, CHOICES)
 
 
-def selection_cell(p):
-    """Fit on train, evaluate the own gating and KNN for every neighbour count on validation."""
+def selection_cell(p, run=None):
+    """Fit on train, evaluate the own gating and KNN for every neighbour count on validation
+    (``run``: the :class:`~taskmp_drake.study.context.RunContext`)."""
 
-    sets, Xtr, Wtr = cell_data(p, ("train", "validation"))
+    sets, Xtr, Wtr = cell_data(p, ("train", "validation"), run)
     task, basis = sets["train"].task, sets["train"].basis
     model, info = E.fit_taskmp(p["model"], p["n_components"], p["model_seed"], Xtr, Wtr)
     data = {"validation": sets["validation"].X}
     rows = E.rows_for("gating", task, basis, model.predict, data, p["trial"], info)
     cache = {}
     for k in p["knn_grid"]:
-        ctx = E.gate_context(task, basis, p["criterion"], p["model_seed"], len(Xtr), knn_neighbors=k)
-        gate, _ = E.fitted_gate("knn", model, Xtr, Wtr, ctx, cache)
+        gate, _ = G.fit_gate("knn", model, Xtr, Wtr, gate_config(p, knn_neighbors=k), task, basis,
+                             cache)
         for r in E.rows_for("knn", task, basis, E.gate_predict(model, gate), data, p["trial"], info):
             rows.append({**r, "knn_neighbors": k})
     for r in rows:
@@ -114,26 +120,28 @@ def cells(cfg, chosen):
 
 
 def gate_ctx(p, task, basis, n_train):
-    """The gate context of a final cell: the re-learned Gaussian gate of ``verified`` gets the
-    TaskMP's covariance prior in the TaskMP's meaning (the chosen ``reg_covar``, standardised)."""
+    """Deprecated (use :func:`~taskmp_drake.study.context.gate_config`): the untyped gate context
+    dict of a final cell, with the TaskMP's covariance prior in the TaskMP's meaning."""
     return E.gate_context(task, basis, p["criterion"], p["model_seed"], n_train,
                           knn_neighbors=p["knn_neighbors"], n_candidates=p["n_candidates"],
                           reg_covar=p["model"]["reg_covar"],
                           standardize=p["model"]["standardize"])
 
 
-def cell(p):
+def cell(p, run=None):
     """One TaskMP with K components, evaluated by each method on train, validation and test (or
-    one baseline of :mod:`taskmp_drake.baselines`, :func:`.baselines.cell`)."""
+    one baseline of :mod:`taskmp_drake.baselines`, :func:`.baselines.cell`). The verified gate's
+    re-learned Gaussian gate gets the cell's chosen prior in the TaskMP's meaning (the chosen
+    ``reg_covar``, standardised as the TaskMP), through :func:`.context.gate_config`."""
 
     if "baseline" in p:
         return SB.cell(p)
-    sets, Xtr, Wtr = cell_data(p, ("train", "validation", "test"))
+    sets, Xtr, Wtr = cell_data(p, ("train", "validation", "test"), run)
     task, basis = sets["train"].task, sets["train"].basis
     model, info = E.fit_taskmp(p["model"], p["n_components"], p["model_seed"], Xtr, Wtr)
     data = {"train": Xtr, "validation": sets["validation"].X, "test": sets["test"].X}
     mask = SB.test_mask(sets)
-    ctx = gate_ctx(p, task, basis, len(Xtr))
+    gates = gate_config(p)
     rows, cache = [], {}
     P = p["n_components"]
     for method in p["methods"]:
@@ -141,8 +149,8 @@ def cell(p):
         if base == "gating":
             predict, fk = model.predict, 0
         else:
-            gate, entry = E.fitted_gate(base, model, Xtr, Wtr, ctx, cache)
-            predict, fk = E.gate_predict(model, gate), entry.fk_per_query(P, ctx)
+            gate, entry = G.fit_gate(base, model, Xtr, Wtr, gates, task, basis, cache)
+            predict, fk = E.gate_predict(model, gate), entry.fk_per_query(P, gates)
         if steps:
             predict, fk = with_ik(predict, task, basis, steps), fk + steps
         rows += SB.rows_for(method, task, basis, predict, data, p["trial"],
@@ -183,7 +191,7 @@ def baseline_tables(cfg, task):
 ZOOM = {"task1": 15, "task2": 10, "task2-wide": 10}
 
 
-def report(cfg, run_dir, rows, log):
+def report(cfg, run_dir, rows, log, run=None):
     """Figures (Fig. 13/14 per task, arm motions) and summary sections with table specs."""
 
     figures, sections = [], []
@@ -251,5 +259,6 @@ def report(cfg, run_dir, rows, log):
             text.append(f"Thesis ({t['where']}): train {t['train']:.3g}, test {t['test']:.3g}.")
         sections.append({"title": f"Single TaskMP, {task} (Fig. 13, 14)", "text": text,
                          "tables": tables})
-    figures += logs.examples(log, run_dir, cfg, rows, "gating")
+    figures += logs.examples(log, run_dir, cfg, rows, "gating",
+                             cache_dir=None if run is None else run.cache_dir)
     return figures, sections
