@@ -413,3 +413,94 @@ def test_task1_split_oracle_knn_gaussian_order():
 def test_task1_split_order_full_size(K):
     mse, *_ = _task1_split(500, 100, K)
     assert mse["oracle"] <= mse["knn"] <= mse["gaussian"], mse
+
+
+# ---------------------------------------------------------------------------- extension
+
+
+NEW_GATE_MODULE = '''
+"""A gate added in one file: the class and one registration call."""
+import numpy as np
+
+from taskmp_drake.gate_registry import GATES, GateEntry
+from taskmp_drake.gates import Gate
+
+
+class LastPairGate(Gate):
+    """Always the last pair (a test gate)."""
+
+    def __init__(self, source=None, verbose=0):
+        self.source = source
+        self.verbose = verbose
+
+    def _fit(self, X, W, errors):
+        pass
+
+    def log_pair_proba(self, X):
+        X = self._check_X(X)
+        out = np.full((X.shape[0], self.n_experts_), -np.inf)
+        out[:, -1] = 0.0
+        return out
+
+
+GATES.register("test-last-pair", GateEntry(lambda config, task, basis, n_train: LastPairGate(),
+                                           colour="tab:brown", label="the last pair"))
+'''
+
+
+def test_a_gate_added_in_one_file_runs_through_the_studies_code_path(tmp_path, monkeypatch):
+    import importlib
+
+    from taskmp_drake.gate_registry import GATES, GateConfig
+    from taskmp_drake.gates import fit_gate
+    from taskmp_drake.study import evaluate as E, make_config
+
+    (tmp_path / "my_test_gate.py").write_text(NEW_GATE_MODULE)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    try:
+        importlib.import_module("my_test_gate")
+        assert "test-last-pair" in GATES
+        prod, rng = smooth_product()
+        X = rng.uniform(-1, 1, size=(40, 2))
+        W = sample_from_pairs(prod, X, rng.integers(0, prod.n_experts, 40), rng)
+        # the studies' path: typed options -> build -> fit -> predict
+        gate, entry = fit_gate("test-last-pair", prod, X, W, GateConfig(criterion="constraint"),
+                               None, None, {})
+        assert entry.fk_per_query(prod.n_experts, GateConfig(criterion="task")) == 0
+        np.testing.assert_array_equal(gate.choose(X), np.full(40, prod.n_experts - 1))
+        np.testing.assert_allclose(E.gate_predict(prod, gate)(X),
+                                   prod.pair_means(X, np.full(40, prod.n_experts - 1)))
+        # the combination study's configuration offers it at once
+        assert make_config("combination", quick=True, gates=["test-last-pair"]).gates == \
+            ["test-last-pair"]
+    finally:
+        GATES.pop("test-last-pair", None)
+        sys_modules = __import__("sys").modules
+        sys_modules.pop("my_test_gate", None)
+
+
+def test_gate_registry_refuses_a_second_gate_of_a_name_and_names_the_known_ones():
+    from taskmp_drake.gate_registry import GATES, GateEntry
+
+    with pytest.raises(ValueError, match="registered already"):
+        GATES.register("knn", GateEntry(lambda *a: None))
+    with pytest.raises(ValueError, match="unknown gate 'nope'.*best-pair"):
+        GATES.get("nope")
+
+
+def test_a_gate_needing_an_option_not_given_refuses_to_build():
+    """No silent default: the Gaussian gate needs the prior, the KNN gate its neighbours."""
+    from taskmp_drake.gate_registry import GATES, GateConfig
+
+    with pytest.raises(ValueError, match="needs GateConfig.reg_covar"):
+        GATES["gaussian"].build(GateConfig(criterion="task"), None, None, 10)
+    with pytest.raises(ValueError, match="needs GateConfig.knn_neighbors"):
+        GATES["knn"].build(GateConfig(criterion="task", reg_covar=1e-2), None, None, 10)
+    gate = GATES["verified"].build(GateConfig(criterion="task", reg_covar=3e-2, standardize=True,
+                                              n_candidates=2), None, None, 10)
+    assert (gate.n_candidates, gate.gate.reg_covar, gate.gate.standardize) == (2, 3e-2, True)
+    with pytest.raises(TypeError, match="GateConfig"):
+        GATES["knn"].build({"knn_neighbors": 3}, None, None, 10)
+    # the deprecated dict path keeps its old defaults, written out in GateConfig.from_context
+    old = GATES["gaussian"].make({"n_train": 10})
+    assert (old.reg_covar, old.standardize) == (1e-6, False)

@@ -336,7 +336,7 @@ def test_single_logs_read_back(single_run):
     assert n_checked == len(table)
 
 
-def test_rerun_skips_finished_cells_and_cache_dir_is_not_identity(single_run, tmp_path):
+def test_rerun_skips_finished_cells_and_cache_dir_is_not_identity(single_run, tmp_path, cache_dir):
     cfg, res = single_run
     before = (res["run_dir"] / "results.csv").read_text()
     lines = (res["run_dir"] / "cells.jsonl").read_text().count("\n")
@@ -345,7 +345,7 @@ def test_rerun_skips_finished_cells_and_cache_dir_is_not_identity(single_run, tm
     import shutil
 
     cache2 = tmp_path / "cache-copy"
-    shutil.copytree(cfg._cache_dir, cache2)
+    shutil.copytree(cache_dir, cache2)
     again = S.run_study(cfg, out=res["run_dir"].parent.parent, n_jobs=1, progress=False,
                         cache_dir=cache2)
     assert again["run_dir"] == res["run_dir"]
@@ -1156,3 +1156,58 @@ def test_resuming_cells_of_other_code_warns_and_the_summary_names_both(tmp_path,
         S.run_study(cfg, out=tmp_path, n_jobs=1, progress=False, cache_dir=cache_dir)
     text = (run_dir / "summary.md").read_text()
     assert "`taskmp_drake 0.0.1 @ 000000000000`" in text and f"`{code_identity()}`" in text
+
+
+# ---------------------------------------------------------------------------- typed path
+
+
+def test_single_study_verified_gate_gets_the_chosen_prior_in_its_cell(single_run, cache_dir,
+                                                                       monkeypatch):
+    """The prior chosen on validation reaches the verified gate's re-learned Gaussian gate
+    through the cell (typed GateConfig built from the cell's parameters), standardised as the
+    TaskMP is -- not GaussianGate's defaults (1e-6, unstandardised)."""
+    import taskmp_drake.gates as G
+    from taskmp_drake.study.context import RunContext
+
+    cfg, _ = single_run
+    single = S.get("single")
+    chosen = {"reg_covar": {t: 3e-2 for t in cfg.tasks}, "knn_neighbors": {t: 1 for t in cfg.tasks}}
+    p = next(c for c in single.cells(cfg, chosen) if "baseline" not in c)
+    assert "verified" in p["methods"] and p["reg_covar"] == 3e-2
+    built = {}
+    real = G.fit_gate
+
+    def spy(name, source, X, W, config, task, basis, cache=None):
+        gate, entry = real(name, source, X, W, config, task, basis, cache)
+        built[name] = (config, gate)
+        return gate, entry
+
+    monkeypatch.setattr(G, "fit_gate", spy)
+    rows = single.cell(p, RunContext(cache_dir=str(cache_dir)))
+    config, gate = built["verified"]
+    assert (config.reg_covar, config.standardize) == (3e-2, cfg.standardize)
+    assert isinstance(gate.gate_, G.GaussianGate)
+    assert (gate.gate_.reg_covar, gate.gate_.standardize) == (3e-2, True)
+    assert {r["method"] for r in rows} >= {"verified", "knn"}
+
+
+def test_cells_get_the_run_context_and_old_cells_still_run(monkeypatch, tmp_path):
+    """call_cell passes the typed RunContext to a cell function that takes ``run`` and still
+    runs a cell function of the old form ``cell(p)`` (its cache folder set the deprecated way)."""
+    from taskmp_drake.study import data, runner
+    from taskmp_drake.study.context import RunContext
+
+    seen = []
+    monkeypatch.setitem(S.CELL_FUNCTIONS, "single", lambda p, run: seen.append(run) or [])
+    run = RunContext(cache_dir=str(tmp_path), n_jobs=1)
+    assert runner.call_cell("cell", "single", run, {"x": 1}) == [] and seen == [run]
+    monkeypatch.setitem(S.CELL_FUNCTIONS, "single",
+                        lambda p: seen.append(data.current_cache_dir()) or [])
+    runner.call_cell("cell", "single", run, {"x": 1})
+    assert seen[-1] == str(tmp_path)
+    # a picklable, frozen context (it travels to worker processes with the cell function)
+    import pickle
+
+    assert pickle.loads(pickle.dumps(run)) == run
+    with pytest.raises(Exception):
+        run.cache_dir = "elsewhere"

@@ -140,7 +140,7 @@ def test_dask_sweep_with_no_worker_left_ends_instead_of_hanging(tmp_path, monkey
 
     from distributed import Client, LocalCluster
 
-    from taskmp_drake import sweep as SW
+    from taskmp_drake.sweep import on_dask as SW
 
     monkeypatch.setattr(SW, "NO_WORKER_SECONDS", 1.0)
     monkeypatch.setattr(SW, "WORKER_CHECK_SECONDS", 0.1)

@@ -56,6 +56,10 @@ registered gate from its typed :class:`~taskmp_drake.gate_registry.GateConfig` a
 
 from taskmp_drake.gate_registry import GATES, GateConfig, GateEntry
 from taskmp_drake.gates.base import _Gate, decision_surface
+
+#: The base class a new gate subclasses (implement ``_fit(X, W, errors)`` and
+#: ``log_pair_proba(X)``; see :mod:`taskmp_drake.gate_registry` to register it).
+Gate = _Gate
 from taskmp_drake.gates.building import fit_gate
 from taskmp_drake.gates.learned import DiscriminativeGate, GaussianGate, KNNGate, ProductOfGatingsGate
 from taskmp_drake.gates.sources import TaskMPExperts, as_expert_source
@@ -75,6 +79,7 @@ __all__ = [
     "DiscriminativeGate",
     "VerifiedGate",
     "decision_surface",
+    "Gate",
     "fit_gate",
     "GATES",
     "GateConfig",

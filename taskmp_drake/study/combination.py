@@ -34,7 +34,8 @@ from taskmp_drake.study import baselines as SB, evaluate as E, logs
 from taskmp_drake.study.config import ConfigError, StudyConfig, option, thesis
 from taskmp_drake.study.context import gate_config
 from taskmp_drake.study.data import base_task, cell_data, make_task, task_names
-from taskmp_drake.study.selection import Choice, prior_and_knn_cells, scope_option, value
+from taskmp_drake.study.selection import (Choice, prior_and_knn_cells, scope_option, value,
+                                         with_knn_grid)
 from taskmp_drake import plotting
 from taskmp_drake._lazy import LazyModule
 from taskmp_drake.gate_registry import GATES
@@ -194,14 +195,8 @@ def selection_cell(p, run=None):
     gate, _ = G.fit_gate("gaussian", product, Xtr, Wtr, gate_config(p), task, basis, cache)
     rows += E.rows_for("product/gaussian", task, basis, E.gate_predict(product, gate), data,
                        p["trial"], info)
-    for k in p["knn_grid"]:
-        gate, _ = G.fit_gate("knn", product, Xtr, Wtr, gate_config(p, knn_neighbors=k), task,
-                             basis, cache)
-        for r in E.rows_for("product/knn", task, basis, E.gate_predict(product, gate), data,
-                            p["trial"], info):
-            rows.append({**r, "knn_neighbors": k})
-    for r in rows:
-        r.setdefault("knn_neighbors", None)
+    rows = with_knn_grid(rows, "product/knn", product, (Xtr, Wtr, task, basis), p, data, info,
+                         cache)
     return _with_groups(rows, error_groups(p["task"]))
 
 
@@ -432,12 +427,32 @@ def _baseline_tables(cfg, task, present):
 
 
 def _task_report(cfg, run_dir, rows, log, task):
+    """Figures and sections of one combined task: the component sweep (Fig. 15, 16), its
+    tables and claims, and the size sweep."""
+    M = len(sub_tasks(task))
+    comp = [r for r in rows if r.get("part") == "components"]
+    methods = _methods(cfg)
+    figures = _component_figures(cfg, run_dir, comp, log, task, methods)
+    sizes = [r for r in rows if r.get("part") == "sizes"]
+    size_methods = [f"product/{g}" for g in cfg.gates if g != "product-of-gatings"] + ["single"]
+    figures += _size_figures(cfg, run_dir, sizes, log, task, size_methods)
+    Kmax = max(cfg.components)
+    g = {"task": task, "part": "components", "split": "test", "n_components": Kmax}
+    src = "Thesis" if task == "task1" else "Thesis (on Task1)"
+    tables = _component_tables(cfg, task, methods) + _component_claims(cfg, task, g, src)
+    sections = [{"title": f"Combination of {M} TaskMPs, {task} (Fig. 15, 16)",
+                 "text": _task_text(cfg, task), "tables": tables}]
+    if sizes:
+        sections.append(_size_section(cfg, task, size_methods, src))
+    return figures, sections
+
+
+def _component_figures(cfg, run_dir, comp, log, task, methods):
+    """Fig. 15 (test MSE per gate, train vs test, per sub-task) and Fig. 16 (decision surfaces)."""
     M = len(sub_tasks(task))
     MK = f"{M} K"
     values = _values(task)
     figures = []
-    comp = [r for r in rows if r.get("part") == "components"]
-    methods = _methods(cfg)
     left = [curve(comp, "n_components", m, method=m, split="test", style=_style(m)) for m in methods]
     right = []
     for m in ("product/gaussian", "product/best-pair"):
@@ -475,9 +490,14 @@ def _task_report(cfg, run_dir, rows, log, task):
         for g, img in imgs.items():
             log.log_image(f"decision_surfaces/{g}" if task == "task1"
                           else f"decision_surfaces/{task}/{g}", img)
-    sizes = [r for r in rows if r.get("part") == "sizes"]
+    return figures
+
+
+def _size_figures(cfg, run_dir, sizes, log, task, size_methods):
+    """Test MSE vs training-set size in every range setting."""
+    M = len(sub_tasks(task))
+    figures = []
     panels = []
-    size_methods = [f"product/{g}" for g in cfg.gates if g != "product-of-gatings"] + ["single"]
     for rs in cfg.range_settings:
         cs = [curve(sizes, "n_used", m, method=m, split="test", range_setting=rs, style=_style(m))
               for m in size_methods]
@@ -488,8 +508,14 @@ def _task_report(cfg, run_dir, rows, log, task):
             run_dir / _file("combination_error_vs_training_size", task), panels,
             title=f"{task} test MSE vs training-set size: product {M} x {cfg.size_components} "
                   f"vs single TaskMP of {M * cfg.size_components}"))
-    # ---- tables
-    th = thesis(NAME)
+    return figures
+
+
+def _component_tables(cfg, task, methods):
+    """The component sweep's tables: error statistics per K and the cost per query."""
+    M = len(sub_tasks(task))
+    MK = f"{M} K"
+    values = _values(task)
     Ks = [(str(K), {"n_components": K}) for K in cfg.components]
     base = {"task": task, "part": "components", "split": "test"}
     Kmax = max(cfg.components)
@@ -523,7 +549,16 @@ def _task_report(cfg, run_dir, rows, log, task):
               [("mean", {}, "mean"), ("median", {}, "median")], value="choose_us_per_query",
               row_label="method"),
     ]
-    src = "Thesis" if task == "task1" else "Thesis (on Task1)"
+    return tables
+
+
+def _component_claims(cfg, task, g, src):
+    """The claims at the largest K (paired trials) and the baselines' tables."""
+    M = len(sub_tasks(task))
+    MK = f"{M} K"
+    Kmax = g["n_components"]
+    values = _values(task)
+    tables = []
     # (claim, method A, method B); a claim is made when the run has both methods
     candidates = [
         (f"{src}: exhaustive selection below the gaussian gate at K = {Kmax}",
@@ -549,6 +584,14 @@ def _task_report(cfg, run_dir, rows, log, task):
         tables.append(claims_table(f"{task}: claims at the largest K (paired trials), {label}",
                                    claims, value=col))
     tables += _baseline_tables(cfg, task, present)
+    return tables
+
+
+def _task_text(cfg, task):
+    """The section's sentences: the thesis's or what the task is, and what the selection does."""
+    M = len(sub_tasks(task))
+    values = _values(task)
+    th = thesis(NAME)
     text = [f"Thesis: {th.get('text', '')}" if task == "task1" else
             f"Not in the thesis (which combines the two heights of Task1): one factor per "
             f"sub-task of {task} ({', '.join(sub_tasks(task))}), each on its own columns of x.",
@@ -562,31 +605,34 @@ def _task_report(cfg, run_dir, rows, log, task):
                     + " + ".join(u for _s, _c, u in error_groups(task).values())
                     + "); the tables per sub-task report each group on its own: "
                     + ", ".join(f"`{c}`" for c, _l in values[1:]) + ".")
-    sections = [{"title": f"Combination of {M} TaskMPs, {task} (Fig. 15, 16)", "text": text,
-                 "tables": tables}]
-    if sizes:
-        sz = [(str(n), {"n_used": n}) for n in cfg.sizes]
-        st = []
-        size_claims = []
-        for rs in cfg.range_settings:
-            w0 = {"task": range_key(task, rs), "part": "sizes", "split": "test",
-                  "range_setting": rs}
-            for col, label in values:
-                st.append(table(f"{task}, {rs} ranges: {label} vs training points, mean "
-                                f"[95 % CI] (product {M} x {cfg.size_components} vs single "
-                                f"{M * cfg.size_components})", w0, sz,
-                                [(m, {"method": m}, "mean_ci") for m in size_methods],
-                                row_label="n_train", value=col))
-                st.append(table(f"{task}, {rs} ranges: {label} vs training points, median",
-                                w0, sz, [(m, {"method": m}, "median") for m in size_methods],
-                                row_label="n_train", value=col))
-            gate = "knn" if "knn" in cfg.gates else size_methods[0].split("/")[-1]
-            for n in cfg.sizes:
-                w = {**w0, "n_used": n}
-                size_claims.append((f"{src}: fewer components, less data — product ({gate}) "
-                                    f"below single, {rs}, n = {n}",
-                                    {**w, "method": f"product/{gate}"}, {**w, "method": "single"}))
-        st.append(claims_table(f"{task}: claims of the size sweep (paired trials)", size_claims))
-        sections.append({"title": f"{task}: fewer components, less data (test split only)",
-                         "text": [], "tables": st})
-    return figures, sections
+    return text
+
+
+def _size_section(cfg, task, size_methods, src):
+    """The size sweep's section: error vs training points and its claims (test split only)."""
+    M = len(sub_tasks(task))
+    values = _values(task)
+    sz = [(str(n), {"n_used": n}) for n in cfg.sizes]
+    st = []
+    size_claims = []
+    for rs in cfg.range_settings:
+        w0 = {"task": range_key(task, rs), "part": "sizes", "split": "test",
+              "range_setting": rs}
+        for col, label in values:
+            st.append(table(f"{task}, {rs} ranges: {label} vs training points, mean "
+                            f"[95 % CI] (product {M} x {cfg.size_components} vs single "
+                            f"{M * cfg.size_components})", w0, sz,
+                            [(m, {"method": m}, "mean_ci") for m in size_methods],
+                            row_label="n_train", value=col))
+            st.append(table(f"{task}, {rs} ranges: {label} vs training points, median",
+                            w0, sz, [(m, {"method": m}, "median") for m in size_methods],
+                            row_label="n_train", value=col))
+        gate = "knn" if "knn" in cfg.gates else size_methods[0].split("/")[-1]
+        for n in cfg.sizes:
+            w = {**w0, "n_used": n}
+            size_claims.append((f"{src}: fewer components, less data — product ({gate}) "
+                                f"below single, {rs}, n = {n}",
+                                {**w, "method": f"product/{gate}"}, {**w, "method": "single"}))
+    st.append(claims_table(f"{task}: claims of the size sweep (paired trials)", size_claims))
+    return {"title": f"{task}: fewer components, less data (test split only)", "text": [],
+            "tables": st}

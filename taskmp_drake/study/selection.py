@@ -220,3 +220,24 @@ def prior_and_knn_cells(cfg, choices):
                                 "model": cfg.model_options(v), "reg_covar": v,
                                 "knn_grid": candidates(cfg, choices[1])})
     return out
+
+
+def with_knn_grid(rows, method, source, train, p, data, info, cache):
+    """``rows`` plus the validation rows of the KNN gate over ``source`` for every neighbour count
+    of the cell's grid (``p["knn_grid"]``, column ``knn_neighbors``; None on the other rows).
+
+    ``train`` is the cell's (X, W, task, basis); ``cache`` the cell's training error table."""
+    from taskmp_drake.gates import fit_gate
+    from taskmp_drake.study import evaluate as E
+    from taskmp_drake.study.context import gate_config
+
+    Xtr, Wtr, task, basis = train
+    for k in p["knn_grid"]:
+        gate, _ = fit_gate("knn", source, Xtr, Wtr, gate_config(p, knn_neighbors=k), task, basis,
+                           cache)
+        for r in E.rows_for(method, task, basis, E.gate_predict(source, gate), data, p["trial"],
+                            info):
+            rows.append({**r, "knn_neighbors": k})
+    for r in rows:
+        r.setdefault("knn_neighbors", None)
+    return rows

@@ -14,7 +14,8 @@ import numpy as np
 from taskmp_drake.baselines import with_ik
 from taskmp_drake.study import baselines as SB, evaluate as E, logs
 from taskmp_drake.study.config import ConfigError, StudyConfig, option, thesis
-from taskmp_drake.study.selection import Choice, prior_and_knn_cells, scope_option, value
+from taskmp_drake.study.selection import (Choice, prior_and_knn_cells, scope_option, value,
+                                         with_knn_grid)
 from taskmp_drake import plotting
 from taskmp_drake._lazy import LazyModule
 from taskmp_drake.gate_registry import GATES
@@ -92,15 +93,7 @@ def selection_cell(p, run=None):
     model, info = E.fit_taskmp(p["model"], p["n_components"], p["model_seed"], Xtr, Wtr)
     data = {"validation": sets["validation"].X}
     rows = E.rows_for("gating", task, basis, model.predict, data, p["trial"], info)
-    cache = {}
-    for k in p["knn_grid"]:
-        gate, _ = G.fit_gate("knn", model, Xtr, Wtr, gate_config(p, knn_neighbors=k), task, basis,
-                             cache)
-        for r in E.rows_for("knn", task, basis, E.gate_predict(model, gate), data, p["trial"], info):
-            rows.append({**r, "knn_neighbors": k})
-    for r in rows:
-        r.setdefault("knn_neighbors", None)
-    return rows
+    return with_knn_grid(rows, "knn", model, (Xtr, Wtr, task, basis), p, data, info, {})
 
 
 # ---------------------------------------------------------------------------- cells
