@@ -80,6 +80,13 @@ def _takes_run(fn):
         return False
 
 
+def call_with_run(fn, *args, run):
+    """``fn(*args, run=run)`` when ``fn`` takes the run context, else ``fn(*args)`` (the old form
+    of a study's functions, deprecated: they read the process-wide folder of
+    :func:`.data.use_cache_dir` instead)."""
+    return fn(*args, run=run) if _takes_run(fn) else fn(*args)
+
+
 def call_cell(kind, study, run, p):
     """Run one cell of ``study`` in this process: ``kind`` "cell" (``CELL_FUNCTIONS``) or
     "selection" (the module's ``selection_cell``), with the run context ``run`` (a
@@ -90,7 +97,7 @@ def call_cell(kind, study, run, p):
         run = RunContext(cache_dir=None if run is None else str(run))
     data.use_cache_dir(run.cache_dir)  # deprecated process state, for cells without ``run``
     fn = CELL_FUNCTIONS[study] if kind == "cell" else get(study).selection_cell
-    return fn(p, run=run) if _takes_run(fn) else fn(p)
+    return call_with_run(fn, p, run=run)
 
 
 def run_dir_of(cfg, out="logs", run_id=None):
@@ -288,7 +295,8 @@ def _selection_phase(cfg, module, run_dir, ctx, sweep, progress, report_only):
         chosen, sel_table = _chosen_fixed(cfg, choices), []
     else:
         sel_rows = run_sweep(partial(call_cell, "selection", cfg.STUDY, ctx),
-                             module.selection_cells(cfg), run_dir / "selection.jsonl", **sweep)
+                             call_with_run(module.selection_cells, cfg, run=ctx),
+                             run_dir / "selection.jsonl", **sweep)
         sel_rows = logs.strip_artefacts(sel_rows)
         chosen, sel_table = selection.choose(cfg, choices, sel_rows)
         atomic_write(run_dir / "selection.csv", csv_text(sel_rows))
@@ -309,7 +317,7 @@ def _final_phase(cfg, module, run_dir, ctx, chosen, sweep, progress, report_only
     report (figures and sections)."""
     data_seconds = 0.0 if report_only else data.prepare(cfg, ctx.cache_dir, progress,
                                                           ctx.n_jobs, ("test",))
-    cells = module.cells(cfg, chosen)
+    cells = call_with_run(module.cells, cfg, chosen, run=ctx)
     store = run_dir / "cells.jsonl"
     finished = read_store(store)
     computed = []
@@ -332,9 +340,7 @@ def _final_phase(cfg, module, run_dir, ctx, chosen, sweep, progress, report_only
         rows, floor = _derived_and_floor(cfg, module, cells, rows, log)
         table = logs.strip_artefacts(rows)
         atomic_write(run_dir / "results.csv", csv_text(table))
-        report = module.report
-        _figures, sections = report(cfg, run_dir, rows, log, run=ctx) if _takes_run(report) \
-            else report(cfg, run_dir, rows, log)
+        _figures, sections = call_with_run(module.report, cfg, run_dir, rows, log, run=ctx)
         if floor:
             sections = sections + [baselines.floor_section(cfg, floor)]
     n_done = len(cells) if not report_only else sum(Cell(c).key in finished for c in cells)
