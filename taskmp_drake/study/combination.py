@@ -184,8 +184,7 @@ def selection_cells(cfg):
 
 
 def selection_cell(p, run=None):
-    """Fit the product on train; its Gaussian gate and KNN (every grid value) on validation
-    (``run``: the :class:`~taskmp_drake.study.context.RunContext`)."""
+    """Fit the product on train; its Gaussian gate and KNN (every grid value) on validation."""
 
     sets, Xtr, Wtr = cell_data(p, ("train", "validation"), run)
     task, basis = sets["train"].task, sets["train"].basis

@@ -85,8 +85,8 @@ def selection_cells(cfg):
 
 
 def selection_cell(p, run=None):
-    """Fit on train, evaluate the own gating and KNN for every neighbour count on validation
-    (``run``: the :class:`~taskmp_drake.study.context.RunContext`)."""
+    """Fit on train, evaluate the own gating and KNN for every neighbour count on validation;
+    ``run`` is the run's :class:`~taskmp_drake.study.context.RunContext`."""
 
     sets, Xtr, Wtr = cell_data(p, ("train", "validation"), run)
     task, basis = sets["train"].task, sets["train"].basis
