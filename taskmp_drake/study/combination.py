@@ -32,8 +32,10 @@ import numpy as np
 
 from taskmp_drake.study import baselines as SB, evaluate as E, logs
 from taskmp_drake.study.config import ConfigError, StudyConfig, option, thesis
+from taskmp_drake.study.context import gate_config
 from taskmp_drake.study.data import base_task, cell_data, make_task, task_names
-from taskmp_drake.study.selection import Choice, prior_and_knn_cells, scope_option, value
+from taskmp_drake.study.selection import (Choice, prior_and_knn_cells, scope_option, value,
+                                         with_knn_grid)
 from taskmp_drake import plotting
 from taskmp_drake._lazy import LazyModule
 from taskmp_drake.gate_registry import GATES
@@ -181,25 +183,19 @@ def selection_cells(cfg):
     return prior_and_knn_cells(cfg, CHOICES)
 
 
-def selection_cell(p):
+def selection_cell(p, run=None):
     """Fit the product on train; its Gaussian gate and KNN (every grid value) on validation."""
 
-    sets, Xtr, Wtr = cell_data(p, ("train", "validation"))
+    sets, Xtr, Wtr = cell_data(p, ("train", "validation"), run)
     task, basis = sets["train"].task, sets["train"].basis
     product, info = _fit_product(p, Xtr, Wtr)
     data = {"validation": sets["validation"].X}
     rows, cache = [], {}
-    ctx = E.gate_context(task, basis, p["criterion"], p["model_seed"], len(Xtr), **_gate_prior(p))
-    gate, _ = E.fitted_gate("gaussian", product, Xtr, Wtr, ctx, cache)
+    gate, _ = G.fit_gate("gaussian", product, Xtr, Wtr, gate_config(p), task, basis, cache)
     rows += E.rows_for("product/gaussian", task, basis, E.gate_predict(product, gate), data,
                        p["trial"], info)
-    for k in p["knn_grid"]:
-        gate, _ = E.fitted_gate("knn", product, Xtr, Wtr, {**ctx, "knn_neighbors": k}, cache)
-        for r in E.rows_for("product/knn", task, basis, E.gate_predict(product, gate), data,
-                            p["trial"], info):
-            rows.append({**r, "knn_neighbors": k})
-    for r in rows:
-        r.setdefault("knn_neighbors", None)
+    rows = with_knn_grid(rows, "product/knn", product, (Xtr, Wtr, task, basis), p, data, info,
+                         cache)
     return _with_groups(rows, error_groups(p["task"]))
 
 
@@ -263,11 +259,6 @@ def nearest(ks, want):
     return max(below) if below else min(ks)
 
 
-def _gate_prior(p):
-    """The re-learned Gaussian gates get the TaskMPs' covariance prior in the TaskMPs' meaning."""
-    return {"reg_covar": p["model"]["reg_covar"], "standardize": p["model"]["standardize"]}
-
-
 def _gmr_predict(Xtr, Wtr, n_components, seed, reg_covar):
     """gmr's Gaussian mixture regression: a GMM on [x, w] conditioned on x (its mean).
 
@@ -303,21 +294,22 @@ def surface_grid(task, n):
     return np.linspace(lo[0], hi[0], n), np.linspace(lo[1], hi[1], n)
 
 
-def cell(p):
+def cell(p, run=None):
     """One cell: ``model_kind`` product (every gate), single (M K, own gating; for reference also
     KNN and the exhaustive selection over its experts) or gmr (M K), M = number of sub-tasks;
-    or one baseline of :mod:`taskmp_drake.baselines` (:func:`.baselines.cell`)."""
+    or one baseline of :mod:`taskmp_drake.baselines` (:func:`.baselines.cell`). The re-learned
+    Gaussian gates get the TaskMPs' covariance prior in the TaskMPs' meaning
+    (:func:`.context.gate_config`)."""
 
     if "baseline" in p:
         return _with_groups(SB.cell(p), error_groups(p["task"]))
-    sets, Xtr, Wtr = cell_data(p, ("train", "validation", "test"))
+    sets, Xtr, Wtr = cell_data(p, ("train", "validation", "test"), run)
     task, basis = sets["train"].task, sets["train"].basis
     data = {"train": Xtr, "validation": sets["validation"].X, "test": sets["test"].X}
     K = p["n_components"]
     KM = len(sub_tasks(p["task"])) * K  # components a single model gets: the product's total
     extras = {"trained_components": KM}
-    ctx = E.gate_context(task, basis, p["criterion"], p["model_seed"], len(Xtr), **_gate_prior(p),
-                         knn_neighbors=p["knn_neighbors"], n_candidates=p["n_candidates"])
+    gates = gate_config(p)
     rows, cache = [], {}
     mask = SB.test_mask(sets, p.get("n_used"))
 
@@ -329,10 +321,10 @@ def cell(p):
         extras.update(info)
         surfaces = {}
         for name in p["gates"]:
-            gate, entry = E.fitted_gate(name, product, Xtr, Wtr, ctx, cache)
+            gate, entry = G.fit_gate(name, product, Xtr, Wtr, gates, task, basis, cache)
             rows += rows_for(f"product/{name}", task, basis, E.gate_predict(product, gate), data,
                                p["trial"], {**extras, "fk_per_query":
-                                            entry.fk_per_query(product.n_experts, ctx)})
+                                            entry.fk_per_query(product.n_experts, gates)})
             if p.get("surface"):
                 gx, gy = surface_grid(task, p["surface_grid"])
                 surfaces[name] = np.flipud(G.decision_surface(gate, gx, gy))  # row 0 = top
@@ -346,10 +338,10 @@ def cell(p):
                            {**extras, "fk_per_query": 0})
         if p["part"] == "components":
             for name, label in (("knn", "single/knn"), ("best-pair", "single/best-pair")):
-                gate, entry = E.fitted_gate(name, model, Xtr, Wtr, ctx, cache)
+                gate, entry = G.fit_gate(name, model, Xtr, Wtr, gates, task, basis, cache)
                 rows += rows_for(label, task, basis, E.gate_predict(model, gate), data,
                                    p["trial"], {**extras, "fk_per_query":
-                                                entry.fk_per_query(KM, ctx)})
+                                                entry.fk_per_query(KM, gates)})
     elif p["model_kind"] == "gmr":
         t0 = time.perf_counter()
         predict = _gmr_predict(Xtr, Wtr, KM, p["model_seed"], p["model"]["reg_covar"])
@@ -394,7 +386,7 @@ def _values(task):
         [(col, f"Test MSE of {sub} ({unit})") for col, (sub, _c, unit) in groups.items()]
 
 
-def report(cfg, run_dir, rows, log):
+def report(cfg, run_dir, rows, log, run=None):
     figures, sections = [], []
     for task in cfg.tasks:
         keys = {task} | {range_key(task, r) for r in cfg.range_settings}
@@ -403,7 +395,8 @@ def report(cfg, run_dir, rows, log):
         sections += sec
     comp = [r for r in rows if r.get("part") == "components"]
     figures += logs.examples(log, run_dir, cfg, comp, "product/knn" if "knn" in cfg.gates
-                             else f"product/{cfg.gates[0]}")
+                             else f"product/{cfg.gates[0]}",
+                             cache_dir=None if run is None else run.cache_dir)
     return figures, sections
 
 
@@ -433,12 +426,32 @@ def _baseline_tables(cfg, task, present):
 
 
 def _task_report(cfg, run_dir, rows, log, task):
+    """Figures and sections of one combined task: the component sweep (Fig. 15, 16), its
+    tables and claims, and the size sweep."""
+    M = len(sub_tasks(task))
+    comp = [r for r in rows if r.get("part") == "components"]
+    methods = _methods(cfg)
+    figures = _component_figures(cfg, run_dir, comp, log, task, methods)
+    sizes = [r for r in rows if r.get("part") == "sizes"]
+    size_methods = [f"product/{g}" for g in cfg.gates if g != "product-of-gatings"] + ["single"]
+    figures += _size_figures(cfg, run_dir, sizes, log, task, size_methods)
+    Kmax = max(cfg.components)
+    g = {"task": task, "part": "components", "split": "test", "n_components": Kmax}
+    src = "Thesis" if task == "task1" else "Thesis (on Task1)"
+    tables = _component_tables(cfg, task, methods) + _component_claims(cfg, task, g, src)
+    sections = [{"title": f"Combination of {M} TaskMPs, {task} (Fig. 15, 16)",
+                 "text": _task_text(cfg, task), "tables": tables}]
+    if sizes:
+        sections.append(_size_section(cfg, task, size_methods, src))
+    return figures, sections
+
+
+def _component_figures(cfg, run_dir, comp, log, task, methods):
+    """Fig. 15 (test MSE per gate, train vs test, per sub-task) and Fig. 16 (decision surfaces)."""
     M = len(sub_tasks(task))
     MK = f"{M} K"
     values = _values(task)
     figures = []
-    comp = [r for r in rows if r.get("part") == "components"]
-    methods = _methods(cfg)
     left = [curve(comp, "n_components", m, method=m, split="test", style=_style(m)) for m in methods]
     right = []
     for m in ("product/gaussian", "product/best-pair"):
@@ -476,9 +489,14 @@ def _task_report(cfg, run_dir, rows, log, task):
         for g, img in imgs.items():
             log.log_image(f"decision_surfaces/{g}" if task == "task1"
                           else f"decision_surfaces/{task}/{g}", img)
-    sizes = [r for r in rows if r.get("part") == "sizes"]
+    return figures
+
+
+def _size_figures(cfg, run_dir, sizes, log, task, size_methods):
+    """Test MSE vs training-set size in every range setting."""
+    M = len(sub_tasks(task))
+    figures = []
     panels = []
-    size_methods = [f"product/{g}" for g in cfg.gates if g != "product-of-gatings"] + ["single"]
     for rs in cfg.range_settings:
         cs = [curve(sizes, "n_used", m, method=m, split="test", range_setting=rs, style=_style(m))
               for m in size_methods]
@@ -489,8 +507,14 @@ def _task_report(cfg, run_dir, rows, log, task):
             run_dir / _file("combination_error_vs_training_size", task), panels,
             title=f"{task} test MSE vs training-set size: product {M} x {cfg.size_components} "
                   f"vs single TaskMP of {M * cfg.size_components}"))
-    # ---- tables
-    th = thesis(NAME)
+    return figures
+
+
+def _component_tables(cfg, task, methods):
+    """The component sweep's tables: error statistics per K and the cost per query."""
+    M = len(sub_tasks(task))
+    MK = f"{M} K"
+    values = _values(task)
     Ks = [(str(K), {"n_components": K}) for K in cfg.components]
     base = {"task": task, "part": "components", "split": "test"}
     Kmax = max(cfg.components)
@@ -524,7 +548,16 @@ def _task_report(cfg, run_dir, rows, log, task):
               [("mean", {}, "mean"), ("median", {}, "median")], value="choose_us_per_query",
               row_label="method"),
     ]
-    src = "Thesis" if task == "task1" else "Thesis (on Task1)"
+    return tables
+
+
+def _component_claims(cfg, task, g, src):
+    """The claims at the largest K (paired trials) and the baselines' tables."""
+    M = len(sub_tasks(task))
+    MK = f"{M} K"
+    Kmax = g["n_components"]
+    values = _values(task)
+    tables = []
     # (claim, method A, method B); a claim is made when the run has both methods
     candidates = [
         (f"{src}: exhaustive selection below the gaussian gate at K = {Kmax}",
@@ -550,6 +583,14 @@ def _task_report(cfg, run_dir, rows, log, task):
         tables.append(claims_table(f"{task}: claims at the largest K (paired trials), {label}",
                                    claims, value=col))
     tables += _baseline_tables(cfg, task, present)
+    return tables
+
+
+def _task_text(cfg, task):
+    """The section's sentences: the thesis's or what the task is, and what the selection does."""
+    M = len(sub_tasks(task))
+    values = _values(task)
+    th = thesis(NAME)
     text = [f"Thesis: {th.get('text', '')}" if task == "task1" else
             f"Not in the thesis (which combines the two heights of Task1): one factor per "
             f"sub-task of {task} ({', '.join(sub_tasks(task))}), each on its own columns of x.",
@@ -563,31 +604,34 @@ def _task_report(cfg, run_dir, rows, log, task):
                     + " + ".join(u for _s, _c, u in error_groups(task).values())
                     + "); the tables per sub-task report each group on its own: "
                     + ", ".join(f"`{c}`" for c, _l in values[1:]) + ".")
-    sections = [{"title": f"Combination of {M} TaskMPs, {task} (Fig. 15, 16)", "text": text,
-                 "tables": tables}]
-    if sizes:
-        sz = [(str(n), {"n_used": n}) for n in cfg.sizes]
-        st = []
-        size_claims = []
-        for rs in cfg.range_settings:
-            w0 = {"task": range_key(task, rs), "part": "sizes", "split": "test",
-                  "range_setting": rs}
-            for col, label in values:
-                st.append(table(f"{task}, {rs} ranges: {label} vs training points, mean "
-                                f"[95 % CI] (product {M} x {cfg.size_components} vs single "
-                                f"{M * cfg.size_components})", w0, sz,
-                                [(m, {"method": m}, "mean_ci") for m in size_methods],
-                                row_label="n_train", value=col))
-                st.append(table(f"{task}, {rs} ranges: {label} vs training points, median",
-                                w0, sz, [(m, {"method": m}, "median") for m in size_methods],
-                                row_label="n_train", value=col))
-            gate = "knn" if "knn" in cfg.gates else size_methods[0].split("/")[-1]
-            for n in cfg.sizes:
-                w = {**w0, "n_used": n}
-                size_claims.append((f"{src}: fewer components, less data — product ({gate}) "
-                                    f"below single, {rs}, n = {n}",
-                                    {**w, "method": f"product/{gate}"}, {**w, "method": "single"}))
-        st.append(claims_table(f"{task}: claims of the size sweep (paired trials)", size_claims))
-        sections.append({"title": f"{task}: fewer components, less data (test split only)",
-                         "text": [], "tables": st})
-    return figures, sections
+    return text
+
+
+def _size_section(cfg, task, size_methods, src):
+    """The size sweep's section: error vs training points and its claims (test split only)."""
+    M = len(sub_tasks(task))
+    values = _values(task)
+    sz = [(str(n), {"n_used": n}) for n in cfg.sizes]
+    st = []
+    size_claims = []
+    for rs in cfg.range_settings:
+        w0 = {"task": range_key(task, rs), "part": "sizes", "split": "test",
+              "range_setting": rs}
+        for col, label in values:
+            st.append(table(f"{task}, {rs} ranges: {label} vs training points, mean "
+                            f"[95 % CI] (product {M} x {cfg.size_components} vs single "
+                            f"{M * cfg.size_components})", w0, sz,
+                            [(m, {"method": m}, "mean_ci") for m in size_methods],
+                            row_label="n_train", value=col))
+            st.append(table(f"{task}, {rs} ranges: {label} vs training points, median",
+                            w0, sz, [(m, {"method": m}, "median") for m in size_methods],
+                            row_label="n_train", value=col))
+        gate = "knn" if "knn" in cfg.gates else size_methods[0].split("/")[-1]
+        for n in cfg.sizes:
+            w = {**w0, "n_used": n}
+            size_claims.append((f"{src}: fewer components, less data — product ({gate}) "
+                                f"below single, {rs}, n = {n}",
+                                {**w, "method": f"product/{gate}"}, {**w, "method": "single"}))
+    st.append(claims_table(f"{task}: claims of the size sweep (paired trials)", size_claims))
+    return {"title": f"{task}: fewer components, less data (test split only)", "text": [],
+            "tables": st}
