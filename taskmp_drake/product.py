@@ -56,6 +56,7 @@ from sklearn.utils.validation import check_is_fitted, validate_data
 
 from taskmp_drake._checks import as_float_array, check_int, check_random_state, check_same_length
 from taskmp_drake._checks import cholesky as _cholesky
+from taskmp_drake.expert_source import PairExperts, check_pairs, pair_tuples, weights_as_target
 from taskmp_drake.taskmp import LOG_2PI, TaskMP, logsumexp
 
 __all__ = ["ProductTaskMP", "ExpertProducts", "factor_arrays", "check_pairs", "weights_as_target"]
@@ -111,39 +112,6 @@ def factor_arrays(factor: TaskMP, name: str = "factor") -> tuple:
     return betas, covs
 
 
-def weights_as_target(tags):
-    """scikit-learn tags of an estimator fitted on (X, y = W): y required, one or many outputs."""
-    tags.target_tags.required = True
-    tags.target_tags.single_output = True
-    tags.target_tags.multi_output = True
-    return tags
-
-
-def check_pairs(pairs: ArrayLike, n: int, n_experts: int) -> np.ndarray:
-    """Validate flattened pair (expert) indices, one or m per point.
-
-    Parameters
-    ----------
-    pairs : array_like of int, shape (n,) or (n, m)
-    n : int
-        Number of points.
-    n_experts : int
-        P; every index must lie in [0, P).
-
-    Returns
-    -------
-    pairs : ndarray of intp, shape (n,) or (n, m)
-    """
-    pairs = np.asarray(pairs)
-    if pairs.ndim not in (1, 2) or pairs.shape[0] != n or not np.issubdtype(pairs.dtype, np.integer):
-        raise ValueError(
-            f"pairs must be an integer array of shape ({n},) or ({n}, m), got {pairs.dtype} {pairs.shape}"
-        )
-    if pairs.size and (pairs.min() < 0 or pairs.max() >= n_experts):
-        raise ValueError(f"pairs must lie in [0, {n_experts}), got range [{pairs.min()}, {pairs.max()}]")
-    return pairs.astype(np.intp)
-
-
 def _factor_basis(factor):
     for attr in ("basis_", "basis"):
         if hasattr(factor, attr):
@@ -192,7 +160,7 @@ def _as_columns(name, sel, n_features=None):
     return cols
 
 
-class ProductTaskMP(BaseEstimator):
+class ProductTaskMP(PairExperts, BaseEstimator):
     """Product of M >= 2 fitted TaskMPs as a mixture over prod_m K_m expert tuples.
 
     Two ways to build one: from fitted factors, ``ProductTaskMP(factors, split=...).fit()`` (``fit``
@@ -358,16 +326,8 @@ class ProductTaskMP(BaseEstimator):
         self.n_features_in_ = n_features
         self.n_components_ = tuple(b.shape[0] for b, _ in arrays)
         self._n_weights = dws[0]
-        self.pair_tuples_ = np.stack(
-            np.unravel_index(np.arange(self.n_experts), self.n_components_), axis=1
-        ).astype(np.intp)
+        self.pair_tuples_ = pair_tuples(self.n_components_)
         self._precompute(arrays)
-
-    @property
-    def n_experts(self):
-        """P = prod_m K_m, the number of tuples (expert-source interface)."""
-        check_is_fitted(self, "n_components_")
-        return int(np.prod(self.n_components_))
 
     @property
     def n_weights(self):
@@ -541,46 +501,11 @@ class ProductTaskMP(BaseEstimator):
         step = max(1, CHUNK_ELEMENTS // max(1, self.n_experts * rows))
         return [slice(s, min(n, s + step)) for s in range(0, n, step)]
 
+    def _mean_maps(self, X):
+        # PairExperts: mu_t(x) = B_t z, with the pair means already in the full weight space
+        return self.mean_maps_, self.design(X), _identity
+
     # ------------------------------------------------------------------ expert products
-    def expert_means(self, X: ArrayLike) -> np.ndarray:
-        """Mean mu_t(x) of every pair at every point.
-
-        Parameters
-        ----------
-        X : array_like, shape (n, dx)
-
-        Returns
-        -------
-        means : ndarray, shape (n, P, dw)
-        """
-        Z = self.design(X)
-        # einsum: (P, dw, dz) x (n, dz) -> (n, P, dw)
-        return np.einsum("pdz,nz->npd", self.mean_maps_, Z)
-
-    def pair_means(self, X: ArrayLike, pairs: ArrayLike) -> np.ndarray:
-        """Means of chosen pairs only (one or m per point), without forming all P.
-
-        Parameters
-        ----------
-        X : array_like, shape (n, dx)
-        pairs : array_like of int, shape (n,) or (n, m)
-            Flattened pair indices per point.
-
-        Returns
-        -------
-        means : ndarray, shape (n, dw) or (n, m, dw)
-        """
-        Z = self.design(X)
-        pairs = self._check_pairs(pairs, Z.shape[0])
-        if pairs.ndim == 1:
-            # einsum: (n, dw, dz) x (n, dz) -> (n, dw)
-            return np.einsum("ndz,nz->nd", self.mean_maps_[pairs], Z)
-        # einsum: (n, m, dw, dz) x (n, dz) -> (n, m, dw)
-        return np.einsum("nmdz,nz->nmd", self.mean_maps_[pairs], Z)
-
-    def _check_pairs(self, pairs, n):
-        return check_pairs(pairs, n, self.n_experts)
-
     def log_normalizers(self, X: ArrayLike) -> np.ndarray:
         """log Z_t(x) of every pair at every point (Eq. 41; for M > 2 the M-Gaussian integral).
 
@@ -674,47 +599,6 @@ class ProductTaskMP(BaseEstimator):
             log_g += lg[:, self.pair_tuples_[:, m]]
         return log_g - logsumexp(log_g, axis=1, keepdims=True)
 
-    # ------------------------------------------------------------------ gated mixture
-    def log_likelihood(self, X: ArrayLike, W: ArrayLike, gate=None) -> np.ndarray:
-        """Per-point log p(w|x) of the gated product mixture sum_t g_t(x) N(w | mu_t(x), Sigma_t).
-
-        Parameters
-        ----------
-        X : array_like, shape (n, dx)
-        W : array_like, shape (n, dw)
-        gate : fitted gate, optional
-            With ``log_pair_proba(X)`` or ``pair_proba(X)`` returning (n, P). Default: the
-            product of the factors' own gatings (:meth:`log_gating_proba`, Eq. 42).
-
-        Returns
-        -------
-        ll : ndarray, shape (n,)
-        """
-        X = self._check_X(X)
-        log_g = self.log_gating_proba(X) if gate is None else _gate_log_proba(gate, X, self.n_experts)
-        return logsumexp(log_g + self.expert_log_prob(X, W), axis=1)
-
-    def score(self, X: ArrayLike, y: ArrayLike, gate=None):
-        """Mean per-point log-likelihood of the gated product mixture (float; y: the weights W)."""
-        return float(np.mean(self.log_likelihood(X, y, gate)))
-
-    def predict(self, X: ArrayLike, gate=None) -> np.ndarray:
-        """Mean of the pair chosen by ``gate`` at every point (the test cycle, Eq. 30-32).
-
-        Parameters
-        ----------
-        X : array_like, shape (n, dx)
-        gate : fitted gate with ``choose(X)`` -> (n,) pair indices, optional
-            Default: the most probable pair under the factors' own gatings (Eq. 42).
-
-        Returns
-        -------
-        W : ndarray, shape (n, dw)
-        """
-        X = self._check_X(X)
-        choice = np.argmax(self.log_gating_proba(X), axis=1) if gate is None else gate.choose(X)
-        return self.pair_means(X, np.asarray(choice))
-
     # ------------------------------------------------------------------ training
     @classmethod
     def fit_split(cls, X: ArrayLike, W: ArrayLike, n_components: int | Sequence[int],
@@ -790,6 +674,10 @@ class ProductTaskMP(BaseEstimator):
         return cls(factors, split=split).fit()
 
 
+def _identity(means):
+    return means
+
+
 def _components(n_components, M):
     if isinstance(n_components, (int, np.integer)) and not isinstance(n_components, bool):
         ks = [int(n_components)] * M
@@ -803,16 +691,3 @@ def _components(n_components, M):
     return [check_int(f"n_components[{m}]", k, minimum=1) for m, k in enumerate(ks)]
 
 
-def _gate_log_proba(gate, X, P):
-    if hasattr(gate, "log_pair_proba"):
-        log_g = np.asarray(gate.log_pair_proba(X), dtype=float)
-    elif hasattr(gate, "pair_proba"):
-        with np.errstate(divide="ignore"):
-            log_g = np.log(np.asarray(gate.pair_proba(X), dtype=float))
-    else:
-        raise TypeError(f"gate {type(gate).__name__} has neither log_pair_proba(X) nor pair_proba(X)")
-    if log_g.shape != (X.shape[0], P):
-        raise ValueError(f"gate probabilities must have shape ({X.shape[0]}, {P}), got {log_g.shape}")
-    if np.any(np.isnan(log_g)) or np.any(log_g == np.inf):
-        raise ValueError("gate probabilities contain NaN or +inf (log); the gate returned invalid values")
-    return log_g
