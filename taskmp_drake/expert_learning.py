@@ -64,143 +64,22 @@ import numpy as np
 from sklearn.base import BaseEstimator
 from sklearn.utils.validation import check_is_fitted, validate_data
 
-from taskmp_drake._checks import (
-    LOG_2PI,
-    as_float_array,
-    check_int,
-    check_positive,
-    check_random_state,
-    check_same_length,
-)
+from taskmp_drake._checks import (LOG_2PI, as_float_array, check_int, check_positive,
+                                  check_random_state, check_same_length)
 from taskmp_drake.em import EMMixture
-from taskmp_drake.expert_mstep import (
-    SOLVERS,
-    ExpertParams,
-    check_mstep_memory,
-    expert_objective,
-    solve_expert_mstep,
-    sufficient_statistics,
-)
-from taskmp_drake.gates import GaussianGate
-from taskmp_drake.product import ProductTaskMP, check_pairs
-from taskmp_drake.taskmp import (
-    GaussianGatedMixture,
-    TaskMP,
-    add_bias,
-    expert_log_density,
-    factorize,
-    logsumexp,
-    low_rank_tolerance,
-)
+from taskmp_drake.expert_init import (WeightProjection, check_n_components, embed_product,
+                                      gate_parameters, initial_product)
+from taskmp_drake.expert_mstep import (SOLVERS, ExpertParams, check_mstep_memory, expert_objective,
+                                       solve_expert_mstep, sufficient_statistics)
+from taskmp_drake.expert_source import GaussianGatedMixture, PairExperts, pair_tuples
+from taskmp_drake.gaussian import add_bias, expert_log_density, factorize, logsumexp
+from taskmp_drake.taskmp import TaskMP
+from taskmp_drake.taskmp_steps import low_rank_tolerance
 
 __all__ = ["ProductOfMixtures", "embed_product"]
 
 
-# --------------------------------------------------------------------------------------------
-# helpers
-# --------------------------------------------------------------------------------------------
-def embed_product(product):
-    """Expert parameters of a two-factor naive product in the main-task parametrisation.
-
-    Factor m of a :class:`~taskmp_drake.product.ProductTaskMP` has betas (K_m, dw, dx_m + 1) acting
-    on [x_m, 1] (x_m = its columns of x). Embedded: beta acting on the full x_b = [x, 1], with the
-    factor's slopes in its own columns, zeros elsewhere, and the bias last. Exact:
-    ``beta_full @ [x, 1] == beta_m @ [x_m, 1]`` for every x.
-
-    Parameters
-    ----------
-    product : ProductTaskMP
-        With exactly two factors.
-
-    Returns
-    -------
-    ExpertParams
-        betas1 (I, dw, dx + 1), covs1 (I, dw, dw), betas2 (J, dw, dx + 1), covs2 (J, dw, dw).
-    """
-    if getattr(product, "n_factors", None) != 2:
-        raise ValueError(
-            f"the initial product must have exactly two factors, got {getattr(product, 'n_factors', None)!r}"
-        )
-    dx = int(product.n_features_in_)
-    out = []
-    for m, factor in enumerate(product.factors_):
-        betas = np.asarray(factor.betas_, dtype=float)  # (K, dw, dx_m + 1)
-        cols = product.columns_[m]
-        full = np.zeros((betas.shape[0], betas.shape[1], dx + 1))
-        full[:, :, cols] = betas[:, :, :-1]
-        full[:, :, -1] = betas[:, :, -1]
-        out += [full, np.asarray(factor.expert_covariances_, dtype=float)]
-    return ExpertParams(betas1=out[0], covs1=out[1], betas2=out[2], covs2=out[3])
-
-
-class _Projection:
-    """W -> coordinates Z = (W - mean) V and back; identity when ``components`` is None.
-
-    Attributes
-    ----------
-    mean : ndarray, shape (dw,)
-    components : ndarray, shape (dw, r) or None
-        Orthonormal columns (principal directions).
-    singular_values : ndarray, shape (min(n, dw),)
-    """
-
-    def __init__(self, W, pca, rtol=None):
-        n, dw = W.shape
-        self.n_full = dw
-        self.mean = np.zeros(dw)
-        self.components = None
-        self.singular_values = None
-        #: True for the exact span projection of ``pca=None`` with ``low_rank`` (full-space model)
-        self.span = False
-        if pca is None and rtol is None:
-            return
-        self.mean = W.mean(axis=0)
-        _, s, vt = np.linalg.svd(W - self.mean, full_matrices=False)
-        # deterministic signs: the largest-magnitude entry of every direction is positive
-        big = np.argmax(np.abs(vt), axis=1)
-        vt = vt * np.sign(vt[np.arange(len(vt)), big])[:, None]
-        self.singular_values = s
-        if pca is None or isinstance(pca, str):
-            if pca is not None and pca != "rank":
-                raise ValueError(f"pca must be None, 'rank' or a positive int, got {pca!r}")
-            # numerical rank: numpy.linalg.matrix_rank's rule (rtol "auto") or rtol * s_max
-            rel = max(n, dw) * np.finfo(float).eps if rtol in (None, "auto") else float(rtol)
-            r = max(1, int(np.sum(s > (s[0] if s.size else 0.0) * rel)))
-            if pca is None and r >= dw:  # nothing to gain: work in the full space
-                self.mean = np.zeros(dw)
-                self.singular_values = None
-                return
-            self.span = pca is None
-        else:
-            r = check_int("pca", pca, minimum=1, maximum=min(n, dw))
-        self.components = vt[:r].T.copy()
-
-    @property
-    def dim(self):
-        return self.n_full if self.components is None else self.components.shape[1]
-
-    def forward(self, W):
-        """(n, dw) -> (n, r)."""
-        return W if self.components is None else (W - self.mean) @ self.components
-
-    def backward(self, Z):
-        """(..., r) -> (..., dw)."""
-        return Z if self.components is None else Z @ self.components.T + self.mean
-
-
-def _check_n_components(value):
-    if isinstance(value, numbers.Integral) and not isinstance(value, bool):
-        value = (value, value)
-    try:
-        value = tuple(value)
-    except TypeError:
-        raise TypeError(f"n_components must be an int or a pair (I, J) of ints, got {value!r}") from None
-    if len(value) != 2:
-        raise ValueError(f"n_components must be a pair (I, J), got {value!r}")
-    return tuple(check_int(f"n_components[{m}]", v, minimum=1) for m, v in enumerate(value))
-
-
-class ProductOfMixtures(GaussianGatedMixture, EMMixture, BaseEstimator):
+class ProductOfMixtures(PairExperts, GaussianGatedMixture, EMMixture, BaseEstimator):
     r"""Jointly learned product of two mixtures of linear Gaussian experts (thesis Sec. 5).
 
     ``p(w|x) = sum_ij p(k_ij|x) N(w | mu_ij(x), Sigma_ij)``: one Gaussian gating over the I*J
@@ -380,7 +259,7 @@ class ProductOfMixtures(GaussianGatedMixture, EMMixture, BaseEstimator):
     # parameters
     # ---------------------------------------------------------------------------------------
     def _check_params(self, n, dx):
-        I, J = _check_n_components(self.n_components)
+        I, J = check_n_components(self.n_components)
         if self.solver not in SOLVERS:
             raise ValueError(f"solver must be one of {SOLVERS}, got {self.solver!r}")
         check_int("max_iter", self.max_iter, minimum=0)
@@ -444,7 +323,7 @@ class ProductOfMixtures(GaussianGatedMixture, EMMixture, BaseEstimator):
         # get variance reg; an explicit init works in the space it was fitted in)
         rtol = (low_rank_tolerance(self.low_rank)
                 if self.pca is None and init is None and float(self.reg) > 0 else None)
-        proj = _Projection(W, self.pca, rtol)
+        proj = WeightProjection(W, self.pca, rtol)
         Z = proj.forward(W)
         recon = proj.backward(Z)
         denom = np.linalg.norm(W - W.mean(axis=0))
@@ -466,7 +345,7 @@ class ProductOfMixtures(GaussianGatedMixture, EMMixture, BaseEstimator):
         self.x_scale_ = X.std(axis=0)
 
         rng = check_random_state(self.random_state)
-        product, gate = self._initial_product(X, Z, init, split, (I, J), rng)
+        product, gate = initial_product(self, X, Z, init, split, (I, J), rng)
         experts = embed_product(product)
         if experts.n_weights != self.n_dims_ or experts.n_task_b != dx + 1:
             raise ValueError(
@@ -478,7 +357,7 @@ class ProductOfMixtures(GaussianGatedMixture, EMMixture, BaseEstimator):
                 f"init has {(experts.n_experts1, experts.n_experts2)} experts per set, "
                 f"n_components is {(I, J)}"
             )
-        gate_params = _gate_parameters(gate, P, dx)
+        gate_params = gate_parameters(gate, P, dx)
         self.init_product_ = product
         self.init_gate_ = gate
         self.initial_experts_ = experts
@@ -495,30 +374,6 @@ class ProductOfMixtures(GaussianGatedMixture, EMMixture, BaseEstimator):
         self.mstep_history_ = self._mstep_log
         self.iteration_times_ = np.asarray(result.times, dtype=float)
         return self
-
-    def _initial_product(self, X, Z, init, split, ks, rng):
-        gate = None
-        if init is None:
-            product = ProductTaskMP.fit_split(
-                X, Z, n_components=list(ks), split=split,
-                random_state=int(rng.randint(np.iinfo(np.int32).max)),
-                **({"reg_covar": self.reg_covar} | (self.init_kwargs or {})),
-            )
-        else:
-            if isinstance(init, (tuple, list)):
-                if len(init) != 2:
-                    raise ValueError("init must be a ProductTaskMP or a pair (ProductTaskMP, gate)")
-                product, gate = init
-            else:
-                product = init
-            if not isinstance(product, ProductTaskMP):
-                raise TypeError(f"init must be a fitted ProductTaskMP, got {type(product).__name__}")
-            if product.n_features_in_ != X.shape[1]:
-                raise ValueError(f"init reads dx = {product.n_features_in_}, X has {X.shape[1]} columns")
-        if gate is None:
-            gate = _fit_gaussian_gate(product, X, Z, int(rng.randint(np.iinfo(np.int32).max)),
-                                      self.reg_covar, self.gate_kwargs or {})
-        return product, gate
 
     # ---------------------------------------------------------------------------------------
     # EM on the shared driver (taskmp_drake.em): hooks
@@ -676,13 +531,6 @@ class ProductOfMixtures(GaussianGatedMixture, EMMixture, BaseEstimator):
         return self.n_features_in_
 
     @property
-    def n_experts(self):
-        """P = I * J, the number of pairs (expert-source interface)."""
-        check_is_fitted(self, "n_components_")
-        I, J = self.n_components_
-        return I * J
-
-    @property
     def n_weights(self):
         """Full weight dimension dw (expert-source interface)."""
         return self.n_outputs_
@@ -690,49 +538,11 @@ class ProductOfMixtures(GaussianGatedMixture, EMMixture, BaseEstimator):
     @property
     def pair_tuples_(self):
         """(P, 2) int: (i, j) of every flattened pair index k = i * J + j."""
-        I, J = self.n_components_
-        return np.stack(np.unravel_index(np.arange(I * J), (I, J)), axis=1).astype(np.intp)
+        return pair_tuples(self.n_components_)
 
-    def _reduced_means(self, X):
-        # (n, P, p) = x_b (n, dx+1) . pair_betas (P, p, dx+1)
-        return np.einsum("pdz,nz->npd", self.pair_betas_, add_bias(X))
-
-    def expert_means(self, X):
-        """Mean of every pair at every point, in the full weight space.
-
-        Parameters
-        ----------
-        X : array_like, shape (n, dx)
-
-        Returns
-        -------
-        means : ndarray, shape (n, P, dw)
-        """
-        X = self._check_X(X)
-        return self._proj.backward(self._reduced_means(X))
-
-    def pair_means(self, X, pairs):
-        """Means of chosen pairs only (one or m per point), full weight space.
-
-        Parameters
-        ----------
-        X : array_like, shape (n, dx)
-        pairs : array_like of int, shape (n,) or (n, m)
-
-        Returns
-        -------
-        means : ndarray, shape (n, dw) or (n, m, dw)
-        """
-        X = self._check_X(X)
-        pairs = check_pairs(pairs, X.shape[0], self.n_experts)
-        xb = add_bias(X)
-        if pairs.ndim == 1:
-            # (n, p) = pair_betas[pairs] (n, p, dx+1) . x_b (n, dx+1)
-            red = np.einsum("npz,nz->np", self.pair_betas_[pairs], xb)
-        else:
-            # (n, m, p) = pair_betas[pairs] (n, m, p, dx+1) . x_b (n, dx+1)
-            red = np.einsum("nmpz,nz->nmp", self.pair_betas_[pairs], xb)
-        return self._proj.backward(red)
+    def _mean_maps(self, X):
+        # PairExperts: mu_k(x) = pair_betas_[k] @ x_b in the model's coordinates, mapped back
+        return self.pair_betas_, add_bias(self._check_X(X)), self._proj.backward
 
     def project(self, W):
         """Full-space weights (n, dw) -> the model's coordinates (n, n_dims_) (identity without PCA)."""
@@ -822,55 +632,6 @@ class ProductOfMixtures(GaussianGatedMixture, EMMixture, BaseEstimator):
         covs = covs + self.null_variance_ * (np.eye(V.shape[0]) - V @ V.T)[None]
         return betas, 0.5 * (covs + np.swapaxes(covs, 1, 2))
 
-    def predict_pair(self, X, gate=None):
-        """Pair index per point: own gating's argmax, or ``gate.choose(X)``.
-
-        Parameters
-        ----------
-        X : array_like, shape (n, dx)
-        gate : None or a fitted gate with ``choose(X)`` -> (n,) ints
-
-        Returns
-        -------
-        pairs : ndarray of int, shape (n,)
-        """
-        X = self._check_X(X)
-        if gate is None:
-            return np.argmax(self.log_gating_proba(X), axis=1)
-        if not hasattr(gate, "choose"):
-            raise TypeError(f"gate must have a choose(X) method, got {type(gate).__name__}")
-        return np.asarray(gate.choose(X))
-
-    def predict(self, X, gate=None):
-        """Mean of the chosen pair (the test cycle, Eq. 30-32), full weight space.
-
-        Parameters
-        ----------
-        X : array_like, shape (n, dx)
-        gate : None or a fitted gate with ``choose(X)``
-            None: the model's own Gaussian gating (highest p(k|x)).
-
-        Returns
-        -------
-        W : ndarray, shape (n, dw)
-        """
-        return self.pair_means(X, self.predict_pair(X, gate))
-
-    def log_likelihood(self, X, W):
-        """Per-sample log p(w_n | x_n) = log sum_k p(k|x_n) N(w_n | mu_k(x_n), Sigma_k).
-
-        Parameters
-        ----------
-        X : array_like, shape (n, dx)
-        W : array_like, shape (n, dw)
-
-        Returns
-        -------
-        log_p : ndarray, shape (n,)
-            In the model's coordinates (with PCA: the density of the projected weights).
-        """
-        return logsumexp(self.log_gating_proba(X) + self.expert_log_prob(X, W), axis=1)
-
     # ---------------------------------------------------------------------------------------
     # analysis
     # ---------------------------------------------------------------------------------------
@@ -940,32 +701,3 @@ class ProductOfMixtures(GaussianGatedMixture, EMMixture, BaseEstimator):
             out["share"].append(b.sum(0) / max(b.sum(), 1e-300))
             out["info_share"].append(h.sum(0) / max(h.sum(), 1e-300))
         return {k: tuple(v) for k, v in out.items()}
-
-
-# --------------------------------------------------------------------------------------------
-# adapters to taskmp_drake.gates
-# --------------------------------------------------------------------------------------------
-def _fit_gaussian_gate(product, X, Z, seed, reg_covar, gate_kwargs):
-    """Re-learned Gaussian gating over the product's pairs (Sec. 4.3) from ``taskmp_drake.gates``."""
-    kwargs = {"reg_covar": reg_covar, "random_state": seed} | dict(gate_kwargs)
-    return GaussianGate(**kwargs).fit(product, X, Z)
-
-
-def _gate_parameters(gate, P, dx):
-    """(weights (P,), means (P, dx), covariances (P, dx, dx)) of a fitted Gaussian gate."""
-    names = [("weights_", "means_", "covariances_"), ("weights_", "gate_means_", "gate_covariances_")]
-    for trio in names:
-        if all(hasattr(gate, a) for a in trio):
-            w, m, c = (np.asarray(getattr(gate, a), dtype=float) for a in trio)
-            break
-    else:
-        raise TypeError(
-            f"the initial gate ({type(gate).__name__}) must expose weights_ (P,), means_ (P, dx) and "
-            "covariances_ (P, dx, dx) of a Gaussian gating over the pairs"
-        )
-    w = as_float_array("gate weights_", w, shape=(P,))
-    m = as_float_array("gate means_", m, shape=(P, dx))
-    c = as_float_array("gate covariances_", c, shape=(P, dx, dx))
-    if np.any(w < 0) or w.sum() <= 0:
-        raise ValueError("gate weights_ must be non-negative with a positive sum")
-    return w / w.sum(), m, 0.5 * (c + np.swapaxes(c, 1, 2))
