@@ -215,17 +215,7 @@ class EMMixture:
                 f"{type(self).__name__} init {init}: objective {history[-1]:.8g} after {n_iter} "
                 f"iterations, converged={converged}, alive={int(alive.sum())}/{alive.size}"
             )
-        return EMResult(
-            params=params,
-            history=history,
-            extras=extra_hist,
-            converged=converged,
-            n_iter=n_iter,
-            alive=alive,
-            last_change=abs(change),
-            times=times,
-            init=init,
-        )
+        return EMResult(params, history, extra_hist, converged, n_iter, alive, abs(change), times, init)
 
     def _store_em_result(self, result, shift=0.0, extra_shifts=None):
         """Set ``converged_``, ``n_iter_``, ``lower_bound_``, ``log_likelihood_history_``, extras.

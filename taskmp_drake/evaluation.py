@@ -33,6 +33,12 @@ def _check(task, basis, W, X):
     return W, X
 
 
+def _checked_postures(task, basis, W_pred, X):
+    """Checked inputs -> (postures at the via time, X broadcast against the candidates)."""
+    W, X = _check(task, basis, W_pred, X)
+    return via_postures(task, basis, W), (X if W.ndim == 2 else X[:, None, :])
+
+
 def via_postures(task, basis, W_pred):
     """Joint posture at the via time of every weight vector.
 
@@ -72,9 +78,7 @@ def evaluate(task, basis, W_pred, X):
     constraint_err : ndarray, shape (n, m) or (n, P, m)
         As :func:`constraint_errors`.
     """
-    W, X = _check(task, basis, W_pred, X)
-    q_v = via_postures(task, basis, W)
-    Xb = X if W.ndim == 2 else X[:, None, :]
+    q_v, Xb = _checked_postures(task, basis, W_pred, X)
     achieved = task.achieved(q_v)
     return achieved, (Xb - achieved) ** 2, task.constraint_error(q_v, Xb)
 
@@ -96,28 +100,18 @@ def task_errors(task, basis, W_pred, X):
     errors : ndarray, shape (n, dim) or (n, P, dim)
         ``(x - x_achieved)^2``.
     """
-    W, X = _check(task, basis, W_pred, X)
-    achieved = task.achieved(via_postures(task, basis, W))
-    Xb = X if W.ndim == 2 else X[:, None, :]
-    return (Xb - achieved) ** 2
+    q_v, Xb = _checked_postures(task, basis, W_pred, X)
+    return (Xb - task.achieved(q_v)) ** 2
 
 
 def constraint_errors(task, basis, W_pred, X):
     """Squared violation of the whole via constraint (incl. Task1's x-deviations from x_c).
 
-    Parameters
-    ----------
-    task, basis, W_pred, X
-        As in :func:`task_errors`.
-
-    Returns
-    -------
-    errors : ndarray, shape (n, m) or (n, P, m)
-        Rows named by ``task.constraint_names``.
+    Takes the arguments of :func:`task_errors`; returns (n, m) or (n, P, m), the rows named by
+    ``task.constraint_names``.
     """
-    W, X = _check(task, basis, W_pred, X)
-    Xb = X if W.ndim == 2 else X[:, None, :]
-    return task.constraint_error(via_postures(task, basis, W), Xb)
+    q_v, Xb = _checked_postures(task, basis, W_pred, X)
+    return task.constraint_error(q_v, Xb)
 
 
 def mse(task, basis, W_pred, X):

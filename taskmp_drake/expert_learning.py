@@ -8,53 +8,17 @@ whose means both read the *main* task x (x_b = [x, 1], bias last)::
     mu_1i(x) = beta_1i x_b,  mu_2j(x) = beta_2j x_b                             (Eq. 49)
     N(w|mu_1i,S_1i) N(w|mu_2j,S_2j) / N(mu_1i|mu_2j,S_1i+S_2j) = N(w|mu_k(x), Sigma_k)   (Eq. 48)
 
-with Sigma_k = (S_1i^-1 + S_2j^-1)^-1 and mu_k(x) = Sigma_k (S_1i^-1 beta_1i + S_2j^-1 beta_2j) x_b:
-the normalised product is a plain Gaussian in precision form (docs/design.md), evaluated that way.
+with Sigma_k = (S_1i^-1 + S_2j^-1)^-1 and mu_k(x) = Sigma_k (S_1i^-1 beta_1i + S_2j^-1 beta_2j) x_b,
+evaluated in precision form.
 
-Training: EM. E-step = pair responsibilities (Eq. 43) in log space; gating M-step in closed form
-(Eq. 45-46); expert M-step = :func:`taskmp_drake.expert_mstep.solve_expert_mstep` (solver
-``"convex"``: a global SDP in natural parameters; ``"cholesky"``: the thesis's Eq. 56 form), which
-only accepts a step that raises the regularised l2. Initialisation as the thesis did: the naive
-product of two TaskMPs fitted in *split* mode on the sub-task columns of X
-(:meth:`taskmp_drake.product.ProductTaskMP.fit_split`) with a re-learned Gaussian gating over its
-pairs (:class:`taskmp_drake.gates.GaussianGate`). The factors' sub-task betas (acting on
-[x_m, 1]) are embedded exactly into the main-task parametrisation (zeros on the other columns), so
-the initial model's pair means *are* the naive product's.
-
-Objective tracked by ``fit`` (``log_likelihood_history_``), per sample::
-
-    L = 1/n sum_n log sum_k pi_k N(x_n | m_k, G_k) N(w_n | mu_k(x_n), Sigma_k) exp(-reg/2 tr Sigma_k^-1)
-        - c/(2n) sum_k tr G_k^-1,        c = wishart_scale * n / P.
-
-The first part is the joint generative model behind Eq. 43-46 (its posteriors are Eq. 43, Eq. 45-46
-maximise its gate part), times the expert regulariser of ``expert_mstep`` (``reg``: the expected
-log-density under N(0, reg I) noise on w, -reg/2 tr P per point and pair; it keeps the likelihood
-bounded on rank-deficient, deterministic demonstrations). The second part is the gate prior that
-gives G_k = (S_k + c I) / N_k (as :class:`~taskmp_drake.taskmp.TaskMP`). EM's Jensen argument needs
-only non-negative per-pair factors, so L never decreases: the E-step (with the same
-exp(-reg/2 tr P_k) factor) is exact, the gate M-step is the exact maximiser, and the expert M-step
-never lowers the regularised l2. For reg -> 0, wishart_scale -> 0, L is the plain joint
-log-likelihood. Predictions, gates and :meth:`ProductOfMixtures.log_likelihood` use the plain
-Gaussians. ``q_history_`` holds the thesis's complete-data Q (Eq. 52: conditional gate p(k|x), not
-monotone in general) for comparison with Fig. 11/18.
-
-Dimension: ``pca="rank"`` (default) projects W (centred) onto its numerical rank, the tolerance of
-``numpy.linalg.matrix_rank`` (min-norm demonstrations span at most n_joints directions of the weight
-space, so no information is lost -- ``pca_reconstruction_error_`` reports it, and the parameters
-map back exactly: mean = back(pair mean), covariance = V Sigma V^T on the span; densities are those
-of the projected weights); ``pca=None`` is the full-space model: with ``low_rank`` (default) it is
-fitted in the span of the centred weights at their numerical rank p (tolerance of ``low_rank``, as
-:class:`~taskmp_drake.taskmp.TaskMP`) and is *the same fit* as the unprojected one -- the data are
-constant on the dw - p null directions, where the global M-step gives every pair that constant as
-mean and variance ``reg`` (N/2 log det P - N reg/2 tr P is maximal at P = I / reg there), which adds
-the same constant to every pair's log-density, so responsibilities, gate and every iterate are
-the unprojected ones (the constant is added back to the histories; ``full_experts`` /
-``full_pair_gaussians`` map the parameters back, densities are full-space). Memory per pair is then
-O(p^2) in the solver and O(dw^2) for the mapped-back covariances. Without the projection
-(``low_rank=False``, reg = 0, an explicit ``init``, or full-rank W) the full weight space is used
-(refused up front with the memory it would need when a solver cannot do that in
-:data:`~taskmp_drake.expert_mstep.MAX_MEMORY`); ``pca=int`` keeps that many principal directions
-(the thesis used 10). Every public method takes and returns full-space W.
+Training: EM on the shared driver (:mod:`taskmp_drake.em`). E-step = pair responsibilities
+(Eq. 43) in log space; gating M-step in closed form (Eq. 45-46); expert M-step =
+:func:`taskmp_drake.expert_mstep.solve_expert_mstep`, which only accepts a step that raises the
+regularised l2. The start (the naive split-mode product with a re-learned Gaussian gate, embedded
+exactly in the main-task parametrisation) and the weight projection are in
+:mod:`taskmp_drake.expert_init`. The tracked, monotone objective, the projections (``pca``,
+``low_rank``) and why the own gating can miss the best pair are explained in ``docs/design.md``
+("Expert learning (Sec. 5)"). Every public method takes and returns full-space W.
 """
 
 import numbers
@@ -83,8 +47,8 @@ class ProductOfMixtures(PairExperts, GaussianGatedMixture, EMMixture, BaseEstima
     r"""Jointly learned product of two mixtures of linear Gaussian experts (thesis Sec. 5).
 
     ``p(w|x) = sum_ij p(k_ij|x) N(w | mu_ij(x), Sigma_ij)``: one Gaussian gating over the I*J
-    pairs and the normalised products of two expert sets that both read the main task x (see the
-    module docstring for the model and the monotone objective).
+    pairs and the normalised products of two expert sets that both read the main task x (the
+    model in the module docstring; the monotone objective in ``docs/design.md``).
 
     Parameters
     ----------
@@ -97,39 +61,21 @@ class ProductOfMixtures(PairExperts, GaussianGatedMixture, EMMixture, BaseEstima
     tol : float >= 0, default 1e-4
         EM stops when the per-sample objective changes by less than ``tol``.
     reg : float >= 0, default 1e-6
-        Expert regulariser (a variance in w units, see ``expert_mstep``), in the coordinates the
-        model works in (the PCA coordinates when ``pca`` is set -- orthonormal, same units).
+        Expert regulariser (a variance in w units, in the coordinates the model works in).
     reg_covar : float >= 0, default 1e-6
-        Covariance regulariser of the initial TaskMPs and of their re-learned Gaussian gate, with
-        the meaning those classes give it (:class:`~taskmp_drake.taskmp.TaskMP`: added to the
-        standardised covariances when they standardise).
+        Covariance regulariser of the initial TaskMPs and their re-learned Gaussian gate.
     wishart_scale : float >= 0, default 1e-6
-        Scale of the Wishart prior on the gate covariances of expert learning:
-        G_k = (S_k + c I) / N_k with c = wishart_scale * n / P, i.e. relative to the average
-        number of points per pair: a pair holding its average share n / P of the data gets
-        ``wishart_scale`` added to its covariance, in the (unstandardised) units of x squared.
+        Gate covariance prior G_k = (S_k + c I) / N_k with c = wishart_scale * n / P.
     pca : None, "rank" or int, default "rank"
-        Dimension of the weight space the model works in (see module docstring). The default
-        ``"rank"`` is lossless: W is fitted in the span of its centred training data, at the
-        numerical rank with the tolerance of ``numpy.linalg.matrix_rank`` (singular values above
-        s_max * max(n, dw) * machine epsilon), and every mean maps back exactly.
+        Weight space the model works in: the lossless span of the centred data (``"rank"``),
+        the full space (None) or that many principal directions.
     low_rank : bool or float, default True
-        With ``pca=None``: fit in the span of the centred weights (exact, see module docstring) at
-        their numerical rank -- singular values above ``s_max * max(n, dw) * eps`` for True
-        (numpy's ``matrix_rank`` rule), above ``low_rank * s_max`` for a float in (0, 1) (then
-        exact up to the dropped directions). Used only when reg > 0, ``init`` is None and the
-        rank is below dw. Ignored when ``pca`` is set.
+        With ``pca=None``: fit exactly in the span at the numerical rank (as ``TaskMP``).
     split_columns : sequence of two column selectors, optional
-        Columns of X the two initial TaskMPs read; default ([0], [1]) for dx = 2, else the first
-        half and the rest of the columns.
-    init_kwargs : dict, optional
-        Extra keyword arguments of the initial TaskMPs (``ridge``, ``tol``, ``max_iter``,
-        ``n_init``).
-    gate_kwargs : dict, optional
-        Extra keyword arguments of the re-learned initial :class:`~taskmp_drake.gates.GaussianGate`.
-    mstep_options : dict, optional
-        Extra options of ``solve_expert_mstep`` (e.g. ``{"max_iter": 5}`` for ``"cholesky"``, the
-        thesis's five iterations per M-step).
+        Columns of X the two initial TaskMPs read; default: the first half and the rest.
+    init_kwargs, gate_kwargs, mstep_options : dict, optional
+        Extra keyword arguments of the initial TaskMPs, of their re-learned
+        :class:`~taskmp_drake.gates.GaussianGate` and of ``solve_expert_mstep``.
     random_state : None, int or RandomState
         Seeds the initial TaskMPs and gate (EM itself is deterministic).
     verbose : int, default 0
@@ -138,84 +84,32 @@ class ProductOfMixtures(PairExperts, GaussianGatedMixture, EMMixture, BaseEstima
     Attributes
     ----------
     experts_ : ExpertParams
-        betas1_ (I, p, dx+1), covs1 (I, p, p), betas2 (J, p, dx+1), covs2 (J, p, p) in the model's
-        coordinates (p = ``n_dims_``).
-    weights_ : ndarray, shape (P,)
-        pi_k (0 for dead pairs).
-    gate_means_ : ndarray, shape (P, dx)
-    gate_covariances_ : ndarray, shape (P, dx, dx)
-    pair_betas_ : ndarray, shape (P, p, dx + 1)
-        mu_k(x) = pair_betas_[k] @ x_b (model coordinates).
-    pair_covariances_ : ndarray, shape (P, p, p)
-    n_experts : int
-        P = I * J.
-    n_components_ : (int, int)
-    n_features_in_ : int
-        dx.
-    n_outputs_ : int
-        Full weight dimension dw.
-    n_dims_ : int
-        Dimension p the model works in (dw without PCA).
-    pca_components_ : ndarray, shape (dw, p) or None
-    pca_mean_ : ndarray, shape (dw,)
-    null_variance_ : float or None
-        reg for a span fit (``pca=None`` with ``low_rank``): the variance of every pair on the
-        null directions of the data; None otherwise (no full-space covariance with ``pca``).
-    pca_reconstruction_error_ : float
-        ||W - back(forward(W))||_F / ||W - mean||_F on the training data (0 without PCA).
-    init_product_ : ProductTaskMP
-        The naive product used for the initialisation (in the model coordinates).
-    init_gate_ : GaussianGate or object
-        Its re-learned gate.
-    initial_experts_, initial_gate_params_ :
-        The starting parameters (see :meth:`initialization`).
-    log_likelihood_history_ : ndarray, shape (n_iter_ + 1,)
-        Per-sample objective L after the initialisation and after every EM iteration.
-    conditional_log_likelihood_history_ : ndarray, shape (n_iter_ + 1,)
-        Mean log p(w|x) (plain Gaussians) at the same points.
-    q_history_ : ndarray, shape (n_iter_ + 1,)
-        Thesis's Eq. 52 per sample (conditional gate), not guaranteed monotone.
+        Both expert sets in the model's coordinates (dimension p = ``n_dims_``).
+    weights_, gate_means_, gate_covariances_ : ndarray, shapes (P,), (P, dx), (P, dx, dx)
+        The Gaussian gating (weight 0 for dead pairs).
+    pair_betas_, pair_covariances_ : ndarray, shapes (P, p, dx + 1), (P, p, p)
+        mu_k(x) = pair_betas_[k] @ x_b and Sigma_k (model coordinates).
+    n_components_, n_features_in_, n_outputs_, n_dims_ :
+        (I, J), dx, the full dw and p.
+    pca_components_, pca_mean_, null_variance_, pca_reconstruction_error_ :
+        The projection (``null_variance_`` = reg for a span fit, else None).
+    init_product_, init_gate_, initial_experts_, initial_gate_params_ :
+        The starting point (see :meth:`initialization`).
+    log_likelihood_history_, conditional_log_likelihood_history_, q_history_ : ndarray
+        Per sample after the initialisation and every iteration: the tracked objective, the
+        mean log p(w|x), the thesis's Eq. 52 (not guaranteed monotone).
     mstep_history_ : list of dict
-        One per EM iteration: ``l2_before``, ``l2_after`` (regularised l2), ``l2_trace`` (values
-        inside the solve), ``accepted``, ``reason``, ``status``, ``time``.
+        Per iteration: ``l2_before``, ``l2_after``, ``l2_trace``, ``accepted``, ``reason``,
+        ``status``, ``time``.
     iteration_times_ : ndarray, shape (n_iter_,)
-        Wall time (s) of every EM iteration (E-step + both M-steps).
-    converged_ : bool
-    n_iter_ : int
-    lower_bound_ : float
+    converged_, n_iter_, lower_bound_ :
+        As scikit-learn's mixtures.
 
     Notes
     -----
-    **Failure handling.** Non-finite X or W, wrong shapes and bad parameters raise ValueError or
-    TypeError. A non-positive-definite start (an ``init`` whose covariances are not PD) raises
-    ValueError. A solver that reports failure or returns invalid (non-PD, non-finite) parameters
-    is handled by ``solve_expert_mstep``: the old expert parameters stay; an M-step that *raises*
-    RuntimeError (no solver available) or LinAlgError (e.g. NaN solver output reaching an
-    eigen-decomposition) is treated the same way (RuntimeWarning, old parameters kept,
-    ``accepted=False``).
-    Parameters are checked to be finite after every iteration; they are never NaN.
-
-    **Own gating vs best pair.** The model is a maximum-likelihood fit of the demonstrated w,
-    and on near-deterministic demonstrations the global M-step makes most pairs very precise
-    (variances near ``reg``) while a pair whose factors are broad along some direction survives
-    as a "background" pair: the demonstrations no precise pair fits (to within its tiny
-    variance) have non-negligible density only under it, so their posterior p(k | x, w) -- the
-    labels the Gaussian gate is fitted to -- is that pair, although its mean misses the task.
-    The gate reproduces these labels faithfully and picks the background pair in its region of
-    x, so the gated test-cycle error is far above the best pair's, while the best pair (another,
-    precise pair whose mean meets the task with weights far from the demonstration's: the task is
-    redundant in w) is excellent. The local Cholesky M-step keeps the pairs broader, and the
-    background pair dies. This is the model's criterion (likelihood of w, not task error), not
-    an inconsistency of the parameters: ``benchmarks/bench_expert_mstep.py --gate-diagnosis``
-    prints the evidence (posterior-label error on the training data, the share of test points
-    gated to the broadest pair, the gated error without it).
-
-    **Solver choice.** ``"convex"`` (default) solves every expert M-step globally (Newton barrier
-    method, see ``expert_mstep``); ``"cholesky"`` is the thesis's local form; a truncated local
-    M-step (``solver="lbfgs"``, ``mstep_options={"max_iter": 100}``) still keeps EM monotone
-    (generalised EM). Their l2 and time per M-step on Task1 demonstrations are printed side by
-    side by ``benchmarks/bench_expert_mstep.py`` and ``benchmarks/run_expert_learning.py
-    --compare-mstep``.
+    The objective EM increases, the projections and the failure handling are explained in
+    ``docs/design.md`` ("Expert learning (Sec. 5)"). A failing expert M-step keeps the previous
+    experts (RuntimeWarning, ``accepted=False``); parameters are checked finite every iteration.
     """
 
     #: a gate over I*J pairs often loses a few; that is the model's normal behaviour, not a warning
@@ -440,14 +334,9 @@ class ProductOfMixtures(PairExperts, GaussianGatedMixture, EMMixture, BaseEstima
             raise ValueError("pair parameters became non-finite")
         _, gate_prec = factorize("gate covariance", covs)
         _, pair_prec = factorize("pair covariance", pair_covs)
-        self.experts_ = experts
-        self.weights_ = weights
-        self.gate_means_ = means
-        self.gate_covariances_ = covs
-        self.pair_betas_ = pair_betas
-        self.pair_covariances_ = pair_covs
-        self._gate_prec = gate_prec
-        self._pair_prec = pair_prec
+        self.experts_, self.weights_, self.gate_means_, self.gate_covariances_ = experts, weights, means, covs
+        self.pair_betas_, self.pair_covariances_ = pair_betas, pair_covs
+        self._gate_prec, self._pair_prec = gate_prec, pair_prec
 
     # ---------------------------------------------------------------------------------------
     # EM steps
@@ -525,11 +414,6 @@ class ProductOfMixtures(PairExperts, GaussianGatedMixture, EMMixture, BaseEstima
     # ---------------------------------------------------------------------------------------
     # expert source interface (for taskmp_drake.gates) and prediction
     # ---------------------------------------------------------------------------------------
-    @property
-    def n_features(self):
-        """dx (expert-source interface of ``taskmp_drake.gates``)."""
-        return self.n_features_in_
-
     @property
     def n_weights(self):
         """Full weight dimension dw (expert-source interface)."""

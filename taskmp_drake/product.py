@@ -223,13 +223,9 @@ class ProductTaskMP(PairExperts, BaseEstimator):
                  n_features: int | None = None, n_components: int | Sequence[int] = 3,
                  taskmp_params: dict | None = None, random_state: int | np.random.RandomState | None = None,
                  verbose: int = 0) -> None:
-        self.factors = factors
-        self.split = split
-        self.n_features = n_features
-        self.n_components = n_components
-        self.taskmp_params = taskmp_params
-        self.random_state = random_state
-        self.verbose = verbose
+        self.factors, self.split, self.n_features = factors, split, n_features
+        self.n_components, self.taskmp_params = n_components, taskmp_params
+        self.random_state, self.verbose = random_state, verbose
 
     def __sklearn_tags__(self):
         return weights_as_target(super().__sklearn_tags__())
@@ -478,16 +474,7 @@ class ProductTaskMP(PairExperts, BaseEstimator):
         return W
 
     def design(self, X: ArrayLike) -> np.ndarray:
-        """Stacked design vectors z = [x_1, 1, ..., x_M, 1].
-
-        Parameters
-        ----------
-        X : array_like, shape (n, dx)
-
-        Returns
-        -------
-        Z : ndarray, shape (n, dz)
-        """
+        """Stacked design vectors z = [x_1, 1, ..., x_M, 1]: X (n, dx) -> (n, dz)."""
         X = self._check_X(X)
         ones = np.ones((X.shape[0], 1))
         return np.concatenate([np.hstack([X[:, c], ones]) for c in self.columns_], axis=1)
@@ -507,16 +494,7 @@ class ProductTaskMP(PairExperts, BaseEstimator):
 
     # ------------------------------------------------------------------ expert products
     def log_normalizers(self, X: ArrayLike) -> np.ndarray:
-        """log Z_t(x) of every pair at every point (Eq. 41; for M > 2 the M-Gaussian integral).
-
-        Parameters
-        ----------
-        X : array_like, shape (n, dx)
-
-        Returns
-        -------
-        log_z : ndarray, shape (n, P)
-        """
+        """log Z_t(x) (n, P) of every pair at every point (Eq. 41; for M > 2 the M-Gaussian integral)."""
         Z = self.design(X)
         n = Z.shape[0]
         q = np.empty((n, self.n_experts))
@@ -529,29 +507,13 @@ class ProductTaskMP(PairExperts, BaseEstimator):
     def expert_products(self, X: ArrayLike) -> "ExpertProducts":
         """Product Gaussian of every pair at every point (Eq. 38-41, 44).
 
-        Parameters
-        ----------
-        X : array_like, shape (n, dx)
-
-        Returns
-        -------
-        ExpertProducts
-            ``means`` (n, P, dw), ``covariances`` (P, dw, dw), ``log_normalizers`` (n, P).
+        Returns ``ExpertProducts``: ``means`` (n, P, dw), ``covariances`` (P, dw, dw) and
+        ``log_normalizers`` (n, P) for X (n, dx).
         """
         return ExpertProducts(self.expert_means(X), self.covariances_, self.log_normalizers(X))
 
     def expert_log_prob(self, X: ArrayLike, W: ArrayLike) -> np.ndarray:
-        """log N(w_n | mu_t(x_n), Sigma_t) for every point and pair (the normalised Eq. 44).
-
-        Parameters
-        ----------
-        X : array_like, shape (n, dx)
-        W : array_like, shape (n, dw)
-
-        Returns
-        -------
-        log_prob : ndarray, shape (n, P)
-        """
+        """log N(w_n | mu_t(x_n), Sigma_t) (n, P) for every point and pair (the normalised Eq. 44)."""
         Z = self.design(X)
         W = self._check_W(W, Z.shape[0])
         n = W.shape[0]
@@ -576,16 +538,7 @@ class ProductTaskMP(PairExperts, BaseEstimator):
         return out + 0.5 * (self._logdet_prec - dw * LOG_2PI)[None, :] + extra
 
     def log_gating_proba(self, X: ArrayLike) -> np.ndarray:
-        """Product of the factors' gatings (Eq. 42), normalised over tuples.
-
-        Parameters
-        ----------
-        X : array_like, shape (n, dx)
-
-        Returns
-        -------
-        log_g : ndarray, shape (n, P)
-        """
+        """Product of the factors' gatings (Eq. 42), normalised over tuples: X (n, dx) -> (n, P)."""
         parts = self.sub_tasks(X)
         n = parts[0].shape[0]
         log_g = np.zeros((n, self.n_experts))

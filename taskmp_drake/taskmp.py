@@ -108,7 +108,8 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
     converged_, n_iter_, lower_bound_ :
         As scikit-learn's mixtures (``lower_bound_``: final per-sample objective).
     log_likelihood_history_, q_history_ : ndarray, shape (n_iter_ + 1,)
-        The tracked objective (never decreasing up to round-off) and the thesis's Eq. 26.
+        The tracked objective and the thesis's Eq. 26. The objective never decreases, in float64
+        up to round-off when reg_covar >= 1e-10 times the largest variance EM sees.
 
     Notes
     -----
