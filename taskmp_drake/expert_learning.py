@@ -42,6 +42,9 @@ from taskmp_drake.taskmp_steps import low_rank_tolerance
 
 __all__ = ["ProductOfMixtures", "embed_product"]
 
+#: floor of the denominator of ``beta_dependence``'s shares (all-zero slopes give shares 0, not NaN)
+SHARE_FLOOR = 1e-300
+
 
 class ProductOfMixtures(PairExperts, GaussianGatedMixture, EMMixture, BaseEstimator):
     r"""Jointly learned product of two mixtures of linear Gaussian experts (thesis Sec. 5).
@@ -582,6 +585,6 @@ class ProductOfMixtures(PairExperts, GaussianGatedMixture, EMMixture, BaseEstima
             h = np.linalg.norm(centred[:, :, :dx], axis=1) * scale[None, :]
             out["beta"].append(b)
             out["info_spread"].append(h)
-            out["share"].append(b.sum(0) / max(b.sum(), 1e-300))
-            out["info_share"].append(h.sum(0) / max(h.sum(), 1e-300))
+            out["share"].append(b.sum(0) / max(b.sum(), SHARE_FLOOR))
+            out["info_share"].append(h.sum(0) / max(h.sum(), SHARE_FLOOR))
         return {k: tuple(v) for k, v in out.items()}

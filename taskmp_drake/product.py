@@ -57,12 +57,16 @@ from sklearn.utils.validation import check_is_fitted, validate_data
 from taskmp_drake._checks import as_float_array, check_int, check_random_state, check_same_length
 from taskmp_drake._checks import cholesky as _cholesky
 from taskmp_drake.expert_source import PairExperts, check_pairs, pair_tuples, weights_as_target
+from taskmp_drake.product_factors import (as_columns, components_per_factor, factor_arrays, factor_basis,
+                                         same_basis)
 from taskmp_drake.taskmp import LOG_2PI, TaskMP, logsumexp
 
 __all__ = ["ProductTaskMP", "ExpertProducts", "factor_arrays", "check_pairs", "weights_as_target"]
 
 #: elements of an (n, P, rows) temporary above which the product and the gates work in chunks of points
 CHUNK_ELEMENTS = 4_000_000
+#: factors share one span when their bases and offsets agree to this (offsets: times max(1, |offset|))
+SPAN_MATCH_TOL = 1e-10
 
 
 class ExpertProducts(NamedTuple):
@@ -81,83 +85,6 @@ class ExpertProducts(NamedTuple):
     means: np.ndarray
     covariances: np.ndarray
     log_normalizers: np.ndarray
-
-
-def factor_arrays(factor: TaskMP, name: str = "factor") -> tuple:
-    """Fitted parameters of a TaskMP-like object, checked.
-
-    Parameters
-    ----------
-    factor : object
-        Needs ``betas_`` (K, dw, dx + 1), bias last, and ``expert_covariances_`` (K, dw, dw).
-    name : str
-        Used in error messages.
-
-    Returns
-    -------
-    betas : ndarray, shape (K, dw, dx + 1)
-    covariances : ndarray, shape (K, dw, dw)
-    """
-    missing = [a for a in ("betas_", "expert_covariances_") if not hasattr(factor, a)]
-    if missing:
-        raise ValueError(
-            f"{name} ({type(factor).__name__}) is not fitted: it has no {', '.join(missing)}; "
-            "call fit(X, W) first"
-        )
-    betas = as_float_array(f"{name}.betas_", factor.betas_, ndim=3)
-    K, dw, dx1 = betas.shape
-    if dx1 < 2:
-        raise ValueError(f"{name}.betas_ must have shape (K, dw, dx + 1) with dx >= 1, got {betas.shape}")
-    covs = as_float_array(f"{name}.expert_covariances_", factor.expert_covariances_, shape=(K, dw, dw))
-    return betas, covs
-
-
-def _factor_basis(factor):
-    for attr in ("basis_", "basis"):
-        if hasattr(factor, attr):
-            return getattr(factor, attr)
-    return None
-
-
-def _same_basis(a, b):
-    """True when two factors' bases are the same weight space.
-
-    A type with its own ``__eq__`` (``promp.Basis`` compares count, kind, exact width and phase)
-    is trusted; otherwise (identity equality only) the reprs are compared.
-    """
-    if a is b:
-        return True
-    if type(a).__eq__ is not object.__eq__:
-        try:
-            eq = a == b
-            if eq is not NotImplemented:
-                return bool(eq)
-        except Exception:  # noqa: BLE001  (an __eq__ that cannot compare: judge by repr)
-            pass
-    return repr(a) == repr(b)
-
-
-def _as_columns(name, sel, n_features=None):
-    """A column selector (int, slice, sequence of int) as an int array."""
-    if isinstance(sel, slice):
-        if n_features is None:
-            if sel.stop is None or (sel.start is not None and sel.start < 0) or sel.stop < 0:
-                raise ValueError(f"{name}: a slice needs explicit non-negative start/stop, got {sel}")
-            cols = np.arange(sel.stop)[sel]
-        else:
-            cols = np.arange(n_features)[sel]
-    else:
-        arr = np.atleast_1d(np.asarray(sel))
-        if arr.ndim != 1 or arr.size == 0 or not np.issubdtype(arr.dtype, np.integer):
-            raise TypeError(f"{name} must be an int, a slice or a non-empty sequence of ints, got {sel!r}")
-        cols = arr.astype(np.intp)
-    if cols.size == 0:
-        raise ValueError(f"{name} selects no columns: {sel!r}")
-    if np.any(cols < 0):
-        raise ValueError(f"{name} must use non-negative column indices, got {cols.tolist()}")
-    if len(np.unique(cols)) != cols.size:
-        raise ValueError(f"{name} repeats a column: {cols.tolist()}")
-    return cols
 
 
 class ProductTaskMP(PairExperts, BaseEstimator):
@@ -258,8 +185,8 @@ class ProductTaskMP(PairExperts, BaseEstimator):
         X, W = TaskMP._validate_fit_data(self, X, y)
         check_int("verbose", self.verbose, minimum=0)
         split = [[c] for c in range(X.shape[1])] if self.split is None else list(self.split)
-        ks = _components(self.n_components, len(split))
-        cols = [_as_columns(f"split[{m}]", s, X.shape[1]) for m, s in enumerate(split)]
+        ks = components_per_factor(self.n_components, len(split))
+        cols = [as_columns(f"split[{m}]", s, X.shape[1]) for m, s in enumerate(split)]
         if max(int(c.max()) for c in cols) >= X.shape[1]:
             raise ValueError(f"split selects a column beyond X's width {X.shape[1]}")
         params = {"verbose": self.verbose, **(self.taskmp_params or {})}
@@ -286,10 +213,10 @@ class ProductTaskMP(PairExperts, BaseEstimator):
         dws = [b.shape[1] for b, _ in arrays]
         if len(set(dws)) != 1:
             raise ValueError(f"all factors must have the same weight dimension dw, got {dws}")
-        bases = [_factor_basis(f) for f in factors]
+        bases = [factor_basis(f) for f in factors]
         known = [(m, b) for m, b in enumerate(bases) if b is not None]
         for m, b in known[1:]:
-            if not _same_basis(known[0][1], b):
+            if not same_basis(known[0][1], b):
                 raise ValueError(
                     f"factors[{known[0][0]}] and factors[{m}] use different bases "
                     f"({known[0][1]!r} vs {b!r}); a product needs the same weight space"
@@ -304,7 +231,7 @@ class ProductTaskMP(PairExperts, BaseEstimator):
             split = list(split)
             if len(split) != len(factors):
                 raise ValueError(f"split must have one column selector per factor ({len(factors)}), got {len(split)}")
-            columns = [_as_columns(f"split[{m}]", s, n_features) for m, s in enumerate(split)]
+            columns = [as_columns(f"split[{m}]", s, n_features) for m, s in enumerate(split)]
         for m, (cols, w) in enumerate(zip(columns, widths)):
             if cols.size != w:
                 raise ValueError(
@@ -355,11 +282,11 @@ class ProductTaskMP(PairExperts, BaseEstimator):
             return None
         for Vm in Vs[1:]:
             Vm = np.asarray(Vm, dtype=float)
-            if Vm.shape != V.shape or not np.allclose(Vm @ (Vm.T @ V), V, rtol=0, atol=1e-10):
+            if Vm.shape != V.shape or not np.allclose(Vm @ (Vm.T @ V), V, rtol=0, atol=SPAN_MATCH_TOL):
                 return None
         offsets = [np.asarray(getattr(f, "weight_offset_", None), dtype=float) for f in self.factors_]
         scale = max(1.0, float(np.max(np.abs(offsets[0]))))
-        if any(o.shape != (self.n_weights,) or not np.allclose(o, offsets[0], rtol=0, atol=1e-10 * scale)
+        if any(o.shape != (self.n_weights,) or not np.allclose(o, offsets[0], rtol=0, atol=SPAN_MATCH_TOL * scale)
                for o in offsets):
             return None
         nus = np.array([float(getattr(f, "null_variance_", 0.0) or 0.0) for f in self.factors_])
@@ -618,7 +545,7 @@ class ProductTaskMP(PairExperts, BaseEstimator):
         dws = [w.shape[1] for _, w in data]
         if len(set(dws)) != 1:
             raise ValueError(f"all sub-task datasets must have the same weight dimension, got {dws}")
-        ks = _components(n_components, len(data))
+        ks = components_per_factor(n_components, len(data))
         seeds = check_random_state(random_state).randint(np.iinfo(np.int32).max, size=len(data))
         factors = [
             TaskMP(n_components=k, random_state=int(s), **taskmp_kwargs).fit(Xm, Wm)
@@ -629,18 +556,3 @@ class ProductTaskMP(PairExperts, BaseEstimator):
 
 def _identity(means):
     return means
-
-
-def _components(n_components, M):
-    if isinstance(n_components, (int, np.integer)) and not isinstance(n_components, bool):
-        ks = [int(n_components)] * M
-    else:
-        try:
-            ks = list(n_components)
-        except TypeError:
-            raise TypeError(f"n_components must be an int or a sequence of ints, got {n_components!r}") from None
-    if len(ks) != M:
-        raise ValueError(f"n_components must give one K per factor ({M}), got {len(ks)}")
-    return [check_int(f"n_components[{m}]", k, minimum=1) for m, k in enumerate(ks)]
-
-

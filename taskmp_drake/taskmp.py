@@ -297,9 +297,6 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
             r = full
         return obj, r, {"q": q}
 
-    def _get_parameters(self):
-        return self._params()
-
     def _set_parameters(self, params):
         # C order, as a loaded model has it: predictions are then bit-identical after save/load
         self.weights_ = np.ascontiguousarray(params["weights"])
