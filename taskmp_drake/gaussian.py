@@ -37,7 +37,7 @@ __all__ = [
 def logsumexp(a: ArrayLike, axis: int | None = 1, keepdims: bool = False) -> np.ndarray:
     """log sum exp along ``axis``, stable (max shift); rows of all -inf give -inf.
 
-    A lean numpy version: scipy.special.logsumexp's array-API dispatch costs about as much as a
+    A lean numpy version: scipy.special.logsumexp's array-API dispatch is expensive next to a
     small EM iteration (``benchmarks/bench_taskmp.py`` times the iterations).
 
     Parameters
@@ -77,10 +77,11 @@ def factorize(name: str, covs: ArrayLike) -> tuple:
 
     Mahalanobis distances are computed as ||L^-1 r||^2 with the triangular inverse (LAPACK
     dtrtri, d^3/3 flops) applied by a triangular multiply. This is a deliberate exception to
-    "solve, never invert": a triangular solve per component was several times slower than
-    dtrtri plus the multiply (RESULTS.md, "TaskMP design measurements"), and the inverse is
-    also what the log-prior's tr(Sigma^-1) needs. The inverse of a Cholesky factor is as accurate as a triangular solve
-    with it (both are backward stable; scikit-learn's GaussianMixture does the same).
+    "solve, never invert": a triangular solve per component was slower than dtrtri plus the
+    multiply (RESULTS.md, "TaskMP design measurements"), and the inverse is also what the
+    log-prior's tr(Sigma^-1) needs. The inverse of a Cholesky factor is as accurate as a
+    triangular solve with it (both are backward stable; scikit-learn's GaussianMixture does the
+    same).
 
     Parameters
     ----------
