@@ -16,8 +16,8 @@ from taskmp_drake.expert_mstep import ExpertParams
 from taskmp_drake.gates import GaussianGate
 from taskmp_drake.product import ProductTaskMP
 
-__all__ = ["WeightProjection", "check_n_components", "embed_product", "fit_initial_gate",
-           "gate_parameters", "initial_product"]
+__all__ = ["WeightProjection", "check_n_components", "embed_initial_product", "embed_product",
+           "fit_initial_gate", "gate_parameters", "initial_product"]
 
 
 def embed_product(product):
@@ -53,6 +53,22 @@ def embed_product(product):
         out += [full, np.asarray(factor.expert_covariances_, dtype=float)]
     return ExpertParams(betas1=out[0], covs1=out[1], betas2=out[2], covs2=out[3])
 
+
+
+def embed_initial_product(product, n_dims, dx, ks, pca):
+    """:func:`embed_product`, checked against the model's dimension ``n_dims``, dx and (I, J)."""
+    experts = embed_product(product)
+    if experts.n_weights != n_dims or experts.n_task_b != dx + 1:
+        raise ValueError(
+            f"init works in dimension {experts.n_weights} with dx = {experts.n_task_b - 1}, "
+            f"the model needs dimension {n_dims} (pca={pca!r}) and dx = {dx}"
+        )
+    if (experts.n_experts1, experts.n_experts2) != tuple(ks):
+        raise ValueError(
+            f"init has {(experts.n_experts1, experts.n_experts2)} experts per set, "
+            f"n_components is {tuple(ks)}"
+        )
+    return experts
 
 class WeightProjection:
     """W -> coordinates Z = (W - mean) V and back; identity when ``components`` is None.

@@ -31,8 +31,8 @@ from sklearn.utils.validation import check_is_fitted, validate_data
 from taskmp_drake._checks import (LOG_2PI, as_float_array, check_int, check_positive,
                                   check_random_state, check_same_length)
 from taskmp_drake.em import EMMixture
-from taskmp_drake.expert_init import (WeightProjection, check_n_components, embed_product,
-                                      gate_parameters, initial_product)
+from taskmp_drake.expert_init import (WeightProjection, check_n_components, embed_initial_product,
+                                      embed_product, gate_parameters, initial_product)
 from taskmp_drake.expert_mstep import (SOLVERS, ExpertParams, check_mstep_memory, expert_objective,
                                        solve_expert_mstep, sufficient_statistics)
 from taskmp_drake.expert_source import GaussianGatedMixture, PairExperts, pair_tuples
@@ -243,17 +243,7 @@ class ProductOfMixtures(PairExperts, GaussianGatedMixture, EMMixture, BaseEstima
 
         rng = check_random_state(self.random_state)
         product, gate = initial_product(self, X, Z, init, split, (I, J), rng)
-        experts = embed_product(product)
-        if experts.n_weights != self.n_dims_ or experts.n_task_b != dx + 1:
-            raise ValueError(
-                f"init works in dimension {experts.n_weights} with dx = {experts.n_task_b - 1}, "
-                f"the model needs dimension {self.n_dims_} (pca={self.pca!r}) and dx = {dx}"
-            )
-        if (experts.n_experts1, experts.n_experts2) != (I, J):
-            raise ValueError(
-                f"init has {(experts.n_experts1, experts.n_experts2)} experts per set, "
-                f"n_components is {(I, J)}"
-            )
+        experts = embed_initial_product(product, self.n_dims_, dx, (I, J), self.pca)
         gate_params = gate_parameters(gate, P, dx)
         self.init_product_ = product
         self.init_gate_ = gate

@@ -357,3 +357,31 @@ def test_span_structure_survives_save_and_load(tmp_path):
         np.savez(fh, **arrays)
     with pytest.raises(ValueError, match="orthonormal"):
         TaskMP.load(tmp_path / "bad.npz")
+
+
+def test_pair_experts_base_serves_the_product(pair):
+    """ProductTaskMP's means, prediction and gated likelihood come from the shared PairExperts base."""
+    from taskmp_drake.expert_learning import ProductOfMixtures
+    from taskmp_drake.expert_source import PairExperts
+
+    prod, f1, f2, rng = pair
+    assert isinstance(prod, PairExperts) and issubclass(ProductOfMixtures, PairExperts)
+    X = rng.normal(size=(5, 3))
+    means = prod.expert_means(X)  # (n, P, dw), by the tuple's factors written out
+    for n in range(5):
+        for k, (i, j) in enumerate(prod.pair_tuples_):
+            P = np.linalg.inv(f1.expert_covariances_[i]) + np.linalg.inv(f2.expert_covariances_[j])
+            h = (np.linalg.solve(f1.expert_covariances_[i], f1.betas_[i] @ np.r_[X[n, 0], 1])
+                 + np.linalg.solve(f2.expert_covariances_[j], f2.betas_[j] @ np.r_[X[n, 1:], 1]))
+            np.testing.assert_allclose(means[n, k], np.linalg.solve(P, h), rtol=1e-9, atol=1e-12)
+    pairs = rng.integers(0, prod.n_experts, size=(5, 2))
+    np.testing.assert_array_equal(prod.pair_means(X, pairs), means[np.arange(5)[:, None], pairs])
+    best = np.argmax(prod.log_gating_proba(X), axis=1)
+    np.testing.assert_array_equal(prod.predict_pair(X), best)
+    np.testing.assert_array_equal(prod.predict(X), means[np.arange(5), best])
+    W = rng.normal(size=(5, 4))
+    ref = logsumexp(prod.log_gating_proba(X) + prod.expert_log_prob(X, W), axis=1)
+    np.testing.assert_array_equal(prod.log_likelihood(X, W), ref)
+    assert prod.score(X, W) == float(np.mean(ref))
+    with pytest.raises(TypeError, match="choose"):
+        prod.predict(X, gate=object())

@@ -821,3 +821,23 @@ def test_from_parameters_is_the_model_it_is_given(fitted, synthetic, tmp_path):
     with pytest.raises(ValueError, match="shape"):
         TaskMP.from_parameters(fitted.weights_, fitted.gate_means_[:, :1], fitted.gate_covariances_,
                                fitted.betas_, fitted.expert_covariances_)
+
+
+def test_public_names_keep_importing_from_their_old_modules():
+    """The estimator modules were split by concept; every public name stays where users found it."""
+    from taskmp_drake import (expert_init, expert_learning, expert_source, gaussian, model_io, product,
+                              product_factors, taskmp, taskmp_steps)
+
+    for name in gaussian.__all__:
+        assert getattr(taskmp, name) is getattr(gaussian, name), name
+    assert set(gaussian.__all__) <= set(taskmp.__all__)
+    assert (taskmp.FORMAT_NAME, taskmp.FORMAT_VERSION) == (model_io.FORMAT_NAME, model_io.FORMAT_VERSION)
+    assert taskmp.low_rank_tolerance is taskmp_steps.low_rank_tolerance
+    assert taskmp.GaussianGatedMixture is expert_source.GaussianGatedMixture
+    assert product.check_pairs is expert_source.check_pairs
+    assert product.weights_as_target is expert_source.weights_as_target
+    assert product.factor_arrays is product_factors.factor_arrays
+    assert expert_learning.embed_product is expert_init.embed_product
+    for module in (taskmp, product, expert_learning):
+        for name in module.__all__:
+            assert hasattr(module, name), (module.__name__, name)
