@@ -8,53 +8,17 @@ whose means both read the *main* task x (x_b = [x, 1], bias last)::
     mu_1i(x) = beta_1i x_b,  mu_2j(x) = beta_2j x_b                             (Eq. 49)
     N(w|mu_1i,S_1i) N(w|mu_2j,S_2j) / N(mu_1i|mu_2j,S_1i+S_2j) = N(w|mu_k(x), Sigma_k)   (Eq. 48)
 
-with Sigma_k = (S_1i^-1 + S_2j^-1)^-1 and mu_k(x) = Sigma_k (S_1i^-1 beta_1i + S_2j^-1 beta_2j) x_b:
-the normalised product is a plain Gaussian in precision form (docs/design.md), evaluated that way.
+with Sigma_k = (S_1i^-1 + S_2j^-1)^-1 and mu_k(x) = Sigma_k (S_1i^-1 beta_1i + S_2j^-1 beta_2j) x_b,
+evaluated in precision form.
 
-Training: EM. E-step = pair responsibilities (Eq. 43) in log space; gating M-step in closed form
-(Eq. 45-46); expert M-step = :func:`taskmp_drake.expert_mstep.solve_expert_mstep` (solver
-``"convex"``: a global SDP in natural parameters; ``"cholesky"``: the thesis's Eq. 56 form), which
-only accepts a step that raises the regularised l2. Initialisation as the thesis did: the naive
-product of two TaskMPs fitted in *split* mode on the sub-task columns of X
-(:meth:`taskmp_drake.product.ProductTaskMP.fit_split`) with a re-learned Gaussian gating over its
-pairs (:class:`taskmp_drake.gates.GaussianGate`). The factors' sub-task betas (acting on
-[x_m, 1]) are embedded exactly into the main-task parametrisation (zeros on the other columns), so
-the initial model's pair means *are* the naive product's.
-
-Objective tracked by ``fit`` (``log_likelihood_history_``), per sample::
-
-    L = 1/n sum_n log sum_k pi_k N(x_n | m_k, G_k) N(w_n | mu_k(x_n), Sigma_k) exp(-reg/2 tr Sigma_k^-1)
-        - c/(2n) sum_k tr G_k^-1,        c = wishart_scale * n / P.
-
-The first part is the joint generative model behind Eq. 43-46 (its posteriors are Eq. 43, Eq. 45-46
-maximise its gate part), times the expert regulariser of ``expert_mstep`` (``reg``: the expected
-log-density under N(0, reg I) noise on w, -reg/2 tr P per point and pair; it keeps the likelihood
-bounded on rank-deficient, deterministic demonstrations). The second part is the gate prior that
-gives G_k = (S_k + c I) / N_k (as :class:`~taskmp_drake.taskmp.TaskMP`). EM's Jensen argument needs
-only non-negative per-pair factors, so L never decreases: the E-step (with the same
-exp(-reg/2 tr P_k) factor) is exact, the gate M-step is the exact maximiser, and the expert M-step
-never lowers the regularised l2. For reg -> 0, wishart_scale -> 0, L is the plain joint
-log-likelihood. Predictions, gates and :meth:`ProductOfMixtures.log_likelihood` use the plain
-Gaussians. ``q_history_`` holds the thesis's complete-data Q (Eq. 52: conditional gate p(k|x), not
-monotone in general) for comparison with Fig. 11/18.
-
-Dimension: ``pca="rank"`` (default) projects W (centred) onto its numerical rank, the tolerance of
-``numpy.linalg.matrix_rank`` (min-norm demonstrations span at most n_joints directions of the weight
-space, so no information is lost -- ``pca_reconstruction_error_`` reports it, and the parameters
-map back exactly: mean = back(pair mean), covariance = V Sigma V^T on the span; densities are those
-of the projected weights); ``pca=None`` is the full-space model: with ``low_rank`` (default) it is
-fitted in the span of the centred weights at their numerical rank p (tolerance of ``low_rank``, as
-:class:`~taskmp_drake.taskmp.TaskMP`) and is *the same fit* as the unprojected one -- the data are
-constant on the dw - p null directions, where the global M-step gives every pair that constant as
-mean and variance ``reg`` (N/2 log det P - N reg/2 tr P is maximal at P = I / reg there), which adds
-the same constant to every pair's log-density, so responsibilities, gate and every iterate are
-the unprojected ones (the constant is added back to the histories; ``full_experts`` /
-``full_pair_gaussians`` map the parameters back, densities are full-space). Memory per pair is then
-O(p^2) in the solver and O(dw^2) for the mapped-back covariances. Without the projection
-(``low_rank=False``, reg = 0, an explicit ``init``, or full-rank W) the full weight space is used
-(refused up front with the memory it would need when a solver cannot do that in
-:data:`~taskmp_drake.expert_mstep.MAX_MEMORY`); ``pca=int`` keeps that many principal directions
-(the thesis used 10). Every public method takes and returns full-space W.
+Training: EM on the shared driver (:mod:`taskmp_drake.em`). E-step = pair responsibilities
+(Eq. 43) in log space; gating M-step in closed form (Eq. 45-46); expert M-step =
+:func:`taskmp_drake.expert_mstep.solve_expert_mstep`, which only accepts a step that raises the
+regularised l2. The start (the naive split-mode product with a re-learned Gaussian gate, embedded
+exactly in the main-task parametrisation) and the weight projection are in
+:mod:`taskmp_drake.expert_init`. The tracked, monotone objective, the projections (``pca``,
+``low_rank``) and why the own gating can miss the best pair are explained in ``docs/design.md``
+("Expert learning (Sec. 5)"). Every public method takes and returns full-space W.
 """
 
 import numbers
@@ -64,148 +28,30 @@ import numpy as np
 from sklearn.base import BaseEstimator
 from sklearn.utils.validation import check_is_fitted, validate_data
 
-from taskmp_drake._checks import (
-    LOG_2PI,
-    as_float_array,
-    check_int,
-    check_positive,
-    check_random_state,
-    check_same_length,
-)
+from taskmp_drake._checks import (LOG_2PI, as_float_array, check_int, check_positive,
+                                  check_random_state, check_same_length)
 from taskmp_drake.em import EMMixture
-from taskmp_drake.expert_mstep import (
-    SOLVERS,
-    ExpertParams,
-    check_mstep_memory,
-    expert_objective,
-    solve_expert_mstep,
-    sufficient_statistics,
-)
-from taskmp_drake.gates import GaussianGate
-from taskmp_drake.product import ProductTaskMP, check_pairs
-from taskmp_drake.taskmp import (
-    GaussianGatedMixture,
-    TaskMP,
-    add_bias,
-    expert_log_density,
-    factorize,
-    logsumexp,
-    low_rank_tolerance,
-)
+from taskmp_drake.expert_init import (WeightProjection, check_n_components, embed_initial_product,
+                                      embed_product, gate_parameters, initial_product)
+from taskmp_drake.expert_mstep import (SOLVERS, ExpertParams, check_mstep_memory, expert_objective,
+                                       solve_expert_mstep, sufficient_statistics)
+from taskmp_drake.expert_source import GaussianGatedMixture, PairExperts, pair_tuples
+from taskmp_drake.gaussian import add_bias, expert_log_density, factorize, logsumexp
+from taskmp_drake.taskmp import TaskMP
+from taskmp_drake.taskmp_steps import low_rank_tolerance
 
 __all__ = ["ProductOfMixtures", "embed_product"]
 
-
-# --------------------------------------------------------------------------------------------
-# helpers
-# --------------------------------------------------------------------------------------------
-def embed_product(product):
-    """Expert parameters of a two-factor naive product in the main-task parametrisation.
-
-    Factor m of a :class:`~taskmp_drake.product.ProductTaskMP` has betas (K_m, dw, dx_m + 1) acting
-    on [x_m, 1] (x_m = its columns of x). Embedded: beta acting on the full x_b = [x, 1], with the
-    factor's slopes in its own columns, zeros elsewhere, and the bias last. Exact:
-    ``beta_full @ [x, 1] == beta_m @ [x_m, 1]`` for every x.
-
-    Parameters
-    ----------
-    product : ProductTaskMP
-        With exactly two factors.
-
-    Returns
-    -------
-    ExpertParams
-        betas1 (I, dw, dx + 1), covs1 (I, dw, dw), betas2 (J, dw, dx + 1), covs2 (J, dw, dw).
-    """
-    if getattr(product, "n_factors", None) != 2:
-        raise ValueError(
-            f"the initial product must have exactly two factors, got {getattr(product, 'n_factors', None)!r}"
-        )
-    dx = int(product.n_features_in_)
-    out = []
-    for m, factor in enumerate(product.factors_):
-        betas = np.asarray(factor.betas_, dtype=float)  # (K, dw, dx_m + 1)
-        cols = product.columns_[m]
-        full = np.zeros((betas.shape[0], betas.shape[1], dx + 1))
-        full[:, :, cols] = betas[:, :, :-1]
-        full[:, :, -1] = betas[:, :, -1]
-        out += [full, np.asarray(factor.expert_covariances_, dtype=float)]
-    return ExpertParams(betas1=out[0], covs1=out[1], betas2=out[2], covs2=out[3])
+#: floor of the denominator of ``beta_dependence``'s shares (all-zero slopes give shares 0, not NaN)
+SHARE_FLOOR = 1e-300
 
 
-class _Projection:
-    """W -> coordinates Z = (W - mean) V and back; identity when ``components`` is None.
-
-    Attributes
-    ----------
-    mean : ndarray, shape (dw,)
-    components : ndarray, shape (dw, r) or None
-        Orthonormal columns (principal directions).
-    singular_values : ndarray, shape (min(n, dw),)
-    """
-
-    def __init__(self, W, pca, rtol=None):
-        n, dw = W.shape
-        self.n_full = dw
-        self.mean = np.zeros(dw)
-        self.components = None
-        self.singular_values = None
-        #: True for the exact span projection of ``pca=None`` with ``low_rank`` (full-space model)
-        self.span = False
-        if pca is None and rtol is None:
-            return
-        self.mean = W.mean(axis=0)
-        _, s, vt = np.linalg.svd(W - self.mean, full_matrices=False)
-        # deterministic signs: the largest-magnitude entry of every direction is positive
-        big = np.argmax(np.abs(vt), axis=1)
-        vt = vt * np.sign(vt[np.arange(len(vt)), big])[:, None]
-        self.singular_values = s
-        if pca is None or isinstance(pca, str):
-            if pca is not None and pca != "rank":
-                raise ValueError(f"pca must be None, 'rank' or a positive int, got {pca!r}")
-            # numerical rank: numpy.linalg.matrix_rank's rule (rtol "auto") or rtol * s_max
-            rel = max(n, dw) * np.finfo(float).eps if rtol in (None, "auto") else float(rtol)
-            r = max(1, int(np.sum(s > (s[0] if s.size else 0.0) * rel)))
-            if pca is None and r >= dw:  # nothing to gain: work in the full space
-                self.mean = np.zeros(dw)
-                self.singular_values = None
-                return
-            self.span = pca is None
-        else:
-            r = check_int("pca", pca, minimum=1, maximum=min(n, dw))
-        self.components = vt[:r].T.copy()
-
-    @property
-    def dim(self):
-        return self.n_full if self.components is None else self.components.shape[1]
-
-    def forward(self, W):
-        """(n, dw) -> (n, r)."""
-        return W if self.components is None else (W - self.mean) @ self.components
-
-    def backward(self, Z):
-        """(..., r) -> (..., dw)."""
-        return Z if self.components is None else Z @ self.components.T + self.mean
-
-
-def _check_n_components(value):
-    if isinstance(value, numbers.Integral) and not isinstance(value, bool):
-        value = (value, value)
-    try:
-        value = tuple(value)
-    except TypeError:
-        raise TypeError(f"n_components must be an int or a pair (I, J) of ints, got {value!r}") from None
-    if len(value) != 2:
-        raise ValueError(f"n_components must be a pair (I, J), got {value!r}")
-    return tuple(check_int(f"n_components[{m}]", v, minimum=1) for m, v in enumerate(value))
-
-
-class ProductOfMixtures(GaussianGatedMixture, EMMixture, BaseEstimator):
+class ProductOfMixtures(PairExperts, GaussianGatedMixture, EMMixture, BaseEstimator):
     r"""Jointly learned product of two mixtures of linear Gaussian experts (thesis Sec. 5).
 
     ``p(w|x) = sum_ij p(k_ij|x) N(w | mu_ij(x), Sigma_ij)``: one Gaussian gating over the I*J
-    pairs and the normalised products of two expert sets that both read the main task x (see the
-    module docstring for the model and the monotone objective).
+    pairs and the normalised products of two expert sets that both read the main task x (the
+    model in the module docstring; the monotone objective in ``docs/design.md``).
 
     Parameters
     ----------
@@ -218,39 +64,21 @@ class ProductOfMixtures(GaussianGatedMixture, EMMixture, BaseEstimator):
     tol : float >= 0, default 1e-4
         EM stops when the per-sample objective changes by less than ``tol``.
     reg : float >= 0, default 1e-6
-        Expert regulariser (a variance in w units, see ``expert_mstep``), in the coordinates the
-        model works in (the PCA coordinates when ``pca`` is set -- orthonormal, same units).
+        Expert regulariser (a variance in w units, in the coordinates the model works in).
     reg_covar : float >= 0, default 1e-6
-        Covariance regulariser of the initial TaskMPs and of their re-learned Gaussian gate, with
-        the meaning those classes give it (:class:`~taskmp_drake.taskmp.TaskMP`: added to the
-        standardised covariances when they standardise).
+        Covariance regulariser of the initial TaskMPs and their re-learned Gaussian gate.
     wishart_scale : float >= 0, default 1e-6
-        Scale of the Wishart prior on the gate covariances of expert learning:
-        G_k = (S_k + c I) / N_k with c = wishart_scale * n / P, i.e. relative to the average
-        number of points per pair: a pair holding its average share n / P of the data gets
-        ``wishart_scale`` added to its covariance, in the (unstandardised) units of x squared.
+        Gate covariance prior G_k = (S_k + c I) / N_k with c = wishart_scale * n / P.
     pca : None, "rank" or int, default "rank"
-        Dimension of the weight space the model works in (see module docstring). The default
-        ``"rank"`` is lossless: W is fitted in the span of its centred training data, at the
-        numerical rank with the tolerance of ``numpy.linalg.matrix_rank`` (singular values above
-        s_max * max(n, dw) * machine epsilon), and every mean maps back exactly.
+        Weight space the model works in: the lossless span of the centred data (``"rank"``),
+        the full space (None) or that many principal directions.
     low_rank : bool or float, default True
-        With ``pca=None``: fit in the span of the centred weights (exact, see module docstring) at
-        their numerical rank -- singular values above ``s_max * max(n, dw) * eps`` for True
-        (numpy's ``matrix_rank`` rule), above ``low_rank * s_max`` for a float in (0, 1) (then
-        exact up to the dropped directions). Used only when reg > 0, ``init`` is None and the
-        rank is below dw. Ignored when ``pca`` is set.
+        With ``pca=None``: fit exactly in the span at the numerical rank (as ``TaskMP``).
     split_columns : sequence of two column selectors, optional
-        Columns of X the two initial TaskMPs read; default ([0], [1]) for dx = 2, else the first
-        half and the rest of the columns.
-    init_kwargs : dict, optional
-        Extra keyword arguments of the initial TaskMPs (``ridge``, ``tol``, ``max_iter``,
-        ``n_init``).
-    gate_kwargs : dict, optional
-        Extra keyword arguments of the re-learned initial :class:`~taskmp_drake.gates.GaussianGate`.
-    mstep_options : dict, optional
-        Extra options of ``solve_expert_mstep`` (e.g. ``{"max_iter": 5}`` for ``"cholesky"``, the
-        thesis's five iterations per M-step).
+        Columns of X the two initial TaskMPs read; default: the first half and the rest.
+    init_kwargs, gate_kwargs, mstep_options : dict, optional
+        Extra keyword arguments of the initial TaskMPs, of their re-learned
+        :class:`~taskmp_drake.gates.GaussianGate` and of ``solve_expert_mstep``.
     random_state : None, int or RandomState
         Seeds the initial TaskMPs and gate (EM itself is deterministic).
     verbose : int, default 0
@@ -259,84 +87,32 @@ class ProductOfMixtures(GaussianGatedMixture, EMMixture, BaseEstimator):
     Attributes
     ----------
     experts_ : ExpertParams
-        betas1_ (I, p, dx+1), covs1 (I, p, p), betas2 (J, p, dx+1), covs2 (J, p, p) in the model's
-        coordinates (p = ``n_dims_``).
-    weights_ : ndarray, shape (P,)
-        pi_k (0 for dead pairs).
-    gate_means_ : ndarray, shape (P, dx)
-    gate_covariances_ : ndarray, shape (P, dx, dx)
-    pair_betas_ : ndarray, shape (P, p, dx + 1)
-        mu_k(x) = pair_betas_[k] @ x_b (model coordinates).
-    pair_covariances_ : ndarray, shape (P, p, p)
-    n_experts : int
-        P = I * J.
-    n_components_ : (int, int)
-    n_features_in_ : int
-        dx.
-    n_outputs_ : int
-        Full weight dimension dw.
-    n_dims_ : int
-        Dimension p the model works in (dw without PCA).
-    pca_components_ : ndarray, shape (dw, p) or None
-    pca_mean_ : ndarray, shape (dw,)
-    null_variance_ : float or None
-        reg for a span fit (``pca=None`` with ``low_rank``): the variance of every pair on the
-        null directions of the data; None otherwise (no full-space covariance with ``pca``).
-    pca_reconstruction_error_ : float
-        ||W - back(forward(W))||_F / ||W - mean||_F on the training data (0 without PCA).
-    init_product_ : ProductTaskMP
-        The naive product used for the initialisation (in the model coordinates).
-    init_gate_ : GaussianGate or object
-        Its re-learned gate.
-    initial_experts_, initial_gate_params_ :
-        The starting parameters (see :meth:`initialization`).
-    log_likelihood_history_ : ndarray, shape (n_iter_ + 1,)
-        Per-sample objective L after the initialisation and after every EM iteration.
-    conditional_log_likelihood_history_ : ndarray, shape (n_iter_ + 1,)
-        Mean log p(w|x) (plain Gaussians) at the same points.
-    q_history_ : ndarray, shape (n_iter_ + 1,)
-        Thesis's Eq. 52 per sample (conditional gate), not guaranteed monotone.
+        Both expert sets in the model's coordinates (dimension p = ``n_dims_``).
+    weights_, gate_means_, gate_covariances_ : ndarray, shapes (P,), (P, dx), (P, dx, dx)
+        The Gaussian gating (weight 0 for dead pairs).
+    pair_betas_, pair_covariances_ : ndarray, shapes (P, p, dx + 1), (P, p, p)
+        mu_k(x) = pair_betas_[k] @ x_b and Sigma_k (model coordinates).
+    n_components_, n_features_in_, n_outputs_, n_dims_ :
+        (I, J), dx, the full dw and p.
+    pca_components_, pca_mean_, null_variance_, pca_reconstruction_error_ :
+        The projection (``null_variance_`` = reg for a span fit, else None).
+    init_product_, init_gate_, initial_experts_, initial_gate_params_ :
+        The starting point (see :meth:`initialization`).
+    log_likelihood_history_, conditional_log_likelihood_history_, q_history_ : ndarray
+        Per sample after the initialisation and every iteration: the tracked objective, the
+        mean log p(w|x), the thesis's Eq. 52 (not guaranteed monotone).
     mstep_history_ : list of dict
-        One per EM iteration: ``l2_before``, ``l2_after`` (regularised l2), ``l2_trace`` (values
-        inside the solve), ``accepted``, ``reason``, ``status``, ``time``.
+        Per iteration: ``l2_before``, ``l2_after``, ``l2_trace``, ``accepted``, ``reason``,
+        ``status``, ``time``.
     iteration_times_ : ndarray, shape (n_iter_,)
-        Wall time (s) of every EM iteration (E-step + both M-steps).
-    converged_ : bool
-    n_iter_ : int
-    lower_bound_ : float
+    converged_, n_iter_, lower_bound_ :
+        As scikit-learn's mixtures.
 
     Notes
     -----
-    **Failure handling.** Non-finite X or W, wrong shapes and bad parameters raise ValueError or
-    TypeError. A non-positive-definite start (an ``init`` whose covariances are not PD) raises
-    ValueError. A solver that reports failure or returns invalid (non-PD, non-finite) parameters
-    is handled by ``solve_expert_mstep``: the old expert parameters stay; an M-step that *raises*
-    RuntimeError (no solver available) or LinAlgError (e.g. NaN solver output reaching an
-    eigen-decomposition) is treated the same way (RuntimeWarning, old parameters kept,
-    ``accepted=False``).
-    Parameters are checked to be finite after every iteration; they are never NaN.
-
-    **Own gating vs best pair.** The model is a maximum-likelihood fit of the demonstrated w,
-    and on near-deterministic demonstrations the global M-step makes most pairs very precise
-    (variances near ``reg``) while a pair whose factors are broad along some direction survives
-    as a "background" pair: the demonstrations no precise pair fits (to within its tiny
-    variance) have non-negligible density only under it, so their posterior p(k | x, w) -- the
-    labels the Gaussian gate is fitted to -- is that pair, although its mean misses the task.
-    The gate reproduces these labels faithfully and picks the background pair in its region of
-    x, so the gated test-cycle error is far above the best pair's, while the best pair (another,
-    precise pair whose mean meets the task with weights far from the demonstration's: the task is
-    redundant in w) is excellent. The local Cholesky M-step keeps the pairs broader, and the
-    background pair dies. This is the model's criterion (likelihood of w, not task error), not
-    an inconsistency of the parameters: ``benchmarks/bench_expert_mstep.py --gate-diagnosis``
-    prints the evidence (posterior-label error on the training data, the share of test points
-    gated to the broadest pair, the gated error without it).
-
-    **Solver choice.** ``"convex"`` (default) solves every expert M-step globally (Newton barrier
-    method, see ``expert_mstep``); ``"cholesky"`` is the thesis's local form; a truncated local
-    M-step (``solver="lbfgs"``, ``mstep_options={"max_iter": 100}``) still keeps EM monotone
-    (generalised EM). Their l2 and time per M-step on Task1 demonstrations are printed side by
-    side by ``benchmarks/bench_expert_mstep.py`` and ``benchmarks/run_expert_learning.py
-    --compare-mstep``.
+    The objective EM increases, the projections and the failure handling are explained in
+    ``docs/design.md`` ("Expert learning (Sec. 5)"). A failing expert M-step keeps the previous
+    experts (RuntimeWarning, ``accepted=False``); parameters are checked finite every iteration.
     """
 
     #: a gate over I*J pairs often loses a few; that is the model's normal behaviour, not a warning
@@ -380,7 +156,7 @@ class ProductOfMixtures(GaussianGatedMixture, EMMixture, BaseEstimator):
     # parameters
     # ---------------------------------------------------------------------------------------
     def _check_params(self, n, dx):
-        I, J = _check_n_components(self.n_components)
+        I, J = check_n_components(self.n_components)
         if self.solver not in SOLVERS:
             raise ValueError(f"solver must be one of {SOLVERS}, got {self.solver!r}")
         check_int("max_iter", self.max_iter, minimum=0)
@@ -444,7 +220,7 @@ class ProductOfMixtures(GaussianGatedMixture, EMMixture, BaseEstimator):
         # get variance reg; an explicit init works in the space it was fitted in)
         rtol = (low_rank_tolerance(self.low_rank)
                 if self.pca is None and init is None and float(self.reg) > 0 else None)
-        proj = _Projection(W, self.pca, rtol)
+        proj = WeightProjection(W, self.pca, rtol)
         Z = proj.forward(W)
         recon = proj.backward(Z)
         denom = np.linalg.norm(W - W.mean(axis=0))
@@ -466,19 +242,9 @@ class ProductOfMixtures(GaussianGatedMixture, EMMixture, BaseEstimator):
         self.x_scale_ = X.std(axis=0)
 
         rng = check_random_state(self.random_state)
-        product, gate = self._initial_product(X, Z, init, split, (I, J), rng)
-        experts = embed_product(product)
-        if experts.n_weights != self.n_dims_ or experts.n_task_b != dx + 1:
-            raise ValueError(
-                f"init works in dimension {experts.n_weights} with dx = {experts.n_task_b - 1}, "
-                f"the model needs dimension {self.n_dims_} (pca={self.pca!r}) and dx = {dx}"
-            )
-        if (experts.n_experts1, experts.n_experts2) != (I, J):
-            raise ValueError(
-                f"init has {(experts.n_experts1, experts.n_experts2)} experts per set, "
-                f"n_components is {(I, J)}"
-            )
-        gate_params = _gate_parameters(gate, P, dx)
+        product, gate = initial_product(self, X, Z, init, split, (I, J), rng)
+        experts = embed_initial_product(product, self.n_dims_, dx, (I, J), self.pca)
+        gate_params = gate_parameters(gate, P, dx)
         self.init_product_ = product
         self.init_gate_ = gate
         self.initial_experts_ = experts
@@ -495,30 +261,6 @@ class ProductOfMixtures(GaussianGatedMixture, EMMixture, BaseEstimator):
         self.mstep_history_ = self._mstep_log
         self.iteration_times_ = np.asarray(result.times, dtype=float)
         return self
-
-    def _initial_product(self, X, Z, init, split, ks, rng):
-        gate = None
-        if init is None:
-            product = ProductTaskMP.fit_split(
-                X, Z, n_components=list(ks), split=split,
-                random_state=int(rng.randint(np.iinfo(np.int32).max)),
-                **({"reg_covar": self.reg_covar} | (self.init_kwargs or {})),
-            )
-        else:
-            if isinstance(init, (tuple, list)):
-                if len(init) != 2:
-                    raise ValueError("init must be a ProductTaskMP or a pair (ProductTaskMP, gate)")
-                product, gate = init
-            else:
-                product = init
-            if not isinstance(product, ProductTaskMP):
-                raise TypeError(f"init must be a fitted ProductTaskMP, got {type(product).__name__}")
-            if product.n_features_in_ != X.shape[1]:
-                raise ValueError(f"init reads dx = {product.n_features_in_}, X has {X.shape[1]} columns")
-        if gate is None:
-            gate = _fit_gaussian_gate(product, X, Z, int(rng.randint(np.iinfo(np.int32).max)),
-                                      self.reg_covar, self.gate_kwargs or {})
-        return product, gate
 
     # ---------------------------------------------------------------------------------------
     # EM on the shared driver (taskmp_drake.em): hooks
@@ -585,14 +327,9 @@ class ProductOfMixtures(GaussianGatedMixture, EMMixture, BaseEstimator):
             raise ValueError("pair parameters became non-finite")
         _, gate_prec = factorize("gate covariance", covs)
         _, pair_prec = factorize("pair covariance", pair_covs)
-        self.experts_ = experts
-        self.weights_ = weights
-        self.gate_means_ = means
-        self.gate_covariances_ = covs
-        self.pair_betas_ = pair_betas
-        self.pair_covariances_ = pair_covs
-        self._gate_prec = gate_prec
-        self._pair_prec = pair_prec
+        self.experts_, self.weights_, self.gate_means_, self.gate_covariances_ = experts, weights, means, covs
+        self.pair_betas_, self.pair_covariances_ = pair_betas, pair_covs
+        self._gate_prec, self._pair_prec = gate_prec, pair_prec
 
     # ---------------------------------------------------------------------------------------
     # EM steps
@@ -671,18 +408,6 @@ class ProductOfMixtures(GaussianGatedMixture, EMMixture, BaseEstimator):
     # expert source interface (for taskmp_drake.gates) and prediction
     # ---------------------------------------------------------------------------------------
     @property
-    def n_features(self):
-        """dx (expert-source interface of ``taskmp_drake.gates``)."""
-        return self.n_features_in_
-
-    @property
-    def n_experts(self):
-        """P = I * J, the number of pairs (expert-source interface)."""
-        check_is_fitted(self, "n_components_")
-        I, J = self.n_components_
-        return I * J
-
-    @property
     def n_weights(self):
         """Full weight dimension dw (expert-source interface)."""
         return self.n_outputs_
@@ -690,49 +415,11 @@ class ProductOfMixtures(GaussianGatedMixture, EMMixture, BaseEstimator):
     @property
     def pair_tuples_(self):
         """(P, 2) int: (i, j) of every flattened pair index k = i * J + j."""
-        I, J = self.n_components_
-        return np.stack(np.unravel_index(np.arange(I * J), (I, J)), axis=1).astype(np.intp)
+        return pair_tuples(self.n_components_)
 
-    def _reduced_means(self, X):
-        # (n, P, p) = x_b (n, dx+1) . pair_betas (P, p, dx+1)
-        return np.einsum("pdz,nz->npd", self.pair_betas_, add_bias(X))
-
-    def expert_means(self, X):
-        """Mean of every pair at every point, in the full weight space.
-
-        Parameters
-        ----------
-        X : array_like, shape (n, dx)
-
-        Returns
-        -------
-        means : ndarray, shape (n, P, dw)
-        """
-        X = self._check_X(X)
-        return self._proj.backward(self._reduced_means(X))
-
-    def pair_means(self, X, pairs):
-        """Means of chosen pairs only (one or m per point), full weight space.
-
-        Parameters
-        ----------
-        X : array_like, shape (n, dx)
-        pairs : array_like of int, shape (n,) or (n, m)
-
-        Returns
-        -------
-        means : ndarray, shape (n, dw) or (n, m, dw)
-        """
-        X = self._check_X(X)
-        pairs = check_pairs(pairs, X.shape[0], self.n_experts)
-        xb = add_bias(X)
-        if pairs.ndim == 1:
-            # (n, p) = pair_betas[pairs] (n, p, dx+1) . x_b (n, dx+1)
-            red = np.einsum("npz,nz->np", self.pair_betas_[pairs], xb)
-        else:
-            # (n, m, p) = pair_betas[pairs] (n, m, p, dx+1) . x_b (n, dx+1)
-            red = np.einsum("nmpz,nz->nmp", self.pair_betas_[pairs], xb)
-        return self._proj.backward(red)
+    def _mean_maps(self, X):
+        # PairExperts: mu_k(x) = pair_betas_[k] @ x_b in the model's coordinates, mapped back
+        return self.pair_betas_, add_bias(self._check_X(X)), self._proj.backward
 
     def project(self, W):
         """Full-space weights (n, dw) -> the model's coordinates (n, n_dims_) (identity without PCA)."""
@@ -822,55 +509,6 @@ class ProductOfMixtures(GaussianGatedMixture, EMMixture, BaseEstimator):
         covs = covs + self.null_variance_ * (np.eye(V.shape[0]) - V @ V.T)[None]
         return betas, 0.5 * (covs + np.swapaxes(covs, 1, 2))
 
-    def predict_pair(self, X, gate=None):
-        """Pair index per point: own gating's argmax, or ``gate.choose(X)``.
-
-        Parameters
-        ----------
-        X : array_like, shape (n, dx)
-        gate : None or a fitted gate with ``choose(X)`` -> (n,) ints
-
-        Returns
-        -------
-        pairs : ndarray of int, shape (n,)
-        """
-        X = self._check_X(X)
-        if gate is None:
-            return np.argmax(self.log_gating_proba(X), axis=1)
-        if not hasattr(gate, "choose"):
-            raise TypeError(f"gate must have a choose(X) method, got {type(gate).__name__}")
-        return np.asarray(gate.choose(X))
-
-    def predict(self, X, gate=None):
-        """Mean of the chosen pair (the test cycle, Eq. 30-32), full weight space.
-
-        Parameters
-        ----------
-        X : array_like, shape (n, dx)
-        gate : None or a fitted gate with ``choose(X)``
-            None: the model's own Gaussian gating (highest p(k|x)).
-
-        Returns
-        -------
-        W : ndarray, shape (n, dw)
-        """
-        return self.pair_means(X, self.predict_pair(X, gate))
-
-    def log_likelihood(self, X, W):
-        """Per-sample log p(w_n | x_n) = log sum_k p(k|x_n) N(w_n | mu_k(x_n), Sigma_k).
-
-        Parameters
-        ----------
-        X : array_like, shape (n, dx)
-        W : array_like, shape (n, dw)
-
-        Returns
-        -------
-        log_p : ndarray, shape (n,)
-            In the model's coordinates (with PCA: the density of the projected weights).
-        """
-        return logsumexp(self.log_gating_proba(X) + self.expert_log_prob(X, W), axis=1)
-
     # ---------------------------------------------------------------------------------------
     # analysis
     # ---------------------------------------------------------------------------------------
@@ -937,35 +575,6 @@ class ProductOfMixtures(GaussianGatedMixture, EMMixture, BaseEstimator):
             h = np.linalg.norm(centred[:, :, :dx], axis=1) * scale[None, :]
             out["beta"].append(b)
             out["info_spread"].append(h)
-            out["share"].append(b.sum(0) / max(b.sum(), 1e-300))
-            out["info_share"].append(h.sum(0) / max(h.sum(), 1e-300))
+            out["share"].append(b.sum(0) / max(b.sum(), SHARE_FLOOR))
+            out["info_share"].append(h.sum(0) / max(h.sum(), SHARE_FLOOR))
         return {k: tuple(v) for k, v in out.items()}
-
-
-# --------------------------------------------------------------------------------------------
-# adapters to taskmp_drake.gates
-# --------------------------------------------------------------------------------------------
-def _fit_gaussian_gate(product, X, Z, seed, reg_covar, gate_kwargs):
-    """Re-learned Gaussian gating over the product's pairs (Sec. 4.3) from ``taskmp_drake.gates``."""
-    kwargs = {"reg_covar": reg_covar, "random_state": seed} | dict(gate_kwargs)
-    return GaussianGate(**kwargs).fit(product, X, Z)
-
-
-def _gate_parameters(gate, P, dx):
-    """(weights (P,), means (P, dx), covariances (P, dx, dx)) of a fitted Gaussian gate."""
-    names = [("weights_", "means_", "covariances_"), ("weights_", "gate_means_", "gate_covariances_")]
-    for trio in names:
-        if all(hasattr(gate, a) for a in trio):
-            w, m, c = (np.asarray(getattr(gate, a), dtype=float) for a in trio)
-            break
-    else:
-        raise TypeError(
-            f"the initial gate ({type(gate).__name__}) must expose weights_ (P,), means_ (P, dx) and "
-            "covariances_ (P, dx, dx) of a Gaussian gating over the pairs"
-        )
-    w = as_float_array("gate weights_", w, shape=(P,))
-    m = as_float_array("gate means_", m, shape=(P, dx))
-    c = as_float_array("gate covariances_", c, shape=(P, dx, dx))
-    if np.any(w < 0) or w.sum() <= 0:
-        raise ValueError("gate weights_ must be non-negative with a positive sum")
-    return w / w.sum(), m, 0.5 * (c + np.swapaxes(c, 1, 2))

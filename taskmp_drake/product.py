@@ -56,12 +56,17 @@ from sklearn.utils.validation import check_is_fitted, validate_data
 
 from taskmp_drake._checks import as_float_array, check_int, check_random_state, check_same_length
 from taskmp_drake._checks import cholesky as _cholesky
+from taskmp_drake.expert_source import PairExperts, check_pairs, pair_tuples, weights_as_target
+from taskmp_drake.product_factors import (as_columns, components_per_factor, factor_arrays, factor_basis,
+                                         same_basis)
 from taskmp_drake.taskmp import LOG_2PI, TaskMP, logsumexp
 
 __all__ = ["ProductTaskMP", "ExpertProducts", "factor_arrays", "check_pairs", "weights_as_target"]
 
 #: elements of an (n, P, rows) temporary above which the product and the gates work in chunks of points
 CHUNK_ELEMENTS = 4_000_000
+#: factors share one span when their bases and offsets agree to this (offsets: times max(1, |offset|))
+SPAN_MATCH_TOL = 1e-10
 
 
 class ExpertProducts(NamedTuple):
@@ -82,117 +87,7 @@ class ExpertProducts(NamedTuple):
     log_normalizers: np.ndarray
 
 
-def factor_arrays(factor: TaskMP, name: str = "factor") -> tuple:
-    """Fitted parameters of a TaskMP-like object, checked.
-
-    Parameters
-    ----------
-    factor : object
-        Needs ``betas_`` (K, dw, dx + 1), bias last, and ``expert_covariances_`` (K, dw, dw).
-    name : str
-        Used in error messages.
-
-    Returns
-    -------
-    betas : ndarray, shape (K, dw, dx + 1)
-    covariances : ndarray, shape (K, dw, dw)
-    """
-    missing = [a for a in ("betas_", "expert_covariances_") if not hasattr(factor, a)]
-    if missing:
-        raise ValueError(
-            f"{name} ({type(factor).__name__}) is not fitted: it has no {', '.join(missing)}; "
-            "call fit(X, W) first"
-        )
-    betas = as_float_array(f"{name}.betas_", factor.betas_, ndim=3)
-    K, dw, dx1 = betas.shape
-    if dx1 < 2:
-        raise ValueError(f"{name}.betas_ must have shape (K, dw, dx + 1) with dx >= 1, got {betas.shape}")
-    covs = as_float_array(f"{name}.expert_covariances_", factor.expert_covariances_, shape=(K, dw, dw))
-    return betas, covs
-
-
-def weights_as_target(tags):
-    """scikit-learn tags of an estimator fitted on (X, y = W): y required, one or many outputs."""
-    tags.target_tags.required = True
-    tags.target_tags.single_output = True
-    tags.target_tags.multi_output = True
-    return tags
-
-
-def check_pairs(pairs: ArrayLike, n: int, n_experts: int) -> np.ndarray:
-    """Validate flattened pair (expert) indices, one or m per point.
-
-    Parameters
-    ----------
-    pairs : array_like of int, shape (n,) or (n, m)
-    n : int
-        Number of points.
-    n_experts : int
-        P; every index must lie in [0, P).
-
-    Returns
-    -------
-    pairs : ndarray of intp, shape (n,) or (n, m)
-    """
-    pairs = np.asarray(pairs)
-    if pairs.ndim not in (1, 2) or pairs.shape[0] != n or not np.issubdtype(pairs.dtype, np.integer):
-        raise ValueError(
-            f"pairs must be an integer array of shape ({n},) or ({n}, m), got {pairs.dtype} {pairs.shape}"
-        )
-    if pairs.size and (pairs.min() < 0 or pairs.max() >= n_experts):
-        raise ValueError(f"pairs must lie in [0, {n_experts}), got range [{pairs.min()}, {pairs.max()}]")
-    return pairs.astype(np.intp)
-
-
-def _factor_basis(factor):
-    for attr in ("basis_", "basis"):
-        if hasattr(factor, attr):
-            return getattr(factor, attr)
-    return None
-
-
-def _same_basis(a, b):
-    """True when two factors' bases are the same weight space.
-
-    A type with its own ``__eq__`` (``promp.Basis`` compares count, kind, exact width and phase)
-    is trusted; otherwise (identity equality only) the reprs are compared.
-    """
-    if a is b:
-        return True
-    if type(a).__eq__ is not object.__eq__:
-        try:
-            eq = a == b
-            if eq is not NotImplemented:
-                return bool(eq)
-        except Exception:  # noqa: BLE001  (an __eq__ that cannot compare: judge by repr)
-            pass
-    return repr(a) == repr(b)
-
-
-def _as_columns(name, sel, n_features=None):
-    """A column selector (int, slice, sequence of int) as an int array."""
-    if isinstance(sel, slice):
-        if n_features is None:
-            if sel.stop is None or (sel.start is not None and sel.start < 0) or sel.stop < 0:
-                raise ValueError(f"{name}: a slice needs explicit non-negative start/stop, got {sel}")
-            cols = np.arange(sel.stop)[sel]
-        else:
-            cols = np.arange(n_features)[sel]
-    else:
-        arr = np.atleast_1d(np.asarray(sel))
-        if arr.ndim != 1 or arr.size == 0 or not np.issubdtype(arr.dtype, np.integer):
-            raise TypeError(f"{name} must be an int, a slice or a non-empty sequence of ints, got {sel!r}")
-        cols = arr.astype(np.intp)
-    if cols.size == 0:
-        raise ValueError(f"{name} selects no columns: {sel!r}")
-    if np.any(cols < 0):
-        raise ValueError(f"{name} must use non-negative column indices, got {cols.tolist()}")
-    if len(np.unique(cols)) != cols.size:
-        raise ValueError(f"{name} repeats a column: {cols.tolist()}")
-    return cols
-
-
-class ProductTaskMP(BaseEstimator):
+class ProductTaskMP(PairExperts, BaseEstimator):
     """Product of M >= 2 fitted TaskMPs as a mixture over prod_m K_m expert tuples.
 
     Two ways to build one: from fitted factors, ``ProductTaskMP(factors, split=...).fit()`` (``fit``
@@ -255,13 +150,9 @@ class ProductTaskMP(BaseEstimator):
                  n_features: int | None = None, n_components: int | Sequence[int] = 3,
                  taskmp_params: dict | None = None, random_state: int | np.random.RandomState | None = None,
                  verbose: int = 0) -> None:
-        self.factors = factors
-        self.split = split
-        self.n_features = n_features
-        self.n_components = n_components
-        self.taskmp_params = taskmp_params
-        self.random_state = random_state
-        self.verbose = verbose
+        self.factors, self.split, self.n_features = factors, split, n_features
+        self.n_components, self.taskmp_params = n_components, taskmp_params
+        self.random_state, self.verbose = random_state, verbose
 
     def __sklearn_tags__(self):
         return weights_as_target(super().__sklearn_tags__())
@@ -294,8 +185,8 @@ class ProductTaskMP(BaseEstimator):
         X, W = TaskMP._validate_fit_data(self, X, y)
         check_int("verbose", self.verbose, minimum=0)
         split = [[c] for c in range(X.shape[1])] if self.split is None else list(self.split)
-        ks = _components(self.n_components, len(split))
-        cols = [_as_columns(f"split[{m}]", s, X.shape[1]) for m, s in enumerate(split)]
+        ks = components_per_factor(self.n_components, len(split))
+        cols = [as_columns(f"split[{m}]", s, X.shape[1]) for m, s in enumerate(split)]
         if max(int(c.max()) for c in cols) >= X.shape[1]:
             raise ValueError(f"split selects a column beyond X's width {X.shape[1]}")
         params = {"verbose": self.verbose, **(self.taskmp_params or {})}
@@ -322,10 +213,10 @@ class ProductTaskMP(BaseEstimator):
         dws = [b.shape[1] for b, _ in arrays]
         if len(set(dws)) != 1:
             raise ValueError(f"all factors must have the same weight dimension dw, got {dws}")
-        bases = [_factor_basis(f) for f in factors]
+        bases = [factor_basis(f) for f in factors]
         known = [(m, b) for m, b in enumerate(bases) if b is not None]
         for m, b in known[1:]:
-            if not _same_basis(known[0][1], b):
+            if not same_basis(known[0][1], b):
                 raise ValueError(
                     f"factors[{known[0][0]}] and factors[{m}] use different bases "
                     f"({known[0][1]!r} vs {b!r}); a product needs the same weight space"
@@ -340,7 +231,7 @@ class ProductTaskMP(BaseEstimator):
             split = list(split)
             if len(split) != len(factors):
                 raise ValueError(f"split must have one column selector per factor ({len(factors)}), got {len(split)}")
-            columns = [_as_columns(f"split[{m}]", s, n_features) for m, s in enumerate(split)]
+            columns = [as_columns(f"split[{m}]", s, n_features) for m, s in enumerate(split)]
         for m, (cols, w) in enumerate(zip(columns, widths)):
             if cols.size != w:
                 raise ValueError(
@@ -358,16 +249,8 @@ class ProductTaskMP(BaseEstimator):
         self.n_features_in_ = n_features
         self.n_components_ = tuple(b.shape[0] for b, _ in arrays)
         self._n_weights = dws[0]
-        self.pair_tuples_ = np.stack(
-            np.unravel_index(np.arange(self.n_experts), self.n_components_), axis=1
-        ).astype(np.intp)
+        self.pair_tuples_ = pair_tuples(self.n_components_)
         self._precompute(arrays)
-
-    @property
-    def n_experts(self):
-        """P = prod_m K_m, the number of tuples (expert-source interface)."""
-        check_is_fitted(self, "n_components_")
-        return int(np.prod(self.n_components_))
 
     @property
     def n_weights(self):
@@ -399,11 +282,11 @@ class ProductTaskMP(BaseEstimator):
             return None
         for Vm in Vs[1:]:
             Vm = np.asarray(Vm, dtype=float)
-            if Vm.shape != V.shape or not np.allclose(Vm @ (Vm.T @ V), V, rtol=0, atol=1e-10):
+            if Vm.shape != V.shape or not np.allclose(Vm @ (Vm.T @ V), V, rtol=0, atol=SPAN_MATCH_TOL):
                 return None
         offsets = [np.asarray(getattr(f, "weight_offset_", None), dtype=float) for f in self.factors_]
         scale = max(1.0, float(np.max(np.abs(offsets[0]))))
-        if any(o.shape != (self.n_weights,) or not np.allclose(o, offsets[0], rtol=0, atol=1e-10 * scale)
+        if any(o.shape != (self.n_weights,) or not np.allclose(o, offsets[0], rtol=0, atol=SPAN_MATCH_TOL * scale)
                for o in offsets):
             return None
         nus = np.array([float(getattr(f, "null_variance_", 0.0) or 0.0) for f in self.factors_])
@@ -518,16 +401,7 @@ class ProductTaskMP(BaseEstimator):
         return W
 
     def design(self, X: ArrayLike) -> np.ndarray:
-        """Stacked design vectors z = [x_1, 1, ..., x_M, 1].
-
-        Parameters
-        ----------
-        X : array_like, shape (n, dx)
-
-        Returns
-        -------
-        Z : ndarray, shape (n, dz)
-        """
+        """Stacked design vectors z = [x_1, 1, ..., x_M, 1]: X (n, dx) -> (n, dz)."""
         X = self._check_X(X)
         ones = np.ones((X.shape[0], 1))
         return np.concatenate([np.hstack([X[:, c], ones]) for c in self.columns_], axis=1)
@@ -541,57 +415,13 @@ class ProductTaskMP(BaseEstimator):
         step = max(1, CHUNK_ELEMENTS // max(1, self.n_experts * rows))
         return [slice(s, min(n, s + step)) for s in range(0, n, step)]
 
+    def _mean_maps(self, X):
+        # PairExperts: mu_t(x) = B_t z, with the pair means already in the full weight space
+        return self.mean_maps_, self.design(X), _identity
+
     # ------------------------------------------------------------------ expert products
-    def expert_means(self, X: ArrayLike) -> np.ndarray:
-        """Mean mu_t(x) of every pair at every point.
-
-        Parameters
-        ----------
-        X : array_like, shape (n, dx)
-
-        Returns
-        -------
-        means : ndarray, shape (n, P, dw)
-        """
-        Z = self.design(X)
-        # einsum: (P, dw, dz) x (n, dz) -> (n, P, dw)
-        return np.einsum("pdz,nz->npd", self.mean_maps_, Z)
-
-    def pair_means(self, X: ArrayLike, pairs: ArrayLike) -> np.ndarray:
-        """Means of chosen pairs only (one or m per point), without forming all P.
-
-        Parameters
-        ----------
-        X : array_like, shape (n, dx)
-        pairs : array_like of int, shape (n,) or (n, m)
-            Flattened pair indices per point.
-
-        Returns
-        -------
-        means : ndarray, shape (n, dw) or (n, m, dw)
-        """
-        Z = self.design(X)
-        pairs = self._check_pairs(pairs, Z.shape[0])
-        if pairs.ndim == 1:
-            # einsum: (n, dw, dz) x (n, dz) -> (n, dw)
-            return np.einsum("ndz,nz->nd", self.mean_maps_[pairs], Z)
-        # einsum: (n, m, dw, dz) x (n, dz) -> (n, m, dw)
-        return np.einsum("nmdz,nz->nmd", self.mean_maps_[pairs], Z)
-
-    def _check_pairs(self, pairs, n):
-        return check_pairs(pairs, n, self.n_experts)
-
     def log_normalizers(self, X: ArrayLike) -> np.ndarray:
-        """log Z_t(x) of every pair at every point (Eq. 41; for M > 2 the M-Gaussian integral).
-
-        Parameters
-        ----------
-        X : array_like, shape (n, dx)
-
-        Returns
-        -------
-        log_z : ndarray, shape (n, P)
-        """
+        """log Z_t(x) (n, P) of every pair at every point (Eq. 41; for M > 2 the M-Gaussian integral)."""
         Z = self.design(X)
         n = Z.shape[0]
         q = np.empty((n, self.n_experts))
@@ -604,29 +434,13 @@ class ProductTaskMP(BaseEstimator):
     def expert_products(self, X: ArrayLike) -> "ExpertProducts":
         """Product Gaussian of every pair at every point (Eq. 38-41, 44).
 
-        Parameters
-        ----------
-        X : array_like, shape (n, dx)
-
-        Returns
-        -------
-        ExpertProducts
-            ``means`` (n, P, dw), ``covariances`` (P, dw, dw), ``log_normalizers`` (n, P).
+        Returns ``ExpertProducts``: ``means`` (n, P, dw), ``covariances`` (P, dw, dw) and
+        ``log_normalizers`` (n, P) for X (n, dx).
         """
         return ExpertProducts(self.expert_means(X), self.covariances_, self.log_normalizers(X))
 
     def expert_log_prob(self, X: ArrayLike, W: ArrayLike) -> np.ndarray:
-        """log N(w_n | mu_t(x_n), Sigma_t) for every point and pair (the normalised Eq. 44).
-
-        Parameters
-        ----------
-        X : array_like, shape (n, dx)
-        W : array_like, shape (n, dw)
-
-        Returns
-        -------
-        log_prob : ndarray, shape (n, P)
-        """
+        """log N(w_n | mu_t(x_n), Sigma_t) (n, P) for every point and pair (the normalised Eq. 44)."""
         Z = self.design(X)
         W = self._check_W(W, Z.shape[0])
         n = W.shape[0]
@@ -651,16 +465,7 @@ class ProductTaskMP(BaseEstimator):
         return out + 0.5 * (self._logdet_prec - dw * LOG_2PI)[None, :] + extra
 
     def log_gating_proba(self, X: ArrayLike) -> np.ndarray:
-        """Product of the factors' gatings (Eq. 42), normalised over tuples.
-
-        Parameters
-        ----------
-        X : array_like, shape (n, dx)
-
-        Returns
-        -------
-        log_g : ndarray, shape (n, P)
-        """
+        """Product of the factors' gatings (Eq. 42), normalised over tuples: X (n, dx) -> (n, P)."""
         parts = self.sub_tasks(X)
         n = parts[0].shape[0]
         log_g = np.zeros((n, self.n_experts))
@@ -673,47 +478,6 @@ class ProductTaskMP(BaseEstimator):
                 raise ValueError(f"factors[{m}].log_gating_proba(X) returned NaN or +inf")
             log_g += lg[:, self.pair_tuples_[:, m]]
         return log_g - logsumexp(log_g, axis=1, keepdims=True)
-
-    # ------------------------------------------------------------------ gated mixture
-    def log_likelihood(self, X: ArrayLike, W: ArrayLike, gate=None) -> np.ndarray:
-        """Per-point log p(w|x) of the gated product mixture sum_t g_t(x) N(w | mu_t(x), Sigma_t).
-
-        Parameters
-        ----------
-        X : array_like, shape (n, dx)
-        W : array_like, shape (n, dw)
-        gate : fitted gate, optional
-            With ``log_pair_proba(X)`` or ``pair_proba(X)`` returning (n, P). Default: the
-            product of the factors' own gatings (:meth:`log_gating_proba`, Eq. 42).
-
-        Returns
-        -------
-        ll : ndarray, shape (n,)
-        """
-        X = self._check_X(X)
-        log_g = self.log_gating_proba(X) if gate is None else _gate_log_proba(gate, X, self.n_experts)
-        return logsumexp(log_g + self.expert_log_prob(X, W), axis=1)
-
-    def score(self, X: ArrayLike, y: ArrayLike, gate=None):
-        """Mean per-point log-likelihood of the gated product mixture (float; y: the weights W)."""
-        return float(np.mean(self.log_likelihood(X, y, gate)))
-
-    def predict(self, X: ArrayLike, gate=None) -> np.ndarray:
-        """Mean of the pair chosen by ``gate`` at every point (the test cycle, Eq. 30-32).
-
-        Parameters
-        ----------
-        X : array_like, shape (n, dx)
-        gate : fitted gate with ``choose(X)`` -> (n,) pair indices, optional
-            Default: the most probable pair under the factors' own gatings (Eq. 42).
-
-        Returns
-        -------
-        W : ndarray, shape (n, dw)
-        """
-        X = self._check_X(X)
-        choice = np.argmax(self.log_gating_proba(X), axis=1) if gate is None else gate.choose(X)
-        return self.pair_means(X, np.asarray(choice))
 
     # ------------------------------------------------------------------ training
     @classmethod
@@ -781,7 +545,7 @@ class ProductTaskMP(BaseEstimator):
         dws = [w.shape[1] for _, w in data]
         if len(set(dws)) != 1:
             raise ValueError(f"all sub-task datasets must have the same weight dimension, got {dws}")
-        ks = _components(n_components, len(data))
+        ks = components_per_factor(n_components, len(data))
         seeds = check_random_state(random_state).randint(np.iinfo(np.int32).max, size=len(data))
         factors = [
             TaskMP(n_components=k, random_state=int(s), **taskmp_kwargs).fit(Xm, Wm)
@@ -790,29 +554,5 @@ class ProductTaskMP(BaseEstimator):
         return cls(factors, split=split).fit()
 
 
-def _components(n_components, M):
-    if isinstance(n_components, (int, np.integer)) and not isinstance(n_components, bool):
-        ks = [int(n_components)] * M
-    else:
-        try:
-            ks = list(n_components)
-        except TypeError:
-            raise TypeError(f"n_components must be an int or a sequence of ints, got {n_components!r}") from None
-    if len(ks) != M:
-        raise ValueError(f"n_components must give one K per factor ({M}), got {len(ks)}")
-    return [check_int(f"n_components[{m}]", k, minimum=1) for m, k in enumerate(ks)]
-
-
-def _gate_log_proba(gate, X, P):
-    if hasattr(gate, "log_pair_proba"):
-        log_g = np.asarray(gate.log_pair_proba(X), dtype=float)
-    elif hasattr(gate, "pair_proba"):
-        with np.errstate(divide="ignore"):
-            log_g = np.log(np.asarray(gate.pair_proba(X), dtype=float))
-    else:
-        raise TypeError(f"gate {type(gate).__name__} has neither log_pair_proba(X) nor pair_proba(X)")
-    if log_g.shape != (X.shape[0], P):
-        raise ValueError(f"gate probabilities must have shape ({X.shape[0]}, {P}), got {log_g.shape}")
-    if np.any(np.isnan(log_g)) or np.any(log_g == np.inf):
-        raise ValueError("gate probabilities contain NaN or +inf (log); the gate returned invalid values")
-    return log_g
+def _identity(means):
+    return means
