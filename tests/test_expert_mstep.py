@@ -7,6 +7,7 @@ import pytest
 from scipy.stats import multivariate_normal
 
 from taskmp_drake import expert_mstep as em
+from taskmp_drake.expert_mstep import conic, newton, problem
 from taskmp_drake.expert_mstep import (
     ExpertParams,
     cholesky_objective_and_grad,
@@ -169,7 +170,7 @@ def test_natural_gradient_matches_finite_differences(data):
     for k in range(4):
         direction = rng.normal(size=nat[k].shape)
         if k in (0, 2):
-            direction = em._sym(direction)
+            direction = problem._sym(direction)
         h = 1e-6
 
         def f(t):
@@ -240,7 +241,7 @@ def _frame_objective(frame, nat):
 def test_conic_frame_is_an_exact_rewrite(data):
     """Residual form + within-pair scaling = natural form + one constant; solution() inverts the scaling."""
     stats = data[3]
-    frame = em._ConicFrame(stats, REG, 1e-3)
+    frame = conic._ConicFrame(stats, REG, 1e-3)
     offsets = []
     for seed in (1, 2, 3):
         nat = random_params(seed).to_natural()
@@ -504,11 +505,11 @@ def test_newton_curvature_matches_finite_differences():
     X, W, gamma = make_data(3, n=60, p=3)
     stats = sufficient_statistics(X, W, gamma)
     p, d = 3, DX + 1
-    layout = em._NewtonLayout(I, J, p, d, np.ones(I + J, dtype=bool))
+    layout = newton._NewtonLayout(I, J, p, d, np.ones(I + J, dtype=bool))
     nat = random_params(2, p=3).to_natural()
     prec = nat[0][:, None] + nat[2][None, :]
     info = nat[1][:, None] + nat[3][None, :]
-    curv = em._pair_curvature(prec, info, stats, layout)
+    curv = newton._pair_curvature(prec, info, stats, layout)
     i, j = 1, 0
     one = em.ExpertStats(n=stats.n[i:i + 1, j:j + 1], s_ww=stats.s_ww[i:i + 1, j:j + 1],
                          s_wx=stats.s_wx[i:i + 1, j:j + 1], s_xx=stats.s_xx[i:i + 1, j:j + 1])
@@ -539,7 +540,7 @@ def test_newton_beats_random_local_search():
     for scale in (1e-2, 1e-3):
         for _ in range(40):
             trial = [a + scale * rng.normal(size=a.shape) * (1 + np.abs(a)) for a in nat]
-            trial[0], trial[2] = em._sym(trial[0]), em._sym(trial[2])
+            trial[0], trial[2] = problem._sym(trial[0]), problem._sym(trial[2])
             try:
                 value = expert_objective(ExpertParams.from_natural(*trial), stats, REG)
             except ValueError:
