@@ -216,20 +216,7 @@ def solve_expert_mstep(X, W, gamma, init_params, solver="convex", reg=1e-6, stat
         Bad data (non-finite, wrong shapes, negative gamma), init_params not an ExpertParams or
         inconsistent with the data, unknown solver or option.
     """
-    if solver not in SOLVERS:
-        raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
-    if not isinstance(init_params, ExpertParams):
-        raise TypeError(f"init_params must be an ExpertParams, got {type(init_params).__name__}")
-    reg = check_positive("reg", reg, allow_zero=True)
-    if stats is None:
-        stats = sufficient_statistics(X, W, gamma)
-    elif not isinstance(stats, ExpertStats):
-        raise TypeError(f"stats must be an ExpertStats, got {type(stats).__name__}")
-    _check_stats_params(init_params, stats)
-    _check_options(solver, opts)
-    _check_total_weight(stats)
-    check_mstep_memory(solver, stats.shape, opts.get("max_memory"), backend=opts.get("backend", "auto"),
-                       full_triangle=bool(opts.get("full_triangle", False)))
+    reg, stats = _checked_problem(X, W, gamma, init_params, solver, reg, stats, opts)
     l2_before = expert_objective(init_params, stats, reg)
     info = {
         "solver": solver,
@@ -251,6 +238,25 @@ def solve_expert_mstep(X, W, gamma, init_params, solver="convex", reg=1e-6, stat
     info["time"] = time.perf_counter() - t0
     info["status"] = status
     return _accept_or_keep(candidate, init_params, stats, reg, info)
+
+
+def _checked_problem(X, W, gamma, init_params, solver, reg, stats, opts):
+    """Validate the M-step's inputs and options (ValueError, TypeError); returns (reg, stats)."""
+    if solver not in SOLVERS:
+        raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
+    if not isinstance(init_params, ExpertParams):
+        raise TypeError(f"init_params must be an ExpertParams, got {type(init_params).__name__}")
+    reg = check_positive("reg", reg, allow_zero=True)
+    if stats is None:
+        stats = sufficient_statistics(X, W, gamma)
+    elif not isinstance(stats, ExpertStats):
+        raise TypeError(f"stats must be an ExpertStats, got {type(stats).__name__}")
+    _check_stats_params(init_params, stats)
+    _check_options(solver, opts)
+    _check_total_weight(stats)
+    check_mstep_memory(solver, stats.shape, opts.get("max_memory"), backend=opts.get("backend", "auto"),
+                       full_triangle=bool(opts.get("full_triangle", False)))
+    return reg, stats
 
 
 def _check_options(solver, opts):

@@ -210,7 +210,7 @@ def _solve_cholesky_scipy(theta0, layout, stats, reg, max_iter, tol, fd, maxfun,
         except ValueError:
             pass
 
-    options = {"maxiter": int(max_iter), "gtol": float(tol), "ftol": 1e-15}
+    options = {"maxiter": int(max_iter), "gtol": float(tol), "ftol": _LBFGS_FTOL}
     if maxfun is not None:
         options["maxfun"] = int(maxfun)
     res = minimize(fun, theta0, jac=not fd, method="L-BFGS-B", callback=callback, options=options)

@@ -29,6 +29,7 @@ SCS_TOL = 1e-7
 _SCS_MAX_ITERS = 200000
 _RANK_RTOL = 1e-12  # eigenvalues of S_xx below this fraction of the largest count as zero
 _TINY = 1e-300
+_JITTER = 1e-12  # relative jitter that keeps the pooled residual covariance factorisable
 
 
 class _ConicFrame:
@@ -59,7 +60,7 @@ class _ConicFrame:
     with zero information.
     """
 
-    def __init__(self, stats, reg, eps, rtol=1e-12):
+    def __init__(self, stats, reg, eps, rtol=_RANK_RTOL):
         n_i, n_j, p, d = stats.shape
         self.shape = stats.shape
         self.pairs = _active_pairs(stats)
@@ -72,7 +73,7 @@ class _ConicFrame:
         pooled = np.zeros((p, p))
         for i, j in self.pairs:
             eig, vec = np.linalg.eigh(stats.s_xx[i, j])
-            keep = eig > rtol * max(float(eig[-1]), 1e-300)
+            keep = eig > rtol * max(float(eig[-1]), _TINY)
             vec, eig = vec[:, keep], eig[keep]
             swx_v = stats.s_wx[i, j] @ vec
             beta = swx_v / eig @ vec.T  # S_wx S_xx^+
@@ -80,8 +81,8 @@ class _ConicFrame:
             fits.append((beta, resid, vec * np.sqrt(eig)))
             pooled += resid
         n_tot = float(sum(stats.n[i, j] for i, j in self.pairs))
-        cov = _sym(pooled) / max(n_tot, 1e-300)
-        jitter = 1e-12 * max(float(np.trace(cov)) / p, 1e-300)
+        cov = _sym(pooled) / max(n_tot, _TINY)
+        jitter = _JITTER * max(float(np.trace(cov)) / p, _TINY)
         try:
             low = np.linalg.cholesky(cov + jitter * np.eye(p))
         except np.linalg.LinAlgError:
@@ -157,7 +158,8 @@ def _build_convex_program(frame):
     return prog, prec_vars, info_vars
 
 
-def _solve_convex_drake(stats, reg, eps, backend="clarabel", verbose=False, tol=1e-10, scs_tol=1e-7, fill=None):
+def _solve_convex_drake(stats, reg, eps, backend="clarabel", verbose=False, tol=CLARABEL_TOL, scs_tol=SCS_TOL,
+                        fill=None):
     """Solve the convex M-step with Drake (in the coordinates of :class:`_ConicFrame`).
 
     ``reg`` is a scalar or a (p, p) matrix R (scatter term S_ww + N_ij R). ``fill``: factors
@@ -191,7 +193,7 @@ def _solve_convex_drake(stats, reg, eps, backend="clarabel", verbose=False, tol=
         if name == "scs":
             opts.SetOption(ScsSolver.id(), "eps_abs", float(scs_tol))
             opts.SetOption(ScsSolver.id(), "eps_rel", float(scs_tol))
-            opts.SetOption(ScsSolver.id(), "max_iters", 200000)
+            opts.SetOption(ScsSolver.id(), "max_iters", _SCS_MAX_ITERS)
         result = solver.Solve(prog, None, opts)
         tried.append(f"{name}: {result.get_solution_result().name}")
         if result.is_success():

@@ -29,7 +29,7 @@ def _default_eps(stats, reg, min_precision):
     s_w = stats.s_wx[..., -1].sum(axis=(0, 1))
     mean = s_w / n_tot
     var = (np.trace(s_ww) / n_tot - mean @ mean) / stats.shape[2]
-    return min_precision / (max(var, 0.0) + reg + 1e-300)
+    return min_precision / (max(var, 0.0) + reg + _TINY)
 
 
 
@@ -52,7 +52,7 @@ class _Whitening:
         s_ww = stats.s_ww.sum(axis=(0, 1))
         mean_x = s_xx[:-1, -1] / n_tot
         var_x = np.diag(s_xx)[:-1] / n_tot - mean_x**2
-        scale_x = np.sqrt(np.where(var_x > 1e-12 * max(1.0, float(np.max(var_x, initial=0.0))), var_x, 1.0))
+        scale_x = np.sqrt(np.where(var_x > _ROUNDOFF * max(1.0, float(np.max(var_x, initial=0.0))), var_x, 1.0))
         self.t = np.eye(d)
         self.t[:-1, :-1] = np.diag(scale_x)
         self.t[:-1, -1] = mean_x
@@ -60,12 +60,12 @@ class _Whitening:
         # global fit in the scaled x coordinates (well conditioned), mapped back: B = B' T^-1
         sxx_s = t_inv @ s_xx @ t_inv.T
         swx_s = s_wx @ t_inv.T
-        ridge = 1e-10 * np.trace(sxx_s) / d
+        ridge = _FIT_RIDGE * np.trace(sxx_s) / d
         b_s = np.linalg.solve(sxx_s + ridge * np.eye(d), swx_s.T).T
         self.b = b_s @ t_inv
         resid = s_ww - self.b @ s_wx.T - s_wx @ self.b.T + self.b @ s_xx @ self.b.T
         cov = _sym(resid) / n_tot + _reg_matrix(reg, p)
-        jitter = 1e-12 * max(float(np.trace(s_ww)) / (n_tot * p), 1e-300)
+        jitter = _ROUNDOFF * max(float(np.trace(s_ww)) / (n_tot * p), _TINY)
         low = np.linalg.cholesky(cov + jitter * np.eye(p))
         self.m = np.linalg.solve(low, np.eye(p))  # M = L^-1 (p x p, lower triangular)
         self.m_inv = low
@@ -122,12 +122,12 @@ def _regauge(nat_new, nat_ref, eps):
 
     def ok(t):
         mins = np.concatenate([np.linalg.eigvalsh(p1 + t * c)[:, 0], np.linalg.eigvalsh(p2 - t * c)[:, 0]])
-        return np.all(mins >= 0.999 * eps)
+        return np.all(mins >= _BOUND_SLACK * eps)
 
     t = 1.0
     if not ok(1.0):
         lo, hi = 0.0, 1.0
-        for _ in range(30):
+        for _ in range(_REGAUGE_BISECTIONS):
             mid = 0.5 * (lo + hi)
             lo, hi = (mid, hi) if ok(mid) else (lo, mid)
         t = lo

@@ -22,6 +22,11 @@ NEWTON_GAP0 = 0.1
 _MAX_EXPAND = 10  # a full Newton step may be stretched up to 2**_MAX_EXPAND times (forward tracking)
 _TINY = 1e-300
 _RIDGES = (1e-14, 1e-12, 1e-10, 1e-8)  # ridges tried in turn when round-off breaks a pivot
+_ARMIJO = 0.25  # a step must gain this fraction of the decrement the Newton model predicts
+_MIN_STEP = 1e-10  # backtracking gives up below this step length (round-off)
+_FINAL_DECREMENT = 2e-3  # the last centring ends at a decrement of this fraction of the gap target
+_F_RESOLUTION = 1e-14  # relative resolution of F_mu in round-off (a smaller decrement is noise)
+_GAP_RESOLUTION = 1e-10  # relative resolution of l2 a stalled last centring is allowed
 
 
 class _NewtonLayout:
@@ -148,13 +153,13 @@ def _block_psd_solve(a_blocks, cross, d_blocks, g1, g2, active=None):
     n_i, m = a_blocks.shape[:2]
     n_j = d_blocks.shape[0]
     active = np.ones((n_i, n_j), dtype=bool) if active is None else active
-    da = np.sqrt(np.maximum(np.einsum("kii->ki", a_blocks), 1e-300))  # (I, m)
-    dd = np.sqrt(np.maximum(np.einsum("kii->ki", d_blocks), 1e-300))  # (J, m)
+    da = np.sqrt(np.maximum(np.einsum("kii->ki", a_blocks), _TINY))  # (I, m)
+    dd = np.sqrt(np.maximum(np.einsum("kii->ki", d_blocks), _TINY))  # (J, m)
     a_s = a_blocks / (da[:, :, None] * da[:, None, :])
     d_s = d_blocks / (dd[:, :, None] * dd[:, None, :])
     c_s = cross / (da[:, :, None, None] * dd[None, None, :, :])
     g1s, g2s = g1 / da, g2 / dd
-    for ridge in (1e-14, 1e-12, 1e-10, 1e-8):
+    for ridge in _RIDGES:
         try:
             low = np.linalg.cholesky(a_s + ridge * np.eye(m))  # (I, m, m)
         except np.linalg.LinAlgError:
@@ -228,7 +233,8 @@ def _sparse_schur_solve(low, c_s, d_s, g1s, g2s, active, ridge):
     return x1, x2
 
 
-def _solve_convex_newton(stats, reg, eps, start, tol=NEWTON_TOL, max_newton=300, mu_factor=0.01, mu0=None, loose=0.1):
+def _solve_convex_newton(stats, reg, eps, start, tol=NEWTON_TOL, max_newton=300, mu_factor=0.01, mu0=None,
+                         loose=0.1):
     """Maximise the regularised l2 over factor natural parameters with P_k >= eps I: barrier Newton.
 
     A primal log-barrier method on F_mu = l2 + mu sum_k log det(P_k - eps I): Newton steps with
@@ -269,141 +275,194 @@ def _solve_convex_newton(stats, reg, eps, start, tol=NEWTON_TOL, max_newton=300,
     free = np.concatenate([active.any(axis=1), active.any(axis=0)])
     if not free.any():
         return tuple(start), "newton: no data", {"iterations": 0}
-    # dead pairs contribute nothing: zero their statistics so they drop out of sums and curvature
-    st = ExpertStats(n=np.where(active, stats.n, 0.0),
-                     s_ww=np.where(active[..., None, None], stats.s_ww, 0.0),
-                     s_wx=np.where(active[..., None, None], stats.s_wx, 0.0),
-                     s_xx=np.where(active[..., None, None], stats.s_xx, 0.0))
-    layout = _NewtonLayout(n_i, n_j, p, d, free)
-    act_i, act_j = np.nonzero(active)
-    act_stats = ExpertStats(n=st.n[act_i, act_j][:, None], s_ww=st.s_ww[act_i, act_j][:, None],
-                            s_wx=st.s_wx[act_i, act_j][:, None], s_xx=st.s_xx[act_i, act_j][:, None])
-    eye = np.eye(p)
-    prec0 = np.concatenate([start[0], start[2]])
-    info0 = np.concatenate([start[1], start[3]])
-    # lift the start into the strict interior (P_k - eps I >= eps I)
-    low = np.linalg.eigvalsh(prec0)[:, 0]
-    prec0 = prec0 + np.maximum(2.0 * eps - low, 0.0)[:, None, None] * eye
-    base = layout.pack(prec0, info0)
-    x = base.ravel()[layout.mask].copy()
-    n_f = n_i + n_j
-    n_tot = float(st.n.sum())
+    prob = _BarrierProblem(stats, reg, eps, start, active, free)
+    x = prob.start_vector()
+    n_tot = float(prob.st.n.sum())
     n_barrier = int(free.sum()) * p
     gap_target = tol * max(n_tot, 1.0)
     if mu0 is None:
         mu0 = NEWTON_GAP0 * max(n_tot, 1.0) / n_barrier
+    mu = mu0
+    n_newton = 0
+    per_centring = []
+    status = "newton: iteration limit"
+    f_cur = prob.value(x, mu)
+    while n_newton < max_newton:
+        final = mu * n_barrier <= gap_target
+        enough = _FINAL_DECREMENT * gap_target if final else loose * mu * n_barrier
+        x, f_cur, n_newton, decrement, centred = _centre(prob, x, f_cur, mu, n_newton, max_newton, enough)
+        if x is None:
+            return None, "newton: curvature not positive definite", {"iterations": n_newton}
+        per_centring.append(n_newton - sum(per_centring))
+        if mu * n_barrier <= gap_target:
+            # stalled by round-off, but the Newton decrement bounds the distance to the centre
+            # (lambda^2 / 2) below the gap target or the resolution of F: also optimal
+            ok = centred or 0.5 * decrement <= max(gap_target, _GAP_RESOLUTION * abs(f_cur))
+            status = "newton: optimal" if ok else "newton: stalled in the last centring (round-off)"
+            break
+        mu *= mu_factor
+        f_cur = prob.value(x, mu)
+    prec, info = prob.layout.unpack(x, prob.base)
+    return prob.split(prec, info), status, {"iterations": n_newton, "centrings": per_centring,
+                                            "gap_bound": mu * n_barrier}
 
-    def split(prec, info):
+
+def _centre(prob, x, f_cur, mu, n_newton, max_newton, enough):
+    """One centring: Newton steps on F_mu from ``x`` to a small decrement (within the step budget).
+
+    Stops when the Newton decrement is below ``enough`` (or below what round-off in F lets us
+    resolve), when no step increases F_mu (round-off), or at ``max_newton`` steps in all.
+
+    Returns
+    -------
+    x, f_cur, n_newton, decrement, centred
+        ``x`` None if the curvature is not positive definite.
+    """
+    centred = False
+    decrement = None
+    while n_newton < max_newton:
+        step, g = prob.newton_step(*prob.grad_curv(x, mu))
+        if step is None:
+            return None, f_cur, n_newton, decrement, False
+        decrement = float(g @ step)
+        n_newton += 1
+        # centred enough (Newton decrement), or below what round-off in F lets us resolve
+        if decrement <= max(enough, _F_RESOLUTION * abs(f_cur)):
+            centred = True
+            break
+        found = _line_search(prob, x, step, f_cur, decrement, mu)
+        if found is None:
+            break  # no progress possible at this mu (round-off): move on
+        t, f_cur = found
+        x = x + t * step
+    return x, f_cur, n_newton, decrement, centred
+
+
+def _line_search(prob, x, step, f_cur, decrement, mu):
+    """Step length t and F_mu there: backtracking (Armijo), then forward tracking from t = 1.
+
+    None if no step down to ``_MIN_STEP`` increases F_mu. A full step that increases F_mu is
+    stretched (t = 2, 4, ...) while F_mu keeps increasing (see :func:`_solve_convex_newton`).
+    """
+    t = 1.0
+    while t > _MIN_STEP:
+        f_new = prob.value(x + t * step, mu)
+        if f_new > f_cur and f_new >= f_cur + _ARMIJO * t * decrement:
+            break
+        t *= 0.5
+    else:
+        return None
+    for _ in range(_MAX_EXPAND if t == 1.0 else 0):  # forward tracking
+        f_try = prob.value(x + 2.0 * t * step, mu)
+        if not f_try > f_new:
+            break
+        t, f_new = 2.0 * t, f_try
+    return t, f_new
+
+
+class _BarrierProblem:
+    """The barrier objective F_mu = l2 + mu sum_k log det(P_k - eps I) of one Newton solve.
+
+    Holds the statistics of the active pairs (dead pairs zeroed: they drop out of sums and
+    curvature), the variable layout and the start (lifted into the strict interior); evaluates
+    F_mu, its gradient and the pair-structured curvature blocks, and solves for the Newton step.
+    """
+
+    def __init__(self, stats, reg, eps, start, active, free):
+        n_i, n_j, p, d = stats.shape
+        self.n_i, self.n_j, self.p, self.d, self.n_f = n_i, n_j, p, d, n_i + n_j
+        self.reg, self.eps, self.active, self.free = reg, eps, active, free
+        # dead pairs contribute nothing: zero their statistics so they drop out of sums and curvature
+        st = ExpertStats(n=np.where(active, stats.n, 0.0),
+                         s_ww=np.where(active[..., None, None], stats.s_ww, 0.0),
+                         s_wx=np.where(active[..., None, None], stats.s_wx, 0.0),
+                         s_xx=np.where(active[..., None, None], stats.s_xx, 0.0))
+        self.st = st
+        self.layout = layout = _NewtonLayout(n_i, n_j, p, d, free)
+        self.act_i, self.act_j = act_i, act_j = np.nonzero(active)
+        self.act_stats = ExpertStats(
+            n=st.n[act_i, act_j][:, None], s_ww=st.s_ww[act_i, act_j][:, None],
+            s_wx=st.s_wx[act_i, act_j][:, None], s_xx=st.s_xx[act_i, act_j][:, None])
+        self.eye = eye = np.eye(p)
+        prec0 = np.concatenate([start[0], start[2]])
+        info0 = np.concatenate([start[1], start[3]])
+        # lift the start into the strict interior (P_k - eps I >= eps I)
+        low = np.linalg.eigvalsh(prec0)[:, 0]
+        prec0 = prec0 + np.maximum(2.0 * eps - low, 0.0)[:, None, None] * eye
+        self.base = layout.pack(prec0, info0)
+
+    def start_vector(self):
+        return self.base.ravel()[self.layout.mask].copy()
+
+    def split(self, prec, info):
+        n_i = self.n_i
         return prec[:n_i], info[:n_i], prec[n_i:], info[n_i:]
 
-    def value(vec, mu):
-        prec, info = layout.unpack(vec, base)
+    def value(self, vec, mu):
+        """F_mu at the flat variables ``vec``; -inf outside the strict interior."""
+        prec, info = self.layout.unpack(vec, self.base)
         try:
-            low_b = np.linalg.cholesky(prec[free] - eps * eye)
+            low_b = np.linalg.cholesky(prec[self.free] - self.eps * self.eye)
         except np.linalg.LinAlgError:
             return -np.inf
         try:
-            val, _ = natural_objective_and_grad(*split(prec, info), st, reg=reg, grad=False)
+            val, _ = natural_objective_and_grad(*self.split(prec, info), self.st, reg=self.reg, grad=False)
         except ValueError:
             return -np.inf
         return val + mu * 2.0 * float(np.sum(np.log(np.diagonal(low_b, axis1=-2, axis2=-1))))
 
-    def grad_curv(vec, mu):
-        prec, info = layout.unpack(vec, base)
-        p1, h1, p2, h2 = split(prec, info)
-        val, (gp1, gh1, gp2, gh2) = natural_objective_and_grad(p1, h1, p2, h2, st, reg=reg)
+    def grad_curv(self, vec, mu):
+        """Gradient (n_f, m) and curvature blocks (diagonal (n_f, m, m), cross (I, m, J, m)) of F_mu."""
+        layout, free, eye, p, d, n_f = self.layout, self.free, self.eye, self.p, self.d, self.n_f
+        prec, info = layout.unpack(vec, self.base)
+        p1, h1, p2, h2 = self.split(prec, info)
+        val, (gp1, gh1, gp2, gh2) = natural_objective_and_grad(p1, h1, p2, h2, self.st, reg=self.reg)
         # barrier: gradient mu (P_k - eps I)^-1 and curvature mu ||C^-1 dP C^-T||^2 (Gram form,
         # PSD by construction) with P_k - eps I = C C^T
-        c_inv = np.linalg.solve(np.linalg.cholesky(prec[free] - eps * eye), np.broadcast_to(eye, prec[free].shape))
+        c_inv = np.linalg.solve(np.linalg.cholesky(prec[free] - self.eps * eye),
+                                np.broadcast_to(eye, prec[free].shape))
         slack_inv = np.swapaxes(c_inv, -1, -2) @ c_inv  # (F, p, p)
         g_prec = np.concatenate([gp1, gp2])
         g_prec[free] += mu * slack_inv
         g_info = np.concatenate([gh1, gh2])
         g_full = np.concatenate([layout.reduce(g_prec.reshape(n_f, p * p), -1),
                                  g_info.reshape(n_f, p * d)], axis=1)  # (n_f, m)
-        # curvature blocks: set-1 factors couple only to set-2 factors (through their pair), so
-        # the matrix is [[A, C], [C^T, D]] with A (I blocks) and D (J blocks) block-diagonal
-        # only active pairs have curvature (a dead pair's statistics are zero): assembled for
-        # those alone, scattered into the factor blocks
-        curv = _pair_curvature((p1[act_i] + p2[act_j])[:, None], (h1[act_i] + h2[act_j])[:, None],
-                               act_stats, layout)[:, 0]  # (n_active, m, m)
-        mm = layout.m
-        diag_blocks = np.zeros((n_f, mm, mm))
-        for k, (i, j) in enumerate(zip(act_i, n_i + act_j)):  # the active pairs: a handful
-            diag_blocks[i] += curv[k]
-            diag_blocks[j] += curv[k]
-        n_p = layout.n_p
-        # barrier curvature mu U^T kron(S^-1, S^-1) U on the P block of every free factor
-        diag_blocks[free, :n_p, :n_p] += mu * _sym_kron_reduced(c_inv, layout)
-        cross = np.zeros((n_i, mm, n_j, mm))
-        cross[act_i, :, act_j, :] = curv  # (I, m, J, m), zero outside the active pairs
+        diag_blocks, cross = self._curvature_blocks(p1, h1, p2, h2, c_inv, mu)
         # fixed entries (frozen factors, the gauge-fixing H): zero rows/columns, unit diagonal
         fixed = ~layout.mask.reshape(n_f, layout.m)
         diag_blocks[np.broadcast_to(fixed[:, :, None], diag_blocks.shape)] = 0.0
         diag_blocks[np.broadcast_to(fixed[:, None, :], diag_blocks.shape)] = 0.0
         ii = np.arange(layout.m)
         diag_blocks[:, ii, ii] += fixed
-        cross[fixed[:n_i]] = 0.0
-        cross[:, :, fixed[n_i:]] = 0.0
+        cross[fixed[:self.n_i]] = 0.0
+        cross[:, :, fixed[self.n_i:]] = 0.0
         g_full[fixed] = 0.0
         return g_full, diag_blocks, cross
 
-    def newton_step(g_full, diag_blocks, cross):
+    def _curvature_blocks(self, p1, h1, p2, h2, c_inv, mu):
+        """Negated Hessian of F_mu as factor blocks: diagonal (n_f, m, m) and cross (I, m, J, m)."""
+        layout, act_i, act_j, n_i = self.layout, self.act_i, self.act_j, self.n_i
+        # curvature blocks: set-1 factors couple only to set-2 factors (through their pair), so
+        # the matrix is [[A, C], [C^T, D]] with A (I blocks) and D (J blocks) block-diagonal
+        # only active pairs have curvature (a dead pair's statistics are zero): assembled for
+        # those alone, scattered into the factor blocks
+        curv = _pair_curvature((p1[act_i] + p2[act_j])[:, None], (h1[act_i] + h2[act_j])[:, None],
+                               self.act_stats, layout)[:, 0]  # (n_active, m, m)
+        mm = layout.m
+        diag_blocks = np.zeros((self.n_f, mm, mm))
+        for k, (i, j) in enumerate(zip(act_i, n_i + act_j)):  # the active pairs: a handful
+            diag_blocks[i] += curv[k]
+            diag_blocks[j] += curv[k]
+        n_p = layout.n_p
+        # barrier curvature mu U^T kron(S^-1, S^-1) U on the P block of every free factor
+        diag_blocks[self.free, :n_p, :n_p] += mu * _sym_kron_reduced(c_inv, layout)
+        cross = np.zeros((n_i, mm, self.n_j, mm))
+        cross[act_i, :, act_j, :] = curv  # (I, m, J, m), zero outside the active pairs
+        return diag_blocks, cross
+
+    def newton_step(self, g_full, diag_blocks, cross):
+        """The Newton step and the gradient, both as flat variable vectors (step None: not PD)."""
+        n_i, mask = self.n_i, self.layout.mask
         step = _block_psd_solve(diag_blocks[:n_i], cross, diag_blocks[n_i:], g_full[:n_i], g_full[n_i:],
-                                active=active)
-        return None if step is None else step.ravel()[layout.mask], g_full.ravel()[layout.mask]
-
-    mu = mu0
-    n_newton = 0
-    centrings = 0
-    per_centring = []
-    status = "newton: iteration limit"
-    f_cur = value(x, mu)
-    while n_newton < max_newton:
-        # centring: Newton on F_mu to a small decrement
-        centred = False
-        while n_newton < max_newton:
-            step, g = newton_step(*grad_curv(x, mu))
-            if step is None:
-                return None, "newton: curvature not positive definite", {"iterations": n_newton}
-            decrement = float(g @ step)
-            n_newton += 1
-            final = mu * n_barrier <= gap_target
-            # centred enough (Newton decrement), or below what round-off in F lets us resolve
-            if decrement <= max(2e-3 * gap_target if final else loose * mu * n_barrier,
-                                1e-14 * abs(f_cur)):
-                centred = True
-                break
-            t = 1.0
-            while t > 1e-10:
-                f_new = value(x + t * step, mu)
-                if f_new > f_cur and f_new >= f_cur + 0.25 * t * decrement:
-                    break
-                t *= 0.5
-            else:
-                break  # no progress possible at this mu (round-off): move on
-            for _ in range(_MAX_EXPAND if t == 1.0 else 0):  # forward tracking (see docstring)
-                f_try = value(x + 2.0 * t * step, mu)
-                if not f_try > f_new:
-                    break
-                t, f_new = 2.0 * t, f_try
-            x = x + t * step
-            f_cur = f_new
-        centrings += 1
-        per_centring.append(n_newton - sum(per_centring))
-        if mu * n_barrier <= gap_target:
-            # stalled by round-off, but the Newton decrement bounds the distance to the centre
-            # (lambda^2 / 2) below the gap target or the resolution of F: also optimal
-            ok = centred or 0.5 * decrement <= max(gap_target, 1e-10 * abs(f_cur))
-            status = "newton: optimal" if ok else "newton: stalled in the last centring (round-off)"
-            break
-        mu *= mu_factor
-        f_cur = value(x, mu)
-    prec, info = layout.unpack(x, base)
-    return split(prec, info), status, {"iterations": n_newton, "centrings": per_centring,
-                                       "gap_bound": mu * n_barrier}
-
-
-# --------------------------------------------------------------------------------------------
-# Cholesky-form solvers
-# --------------------------------------------------------------------------------------------
+                                active=self.active)
+        return None if step is None else step.ravel()[mask], g_full.ravel()[mask]

@@ -15,9 +15,9 @@ from taskmp_drake._checks import as_float_array, check_positive
 
 _LOG2PI = np.log(2.0 * np.pi)
 #: relative asymmetry a covariance may have (round-off) before it is refused
-SYMMETRY_RTOL = 1e-8
+_SYMMETRY_RTOL = 1e-8
 #: pairs with weight at most this fraction of the largest (at least 1) count as inactive
-ACTIVE_RTOL = 1e-12
+_ACTIVE_RTOL = 1e-12
 
 
 def _sym(m):
@@ -87,7 +87,7 @@ class ExpertParams:
         c2 = as_float_array("covs2", self.covs2, shape=(n_j, p, p)).copy()
         for name, c in (("covs1", c1), ("covs2", c2)):
             scale = max(1.0, float(np.max(np.abs(c))))
-            if np.max(np.abs(c - np.swapaxes(c, -1, -2))) > 1e-8 * scale:
+            if np.max(np.abs(c - np.swapaxes(c, -1, -2))) > _SYMMETRY_RTOL * scale:
                 raise ValueError(f"{name} must be symmetric")
             try:
                 np.linalg.cholesky(c)
@@ -100,23 +100,10 @@ class ExpertParams:
             arr.setflags(write=False)
             object.__setattr__(self, name, arr)
 
-    @property
-    def n_experts1(self):
-        return self.betas1.shape[0]
-
-    @property
-    def n_experts2(self):
-        return self.betas2.shape[0]
-
-    @property
-    def n_weights(self):
-        """p, the weight dimension."""
-        return self.betas1.shape[1]
-
-    @property
-    def n_task_b(self):
-        """dx + 1, the task dimension with bias."""
-        return self.betas1.shape[2]
+    n_experts1 = property(lambda self: self.betas1.shape[0], doc="I, the number of factor-1 experts.")
+    n_experts2 = property(lambda self: self.betas2.shape[0], doc="J, the number of factor-2 experts.")
+    n_weights = property(lambda self: self.betas1.shape[1], doc="p, the weight dimension.")
+    n_task_b = property(lambda self: self.betas1.shape[2], doc="dx + 1, the task dimension with bias.")
 
     def to_natural(self):
         """Natural parameters (P1, H1, P2, H2), P = Sigma^-1 (I|J, p, p), H = P beta (I|J, p, dx+1)."""
@@ -233,17 +220,9 @@ def sufficient_statistics(X, W, gamma):
 
 
 def pair_log_likelihood(params, X, W):
-    """log N(w_n | mu_ij(x_n), Sigma_ij) of every point under every pair (for the E-step).
+    """log N(w_n | mu_ij(x_n), Sigma_ij) of every point under every pair (for the E-step), (n, I, J).
 
-    Parameters
-    ----------
-    params : ExpertParams
-    X : array_like, shape (n, dx)
-    W : array_like, shape (n, p)
-
-    Returns
-    -------
-    ndarray, shape (n, I, J)
+    ``params`` is an :class:`ExpertParams`, ``X`` the main task (n, dx), ``W`` the weights (n, p).
     """
     if not isinstance(params, ExpertParams):
         raise TypeError(f"params must be an ExpertParams, got {type(params).__name__}")
@@ -373,11 +352,11 @@ def _reg_matrix(reg, p):
     return reg * np.eye(p) if reg.ndim == 0 else reg
 
 
-def _active_mask(stats, tol=1e-12):
+def _active_mask(stats, tol=_ACTIVE_RTOL):
     """(I, J) bool: pairs whose weight is not negligible (relative to the largest, at least 1)."""
     return stats.n > tol * max(1.0, float(stats.n.max()))
 
 
-def _active_pairs(stats, tol=1e-12):
+def _active_pairs(stats, tol=_ACTIVE_RTOL):
     return [(i, j) for i, j in zip(*np.nonzero(_active_mask(stats, tol)))]
 
