@@ -56,6 +56,8 @@ CROSS_FADE_WIDTH = 0.05
 WIDTH_BOUNDS = (1e-3, 0.5)
 #: Ridge of the projection of blended trajectories onto the basis
 PROJECTION_RIDGE = 1e-10
+_TINY = 1e-300  # keeps the log of a zero error finite
+_NM_XATOL, _NM_FATOL = 1e-3, 1e-4  # Nelder-Mead's tolerances on the parameters and the log error
 
 
 # ---------------------------------------------------------------------- primitives
@@ -357,14 +359,14 @@ def learn_activations(blended, X, max_iter=200):
         act = SigmoidActivations.from_params(p)
         W = frame.weights(act(times))
         return float(np.log(np.mean(np.sum(sequential_task_errors(task, basis, W, X), axis=1))
-                            + 1e-300))
+                            + _TINY))
 
     lw = np.log(WIDTH_BOUNDS)
     bounds = [(0.0, 1.0), tuple(lw), (0.0, 1.0), tuple(lw)]
     best, evals, per_start = None, 0, []
     for start in _starts(task.via_times):
         res = minimize(objective, start.params(), method="Nelder-Mead", bounds=bounds,
-                       options={"maxiter": max_iter, "xatol": 1e-3, "fatol": 1e-4})
+                       options={"maxiter": max_iter, "xatol": _NM_XATOL, "fatol": _NM_FATOL})
         evals += int(res.nfev)
         per_start.append(float(np.exp(res.fun)))
         if best is None or res.fun < best.fun:

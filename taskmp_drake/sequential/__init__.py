@@ -34,6 +34,10 @@ The reference (:func:`solve_sequential_trajectory`) is the full trajectory optim
 Drake ``MathematicalProgram``: a clamped cubic B-spline with knots at t1 and t2 (so the optimum
 lies exactly in its space), the exact acceleration Gram matrix of :mod:`taskmp_drake.trajopt`,
 both via constraints, SNOPT.
+
+Modules: :mod:`.profiles` (the optimal time profiles, their cost and motion range),
+:mod:`.reference` (the full trajectory optimisation); the tasks, the coupled posture problem and
+the demonstration sets are here.
 """
 
 import time
@@ -44,122 +48,32 @@ import numpy as np
 from taskmp_drake._checks import as_float_array, check_int, check_random_state
 from taskmp_drake.tasks import TASKS, Task, make_task
 
-#: Default via times of the registered sequential tasks
-SEQUENTIAL_TIMES = (0.35, 0.7)
+from .profiles import (
+    COST_TEXT,
+    SEQUENTIAL_TIMES,
+    check_via_times,
+    motion_range,
+    profile_gram,
+    sequential_cost,
+    sequential_profiles,
+    within_limits,
+)
+from .reference import SequentialTrajectory, sequential_knots, solve_sequential_trajectory
+
+__all__ = [
+    "SEQUENTIAL_TIMES", "SEQUENTIAL_VERSION", "COST_TEXT", "check_via_times", "sequential_profiles",
+    "profile_gram", "sequential_cost", "motion_range", "within_limits", "SequentialTask",
+    "SequentialTask2", "SequentialTask1", "SequentialSpatial", "SEQUENTIAL_TASKS", "whitening",
+    "CoupledPostures", "solve_sequential_postures", "SequentialDemoSet", "sequential_demo_config",
+    "generate_sequential_demos", "sequential_knots", "SequentialTrajectory",
+    "solve_sequential_trajectory", "via_postures", "trajectory_cost",
+]
+
 #: Version of the sequential demonstration generator (part of the cache key)
 SEQUENTIAL_VERSION = 1
-COST_TEXT = ("int_0^1 |q''(t)|^2 dt, q(0)=q(1)=0, q'(0)=q'(1)=0, sub-task 1 at t1, sub-task 2 at "
-             "t2; optimum q(t) = s1(t) a + s2(t) b (clamped cubic splines), cost sum_j "
-             "[a_j b_j] C [a_j b_j]^T")
-
-
-# ---------------------------------------------------------------------- profiles and cost
-def check_via_times(via_times):
-    """``(t1, t2)`` as floats with 0 < t1 < t2 < 1 (``ValueError`` otherwise)."""
-    t = as_float_array("via_times", via_times, ndim=1, shape=(2,))
-    t1, t2 = float(t[0]), float(t[1])
-    if not (0.0 < t1 < t2 < 1.0):
-        raise ValueError(f"via_times must satisfy 0 < t1 < t2 < 1, got ({t1:g}, {t2:g})")
-    return t1, t2
-
-
-def _spline(via_times):
-    t1, t2 = check_via_times(via_times)
-    values = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [0.0, 0.0]])
-    from scipy.interpolate import CubicSpline  # lazy: the CLI help loads the task registry
-
-    return CubicSpline([0.0, t1, t2, 1.0], values, bc_type="clamped")
-
-
-def sequential_profiles(t, via_times=SEQUENTIAL_TIMES, derivative=0):
-    """The two optimal time profiles ``s_1, s_2`` (or a derivative), shape (T, 2).
-
-    ``s_k`` is the clamped cubic spline on the knots {0, t1, t2, 1} with value 1 at the k-th via
-    time and 0 at the other knots, zero slope at both ends: ``q(t) = s_1(t) a + s_2(t) b``.
-    """
-    t = as_float_array("t", t, ndim=1)
-    if np.any(t < 0) or np.any(t > 1):
-        raise ValueError("t must lie in [0, 1]")
-    derivative = check_int("derivative", derivative, minimum=0, maximum=3)
-    return _spline(via_times)(t, derivative)
-
-
-def profile_gram(via_times=SEQUENTIAL_TIMES):
-    """``C_kl = int_0^1 s_k''(t) s_l''(t) dt`` (2, 2), exact.
-
-    ``s''`` is linear on each knot interval, so two Gauss-Legendre points per interval integrate
-    the quadratic products exactly.
-    """
-    t1, t2 = check_via_times(via_times)
-    breaks = np.array([0.0, t1, t2, 1.0])
-    nodes, weights = np.polynomial.legendre.leggauss(2)
-    half, mid = 0.5 * np.diff(breaks), 0.5 * (breaks[1:] + breaks[:-1])
-    t = (mid[:, None] + half[:, None] * nodes).ravel()
-    w = (half[:, None] * weights).ravel()
-    S2 = _spline((t1, t2))(t, 2)  # (6, 2)
-    C = np.einsum("i,ik,il->kl", w, S2, S2)
-    return 0.5 * (C + C.T)
-
-
-def sequential_cost(A, B, via_times=SEQUENTIAL_TIMES):
-    """``int |q''|^2`` of ``q(t) = s_1(t) a + s_2(t) b`` per demo: (N,) for A, B (N, n)."""
-    C = profile_gram(via_times)
-    return (C[0, 0] * np.sum(A * A, -1) + 2 * C[0, 1] * np.sum(A * B, -1)
-            + C[1, 1] * np.sum(B * B, -1))
-
-
-def motion_range(A, B, via_times=SEQUENTIAL_TIMES):
-    """Smallest and largest value of every joint along the whole motion ``s_1 a + s_2 b``.
-
-    Each joint is a cubic on each of the three knot intervals; its extrema there are at the
-    interval's ends or at a root of its derivative (a quadratic), all evaluated exactly.
-
-    Parameters
-    ----------
-    A, B : array_like, shape (N, n)
-        Via postures at t1 and t2.
-
-    Returns
-    -------
-    lo, hi : ndarray, shape (N, n)
-    """
-    A = as_float_array("A", A, ndim=2)
-    B = as_float_array("B", B, ndim=2, shape=A.shape)
-    sp = _spline(via_times)
-    c = sp.c  # (4, 3, 2): c[k, i, p] coefficient of (t - x_i)^(3-k) of profile p
-    coef = c[..., 0][None, None] * A[:, :, None, None] + c[..., 1][None, None] * B[:, :, None, None]
-    # coef: (N, n, 4, 3) -- over (power, interval)
-    h = np.diff(sp.x)  # (3,)
-    c3, c2, c1, c0 = (coef[:, :, k, :] for k in range(4))  # (N, n, 3)
-
-    def value(tau):
-        return ((c3 * tau + c2) * tau + c1) * tau + c0
-
-    cands = [value(np.zeros(3)), value(h)]
-    # derivative 3 c3 tau^2 + 2 c2 tau + c1 = 0
-    qa, qb, qc = 3 * c3, 2 * c2, c1
-    disc = qb * qb - 4 * qa * qc
-    sq = np.sqrt(np.clip(disc, 0.0, None))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        lin = np.where(qb != 0, -qc / qb, 0.0)
-        roots = [np.where(np.abs(qa) > 1e-300, (-qb + sq) / (2 * qa), lin),
-                 np.where(np.abs(qa) > 1e-300, (-qb - sq) / (2 * qa), lin)]
-    for r in roots:
-        ok = (disc >= 0) & np.isfinite(r) & (r >= 0) & (r <= h)
-        v = value(np.where(ok, r, 0.0))
-        cands.append(np.where(ok, v, cands[0]))
-    allc = np.stack(cands, axis=-1)  # (N, n, 3, k)
-    return allc.min(axis=(-1, -2)), allc.max(axis=(-1, -2))
-
-
-def within_limits(task, A, B):
-    """Whether each demo's whole motion stays within the task's joint limits, (N,) bool."""
-    limits = getattr(task, "joint_limits", None)
-    if limits is None:
-        return np.ones(len(A), dtype=bool)
-    lo, hi = motion_range(A, B, task.via_times)
-    lower, upper = (np.asarray(a, dtype=float) for a in limits)
-    return np.all((lo >= lower) & (hi <= upper), axis=1)
+_RESIDUAL_TOL = 1e-9  # largest via-constraint residual of a solved demonstration
+_WEIGHT_RIDGE = 1e-10  # ridge of the demonstrations' weight fit (recorded in the cache key)
+_FD_STEP = 1e-6  # central-difference step of trajectory_cost's accelerations
 
 
 # ---------------------------------------------------------------------- the tasks
@@ -482,7 +396,7 @@ def solve_sequential_postures(task, X, seed=0, n_starts=None, n_neighbours=10, p
     timings["drake_check"] = time.perf_counter() - t2
     residual = np.abs(task.residual(A, B, X)).max(axis=1)
     inside = within_limits(task, A, B)
-    solved &= (residual <= 1e-9) & inside
+    solved &= (residual <= _RESIDUAL_TOL) & inside
     timings["total"] = time.perf_counter() - t0
     return {"A": A, "B": B, "U": U, "solved": solved, "costs": sequential_cost(A, B, task.via_times),
             "residual": residual, "drake_residual": drake_res, "within_limits": inside,
@@ -528,7 +442,7 @@ def sequential_demo_config(task, n, seed, n_basis=10, n_times=100, n_starts=None
     coupled = CoupledPostures(task)
     return {"format_version": D.FORMAT_VERSION, "package_version": D._version(),
             "task": task.config(), "n": n, "seed": seed,
-            "basis": {"n_basis": n_basis, "kind": "gaussian", "ridge": 1e-10, "fit": weight_fit},
+            "basis": {"n_basis": n_basis, "kind": "gaussian", "ridge": _WEIGHT_RIDGE, "fit": weight_fit},
             "n_times": n_times,
             "solver": {"method": "coupled min-norm posture pair (demos.solve_postures) + Drake",
                        "version": D.SOLVER_VERSION, "sequential_version": SEQUENTIAL_VERSION,
@@ -591,9 +505,9 @@ def generate_sequential_demos(task, n, seed, n_basis=10, n_times=100, n_starts=N
     S = sequential_profiles(times, task.via_times)  # (T, 2)
     Q = S[None, :, 0, None] * A[:, None, :] + S[None, :, 1, None] * B[:, None, :]
     if weight_fit == "ridge":
-        W = basis.weights(times, Q, ridge=1e-10)
+        W = basis.weights(times, Q, ridge=_WEIGHT_RIDGE)
     else:
-        W = basis.weights(times, Q, ridge=1e-10, via_times=list(task.via_times),
+        W = basis.weights(times, Q, ridge=_WEIGHT_RIDGE, via_times=list(task.via_times),
                           via_values=np.stack([A, B], axis=1))
     costs = sequential_cost(A, B, task.via_times)
     elapsed = time.perf_counter() - t_start
@@ -601,7 +515,7 @@ def generate_sequential_demos(task, n, seed, n_basis=10, n_times=100, n_starts=N
             "ranges": {k: list(v) for k, v in task.ranges.items()},
             "arm": {"n_links": task.n_links},
             "basis": {"n_basis": basis.n_basis, "kind": "gaussian", "width": basis.width,
-                      "ridge": 1e-10, "fit": weight_fit},
+                      "ridge": _WEIGHT_RIDGE, "fit": weight_fit},
             "solver": config["solver"],
             "cost": {"definition": COST_TEXT, "gram": profile_gram(task.via_times).tolist(),
                      "min": float(costs.min()), "median": float(np.median(costs)),
@@ -615,130 +529,6 @@ def generate_sequential_demos(task, n, seed, n_basis=10, n_times=100, n_starts=N
     if use_cache:
         demos.save_to_cache(path)
     return demos
-
-
-# ---------------------------------------------------------------------- the reference
-def sequential_knots(n_control_points, via_times=SEQUENTIAL_TIMES):
-    """Clamped cubic knots on [0, 1] with t1 and t2 among them (intervals split by length)."""
-    K = check_int("n_control_points", n_control_points, minimum=7)
-    t1, t2 = check_via_times(via_times)
-    n_int = K - 3
-    ends = np.array([0.0, t1, t2, 1.0])
-    counts = np.maximum(1, np.round(n_int * np.diff(ends)).astype(int))
-    counts[-1] = n_int - counts[:-1].sum()
-    if counts[-1] < 1:
-        raise ValueError(f"{K} control points are too few for via times {via_times}")
-    pieces = [np.linspace(a, b, c + 1)[1:] for a, b, c in zip(ends[:-1], ends[1:], counts)]
-    interior = np.concatenate(pieces)[:-1]
-    return np.concatenate([np.zeros(4), interior, np.ones(4)])
-
-
-def _hat_profiles(t, via_times):
-    """A non-optimal seed time profile: piecewise linear through the knots (T, 2)."""
-    t1, t2 = via_times
-    return np.stack([np.interp(t, [0, t1, t2, 1], [0, 1, 0, 0]),
-                     np.interp(t, [0, t1, t2, 1], [0, 0, 1, 0])], axis=-1)
-
-
-@dataclass
-class SequentialTrajectory:
-    """Outcome of :func:`solve_sequential_trajectory`."""
-
-    control_points: np.ndarray
-    knots: np.ndarray
-    cost: float
-    q_via: np.ndarray  # (2, n): q(t1), q(t2)
-    residual_norm: float
-    success: bool
-    status: str
-    motion_min: np.ndarray
-    motion_max: np.ndarray
-
-    def evaluate(self, t, derivative=0):
-        from taskmp_drake.trajopt import basis_matrix
-
-        return basis_matrix(self.knots, t, derivative) @ self.control_points
-
-
-def solve_sequential_trajectory(task, x, q_seed=None, n_control_points=24, n_ik_starts=4,
-                                solver_options=None):
-    """The full trajectory optimisation of a sequential task as one ``MathematicalProgram``.
-
-    Variables: the whitened interior control points of a clamped cubic B-spline whose knots
-    include t1 and t2 (:func:`sequential_knots`; rest to rest by the four fixed end control
-    points), so the clamped cubic spline through the via postures -- the optimum -- lies in the
-    spline space exactly. Cost: the exact ``int |q''|^2`` (``trajopt.acceleration_gram``); both
-    via constraints with analytic Jacobians (``trajopt._ViaConstraint``); joint limits on every
-    control point (the curve lies in their convex hull). SNOPT with ``trajopt.SNOPT_OPTIONS``.
-
-    Parameters
-    ----------
-    task : SequentialTask
-    x : array_like, shape (dim,)
-    q_seed : None or (a, b)
-        Seed via postures (default: each sub-task's minimum-norm posture from
-        ``trajopt.solve_posture``, independent of the fast path), put on the piecewise-linear
-        profiles (not the optimal ones), so the program shapes the time profile itself.
-    n_control_points : int
-
-    Returns
-    -------
-    SequentialTrajectory
-    """
-    from pydrake.solvers import MathematicalProgram
-    from scipy.linalg import solve_triangular
-
-    from taskmp_drake import trajopt as T
-
-    x = as_float_array("x", x, ndim=1, shape=(task.dim,))
-    x1, x2 = task.split(x)
-    n = task.n_links
-    knots = sequential_knots(n_control_points, task.via_times)
-    K = knots.size - 4
-    G = T.acceleration_gram(knots)
-    free = np.arange(2, K - 2)
-    L = np.linalg.cholesky(G[np.ix_(free, free)])
-    to_P = solve_triangular(L.T, np.eye(free.size), lower=False)
-    if q_seed is None:
-        starts = T._ik_starts(n, n_ik_starts)
-        a = T.solve_posture(task.subtasks[0], x1, starts)[0]
-        b = T.solve_posture(task.subtasks[1], x2, starts)[0]
-    else:
-        a, b = (as_float_array("q_seed", q, ndim=1, shape=(n,)) for q in q_seed)
-    t_fit = np.linspace(0.0, 1.0, 8 * K + 1)
-    B_fit = T.basis_matrix(knots, t_fit)[:, free]
-    H = _hat_profiles(t_fit, task.via_times)
-    c = np.linalg.lstsq(B_fit, H, rcond=None)[0]  # (F, 2)
-    P0 = np.zeros((K, n))
-    P0[free] = c[:, :1] * a[None] + c[:, 1:] * b[None]
-    prog = MathematicalProgram()
-    Y = prog.NewContinuousVariables(free.size, n, "Y")
-    for j in range(n):
-        prog.AddQuadraticCost(2.0 * np.eye(free.size), np.zeros(free.size), Y[:, j],
-                              is_convex=True)
-    for sub, xs, tv in zip(task.subtasks, (x1, x2), task.via_times):
-        b_v = T.basis_matrix(knots, np.array([tv]))[0]
-        w = solve_triangular(L, b_v[free], lower=True)
-        m = sub.n_constraints
-        prog.AddConstraint(T._ViaConstraint(sub, xs, w, n), np.zeros(m), np.zeros(m),
-                           Y.reshape(-1), description=f"via at {tv:g}")
-    limits = T._joint_limits(task.subtasks[0])
-    if limits is not None:
-        for j in range(n):
-            prog.AddLinearConstraint(to_P, np.full(free.size, limits[0][j]),
-                                     np.full(free.size, limits[1][j]), Y[:, j])
-    prog.SetInitialGuess(Y, L.T @ P0[free])
-    result, _ = T._solve(prog, "snopt", None, solver_options, "whitened")
-    P = np.zeros((K, n))
-    P[free] = to_P @ result.GetSolution(Y)
-    q_via = T.basis_matrix(knots, np.array(task.via_times)) @ P
-    res = task.residual(q_via[0], q_via[1], x)
-    fine = T.basis_matrix(knots, np.linspace(0, 1, 2001)) @ P
-    return SequentialTrajectory(
-        control_points=P, knots=knots, cost=float(np.einsum("kj,kl,lj->", P, G, P)),
-        q_via=q_via, residual_norm=float(np.max(np.abs(res))),
-        success=bool(result.is_success()), status=result.get_solution_result().name,
-        motion_min=fine.min(axis=0), motion_max=fine.max(axis=0))
 
 
 # ---------------------------------------------------------------------- the test cycle
@@ -762,7 +552,7 @@ def trajectory_cost(basis, W, n_dofs, n_intervals=200):
     half, mid = 0.5 * np.diff(edges), 0.5 * (edges[1:] + edges[:-1])
     t = (mid[:, None] + half[:, None] * nodes).ravel()
     w = (half[:, None] * weights).ravel()
-    h = 1e-6
+    h = _FD_STEP
     acc = (basis.trajectories(t + h, W, n_dofs, derivative=1)
            - basis.trajectories(t - h, W, n_dofs, derivative=1)) / (2 * h)  # (N, T, D)
     return np.einsum("t,nt->n", w, np.sum(acc**2, axis=-1))
