@@ -355,23 +355,9 @@ class ProMP:
             h = H.ravel()
             h2 = float(h @ h)
         S += noise  # only its lower triangle is read below
-        # scale S would have if Sigma_w were not degenerate along H: judges "numerically zero".
-        # A Cholesky pivot below it (or a failed factorisation) means S is singular to working
-        # precision; only then are the eigenvalues computed, for the message.
-        # (|H|_F^2 bounds the largest squared row norm of H from above, at most K*m times over)
-        scale = max(float(S.diagonal().max()), h2 * self._cov_absmax())
-        from scipy.linalg.lapack import dpotrf, dtrtrs
+        L = self._innovation_factor(S, h2)
+        from scipy.linalg.lapack import dtrtrs
 
-        L, info = dpotrf(S, lower=1, clean=1)
-        if scale <= 0 or info != 0 or float(L.diagonal().min()) ** 2 <= _SINGULAR_RTOL * scale:
-            S = 0.5 * (S + S.T)
-            eig = np.linalg.eigvalsh(S)
-            raise ValueError(
-                "singular conditioning update: S = cov + H Sigma_w H^T is singular "
-                f"(eigenvalues in [{eig[0]:.3e}, {eig[-1]:.3e}]); the via-points are redundant or "
-                "not determined by the primitive at those times. Use a positive via-point cov, "
-                "drop duplicate via-points, or fit with reg_covar > 0"
-            )
         # S = L L^T: with [r | G] = L^{-1} [y - H mu | H Sigma] (one triangular solve),
         # mu' = mu + G^T r and Sigma' = Sigma - G^T G (a symmetric rank-Km downdate, exactly
         # symmetric as computed)
@@ -386,6 +372,29 @@ class ProMP:
         # the result is this primitive's own algebra: wrap it without re-checking cov_new (the
         # user's y, cov, t and dofs were validated above)
         return ProMP._trusted(self.basis, self.n_dofs, mean, cov_new, self.obs_cov)
+
+    def _innovation_factor(self, S, h2):
+        """Lower Cholesky factor L of the innovation covariance S (its lower triangle is read).
+
+        ValueError if S is singular to working precision, judged against the scale S would have
+        if Sigma_w were not degenerate along H (``h2`` = |H|_F^2, which bounds the largest squared
+        row norm of H from above, at most K*m times over): a Cholesky pivot below it or a failed
+        factorisation; only then are the eigenvalues computed, for the message.
+        """
+        scale = max(float(S.diagonal().max()), h2 * self._cov_absmax())
+        from scipy.linalg.lapack import dpotrf
+
+        L, info = dpotrf(S, lower=1, clean=1)
+        if scale <= 0 or info != 0 or float(L.diagonal().min()) ** 2 <= _SINGULAR_RTOL * scale:
+            S = 0.5 * (S + S.T)
+            eig = np.linalg.eigvalsh(S)
+            raise ValueError(
+                "singular conditioning update: S = cov + H Sigma_w H^T is singular "
+                f"(eigenvalues in [{eig[0]:.3e}, {eig[-1]:.3e}]); the via-points are redundant or "
+                "not determined by the primitive at those times. Use a positive via-point cov, "
+                "drop duplicate via-points, or fit with reg_covar > 0"
+            )
+        return L
 
     def _position_products(self, times, dofs):
         """``H Sigma`` (Km, DB), ``H Sigma H^T`` (Km, Km), ``H mu`` (Km,) and ``|H|_F^2`` for
@@ -440,7 +449,7 @@ class ProMP:
         if eye is None:
             eye = self.__dict__["_eye"] = np.eye(self.n_dofs)
         select = eye if dofs is None else eye[dofs]  # (nd, D): row j picks DoF dofs[j]
-        K, B, nd = len(times), basis.n_basis, select.shape[0]
+        K, nd = len(times), select.shape[0]
         # H[k, i, j, d, b] = feats[k, i, b] * [d == dofs[j]]
         H = feats[:, :, None, None, :] * select[None, None, :, :, None]
         return H.reshape(K * len(derivs) * nd, self.n_weights)
