@@ -6,16 +6,10 @@ of trained components and gmr as baselines; decision surfaces; error vs training
 range settings. Writes logs/combination/<run-id>/. Same options as `taskmp study combination`.
 """
 
-import sys
-
-from taskmp_drake.study import cli as study_cli
+from taskmp_drake.cli.study import script_main
 
 STUDY = "combination"
-
-
-def main(argv=None):
-    return study_cli.main(argv, study=STUDY, description=__doc__)
-
+main = script_main(STUDY, __doc__)
 
 if __name__ == "__main__":
-    sys.exit(main())
+    raise SystemExit(main())

@@ -8,16 +8,10 @@ logs/composition/<run-id>/ (results.csv, figure, run.rrd, run.mcap, summary.md).
 `taskmp study composition`; e.g. `python studies/composition.py --quick`.
 """
 
-import sys
-
-from taskmp_drake.study import cli as study_cli
+from taskmp_drake.cli.study import script_main
 
 STUDY = "composition"
-
-
-def main(argv=None):
-    return study_cli.main(argv, study=STUDY, description=__doc__)
-
+main = script_main(STUDY, __doc__)
 
 if __name__ == "__main__":
-    sys.exit(main())
+    raise SystemExit(main())

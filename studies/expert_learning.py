@@ -5,16 +5,10 @@ the best-pair oracle and with its Gaussian gating, and the log-likelihood per EM
 logs/expert-learning/<run-id>/. Same options as `taskmp study expert-learning`.
 """
 
-import sys
-
-from taskmp_drake.study import cli as study_cli
+from taskmp_drake.cli.study import script_main
 
 STUDY = "expert-learning"
-
-
-def main(argv=None):
-    return study_cli.main(argv, study=STUDY, description=__doc__)
-
+main = script_main(STUDY, __doc__)
 
 if __name__ == "__main__":
-    sys.exit(main())
+    raise SystemExit(main())

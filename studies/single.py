@@ -6,16 +6,10 @@ logs/single/<run-id>/ (results.csv, figures, run.rrd, run.mcap, summary.md). Sam
 `taskmp study single`; e.g. `python studies/single.py --quick`.
 """
 
-import sys
-
-from taskmp_drake.study import cli as study_cli
+from taskmp_drake.cli.study import script_main
 
 STUDY = "single"
-
-
-def main(argv=None):
-    return study_cli.main(argv, study=STUDY, description=__doc__)
-
+main = script_main(STUDY, __doc__)
 
 if __name__ == "__main__":
-    sys.exit(main())
+    raise SystemExit(main())

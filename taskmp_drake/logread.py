@@ -1,4 +1,4 @@
-"""Reading a run's logs, and the ``taskmp logs`` command.
+"""Reading a run's logs (the ``taskmp logs`` command is :mod:`taskmp_drake.cli.logs`).
 
 The readers of ``run.mcap`` / ``run.rrd`` that every path shares (``taskmp logs``, ``--verify``,
 ``--topic``, a study's re-logging): each stops cleanly at the first truncated or damaged record and
@@ -56,13 +56,14 @@ def _rerun_executable():
                      "it is needed for --verify")
 
 
-def _start_rerun_cli(*args):
+def start_rerun_cli(*args):
     """Start ``rerun ARGS`` (analytics off) with its output captured; return the Popen."""
     return subprocess.Popen([_rerun_executable(), *map(str, args)], env=rerun_cli_env(),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
-def _finish(proc, timeout=120):
+def finish_rerun_cli(proc, timeout=120):
+    """Wait for a :func:`start_rerun_cli` process; return ``(ok, output_text)``."""
     try:
         out, err = proc.communicate(timeout=timeout)
     except subprocess.TimeoutExpired:
@@ -74,11 +75,12 @@ def _finish(proc, timeout=120):
 
 def verify_rrd(path):
     """Run ``rerun rrd verify PATH`` (analytics off); return ``(ok, output_text)``."""
-    return _finish(_start_rerun_cli("rrd", "verify", path))
+    return finish_rerun_cli(start_rerun_cli("rrd", "verify", path))
 
 
-def _stats_rows(ok, text, path):
-    """Total rows from the output of ``rerun rrd stats`` (every store: recording and blueprint)."""
+def stats_row_total(ok, text, path):
+    """Total rows from the result ``(ok, text)`` of ``rerun rrd stats`` (every store: recording
+    and blueprint); ValueError if it failed."""
     import re as _re
 
     # digits grouped by a (narrow no-break) space: "3 782"
@@ -90,7 +92,7 @@ def _stats_rows(ok, text, path):
 
 def rrd_cli_row_total(path):
     """Total rows of an ``.rrd`` file as ``rerun rrd stats`` counts them (all stores)."""
-    return _stats_rows(*_finish(_start_rerun_cli("rrd", "stats", path)), path)
+    return stats_row_total(*finish_rerun_cli(start_rerun_cli("rrd", "stats", path)), path)
 
 
 # --------------------------------------------------------------------------------------------
@@ -254,186 +256,32 @@ def rrd_entity_row_counts(path, include_internal=False, kind="all", report=None)
     return counts
 
 
-# --------------------------------------------------------------------------------------------
-# ``taskmp logs``: inspect a run's logs from the installed environment
+def rrd_row_record(path):
+    """Rows of a finished ``.rrd`` file from one reading with ``rerun.chunk.RrdReader``.
 
-CLI_DESCRIPTION = """Summarise the logs of a run folder (or one .mcap / .rrd file).
+    Returns
+    -------
+    counts : dict[str, int]
+        As :func:`rrd_entity_row_counts` (the first recording, Rerun's own entities left out).
+    total : int
+        Rows of every store of the file, Rerun's own entities and the blueprint included: the
+        ``num_rows`` that ``rerun rrd stats`` prints, counted without running the tool.
+    """
+    from rerun.chunk import RrdReader
 
-Prints the MCAP topics with their message counts and schemas' field names, and the Rerun
-entities with their row counts (the largest few; --verbose lists all); --topic prints that
-topic's messages as JSON lines; --verify checks run.rrd with 'rerun rrd verify' and compares its
-rows per entity with those the run recorded when it finished. Works wherever the package is
-installed: no separate mcap command line tool is needed. A damaged, truncated or empty file
-(e.g. of a killed run) gives what is readable, then one line and exit status 2.
-
-Example: taskmp logs logs/single/<run-id> --topic /results
-"""
-
-#: entries listed per file without --verbose
-SHOWN = 6
-
-
-def add_arguments(parser):
-    """Arguments of ``taskmp logs``."""
-    parser.add_argument("path", help="run folder (holding run.mcap / run.rrd) or one log file")
-    parser.add_argument("--topic", default=None,
-                        help="print the messages of this MCAP topic as JSON lines")
-    parser.add_argument("--limit", type=int, default=None,
-                        help="with --topic: print at most this many messages")
-    parser.add_argument("--verify", action="store_true",
-                        help="also check run.rrd: 'rerun rrd verify' and the rows the run recorded")
-    parser.add_argument("--verbose", action="store_true",
-                        help=f"list every topic and entity (default: the {SHOWN} largest)")
-
-
-def _log_files(path):
-    path = Path(path)
-    if path.is_dir():
-        mcap, rrd = path / MCAP_NAME, path / RRD_NAME
-        if not mcap.is_file() and not rrd.is_file():
-            raise ValueError(f"{str(path)!r} holds neither {MCAP_NAME} nor {RRD_NAME}")
-        return (mcap if mcap.is_file() else None), (rrd if rrd.is_file() else None)
-    if path.suffix == ".mcap" and path.is_file():
-        return path, None
-    if path.suffix == ".rrd" and path.is_file():
-        return None, path
-    raise ValueError(f"{str(path)!r} is not a run folder, an .mcap file or an .rrd file")
-
-
-def _print_table(counts, extra, verbose):
-    order = sorted(counts, key=lambda k: (-counts[k], k))
-    shown = order if verbose else order[:SHOWN]
-    for key in sorted(shown):
-        note = extra.get(key, "")
-        if len(note) > 60 and not verbose:
-            note = note[:57] + "..."
-        print(f"  {key:<48} {counts[key]:>7}  {note}".rstrip())
-    if len(order) > len(shown):
-        print(f"  ... and {len(order) - len(shown)} more (--verbose lists all)")
-
-
-def _compare_rows(rrd, found, recorded):
-    """Problems of a recording against the rows its run recorded (empty list: it matches)."""
-    wrong = [f"{e}: {found.get(e, 0)} of {n}" for e, n in sorted(recorded.items())
-             if found.get(e, 0) != n]
-    extra = sorted(set(found) - set(recorded))
-    out = []
-    if wrong:
-        out.append(f"{len(wrong)} entities lack rows the run wrote ({'; '.join(wrong[:3])}"
-                   f"{'; ...' if len(wrong) > 3 else ''})")
-    if extra:
-        out.append(f"{len(extra)} entities the run did not record ({', '.join(extra[:3])})")
-    return out
-
-
-def run(args):
-    """Print the summary (or one topic's messages) of a run's logs."""
-    # this command owns its process: Rerun's native reader must not add its own log lines to the
-    # one-line errors (damage is reported by the reader's result instead)
-    os.environ.setdefault("RUST_LOG", "off")
-    if args.limit is not None and args.limit < 1:
-        raise ValueError(f"--limit must be >= 1, got {args.limit}")
-    verbose = bool(getattr(args, "verbose", False))
-    mcap, rrd = _log_files(args.path)
-    problems = []
-    if args.topic is not None:
-        if mcap is None:
-            raise ValueError(f"no MCAP file at {str(args.path)!r} to read --topic from")
-        report = {}
-        n = 0
-        for msg in read_mcap_messages(mcap, topics=[args.topic], report=report):
-            print(json.dumps({"topic": msg["topic"], "log_time": msg["log_time"],
-                              "data": msg["data"]}, allow_nan=False))
-            n += 1
-            if args.limit is not None and n >= args.limit:
-                break
-        if report["damage"] and (args.limit is None or n < args.limit):
-            raise ValueError(f"{mcap}: reading stopped after {n} messages of {args.topic}: "
-                             f"{report['damage']}")
-        if n == 0:
-            raise ValueError(f"topic {args.topic!r} has no messages in {mcap}")
-        return 0
-    recorded = None
-    checks = None
-    if rrd is not None and args.verify and not verbose:
-        # rerun's own verify and row count, started first: they run while MCAP is read
-        checks = _start_rerun_cli("rrd", "verify", rrd), _start_rerun_cli("rrd", "stats", rrd)
-    if mcap is not None:
-        report = {}
-        counts, fields = {}, {}
-        for schema, channel, message in iter_mcap_records(mcap, report):
-            topic = channel.topic
-            counts[topic] = counts.get(topic, 0) + 1
-            if topic not in fields:
-                fields[topic] = ""
-                if schema is not None:
-                    try:
-                        fields[topic] = ", ".join(sorted(json.loads(schema.data).get("properties", {})))
-                    except (ValueError, AttributeError):
-                        pass
-            if topic == RRD_ROWS_TOPIC:
-                try:
-                    recorded = json.loads(message.data)
-                    recorded = recorded if isinstance(recorded.get("rows"), dict) else None
-                except (ValueError, AttributeError):
-                    recorded = None
-        print(f"{mcap}: {sum(counts.values())} messages on {len(counts)} topics")
-        _print_table(counts, fields, verbose)
-        if report["damage"]:
-            problems.append(f"{mcap}: reading stopped after {sum(counts.values())} messages: "
-                            f"{report['damage']}")
-    if checks is not None and (recorded is None or not isinstance(recorded.get("cli_rows"), int)):
-        for proc in checks:  # no total to compare with: the rows are compared by the SDK below
-            proc.kill()
-            proc.communicate()
-        checks = None
-    if checks is not None:
-        # the fast check (no SDK import): rerun's verify, and its row count against the record
-        (ok, text), stats = _finish(checks[0]), _finish(checks[1])
-        if not ok:
-            problems.append(f"{rrd}: 'rerun rrd verify' failed: {' '.join(text.split())[:200]}")
-        try:
-            rows = _stats_rows(*stats, rrd)
-        except ValueError as exc:
-            rows = None
-            problems.append(str(exc))
-        print(f"{rrd}: rerun rrd verify {'ok' if ok else 'FAILED'}; {rows} rows "
-              f"(rerun rrd stats; the entities: --verbose)")
-        if rows is not None and rows != recorded["cli_rows"]:
-            problems.append(f"{rrd}: {rows} rows, the run wrote {recorded['cli_rows']} (damaged "
-                            "after the run finished?)")
-        elif rows is not None:
-            print(f"rows: all {rows} rows the run wrote are there")
-        print(f"verify: {'FAILED' if problems else 'ok'}")
-    elif rrd is not None:
-        report = {}
-        try:
-            counts = rrd_entity_row_counts(rrd, report=report)
-        except ValueError as exc:
-            if not args.verify:
-                raise
-            counts = {}
-            problems.append(str(exc))
-        print(f"{rrd}: {sum(counts.values())} rows on {len(counts)} entities")
-        _print_table(counts, {}, verbose)
-        if report["damage"]:
-            problems.append(f"{rrd}: {report['damage']}")
-        if args.verify:
-            ok, text = verify_rrd(rrd)
-            if not ok:
-                problems.append(f"{rrd}: 'rerun rrd verify' failed: {' '.join(text.split())[:200]}")
-            if recorded is None:
-                print("rows: not compared (no row record in run.mcap: the run did not finish, "
-                      "or ran without MCAP)")
-            else:
-                wrong = _compare_rows(rrd, counts, recorded["rows"])
-                problems.extend(f"{rrd}: {w}" for w in wrong)
-                if not wrong:
-                    print(f"rows: all {sum(recorded['rows'].values())} rows the run wrote are there")
-            print(f"verify: {'FAILED' if problems else 'ok'}")
-    elif args.verify:
-        raise ValueError(f"no {RRD_NAME} at {str(args.path)!r} to verify")
-    if problems:
-        raise ValueError(problems[0] + (f" (and {len(problems) - 1} more problem(s))"
-                                        if len(problems) > 1 else ""))
-    return 0
+    if not Path(path).is_file():
+        raise ValueError(f"no such .rrd file: {str(path)!r}")
+    try:
+        reader = RrdReader(str(path))
+        recordings = reader.recordings()
+        counts = {}
+        total = 0
+        for k, store in enumerate(recordings + reader.blueprints()):
+            for chunk in reader.stream(store=store):
+                total += chunk.num_rows
+                if k == 0 and not chunk.entity_path.startswith("/__"):
+                    counts[chunk.entity_path] = counts.get(chunk.entity_path, 0) + chunk.num_rows
+    except (RuntimeError, ValueError, OSError) as exc:
+        text = " ".join(str(exc).split())[:200]
+        raise ValueError(f"{path} is not a readable Rerun recording ({text})") from None
+    return counts, total

@@ -5,11 +5,9 @@ The demonstrations need no Drake: each is the rest-to-rest via-point optimum of 
 ``s(0.5) = 1``, zero velocity at 0, 0.5 and 1; see docs/design.md) and a random via posture ``q_v``
 per demonstration. A ProMP is fitted, its mean and spread are compared with the sampling
 distribution of ``q_v``, and it is conditioned on a new via posture at ``t = 0.5``; the
-conditioned mean is then compared with the true optimum ``s(t) * q_v_new``.
+conditioned mean is then compared with the true optimum ``s(t) * q_v_new``. ``taskmp demo``
+(:mod:`taskmp_drake.cli.demo`) prints the report.
 """
-
-import argparse
-import sys
 
 import numpy as np
 
@@ -69,49 +67,3 @@ def summarise(n_demos=50, seed=0, n_basis=12):
         "cond_std": post_marg.std,
         "cond_err_max": float(np.max(np.abs(post_marg.mean - truth))),
     }
-
-
-def _row(label, values):
-    return f"  {label:<22}" + " ".join(f"{v:+7.3f}" for v in values)
-
-
-def add_arguments(parser):
-    """Options of ``taskmp demo``."""
-    parser.add_argument("--n-demos", type=int, default=50, help="number of demonstrations (>= 2)")
-    parser.add_argument("--seed", type=int, default=0, help="random seed of the demonstrations")
-    parser.add_argument("--n-basis", type=int, default=12, help="Gaussian basis functions per joint")
-
-
-def run(args):
-    """Run the demo and print its report; returns 0."""
-    r = summarise(args.n_demos, args.seed, args.n_basis)
-    k_via = int(np.argmin(np.abs(r["t_probe"] - T_VIA)))
-    print(f"ProMP on {args.n_demos} demonstrations of a {N_JOINTS}-joint arm, q(t) = s(t) q_v")
-    print(f"  {r['basis']}, {N_JOINTS * r['basis'].n_basis} weights")
-    print(f"  fit residual: rms {r['fit_rms']:.2e} rad, max {r['fit_max']:.2e} rad")
-    print("learned marginal, mean +- std of q per joint (rad):")
-    for k, tk in enumerate(r["t_probe"]):
-        print(f"  t={tk:4.2f} " + " ".join(f"{m:+.3f}+-{s:.3f}" for m, s in zip(r["mean"][k], r["std"][k])))
-    print(f"at t={T_VIA} against the sampled via postures:")
-    print(_row("ProMP mean", r["mean"][k_via]))
-    print(_row("sample mean of q_v", r["qv_sample_mean"]))
-    print(_row("ProMP std", r["std"][k_via]))
-    print(_row("sample std of q_v", r["qv_sample_std"]))
-    print(f"conditioned on q({T_VIA}) = mean + 1.5 std (exact via-point):")
-    print(_row("target", r["q_new"]))
-    print(_row("conditioned mean", r["cond_mean"][k_via]))
-    for k, tk in enumerate(r["t_probe"]):
-        if k != k_via:
-            print(_row(f"t={tk:4.2f} std after", r["cond_std"][k]))
-    print(f"  max |conditioned mean - s(t) q_new| over t in {', '.join(f'{x:g}' for x in r['t_probe'])}: {r['cond_err_max']:.2e} rad")
-    return 0
-
-
-def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__)
-    add_arguments(parser)
-    return run(parser.parse_args(argv))
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -567,7 +567,7 @@ def test_bad_inputs_fail_before_any_work(tmp_path, capsys):
 
 
 def test_explicit_none_differs_from_not_given():
-    from taskmp_drake.study.cli import add_arguments, configs
+    from taskmp_drake.cli.study import add_arguments, configs
     import argparse
 
     def cfg(argv):
@@ -997,7 +997,7 @@ def test_plotting_writes_pngs_and_rejects_bad_input(tmp_path):
 
 def test_importing_the_study_layer_has_no_side_effects():
     code = ("import os, sys; before = dict(os.environ);"
-            "import taskmp_drake.plotting, taskmp_drake.study, taskmp_drake.study.cli;"
+            "import taskmp_drake.plotting, taskmp_drake.study, taskmp_drake.cli.study;"
             "assert dict(os.environ) == before, 'environment changed';"
             "assert 'matplotlib.pyplot' not in sys.modules;"
             "import matplotlib; print(matplotlib.get_backend() if 'matplotlib' in sys.modules else '')")

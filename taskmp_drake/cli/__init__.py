@@ -1,6 +1,6 @@
 """The ``taskmp`` command line (also ``python -m taskmp_drake``).
 
-Each sub-command lives in the module that owns its concept; that module provides
+Each sub-command has its module (``taskmp_drake.cli.<command>``); that module provides
 ``add_arguments(parser)`` and ``run(args) -> int``, and may set ``CLI_DESCRIPTION`` (plain text)
 for its ``--help`` page. This file lists them, so adding a command is one line here.
 
@@ -23,11 +23,11 @@ from taskmp_drake.fileio import LockedError
 
 # sub-command -> (module, one-line help)
 COMMANDS = {
-    "demo": ("taskmp_drake.quickdemo",
+    "demo": ("taskmp_drake.cli.demo",
              "fit a ProMP to sampled 7-joint trajectories (no Drake), condition it, print it"),
     "demos": ("taskmp_drake.demos", "generate optimal via-point demonstrations for a task"),
-    "study": ("taskmp_drake.study.cli", "run a study: single, combination, expert-learning, composition or all"),
-    "logs": ("taskmp_drake.logread", "summarise a run's logs (MCAP topics, Rerun entities)"),
+    "study": ("taskmp_drake.cli.study", "run a study: single, combination, expert-learning, composition or all"),
+    "logs": ("taskmp_drake.cli.logs", "summarise a run's logs (MCAP topics, Rerun entities)"),
 }
 
 DESCRIPTION = (
@@ -91,12 +91,7 @@ def build_parser(command=ALL):
         if command is not ALL and name != command:
             sub.add_parser(name, help=help_text)  # listed only; never run unbuilt
             continue
-        try:
-            module = import_module(module_name)
-        except ModuleNotFoundError as exc:
-            if exc.name != module_name:
-                raise
-            continue  # a command whose module is not written yet is simply not offered
+        module = import_module(module_name)
         description = getattr(module, "CLI_DESCRIPTION", None) or help_text[0].upper() + help_text[1:] + "."
         p = sub.add_parser(name, help=help_text, description=description,
                            formatter_class=argparse.RawDescriptionHelpFormatter)

@@ -240,7 +240,7 @@ same command resumes: finished cells are skipped. Examples: `taskmp study all --
 
 
 def main(argv=None, study=None, description=None):
-    """Entry point of ``python -m taskmp_drake.study.cli NAME ...`` and of ``studies/*.py``."""
+    """Entry point of ``python -m taskmp_drake.cli.study NAME ...`` and of ``studies/*.py``."""
     parser = argparse.ArgumentParser(
         prog="taskmp study" if study is None else None,
         description=DESCRIPTION if description is None else description,
@@ -250,6 +250,19 @@ def main(argv=None, study=None, description=None):
 
     configure_process()  # an entry point: pin BLAS, headless matplotlib (the import pins nothing)
     return run(args)
+
+
+def script_main(study, description):
+    """The ``main(argv=None)`` of a study script ``studies/NAME.py``: ``taskmp study NAME`` with
+    NAME fixed and the script's docstring as its ``--help`` description."""
+    if study not in STUDIES:
+        raise ValueError(f"unknown study {study!r}; expected one of {', '.join(STUDIES)}")
+
+    def script(argv=None):
+        return main(argv, study=study, description=description)
+
+    script.__doc__ = f"Run ``taskmp study {study}`` with the options ``argv``."
+    return script
 
 
 if __name__ == "__main__":
