@@ -337,10 +337,10 @@ def test_failing_mcap_finish_still_finishes_the_rrd(tmp_path):
     def broken_finish():
         raise OSError("disk full")
 
-    log._writer.finish = broken_finish
+    log._mcap._writer.finish = broken_finish
     with pytest.raises(OSError, match="disk full"):
         log.close()
-    assert log.closed and log._mcap_file.closed
+    assert log.closed and log._mcap._file.closed
     ok, text = verify_rrd(tmp_path / "run.rrd")  # the footer was written: disconnect ran
     assert ok, text
 
@@ -413,7 +413,7 @@ def test_rerun_writes_segments_and_promotes_them_only_on_a_clean_close(tmp_path)
     assert mcap_topic_counts(tmp_path / "run.1.mcap") == {"/results": 1, RRD_ROWS_TOPIC: 1}
     # a rerun that finishes replaces the files with its own (a study re-logs earlier cells)
     with RunLog(tmp_path, "r") as log:
-        assert log._mcap_target.name == "run.2.mcap"
+        assert log._mcap.path.name == "run.2.mcap"
         for i in range(4):
             log.log_json("/results", {"i": i})
     assert mcap_topic_counts(tmp_path / "run.mcap") == {"/results": 4, RRD_ROWS_TOPIC: 1}
@@ -438,10 +438,10 @@ def test_mcap_is_never_written_through_a_planted_symlink(tmp_path):
 
 
 def test_write_errors_raise_oserror_naming_the_file_and_never_hang(tmp_path, monkeypatch):
-    import taskmp_drake.runlog as runlog
+    import taskmp_drake.runlog.segments as segments
 
     # too little free space: refused before the Rerun sink (whose save would block) is opened
-    monkeypatch.setattr(runlog, "_free_bytes", lambda folder: 10_000)
+    monkeypatch.setattr(segments, "_free_bytes", lambda folder: 10_000)
     with pytest.raises(OSError, match="No space left on device") as info:
         RunLog(tmp_path / "a", "r")
     assert info.value.errno == 28 and "\n" not in str(info.value)
@@ -456,16 +456,16 @@ def test_write_errors_raise_oserror_naming_the_file_and_never_hang(tmp_path, mon
         def flush(self, timeout_sec):
             raise RuntimeError("File-writer thread shut down prematurely")
 
-    real = log._rec
+    real = log._rerun._rec
     parked = []
-    monkeypatch.setattr(log, "_abandon_rerun", lambda: parked.append(True))
-    log._rec = Broken()
+    monkeypatch.setattr(log._rerun, "_abandon", lambda: parked.append(True))
+    log._rerun._rec = Broken()
     with pytest.raises(OSError, match="cannot write the Rerun recording") as info:
         log.cell([{"task": "t", "mse": 1.0}])
     assert str(tmp_path / "b" / "run.rrd") in str(info.value) and parked == [True]
     with pytest.raises(OSError):  # close reports it again instead of waiting on the stream
         log.close()
-    log._rec = real
+    log._rerun._rec = real
     real.disconnect()
     # an MCAP write error names the file
     log = RunLog(tmp_path / "c", "r", rerun=False)
@@ -473,7 +473,7 @@ def test_write_errors_raise_oserror_naming_the_file_and_never_hang(tmp_path, mon
     def full(*a, **k):
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(log._writer, "add_message", full)
+    monkeypatch.setattr(log._mcap._writer, "add_message", full)
     with pytest.raises(OSError, match="cannot write the MCAP log") as info:
         log.log_json("/x", {"a": 1})
     assert info.value.filename == str(tmp_path / "c" / "run.mcap")
