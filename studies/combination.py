@@ -9,7 +9,4 @@ range settings. Writes logs/combination/<run-id>/. Same options as `taskmp study
 from taskmp_drake.cli.study import script_main
 
 STUDY = "combination"
-main = script_main(STUDY, __doc__)
-
-if __name__ == "__main__":
-    raise SystemExit(main())
+main = script_main(STUDY, __doc__, run_if=__name__)  # run as a script: parse, run and exit

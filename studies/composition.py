@@ -11,7 +11,4 @@ logs/composition/<run-id>/ (results.csv, figure, run.rrd, run.mcap, summary.md).
 from taskmp_drake.cli.study import script_main
 
 STUDY = "composition"
-main = script_main(STUDY, __doc__)
-
-if __name__ == "__main__":
-    raise SystemExit(main())
+main = script_main(STUDY, __doc__, run_if=__name__)  # run as a script: parse, run and exit

@@ -8,7 +8,4 @@ logs/expert-learning/<run-id>/. Same options as `taskmp study expert-learning`.
 from taskmp_drake.cli.study import script_main
 
 STUDY = "expert-learning"
-main = script_main(STUDY, __doc__)
-
-if __name__ == "__main__":
-    raise SystemExit(main())
+main = script_main(STUDY, __doc__, run_if=__name__)  # run as a script: parse, run and exit

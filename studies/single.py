@@ -9,7 +9,4 @@ logs/single/<run-id>/ (results.csv, figures, run.rrd, run.mcap, summary.md). Sam
 from taskmp_drake.cli.study import script_main
 
 STUDY = "single"
-main = script_main(STUDY, __doc__)
-
-if __name__ == "__main__":
-    raise SystemExit(main())
+main = script_main(STUDY, __doc__, run_if=__name__)  # run as a script: parse, run and exit

@@ -252,9 +252,13 @@ def main(argv=None, study=None, description=None):
     return run(args)
 
 
-def script_main(study, description):
+def script_main(study, description, run_if=None):
     """The ``main(argv=None)`` of a study script ``studies/NAME.py``: ``taskmp study NAME`` with
-    NAME fixed and the script's docstring as its ``--help`` description."""
+    NAME fixed and the script's docstring as its ``--help`` description.
+
+    With ``run_if="__main__"`` (the script's ``__name__`` when it is run, not imported) it is
+    called at once and the process exits with its status.
+    """
     if study not in STUDIES:
         raise ValueError(f"unknown study {study!r}; expected one of {', '.join(STUDIES)}")
 
@@ -262,6 +266,8 @@ def script_main(study, description):
         return main(argv, study=study, description=description)
 
     script.__doc__ = f"Run ``taskmp study {study}`` with the options ``argv``."
+    if run_if == "__main__":
+        raise SystemExit(script())
     return script
 
 
