@@ -17,10 +17,6 @@ import math
 
 from taskmp_drake.study import stats
 
-STAT_LABELS = {"n": "trials", "mean": "mean", "median": "median", "ci_low": "95 % CI low",
-               "ci_high": "95 % CI high", "failure_rate": "failed", "mean_ci": "mean [95 % CI]"}
-
-
 def fmt(v, stat="mean"):
     """The text of one number (3 significant digits; failure rates as per cent)."""
     if v is None or (isinstance(v, float) and not math.isfinite(v)):
