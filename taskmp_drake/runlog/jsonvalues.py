@@ -41,6 +41,8 @@ def to_jsonable(value, stringify_keys=False):
             out[k] = to_jsonable(v, stringify_keys)
         return out
     if isinstance(value, (list, tuple)):
+        if all(type(v) is float for v in value):  # e.g. a row of positions: no call per number
+            return [v if math.isfinite(v) else None for v in value]
         return [to_jsonable(v, stringify_keys) for v in value]
     if isinstance(value, np.ndarray):
         if value.dtype.kind in "biu" or (value.dtype.kind == "f" and np.isfinite(value).all()):
