@@ -230,39 +230,36 @@ class RerunSink:
     def cell_scalars(self, index, series):
         """One point per ``(entity path, value)`` of ``series`` at ``cell = index``, then flush.
 
-        Sent as whole chunks built from Arrow record batches, one batch for all the cell's
-        entities (a path named twice gets a second batch, so it gets a row per value as with one
-        ``log`` per value): the per-value ``log`` calls cost most of a quick run's logging. Each
-        row carries the ``cell`` sequence and the ``log_time`` timestamp, as ``log`` would.
+        Sent as whole chunks: one Arrow record batch holds every entity the cell names once (one
+        column each), and an entity named k times gets one chunk of k rows, as the batcher made of
+        k ``log`` calls; the per-value ``log`` calls cost most of a quick run's logging. Each row
+        carries the ``cell`` sequence and the ``log_time`` timestamp, as ``log`` would.
         """
         import pyarrow as pa
         from rerun.chunk import Chunk
 
-        rounds = []  # rounds[k]: {path: value} of the k-th value logged to each path
+        rr = self._rr
+        values = {}
         for path, value in series:
-            k = 0
-            while k < len(rounds) and path in rounds[k]:
-                k += 1
-            if k == len(rounds):
-                rounds.append({})
-            rounds[k][path] = value
+            values.setdefault("/" + path.lstrip("/"), []).append(value)
         now = time.time_ns()
-        index_fields = [
-            pa.field("cell", pa.int64(), metadata={b"rerun:kind": b"index",
-                                                   b"rerun:index_name": b"cell"}),
-            pa.field("log_time", pa.timestamp("ns"), metadata={b"rerun:kind": b"index",
-                                                               b"rerun:index_name": b"log_time"}),
-        ]
-        chunks = []
-        for values in rounds:
-            entities = ["/" + p.lstrip("/") for p in values]
-            column = pa.array(list(values.values()), type=pa.float64())
-            fields = index_fields + [
-                pa.field(f"{e}:Scalars:scalars", pa.float64(),
-                         metadata={**_SCALARS_META, b"rerun:entity_path": e.encode()})
-                for e in entities]
+        once = {e: v[0] for e, v in values.items() if len(v) == 1}
+        chunks = [Chunk.from_columns(e, indexes=[
+            rr.TimeColumn("cell", sequence=[index] * len(v)),
+            rr.TimeColumn("log_time", timestamp=np.full(len(v), now, dtype="datetime64[ns]"))],
+            columns=rr.Scalars.columns(scalars=v)) for e, v in values.items() if len(v) > 1]
+        if once:
+            column = pa.array(list(once.values()), type=pa.float64())
+            fields = [
+                pa.field("cell", pa.int64(), metadata={b"rerun:kind": b"index",
+                                                       b"rerun:index_name": b"cell"}),
+                pa.field("log_time", pa.timestamp("ns"), metadata={
+                    b"rerun:kind": b"index", b"rerun:index_name": b"log_time"}),
+            ] + [pa.field(f"{e}:Scalars:scalars", pa.float64(),
+                          metadata={**_SCALARS_META, b"rerun:entity_path": e.encode()})
+                 for e in once]
             arrays = [pa.array([index], pa.int64()), pa.array([now], pa.timestamp("ns"))] + [
-                column.slice(j, 1) for j in range(len(entities))]
+                column.slice(j, 1) for j in range(len(once))]
             batch = pa.RecordBatch.from_arrays(arrays, schema=pa.schema(fields))
             chunks.extend(Chunk.from_record_batch(batch, index=["cell", "log_time"]))
         if chunks:
