@@ -273,14 +273,15 @@ def rrd_row_record(path):
         raise ValueError(f"no such .rrd file: {str(path)!r}")
     try:
         reader = RrdReader(str(path))
-        recordings = reader.recordings()
         counts = {}
         total = 0
-        for k, store in enumerate(recordings + reader.blueprints()):
-            for chunk in reader.stream(store=store):
-                total += chunk.num_rows
-                if k == 0 and not chunk.entity_path.startswith("/__"):
-                    counts[chunk.entity_path] = counts.get(chunk.entity_path, 0) + chunk.num_rows
+        for chunk in reader.stream():  # the first recording
+            total += chunk.num_rows
+            if not chunk.entity_path.startswith("/__"):
+                counts[chunk.entity_path] = counts.get(chunk.entity_path, 0) + chunk.num_rows
+        # the other stores through the file's manifest (a stream per store reads the whole file)
+        for store in reader.recordings()[1:] + reader.blueprints():
+            total += sum(chunk.num_rows for chunk in reader.store(store=store).stream())
     except (RuntimeError, ValueError, OSError) as exc:
         text = " ".join(str(exc).split())[:200]
         raise ValueError(f"{path} is not a readable Rerun recording ({text})") from None
