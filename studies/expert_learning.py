@@ -5,16 +5,7 @@ the best-pair oracle and with its Gaussian gating, and the log-likelihood per EM
 logs/expert-learning/<run-id>/. Same options as `taskmp study expert-learning`.
 """
 
-import sys
-
-from taskmp_drake.study import cli as study_cli
+from taskmp_drake.cli.study import script_main
 
 STUDY = "expert-learning"
-
-
-def main(argv=None):
-    return study_cli.main(argv, study=STUDY, description=__doc__)
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+main = script_main(STUDY, __doc__, run_if=__name__)  # run as a script: parse, run and exit
