@@ -70,6 +70,8 @@ def main(argv=None):
     ap.add_argument("--out", required=True)
     ap.add_argument("--studies", nargs="*", default=None)
     ap.add_argument("--no-runs", action="store_true", help="cell keys only (seconds, not minutes)")
+    ap.add_argument("--quick-keys-only", action="store_true",
+                    help="list the quick preset's cell keys only (the full composition list is slow)")
     ap.add_argument("--rebuild", action="store_true",
                     help="rewrite the quick runs' fingerprints from the run folders already in OUT/logs")
     args = ap.parse_args(argv)
@@ -84,7 +86,7 @@ def main(argv=None):
                 write_run(fp, study, run_dir)
         return 0
     for study in studies:
-        for preset in ("quick", "full"):
+        for preset in ("quick",) if args.quick_keys_only else ("quick", "full"):
             (fp / f"{study}.{preset}.keys").write_text("\n".join(cell_keys(study, preset)) + "\n")
         if args.no_runs:
             continue

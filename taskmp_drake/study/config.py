@@ -3,7 +3,7 @@
 A study's configuration is a frozen-by-convention dataclass: :class:`StudyConfig` holds what every
 study shares (protocol, model and demonstration options), each study module subclasses it with its
 own fields. Every field is declared with :func:`option`, whose metadata (help text, kind, choices,
-minimum) drives both the validation here and the generated command line (``study.cli``), so the
+minimum) drives both the validation here and the generated command line (``cli.study``), so the
 help cannot drift from the code.
 
 "Not given" and an explicit ``None`` are different things: :data:`NOT_GIVEN` marks an option the
