@@ -24,7 +24,8 @@ tasks of ``tasks.SUB_TASKS`` (Task1: y_11 and y_ee, M = 2; Task3: y_7, y_14 and 
 Gates over the K^M tuples (the product is an expert source for ``taskmp_drake.gates``):
 ``product-of-gatings`` (Eq. 42), ``knn`` and ``discriminative`` (trained on the tuple errors at
 the sampled x), ``verified`` (the discriminative gate's top 5 tuples checked by the test cycle at
-the query x), ``best-pair`` (the oracle over all tuples) and, where allowed, ``gaussian``.
+the query x), ``best-pair`` (every tuple checked by the test cycle at the query x: deployable
+with FK at query time, P FK evaluations per query) and, where allowed, ``gaussian``.
 Tuple errors are computed in batches, all n x P means through one FK call per chunk
 (``gates.pair_errors``).
 
@@ -66,9 +67,11 @@ METHODS = {
     # no model: a local IK solve from the rest posture and the full demonstration solver online
     "reference": ("local-ik", "full-solver"),
 }
-#: Conditioned variants of a gate's prediction: method suffix -> Gauss-Newton steps (None: to
-#: the tolerance, at most ``conditioning.MAX_STEPS``); e.g. ``"discriminative+cond2"``.
-CONDITIONING = {"+cond1": 1, "+cond2": 2, "+cond": None}  # None: CONVERGED_STEPS at most
+#: Conditioned variants of a gate's prediction: method suffix -> (Gauss-Newton steps, candidates).
+#: Steps None: to the tolerance, at most :data:`CONVERGED_STEPS`; candidates m > 1: the gate's m
+#: best tuples are conditioned and the cheapest that meets the task is kept
+#: (``conditioning.condition_candidates``); e.g. ``"discriminative+cond2"``.
+CONDITIONING = {"+cond1": (1, 1), "+cond2": (2, 1), "+cond": (None, 1), "+cond-top3": (None, 3)}
 #: "One factor alone, conditioned on the whole combined task": ``factor<m>+cond`` (the factor's
 #: own gating picks its expert for its columns of x; the thesis's modulation of one primitive).
 FACTOR_ALONE = "factor{m}+cond"
@@ -76,7 +79,8 @@ FACTOR_ALONE = "factor{m}+cond"
 CONVERGED_STEPS = 20
 #: Largest task MSE of a point that counts as solved (the ``solved`` share of a row).
 SOLVED_TOL = 1e-10
-#: Gates that see the test-cycle error at the query x (not deployable without checking).
+#: Gates that check every tuple by the test cycle at the query x (deployable with FK at query
+#: time: P forward-kinematics evaluations per query; never chosen as the best non-oracle gate).
 ORACLE_METHODS = ("best-pair", "single/best-expert")
 #: Gates trained on the tuple errors at sampled combined tasks (they need :func:`gate_labels`).
 LABELLED_METHODS = ("knn", "discriminative", "verified", "single/knn")
@@ -195,16 +199,16 @@ def _evaluated(data):
 
 def _rows_of(method, task, basis, predict, data, refs, extras):
     """Rows of one method on every split: errors, optimality against the reference (where one
-    exists), microseconds and FK evaluations per query.
+    exists), microseconds (wall and this process's CPU) and FK evaluations per query.
 
     ``predict(X)`` -> (W (n, dw), fk (n,) FK evaluations per point) or (W, fk, q_v): a method
     whose trajectory is ``s(t) q_v`` (local IK, the full solver) is scored at its own via
     posture, not at the basis fit's (which reproduces q_v only as 0.998957 q_v)."""
     rows = []
     for split, X in data.items():
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         W, fk, *q = predict(X)
-        seconds = time.perf_counter() - t0
+        seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
         q = q[0] if q else via_postures(task, basis, W)
         achieved = task.achieved(q)
         te, ce = (X - achieved) ** 2, task.constraint_error(q, X)
@@ -213,7 +217,8 @@ def _rows_of(method, task, basis, predict, data, refs, extras):
                "constraint_mse": float(ce.sum(axis=1).mean()),
                "median_se": float(np.median(per_point)), "n_points": int(len(X)),
                "solved": float(np.mean(per_point <= SOLVED_TOL)),
-               "us_per_query": 1e6 * seconds / len(X), "fk_per_query": float(np.mean(fk)),
+               "us_per_query": 1e6 * seconds / len(X), "cpu_us_per_query": 1e6 * cpu / len(X),
+               "fk_per_query": float(np.mean(fk)),
                **extras}
         ref = refs.get(split)
         if ref is not None:
@@ -222,17 +227,37 @@ def _rows_of(method, task, basis, predict, data, refs, extras):
     return rows
 
 
-def _conditioned(task, basis, means_fn, covs, steps, limits):
-    """``predict`` of a Gaussian source conditioned on the task: ``means_fn(X)`` -> (mean,
-    cov_index, gate FK per point)."""
+def _conditioned(task, basis, gate, means_of, covs, variant, limits, gate_fk):
+    """``predict`` of a gate's Gaussian conditioned on the task (``variant`` = (steps,
+    candidates) of :data:`CONDITIONING`); ``means_of(X, choice)`` -> means of the chosen
+    experts / tuples ((n,) or (n, m) indices); ``gate_fk`` FK evaluations of the gate per query."""
+    steps, m = variant
+    opts = dict(limits=limits, steps=CONVERGED_STEPS if steps is None else steps)
 
     def predict(X):
-        mean, index, gate_fk = means_fn(X)
-        W, info = CD.condition(task, basis, mean, covs, X, cov_index=index, limits=limits,
-                               steps=CONVERGED_STEPS if steps is None else steps)
+        if m == 1:
+            c = np.asarray(gate.choose(X))
+            W, info = CD.condition(task, basis, means_of(X, c), covs, X, cov_index=c, **opts)
+        else:
+            c = CD.ranked_candidates(gate, X, m)
+            W, info = CD.condition_candidates(task, basis, means_of(X, c), covs, X, c, **opts)
         return W, gate_fk + info["fk_evaluations"]
 
     return predict
+
+
+class _GatingGate:
+    """A TaskMP's own gating as a gate (``choose``, ``log_pair_proba``), optionally on columns
+    ``cols`` of x (a product's factor)."""
+
+    def __init__(self, model, cols=None):
+        self.model, self.cols = model, cols
+
+    def log_pair_proba(self, X):
+        return self.model.log_gating_proba(X if self.cols is None else X[:, self.cols])
+
+    def choose(self, X):
+        return np.argmax(self.log_pair_proba(X), axis=1)
 
 
 def _methods_of(names, conditioning):
@@ -305,26 +330,9 @@ def composition_cell(p, load):
         ``optimality`` the validation and test rows also ``cost_ratio_median``,
         ``cost_ratio_p95``, ``cost_ratio_mean`` and ``branch_ok`` (``taskmp_drake.optimality``).
     """
-    from taskmp_drake.product import ProductTaskMP
-    from taskmp_drake.taskmp import TaskMP
-
-
     mode, M, n, K = p["mode"], p["n_factors"], p["n"], p["n_components"]
-    if mode not in MODES:
-        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
-    combined = p.get("combined") or COMBINED.get(M)  # e.g. "spatial-pose" (2 factors, 3-D each)
-    if combined is None or len(SUB_TASKS.get(combined, ())) != M:
-        raise ValueError(f"n_factors must be one of {sorted(COMBINED)}, got {M!r}")
-    task = make_task(combined)
+    combined, task, splits, conditioning = _checked(p)
     s = p["seeds"]
-    splits = tuple(p.get("splits", SPLITS))
-    bad = set(splits) - set(SPLITS)
-    if bad or not splits:
-        raise ValueError(f"splits must be a non-empty subset of {SPLITS}, got {splits!r}")
-    conditioning = tuple(p.get("conditioning", ()))
-    if set(conditioning) - set(CONDITIONING):
-        raise ValueError(f"conditioning must be suffixes of {list(CONDITIONING)}, got "
-                         f"{conditioning!r}")
     refs = {}
     if p.get("optimality") or mode == "reference":
         refs = {k: load("reference", combined, p[f"n_{k}"], s[k]) for k in ("validation", "test")
@@ -333,65 +341,111 @@ def composition_cell(p, load):
     else:
         data = {k: task.sample(p[f"n_{k}"], s[k]) for k in ("validation", "test") if k in splits}
     methods = [m for m in p["methods"] if m in METHODS[mode]]
-    labelled = "train" in splits or bool(set(methods) & set(LABELLED_METHODS))
-    crit = p["criterion"]
     limits = via_limits(task)
     extras = {"mode": mode, "n_factors": M, "combined": combined,
               "variability": p["variability"] if mode == "independent" else "none",
               "n_per_primitive": n, "n_components": K, "trial": p["trial"]}
     if mode == "reference":
-        data = {k: X for k, X in data.items()}
         return _reference_rows({**p, "methods": methods}, load, task, data, refs,
                                {**extras, "uses_combined_demos": False, "n_total_demos": 0})
-    t0 = time.perf_counter()
     if mode == "single":
-        D = load("combined", combined, M * p["n_max"], s["combined"])
-        Xtr, Wtr = D.X[: M * n], D.W[: M * n]
-        basis = D.basis
-        model = TaskMP(n_components=M * K, random_state=s["model"], **p["model"]).fit(Xtr, Wtr)
-        extras.update(n_total_demos=M * n, trained_components=M * K, uses_combined_demos=True,
-                      fit_seconds=time.perf_counter() - t0)
+        source, covs, basis, gates, Xtr = _single_model(p, load, task, combined, methods, extras)
         if "train" in splits:
             data = {"train": Xtr, **data}
-        src = G.as_expert_source(model)
-        rows = []
-        errors = None
-        for method in methods:
-            if method == "single/gating":
-                choose = lambda X: np.argmax(model.log_gating_proba(X), axis=1)  # noqa: E731
-                plain = lambda X: (model.predict(X), np.zeros(len(X)))  # noqa: E731
-            else:
-                if method == "single/knn":
-                    if errors is None:
-                        errors = G.pair_errors(model, Xtr, task, basis, criterion=crit)
-                    gate = G.KNNGate(**{**KNN_OPTIONS, "n_neighbors": min(5, len(Xtr))}).fit(
-                        model, Xtr, errors=errors)
-                else:
-                    gate = G.OracleGate(task, basis, criterion=crit).fit(model)
-                choose = lambda X, gate=gate: np.asarray(gate.choose(X))  # noqa: E731
-                fk0 = _gate_fk(method, src.n_experts)
-                plain = lambda X, choose=choose, fk0=fk0: (  # noqa: E731
-                    src.pair_means(X, choose(X)), np.full(len(X), float(fk0)))
-            rows += _rows_of(method, task, basis, plain, data, refs, extras)
-            fk0 = _gate_fk(method, src.n_experts)
-            for suffix in conditioning:
-                means = lambda X, choose=choose, fk0=fk0: (  # noqa: E731
-                    src.pair_means(X, c := choose(X)), c, np.full(len(X), float(fk0)))
-                rows += _rows_of(method + suffix, task, basis, _conditioned(
-                    task, basis, means, model.expert_covariances_, CONDITIONING[suffix], limits),
-                    _evaluated(data), refs, extras)
-        return rows
+    else:
+        source, covs, basis, gates, X_gate = _product_model(p, load, task, combined, methods,
+                                                            splits, extras)
+        if "train" in splits:
+            data = {"train": X_gate, **data}
+    rows = []
+    for name, gate in gates.items():
+        flag = {"uses_combined_demos": True} if name == "gaussian+combined" else {}
+        rows += _gate_rows(name, gate, source, covs, conditioning, task, basis, data, refs,
+                           {**extras, **flag}, limits)
+    if p.get("factor_alone") and mode != "single":
+        for m, f in enumerate(source.factors_):
+            cols = source.columns_[m]
+            src_m = G.as_expert_source(f)
+            means = lambda X, c, src_m=src_m, cols=cols: src_m.pair_means(X[:, cols], c)  # noqa: E731
+            rows += _rows_of(FACTOR_ALONE.format(m=m), task, basis, _conditioned(
+                task, basis, _GatingGate(f, cols), means, f.expert_covariances_,
+                CONDITIONING["+cond"], limits, 0.0), _evaluated(data), refs, extras)
+    return rows
 
+
+def _checked(p):
+    """(combined task name, task, splits, conditioning suffixes) of a cell, checked."""
+    mode, M = p["mode"], p["n_factors"]
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    combined = p.get("combined") or COMBINED.get(M)  # e.g. "spatial-pose" (2 factors, 3-D each)
+    if combined is None or len(SUB_TASKS.get(combined, ())) != M:
+        raise ValueError(f"n_factors must be one of {sorted(COMBINED)}, got {M!r}")
+    splits = tuple(p.get("splits", SPLITS))
+    bad = set(splits) - set(SPLITS)
+    if bad or not splits:
+        raise ValueError(f"splits must be a non-empty subset of {SPLITS}, got {splits!r}")
+    conditioning = tuple(p.get("conditioning", ()))
+    if set(conditioning) - set(CONDITIONING):
+        raise ValueError(f"conditioning must be suffixes of {list(CONDITIONING)}, got "
+                         f"{conditioning!r}")
+    return combined, make_task(combined), splits, conditioning
+
+
+def _gate_rows(name, gate, source, covs, conditioning, task, basis, data, refs, extras, limits):
+    """Rows of one gate: its plain prediction on every split, its conditioned variants on the
+    validation and test splits."""
+    fk0 = float(_gate_fk(name, source.n_experts))
+    plain = lambda X: (source.pair_means(X, np.asarray(gate.choose(X))),  # noqa: E731
+                       np.full(len(X), fk0))
+    rows = _rows_of(name, task, basis, plain, data, refs, extras)
+    for suffix in conditioning:
+        rows += _rows_of(name + suffix, task, basis, _conditioned(
+            task, basis, gate, source.pair_means, covs, CONDITIONING[suffix], limits, fk0),
+            _evaluated(data), refs, extras)
+    return rows
+
+
+def _single_model(p, load, task, combined, methods, extras):
+    """One TaskMP on M n combined demonstrations and its gates (mode ``single``)."""
+    from taskmp_drake.taskmp import TaskMP
+
+    t0 = time.perf_counter()
+    M, n, K, s = p["n_factors"], p["n"], p["n_components"], p["seeds"]
+    D = load("combined", combined, M * p["n_max"], s["combined"])
+    Xtr, Wtr = D.X[: M * n], D.W[: M * n]
+    model = TaskMP(n_components=M * K, random_state=s["model"], **p["model"]).fit(Xtr, Wtr)
+    extras.update(n_total_demos=M * n, trained_components=M * K, uses_combined_demos=True,
+                  fit_seconds=time.perf_counter() - t0)
+    gates = {}
+    for method in methods:
+        if method == "single/gating":
+            gates[method] = _GatingGate(model)
+        elif method == "single/knn":
+            errors = G.pair_errors(model, Xtr, task, D.basis, criterion=p["criterion"])
+            gates[method] = G.KNNGate(**{**KNN_OPTIONS, "n_neighbors": min(5, len(Xtr))}).fit(
+                model, Xtr, errors=errors)
+        else:
+            gates[method] = G.OracleGate(task, D.basis, criterion=p["criterion"]).fit(model)
+    return G.as_expert_source(model), model.expert_covariances_, D.basis, gates, Xtr
+
+
+def _product_model(p, load, task, combined, methods, splits, extras):
+    """The product of M TaskMPs (mode ``split`` or ``independent``) and its gates."""
+    from taskmp_drake.product import ProductTaskMP
+
+    t0 = time.perf_counter()
+    M, n, K, s = p["n_factors"], p["n"], p["n_components"], p["seeds"]
     Xg_w = Wg_w = None
-    if mode == "split":
+    if p["mode"] == "split":
         D = load("combined", combined, M * p["n_max"], s["combined"])
         Xtr, Wtr = D.X[:n], D.W[:n]
         basis = D.basis
         names = list(task.variable_names)  # each factor on its sub-task's columns of x
-        split = [[names.index(v) for v in make_task(sub).variable_names] for sub in SUB_TASKS[combined]]
+        split = [[names.index(v) for v in make_task(sub).variable_names]
+                 for sub in SUB_TASKS[combined]]
         product = ProductTaskMP.fit_split(Xtr, Wtr, n_components=[K] * M, split=split,
-                                          random_state=s["model"],
-                                          **p["model"])
+                                          random_state=s["model"], **p["model"])
         Xg_w, Wg_w = Xtr, Wtr
         extras.update(n_total_demos=n, uses_combined_demos=True)
     else:
@@ -408,35 +462,11 @@ def composition_cell(p, load):
     extras.update(trained_components=M * K, n_tuples=product.n_experts,
                   fit_seconds=time.perf_counter() - t0)
     X_gate = errors = None
-    if labelled:
+    if "train" in splits or set(methods) & set(LABELLED_METHODS):
         t1 = time.perf_counter()
         X_gate = task.sample(p["n_gate"], s["gate"])
-        errors = gate_labels(product, task, basis, X_gate, crit)
+        errors = gate_labels(product, task, basis, X_gate, p["criterion"])
         extras["label_seconds"] = time.perf_counter() - t1
-    if "train" in splits:
-        data = {"train": X_gate, **data}
-    rows = []
-    covs = product.covariances_ if conditioning else None
-    for name, gate in product_gates(product, methods, task, basis, X_gate, errors, s["model"], crit,
-                                    Wg_w, Xg_w).items():
-        flag = {"uses_combined_demos": True} if name == "gaussian+combined" else {}
-        fk0 = float(_gate_fk(name, product.n_experts))
-        plain = lambda X, gate=gate, fk0=fk0: (  # noqa: E731
-            product.pair_means(X, np.asarray(gate.choose(X))), np.full(len(X), fk0))
-        rows += _rows_of(name, task, basis, plain, data, refs, {**extras, **flag})
-        for suffix in conditioning:
-            means = lambda X, gate=gate, fk0=fk0: (  # noqa: E731
-                product.pair_means(X, c := np.asarray(gate.choose(X))), c, np.full(len(X), fk0))
-            rows += _rows_of(name + suffix, task, basis, _conditioned(
-                task, basis, means, covs, CONDITIONING[suffix], limits), _evaluated(data), refs,
-                {**extras, **flag})
-    if p.get("factor_alone"):
-        for m, f in enumerate(product.factors_):
-            src_m, cols = G.as_expert_source(f), product.columns_[m]
-            means = lambda X, f=f, src_m=src_m, cols=cols: (  # noqa: E731
-                src_m.pair_means(X[:, cols], c := np.argmax(f.log_gating_proba(X[:, cols]), 1)),
-                c, np.zeros(len(X)))
-            rows += _rows_of(FACTOR_ALONE.format(m=m), task, basis, _conditioned(
-                task, basis, means, f.expert_covariances_, None, limits), _evaluated(data), refs,
-                extras)
-    return rows
+    gates = product_gates(product, methods, task, basis, X_gate, errors, s["model"],
+                          p["criterion"], Wg_w, Xg_w)
+    return product, product.covariances_, basis, gates, X_gate

@@ -43,7 +43,8 @@ import numpy as np
 
 from taskmp_drake._checks import as_float_array, check_int, check_positive
 
-__all__ = ["condition", "local_ik", "gauss_newton", "ConditionedPredictor", "via_map"]
+__all__ = ["condition", "condition_candidates", "ranked_candidates", "local_ik", "gauss_newton",
+           "ConditionedPredictor", "via_map"]
 
 #: Default tolerance on the largest absolute residual row (metres / radians).
 TOL = 1e-7
@@ -60,6 +61,9 @@ HOLD_WEIGHT = 1e4
 #: Violation of a joint bound (rad) below which a joint is not held (the held rows are met in
 #: least squares, to about 1e-8).
 LIMIT_SLACK = 1e-7
+#: Largest absolute residual row of a conditioned candidate that counts as meeting the task
+#: (:func:`condition_candidates`; a task squared error of about 1e-12 per row).
+FEASIBLE_TOL = 1e-6
 
 
 def via_map(task, basis):
@@ -323,6 +327,86 @@ def condition(task, basis, mean, cov, X, steps=MAX_STEPS, tol=TOL, R=0.0, limits
     return W, info
 
 
+def ranked_candidates(gate, X, m):
+    """A gate's ``m`` best candidates per query, (n, m) ints, best first (query-time only).
+
+    Gates with test-cycle ``errors(X)`` (the oracle) rank by them; a gate with ``candidates(X)``
+    (the verified gate) puts its choice first and then its inner gate's order; every other gate
+    ranks by ``log_pair_proba`` (ties: the lower index first).
+    """
+    X = np.asarray(X, dtype=float)
+    if hasattr(gate, "errors"):
+        return np.argsort(np.asarray(gate.errors(X)), axis=1, kind="stable")[:, :m]
+    if hasattr(gate, "candidates"):
+        cand = np.asarray(gate.candidates(X))
+        first = np.asarray(gate.choose(X))[:, None]
+        rest = np.where(cand == first, np.iinfo(int).max, cand)  # drop the choice from the rest
+        order = np.argsort(rest == np.iinfo(int).max, axis=1, kind="stable")
+        rest = np.take_along_axis(cand, order, axis=1)[:, : cand.shape[1] - 1]
+        return np.concatenate([first, rest], axis=1)[:, :m]
+    lp = np.asarray(gate.log_pair_proba(X))
+    return np.argsort(-lp, axis=1, kind="stable")[:, :m]
+
+
+def condition_candidates(task, basis, means, cov, X, cov_index, feasible_tol=FEASIBLE_TOL,
+                         **options):
+    """Condition m candidate Gaussians per query and keep the cheapest that meets the task.
+
+    Every candidate (e.g. a gate's m most probable tuples, :func:`ranked_candidates`) is
+    conditioned by :func:`condition` (one batch of n m queries); a candidate *meets the task*
+    when the largest absolute residual row of its conditioned via posture is <= ``feasible_tol``
+    (one FK evaluation per candidate, counted). Among those, the one with the lowest trajectory
+    cost ``int |q''|^2 dt`` (:func:`taskmp_drake.optimality.trajectory_cost`: the prediction's
+    own cost, no reference needed) is kept; a query none of whose candidates meets the task keeps
+    the one with the smallest residual. Ties: the earlier candidate.
+
+    Parameters
+    ----------
+    task, basis
+    means : ndarray, shape (n, m, dw)
+    cov : ndarray, shape (P, dw, dw)
+    X : ndarray, shape (n, dim)
+    cov_index : ndarray of int, shape (n, m)
+        Row of ``cov`` of every candidate.
+    feasible_tol : float
+    **options
+        Passed to :func:`condition` (``steps``, ``tol``, ``R``, ``limits``, ``rcond``,
+        ``max_step``).
+
+    Returns
+    -------
+    W : ndarray, shape (n, dw)
+    info : dict
+        ``fk_evaluations`` (n,): the candidates' conditioning plus one check each;
+        ``candidate`` (n,): the position of the kept candidate; ``choice`` (n,): its row of
+        ``cov``; ``feasible`` (n,) bool: it meets the task; ``cost`` (n, m): every candidate's
+        trajectory cost.
+    """
+    from taskmp_drake.optimality import trajectory_cost
+
+    means = as_float_array("means", means, ndim=3)
+    n, m, dw = means.shape
+    X = as_float_array("X", X, ndim=2, shape=(n, task.dim))
+    cov_index = np.asarray(cov_index)
+    if cov_index.shape != (n, m):
+        raise ValueError(f"cov_index must have shape ({n}, {m}), got {cov_index.shape}")
+    feasible_tol = check_positive("feasible_tol", feasible_tol)
+    Xr = np.repeat(X, m, axis=0)
+    W, info = condition(task, basis, means.reshape(n * m, dw), cov, Xr,
+                        cov_index=cov_index.reshape(-1), **options)
+    q = W @ via_map(task, basis).T
+    resid = np.abs(task.residual(q, Xr)).max(axis=1).reshape(n, m)
+    cost = trajectory_cost(basis, W, task.n_links).reshape(n, m)
+    ok = resid <= feasible_tol
+    key = np.where(ok, cost, np.inf)
+    pick = np.where(ok.any(axis=1), np.argmin(key, axis=1), np.argmin(resid, axis=1))
+    rows = np.arange(n)
+    fk = info["fk_evaluations"].reshape(n, m).sum(axis=1) + m
+    return W.reshape(n, m, dw)[rows, pick], {
+        "fk_evaluations": fk, "candidate": pick, "choice": cov_index[rows, pick],
+        "feasible": ok[rows, pick], "cost": cost}
+
+
 def local_ik(task, X, q_start, steps=MAX_STEPS, tol=TOL, limits=None, rcond=1e-12,
              max_step=MAX_STEP, anchored=False):
     """Plain local IK: Gauss-Newton from ``q_start`` to the task in the identity metric, batched.
@@ -352,16 +436,27 @@ class ConditionedPredictor:
     task, basis
     steps, tol, R, limits
         As in :func:`condition`.
+    n_candidates : int, default 1
+        1: condition the gate's choice. m > 1: condition the gate's m best candidates
+        (:func:`ranked_candidates`) and keep the cheapest that meets the task
+        (:func:`condition_candidates`).
     """
 
     def __init__(self, source, gate, task, basis, steps=MAX_STEPS, tol=TOL, R=0.0, limits=None,
-                 max_step=MAX_STEP):
+                 max_step=MAX_STEP, n_candidates=1):
         self.source, self.gate, self.task, self.basis = source, gate, task, basis
         self.steps, self.tol, self.R, self.limits, self.max_step = steps, tol, R, limits, max_step
+        self.n_candidates = check_int("n_candidates", n_candidates, minimum=1)
 
     def predict(self, X, return_info=False):
-        choice = np.asarray(self.gate.choose(X))
-        W, info = condition(self.task, self.basis, self.source.pair_means(X, choice),
-                            self.source.covariances_, X, steps=self.steps, tol=self.tol, R=self.R,
-                            limits=self.limits, cov_index=choice, max_step=self.max_step)
+        opts = dict(steps=self.steps, tol=self.tol, R=self.R, limits=self.limits,
+                    max_step=self.max_step)
+        if self.n_candidates == 1:
+            choice = np.asarray(self.gate.choose(X))
+            W, info = condition(self.task, self.basis, self.source.pair_means(X, choice),
+                                self.source.covariances_, X, cov_index=choice, **opts)
+        else:
+            cand = ranked_candidates(self.gate, X, self.n_candidates)
+            W, info = condition_candidates(self.task, self.basis, self.source.pair_means(X, cand),
+                                           self.source.covariances_, X, cand, **opts)
         return (W, info) if return_info else W

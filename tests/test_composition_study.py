@@ -103,17 +103,21 @@ def test_gate_and_k_chosen_on_validation_only():
     assert "gaussian+combined" not in SC.non_oracle("independent")
 
 
-def test_conditioned_methods_are_chosen_by_the_validation_cost_ratio():
-    """A conditioned variant's K is chosen by its validation cost ratio, not its MSE (which sits
-    at the solver's tolerance): K = 3 has the lower MSE, K = 2 the lower cost ratio."""
+def test_conditioned_methods_are_chosen_by_the_validation_mean_cost_ratio():
+    """A conditioned variant's K is chosen by its validation mean cost ratio, not its MSE (which
+    sits at the solver's tolerance) nor its median (blind to the tail): K = 3 has the lower MSE
+    and the lower median, K = 2 the lower mean."""
     unit = {"combined": "task1", "mode": "split", "variability": "none", "n_per_primitive": 50}
     rows = [{**unit, "method": "knn+cond", "n_components": K, "split": "validation", "trial": t,
-             "mse": mse, "cost_ratio_median": cr}
-            for t in range(2) for K, mse, cr in ((2, 1e-20, 1.01), (3, 1e-25, 1.2))]
+             "mse": mse, "cost_ratio_median": med, "cost_ratio_mean": mean}
+            for t in range(2) for K, mse, med, mean in ((2, 1e-20, 1.01, 1.02),
+                                                        (3, 1e-25, 1.0, 1.2))]
     u = {"combined": "task1", "mode": "split", "variability": "none", "n": 50}
-    assert SC.score_column("knn+cond") == "cost_ratio_median" and SC.score_column("knn") == "mse"
-    assert SC.score_column("factor0+cond") == "cost_ratio_median"
+    assert SC.score_column("knn+cond") == "cost_ratio_mean" and SC.score_column("knn") == "mse"
+    assert SC.score_column("factor0+cond") == "cost_ratio_mean"
+    assert SC.score_column("knn+cond-top3") == "cost_ratio_mean"
     assert SC.select(rows, u, ["knn+cond"], [2, 3], 2)["n_components"] == 2
+    assert C.base_method("knn+cond-top3") == "knn"
     assert C.base_method("knn+cond2") == "knn" and C.base_method("knn") == "knn"
 
 

@@ -190,3 +190,88 @@ def test_bad_input(setup):
         K.condition(task, basis, mean, cov, X, steps=0)
     with pytest.raises(ValueError, match="lo <= hi"):
         K.local_ik(task, X, np.zeros((4, 20)), limits=(np.ones(20), -np.ones(20)))
+
+
+def test_candidate_conditioning_against_a_loop_over_candidates(setup):
+    """condition_candidates against an independent loop: each candidate conditioned alone, its
+    residual and trajectory cost computed by hand, the cheapest feasible one kept."""
+    from taskmp_drake.optimality import trajectory_cost
+
+    task, basis, Psi, mean, cov, X = setup
+    rng = np.random.default_rng(7)
+    m = 3
+    means = mean[:, None, :] + rng.normal(scale=0.3, size=(len(X), m, mean.shape[1]))
+    covs = np.stack([cov, 0.5 * cov, 2 * cov])
+    idx = np.array([[0, 1, 2], [2, 1, 0], [1, 1, 0], [0, 2, 2]])
+    W, info = K.condition_candidates(task, basis, means, covs, X, idx, steps=30, tol=1e-10)
+    # FK count: the candidates' own solves in one batch (a lone solve may take another
+    # backtracking path at round-off near convergence) plus one check each
+    _, flat = K.condition(task, basis, means.reshape(-1, means.shape[2]), covs,
+                          np.repeat(X, m, axis=0), cov_index=idx.reshape(-1), steps=30, tol=1e-10)
+    np.testing.assert_array_equal(info["fk_evaluations"],
+                                  flat["fk_evaluations"].reshape(len(X), m).sum(axis=1) + m)
+    for i in range(len(X)):
+        best = None
+        for j in range(m):
+            Wj, ij = K.condition(task, basis, means[i, j][None], covs[idx[i, j]], X[i:i + 1],
+                                 steps=30, tol=1e-10)
+            resid = np.abs(task.residual(Psi @ Wj[0], X[i])).max()
+            cost = float(trajectory_cost(basis, Wj, task.n_links)[0])
+            if resid <= K.FEASIBLE_TOL and (best is None or cost < best[0]):
+                best = (cost, j, Wj[0])
+        assert best is not None
+        assert info["candidate"][i] == best[1] and info["choice"][i] == idx[i, best[1]]
+        np.testing.assert_allclose(W[i], best[2], atol=1e-8)
+        assert info["feasible"][i]
+    assert np.any(info["candidate"] != 0)  # the choice is not simply the first candidate
+    # one candidate is the plain conditioning of it
+    W1, i1 = K.condition_candidates(task, basis, means[:, :1], covs, X, idx[:, :1], steps=30)
+    ref, _ = K.condition(task, basis, means[:, 0], covs, X, cov_index=idx[:, 0], steps=30)
+    np.testing.assert_allclose(W1, ref, atol=1e-12)
+    with pytest.raises(ValueError, match="cov_index"):
+        K.condition_candidates(task, basis, means, covs, X, idx[:, :2])
+
+
+def test_ranked_candidates_of_each_kind_of_gate():
+    class Proba:
+        def log_pair_proba(self, X):
+            return np.log(np.array([[0.1, 0.6, 0.3], [0.5, 0.2, 0.3]]))
+
+    class Oracle(Proba):
+        def errors(self, X):
+            return np.array([[3.0, 1.0, 2.0], [0.5, 0.1, 0.9]])
+
+    class Verified(Proba):
+        def candidates(self, X):
+            return np.array([[1, 2, 0], [0, 2, 1]])
+
+        def choose(self, X):
+            return np.array([2, 0])
+
+    X = np.zeros((2, 2))
+    np.testing.assert_array_equal(K.ranked_candidates(Proba(), X, 2), [[1, 2], [0, 2]])
+    np.testing.assert_array_equal(K.ranked_candidates(Oracle(), X, 3), [[1, 2, 0], [1, 0, 2]])
+    np.testing.assert_array_equal(K.ranked_candidates(Verified(), X, 3), [[2, 1, 0], [0, 2, 1]])
+
+
+def test_conditioned_predictor_with_candidates_keeps_the_cheapest():
+    from taskmp_drake.gates import ProductOfGatingsGate
+    from taskmp_drake.optimality import trajectory_cost
+    from taskmp_drake.product import ProductTaskMP
+    from taskmp_drake.taskmp import TaskMP
+
+    task, basis = make_task("task1"), Basis(NB)
+    rng = np.random.default_rng(3)
+    Xs = task.sample(30, 4)
+    W = np.tile(rng.normal(size=(1, 20 * NB)), (30, 1)) + 0.05 * rng.normal(size=(30, 20 * NB))
+    f = [TaskMP(n_components=2, random_state=0, reg_covar=1e-2).fit(Xs[:, [m]], W) for m in range(2)]
+    prod = ProductTaskMP(f).fit()
+    gate = ProductOfGatingsGate().fit(prod)
+    X = task.sample(5, 9)
+    W1 = K.ConditionedPredictor(prod, gate, task, basis, tol=1e-10).predict(X)
+    W4, info = K.ConditionedPredictor(prod, gate, task, basis, tol=1e-10,
+                                      n_candidates=4).predict(X, return_info=True)
+    c1, c4 = (trajectory_cost(basis, w, task.n_links) for w in (W1, W4))
+    feasible = info["feasible"]
+    assert feasible.all()
+    assert np.all(c4 <= c1 * (1 + 1e-9))  # the gate's choice is one of the 4 candidates

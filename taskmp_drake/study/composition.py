@@ -38,15 +38,19 @@ Protocol (the studies' shared one, :mod:`taskmp_drake.study`):
   is estimated at about 1.5-2 CPU hours (issue 20's closing note); ``--variability`` and
   ``--conditioning`` narrow it.
 * Conditioning (issue 20). Every gate's prediction is also conditioned on the combined task
-  (``--conditioning``: ``+cond1``, ``+cond2`` Gauss-Newton steps, ``+cond`` to tolerance;
+  (``--conditioning``: ``+cond1``, ``+cond2`` Gauss-Newton steps, ``+cond`` to tolerance,
+  ``+cond-top3``: the gate's 3 best tuples conditioned to tolerance and the cheapest that meets
+  the task kept -- a query-time choice by the prediction's own trajectory cost;
   ``taskmp_drake.conditioning``), one factor alone conditioned on the whole task
   (``factor<m>+cond``), and the model-free mode ``reference`` adds a local IK solve from the rest
   posture and the full demonstration solver online. The validation and test points are the
   reference sets' (the combined task's optimal demonstrations there, evaluation only), so every
   row has ``cost_ratio_*`` and ``branch_ok`` (``taskmp_drake.optimality``), ``solved``,
-  ``us_per_query`` and ``fk_per_query``. A conditioned method's K is chosen by the lowest median
-  over trials of its validation ``cost_ratio_median`` (its MSE is at the solver's tolerance);
-  "best conditioned" is the ``+cond`` variant of a non-oracle gate chosen that way.
+  ``us_per_query`` (wall), ``cpu_us_per_query`` and ``fk_per_query``. A conditioned method's K
+  is chosen by the lowest median over trials of its validation ``cost_ratio_mean`` (its MSE is
+  at the solver's tolerance; the mean sees the tail of the per-point ratios, the median does
+  not); "best conditioned" is the to-tolerance variant (``+cond`` or ``+cond-top3``) of a
+  non-oracle gate chosen that way.
 * Statistics (:mod:`.stats`): mean, median, 95 % bootstrap interval over trials, failure rate
   (share of trials above 10x the cell's median). Claims compare *paired trials* -- the same
   trial's test tasks for every mode -- by the interval of the geometric-mean error ratio; the
@@ -97,7 +101,8 @@ class Config(StudyConfig):
     spatial_pose: bool = option(False, "also compose spatial-pose (iiwa14: position x "
                                 "orientation) beside n_factors' task1 / task3", "bool")
     conditioning: list = option(list(C.CONDITIONING), "conditioned variants of every gate "
-                                "(Gauss-Newton steps: +cond1, +cond2, +cond to tolerance)",
+                                "(Gauss-Newton steps: +cond1, +cond2, +cond to tolerance; "
+                                "+cond-top3: the gate's 3 best tuples, the cheapest kept)",
                                 "strs", choices=tuple(C.CONDITIONING))
     factor_alone: bool = option(True, "add one factor alone conditioned on the whole combined "
                                 "task (factor<m>+cond)", "bool")
@@ -295,10 +300,16 @@ def cell(p):
 
 
 def score_column(method):
-    """The validation column a method's K is chosen by: ``cost_ratio_median`` for a conditioned
-    or model-free method (its task error sits at the solver's tolerance), else ``mse``."""
+    """The validation column a method's K is chosen by: ``cost_ratio_mean`` for a conditioned
+    or model-free method (its task error sits at the solver's tolerance; the mean sees the
+    tail of the per-point cost ratios, which the median does not), else ``mse``."""
     conditioned = C.base_method(method) != method or method.startswith("factor")
-    return "cost_ratio_median" if conditioned or method in C.METHODS["reference"] else "mse"
+    return "cost_ratio_mean" if conditioned or method in C.METHODS["reference"] else "mse"
+
+
+def converged_variants(cfg):
+    """The conditioning suffixes run to tolerance (``+cond``, ``+cond-top3``) of a config."""
+    return [v for v in cfg.conditioning if C.CONDITIONING[v][0] is None]
 
 
 def _validation_score(rows, where, trials):
@@ -359,8 +370,9 @@ def _label(unit):
 
 
 def selections(cfg, rows):
-    """Per unit: ``best`` (best non-oracle (method, K)), ``best_conditioned`` (the ``+cond``
-    variant of a non-oracle gate with the lowest validation cost ratio) and ``per_method``
+    """Per unit: ``best`` (best non-oracle (method, K)), ``best_conditioned`` (the to-tolerance
+    variant, ``+cond`` or ``+cond-top3``, of a non-oracle gate with the lowest validation mean
+    cost ratio) and ``per_method``
     ({method: choice}); per reference unit ``per_method`` at K = 0."""
     by_unit = {}
     for r in rows:
@@ -369,7 +381,7 @@ def selections(cfg, rows):
     for u in units(cfg):
         mine = by_unit.get(u["key"], [])
         per = {m: select(mine, u, [m], cfg.components, cfg.trials) for m in unit_methods(cfg, u)}
-        cond = [m + "+cond" for m in non_oracle(u["mode"])] if "+cond" in cfg.conditioning else []
+        cond = [m + v for m in non_oracle(u["mode"]) for v in converged_variants(cfg)]
         out[u["key"]] = {"unit": u, "best": select(mine, u, non_oracle(u["mode"]), cfg.components,
                                                    cfg.trials),
                          "best_conditioned": select(mine, u, cond, cfg.components, cfg.trials)
@@ -389,8 +401,10 @@ STAT_COLUMNS = [("trials", {}, "n"), ("mean [95 % CI]", {}, "mean_ci"), ("median
 OPTIMALITY_COLUMNS = [("trials", {}, "n", "solved"), ("solved (task MSE <= 1e-10)", {}, "median", "solved"),
                       ("cost ratio: median", {}, "median", "cost_ratio_median"),
                       ("cost ratio: 95th pct.", {}, "median", "cost_ratio_p95"),
+                      ("cost ratio: mean", {}, "median", "cost_ratio_mean"),
                       ("branch ok", {}, "median", "branch_ok"),
                       ("us / query", {}, "median", "us_per_query"),
+                      ("CPU us / query", {}, "median", "cpu_us_per_query"),
                       ("FK / query", {}, "median", "fk_per_query"),
                       ("test MSE", {}, "median", "mse")]
 
@@ -427,7 +441,7 @@ def _tables(cfg, sel):
                     rows.append((f"{label}: {m} (K = {c['n_components']})", _where(u, c)))
         if rows:
             out.append(table(f"{comb} ({M} sub-tasks), n = {n_top} per primitive: conditioned "
-                             "and model-free methods (K chosen by the validation cost ratio), "
+                             "and model-free methods (K chosen by the validation mean cost ratio), "
                              "medians over trials of per-trial values", test, rows,
                              OPTIMALITY_COLUMNS, value="cost_ratio_median",
                              row_label="mode: method (K)",
@@ -571,7 +585,8 @@ def report(cfg, run_dir, rows, log):
             "`hidden-label` (combined-task motions with the other labels dropped) is a "
             "reference row, never evidence of reuse.",
             "Conditioned methods (`+cond1`, `+cond2`: Gauss-Newton steps; `+cond`: to "
-            "tolerance) condition the gate's chosen Gaussian on the combined task through the "
+            "tolerance; `+cond-top3`: the gate's three best tuples conditioned to tolerance, "
+            "the one with the lowest trajectory cost that meets the task kept) condition the gate's chosen Gaussian on the combined task through the "
             "arm's kinematics in the metric of its covariance; `factor<m>+cond` conditions one "
             "factor's own prediction; `local-ik` runs Gauss-Newton from the rest posture; "
             "`full-solver` is the demonstration solver (cost ratio 1 by definition)."]
