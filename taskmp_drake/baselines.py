@@ -28,6 +28,7 @@ from typing import Callable, Optional
 
 import numpy as np
 
+from taskmp_drake.conditioning import local_ik
 from taskmp_drake.evaluation import task_errors
 
 
@@ -35,46 +36,12 @@ from taskmp_drake.evaluation import task_errors
 
 
 def gauss_newton_steps(task, q, X, n_steps=1, limits=None):
-    """``n_steps`` minimum-norm Gauss-Newton steps ``q <- q - J(q)^+ r(q)`` on the via constraint.
-
-    Batched over queries: ``task.residual_and_jacobian`` evaluates every residual and Jacobian in
-    one FK pass per step; the pseudo-inverse (SVD, so rank-deficient Jacobians give the
-    minimum-norm step) is taken per query in one batched call.
-
-    Parameters
-    ----------
-    task : Task
-    q : array_like, shape (N, n_links)
-        Start postures at t_v.
-    X : array_like, shape (N, dim)
-        Task variables asked.
-    n_steps : int
-        Steps (>= 0); each is one FK + Jacobian evaluation per query.
-    limits : tuple of two arrays (n_links,), optional
-        Joint limits the postures are clipped to after every step (default: the task's
-        ``joint_limits`` if it has them, else none).
-
-    Returns
-    -------
-    q : ndarray, shape (N, n_links)
-    """
-    q = np.array(q, dtype=float, copy=True)
-    X = np.asarray(X, dtype=float)
-    if q.ndim != 2 or X.ndim != 2 or q.shape[0] != X.shape[0]:
-        raise ValueError(f"q (N, n_links) and X (N, dim) must have the same N, got {q.shape} "
-                         f"and {X.shape}")
-    if isinstance(n_steps, bool) or not isinstance(n_steps, (int, np.integer)) or n_steps < 0:
-        raise ValueError(f"n_steps must be an integer >= 0, got {n_steps!r}")
-    if limits is None:
-        limits = getattr(task, "joint_limits", None)
-    for _ in range(int(n_steps)):
-        r, J = task.residual_and_jacobian(q, X)
-        J = np.broadcast_to(J, r.shape + (q.shape[1],))
-        step = np.einsum("nij,nj->ni", np.linalg.pinv(J), r)
-        q = q - step
-        if limits is not None:
-            q = np.clip(q, limits[0], limits[1])
-    return q
+    """``n_steps`` minimum-norm Gauss-Newton steps ``q <- q - J(q)^+ r(q)`` on the via constraint
+    from postures q (N, n_links) at X (N, dim), clipped to ``limits`` (default: the task's
+    ``joint_limits`` if it has them) after every step; one FK + Jacobian evaluation per step.
+    The package's one Gauss-Newton stepper, :func:`taskmp_drake.conditioning.local_ik` with
+    ``globalised=False``; returns q (N, n_links)."""
+    return local_ik(task, X, q, steps=n_steps, limits=limits, globalised=False)[0]
 
 
 def posture_shift_weights(basis, via_time):

@@ -150,123 +150,161 @@ def gauss_newton(task, X, q_anchor, S, steps=MAX_STEPS, tol=TOL, R=0.0,
         checked); ``residual`` (n,): that row at the last check; ``active`` (n, n_links) bool:
         joints held at a bound.
     """
+    X, q_anchor, S, lim = _checked(task, X, q_anchor, S, steps, tol, R, limits)
+    steps = check_int("steps", steps, minimum=1)
+    n, nl = q_anchor.shape
+    st = {"q": q_anchor.copy(), "active": np.zeros((n, nl), dtype=bool),
+          "bound": np.zeros((n, nl)), "fk": np.ones(n, dtype=int),
+          "steps": np.zeros(n, dtype=int), "converged": np.zeros(n, dtype=bool),
+          "resid": np.full(n, np.inf),
+          "G": np.zeros((n, nl)),  # q = q_anchor + S G
+          "nu": np.zeros(n),  # penalty of the merit function
+          "last_change": np.zeros(n)}  # largest joint change of the last accepted step
+    q = st["q"]
+    r_all, J_all = task.residual_and_jacobian(q, X)
+    st["r"], st["J"] = r_all.copy(), np.array(J_all)
+    todo = np.arange(n)
+    for it in range(steps):
+        todo = _unconverged(st, todo, lim, tol, step_tol, anchored)
+        if todo.size == 0:
+            break
+        St = S[todo]
+        g, y, alpha = _held_step(st, todo, q_anchor, St, lim, R, rcond, max_step, anchored)
+        st["steps"][todo] += 1
+        if it == steps - 1:  # the last step allowed: taken, not evaluated
+            G = st["G"]
+            G[todo] = (1.0 - alpha[:, None]) * G[todo] + alpha[:, None] * g
+            q[todo] = q_anchor[todo] + np.einsum("tij,tj->ti", St, G[todo])
+            break
+        _backtrack(task, X, st, todo, q_anchor, St, g, y, alpha, lim, rcond, anchored)
+    return q, {"Jty": st["G"], "fk_evaluations": st["fk"], "steps": st["steps"],
+               "converged": st["converged"], "residual": st["resid"], "active": st["active"]}
+
+
+def _checked(task, X, q_anchor, S, steps, tol, R, limits):
+    """Checked inputs of :func:`gauss_newton`: X, q_anchor, S (n, nl, nl) and the limits."""
     X = as_float_array("X", X, ndim=2, shape=(None, task.dim))
     n, nl = X.shape[0], task.n_links
     q_anchor = as_float_array("q_anchor", q_anchor, shape=(n, nl))
-    q = q_anchor.copy()
     S = as_float_array("S", S)
     if S.shape == (nl, nl):
         S = np.broadcast_to(S, (n, nl, nl))
     if S.shape != (n, nl, nl):
         raise ValueError(f"S must have shape ({nl}, {nl}) or ({n}, {nl}, {nl}), got {S.shape}")
-    steps = check_int("steps", steps, minimum=1)
-    tol = check_positive("tol", tol, allow_zero=True)
-    R = check_positive("R", R, allow_zero=True)
+    check_int("steps", steps, minimum=1)
+    check_positive("tol", tol, allow_zero=True)
+    check_positive("R", R, allow_zero=True)
+    lim = None
     if limits is not None:
-        lo, hi = (as_float_array("limits", a, shape=(nl,)) for a in limits)
-        if np.any(lo > hi):
+        lim = tuple(as_float_array("limits", a, shape=(nl,)) for a in limits)
+        if np.any(lim[0] > lim[1]):
             raise ValueError("limits must have lo <= hi")
-    active = np.zeros((n, nl), dtype=bool)
-    bound = np.zeros((n, nl))
-    fk = np.ones(n, dtype=int)
-    n_steps = np.zeros(n, dtype=int)
-    converged = np.zeros(n, dtype=bool)
-    resid = np.full(n, np.inf)
-    G = np.zeros((n, nl))  # q = q_anchor + S G
-    nu = np.zeros(n)  # penalty of the merit function
-    last_change = np.zeros(n)  # largest joint change of the last accepted step
-    r_all, J_all = task.residual_and_jacobian(q, X)
-    r_all, J_all = r_all.copy(), np.array(J_all)
-    todo = np.arange(n)
-    for it in range(steps):
-        worst = np.abs(r_all[todo]).max(axis=1)
-        if limits is not None:
-            held = np.where(active[todo], q[todo] - bound[todo], 0.0)
-            worst = np.maximum(worst, np.abs(held).max(axis=1))
-        resid[todo] = worst
-        # anchored: feasible and the last step short (the tangential part of the anchored
-        # iteration converges linearly, after feasibility)
-        done = (worst <= tol) & ((last_change[todo] <= step_tol) if anchored else True)
-        converged[todo[done]] = True
-        todo = todo[~done]
-        if todo.size == 0:
+    return X, q_anchor, S, lim
+
+
+def _unconverged(st, todo, lim, tol, step_tol, anchored):
+    """Check the queries still iterating at their current linearisation; the rest of them."""
+    q, active, bound = st["q"], st["active"], st["bound"]
+    worst = np.abs(st["r"][todo]).max(axis=1)
+    if lim is not None:
+        held = np.where(active[todo], q[todo] - bound[todo], 0.0)
+        worst = np.maximum(worst, np.abs(held).max(axis=1))
+    st["resid"][todo] = worst
+    # anchored: feasible and the last step short (the tangential part of the anchored
+    # iteration converges linearly, after feasibility)
+    done = (worst <= tol) & ((st["last_change"][todo] <= step_tol) if anchored else True)
+    st["converged"][todo[done]] = True
+    return todo[~done]
+
+
+def _held_step(st, todo, q_anchor, St, lim, R, rcond, max_step, anchored):
+    """One full step of the queries ``todo`` at their linearisation, shortened to ``max_step``,
+    with the joints it would take out of their bounds held (re-solved without FK until none
+    leaves); returns (g, y, alpha): the step as a new G, its multipliers and its length."""
+    q, active, bound, G = st["q"], st["active"], st["bound"], st["G"]
+    r, J = st["r"][todo], st["J"][todo]
+    nl = q.shape[1]
+    if lim is not None:  # the held set is rebuilt at every linearisation
+        active[todo] = False
+    for _ in range(nl + 1 if lim is not None else 1):
+        dq = q[todo] - q_anchor[todo] if anchored else np.zeros((todo.size, nl))
+        g, y = _step(J, r, St, dq, R, rcond,
+                     None if lim is None else (active[todo], q[todo] - bound[todo]))
+        y = y[:, : r.shape[1]]
+        if not anchored:  # the step from the current point, as a change of G
+            g = G[todo] + g
+        q_new = q_anchor[todo] + np.einsum("tij,tj->ti", St, g)
+        # trust region: a step longer than max_step (largest joint change) is shortened
+        change = np.abs(q_new - q[todo]).max(axis=1)
+        alpha = np.minimum(1.0, max_step / np.maximum(change, 1e-300))
+        if lim is None:
             break
-        r, J, St = r_all[todo], J_all[todo], S[todo]
-        if limits is not None:  # the held set is rebuilt at every linearisation
-            active[todo] = False
-        for _ in range(nl + 1 if limits is not None else 1):
-            dq = q[todo] - q_anchor[todo] if anchored else np.zeros((todo.size, nl))
-            g, y = _step(J, r, St, dq, R, rcond,
-                         None if limits is None else (active[todo], q[todo] - bound[todo]))
-            y = y[:, : r.shape[1]]
-            if not anchored:  # the step from the current point, as a change of G
-                g = G[todo] + g
-            q_new = q_anchor[todo] + np.einsum("tij,tj->ti", St, g)
-            # trust region: a step longer than max_step (largest joint change) is shortened
-            change = np.abs(q_new - q[todo]).max(axis=1)
-            alpha = np.minimum(1.0, max_step / np.maximum(change, 1e-300))
-            if limits is None:
-                break
-            # a joint the (shortened) step takes out of its bounds is held at the bound for this
-            # step; the step is re-solved at the same linearisation (no FK) until none leaves
-            q_try = q[todo] + alpha[:, None] * (q_new - q[todo])
-            newly = ((q_try < lo - LIMIT_SLACK) | (q_try > hi + LIMIT_SLACK)) & ~active[todo]
-            if not newly.any():
-                break
-            bound[todo] = np.where(newly, np.clip(q_try, lo, hi), bound[todo])
-            active[todo] |= newly
-        n_steps[todo] += 1
-        if it == steps - 1:  # the last step allowed: taken, not evaluated
-            G[todo] = (1.0 - alpha[:, None]) * G[todo] + alpha[:, None] * g
-            q[todo] = q_anchor[todo] + np.einsum("tij,tj->ti", St, G[todo])
+        # a joint the (shortened) step takes out of its bounds is held at the bound for this
+        # step; the step is re-solved at the same linearisation (no FK) until none leaves
+        q_try = q[todo] + alpha[:, None] * (q_new - q[todo])
+        newly = ((q_try < lim[0] - LIMIT_SLACK) | (q_try > lim[1] + LIMIT_SLACK)) & ~active[todo]
+        if not newly.any():
             break
-        # backtracking on the l1 merit of the constrained problem, phi = 1/2 G^T S G + nu |r|_1
-        # (G^T S G is the squared distance to the anchor in the metric S^-1, also for a rank-
-        # deficient S); nu above the step's multipliers |y| makes the Gauss-Newton (SQP) step a
-        # descent direction. The accepted point's FK is the next linearisation.
-        if anchored:
-            nu[todo] = np.maximum(nu[todo], 2.0 * np.abs(y).max(axis=1) + 1e-8)
-        else:
-            nu[todo] = 1.0
-        dist = 1.0 if anchored else 0.0
-        phi0 = _merit(G[todo], St, r, nu[todo], dist)
-        pending = np.arange(todo.size)
-        for bt in range(MAX_BACKTRACKS + 1):
-            rows = todo[pending]
-            a = alpha[pending, None]
-            Gc = (1.0 - a) * G[rows] + a * g[pending]
-            qc = q_anchor[rows] + np.einsum("tij,tj->ti", St[pending], Gc)
-            rc, Jc = task.residual_and_jacobian(qc, X[rows], check=False)
-            rc, Jc = np.array(rc), np.array(Jc)
-            fk[rows] += 1
-            ok = ((_merit(Gc, St[pending], rc, nu[rows], dist) < phi0[pending])
-                  | (bt == MAX_BACKTRACKS))
-            if bt == 0 and not ok.all():
-                # second-order correction of a rejected full step (the Maratos effect near the
-                # constraint): a restoration step from the trial point with the same Jacobian
-                bad = ~ok
-                Jb, Sb = J[pending[bad]], St[pending[bad]]
-                Mb = Jb @ Sb @ np.swapaxes(Jb, 1, 2)
-                corr = np.einsum("tji,tj->ti", Jb, _pinv_solve(Mb, -rc[bad], rcond))
-                Gs = Gc[bad] + corr
-                qs = q_anchor[rows[bad]] + np.einsum("tij,tj->ti", Sb, Gs)
-                rs, Js = task.residual_and_jacobian(qs, X[rows[bad]], check=False)
-                fk[rows[bad]] += 1
-                good = _merit(Gs, Sb, rs, nu[rows[bad]], dist) < phi0[pending[bad]]
-                if limits is not None:  # a correction may not leave the bounds
-                    good &= np.all((qs >= lo - LIMIT_SLACK) & (qs <= hi + LIMIT_SLACK), axis=1)
-                idx = np.flatnonzero(bad)[good]
-                Gc[idx], qc[idx], rc[idx], Jc[idx] = Gs[good], qs[good], rs[good], Js[good]
-                ok[idx] = True
-            acc = rows[ok]
-            last_change[acc] = np.abs(qc[ok] - q[acc]).max(axis=1)
-            G[acc], q[acc], r_all[acc], J_all[acc] = Gc[ok], qc[ok], rc[ok], Jc[ok]
-            pending = pending[~ok]
-            alpha[pending] *= 0.5
-            if pending.size == 0:
-                break
-    return q, {"Jty": G, "fk_evaluations": fk, "steps": n_steps, "converged": converged,
-               "residual": resid, "active": active}
+        bound[todo] = np.where(newly, np.clip(q_try, lim[0], lim[1]), bound[todo])
+        active[todo] |= newly
+    return g, y, alpha
+
+
+def _backtrack(task, X, st, todo, q_anchor, St, g, y, alpha, lim, rcond, anchored):
+    """Backtracking on the l1 merit of the constrained problem, phi = 1/2 G^T S G + nu |r|_1
+    (G^T S G is the squared distance to the anchor in the metric S^-1, also for a rank-
+    deficient S); nu above the step's multipliers |y| makes the Gauss-Newton (SQP) step a
+    descent direction. The accepted point's FK is the next linearisation."""
+    q, G, nu, fk = st["q"], st["G"], st["nu"], st["fk"]
+    r, J = st["r"][todo], st["J"][todo]
+    if anchored:
+        nu[todo] = np.maximum(nu[todo], 2.0 * np.abs(y).max(axis=1) + 1e-8)
+    else:
+        nu[todo] = 1.0
+    dist = 1.0 if anchored else 0.0
+    phi0 = _merit(G[todo], St, r, nu[todo], dist)
+    pending = np.arange(todo.size)
+    for bt in range(MAX_BACKTRACKS + 1):
+        rows = todo[pending]
+        a = alpha[pending, None]
+        Gc = (1.0 - a) * G[rows] + a * g[pending]
+        qc = q_anchor[rows] + np.einsum("tij,tj->ti", St[pending], Gc)
+        rc, Jc = task.residual_and_jacobian(qc, X[rows], check=False)
+        rc, Jc = np.array(rc), np.array(Jc)
+        fk[rows] += 1
+        ok = ((_merit(Gc, St[pending], rc, nu[rows], dist) < phi0[pending])
+              | (bt == MAX_BACKTRACKS))
+        if bt == 0 and not ok.all():
+            _second_order_correction(task, X, st, rows, pending, ok, J, St, q_anchor, Gc, qc,
+                                     rc, Jc, phi0, dist, lim, rcond)
+        acc = rows[ok]
+        st["last_change"][acc] = np.abs(qc[ok] - q[acc]).max(axis=1)
+        G[acc], q[acc], st["r"][acc], st["J"][acc] = Gc[ok], qc[ok], rc[ok], Jc[ok]
+        pending = pending[~ok]
+        alpha[pending] *= 0.5
+        if pending.size == 0:
+            break
+
+
+def _second_order_correction(task, X, st, rows, pending, ok, J, St, q_anchor, Gc, qc, rc, Jc,
+                             phi0, dist, lim, rcond):
+    """Second-order correction of a rejected full step (the Maratos effect near the
+    constraint): a restoration step from the trial point with the same Jacobian; an accepted
+    correction replaces the trial point in place (``Gc``, ``qc``, ``rc``, ``Jc``, ``ok``)."""
+    bad = ~ok
+    Jb, Sb = J[pending[bad]], St[pending[bad]]
+    Mb = Jb @ Sb @ np.swapaxes(Jb, 1, 2)
+    corr = np.einsum("tji,tj->ti", Jb, _pinv_solve(Mb, -rc[bad], rcond))
+    Gs = Gc[bad] + corr
+    qs = q_anchor[rows[bad]] + np.einsum("tij,tj->ti", Sb, Gs)
+    rs, Js = task.residual_and_jacobian(qs, X[rows[bad]], check=False)
+    st["fk"][rows[bad]] += 1
+    good = _merit(Gs, Sb, rs, st["nu"][rows[bad]], dist) < phi0[pending[bad]]
+    if lim is not None:  # a correction may not leave the bounds
+        good &= np.all((qs >= lim[0] - LIMIT_SLACK) & (qs <= lim[1] + LIMIT_SLACK), axis=1)
+    idx = np.flatnonzero(bad)[good]
+    Gc[idx], qc[idx], rc[idx], Jc[idx] = Gs[good], qs[good], rs[good], Js[good]
+    ok[idx] = True
 
 
 def condition(task, basis, mean, cov, X, steps=MAX_STEPS, tol=TOL, R=0.0, limits=None,
@@ -408,8 +446,8 @@ def condition_candidates(task, basis, means, cov, X, cov_index, feasible_tol=FEA
 
 
 def local_ik(task, X, q_start, steps=MAX_STEPS, tol=TOL, limits=None, rcond=1e-12,
-             max_step=MAX_STEP, anchored=False):
-    """Plain local IK: Gauss-Newton from ``q_start`` to the task in the identity metric, batched.
+             max_step=MAX_STEP, anchored=False, globalised=True):
+    """Local IK: Gauss-Newton from ``q_start`` to the task in the identity metric, batched.
 
     ``anchored=False`` (default): classic IK, each step the smallest joint change zeroing the
     linearised residual (``q <- q - J^+ r``, trust region and backtracking on ``|r|_1``) -- what a
@@ -417,12 +455,43 @@ def local_ik(task, X, q_start, steps=MAX_STEPS, tol=TOL, limits=None, rcond=1e-1
     the start on the constraint (the conditioning update with ``Sigma = I`` in joint space; e.g.
     a nearest demonstration's posture as the start). Returns ``(q_v, info)`` as
     :func:`gauss_newton`.
+
+    ``globalised=False``: exactly ``steps`` (>= 0) plain minimum-norm steps
+    ``q <- q - J(q)^+ r(q)`` (SVD pseudo-inverse, so a rank-deficient Jacobian gives the
+    minimum-norm step), each clipped to ``limits`` (default: the task's ``joint_limits`` if it
+    has them), no trust region, no backtracking, no stopping test: one FK + Jacobian evaluation
+    per step (the ``nearest+ik`` baselines' k steps; ``tol``, ``rcond``, ``max_step`` and
+    ``anchored`` unused). ``info`` then holds ``fk_evaluations`` and ``steps``.
     """
     q_start = as_float_array("q_start", q_start, ndim=2)
+    if not globalised:
+        return _plain_steps(task, q_start, X, steps, limits)
     q, info = gauss_newton(task, X, q_start, np.eye(task.n_links), steps=steps, tol=tol,
                            limits=limits, rcond=rcond, max_step=max_step, anchored=anchored)
     info.pop("Jty")
     return q, info
+
+
+def _plain_steps(task, q, X, n_steps, limits):
+    """``n_steps`` minimum-norm Gauss-Newton steps (:func:`local_ik` with ``globalised=False``)."""
+    q = np.array(q, dtype=float, copy=True)
+    X = np.asarray(X, dtype=float)
+    if q.ndim != 2 or X.ndim != 2 or q.shape[0] != X.shape[0]:
+        raise ValueError(f"q (N, n_links) and X (N, dim) must have the same N, got {q.shape} "
+                         f"and {X.shape}")
+    if isinstance(n_steps, bool) or not isinstance(n_steps, (int, np.integer)) or n_steps < 0:
+        raise ValueError(f"n_steps must be an integer >= 0, got {n_steps!r}")
+    if limits is None:
+        limits = getattr(task, "joint_limits", None)
+    for _ in range(int(n_steps)):
+        r, J = task.residual_and_jacobian(q, X)
+        J = np.broadcast_to(J, r.shape + (q.shape[1],))
+        step = np.einsum("nij,nj->ni", np.linalg.pinv(J), r)
+        q = q - step
+        if limits is not None:
+            q = np.clip(q, limits[0], limits[1])
+    n = q.shape[0]
+    return q, {"fk_evaluations": np.full(n, int(n_steps)), "steps": np.full(n, int(n_steps))}
 
 
 class ConditionedPredictor:
