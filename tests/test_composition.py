@@ -9,7 +9,7 @@ the same sets as the composition study's tiny run in tests/test_study.py."""
 import numpy as np
 import pytest
 
-from taskmp_drake import composition as C
+from taskmp_drake.study import composition_cell as C
 from taskmp_drake.evaluation import constraint_errors
 
 MODEL = {"ridge": 1e-6, "reg_covar": 3e-2, "standardize": True, "tol": 1e-4, "max_iter": 30, "n_init": 1}
@@ -36,9 +36,10 @@ def _cell(mode, M, variability=VARIABILITY, methods=None, n=N, K=2):
 
 def _refuse_combined_generation(monkeypatch, combined):
     """Every demonstration generator the loader can reach (``generate_demos`` as imported by
-    ``composition`` and by ``subtask_demos``) raises when asked for the combined task, whatever
+    ``study.data`` and by ``subtask_demos``) raises when asked for the combined task, whatever
     the cache holds: the guard sits on the call, not on the loader's ``kind``."""
     from taskmp_drake import demos, subtask_demos
+    from taskmp_drake.study import data
 
     real = demos.generate_demos
 
@@ -48,7 +49,7 @@ def _refuse_combined_generation(monkeypatch, combined):
             raise CombinedRefused(f"combined demonstrations of {name} were generated or read")
         return real(task, *args, **kwargs)
 
-    monkeypatch.setattr(C, "generate_demos", guarded)
+    monkeypatch.setattr(data, "generate_demos", guarded)
     monkeypatch.setattr(subtask_demos, "generate_demos", guarded)
 
 

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from taskmp_drake import composition as C
+from taskmp_drake.study import composition_cell as CC
 from taskmp_drake.study import ConfigError, get, make_config
 from taskmp_drake.study import composition as SC
 from taskmp_drake.study import tables
@@ -58,7 +59,7 @@ def test_cells_cover_the_grid_and_selection_cells_get_no_test_seed(monkeypatch):
     assert n_ref == len(SC.combined_tasks(cfg))  # one model-free unit per combined task
     assert len(final) == (n_units * len(cfg.components) + n_ref) * 2
     trained = [p for p in final if p["mode"] != "reference"]
-    assert all(p["splits"] == list(C.SPLITS) and p["model"]["reg_covar"] == 0.01 for p in trained)
+    assert all(p["splits"] == list(CC.SPLITS) and p["model"]["reg_covar"] == 0.01 for p in trained)
     assert all(p["conditioning"] == list(C.CONDITIONING) and p["optimality"] for p in final)
     s0, s1 = trained[0]["seeds"], trained[-1]["seeds"]
     flat = lambda s: [s["combined"], *s["sub"], s["gate"], s["model"], s["validation"], s["test"]]  # noqa: E731
@@ -68,7 +69,7 @@ def test_cells_cover_the_grid_and_selection_cells_get_no_test_seed(monkeypatch):
     assert ("combined", "task1", 2 * 50, s0["combined"]) in reqs
     assert ("reference", "task1", cfg.n_test, s0["test"]) in reqs
     # the package's seed lists are the trial seeds the cells use
-    assert cfg.seed_lists()["test"] == [C.trial_seeds(cfg.seed, t)["test"] for t in range(2)]
+    assert cfg.seed_lists()["test"] == [CC.trial_seeds(cfg.seed, t)["test"] for t in range(2)]
 
 
 def _rows():

@@ -707,7 +707,7 @@ COMPOSITION_TINY = dict(trials=1, n_factors=[2], variability=["hidden-label"],
 def composition_run(tmp_path_factory, composition_cache):
     """A tiny composition run (trial 0: the demonstration sets of tests/test_composition.py),
     recording every task sample and demonstration load while the selection runs."""
-    from taskmp_drake import composition as C
+    from taskmp_drake.study import composition_cell as C
     from taskmp_drake.study import selection
     from taskmp_drake.tasks import Task
 

@@ -6,13 +6,13 @@ of ``taskmp_drake.subtask_demos``, independent mode only; ``none`` otherwise) x 
 ``n_components`` x ``method`` (gate) x ``split`` x trial, at equal *total* demonstrations: the
 single TaskMP gets ``M n`` combined demonstrations (and ``M K`` components), each independent
 factor ``n`` of its own sub-task, the split product ``n`` combined ones shared by its factors
-(cells: :func:`taskmp_drake.composition.composition_cell`).
+(cells: :func:`taskmp_drake.study.composition_cell.composition_cell`).
 
 Protocol (the studies' shared one, :mod:`taskmp_drake.study`):
 
 * Seeds. Every trial has its own seeds for the combined training set, each sub-task set, the
   sampled combined tasks that label the gates, the model, the validation tasks and the test tasks
-  (``composition.trial_seeds``); ``config.json`` records the combined-training, validation and
+  (``composition_cell.trial_seeds``); ``config.json`` records the combined-training, validation and
   test seeds as the package's train / validation / test lists. Validation and test data are
   sampled combined tasks x, scored by the test cycle (forward kinematics of the predicted
   posture): no demonstration of them exists.
@@ -64,6 +64,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from taskmp_drake import composition as C, plotting
+from taskmp_drake.study import composition_cell as CC
 from taskmp_drake.study import data
 from taskmp_drake.study.config import ConfigError, StudyConfig, option
 from taskmp_drake.study.selection import Choice, candidates
@@ -76,8 +77,8 @@ NAME = "composition"
 #: Method of the selection rows (exhaustive FK-verified selection over the model's experts).
 SELECTION_METHOD = "best-pair"
 #: Gates reported beside the best non-oracle one (never chosen as it).
-BESIDE = ("verified", "gaussian+combined") + C.ORACLE_METHODS
-#: Most trials: ``composition.trial_seeds`` keeps the seeds of 50 trials per base seed disjoint.
+BESIDE = ("verified", "gaussian+combined") + CC.ORACLE_METHODS
+#: Most trials: ``composition_cell.trial_seeds`` keeps the seeds of 50 trials per base seed disjoint.
 MAX_TRIALS = 50
 
 
@@ -96,8 +97,8 @@ class Config(StudyConfig):
                                    "ints", minimum=2, metavar="N")
     variability: list = option(list(VARIABILITY), "sub-task demonstrator models of the "
                                "independent mode", "strs", choices=VARIABILITY)
-    modes: list = option(list(C.MODES), "training modes (reference: local IK and the full "
-                         "solver, no model)", "strs", choices=C.MODES)
+    modes: list = option(list(CC.MODES), "training modes (reference: local IK and the full "
+                         "solver, no model)", "strs", choices=CC.MODES)
     spatial_pose: bool = option(False, "also compose spatial-pose (iiwa14: position x "
                                 "orientation) beside n_factors' task1 / task3", "bool")
     conditioning: list = option(list(C.CONDITIONING), "conditioned variants of every gate "
@@ -112,12 +113,12 @@ class Config(StudyConfig):
                                          "prior is selected", "ints", minimum=1, metavar="K")
 
     def check(self):
-        bad = [m for m in self.n_factors if m not in C.COMBINED]
+        bad = [m for m in self.n_factors if m not in CC.COMBINED]
         if bad:
-            raise ConfigError("n_factors", f"expected some of {sorted(C.COMBINED)}, got {bad}")
+            raise ConfigError("n_factors", f"expected some of {sorted(CC.COMBINED)}, got {bad}")
         if self.trials > MAX_TRIALS:
             raise ConfigError("trials", f"expected at most {MAX_TRIALS} (seed blocks of "
-                                        f"composition.trial_seeds), got {self.trials}")
+                                        f"composition_cell.trial_seeds), got {self.trials}")
         if max(self.components) > min(self.n_per_primitive):
             raise ConfigError("components", f"up to {max(self.components)} exceed the smallest "
                                             f"training set ({min(self.n_per_primitive)} per "
@@ -136,15 +137,28 @@ class Config(StudyConfig):
     def seeds(self, trial):
         """The trial's seeds as the package reports them: ``train_seed`` is the combined
         training set's (the sub-task sets and the gate tasks have their own, see
-        ``composition.trial_seeds``)."""
-        s = C.trial_seeds(self.seed, trial)
+        ``composition_cell.trial_seeds``)."""
+        s = CC.trial_seeds(self.seed, trial)
         return {"train_seed": s["combined"], "validation_seed": s["validation"],
                 "test_seed": s["test"], "model_seed": s["model"]}
 
     def dataset_specs(self):
-        # combined, sub-task and reference sets (composition.make_loader), prepared by
-        # prepare_datasets
-        return []
+        """The combined-task sets as the runner prepares every study's, ``(task, n, seed,
+        split)``: the combined training sets (``train``) and the reference sets of the
+        validation and test points (the runner generates the test ones only after the
+        selection). The sub-task sets are no task's ``load_demos`` sets: the first cell that
+        reads one generates it (:func:`prepare_datasets` warms the cache with all of them)."""
+        n_max = max(self.n_per_primitive)
+        combined = {m for m, _ in variants(self)} & {"single", "split"}
+        out = []
+        for t in range(self.trials):
+            s = CC.trial_seeds(self.seed, t)
+            for name in combined_tasks(self):
+                if combined:
+                    out.append((name, len(SUB_TASKS[name]) * n_max, s["combined"], "train"))
+                out += [(name, self.n_validation, s["validation"], "validation"),
+                        (name, self.n_test, s["test"], "test")]
+        return list(dict.fromkeys(out))
 
 
 CHOICES = (Choice("reg_covar", "reg_covar_grid", SELECTION_METHOD),)
@@ -161,13 +175,13 @@ def variants(cfg):
 
 def combined_tasks(cfg):
     """The combined tasks of a configuration: task1 / task3 by ``n_factors``, then the extras."""
-    return [C.COMBINED[M] for M in cfg.n_factors] + (["spatial-pose"] if cfg.spatial_pose else [])
+    return [CC.COMBINED[M] for M in cfg.n_factors] + (["spatial-pose"] if cfg.spatial_pose else [])
 
 
 def unit_key(combined, mode, variability, n):
     """The selection unit's key, e.g. ``task3/independent/free-secondary-goal/200`` (``combined``
     a task name, or a number of factors for task1 / task3)."""
-    name = C.COMBINED[combined] if isinstance(combined, int) else combined
+    name = CC.COMBINED[combined] if isinstance(combined, int) else combined
     return f"{name}/{mode}/{variability}/{n}"
 
 
@@ -190,14 +204,13 @@ def reference_units(cfg):
 
 
 def dataset_requests(cfg, references=True):
-    """Every (kind, ...) the cells load, de-duplicated: generated in the parent before a sweep.
-    ``references=False``: without the reference sets of the validation and test points (the
-    selection cells read none; the test points' set is not even generated before the choice)."""
+    """Every (kind, ...) the cells load, de-duplicated. ``references=False``: without the
+    reference sets of the validation and test points (the selection cells read none)."""
     n_max = max(cfg.n_per_primitive)
     out = []
     trained = {m for m, _ in variants(cfg)}
     for t in range(cfg.trials):
-        s = C.trial_seeds(cfg.seed, t)
+        s = CC.trial_seeds(cfg.seed, t)
         for name in combined_tasks(cfg):
             M = len(SUB_TASKS[name])
             if trained & {"single", "split"}:
@@ -216,7 +229,7 @@ def prepare_datasets(cfg, cache_dir=None, progress=False, n_jobs=1, references=T
     from tqdm.auto import tqdm
 
     start = time.perf_counter()
-    load = C.make_loader(cache_dir, cfg.demo_options(), n_jobs=n_jobs)
+    load = CC.make_loader(cache_dir, cfg.demo_options(), n_jobs=n_jobs)
     for req in tqdm(dataset_requests(cfg, references), desc="datasets", unit="set",
                     disable=not progress):
         load(*req)
@@ -224,7 +237,7 @@ def prepare_datasets(cfg, cache_dir=None, progress=False, n_jobs=1, references=T
 
 
 def _cell(cfg, unit, trial, K, reg_covar, methods, splits):
-    s = C.trial_seeds(cfg.seed, trial)
+    s = CC.trial_seeds(cfg.seed, trial)
     seeds = {k: v for k, v in s.items() if k not in ("validation", "test") or k in splits}
     p = {"study": NAME, "task": unit["key"], "mode": unit["mode"], "combined": unit["combined"],
          "n_factors": unit["n_factors"], "variability": unit["variability"], "n": unit["n"],
@@ -251,10 +264,8 @@ def _selection_methods(mode):
 
 def selection_cells(cfg):
     """Per unit x prior x selection K x trial: fit on the training demonstrations, score
-    ``best-pair`` on the validation tasks (no test seed, no gate labels). The demonstration sets
-    are generated here, in the parent (not the reference sets: no test point exists yet)."""
-    prepare_datasets(cfg, cache_dir=data.current_cache_dir(), n_jobs=data.current_jobs(),
-                     references=False)
+    ``best-pair`` on the validation tasks (no test seed, no gate labels). Building the list
+    reads no data (the runner prepares :meth:`Config.dataset_specs`)."""
     return [_cell(cfg, u, t, K, v, _selection_methods(u["mode"]), ("validation",))
             for u in units(cfg) for v in candidates(cfg, CHOICES[0])
             for K in cfg.selection_components for t in range(cfg.trials)]
@@ -273,19 +284,18 @@ def selection_cell(p):
 
 
 def cells(cfg, chosen):
-    """The final cells (every split) at the chosen priors; demonstration sets prepared here."""
-    prepare_datasets(cfg, cache_dir=data.current_cache_dir(), n_jobs=data.current_jobs())
-    out = [_cell(cfg, u, t, K, chosen["reg_covar"][u["key"]], C.METHODS[u["mode"]], C.SPLITS)
+    """The final cells (every split) at the chosen priors (building the list reads no data)."""
+    out = [_cell(cfg, u, t, K, chosen["reg_covar"][u["key"]], CC.METHODS[u["mode"]], CC.SPLITS)
            for u in units(cfg) for K in cfg.components for t in range(cfg.trials)]
     # the model-free methods: one cell per combined task and trial (no K, no prior)
-    out += [_cell(cfg, u, t, 0, None, C.METHODS["reference"], ("validation", "test"))
+    out += [_cell(cfg, u, t, 0, None, CC.METHODS["reference"], ("validation", "test"))
             for u in reference_units(cfg) for t in range(cfg.trials)]
     return out
 
 
 def _run(p):
     t0 = time.process_time()
-    rows = C.composition_cell(p, C.make_loader(data.current_cache_dir(), p["demos"]))
+    rows = CC.composition_cell(p, CC.make_loader(data.current_cache_dir(), p["demos"]))
     cpu = time.process_time() - t0
     return [{**r, "task": p["task"], "reg_covar": p["reg_covar"], "cell_cpu_seconds": cpu}
             for r in rows]
@@ -304,7 +314,7 @@ def score_column(method):
     or model-free method (its task error sits at the solver's tolerance; the mean sees the
     tail of the per-point cost ratios, which the median does not), else ``mse``."""
     conditioned = C.base_method(method) != method or method.startswith("factor")
-    return "cost_ratio_mean" if conditioned or method in C.METHODS["reference"] else "mse"
+    return "cost_ratio_mean" if conditioned or method in CC.METHODS["reference"] else "mse"
 
 
 def converged_variants(cfg):
@@ -346,12 +356,12 @@ def select(rows, unit, methods, components, trials):
 
 def non_oracle(mode):
     """The gates of a mode that "best non-oracle" chooses among."""
-    return [m for m in C.METHODS[mode] if m not in BESIDE]
+    return [m for m in CC.METHODS[mode] if m not in BESIDE]
 
 
 def unit_methods(cfg, unit):
     """Every method a unit's final cells report (gates, their conditioned variants, factors)."""
-    out = C._methods_of(C.METHODS[unit["mode"]], cfg.conditioning)
+    out = CC._methods_of(CC.METHODS[unit["mode"]], cfg.conditioning)
     if cfg.factor_alone and unit["mode"] in ("split", "independent"):
         out += [C.FACTOR_ALONE.format(m=m) for m in range(unit["n_factors"])]
     return out
@@ -389,7 +399,7 @@ def selections(cfg, rows):
                          "per_method": {m: c for m, c in per.items() if c is not None}}
     for u in reference_units(cfg):
         mine = by_unit.get(u["key"], [])
-        per = {m: select(mine, u, [m], [0], cfg.trials) for m in C.METHODS["reference"]}
+        per = {m: select(mine, u, [m], [0], cfg.trials) for m in CC.METHODS["reference"]}
         out[u["key"]] = {"unit": u, "best": None, "best_conditioned": None,
                          "per_method": {m: c for m, c in per.items() if c is not None}}
     return out
@@ -397,16 +407,15 @@ def selections(cfg, rows):
 
 STAT_COLUMNS = [("trials", {}, "n"), ("mean [95 % CI]", {}, "mean_ci"), ("median", {}, "median"),
                 ("failed (> 10x median)", {}, "failure_rate")]
-#: Columns of the conditioning tables: medians over trials of per-trial values.
-OPTIMALITY_COLUMNS = [("trials", {}, "n", "solved"), ("solved (task MSE <= 1e-10)", {}, "median", "solved"),
-                      ("cost ratio: median", {}, "median", "cost_ratio_median"),
-                      ("cost ratio: 95th pct.", {}, "median", "cost_ratio_p95"),
-                      ("cost ratio: mean", {}, "median", "cost_ratio_mean"),
-                      ("branch ok", {}, "median", "branch_ok"),
-                      ("us / query", {}, "median", "us_per_query"),
-                      ("CPU us / query", {}, "median", "cpu_us_per_query"),
-                      ("FK / query", {}, "median", "fk_per_query"),
-                      ("test MSE", {}, "median", "mse")]
+#: Columns of the conditioning tables (label, per-trial column): medians over trials.
+OPTIMALITY_VALUES = (("solved (task MSE <= 1e-10)", "solved"),
+                     ("cost ratio: median", "cost_ratio_median"),
+                     ("cost ratio: 95th pct.", "cost_ratio_p95"),
+                     ("cost ratio: mean", "cost_ratio_mean"), ("branch ok", "branch_ok"),
+                     ("us / query (wall)", "us_per_query"), ("CPU us / query", "cpu_us_per_query"),
+                     ("FK / query", "fk_per_query"), ("test MSE", "mse"))
+OPTIMALITY_COLUMNS = [("trials", {}, "n", "solved")] + [
+    (label, {}, "median", col) for label, col in OPTIMALITY_VALUES]
 
 
 def _tables(cfg, sel):
