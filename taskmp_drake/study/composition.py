@@ -444,6 +444,10 @@ def _tables(cfg, sel):
             if u["combined"] != comb or (u["mode"] != "reference" and u["n"] != n_top):
                 continue
             label = "reference" if u["mode"] == "reference" else _label(u)
+            bc = e["best_conditioned"]
+            if bc:  # the conditioned composition of the claims, chosen on validation
+                rows.append((f"{label}: best conditioned = {bc['method']} "
+                             f"(K = {bc['n_components']})", _where(u, bc)))
             for m, c in e["per_method"].items():
                 if u["mode"] == "reference" or C.base_method(m) != m or m.startswith("factor") \
                         or (e["best"] and m == e["best"]["method"]):
