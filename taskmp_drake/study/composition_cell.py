@@ -174,7 +174,8 @@ def composition_cell(p, load):
         One per method x split (``train`` = the points the gates were labelled on / the model
         was trained on, ``validation``, ``test``) of the splits asked for. Every row has
         ``mse``, ``constraint_mse``, ``median_se``, ``solved`` (share of points with task
-        squared error <= :data:`SOLVED_TOL`), ``us_per_query`` and ``fk_per_query``; with
+        squared error <= ``study.evaluate.SOLVED_TOL``), ``us_per_query``,
+        ``cpu_us_per_query`` and ``fk_per_query``; with
         ``optimality`` the validation and test rows also ``cost_ratio_median``,
         ``cost_ratio_p95``, ``cost_ratio_mean`` and ``branch_ok`` (``taskmp_drake.optimality``).
     """
