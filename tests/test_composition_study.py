@@ -42,7 +42,15 @@ def test_config_presets_and_bad_options():
 
 
 def test_cells_cover_the_grid_and_selection_cells_get_no_test_seed(monkeypatch):
-    monkeypatch.setattr(SC, "prepare_datasets", lambda *a, **k: 0.0)  # no demonstrations here
+    from taskmp_drake import subtask_demos
+    from taskmp_drake.study import data
+
+    def refuse(*a, **k):
+        raise AssertionError("building a cell list read a demonstration set")
+
+    for mod, name in ((data, "generate_demos"), (subtask_demos, "subtask_demos"),
+                      (CC, "subtask_demos"), (CC, "load_demos"), (SC, "prepare_datasets")):
+        monkeypatch.setattr(mod, name, refuse)  # the lists are built without any data
     cfg = make_config("composition", quick=True, trials=2)
     n_units = len(cfg.n_factors) * (2 + len(cfg.variability)) * len(cfg.n_per_primitive)
     sel = SC.selection_cells(cfg)
@@ -68,6 +76,12 @@ def test_cells_cover_the_grid_and_selection_cells_get_no_test_seed(monkeypatch):
     assert len(reqs) == len(set(reqs))
     assert ("combined", "task1", 2 * 50, s0["combined"]) in reqs
     assert ("reference", "task1", cfg.n_test, s0["test"]) in reqs
+    # the runner prepares the combined and reference sets like every study's, by split
+    specs = cfg.dataset_specs()
+    assert ("task1", 2 * 50, s0["combined"], "train") in specs
+    assert ("task1", cfg.n_validation, s0["validation"], "validation") in specs
+    assert ("task1", cfg.n_test, s0["test"], "test") in specs
+    assert {(r[1], r[3]) for r in reqs if r[0] != "sub"} == {(sp[0], sp[2]) for sp in specs}
     # the package's seed lists are the trial seeds the cells use
     assert cfg.seed_lists()["test"] == [CC.trial_seeds(cfg.seed, t)["test"] for t in range(2)]
 
