@@ -137,7 +137,7 @@ def _reference_rows(p, load, task, data, refs, extras):
                              {split: X}, refs, extras)[0]
                 # its time per query is the solver's own (wall, when the set was generated)
                 r["us_per_query"] = 1e6 * float(ref.metadata["timings"]["per_demo"])
-                r["fk_per_query"] = float("nan")
+                r["cpu_us_per_query"] = r["fk_per_query"] = float("nan")  # not measured here
                 rows.append(r)
         else:
             raise ValueError(f"unknown reference method {method!r}")
