@@ -43,7 +43,8 @@ import numpy as np
 
 from taskmp_drake._checks import as_float_array, check_int, check_positive
 
-__all__ = ["condition", "local_ik", "gauss_newton", "ConditionedPredictor", "via_map"]
+__all__ = ["condition", "condition_candidates", "ranked_candidates", "local_ik", "gauss_newton",
+           "ConditionedPredictor", "via_map"]
 
 #: Default tolerance on the largest absolute residual row (metres / radians).
 TOL = 1e-7
@@ -60,6 +61,9 @@ HOLD_WEIGHT = 1e4
 #: Violation of a joint bound (rad) below which a joint is not held (the held rows are met in
 #: least squares, to about 1e-8).
 LIMIT_SLACK = 1e-7
+#: Largest absolute residual row of a conditioned candidate that counts as meeting the task
+#: (:func:`condition_candidates`; a task squared error of about 1e-12 per row).
+FEASIBLE_TOL = 1e-6
 
 
 def via_map(task, basis):
@@ -146,123 +150,161 @@ def gauss_newton(task, X, q_anchor, S, steps=MAX_STEPS, tol=TOL, R=0.0,
         checked); ``residual`` (n,): that row at the last check; ``active`` (n, n_links) bool:
         joints held at a bound.
     """
+    X, q_anchor, S, lim = _checked(task, X, q_anchor, S, steps, tol, R, limits)
+    steps = check_int("steps", steps, minimum=1)
+    n, nl = q_anchor.shape
+    st = {"q": q_anchor.copy(), "active": np.zeros((n, nl), dtype=bool),
+          "bound": np.zeros((n, nl)), "fk": np.ones(n, dtype=int),
+          "steps": np.zeros(n, dtype=int), "converged": np.zeros(n, dtype=bool),
+          "resid": np.full(n, np.inf),
+          "G": np.zeros((n, nl)),  # q = q_anchor + S G
+          "nu": np.zeros(n),  # penalty of the merit function
+          "last_change": np.zeros(n)}  # largest joint change of the last accepted step
+    q = st["q"]
+    r_all, J_all = task.residual_and_jacobian(q, X)
+    st["r"], st["J"] = r_all.copy(), np.array(J_all)
+    todo = np.arange(n)
+    for it in range(steps):
+        todo = _unconverged(st, todo, lim, tol, step_tol, anchored)
+        if todo.size == 0:
+            break
+        St = S[todo]
+        g, y, alpha = _held_step(st, todo, q_anchor, St, lim, R, rcond, max_step, anchored)
+        st["steps"][todo] += 1
+        if it == steps - 1:  # the last step allowed: taken, not evaluated
+            G = st["G"]
+            G[todo] = (1.0 - alpha[:, None]) * G[todo] + alpha[:, None] * g
+            q[todo] = q_anchor[todo] + np.einsum("tij,tj->ti", St, G[todo])
+            break
+        _backtrack(task, X, st, todo, q_anchor, St, g, y, alpha, lim, rcond, anchored)
+    return q, {"Jty": st["G"], "fk_evaluations": st["fk"], "steps": st["steps"],
+               "converged": st["converged"], "residual": st["resid"], "active": st["active"]}
+
+
+def _checked(task, X, q_anchor, S, steps, tol, R, limits):
+    """Checked inputs of :func:`gauss_newton`: X, q_anchor, S (n, nl, nl) and the limits."""
     X = as_float_array("X", X, ndim=2, shape=(None, task.dim))
     n, nl = X.shape[0], task.n_links
     q_anchor = as_float_array("q_anchor", q_anchor, shape=(n, nl))
-    q = q_anchor.copy()
     S = as_float_array("S", S)
     if S.shape == (nl, nl):
         S = np.broadcast_to(S, (n, nl, nl))
     if S.shape != (n, nl, nl):
         raise ValueError(f"S must have shape ({nl}, {nl}) or ({n}, {nl}, {nl}), got {S.shape}")
-    steps = check_int("steps", steps, minimum=1)
-    tol = check_positive("tol", tol, allow_zero=True)
-    R = check_positive("R", R, allow_zero=True)
+    check_int("steps", steps, minimum=1)
+    check_positive("tol", tol, allow_zero=True)
+    check_positive("R", R, allow_zero=True)
+    lim = None
     if limits is not None:
-        lo, hi = (as_float_array("limits", a, shape=(nl,)) for a in limits)
-        if np.any(lo > hi):
+        lim = tuple(as_float_array("limits", a, shape=(nl,)) for a in limits)
+        if np.any(lim[0] > lim[1]):
             raise ValueError("limits must have lo <= hi")
-    active = np.zeros((n, nl), dtype=bool)
-    bound = np.zeros((n, nl))
-    fk = np.ones(n, dtype=int)
-    n_steps = np.zeros(n, dtype=int)
-    converged = np.zeros(n, dtype=bool)
-    resid = np.full(n, np.inf)
-    G = np.zeros((n, nl))  # q = q_anchor + S G
-    nu = np.zeros(n)  # penalty of the merit function
-    last_change = np.zeros(n)  # largest joint change of the last accepted step
-    r_all, J_all = task.residual_and_jacobian(q, X)
-    r_all, J_all = r_all.copy(), np.array(J_all)
-    todo = np.arange(n)
-    for it in range(steps):
-        worst = np.abs(r_all[todo]).max(axis=1)
-        if limits is not None:
-            held = np.where(active[todo], q[todo] - bound[todo], 0.0)
-            worst = np.maximum(worst, np.abs(held).max(axis=1))
-        resid[todo] = worst
-        # anchored: feasible and the last step short (the tangential part of the anchored
-        # iteration converges linearly, after feasibility)
-        done = (worst <= tol) & ((last_change[todo] <= step_tol) if anchored else True)
-        converged[todo[done]] = True
-        todo = todo[~done]
-        if todo.size == 0:
+    return X, q_anchor, S, lim
+
+
+def _unconverged(st, todo, lim, tol, step_tol, anchored):
+    """Check the queries still iterating at their current linearisation; the rest of them."""
+    q, active, bound = st["q"], st["active"], st["bound"]
+    worst = np.abs(st["r"][todo]).max(axis=1)
+    if lim is not None:
+        held = np.where(active[todo], q[todo] - bound[todo], 0.0)
+        worst = np.maximum(worst, np.abs(held).max(axis=1))
+    st["resid"][todo] = worst
+    # anchored: feasible and the last step short (the tangential part of the anchored
+    # iteration converges linearly, after feasibility)
+    done = (worst <= tol) & ((st["last_change"][todo] <= step_tol) if anchored else True)
+    st["converged"][todo[done]] = True
+    return todo[~done]
+
+
+def _held_step(st, todo, q_anchor, St, lim, R, rcond, max_step, anchored):
+    """One full step of the queries ``todo`` at their linearisation, shortened to ``max_step``,
+    with the joints it would take out of their bounds held (re-solved without FK until none
+    leaves); returns (g, y, alpha): the step as a new G, its multipliers and its length."""
+    q, active, bound, G = st["q"], st["active"], st["bound"], st["G"]
+    r, J = st["r"][todo], st["J"][todo]
+    nl = q.shape[1]
+    if lim is not None:  # the held set is rebuilt at every linearisation
+        active[todo] = False
+    for _ in range(nl + 1 if lim is not None else 1):
+        dq = q[todo] - q_anchor[todo] if anchored else np.zeros((todo.size, nl))
+        g, y = _step(J, r, St, dq, R, rcond,
+                     None if lim is None else (active[todo], q[todo] - bound[todo]))
+        y = y[:, : r.shape[1]]
+        if not anchored:  # the step from the current point, as a change of G
+            g = G[todo] + g
+        q_new = q_anchor[todo] + np.einsum("tij,tj->ti", St, g)
+        # trust region: a step longer than max_step (largest joint change) is shortened
+        change = np.abs(q_new - q[todo]).max(axis=1)
+        alpha = np.minimum(1.0, max_step / np.maximum(change, 1e-300))
+        if lim is None:
             break
-        r, J, St = r_all[todo], J_all[todo], S[todo]
-        if limits is not None:  # the held set is rebuilt at every linearisation
-            active[todo] = False
-        for _ in range(nl + 1 if limits is not None else 1):
-            dq = q[todo] - q_anchor[todo] if anchored else np.zeros((todo.size, nl))
-            g, y = _step(J, r, St, dq, R, rcond,
-                         None if limits is None else (active[todo], q[todo] - bound[todo]))
-            y = y[:, : r.shape[1]]
-            if not anchored:  # the step from the current point, as a change of G
-                g = G[todo] + g
-            q_new = q_anchor[todo] + np.einsum("tij,tj->ti", St, g)
-            # trust region: a step longer than max_step (largest joint change) is shortened
-            change = np.abs(q_new - q[todo]).max(axis=1)
-            alpha = np.minimum(1.0, max_step / np.maximum(change, 1e-300))
-            if limits is None:
-                break
-            # a joint the (shortened) step takes out of its bounds is held at the bound for this
-            # step; the step is re-solved at the same linearisation (no FK) until none leaves
-            q_try = q[todo] + alpha[:, None] * (q_new - q[todo])
-            newly = ((q_try < lo - LIMIT_SLACK) | (q_try > hi + LIMIT_SLACK)) & ~active[todo]
-            if not newly.any():
-                break
-            bound[todo] = np.where(newly, np.clip(q_try, lo, hi), bound[todo])
-            active[todo] |= newly
-        n_steps[todo] += 1
-        if it == steps - 1:  # the last step allowed: taken, not evaluated
-            G[todo] = (1.0 - alpha[:, None]) * G[todo] + alpha[:, None] * g
-            q[todo] = q_anchor[todo] + np.einsum("tij,tj->ti", St, G[todo])
+        # a joint the (shortened) step takes out of its bounds is held at the bound for this
+        # step; the step is re-solved at the same linearisation (no FK) until none leaves
+        q_try = q[todo] + alpha[:, None] * (q_new - q[todo])
+        newly = ((q_try < lim[0] - LIMIT_SLACK) | (q_try > lim[1] + LIMIT_SLACK)) & ~active[todo]
+        if not newly.any():
             break
-        # backtracking on the l1 merit of the constrained problem, phi = 1/2 G^T S G + nu |r|_1
-        # (G^T S G is the squared distance to the anchor in the metric S^-1, also for a rank-
-        # deficient S); nu above the step's multipliers |y| makes the Gauss-Newton (SQP) step a
-        # descent direction. The accepted point's FK is the next linearisation.
-        if anchored:
-            nu[todo] = np.maximum(nu[todo], 2.0 * np.abs(y).max(axis=1) + 1e-8)
-        else:
-            nu[todo] = 1.0
-        dist = 1.0 if anchored else 0.0
-        phi0 = _merit(G[todo], St, r, nu[todo], dist)
-        pending = np.arange(todo.size)
-        for bt in range(MAX_BACKTRACKS + 1):
-            rows = todo[pending]
-            a = alpha[pending, None]
-            Gc = (1.0 - a) * G[rows] + a * g[pending]
-            qc = q_anchor[rows] + np.einsum("tij,tj->ti", St[pending], Gc)
-            rc, Jc = task.residual_and_jacobian(qc, X[rows], check=False)
-            rc, Jc = np.array(rc), np.array(Jc)
-            fk[rows] += 1
-            ok = ((_merit(Gc, St[pending], rc, nu[rows], dist) < phi0[pending])
-                  | (bt == MAX_BACKTRACKS))
-            if bt == 0 and not ok.all():
-                # second-order correction of a rejected full step (the Maratos effect near the
-                # constraint): a restoration step from the trial point with the same Jacobian
-                bad = ~ok
-                Jb, Sb = J[pending[bad]], St[pending[bad]]
-                Mb = Jb @ Sb @ np.swapaxes(Jb, 1, 2)
-                corr = np.einsum("tji,tj->ti", Jb, _pinv_solve(Mb, -rc[bad], rcond))
-                Gs = Gc[bad] + corr
-                qs = q_anchor[rows[bad]] + np.einsum("tij,tj->ti", Sb, Gs)
-                rs, Js = task.residual_and_jacobian(qs, X[rows[bad]], check=False)
-                fk[rows[bad]] += 1
-                good = _merit(Gs, Sb, rs, nu[rows[bad]], dist) < phi0[pending[bad]]
-                if limits is not None:  # a correction may not leave the bounds
-                    good &= np.all((qs >= lo - LIMIT_SLACK) & (qs <= hi + LIMIT_SLACK), axis=1)
-                idx = np.flatnonzero(bad)[good]
-                Gc[idx], qc[idx], rc[idx], Jc[idx] = Gs[good], qs[good], rs[good], Js[good]
-                ok[idx] = True
-            acc = rows[ok]
-            last_change[acc] = np.abs(qc[ok] - q[acc]).max(axis=1)
-            G[acc], q[acc], r_all[acc], J_all[acc] = Gc[ok], qc[ok], rc[ok], Jc[ok]
-            pending = pending[~ok]
-            alpha[pending] *= 0.5
-            if pending.size == 0:
-                break
-    return q, {"Jty": G, "fk_evaluations": fk, "steps": n_steps, "converged": converged,
-               "residual": resid, "active": active}
+        bound[todo] = np.where(newly, np.clip(q_try, lim[0], lim[1]), bound[todo])
+        active[todo] |= newly
+    return g, y, alpha
+
+
+def _backtrack(task, X, st, todo, q_anchor, St, g, y, alpha, lim, rcond, anchored):
+    """Backtracking on the l1 merit of the constrained problem, phi = 1/2 G^T S G + nu |r|_1
+    (G^T S G is the squared distance to the anchor in the metric S^-1, also for a rank-
+    deficient S); nu above the step's multipliers |y| makes the Gauss-Newton (SQP) step a
+    descent direction. The accepted point's FK is the next linearisation."""
+    q, G, nu, fk = st["q"], st["G"], st["nu"], st["fk"]
+    r, J = st["r"][todo], st["J"][todo]
+    if anchored:
+        nu[todo] = np.maximum(nu[todo], 2.0 * np.abs(y).max(axis=1) + 1e-8)
+    else:
+        nu[todo] = 1.0
+    dist = 1.0 if anchored else 0.0
+    phi0 = _merit(G[todo], St, r, nu[todo], dist)
+    pending = np.arange(todo.size)
+    for bt in range(MAX_BACKTRACKS + 1):
+        rows = todo[pending]
+        a = alpha[pending, None]
+        Gc = (1.0 - a) * G[rows] + a * g[pending]
+        qc = q_anchor[rows] + np.einsum("tij,tj->ti", St[pending], Gc)
+        rc, Jc = task.residual_and_jacobian(qc, X[rows], check=False)
+        rc, Jc = np.array(rc), np.array(Jc)
+        fk[rows] += 1
+        ok = ((_merit(Gc, St[pending], rc, nu[rows], dist) < phi0[pending])
+              | (bt == MAX_BACKTRACKS))
+        if bt == 0 and not ok.all():
+            _second_order_correction(task, X, st, rows, pending, ok, J, St, q_anchor, Gc, qc,
+                                     rc, Jc, phi0, dist, lim, rcond)
+        acc = rows[ok]
+        st["last_change"][acc] = np.abs(qc[ok] - q[acc]).max(axis=1)
+        G[acc], q[acc], st["r"][acc], st["J"][acc] = Gc[ok], qc[ok], rc[ok], Jc[ok]
+        pending = pending[~ok]
+        alpha[pending] *= 0.5
+        if pending.size == 0:
+            break
+
+
+def _second_order_correction(task, X, st, rows, pending, ok, J, St, q_anchor, Gc, qc, rc, Jc,
+                             phi0, dist, lim, rcond):
+    """Second-order correction of a rejected full step (the Maratos effect near the
+    constraint): a restoration step from the trial point with the same Jacobian; an accepted
+    correction replaces the trial point in place (``Gc``, ``qc``, ``rc``, ``Jc``, ``ok``)."""
+    bad = ~ok
+    Jb, Sb = J[pending[bad]], St[pending[bad]]
+    Mb = Jb @ Sb @ np.swapaxes(Jb, 1, 2)
+    corr = np.einsum("tji,tj->ti", Jb, _pinv_solve(Mb, -rc[bad], rcond))
+    Gs = Gc[bad] + corr
+    qs = q_anchor[rows[bad]] + np.einsum("tij,tj->ti", Sb, Gs)
+    rs, Js = task.residual_and_jacobian(qs, X[rows[bad]], check=False)
+    st["fk"][rows[bad]] += 1
+    good = _merit(Gs, Sb, rs, st["nu"][rows[bad]], dist) < phi0[pending[bad]]
+    if lim is not None:  # a correction may not leave the bounds
+        good &= np.all((qs >= lim[0] - LIMIT_SLACK) & (qs <= lim[1] + LIMIT_SLACK), axis=1)
+    idx = np.flatnonzero(bad)[good]
+    Gc[idx], qc[idx], rc[idx], Jc[idx] = Gs[good], qs[good], rs[good], Js[good]
+    ok[idx] = True
 
 
 def condition(task, basis, mean, cov, X, steps=MAX_STEPS, tol=TOL, R=0.0, limits=None,
@@ -323,9 +365,89 @@ def condition(task, basis, mean, cov, X, steps=MAX_STEPS, tol=TOL, R=0.0, limits
     return W, info
 
 
+def ranked_candidates(gate, X, m):
+    """A gate's ``m`` best candidates per query, (n, m) ints, best first (query-time only).
+
+    Gates with test-cycle ``errors(X)`` (the oracle) rank by them; a gate with ``candidates(X)``
+    (the verified gate) puts its choice first and then its inner gate's order; every other gate
+    ranks by ``log_pair_proba`` (ties: the lower index first).
+    """
+    X = np.asarray(X, dtype=float)
+    if hasattr(gate, "errors"):
+        return np.argsort(np.asarray(gate.errors(X)), axis=1, kind="stable")[:, :m]
+    if hasattr(gate, "candidates"):
+        cand = np.asarray(gate.candidates(X))
+        first = np.asarray(gate.choose(X))[:, None]
+        rest = np.where(cand == first, np.iinfo(int).max, cand)  # drop the choice from the rest
+        order = np.argsort(rest == np.iinfo(int).max, axis=1, kind="stable")
+        rest = np.take_along_axis(cand, order, axis=1)[:, : cand.shape[1] - 1]
+        return np.concatenate([first, rest], axis=1)[:, :m]
+    lp = np.asarray(gate.log_pair_proba(X))
+    return np.argsort(-lp, axis=1, kind="stable")[:, :m]
+
+
+def condition_candidates(task, basis, means, cov, X, cov_index, feasible_tol=FEASIBLE_TOL,
+                         **options):
+    """Condition m candidate Gaussians per query and keep the cheapest that meets the task.
+
+    Every candidate (e.g. a gate's m most probable tuples, :func:`ranked_candidates`) is
+    conditioned by :func:`condition` (one batch of n m queries); a candidate *meets the task*
+    when the largest absolute residual row of its conditioned via posture is <= ``feasible_tol``
+    (one FK evaluation per candidate, counted). Among those, the one with the lowest trajectory
+    cost ``int |q''|^2 dt`` (:func:`taskmp_drake.optimality.trajectory_cost`: the prediction's
+    own cost, no reference needed) is kept; a query none of whose candidates meets the task keeps
+    the one with the smallest residual. Ties: the earlier candidate.
+
+    Parameters
+    ----------
+    task, basis
+    means : ndarray, shape (n, m, dw)
+    cov : ndarray, shape (P, dw, dw)
+    X : ndarray, shape (n, dim)
+    cov_index : ndarray of int, shape (n, m)
+        Row of ``cov`` of every candidate.
+    feasible_tol : float
+    **options
+        Passed to :func:`condition` (``steps``, ``tol``, ``R``, ``limits``, ``rcond``,
+        ``max_step``).
+
+    Returns
+    -------
+    W : ndarray, shape (n, dw)
+    info : dict
+        ``fk_evaluations`` (n,): the candidates' conditioning plus one check each;
+        ``candidate`` (n,): the position of the kept candidate; ``choice`` (n,): its row of
+        ``cov``; ``feasible`` (n,) bool: it meets the task; ``cost`` (n, m): every candidate's
+        trajectory cost.
+    """
+    from taskmp_drake.optimality import trajectory_cost
+
+    means = as_float_array("means", means, ndim=3)
+    n, m, dw = means.shape
+    X = as_float_array("X", X, ndim=2, shape=(n, task.dim))
+    cov_index = np.asarray(cov_index)
+    if cov_index.shape != (n, m):
+        raise ValueError(f"cov_index must have shape ({n}, {m}), got {cov_index.shape}")
+    feasible_tol = check_positive("feasible_tol", feasible_tol)
+    Xr = np.repeat(X, m, axis=0)
+    W, info = condition(task, basis, means.reshape(n * m, dw), cov, Xr,
+                        cov_index=cov_index.reshape(-1), **options)
+    q = W @ via_map(task, basis).T
+    resid = np.abs(task.residual(q, Xr)).max(axis=1).reshape(n, m)
+    cost = trajectory_cost(basis, W, task.n_links).reshape(n, m)
+    ok = resid <= feasible_tol
+    key = np.where(ok, cost, np.inf)
+    pick = np.where(ok.any(axis=1), np.argmin(key, axis=1), np.argmin(resid, axis=1))
+    rows = np.arange(n)
+    fk = info["fk_evaluations"].reshape(n, m).sum(axis=1) + m
+    return W.reshape(n, m, dw)[rows, pick], {
+        "fk_evaluations": fk, "candidate": pick, "choice": cov_index[rows, pick],
+        "feasible": ok[rows, pick], "cost": cost}
+
+
 def local_ik(task, X, q_start, steps=MAX_STEPS, tol=TOL, limits=None, rcond=1e-12,
-             max_step=MAX_STEP, anchored=False):
-    """Plain local IK: Gauss-Newton from ``q_start`` to the task in the identity metric, batched.
+             max_step=MAX_STEP, anchored=False, globalised=True):
+    """Local IK: Gauss-Newton from ``q_start`` to the task in the identity metric, batched.
 
     ``anchored=False`` (default): classic IK, each step the smallest joint change zeroing the
     linearised residual (``q <- q - J^+ r``, trust region and backtracking on ``|r|_1``) -- what a
@@ -333,12 +455,43 @@ def local_ik(task, X, q_start, steps=MAX_STEPS, tol=TOL, limits=None, rcond=1e-1
     the start on the constraint (the conditioning update with ``Sigma = I`` in joint space; e.g.
     a nearest demonstration's posture as the start). Returns ``(q_v, info)`` as
     :func:`gauss_newton`.
+
+    ``globalised=False``: exactly ``steps`` (>= 0) plain minimum-norm steps
+    ``q <- q - J(q)^+ r(q)`` (SVD pseudo-inverse, so a rank-deficient Jacobian gives the
+    minimum-norm step), each clipped to ``limits`` (default: the task's ``joint_limits`` if it
+    has them), no trust region, no backtracking, no stopping test: one FK + Jacobian evaluation
+    per step (the ``nearest+ik`` baselines' k steps; ``tol``, ``rcond``, ``max_step`` and
+    ``anchored`` unused). ``info`` then holds ``fk_evaluations`` and ``steps``.
     """
     q_start = as_float_array("q_start", q_start, ndim=2)
+    if not globalised:
+        return _plain_steps(task, q_start, X, steps, limits)
     q, info = gauss_newton(task, X, q_start, np.eye(task.n_links), steps=steps, tol=tol,
                            limits=limits, rcond=rcond, max_step=max_step, anchored=anchored)
     info.pop("Jty")
     return q, info
+
+
+def _plain_steps(task, q, X, n_steps, limits):
+    """``n_steps`` minimum-norm Gauss-Newton steps (:func:`local_ik` with ``globalised=False``)."""
+    q = np.array(q, dtype=float, copy=True)
+    X = np.asarray(X, dtype=float)
+    if q.ndim != 2 or X.ndim != 2 or q.shape[0] != X.shape[0]:
+        raise ValueError(f"q (N, n_links) and X (N, dim) must have the same N, got {q.shape} "
+                         f"and {X.shape}")
+    if isinstance(n_steps, bool) or not isinstance(n_steps, (int, np.integer)) or n_steps < 0:
+        raise ValueError(f"n_steps must be an integer >= 0, got {n_steps!r}")
+    if limits is None:
+        limits = getattr(task, "joint_limits", None)
+    for _ in range(int(n_steps)):
+        r, J = task.residual_and_jacobian(q, X)
+        J = np.broadcast_to(J, r.shape + (q.shape[1],))
+        step = np.einsum("nij,nj->ni", np.linalg.pinv(J), r)
+        q = q - step
+        if limits is not None:
+            q = np.clip(q, limits[0], limits[1])
+    n = q.shape[0]
+    return q, {"fk_evaluations": np.full(n, int(n_steps)), "steps": np.full(n, int(n_steps))}
 
 
 class ConditionedPredictor:
@@ -352,16 +505,27 @@ class ConditionedPredictor:
     task, basis
     steps, tol, R, limits
         As in :func:`condition`.
+    n_candidates : int, default 1
+        1: condition the gate's choice. m > 1: condition the gate's m best candidates
+        (:func:`ranked_candidates`) and keep the cheapest that meets the task
+        (:func:`condition_candidates`).
     """
 
     def __init__(self, source, gate, task, basis, steps=MAX_STEPS, tol=TOL, R=0.0, limits=None,
-                 max_step=MAX_STEP):
+                 max_step=MAX_STEP, n_candidates=1):
         self.source, self.gate, self.task, self.basis = source, gate, task, basis
         self.steps, self.tol, self.R, self.limits, self.max_step = steps, tol, R, limits, max_step
+        self.n_candidates = check_int("n_candidates", n_candidates, minimum=1)
 
     def predict(self, X, return_info=False):
-        choice = np.asarray(self.gate.choose(X))
-        W, info = condition(self.task, self.basis, self.source.pair_means(X, choice),
-                            self.source.covariances_, X, steps=self.steps, tol=self.tol, R=self.R,
-                            limits=self.limits, cov_index=choice, max_step=self.max_step)
+        opts = dict(steps=self.steps, tol=self.tol, R=self.R, limits=self.limits,
+                    max_step=self.max_step)
+        if self.n_candidates == 1:
+            choice = np.asarray(self.gate.choose(X))
+            W, info = condition(self.task, self.basis, self.source.pair_means(X, choice),
+                                self.source.covariances_, X, cov_index=choice, **opts)
+        else:
+            cand = ranked_candidates(self.gate, X, self.n_candidates)
+            W, info = condition_candidates(self.task, self.basis, self.source.pair_means(X, cand),
+                                           self.source.covariances_, X, cand, **opts)
         return (W, info) if return_info else W

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from taskmp_drake import composition as C
+from taskmp_drake.study import composition_cell as CC
 from taskmp_drake.study import ConfigError, get, make_config
 from taskmp_drake.study import composition as SC
 from taskmp_drake.study import tables
@@ -41,7 +42,15 @@ def test_config_presets_and_bad_options():
 
 
 def test_cells_cover_the_grid_and_selection_cells_get_no_test_seed(monkeypatch):
-    monkeypatch.setattr(SC, "prepare_datasets", lambda *a, **k: 0.0)  # no demonstrations here
+    from taskmp_drake import subtask_demos
+    from taskmp_drake.study import data
+
+    def refuse(*a, **k):
+        raise AssertionError("building a cell list read a demonstration set")
+
+    for mod, name in ((data, "generate_demos"), (subtask_demos, "subtask_demos"),
+                      (CC, "subtask_demos"), (CC, "load_demos"), (SC, "prepare_datasets")):
+        monkeypatch.setattr(mod, name, refuse)  # the lists are built without any data
     cfg = make_config("composition", quick=True, trials=2)
     n_units = len(cfg.n_factors) * (2 + len(cfg.variability)) * len(cfg.n_per_primitive)
     sel = SC.selection_cells(cfg)
@@ -58,7 +67,7 @@ def test_cells_cover_the_grid_and_selection_cells_get_no_test_seed(monkeypatch):
     assert n_ref == len(SC.combined_tasks(cfg))  # one model-free unit per combined task
     assert len(final) == (n_units * len(cfg.components) + n_ref) * 2
     trained = [p for p in final if p["mode"] != "reference"]
-    assert all(p["splits"] == list(C.SPLITS) and p["model"]["reg_covar"] == 0.01 for p in trained)
+    assert all(p["splits"] == list(CC.SPLITS) and p["model"]["reg_covar"] == 0.01 for p in trained)
     assert all(p["conditioning"] == list(C.CONDITIONING) and p["optimality"] for p in final)
     s0, s1 = trained[0]["seeds"], trained[-1]["seeds"]
     flat = lambda s: [s["combined"], *s["sub"], s["gate"], s["model"], s["validation"], s["test"]]  # noqa: E731
@@ -67,8 +76,14 @@ def test_cells_cover_the_grid_and_selection_cells_get_no_test_seed(monkeypatch):
     assert len(reqs) == len(set(reqs))
     assert ("combined", "task1", 2 * 50, s0["combined"]) in reqs
     assert ("reference", "task1", cfg.n_test, s0["test"]) in reqs
+    # the runner prepares the combined and reference sets like every study's, by split
+    specs = cfg.dataset_specs()
+    assert ("task1", 2 * 50, s0["combined"], "train") in specs
+    assert ("task1", cfg.n_validation, s0["validation"], "validation") in specs
+    assert ("task1", cfg.n_test, s0["test"], "test") in specs
+    assert {(r[1], r[3]) for r in reqs if r[0] != "sub"} == {(sp[0], sp[2]) for sp in specs}
     # the package's seed lists are the trial seeds the cells use
-    assert cfg.seed_lists()["test"] == [C.trial_seeds(cfg.seed, t)["test"] for t in range(2)]
+    assert cfg.seed_lists()["test"] == [CC.trial_seeds(cfg.seed, t)["test"] for t in range(2)]
 
 
 def _rows():
@@ -103,17 +118,21 @@ def test_gate_and_k_chosen_on_validation_only():
     assert "gaussian+combined" not in SC.non_oracle("independent")
 
 
-def test_conditioned_methods_are_chosen_by_the_validation_cost_ratio():
-    """A conditioned variant's K is chosen by its validation cost ratio, not its MSE (which sits
-    at the solver's tolerance): K = 3 has the lower MSE, K = 2 the lower cost ratio."""
+def test_conditioned_methods_are_chosen_by_the_validation_mean_cost_ratio():
+    """A conditioned variant's K is chosen by its validation mean cost ratio, not its MSE (which
+    sits at the solver's tolerance) nor its median (blind to the tail): K = 3 has the lower MSE
+    and the lower median, K = 2 the lower mean."""
     unit = {"combined": "task1", "mode": "split", "variability": "none", "n_per_primitive": 50}
     rows = [{**unit, "method": "knn+cond", "n_components": K, "split": "validation", "trial": t,
-             "mse": mse, "cost_ratio_median": cr}
-            for t in range(2) for K, mse, cr in ((2, 1e-20, 1.01), (3, 1e-25, 1.2))]
+             "mse": mse, "cost_ratio_median": med, "cost_ratio_mean": mean}
+            for t in range(2) for K, mse, med, mean in ((2, 1e-20, 1.01, 1.02),
+                                                        (3, 1e-25, 1.0, 1.2))]
     u = {"combined": "task1", "mode": "split", "variability": "none", "n": 50}
-    assert SC.score_column("knn+cond") == "cost_ratio_median" and SC.score_column("knn") == "mse"
-    assert SC.score_column("factor0+cond") == "cost_ratio_median"
+    assert SC.score_column("knn+cond") == "cost_ratio_mean" and SC.score_column("knn") == "mse"
+    assert SC.score_column("factor0+cond") == "cost_ratio_mean"
+    assert SC.score_column("knn+cond-top3") == "cost_ratio_mean"
     assert SC.select(rows, u, ["knn+cond"], [2, 3], 2)["n_components"] == 2
+    assert C.base_method("knn+cond-top3") == "knn"
     assert C.base_method("knn+cond2") == "knn" and C.base_method("knn") == "knn"
 
 
