@@ -25,6 +25,9 @@ e.g. ``--task task1-yee --nominal 0.3``); every start is then ``q_ref + s``.
 previous version's ``q_v``, saved from a run of ``generate_demos(task, n, seed)``): its misses
 against the same independent starts are counted too.
 
+The independent solve is :func:`independent_best` (also the reference of
+``benchmarks/start_count_check.py``, which compares start counts on held-out seeds).
+
 Run:  .venv/bin/python benchmarks/global_check.py --task task1 --method both --extra 512 --n 300
 """
 
@@ -51,6 +54,37 @@ def _gauss_newton(task, X, Q, R, iters=60, max_step=0.5):
     return Q
 
 
+def independent_best(task, X, q_ref, extra, seed, method="both", chunk=25, limits=None):
+    """Lowest feasible local-minimum cost ``|q - q_ref|`` per demo from ``extra`` independent
+    random starts (seed ``[seed, 424242]``, scales 0.2, 0.5, 1, 2 rad, no warm starts) solved by
+    ``method`` (module docstring); returns ``(best (N,), local minima found)``."""
+    from taskmp_drake.demos import solve_min_norm
+
+    n = len(X)
+    rng = np.random.default_rng([seed, 424242])
+    scales = np.resize([0.2, 0.5, 1.0, 2.0], extra)
+    S = rng.standard_normal((extra, task.n_links)) * scales[:, None]
+    best = np.full(n, np.inf)
+    n_ok = 0
+    for i in range(0, n, chunk):
+        sub = X[i : i + chunk]
+        XX, RR = np.repeat(sub, extra, 0), np.repeat(q_ref[i : i + chunk], extra, 0)
+        S0 = np.tile(S, (len(sub), 1)) + RR
+        for m in (("newton", "gn") if method == "both" else (method,)):
+            if m == "gn":
+                res = solve_min_norm(task, XX, _gauss_newton(task, XX, S0, RR), q_ref=RR, max_iter=10)
+            else:
+                res = solve_min_norm(task, XX, S0, q_ref=RR)
+            ok = res["local_min"]
+            if limits is not None:
+                ok &= np.all((res["q"] >= limits[0]) & (res["q"] <= limits[1]), axis=1)
+            n_ok += int(ok.sum())
+            norms = np.where(ok, np.linalg.norm(res["q"] - RR, axis=1), np.inf)
+            best[i : i + chunk] = np.minimum(best[i : i + chunk],
+                                             norms.reshape(len(sub), extra).min(axis=1))
+    return best, n_ok
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--task", default="task1")
@@ -74,7 +108,7 @@ def main(argv=None):
                              "sub-task sets (subtask_demos.nominal_postures at this scale, e.g. 0.3)")
     args = parser.parse_args(argv)
     pin_blas_threads(1)
-    from taskmp_drake.demos import solve_min_norm, solve_postures, via_limits
+    from taskmp_drake.demos import solve_postures, via_limits
     from taskmp_drake.subtask_demos import nominal_postures
     from taskmp_drake.tasks import make_task
 
@@ -95,29 +129,9 @@ def main(argv=None):
           f"{args.polish}) {1e3 * t_gen / args.n:.2f} ms CPU per demo, solved "
           f"{int(gen['solved'].sum())}/{args.n}, passes {gen['passes']}, SNOPT re-solved "
           f"{st['snopt_polished']}, Drake check failed {st['drake_check_failed']}")
-    rng = np.random.default_rng([args.seed, 424242])
-    scales = np.resize([0.2, 0.5, 1.0, 2.0], args.extra)
-    S = rng.standard_normal((args.extra, task.n_links)) * scales[:, None]
-    best = np.full(args.n, np.inf)
-    n_ok = 0
     c0 = time.process_time()
-    for i in range(0, args.n, args.chunk):
-        sub = X[i : i + args.chunk]
-        XX, RR = np.repeat(sub, args.extra, 0), np.repeat(q_ref[i : i + args.chunk], args.extra, 0)
-        S0 = np.tile(S, (len(sub), 1)) + RR
-        methods = ("newton", "gn") if args.method == "both" else (args.method,)
-        for method in methods:
-            if method == "gn":
-                res = solve_min_norm(task, XX, _gauss_newton(task, XX, S0, RR), q_ref=RR, max_iter=10)
-            else:
-                res = solve_min_norm(task, XX, S0, q_ref=RR)
-            ok = res["local_min"]
-            if limits is not None:
-                ok &= np.all((res["q"] >= limits[0]) & (res["q"] <= limits[1]), axis=1)
-            n_ok += int(ok.sum())
-            norms = np.where(ok, np.linalg.norm(res["q"] - RR, axis=1), np.inf)
-            best[i : i + args.chunk] = np.minimum(best[i : i + args.chunk],
-                                                  norms.reshape(len(sub), args.extra).min(axis=1))
+    best, n_ok = independent_best(task, X, q_ref, args.extra, args.seed, args.method, args.chunk,
+                                  limits)
     t_ind = time.process_time() - c0
     g = gen["norms"]
     lower = best < g * (1 - args.rtol)

@@ -103,14 +103,14 @@ def test_quick_and_full_runs_have_a_cell_for_every_baseline_and_the_floor(study)
 
     for quick in (True, False):
         cfg = make_config(study, quick=quick)
-        assert cfg.baseline_methods == list(BASELINES)
+        assert cfg.baseline_methods == [b for b in BASELINES if not quick or b != "mlp"]
         chosen = {"reg_covar": {t: 1e-2 for t in cfg.tasks},
                   "knn_neighbors": {t: 3 for t in cfg.tasks}}
         cells = [c for c in get(study).cells(cfg, chosen) if "baseline" in c]
         for task in cfg.tasks:
             for t in range(cfg.trials):
                 names = [c["baseline"] for c in cells if c["task"] == task and c["trial"] == t]
-                assert sorted(names) == sorted(["demo-weights", *BASELINES])
+                assert sorted(names) == sorted(["demo-weights", *cfg.baseline_methods])
 
 
 def test_selected_k_rows_pick_each_trials_validation_minimum():
