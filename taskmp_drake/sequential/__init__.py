@@ -475,12 +475,8 @@ def generate_sequential_demos(task, n, seed, n_basis=10, n_times=100, n_starts=N
         task = make_task(task)
     if not isinstance(task, SequentialTask):
         raise TypeError(f"task must be a SequentialTask or its name, got {type(task).__name__}")
-    n = check_int("n", n, minimum=1)
-    seed = check_int("seed", seed, minimum=0)
-    n_times = check_int("n_times", n_times, minimum=2)
-    basis = Basis(check_int("n_basis", n_basis, minimum=1))
-    if weight_fit not in D.WEIGHT_FITS:
-        raise ValueError(f"weight_fit must be one of {D.WEIGHT_FITS}, got {weight_fit!r}")
+    n, seed, n_times, checked_n_basis = D.check_set_arguments(n, seed, n_times, n_basis, weight_fit)
+    basis = Basis(checked_n_basis)
     config = sequential_demo_config(task, n, seed, n_basis, n_times, n_starts, n_neighbours, polish,
                                     weight_fit)
     cls = SequentialDemoSet()
