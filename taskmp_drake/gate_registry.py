@@ -63,17 +63,6 @@ class GateConfig:
                 raise ValueError(f"the {gate!r} gate needs GateConfig.{n}; it was not given")
         return values
 
-    @classmethod
-    def from_context(cls, ctx):
-        """Deprecated: the options of an untyped gate context dict
-        (``study.evaluate.gate_context``), with that dict's old defaults written out."""
-        return cls(criterion=ctx.get("criterion", "constraint"),
-                   random_state=ctx.get("random_state"),
-                   reg_covar=float(ctx.get("reg_covar", 1e-6)),
-                   standardize=bool(ctx.get("standardize", False)),
-                   knn_neighbors=int(ctx.get("knn_neighbors", 5)),
-                   n_candidates=int(ctx.get("n_candidates", 3)))
-
 
 def _resolve(obj):
     if isinstance(obj, str):
@@ -121,16 +110,10 @@ class GateEntry:
         return _resolve(self._build)(config, task, basis, n_train)
 
     def fk_per_query(self, P, config):
-        """Test-cycle evaluations per query point with P pairs (``config`` a :class:`GateConfig`;
-        a gate context dict is accepted, deprecated)."""
-        if isinstance(config, dict):
-            config = GateConfig.from_context(config)
+        """Test-cycle evaluations per query point with P pairs (``config`` a :class:`GateConfig`)."""
+        if not isinstance(config, GateConfig):
+            raise TypeError(f"expected a GateConfig, got {type(config).__name__}")
         return int(self._fk(P, config))
-
-    def make(self, ctx):
-        """Deprecated: the unfitted gate of an untyped gate context dict; use :meth:`build`."""
-        return self.build(GateConfig.from_context(ctx), ctx.get("task"), ctx.get("basis"),
-                          ctx.get("n_train"))
 
 
 def _builder(name):

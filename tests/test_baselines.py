@@ -12,6 +12,7 @@ from taskmp_drake.demos import generate_demos
 from taskmp_drake.evaluation import task_errors
 from taskmp_drake.promp import Basis
 from taskmp_drake.study import single
+from taskmp_drake.study.context import gate_config
 from taskmp_drake.tasks import make_task
 
 
@@ -92,7 +93,7 @@ def test_single_study_verified_gate_gets_the_chosen_prior(sets):
     tr = sets["train"]
     p = {"criterion": "constraint", "model_seed": 1, "knn_neighbors": 3, "n_candidates": 3,
          "model": {"reg_covar": 3e-2, "standardize": True}}
-    gate = G.GATES["verified"].make(single.gate_ctx(p, tr.task, tr.basis, len(tr.X)))
+    gate = G.GATES["verified"].build(gate_config(p), tr.task, tr.basis, len(tr.X))
     inner = gate.gate
     assert isinstance(inner, G.GaussianGate) and inner.reg_covar == 3e-2 and inner.standardize is True
 
@@ -169,8 +170,8 @@ def test_a_baseline_cell_of_the_same_inputs_is_computed_once_per_process(sets, m
 
     monkeypatch.setattr(SB, "fit_baseline", counting)
     monkeypatch.setattr(SB, "_COMPUTED", {})
-    monkeypatch.setattr(SB, "cell_data", lambda p, splits: (sets, sets["train"].X,
-                                                            sets["train"].W))
+    monkeypatch.setattr(SB, "cell_data", lambda p, splits, run: (sets, sets["train"].X,
+                                                                 sets["train"].W))
     p = {"study": "single", "baseline": "knn-regression", "trial": 0, "model_seed": 11,
          "test_seed": 13, "demos": {"n_basis": 10, "n_times": 100}, "task": "task2"}
     first = SB.cell(p)

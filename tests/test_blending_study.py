@@ -28,7 +28,7 @@ def test_config_units_and_bad_options():
 
 
 def test_seeds_disjoint_and_selection_without_test_seed(monkeypatch):
-    monkeypatch.setattr(SB, "prepare_datasets", lambda cfg: 0.0)
+    monkeypatch.setattr(SB, "prepare_datasets", lambda cfg, cache_dir=None: 0.0)
     cfg = make_config("blending", quick=True, trials=3)
     seeds = []
     for t in range(cfg.trials):
@@ -50,8 +50,8 @@ def test_seeds_disjoint_and_selection_without_test_seed(monkeypatch):
 def tiny_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("runs")
     cache = tmp_path_factory.mktemp("cache")
-    cfg = make_config("blending", quick=True, cache_dir=cache, **TINY)
-    return run(cfg, out=out, n_jobs=1, progress=False)
+    cfg = make_config("blending", quick=True, **TINY)
+    return run(cfg, out=out, n_jobs=1, progress=False, cache_dir=cache)
 
 
 def test_tiny_run_writes_every_artefact_and_rebuilds(tiny_run):

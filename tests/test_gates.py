@@ -501,6 +501,6 @@ def test_a_gate_needing_an_option_not_given_refuses_to_build():
     assert (gate.n_candidates, gate.gate.reg_covar, gate.gate.standardize) == (2, 3e-2, True)
     with pytest.raises(TypeError, match="GateConfig"):
         GATES["knn"].build({"knn_neighbors": 3}, None, None, 10)
-    # the deprecated dict path keeps its old defaults, written out in GateConfig.from_context
-    old = GATES["gaussian"].make({"n_train": 10})
-    assert (old.reg_covar, old.standardize) == (1e-6, False)
+    with pytest.raises(TypeError, match="GateConfig"):
+        GATES["verified"].fk_per_query(4, {"n_candidates": 3})
+    assert not hasattr(GATES["gaussian"], "make") and not hasattr(GateConfig, "from_context")

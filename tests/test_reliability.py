@@ -754,11 +754,11 @@ def test_full_dimension_expert_learning_runs_in_bounded_memory_or_refuses_up_fro
 # ------------------------------------------------------------------ run folders (study, package)
 
 
-def _tiny_cfg(cache):
+def _tiny_cfg():
     import taskmp_drake.study as S
 
     return S.make_config("single", trials=1, n_train=20, n_test=10, components=[1],
-                         tasks=["task2"], cache_dir=cache)
+                         tasks=["task2"])
 
 
 @pytest.fixture(scope="module")
@@ -766,8 +766,8 @@ def finished_run(tmp_path_factory):
     import taskmp_drake.study as S
 
     base = tmp_path_factory.mktemp("runs")
-    cfg = _tiny_cfg(base / "cache")
-    res = S.run_study(cfg, out=base / "out", n_jobs=1, progress=False)
+    cfg = _tiny_cfg()
+    res = S.run_study(cfg, out=base / "out", n_jobs=1, progress=False, cache_dir=base / "cache")
     return base, cfg, res["run_dir"]
 
 
@@ -786,7 +786,8 @@ def test_second_run_on_a_busy_folder_refuses_before_touching_anything(finished_r
     before = {p.name: p.read_bytes() for p in run_dir.iterdir() if p.is_file() and p.name != ".lock"}
     with FolderLock(run_dir):  # what a running study holds for its whole life
         with pytest.raises(Exception, match="in use") as info:
-            S.run_study(cfg, out=base / "out", n_jobs=1, progress=False)
+            S.run_study(cfg, out=base / "out", n_jobs=1, progress=False,
+                        cache_dir=base / "cache")
         assert "\n" not in str(info.value)
     after = {p.name: p.read_bytes() for p in run_dir.iterdir() if p.is_file() and p.name != ".lock"}
     assert after == before
@@ -809,7 +810,7 @@ def test_rerun_killed_early_does_not_truncate_the_logs(finished_run, monkeypatch
 
     monkeypatch.setattr(runner_mod, "run_sweep", killed)  # the name the runner calls
     with pytest.raises(KeyboardInterrupt):
-        S.run_study(cfg, out=base / "out", n_jobs=1, progress=False)
+        S.run_study(cfg, out=base / "out", n_jobs=1, progress=False, cache_dir=base / "cache")
     monkeypatch.undo()
     assert _log_state(run_dir) >= before
 
@@ -819,19 +820,20 @@ def test_rrd_holds_the_finished_cells_of_an_interrupted_sweep(tmp_path, monkeypa
     import taskmp_drake.study as S
 
     cfg = S.make_config("single", trials=2, n_train=20, n_test=10, components=[1],
-                        tasks=["task2"], cache_dir=tmp_path / "cache")
+                        tasks=["task2"])
     real = S.CELL_FUNCTIONS["single"]
     calls = {"n": 0}
 
-    def second_fails(p):
+    def second_fails(p, run):
         calls["n"] += 1
         if calls["n"] == 2:
             raise RuntimeError("injected")
-        return real(p)
+        return real(p, run=run)
 
     monkeypatch.setitem(S.CELL_FUNCTIONS, "single", second_fails)
     with pytest.raises(Exception, match="injected"):
-        S.run_study(cfg, out=tmp_path / "out", n_jobs=1, progress=False)
+        S.run_study(cfg, out=tmp_path / "out", n_jobs=1, progress=False,
+                    cache_dir=tmp_path / "cache")
     (run_dir,) = (tmp_path / "out" / "single").iterdir()
     from taskmp_drake.runlog import rrd_entity_row_counts
 
@@ -845,8 +847,8 @@ def test_cache_dir_on_resume_does_not_recompute(finished_run):
 
     base, cfg, run_dir = finished_run
     lines = (run_dir / "cells.jsonl").read_bytes().count(b"\n")
-    other = _tiny_cfg(base / "another-cache")
-    res = S.run_study(other, out=base / "out", n_jobs=1, progress=False)
+    res = S.run_study(_tiny_cfg(), out=base / "out", n_jobs=1, progress=False,
+                      cache_dir=base / "another-cache")
     assert res["run_dir"] == run_dir
     assert (run_dir / "cells.jsonl").read_bytes().count(b"\n") == lines
 
@@ -854,7 +856,7 @@ def test_cache_dir_on_resume_does_not_recompute(finished_run):
 def test_empty_config_json_gives_no_advice_to_delete_the_folder(tmp_path):
     import taskmp_drake.study as S
 
-    cfg = _tiny_cfg(tmp_path / "cache")
+    cfg = _tiny_cfg()
     run_dir = S.prepare_run_dir(cfg, out=tmp_path / "out")
     (run_dir / "cells.jsonl").write_text("")
     (run_dir / "config.json").write_text("")

@@ -711,8 +711,7 @@ def composition_run(tmp_path_factory, composition_cache):
     from taskmp_drake.study import selection
     from taskmp_drake.tasks import Task
 
-    cfg = S.make_config("composition", quick=True, cache_dir=composition_cache,
-                        **COMPOSITION_TINY)
+    cfg = S.make_config("composition", quick=True, **COMPOSITION_TINY)
     seen, phase = [], {"selection": True}
     real_sample, real_loader, real_choose = Task.sample, C.make_loader, selection.choose
 
@@ -738,7 +737,8 @@ def composition_run(tmp_path_factory, composition_cache):
         mp.setattr(Task, "sample", spy_sample)
         mp.setattr(C, "make_loader", spy_loader)
         mp.setattr(selection, "choose", spy_choose)
-        res = S.run_study(cfg, out=tmp_path_factory.mktemp("compose"), n_jobs=1, progress=False)
+        res = S.run_study(cfg, out=tmp_path_factory.mktemp("compose"), n_jobs=1, progress=False,
+                          cache_dir=composition_cache)
     res["seen"] = seen
     return cfg, res
 
@@ -1191,20 +1191,70 @@ def test_single_study_verified_gate_gets_the_chosen_prior_in_its_cell(single_run
     assert {r["method"] for r in rows} >= {"verified", "knn"}
 
 
-def test_cells_get_the_run_context_and_old_cells_still_run(monkeypatch, tmp_path):
-    """call_cell passes the typed RunContext to a cell function that takes ``run`` and still
-    runs a cell function of the old form ``cell(p)`` (its cache folder set the deprecated way)."""
-    from taskmp_drake.study import data, runner
+class _Stop(Exception):
+    """Raised by the cache spy: the first demonstration set a cell asks for is all we look at."""
+
+
+@pytest.mark.parametrize("study", sorted(S.STUDIES))
+def test_two_runs_in_one_process_each_read_their_own_cache_folder(study, monkeypatch, tmp_path):
+    """No module-level state carries the cache folder: a selection cell (and a baseline cell)
+    given run context A, then one given B, in the same process, ask the demonstration cache for
+    A's folder and then B's (the folder reaches the cache only through ``run``)."""
+    from taskmp_drake import demos
+    from taskmp_drake.demos import dataset, generate
+    from taskmp_drake.study import baselines as SB, runner
+    from taskmp_drake.study.context import RunContext
+
+    asked = []
+
+    def spy(cls, task, config, cache_dir=None, use_cache=True):
+        asked.append(None if cache_dir is None else str(cache_dir))
+        raise _Stop
+
+    for module in (demos, dataset, generate):
+        monkeypatch.setattr(module, "cached_demo_set", spy)
+    cfg = S.make_config(study, quick=True)
+    module = S.get(study)
+    for name in ("a", "b"):
+        run = RunContext(cache_dir=str(tmp_path / name))
+        try:
+            p = module.selection_cells(cfg, run=run)[0]
+            runner.call_cell("selection", study, run, p)
+        except _Stop:  # a study preparing its sets while listing cells stops there
+            pass
+        assert asked[-1] == run.cache_dir, (study, asked)
+        if study in ("single", "combination"):
+            with pytest.raises(_Stop):
+                SB.cell(SB.cells(cfg, ["knn-regression"])[-1], run)
+            assert asked[-1] == run.cache_dir
+    assert {tmp_path / "a", tmp_path / "b"} == {Path(d) for d in asked}
+
+
+def test_the_cache_folder_belongs_to_the_run_not_the_config():
+    """``make_config`` refuses a cache folder (pointing at run_study), and no module of the
+    package keeps one on a private attribute or a process-wide setter."""
+    with pytest.raises(TypeError, match=r"run_study\(cfg, cache_dir=\.\.\.\)"):
+        S.make_config("single", quick=True, cache_dir="somewhere")
+    package = Path(S.__file__).resolve().parents[1]
+    pattern = re.compile(r"(?<![A-Za-z0-9])_cache_dir\b|use_cache_dir|current_cache_dir|use_jobs")
+    hits = [f"{f.relative_to(package)}:{i}" for f in sorted(package.rglob("*.py"))
+            for i, line in enumerate(f.read_text().splitlines(), 1) if pattern.search(line)]
+    assert hits == []
+
+
+def test_cells_get_the_run_context_one_way(monkeypatch, tmp_path):
+    """call_cell passes the typed RunContext to every cell function as ``run``; a cache folder
+    or None in its place is refused (no deprecated process-wide folder behind it)."""
+    from taskmp_drake.study import runner
     from taskmp_drake.study.context import RunContext
 
     seen = []
     monkeypatch.setitem(S.CELL_FUNCTIONS, "single", lambda p, run: seen.append(run) or [])
     run = RunContext(cache_dir=str(tmp_path), n_jobs=1)
     assert runner.call_cell("cell", "single", run, {"x": 1}) == [] and seen == [run]
-    monkeypatch.setitem(S.CELL_FUNCTIONS, "single",
-                        lambda p: seen.append(data.current_cache_dir()) or [])
-    runner.call_cell("cell", "single", run, {"x": 1})
-    assert seen[-1] == str(tmp_path)
+    for bad in (str(tmp_path), None):
+        with pytest.raises(TypeError, match="RunContext"):
+            runner.call_cell("cell", "single", bad, {"x": 1})
     # a picklable, frozen context (it travels to worker processes with the cell function)
     import pickle
 

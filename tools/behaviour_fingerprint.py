@@ -91,8 +91,8 @@ def main(argv=None):
         if args.no_runs:
             continue
         from taskmp_drake.study import runner
-        cfg = registry.make_config(study, quick=True, cache_dir=str(out / "cache"))
-        res = runner.run(cfg, out=str(out / "logs"), n_jobs=1)
+        cfg = registry.make_config(study, quick=True)
+        res = runner.run(cfg, out=str(out / "logs"), n_jobs=1, cache_dir=str(out / "cache"))
         write_run(fp, study, Path(res["run_dir"]))
     return 0
 

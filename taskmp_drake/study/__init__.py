@@ -30,12 +30,16 @@ Adding a study = one module + one entry in :data:`.registry.STUDIES`. The module
                             with :func:`.config.option`; the CLI is generated from them), and a
                             preset file ``presets/<name>.json`` (``{"full": {}, "quick": {...}}``)
 ``CHOICES``                 tuple of :class:`.selection.Choice` (may be empty)
-``selection_cells(cfg)``    cells fitting on train and evaluating on validation only
-``selection_cell(p, cache_dir)``  -> rows with ``split = "validation"``
-``cells(cfg, chosen)``      the final cells, with the chosen hyper-parameters
-``cell(p, cache_dir)``      -> rows (one per method x split)
-``report(cfg, run_dir, rows, log)``  -> (figures, sections); a section is ``{"title", "text":
-                            [...], "tables": [spec, ...]}`` with specs from :mod:`.tables`
+``selection_cells(cfg, run)``  cells fitting on train and evaluating on validation only
+``selection_cell(p, run)``  -> rows with ``split = "validation"``
+``cells(cfg, chosen, run)``  the final cells, with the chosen hyper-parameters
+``cell(p, run)``            -> rows (one per method x split)
+``report(cfg, run_dir, rows, log, run)``  -> (figures, sections); a section is ``{"title",
+                            "text": [...], "tables": [spec, ...]}`` with specs from :mod:`.tables`
+
+The runner calls every one of them with ``run=`` the run's
+:class:`~.context.RunContext` (demonstration cache folder, jobs; ``None`` when called directly:
+the demos default folder); a cell's data come from ``data.cell_data(p, splits, run)``.
 
 Gates come from ``taskmp_drake.gates.GATES`` and tasks from ``taskmp_drake.tasks.TASKS`` (plus
 the range variants of :mod:`.data`): adding one is one registry entry.
@@ -71,8 +75,7 @@ def prepare_datasets(cfg, progress=False, n_jobs=None, cache_dir=None):
     """Generate (or load) every demonstration set of a study; returns the seconds spent."""
     from taskmp_drake.study.data import prepare
 
-    return prepare(cfg, cache_dir if cache_dir is not None else getattr(cfg, "_cache_dir", None),
-                   progress, n_jobs)
+    return prepare(cfg, cache_dir, progress, n_jobs)
 
 
 __all__ = ["STUDIES", "CELL_FUNCTIONS", "NOT_GIVEN", "ConfigError", "TIMING_COLUMNS", "get",

@@ -121,12 +121,13 @@ def _cell_key(p, sets, n_used):
     return h.hexdigest()
 
 
-def cell(p):
+def cell(p, run=None):
     """Fit baseline ``p["baseline"]`` on train (tuning on validation), rows on validation and
-    test; the :data:`FLOOR` cell gives the rows of the validation and test demonstrations' own
+    test, reading the sets from ``run.cache_dir`` (``run`` a
+    :class:`~taskmp_drake.study.context.RunContext`; None: the demos default folder); the :data:`FLOOR` cell gives the rows of the validation and test demonstrations' own
     weights (the representation floor). A cell whose inputs this process already computed
     (:data:`_COMPUTED`) returns a copy of those rows."""
-    sets, Xtr, Wtr = cell_data(p, ("train", "validation", "test"))
+    sets, Xtr, Wtr = cell_data(p, ("train", "validation", "test"), run)
     key = _cell_key(p, sets, len(Xtr))
     if key not in _COMPUTED:
         _COMPUTED[key] = _cell(p, sets, Xtr, Wtr)

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from taskmp_drake import plotting
-from taskmp_drake.study import data
+from taskmp_drake.study.context import cache_dir_of as _cache_of
 from taskmp_drake.study.config import ConfigError, StudyConfig, option
 from taskmp_drake.study.selection import Choice, candidates
 from taskmp_drake.study.tables import claims_table, match, table
@@ -94,16 +94,17 @@ def trial_seeds(cfg, trial):
             "sub_validation": [extra + 3, extra + 4]}
 
 
-def _load(kind, task_name, n, seed, demos):
-    """A cached demonstration set: ``("sub", k)`` single-via sets of sub-task k, ``"seq"``."""
+def _load(kind, task_name, n, seed, demos, cache_dir):
+    """A cached demonstration set: ``("sub", k)`` single-via sets of sub-task k, ``"seq"``;
+    read from ``cache_dir`` (a run's :attr:`~.context.RunContext.cache_dir`; None: the demos
+    default folder)."""
     from taskmp_drake.blending import subtask_demos
     from taskmp_drake.sequential import generate_sequential_demos
 
     task = _task(task_name)
-    cache = data.current_cache_dir()
     if kind == "seq":
-        return generate_sequential_demos(task, n, seed, cache_dir=cache, **demos)
-    return subtask_demos(task, kind[1], n, seed, cache_dir=cache, **demos)
+        return generate_sequential_demos(task, n, seed, cache_dir=cache_dir, **demos)
+    return subtask_demos(task, kind[1], n, seed, cache_dir=cache_dir, **demos)
 
 
 _TASKS = {}
@@ -117,17 +118,18 @@ def _task(name):
     return _TASKS[name]
 
 
-def prepare_datasets(cfg):
-    """Generate (or load) every demonstration set of the study in this process; seconds."""
+def prepare_datasets(cfg, cache_dir=None):
+    """Generate (or load) every demonstration set of the study in this process (in
+    ``cache_dir``); seconds."""
     start = time.perf_counter()
     demos = cfg.demo_options()
     for t in range(cfg.trials):
         s = trial_seeds(cfg, t)
         for name in cfg.sequential_tasks:
             for k in (0, 1):
-                _load(("sub", k), name, cfg.n_train, s["sub_train"][k], demos)
-            _load("seq", name, 2 * cfg.n_train, s["train_seed"], demos)
-            _load("seq", name, cfg.n_test, s["test_seed"], demos)
+                _load(("sub", k), name, cfg.n_train, s["sub_train"][k], demos, cache_dir)
+            _load("seq", name, 2 * cfg.n_train, s["train_seed"], demos, cache_dir)
+            _load("seq", name, cfg.n_test, s["test_seed"], demos, cache_dir)
     return time.perf_counter() - start
 
 
@@ -150,10 +152,10 @@ def _cell(cfg, name, trial, K, reg, splits, methods):
 # ---------------------------------------------------------------------------- selection
 
 
-def selection_cells(cfg):
+def selection_cells(cfg, run=None):
     """Per task x prior x selection K x trial: the primitives' and the sequential TaskMP's
     validation error (no test seed reaches these cells)."""
-    prepare_datasets(cfg)
+    prepare_datasets(cfg, _cache_of(run))
     return [_cell(cfg, name, t, K, (v, v), ("validation",), ())
             for name in cfg.sequential_tasks for v in candidates(cfg, CHOICES[0])
             for K in cfg.selection_components for t in range(cfg.trials)]
@@ -165,30 +167,30 @@ def _fit(options, K, seed, X, W):
     return TaskMP(n_components=K, random_state=seed, **options).fit(X, W)
 
 
-def _models(p, which):
+def _models(p, which, cache_dir):
     """Fitted primitives (2 TaskMPs) and/or the sequential TaskMP of a cell."""
     s, K, demos = p["seeds"], p["n_components"], p["demos"]
     out = {}
     if "primitives" in which:
-        subs = [_load(("sub", k), p["task"], p["n_train"], s["sub_train"][k], demos)
+        subs = [_load(("sub", k), p["task"], p["n_train"], s["sub_train"][k], demos, cache_dir)
                 for k in (0, 1)]
         out["primitives"] = [_fit(p["model_primitives"], K, p["model_seed"], d.X, d.W)
                              for d in subs]
         out["basis"] = subs[0].basis
     if "sequential" in which:
-        d = _load("seq", p["task"], 2 * p["n_train"], s["train_seed"], demos)
+        d = _load("seq", p["task"], 2 * p["n_train"], s["train_seed"], demos, cache_dir)
         out["sequential"] = _fit(p["model_sequential"], K, p["model_seed"], d.X, d.W)
         out["basis"] = d.basis
     return out
 
 
-def selection_cell(p):
+def selection_cell(p, run=None):
     """Validation rows (method ``selection``) of both units at one prior and K."""
     from taskmp_drake.blending import sequential_task_errors
     from taskmp_drake.evaluation import task_errors
 
     task = _task(p["task"])
-    m = _models(p, ("primitives", "sequential"))
+    m = _models(p, ("primitives", "sequential"), _cache_of(run))
     rows = []
     err = 0.0
     for k, (sub, model) in enumerate(zip(task.subtasks, m["primitives"])):
@@ -207,8 +209,8 @@ def selection_cell(p):
 # ---------------------------------------------------------------------------- cells
 
 
-def cells(cfg, chosen):
-    prepare_datasets(cfg)
+def cells(cfg, chosen, run=None):
+    prepare_datasets(cfg, _cache_of(run))
     rc = chosen["reg_covar"]
     return [_cell(cfg, name, t, K, (rc[f"{name}/primitives"], rc[f"{name}/sequential"]),
                   ("validation", "test"), METHODS)
@@ -233,14 +235,14 @@ def _rows(method, task, basis, W, X, split, trial, costs=None, extra=None):
     return row
 
 
-def cell(p):
+def cell(p, run=None):
     """All four methods of one (task, K, trial) on validation and test."""
     from taskmp_drake.blending import PRODUCT, BlendedTaskMP, SigmoidActivations, \
         learn_activations
 
     t0 = time.process_time()
     task = _task(p["task"])
-    m = _models(p, ("primitives", "sequential"))
+    m = _models(p, ("primitives", "sequential"), _cache_of(run))
     basis = m["basis"]
     s = p["seeds"]
     blended = BlendedTaskMP(m["primitives"], task, basis)
@@ -250,7 +252,7 @@ def cell(p):
     learn_cpu = time.process_time() - t1
     acts = {"cross-fade": SigmoidActivations.cross_fade(task.via_times), "product": PRODUCT,
             "learned": learned}
-    test = _load("seq", p["task"], p["n_test"], s["test_seed"], p["demos"])
+    test = _load("seq", p["task"], p["n_test"], s["test_seed"], p["demos"], _cache_of(run))
     splits = {"validation": (task.sample(p["n_validation"], s["validation_seed"]), None),
               "test": (test.X, test.costs)}
     rows = []
@@ -354,7 +356,7 @@ def _activation_curves(cfg, rows, name, sel, times):
     return task, curves
 
 
-def report(cfg, run_dir, rows, log):
+def report(cfg, run_dir, rows, log, run=None):
     """Tables, claims, figures of alpha(t) and of the blended motion; Rerun / MCAP logs."""
     times = np.linspace(0.0, 1.0, cfg.n_times)
     figures, sections = [], []
@@ -374,7 +376,7 @@ def report(cfg, run_dir, rows, log):
                 log.log_scalars(f"activations/{name}/{c['label'].replace(': ', '/')}",
                                 np.arange(times.size), c["mean"], timeline="blend_step",
                                 names=[c["label"]])
-        figures += _motion_figure(cfg, run_dir, rows, name, sel, log)
+        figures += _motion_figure(cfg, run_dir, rows, name, sel, log, _cache_of(run))
         claims += _claims(cfg, name, sel)
         text = [f"Sequential task `{name}`: sub-task 1 at t1 = {task.via_times[0]:g}, sub-task 2 at "
                 f"t2 = {task.via_times[1]:g}. The blends use two TaskMPs trained on {cfg.n_train} "
@@ -392,7 +394,7 @@ def report(cfg, run_dir, rows, log):
     return figures, sections
 
 
-def _motion_figure(cfg, run_dir, rows, name, sel, log):
+def _motion_figure(cfg, run_dir, rows, name, sel, log, cache_dir):
     """Joint trajectories of test point 0 (trial 0): optimal demonstration vs each method."""
     r0 = [r for r in rows if r.get("task") == name and r["split"] == "test" and r["trial"] == 0
           and r.get("artefacts") and r["method"] in sel
@@ -401,7 +403,7 @@ def _motion_figure(cfg, run_dir, rows, name, sel, log):
         return []
     test = _load("seq", name, r0[0]["n_test"] if "n_test" in r0[0] else cfg.n_test,
                  r0[0]["seeds"]["test_seed"] if "seeds" in r0[0] else cfg.seeds(0)["test_seed"],
-                 cfg.demo_options())
+                 cfg.demo_options(), cache_dir)
     task, basis = _task(name), test.basis
     times = np.linspace(0.0, 1.0, 101)
     from taskmp_drake.sequential import sequential_profiles

@@ -178,7 +178,7 @@ def _fit_product(p, Xtr, Wtr):
 # ---------------------------------------------------------------------------- selection
 
 
-def selection_cells(cfg):
+def selection_cells(cfg, run=None):
     """One cell per (task, prior on the grid, selection K, trial), on train and validation only."""
     return prior_and_knn_cells(cfg, CHOICES)
 
@@ -202,7 +202,7 @@ def selection_cell(p, run=None):
 # ---------------------------------------------------------------------------- cells
 
 
-def cells(cfg, chosen):
+def cells(cfg, chosen, run=None):
     out = []
     for task in cfg.tasks:
         out += _task_cells(cfg, chosen, task)
@@ -302,7 +302,7 @@ def cell(p, run=None):
     (:func:`.context.gate_config`)."""
 
     if "baseline" in p:
-        return _with_groups(SB.cell(p), error_groups(p["task"]))
+        return _with_groups(SB.cell(p, run), error_groups(p["task"]))
     sets, Xtr, Wtr = cell_data(p, ("train", "validation", "test"), run)
     task, basis = sets["train"].task, sets["train"].basis
     data = {"train": Xtr, "validation": sets["validation"].X, "test": sets["test"].X}

@@ -65,7 +65,7 @@ import numpy as np
 
 from taskmp_drake import composition as C, plotting
 from taskmp_drake.study import composition_cell as CC
-from taskmp_drake.study import data
+from taskmp_drake.study.context import cache_dir_of
 from taskmp_drake.study.config import ConfigError, StudyConfig, option
 from taskmp_drake.study.selection import Choice, candidates
 from taskmp_drake.study.tables import claims_table, match, table
@@ -262,7 +262,7 @@ def _selection_methods(mode):
 # ---------------------------------------------------------------------------- selection
 
 
-def selection_cells(cfg):
+def selection_cells(cfg, run=None):
     """Per unit x prior x selection K x trial: fit on the training demonstrations, score
     ``best-pair`` on the validation tasks (no test seed, no gate labels). Building the list
     reads no data (the runner prepares :meth:`Config.dataset_specs`)."""
@@ -271,10 +271,10 @@ def selection_cells(cfg):
             for K in cfg.selection_components for t in range(cfg.trials)]
 
 
-def selection_cell(p):
+def selection_cell(p, run=None):
     """One selection cell: validation rows of the exhaustive selection (method ``best-pair``;
     the single TaskMP's ``single/best-expert`` is the same selection over its experts)."""
-    rows = _run(p)
+    rows = _run(p, run)
     for r in rows:
         r["method"] = SELECTION_METHOD
     return rows
@@ -283,7 +283,7 @@ def selection_cell(p):
 # ---------------------------------------------------------------------------- cells
 
 
-def cells(cfg, chosen):
+def cells(cfg, chosen, run=None):
     """The final cells (every split) at the chosen priors (building the list reads no data)."""
     out = [_cell(cfg, u, t, K, chosen["reg_covar"][u["key"]], CC.METHODS[u["mode"]], CC.SPLITS)
            for u in units(cfg) for K in cfg.components for t in range(cfg.trials)]
@@ -293,17 +293,17 @@ def cells(cfg, chosen):
     return out
 
 
-def _run(p):
+def _run(p, run):
     t0 = time.process_time()
-    rows = CC.composition_cell(p, CC.make_loader(data.current_cache_dir(), p["demos"]))
+    rows = CC.composition_cell(p, CC.make_loader(cache_dir_of(run), p["demos"]))
     cpu = time.process_time() - t0
     return [{**r, "task": p["task"], "reg_covar": p["reg_covar"], "cell_cpu_seconds": cpu}
             for r in rows]
 
 
-def cell(p):
+def cell(p, run=None):
     """One final cell: a model of the unit, every gate of its mode, every split."""
-    return _run(p)
+    return _run(p, run)
 
 
 # ---------------------------------------------------------------------------- report
@@ -558,7 +558,7 @@ def _curves(cfg, sel, rows, comb):
     return curves
 
 
-def report(cfg, run_dir, rows, log):
+def report(cfg, run_dir, rows, log, run=None):
     """The error-vs-demonstrations figure (curves also in the logs) and the summary section."""
 
     sel = selections(cfg, rows)

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 from taskmp_drake.gate_registry import GateConfig
 
-__all__ = ["RunContext", "gate_config"]
+__all__ = ["RunContext", "cache_dir_of", "gate_config"]
 
 
 @dataclass(frozen=True)
@@ -22,8 +22,8 @@ class RunContext:
     Attributes
     ----------
     cache_dir : str or None
-        Demonstration cache folder (None: the demos default, ``$TASKMP_CACHE_DIR`` or
-        ``logs/cache``).
+        Demonstration cache folder (None: the demos default,
+        :func:`taskmp_drake.demos.default_cache_dir`).
     n_jobs : int or None
         Processes the parent may use to generate datasets before a sweep (None or -1: all cores).
     """
@@ -39,6 +39,12 @@ class RunContext:
     def jobs(self):
         """:attr:`n_jobs` as a count of processes."""
         return (os.cpu_count() or 1) if self.n_jobs in (None, -1) else self.n_jobs
+
+
+def cache_dir_of(run):
+    """The demonstration cache folder of run context ``run`` (None: no run context, the demos
+    default folder)."""
+    return None if run is None else run.cache_dir
 
 
 def gate_config(p, **given):

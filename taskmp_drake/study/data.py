@@ -11,6 +11,7 @@ Datasets are generated in the parent process before the sweep, so workers only r
 import os
 import time
 from taskmp_drake.demos import generate_demos
+from taskmp_drake.study.context import cache_dir_of
 from taskmp_drake.tasks import TASK2_WIDE_RANGES, TASKS, make_task as _make
 
 
@@ -63,38 +64,11 @@ def make_task(key, arm=None):
     return _make(key)
 
 
-# Deprecated: the cache folder and jobs as process state, for study modules whose cells take no
-# run context yet (``cell(p)``); the runner still sets them. Typed path: ``cell(p, run)`` with a
-# :class:`~taskmp_drake.study.context.RunContext`, ``cell_data(p, splits, run)``.
-_CACHE = {"dir": None}
-_JOBS = {"n": None}
-
-
-def use_cache_dir(cache_dir):
-    """Deprecated (pass a RunContext): set the demonstration cache folder of this process's cells."""
-    _CACHE["dir"] = None if cache_dir is None else str(cache_dir)
-
-
-def use_jobs(n_jobs):
-    """Deprecated (pass a RunContext): set the processes the parent may use to generate datasets."""
-    _JOBS["n"] = n_jobs
-
-
-def current_jobs():
-    """Deprecated (``RunContext.jobs``): the processes set by :func:`use_jobs`, as a count."""
-    n = _JOBS["n"]
-    return (os.cpu_count() or 1) if n in (None, -1) else n
-
-
-def current_cache_dir():
-    """Deprecated (``RunContext.cache_dir``): the folder set by :func:`use_cache_dir`."""
-    return _CACHE["dir"]
-
-
 def load_demos(task_key, n, seed, demos, cache_dir=None, progress=False, n_jobs=1):
     """The cached demonstration set of (task key, n, seed); generated if missing.
 
-    ``cache_dir`` None: the demos default (or, deprecated, the folder set by :func:`use_cache_dir`).
+    ``cache_dir`` None: the demos default (:func:`taskmp_drake.demos.default_cache_dir`); a cell
+    passes its run's (:attr:`~taskmp_drake.study.context.RunContext.cache_dir`).
 
     Returns
     -------
@@ -102,7 +76,6 @@ def load_demos(task_key, n, seed, demos, cache_dir=None, progress=False, n_jobs=
         ``X`` (n, dim), ``W`` (n, dw), ``basis``, ``task``.
     """
 
-    cache_dir = _CACHE["dir"] if cache_dir is None else cache_dir
     demos = dict(demos)
     task = make_task(task_key, demos.pop("arm", None))
     return generate_demos(task, n, seed, cache_dir=cache_dir, progress=progress,
@@ -131,11 +104,10 @@ def prepare(cfg, cache_dir=None, progress=False, n_jobs=None, splits=("train", "
 def cell_data(p, splits=("train", "test"), run=None):
     """The demonstration sets of a cell: ``{split: DemoSet}`` plus the training arrays cut to
     ``n_used``, read from ``run.cache_dir`` (``run`` a
-    :class:`~taskmp_drake.study.context.RunContext`; None: deprecated, the folder set by
-    :func:`use_cache_dir`). A cell receives the seeds of exactly the splits it may read:
+    :class:`~taskmp_drake.study.context.RunContext`; None: the demos default folder). A cell receives the seeds of exactly the splits it may read:
     selection cells get no test seed (and so cannot load test data)."""
     out = {}
-    cache_dir = None if run is None else run.cache_dir
+    cache_dir = cache_dir_of(run)
     for split in splits:
         seed = p[f"{split}_seed"]
         out[split] = load_demos(p["task"], p[f"n_{split}"], seed, p["demos"], cache_dir)

@@ -72,29 +72,6 @@ def fit_info(model, seconds):
             "n_components_fitted": int(getattr(model, "n_components_", -1))}
 
 
-def gate_context(task, basis, criterion, seed, n_train, **options):
-    return {"task": task, "basis": basis, "criterion": criterion, "random_state": seed,
-            "n_train": n_train, **options}
-
-
-def fitted_gate(name, source, X, W, ctx, errors_cache):
-    """Build registered gate ``name`` (``gates.GATES``) and fit it on the training points.
-
-    ``errors_cache`` is a dict holding the (n, P) training error table once computed, so several
-    gates share one computation.
-    """
-
-    entry = G.GATES[name]
-    errors = None
-    if entry.needs_errors:
-        if "errors" not in errors_cache:
-            errors_cache["errors"] = G.pair_errors(source, X, ctx["task"], ctx["basis"],
-                                                   criterion=ctx["criterion"])
-        errors = errors_cache["errors"]
-    gate = entry.make(ctx).fit(source, X, W, errors)
-    return gate, entry
-
-
 def gate_predict(source, gate):
     src = G.as_expert_source(source)
     return lambda X: src.pair_means(X, np.asarray(gate.choose(X)))

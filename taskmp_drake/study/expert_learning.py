@@ -122,7 +122,7 @@ def _evaluate(pom, kind, gates, p, task, basis, data, extras):
     return rows
 
 
-def selection_cells(cfg):
+def selection_cells(cfg, run=None):
     return [{**_common(cfg, t, K, ("train", "validation")), "model": cfg.model_options(v),
              "reg_covar": v} for v in candidates(cfg, CHOICES[0])
             for K in cfg.selection_components for t in range(cfg.trials)]
@@ -135,7 +135,7 @@ def selection_cell(p, run=None):
                      {"validation": sets["validation"].X}, extras)
 
 
-def cells(cfg, chosen):
+def cells(cfg, chosen, run=None):
     rc = chosen["reg_covar"]["task1"]
     return [{**_common(cfg, t, K, ("train", "validation", "test")), "model": cfg.model_options(rc), "reg_covar": rc,
              "model_kind": kind, "gates": cfg.gates}

@@ -66,7 +66,6 @@ def examples(log, run_dir, cfg, rows, method, cache_dir=None, n_times=50):
     figures : list of Path
     """
 
-    cache_dir = getattr(cfg, "_cache_dir", cache_dir)
     figures = []
     times = np.linspace(0.0, 1.0, n_times)
     for task_name in cfg.tasks:

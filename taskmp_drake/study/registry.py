@@ -48,20 +48,22 @@ class _CellFunctions(dict):
 CELL_FUNCTIONS = _CellFunctions()
 
 
-def make_config(study, quick=False, cache_dir=None, **options):
+def make_config(study, quick=False, **options):
     """Validated configuration of a study from its preset plus options (field name -> value).
 
     Options left out or equal to :data:`NOT_GIVEN` take the preset's / field's default; ``None``
     is a value (e.g. ``reg_covar=None``: choose it on validation data). When ``n_train`` is given
     and ``sizes`` is not (combination), the size sweep is cut to ``n_train``.
 
-    ``cache_dir`` is deprecated: pass the demonstration cache to ``run_study(cfg, cache_dir=...)``
-    (it reaches the cells in their :class:`~taskmp_drake.study.context.RunContext`); given here it
-    is kept beside the configuration (not part of it) as the run's default.
+    The demonstration cache is not part of a configuration: it belongs to the run
+    (``run_study(cfg, cache_dir=...)``, reaching the cells in their
+    :class:`~taskmp_drake.study.context.RunContext`); ``cache_dir`` here is a TypeError.
     """
-    cfg = _make_config(study, quick, **options)
-    cfg._cache_dir = None if cache_dir is None else str(cache_dir)
-    return cfg
+    if "cache_dir" in options:
+        raise TypeError("make_config() takes no cache_dir: the demonstration cache belongs to "
+                        "the run; pass it to run_study(cfg, cache_dir=...) "
+                        "(taskmp_drake.study.runner.run)")
+    return _make_config(study, quick, **options)
 
 
 def _make_config(study, quick, **options):

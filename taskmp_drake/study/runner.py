@@ -5,7 +5,6 @@ docstring for the interface) through :func:`taskmp_drake.study.get`.
 """
 
 import csv
-import inspect
 import io
 import json
 import time
@@ -72,32 +71,14 @@ def check_scheduler(scheduler, connect_timeout=5.0):
         close()
 
 
-def _takes_run(fn):
-    """Whether cell function ``fn`` takes the run context (``fn(p, run)``)."""
-    try:
-        return "run" in inspect.signature(fn).parameters
-    except (TypeError, ValueError):
-        return False
-
-
-def call_with_run(fn, *args, run):
-    """``fn(*args, run=run)`` when ``fn`` takes the run context, else ``fn(*args)`` (the old form
-    of a study's functions, deprecated: they read the process-wide folder of
-    :func:`.data.use_cache_dir` instead)."""
-    return fn(*args, run=run) if _takes_run(fn) else fn(*args)
-
-
 def call_cell(kind, study, run, p):
     """Run one cell of ``study`` in this process: ``kind`` "cell" (``CELL_FUNCTIONS``) or
-    "selection" (the module's ``selection_cell``), with the run context ``run`` (a
-    :class:`~taskmp_drake.study.context.RunContext`; a cache folder or None is accepted,
-    deprecated). A cell function is called ``fn(p, run=run)`` when it takes ``run``, else
-    ``fn(p)`` (deprecated: it then reads the folder :func:`.data.use_cache_dir` set)."""
+    "selection" (the module's ``selection_cell``), called ``fn(p, run=run)`` with the run context
+    ``run`` (a :class:`~taskmp_drake.study.context.RunContext`)."""
     if not isinstance(run, RunContext):
-        run = RunContext(cache_dir=None if run is None else str(run))
-    data.use_cache_dir(run.cache_dir)  # deprecated process state, for cells without ``run``
+        raise TypeError(f"expected a RunContext, got {type(run).__name__}")
     fn = CELL_FUNCTIONS[study] if kind == "cell" else get(study).selection_cell
-    return call_with_run(fn, p, run=run)
+    return fn(p, run=run)
 
 
 def run_dir_of(cfg, out="logs", run_id=None):
@@ -196,12 +177,9 @@ def _chosen_fixed(cfg, choices):
     return {ch.param: {t: getattr(cfg, ch.param) for t in cfg.tasks} for ch in choices}
 
 
-def run_context(cfg, cache_dir=None, n_jobs=None):
+def run_context(cache_dir=None, n_jobs=None):
     """The :class:`~taskmp_drake.study.context.RunContext` of a run: ``cache_dir`` resolved to an
-    absolute folder (None: deprecated, the one given to ``make_config``, else the demos
-    default)."""
-    if cache_dir is None:
-        cache_dir = getattr(cfg, "_cache_dir", None)  # deprecated: make_config(cache_dir=...)
+    absolute folder (None: the demos default)."""
     return RunContext(cache_dir=None if cache_dir is None else str(Path(cache_dir).resolve()),
                       n_jobs=n_jobs)
 
@@ -238,9 +216,7 @@ def run(cfg, out="logs", run_id=None, n_jobs=None, scheduler=None, progress=Fals
     start = time.perf_counter()
     module = get(cfg.STUDY)
     check_scheduler(scheduler, connect_timeout)
-    ctx = run_context(cfg, cache_dir, n_jobs)
-    data.use_cache_dir(ctx.cache_dir)  # deprecated process state, for studies without ``run``
-    data.use_jobs(n_jobs)
+    ctx = run_context(cache_dir, n_jobs)
     run_dir = check_output_dir(run_dir_of(cfg, check_output_dir(out), run_id))
     # the folder lock guards every store in the folder: the stores take no lock of their own
     sweep = dict(n_jobs=n_jobs, scheduler=scheduler, progress=progress,
@@ -295,7 +271,7 @@ def _selection_phase(cfg, module, run_dir, ctx, sweep, progress, report_only):
         chosen, sel_table = _chosen_fixed(cfg, choices), []
     else:
         sel_rows = run_sweep(partial(call_cell, "selection", cfg.STUDY, ctx),
-                             call_with_run(module.selection_cells, cfg, run=ctx),
+                             module.selection_cells(cfg, run=ctx),
                              run_dir / "selection.jsonl", **sweep)
         sel_rows = logs.strip_artefacts(sel_rows)
         chosen, sel_table = selection.choose(cfg, choices, sel_rows)
@@ -317,7 +293,7 @@ def _final_phase(cfg, module, run_dir, ctx, chosen, sweep, progress, report_only
     report (figures and sections)."""
     data_seconds = 0.0 if report_only else data.prepare(cfg, ctx.cache_dir, progress,
                                                           ctx.n_jobs, ("test",))
-    cells = call_with_run(module.cells, cfg, chosen, run=ctx)
+    cells = module.cells(cfg, chosen, run=ctx)
     store = run_dir / "cells.jsonl"
     finished = read_store(store)
     computed = []
@@ -340,7 +316,7 @@ def _final_phase(cfg, module, run_dir, ctx, chosen, sweep, progress, report_only
         rows, floor = _derived_and_floor(cfg, module, cells, rows, log)
         table = logs.strip_artefacts(rows)
         atomic_write(run_dir / "results.csv", csv_text(table))
-        _figures, sections = call_with_run(module.report, cfg, run_dir, rows, log, run=ctx)
+        _figures, sections = module.report(cfg, run_dir, rows, log, run=ctx)
         if floor:
             sections = sections + [baselines.floor_section(cfg, floor)]
     n_done = len(cells) if not report_only else sum(Cell(c).key in finished for c in cells)

@@ -79,7 +79,7 @@ CHOICES = (Choice("reg_covar", "reg_covar_grid", "gating"),
 # ---------------------------------------------------------------------------- selection
 
 
-def selection_cells(cfg):
+def selection_cells(cfg, run=None):
     """One cell per (task, prior on the grid, selection K, trial), on train and validation only."""
     return prior_and_knn_cells(cfg, CHOICES)
 
@@ -99,7 +99,7 @@ def selection_cell(p, run=None):
 # ---------------------------------------------------------------------------- cells
 
 
-def cells(cfg, chosen):
+def cells(cfg, chosen, run=None):
     out = []
     for task in cfg.tasks:
         for K in cfg.components:
@@ -112,15 +112,6 @@ def cells(cfg, chosen):
     return out + SB.cells(cfg, cfg.baseline_methods)
 
 
-def gate_ctx(p, task, basis, n_train):
-    """Deprecated (use :func:`~taskmp_drake.study.context.gate_config`): the untyped gate context
-    dict of a final cell, with the TaskMP's covariance prior in the TaskMP's meaning."""
-    return E.gate_context(task, basis, p["criterion"], p["model_seed"], n_train,
-                          knn_neighbors=p["knn_neighbors"], n_candidates=p["n_candidates"],
-                          reg_covar=p["model"]["reg_covar"],
-                          standardize=p["model"]["standardize"])
-
-
 def cell(p, run=None):
     """One TaskMP with K components, evaluated by each method on train, validation and test (or
     one baseline of :mod:`taskmp_drake.baselines`, :func:`.baselines.cell`). The verified gate's
@@ -128,7 +119,7 @@ def cell(p, run=None):
     ``reg_covar``, standardised as the TaskMP), through :func:`.context.gate_config`."""
 
     if "baseline" in p:
-        return SB.cell(p)
+        return SB.cell(p, run)
     sets, Xtr, Wtr = cell_data(p, ("train", "validation", "test"), run)
     task, basis = sets["train"].task, sets["train"].basis
     model, info = E.fit_taskmp(p["model"], p["n_components"], p["model_seed"], Xtr, Wtr)
