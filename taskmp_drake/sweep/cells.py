@@ -4,8 +4,9 @@ import hashlib
 import itertools
 import json
 import math
-import numbers
 from collections.abc import Mapping
+
+from taskmp_drake.runlog.jsonvalues import json_scalar
 
 
 def _normalise(value, where):
@@ -20,20 +21,17 @@ def _normalise(value, where):
     if isinstance(value, (list, tuple)):
         return [_normalise(v, f"{where}[{i}]") for i, v in enumerate(value)]
     if hasattr(value, "dtype") and hasattr(value, "item") and getattr(value, "ndim", 1) == 0:
-        value = value.item()  # numpy scalar
-    if value is None or isinstance(value, (bool, str)):
-        return value
-    if isinstance(value, numbers.Integral):
-        return int(value)
-    if isinstance(value, numbers.Real):
-        value = float(value)
-        if not math.isfinite(value):
-            raise ValueError(f"{where}: cell parameters must be finite, got {value}")
-        return value
-    raise TypeError(
-        f"{where}: cell parameters must be JSON values (None, bool, int, float, str, lists, "
-        f"dicts), got {type(value).__name__} {value!r}"
-    )
+        value = value.item()  # numpy scalar or 0-d array
+    try:
+        value = json_scalar(value)
+    except TypeError:
+        raise TypeError(
+            f"{where}: cell parameters must be JSON values (None, bool, int, float, str, lists, "
+            f"dicts), got {type(value).__name__} {value!r}"
+        ) from None
+    if isinstance(value, float) and not math.isfinite(value):
+        raise ValueError(f"{where}: cell parameters must be finite, got {value}")
+    return value
 
 
 def canonical_json(params):
