@@ -32,7 +32,7 @@ import numpy as np
 
 from taskmp_drake.study import baselines as SB, evaluate as E, logs
 from taskmp_drake.study.config import ConfigError, StudyConfig, option, thesis
-from taskmp_drake.study.context import gate_config
+from taskmp_drake.study.context import cache_dir_of, gate_config
 from taskmp_drake.study.data import base_task, cell_data, make_task, task_names
 from taskmp_drake.study.selection import (Choice, prior_and_knn_cells, scope_option, value,
                                          with_knn_grid)
@@ -396,7 +396,7 @@ def report(cfg, run_dir, rows, log, run=None):
     comp = [r for r in rows if r.get("part") == "components"]
     figures += logs.examples(log, run_dir, cfg, comp, "product/knn" if "knn" in cfg.gates
                              else f"product/{cfg.gates[0]}",
-                             cache_dir=None if run is None else run.cache_dir)
+                             cache_dir=cache_dir_of(run))
     return figures, sections
 
 

@@ -17,6 +17,7 @@ import numpy as np
 
 from taskmp_drake.study import evaluate as E, logs
 from taskmp_drake.study.config import ConfigError, StudyConfig, option, thesis
+from taskmp_drake.study.context import cache_dir_of
 from taskmp_drake.study.selection import Choice, candidates
 from taskmp_drake import plotting
 from taskmp_drake._lazy import LazyModule
@@ -206,7 +207,7 @@ def report(cfg, run_dir, rows, log, run=None):
             f"Task1: expert learning, {K} components per set (trial 0)"))
     figures += logs.examples(log, run_dir, cfg, rows, f"{cfg.solvers[0]}/best-pair"
                              if "best-pair" in cfg.gates else f"{cfg.solvers[0]}/{cfg.gates[0]}",
-                             cache_dir=None if run is None else run.cache_dir)
+                             cache_dir=cache_dir_of(run))
     Ks = [(str(k), {"n_components": k}) for k in cfg.components]
     methods = [f"{k}/{g}" for g in cfg.gates for k in kinds]
     tables = [

@@ -19,7 +19,7 @@ from taskmp_drake.study.selection import (Choice, prior_and_knn_cells, scope_opt
 from taskmp_drake import plotting
 from taskmp_drake._lazy import LazyModule
 from taskmp_drake.gate_registry import GATES
-from taskmp_drake.study.context import gate_config
+from taskmp_drake.study.context import cache_dir_of, gate_config
 from taskmp_drake.study.data import cell_data
 from taskmp_drake.study.tables import claims_table, curve, stats_columns, table
 
@@ -244,5 +244,5 @@ def report(cfg, run_dir, rows, log, run=None):
         sections.append({"title": f"Single TaskMP, {task} (Fig. 13, 14)", "text": text,
                          "tables": tables})
     figures += logs.examples(log, run_dir, cfg, rows, "gating",
-                             cache_dir=None if run is None else run.cache_dir)
+                             cache_dir=cache_dir_of(run))
     return figures, sections
