@@ -32,7 +32,7 @@ import numpy as np
 
 from taskmp_drake.study import baselines as SB, evaluate as E, logs
 from taskmp_drake.study.config import ConfigError, StudyConfig, option, thesis
-from taskmp_drake.study.context import gate_config
+from taskmp_drake.study.context import cache_dir_of, gate_config
 from taskmp_drake.study.data import base_task, cell_data, make_task, task_names
 from taskmp_drake.study.selection import (Choice, prior_and_knn_cells, scope_option, value,
                                          with_knn_grid)
@@ -178,7 +178,7 @@ def _fit_product(p, Xtr, Wtr):
 # ---------------------------------------------------------------------------- selection
 
 
-def selection_cells(cfg):
+def selection_cells(cfg, run=None):
     """One cell per (task, prior on the grid, selection K, trial), on train and validation only."""
     return prior_and_knn_cells(cfg, CHOICES)
 
@@ -202,7 +202,7 @@ def selection_cell(p, run=None):
 # ---------------------------------------------------------------------------- cells
 
 
-def cells(cfg, chosen):
+def cells(cfg, chosen, run=None):
     out = []
     for task in cfg.tasks:
         out += _task_cells(cfg, chosen, task)
@@ -302,7 +302,7 @@ def cell(p, run=None):
     (:func:`.context.gate_config`)."""
 
     if "baseline" in p:
-        return _with_groups(SB.cell(p), error_groups(p["task"]))
+        return _with_groups(SB.cell(p, run), error_groups(p["task"]))
     sets, Xtr, Wtr = cell_data(p, ("train", "validation", "test"), run)
     task, basis = sets["train"].task, sets["train"].basis
     data = {"train": Xtr, "validation": sets["validation"].X, "test": sets["test"].X}
@@ -396,7 +396,7 @@ def report(cfg, run_dir, rows, log, run=None):
     comp = [r for r in rows if r.get("part") == "components"]
     figures += logs.examples(log, run_dir, cfg, comp, "product/knn" if "knn" in cfg.gates
                              else f"product/{cfg.gates[0]}",
-                             cache_dir=None if run is None else run.cache_dir)
+                             cache_dir=cache_dir_of(run))
     return figures, sections
 
 

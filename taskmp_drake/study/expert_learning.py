@@ -17,6 +17,7 @@ import numpy as np
 
 from taskmp_drake.study import evaluate as E, logs
 from taskmp_drake.study.config import ConfigError, StudyConfig, option, thesis
+from taskmp_drake.study.context import cache_dir_of
 from taskmp_drake.study.selection import Choice, candidates
 from taskmp_drake import plotting
 from taskmp_drake._lazy import LazyModule
@@ -122,7 +123,7 @@ def _evaluate(pom, kind, gates, p, task, basis, data, extras):
     return rows
 
 
-def selection_cells(cfg):
+def selection_cells(cfg, run=None):
     return [{**_common(cfg, t, K, ("train", "validation")), "model": cfg.model_options(v),
              "reg_covar": v} for v in candidates(cfg, CHOICES[0])
             for K in cfg.selection_components for t in range(cfg.trials)]
@@ -135,7 +136,7 @@ def selection_cell(p, run=None):
                      {"validation": sets["validation"].X}, extras)
 
 
-def cells(cfg, chosen):
+def cells(cfg, chosen, run=None):
     rc = chosen["reg_covar"]["task1"]
     return [{**_common(cfg, t, K, ("train", "validation", "test")), "model": cfg.model_options(rc), "reg_covar": rc,
              "model_kind": kind, "gates": cfg.gates}
@@ -206,7 +207,7 @@ def report(cfg, run_dir, rows, log, run=None):
             f"Task1: expert learning, {K} components per set (trial 0)"))
     figures += logs.examples(log, run_dir, cfg, rows, f"{cfg.solvers[0]}/best-pair"
                              if "best-pair" in cfg.gates else f"{cfg.solvers[0]}/{cfg.gates[0]}",
-                             cache_dir=None if run is None else run.cache_dir)
+                             cache_dir=cache_dir_of(run))
     Ks = [(str(k), {"n_components": k}) for k in cfg.components]
     methods = [f"{k}/{g}" for g in cfg.gates for k in kinds]
     tables = [
