@@ -24,12 +24,46 @@ an equal FK budget (:attr:`Baseline.fk_per_query`).
 """
 
 from dataclasses import dataclass
-from typing import Callable, Optional
+from typing import Any, Callable, Optional
 
 import numpy as np
 
 from taskmp_drake.conditioning import local_ik
 from taskmp_drake.evaluation import task_errors
+from taskmp_drake.registry import Registry
+
+#: The demonstration settings the ``online`` baseline reproduces unless told otherwise: those of
+#: :func:`taskmp_drake.demos.generate_demos` (a test checks they agree).
+DEMO_N_TIMES, DEMO_RIDGE, DEMO_WEIGHT_FIT = 100, 1e-10, "via-exact"
+
+
+@dataclass(frozen=True)
+class BaselineContext:
+    """What a baseline needs besides its data (typed; no option has a hidden default).
+
+    ``task`` and ``basis`` define the test cycle, ``random_state`` seeds the model's own draws.
+    The ``online`` baseline reruns the demonstration solver: ``solver_seed`` (None: the
+    ``random_state``), ``n_times``, ``ridge`` and ``weight_fit`` are the demonstration set's
+    settings, defaulting to :func:`~taskmp_drake.demos.generate_demos`'s.
+    """
+
+    task: Any
+    basis: Any
+    random_state: int
+    solver_seed: Optional[int] = None
+    n_times: int = DEMO_N_TIMES
+    ridge: float = DEMO_RIDGE
+    weight_fit: str = DEMO_WEIGHT_FIT
+
+    @classmethod
+    def of(cls, ctx):
+        """``ctx`` as a :class:`BaselineContext` (a mapping of its fields is accepted)."""
+        if isinstance(ctx, cls):
+            return ctx
+        if not isinstance(ctx, dict):
+            raise TypeError(f"a baseline context must be a BaselineContext or a dict of its "
+                            f"fields, got {type(ctx).__name__}")
+        return cls(**ctx)
 
 
 # ---------------------------------------------------------------------------- Gauss-Newton
@@ -115,7 +149,7 @@ class _WeightCoordinates:
 
 
 def _validation_mse(ctx, W, X):
-    return float(np.mean(np.sum(task_errors(ctx["task"], ctx["basis"], W, X), axis=1)))
+    return float(np.mean(np.sum(task_errors(ctx.task, ctx.basis, W, X), axis=1)))
 
 
 # ---------------------------------------------------------------------------- estimators
@@ -125,7 +159,7 @@ class GPBaseline:
     """GP regression of the weights' principal coordinates on standardised x."""
 
     def __init__(self, ctx):
-        self.ctx = ctx
+        self.ctx = BaselineContext.of(ctx)
 
     def fit(self, X, W, X_val=None, W_val=None):
         import warnings
@@ -141,7 +175,7 @@ class GPBaseline:
                   * Matern(length_scale=np.ones(d), length_scale_bounds=(1e-2, 1e5), nu=2.5)
                   + WhiteKernel(1e-6, (1e-15, 1e-1)))
         self.gp = GaussianProcessRegressor(kernel, normalize_y=True, n_restarts_optimizer=0,
-                                           random_state=self.ctx.get("random_state", 0))
+                                           random_state=self.ctx.random_state)
         with warnings.catch_warnings(record=True) as caught:  # quiet library; bounds recorded
             warnings.simplefilter("always", ConvergenceWarning)
             self.gp.fit(self.sx(X), self.coords.forward(W))
@@ -161,7 +195,7 @@ class MLPBaseline:
     GRID = (((128,), 1e-5), ((64, 64), 1e-5), ((128,), 1e-3))
 
     def __init__(self, ctx):
-        self.ctx = ctx
+        self.ctx = BaselineContext.of(ctx)
 
     def fit(self, X, W, X_val, W_val):
         import warnings
@@ -176,7 +210,7 @@ class MLPBaseline:
         best = None
         for hidden, alpha in self.GRID:
             net = MLPRegressor(hidden_layer_sizes=hidden, alpha=alpha, solver="lbfgs", max_iter=1500,
-                               random_state=self.ctx.get("random_state", 0))
+                               random_state=self.ctx.random_state)
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", ConvergenceWarning)
                 net.fit(self.sx(X), self.sz(Z))
@@ -199,7 +233,7 @@ class KNNRegressionBaseline:
     GRID = (1, 2, 3, 5, 10, 20)
 
     def __init__(self, ctx):
-        self.ctx = ctx
+        self.ctx = BaselineContext.of(ctx)
 
     def fit(self, X, W, X_val, W_val):
         from sklearn.neighbors import KNeighborsRegressor
@@ -226,7 +260,7 @@ class NearestIKBaseline:
     on the via constraint; the posture change enters the weights as ``kron(dq, e)``."""
 
     def __init__(self, ctx, n_steps):
-        self.ctx, self.n_steps = ctx, n_steps
+        self.ctx, self.n_steps = BaselineContext.of(ctx), n_steps
 
     def fit(self, X, W, X_val=None, W_val=None):
         from sklearn.neighbors import NearestNeighbors
@@ -234,7 +268,7 @@ class NearestIKBaseline:
         self.sx = _Standardiser().fit(X)
         self.nn = NearestNeighbors(n_neighbors=1).fit(self.sx(X))
         self.W = np.asarray(W, float)
-        self.predict = with_ik(self.nearest, self.ctx["task"], self.ctx["basis"], self.n_steps)
+        self.predict = with_ik(self.nearest, self.ctx.task, self.ctx.basis, self.n_steps)
         self.info = {"n_steps": self.n_steps}
         return self
 
@@ -246,7 +280,7 @@ class OnlineBaseline:
     """The demonstration solver on the query x (no training data used)."""
 
     def __init__(self, ctx):
-        self.ctx = ctx
+        self.ctx = BaselineContext.of(ctx)
 
     def fit(self, X=None, W=None, X_val=None, W_val=None):
         self.info = {}
@@ -255,14 +289,13 @@ class OnlineBaseline:
     def predict(self, X):
         from taskmp_drake.demos import fit_weights, solve_postures, time_profile
 
-        task, basis = self.ctx["task"], self.ctx["basis"]
-        sol = solve_postures(task, X, seed=self.ctx.get("solver_seed",
-                                                         self.ctx.get("random_state", 0)))
-        q = sol["q_v"]
-        times = np.linspace(0.0, 1.0, self.ctx.get("n_times", 100))
+        ctx = self.ctx
+        task, basis = ctx.task, ctx.basis
+        seed = ctx.random_state if ctx.solver_seed is None else ctx.solver_seed
+        q = solve_postures(task, X, seed=seed)["q_v"]
+        times = np.linspace(0.0, 1.0, ctx.n_times)
         Q = np.einsum("t,nd->ntd", time_profile(times, task.via_time), q)
-        return fit_weights(basis, times, Q, q, task.via_time, self.ctx.get("ridge", 1e-10),
-                           self.ctx.get("weight_fit", "via-exact"))
+        return fit_weights(basis, times, Q, q, task.via_time, ctx.ridge, ctx.weight_fit)
 
 
 # ---------------------------------------------------------------------------- registry
@@ -275,9 +308,8 @@ class Baseline:
     Attributes
     ----------
     make : callable
-        ``ctx -> estimator`` with ``fit(X, W, X_val, W_val)`` and ``predict(X) -> W``; ``ctx``
-        holds ``task``, ``basis``, ``random_state`` and optionally ``n_times``, ``ridge``,
-        ``weight_fit``, ``solver_seed`` (the demonstration solver's, for ``online``).
+        ``ctx -> estimator`` with ``fit(X, W, X_val, W_val)`` and ``predict(X) -> W``; ``ctx`` is
+        a :class:`BaselineContext`.
     fk_per_query : int or None
         Forward-kinematics (+ Jacobian) evaluations per query at prediction time (None: not
         counted, e.g. the solver's).
@@ -292,7 +324,7 @@ class Baseline:
     description: str
 
 
-BASELINES = {
+BASELINES = Registry("baseline", {
     "gp": Baseline(GPBaseline, 0, False, "GP regression, Matern-5/2 ARD + white noise"),
     "mlp": Baseline(MLPBaseline, 0, False, "small MLP, size and L2 chosen on validation"),
     "knn-regression": Baseline(KNNRegressionBaseline, 0, False,
@@ -302,17 +334,17 @@ BASELINES = {
     "nearest+ik2": Baseline(lambda ctx: NearestIKBaseline(ctx, 2), 2, True,
                             "nearest training demo + 2 Gauss-Newton steps"),
     "online": Baseline(OnlineBaseline, None, True, "the demonstration solver on the query x"),
-}
+})
 
 
 def fit_baseline(name, ctx, X, W, X_val, W_val):
     """Fit registered baseline ``name``; returns ``(estimator, fit_seconds)``."""
     import time
 
-    if name not in BASELINES:
-        raise ValueError(f"unknown baseline {name!r}; expected one of {', '.join(BASELINES)}")
+    entry = BASELINES.get(name)
+    ctx = BaselineContext.of(ctx)
     t0 = time.perf_counter()
-    est = BASELINES[name].make(ctx).fit(np.asarray(X, float), np.asarray(W, float),
+    est = entry.make(ctx).fit(np.asarray(X, float), np.asarray(W, float),
                                         None if X_val is None else np.asarray(X_val, float),
                                         None if W_val is None else np.asarray(W_val, float))
     return est, time.perf_counter() - t0

@@ -77,7 +77,7 @@ def test_nearest_with_zero_steps_is_the_nearest_demo(sets):
     from taskmp_drake.baselines import NearestIKBaseline
 
     tr = sets["train"]
-    est = NearestIKBaseline({"task": tr.task, "basis": tr.basis}, 0).fit(tr.X, tr.W)
+    est = NearestIKBaseline({"task": tr.task, "basis": tr.basis, "random_state": 0}, 0).fit(tr.X, tr.W)
     np.testing.assert_allclose(est.predict(tr.X[:5]), tr.W[:5], atol=1e-12)
     np.testing.assert_allclose(via_postures(tr.task, tr.basis, tr.W[:5]), tr.q_v[:5], atol=1e-12)
 
@@ -186,3 +186,19 @@ def test_a_baseline_cell_of_the_same_inputs_is_computed_once_per_process(sets, m
             np.testing.assert_array_equal(a["artefacts"][k], v)
     SB.cell({**p, "model_seed": 12})
     assert fits == ["knn-regression"] * 2
+
+
+def test_baseline_context_defaults_are_the_demonstration_defaults():
+    import inspect
+
+    from taskmp_drake.baselines import BaselineContext
+    from taskmp_drake.demos import generate_demos
+
+    sig = inspect.signature(generate_demos).parameters
+    ctx = BaselineContext(task=None, basis=None, random_state=0)
+    assert (ctx.n_times, ctx.ridge, ctx.weight_fit) == (
+        sig["n_times"].default, sig["ridge"].default, sig["weight_fit"].default)
+    with pytest.raises(TypeError, match="random_state"):
+        BaselineContext(task=None, basis=None)  # no hidden seed
+    with pytest.raises(TypeError, match="BaselineContext or a dict"):
+        BaselineContext.of(["task"])

@@ -22,7 +22,7 @@ import json
 
 import numpy as np
 
-from taskmp_drake.baselines import BASELINES, fit_baseline
+from taskmp_drake.baselines import BASELINES, DEMO_WEIGHT_FIT, BaselineContext, fit_baseline
 from taskmp_drake.evaluation import task_errors
 from taskmp_drake.study import evaluate as E
 from taskmp_drake.study.data import cell_data
@@ -144,10 +144,9 @@ def _cell(p, sets, Xtr, Wtr):
         return rows_for(FLOOR, task, basis, lambda X: own[id(X)], data, p["trial"],
                         {"fit_seconds": 0.0, "fk_per_query": 0, "uses_fk": False}, mask)
     # models draw from the training seed; the solver of "online" gets the test set's own seed
-    ctx = {"task": task, "basis": basis, "random_state": p["model_seed"],
-           "solver_seed": p["test_seed"],
-           "n_times": p["demos"]["n_times"], "weight_fit": p["demos"].get("weight_fit",
-                                                                            "via-exact")}
+    ctx = BaselineContext(task, basis, random_state=p["model_seed"], solver_seed=p["test_seed"],
+                          n_times=p["demos"]["n_times"],
+                          weight_fit=p["demos"].get("weight_fit", DEMO_WEIGHT_FIT))
     est, seconds = fit_baseline(name, ctx, Xtr, Wtr, sets["validation"].X, sets["validation"].W)
     info = {"fit_seconds": seconds, "fk_per_query": BASELINES[name].fk_per_query,
             "uses_fk": BASELINES[name].uses_fk,
