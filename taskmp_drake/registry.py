@@ -20,6 +20,8 @@ from importlib import import_module
 
 __all__ = ["Registry"]
 
+_RAISE = object()  # get()'s default: an unknown name is an error
+
 
 class Registry(dict):
     """Name -> entry, for one kind of extension (``kind`` names it in error messages)."""
@@ -45,13 +47,13 @@ class Registry(dict):
 
         return add if entry is None else add(entry)
 
-    def get(self, name, default=None):
+    def get(self, name, default=_RAISE):
         """The entry of ``name`` (a lazy ``"module:attribute"`` entry imported now).
 
         Unlike ``dict.get``, an unknown name raises ValueError naming the registered ones unless
-        a ``default`` is given."""
+        a ``default`` is given (``get(name, None)`` is ``dict.get``)."""
         if name not in self:
-            if default is not None:
+            if default is not _RAISE:
                 return default
             raise ValueError(f"unknown {self.kind} {name!r}; expected one of "
                              f"{', '.join(sorted(self))}")

@@ -27,3 +27,8 @@ def test_lazy_entry_imported_on_get():
     import os.path
 
     assert reg["join"] == "os.path:join" and reg.get("join") is os.path.join
+
+
+def test_get_with_an_explicit_default_is_dict_get():
+    reg = Registry("widget", {"a": 1})
+    assert reg.get("b", None) is None and reg.get("b", 0) == 0 and reg.get("a", None) == 1

@@ -263,7 +263,7 @@ def test_single_table_one_row_per_task_method_components_trial_split(single_run)
 
     for r in rows:
         if r.get("baseline"):  # the registry's count (the floor reads no FK)
-            b = BASELINES.get(r["method"])
+            b = BASELINES.get(r["method"], None)
             assert int(r["fk_per_query"]) == (0 if b is None else b.fk_per_query)
             continue
         P = int(r["n_components"])
