@@ -13,8 +13,13 @@ A *curve* is a dict::
 
 ``std`` is the spread over trials and is drawn as error bars (the thesis's magnified panels show
 error bars; the overview panels do not).
+
+Inside :func:`draft` (``taskmp study --quick``) figures are drafts for a smoke run: the same
+files, at 72 dpi, with fixed margins instead of ``tight_layout`` and no minor ticks or minor grid
+on logarithmic axes -- about half the CPU of a figure. Outside it nothing differs.
 """
 
+import contextlib
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +34,30 @@ COLOURS = {
     "single": "tab:gray",
     "gmr": "tab:brown",
 }
+
+
+_DRAFT = []  # non-empty inside draft()
+FULL_DPI, DRAFT_DPI = 110, 72
+
+
+@contextlib.contextmanager
+def draft():
+    """Figures drawn inside the ``with`` block are drafts (see the module docstring)."""
+    _DRAFT.append(True)
+    try:
+        yield
+    finally:
+        _DRAFT.pop()
+
+
+def _layout(fig, rect=None):
+    """``tight_layout`` (in ``rect``), or inside :func:`draft` fixed margins at a fraction of its
+    cost (it measures every tick label)."""
+    if not _DRAFT:
+        fig.tight_layout(rect=rect)  # rect None: the whole figure (matplotlib's default)
+        return
+    bottom = 0.12 if rect is None else rect[1] + 0.08
+    fig.subplots_adjust(left=0.1, right=0.97, bottom=bottom, top=0.86, wspace=0.35)
 
 
 def colour(name):
@@ -105,10 +134,14 @@ def draw_curves(ax, curves, error_bars=True, x_min=None, log_y=True):
             ax.plot(x, m, label=c["label"], **style)
     if log_y and positive:
         ax.set_yscale("log")
-    from matplotlib.ticker import MaxNLocator
+    from matplotlib.ticker import MaxNLocator, NullLocator
 
     ax.xaxis.set_major_locator(MaxNLocator(integer=True))  # components, points: integers
-    ax.grid(True, which="both", alpha=0.3)
+    if _DRAFT:
+        ax.yaxis.set_minor_locator(NullLocator())
+        ax.grid(True, which="major", alpha=0.3)
+    else:
+        ax.grid(True, which="both", alpha=0.3)
     return ax
 
 
@@ -122,7 +155,7 @@ def _finish(fig, path):
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.set_layout_engine(None)  # the layout is fixed (default rc: no engine, one draw)
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110)
+    fig.savefig(buf, format="png", dpi=DRAFT_DPI if _DRAFT else FULL_DPI)
     atomic_write(path, buf.getvalue())
     return path
 
@@ -160,7 +193,7 @@ def figure_curves(path, panels, title=None, xlabel="number of mixture components
             ax.legend(fontsize=7, framealpha=0.7)
     if title:
         fig.suptitle(title, fontsize=11)
-    fig.tight_layout()
+    _layout(fig)
     return _finish(fig, path)
 
 
@@ -246,7 +279,7 @@ def figure_decision_surfaces(path, surfaces, extent, xlabel="y_11 [m]", ylabel="
     if title:
         fig.suptitle(title, fontsize=11)
     rows = -(-len(handles) // 12)
-    fig.tight_layout(rect=(0, 0.06 + 0.04 * rows, 1, 1))
+    _layout(fig, rect=(0, 0.06 + 0.04 * rows, 1, 1))
     return _finish(fig, path)
 
 
@@ -277,7 +310,7 @@ def figure_loglik(path, histories, title, xlabel="EM iteration",
     ax.set_title(title, fontsize=10)
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8)
-    fig.tight_layout()
+    _layout(fig)
     return _finish(fig, path)
 
 
@@ -317,5 +350,5 @@ def figure_arm_motions(path, motions, title):
         ax.grid(True, alpha=0.3)
     axes[0][0].legend(fontsize=8)
     fig.suptitle(title, fontsize=11)
-    fig.tight_layout()
+    _layout(fig)
     return _finish(fig, path)

@@ -9,6 +9,7 @@ ends the command with exit status 2 and one line naming the option, before any w
 """
 
 import argparse
+import contextlib
 import dataclasses
 import math
 import sys
@@ -106,7 +107,9 @@ def add_arguments(parser, study=None):
     else:
         parser.set_defaults(name=study)
     parser.add_argument("--quick", action="store_true",
-                        help="small preset (few components, 2 trials, fewer points)")
+                        help="small preset (few components, 2 trials, fewer points); runs in "
+                             "this process (--jobs 1) unless --jobs is given: for runs this "
+                             "small a worker pool costs more CPU than it saves")
     for name, (md, per_study) in _options().items():
         if study not in (None, ALL) and study not in per_study:
             continue
@@ -178,6 +181,17 @@ def _fail(exc):
     raise SystemExit(2)
 
 
+def quick_jobs(args):
+    """``--jobs`` as given; a ``--quick`` run without ``--jobs`` runs in this process (1).
+
+    Every sweep of a study starts its own worker pool, and each worker imports the package
+    (~1.5 CPU s) before its first cell: on a quick run the pools cost more CPU than they save
+    (``benchmarks/MEASUREMENTS.md``, "Quick run"). The run's results do not depend on it."""
+    if args.quick and args.jobs is None and args.scheduler is None:
+        return 1
+    return args.jobs
+
+
 def run(args):
     """Run the study (or all of them); print where the results are. Returns 0; a bad argument or
     a refused run folder ends it with one line on stderr and ``SystemExit(2)``."""
@@ -208,10 +222,19 @@ def run(args):
         check_scheduler(args.scheduler, args.connect_timeout)
     except (ValueError, TypeError, SchedulerUnreachableError) as exc:
         _fail(exc)
+    from taskmp_drake import plotting
+
+    # a quick run is a smoke run: its figures are drafts (same files, half the CPU)
+    with plotting.draft() if args.quick else contextlib.nullcontext():
+        return _run_all(args, cfgs)
+
+
+def _run_all(args, cfgs):
     total = 0.0
+    n_jobs = quick_jobs(args)
     for cfg in cfgs:
         try:
-            res = run_study(cfg, out=args.out, run_id=args.run_id, n_jobs=args.jobs,
+            res = run_study(cfg, out=args.out, run_id=args.run_id, n_jobs=n_jobs,
                             scheduler=args.scheduler, progress=not args.no_progress,
                             connect_timeout=args.connect_timeout, cache_dir=args.cache_dir,
                             report_only=args.report_only)
