@@ -54,3 +54,29 @@ def test_draft_figures_are_the_same_files_smaller(tmp_path):
     ratio = plotting.DRAFT_DPI / plotting.FULL_DPI
     assert abs(w_draft - w_full * ratio) <= 1 and abs(h_draft - h_full * ratio) <= 1
     assert after.read_bytes() == full.read_bytes()  # the draft state ends with the block
+
+
+def test_cached_sets_are_read_once_per_file_version(tmp_path, monkeypatch):
+    from taskmp_drake import demos as D
+    from taskmp_drake.demos import dataset
+
+    first = D.generate_demos("task2", 4, seed=3, cache_dir=tmp_path, progress=False)
+    reads = []
+    real_load = D.DemoSet.load.__func__
+    monkeypatch.setattr(D.DemoSet, "load",
+                        classmethod(lambda cls, *a, **k: reads.append(a) or real_load(cls, *a, **k)))
+    a = D.generate_demos("task2", 4, seed=3, cache_dir=tmp_path, progress=False)
+    b = D.generate_demos("task2", 4, seed=3, cache_dir=tmp_path, progress=False)
+    assert len(reads) <= 1  # read at most once (the first call may have filled the memo)
+    for name in D.DemoSet.ARRAYS:
+        assert np.array_equal(getattr(a, name), getattr(first, name))
+        assert getattr(a, name) is not getattr(b, name)  # every caller gets its own copy
+    a.W[:] = 0.0
+    assert not np.array_equal(b.W, a.W)
+    # a damaged file (another size) is read and refused, not served from memory
+    path = next(tmp_path.glob("demos_task2_*.npz"))
+    path.write_bytes(path.read_bytes()[:-10])
+    with pytest.warns(RuntimeWarning, match="rebuilding the demo cache"):
+        again = D.generate_demos("task2", 4, seed=3, cache_dir=tmp_path, progress=False)
+    assert np.array_equal(again.W, first.W)
+    assert len(dataset._LOADED) <= dataset.LOADED_MAX

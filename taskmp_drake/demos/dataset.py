@@ -3,6 +3,7 @@
 Also :func:`replace_unsolved`, the one loop that redraws unsolved samples for every generator.
 """
 
+import copy
 import hashlib
 import json
 import os
@@ -257,7 +258,30 @@ def cached_demo_set(cls, task, config, cache_dir=None, use_cache=True):
     path = path / f"demos_{task.name}_{key[:20]}.npz"
     if use_cache and path.exists():
         try:
-            return key, path, cls.load(path, expected_config=config)
+            return key, path, _load_memoised(cls, path, key, config)
         except ValueError as exc:
             warnings.warn(f"rebuilding the demo cache: {exc}", RuntimeWarning, stacklevel=3)
     return key, path, None
+
+
+_LOADED = {}  # (class, path, mtime_ns, size, key) -> a validated DemoSet, newest last
+LOADED_MAX = 32  # sets kept in memory (a study reads each of its sets many times)
+
+
+def _load_memoised(cls, path, key, config):
+    """``cls.load(path, expected_config=config)``, read and validated once per file version.
+
+    A study reads the same cached set once per cell (a quick run: ~15 times each), and the
+    decompression and hashing dominated a cache hit. The memo is keyed by the file's
+    modification time and size, so a rewritten or edited file is read (and checked) again;
+    every call returns its own copy of the arrays and metadata."""
+    st = path.stat()
+    memo_key = (cls, str(path.resolve()), st.st_mtime_ns, st.st_size, key)
+    demo = _LOADED.pop(memo_key, None)
+    if demo is None:
+        demo = cls.load(path, expected_config=config)
+    _LOADED[memo_key] = demo
+    while len(_LOADED) > LOADED_MAX:
+        _LOADED.pop(next(iter(_LOADED)))
+    return cls(metadata=copy.deepcopy(demo.metadata),
+               **{name: getattr(demo, name).copy() for name in cls.ARRAYS})
