@@ -104,7 +104,10 @@ def test_quick_and_full_runs_have_a_cell_for_every_baseline_and_the_floor(study)
 
     for quick in (True, False):
         cfg = make_config(study, quick=quick)
-        assert cfg.baseline_methods == [b for b in BASELINES if not quick or b != "mlp"]
+        # issue 21: the single study's quick run has a row for every baseline; the combination's
+        # quick run leaves out the MLP (its fit is most of a smoke run's baseline time)
+        drop = quick and study == "combination"
+        assert cfg.baseline_methods == [b for b in BASELINES if not drop or b != "mlp"]
         chosen = {"reg_covar": {t: 1e-2 for t in cfg.tasks},
                   "knn_neighbors": {t: 3 for t in cfg.tasks}}
         cells = [c for c in get(study).cells(cfg, chosen) if "baseline" in c]
