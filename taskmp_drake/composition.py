@@ -30,7 +30,8 @@ from taskmp_drake._lazy import LazyModule
 G = LazyModule("taskmp_drake.gates")
 
 __all__ = ["CONDITIONING", "FACTOR_ALONE", "CONVERGED_STEPS", "gate_labels", "product_gates",
-           "base_method", "gate_fk", "conditioned_predict", "GatingGate"]
+           "base_method", "candidates_of", "factor_alone_suffixes", "factor_alone_methods",
+           "factor_method", "gate_fk", "conditioned_predict", "GatingGate"]
 
 #: Conditioned variants of a gate's prediction: method suffix -> (Gauss-Newton steps, candidates).
 #: Steps None: to the tolerance, at most :data:`CONVERGED_STEPS`; candidates m > 1: the gate's m
@@ -39,6 +40,8 @@ __all__ = ["CONDITIONING", "FACTOR_ALONE", "CONVERGED_STEPS", "gate_labels", "pr
 CONDITIONING = {"+cond1": (1, 1), "+cond2": (2, 1), "+cond": (None, 1), "+cond-top3": (None, 3)}
 #: "One factor alone, conditioned on the whole combined task": ``factor<m>+cond`` (the factor's
 #: own gating picks its expert for its columns of x; the thesis's modulation of one primitive).
+#: At equal budget beside a many-candidate variant, e.g. ``factor<m>+cond-top3``
+#: (:func:`factor_alone_methods`).
 FACTOR_ALONE = "factor{m}+cond"
 #: Most Gauss-Newton steps of a ``+cond`` (to tolerance) variant in the study's cells.
 CONVERGED_STEPS = 20
@@ -101,6 +104,32 @@ def base_method(method):
         if method.endswith(suffix):
             return method[: -len(suffix)]
     return method
+
+
+def candidates_of(method):
+    """Candidates m a (conditioned) method's prediction is chosen from: 1 unless its suffix is a
+    many-candidate variant of :data:`CONDITIONING` (``"knn+cond-top3"`` -> 3)."""
+    suffix = method[len(base_method(method)):]
+    return CONDITIONING[suffix][1] if suffix else 1
+
+
+def factor_alone_suffixes(conditioning):
+    """Conditioned variants of one factor alone: ``+cond`` (its own gating's single choice,
+    always) and every many-candidate variant of ``conditioning`` -- the same m, the same ranking
+    (``conditioning.ranked_candidates`` on the factor's gating) and the same FK accounting as the
+    composition's, so the two are compared at equal budget. A factor with K < m experts has K
+    candidates."""
+    return ["+cond"] + [v for v in conditioning if v != "+cond" and CONDITIONING[v][1] > 1]
+
+
+def factor_alone_methods(n_factors, conditioning):
+    """``factor<m><suffix>`` for every factor and :func:`factor_alone_suffixes`, in order."""
+    return [factor_method(m, v) for m in range(n_factors) for v in factor_alone_suffixes(conditioning)]
+
+
+def factor_method(m, suffix="+cond"):
+    """The method name of factor ``m`` alone under a conditioned variant: ``factor1+cond-top3``."""
+    return f"factor{m}{suffix}"
 
 
 def gate_fk(name, n_tuples):

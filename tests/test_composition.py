@@ -158,3 +158,65 @@ def test_spatial_pose_cell_position_times_orientation(loader, mode):
     assert {r["method"] for r in rows} == {"product-of-gatings", "best-pair"}
     assert all(np.isfinite(r["mse"]) for r in rows)
     assert rows[0]["n_tuples"] == 4
+
+
+def test_factor_alone_top_m_matches_an_explicit_loop(loader):
+    """``factor<m>+cond-top3`` (equal budget beside the composition's ``+cond-top3``): for every
+    test point the factor's gating's 3 most probable experts (ranked here by a plain loop) are
+    conditioned on the combined task (one batch of every point's candidates, as the composition's
+    are), and a loop keeps the cheapest that meets the task (else the smallest residual); FK per
+    query = every candidate's conditioning + one check each. The cell's rows must equal it."""
+    from taskmp_drake import conditioning as CD
+    from taskmp_drake.composition import CONDITIONING, CONVERGED_STEPS
+    from taskmp_drake.demos import via_limits
+    from taskmp_drake.gates import as_expert_source
+    from taskmp_drake.optimality import trajectory_cost
+    from taskmp_drake.product import ProductTaskMP
+    from taskmp_drake.study.evaluate import optimality_rows
+    from taskmp_drake.tasks import make_task
+
+    K, s = 3, C.trial_seeds(0, 0)
+    p = {**_cell("independent", 2, methods=["product-of-gatings"], K=K),
+         "conditioning": ["+cond", "+cond-top3"], "factor_alone": True, "optimality": True,
+         "splits": ["validation", "test"]}
+    rows = C.composition_cell(p, loader)
+    names = {r["method"] for r in rows}
+    assert {"factor0+cond", "factor1+cond", "factor0+cond-top3", "factor1+cond-top3"} <= names
+    task = make_task("task1")
+    ref = loader("reference", "task1", p["n_test"], s["test"])
+    subsets = [loader("sub", "task1", m, VARIABILITY, N, s["sub"][m]) for m in range(2)]
+    product = ProductTaskMP.fit_independent(*[(d.X, d.W) for d in subsets], n_components=[K] * 2,
+                                            random_state=s["model"], **MODEL)
+    basis, limits, X = ref.basis, via_limits(task), ref.X
+    m_top = CONDITIONING["+cond-top3"][1]
+    for m, f in enumerate(product.factors_):
+        cols, src = product.columns_[m], as_expert_source(f)
+        logp = f.log_gating_proba(X[:, cols])
+        ranked = [sorted(range(K), key=lambda k: (-logp[i, k], k))[:m_top] for i in range(len(X))]
+        idx = np.array([k for r in ranked for k in r])
+        Xr = np.repeat(X, m_top, axis=0)
+        Wc, info = CD.condition(task, basis, src.pair_means(Xr[:, cols], idx),
+                                f.expert_covariances_, Xr, cov_index=idx,
+                                steps=CONVERGED_STEPS, limits=limits)
+        W, fk = [], []
+        for i in range(len(X)):
+            best, fk_i = None, 0
+            for j in range(m_top):
+                w = Wc[i * m_top + j]
+                fk_i += int(info["fk_evaluations"][i * m_top + j]) + 1
+                q = w @ CD.via_map(task, basis).T
+                resid = float(np.abs(task.residual(q[None], X[i:i + 1])).max())
+                cost = float(trajectory_cost(basis, w[None], task.n_links)[0])
+                ok = resid <= CD.FEASIBLE_TOL
+                key = (not ok, cost if ok else resid)
+                if best is None or key < best[0]:  # ties: the earlier candidate
+                    best = (key, w)
+            W.append(best[1])
+            fk.append(fk_i)
+        want = optimality_rows("loop", task, basis, lambda X: (np.array(W), np.array(fk, float)),
+                               {"test": X}, {"test": ref}, {})[0]
+        got = next(r for r in rows if r["method"] == f"factor{m}+cond-top3" and r["split"] == "test")
+        assert got["fk_per_query"] == want["fk_per_query"]
+        for col in ("solved", "cost_ratio_median", "cost_ratio_p95", "cost_ratio_mean",
+                    "branch_ok", "mse"):
+            np.testing.assert_allclose(got[col], want[col], rtol=1e-9, atol=1e-15, err_msg=col)

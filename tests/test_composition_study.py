@@ -22,12 +22,16 @@ def test_config_presets_and_bad_options():
     assert full.n_factors == [2, 3] and max(full.n_per_primitive) == 500
     assert quick.trials == 1 and quick.n_factors == [2]
     assert set(quick.variability) == {"free-secondary-goal", "hidden-label"}
-    assert set(full.variability) == set(VARIABILITY)
+    # the full preset is what issue 20's Done-when measures (docs/design.md)
+    assert set(full.variability) == {"free-secondary-goal", "point-nominal-posture",
+                                     "point-deterministic", "hidden-label"} < set(VARIABILITY)
+    assert full.spatial_pose and full.trials == 5 and full.n_per_primitive == [500]
+    assert SC.combined_tasks(full) == ["task1", "task3", "spatial-pose"]
     assert full.reg_covar is None and quick.reg_covar is None  # chosen on validation
     assert [c.param for c in SC.CHOICES] == ["reg_covar"]
     assert full.tasks == [u["key"] for u in SC.units(full)]
-    assert len(full.tasks) == 2 * (2 + len(VARIABILITY)) * 4 == len(set(full.tasks))
-    assert "task3/independent/free-secondary-goal/200" in full.tasks
+    assert len(full.tasks) == 3 * (2 + 4) * 1 == len(set(full.tasks))
+    assert "task3/independent/free-secondary-goal/500" in full.tasks
     again = SC.Config.from_json(full.to_json())
     assert again.fields() == full.fields()
     assert make_config("composition", reg_covar=0.03).reg_covar == 0.03

@@ -42,7 +42,9 @@ Protocol (the studies' shared one, :mod:`taskmp_drake.study`):
   ``+cond-top3``: the gate's 3 best tuples conditioned to tolerance and the cheapest that meets
   the task kept -- a query-time choice by the prediction's own trajectory cost;
   ``taskmp_drake.conditioning``), one factor alone conditioned on the whole task
-  (``factor<m>+cond``), and the model-free mode ``reference`` adds a local IK solve from the rest
+  (``factor<m>+cond``: its gating's single choice; ``factor<m>+cond-top3``: its gating's 3 best
+  experts, the same ranking, check and FK count as the composition's, so the claims compare the
+  two at equal budget, each number of candidates m on its own), and the model-free mode ``reference`` adds a local IK solve from the rest
   posture and the full demonstration solver online. The validation and test points are the
   reference sets' (the combined task's optimal demonstrations there, evaluation only), so every
   row has ``cost_ratio_*`` and ``branch_ok`` (``taskmp_drake.optimality``), ``solved``,
@@ -363,7 +365,7 @@ def unit_methods(cfg, unit):
     """Every method a unit's final cells report (gates, their conditioned variants, factors)."""
     out = CC._methods_of(CC.METHODS[unit["mode"]], cfg.conditioning)
     if cfg.factor_alone and unit["mode"] in ("split", "independent"):
-        out += [C.FACTOR_ALONE.format(m=m) for m in range(unit["n_factors"])]
+        out += C.factor_alone_methods(unit["n_factors"], cfg.conditioning)
     return out
 
 
@@ -382,8 +384,9 @@ def _label(unit):
 def selections(cfg, rows):
     """Per unit: ``best`` (best non-oracle (method, K)), ``best_conditioned`` (the to-tolerance
     variant, ``+cond`` or ``+cond-top3``, of a non-oracle gate with the lowest validation mean
-    cost ratio) and ``per_method``
-    ({method: choice}); per reference unit ``per_method`` at K = 0."""
+    cost ratio), ``best_conditioned_by`` ({to-tolerance suffix: that choice among the gates
+    conditioned with that suffix alone}, the composition at each number of candidates m) and
+    ``per_method`` ({method: choice}); per reference unit ``per_method`` at K = 0."""
     by_unit = {}
     for r in rows:
         by_unit.setdefault(r.get("task"), []).append(r)
@@ -396,12 +399,16 @@ def selections(cfg, rows):
                                                    cfg.trials),
                          "best_conditioned": select(mine, u, cond, cfg.components, cfg.trials)
                          if cond else None,
+                         "best_conditioned_by": {
+                             v: select(mine, u, [m + v for m in non_oracle(u["mode"])],
+                                       cfg.components, cfg.trials)
+                             for v in converged_variants(cfg)},
                          "per_method": {m: c for m, c in per.items() if c is not None}}
     for u in reference_units(cfg):
         mine = by_unit.get(u["key"], [])
         per = {m: select(mine, u, [m], [0], cfg.trials) for m in CC.METHODS["reference"]}
         out[u["key"]] = {"unit": u, "best": None, "best_conditioned": None,
-                         "per_method": {m: c for m, c in per.items() if c is not None}}
+                         "best_conditioned_by": {}, "per_method": {m: c for m, c in per.items() if c is not None}}
     return out
 
 
@@ -511,23 +518,41 @@ def _claims(cfg, sel):
                 claims.append((f"ours: {name}, split below a single TaskMP with {M}x its "
                                f"demonstrations, n = {n}", a, b))
         for var in variabilities:
-            a = side(comb, "independent", var, n_top, "best_conditioned")
-            if not a:
-                continue
-            others = [(f"factor {m} alone, conditioned", method_side(
-                comb, "independent", var, n_top, C.FACTOR_ALONE.format(m=m))) for m in range(M)]
-            others.append(("local IK from the rest posture",
-                           method_side(comb, "reference", "none", 0, "local-ik")))
-            for what, b in others:
-                if b:
-                    cost_claims.append((f"target: {name}, independent ({var}; {_kind(var)}), "
-                                        f"conditioned composition below {what} in median cost "
-                                        f"ratio, n = {n_top} per primitive", a, b))
+            cost_claims += _cost_claims(cfg, sel, comb, var, method_side)
     out = [claims_table("Claims of the composition study (paired trials: the same test tasks "
                         "in every mode)", claims)]
     if cost_claims:
         out.append(claims_table("Claims on the conditioned composition: median cost ratio per "
                                 "trial (paired trials)", cost_claims, value="cost_ratio_median"))
+    return out
+
+
+def _cost_claims(cfg, sel, comb, var, method_side):
+    """Issue 20's cost-ratio claims of one (combined task, demonstrator model), at equal budget:
+    per to-tolerance variant (m candidates), the composition's best gate with that variant
+    against each factor alone with the same variant (same m, ranking and FK accounting) and
+    against the single-start local IK solve (m = 1 by definition, labelled)."""
+    n_top = max(cfg.n_per_primitive)
+    M = len(SUB_TASKS[comb])
+    e = sel.get(unit_key(comb, "independent", var, n_top))
+    out = []
+    for v in converged_variants(cfg):
+        c = None if e is None else e["best_conditioned_by"].get(v)
+        if c is None:
+            continue
+        a = {"split": "test", **_where(e["unit"], c)}
+        m = C.CONDITIONING[v][1]
+        budget = f"m = {m} candidate{'s' if m > 1 else ''}"
+        others = [(f"factor {f} alone, conditioned ({v}, {budget})",
+                   method_side(comb, "independent", var, n_top, C.factor_method(f, v)))
+                  for f in range(M)]
+        others.append(("local IK from the rest posture (one start)",
+                       method_side(comb, "reference", "none", 0, "local-ik")))
+        for what, b in others:
+            if b:
+                out.append((f"target: {comb} ({M} sub-tasks), independent ({var}; {_kind(var)}), "
+                            f"conditioned composition ({v}, {budget}) below {what} in median "
+                            f"cost ratio, n = {n_top} per primitive", a, b))
     return out
 
 
@@ -572,7 +597,8 @@ def report(cfg, run_dir, rows, log):
                             c["x"].astype(int), c["mean"], timeline="n_per_primitive",
                             names=[c["label"]])
     log.log_json("/composition/selected", {k: {"best": e["best"], "best_conditioned":
-                                               e["best_conditioned"], "per_method": e["per_method"]}
+                                               e["best_conditioned"], "per_method": e["per_method"],
+                                               "best_conditioned_by": e["best_conditioned_by"]}
                                            for k, e in sel.items()})
     figures = [plotting.figure_curves(
         run_dir / "composition_error_vs_demos.png", panels,
@@ -601,7 +627,10 @@ def report(cfg, run_dir, rows, log):
             "tolerance; `+cond-top3`: the gate's three best tuples conditioned to tolerance, "
             "the one with the lowest trajectory cost that meets the task kept) condition the gate's chosen Gaussian on the combined task through the "
             "arm's kinematics in the metric of its covariance; `factor<m>+cond` conditions one "
-            "factor's own prediction; `local-ik` runs Gauss-Newton from the rest posture; "
+            "factor's own prediction (its gating's single choice) and `factor<m>+cond-top3` its "
+            "gating's three best experts, ranked, checked and counted like the composition's "
+            "(equal budget: the claims compare the two at the same number of candidates); "
+            "`local-ik` runs Gauss-Newton from the rest posture; "
             "`full-solver` is the demonstration solver (cost ratio 1 by definition)."]
     return figures, [{"title": "Composition of separately trained TaskMPs", "text": text,
                       "tables": _tables(cfg, sel) + _claims(cfg, sel)}]

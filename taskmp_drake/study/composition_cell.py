@@ -32,8 +32,9 @@ import time
 import numpy as np
 
 from taskmp_drake import conditioning as CD
-from taskmp_drake.composition import (CONDITIONING, FACTOR_ALONE, KNN_OPTIONS, G, GatingGate,
-                                      conditioned_predict, gate_fk, gate_labels, product_gates)
+from taskmp_drake.composition import (CONDITIONING, KNN_OPTIONS, G, GatingGate,
+                                      conditioned_predict, factor_alone_suffixes, factor_method,
+                                      gate_fk, gate_labels, product_gates)
 from taskmp_drake.demos import via_limits
 from taskmp_drake.optimality import posture_weights
 from taskmp_drake.study.data import load_demos
@@ -162,7 +163,9 @@ def composition_cell(p, load):
         ``"train"`` and without a labelled gate (:data:`LABELLED_METHODS`) no gate task is
         sampled or labelled either. Optionally ``conditioning`` (suffixes of
         :data:`CONDITIONING`: every gate's prediction also conditioned on the combined task),
-        ``factor_alone`` (bool: the product modes add ``factor<m>+cond`` per factor) and
+        ``factor_alone`` (bool: the product modes add ``factor<m>+cond`` per factor, and
+        ``factor<m>+cond-top3`` beside a many-candidate variant of ``conditioning``,
+        ``composition.factor_alone_suffixes``) and
         ``optimality`` (bool: the validation and test points are the reference sets'
         ``load("reference", ...)``, and rows get ``cost_ratio_*`` and ``branch_ok``).
     load : callable
@@ -216,9 +219,12 @@ def composition_cell(p, load):
             cols = source.columns_[m]
             src_m = G.as_expert_source(f)
             means = lambda X, c, src_m=src_m, cols=cols: src_m.pair_means(X[:, cols], c)  # noqa: E731
-            rows += optimality_rows(FACTOR_ALONE.format(m=m), task, basis, conditioned_predict(
-                task, basis, GatingGate(f, cols), means, f.expert_covariances_,
-                CONDITIONING["+cond"], limits, 0.0), _evaluated(data), refs, extras)
+            for suffix in factor_alone_suffixes(conditioning):
+                rows += optimality_rows(
+                    factor_method(m, suffix), task, basis,
+                    conditioned_predict(task, basis, GatingGate(f, cols), means,
+                                        f.expert_covariances_, CONDITIONING[suffix], limits, 0.0),
+                    _evaluated(data), refs, extras)
     return rows
 
 
