@@ -31,12 +31,11 @@ Protocol (the studies' shared one, :mod:`taskmp_drake.study`):
   :func:`select`). Oracle gates (``best-pair``, ``single/best-expert``), the verified gate (it
   checks candidates by the test cycle at the query) and ``gaussian+combined`` (it reads combined
   demonstrations) are reported beside, each at its own validation-chosen K.
-* Size. The full preset's number of trials was set (issue 11) to fit about 20 minutes with
-  ``--jobs 2`` on an idle 2-core machine; with six demonstrator models, the reference mode and
-  the conditioned variants (issue 20) its final cells cost about 0.6 (single), 1.1 (split) and
-  1.4 (independent) CPU s each on Task1 at n = 500 (``cell_cpu_seconds``), so the whole preset
-  is estimated at about 1.5-2 CPU hours (issue 20's closing note); ``--variability`` and
-  ``--conditioning`` narrow it.
+* Size. The full preset is what issue 20's Done-when measures (``docs/design.md``): task1,
+  task3 and spatial-pose x the demonstrators free-secondary-goal, point-nominal-posture,
+  point-deterministic and hidden-label x 500 per primitive x K 2-5 x 5 trials: 630 selection and
+  375 final cells, estimated at ~17-18 CPU minutes; ``--n-per-primitive``, ``--variability`` and
+  ``--conditioning`` widen or narrow it.
 * Conditioning (issue 20). Every gate's prediction is also conditioned on the combined task
   (``--conditioning``: ``+cond1``, ``+cond2`` Gauss-Newton steps, ``+cond`` to tolerance,
   ``+cond-top3``: the gate's 3 best tuples conditioned to tolerance and the cheapest that meets
