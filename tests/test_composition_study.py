@@ -164,3 +164,34 @@ def test_module_has_the_study_interface():
     assert mod is SC and issubclass(SC.Config, StudyConfig)
     for name in ("NAME", "CHOICES", "selection_cells", "selection_cell", "cells", "cell", "report"):
         assert hasattr(mod, name), name
+
+
+def test_cost_claims_compare_at_equal_number_of_candidates():
+    """The composition with m candidates is compared with each factor alone with the same m
+    (``factor<f>+cond-top3`` beside ``+cond-top3``; the single-candidate rows labelled m = 1)
+    and with the one-start local IK; factor-alone methods follow the conditioning asked for."""
+    assert C.factor_alone_suffixes(["+cond1", "+cond-top3"]) == ["+cond", "+cond-top3"]
+    assert C.factor_alone_suffixes(["+cond2"]) == ["+cond"]
+    assert C.factor_alone_methods(2, list(C.CONDITIONING)) == [
+        "factor0+cond", "factor0+cond-top3", "factor1+cond", "factor1+cond-top3"]
+    assert C.candidates_of("knn+cond-top3") == 3 and C.candidates_of("factor1+cond") == 1
+    cfg = make_config("composition", quick=True, variability=["free-secondary-goal"])
+    u = [x for x in SC.units(cfg) if x["mode"] == "independent" and x["n"] == 50][0]
+    assert set(C.factor_alone_methods(2, cfg.conditioning)) <= set(SC.unit_methods(cfg, u))
+    pick = lambda m: {"method": m, "n_components": 2, "validation_median": 1.0}  # noqa: E731
+    ref = {"combined": "task1", "mode": "reference", "variability": "none", "n": 0}
+    sel = {u["key"]: {"unit": u, "best_conditioned_by": {"+cond": pick("knn+cond"),
+                                                         "+cond-top3": pick("knn+cond-top3")},
+                      "per_method": {m: pick(m) for m in SC.unit_methods(cfg, u)}},
+           "task1/reference": {"unit": ref, "per_method": {"local-ik": pick("local-ik")}}}
+
+    def method_side(comb, mode, var, n, method):
+        e = sel[SC.unit_key(comb, mode, var, n) if mode != "reference" else f"{comb}/reference"]
+        return {"split": "test", **SC._where(e["unit"], e["per_method"][method])}
+
+    claims = SC._cost_claims(cfg, sel, "task1", "free-secondary-goal", method_side)
+    pairs = [(a["method"], b["method"]) for _, a, b in claims]
+    assert pairs == [("knn+cond", "factor0+cond"), ("knn+cond", "factor1+cond"),
+                     ("knn+cond", "local-ik"), ("knn+cond-top3", "factor0+cond-top3"),
+                     ("knn+cond-top3", "factor1+cond-top3"), ("knn+cond-top3", "local-ik")]
+    assert all(("m = 3 candidates" in t) == ("top3" in a["method"]) for t, a, _ in claims)
