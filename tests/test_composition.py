@@ -178,7 +178,10 @@ def test_factor_alone_top_m_matches_an_explicit_loop(loader):
     K, s = 3, C.trial_seeds(0, 0)
     p = {**_cell("independent", 2, methods=["product-of-gatings"], K=K),
          "conditioning": ["+cond", "+cond-top3"], "factor_alone": True, "optimality": True,
-         "splits": ["validation", "test"]}
+         "splits": ["validation", "test"],
+         # reference sets of their own: tests/test_study.py's tiny run must still generate (and
+         # so sample) its test tasks from the shared session cache
+         "n_validation": 5, "n_test": 9}
     rows = C.composition_cell(p, loader)
     names = {r["method"] for r in rows}
     assert {"factor0+cond", "factor1+cond", "factor0+cond-top3", "factor1+cond-top3"} <= names
