@@ -22,12 +22,16 @@ def test_config_presets_and_bad_options():
     assert full.n_factors == [2, 3] and max(full.n_per_primitive) == 500
     assert quick.trials == 1 and quick.n_factors == [2]
     assert set(quick.variability) == {"free-secondary-goal", "hidden-label"}
-    assert set(full.variability) == set(VARIABILITY)
+    # the full preset is what issue 20's Done-when measures (docs/design.md)
+    assert set(full.variability) == {"free-secondary-goal", "point-nominal-posture",
+                                     "point-deterministic", "hidden-label"} < set(VARIABILITY)
+    assert full.spatial_pose and full.trials == 5 and full.n_per_primitive == [500]
+    assert SC.combined_tasks(full) == ["task1", "task3", "spatial-pose"]
     assert full.reg_covar is None and quick.reg_covar is None  # chosen on validation
     assert [c.param for c in SC.CHOICES] == ["reg_covar"]
     assert full.tasks == [u["key"] for u in SC.units(full)]
-    assert len(full.tasks) == 2 * (2 + len(VARIABILITY)) * 4 == len(set(full.tasks))
-    assert "task3/independent/free-secondary-goal/200" in full.tasks
+    assert len(full.tasks) == 3 * (2 + 4) * 1 == len(set(full.tasks))
+    assert "task3/independent/free-secondary-goal/500" in full.tasks
     again = SC.Config.from_json(full.to_json())
     assert again.fields() == full.fields()
     assert make_config("composition", reg_covar=0.03).reg_covar == 0.03
@@ -160,3 +164,34 @@ def test_module_has_the_study_interface():
     assert mod is SC and issubclass(SC.Config, StudyConfig)
     for name in ("NAME", "CHOICES", "selection_cells", "selection_cell", "cells", "cell", "report"):
         assert hasattr(mod, name), name
+
+
+def test_cost_claims_compare_at_equal_number_of_candidates():
+    """The composition with m candidates is compared with each factor alone with the same m
+    (``factor<f>+cond-top3`` beside ``+cond-top3``; the single-candidate rows labelled m = 1)
+    and with the one-start local IK; factor-alone methods follow the conditioning asked for."""
+    assert C.factor_alone_suffixes(["+cond1", "+cond-top3"]) == ["+cond", "+cond-top3"]
+    assert C.factor_alone_suffixes(["+cond2"]) == ["+cond"]
+    assert C.factor_alone_methods(2, list(C.CONDITIONING)) == [
+        "factor0+cond", "factor0+cond-top3", "factor1+cond", "factor1+cond-top3"]
+    assert C.candidates_of("knn+cond-top3") == 3 and C.candidates_of("factor1+cond") == 1
+    cfg = make_config("composition", quick=True, variability=["free-secondary-goal"])
+    u = [x for x in SC.units(cfg) if x["mode"] == "independent" and x["n"] == 50][0]
+    assert set(C.factor_alone_methods(2, cfg.conditioning)) <= set(SC.unit_methods(cfg, u))
+    pick = lambda m: {"method": m, "n_components": 2, "validation_median": 1.0}  # noqa: E731
+    ref = {"combined": "task1", "mode": "reference", "variability": "none", "n": 0}
+    sel = {u["key"]: {"unit": u, "best_conditioned_by": {"+cond": pick("knn+cond"),
+                                                         "+cond-top3": pick("knn+cond-top3")},
+                      "per_method": {m: pick(m) for m in SC.unit_methods(cfg, u)}},
+           "task1/reference": {"unit": ref, "per_method": {"local-ik": pick("local-ik")}}}
+
+    def method_side(comb, mode, var, n, method):
+        e = sel[SC.unit_key(comb, mode, var, n) if mode != "reference" else f"{comb}/reference"]
+        return {"split": "test", **SC._where(e["unit"], e["per_method"][method])}
+
+    claims = SC._cost_claims(cfg, sel, "task1", "free-secondary-goal", method_side)
+    pairs = [(a["method"], b["method"]) for _, a, b in claims]
+    assert pairs == [("knn+cond", "factor0+cond"), ("knn+cond", "factor1+cond"),
+                     ("knn+cond", "local-ik"), ("knn+cond-top3", "factor0+cond-top3"),
+                     ("knn+cond-top3", "factor1+cond-top3"), ("knn+cond-top3", "local-ik")]
+    assert all(("m = 3 candidates" in t) == ("top3" in a["method"]) for t, a, _ in claims)
