@@ -267,3 +267,14 @@ def test_help_pages_import_no_estimator_drake_rerun_or_matplotlib(argv):
     if argv[0] == "study":
         # the choices read from the registries still reach the help text
         assert "best-pair" in res["help"] and "--tasks" in res["help"]
+
+
+def test_the_cli_package_runs_as_a_module():
+    """``python -m taskmp_drake.cli`` (used by scripts and the reliability probes) still works now
+    that ``cli`` is a package."""
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-m", "taskmp_drake.cli", "--version"], capture_output=True,
+                         text=True, timeout=120)
+    assert out.returncode == 0 and out.stdout.startswith("taskmp_drake "), out.stderr

@@ -894,8 +894,11 @@ def test_spatial_combination_rebuilt_with_errors_per_sub_task(spatial_combinatio
     assert not list(run_dir.glob("fig16*"))  # no decision surface over a 6-D x
     rows = read_csv(run_dir / "results.csv")
     assert {r["task"] for r in rows} == {"spatial-pose", "spatial-pose-narrow"}
-    assert {r["trained_components"] for r in rows} == {str(2 * k) for k in cfg.components} \
-        | {str(2 * cfg.size_components)}
+    # the baseline and representation-floor rows train no product: no trained_components
+    assert all(r["trained_components"] == "" for r in rows if r.get("baseline"))
+    rows = [r for r in rows if not r.get("baseline")]
+    assert rows and {r["trained_components"] for r in rows} == \
+        {str(2 * k) for k in cfg.components} | {str(2 * cfg.size_components)}
     for r in rows:  # position (m²) and orientation (rad²) apart; the task MSE is their sum
         pos, ori = float(r["mse_spatial-position"]), float(r["mse_spatial-orientation"])
         assert pos == pytest.approx(sum(float(r[f"mse_dim{d}"]) for d in range(3)), rel=1e-12)
