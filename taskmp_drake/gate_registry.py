@@ -19,9 +19,8 @@ and the number of training points, then ``gate.fit(source, X, W, errors)``.
 """
 
 from dataclasses import dataclass
-from importlib import import_module
 
-from taskmp_drake.registry import Registry
+from taskmp_drake.registry import Registry, resolve
 
 __all__ = ["GATES", "GateConfig", "GateEntry"]
 
@@ -64,13 +63,6 @@ class GateConfig:
         return values
 
 
-def _resolve(obj):
-    if isinstance(obj, str):
-        module, attr = obj.split(":", 1)
-        return getattr(import_module(module), attr)
-    return obj
-
-
 def _no_fk(P, config):
     return 0
 
@@ -107,7 +99,7 @@ class GateEntry:
         """The unfitted gate of ``config`` (a :class:`GateConfig`)."""
         if not isinstance(config, GateConfig):
             raise TypeError(f"expected a GateConfig, got {type(config).__name__}")
-        return _resolve(self._build)(config, task, basis, n_train)
+        return resolve(self._build)(config, task, basis, n_train)
 
     def fk_per_query(self, P, config):
         """Test-cycle evaluations per query point with P pairs (``config`` a :class:`GateConfig`)."""

@@ -38,8 +38,6 @@ __all__ = ["POINT_SUB_TASKS", "GOAL_TASKS", "GOAL_BOX", "PointTask"]
 
 #: Box (x range, y range) of the free points' random goals per composed task (from reach alone).
 GOAL_BOX = {"task1": ((6.0, 10.0), (-4.0, 4.0)), "task3": ((4.0, 6.0), (-2.5, 2.5))}
-#: Slack (m) of the reach check: a target exactly at a chain's full length is reachable.
-REACH_SLACK = 1e-12
 
 
 class PointTask(T._OnVerticalLine):
@@ -123,7 +121,7 @@ class PointTask(T._OnVerticalLine):
         base = np.zeros(P.shape[:-2] + (1, 2))
         gaps = np.linalg.norm(np.diff(np.concatenate([base, P], axis=-2), axis=-2), axis=-1)
         chains = np.diff(np.concatenate([[-1], self.tips])) * self.link_length
-        return np.all(gaps <= chains + REACH_SLACK, axis=-1)
+        return np.all(gaps <= chains + T.base.REACH_TOL, axis=-1)
 
     def _check_ranges(self):
         tips = np.array(self.tips)

@@ -18,9 +18,17 @@ strings (imported on first use, so reading the names loads no heavy module).
 
 from importlib import import_module
 
-__all__ = ["Registry"]
+__all__ = ["Registry", "resolve"]
 
 _RAISE = object()  # get()'s default: an unknown name is an error
+
+
+def resolve(entry):
+    """``entry`` itself, or the object a lazy ``"module:attribute"`` string names (imported now)."""
+    if isinstance(entry, str) and ":" in entry:
+        module, attr = entry.split(":", 1)
+        return getattr(import_module(module), attr)
+    return entry
 
 
 class Registry(dict):
@@ -57,11 +65,7 @@ class Registry(dict):
                 return default
             raise ValueError(f"unknown {self.kind} {name!r}; expected one of "
                              f"{', '.join(sorted(self))}")
-        entry = self[name]
-        if isinstance(entry, str) and ":" in entry:
-            module, attr = entry.split(":", 1)
-            entry = getattr(import_module(module), attr)
-        return entry
+        return resolve(self[name])
 
     def __setitem__(self, name, entry):
         self.register(name, entry)

@@ -109,10 +109,10 @@ def _recorded(full, sub_task, source_name, seed, extra):
 
 
 def _free_goal(sub, combined, n, seed, kw, scale):
-    goal = make_task(GOAL_TASKS[sub])
+    goal, sub_task = make_task(GOAL_TASKS[sub]), make_task(sub)
     full = generate_demos(goal, n, seed, **kw)
-    return _recorded(full, make_task(sub), goal.name, seed, {"goal_ranges": {
-        k: list(v) for k, v in goal.ranges.items() if k not in make_task(sub).variable_names}})
+    return _recorded(full, sub_task, goal.name, seed, {"goal_ranges": {
+        k: list(v) for k, v in goal.ranges.items() if k not in sub_task.variable_names}})
 
 
 def _hidden_label(sub, combined, n, seed, kw, scale):

@@ -37,7 +37,7 @@ from taskmp_drake._checks import (
     reject_complex,
 )
 from taskmp_drake.em import EMMixture
-from taskmp_drake.expert_source import GaussianGatedMixture
+from taskmp_drake.expert_source import GaussianGatedMixture, weights_as_target
 from taskmp_drake.gaussian import (LOG_2PI, add_bias, expert_log_density, factored_parameters, factorize,
                                    gate_log_relative, gate_log_terms, gaussian_log_density,
                                    gaussian_log_density_relative, kmeans_responsibilities,
@@ -151,11 +151,7 @@ class TaskMP(GaussianGatedMixture, EMMixture, BaseEstimator):
     # fitting
     # ---------------------------------------------------------------------------------------
     def __sklearn_tags__(self):
-        tags = super().__sklearn_tags__()
-        tags.target_tags.required = True
-        tags.target_tags.single_output = True
-        tags.target_tags.multi_output = True
-        return tags
+        return weights_as_target(super().__sklearn_tags__())
 
     def _check_params(self, n_samples):
         K = check_int("n_components", self.n_components, minimum=1)

@@ -112,6 +112,7 @@ from taskmp_drake.demos.dataset import (FORMAT_VERSION, STALE_SECONDS, DemoSet, 
                                         config_key, default_cache_dir, replace_unsolved)
 from taskmp_drake.demos.generate import (SOLVER_VERSION, WEIGHT_FITS, _drake_version,
                                          _git_commit, _version, check_set_arguments, demo_config, fit_weights,
+                                         fit_weights_at,
                                          generate_demos)
 
 __all__ = [
@@ -119,7 +120,7 @@ __all__ = [
     "GN_MAX_STEP", "GN_TOL", "LIMIT_MARGIN", "MAX_PASSES", "PASS_SKIP", "POLISH_GROUP",
     "POLISH_MODES", "SOLVER_VERSION", "STALE_SECONDS", "START_SCALES", "WEIGHT_FITS", "DemoSet",
     "cached_demo_set", "check_set_arguments", "config_key", "default_cache_dir", "default_n_starts", "demo_config",
-    "drake_residual_error", "fit_weights", "gauss_newton", "generate_demos",
+    "drake_residual_error", "fit_weights", "fit_weights_at", "gauss_newton", "generate_demos",
     "motion_within_plant_limits", "profile_cost", "profile_range", "replace_unsolved",
     "rest_posture", "solve_min_norm", "solve_postures", "start_postures", "time_profile",
     "via_limits",

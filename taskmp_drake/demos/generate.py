@@ -67,9 +67,15 @@ def fit_weights(basis, times, Q, q_v, via_time, ridge, weight_fit="via-exact"):
     """ProMP weights of trajectories ``Q`` (n, T, D) whose via postures are ``q_v`` (n, D) at
     ``via_time``: the thesis's ridge fit, or (``"via-exact"``) that fit constrained to reproduce
     ``q_v`` exactly at ``via_time``."""
+    return fit_weights_at(basis, times, Q, [via_time], q_v[:, None, :], ridge, weight_fit)
+
+
+def fit_weights_at(basis, times, Q, via_times, via_values, ridge, weight_fit="via-exact"):
+    """:func:`fit_weights` with any number of via points: ``via_values`` (n, k, D) at the k
+    ``via_times`` (the sequential tasks' two)."""
     if weight_fit == "ridge":
         return basis.weights(times, Q, ridge=ridge)
-    return basis.weights(times, Q, ridge=ridge, via_times=[via_time], via_values=q_v[:, None, :])
+    return basis.weights(times, Q, ridge=ridge, via_times=list(via_times), via_values=via_values)
 
 
 def demo_config(task, n, seed, n_basis=10, n_times=100, n_starts=None, basis_kind="gaussian",

@@ -4,7 +4,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 from sklearn.base import BaseEstimator
 from taskmp_drake._checks import as_float_array, check_int
-from taskmp_drake.product import weights_as_target
+from taskmp_drake.expert_source import weights_as_target
 from taskmp_drake.taskmp import TaskMP
 from taskmp_drake.gates.sources import (_check_source_X, _fitted_source, _is_data,
                                         _nearest_mean_errors, as_expert_source)

@@ -500,11 +500,8 @@ def generate_sequential_demos(task, n, seed, n_basis=10, n_times=100, n_starts=N
     times = np.linspace(0.0, 1.0, n_times)
     S = sequential_profiles(times, task.via_times)  # (T, 2)
     Q = S[None, :, 0, None] * A[:, None, :] + S[None, :, 1, None] * B[:, None, :]
-    if weight_fit == "ridge":
-        W = basis.weights(times, Q, ridge=_WEIGHT_RIDGE)
-    else:
-        W = basis.weights(times, Q, ridge=_WEIGHT_RIDGE, via_times=list(task.via_times),
-                          via_values=np.stack([A, B], axis=1))
+    W = D.fit_weights_at(basis, times, Q, task.via_times, np.stack([A, B], axis=1), _WEIGHT_RIDGE,
+                         weight_fit)
     costs = sequential_cost(A, B, task.via_times)
     elapsed = time.perf_counter() - t_start
     meta = {"config": config, "cache_key": key, "task": task.config(),

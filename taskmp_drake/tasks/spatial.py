@@ -6,6 +6,7 @@ import numpy as np
 
 from taskmp_drake._checks import as_float_array
 from taskmp_drake.arms import SPATIAL_MODELS, Arm, PlanarArm, cross3
+from taskmp_drake.kinematics import _skew
 from taskmp_drake.tasks.base import REACH_TOL, TASKS, PlantRow, Task, _check_via_time, make_task
 
 #: Below this angle (rad) the rotation log and its Jacobian use their series expansions
@@ -30,13 +31,6 @@ def _rotation_log(A):
     return factor[..., None] * vee, theta
 
 
-def _skew3(v):
-    z = np.zeros(v.shape[:-1])
-    return np.stack([np.stack([z, -v[..., 2], v[..., 1]], -1),
-                     np.stack([v[..., 2], z, -v[..., 0]], -1),
-                     np.stack([-v[..., 1], v[..., 0], z], -1)], -2)
-
-
 def _right_jacobian_inverse(phi, theta):
     """Inverse right Jacobian of SO(3): d phi / dt = J_r^-1(phi) omega_body, shape (..., 3, 3).
 
@@ -47,7 +41,7 @@ def _right_jacobian_inverse(phi, theta):
     t = np.where(small, 1.0, theta)
     c = np.where(small, 1.0 / 12.0 + theta**2 / 720.0,
                  1.0 / t**2 - (1.0 + np.cos(t)) / (2.0 * t * np.sin(t)))
-    K = _skew3(phi)
+    K = _skew(phi)
     return np.eye(3) + 0.5 * K + c[..., None, None] * (K @ K)
 
 
