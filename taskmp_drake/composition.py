@@ -25,12 +25,13 @@ import numpy as np
 
 from taskmp_drake import conditioning as CD
 from taskmp_drake._lazy import LazyModule
+from taskmp_drake.gate_registry import GATES, GateConfig
 
 # estimators load when a cell runs, so the study configuration (--help) stays import-light
 G = LazyModule("taskmp_drake.gates")
 
 __all__ = ["CONDITIONING", "FACTOR_ALONE", "CONVERGED_STEPS", "gate_labels", "product_gates",
-           "base_method", "candidates_of", "factor_alone_suffixes", "factor_alone_methods",
+           "base_method", "is_conditioned", "candidates_of", "factor_alone_suffixes", "factor_alone_methods",
            "factor_method", "gate_fk", "conditioned_predict", "GatingGate"]
 
 #: Conditioned variants of a gate's prediction: method suffix -> (Gauss-Newton steps, candidates).
@@ -106,6 +107,12 @@ def base_method(method):
     return method
 
 
+def is_conditioned(method):
+    """Whether ``method``'s prediction is conditioned on the task: a conditioned gate variant, or
+    one factor alone (always conditioned on the whole combined task)."""
+    return base_method(method) != method or method.startswith("factor")
+
+
 def candidates_of(method):
     """Candidates m a (conditioned) method's prediction is chosen from: 1 unless its suffix is a
     many-candidate variant of :data:`CONDITIONING` (``"knn+cond-top3"`` -> 3)."""
@@ -133,9 +140,14 @@ def factor_method(m, suffix="+cond"):
 
 
 def gate_fk(name, n_tuples):
-    """Test-cycle evaluations per query of a gate (as ``gates.GATES[...].fk_per_query``)."""
-    return {"best-pair": n_tuples, "single/best-expert": n_tuples,
-            "verified": min(VERIFIED_CANDIDATES, n_tuples)}.get(name, 0)
+    """Test-cycle evaluations per query of a gate: its registry entry's ``fk_per_query`` with
+    this module's verified candidates (``single/best-expert`` is the best pair of one TaskMP's
+    experts; a gate without FK at query time counts 0)."""
+    entry = GATES.get("best-pair" if name == "single/best-expert" else name, None)
+    if entry is None:
+        return 0
+    return entry.fk_per_query(n_tuples, GateConfig(criterion="task",
+                                                   n_candidates=VERIFIED_CANDIDATES))
 
 
 def conditioned_predict(task, basis, gate, means_of, covs, variant, limits, gate_fk):

@@ -314,7 +314,7 @@ def score_column(method):
     """The validation column a method's K is chosen by: ``cost_ratio_mean`` for a conditioned
     or model-free method (its task error sits at the solver's tolerance; the mean sees the
     tail of the per-point cost ratios, which the median does not), else ``mse``."""
-    conditioned = C.base_method(method) != method or method.startswith("factor")
+    conditioned = C.is_conditioned(method)
     return "cost_ratio_mean" if conditioned or method in CC.METHODS["reference"] else "mse"
 
 
@@ -439,7 +439,7 @@ def _tables(cfg, sel):
                          STAT_COLUMNS, row_label="mode, demonstrations per primitive: gate (K)"))
         rows = [(f"{_label(e['unit'])}: {m} (K = {c['n_components']})", _where(e["unit"], c))
                 for e in mine if e["unit"]["n"] == n_top for m, c in e["per_method"].items()
-                if C.base_method(m) == m and not m.startswith("factor")]
+                if not C.is_conditioned(m)]
         out.append(table(f"{comb} ({M} sub-tasks), n = {n_top} per primitive: test MSE "
                          "of every gate at its validation-chosen K (oracle, verified and "
                          "gaussian+combined included)", test, rows, STAT_COLUMNS,
@@ -455,7 +455,7 @@ def _tables(cfg, sel):
                 rows.append((f"{label}: best conditioned = {bc['method']} "
                              f"(K = {bc['n_components']})", _where(u, bc)))
             for m, c in e["per_method"].items():
-                if u["mode"] == "reference" or C.base_method(m) != m or m.startswith("factor") \
+                if u["mode"] == "reference" or C.is_conditioned(m) \
                         or (e["best"] and m == e["best"]["method"]):
                     rows.append((f"{label}: {m} (K = {c['n_components']})", _where(u, c)))
         if rows:
