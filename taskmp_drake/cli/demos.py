@@ -130,6 +130,8 @@ def check_demo_count(n, available=None):
 
 def summary(demos):
     """A few lines describing a :class:`DemoSet`."""
+    from taskmp_drake.arm_models import SPATIAL_MODELS
+
     meta = demos.metadata
     c = demos.costs
     lines = [
@@ -144,7 +146,7 @@ def summary(demos):
     ]
     if meta["task"].get("model") not in (None, "iiwa14"):
         lines.insert(1, f"arm {meta['task']['model']} (end-effector frame "
-                        f"{meta['task'].get('ee_frame', 'tool0' if meta['task']['model'] == 'ur5e' else 'ee')}"
+                        f"{meta['task'].get('ee_frame', SPATIAL_MODELS.get(meta['task']['model'], {}).get('ee_frame', 'ee'))}"
                         f"), rest posture {np.round(meta['task'].get('q_rest', [0.0] * demos.q_v.shape[1]), 4).tolist()}")
     if meta["task"]["name"] == "task1":
         rho = np.corrcoef(demos.X.T)[0, 1]

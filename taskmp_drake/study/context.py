@@ -7,7 +7,6 @@ gates (:class:`~taskmp_drake.gate_registry.GateConfig`) are built from its param
 cell (:func:`gate_config`), never serialised into them.
 """
 
-import os
 from dataclasses import dataclass
 
 from taskmp_drake.gate_registry import GateConfig
@@ -34,11 +33,6 @@ class RunContext:
     def __post_init__(self):
         if self.cache_dir is not None and not isinstance(self.cache_dir, str):
             object.__setattr__(self, "cache_dir", str(self.cache_dir))
-
-    @property
-    def jobs(self):
-        """:attr:`n_jobs` as a count of processes."""
-        return (os.cpu_count() or 1) if self.n_jobs in (None, -1) else self.n_jobs
 
 
 def cache_dir_of(run):
