@@ -392,8 +392,9 @@ class ProductOfMixtures(PairExperts, GaussianGatedMixture, EMMixture, BaseEstima
     # input checks
     # ---------------------------------------------------------------------------------------
     def _check_X(self, X):
+        # validate_data already returns a finite 2-D float64 array (complex input refused)
         check_is_fitted(self, "experts_")
-        return as_float_array("X", validate_data(self, X, reset=False, dtype=np.float64), ndim=2)
+        return validate_data(self, X, reset=False, dtype=np.float64)
 
     def _check_XW(self, X, W):
         X = self._check_X(X)

@@ -386,10 +386,10 @@ class ProductTaskMP(PairExperts, BaseEstimator):
         return self._covariances
 
     # ------------------------------------------------------------------ helpers
-    def _check_X(self, X, name="X"):
+    def _check_X(self, X):
+        # validate_data already returns a finite 2-D float64 array (complex input refused)
         check_is_fitted(self, "n_components_")
-        X = validate_data(self, X, reset=False, dtype=np.float64)
-        return as_float_array(name, X, ndim=2)
+        return validate_data(self, X, reset=False, dtype=np.float64)
 
     def _check_W(self, W, n, name="W"):
         W = as_float_array(name, W, ndim=(1, 2))

@@ -118,7 +118,7 @@ def _methods_of(names, conditioning):
     return out
 
 
-def _reference_rows(p, load, task, data, refs, extras):
+def _reference_rows(p, task, data, refs, extras):
     """Rows of the model-free methods (mode ``reference``)."""
     rows = []
     some = next(iter(refs.values()))
@@ -198,7 +198,7 @@ def composition_cell(p, load):
               "variability": p["variability"] if mode == "independent" else "none",
               "n_per_primitive": n, "n_components": K, "trial": p["trial"]}
     if mode == "reference":
-        return _reference_rows({**p, "methods": methods}, load, task, data, refs,
+        return _reference_rows({**p, "methods": methods}, task, data, refs,
                                {**extras, "uses_combined_demos": False, "n_total_demos": 0})
     if mode == "single":
         source, covs, basis, gates, Xtr = _single_model(p, load, task, combined, methods, extras)
