@@ -13,22 +13,12 @@ Usage: ``python benchmarks/cpu_all.py [--interval 0.05] -- taskmp study all --qu
 
 import argparse
 import os
-import platform
 import resource
 import subprocess
 import sys
 import time
 
-
-def _model():
-    try:
-        with open("/proc/cpuinfo") as fh:
-            for line in fh:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
+from taskmp_drake._threads import cpu_model
 
 
 def _session_times(sid, tick):
@@ -84,7 +74,7 @@ def main(argv=None):
     rc, wall, cpu, ru, n = measure(cmd, args.interval)
     print(f"wall {wall:.1f} s; CPU {max(cpu, ru):.1f} s over all processes (polled {cpu:.1f} s "
           f"over {n} processes, rusage of waited children {ru:.1f} s); nproc {os.cpu_count()}; "
-          f"{_model()}; load {os.getloadavg()[0]:.1f}; exit {rc}", file=sys.stderr)
+          f"{cpu_model()}; load {os.getloadavg()[0]:.1f}; exit {rc}", file=sys.stderr)
     return rc
 
 

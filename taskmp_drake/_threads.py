@@ -94,9 +94,31 @@ class pin_blas_threads:  # noqa: N801  (used like a function, as threadpoolctl.t
         return f"pin_blas_threads(count={self.count})"
 
 
+def cpu_model():
+    """The CPU's model name (``/proc/cpuinfo``; ``platform.processor()`` elsewhere)."""
+    import platform
+
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def machine_info():
+    """One line naming the machine a measurement ran on: cores, CPU model, load average."""
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    return f"machine: {os.cpu_count()} cores (nproc), {cpu_model()}, load {load:.1f}"
+
+
 def blas_info():
-    """One line that says which BLAS libraries are loaded and with how many threads."""
+    """One line that says which BLAS libraries are loaded and with how many threads, and (second
+    line) the machine (:func:`machine_info`): every benchmark prints it beside its timings."""
     from threadpoolctl import threadpool_info
 
     parts = [f"{d.get('internal_api')}:{d.get('num_threads')}" for d in threadpool_info()]
-    return "BLAS/OpenMP threads: " + (", ".join(parts) if parts else "none loaded")
+    return ("BLAS/OpenMP threads: " + (", ".join(parts) if parts else "none loaded") + "\n"
+            + machine_info())
